@@ -1,0 +1,20 @@
+"""The shared vocabulary of tcsm: camera model, frames, voxel indexing, voxel observations, codecs.
+
+Everything both the server and the agents need lives here; it depends on numpy, pydantic and
+msgpack only (and, lazily, embreex for the ray caster in `tcsm.schemas.raycast`).
+"""
+
+from tcsm.schemas.camera import Intrinsics, PoseError, validate_pose
+from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
+from tcsm.schemas.voxels import RULES, VoxelObservation
+
+__all__ = [
+    "RULES",
+    "UNLABELED",
+    "Frame",
+    "Intrinsics",
+    "ObservationError",
+    "PoseError",
+    "VoxelObservation",
+    "validate_pose",
+]

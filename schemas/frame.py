@@ -1,0 +1,135 @@
+"""`Frame`: one depth + segmentation observation from an agent's camera.
+
+A frame carries, per pixel, a depth, a class id and the segmenter's confidence in it:
+- `depth`: (H, W) float32 metres, or uint16 millimetres (as most RGB-D drivers publish). A pixel
+  whose depth is NaN, inf, 0, or outside [min_depth_m, max_depth_m] is invalid: it is skipped.
+- `labels`: (H, W) uint16 class ids; `UNLABELED` (65535) marks a pixel with geometry but no
+  semantic label (it updates the voxel's hit count, never its class dictionary).
+- `confidences`: (H, W) float32 in [0, 1], or uint8 meaning value / 255.
+- `intrinsics` (width and height must match the arrays), `T_W_S` (validated rigid transform),
+  `agent_id` (letters, digits, `-`, `_`, `.`), `agent_seq` (the agent's own counter, >= 0, which
+  makes a resend idempotent), `stamp_s` (seconds since the epoch, the capture time).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tcsm.schemas.camera import Intrinsics, validate_pose
+
+UNLABELED = 65535
+MAX_CLASS_ID = UNLABELED - 1
+DEFAULT_MIN_DEPTH_M = 0.1
+DEFAULT_MAX_DEPTH_M = 10.0
+
+_ID_PATTERN = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
+
+
+class ObservationError(ValueError):
+    """An observation (frame or voxel observation) that cannot be integrated; says why."""
+
+
+def validate_agent(agent_id, agent_seq, stamp_s) -> None:
+    """Check the agent identity fields shared by frames and voxel observations."""
+    if not isinstance(agent_id, str) or not _ID_PATTERN.match(agent_id):
+        raise ObservationError(
+            f"agent_id must be 1-128 characters of letters, digits, '-', '_' or '.', got {agent_id!r}"
+        )
+    if isinstance(agent_seq, bool) or not isinstance(agent_seq, (int, np.integer)) or agent_seq < 0:
+        raise ObservationError(f"agent_seq must be an integer >= 0, got {agent_seq!r}")
+    if isinstance(stamp_s, bool) or not isinstance(stamp_s, (int, float)) or not math.isfinite(stamp_s):
+        raise ObservationError(f"stamp_s must be a finite number of seconds, got {stamp_s!r}")
+
+
+@dataclass(frozen=True)
+class Frame:
+    """A validated depth + labels + confidences image with its camera, pose and agent."""
+
+    depth: np.ndarray
+    labels: np.ndarray
+    confidences: np.ndarray
+    intrinsics: Intrinsics
+    T_W_S: np.ndarray
+    agent_id: str
+    agent_seq: int
+    stamp_s: float = field(default_factory=time.time)
+    min_depth_m: float = DEFAULT_MIN_DEPTH_M
+    max_depth_m: float = DEFAULT_MAX_DEPTH_M
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.intrinsics, Intrinsics):
+            raise ObservationError(
+                f"intrinsics must be a tcsm.schemas.camera.Intrinsics, got {type(self.intrinsics).__name__}"
+            )
+        expected = (self.intrinsics.height, self.intrinsics.width)
+        allowed = {
+            "depth": ("float32", "uint16"),
+            "labels": ("uint16",),
+            "confidences": ("float32", "uint8"),
+        }
+        for name, dtypes in allowed.items():
+            array = getattr(self, name)
+            if not isinstance(array, np.ndarray):
+                raise ObservationError(f"{name} must be a numpy array, got {type(array).__name__}")
+            if array.dtype.name not in dtypes:
+                raise ObservationError(
+                    f"{name} must have dtype {' or '.join(dtypes)}, got {array.dtype.name}"
+                )
+            if array.shape != expected:
+                raise ObservationError(
+                    f"{name} has shape {array.shape} but the intrinsics say (height, width) = {expected}"
+                )
+        if self.confidences.dtype == np.float32:
+            c = self.confidences
+            if not (np.all(c >= 0.0) and np.all(c <= 1.0)):  # also false for NaN
+                bad = np.argwhere(~((c >= 0.0) & (c <= 1.0)))[0]
+                raise ObservationError(
+                    f"confidences must be in [0, 1] (float32) or uint8 (value / 255); "
+                    f"pixel (row {bad[0]}, col {bad[1]}) is {c[bad[0], bad[1]]}"
+                )
+        for name in ("min_depth_m", "max_depth_m"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+                raise ObservationError(f"{name} must be a finite number >= 0 metres, got {value!r}")
+        if self.min_depth_m > self.max_depth_m:
+            raise ObservationError(
+                f"min_depth_m ({self.min_depth_m}) must not exceed max_depth_m ({self.max_depth_m})"
+            )
+        try:
+            pose = validate_pose(self.T_W_S)
+        except ValueError as error:
+            raise ObservationError(str(error)) from None
+        object.__setattr__(self, "T_W_S", pose)
+        validate_agent(self.agent_id, self.agent_seq, self.stamp_s)
+        object.__setattr__(self, "agent_seq", int(self.agent_seq))
+        object.__setattr__(self, "stamp_s", float(self.stamp_s))
+        object.__setattr__(self, "min_depth_m", float(self.min_depth_m))
+        object.__setattr__(self, "max_depth_m", float(self.max_depth_m))
+
+    @property
+    def depth_scale(self) -> float:
+        """Metres per unit of `depth` (1 for float32 metres, 0.001 for uint16 millimetres)."""
+        return 0.001 if self.depth.dtype == np.uint16 else 1.0
+
+    @property
+    def confidence_scale(self) -> float:
+        """Confidence per unit of `confidences` (1 for float32, 1/255 for uint8)."""
+        return 1.0 / 255.0 if self.confidences.dtype == np.uint8 else 1.0
+
+    def depth_m(self) -> np.ndarray:
+        """Depth in metres, float64 (H, W)."""
+        return self.depth.astype(np.float64) * self.depth_scale
+
+    def confidences_float(self) -> np.ndarray:
+        """Confidences in [0, 1], float64 (H, W)."""
+        return self.confidences.astype(np.float64) * self.confidence_scale
+
+    def valid_mask(self) -> np.ndarray:
+        """Pixels whose depth is finite, > 0 and within [min_depth_m, max_depth_m]."""
+        d = self.depth_m()
+        return (d > 0.0) & (d >= self.min_depth_m) & (d <= self.max_depth_m)

@@ -1,0 +1,236 @@
+"""Voxel and block indexing, update-rule names, and voxel observations.
+
+- `voxel_index = floor(p_W / voxel_size_m)` as int32 triples; blocks are 8x8x8 voxels and
+  `block_index = voxel_index >> 3` (an arithmetic shift, so it floors for negative indices too).
+- A voxel index packs into one int64 key (`pack_keys`): 21 bits per axis, so every axis spans
+  [-2**20, 2**20) voxels: +-52 km at 5 cm voxels, +-10.4 km at 1 cm.
+- A `VoxelObservation` is a frame reduced to one row per (voxel, class) group (ARCHITECTURE.md
+  "The TCSM update"): applying it to a map gives the same result as applying the frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from tcsm.schemas.camera import pixel_rays_S
+from tcsm.schemas.frame import UNLABELED, Frame, ObservationError, validate_agent
+
+BLOCK_SIZE = 8
+BLOCK_SHIFT = 3
+KEY_BITS = 21
+KEY_OFFSET = 1 << (KEY_BITS - 1)
+MIN_VOXEL_COORD = -KEY_OFFSET
+MAX_VOXEL_COORD = KEY_OFFSET - 1
+
+RULES = ("weighted", "replace")
+
+
+def voxel_index(points_W: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """int32 (N, 3) voxel indices of world points; raises ValueError outside the key range."""
+    index = np.floor(np.asarray(points_W, dtype=np.float64) / voxel_size_m)
+    if index.size and (index.min() < MIN_VOXEL_COORD or index.max() > MAX_VOXEL_COORD):
+        raise ValueError(
+            f"a point lies outside the map's range: voxel indices must be in "
+            f"[{MIN_VOXEL_COORD}, {MAX_VOXEL_COORD}] (+-{KEY_OFFSET * voxel_size_m:.0f} m at "
+            f"{voxel_size_m} m voxels)"
+        )
+    return index.astype(np.int32)
+
+
+def block_index(voxel_index_: np.ndarray) -> np.ndarray:
+    """Block indices (N, 3) int32 of voxel indices: floor(voxel / 8)."""
+    return np.right_shift(np.asarray(voxel_index_, dtype=np.int32), BLOCK_SHIFT)
+
+
+def voxel_centers(voxel_index_: np.ndarray, voxel_size_m: float) -> np.ndarray:
+    """World coordinates (N, 3) float64 of voxel centres."""
+    return (np.asarray(voxel_index_, dtype=np.float64) + 0.5) * voxel_size_m
+
+
+def pack_keys(voxel_index_: np.ndarray) -> np.ndarray:
+    """One int64 key per voxel index (N, 3) -> (N,); inverse of `unpack_keys`."""
+    index = np.asarray(voxel_index_, dtype=np.int64) + KEY_OFFSET
+    return (index[:, 0] << (2 * KEY_BITS)) | (index[:, 1] << KEY_BITS) | index[:, 2]
+
+
+def unpack_keys(keys: np.ndarray) -> np.ndarray:
+    """Voxel indices (N, 3) int32 of int64 keys."""
+    keys = np.asarray(keys, dtype=np.int64)
+    mask = (1 << KEY_BITS) - 1
+    out = np.empty((keys.shape[0], 3), dtype=np.int32)
+    out[:, 0] = (keys >> (2 * KEY_BITS)) - KEY_OFFSET
+    out[:, 1] = ((keys >> KEY_BITS) & mask) - KEY_OFFSET
+    out[:, 2] = (keys & mask) - KEY_OFFSET
+    return out
+
+
+def validate_rule(rule: str, gamma: float) -> tuple[str, float]:
+    """Check an update rule name and its gamma; returns them normalised."""
+    if rule not in RULES:
+        raise ObservationError(f"rule must be one of {', '.join(RULES)}; got {rule!r}")
+    try:
+        gamma = float(gamma)
+    except (TypeError, ValueError):
+        raise ObservationError(f"gamma must be a number in (0, 1], got {gamma!r}") from None
+    if not (0.0 < gamma <= 1.0):
+        raise ObservationError(f"gamma must be in (0, 1], got {gamma}")
+    return rule, gamma
+
+
+@dataclass(frozen=True)
+class VoxelObservation:
+    """A frame reduced to per-(voxel, class) groups, in the order of each group's first pixel.
+
+    Row k says: voxel `voxel_index[k]` received `n[k]` pixels of class `class_id[k]`, the first
+    with confidence `first_confidence[k]`; `rest_weighted[k]` is the sum over the group's later
+    pixels i = 2..n of gamma * (1 - gamma)**(n - i) * c_i. Rows with class `UNLABELED` carry
+    geometry only (n pixel hits). For rule `replace`, each voxel has one labelled row, the class
+    and confidence of its last labelled pixel, with n = its number of labelled pixels and
+    rest_weighted = 0. A voxel observation is only valid for the rule, gamma and voxel size it
+    was built for; a map refuses one built for other settings.
+    """
+
+    voxel_index: np.ndarray
+    class_id: np.ndarray
+    n: np.ndarray
+    first_confidence: np.ndarray
+    rest_weighted: np.ndarray
+    voxel_size_m: float
+    rule: str
+    gamma: float
+    agent_id: str
+    agent_seq: int
+    stamp_s: float = 0.0
+    meta: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        rule, gamma = validate_rule(self.rule, self.gamma)
+        object.__setattr__(self, "rule", rule)
+        object.__setattr__(self, "gamma", gamma)
+        if not (isinstance(self.voxel_size_m, (int, float)) and math.isfinite(self.voxel_size_m)
+                and self.voxel_size_m > 0):
+            raise ObservationError(f"voxel_size_m must be a positive number, got {self.voxel_size_m!r}")
+        validate_agent(self.agent_id, self.agent_seq, self.stamp_s)
+        index = _as_array("voxel_index", self.voxel_index, (np.int32,))
+        if index.ndim != 2 or index.shape[1] != 3:
+            raise ObservationError(f"voxel_index must have shape (N, 3), got {index.shape}")
+        rows = index.shape[0]
+        columns = {
+            "class_id": (np.uint16,),
+            "n": (np.uint32,),
+            "first_confidence": (np.float64,),
+            "rest_weighted": (np.float64,),
+        }
+        for name, dtypes in columns.items():
+            array = _as_array(name, getattr(self, name), dtypes)
+            if array.shape != (rows,):
+                raise ObservationError(
+                    f"{name} has shape {array.shape} but voxel_index has {rows} rows; expected ({rows},)"
+                )
+        if rows and int(self.n.min()) < 1:
+            raise ObservationError("n must be >= 1 in every row (a group has at least one pixel)")
+        labelled = self.class_id != UNLABELED
+        first = self.first_confidence[labelled]
+        if first.size and not (np.all(first >= 0.0) and np.all(first <= 1.0)):
+            raise ObservationError("first_confidence must be in [0, 1] in every labelled row")
+        rest = self.rest_weighted[labelled]
+        if rest.size and not (np.all(rest >= 0.0) and np.all(rest <= 1.0)):
+            raise ObservationError("rest_weighted must be in [0, 1] in every labelled row")
+
+    def __len__(self) -> int:
+        return int(self.voxel_index.shape[0])
+
+    @classmethod
+    def from_frame(cls, frame: Frame, voxel_size_m: float, rule: str = "weighted",
+                   gamma: float = 0.2) -> VoxelObservation:
+        """Reduce a frame to its voxel observation for a map with these settings."""
+        rule, gamma = validate_rule(rule, gamma)
+        valid = frame.valid_mask()
+        pixel = np.flatnonzero(valid)
+        depth_m = frame.depth_m()
+        x_over_z, y_over_z = pixel_rays_S(frame.intrinsics)
+        d = depth_m.reshape(-1)[pixel].astype(np.float64)
+        x = x_over_z.reshape(-1)[pixel] * d
+        y = y_over_z.reshape(-1)[pixel] * d
+        R = frame.T_W_S[:3, :3]
+        t = frame.T_W_S[:3, 3]
+        points_W = np.empty((pixel.size, 3))
+        for i in range(3):
+            points_W[:, i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * d + t[i]
+        keys = pack_keys(voxel_index(points_W, voxel_size_m))
+        labels = frame.labels.reshape(-1)[pixel]
+        confidences = frame.confidences_float().reshape(-1)[pixel]
+        # Sort by (voxel, class), stable so each group keeps pixel order.
+        order = np.lexsort((labels, keys))
+        keys_sorted, labels_sorted = keys[order], labels[order]
+        conf_sorted = confidences[order]
+        if order.size:
+            starts = np.flatnonzero(
+                np.r_[True, (keys_sorted[1:] != keys_sorted[:-1]) | (labels_sorted[1:] != labels_sorted[:-1])]
+            )
+        else:
+            starts = np.zeros(0, dtype=np.int64)
+        counts = np.diff(np.r_[starts, order.size]).astype(np.int64)
+        group_of = np.repeat(np.arange(starts.size), counts)
+        position = np.arange(order.size) - starts[group_of]  # 0-based position i - 1
+        first_pixel = order[starts]
+        first_conf = conf_sorted[starts] if starts.size else np.zeros(0)
+        n_of = counts[group_of]
+        if rule == "weighted":
+            weight = gamma * (1.0 - gamma) ** (n_of - 1 - position)
+            weight[position == 0] = 0.0
+            rest = np.bincount(group_of, weights=weight * conf_sorted, minlength=starts.size)
+            group_keys, group_labels, group_n = keys_sorted[starts], labels_sorted[starts], counts
+        else:
+            group_keys, group_labels = keys_sorted[starts], labels_sorted[starts]
+            group_n, rest = counts, np.zeros(starts.size)
+            # replace: per voxel keep one labelled row, its last labelled pixel's class.
+            last_pixel = order[starts + counts - 1]
+            last_conf = conf_sorted[starts + counts - 1]
+            labelled = group_labels != UNLABELED
+            lab_idx = np.flatnonzero(labelled)
+            keep = np.ones(starts.size, dtype=bool)
+            n_labelled = np.zeros(starts.size, dtype=np.int64)
+            if lab_idx.size:
+                # among the labelled groups of a voxel, the one whose last pixel is latest wins
+                by_voxel = lab_idx[np.lexsort((last_pixel[lab_idx], group_keys[lab_idx]))]
+                is_last = np.r_[group_keys[by_voxel][1:] != group_keys[by_voxel][:-1], True]
+                winners = by_voxel[is_last]
+                keep[lab_idx] = False
+                keep[winners] = True
+                voxel_start = np.flatnonzero(np.r_[True, group_keys[by_voxel][1:] != group_keys[by_voxel][:-1]])
+                totals = np.add.reduceat(counts[by_voxel], voxel_start)
+                n_labelled[winners] = totals
+                first_conf = first_conf.copy()
+                first_conf[winners] = last_conf[winners]
+            group_n = np.where(labelled, n_labelled, counts)
+            group_keys, group_labels = group_keys[keep], group_labels[keep]
+            group_n, rest, first_conf = group_n[keep], rest[keep], first_conf[keep]
+            first_pixel = first_pixel[keep]
+        # Rows in the order of each group's first pixel (the order the per-pixel loop meets them).
+        row_order = np.argsort(first_pixel, kind="stable")
+        return cls(
+            voxel_index=unpack_keys(group_keys[row_order]),
+            class_id=group_labels[row_order].astype(np.uint16),
+            n=group_n[row_order].astype(np.uint32),
+            first_confidence=np.asarray(first_conf, dtype=np.float64)[row_order],
+            rest_weighted=np.asarray(rest, dtype=np.float64)[row_order],
+            voxel_size_m=float(voxel_size_m),
+            rule=rule,
+            gamma=gamma,
+            agent_id=frame.agent_id,
+            agent_seq=frame.agent_seq,
+            stamp_s=frame.stamp_s,
+        )
+
+
+def _as_array(name: str, value, dtypes: tuple) -> np.ndarray:
+    if not isinstance(value, np.ndarray):
+        raise ObservationError(f"{name} must be a numpy array, got {type(value).__name__}")
+    if value.dtype.type not in dtypes:
+        allowed = " or ".join(np.dtype(d).name for d in dtypes)
+        raise ObservationError(f"{name} must have dtype {allowed}, got {value.dtype.name}")
+    return value

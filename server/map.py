@@ -1,0 +1,361 @@
+"""`SemanticMap`: the Temporally Consistent Semantic Map of one environment, in memory.
+
+A sparse voxel hash whose voxels hold a small class -> confidence dictionary, updated by the
+confidence-weighted rule of ARCHITECTURE.md (paper Eq. 1-2) or the replacement baseline. The
+cost of integrating a frame depends on the frame, not on the size of the map (hash lookups,
+no scans); queries scan the voxel pool with numba kernels.
+
+Not thread-safe: one owner (the map's actor) calls it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
+from tcsm.schemas.voxels import (
+    KEY_OFFSET,
+    RULES,
+    VoxelObservation,
+    pack_keys,
+    unpack_keys,
+    validate_rule,
+    voxel_centers,
+)
+from tcsm.server import kernels as K
+
+MAX_SEQ = 2**32 - 1  # last-seen seqs are stored as uint32 per voxel
+MAX_HASH_LOAD = 0.7
+POOL_GROWTH = 1.5
+
+
+@dataclass(frozen=True)
+class MapSettings:
+    """Settings fixed when a map is created."""
+
+    voxel_size_m: float = 0.05
+    rule: str = "weighted"
+    gamma: float = 0.2
+    max_classes: int = 8
+
+    def __post_init__(self) -> None:
+        if isinstance(self.voxel_size_m, bool) or not isinstance(self.voxel_size_m, (int, float)) \
+                or not math.isfinite(self.voxel_size_m) or not 0.001 <= self.voxel_size_m <= 10.0:
+            raise ValueError(f"voxel_size_m must be a number in [0.001, 10] metres, got {self.voxel_size_m!r}")
+        rule, gamma = validate_rule(self.rule, self.gamma)
+        object.__setattr__(self, "voxel_size_m", float(self.voxel_size_m))
+        object.__setattr__(self, "gamma", gamma)
+        if isinstance(self.max_classes, bool) or not isinstance(self.max_classes, int) \
+                or not 1 <= self.max_classes <= 64:
+            raise ValueError(f"max_classes must be an integer in [1, 64], got {self.max_classes!r}")
+
+
+@dataclass(frozen=True)
+class IntegrationResult:
+    """What one integrate call did."""
+
+    seq: int
+    valid_pixels: int
+    voxels_updated: int
+    voxels_created: int
+    out_of_range: int
+    touched_rows: np.ndarray  # pool rows of the voxels this observation changed
+
+
+@dataclass(frozen=True)
+class VoxelCloud:
+    """Voxels as arrays: index (N, 3) int32, centers_W (N, 3) float64, label, confidence, ..."""
+
+    index: np.ndarray
+    centers_W: np.ndarray
+    label: np.ndarray
+    confidence: np.ndarray
+    hits: np.ndarray
+    last_seq: np.ndarray
+    seq: int
+
+    def __len__(self) -> int:
+        return int(self.index.shape[0])
+
+
+@dataclass(frozen=True)
+class VoxelInfo:
+    """The full state of one voxel."""
+
+    index: tuple[int, int, int]
+    classes: dict[int, float]
+    label: int
+    hits: int
+    last_seq: int
+    seq: int
+
+
+@dataclass(frozen=True)
+class MapCounts:
+    voxels: int
+    blocks: int
+    per_class: dict[int, int]
+    seq: int
+
+
+class SemanticMap:
+    """A TCSM: `integrate` frames or voxel observations, query voxels and semantic clouds."""
+
+    def __init__(self, settings: MapSettings | None = None, *, initial_voxels: int = 1 << 14, **kwargs):
+        if settings is None:
+            settings = MapSettings(**kwargs)
+        elif kwargs:
+            raise TypeError("pass either settings or keyword settings, not both")
+        self.settings = settings
+        self.seq = 0
+        self._rule_code = K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE
+        self._state = np.zeros(K.STATE_SIZE, dtype=np.int64)
+        self._touched = np.empty(0, dtype=np.int32)
+        self._alloc_voxels(max(16, initial_voxels))
+        self._alloc_blocks(max(16, initial_voxels // 32))
+        self._alloc_overflow(max(16, initial_voxels // 8))
+
+    # ---------------------------------------------------------------- storage
+    def _alloc_voxels(self, capacity: int) -> None:
+        old = getattr(self, "_V", None)
+        n = int(self._state[K.S_VOXELS])
+        V = (
+            np.empty(capacity, dtype=np.int64),       # packed key
+            np.empty(capacity, dtype=np.uint32),      # hits
+            np.empty(capacity, dtype=np.uint32),      # last seq
+            np.empty(capacity, dtype=np.uint16),      # label (cached argmax)
+            np.empty(capacity, dtype=np.uint8),       # dictionary entries in use
+            np.empty((capacity, K.INLINE), dtype=np.uint16),
+            np.empty((capacity, K.INLINE), dtype=np.float32),
+            np.empty(capacity, dtype=np.int32),       # overflow row or -1
+        )
+        if old is not None:
+            for new_array, old_array in zip(V, old):
+                new_array[:n] = old_array[:n]
+        self._V = V
+        self._v_table, self._v_shift = self._table_for(capacity, V[0], n)
+
+    def _alloc_blocks(self, capacity: int) -> None:
+        old = getattr(self, "_B", None)
+        n = int(self._state[K.S_BLOCKS])
+        B = (np.empty(capacity, dtype=np.int64), np.empty(capacity, dtype=np.uint8),
+             np.empty(capacity, dtype=np.int32))
+        if old is not None:
+            for new_array, old_array in zip(B, old):
+                new_array[:n] = old_array[:n]
+        self._B = B
+        self._b_table, self._b_shift = self._table_for(capacity, B[0], n)
+
+    def _alloc_overflow(self, capacity: int) -> None:
+        width = max(1, self.settings.max_classes - K.INLINE)
+        old = getattr(self, "_O", None)
+        n = int(self._state[K.S_OVERFLOW])
+        O = (np.empty((capacity, width), dtype=np.uint16), np.empty((capacity, width), dtype=np.float32))
+        if old is not None:
+            for new_array, old_array in zip(O, old):
+                new_array[:n] = old_array[:n]
+        self._O = O
+
+    @staticmethod
+    def _table_for(pool_capacity: int, pool_keys: np.ndarray, count: int):
+        bits = max(4, math.ceil(math.log2(pool_capacity / MAX_HASH_LOAD)))
+        table = np.empty(1 << bits, dtype=np.int32)
+        shift = 64 - bits
+        K.rebuild_table(table, shift, pool_keys, count)
+        return table, shift
+
+    def _limits(self) -> tuple[int, int, int]:
+        return (
+            min(self._V[0].shape[0], int(self._v_table.shape[0] * MAX_HASH_LOAD)),
+            min(self._B[0].shape[0], int(self._b_table.shape[0] * MAX_HASH_LOAD)),
+            self._O[0].shape[0] if self.settings.max_classes > K.INLINE else 1 << 62,
+        )
+
+    def _grow(self, status: int) -> None:
+        if status == K.STATUS_GROW_VOXELS:
+            self._alloc_voxels(int(self._V[0].shape[0] * POOL_GROWTH) + 1)
+        elif status == K.STATUS_GROW_BLOCKS:
+            self._alloc_blocks(int(self._B[0].shape[0] * POOL_GROWTH) + 1)
+        elif status == K.STATUS_GROW_OVERFLOW:
+            self._alloc_overflow(int(self._O[0].shape[0] * POOL_GROWTH) + 1)
+        else:
+            raise AssertionError(f"unknown kernel status {status}")
+
+    # ---------------------------------------------------------------- update
+    def integrate(self, observation: Frame | VoxelObservation, *, seq: int | None = None) -> IntegrationResult:
+        """Apply one observation under the next sequence number and say what changed."""
+        next_seq = self.seq + 1
+        if seq is not None and seq != next_seq:
+            raise ValueError(f"seq must be the map's next sequence number {next_seq}, got {seq}")
+        if next_seq > MAX_SEQ:
+            raise OverflowError(f"this map has reached its maximum sequence number {MAX_SEQ}")
+        settings = self.settings
+        if isinstance(observation, Frame):
+            self._check_range(observation)
+            work = observation.depth.shape[0] * observation.depth.shape[1]
+
+            def run(start, v_limit, b_limit, o_limit):
+                f = observation
+                return K.integrate_frame(
+                    f.depth, f.depth_scale, f.labels, f.confidences, f.confidence_scale,
+                    f.intrinsics.fx, f.intrinsics.fy, f.intrinsics.cx, f.intrinsics.cy, f.T_W_S,
+                    f.min_depth_m, f.max_depth_m, settings.voxel_size_m, next_seq, self._rule_code,
+                    settings.gamma, settings.max_classes, start, self._V, self._O, self._B,
+                    self._v_table, self._v_shift, self._b_table, self._b_shift, self._state,
+                    self._touched, v_limit, b_limit, o_limit,
+                )
+        elif isinstance(observation, VoxelObservation):
+            self._check_voxel_observation(observation)
+            work = len(observation)
+
+            def run(start, v_limit, b_limit, o_limit):
+                o = observation
+                return K.integrate_rows(
+                    o.voxel_index, o.class_id, o.n, o.first_confidence, o.rest_weighted, next_seq,
+                    self._rule_code, settings.gamma, settings.max_classes, start, self._V, self._O,
+                    self._B, self._v_table, self._v_shift, self._b_table, self._b_shift, self._state,
+                    self._touched, v_limit, b_limit, o_limit,
+                )
+        else:
+            raise TypeError(f"integrate takes a Frame or a VoxelObservation, got {type(observation).__name__}")
+
+        if self._touched.shape[0] < work:
+            self._touched = np.empty(work, dtype=np.int32)
+        voxels_before = int(self._state[K.S_VOXELS])
+        out_of_range_before = int(self._state[K.S_OUT_OF_RANGE])
+        self._state[K.S_TOUCHED] = 0
+        self._state[K.S_VALID] = 0
+        position = 0
+        while True:
+            status, position = run(position, *self._limits())
+            if status == K.STATUS_DONE:
+                break
+            self._grow(status)
+        touched_count = int(self._state[K.S_TOUCHED])
+        K.refresh_labels(self._touched, touched_count, self._V, self._O)
+        self.seq = next_seq
+        return IntegrationResult(
+            seq=next_seq,
+            valid_pixels=int(self._state[K.S_VALID]),
+            voxels_updated=touched_count,
+            voxels_created=int(self._state[K.S_VOXELS]) - voxels_before,
+            out_of_range=int(self._state[K.S_OUT_OF_RANGE]) - out_of_range_before,
+            touched_rows=self._touched[:touched_count].copy(),
+        )
+
+    def _check_range(self, frame: Frame) -> None:
+        reach_m = float(np.max(np.abs(frame.T_W_S[:3, 3]))) + frame.max_depth_m
+        limit_m = KEY_OFFSET * self.settings.voxel_size_m
+        if reach_m >= limit_m:
+            raise ObservationError(
+                f"frame reaches {reach_m:.0f} m from the origin but a map with {self.settings.voxel_size_m} m "
+                f"voxels spans +-{limit_m:.0f} m per axis"
+            )
+
+    def _check_voxel_observation(self, obs: VoxelObservation) -> None:
+        s = self.settings
+        if obs.rule != s.rule or abs(obs.gamma - s.gamma) > 1e-12 or abs(obs.voxel_size_m - s.voxel_size_m) > 1e-12:
+            raise ObservationError(
+                f"voxel observation was built for rule={obs.rule}, gamma={obs.gamma}, "
+                f"voxel_size_m={obs.voxel_size_m} but this map has rule={s.rule}, gamma={s.gamma}, "
+                f"voxel_size_m={s.voxel_size_m}; rebuild it with the map's settings"
+            )
+
+    # ---------------------------------------------------------------- queries
+    @property
+    def n_voxels(self) -> int:
+        return int(self._state[K.S_VOXELS])
+
+    @property
+    def n_blocks(self) -> int:
+        return int(self._state[K.S_BLOCKS])
+
+    def voxels(self, box_min_W=None, box_max_W=None, *, label: int | None = None,
+               min_confidence: float = 0.0) -> VoxelCloud:
+        """Voxels whose centre lies in the box (all when no box), optionally of one label."""
+        use_box = box_min_W is not None or box_max_W is not None
+        lo = np.full(3, -np.inf) if box_min_W is None else np.asarray(box_min_W, dtype=np.float64).reshape(3)
+        hi = np.full(3, np.inf) if box_max_W is None else np.asarray(box_max_W, dtype=np.float64).reshape(3)
+        if not (np.all(~np.isnan(lo)) and np.all(~np.isnan(hi))):
+            raise ValueError("box corners must be numbers, not NaN")
+        label_filter = -1 if label is None else int(label)
+        if label is not None and not 0 <= label_filter < UNLABELED:
+            raise ValueError(f"label must be a class id in [0, {UNLABELED - 1}], got {label}")
+        if not 0.0 <= float(min_confidence) <= 1.0:
+            raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
+        rows = K.select_voxels(self.n_voxels, self._V, self._O, lo, hi, use_box, label_filter,
+                               float(min_confidence), self.settings.voxel_size_m)
+        return self._cloud(rows)
+
+    def semantic(self, label: int, *, min_confidence: float = 0.0, box_min_W=None, box_max_W=None) -> VoxelCloud:
+        """The semantic point cloud of one class: voxels whose label (argmax) is `label`."""
+        return self.voxels(box_min_W, box_max_W, label=label, min_confidence=min_confidence)
+
+    def _cloud(self, rows: np.ndarray) -> VoxelCloud:
+        index, labels, confidence, hits, last_seq = K.gather_voxels(rows, self._V, self._O)
+        return VoxelCloud(index=index, centers_W=voxel_centers(index, self.settings.voxel_size_m),
+                          label=labels, confidence=confidence, hits=hits, last_seq=last_seq, seq=self.seq)
+
+    def voxel_at(self, point_W) -> VoxelInfo | None:
+        """The full class -> confidence dictionary of the voxel containing a world point."""
+        point = np.asarray(point_W, dtype=np.float64).reshape(1, 3)
+        if not np.all(np.isfinite(point)):
+            raise ValueError(f"point must be finite, got {point.ravel().tolist()}")
+        index = np.floor(point / self.settings.voxel_size_m)
+        if np.any(np.abs(index) >= KEY_OFFSET):
+            return None
+        return self.voxel_by_index(index.astype(np.int32)[0])
+
+    def voxel_by_index(self, index) -> VoxelInfo | None:
+        """The full state of the voxel with this index, or None if never observed."""
+        key = int(pack_keys(np.asarray(index, dtype=np.int32).reshape(1, 3))[0])
+        v = K.find_voxel(self._v_table, self._v_shift, self._V[0], key)
+        if v < 0:
+            return None
+        _, hits, last_seq, label, n_entries, cls, conf, overflow = self._V
+        classes: dict[int, float] = {}
+        for j in range(int(n_entries[v])):
+            if j < K.INLINE:
+                classes[int(cls[v, j])] = float(conf[v, j])
+            else:
+                classes[int(self._O[0][overflow[v], j - K.INLINE])] = float(self._O[1][overflow[v], j - K.INLINE])
+        return VoxelInfo(index=tuple(int(x) for x in unpack_keys(np.array([key]))[0]), classes=classes,
+                         label=int(label[v]), hits=int(hits[v]), last_seq=int(last_seq[v]), seq=self.seq)
+
+    def counts(self) -> MapCounts:
+        """Voxels, blocks and the number of voxels labelled with each class."""
+        labels = self._V[3][: self.n_voxels]
+        values, numbers = np.unique(labels[labels != UNLABELED], return_counts=True)
+        return MapCounts(voxels=self.n_voxels, blocks=self.n_blocks,
+                         per_class={int(v): int(c) for v, c in zip(values, numbers)}, seq=self.seq)
+
+    def dirty_blocks(self) -> np.ndarray:
+        """Block indices (N, 3) int32 changed since the last `clear_dirty`."""
+        keys, dirty, _ = self._B
+        n = self.n_blocks
+        return unpack_keys(keys[:n][dirty[:n] != 0])
+
+    def clear_dirty(self) -> None:
+        """Mark every block clean (after the store has written them)."""
+        self._B[1][: self.n_blocks] = 0
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the map's arrays (allocated capacity, not just what is used).
+
+        Leaves out the per-frame scratch list of touched voxels (4 bytes per pixel of the largest
+        observation so far), which does not grow with the map.
+        """
+        arrays = [*self._V, *self._O, *self._B, self._v_table, self._b_table, self._state]
+        return int(sum(a.nbytes for a in arrays))
+
+    def __repr__(self) -> str:
+        s = self.settings
+        return (f"SemanticMap(voxel_size_m={s.voxel_size_m}, rule={s.rule!r}, gamma={s.gamma}, "
+                f"max_classes={s.max_classes}, voxels={self.n_voxels}, seq={self.seq})")
+
+
+__all__ = ["RULES", "IntegrationResult", "MapCounts", "MapSettings", "SemanticMap", "VoxelCloud", "VoxelInfo"]
