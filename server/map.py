@@ -15,6 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tcsm.schemas.camera import pixel_rays_S
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import (
     KEY_OFFSET,
@@ -114,15 +115,17 @@ class SemanticMap:
         self._rule_code = K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE
         self._state = np.zeros(K.STATE_SIZE, dtype=np.int64)
         self._touched = np.empty(0, dtype=np.int32)
+        self._keys = np.empty(0, dtype=np.int64)
+        self._rows = np.empty(0, dtype=np.int32)
         self._alloc_voxels(max(16, initial_voxels))
         self._alloc_blocks(max(16, initial_voxels // 32))
         self._alloc_overflow(max(16, initial_voxels // 8))
 
     # ---------------------------------------------------------------- storage
     def _alloc_voxels(self, capacity: int) -> None:
-        old = getattr(self, "_V", None)
+        old = getattr(self, "_voxel_pool", None)
         n = int(self._state[K.S_VOXELS])
-        V = (
+        pool = (
             np.empty(capacity, dtype=np.int64),       # packed key
             np.empty(capacity, dtype=np.uint32),      # hits
             np.empty(capacity, dtype=np.uint32),      # last seq
@@ -133,31 +136,31 @@ class SemanticMap:
             np.empty(capacity, dtype=np.int32),       # overflow row or -1
         )
         if old is not None:
-            for new_array, old_array in zip(V, old):
+            for new_array, old_array in zip(pool, old, strict=True):
                 new_array[:n] = old_array[:n]
-        self._V = V
-        self._v_table, self._v_shift = self._table_for(capacity, V[0], n)
+        self._voxel_pool = pool
+        self._v_table, self._v_shift = self._table_for(capacity, pool[0], n)
 
     def _alloc_blocks(self, capacity: int) -> None:
-        old = getattr(self, "_B", None)
+        old = getattr(self, "_block_pool", None)
         n = int(self._state[K.S_BLOCKS])
-        B = (np.empty(capacity, dtype=np.int64), np.empty(capacity, dtype=np.uint8),
+        pool = (np.empty(capacity, dtype=np.int64), np.empty(capacity, dtype=np.uint8),
              np.empty(capacity, dtype=np.int32))
         if old is not None:
-            for new_array, old_array in zip(B, old):
+            for new_array, old_array in zip(pool, old, strict=True):
                 new_array[:n] = old_array[:n]
-        self._B = B
-        self._b_table, self._b_shift = self._table_for(capacity, B[0], n)
+        self._block_pool = pool
+        self._b_table, self._b_shift = self._table_for(capacity, pool[0], n)
 
     def _alloc_overflow(self, capacity: int) -> None:
         width = max(1, self.settings.max_classes - K.INLINE)
-        old = getattr(self, "_O", None)
+        old = getattr(self, "_overflow_pool", None)
         n = int(self._state[K.S_OVERFLOW])
-        O = (np.empty((capacity, width), dtype=np.uint16), np.empty((capacity, width), dtype=np.float32))
+        pool = (np.empty((capacity, width), dtype=np.uint16), np.empty((capacity, width), dtype=np.float32))
         if old is not None:
-            for new_array, old_array in zip(O, old):
+            for new_array, old_array in zip(pool, old, strict=True):
                 new_array[:n] = old_array[:n]
-        self._O = O
+        self._overflow_pool = pool
 
     @staticmethod
     def _table_for(pool_capacity: int, pool_keys: np.ndarray, count: int):
@@ -169,18 +172,18 @@ class SemanticMap:
 
     def _limits(self) -> tuple[int, int, int]:
         return (
-            min(self._V[0].shape[0], int(self._v_table.shape[0] * MAX_HASH_LOAD)),
-            min(self._B[0].shape[0], int(self._b_table.shape[0] * MAX_HASH_LOAD)),
-            self._O[0].shape[0] if self.settings.max_classes > K.INLINE else 1 << 62,
+            min(self._voxel_pool[0].shape[0], int(self._v_table.shape[0] * MAX_HASH_LOAD)),
+            min(self._block_pool[0].shape[0], int(self._b_table.shape[0] * MAX_HASH_LOAD)),
+            self._overflow_pool[0].shape[0] if self.settings.max_classes > K.INLINE else 1 << 62,
         )
 
     def _grow(self, status: int) -> None:
         if status == K.STATUS_GROW_VOXELS:
-            self._alloc_voxels(int(self._V[0].shape[0] * POOL_GROWTH) + 1)
+            self._alloc_voxels(int(self._voxel_pool[0].shape[0] * POOL_GROWTH) + 1)
         elif status == K.STATUS_GROW_BLOCKS:
-            self._alloc_blocks(int(self._B[0].shape[0] * POOL_GROWTH) + 1)
+            self._alloc_blocks(int(self._block_pool[0].shape[0] * POOL_GROWTH) + 1)
         elif status == K.STATUS_GROW_OVERFLOW:
-            self._alloc_overflow(int(self._O[0].shape[0] * POOL_GROWTH) + 1)
+            self._alloc_overflow(int(self._overflow_pool[0].shape[0] * POOL_GROWTH) + 1)
         else:
             raise AssertionError(f"unknown kernel status {status}")
 
@@ -197,15 +200,34 @@ class SemanticMap:
             self._check_range(observation)
             work = observation.depth.shape[0] * observation.depth.shape[1]
 
+            f = observation
+            x_over_z, y_over_z = pixel_rays_S(f.intrinsics)
+            if self._keys.shape[0] < work:
+                self._keys = np.empty(work, dtype=np.int64)
+            keys = self._keys[:work]
+            K.frame_keys(f.depth, f.depth_scale, np.ascontiguousarray(x_over_z[0]),
+                         np.ascontiguousarray(y_over_z[:, 0]), f.T_W_S, f.min_depth_m, f.max_depth_m,
+                         settings.voxel_size_m, keys)
+
+            if self._rows.shape[0] < work:
+                self._rows = np.empty(work, dtype=np.int32)
+            rows = self._rows[:work]
+            resolved = [False]
+
             def run(start, v_limit, b_limit, o_limit):
-                f = observation
-                return K.integrate_frame(
-                    f.depth, f.depth_scale, f.labels, f.confidences, f.confidence_scale,
-                    f.intrinsics.fx, f.intrinsics.fy, f.intrinsics.cx, f.intrinsics.cy, f.T_W_S,
-                    f.min_depth_m, f.max_depth_m, settings.voxel_size_m, next_seq, self._rule_code,
-                    settings.gamma, settings.max_classes, start, self._V, self._O, self._B,
-                    self._v_table, self._v_shift, self._b_table, self._b_shift, self._state,
-                    self._touched, v_limit, b_limit, o_limit,
+                # Two passes: find (or create) each pixel's voxel, then update the dictionaries.
+                if not resolved[0]:
+                    status, position = K.resolve_rows(
+                        keys, next_seq, start, self._voxel_pool, self._block_pool, self._v_table, self._v_shift,
+                        self._b_table, self._b_shift, self._state, self._touched, rows, v_limit, b_limit,
+                    )
+                    if status != K.STATUS_DONE:
+                        return status, position
+                    resolved[0] = True
+                    start = 0
+                return K.integrate_pixels(
+                    rows, f.labels, f.confidences, f.confidence_scale, self._rule_code, settings.gamma,
+                    settings.max_classes, start, self._voxel_pool, self._overflow_pool, self._state, o_limit,
                 )
         elif isinstance(observation, VoxelObservation):
             self._check_voxel_observation(observation)
@@ -215,8 +237,8 @@ class SemanticMap:
                 o = observation
                 return K.integrate_rows(
                     o.voxel_index, o.class_id, o.n, o.first_confidence, o.rest_weighted, next_seq,
-                    self._rule_code, settings.gamma, settings.max_classes, start, self._V, self._O,
-                    self._B, self._v_table, self._v_shift, self._b_table, self._b_shift, self._state,
+                    self._rule_code, settings.gamma, settings.max_classes, start, self._voxel_pool, self._overflow_pool,
+                    self._block_pool, self._v_table, self._v_shift, self._b_table, self._b_shift, self._state,
                     self._touched, v_limit, b_limit, o_limit,
                 )
         else:
@@ -235,7 +257,7 @@ class SemanticMap:
                 break
             self._grow(status)
         touched_count = int(self._state[K.S_TOUCHED])
-        K.refresh_labels(self._touched, touched_count, self._V, self._O)
+        K.refresh_labels(self._touched, touched_count, self._voxel_pool, self._overflow_pool)
         self.seq = next_seq
         return IntegrationResult(
             seq=next_seq,
@@ -286,7 +308,7 @@ class SemanticMap:
             raise ValueError(f"label must be a class id in [0, {UNLABELED - 1}], got {label}")
         if not 0.0 <= float(min_confidence) <= 1.0:
             raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
-        rows = K.select_voxels(self.n_voxels, self._V, self._O, lo, hi, use_box, label_filter,
+        rows = K.select_voxels(self.n_voxels, self._voxel_pool, self._overflow_pool, lo, hi, use_box, label_filter,
                                float(min_confidence), self.settings.voxel_size_m)
         return self._cloud(rows)
 
@@ -295,7 +317,7 @@ class SemanticMap:
         return self.voxels(box_min_W, box_max_W, label=label, min_confidence=min_confidence)
 
     def _cloud(self, rows: np.ndarray) -> VoxelCloud:
-        index, labels, confidence, hits, last_seq = K.gather_voxels(rows, self._V, self._O)
+        index, labels, confidence, hits, last_seq = K.gather_voxels(rows, self._voxel_pool, self._overflow_pool)
         return VoxelCloud(index=index, centers_W=voxel_centers(index, self.settings.voxel_size_m),
                           label=labels, confidence=confidence, hits=hits, last_seq=last_seq, seq=self.seq)
 
@@ -312,44 +334,44 @@ class SemanticMap:
     def voxel_by_index(self, index) -> VoxelInfo | None:
         """The full state of the voxel with this index, or None if never observed."""
         key = int(pack_keys(np.asarray(index, dtype=np.int32).reshape(1, 3))[0])
-        v = K.find_voxel(self._v_table, self._v_shift, self._V[0], key)
+        v = K.find_voxel(self._v_table, self._v_shift, self._voxel_pool[0], key)
         if v < 0:
             return None
-        _, hits, last_seq, label, n_entries, cls, conf, overflow = self._V
+        _, hits, last_seq, label, n_entries, cls, conf, overflow = self._voxel_pool
         classes: dict[int, float] = {}
         for j in range(int(n_entries[v])):
             if j < K.INLINE:
                 classes[int(cls[v, j])] = float(conf[v, j])
             else:
-                classes[int(self._O[0][overflow[v], j - K.INLINE])] = float(self._O[1][overflow[v], j - K.INLINE])
+                classes[int(self._overflow_pool[0][overflow[v], j - K.INLINE])] = float(self._overflow_pool[1][overflow[v], j - K.INLINE])
         return VoxelInfo(index=tuple(int(x) for x in unpack_keys(np.array([key]))[0]), classes=classes,
                          label=int(label[v]), hits=int(hits[v]), last_seq=int(last_seq[v]), seq=self.seq)
 
     def counts(self) -> MapCounts:
         """Voxels, blocks and the number of voxels labelled with each class."""
-        labels = self._V[3][: self.n_voxels]
+        labels = self._voxel_pool[3][: self.n_voxels]
         values, numbers = np.unique(labels[labels != UNLABELED], return_counts=True)
         return MapCounts(voxels=self.n_voxels, blocks=self.n_blocks,
-                         per_class={int(v): int(c) for v, c in zip(values, numbers)}, seq=self.seq)
+                         per_class={int(v): int(c) for v, c in zip(values, numbers, strict=True)}, seq=self.seq)
 
     def dirty_blocks(self) -> np.ndarray:
         """Block indices (N, 3) int32 changed since the last `clear_dirty`."""
-        keys, dirty, _ = self._B
+        keys, dirty, _ = self._block_pool
         n = self.n_blocks
         return unpack_keys(keys[:n][dirty[:n] != 0])
 
     def clear_dirty(self) -> None:
         """Mark every block clean (after the store has written them)."""
-        self._B[1][: self.n_blocks] = 0
+        self._block_pool[1][: self.n_blocks] = 0
 
     @property
     def nbytes(self) -> int:
         """Bytes held by the map's arrays (allocated capacity, not just what is used).
 
-        Leaves out the per-frame scratch list of touched voxels (4 bytes per pixel of the largest
-        observation so far), which does not grow with the map.
+        Leaves out the per-frame scratch (voxel keys and touched voxels, 12 bytes per pixel of the
+        largest observation so far), which does not grow with the map.
         """
-        arrays = [*self._V, *self._O, *self._B, self._v_table, self._b_table, self._state]
+        arrays = [*self._voxel_pool, *self._overflow_pool, *self._block_pool, self._v_table, self._b_table, self._state]
         return int(sum(a.nbytes for a in arrays))
 
     def __repr__(self) -> str:
