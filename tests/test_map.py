@@ -1,0 +1,329 @@
+"""The fast map against the literal reference implementation (ARCHITECTURE.md "The TCSM update")."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from tcsm.schemas import UNLABELED, Frame, Intrinsics, ObservationError, VoxelObservation
+from tcsm.schemas.camera import quaternion_to_rotation
+from tcsm.server.map import MapSettings, SemanticMap
+from tcsm.server.reference import ReferenceMap
+
+TOLERANCE = 1e-5
+CLASSES = [0, 1, 2, 3, 7, 300, UNLABELED]
+
+
+# Frames whose pixels all land in the one 10 m voxel (0, 0, 0): the camera sits at (5, 5, 0).
+ONE_VOXEL_M = 10.0
+INSIDE = [5.0, 5.0, 1.0]
+T_INSIDE = np.eye(4)
+T_INSIDE[:3, 3] = [5.0, 5.0, 0.0]
+
+
+def make_frame(depth, labels, confidences, T_W_S=T_INSIDE, intrinsics=None, agent_seq=0, **kwargs):
+    height, width = depth.shape
+    if intrinsics is None:
+        intrinsics = Intrinsics(fx=width, fy=width, cx=(width - 1) / 2, cy=(height - 1) / 2,
+                                width=width, height=height)
+    return Frame(depth=depth, labels=labels, confidences=confidences, intrinsics=intrinsics,
+                 T_W_S=T_W_S, agent_id="robot-1", agent_seq=agent_seq,
+                 stamp_s=0.0, **kwargs)
+
+
+@st.composite
+def poses(draw):
+    q = np.array(draw(st.lists(st.floats(-1, 1), min_size=4, max_size=4)))
+    if np.linalg.norm(q) < 1e-3:
+        q = np.array([0.0, 0.0, 0.0, 1.0])
+    T = np.eye(4)
+    T[:3, :3] = quaternion_to_rotation(q / np.linalg.norm(q))
+    T[:3, 3] = draw(st.lists(st.floats(-3, 3), min_size=3, max_size=3))
+    return T
+
+
+@st.composite
+def frames(draw, height, width, agent_seq=0):
+    n = height * width
+    depth_values = draw(st.lists(
+        st.one_of(st.floats(0.0, 4.0), st.sampled_from([0.0, math.nan, math.inf, 0.05, 12.0])),
+        min_size=n, max_size=n))
+    depth = np.array(depth_values, dtype=np.float32).reshape(height, width)
+    if draw(st.booleans()):
+        depth = np.nan_to_num(depth * 1000.0, nan=0.0, posinf=0.0).clip(0, 65535).astype(np.uint16)
+    labels = np.array(draw(st.lists(st.sampled_from(CLASSES), min_size=n, max_size=n)),
+                      dtype=np.uint16).reshape(height, width)
+    if draw(st.booleans()):
+        confidences = np.array(draw(st.lists(st.integers(0, 255), min_size=n, max_size=n)),
+                               dtype=np.uint8).reshape(height, width)
+    else:
+        confidences = np.array(draw(st.lists(st.floats(0.0, 1.0, width=32), min_size=n, max_size=n)),
+                               dtype=np.float32).reshape(height, width)
+    # Long focal lengths crowd many pixels into one voxel (several classes per voxel, repeated
+    # classes); short ones spread them over many voxels.
+    intrinsics = Intrinsics(fx=draw(st.floats(1.0, 300.0)), fy=draw(st.floats(1.0, 300.0)), cx=draw(st.floats(-1.0, width)),
+                            cy=draw(st.floats(-1.0, height)), width=width, height=height)
+    return make_frame(depth, labels, confidences, draw(poses()), intrinsics, agent_seq=agent_seq)
+
+
+def assert_same_as_reference(fast: SemanticMap, reference: ReferenceMap) -> None:
+    assert fast.n_voxels == len(reference.voxels)
+    assert fast.seq == reference.seq
+    for index, expected in reference.voxels.items():
+        got = fast.voxel_by_index(index)
+        assert got is not None, f"voxel {index} missing"
+        assert got.hits == expected.hits
+        assert got.last_seq == expected.last_seq
+        assert set(got.classes) == set(expected.classes), (index, got.classes, expected.classes)
+        for s, c in expected.classes.items():
+            assert abs(got.classes[s] - c) <= TOLERANCE, (index, s, got.classes[s], c)
+        ranked = sorted(expected.classes.values(), reverse=True)
+        if len(ranked) < 2 or ranked[0] - ranked[1] > TOLERANCE:  # else argmax is a near-tie
+            assert got.label == expected.label
+    cloud = fast.voxels()
+    assert len(cloud) == fast.n_voxels
+    for index, label in zip(map(tuple, cloud.index.tolist()), cloud.label.tolist(), strict=True):
+        assert index in reference.voxels
+        if label != UNLABELED:
+            assert label in reference.voxels[index].classes
+
+
+SETTINGS = st.fixed_dictionaries({
+    "voxel_size_m": st.sampled_from([0.1, 0.25, 0.5, 1.0]),
+    "rule": st.sampled_from(["weighted", "replace"]),
+    "gamma": st.floats(0.01, 1.0),
+})
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data(), map_settings=SETTINGS, height=st.integers(1, 6), width=st.integers(1, 8),
+       count=st.integers(1, 3))
+def test_frames_match_reference(data, map_settings, height, width, count):
+    # 7 classes < max_classes = 8: no eviction, so the fast path must match exactly.
+    fast = SemanticMap(MapSettings(max_classes=8, **map_settings), initial_voxels=16)
+    reference = ReferenceMap(max_classes=8, **map_settings)
+    for agent_seq in range(count):
+        frame = data.draw(frames(height, width, agent_seq))
+        fast.integrate(frame)
+        reference.integrate(frame)
+    assert_same_as_reference(fast, reference)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data(), map_settings=SETTINGS, height=st.integers(1, 6), width=st.integers(1, 8),
+       count=st.integers(1, 3))
+def test_voxel_observations_match_frames(data, map_settings, height, width, count):
+    fast = SemanticMap(MapSettings(max_classes=8, **map_settings), initial_voxels=16)
+    reference = ReferenceMap(max_classes=8, **map_settings)
+    for agent_seq in range(count):
+        frame = data.draw(frames(height, width, agent_seq))
+        observation = VoxelObservation.from_frame(frame, **map_settings)
+        fast.integrate(observation)
+        reference.integrate(frame)
+    assert_same_as_reference(fast, reference)
+
+
+@settings(max_examples=60, deadline=None)
+@given(data=st.data(), height=st.integers(1, 5), width=st.integers(1, 6), max_classes=st.integers(1, 4))
+def test_eviction_per_pixel_matches_reference(data, height, width, max_classes):
+    # Confidences on a coarse grid and gamma = 1/2 keep every value exact in float32, so the
+    # eviction order (lowest confidence, ties to the larger class id) is decided identically.
+    n = height * width
+    labels = np.array(data.draw(st.lists(st.sampled_from(CLASSES), min_size=n, max_size=n)),
+                      dtype=np.uint16).reshape(height, width)
+    confidences = (np.array(data.draw(st.lists(st.integers(0, 4), min_size=n, max_size=n)),
+                            dtype=np.float32) / 4).reshape(height, width)
+    frame = make_frame(np.full((height, width), 1.0, np.float32), labels, confidences)
+    fast = SemanticMap(voxel_size_m=ONE_VOXEL_M, gamma=0.5, max_classes=max_classes, initial_voxels=16)
+    reference = ReferenceMap(voxel_size_m=ONE_VOXEL_M, gamma=0.5, max_classes=max_classes)
+    fast.integrate(frame)
+    reference.integrate(frame)
+    assert_same_as_reference(fast, reference)
+    assert all(len(fast.voxel_by_index(i).classes) <= max_classes for i in reference.voxels)
+
+
+def test_every_pixel_invalid_changes_nothing_but_seq():
+    depth = np.array([[0.0, np.nan, np.inf, 0.01, 50.0, -1.0]], dtype=np.float32)
+    frame = make_frame(depth, np.zeros((1, 6), np.uint16), np.ones((1, 6), np.float32))
+    fast = SemanticMap()
+    result = fast.integrate(frame)
+    assert (result.seq, result.valid_pixels, result.voxels_updated, fast.n_voxels) == (1, 0, 0, 0)
+    assert fast.voxels().index.shape == (0, 3)
+    assert fast.dirty_blocks().shape == (0, 3)
+
+
+def test_one_valid_pixel_creates_one_voxel_in_its_block():
+    depth = np.zeros((3, 3), np.float32)
+    depth[1, 1] = 2.0  # the principal point: straight ahead
+    labels = np.full((3, 3), 5, np.uint16)
+    fast = SemanticMap(voxel_size_m=0.05)
+    result = fast.integrate(make_frame(depth, labels, np.full((3, 3), 0.7, np.float32), T_W_S=np.eye(4)))
+    assert (result.valid_pixels, result.voxels_created, fast.n_voxels, fast.n_blocks) == (1, 1, 1, 1)
+    info = fast.voxel_at([0.0, 0.0, 2.0])
+    assert info.index == (0, 0, 40)
+    assert info.classes == pytest.approx({5: 0.7})
+    assert info.label == 5 and info.hits == 1 and info.last_seq == 1
+    assert fast.dirty_blocks().tolist() == [[0, 0, 5]]
+    fast.clear_dirty()
+    assert fast.dirty_blocks().shape == (0, 3)
+
+
+def test_more_classes_than_max_classes_evicts_the_weakest():
+    # One voxel receives ten classes, each once, with rising confidence: the last max_classes stay.
+    classes = np.arange(10, dtype=np.uint16).reshape(1, 10)
+    confidences = np.linspace(0.1, 0.91, 10, dtype=np.float32).reshape(1, 10)
+    frame = make_frame(np.full((1, 10), 1.0, np.float32), classes, confidences)
+    for max_classes in (1, 2, 3, 8):
+        fast = SemanticMap(voxel_size_m=ONE_VOXEL_M, max_classes=max_classes)
+        reference = ReferenceMap(voxel_size_m=ONE_VOXEL_M, max_classes=max_classes)
+        fast.integrate(frame)
+        reference.integrate(frame)
+        assert_same_as_reference(fast, reference)
+        info = fast.voxel_at(INSIDE)
+        assert sorted(info.classes) == list(range(10 - max_classes, 10))
+        assert info.label == 9
+
+
+def test_eviction_ties_go_to_the_larger_class_id():
+    classes = np.array([[4, 9, 2]], dtype=np.uint16)
+    confidences = np.array([[0.5, 0.5, 0.8]], dtype=np.float32)
+    fast = SemanticMap(voxel_size_m=ONE_VOXEL_M, max_classes=2)
+    fast.integrate(make_frame(np.ones((1, 3), np.float32), classes, confidences))
+    assert fast.voxel_at(INSIDE).classes == pytest.approx({4: 0.5, 2: 0.8})
+
+
+def test_unlabeled_pixels_update_geometry_only():
+    labels = np.array([[UNLABELED, 3, UNLABELED]], dtype=np.uint16)
+    fast = SemanticMap(voxel_size_m=ONE_VOXEL_M)
+    fast.integrate(make_frame(np.ones((1, 3), np.float32), labels, np.full((1, 3), 0.9, np.float32)))
+    info = fast.voxel_at(INSIDE)
+    assert info.hits == 3 and info.classes == pytest.approx({3: 0.9})
+    only_geometry = SemanticMap(voxel_size_m=ONE_VOXEL_M)
+    only_geometry.integrate(make_frame(np.ones((1, 2), np.float32), np.full((1, 2), UNLABELED, np.uint16),
+                                       np.ones((1, 2), np.float32)))
+    info = only_geometry.voxel_at(INSIDE)
+    assert info.hits == 2 and info.classes == {} and info.label == UNLABELED
+    assert only_geometry.counts().per_class == {}
+
+
+def test_repeated_frames_converge_as_the_ema_says():
+    gamma = 0.2
+    fast = SemanticMap(voxel_size_m=ONE_VOXEL_M, gamma=gamma)
+    ones = np.ones((1, 1), np.float32)
+    fast.integrate(make_frame(ones, np.full((1, 1), 1, np.uint16), np.full((1, 1), 0.3, np.float32)))
+    for n in range(1, 40):
+        fast.integrate(make_frame(ones, np.full((1, 1), 1, np.uint16), np.full((1, 1), 0.9, np.float32),
+                                  agent_seq=n))
+        expected = 0.9 + (0.3 - 0.9) * (1 - gamma) ** n  # c_n = (1-g)^n c_0 + (1 - (1-g)^n) c
+        assert fast.voxel_at(INSIDE).classes[1] == pytest.approx(expected, abs=1e-6)
+
+
+def test_replace_rule_keeps_only_the_last_pixel():
+    labels = np.array([[1, 2, 1, 3]], dtype=np.uint16)
+    confidences = np.array([[0.9, 0.8, 0.7, 0.2]], dtype=np.float32)
+    fast = SemanticMap(voxel_size_m=ONE_VOXEL_M, rule="replace")
+    fast.integrate(make_frame(np.ones((1, 4), np.float32), labels, confidences))
+    assert fast.voxel_at(INSIDE).classes == pytest.approx({3: 0.2})
+
+
+@pytest.mark.parametrize("offset_m", [0.0, -1e-9, 1e-9, -0.05, 10_000.0, -10_000.0, 9_999.987])
+def test_voxel_indices_near_zero_and_far_away(offset_m):
+    voxel_size_m = 0.05
+    T = np.eye(4)
+    T[:3, 3] = [offset_m, -offset_m, offset_m]
+    depth = np.zeros((3, 3), np.float32)
+    depth[1, 1] = 1.0
+    fast = SemanticMap(voxel_size_m=voxel_size_m)
+    reference = ReferenceMap(voxel_size_m=voxel_size_m)
+    frame = make_frame(depth, np.full((3, 3), 2, np.uint16), np.ones((3, 3), np.float32), T_W_S=T)
+    fast.integrate(frame)
+    reference.integrate(frame)
+    assert_same_as_reference(fast, reference)
+    expected = tuple(math.floor(x / voxel_size_m) for x in (offset_m, -offset_m, offset_m + 1.0))
+    assert list(reference.voxels) == [expected]
+    centre = fast.voxels().centers_W[0]
+    assert np.all(np.abs(centre - (np.array(expected) + 0.5) * voxel_size_m) < 1e-9)
+
+
+def test_frames_beyond_the_key_range_are_refused():
+    T = np.eye(4)
+    T[0, 3] = 60_000.0  # beyond +-52 km at 5 cm voxels
+    frame = make_frame(np.ones((1, 1), np.float32), np.zeros((1, 1), np.uint16), np.ones((1, 1), np.float32),
+                       T_W_S=T)
+    with pytest.raises(ObservationError, match="spans"):
+        SemanticMap(voxel_size_m=0.05).integrate(frame)
+
+
+def test_voxel_observation_for_other_settings_is_refused():
+    frame = make_frame(np.ones((2, 2), np.float32), np.zeros((2, 2), np.uint16), np.ones((2, 2), np.float32))
+    observation = VoxelObservation.from_frame(frame, voxel_size_m=0.05, gamma=0.5)
+    with pytest.raises(ObservationError, match="gamma=0.5"):
+        SemanticMap(voxel_size_m=0.05, gamma=0.2).integrate(observation)
+
+
+def test_seq_must_be_the_next_one():
+    fast = SemanticMap()
+    frame = make_frame(np.ones((1, 1), np.float32), np.zeros((1, 1), np.uint16), np.ones((1, 1), np.float32))
+    assert fast.integrate(frame, seq=1).seq == 1
+    with pytest.raises(ValueError, match="next sequence number 2"):
+        fast.integrate(frame, seq=5)
+
+
+def test_pools_grow_without_changing_results():
+    # Start tiny so every pool and hash table grows many times mid-frame.
+    rng = np.random.default_rng(3)
+    height, width = 24, 32
+    depth = rng.uniform(0.5, 6.0, (height, width)).astype(np.float32)
+    labels = rng.choice(np.array(CLASSES, dtype=np.uint16), (height, width))
+    confidences = rng.random((height, width), dtype=np.float32)
+    frame = make_frame(depth, labels, confidences)
+    small = SemanticMap(voxel_size_m=0.1, max_classes=4, initial_voxels=1)
+    large = SemanticMap(voxel_size_m=0.1, max_classes=4, initial_voxels=1 << 14)
+    reference = ReferenceMap(voxel_size_m=0.1, max_classes=4)
+    for m in (small, large, reference):
+        m.integrate(frame)
+    assert_same_as_reference(small, reference)
+    assert small.counts() == large.counts()
+
+
+def test_queries_filter_by_box_label_and_confidence():
+    depth = np.ones((1, 3), np.float32)
+    labels = np.array([[1, 2, 2]], dtype=np.uint16)
+    confidences = np.array([[0.9, 0.3, 0.6]], dtype=np.float32)
+    intrinsics = Intrinsics(fx=1.0, fy=1.0, cx=1.0, cy=0.0, width=3, height=1)  # pixels 1 m apart at 1 m
+    fast = SemanticMap(voxel_size_m=0.5)
+    fast.integrate(make_frame(depth, labels, confidences, T_W_S=np.eye(4), intrinsics=intrinsics))
+    assert len(fast.voxels()) == 3
+    assert sorted(fast.semantic(2).index.tolist()) == [[0, 0, 2], [2, 0, 2]]
+    assert fast.semantic(2, min_confidence=0.5).index.tolist() == [[2, 0, 2]]
+    # voxel centres are at x = -0.75, 0.25, 1.25
+    in_box = fast.voxels([-1.2, -1, 0], [0.3, 1, 2])
+    assert sorted(in_box.index.tolist()) == [[-2, 0, 2], [0, 0, 2]]
+    assert sorted(fast.voxels([-1.2, -1, 0], [0.2, 1, 2]).index.tolist()) == [[-2, 0, 2]]
+    assert fast.counts().per_class == {1: 1, 2: 2}
+    assert fast.semantic(9).index.shape == (0, 3)
+    with pytest.raises(ValueError, match="label"):
+        fast.semantic(UNLABELED)
+    with pytest.raises(ValueError, match="min_confidence"):
+        fast.voxels(min_confidence=1.5)
+
+
+def test_frame_cost_does_not_scan_the_map():
+    # Complexity, not wall-clock: integrating a frame touches only that frame's voxels, whatever
+    # the size of the map (the kernels never iterate over the pool).
+    frame = make_frame(np.ones((4, 4), np.float32), np.zeros((4, 4), np.uint16), np.ones((4, 4), np.float32))
+    fast = SemanticMap(voxel_size_m=0.05)
+    bulk = VoxelObservation(
+        voxel_index=np.stack(np.meshgrid(np.arange(100), np.arange(100), np.arange(-60, -50)), -1)
+        .reshape(-1, 3).astype(np.int32),
+        class_id=np.zeros(100_000, np.uint16), n=np.ones(100_000, np.uint32),
+        first_confidence=np.full(100_000, 0.5), rest_weighted=np.zeros(100_000),
+        voxel_size_m=0.05, rule="weighted", gamma=0.2, agent_id="bulk", agent_seq=0)
+    fast.integrate(bulk)
+    result = fast.integrate(frame)
+    assert result.voxels_updated == len(result.touched_rows) <= 16
+    assert fast.n_voxels == 100_000 + result.voxels_created
