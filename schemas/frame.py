@@ -20,7 +20,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tcsm.schemas.camera import Intrinsics, validate_pose
+from tcsm.schemas.camera import Intrinsics, IntrinsicsError, validate_pose
+from tcsm.schemas.codec import CodecError, array_from_wire, array_to_wire
 
 UNLABELED = 65535
 MAX_CLASS_ID = UNLABELED - 1
@@ -129,7 +130,78 @@ class Frame:
         """Confidences in [0, 1], float64 (H, W)."""
         return self.confidences.astype(np.float64) * self.confidence_scale
 
+    def to_wire(self, *, binary: bool = True) -> dict:
+        """The frame as a wire tree (arrays as {dtype, shape, data}) for `tcsm.schemas.codec`."""
+        return {
+            "kind": "frame",
+            "depth": array_to_wire(self.depth, binary=binary),
+            "labels": array_to_wire(self.labels, binary=binary),
+            "confidences": array_to_wire(self.confidences, binary=binary),
+            "intrinsics": self.intrinsics.as_dict(),
+            "T_W_S": self.T_W_S.tolist(),
+            "agent_id": self.agent_id,
+            "agent_seq": self.agent_seq,
+            "stamp_s": self.stamp_s,
+            "min_depth_m": self.min_depth_m,
+            "max_depth_m": self.max_depth_m,
+        }
+
+    @classmethod
+    def from_wire(cls, obj) -> Frame:
+        """Validate a decoded wire tree into a Frame; ObservationError names what is wrong.
+
+        `T_W_S` may be a 4x4 nested list or {"translation": [x, y, z], "quaternion_xyzw": [...]}.
+        """
+        fields = wire_fields(obj, "frame", required=("depth", "labels", "confidences", "intrinsics", "T_W_S",
+                                                     "agent_id", "agent_seq"),
+                             optional=("stamp_s", "min_depth_m", "max_depth_m"))
+        for name in ("depth", "labels", "confidences"):
+            fields[name] = wire_array(fields[name], name)
+        intrinsics = fields["intrinsics"]
+        if not isinstance(intrinsics, dict) or set(intrinsics) != {"fx", "fy", "cx", "cy", "width", "height"}:
+            raise ObservationError("intrinsics must be a map with exactly fx, fy, cx, cy, width, height")
+        try:
+            fields["intrinsics"] = Intrinsics(**intrinsics)
+        except IntrinsicsError as error:
+            raise ObservationError(str(error)) from None
+        pose = fields["T_W_S"]
+        if isinstance(pose, dict):
+            if set(pose) != {"translation", "quaternion_xyzw"}:
+                raise ObservationError("T_W_S as a map must have exactly translation and quaternion_xyzw")
+            fields["T_W_S"] = (pose["translation"], pose["quaternion_xyzw"])
+        elif isinstance(pose, np.ndarray):
+            fields["T_W_S"] = np.asarray(pose, dtype=np.float64)
+        return cls(**fields)
+
     def valid_mask(self) -> np.ndarray:
         """Pixels whose depth is finite, > 0 and within [min_depth_m, max_depth_m]."""
         d = self.depth_m()
         return (d > 0.0) & (d >= self.min_depth_m) & (d <= self.max_depth_m)
+
+
+def wire_fields(obj, kind: str, *, required: tuple, optional: tuple) -> dict:
+    """The fields of a wire tree of this kind, checked for missing and unknown names."""
+    if not isinstance(obj, dict):
+        raise ObservationError(f"a {kind} must be a map of fields, got {type(obj).__name__}")
+    fields = {k: v for k, v in obj.items() if k != "kind"}
+    if obj.get("kind", kind) != kind:
+        raise ObservationError(f"expected kind {kind!r}, got {obj.get('kind')!r}")
+    missing = [name for name in required if name not in fields]
+    if missing:
+        raise ObservationError(f"{kind} is missing field(s): {', '.join(missing)}")
+    unknown = sorted(set(fields) - set(required) - set(optional))
+    if unknown:
+        raise ObservationError(
+            f"{kind} has unknown field(s): {', '.join(unknown)}; allowed: {', '.join(required + optional)}"
+        )
+    return fields
+
+
+def wire_array(value, name: str) -> np.ndarray:
+    """An array field of a decoded wire tree (already an ndarray, or a still-encoded array map)."""
+    if isinstance(value, np.ndarray):
+        return value
+    try:
+        return array_from_wire(value, field=name)
+    except CodecError as error:
+        raise ObservationError(str(error)) from None

@@ -16,7 +16,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tcsm.schemas.camera import pixel_rays_S
-from tcsm.schemas.frame import UNLABELED, Frame, ObservationError, validate_agent
+from tcsm.schemas.codec import array_to_wire
+from tcsm.schemas.frame import (
+    UNLABELED,
+    Frame,
+    ObservationError,
+    validate_agent,
+    wire_array,
+    wire_fields,
+)
 
 BLOCK_SIZE = 8
 BLOCK_SHIFT = 3
@@ -143,6 +151,26 @@ class VoxelObservation:
     def __len__(self) -> int:
         return int(self.voxel_index.shape[0])
 
+    _ARRAYS = ("voxel_index", "class_id", "n", "first_confidence", "rest_weighted")
+
+    def to_wire(self, *, binary: bool = True) -> dict:
+        """The observation as a wire tree for `tcsm.schemas.codec`."""
+        tree = {"kind": "voxels"}
+        tree.update({name: array_to_wire(getattr(self, name), binary=binary) for name in self._ARRAYS})
+        tree.update(voxel_size_m=self.voxel_size_m, rule=self.rule, gamma=self.gamma, agent_id=self.agent_id,
+                    agent_seq=self.agent_seq, stamp_s=self.stamp_s)
+        return tree
+
+    @classmethod
+    def from_wire(cls, obj) -> VoxelObservation:
+        """Validate a decoded wire tree into a VoxelObservation."""
+        fields = wire_fields(obj, "voxels", required=cls._ARRAYS + ("voxel_size_m", "rule", "gamma", "agent_id",
+                                                                    "agent_seq"),
+                             optional=("stamp_s",))
+        for name in cls._ARRAYS:
+            fields[name] = wire_array(fields[name], name)
+        return cls(**fields)
+
     @classmethod
     def from_frame(cls, frame: Frame, voxel_size_m: float, rule: str = "weighted",
                    gamma: float = 0.2) -> VoxelObservation:
@@ -234,3 +262,13 @@ def _as_array(name: str, value, dtypes: tuple) -> np.ndarray:
         allowed = " or ".join(np.dtype(d).name for d in dtypes)
         raise ObservationError(f"{name} must have dtype {allowed}, got {value.dtype.name}")
     return value
+
+
+def observation_from_wire(obj) -> Frame | VoxelObservation:
+    """A frame or a voxel observation from a decoded wire tree, by its `kind` field."""
+    kind = obj.get("kind") if isinstance(obj, dict) else None
+    if kind == "frame":
+        return Frame.from_wire(obj)
+    if kind == "voxels":
+        return VoxelObservation.from_wire(obj)
+    raise ObservationError(f"an observation must have kind 'frame' or 'voxels', got {kind!r}")
