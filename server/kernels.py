@@ -1,28 +1,28 @@
 """numba kernels of the semantic map: the per-pixel TCSM update, voxel-observation rows, queries.
 
-A frame is applied in three passes: `frame_keys` (back-projection and voxel keys, branch-free so it
-vectorises), `resolve_rows` (each pixel's voxel row, creating voxels; a one-entry cache skips the
-hash for runs of pixels in one voxel), and `integrate_pixels` (Eq. 2 in pixel order). Rare paths
-(creating a voxel, a class outside the inline entries, eviction) live in out-of-line functions:
-numba's inlining of them made the pixel loops 10-30x slower.
-
-Storage (owned by `tcsm.server.map.SemanticMap`, passed in as tuples of arrays):
-- voxel pool `voxel_pool = (keys, hits, last_seq, label, n_entries, cls, conf, overflow)`: one row per
-  voxel, `keys` the packed int64 voxel index, the first `INLINE` dictionary entries inline
-  (`cls`/`conf` of shape (capacity, INLINE)), the rest in an overflow row `overflow[v]` of
-  `overflow_pool = (ocls, oconf)` with max_classes - INLINE entries. Most voxels hold one or two classes, so
-  this keeps the map near 50 bytes per voxel where a dense max_classes dictionary would need 70+.
-- block pool `block_pool = (keys, dirty, count)`: the 8x8x8 blocks that hold voxels, their dirty flags
-  (for the store and the delta stream) and voxel counts.
-- two open-addressing hash tables (`int32` slots into the pools, -1 empty, linear probing,
-  Fibonacci hashing) from packed voxel and block keys to pool rows.
+Storage (owned by `tcsm.server.map.SemanticMap` and passed in as tuples of arrays):
+- `voxel_pool = (keys, hits, last_seq, label, n_entries, cls, conf, overflow)`: one row per voxel;
+  `keys` the packed int64 voxel index; the first `INLINE` dictionary entries inline (`cls`/`conf`
+  of shape (capacity, INLINE)), the rest in row `overflow[v]` of `overflow_pool = (ocls, oconf)`,
+  which has max_classes - INLINE entries per row. Most voxels hold one or two classes, so this
+  keeps the map near 45 bytes per voxel where a dense max_classes dictionary would need 70+.
+- `block_keys`: the packed indices of the 8x8x8 blocks that hold voxels (for block counts and the
+  store's block payloads). Which blocks changed since a seq is derived from `last_seq`.
+- two open-addressing hash tables (int32 rows into the pools, -1 empty, linear probing,
+  multiplicative hashing with range reduction, so a table can have any size) from packed voxel
+  and block keys to pool rows.
 - `state` int64: [voxels, blocks, overflow rows, touched voxels, valid pixels, out-of-range].
 
-A kernel that would exceed a capacity returns (status, position) before mutating anything for
-that pixel or row; the caller grows the pools and calls again from that position, so the
-update order is exactly the pixel order whatever the growth.
+A frame is applied in three passes: `frame_keys` (back-projection and voxel keys, branch-free so
+it vectorises, and term by term the arithmetic of `tcsm.schemas.camera.backproject`),
+`resolve_rows` (each pixel's voxel row; a one-entry cache skips the hash for runs of pixels in
+one voxel), then `integrate_pixels` (Eq. 2 in pixel order). Rare paths (creating a voxel, a class
+outside the inline entries, eviction) are out-of-line functions: inlined into the pixel loops
+they made them 10-30x slower.
 
-The arithmetic of back-projection repeats `tcsm.schemas.camera.backproject` term by term.
+A kernel that would exceed a capacity returns (status, position) before changing anything for
+that pixel or row; the caller grows the pools and calls again from that position, so the update
+order is the pixel order whatever the growth.
 """
 
 from __future__ import annotations
@@ -61,29 +61,62 @@ def pack_key(i, j, k):
 
 
 @inline
-def _slot(key, shift):
-    return np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(shift))
-
-
-@inline
-def _find(table, shift, pool_keys, key):
+def _find(table, pool_keys, key):
     """(row, slot): the pool row of `key` or -1, and the slot where it is or would go."""
-    mask = table.shape[0] - 1
-    s = _slot(key, shift)
+    size = table.shape[0]
+    hash32 = (np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)
+    s = np.int64((hash32 * np.uint64(size)) >> np.uint64(32))
     while True:
         row = table[s]
         if row == EMPTY or pool_keys[row] == key:
             return row, s
-        s = (s + 1) & mask
+        s += 1
+        if s == size:
+            s = 0
 
 
 @jit
-def rebuild_table(table, shift, pool_keys, count):
-    """Fill an empty hash table with the first `count` rows of a pool."""
+def rebuild_table(table, pool_keys, count):
+    """Fill a hash table with the first `count` rows of a pool."""
     table[:] = EMPTY
     for row in range(count):
-        _, s = _find(table, shift, pool_keys, pool_keys[row])
+        _, s = _find(table, pool_keys, pool_keys[row])
         table[s] = row
+
+
+@inline
+def _block_key(key):
+    i = (key >> (2 * KEY_BITS)) - KEY_OFFSET
+    j = ((key >> KEY_BITS) & _KEY_MASK) - KEY_OFFSET
+    k = (key & _KEY_MASK) - KEY_OFFSET
+    return pack_key(i >> BLOCK_SHIFT, j >> BLOCK_SHIFT, k >> BLOCK_SHIFT)
+
+
+@jit
+def _create_voxel(key, slot, vkeys, hits, last_seq, label, n_entries, overflow, vtable, block_keys, btable,
+                  state, v_limit, b_limit):
+    """Add voxel `key` (absent, its hash slot given); its row, or -status when a pool must grow."""
+    bkey = _block_key(key)
+    b, bslot = _find(btable, block_keys, bkey)
+    if b == EMPTY and state[S_BLOCKS] >= b_limit:
+        return -STATUS_GROW_BLOCKS
+    if state[S_VOXELS] >= v_limit:
+        return -STATUS_GROW_VOXELS
+    if b == EMPTY:
+        b = state[S_BLOCKS]
+        state[S_BLOCKS] += 1
+        block_keys[b] = bkey
+        btable[bslot] = b
+    v = state[S_VOXELS]
+    state[S_VOXELS] += 1
+    vkeys[v] = key
+    hits[v] = 0
+    last_seq[v] = 0
+    label[v] = UNLABELED
+    n_entries[v] = 0
+    overflow[v] = EMPTY
+    vtable[slot] = v
+    return v
 
 
 @inline
@@ -100,79 +133,6 @@ def _find_entry(v, s, n_entries, cls, overflow, ocls):
             if ocls[o, j] == s:
                 return INLINE + j
     return -1
-
-
-@inline
-def _block_key(key):
-    i = (key >> (2 * KEY_BITS)) - KEY_OFFSET
-    j = ((key >> KEY_BITS) & _KEY_MASK) - KEY_OFFSET
-    k = (key & _KEY_MASK) - KEY_OFFSET
-    return pack_key(i >> BLOCK_SHIFT, j >> BLOCK_SHIFT, k >> BLOCK_SHIFT)
-
-
-@inline
-def _voxel_row(key, vkeys, hits, last_seq, label, n_entries, overflow, bkeys, bdirty, bcount,
-               vtable, vshift, btable, bshift, state, v_limit, b_limit):
-    """Row of voxel `key`, created if new; -status when a pool must grow first."""
-    v, vslot = _find(vtable, vshift, vkeys, key)
-    if v != EMPTY:
-        return v
-    bkey = _block_key(key)
-    b, bslot = _find(btable, bshift, bkeys, bkey)
-    if b == EMPTY and state[S_BLOCKS] >= b_limit:
-        return -STATUS_GROW_BLOCKS
-    if state[S_VOXELS] >= v_limit:
-        return -STATUS_GROW_VOXELS
-    if b == EMPTY:
-        b = state[S_BLOCKS]
-        state[S_BLOCKS] += 1
-        bkeys[b] = bkey
-        bdirty[b] = 0
-        bcount[b] = 0
-        btable[bslot] = b
-    v = state[S_VOXELS]
-    state[S_VOXELS] += 1
-    vkeys[v] = key
-    hits[v] = 0
-    last_seq[v] = 0
-    label[v] = UNLABELED
-    n_entries[v] = 0
-    overflow[v] = EMPTY
-    vtable[vslot] = v
-    bcount[b] += 1
-    return v
-
-
-@inline
-def _needs_overflow_row(v, s, max_classes, n_entries, cls, overflow, ocls):
-    if n_entries[v] != INLINE or max_classes <= INLINE or overflow[v] != EMPTY:
-        return False
-    return _find_entry(v, s, n_entries, cls, overflow, ocls) < 0
-
-
-@inline
-def _first_touch(v, key, seq, last_seq, bkeys, bdirty, btable, bshift, state, touched):
-    """Record that voxel v changes under `seq`: touched list, last seq, dirty block."""
-    if last_seq[v] == seq:
-        return
-    last_seq[v] = seq
-    touched[state[S_TOUCHED]] = v
-    state[S_TOUCHED] += 1
-    b, _ = _find(btable, bshift, bkeys, _block_key(key))
-    bdirty[b] = 1
-
-
-@inline
-def _update_class(v, s, c, e, keep, gamma, max_classes, n_entries, cls, conf, overflow, ocls, oconf,
-                  state):
-    """Eq. 2 for one pixel: blend class s (at position e, or -1 when absent) towards c."""
-    if e >= INLINE:
-        o = overflow[v]
-        oconf[o, e - INLINE] = keep * np.float64(oconf[o, e - INLINE]) + gamma * c
-    elif e >= 0:
-        conf[v, e] = keep * np.float64(conf[v, e]) + gamma * c
-    else:
-        _insert_class(v, s, c, max_classes, n_entries, cls, conf, overflow, ocls, oconf, state)
 
 
 @inline
@@ -211,12 +171,39 @@ def _insert_class(v, s, c, max_classes, n_entries, cls, conf, overflow, ocls, oc
 
 
 @jit
+def _blend_rare(v, s, old_weight, blend_value, insert_value, max_classes, n_entries, cls, conf, overflow,
+                ocls, oconf, state, o_limit):
+    """c_s <- old_weight * c_s + blend_value when voxel v holds class s, else add s at insert_value.
+
+    Out of line: the general case (overflow entries, insertion, eviction) of the pixel loop.
+    Returns False, changing nothing, when an overflow row is needed and the pool is full.
+    """
+    e = _find_entry(v, s, n_entries, cls, overflow, ocls)
+    if e >= INLINE:
+        o = overflow[v]
+        oconf[o, e - INLINE] = old_weight * np.float64(oconf[o, e - INLINE]) + blend_value
+        return True
+    if e >= 0:
+        conf[v, e] = old_weight * np.float64(conf[v, e]) + blend_value
+        return True
+    return _insert_rare(v, s, insert_value, max_classes, n_entries, cls, conf, overflow, ocls, oconf, state,
+                        o_limit)
+
+
+@jit
+def _insert_rare(v, s, c, max_classes, n_entries, cls, conf, overflow, ocls, oconf, state, o_limit):
+    """Insert class s at confidence c; False (nothing changed) when the overflow pool is full."""
+    if (n_entries[v] == INLINE and max_classes > INLINE and overflow[v] == EMPTY
+            and state[S_OVERFLOW] >= o_limit):
+        return False
+    _insert_class(v, s, c, max_classes, n_entries, cls, conf, overflow, ocls, oconf, state)
+    return True
+
+
+@jit
 def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, min_depth_m, max_depth_m, voxel_size_m,
                keys):
-    """Packed voxel key of every pixel into `keys` (row-major); -1 invalid, -2 out of range.
-
-    Branch-free so that LLVM vectorises it; the arithmetic is `backproject`'s, term by term.
-    """
+    """Packed voxel key of every pixel into `keys` (row-major); -1 invalid, -2 out of range."""
     height, width = depth.shape
     r00, r01, r02, t0 = T_W_S[0, 0], T_W_S[0, 1], T_W_S[0, 2], T_W_S[0, 3]
     r10, r11, r12, t1 = T_W_S[1, 0], T_W_S[1, 1], T_W_S[1, 2], T_W_S[1, 3]
@@ -244,138 +231,137 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, min_depth_m, max_d
 
 
 @jit
-def _update_rare(v, s, c, keep, gamma, max_classes, n_entries, cls, conf, overflow, ocls, oconf, state,
-                 o_limit):
-    """Eq. 2 for a pixel whose class is not in the inline entries; True when an overflow row is
-    needed first and nothing was changed. Out of line: inlined, it made the pixel loop 30x slower."""
-    e = _find_entry(v, s, n_entries, cls, overflow, ocls)
-    if e < 0 and state[S_OVERFLOW] >= o_limit and _needs_overflow_row(v, s, max_classes, n_entries, cls,
-                                                                      overflow, ocls):
-        return True
-    _update_class(v, s, c, e, keep, gamma, max_classes, n_entries, cls, conf, overflow, ocls, oconf, state)
-    return False
-
-
-@jit
-def _touch_voxel(key, seq, vkeys, hits, last_seq, label, n_entries, overflow, bkeys, bdirty, bcount,
-                 vtable, vshift, btable, bshift, state, touched, v_limit, b_limit):
-    """Find or create voxel `key` and record its first touch under `seq`; its row or -status.
-    Out of line: inlining it into the pixel loop made the loop many times slower."""
-    v = _voxel_row(key, vkeys, hits, last_seq, label, n_entries, overflow, bkeys, bdirty, bcount,
-                   vtable, vshift, btable, bshift, state, v_limit, b_limit)
-    if v >= 0:
-        _first_touch(v, key, seq, last_seq, bkeys, bdirty, btable, bshift, state, touched)
-    return v
-
-
-@jit
-def resolve_rows(keys, seq, start, voxel_pool, block_pool, vtable, vshift, btable, bshift, state, touched, rows, v_limit,
+def resolve_rows(keys, seq, start, voxel_pool, block_keys, vtable, btable, state, touched, rows, v_limit,
                  b_limit):
-    """Pool row of every pixel's voxel into `rows` (-1 for invalid pixels), creating new voxels and
-    recording first touches, from pixel `start`; (status, pixel)."""
+    """Pool row of every pixel's voxel into `rows` (-1 for invalid pixels) from pixel `start`,
+    creating new voxels and recording each voxel's first touch under `seq`; (status, pixel)."""
     vkeys, hits, last_seq, label, n_entries, cls, conf, overflow = voxel_pool
-    bkeys, bdirty, bcount = block_pool
+    n_touched = state[S_TOUCHED]
+    n_valid = state[S_VALID]
+    n_out_of_range = state[S_OUT_OF_RANGE]
+    status = STATUS_DONE
+    end = keys.shape[0]
     cache_key = np.int64(-1)
     v = np.int64(-1)
+    run_hits = 0  # pixels of the current run in voxel v, added to hits[v] when the run ends
     for p in range(start, keys.shape[0]):
         key = keys[p]
         if key < 0:
             rows[p] = -1
             if key == -2:
-                state[S_OUT_OF_RANGE] += 1
+                n_out_of_range += 1
             continue
         if key != cache_key:
-            v, _ = _find(vtable, vshift, vkeys, key)
-            if v == EMPTY or last_seq[v] != seq:
-                v = _touch_voxel(key, seq, vkeys, hits, last_seq, label, n_entries, overflow, bkeys, bdirty,
-                                 bcount, vtable, vshift, btable, bshift, state, touched, v_limit, b_limit)
+            if run_hits:
+                hits[v] += run_hits
+                run_hits = 0
+            v, slot = _find(vtable, vkeys, key)
+            if v == EMPTY:
+                v = _create_voxel(key, slot, vkeys, hits, last_seq, label, n_entries, overflow, vtable,
+                                  block_keys, btable, state, v_limit, b_limit)
                 if v < 0:
-                    return -v, p
+                    status, end = -v, p
+                    break
+            if last_seq[v] != seq:
+                last_seq[v] = seq
+                touched[n_touched] = v
+                n_touched += 1
             cache_key = key
         rows[p] = v
-        state[S_VALID] += 1
-    return STATUS_DONE, keys.shape[0]
+        run_hits += 1
+        n_valid += 1
+    if run_hits:
+        hits[v] += run_hits
+    state[S_TOUCHED] = n_touched
+    state[S_VALID] = n_valid
+    state[S_OUT_OF_RANGE] = n_out_of_range
+    return status, end
 
 
 @jit
-def integrate_pixels(rows, labels, confidences, confidence_scale, rule, gamma, max_classes, start, voxel_pool, overflow_pool,
-                     state, o_limit):
-    """Apply a frame's pixels, in pixel order, to their voxels (ARCHITECTURE.md Eq. 1-2) from pixel
-    `start`; (status, pixel). `rows` come from `resolve_rows`."""
-    _, hits, _, _, n_entries, cls, conf, overflow = voxel_pool
+def integrate_pixels(rows, labels, confidences, confidence_scale, rule, gamma, max_classes, start,
+                     voxel_pool, overflow_pool, state, o_limit):
+    """Apply a frame's pixels in pixel order to their voxels (Eq. 1-2) from pixel `start`;
+    (status, pixel). `rows` come from `resolve_rows`, which also counted the hits.
+
+    A run of pixels of one class in one voxel (the common case: neighbouring pixels) blends in a
+    register and is written back once, which is the per-pixel rule with one rounding to float32
+    instead of one per pixel.
+    """
+    _, _, _, _, n_entries, cls, conf, overflow = voxel_pool
     ocls, oconf = overflow_pool
     flat_labels = labels.reshape(-1)
     flat_confidences = confidences.reshape(-1)
     keep = 1.0 - gamma
+    run_v = np.int64(-1)  # voxel, inline entry and running confidence of the current run
+    run_j = np.int64(0)
+    run_s = np.int64(-1)
+    run_c = 0.0
     for p in range(start, rows.shape[0]):
-        v = rows[p]
+        v = np.int64(rows[p])
         if v < 0:
             continue
-        s = flat_labels[p]
+        s = np.int64(flat_labels[p])
         if s == UNLABELED:
-            hits[v] += 1
             continue
         c = np.float64(flat_confidences[p]) * confidence_scale
+        if v == run_v and s == run_s:
+            run_c = keep * run_c + gamma * c
+            continue
+        if run_v >= 0:
+            conf[run_v, run_j] = run_c
+            run_v = -1
         if rule == RULE_REPLACE:
-            hits[v] += 1
             cls[v, 0] = s
             conf[v, 0] = c
             n_entries[v] = 1
-            continue
-        # Hot path inline: the class already sits in one of the inline entries.
-        n = n_entries[v]
-        if n > 0 and cls[v, 0] == s:
-            conf[v, 0] = keep * np.float64(conf[v, 0]) + gamma * c
-        elif n > 1 and cls[v, 1] == s:
-            conf[v, 1] = keep * np.float64(conf[v, 1]) + gamma * c
-        elif _update_rare(v, s, c, keep, gamma, max_classes, n_entries, cls, conf, overflow, ocls, oconf,
-                          state, o_limit):
+        elif n_entries[v] > 0 and cls[v, 0] == s:
+            run_v, run_j, run_s, run_c = v, 0, s, keep * np.float64(conf[v, 0]) + gamma * c
+        elif n_entries[v] > 1 and cls[v, 1] == s:
+            run_v, run_j, run_s, run_c = v, 1, s, keep * np.float64(conf[v, 1]) + gamma * c
+        elif not _blend_rare(v, s, keep, gamma * c, c, max_classes, n_entries, cls, conf, overflow, ocls,
+                             oconf, state, o_limit):
             return STATUS_GROW_OVERFLOW, p
-        hits[v] += 1
+    if run_v >= 0:
+        conf[run_v, run_j] = run_c
     return STATUS_DONE, rows.shape[0]
 
 
 @jit
 def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rule, gamma, max_classes,
-                   start, voxel_pool, overflow_pool, block_pool, vtable, vshift, btable, bshift, state, touched, v_limit, b_limit,
-                   o_limit):
+                   start, voxel_pool, overflow_pool, block_keys, vtable, btable, state, touched, v_limit,
+                   b_limit, o_limit):
     """Apply voxel-observation rows in order from row `start` (closed form of Eq. 2); (status, row)."""
     vkeys, hits, last_seq, label, n_entries, cls, conf, overflow = voxel_pool
     ocls, oconf = overflow_pool
-    bkeys, bdirty, bcount = block_pool
     keep = 1.0 - gamma
     for r in range(start, index.shape[0]):
-        key = pack_key(np.int64(index[r, 0]), np.int64(index[r, 1]), np.int64(index[r, 2]))
-        s = class_id[r]
-        v = _voxel_row(key, vkeys, hits, last_seq, label, n_entries, overflow, bkeys, bdirty, bcount,
-                       vtable, vshift, btable, bshift, state, v_limit, b_limit)
-        if v < 0:
-            return -v, r
-        if (s != UNLABELED and rule == RULE_WEIGHTED and state[S_OVERFLOW] >= o_limit
-                and _needs_overflow_row(v, s, max_classes, n_entries, cls, overflow, ocls)):
-            return STATUS_GROW_OVERFLOW, r
-        _first_touch(v, key, seq, last_seq, bkeys, bdirty, btable, bshift, state, touched)
+        key = pack_key(index[r, 0], index[r, 1], index[r, 2])
+        s = np.int64(class_id[r])
+        v, slot = _find(vtable, vkeys, key)
+        if v == EMPTY:
+            v = _create_voxel(key, slot, vkeys, hits, last_seq, label, n_entries, overflow, vtable, block_keys,
+                              btable, state, v_limit, b_limit)
+            if v < 0:
+                return -v, r
         count = np.int64(n[r])
+        if s != UNLABELED:
+            if rule == RULE_REPLACE:
+                cls[v, 0] = s
+                conf[v, 0] = first_confidence[r]
+                n_entries[v] = 1
+            else:
+                # existing class: c = (1-g)^n c_0 + g (1-g)^(n-1) c_1 + rest; new: (1-g)^(n-1) c_1 + rest
+                first = keep ** (count - 1) * first_confidence[r]
+                if not _blend_rare(v, s, keep**count, gamma * first + rest_weighted[r], first + rest_weighted[r],
+                                   max_classes, n_entries, cls, conf, overflow, ocls, oconf, state, o_limit):
+                    return STATUS_GROW_OVERFLOW, r
         hits[v] += count
         state[S_VALID] += count
-        if s == UNLABELED:
-            continue
-        if rule == RULE_REPLACE:
-            cls[v, 0] = s
-            conf[v, 0] = first_confidence[r]
-            n_entries[v] = 1
-            continue
-        e = _find_entry(v, s, n_entries, cls, overflow, ocls)
-        if e >= 0:
-            old = np.float64(conf[v, e]) if e < INLINE else np.float64(oconf[overflow[v], e - INLINE])
-            c = keep ** count * old + gamma * keep ** (count - 1) * first_confidence[r] + rest_weighted[r]
-            if e < INLINE:
-                conf[v, e] = c
-            else:
-                oconf[overflow[v], e - INLINE] = c
-        else:
-            c = keep ** (count - 1) * first_confidence[r] + rest_weighted[r]
-            _insert_class(v, s, c, max_classes, n_entries, cls, conf, overflow, ocls, oconf, state)
+        if last_seq[v] != seq:
+            last_seq[v] = seq
+            touched[state[S_TOUCHED]] = v
+            state[S_TOUCHED] += 1
     return STATUS_DONE, index.shape[0]
 
 
@@ -405,15 +391,18 @@ def refresh_labels(touched, count, voxel_pool, overflow_pool):
 
 
 @jit
-def select_voxels(n_voxels, voxel_pool, overflow_pool, lo_W, hi_W, use_box, label_filter, min_confidence, voxel_size_m):
+def select_voxels(n_voxels, voxel_pool, overflow_pool, lo_W, hi_W, use_box, label_filter, min_confidence,
+                  min_seq, voxel_size_m):
     """Rows of voxels whose centre is in [lo_W, hi_W] (if use_box), whose label is label_filter
-    (if >= 0, else any labelled or unlabelled voxel) and whose label confidence >= min_confidence."""
-    vkeys, _, _, label, n_entries, cls, conf, overflow = voxel_pool
+    (if >= 0), whose label confidence >= min_confidence and whose last seq >= min_seq."""
+    vkeys, _, last_seq, label, n_entries, cls, conf, overflow = voxel_pool
     ocls, oconf = overflow_pool
     selected = np.empty(n_voxels, dtype=np.int32)
     count = 0
     for v in range(n_voxels):
         if label_filter >= 0 and label[v] != label_filter:
+            continue
+        if last_seq[v] < min_seq:
             continue
         if use_box:
             key = vkeys[v]
@@ -455,7 +444,19 @@ def gather_voxels(rows, voxel_pool, overflow_pool):
 
 
 @jit
-def find_voxel(table, shift, pool_keys, key):
+def changed_block_keys(n_voxels, vkeys, last_seq, min_seq):
+    """Packed block keys (with repeats) of the voxels whose last seq >= min_seq."""
+    out = np.empty(n_voxels, dtype=np.int64)
+    count = 0
+    for v in range(n_voxels):
+        if last_seq[v] >= min_seq:
+            out[count] = _block_key(vkeys[v])
+            count += 1
+    return out[:count].copy()
+
+
+@jit
+def find_voxel(table, pool_keys, key):
     """Pool row of a packed key, or -1."""
-    row, _ = _find(table, shift, pool_keys, key)
+    row, _ = _find(table, pool_keys, key)
     return row

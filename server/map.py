@@ -30,7 +30,7 @@ from tcsm.server import kernels as K
 
 MAX_SEQ = 2**32 - 1  # last-seen seqs are stored as uint32 per voxel
 MAX_HASH_LOAD = 0.7
-POOL_GROWTH = 1.5
+POOL_GROWTH = 1.25
 
 
 @dataclass(frozen=True)
@@ -139,18 +139,15 @@ class SemanticMap:
             for new_array, old_array in zip(pool, old, strict=True):
                 new_array[:n] = old_array[:n]
         self._voxel_pool = pool
-        self._v_table, self._v_shift = self._table_for(capacity, pool[0], n)
+        self._v_table = self._table_for(capacity, pool[0], n)
 
     def _alloc_blocks(self, capacity: int) -> None:
-        old = getattr(self, "_block_pool", None)
         n = int(self._state[K.S_BLOCKS])
-        pool = (np.empty(capacity, dtype=np.int64), np.empty(capacity, dtype=np.uint8),
-             np.empty(capacity, dtype=np.int32))
-        if old is not None:
-            for new_array, old_array in zip(pool, old, strict=True):
-                new_array[:n] = old_array[:n]
-        self._block_pool = pool
-        self._b_table, self._b_shift = self._table_for(capacity, pool[0], n)
+        block_keys = np.empty(capacity, dtype=np.int64)
+        if getattr(self, "_block_keys", None) is not None:
+            block_keys[:n] = self._block_keys[:n]
+        self._block_keys = block_keys
+        self._b_table = self._table_for(capacity, block_keys, n)
 
     def _alloc_overflow(self, capacity: int) -> None:
         width = max(1, self.settings.max_classes - K.INLINE)
@@ -163,17 +160,15 @@ class SemanticMap:
         self._overflow_pool = pool
 
     @staticmethod
-    def _table_for(pool_capacity: int, pool_keys: np.ndarray, count: int):
-        bits = max(4, math.ceil(math.log2(pool_capacity / MAX_HASH_LOAD)))
-        table = np.empty(1 << bits, dtype=np.int32)
-        shift = 64 - bits
-        K.rebuild_table(table, shift, pool_keys, count)
-        return table, shift
+    def _table_for(pool_capacity: int, pool_keys: np.ndarray, count: int) -> np.ndarray:
+        table = np.empty(max(16, math.ceil(pool_capacity / MAX_HASH_LOAD)), dtype=np.int32)
+        K.rebuild_table(table, pool_keys, count)
+        return table
 
     def _limits(self) -> tuple[int, int, int]:
         return (
             min(self._voxel_pool[0].shape[0], int(self._v_table.shape[0] * MAX_HASH_LOAD)),
-            min(self._block_pool[0].shape[0], int(self._b_table.shape[0] * MAX_HASH_LOAD)),
+            min(self._block_keys.shape[0], int(self._b_table.shape[0] * MAX_HASH_LOAD)),
             self._overflow_pool[0].shape[0] if self.settings.max_classes > K.INLINE else 1 << 62,
         )
 
@@ -181,7 +176,7 @@ class SemanticMap:
         if status == K.STATUS_GROW_VOXELS:
             self._alloc_voxels(int(self._voxel_pool[0].shape[0] * POOL_GROWTH) + 1)
         elif status == K.STATUS_GROW_BLOCKS:
-            self._alloc_blocks(int(self._block_pool[0].shape[0] * POOL_GROWTH) + 1)
+            self._alloc_blocks(int(self._block_keys.shape[0] * POOL_GROWTH) + 1)
         elif status == K.STATUS_GROW_OVERFLOW:
             self._alloc_overflow(int(self._overflow_pool[0].shape[0] * POOL_GROWTH) + 1)
         else:
@@ -218,8 +213,8 @@ class SemanticMap:
                 # Two passes: find (or create) each pixel's voxel, then update the dictionaries.
                 if not resolved[0]:
                     status, position = K.resolve_rows(
-                        keys, next_seq, start, self._voxel_pool, self._block_pool, self._v_table, self._v_shift,
-                        self._b_table, self._b_shift, self._state, self._touched, rows, v_limit, b_limit,
+                        keys, next_seq, start, self._voxel_pool, self._block_keys, self._v_table, self._b_table,
+                        self._state, self._touched, rows, v_limit, b_limit,
                     )
                     if status != K.STATUS_DONE:
                         return status, position
@@ -237,8 +232,8 @@ class SemanticMap:
                 o = observation
                 return K.integrate_rows(
                     o.voxel_index, o.class_id, o.n, o.first_confidence, o.rest_weighted, next_seq,
-                    self._rule_code, settings.gamma, settings.max_classes, start, self._voxel_pool, self._overflow_pool,
-                    self._block_pool, self._v_table, self._v_shift, self._b_table, self._b_shift, self._state,
+                    self._rule_code, settings.gamma, settings.max_classes, start, self._voxel_pool,
+                    self._overflow_pool, self._block_keys, self._v_table, self._b_table, self._state,
                     self._touched, v_limit, b_limit, o_limit,
                 )
         else:
@@ -296,8 +291,9 @@ class SemanticMap:
         return int(self._state[K.S_BLOCKS])
 
     def voxels(self, box_min_W=None, box_max_W=None, *, label: int | None = None,
-               min_confidence: float = 0.0) -> VoxelCloud:
-        """Voxels whose centre lies in the box (all when no box), optionally of one label."""
+               min_confidence: float = 0.0, since_seq: int = 0) -> VoxelCloud:
+        """Voxels whose centre lies in the box (all when no box), optionally only those of one
+        label, with at least `min_confidence`, or changed after `since_seq`."""
         use_box = box_min_W is not None or box_max_W is not None
         lo = np.full(3, -np.inf) if box_min_W is None else np.asarray(box_min_W, dtype=np.float64).reshape(3)
         hi = np.full(3, np.inf) if box_max_W is None else np.asarray(box_max_W, dtype=np.float64).reshape(3)
@@ -309,7 +305,7 @@ class SemanticMap:
         if not 0.0 <= float(min_confidence) <= 1.0:
             raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
         rows = K.select_voxels(self.n_voxels, self._voxel_pool, self._overflow_pool, lo, hi, use_box, label_filter,
-                               float(min_confidence), self.settings.voxel_size_m)
+                               float(min_confidence), int(since_seq) + 1, self.settings.voxel_size_m)
         return self._cloud(rows)
 
     def semantic(self, label: int, *, min_confidence: float = 0.0, box_min_W=None, box_max_W=None) -> VoxelCloud:
@@ -334,7 +330,7 @@ class SemanticMap:
     def voxel_by_index(self, index) -> VoxelInfo | None:
         """The full state of the voxel with this index, or None if never observed."""
         key = int(pack_keys(np.asarray(index, dtype=np.int32).reshape(1, 3))[0])
-        v = K.find_voxel(self._v_table, self._v_shift, self._voxel_pool[0], key)
+        v = K.find_voxel(self._v_table, self._voxel_pool[0], key)
         if v < 0:
             return None
         _, hits, last_seq, label, n_entries, cls, conf, overflow = self._voxel_pool
@@ -354,15 +350,14 @@ class SemanticMap:
         return MapCounts(voxels=self.n_voxels, blocks=self.n_blocks,
                          per_class={int(v): int(c) for v, c in zip(values, numbers, strict=True)}, seq=self.seq)
 
-    def dirty_blocks(self) -> np.ndarray:
-        """Block indices (N, 3) int32 changed since the last `clear_dirty`."""
-        keys, dirty, _ = self._block_pool
-        n = self.n_blocks
-        return unpack_keys(keys[:n][dirty[:n] != 0])
+    def changed_blocks(self, since_seq: int = 0) -> np.ndarray:
+        """Block indices (N, 3) int32, sorted, of the blocks with a voxel changed after `since_seq`.
 
-    def clear_dirty(self) -> None:
-        """Mark every block clean (after the store has written them)."""
-        self._block_pool[1][: self.n_blocks] = 0
+        Derived from each voxel's last seq, so every consumer (the store's checkpoints, the delta
+        stream) asks for what changed since its own last seq and nobody clears flags.
+        """
+        keys = K.changed_block_keys(self.n_voxels, self._voxel_pool[0], self._voxel_pool[2], int(since_seq) + 1)
+        return unpack_keys(np.unique(keys))
 
     @property
     def nbytes(self) -> int:
@@ -371,7 +366,7 @@ class SemanticMap:
         Leaves out the per-frame scratch (voxel keys and touched voxels, 12 bytes per pixel of the
         largest observation so far), which does not grow with the map.
         """
-        arrays = [*self._voxel_pool, *self._overflow_pool, *self._block_pool, self._v_table, self._b_table, self._state]
+        arrays = [*self._voxel_pool, *self._overflow_pool, self._block_keys, self._v_table, self._b_table, self._state]
         return int(sum(a.nbytes for a in arrays))
 
     def __repr__(self) -> str:

@@ -153,7 +153,7 @@ def test_every_pixel_invalid_changes_nothing_but_seq():
     result = fast.integrate(frame)
     assert (result.seq, result.valid_pixels, result.voxels_updated, fast.n_voxels) == (1, 0, 0, 0)
     assert fast.voxels().index.shape == (0, 3)
-    assert fast.dirty_blocks().shape == (0, 3)
+    assert fast.changed_blocks().shape == (0, 3)
 
 
 def test_one_valid_pixel_creates_one_voxel_in_its_block():
@@ -167,9 +167,8 @@ def test_one_valid_pixel_creates_one_voxel_in_its_block():
     assert info.index == (0, 0, 40)
     assert info.classes == pytest.approx({5: 0.7})
     assert info.label == 5 and info.hits == 1 and info.last_seq == 1
-    assert fast.dirty_blocks().tolist() == [[0, 0, 5]]
-    fast.clear_dirty()
-    assert fast.dirty_blocks().shape == (0, 3)
+    assert fast.changed_blocks().tolist() == [[0, 0, 5]]
+    assert fast.changed_blocks(since_seq=1).shape == (0, 3)
 
 
 def test_more_classes_than_max_classes_evicts_the_weakest():
