@@ -1,0 +1,326 @@
+"""`tcsm bench`: the map rows of the paper's Table 5, measured on ray-cast frames of furnished rooms.
+
+For each voxel size it fuses the benchmark's frame stream (`tcsm.server.bench_scene`: 640x480,
+HFOV 79 deg, camera at 0.88 m, a robot sweeping and walking through a furnished apartment) until
+the map holds the paper's voxel count for that size, then measures the semantic update per frame,
+the all-voxel and one-class point cloud queries, the map's memory, and the literal reference
+implementation on the same frames. A last check integrates the same frames into a small and a
+large map (49k and 1.2M voxels at 5 cm) to show that a frame's cost does not grow with the map.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tcsm.schemas.frame import Frame
+from tcsm.schemas.voxels import VoxelObservation
+from tcsm.server.map import SemanticMap
+from tcsm.server.reference import ReferenceMap
+
+# The paper's Table 5 (RTX 3090 + 64 cores): voxels after 12 tasks, and the map rows' figures.
+PAPER_VOXELS = {0.02: 1_190_000, 0.05: 188_000, 0.08: 80_000, 0.10: 49_000}
+PAPER_UPDATE_MS = {0.02: 434.0, 0.05: 81.0}
+PAPER_QUERY_MS_188K = {"all": 249.0, "semantic": 90.0}
+PAPER_MEMORY_188K_BYTES = 6.3e9
+# Observed surface behind the paper's counts (about 480 m^2), for voxel sizes not in the table.
+SURFACE_M2 = 476.0
+STRUCTURE_CLASSES = ("floor", "wall", "ceiling", "rug")
+
+
+def target_voxels(voxel_size_m: float) -> int:
+    for size, count in PAPER_VOXELS.items():
+        if abs(size - voxel_size_m) < 1e-9:
+            return count
+    return int(round(SURFACE_M2 / voxel_size_m**2))
+
+
+def _frame(rendered, agent_seq: int) -> Frame:
+    from tcsm.server.bench_scene import BENCH_INTRINSICS, MAX_RANGE_M, MIN_RANGE_M
+
+    depth_m, labels, confidences, T_W_S = rendered
+    return Frame(depth=depth_m, labels=labels, confidences=confidences, intrinsics=BENCH_INTRINSICS,
+                 T_W_S=T_W_S, agent_id="bench", agent_seq=agent_seq, stamp_s=agent_seq * 0.1,
+                 min_depth_m=MIN_RANGE_M, max_depth_m=MAX_RANGE_M)
+
+
+def _median_ms(fn, repeats: int) -> float:
+    fn()  # compile and warm caches
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return float(np.median(times) * 1e3)
+
+
+def bench_voxel_size(scene, voxel_size_m: float, *, max_frames: int, reference_frames: int,
+                     query_repeats: int, progress: bool) -> tuple[dict, SemanticMap]:
+    """Fuse the stream until the paper's voxel count; measure update, queries, memory, reference."""
+    from tqdm import tqdm
+
+    from tcsm.server.bench_scene import BENCH_CLASSES, BENCH_INTRINSICS, frame_stream
+
+    target = target_voxels(voxel_size_m)
+    semantic_map = SemanticMap(voxel_size_m=voxel_size_m)
+    update_ms: list[float] = []
+    kept: list[Frame] = []
+    bar = tqdm(total=target, desc=f"{voxel_size_m:.2f} m", unit="voxel", unit_scale=True, disable=not progress,
+               leave=False)
+    for agent_seq, rendered in enumerate(frame_stream(scene, BENCH_INTRINSICS)):
+        frame = _frame(rendered, agent_seq)
+        start = time.perf_counter()
+        semantic_map.integrate(frame)
+        update_ms.append((time.perf_counter() - start) * 1e3)
+        if len(kept) < reference_frames:
+            kept.append(frame)
+        bar.update(min(semantic_map.n_voxels, target) - bar.n)
+        bar.set_postfix(frames=agent_seq + 1, ms=f"{update_ms[-1]:.1f}")
+        if semantic_map.n_voxels >= target or agent_seq + 1 >= max_frames:
+            break
+    bar.close()
+    # The first frame pays numba's compilation (or cache load): leave it out of the figures.
+    steady = np.array(update_ms[1:] or update_ms)
+
+    counts = semantic_map.counts().per_class
+    furniture = {s: n for s, n in counts.items() if BENCH_CLASSES[s] not in STRUCTURE_CLASSES}
+    semantic_class = max(furniture, key=furniture.get) if furniture else max(counts, key=counts.get)
+    all_ms = _median_ms(semantic_map.voxels, query_repeats)
+    semantic_ms = _median_ms(lambda: semantic_map.semantic(semantic_class), query_repeats)
+
+    reference_ms = fast_same_ms = None
+    if kept:
+        reference = ReferenceMap(voxel_size_m=voxel_size_m)
+        fast = SemanticMap(voxel_size_m=voxel_size_m)
+        times_reference, times_fast = [], []
+        for frame in kept:
+            start = time.perf_counter()
+            reference.integrate(frame)
+            times_reference.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            fast.integrate(frame)
+            times_fast.append(time.perf_counter() - start)
+        reference_ms = float(np.mean(times_reference) * 1e3)
+        fast_same_ms = float(np.mean(times_fast) * 1e3)
+
+    row = {
+        "voxel_size_m": voxel_size_m,
+        "target_voxels": target,
+        "frames": len(update_ms),
+        "voxels": semantic_map.n_voxels,
+        "blocks": semantic_map.n_blocks,
+        "update_ms_median": float(np.median(steady)),
+        "update_ms_p90": float(np.percentile(steady, 90)),
+        "all_voxels_query_ms": all_ms,
+        "semantic_query_ms": semantic_ms,
+        "semantic_query_class": BENCH_CLASSES[semantic_class],
+        "semantic_query_voxels": counts.get(semantic_class, 0),
+        "map_bytes": semantic_map.nbytes,
+        "bytes_per_voxel": semantic_map.nbytes / max(1, semantic_map.n_voxels),
+        "reference_frames": len(kept),
+        "reference_ms_per_frame": reference_ms,
+        "fast_ms_same_frames": fast_same_ms,
+        "reference_ratio": (reference_ms / fast_same_ms) if reference_ms else None,
+    }
+    return row, semantic_map
+
+
+def bench_flatness(scene, built: SemanticMap, *, small_voxels: int, large_voxels: int, probe_frames: int,
+                   progress: bool) -> dict:
+    """The same frames integrated into a small and a large map at the same voxel size.
+
+    Both maps first take the stream's first frames (until the small map holds `small_voxels`); the
+    large one before that receives shifted copies of `built`'s voxels (a whole apartment each,
+    50 m apart) up to `large_voxels`. Then the next `probe_frames` frames are timed in both.
+    """
+    from tqdm import tqdm
+
+    from tcsm.server.bench_scene import BENCH_INTRINSICS, COPY_OFFSET_M, frame_stream
+
+    voxel_size_m = built.settings.voxel_size_m
+    stream = frame_stream(scene, BENCH_INTRINSICS)
+    warm: list[Frame] = []
+    small = SemanticMap(voxel_size_m=voxel_size_m)
+    while small.n_voxels < small_voxels:
+        warm.append(_frame(next(stream), len(warm)))
+        small.integrate(warm[-1])
+    probe = [_frame(next(stream), len(warm) + i) for i in range(probe_frames)]
+
+    large = SemanticMap(voxel_size_m=voxel_size_m)
+    cloud = built.voxels()
+    shift_voxels = int(round(COPY_OFFSET_M / voxel_size_m))
+    copies = 0
+    with tqdm(total=large_voxels, desc="large map", unit="voxel", unit_scale=True, disable=not progress,
+              leave=False) as bar:
+        while large.n_voxels + small.n_voxels < large_voxels:
+            copies += 1
+            index = cloud.index.copy()
+            index[:, 1] += copies * shift_voxels  # beside the stream's apartments, never overlapping
+            take = min(len(index), large_voxels - small.n_voxels - large.n_voxels)
+            large.integrate(VoxelObservation(
+                voxel_index=index[:take], class_id=cloud.label[:take].copy(),
+                n=np.ones(take, np.uint32), first_confidence=cloud.confidence[:take].astype(np.float64),
+                rest_weighted=np.zeros(take), voxel_size_m=voxel_size_m, rule=built.settings.rule,
+                gamma=built.settings.gamma, agent_id="bench-prefill", agent_seq=copies))
+            bar.update(large.n_voxels - bar.n)
+    for frame in warm:
+        large.integrate(frame)
+
+    def timed(semantic_map: SemanticMap) -> list[float]:
+        times = []
+        for frame in probe:
+            start = time.perf_counter()
+            semantic_map.integrate(frame)
+            times.append((time.perf_counter() - start) * 1e3)
+        return times
+
+    voxels_small_before, voxels_large_before = small.n_voxels, large.n_voxels
+    small_ms = timed(small)
+    large_ms = timed(large)
+    return {
+        "voxel_size_m": voxel_size_m,
+        "probe_frames": probe_frames,
+        "small_map_voxels": voxels_small_before,
+        "large_map_voxels": voxels_large_before,
+        "small_map_update_ms_median": float(np.median(small_ms)),
+        "large_map_update_ms_median": float(np.median(large_ms)),
+        "ratio": float(np.median(large_ms) / np.median(small_ms)),
+    }
+
+
+def machine() -> dict:
+    import numba
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "numpy": np.__version__, "numba": numba.__version__, "platform": platform.platform()}
+
+
+def resident_bytes() -> int | None:
+    try:
+        import psutil
+    except ImportError:
+        return None
+    return int(psutil.Process().memory_info().rss)
+
+
+def format_table(result: dict) -> str:
+    lines = [
+        "| voxel | frames | voxels (paper) | update ms median / p90 | all-voxel query ms | "
+        "semantic query ms (class, voxels) | map MB | bytes/voxel | reference ms/frame (x slower) |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for row in result["rows"]:
+        reference = (f"{row['reference_ms_per_frame']:.0f} ({row['reference_ratio']:.0f}x)"
+                     if row["reference_ms_per_frame"] else "-")
+        lines.append(
+            f"| {row['voxel_size_m']:.2f} m | {row['frames']} | {row['voxels'] / 1e3:.0f}k "
+            f"({row['target_voxels'] / 1e3:.0f}k) | {row['update_ms_median']:.2f} / {row['update_ms_p90']:.2f} | "
+            f"{row['all_voxels_query_ms']:.2f} | {row['semantic_query_ms']:.2f} ({row['semantic_query_class']}, "
+            f"{row['semantic_query_voxels'] / 1e3:.1f}k) | {row['map_bytes'] / 2**20:.1f} | "
+            f"{row['bytes_per_voxel']:.1f} | {reference} |"
+        )
+    flat = result.get("flatness")
+    if flat:
+        lines.append("")
+        lines.append(
+            f"Per-frame cost vs map size at {flat['voxel_size_m']:.2f} m: {flat['small_map_update_ms_median']:.2f} ms "
+            f"on a {flat['small_map_voxels'] / 1e3:.0f}k-voxel map, {flat['large_map_update_ms_median']:.2f} ms on a "
+            f"{flat['large_map_voxels'] / 1e6:.2f}M-voxel map (ratio {flat['ratio']:.2f}, "
+            f"{flat['probe_frames']} frames)"
+        )
+    if result.get("resident_bytes"):
+        lines.append(f"Process resident memory at the end: {result['resident_bytes'] / 2**20:.0f} MiB")
+    return "\n".join(lines)
+
+
+def _voxel_sizes(text: str) -> list[float]:
+    try:
+        sizes = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"voxel sizes must be numbers separated by commas, got {text!r}") from None
+    if not sizes or any(not 0.005 <= s <= 1.0 for s in sizes):
+        raise argparse.ArgumentTypeError(f"voxel sizes must be in [0.005, 1] metres, got {text!r}")
+    return sizes
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "bench", help="measure the map: update per frame, queries, memory (the paper's Table 5 rows)",
+        description=__doc__.split("\n\n")[0],
+    )
+    parser.add_argument("--voxel-sizes", type=_voxel_sizes, default=[0.02, 0.05, 0.08, 0.10],
+                        help="comma-separated voxel sizes in metres (default 0.02,0.05,0.08,0.10)")
+    parser.add_argument("--max-frames", type=int, default=3000,
+                        help="stop a voxel size after this many frames even below its voxel count (default 3000)")
+    parser.add_argument("--reference-frames", type=int, default=2,
+                        help="frames to time the literal reference implementation on, per voxel size (default 2)")
+    parser.add_argument("--flat-voxels", type=int, default=1_200_000,
+                        help="voxels of the large map in the cost-vs-map-size check at 0.05 m; 0 skips it "
+                             "(default 1200000)")
+    parser.add_argument("--probe-frames", type=int, default=30,
+                        help="frames timed in the cost-vs-map-size check (default 30)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the apartment and the noise (default 0)")
+    parser.add_argument("--quick", action="store_true",
+                        help="a short run: 0.05 and 0.10 m, 1 reference frame, a 400k-voxel large map")
+    parser.add_argument("--json", metavar="PATH", help="also write the results as JSON to PATH ('-' for stdout)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tcsm.server.bench_scene import bench_scene
+
+    voxel_sizes = args.voxel_sizes
+    reference_frames, flat_voxels, probe_frames = args.reference_frames, args.flat_voxels, args.probe_frames
+    if args.quick:
+        voxel_sizes, reference_frames, flat_voxels, probe_frames = [0.05, 0.10], 1, 400_000, 10
+    progress = sys.stderr.isatty()
+    try:
+        scene = bench_scene(copies=1, seed=args.seed)
+    except ImportError as error:  # the ray caster's embreex is an extra
+        print(f"tcsm bench: {error}", file=sys.stderr)
+        return 1
+    result: dict = {"command": "tcsm " + " ".join(sys.argv[1:]),
+                    "machine": machine(), "rows": [], "flatness": None}
+    built_at_5cm = None
+    for voxel_size_m in voxel_sizes:
+        row, semantic_map = bench_voxel_size(scene, voxel_size_m, max_frames=args.max_frames,
+                                             reference_frames=reference_frames, query_repeats=20,
+                                             progress=progress)
+        result["rows"].append(row)
+        print(f"{voxel_size_m:.2f} m: {row['voxels']} voxels after {row['frames']} frames, "
+              f"{row['update_ms_median']:.2f} ms per frame", file=sys.stderr)
+        if abs(voxel_size_m - 0.05) < 1e-9:
+            built_at_5cm = semantic_map
+        del semantic_map
+    if flat_voxels > 0:
+        if built_at_5cm is None:
+            row, built_at_5cm = bench_voxel_size(scene, 0.05, max_frames=args.max_frames, reference_frames=0,
+                                                 query_repeats=1, progress=progress)
+        result["flatness"] = bench_flatness(scene, built_at_5cm, small_voxels=PAPER_VOXELS[0.10],
+                                            large_voxels=flat_voxels, probe_frames=probe_frames,
+                                            progress=progress)
+    result["resident_bytes"] = resident_bytes()
+    print(format_table(result))
+    if args.json:
+        text = json.dumps(result, indent=2)
+        if args.json == "-":
+            print(text)
+        else:
+            Path(args.json).write_text(text + "\n")
+            print(f"results written to {args.json}", file=sys.stderr)
+    return 0

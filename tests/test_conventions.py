@@ -1,0 +1,152 @@
+"""The project's layout rules (ARCHITECTURE.md "Layout"), and the README held to the code."""
+
+from __future__ import annotations
+
+import ast
+import re
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from tcsm.schemas.cli import build_parser
+
+ROOT = Path(__file__).resolve().parent.parent
+PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
+README = (ROOT / "README.md").read_text()
+FOLDERS = {"schemas": "tcsm.schemas", "server": "tcsm.server", "client": "tcsm.client", "agent": "tcsm.agent"}
+# What each package may import from the project (ARCHITECTURE.md's layout table).
+ALLOWED_PROJECT_IMPORTS = {
+    "schemas": {"tcsm.schemas"},
+    "server": {"tcsm.schemas", "tcsm.server"},
+    "client": {"tcsm.schemas", "tcsm.client"},
+    "agent": {"tcsm.schemas", "tcsm.client", "tcsm.agent"},
+}
+SCHEMAS_THIRD_PARTY = {"numpy", "pydantic", "msgpack", "embreex"}
+
+
+def python_files(folder: str):
+    return sorted((ROOT / folder).rglob("*.py"))
+
+
+def imported_modules(path: Path):
+    tree = ast.parse(path.read_text(), filename=str(path))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                yield alias.name
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            yield node.module
+
+
+def test_every_subpackage_on_disk_is_listed_in_pyproject():
+    listed = set(PYPROJECT["tool"]["setuptools"]["packages"])
+    package_dir = PYPROJECT["tool"]["setuptools"]["package-dir"]
+    for folder, package in FOLDERS.items():
+        assert package_dir[package] == folder
+        for init in (ROOT / folder).rglob("__init__.py"):
+            relative = init.parent.relative_to(ROOT / folder)
+            name = ".".join((package, *relative.parts)) if relative.parts else package
+            assert name in listed, f"{name} is on disk but not in [tool.setuptools] packages: the wheel would drop it"
+    assert not (ROOT / "tests" / "__init__.py").exists()
+
+
+def test_no_bare_imports_of_the_folders():
+    banned = PYPROJECT["tool"]["ruff"]["lint"]["flake8-tidy-imports"]["banned-api"]
+    assert set(FOLDERS) <= set(banned)
+    for path in sorted(ROOT.rglob("*.py")):
+        if any(part.startswith(".") or part in {"build", "dist"} for part in path.relative_to(ROOT).parts):
+            continue
+        for module in imported_modules(path):
+            assert module.split(".")[0] not in FOLDERS, f"{path.relative_to(ROOT)} imports bare {module!r}"
+
+
+def test_ruff_rejects_a_bare_import(tmp_path):
+    # The banned-api rule really fires with the project's configuration.
+    probe = tmp_path / "probe.py"
+    probe.write_text("import server\nfrom schemas.frame import Frame\n")
+    result = subprocess.run(
+        [sys.executable, "-m", "ruff", "check", "--config", str(ROOT / "pyproject.toml"), "--no-cache",
+         "--select", "TID251", str(probe)],
+        capture_output=True, text=True, check=False,
+    )
+    assert result.returncode == 1, result.stdout + result.stderr
+    assert result.stdout.count("TID251") == 2
+
+
+@pytest.mark.parametrize("folder", sorted(FOLDERS))
+def test_packages_import_only_what_the_architecture_allows(folder):
+    stdlib = set(sys.stdlib_module_names) | {"__future__"}
+    for path in python_files(folder):
+        for module in imported_modules(path):
+            top = module.split(".")[0]
+            if top == "tcsm":
+                package = ".".join(module.split(".")[:2])
+                assert package in ALLOWED_PROJECT_IMPORTS[folder], f"{path.relative_to(ROOT)} imports {module}"
+            elif folder == "schemas":
+                assert top in stdlib | SCHEMAS_THIRD_PARTY, f"{path.relative_to(ROOT)} imports {module}"
+
+
+def cli_commands() -> dict:
+    parser = build_parser()
+    actions = [a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction"]
+    return dict(actions[0].choices) if actions else {}
+
+
+def readme_section(title: str) -> str:
+    match = re.search(rf"^## {re.escape(title)}\n(.*?)(?=^## |\Z)", README, re.M | re.S)
+    assert match, f"README has no '## {title}' section"
+    return match.group(1)
+
+
+def test_every_cli_subcommand_and_option_is_documented_in_the_readme():
+    commands = cli_commands()
+    assert commands, "tcsm has no subcommands"
+    section = readme_section("CLI")
+    for name, subparser in commands.items():
+        assert f"tcsm {name}" in section, f"README's CLI section does not document `tcsm {name}`"
+        for action in subparser._actions:
+            for option in action.option_strings:
+                if option.startswith("--") and option != "--help":
+                    assert option in section, f"README's CLI section does not document `tcsm {name} {option}`"
+    documented = set(re.findall(r"^### `tcsm ([a-z-]+)", section, re.M))
+    assert documented == set(commands), "README documents commands that do not exist (or misses some)"
+
+
+def quick_start_commands() -> list[str]:
+    block = re.search(r"```(?:bash|sh)?\n(.*?)```", readme_section("Quick start"), re.S)
+    assert block, "README's Quick start has no code block"
+    return [line for line in block.group(1).splitlines() if line.strip() and not line.startswith("#")]
+
+
+def test_quick_start_is_two_commands_and_ci_runs_the_test_one():
+    commands = quick_start_commands()
+    assert len(commands) == 2, commands
+    install_and_run, install_and_test = commands
+    assert "pip install" in install_and_run and "tcsm " in install_and_run
+    assert "pip install" in install_and_test and "pytest" in install_and_test and "ruff check" in install_and_test
+    ci = (ROOT / ".ci" / "run").read_text()
+    assert install_and_test in ci, ".ci/run must run the README's test command verbatim"
+
+
+def test_the_console_script_dispatches_to_subcommands():
+    result = subprocess.run(["tcsm", "--help"], capture_output=True, text=True, check=False)
+    assert result.returncode == 0
+    for name in cli_commands():
+        assert name in result.stdout
+    unknown = subprocess.run(["tcsm", "no-such-command"], capture_output=True, text=True, check=False)
+    assert unknown.returncode == 2 and "invalid choice" in unknown.stderr
+
+
+def test_readme_settings_table_matches_the_map_settings():
+    import dataclasses
+
+    from tcsm.server.map import MapSettings
+
+    rows = dict(re.findall(r"^\| `([a-z_]+)` \| `([^`]*)` \|", readme_section("Settings"), re.M))
+    fields = {f.name: f.default for f in dataclasses.fields(MapSettings)}
+    assert set(rows) == set(fields), "README's Settings table and MapSettings disagree"
+    for name, default in fields.items():
+        assert rows[name] == str(default), f"README says {name} defaults to {rows[name]}, code says {default}"
