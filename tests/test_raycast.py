@@ -1,0 +1,307 @@
+"""The ray caster (tcsm.schemas.raycast) and the benchmark's apartments and frame stream."""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections import Counter
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import tcsm.server.bench_scene as bench
+from tcsm.schemas import UNLABELED
+from tcsm.schemas.camera import Intrinsics, pixel_rays_S
+from tcsm.schemas.raycast import EMBREEX_MISSING, RayCaster, boxes_to_triangles
+
+INTRINSICS = Intrinsics.from_hfov(640, 480, 79.0)
+SMALL = Intrinsics(fx=60.0, fy=55.0, cx=39.5, cy=29.5, width=80, height=60)
+
+
+def looking(position, yaw_rad, pitch_rad=0.0) -> np.ndarray:
+    """T_W_S of an OpenCV camera at `position` heading `yaw_rad` (from world x), pitched up."""
+    forward = np.array([math.cos(pitch_rad) * math.cos(yaw_rad),
+                        math.cos(pitch_rad) * math.sin(yaw_rad), math.sin(pitch_rad)])
+    right = np.array([math.sin(yaw_rad), -math.cos(yaw_rad), 0.0])
+    T_W_S = np.eye(4)
+    T_W_S[:3, :3] = np.column_stack([right, np.cross(forward, right), forward])
+    T_W_S[:3, 3] = position
+    return T_W_S
+
+
+def box_caster(center, size, yaw=0.0, box_id=7) -> RayCaster:
+    triangles, box_of_triangle = boxes_to_triangles([center], [size], [yaw])
+    return RayCaster(triangles, np.full(len(box_of_triangle), box_id, dtype=np.int32))
+
+
+def plane_depth(intrinsics, T_W_S, normal_W, offset):
+    """Analytic z-depth of each pixel's ray on the plane normal . p = offset (inf if parallel)."""
+    x_over_z, y_over_z = pixel_rays_S(intrinsics)
+    rays_S = np.stack([x_over_z, y_over_z, np.ones_like(x_over_z)], axis=-1)
+    rays_W = rays_S @ T_W_S[:3, :3].T
+    with np.errstate(divide="ignore"):
+        return (offset - normal_W @ T_W_S[:3, 3]) / (rays_W @ normal_W)
+
+
+# ---------------------------------------------------------------- renderer
+
+def test_fronto_parallel_face_renders_at_its_z_depth_not_the_ray_length():
+    # Camera at the origin looking along world +x; the box's near face is the plane x = 3.
+    caster = box_caster(center=(3.5, 0.0, 0.0), size=(1.0, 4.0, 3.0))
+    depth_m, ids = caster.render(INTRINSICS, looking((0, 0, 0), 0.0), max_range_m=10.0)
+    assert depth_m.dtype == np.float32 and ids.dtype == np.int32
+    assert depth_m.shape == ids.shape == (480, 640)
+    x_over_z, y_over_z = pixel_rays_S(INTRINSICS)
+    # world y = -x_S, world z = -y_S: inside the face when |x_S| < 2 and |y_S| < 1.5 at depth 3
+    inside = (np.abs(x_over_z) * 3 < 2 - 0.01) & (np.abs(y_over_z) * 3 < 1.5 - 0.01)
+    outside = (np.abs(x_over_z) * 3 > 2 + 0.01) | (np.abs(y_over_z) * 3 > 1.5 + 0.01)
+    assert inside.sum() > 100_000 and outside.sum() > 20_000
+    np.testing.assert_allclose(depth_m[inside], 3.0, rtol=0, atol=1e-5)
+    assert np.all(ids[inside] == 7)
+    # an off-centre pixel: its ray is 23% longer than 3 m, its depth is still 3
+    assert inside[360, 570] and depth_m[360, 570] == pytest.approx(3.0, abs=1e-5)
+    # rays that pass beside the box hit nothing
+    assert np.all(depth_m[outside] == 0.0) and np.all(ids[outside] == -1)
+
+
+def test_off_centre_pixels_of_a_yawed_box_seen_from_a_rotated_pose():
+    yaw = 0.4
+    normal = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    center = 6.0 * normal + np.array([0.0, 0.0, 1.0])
+    # a big thin box, yawed: its face towards the camera is the plane normal . p = 6 - 0.25
+    caster = box_caster(center=center, size=(0.5, 30.0, 30.0), yaw=yaw, box_id=3)
+    T_W_S = looking((0.3, -0.2, 0.9), yaw_rad=0.9, pitch_rad=math.radians(12.0))
+    depth_m, ids = caster.render(SMALL, T_W_S, max_range_m=100.0)
+    expected = plane_depth(SMALL, T_W_S, normal, 6.0 - 0.25)
+    assert np.all(np.isfinite(expected)) and np.ptp(expected) > 1.0  # depth varies over the image
+    np.testing.assert_allclose(depth_m, expected, rtol=2e-5)
+    assert np.all(ids == 3)
+
+
+def test_camera_looking_away_sees_nothing():
+    caster = box_caster(center=(3.5, 0.0, 0.0), size=(1.0, 4.0, 3.0))
+    depth_m, ids = caster.render(INTRINSICS, looking((0, 0, 0), math.pi), max_range_m=10.0)
+    assert np.all(depth_m == 0.0) and np.all(ids == -1)
+
+
+def test_max_range_applies_to_the_z_depth():
+    normal = np.array([math.cos(0.5), math.sin(0.5), 0.0])
+    caster = box_caster(center=5.0 * normal, size=(0.2, 40.0, 40.0), yaw=0.5)
+    T_W_S = looking((0.0, 0.0, 0.0), yaw_rad=0.0)
+    expected = plane_depth(SMALL, T_W_S, normal, 5.0 - 0.1)
+    max_range_m = float(np.median(expected))
+    depth_m, ids = caster.render(SMALL, T_W_S, max_range_m=max_range_m)
+    near, far = expected < max_range_m - 1e-3, expected > max_range_m + 1e-3
+    assert near.sum() > 500 and far.sum() > 500
+    np.testing.assert_allclose(depth_m[near], expected[near], rtol=2e-5)
+    assert np.all(ids[near] == 7)
+    assert np.all(depth_m[far] == 0.0) and np.all(ids[far] == -1)
+    assert depth_m.max() <= max_range_m
+
+
+def test_camera_rays_are_cached_per_intrinsics():
+    caster = box_caster(center=(3.5, 0.0, 0.0), size=(1.0, 4.0, 3.0))
+    first, _ = caster.render(SMALL, looking((0, 0, 0), 0.0))
+    rays = caster._rays[SMALL]
+    second, _ = caster.render(SMALL, looking((0, 0, 0), 0.1))
+    assert caster._rays[SMALL] is rays and len(caster._rays) == 1
+    assert not np.array_equal(first, second)
+
+
+def test_missing_embreex_says_how_to_install_it(monkeypatch):
+    monkeypatch.setitem(sys.modules, "embreex", None)
+    monkeypatch.setitem(sys.modules, "embreex.rtcore_scene", None)
+    monkeypatch.setitem(sys.modules, "embreex.mesh_construction", None)
+    triangles, box_of_triangle = boxes_to_triangles([(0, 0, 0)], [(1, 1, 1)], [0.0])
+    with pytest.raises(ImportError, match=r"pip install 'tcsm\[sim\]'"):
+        RayCaster(triangles, box_of_triangle)
+    assert EMBREEX_MISSING == "ray casting needs embreex: pip install 'tcsm[sim]'"
+
+
+def test_bad_geometry_is_refused_with_the_shapes():
+    triangles, box_of_triangle = boxes_to_triangles([(0, 0, 0)], [(1, 1, 1)], [0.0])
+    with pytest.raises(ValueError, match=r"triangle_ids must have shape \(12,\)"):
+        RayCaster(triangles, box_of_triangle[:5])
+    with pytest.raises(ValueError, match=r"sizes must have shape \(1, 3\)"):
+        boxes_to_triangles([(0, 0, 0)], [(1, 1)], [0.0])
+
+
+# ---------------------------------------------------------------- boxes
+
+boxes = st.integers(1, 5).flatmap(lambda n: st.tuples(
+    st.lists(st.tuples(*[st.floats(-20, 20)] * 3), min_size=n, max_size=n),
+    st.lists(st.tuples(*[st.floats(0.05, 5)] * 3), min_size=n, max_size=n),
+    st.lists(st.floats(-7, 7), min_size=n, max_size=n),
+))
+
+
+@settings(max_examples=50, deadline=None)
+@given(boxes)
+def test_boxes_are_closed_outward_wound_and_yawed(box_args):
+    centers, sizes, yaws = (np.array(a, dtype=np.float64) for a in box_args)
+    triangles, box_of_triangle = boxes_to_triangles(centers, sizes, yaws)
+    n = len(centers)
+    assert triangles.shape == (12 * n, 3, 3) and triangles.dtype == np.float32
+    assert box_of_triangle.dtype == np.int32
+    np.testing.assert_array_equal(box_of_triangle, np.repeat(np.arange(n), 12))
+    for i in range(n):
+        tris = triangles[box_of_triangle == i].astype(np.float64)
+        # undo the yaw: every vertex is a corner (+-size/2) of the axis-aligned box
+        c, s = math.cos(yaws[i]), math.sin(yaws[i])
+        local = tris - centers[i]
+        x, y = c * local[..., 0] + s * local[..., 1], -s * local[..., 0] + c * local[..., 1]
+        local = np.stack([x, y, local[..., 2]], axis=-1)
+        np.testing.assert_allclose(np.abs(local), np.broadcast_to(sizes[i] / 2, local.shape),
+                                   atol=1e-4)
+        # closed and consistently wound: every directed edge appears once, its reverse once
+        corners = [tuple(np.sign(v).astype(int)) for v in local.reshape(-1, 3)]
+        corners = np.array(corners).reshape(12, 3, 3)
+        directed = Counter()
+        for tri in corners:
+            for a, b in ((0, 1), (1, 2), (2, 0)):
+                directed[(tuple(tri[a]), tuple(tri[b]))] += 1
+        assert len(directed) == 36 and set(directed.values()) == {1}
+        assert all((b, a) in directed for a, b in directed)
+        # normals point out of the box
+        normals = np.cross(tris[:, 1] - tris[:, 0], tris[:, 2] - tris[:, 0])
+        outward = tris.mean(axis=1) - centers[i]
+        assert np.all(np.einsum("ij,ij->i", normals, outward) > 0)
+
+
+def test_yaw_turns_the_box_about_z():
+    triangles, _ = boxes_to_triangles([(1.0, 2.0, 3.0)], [(4.0, 1.0, 2.0)], [math.pi / 2])
+    vertices = triangles.reshape(-1, 3)
+    np.testing.assert_allclose(vertices.min(axis=0), [0.5, 0.0, 2.0], atol=1e-6)
+    np.testing.assert_allclose(vertices.max(axis=0), [1.5, 4.0, 4.0], atol=1e-6)
+
+
+# ---------------------------------------------------------------- benchmark scene
+
+@pytest.fixture(scope="module")
+def two_apartments():
+    return bench.bench_scene(copies=2, seed=0)
+
+
+def first_frames(scene, n):
+    stream = bench.frame_stream(scene, INTRINSICS)
+    return [next(stream) for _ in range(n)]
+
+
+def test_class_table_names_the_structure_and_the_furniture():
+    for name in ("floor", "wall", "ceiling", "table", "chair", "sofa", "bed", "cabinet", "shelf",
+                 "tv_monitor", "plant", "toilet", "sink", "refrigerator"):
+        assert name in bench.BENCH_CLASSES
+    assert len(set(bench.BENCH_CLASSES)) == len(bench.BENCH_CLASSES) < UNLABELED
+    for name, others in bench.CONFUSABLE.items():
+        assert name not in others and set(others) <= set(bench.BENCH_CLASSES)
+
+
+def test_apartment_is_a_furnished_flat_of_several_rooms(two_apartments):
+    scene = two_apartments
+    assert 4 <= len(scene.room_names) <= 6
+    assert 80 <= scene.floor_area_m2 <= 130
+    names = [bench.BENCH_CLASSES[c] for c in scene.instance_class[scene.instance_copy == 0]]
+    furniture = [n for n in names if n not in ("floor", "wall", "ceiling")]
+    assert 20 <= len(furniture) <= 45
+    assert {"bed", "toilet", "refrigerator", "sofa", "tv_monitor"} <= set(furniture)
+    assert scene.copies == 2
+    np.testing.assert_array_equal(scene.origins_W[1] - scene.origins_W[0], [50.0, 0.0, 0.0])
+
+
+def test_trajectory_is_level_sweeps_and_short_steps_at_camera_height(two_apartments):
+    scene = two_apartments
+    rows = scene.trajectories[0]
+    assert 200 <= len(rows) <= 600
+    steps = np.linalg.norm(np.diff(rows[:, :2], axis=0), axis=1)
+    turns = np.abs((np.diff(rows[:, 2]) + math.pi) % (2 * math.pi) - math.pi)
+    assert steps.max() <= 0.25 + 1e-9 and turns.max() <= math.radians(30) + 1e-9
+    assert np.all(np.abs(rows[:, 3]) <= math.radians(10) + 1e-9)
+    assert (rows[:, 3] != 0).sum() >= 12  # some sweeps are pitched
+    poses = scene.poses(0)
+    floor_z = scene.origins_W[0, 2]
+    np.testing.assert_allclose(poses[:, 2, 3], floor_z + 0.88)
+    level = rows[:, 3] == 0
+    np.testing.assert_allclose(poses[level, 2, 2], 0.0, atol=1e-12)  # camera z horizontal
+    np.testing.assert_allclose(poses[level, :3, 1], np.tile([0, 0, -1], (level.sum(), 1)),
+                               atol=1e-12)  # camera y = down
+    for T_W_S in poses[::25]:
+        np.testing.assert_allclose(T_W_S[:3, :3].T @ T_W_S[:3, :3], np.eye(3), atol=1e-12)
+        assert np.linalg.det(T_W_S[:3, :3]) == pytest.approx(1.0)
+
+
+def test_camera_never_stands_inside_or_against_furniture(two_apartments):
+    scene = two_apartments
+    boxes = scene.boxes_W[scene.instance_copy[scene.box_instance] == 0]
+    camera_z = scene.origins_W[0, 2] + 0.88
+    positions = scene.poses(0)[:, :2, 3]
+    for cx, cy, cz, sx, sy, sz, yaw in boxes:
+        if not cz - sz / 2 <= camera_z <= cz + sz / 2:
+            continue
+        c, s = math.cos(yaw), math.sin(yaw)
+        dx, dy = positions[:, 0] - cx, positions[:, 1] - cy
+        lx, ly = np.abs(c * dx + s * dy) - sx / 2, np.abs(-s * dx + c * dy) - sy / 2
+        distance = np.hypot(np.maximum(lx, 0), np.maximum(ly, 0))
+        assert distance.min() > 0.3, (cx, cy, sx, sy)
+
+
+def test_frame_stream_is_reproducible_and_has_the_documented_types(two_apartments):
+    frames = first_frames(two_apartments, 3)
+    again = first_frames(bench.bench_scene(copies=2, seed=0), 3)
+    for (depth_m, labels, confidences, T_W_S), other in zip(frames, again, strict=True):
+        for a, b in zip((depth_m, labels, confidences, T_W_S), other, strict=True):
+            np.testing.assert_array_equal(a, b)
+        assert depth_m.dtype == np.float32 and depth_m.shape == (480, 640)
+        assert labels.dtype == np.uint16 and labels.shape == (480, 640)
+        assert confidences.dtype == np.float32 and confidences.shape == (480, 640)
+        assert T_W_S.dtype == np.float64 and T_W_S.shape == (4, 4)
+        valid = depth_m > 0
+        assert valid.mean() > 0.9  # a closed flat: nearly every pixel sees something within 10 m
+        assert depth_m[valid].min() >= 0.1 and depth_m.max() <= 10.0
+        assert np.all(labels[~valid] == UNLABELED) and np.all(confidences[~valid] == 0.0)
+        labelled = labels != UNLABELED
+        assert np.all(labels[labelled] < len(bench.BENCH_CLASSES))
+        assert confidences[labelled].min() >= 0.4 and confidences[labelled].max() <= 0.95
+        assert np.all(confidences[~labelled] == 0.0)
+        assert 0.02 < 1 - labelled[valid].mean() < 0.1  # ~5% of hit pixels are UNLABELED
+    other_seed = first_frames(bench.bench_scene(copies=1, seed=1), 1)[0]
+    assert not np.array_equal(other_seed[0], frames[0][0])
+
+
+def test_segmentation_confuses_about_a_tenth_of_the_pixels(two_apartments):
+    scene = two_apartments
+    wrong, total = 0, 0
+    confidence_right, confidence_wrong = [], []
+    for k, T_W_S in enumerate(scene.poses(0)[::40]):
+        depth_m, ids = scene.caster.render(INTRINSICS, T_W_S, max_range_m=10.0)
+        _, labels, confidences = bench.noisy_segmentation(
+            scene, depth_m, ids, np.random.default_rng([0, 2, k]))
+        labelled = labels != UNLABELED
+        truth = scene.instance_class[ids[labelled]]
+        is_wrong = labels[labelled] != truth
+        wrong += is_wrong.sum()
+        total += labelled.sum()
+        confidence_right.append(confidences[labelled][~is_wrong])
+        confidence_wrong.append(confidences[labelled][is_wrong])
+    assert 0.05 < wrong / total < 0.15
+    assert np.mean(np.concatenate(confidence_wrong)) < np.mean(np.concatenate(confidence_right))
+
+
+def test_copies_never_see_each_other(two_apartments):
+    scene = two_apartments
+    for copy in (0, 1):
+        for T_W_S in scene.poses(copy)[::12]:
+            # far beyond the benchmark's 10 m: the flats are closed, rays never leave them
+            _, ids = scene.caster.render(SMALL, T_W_S, max_range_m=1000.0)
+            assert np.all(ids >= 0)
+            assert np.all(scene.instance_copy[ids] == copy)
+
+
+def test_stream_goes_on_with_shifted_trajectories(two_apartments):
+    scene = two_apartments
+    first, shifted = scene.poses(0, 0), scene.poses(0, 1)
+    offsets = np.linalg.norm(shifted[:, :3, 3] - first[:, :3, 3], axis=1)
+    assert 0 < offsets.max() <= math.sqrt(2) * 0.1 + 1e-9
+    assert not np.allclose(shifted[:, :3, :3], first[:, :3, :3])
+    assert scene.frames_per_pass == sum(len(t) for t in scene.trajectories)
