@@ -85,6 +85,8 @@ class Frame:
                 raise ObservationError(
                     f"{name} has shape {array.shape} but the intrinsics say (height, width) = {expected}"
                 )
+            if not array.dtype.isnative:  # e.g. big-endian from a file: the kernels need native order
+                object.__setattr__(self, name, array.astype(array.dtype.newbyteorder("=")))
         if self.confidences.dtype == np.float32:
             c = self.confidences
             if not (np.all(c >= 0.0) and np.all(c <= 1.0)):  # also false for NaN

@@ -37,10 +37,10 @@ RULES = ("weighted", "replace")
 
 
 def voxel_index(points_W: np.ndarray, voxel_size_m: float) -> np.ndarray:
-    """int32 (N, 3) voxel indices of world points; raises ValueError outside the key range."""
+    """int32 (N, 3) voxel indices of world points; raises ObservationError outside the key range."""
     index = np.floor(np.asarray(points_W, dtype=np.float64) / voxel_size_m)
     if index.size and (index.min() < MIN_VOXEL_COORD or index.max() > MAX_VOXEL_COORD):
-        raise ValueError(
+        raise ObservationError(
             f"a point lies outside the map's range: voxel indices must be in "
             f"[{MIN_VOXEL_COORD}, {MAX_VOXEL_COORD}] (+-{KEY_OFFSET * voxel_size_m:.0f} m at "
             f"{voxel_size_m} m voxels)"

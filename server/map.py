@@ -19,6 +19,8 @@ from tcsm.schemas.camera import pixel_rays_S
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import (
     KEY_OFFSET,
+    MAX_VOXEL_COORD,
+    MIN_VOXEL_COORD,
     RULES,
     VoxelObservation,
     pack_keys,
@@ -207,6 +209,8 @@ class SemanticMap:
             if self._rows.shape[0] < work:
                 self._rows = np.empty(work, dtype=np.int32)
             rows = self._rows[:work]
+            labels = np.ascontiguousarray(f.labels)  # the kernel reads them flat
+            confidences = np.ascontiguousarray(f.confidences)
             resolved = [False]
 
             def run(start, v_limit, b_limit, o_limit):
@@ -221,7 +225,7 @@ class SemanticMap:
                     resolved[0] = True
                     start = 0
                 return K.integrate_pixels(
-                    rows, f.labels, f.confidences, f.confidence_scale, self._rule_code, settings.gamma,
+                    rows, labels, confidences, f.confidence_scale, self._rule_code, settings.gamma,
                     settings.max_classes, start, self._voxel_pool, self._overflow_pool, self._state, o_limit,
                 )
         elif isinstance(observation, VoxelObservation):
@@ -323,7 +327,7 @@ class SemanticMap:
         if not np.all(np.isfinite(point)):
             raise ValueError(f"point must be finite, got {point.ravel().tolist()}")
         index = np.floor(point / self.settings.voxel_size_m)
-        if np.any(np.abs(index) >= KEY_OFFSET):
+        if np.any(index < MIN_VOXEL_COORD) or np.any(index > MAX_VOXEL_COORD):
             return None
         return self.voxel_by_index(index.astype(np.int32)[0])
 

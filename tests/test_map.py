@@ -326,3 +326,19 @@ def test_frame_cost_does_not_scan_the_map():
     result = fast.integrate(frame)
     assert result.voxels_updated == len(result.touched_rows) <= 16
     assert fast.n_voxels == 100_000 + result.voxels_created
+
+
+def test_non_contiguous_and_big_endian_arrays_integrate_like_plain_ones():
+    rng = np.random.default_rng(7)
+    depth = rng.uniform(0.5, 3.0, (8, 12)).astype(np.float32)
+    labels = rng.integers(0, 4, (8, 12)).astype(np.uint16)
+    confidences = rng.random((8, 12), dtype=np.float32)
+    plain = SemanticMap(voxel_size_m=0.1)
+    plain.integrate(make_frame(depth, labels, confidences, T_W_S=np.eye(4)))
+    # Fortran-ordered (non-contiguous rows) and big-endian copies of the same images.
+    odd = SemanticMap(voxel_size_m=0.1)
+    odd.integrate(make_frame(np.asfortranarray(depth), labels.astype(">u2"), np.asfortranarray(confidences),
+                             T_W_S=np.eye(4)))
+    assert odd.counts() == plain.counts()
+    a, b = plain.voxels(), odd.voxels()
+    assert np.array_equal(a.index, b.index) and np.array_equal(a.confidence, b.confidence)
