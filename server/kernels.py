@@ -1,16 +1,17 @@
 """numba kernels of the semantic map: the per-pixel TCSM update, voxel-observation rows, queries.
 
-Storage (owned by `tcsm.server.map.SemanticMap` and passed in as tuples of arrays):
-- `voxel_pool = (keys, hits, last_seq, label, n_entries, cls, conf, overflow)`: one row per voxel;
-  `keys` the packed int64 voxel index; the first `INLINE` dictionary entries inline (`cls`/`conf`
-  of shape (capacity, INLINE)), the rest in row `overflow[v]` of `overflow_pool = (ocls, oconf)`,
-  which has max_classes - INLINE entries per row. Most voxels hold one or two classes, so this
-  keeps the map near 45 bytes per voxel where a dense max_classes dictionary would need 70+.
+Storage (owned by `tcsm.server.map.SemanticMap` and passed in as arrays):
+- `voxels`: one 32-byte `VOXEL_DTYPE` record per voxel (packed int64 key, hits, last seq, the
+  first `INLINE` dictionary entries, and the row of its overflow entries or -1), so a voxel's
+  whole state is one cache line: in a map of a million voxels, looking one up costs the hash
+  slot and that line, not one miss per field. Unused entries hold the class `EMPTY_CLASS`.
+- `ocls`/`oconf`: overflow rows of max_classes - INLINE entries, for the few voxels that hold
+  more than INLINE classes (most hold one or two, which keeps the map near 40 bytes per voxel).
 - `block_keys`: the packed indices of the 8x8x8 blocks that hold voxels (for block counts and the
   store's block payloads). Which blocks changed since a seq is derived from `last_seq`.
 - two open-addressing hash tables (int32 rows into the pools, -1 empty, linear probing,
   multiplicative hashing with range reduction, so a table can have any size) from packed voxel
-  and block keys to pool rows.
+  and block keys to rows.
 - `state` int64: [voxels, blocks, overflow rows, touched voxels, valid pixels, out-of-range].
 
 A frame is applied in three passes: `frame_keys` (back-projection and voxel keys, branch-free so
@@ -35,6 +36,12 @@ from tcsm.schemas.voxels import BLOCK_SHIFT, KEY_BITS, KEY_OFFSET, MAX_VOXEL_COO
 
 INLINE = 2
 EMPTY = -1
+EMPTY_CLASS = UNLABELED  # an unused dictionary entry (UNLABELED never enters a dictionary)
+
+VOXEL_DTYPE = np.dtype([
+    ("key", "<i8"), ("hits", "<u4"), ("last_seq", "<u4"), ("conf0", "<f4"), ("conf1", "<f4"),
+    ("cls0", "<u2"), ("cls1", "<u2"), ("overflow", "<i4"),
+], align=True)
 RULE_WEIGHTED = 0
 RULE_REPLACE = 1
 
@@ -93,8 +100,7 @@ def _block_key(key):
 
 
 @jit
-def _create_voxel(key, slot, vkeys, hits, last_seq, label, n_entries, overflow, vtable, block_keys, btable,
-                  state, v_limit, b_limit):
+def _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit, b_limit):
     """Add voxel `key` (absent, its hash slot given); its row, or -status when a pool must grow."""
     bkey = _block_key(key)
     b, bslot = _find(btable, block_keys, bkey)
@@ -109,94 +115,80 @@ def _create_voxel(key, slot, vkeys, hits, last_seq, label, n_entries, overflow, 
         btable[bslot] = b
     v = state[S_VOXELS]
     state[S_VOXELS] += 1
-    vkeys[v] = key
-    hits[v] = 0
-    last_seq[v] = 0
-    label[v] = UNLABELED
-    n_entries[v] = 0
-    overflow[v] = EMPTY
+    voxel = voxels[v]
+    voxel.key = key
+    voxel.hits = 0
+    voxel.last_seq = 0
+    voxel.conf0 = 0.0
+    voxel.conf1 = 0.0
+    voxel.cls0 = EMPTY_CLASS
+    voxel.cls1 = EMPTY_CLASS
+    voxel.overflow = EMPTY
     vtable[slot] = v
     return v
 
 
 @inline
-def _find_entry(v, s, n_entries, cls, overflow, ocls):
-    """Position of class s in voxel v's dictionary, or -1."""
-    n = np.int64(n_entries[v])
-    if n > 0 and cls[v, 0] == s:
-        return 0
-    if n > 1 and cls[v, 1] == s:
-        return 1
-    if n > INLINE:
-        o = overflow[v]
-        for j in range(n - INLINE):
-            if ocls[o, j] == s:
-                return INLINE + j
-    return -1
+def _entry(voxels, v, j, ocls, oconf):
+    """(class, confidence) of entry j of voxel v (EMPTY_CLASS when unused)."""
+    if j == 0:
+        return np.int64(voxels[v].cls0), np.float64(voxels[v].conf0)
+    if j == 1:
+        return np.int64(voxels[v].cls1), np.float64(voxels[v].conf1)
+    o = voxels[v].overflow
+    if o < 0:
+        return np.int64(EMPTY_CLASS), 0.0
+    return np.int64(ocls[o, j - INLINE]), np.float64(oconf[o, j - INLINE])
 
 
 @inline
-def _insert_class(v, s, c, max_classes, n_entries, cls, conf, overflow, ocls, oconf, state):
-    """Add class s with confidence c to voxel v, evicting the weakest entry when full."""
-    n = np.int64(n_entries[v])
-    if n < max_classes:
-        if n < INLINE:
-            cls[v, n] = s
-            conf[v, n] = c
-        else:
-            if overflow[v] == EMPTY:
-                overflow[v] = state[S_OVERFLOW]
-                state[S_OVERFLOW] += 1
-            ocls[overflow[v], n - INLINE] = s
-            oconf[overflow[v], n - INLINE] = c
-        n_entries[v] = n + 1
-        return
-    # Full: evict the lowest confidence, ties to the larger class id.
-    j_min = np.int64(0)
-    s_min = np.int64(cls[v, 0])
-    c_min = np.float64(conf[v, 0])
-    for j in range(1, n):
-        if j < INLINE:
-            sj, cj = np.int64(cls[v, j]), np.float64(conf[v, j])
-        else:
-            sj, cj = np.int64(ocls[overflow[v], j - INLINE]), np.float64(oconf[overflow[v], j - INLINE])
-        if cj < c_min or (cj == c_min and sj > s_min):
-            j_min, s_min, c_min = j, sj, cj
-    if j_min < INLINE:
-        cls[v, j_min] = s
-        conf[v, j_min] = c
+def _set_entry(voxels, v, j, s, c, ocls, oconf):
+    if j == 0:
+        voxels[v].cls0 = s
+        voxels[v].conf0 = c
+    elif j == 1:
+        voxels[v].cls1 = s
+        voxels[v].conf1 = c
     else:
-        ocls[overflow[v], j_min - INLINE] = s
-        oconf[overflow[v], j_min - INLINE] = c
+        o = voxels[v].overflow
+        ocls[o, j - INLINE] = s
+        oconf[o, j - INLINE] = c
 
 
 @jit
-def _blend_rare(v, s, old_weight, blend_value, insert_value, max_classes, n_entries, cls, conf, overflow,
-                ocls, oconf, state, o_limit):
-    """c_s <- old_weight * c_s + blend_value when voxel v holds class s, else add s at insert_value.
+def _blend_rare(voxels, v, s, old_weight, blend_value, insert_value, max_classes, ocls, oconf, state, o_limit):
+    """c_s <- old_weight * c_s + blend_value when voxel v holds class s, else add s at insert_value
+    (evicting the lowest confidence, ties to the larger class id, when the dictionary is full).
 
-    Out of line: the general case (overflow entries, insertion, eviction) of the pixel loop.
+    Out of line: the general case (overflow entries, insertion, eviction) of the pixel loops.
     Returns False, changing nothing, when an overflow row is needed and the pool is full.
     """
-    e = _find_entry(v, s, n_entries, cls, overflow, ocls)
-    if e >= INLINE:
-        o = overflow[v]
-        oconf[o, e - INLINE] = old_weight * np.float64(oconf[o, e - INLINE]) + blend_value
+    n = np.int64(0)
+    for j in range(max_classes):
+        sj, cj = _entry(voxels, v, j, ocls, oconf)
+        if sj == EMPTY_CLASS:
+            break
+        if sj == s:
+            _set_entry(voxels, v, j, s, old_weight * cj + blend_value, ocls, oconf)
+            return True
+        n += 1
+    if n < max_classes:
+        if n >= INLINE and voxels[v].overflow == EMPTY:
+            if state[S_OVERFLOW] >= o_limit:
+                return False
+            o = state[S_OVERFLOW]
+            state[S_OVERFLOW] += 1
+            ocls[o, :] = EMPTY_CLASS
+            voxels[v].overflow = o
+        _set_entry(voxels, v, n, s, insert_value, ocls, oconf)
         return True
-    if e >= 0:
-        conf[v, e] = old_weight * np.float64(conf[v, e]) + blend_value
-        return True
-    return _insert_rare(v, s, insert_value, max_classes, n_entries, cls, conf, overflow, ocls, oconf, state,
-                        o_limit)
-
-
-@jit
-def _insert_rare(v, s, c, max_classes, n_entries, cls, conf, overflow, ocls, oconf, state, o_limit):
-    """Insert class s at confidence c; False (nothing changed) when the overflow pool is full."""
-    if (n_entries[v] == INLINE and max_classes > INLINE and overflow[v] == EMPTY
-            and state[S_OVERFLOW] >= o_limit):
-        return False
-    _insert_class(v, s, c, max_classes, n_entries, cls, conf, overflow, ocls, oconf, state)
+    j_min = np.int64(0)
+    s_min, c_min = _entry(voxels, v, 0, ocls, oconf)
+    for j in range(1, n):
+        sj, cj = _entry(voxels, v, j, ocls, oconf)
+        if cj < c_min or (cj == c_min and sj > s_min):
+            j_min, s_min, c_min = j, sj, cj
+    _set_entry(voxels, v, j_min, s, insert_value, ocls, oconf)
     return True
 
 
@@ -231,11 +223,11 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, min_depth_m, max_d
 
 
 @jit
-def resolve_rows(keys, seq, start, voxel_pool, block_keys, vtable, btable, state, touched, rows, v_limit,
+def resolve_rows(keys, seq, start, voxels, vkeys, block_keys, vtable, btable, state, touched, rows, v_limit,
                  b_limit):
     """Pool row of every pixel's voxel into `rows` (-1 for invalid pixels) from pixel `start`,
-    creating new voxels and recording each voxel's first touch under `seq`; (status, pixel)."""
-    vkeys, hits, last_seq, label, n_entries, cls, conf, overflow = voxel_pool
+    creating new voxels, counting hits and recording each voxel's first touch under `seq`;
+    (status, pixel)."""
     n_touched = state[S_TOUCHED]
     n_valid = state[S_VALID]
     n_out_of_range = state[S_OUT_OF_RANGE]
@@ -243,7 +235,7 @@ def resolve_rows(keys, seq, start, voxel_pool, block_keys, vtable, btable, state
     end = keys.shape[0]
     cache_key = np.int64(-1)
     v = np.int64(-1)
-    run_hits = 0  # pixels of the current run in voxel v, added to hits[v] when the run ends
+    run_hits = 0  # pixels of the current run in voxel v, added to its hits when the run ends
     for p in range(start, keys.shape[0]):
         key = keys[p]
         if key < 0:
@@ -253,17 +245,16 @@ def resolve_rows(keys, seq, start, voxel_pool, block_keys, vtable, btable, state
             continue
         if key != cache_key:
             if run_hits:
-                hits[v] += run_hits
+                voxels[v].hits += run_hits
                 run_hits = 0
             v, slot = _find(vtable, vkeys, key)
             if v == EMPTY:
-                v = _create_voxel(key, slot, vkeys, hits, last_seq, label, n_entries, overflow, vtable,
-                                  block_keys, btable, state, v_limit, b_limit)
+                v = _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit, b_limit)
                 if v < 0:
                     status, end = -v, p
                     break
-            if last_seq[v] != seq:
-                last_seq[v] = seq
+            if voxels[v].last_seq != seq:
+                voxels[v].last_seq = seq
                 touched[n_touched] = v
                 n_touched += 1
             cache_key = key
@@ -271,7 +262,7 @@ def resolve_rows(keys, seq, start, voxel_pool, block_keys, vtable, btable, state
         run_hits += 1
         n_valid += 1
     if run_hits:
-        hits[v] += run_hits
+        voxels[v].hits += run_hits
     state[S_TOUCHED] = n_touched
     state[S_VALID] = n_valid
     state[S_OUT_OF_RANGE] = n_out_of_range
@@ -279,17 +270,15 @@ def resolve_rows(keys, seq, start, voxel_pool, block_keys, vtable, btable, state
 
 
 @jit
-def integrate_pixels(rows, labels, confidences, confidence_scale, rule, gamma, max_classes, start,
-                     voxel_pool, overflow_pool, state, o_limit):
+def integrate_pixels(rows, labels, confidences, confidence_scale, rule, gamma, max_classes, start, voxels,
+                     ocls, oconf, state, o_limit):
     """Apply a frame's pixels in pixel order to their voxels (Eq. 1-2) from pixel `start`;
     (status, pixel). `rows` come from `resolve_rows`, which also counted the hits.
 
     A run of pixels of one class in one voxel (the common case: neighbouring pixels) blends in a
-    register and is written back once, which is the per-pixel rule with one rounding to float32
-    instead of one per pixel.
+    register and is written back once: the per-pixel rule, rounded to float32 once per run
+    instead of once per pixel.
     """
-    _, _, _, _, n_entries, cls, conf, overflow = voxel_pool
-    ocls, oconf = overflow_pool
     flat_labels = labels.reshape(-1)
     flat_confidences = confidences.reshape(-1)
     keep = 1.0 - gamma
@@ -309,111 +298,104 @@ def integrate_pixels(rows, labels, confidences, confidence_scale, rule, gamma, m
             run_c = keep * run_c + gamma * c
             continue
         if run_v >= 0:
-            conf[run_v, run_j] = run_c
+            if run_j == 0:
+                voxels[run_v].conf0 = run_c
+            else:
+                voxels[run_v].conf1 = run_c
             run_v = -1
+        voxel = voxels[v]
         if rule == RULE_REPLACE:
-            cls[v, 0] = s
-            conf[v, 0] = c
-            n_entries[v] = 1
-        elif n_entries[v] > 0 and cls[v, 0] == s:
-            run_v, run_j, run_s, run_c = v, 0, s, keep * np.float64(conf[v, 0]) + gamma * c
-        elif n_entries[v] > 1 and cls[v, 1] == s:
-            run_v, run_j, run_s, run_c = v, 1, s, keep * np.float64(conf[v, 1]) + gamma * c
-        elif not _blend_rare(v, s, keep, gamma * c, c, max_classes, n_entries, cls, conf, overflow, ocls,
-                             oconf, state, o_limit):
+            voxel.cls0 = s
+            voxel.conf0 = c
+            voxel.cls1 = EMPTY_CLASS
+        elif voxel.cls0 == s:
+            run_v, run_j, run_s, run_c = v, 0, s, keep * np.float64(voxel.conf0) + gamma * c
+        elif voxel.cls1 == s:
+            run_v, run_j, run_s, run_c = v, 1, s, keep * np.float64(voxel.conf1) + gamma * c
+        elif not _blend_rare(voxels, v, s, keep, gamma * c, c, max_classes, ocls, oconf, state, o_limit):
             return STATUS_GROW_OVERFLOW, p
     if run_v >= 0:
-        conf[run_v, run_j] = run_c
+        if run_j == 0:
+            voxels[run_v].conf0 = run_c
+        else:
+            voxels[run_v].conf1 = run_c
     return STATUS_DONE, rows.shape[0]
 
 
 @jit
 def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rule, gamma, max_classes,
-                   start, voxel_pool, overflow_pool, block_keys, vtable, btable, state, touched, v_limit,
+                   start, voxels, vkeys, ocls, oconf, block_keys, vtable, btable, state, touched, v_limit,
                    b_limit, o_limit):
     """Apply voxel-observation rows in order from row `start` (closed form of Eq. 2); (status, row)."""
-    vkeys, hits, last_seq, label, n_entries, cls, conf, overflow = voxel_pool
-    ocls, oconf = overflow_pool
     keep = 1.0 - gamma
     for r in range(start, index.shape[0]):
         key = pack_key(index[r, 0], index[r, 1], index[r, 2])
         s = np.int64(class_id[r])
         v, slot = _find(vtable, vkeys, key)
         if v == EMPTY:
-            v = _create_voxel(key, slot, vkeys, hits, last_seq, label, n_entries, overflow, vtable, block_keys,
-                              btable, state, v_limit, b_limit)
+            v = _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit, b_limit)
             if v < 0:
                 return -v, r
         count = np.int64(n[r])
         if s != UNLABELED:
             if rule == RULE_REPLACE:
-                cls[v, 0] = s
-                conf[v, 0] = first_confidence[r]
-                n_entries[v] = 1
+                voxels[v].cls0 = s
+                voxels[v].conf0 = first_confidence[r]
+                voxels[v].cls1 = EMPTY_CLASS
             else:
                 # existing class: c = (1-g)^n c_0 + g (1-g)^(n-1) c_1 + rest; new: (1-g)^(n-1) c_1 + rest
                 first = keep ** (count - 1) * first_confidence[r]
-                if not _blend_rare(v, s, keep**count, gamma * first + rest_weighted[r], first + rest_weighted[r],
-                                   max_classes, n_entries, cls, conf, overflow, ocls, oconf, state, o_limit):
+                if not _blend_rare(voxels, v, s, keep**count, gamma * first + rest_weighted[r],
+                                   first + rest_weighted[r], max_classes, ocls, oconf, state, o_limit):
                     return STATUS_GROW_OVERFLOW, r
-        hits[v] += count
+        voxels[v].hits += count
         state[S_VALID] += count
-        if last_seq[v] != seq:
-            last_seq[v] = seq
+        if voxels[v].last_seq != seq:
+            voxels[v].last_seq = seq
             touched[state[S_TOUCHED]] = v
             state[S_TOUCHED] += 1
     return STATUS_DONE, index.shape[0]
 
 
 @inline
-def _label_of(v, n_entries, cls, conf, overflow, ocls, oconf):
+def _label_of(voxels, v, max_classes, ocls, oconf):
     """argmax_s c_s of voxel v, ties to the smaller class id; (UNLABELED, 0) when empty."""
     best_s = np.int64(UNLABELED)
     best_c = -1.0
-    for j in range(np.int64(n_entries[v])):
-        if j < INLINE:
-            sj, cj = np.int64(cls[v, j]), np.float64(conf[v, j])
-        else:
-            sj, cj = np.int64(ocls[overflow[v], j - INLINE]), np.float64(oconf[overflow[v], j - INLINE])
+    for j in range(max_classes):
+        sj, cj = _entry(voxels, v, j, ocls, oconf)
+        if sj == EMPTY_CLASS:
+            break
         if cj > best_c or (cj == best_c and sj < best_s):
             best_s, best_c = sj, cj
     return best_s, max(best_c, 0.0)
 
 
 @jit
-def refresh_labels(touched, count, voxel_pool, overflow_pool):
-    """Recompute the cached label of each touched voxel."""
-    _, _, _, label, n_entries, cls, conf, overflow = voxel_pool
-    ocls, oconf = overflow_pool
-    for t in range(count):
-        v = touched[t]
-        label[v], _ = _label_of(v, n_entries, cls, conf, overflow, ocls, oconf)
-
-
-@jit
-def select_voxels(n_voxels, voxel_pool, overflow_pool, lo_W, hi_W, use_box, label_filter, min_confidence,
-                  min_seq, voxel_size_m):
+def select_voxels(n_voxels, voxels, max_classes, ocls, oconf, lo_W, hi_W, use_box, label_filter,
+                  min_confidence, min_seq, voxel_size_m):
     """Rows of voxels whose centre is in [lo_W, hi_W] (if use_box), whose label is label_filter
     (if >= 0), whose label confidence >= min_confidence and whose last seq >= min_seq."""
-    vkeys, _, last_seq, label, n_entries, cls, conf, overflow = voxel_pool
-    ocls, oconf = overflow_pool
     selected = np.empty(n_voxels, dtype=np.int32)
     count = 0
     for v in range(n_voxels):
-        if label_filter >= 0 and label[v] != label_filter:
+        voxel = voxels[v]
+        if voxel.last_seq < min_seq:
             continue
-        if last_seq[v] < min_seq:
-            continue
+        if label_filter >= 0:
+            # Cheap reject: a voxel whose label is s holds s in some entry.
+            if voxel.cls0 != label_filter and voxel.cls1 != label_filter and voxel.overflow < 0:
+                continue
+        if label_filter >= 0 or min_confidence > 0.0:
+            s, c = _label_of(voxels, v, max_classes, ocls, oconf)
+            if (label_filter >= 0 and s != label_filter) or c < min_confidence:
+                continue
         if use_box:
-            key = vkeys[v]
+            key = voxel.key
             ci = (np.float64((key >> (2 * KEY_BITS)) - KEY_OFFSET) + 0.5) * voxel_size_m
             cj = (np.float64(((key >> KEY_BITS) & _KEY_MASK) - KEY_OFFSET) + 0.5) * voxel_size_m
             ck = (np.float64((key & _KEY_MASK) - KEY_OFFSET) + 0.5) * voxel_size_m
             if ci < lo_W[0] or ci > hi_W[0] or cj < lo_W[1] or cj > hi_W[1] or ck < lo_W[2] or ck > hi_W[2]:
-                continue
-        if min_confidence > 0.0:
-            _, c = _label_of(v, n_entries, cls, conf, overflow, ocls, oconf)
-            if c < min_confidence:
                 continue
         selected[count] = v
         count += 1
@@ -421,10 +403,8 @@ def select_voxels(n_voxels, voxel_pool, overflow_pool, lo_W, hi_W, use_box, labe
 
 
 @jit
-def gather_voxels(rows, voxel_pool, overflow_pool):
+def gather_voxels(rows, voxels, max_classes, ocls, oconf):
     """Voxel index (N, 3) int32, label, label confidence, hits and last seq of pool rows."""
-    vkeys, hits, last_seq, label, n_entries, cls, conf, overflow = voxel_pool
-    ocls, oconf = overflow_pool
     count = rows.shape[0]
     index = np.empty((count, 3), dtype=np.int32)
     labels = np.empty(count, dtype=np.uint16)
@@ -433,30 +413,39 @@ def gather_voxels(rows, voxel_pool, overflow_pool):
     seqs = np.empty(count, dtype=np.uint32)
     for t in range(count):
         v = rows[t]
-        key = vkeys[v]
+        key = voxels[v].key
         index[t, 0] = (key >> (2 * KEY_BITS)) - KEY_OFFSET
         index[t, 1] = ((key >> KEY_BITS) & _KEY_MASK) - KEY_OFFSET
         index[t, 2] = (key & _KEY_MASK) - KEY_OFFSET
-        labels[t], confidence[t] = _label_of(v, n_entries, cls, conf, overflow, ocls, oconf)
-        hit_count[t] = hits[v]
-        seqs[t] = last_seq[v]
+        labels[t], confidence[t] = _label_of(voxels, v, max_classes, ocls, oconf)
+        hit_count[t] = voxels[v].hits
+        seqs[t] = voxels[v].last_seq
     return index, labels, confidence, hit_count, seqs
 
 
 @jit
-def changed_block_keys(n_voxels, vkeys, last_seq, min_seq):
+def voxel_labels(n_voxels, voxels, max_classes, ocls, oconf):
+    """The label (argmax class, UNLABELED when empty) of every voxel."""
+    out = np.empty(n_voxels, dtype=np.uint16)
+    for v in range(n_voxels):
+        out[v], _ = _label_of(voxels, v, max_classes, ocls, oconf)
+    return out
+
+
+@jit
+def changed_block_keys(n_voxels, voxels, min_seq):
     """Packed block keys (with repeats) of the voxels whose last seq >= min_seq."""
     out = np.empty(n_voxels, dtype=np.int64)
     count = 0
     for v in range(n_voxels):
-        if last_seq[v] >= min_seq:
-            out[count] = _block_key(vkeys[v])
+        if voxels[v].last_seq >= min_seq:
+            out[count] = _block_key(voxels[v].key)
             count += 1
     return out[:count].copy()
 
 
 @jit
-def find_voxel(table, pool_keys, key):
+def find_voxel(table, vkeys, key):
     """Pool row of a packed key, or -1."""
-    row, _ = _find(table, pool_keys, key)
+    row, _ = _find(table, vkeys, key)
     return row

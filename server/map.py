@@ -125,23 +125,13 @@ class SemanticMap:
 
     # ---------------------------------------------------------------- storage
     def _alloc_voxels(self, capacity: int) -> None:
-        old = getattr(self, "_voxel_pool", None)
         n = int(self._state[K.S_VOXELS])
-        pool = (
-            np.empty(capacity, dtype=np.int64),       # packed key
-            np.empty(capacity, dtype=np.uint32),      # hits
-            np.empty(capacity, dtype=np.uint32),      # last seq
-            np.empty(capacity, dtype=np.uint16),      # label (cached argmax)
-            np.empty(capacity, dtype=np.uint8),       # dictionary entries in use
-            np.empty((capacity, K.INLINE), dtype=np.uint16),
-            np.empty((capacity, K.INLINE), dtype=np.float32),
-            np.empty(capacity, dtype=np.int32),       # overflow row or -1
-        )
-        if old is not None:
-            for new_array, old_array in zip(pool, old, strict=True):
-                new_array[:n] = old_array[:n]
-        self._voxel_pool = pool
-        self._v_table = self._table_for(capacity, pool[0], n)
+        voxels = np.empty(capacity, dtype=K.VOXEL_DTYPE)
+        if getattr(self, "_voxels", None) is not None:
+            voxels[:n] = self._voxels[:n]
+        self._voxels = voxels
+        self._vkeys = voxels["key"]  # a strided view of the same records, for the hash lookups
+        self._v_table = self._table_for(capacity, self._vkeys, n)
 
     def _alloc_blocks(self, capacity: int) -> None:
         n = int(self._state[K.S_BLOCKS])
@@ -153,13 +143,13 @@ class SemanticMap:
 
     def _alloc_overflow(self, capacity: int) -> None:
         width = max(1, self.settings.max_classes - K.INLINE)
-        old = getattr(self, "_overflow_pool", None)
         n = int(self._state[K.S_OVERFLOW])
-        pool = (np.empty((capacity, width), dtype=np.uint16), np.empty((capacity, width), dtype=np.float32))
-        if old is not None:
-            for new_array, old_array in zip(pool, old, strict=True):
-                new_array[:n] = old_array[:n]
-        self._overflow_pool = pool
+        ocls = np.empty((capacity, width), dtype=np.uint16)
+        oconf = np.empty((capacity, width), dtype=np.float32)
+        if getattr(self, "_ocls", None) is not None:
+            ocls[:n] = self._ocls[:n]
+            oconf[:n] = self._oconf[:n]
+        self._ocls, self._oconf = ocls, oconf
 
     @staticmethod
     def _table_for(pool_capacity: int, pool_keys: np.ndarray, count: int) -> np.ndarray:
@@ -169,18 +159,18 @@ class SemanticMap:
 
     def _limits(self) -> tuple[int, int, int]:
         return (
-            min(self._voxel_pool[0].shape[0], int(self._v_table.shape[0] * MAX_HASH_LOAD)),
+            min(self._voxels.shape[0], int(self._v_table.shape[0] * MAX_HASH_LOAD)),
             min(self._block_keys.shape[0], int(self._b_table.shape[0] * MAX_HASH_LOAD)),
-            self._overflow_pool[0].shape[0] if self.settings.max_classes > K.INLINE else 1 << 62,
+            self._ocls.shape[0] if self.settings.max_classes > K.INLINE else 1 << 62,
         )
 
     def _grow(self, status: int) -> None:
         if status == K.STATUS_GROW_VOXELS:
-            self._alloc_voxels(int(self._voxel_pool[0].shape[0] * POOL_GROWTH) + 1)
+            self._alloc_voxels(int(self._voxels.shape[0] * POOL_GROWTH) + 1)
         elif status == K.STATUS_GROW_BLOCKS:
             self._alloc_blocks(int(self._block_keys.shape[0] * POOL_GROWTH) + 1)
         elif status == K.STATUS_GROW_OVERFLOW:
-            self._alloc_overflow(int(self._overflow_pool[0].shape[0] * POOL_GROWTH) + 1)
+            self._alloc_overflow(int(self._ocls.shape[0] * POOL_GROWTH) + 1)
         else:
             raise AssertionError(f"unknown kernel status {status}")
 
@@ -217,8 +207,8 @@ class SemanticMap:
                 # Two passes: find (or create) each pixel's voxel, then update the dictionaries.
                 if not resolved[0]:
                     status, position = K.resolve_rows(
-                        keys, next_seq, start, self._voxel_pool, self._block_keys, self._v_table, self._b_table,
-                        self._state, self._touched, rows, v_limit, b_limit,
+                        keys, next_seq, start, self._voxels, self._vkeys, self._block_keys, self._v_table,
+                        self._b_table, self._state, self._touched, rows, v_limit, b_limit,
                     )
                     if status != K.STATUS_DONE:
                         return status, position
@@ -226,7 +216,7 @@ class SemanticMap:
                     start = 0
                 return K.integrate_pixels(
                     rows, labels, confidences, f.confidence_scale, self._rule_code, settings.gamma,
-                    settings.max_classes, start, self._voxel_pool, self._overflow_pool, self._state, o_limit,
+                    settings.max_classes, start, self._voxels, self._ocls, self._oconf, self._state, o_limit,
                 )
         elif isinstance(observation, VoxelObservation):
             self._check_voxel_observation(observation)
@@ -236,8 +226,8 @@ class SemanticMap:
                 o = observation
                 return K.integrate_rows(
                     o.voxel_index, o.class_id, o.n, o.first_confidence, o.rest_weighted, next_seq,
-                    self._rule_code, settings.gamma, settings.max_classes, start, self._voxel_pool,
-                    self._overflow_pool, self._block_keys, self._v_table, self._b_table, self._state,
+                    self._rule_code, settings.gamma, settings.max_classes, start, self._voxels, self._vkeys,
+                    self._ocls, self._oconf, self._block_keys, self._v_table, self._b_table, self._state,
                     self._touched, v_limit, b_limit, o_limit,
                 )
         else:
@@ -256,7 +246,6 @@ class SemanticMap:
                 break
             self._grow(status)
         touched_count = int(self._state[K.S_TOUCHED])
-        K.refresh_labels(self._touched, touched_count, self._voxel_pool, self._overflow_pool)
         self.seq = next_seq
         return IntegrationResult(
             seq=next_seq,
@@ -308,8 +297,9 @@ class SemanticMap:
             raise ValueError(f"label must be a class id in [0, {UNLABELED - 1}], got {label}")
         if not 0.0 <= float(min_confidence) <= 1.0:
             raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
-        rows = K.select_voxels(self.n_voxels, self._voxel_pool, self._overflow_pool, lo, hi, use_box, label_filter,
-                               float(min_confidence), int(since_seq) + 1, self.settings.voxel_size_m)
+        rows = K.select_voxels(self.n_voxels, self._voxels, self.settings.max_classes, self._ocls, self._oconf,
+                               lo, hi, use_box, label_filter, float(min_confidence), int(since_seq) + 1,
+                               self.settings.voxel_size_m)
         return self._cloud(rows)
 
     def semantic(self, label: int, *, min_confidence: float = 0.0, box_min_W=None, box_max_W=None) -> VoxelCloud:
@@ -317,7 +307,8 @@ class SemanticMap:
         return self.voxels(box_min_W, box_max_W, label=label, min_confidence=min_confidence)
 
     def _cloud(self, rows: np.ndarray) -> VoxelCloud:
-        index, labels, confidence, hits, last_seq = K.gather_voxels(rows, self._voxel_pool, self._overflow_pool)
+        index, labels, confidence, hits, last_seq = K.gather_voxels(rows, self._voxels, self.settings.max_classes,
+                                                                    self._ocls, self._oconf)
         return VoxelCloud(index=index, centers_W=voxel_centers(index, self.settings.voxel_size_m),
                           label=labels, confidence=confidence, hits=hits, last_seq=last_seq, seq=self.seq)
 
@@ -334,22 +325,26 @@ class SemanticMap:
     def voxel_by_index(self, index) -> VoxelInfo | None:
         """The full state of the voxel with this index, or None if never observed."""
         key = int(pack_keys(np.asarray(index, dtype=np.int32).reshape(1, 3))[0])
-        v = K.find_voxel(self._v_table, self._voxel_pool[0], key)
+        v = K.find_voxel(self._v_table, self._vkeys, key)
         if v < 0:
             return None
-        _, hits, last_seq, label, n_entries, cls, conf, overflow = self._voxel_pool
+        voxel = self._voxels[v]
+        entries = [(int(voxel["cls0"]), float(voxel["conf0"])), (int(voxel["cls1"]), float(voxel["conf1"]))]
+        if voxel["overflow"] >= 0:
+            entries += zip(self._ocls[voxel["overflow"]].tolist(), self._oconf[voxel["overflow"]].tolist(),
+                           strict=True)
         classes: dict[int, float] = {}
-        for j in range(int(n_entries[v])):
-            if j < K.INLINE:
-                classes[int(cls[v, j])] = float(conf[v, j])
-            else:
-                classes[int(self._overflow_pool[0][overflow[v], j - K.INLINE])] = float(self._overflow_pool[1][overflow[v], j - K.INLINE])
+        for s, c in entries:
+            if s == K.EMPTY_CLASS:
+                break
+            classes[s] = c
+        label = min(classes, key=lambda s: (-classes[s], s)) if classes else UNLABELED
         return VoxelInfo(index=tuple(int(x) for x in unpack_keys(np.array([key]))[0]), classes=classes,
-                         label=int(label[v]), hits=int(hits[v]), last_seq=int(last_seq[v]), seq=self.seq)
+                         label=label, hits=int(voxel["hits"]), last_seq=int(voxel["last_seq"]), seq=self.seq)
 
     def counts(self) -> MapCounts:
         """Voxels, blocks and the number of voxels labelled with each class."""
-        labels = self._voxel_pool[3][: self.n_voxels]
+        labels = K.voxel_labels(self.n_voxels, self._voxels, self.settings.max_classes, self._ocls, self._oconf)
         values, numbers = np.unique(labels[labels != UNLABELED], return_counts=True)
         return MapCounts(voxels=self.n_voxels, blocks=self.n_blocks,
                          per_class={int(v): int(c) for v, c in zip(values, numbers, strict=True)}, seq=self.seq)
@@ -360,7 +355,7 @@ class SemanticMap:
         Derived from each voxel's last seq, so every consumer (the store's checkpoints, the delta
         stream) asks for what changed since its own last seq and nobody clears flags.
         """
-        keys = K.changed_block_keys(self.n_voxels, self._voxel_pool[0], self._voxel_pool[2], int(since_seq) + 1)
+        keys = K.changed_block_keys(self.n_voxels, self._voxels, int(since_seq) + 1)
         return unpack_keys(np.unique(keys))
 
     @property
@@ -370,7 +365,7 @@ class SemanticMap:
         Leaves out the per-frame scratch (voxel keys and touched voxels, 12 bytes per pixel of the
         largest observation so far), which does not grow with the map.
         """
-        arrays = [*self._voxel_pool, *self._overflow_pool, self._block_keys, self._v_table, self._b_table, self._state]
+        arrays = [self._voxels, self._ocls, self._oconf, self._block_keys, self._v_table, self._b_table, self._state]
         return int(sum(a.nbytes for a in arrays))
 
     def __repr__(self) -> str:
