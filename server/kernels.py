@@ -52,6 +52,7 @@ STATUS_GROW_OVERFLOW = 3
 
 S_VOXELS, S_BLOCKS, S_OVERFLOW, S_TOUCHED, S_VALID, S_OUT_OF_RANGE = range(6)
 STATE_SIZE = 6
+RECENT_BITS = 15
 
 _HASH_MULTIPLIER = np.uint64(0x9E3779B97F4A7C15)
 _KEY_MASK = (1 << KEY_BITS) - 1
@@ -223,11 +224,16 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, min_depth_m, max_d
 
 
 @jit
-def resolve_rows(keys, seq, start, voxels, vkeys, block_keys, vtable, btable, state, touched, rows, v_limit,
-                 b_limit):
+def resolve_rows(keys, width, seq, start, voxels, vkeys, block_keys, vtable, btable, recent_keys, recent_rows,
+                 state, touched, rows, v_limit, b_limit):
     """Pool row of every pixel's voxel into `rows` (-1 for invalid pixels) from pixel `start`,
     creating new voxels, counting hits and recording each voxel's first touch under `seq`;
-    (status, pixel)."""
+    (status, pixel).
+
+    Neighbouring pixels mostly share a voxel: a pixel in the voxel of its left neighbour or of the
+    pixel above it (resolved already in this frame) needs no hash lookup, which keeps the cost of
+    a frame nearly independent of the size of the map (a lookup in a large table misses the caches).
+    """
     n_touched = state[S_TOUCHED]
     n_valid = state[S_VALID]
     n_out_of_range = state[S_OUT_OF_RANGE]
@@ -247,17 +253,31 @@ def resolve_rows(keys, seq, start, voxels, vkeys, block_keys, vtable, btable, st
             if run_hits:
                 voxels[v].hits += run_hits
                 run_hits = 0
-            v, slot = _find(vtable, vkeys, key)
-            if v == EMPTY:
-                v = _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit, b_limit)
-                if v < 0:
-                    status, end = -v, p
-                    break
+            cache_key = key
+            if p >= width and keys[p - width] == key:
+                v = np.int64(rows[p - width])  # touched already in this frame
+                rows[p] = v
+                run_hits += 1
+                n_valid += 1
+                continue
+            # A small direct-mapped cache of recent lookups (voxels of the last frames) answers
+            # most of the rest from L2 instead of the large table.
+            c = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(64 - RECENT_BITS))
+            if recent_keys[c] == key:
+                v = np.int64(recent_rows[c])
+            else:
+                v, slot = _find(vtable, vkeys, key)
+                if v == EMPTY:
+                    v = _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit, b_limit)
+                    if v < 0:
+                        status, end = -v, p
+                        break
+                recent_keys[c] = key
+                recent_rows[c] = v
             if voxels[v].last_seq != seq:
                 voxels[v].last_seq = seq
                 touched[n_touched] = v
                 n_touched += 1
-            cache_key = key
         rows[p] = v
         run_hits += 1
         n_valid += 1

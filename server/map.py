@@ -119,6 +119,8 @@ class SemanticMap:
         self._touched = np.empty(0, dtype=np.int32)
         self._keys = np.empty(0, dtype=np.int64)
         self._rows = np.empty(0, dtype=np.int32)
+        self._recent_keys = np.full(1 << K.RECENT_BITS, -1, dtype=np.int64)
+        self._recent_rows = np.zeros(1 << K.RECENT_BITS, dtype=np.int32)
         self._alloc_voxels(max(16, initial_voxels))
         self._alloc_blocks(max(16, initial_voxels // 32))
         self._alloc_overflow(max(16, initial_voxels // 8))
@@ -207,8 +209,9 @@ class SemanticMap:
                 # Two passes: find (or create) each pixel's voxel, then update the dictionaries.
                 if not resolved[0]:
                     status, position = K.resolve_rows(
-                        keys, next_seq, start, self._voxels, self._vkeys, self._block_keys, self._v_table,
-                        self._b_table, self._state, self._touched, rows, v_limit, b_limit,
+                        keys, f.intrinsics.width, next_seq, start, self._voxels, self._vkeys, self._block_keys,
+                        self._v_table, self._b_table, self._recent_keys, self._recent_rows, self._state,
+                        self._touched, rows, v_limit, b_limit,
                     )
                     if status != K.STATUS_DONE:
                         return status, position
@@ -362,8 +365,8 @@ class SemanticMap:
     def nbytes(self) -> int:
         """Bytes held by the map's arrays (allocated capacity, not just what is used).
 
-        Leaves out the per-frame scratch (voxel keys and touched voxels, 12 bytes per pixel of the
-        largest observation so far), which does not grow with the map.
+        Leaves out what does not grow with the map: the per-frame scratch (16 bytes per pixel of
+        the largest observation so far) and the 384 KiB cache of recent voxel lookups.
         """
         arrays = [self._voxels, self._ocls, self._oconf, self._block_keys, self._v_table, self._b_table, self._state]
         return int(sum(a.nbytes for a in arrays))
