@@ -116,15 +116,14 @@ def _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit,
         btable[bslot] = b
     v = state[S_VOXELS]
     state[S_VOXELS] += 1
-    voxel = voxels[v]
-    voxel.key = key
-    voxel.hits = 0
-    voxel.last_seq = 0
-    voxel.conf0 = 0.0
-    voxel.conf1 = 0.0
-    voxel.cls0 = EMPTY_CLASS
-    voxel.cls1 = EMPTY_CLASS
-    voxel.overflow = EMPTY
+    voxels[v].key = key
+    voxels[v].hits = 0
+    voxels[v].last_seq = 0
+    voxels[v].conf0 = 0.0
+    voxels[v].conf1 = 0.0
+    voxels[v].cls0 = EMPTY_CLASS
+    voxels[v].cls1 = EMPTY_CLASS
+    voxels[v].overflow = EMPTY
     vtable[slot] = v
     return v
 
@@ -242,6 +241,7 @@ def resolve_rows(keys, width, seq, start, voxels, vkeys, block_keys, vtable, bta
     cache_key = np.int64(-1)
     v = np.int64(-1)
     run_hits = 0  # pixels of the current run in voxel v, added to its hits when the run ends
+    table_size = vtable.shape[0]
     for p in range(start, keys.shape[0]):
         key = keys[p]
         if key < 0:
@@ -266,7 +266,17 @@ def resolve_rows(keys, width, seq, start, voxels, vkeys, block_keys, vtable, bta
             if recent_keys[c] == key:
                 v = np.int64(recent_rows[c])
             else:
-                v, slot = _find(vtable, vkeys, key)
+                # The probe of `_find`, written out: a helper taking arrays costs reference
+                # counting on every call, which numba does not remove in this loop.
+                hash32 = (np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)
+                slot = np.int64((hash32 * np.uint64(table_size)) >> np.uint64(32))
+                while True:
+                    v = np.int64(vtable[slot])
+                    if v == EMPTY or vkeys[v] == key:
+                        break
+                    slot += 1
+                    if slot == table_size:
+                        slot = 0
                 if v == EMPTY:
                     v = _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit, b_limit)
                     if v < 0:
@@ -323,15 +333,14 @@ def integrate_pixels(rows, labels, confidences, confidence_scale, rule, gamma, m
             else:
                 voxels[run_v].conf1 = run_c
             run_v = -1
-        voxel = voxels[v]
         if rule == RULE_REPLACE:
-            voxel.cls0 = s
-            voxel.conf0 = c
-            voxel.cls1 = EMPTY_CLASS
-        elif voxel.cls0 == s:
-            run_v, run_j, run_s, run_c = v, 0, s, keep * np.float64(voxel.conf0) + gamma * c
-        elif voxel.cls1 == s:
-            run_v, run_j, run_s, run_c = v, 1, s, keep * np.float64(voxel.conf1) + gamma * c
+            voxels[v].cls0 = s
+            voxels[v].conf0 = c
+            voxels[v].cls1 = EMPTY_CLASS
+        elif voxels[v].cls0 == s:
+            run_v, run_j, run_s, run_c = v, 0, s, keep * np.float64(voxels[v].conf0) + gamma * c
+        elif voxels[v].cls1 == s:
+            run_v, run_j, run_s, run_c = v, 1, s, keep * np.float64(voxels[v].conf1) + gamma * c
         elif not _blend_rare(voxels, v, s, keep, gamma * c, c, max_classes, ocls, oconf, state, o_limit):
             return STATUS_GROW_OVERFLOW, p
     if run_v >= 0:
@@ -378,17 +387,26 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
 
 
 @inline
-def _label_of(voxels, v, max_classes, ocls, oconf):
-    """argmax_s c_s of voxel v, ties to the smaller class id; (UNLABELED, 0) when empty."""
-    best_s = np.int64(UNLABELED)
-    best_c = -1.0
-    for j in range(max_classes):
-        sj, cj = _entry(voxels, v, j, ocls, oconf)
+def _best_of_two(s0, c0, s1, c1):
+    """argmax of the two inline entries, ties to the smaller class id; (UNLABELED, 0) when empty."""
+    if s0 == EMPTY_CLASS:
+        return np.int64(UNLABELED), 0.0
+    if s1 != EMPTY_CLASS and (c1 > c0 or (c1 == c0 and s1 < s0)):
+        return np.int64(s1), np.float64(c1)
+    return np.int64(s0), np.float64(c0)
+
+
+@jit
+def _overflow_label(o, best_s, best_c, ocls, oconf):
+    """The label over the inline best and the overflow row o (out of line: rare)."""
+    for j in range(ocls.shape[1]):
+        sj = np.int64(ocls[o, j])
         if sj == EMPTY_CLASS:
             break
+        cj = np.float64(oconf[o, j])
         if cj > best_c or (cj == best_c and sj < best_s):
             best_s, best_c = sj, cj
-    return best_s, max(best_c, 0.0)
+    return best_s, best_c
 
 
 @jit
@@ -399,19 +417,20 @@ def select_voxels(n_voxels, voxels, max_classes, ocls, oconf, lo_W, hi_W, use_bo
     selected = np.empty(n_voxels, dtype=np.int32)
     count = 0
     for v in range(n_voxels):
-        voxel = voxels[v]
-        if voxel.last_seq < min_seq:
+        if voxels[v].last_seq < min_seq:
             continue
         if label_filter >= 0:
             # Cheap reject: a voxel whose label is s holds s in some entry.
-            if voxel.cls0 != label_filter and voxel.cls1 != label_filter and voxel.overflow < 0:
+            if voxels[v].cls0 != label_filter and voxels[v].cls1 != label_filter and voxels[v].overflow < 0:
                 continue
         if label_filter >= 0 or min_confidence > 0.0:
-            s, c = _label_of(voxels, v, max_classes, ocls, oconf)
+            s, c = _best_of_two(voxels[v].cls0, voxels[v].conf0, voxels[v].cls1, voxels[v].conf1)
+            if voxels[v].overflow >= 0:
+                s, c = _overflow_label(voxels[v].overflow, s, c, ocls, oconf)
             if (label_filter >= 0 and s != label_filter) or c < min_confidence:
                 continue
         if use_box:
-            key = voxel.key
+            key = voxels[v].key
             ci = (np.float64((key >> (2 * KEY_BITS)) - KEY_OFFSET) + 0.5) * voxel_size_m
             cj = (np.float64(((key >> KEY_BITS) & _KEY_MASK) - KEY_OFFSET) + 0.5) * voxel_size_m
             ck = (np.float64((key & _KEY_MASK) - KEY_OFFSET) + 0.5) * voxel_size_m
@@ -437,7 +456,11 @@ def gather_voxels(rows, voxels, max_classes, ocls, oconf):
         index[t, 0] = (key >> (2 * KEY_BITS)) - KEY_OFFSET
         index[t, 1] = ((key >> KEY_BITS) & _KEY_MASK) - KEY_OFFSET
         index[t, 2] = (key & _KEY_MASK) - KEY_OFFSET
-        labels[t], confidence[t] = _label_of(voxels, v, max_classes, ocls, oconf)
+        s, c = _best_of_two(voxels[v].cls0, voxels[v].conf0, voxels[v].cls1, voxels[v].conf1)
+        if voxels[v].overflow >= 0:
+            s, c = _overflow_label(voxels[v].overflow, s, c, ocls, oconf)
+        labels[t] = s
+        confidence[t] = c
         hit_count[t] = voxels[v].hits
         seqs[t] = voxels[v].last_seq
     return index, labels, confidence, hit_count, seqs
@@ -448,7 +471,10 @@ def voxel_labels(n_voxels, voxels, max_classes, ocls, oconf):
     """The label (argmax class, UNLABELED when empty) of every voxel."""
     out = np.empty(n_voxels, dtype=np.uint16)
     for v in range(n_voxels):
-        out[v], _ = _label_of(voxels, v, max_classes, ocls, oconf)
+        s, c = _best_of_two(voxels[v].cls0, voxels[v].conf0, voxels[v].cls1, voxels[v].conf1)
+        if voxels[v].overflow >= 0:
+            s, c = _overflow_label(voxels[v].overflow, s, c, ocls, oconf)
+        out[v] = s
     return out
 
 
