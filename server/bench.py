@@ -33,6 +33,7 @@ PAPER_MEMORY_188K_BYTES = 6.3e9
 # Observed surface behind the paper's counts (about 480 m^2), for voxel sizes not in the table.
 SURFACE_M2 = 476.0
 STRUCTURE_CLASSES = ("floor", "wall", "ceiling", "rug")
+RENDER_BATCH = 32
 
 
 def target_voxels(voxel_size_m: float) -> int:
@@ -74,17 +75,23 @@ def bench_voxel_size(scene, voxel_size_m: float, *, max_frames: int, reference_f
     kept: list[Frame] = []
     bar = tqdm(total=target, desc=f"{voxel_size_m:.2f} m", unit="voxel", unit_scale=True, disable=not progress,
                leave=False)
-    for agent_seq, rendered in enumerate(frame_stream(scene, BENCH_INTRINSICS)):
-        frame = _frame(rendered, agent_seq)
-        start = time.perf_counter()
-        semantic_map.integrate(frame)
-        update_ms.append((time.perf_counter() - start) * 1e3)
-        if len(kept) < reference_frames:
-            kept.append(frame)
-        bar.update(min(semantic_map.n_voxels, target) - bar.n)
-        bar.set_postfix(frames=agent_seq + 1, ms=f"{update_ms[-1]:.1f}")
-        if semantic_map.n_voxels >= target or agent_seq + 1 >= max_frames:
-            break
+    stream = frame_stream(scene, BENCH_INTRINSICS)
+    agent_seq = 0
+    while semantic_map.n_voxels < target and agent_seq < max_frames:
+        # Render a batch, then fuse it: interleaving the renderer with the map, its cache and thread
+        # traffic would be timed as the map's (see docs/PERFORMANCE.md).
+        batch = [_frame(next(stream), agent_seq + i) for i in range(min(RENDER_BATCH, max_frames - agent_seq))]
+        for frame in batch:
+            start = time.perf_counter()
+            semantic_map.integrate(frame)
+            update_ms.append((time.perf_counter() - start) * 1e3)
+            if len(kept) < reference_frames:
+                kept.append(frame)
+            agent_seq += 1
+            bar.update(min(semantic_map.n_voxels, target) - bar.n)
+            bar.set_postfix(frames=agent_seq, ms=f"{update_ms[-1]:.1f}")
+            if semantic_map.n_voxels >= target:
+                break
     bar.close()
     # The first frame pays numba's compilation (or cache load): leave it out of the figures.
     steady = np.array(update_ms[1:] or update_ms)
@@ -265,8 +272,9 @@ def register(subparsers) -> None:
     )
     parser.add_argument("--voxel-sizes", type=_voxel_sizes, default=[0.02, 0.05, 0.08, 0.10],
                         help="comma-separated voxel sizes in metres (default 0.02,0.05,0.08,0.10)")
-    parser.add_argument("--max-frames", type=int, default=3000,
-                        help="stop a voxel size after this many frames even below its voxel count (default 3000)")
+    parser.add_argument("--max-frames", type=int, default=800,
+                        help="stop a voxel size after this many frames even below its voxel count "
+                             "(default 800: two passes through the apartment)")
     parser.add_argument("--reference-frames", type=int, default=2,
                         help="frames to time the literal reference implementation on, per voxel size (default 2)")
     parser.add_argument("--flat-voxels", type=int, default=1_200_000,

@@ -13,13 +13,16 @@ Storage (owned by `tcsm.server.map.SemanticMap` and passed in as arrays):
   multiplicative hashing with range reduction, so a table can have any size) from packed voxel
   and block keys to rows.
 - `state` int64: [voxels, blocks, overflow rows, touched voxels, valid pixels, out-of-range].
+- `recent_keys`/`recent_rows`: a direct-mapped cache of recent voxel lookups (rows never move).
 
 A frame is applied in three passes: `frame_keys` (back-projection and voxel keys, branch-free so
 it vectorises, and term by term the arithmetic of `tcsm.schemas.camera.backproject`),
-`resolve_rows` (each pixel's voxel row; a one-entry cache skips the hash for runs of pixels in
-one voxel), then `integrate_pixels` (Eq. 2 in pixel order). Rare paths (creating a voxel, a class
-outside the inline entries, eviction) are out-of-line functions: inlined into the pixel loops
-they made them 10-30x slower.
+`resolve_rows` (each pixel's voxel row: the voxel of the left neighbour or of the pixel above is
+reused, a small cache of recent voxels answers most other lookups, the hash table the rest), then
+`integrate_pixels` (Eq. 2 in pixel order). The hot loops are written out by hand: calling any
+helper that takes arrays, inlined or not, made them 10-30x slower (numba reference-counts the
+arrays on each call), so only the rare paths (creating a voxel, a class outside the inline
+entries, eviction) call functions.
 
 A kernel that would exceed a capacity returns (status, position) before changing anything for
 that pixel or row; the caller grows the pools and calls again from that position, so the update
