@@ -265,6 +265,18 @@ def _voxel_sizes(text: str) -> list[float]:
     return sizes
 
 
+def _count(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+    return parse
+
+
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "bench", help="measure the map: update per frame, queries, memory (the paper's Table 5 rows)",
@@ -272,15 +284,15 @@ def register(subparsers) -> None:
     )
     parser.add_argument("--voxel-sizes", type=_voxel_sizes, default=[0.02, 0.05, 0.08, 0.10],
                         help="comma-separated voxel sizes in metres (default 0.02,0.05,0.08,0.10)")
-    parser.add_argument("--max-frames", type=int, default=800,
+    parser.add_argument("--max-frames", type=_count(1), default=800,
                         help="stop a voxel size after this many frames even below its voxel count "
                              "(default 800: two passes through the apartment)")
-    parser.add_argument("--reference-frames", type=int, default=2,
+    parser.add_argument("--reference-frames", type=_count(0), default=2,
                         help="frames to time the literal reference implementation on, per voxel size (default 2)")
-    parser.add_argument("--flat-voxels", type=int, default=1_200_000,
+    parser.add_argument("--flat-voxels", type=_count(0), default=1_200_000,
                         help="voxels of the large map in the cost-vs-map-size check at 0.05 m; 0 skips it "
                              "(default 1200000)")
-    parser.add_argument("--probe-frames", type=int, default=30,
+    parser.add_argument("--probe-frames", type=_count(1), default=30,
                         help="frames timed in the cost-vs-map-size check (default 30)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the apartment and the noise (default 0)")
     parser.add_argument("--quick", action="store_true",

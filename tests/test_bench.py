@@ -38,3 +38,10 @@ def test_flatness_check_builds_the_large_map_from_copies():
     assert flat["small_map_voxels"] >= 2_000
     assert flat["large_map_voxels"] >= 3 * built.n_voxels
     assert flat["small_map_update_ms_median"] > 0 and flat["ratio"] > 0
+
+
+def test_bench_refuses_bad_options_with_a_message():
+    for args, message in ((["--max-frames", "0"], "must be >= 1"), (["--voxel-sizes", "0.05,x"], "numbers"),
+                          (["--voxel-sizes", "3"], "[0.005, 1] metres")):
+        result = subprocess.run(["tcsm", "bench", *args], capture_output=True, text=True, timeout=60, check=False)
+        assert result.returncode == 2 and message in result.stderr, result.stderr

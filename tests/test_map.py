@@ -99,30 +99,18 @@ SETTINGS = st.fixed_dictionaries({
 })
 
 
+@pytest.mark.parametrize("as_voxel_observations", [False, True], ids=["frames", "voxel-observations"])
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(data=st.data(), map_settings=SETTINGS, height=st.integers(1, 6), width=st.integers(1, 8),
        count=st.integers(1, 3))
-def test_frames_match_reference(data, map_settings, height, width, count):
-    # 7 classes < max_classes = 8: no eviction, so the fast path must match exactly.
+def test_fast_map_matches_reference(as_voxel_observations, data, map_settings, height, width, count):
+    # 7 classes < max_classes = 8: no eviction, so frames and their voxel observations must both
+    # match the per-pixel reference exactly.
     fast = SemanticMap(MapSettings(max_classes=8, **map_settings), initial_voxels=16)
     reference = ReferenceMap(max_classes=8, **map_settings)
     for agent_seq in range(count):
         frame = data.draw(frames(height, width, agent_seq))
-        fast.integrate(frame)
-        reference.integrate(frame)
-    assert_same_as_reference(fast, reference)
-
-
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(data=st.data(), map_settings=SETTINGS, height=st.integers(1, 6), width=st.integers(1, 8),
-       count=st.integers(1, 3))
-def test_voxel_observations_match_frames(data, map_settings, height, width, count):
-    fast = SemanticMap(MapSettings(max_classes=8, **map_settings), initial_voxels=16)
-    reference = ReferenceMap(max_classes=8, **map_settings)
-    for agent_seq in range(count):
-        frame = data.draw(frames(height, width, agent_seq))
-        observation = VoxelObservation.from_frame(frame, **map_settings)
-        fast.integrate(observation)
+        fast.integrate(VoxelObservation.from_frame(frame, **map_settings) if as_voxel_observations else frame)
         reference.integrate(frame)
     assert_same_as_reference(fast, reference)
 
