@@ -24,6 +24,7 @@ from tcsm.schemas.frame import Frame
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.map import SemanticMap
 from tcsm.server.reference import ReferenceMap
+from tcsm.server.serializer import concatenate, decode_block, encode_blocks
 
 # The paper's Table 5 (RTX 3090 + 64 cores): voxels after 12 tasks, and the map rows' figures.
 PAPER_VOXELS = {0.02: 1_190_000, 0.05: 188_000, 0.08: 80_000, 0.10: 49_000}
@@ -102,6 +103,18 @@ def bench_voxel_size(scene, voxel_size_m: float, *, max_frames: int, reference_f
     all_ms = _median_ms(semantic_map.voxels, query_repeats)
     semantic_ms = _median_ms(lambda: semantic_map.semantic(semantic_class), query_repeats)
 
+    # The store's form of the map: compressed block payloads, and loading them into a fresh map.
+    start = time.perf_counter()
+    payloads = list(encode_blocks(semantic_map.voxel_state()))
+    encode_s = time.perf_counter() - start
+    start = time.perf_counter()
+    reloaded = SemanticMap(semantic_map.settings)
+    max_classes = semantic_map.settings.max_classes
+    reloaded.load_voxel_state(concatenate([decode_block(b, p, max_classes) for b, p, _ in payloads], max_classes))
+    reload_s = time.perf_counter() - start
+    payload_bytes = sum(len(p) for _, p, _ in payloads)
+    del payloads, reloaded
+
     reference_ms = fast_same_ms = None
     if kept:
         reference = ReferenceMap(voxel_size_m=voxel_size_m)
@@ -131,6 +144,10 @@ def bench_voxel_size(scene, voxel_size_m: float, *, max_frames: int, reference_f
         "semantic_query_voxels": counts.get(semantic_class, 0),
         "map_bytes": semantic_map.nbytes,
         "bytes_per_voxel": semantic_map.nbytes / max(1, semantic_map.n_voxels),
+        "block_payload_bytes": payload_bytes,
+        "block_payload_bytes_per_voxel": payload_bytes / max(1, semantic_map.n_voxels),
+        "encode_blocks_s": encode_s,
+        "reload_blocks_s": reload_s,
         "reference_frames": len(kept),
         "reference_ms_per_frame": reference_ms,
         "fast_ms_same_frames": fast_same_ms,
@@ -228,8 +245,9 @@ def resident_bytes() -> int | None:
 def format_table(result: dict) -> str:
     lines = [
         "| voxel | frames | voxels (paper) | update ms median / p90 | all-voxel query ms | "
-        "semantic query ms (class, voxels) | map MB | bytes/voxel | reference ms/frame (x slower) |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "semantic query ms (class, voxels) | map MB | bytes/voxel | block payload bytes/voxel | "
+        "encode / reload s | reference ms/frame (x slower) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in result["rows"]:
         reference = (f"{row['reference_ms_per_frame']:.0f} ({row['reference_ratio']:.0f}x)"
@@ -239,7 +257,8 @@ def format_table(result: dict) -> str:
             f"({row['target_voxels'] / 1e3:.0f}k) | {row['update_ms_median']:.2f} / {row['update_ms_p90']:.2f} | "
             f"{row['all_voxels_query_ms']:.2f} | {row['semantic_query_ms']:.2f} ({row['semantic_query_class']}, "
             f"{row['semantic_query_voxels'] / 1e3:.1f}k) | {row['map_bytes'] / 2**20:.1f} | "
-            f"{row['bytes_per_voxel']:.1f} | {reference} |"
+            f"{row['bytes_per_voxel']:.1f} | {row['block_payload_bytes_per_voxel']:.1f} | "
+            f"{row['encode_blocks_s']:.2f} / {row['reload_blocks_s']:.2f} | {reference} |"
         )
     flat = result.get("flatness")
     if flat:

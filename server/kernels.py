@@ -498,3 +498,71 @@ def find_voxel(table, vkeys, key):
     """Pool row of a packed key, or -1."""
     row, _ = _find(table, vkeys, key)
     return row
+
+
+@jit
+def export_rows(rows, voxels, ocls, oconf, max_classes):
+    """Keys, hits, last seqs and dense (N, max_classes) dictionaries of pool rows."""
+    count = rows.shape[0]
+    keys = np.empty(count, dtype=np.int64)
+    hits = np.empty(count, dtype=np.uint32)
+    seqs = np.empty(count, dtype=np.uint32)
+    classes = np.full((count, max_classes), EMPTY_CLASS, dtype=np.uint16)
+    confidences = np.zeros((count, max_classes), dtype=np.float32)
+    for t in range(count):
+        v = rows[t]
+        keys[t] = voxels[v].key
+        hits[t] = voxels[v].hits
+        seqs[t] = voxels[v].last_seq
+        classes[t, 0] = voxels[v].cls0
+        confidences[t, 0] = voxels[v].conf0
+        if max_classes > 1:
+            classes[t, 1] = voxels[v].cls1
+            confidences[t, 1] = voxels[v].conf1
+        o = voxels[v].overflow
+        if o >= 0:
+            for j in range(max_classes - INLINE):
+                classes[t, INLINE + j] = ocls[o, j]
+                confidences[t, INLINE + j] = oconf[o, j]
+    return keys, hits, seqs, classes, confidences
+
+
+@jit
+def import_rows(keys, hits, seqs, classes, confidences, start, voxels, vkeys, ocls, oconf, block_keys, vtable,
+                btable, state, v_limit, b_limit, o_limit):
+    """Set voxels (created if absent) to exactly the given state, from row `start`; (status, row)."""
+    max_classes = classes.shape[1]
+    for r in range(start, keys.shape[0]):
+        key = keys[r]
+        v, slot = _find(vtable, vkeys, key)
+        if v == EMPTY:
+            v = _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit, b_limit)
+            if v < 0:
+                return -v, r
+        needs_overflow = max_classes > INLINE and classes[r, INLINE] != EMPTY_CLASS
+        if needs_overflow and voxels[v].overflow == EMPTY:
+            if state[S_OVERFLOW] >= o_limit:
+                return STATUS_GROW_OVERFLOW, r
+            voxels[v].overflow = state[S_OVERFLOW]
+            state[S_OVERFLOW] += 1
+        voxels[v].hits = hits[r]
+        voxels[v].last_seq = seqs[r]
+        voxels[v].cls0 = classes[r, 0]
+        voxels[v].conf0 = confidences[r, 0]
+        voxels[v].cls1 = classes[r, 1] if max_classes > 1 else EMPTY_CLASS
+        voxels[v].conf1 = confidences[r, 1] if max_classes > 1 else 0.0
+        o = voxels[v].overflow
+        if o >= 0:
+            for j in range(max_classes - INLINE):
+                ocls[o, j] = classes[r, INLINE + j]
+                oconf[o, j] = confidences[r, INLINE + j]
+    return STATUS_DONE, keys.shape[0]
+
+
+@jit
+def voxel_block_keys(n_voxels, voxels):
+    """The packed block key of every voxel."""
+    out = np.empty(n_voxels, dtype=np.int64)
+    for v in range(n_voxels):
+        out[v] = _block_key(voxels[v].key)
+    return out

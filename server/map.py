@@ -97,6 +97,24 @@ class VoxelInfo:
 
 
 @dataclass(frozen=True)
+class VoxelState:
+    """The complete state of some voxels as arrays: what the store writes and loads back.
+
+    `classes` and `confidences` are (N, max_classes); a voxel's entries come first and unused ones
+    hold class UNLABELED with confidence 0.
+    """
+
+    index: np.ndarray  # (N, 3) int32
+    hits: np.ndarray  # (N,) uint32
+    last_seq: np.ndarray  # (N,) uint32
+    classes: np.ndarray  # (N, max_classes) uint16
+    confidences: np.ndarray  # (N, max_classes) float32
+
+    def __len__(self) -> int:
+        return int(self.index.shape[0])
+
+
+@dataclass(frozen=True)
 class MapCounts:
     voxels: int
     blocks: int
@@ -361,6 +379,39 @@ class SemanticMap:
         keys = K.changed_block_keys(self.n_voxels, self._voxels, int(since_seq) + 1)
         return unpack_keys(np.unique(keys))
 
+    def voxel_state(self, blocks=None) -> VoxelState:
+        """Every voxel's full state, or that of the voxels in the given (N, 3) block indices,
+        sorted by block, then by voxel index."""
+        block_of = K.voxel_block_keys(self.n_voxels, self._voxels)
+        if blocks is None:
+            rows = np.arange(self.n_voxels, dtype=np.int32)
+        else:
+            wanted = pack_keys(np.asarray(blocks, dtype=np.int32).reshape(-1, 3))
+            rows = np.flatnonzero(np.isin(block_of, wanted)).astype(np.int32)
+        keys, hits, last_seq, classes, confidences = K.export_rows(rows, self._voxels, self._ocls, self._oconf,
+                                                                    self.settings.max_classes)
+        order = np.lexsort((keys, block_of[rows]))
+        return VoxelState(index=unpack_keys(keys[order]), hits=hits[order], last_seq=last_seq[order],
+                          classes=classes[order], confidences=confidences[order])
+
+    def load_voxel_state(self, state: VoxelState) -> None:
+        """Set the given voxels to exactly this state (the store's load path); seq is unchanged."""
+        max_classes = self.settings.max_classes
+        if state.classes.shape[1:] != (max_classes,) or state.confidences.shape != state.classes.shape:
+            raise ValueError(f"voxel state has {state.classes.shape[1:]} classes per voxel; this map keeps "
+                             f"{max_classes}")
+        keys = pack_keys(state.index)
+        position = 0
+        while True:
+            status, position = K.import_rows(
+                keys, state.hits, state.last_seq, state.classes, state.confidences, position, self._voxels,
+                self._vkeys, self._ocls, self._oconf, self._block_keys, self._v_table, self._b_table,
+                self._state, *self._limits(),
+            )
+            if status == K.STATUS_DONE:
+                return
+            self._grow(status)
+
     @property
     def nbytes(self) -> int:
         """Bytes held by the map's arrays (allocated capacity, not just what is used).
@@ -377,4 +428,5 @@ class SemanticMap:
                 f"max_classes={s.max_classes}, voxels={self.n_voxels}, seq={self.seq})")
 
 
-__all__ = ["RULES", "IntegrationResult", "MapCounts", "MapSettings", "SemanticMap", "VoxelCloud", "VoxelInfo"]
+__all__ = ["RULES", "IntegrationResult", "MapCounts", "MapSettings", "SemanticMap", "VoxelCloud", "VoxelInfo",
+           "VoxelState"]

@@ -23,6 +23,8 @@ def test_bench_cli_writes_a_row_per_voxel_size(tmp_path):
         assert row["bytes_per_voxel"] > 20
         assert row["reference_frames"] == 1 and row["reference_ratio"] > 1
         assert row["semantic_query_voxels"] > 0
+        assert 0 < row["block_payload_bytes_per_voxel"] < row["bytes_per_voxel"]
+        assert row["reload_blocks_s"] > 0
     assert report["flatness"] is None
     assert "| 0.10 m | 3 |" in result.stdout and f"results written to {out}" in result.stderr
 

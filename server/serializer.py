@@ -1,0 +1,125 @@
+"""Block payloads: the compact, compressed form in which the store keeps a map's voxels.
+
+A map is written as one payload per 8x8x8 block (ARCHITECTURE.md "Persistence", table `blocks`).
+The serializer knows nothing of integration: it turns a `VoxelState` into payloads and back,
+exactly (confidences stay float32 bit for bit).
+
+Payload format, version 1: one byte `1`, then zlib (level 6) of, for a block of n voxels sorted
+by local index:
+- uint16 n;
+- uint16[n] local index `(i & 7) << 6 | (j & 7) << 3 | (k & 7)`, as deltas from the previous one;
+- uint8[n] dictionary entries in use per voxel;
+- uint32[n] hits; uint32[n] last seq, as deltas from the block's smallest (stored first);
+- uint16[e] the e classes of all voxels' entries, voxel by voxel;
+- float32[e] their confidences, byte-transposed (all first bytes, then all second bytes, ...),
+  which lets zlib find the shared exponents.
+All little-endian. The block's index travels beside the payload (the `blocks` table's key).
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Iterator
+
+import numpy as np
+
+from tcsm.schemas.frame import UNLABELED
+from tcsm.server.map import VoxelState
+
+FORMAT_VERSION = 1
+BLOCK_SHIFT = 3
+_LOCAL_MASK = (1 << BLOCK_SHIFT) - 1
+
+
+class PayloadError(ValueError):
+    """A block payload that cannot be decoded (corrupt, truncated, or of an unknown version)."""
+
+
+def encode_blocks(state: VoxelState) -> Iterator[tuple[tuple[int, int, int], bytes, int]]:
+    """(block index, payload, voxel count) for each block of a state sorted by block
+    (`SemanticMap.voxel_state` sorts so)."""
+    if len(state) == 0:
+        return
+    blocks = state.index >> BLOCK_SHIFT
+    starts = np.flatnonzero(np.r_[True, np.any(blocks[1:] != blocks[:-1], axis=1)])
+    ends = np.r_[starts[1:], len(state)]
+    for start, end in zip(starts.tolist(), ends.tolist(), strict=True):
+        block = tuple(int(x) for x in blocks[start])
+        yield block, encode_block(state, start, end), end - start
+
+
+def encode_block(state: VoxelState, start: int, end: int) -> bytes:
+    """The payload of rows [start, end) of `state`, which must all lie in one block."""
+    index = state.index[start:end]
+    local = ((index[:, 0] & _LOCAL_MASK) << 6) | ((index[:, 1] & _LOCAL_MASK) << 3) | (index[:, 2] & _LOCAL_MASK)
+    order = np.argsort(local, kind="stable")
+    local = local[order].astype(np.uint16)
+    classes = state.classes[start:end][order]
+    confidences = state.confidences[start:end][order]
+    used = classes != UNLABELED
+    entries = used.sum(axis=1).astype(np.uint8)
+    seqs = state.last_seq[start:end][order].astype(np.uint32)
+    base_seq = seqs.min()
+    parts = [
+        np.uint16(end - start).tobytes(),
+        np.diff(local, prepend=np.uint16(0)).astype("<u2").tobytes(),
+        entries.tobytes(),
+        state.hits[start:end][order].astype("<u4").tobytes(),
+        base_seq.astype("<u4").tobytes(),
+        (seqs - base_seq).astype("<u4").tobytes(),
+        classes[used].astype("<u2").tobytes(),
+        confidences[used].astype("<f4").view(np.uint8).reshape(-1, 4).T.tobytes(),
+    ]
+    return bytes([FORMAT_VERSION]) + zlib.compress(b"".join(parts), 6)
+
+
+def decode_block(block_index, payload: bytes, max_classes: int) -> VoxelState:
+    """The voxels of one block payload, as a VoxelState with `max_classes` entries per voxel."""
+    if not payload or payload[0] != FORMAT_VERSION:
+        version = payload[0] if payload else None
+        raise PayloadError(f"block payload has format version {version}; this tcsm reads version {FORMAT_VERSION}")
+    try:
+        raw = zlib.decompress(payload[1:])
+        n = int(np.frombuffer(raw, "<u2", 1, 0)[0])
+        offset = 2
+        local = np.cumsum(np.frombuffer(raw, "<u2", n, offset), dtype=np.uint16)
+        offset += 2 * n
+        entries = np.frombuffer(raw, np.uint8, n, offset)
+        offset += n
+        hits = np.frombuffer(raw, "<u4", n, offset).astype(np.uint32)
+        offset += 4 * n
+        base_seq = np.frombuffer(raw, "<u4", 1, offset)[0]
+        offset += 4
+        last_seq = (np.frombuffer(raw, "<u4", n, offset) + base_seq).astype(np.uint32)
+        offset += 4 * n
+        total = int(entries.sum())
+        flat_classes = np.frombuffer(raw, "<u2", total, offset)
+        offset += 2 * total
+        flat_conf = np.frombuffer(raw, np.uint8, 4 * total, offset).reshape(4, total).T.copy().view("<f4")[:, 0]
+        offset += 4 * total
+    except (zlib.error, ValueError, IndexError) as error:
+        raise PayloadError(f"block {tuple(block_index)}: payload is corrupt or truncated ({error})") from None
+    if offset != len(raw):
+        raise PayloadError(f"block {tuple(block_index)}: payload has {len(raw) - offset} trailing bytes")
+    if entries.size and int(entries.max()) > max_classes:
+        raise PayloadError(f"block {tuple(block_index)}: a voxel holds {int(entries.max())} classes, "
+                           f"more than the map's max_classes {max_classes}")
+    classes = np.full((n, max_classes), UNLABELED, dtype=np.uint16)
+    confidences = np.zeros((n, max_classes), dtype=np.float32)
+    mask = np.arange(max_classes)[None, :] < entries[:, None]
+    classes[mask] = flat_classes
+    confidences[mask] = flat_conf
+    origin = np.asarray(block_index, dtype=np.int32) << BLOCK_SHIFT
+    index = np.stack([(local >> 6) & _LOCAL_MASK, (local >> 3) & _LOCAL_MASK, local & _LOCAL_MASK], axis=1)
+    return VoxelState(index=(index.astype(np.int32) + origin), hits=hits, last_seq=last_seq, classes=classes,
+                      confidences=confidences)
+
+
+def concatenate(states: list[VoxelState], max_classes: int) -> VoxelState:
+    """One VoxelState of many (for loading many blocks at once)."""
+    if not states:
+        return VoxelState(index=np.zeros((0, 3), np.int32), hits=np.zeros(0, np.uint32),
+                          last_seq=np.zeros(0, np.uint32), classes=np.zeros((0, max_classes), np.uint16),
+                          confidences=np.zeros((0, max_classes), np.float32))
+    return VoxelState(*(np.concatenate([getattr(s, f) for s in states]) for f in
+                        ("index", "hits", "last_seq", "classes", "confidences")))
