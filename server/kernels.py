@@ -182,6 +182,7 @@ def _blend_rare(voxels, v, s, old_weight, blend_value, insert_value, max_classes
             o = state[S_OVERFLOW]
             state[S_OVERFLOW] += 1
             ocls[o, :] = EMPTY_CLASS
+            oconf[o, :] = 0.0
             voxels[v].overflow = o
         _set_entry(voxels, v, n, s, insert_value, ocls, oconf)
         return True
@@ -360,10 +361,20 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
                    b_limit, o_limit):
     """Apply voxel-observation rows in order from row `start` (closed form of Eq. 2); (status, row)."""
     keep = 1.0 - gamma
+    table_size = vtable.shape[0]
     for r in range(start, index.shape[0]):
         key = pack_key(index[r, 0], index[r, 1], index[r, 2])
         s = np.int64(class_id[r])
-        v, slot = _find(vtable, vkeys, key)
+        # The probe of `_find` and the inline entries written out, as in `resolve_rows`.
+        hash32 = (np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)
+        slot = np.int64((hash32 * np.uint64(table_size)) >> np.uint64(32))
+        while True:
+            v = np.int64(vtable[slot])
+            if v == EMPTY or vkeys[v] == key:
+                break
+            slot += 1
+            if slot == table_size:
+                slot = 0
         if v == EMPTY:
             v = _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit, b_limit)
             if v < 0:
@@ -377,8 +388,15 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
             else:
                 # existing class: c = (1-g)^n c_0 + g (1-g)^(n-1) c_1 + rest; new: (1-g)^(n-1) c_1 + rest
                 first = keep ** (count - 1) * first_confidence[r]
-                if not _blend_rare(voxels, v, s, keep**count, gamma * first + rest_weighted[r],
-                                   first + rest_weighted[r], max_classes, ocls, oconf, state, o_limit):
+                if voxels[v].cls0 == s:
+                    voxels[v].conf0 = keep**count * np.float64(voxels[v].conf0) + gamma * first + rest_weighted[r]
+                elif voxels[v].cls1 == s:
+                    voxels[v].conf1 = keep**count * np.float64(voxels[v].conf1) + gamma * first + rest_weighted[r]
+                elif voxels[v].cls0 == EMPTY_CLASS:
+                    voxels[v].cls0 = s
+                    voxels[v].conf0 = first + rest_weighted[r]
+                elif not _blend_rare(voxels, v, s, keep**count, gamma * first + rest_weighted[r],
+                                     first + rest_weighted[r], max_classes, ocls, oconf, state, o_limit):
                     return STATUS_GROW_OVERFLOW, r
         voxels[v].hits += count
         state[S_VALID] += count
@@ -522,6 +540,8 @@ def export_rows(rows, voxels, ocls, oconf, max_classes):
         o = voxels[v].overflow
         if o >= 0:
             for j in range(max_classes - INLINE):
+                if ocls[o, j] == EMPTY_CLASS:
+                    break
                 classes[t, INLINE + j] = ocls[o, j]
                 confidences[t, INLINE + j] = oconf[o, j]
     return keys, hits, seqs, classes, confidences
@@ -566,3 +586,73 @@ def voxel_block_keys(n_voxels, voxels):
     for v in range(n_voxels):
         out[v] = _block_key(voxels[v].key)
     return out
+
+
+@jit
+def frame_groups(keys, width, labels, confidences, confidence_scale, gamma, rule, generation, table, table_generation,
+                 group_key, group_class, group_n, group_first, group_rest, pixel_group):
+    """A frame's voxel observation (`tcsm.schemas.voxels.VoxelObservation.from_frame`), fast.
+
+    Groups pixels by (voxel, class) in the order of each group's first pixel, with n, the first
+    confidence and rest = sum over the later pixels of gamma (1-gamma)^(n-i) c_i, accumulated as
+    rest <- (1-gamma) rest + gamma c. For `replace`, a voxel's labelled pixels form one group that
+    keeps the last pixel's class and confidence. Writes the groups into the `group_*` scratch
+    arrays and returns their number. The hash `table` (a power of two >= 2 * pixels) is valid
+    where `table_generation` equals `generation`, so it needs no clearing between frames.
+    """
+    flat_labels = labels.reshape(-1)
+    flat_confidences = confidences.reshape(-1)
+    n_pixels = keys.shape[0]
+    mask = table.shape[0] - 1
+    count = 0
+    keep = 1.0 - gamma
+    last_key = np.int64(-1)
+    last_class = np.int64(-1)
+    g = -1
+    for p in range(n_pixels):
+        key = keys[p]
+        if key < 0:
+            continue
+        s = np.int64(flat_labels[p])
+        # replace: one group per voxel for all labelled pixels (class 0 stands in), one unlabelled
+        slot_class = s if (rule == RULE_WEIGHTED or s == UNLABELED) else np.int64(0)
+        if key == last_key and slot_class == last_class:
+            pass  # same group as the previous valid pixel
+        elif p >= width and keys[p - width] == key and (
+                np.int64(flat_labels[p - width]) if rule == RULE_WEIGHTED or flat_labels[p - width] == UNLABELED
+                else np.int64(0)) == slot_class:
+            g = pixel_group[p - width]  # same group as the pixel above
+        else:
+            h = np.int64(((np.uint64(key) * _HASH_MULTIPLIER) ^ np.uint64(slot_class * 0x632BE59BD9B4E019))
+                         >> np.uint64(40)) & mask
+            while True:
+                g = table[h] if table_generation[h] == generation else -1
+                if g < 0:
+                    break
+                if group_key[g] == key and (np.int64(group_class[g]) == s if rule == RULE_WEIGHTED or s == UNLABELED
+                                            else group_class[g] != UNLABELED):
+                    break
+                h = (h + 1) & mask
+            if g < 0:
+                table[h] = count  # the group is created below
+                table_generation[h] = generation
+        last_key = key
+        last_class = slot_class
+        c = np.float64(flat_confidences[p]) * confidence_scale
+        if g < 0:
+            g = count
+            count += 1
+            group_key[g] = key
+            group_class[g] = s
+            group_n[g] = 1
+            group_first[g] = c
+            group_rest[g] = 0.0
+        elif rule == RULE_REPLACE:
+            group_n[g] += 1
+            group_class[g] = s
+            group_first[g] = c
+        else:
+            group_n[g] += 1
+            group_rest[g] = keep * group_rest[g] + gamma * c
+        pixel_group[p] = g
+    return count

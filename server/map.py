@@ -11,6 +11,7 @@ Not thread-safe: one owner (the map's actor) calls it.
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -120,6 +121,55 @@ class MapCounts:
     blocks: int
     per_class: dict[int, int]
     seq: int
+
+
+class _ReduceScratch(threading.local):
+    """Per-thread scratch of `reduce_frame`, reused from frame to frame (allocating it afresh cost
+    more than the reduction)."""
+
+    def arrays(self, n_pixels: int):
+        if getattr(self, "n_pixels", None) != n_pixels:
+            size = 16
+            while size < 2 * n_pixels:
+                size *= 2
+            self.n_pixels = n_pixels
+            self.generation = 0
+            self.keys = np.empty(n_pixels, dtype=np.int64)
+            self.table = np.empty(size, dtype=np.int32)
+            self.table_generation = np.zeros(size, dtype=np.int32)
+            self.groups = (np.empty(n_pixels, np.int64), np.empty(n_pixels, np.uint16), np.empty(n_pixels, np.uint32),
+                           np.empty(n_pixels, np.float64), np.empty(n_pixels, np.float64),
+                           np.empty(n_pixels, np.int32))
+        self.generation += 1
+        if self.generation == 2**31 - 1:
+            self.table_generation[:] = 0
+            self.generation = 1
+        return self
+
+
+_reduce_scratch = _ReduceScratch()
+
+
+def reduce_frame(frame: Frame, settings: MapSettings) -> VoxelObservation:
+    """The frame's voxel observation for a map with these settings: what
+    `VoxelObservation.from_frame` computes, in a few milliseconds (numba, without the GIL)."""
+    scratch = _reduce_scratch.arrays(frame.depth.size)
+    x_over_z, y_over_z = pixel_rays_S(frame.intrinsics)
+    K.frame_keys(frame.depth, frame.depth_scale, np.ascontiguousarray(x_over_z[0]),
+                 np.ascontiguousarray(y_over_z[:, 0]), frame.T_W_S, frame.min_depth_m, frame.max_depth_m,
+                 settings.voxel_size_m, scratch.keys)
+    if np.any(scratch.keys == -2):
+        raise ObservationError(f"frame reaches outside the map's range of +-{KEY_OFFSET * settings.voxel_size_m:.0f} m")
+    count = K.frame_groups(
+        scratch.keys, frame.intrinsics.width, np.ascontiguousarray(frame.labels),
+        np.ascontiguousarray(frame.confidences), frame.confidence_scale, settings.gamma,
+        K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE, scratch.generation, scratch.table,
+        scratch.table_generation, *scratch.groups)
+    group_keys, classes, n, first, rest = (a[:count].copy() for a in scratch.groups[:5])
+    return VoxelObservation(voxel_index=unpack_keys(group_keys), class_id=classes, n=n, first_confidence=first,
+                            rest_weighted=rest, voxel_size_m=settings.voxel_size_m, rule=settings.rule,
+                            gamma=settings.gamma, agent_id=frame.agent_id, agent_seq=frame.agent_seq,
+                            stamp_s=frame.stamp_s)
 
 
 class SemanticMap:
@@ -276,6 +326,15 @@ class SemanticMap:
             out_of_range=int(self._state[K.S_OUT_OF_RANGE]) - out_of_range_before,
             touched_rows=self._touched[:touched_count].copy(),
         )
+
+    def check(self, observation: Frame | VoxelObservation) -> None:
+        """Raise ObservationError if `integrate` would refuse this observation (without applying it)."""
+        if isinstance(observation, Frame):
+            self._check_range(observation)
+        elif isinstance(observation, VoxelObservation):
+            self._check_voxel_observation(observation)
+        else:
+            raise ObservationError(f"an observation is a Frame or a VoxelObservation, got {type(observation).__name__}")
 
     def _check_range(self, frame: Frame) -> None:
         reach_m = float(np.max(np.abs(frame.T_W_S[:3, 3]))) + frame.max_depth_m

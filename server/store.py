@@ -1,0 +1,411 @@
+"""The store: every map lives in one SQLite file and survives kill -9 and restarts.
+
+ARCHITECTURE.md "Persistence": one database file, WAL, `synchronous=FULL` by default, one writer
+thread, schema created and upgraded by sqlite-utils migrations. Tables:
+- `maps`: settings, the current seq and the seq of the last checkpoint;
+- `labels`: each map's open vocabulary (class id <-> name);
+- `blocks`: the map at its last checkpoint, one compressed payload per 8x8x8 block
+  (`tcsm.server.serializer`);
+- `observations`: the log. Every accepted observation gets a row (map, seq, agent, agent_seq)
+  that stays, so a retry is recognised for ever; its payload (the msgpack wire form of its voxel
+  observation: frames are reduced to theirs before logging, a tenth of the bytes, applied and
+  replayed identically) is kept until a checkpoint has written its effect into `blocks`;
+- `agents`: per map and agent, the last seq, last stamp and number of observations.
+
+Write path: `ingest` hands the observation to the writer thread, which takes every observation
+waiting (group commit), and in one transaction logs each under the map's next seq; after the
+commit it applies them to the in-memory maps and only then acknowledges each with its seq. So an
+acknowledged observation is on disk, and one that is not acknowledged is either wholly logged or
+absent: start-up loads the blocks and replays the log after the checkpoint, in seq order.
+
+Every map is owned by the writer thread; `read` runs a function on a map in that thread, in order
+with the writes, so no reader sees a half-applied observation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import queue
+import sqlite3
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from pathlib import Path
+from typing import Any
+
+import sqlite_utils
+from sqlite_utils.migrations import Migrations
+
+from tcsm.schemas.codec import packb, unpackb
+from tcsm.schemas.frame import Frame, ObservationError
+from tcsm.schemas.voxels import VoxelObservation, observation_from_wire
+from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
+from tcsm.server.serializer import concatenate, decode_block, encode_blocks
+
+DEFAULT_PATH = "tcsm.db"
+SYNCHRONOUS = ("FULL", "NORMAL")
+MAX_GROUP = 64  # observations per transaction at most
+MIGRATION_SET = "tcsm"
+
+migrations = Migrations(MIGRATION_SET)
+
+
+@migrations()
+def m001_initial(db: sqlite_utils.Database) -> None:
+    db["maps"].create({
+        "id": str, "voxel_size_m": float, "rule": str, "gamma": float, "max_classes": int,
+        "seq": int, "checkpoint_seq": int, "created_s": float,
+    }, pk="id", not_null={"voxel_size_m", "rule", "gamma", "max_classes", "seq", "checkpoint_seq"})
+    db["labels"].create({"map_id": str, "class_id": int, "name": str}, pk=("map_id", "class_id"),
+                        foreign_keys=[("map_id", "maps", "id")])
+    db["labels"].create_index(["map_id", "name"], unique=True)
+    db["blocks"].create({
+        "map_id": str, "bi": int, "bj": int, "bk": int, "seq": int, "voxels": int, "payload": bytes,
+    }, pk=("map_id", "bi", "bj", "bk"), foreign_keys=[("map_id", "maps", "id")])
+    db["observations"].create({
+        "map_id": str, "seq": int, "agent_id": str, "agent_seq": int, "stamp_s": float, "kind": str,
+        "received_s": float, "payload": bytes,
+    }, pk=("map_id", "seq"), foreign_keys=[("map_id", "maps", "id")])
+    db["observations"].create_index(["map_id", "agent_id", "agent_seq"], unique=True)
+    db["agents"].create({
+        "map_id": str, "agent_id": str, "last_seq": int, "last_stamp_s": float, "observations": int,
+    }, pk=("map_id", "agent_id"), foreign_keys=[("map_id", "maps", "id")])
+
+
+KNOWN_MIGRATIONS = ("m001_initial",)
+
+
+class StoreError(RuntimeError):
+    """The store cannot do what was asked (disk full or read-only, newer schema, ...); nothing was
+    written and the maps in memory are as they were."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Ack:
+    """The store's answer to an ingest: the observation's seq, durable on disk."""
+
+    map_id: str
+    seq: int
+    duplicate: bool  # a retry of an observation logged before: nothing changed
+    voxels_updated: int = 0
+
+
+@dataclasses.dataclass
+class _Entry:
+    map_id: str
+    observation: Frame | VoxelObservation
+    future: Future
+
+
+class Store:
+    """The maps of one SQLite file, with a writer thread that logs, applies and checkpoints."""
+
+    def __init__(self, path: str | Path = DEFAULT_PATH, *, synchronous: str = "FULL",
+                 checkpoint_every_observations: int = 500, checkpoint_every_s: float = 30.0) -> None:
+        synchronous = synchronous.upper()
+        if synchronous not in SYNCHRONOUS:
+            raise ValueError(f"synchronous must be one of {', '.join(SYNCHRONOUS)}, got {synchronous!r}")
+        self.path = Path(path)
+        self.synchronous = synchronous
+        self.checkpoint_every_observations = checkpoint_every_observations
+        self.checkpoint_every_s = checkpoint_every_s
+        self._maps: dict[str, SemanticMap] = {}
+        self._settings: dict[str, MapSettings] = {}  # read by callers' threads, written by the writer
+        self._checkpoint_seq: dict[str, int] = {}
+        self._last_checkpoint_s: dict[str, float] = {}
+        self._queue: queue.Queue = queue.Queue()
+        self._closed = False
+        self._migrate()
+        self._connection = self._connect()
+        self._load()
+        self._thread = threading.Thread(target=self._run, name="tcsm-store-writer", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------ opening
+    def _migrate(self) -> None:
+        try:
+            db = sqlite_utils.Database(self.path)
+            applied = {m.name for m in migrations.applied(db)}
+            newer = sorted(applied - set(KNOWN_MIGRATIONS))
+            if newer:
+                raise StoreError(
+                    f"{self.path} was written by a newer tcsm (schema migration {', '.join(newer)} is unknown "
+                    f"to this version); upgrade tcsm to open it"
+                )
+            db.execute("PRAGMA journal_mode=WAL")
+            migrations.apply(db)
+            db.close()
+        except sqlite3.Error as error:
+            raise StoreError(f"cannot open {self.path}: {error}") from None
+
+    def _connect(self) -> sqlite3.Connection:
+        connection = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        connection.execute("PRAGMA journal_mode=WAL")
+        connection.execute(f"PRAGMA synchronous={self.synchronous}")
+        connection.execute("PRAGMA foreign_keys=ON")
+        return connection
+
+    def _load(self) -> None:
+        """Every map: its blocks, then the log after its checkpoint, in seq order."""
+        c = self._connection
+        for map_id, voxel_size_m, rule, gamma, max_classes, checkpoint_seq in c.execute(
+                "SELECT id, voxel_size_m, rule, gamma, max_classes, checkpoint_seq FROM maps ORDER BY id"):
+            semantic_map = SemanticMap(MapSettings(voxel_size_m=voxel_size_m, rule=rule, gamma=gamma,
+                                                   max_classes=max_classes))
+            states = [decode_block((bi, bj, bk), payload, max_classes) for bi, bj, bk, payload in c.execute(
+                "SELECT bi, bj, bk, payload FROM blocks WHERE map_id = ?", (map_id,))]
+            semantic_map.load_voxel_state(concatenate(states, max_classes))
+            semantic_map.seq = checkpoint_seq
+            for seq, payload in c.execute(
+                    "SELECT seq, payload FROM observations WHERE map_id = ? AND seq > ? ORDER BY seq",
+                    (map_id, checkpoint_seq)):
+                semantic_map.integrate(observation_from_wire(unpackb(payload)), seq=seq)
+            self._maps[map_id] = semantic_map
+            self._settings[map_id] = semantic_map.settings
+            self._checkpoint_seq[map_id] = checkpoint_seq
+            self._last_checkpoint_s[map_id] = time.monotonic()
+
+    # ------------------------------------------------------------------ API
+    def create_map(self, map_id: str, settings: MapSettings | None = None) -> None:
+        """Create an empty map; StoreError if one of that id exists."""
+        self._call(self._create_map, map_id, settings or MapSettings())
+
+    def delete_map(self, map_id: str) -> None:
+        """Delete a map and everything stored of it."""
+        self._call(self._delete_map, map_id)
+
+    def map_ids(self) -> list[str]:
+        return self._call(lambda: sorted(self._maps))
+
+    def ingest(self, map_id: str, observation: Frame | VoxelObservation, *, timeout_s: float = 60.0) -> Ack:
+        """Log, apply and acknowledge one observation; returns once it is durable."""
+        return self.submit(map_id, observation).result(timeout=timeout_s)
+
+    def submit(self, map_id: str, observation: Frame | VoxelObservation) -> Future:
+        """Queue one observation; the future's result is its Ack (observations queued together are
+        committed together)."""
+        if not isinstance(observation, (Frame, VoxelObservation)):
+            raise TypeError(f"ingest takes a Frame or a VoxelObservation, got {type(observation).__name__}")
+        future: Future = Future()
+        if isinstance(observation, Frame):
+            # Reduced here, in the caller's thread (numba releases the GIL), to the voxel observation
+            # that is logged and applied: a tenth of the frame's bytes, and replay is exact.
+            settings = self._settings.get(map_id)
+            if settings is None:
+                future.set_exception(KeyError(f"no map {map_id!r}"))
+                return future
+            try:
+                observation = reduce_frame(observation, settings)
+            except ObservationError as error:
+                future.set_exception(error)
+                return future
+        self._put(_Entry(map_id, observation, future))
+        return future
+
+    def read(self, map_id: str, fn: Callable[[SemanticMap], Any]) -> Any:
+        """Run fn(map) in the writer thread, after every write queued before it."""
+        return self._call(lambda: fn(self._map(map_id)))
+
+    def checkpoint(self, map_id: str | None = None) -> None:
+        """Write the changed blocks of one map (or all) and trim their log, now."""
+        self._call(self._checkpoint_all if map_id is None else (lambda: self._checkpoint(map_id)))
+
+    def close(self) -> None:
+        """Checkpoint every map and stop the writer thread (clean shutdown)."""
+        if self._closed:
+            return
+        self._call(self._checkpoint_all)
+        self._closed = True
+        self._queue.put(None)
+        self._thread.join()
+        self._connection.close()
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ writer thread
+    def _put(self, item) -> None:
+        if self._closed:
+            raise StoreError("the store is closed")
+        self._queue.put(item)
+
+    def _call(self, fn: Callable, *args) -> Any:
+        future: Future = Future()
+        self._put((fn, args, future))
+        return future.result()
+
+    def _run(self) -> None:
+        item = None
+        while True:
+            if item is None:
+                item = self._queue.get()
+            if item is None:
+                return
+            if isinstance(item, tuple):
+                fn, args, future = item
+                try:
+                    future.set_result(fn(*args))
+                except BaseException as error:  # noqa: BLE001 - handed to the caller
+                    future.set_exception(error)
+                item = None
+                continue
+            # Group commit: every observation already waiting joins this transaction.
+            batch, item = [item], None
+            while len(batch) < MAX_GROUP:
+                try:
+                    following = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if not isinstance(following, _Entry):
+                    item = following  # a call or the stop: it runs right after this batch
+                    break
+                batch.append(following)
+            self._ingest(batch)
+            if item is None and self._closed:
+                return
+
+    def _map(self, map_id: str) -> SemanticMap:
+        try:
+            return self._maps[map_id]
+        except KeyError:
+            raise KeyError(f"no map {map_id!r}; maps: {', '.join(sorted(self._maps)) or 'none'}") from None
+
+    def _ingest(self, batch: list[_Entry]) -> None:
+        """One transaction for the whole batch, then apply, then acknowledge."""
+        accepted: list[tuple[_Entry, int]] = []
+        duplicates: list[tuple[_Entry, int]] = []
+        next_seq = {map_id: m.seq + 1 for map_id, m in self._maps.items()}
+        seen: dict[tuple, int] = {}
+        c = self._connection
+        try:
+            c.execute("BEGIN IMMEDIATE")
+            for entry in batch:
+                obs = entry.observation
+                try:
+                    semantic_map = self._map(entry.map_id)
+                    semantic_map.check(obs)
+                except (KeyError, ObservationError) as error:
+                    entry.future.set_exception(error)
+                    continue
+                key = (entry.map_id, obs.agent_id, obs.agent_seq)
+                row = seen.get(key)
+                if row is None:
+                    found = c.execute(
+                        "SELECT seq FROM observations WHERE map_id = ? AND agent_id = ? AND agent_seq = ?",
+                        key).fetchone()
+                    row = found[0] if found else None
+                if row is not None:
+                    duplicates.append((entry, row))
+                    continue
+                seq = next_seq[entry.map_id]
+                next_seq[entry.map_id] = seq + 1
+                seen[key] = seq
+                c.execute(
+                    "INSERT INTO observations (map_id, seq, agent_id, agent_seq, stamp_s, kind, received_s, payload) "
+                    "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+                    (entry.map_id, seq, obs.agent_id, obs.agent_seq, obs.stamp_s,
+                     "voxels", time.time(), packb(obs.to_wire())))
+                c.execute(
+                    "INSERT INTO agents (map_id, agent_id, last_seq, last_stamp_s, observations) VALUES (?, ?, ?, ?, 1) "
+                    "ON CONFLICT (map_id, agent_id) DO UPDATE SET last_seq = excluded.last_seq, "
+                    "last_stamp_s = excluded.last_stamp_s, observations = observations + 1",
+                    (entry.map_id, obs.agent_id, seq, obs.stamp_s))
+                accepted.append((entry, seq))
+            for map_id in {entry.map_id for entry, _ in accepted}:
+                c.execute("UPDATE maps SET seq = ? WHERE id = ?", (next_seq[map_id] - 1, map_id))
+            c.execute("COMMIT")
+        except sqlite3.Error as error:
+            self._rollback()
+            failure = StoreError(f"could not log {len(batch)} observation(s) in {self.path}: {error}; "
+                                 "nothing was written")
+            for entry in batch:
+                if not entry.future.done():
+                    entry.future.set_exception(failure)
+            return
+        for entry, seq in accepted:
+            result = self._maps[entry.map_id].integrate(entry.observation, seq=seq)
+            entry.future.set_result(Ack(entry.map_id, seq, False, result.voxels_updated))
+        for entry, seq in duplicates:
+            entry.future.set_result(Ack(entry.map_id, seq, True))
+        for map_id in {entry.map_id for entry, _ in accepted}:
+            self._maybe_checkpoint(map_id)
+
+    def _rollback(self) -> None:
+        try:
+            self._connection.execute("ROLLBACK")
+        except sqlite3.Error:
+            pass  # no transaction was open
+
+    def _maybe_checkpoint(self, map_id: str) -> None:
+        semantic_map = self._maps[map_id]
+        due_by_count = semantic_map.seq - self._checkpoint_seq[map_id] >= self.checkpoint_every_observations
+        due_by_time = time.monotonic() - self._last_checkpoint_s[map_id] >= self.checkpoint_every_s
+        if due_by_count or due_by_time:
+            self._checkpoint(map_id)
+
+    def _checkpoint_all(self) -> None:
+        for map_id in list(self._maps):
+            self._checkpoint(map_id)
+
+    def _checkpoint(self, map_id: str) -> None:
+        """Changed blocks, the checkpoint seq and the log trim, in one transaction."""
+        semantic_map = self._map(map_id)
+        since = self._checkpoint_seq[map_id]
+        if semantic_map.seq == since:
+            self._last_checkpoint_s[map_id] = time.monotonic()
+            return
+        rows = [(map_id, *block, semantic_map.seq, count, payload) for block, payload, count in
+                encode_blocks(semantic_map.voxel_state(semantic_map.changed_blocks(since_seq=since)))]
+        c = self._connection
+        try:
+            c.execute("BEGIN IMMEDIATE")
+            c.executemany(
+                "INSERT OR REPLACE INTO blocks (map_id, bi, bj, bk, seq, voxels, payload) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                rows)
+            c.execute("UPDATE maps SET checkpoint_seq = ? WHERE id = ?", (semantic_map.seq, map_id))
+            c.execute("UPDATE observations SET payload = NULL WHERE map_id = ? AND seq <= ? AND payload IS NOT NULL",
+                      (map_id, semantic_map.seq))
+            c.execute("COMMIT")
+        except sqlite3.Error as error:
+            self._rollback()
+            raise StoreError(f"checkpoint of map {map_id!r} failed in {self.path}: {error}; the log still "
+                             "holds every observation") from None
+        self._checkpoint_seq[map_id] = semantic_map.seq
+        self._last_checkpoint_s[map_id] = time.monotonic()
+
+    def _create_map(self, map_id: str, settings: MapSettings) -> None:
+        if map_id in self._maps:
+            raise StoreError(f"map {map_id!r} exists already")
+        c = self._connection
+        try:
+            c.execute("BEGIN IMMEDIATE")
+            c.execute("INSERT INTO maps (id, voxel_size_m, rule, gamma, max_classes, seq, checkpoint_seq, created_s) "
+                      "VALUES (?, ?, ?, ?, ?, 0, 0, ?)",
+                      (map_id, settings.voxel_size_m, settings.rule, settings.gamma, settings.max_classes, time.time()))
+            c.execute("COMMIT")
+        except sqlite3.Error as error:
+            self._rollback()
+            raise StoreError(f"could not create map {map_id!r} in {self.path}: {error}") from None
+        self._maps[map_id] = SemanticMap(settings)
+        self._settings[map_id] = settings
+        self._checkpoint_seq[map_id] = 0
+        self._last_checkpoint_s[map_id] = time.monotonic()
+
+    def _delete_map(self, map_id: str) -> None:
+        self._map(map_id)
+        c = self._connection
+        try:
+            c.execute("BEGIN IMMEDIATE")
+            for table in ("blocks", "observations", "agents", "labels"):
+                c.execute(f"DELETE FROM {table} WHERE map_id = ?", (map_id,))
+            c.execute("DELETE FROM maps WHERE id = ?", (map_id,))
+            c.execute("COMMIT")
+        except sqlite3.Error as error:
+            self._rollback()
+            raise StoreError(f"could not delete map {map_id!r} in {self.path}: {error}") from None
+        del self._maps[map_id], self._settings[map_id], self._checkpoint_seq[map_id]
+        del self._last_checkpoint_s[map_id]
