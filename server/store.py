@@ -116,6 +116,7 @@ class Store:
         self._last_checkpoint_s: dict[str, float] = {}
         self._queue: queue.Queue = queue.Queue()
         self._closed = False
+        self.commits = 0  # ingest transactions committed (observations per commit shows group commit)
         self._migrate()
         self._connection = self._connect()
         self._load()
@@ -318,6 +319,7 @@ class Store:
             for map_id in {entry.map_id for entry, _ in accepted}:
                 c.execute("UPDATE maps SET seq = ? WHERE id = ?", (next_seq[map_id] - 1, map_id))
             c.execute("COMMIT")
+            self.commits += 1
         except sqlite3.Error as error:
             self._rollback()
             failure = StoreError(f"could not log {len(batch)} observation(s) in {self.path}: {error}; "

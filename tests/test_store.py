@@ -1,0 +1,198 @@
+"""The store: a real SQLite file, real child processes killed with SIGKILL, real restarts."""
+
+from __future__ import annotations
+
+import importlib.util
+import random
+import signal
+import sqlite3
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
+from tcsm.server.store import Store, StoreError
+
+CHILD = Path(__file__).with_name("store_child.py")
+_spec = importlib.util.spec_from_file_location("store_child", CHILD)
+store_child = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(store_child)
+
+
+@pytest.fixture
+def db_path(tmp_path) -> Path:
+    return tmp_path / "tcsm.db"
+
+
+@pytest.fixture
+def fresh_store(db_path):
+    store = Store(db_path)
+    store.create_map("home", store_child.SETTINGS)
+    yield store
+    store.close()
+
+
+def state_arrays(semantic_map: SemanticMap) -> dict:
+    state = semantic_map.voxel_state()
+    return {name: getattr(state, name) for name in ("index", "hits", "last_seq", "classes", "confidences")}
+
+
+def assert_same_state(a: dict, b: dict) -> None:
+    for name in a:
+        assert np.array_equal(a[name], b[name]), name
+
+
+def reference_map(count: int) -> SemanticMap:
+    """What the store's map must be after the first `count` observations of the child's stream."""
+    semantic_map = SemanticMap(store_child.SETTINGS)
+    for i in range(count):
+        semantic_map.integrate(reduce_frame(store_child.stream_frame(i), store_child.SETTINGS))
+    return semantic_map
+
+
+def test_checkpoint_then_a_fresh_process_loads_identical_voxels(fresh_store, db_path, tmp_path):
+    for i in range(30):
+        fresh_store.ingest("home", store_child.stream_frame(i))
+    fresh_store.checkpoint()
+    for i in range(30, 40):  # a log tail after the checkpoint, replayed at start-up
+        fresh_store.ingest("home", store_child.stream_frame(i))
+    expected = fresh_store.read("home", state_arrays)
+    dump = tmp_path / "loaded.npz"
+    code = ("import sys, numpy as np; from tcsm.server.store import Store; s = Store(sys.argv[1]); "
+            "st = s.read('home', lambda m: m.voxel_state()); "
+            "np.savez(sys.argv[2], seq=s.read('home', lambda m: m.seq), **{k: getattr(st, k) for k in "
+            "('index', 'hits', 'last_seq', 'classes', 'confidences')})")
+    subprocess.run([sys.executable, "-c", code, str(db_path), str(dump)], check=True, timeout=120)
+    loaded = dict(np.load(dump))
+    assert int(loaded.pop("seq")) == 40
+    assert_same_state(expected, loaded)
+    assert_same_state(expected, state_arrays(reference_map(40)))
+
+
+def test_a_retry_returns_the_original_seq_and_changes_nothing(fresh_store, db_path):
+    first = fresh_store.ingest("home", store_child.stream_frame(0))
+    fresh_store.ingest("home", store_child.stream_frame(1))
+    before = fresh_store.read("home", state_arrays)
+    retry = fresh_store.ingest("home", store_child.stream_frame(0))
+    assert (retry.seq, retry.duplicate, first.seq, first.duplicate) == (1, True, 1, False)
+    assert_same_state(before, fresh_store.read("home", state_arrays))
+    fresh_store.checkpoint()  # the payload is trimmed, the retry record stays
+    assert fresh_store.ingest("home", store_child.stream_frame(1)).seq == 2
+    fresh_store.close()
+    reopened = Store(db_path)
+    try:
+        again = reopened.ingest("home", store_child.stream_frame(0))
+        assert (again.seq, again.duplicate) == (1, True)
+        assert reopened.read("home", lambda m: m.seq) == 2
+    finally:
+        reopened.close()
+
+
+def test_observations_waiting_together_share_one_transaction(fresh_store):
+    frames = [store_child.stream_frame(i) for i in range(30)]
+    gate = threading.Event()
+    blocker = threading.Thread(target=fresh_store.read, args=("home", lambda m: gate.wait(10)))
+    blocker.start()  # holds the writer while 30 observations queue up behind it
+    time.sleep(0.2)
+    commits_before = fresh_store.commits
+    futures = [fresh_store.submit("home", f) for f in frames]
+    gate.set()
+    blocker.join()
+    acks = [f.result(timeout=60) for f in futures]
+    assert [a.seq for a in acks] == list(range(1, 31))
+    assert fresh_store.commits - commits_before == 1
+
+
+def test_bad_observations_fail_alone(fresh_store):
+    good = store_child.stream_frame(0)
+    far = store_child.stream_frame(1)
+    far.T_W_S[0, 3] = 1e6  # outside the map's range
+    with pytest.raises(KeyError, match="no map 'nowhere'"):
+        fresh_store.ingest("nowhere", good)
+    with pytest.raises(ValueError, match="range"):
+        fresh_store.ingest("home", far)
+    assert fresh_store.ingest("home", good).seq == 1
+
+
+def test_a_database_from_a_newer_tcsm_is_refused(db_path):
+    Store(db_path).close()
+    with sqlite3.connect(db_path) as connection:
+        connection.execute("INSERT INTO _sqlite_migrations (migration_set, name, applied_at) "
+                           "VALUES ('tcsm', 'm999_from_the_future', '2030-01-01')")
+    with pytest.raises(StoreError, match="newer tcsm.*m999_from_the_future"):
+        Store(db_path)
+
+
+def test_maps_are_created_listed_and_deleted(db_path):
+    with Store(db_path) as store:
+        store.create_map("b", MapSettings(voxel_size_m=0.1))
+        store.create_map("a")
+        with pytest.raises(StoreError, match="exists already"):
+            store.create_map("a")
+        store.ingest("b", store_child.stream_frame(0))
+        store.delete_map("b")
+        assert store.map_ids() == ["a"]
+    with Store(db_path) as store:
+        assert store.map_ids() == ["a"]
+        assert store.read("a", lambda m: m.settings) == MapSettings()
+
+
+def run_child(db_path: Path, count: int, kill_after_acks: int | None, rng: random.Random) -> list[tuple[int, int]]:
+    """Start the child; SIGKILL it after some acks (or a random moment); return (i, seq) acked."""
+    child = subprocess.Popen([sys.executable, str(CHILD), str(db_path), str(count)], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    acks = []
+    try:
+        assert child.stdout.readline().strip() == "ready"
+        for line in child.stdout:
+            if line.startswith("ack"):
+                _, i, seq, _ = line.split()
+                acks.append((int(i), int(seq)))
+                if kill_after_acks is not None and len(acks) >= kill_after_acks:
+                    time.sleep(rng.uniform(0, 0.01))  # land anywhere in the next commit
+                    break
+        if kill_after_acks is not None:
+            child.send_signal(signal.SIGKILL)
+        child.wait(timeout=60)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    assert kill_after_acks is not None or child.returncode == 0, child.stderr.read()
+    return acks
+
+
+def check_store_after_crashes(db_path: Path, acked: dict[int, int]) -> None:
+    with sqlite3.connect(db_path) as connection:
+        assert connection.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        logged = connection.execute(
+            "SELECT agent_seq, seq FROM observations WHERE map_id = 'crash' ORDER BY seq").fetchall()
+    # The log is a prefix of the stream, in order, holding every acknowledged observation.
+    assert [seq for _, seq in logged] == list(range(1, len(logged) + 1))
+    assert [i for i, _ in logged] == list(range(len(logged)))
+    for i, seq in acked.items():
+        assert seq == i + 1 and i < len(logged)
+    with Store(db_path) as store:
+        assert store.read("crash", lambda m: m.seq) == len(logged)
+        assert_same_state(state_arrays(reference_map(len(logged))), store.read("crash", state_arrays))
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_kill_9_at_random_moments_keeps_every_acknowledged_observation(db_path, seed):
+    # 2 x 11 = 22 SIGKILLs, each after a random number of acks and a random delay, so some land
+    # inside a commit and some inside a checkpoint (every 17 observations).
+    rng = random.Random(seed)
+    acked: dict[int, int] = {}
+    for _ in range(11):
+        for i, seq in run_child(db_path, 120, kill_after_acks=rng.randint(1, 30), rng=rng):
+            assert acked.setdefault(i, seq) == seq, "an observation changed seq across a restart"
+    check_store_after_crashes(db_path, acked)
+    for i, seq in run_child(db_path, 120, kill_after_acks=None, rng=rng):  # finishes the stream cleanly
+        assert acked.setdefault(i, seq) == seq
+    check_store_after_crashes(db_path, acked)
+    assert len(acked) == 120
