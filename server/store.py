@@ -10,7 +10,11 @@ thread, schema created and upgraded by sqlite-utils migrations. Tables:
   that stays, so a retry is recognised for ever; its payload (the msgpack wire form of its voxel
   observation: frames are reduced to theirs before logging, a tenth of the bytes, applied and
   replayed identically) is kept until a checkpoint has written its effect into `blocks`;
-- `agents`: per map and agent, the last seq, last stamp and number of observations.
+- `agents`: per map and agent, the last seq, last stamp and number of observations;
+- `objects`: the object inventory at the last checkpoint (`tcsm.server.objects`): per object its
+  class, centroid, bounding box, mean and max confidence, voxels, first and last seen seq and
+  the agents that saw it (a JSON list). `sqlite-utils query tcsm.db "select * from objects where
+  label = 'tv_monitor'"` answers "where is the TV?".
 
 Write path: `ingest` hands the observation to the writer thread, which takes every observation
 waiting (group commit), and in one transaction logs each under the map's next seq; after the
@@ -25,6 +29,8 @@ with the writes, so no reader sees a half-applied observation.
 from __future__ import annotations
 
 import dataclasses
+import json
+import logging
 import queue
 import sqlite3
 import threading
@@ -34,19 +40,22 @@ from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import sqlite_utils
 from sqlite_utils.migrations import Migrations
 
 from tcsm.schemas.codec import packb, unpackb
-from tcsm.schemas.frame import Frame, ObservationError
+from tcsm.schemas.frame import MAX_CLASS_ID, Frame, ObservationError
 from tcsm.schemas.voxels import VoxelObservation, observation_from_wire
 from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
+from tcsm.server.objects import MapObject, carry_over, find_objects
 from tcsm.server.serializer import concatenate, decode_block, encode_blocks
 
 DEFAULT_PATH = "tcsm.db"
 SYNCHRONOUS = ("FULL", "NORMAL")
 MAX_GROUP = 64  # observations per transaction at most
 MIGRATION_SET = "tcsm"
+log = logging.getLogger("tcsm.store")
 
 migrations = Migrations(MIGRATION_SET)
 
@@ -73,7 +82,21 @@ def m001_initial(db: sqlite_utils.Database) -> None:
     }, pk=("map_id", "agent_id"), foreign_keys=[("map_id", "maps", "id")])
 
 
-KNOWN_MIGRATIONS = ("m001_initial",)
+@migrations()
+def m002_objects(db: sqlite_utils.Database) -> None:
+    db["objects"].create({
+        "map_id": str, "object_id": int, "label_id": int, "label": str,
+        "x": float, "y": float, "z": float, "min_x": float, "min_y": float, "min_z": float,
+        "max_x": float, "max_y": float, "max_z": float, "mean_confidence": float, "max_confidence": float,
+        "voxels": int, "first_seen_seq": int, "last_seen_seq": int, "agents": str,
+    }, pk=("map_id", "object_id"), foreign_keys=[("map_id", "maps", "id")])
+    db["objects"].create_index(["map_id", "label"])
+
+
+KNOWN_MIGRATIONS = ("m001_initial", "m002_objects")
+OBJECT_COLUMNS = ("map_id", "object_id", "label_id", "label", "x", "y", "z", "min_x", "min_y", "min_z", "max_x",
+                  "max_y", "max_z", "mean_confidence", "max_confidence", "voxels", "first_seen_seq",
+                  "last_seen_seq", "agents")
 
 
 class StoreError(RuntimeError):
@@ -111,6 +134,8 @@ class Store:
         self.checkpoint_every_observations = checkpoint_every_observations
         self.checkpoint_every_s = checkpoint_every_s
         self._maps: dict[str, SemanticMap] = {}
+        self._labels: dict[str, dict[int, str]] = {}
+        self._objects: dict[str, list[MapObject]] = {}
         self._settings: dict[str, MapSettings] = {}  # read by callers' threads, written by the writer
         self._checkpoint_seq: dict[str, int] = {}
         self._last_checkpoint_s: dict[str, float] = {}
@@ -164,6 +189,9 @@ class Store:
                 semantic_map.integrate(observation_from_wire(unpackb(payload)), seq=seq)
             self._maps[map_id] = semantic_map
             self._settings[map_id] = semantic_map.settings
+            self._labels[map_id] = dict(c.execute("SELECT class_id, name FROM labels WHERE map_id = ?", (map_id,)))
+            self._objects[map_id] = [_object_from_row(row) for row in c.execute(
+                f"SELECT {', '.join(OBJECT_COLUMNS)} FROM objects WHERE map_id = ?", (map_id,))]
             self._checkpoint_seq[map_id] = checkpoint_seq
             self._last_checkpoint_s[map_id] = time.monotonic()
 
@@ -204,6 +232,25 @@ class Store:
         self._put(_Entry(map_id, observation, future))
         return future
 
+    def register_labels(self, map_id: str, names: list[str]) -> list[int]:
+        """Class ids of label names, registering new names (open vocabulary); kept in `labels`."""
+        return self._call(self._register_labels, map_id, list(names))
+
+    def labels(self, map_id: str) -> dict[int, str]:
+        """The map's registered labels, class id -> name."""
+        return self._call(lambda: dict(self._label_table(map_id)))
+
+    def objects(self, map_id: str, label: int | str | None = None) -> list[MapObject]:
+        """The object inventory of the last checkpoint, optionally of one class (id or name)."""
+        def select() -> list[MapObject]:
+            found = self._objects[self._map_id(map_id)]
+            if label is None:
+                return list(found)
+            names = self._labels[map_id]
+            wanted = label if isinstance(label, int) else next((i for i, n in names.items() if n == label), None)
+            return [o for o in found if o.label == wanted]
+        return self._call(select)
+
     def read(self, map_id: str, fn: Callable[[SemanticMap], Any]) -> Any:
         """Run fn(map) in the writer thread, after every write queued before it."""
         return self._call(lambda: fn(self._map(map_id)))
@@ -243,7 +290,11 @@ class Store:
         item = None
         while True:
             if item is None:
-                item = self._queue.get()
+                try:
+                    item = self._queue.get(timeout=min(1.0, self.checkpoint_every_s))
+                except queue.Empty:
+                    self._checkpoints_due()
+                    continue
             if item is None:
                 return
             if isinstance(item, tuple):
@@ -268,6 +319,41 @@ class Store:
             self._ingest(batch)
             if item is None and self._closed:
                 return
+
+    def _map_id(self, map_id: str) -> str:
+        self._map(map_id)
+        return map_id
+
+    def _label_table(self, map_id: str) -> dict[int, str]:
+        self._map(map_id)
+        return self._labels[map_id]
+
+    def _register_labels(self, map_id: str, names: list[str]) -> list[int]:
+        table = self._label_table(map_id)
+        for name in names:
+            if not isinstance(name, str) or not name.strip() or len(name) > 200:
+                raise ValueError(f"a label name must be a non-empty string of at most 200 characters, got {name!r}")
+        by_name = {n: i for i, n in table.items()}
+        new = [n for n in dict.fromkeys(names) if n not in by_name]
+        if new:
+            # After every id in use, named or not, so a name never takes an id frames already use.
+            used = set(table) | set(self._maps[map_id].counts().per_class)
+            next_id = max(used, default=-1) + 1
+            if next_id + len(new) > MAX_CLASS_ID + 1:
+                raise ValueError(f"map {map_id!r} has no class ids left for {len(new)} new label(s)")
+            rows = [(map_id, next_id + k, name) for k, name in enumerate(new)]
+            c = self._connection
+            try:
+                c.execute("BEGIN IMMEDIATE")
+                c.executemany("INSERT INTO labels (map_id, class_id, name) VALUES (?, ?, ?)", rows)
+                c.execute("COMMIT")
+            except sqlite3.Error as error:
+                self._rollback()
+                raise StoreError(f"could not register labels in {self.path}: {error}") from None
+            for _, class_id, name in rows:
+                table[class_id] = name
+                by_name[name] = class_id
+        return [by_name[n] for n in names]
 
     def _map(self, map_id: str) -> SemanticMap:
         try:
@@ -349,6 +435,16 @@ class Store:
         if due_by_count or due_by_time:
             self._checkpoint(map_id)
 
+    def _checkpoints_due(self) -> None:
+        """Checkpoint the maps whose last checkpoint is older than checkpoint_every_s (when idle)."""
+        for map_id, semantic_map in list(self._maps.items()):
+            if (semantic_map.seq > self._checkpoint_seq[map_id]
+                    and time.monotonic() - self._last_checkpoint_s[map_id] >= self.checkpoint_every_s):
+                try:
+                    self._checkpoint(map_id)
+                except StoreError as error:  # the log still holds everything; the next one retries
+                    log.warning("%s", error)
+
     def _checkpoint_all(self) -> None:
         for map_id in list(self._maps):
             self._checkpoint(map_id)
@@ -362,12 +458,16 @@ class Store:
             return
         rows = [(map_id, *block, semantic_map.seq, count, payload) for block, payload, count in
                 encode_blocks(semantic_map.voxel_state(semantic_map.changed_blocks(since_seq=since)))]
+        objects = self._inventory(map_id)
         c = self._connection
         try:
             c.execute("BEGIN IMMEDIATE")
             c.executemany(
                 "INSERT OR REPLACE INTO blocks (map_id, bi, bj, bk, seq, voxels, payload) VALUES (?, ?, ?, ?, ?, ?, ?)",
                 rows)
+            c.execute("DELETE FROM objects WHERE map_id = ?", (map_id,))
+            c.executemany(f"INSERT INTO objects ({', '.join(OBJECT_COLUMNS)}) VALUES ({', '.join('?' * len(OBJECT_COLUMNS))})",
+                          [self._object_row(map_id, o) for o in objects])
             c.execute("UPDATE maps SET checkpoint_seq = ? WHERE id = ?", (semantic_map.seq, map_id))
             c.execute("UPDATE observations SET payload = NULL WHERE map_id = ? AND seq <= ? AND payload IS NOT NULL",
                       (map_id, semantic_map.seq))
@@ -378,6 +478,31 @@ class Store:
                              "holds every observation") from None
         self._checkpoint_seq[map_id] = semantic_map.seq
         self._last_checkpoint_s[map_id] = time.monotonic()
+        self._objects[map_id] = objects
+
+    def _inventory(self, map_id: str) -> list[MapObject]:
+        """This checkpoint's objects: ids, first-seen seqs and agents carried over from the last."""
+        semantic_map = self._maps[map_id]
+        objects = find_objects(semantic_map)
+        previous = self._objects[map_id]
+        next_id = max((o.object_id for o in previous), default=0) + 1
+        carry_over(objects, previous, semantic_map.settings.voxel_size_m, next_id)
+        # The agents of the observations that last saw each object's voxels.
+        seqs = sorted({int(s) for o in objects for s in o.voxel_seqs})
+        agent_of: dict[int, str] = {}
+        for start in range(0, len(seqs), 500):
+            chunk = seqs[start:start + 500]
+            agent_of.update(self._connection.execute(
+                f"SELECT seq, agent_id FROM observations WHERE map_id = ? AND seq IN ({', '.join('?' * len(chunk))})",
+                (map_id, *chunk)))
+        for o in objects:
+            o.agents = sorted(set(o.agents) | {agent_of[int(s)] for s in o.voxel_seqs if int(s) in agent_of})
+        return objects
+
+    def _object_row(self, map_id: str, o: MapObject) -> tuple:
+        return (map_id, o.object_id, o.label, self._labels[map_id].get(o.label), *o.centroid_W.tolist(),
+                *o.bbox_min_W.tolist(), *o.bbox_max_W.tolist(), o.mean_confidence, o.max_confidence, o.voxels,
+                o.first_seen_seq, o.last_seen_seq, json.dumps(o.agents))
 
     def _create_map(self, map_id: str, settings: MapSettings) -> None:
         if map_id in self._maps:
@@ -394,6 +519,8 @@ class Store:
             raise StoreError(f"could not create map {map_id!r} in {self.path}: {error}") from None
         self._maps[map_id] = SemanticMap(settings)
         self._settings[map_id] = settings
+        self._labels[map_id] = {}
+        self._objects[map_id] = []
         self._checkpoint_seq[map_id] = 0
         self._last_checkpoint_s[map_id] = time.monotonic()
 
@@ -402,12 +529,22 @@ class Store:
         c = self._connection
         try:
             c.execute("BEGIN IMMEDIATE")
-            for table in ("blocks", "observations", "agents", "labels"):
+            for table in ("blocks", "observations", "agents", "labels", "objects"):
                 c.execute(f"DELETE FROM {table} WHERE map_id = ?", (map_id,))
             c.execute("DELETE FROM maps WHERE id = ?", (map_id,))
             c.execute("COMMIT")
         except sqlite3.Error as error:
             self._rollback()
             raise StoreError(f"could not delete map {map_id!r} in {self.path}: {error}") from None
-        del self._maps[map_id], self._settings[map_id], self._checkpoint_seq[map_id]
+        del self._maps[map_id], self._settings[map_id], self._checkpoint_seq[map_id], self._labels[map_id]
+        del self._objects[map_id]
         del self._last_checkpoint_s[map_id]
+
+
+def _object_from_row(row) -> MapObject:
+    (_, object_id, label_id, _, x, y, z, min_x, min_y, min_z, max_x, max_y, max_z, mean_c, max_c, voxels,
+     first_seen, last_seen, agents) = row
+    return MapObject(label=label_id, centroid_W=np.array([x, y, z]), bbox_min_W=np.array([min_x, min_y, min_z]),
+                     bbox_max_W=np.array([max_x, max_y, max_z]), mean_confidence=mean_c, max_confidence=max_c,
+                     voxels=voxels, first_seen_seq=first_seen, last_seen_seq=last_seen,
+                     voxel_seqs=np.zeros(0, np.uint32), agents=json.loads(agents), object_id=object_id)

@@ -1,0 +1,109 @@
+"""The object inventory: connected components of each class in a map.
+
+An object is a 26-connected set of voxels whose label (argmax class) is the same and whose
+confidence in it is at least `min_confidence`. The store keeps the inventory in its `objects`
+table at every checkpoint, which is where a person asks "where is the TV?".
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from tcsm.schemas.voxels import pack_keys
+from tcsm.server.map import SemanticMap
+
+DEFAULT_MIN_CONFIDENCE = 0.3
+DEFAULT_MIN_VOXELS = 3
+# Half of the 26 neighbour offsets: each pair of neighbours is found once.
+_FORWARD_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
+                             if (i, j, k) > (0, 0, 0)], dtype=np.int32)
+
+
+@dataclass
+class MapObject:
+    """One object: a class, where it is, how sure the map is, when and by whom it was seen."""
+
+    label: int
+    centroid_W: np.ndarray  # (3,) float64
+    bbox_min_W: np.ndarray  # (3,) float64, voxel corners
+    bbox_max_W: np.ndarray
+    mean_confidence: float
+    max_confidence: float
+    voxels: int
+    first_seen_seq: int
+    last_seen_seq: int
+    voxel_seqs: np.ndarray = field(repr=False)  # the distinct last seqs of its voxels
+    agents: list[str] = field(default_factory=list)
+    object_id: int | None = None
+
+    def overlaps(self, other: MapObject, margin_m: float) -> bool:
+        return bool(np.all(self.bbox_min_W <= other.bbox_max_W + margin_m)
+                    and np.all(other.bbox_min_W <= self.bbox_max_W + margin_m))
+
+
+def find_objects(semantic_map: SemanticMap, *, min_confidence: float = DEFAULT_MIN_CONFIDENCE,
+                 min_voxels: int = DEFAULT_MIN_VOXELS) -> list[MapObject]:
+    """The objects of a map, largest first within each class, classes in id order."""
+    cloud = semantic_map.voxels(min_confidence=min_confidence)
+    voxel_size_m = semantic_map.settings.voxel_size_m
+    objects: list[MapObject] = []
+    for label in np.unique(cloud.label).tolist():
+        if label == 65535:
+            continue
+        members = np.flatnonzero(cloud.label == label)
+        index = cloud.index[members]
+        keys = pack_keys(index)
+        order = np.argsort(keys)
+        sorted_keys = keys[order]
+        rows, cols = [], []
+        for offset in _FORWARD_OFFSETS:
+            neighbour = pack_keys(index + offset)
+            at = np.minimum(np.searchsorted(sorted_keys, neighbour), len(sorted_keys) - 1)
+            hit = sorted_keys[at] == neighbour
+            rows.append(np.flatnonzero(hit))
+            cols.append(order[at[hit]])
+        rows_, cols_ = np.concatenate(rows), np.concatenate(cols)
+        graph = coo_matrix((np.ones(len(rows_), np.int8), (rows_, cols_)), shape=(len(members), len(members)))
+        count, component = connected_components(graph, directed=False)
+        sizes = np.bincount(component, minlength=count)
+        centers = cloud.centers_W[members]
+        confidence = cloud.confidence[members].astype(np.float64)
+        seqs = cloud.last_seq[members]
+        for c in np.argsort(-sizes, kind="stable"):
+            if sizes[c] < min_voxels:
+                break
+            mine = component == c
+            objects.append(MapObject(
+                label=int(label), centroid_W=centers[mine].mean(axis=0),
+                bbox_min_W=centers[mine].min(axis=0) - voxel_size_m / 2,
+                bbox_max_W=centers[mine].max(axis=0) + voxel_size_m / 2,
+                mean_confidence=float(confidence[mine].mean()), max_confidence=float(confidence[mine].max()),
+                voxels=int(sizes[c]), first_seen_seq=int(seqs[mine].min()), last_seen_seq=int(seqs[mine].max()),
+                voxel_seqs=np.unique(seqs[mine]),
+            ))
+    return objects
+
+
+def carry_over(current: list[MapObject], previous: list[MapObject], margin_m: float, next_id: int) -> int:
+    """Give each current object the id, first-seen seq and agents of the previous objects of its
+    class that it overlaps (objects persist across checkpoints); new ones get new ids.
+    Returns the next free id."""
+    by_label: dict[int, list[MapObject]] = {}
+    for old in previous:
+        by_label.setdefault(old.label, []).append(old)
+    for obj in current:
+        matches = [old for old in by_label.get(obj.label, []) if obj.overlaps(old, margin_m)]
+        if matches:
+            oldest = min(matches, key=lambda o: (o.first_seen_seq, o.object_id))
+            obj.object_id = oldest.object_id
+            obj.first_seen_seq = min(obj.first_seen_seq, *(o.first_seen_seq for o in matches))
+            obj.agents = sorted(set(obj.agents).union(*(o.agents for o in matches)))
+            by_label[obj.label] = [o for o in by_label[obj.label] if o is not oldest]
+        else:
+            obj.object_id = next_id
+            next_id += 1
+    return next_id
