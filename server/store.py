@@ -175,18 +175,8 @@ class Store:
     def _load(self) -> None:
         """Every map: its blocks, then the log after its checkpoint, in seq order."""
         c = self._connection
-        for map_id, voxel_size_m, rule, gamma, max_classes, checkpoint_seq in c.execute(
-                "SELECT id, voxel_size_m, rule, gamma, max_classes, checkpoint_seq FROM maps ORDER BY id"):
-            semantic_map = SemanticMap(MapSettings(voxel_size_m=voxel_size_m, rule=rule, gamma=gamma,
-                                                   max_classes=max_classes))
-            states = [decode_block((bi, bj, bk), payload, max_classes) for bi, bj, bk, payload in c.execute(
-                "SELECT bi, bj, bk, payload FROM blocks WHERE map_id = ?", (map_id,))]
-            semantic_map.load_voxel_state(concatenate(states, max_classes))
-            semantic_map.seq = checkpoint_seq
-            for seq, payload in c.execute(
-                    "SELECT seq, payload FROM observations WHERE map_id = ? AND seq > ? ORDER BY seq",
-                    (map_id, checkpoint_seq)):
-                semantic_map.integrate(observation_from_wire(unpackb(payload)), seq=seq)
+        for map_id in [row[0] for row in c.execute("SELECT id FROM maps ORDER BY id")]:
+            semantic_map, checkpoint_seq = read_map(c, map_id)
             self._maps[map_id] = semantic_map
             self._settings[map_id] = semantic_map.settings
             self._labels[map_id] = dict(c.execute("SELECT class_id, name FROM labels WHERE map_id = ?", (map_id,)))
@@ -548,3 +538,23 @@ def _object_from_row(row) -> MapObject:
                      bbox_max_W=np.array([max_x, max_y, max_z]), mean_confidence=mean_c, max_confidence=max_c,
                      voxels=voxels, first_seen_seq=first_seen, last_seen_seq=last_seen,
                      voxel_seqs=np.zeros(0, np.uint32), agents=json.loads(agents), object_id=object_id)
+
+
+def read_map(connection: sqlite3.Connection, map_id: str) -> tuple[SemanticMap, int]:
+    """A map as the database holds it: its blocks, then its log after the checkpoint replayed in
+    seq order; and its checkpoint seq. Reads only, so it works beside a running store (WAL)."""
+    row = connection.execute(
+        "SELECT voxel_size_m, rule, gamma, max_classes, checkpoint_seq FROM maps WHERE id = ?", (map_id,)).fetchone()
+    if row is None:
+        maps = [r[0] for r in connection.execute("SELECT id FROM maps ORDER BY id")]
+        raise KeyError(f"no map {map_id!r}; maps: {', '.join(maps) or 'none'}")
+    voxel_size_m, rule, gamma, max_classes, checkpoint_seq = row
+    semantic_map = SemanticMap(MapSettings(voxel_size_m=voxel_size_m, rule=rule, gamma=gamma, max_classes=max_classes))
+    states = [decode_block((bi, bj, bk), payload, max_classes) for bi, bj, bk, payload in connection.execute(
+        "SELECT bi, bj, bk, payload FROM blocks WHERE map_id = ?", (map_id,))]
+    semantic_map.load_voxel_state(concatenate(states, max_classes))
+    semantic_map.seq = checkpoint_seq
+    for seq, payload in connection.execute(
+            "SELECT seq, payload FROM observations WHERE map_id = ? AND seq > ? ORDER BY seq", (map_id, checkpoint_seq)):
+        semantic_map.integrate(observation_from_wire(unpackb(payload)), seq=seq)
+    return semantic_map, checkpoint_seq

@@ -51,3 +51,14 @@ def main(path: str, count: int) -> None:
 
 if __name__ == "__main__":
     main(sys.argv[1], int(sys.argv[2]))
+
+
+def reference_map(count: int):
+    """What a store's map must be after the first `count` observations of the stream: the stream
+    reduced to voxel observations (as the store logs them) applied in order."""
+    from tcsm.server.map import SemanticMap, reduce_frame
+
+    semantic_map = SemanticMap(SETTINGS)
+    for i in range(count):
+        semantic_map.integrate(reduce_frame(stream_frame(i), SETTINGS))
+    return semantic_map

@@ -140,13 +140,26 @@ def test_the_console_script_dispatches_to_subcommands():
     assert unknown.returncode == 2 and "invalid choice" in unknown.stderr
 
 
-def test_readme_settings_table_matches_the_map_settings():
+def settings_rows(title: str) -> dict[str, str]:
+    section = readme_section("Settings")
+    match = re.search(rf"^### {re.escape(title)}\n(.*?)(?=^### |\Z)", section, re.M | re.S)
+    assert match, f"README's Settings section has no '### {title}'"
+    return dict(re.findall(r"^\| `([a-z_]+)` \| `([^`]*)` \|", match.group(1), re.M))
+
+
+def test_readme_settings_tables_match_the_code():
     import dataclasses
+    import inspect
 
     from tcsm.server.map import MapSettings
+    from tcsm.server.store import Store
 
-    rows = dict(re.findall(r"^\| `([a-z_]+)` \| `([^`]*)` \|", readme_section("Settings"), re.M))
-    fields = {f.name: f.default for f in dataclasses.fields(MapSettings)}
-    assert set(rows) == set(fields), "README's Settings table and MapSettings disagree"
-    for name, default in fields.items():
-        assert rows[name] == str(default), f"README says {name} defaults to {rows[name]}, code says {default}"
+    documented = {
+        "Map settings": {f.name: f.default for f in dataclasses.fields(MapSettings)},
+        "Store settings": {name: p.default for name, p in inspect.signature(Store).parameters.items()},
+    }
+    for title, fields in documented.items():
+        rows = settings_rows(title)
+        assert set(rows) == set(fields), f"README's {title} table and the code disagree"
+        for name, default in fields.items():
+            assert rows[name] == str(default), f"README says {name} defaults to {rows[name]}, code says {default}"

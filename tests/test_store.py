@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import random
 import signal
 import sqlite3
@@ -14,14 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import store_child
 
-from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
+from tcsm.server.map import MapSettings, SemanticMap
 from tcsm.server.store import Store, StoreError
 
 CHILD = Path(__file__).with_name("store_child.py")
-_spec = importlib.util.spec_from_file_location("store_child", CHILD)
-store_child = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(store_child)
 
 
 @pytest.fixture
@@ -47,14 +44,6 @@ def assert_same_state(a: dict, b: dict) -> None:
         assert np.array_equal(a[name], b[name]), name
 
 
-def reference_map(count: int) -> SemanticMap:
-    """What the store's map must be after the first `count` observations of the child's stream."""
-    semantic_map = SemanticMap(store_child.SETTINGS)
-    for i in range(count):
-        semantic_map.integrate(reduce_frame(store_child.stream_frame(i), store_child.SETTINGS))
-    return semantic_map
-
-
 def test_checkpoint_then_a_fresh_process_loads_identical_voxels(fresh_store, db_path, tmp_path):
     for i in range(30):
         fresh_store.ingest("home", store_child.stream_frame(i))
@@ -71,7 +60,7 @@ def test_checkpoint_then_a_fresh_process_loads_identical_voxels(fresh_store, db_
     loaded = dict(np.load(dump))
     assert int(loaded.pop("seq")) == 40
     assert_same_state(expected, loaded)
-    assert_same_state(expected, state_arrays(reference_map(40)))
+    assert_same_state(expected, state_arrays(store_child.reference_map(40)))
 
 
 def test_a_retry_returns_the_original_seq_and_changes_nothing(fresh_store, db_path):
@@ -179,7 +168,7 @@ def check_store_after_crashes(db_path: Path, acked: dict[int, int]) -> None:
         assert seq == i + 1 and i < len(logged)
     with Store(db_path) as store:
         assert store.read("crash", lambda m: m.seq) == len(logged)
-        assert_same_state(state_arrays(reference_map(len(logged))), store.read("crash", state_arrays))
+        assert_same_state(state_arrays(store_child.reference_map(len(logged))), store.read("crash", state_arrays))
 
 
 @pytest.mark.parametrize("seed", [1, 2])

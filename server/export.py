@@ -1,0 +1,175 @@
+"""`tcsm export` and `tcsm import`: a map out of the store as a PLY point cloud or a SQLite file,
+and a SQLite export back into a store.
+
+Both read the database with their own connection, so they work while a server writes it (WAL):
+the PLY holds the map as the database holds it (blocks plus replayed log), the SQLite export is a
+consistent snapshot taken through SQLite's backup API.
+"""
+
+from __future__ import annotations
+
+import argparse
+import colorsys
+import sqlite3
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from tcsm.server.map import SemanticMap
+from tcsm.server.store import DEFAULT_PATH, Store, StoreError, read_map
+
+FORMATS = ("ply", "sqlite")
+PER_MAP_TABLES = ("labels", "blocks", "observations", "agents", "objects")
+PLY_DTYPE = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("label", "<u2"), ("confidence", "<f4"),
+                      ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+
+
+def class_colours(labels: np.ndarray) -> np.ndarray:
+    """A stable colour (N, 3) uint8 per class id: hues spaced by the golden ratio."""
+    classes, inverse = np.unique(labels, return_inverse=True)
+    hues = (classes.astype(np.float64) * 0.618033988749895) % 1.0
+    rgb = np.array([colorsys.hsv_to_rgb(h, 0.65, 0.95) for h in hues.tolist()], dtype=np.float64).reshape(-1, 3)
+    return np.round(rgb * 255).astype(np.uint8)[inverse.reshape(-1)]
+
+
+def write_ply(semantic_map: SemanticMap, path: Path) -> int:
+    """Every voxel centre with its label, confidence and class colour, as binary PLY; the count."""
+    cloud = semantic_map.voxels()
+    vertices = np.empty(len(cloud), PLY_DTYPE)
+    for axis, name in enumerate("xyz"):
+        vertices[name] = cloud.centers_W[:, axis]
+    vertices["label"] = cloud.label
+    vertices["confidence"] = cloud.confidence
+    colours = class_colours(cloud.label)
+    for axis, name in enumerate(("red", "green", "blue")):
+        vertices[name] = colours[:, axis]
+    header = (
+        "ply\nformat binary_little_endian 1.0\n"
+        f"comment tcsm map, voxel_size_m {semantic_map.settings.voxel_size_m}, seq {semantic_map.seq}\n"
+        "comment label 65535 = geometry without a class\n"
+        f"element vertex {len(vertices)}\n"
+        "property double x\nproperty double y\nproperty double z\nproperty ushort label\nproperty float confidence\n"
+        "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
+    )
+    with open(path, "wb") as out:
+        out.write(header.encode("ascii"))
+        out.write(vertices.tobytes())
+    return len(vertices)
+
+
+def export_sqlite(db_path: Path, map_id: str | None, out_path: Path) -> None:
+    """A consistent snapshot of the database (through the backup API), reduced to one map if asked."""
+    if out_path.exists():
+        raise FileExistsError(f"{out_path} exists; choose another file or remove it")
+    source = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+    target = sqlite3.connect(out_path)
+    try:
+        source.backup(target)
+        if map_id is not None:
+            if target.execute("SELECT 1 FROM maps WHERE id = ?", (map_id,)).fetchone() is None:
+                raise KeyError(f"no map {map_id!r} in {db_path}")
+            with target:
+                for table in PER_MAP_TABLES:
+                    target.execute(f"DELETE FROM {table} WHERE map_id != ?", (map_id,))
+                target.execute("DELETE FROM maps WHERE id != ?", (map_id,))
+            target.execute("VACUUM")
+    except BaseException:
+        target.close()
+        out_path.unlink(missing_ok=True)
+        raise
+    finally:
+        source.close()
+    target.close()
+
+
+def import_sqlite(db_path: Path, source_path: Path, map_id: str | None, as_id: str | None) -> list[str]:
+    """Copy maps (all, or one, optionally renamed) of an exported file into a database. Run it on
+    a database that no server has open: a running server would not see the imported maps."""
+    Store(db_path).close()  # creates or upgrades the schema, refuses a newer one
+    Store(source_path).close()
+    connection = sqlite3.connect(db_path)
+    try:
+        connection.execute("ATTACH DATABASE ? AS source", (f"file:{source_path}?mode=ro",))
+        ids = [r[0] for r in connection.execute("SELECT id FROM source.maps ORDER BY id")]
+        if map_id is not None:
+            if map_id not in ids:
+                raise KeyError(f"no map {map_id!r} in {source_path}; maps: {', '.join(ids) or 'none'}")
+            ids = [map_id]
+        if as_id is not None and len(ids) != 1:
+            raise ValueError("--as renames one map: give --map too")
+        imported = []
+        with connection:
+            for source_id in ids:
+                new_id = as_id or source_id
+                if connection.execute("SELECT 1 FROM main.maps WHERE id = ?", (new_id,)).fetchone():
+                    raise StoreError(f"map {new_id!r} exists in {db_path}; import it --as another id")
+                for table in ("maps", *PER_MAP_TABLES):
+                    key = "id" if table == "maps" else "map_id"
+                    columns = [r[1] for r in connection.execute(f"PRAGMA main.table_info({table})")]
+                    select = ", ".join("?" if c == key else c for c in columns)
+                    connection.execute(f"INSERT INTO main.{table} ({', '.join(columns)}) SELECT {select} "
+                                       f"FROM source.{table} WHERE {key} = ?", (new_id, source_id))
+                imported.append(new_id)
+        return imported
+    finally:
+        connection.close()
+
+
+def run_export(args: argparse.Namespace) -> int:
+    db_path, out_path = Path(args.db), Path(args.output)
+    if not db_path.exists():
+        print(f"tcsm export: no database {db_path}", file=sys.stderr)
+        return 1
+    try:
+        if args.format == "ply":
+            connection = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+            try:
+                semantic_map, _ = read_map(connection, args.map)
+            finally:
+                connection.close()
+            count = write_ply(semantic_map, out_path)
+            print(f"{count} voxels of map {args.map!r} (seq {semantic_map.seq}) written to {out_path}", file=sys.stderr)
+        else:
+            export_sqlite(db_path, args.map, out_path)
+            print(f"snapshot of {'map ' + repr(args.map) if args.map else 'every map'} written to {out_path}",
+                  file=sys.stderr)
+    except (KeyError, FileExistsError, StoreError, sqlite3.Error) as error:
+        print(f"tcsm export: {error.args[0] if isinstance(error, KeyError) else error}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def run_import(args: argparse.Namespace) -> int:
+    source = Path(args.file)
+    if not source.exists():
+        print(f"tcsm import: no file {source}", file=sys.stderr)
+        return 1
+    try:
+        imported = import_sqlite(Path(args.db), source, args.map, args.as_id)
+    except (KeyError, ValueError, StoreError, sqlite3.Error) as error:
+        print(f"tcsm import: {error.args[0] if isinstance(error, KeyError) else error}", file=sys.stderr)
+        return 1
+    print(f"imported map(s) {', '.join(imported)} into {args.db}", file=sys.stderr)
+    return 0
+
+
+def register_export(subparsers) -> None:
+    parser = subparsers.add_parser("export", help="write a map as a PLY point cloud or a SQLite snapshot",
+                                   description=__doc__.split("\n\n")[0])
+    parser.add_argument("--db", default=DEFAULT_PATH, help=f"the database (default {DEFAULT_PATH})")
+    parser.add_argument("--map", help="the map to export (required for ply; sqlite exports every map without it)")
+    parser.add_argument("--format", choices=FORMATS, default="ply", help="ply (default) or sqlite")
+    parser.add_argument("-o", "--output", required=True, help="the file to write")
+    parser.set_defaults(func=lambda args: run_export(args) if args.map or args.format == "sqlite"
+                        else parser.error("--map is required for --format ply"))
+
+
+def register_import(subparsers) -> None:
+    parser = subparsers.add_parser("import", help="copy maps from a `tcsm export --format sqlite` file into a database",
+                                   description=import_sqlite.__doc__)
+    parser.add_argument("file", help="the exported SQLite file")
+    parser.add_argument("--db", default=DEFAULT_PATH, help=f"the database to import into (default {DEFAULT_PATH})")
+    parser.add_argument("--map", help="import only this map")
+    parser.add_argument("--as", dest="as_id", help="import the map under this id")
+    parser.set_defaults(func=run_import)

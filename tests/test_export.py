@@ -1,0 +1,110 @@
+"""`tcsm export` / `tcsm import`: PLY read back by trimesh, consistent snapshots while writing."""
+
+from __future__ import annotations
+
+import sqlite3
+import subprocess
+import threading
+from pathlib import Path
+
+import numpy as np
+import pytest
+import store_child
+import trimesh
+
+from tcsm.server.store import Store
+
+CHILD = Path(__file__).with_name("store_child.py")
+
+
+@pytest.fixture
+def filled_db(tmp_path) -> Path:
+    path = tmp_path / "tcsm.db"
+    with Store(path) as store:
+        store.create_map("home", store_child.SETTINGS)
+        store.create_map("lab", store_child.SETTINGS)
+        for i in range(12):
+            store.ingest("home", store_child.stream_frame(i))
+        store.ingest("lab", store_child.stream_frame(50))
+        store.checkpoint("home")
+        store.ingest("home", store_child.stream_frame(12))  # one in the log only
+    return path
+
+
+def tcsm(*args) -> subprocess.CompletedProcess:
+    return subprocess.run(["tcsm", *map(str, args)], capture_output=True, text=True, timeout=120, check=False)
+
+
+def map_state(path: Path, map_id: str):
+    with Store(path) as store:
+        return store.read(map_id, lambda m: (m.seq, m.voxels()))
+
+
+def test_ply_export_is_read_back_by_trimesh_with_the_same_points_and_labels(filled_db, tmp_path):
+    out = tmp_path / "home.ply"
+    result = tcsm("export", "--db", filled_db, "--map", "home", "--format", "ply", "-o", out)
+    assert result.returncode == 0, result.stderr
+    seq, cloud = map_state(filled_db, "home")
+    assert seq == 13 and f"{len(cloud)} voxels of map 'home' (seq 13)" in result.stderr
+    points = trimesh.load(out)
+    assert isinstance(points, trimesh.PointCloud)
+    assert np.array_equal(points.vertices, cloud.centers_W)
+    vertex = points.metadata["_ply_raw"]["vertex"]["data"]
+    assert np.array_equal(vertex["label"], cloud.label) and np.array_equal(vertex["confidence"], cloud.confidence)
+    same_label = vertex["label"] == vertex["label"][0]
+    colours = np.stack([vertex["red"], vertex["green"], vertex["blue"]], 1)
+    assert (colours[same_label] == colours[0]).all() and len(np.unique(colours, axis=0)) > 1
+
+
+def test_sqlite_export_of_one_map_imports_back_under_another_id(filled_db, tmp_path):
+    snapshot = tmp_path / "home-export.db"
+    assert tcsm("export", "--db", filled_db, "--map", "home", "--format", "sqlite", "-o", snapshot).returncode == 0
+    with sqlite3.connect(snapshot) as connection:
+        assert [r[0] for r in connection.execute("SELECT id FROM maps")] == ["home"]
+    target = tmp_path / "other.db"
+    result = tcsm("import", snapshot, "--db", target, "--map", "home", "--as", "house")
+    assert result.returncode == 0, result.stderr
+    seq, cloud = map_state(filled_db, "home")
+    seq2, cloud2 = map_state(target, "house")
+    assert seq == seq2 and np.array_equal(cloud.index, cloud2.index) and np.array_equal(cloud.confidence, cloud2.confidence)
+    again = tcsm("import", snapshot, "--db", target, "--map", "home", "--as", "house")
+    assert again.returncode == 1 and "map 'house' exists" in again.stderr
+
+
+def test_snapshot_taken_while_the_store_writes_is_a_consistent_prefix(tmp_path):
+    path = tmp_path / "tcsm.db"
+    store = Store(path, checkpoint_every_observations=7)
+    store.create_map("crash", store_child.SETTINGS)
+    done = threading.Event()
+
+    def write():
+        for i in range(60):
+            store.ingest("crash", store_child.stream_frame(i))
+        done.set()
+
+    writer = threading.Thread(target=write)
+    writer.start()
+    snapshots = []
+    while not done.is_set() and len(snapshots) < 5:
+        out = tmp_path / f"snap{len(snapshots)}.db"
+        assert tcsm("export", "--db", path, "--format", "sqlite", "-o", out).returncode == 0
+        snapshots.append(out)
+    writer.join()
+    store.close()
+    assert snapshots
+    for out in snapshots:
+        with sqlite3.connect(out) as connection:
+            assert connection.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+        with Store(out) as copy:
+            seq, state = copy.read("crash", lambda m: (m.seq, m.voxel_state()))
+        ref_state = store_child.reference_map(seq).voxel_state()
+        assert np.array_equal(state.index, ref_state.index) and np.array_equal(state.confidences, ref_state.confidences)
+
+
+def test_export_says_what_is_wrong(filled_db, tmp_path):
+    missing = tcsm("export", "--db", filled_db, "--map", "nowhere", "-o", tmp_path / "x.ply")
+    assert missing.returncode == 1 and "no map 'nowhere'; maps: home, lab" in missing.stderr
+    no_map = tcsm("export", "--db", filled_db, "-o", tmp_path / "x.ply")
+    assert no_map.returncode == 2 and "--map is required" in no_map.stderr
+    no_db = tcsm("export", "--db", tmp_path / "none.db", "--map", "home", "-o", tmp_path / "x.ply")
+    assert no_db.returncode == 1 and "no database" in no_db.stderr
