@@ -22,7 +22,7 @@ import numpy as np
 
 from tcsm.schemas.frame import Frame
 from tcsm.schemas.voxels import VoxelObservation
-from tcsm.server.map import SemanticMap
+from tcsm.server.map import MapSettings, SemanticMap
 from tcsm.server.reference import ReferenceMap
 from tcsm.server.serializer import concatenate, decode_block, encode_blocks
 
@@ -219,6 +219,61 @@ def bench_flatness(scene, built: SemanticMap, *, small_voxels: int, large_voxels
     }
 
 
+def bench_store(scene, voxel_size_m: float, directory: Path, *, max_frames: int, submitters: int = 4,
+                progress: bool) -> dict:
+    """The same stream through the store: durable frames per second (synchronous=FULL, acks after
+    the commit, `submitters` threads sending at once), the file's bytes per voxel after the
+    closing checkpoint and a VACUUM, and the time to open the file again (load + replay)."""
+    import sqlite3
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tqdm import tqdm
+
+    from tcsm.server.bench_scene import BENCH_INTRINSICS, frame_stream
+    from tcsm.server.store import Store
+
+    target = target_voxels(voxel_size_m)
+    path = directory / f"store-{voxel_size_m:.2f}.db"
+    for suffix in ("", "-wal", "-shm"):
+        Path(f"{path}{suffix}").unlink(missing_ok=True)
+    store = Store(path)
+    store.create_map("bench", MapSettings(voxel_size_m=voxel_size_m))
+    stream = frame_stream(scene, BENCH_INTRINSICS)
+    sent, voxels, ingest_s = 0, 0, 0.0
+    store.ingest("bench", _frame(next(stream), 0))  # compile and warm up, untimed
+    sent = 1
+    bar = tqdm(total=target, desc=f"store {voxel_size_m:.2f} m", unit="voxel", unit_scale=True,
+               disable=not progress, leave=False)
+    with ThreadPoolExecutor(submitters) as pool:
+        while voxels < target and sent < max_frames:
+            batch = [_frame(next(stream), sent + i) for i in range(min(RENDER_BATCH, max_frames - sent))]
+            start = time.perf_counter()
+            list(pool.map(lambda frame: store.ingest("bench", frame), batch))
+            ingest_s += time.perf_counter() - start
+            sent += len(batch)
+            voxels = store.read("bench", lambda m: m.n_voxels)
+            bar.update(min(voxels, target) - bar.n)
+    bar.close()
+    commits = store.commits
+    start = time.perf_counter()
+    store.close()  # the closing checkpoint
+    close_s = time.perf_counter() - start
+    with sqlite3.connect(path) as connection:
+        connection.execute("VACUUM")
+    file_bytes = path.stat().st_size
+    start = time.perf_counter()
+    reopened = Store(path)
+    restart_s = time.perf_counter() - start
+    reopened_voxels = reopened.read("bench", lambda m: m.n_voxels)
+    reopened.close()
+    return {
+        "voxel_size_m": voxel_size_m, "frames": sent, "voxels": voxels, "commits": commits,
+        "durable_frames_per_s": (sent - 1) / ingest_s if ingest_s else None,
+        "closing_checkpoint_s": close_s, "file_bytes": file_bytes, "file_bytes_per_voxel": file_bytes / max(1, voxels),
+        "restart_s": restart_s, "restart_voxels": reopened_voxels, "path": str(path),
+    }
+
+
 def machine() -> dict:
     import numba
 
@@ -260,6 +315,14 @@ def format_table(result: dict) -> str:
             f"{row['bytes_per_voxel']:.1f} | {row['block_payload_bytes_per_voxel']:.1f} | "
             f"{row['encode_blocks_s']:.2f} / {row['reload_blocks_s']:.2f} | {reference} |"
         )
+    if result.get("store"):
+        lines += ["", "| voxel | frames | voxels | durable frames/s (commits) | file bytes/voxel | restart s (voxels) |",
+                  "|---|---|---|---|---|---|"]
+        for row in result["store"]:
+            lines.append(
+                f"| {row['voxel_size_m']:.2f} m | {row['frames']} | {row['voxels'] / 1e3:.0f}k | "
+                f"{row['durable_frames_per_s']:.0f} ({row['commits']}) | {row['file_bytes_per_voxel']:.1f} | "
+                f"{row['restart_s']:.2f} ({row['restart_voxels'] / 1e3:.0f}k) |")
     flat = result.get("flatness")
     if flat:
         lines.append("")
@@ -313,6 +376,10 @@ def register(subparsers) -> None:
                              "(default 1200000)")
     parser.add_argument("--probe-frames", type=_count(1), default=30,
                         help="frames timed in the cost-vs-map-size check (default 30)")
+    parser.add_argument("--store", action=argparse.BooleanOptionalAction, default=True,
+                        help="also stream each voxel size through the store (durable frames/s, file bytes per "
+                             "voxel, restart time); --no-store skips it")
+    parser.add_argument("--store-dir", default=".", help="where the store benchmark writes its databases (default .)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the apartment and the noise (default 0)")
     parser.add_argument("--quick", action="store_true",
                         help="a short run: 0.05 and 0.10 m, 1 reference frame, a 400k-voxel large map")
@@ -334,7 +401,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"tcsm bench: {error}", file=sys.stderr)
         return 1
     result: dict = {"command": "tcsm " + " ".join(sys.argv[1:]),
-                    "machine": machine(), "rows": [], "flatness": None}
+                    "machine": machine(), "rows": [], "flatness": None, "store": []}
     built_at_5cm = None
     for voxel_size_m in voxel_sizes:
         row, semantic_map = bench_voxel_size(scene, voxel_size_m, max_frames=args.max_frames,
@@ -353,6 +420,15 @@ def run(args: argparse.Namespace) -> int:
         result["flatness"] = bench_flatness(scene, built_at_5cm, small_voxels=PAPER_VOXELS[0.10],
                                             large_voxels=flat_voxels, probe_frames=probe_frames,
                                             progress=progress)
+    if args.store:
+        directory = Path(args.store_dir)
+        directory.mkdir(parents=True, exist_ok=True)
+        for voxel_size_m in voxel_sizes:
+            row = bench_store(scene, voxel_size_m, directory, max_frames=args.max_frames, progress=progress)
+            result["store"].append(row)
+            print(f"store {voxel_size_m:.2f} m: {row['durable_frames_per_s']:.0f} durable frames/s, "
+                  f"{row['file_bytes_per_voxel']:.1f} file bytes/voxel, restart {row['restart_s']:.2f} s "
+                  f"(databases in {directory})", file=sys.stderr)
     result["resident_bytes"] = resident_bytes()
     print(format_table(result))
     if args.json:

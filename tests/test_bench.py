@@ -10,7 +10,7 @@ def test_bench_cli_writes_a_row_per_voxel_size(tmp_path):
     out = tmp_path / "bench.json"
     result = subprocess.run(
         ["tcsm", "bench", "--voxel-sizes", "0.1,0.25", "--max-frames", "3", "--reference-frames", "1",
-         "--flat-voxels", "0", "--json", str(out)],
+         "--flat-voxels", "0", "--store-dir", str(tmp_path), "--json", str(out)],
         capture_output=True, text=True, timeout=600, check=False,
     )
     assert result.returncode == 0, result.stderr
@@ -26,6 +26,9 @@ def test_bench_cli_writes_a_row_per_voxel_size(tmp_path):
         assert 0 < row["block_payload_bytes_per_voxel"] < row["bytes_per_voxel"]
         assert row["reload_blocks_s"] > 0
     assert report["flatness"] is None
+    for row in report["store"]:
+        assert row["frames"] == 3 and row["durable_frames_per_s"] > 0 and row["restart_voxels"] == row["voxels"]
+        assert 0 < row["file_bytes_per_voxel"] and (tmp_path / f"store-{row['voxel_size_m']:.2f}.db").exists()
     assert "| 0.10 m | 3 |" in result.stdout and f"results written to {out}" in result.stderr
 
 
