@@ -258,9 +258,12 @@ def bench_store(scene, voxel_size_m: float, directory: Path, *, max_frames: int,
     start = time.perf_counter()
     store.close()  # the closing checkpoint
     close_s = time.perf_counter() - start
-    with sqlite3.connect(path) as connection:
-        connection.execute("VACUUM")
-    file_bytes = path.stat().st_size
+    connection = sqlite3.connect(path)
+    connection.execute("VACUUM")
+    connection.execute("PRAGMA wal_checkpoint(TRUNCATE)")  # in WAL mode the VACUUM lands in the WAL
+    connection.close()
+    file_bytes = sum(Path(f"{path}{suffix}").stat().st_size for suffix in ("", "-wal")
+                     if Path(f"{path}{suffix}").exists())
     start = time.perf_counter()
     reopened = Store(path)
     restart_s = time.perf_counter() - start

@@ -357,28 +357,35 @@ def integrate_pixels(rows, labels, confidences, confidence_scale, rule, gamma, m
 
 @jit
 def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rule, gamma, max_classes,
-                   start, voxels, vkeys, ocls, oconf, block_keys, vtable, btable, state, touched, v_limit,
-                   b_limit, o_limit):
+                   start, voxels, vkeys, ocls, oconf, block_keys, vtable, btable, recent_keys, recent_rows, state,
+                   touched, v_limit, b_limit, o_limit):
     """Apply voxel-observation rows in order from row `start` (closed form of Eq. 2); (status, row)."""
     keep = 1.0 - gamma
     table_size = vtable.shape[0]
     for r in range(start, index.shape[0]):
         key = pack_key(index[r, 0], index[r, 1], index[r, 2])
         s = np.int64(class_id[r])
-        # The probe of `_find` and the inline entries written out, as in `resolve_rows`.
-        hash32 = (np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)
-        slot = np.int64((hash32 * np.uint64(table_size)) >> np.uint64(32))
-        while True:
-            v = np.int64(vtable[slot])
-            if v == EMPTY or vkeys[v] == key:
-                break
-            slot += 1
-            if slot == table_size:
-                slot = 0
-        if v == EMPTY:
-            v = _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit, b_limit)
-            if v < 0:
-                return -v, r
+        # The recent-voxel cache, the probe of `_find` and the inline entries written out, as in
+        # `resolve_rows`.
+        c_slot = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(64 - RECENT_BITS))
+        if recent_keys[c_slot] == key:
+            v = np.int64(recent_rows[c_slot])
+        else:
+            hash32 = (np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)
+            slot = np.int64((hash32 * np.uint64(table_size)) >> np.uint64(32))
+            while True:
+                v = np.int64(vtable[slot])
+                if v == EMPTY or vkeys[v] == key:
+                    break
+                slot += 1
+                if slot == table_size:
+                    slot = 0
+            if v == EMPTY:
+                v = _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit, b_limit)
+                if v < 0:
+                    return -v, r
+            recent_keys[c_slot] = key
+            recent_rows[c_slot] = v
         count = np.int64(n[r])
         if s != UNLABELED:
             if rule == RULE_REPLACE:

@@ -298,8 +298,8 @@ class SemanticMap:
                 return K.integrate_rows(
                     o.voxel_index, o.class_id, o.n, o.first_confidence, o.rest_weighted, next_seq,
                     self._rule_code, settings.gamma, settings.max_classes, start, self._voxels, self._vkeys,
-                    self._ocls, self._oconf, self._block_keys, self._v_table, self._b_table, self._state,
-                    self._touched, v_limit, b_limit, o_limit,
+                    self._ocls, self._oconf, self._block_keys, self._v_table, self._b_table, self._recent_keys,
+                    self._recent_rows, self._state, self._touched, v_limit, b_limit, o_limit,
                 )
         else:
             raise TypeError(f"integrate takes a Frame or a VoxelObservation, got {type(observation).__name__}")

@@ -250,14 +250,22 @@ class Store:
         self._call(self._checkpoint_all if map_id is None else (lambda: self._checkpoint(map_id)))
 
     def close(self) -> None:
-        """Checkpoint every map and stop the writer thread (clean shutdown)."""
+        """Checkpoint every map and stop the writer thread (clean shutdown). If the checkpoint
+        fails (a full or read-only disk), the store still closes and the error is raised: the log
+        holds every acknowledged observation, and the next start replays it."""
         if self._closed:
             return
-        self._call(self._checkpoint_all)
+        failure = None
+        try:
+            self._call(self._checkpoint_all)
+        except StoreError as error:
+            failure = error
         self._closed = True
         self._queue.put(None)
         self._thread.join()
         self._connection.close()
+        if failure is not None:
+            raise failure
 
     def __enter__(self) -> Store:
         return self
