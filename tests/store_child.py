@@ -1,15 +1,22 @@
-"""A child process for the crash tests: ingests a deterministic stream into a store, printing each
-acknowledgement, until it is killed or the stream ends.
+"""The crash harness: a child process that ingests a deterministic stream into a store, printing
+each acknowledgement until it is killed or the stream ends, and the checks made after the kills.
 
     python tests/store_child.py DB_PATH COUNT
 
-It starts the stream from the beginning every time: observations logged before a kill come back
-as duplicates with their original seq (the retries a restarted robot would send).
+The child starts the stream from the beginning every time: observations logged before a kill
+come back as duplicates with their original seq (the retries a restarted robot would send).
+Used by tests/test_store.py and by the longer soak, scripts/soak_store.py.
 """
 
 from __future__ import annotations
 
+import random
+import signal
+import sqlite3
+import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 
@@ -47,6 +54,60 @@ def main(path: str, count: int) -> None:
         print(f"ack {i} {ack.seq} {int(ack.duplicate)}", flush=True)
     store.close()
     print("done", flush=True)
+
+
+def run_child(db_path: Path, count: int, kill_after_acks: int | None, rng: random.Random) -> list[tuple[int, int]]:
+    """Start a child; SIGKILL it after `kill_after_acks` acks and a random delay (None: let it
+    finish); return the (i, seq) it acknowledged."""
+    child = subprocess.Popen([sys.executable, __file__, str(db_path), str(count)], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    acks = []
+    try:
+        first = child.stdout.readline().strip()
+        if first != "ready":
+            raise AssertionError(f"the child did not start: {first!r} {child.stderr.read()}")
+        for line in child.stdout:
+            if line.startswith("ack"):
+                _, i, seq, _ = line.split()
+                acks.append((int(i), int(seq)))
+                if kill_after_acks is not None and len(acks) >= kill_after_acks:
+                    time.sleep(rng.uniform(0, 0.01))  # land anywhere in the next commit or checkpoint
+                    break
+        if kill_after_acks is not None:
+            child.send_signal(signal.SIGKILL)
+        child.wait(timeout=60)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    if kill_after_acks is None and child.returncode != 0:
+        raise AssertionError(f"the child failed: {child.stderr.read()}")
+    return acks
+
+
+def check_store_after_crashes(db_path: Path, acked: dict[int, int]) -> int:
+    """The database is intact, its log a prefix of the stream in order that holds every
+    acknowledged observation, and its map equals the reference replay of that prefix; returns
+    the prefix's length."""
+    with sqlite3.connect(db_path) as connection:
+        integrity = connection.execute("PRAGMA integrity_check").fetchone()[0]
+        logged = connection.execute(
+            "SELECT agent_seq, seq FROM observations WHERE map_id = ? ORDER BY seq", (MAP_ID,)).fetchall()
+    if integrity != "ok":
+        raise AssertionError(f"integrity_check says {integrity}")
+    if [seq for _, seq in logged] != list(range(1, len(logged) + 1)) or [i for i, _ in logged] != list(
+            range(len(logged))):
+        raise AssertionError("the log is not a prefix of the stream in order")
+    lost = [i for i, seq in acked.items() if seq != i + 1 or i >= len(logged)]
+    if lost:
+        raise AssertionError(f"acknowledged observations lost or renumbered: {lost[:10]}")
+    with Store(db_path) as store:
+        seq, state = store.read(MAP_ID, lambda m: (m.seq, m.voxel_state()))
+    expected = reference_map(len(logged)).voxel_state()
+    if seq != len(logged) or any(not np.array_equal(getattr(state, f), getattr(expected, f)) for f in
+                                 ("index", "hits", "last_seq", "classes", "confidences")):
+        raise AssertionError("the loaded map differs from the reference replay of the log")
+    return len(logged)
 
 
 if __name__ == "__main__":

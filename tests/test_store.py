@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+import json
 import random
-import signal
 import sqlite3
 import subprocess
 import sys
@@ -131,46 +131,6 @@ def test_maps_are_created_listed_and_deleted(db_path):
         assert store.read("a", lambda m: m.settings) == MapSettings()
 
 
-def run_child(db_path: Path, count: int, kill_after_acks: int | None, rng: random.Random) -> list[tuple[int, int]]:
-    """Start the child; SIGKILL it after some acks (or a random moment); return (i, seq) acked."""
-    child = subprocess.Popen([sys.executable, str(CHILD), str(db_path), str(count)], stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
-    acks = []
-    try:
-        assert child.stdout.readline().strip() == "ready"
-        for line in child.stdout:
-            if line.startswith("ack"):
-                _, i, seq, _ = line.split()
-                acks.append((int(i), int(seq)))
-                if kill_after_acks is not None and len(acks) >= kill_after_acks:
-                    time.sleep(rng.uniform(0, 0.01))  # land anywhere in the next commit
-                    break
-        if kill_after_acks is not None:
-            child.send_signal(signal.SIGKILL)
-        child.wait(timeout=60)
-    finally:
-        if child.poll() is None:
-            child.kill()
-            child.wait()
-    assert kill_after_acks is not None or child.returncode == 0, child.stderr.read()
-    return acks
-
-
-def check_store_after_crashes(db_path: Path, acked: dict[int, int]) -> None:
-    with sqlite3.connect(db_path) as connection:
-        assert connection.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
-        logged = connection.execute(
-            "SELECT agent_seq, seq FROM observations WHERE map_id = 'crash' ORDER BY seq").fetchall()
-    # The log is a prefix of the stream, in order, holding every acknowledged observation.
-    assert [seq for _, seq in logged] == list(range(1, len(logged) + 1))
-    assert [i for i, _ in logged] == list(range(len(logged)))
-    for i, seq in acked.items():
-        assert seq == i + 1 and i < len(logged)
-    with Store(db_path) as store:
-        assert store.read("crash", lambda m: m.seq) == len(logged)
-        assert_same_state(state_arrays(store_child.reference_map(len(logged))), store.read("crash", state_arrays))
-
-
 @pytest.mark.parametrize("seed", [1, 2])
 def test_kill_9_at_random_moments_keeps_every_acknowledged_observation(db_path, seed):
     # 2 x 11 = 22 SIGKILLs, each after a random number of acks and a random delay, so some land
@@ -178,10 +138,19 @@ def test_kill_9_at_random_moments_keeps_every_acknowledged_observation(db_path, 
     rng = random.Random(seed)
     acked: dict[int, int] = {}
     for _ in range(11):
-        for i, seq in run_child(db_path, 120, kill_after_acks=rng.randint(1, 30), rng=rng):
+        for i, seq in store_child.run_child(db_path, 120, kill_after_acks=rng.randint(1, 30), rng=rng):
             assert acked.setdefault(i, seq) == seq, "an observation changed seq across a restart"
-    check_store_after_crashes(db_path, acked)
-    for i, seq in run_child(db_path, 120, kill_after_acks=None, rng=rng):  # finishes the stream cleanly
+    store_child.check_store_after_crashes(db_path, acked)
+    for i, seq in store_child.run_child(db_path, 120, kill_after_acks=None, rng=rng):  # finishes the stream cleanly
         assert acked.setdefault(i, seq) == seq
-    check_store_after_crashes(db_path, acked)
+    store_child.check_store_after_crashes(db_path, acked)
     assert len(acked) == 120
+
+
+def test_the_soak_script_reports_an_intact_store(tmp_path):
+    script = Path(__file__).resolve().parent.parent / "scripts" / "soak_store.py"
+    result = subprocess.run([sys.executable, str(script), "--kills", "3", "--db", str(tmp_path / "soak.db")],
+                            capture_output=True, text=True, timeout=300, check=False)
+    assert result.returncode == 0, result.stderr
+    report = json.loads(result.stdout.strip().splitlines()[-1])
+    assert report["kills"] == 3 and report["integrity"] == "ok" and report["acknowledged"] > 0
