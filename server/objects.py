@@ -40,10 +40,6 @@ class MapObject:
     agents: list[str] = field(default_factory=list)
     object_id: int | None = None
 
-    def overlaps(self, other: MapObject, margin_m: float) -> bool:
-        return bool(np.all(self.bbox_min_W <= other.bbox_max_W + margin_m)
-                    and np.all(other.bbox_min_W <= self.bbox_max_W + margin_m))
-
 
 def find_objects(semantic_map: SemanticMap, *, min_confidence: float = DEFAULT_MIN_CONFIDENCE,
                  min_voxels: int = DEFAULT_MIN_VOXELS) -> list[MapObject]:
@@ -68,22 +64,28 @@ def find_objects(semantic_map: SemanticMap, *, min_confidence: float = DEFAULT_M
             cols.append(order[at[hit]])
         rows_, cols_ = np.concatenate(rows), np.concatenate(cols)
         graph = coo_matrix((np.ones(len(rows_), np.int8), (rows_, cols_)), shape=(len(members), len(members)))
-        count, component = connected_components(graph, directed=False)
-        sizes = np.bincount(component, minlength=count)
-        centers = cloud.centers_W[members]
-        confidence = cloud.confidence[members].astype(np.float64)
-        seqs = cloud.last_seq[members]
+        _, component = connected_components(graph, directed=False)
+        # Per-component statistics in one pass over the members sorted by component.
+        order = np.argsort(component, kind="stable")
+        sorted_component = component[order]
+        starts = np.flatnonzero(np.r_[True, sorted_component[1:] != sorted_component[:-1]])
+        sizes = np.diff(np.r_[starts, len(order)])
+        centers = cloud.centers_W[members][order]
+        confidence = cloud.confidence[members][order].astype(np.float64)
+        seqs = cloud.last_seq[members][order].astype(np.int64)
+        centroid = np.add.reduceat(centers, starts) / sizes[:, None]
+        low, high = np.minimum.reduceat(centers, starts), np.maximum.reduceat(centers, starts)
+        mean_c = np.add.reduceat(confidence, starts) / sizes
+        max_c = np.maximum.reduceat(confidence, starts)
+        first, last = np.minimum.reduceat(seqs, starts), np.maximum.reduceat(seqs, starts)
         for c in np.argsort(-sizes, kind="stable"):
             if sizes[c] < min_voxels:
                 break
-            mine = component == c
             objects.append(MapObject(
-                label=int(label), centroid_W=centers[mine].mean(axis=0),
-                bbox_min_W=centers[mine].min(axis=0) - voxel_size_m / 2,
-                bbox_max_W=centers[mine].max(axis=0) + voxel_size_m / 2,
-                mean_confidence=float(confidence[mine].mean()), max_confidence=float(confidence[mine].max()),
-                voxels=int(sizes[c]), first_seen_seq=int(seqs[mine].min()), last_seen_seq=int(seqs[mine].max()),
-                voxel_seqs=np.unique(seqs[mine]),
+                label=int(label), centroid_W=centroid[c], bbox_min_W=low[c] - voxel_size_m / 2,
+                bbox_max_W=high[c] + voxel_size_m / 2, mean_confidence=float(mean_c[c]),
+                max_confidence=float(max_c[c]), voxels=int(sizes[c]), first_seen_seq=int(first[c]),
+                last_seen_seq=int(last[c]), voxel_seqs=np.unique(seqs[starts[c]:starts[c] + sizes[c]]),
             ))
     return objects
 
@@ -95,15 +97,30 @@ def carry_over(current: list[MapObject], previous: list[MapObject], margin_m: fl
     by_label: dict[int, list[MapObject]] = {}
     for old in previous:
         by_label.setdefault(old.label, []).append(old)
-    for obj in current:
-        matches = [old for old in by_label.get(obj.label, []) if obj.overlaps(old, margin_m)]
-        if matches:
-            oldest = min(matches, key=lambda o: (o.first_seen_seq, o.object_id))
-            obj.object_id = oldest.object_id
-            obj.first_seen_seq = min(obj.first_seen_seq, *(o.first_seen_seq for o in matches))
-            obj.agents = sorted(set(obj.agents).union(*(o.agents for o in matches)))
-            by_label[obj.label] = [o for o in by_label[obj.label] if o is not oldest]
-        else:
-            obj.object_id = next_id
-            next_id += 1
+    for label in sorted({obj.label for obj in current}):
+        mine = [obj for obj in current if obj.label == label]
+        olds = by_label.get(label, [])
+        if olds:
+            old_min = np.array([o.bbox_min_W for o in olds]) - margin_m
+            old_max = np.array([o.bbox_max_W for o in olds]) + margin_m
+            old_rank = np.array([(o.first_seen_seq, o.object_id) for o in olds])
+            available = np.ones(len(olds), dtype=bool)
+        for start in range(0, len(mine), 256):  # bounded (chunk x previous) overlap matrices
+            chunk = mine[start:start + 256]
+            if olds:
+                lo = np.array([o.bbox_min_W for o in chunk])
+                hi = np.array([o.bbox_max_W for o in chunk])
+                overlap = (np.all(lo[:, None, :] <= old_max[None], axis=2)
+                           & np.all(old_min[None] <= hi[:, None, :], axis=2))
+            for k, obj in enumerate(chunk):
+                matches = np.flatnonzero(overlap[k] & available) if olds else []
+                if len(matches):
+                    oldest = matches[np.lexsort((old_rank[matches, 1], old_rank[matches, 0]))[0]]
+                    available[oldest] = False
+                    obj.object_id = olds[oldest].object_id
+                    obj.first_seen_seq = min(obj.first_seen_seq, int(old_rank[matches, 0].min()))
+                    obj.agents = sorted(set(obj.agents).union(*(olds[m].agents for m in matches)))
+                else:
+                    obj.object_id = next_id
+                    next_id += 1
     return next_id

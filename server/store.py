@@ -143,8 +143,11 @@ class Store:
         self._closed = False
         self.commits = 0  # ingest transactions committed (observations per commit shows group commit)
         self._migrate()
-        self._connection = self._connect()
-        self._load()
+        try:
+            self._connection = self._connect()
+            self._load()
+        except sqlite3.Error as error:
+            raise StoreError(f"cannot open {self.path}: {error}") from None
         self._thread = threading.Thread(target=self._run, name="tcsm-store-writer", daemon=True)
         self._thread.start()
 
@@ -314,7 +317,13 @@ class Store:
                     item = following  # a call or the stop: it runs right after this batch
                     break
                 batch.append(following)
-            self._ingest(batch)
+            try:
+                self._ingest(batch)
+            except Exception as error:  # noqa: BLE001 - the writer must outlive any one batch
+                log.exception("ingest of %d observation(s) failed", len(batch))
+                for entry in batch:
+                    if not entry.future.done():
+                        entry.future.set_exception(error)
             if item is None and self._closed:
                 return
 

@@ -3,8 +3,8 @@ each acknowledgement until it is killed or the stream ends, and the checks made 
 
     python tests/store_child.py DB_PATH COUNT
 
-The child starts the stream from the beginning every time: observations logged before a kill
-come back as duplicates with their original seq (the retries a restarted robot would send).
+The child resumes the stream a few observations before the last one the store logged: those come
+back as duplicates with their original seq (the retries a restarted robot would send).
 Used by tests/test_store.py and by the longer soak, scripts/soak_store.py.
 """
 
@@ -48,8 +48,13 @@ def main(path: str, count: int) -> None:
     store = Store(path, checkpoint_every_observations=17, checkpoint_every_s=3600)
     if MAP_ID not in store.map_ids():
         store.create_map(MAP_ID, SETTINGS)
+    with sqlite3.connect(path) as connection:
+        (logged,) = connection.execute("SELECT max(agent_seq) FROM observations WHERE map_id = ? AND agent_id = ?",
+                                       (MAP_ID, "robot-1")).fetchone()
+    # Like a restarted robot, resend the last few observations it may not have seen acknowledged.
+    first = 0 if logged is None else max(0, logged - 2)
     print("ready", flush=True)
-    for i in range(count):
+    for i in range(first, count):
         ack = store.ingest(MAP_ID, stream_frame(i))
         print(f"ack {i} {ack.seq} {int(ack.duplicate)}", flush=True)
     store.close()
@@ -57,20 +62,22 @@ def main(path: str, count: int) -> None:
 
 
 def run_child(db_path: Path, count: int, kill_after_acks: int | None, rng: random.Random) -> list[tuple[int, int]]:
-    """Start a child; SIGKILL it after `kill_after_acks` acks and a random delay (None: let it
-    finish); return the (i, seq) it acknowledged."""
+    """Start a child; SIGKILL it after `kill_after_acks` acknowledgements of new observations and
+    a random delay (None: let it finish); return the (i, seq) it acknowledged."""
     child = subprocess.Popen([sys.executable, __file__, str(db_path), str(count)], stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
     acks = []
+    fresh = 0  # acks of observations new to the store (retries of logged ones do not count)
     try:
         first = child.stdout.readline().strip()
         if first != "ready":
             raise AssertionError(f"the child did not start: {first!r} {child.stderr.read()}")
         for line in child.stdout:
             if line.startswith("ack"):
-                _, i, seq, _ = line.split()
+                _, i, seq, duplicate = line.split()
                 acks.append((int(i), int(seq)))
-                if kill_after_acks is not None and len(acks) >= kill_after_acks:
+                fresh += duplicate == "0"
+                if kill_after_acks is not None and fresh >= kill_after_acks:
                     time.sleep(rng.uniform(0, 0.01))  # land anywhere in the next commit or checkpoint
                     break
         if kill_after_acks is not None:
