@@ -61,9 +61,11 @@ def main(path: str, count: int) -> None:
     print("done", flush=True)
 
 
-def run_child(db_path: Path, count: int, kill_after_acks: int | None, rng: random.Random) -> list[tuple[int, int]]:
+def run_child(db_path: Path, count: int, kill_after_acks: int | None,
+              rng: random.Random) -> tuple[list[tuple[int, int]], bool]:
     """Start a child; SIGKILL it after `kill_after_acks` acknowledgements of new observations and
-    a random delay (None: let it finish); return the (i, seq) it acknowledged."""
+    a random delay (None: let it finish); return the (i, seq) it acknowledged, and whether it was
+    killed (False when it finished the stream first)."""
     child = subprocess.Popen([sys.executable, __file__, str(db_path), str(count)], stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
     acks = []
@@ -80,16 +82,17 @@ def run_child(db_path: Path, count: int, kill_after_acks: int | None, rng: rando
                 if kill_after_acks is not None and fresh >= kill_after_acks:
                     time.sleep(rng.uniform(0, 0.01))  # land anywhere in the next commit or checkpoint
                     break
-        if kill_after_acks is not None:
+        killed = kill_after_acks is not None and child.poll() is None
+        if killed:
             child.send_signal(signal.SIGKILL)
         child.wait(timeout=60)
     finally:
         if child.poll() is None:
             child.kill()
             child.wait()
-    if kill_after_acks is None and child.returncode != 0:
+    if not killed and child.returncode != 0:
         raise AssertionError(f"the child failed: {child.stderr.read()}")
-    return acks
+    return acks, killed
 
 
 def check_store_after_crashes(db_path: Path, acked: dict[int, int]) -> int:

@@ -133,18 +133,22 @@ def test_maps_are_created_listed_and_deleted(db_path):
 
 @pytest.mark.parametrize("seed", [1, 2])
 def test_kill_9_at_random_moments_keeps_every_acknowledged_observation(db_path, seed):
-    # 2 x 11 = 22 SIGKILLs, each after a random number of acks and a random delay, so some land
-    # inside a commit and some inside a checkpoint (every 17 observations).
+    # 2 x 11 = 22 SIGKILLs, each after a random number of new acks and a random delay, so some
+    # land inside a commit and some inside a checkpoint (every 17 observations).
     rng = random.Random(seed)
     acked: dict[int, int] = {}
+    kills = 0
     for _ in range(11):
-        for i, seq in store_child.run_child(db_path, 120, kill_after_acks=rng.randint(1, 30), rng=rng):
+        acks, killed = store_child.run_child(db_path, 400, kill_after_acks=rng.randint(1, 20), rng=rng)
+        kills += killed
+        for i, seq in acks:
             assert acked.setdefault(i, seq) == seq, "an observation changed seq across a restart"
-    store_child.check_store_after_crashes(db_path, acked)
-    for i, seq in store_child.run_child(db_path, 120, kill_after_acks=None, rng=rng):  # finishes the stream cleanly
+    assert kills == 11
+    assert store_child.check_store_after_crashes(db_path, acked) >= max(acked) + 1
+    acks, killed = store_child.run_child(db_path, 400, kill_after_acks=None, rng=rng)  # finishes cleanly
+    for i, seq in acks:
         assert acked.setdefault(i, seq) == seq
-    store_child.check_store_after_crashes(db_path, acked)
-    assert len(acked) == 120
+    assert not killed and store_child.check_store_after_crashes(db_path, acked) == 400
 
 
 def test_the_soak_script_reports_an_intact_store(tmp_path):
