@@ -37,6 +37,7 @@ import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -349,14 +350,8 @@ class Store:
             if next_id + len(new) > MAX_CLASS_ID + 1:
                 raise ValueError(f"map {map_id!r} has no class ids left for {len(new)} new label(s)")
             rows = [(map_id, next_id + k, name) for k, name in enumerate(new)]
-            c = self._connection
-            try:
-                c.execute("BEGIN IMMEDIATE")
+            with self._transaction(f"registering labels of map {map_id!r}") as c:
                 c.executemany("INSERT INTO labels (map_id, class_id, name) VALUES (?, ?, ?)", rows)
-                c.execute("COMMIT")
-            except sqlite3.Error as error:
-                self._rollback()
-                raise StoreError(f"could not register labels in {self.path}: {error}") from None
             for _, class_id, name in rows:
                 table[class_id] = name
                 by_name[name] = class_id
@@ -429,6 +424,18 @@ class Store:
         for map_id in {entry.map_id for entry, _ in accepted}:
             self._maybe_checkpoint(map_id)
 
+    @contextmanager
+    def _transaction(self, what: str, hint: str = ""):
+        """BEGIN IMMEDIATE ... COMMIT; on any SQLite error roll back and raise StoreError."""
+        c = self._connection
+        try:
+            c.execute("BEGIN IMMEDIATE")
+            yield c
+            c.execute("COMMIT")
+        except sqlite3.Error as error:
+            self._rollback()
+            raise StoreError(f"{what} failed in {self.path}: {error}{hint}") from None
+
     def _rollback(self) -> None:
         try:
             self._connection.execute("ROLLBACK")
@@ -466,9 +473,7 @@ class Store:
         rows = [(map_id, *block, semantic_map.seq, count, payload) for block, payload, count in
                 encode_blocks(semantic_map.voxel_state(semantic_map.changed_blocks(since_seq=since)))]
         objects = self._inventory(map_id)
-        c = self._connection
-        try:
-            c.execute("BEGIN IMMEDIATE")
+        with self._transaction(f"checkpoint of map {map_id!r}", "; the log still holds every observation") as c:
             c.executemany(
                 "INSERT OR REPLACE INTO blocks (map_id, bi, bj, bk, seq, voxels, payload) VALUES (?, ?, ?, ?, ?, ?, ?)",
                 rows)
@@ -478,11 +483,6 @@ class Store:
             c.execute("UPDATE maps SET checkpoint_seq = ? WHERE id = ?", (semantic_map.seq, map_id))
             c.execute("UPDATE observations SET payload = NULL WHERE map_id = ? AND seq <= ? AND payload IS NOT NULL",
                       (map_id, semantic_map.seq))
-            c.execute("COMMIT")
-        except sqlite3.Error as error:
-            self._rollback()
-            raise StoreError(f"checkpoint of map {map_id!r} failed in {self.path}: {error}; the log still "
-                             "holds every observation") from None
         self._checkpoint_seq[map_id] = semantic_map.seq
         self._last_checkpoint_s[map_id] = time.monotonic()
         self._objects[map_id] = objects
@@ -514,16 +514,10 @@ class Store:
     def _create_map(self, map_id: str, settings: MapSettings) -> None:
         if map_id in self._maps:
             raise StoreError(f"map {map_id!r} exists already")
-        c = self._connection
-        try:
-            c.execute("BEGIN IMMEDIATE")
+        with self._transaction(f"creating map {map_id!r}") as c:
             c.execute("INSERT INTO maps (id, voxel_size_m, rule, gamma, max_classes, seq, checkpoint_seq, created_s) "
                       "VALUES (?, ?, ?, ?, ?, 0, 0, ?)",
                       (map_id, settings.voxel_size_m, settings.rule, settings.gamma, settings.max_classes, time.time()))
-            c.execute("COMMIT")
-        except sqlite3.Error as error:
-            self._rollback()
-            raise StoreError(f"could not create map {map_id!r} in {self.path}: {error}") from None
         self._maps[map_id] = SemanticMap(settings)
         self._settings[map_id] = settings
         self._labels[map_id] = {}
@@ -533,16 +527,10 @@ class Store:
 
     def _delete_map(self, map_id: str) -> None:
         self._map(map_id)
-        c = self._connection
-        try:
-            c.execute("BEGIN IMMEDIATE")
+        with self._transaction(f"deleting map {map_id!r}") as c:
             for table in ("blocks", "observations", "agents", "labels", "objects"):
                 c.execute(f"DELETE FROM {table} WHERE map_id = ?", (map_id,))
             c.execute("DELETE FROM maps WHERE id = ?", (map_id,))
-            c.execute("COMMIT")
-        except sqlite3.Error as error:
-            self._rollback()
-            raise StoreError(f"could not delete map {map_id!r} in {self.path}: {error}") from None
         del self._maps[map_id], self._settings[map_id], self._checkpoint_seq[map_id], self._labels[map_id]
         del self._objects[map_id]
         del self._last_checkpoint_s[map_id]
