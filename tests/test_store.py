@@ -8,7 +8,6 @@ import sqlite3
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -84,10 +83,15 @@ def test_a_retry_returns_the_original_seq_and_changes_nothing(fresh_store, db_pa
 
 def test_observations_waiting_together_share_one_transaction(fresh_store):
     frames = [store_child.stream_frame(i) for i in range(30)]
-    gate = threading.Event()
-    blocker = threading.Thread(target=fresh_store.read, args=("home", lambda m: gate.wait(10)))
+    started, gate = threading.Event(), threading.Event()
+
+    def hold(_map):
+        started.set()
+        gate.wait(10)
+
+    blocker = threading.Thread(target=fresh_store.read, args=("home", hold))
     blocker.start()  # holds the writer while 30 observations queue up behind it
-    time.sleep(0.2)
+    assert started.wait(10)
     commits_before = fresh_store.commits
     futures = [fresh_store.submit("home", f) for f in frames]
     gate.set()
