@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tcsm.schemas.camera import pixel_rays_S
+from tcsm.schemas.camera import backproject
 from tcsm.schemas.codec import array_to_wire
 from tcsm.schemas.frame import (
     UNLABELED,
@@ -176,18 +176,8 @@ class VoxelObservation:
                    gamma: float = 0.2) -> VoxelObservation:
         """Reduce a frame to its voxel observation for a map with these settings."""
         rule, gamma = validate_rule(rule, gamma)
-        valid = frame.valid_mask()
-        pixel = np.flatnonzero(valid)
-        depth_m = frame.depth_m()
-        x_over_z, y_over_z = pixel_rays_S(frame.intrinsics)
-        d = depth_m.reshape(-1)[pixel].astype(np.float64)
-        x = x_over_z.reshape(-1)[pixel] * d
-        y = y_over_z.reshape(-1)[pixel] * d
-        R = frame.T_W_S[:3, :3]
-        t = frame.T_W_S[:3, 3]
-        points_W = np.empty((pixel.size, 3))
-        for i in range(3):
-            points_W[:, i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * d + t[i]
+        pixel = np.flatnonzero(frame.valid_mask())
+        points_W = backproject(frame.depth_m(), frame.intrinsics, frame.T_W_S).reshape(-1, 3)[pixel]
         keys = pack_keys(voxel_index(points_W, voxel_size_m))
         labels = frame.labels.reshape(-1)[pixel]
         confidences = frame.confidences_float().reshape(-1)[pixel]

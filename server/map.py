@@ -150,14 +150,18 @@ class _ReduceScratch(threading.local):
 _reduce_scratch = _ReduceScratch()
 
 
+def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray) -> None:
+    """Every pixel's packed voxel key into `keys` (-1 invalid pixel, -2 outside the key range)."""
+    x_over_z, y_over_z = pixel_rays_S(frame.intrinsics)
+    K.frame_keys(frame.depth, frame.depth_scale, np.ascontiguousarray(x_over_z[0]), np.ascontiguousarray(y_over_z[:, 0]),
+                 frame.T_W_S, frame.min_depth_m, frame.max_depth_m, voxel_size_m, keys)
+
+
 def reduce_frame(frame: Frame, settings: MapSettings) -> VoxelObservation:
     """The frame's voxel observation for a map with these settings: what
     `VoxelObservation.from_frame` computes, in a few milliseconds (numba, without the GIL)."""
     scratch = _reduce_scratch.arrays(frame.depth.size)
-    x_over_z, y_over_z = pixel_rays_S(frame.intrinsics)
-    K.frame_keys(frame.depth, frame.depth_scale, np.ascontiguousarray(x_over_z[0]),
-                 np.ascontiguousarray(y_over_z[:, 0]), frame.T_W_S, frame.min_depth_m, frame.max_depth_m,
-                 settings.voxel_size_m, scratch.keys)
+    frame_keys(frame, settings.voxel_size_m, scratch.keys)
     if np.any(scratch.keys == -2):
         raise ObservationError(f"frame reaches outside the map's range of +-{KEY_OFFSET * settings.voxel_size_m:.0f} m")
     count = K.frame_groups(
@@ -258,13 +262,10 @@ class SemanticMap:
             work = observation.depth.shape[0] * observation.depth.shape[1]
 
             f = observation
-            x_over_z, y_over_z = pixel_rays_S(f.intrinsics)
             if self._keys.shape[0] < work:
                 self._keys = np.empty(work, dtype=np.int64)
             keys = self._keys[:work]
-            K.frame_keys(f.depth, f.depth_scale, np.ascontiguousarray(x_over_z[0]),
-                         np.ascontiguousarray(y_over_z[:, 0]), f.T_W_S, f.min_depth_m, f.max_depth_m,
-                         settings.voxel_size_m, keys)
+            frame_keys(f, settings.voxel_size_m, keys)
 
             if self._rows.shape[0] < work:
                 self._rows = np.empty(work, dtype=np.int32)

@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 
 from tcsm.schemas import UNLABELED, Frame, Intrinsics, ObservationError, VoxelObservation
 from tcsm.schemas.camera import quaternion_to_rotation
-from tcsm.server.map import MapSettings, SemanticMap
+from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
 from tcsm.server.reference import ReferenceMap
 
 TOLERANCE = 1e-5
@@ -330,3 +330,24 @@ def test_non_contiguous_and_big_endian_arrays_integrate_like_plain_ones():
     assert odd.counts() == plain.counts()
     a, b = plain.voxels(), odd.voxels()
     assert np.array_equal(a.index, b.index) and np.array_equal(a.confidence, b.confidence)
+
+
+def _rows(observation: VoxelObservation):
+    order = np.lexsort((observation.class_id, *observation.voxel_index.T[::-1]))
+    return (observation.voxel_index[order], observation.class_id[order], observation.n[order],
+            observation.first_confidence[order], observation.rest_weighted[order])
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data(), map_settings=SETTINGS, height=st.integers(1, 6), width=st.integers(1, 8))
+def test_reduce_frame_equals_the_schemas_voxel_observation(data, map_settings, height, width):
+    # The store's numba reduction and the agents' numpy one must agree: same groups, same sums.
+    frame = data.draw(frames(height, width))
+    expected = VoxelObservation.from_frame(frame, **map_settings)
+    got = reduce_frame(frame, MapSettings(**map_settings))
+    if map_settings["rule"] == "weighted":  # same row order too (each group's first pixel)
+        assert np.array_equal(got.voxel_index, expected.voxel_index)
+        assert np.array_equal(got.class_id, expected.class_id)
+    for a, b in zip(_rows(got), _rows(expected), strict=True):
+        assert a.shape == b.shape
+        assert np.allclose(a, b, rtol=0, atol=1e-12)
