@@ -95,7 +95,7 @@ class VoxelObservation:
     Row k says: voxel `voxel_index[k]` received `n[k]` pixels of class `class_id[k]`, the first
     with confidence `first_confidence[k]`; `rest_weighted[k]` is the sum over the group's later
     pixels i = 2..n of gamma * (1 - gamma)**(n - i) * c_i. Rows with class `UNLABELED` carry
-    geometry only (n pixel hits). For rule `replace`, each voxel has one labelled row, the class
+    geometry only (n pixel hits, confidences 0). For rule `replace`, each voxel has one labelled row, the class
     and confidence of its last labelled pixel, with n = its number of labelled pixels and
     rest_weighted = 0. A voxel observation is only valid for the rule, gamma and voxel size it
     was built for; a map refuses one built for other settings.
@@ -228,6 +228,10 @@ class VoxelObservation:
             group_keys, group_labels = group_keys[keep], group_labels[keep]
             group_n, rest, first_conf = group_n[keep], rest[keep], first_conf[keep]
             first_pixel = first_pixel[keep]
+        # UNLABELED rows carry geometry only: their confidences are 0.
+        geometry_only = group_labels == UNLABELED
+        first_conf = np.where(geometry_only, 0.0, first_conf)
+        rest = np.where(geometry_only, 0.0, rest)
         # Rows in the order of each group's first pixel (the order the per-pixel loop meets them).
         row_order = np.argsort(first_pixel, kind="stable")
         return cls(

@@ -645,7 +645,8 @@ def frame_groups(keys, width, labels, confidences, confidence_scale, gamma, rule
                 table_generation[h] = generation
         last_key = key
         last_class = slot_class
-        c = np.float64(flat_confidences[p]) * confidence_scale
+        # UNLABELED rows carry geometry only: their confidences stay 0.
+        c = np.float64(flat_confidences[p]) * confidence_scale if s != UNLABELED else 0.0
         if g < 0:
             g = count
             count += 1
@@ -654,6 +655,8 @@ def frame_groups(keys, width, labels, confidences, confidence_scale, gamma, rule
             group_n[g] = 1
             group_first[g] = c
             group_rest[g] = 0.0
+        elif s == UNLABELED:
+            group_n[g] += 1
         elif rule == RULE_REPLACE:
             group_n[g] += 1
             group_class[g] = s
