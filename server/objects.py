@@ -41,10 +41,12 @@ class MapObject:
     object_id: int | None = None
 
 
-def find_objects(semantic_map: SemanticMap, *, min_confidence: float = DEFAULT_MIN_CONFIDENCE,
+def find_objects(semantic_map: SemanticMap, *, label: int | None = None,
+                 min_confidence: float = DEFAULT_MIN_CONFIDENCE,
                  min_voxels: int = DEFAULT_MIN_VOXELS) -> list[MapObject]:
-    """The objects of a map, largest first within each class, classes in id order."""
-    cloud = semantic_map.voxels(min_confidence=min_confidence)
+    """The objects of a map (of one class if `label` is given), largest first within each class,
+    classes in id order."""
+    cloud = semantic_map.voxels(label=label, min_confidence=min_confidence)
     voxel_size_m = semantic_map.settings.voxel_size_m
     objects: list[MapObject] = []
     for label in np.unique(cloud.label).tolist():

@@ -22,8 +22,10 @@ commit it applies them to the in-memory maps and only then acknowledges each wit
 acknowledged observation is on disk, and one that is not acknowledged is either wholly logged or
 absent: start-up loads the blocks and replays the log after the checkpoint, in seq order.
 
-Every map is owned by the writer thread; `read` runs a function on a map in that thread, in order
-with the writes, so no reader sees a half-applied observation.
+Every map is written only by the writer thread, which holds the map's lock while it applies a
+batch; `read` runs a function on a map under that lock in the caller's thread, so no reader sees a
+half-applied observation, readers never wait for a commit's fsync, and readers of different maps
+run in parallel (numba's kernels release the GIL).
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ from tcsm.schemas.codec import packb, unpackb
 from tcsm.schemas.frame import MAX_CLASS_ID, Frame, ObservationError
 from tcsm.schemas.voxels import VoxelObservation, observation_from_wire
 from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
-from tcsm.server.objects import MapObject, carry_over, find_objects
+from tcsm.server.objects import DEFAULT_MIN_CONFIDENCE, MapObject, carry_over, find_objects
 from tcsm.server.serializer import concatenate, decode_block, encode_blocks
 
 DEFAULT_PATH = "tcsm.db"
@@ -94,7 +96,14 @@ def m002_objects(db: sqlite_utils.Database) -> None:
     db["objects"].create_index(["map_id", "label"])
 
 
-KNOWN_MIGRATIONS = ("m001_initial", "m002_objects")
+@migrations()
+def m003_agent_poses(db: sqlite_utils.Database) -> None:
+    db["agents"].add_column("last_seen_s", float)
+    db["agents"].add_column("pose", str)  # JSON: the 16 numbers of T_W_S, row-major
+    db["agents"].add_column("pose_stamp_s", float)
+
+
+KNOWN_MIGRATIONS = ("m001_initial", "m002_objects", "m003_agent_poses")
 OBJECT_COLUMNS = ("map_id", "object_id", "label_id", "label", "x", "y", "z", "min_x", "min_y", "min_z", "max_x",
                   "max_y", "max_z", "mean_confidence", "max_confidence", "voxels", "first_seen_seq",
                   "last_seen_seq", "agents")
@@ -113,6 +122,19 @@ class Ack:
     seq: int
     duplicate: bool  # a retry of an observation logged before: nothing changed
     voxels_updated: int = 0
+
+
+@dataclasses.dataclass
+class AgentInfo:
+    """What the map knows of one agent: its last pose, when it was last heard from, its work."""
+
+    agent_id: str
+    observations: int = 0
+    last_seq: int = 0  # the map seq of its last observation (0: none yet)
+    last_stamp_s: float | None = None  # the agent's own stamp of its last observation
+    last_seen_s: float | None = None  # server wall time of its last observation or pose
+    T_W_S: list[list[float]] | None = None
+    pose_stamp_s: float | None = None
 
 
 @dataclasses.dataclass
@@ -140,6 +162,10 @@ class Store:
         self._settings: dict[str, MapSettings] = {}  # read by callers' threads, written by the writer
         self._checkpoint_seq: dict[str, int] = {}
         self._last_checkpoint_s: dict[str, float] = {}
+        self._locks: dict[str, threading.Lock] = {}  # held by the writer while it applies, by readers
+        self._agents: dict[str, dict[str, AgentInfo]] = {}
+        self._pending: dict[str, int] = {}  # observations queued per map, not yet answered
+        self._readers = threading.local()
         self._queue: queue.Queue = queue.Queue()
         self._closed = False
         self.commits = 0  # ingest transactions committed (observations per commit shows group commit)
@@ -188,6 +214,12 @@ class Store:
                 f"SELECT {', '.join(OBJECT_COLUMNS)} FROM objects WHERE map_id = ?", (map_id,))]
             self._checkpoint_seq[map_id] = checkpoint_seq
             self._last_checkpoint_s[map_id] = time.monotonic()
+            self._locks[map_id] = threading.Lock()
+            self._agents[map_id] = {row[0]: AgentInfo(row[0], row[1], row[2], row[3], row[4],
+                                                      json.loads(row[5]) if row[5] else None, row[6])
+                                    for row in c.execute(
+                "SELECT agent_id, observations, last_seq, last_stamp_s, last_seen_s, pose, pose_stamp_s "
+                "FROM agents WHERE map_id = ?", (map_id,))}
 
     # ------------------------------------------------------------------ API
     def create_map(self, map_id: str, settings: MapSettings | None = None) -> None:
@@ -223,8 +255,46 @@ class Store:
             except ObservationError as error:
                 future.set_exception(error)
                 return future
-        self._put(_Entry(map_id, observation, future))
+        self._pending[map_id] = self._pending.get(map_id, 0) + 1
+        try:
+            self._put(_Entry(map_id, observation, future))
+        except StoreError:
+            self._pending[map_id] -= 1
+            raise
         return future
+
+    def queue_depth(self, map_id: str) -> int:
+        """Observations of this map queued and not yet answered."""
+        return self._pending.get(map_id, 0)
+
+    def settings(self, map_id: str) -> MapSettings:
+        """A map's settings (KeyError naming the maps there are if there is no such map)."""
+        try:
+            return self._settings[map_id]
+        except KeyError:
+            raise KeyError(f"no map {map_id!r}; maps: {', '.join(sorted(self._settings)) or 'none'}") from None
+
+    def checkpoint_seq(self, map_id: str) -> int:
+        self.settings(map_id)
+        return self._checkpoint_seq[map_id]
+
+    def set_pose(self, map_id: str, agent_id: str, T_W_S: np.ndarray, stamp_s: float | None = None) -> AgentInfo:
+        """Record an agent's pose heartbeat. Poses are kept in memory and written at checkpoints:
+        a pose is superseded by the next one within seconds, so it is not worth an fsync."""
+        self.settings(map_id)
+        agents = self._agents[map_id]
+        info = agents.get(agent_id)
+        if info is None:
+            info = agents.setdefault(agent_id, AgentInfo(agent_id))
+        info.T_W_S = np.asarray(T_W_S, dtype=np.float64).reshape(4, 4).tolist()
+        info.pose_stamp_s = stamp_s
+        info.last_seen_s = time.time()
+        return dataclasses.replace(info)
+
+    def agents(self, map_id: str) -> list[AgentInfo]:
+        """Every agent that posted an observation or a pose to this map, by id."""
+        self.settings(map_id)
+        return [dataclasses.replace(a) for _, a in sorted(self._agents[map_id].items())]
 
     def register_labels(self, map_id: str, names: list[str]) -> list[int]:
         """Class ids of label names, registering new names (open vocabulary); kept in `labels`."""
@@ -245,9 +315,36 @@ class Store:
             return [o for o in found if o.label == wanted]
         return self._call(select)
 
+    def live_objects(self, map_id: str, label: int | None = None, *,
+                     min_confidence: float = DEFAULT_MIN_CONFIDENCE) -> tuple[list[MapObject], int]:
+        """The objects of the map as it is now (of one class id if given) and the seq they reflect.
+        Ids, first-seen seqs and agents carry over from the last checkpoint's inventory; objects
+        new since then get ids the next checkpoint will give them if nothing else appears."""
+        def select(semantic_map: SemanticMap):
+            return find_objects(semantic_map, label=label, min_confidence=min_confidence), semantic_map.seq
+        objects, seq = self.read(map_id, select)
+        previous = self._objects.get(map_id, [])
+        next_id = max((o.object_id for o in previous), default=0) + 1
+        carry_over(objects, [o for o in previous if label is None or o.label == label],
+                   self._settings[map_id].voxel_size_m, next_id)
+        reader = self._reader()
+        self._add_agents(reader, map_id, objects)
+        return objects, seq
+
+    def _reader(self) -> sqlite3.Connection:
+        """This thread's read-only connection (WAL readers never block the writer)."""
+        connection = getattr(self._readers, "connection", None)
+        if connection is None:
+            connection = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, check_same_thread=False)
+            self._readers.connection = connection
+        return connection
+
     def read(self, map_id: str, fn: Callable[[SemanticMap], Any]) -> Any:
-        """Run fn(map) in the writer thread, after every write queued before it."""
-        return self._call(lambda: fn(self._map(map_id)))
+        """Run fn(map) in this thread under the map's lock: it sees every acknowledged observation
+        and no half-applied one."""
+        semantic_map = self._map(map_id)
+        with self._locks[map_id]:
+            return fn(semantic_map)
 
     def checkpoint(self, map_id: str | None = None) -> None:
         """Write the changed blocks of one map (or all) and trim their log, now."""
@@ -365,6 +462,13 @@ class Store:
 
     def _ingest(self, batch: list[_Entry]) -> None:
         """One transaction for the whole batch, then apply, then acknowledge."""
+        try:
+            self._ingest_batch(batch)
+        finally:
+            for entry in batch:
+                self._pending[entry.map_id] -= 1
+
+    def _ingest_batch(self, batch: list[_Entry]) -> None:
         accepted: list[tuple[_Entry, int]] = []
         duplicates: list[tuple[_Entry, int]] = []
         next_seq = {map_id: m.seq + 1 for map_id, m in self._maps.items()}
@@ -399,10 +503,11 @@ class Store:
                     (entry.map_id, seq, obs.agent_id, obs.agent_seq, obs.stamp_s,
                      "voxels", time.time(), packb(obs.to_wire())))
                 c.execute(
-                    "INSERT INTO agents (map_id, agent_id, last_seq, last_stamp_s, observations) VALUES (?, ?, ?, ?, 1) "
-                    "ON CONFLICT (map_id, agent_id) DO UPDATE SET last_seq = excluded.last_seq, "
-                    "last_stamp_s = excluded.last_stamp_s, observations = observations + 1",
-                    (entry.map_id, obs.agent_id, seq, obs.stamp_s))
+                    "INSERT INTO agents (map_id, agent_id, last_seq, last_stamp_s, last_seen_s, observations) "
+                    "VALUES (?, ?, ?, ?, ?, 1) ON CONFLICT (map_id, agent_id) DO UPDATE SET "
+                    "last_seq = excluded.last_seq, last_stamp_s = excluded.last_stamp_s, "
+                    "last_seen_s = excluded.last_seen_s, observations = observations + 1",
+                    (entry.map_id, obs.agent_id, seq, obs.stamp_s, time.time()))
                 accepted.append((entry, seq))
             for map_id in {entry.map_id for entry, _ in accepted}:
                 c.execute("UPDATE maps SET seq = ? WHERE id = ?", (next_seq[map_id] - 1, map_id))
@@ -416,8 +521,15 @@ class Store:
                 if not entry.future.done():
                     entry.future.set_exception(failure)
             return
+        now = time.time()
         for entry, seq in accepted:
-            result = self._maps[entry.map_id].integrate(entry.observation, seq=seq)
+            with self._locks[entry.map_id]:
+                result = self._maps[entry.map_id].integrate(entry.observation, seq=seq)
+            obs = entry.observation
+            agents = self._agents[entry.map_id]
+            info = agents.get(obs.agent_id) or agents.setdefault(obs.agent_id, AgentInfo(obs.agent_id))
+            info.observations += 1
+            info.last_seq, info.last_stamp_s, info.last_seen_s = seq, obs.stamp_s, now
             entry.future.set_result(Ack(entry.map_id, seq, False, result.voxels_updated))
         for entry, seq in duplicates:
             entry.future.set_result(Ack(entry.map_id, seq, True))
@@ -468,6 +580,9 @@ class Store:
         semantic_map = self._map(map_id)
         since = self._checkpoint_seq[map_id]
         if semantic_map.seq == since:
+            if any(a.T_W_S is not None for a in self._agents[map_id].values()):
+                with self._transaction(f"saving agent poses of map {map_id!r}") as c:
+                    self._write_poses(c, map_id)
             self._last_checkpoint_s[map_id] = time.monotonic()
             return
         rows = [(map_id, *block, semantic_map.seq, count, payload) for block, payload, count in
@@ -481,11 +596,21 @@ class Store:
             c.executemany(f"INSERT INTO objects ({', '.join(OBJECT_COLUMNS)}) VALUES ({', '.join('?' * len(OBJECT_COLUMNS))})",
                           [self._object_row(map_id, o) for o in objects])
             c.execute("UPDATE maps SET checkpoint_seq = ? WHERE id = ?", (semantic_map.seq, map_id))
+            self._write_poses(c, map_id)
             c.execute("UPDATE observations SET payload = NULL WHERE map_id = ? AND seq <= ? AND payload IS NOT NULL",
                       (map_id, semantic_map.seq))
         self._checkpoint_seq[map_id] = semantic_map.seq
         self._last_checkpoint_s[map_id] = time.monotonic()
         self._objects[map_id] = objects
+
+    def _write_poses(self, c: sqlite3.Connection, map_id: str) -> None:
+        c.executemany(
+            "INSERT INTO agents (map_id, agent_id, last_seq, last_stamp_s, last_seen_s, observations, pose, "
+            "pose_stamp_s) VALUES (?, ?, 0, NULL, ?, 0, ?, ?) ON CONFLICT (map_id, agent_id) DO UPDATE SET "
+            "last_seen_s = max(coalesce(last_seen_s, 0), excluded.last_seen_s), pose = excluded.pose, "
+            "pose_stamp_s = excluded.pose_stamp_s",
+            [(map_id, a.agent_id, a.last_seen_s, json.dumps(a.T_W_S), a.pose_stamp_s)
+             for a in self._agents[map_id].values() if a.T_W_S is not None])
 
     def _inventory(self, map_id: str) -> list[MapObject]:
         """This checkpoint's objects: ids, first-seen seqs and agents carried over from the last."""
@@ -494,17 +619,21 @@ class Store:
         previous = self._objects[map_id]
         next_id = max((o.object_id for o in previous), default=0) + 1
         carry_over(objects, previous, semantic_map.settings.voxel_size_m, next_id)
-        # The agents of the observations that last saw each object's voxels.
+        self._add_agents(self._connection, map_id, objects)
+        return objects
+
+    @staticmethod
+    def _add_agents(connection: sqlite3.Connection, map_id: str, objects: list[MapObject]) -> None:
+        """Add to each object the agents of the observations that last saw its voxels."""
         seqs = sorted({int(s) for o in objects for s in o.voxel_seqs})
         agent_of: dict[int, str] = {}
         for start in range(0, len(seqs), 500):
             chunk = seqs[start:start + 500]
-            agent_of.update(self._connection.execute(
+            agent_of.update(connection.execute(
                 f"SELECT seq, agent_id FROM observations WHERE map_id = ? AND seq IN ({', '.join('?' * len(chunk))})",
                 (map_id, *chunk)))
         for o in objects:
             o.agents = sorted(set(o.agents) | {agent_of[int(s)] for s in o.voxel_seqs if int(s) in agent_of})
-        return objects
 
     def _object_row(self, map_id: str, o: MapObject) -> tuple:
         return (map_id, o.object_id, o.label, self._labels[map_id].get(o.label), *o.centroid_W.tolist(),
@@ -524,6 +653,8 @@ class Store:
         self._objects[map_id] = []
         self._checkpoint_seq[map_id] = 0
         self._last_checkpoint_s[map_id] = time.monotonic()
+        self._locks[map_id] = threading.Lock()
+        self._agents[map_id] = {}
 
     def _delete_map(self, map_id: str) -> None:
         self._map(map_id)
@@ -532,7 +663,7 @@ class Store:
                 c.execute(f"DELETE FROM {table} WHERE map_id = ?", (map_id,))
             c.execute("DELETE FROM maps WHERE id = ?", (map_id,))
         del self._maps[map_id], self._settings[map_id], self._checkpoint_seq[map_id], self._labels[map_id]
-        del self._objects[map_id]
+        del self._objects[map_id], self._agents[map_id], self._locks[map_id]
         del self._last_checkpoint_s[map_id]
 
 

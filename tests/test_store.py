@@ -85,11 +85,11 @@ def test_observations_waiting_together_share_one_transaction(fresh_store):
     frames = [store_child.stream_frame(i) for i in range(30)]
     started, gate = threading.Event(), threading.Event()
 
-    def hold(_map):
+    def hold():
         started.set()
         gate.wait(10)
 
-    blocker = threading.Thread(target=fresh_store.read, args=("home", hold))
+    blocker = threading.Thread(target=fresh_store._call, args=(hold,))
     blocker.start()  # holds the writer while 30 observations queue up behind it
     assert started.wait(10)
     commits_before = fresh_store.commits
