@@ -1,0 +1,212 @@
+"""Line of sight (paper Eq. 6): pairwise tests and the viewshed that is BLOS's proxy goal region.
+
+ARCHITECTURE.md "Line of sight". `LoS(p, q)` in 2-D is clear when the segment p -> q, in the
+x-y plane, crosses no wall cell other than the cells holding p and q themselves (a target is often
+on or in a wall: a TV, a shelf); in 3-D, when it crosses no occupied voxel other than those holding
+p and q. Both walk the exact set of cells (voxels) the segment passes through (Amanatides-Woo);
+cells outside the grid are free (never observed).
+
+The viewshed marks the cells of a grid that see at least one target within `range_m` (centre to
+target distance). From each target it walks rays to the centres of all cells on the square ring
+at the range, marking the cells each ray crosses until it meets a wall: a cell is visible when a
+clear sight line from the target enters it. That costs about 8 r^2 steps per target (r the range
+in cells) instead of one walk per (cell, target) pair, and agrees with the pairwise test from the
+cell's centre on all but a thin fringe of cells at shadow edges (tests/test_los.py measures it).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from tcsm.server.layers import Grid, LayerError
+
+MAX_PAIRS = 1_000_000
+MAX_VIEWSHED_TARGETS = 1024
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _walk_2d(wall, gx0, gy0, gx1, gy1):
+    """True when the segment (in cell units, grid-relative) crosses no wall cell except its ends."""
+    nx, ny = wall.shape
+    i, j = math.floor(gx0), math.floor(gy0)
+    i_end, j_end = math.floor(gx1), math.floor(gy1)
+    dx, dy = gx1 - gx0, gy1 - gy0
+    step_i = 1 if dx > 0 else -1
+    step_j = 1 if dy > 0 else -1
+    t_dx = abs(1.0 / dx) if dx != 0 else np.inf
+    t_dy = abs(1.0 / dy) if dy != 0 else np.inf
+    t_x = ((i + 1 - gx0) if dx > 0 else (gx0 - i)) * t_dx if dx != 0 else np.inf
+    t_y = ((j + 1 - gy0) if dy > 0 else (gy0 - j)) * t_dy if dy != 0 else np.inf
+    n = abs(i_end - i) + abs(j_end - j)
+    for _ in range(n):
+        if t_x < t_y:
+            i += step_i
+            t_x += t_dx
+        else:
+            j += step_j
+            t_y += t_dy
+        if i == i_end and j == j_end:
+            return True
+        if 0 <= i < nx and 0 <= j < ny and wall[i, j]:
+            return False
+    return True
+
+
+@numba.njit(nogil=True, cache=True)
+def _pairwise_2d(wall, origins, targets, out):
+    for a in range(origins.shape[0]):
+        for b in range(targets.shape[0]):
+            out[a, b] = _walk_2d(wall, origins[a, 0], origins[a, 1], targets[b, 0], targets[b, 1])
+
+
+def pairwise_2d(wall: np.ndarray, grid: Grid, origins_W: np.ndarray, targets_W: np.ndarray) -> np.ndarray:
+    """(N, M) bool: does origin a see target b past the wall cells of `grid`?"""
+    origins, targets = _points(origins_W, "origins"), _points(targets_W, "targets")
+    _check_pairs(len(origins), len(targets))
+    offset = np.array([grid.i0, grid.j0], dtype=np.float64)
+    out = np.zeros((len(origins), len(targets)), dtype=np.bool_)
+    _pairwise_2d(wall, origins[:, :2] / grid.resolution_m - offset, targets[:, :2] / grid.resolution_m - offset, out)
+    return out
+
+
+@numba.njit(nogil=True, cache=True)
+def _pairwise_3d(occupied, origins, targets, out):
+    nx, ny, nz = occupied.shape
+    for a in range(origins.shape[0]):
+        for b in range(targets.shape[0]):
+            p = origins[a]
+            q = targets[b]
+            cell = np.empty(3, np.int64)
+            end = np.empty(3, np.int64)
+            step = np.empty(3, np.int64)
+            t_d = np.empty(3)
+            t_next = np.empty(3)
+            n = 0
+            for ax in range(3):
+                cell[ax] = math.floor(p[ax])
+                end[ax] = math.floor(q[ax])
+                d = q[ax] - p[ax]
+                step[ax] = 1 if d > 0 else -1
+                if d != 0:
+                    t_d[ax] = abs(1.0 / d)
+                    t_next[ax] = ((cell[ax] + 1 - p[ax]) if d > 0 else (p[ax] - cell[ax])) * t_d[ax]
+                else:
+                    t_d[ax] = np.inf
+                    t_next[ax] = np.inf
+                n += abs(end[ax] - cell[ax])
+            clear = True
+            for _ in range(n):
+                ax = 0
+                if t_next[1] < t_next[ax]:
+                    ax = 1
+                if t_next[2] < t_next[ax]:
+                    ax = 2
+                cell[ax] += step[ax]
+                t_next[ax] += t_d[ax]
+                if cell[0] == end[0] and cell[1] == end[1] and cell[2] == end[2]:
+                    break
+                i, j, k = cell[0], cell[1], cell[2]
+                if 0 <= i < nx and 0 <= j < ny and 0 <= k < nz and occupied[i, j, k]:
+                    clear = False
+                    break
+            out[a, b] = clear
+
+
+def pairwise_3d(occupied: np.ndarray, corner_index: np.ndarray, voxel_size_m: float, origins_W: np.ndarray,
+                targets_W: np.ndarray) -> np.ndarray:
+    """(N, M) bool: does origin a see target b past the occupied voxels? `occupied` is a dense
+    occupancy grid whose [0, 0, 0] is the voxel `corner_index`."""
+    origins, targets = _points(origins_W, "origins", dims=3), _points(targets_W, "targets", dims=3)
+    _check_pairs(len(origins), len(targets))
+    offset = np.asarray(corner_index, dtype=np.float64)
+    out = np.zeros((len(origins), len(targets)), dtype=np.bool_)
+    _pairwise_3d(occupied, origins / voxel_size_m - offset, targets / voxel_size_m - offset, out)
+    return out
+
+
+@numba.njit(nogil=True, cache=True)
+def _viewshed(wall, target_cells, target_xy, range_cells, visible):
+    nx, ny = wall.shape
+    r = int(math.ceil(range_cells))
+    limit = range_cells ** 2 * (1.0 + 1e-9)  # a cell exactly at the range is in it
+    for t in range(target_cells.shape[0]):
+        ti, tj = target_cells[t, 0], target_cells[t, 1]
+        tx, ty = target_xy[t, 0], target_xy[t, 1]
+        if 0 <= ti < nx and 0 <= tj < ny and (ti + 0.5 - tx) ** 2 + (tj + 0.5 - ty) ** 2 <= limit:
+            visible[ti, tj] = True
+        # One ray to the centre of every cell on the square ring at distance r: together they
+        # cross every cell of the disc.
+        for side in range(8 * r):
+            edge, along = side // (2 * r), side % (2 * r) - r
+            if edge == 0:
+                ei, ej = ti + r, tj + along
+            elif edge == 1:
+                ei, ej = ti - along, tj + r
+            elif edge == 2:
+                ei, ej = ti - r, tj - along
+            else:
+                ei, ej = ti + along, tj - r
+            dx, dy = ei + 0.5 - tx, ej + 0.5 - ty
+            i, j = ti, tj
+            step_i = 1 if dx > 0 else -1
+            step_j = 1 if dy > 0 else -1
+            t_dx = abs(1.0 / dx) if dx != 0 else np.inf
+            t_dy = abs(1.0 / dy) if dy != 0 else np.inf
+            t_x = ((i + 1 - tx) if dx > 0 else (tx - i)) * t_dx if dx != 0 else np.inf
+            t_y = ((j + 1 - ty) if dy > 0 else (ty - j)) * t_dy if dy != 0 else np.inf
+            for _ in range(abs(ei - ti) + abs(ej - tj)):
+                if t_x < t_y:
+                    i += step_i
+                    t_x += t_dx
+                else:
+                    j += step_j
+                    t_y += t_dy
+                inside = 0 <= i < nx and 0 <= j < ny
+                if inside and wall[i, j]:
+                    break
+                if (i + 0.5 - tx) ** 2 + (j + 0.5 - ty) ** 2 <= limit:
+                    if inside:
+                        visible[i, j] = True
+                elif max(abs(i - ti), abs(j - tj)) > r:
+                    break
+
+
+def viewshed(wall: np.ndarray, grid: Grid, targets_W: np.ndarray, range_m: float) -> np.ndarray:
+    """(nx, ny) bool: the cells of `grid` that see at least one target within range_m."""
+    targets = _points(targets_W, "targets")
+    if not (math.isfinite(range_m) and range_m > 0):
+        raise LayerError(f"range_m must be a positive number, got {range_m}")
+    if range_m / grid.resolution_m > 4096:
+        raise LayerError(f"range_m {range_m} is more than 4096 cells of {grid.resolution_m} m")
+    xy = targets[:, :2] / grid.resolution_m - np.array([grid.i0, grid.j0], dtype=np.float64)
+    cells = np.floor(xy).astype(np.int64)
+    # Targets in one cell see the same cells (to within their offset in the cell): keep one each.
+    _, first = np.unique(cells, axis=0, return_index=True)
+    first = np.sort(first)
+    if len(first) > MAX_VIEWSHED_TARGETS:
+        raise LayerError(f"the targets fall in {len(first)} distinct cells; at most {MAX_VIEWSHED_TARGETS} "
+                         "are allowed: send fewer targets (a subsample of the object's points sees the same)")
+    visible = np.zeros((grid.nx, grid.ny), dtype=np.bool_)
+    _viewshed(wall, cells[first], xy[first], range_m / grid.resolution_m, visible)
+    return visible
+
+
+def _points(points, name: str, dims: int = 2) -> np.ndarray:
+    array = np.asarray(points, dtype=np.float64)
+    if array.ndim != 2 or array.shape[1] not in (2, 3) or (dims == 3 and array.shape[1] != 3):
+        need = "(N, 3)" if dims == 3 else "(N, 2) or (N, 3)"
+        raise LayerError(f"{name} must be a list of points {need}, got shape {list(array.shape)}")
+    if len(array) == 0:
+        raise LayerError(f"{name} is empty; give at least one point")
+    if not np.all(np.isfinite(array)):
+        raise LayerError(f"{name} must be finite numbers")
+    return array
+
+
+def _check_pairs(n_origins: int, n_targets: int) -> None:
+    if n_origins * n_targets > MAX_PAIRS:
+        raise LayerError(f"{n_origins} origins x {n_targets} targets = {n_origins * n_targets} pairs; at most "
+                         f"{MAX_PAIRS} are allowed")
