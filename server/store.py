@@ -302,7 +302,8 @@ class Store:
 
     def labels(self, map_id: str) -> dict[int, str]:
         """The map's registered labels, class id -> name."""
-        return self._call(lambda: dict(self._label_table(map_id)))
+        self.settings(map_id)
+        return dict(self._labels[map_id])  # replaced, never changed in place, by the writer
 
     def objects(self, map_id: str, label: int | str | None = None) -> list[MapObject]:
         """The object inventory of the last checkpoint, optionally of one class (id or name)."""
@@ -449,9 +450,11 @@ class Store:
             rows = [(map_id, next_id + k, name) for k, name in enumerate(new)]
             with self._transaction(f"registering labels of map {map_id!r}") as c:
                 c.executemany("INSERT INTO labels (map_id, class_id, name) VALUES (?, ?, ?)", rows)
+            table = dict(table)
             for _, class_id, name in rows:
                 table[class_id] = name
                 by_name[name] = class_id
+            self._labels[map_id] = table
         return [by_name[n] for n in names]
 
     def _map(self, map_id: str) -> SemanticMap:

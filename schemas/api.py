@@ -1,0 +1,253 @@
+"""The API's request and response models, shared by the server (REST and zenoh) and the client.
+
+Array-bearing answers (voxels, semantic clouds, layers, line of sight) are wire trees of
+`tcsm.schemas.codec`: in JSON every array is `{dtype, shape, data}` with base64 data
+(`WireArray`); in msgpack `data` is raw bytes. The models here describe the JSON form.
+"""
+
+from __future__ import annotations
+
+import re
+from typing import Annotated, Literal
+
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+
+from tcsm.schemas.voxels import RULES
+
+ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,128}$"
+ID_RULE = "1-128 characters of letters, digits, '-', '_' or '.' (safe as a zenoh key chunk)"
+_ID = re.compile(ID_PATTERN)
+
+
+
+def check_id(value: str, what: str = "map id") -> str:
+    """Return `value` if it is a valid map or agent id; ValueError saying the rule otherwise."""
+    if not isinstance(value, str) or not _ID.match(value):
+        raise ValueError(f"{what} {value!r} is invalid: use {ID_RULE}")
+    return value
+
+
+MapId = Annotated[str, AfterValidator(check_id),
+                  Field(description=f"map id: {ID_RULE}", json_schema_extra={"pattern": ID_PATTERN})]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class WireArray(_Model):
+    """A numpy array on the wire (JSON form): little-endian C-order bytes in base64."""
+
+    dtype: str
+    shape: list[int]
+    data: str
+
+
+class ErrorPublic(BaseModel):
+    """Every error: what was wrong and what is allowed."""
+
+    detail: str
+
+
+class MapCreate(_Model):
+    """A new map's id and settings (fixed for the map's life)."""
+
+    id: MapId
+    voxel_size_m: float = Field(0.05, gt=0, le=10, description="voxel edge length in metres")
+    rule: Literal[RULES] = Field("weighted", description="update rule: weighted (Eq. 2) or replace")  # type: ignore[valid-type]
+    gamma: float = Field(0.2, gt=0, le=1, description="the weighted rule's gamma")
+    max_classes: int = Field(4, ge=1, le=64, description="classes kept per voxel")
+
+
+class MapPublic(_Model):
+    """A map's settings and statistics at `seq`."""
+
+    id: str
+    voxel_size_m: float
+    rule: str
+    gamma: float
+    max_classes: int
+    seq: int
+    checkpoint_seq: int
+    voxels: int
+    blocks: int
+    memory_bytes: int
+    labels: int
+    agents: int
+    observations: int
+    queue_depth: int
+    per_class: dict[str, int] = Field(description="voxels per label (name, or id if unnamed)")
+
+
+class MapList(_Model):
+    maps: list[MapPublic]
+
+
+class ObservationAck(_Model):
+    """An observation is durable: its seq, and whether it was a retry of one logged before."""
+
+    map_id: str
+    seq: int
+    duplicate: bool
+    voxels_updated: int
+    agent_id: str
+    agent_seq: int
+
+
+class LabelsCreate(_Model):
+    """Label names to register (open vocabulary); returns their class ids."""
+
+    names: list[str] = Field(min_length=1, max_length=4096)
+
+
+class LabelsPublic(_Model):
+    seq: int
+    labels: dict[str, str] = Field(description="class id (as a string) -> name")
+
+
+class VoxelPublic(_Model):
+    """One voxel's full class -> confidence dictionary."""
+
+    seq: int
+    index: list[int]
+    center_W: list[float]
+    label: int
+    label_name: str | None
+    classes: dict[str, float] = Field(description="class id (as a string) -> confidence")
+    names: dict[str, str | None] = Field(description="class id (as a string) -> name")
+    hits: int
+    last_seq: int
+
+
+class VoxelsPublic(_Model):
+    """Voxels (N rows); a voxel's centre is (index + 0.5) * voxel_size_m."""
+
+    seq: int
+    voxel_size_m: float
+    count: int
+    index: WireArray = Field(description="(N, 3) int32")
+    label: WireArray = Field(description="(N,) uint16, 65535 = unlabelled")
+    confidence: WireArray = Field(description="(N,) float32, the label's confidence")
+    hits: WireArray = Field(description="(N,) uint32")
+    last_seq: WireArray = Field(description="(N,) uint32")
+
+
+class SemanticPublic(_Model):
+    """The semantic point cloud of one class: voxel centres and confidences."""
+
+    seq: int
+    label: int
+    label_name: str | None
+    count: int
+    points_W: WireArray = Field(description="(N, 3) float32 voxel centres")
+    confidence: WireArray = Field(description="(N,) float32")
+    index: WireArray = Field(description="(N, 3) int32")
+
+
+class ObjectPublic(_Model):
+    object_id: int | None
+    label: int
+    label_name: str | None
+    centroid_W: list[float]
+    bbox_min_W: list[float]
+    bbox_max_W: list[float]
+    mean_confidence: float
+    max_confidence: float
+    voxels: int
+    first_seen_seq: int
+    last_seen_seq: int
+    agents: list[str]
+    distance_m: float | None = None
+
+
+class ObjectsPublic(_Model):
+    seq: int
+    objects: list[ObjectPublic]
+
+
+class GridPublic(_Model):
+    """A bird's-eye grid: cell [i, j] covers x in [x0 + i r, x0 + (i+1) r), y likewise."""
+
+    origin_W: list[float] = Field(description="(x0, y0): the minimum corner of cell [0, 0]")
+    resolution_m: float
+    shape: list[int]
+
+
+class LayersPublic(_Model):
+    """The planner's layers, each (nx, ny) bool, and per requested class its best confidence."""
+
+    seq: int
+    grid: GridPublic
+    navigable: WireArray
+    obstacle: WireArray
+    wall: WireArray
+    frontier: WireArray
+    explored: WireArray
+    floor: WireArray
+    best_confidence: dict[str, WireArray] = Field(description="label name -> (nx, ny) float32")
+
+
+Point = Annotated[list[float], Field(min_length=2, max_length=3)]
+
+
+class HeightProfile(_Model):
+    """How the wall layer used by 2-D line of sight is derived (see the layers route)."""
+
+    floor_z_m: float = 0.0
+    step_height_m: float = 0.2
+    agent_height_m: float = 0.88
+    wall_min_height_m: float = 1.5
+    wall_labels: list[str] = Field(default_factory=lambda: ["wall"])
+
+
+class LosRequest(HeightProfile):
+    """Pairwise: `origins` x `targets` -> clear or not. Viewshed: the cells of `box` (default: the
+    targets' extent grown by range_m) that see at least one target within `range_m`."""
+
+    form: Literal["pairwise", "viewshed"] = "pairwise"
+    dims: Literal["2d", "3d"] = Field("2d", description="2d: walls in the x-y plane; 3d: occupied voxels")
+    origins: list[Point] | None = Field(None, max_length=100_000)
+    targets: list[Point] = Field(min_length=1, max_length=100_000)
+    range_m: float | None = Field(None, gt=0)
+    box: list[float] | None = Field(None, min_length=4, max_length=4, description="x_min, y_min, x_max, y_max")
+
+
+class PairwisePublic(_Model):
+    seq: int
+    clear: WireArray = Field(description="(N origins, M targets) bool")
+
+
+class ViewshedPublic(_Model):
+    seq: int
+    grid: GridPublic
+    visible: WireArray = Field(description="(nx, ny) bool")
+
+
+class PoseCreate(_Model):
+    """An agent's pose T_W_S: a 4x4 matrix, or a translation with a quaternion (x, y, z, w)."""
+
+    T_W_S: list[list[float]] | None = None
+    translation: list[float] | None = Field(None, min_length=3, max_length=3)
+    quaternion_xyzw: list[float] | None = Field(None, min_length=4, max_length=4)
+    stamp_s: float | None = None
+
+
+class AgentPublic(_Model):
+    agent_id: str
+    observations: int
+    last_seq: int
+    last_stamp_s: float | None
+    last_seen_s: float | None
+    T_W_S: list[list[float]] | None
+    pose_stamp_s: float | None
+
+
+class AgentsPublic(_Model):
+    seq: int
+    agents: list[AgentPublic]
+
+
+class Health(_Model):
+    status: Literal["ok"]
+    maps: int
+    version: str

@@ -1,0 +1,409 @@
+"""The REST map service: a FastAPI app over one store (`create_app`), served by `tcsm serve`.
+
+Handlers only decode, validate and hand work to the MapService (`tcsm.server.service`), whose
+store applies writes in its writer thread and runs queries under each map's lock. Every answer
+that reflects map state carries the seq it reflects (in the body, and for exports in the
+`X-TCSM-Seq` header). Array-bearing answers come as msgpack when the request says
+`Accept: application/msgpack`, as JSON (arrays as base64, `tcsm.schemas.codec`) otherwise.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import shutil
+import tempfile
+import time
+from importlib.metadata import version
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import FileResponse, JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from pydantic import BaseModel
+from starlette.background import BackgroundTask
+from starlette.concurrency import run_in_threadpool
+
+from tcsm.schemas import api
+from tcsm.schemas.codec import CodecError, dumps_json, loads_json, packb, unpackb
+from tcsm.server.auth import AuthError, Authority, Token, load_tokens
+from tcsm.server.metrics import Metrics
+from tcsm.server.service import MapService, ServiceError
+from tcsm.server.settings import ServerSettings
+from tcsm.server.store import Store
+
+log = logging.getLogger("tcsm.server")
+MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
+ERRORS = {status: {"model": api.ErrorPublic} for status in (400, 401, 403, 404, 409, 413, 415, 422, 503)}
+
+
+# ---------------------------------------------------------------------- encoding
+def wants_msgpack(request: Request) -> bool:
+    accept = request.headers.get("accept", "")
+    return any(t in accept for t in MSGPACK_TYPES)
+
+
+def answer(request: Request, body: Any, status_code: int = 200) -> Response:
+    """Encode an answer (a pydantic model or a wire tree) as msgpack or JSON."""
+    tree = body.model_dump(mode="json") if isinstance(body, BaseModel) else body
+    if wants_msgpack(request):
+        return Response(packb(tree), status_code=status_code, media_type="application/msgpack")
+    return Response(dumps_json(tree), status_code=status_code, media_type="application/json")
+
+
+def error_response(status: int, message: str) -> JSONResponse:
+    return JSONResponse({"detail": message}, status_code=status)
+
+
+class BodyLimit:
+    """ASGI middleware: a request body over `limit` bytes gets 413, whether or not it declares its
+    length (a chunked body is counted as it arrives and cut off at the limit)."""
+
+    def __init__(self, app, limit: int) -> None:
+        self.app = app
+        self.limit = limit
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        message = f"the request body is larger than the limit of {self.limit} bytes (setting max_body_bytes)"
+        for name, value in scope["headers"]:
+            if name == b"content-length":
+                try:
+                    too_big = int(value) > self.limit
+                except ValueError:
+                    too_big = False
+                if too_big:
+                    return await error_response(413, message)(scope, receive, send)
+        received = 0
+
+        async def limited_receive():
+            nonlocal received
+            event = await receive()
+            if event["type"] == "http.request":
+                received += len(event.get("body", b""))
+                if received > self.limit:
+                    raise HTTPException(413, message)
+            return event
+        return await self.app(scope, limited_receive, send)
+
+
+class RequestTimer:
+    """ASGI middleware: request latency per route template, for /metrics (once the lifespan has
+    made them)."""
+
+    def __init__(self, app, owner: FastAPI) -> None:
+        self.app = app
+        self.owner = owner
+
+    async def __call__(self, scope, receive, send):
+        metrics = getattr(self.owner.state, "metrics", None)
+        if scope["type"] != "http" or metrics is None:
+            return await self.app(scope, receive, send)
+        started = time.perf_counter()
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            path = getattr(scope.get("route"), "path", "unmatched")
+            metrics.request_latency.labels(scope["method"], path).observe(time.perf_counter() - started)
+
+
+# ---------------------------------------------------------------------- dependencies
+def get_service(request: Request) -> MapService:
+    return request.app.state.service
+
+
+def get_caller(request: Request, authorization: Annotated[str | None, Header(include_in_schema=False)] = None
+               ) -> Token | None:
+    return request.app.state.authority.identify(authorization)
+
+
+ServiceDep = Annotated[MapService, Depends(get_service)]
+CallerDep = Annotated[Token | None, Depends(get_caller)]
+
+
+def allowed(scope: str):
+    """A dependency: the path's map id is valid and the caller may use `scope` on it."""
+    def check(request: Request, map_id: str, caller: CallerDep) -> str:
+        try:
+            api.check_id(map_id)
+        except ValueError as error:
+            raise ServiceError(str(error), 422) from None
+        request.app.state.authority.check(caller, scope, map_id)
+        return map_id
+    return check
+
+
+ReadMap = Annotated[str, Depends(allowed("read"))]
+WriteMap = Annotated[str, Depends(allowed("write"))]
+AdminMap = Annotated[str, Depends(allowed("admin"))]
+
+
+def parse_numbers(text: str | None, count: tuple[int, ...], name: str) -> tuple[float, ...] | None:
+    """`1.5,2,-3` -> (1.5, 2.0, -3.0); 422 naming the parameter when it is not `count` numbers."""
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) not in count or not all(math.isfinite(v) for v in values):
+        shape = " or ".join(str(c) for c in count)
+        raise ServiceError(f"{name} must be {shape} finite numbers separated by commas, got {text!r}", 422)
+    return values
+
+
+# ---------------------------------------------------------------------- routes
+maps_router = APIRouter(prefix="/v1/maps", tags=["maps"], responses=ERRORS)
+observations_router = APIRouter(prefix="/v1/maps/{map_id}", tags=["observations"], responses=ERRORS)
+queries_router = APIRouter(prefix="/v1/maps/{map_id}", tags=["queries"], responses=ERRORS)
+agents_router = APIRouter(prefix="/v1/maps/{map_id}", tags=["agents"], responses=ERRORS)
+
+
+@maps_router.post("", status_code=201, response_model=api.MapPublic)
+def create_map(request: Request, spec: api.MapCreate, service: ServiceDep, caller: CallerDep):
+    """Create a map; its voxel size, rule, gamma and max_classes are fixed for its life."""
+    request.app.state.authority.check(caller, "admin", spec.id)
+    return answer(request, service.create_map(spec), 201)
+
+
+@maps_router.get("", response_model=api.MapList)
+def list_maps(request: Request, service: ServiceDep, caller: CallerDep):
+    """Every map the caller's token covers, with settings and statistics."""
+    request.app.state.authority.check(caller, "read")
+    infos = []
+    for map_id in service.map_ids():
+        if caller is None or caller.covers(map_id):
+            with contextlib.suppress(ServiceError):  # deleted while we listed
+                infos.append(service.map_info(map_id))
+    return answer(request, api.MapList(maps=infos))
+
+
+@maps_router.get("/{map_id}", response_model=api.MapPublic)
+def get_map(request: Request, map_id: ReadMap, service: ServiceDep):
+    """One map's settings and statistics at its current seq."""
+    return answer(request, service.map_info(map_id))
+
+
+@maps_router.delete("/{map_id}", status_code=204)
+def delete_map(map_id: AdminMap, service: ServiceDep):
+    """Delete a map and everything stored of it."""
+    service.delete_map(map_id)
+    return Response(status_code=204)
+
+
+OBSERVATION_BODY = {
+    "requestBody": {
+        "required": True,
+        "description": "A frame or a voxel observation (see the README's wire format).",
+        "content": {t: {"schema": {"type": "object"}} for t in ("application/msgpack", "application/json")},
+    }
+}
+
+
+@observations_router.post("/observations", response_model=api.ObservationAck, openapi_extra=OBSERVATION_BODY)
+async def post_observation(request: Request, map_id: WriteMap, service: ServiceDep, caller: CallerDep):
+    """Ingest a frame or voxel observation; answers with its seq once it is durable. Retrying
+    with the same (agent_id, agent_seq) is harmless: the answer says duplicate."""
+    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if media not in MSGPACK_TYPES and media != "application/json":
+        raise ServiceError(f"an observation must be sent as application/msgpack or application/json, "
+                                 f"not {media or 'no content type'!r}", 415)
+    body = await request.body()
+    try:
+        tree = unpackb(body) if media in MSGPACK_TYPES else loads_json(body)
+    except CodecError as error:
+        raise ServiceError(f"the body is not a valid {'msgpack' if media != 'application/json' else 'JSON'} "
+                                 f"observation: {error}", 400) from None
+    if caller is not None and caller.agent is not None:
+        agent_id = tree.get("agent_id") if isinstance(tree, dict) else None
+        request.app.state.authority.check_agent(caller, agent_id)
+    metrics: Metrics = request.app.state.metrics
+    started = time.perf_counter()
+    ack, _ = await run_in_threadpool(service.ingest, map_id, tree)
+    metrics.observed(map_id, time.perf_counter() - started, ack.duplicate)
+    return answer(request, ack)
+
+
+@observations_router.get("/labels", response_model=api.LabelsPublic)
+def get_labels(request: Request, map_id: ReadMap, service: ServiceDep):
+    """The map's label vocabulary: class id -> name."""
+    return answer(request, service.labels(map_id))
+
+
+@observations_router.post("/labels", response_model=api.LabelsPublic)
+def post_labels(request: Request, map_id: WriteMap, names: api.LabelsCreate, service: ServiceDep):
+    """Register label names (open vocabulary); existing names keep their ids."""
+    return answer(request, service.register_labels(map_id, names.names))
+
+
+Box6 = Annotated[str | None, Query(description="x_min,y_min,z_min,x_max,y_max,z_max in metres")]
+
+
+@queries_router.get("/voxels", response_model=api.VoxelsPublic)
+def get_voxels(request: Request, map_id: ReadMap, service: ServiceDep, box: Box6 = None,
+               label: Annotated[str | None, Query(description="a label name or class id")] = None,
+               min_confidence: Annotated[float, Query(ge=0, le=1)] = 0.0,
+               since_seq: Annotated[int, Query(ge=0)] = 0):
+    """Voxels in a box, of a label, above a confidence or changed after a seq (bounded in size)."""
+    return answer(request, service.voxels(map_id, parse_numbers(box, (6,), "box"), label, min_confidence,
+                                          since_seq))
+
+
+@queries_router.get("/voxel", response_model=api.VoxelPublic)
+def get_voxel(request: Request, map_id: ReadMap, service: ServiceDep, x: float, y: float, z: float):
+    """The full class -> confidence dictionary of the voxel holding the point (x, y, z)."""
+    return answer(request, service.voxel(map_id, (x, y, z)))
+
+
+@queries_router.get("/semantic", response_model=api.SemanticPublic)
+def get_semantic(request: Request, map_id: ReadMap, service: ServiceDep,
+                 label: Annotated[str, Query(description="a label name or class id")],
+                 min_confidence: Annotated[float, Query(ge=0, le=1)] = 0.0, box: Box6 = None):
+    """The semantic point cloud of one class: voxel centres and confidences."""
+    return answer(request, service.semantic(map_id, label, min_confidence, parse_numbers(box, (6,), "box")))
+
+
+@queries_router.get("/objects", response_model=api.ObjectsPublic)
+def get_objects(request: Request, map_id: ReadMap, service: ServiceDep, label: str | None = None,
+                near: Annotated[str | None, Query(description="x,y,z: sort by distance to this point")] = None,
+                radius_m: Annotated[float | None, Query(gt=0)] = None,
+                min_confidence: Annotated[float, Query(ge=0, le=1)] = 0.3):
+    """Objects (connected components of one class) as the map is now, optionally near a point."""
+    return answer(request, service.objects(map_id, label, parse_numbers(near, (3,), "near"), radius_m,
+                                           min_confidence))
+
+
+@queries_router.get("/layers", response_model=api.LayersPublic)
+def get_layers(request: Request, map_id: ReadMap, service: ServiceDep,
+               box: Annotated[str, Query(description="x_min,y_min,x_max,y_max in metres")],
+               floor_z_m: float = 0.0, step_height_m: Annotated[float, Query(ge=0)] = 0.2,
+               agent_height_m: Annotated[float, Query(gt=0)] = 0.88, wall_min_height_m: float = 1.5,
+               agent: Annotated[str | None, Query(description="x,y of the agent: navigable only where it can "
+                                                              "reach")] = None,
+               seed_radius_m: Annotated[float, Query(ge=0)] = 1.5,
+               classes: Annotated[str | None, Query(description="comma-separated labels for best_confidence")]
+               = None,
+               wall_labels: Annotated[str, Query(description="comma-separated wall class names")] = "wall"):
+    """The planner's bird's-eye layers for a box: navigable, obstacle, wall, frontier, explored."""
+    profile = api.HeightProfile(floor_z_m=floor_z_m, step_height_m=step_height_m, agent_height_m=agent_height_m,
+                                wall_min_height_m=wall_min_height_m,
+                                wall_labels=[w for w in wall_labels.split(",") if w])
+    agent_xy = parse_numbers(agent, (2,), "agent")
+    wanted = [c for c in (classes or "").split(",") if c]
+    return answer(request, service.layers(map_id, parse_numbers(box, (4,), "box"), profile, agent_xy,
+                                          seed_radius_m, wanted))
+
+
+@queries_router.post("/los", response_model=api.PairwisePublic | api.ViewshedPublic)
+def post_los(request: Request, map_id: ReadMap, query: api.LosRequest, service: ServiceDep):
+    """Line of sight: pairwise (origins x targets) or the viewshed of targets (BLOS's proxy region)."""
+    return answer(request, service.los(map_id, query))
+
+
+@queries_router.get("/export", responses={200: {"content": {"application/octet-stream": {}}}})
+def export_map(map_id: ReadMap, service: ServiceDep, format: Literal["ply", "sqlite"] = "ply"):  # noqa: A002
+    """The map as binary PLY (voxel centres, label, confidence, colour) or a one-map SQLite file."""
+    directory = Path(tempfile.mkdtemp(prefix="tcsm-export-"))
+    try:
+        path, seq = service.export(map_id, format, directory)
+    except BaseException:
+        shutil.rmtree(directory, ignore_errors=True)
+        raise
+    return FileResponse(path, filename=f"{map_id}.{format}", media_type="application/octet-stream",
+                        headers={"X-TCSM-Seq": str(seq)},
+                        background=BackgroundTask(shutil.rmtree, directory, ignore_errors=True))
+
+
+@agents_router.post("/agents/{agent_id}/pose", response_model=api.AgentPublic)
+def post_pose(request: Request, map_id: WriteMap, agent_id: str, pose: api.PoseCreate, service: ServiceDep,
+              caller: CallerDep):
+    """An agent's pose heartbeat (kept in memory, saved at checkpoints)."""
+    request.app.state.authority.check_agent(caller, agent_id)
+    return answer(request, service.set_pose(map_id, agent_id, pose))
+
+
+@agents_router.get("/agents", response_model=api.AgentsPublic)
+def get_agents(request: Request, map_id: ReadMap, service: ServiceDep):
+    """Every agent of the map: last pose, last seen, observation count."""
+    return answer(request, service.agents(map_id))
+
+
+health_router = APIRouter(tags=["service"])
+
+
+@health_router.get("/healthz", response_model=api.Health)
+def healthz(request: Request, service: ServiceDep):
+    """Liveness: the server is up and its store answers (no token needed)."""
+    return answer(request, api.Health(status="ok", maps=len(service.map_ids()), version=version("tcsm")))
+
+
+@health_router.get("/metrics", responses={200: {"content": {"text/plain": {}}}})
+def metrics(request: Request, caller: CallerDep):
+    """Prometheus metrics: ingest and request latency, queue depth, voxels, observations per second."""
+    request.app.state.authority.check(caller, "read")
+    return Response(generate_latest(request.app.state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+
+# ---------------------------------------------------------------------- the app
+def create_app(settings: ServerSettings | None = None) -> FastAPI:
+    """The REST app over the store at settings.db; the store opens and closes with the app."""
+    settings = settings or ServerSettings()
+    tokens = load_tokens(settings.tokens_file) if settings.tokens_file is not None else None
+
+    @contextlib.asynccontextmanager
+    async def lifespan(app: FastAPI):
+        store = Store(settings.db, synchronous=settings.synchronous,
+                      checkpoint_every_observations=settings.checkpoint_every_observations,
+                      checkpoint_every_s=settings.checkpoint_every_s)
+        app.state.store = store
+        app.state.service = MapService(store, max_query_voxels=settings.max_query_voxels,
+                                       ingest_timeout_s=settings.ingest_timeout_s)
+        app.state.metrics = Metrics(store)
+        try:
+            yield
+        finally:
+            store.close()  # checkpoints every map
+            log.info("checkpointed every map and closed %s", settings.db)
+
+    app = FastAPI(title="tcsm", version=version("tcsm"), lifespan=lifespan,
+                  description="Persistent shared semantic memory for embodied agents: a Temporally Consistent "
+                              "Semantic Map per environment, over HTTP.")
+    app.state.settings = settings
+    app.state.authority = Authority(tokens)
+    for router in (maps_router, observations_router, queries_router, agents_router, health_router):
+        app.include_router(router)
+
+    @app.exception_handler(ServiceError)
+    async def service_error(_request, error: ServiceError):
+        return error_response(error.status, error.message)
+
+    @app.exception_handler(AuthError)
+    async def auth_error(_request, error: AuthError):
+        headers = {"WWW-Authenticate": "Bearer"} if error.status == 401 else None
+        response = error_response(error.status, error.message)
+        if headers:
+            response.headers.update(headers)
+        return response
+
+    @app.exception_handler(RequestValidationError)
+    async def validation_error(_request, error: RequestValidationError):
+        return error_response(422, "; ".join(_describe(e) for e in error.errors()))
+
+    app.add_middleware(RequestTimer, owner=app)
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    return app
+
+
+def _describe(error: dict) -> str:
+    where = ".".join(str(p) for p in error.get("loc", ()) if p != "body") or "request"
+    if error.get("loc", ("",))[0] == "query":
+        where = f"query parameter {'.'.join(str(p) for p in error['loc'][1:])!r}"
+    elif error.get("loc", ("",))[0] == "path":
+        where = f"path parameter {'.'.join(str(p) for p in error['loc'][1:])!r}"
+    elif error.get("loc", ("",))[0] == "body":
+        where = f"body field {'.'.join(str(p) for p in error['loc'][1:]) or '(root)'!r}"
+    return f"{where}: {error.get('msg', 'invalid')}"

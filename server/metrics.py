@@ -1,0 +1,93 @@
+"""The server's Prometheus metrics (`/metrics`), one registry per app so tests can run several."""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+
+from prometheus_client import CollectorRegistry, Counter, Histogram
+from prometheus_client.core import GaugeMetricFamily
+
+from tcsm.server.store import Store
+
+LATENCY_BUCKETS_S = (0.001, 0.002, 0.005, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
+RATE_WINDOW_S = 10.0
+
+
+class ObservationRate:
+    """Observations per second per map over the last RATE_WINDOW_S seconds."""
+
+    def __init__(self) -> None:
+        self._stamps: dict[str, collections.deque] = collections.defaultdict(collections.deque)
+        self._lock = threading.Lock()
+
+    def add(self, map_id: str) -> None:
+        now = time.monotonic()
+        with self._lock:
+            stamps = self._stamps[map_id]
+            stamps.append(now)
+            self._trim(stamps, now)
+
+    def per_second(self, map_id: str) -> float:
+        now = time.monotonic()
+        with self._lock:
+            stamps = self._stamps.get(map_id)
+            if not stamps:
+                return 0.0
+            self._trim(stamps, now)
+            return len(stamps) / RATE_WINDOW_S
+
+    @staticmethod
+    def _trim(stamps: collections.deque, now: float) -> None:
+        while stamps and stamps[0] < now - RATE_WINDOW_S:
+            stamps.popleft()
+
+
+class _MapCollector:
+    """Per-map gauges read from the store at scrape time."""
+
+    def __init__(self, store: Store, rate: ObservationRate) -> None:
+        self.store = store
+        self.rate = rate
+
+    def collect(self):
+        voxels = GaugeMetricFamily("tcsm_voxels", "voxels in the map", labels=["map"])
+        seq = GaugeMetricFamily("tcsm_seq", "the map's last seq", labels=["map"])
+        depth = GaugeMetricFamily("tcsm_queue_depth", "observations queued, not yet committed", labels=["map"])
+        rate = GaugeMetricFamily("tcsm_observations_per_second",
+                                 f"observations acknowledged per second over the last {RATE_WINDOW_S:.0f} s",
+                                 labels=["map"])
+        for map_id in self.store.map_ids():
+            try:
+                n, s = self.store.read(map_id, lambda m: (m.n_voxels, m.seq))
+            except KeyError:
+                continue  # deleted while we looked
+            voxels.add_metric([map_id], n)
+            seq.add_metric([map_id], s)
+            depth.add_metric([map_id], self.store.queue_depth(map_id))
+            rate.add_metric([map_id], self.rate.per_second(map_id))
+        yield from (voxels, seq, depth, rate)
+
+
+class Metrics:
+    """Everything /metrics shows."""
+
+    def __init__(self, store: Store) -> None:
+        self.registry = CollectorRegistry()
+        self.rate = ObservationRate()
+        self.ingest_latency = Histogram(
+            "tcsm_ingest_latency_seconds", "from a decoded observation to its acknowledgement (commit included)",
+            ["map"], buckets=LATENCY_BUCKETS_S, registry=self.registry)
+        self.observations = Counter("tcsm_observations", "observations acknowledged", ["map", "duplicate"],
+                                    registry=self.registry)
+        self.request_latency = Histogram(
+            "tcsm_request_latency_seconds", "HTTP request latency by route", ["method", "route"],
+            buckets=LATENCY_BUCKETS_S, registry=self.registry)
+        self.registry.register(_MapCollector(store, self.rate))
+
+    def observed(self, map_id: str, seconds: float, duplicate: bool) -> None:
+        self.ingest_latency.labels(map_id).observe(seconds)
+        self.observations.labels(map_id, str(duplicate).lower()).inc()
+        if not duplicate:
+            self.rate.add(map_id)

@@ -1,0 +1,69 @@
+"""`tcsm serve`: run the map service (REST over uvicorn) until SIGINT or SIGTERM."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+import typing
+from pathlib import Path
+
+from pydantic import ValidationError
+
+from tcsm.server.settings import ServerSettings, load_settings
+
+
+def _flag(name: str) -> str:
+    return "--" + name.replace("_", "-")
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "serve", help="run the map server (REST API)",
+        description="Serve the maps of one SQLite file over HTTP. Settings come from these flags, then "
+                    "TCSM_* environment variables, then --config's TOML file, then the defaults.")
+    parser.add_argument("--config", type=Path, default=None, metavar="FILE",
+                        help="a TOML file of settings (keys as the setting names), e.g. tcsm.toml")
+    for name, field in ServerSettings.model_fields.items():
+        help_text = f"{field.description} (default: {field.default})"
+        if field.annotation is bool:
+            parser.add_argument(_flag(name), dest=name, action="store_const", const=True, default=None,
+                                help=help_text)
+            continue
+        choices = typing.get_args(field.annotation) if typing.get_origin(field.annotation) is typing.Literal else None
+        parser.add_argument(_flag(name), dest=name, default=None, choices=choices, metavar=None if choices else
+                            name.split("_")[-1].upper(), help=help_text)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    flags = {name: getattr(args, name) for name in ServerSettings.model_fields}
+    try:
+        settings = load_settings(args.config, **flags)
+    except (ValidationError, ValueError) as error:
+        print(f"tcsm serve: invalid settings: {error}", file=sys.stderr)
+        return 2
+    if not settings.loopback and settings.tokens_file is None and not settings.insecure:
+        print(f"tcsm serve: refusing to serve on {settings.host}, which is not a loopback address, without "
+              "access tokens: give --tokens-file FILE (see the README's Access section), or --insecure to "
+              "serve every map to anyone who can reach this address", file=sys.stderr)
+        return 2
+    import uvicorn
+
+    from tcsm.server.app import create_app
+    from tcsm.server.store import StoreError
+
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        app = create_app(settings)
+    except ValueError as error:
+        print(f"tcsm serve: {error}", file=sys.stderr)
+        return 2
+    print(f"tcsm serve: {settings.db} on http://{settings.host}:{settings.port} (API docs at /docs)", flush=True)
+    try:
+        uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level, workers=1,
+                    timeout_graceful_shutdown=10)
+    except StoreError as error:
+        print(f"tcsm serve: {error}", file=sys.stderr)
+        return 1
+    return 0

@@ -1,0 +1,460 @@
+"""The map service: the one ingest path and the one query implementation behind every transport.
+
+REST (`tcsm.server.app`) and the zenoh bus hand decoded payloads and parameters to a MapService
+and encode what it returns, so both give the same answers and the same error messages. Answers
+are wire trees for `tcsm.schemas.codec` (dicts with numpy arrays) or pydantic models; errors are
+ServiceError with the HTTP status that fits.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+import time
+from concurrent.futures import TimeoutError as FutureTimeout
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tcsm.schemas import api
+from tcsm.schemas.camera import IntrinsicsError, PoseError, validate_pose
+from tcsm.schemas.codec import CodecError
+from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
+from tcsm.schemas.voxels import VoxelObservation, observation_from_wire
+from tcsm.server.export import export_sqlite, write_ply
+from tcsm.server.layers import Grid, LayerError, LayerParams, compute_layers
+from tcsm.server.los import pairwise_2d, pairwise_3d, viewshed
+from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
+from tcsm.server.objects import MapObject
+from tcsm.server.store import AgentInfo, Store, StoreError
+
+MAX_OCCUPANCY_VOXELS = 64_000_000
+
+
+class ServiceError(Exception):
+    """A request the service refuses; `status` is the HTTP status, the text says what and why."""
+
+    status = 400
+
+    def __init__(self, message: str, status: int | None = None) -> None:
+        super().__init__(message)
+        self.message = message
+        if status is not None:
+            self.status = status
+
+
+class BadRequest(ServiceError):
+    status = 400
+
+
+class NotFound(ServiceError):
+    status = 404
+
+
+class Conflict(ServiceError):
+    status = 409
+
+
+class Invalid(ServiceError):
+    status = 422
+
+
+class Unavailable(ServiceError):
+    status = 503
+
+
+@dataclass
+class IngestTiming:
+    """Where an ingest spent its time, for the metrics."""
+
+    reduce_s: float
+    commit_s: float
+
+
+class MapService:
+    """Everything a transport can ask of the maps of one store."""
+
+    def __init__(self, store: Store, *, max_query_voxels: int = 2_000_000, ingest_timeout_s: float = 30.0) -> None:
+        self.store = store
+        self.max_query_voxels = max_query_voxels
+        self.ingest_timeout_s = ingest_timeout_s
+
+    # ------------------------------------------------------------------ maps
+    def create_map(self, spec: api.MapCreate) -> api.MapPublic:
+        try:
+            settings = MapSettings(voxel_size_m=spec.voxel_size_m, rule=spec.rule, gamma=spec.gamma,
+                                   max_classes=spec.max_classes)
+        except ValueError as error:
+            raise Invalid(str(error)) from None
+        try:
+            self.store.create_map(spec.id, settings)
+        except StoreError as error:
+            if "exists already" in str(error):
+                raise Conflict(str(error)) from None
+            raise Unavailable(str(error)) from None
+        return self.map_info(spec.id)
+
+    def delete_map(self, map_id: str) -> None:
+        self._settings(map_id)
+        try:
+            self.store.delete_map(map_id)
+        except KeyError as error:
+            raise NotFound(error.args[0]) from None
+        except StoreError as error:
+            raise Unavailable(str(error)) from None
+
+    def map_ids(self) -> list[str]:
+        return self.store.map_ids()
+
+    def map_info(self, map_id: str) -> api.MapPublic:
+        settings = self._settings(map_id)
+        names = self.store.labels(map_id)
+
+        def read(semantic_map: SemanticMap):
+            return semantic_map.counts(), semantic_map.nbytes
+        counts, nbytes = self._read(map_id, read)
+        agents = self.store.agents(map_id)
+        return api.MapPublic(
+            id=map_id, voxel_size_m=settings.voxel_size_m, rule=settings.rule, gamma=settings.gamma,
+            max_classes=settings.max_classes, seq=counts.seq, checkpoint_seq=self.store.checkpoint_seq(map_id),
+            voxels=counts.voxels, blocks=counts.blocks, memory_bytes=nbytes, labels=len(names), agents=len(agents),
+            observations=sum(a.observations for a in agents), queue_depth=self.store.queue_depth(map_id),
+            per_class={names.get(c, str(c)): n for c, n in counts.per_class.items()},
+        )
+
+    # ------------------------------------------------------------------ labels
+    def labels(self, map_id: str) -> api.LabelsPublic:
+        self._settings(map_id)
+        seq = self._read(map_id, lambda m: m.seq)
+        return api.LabelsPublic(seq=seq, labels={str(k): v for k, v in sorted(self.store.labels(map_id).items())})
+
+    def register_labels(self, map_id: str, names: list[str]) -> api.LabelsPublic:
+        self._settings(map_id)
+        try:
+            self.store.register_labels(map_id, names)
+        except ValueError as error:
+            raise Invalid(str(error)) from None
+        except StoreError as error:
+            raise Unavailable(str(error)) from None
+        return self.labels(map_id)
+
+    def resolve_label(self, map_id: str, label: str | int) -> int:
+        """A class id from a name or an id (given as an int or a string of digits)."""
+        names = self.store.labels(map_id)
+        text = str(label).strip()
+        if text.isdigit():
+            class_id = int(text)
+            if class_id >= UNLABELED:
+                raise Invalid(f"label {class_id} is not a class id; ids are 0..{UNLABELED - 1}")
+            return class_id
+        for class_id, name in names.items():
+            if name == text:
+                return class_id
+        known = ", ".join(sorted(names.values())) or "none registered"
+        raise NotFound(f"map {map_id!r} has no label {text!r}; its labels: {known}")
+
+    # ------------------------------------------------------------------ ingest
+    def decode_observation(self, map_id: str, tree: Any) -> VoxelObservation:
+        """Validate a decoded payload into the voxel observation that is logged (frames are
+        reduced here, in the caller's thread), checking its class ids against the map's labels."""
+        settings = self._settings(map_id)
+        try:
+            observation = observation_from_wire(tree)
+            if isinstance(observation, Frame):
+                observation = reduce_frame(observation, settings)
+        except (ObservationError, CodecError, PoseError, IntrinsicsError) as error:
+            raise Invalid(str(error)) from None
+        except (TypeError, ValueError) as error:
+            raise Invalid(f"invalid observation: {error}") from None
+        names = self.store.labels(map_id)
+        classes = np.unique(observation.class_id)
+        unknown = [int(c) for c in classes if c != UNLABELED and int(c) not in names]
+        if unknown:
+            shown = ", ".join(map(str, unknown[:10])) + (" ..." if len(unknown) > 10 else "")
+            raise Invalid(f"class id(s) {shown} are not registered labels of map {map_id!r}; register the "
+                          f"names first (POST /v1/maps/{map_id}/labels) and use the ids it returns")
+        return observation
+
+    def ingest(self, map_id: str, tree: Any) -> tuple[api.ObservationAck, IngestTiming]:
+        """Decode, validate, log, apply; returns once the observation is durable."""
+        started = time.perf_counter()
+        observation = self.decode_observation(map_id, tree)
+        reduced = time.perf_counter()
+        try:
+            ack = self.store.submit(map_id, observation).result(timeout=self.ingest_timeout_s)
+        except KeyError as error:
+            raise NotFound(error.args[0]) from None
+        except ObservationError as error:
+            raise Invalid(str(error)) from None
+        except StoreError as error:
+            raise Unavailable(str(error)) from None
+        except FutureTimeout:
+            raise Unavailable(f"the observation was not committed within {self.ingest_timeout_s} s; retry with "
+                              "the same agent_seq (a retry is harmless)") from None
+        return (api.ObservationAck(map_id=map_id, seq=ack.seq, duplicate=ack.duplicate,
+                                   voxels_updated=ack.voxels_updated, agent_id=observation.agent_id,
+                                   agent_seq=observation.agent_seq),
+                IngestTiming(reduced - started, time.perf_counter() - reduced))
+
+    # ------------------------------------------------------------------ queries
+    def voxels(self, map_id: str, box: tuple | None = None, label: str | None = None,
+               min_confidence: float = 0.0, since_seq: int = 0) -> dict:
+        settings = self._settings(map_id)
+        class_id = None if label is None else self.resolve_label(map_id, label)
+        lo, hi = _box3(box)
+        cloud = self._read(map_id, lambda m: m.voxels(lo, hi, label=class_id, min_confidence=min_confidence,
+                                                      since_seq=since_seq))
+        self._check_size(len(cloud))
+        return {"seq": cloud.seq, "voxel_size_m": settings.voxel_size_m, "count": len(cloud), "index": cloud.index,
+                "label": cloud.label.astype(np.uint16), "confidence": cloud.confidence.astype(np.float32),
+                "hits": cloud.hits.astype(np.uint32), "last_seq": cloud.last_seq.astype(np.uint32)}
+
+    def semantic(self, map_id: str, label: str, min_confidence: float = 0.0, box: tuple | None = None) -> dict:
+        self._settings(map_id)
+        class_id = self.resolve_label(map_id, label)
+        lo, hi = _box3(box)
+        cloud = self._read(map_id, lambda m: m.semantic(class_id, min_confidence=min_confidence, box_min_W=lo,
+                                                        box_max_W=hi))
+        self._check_size(len(cloud))
+        return {"seq": cloud.seq, "label": class_id, "label_name": self.store.labels(map_id).get(class_id),
+                "count": len(cloud), "points_W": cloud.centers_W.astype(np.float32),
+                "confidence": cloud.confidence.astype(np.float32), "index": cloud.index}
+
+    def voxel(self, map_id: str, point_W: tuple[float, float, float]) -> api.VoxelPublic:
+        settings = self._settings(map_id)
+        if not all(math.isfinite(v) for v in point_W):
+            raise Invalid(f"x, y and z must be finite numbers, got {list(point_W)}")
+        info = self._read(map_id, lambda m: m.voxel_at(point_W))
+        if info is None:
+            raise NotFound(f"no voxel of map {map_id!r} holds the point {list(point_W)}: never observed")
+        names = self.store.labels(map_id)
+        return api.VoxelPublic(
+            seq=info.seq, index=list(info.index),
+            center_W=[(i + 0.5) * settings.voxel_size_m for i in info.index], label=info.label,
+            label_name=names.get(info.label), classes={str(c): v for c, v in info.classes.items()},
+            names={str(c): names.get(c) for c in info.classes}, hits=info.hits, last_seq=info.last_seq)
+
+    def objects(self, map_id: str, label: str | None = None, near_W: tuple | None = None,
+                radius_m: float | None = None, min_confidence: float = 0.3) -> api.ObjectsPublic:
+        self._settings(map_id)
+        class_id = None if label is None else self.resolve_label(map_id, label)
+        if radius_m is not None and near_W is None:
+            raise Invalid("radius_m needs a point: give near=x,y,z")
+        if near_W is not None and not all(math.isfinite(v) for v in near_W):
+            raise Invalid(f"near must be finite numbers, got {list(near_W)}")
+        if not 0.0 <= min_confidence <= 1.0:
+            raise Invalid(f"min_confidence must be in [0, 1], got {min_confidence}")
+        try:
+            found, seq = self.store.live_objects(map_id, class_id, min_confidence=min_confidence)
+        except KeyError as error:
+            raise NotFound(error.args[0]) from None
+        names = self.store.labels(map_id)
+        out = []
+        for o in found:
+            distance = None if near_W is None else float(np.linalg.norm(o.centroid_W - np.asarray(near_W)))
+            if radius_m is not None and distance > radius_m:
+                continue
+            out.append(_object_public(o, names, distance))
+        if near_W is not None:
+            out.sort(key=lambda o: o.distance_m)
+        return api.ObjectsPublic(seq=seq, objects=out)
+
+    def layers(self, map_id: str, box: tuple[float, float, float, float], profile: api.HeightProfile,
+               agent_xy_W: tuple[float, float] | None = None, seed_radius_m: float = 1.5,
+               classes: list[str] = ()) -> dict:
+        settings = self._settings(map_id)
+        class_ids = [self.resolve_label(map_id, c) for c in classes]
+        params = self._params(map_id, profile, agent_xy_W=agent_xy_W, seed_radius_m=seed_radius_m,
+                              classes=tuple(class_ids))
+        grid = self._grid(box, settings.voxel_size_m)
+        layers = self._read(map_id, lambda m: compute_layers(m, grid, params))
+        names = self.store.labels(map_id)
+        tree = {"seq": layers.seq, "grid": _grid_tree(grid)}
+        for name in ("navigable", "obstacle", "wall", "frontier", "explored", "floor"):
+            tree[name] = getattr(layers, name)
+        tree["best_confidence"] = {names.get(c, str(c)): layers.best_confidence[c] for c in class_ids}
+        return tree
+
+    def los(self, map_id: str, request: api.LosRequest) -> dict:
+        settings = self._settings(map_id)
+        vs = settings.voxel_size_m
+        targets = _points(request.targets, "targets")
+        if request.form == "pairwise":
+            if request.origins is None:
+                raise Invalid("the pairwise form needs origins (and targets)")
+            origins = _points(request.origins, "origins")
+            if len(origins) * len(targets) > 1_000_000:
+                raise Invalid(f"{len(origins)} origins x {len(targets)} targets = {len(origins) * len(targets)} "
+                              "pairs; at most 1000000 are allowed")
+            if request.dims == "3d":
+                if origins.shape[1] != 3 or targets.shape[1] != 3:
+                    raise Invalid("3d line of sight needs (x, y, z) origins and targets")
+                both = np.vstack([origins, targets])
+                lo = np.floor(both.min(axis=0) / vs).astype(np.int64) - 1
+                hi = np.floor(both.max(axis=0) / vs).astype(np.int64) + 1
+                shape = hi - lo + 1
+                if int(np.prod(shape)) > MAX_OCCUPANCY_VOXELS:
+                    raise Invalid(f"the points span {shape.tolist()} voxels; at most {MAX_OCCUPANCY_VOXELS} are "
+                                  "allowed for 3d line of sight")
+
+                def occupancy(m: SemanticMap):
+                    cloud = m.voxels(lo * vs, (hi + 1) * vs)
+                    occupied = np.zeros(tuple(shape.tolist()), dtype=np.bool_)
+                    cells = cloud.index.astype(np.int64) - lo
+                    inside = np.all((cells >= 0) & (cells < shape), axis=1)
+                    occupied[tuple(cells[inside].T)] = True
+                    return occupied, m.seq
+                occupied, seq = self._read(map_id, occupancy)
+                clear = pairwise_3d(occupied, lo, vs, origins, targets)
+                return {"seq": seq, "clear": clear}
+            both = np.vstack([origins[:, :2], targets[:, :2]])
+            box = (*(both.min(axis=0) - vs), *(both.max(axis=0) + vs))
+            grid = self._grid(box, vs)
+            layers, seq = self._wall_layer(map_id, grid, request)
+            return {"seq": seq, "clear": pairwise_2d(layers, grid, origins, targets)}
+        if request.range_m is None:
+            raise Invalid("the viewshed form needs range_m (metres)")
+        if request.dims != "2d":
+            raise Invalid("the viewshed is 2d only")
+        if request.box is not None:
+            box = tuple(request.box)
+        else:
+            box = (*(targets[:, :2].min(axis=0) - request.range_m), *(targets[:, :2].max(axis=0) + request.range_m))
+        grid = self._grid(box, vs)
+        wall, seq = self._wall_layer(map_id, grid, request)
+        try:
+            visible = viewshed(wall, grid, targets, request.range_m)
+        except LayerError as error:
+            raise Invalid(str(error)) from None
+        return {"seq": seq, "grid": _grid_tree(grid), "visible": visible}
+
+    def _wall_layer(self, map_id: str, grid: Grid, profile: api.HeightProfile) -> tuple[np.ndarray, int]:
+        params = self._params(map_id, profile)
+        layers = self._read(map_id, lambda m: compute_layers(m, grid, params))
+        return layers.wall, layers.seq
+
+    # ------------------------------------------------------------------ agents
+    def set_pose(self, map_id: str, agent_id: str, pose: api.PoseCreate) -> api.AgentPublic:
+        self._settings(map_id)
+        try:
+            api.check_id(agent_id, "agent id")
+            if pose.T_W_S is not None:
+                if pose.translation is not None or pose.quaternion_xyzw is not None:
+                    raise ValueError("give T_W_S or translation with quaternion_xyzw, not both")
+                T_W_S = validate_pose(np.asarray(pose.T_W_S, dtype=np.float64))
+            elif pose.translation is not None and pose.quaternion_xyzw is not None:
+                T_W_S = validate_pose((pose.translation, pose.quaternion_xyzw))
+            else:
+                raise ValueError("a pose needs T_W_S (4x4) or translation (3) with quaternion_xyzw (4)")
+            if pose.stamp_s is not None and not math.isfinite(pose.stamp_s):
+                raise ValueError(f"stamp_s must be a finite number, got {pose.stamp_s}")
+        except ValueError as error:
+            raise Invalid(str(error)) from None
+        return _agent_public(self.store.set_pose(map_id, agent_id, T_W_S, pose.stamp_s))
+
+    def agents(self, map_id: str) -> api.AgentsPublic:
+        self._settings(map_id)
+        seq = self._read(map_id, lambda m: m.seq)
+        return api.AgentsPublic(seq=seq, agents=[_agent_public(a) for a in self.store.agents(map_id)])
+
+    # ------------------------------------------------------------------ export
+    def export(self, map_id: str, fmt: str, directory: Path) -> tuple[Path, int]:
+        """Write the map as PLY or as a one-map SQLite file into `directory`; the path and seq."""
+        self._settings(map_id)
+        if fmt not in ("ply", "sqlite"):
+            raise Invalid(f"format must be ply or sqlite, got {fmt!r}")
+        handle, name = tempfile.mkstemp(suffix=f".{fmt}", prefix=f"{map_id}-", dir=directory)
+        path = Path(name)
+        os.close(handle)
+        if fmt == "ply":
+            seq = self._read(map_id, lambda m: (write_ply(m, path), m.seq)[1])
+            return path, seq
+        path.unlink()
+        seq = self._read(map_id, lambda m: m.seq)
+        export_sqlite(self.store.path, map_id, path)
+        return path, seq
+
+    # ------------------------------------------------------------------ helpers
+    def _settings(self, map_id: str) -> MapSettings:
+        try:
+            api.check_id(map_id)
+        except ValueError as error:
+            raise Invalid(str(error)) from None
+        try:
+            return self.store.settings(map_id)
+        except KeyError as error:
+            raise NotFound(error.args[0]) from None
+
+    def _read(self, map_id: str, fn):
+        try:
+            return self.store.read(map_id, fn)
+        except KeyError as error:
+            raise NotFound(error.args[0]) from None
+        except LayerError as error:
+            raise Invalid(str(error)) from None
+        except ValueError as error:
+            raise Invalid(str(error)) from None
+
+    def _check_size(self, n: int) -> None:
+        if n > self.max_query_voxels:
+            raise Invalid(f"the query matches {n} voxels, more than the limit of {self.max_query_voxels} "
+                          "(setting max_query_voxels); narrow it with a box, a label or min_confidence")
+
+    def _grid(self, box, voxel_size_m: float) -> Grid:
+        try:
+            return Grid.for_box(*[float(v) for v in box], voxel_size_m)
+        except LayerError as error:
+            raise Invalid(str(error)) from None
+
+    def _params(self, map_id: str, profile: api.HeightProfile, **extra) -> LayerParams:
+        names = self.store.labels(map_id)
+        by_name = {n: c for c, n in names.items()}
+        wall_classes = tuple(by_name[n] for n in profile.wall_labels if n in by_name)
+        try:
+            return LayerParams(floor_z_m=profile.floor_z_m, step_height_m=profile.step_height_m,
+                               agent_height_m=profile.agent_height_m, wall_min_height_m=profile.wall_min_height_m,
+                               wall_classes=wall_classes, **extra)
+        except LayerError as error:
+            raise Invalid(str(error)) from None
+
+
+def _box3(box) -> tuple:
+    if box is None:
+        return None, None
+    lo, hi = np.asarray(box[:3], dtype=np.float64), np.asarray(box[3:], dtype=np.float64)
+    if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+        raise Invalid(f"box must be 6 finite numbers, got {list(box)}")
+    if np.any(lo > hi):
+        raise Invalid(f"the box's minimum {lo.tolist()} exceeds its maximum {hi.tolist()} on some axis")
+    return lo, hi
+
+
+def _points(points, name: str) -> np.ndarray:
+    dims = {len(p) for p in points}
+    if len(dims) != 1:
+        raise Invalid(f"{name} must all have the same number of coordinates (2 or 3)")
+    array = np.asarray(points, dtype=np.float64)
+    if not np.all(np.isfinite(array)):
+        raise Invalid(f"{name} must be finite numbers")
+    return array
+
+
+def _grid_tree(grid: Grid) -> dict:
+    return {"origin_W": list(grid.origin_W), "resolution_m": grid.resolution_m, "shape": [grid.nx, grid.ny]}
+
+
+def _object_public(o: MapObject, names: dict[int, str], distance: float | None) -> api.ObjectPublic:
+    return api.ObjectPublic(
+        object_id=o.object_id, label=o.label, label_name=names.get(o.label), centroid_W=o.centroid_W.tolist(),
+        bbox_min_W=o.bbox_min_W.tolist(), bbox_max_W=o.bbox_max_W.tolist(), mean_confidence=o.mean_confidence,
+        max_confidence=o.max_confidence, voxels=o.voxels, first_seen_seq=o.first_seen_seq,
+        last_seen_seq=o.last_seen_seq, agents=list(o.agents), distance_m=distance)
+
+
+def _agent_public(a: AgentInfo) -> api.AgentPublic:
+    return api.AgentPublic(agent_id=a.agent_id, observations=a.observations, last_seq=a.last_seq,
+                           last_stamp_s=a.last_stamp_s, last_seen_s=a.last_seen_s, T_W_S=a.T_W_S,
+                           pose_stamp_s=a.pose_stamp_s)

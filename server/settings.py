@@ -1,0 +1,71 @@
+"""Settings of `tcsm serve`: flags over environment (`TCSM_*`) over a TOML file over defaults."""
+
+from __future__ import annotations
+
+import contextvars
+import ipaddress
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field
+from pydantic_settings import (
+    BaseSettings,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    TomlConfigSettingsSource,
+)
+
+_toml_file: contextvars.ContextVar[Path | None] = contextvars.ContextVar("tcsm_toml_file", default=None)
+
+
+class ServerSettings(BaseSettings):
+    """Everything `tcsm serve` can be told. The README's settings table lists exactly these."""
+
+    model_config = SettingsConfigDict(env_prefix="TCSM_", extra="forbid")
+
+    host: str = Field("127.0.0.1", description="address to bind; any non-loopback address needs tokens_file "
+                                               "or insecure")
+    port: int = Field(8000, ge=0, le=65535, description="TCP port (0: any free port)")
+    db: Path = Field(Path("tcsm.db"), description="the SQLite database file")
+    tokens_file: Path | None = Field(None, description="TOML file of access tokens (see Access)")
+    insecure: bool = Field(False, description="allow a non-loopback bind without tokens")
+    max_body_bytes: int = Field(32 * 2**20, ge=1024, description="largest request body; larger ones get 413")
+    max_query_voxels: int = Field(2_000_000, ge=1, description="largest voxel answer; larger queries get 422")
+    ingest_timeout_s: float = Field(30.0, gt=0, description="longest wait for an observation's commit")
+    synchronous: Literal["FULL", "NORMAL"] = Field("FULL", description="SQLite synchronous mode")
+    checkpoint_every_observations: int = Field(500, ge=1, description="checkpoint a map after this many "
+                                                                      "observations")
+    checkpoint_every_s: float = Field(30.0, gt=0, description="or after this many seconds")
+    log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="server log level")
+
+    @classmethod
+    def settings_customise_sources(cls, settings_cls: type[BaseSettings], init_settings: PydanticBaseSettingsSource,
+                                   env_settings: PydanticBaseSettingsSource, dotenv_settings, file_secret_settings):
+        toml_file = _toml_file.get()
+        sources = [init_settings, env_settings]
+        if toml_file is not None:
+            sources.append(TomlConfigSettingsSource(settings_cls, toml_file=toml_file))
+        return tuple(sources)
+
+    @property
+    def loopback(self) -> bool:
+        if self.host == "localhost":
+            return True
+        try:
+            return ipaddress.ip_address(self.host).is_loopback
+        except ValueError:
+            return False
+
+
+def load_settings(config_file: Path | str | None = None, **flags) -> ServerSettings:
+    """Settings from flags (keyword arguments; None means not given), then `TCSM_*` environment
+    variables, then the TOML file, then the defaults. ValueError names a bad value or file."""
+    if config_file is not None:
+        config_file = Path(config_file)
+        if not config_file.is_file():
+            raise ValueError(f"config file {config_file} does not exist")
+    token = _toml_file.set(config_file)
+    try:
+        return ServerSettings(**{k: v for k, v in flags.items() if v is not None})
+    finally:
+        _toml_file.reset(token)

@@ -1,0 +1,60 @@
+"""A real `tcsm serve` in a child process on a free loopback port, for the server tests."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+STARTUP_TIMEOUT_S = 60.0
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServerProcess:
+    """`tcsm serve` with the given flags; `url` once it answers /healthz."""
+
+    def __init__(self, db: Path, *flags: str, env: dict | None = None, cwd: Path | None = None) -> None:
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.db = db
+        command = [sys.executable, "-m", "tcsm.schemas.cli", "serve", "--port", str(self.port), "--db", str(db),
+                   "--log-level", "warning", *flags]
+        self.process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                                        env={**os.environ, **(env or {})}, cwd=cwd)
+        deadline = time.monotonic() + STARTUP_TIMEOUT_S
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise AssertionError(f"tcsm serve exited with {self.process.returncode}: {self.process.stderr.read()}")
+            try:
+                if httpx.get(f"{self.url}/healthz", timeout=1.0).status_code == 200:
+                    return
+            except httpx.TransportError:
+                time.sleep(0.1)
+        self.stop()
+        raise AssertionError(f"tcsm serve did not answer within {STARTUP_TIMEOUT_S} s")
+
+    def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 30.0) -> int:
+        """Signal the server and wait; the exit status (-15 for SIGTERM: uvicorn re-raises the
+        SIGTERM it shut down on, after the lifespan has checkpointed every map; 0 for SIGINT)."""
+        if self.process.poll() is None:
+            self.process.send_signal(sig)
+            try:
+                self.process.wait(timeout=timeout_s)
+            except subprocess.TimeoutExpired:
+                self.process.kill()
+                self.process.wait()
+        return self.process.returncode
+
+
+CLEAN_EXIT = {signal.SIGTERM: -signal.SIGTERM, signal.SIGINT: 0}
