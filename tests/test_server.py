@@ -61,8 +61,8 @@ def state(http, map_id) -> tuple[int, int]:
     return info["seq"], info["voxels"]
 
 
-def local_map(frames, settings=MapSettings(voxel_size_m=0.1)) -> SemanticMap:
-    semantic_map = SemanticMap(settings)
+def local_map(frames) -> SemanticMap:
+    semantic_map = SemanticMap(MapSettings(voxel_size_m=0.1))
     for seq, frame in enumerate(frames, start=1):
         semantic_map.integrate(frame, seq=seq)
     return semantic_map
@@ -330,7 +330,7 @@ def test_bad_requests_elsewhere_get_a_clear_4xx_and_change_nothing(http):
                             np.zeros(n), 0.1, "weighted", 0.2, "robot-1", 0)
     assert http.post(f"/v1/maps/{big}/observations", content=packb(many.to_wire()), headers=MSGPACK).status_code == 200
     cases = [
-        (http.post(f"/v1/maps/nope/observations", content=packb(frame_tree()), headers=MSGPACK), 404, "no map 'nope'"),
+        (http.post("/v1/maps/nope/observations", content=packb(frame_tree()), headers=MSGPACK), 404, "no map 'nope'"),
         (http.get("/v1/maps/bad id!"), 422, "map id 'bad id!' is invalid"),
         (http.post("/v1/maps", json={"id": "bad/id"}), 422, "letters, digits"),
         (http.post("/v1/maps", json={"id": "neg", "voxel_size_m": -0.05}), 422, "voxel_size_m"),
