@@ -26,6 +26,8 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel
 from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from tcsm.schemas import api
 from tcsm.schemas.codec import CodecError, dumps_json, loads_json, packb, unpackb
@@ -380,6 +382,18 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
     @app.exception_handler(ServiceError)
     async def service_error(_request, error: ServiceError):
         return error_response(error.status, error.message)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, error: StarletteHTTPException):
+        headers = dict(error.headers or {})
+        if error.status_code == 405:
+            # FastAPI has one route per method; Allow must list the methods of them all.
+            methods: set[str] = set()
+            for route in app.router.routes:
+                if route.matches(request.scope)[0] != Match.NONE:
+                    methods |= getattr(route, "methods", set())
+            headers["Allow"] = ", ".join(sorted(methods))
+        return JSONResponse({"detail": error.detail}, status_code=error.status_code, headers=headers)
 
     @app.exception_handler(AuthError)
     async def auth_error(_request, error: AuthError):

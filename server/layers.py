@@ -31,7 +31,7 @@ from scipy import ndimage
 
 from tcsm.server.map import SemanticMap
 
-MAX_GRID_CELLS = 16_000_000
+MAX_GRID_CELLS = 4_000_000
 
 
 class LayerError(ValueError):
