@@ -386,6 +386,9 @@ def register(subparsers) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the apartment and the noise (default 0)")
     parser.add_argument("--quick", action="store_true",
                         help="a short run: 0.05 and 0.10 m, 1 reference frame, a 400k-voxel large map")
+    parser.add_argument("--http", action="store_true",
+                        help="instead, measure the REST service over loopback: a real `tcsm serve`, frame "
+                             "acknowledgement latency, query latency, 4 clients at once (databases in --store-dir)")
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON to PATH ('-' for stdout)")
     parser.set_defaults(func=run)
 
@@ -405,6 +408,17 @@ def run(args: argparse.Namespace) -> int:
         return 1
     result: dict = {"command": "tcsm " + " ".join(sys.argv[1:]),
                     "machine": machine(), "rows": [], "flatness": None, "store": []}
+    if args.http:
+        from tcsm.server.bench_http import bench_http, format_http
+
+        directory = Path(args.store_dir)
+        directory.mkdir(parents=True, exist_ok=True)
+        result["http"] = bench_http(scene, directory, max_frames=args.max_frames, progress=progress,
+                                    concurrent_frames=40 if args.quick else 160,
+                                    query_repeats=5 if args.quick else 20)
+        print(format_http(result["http"]))
+        _write_json(args.json, result)
+        return 0
     built_at_5cm = None
     for voxel_size_m in voxel_sizes:
         row, semantic_map = bench_voxel_size(scene, voxel_size_m, max_frames=args.max_frames,
@@ -434,11 +448,16 @@ def run(args: argparse.Namespace) -> int:
                   f"(databases in {directory})", file=sys.stderr)
     result["resident_bytes"] = resident_bytes()
     print(format_table(result))
-    if args.json:
-        text = json.dumps(result, indent=2)
-        if args.json == "-":
-            print(text)
-        else:
-            Path(args.json).write_text(text + "\n")
-            print(f"results written to {args.json}", file=sys.stderr)
+    _write_json(args.json, result)
     return 0
+
+
+def _write_json(destination: str | None, result: dict) -> None:
+    if not destination:
+        return
+    text = json.dumps(result, indent=2)
+    if destination == "-":
+        print(text)
+    else:
+        Path(destination).write_text(text + "\n")
+        print(f"results written to {destination}", file=sys.stderr)

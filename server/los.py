@@ -7,11 +7,15 @@ p and q. Both walk the exact set of cells (voxels) the segment passes through (A
 cells outside the grid are free (never observed).
 
 The viewshed marks the cells of a grid that see at least one target within `range_m` (centre to
-target distance). From each target it walks rays to the centres of all cells on the square ring
-at the range, marking the cells each ray crosses until it meets a wall: a cell is visible when a
-clear sight line from the target enters it. That costs about 8 r^2 steps per target (r the range
-in cells) instead of one walk per (cell, target) pair, and agrees with the pairwise test from the
-cell's centre on all but a thin fringe of cells at shadow edges (tests/test_los.py measures it).
+target distance). From each target it walks rays to the centres of all cells on the digital
+circle just past the range, marking the cells each ray crosses until it meets a wall: a cell is
+visible when a clear sight line from the target enters it. That costs about 8 r^2 steps per
+target (r the range in cells: 2 pi r rays of 1.27 r steps) instead of one walk per (cell, target)
+pair, and agrees with the pairwise test from the cell's centre on all but a thin fringe of cells
+at shadow edges (tests/test_los.py measures it). Only targets on the outline of their cells are
+walked (`_outline`), and a ray stops where it enters another target's cell (beyond it, the rays
+of the outline cells where it would leave the targets take over), so an object costs its
+perimeter in cells, and mostly the rays that face away from it.
 """
 
 from __future__ import annotations
@@ -128,27 +132,16 @@ def pairwise_3d(occupied: np.ndarray, corner_index: np.ndarray, voxel_size_m: fl
 
 
 @numba.njit(nogil=True, cache=True)
-def _viewshed(wall, target_cells, target_xy, range_cells, visible):
+def _viewshed(wall, is_target, target_cells, target_xy, ring, range_cells, visible):
     nx, ny = wall.shape
-    r = int(math.ceil(range_cells))
     limit = range_cells ** 2 * (1.0 + 1e-9)  # a cell exactly at the range is in it
     for t in range(target_cells.shape[0]):
         ti, tj = target_cells[t, 0], target_cells[t, 1]
         tx, ty = target_xy[t, 0], target_xy[t, 1]
-        if 0 <= ti < nx and 0 <= tj < ny and (ti + 0.5 - tx) ** 2 + (tj + 0.5 - ty) ** 2 <= limit:
-            visible[ti, tj] = True
-        # One ray to the centre of every cell on the square ring at distance r: together they
-        # cross every cell of the disc.
-        for side in range(8 * r):
-            edge, along = side // (2 * r), side % (2 * r) - r
-            if edge == 0:
-                ei, ej = ti + r, tj + along
-            elif edge == 1:
-                ei, ej = ti - along, tj + r
-            elif edge == 2:
-                ei, ej = ti - r, tj - along
-            else:
-                ei, ej = ti + along, tj - r
+        # One ray to the centre of every cell of the ring at the range: together they cross
+        # every cell of the disc.
+        for r in range(ring.shape[0]):
+            ei, ej = ti + ring[r, 0], tj + ring[r, 1]
             dx, dy = ei + 0.5 - tx, ej + 0.5 - ty
             i, j = ti, tj
             step_i = 1 if dx > 0 else -1
@@ -164,14 +157,22 @@ def _viewshed(wall, target_cells, target_xy, range_cells, visible):
                 else:
                     j += step_j
                     t_y += t_dy
-                inside = 0 <= i < nx and 0 <= j < ny
-                if inside and wall[i, j]:
-                    break
-                if (i + 0.5 - tx) ** 2 + (j + 0.5 - ty) ** 2 <= limit:
-                    if inside:
+                if 0 <= i < nx and 0 <= j < ny:
+                    if wall[i, j] or is_target[i, j]:
+                        # Into another target cell: what lies beyond, the cells where the ray
+                        # leaves the targets see.
+                        break
+                    if (i + 0.5 - tx) ** 2 + (j + 0.5 - ty) ** 2 <= limit:
                         visible[i, j] = True
-                elif max(abs(i - ti), abs(j - tj)) > r:
-                    break
+
+
+def _ring(range_cells: float) -> np.ndarray:
+    """Cell offsets (K, 2) of the digital circle at the range, one cell past it so rays reach it."""
+    r = int(math.ceil(range_cells)) + 1
+    di, dj = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
+    distance = np.hypot(di, dj)
+    on_ring = (distance >= range_cells + 0.5) & (distance < range_cells + 1.5)
+    return np.column_stack([di[on_ring], dj[on_ring]]).astype(np.int64)
 
 
 def viewshed(wall: np.ndarray, grid: Grid, targets_W: np.ndarray, range_m: float) -> np.ndarray:
@@ -183,15 +184,31 @@ def viewshed(wall: np.ndarray, grid: Grid, targets_W: np.ndarray, range_m: float
         raise LayerError(f"range_m {range_m} is more than 4096 cells of {grid.resolution_m} m")
     xy = targets[:, :2] / grid.resolution_m - np.array([grid.i0, grid.j0], dtype=np.float64)
     cells = np.floor(xy).astype(np.int64)
-    # Targets in one cell see the same cells (to within their offset in the cell): keep one each.
-    _, first = np.unique(cells, axis=0, return_index=True)
-    first = np.sort(first)
-    if len(first) > MAX_VIEWSHED_TARGETS:
-        raise LayerError(f"the targets fall in {len(first)} distinct cells; at most {MAX_VIEWSHED_TARGETS} "
-                         "are allowed: send fewer targets (a subsample of the object's points sees the same)")
+    keep = _outline(cells)
+    if len(keep) > MAX_VIEWSHED_TARGETS:
+        raise LayerError(f"the targets' outline has {len(keep)} cells; at most {MAX_VIEWSHED_TARGETS} are allowed: "
+                         "send the points of fewer objects")
     visible = np.zeros((grid.nx, grid.ny), dtype=np.bool_)
-    _viewshed(wall, cells[first], xy[first], range_m / grid.resolution_m, visible)
+    inside = np.all((cells >= 0) & (cells < np.array([grid.nx, grid.ny])), axis=1)
+    visible[cells[inside, 0], cells[inside, 1]] = True  # a target's cell sees it
+    range_cells = range_m / grid.resolution_m
+    _viewshed(wall, visible.copy(), cells[keep], xy[keep], _ring(range_cells), range_cells, visible)
     return visible
+
+
+def _outline(cells: np.ndarray) -> np.ndarray:
+    """Indices of one target per distinct cell, of the cells on the outline of the set (a cell with
+    a 4-neighbour outside it). Targets in one cell see the same cells to within their offset in
+    it, and a sight line from inside the set to a cell outside leaves it through an outline cell,
+    so the outline sees what the whole set sees: a large object costs its perimeter, not its area."""
+    unique, first = np.unique(cells, axis=0, return_index=True)
+    low = unique.min(axis=0) - 1
+    local = unique - low
+    occupied = np.zeros(tuple((local.max(axis=0) + 2).tolist()), dtype=np.bool_)
+    occupied[local[:, 0], local[:, 1]] = True
+    i, j = local[:, 0], local[:, 1]
+    interior = occupied[i + 1, j] & occupied[i - 1, j] & occupied[i, j + 1] & occupied[i, j - 1]
+    return np.sort(first[~interior])
 
 
 def _points(points, name: str, dims: int = 2) -> np.ndarray:

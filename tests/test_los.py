@@ -134,6 +134,20 @@ def test_viewshed_agrees_with_pairwise_on_all_but_a_fringe(layout):
     assert extra <= (0.03 if layout == "rooms" else 0.15) * exact.sum()
 
 
+def test_a_large_target_sees_what_all_its_points_see():
+    """The outline of a block of targets stands in for all of them."""
+    grid = Grid(0, 0, 60, 60, 0.1)
+    wall = np.zeros((60, 60), dtype=bool)
+    wall[30, :], wall[:, 20] = True, True
+    wall[30, 10:18], wall[40:48, 20] = False, False
+    block = np.stack(np.meshgrid(np.arange(35, 45) * 0.1 + 0.05, np.arange(30, 40) * 0.1 + 0.05, indexing="ij"),
+                     -1).reshape(-1, 2)
+    visible = viewshed(wall, grid, block, 1.5)
+    exact = exact_viewshed(wall, grid, block, 1.5)
+    assert np.count_nonzero(exact & ~visible) <= 0.01 * exact.sum()
+    assert np.count_nonzero(visible & ~exact) <= 0.03 * exact.sum()
+
+
 def test_bad_los_requests_say_what_is_wrong():
     grid = Grid(0, 0, 4, 4, 1.0)
     wall = np.zeros((4, 4), dtype=bool)

@@ -1,0 +1,192 @@
+"""`tcsm bench --http`: the REST service's figures over loopback, against a real `tcsm serve`.
+
+It starts `tcsm serve` on a free loopback port with a fresh database (synchronous=FULL), streams
+the benchmark's frames (`tcsm.server.bench_scene`) as msgpack until the 0.05 m map holds the
+paper's 188k voxels, timing each frame from request to acknowledgement; then times the planner's
+queries on that map (semantic cloud, all voxels, layers of a 20 m x 20 m box, a viewshed), each
+answered as msgpack and decoded; then four clients posting at once, for sustained acknowledged
+frames per second. Frames travel as a robot sends them: depth in uint16 millimetres, labels
+uint16, confidences uint8 (1.2 MiB a frame); they are rendered and encoded before the clock starts.
+"""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from tcsm.schemas.codec import packb, unpackb
+from tcsm.schemas.frame import Frame
+
+MSGPACK = {"content-type": "application/msgpack", "accept": "application/msgpack"}
+STARTUP_TIMEOUT_S = 60.0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _compact(frame: Frame, agent_id: str, agent_seq: int) -> bytes:
+    """The frame's msgpack body with uint16 mm depth and uint8 confidences."""
+    depth_mm = np.clip(np.nan_to_num(frame.depth_m() * 1000.0), 0, 65535).round().astype(np.uint16)
+    confidences = np.clip(frame.confidences_float() * 255.0, 0, 255).round().astype(np.uint8)
+    compact = Frame(depth=depth_mm, labels=frame.labels, confidences=confidences, intrinsics=frame.intrinsics,
+                    T_W_S=frame.T_W_S, agent_id=agent_id, agent_seq=agent_seq, stamp_s=frame.stamp_s,
+                    min_depth_m=frame.min_depth_m, max_depth_m=frame.max_depth_m)
+    return packb(compact.to_wire())
+
+
+def _stats_ms(times_s: list[float]) -> dict:
+    ms = np.asarray(times_s) * 1e3
+    return {"median_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90)), "n": len(ms)}
+
+
+def _timed(client, method: str, path: str, repeats: int, **kwargs) -> tuple[dict, dict]:
+    """Median and p90 of request -> decoded msgpack answer, after one untimed warm-up call."""
+    answer = None
+    times = []
+    for k in range(repeats + 1):
+        start = time.perf_counter()
+        response = client.request(method, path, headers={"accept": "application/msgpack"}, **kwargs)
+        if response.status_code != 200:
+            raise RuntimeError(f"{method} {path}: {response.status_code} {response.text}")
+        answer = unpackb(response.content)
+        if k:
+            times.append(time.perf_counter() - start)
+    return _stats_ms(times), answer
+
+
+def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_voxels: int = 188_000,
+               max_frames: int = 800, query_repeats: int = 20, clients: int = 4, concurrent_frames: int = 160,
+               progress: bool = False) -> dict:
+    import httpx
+    from tqdm import tqdm
+
+    from tcsm.server.bench import RENDER_BATCH, _frame
+    from tcsm.server.bench_scene import BENCH_CLASSES, BENCH_INTRINSICS, frame_stream
+
+    path = directory / "http-bench.db"
+    for suffix in ("", "-wal", "-shm"):
+        Path(f"{path}{suffix}").unlink(missing_ok=True)
+    port = _free_port()
+    url = f"http://127.0.0.1:{port}"
+    server = subprocess.Popen([sys.executable, "-m", "tcsm.schemas.cli", "serve", "--port", str(port), "--db",
+                               str(path), "--log-level", "warning"], stdout=subprocess.DEVNULL)
+    try:
+        with httpx.Client(base_url=url, timeout=60.0) as client:
+            deadline = time.monotonic() + STARTUP_TIMEOUT_S
+            while True:
+                try:
+                    client.get("/healthz").raise_for_status()
+                    break
+                except httpx.TransportError:
+                    if time.monotonic() > deadline or server.poll() is not None:
+                        raise RuntimeError("tcsm serve did not start") from None
+                    time.sleep(0.1)
+            client.post("/v1/maps", json={"id": "bench", "voxel_size_m": voxel_size_m}).raise_for_status()
+            ids = client.post("/v1/maps/bench/labels", json={"names": list(BENCH_CLASSES)}).json()["labels"]
+            assert [ids[str(i)] for i in range(len(BENCH_CLASSES))] == list(BENCH_CLASSES)
+
+            # 1. One client: request -> acknowledgement per frame, until the map holds the target.
+            stream = frame_stream(scene, BENCH_INTRINSICS)
+            sent, voxels, ack_times = 0, 0, []
+            bar = tqdm(total=target_voxels, desc="http ingest", unit="voxel", unit_scale=True, disable=not progress,
+                       leave=False)
+            while voxels < target_voxels and sent < max_frames:
+                bodies = [_compact(_frame(next(stream), sent + i), "bench", sent + i)
+                          for i in range(min(RENDER_BATCH, max_frames - sent))]
+                for body in bodies:
+                    start = time.perf_counter()
+                    response = client.post("/v1/maps/bench/observations", content=body, headers=MSGPACK)
+                    response.raise_for_status()
+                    ack_times.append(time.perf_counter() - start)
+                sent += len(bodies)
+                voxels = client.get("/v1/maps/bench").json()["voxels"]
+                bar.update(min(voxels, target_voxels) - bar.n)
+            bar.close()
+            ingest = _stats_ms(ack_times[1:])  # the first frame compiles the server's kernels
+
+            # 2. Queries on that map.
+            info = client.get("/v1/maps/bench").json()
+            furniture = {k: v for k, v in info["per_class"].items() if k not in ("floor", "wall", "ceiling", "rug")}
+            semantic_class = max(furniture, key=furniture.get)
+            semantic, cloud = _timed(client, "GET", "/v1/maps/bench/semantic", query_repeats,
+                                     params={"label": semantic_class})
+            all_voxels, everything = _timed(client, "GET", "/v1/maps/bench/voxels", query_repeats)
+            centre = (everything["index"][:, :2].min(axis=0) + everything["index"][:, :2].max(axis=0)) / 2
+            centre_W = (centre + 0.5) * voxel_size_m
+            box = ",".join(f"{v:.3f}" for v in (*(centre_W - 10.0), *(centre_W + 10.0)))
+            layers, layer_answer = _timed(client, "GET", "/v1/maps/bench/layers", query_repeats,
+                                          params={"box": box, "agent": f"{centre_W[0]:.3f},{centre_W[1]:.3f}"})
+            objects = client.get("/v1/maps/bench/objects", params={"label": semantic_class}).json()["objects"]
+            target = objects[0]
+            in_object = np.all((cloud["points_W"] >= np.asarray(target["bbox_min_W"], np.float32))
+                               & (cloud["points_W"] <= np.asarray(target["bbox_max_W"], np.float32)), axis=1)
+            targets = cloud["points_W"][in_object].astype(float).tolist()
+            viewshed, shed = _timed(client, "POST", "/v1/maps/bench/los", query_repeats,
+                                    json={"form": "viewshed", "targets": targets, "range_m": 3.0})
+
+        # 3. Several clients at once, each its own connection and agent.
+        per_client = concurrent_frames // clients
+        bodies = [[_compact(_frame(next(stream), k), f"client-{c}", k) for k in range(per_client)]
+                  for c in range(clients)]
+        barrier = threading.Barrier(clients + 1)
+        failures: list[BaseException] = []
+
+        def post_all(c: int) -> None:
+            try:
+                with httpx.Client(base_url=url, timeout=60.0) as own:
+                    barrier.wait()
+                    for body in bodies[c]:
+                        own.post("/v1/maps/bench/observations", content=body, headers=MSGPACK).raise_for_status()
+            except BaseException as error:  # noqa: BLE001 - reported below
+                failures.append(error)
+        threads = [threading.Thread(target=post_all, args=(c,)) for c in range(clients)]
+        for thread in threads:
+            thread.start()
+        barrier.wait()
+        start = time.perf_counter()
+        for thread in threads:
+            thread.join()
+        concurrent_s = time.perf_counter() - start
+        if failures:
+            raise failures[0]
+    finally:
+        server.terminate()
+        server.wait(timeout=60)
+    return {
+        "voxel_size_m": voxel_size_m, "frames": sent, "voxels": voxels, "frame_body_bytes": len(bodies[0][0]),
+        "ingest_ack": ingest,
+        "semantic": {**semantic, "class": semantic_class, "voxels": int(cloud["count"])},
+        "all_voxels": {**all_voxels, "voxels": int(everything["count"])},
+        "layers_20m": {**layers, "cells": int(np.prod(layer_answer["grid"]["shape"]))},
+        "viewshed": {**viewshed, "targets": len(targets), "range_m": 3.0, "visible_cells": int(shed["visible"].sum())},
+        "concurrent": {"clients": clients, "frames": per_client * clients, "seconds": concurrent_s,
+                       "acknowledged_frames_per_s": per_client * clients / concurrent_s},
+        "path": str(path),
+    }
+
+
+def format_http(row: dict) -> str:
+    lines = ["| figure | median ms | p90 ms | size |", "|---|---|---|---|"]
+    lines.append(f"| frame ingested and acknowledged | {row['ingest_ack']['median_ms']:.2f} | "
+                 f"{row['ingest_ack']['p90_ms']:.2f} | {row['frames']} frames of {row['frame_body_bytes'] / 2**20:.2f} MiB |")
+    lines.append(f"| semantic point cloud ({row['semantic']['class']}) | {row['semantic']['median_ms']:.2f} | "
+                 f"{row['semantic']['p90_ms']:.2f} | {row['semantic']['voxels']} voxels |")
+    lines.append(f"| all voxels | {row['all_voxels']['median_ms']:.2f} | {row['all_voxels']['p90_ms']:.2f} | "
+                 f"{row['all_voxels']['voxels']} voxels |")
+    lines.append(f"| layers, 20 m x 20 m | {row['layers_20m']['median_ms']:.2f} | {row['layers_20m']['p90_ms']:.2f} | "
+                 f"{row['layers_20m']['cells']} cells |")
+    lines.append(f"| viewshed, {row['viewshed']['range_m']} m | {row['viewshed']['median_ms']:.2f} | "
+                 f"{row['viewshed']['p90_ms']:.2f} | {row['viewshed']['targets']} targets |")
+    c = row["concurrent"]
+    lines.append(f"\n{c['clients']} clients at once: {c['acknowledged_frames_per_s']:.0f} acknowledged frames/s "
+                 f"({c['frames']} frames in {c['seconds']:.2f} s)")
+    return "\n".join(lines)
