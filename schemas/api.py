@@ -56,7 +56,7 @@ class MapCreate(_Model):
     voxel_size_m: float = Field(0.05, ge=0.001, le=10, description="voxel edge length in metres")
     rule: Literal[RULES] = Field("weighted", description="update rule: weighted (Eq. 2) or replace")  # type: ignore[valid-type]
     gamma: float = Field(0.2, gt=0, le=1, description="the weighted rule's gamma")
-    max_classes: int = Field(4, ge=1, le=64, description="classes kept per voxel")
+    max_classes: int = Field(8, ge=1, le=64, description="classes kept per voxel")
 
 
 class MapPublic(_Model):

@@ -197,6 +197,12 @@ def delete_map(map_id: AdminMap, service: ServiceDep):
     return Response(status_code=204)
 
 
+@maps_router.post("/{map_id}/checkpoint", response_model=api.MapPublic)
+def checkpoint_map(request: Request, map_id: AdminMap, service: ServiceDep):
+    """Checkpoint the map now: changed blocks, objects and poses written, the log trimmed."""
+    return answer(request, service.checkpoint(map_id))
+
+
 OBSERVATION_BODY = {
     "requestBody": {
         "required": True,

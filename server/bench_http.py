@@ -113,8 +113,9 @@ def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_vox
             bar.close()
             ingest = _stats_ms(ack_times[1:])  # the first frame compiles the server's kernels
 
-            # 2. Queries on that map.
-            info = client.get("/v1/maps/bench").json()
+            # 2. Queries on that map, once its checkpoint is written (a checkpoint of 188k voxels
+            # takes the writer a second and a core; the queries are timed apart from it).
+            info = client.post("/v1/maps/bench/checkpoint").json()
             furniture = {k: v for k, v in info["per_class"].items() if k not in ("floor", "wall", "ceiling", "rug")}
             semantic_class = max(furniture, key=furniture.get)
             semantic, cloud = _timed(client, "GET", "/v1/maps/bench/semantic", query_repeats,

@@ -125,6 +125,16 @@ class MapService:
             per_class={names.get(c, str(c)): n for c, n in counts.per_class.items()},
         )
 
+    def checkpoint(self, map_id: str) -> api.MapPublic:
+        self._settings(map_id)
+        try:
+            self.store.checkpoint(map_id)
+        except KeyError as error:
+            raise NotFound(error.args[0]) from None
+        except StoreError as error:
+            raise Unavailable(str(error)) from None
+        return self.map_info(map_id)
+
     # ------------------------------------------------------------------ labels
     def labels(self, map_id: str) -> api.LabelsPublic:
         self._settings(map_id)

@@ -52,6 +52,7 @@ ROUTES = [
     ("POST", "/v1/maps", "admin", {"json": {"id": "home-new"}}),
     ("GET", "/v1/maps/home", "read", {}),
     ("DELETE", "/v1/maps/home-doomed", "admin", {}),
+    ("POST", "/v1/maps/home/checkpoint", "admin", {}),
     ("POST", "/v1/maps/home/observations", "write", {"content": frame_body(), "headers": MSGPACK}),
     ("GET", "/v1/maps/home/labels", "read", {}),
     ("POST", "/v1/maps/home/labels", "write", {"json": {"names": ["chair"]}}),

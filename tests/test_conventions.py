@@ -152,14 +152,39 @@ def test_readme_settings_tables_match_the_code():
     import inspect
 
     from tcsm.server.map import MapSettings
+    from tcsm.server.settings import ServerSettings
     from tcsm.server.store import Store
 
     documented = {
         "Map settings": {f.name: f.default for f in dataclasses.fields(MapSettings)},
         "Store settings": {name: p.default for name, p in inspect.signature(Store).parameters.items()},
+        "Server settings": {name: f.default for name, f in ServerSettings.model_fields.items()},
     }
     for title, fields in documented.items():
         rows = settings_rows(title)
         assert set(rows) == set(fields), f"README's {title} table and the code disagree"
         for name, default in fields.items():
             assert rows[name] == str(default), f"README says {name} defaults to {rows[name]}, code says {default}"
+
+
+def test_the_apis_map_defaults_are_the_maps_defaults():
+    import dataclasses
+
+    from tcsm.schemas.api import MapCreate
+    from tcsm.server.map import MapSettings
+
+    created = MapCreate(id="x")
+    for field in dataclasses.fields(MapSettings):
+        assert getattr(created, field.name) == field.default, field.name
+
+
+def test_every_route_is_documented_in_the_readme():
+    from tcsm.server.app import create_app
+
+    section = readme_section("The REST service")
+    paths = create_app().openapi()["paths"]
+    assert len(paths) >= 15
+    for path, operations in paths.items():
+        for method in operations:
+            route = f"`{method.upper()} {path}`"
+            assert route in section, f"README does not document {route}"
