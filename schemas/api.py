@@ -119,17 +119,21 @@ class VoxelPublic(_Model):
     last_seq: int
 
 
+VOXEL_FIELDS = ("index", "label", "confidence", "hits", "last_seq")
+DEFAULT_VOXEL_FIELDS = ("index", "label", "confidence")
+
+
 class VoxelsPublic(_Model):
-    """Voxels (N rows); a voxel's centre is (index + 0.5) * voxel_size_m."""
+    """Voxels (N rows), with the fields asked for; a voxel's centre is (index + 0.5) * voxel_size_m."""
 
     seq: int
     voxel_size_m: float
     count: int
-    index: WireArray = Field(description="(N, 3) int32")
-    label: WireArray = Field(description="(N,) uint16, 65535 = unlabelled")
-    confidence: WireArray = Field(description="(N,) float32, the label's confidence")
-    hits: WireArray = Field(description="(N,) uint32")
-    last_seq: WireArray = Field(description="(N,) uint32")
+    index: WireArray | None = Field(None, description="(N, 3) int32")
+    label: WireArray | None = Field(None, description="(N,) uint16, 65535 = unlabelled")
+    confidence: WireArray | None = Field(None, description="(N,) float32, the label's confidence")
+    hits: WireArray | None = Field(None, description="(N,) uint32 pixel hits")
+    last_seq: WireArray | None = Field(None, description="(N,) uint32, the last seq that saw the voxel")
 
 
 class SemanticPublic(_Model):

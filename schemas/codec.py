@@ -125,10 +125,10 @@ def _format_path(path: tuple | None) -> str:
 
 def array_to_wire(a: np.ndarray, *, binary: bool = True) -> dict:
     """Return the wire form of an array: data as little-endian C-order bytes, or base64 text."""
-    return _array_to_wire(a, binary=binary, field="array")
+    return _array_to_wire(a, binary=binary, field="array", view=False)
 
 
-def _array_to_wire(a: Any, *, binary: bool, field: str) -> dict:
+def _array_to_wire(a: Any, *, binary: bool, field: str, view: bool = True) -> dict:
     if not isinstance(a, np.ndarray):
         raise CodecError(f"{field}: expected a numpy array, got {type(a).__name__}")
     name = a.dtype.name
@@ -137,8 +137,10 @@ def _array_to_wire(a: Any, *, binary: bool, field: str) -> dict:
                          f"allowed: {_ALLOWED_TEXT}")
     if a.ndim > MAX_NDIM:
         raise CodecError(f"{field}: array has {a.ndim} dimensions; at most {MAX_NDIM} are allowed")
-    raw = a.astype(a.dtype.newbyteorder("<"), copy=False).tobytes(order="C")
-    data: bytes | str = raw if binary else base64.b64encode(raw).decode("ascii")
+    little = np.ascontiguousarray(a.astype(a.dtype.newbyteorder("<"), copy=False))
+    # Inside packb and dumps_json a view, not a copy: msgpack writes a buffer as bin, base64 reads one.
+    raw = memoryview(little.reshape(-1).view(np.uint8)) if little.size and view else little.tobytes()
+    data: bytes | memoryview | str = raw if binary else base64.b64encode(raw).decode("ascii")
     return {"dtype": name, "shape": [int(n) for n in a.shape], "data": data}
 
 

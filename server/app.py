@@ -255,10 +255,13 @@ Box6 = Annotated[str | None, Query(description="x_min,y_min,z_min,x_max,y_max,z_
 def get_voxels(request: Request, map_id: ReadMap, service: ServiceDep, box: Box6 = None,
                label: Annotated[str | None, Query(description="a label name or class id")] = None,
                min_confidence: Annotated[float, Query(ge=0, le=1)] = 0.0,
-               since_seq: Annotated[int, Query(ge=0)] = 0):
+               since_seq: Annotated[int, Query(ge=0)] = 0,
+               fields: Annotated[str, Query(description="comma-separated: " + ", ".join(api.VOXEL_FIELDS))]
+               = ",".join(api.DEFAULT_VOXEL_FIELDS)):
     """Voxels in a box, of a label, above a confidence or changed after a seq (bounded in size)."""
+    wanted = tuple(f.strip() for f in fields.split(",") if f.strip())
     return answer(request, service.voxels(map_id, parse_numbers(box, (6,), "box"), label, min_confidence,
-                                          since_seq))
+                                          since_seq, wanted))
 
 
 @queries_router.get("/voxel", response_model=api.VoxelPublic)

@@ -211,16 +211,25 @@ class MapService:
 
     # ------------------------------------------------------------------ queries
     def voxels(self, map_id: str, box: tuple | None = None, label: str | None = None,
-               min_confidence: float = 0.0, since_seq: int = 0) -> dict:
+               min_confidence: float = 0.0, since_seq: int = 0,
+               fields: tuple[str, ...] = api.DEFAULT_VOXEL_FIELDS) -> dict:
         settings = self._settings(map_id)
+        unknown = sorted(set(fields) - set(api.VOXEL_FIELDS))
+        if unknown or not fields:
+            raise Invalid(f"fields must be some of {', '.join(api.VOXEL_FIELDS)}, got {', '.join(fields) or 'none'}")
         class_id = None if label is None else self.resolve_label(map_id, label)
         lo, hi = _box3(box)
         cloud = self._read(map_id, lambda m: m.voxels(lo, hi, label=class_id, min_confidence=min_confidence,
                                                       since_seq=since_seq))
         self._check_size(len(cloud))
-        return {"seq": cloud.seq, "voxel_size_m": settings.voxel_size_m, "count": len(cloud), "index": cloud.index,
-                "label": cloud.label.astype(np.uint16), "confidence": cloud.confidence.astype(np.float32),
-                "hits": cloud.hits.astype(np.uint32), "last_seq": cloud.last_seq.astype(np.uint32)}
+        columns = {"index": lambda: cloud.index.astype(np.int32, copy=False),
+                   "label": lambda: cloud.label.astype(np.uint16, copy=False),
+                   "confidence": lambda: cloud.confidence.astype(np.float32, copy=False),
+                   "hits": lambda: cloud.hits.astype(np.uint32, copy=False),
+                   "last_seq": lambda: cloud.last_seq.astype(np.uint32, copy=False)}
+        tree = {"seq": cloud.seq, "voxel_size_m": settings.voxel_size_m, "count": len(cloud)}
+        tree.update({name: columns[name]() for name in api.VOXEL_FIELDS if name in fields})
+        return tree
 
     def semantic(self, map_id: str, label: str, min_confidence: float = 0.0, box: tuple | None = None) -> dict:
         self._settings(map_id)

@@ -70,7 +70,9 @@ def local_map(frames) -> SemanticMap:
 
 def sorted_voxels(http, map_id) -> dict:
     """The map's voxels as arrays in voxel index order (a restart may load them in another)."""
-    tree = unpackb(http.get(f"/v1/maps/{map_id}/voxels", headers={"accept": "application/msgpack"}).content)
+    tree = unpackb(http.get(f"/v1/maps/{map_id}/voxels", params={"fields": "index,label,confidence,hits,last_seq"},
+                            headers={"accept": "application/msgpack"}).content)
+    assert {"hits", "last_seq"} <= tree.keys()
     order = np.lexsort(tree["index"].T)
     return {name: value[order] for name, value in arrays(tree).items()}
 
@@ -89,14 +91,18 @@ def test_ingest_over_http_builds_the_same_map_as_integrating_locally(http):
         assert ack["seq"] == n + 1 and not ack["duplicate"] and ack["voxels_updated"] > 0
         assert ack["agent_id"] == "robot-1" and ack["agent_seq"] == n
     expected = local_map(frames).voxels()
-    got = unpackb(http.get(f"/v1/maps/{map_id}/voxels", headers={"accept": "application/msgpack"}).content)
+    got = unpackb(http.get(f"/v1/maps/{map_id}/voxels", params={"fields": "index,label,confidence,hits,last_seq"},
+                           headers={"accept": "application/msgpack"}).content)
     assert got["seq"] == 12 and got["count"] == len(expected)
     order_got, order_expected = np.lexsort(got["index"].T), np.lexsort(expected.index.T)
     assert np.array_equal(got["index"][order_got], expected.index[order_expected])
     assert np.array_equal(got["label"][order_got], expected.label[order_expected])
     np.testing.assert_allclose(got["confidence"][order_got], expected.confidence[order_expected], rtol=1e-6)
+    assert np.array_equal(got["hits"][order_got], expected.hits[order_expected])
+    assert np.array_equal(got["last_seq"][order_got], expected.last_seq[order_expected])
     # The JSON answer is the same tree with base64 arrays.
-    as_json = loads_json(http.get(f"/v1/maps/{map_id}/voxels").content)
+    as_json = loads_json(http.get(f"/v1/maps/{map_id}/voxels", params={"fields": "index,label,confidence,hits,"
+                                                                                 "last_seq"}).content)
     for name, value in arrays(got).items():
         assert np.array_equal(as_json[name], value), name
 
@@ -111,8 +117,9 @@ def test_a_voxel_observation_and_its_frame_give_the_same_map(http):
         response = http.post(f"/v1/maps/{by_voxels}/observations", content=packb(observation.to_wire()),
                              headers=MSGPACK)
         assert response.status_code == 200, response.text
-    one = unpackb(http.get(f"/v1/maps/{by_frame}/voxels", headers={"accept": "application/msgpack"}).content)
-    two = unpackb(http.get(f"/v1/maps/{by_voxels}/voxels", headers={"accept": "application/msgpack"}).content)
+    every = {"fields": "index,label,confidence,hits,last_seq"}
+    one = unpackb(http.get(f"/v1/maps/{by_frame}/voxels", params=every, headers={"accept": "application/msgpack"}).content)
+    two = unpackb(http.get(f"/v1/maps/{by_voxels}/voxels", params=every, headers={"accept": "application/msgpack"}).content)
     for name in ("index", "label", "confidence", "hits", "last_seq"):
         assert np.array_equal(one[name], two[name]), name
 
@@ -337,6 +344,7 @@ def test_bad_requests_elsewhere_get_a_clear_4xx_and_change_nothing(http):
         (http.post("/v1/maps", json={"id": map_id}), 409, "exists already"),
         (http.get(f"/v1/maps/{map_id}/voxels", params={"box": "1,1,1,0,0,0"}), 422, "exceeds its maximum"),
         (http.get(f"/v1/maps/{map_id}/voxels", params={"box": "1,2"}), 422, "box must be 6 finite numbers"),
+        (http.get(f"/v1/maps/{map_id}/voxels", params={"fields": "index,colour"}), 422, "fields must be some of"),
         (http.get(f"/v1/maps/{big}/voxels"), 422, "more than the limit of 20000"),  # the server's limit
         (http.get(f"/v1/maps/{map_id}/layers", params={"box": "5,5,0,0"}), 422, "must not exceed its maximum"),
         (http.get(f"/v1/maps/{map_id}/layers", params={"box": "0,0,10000,10000"}), 422, "ask for a smaller box"),
