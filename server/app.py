@@ -19,11 +19,12 @@ from importlib.metadata import version
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -111,6 +112,28 @@ class RequestTimer:
         finally:
             path = getattr(scope.get("route"), "path", "unmatched")
             metrics.request_latency.labels(scope["method"], path).observe(time.perf_counter() - started)
+
+
+async def decode_body(request: Request, what: str) -> Any:
+    """The request body as a wire tree, from msgpack or JSON (415 for other types, 400 if it
+    does not decode)."""
+    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
+    if media not in MSGPACK_TYPES and media != "application/json":
+        raise ServiceError(f"{what} must be sent as application/msgpack or application/json, "
+                           f"not {media or 'no content type'!r}", 415)
+    body = await request.body()
+    try:
+        return unpackb(body) if media in MSGPACK_TYPES else loads_json(body)
+    except CodecError as error:
+        kind = "JSON" if media == "application/json" else "msgpack"
+        raise ServiceError(f"the body is not a valid {kind} {what.split(' ', 1)[1]}: {error}", 400) from None
+
+
+def body_schema(model: type[BaseModel], description: str) -> dict:
+    """OpenAPI for a body read by hand, in msgpack or JSON."""
+    schema = model.model_json_schema()
+    return {"requestBody": {"required": True, "description": description,
+                            "content": {t: {"schema": schema} for t in ("application/json", "application/msgpack")}}}
 
 
 # ---------------------------------------------------------------------- dependencies
@@ -216,16 +239,7 @@ OBSERVATION_BODY = {
 async def post_observation(request: Request, map_id: WriteMap, service: ServiceDep, caller: CallerDep):
     """Ingest a frame or voxel observation; answers with its seq once it is durable. Retrying
     with the same (agent_id, agent_seq) is harmless: the answer says duplicate."""
-    media = request.headers.get("content-type", "").split(";")[0].strip().lower()
-    if media not in MSGPACK_TYPES and media != "application/json":
-        raise ServiceError(f"an observation must be sent as application/msgpack or application/json, "
-                                 f"not {media or 'no content type'!r}", 415)
-    body = await request.body()
-    try:
-        tree = unpackb(body) if media in MSGPACK_TYPES else loads_json(body)
-    except CodecError as error:
-        raise ServiceError(f"the body is not a valid {'msgpack' if media != 'application/json' else 'JSON'} "
-                                 f"observation: {error}", 400) from None
+    tree = await decode_body(request, "an observation")
     if caller is not None and caller.agent is not None:
         agent_id = tree.get("agent_id") if isinstance(tree, dict) else None
         request.app.state.authority.check_agent(caller, agent_id)
@@ -309,10 +323,20 @@ def get_layers(request: Request, map_id: ReadMap, service: ServiceDep,
                                           seed_radius_m, wanted))
 
 
-@queries_router.post("/los", response_model=api.PairwisePublic | api.ViewshedPublic)
-def post_los(request: Request, map_id: ReadMap, query: api.LosRequest, service: ServiceDep):
+@queries_router.post("/los", response_model=api.PairwisePublic | api.ViewshedPublic,
+                     openapi_extra=body_schema(api.LosRequest, "A line-of-sight request, as JSON or as msgpack "
+                                                               "(where origins and targets may be (N, 2|3) arrays)."))
+async def post_los(request: Request, map_id: ReadMap, service: ServiceDep):
     """Line of sight: pairwise (origins x targets) or the viewshed of targets (BLOS's proxy region)."""
-    return answer(request, service.los(map_id, query))
+    tree = await decode_body(request, "a line-of-sight request")
+    if isinstance(tree, dict):
+        tree = {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in tree.items()}
+    try:
+        query = api.LosRequest.model_validate(tree)
+    except ValidationError as error:
+        raise ServiceError("; ".join(_describe({**e, "loc": ("body", *e["loc"])}) for e in error.errors()),
+                           422) from None
+    return answer(request, await run_in_threadpool(service.los, map_id, query))
 
 
 @queries_router.get("/export", responses={200: {"content": {"application/octet-stream": {}}}})

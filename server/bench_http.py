@@ -52,9 +52,10 @@ def _timed(client, method: str, path: str, repeats: int, **kwargs) -> tuple[dict
     """Median and p90 of request -> decoded msgpack answer, after one untimed warm-up call."""
     answer = None
     times = []
+    headers = {"accept": "application/msgpack", **kwargs.pop("headers", {})}
     for k in range(repeats + 1):
         start = time.perf_counter()
-        response = client.request(method, path, headers={"accept": "application/msgpack"}, **kwargs)
+        response = client.request(method, path, headers=headers, **kwargs)
         if response.status_code != 200:
             raise RuntimeError(f"{method} {path}: {response.status_code} {response.text}")
         answer = unpackb(response.content)
@@ -130,9 +131,10 @@ def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_vox
             target = objects[0]
             in_object = np.all((cloud["points_W"] >= np.asarray(target["bbox_min_W"], np.float32))
                                & (cloud["points_W"] <= np.asarray(target["bbox_max_W"], np.float32)), axis=1)
-            targets = cloud["points_W"][in_object].astype(float).tolist()
+            targets = cloud["points_W"][in_object]  # the largest object's points, sent as an array
             viewshed, shed = _timed(client, "POST", "/v1/maps/bench/los", query_repeats,
-                                    json={"form": "viewshed", "targets": targets, "range_m": 3.0})
+                                    content=packb({"form": "viewshed", "targets": targets, "range_m": 3.0}),
+                                    headers={"content-type": "application/msgpack"})
 
         # 3. Several clients at once, each its own connection and agent.
         per_client = concurrent_frames // clients

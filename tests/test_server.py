@@ -221,8 +221,9 @@ def test_objects_layers_and_line_of_sight(http):
     blocked = loads_json(http.post(f"/v1/maps/{map_id}/los", json={
         "dims": "3d", "origins": [[0.5, 0.95, 0.5]], "targets": [[1.5, 0.95, 0.5]]}).content)
     assert blocked["clear"].tolist() == [[False]]  # the chair is in the way
-    shed = unpackb(http.post(f"/v1/maps/{map_id}/los", headers={"accept": "application/msgpack"}, json={
-        "form": "viewshed", "targets": [[2.55, 1.0, 1.0]], "range_m": 1.0, "floor_z_m": -0.05}).content)
+    shed = unpackb(http.post(f"/v1/maps/{map_id}/los", headers={**MSGPACK, "accept": "application/msgpack"},
+                             content=packb({"form": "viewshed", "targets": np.array([[2.55, 1.0, 1.0]], np.float32),
+                                            "range_m": 1.0, "floor_z_m": -0.05})).content)
     origin_x = shed["grid"]["origin_W"][0]
     visible_x = origin_x + (np.nonzero(shed["visible"])[0] + 0.5) * 0.1
     assert shed["visible"].any() and visible_x.min() > 2.0  # nothing in the room sees through the wall
@@ -351,6 +352,8 @@ def test_bad_requests_elsewhere_get_a_clear_4xx_and_change_nothing(http):
         (http.get(f"/v1/maps/{map_id}/semantic", params={"label": "fridge"}), 404, "has no label 'fridge'"),
         (http.get(f"/v1/maps/{map_id}/voxel", params={"x": 50, "y": 50, "z": 50}), 404, "never observed"),
         (http.post(f"/v1/maps/{map_id}/los", json={"targets": [[0, 0]]}), 422, "needs origins"),
+        (http.post(f"/v1/maps/{map_id}/los", json={"targets": [[0, 0, 0, 0]]}), 422, "body field 'targets.0'"),
+        (http.post(f"/v1/maps/{map_id}/los", content=b"\xc1", headers=MSGPACK), 400, "not a valid msgpack"),
         (http.post(f"/v1/maps/{map_id}/los", json={"form": "viewshed", "targets": [[0, 0]]}), 422, "range_m"),
         (http.post(f"/v1/maps/{map_id}/agents/robot-1/pose", json={"T_W_S": [[1, 0], [0, 1]]}), 422, "T_W_S"),
         (http.get(f"/v1/maps/{map_id}/objects", params={"radius_m": 1}), 422, "needs a point"),
