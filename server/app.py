@@ -239,15 +239,21 @@ OBSERVATION_BODY = {
 async def post_observation(request: Request, map_id: WriteMap, service: ServiceDep, caller: CallerDep):
     """Ingest a frame or voxel observation; answers with its seq once it is durable. Retrying
     with the same (agent_id, agent_seq) is harmless: the answer says duplicate."""
+    received = time.perf_counter()
     tree = await decode_body(request, "an observation")
     if caller is not None and caller.agent is not None:
         agent_id = tree.get("agent_id") if isinstance(tree, dict) else None
         request.app.state.authority.check_agent(caller, agent_id)
     metrics: Metrics = request.app.state.metrics
     started = time.perf_counter()
-    ack, _ = await run_in_threadpool(service.ingest, map_id, tree)
+    ack, timing = await run_in_threadpool(service.ingest, map_id, tree)
     metrics.observed(map_id, time.perf_counter() - started, ack.duplicate)
-    return answer(request, ack)
+    response = answer(request, ack)
+    # Where the time went, for the browser's and the bench's eyes (W3C Server-Timing).
+    response.headers["Server-Timing"] = (f"receive;dur={(started - received) * 1e3:.2f}, "
+                                         f"reduce;dur={timing.reduce_s * 1e3:.2f}, "
+                                         f"commit;dur={timing.commit_s * 1e3:.2f}")
+    return response
 
 
 @observations_router.get("/labels", response_model=api.LabelsPublic)

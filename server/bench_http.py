@@ -97,7 +97,7 @@ def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_vox
 
             # 1. One client: request -> acknowledgement per frame, until the map holds the target.
             stream = frame_stream(scene, BENCH_INTRINSICS)
-            sent, voxels, ack_times = 0, 0, []
+            sent, voxels, ack_times, phases = 0, 0, [], []
             bar = tqdm(total=target_voxels, desc="http ingest", unit="voxel", unit_scale=True, disable=not progress,
                        leave=False)
             while voxels < target_voxels and sent < max_frames:
@@ -108,11 +108,14 @@ def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_vox
                     response = client.post("/v1/maps/bench/observations", content=body, headers=MSGPACK)
                     response.raise_for_status()
                     ack_times.append(time.perf_counter() - start)
+                    phases.append([float(p.split("dur=")[1]) for p in response.headers["server-timing"].split(",")])
                 sent += len(bodies)
                 voxels = client.get("/v1/maps/bench").json()["voxels"]
                 bar.update(min(voxels, target_voxels) - bar.n)
             bar.close()
             ingest = _stats_ms(ack_times[1:])  # the first frame compiles the server's kernels
+            ingest["server_median_ms"] = dict(zip(("receive", "reduce", "commit"),
+                                                  np.median(np.array(phases[1:]), axis=0).tolist(), strict=True))
 
             # 2. Queries on that map, once its checkpoint is written (a checkpoint of 188k voxels
             # takes the writer a second and a core; the queries are timed apart from it).
@@ -181,6 +184,9 @@ def format_http(row: dict) -> str:
     lines = ["| figure | median ms | p90 ms | size |", "|---|---|---|---|"]
     lines.append(f"| frame ingested and acknowledged | {row['ingest_ack']['median_ms']:.2f} | "
                  f"{row['ingest_ack']['p90_ms']:.2f} | {row['frames']} frames of {row['frame_body_bytes'] / 2**20:.2f} MiB |")
+    server = row["ingest_ack"]["server_median_ms"]
+    lines.append(f"| of which in the server: receive, reduce, commit | {server['receive']:.2f}, {server['reduce']:.2f}, "
+                 f"{server['commit']:.2f} | | median of each |")
     lines.append(f"| semantic point cloud ({row['semantic']['class']}) | {row['semantic']['median_ms']:.2f} | "
                  f"{row['semantic']['p90_ms']:.2f} | {row['semantic']['voxels']} voxels |")
     lines.append(f"| all voxels | {row['all_voxels']['median_ms']:.2f} | {row['all_voxels']['p90_ms']:.2f} | "

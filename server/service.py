@@ -8,6 +8,7 @@ ServiceError with the HTTP status that fits.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import tempfile
@@ -68,10 +69,24 @@ class Unavailable(ServiceError):
 
 @dataclass
 class IngestTiming:
-    """Where an ingest spent its time, for the metrics."""
+    """Where an ingest spent its time: validating and reducing the payload, then waiting for the
+    writer to log, commit and apply it."""
 
     reduce_s: float
     commit_s: float
+
+
+def _unknown_map_is_404(method):
+    """An unknown map is a 404: the store raises KeyError naming it (also for a map deleted while
+    a request on it was under way)."""
+    @functools.wraps(method)
+    def wrapped(self, map_id, *args, **kwargs):
+        try:
+            return method(self, map_id, *args, **kwargs)
+        except KeyError as error:
+            text = str(error.args[0]) if error.args else ""
+            raise NotFound(text if text.startswith("no map") else f"no map {map_id!r}") from None
+    return wrapped
 
 
 class MapService:
@@ -97,18 +112,18 @@ class MapService:
             raise Unavailable(str(error)) from None
         return self.map_info(spec.id)
 
+    @_unknown_map_is_404
     def delete_map(self, map_id: str) -> None:
         self._settings(map_id)
         try:
             self.store.delete_map(map_id)
-        except KeyError as error:
-            raise NotFound(error.args[0]) from None
         except StoreError as error:
             raise Unavailable(str(error)) from None
 
     def map_ids(self) -> list[str]:
         return self.store.map_ids()
 
+    @_unknown_map_is_404
     def map_info(self, map_id: str) -> api.MapPublic:
         settings = self._settings(map_id)
         names = self.store.labels(map_id)
@@ -125,22 +140,23 @@ class MapService:
             per_class={names.get(c, str(c)): n for c, n in counts.per_class.items()},
         )
 
+    @_unknown_map_is_404
     def checkpoint(self, map_id: str) -> api.MapPublic:
         self._settings(map_id)
         try:
             self.store.checkpoint(map_id)
-        except KeyError as error:
-            raise NotFound(error.args[0]) from None
         except StoreError as error:
             raise Unavailable(str(error)) from None
         return self.map_info(map_id)
 
     # ------------------------------------------------------------------ labels
+    @_unknown_map_is_404
     def labels(self, map_id: str) -> api.LabelsPublic:
         self._settings(map_id)
         seq = self._read(map_id, lambda m: m.seq)
         return api.LabelsPublic(seq=seq, labels={str(k): v for k, v in sorted(self.store.labels(map_id).items())})
 
+    @_unknown_map_is_404
     def register_labels(self, map_id: str, names: list[str]) -> api.LabelsPublic:
         self._settings(map_id)
         try:
@@ -151,6 +167,7 @@ class MapService:
             raise Unavailable(str(error)) from None
         return self.labels(map_id)
 
+    @_unknown_map_is_404
     def resolve_label(self, map_id: str, label: str | int) -> int:
         """A class id from a name or an id (given as an int or a string of digits)."""
         names = self.store.labels(map_id)
@@ -167,6 +184,7 @@ class MapService:
         raise NotFound(f"map {map_id!r} has no label {text!r}; its labels: {known}")
 
     # ------------------------------------------------------------------ ingest
+    @_unknown_map_is_404
     def decode_observation(self, map_id: str, tree: Any) -> VoxelObservation:
         """Validate a decoded payload into the voxel observation that is logged (frames are
         reduced here, in the caller's thread), checking its class ids against the map's labels."""
@@ -188,6 +206,7 @@ class MapService:
                           f"names first (POST /v1/maps/{map_id}/labels) and use the ids it returns")
         return observation
 
+    @_unknown_map_is_404
     def ingest(self, map_id: str, tree: Any) -> tuple[api.ObservationAck, IngestTiming]:
         """Decode, validate, log, apply; returns once the observation is durable."""
         started = time.perf_counter()
@@ -195,8 +214,6 @@ class MapService:
         reduced = time.perf_counter()
         try:
             ack = self.store.submit(map_id, observation).result(timeout=self.ingest_timeout_s)
-        except KeyError as error:
-            raise NotFound(error.args[0]) from None
         except ObservationError as error:
             raise Invalid(str(error)) from None
         except StoreError as error:
@@ -210,6 +227,7 @@ class MapService:
                 IngestTiming(reduced - started, time.perf_counter() - reduced))
 
     # ------------------------------------------------------------------ queries
+    @_unknown_map_is_404
     def voxels(self, map_id: str, box: tuple | None = None, label: str | None = None,
                min_confidence: float = 0.0, since_seq: int = 0,
                fields: tuple[str, ...] = api.DEFAULT_VOXEL_FIELDS) -> dict:
@@ -231,6 +249,7 @@ class MapService:
         tree.update({name: columns[name]() for name in api.VOXEL_FIELDS if name in fields})
         return tree
 
+    @_unknown_map_is_404
     def semantic(self, map_id: str, label: str, min_confidence: float = 0.0, box: tuple | None = None) -> dict:
         self._settings(map_id)
         class_id = self.resolve_label(map_id, label)
@@ -242,6 +261,7 @@ class MapService:
                 "count": len(cloud), "points_W": cloud.centers_W.astype(np.float32),
                 "confidence": cloud.confidence.astype(np.float32), "index": cloud.index}
 
+    @_unknown_map_is_404
     def voxel(self, map_id: str, point_W: tuple[float, float, float]) -> api.VoxelPublic:
         settings = self._settings(map_id)
         if not all(math.isfinite(v) for v in point_W):
@@ -256,6 +276,7 @@ class MapService:
             label_name=names.get(info.label), classes={str(c): v for c, v in info.classes.items()},
             names={str(c): names.get(c) for c in info.classes}, hits=info.hits, last_seq=info.last_seq)
 
+    @_unknown_map_is_404
     def objects(self, map_id: str, label: str | None = None, near_W: tuple | None = None,
                 radius_m: float | None = None, min_confidence: float = 0.3) -> api.ObjectsPublic:
         self._settings(map_id)
@@ -266,10 +287,7 @@ class MapService:
             raise Invalid(f"near must be finite numbers, got {list(near_W)}")
         if not 0.0 <= min_confidence <= 1.0:
             raise Invalid(f"min_confidence must be in [0, 1], got {min_confidence}")
-        try:
-            found, seq = self.store.live_objects(map_id, class_id, min_confidence=min_confidence)
-        except KeyError as error:
-            raise NotFound(error.args[0]) from None
+        found, seq = self.store.live_objects(map_id, class_id, min_confidence=min_confidence)
         names = self.store.labels(map_id)
         out = []
         for o in found:
@@ -281,6 +299,7 @@ class MapService:
             out.sort(key=lambda o: o.distance_m)
         return api.ObjectsPublic(seq=seq, objects=out)
 
+    @_unknown_map_is_404
     def layers(self, map_id: str, box: tuple[float, float, float, float], profile: api.HeightProfile,
                agent_xy_W: tuple[float, float] | None = None, seed_radius_m: float = 1.5,
                classes: list[str] = ()) -> dict:
@@ -297,6 +316,7 @@ class MapService:
         tree["best_confidence"] = {names.get(c, str(c)): layers.best_confidence[c] for c in class_ids}
         return tree
 
+    @_unknown_map_is_404
     def los(self, map_id: str, request: api.LosRequest) -> dict:
         settings = self._settings(map_id)
         vs = settings.voxel_size_m
@@ -356,6 +376,7 @@ class MapService:
         return layers.wall, layers.seq
 
     # ------------------------------------------------------------------ agents
+    @_unknown_map_is_404
     def set_pose(self, map_id: str, agent_id: str, pose: api.PoseCreate) -> api.AgentPublic:
         self._settings(map_id)
         try:
@@ -374,12 +395,14 @@ class MapService:
             raise Invalid(str(error)) from None
         return _agent_public(self.store.set_pose(map_id, agent_id, T_W_S, pose.stamp_s))
 
+    @_unknown_map_is_404
     def agents(self, map_id: str) -> api.AgentsPublic:
         self._settings(map_id)
         seq = self._read(map_id, lambda m: m.seq)
         return api.AgentsPublic(seq=seq, agents=[_agent_public(a) for a in self.store.agents(map_id)])
 
     # ------------------------------------------------------------------ export
+    @_unknown_map_is_404
     def export(self, map_id: str, fmt: str, directory: Path) -> tuple[Path, int]:
         """Write the map as PLY or as a one-map SQLite file into `directory`; the path and seq."""
         self._settings(map_id)
@@ -410,11 +433,7 @@ class MapService:
     def _read(self, map_id: str, fn):
         try:
             return self.store.read(map_id, fn)
-        except KeyError as error:
-            raise NotFound(error.args[0]) from None
-        except LayerError as error:
-            raise Invalid(str(error)) from None
-        except ValueError as error:
+        except ValueError as error:  # LayerError and the map's own argument checks
             raise Invalid(str(error)) from None
 
     def _check_size(self, n: int) -> None:

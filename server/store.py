@@ -231,7 +231,7 @@ class Store:
         self._call(self._delete_map, map_id)
 
     def map_ids(self) -> list[str]:
-        return self._call(lambda: sorted(self._maps))
+        return sorted(self._settings.copy())  # a copy is atomic; the writer may be adding a map
 
     def ingest(self, map_id: str, observation: Frame | VoxelObservation, *, timeout_s: float = 60.0) -> Ack:
         """Log, apply and acknowledge one observation; returns once it is durable."""
@@ -651,13 +651,13 @@ class Store:
                       "VALUES (?, ?, ?, ?, ?, 0, 0, ?)",
                       (map_id, settings.voxel_size_m, settings.rule, settings.gamma, settings.max_classes, time.time()))
         self._maps[map_id] = SemanticMap(settings)
-        self._settings[map_id] = settings
         self._labels[map_id] = {}
         self._objects[map_id] = []
         self._checkpoint_seq[map_id] = 0
         self._last_checkpoint_s[map_id] = time.monotonic()
         self._locks[map_id] = threading.Lock()
         self._agents[map_id] = {}
+        self._settings[map_id] = settings  # last: other threads take a map to exist by its settings
 
     def _delete_map(self, map_id: str) -> None:
         self._map(map_id)
@@ -665,7 +665,8 @@ class Store:
             for table in ("blocks", "observations", "agents", "labels", "objects"):
                 c.execute(f"DELETE FROM {table} WHERE map_id = ?", (map_id,))
             c.execute("DELETE FROM maps WHERE id = ?", (map_id,))
-        del self._maps[map_id], self._settings[map_id], self._checkpoint_seq[map_id], self._labels[map_id]
+        del self._settings[map_id]  # first: other threads take a map to exist by its settings
+        del self._maps[map_id], self._checkpoint_seq[map_id], self._labels[map_id]
         del self._objects[map_id], self._agents[map_id], self._locks[map_id]
         del self._last_checkpoint_s[map_id]
 

@@ -90,6 +90,8 @@ def test_ingest_over_http_builds_the_same_map_as_integrating_locally(http):
         ack = response.json()
         assert ack["seq"] == n + 1 and not ack["duplicate"] and ack["voxels_updated"] > 0
         assert ack["agent_id"] == "robot-1" and ack["agent_seq"] == n
+        phases = dict(p.strip().split(";dur=") for p in response.headers["server-timing"].split(","))
+        assert set(phases) == {"receive", "reduce", "commit"} and all(float(v) >= 0 for v in phases.values())
     expected = local_map(frames).voxels()
     got = unpackb(http.get(f"/v1/maps/{map_id}/voxels", params={"fields": "index,label,confidence,hits,last_seq"},
                            headers={"accept": "application/msgpack"}).content)
