@@ -148,12 +148,14 @@ def backproject(depth_m: np.ndarray, intrinsics: Intrinsics, T_W_S: np.ndarray) 
     """
     d = np.asarray(depth_m, dtype=np.float64)
     x_over_z, y_over_z = pixel_rays_S(intrinsics)
-    x = x_over_z * d
-    y = y_over_z * d
-    z = d
-    R = T_W_S[:3, :3]
-    t = T_W_S[:3, 3]
-    points_W = np.empty(d.shape + (3,), dtype=np.float64)
-    for i in range(3):
-        points_W[..., i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z + t[i]
+    # Invalid pixels (NaN or infinite depth) give NaN points, by design: callers mask them.
+    with np.errstate(invalid="ignore"):
+        x = x_over_z * d
+        y = y_over_z * d
+        z = d
+        R = T_W_S[:3, :3]
+        t = T_W_S[:3, 3]
+        points_W = np.empty(d.shape + (3,), dtype=np.float64)
+        for i in range(3):
+            points_W[..., i] = R[i, 0] * x + R[i, 1] * y + R[i, 2] * z + t[i]
     return points_W

@@ -666,3 +666,59 @@ def frame_groups(keys, width, labels, confidences, confidence_scale, gamma, rule
             group_rest[g] = keep * group_rest[g] + gamma * c
         pixel_group[p] = g
     return count
+
+
+@jit
+def merge_groups(key_a, class_a, n_a, first_a, rest_a, key_b, class_b, n_b, first_b, rest_b, gamma, rule, table,
+                 out_key, out_class, out_n, out_first, out_rest):
+    """The groups of a frame from those of its upper rows (a) and its lower rows (b), as
+    `frame_groups` would make them for the whole frame: a's groups in order, then b's new ones.
+
+    A group of b that continues one of a combines with it in closed form: with b's m pixels after
+    a's, rest = (1-gamma)^m rest_a + gamma (1-gamma)^(m-1) first_b + rest_b (weighted); the later
+    class and confidence (replace); the sum of n (both, and unlabelled rows). `table` is a scratch
+    hash of a power-of-two size >= 2 * (len(a) + len(b)). Returns the number of groups.
+    """
+    mask = table.shape[0] - 1
+    table[:] = -1
+    keep = 1.0 - gamma
+    count = 0
+    for source in range(2):
+        keys = key_a if source == 0 else key_b
+        classes = class_a if source == 0 else class_b
+        ns = n_a if source == 0 else n_b
+        firsts = first_a if source == 0 else first_b
+        rests = rest_a if source == 0 else rest_b
+        for g in range(keys.shape[0]):
+            key = keys[g]
+            s = np.int64(classes[g])
+            slot_class = s if (rule == RULE_WEIGHTED or s == UNLABELED) else np.int64(0)
+            h = np.int64(((np.uint64(key) * _HASH_MULTIPLIER) ^ np.uint64(slot_class * 0x632BE59BD9B4E019))
+                         >> np.uint64(40)) & mask
+            while True:
+                f = table[h]
+                if f < 0:
+                    break
+                if out_key[f] == key and (np.int64(out_class[f]) == s if rule == RULE_WEIGHTED or s == UNLABELED
+                                          else out_class[f] != UNLABELED):
+                    break
+                h = (h + 1) & mask
+            if f < 0:
+                table[h] = count
+                out_key[count] = key
+                out_class[count] = classes[g]
+                out_n[count] = ns[g]
+                out_first[count] = firsts[g]
+                out_rest[count] = rests[g]
+                count += 1
+            elif s == UNLABELED:
+                out_n[f] += ns[g]
+            elif rule == RULE_REPLACE:
+                out_n[f] += ns[g]
+                out_class[f] = classes[g]
+                out_first[f] = firsts[g]
+            else:
+                m = ns[g]
+                out_rest[f] = keep ** m * out_rest[f] + gamma * keep ** (m - 1) * firsts[g] + rests[g]
+                out_n[f] += m
+    return count

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -125,14 +126,14 @@ class MapCounts:
 
 class _ReduceScratch(threading.local):
     """Per-thread scratch of `reduce_frame`, reused from frame to frame (allocating it afresh cost
-    more than the reduction)."""
+    more than the reduction); it grows to the largest slice of a frame seen."""
 
     def arrays(self, n_pixels: int):
-        if getattr(self, "n_pixels", None) != n_pixels:
+        if getattr(self, "capacity", 0) < n_pixels:
             size = 16
             while size < 2 * n_pixels:
                 size *= 2
-            self.n_pixels = n_pixels
+            self.capacity = n_pixels
             self.generation = 0
             self.keys = np.empty(n_pixels, dtype=np.int64)
             self.table = np.empty(size, dtype=np.int32)
@@ -148,28 +149,60 @@ class _ReduceScratch(threading.local):
 
 
 _reduce_scratch = _ReduceScratch()
+# Frames of at least this many pixels are reduced in two halves at once (the second in a helper
+# thread: the kernels release the GIL), then merged: a 640x480 frame in about 60% of the time.
+PARALLEL_MIN_PIXELS = 1 << 16
+_reduce_helpers = ThreadPoolExecutor(max_workers=2, thread_name_prefix="tcsm-reduce")
 
 
-def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray) -> None:
-    """Every pixel's packed voxel key into `keys` (-1 invalid pixel, -2 outside the key range)."""
+def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray, rows: slice = slice(None)) -> None:
+    """The packed voxel key of every pixel of `rows` into `keys` (-1 invalid pixel, -2 outside
+    the key range)."""
     x_over_z, y_over_z = pixel_rays_S(frame.intrinsics)
-    K.frame_keys(frame.depth, frame.depth_scale, np.ascontiguousarray(x_over_z[0]), np.ascontiguousarray(y_over_z[:, 0]),
-                 frame.T_W_S, frame.min_depth_m, frame.max_depth_m, voxel_size_m, keys)
+    K.frame_keys(frame.depth[rows], frame.depth_scale, np.ascontiguousarray(x_over_z[0]),
+                 np.ascontiguousarray(y_over_z[rows, 0]), frame.T_W_S, frame.min_depth_m, frame.max_depth_m,
+                 voxel_size_m, keys)
+
+
+def _reduce_rows(frame: Frame, settings: MapSettings, rows: slice, copy: bool) -> tuple:
+    """The (voxel, class) groups of some rows of a frame: key, class, n, first, rest arrays (views
+    of this thread's scratch unless `copy`)."""
+    width = frame.intrinsics.width
+    n_pixels = len(range(*rows.indices(frame.intrinsics.height))) * width
+    scratch = _reduce_scratch.arrays(n_pixels)
+    keys = scratch.keys[:n_pixels]
+    frame_keys(frame, settings.voxel_size_m, keys, rows)
+    if np.any(keys == -2):
+        raise ObservationError(f"frame reaches outside the map's range of +-{KEY_OFFSET * settings.voxel_size_m:.0f} m")
+    count = K.frame_groups(
+        keys, width, np.ascontiguousarray(frame.labels[rows]), np.ascontiguousarray(frame.confidences[rows]),
+        frame.confidence_scale, settings.gamma, K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE,
+        scratch.generation, scratch.table, scratch.table_generation, *scratch.groups)
+    return tuple(a[:count].copy() if copy else a[:count] for a in scratch.groups[:5])
 
 
 def reduce_frame(frame: Frame, settings: MapSettings) -> VoxelObservation:
     """The frame's voxel observation for a map with these settings: what
     `VoxelObservation.from_frame` computes, in a few milliseconds (numba, without the GIL)."""
-    scratch = _reduce_scratch.arrays(frame.depth.size)
-    frame_keys(frame, settings.voxel_size_m, scratch.keys)
-    if np.any(scratch.keys == -2):
-        raise ObservationError(f"frame reaches outside the map's range of +-{KEY_OFFSET * settings.voxel_size_m:.0f} m")
-    count = K.frame_groups(
-        scratch.keys, frame.intrinsics.width, np.ascontiguousarray(frame.labels),
-        np.ascontiguousarray(frame.confidences), frame.confidence_scale, settings.gamma,
-        K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE, scratch.generation, scratch.table,
-        scratch.table_generation, *scratch.groups)
-    group_keys, classes, n, first, rest = (a[:count].copy() for a in scratch.groups[:5])
+    height = frame.intrinsics.height
+    if frame.depth.size < PARALLEL_MIN_PIXELS or height < 2:
+        groups = _reduce_rows(frame, settings, slice(0, height), copy=True)
+    else:
+        half = height // 2
+        lower = _reduce_helpers.submit(_reduce_rows, frame, settings, slice(half, height), True)
+        upper = _reduce_rows(frame, settings, slice(0, half), False)
+        lower_groups = lower.result()
+        total = len(upper[0]) + len(lower_groups[0])
+        size = 16
+        while size < 2 * total:
+            size *= 2
+        groups = (np.empty(total, np.int64), np.empty(total, np.uint16), np.empty(total, np.uint32),
+                  np.empty(total, np.float64), np.empty(total, np.float64))
+        count = K.merge_groups(*upper, *lower_groups, settings.gamma,
+                               K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE,
+                               np.empty(size, np.int32), *groups)
+        groups = tuple(a[:count] for a in groups)
+    group_keys, classes, n, first, rest = groups
     return VoxelObservation(voxel_index=unpack_keys(group_keys), class_id=classes, n=n, first_confidence=first,
                             rest_weighted=rest, voxel_size_m=settings.voxel_size_m, rule=settings.rule,
                             gamma=settings.gamma, agent_id=frame.agent_id, agent_seq=frame.agent_seq,

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from tcsm.schemas import UNLABELED, Frame, Intrinsics, ObservationError, VoxelObservation
 from tcsm.schemas.camera import quaternion_to_rotation
+from tcsm.server import map as map_module
 from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
 from tcsm.server.reference import ReferenceMap
 
@@ -339,12 +340,19 @@ def _rows(observation: VoxelObservation):
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(data=st.data(), map_settings=SETTINGS, height=st.integers(1, 6), width=st.integers(1, 8))
-def test_reduce_frame_equals_the_schemas_voxel_observation(data, map_settings, height, width):
-    # The store's numba reduction and the agents' numpy one must agree: same groups, same sums.
+@given(data=st.data(), map_settings=SETTINGS, height=st.integers(1, 6), width=st.integers(1, 8),
+       in_halves=st.booleans())
+def test_reduce_frame_equals_the_schemas_voxel_observation(data, map_settings, height, width, in_halves):
+    # The store's numba reduction and the agents' numpy one must agree: same groups, same sums;
+    # also when the frame is reduced in two halves at once and merged (as big frames are).
     frame = data.draw(frames(height, width))
     expected = VoxelObservation.from_frame(frame, **map_settings)
-    got = reduce_frame(frame, MapSettings(**map_settings))
+    threshold = map_module.PARALLEL_MIN_PIXELS
+    map_module.PARALLEL_MIN_PIXELS = 0 if in_halves else threshold
+    try:
+        got = reduce_frame(frame, MapSettings(**map_settings))
+    finally:
+        map_module.PARALLEL_MIN_PIXELS = threshold
     if map_settings["rule"] == "weighted":  # same row order too (each group's first pixel)
         assert np.array_equal(got.voxel_index, expected.voxel_index)
         assert np.array_equal(got.class_id, expected.class_id)

@@ -308,6 +308,7 @@ def bad_cases():
     yield "NaN pose", 422, "T_W_S", packb({**good, "T_W_S": nan_pose}), MSGPACK
     yield "skew pose", 422, "orthonormal", packb({**good, "T_W_S": skew_pose}), MSGPACK
     yield "zero intrinsics", 422, "fx", packb({**good, "intrinsics": {**good["intrinsics"], "fx": 0.0}}), MSGPACK
+    yield "negative intrinsics", 422, "fy", packb({**good, "intrinsics": {**good["intrinsics"], "fy": -500.0}}), MSGPACK
     huge = {"dtype": "float32", "shape": [100000, 100000], "data": b"1234"}
     yield "huge shape", 400, "depth", raw_packb({**good, "depth": huge}), MSGPACK
     unregistered = np.full((store_child.HEIGHT, store_child.WIDTH), 99, np.uint16)
