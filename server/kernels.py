@@ -595,6 +595,13 @@ def voxel_block_keys(n_voxels, voxels):
     return out
 
 
+@inline
+def _group_hash(key, slot_class, mask):
+    """The hash slot of a (voxel key, class) group."""
+    return np.int64(((np.uint64(key) * _HASH_MULTIPLIER) ^ np.uint64(slot_class * 0x632BE59BD9B4E019))
+                    >> np.uint64(40)) & mask
+
+
 @jit
 def frame_groups(keys, width, labels, confidences, confidence_scale, gamma, rule, generation, table, table_generation,
                  group_key, group_class, group_n, group_first, group_rest, pixel_group):
@@ -630,8 +637,7 @@ def frame_groups(keys, width, labels, confidences, confidence_scale, gamma, rule
                 else np.int64(0)) == slot_class:
             g = pixel_group[p - width]  # same group as the pixel above
         else:
-            h = np.int64(((np.uint64(key) * _HASH_MULTIPLIER) ^ np.uint64(slot_class * 0x632BE59BD9B4E019))
-                         >> np.uint64(40)) & mask
+            h = _group_hash(key, slot_class, mask)
             while True:
                 g = table[h] if table_generation[h] == generation else -1
                 if g < 0:
@@ -693,8 +699,7 @@ def merge_groups(key_a, class_a, n_a, first_a, rest_a, key_b, class_b, n_b, firs
             key = keys[g]
             s = np.int64(classes[g])
             slot_class = s if (rule == RULE_WEIGHTED or s == UNLABELED) else np.int64(0)
-            h = np.int64(((np.uint64(key) * _HASH_MULTIPLIER) ^ np.uint64(slot_class * 0x632BE59BD9B4E019))
-                         >> np.uint64(40)) & mask
+            h = _group_hash(key, slot_class, mask)
             while True:
                 f = table[h]
                 if f < 0:

@@ -32,18 +32,24 @@ MAX_VIEWSHED_TARGETS = 1024
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
+def _axis_start(origin, delta):
+    """One axis of a cell walk (Amanatides-Woo) from `origin` along `delta`, in cell units: the
+    step, the ray parameter per cell, and the parameter of the first cell boundary."""
+    if delta == 0:
+        return (1 if delta > 0 else -1), np.inf, np.inf
+    t_per_cell = abs(1.0 / delta)
+    cell = math.floor(origin)
+    return (1 if delta > 0 else -1), t_per_cell, ((cell + 1 - origin) if delta > 0 else (origin - cell)) * t_per_cell
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
 def _walk_2d(wall, gx0, gy0, gx1, gy1):
     """True when the segment (in cell units, grid-relative) crosses no wall cell except its ends."""
     nx, ny = wall.shape
     i, j = math.floor(gx0), math.floor(gy0)
     i_end, j_end = math.floor(gx1), math.floor(gy1)
-    dx, dy = gx1 - gx0, gy1 - gy0
-    step_i = 1 if dx > 0 else -1
-    step_j = 1 if dy > 0 else -1
-    t_dx = abs(1.0 / dx) if dx != 0 else np.inf
-    t_dy = abs(1.0 / dy) if dy != 0 else np.inf
-    t_x = ((i + 1 - gx0) if dx > 0 else (gx0 - i)) * t_dx if dx != 0 else np.inf
-    t_y = ((j + 1 - gy0) if dy > 0 else (gy0 - j)) * t_dy if dy != 0 else np.inf
+    step_i, t_dx, t_x = _axis_start(gx0, gx1 - gx0)
+    step_j, t_dy, t_y = _axis_start(gy0, gy1 - gy0)
     n = abs(i_end - i) + abs(j_end - j)
     for _ in range(n):
         if t_x < t_y:
@@ -92,14 +98,7 @@ def _pairwise_3d(occupied, origins, targets, out):
             for ax in range(3):
                 cell[ax] = math.floor(p[ax])
                 end[ax] = math.floor(q[ax])
-                d = q[ax] - p[ax]
-                step[ax] = 1 if d > 0 else -1
-                if d != 0:
-                    t_d[ax] = abs(1.0 / d)
-                    t_next[ax] = ((cell[ax] + 1 - p[ax]) if d > 0 else (p[ax] - cell[ax])) * t_d[ax]
-                else:
-                    t_d[ax] = np.inf
-                    t_next[ax] = np.inf
+                step[ax], t_d[ax], t_next[ax] = _axis_start(p[ax], q[ax] - p[ax])
                 n += abs(end[ax] - cell[ax])
             clear = True
             for _ in range(n):
@@ -142,14 +141,9 @@ def _viewshed(wall, is_target, target_cells, target_xy, ring, range_cells, visib
         # every cell of the disc.
         for r in range(ring.shape[0]):
             ei, ej = ti + ring[r, 0], tj + ring[r, 1]
-            dx, dy = ei + 0.5 - tx, ej + 0.5 - ty
             i, j = ti, tj
-            step_i = 1 if dx > 0 else -1
-            step_j = 1 if dy > 0 else -1
-            t_dx = abs(1.0 / dx) if dx != 0 else np.inf
-            t_dy = abs(1.0 / dy) if dy != 0 else np.inf
-            t_x = ((i + 1 - tx) if dx > 0 else (tx - i)) * t_dx if dx != 0 else np.inf
-            t_y = ((j + 1 - ty) if dy > 0 else (ty - j)) * t_dy if dy != 0 else np.inf
+            step_i, t_dx, t_x = _axis_start(tx, ei + 0.5 - tx)
+            step_j, t_dy, t_y = _axis_start(ty, ej + 0.5 - ty)
             for _ in range(abs(ei - ti) + abs(ej - tj)):
                 if t_x < t_y:
                     i += step_i
