@@ -341,30 +341,33 @@ def test_bad_requests_elsewhere_get_a_clear_4xx_and_change_nothing(http):
                             np.zeros(n), 0.1, "weighted", 0.2, "robot-1", 0)
     assert http.post(f"/v1/maps/{big}/observations", content=packb(many.to_wire()), headers=MSGPACK).status_code == 200
     cases = [
-        (http.post("/v1/maps/nope/observations", content=packb(frame_tree()), headers=MSGPACK), 404, "no map 'nope'"),
-        (http.get("/v1/maps/bad id!"), 422, "map id 'bad id!' is invalid"),
-        (http.post("/v1/maps", json={"id": "bad/id"}), 422, "letters, digits"),
-        (http.post("/v1/maps", json={"id": "neg", "voxel_size_m": -0.05}), 422, "voxel_size_m"),
-        (http.post("/v1/maps", json={"id": map_id}), 409, "exists already"),
-        (http.get(f"/v1/maps/{map_id}/voxels", params={"box": "1,1,1,0,0,0"}), 422, "exceeds its maximum"),
-        (http.get(f"/v1/maps/{map_id}/voxels", params={"box": "1,2"}), 422, "box must be 6 finite numbers"),
-        (http.get(f"/v1/maps/{map_id}/voxels", params={"fields": "index,colour"}), 422, "fields must be some of"),
-        (http.get(f"/v1/maps/{big}/voxels"), 422, "more than the limit of 20000"),  # the server's limit
-        (http.get(f"/v1/maps/{map_id}/layers", params={"box": "5,5,0,0"}), 422, "must not exceed its maximum"),
-        (http.get(f"/v1/maps/{map_id}/layers", params={"box": "0,0,10000,10000"}), 422, "ask for a smaller box"),
-        (http.get(f"/v1/maps/{map_id}/semantic", params={"label": "fridge"}), 404, "has no label 'fridge'"),
-        (http.get(f"/v1/maps/{map_id}/voxel", params={"x": 50, "y": 50, "z": 50}), 404, "never observed"),
-        (http.post(f"/v1/maps/{map_id}/los", json={"targets": [[0, 0]]}), 422, "needs origins"),
-        (http.post(f"/v1/maps/{map_id}/los", json={"targets": [[0, 0, 0, 0]]}), 422, "body field 'targets.0'"),
-        (http.post(f"/v1/maps/{map_id}/los", content=b"\xc1", headers=MSGPACK), 400, "not a valid msgpack"),
-        (http.post(f"/v1/maps/{map_id}/los", json={"form": "viewshed", "targets": [[0, 0]]}), 422, "range_m"),
-        (http.post(f"/v1/maps/{map_id}/agents/robot-1/pose", json={"T_W_S": [[1, 0], [0, 1]]}), 422, "T_W_S"),
-        (http.get(f"/v1/maps/{map_id}/objects", params={"radius_m": 1}), 422, "needs a point"),
+        (lambda: http.post("/v1/maps/nope/observations", content=packb(frame_tree()), headers=MSGPACK), 404, "no map 'nope'"),
+        (lambda: http.get("/v1/maps/bad id!"), 422, "map id 'bad id!' is invalid"),
+        (lambda: http.post("/v1/maps", json={"id": "bad/id"}), 422, "letters, digits"),
+        (lambda: http.post("/v1/maps", json={"id": "neg", "voxel_size_m": -0.05}), 422, "voxel_size_m"),
+        (lambda: http.post("/v1/maps", json={"id": map_id}), 409, "exists already"),
+        (lambda: http.get(f"/v1/maps/{map_id}/voxels", params={"box": "1,1,1,0,0,0"}), 422, "exceeds its maximum"),
+        (lambda: http.get(f"/v1/maps/{map_id}/voxels", params={"box": "1,2"}), 422, "box must be 6 finite numbers"),
+        (lambda: http.get(f"/v1/maps/{map_id}/voxels", params={"fields": "index,colour"}), 422, "fields must be some of"),
+        (lambda: http.get(f"/v1/maps/{big}/voxels"), 422, "more than the limit of 20000"),  # the server's limit
+        (lambda: http.get(f"/v1/maps/{map_id}/layers", params={"box": "5,5,0,0"}), 422, "must not exceed its maximum"),
+        (lambda: http.get(f"/v1/maps/{map_id}/layers", params={"box": "0,0,10000,10000"}), 422, "ask for a smaller box"),
+        (lambda: http.get(f"/v1/maps/{map_id}/semantic", params={"label": "fridge"}), 404, "has no label 'fridge'"),
+        (lambda: http.get(f"/v1/maps/{map_id}/voxel", params={"x": 50, "y": 50, "z": 50}), 404, "never observed"),
+        (lambda: http.post(f"/v1/maps/{map_id}/los", json={"targets": [[0, 0]]}), 422, "needs origins"),
+        (lambda: http.post(f"/v1/maps/{map_id}/los", json={"targets": [[0, 0, 0, 0]]}), 422, "body field 'targets.0'"),
+        (lambda: http.post(f"/v1/maps/{map_id}/los", content=b"\xc1", headers=MSGPACK), 400, "not a valid msgpack"),
+        (lambda: http.post(f"/v1/maps/{map_id}/los", json={"form": "viewshed", "targets": [[0, 0]]}), 422, "range_m"),
+        (lambda: http.post(f"/v1/maps/{map_id}/agents/robot-1/pose", json={"T_W_S": [[1, 0], [0, 1]]}), 422, "T_W_S"),
+        (lambda: http.get(f"/v1/maps/{map_id}/objects", params={"radius_m": 1}), 422, "needs a point"),
     ]
-    for response, status, message in cases:
+    maps_before = sorted(m["id"] for m in http.get("/v1/maps").json()["maps"])
+    for request, status, message in cases:
+        response = request()
         assert response.status_code == status, (response.request.url, response.text)
         assert message in response.json()["detail"], (response.request.url, response.json()["detail"])
-    assert state(http, map_id) == before
+        assert state(http, map_id) == before  # nothing changed, and the next request is answered
+    assert sorted(m["id"] for m in http.get("/v1/maps").json()["maps"]) == maps_before  # no "neg", no "bad/id"
     assert post_frame(http, map_id, store_child.stream_frame(1)).json()["seq"] == before[0] + 1
 
 
