@@ -1,4 +1,8 @@
-"""Python client for a tcsm server (HTTP and zenoh) and a local replica of a map.
+"""The Python client of tcsm: `MapClient` over HTTP or zenoh, and `MapReplica`, a local copy of a
+map fed by the delta stream. It imports only `tcsm.schemas` of tcsm (never the server)."""
 
-Empty until the zenoh/client issue lands; it exists so the distribution's layout is final.
-"""
+from tcsm.client.map_client import MapClient
+from tcsm.client.replica import MapReplica
+from tcsm.client.transports import NoServerError, TcsmError
+
+__all__ = ["MapClient", "MapReplica", "NoServerError", "TcsmError"]

@@ -79,6 +79,10 @@ class MapPublic(_Model):
     per_class: dict[str, int] = Field(description="voxels per label (name, or id if unnamed)")
 
 
+class MapDeleted(_Model):
+    id: str
+
+
 class MapList(_Model):
     maps: list[MapPublic]
 
@@ -121,6 +125,17 @@ class VoxelPublic(_Model):
 
 VOXEL_FIELDS = ("index", "label", "confidence", "hits", "last_seq")
 DEFAULT_VOXEL_FIELDS = ("index", "label", "confidence")
+
+
+class SnapshotPublic(_Model):
+    """A map's every voxel at `seq` (what a replica starts from)."""
+
+    seq: int
+    voxel_size_m: float
+    count: int
+    index: WireArray
+    label: WireArray
+    confidence: WireArray
 
 
 class VoxelsPublic(_Model):
@@ -244,6 +259,7 @@ class AgentPublic(_Model):
     last_seen_s: float | None
     T_W_S: list[list[float]] | None
     pose_stamp_s: float | None
+    online: bool = Field(False, description="the agent holds a zenoh liveliness token on this map")
 
 
 class AgentsPublic(_Model):

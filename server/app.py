@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import logging
-import math
 import shutil
 import tempfile
 import time
@@ -34,7 +33,7 @@ from tcsm.schemas import api
 from tcsm.schemas.codec import CodecError, dumps_json, loads_json, packb, unpackb
 from tcsm.server.auth import AuthError, Authority, Token, load_tokens
 from tcsm.server.metrics import Metrics
-from tcsm.server.service import MapService, ServiceError
+from tcsm.server.service import MapService, ServiceError, parse_numbers
 from tcsm.server.settings import ServerSettings
 from tcsm.server.store import Store
 
@@ -165,20 +164,6 @@ def allowed(scope: str):
 ReadMap = Annotated[str, Depends(allowed("read"))]
 WriteMap = Annotated[str, Depends(allowed("write"))]
 AdminMap = Annotated[str, Depends(allowed("admin"))]
-
-
-def parse_numbers(text: str | None, count: tuple[int, ...], name: str) -> tuple[float, ...] | None:
-    """`1.5,2,-3` -> (1.5, 2.0, -3.0); 422 naming the parameter when it is not `count` numbers."""
-    if text is None:
-        return None
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
-    if len(values) not in count or not all(math.isfinite(v) for v in values):
-        shape = " or ".join(str(c) for c in count)
-        raise ServiceError(f"{name} must be {shape} finite numbers separated by commas, got {text!r}", 422)
-    return values
 
 
 # ---------------------------------------------------------------------- routes
@@ -404,9 +389,18 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
         app.state.service = MapService(store, max_query_voxels=settings.max_query_voxels,
                                        ingest_timeout_s=settings.ingest_timeout_s)
         app.state.metrics = Metrics(store)
+        bus = None
+        if settings.zenoh:
+            from tcsm.server.bus import Bus
+
+            bus = Bus(app.state.service, settings, app.state.metrics)
+            app.state.service.owns = bus.owns
+        app.state.bus = bus
         try:
             yield
         finally:
+            if bus is not None:
+                bus.close()
             store.close()  # checkpoints every map
             log.info("checkpointed every map and closed %s", settings.db)
 

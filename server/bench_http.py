@@ -79,7 +79,7 @@ def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_vox
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
     server = subprocess.Popen([sys.executable, "-m", "tcsm.schemas.cli", "serve", "--port", str(port), "--db",
-                               str(path), "--log-level", "warning"], stdout=subprocess.DEVNULL)
+                               str(path), "--log-level", "warning", "--no-zenoh"], stdout=subprocess.DEVNULL)
     try:
         with httpx.Client(base_url=url, timeout=60.0) as client:
             deadline = time.monotonic() + STARTUP_TIMEOUT_S

@@ -27,8 +27,12 @@ def register(subparsers) -> None:
     for name, field in ServerSettings.model_fields.items():
         help_text = f"{field.description} (default: {field.default})"
         if field.annotation is bool:
-            parser.add_argument(_flag(name), dest=name, action="store_const", const=True, default=None,
+            parser.add_argument(_flag(name), dest=name, action=argparse.BooleanOptionalAction, default=None,
                                 help=help_text)
+            continue
+        if typing.get_origin(field.annotation) is list:
+            parser.add_argument(_flag(name), dest=name, action="append", default=None, metavar="ENDPOINT",
+                                help=help_text + "; repeat for several")
             continue
         choices = typing.get_args(field.annotation) if typing.get_origin(field.annotation) is typing.Literal else None
         parser.add_argument(_flag(name), dest=name, default=None, choices=choices, metavar=None if choices else

@@ -13,6 +13,7 @@ import math
 import os
 import tempfile
 import time
+from collections.abc import Callable
 from concurrent.futures import TimeoutError as FutureTimeout
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,7 +23,7 @@ import numpy as np
 
 from tcsm.schemas import api
 from tcsm.schemas.camera import IntrinsicsError, PoseError, validate_pose
-from tcsm.schemas.codec import CodecError
+from tcsm.schemas.codec import CodecError, loads_json, unpackb
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import VoxelObservation, observation_from_wire
 from tcsm.server.export import export_sqlite, write_ply
@@ -89,6 +90,28 @@ def _unknown_map_is_404(method):
     return wrapped
 
 
+def parse_numbers(text: str | None, count: tuple[int, ...], name: str) -> tuple[float, ...] | None:
+    """`1.5,2,-3` -> (1.5, 2.0, -3.0); 422 naming the parameter when it is not `count` numbers."""
+    if text is None:
+        return None
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) not in count or not all(math.isfinite(v) for v in values):
+        shape = " or ".join(str(c) for c in count)
+        raise Invalid(f"{name} must be {shape} finite numbers separated by commas, got {text!r}")
+    return values
+
+
+def decode_payload(data: bytes) -> Any:
+    """A payload without a declared type (zenoh): JSON if it starts like a JSON object, else
+    msgpack. CodecError if it is neither."""
+    if data[:1].isspace() or data[:1] == b"{":
+        return loads_json(data)
+    return unpackb(data)
+
+
 class MapService:
     """Everything a transport can ask of the maps of one store."""
 
@@ -96,9 +119,13 @@ class MapService:
         self.store = store
         self.max_query_voxels = max_query_voxels
         self.ingest_timeout_s = ingest_timeout_s
+        self.owns: Callable[[str], bool] = lambda map_id: True  # the bus narrows it to this server's maps
 
     # ------------------------------------------------------------------ maps
     def create_map(self, spec: api.MapCreate) -> api.MapPublic:
+        if not self.owns(spec.id):
+            raise Conflict(f"this server does not own map {spec.id!r} (setting maps); create it on the server "
+                           "that owns it")
         try:
             settings = MapSettings(voxel_size_m=spec.voxel_size_m, rule=spec.rule, gamma=spec.gamma,
                                    max_classes=spec.max_classes)
@@ -250,6 +277,15 @@ class MapService:
         return tree
 
     @_unknown_map_is_404
+    def snapshot(self, map_id: str) -> dict:
+        """Every voxel (index, label, confidence) and the seq they reflect, with no size limit."""
+        settings = self._settings(map_id)
+        cloud = self._read(map_id, lambda m: m.voxels())
+        return {"seq": cloud.seq, "voxel_size_m": settings.voxel_size_m, "count": len(cloud),
+                "index": cloud.index.astype(np.int32, copy=False), "label": cloud.label.astype(np.uint16, copy=False),
+                "confidence": cloud.confidence.astype(np.float32, copy=False)}
+
+    @_unknown_map_is_404
     def semantic(self, map_id: str, label: str, min_confidence: float = 0.0, box: tuple | None = None) -> dict:
         self._settings(map_id)
         class_id = self.resolve_label(map_id, label)
@@ -396,6 +432,11 @@ class MapService:
         return _agent_public(self.store.set_pose(map_id, agent_id, T_W_S, pose.stamp_s))
 
     @_unknown_map_is_404
+    def set_online(self, map_id: str, agent_id: str, online: bool) -> None:
+        self._settings(map_id)
+        self.store.set_online(map_id, api.check_id(agent_id, "agent id"), online)
+
+    @_unknown_map_is_404
     def agents(self, map_id: str) -> api.AgentsPublic:
         self._settings(map_id)
         seq = self._read(map_id, lambda m: m.seq)
@@ -495,4 +536,4 @@ def _object_public(o: MapObject, names: dict[int, str], distance: float | None) 
 def _agent_public(a: AgentInfo) -> api.AgentPublic:
     return api.AgentPublic(agent_id=a.agent_id, observations=a.observations, last_seq=a.last_seq,
                            last_stamp_s=a.last_stamp_s, last_seen_s=a.last_seen_s, T_W_S=a.T_W_S,
-                           pose_stamp_s=a.pose_stamp_s)
+                           pose_stamp_s=a.pose_stamp_s, online=a.online)

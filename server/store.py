@@ -135,6 +135,7 @@ class AgentInfo:
     last_seen_s: float | None = None  # server wall time of its last observation or pose
     T_W_S: list[list[float]] | None = None
     pose_stamp_s: float | None = None
+    online: bool = False  # holds a liveliness token (zenoh); not stored
 
 
 @dataclasses.dataclass
@@ -166,6 +167,7 @@ class Store:
         self._agents: dict[str, dict[str, AgentInfo]] = {}
         self._pending: dict[str, int] = {}  # observations queued per map, not yet answered
         self._readers = threading.local()
+        self._listeners: list[Callable[[set[str]], None]] = []
         self._queue: queue.Queue = queue.Queue()
         self._closed = False
         self.commits = 0  # ingest transactions committed (observations per commit shows group commit)
@@ -290,6 +292,19 @@ class Store:
         info.pose_stamp_s = stamp_s
         info.last_seen_s = time.time()
         return dataclasses.replace(info)
+
+    def set_online(self, map_id: str, agent_id: str, online: bool) -> None:
+        """Whether an agent is up (its liveliness token), kept in memory only."""
+        self.settings(map_id)
+        agents = self._agents[map_id]
+        (agents.get(agent_id) or agents.setdefault(agent_id, AgentInfo(agent_id))).online = online
+
+    def add_listener(self, fn: Callable[[set[str]], None]) -> None:
+        """Call fn(map ids) in the writer thread after each batch is applied; fn must not block."""
+        self._listeners.append(fn)
+
+    def remove_listener(self, fn: Callable[[set[str]], None]) -> None:
+        self._listeners.remove(fn)
 
     def agents(self, map_id: str) -> list[AgentInfo]:
         """Every agent that posted an observation or a pose to this map, by id."""
@@ -536,6 +551,10 @@ class Store:
             entry.future.set_result(Ack(entry.map_id, seq, False, result.voxels_updated))
         for entry, seq in duplicates:
             entry.future.set_result(Ack(entry.map_id, seq, True))
+        applied = {entry.map_id for entry, _ in accepted}
+        if applied:
+            for listener in list(self._listeners):
+                listener(applied)
         for map_id in {entry.map_id for entry, _ in accepted}:
             self._maybe_checkpoint(map_id)
 

@@ -28,6 +28,8 @@ class ServerProcess:
         self.port = free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.db = db
+        if "--zenoh" not in flags and not any(f.startswith("--zenoh-") for f in flags):
+            flags = ("--no-zenoh", *flags)  # REST only unless the test asks for the bus
         command = [sys.executable, "-m", "tcsm.schemas.cli", "serve", "--port", str(self.port), "--db", str(db),
                    "--log-level", "warning", *flags]
         self.process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

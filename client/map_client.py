@@ -1,0 +1,162 @@
+"""`MapClient`: the maps of a tcsm server from Python, over HTTP or zenoh, with the same methods.
+
+    client = MapClient.http("http://127.0.0.1:8000")          # or MapClient.zenoh(connect=[...])
+    client.create_map("home", voxel_size_m=0.05)
+    ids = client.register_labels("home", ["chair", "sofa"])   # name -> class id
+    ack = client.post_frame("home", frame)                     # durable once it returns
+    chairs = client.semantic("home", "chair")                  # chairs["points_W"]: numpy (N, 3)
+
+Answers with arrays are dicts of numpy arrays (and `seq`); the others are the pydantic models of
+`tcsm.schemas.api`. Errors raise TcsmError with the server's status and message; reads and
+observations (idempotent by agent_seq) are retried on timeouts and 503s.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from tcsm.client.transports import HttpTransport, ZenohTransport
+from tcsm.schemas import api
+from tcsm.schemas.frame import Frame
+from tcsm.schemas.voxels import VoxelObservation
+
+
+def _csv(values) -> str | None:
+    return None if values is None else ",".join(repr(float(v)) for v in values)
+
+
+class MapClient:
+    """One server (HTTP) or a whole zenoh network of them."""
+
+    def __init__(self, transport) -> None:
+        self.transport = transport
+        self._settings: dict[str, api.MapPublic] = {}
+
+    @classmethod
+    def http(cls, url: str = "http://127.0.0.1:8000", **options) -> MapClient:
+        """Over REST; options: token, timeout_s, retries."""
+        return cls(HttpTransport(url, **options))
+
+    @classmethod
+    def zenoh(cls, *, session=None, connect: list[str] | None = None, **options) -> MapClient:
+        """Over zenoh: an open session, or endpoints to connect to (e.g. ["tcp/127.0.0.1:7447"])."""
+        return cls(ZenohTransport(session=session, connect=connect, **options))
+
+    def close(self) -> None:
+        self.transport.close()
+
+    def __enter__(self) -> MapClient:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ maps
+    def create_map(self, map_id: str, *, voxel_size_m: float = 0.05, rule: str = "weighted", gamma: float = 0.2,
+                   max_classes: int = 8) -> api.MapPublic:
+        spec = api.MapCreate(id=map_id, voxel_size_m=voxel_size_m, rule=rule, gamma=gamma, max_classes=max_classes)
+        return api.MapPublic.model_validate(self.transport.call("create_map", map_id, body=spec.model_dump()))
+
+    def list_maps(self) -> list[api.MapPublic]:
+        return api.MapList.model_validate(self.transport.call("list_maps")).maps
+
+    def delete_map(self, map_id: str) -> None:
+        self._settings.pop(map_id, None)
+        self.transport.call("delete_map", map_id)
+
+    def stats(self, map_id: str) -> api.MapPublic:
+        info = api.MapPublic.model_validate(self.transport.call("stats", map_id))
+        self._settings[map_id] = info
+        return info
+
+    def checkpoint(self, map_id: str) -> api.MapPublic:
+        return api.MapPublic.model_validate(self.transport.call("checkpoint", map_id))
+
+    # ------------------------------------------------------------------ labels
+    def labels(self, map_id: str) -> dict[int, str]:
+        answer = api.LabelsPublic.model_validate(self.transport.call("labels", map_id))
+        return {int(k): v for k, v in answer.labels.items()}
+
+    def register_labels(self, map_id: str, names: list[str]) -> dict[str, int]:
+        """Class ids of the names, registering the new ones."""
+        answer = api.LabelsPublic.model_validate(self.transport.call("register_labels", map_id,
+                                                                     body={"names": list(names)}))
+        by_name = {v: int(k) for k, v in answer.labels.items()}
+        return {name: by_name[name] for name in names}
+
+    # ------------------------------------------------------------------ observations
+    def post_frame(self, map_id: str, frame: Frame) -> api.ObservationAck:
+        """Send a frame as it is; the server reduces it."""
+        return self.post_observation(map_id, frame)
+
+    def post_voxels(self, map_id: str, frame: Frame) -> api.ObservationAck:
+        """Voxelize the frame here (`VoxelObservation.from_frame`, with the map's settings) and send
+        the much smaller voxel observation: the map's result is the same."""
+        settings = self._settings.get(map_id) or self.stats(map_id)
+        observation = VoxelObservation.from_frame(frame, settings.voxel_size_m, settings.rule, settings.gamma)
+        return self.post_observation(map_id, observation)
+
+    def post_observation(self, map_id: str, observation: Frame | VoxelObservation) -> api.ObservationAck:
+        return api.ObservationAck.model_validate(self.transport.call("ingest", map_id, body=observation.to_wire()))
+
+    def pose(self, map_id: str, agent_id: str, T_W_S, stamp_s: float | None = None) -> None:
+        """A pose heartbeat (over zenoh a put: nothing comes back)."""
+        body = {"T_W_S": np.asarray(T_W_S, dtype=float).reshape(4, 4).tolist(), "stamp_s": stamp_s}
+        self.transport.call("pose", map_id, agent_id=agent_id, body=body)
+
+    # ------------------------------------------------------------------ queries
+    def voxels(self, map_id: str, *, box=None, label: str | int | None = None, min_confidence: float = 0.0,
+               since_seq: int = 0, fields=api.DEFAULT_VOXEL_FIELDS) -> dict[str, Any]:
+        params = {"box": _csv(box), "label": label, "min_confidence": min_confidence, "since_seq": since_seq,
+                  "fields": ",".join(fields)}
+        return self.transport.call("voxels", map_id, params=_present(params))
+
+    def voxel(self, map_id: str, point_W) -> api.VoxelPublic:
+        x, y, z = (float(v) for v in point_W)
+        return api.VoxelPublic.model_validate(self.transport.call("voxel", map_id, params={"x": x, "y": y, "z": z}))
+
+    def semantic(self, map_id: str, label: str | int, *, min_confidence: float = 0.0, box=None) -> dict[str, Any]:
+        params = {"label": label, "min_confidence": min_confidence, "box": _csv(box)}
+        return self.transport.call("semantic", map_id, params=_present(params))
+
+    def objects(self, map_id: str, label: str | int | None = None, *, near_W=None, radius_m: float | None = None,
+                min_confidence: float = 0.3) -> api.ObjectsPublic:
+        params = {"label": label, "near": _csv(near_W), "radius_m": radius_m, "min_confidence": min_confidence}
+        return api.ObjectsPublic.model_validate(self.transport.call("objects", map_id, params=_present(params)))
+
+    def layers(self, map_id: str, box, *, agent_xy_W=None, classes=(), floor_z_m: float = 0.0,
+               step_height_m: float = 0.2, agent_height_m: float = 0.88, wall_min_height_m: float = 1.5,
+               seed_radius_m: float = 1.5, wall_labels=("wall",)) -> dict[str, Any]:
+        params = {"box": _csv(box), "agent": _csv(agent_xy_W), "classes": ",".join(map(str, classes)) or None,
+                  "floor_z_m": floor_z_m, "step_height_m": step_height_m, "agent_height_m": agent_height_m,
+                  "wall_min_height_m": wall_min_height_m, "seed_radius_m": seed_radius_m,
+                  "wall_labels": ",".join(wall_labels)}
+        return self.transport.call("layers", map_id, params=_present(params))
+
+    def los(self, map_id: str, origins, targets, *, dims: str = "2d", **profile) -> dict[str, Any]:
+        """Pairwise line of sight: answer["clear"][a, b] says whether origin a sees target b."""
+        body = {"form": "pairwise", "dims": dims, "origins": np.asarray(origins, dtype=np.float64),
+                "targets": np.asarray(targets, dtype=np.float64), **profile}
+        return self.transport.call("los", map_id, body=body)
+
+    def viewshed(self, map_id: str, targets, range_m: float, *, box=None, **profile) -> dict[str, Any]:
+        """The grid cells that see at least one target within range_m (BLOS's proxy region)."""
+        body = {"form": "viewshed", "targets": np.asarray(targets, dtype=np.float64), "range_m": range_m,
+                **({"box": [float(v) for v in box]} if box is not None else {}), **profile}
+        return self.transport.call("los", map_id, body=body)
+
+    def agents(self, map_id: str) -> api.AgentsPublic:
+        return api.AgentsPublic.model_validate(self.transport.call("agents", map_id))
+
+    def export(self, map_id: str, format: str = "ply") -> bytes:  # noqa: A002 - the REST parameter's name
+        return self.transport.call("export", map_id, params={"format": format})
+
+    def snapshot(self, map_id: str) -> dict[str, Any]:
+        """Every voxel (index, label, confidence) at a seq: zenoh only."""
+        return self.transport.call("snapshot", map_id)
+
+
+def _present(params: dict) -> dict:
+    return {k: v for k, v in params.items() if v is not None}

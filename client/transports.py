@@ -1,0 +1,205 @@
+"""How a MapClient reaches the server: over HTTP (httpx) or over zenoh, with the same operations.
+
+Each operation has one entry in `OPERATIONS`: its REST route and its zenoh key. Both transports
+ask for msgpack answers and decode them with `tcsm.schemas.codec`; both raise TcsmError with the
+server's status and message.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from tcsm.schemas import keys
+from tcsm.schemas.codec import CodecError, packb, unpackb
+
+
+class TcsmError(Exception):
+    """The server refused or could not answer: `status` (HTTP's numbers) and its message."""
+
+    def __init__(self, status: int, detail: str) -> None:
+        super().__init__(f"{status}: {detail}")
+        self.status = status
+        self.detail = detail
+
+
+class NoServerError(TcsmError):
+    """Nobody on the zenoh network owns the map (or no server is reachable)."""
+
+    def __init__(self, detail: str) -> None:
+        super().__init__(503, detail)
+
+
+@dataclass(frozen=True)
+class Operation:
+    method: str  # HTTP
+    path: str  # HTTP, formatted with map_id and agent_id
+    zenoh: str  # "q/<query>", "admin/<op>", "ingest", "put:pose" or "maps"
+    safe_to_retry: bool = True  # reads, and writes made idempotent by agent_seq
+    json_body: bool = False  # REST routes whose bodies are plain JSON models
+
+
+OPERATIONS = {
+    "list_maps": Operation("GET", "/v1/maps", "maps"),
+    "create_map": Operation("POST", "/v1/maps", "admin/create", safe_to_retry=False, json_body=True),
+    "delete_map": Operation("DELETE", "/v1/maps/{map_id}", "admin/delete", safe_to_retry=False),
+    "checkpoint": Operation("POST", "/v1/maps/{map_id}/checkpoint", "admin/checkpoint"),
+    "stats": Operation("GET", "/v1/maps/{map_id}", "q/stats"),
+    "labels": Operation("GET", "/v1/maps/{map_id}/labels", "q/labels"),
+    "register_labels": Operation("POST", "/v1/maps/{map_id}/labels", "admin/labels", json_body=True),
+    "ingest": Operation("POST", "/v1/maps/{map_id}/observations", "ingest"),
+    "voxels": Operation("GET", "/v1/maps/{map_id}/voxels", "q/voxels"),
+    "voxel": Operation("GET", "/v1/maps/{map_id}/voxel", "q/voxel"),
+    "semantic": Operation("GET", "/v1/maps/{map_id}/semantic", "q/semantic"),
+    "objects": Operation("GET", "/v1/maps/{map_id}/objects", "q/objects"),
+    "layers": Operation("GET", "/v1/maps/{map_id}/layers", "q/layers"),
+    "los": Operation("POST", "/v1/maps/{map_id}/los", "q/los"),
+    "agents": Operation("GET", "/v1/maps/{map_id}/agents", "q/agents"),
+    "export": Operation("GET", "/v1/maps/{map_id}/export", "q/export"),
+    "pose": Operation("POST", "/v1/maps/{map_id}/agents/{agent_id}/pose", "put:pose", json_body=True),
+    "snapshot": Operation("GET", "", "q/snapshot"),  # zenoh only: what a replica starts from
+}
+
+
+def _error_detail(data: bytes) -> tuple[int | None, str]:
+    try:
+        body = json.loads(data)
+        return body.get("status"), str(body.get("detail", body))
+    except (ValueError, AttributeError):
+        return None, data.decode("utf-8", "replace")
+
+
+class HttpTransport:
+    """The REST API over httpx, with retries of what is safe to retry."""
+
+    def __init__(self, url: str, *, token: str | None = None, timeout_s: float = 30.0, retries: int = 3,
+                 backoff_s: float = 0.2) -> None:
+        import httpx
+
+        headers = {"accept": "application/msgpack"}
+        if token:
+            headers["authorization"] = f"Bearer {token}"
+        self._httpx = httpx
+        self.client = httpx.Client(base_url=url.rstrip("/"), headers=headers, timeout=timeout_s)
+        self.retries = retries
+        self.backoff_s = backoff_s
+
+    def call(self, name: str, map_id: str | None = None, *, params: dict | None = None, body: Any = None,
+             agent_id: str | None = None) -> Any:
+        operation = OPERATIONS[name]
+        if not operation.path:
+            raise TcsmError(400, f"{name} is only offered over zenoh")
+        path = operation.path.format(map_id=map_id, agent_id=agent_id)
+        if body is None:
+            content, headers = None, {}
+        elif operation.json_body:
+            content, headers = json.dumps(body).encode(), {"content-type": "application/json"}
+        else:
+            content, headers = packb(body), {"content-type": "application/msgpack"}
+        attempts = 1 + (self.retries if operation.safe_to_retry else 0)
+        for attempt in range(attempts):
+            try:
+                response = self.client.request(operation.method, path, params=params, content=content,
+                                               headers=headers)
+            except self._httpx.TransportError as error:
+                if attempt + 1 == attempts:
+                    raise TcsmError(503, f"cannot reach {self.client.base_url}: {error}") from None
+                time.sleep(self.backoff_s * 2**attempt)
+                continue
+            if response.status_code == 503 and attempt + 1 < attempts:
+                time.sleep(self.backoff_s * 2**attempt)
+                continue
+            if response.status_code >= 400:
+                _, detail = _error_detail(response.content)
+                raise TcsmError(response.status_code, detail)
+            if response.status_code == 204 or not response.content:
+                return None
+            if response.headers.get("content-type", "").startswith("application/octet-stream"):
+                return response.content
+            return unpackb(response.content)
+
+    def close(self) -> None:
+        self.client.close()
+
+
+class ZenohTransport:
+    """The same operations over a zenoh session: queries to the map's owner, puts for poses."""
+
+    def __init__(self, *, session=None, connect: list[str] | None = None, timeout_s: float = 30.0,
+                 retries: int = 3) -> None:
+        import zenoh
+
+        self._zenoh = zenoh
+        self._own_session = session is None
+        if session is None:
+            config = zenoh.Config()
+            config.insert_json5("mode", json.dumps("client" if connect else "peer"))
+            config.insert_json5("scouting/multicast/enabled", "false")
+            if connect:
+                config.insert_json5("connect/endpoints", json.dumps(connect))
+            session = zenoh.open(config)
+        self.session = session
+        self.timeout_s = timeout_s
+        self.retries = retries
+
+    def call(self, name: str, map_id: str | None = None, *, params: dict | None = None, body: Any = None,
+             agent_id: str | None = None) -> Any:
+        operation = OPERATIONS[name]
+        payload = None if body is None else packb(body)
+        if operation.zenoh == "put:pose":
+            self.session.put(keys.pose(map_id, agent_id), payload)
+            return None
+        if operation.zenoh == "maps":
+            replies = self._get(keys.MAPS, {"accept": "msgpack"}, None, all_replies=True)
+            maps = []
+            for tree in replies:
+                maps.extend(tree["maps"])
+            return {"maps": sorted(maps, key=lambda m: m["id"])}
+        kind, _, what = operation.zenoh.partition("/")
+        key = keys.ingest(map_id) if kind == "ingest" else (keys.query(map_id, what) if kind == "q"
+                                                            else keys.admin(map_id, what))
+        wanted = {"accept": "msgpack", **{k: str(v) for k, v in (params or {}).items()}}
+        attempts = 1 + (self.retries if operation.safe_to_retry else 0)
+        for attempt in range(attempts):
+            try:
+                (answer,) = self._get(key, wanted, payload)
+                return answer
+            except TcsmError as error:
+                if error.status != 503 or attempt + 1 == attempts or isinstance(error, NoServerError):
+                    raise
+                time.sleep(0.2 * 2**attempt)
+        raise AssertionError("unreachable")
+
+    def _get(self, key: str, params: dict, payload: bytes | None, *, all_replies: bool = False) -> list:
+        zenoh = self._zenoh
+        selector = zenoh.Selector(key, params)
+        options = {"timeout": self.timeout_s}
+        if all_replies:
+            options["consolidation"] = zenoh.ConsolidationMode.NONE
+        if payload is not None:
+            options["payload"] = payload
+        answers = []
+        for reply in self.session.get(selector, **options):
+            if reply.ok is not None:
+                data = reply.ok.payload.to_bytes()
+                if str(reply.ok.encoding).startswith("application/octet-stream"):
+                    answers.append(data)
+                    continue
+                try:
+                    answers.append(unpackb(data))
+                except CodecError:
+                    answers.append(json.loads(data))
+            else:
+                status, detail = _error_detail(reply.err.payload.to_bytes())
+                raise TcsmError(status or 500, detail)
+        if not answers and not all_replies:
+            map_id = key.split("/")[1]
+            raise NoServerError(f"no tcsm server on this zenoh network owns map {map_id!r} (no reply to {key} "
+                                f"within {self.timeout_s} s)")
+        return answers
+
+    def close(self) -> None:
+        if self._own_session:
+            self.session.close()

@@ -1,0 +1,81 @@
+"""The zenoh key space of tcsm (ARCHITECTURE.md "Zenoh key space"): every key is built here.
+
+| key expression | who | what |
+|---|---|---|
+| `tcsm/<map>/obs/<agent>` | agents put | an observation (msgpack or JSON), best effort |
+| `tcsm/<map>/ingest` | agents get | an observation; the reply is its acknowledgement, after the commit |
+| `tcsm/<map>/delta` | the owner publishes | voxels changed in seq_from..seq_to: index, label, confidence |
+| `tcsm/<map>/q/<query>` | the owner answers | stats, labels, voxels, voxel, semantic, objects, layers, los, agents, snapshot, export |
+| `tcsm/<map>/admin/<op>` | the owner answers | create, delete, labels (register names), checkpoint |
+| `tcsm/<map>/agents/<agent>/pose` | agents put | a pose heartbeat |
+| `tcsm/<map>/alive/<agent>` | agents declare | a liveliness token: the agent is up |
+| `tcsm/@/maps` | every server answers | the maps it owns |
+| `tcsm/@/servers/<server>` | servers declare | a liveliness token: the server is up |
+
+Map and agent ids are zenoh key chunks (`tcsm.schemas.api.check_id`). A server owns the maps that
+match its patterns (shell globs like `lab-*`), declared as key expressions (`lab-$*`).
+"""
+
+from __future__ import annotations
+
+from tcsm.schemas.api import check_id
+
+ROOT = "tcsm"
+QUERIES = ("stats", "labels", "voxels", "voxel", "semantic", "objects", "layers", "los", "agents", "snapshot",
+           "export")
+ADMIN_OPS = ("create", "delete", "labels", "checkpoint")
+MAPS = f"{ROOT}/@/maps"
+
+
+def observations(map_id: str, agent_id: str) -> str:
+    return f"{ROOT}/{check_id(map_id)}/obs/{check_id(agent_id, 'agent id')}"
+
+
+def ingest(map_id: str) -> str:
+    return f"{ROOT}/{check_id(map_id)}/ingest"
+
+
+def delta(map_id: str) -> str:
+    return f"{ROOT}/{check_id(map_id)}/delta"
+
+
+def query(map_id: str, name: str) -> str:
+    if name not in QUERIES:
+        raise ValueError(f"unknown query {name!r}; queries: {', '.join(QUERIES)}")
+    return f"{ROOT}/{check_id(map_id)}/q/{name}"
+
+
+def admin(map_id: str, op: str) -> str:
+    if op not in ADMIN_OPS:
+        raise ValueError(f"unknown admin operation {op!r}; operations: {', '.join(ADMIN_OPS)}")
+    return f"{ROOT}/{check_id(map_id)}/admin/{op}"
+
+
+def pose(map_id: str, agent_id: str) -> str:
+    return f"{ROOT}/{check_id(map_id)}/agents/{check_id(agent_id, 'agent id')}/pose"
+
+
+def alive(map_id: str, agent_id: str) -> str:
+    return f"{ROOT}/{check_id(map_id)}/alive/{check_id(agent_id, 'agent id')}"
+
+
+def server(server_id: str) -> str:
+    return f"{ROOT}/@/servers/{check_id(server_id, 'server id')}"
+
+
+def map_pattern(glob: str) -> str:
+    """A key chunk matching the map ids of a shell glob: `*` -> `*`, `lab-*` -> `lab-$*`."""
+    if glob == "*":
+        return "*"
+    if any(c in glob for c in "?[]"):
+        raise ValueError(f"map pattern {glob!r}: only '*' is supported as a wildcard")
+    check_id(glob.replace("*", "x"), "map pattern")
+    return glob.replace("*", "$*")
+
+
+def parse(key: str) -> tuple[str, str, tuple[str, ...]]:
+    """(map id, kind, rest) of a tcsm key, e.g. ("home", "q", ("stats",)); ValueError otherwise."""
+    parts = key.split("/")
+    if len(parts) < 3 or parts[0] != ROOT:
+        raise ValueError(f"{key!r} is not a tcsm key")
+    return parts[1], parts[2], tuple(parts[3:])

@@ -1,0 +1,329 @@
+"""The zenoh bus of `tcsm serve`: observations in, deltas out, every REST query as a queryable.
+
+ARCHITECTURE.md "Zenoh key space" (keys built in `tcsm.schemas.keys`). The server's session runs
+in router mode, so agents connect to it with no other process. zenoh callbacks only put work on
+a queue; worker threads decode, call the same MapService as REST and reply, so both transports
+give the same answers and the same error messages. A server declares its queryables and
+subscribers only for the maps it owns (`maps` patterns), so several servers share one network
+and every put and query reaches the owner; a query for a map nobody owns gets no reply at once.
+
+Replies are JSON for answers without arrays and msgpack for answers with arrays, unless the
+query says `accept=json` or `accept=msgpack`; errors are `reply_err` with the JSON
+`{"status": <HTTP status>, "detail": <the REST message>}`.
+
+Deltas: after the writer applies observations, a publisher thread sends, per map, the voxels
+changed since its last delta (`voxels(since_seq=last)` with the seq, read together under the
+map's lock) with `seq_from..seq_to`. While one delta is being sent, later changes wait and go out
+together in the next: under load deltas coalesce instead of queueing without bound.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+import json
+import logging
+import queue
+import shutil
+import tempfile
+import threading
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+from pydantic import BaseModel, ValidationError
+
+from tcsm.schemas import api, keys
+from tcsm.schemas.codec import CodecError, dumps_json, packb
+from tcsm.server.service import MapService, ServiceError, decode_payload, parse_numbers
+from tcsm.server.settings import ServerSettings
+
+log = logging.getLogger("tcsm.bus")
+WORKERS = 4
+MAX_PENDING_SAMPLES = 256  # best-effort observations waiting beyond this are dropped (and counted)
+JSON = zenoh.Encoding.APPLICATION_JSON
+MSGPACK = zenoh.Encoding("application/msgpack")
+
+
+def zenoh_config(settings: ServerSettings) -> zenoh.Config:
+    """The server's session config: the JSON5 file if given, then router mode and the endpoints."""
+    config = zenoh.Config.from_file(str(settings.zenoh_config)) if settings.zenoh_config else zenoh.Config()
+    config.insert_json5("mode", json.dumps("router"))
+    if settings.zenoh_listen:
+        config.insert_json5("listen/endpoints", json.dumps(settings.zenoh_listen))
+    if settings.zenoh_connect:
+        config.insert_json5("connect/endpoints", json.dumps(settings.zenoh_connect))
+    if not settings.zenoh_config:  # loopback by default: no multicast scouting
+        config.insert_json5("scouting/multicast/enabled", "false")
+    return config
+
+
+class Bus:
+    """The server's zenoh session and everything declared on it."""
+
+    def __init__(self, service: MapService, settings: ServerSettings, metrics) -> None:
+        self.service = service
+        self.metrics = metrics
+        self.patterns = [p.strip() for p in settings.maps.split(",") if p.strip()]
+        chunks = [keys.map_pattern(p) for p in self.patterns]
+        self.session = zenoh.open(zenoh_config(settings))
+        self.server_id = settings.server_id or str(self.session.zid())
+        self._work: queue.Queue = queue.Queue()
+        self._samples = threading.Semaphore(MAX_PENDING_SAMPLES)
+        self._stopping = threading.Event()
+        self._changed = threading.Event()
+        self._published: dict[str, int] = {}
+        self._publishers: dict[str, Any] = {}
+        self._declared = []
+        enqueue_query = self._work.put
+        for chunk in chunks:
+            for key in (f"{keys.ROOT}/{chunk}/q/*", f"{keys.ROOT}/{chunk}/admin/*", f"{keys.ROOT}/{chunk}/ingest"):
+                self._declared.append(self.session.declare_queryable(key, enqueue_query))
+            self._declared.append(self.session.declare_subscriber(f"{keys.ROOT}/{chunk}/obs/*", self._on_sample))
+            self._declared.append(self.session.declare_subscriber(f"{keys.ROOT}/{chunk}/agents/*/pose",
+                                                                  self._on_sample))
+            self._declared.append(self.session.liveliness().declare_subscriber(
+                f"{keys.ROOT}/{chunk}/alive/*", self._on_sample, history=True))
+        self._declared.append(self.session.declare_queryable(keys.MAPS, enqueue_query))
+        self._token = self.session.liveliness().declare_token(keys.server(self.server_id))
+        service.store.add_listener(self._on_applied)
+        for map_id in self.owned_maps():
+            self._published[map_id] = service.store.read(map_id, lambda m: m.seq)
+        self._threads = [threading.Thread(target=self._work_loop, name=f"tcsm-bus-{n}", daemon=True)
+                         for n in range(WORKERS)]
+        self._threads.append(threading.Thread(target=self._delta_loop, name="tcsm-deltas", daemon=True))
+        for thread in self._threads:
+            thread.start()
+
+    def owns(self, map_id: str) -> bool:
+        return any(fnmatch.fnmatchcase(map_id, p) for p in self.patterns)
+
+    def owned_maps(self) -> list[str]:
+        return [m for m in self.service.map_ids() if self.owns(m)]
+
+    def close(self) -> None:
+        self._stopping.set()
+        self._changed.set()
+        self.service.store.remove_listener(self._on_applied)
+        for _ in range(WORKERS):
+            self._work.put(None)
+        for thread in self._threads:
+            thread.join(timeout=10)
+        self._token.undeclare()
+        for entity in self._declared:
+            entity.undeclare()
+        for publisher in self._publishers.values():
+            publisher.undeclare()
+        self.session.close()
+
+    # ------------------------------------------------------------------ callbacks: enqueue only
+    def _on_sample(self, sample) -> None:
+        if not self._samples.acquire(blocking=False):
+            self.metrics.bus_rejected.labels("overloaded").inc()
+            return
+        self._work.put(sample)
+
+    def _on_applied(self, map_ids) -> None:
+        self._changed.set()
+
+    # ------------------------------------------------------------------ workers
+    def _work_loop(self) -> None:
+        while True:
+            item = self._work.get()
+            if item is None:
+                return
+            if isinstance(item, zenoh.Query):
+                try:
+                    self._answer(item)
+                finally:
+                    item.drop()
+            else:
+                try:
+                    self._take(item)
+                except Exception:  # noqa: BLE001 - the subscriber must outlive any one sample
+                    log.exception("sample on %s", item.key_expr)
+                finally:
+                    self._samples.release()
+
+    def _take(self, sample) -> None:
+        """A best-effort observation, a pose or a liveliness change: applied or logged and counted."""
+        key = str(sample.key_expr)
+        try:
+            map_id, kind, rest = keys.parse(key)
+            if kind == "alive":
+                self.service.set_online(map_id, rest[0], sample.kind == zenoh.SampleKind.PUT)
+                return
+            tree = decode_payload(sample.payload.to_bytes())
+            if kind == "obs":
+                agent_id = tree.get("agent_id") if isinstance(tree, dict) else None
+                if agent_id != rest[0]:
+                    raise ServiceError(f"an observation on {key} must carry agent_id {rest[0]!r}, not {agent_id!r}",
+                                       422)
+                ack, _ = self.service.ingest(map_id, tree)
+                self.metrics.observed(map_id, 0.0, ack.duplicate)
+            elif kind == "agents":
+                self.service.set_pose(map_id, rest[0], api.PoseCreate.model_validate(tree))
+        except (ServiceError, CodecError, ValidationError, ValueError) as error:
+            message = error.message if isinstance(error, ServiceError) else str(error)
+            self.metrics.bus_rejected.labels("invalid").inc()
+            log.warning("rejected a sample on %s: %s", key, message)
+
+    def _answer(self, query) -> None:
+        key = str(query.key_expr)
+        params = dict(query.parameters)
+        accept = params.pop("accept", None)
+        try:
+            if accept not in (None, "json", "msgpack"):
+                raise ServiceError(f"accept must be json or msgpack, got {accept!r}", 422)
+            body = decode_payload(query.payload.to_bytes()) if query.payload else None
+            if key == keys.MAPS:
+                answer: Any = api.MapList(maps=[self.service.map_info(m) for m in self.owned_maps()])
+            else:
+                map_id, kind, rest = keys.parse(key)
+                answer = self._dispatch(map_id, kind, rest[0] if rest else "", params, body)
+        except ServiceError as error:
+            query.reply_err(zenoh.ZBytes(json.dumps({"status": error.status, "detail": error.message}).encode()),
+                            encoding=JSON)
+            return
+        except (CodecError, ValidationError, ValueError) as error:
+            detail = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in error.errors()) \
+                if isinstance(error, ValidationError) else str(error)
+            query.reply_err(zenoh.ZBytes(json.dumps({"status": 422 if not isinstance(error, CodecError) else 400,
+                                                     "detail": detail}).encode()), encoding=JSON)
+            return
+        except Exception as error:  # noqa: BLE001 - a reply, not a dead worker
+            log.exception("query %s", key)
+            query.reply_err(zenoh.ZBytes(json.dumps({"status": 500, "detail": f"internal error: {error}"}).encode()),
+                            encoding=JSON)
+            return
+        if isinstance(answer, bytes):
+            query.reply(query.key_expr, zenoh.ZBytes(answer), encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
+            return
+        tree = answer.model_dump(mode="json") if isinstance(answer, BaseModel) else answer
+        as_json = accept == "json" or (accept is None and isinstance(answer, BaseModel))
+        query.reply(query.key_expr, zenoh.ZBytes(dumps_json(tree).encode() if as_json else packb(tree)),
+                    encoding=JSON if as_json else MSGPACK)
+
+    def _dispatch(self, map_id: str, kind: str, name: str, params: dict, body: Any) -> Any:
+        service = self.service
+        if kind == "ingest":
+            if body is None:
+                raise ServiceError("an ingest query carries the observation as its payload", 400)
+            return service.ingest(map_id, body)[0]
+        if kind == "admin":
+            if name == "create":
+                spec = api.MapCreate.model_validate({**(body or {}), "id": map_id})
+                return service.create_map(spec)
+            if name == "delete":
+                service.delete_map(map_id)
+                self._forget(map_id)
+                return api.MapDeleted(id=map_id)
+            if name == "labels":
+                return service.register_labels(map_id, api.LabelsCreate.model_validate(body).names)
+            if name == "checkpoint":
+                return service.checkpoint(map_id)
+            raise ServiceError(f"unknown admin operation {name!r}; operations: {', '.join(keys.ADMIN_OPS)}", 404)
+        if kind != "q":
+            raise ServiceError(f"{kind!r} is not something tcsm answers", 404)
+        number = _number(params)
+        if name == "stats":
+            return service.map_info(map_id)
+        if name == "labels":
+            return service.labels(map_id)
+        if name == "agents":
+            return service.agents(map_id)
+        if name == "voxels":
+            fields = tuple(f for f in params.get("fields", ",".join(api.DEFAULT_VOXEL_FIELDS)).split(",") if f)
+            return service.voxels(map_id, parse_numbers(params.get("box"), (6,), "box"), params.get("label"),
+                                  number("min_confidence", 0.0), int(number("since_seq", 0)), fields)
+        if name == "voxel":
+            return service.voxel(map_id, (number("x"), number("y"), number("z")))
+        if name == "semantic":
+            if "label" not in params:
+                raise ServiceError("the semantic query needs label=", 422)
+            return service.semantic(map_id, params["label"], number("min_confidence", 0.0),
+                                    parse_numbers(params.get("box"), (6,), "box"))
+        if name == "objects":
+            radius = params.get("radius_m")
+            return service.objects(map_id, params.get("label"), parse_numbers(params.get("near"), (3,), "near"),
+                                   None if radius is None else number("radius_m"), number("min_confidence", 0.3))
+        if name == "layers":
+            profile = api.HeightProfile(**{k: number(k) for k in ("floor_z_m", "step_height_m", "agent_height_m",
+                                                                   "wall_min_height_m") if k in params},
+                                        wall_labels=[w for w in params.get("wall_labels", "wall").split(",") if w])
+            box = parse_numbers(params.get("box"), (4,), "box")
+            if box is None:
+                raise ServiceError("the layers query needs box=x_min,y_min,x_max,y_max", 422)
+            return service.layers(map_id, box, profile, parse_numbers(params.get("agent"), (2,), "agent"),
+                                  number("seed_radius_m", 1.5), [c for c in params.get("classes", "").split(",") if c])
+        if name == "los":
+            tree = {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in (body or {}).items()}
+            return service.los(map_id, api.LosRequest.model_validate(tree))
+        if name == "snapshot":
+            return service.snapshot(map_id)
+        if name == "export":
+            directory = Path(tempfile.mkdtemp(prefix="tcsm-export-"))
+            try:
+                path, _ = service.export(map_id, params.get("format", "ply"), directory)
+                return path.read_bytes()
+            finally:
+                shutil.rmtree(directory, ignore_errors=True)
+        raise ServiceError(f"unknown query {name!r}; queries: {', '.join(keys.QUERIES)}", 404)
+
+    # ------------------------------------------------------------------ deltas
+    def _forget(self, map_id: str) -> None:
+        self._published.pop(map_id, None)
+        publisher = self._publishers.pop(map_id, None)
+        if publisher is not None:
+            publisher.undeclare()
+
+    def _delta_loop(self) -> None:
+        while not self._stopping.is_set():
+            self._changed.wait(timeout=1.0)
+            self._changed.clear()
+            for map_id in self.owned_maps():
+                try:
+                    self._publish_delta(map_id)
+                except KeyError:
+                    self._forget(map_id)  # deleted meanwhile
+                except Exception:  # noqa: BLE001 - the publisher must outlive any one delta
+                    log.exception("delta of map %s", map_id)
+
+    def _publish_delta(self, map_id: str) -> None:
+        last = self._published.setdefault(map_id, 0)
+
+        def changed(semantic_map):
+            if semantic_map.seq == last:
+                return semantic_map.seq, None
+            return semantic_map.seq, semantic_map.voxels(since_seq=last)
+        seq, cloud = self.service.store.read(map_id, changed)
+        if cloud is None:
+            return
+        publisher = self._publishers.get(map_id)
+        if publisher is None:
+            publisher = self.session.declare_publisher(keys.delta(map_id),
+                                                       congestion_control=zenoh.CongestionControl.BLOCK,
+                                                       reliability=zenoh.Reliability.RELIABLE)
+            self._publishers[map_id] = publisher
+        publisher.put(zenoh.ZBytes(packb({
+            "map_id": map_id, "seq_from": last + 1, "seq_to": seq, "count": len(cloud),
+            "index": cloud.index.astype(np.int32, copy=False), "label": cloud.label.astype(np.uint16, copy=False),
+            "confidence": cloud.confidence.astype(np.float32, copy=False)})), encoding=MSGPACK)
+        self._published[map_id] = seq
+
+
+def _number(params: dict):
+    def number(name: str, default: float | None = None) -> float:
+        text = params.get(name)
+        if text is None:
+            if default is None:
+                raise ServiceError(f"the query needs {name}=", 422)
+            return default
+        try:
+            value = float(text)
+        except ValueError:
+            raise ServiceError(f"{name} must be a number, got {text!r}", 422) from None
+        if not np.isfinite(value):
+            raise ServiceError(f"{name} must be finite, got {text!r}", 422)
+        return value
+    return number
