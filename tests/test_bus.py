@@ -1,0 +1,248 @@
+"""The zenoh bus and the client: real server processes, agents in other processes, loopback only."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import store_child
+from server_process import ServerProcess, free_port
+
+from tcsm.client import MapClient, MapReplica, NoServerError, TcsmError
+from tcsm.schemas import keys
+from tcsm.schemas.codec import dumps_json, packb
+from tcsm.schemas.voxels import VoxelObservation
+
+NAMES = ["wall", "chair", "sofa", "tv_monitor", "bed", "plant", "table"]
+HERE = Path(__file__).parent
+
+
+class BusServer:
+    def __init__(self, db: Path, *flags: str) -> None:
+        self.zenoh_port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
+        self.process = ServerProcess(db, "--zenoh-listen", self.endpoint, *flags)
+        self.url = self.process.url
+
+    def stop(self) -> int:
+        return self.process.stop()
+
+
+@pytest.fixture(scope="module")
+def bus_server(tmp_path_factory):
+    server = BusServer(tmp_path_factory.mktemp("bus") / "tcsm.db", "--max-query-voxels", "1000000")
+    yield server
+    server.stop()
+
+
+@pytest.fixture(scope="module")
+def clients(bus_server):
+    with MapClient.http(bus_server.url) as http, MapClient.zenoh(connect=[bus_server.endpoint]) as bus:
+        yield http, bus
+
+
+def make_map(client: MapClient, map_id: str) -> None:
+    client.create_map(map_id, voxel_size_m=0.1)
+    client.register_labels(map_id, NAMES)
+
+
+def run_agent(endpoint: str, map_id: str, first: int, count: int, *flags: str) -> list[int]:
+    result = subprocess.run([sys.executable, str(HERE / "zenoh_agent.py"), endpoint, map_id, str(first), str(count),
+                             *flags], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    return json.loads(result.stdout.strip().splitlines()[-1])["seqs"]
+
+
+def same_arrays(a: dict, b: dict, names) -> None:
+    for name in names:
+        assert np.array_equal(np.asarray(a[name]), np.asarray(b[name])), name
+
+
+def test_zenoh_and_rest_ingest_give_identical_maps_and_every_query_the_same_answer(clients, bus_server):
+    http, bus = clients
+    make_map(http, "by-rest")
+    make_map(bus, "by-zenoh")
+    for i in range(15):
+        assert http.post_frame("by-rest", store_child.stream_frame(i)).seq == i + 1
+    assert run_agent(bus_server.endpoint, "by-zenoh", 0, 15) == list(range(1, 16))  # another process
+    every = ("index", "label", "confidence", "hits", "last_seq")
+    rest_voxels = http.voxels("by-rest", fields=every)
+    same_arrays(rest_voxels, bus.voxels("by-zenoh", fields=every), every)
+    # Every query, over both transports, on the same map.
+    for client_a, client_b in [(http, bus)]:
+        assert client_a.stats("by-rest") == client_b.stats("by-rest")
+        assert client_a.labels("by-rest") == client_b.labels("by-rest")
+        box = (-1, -1, 0, 1, 1, 1.5)
+        same_arrays(client_a.voxels("by-rest", box=box, label="chair"), client_b.voxels("by-rest", box=box,
+                                                                                        label="chair"),
+                    ("index", "label", "confidence"))
+        point = rest_voxels["index"][np.flatnonzero(rest_voxels["label"] != 65535)[0]] * 0.1 + 0.05
+        assert client_a.voxel("by-rest", point) == client_b.voxel("by-rest", point)
+        same_arrays(client_a.semantic("by-rest", "sofa"), client_b.semantic("by-rest", "sofa"),
+                    ("points_W", "confidence", "index"))
+        assert client_a.objects("by-rest", "chair", near_W=(0, 0, 1)) == client_b.objects("by-rest", "chair",
+                                                                                          near_W=(0, 0, 1))
+        layers = ("navigable", "obstacle", "wall", "frontier", "explored", "floor")
+        same_arrays(client_a.layers("by-rest", (-3, -3, 3, 3), agent_xy_W=(0, 0), classes=("chair",)),
+                    client_b.layers("by-rest", (-3, -3, 3, 3), agent_xy_W=(0, 0), classes=("chair",)), layers)
+        same_arrays(client_a.los("by-rest", [[0, 0, 1], [1, 1, 1]], [[2, 2, 1]]),
+                    client_b.los("by-rest", [[0, 0, 1], [1, 1, 1]], [[2, 2, 1]]), ("clear",))
+        same_arrays(client_a.viewshed("by-rest", [[1, 1, 1]], 1.5), client_b.viewshed("by-rest", [[1, 1, 1]], 1.5),
+                    ("visible",))
+        assert client_a.agents("by-rest").agents[0].observations == client_b.agents("by-rest").agents[0].observations
+        assert client_a.export("by-rest", "ply") == client_b.export("by-rest", "ply")
+    assert {"by-rest", "by-zenoh"} <= {m.id for m in bus.list_maps()}
+
+
+def test_voxel_observations_made_by_the_client_give_the_same_map(clients, bus_server):
+    http, bus = clients
+    make_map(http, "frames")
+    make_map(http, "voxelized")
+    for i in range(6):
+        http.post_frame("frames", store_child.stream_frame(i))
+    run_agent(bus_server.endpoint, "voxelized", 0, 6, "--voxels")
+    every = ("index", "label", "confidence", "hits", "last_seq")
+    same_arrays(http.voxels("frames", fields=every), http.voxels("voxelized", fields=every), every)
+
+
+def test_a_retried_ingest_over_zenoh_is_a_duplicate(clients):
+    _, bus = clients
+    make_map(bus, "retry")
+    first = bus.post_frame("retry", store_child.stream_frame(0))
+    again = bus.post_frame("retry", store_child.stream_frame(0))
+    assert (first.seq, first.duplicate, again.seq, again.duplicate) == (1, False, 1, True)
+
+
+def test_a_replica_follows_200_observations_through_a_pause(clients, bus_server):
+    http, bus = clients
+    make_map(http, "followed")
+    with MapReplica("followed", connect=[bus_server.endpoint]) as replica:
+        assert replica.wait_for(0)
+        for i in range(100):
+            bus.post_frame("followed", store_child.stream_frame(i))
+        assert replica.wait_for(100, 30)
+        replica.pause()  # deltas published now are missed
+        for i in range(100, 160):
+            bus.post_frame("followed", store_child.stream_frame(i))
+        replica.resume()
+        for i in range(160, 210):
+            bus.post_frame("followed", store_child.stream_frame(i))
+        assert replica.wait_for(210, 30)
+        assert replica.resyncs >= 1 and replica.deltas_applied > 0
+        mine, theirs = replica.voxels(), bus.snapshot("followed")
+        order = np.lexsort(theirs["index"].T[::-1])
+        assert mine["seq"] == theirs["seq"] == 210
+        mine_order = np.lexsort(mine["index"].T[::-1])
+        assert np.array_equal(mine["index"][mine_order], theirs["index"][order])
+        assert np.array_equal(mine["label"][mine_order], theirs["label"][order])
+        assert np.array_equal(mine["confidence"][mine_order], theirs["confidence"][order])
+
+
+def test_best_effort_puts_are_ingested_and_bad_payloads_never_stop_the_bus(clients, bus_server):
+    http, bus = clients
+    make_map(http, "puts")
+    session = bus.transport.session
+    session.put(keys.observations("puts", "robot-1"), b"\xc1 not msgpack")
+    session.put(keys.observations("puts", "robot-1"), b'{"kind": "frame"}')
+    session.put(keys.observations("puts", "robot-2"), packb(store_child.stream_frame(0).to_wire()))  # wrong agent
+    run_agent(bus_server.endpoint, "puts", 0, 5, "--put")
+    deadline = time.monotonic() + 30
+    while http.stats("puts").seq < 5 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert http.stats("puts").seq == 5
+    # The acknowledged path answers errors as reply.err with the REST message and status.
+    with pytest.raises(TcsmError) as bad:
+        bus.transport.call("ingest", "puts", body={"kind": "frame"})
+    assert bad.value.status == 422 and "frame" in bad.value.detail
+    reply = list(session.get(keys.ingest("puts"), payload=b"\xc1\xc1", timeout=10))
+    assert reply[0].err is not None and b"not valid msgpack" in reply[0].err.payload.to_bytes()
+    with pytest.raises(TcsmError) as unknown:
+        bus.semantic("puts", "fridge")
+    rest_message = http.transport.client.get("/v1/maps/puts/semantic", params={"label": "fridge"}).json()["detail"]
+    assert unknown.value.status == 404 and unknown.value.detail == rest_message
+    assert bus.post_frame("puts", store_child.stream_frame(5)).seq == 6  # still serving
+    assert "tcsm_bus_rejected_total" in http.transport.client.get("/metrics").text
+
+
+def test_liveliness_shows_who_is_up(clients, bus_server):
+    http, bus = clients
+    make_map(http, "alive")
+    token = bus.transport.session.liveliness().declare_token(keys.alive("alive", "robot-7"))
+    deadline = time.monotonic() + 10
+    while not any(a.online for a in http.agents("alive").agents) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert [(a.agent_id, a.online) for a in http.agents("alive").agents] == [("robot-7", True)]
+    token.undeclare()
+    while any(a.online for a in http.agents("alive").agents) and time.monotonic() < deadline + 10:
+        time.sleep(0.05)
+    assert not http.agents("alive").agents[0].online
+    servers = list(bus.transport.session.liveliness().get(f"{keys.ROOT}/@/servers/*", timeout=5))
+    assert len(servers) == 1
+
+
+def test_two_servers_own_different_maps_and_one_session_reaches_both(tmp_path):
+    home = BusServer(tmp_path / "home.db", "--maps", "home,home-*", "--server-id", "home-server")
+    lab = BusServer(tmp_path / "lab.db", "--maps", "lab-*", "--zenoh-connect", home.endpoint,
+                    "--server-id", "lab-server")
+    try:
+        # One session, connected to the home server only: the lab server is reached through it.
+        with MapClient.zenoh(connect=[home.endpoint]) as client:
+            deadline = time.monotonic() + 20
+            while len(list(client.transport.session.liveliness().get(f"{keys.ROOT}/@/servers/*", timeout=5))) < 2:
+                assert time.monotonic() < deadline, "the lab server never joined the network"
+                time.sleep(0.1)
+            client.create_map("home", voxel_size_m=0.1)
+            client.create_map("lab-1", voxel_size_m=0.1)
+            with pytest.raises(TcsmError) as refused:
+                MapClient.http(home.url).create_map("lab-2")
+            assert refused.value.status == 409 and "does not own" in refused.value.detail
+            for map_id in ("home", "lab-1"):
+                client.register_labels(map_id, NAMES)
+                assert client.post_frame(map_id, store_child.stream_frame(0)).seq == 1
+            assert MapClient.http(home.url).stats("home").seq == 1
+            assert MapClient.http(lab.url).stats("lab-1").seq == 1
+            assert [m.id for m in MapClient.http(home.url).list_maps()] == ["home"]
+            assert [m.id for m in client.list_maps()] == ["home", "lab-1"]
+    finally:
+        lab.stop()
+        home.stop()
+
+
+def test_a_map_nobody_owns_fails_fast(tmp_path):
+    only = BusServer(tmp_path / "only.db", "--maps", "lab-*")
+    try:
+        with MapClient.zenoh(connect=[only.endpoint], timeout_s=10) as client:
+            started = time.monotonic()
+            with pytest.raises(NoServerError, match="no tcsm server on this zenoh network owns map 'kitchen'"):
+                client.stats("kitchen")
+            assert time.monotonic() - started < 5
+    finally:
+        only.stop()
+
+
+def test_zenoh_cli_from_pypi_talks_to_the_server(clients, bus_server):
+    http, _ = clients
+    make_map(http, "cli")
+    base = ["zenoh", "--mode", "client", "--connect", bus_server.endpoint, "--cfg",
+            "scouting/multicast/enabled:false"]
+    rows = 40
+    observation = VoxelObservation(
+        voxel_index=np.column_stack([np.arange(rows), np.zeros(rows), np.zeros(rows)]).astype(np.int32),
+        class_id=np.full(rows, 1, np.uint16), n=np.ones(rows, np.uint32), first_confidence=np.full(rows, 0.9),
+        rest_weighted=np.zeros(rows), voxel_size_m=0.1, rule="weighted", gamma=0.2, agent_id="cli-agent",
+        agent_seq=0)
+    put = subprocess.run([*base, "put", "-k", keys.observations("cli", "cli-agent"), "-v",
+                          dumps_json(observation.to_wire(binary=False))], capture_output=True, text=True, timeout=60)
+    assert put.returncode == 0, put.stderr
+    deadline = time.monotonic() + 20
+    while http.stats("cli").voxels < rows and time.monotonic() < deadline:
+        time.sleep(0.1)
+    get = subprocess.run([*base, "get", "-s", keys.query("cli", "stats"), "--decoder", "json"],
+                         capture_output=True, text=True, timeout=60)
+    assert get.returncode == 0, get.stderr
+    assert '"voxels": 40' in get.stdout.replace('"voxels":40', '"voxels": 40'), get.stdout
