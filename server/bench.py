@@ -389,6 +389,9 @@ def register(subparsers) -> None:
     parser.add_argument("--http", action="store_true",
                         help="instead, measure the REST service over loopback: a real `tcsm serve`, frame "
                              "acknowledgement latency, query latency, 4 clients at once (databases in --store-dir)")
+    parser.add_argument("--zenoh", action="store_true",
+                        help="instead, measure the zenoh bus: a real `tcsm serve`, acknowledgement-to-delta latency, "
+                             "voxel observations per second from 4 clients, queries over zenoh beside REST")
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON to PATH ('-' for stdout)")
     parser.set_defaults(func=run)
 
@@ -408,6 +411,15 @@ def run(args: argparse.Namespace) -> int:
         return 1
     result: dict = {"command": "tcsm " + " ".join(sys.argv[1:]),
                     "machine": machine(), "rows": [], "flatness": None, "store": []}
+    if args.zenoh:
+        from tcsm.server.bench_zenoh import bench_zenoh, format_zenoh
+
+        directory = Path(args.store_dir)
+        directory.mkdir(parents=True, exist_ok=True)
+        result["zenoh"] = bench_zenoh(scene, directory, frames=40 if args.quick else 200, progress=progress)
+        print(format_zenoh(result["zenoh"]))
+        _write_json(args.json, result)
+        return 0
     if args.http:
         from tcsm.server.bench_http import bench_http, format_http
 
