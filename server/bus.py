@@ -39,6 +39,7 @@ from tcsm.server.service import MapService, ServiceError, decode_payload, parse_
 from tcsm.server.settings import ServerSettings
 
 log = logging.getLogger("tcsm.bus")
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 WORKERS = 4
 MAX_PENDING_SAMPLES = 256  # best-effort observations waiting beyond this are dropped (and counted)
 JSON = zenoh.Encoding.APPLICATION_JSON
@@ -51,6 +52,8 @@ def zenoh_config(settings: ServerSettings) -> zenoh.Config:
     config.insert_json5("mode", json.dumps("router"))
     if settings.zenoh_listen:
         config.insert_json5("listen/endpoints", json.dumps(settings.zenoh_listen))
+    elif not settings.zenoh_config:
+        config.insert_json5("listen/endpoints", json.dumps([DEFAULT_ENDPOINT]))
     if settings.zenoh_connect:
         config.insert_json5("connect/endpoints", json.dumps(settings.zenoh_connect))
     if not settings.zenoh_config:  # loopback by default: no multicast scouting

@@ -38,8 +38,8 @@ class ServerSettings(BaseSettings):
     checkpoint_every_s: float = Field(30.0, gt=0, description="or after this many seconds")
     log_level: Literal["debug", "info", "warning", "error"] = Field("info", description="server log level")
     zenoh: bool = Field(True, description="open the zenoh bus (--no-zenoh: REST only)")
-    zenoh_listen: list[str] = Field(["tcp/127.0.0.1:7447"], description="zenoh endpoints to listen on (router "
-                                                                         "mode)")
+    zenoh_listen: list[str] = Field([], description="zenoh endpoints to listen on (router mode); none given: "
+                                                    "those of zenoh_config, else tcp/127.0.0.1:7447")
     zenoh_connect: list[str] = Field([], description="zenoh endpoints to connect to (routers, other servers)")
     zenoh_config: Path | None = Field(None, description="a zenoh JSON5 config file; the endpoint settings "
                                                          "override its endpoints")

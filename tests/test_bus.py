@@ -246,3 +246,30 @@ def test_zenoh_cli_from_pypi_talks_to_the_server(clients, bus_server):
                          capture_output=True, text=True, timeout=60)
     assert get.returncode == 0, get.stderr
     assert '"voxels": 40' in get.stdout.replace('"voxels":40', '"voxels": 40'), get.stdout
+
+
+def test_poses_and_map_deletion_over_zenoh(clients):
+    http, bus = clients
+    make_map(bus, "doomed")
+    T_W_S = np.eye(4)
+    T_W_S[:3, 3] = [1.0, 2.0, 0.0]
+    bus.pose("doomed", "robot-3", T_W_S, stamp_s=4.0)
+    deadline = time.monotonic() + 10
+    while not http.agents("doomed").agents and time.monotonic() < deadline:
+        time.sleep(0.05)
+    (agent,) = http.agents("doomed").agents
+    assert agent.agent_id == "robot-3" and agent.T_W_S[1][3] == 2.0 and agent.pose_stamp_s == 4.0
+    bus.delete_map("doomed")
+    with pytest.raises(TcsmError) as gone:
+        http.stats("doomed")
+    assert gone.value.status == 404 and "no map 'doomed'" in gone.value.detail
+
+
+def test_the_http_client_retries_then_says_it_cannot_reach_the_server():
+    port = free_port()  # nobody listens there
+    with MapClient.http(f"http://127.0.0.1:{port}", retries=2, timeout_s=1) as client:
+        started = time.monotonic()
+        with pytest.raises(TcsmError) as unreachable:
+            client.stats("home")
+        assert unreachable.value.status == 503 and "cannot reach" in unreachable.value.detail
+        assert time.monotonic() - started >= 0.2 * (1 + 2)  # it waited between its two retries
