@@ -64,6 +64,53 @@ def _timed(client, method: str, path: str, repeats: int, **kwargs) -> tuple[dict
     return _stats_ms(times), answer
 
 
+def start_server(path: Path, port: int, *flags: str) -> subprocess.Popen:
+    """`tcsm serve` in a child process on a fresh database, once it answers /healthz."""
+    import httpx
+
+    for suffix in ("", "-wal", "-shm"):
+        Path(f"{path}{suffix}").unlink(missing_ok=True)
+    server = subprocess.Popen([sys.executable, "-m", "tcsm.schemas.cli", "serve", "--port", str(port), "--db",
+                               str(path), "--log-level", "warning", *flags], stdout=subprocess.DEVNULL)
+    deadline = time.monotonic() + STARTUP_TIMEOUT_S
+    while True:
+        try:
+            httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).raise_for_status()
+            return server
+        except httpx.TransportError:
+            if time.monotonic() > deadline or server.poll() is not None:
+                server.kill()
+                raise RuntimeError("tcsm serve did not start") from None
+            time.sleep(0.1)
+
+
+def at_once(clients: int, work) -> float:
+    """Run work(c) for c in range(clients) in threads released together; the seconds until all end
+    (the first failure is raised)."""
+    barrier = threading.Barrier(clients + 1)
+    failures: list[BaseException] = []
+
+    def run(c: int) -> None:
+        try:
+            work(c, barrier)
+        except BaseException as error:  # noqa: BLE001 - raised below
+            failures.append(error)
+            barrier.abort()
+    threads = [threading.Thread(target=run, args=(c,)) for c in range(clients)]
+    for thread in threads:
+        thread.start()
+    try:
+        barrier.wait()
+    except threading.BrokenBarrierError:
+        pass  # a worker failed before the start: its error is raised below
+    start = time.perf_counter()
+    for thread in threads:
+        thread.join()
+    if failures:
+        raise failures[0]
+    return time.perf_counter() - start
+
+
 def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_voxels: int = 188_000,
                max_frames: int = 800, query_repeats: int = 20, clients: int = 4, concurrent_frames: int = 160,
                progress: bool = False) -> dict:
@@ -73,24 +120,11 @@ def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_vox
     from tcsm.server.bench import RENDER_BATCH, _frame
     from tcsm.server.bench_scene import BENCH_CLASSES, BENCH_INTRINSICS, frame_stream
 
-    path = directory / "http-bench.db"
-    for suffix in ("", "-wal", "-shm"):
-        Path(f"{path}{suffix}").unlink(missing_ok=True)
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
-    server = subprocess.Popen([sys.executable, "-m", "tcsm.schemas.cli", "serve", "--port", str(port), "--db",
-                               str(path), "--log-level", "warning", "--no-zenoh"], stdout=subprocess.DEVNULL)
+    server = start_server(directory / "http-bench.db", port, "--no-zenoh")
     try:
         with httpx.Client(base_url=url, timeout=60.0) as client:
-            deadline = time.monotonic() + STARTUP_TIMEOUT_S
-            while True:
-                try:
-                    client.get("/healthz").raise_for_status()
-                    break
-                except httpx.TransportError:
-                    if time.monotonic() > deadline or server.poll() is not None:
-                        raise RuntimeError("tcsm serve did not start") from None
-                    time.sleep(0.1)
             client.post("/v1/maps", json={"id": "bench", "voxel_size_m": voxel_size_m}).raise_for_status()
             ids = client.post("/v1/maps/bench/labels", json={"names": list(BENCH_CLASSES)}).json()["labels"]
             assert [ids[str(i)] for i in range(len(BENCH_CLASSES))] == list(BENCH_CLASSES)
@@ -143,27 +177,12 @@ def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_vox
         per_client = concurrent_frames // clients
         bodies = [[_compact(_frame(next(stream), k), f"client-{c}", k) for k in range(per_client)]
                   for c in range(clients)]
-        barrier = threading.Barrier(clients + 1)
-        failures: list[BaseException] = []
-
-        def post_all(c: int) -> None:
-            try:
-                with httpx.Client(base_url=url, timeout=60.0) as own:
-                    barrier.wait()
-                    for body in bodies[c]:
-                        own.post("/v1/maps/bench/observations", content=body, headers=MSGPACK).raise_for_status()
-            except BaseException as error:  # noqa: BLE001 - reported below
-                failures.append(error)
-        threads = [threading.Thread(target=post_all, args=(c,)) for c in range(clients)]
-        for thread in threads:
-            thread.start()
-        barrier.wait()
-        start = time.perf_counter()
-        for thread in threads:
-            thread.join()
-        concurrent_s = time.perf_counter() - start
-        if failures:
-            raise failures[0]
+        def post_all(c: int, barrier: threading.Barrier) -> None:
+            with httpx.Client(base_url=url, timeout=60.0) as own:
+                barrier.wait()
+                for body in bodies[c]:
+                    own.post("/v1/maps/bench/observations", content=body, headers=MSGPACK).raise_for_status()
+        concurrent_s = at_once(clients, post_all)
     finally:
         server.terminate()
         server.wait(timeout=60)
@@ -176,7 +195,7 @@ def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_vox
         "viewshed": {**viewshed, "targets": len(targets), "range_m": 3.0, "visible_cells": int(shed["visible"].sum())},
         "concurrent": {"clients": clients, "frames": per_client * clients, "seconds": concurrent_s,
                        "acknowledged_frames_per_s": per_client * clients / concurrent_s},
-        "path": str(path),
+        "path": str(directory / "http-bench.db"),
     }
 
 

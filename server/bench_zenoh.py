@@ -10,8 +10,6 @@ same queries over zenoh and over REST (stats, semantic cloud, layers of a 10 m b
 
 from __future__ import annotations
 
-import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -19,8 +17,6 @@ from pathlib import Path
 import numpy as np
 
 from tcsm.schemas.codec import packb, unpackb
-
-STARTUP_TIMEOUT_S = 60.0
 
 
 def bench_zenoh(scene, directory: Path, *, frames: int = 200, clients: int = 4, query_repeats: int = 30,
@@ -31,18 +27,13 @@ def bench_zenoh(scene, directory: Path, *, frames: int = 200, clients: int = 4, 
 
     from tcsm.schemas import keys
     from tcsm.server.bench import _frame
-    from tcsm.server.bench_http import _free_port, _stats_ms
+    from tcsm.server.bench_http import _free_port, _stats_ms, at_once, start_server
     from tcsm.server.bench_scene import BENCH_CLASSES, BENCH_INTRINSICS, frame_stream
     from tcsm.server.map import MapSettings, reduce_frame
 
     path = directory / "zenoh-bench.db"
-    for suffix in ("", "-wal", "-shm"):
-        Path(f"{path}{suffix}").unlink(missing_ok=True)
     port, zenoh_port = _free_port(), _free_port()
     endpoint = f"tcp/127.0.0.1:{zenoh_port}"
-    server = subprocess.Popen([sys.executable, "-m", "tcsm.schemas.cli", "serve", "--port", str(port), "--db",
-                               str(path), "--log-level", "warning", "--zenoh-listen", endpoint],
-                              stdout=subprocess.DEVNULL)
     settings = MapSettings(voxel_size_m=0.05)
     stream = frame_stream(scene, BENCH_INTRINSICS)
     bar = tqdm(total=frames + clients * (frames // clients), desc="reducing frames", disable=not progress,
@@ -54,16 +45,8 @@ def bench_zenoh(scene, directory: Path, *, frames: int = 200, clients: int = 4, 
             "agent_id": agent, "agent_seq": k})))
         bar.update()
     bar.close()
+    server = start_server(path, port, "--zenoh-listen", endpoint)
     try:
-        deadline = time.monotonic() + STARTUP_TIMEOUT_S
-        while True:
-            try:
-                httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).raise_for_status()
-                break
-            except httpx.TransportError:
-                if time.monotonic() > deadline or server.poll() is not None:
-                    raise RuntimeError("tcsm serve did not start") from None
-                time.sleep(0.1)
         session = zenoh.open(_client_config(endpoint))
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60,
                           headers={"accept": "application/msgpack"}) as rest:
@@ -101,30 +84,15 @@ def bench_zenoh(scene, directory: Path, *, frames: int = 200, clients: int = 4, 
             # 2. Several clients at once.
             per_client = frames // clients
             groups = [[b for a, b in bodies[frames:] if a == f"client-{c}"] for c in range(clients)]
-            barrier = threading.Barrier(clients + 1)
-            failures: list[BaseException] = []
-
-            def post_all(c: int) -> None:
+            def post_all(c: int, barrier: threading.Barrier) -> None:
+                own = zenoh.open(_client_config(endpoint))
                 try:
-                    own = zenoh.open(_client_config(endpoint))
-                    try:
-                        barrier.wait()
-                        for body in groups[c]:
-                            _get(own, keys.ingest("bench"), payload=body)
-                    finally:
-                        own.close()
-                except BaseException as error:  # noqa: BLE001 - reported below
-                    failures.append(error)
-            threads = [threading.Thread(target=post_all, args=(c,)) for c in range(clients)]
-            for thread in threads:
-                thread.start()
-            barrier.wait()
-            start = time.perf_counter()
-            for thread in threads:
-                thread.join()
-            concurrent_s = time.perf_counter() - start
-            if failures:
-                raise failures[0]
+                    barrier.wait()
+                    for body in groups[c]:
+                        _get(own, keys.ingest("bench"), payload=body)
+                finally:
+                    own.close()
+            concurrent_s = at_once(clients, post_all)
 
             # 3. The same queries over both transports, after a checkpoint.
             _get(session, keys.admin("bench", "checkpoint"))
