@@ -1,0 +1,283 @@
+"""A procedural apartment generator: seeded and deterministic (the same seed, the same house).
+
+The footprint is split (binary space partition) into 3-10 rectangular rooms of at least 2.4 m a
+side; rooms get types by size (the largest is the living room, the smallest a bathroom, ...);
+doors join rooms that share at least 1.2 m of wall, along a random spanning tree (so every room
+is reachable) plus a few extra doors; furniture is placed by per-room-type priors, against walls
+or free-standing, with 0.3 m of clearance and door areas kept free. Some rooms hold several
+instances of a goal class (chairs at tables), and some houses lack some goal classes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from tcsm.agent.scene import FIRST_OBJECT_ID, Box, Door, Room, Scene, SceneObject, Wall
+
+MIN_SIDE_M = 2.4
+DOOR_WIDTH_M = 0.9
+CLEARANCE_M = 0.3
+
+# Per room type: (category, (width, depth, height) m, placement, count (min, max), probability).
+# "wall": back against a wall; "free": anywhere; "around-table": chairs at the last table;
+# "on:<category>": on top of the last object of that category in the room.
+FURNITURE = {
+    "living_room": [("sofa", (2.0, 0.9, 0.85), "wall", (1, 1), 0.95), ("cabinet", (1.4, 0.45, 0.5), "wall", (1, 1), 0.8),
+                    ("tv_monitor", (1.1, 0.1, 0.65), "on:cabinet", (1, 1), 0.85),
+                    ("table", (1.0, 0.6, 0.45), "free", (1, 1), 0.8), ("armchair", (0.8, 0.8, 0.9), "free", (0, 2), 0.6),
+                    ("plant", (0.4, 0.4, 1.0), "wall", (0, 2), 0.7), ("shelf", (1.0, 0.35, 1.8), "wall", (0, 1), 0.5),
+                    ("lamp", (0.35, 0.35, 1.5), "wall", (0, 1), 0.5), ("picture", (0.8, 0.04, 0.6), "wall", (0, 1), 0.4)],
+    "kitchen": [("counter", (2.0, 0.6, 0.9), "wall", (1, 1), 1.0), ("refrigerator", (0.7, 0.7, 1.8), "wall", (1, 1), 0.95),
+                ("stove", (0.6, 0.6, 0.9), "wall", (1, 1), 0.8), ("sink", (0.6, 0.5, 0.9), "wall", (1, 1), 0.9),
+                ("table", (1.2, 0.8, 0.75), "free", (0, 1), 0.6), ("chair", (0.45, 0.45, 0.9), "around-table", (2, 4), 1.0),
+                ("bin", (0.35, 0.35, 0.6), "wall", (0, 1), 0.7)],
+    "dining_room": [("table", (1.6, 0.9, 0.75), "free", (1, 1), 1.0), ("chair", (0.45, 0.45, 0.9), "around-table", (4, 6), 1.0),
+                    ("cabinet", (1.2, 0.45, 0.9), "wall", (0, 1), 0.7), ("plant", (0.4, 0.4, 1.0), "wall", (0, 1), 0.6)],
+    "bedroom": [("bed", (1.6, 2.0, 0.6), "wall", (1, 1), 1.0), ("nightstand", (0.45, 0.4, 0.55), "wall", (1, 2), 0.8),
+                ("dresser", (1.2, 0.5, 0.9), "wall", (0, 1), 0.7), ("tv_monitor", (1.0, 0.1, 0.6), "wall", (0, 1), 0.3),
+                ("desk", (1.2, 0.6, 0.75), "wall", (0, 1), 0.3), ("chair", (0.45, 0.45, 0.9), "free", (0, 1), 0.4),
+                ("plant", (0.4, 0.4, 1.0), "wall", (0, 1), 0.3), ("lamp", (0.35, 0.35, 1.5), "wall", (0, 1), 0.4)],
+    "bathroom": [("toilet", (0.4, 0.65, 0.75), "wall", (1, 1), 1.0), ("sink", (0.6, 0.45, 0.85), "wall", (1, 1), 0.95),
+                 ("bathtub", (1.6, 0.75, 0.55), "wall", (0, 1), 0.5), ("shower", (0.9, 0.9, 2.0), "wall", (0, 1), 0.4),
+                 ("cabinet", (0.6, 0.35, 0.8), "wall", (0, 1), 0.4), ("bin", (0.3, 0.3, 0.4), "wall", (0, 1), 0.5)],
+    "office": [("desk", (1.4, 0.7, 0.75), "wall", (1, 1), 1.0), ("chair", (0.5, 0.5, 1.0), "free", (1, 2), 0.9),
+               ("tv_monitor", (0.6, 0.2, 0.4), "on:desk", (0, 1), 0.8), ("shelf", (0.9, 0.35, 1.8), "wall", (0, 2), 0.7),
+               ("plant", (0.4, 0.4, 1.0), "wall", (0, 1), 0.5), ("cabinet", (0.8, 0.45, 0.8), "wall", (0, 1), 0.4)],
+    "hallway": [("shelf", (0.8, 0.3, 1.0), "wall", (0, 1), 0.4), ("plant", (0.4, 0.4, 1.0), "wall", (0, 1), 0.4)],
+}
+TYPE_ORDER = ("living_room", "kitchen", "bedroom", "bathroom", "bedroom", "dining_room", "office", "bathroom",
+              "bedroom", "hallway")
+
+
+def generate_house(seed: int, n_rooms: int | None = None) -> Scene:
+    """A furnished apartment of 3-10 rooms (random unless `n_rooms` is given)."""
+    rng = np.random.default_rng([2026, seed])
+    n = int(rng.integers(3, 11)) if n_rooms is None else int(n_rooms)
+    if not 3 <= n <= 10:
+        raise ValueError(f"an apartment has 3 to 10 rooms, got {n}")
+    rects = _partition(rng, n)
+    n = len(rects)  # the partition stops early when no room is big enough to split
+    order = sorted(range(n), key=lambda k: -_area(rects[k]))
+    types = [""] * n
+    for rank, k in enumerate(order):
+        types[k] = TYPE_ORDER[rank]
+    # The smallest room is a bathroom whatever the order gave it.
+    smallest = order[-1]
+    if "bathroom" not in types:
+        types[smallest] = "bathroom"
+    rooms = [Room(f"room-{k}", types[k], _polygon(rects[k])) for k in range(n)]
+    walls = _walls(rects)
+    doors = _doors(rng, rects, rooms, walls)
+    objects = _furnish(rng, rects, rooms, doors)
+    return Scene(name=f"apartment-{seed}", rooms=rooms, walls=walls, doors=doors, objects=objects)
+
+
+def _area(rect) -> float:
+    return (rect[2] - rect[0]) * (rect[3] - rect[1])
+
+
+def _polygon(rect) -> np.ndarray:
+    x0, y0, x1, y1 = rect
+    return np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], float)
+
+
+def _partition(rng, n: int) -> list[tuple]:
+    area = n * rng.uniform(11.0, 16.0)
+    aspect = rng.uniform(1.0, 1.6)
+    width = round(math.sqrt(area * aspect) * 10) / 10
+    height = round(area / width * 10) / 10
+    rects = [(0.0, 0.0, width, height)]
+    while len(rects) < n:
+        rects.sort(key=_area)
+        x0, y0, x1, y1 = rects.pop()
+        w, h = x1 - x0, y1 - y0
+        vertical = w >= h
+        side = w if vertical else h
+        if side < 2 * MIN_SIDE_M:  # cannot split the biggest room any more: stop with what we have
+            rects.append((x0, y0, x1, y1))
+            break
+        cut = round(rng.uniform(max(MIN_SIDE_M, 0.35 * side), min(side - MIN_SIDE_M, 0.65 * side)) * 20) / 20
+        if vertical:
+            rects += [(x0, y0, x0 + cut, y1), (x0 + cut, y0, x1, y1)]
+        else:
+            rects += [(x0, y0, x1, y0 + cut), (x0, y0 + cut, x1, y1)]
+    return sorted(rects)
+
+
+def _walls(rects) -> list[Wall]:
+    """Every room edge, merged where rooms share a line, as straight walls."""
+    lines: dict[tuple, list[tuple[float, float]]] = {}
+    for x0, y0, x1, y1 in rects:
+        lines.setdefault(("h", round(y0, 3)), []).append((x0, x1))
+        lines.setdefault(("h", round(y1, 3)), []).append((x0, x1))
+        lines.setdefault(("v", round(x0, 3)), []).append((y0, y1))
+        lines.setdefault(("v", round(x1, 3)), []).append((y0, y1))
+    walls = []
+    for (kind, c), intervals in sorted(lines.items()):
+        intervals.sort()
+        merged = [list(intervals[0])]
+        for a, b in intervals[1:]:
+            if a <= merged[-1][1] + 1e-9:
+                merged[-1][1] = max(merged[-1][1], b)
+            else:
+                merged.append([a, b])
+        for a, b in merged:
+            start, end = ((a, c), (b, c)) if kind == "h" else ((c, a), (c, b))
+            walls.append(Wall(np.array(start, float), np.array(end, float)))
+    return walls
+
+
+def _shared_edge(r, s):
+    """The shared wall segment of two rooms (line kind, coordinate, from, to) or None."""
+    for kind in ("v", "h"):
+        if kind == "v":
+            for c in (r[0], r[2]):
+                if math.isclose(c, s[0]) or math.isclose(c, s[2]):
+                    a, b = max(r[1], s[1]), min(r[3], s[3])
+                    if b - a >= DOOR_WIDTH_M + 0.3:
+                        return kind, c, a, b
+        else:
+            for c in (r[1], r[3]):
+                if math.isclose(c, s[1]) or math.isclose(c, s[3]):
+                    a, b = max(r[0], s[0]), min(r[2], s[2])
+                    if b - a >= DOOR_WIDTH_M + 0.3:
+                        return kind, c, a, b
+    return None
+
+
+def _doors(rng, rects, rooms, walls) -> list[Door]:
+    n = len(rects)
+    edges = [(i, j, e) for i in range(n) for j in range(i + 1, n) if (e := _shared_edge(rects[i], rects[j]))]
+    rng.shuffle(edges)
+    parent = list(range(n))
+
+    def root(k):
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+    chosen = []
+    for i, j, e in edges:
+        if root(i) != root(j):
+            parent[root(i)] = root(j)
+            chosen.append((i, j, e))
+        elif rng.random() < 0.2:
+            chosen.append((i, j, e))
+    doors = []
+    for i, j, (kind, c, a, b) in chosen:
+        position = rng.uniform(a + DOOR_WIDTH_M / 2 + 0.15, b - DOOR_WIDTH_M / 2 - 0.15)
+        center = np.array((c, position) if kind == "v" else (position, c))
+        doors.append(Door(center, DOOR_WIDTH_M, (rooms[i].id, rooms[j].id)))
+        for wall in walls:
+            along = wall.end - wall.start
+            length = wall.length_m
+            offset = float(np.dot(center - wall.start, along / length))
+            distance = np.linalg.norm(wall.start + along / length * offset - center)
+            if distance < 1e-6 and 0 <= offset <= length:
+                wall.openings.append((offset - DOOR_WIDTH_M / 2, offset + DOOR_WIDTH_M / 2))
+    return doors
+
+
+def _furnish(rng, rects, rooms, doors) -> list[SceneObject]:
+    objects: list[SceneObject] = []
+    next_id = FIRST_OBJECT_ID
+    for rect, room in zip(rects, rooms, strict=True):
+        taken: list[np.ndarray] = [_door_zone(d) for d in doors if room.id in d.rooms]
+        last_of: dict[str, SceneObject] = {}
+        for category, size, placement, (low, high), probability in FURNITURE[room.type]:
+            if rng.random() > probability:
+                continue
+            for _ in range(int(rng.integers(low, high + 1))):
+                boxes = None
+                for _attempt in range(40):
+                    if placement == "around-table":
+                        if "table" not in last_of:
+                            break
+                        center, yaw = _beside(rng, last_of["table"], size)
+                    elif placement.startswith("on:"):
+                        below = last_of.get(placement[3:])
+                        if below is None:
+                            break
+                        base = below.boxes[0]
+                        center = np.array([base.center[0], base.center[1], base.size[2] + size[2] / 2])
+                        boxes = [Box(center, np.array(size, float), base.yaw_rad)]
+                        break
+                    else:
+                        center, yaw = _spot(rng, rect, size, placement == "wall")
+                    boxes = _shape(category, center, np.array(size, float), yaw)
+                    footprint = _footprint(boxes[0], 0.02 if placement == "around-table" else CLEARANCE_M)
+                    if _inside_rect(footprint, rect) and not any(_overlap(footprint, t) for t in taken):
+                        break
+                    boxes = None
+                if boxes is None:
+                    continue
+                obj = SceneObject(next_id, category, boxes, room.id)
+                next_id += 1
+                objects.append(obj)
+                if not placement.startswith("on:"):
+                    taken.append(_footprint(boxes[0], 0.0))
+                last_of[category] = obj
+    return objects
+
+
+def _door_zone(door: Door) -> np.ndarray:
+    half = DOOR_WIDTH_M / 2 + 0.3
+    c = door.center
+    return np.array([c[0] - half, c[1] - half, c[0] + half, c[1] + half])
+
+
+def _spot(rng, rect, size, against_wall: bool) -> tuple[np.ndarray, float]:
+    x0, y0, x1, y1 = rect
+    w, d, h = size
+    if not against_wall:
+        yaw = float(rng.choice([0.0, math.pi / 2]))
+        return np.array([rng.uniform(x0 + 0.5, x1 - 0.5), rng.uniform(y0 + 0.5, y1 - 0.5), h / 2]), yaw
+    side = int(rng.integers(4))
+    gap = 0.05 + 0.05  # half the wall thickness and a little air
+    if side == 0:  # south wall, facing +y
+        return np.array([rng.uniform(x0 + w / 2, x1 - w / 2), y0 + gap + d / 2, h / 2]), 0.0
+    if side == 1:  # north wall, facing -y
+        return np.array([rng.uniform(x0 + w / 2, x1 - w / 2), y1 - gap - d / 2, h / 2]), math.pi
+    if side == 2:  # west wall, facing +x
+        return np.array([x0 + gap + d / 2, rng.uniform(y0 + w / 2, y1 - w / 2), h / 2]), -math.pi / 2
+    return np.array([x1 - gap - d / 2, rng.uniform(y0 + w / 2, y1 - w / 2), h / 2]), math.pi / 2
+
+
+def _beside(rng, table: SceneObject, size) -> tuple[np.ndarray, float]:
+    box = table.boxes[0]
+    angle = rng.uniform(0, 2 * math.pi)
+    reach = max(box.size[0], box.size[1]) / 2 + size[1] / 2 + 0.1
+    center = box.center[:2] + reach * np.array([math.cos(angle), math.sin(angle)])
+    return np.array([center[0], center[1], size[2] / 2]), angle + math.pi / 2
+
+
+def _shape(category: str, center, size, yaw) -> list[Box]:
+    """Chairs are a seat and a back; everything else one box."""
+    if category in ("chair", "armchair"):
+        w, d, h = size
+        seat_h = 0.45 * h
+        seat = Box(np.array([center[0], center[1], seat_h / 2]), np.array([w, d, seat_h]), yaw)
+        back_offset = np.array([-math.sin(yaw), math.cos(yaw)]) * (d / 2 - 0.04)
+        back = Box(np.array([center[0] + back_offset[0], center[1] + back_offset[1], (seat_h + h) / 2]),
+                   np.array([w, 0.08, h - seat_h]), yaw)
+        return [seat, back]
+    return [Box(np.asarray(center, float), size, yaw)]
+
+
+def _footprint(box: Box, margin: float) -> np.ndarray:
+    c, s = abs(math.cos(box.yaw_rad)), abs(math.sin(box.yaw_rad))
+    hx = (c * box.size[0] + s * box.size[1]) / 2 + margin
+    hy = (s * box.size[0] + c * box.size[1]) / 2 + margin
+    return np.array([box.center[0] - hx, box.center[1] - hy, box.center[0] + hx, box.center[1] + hy])
+
+
+def _inside_rect(footprint, rect) -> bool:
+    margin = 0.05
+    return (footprint[0] >= rect[0] + margin - CLEARANCE_M and footprint[1] >= rect[1] + margin - CLEARANCE_M
+            and footprint[2] <= rect[2] - margin + CLEARANCE_M and footprint[3] <= rect[3] - margin + CLEARANCE_M)
+
+
+def _overlap(a, b) -> bool:
+    return a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]
