@@ -128,7 +128,7 @@ class Scene:
 
     def room_at(self, xy) -> Room | None:
         for room in self.rooms:
-            if _inside(room.polygon, xy):
+            if inside_polygon(room.polygon, xy):
                 return room
         return None
 
@@ -228,7 +228,7 @@ def _array(value, shape, name) -> np.ndarray:
     return array
 
 
-def _inside(polygon: np.ndarray, xy) -> bool:
+def inside_polygon(polygon: np.ndarray, xy) -> bool:
     """Even-odd rule."""
     x, y = float(xy[0]), float(xy[1])
     inside = False

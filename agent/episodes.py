@@ -1,0 +1,151 @@
+"""ObjectNav episodes and their metrics, as Habitat defines them.
+
+Geodesic distances are shortest paths over the navigable grid (8-connected, steps of r and
+r sqrt 2, scipy's Dijkstra). A goal category's success region is the navigable cells within
+SUCCESS_DISTANCE_M (1.0 m, horizontally) of an instance of it; an episode starts on a navigable
+cell from which that region is reachable, and its geodesic distance is the shortest path from
+the start to the region. Success: `stop` inside the region within MAX_STEPS (500) steps.
+SPL = S * l / max(p, l) per episode (l the geodesic distance, p the path walked); SR and SPL are
+their means; SuccSPL = SPL / SR (the mean SPL of the successes).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from tcsm.agent.scene import GOAL_CATEGORIES, Scene
+from tcsm.agent.sim import NavGrid
+
+SUCCESS_DISTANCE_M = 1.0
+MAX_STEPS = 500
+
+
+@dataclass(frozen=True)
+class Episode:
+    scene: str
+    episode_id: int
+    start_xy: tuple[float, float]
+    start_yaw_rad: float
+    goal: str
+    geodesic_m: float
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+
+def grid_graph(grid: NavGrid):
+    """The navigable cells as a sparse graph (8-connected, edge lengths in metres) and cell index."""
+    cells = np.argwhere(grid.navigable)
+    index = np.full(grid.navigable.shape, -1, np.int64)
+    index[cells[:, 0], cells[:, 1]] = np.arange(len(cells))
+    rows, cols, weights = [], [], []
+    r = grid.resolution_m
+    for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+        a = cells
+        b = cells + (di, dj)
+        ok = (b[:, 0] >= 0) & (b[:, 0] < index.shape[0]) & (b[:, 1] >= 0) & (b[:, 1] < index.shape[1])
+        a, b = a[ok], b[ok]
+        target = index[b[:, 0], b[:, 1]]
+        ok = target >= 0
+        if di and dj:  # a diagonal step may not cut a corner
+            ok &= grid.navigable[a[:, 0] + di, a[:, 1]] & grid.navigable[a[:, 0], a[:, 1] + dj]
+        rows.append(index[a[ok, 0], a[ok, 1]])
+        cols.append(target[ok])
+        weights.append(np.full(int(ok.sum()), r * (math.sqrt(2) if di and dj else 1.0)))
+    rows, cols, weights = map(np.concatenate, (rows, cols, weights))
+    graph = coo_matrix((weights, (rows, cols)), shape=(len(cells), len(cells))).tocsr()
+    return graph, cells, index
+
+
+def success_region(scene: Scene, grid: NavGrid, goal: str) -> np.ndarray:
+    """Navigable cells within SUCCESS_DISTANCE_M of an instance of `goal` (bool grid)."""
+    near = np.zeros(grid.navigable.shape, bool)
+    gx, gy = np.meshgrid(grid.xs, grid.ys, indexing="ij")
+    for obj in scene.instances_of(goal):
+        footprint = np.zeros(grid.navigable.shape, bool)
+        for box in obj.boxes:
+            c, s = math.cos(box.yaw_rad), math.sin(box.yaw_rad)
+            dx, dy = gx - box.center[0], gy - box.center[1]
+            u, v = c * dx + s * dy, -s * dx + c * dy
+            # Distance from the cell centre to the box's footprint rectangle.
+            outside_u = np.maximum(np.abs(u) - box.size[0] / 2, 0)
+            outside_v = np.maximum(np.abs(v) - box.size[1] / 2, 0)
+            footprint |= np.hypot(outside_u, outside_v) <= SUCCESS_DISTANCE_M
+        near |= footprint
+    return near & grid.navigable
+
+
+def succeeded(grid: NavGrid, region: np.ndarray, xy, stopped: bool, steps: int) -> bool:
+    """The episode's success: stopped inside the goal's region within MAX_STEPS."""
+    i, j = grid.cell(xy)
+    inside = 0 <= i < region.shape[0] and 0 <= j < region.shape[1] and bool(region[i, j])
+    return stopped and steps <= MAX_STEPS and inside
+
+
+def distance_to(grid: NavGrid, region: np.ndarray, graph=None) -> np.ndarray:
+    """Geodesic metres from every cell to the region (inf where it cannot be reached)."""
+    graph, cells, index = graph or grid_graph(grid)
+    sources = index[region & grid.navigable]
+    field = np.full(grid.navigable.shape, np.inf)
+    if len(sources) == 0:
+        return field
+    distances = dijkstra(graph, directed=False, indices=sources, min_only=True)
+    field[cells[:, 0], cells[:, 1]] = distances
+    return field
+
+
+def make_episodes(scene: Scene, grid: NavGrid, count: int, seed: int = 0, *, min_geodesic_m: float = 1.0,
+                  goals=GOAL_CATEGORIES) -> list[Episode]:
+    """`count` episodes: a goal category present and reachable, a start from which it is."""
+    rng = np.random.default_rng([7, seed])
+    graph = grid_graph(grid)
+    fields = {}
+    for goal in goals:
+        region = success_region(scene, grid, goal)
+        if region.any():
+            field = distance_to(grid, region, graph)
+            if np.isfinite(field[grid.navigable]).any():
+                fields[goal] = field
+    if not fields:
+        raise ValueError(f"scene {scene.name!r} has no reachable instance of {', '.join(goals)}")
+    episodes = []
+    names = sorted(fields)
+    attempts = 0
+    while len(episodes) < count:
+        attempts += 1
+        if attempts > 100 * count:
+            raise ValueError(f"found only {len(episodes)} of {count} episodes with starts at least "
+                             f"{min_geodesic_m} m from their goal in scene {scene.name!r}")
+        goal = names[int(rng.integers(len(names)))]
+        field = fields[goal]
+        candidates = np.argwhere(grid.navigable & np.isfinite(field) & (field >= min_geodesic_m))
+        if len(candidates) == 0:
+            continue
+        cell = candidates[int(rng.integers(len(candidates)))]
+        xy = grid.center(cell)
+        episodes.append(Episode(scene.name, len(episodes), (float(xy[0]), float(xy[1])),
+                                float(rng.uniform(-math.pi, math.pi)), goal, float(field[cell[0], cell[1]])))
+    return episodes
+
+
+def spl(success: bool, geodesic_m: float, path_m: float) -> float:
+    """Success weighted by (normalised inverse) path length, one episode."""
+    if not success:
+        return 0.0
+    return geodesic_m / max(path_m, geodesic_m) if geodesic_m > 0 else 1.0
+
+
+def summary(records) -> dict:
+    """SR, SPL and SuccSPL of (success, geodesic_m, path_m) records."""
+    records = list(records)
+    if not records:
+        return {"episodes": 0, "sr": 0.0, "spl": 0.0, "succ_spl": 0.0}
+    values = [spl(s, g, p) for s, g, p in records]
+    sr = sum(1 for s, _, _ in records if s) / len(records)
+    mean_spl = sum(values) / len(records)
+    return {"episodes": len(records), "sr": sr, "spl": mean_spl, "succ_spl": mean_spl / sr if sr else 0.0}

@@ -1,0 +1,148 @@
+"""A segmentation noise model standing in for an open-vocabulary segmenter (the paper used GLEE).
+
+From a view's ground-truth instance and class ids it makes what a segmenter would report: a
+label and a confidence per pixel (`UNLABELED` where nothing was detected). Per visible instance:
+- it is detected with probability `detect_max * s(distance) * s(visible fraction)`, where
+  `s(distance) = 1 / (1 + exp((d - detect_range_m) / detect_falloff_m))` falls with its median
+  depth and the visibility factor `min(1, pixels / full_view_pixels)` with how little of it shows
+  (below `min_pixels` it is never detected);
+- a detected instance is confused, with probability `confusion`, with a similar class
+  (`SIMILAR`: chair/sofa/armchair, tv_monitor/cabinet/picture, ...);
+- confidences are Beta-distributed, one draw per instance plus per-pixel jitter: right labels
+  from `right_beta`, wrong ones from `wrong_beta` (lower);
+- the labels bleed `bleed_px` pixels across instance boundaries;
+- `false_positives` blobs per frame (Poisson mean) of a random object class, with wrong-label
+  confidences, radius 10-40 px.
+Floors and walls are segmented too (`floor`, `wall`), detected nearly always.
+
+Presets (`PRESETS`): `perfect` (the ground truth, confidence 1), `good`, `glee-like` (what the
+paper's segmenter does on HM3D, roughly) and `noisy`; each changes the parameters in the same
+direction (less detection, more confusion, more false positives, closer confidences).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+from scipy import ndimage
+
+from tcsm.agent.scene import CATEGORIES, CLASS_ID, STRUCTURE
+from tcsm.schemas.frame import UNLABELED
+
+SIMILAR = {
+    "chair": ("sofa", "armchair"), "sofa": ("chair", "armchair", "bed"), "armchair": ("chair", "sofa"),
+    "bed": ("sofa",), "tv_monitor": ("cabinet", "picture"), "cabinet": ("tv_monitor", "dresser", "shelf"),
+    "picture": ("tv_monitor",), "table": ("desk", "counter"), "desk": ("table",), "counter": ("table", "cabinet"),
+    "dresser": ("cabinet", "nightstand"), "nightstand": ("dresser", "cabinet"), "shelf": ("cabinet",),
+    "toilet": ("sink", "bathtub"), "sink": ("toilet", "counter"), "bathtub": ("toilet",),
+    "plant": ("lamp",), "lamp": ("plant",), "refrigerator": ("cabinet",), "stove": ("counter",),
+}
+OBJECT_CLASSES = tuple(c for c in CATEGORIES if c not in STRUCTURE)
+
+
+@dataclass(frozen=True)
+class NoiseParams:
+    detect_max: float = 0.95
+    detect_range_m: float = 5.0
+    detect_falloff_m: float = 1.0
+    full_view_pixels: int = 2000
+    min_pixels: int = 30
+    confusion: float = 0.1
+    right_beta: tuple[float, float] = (8.0, 2.0)
+    wrong_beta: tuple[float, float] = (4.0, 4.0)
+    pixel_jitter: float = 0.03
+    bleed_px: int = 2
+    false_positives: float = 0.3
+
+
+PRESETS = {
+    "perfect": NoiseParams(detect_max=1.0, detect_range_m=1e9, full_view_pixels=1, min_pixels=1, confusion=0.0,
+                           right_beta=(1.0, 0.0), pixel_jitter=0.0, bleed_px=0, false_positives=0.0),
+    "good": NoiseParams(detect_max=0.97, detect_range_m=7.0, confusion=0.04, right_beta=(12.0, 1.5),
+                        wrong_beta=(3.0, 5.0), bleed_px=1, false_positives=0.1),
+    "glee-like": NoiseParams(),
+    "noisy": NoiseParams(detect_max=0.8, detect_range_m=3.5, confusion=0.25, right_beta=(5.0, 3.0),
+                         wrong_beta=(4.0, 3.0), bleed_px=4, false_positives=1.0),
+}
+
+
+class SegmentationNoise:
+    """Seeded: the same seed and views give the same labels."""
+
+    def __init__(self, preset: str | NoiseParams = "glee-like", seed: int = 0, **overrides) -> None:
+        if isinstance(preset, str):
+            if preset not in PRESETS:
+                raise ValueError(f"unknown noise preset {preset!r}; presets: {', '.join(PRESETS)}")
+            preset = PRESETS[preset]
+        self.params = replace(preset, **overrides)
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, instance: np.ndarray, class_id: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray,
+                                                                                              np.ndarray]:
+        """(labels uint16, confidences float32), both (H, W)."""
+        p, rng = self.params, self.rng
+        labels = np.full(instance.shape, UNLABELED, np.uint16)
+        confidences = np.zeros(instance.shape, np.float32)
+        perfect = p.confusion == 0 and p.false_positives == 0 and p.right_beta == (1.0, 0.0)
+        if perfect:
+            seen = instance >= 0
+            labels[seen] = class_id[seen]
+            confidences[seen] = 1.0
+            return labels, confidences
+        ids, inverse, pixels = np.unique(instance.reshape(-1), return_inverse=True, return_counts=True)
+        flat_depth = depth_m.reshape(-1)
+        order = np.argsort(inverse, kind="stable")
+        starts = np.r_[0, np.cumsum(pixels)[:-1]]
+        reported = np.full(len(ids), UNLABELED, np.uint16)
+        confidence = np.zeros(len(ids), np.float32)
+        for k, instance_id in enumerate(ids.tolist()):
+            if instance_id < 0:
+                continue
+            members = order[starts[k]:starts[k] + pixels[k]]
+            truth = CATEGORIES[int(class_id.reshape(-1)[members[0]])]
+            distance = float(np.median(flat_depth[members]))
+            if truth in STRUCTURE:
+                chance = 0.99
+            elif pixels[k] < p.min_pixels:
+                chance = 0.0
+            else:
+                chance = (p.detect_max / (1 + np.exp((distance - p.detect_range_m) / p.detect_falloff_m))
+                          * min(1.0, pixels[k] / p.full_view_pixels))
+            if rng.random() >= chance:
+                continue
+            label = truth
+            if truth in SIMILAR and rng.random() < p.confusion:
+                label = str(rng.choice(SIMILAR[truth]))
+            a, b = p.right_beta if label == truth else p.wrong_beta
+            reported[k] = CLASS_ID[label]
+            confidence[k] = rng.beta(a, b) if b > 0 else 1.0
+        labels = reported[inverse].reshape(instance.shape)
+        confidences = confidence[inverse].reshape(instance.shape)
+        if p.bleed_px:
+            labels, confidences = self._bleed(instance, labels, confidences)
+        for _ in range(rng.poisson(p.false_positives)):
+            self._blob(labels, confidences)
+        if p.pixel_jitter:
+            jitter = rng.normal(0.0, p.pixel_jitter, confidences.shape).astype(np.float32)
+            confidences = np.where(labels != UNLABELED, np.clip(confidences + jitter, 0.01, 1.0), 0.0)
+        return labels, confidences.astype(np.float32)
+
+    def _bleed(self, instance, labels, confidences):
+        """Labels spill across instance boundaries: near an edge, a pixel takes a shifted neighbour's."""
+        p, rng = self.params, self.rng
+        edge = ndimage.morphological_gradient(instance, size=3) != 0
+        near_edge = ndimage.binary_dilation(edge, iterations=p.bleed_px)
+        dy, dx = rng.integers(-p.bleed_px, p.bleed_px + 1, size=2)
+        shifted_labels = np.roll(labels, (int(dy), int(dx)), axis=(0, 1))
+        shifted_conf = np.roll(confidences, (int(dy), int(dx)), axis=(0, 1))
+        return np.where(near_edge, shifted_labels, labels), np.where(near_edge, shifted_conf, confidences)
+
+    def _blob(self, labels, confidences) -> None:
+        rng = self.rng
+        height, width = labels.shape
+        cy, cx, radius = rng.integers(0, height), rng.integers(0, width), rng.integers(10, 41)
+        yy, xx = np.ogrid[:height, :width]
+        disc = (yy - cy) ** 2 + (xx - cx) ** 2 <= radius ** 2
+        labels[disc] = CLASS_ID[str(rng.choice(OBJECT_CLASSES))]
+        confidences[disc] = rng.beta(*self.params.wrong_beta)
