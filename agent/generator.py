@@ -184,7 +184,9 @@ def _furnish(rng, rects, rooms, doors) -> list[SceneObject]:
     objects: list[SceneObject] = []
     next_id = FIRST_OBJECT_ID
     for rect, room in zip(rects, rooms, strict=True):
-        taken: list[np.ndarray] = [_door_zone(d) for d in doors if room.id in d.rooms]
+        room_doors = [d for d in doors if room.id in d.rooms]
+        taken: list[np.ndarray] = [_door_zone(d) for d in room_doors]
+        placed: list[np.ndarray] = []  # footprints on the floor, for the connectivity check
         last_of: dict[str, SceneObject] = {}
         for category, size, placement, (low, high), probability in FURNITURE[room.type]:
             if rng.random() > probability:
@@ -208,7 +210,8 @@ def _furnish(rng, rects, rooms, doors) -> list[SceneObject]:
                         center, yaw = _spot(rng, rect, size, placement == "wall")
                     boxes = _shape(category, center, np.array(size, float), yaw)
                     footprint = _footprint(boxes[0], 0.02 if placement == "around-table" else CLEARANCE_M)
-                    if _inside_rect(footprint, rect) and not any(_overlap(footprint, t) for t in taken):
+                    if (_inside_rect(footprint, rect) and not any(_overlap(footprint, t) for t in taken)
+                            and _doors_stay_connected(rect, placed + [_footprint(boxes[0], 0.0)], room_doors)):
                         break
                     boxes = None
                 if boxes is None:
@@ -218,8 +221,39 @@ def _furnish(rng, rects, rooms, doors) -> list[SceneObject]:
                 objects.append(obj)
                 if not placement.startswith("on:"):
                     taken.append(_footprint(boxes[0], 0.0))
+                    placed.append(_footprint(boxes[0], 0.0))
                 last_of[category] = obj
     return objects
+
+
+def _doors_stay_connected(rect, footprints, room_doors, body_m: float = 0.25, cell_m: float = 0.05) -> bool:
+    """Whether a body (radius plus a margin) can still walk between all the room's doors (and,
+    with one door, reach most of the room) with these footprints on the floor."""
+    from scipy import ndimage
+
+    x0, y0, x1, y1 = rect
+    xs = np.arange(x0 + cell_m / 2, x1, cell_m)
+    ys = np.arange(y0 + cell_m / 2, y1, cell_m)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    free = (gx > x0 + 0.05 + body_m) & (gx < x1 - 0.05 - body_m) & (gy > y0 + 0.05 + body_m) & (gy < y1 - 0.05 - body_m)
+    for fx0, fy0, fx1, fy1 in footprints:
+        free &= ~((gx > fx0 - body_m) & (gx < fx1 + body_m) & (gy > fy0 - body_m) & (gy < fy1 + body_m))
+    components, _ = ndimage.label(free)
+    reached = set()
+    for door in room_doors:
+        # The cell half a metre into the room from the door's centre.
+        inward = np.clip(door.center, [x0 + 0.5, y0 + 0.5], [x1 - 0.5, y1 - 0.5])
+        i = min(int((inward[0] - x0) / cell_m), len(xs) - 1)
+        j = min(int((inward[1] - y0) / cell_m), len(ys) - 1)
+        if components[i, j] == 0:
+            return False
+        reached.add(int(components[i, j]))
+    if len(reached) > 1:
+        return False
+    if reached:  # most of the room's free floor stays reachable
+        (label,) = reached
+        return np.count_nonzero(components == label) >= 0.8 * np.count_nonzero(components)
+    return True
 
 
 def _door_zone(door: Door) -> np.ndarray:

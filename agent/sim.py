@@ -84,8 +84,9 @@ class NavGrid:
             u, v = c * dx + s * dy, -s * dx + c * dy
             blocked |= (np.abs(u) <= size[0] / 2) & (np.abs(v) <= size[1] / 2)
         self.free = floor & ~blocked
-        clearance = ndimage.distance_transform_edt(~blocked) * resolution_m
-        self.navigable = self.free & (clearance > radius_m)
+        # From a cell's centre to the nearest blocked cell's edge (half a cell before its centre).
+        clearance = ndimage.distance_transform_edt(~blocked) * resolution_m - resolution_m / 2
+        self.navigable = self.free & (clearance >= radius_m)
         self.xs, self.ys = xs, ys
 
     def cell(self, xy) -> tuple[int, int]:

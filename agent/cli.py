@@ -1,0 +1,191 @@
+"""`tcsm sim`: make a house, look at it from above, render a view, list episodes.
+
+A SCENE argument is a tcsm scene file (`tcsm sim house -o FILE` writes one), a ProcTHOR house
+JSON (with `--assets` pointing at ProcTHOR's asset database), or `seed:N` for the procedural
+apartment of seed N.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from tcsm.agent.scene import CATEGORIES, Scene, SceneFormatError
+
+
+def load_scene(text: str, assets: str | None) -> Scene:
+    """A scene from a file or `seed:N`; ValueError saying what is wrong."""
+    if text.startswith("seed:"):
+        from tcsm.agent.generator import generate_house
+
+        try:
+            return generate_house(int(text[5:]))
+        except ValueError:
+            raise ValueError(f"{text!r}: a seed is a whole number, e.g. seed:3") from None
+    path = Path(text)
+    if not path.is_file():
+        raise ValueError(f"{path} does not exist (a SCENE is a scene file, a ProcTHOR house or seed:N)")
+    data = json.loads(path.read_text())
+    if isinstance(data, dict) and "format" in data:
+        return Scene.from_json(data)
+    if assets is None:
+        raise ValueError(f"{path} looks like a ProcTHOR house: give --assets, ProcTHOR's asset-database.json")
+    from tcsm.agent.procthor import load_house
+
+    return load_house(path, assets)
+
+
+def top_down_png(scene: Scene, out: Path) -> None:
+    """Rooms (by type), walls, doors and objects (by category, named) seen from above."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon
+
+    from tcsm.agent.sim import PALETTE
+
+    low, high = scene.bounds_xy()
+    size = high - low
+    fig, ax = plt.subplots(figsize=(max(6.0, size[0] * 0.8), max(5.0, size[1] * 0.8)))
+    types = sorted({r.type for r in scene.rooms})
+    for room in scene.rooms:
+        shade = 0.92 - 0.08 * types.index(room.type) / max(1, len(types) - 1)
+        ax.add_patch(Polygon(room.polygon, closed=True, facecolor=(shade, shade, 0.96), edgecolor="none"))
+        centre = room.polygon.mean(axis=0)
+        ax.text(centre[0], centre[1], room.type.replace("_", " "), ha="center", va="center", fontsize=9,
+                color="0.45")
+    for wall in scene.walls:
+        ax.plot(*np.stack([wall.start, wall.end]).T, color="0.15", lw=2.5, solid_capstyle="butt")
+        direction = (wall.end - wall.start) / max(wall.length_m, 1e-9)
+        for a, b in wall.openings:
+            door = np.stack([wall.start + direction * a, wall.start + direction * b])
+            ax.plot(*door.T, color="white", lw=3.5)
+    for obj in scene.objects:
+        colour = PALETTE[CATEGORIES.index(obj.category) % len(PALETTE)] / 255.0
+        for k in range(0, len(obj.footprint_corners()), 4):
+            corners = obj.footprint_corners()[k:k + 4]
+            ax.add_patch(Polygon(corners, closed=True, facecolor=colour, edgecolor="0.2", lw=0.5))
+        if obj.category != "object":
+            centre = obj.footprint_corners().mean(axis=0)
+            ax.text(centre[0], centre[1], obj.category.replace("_", " "), ha="center", va="center", fontsize=6)
+    ax.set_xlim(low[0] - 0.5, high[0] + 0.5)
+    ax.set_ylim(low[1] - 0.5, high[1] + 0.5)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"{scene.name}: {len(scene.rooms)} rooms, {len(scene.objects)} objects")
+    fig.tight_layout()
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+
+
+def view_pngs(view, labels: np.ndarray, prefix: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tcsm.agent.sim import MAX_DEPTH_M, PALETTE
+    from tcsm.schemas.frame import UNLABELED
+
+    paths = [Path(f"{prefix}-depth.png"), Path(f"{prefix}-rgb.png"), Path(f"{prefix}-labels.png")]
+    depth = np.where(view.depth_m > 0, view.depth_m, np.nan)
+    plt.imsave(paths[0], depth, cmap="viridis", vmin=0.0, vmax=MAX_DEPTH_M)
+    plt.imsave(paths[1], view.rgb)
+    coloured = np.where((labels == UNLABELED)[..., None], 0, PALETTE[labels % len(PALETTE)]).astype(np.uint8)
+    plt.imsave(paths[2], coloured)
+    return paths
+
+
+def run_sim(args: argparse.Namespace) -> int:
+    try:
+        return _run(args)
+    except (ValueError, SceneFormatError, OSError) as error:
+        print(f"tcsm sim {args.sim_command}: {error}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
+    if args.sim_command == "house":
+        if args.procthor:
+            from tcsm.agent.procthor import load_house
+
+            if not args.assets:
+                raise ValueError("--procthor needs --assets, ProcTHOR's asset-database.json")
+            scene = load_house(args.procthor, args.assets)
+        else:
+            from tcsm.agent.generator import generate_house
+
+            scene = generate_house(args.seed, args.rooms)
+        scene.save(args.output)
+        counts = {c: len(scene.instances_of(c)) for c in ("chair", "bed", "plant", "toilet", "tv_monitor", "sofa")}
+        print(f"{scene.name}: {len(scene.rooms)} rooms ({', '.join(r.type for r in scene.rooms)}), "
+              f"{len(scene.doors)} doors, {len(scene.objects)} objects; goals {counts}; written to {args.output}")
+        return 0
+    scene = load_scene(args.scene, args.assets)
+    if args.sim_command == "show":
+        top_down_png(scene, args.output)
+        print(f"top view of {scene.name} written to {args.output}")
+        return 0
+    from tcsm.agent.sim import Simulator
+
+    sim = Simulator(scene)
+    if args.sim_command == "view":
+        from tcsm.agent.noise import SegmentationNoise
+
+        body = sim.spawn(args.x, args.y, math.radians(args.yaw_deg))
+        view = sim.render(body)
+        labels, _ = SegmentationNoise(args.noise, seed=args.seed)(view.instance, view.class_id, view.depth_m)
+        paths = view_pngs(view, labels, args.output)
+        print(f"view from ({args.x}, {args.y}) at {args.yaw_deg} deg written to {', '.join(map(str, paths))}")
+        return 0
+    from tcsm.agent.episodes import make_episodes
+
+    episodes = make_episodes(scene, sim.grid, args.count, args.seed)
+    print("| id | goal | start x, y (m) | yaw (deg) | geodesic (m) |\n|---|---|---|---|---|")
+    for e in episodes:
+        print(f"| {e.episode_id} | {e.goal} | {e.start_xy[0]:.2f}, {e.start_xy[1]:.2f} | "
+              f"{math.degrees(e.start_yaw_rad):.0f} | {e.geodesic_m:.2f} |")
+    if args.json:
+        Path(args.json).write_text(json.dumps([e.to_json() for e in episodes], indent=1))
+        print(f"episodes written to {args.json}", file=sys.stderr)
+    return 0
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("sim", help="the simulator: make, show and render houses, list episodes",
+                                   description=__doc__.split("\n\n")[0])
+    commands = parser.add_subparsers(dest="sim_command", metavar="SIM_COMMAND", required=True)
+    house = commands.add_parser("house", help="make a procedural apartment (or convert a ProcTHOR house)")
+    house.add_argument("--seed", type=int, default=0, help="the apartment's seed (default 0)")
+    house.add_argument("--rooms", type=int, default=None, help="3-10 rooms (default: the seed chooses)")
+    house.add_argument("--procthor", type=Path, help="convert this ProcTHOR house instead")
+    house.add_argument("--assets", help="ProcTHOR's asset-database.json (with --procthor)")
+    house.add_argument("-o", "--output", type=Path, required=True, help="the scene file to write")
+    for name, help_text in (("show", "a top-down PNG of rooms, walls, doors and objects"),
+                            ("view", "render a view: depth, rgb and labels PNGs"),
+                            ("episodes", "list ObjectNav episodes")):
+        sub = commands.add_parser(name, help=help_text)
+        sub.add_argument("scene", metavar="SCENE", help="a scene file, a ProcTHOR house, or seed:N")
+        sub.add_argument("--assets", help="ProcTHOR's asset-database.json (for a ProcTHOR house)")
+        if name == "show":
+            sub.add_argument("-o", "--output", type=Path, required=True, help="the PNG to write")
+        if name == "view":
+            sub.add_argument("--x", type=float, required=True, help="camera x (m)")
+            sub.add_argument("--y", type=float, required=True, help="camera y (m)")
+            sub.add_argument("--yaw-deg", type=float, default=0.0, help="heading, degrees from +x (default 0)")
+            sub.add_argument("--noise", default="glee-like", help="segmentation noise preset (default glee-like)")
+            sub.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
+            sub.add_argument("-o", "--output", type=Path, required=True,
+                             help="file prefix: PREFIX-depth.png, PREFIX-rgb.png, PREFIX-labels.png")
+        if name == "episodes":
+            sub.add_argument("--count", type=int, default=10, help="episodes to make (default 10)")
+            sub.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")
+            sub.add_argument("--json", help="also write them as JSON to this path")
+    parser.set_defaults(func=run_sim)

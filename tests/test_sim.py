@@ -1,0 +1,285 @@
+"""The simulator: scenes, the camera, bodies, noise, episodes, ProcTHOR houses, `tcsm sim`."""
+
+from __future__ import annotations
+
+import heapq
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import ndimage
+
+from tcsm.agent.episodes import distance_to, grid_graph, make_episodes, spl, success_region, summary
+from tcsm.agent.generator import generate_house
+from tcsm.agent.noise import PRESETS, SegmentationNoise
+from tcsm.agent.procthor import load_house
+from tcsm.agent.scene import (
+    CLASS_ID,
+    FLOOR_ID,
+    GOAL_CATEGORIES,
+    WALL_ID,
+    Box,
+    Door,
+    Room,
+    Scene,
+    SceneFormatError,
+    SceneObject,
+    Wall,
+)
+from tcsm.agent.sim import BODY_RADIUS_M, CAMERA, Body, Simulator
+from tcsm.schemas.frame import UNLABELED
+
+PROCTHOR = Path(__file__).parent.parent.parent / "shared" / "data" / "procthor"
+
+
+def one_room(objects=(), width=6.0, depth=4.0) -> Scene:
+    corners = [(0, 0), (width, 0), (width, depth), (0, depth)]
+    walls = [Wall(np.array(corners[k], float), np.array(corners[(k + 1) % 4], float)) for k in range(4)]
+    return Scene("box-room", [Room("room-0", "living_room", np.array(corners, float))], walls, [], list(objects))
+
+
+def test_depth_is_the_distance_to_the_wall_and_the_box_and_ids_hit_them():
+    box = SceneObject(10, "cabinet", [Box(np.array([3.0, 2.0, 0.5]), np.array([0.5, 0.5, 1.0]))], "room-0")
+    sim = Simulator(one_room([box]))
+    view = sim.render(Body(1.0, 2.0, 0.0))
+    centre = (CAMERA.height // 2, CAMERA.width // 2)
+    assert view.depth_m[centre] == pytest.approx(3.0 - 0.25 - 1.0, abs=1e-4)  # the box's near face
+    assert view.instance[centre] == 10 and view.class_id[centre] == CLASS_ID["cabinet"]
+    # Every pixel on the far wall (plane x = 6 - 0.05) has z-depth 4.95 m: the wall is square to the camera.
+    on_wall = view.instance == WALL_ID
+    wall_depth = view.depth_m[on_wall]
+    far = wall_depth[np.abs(wall_depth - 4.95) < 0.01]
+    assert far.size > 10_000 and np.allclose(far, 4.95, atol=1e-4)
+    assert (view.instance[-1] == FLOOR_ID).all()  # the bottom row sees the floor
+    assert view.class_id[-1, 0] == CLASS_ID["floor"] and view.rgb.shape == (480, 640, 3)
+    # Looking at the floor from the camera height: the bottom row's depth follows from the geometry.
+    v = CAMERA.height - 1
+    expected = 0.88 / ((v - CAMERA.cy) / CAMERA.fy)
+    assert view.depth_m[v, CAMERA.width // 2] == pytest.approx(expected, rel=1e-4)
+
+
+def test_collisions_stop_the_body_at_walls_and_slide_it_along_them():
+    sim = Simulator(one_room())
+    body = sim.spawn(4.0, 2.0, 0.0)
+    for _ in range(20):
+        sim.act(body, "move_forward")
+    assert body.collisions > 0
+    assert 6.0 - 0.05 - BODY_RADIUS_M - 0.06 <= body.x <= 6.0 - 0.05 - BODY_RADIUS_M
+    assert body.y == pytest.approx(2.0)
+    # Into the wall at 30 deg from its normal: the body slides along it (y keeps changing).
+    sim.act(body, "turn_left")
+    y_before = body.y
+    for _ in range(3):
+        sim.act(body, "move_forward")
+    assert body.y > y_before + 0.3 and body.x <= 6.0 - 0.05 - BODY_RADIUS_M
+    # Turning is exact, and stop stops.
+    sim.act(body, "turn_right")
+    assert body.yaw_rad == pytest.approx(0.0, abs=1e-9)
+    sim.act(body, "stop")
+    assert body.stopped and body.steps == 26
+    with pytest.raises(ValueError, match="unknown action"):
+        sim.act(body, "jump")
+    with pytest.raises(ValueError, match="not navigable"):
+        sim.spawn(0.05, 0.05)
+
+
+def test_the_same_seed_gives_the_same_house_and_every_room_is_reachable():
+    assert generate_house(5).to_json() == generate_house(5).to_json()
+    assert generate_house(5).to_json() != generate_house(6).to_json()
+    goal_sets, others = [], set()
+    for seed in range(12):
+        scene = generate_house(seed)
+        assert 3 <= len(scene.rooms) <= 10
+        # Doors connect all rooms.
+        linked = {scene.rooms[0].id}
+        for _ in scene.rooms:
+            for door in scene.doors:
+                if linked & set(door.rooms):
+                    linked |= set(door.rooms)
+        assert linked == {r.id for r in scene.rooms}
+        categories = {o.category for o in scene.objects}
+        others |= categories - set(GOAL_CATEGORIES)
+        goal_sets.append(categories & set(GOAL_CATEGORIES))
+        # Every room's floor can be reached from the house's main navigable area (through doors).
+        sim = Simulator(scene)
+        components, _ = ndimage.label(sim.grid.navigable)
+        main = np.argmax(np.bincount(components.ravel())[1:]) + 1
+        field = distance_to(sim.grid, components == main)
+        for room in scene.rooms:
+            inside = np.argwhere(sim.grid.navigable & _room_mask(sim.grid, room))
+            assert np.isfinite(field[inside[:, 0], inside[:, 1]]).any(), (seed, room.type)
+    assert any(len(s) < len(GOAL_CATEGORIES) for s in goal_sets)  # some houses lack some goals
+    assert set().union(*goal_sets) == set(GOAL_CATEGORIES) and len(others) >= 15
+    assert max(len(generate_house(s).instances_of("chair")) for s in range(12)) >= 3  # several of a goal
+
+
+def _room_mask(grid, room):
+    from tcsm.agent.sim import _inside_polygon
+
+    gx, gy = np.meshgrid(grid.xs, grid.ys, indexing="ij")
+    return _inside_polygon(room.polygon, gx, gy)
+
+
+def brute_force_distances(navigable: np.ndarray, sources: np.ndarray, r: float) -> np.ndarray:
+    """Dijkstra by hand with a heap, 8 neighbours, no corner cutting."""
+    distance = np.full(navigable.shape, np.inf)
+    heap = [(0.0, int(i), int(j)) for i, j in np.argwhere(sources & navigable)]
+    for _, i, j in heap:
+        distance[i, j] = 0.0
+    heapq.heapify(heap)
+    while heap:
+        d, i, j = heapq.heappop(heap)
+        if d > distance[i, j]:
+            continue
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                a, b = i + di, j + dj
+                if (di, dj) == (0, 0) or not (0 <= a < navigable.shape[0] and 0 <= b < navigable.shape[1]):
+                    continue
+                if not navigable[a, b] or (di and dj and not (navigable[i + di, j] and navigable[i, j + dj])):
+                    continue
+                step = r * (math.sqrt(2) if di and dj else 1.0)
+                if d + step < distance[a, b] - 1e-12:
+                    distance[a, b] = d + step
+                    heapq.heappush(heap, (d + step, a, b))
+    return distance
+
+
+def two_rooms() -> Scene:
+    rooms = [Room("room-0", "living_room", np.array([(0, 0), (3, 0), (3, 3), (0, 3)], float)),
+             Room("room-1", "bedroom", np.array([(3, 0), (6, 0), (6, 3), (3, 3)], float))]
+    walls = [Wall(np.array(a, float), np.array(b, float)) for a, b in
+             [((0, 0), (6, 0)), ((6, 0), (6, 3)), ((6, 3), (0, 3)), ((0, 3), (0, 0))]]
+    walls.append(Wall(np.array((3.0, 0.0)), np.array((3.0, 3.0)), [(1.0, 1.9)]))  # a door at y 1.0-1.9
+    bed = SceneObject(10, "bed", [Box(np.array([5.0, 1.5, 0.3]), np.array([1.2, 2.0, 0.6]))], "room-1")
+    chair = SceneObject(11, "chair", [Box(np.array([0.8, 0.8, 0.45]), np.array([0.45, 0.45, 0.9]))], "room-0")
+    return Scene("two-rooms", rooms, walls, [Door(np.array([3.0, 1.45]), 0.9, ("room-0", "room-1"))], [bed, chair])
+
+
+def test_episodes_are_reachable_and_their_geodesic_distances_match_a_brute_force_search():
+    scene = two_rooms()
+    sim = Simulator(scene)
+    episodes = make_episodes(scene, sim.grid, 12, seed=3)
+    assert {e.goal for e in episodes} <= {"bed", "chair"}
+    fields = {}
+    for goal in ("bed", "chair"):
+        region = success_region(scene, sim.grid, goal)
+        fields[goal] = brute_force_distances(sim.grid.navigable, region, sim.grid.resolution_m)
+        assert np.allclose(np.nan_to_num(distance_to(sim.grid, region, grid_graph(sim.grid)), posinf=-1),
+                           np.nan_to_num(fields[goal], posinf=-1))
+    for e in episodes:
+        i, j = sim.grid.cell(e.start_xy)
+        assert sim.grid.navigable[i, j] and np.isfinite(fields[e.goal][i, j])
+        assert e.geodesic_m == pytest.approx(fields[e.goal][i, j], abs=1e-9) and e.geodesic_m >= 1.0
+    # A start in the living room, the bed in the bedroom: the path goes through the door.
+    living = [e for e in episodes if e.goal == "bed" and e.start_xy[0] < 3.0]
+    for e in living:
+        assert e.geodesic_m > np.hypot(*(np.array(e.start_xy) - [3.0, 1.45])) - 1e-9
+
+
+def test_spl_and_succ_spl_follow_their_definitions():
+    assert spl(True, 5.0, 5.0) == 1.0 and spl(True, 5.0, 10.0) == 0.5 and spl(False, 5.0, 5.0) == 0.0
+    result = summary([(True, 4.0, 4.0), (True, 4.0, 8.0), (False, 3.0, 1.0), (False, 2.0, 9.0)])
+    assert result["sr"] == 0.5 and result["spl"] == pytest.approx(0.375)
+    assert result["succ_spl"] == pytest.approx(0.75)
+
+
+def noise_statistics(preset: str) -> dict:
+    scene = generate_house(0)
+    sim = Simulator(scene)
+    noise = SegmentationNoise(preset, seed=1)
+    starts = make_episodes(scene, sim.grid, 6, seed=2)
+    labelled = correct = objects = detected = 0
+    right_conf, wrong_conf = [], []
+    for episode in starts:
+        body = Body(*episode.start_xy, 0.0)
+        for turn in range(4):
+            body.yaw_rad = turn * math.pi / 2
+            view = sim.render(body)
+            labels, confidences = noise(view.instance, view.class_id, view.depth_m)
+            is_object = (view.instance >= 10)
+            has = labels != UNLABELED
+            objects += int(is_object.sum())
+            detected += int((is_object & has).sum())
+            mask = is_object & has
+            labelled += int(mask.sum())
+            correct += int((labels[mask] == view.class_id[mask]).sum())
+            right_conf.append(confidences[mask & (labels == view.class_id)])
+            wrong_conf.append(confidences[has & (labels != view.class_id)])
+    right, wrong = np.concatenate(right_conf), np.concatenate(wrong_conf)
+    return {"confusion": 1 - correct / labelled, "detection": detected / objects,
+            "right_confidence": float(right.mean()), "wrong_confidence": float(wrong.mean()) if wrong.size else 0.0}
+
+
+def test_noise_presets_move_the_confusion_statistics_in_the_documented_direction():
+    stats = {name: noise_statistics(name) for name in PRESETS}
+    assert stats["perfect"]["confusion"] == 0.0 and stats["perfect"]["detection"] == 1.0
+    assert stats["perfect"]["right_confidence"] == 1.0
+    assert stats["good"]["confusion"] < stats["glee-like"]["confusion"] < stats["noisy"]["confusion"]
+    assert stats["good"]["detection"] > stats["glee-like"]["detection"] > stats["noisy"]["detection"]
+    for name in ("good", "glee-like", "noisy"):
+        assert stats[name]["right_confidence"] > stats[name]["wrong_confidence"] > 0, name
+    with pytest.raises(ValueError, match="unknown noise preset"):
+        SegmentationNoise("psychedelic")
+
+
+@pytest.mark.skipif(not PROCTHOR.is_dir(), reason="the ProcTHOR sample data is beside the repository")
+def test_the_sample_procthor_house_loads_with_its_rooms_doors_and_objects():
+    scene = load_house(PROCTHOR / "houses" / "procthor_train_1.json", PROCTHOR / "asset-database.json")
+    assert sorted(r.type for r in scene.rooms) == sorted(["kitchen", "living_room", "living_room", "living_room",
+                                                         "bedroom", "bathroom", "bedroom", "bathroom", "bedroom",
+                                                         "bathroom"])
+    assert len(scene.doors) == 8 and len(scene.objects) == 177 and not scene.skipped_assets
+    counts = {c: len(scene.instances_of(c)) for c in ("chair", "bed", "toilet", "sofa", "tv_monitor", "refrigerator")}
+    assert counts == {"chair": 12, "bed": 3, "toilet": 3, "sofa": 2, "tv_monitor": 5, "refrigerator": 1}
+    fridge = scene.instances_of("refrigerator")[0]
+    # Unity (x, y, z) = (15.40, 0.85, 2.20) is our (15.40, 2.20, 0.85); its 270 deg turn is a yaw of -270 deg.
+    assert fridge.boxes[0].center == pytest.approx([15.4028, 2.2047, 0.8463], abs=1e-3)
+    assert math.isclose(fridge.boxes[0].yaw_rad, -math.radians(270))
+    assert fridge.room == "room|2"  # the kitchen
+    sim = Simulator(scene)
+    episodes = make_episodes(scene, sim.grid, 5, seed=0)
+    assert all(np.isfinite(e.geodesic_m) for e in episodes)
+
+
+def test_scenes_round_trip_through_json_and_bad_files_say_what_is_wrong(tmp_path):
+    scene = generate_house(2)
+    scene.save(tmp_path / "house.json")
+    assert Scene.load(tmp_path / "house.json").to_json() == scene.to_json()
+    data = scene.to_json()
+    with pytest.raises(SceneFormatError, match="format"):
+        Scene.from_json({**data, "format": "other"})
+    data["objects"][0]["category"] = "spaceship"
+    with pytest.raises(SceneFormatError, match="spaceship"):
+        Scene.from_json(data)
+    del data["rooms"]
+    with pytest.raises(SceneFormatError, match="rooms"):
+        Scene.from_json(data)
+
+
+def test_the_sim_command_makes_shows_renders_and_lists(tmp_path):
+    def sim(*args):
+        result = subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "sim", *args], capture_output=True,
+                                text=True, timeout=300)
+        return result
+    made = sim("house", "--seed", "4", "-o", str(tmp_path / "h.json"))
+    assert made.returncode == 0, made.stderr
+    assert "written to" in made.stdout and Scene.load(tmp_path / "h.json").name == "apartment-4"
+    assert sim("show", str(tmp_path / "h.json"), "-o", str(tmp_path / "top.png")).returncode == 0
+    assert (tmp_path / "top.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    listed = sim("episodes", str(tmp_path / "h.json"), "--count", "3", "--json", str(tmp_path / "e.json"))
+    assert listed.returncode == 0 and len(json.loads((tmp_path / "e.json").read_text())) == 3
+    start = json.loads((tmp_path / "e.json").read_text())[0]["start_xy"]
+    viewed = sim("view", str(tmp_path / "h.json"), "--x", str(start[0]), "--y", str(start[1]), "-o",
+                 str(tmp_path / "v"))
+    assert viewed.returncode == 0, viewed.stderr
+    for name in ("depth", "rgb", "labels"):
+        assert (tmp_path / f"v-{name}.png").stat().st_size > 1000
+    refused = sim("view", "seed:4", "--x", "-50", "--y", "0", "-o", str(tmp_path / "w"))
+    assert refused.returncode == 2 and "not navigable" in refused.stderr
+    missing = sim("show", str(tmp_path / "nope.json"), "-o", str(tmp_path / "x.png"))
+    assert missing.returncode == 2 and "does not exist" in missing.stderr
