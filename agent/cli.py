@@ -147,6 +147,8 @@ def _run(args: argparse.Namespace) -> int:
         return 0
     from tcsm.agent.episodes import make_episodes
 
+    if args.sim_command == "bench":
+        return _bench(scene, sim, args)
     episodes = make_episodes(scene, sim.grid, args.count, args.seed)
     print("| id | goal | start x, y (m) | yaw (deg) | geodesic (m) |\n|---|---|---|---|---|")
     for e in episodes:
@@ -155,6 +157,38 @@ def _run(args: argparse.Namespace) -> int:
     if args.json:
         Path(args.json).write_text(json.dumps([e.to_json() for e in episodes], indent=1))
         print(f"episodes written to {args.json}", file=sys.stderr)
+    return 0
+
+
+def _bench(scene: Scene, sim, args: argparse.Namespace) -> int:
+    """Frames rendered from episode starts, 12 headings each: render alone, and with the noise model."""
+    import time
+
+    from tcsm.agent.episodes import make_episodes
+    from tcsm.agent.noise import SegmentationNoise
+    from tcsm.agent.sim import Body
+
+    noise = SegmentationNoise(args.noise, seed=0)
+    render_ms, noise_ms = [], []
+    for episode in make_episodes(scene, sim.grid, max(1, args.frames // 12), seed=0):
+        for turn in range(12):
+            body = Body(*episode.start_xy, turn * math.pi / 6)
+            start = time.perf_counter()
+            view = sim.render(body)
+            middle = time.perf_counter()
+            noise(view.instance, view.class_id, view.depth_m)
+            render_ms.append((middle - start) * 1e3)
+            noise_ms.append((time.perf_counter() - middle) * 1e3)
+    render_ms, noise_ms = render_ms[1:], noise_ms[1:]  # the first builds the ray bundle
+    result = {"scene": scene.name, "frames": len(render_ms), "triangles": sim.caster.n_triangles,
+              "render_ms_median": float(np.median(render_ms)), "render_ms_p90": float(np.percentile(render_ms, 90)),
+              "noise_ms_median": float(np.median(noise_ms)), "noise_ms_p90": float(np.percentile(noise_ms, 90)),
+              "noise": args.noise}
+    print(f"{scene.name}: {result['frames']} frames of 640x480, {result['triangles']} triangles; render "
+          f"{result['render_ms_median']:.1f} ms median ({result['render_ms_p90']:.1f} p90), noise model "
+          f"'{args.noise}' {result['noise_ms_median']:.1f} ms ({result['noise_ms_p90']:.1f} p90)")
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=1))
     return 0
 
 
@@ -170,7 +204,8 @@ def register(subparsers) -> None:
     house.add_argument("-o", "--output", type=Path, required=True, help="the scene file to write")
     for name, help_text in (("show", "a top-down PNG of rooms, walls, doors and objects"),
                             ("view", "render a view: depth, rgb and labels PNGs"),
-                            ("episodes", "list ObjectNav episodes")):
+                            ("episodes", "list ObjectNav episodes"),
+                            ("bench", "time the camera and the noise model")):
         sub = commands.add_parser(name, help=help_text)
         sub.add_argument("scene", metavar="SCENE", help="a scene file, a ProcTHOR house, or seed:N")
         sub.add_argument("--assets", help="ProcTHOR's asset-database.json (for a ProcTHOR house)")
@@ -184,6 +219,10 @@ def register(subparsers) -> None:
             sub.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
             sub.add_argument("-o", "--output", type=Path, required=True,
                              help="file prefix: PREFIX-depth.png, PREFIX-rgb.png, PREFIX-labels.png")
+        if name == "bench":
+            sub.add_argument("--frames", type=int, default=240, help="frames to render (default 240)")
+            sub.add_argument("--noise", default="glee-like", help="segmentation noise preset (default glee-like)")
+            sub.add_argument("--json", help="also write the results as JSON to this path")
         if name == "episodes":
             sub.add_argument("--count", type=int, default=10, help="episodes to make (default 10)")
             sub.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")

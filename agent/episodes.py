@@ -133,6 +133,29 @@ def make_episodes(scene: Scene, grid: NavGrid, count: int, seed: int = 0, *, min
     return episodes
 
 
+def task_sequences(scene: Scene, grid: NavGrid, sequences: int, length: int, seed: int = 0) -> list[list[Episode]]:
+    """Sequences of `length` tasks in one scene, for the persistent-memory experiments: in each,
+    the goals cycle through the scene's reachable goal categories in a shuffled order (so a
+    later task may look for what an earlier one saw), each task from its own start."""
+    rng = np.random.default_rng([11, seed])
+    pool = make_episodes(scene, grid, sequences * length * 3, seed=seed)
+    by_goal: dict[str, list[Episode]] = {}
+    for episode in pool:
+        by_goal.setdefault(episode.goal, []).append(episode)
+    goals = sorted(by_goal)
+    result = []
+    for _ in range(sequences):
+        order = [goals[int(k)] for k in rng.permutation(len(goals))]
+        sequence = []
+        for position in range(length):
+            choices = by_goal[order[position % len(order)]]
+            picked = choices[int(rng.integers(len(choices)))]
+            sequence.append(Episode(scene.name, position, picked.start_xy, picked.start_yaw_rad, picked.goal,
+                                    picked.geodesic_m))
+        result.append(sequence)
+    return result
+
+
 def spl(success: bool, geodesic_m: float, path_m: float) -> float:
     """Success weighted by (normalised inverse) path length, one episode."""
     if not success:

@@ -105,12 +105,17 @@ def test_every_cli_subcommand_and_option_is_documented_in_the_readme():
     commands = cli_commands()
     assert commands, "tcsm has no subcommands"
     section = readme_section("CLI")
-    for name, subparser in commands.items():
-        assert f"tcsm {name}" in section, f"README's CLI section does not document `tcsm {name}`"
+    def check(command: str, subparser) -> None:
+        assert command in section, f"README's CLI section does not document `{command}`"
         for action in subparser._actions:
             for option in action.option_strings:
                 if option.startswith("--") and option != "--help":
-                    assert option in section, f"README's CLI section does not document `tcsm {name} {option}`"
+                    assert option in section, f"README's CLI section does not document `{command} {option}`"
+            if action.__class__.__name__ == "_SubParsersAction":  # e.g. tcsm sim house
+                for sub_name, nested in action.choices.items():
+                    check(f"{command} {sub_name}", nested)
+    for name, subparser in commands.items():
+        check(f"tcsm {name}", subparser)
     documented = set(re.findall(r"^### `tcsm ([a-z-]+)", section, re.M))
     assert documented == set(commands), "README documents commands that do not exist (or misses some)"
 

@@ -13,7 +13,16 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from tcsm.agent.episodes import distance_to, grid_graph, make_episodes, spl, success_region, summary
+from tcsm.agent.episodes import (
+    distance_to,
+    grid_graph,
+    make_episodes,
+    spl,
+    succeeded,
+    success_region,
+    summary,
+    task_sequences,
+)
 from tcsm.agent.generator import generate_house
 from tcsm.agent.noise import PRESETS, SegmentationNoise
 from tcsm.agent.procthor import load_house
@@ -33,7 +42,7 @@ from tcsm.agent.scene import (
 from tcsm.agent.sim import BODY_RADIUS_M, CAMERA, Body, Simulator
 from tcsm.schemas.frame import UNLABELED
 
-PROCTHOR = Path(__file__).parent.parent.parent / "shared" / "data" / "procthor"
+PROCTHOR = Path(__file__).parent / "data" / "procthor"  # a copy of the sample house and the asset database
 
 
 def one_room(objects=(), width=6.0, depth=4.0) -> Scene:
@@ -181,6 +190,23 @@ def test_episodes_are_reachable_and_their_geodesic_distances_match_a_brute_force
         assert e.geodesic_m > np.hypot(*(np.array(e.start_xy) - [3.0, 1.45])) - 1e-9
 
 
+def test_task_sequences_and_success_checks():
+    scene = generate_house(3)
+    sim = Simulator(scene)
+    sequences = task_sequences(scene, sim.grid, sequences=2, length=8, seed=1)
+    assert [len(s) for s in sequences] == [8, 8]
+    goals = {e.goal for e in sequences[0]}
+    assert len(goals) >= 3 and all(e.geodesic_m >= 1.0 for s in sequences for e in s)
+    assert task_sequences(scene, sim.grid, 2, 8, seed=1) == sequences  # seeded
+    episode = sequences[0][0]
+    region = success_region(scene, sim.grid, episode.goal)
+    inside = sim.grid.center(np.argwhere(region)[0])
+    assert succeeded(sim.grid, region, inside, stopped=True, steps=40)
+    assert not succeeded(sim.grid, region, inside, stopped=False, steps=40)
+    assert not succeeded(sim.grid, region, inside, stopped=True, steps=501)
+    assert not succeeded(sim.grid, region, episode.start_xy, stopped=True, steps=40)  # >= 1 m away
+
+
 def test_spl_and_succ_spl_follow_their_definitions():
     assert spl(True, 5.0, 5.0) == 1.0 and spl(True, 5.0, 10.0) == 0.5 and spl(False, 5.0, 5.0) == 0.0
     result = summary([(True, 4.0, 4.0), (True, 4.0, 8.0), (False, 3.0, 1.0), (False, 2.0, 9.0)])
@@ -227,7 +253,6 @@ def test_noise_presets_move_the_confusion_statistics_in_the_documented_direction
         SegmentationNoise("psychedelic")
 
 
-@pytest.mark.skipif(not PROCTHOR.is_dir(), reason="the ProcTHOR sample data is beside the repository")
 def test_the_sample_procthor_house_loads_with_its_rooms_doors_and_objects():
     scene = load_house(PROCTHOR / "houses" / "procthor_train_1.json", PROCTHOR / "asset-database.json")
     assert sorted(r.type for r in scene.rooms) == sorted(["kitchen", "living_room", "living_room", "living_room",
@@ -279,6 +304,8 @@ def test_the_sim_command_makes_shows_renders_and_lists(tmp_path):
     assert viewed.returncode == 0, viewed.stderr
     for name in ("depth", "rgb", "labels"):
         assert (tmp_path / f"v-{name}.png").stat().st_size > 1000
+    timed = sim("bench", "seed:4", "--frames", "24", "--json", str(tmp_path / "b.json"))
+    assert timed.returncode == 0 and json.loads((tmp_path / "b.json").read_text())["frames"] == 23
     refused = sim("view", "seed:4", "--x", "-50", "--y", "0", "-o", str(tmp_path / "w"))
     assert refused.returncode == 2 and "not navigable" in refused.stderr
     missing = sim("show", str(tmp_path / "nope.json"), "-o", str(tmp_path / "x.png"))
