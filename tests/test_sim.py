@@ -94,6 +94,10 @@ def test_collisions_stop_the_body_at_walls_and_slide_it_along_them():
         sim.act(body, "jump")
     with pytest.raises(ValueError, match="not navigable"):
         sim.spawn(0.05, 0.05)
+    # Two bodies share the simulator and move independently.
+    other = sim.spawn(2.0, 1.0, math.pi / 2, agent_id="robot-2")
+    sim.act(other, "move_forward")
+    assert (other.x, other.y) == pytest.approx((2.0, 1.25)) and body.steps == 26 and other.steps == 1
 
 
 def test_the_same_seed_gives_the_same_house_and_every_room_is_reachable():
