@@ -166,13 +166,13 @@ def _bench(scene: Scene, sim, args: argparse.Namespace) -> int:
 
     from tcsm.agent.episodes import make_episodes
     from tcsm.agent.noise import SegmentationNoise
-    from tcsm.agent.sim import Body
+    from tcsm.agent.sim import BodyState
 
     noise = SegmentationNoise(args.noise, seed=0)
     render_ms, noise_ms = [], []
     for episode in make_episodes(scene, sim.grid, max(1, args.frames // 12), seed=0):
         for turn in range(12):
-            body = Body(*episode.start_xy, turn * math.pi / 6)
+            body = BodyState(*episode.start_xy, turn * math.pi / 6)
             start = time.perf_counter()
             view = sim.render(body)
             middle = time.perf_counter()

@@ -102,7 +102,7 @@ class NavGrid:
 
 
 @dataclass
-class Body:
+class BodyState:
     """One agent's body: where it stands and which way it looks."""
 
     x: float
@@ -141,7 +141,7 @@ class Simulator:
     def render(self, body_or_pose) -> View:
         """The camera's view from a body (at CAMERA_HEIGHT_M) or from a T_W_S."""
         T_W_S = (camera_pose(body_or_pose.x, body_or_pose.y, body_or_pose.yaw_rad)
-                 if isinstance(body_or_pose, Body) else np.asarray(body_or_pose, float))
+                 if isinstance(body_or_pose, BodyState) else np.asarray(body_or_pose, float))
         depth, triangle = self.caster.render(CAMERA, T_W_S, max_range_m=MAX_DEPTH_M)
         too_near = depth < MIN_DEPTH_M
         depth[too_near] = 0.0
@@ -150,12 +150,12 @@ class Simulator:
                     self._triangle_rgb[triangle], T_W_S)
 
     # ------------------------------------------------------------------ bodies
-    def spawn(self, x: float, y: float, yaw_rad: float = 0.0, agent_id: str = "robot-1") -> Body:
+    def spawn(self, x: float, y: float, yaw_rad: float = 0.0, agent_id: str = "robot-1") -> BodyState:
         if not self.grid.is_navigable((x, y)):
             raise ValueError(f"({x:.2f}, {y:.2f}) is not navigable for a body of radius {BODY_RADIUS_M} m")
-        return Body(x, y, yaw_rad, agent_id)
+        return BodyState(x, y, yaw_rad, agent_id)
 
-    def act(self, body: Body, action: str) -> bool:
+    def act(self, body: BodyState, action: str) -> bool:
         """Apply one action; True when the body moved as asked (False: a collision)."""
         if action not in ACTIONS:
             raise ValueError(f"unknown action {action!r}; actions: {', '.join(ACTIONS)}")

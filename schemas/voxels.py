@@ -88,6 +88,9 @@ def validate_rule(rule: str, gamma: float) -> tuple[str, float]:
     return rule, gamma
 
 
+RANGE_TOLERANCE = 1e-9
+
+
 @dataclass(frozen=True)
 class VoxelObservation:
     """A frame reduced to per-(voxel, class) groups, in the order of each group's first pixel.
@@ -145,7 +148,9 @@ class VoxelObservation:
         if first.size and not (np.all(first >= 0.0) and np.all(first <= 1.0)):
             raise ObservationError("first_confidence must be in [0, 1] in every labelled row")
         rest = self.rest_weighted[labelled]
-        if rest.size and not (np.all(rest >= 0.0) and np.all(rest <= 1.0)):
+        # The weighted sum of a long run of confidences of 1 approaches 1 from below, but its float
+        # accumulation can land an ulp or two above it: that is still a valid observation.
+        if rest.size and not (np.all(rest >= 0.0) and np.all(rest <= 1.0 + RANGE_TOLERANCE)):
             raise ObservationError("rest_weighted must be in [0, 1] in every labelled row")
 
     def __len__(self) -> int:

@@ -39,7 +39,7 @@ from tcsm.agent.scene import (
     SceneObject,
     Wall,
 )
-from tcsm.agent.sim import BODY_RADIUS_M, CAMERA, Body, Simulator
+from tcsm.agent.sim import BODY_RADIUS_M, CAMERA, BodyState, Simulator
 from tcsm.schemas.frame import UNLABELED
 
 PROCTHOR = Path(__file__).parent / "data" / "procthor"  # a copy of the sample house and the asset database
@@ -54,7 +54,7 @@ def one_room(objects=(), width=6.0, depth=4.0) -> Scene:
 def test_depth_is_the_distance_to_the_wall_and_the_box_and_ids_hit_them():
     box = SceneObject(10, "cabinet", [Box(np.array([3.0, 2.0, 0.5]), np.array([0.5, 0.5, 1.0]))], "room-0")
     sim = Simulator(one_room([box]))
-    view = sim.render(Body(1.0, 2.0, 0.0))
+    view = sim.render(BodyState(1.0, 2.0, 0.0))
     centre = (CAMERA.height // 2, CAMERA.width // 2)
     assert view.depth_m[centre] == pytest.approx(3.0 - 0.25 - 1.0, abs=1e-4)  # the box's near face
     assert view.instance[centre] == 10 and view.class_id[centre] == CLASS_ID["cabinet"]
@@ -226,7 +226,7 @@ def noise_statistics(preset: str) -> dict:
     labelled = correct = objects = detected = 0
     right_conf, wrong_conf = [], []
     for episode in starts:
-        body = Body(*episode.start_xy, 0.0)
+        body = BodyState(*episode.start_xy, 0.0)
         for turn in range(4):
             body.yaw_rad = turn * math.pi / 2
             view = sim.render(body)

@@ -1,0 +1,314 @@
+"""The ObjectNav agent (the paper's section 3.4), stateless across tasks: all it knows of the
+environment comes from the map server; per task it keeps only its trajectory trace and its plan.
+
+Per task: a 360 deg sweep (12 turns of 30 deg, posting every frame), then plan and act until it
+stops: fetch the layers around it and the goal's semantic points; the reasoner says `Explore` or
+`Approach` (and a landmark); the value map (Eq. 3-5, `tcsm.agent.planning`) picks a cell, or, when
+the goal is known but no navigable cell near it can be reached, BLOS (Eq. 7-9) picks a cell of
+the viewshed's proxy region; A* plans to it; the agent walks a few steps posting each observation,
+then plans again. It stops when it sees the goal close (goal pixels within `stop_distance_m`).
+It detects being stuck (no progress over several moves) and recovers by turning away and
+blacklisting the cell it was heading for.
+
+Memory modes: `persistent` (one map shared by every task and agent), `stateless` (the caller
+gives each task a fresh map), `read-only` (query a map, never post).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from tcsm.agent.body import Body, Observation, Perception
+from tcsm.agent.planning import (
+    Grid,
+    astar,
+    best_cell,
+    blos_value,
+    cells_of,
+    distance_to_cells,
+    fuse_blos,
+    planning_mask,
+    value_map,
+)
+from tcsm.agent.reasoner import COMPANIONS, Decision, RuleReasoner
+from tcsm.client import MapClient, TcsmError
+from tcsm.schemas.frame import UNLABELED, Frame
+
+MEMORY_MODES = ("persistent", "stateless", "read-only")
+SWEEP_TURNS = 12
+
+
+@dataclass
+class TaskResult:
+    goal: str
+    map_id: str
+    steps: int
+    path_length_m: float
+    stopped: bool
+    goal_known_at_start: bool
+    used_blos: bool
+    decisions: list[str] = field(default_factory=list)
+    posted: int = 0
+
+
+@dataclass
+class AgentSettings:
+    memory: str = "persistent"
+    max_steps: int = 500
+    layer_radius_m: float = 10.0
+    steps_per_plan: int = 8
+    min_confidence: float = 0.5
+    stop_distance_m: float = 0.9
+    stop_pixels: int = 300
+    blos_range_m: float = 3.0
+    stuck_moves: int = 6
+    blind_radius_m: float = 1.4
+    plan_margin_m: float = 0.2
+
+
+class NavAgent:
+    """One agent: a body, a perception, a client to the map server."""
+
+    def __init__(self, client: MapClient, body: Body, perception: Perception, *, agent_id: str = "robot-1",
+                 reasoner=None, settings: AgentSettings | None = None,
+                 on_step: Callable[[str, Observation, str], None] | None = None) -> None:
+        self.client = client
+        self.body = body
+        self.perception = perception
+        self.agent_id = agent_id
+        self.reasoner = reasoner or RuleReasoner()
+        self.settings = settings or AgentSettings()
+        if self.settings.memory not in MEMORY_MODES:
+            raise ValueError(f"memory must be one of {', '.join(MEMORY_MODES)}, got {self.settings.memory!r}")
+        self.on_step = on_step
+        self.agent_seq = int(time.time() * 1000) * 100  # unique across runs: a retry is the only repeat
+        self._label_ids: dict[str, np.ndarray] = {}
+
+    # ------------------------------------------------------------------ one task
+    def run_task(self, goal: str, map_id: str) -> TaskResult:
+        s = self.settings
+        if goal not in self.perception.classes:
+            raise ValueError(f"the goal {goal!r} is not a class the perception knows")
+        self._map_id = map_id
+        self._goal = goal
+        self._trace: list[np.ndarray] = []
+        self._blacklist: list[np.ndarray] = []
+        start_steps = self._start_steps = self.body.steps
+        known = self._goal_points(goal)[1] >= s.min_confidence
+        result = TaskResult(goal, map_id, 0, 0.0, False, bool(known), False)
+        start_length = self.body.path_length_m
+        observation = self._observe(result)
+        for _ in range(SWEEP_TURNS):
+            if self._sees_goal_close(observation):
+                break
+            observation = self._step("turn_left", result)
+        while self.body.steps - start_steps < s.max_steps - 1:
+            if self._sees_goal_close(observation):
+                self.body.act("stop")
+                result.stopped = True
+                break
+            observation = self._plan_and_walk(observation, result, start_steps)
+        result.steps = self.body.steps - start_steps
+        result.path_length_m = self.body.path_length_m - start_length
+        return result
+
+    # ------------------------------------------------------------------ sensing and posting
+    def _observe(self, result: TaskResult) -> Observation:
+        observation = self.body.observe()
+        self._trace.append(observation.xy.copy())
+        if self.settings.memory != "read-only":
+            labels, confidences = self.perception.segment(observation)
+            self._post(observation, labels, confidences)
+            result.posted += 1
+        self._last = observation
+        return observation
+
+    def _step(self, action: str, result: TaskResult) -> Observation:
+        self.body.act(action)
+        observation = self._observe(result)
+        if self.on_step:
+            self.on_step(action, observation, result.decisions[-1] if result.decisions else "sweep")
+        return observation
+
+    def _post(self, observation: Observation, labels: np.ndarray, confidences: np.ndarray) -> None:
+        table = self._label_table()
+        ids = np.where(labels == UNLABELED, UNLABELED, table[np.minimum(labels, len(table) - 1)]).astype(np.uint16)
+        depth_mm = np.clip(np.round(observation.depth_m * 1000.0), 0, 65535).astype(np.uint16)
+        frame = Frame(depth=depth_mm, labels=ids, confidences=np.round(confidences * 255).astype(np.uint8),
+                      intrinsics=observation.intrinsics, T_W_S=observation.T_W_S, agent_id=self.agent_id,
+                      agent_seq=self.agent_seq, stamp_s=time.time())
+        self.agent_seq += 1
+        self.client.post_frame(self._map_id, frame)
+
+    def _label_table(self) -> np.ndarray:
+        """The map's class ids of the perception's classes (registered once per map)."""
+        table = self._label_ids.get(self._map_id)
+        if table is None:
+            ids = self.client.register_labels(self._map_id, list(self.perception.classes))
+            table = np.array([ids[c] for c in self.perception.classes], np.uint16)
+            self._label_ids[self._map_id] = table
+        return table
+
+    def _sees_goal_close(self, observation: Observation) -> bool:
+        labels, confidences = self.perception.segment(observation)
+        goal = self.perception.classes.index(self._goal)
+        mask = (labels == goal) & (confidences >= self.settings.min_confidence) & (observation.depth_m > 0)
+        if mask.sum() < self.settings.stop_pixels:
+            return False
+        # Horizontal range, not z-depth: seen at an angle, a thing is farther than its depth.
+        k = observation.intrinsics
+        _, u = np.nonzero(mask)
+        ranges = observation.depth_m[mask] * np.sqrt(1.0 + ((u - k.cx) / k.fx) ** 2)
+        return float(np.percentile(ranges, 10)) <= self.settings.stop_distance_m
+
+    def _goal_points(self, goal: str) -> tuple[np.ndarray, float]:
+        """The goal's semantic points in the map and their best confidence (0 when none)."""
+        try:
+            cloud = self.client.semantic(self._map_id, goal, min_confidence=self.settings.min_confidence)
+        except TcsmError as error:
+            if error.status == 404:  # the label is not registered yet: nothing known
+                return np.zeros((0, 3)), 0.0
+            raise
+        points = cloud["points_W"]
+        return points, float(cloud["confidence"].max()) if len(points) else 0.0
+
+    # ------------------------------------------------------------------ planning
+    def _plan_and_walk(self, observation: Observation, result: TaskResult, start_steps: int) -> Observation:
+        s = self.settings
+        xy = observation.xy
+        box = (xy[0] - s.layer_radius_m, xy[1] - s.layer_radius_m, xy[0] + s.layer_radius_m, xy[1] + s.layer_radius_m)
+        layers = self.client.layers(self._map_id, box)
+        grid = Grid.from_answer(layers)
+        obstacle = layers["obstacle"] | layers["wall"]
+        here = grid.cell(xy)
+        trace = cells_of(np.array(self._trace), grid)
+        # The camera cannot see the floor within about 1.4 m of itself: around where the body has
+        # been, what holds no obstacle is taken as floor (collisions and the stuck check catch the rest).
+        assumed = (distance_to_cells(trace, grid.resolution_m) <= s.blind_radius_m) & ~obstacle
+        navigable = layers["navigable"] | assumed
+        unexplored = ~layers["explored"] & ~assumed
+        frontier_cells = navigable & ndimage.binary_dilation(unexplored)
+        # A* keeps the body's radius and a little from obstacles; the value map's mask is th_obs.
+        free = planning_mask(navigable, obstacle, grid.resolution_m, s.plan_margin_m) | _disc(grid, xy, 0.15)
+        components, _ = ndimage.label(free, structure=np.ones((3, 3)))
+        reachable = components == components[here] if grid.contains(here) and components[here] else free
+        for bad in self._blacklist:
+            reachable &= ~_disc(grid, bad, 0.6)
+        points, confidence = self._goal_points(self._goal)
+        classes = self._classes_in_map()
+        decision: Decision = self.reasoner.decide(self._goal, classes)
+        target = None
+        if decision.action == "Approach" and len(points):
+            nearest = points[np.argmin(np.linalg.norm(points[:, :2] - xy, axis=1))]
+            if np.linalg.norm(nearest[:2] - xy) <= s.stop_distance_m + 0.3:
+                # Next to it: face it, and the stop check decides.
+                heading = math.atan2(nearest[1] - xy[1], nearest[0] - xy[0])
+                turn = (heading - observation.yaw_rad + math.pi) % (2 * math.pi) - math.pi
+                if abs(turn) > math.radians(20):
+                    result.decisions.append("face")
+                    return self._step("turn_left" if turn > 0 else "turn_right", result)
+            semantic = cells_of(points, grid)
+            near_goal = (distance_to_cells(semantic, grid.resolution_m) <= s.stop_distance_m - 0.1) & reachable
+            if near_goal.any():
+                values = value_map(grid, obstacle, semantic=semantic, trajectory=None)
+                target = best_cell(values, near_goal)
+                result.decisions.append("approach")
+            else:  # known but out of reach: beyond line of sight
+                shed = self.client.viewshed(self._map_id, points[:: max(1, len(points) // 400)], s.blos_range_m,
+                                            box=box)
+                proxy = shed["visible"] & reachable
+                if proxy.any():
+                    v_blos = blos_value(grid, proxy, points[:, :2].mean(axis=0), confidence)
+                    values = fuse_blos(v_blos, grid, obstacle, trajectory=trace)
+                    target = best_cell(values, proxy)
+                    result.used_blos = True
+                    result.decisions.append("blos")
+        if target is None:
+            intuition = None
+            if decision.landmark and decision.landmark in classes and decision.landmark != self._goal:
+                landmark_points, _ = self._points_of(decision.landmark)
+                if len(landmark_points):
+                    direction = landmark_points[:, :2].mean(axis=0) - xy
+                    if np.linalg.norm(direction) > 1e-6:
+                        intuition = (xy, direction / np.linalg.norm(direction))
+            frontier = frontier_cells & reachable
+            values = value_map(grid, obstacle, frontier=frontier, trajectory=trace, intuition=intuition)
+            candidates = reachable & (distance_to_cells(trace, grid.resolution_m) > 0.5)
+            target = best_cell(values, candidates if candidates.any() else reachable)
+            result.decisions.append("explore")
+        if target is None:
+            return self._recover(result)
+        path = astar(reachable | _disc(grid, xy, 0.15), here, target)
+        if path is None or len(path) < 2:
+            self._blacklist.append(grid.center(target))
+            return self._recover(result)
+        return self._walk(grid, path, result, start_steps, grid.center(target))
+
+    def _classes_in_map(self) -> dict[str, float]:
+        """The best confidence the map holds for the goal and its usual companions (the classes
+        the reasoner weighs), from their semantic clouds."""
+        best: dict[str, float] = {}
+        per_class = self.client.stats(self._map_id).per_class
+        for label in (self._goal, *COMPANIONS.get(self._goal, ())):
+            if per_class.get(label):
+                _, confidence = self._points_of(label)
+                if confidence > 0:
+                    best[label] = confidence
+        return best
+
+    def _points_of(self, label: str) -> tuple[np.ndarray, float]:
+        cloud = self.client.semantic(self._map_id, label, min_confidence=self.settings.min_confidence)
+        return cloud["points_W"], float(cloud["confidence"].max()) if cloud["count"] else 0.0
+
+    def _walk(self, grid: Grid, path, result: TaskResult, start_steps: int, target_xy) -> Observation:
+        s = self.settings
+        observation = self._last
+        moves_without_progress = 0
+        steps_before = self.body.steps
+        for _ in range(s.steps_per_plan):
+            if self.body.steps - start_steps >= s.max_steps - 1 or self._sees_goal_close(observation):
+                return observation
+            xy = observation.xy
+            # The first path cell 0.5 m or more ahead of the body.
+            ahead = next((grid.center(c) for c in path if np.linalg.norm(grid.center(c) - xy) >= 0.5),
+                         grid.center(path[-1]))
+            if np.linalg.norm(ahead - xy) < 0.2:
+                break  # arrived
+            heading = math.atan2(ahead[1] - xy[1], ahead[0] - xy[0])
+            turn = (heading - observation.yaw_rad + math.pi) % (2 * math.pi) - math.pi
+            if abs(turn) > math.radians(20):
+                observation = self._step("turn_left" if turn > 0 else "turn_right", result)
+                continue
+            before = observation.xy.copy()
+            observation = self._step("move_forward", result)
+            if np.linalg.norm(observation.xy - before) < 0.05:
+                moves_without_progress += 1
+                if moves_without_progress >= 2:
+                    self._blacklist.append(np.asarray(target_xy))
+                    return self._recover(result)
+        if self.body.steps == steps_before:  # there already: never plan the same cell twice
+            self._blacklist.append(np.asarray(target_xy))
+            if not self._sees_goal_close(observation):
+                return self._step("turn_left", result)
+        return observation
+
+    def _recover(self, result: TaskResult) -> Observation:
+        """Stuck or nowhere to go: turn around and take a step."""
+        result.decisions.append("recover")
+        observation = self._last
+        for action in ("turn_left",) * 3 + ("move_forward",) * 2:
+            if self.body.steps - self._start_steps >= self.settings.max_steps - 1:
+                break
+            observation = self._step(action, result)
+        return observation
+
+
+def _disc(grid: Grid, xy, radius_m: float) -> np.ndarray:
+    gx, gy = grid.centres()
+    return (gx - xy[0]) ** 2 + (gy - xy[1]) ** 2 <= radius_m ** 2

@@ -1,0 +1,201 @@
+"""`tcsm agent` and `tcsm demo`: ObjectNav tasks in the simulator against a running map server."""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from tcsm.agent.body import SimulatedBody, SimulatedPerception
+from tcsm.agent.episodes import Episode, spl, succeeded, success_region, summary, task_sequences
+from tcsm.agent.navigator import MEMORY_MODES, AgentSettings, NavAgent
+from tcsm.agent.scene import GOAL_CATEGORIES, Scene
+from tcsm.agent.sim import Simulator
+from tcsm.client import MapClient
+
+
+@dataclass
+class EpisodeRecord:
+    agent_id: str
+    episode: Episode
+    success: bool
+    steps: int
+    path_length_m: float
+    spl: float
+    goal_known_at_start: bool
+    used_blos: bool
+    map_id: str
+
+
+def run_episode(client: MapClient, simulator: Simulator, episode: Episode, map_id: str, *, agent_id: str,
+                settings: AgentSettings, perception: str = "perfect", seed: int = 0, reasoner=None,
+                on_step=None) -> EpisodeRecord:
+    """One ObjectNav episode: a fresh body at the episode's start, the agent's task, the verdict."""
+    state = simulator.spawn(*episode.start_xy, episode.start_yaw_rad, agent_id=agent_id)
+    body = SimulatedBody(simulator, state)
+    agent = NavAgent(client, body, SimulatedPerception(perception, seed=seed), agent_id=agent_id,
+                     reasoner=reasoner, settings=settings, on_step=on_step)
+    result = agent.run_task(episode.goal, map_id)
+    region = success_region(simulator.scene, simulator.grid, episode.goal)
+    success = succeeded(simulator.grid, region, (state.x, state.y), state.stopped, state.steps)
+    return EpisodeRecord(agent_id, episode, success, result.steps, result.path_length_m,
+                         spl(success, episode.geodesic_m, result.path_length_m), result.goal_known_at_start,
+                         result.used_blos, map_id)
+
+
+def ensure_map(client: MapClient, map_id: str) -> None:
+    if map_id not in {m.id for m in client.list_maps()}:
+        client.create_map(map_id, voxel_size_m=0.05)
+
+
+def print_record(record: EpisodeRecord, index: int) -> None:
+    e = record.episode
+    memory = "yes" if record.goal_known_at_start else "no"
+    print(f"task {index + 1} [{record.agent_id}] find {e.goal}: {'success' if record.success else 'failure'}, "
+          f"{record.steps} steps, {record.path_length_m:.1f} m walked (shortest {e.geodesic_m:.1f} m), "
+          f"SPL {record.spl:.2f}, goal already in memory: {memory}{', BLOS' if record.used_blos else ''}",
+          flush=True)
+
+
+def _client(args) -> MapClient:
+    if args.zenoh:
+        return MapClient.zenoh(connect=[args.zenoh])
+    return MapClient.http(args.server)
+
+
+def run_agent(args: argparse.Namespace) -> int:
+    from tcsm.agent.cli import load_scene
+
+    try:
+        scene = load_scene(args.scene, args.assets)
+    except ValueError as error:
+        print(f"tcsm agent: {error}", file=sys.stderr)
+        return 2
+    simulator = Simulator(scene)
+    goals = [args.goal] if args.goal else list(GOAL_CATEGORIES)
+    if args.goal and args.goal not in GOAL_CATEGORIES:
+        print(f"tcsm agent: --goal must be one of {', '.join(GOAL_CATEGORIES)}", file=sys.stderr)
+        return 2
+    episodes = [e for e in task_sequences(scene, simulator.grid, 1, max(args.tasks * 3, 6), seed=args.seed)[0]
+                if e.goal in goals][: args.tasks]
+    if not episodes:
+        print(f"tcsm agent: scene {scene.name} has no reachable {args.goal}", file=sys.stderr)
+        return 2
+    settings = AgentSettings(memory=args.memory, max_steps=args.max_steps)
+    records = []
+    with _client(args) as client:
+        for index, episode in enumerate(episodes):
+            map_id = args.map if args.memory != "stateless" else f"{args.map}-task-{index + 1}"
+            if args.memory != "read-only":
+                ensure_map(client, map_id)
+
+            def progress(action, observation, mode, index=index):
+                print(f"  task {index + 1} step: {action:12s} at ({observation.xy[0]:.2f}, {observation.xy[1]:.2f}) "
+                      f"[{mode}]", flush=True)
+            record = run_episode(client, simulator, episode, map_id, agent_id=args.agent_id, settings=settings,
+                                 perception=args.perception, seed=args.seed + index,
+                                 on_step=progress if args.verbose else None)
+            print_record(record, index)
+            records.append(record)
+    totals = summary((r.success, r.episode.geodesic_m, r.path_length_m) for r in records)
+    print(f"{len(records)} tasks: SR {totals['sr']:.2f}, SPL {totals['spl']:.2f}, SuccSPL {totals['succ_spl']:.2f}")
+    return 0
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def run_demo(args: argparse.Namespace) -> int:
+    """Start a server on a fresh demo database, build a house, run two agents at once."""
+    from tcsm.agent.generator import generate_house
+
+    directory = Path(args.dir)
+    if directory.exists() and any(directory.iterdir()):
+        shutil.rmtree(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    db = directory / "tcsm-demo.db"
+    port = args.port or _free_port()
+    url = f"http://127.0.0.1:{port}"
+    server = subprocess.Popen([sys.executable, "-m", "tcsm.schemas.cli", "serve", "--port", str(port), "--db",
+                               str(db), "--no-zenoh", "--log-level", "warning"])
+    started = time.monotonic()
+    try:
+        with MapClient.http(url, retries=20, timeout_s=60) as client:
+            client.list_maps()  # waits (with retries) until the server answers
+            scene: Scene = generate_house(args.seed)
+            simulator = Simulator(scene)
+            print(f"tcsm demo: {scene.name}, {len(scene.rooms)} rooms ({', '.join(r.type for r in scene.rooms)}), "
+                  f"{len(scene.objects)} objects; server at {url}, database {db}", flush=True)
+            client.create_map("home", voxel_size_m=0.05)
+            sequences = task_sequences(scene, simulator.grid, 2, args.tasks, seed=args.seed)
+            settings = AgentSettings(memory="persistent", max_steps=args.max_steps)
+            records: list[EpisodeRecord] = []
+            lock = threading.Lock()
+
+            def agent(name: str, episodes: list[Episode]) -> None:
+                with MapClient.http(url, timeout_s=60) as own:
+                    for index, episode in enumerate(episodes):
+                        record = run_episode(own, simulator, episode, "home", agent_id=name, settings=settings,
+                                             perception=args.perception, seed=index)
+                        with lock:
+                            print_record(record, index)
+                            records.append(record)
+            threads = [threading.Thread(target=agent, args=(f"robot-{k + 1}", sequences[k])) for k in range(2)]
+            for thread in threads:
+                thread.start()
+            for thread in threads:
+                thread.join()
+            totals = summary((r.success, r.episode.geodesic_m, r.path_length_m) for r in records)
+            known = sum(r.goal_known_at_start for r in records)
+            print(f"\n{len(records)} tasks by 2 agents sharing one map in {time.monotonic() - started:.0f} s: "
+                  f"SR {totals['sr']:.2f}, SPL {totals['spl']:.2f}, SuccSPL {totals['succ_spl']:.2f}; "
+                  f"{known} tasks found their goal already in memory")
+            stats = client.stats("home")
+            print(f"the map: {stats.voxels} voxels, {stats.observations} observations, seq {stats.seq}")
+            print(f"look at it: {url}/v1/maps/home (REST; OpenAPI at {url}/docs); the database stays in {db}")
+    finally:
+        server.terminate()
+        server.wait(timeout=60)
+    return 0
+
+
+def register_agent(subparsers) -> None:
+    parser = subparsers.add_parser("agent", help="run ObjectNav tasks in the simulator against a running server",
+                                   description=run_agent.__doc__)
+    parser.add_argument("--map", default="home", help="the map to use (default home)")
+    parser.add_argument("--goal", default=None, help=f"the goal category ({', '.join(GOAL_CATEGORIES)}; default: "
+                                                     "the scene's, in turn)")
+    parser.add_argument("--scene", default="seed:0", help="a scene file, a ProcTHOR house or seed:N (default seed:0)")
+    parser.add_argument("--assets", default=None, help="ProcTHOR's asset-database.json (for a ProcTHOR house)")
+    parser.add_argument("--tasks", type=int, default=1, help="tasks to run (default 1)")
+    parser.add_argument("--memory", choices=MEMORY_MODES, default="persistent", help="memory mode (default persistent)")
+    parser.add_argument("--perception", default="glee-like", help="noise preset (default glee-like)")
+    parser.add_argument("--server", default="http://127.0.0.1:8000", help="the server's REST URL")
+    parser.add_argument("--zenoh", default=None, metavar="ENDPOINT", help="use zenoh instead, e.g. tcp/127.0.0.1:7447")
+    parser.add_argument("--agent-id", default="robot-1", help="this agent's id (default robot-1)")
+    parser.add_argument("--max-steps", type=int, default=500, help="step budget per task (default 500)")
+    parser.add_argument("--seed", type=int, default=0, help="task and noise seed (default 0)")
+    parser.add_argument("--verbose", action="store_true", help="a progress line per step")
+    parser.set_defaults(func=run_agent)
+
+
+def register_demo(subparsers) -> None:
+    parser = subparsers.add_parser("demo", help="the tour: a server, a house, two agents sharing one memory",
+                                   description=run_demo.__doc__)
+    parser.add_argument("--dir", default="tcsm-demo", help="where the demo database goes (default ./tcsm-demo)")
+    parser.add_argument("--seed", type=int, default=3, help="the house (default 3)")
+    parser.add_argument("--tasks", type=int, default=3, help="tasks per agent (default 3)")
+    parser.add_argument("--perception", default="good", help="noise preset (default good)")
+    parser.add_argument("--max-steps", type=int, default=300, help="step budget per task (default 300)")
+    parser.add_argument("--port", type=int, default=None, help="the server's port (default: a free one)")
+    parser.set_defaults(func=run_demo)
+
