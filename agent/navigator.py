@@ -70,6 +70,7 @@ class AgentSettings:
     stuck_moves: int = 6
     blind_radius_m: float = 1.4
     plan_margin_m: float = 0.2
+    min_object_voxels: int = 30
 
 
 class NavAgent:
@@ -99,6 +100,8 @@ class NavAgent:
         self._goal = goal
         self._trace: list[np.ndarray] = []
         self._blacklist: list[np.ndarray] = []
+        self._rejected: list[np.ndarray] = []  # goal objects that were not there when the agent looked
+        self._explore_target: np.ndarray | None = None
         start_steps = self._start_steps = self.body.steps
         known = self._goal_points(goal)[1] >= s.min_confidence
         result = TaskResult(goal, map_id, 0, 0.0, False, bool(known), False)
@@ -192,7 +195,8 @@ class NavAgent:
         # been, what holds no obstacle is taken as floor (collisions and the stuck check catch the rest).
         assumed = (distance_to_cells(trace, grid.resolution_m) <= s.blind_radius_m) & ~obstacle
         navigable = layers["navigable"] | assumed
-        unexplored = ~layers["explored"] & ~assumed
+        # Sparse far floor leaves pinholes that are not worth a trip: only open unexplored space counts.
+        unexplored = ndimage.binary_opening(~layers["explored"] & ~assumed, iterations=3)
         frontier_cells = navigable & ndimage.binary_dilation(unexplored)
         # A* keeps the body's radius and a little from obstacles; the value map's mask is th_obs.
         free = planning_mask(navigable, obstacle, grid.resolution_m, s.plan_margin_m) | _disc(grid, xy, 0.15)
@@ -205,14 +209,21 @@ class NavAgent:
         decision: Decision = self.reasoner.decide(self._goal, classes)
         target = None
         if decision.action == "Approach" and len(points):
+            points = self._object_points(points, xy)
+        if decision.action == "Approach" and len(points):
             nearest = points[np.argmin(np.linalg.norm(points[:, :2] - xy, axis=1))]
             if np.linalg.norm(nearest[:2] - xy) <= s.stop_distance_m + 0.3:
-                # Next to it: face it, and the stop check decides.
+                # Next to it: face it, and the stop check decides; facing it and not seeing it
+                # close means the map's goal there was a false detection: look elsewhere.
                 heading = math.atan2(nearest[1] - xy[1], nearest[0] - xy[0])
                 turn = (heading - observation.yaw_rad + math.pi) % (2 * math.pi) - math.pi
                 if abs(turn) > math.radians(20):
                     result.decisions.append("face")
                     return self._step("turn_left" if turn > 0 else "turn_right", result)
+                if np.linalg.norm(nearest[:2] - xy) <= s.stop_distance_m - 0.1:
+                    self._rejected.append(points[:, :2].mean(axis=0))
+                    result.decisions.append("reject")
+                    return self._step("turn_left", result)
             semantic = cells_of(points, grid)
             near_goal = (distance_to_cells(semantic, grid.resolution_m) <= s.stop_distance_m - 0.1) & reachable
             if near_goal.any():
@@ -237,10 +248,16 @@ class NavAgent:
                     direction = landmark_points[:, :2].mean(axis=0) - xy
                     if np.linalg.norm(direction) > 1e-6:
                         intuition = (xy, direction / np.linalg.norm(direction))
-            frontier = frontier_cells & reachable
-            values = value_map(grid, obstacle, frontier=frontier, trajectory=trace, intuition=intuition)
-            candidates = reachable & (distance_to_cells(trace, grid.resolution_m) > 0.5)
-            target = best_cell(values, candidates if candidates.any() else reachable)
+            kept = self._explore_target
+            if kept is not None and np.linalg.norm(kept - xy) > 0.5 and grid.contains(grid.cell(kept)) \
+                    and reachable[grid.cell(kept)] and frontier_cells[grid.cell(kept)]:
+                target = grid.cell(kept)  # keep walking to the frontier chosen before: no dithering
+            else:
+                frontier = frontier_cells & reachable
+                values = value_map(grid, obstacle, frontier=frontier, trajectory=trace, intuition=intuition)
+                candidates = reachable & (distance_to_cells(trace, grid.resolution_m) > 0.5)
+                target = best_cell(values, candidates if candidates.any() else reachable)
+                self._explore_target = None if target is None else grid.center(target)
             result.decisions.append("explore")
         if target is None:
             return self._recover(result)
@@ -249,6 +266,19 @@ class NavAgent:
             self._blacklist.append(grid.center(target))
             return self._recover(result)
         return self._walk(grid, path, result, start_steps, grid.center(target))
+
+    def _object_points(self, points: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        """The goal points of the nearest goal object the map is sure of (enough voxels, not
+        rejected before): single-frame false detections make no such object."""
+        objects = [o for o in self.client.objects(self._map_id, self._goal,
+                                                  min_confidence=self.settings.min_confidence).objects
+                   if o.voxels >= self.settings.min_object_voxels
+                   and all(np.linalg.norm(np.asarray(o.centroid_W[:2]) - r) > 1.0 for r in self._rejected)]
+        if not objects:
+            return points[:0]
+        obj = min(objects, key=lambda o: np.linalg.norm(np.asarray(o.centroid_W[:2]) - xy))
+        low, high = np.asarray(obj.bbox_min_W) - 0.05, np.asarray(obj.bbox_max_W) + 0.05
+        return points[np.all((points >= low) & (points <= high), axis=1)]
 
     def _classes_in_map(self) -> dict[str, float]:
         """The best confidence the map holds for the goal and its usual companions (the classes

@@ -1,0 +1,213 @@
+"""The agent: value maps, BLOS, A*, the reasoners, and ObjectNav end to end against a real server."""
+
+from __future__ import annotations
+
+import heapq
+import json
+import math
+import threading
+from http.server import BaseHTTPRequestHandler, HTTPServer
+
+import numpy as np
+import pytest
+from server_process import ServerProcess
+
+from tcsm.agent.episodes import make_episodes
+from tcsm.agent.generator import generate_house
+from tcsm.agent.navigator import AgentSettings
+from tcsm.agent.planning import (
+    Grid,
+    astar,
+    best_cell,
+    blos_value,
+    distance_to_cells,
+    fuse_blos,
+    planning_mask,
+    value_map,
+)
+from tcsm.agent.reasoner import LlmReasoner, RuleReasoner
+from tcsm.agent.run import run_episode
+from tcsm.agent.sim import Simulator
+from tcsm.client import MapClient
+from tcsm.server.layers import Grid as ServerGrid
+from tcsm.server.los import viewshed
+
+GRID = Grid(np.zeros(2), 0.1, (30, 20))
+
+
+def cells(*ij) -> np.ndarray:
+    mask = np.zeros(GRID.shape, bool)
+    for i, j in ij:
+        mask[i, j] = True
+    return mask
+
+
+def test_the_value_maps_maximum_lies_where_eq_3_to_5_put_it():
+    no_obstacle = np.zeros(GRID.shape, bool)
+    # V_sem alone: the semantic target's cell.
+    assert best_cell(value_map(GRID, no_obstacle, semantic=cells((22, 7))), ~no_obstacle) == (22, 7)
+    # V_frontier alone: the frontier cell; V_traj alone: the cell farthest from the trace.
+    assert best_cell(value_map(GRID, no_obstacle, frontier=cells((3, 15))), ~no_obstacle) == (3, 15)
+    assert best_cell(value_map(GRID, no_obstacle, trajectory=cells((0, 0))), ~no_obstacle) == (29, 19)
+    # V_intu alone: along the intuition direction from the agent.
+    values = value_map(GRID, no_obstacle, intuition=(np.array([1.5, 1.0]), np.array([0.0, 1.0])))
+    i, j = best_cell(values, ~no_obstacle)
+    assert abs(GRID.center((i, j))[0] - 1.5) < 0.11 and j > 10
+    # Sum of terms: semantic and frontier at opposite ends tie, the trace away from one breaks it.
+    values = value_map(GRID, no_obstacle, semantic=cells((25, 10)), frontier=cells((4, 10)), trajectory=cells((3, 10)))
+    assert best_cell(values, ~no_obstacle) == (25, 10)
+    # The obstacle mask: nothing within th_obs (0.25 m) of an obstacle keeps a value.
+    obstacle = cells((22, 7))
+    masked = value_map(GRID, obstacle, semantic=cells((22, 7)))
+    near = distance_to_cells(obstacle, GRID.resolution_m) <= 0.25
+    assert np.all(masked[near] == 0) and masked.max() > 0
+    assert np.linalg.norm(np.subtract(best_cell(masked, ~obstacle), (22, 7))) * 0.1 > 0.25
+
+
+def test_blos_picks_a_navigable_cell_that_sees_the_target():
+    # A wall at x = 1.5 m with a gap at y 0.6-0.9 m; the target behind it, the agent's side navigable.
+    server_grid = ServerGrid(0, 0, 30, 20, 0.1)
+    wall = np.zeros((30, 20), bool)
+    wall[15, :] = True
+    wall[15, 6:9] = False
+    target = np.array([[2.2, 0.4, 0.5]])
+    visible = viewshed(wall, server_grid, target, 2.5)
+    navigable = np.zeros((30, 20), bool)
+    navigable[:14, :] = True  # the near side only: the target itself is out of reach
+    proxy = visible & navigable
+    assert proxy.any() and not proxy[14:, :].any()
+    v_blos = blos_value(GRID, proxy, target[0, :2], 0.9)
+    assert np.all(v_blos[~proxy] == 0) and v_blos.max() == pytest.approx(0.9)
+    values = fuse_blos(v_blos, GRID, wall, trajectory=cells((0, 19)))
+    chosen = best_cell(values, proxy)
+    assert proxy[chosen] and visible[chosen] and navigable[chosen]
+    # Of the proxy region it prefers cells nearer the target.
+    assert np.linalg.norm(GRID.center(chosen) - target[0, :2]) <= np.median(
+        [np.linalg.norm(GRID.center(c) - target[0, :2]) for c in np.argwhere(proxy)])
+
+
+def dijkstra(free: np.ndarray, start) -> np.ndarray:
+    distance = np.full(free.shape, np.inf)
+    distance[start] = 0.0
+    heap = [(0.0, start)]
+    while heap:
+        d, (i, j) = heapq.heappop(heap)
+        if d > distance[i, j]:
+            continue
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                a, b = i + di, j + dj
+                if (di, dj) == (0, 0) or not (0 <= a < free.shape[0] and 0 <= b < free.shape[1]) or not free[a, b]:
+                    continue
+                if di and dj and not (free[i + di, j] and free[i, j + dj]):
+                    continue
+                step = math.sqrt(2) if di and dj else 1.0
+                if d + step < distance[a, b]:
+                    distance[a, b] = d + step
+                    heapq.heappush(heap, (d + step, (a, b)))
+    return distance
+
+
+def path_length(path) -> float:
+    return sum(math.hypot(a[0] - b[0], a[1] - b[1]) for a, b in zip(path, path[1:], strict=False))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_astar_finds_shortest_paths_and_keeps_the_obstacle_margin(seed):
+    rng = np.random.default_rng(seed)
+    obstacle = rng.random((24, 24)) < 0.08
+    free = planning_mask(np.ones((24, 24), bool), obstacle, 0.1, th_obs_m=0.1)
+    assert not free[obstacle].any() and not free[distance_to_cells(obstacle, 0.1) <= 0.1].any()
+    starts = np.argwhere(free)
+    start = tuple(starts[0])
+    distances = dijkstra(free, start)
+    for goal in map(tuple, starts[rng.choice(len(starts), 8)]):
+        path = astar(free, start, goal)
+        if not np.isfinite(distances[goal]):
+            assert path is None
+            continue
+        assert path[0] == start and path[-1] == goal and all(free[c] for c in path)
+        assert path_length(path) == pytest.approx(distances[goal], abs=1e-9)
+
+
+class ChatHandler(BaseHTTPRequestHandler):
+    """A local server that speaks the OpenAI chat-completions protocol."""
+
+    answer = '{"action": "Approach", "landmark": "table"}'
+    requests: list[dict] = []
+
+    def do_POST(self):  # noqa: N802 - http.server's name
+        body = json.loads(self.rfile.read(int(self.headers["content-length"])))
+        ChatHandler.requests.append(body)
+        if ChatHandler.answer == "hang":
+            threading.Event().wait(3)
+        payload = json.dumps({"choices": [{"message": {"role": "assistant", "content": ChatHandler.answer}}]})
+        self.send_response(200)
+        self.send_header("content-type", "application/json")
+        self.end_headers()
+        self.wfile.write(payload.encode())
+
+    def log_message(self, *args):
+        pass
+
+
+def test_the_llm_reasoner_speaks_openai_chat_and_falls_back_to_the_rule():
+    server = HTTPServer(("127.0.0.1", 0), ChatHandler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    try:
+        url = f"http://127.0.0.1:{server.server_port}/v1"
+        reasoner = LlmReasoner(url, "local-model", timeout_s=1.0)
+        decision = reasoner.decide("chair", {"table": 0.9})
+        assert (decision.action, decision.landmark, decision.source) == ("Approach", "table", "llm")
+        request = ChatHandler.requests[-1]
+        assert request["model"] == "local-model" and "find a chair" in request["messages"][-1]["content"]
+        assert "table (0.90)" in request["messages"][-1]["content"]
+        for broken in ("not json at all", '{"action": "Dance"}', "hang"):
+            ChatHandler.answer = broken
+            fallback = reasoner.decide("chair", {"chair": 0.8})
+            assert (fallback.action, fallback.source) == ("Approach", "rule"), broken
+        assert reasoner.failures == 3
+    finally:
+        ChatHandler.answer = '{"action": "Approach", "landmark": "table"}'
+        server.shutdown()
+    rule = RuleReasoner(min_confidence=0.5)
+    assert rule.decide("chair", {"chair": 0.4, "table": 0.7}).action == "Explore"
+    assert rule.decide("chair", {"chair": 0.4, "table": 0.7}).landmark == "table"
+    assert rule.decide("chair", {"chair": 0.6}).action == "Approach"
+
+
+@pytest.fixture(scope="module")
+def map_server(tmp_path_factory):
+    server = ServerProcess(tmp_path_factory.mktemp("agent") / "tcsm.db")
+    yield server
+    server.stop()
+
+
+@pytest.mark.xfail(strict=True, reason="issue 7 is open: the second agent, which starts out of reach of the chair it "
+                                     "knows of, takes the BLOS route and does not yet get close enough to stop there")
+def test_shared_memory_makes_the_second_search_for_a_chair_shorter(map_server):
+    scene = generate_house(3)
+    simulator = Simulator(scene)
+    (episode,) = make_episodes(scene, simulator.grid, 1, seed=5, min_geodesic_m=2.0, goals=("chair",))
+    settings = AgentSettings(max_steps=300)
+    with MapClient.http(map_server.url) as client:
+        for map_id in ("shared", "fresh-1", "fresh-2"):
+            client.create_map(map_id)
+        first = run_episode(client, simulator, episode, "shared", agent_id="robot-1", settings=settings,
+                            perception="perfect")
+        second = run_episode(client, simulator, episode, "shared", agent_id="robot-2", settings=settings,
+                             perception="perfect")
+        alone_1 = run_episode(client, simulator, episode, "fresh-1", agent_id="robot-3",
+                              settings=AgentSettings(max_steps=300, memory="stateless"), perception="perfect")
+        alone_2 = run_episode(client, simulator, episode, "fresh-2", agent_id="robot-4",
+                              settings=AgentSettings(max_steps=300, memory="stateless"), perception="perfect")
+        assert first.success and second.success, (first, second)
+        assert not first.goal_known_at_start and second.goal_known_at_start
+        assert second.steps < first.steps, (first.steps, second.steps)
+        # Without the shared map the second agent starts from nothing, and gains nothing.
+        assert not alone_2.goal_known_at_start
+        assert alone_2.steps > second.steps and alone_2.steps >= 0.8 * alone_1.steps
+        # The server holds what the agents saw, and who saw it.
+        agents = {a.agent_id for a in client.agents("shared").agents}
+        assert agents == {"robot-1", "robot-2"}
