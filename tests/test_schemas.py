@@ -205,3 +205,16 @@ def test_wire_errors_name_the_field():
         observation_from_wire(truncated)
     with pytest.raises(ObservationError, match="quaternion"):
         observation_from_wire({**tree, "T_W_S": {"translation": [0, 0, 0], "quaternion_xyzw": [0, 0, 0, 3]}})
+
+
+def test_a_weighted_sum_an_ulp_over_one_is_still_a_valid_voxel_observation():
+    # A long run of confidence-1 pixels accumulates rest_weighted to 1 from below, but float
+    # rounding can land it a hair above: the server's own reduction produced 1 + 2e-16 (issue 7).
+    from tcsm.schemas import VoxelObservation
+
+    def observation(rest):
+        return VoxelObservation(np.zeros((1, 3), np.int32), np.zeros(1, np.uint16), np.full(1, 400, np.uint32),
+                                np.ones(1), np.array([rest]), 0.05, "weighted", 0.2, "robot-1", 0)
+    assert observation(1.0 + 2e-16).rest_weighted[0] > 1.0
+    with pytest.raises(ObservationError, match="rest_weighted must be in"):
+        observation(1.01)
