@@ -69,7 +69,7 @@ class AgentSettings:
     blos_range_m: float = 3.0
     stuck_moves: int = 6
     blind_radius_m: float = 1.4
-    plan_margin_m: float = 0.2
+    plan_margin_m: float = 0.18  # the body's radius, cell centre to obstacle cell centre
     min_object_voxels: int = 30
 
 
@@ -200,10 +200,13 @@ class NavAgent:
         frontier_cells = navigable & ndimage.binary_dilation(unexplored)
         # A* keeps the body's radius and a little from obstacles; the value map's mask is th_obs.
         free = planning_mask(navigable, obstacle, grid.resolution_m, s.plan_margin_m) | _disc(grid, xy, 0.15)
-        components, _ = ndimage.label(free, structure=np.ones((3, 3)))
+        # 4-connected: every cell of the component is then reachable by A*, which cuts no corners.
+        components, _ = ndimage.label(free)
         reachable = components == components[here] if grid.contains(here) and components[here] else free
+        # Cells given up on (stuck or unreachable before) are no target, but paths may cross them.
+        wanted = reachable.copy()
         for bad in self._blacklist:
-            reachable &= ~_disc(grid, bad, 0.6)
+            wanted &= ~_disc(grid, bad, 0.6)
         points, confidence = self._goal_points(self._goal)
         classes = self._classes_in_map()
         decision: Decision = self.reasoner.decide(self._goal, classes)
@@ -225,7 +228,7 @@ class NavAgent:
                     result.decisions.append("reject")
                     return self._step("turn_left", result)
             semantic = cells_of(points, grid)
-            near_goal = (distance_to_cells(semantic, grid.resolution_m) <= s.stop_distance_m - 0.1) & reachable
+            near_goal = (distance_to_cells(semantic, grid.resolution_m) <= s.stop_distance_m - 0.1) & wanted
             if near_goal.any():
                 values = value_map(grid, obstacle, semantic=semantic, trajectory=None)
                 target = best_cell(values, near_goal)
@@ -233,7 +236,7 @@ class NavAgent:
             else:  # known but out of reach: beyond line of sight
                 shed = self.client.viewshed(self._map_id, points[:: max(1, len(points) // 400)], s.blos_range_m,
                                             box=box)
-                proxy = shed["visible"] & reachable
+                proxy = shed["visible"] & wanted
                 if proxy.any():
                     v_blos = blos_value(grid, proxy, points[:, :2].mean(axis=0), confidence)
                     values = fuse_blos(v_blos, grid, obstacle, trajectory=trace)
@@ -250,21 +253,21 @@ class NavAgent:
                         intuition = (xy, direction / np.linalg.norm(direction))
             kept = self._explore_target
             if kept is not None and np.linalg.norm(kept - xy) > 0.5 and grid.contains(grid.cell(kept)) \
-                    and reachable[grid.cell(kept)] and frontier_cells[grid.cell(kept)]:
+                    and wanted[grid.cell(kept)] and frontier_cells[grid.cell(kept)]:
                 target = grid.cell(kept)  # keep walking to the frontier chosen before: no dithering
             else:
                 frontier = frontier_cells & reachable
                 values = value_map(grid, obstacle, frontier=frontier, trajectory=trace, intuition=intuition)
-                candidates = reachable & (distance_to_cells(trace, grid.resolution_m) > 0.5)
-                target = best_cell(values, candidates if candidates.any() else reachable)
+                candidates = wanted & (distance_to_cells(trace, grid.resolution_m) > 0.5)
+                target = best_cell(values, candidates if candidates.any() else wanted)
                 self._explore_target = None if target is None else grid.center(target)
             result.decisions.append("explore")
         if target is None:
-            return self._recover(result)
+            return self._recover(result, "no target")
         path = astar(reachable | _disc(grid, xy, 0.15), here, target)
         if path is None or len(path) < 2:
             self._blacklist.append(grid.center(target))
-            return self._recover(result)
+            return self._recover(result, "no path")
         return self._walk(grid, path, result, start_steps, grid.center(target))
 
     def _object_points(self, points: np.ndarray, xy: np.ndarray) -> np.ndarray:
@@ -321,16 +324,16 @@ class NavAgent:
                 moves_without_progress += 1
                 if moves_without_progress >= 2:
                     self._blacklist.append(np.asarray(target_xy))
-                    return self._recover(result)
+                    return self._recover(result, "stuck")
         if self.body.steps == steps_before:  # there already: never plan the same cell twice
             self._blacklist.append(np.asarray(target_xy))
             if not self._sees_goal_close(observation):
                 return self._step("turn_left", result)
         return observation
 
-    def _recover(self, result: TaskResult) -> Observation:
+    def _recover(self, result: TaskResult, why: str) -> Observation:
         """Stuck or nowhere to go: turn around and take a step."""
-        result.decisions.append("recover")
+        result.decisions.append(f"recover ({why})")
         observation = self._last
         for action in ("turn_left",) * 3 + ("move_forward",) * 2:
             if self.body.steps - self._start_steps >= self.settings.max_steps - 1:
