@@ -322,9 +322,13 @@ class NavAgent:
             observation = self._step("move_forward", result)
             if np.linalg.norm(observation.xy - before) < 0.05:
                 moves_without_progress += 1
-                if moves_without_progress >= 2:
+                if moves_without_progress >= 3:
                     self._blacklist.append(np.asarray(target_xy))
                     return self._recover(result, "stuck")
+                # Blocked: side-step (turn one way, then the other next time, and move), then go on.
+                side = "turn_left" if moves_without_progress % 2 else "turn_right"
+                observation = self._step(side, result)
+                observation = self._step("move_forward", result)
         if self.body.steps == steps_before:  # there already: never plan the same cell twice
             self._blacklist.append(np.asarray(target_xy))
             if not self._sees_goal_close(observation):

@@ -184,8 +184,9 @@ def map_server(tmp_path_factory):
     server.stop()
 
 
-@pytest.mark.xfail(strict=True, reason="issue 7 is open: the second agent, which starts out of reach of the chair it "
-                                     "knows of, takes the BLOS route and does not yet get close enough to stop there")
+@pytest.mark.xfail(strict=True, reason="issue 7 is open: both agents now find this chair (2.6 m away) in about 64 "
+                                     "steps, so memory does not shorten the second search yet; from farther starts "
+                                     "the first search runs out of steps")
 def test_shared_memory_makes_the_second_search_for_a_chair_shorter(map_server):
     scene = generate_house(3)
     simulator = Simulator(scene)
