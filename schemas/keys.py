@@ -25,6 +25,7 @@ QUERIES = ("stats", "labels", "voxels", "voxel", "semantic", "objects", "layers"
            "export")
 ADMIN_OPS = ("create", "delete", "labels", "checkpoint")
 MAPS = f"{ROOT}/@/maps"
+SERVERS = f"{ROOT}/@/servers/*"  # every server's liveliness token
 
 
 def observations(map_id: str, agent_id: str) -> str:
@@ -71,6 +72,14 @@ def map_pattern(glob: str) -> str:
         raise ValueError(f"map pattern {glob!r}: only '*' is supported as a wildcard")
     check_id(glob.replace("*", "x"), "map pattern")
     return glob.replace("*", "$*")
+
+
+def owner_keys(chunk: str) -> dict[str, str]:
+    """What the owner of the maps matching a `map_pattern` chunk declares: its queryables
+    (queries, admin, ingest) and its subscriptions (observations, poses, liveliness)."""
+    return {"queries": f"{ROOT}/{chunk}/q/*", "admin": f"{ROOT}/{chunk}/admin/*", "ingest": f"{ROOT}/{chunk}/ingest",
+            "observations": f"{ROOT}/{chunk}/obs/*", "poses": f"{ROOT}/{chunk}/agents/*/pose",
+            "alive": f"{ROOT}/{chunk}/alive/*"}
 
 
 def parse(key: str) -> tuple[str, str, tuple[str, ...]]:

@@ -80,13 +80,13 @@ class Bus:
         self._declared = []
         enqueue_query = self._work.put
         for chunk in chunks:
-            for key in (f"{keys.ROOT}/{chunk}/q/*", f"{keys.ROOT}/{chunk}/admin/*", f"{keys.ROOT}/{chunk}/ingest"):
-                self._declared.append(self.session.declare_queryable(key, enqueue_query))
-            self._declared.append(self.session.declare_subscriber(f"{keys.ROOT}/{chunk}/obs/*", self._on_sample))
-            self._declared.append(self.session.declare_subscriber(f"{keys.ROOT}/{chunk}/agents/*/pose",
-                                                                  self._on_sample))
-            self._declared.append(self.session.liveliness().declare_subscriber(
-                f"{keys.ROOT}/{chunk}/alive/*", self._on_sample, history=True))
+            owned = keys.owner_keys(chunk)
+            for name in ("queries", "admin", "ingest"):
+                self._declared.append(self.session.declare_queryable(owned[name], enqueue_query))
+            for name in ("observations", "poses"):
+                self._declared.append(self.session.declare_subscriber(owned[name], self._on_sample))
+            self._declared.append(self.session.liveliness().declare_subscriber(owned["alive"], self._on_sample,
+                                                                               history=True))
         self._declared.append(self.session.declare_queryable(keys.MAPS, enqueue_query))
         self._token = self.session.liveliness().declare_token(keys.server(self.server_id))
         service.store.add_listener(self._on_applied)

@@ -181,7 +181,7 @@ def test_liveliness_shows_who_is_up(clients, bus_server):
     while any(a.online for a in http.agents("alive").agents) and time.monotonic() < deadline + 10:
         time.sleep(0.05)
     assert not http.agents("alive").agents[0].online
-    servers = list(bus.transport.session.liveliness().get(f"{keys.ROOT}/@/servers/*", timeout=5))
+    servers = list(bus.transport.session.liveliness().get(keys.SERVERS, timeout=5))
     assert len(servers) == 1
 
 
@@ -193,7 +193,7 @@ def test_two_servers_own_different_maps_and_one_session_reaches_both(tmp_path):
         # One session, connected to the home server only: the lab server is reached through it.
         with MapClient.zenoh(connect=[home.endpoint]) as client:
             deadline = time.monotonic() + 20
-            while len(list(client.transport.session.liveliness().get(f"{keys.ROOT}/@/servers/*", timeout=5))) < 2:
+            while len(list(client.transport.session.liveliness().get(keys.SERVERS, timeout=5))) < 2:
                 assert time.monotonic() < deadline, "the lab server never joined the network"
                 time.sleep(0.1)
             client.create_map("home", voxel_size_m=0.1)
