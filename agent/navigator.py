@@ -90,6 +90,7 @@ class NavAgent:
         self.on_step = on_step
         self.agent_seq = int(time.time() * 1000) * 100  # unique across runs: a retry is the only repeat
         self._label_ids: dict[str, np.ndarray] = {}
+        self._segmented: tuple = (None, None, None)
 
     # ------------------------------------------------------------------ one task
     def run_task(self, goal: str, map_id: str) -> TaskResult:
@@ -125,12 +126,18 @@ class NavAgent:
     def _observe(self, result: TaskResult) -> Observation:
         observation = self.body.observe()
         self._trace.append(observation.xy.copy())
-        if self.settings.memory != "read-only":
-            labels, confidences = self.perception.segment(observation)
-            self._post(observation, labels, confidences)
-            result.posted += 1
         self._last = observation
+        if self.settings.memory != "read-only":
+            self._post(observation, *self._segment(observation))
+            result.posted += 1
         return observation
+
+    def _segment(self, observation: Observation) -> tuple[np.ndarray, np.ndarray]:
+        """The perception's labels of an observation, once per observation (posting and the stop
+        check share them: segmenting costs tens of ms, and a noisy segmenter would disagree)."""
+        if self._segmented[0] is not observation:
+            self._segmented = (observation, *self.perception.segment(observation))
+        return self._segmented[1], self._segmented[2]
 
     def _step(self, action: str, result: TaskResult) -> Observation:
         self.body.act(action)
@@ -159,7 +166,7 @@ class NavAgent:
         return table
 
     def _sees_goal_close(self, observation: Observation) -> bool:
-        labels, confidences = self.perception.segment(observation)
+        labels, confidences = self._segment(observation)
         goal = self.perception.classes.index(self._goal)
         mask = (labels == goal) & (confidences >= self.settings.min_confidence) & (observation.depth_m > 0)
         if mask.sum() < self.settings.stop_pixels:
