@@ -212,3 +212,38 @@ def test_shared_memory_makes_the_second_search_for_a_chair_shorter(map_server):
         # The server holds what the agents saw, and who saw it.
         agents = {a.agent_id for a in client.agents("shared").agents}
         assert agents == {"robot-1", "robot-2"}
+
+
+def test_http_perception_speaks_its_documented_protocol():
+    from tcsm.agent.body import HttpPerception, Observation
+    from tcsm.agent.sim import CAMERA
+    from tcsm.schemas.codec import packb, unpackb
+
+    seen = []
+
+    class Segmenter(BaseHTTPRequestHandler):
+        def do_POST(self):  # noqa: N802 - http.server's name
+            request = unpackb(self.rfile.read(int(self.headers["content-length"])))
+            seen.append(request)
+            labels = np.where(request["depth_m"] > 1.0, 1, 65535).astype(np.uint16)  # "chair" beyond 1 m
+            body = packb({"labels": labels, "confidences": np.full(labels.shape, 0.7, np.float32)})
+            self.send_response(200)
+            self.send_header("content-type", "application/msgpack")
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, *args):
+            pass
+    server = HTTPServer(("127.0.0.1", 0), Segmenter)
+    threading.Thread(target=server.serve_forever, daemon=True).start()
+    try:
+        perception = HttpPerception(f"http://127.0.0.1:{server.server_port}/segment", ("floor", "chair"))
+        depth = np.zeros((CAMERA.height, CAMERA.width), np.float32)
+        depth[:, 320:] = 2.0
+        observation = Observation(depth, np.zeros((*depth.shape, 3), np.uint8), np.eye(4), CAMERA)
+        labels, confidences = perception.segment(observation)
+        assert seen[0]["classes"] == ["floor", "chair"] and seen[0]["rgb"].shape == (480, 640, 3)
+        assert (labels[:, 320:] == 1).all() and (labels[:, :320] == 65535).all()
+        assert confidences.dtype == np.float32 and confidences.max() == pytest.approx(0.7)
+    finally:
+        server.shutdown()
