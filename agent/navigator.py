@@ -31,6 +31,7 @@ from tcsm.agent.planning import (
     best_cell,
     blos_value,
     cells_of,
+    clearance_cost,
     distance_to_cells,
     fuse_blos,
     planning_mask,
@@ -67,7 +68,7 @@ class AgentSettings:
     stop_distance_m: float = 0.9
     stop_pixels: int = 300
     blos_range_m: float = 3.0
-    stuck_moves: int = 6
+    lookahead_m: float = 1.0
     blind_radius_m: float = 1.4
     plan_margin_m: float = 0.18  # the body's radius, cell centre to obstacle cell centre
     min_object_voxels: int = 30
@@ -271,11 +272,13 @@ class NavAgent:
             result.decisions.append("explore")
         if target is None:
             return self._recover(result, "no target")
-        path = astar(reachable | _disc(grid, xy, 0.15), here, target)
+        walkable = reachable | _disc(grid, xy, 0.15)
+        path = astar(walkable, here, target,
+                     cost=clearance_cost(obstacle, grid.resolution_m, margin_m=s.plan_margin_m))
         if path is None or len(path) < 2:
             self._blacklist.append(grid.center(target))
             return self._recover(result, "no path")
-        return self._walk(grid, path, result, start_steps, grid.center(target))
+        return self._walk(grid, walkable, path, result, start_steps, grid.center(target))
 
     def _object_points(self, points: np.ndarray, xy: np.ndarray) -> np.ndarray:
         """The goal points of the nearest goal object the map is sure of (enough voxels, not
@@ -306,27 +309,33 @@ class NavAgent:
         cloud = self.client.semantic(self._map_id, label, min_confidence=self.settings.min_confidence)
         return cloud["points_W"], float(cloud["confidence"].max()) if cloud["count"] else 0.0
 
-    def _walk(self, grid: Grid, path, result: TaskResult, start_steps: int, target_xy) -> Observation:
+    def _walk(self, grid: Grid, free: np.ndarray, path, result: TaskResult, start_steps: int,
+              target_xy) -> Observation:
+        """Follow the path: aim at the farthest path cell within `lookahead_m` that a straight
+        line over free cells reaches (pure pursuit), turn while that aim is more than half a turn
+        off the heading, else step. Only steps count against `steps_per_plan`: a plan is not
+        dropped halfway through turning to it."""
         s = self.settings
         observation = self._last
-        moves_without_progress = 0
+        moves = turns = moves_without_progress = 0
         steps_before = self.body.steps
-        for _ in range(s.steps_per_plan):
+        while moves < s.steps_per_plan and turns < SWEEP_TURNS:
             if self.body.steps - start_steps >= s.max_steps - 1 or self._sees_goal_close(observation):
                 return observation
             xy = observation.xy
-            # The first path cell 0.5 m or more ahead of the body.
-            ahead = next((grid.center(c) for c in path if np.linalg.norm(grid.center(c) - xy) >= 0.5),
-                         grid.center(path[-1]))
-            if np.linalg.norm(ahead - xy) < 0.2:
+            if np.linalg.norm(grid.center(path[-1]) - xy) < 0.2:
                 break  # arrived
-            heading = math.atan2(ahead[1] - xy[1], ahead[0] - xy[0])
+            aim = _lookahead(grid, free, path, xy, s.lookahead_m)
+            heading = math.atan2(aim[1] - xy[1], aim[0] - xy[0])
             turn = (heading - observation.yaw_rad + math.pi) % (2 * math.pi) - math.pi
-            if abs(turn) > math.radians(20):
+            # Half a 30 deg turn plus a little: one turn more would leave the aim as far off on the other side.
+            if abs(turn) > math.radians(16):
                 observation = self._step("turn_left" if turn > 0 else "turn_right", result)
+                turns += 1
                 continue
             before = observation.xy.copy()
             observation = self._step("move_forward", result)
+            moves += 1
             if np.linalg.norm(observation.xy - before) < 0.05:
                 moves_without_progress += 1
                 if moves_without_progress >= 3:
@@ -351,6 +360,29 @@ class NavAgent:
                 break
             observation = self._step(action, result)
         return observation
+
+
+def _lookahead(grid: Grid, free: np.ndarray, path, xy: np.ndarray, lookahead_m: float) -> np.ndarray:
+    """The farthest cell of the path, past the one nearest the body, within `lookahead_m` of xy
+    that a straight line over free cells reaches from the body (the next path cell when none
+    does). The first 0.15 m of the line are not checked: the body itself may stand within the
+    planning margin."""
+    centres = grid.center(np.asarray(path))
+    nearest = int(np.argmin(np.linalg.norm(centres - xy, axis=1)))
+    aim = centres[min(nearest + 1, len(path) - 1)]
+    for centre in centres[nearest + 1:]:
+        length = float(np.linalg.norm(centre - xy))
+        if length > lookahead_m:
+            break
+        if length <= 0.15:
+            aim = centre
+            continue
+        t = np.linspace(0.15 / length, 1.0, max(2, int(length / (grid.resolution_m / 2)) + 1))
+        ij = np.floor((xy + t[:, None] * (centre - xy) - grid.origin) / grid.resolution_m).astype(int)
+        inside = (ij[:, 0] >= 0) & (ij[:, 0] < grid.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < grid.shape[1])
+        if inside.all() and free[ij[:, 0], ij[:, 1]].all():
+            aim = centre
+    return aim
 
 
 def _disc(grid: Grid, xy, radius_m: float) -> np.ndarray:

@@ -22,6 +22,7 @@ import heapq
 import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy import ndimage
 
@@ -135,51 +136,77 @@ def best_cell(values: np.ndarray, allowed: np.ndarray) -> tuple[int, int] | None
     return tuple(int(v) for v in np.unravel_index(flat, values.shape))
 
 
-def astar(free: np.ndarray, start: tuple[int, int], goal: tuple[int, int], *,
+def astar(free: np.ndarray, start: tuple[int, int], goal: tuple[int, int], *, cost: np.ndarray | None = None,
           max_expansions: int = 400_000) -> list[tuple[int, int]] | None:
-    """Shortest 8-connected path over `free` cells (no corner cutting), octile heuristic; None if
-    there is none. The path includes both ends."""
+    """Cheapest 8-connected path over `free` cells (no corner cutting), octile heuristic; None if
+    there is none. A step costs its length times `cost` of the cell it enters (>= 1, default 1:
+    the shortest path). The path includes both ends."""
     if not (free[start] and free[goal]):
         return None
-    sqrt2 = math.sqrt(2.0)
+    if cost is None:
+        cost = np.ones(free.shape)
+    if cost.shape != free.shape or not (cost >= 1.0).all():
+        raise ValueError("cost must have the grid's shape and be >= 1 everywhere (the heuristic assumes it)")
+    came = _astar(np.ascontiguousarray(free, np.bool_), np.ascontiguousarray(cost, np.float64),
+                  start[0], start[1], goal[0], goal[1], max_expansions)
+    if came[goal] < 0 and start != goal:
+        return None
+    path = [goal]
+    ny = free.shape[1]
+    while path[-1] != start:
+        flat = int(came[path[-1]])
+        path.append((flat // ny, flat % ny))
+    return path[::-1]
 
-    def h(cell):
-        dx, dy = abs(cell[0] - goal[0]), abs(cell[1] - goal[1])
-        return (dx + dy) + (sqrt2 - 2) * min(dx, dy)
-    best = {start: 0.0}
-    came: dict[tuple[int, int], tuple[int, int]] = {}
-    heap = [(h(start), 0.0, start)]
-    expansions = 0
+
+@numba.njit(cache=True)
+def _astar(free, cost, si, sj, gi, gj, max_expansions):
+    """A* on the grid; returns each reached cell's predecessor as a flat index (-1: not reached)."""
     nx, ny = free.shape
-    while heap:
-        _, g, cell = heapq.heappop(heap)
-        if cell == goal:
-            path = [cell]
-            while cell in came:
-                cell = came[cell]
-                path.append(cell)
-            return path[::-1]
-        if g > best.get(cell, math.inf):
+    sqrt2 = math.sqrt(2.0)
+    best = np.full((nx, ny), np.inf)
+    came = np.full((nx, ny), -1, np.int64)
+    best[si, sj] = 0.0
+    dx0, dy0 = abs(si - gi), abs(sj - gj)
+    heap = [(float(dx0 + dy0) + (sqrt2 - 2.0) * min(dx0, dy0), 0.0, si * ny + sj)]
+    expansions = 0
+    while len(heap):
+        _, g, flat = heapq.heappop(heap)
+        i, j = flat // ny, flat % ny
+        if i == gi and j == gj:
+            return came
+        if g > best[i, j]:
             continue
         expansions += 1
         if expansions > max_expansions:
-            return None
-        i, j = cell
-        for di in (-1, 0, 1):
-            for dj in (-1, 0, 1):
+            break
+        for di in range(-1, 2):
+            for dj in range(-1, 2):
                 if di == 0 and dj == 0:
                     continue
                 a, b = i + di, j + dj
-                if not (0 <= a < nx and 0 <= b < ny) or not free[a, b]:
+                if a < 0 or a >= nx or b < 0 or b >= ny or not free[a, b]:
                     continue
-                if di and dj and not (free[i + di, j] and free[i, j + dj]):
+                if di != 0 and dj != 0 and not (free[i + di, j] and free[i, j + dj]):
                     continue
-                cost = g + (sqrt2 if di and dj else 1.0)
-                if cost < best.get((a, b), math.inf):
-                    best[(a, b)] = cost
-                    came[(a, b)] = cell
-                    heapq.heappush(heap, (cost + h((a, b)), cost, (a, b)))
-    return None
+                step = (sqrt2 if di != 0 and dj != 0 else 1.0) * cost[a, b]
+                if g + step < best[a, b]:
+                    best[a, b] = g + step
+                    came[a, b] = flat
+                    dx, dy = abs(a - gi), abs(b - gj)
+                    heapq.heappush(heap, (g + step + float(dx + dy) + (sqrt2 - 2.0) * min(dx, dy), g + step, a * ny + b))
+    came[gi, gj] = -1
+    return came
+
+
+def clearance_cost(obstacle: np.ndarray, resolution_m: float, *, margin_m: float, band_m: float = 0.3,
+                   weight: float = 4.0) -> np.ndarray:
+    """A* cell costs that keep paths off obstacles where there is room: 1 beyond `margin_m +
+    band_m` from any obstacle, rising linearly to 1 + weight at `margin_m`. A body that moves in
+    0.25 m steps and 30 deg turns cannot follow a path that grazes the margin."""
+    distance = distance_to_cells(obstacle, resolution_m)
+    closeness = np.clip((margin_m + band_m - distance) / band_m, 0.0, 1.0)
+    return 1.0 + weight * closeness
 
 
 def planning_mask(navigable: np.ndarray, obstacle: np.ndarray, resolution_m: float,

@@ -20,6 +20,7 @@ from tcsm.agent.planning import (
     astar,
     best_cell,
     blos_value,
+    clearance_cost,
     distance_to_cells,
     fuse_blos,
     planning_mask,
@@ -86,7 +87,8 @@ def test_blos_picks_a_navigable_cell_that_sees_the_target():
         [np.linalg.norm(GRID.center(c) - target[0, :2]) for c in np.argwhere(proxy)])
 
 
-def dijkstra(free: np.ndarray, start) -> np.ndarray:
+def dijkstra(free: np.ndarray, start, cost=None) -> np.ndarray:
+    cost = np.ones(free.shape) if cost is None else cost
     distance = np.full(free.shape, np.inf)
     distance[start] = 0.0
     heap = [(0.0, start)]
@@ -101,7 +103,7 @@ def dijkstra(free: np.ndarray, start) -> np.ndarray:
                     continue
                 if di and dj and not (free[i + di, j] and free[i, j + dj]):
                     continue
-                step = math.sqrt(2) if di and dj else 1.0
+                step = (math.sqrt(2) if di and dj else 1.0) * cost[a, b]
                 if d + step < distance[a, b]:
                     distance[a, b] = d + step
                     heapq.heappush(heap, (d + step, (a, b)))
@@ -128,6 +130,38 @@ def test_astar_finds_shortest_paths_and_keeps_the_obstacle_margin(seed):
             continue
         assert path[0] == start and path[-1] == goal and all(free[c] for c in path)
         assert path_length(path) == pytest.approx(distances[goal], abs=1e-9)
+
+
+def path_cost(path, cost) -> float:
+    return sum(math.hypot(a[0] - b[0], a[1] - b[1]) * cost[b] for a, b in zip(path, path[1:], strict=False))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_astar_with_clearance_costs_finds_the_cheapest_path_and_keeps_off_walls(seed):
+    rng = np.random.default_rng(seed)
+    obstacle = rng.random((30, 30)) < 0.05
+    obstacle[:, 0] = obstacle[:, -1] = True
+    free = planning_mask(np.ones(obstacle.shape, bool), obstacle, 0.1, th_obs_m=0.1)
+    cost = clearance_cost(obstacle, 0.1, margin_m=0.1, band_m=0.3)
+    assert cost.min() == 1.0 and cost[distance_to_cells(obstacle, 0.1) >= 0.4].max() == 1.0
+    start = tuple(np.argwhere(free)[0])
+    distances = dijkstra(free, start, cost)
+    for goal in map(tuple, np.argwhere(free)[rng.choice(int(free.sum()), 8)]):
+        path = astar(free, start, goal, cost=cost)
+        if not np.isfinite(distances[goal]):
+            assert path is None
+            continue
+        assert path[0] == start and path[-1] == goal and all(free[c] for c in path)
+        assert path_cost(path, cost) == pytest.approx(distances[goal], rel=1e-9)
+    # In a corridor 1.2 m wide the cheapest path leaves the wall for the middle, where a step costs 1.
+    corridor = np.zeros((40, 13), bool)
+    corridor[:, 0] = corridor[:, -1] = True
+    free = planning_mask(np.ones(corridor.shape, bool), corridor, 0.1, th_obs_m=0.15)
+    path = astar(free, (2, 2), (37, 2), cost=clearance_cost(corridor, 0.1, margin_m=0.15))
+    assert 5 <= max(j for _, j in path) <= 7  # at least margin + band (0.45 m) from either wall
+    assert astar(free, (2, 2), (37, 2)) == [(i, 2) for i in range(2, 38)]
+    with pytest.raises(ValueError, match=">= 1"):
+        astar(free, (2, 2), (37, 2), cost=np.zeros(corridor.shape))
 
 
 class ChatHandler(BaseHTTPRequestHandler):
@@ -184,13 +218,11 @@ def map_server(tmp_path_factory):
     server.stop()
 
 
-@pytest.mark.xfail(strict=True, reason="issue 7 is open: both agents now find this chair (2.6 m away) in about 64 "
-                                     "steps, so memory does not shorten the second search yet; from farther starts "
-                                     "the first search runs out of steps")
 def test_shared_memory_makes_the_second_search_for_a_chair_shorter(map_server):
-    scene = generate_house(3)
+    # A chair 4.1 m away whose room the first agent's exploration reaches late.
+    scene = generate_house(1)
     simulator = Simulator(scene)
-    (episode,) = make_episodes(scene, simulator.grid, 1, seed=5, min_geodesic_m=2.0, goals=("chair",))
+    (episode,) = make_episodes(scene, simulator.grid, 1, seed=1, min_geodesic_m=2.0, goals=("chair",))
     settings = AgentSettings(max_steps=300)
     with MapClient.http(map_server.url) as client:
         for map_id in ("shared", "fresh-1", "fresh-2"):
@@ -205,7 +237,8 @@ def test_shared_memory_makes_the_second_search_for_a_chair_shorter(map_server):
                               settings=AgentSettings(max_steps=300, memory="stateless"), perception="perfect")
         assert first.success and second.success, (first, second)
         assert not first.goal_known_at_start and second.goal_known_at_start
-        assert second.steps < first.steps, (first.steps, second.steps)
+        assert second.steps < 0.75 * first.steps, (first.steps, second.steps)
+        assert second.spl > first.spl
         # Without the shared map the second agent starts from nothing, and gains nothing.
         assert not alone_2.goal_known_at_start
         assert alone_2.steps > second.steps and alone_2.steps >= 0.8 * alone_1.steps
