@@ -92,7 +92,6 @@ class _CameraRays:
         self.directions_S = (directions / norm[:, None]).astype(np.float32)
         # depth = t * (z component of the unit direction) = t / |(x/z, y/z, 1)|
         self.depth_per_distance = (1.0 / norm).astype(np.float32)
-        self.origins = np.empty_like(self.directions_S)
         self.shape = (intrinsics.height, intrinsics.width)
 
 
@@ -100,8 +99,8 @@ class RayCaster:
     """Renders z-depth and the id of the hit triangle for every pixel of a pinhole camera.
 
     `triangle_ids` (T,) int32 says what each triangle belongs to (an instance id, a box id...);
-    `render` reports it per pixel, or -1 where the ray hits nothing within range. One caster
-    serves one thread at a time: `render` reuses per-intrinsics ray buffers.
+    `render` reports it per pixel, or -1 where the ray hits nothing within range. Threads may
+    share a caster: the per-intrinsics ray directions are only read, everything else is per call.
     """
 
     def __init__(self, triangles: np.ndarray, triangle_ids: np.ndarray) -> None:
@@ -153,10 +152,12 @@ class RayCaster:
         rays = self._camera_rays(intrinsics)
         R = T_W_S[:3, :3].astype(np.float32)
         directions_W = rays.directions_S @ R.T
-        rays.origins[:] = T_W_S[:3, 3].astype(np.float32)
+        # Origins per call, not a shared buffer: bodies in several threads render at once.
+        origins = np.empty_like(directions_W)
+        origins[:] = T_W_S[:3, 3].astype(np.float32)
         # Limiting each ray's length to the range lets Embree stop early.
         max_distance = np.float32(max_range_m) / rays.depth_per_distance
-        hits = self._scene.run(rays.origins, directions_W, dists=max_distance, output=1)
+        hits = self._scene.run(origins, directions_W, dists=max_distance, output=1)
         # primID is -1 on a miss, which picks the trailing NO_HIT_ID of _ids_or_miss
         primitive = hits["primID"]
         ids = self._ids_or_miss[primitive]

@@ -71,6 +71,20 @@ def test_depth_is_the_distance_to_the_wall_and_the_box_and_ids_hit_them():
     assert view.depth_m[v, CAMERA.width // 2] == pytest.approx(expected, rel=1e-4)
 
 
+def test_bodies_in_several_threads_render_what_each_alone_would_see():
+    from concurrent.futures import ThreadPoolExecutor
+
+    simulator = Simulator(generate_house(3))
+    poses = [BodyState(*simulator.grid.center(cell), yaw) for cell, yaw in
+             zip(np.argwhere(simulator.grid.navigable)[::4000][:6], np.linspace(-3, 3, 6), strict=False)]
+    alone = [simulator.render(body).depth_m for body in poses]
+    assert len({float(d.sum()) for d in alone}) == len(poses)  # six different views
+    with ThreadPoolExecutor(4) as pool:
+        together = list(pool.map(lambda k: (k, simulator.render(poses[k % len(poses)]).depth_m), range(48)))
+    for k, depth in together:
+        np.testing.assert_array_equal(depth, alone[k % len(poses)])
+
+
 def test_collisions_stop_the_body_at_walls_and_slide_it_along_them():
     sim = Simulator(one_room())
     body = sim.spawn(4.0, 2.0, 0.0)
