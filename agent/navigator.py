@@ -72,6 +72,7 @@ class AgentSettings:
     blind_radius_m: float = 1.4
     plan_margin_m: float = 0.18  # the body's radius, cell centre to obstacle cell centre
     min_object_voxels: int = 30
+    landmark_reached_m: float = 2.0
 
 
 class NavAgent:
@@ -254,11 +255,10 @@ class NavAgent:
         if target is None:
             intuition = None
             if decision.landmark and decision.landmark in classes and decision.landmark != self._goal:
-                landmark_points, _ = self._points_of(decision.landmark)
-                if len(landmark_points):
-                    direction = landmark_points[:, :2].mean(axis=0) - xy
-                    if np.linalg.norm(direction) > 1e-6:
-                        intuition = (xy, direction / np.linalg.norm(direction))
+                landmark = self._landmark_xy(decision.landmark, xy)
+                if landmark is not None:
+                    direction = landmark - xy
+                    intuition = (xy, direction / np.linalg.norm(direction))
             kept = self._explore_target
             if kept is not None and np.linalg.norm(kept - xy) > 0.5 and grid.contains(grid.cell(kept)) \
                     and wanted[grid.cell(kept)] and frontier_cells[grid.cell(kept)]:
@@ -292,6 +292,17 @@ class NavAgent:
         obj = min(objects, key=lambda o: np.linalg.norm(np.asarray(o.centroid_W[:2]) - xy))
         low, high = np.asarray(obj.bbox_min_W) - 0.05, np.asarray(obj.bbox_max_W) + 0.05
         return points[np.all((points >= low) & (points <= high), axis=1)]
+
+    def _landmark_xy(self, label: str, xy: np.ndarray) -> np.ndarray | None:
+        """Where the nearest landmark object the map is sure of lies, if it is farther than
+        `landmark_reached_m`: a landmark is a direction to explore in until the agent is there
+        (a false detection next to the agent would otherwise hold it circling)."""
+        s = self.settings
+        centres = [np.asarray(o.centroid_W[:2]) for o in
+                   self.client.objects(self._map_id, label, min_confidence=s.min_confidence).objects
+                   if o.voxels >= s.min_object_voxels]
+        far = [c for c in centres if np.linalg.norm(c - xy) > s.landmark_reached_m]
+        return min(far, key=lambda c: np.linalg.norm(c - xy)) if far else None
 
     def _classes_in_map(self) -> dict[str, float]:
         """The best confidence the map holds for the goal and its usual companions (the classes

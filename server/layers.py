@@ -8,8 +8,10 @@ r is the voxel size and (x0, y0) the corner of the voxel column holding the box'
 A voxel belongs to a height band by its centre's height `h` above the floor height:
 - `floor`: h in [-step_height_m, step_height_m] (a voxel at floor level);
 - `obstacle`: h in (step_height_m, agent_height_m] (something the body would hit);
-- `wall`: the column holds a voxel of a wall class with h in [-step_height_m, top], or a voxel whose centre
-  is within one voxel of wall_min_height_m (a column that tall is a wall for line of sight);
+- `wall`: the column holds a voxel of a wall class with h in (step_height_m, top], or a voxel whose
+  centre is within one voxel of wall_min_height_m (a column that tall is a wall for line of sight);
+  a wall label at floor level does not count: segmenters bleed the wall's label onto the floor at
+  its foot, and a real wall has labelled voxels above the floor band anyway;
 - `explored`: the column holds any voxel with h in [-step_height_m, top], where top is
   max(agent_height_m, wall_min_height_m + voxel size);
 - `navigable`: floor, and neither obstacle nor wall; with an agent position, only the cells
@@ -140,9 +142,10 @@ def _columns(index, label, confidence, i0, j0, nx, ny, k_floor_lo, k_floor_hi, k
         if k_tall_lo <= k <= k_tall_hi:
             wall[i, j] = True
         s = label[v]
-        for w in wall_classes:
-            if s == w:
-                wall[i, j] = True
+        if k > k_floor_hi:
+            for w in wall_classes:
+                if s == w:
+                    wall[i, j] = True
         for c in range(classes.shape[0]):
             if s == classes[c] and confidence[v] > best[c, i, j]:
                 best[c, i, j] = confidence[v]

@@ -42,7 +42,7 @@ def reference_layers(semantic_map: SemanticMap, grid: Grid, p: LayerParams):
             floor[i, j] = True
         elif h <= p.agent_height_m + 1e-9:
             obstacle[i, j] = True
-        if abs(h - p.wall_min_height_m) <= VOXEL_M + 1e-9 or int(label) in p.wall_classes:
+        if abs(h - p.wall_min_height_m) <= VOXEL_M + 1e-9 or (int(label) in p.wall_classes and h > p.step_height_m + 1e-9):
             wall[i, j] = True
         if int(label) in best:
             best[int(label)][i, j] = max(best[int(label)][i, j], confidence)
