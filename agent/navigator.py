@@ -54,6 +54,7 @@ class TaskResult:
     stopped: bool
     goal_known_at_start: bool
     used_blos: bool
+    goal_seen_by: list[str] = field(default_factory=list)  # who had seen the goal objects known at the start
     decisions: list[str] = field(default_factory=list)
     posted: int = 0
 
@@ -67,6 +68,7 @@ class AgentSettings:
     min_confidence: float = 0.5
     stop_distance_m: float = 0.9
     stop_pixels: int = 300
+    blos: bool = True  # False: the paper's base strategy (no beyond-line-of-sight planning)
     blos_range_m: float = 3.0
     lookahead_m: float = 1.0
     blind_radius_m: float = 1.4
@@ -106,8 +108,9 @@ class NavAgent:
         self._rejected: list[np.ndarray] = []  # goal objects that were not there when the agent looked
         self._explore_target: np.ndarray | None = None
         start_steps = self._start_steps = self.body.steps
-        known = self._goal_points(goal)[1] >= s.min_confidence
-        result = TaskResult(goal, map_id, 0, 0.0, False, bool(known), False)
+        known = self._confident_objects(goal)
+        result = TaskResult(goal, map_id, 0, 0.0, False, bool(known), False,
+                            goal_seen_by=sorted({a for o in known for a in o.agents}))
         start_length = self.body.path_length_m
         observation = self._observe(result)
         for _ in range(SWEEP_TURNS):
@@ -242,7 +245,7 @@ class NavAgent:
                 values = value_map(grid, obstacle, semantic=semantic, trajectory=None)
                 target = best_cell(values, near_goal)
                 result.decisions.append("approach")
-            else:  # known but out of reach: beyond line of sight
+            elif s.blos:  # known but out of reach: beyond line of sight (the base strategy explores on)
                 shed = self.client.viewshed(self._map_id, points[:: max(1, len(points) // 400)], s.blos_range_m,
                                             box=box)
                 proxy = shed["visible"] & wanted
@@ -283,10 +286,8 @@ class NavAgent:
     def _object_points(self, points: np.ndarray, xy: np.ndarray) -> np.ndarray:
         """The goal points of the nearest goal object the map is sure of (enough voxels, not
         rejected before): single-frame false detections make no such object."""
-        objects = [o for o in self.client.objects(self._map_id, self._goal,
-                                                  min_confidence=self.settings.min_confidence).objects
-                   if o.voxels >= self.settings.min_object_voxels
-                   and all(np.linalg.norm(np.asarray(o.centroid_W[:2]) - r) > 1.0 for r in self._rejected)]
+        objects = [o for o in self._confident_objects(self._goal)
+                   if all(np.linalg.norm(np.asarray(o.centroid_W[:2]) - r) > 1.0 for r in self._rejected)]
         if not objects:
             return points[:0]
         obj = min(objects, key=lambda o: np.linalg.norm(np.asarray(o.centroid_W[:2]) - xy))
@@ -298,11 +299,20 @@ class NavAgent:
         `landmark_reached_m`: a landmark is a direction to explore in until the agent is there
         (a false detection next to the agent would otherwise hold it circling)."""
         s = self.settings
-        centres = [np.asarray(o.centroid_W[:2]) for o in
-                   self.client.objects(self._map_id, label, min_confidence=s.min_confidence).objects
-                   if o.voxels >= s.min_object_voxels]
+        centres = [np.asarray(o.centroid_W[:2]) for o in self._confident_objects(label)]
         far = [c for c in centres if np.linalg.norm(c - xy) > s.landmark_reached_m]
         return min(far, key=lambda c: np.linalg.norm(c - xy)) if far else None
+
+    def _confident_objects(self, label: str) -> list:
+        """The map's objects of a class with `min_confidence` and `min_object_voxels` (none when
+        the label is not registered yet)."""
+        try:
+            objects = self.client.objects(self._map_id, label, min_confidence=self.settings.min_confidence).objects
+        except TcsmError as error:
+            if error.status == 404:
+                return []
+            raise
+        return [o for o in objects if o.voxels >= self.settings.min_object_voxels]
 
     def _classes_in_map(self) -> dict[str, float]:
         """The best confidence the map holds for the goal and its usual companions (the classes

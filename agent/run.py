@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import shutil
 import socket
 import subprocess
@@ -13,8 +14,17 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from tcsm.agent.body import SimulatedBody, SimulatedPerception
-from tcsm.agent.episodes import Episode, spl, succeeded, success_region, summary, task_sequences
+from tcsm.agent.episodes import (
+    Episode,
+    make_episodes,
+    spl,
+    succeeded,
+    success_region,
+    summary,
+    task_sequences,
+)
 from tcsm.agent.navigator import MEMORY_MODES, AgentSettings, NavAgent
+from tcsm.agent.noise import PRESETS
 from tcsm.agent.scene import GOAL_CATEGORIES, Scene
 from tcsm.agent.sim import Simulator
 from tcsm.client import MapClient
@@ -31,6 +41,7 @@ class EpisodeRecord:
     goal_known_at_start: bool
     used_blos: bool
     map_id: str
+    goal_seen_by: list[str]
 
 
 def run_episode(client: MapClient, simulator: Simulator, episode: Episode, map_id: str, *, agent_id: str,
@@ -46,7 +57,7 @@ def run_episode(client: MapClient, simulator: Simulator, episode: Episode, map_i
     success = succeeded(simulator.grid, region, (state.x, state.y), state.stopped, state.steps)
     return EpisodeRecord(agent_id, episode, success, result.steps, result.path_length_m,
                          spl(success, episode.geodesic_m, result.path_length_m), result.goal_known_at_start,
-                         result.used_blos, map_id)
+                         result.used_blos, map_id, result.goal_seen_by)
 
 
 def ensure_map(client: MapClient, map_id: str) -> None:
@@ -56,7 +67,11 @@ def ensure_map(client: MapClient, map_id: str) -> None:
 
 def print_record(record: EpisodeRecord, index: int) -> None:
     e = record.episode
-    memory = "yes" if record.goal_known_at_start else "no"
+    if not record.goal_known_at_start:
+        memory = "no"
+    else:
+        others = [a for a in record.goal_seen_by if a != record.agent_id]
+        memory = "yes, " + ("seen by " + ", ".join(others) if others else "seen by this agent in an earlier task")
     print(f"task {index + 1} [{record.agent_id}] find {e.goal}: {'success' if record.success else 'failure'}, "
           f"{record.steps} steps, {record.path_length_m:.1f} m walked (shortest {e.geodesic_m:.1f} m), "
           f"SPL {record.spl:.2f}, goal already in memory: {memory}{', BLOS' if record.used_blos else ''}",
@@ -78,14 +93,18 @@ def run_agent(args: argparse.Namespace) -> int:
         print(f"tcsm agent: {error}", file=sys.stderr)
         return 2
     simulator = Simulator(scene)
-    goals = [args.goal] if args.goal else list(GOAL_CATEGORIES)
     if args.goal and args.goal not in GOAL_CATEGORIES:
         print(f"tcsm agent: --goal must be one of {', '.join(GOAL_CATEGORIES)}", file=sys.stderr)
         return 2
-    episodes = [e for e in task_sequences(scene, simulator.grid, 1, max(args.tasks * 3, 6), seed=args.seed)[0]
-                if e.goal in goals][: args.tasks]
+    try:
+        if args.goal:  # tasks for this goal, each from its own start
+            episodes = make_episodes(scene, simulator.grid, args.tasks, seed=args.seed, goals=(args.goal,))
+        else:  # the scene's goals in turn
+            episodes = task_sequences(scene, simulator.grid, 1, args.tasks, seed=args.seed)[0]
+    except ValueError:
+        episodes = []
     if not episodes:
-        print(f"tcsm agent: scene {scene.name} has no reachable {args.goal}", file=sys.stderr)
+        print(f"tcsm agent: scene {scene.name} has no reachable {args.goal or 'goal'}", file=sys.stderr)
         return 2
     settings = AgentSettings(memory=args.memory, max_steps=args.max_steps)
     records = []
@@ -95,12 +114,14 @@ def run_agent(args: argparse.Namespace) -> int:
             if args.memory != "read-only":
                 ensure_map(client, map_id)
 
-            def progress(action, observation, mode, index=index):
-                print(f"  task {index + 1} step: {action:12s} at ({observation.xy[0]:.2f}, {observation.xy[1]:.2f}) "
-                      f"[{mode}]", flush=True)
+            steps = itertools.count(1)
+
+            def progress(action, observation, mode, index=index, steps=steps):
+                print(f"  task {index + 1} step {next(steps):3d}: {action:12s} at ({observation.xy[0]:.2f}, "
+                      f"{observation.xy[1]:.2f}) [{mode}]", flush=True)
             record = run_episode(client, simulator, episode, map_id, agent_id=args.agent_id, settings=settings,
                                  perception=args.perception, seed=args.seed + index,
-                                 on_step=progress if args.verbose else None)
+                                 on_step=None if args.quiet else progress)
             print_record(record, index)
             records.append(record)
     totals = summary((r.success, r.episode.geodesic_m, r.path_length_m) for r in records)
@@ -178,13 +199,13 @@ def register_agent(subparsers) -> None:
     parser.add_argument("--assets", default=None, help="ProcTHOR's asset-database.json (for a ProcTHOR house)")
     parser.add_argument("--tasks", type=int, default=1, help="tasks to run (default 1)")
     parser.add_argument("--memory", choices=MEMORY_MODES, default="persistent", help="memory mode (default persistent)")
-    parser.add_argument("--perception", default="glee-like", help="noise preset (default glee-like)")
+    parser.add_argument("--perception", choices=PRESETS, default="glee-like", help="noise preset (default glee-like)")
     parser.add_argument("--server", default="http://127.0.0.1:8000", help="the server's REST URL")
     parser.add_argument("--zenoh", default=None, metavar="ENDPOINT", help="use zenoh instead, e.g. tcp/127.0.0.1:7447")
     parser.add_argument("--agent-id", default="robot-1", help="this agent's id (default robot-1)")
     parser.add_argument("--max-steps", type=int, default=500, help="step budget per task (default 500)")
     parser.add_argument("--seed", type=int, default=0, help="task and noise seed (default 0)")
-    parser.add_argument("--verbose", action="store_true", help="a progress line per step")
+    parser.add_argument("--quiet", action="store_true", help="no progress line per step, only the summaries")
     parser.set_defaults(func=run_agent)
 
 
@@ -194,7 +215,7 @@ def register_demo(subparsers) -> None:
     parser.add_argument("--dir", default="tcsm-demo", help="where the demo database goes (default ./tcsm-demo)")
     parser.add_argument("--seed", type=int, default=3, help="the house (default 3)")
     parser.add_argument("--tasks", type=int, default=3, help="tasks per agent (default 3)")
-    parser.add_argument("--perception", default="good", help="noise preset (default good)")
+    parser.add_argument("--perception", choices=PRESETS, default="good", help="noise preset (default good)")
     parser.add_argument("--max-steps", type=int, default=300, help="step budget per task (default 300)")
     parser.add_argument("--port", type=int, default=None, help="the server's port (default: a free one)")
     parser.set_defaults(func=run_demo)

@@ -5,6 +5,9 @@ from __future__ import annotations
 import heapq
 import json
 import math
+import re
+import subprocess
+import sys
 import threading
 from http.server import BaseHTTPRequestHandler, HTTPServer
 
@@ -237,6 +240,7 @@ def test_shared_memory_makes_the_second_search_for_a_chair_shorter(map_server):
                               settings=AgentSettings(max_steps=300, memory="stateless"), perception="perfect")
         assert first.success and second.success, (first, second)
         assert not first.goal_known_at_start and second.goal_known_at_start
+        assert second.goal_seen_by == ["robot-1"]
         assert second.steps < 0.75 * first.steps, (first.steps, second.steps)
         assert second.spl > first.spl
         # Without the shared map the second agent starts from nothing, and gains nothing.
@@ -245,6 +249,53 @@ def test_shared_memory_makes_the_second_search_for_a_chair_shorter(map_server):
         # The server holds what the agents saw, and who saw it.
         agents = {a.agent_id for a in client.agents("shared").agents}
         assert agents == {"robot-1", "robot-2"}
+        # Read-only memory: a third agent uses the shared map and adds nothing to it.
+        before = client.stats("shared")
+        reader = run_episode(client, simulator, episode, "shared", agent_id="robot-5",
+                             settings=AgentSettings(max_steps=300, memory="read-only"), perception="perfect")
+        after = client.stats("shared")
+        assert reader.success and reader.goal_known_at_start and reader.steps < first.steps
+        assert (after.seq, after.voxels, after.observations) == (before.seq, before.voxels, before.observations)
+
+
+def test_tcsm_agent_prints_a_line_per_step_and_a_summary_per_task(map_server):
+    command = [sys.executable, "-m", "tcsm.schemas.cli", "agent", "--server", map_server.url, "--map", "cli",
+               "--scene", "seed:3", "--goal", "chair", "--tasks", "2", "--max-steps", "40", "--perception", "perfect"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    steps = [line for line in lines if re.match(r"  task [12] step +\d+: (move_forward|turn_left|turn_right) +at \(", line)]
+    summaries = [line for line in lines if re.match(r"task [12] \[robot-1\] find chair: (success|failure), \d+ steps", line)]
+    assert len(summaries) == 2 and len(steps) >= 2 * 12  # at least the two sweeps
+    assert "goal already in memory: no" in summaries[0]
+    assert re.match(r"2 tasks: SR [01]\.\d\d, SPL \d\.\d\d, SuccSPL \d\.\d\d", lines[-1])
+    quiet = subprocess.run([*command, "--quiet", "--tasks", "1"], capture_output=True, text=True, timeout=300)
+    assert quiet.returncode == 0 and not any("step" in line and "task 1 step" in line for line in quiet.stdout.splitlines())
+    assert "goal already in memory: yes, seen by this agent in an earlier task" in quiet.stdout
+    bad = subprocess.run([*command[:-2], "--perception", "psychic"], capture_output=True, text=True, timeout=60)
+    assert bad.returncode == 2 and "psychic" in bad.stderr
+
+
+def test_tcsm_demo_runs_two_agents_on_one_map_and_keeps_the_database(tmp_path):
+    command = [sys.executable, "-m", "tcsm.schemas.cli", "demo", "--dir", str(tmp_path / "demo"), "--tasks", "1",
+               "--max-steps", "60"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr
+    out = done.stdout
+    assert re.search(r"task 1 \[robot-1\] find \w+: (success|failure), \d+ steps.*SPL \d\.\d\d, goal already in memory", out)
+    assert re.search(r"task 1 \[robot-2\] find \w+: (success|failure)", out)
+    assert re.search(r"2 tasks by 2 agents sharing one map in \d+ s: SR", out)
+    db = tmp_path / "demo" / "tcsm-demo.db"
+    assert f"the database stays in {db}" in out
+    # The database holds both agents' observations, readable by a fresh server.
+    server = ServerProcess(db)
+    try:
+        with MapClient.http(server.url) as client:
+            stats = client.stats("home")
+            assert stats.observations >= 2 * 13
+            assert {a.agent_id for a in client.agents("home").agents} == {"robot-1", "robot-2"}
+    finally:
+        server.stop()
 
 
 def test_http_perception_speaks_its_documented_protocol():
