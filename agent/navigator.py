@@ -145,6 +145,9 @@ class NavAgent:
         return self._segmented[1], self._segmented[2]
 
     def _step(self, action: str, result: TaskResult) -> Observation:
+        """Act and observe; within the step budget only (one step is kept for `stop`)."""
+        if self.body.steps - self._start_steps >= self.settings.max_steps - 1:
+            return self._last
         self.body.act(action)
         observation = self._observe(result)
         if self.on_step:

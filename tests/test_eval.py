@@ -1,0 +1,108 @@
+"""`tcsm eval`: the metrics on hand-made records, and a smoke run of every experiment that resumes."""
+
+from __future__ import annotations
+
+import csv
+import sqlite3
+import subprocess
+import sys
+
+import pytest
+
+from tcsm.agent.episodes import spl
+from tcsm.agent.evaluate import EXPERIMENTS, SIZES, bootstrap, metrics, units
+
+
+def episode(success: bool, geodesic_m: float, path_m: float) -> dict:
+    return {"success": int(success), "spl": spl(success, geodesic_m, path_m)}
+
+
+def test_spl_sr_and_succ_spl_on_hand_made_records():
+    perfect = episode(True, 4.0, 4.0)
+    assert perfect["spl"] == 1.0
+    assert episode(False, 4.0, 4.0)["spl"] == 0.0
+    assert episode(True, 4.0, 8.0)["spl"] == 0.5
+    assert episode(True, 4.0, 3.0)["spl"] == 1.0  # a path shorter than the geodesic (rounding) caps at 1
+    records = [perfect, episode(True, 4.0, 8.0), episode(False, 2.0, 9.0), episode(False, 3.0, 1.0)]
+    m = metrics(records)
+    assert m["episodes"] == 4 and m["sr"] == 0.5 and m["spl"] == pytest.approx(0.375)
+    assert m["succ_spl"] == pytest.approx(m["spl"] / m["sr"]) == pytest.approx(0.75)
+    assert metrics([episode(False, 1.0, 1.0)])["succ_spl"] == 0.0
+    ci = bootstrap(records, resamples=4000)
+    for key in ("sr", "spl", "succ_spl"):
+        low, high = ci[key]
+        assert 0.0 <= low <= m[key] <= high <= 1.0
+    assert bootstrap([perfect] * 5)["sr"] == (1.0, 1.0)
+    # More episodes, narrower intervals.
+    wide, narrow = bootstrap(records)["sr"], bootstrap(records * 25)["sr"]
+    assert narrow[1] - narrow[0] < 0.5 * (wide[1] - wide[0])
+
+
+def test_every_experiment_has_its_conditions():
+    size = SIZES["quick"]
+    assert {u.condition for u in units("psm", size)} == {"stateless", "persistent"}
+    assert {u.agents for u in units("multi-agent", size)} == {1, 2, 4}
+    assert len({u.condition for u in units("ablation", size)}) == 8
+    assert len({u.condition for u in units("gamma", size)}) == len(size.gammas) * len(size.presets)
+    assert SIZES["full"].memory_sizes == (0, 1, 5, 10, 20, 40)
+    keys = [u.key for e in EXPERIMENTS for u in units(e, size)]
+    assert len(keys) == len(set(keys))
+    with pytest.raises(ValueError, match="unknown experiment"):
+        units("vibes", size)
+
+
+def tcsm_eval(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "eval", *args], capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_a_smoke_run_of_every_experiment_records_reports_and_resumes(tmp_path):
+    out = tmp_path / "eval"
+    done = tcsm_eval("all", "--smoke", "--out", str(out), "--workers", "2")
+    assert done.returncode == 0, done.stderr[-3000:]
+    db = sqlite3.connect(out / "results.db")
+    per_experiment = dict(db.execute("SELECT experiment, COUNT(*) FROM episodes GROUP BY experiment"))
+    expected = {e: sum(u.episodes for u in units(e, SIZES["smoke"])) for e in EXPERIMENTS}
+    assert per_experiment == expected
+    (run_id, code, config), = db.execute("SELECT run_id, code_version, config FROM runs")
+    assert code.startswith("0.") and '"command": "tcsm eval all --smoke' in config and '"max_steps": 25' in config
+    rows = db.execute("SELECT memory, agents, rule, strategy, steps, geodesic_m, spl, success, goal_in_memory "
+                      "FROM episodes").fetchall()
+    assert all(0 < steps <= 25 and geodesic > 0 and 0 <= s <= 1 and (s > 0) <= success
+               for _, _, _, _, steps, geodesic, s, success, _ in rows)
+    assert {r[0] for r in rows} == {"stateless", "persistent", "prefill", "read-only"}
+    assert {r[2] for r in rows} == {"weighted", "replace"} and {r[3] for r in rows} == {"base", "BLOS"}
+    # A stateless agent never starts with its goal in memory.
+    assert not any(r[8] for r in rows if r[0] == "stateless")
+    report = (out / "report.md").read_text()
+    for heading in ("Persistent shared memory", "Memory size", "Multiple agents", "Ablation", "Gamma"):
+        assert f"## {heading}" in report
+    assert "| persistent |" in report and "| N = 1 |" in report and "| 2 agents |" in report
+    for plot in ("psm-by-task.png", "memory-size.png"):
+        assert (out / plot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with (out / "episodes.csv").open() as f:
+        assert len(list(csv.DictReader(f))) == sum(expected.values())
+    assert "report:" in done.stdout and "SR %" in done.stdout
+
+    # Resume: a unit left unfinished (its row gone, a partial record left) runs again; the rest do not.
+    (unit,) = db.execute("SELECT unit FROM units WHERE experiment = 'psm' ORDER BY unit LIMIT 1").fetchone()
+    db.execute("DELETE FROM units WHERE unit = ?", (unit,))
+    db.execute("DELETE FROM episodes WHERE unit = ? AND task_index = 1", (unit,))
+    db.commit()
+    again = tcsm_eval("all", "--smoke", "--out", str(out), "--workers", "1")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert f"{len([u for e in EXPERIMENTS for u in units(e, SIZES['smoke'])]) - 1} already done" in again.stdout
+    assert dict(db.execute("SELECT experiment, COUNT(*) FROM episodes GROUP BY experiment")) == expected
+    assert db.execute("SELECT DISTINCT run_id FROM episodes WHERE unit = ?", (unit,)).fetchall() == [(run_id + 1,)]
+    assert db.execute("SELECT COUNT(*) FROM episodes WHERE unit != ? AND run_id != ?", (unit, run_id)).fetchone() == (0,)
+    assert db.execute("SELECT COUNT(*) FROM runs").fetchone() == (2,)
+
+
+def test_bad_arguments_are_refused_with_the_reason(tmp_path):
+    bad = tcsm_eval("psm", "--smoke", "--out", str(tmp_path), "--scenes", "seed:notanumber")
+    assert bad.returncode == 2 and "seed" in bad.stderr
+    bad = tcsm_eval("psm", "--quick", "--full")
+    assert bad.returncode == 2 and "not allowed with" in bad.stderr
+    bad = tcsm_eval("vibes")
+    assert bad.returncode == 2 and "invalid choice" in bad.stderr
+    assert not (tmp_path / "results.db").exists()
