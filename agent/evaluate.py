@@ -67,6 +67,7 @@ class Size:
     agent_counts: tuple[int, ...]
     gammas: tuple[float, ...]
     presets: tuple[str, ...]
+    factorial_scenes: int = 1
     perception: str = "good"
 
 
@@ -80,7 +81,7 @@ SIZES = {
     # `--full`: the paper's grid, for a bigger machine (hours on 2 cores).
     "full": Size(scenes=("seed:1", "seed:3", "seed:4", "seed:5", "seed:6"), seeds=(0, 1, 2), tasks=10,
                  max_steps=500, memory_sizes=(0, 1, 5, 10, 20, 40), held_out=10, agent_counts=(1, 2, 4),
-                 gammas=(0.2, 0.4, 0.6, 0.8), presets=("good", "glee-like", "noisy")),
+                 gammas=(0.2, 0.4, 0.6, 0.8), presets=("good", "glee-like", "noisy"), factorial_scenes=5),
 }
 
 
@@ -103,7 +104,9 @@ class Unit:
 
     @property
     def key(self) -> str:
-        return f"{self.experiment}|{self.condition}|{self.scene}|{self.seed}"
+        """Names the unit and its every parameter: a unit run with other settings is another unit."""
+        digest = hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:8]
+        return f"{self.experiment}|{self.condition}|{self.scene}|{self.seed}|{digest}"
 
     @property
     def map_prefix(self) -> str:
@@ -117,10 +120,12 @@ class Unit:
 
 
 def units(experiment: str, size: Size, perception: str | None = None) -> list[Unit]:
-    """The units of one experiment at one size."""
+    """The units of one experiment at one size. `psm` and `memory-size` run in every scene; the
+    factorial designs (multi-agent, ablation, gamma) in the first `factorial_scenes`."""
     preset = perception or size.perception
+    scenes = size.scenes if experiment in ("psm", "memory-size") else size.scenes[:size.factorial_scenes]
     base = [dict(scene=scene, seed=seed, tasks=size.tasks, max_steps=size.max_steps, perception=preset)
-            for scene in size.scenes for seed in size.seeds]
+            for scene in scenes for seed in size.seeds]
     out: list[Unit] = []
     for b in base:
         if experiment == "psm":

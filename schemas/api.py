@@ -260,6 +260,33 @@ class AgentPublic(_Model):
     T_W_S: list[list[float]] | None
     pose_stamp_s: float | None
     online: bool = Field(False, description="the agent holds a zenoh liveliness token on this map")
+    trail_W: list[list[float]] = Field(default_factory=list,
+                                       description="its last positions (x, y, z), oldest first, from frames and "
+                                                   "poses since the server started")
+
+
+class TopDownPublic(_Model):
+    """The map from above: `labels` (nx, ny) uint16 holds each column's highest label in the height
+    slice (65535: none); cell [i, j] is the voxel column at grid origin + (i, j) voxels."""
+
+    seq: int
+    grid: GridPublic
+    labels: WireArray
+
+
+class MapHealthPublic(_Model):
+    """How a map's service is doing: its size, its traffic and the latency of recent requests."""
+
+    seq: int
+    voxels: int
+    blocks: int
+    observations: int
+    queue_depth: int
+    observations_per_s: float = Field(description="acknowledged over the last 10 s")
+    ingest_ms_p50: float | None = Field(description="of the last 200 observations (decode to acknowledgement)")
+    ingest_ms_p90: float | None
+    query_ms_p50: float | None = Field(description="of the last 200 GET requests on the map")
+    query_ms_p90: float | None
 
 
 class AgentsPublic(_Model):

@@ -32,6 +32,7 @@ from starlette.routing import Match
 from tcsm.schemas import api
 from tcsm.schemas.codec import CodecError, dumps_json, loads_json, packb, unpackb
 from tcsm.server.auth import AuthError, Authority, Token, load_tokens
+from tcsm.server.dashboard import EventHub, page_router
 from tcsm.server.metrics import Metrics
 from tcsm.server.service import MapService, ServiceError, parse_numbers
 from tcsm.server.settings import ServerSettings
@@ -110,7 +111,11 @@ class RequestTimer:
             await self.app(scope, receive, send)
         finally:
             path = getattr(scope.get("route"), "path", "unmatched")
-            metrics.request_latency.labels(scope["method"], path).observe(time.perf_counter() - started)
+            seconds = time.perf_counter() - started
+            metrics.request_latency.labels(scope["method"], path).observe(seconds)
+            map_id = scope.get("path_params", {}).get("map_id")
+            if map_id and scope["method"] == "GET" and not path.endswith("/events"):
+                metrics.queried(map_id, seconds)
 
 
 async def decode_body(request: Request, what: str) -> Any:
@@ -389,6 +394,8 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
         app.state.service = MapService(store, max_query_voxels=settings.max_query_voxels,
                                        ingest_timeout_s=settings.ingest_timeout_s)
         app.state.metrics = Metrics(store)
+        app.state.events = EventHub()
+        store.add_listener(app.state.events.applied)
         bus = None
         if settings.zenoh:
             from tcsm.server.bus import Bus
@@ -409,7 +416,8 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
                               "Semantic Map per environment, over HTTP.")
     app.state.settings = settings
     app.state.authority = Authority(tokens)
-    for router in (maps_router, observations_router, queries_router, agents_router, health_router):
+    for router in (maps_router, observations_router, queries_router, agents_router, health_router,
+                   page_router(get_service, allowed, answer, ERRORS)):
         app.include_router(router)
 
     @app.exception_handler(ServiceError)

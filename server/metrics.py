@@ -6,6 +6,7 @@ import collections
 import threading
 import time
 
+import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from prometheus_client.core import GaugeMetricFamily
 
@@ -13,6 +14,7 @@ from tcsm.server.store import Store
 
 LATENCY_BUCKETS_S = (0.001, 0.002, 0.005, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
 RATE_WINDOW_S = 10.0
+RECENT = 200
 
 
 class ObservationRate:
@@ -87,8 +89,25 @@ class Metrics:
             "tcsm_request_latency_seconds", "HTTP request latency by route", ["method", "route"],
             buckets=LATENCY_BUCKETS_S, registry=self.registry)
         self.registry.register(_MapCollector(store, self.rate))
+        # The last RECENT latencies per map, for the dashboard's health panel (deque appends are atomic).
+        self.recent_ingest: dict[str, collections.deque] = collections.defaultdict(
+            lambda: collections.deque(maxlen=RECENT))
+        self.recent_query: dict[str, collections.deque] = collections.defaultdict(
+            lambda: collections.deque(maxlen=RECENT))
+
+    def queried(self, map_id: str, seconds: float) -> None:
+        self.recent_query[map_id].append(seconds)
+
+    def recent_ms(self, map_id: str, which: str) -> tuple[float | None, float | None]:
+        """(p50, p90) in ms of the map's last RECENT ingests or queries (None before any)."""
+        values = list((self.recent_ingest if which == "ingest" else self.recent_query).get(map_id, ()))
+        if not values:
+            return None, None
+        p50, p90 = np.percentile(np.asarray(values) * 1e3, [50, 90])
+        return float(p50), float(p90)
 
     def observed(self, map_id: str, seconds: float, duplicate: bool) -> None:
+        self.recent_ingest[map_id].append(seconds)
         self.ingest_latency.labels(map_id).observe(seconds)
         self.observations.labels(map_id, str(duplicate).lower()).inc()
         if not duplicate:

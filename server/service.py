@@ -27,7 +27,7 @@ from tcsm.schemas.codec import CodecError, loads_json, unpackb
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import VoxelObservation, observation_from_wire
 from tcsm.server.export import export_sqlite, write_ply
-from tcsm.server.layers import Grid, LayerError, LayerParams, compute_layers
+from tcsm.server.layers import MAX_GRID_CELLS, Grid, LayerError, LayerParams, compute_layers
 from tcsm.server.los import pairwise_2d, pairwise_3d, viewshed
 from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
 from tcsm.server.objects import MapObject
@@ -353,6 +353,41 @@ class MapService:
         return tree
 
     @_unknown_map_is_404
+    def top_down(self, map_id: str, z_min_m: float, z_max_m: float) -> dict:
+        """The map from above: per voxel column of the map's extent (all its voxels), the label of
+        its highest voxel with a centre in [z_min_m, z_max_m] (UNLABELED where none); the
+        dashboard's image."""
+        if not (math.isfinite(z_min_m) and math.isfinite(z_max_m)) or z_min_m > z_max_m:
+            raise Invalid(f"the height slice must be finite with z_min_m <= z_max_m, got [{z_min_m}, {z_max_m}]")
+        settings = self._settings(map_id)
+        vs = settings.voxel_size_m
+
+        def read(semantic_map: SemanticMap):
+            cloud = semantic_map.voxels()
+            return cloud.index, cloud.label, semantic_map.seq
+        index, label, seq = self._read(map_id, read)
+        if len(index) == 0:
+            grid_tree = {"origin_W": [0.0, 0.0], "resolution_m": vs, "shape": [0, 0]}
+            return {"seq": seq, "grid": grid_tree, "labels": np.zeros((0, 0), np.uint16)}
+        # The image spans the whole map whatever the slice, so that changing the slice moves nothing.
+        lo, hi = index[:, :2].min(axis=0), index[:, :2].max(axis=0)
+        centre_z = (index[:, 2] + 0.5) * vs
+        in_slice = (centre_z >= z_min_m - 1e-9) & (centre_z <= z_max_m + 1e-9)
+        index, label = index[in_slice], label[in_slice]
+        shape = hi - lo + 1
+        if int(shape[0]) * int(shape[1]) > MAX_GRID_CELLS:
+            raise Invalid(f"the map spans {shape[0]} x {shape[1]} columns, more than {MAX_GRID_CELLS} cells")
+        order = np.argsort(index[:, 2], kind="stable")  # lowest first: the highest voxel is written last
+        column = (index[order, 0] - lo[0]) * shape[1] + (index[order, 1] - lo[1])
+        labels = np.full(int(shape[0]) * int(shape[1]), UNLABELED, np.uint16)
+        # The last of each column in `order` is its highest voxel.
+        last = np.unique(column[::-1], return_index=True)[1]
+        labels[column[::-1][last]] = label[order][::-1][last]
+        grid_tree = {"origin_W": [float(lo[0] * vs), float(lo[1] * vs)], "resolution_m": vs,
+                     "shape": [int(shape[0]), int(shape[1])]}
+        return {"seq": seq, "grid": grid_tree, "labels": labels.reshape(int(shape[0]), int(shape[1]))}
+
+    @_unknown_map_is_404
     def los(self, map_id: str, request: api.LosRequest) -> dict:
         settings = self._settings(map_id)
         vs = settings.voxel_size_m
@@ -536,4 +571,4 @@ def _object_public(o: MapObject, names: dict[int, str], distance: float | None) 
 def _agent_public(a: AgentInfo) -> api.AgentPublic:
     return api.AgentPublic(agent_id=a.agent_id, observations=a.observations, last_seq=a.last_seq,
                            last_stamp_s=a.last_stamp_s, last_seen_s=a.last_seen_s, T_W_S=a.T_W_S,
-                           pose_stamp_s=a.pose_stamp_s, online=a.online)
+                           pose_stamp_s=a.pose_stamp_s, online=a.online, trail_W=[list(p) for p in a.trail_W])

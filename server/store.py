@@ -30,6 +30,7 @@ run in parallel (numba's kernels release the GIL).
 
 from __future__ import annotations
 
+import collections
 import dataclasses
 import json
 import logging
@@ -57,6 +58,7 @@ from tcsm.server.serializer import concatenate, decode_block, encode_blocks
 DEFAULT_PATH = "tcsm.db"
 SYNCHRONOUS = ("FULL", "NORMAL")
 MAX_GROUP = 64  # observations per transaction at most
+TRAIL_POSES = 300
 MIGRATION_SET = "tcsm"
 log = logging.getLogger("tcsm.store")
 
@@ -136,6 +138,8 @@ class AgentInfo:
     T_W_S: list[list[float]] | None = None
     pose_stamp_s: float | None = None
     online: bool = False  # holds a liveliness token (zenoh); not stored
+    # Its last TRAIL_POSES positions (x, y, z) from frames and poses, in memory only: the dashboard's trails.
+    trail_W: collections.deque = dataclasses.field(default_factory=lambda: collections.deque(maxlen=TRAIL_POSES))
 
 
 @dataclasses.dataclass
@@ -291,7 +295,8 @@ class Store:
         info.T_W_S = np.asarray(T_W_S, dtype=np.float64).reshape(4, 4).tolist()
         info.pose_stamp_s = stamp_s
         info.last_seen_s = time.time()
-        return dataclasses.replace(info)
+        info.trail_W.append([row[3] for row in info.T_W_S[:3]])
+        return dataclasses.replace(info, trail_W=collections.deque(info.trail_W))
 
     def set_online(self, map_id: str, agent_id: str, online: bool) -> None:
         """Whether an agent is up (its liveliness token), kept in memory only."""
@@ -309,7 +314,7 @@ class Store:
     def agents(self, map_id: str) -> list[AgentInfo]:
         """Every agent that posted an observation or a pose to this map, by id."""
         self.settings(map_id)
-        return [dataclasses.replace(a) for _, a in sorted(self._agents[map_id].items())]
+        return [dataclasses.replace(a, trail_W=collections.deque(a.trail_W)) for _, a in sorted(self._agents[map_id].items())]
 
     def register_labels(self, map_id: str, names: list[str]) -> list[int]:
         """Class ids of label names, registering new names (open vocabulary); kept in `labels`."""
@@ -548,6 +553,9 @@ class Store:
             info = agents.get(obs.agent_id) or agents.setdefault(obs.agent_id, AgentInfo(obs.agent_id))
             info.observations += 1
             info.last_seq, info.last_stamp_s, info.last_seen_s = seq, obs.stamp_s, now
+            if isinstance(obs, Frame):  # a frame says where its camera was: the agent's latest pose
+                info.T_W_S, info.pose_stamp_s = obs.T_W_S.tolist(), obs.stamp_s
+                info.trail_W.append(obs.T_W_S[:3, 3].tolist())
             entry.future.set_result(Ack(entry.map_id, seq, False, result.voxels_updated))
         for entry, seq in duplicates:
             entry.future.set_result(Ack(entry.map_id, seq, True))

@@ -61,6 +61,8 @@ ROUTES = [
     ("GET", "/v1/maps/home/semantic", "read", {"params": {"label": "chair"}}),
     ("GET", "/v1/maps/home/objects", "read", {}),
     ("GET", "/v1/maps/home/layers", "read", {"params": {"box": "0,0,1,1"}}),
+    ("GET", "/v1/maps/home/topdown", "read", {}),
+    ("GET", "/v1/maps/home/health", "read", {}),
     ("POST", "/v1/maps/home/los", "read", {"json": {"origins": [[0, 0]], "targets": [[1, 1]]}}),
     ("GET", "/v1/maps/home/export", "read", {"params": {"format": "ply"}}),
     ("POST", "/v1/maps/home/agents/robot-1/pose", "write", {"json": {"T_W_S": np.eye(4).tolist()}}),

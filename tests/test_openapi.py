@@ -27,7 +27,7 @@ CHECKS = [checks.not_a_server_error, checks.status_code_conformance, checks.cont
           checks.response_schema_conformance, checks.response_headers_conformance, checks.allow_header_conformance]
 
 
-@schema.parametrize()
+@schema.exclude(path_regex="/events$").parametrize()  # a stream: tested in test_dashboard
 @settings(max_examples=30, derandomize=True, deadline=None,
           suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much, HealthCheck.function_scoped_fixture])
 def test_no_5xx_and_answers_conform_to_the_schema(case):

@@ -1,0 +1,362 @@
+// The tcsm dashboard: one map at a time, drawn from above, kept live by the map's event stream.
+// Everything comes from the server's REST routes; a read token, when tokens are configured, is kept
+// in this tab's session storage and sent as a Bearer header.
+"use strict";
+
+const $ = (id) => document.getElementById(id);
+const state = {
+  mapId: null, token: sessionStorage.getItem("tcsm-token") || "",
+  top: null, image: null, names: {}, counts: {}, layers: null, objects: [], agents: [], selected: null,
+  view: { scale: 4, x: 0, y: 0 }, fitted: false, stream: null,
+};
+// For tests and the curious: how many live updates were drawn, when the page loaded, the last render time.
+window.tcsmDashboard = { loadedAt: Date.now(), updates: 0, renders: 0, lastRenderMs: null, seq: null };
+
+// ------------------------------------------------------------------ talking to the server
+async function api(path) {
+  const headers = state.token ? { Authorization: `Bearer ${state.token}` } : {};
+  const response = await fetch(path, { headers });
+  if (response.status === 401 || response.status === 403) {
+    $("token-form").hidden = false;
+    throw new Error(`${response.status}: ${(await response.json()).detail}`);
+  }
+  if (!response.ok) throw new Error(`${path}: ${response.status} ${(await response.text()).slice(0, 200)}`);
+  return response.json();
+}
+
+const DTYPES = { bool: Uint8Array, uint8: Uint8Array, uint16: Uint16Array, int32: Int32Array, float32: Float32Array };
+function wireArray(wire) {  // tcsm's JSON arrays: {dtype, shape, data: base64 little-endian}
+  const bytes = Uint8Array.from(atob(wire.data), (c) => c.charCodeAt(0));
+  return { shape: wire.shape, data: new DTYPES[wire.dtype](bytes.buffer) };
+}
+
+function status(text, error = false) {
+  $("status").textContent = text;
+  $("status").className = error ? "error" : "";
+}
+
+// ------------------------------------------------------------------ colours: stable per class name
+function colour(name) {
+  let h = 2166136261;
+  for (const ch of name) h = Math.imul(h ^ ch.charCodeAt(0), 16777619) >>> 0;
+  const hue = (h % 360), light = name === "floor" ? 30 : name === "wall" ? 70 : 55;
+  return hsl(hue, name === "floor" || name === "wall" ? 8 : 65, light);
+}
+function hsl(h, s, l) {
+  s /= 100; l /= 100;
+  const k = (n) => (n + h / 30) % 12, a = s * Math.min(l, 1 - l);
+  const f = (n) => Math.round(255 * (l - a * Math.max(-1, Math.min(k(n) - 3, 9 - k(n), 1))));
+  return [f(0), f(8), f(4)];
+}
+const css = (rgb) => `rgb(${rgb[0]},${rgb[1]},${rgb[2]})`;
+
+// ------------------------------------------------------------------ loading
+async function loadMaps() {
+  const list = await api("/v1/maps");
+  const picker = $("map-picker");
+  const ids = list.maps.map((m) => m.id);
+  if (picker.options.length !== ids.length || ids.some((id, i) => picker.options[i].value !== id)) {
+    picker.innerHTML = ids.map((id) => `<option value="${escape(id)}">${escape(id)}</option>`).join("");
+  }
+  const wanted = new URLSearchParams(location.search).get("map");
+  if (!state.mapId && ids.length) await selectMap(ids.includes(wanted) ? wanted : ids[0]);
+  if (!ids.length) status("no maps yet: create one with POST /v1/maps");
+}
+
+async function selectMap(mapId) {
+  state.mapId = mapId;
+  state.fitted = false;
+  state.selected = null;
+  $("map-picker").value = mapId;
+  await refresh({ objects: true });
+  listen();
+}
+
+let refreshing = null, again = false;
+async function refresh(what = {}) {
+  // One refresh at a time; changes that arrive meanwhile fold into one more.
+  if (refreshing) { again = true; return refreshing; }
+  refreshing = (async () => {
+    try {
+      const started = performance.now();
+      const id = encodeURIComponent(state.mapId);
+      const z = `z_min_m=${$("z-min").value}&z_max_m=${$("z-max").value}`;
+      const [top, info, labels, agents, health] = await Promise.all([
+        api(`/v1/maps/${id}/topdown?${z}`), api(`/v1/maps/${id}`), api(`/v1/maps/${id}/labels`),
+        api(`/v1/maps/${id}/agents`), api(`/v1/maps/${id}/health`)]);
+      state.top = { grid: top.grid, labels: wireArray(top.labels) };
+      state.names = labels.labels;
+      state.counts = info.per_class;
+      state.agents = agents.agents;
+      const wantObjects = what.objects || Date.now() - (state.objectsAt || 0) > 2000;
+      const layersOn = activeLayers().length > 0;
+      await Promise.all([wantObjects ? loadObjects() : null, layersOn ? loadLayers() : (state.layers = null)]);
+      paintImage();
+      draw();
+      legend(); agentList(); healthPanel(health);
+      window.tcsmDashboard.seq = top.seq;
+      window.tcsmDashboard.lastRenderMs = performance.now() - started;
+      window.tcsmDashboard.renders += 1;
+      status(`${state.mapId}: seq ${top.seq}, ${info.voxels.toLocaleString()} voxels`);
+    } catch (error) {
+      status(String(error.message || error), true);
+    } finally {
+      refreshing = null;
+      if (again) { again = false; refresh(); }
+    }
+  })();
+  return refreshing;
+}
+
+async function loadObjects() {
+  const answer = await api(`/v1/maps/${encodeURIComponent(state.mapId)}/objects`);
+  state.objects = answer.objects;
+  state.objectsAt = Date.now();
+  objectList();
+}
+
+function activeLayers() {
+  return [...document.querySelectorAll("[data-layer]")].filter((b) => b.checked).map((b) => b.dataset.layer);
+}
+async function loadLayers() {
+  const g = state.top.grid;
+  if (!g.shape[0]) { state.layers = null; return; }
+  const [x0, y0] = g.origin_W, r = g.resolution_m;
+  const box = [x0 + r / 2, y0 + r / 2, x0 + (g.shape[0] - 0.5) * r, y0 + (g.shape[1] - 0.5) * r].join(",");
+  const answer = await api(`/v1/maps/${encodeURIComponent(state.mapId)}/layers?box=${box}`);
+  state.layers = { grid: answer.grid };
+  for (const name of ["navigable", "obstacle", "wall", "frontier"]) state.layers[name] = wireArray(answer[name]);
+}
+
+// ------------------------------------------------------------------ drawing
+const LAYER_RGBA = { navigable: [60, 200, 90, 90], obstacle: [230, 60, 60, 170], wall: [255, 255, 255, 200],
+                     frontier: [255, 210, 0, 230] };
+
+function paintImage() {  // the top-down labels (and the chosen layers) into an offscreen image, 1 px per column
+  const { grid, labels } = state.top;
+  const [nx, ny] = grid.shape;
+  const canvas = state.image || (state.image = document.createElement("canvas"));
+  canvas.width = Math.max(nx, 1); canvas.height = Math.max(ny, 1);
+  if (!nx || !ny) return;
+  const context = canvas.getContext("2d");
+  const pixels = context.createImageData(nx, ny);
+  const rgb = {};
+  for (const [id, name] of Object.entries(state.names)) rgb[id] = colour(name);
+  const out = pixels.data, data = labels.data;
+  for (let i = 0; i < nx; i++) {
+    for (let j = 0; j < ny; j++) {
+      const label = data[i * ny + j];
+      if (label === 65535) continue;
+      const c = rgb[label] || [128, 128, 128];
+      const p = ((ny - 1 - j) * nx + i) * 4;  // image rows run down, y runs up
+      out[p] = c[0]; out[p + 1] = c[1]; out[p + 2] = c[2]; out[p + 3] = 255;
+    }
+  }
+  if (state.layers) {
+    const lg = state.layers.grid, r = grid.resolution_m;
+    const di = Math.round((lg.origin_W[0] - grid.origin_W[0]) / r), dj = Math.round((lg.origin_W[1] - grid.origin_W[1]) / r);
+    for (const name of activeLayers()) {
+      const layer = state.layers[name], [lx, ly] = lg.shape, [cr, cg, cb, ca] = LAYER_RGBA[name], a = ca / 255;
+      for (let i = 0; i < lx; i++) {
+        for (let j = 0; j < ly; j++) {
+          if (!layer.data[i * ly + j]) continue;
+          const x = i + di, y = j + dj;
+          if (x < 0 || y < 0 || x >= nx || y >= ny) continue;
+          const p = ((ny - 1 - y) * nx + x) * 4;
+          out[p] = out[p] * (1 - a) + cr * a; out[p + 1] = out[p + 1] * (1 - a) + cg * a;
+          out[p + 2] = out[p + 2] * (1 - a) + cb * a; out[p + 3] = 255;
+        }
+      }
+    }
+  }
+  context.putImageData(pixels, 0, 0);
+}
+
+function toScreen(x, y) {  // world metres to canvas pixels
+  const g = state.top.grid, v = state.view;
+  const px = (x - g.origin_W[0]) / g.resolution_m, py = g.shape[1] - (y - g.origin_W[1]) / g.resolution_m;
+  return [v.x + px * v.scale, v.y + py * v.scale];
+}
+
+function fit() {
+  const canvas = $("map-canvas"), g = state.top && state.top.grid;
+  if (!g || !g.shape[0]) return;
+  const scale = Math.min(canvas.width / g.shape[0], canvas.height / g.shape[1]) * 0.95;
+  state.view = { scale, x: (canvas.width - g.shape[0] * scale) / 2, y: (canvas.height - g.shape[1] * scale) / 2 };
+  state.fitted = true;
+}
+
+function draw() {
+  const canvas = $("map-canvas");
+  const ratio = window.devicePixelRatio || 1;
+  const width = Math.round(canvas.clientWidth * ratio), height = Math.round(canvas.clientHeight * ratio);
+  if (canvas.width !== width || canvas.height !== height) { canvas.width = width; canvas.height = height; }
+  const context = canvas.getContext("2d");
+  context.setTransform(1, 0, 0, 1, 0, 0);
+  context.clearRect(0, 0, canvas.width, canvas.height);
+  if (!state.top || !state.top.grid.shape[0]) return;
+  if (!state.fitted) fit();
+  const v = state.view, g = state.top.grid;
+  context.imageSmoothingEnabled = false;
+  context.drawImage(state.image, v.x, v.y, g.shape[0] * v.scale, g.shape[1] * v.scale);
+  // Agents: trail, position, heading (the camera's optical axis is T_W_S's third column).
+  for (const agent of state.agents) {
+    const c = css(colour(agent.agent_id));
+    if (agent.trail_W.length > 1) {
+      context.strokeStyle = c; context.lineWidth = 2; context.beginPath();
+      agent.trail_W.forEach((p, k) => { const [sx, sy] = toScreen(p[0], p[1]); k ? context.lineTo(sx, sy) : context.moveTo(sx, sy); });
+      context.stroke();
+    }
+    if (!agent.T_W_S) continue;
+    const T = agent.T_W_S, [sx, sy] = toScreen(T[0][3], T[1][3]);
+    const heading = Math.atan2(T[1][2], T[0][2]);
+    context.fillStyle = c; context.strokeStyle = "#000"; context.lineWidth = 1;
+    context.beginPath(); context.arc(sx, sy, 6, 0, 2 * Math.PI); context.fill(); context.stroke();
+    context.beginPath(); context.moveTo(sx, sy);
+    context.lineTo(sx + 16 * Math.cos(heading), sy - 16 * Math.sin(heading)); context.strokeStyle = c;
+    context.lineWidth = 3; context.stroke();
+  }
+  const chosen = state.objects.find((o) => o.object_id === state.selected);
+  if (chosen) {
+    const [ax, ay] = toScreen(chosen.bbox_min_W[0], chosen.bbox_max_W[1]);
+    const [bx, by] = toScreen(chosen.bbox_max_W[0], chosen.bbox_min_W[1]);
+    context.strokeStyle = "#fc3"; context.lineWidth = 3;
+    context.strokeRect(ax - 4, ay - 4, bx - ax + 8, by - ay + 8);
+  }
+}
+
+// ------------------------------------------------------------------ panels
+function escape(text) {
+  return String(text).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
+}
+
+function legend() {
+  const rows = Object.entries(state.counts).sort((a, b) => b[1] - a[1]);
+  $("legend").innerHTML = rows.map(([name, n]) => `<li data-label="${escape(name)}"><span class="swatch" ` +
+    `style="background:${css(colour(name))}"></span>${escape(name)}<span class="count">${n.toLocaleString()}</span></li>`).join("");
+}
+
+function agentList() {
+  const now = Date.now() / 1000;
+  $("agents").innerHTML = state.agents.map((a) => {
+    const up = a.online || (a.last_seen_s && now - a.last_seen_s < 10);
+    const seen = a.last_seen_s ? `${Math.max(0, now - a.last_seen_s).toFixed(0)} s ago` : "never";
+    return `<li data-agent="${escape(a.agent_id)}"><span class="swatch" style="background:${css(colour(a.agent_id))}"></span>` +
+      `${escape(a.agent_id)} <span class="${up ? "up" : "down"}">${up ? "up" : "down"}</span>` +
+      `<span class="count">${a.observations} obs, ${seen}</span></li>`;
+  }).join("");
+}
+
+function healthPanel(h) {
+  const ms = (v) => (v == null ? "-" : `${v.toFixed(1)} ms`);
+  const rows = [["seq", h.seq], ["voxels", h.voxels.toLocaleString()], ["blocks", h.blocks.toLocaleString()],
+    ["observations", h.observations.toLocaleString()], ["obs / s", h.observations_per_s.toFixed(1)],
+    ["ingest p50 / p90", `${ms(h.ingest_ms_p50)} / ${ms(h.ingest_ms_p90)}`],
+    ["query p50 / p90", `${ms(h.query_ms_p50)} / ${ms(h.query_ms_p90)}`], ["queue depth", h.queue_depth],
+    ["live updates", window.tcsmDashboard.updates]];
+  $("health").innerHTML = rows.map(([k, v]) => `<dt>${k}</dt><dd data-health="${k}">${v}</dd>`).join("");
+}
+
+function objectList() {
+  const query = $("object-search").value.trim().toLowerCase();
+  const now = window.tcsmDashboard.seq;
+  const shown = state.objects.filter((o) => !query || (o.label_name || String(o.label)).toLowerCase().includes(query));
+  $("objects").innerHTML = shown.slice(0, 300).map((o) => {
+    const size = o.bbox_max_W.map((v, k) => (v - o.bbox_min_W[k]).toFixed(2)).join(" x ");
+    const ago = now != null ? `${now - o.last_seen_seq} obs ago` : `seq ${o.last_seen_seq}`;
+    return `<li data-object="${o.object_id}" class="${o.object_id === state.selected ? "selected" : ""}">` +
+      `<span class="swatch" style="background:${css(colour(o.label_name || String(o.label)))}"></span> ` +
+      `<b>${escape(o.label_name || o.label)}</b> #${o.object_id} conf ${o.max_confidence.toFixed(2)}` +
+      `<div class="meta">${size} m, ${o.voxels} voxels, last seen ${ago}, by ${escape(o.agents.join(", ") || "-")}</div></li>`;
+  }).join("");
+}
+
+function choose(objectId) {
+  state.selected = objectId;
+  const o = state.objects.find((x) => x.object_id === objectId);
+  if (o) {  // centre it
+    const canvas = $("map-canvas"), [sx, sy] = toScreen(o.centroid_W[0], o.centroid_W[1]);
+    state.view.x += canvas.width / 2 - sx; state.view.y += canvas.height / 2 - sy;
+  }
+  objectList();
+  draw();
+}
+
+// ------------------------------------------------------------------ live: the map's event stream
+async function listen() {
+  if (state.stream) state.stream.abort();
+  const controller = new AbortController(), mapId = state.mapId;
+  state.stream = controller;
+  while (!controller.signal.aborted && state.mapId === mapId) {
+    try {
+      const headers = state.token ? { Authorization: `Bearer ${state.token}` } : {};
+      const response = await fetch(`/v1/maps/${encodeURIComponent(mapId)}/events`, { headers, signal: controller.signal });
+      if (!response.ok) throw new Error(`events: ${response.status}`);
+      const reader = response.body.pipeThrough(new TextDecoderStream()).getReader();
+      let buffer = "";
+      for (;;) {
+        const { value, done } = await reader.read();
+        if (done) break;
+        buffer += value;
+        let end;
+        while ((end = buffer.indexOf("\n\n")) >= 0) {
+          const message = buffer.slice(0, end);
+          buffer = buffer.slice(end + 2);
+          if (message.startsWith("event: change")) {
+            window.tcsmDashboard.updates += 1;
+            refresh();
+          }
+        }
+      }
+    } catch (error) {
+      if (controller.signal.aborted) return;
+      status(`event stream: ${error.message || error}; reconnecting`, true);
+    }
+    await new Promise((resolve) => setTimeout(resolve, 500));
+  }
+}
+
+// ------------------------------------------------------------------ interaction
+function wire() {
+  $("map-picker").addEventListener("change", (e) => selectMap(e.target.value));
+  $("token").value = state.token;
+  $("token-form").addEventListener("submit", (e) => {
+    e.preventDefault();
+    state.token = $("token").value.trim();
+    sessionStorage.setItem("tcsm-token", state.token);
+    $("token-form").hidden = true;
+    state.mapId = null;
+    loadMaps().catch((error) => status(String(error.message || error), true));
+  });
+  for (const box of document.querySelectorAll("[data-layer]")) box.addEventListener("change", () => refresh());
+  for (const input of [$("z-min"), $("z-max")]) input.addEventListener("change", () => refresh());
+  $("fit").addEventListener("click", () => { fit(); draw(); });
+  $("object-search").addEventListener("input", objectList);
+  $("objects").addEventListener("click", (e) => {
+    const item = e.target.closest("[data-object]");
+    if (item) choose(Number(item.dataset.object));
+  });
+  const canvas = $("map-canvas");
+  let drag = null;
+  canvas.addEventListener("mousedown", (e) => { drag = [e.clientX, e.clientY]; });
+  window.addEventListener("mouseup", () => { drag = null; });
+  window.addEventListener("mousemove", (e) => {
+    if (!drag) return;
+    const ratio = window.devicePixelRatio || 1;
+    state.view.x += (e.clientX - drag[0]) * ratio; state.view.y += (e.clientY - drag[1]) * ratio;
+    drag = [e.clientX, e.clientY];
+    draw();
+  });
+  canvas.addEventListener("wheel", (e) => {
+    e.preventDefault();
+    const ratio = window.devicePixelRatio || 1, factor = e.deltaY < 0 ? 1.25 : 0.8;
+    const mx = e.offsetX * ratio, my = e.offsetY * ratio, v = state.view;
+    v.x = mx - (mx - v.x) * factor; v.y = my - (my - v.y) * factor; v.scale *= factor;
+    draw();
+  }, { passive: false });
+  window.addEventListener("resize", draw);
+  setInterval(() => loadMaps().catch(() => {}), 5000);  // new maps appear in the picker
+}
+
+wire();
+loadMaps().catch((error) => status(String(error.message || error), true));

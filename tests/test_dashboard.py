@@ -1,0 +1,226 @@
+"""The dashboard in a real browser: Playwright driving Debian's Chromium against a real `tcsm serve`."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+from server_process import ServerProcess
+
+from tcsm.client import MapClient
+from tcsm.schemas.codec import array_from_wire
+from tcsm.schemas.voxels import VoxelObservation
+
+CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
+ARTIFACTS = Path(__file__).resolve().parent.parent / "artifacts"  # screenshots, kept after the run (gitignored)
+
+if not Path(CHROMIUM).exists():
+    if os.environ.get("CI") == "true":
+        raise RuntimeError(f"Chromium is missing ({CHROMIUM}): .ci/run installs it with apt-get install -y chromium")
+    pytest.skip("Chromium is not installed (apt-get install -y chromium)", allow_module_level=True)
+playwright = pytest.importorskip("playwright.sync_api") if os.environ.get("CI") != "true" \
+    else __import__("playwright.sync_api", fromlist=["sync_playwright"])
+
+VOXEL_M = 0.05
+FLOOR, WALL, CHAIR, TABLE = range(4)
+NAMES = ["floor", "wall", "chair", "table"]
+
+
+def room_voxels(agent_seq: int, *, chair_at=(40, 40)) -> dict:
+    """A 4 m x 4 m floor, walls on two sides, a chair (and its voxels' confidence)."""
+    i, j = np.meshgrid(np.arange(80), np.arange(80), indexing="ij")
+    floor = np.stack([i.ravel(), j.ravel(), np.zeros(i.size, int)], axis=1)
+    wall = np.array([(a, 0, k) for a in range(80) for k in range(1, 30)] + [(0, b, k) for b in range(80)
+                                                                            for k in range(1, 30)])
+    cx, cy = chair_at
+    chair = np.array([(cx + a, cy + b, k) for a in range(8) for b in range(8) for k in range(1, 18)])
+    index = np.concatenate([floor, wall, chair]).astype(np.int32)
+    labels = np.concatenate([np.full(len(floor), FLOOR), np.full(len(wall), WALL), np.full(len(chair), CHAIR)])
+    return voxel_observation(index, labels, agent_seq)
+
+
+def voxel_observation(index: np.ndarray, labels: np.ndarray, agent_seq: int, agent_id: str = "robot-1"):
+    n = len(index)
+    return VoxelObservation(index.astype(np.int32), labels.astype(np.uint16), np.ones(n, np.uint32),
+                            np.full(n, 0.8), np.zeros(n), VOXEL_M, "weighted", 0.2, agent_id, agent_seq, time.time())
+
+
+def register(client: MapClient, map_id: str) -> None:
+    ids = client.register_labels(map_id, NAMES)
+    assert [ids[n] for n in NAMES] == [FLOOR, WALL, CHAIR, TABLE]  # a fresh map numbers them in order
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    process = ServerProcess(tmp_path_factory.mktemp("dashboard") / "tcsm.db")
+    yield process
+    process.stop()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    with playwright.sync_playwright() as p:
+        chromium = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        yield chromium
+        chromium.close()
+
+
+def label_counts(page) -> dict[str, int]:
+    return {li.get_attribute("data-label"): int(li.inner_text().split()[-1].replace(",", ""))
+            for li in page.locator("#legend li").all()}
+
+
+def drawn_pixels(page) -> int:
+    """How many canvas pixels are not the background."""
+    return page.evaluate("""() => {
+        const c = document.getElementById('map-canvas');
+        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+        let n = 0;
+        for (let p = 0; p < d.length; p += 4) if (d[p + 3] > 0) n++;
+        return n; }""")
+
+
+def test_the_page_draws_a_map_follows_it_live_and_finds_objects(server, browser):
+    ARTIFACTS.mkdir(exist_ok=True)
+    with MapClient.http(server.url) as client:
+        client.create_map("home", voxel_size_m=VOXEL_M)
+        register(client, "home")
+        client.post_observation("home", room_voxels(1))
+        for k in range(5):  # a walk along y: the agent's trail
+            T = np.eye(4)
+            T[:3, 3] = (1.0, 0.5 + 0.5 * k, 0.88)
+            client.pose("home", "robot-1", T)
+        client.checkpoint("home")  # gives the chair its object id
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"{server.url}/?map=home")
+        page.wait_for_function("window.tcsmDashboard.renders > 0", timeout=15_000)
+        loaded_at = page.evaluate("window.tcsmDashboard.loadedAt")
+        assert page.locator("#map-picker").input_value() == "home"
+        # 80 x 80 floor, two walls of 80 columns sharing one, 29 voxels high; an 8 x 8 x 17 chair.
+        assert label_counts(page) == {"floor": 6400, "wall": 29 * (80 + 80 - 1), "chair": 8 * 8 * 17}
+        before = drawn_pixels(page)
+        assert before > 10_000  # the room fills a good part of the view
+        page.wait_for_selector("#agents li[data-agent='robot-1']")
+
+        # Observations through the API change the drawing and the counts within 2 s, with no reload.
+        table = np.array([(10 + a, 60 + b, k) for a in range(20) for b in range(10) for k in range(1, 15)])
+        started = time.monotonic()
+        client.post_observation("home", voxel_observation(table, np.full(len(table), TABLE), 2))
+        page.wait_for_function("() => [...document.querySelectorAll('#legend li')]"
+                               ".some(li => li.dataset.label === 'table')", timeout=2_000)
+        assert time.monotonic() - started < 2.0
+        assert label_counts(page)["table"] == 20 * 10 * 14
+        assert page.evaluate("window.tcsmDashboard.loadedAt") == loaded_at  # the same page: no reload
+        assert page.evaluate("window.tcsmDashboard.updates") >= 1
+
+        # Searching an object lists it; choosing it highlights (and centres) it.
+        page.wait_for_function("window.tcsmDashboard.renders > 0")
+        page.fill("#object-search", "chai")
+        item = page.locator("#objects li").first
+        item.wait_for(timeout=5_000)
+        assert "chair" in item.inner_text() and page.locator("#objects li").count() == 1
+        item.click()
+        assert "selected" in page.locator("#objects li").first.get_attribute("class")
+        highlight = page.evaluate("""() => {
+            const c = document.getElementById('map-canvas');
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            let n = 0;
+            for (let p = 0; p < d.length; p += 4) if (d[p] === 255 && d[p + 1] === 204 && d[p + 2] === 51) n++;
+            return n; }""")
+        assert highlight > 20  # the yellow box around the chair
+        page.screenshot(path=str(ARTIFACTS / "dashboard.png"))
+
+        # The layers' toggles draw the planner's layers.
+        plain = page.evaluate("window.tcsmDashboard.renders")
+        page.check("[data-layer='wall']")
+        page.wait_for_function(f"window.tcsmDashboard.renders > {plain}")
+        health = page.locator("[data-health='voxels']").inner_text()
+        assert health.replace(",", "").isdigit()
+        assert not errors, errors
+        page.close()
+
+
+def test_the_page_and_its_assets_come_from_tcsm_itself(server):
+    html = httpx.get(f"{server.url}/").text
+    assert "<script src=\"/dashboard/dashboard.js\">" in html
+    for asset, kind in (("dashboard.js", "text/javascript"), ("dashboard.css", "text/css")):
+        response = httpx.get(f"{server.url}/dashboard/{asset}")
+        assert response.status_code == 200 and response.headers["content-type"].startswith(kind)
+        assert "http://" not in response.text and "https://" not in response.text  # no CDN
+    assert httpx.get(f"{server.url}/dashboard/secrets.txt").status_code == 404
+
+
+def test_topdown_health_and_events_answer_what_the_page_draws(server):
+    with MapClient.http(server.url) as client:
+        client.create_map("plain", voxel_size_m=VOXEL_M)
+        register(client, "plain")
+        index = np.array([(0, 0, 0), (0, 0, 5), (3, 1, 2), (3, 1, 60)])  # z 60: above the default slice
+        client.post_observation("plain", voxel_observation(index, np.array([FLOOR, CHAIR, TABLE, WALL]), 1))
+    top = httpx.get(f"{server.url}/v1/maps/plain/topdown").json()
+    assert top["grid"] == {"origin_W": [0.0, 0.0], "resolution_m": VOXEL_M, "shape": [4, 2]}
+    labels = array_from_wire(top["labels"])
+    assert labels[0, 0] == CHAIR and labels[3, 1] == TABLE and (labels == 65535).sum() == 6
+    low = array_from_wire(httpx.get(f"{server.url}/v1/maps/plain/topdown", params={"z_max_m": 0.1}).json()["labels"])
+    assert low.shape == (4, 2) and low[0, 0] == FLOOR and (low == 65535).sum() == 7  # the same extent
+    bad = httpx.get(f"{server.url}/v1/maps/plain/topdown", params={"z_min_m": 2, "z_max_m": 1})
+    assert bad.status_code == 422 and "z_min_m <= z_max_m" in bad.json()["detail"]
+    assert httpx.get(f"{server.url}/v1/maps/nope/topdown").status_code == 404
+    health = httpx.get(f"{server.url}/v1/maps/plain/health").json()
+    assert health["voxels"] == 4 and health["observations"] == 1 and health["ingest_ms_p50"] > 0
+    # The event stream: one change at once, one more for each batch of observations applied.
+    with httpx.stream("GET", f"{server.url}/v1/maps/plain/events", timeout=10) as stream:
+        assert stream.headers["content-type"].startswith("text/event-stream")
+        lines = stream.iter_lines()
+        assert next(lines) == "event: change" and '"seq": 1' in next(lines)
+        with MapClient.http(server.url) as client:
+            client.post_observation("plain", voxel_observation(np.array([(9, 9, 3)]), np.array([CHAIR]), 2))
+        seen = [next(lines) for _ in range(3)]
+        assert seen[0] == "" and seen[1] == "event: change" and '"seq": 2' in seen[2]
+
+
+TOKENS = """
+[[token]]
+name = "admin"
+secret = "admin-secret-0123456789"
+scopes = ["read", "write", "admin"]
+maps = ["*"]
+[[token]]
+name = "viewer"
+secret = "viewer-secret-0123456789"
+scopes = ["read"]
+maps = ["*"]
+"""
+
+
+def test_with_tokens_the_page_asks_for_a_read_token_and_keeps_it_for_the_session(tmp_path, browser):
+    (tmp_path / "tokens.toml").write_text(TOKENS)
+    secured = ServerProcess(tmp_path / "tcsm.db", "--tokens-file", str(tmp_path / "tokens.toml"))
+    try:
+        with MapClient.http(secured.url, token="admin-secret-0123456789") as client:
+            client.create_map("home", voxel_size_m=VOXEL_M)
+            register(client, "home")
+            client.post_observation("home", room_voxels(1))
+        # The stream needs the token like every route.
+        assert httpx.get(f"{secured.url}/v1/maps/home/events").status_code == 401
+        page = browser.new_page()
+        page.goto(f"{secured.url}/")
+        page.wait_for_selector("#token-form:not([hidden])", timeout=10_000)
+        assert "401" in page.locator("#status").inner_text()
+        page.fill("#token", "viewer-secret-0123456789")
+        page.click("#token-form button")
+        page.wait_for_function("window.tcsmDashboard.renders > 0", timeout=15_000)
+        assert label_counts(page)["chair"] == 8 * 8 * 17
+        assert page.evaluate("sessionStorage.getItem('tcsm-token')") == "viewer-secret-0123456789"
+        page.reload()  # a reload in the same tab keeps the session's token
+        page.wait_for_function("window.tcsmDashboard.renders > 0", timeout=15_000)
+        assert page.locator("#token-form").is_hidden()
+        page.close()
+    finally:
+        secured.stop()
