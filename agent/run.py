@@ -156,6 +156,7 @@ def run_demo(args: argparse.Namespace) -> int:
             simulator = Simulator(scene)
             print(f"tcsm demo: {scene.name}, {len(scene.rooms)} rooms ({', '.join(r.type for r in scene.rooms)}), "
                   f"{len(scene.objects)} objects; server at {url}, database {db}", flush=True)
+            print(f"watch it live: {url}/?map=home (the dashboard)", flush=True)
             client.create_map("home", voxel_size_m=0.05)
             sequences = task_sequences(scene, simulator.grid, 2, args.tasks, seed=args.seed)
             settings = AgentSettings(memory="persistent", max_steps=args.max_steps)
@@ -182,7 +183,8 @@ def run_demo(args: argparse.Namespace) -> int:
                   f"{known} tasks found their goal already in memory")
             stats = client.stats("home")
             print(f"the map: {stats.voxels} voxels, {stats.observations} observations, seq {stats.seq}")
-            print(f"look at it: {url}/v1/maps/home (REST; OpenAPI at {url}/docs); the database stays in {db}")
+            print(f"the database stays in {db}; to look at it again: tcsm serve --db {db}, then "
+                  f"http://127.0.0.1:8000/?map=home (the dashboard) or /docs (the REST API)")
     finally:
         server.terminate()
         server.wait(timeout=60)

@@ -392,6 +392,9 @@ def register(subparsers) -> None:
     parser.add_argument("--zenoh", action="store_true",
                         help="instead, measure the zenoh bus: a real `tcsm serve`, acknowledgement-to-delta latency, "
                              "voxel observations per second from 4 clients, queries over zenoh beside REST")
+    parser.add_argument("--dashboard", action="store_true",
+                        help="instead, measure the dashboard in Chromium: a 188k-voxel map's first draw, updates "
+                             "drawn per second with 4 agents streaming (needs playwright and chromium)")
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON to PATH ('-' for stdout)")
     parser.set_defaults(func=run)
 
@@ -411,6 +414,16 @@ def run(args: argparse.Namespace) -> int:
         return 1
     result: dict = {"command": "tcsm " + " ".join(sys.argv[1:]),
                     "machine": machine(), "rows": [], "flatness": None, "store": []}
+    if args.dashboard:
+        from tcsm.server.bench_dashboard import bench_dashboard, format_dashboard
+
+        directory = Path(args.store_dir)
+        directory.mkdir(parents=True, exist_ok=True)
+        result["dashboard"] = bench_dashboard(scene, directory, max_frames=args.max_frames, progress=progress,
+                                              reloads=2 if args.quick else 5, stream_s=5.0 if args.quick else 10.0)
+        print(format_dashboard(result["dashboard"]))
+        _write_json(args.json, result)
+        return 0
     if args.zenoh:
         from tcsm.server.bench_zenoh import bench_zenoh, format_zenoh
 

@@ -286,7 +286,8 @@ def test_tcsm_demo_runs_two_agents_on_one_map_and_keeps_the_database(tmp_path):
     assert re.search(r"task 1 \[robot-2\] find \w+: (success|failure)", out)
     assert re.search(r"2 tasks by 2 agents sharing one map in \d+ s: SR", out)
     db = tmp_path / "demo" / "tcsm-demo.db"
-    assert f"the database stays in {db}" in out
+    assert f"the database stays in {db}; to look at it again: tcsm serve --db {db}" in out
+    assert re.search(r"watch it live: http://127\.0\.0\.1:\d+/\?map=home", out)
     # The database holds both agents' observations, readable by a fresh server.
     server = ServerProcess(db)
     try:
