@@ -332,3 +332,23 @@ def test_http_perception_speaks_its_documented_protocol():
         assert confidences.dtype == np.float32 and confidences.max() == pytest.approx(0.7)
     finally:
         server.shutdown()
+
+
+def test_tcsm_agent_runs_over_zenoh_too(tmp_path):
+    from server_process import free_port
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    server = ServerProcess(tmp_path / "tcsm.db", "--zenoh-listen", endpoint)
+    try:
+        with MapClient.http(server.url) as client:
+            client.create_map("bus", voxel_size_m=0.05)
+        done = subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "agent", "--zenoh", endpoint, "--map", "bus",
+                               "--scene", "seed:3", "--goal", "chair", "--tasks", "1", "--max-steps", "20",
+                               "--perception", "perfect", "--quiet"], capture_output=True, text=True, timeout=300)
+        assert done.returncode == 0, done.stderr
+        assert re.search(r"task 1 \[robot-1\] find chair: (success|failure), \d+ steps", done.stdout)
+        with MapClient.http(server.url) as client:  # what it posted over zenoh is in the map
+            stats = client.stats("bus")
+            assert stats.observations >= 13 and stats.agents == 1
+    finally:
+        server.stop()

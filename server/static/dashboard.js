@@ -88,7 +88,7 @@ async function refresh(what = {}) {
       state.names = labels.labels;
       state.counts = info.per_class;
       state.agents = agents.agents;
-      const wantObjects = what.objects || Date.now() - (state.objectsAt || 0) > 2000;
+      const wantObjects = what.objects || Date.now() - (state.objectsAt || 0) > 5000;  // objects are the costly query
       const layersOn = activeLayers().length > 0;
       await Promise.all([wantObjects ? loadObjects() : null, layersOn ? loadLayers() : (state.layers = null)]);
       paintImage();
