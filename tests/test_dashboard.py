@@ -75,6 +75,15 @@ def label_counts(page) -> dict[str, int]:
             for li in page.locator("#legend li").all()}
 
 
+def canvas_checksum(page) -> int:
+    return page.evaluate("""() => {
+        const c = document.getElementById('map-canvas');
+        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+        let h = 0;
+        for (let p = 0; p < d.length; p += 4) h = (h * 31 + d[p] + 7 * d[p + 1] + 13 * d[p + 2]) >>> 0;
+        return h; }""")
+
+
 def drawn_pixels(page) -> int:
     """How many canvas pixels are not the background."""
     return page.evaluate("""() => {
@@ -111,12 +120,14 @@ def test_the_page_draws_a_map_follows_it_live_and_finds_objects(server, browser)
 
         # Observations through the API change the drawing and the counts within 2 s, with no reload.
         table = np.array([(10 + a, 60 + b, k) for a in range(20) for b in range(10) for k in range(1, 15)])
+        drawing = canvas_checksum(page)
         started = time.monotonic()
         client.post_observation("home", voxel_observation(table, np.full(len(table), TABLE), 2))
         page.wait_for_function("() => [...document.querySelectorAll('#legend li')]"
                                ".some(li => li.dataset.label === 'table')", timeout=2_000)
         assert time.monotonic() - started < 2.0
         assert label_counts(page)["table"] == 20 * 10 * 14
+        assert canvas_checksum(page) != drawing  # the table is drawn
         assert page.evaluate("window.tcsmDashboard.loadedAt") == loaded_at  # the same page: no reload
         assert page.evaluate("window.tcsmDashboard.updates") >= 1
 
