@@ -343,10 +343,13 @@ def _table(groups: list[tuple[str, list[dict]]], first: str) -> list[str]:
 
 
 def _grouped(records: list[dict], key) -> list[tuple[str, list[dict]]]:
+    """Records by key, in the order the experiment defines its conditions (then any others)."""
     groups: dict[str, list[dict]] = {}
     for r in records:
         groups.setdefault(key(r), []).append(r)
-    return list(groups.items())
+    order = {name: k for k, name in enumerate(
+        [*("stateless", "persistent"), *(u.condition for e in EXPERIMENTS for u in units(e, SIZES["full"]))])}
+    return sorted(groups.items(), key=lambda g: (order.get(g[0], len(order)), str(g[0])))
 
 
 def report(out: Path, db: sqlite3.Connection) -> Path:
