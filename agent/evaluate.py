@@ -101,6 +101,7 @@ class Unit:
     max_steps: int = 300
     memory_sizes: tuple[int, ...] = ()
     held_out: int = 0
+    assets: str | None = None  # ProcTHOR's asset database, for a ProcTHOR house
 
     @property
     def key(self) -> str:
@@ -119,12 +120,12 @@ class Unit:
         return self.tasks * self.agents
 
 
-def units(experiment: str, size: Size, perception: str | None = None) -> list[Unit]:
+def units(experiment: str, size: Size, perception: str | None = None, assets: str | None = None) -> list[Unit]:
     """The units of one experiment at one size. `psm` and `memory-size` run in every scene; the
     factorial designs (multi-agent, ablation, gamma) in the first `factorial_scenes`."""
     preset = perception or size.perception
     scenes = size.scenes if experiment in ("psm", "memory-size") else size.scenes[:size.factorial_scenes]
-    base = [dict(scene=scene, seed=seed, tasks=size.tasks, max_steps=size.max_steps, perception=preset)
+    base = [dict(scene=scene, seed=seed, tasks=size.tasks, max_steps=size.max_steps, perception=preset, assets=assets)
             for scene in scenes for seed in size.seeds]
     out: list[Unit] = []
     for b in base:
@@ -162,7 +163,7 @@ def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
     from tcsm.agent.sim import Simulator
     from tcsm.client import MapClient
 
-    scene = load_scene(unit.scene, None)
+    scene = load_scene(unit.scene, unit.assets)
     simulator = Simulator(scene)
     records: list[dict] = []
     lock = threading.Lock()
@@ -461,8 +462,9 @@ def run_eval(args: argparse.Namespace) -> int:
     from tcsm.client import MapClient, TcsmError
 
     size = SIZES["full" if args.full else "smoke" if args.smoke else "quick"]
-    if args.scenes:
-        size = replace(size, scenes=tuple(args.scenes))
+    if args.scenes:  # files as absolute paths: the workers and a resumed run may start elsewhere
+        size = replace(size, scenes=tuple(s if s.startswith("seed:") else str(Path(s).resolve()) for s in args.scenes))
+    assets = str(Path(args.assets).resolve()) if args.assets else None
     if args.seeds:
         size = replace(size, seeds=tuple(args.seeds))
     if args.tasks:
@@ -477,11 +479,11 @@ def run_eval(args: argparse.Namespace) -> int:
         from tcsm.agent.cli import load_scene
 
         for scene in size.scenes:
-            load_scene(scene, None)
+            load_scene(scene, assets)
     except ValueError as error:
         print(f"tcsm eval: {error}", file=sys.stderr)
         return 2
-    todo_all = [u for name in names for u in units(name, size, args.perception)]
+    todo_all = [u for name in names for u in units(name, size, args.perception, assets)]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     db = open_results(out / "results.db")
@@ -570,6 +572,7 @@ def register(subparsers) -> None:
     parser.add_argument("--out", default="tcsm-eval", help="results directory (default ./tcsm-eval); rerun to resume")
     parser.add_argument("--scenes", nargs="+", default=None, metavar="SCENE",
                         help="scenes: seed:N, a scene file or a ProcTHOR house (default: the size's)")
+    parser.add_argument("--assets", default=None, help="ProcTHOR's asset-database.json (for ProcTHOR houses)")
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="task seeds (default: the size's)")
     parser.add_argument("--tasks", type=int, default=None, help="tasks per sequence (default: the size's)")
     parser.add_argument("--max-steps", type=int, default=None, help="step budget per episode (default: the size's)")

@@ -6,6 +6,7 @@ import csv
 import sqlite3
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -106,3 +107,18 @@ def test_bad_arguments_are_refused_with_the_reason(tmp_path):
     bad = tcsm_eval("vibes")
     assert bad.returncode == 2 and "invalid choice" in bad.stderr
     assert not (tmp_path / "results.db").exists()
+
+
+def test_a_procthor_house_is_a_scene_too(tmp_path):
+    data = Path(__file__).parent / "data" / "procthor"
+    out = tmp_path / "eval"
+    done = tcsm_eval("psm", "--smoke", "--out", str(out), "--scenes", str(data / "houses" / "procthor_train_1.json"),
+                     "--assets", str(data / "asset-database.json"), "--tasks", "1", "--max-steps", "15")
+    assert done.returncode == 0, done.stderr[-3000:]
+    db = sqlite3.connect(out / "results.db")
+    rows = db.execute("SELECT scene, memory, steps FROM episodes").fetchall()
+    assert sorted(r[1] for r in rows) == ["persistent", "stateless"]
+    assert all(r[0].endswith("procthor_train_1.json") and 0 < r[2] <= 15 for r in rows)
+    missing = tcsm_eval("psm", "--smoke", "--out", str(tmp_path / "other"),
+                        "--scenes", str(data / "houses" / "procthor_train_1.json"))
+    assert missing.returncode == 2 and "--assets" in missing.stderr
