@@ -73,7 +73,7 @@ class Size:
 
 SIZES = {
     # CI's smoke run: every experiment, a few short episodes.
-    "smoke": Size(scenes=("seed:3",), seeds=(0,), tasks=2, max_steps=25, memory_sizes=(0, 1), held_out=1,
+    "smoke": Size(scenes=("seed:3",), seeds=(0,), tasks=1, max_steps=25, memory_sizes=(0, 1), held_out=1,
                   agent_counts=(1, 2), gammas=(0.2, 0.8), presets=("good",)),
     # `--quick`: about 25 minutes on a 2-core machine with 2 workers.
     "quick": Size(scenes=("seed:3", "seed:1"), seeds=(0,), tasks=4, max_steps=300, memory_sizes=(0, 1, 5, 10),

@@ -86,9 +86,9 @@ def test_a_smoke_run_of_every_experiment_records_reports_and_resumes(tmp_path):
     assert "report:" in done.stdout and "SR %" in done.stdout
 
     # Resume: a unit left unfinished (its row gone, a partial record left) runs again; the rest do not.
-    (unit,) = db.execute("SELECT unit FROM units WHERE experiment = 'psm' ORDER BY unit LIMIT 1").fetchone()
+    (unit,) = db.execute("SELECT unit FROM units WHERE unit LIKE 'multi-agent|2 agents|%'").fetchone()
     db.execute("DELETE FROM units WHERE unit = ?", (unit,))
-    db.execute("DELETE FROM episodes WHERE unit = ? AND task_index = 1", (unit,))
+    db.execute("DELETE FROM episodes WHERE unit = ? AND agent_id = 'robot-1'", (unit,))
     db.commit()
     again = tcsm_eval("all", "--smoke", "--out", str(out), "--workers", "1")
     assert again.returncode == 0, again.stderr[-3000:]
