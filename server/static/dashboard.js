@@ -291,6 +291,7 @@ async function listen() {
     try {
       const headers = state.token ? { Authorization: `Bearer ${state.token}` } : {};
       const response = await fetch(`/v1/maps/${encodeURIComponent(mapId)}/events`, { headers, signal: controller.signal });
+      if (response.status === 404) { status(`${mapId} is gone (deleted)`, true); state.mapId = null; return; }
       if (!response.ok) throw new Error(`events: ${response.status}`);
       const reader = response.body.pipeThrough(new TextDecoderStream()).getReader();
       let buffer = "";
