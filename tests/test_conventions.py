@@ -156,11 +156,13 @@ def test_readme_settings_tables_match_the_code():
     import dataclasses
     import inspect
 
+    from tcsm.agent.navigator import AgentSettings
     from tcsm.server.map import MapSettings
     from tcsm.server.settings import ServerSettings
     from tcsm.server.store import Store
 
     documented = {
+        "Agent settings": {f.name: f.default for f in dataclasses.fields(AgentSettings)},
         "Map settings": {f.name: f.default for f in dataclasses.fields(MapSettings)},
         "Store settings": {name: p.default for name, p in inspect.signature(Store).parameters.items()},
         "Server settings": {name: f.default for name, f in ServerSettings.model_fields.items()},
