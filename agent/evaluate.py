@@ -447,14 +447,6 @@ def report(out: Path, db: sqlite3.Connection) -> Path:
 # ---------------------------------------------------------------------------------------- command
 
 
-def _free_port() -> int:
-    import socket
-
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def run_eval(args: argparse.Namespace) -> int:
     """Run an experiment (or all), resuming where an earlier run in the same --out stopped."""
     from tqdm import tqdm
@@ -501,12 +493,10 @@ def run_eval(args: argparse.Namespace) -> int:
     print(f"tcsm eval: {len(todo_all)} units of {', '.join(names)}, {len(finished & {u.key for u in todo_all})} "
           f"already done; results in {out}", flush=True)
     if todo:
-        port = _free_port()
-        url = f"http://127.0.0.1:{port}"
-        server = subprocess.Popen([sys.executable, "-m", "tcsm.schemas.cli", "serve", "--port", str(port), "--db",
-                                   str(out / "maps.db"), "--no-zenoh", "--log-level", "warning"])
-        try:
-            with MapClient.http(url, retries=20, timeout_s=60) as client:
+        from tcsm.agent.run import local_server
+
+        with local_server(out / "maps.db") as url:
+            with MapClient.http(url, timeout_s=60) as client:
                 existing = {m.id for m in client.list_maps()}
                 for u in todo:
                     for map_id in [m for m in existing if m.startswith(u.map_prefix)]:
@@ -515,9 +505,6 @@ def run_eval(args: argparse.Namespace) -> int:
                         except TcsmError:
                             pass
             _run_units(todo, url, db, run_id, args.workers, tqdm)
-        finally:
-            server.terminate()
-            server.wait(timeout=120)
     path = report(out, db)
     print(f"report: {path}; episodes: {out / 'episodes.csv'}; database: {out / 'results.db'}")
     for line in path.read_text().splitlines():

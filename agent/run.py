@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import itertools
 import shutil
 import socket
@@ -135,6 +136,23 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
+@contextlib.contextmanager
+def local_server(db: Path, port: int | None = None):
+    """`tcsm serve` (REST only, loopback) on `db` in a child process for the length of the block;
+    yields its URL once it answers. `tcsm demo` and `tcsm eval` run their agents against it."""
+    port = port or _free_port()
+    url = f"http://127.0.0.1:{port}"
+    server = subprocess.Popen([sys.executable, "-m", "tcsm.schemas.cli", "serve", "--port", str(port), "--db",
+                               str(db), "--no-zenoh", "--log-level", "warning"])
+    try:
+        with MapClient.http(url, retries=20, timeout_s=60) as client:
+            client.list_maps()  # waits (with retries) until the server answers
+        yield url
+    finally:
+        server.terminate()
+        server.wait(timeout=120)
+
+
 def run_demo(args: argparse.Namespace) -> int:
     """Start a server on a fresh demo database, build a house, run two agents at once."""
     from tcsm.agent.generator import generate_house
@@ -144,14 +162,9 @@ def run_demo(args: argparse.Namespace) -> int:
         shutil.rmtree(directory)
     directory.mkdir(parents=True, exist_ok=True)
     db = directory / "tcsm-demo.db"
-    port = args.port or _free_port()
-    url = f"http://127.0.0.1:{port}"
-    server = subprocess.Popen([sys.executable, "-m", "tcsm.schemas.cli", "serve", "--port", str(port), "--db",
-                               str(db), "--no-zenoh", "--log-level", "warning"])
     started = time.monotonic()
-    try:
-        with MapClient.http(url, retries=20, timeout_s=60) as client:
-            client.list_maps()  # waits (with retries) until the server answers
+    with local_server(db, args.port) as url:
+        with MapClient.http(url, timeout_s=60) as client:
             scene: Scene = generate_house(args.seed)
             simulator = Simulator(scene)
             print(f"tcsm demo: {scene.name}, {len(scene.rooms)} rooms ({', '.join(r.type for r in scene.rooms)}), "
@@ -185,9 +198,6 @@ def run_demo(args: argparse.Namespace) -> int:
             print(f"the map: {stats.voxels} voxels, {stats.observations} observations, seq {stats.seq}")
             print(f"the database stays in {db}; to look at it again: tcsm serve --db {db}, then "
                   f"http://127.0.0.1:8000/?map=home (the dashboard) or /docs (the REST API)")
-    finally:
-        server.terminate()
-        server.wait(timeout=60)
     return 0
 
 
