@@ -126,12 +126,6 @@ class Scene:
     def instances_of(self, category: str) -> list[SceneObject]:
         return [o for o in self.objects if o.category == category]
 
-    def room_at(self, xy) -> Room | None:
-        for room in self.rooms:
-            if inside_polygon(room.polygon, xy):
-                return room
-        return None
-
     # ------------------------------------------------------------------ geometry
     def boxes(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Every box of the scene: centers (N, 3), sizes (N, 3), yaw (N,), instance id (N,)."""
