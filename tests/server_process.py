@@ -13,6 +13,21 @@ from pathlib import Path
 import httpx
 
 STARTUP_TIMEOUT_S = 60.0
+POLL_S = 0.02
+
+
+def wait_until(condition, timeout_s: float, what: str):
+    """Poll `condition` until it returns something truthy (returned) or `timeout_s` passes
+    (AssertionError naming `what`). For state another process changes, where there is nothing to
+    block on; the poll is short, so a test waits only as long as the condition takes."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        value = condition()
+        if value:
+            return value
+        if time.monotonic() >= deadline:
+            raise AssertionError(f"{what}: not within {timeout_s} s")
+        time.sleep(POLL_S)
 
 
 def free_port() -> int:
@@ -34,17 +49,19 @@ class ServerProcess:
                    "--log-level", "warning", *flags]
         self.process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                                         env={**os.environ, **(env or {})}, cwd=cwd)
-        deadline = time.monotonic() + STARTUP_TIMEOUT_S
-        while time.monotonic() < deadline:
-            if self.process.poll() is not None:
-                raise AssertionError(f"tcsm serve exited with {self.process.returncode}: {self.process.stderr.read()}")
-            try:
-                if httpx.get(f"{self.url}/healthz", timeout=1.0).status_code == 200:
-                    return
-            except httpx.TransportError:
-                time.sleep(0.1)
-        self.stop()
-        raise AssertionError(f"tcsm serve did not answer within {STARTUP_TIMEOUT_S} s")
+        try:
+            wait_until(self._answers, STARTUP_TIMEOUT_S, "tcsm serve answering /healthz")
+        except AssertionError:
+            self.stop()
+            raise
+
+    def _answers(self) -> bool:
+        if self.process.poll() is not None:
+            raise AssertionError(f"tcsm serve exited with {self.process.returncode}: {self.process.stderr.read()}")
+        try:
+            return httpx.get(f"{self.url}/healthz", timeout=1.0).status_code == 200
+        except httpx.TransportError:
+            return False
 
     def stop(self, sig: int = signal.SIGTERM, timeout_s: float = 30.0) -> int:
         """Signal the server and wait; the exit status (-15 for SIGTERM: uvicorn re-raises the

@@ -221,6 +221,7 @@ def map_server(tmp_path_factory):
     server.stop()
 
 
+@pytest.mark.slow
 def test_shared_memory_makes_the_second_search_for_a_chair_shorter(map_server):
     # A chair 4.1 m away whose room the first agent's exploration reaches late.
     scene = generate_house(1)
@@ -258,6 +259,7 @@ def test_shared_memory_makes_the_second_search_for_a_chair_shorter(map_server):
         assert (after.seq, after.voxels, after.observations) == (before.seq, before.voxels, before.observations)
 
 
+@pytest.mark.slow
 def test_tcsm_agent_prints_a_line_per_step_and_a_summary_per_task(map_server):
     command = [sys.executable, "-m", "tcsm.schemas.cli", "agent", "--server", map_server.url, "--map", "cli",
                "--scene", "seed:3", "--goal", "chair", "--tasks", "2", "--max-steps", "40", "--perception", "perfect"]
@@ -276,6 +278,7 @@ def test_tcsm_agent_prints_a_line_per_step_and_a_summary_per_task(map_server):
     assert bad.returncode == 2 and "psychic" in bad.stderr
 
 
+@pytest.mark.slow
 def test_tcsm_demo_runs_two_agents_on_one_map_and_keeps_the_database(tmp_path):
     command = [sys.executable, "-m", "tcsm.schemas.cli", "demo", "--dir", str(tmp_path / "demo"), "--tasks", "1",
                "--max-steps", "60"]

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import store_child
-from server_process import ServerProcess, free_port
+from server_process import ServerProcess, free_port, wait_until
 
 from tcsm.client import MapClient, MapReplica, NoServerError, TcsmError
 from tcsm.schemas import keys
@@ -151,9 +151,7 @@ def test_best_effort_puts_are_ingested_and_bad_payloads_never_stop_the_bus(clien
     session.put(keys.observations("puts", "robot-1"), b'{"kind": "frame"}')
     session.put(keys.observations("puts", "robot-2"), packb(store_child.stream_frame(0).to_wire()))  # wrong agent
     run_agent(bus_server.endpoint, "puts", 0, 5, "--put")
-    deadline = time.monotonic() + 30
-    while http.stats("puts").seq < 5 and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_until(lambda: http.stats("puts").seq >= 5, 30, "the five puts ingested")
     assert http.stats("puts").seq == 5
     # The acknowledged path answers errors as reply.err with the REST message and status.
     with pytest.raises(TcsmError) as bad:
@@ -173,14 +171,10 @@ def test_liveliness_shows_who_is_up(clients, bus_server):
     http, bus = clients
     make_map(http, "alive")
     token = bus.transport.session.liveliness().declare_token(keys.alive("alive", "robot-7"))
-    deadline = time.monotonic() + 10
-    while not any(a.online for a in http.agents("alive").agents) and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_until(lambda: any(a.online for a in http.agents("alive").agents), 10, "robot-7 online")
     assert [(a.agent_id, a.online) for a in http.agents("alive").agents] == [("robot-7", True)]
     token.undeclare()
-    while any(a.online for a in http.agents("alive").agents) and time.monotonic() < deadline + 10:
-        time.sleep(0.05)
-    assert not http.agents("alive").agents[0].online
+    wait_until(lambda: not http.agents("alive").agents[0].online, 10, "robot-7 offline")
     servers = list(bus.transport.session.liveliness().get(keys.SERVERS, timeout=5))
     assert len(servers) == 1
 
@@ -192,10 +186,8 @@ def test_two_servers_own_different_maps_and_one_session_reaches_both(tmp_path):
     try:
         # One session, connected to the home server only: the lab server is reached through it.
         with MapClient.zenoh(connect=[home.endpoint]) as client:
-            deadline = time.monotonic() + 20
-            while len(list(client.transport.session.liveliness().get(keys.SERVERS, timeout=5))) < 2:
-                assert time.monotonic() < deadline, "the lab server never joined the network"
-                time.sleep(0.1)
+            wait_until(lambda: len(list(client.transport.session.liveliness().get(keys.SERVERS, timeout=5))) >= 2,
+                       20, "the lab server joining the network")
             client.create_map("home", voxel_size_m=0.1)
             client.create_map("lab-1", voxel_size_m=0.1)
             with pytest.raises(TcsmError) as refused:
@@ -239,9 +231,7 @@ def test_zenoh_cli_from_pypi_talks_to_the_server(clients, bus_server):
     put = subprocess.run([*base, "put", "-k", keys.observations("cli", "cli-agent"), "-v",
                           dumps_json(observation.to_wire(binary=False))], capture_output=True, text=True, timeout=60)
     assert put.returncode == 0, put.stderr
-    deadline = time.monotonic() + 20
-    while http.stats("cli").voxels < rows and time.monotonic() < deadline:
-        time.sleep(0.1)
+    wait_until(lambda: http.stats("cli").voxels >= rows, 20, "zenoh-cli's put ingested")
     get = subprocess.run([*base, "get", "-s", keys.query("cli", "stats"), "--decoder", "json"],
                          capture_output=True, text=True, timeout=60)
     assert get.returncode == 0, get.stderr
@@ -254,9 +244,7 @@ def test_poses_and_map_deletion_over_zenoh(clients):
     T_W_S = np.eye(4)
     T_W_S[:3, 3] = [1.0, 2.0, 0.0]
     bus.pose("doomed", "robot-3", T_W_S, stamp_s=4.0)
-    deadline = time.monotonic() + 10
-    while not http.agents("doomed").agents and time.monotonic() < deadline:
-        time.sleep(0.05)
+    wait_until(lambda: http.agents("doomed").agents, 10, "robot-3's pose recorded")
     (agent,) = http.agents("doomed").agents
     assert agent.agent_id == "robot-3" and agent.T_W_S[1][3] == 2.0 and agent.pose_stamp_s == 4.0
     bus.delete_map("doomed")

@@ -10,6 +10,8 @@ import tomllib
 from pathlib import Path
 
 import pytest
+from packaging.requirements import Requirement
+from packaging.utils import canonicalize_name
 
 from tcsm.schemas.cli import build_parser
 
@@ -134,6 +136,36 @@ def test_quick_start_is_two_commands_and_ci_runs_the_test_one():
     assert "pip install" in install_and_test and "pytest" in install_and_test and "ruff check" in install_and_test
     ci = (ROOT / ".ci" / "run").read_text()
     assert install_and_test in ci, ".ci/run must run the README's test command verbatim"
+    assert 'PIP_CONSTRAINT="$PWD/.ci/constraints.txt"' in ci, ".ci/run must install CI's pinned versions"
+
+
+def declared_requirements(extra: str) -> list[Requirement]:
+    """The project's requirements with `extra`, the extras it names in turn followed."""
+    project = PYPROJECT["project"]
+    requirements = [Requirement(r) for r in project["dependencies"]]
+    pending, seen = [extra], set()
+    while pending:
+        name = pending.pop()
+        seen.add(name)
+        for requirement in map(Requirement, project["optional-dependencies"][name]):
+            if requirement.name == project["name"]:
+                pending += sorted(requirement.extras - seen)
+            else:
+                requirements.append(requirement)
+    return requirements
+
+
+def test_ci_pins_every_test_requirement_within_the_declared_range():
+    pins = {}
+    for line in (ROOT / ".ci" / "constraints.txt").read_text().splitlines():
+        if line.strip() and not line.startswith("#"):
+            name, version = line.split("==")
+            pins[canonicalize_name(name)] = version
+    for requirement in declared_requirements("test"):
+        name = canonicalize_name(requirement.name)
+        assert name in pins, f"{requirement.name} is required but .ci/constraints.txt does not pin it"
+        assert requirement.specifier.contains(pins[name], prereleases=True), (
+            f".ci/constraints.txt pins {requirement.name}=={pins[name]}, outside pyproject's {requirement}")
 
 
 def test_the_console_script_dispatches_to_subcommands():

@@ -57,6 +57,7 @@ def tcsm_eval(*args: str) -> subprocess.CompletedProcess:
                           timeout=600)
 
 
+@pytest.mark.slow
 def test_a_smoke_run_of_every_experiment_records_reports_and_resumes(tmp_path):
     out = tmp_path / "eval"
     done = tcsm_eval("all", "--smoke", "--out", str(out), "--workers", "2")
@@ -109,6 +110,7 @@ def test_bad_arguments_are_refused_with_the_reason(tmp_path):
     assert not (tmp_path / "results.db").exists()
 
 
+@pytest.mark.slow
 def test_a_procthor_house_is_a_scene_too(tmp_path):
     data = Path(__file__).parent / "data" / "procthor"
     out = tmp_path / "eval"

@@ -71,6 +71,7 @@ def test_sqlite_export_of_one_map_imports_back_under_another_id(filled_db, tmp_p
     assert again.returncode == 1 and "map 'house' exists" in again.stderr
 
 
+@pytest.mark.slow
 def test_snapshot_taken_while_the_store_writes_is_a_consistent_prefix(tmp_path):
     path = tmp_path / "tcsm.db"
     store = Store(path, checkpoint_every_observations=7)

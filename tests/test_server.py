@@ -13,7 +13,7 @@ import msgpack
 import numpy as np
 import pytest
 import store_child
-from server_process import CLEAN_EXIT, ServerProcess
+from server_process import CLEAN_EXIT, STARTUP_TIMEOUT_S, ServerProcess, wait_until
 
 from tcsm.schemas.codec import array_to_wire, dumps_json, loads_json, packb, unpackb
 from tcsm.schemas.voxels import VoxelObservation
@@ -458,15 +458,14 @@ def test_serve_with_no_arguments_uses_port_8000_and_tcsm_db_here(tmp_path):
     process = subprocess.Popen([sys.executable, "-m", "tcsm.schemas.cli", "serve"], cwd=tmp_path,
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        for _ in range(300):
-            try:
-                if httpx.get("http://127.0.0.1:8000/healthz", timeout=1.0).status_code == 200:
-                    break
-            except httpx.TransportError:
-                pass
+        def answers() -> bool:
             assert process.poll() is None, process.stderr.read()
-            import time
-            time.sleep(0.1)
+            try:
+                return httpx.get("http://127.0.0.1:8000/healthz", timeout=1.0).status_code == 200
+            except httpx.TransportError:
+                return False
+
+        wait_until(answers, STARTUP_TIMEOUT_S, "tcsm serve answering on port 8000")
         assert (tmp_path / "tcsm.db").exists()
     finally:
         process.send_signal(signal.SIGTERM)

@@ -135,6 +135,7 @@ def test_maps_are_created_listed_and_deleted(db_path):
         assert store.read("a", lambda m: m.settings) == MapSettings()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed", [1, 2])
 def test_kill_9_at_random_moments_keeps_every_acknowledged_observation(db_path, seed):
     # 2 x 11 = 22 SIGKILLs, each after a random number of new acks and a random delay, so some
