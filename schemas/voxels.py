@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tcsm.schemas.camera import backproject
+from tcsm.schemas.camera import PoseError, backproject, validate_pose
 from tcsm.schemas.codec import array_to_wire
 from tcsm.schemas.frame import (
     UNLABELED,
@@ -102,6 +102,9 @@ class VoxelObservation:
     and confidence of its last labelled pixel, with n = its number of labelled pixels and
     rest_weighted = 0. A voxel observation is only valid for the rule, gamma and voxel size it
     was built for; a map refuses one built for other settings.
+
+    `T_W_S` is the camera pose of the frame it was reduced from, if any (None for one built by
+    other means): the map does not use it, the store records it as the agent's pose.
     """
 
     voxel_index: np.ndarray
@@ -116,6 +119,7 @@ class VoxelObservation:
     agent_seq: int
     stamp_s: float = 0.0
     meta: dict = field(default_factory=dict)
+    T_W_S: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         rule, gamma = validate_rule(self.rule, self.gamma)
@@ -129,6 +133,15 @@ class VoxelObservation:
         if index.ndim != 2 or index.shape[1] != 3:
             raise ObservationError(f"voxel_index must have shape (N, 3), got {index.shape}")
         rows = index.shape[0]
+        # Outside the key range a voxel's packed key would spill into its neighbour axis's bits.
+        if rows and (int(index.min()) < MIN_VOXEL_COORD or int(index.max()) > MAX_VOXEL_COORD):
+            raise ObservationError(f"voxel_index must be in [{MIN_VOXEL_COORD}, {MAX_VOXEL_COORD}] on every axis "
+                                   f"(the map's range), got {int(index.min())}..{int(index.max())}")
+        if self.T_W_S is not None:
+            try:
+                object.__setattr__(self, "T_W_S", validate_pose(self.T_W_S))
+            except PoseError as error:
+                raise ObservationError(str(error)) from None
         columns = {
             "class_id": (np.uint16,),
             "n": (np.uint32,),
@@ -164,6 +177,8 @@ class VoxelObservation:
         tree.update({name: array_to_wire(getattr(self, name), binary=binary) for name in self._ARRAYS})
         tree.update(voxel_size_m=self.voxel_size_m, rule=self.rule, gamma=self.gamma, agent_id=self.agent_id,
                     agent_seq=self.agent_seq, stamp_s=self.stamp_s)
+        if self.T_W_S is not None:
+            tree["T_W_S"] = self.T_W_S.tolist()
         return tree
 
     @classmethod
@@ -171,7 +186,7 @@ class VoxelObservation:
         """Validate a decoded wire tree into a VoxelObservation."""
         fields = wire_fields(obj, "voxels", required=cls._ARRAYS + ("voxel_size_m", "rule", "gamma", "agent_id",
                                                                     "agent_seq"),
-                             optional=("stamp_s",))
+                             optional=("stamp_s", "T_W_S"))
         for name in cls._ARRAYS:
             fields[name] = wire_array(fields[name], name)
         return cls(**fields)
@@ -251,6 +266,7 @@ class VoxelObservation:
             agent_id=frame.agent_id,
             agent_seq=frame.agent_seq,
             stamp_s=frame.stamp_s,
+            T_W_S=frame.T_W_S,
         )
 
 

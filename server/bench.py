@@ -229,7 +229,7 @@ def bench_store(scene, voxel_size_m: float, directory: Path, *, max_frames: int,
 
     from tqdm import tqdm
 
-    from tcsm.server.bench_scene import BENCH_INTRINSICS, frame_stream
+    from tcsm.server.bench_scene import BENCH_CLASSES, BENCH_INTRINSICS, frame_stream
     from tcsm.server.store import Store
 
     target = target_voxels(voxel_size_m)
@@ -238,6 +238,7 @@ def bench_store(scene, voxel_size_m: float, directory: Path, *, max_frames: int,
         Path(f"{path}{suffix}").unlink(missing_ok=True)
     store = Store(path)
     store.create_map("bench", MapSettings(voxel_size_m=voxel_size_m))
+    store.register_labels("bench", list(BENCH_CLASSES))  # ids 0.. in the scene's class order
     stream = frame_stream(scene, BENCH_INTRINSICS)
     sent, voxels, ingest_s = 0, 0, 0.0
     store.ingest("bench", _frame(next(stream), 0))  # compile and warm up, untimed

@@ -206,7 +206,7 @@ def reduce_frame(frame: Frame, settings: MapSettings) -> VoxelObservation:
     return VoxelObservation(voxel_index=unpack_keys(group_keys), class_id=classes, n=n, first_confidence=first,
                             rest_weighted=rest, voxel_size_m=settings.voxel_size_m, rule=settings.rule,
                             gamma=settings.gamma, agent_id=frame.agent_id, agent_seq=frame.agent_seq,
-                            stamp_s=frame.stamp_s)
+                            stamp_s=frame.stamp_s, T_W_S=frame.T_W_S)
 
 
 class SemanticMap:

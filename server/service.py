@@ -31,7 +31,7 @@ from tcsm.server.layers import MAX_GRID_CELLS, Grid, LayerError, LayerParams, co
 from tcsm.server.los import pairwise_2d, pairwise_3d, viewshed
 from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
 from tcsm.server.objects import MapObject
-from tcsm.server.store import AgentInfo, Store, StoreError
+from tcsm.server.store import AgentInfo, MapExists, Store, StoreError
 
 MAX_OCCUPANCY_VOXELS = 64_000_000
 
@@ -133,9 +133,9 @@ class MapService:
             raise Invalid(str(error)) from None
         try:
             self.store.create_map(spec.id, settings)
+        except MapExists as error:
+            raise Conflict(str(error)) from None
         except StoreError as error:
-            if "exists already" in str(error):
-                raise Conflict(str(error)) from None
             raise Unavailable(str(error)) from None
         return self.map_info(spec.id)
 
@@ -214,7 +214,8 @@ class MapService:
     @_unknown_map_is_404
     def decode_observation(self, map_id: str, tree: Any) -> VoxelObservation:
         """Validate a decoded payload into the voxel observation that is logged (frames are
-        reduced here, in the caller's thread), checking its class ids against the map's labels."""
+        reduced here, in the caller's thread); the store checks its class ids against the map's
+        labels, for every transport."""
         settings = self._settings(map_id)
         try:
             observation = observation_from_wire(tree)
@@ -224,13 +225,6 @@ class MapService:
             raise Invalid(str(error)) from None
         except (TypeError, ValueError) as error:
             raise Invalid(f"invalid observation: {error}") from None
-        names = self.store.labels(map_id)
-        classes = np.unique(observation.class_id)
-        unknown = [int(c) for c in classes if c != UNLABELED and int(c) not in names]
-        if unknown:
-            shown = ", ".join(map(str, unknown[:10])) + (" ..." if len(unknown) > 10 else "")
-            raise Invalid(f"class id(s) {shown} are not registered labels of map {map_id!r}; register the "
-                          f"names first (POST /v1/maps/{map_id}/labels) and use the ids it returns")
         return observation
 
     @_unknown_map_is_404

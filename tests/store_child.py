@@ -27,6 +27,13 @@ from tcsm.server.store import Store
 MAP_ID = "crash"
 SETTINGS = MapSettings(voxel_size_m=0.1, max_classes=4)
 HEIGHT, WIDTH = 24, 32
+NAMES = ["floor", "wall", "chair", "table", "sofa", "bed", "plant"]  # class ids 0..6: the stream uses 1..6
+
+
+def create_map(store: Store, map_id: str = MAP_ID) -> None:
+    """A map with the stream's settings and labels (the store refuses unregistered class ids)."""
+    store.create_map(map_id, SETTINGS)
+    store.register_labels(map_id, NAMES)
 
 
 def stream_frame(i: int) -> Frame:
@@ -47,7 +54,7 @@ def stream_frame(i: int) -> Frame:
 def main(path: str, count: int) -> None:
     store = Store(path, checkpoint_every_observations=17, checkpoint_every_s=3600)
     if MAP_ID not in store.map_ids():
-        store.create_map(MAP_ID, SETTINGS)
+        create_map(store)
     with sqlite3.connect(path) as connection:
         (logged,) = connection.execute("SELECT max(agent_seq) FROM observations WHERE map_id = ? AND agent_id = ?",
                                        (MAP_ID, "robot-1")).fetchone()

@@ -21,8 +21,8 @@ CHILD = Path(__file__).with_name("store_child.py")
 def filled_db(tmp_path) -> Path:
     path = tmp_path / "tcsm.db"
     with Store(path) as store:
-        store.create_map("home", store_child.SETTINGS)
-        store.create_map("lab", store_child.SETTINGS)
+        store_child.create_map(store, "home")
+        store_child.create_map(store, "lab")
         for i in range(12):
             store.ingest("home", store_child.stream_frame(i))
         store.ingest("lab", store_child.stream_frame(50))
@@ -75,7 +75,7 @@ def test_sqlite_export_of_one_map_imports_back_under_another_id(filled_db, tmp_p
 def test_snapshot_taken_while_the_store_writes_is_a_consistent_prefix(tmp_path):
     path = tmp_path / "tcsm.db"
     store = Store(path, checkpoint_every_observations=7)
-    store.create_map("crash", store_child.SETTINGS)
+    store_child.create_map(store, "crash")
     writer = threading.Thread(target=lambda: [store.ingest("crash", store_child.stream_frame(i)) for i in range(300)])
     writer.start()
     snapshots = []

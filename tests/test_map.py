@@ -353,6 +353,7 @@ def test_reduce_frame_equals_the_schemas_voxel_observation(data, map_settings, h
         got = reduce_frame(frame, MapSettings(**map_settings))
     finally:
         map_module.PARALLEL_MIN_PIXELS = threshold
+    assert np.array_equal(got.T_W_S, frame.T_W_S) and np.array_equal(expected.T_W_S, frame.T_W_S)
     if map_settings["rule"] == "weighted":  # same row order too (each group's first pixel)
         assert np.array_equal(got.voxel_index, expected.voxel_index)
         assert np.array_equal(got.class_id, expected.class_id)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import sqlite_utils
 
-from tcsm.schemas import VoxelObservation
+from tcsm.schemas import ObservationError, VoxelObservation
 from tcsm.server.map import MapSettings, SemanticMap
 from tcsm.server.objects import find_objects
 from tcsm.server.store import Store
@@ -66,12 +66,17 @@ def test_inventory_persists_ids_first_seen_and_agents_across_checkpoints(tmp_pat
                     {"label": "tv_monitor", "voxels": 45, "agents": '["robot-1", "robot-2"]'}]
 
 
-def test_label_names_get_ids_that_frames_do_not_use_yet(tmp_path):
+def test_the_store_refuses_class_ids_that_are_not_registered_labels(tmp_path):
+    # The store checks the vocabulary for every transport: a raw class id would otherwise be
+    # stored nameless, and take the name registered for that id later.
     with Store(tmp_path / "tcsm.db") as store:
         store.create_map("home", SETTINGS)
-        store.ingest("home", observation([cube((0, 0, 0), 2, 7)]))  # raw class id 7, no name
+        with pytest.raises(ObservationError, match=r"class id\(s\) 7 are not registered labels of map 'home'"):
+            store.ingest("home", observation([cube((0, 0, 0), 2, 7)]))
+        assert store.read("home", lambda m: (m.seq, m.n_voxels)) == (0, 0)  # nothing logged or applied
         ids = store.register_labels("home", ["refrigerator", "sink", "refrigerator"])
-        assert ids[0] == ids[2] and ids[0] > 7 and ids[1] == ids[0] + 1
+        assert ids[0] == ids[2] and ids[1] == ids[0] + 1
+        assert store.ingest("home", observation([cube((0, 0, 0), 2, ids[1])])).seq == 1
         assert store.register_labels("home", ["sink"]) == [ids[1]]
         with pytest.raises(ValueError, match="non-empty string"):
             store.register_labels("home", [""])

@@ -170,6 +170,19 @@ def test_voxel_observation_validation():
         VoxelObservation(**{**fields, "n": np.zeros(len(good), np.uint32)})
     with pytest.raises(ObservationError, match="voxel_index must have dtype int32"):
         VoxelObservation(**{**fields, "voxel_index": good.voxel_index.astype(np.int64)})
+    # Outside +-2**20 a packed key would spill into the next axis: refused, not wrapped.
+    for outside in (MAX_VOXEL_COORD + 1, MIN_VOXEL_COORD - 1, np.iinfo(np.int32).max):
+        index = good.voxel_index.copy()
+        index[0, 1] = outside
+        with pytest.raises(ObservationError, match=r"voxel_index must be in \[-1048576, 1048575\]"):
+            VoxelObservation(**{**fields, "voxel_index": index})
+    edge = good.voxel_index.copy()
+    edge[0] = [MIN_VOXEL_COORD, MAX_VOXEL_COORD, 0]
+    assert VoxelObservation(**{**fields, "voxel_index": edge}).voxel_index[0, 0] == MIN_VOXEL_COORD
+    # The pose of the frame it came from travels with it, validated like a frame's.
+    assert np.array_equal(good.T_W_S, frame().T_W_S)
+    with pytest.raises(ObservationError, match="T_W_S"):
+        VoxelObservation(**{**fields, "T_W_S": np.full((4, 4), 2.0)})
 
 
 @pytest.mark.parametrize("codec", ["msgpack", "json"])

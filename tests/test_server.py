@@ -171,8 +171,11 @@ def test_queries_answer_what_the_map_holds(http):
     boxed = loads_json(http.get(f"/v1/maps/{map_id}/voxels", params={"box": ",".join(map(str, box))}).content)
     assert boxed["count"] == len(expected.voxels(box[:3], box[3:]))
 
-    # Labels and agents.
+    # Labels and agents: the agent's pose and trail come from its frames, then from a heartbeat.
     assert http.get(f"/v1/maps/{map_id}/labels").json()["labels"] == {str(i): n for i, n in enumerate(NAMES)}
+    (agent,) = http.get(f"/v1/maps/{map_id}/agents").json()["agents"]
+    assert np.allclose(agent["T_W_S"], frames[-1].T_W_S) and agent["pose_stamp_s"] == frames[-1].stamp_s
+    assert np.allclose(agent["trail_W"], [f.T_W_S[:3, 3] for f in frames])
     pose = http.post(f"/v1/maps/{map_id}/agents/robot-1/pose",
                      json={"translation": [1.0, 2.0, 0.0], "quaternion_xyzw": [0, 0, 0, 1], "stamp_s": 5.0})
     assert pose.status_code == 200, pose.text

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import random
 import sqlite3
@@ -14,8 +15,8 @@ import numpy as np
 import pytest
 import store_child
 
-from tcsm.server.map import MapSettings, SemanticMap
-from tcsm.server.store import Store, StoreError
+from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
+from tcsm.server.store import MapExists, Store, StoreError, schema
 
 CHILD = Path(__file__).with_name("store_child.py")
 
@@ -28,7 +29,7 @@ def db_path(tmp_path) -> Path:
 @pytest.fixture
 def fresh_store(db_path):
     store = Store(db_path)
-    store.create_map("home", store_child.SETTINGS)
+    store_child.create_map(store, "home")
     yield store
     store.close()
 
@@ -89,7 +90,7 @@ def test_observations_waiting_together_share_one_transaction(fresh_store):
         started.set()
         gate.wait(10)
 
-    blocker = threading.Thread(target=fresh_store._call, args=(hold,))
+    blocker = threading.Thread(target=fresh_store._writer.call, args=(hold,))
     blocker.start()  # holds the writer while 30 observations queue up behind it
     assert started.wait(10)
     commits_before = fresh_store.commits
@@ -125,8 +126,9 @@ def test_maps_are_created_listed_and_deleted(db_path):
     with Store(db_path) as store:
         store.create_map("b", MapSettings(voxel_size_m=0.1))
         store.create_map("a")
-        with pytest.raises(StoreError, match="exists already"):
+        with pytest.raises(MapExists, match="map 'a' exists already"):
             store.create_map("a")
+        store.register_labels("b", store_child.NAMES)
         store.ingest("b", store_child.stream_frame(0))
         store.delete_map("b")
         assert store.map_ids() == ["a"]
@@ -163,3 +165,64 @@ def test_the_soak_script_reports_an_intact_store(tmp_path):
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout.strip().splitlines()[-1])
     assert report["kills"] == 3 and report["integrity"] == "ok" and report["acknowledged"] > 0
+
+
+def test_an_agents_pose_comes_from_its_frames_and_survives_a_restart(fresh_store, db_path):
+    frames = [store_child.stream_frame(i) for i in range(3)]
+    for frame in frames:
+        fresh_store.ingest("home", frame)
+    (agent,) = fresh_store.agents("home")
+    assert agent.agent_id == "robot-1" and agent.observations == 3
+    assert np.allclose(agent.T_W_S, frames[-1].T_W_S) and agent.pose_stamp_s == frames[-1].stamp_s
+    assert np.allclose(list(agent.trail_W), [f.T_W_S[:3, 3] for f in frames])
+    fresh_store.close()  # a restart: the pose was logged with the observation (no checkpoint needed)
+    with sqlite3.connect(db_path) as connection:
+        (pose,) = connection.execute("SELECT pose FROM agents WHERE agent_id = 'robot-1'").fetchone()
+    assert np.allclose(json.loads(pose), frames[-1].T_W_S)
+    with Store(db_path) as reopened:
+        (again,) = reopened.agents("home")
+        assert np.allclose(again.T_W_S, frames[-1].T_W_S) and again.pose_stamp_s == frames[-1].stamp_s
+
+
+def test_a_voxel_observation_without_a_pose_keeps_the_agents_last_one(fresh_store):
+    frame = store_child.stream_frame(0)
+    fresh_store.ingest("home", frame)
+    reduced = reduce_frame(store_child.stream_frame(1), store_child.SETTINGS)
+    fresh_store.ingest("home", dataclasses.replace(reduced, T_W_S=None))
+    (agent,) = fresh_store.agents("home")
+    assert agent.observations == 2 and np.allclose(agent.T_W_S, frame.T_W_S)
+
+
+def test_a_failure_to_apply_after_the_commit_is_reported_and_the_map_reloaded(fresh_store, monkeypatch):
+    # Validation before the commit leaves nothing that can fail to apply but the machine itself
+    # (memory): inject that failure into one integrate call of the map in memory.
+    fresh_store.ingest("home", store_child.stream_frame(0))
+    semantic_map = fresh_store._maps["home"].map
+
+    def out_of_memory(*args, **kwargs):
+        raise MemoryError("injected")
+    monkeypatch.setattr(semantic_map, "integrate", out_of_memory)
+    with pytest.raises(StoreError, match=r"seq 2 of map 'home' was logged but applying it failed.*reloaded"):
+        fresh_store.ingest("home", store_child.stream_frame(1))
+    # The map in memory is the database's again: it holds the logged observation, so the retry's
+    # "duplicate" is true, and the map goes on taking observations.
+    retry = fresh_store.ingest("home", store_child.stream_frame(1))
+    assert (retry.seq, retry.duplicate) == (2, True)
+    assert fresh_store.ingest("home", store_child.stream_frame(2)).seq == 3
+    assert_same_state(fresh_store.read("home", state_arrays), state_arrays(store_child.reference_map(3)))
+
+
+def test_a_map_whose_reload_fails_refuses_requests_until_restarted(fresh_store, db_path, monkeypatch):
+    fresh_store.ingest("home", store_child.stream_frame(0))
+    monkeypatch.setattr(fresh_store._maps["home"].map, "integrate", lambda *a, **k: 1 / 0)
+    monkeypatch.setattr(schema, "read_map", lambda *a, **k: 1 / 0)  # the database cannot be read either
+    with pytest.raises(StoreError, match="reloading it from the database failed too"):
+        fresh_store.ingest("home", store_child.stream_frame(1))
+    with pytest.raises(StoreError, match="map 'home' is unavailable"):
+        fresh_store.read("home", lambda m: m.seq)
+    with pytest.raises(StoreError, match="map 'home' is unavailable"):
+        fresh_store.ingest("home", store_child.stream_frame(2))
+    monkeypatch.undo()
+    fresh_store.close()
+    with Store(db_path) as restarted:  # the log held the observation that failed to apply
+        assert restarted.read("home", lambda m: m.seq) == 2

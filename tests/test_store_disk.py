@@ -48,7 +48,7 @@ def copy_out(mount: Path, target: Path) -> Path:
 
 def test_a_full_disk_refuses_new_observations_and_keeps_the_acknowledged_ones(small_disk, tmp_path):
     store = Store(small_disk / "tcsm.db", checkpoint_every_observations=10_000)
-    store.create_map("crash", store_child.SETTINGS)
+    store_child.create_map(store, "crash")
     acked, error = [], None
     for i in range(2000):
         try:
@@ -81,7 +81,7 @@ def test_a_read_only_disk_gives_a_clear_error_and_the_data_stays(small_disk):
     # (Linux refuses to remount a disk read-only while a store holds its file open for writing,
     # so the store meets the read-only disk when it starts.)
     with Store(small_disk / "tcsm.db") as store:
-        store.create_map("crash", store_child.SETTINGS)
+        store_child.create_map(store, "crash")
         for i in range(5):
             store.ingest("crash", store_child.stream_frame(i))
     remount(small_disk, "ro")

@@ -1,0 +1,266 @@
+"""`Store`: the registry of the maps of one SQLite file, and what callers may ask of them.
+
+Reads run in the caller's thread (under the map's lock for the map itself); everything that
+writes is handed to the writer thread (`tcsm.server.store.writer`).
+"""
+
+from __future__ import annotations
+
+import sqlite3
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tcsm.schemas.frame import MAX_CLASS_ID, Frame, ObservationError
+from tcsm.schemas.voxels import VoxelObservation
+from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
+from tcsm.server.objects import DEFAULT_MIN_CONFIDENCE, MapObject, carry_over, find_objects
+from tcsm.server.store import schema
+from tcsm.server.store.state import Ack, AgentInfo, MapExists, MapState, StoreError
+from tcsm.server.store.writer import Entry, Writer
+
+DEFAULT_PATH = "tcsm.db"
+SYNCHRONOUS = ("FULL", "NORMAL")
+MAX_LABEL_CHARS = 200
+
+
+class Store:
+    """The maps of one SQLite file, with a writer thread that logs, applies and checkpoints."""
+
+    def __init__(self, path: str | Path = DEFAULT_PATH, *, synchronous: str = "FULL",
+                 checkpoint_every_observations: int = 500, checkpoint_every_s: float = 30.0) -> None:
+        synchronous = synchronous.upper()
+        if synchronous not in SYNCHRONOUS:
+            raise ValueError(f"synchronous must be one of {', '.join(SYNCHRONOUS)}, got {synchronous!r}")
+        self.path = Path(path)
+        self.synchronous = synchronous
+        # A map exists once it is in this dict: the writer adds a map's state whole and deletes it first.
+        self._maps: dict[str, MapState] = {}
+        self._readers = threading.local()
+        schema.migrate(self.path)
+        try:
+            connection = self._connect()
+            for (map_id,) in connection.execute("SELECT id FROM maps ORDER BY id").fetchall():
+                self._maps[map_id] = schema.read_state(connection, map_id)
+        except sqlite3.Error as error:
+            raise StoreError(f"cannot open {self.path}: {error}") from None
+        self._writer = Writer(self.path, connection, self._maps,
+                              checkpoint_every_observations=checkpoint_every_observations,
+                              checkpoint_every_s=checkpoint_every_s)
+
+    def _connect(self) -> sqlite3.Connection:
+        connection = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        connection.execute("PRAGMA journal_mode=WAL")
+        connection.execute(f"PRAGMA synchronous={self.synchronous}")
+        connection.execute("PRAGMA foreign_keys=ON")
+        return connection
+
+    @property
+    def commits(self) -> int:
+        """Ingest transactions committed so far (observations per commit shows group commit)."""
+        return self._writer.commits
+
+    # ------------------------------------------------------------------ maps
+    def create_map(self, map_id: str, settings: MapSettings | None = None) -> None:
+        """Create an empty map; MapExists if one of that id exists."""
+        self._writer.call(self._create_map, map_id, settings or MapSettings())
+
+    def delete_map(self, map_id: str) -> None:
+        """Delete a map and everything stored of it."""
+        self._writer.call(self._delete_map, map_id)
+
+    def map_ids(self) -> list[str]:
+        return sorted(self._maps.copy())  # a copy is atomic; the writer may be adding a map
+
+    def settings(self, map_id: str) -> MapSettings:
+        """A map's settings (KeyError naming the maps there are if there is no such map)."""
+        return self._state(map_id).settings
+
+    def checkpoint_seq(self, map_id: str) -> int:
+        return self._state(map_id).checkpoint_seq
+
+    def queue_depth(self, map_id: str) -> int:
+        """Observations of this map queued and not yet answered."""
+        state = self._maps.get(map_id)
+        return state.pending if state is not None else 0
+
+    # ------------------------------------------------------------------ ingest
+    def ingest(self, map_id: str, observation: Frame | VoxelObservation, *, timeout_s: float = 60.0) -> Ack:
+        """Log, apply and acknowledge one observation; returns once it is durable."""
+        return self.submit(map_id, observation).result(timeout=timeout_s)
+
+    def submit(self, map_id: str, observation: Frame | VoxelObservation) -> Future:
+        """Queue one observation; the future's result is its Ack (observations queued together are
+        committed together). Its class ids must be registered labels of the map."""
+        if not isinstance(observation, (Frame, VoxelObservation)):
+            raise TypeError(f"ingest takes a Frame or a VoxelObservation, got {type(observation).__name__}")
+        future: Future = Future()
+        try:
+            state = self._state(map_id)
+            if isinstance(observation, Frame):
+                # Reduced here, in the caller's thread (numba releases the GIL), to the voxel observation
+                # that is logged and applied: a tenth of the frame's bytes, and replay is exact.
+                observation = reduce_frame(observation, state.settings)
+        except (KeyError, ObservationError) as error:
+            future.set_exception(error)
+            return future
+        state.pending += 1
+        try:
+            self._writer.put(Entry(map_id, observation, future))
+        except StoreError:
+            state.pending -= 1
+            raise
+        return future
+
+    # ------------------------------------------------------------------ agents
+    def set_pose(self, map_id: str, agent_id: str, T_W_S: np.ndarray, stamp_s: float | None = None) -> AgentInfo:
+        """Record an agent's pose heartbeat. Poses are kept in memory and written at checkpoints:
+        a pose is superseded by the next one within seconds, so it is not worth an fsync."""
+        info = self._state(map_id).agent(agent_id)
+        info.set_pose(T_W_S, stamp_s, time.time())
+        return info.copy()
+
+    def set_online(self, map_id: str, agent_id: str, online: bool) -> None:
+        """Whether an agent is up (its liveliness token), kept in memory only."""
+        self._state(map_id).agent(agent_id).online = online
+
+    def agents(self, map_id: str) -> list[AgentInfo]:
+        """Every agent that posted an observation or a pose to this map, by id."""
+        return [a.copy() for _, a in sorted(self._state(map_id).agents.items())]
+
+    def add_listener(self, fn: Callable[[set[str]], None]) -> None:
+        """Call fn(map ids) in the writer thread after each batch is applied; fn must not block."""
+        self._writer.listeners.append(fn)
+
+    def remove_listener(self, fn: Callable[[set[str]], None]) -> None:
+        self._writer.listeners.remove(fn)
+
+    # ------------------------------------------------------------------ labels and objects
+    def register_labels(self, map_id: str, names: list[str]) -> list[int]:
+        """Class ids of label names, registering new names (open vocabulary); kept in `labels`."""
+        return self._writer.call(self._register_labels, map_id, list(names))
+
+    def labels(self, map_id: str) -> dict[int, str]:
+        """The map's registered labels, class id -> name."""
+        return dict(self._state(map_id).labels)  # replaced, never changed in place, by the writer
+
+    def objects(self, map_id: str, label: int | str | None = None) -> list[MapObject]:
+        """The object inventory of the last checkpoint, optionally of one class (id or name)."""
+        state = self._state(map_id)
+        found = state.objects
+        if label is None:
+            return list(found)
+        wanted = label if isinstance(label, int) else next((i for i, n in state.labels.items() if n == label), None)
+        return [o for o in found if o.label == wanted]
+
+    def live_objects(self, map_id: str, label: int | None = None, *,
+                     min_confidence: float = DEFAULT_MIN_CONFIDENCE) -> tuple[list[MapObject], int]:
+        """The objects of the map as it is now (of one class id if given) and the seq they reflect.
+        Ids, first-seen seqs and agents carry over from the last checkpoint's inventory; objects
+        new since then get ids the next checkpoint will give them if nothing else appears."""
+        def select(semantic_map: SemanticMap):
+            return find_objects(semantic_map, label=label, min_confidence=min_confidence), semantic_map.seq
+        objects, seq = self.read(map_id, select)
+        state = self._state(map_id)
+        previous = state.objects
+        next_id = max((o.object_id for o in previous), default=0) + 1
+        carry_over(objects, [o for o in previous if label is None or o.label == label],
+                   state.settings.voxel_size_m, next_id)
+        schema.add_agents(self._reader(), map_id, objects)
+        return objects, seq
+
+    # ------------------------------------------------------------------ reads
+    def read(self, map_id: str, fn: Callable[[SemanticMap], Any]) -> Any:
+        """Run fn(map) in this thread under the map's lock: it sees every acknowledged observation
+        and no half-applied one."""
+        state = self._state(map_id)
+        state.check_usable()
+        with state.lock:
+            return fn(state.map)
+
+    def _reader(self) -> sqlite3.Connection:
+        """This thread's read-only connection (WAL readers never block the writer)."""
+        connection = getattr(self._readers, "connection", None)
+        if connection is None:
+            connection = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, check_same_thread=False)
+            self._readers.connection = connection
+        return connection
+
+    # ------------------------------------------------------------------ lifecycle
+    def checkpoint(self, map_id: str | None = None) -> None:
+        """Write the changed blocks of one map (or all) and trim their log, now."""
+        if map_id is None:
+            self._writer.call(self._writer.checkpoint_all)
+        else:
+            self._writer.call(self._writer.checkpoint, map_id)
+
+    def close(self) -> None:
+        """Checkpoint every map and stop the writer thread (clean shutdown). If the checkpoint
+        fails (a full or read-only disk), the store still closes and the error is raised: the log
+        holds every acknowledged observation, and the next start replays it."""
+        if self._writer.closed:
+            return
+        failure = None
+        try:
+            self._writer.call(self._writer.checkpoint_all)
+        except StoreError as error:
+            failure = error
+        self._writer.stop()
+        self._writer.connection.close()
+        if failure is not None:
+            raise failure
+
+    def __enter__(self) -> Store:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def _state(self, map_id: str) -> MapState:
+        try:
+            return self._maps[map_id]
+        except KeyError:
+            raise KeyError(f"no map {map_id!r}; maps: {', '.join(sorted(self._maps.copy())) or 'none'}") from None
+
+    # ------------------------------------------------------------------ run by the writer thread
+    def _create_map(self, map_id: str, settings: MapSettings) -> None:
+        if map_id in self._maps:
+            raise MapExists(f"map {map_id!r} exists already")
+        with self._writer.transaction(f"creating map {map_id!r}") as c:
+            schema.insert_map(c, map_id, settings)
+        self._maps[map_id] = MapState.empty(map_id, settings, time.monotonic())
+
+    def _delete_map(self, map_id: str) -> None:
+        self._state(map_id)
+        with self._writer.transaction(f"deleting map {map_id!r}") as c:
+            schema.delete_map_rows(c, map_id)
+        del self._maps[map_id]
+
+    def _register_labels(self, map_id: str, names: list[str]) -> list[int]:
+        state = self._state(map_id)
+        for name in names:
+            if not isinstance(name, str) or not name.strip() or len(name) > MAX_LABEL_CHARS:
+                raise ValueError(f"a label name must be a non-empty string of at most {MAX_LABEL_CHARS} "
+                                 f"characters, got {name!r}")
+        by_name = {n: i for i, n in state.labels.items()}
+        new = [n for n in dict.fromkeys(names) if n not in by_name]
+        if new:
+            # After every id in use, named or not, so a name never takes an id frames already use.
+            used = set(state.labels) | set(state.map.counts().per_class)
+            next_id = max(used, default=-1) + 1
+            if next_id + len(new) > MAX_CLASS_ID + 1:
+                raise ValueError(f"map {map_id!r} has no class ids left for {len(new)} new label(s)")
+            rows = [(map_id, next_id + k, name) for k, name in enumerate(new)]
+            with self._writer.transaction(f"registering labels of map {map_id!r}") as c:
+                c.executemany("INSERT INTO labels (map_id, class_id, name) VALUES (?, ?, ?)", rows)
+            table = dict(state.labels)
+            for _, class_id, name in rows:
+                table[class_id] = name
+                by_name[name] = class_id
+            state.labels = table
+        return [by_name[n] for n in names]

@@ -1,0 +1,214 @@
+"""The store's database: its schema (sqlite-utils migrations) and the rows of a map's state.
+
+Tables (docs/ARCHITECTURE.md "The store"):
+- `maps`: settings, the current seq and the seq of the last checkpoint;
+- `labels`: each map's open vocabulary (class id <-> name);
+- `blocks`: the map at its last checkpoint, one compressed payload per 8x8x8 block
+  (`tcsm.server.serializer`);
+- `observations`: the log. Every accepted observation gets a row (map, seq, agent, agent_seq)
+  that stays, so a retry is recognised for ever; its payload (the msgpack wire form of its voxel
+  observation) is kept until a checkpoint has written its effect into `blocks`;
+- `agents`: per map and agent, the last seq, stamp and pose, and the number of observations;
+- `objects`: the object inventory at the last checkpoint (`tcsm.server.objects`).
+
+Everything here reads or writes through a connection it is given; the writer owns the one that
+writes.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+
+import numpy as np
+import sqlite_utils
+from sqlite_utils.migrations import Migrations
+
+from tcsm.schemas.codec import unpackb
+from tcsm.schemas.voxels import observation_from_wire
+from tcsm.server.map import MapSettings, SemanticMap
+from tcsm.server.objects import MapObject
+from tcsm.server.serializer import concatenate, decode_block
+from tcsm.server.store.state import AgentInfo, MapState, StoreError
+
+MIGRATION_SET = "tcsm"
+migrations = Migrations(MIGRATION_SET)
+
+
+@migrations()
+def m001_initial(db: sqlite_utils.Database) -> None:
+    db["maps"].create({
+        "id": str, "voxel_size_m": float, "rule": str, "gamma": float, "max_classes": int,
+        "seq": int, "checkpoint_seq": int, "created_s": float,
+    }, pk="id", not_null={"voxel_size_m", "rule", "gamma", "max_classes", "seq", "checkpoint_seq"})
+    db["labels"].create({"map_id": str, "class_id": int, "name": str}, pk=("map_id", "class_id"),
+                        foreign_keys=[("map_id", "maps", "id")])
+    db["labels"].create_index(["map_id", "name"], unique=True)
+    db["blocks"].create({
+        "map_id": str, "bi": int, "bj": int, "bk": int, "seq": int, "voxels": int, "payload": bytes,
+    }, pk=("map_id", "bi", "bj", "bk"), foreign_keys=[("map_id", "maps", "id")])
+    db["observations"].create({
+        "map_id": str, "seq": int, "agent_id": str, "agent_seq": int, "stamp_s": float, "kind": str,
+        "received_s": float, "payload": bytes,
+    }, pk=("map_id", "seq"), foreign_keys=[("map_id", "maps", "id")])
+    db["observations"].create_index(["map_id", "agent_id", "agent_seq"], unique=True)
+    db["agents"].create({
+        "map_id": str, "agent_id": str, "last_seq": int, "last_stamp_s": float, "observations": int,
+    }, pk=("map_id", "agent_id"), foreign_keys=[("map_id", "maps", "id")])
+
+
+@migrations()
+def m002_objects(db: sqlite_utils.Database) -> None:
+    db["objects"].create({
+        "map_id": str, "object_id": int, "label_id": int, "label": str,
+        "x": float, "y": float, "z": float, "min_x": float, "min_y": float, "min_z": float,
+        "max_x": float, "max_y": float, "max_z": float, "mean_confidence": float, "max_confidence": float,
+        "voxels": int, "first_seen_seq": int, "last_seen_seq": int, "agents": str,
+    }, pk=("map_id", "object_id"), foreign_keys=[("map_id", "maps", "id")])
+    db["objects"].create_index(["map_id", "label"])
+
+
+@migrations()
+def m003_agent_poses(db: sqlite_utils.Database) -> None:
+    db["agents"].add_column("last_seen_s", float)
+    db["agents"].add_column("pose", str)  # JSON: the 16 numbers of T_W_S, row-major
+    db["agents"].add_column("pose_stamp_s", float)
+
+
+KNOWN_MIGRATIONS = ("m001_initial", "m002_objects", "m003_agent_poses")
+OBJECT_COLUMNS = ("map_id", "object_id", "label_id", "label", "x", "y", "z", "min_x", "min_y", "min_z", "max_x",
+                  "max_y", "max_z", "mean_confidence", "max_confidence", "voxels", "first_seen_seq",
+                  "last_seen_seq", "agents")
+AGENT_COLUMNS = "agent_id, observations, last_seq, last_stamp_s, last_seen_s, pose, pose_stamp_s"
+
+
+def migrate(path) -> None:
+    """Create or upgrade the schema; refuse a database written by a newer tcsm."""
+    try:
+        db = sqlite_utils.Database(path)
+        applied = {m.name for m in migrations.applied(db)}
+        newer = sorted(applied - set(KNOWN_MIGRATIONS))
+        if newer:
+            raise StoreError(
+                f"{path} was written by a newer tcsm (schema migration {', '.join(newer)} is unknown "
+                f"to this version); upgrade tcsm to open it"
+            )
+        db.execute("PRAGMA journal_mode=WAL")
+        migrations.apply(db)
+        db.close()
+    except sqlite3.Error as error:
+        raise StoreError(f"cannot open {path}: {error}") from None
+
+
+def read_map(connection: sqlite3.Connection, map_id: str) -> tuple[SemanticMap, int]:
+    """A map as the database holds it: its blocks, then its log after the checkpoint replayed in
+    seq order; and its checkpoint seq. Reads only, so it works beside a running store (WAL)."""
+    row = connection.execute(
+        "SELECT voxel_size_m, rule, gamma, max_classes, checkpoint_seq FROM maps WHERE id = ?", (map_id,)).fetchone()
+    if row is None:
+        maps = [r[0] for r in connection.execute("SELECT id FROM maps ORDER BY id")]
+        raise KeyError(f"no map {map_id!r}; maps: {', '.join(maps) or 'none'}")
+    voxel_size_m, rule, gamma, max_classes, checkpoint_seq = row
+    semantic_map = SemanticMap(MapSettings(voxel_size_m=voxel_size_m, rule=rule, gamma=gamma, max_classes=max_classes))
+    states = [decode_block((bi, bj, bk), payload, max_classes) for bi, bj, bk, payload in connection.execute(
+        "SELECT bi, bj, bk, payload FROM blocks WHERE map_id = ?", (map_id,))]
+    semantic_map.load_voxel_state(concatenate(states, max_classes))
+    semantic_map.seq = checkpoint_seq
+    for seq, payload in connection.execute(
+            "SELECT seq, payload FROM observations WHERE map_id = ? AND seq > ? ORDER BY seq", (map_id, checkpoint_seq)):
+        semantic_map.integrate(observation_from_wire(unpackb(payload)), seq=seq)
+    return semantic_map, checkpoint_seq
+
+
+def read_state(connection: sqlite3.Connection, map_id: str) -> MapState:
+    """Everything the store keeps in memory of one map, from the database."""
+    semantic_map, checkpoint_seq = read_map(connection, map_id)
+    labels = dict(connection.execute("SELECT class_id, name FROM labels WHERE map_id = ?", (map_id,)))
+    objects = [object_from_row(row) for row in connection.execute(
+        f"SELECT {', '.join(OBJECT_COLUMNS)} FROM objects WHERE map_id = ?", (map_id,))]
+    agents = {row[0]: AgentInfo(row[0], row[1], row[2], row[3], row[4], json.loads(row[5]) if row[5] else None, row[6])
+              for row in connection.execute(f"SELECT {AGENT_COLUMNS} FROM agents WHERE map_id = ?", (map_id,))}
+    return MapState(map_id=map_id, map=semantic_map, labels=labels, objects=objects, agents=agents,
+                    checkpoint_seq=checkpoint_seq, last_checkpoint_s=time.monotonic(), lock=threading.Lock())
+
+
+def insert_map(connection: sqlite3.Connection, map_id: str, settings: MapSettings) -> None:
+    connection.execute(
+        "INSERT INTO maps (id, voxel_size_m, rule, gamma, max_classes, seq, checkpoint_seq, created_s) "
+        "VALUES (?, ?, ?, ?, ?, 0, 0, ?)",
+        (map_id, settings.voxel_size_m, settings.rule, settings.gamma, settings.max_classes, time.time()))
+
+
+def delete_map_rows(connection: sqlite3.Connection, map_id: str) -> None:
+    for table in ("blocks", "observations", "agents", "labels", "objects"):
+        connection.execute(f"DELETE FROM {table} WHERE map_id = ?", (map_id,))
+    connection.execute("DELETE FROM maps WHERE id = ?", (map_id,))
+
+
+def log_observation(connection: sqlite3.Connection, map_id: str, seq: int, observation, payload: bytes) -> None:
+    """The observation's log row and its agent's row (last seq, stamp and pose), in the caller's
+    transaction: an agent's pose is as durable as its observations."""
+    now = time.time()
+    connection.execute(
+        "INSERT INTO observations (map_id, seq, agent_id, agent_seq, stamp_s, kind, received_s, payload) "
+        "VALUES (?, ?, ?, ?, ?, 'voxels', ?, ?)",
+        (map_id, seq, observation.agent_id, observation.agent_seq, observation.stamp_s, now, payload))
+    pose = None if observation.T_W_S is None else json.dumps(observation.T_W_S.tolist())
+    connection.execute(
+        "INSERT INTO agents (map_id, agent_id, last_seq, last_stamp_s, last_seen_s, observations, pose, pose_stamp_s) "
+        "VALUES (?, ?, ?, ?, ?, 1, ?, ?) ON CONFLICT (map_id, agent_id) DO UPDATE SET "
+        "last_seq = excluded.last_seq, last_stamp_s = excluded.last_stamp_s, last_seen_s = excluded.last_seen_s, "
+        "observations = observations + 1, pose = coalesce(excluded.pose, pose), "
+        "pose_stamp_s = CASE WHEN excluded.pose IS NULL THEN pose_stamp_s ELSE excluded.pose_stamp_s END",
+        (map_id, observation.agent_id, seq, observation.stamp_s, now, pose, None if pose is None else observation.stamp_s))
+
+
+def logged_seq(connection: sqlite3.Connection, map_id: str, agent_id: str, agent_seq: int) -> int | None:
+    """The seq an observation (agent_id, agent_seq) was logged under, if it was."""
+    found = connection.execute("SELECT seq FROM observations WHERE map_id = ? AND agent_id = ? AND agent_seq = ?",
+                               (map_id, agent_id, agent_seq)).fetchone()
+    return found[0] if found else None
+
+
+def write_poses(connection: sqlite3.Connection, state: MapState) -> None:
+    """The agents' latest poses (heartbeats are kept in memory between checkpoints)."""
+    connection.executemany(
+        "INSERT INTO agents (map_id, agent_id, last_seq, last_stamp_s, last_seen_s, observations, pose, "
+        "pose_stamp_s) VALUES (?, ?, 0, NULL, ?, 0, ?, ?) ON CONFLICT (map_id, agent_id) DO UPDATE SET "
+        "last_seen_s = max(coalesce(last_seen_s, 0), excluded.last_seen_s), pose = excluded.pose, "
+        "pose_stamp_s = excluded.pose_stamp_s",
+        [(state.map_id, a.agent_id, a.last_seen_s, json.dumps(a.T_W_S), a.pose_stamp_s)
+         for a in state.agents.values() if a.T_W_S is not None])
+
+
+def write_objects(connection: sqlite3.Connection, state: MapState, objects: list[MapObject]) -> None:
+    connection.execute("DELETE FROM objects WHERE map_id = ?", (state.map_id,))
+    connection.executemany(
+        f"INSERT INTO objects ({', '.join(OBJECT_COLUMNS)}) VALUES ({', '.join('?' * len(OBJECT_COLUMNS))})",
+        [(state.map_id, o.object_id, o.label, state.labels.get(o.label), *o.centroid_W.tolist(),
+          *o.bbox_min_W.tolist(), *o.bbox_max_W.tolist(), o.mean_confidence, o.max_confidence, o.voxels,
+          o.first_seen_seq, o.last_seen_seq, json.dumps(o.agents)) for o in objects])
+
+
+def object_from_row(row) -> MapObject:
+    (_, object_id, label_id, _, x, y, z, min_x, min_y, min_z, max_x, max_y, max_z, mean_c, max_c, voxels,
+     first_seen, last_seen, agents) = row
+    return MapObject(label=label_id, centroid_W=np.array([x, y, z]), bbox_min_W=np.array([min_x, min_y, min_z]),
+                     bbox_max_W=np.array([max_x, max_y, max_z]), mean_confidence=mean_c, max_confidence=max_c,
+                     voxels=voxels, first_seen_seq=first_seen, last_seen_seq=last_seen,
+                     voxel_seqs=np.zeros(0, np.uint32), agents=json.loads(agents), object_id=object_id)
+
+
+def add_agents(connection: sqlite3.Connection, map_id: str, objects: list[MapObject]) -> None:
+    """Add to each object the agents of the observations that last saw its voxels."""
+    seqs = sorted({int(s) for o in objects for s in o.voxel_seqs})
+    agent_of: dict[int, str] = {}
+    for start in range(0, len(seqs), 500):
+        chunk = seqs[start:start + 500]
+        agent_of.update(connection.execute(
+            f"SELECT seq, agent_id FROM observations WHERE map_id = ? AND seq IN ({', '.join('?' * len(chunk))})",
+            (map_id, *chunk)))
+    for o in objects:
+        o.agents = sorted(set(o.agents) | {agent_of[int(s)] for s in o.voxel_seqs if int(s) in agent_of})

@@ -1,0 +1,121 @@
+"""What the store keeps in memory of each map (`MapState`), its errors and its acknowledgement."""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import threading
+
+import numpy as np
+
+from tcsm.schemas.frame import UNLABELED, ObservationError
+from tcsm.schemas.voxels import VoxelObservation
+from tcsm.server.map import MAX_SEQ, MapSettings, SemanticMap
+from tcsm.server.objects import MapObject
+
+TRAIL_POSES = 300
+
+
+class StoreError(RuntimeError):
+    """The store cannot do what was asked (disk full or read-only, newer schema, ...); nothing was
+    written and the maps in memory are as they were."""
+
+
+class MapExists(StoreError):
+    """A map of that id exists already."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Ack:
+    """The store's answer to an ingest: the observation's seq, durable on disk."""
+
+    map_id: str
+    seq: int
+    duplicate: bool  # a retry of an observation logged before: nothing changed
+    voxels_updated: int = 0
+
+
+@dataclasses.dataclass
+class AgentInfo:
+    """What the map knows of one agent: its last pose, when it was last heard from, its work."""
+
+    agent_id: str
+    observations: int = 0
+    last_seq: int = 0  # the map seq of its last observation (0: none yet)
+    last_stamp_s: float | None = None  # the agent's own stamp of its last observation
+    last_seen_s: float | None = None  # server wall time of its last observation or pose
+    T_W_S: list[list[float]] | None = None
+    pose_stamp_s: float | None = None
+    online: bool = False  # holds a liveliness token (zenoh); not stored
+    # Its last TRAIL_POSES positions (x, y, z) from frames and poses, in memory only: the dashboard's trails.
+    trail_W: collections.deque = dataclasses.field(default_factory=lambda: collections.deque(maxlen=TRAIL_POSES))
+
+    def set_pose(self, T_W_S, stamp_s: float | None, now_s: float) -> None:
+        self.T_W_S = np.asarray(T_W_S, dtype=np.float64).reshape(4, 4).tolist()
+        self.pose_stamp_s = stamp_s
+        self.last_seen_s = now_s
+        self.trail_W.append([row[3] for row in self.T_W_S[:3]])
+
+    def copy(self) -> AgentInfo:
+        """A copy for another thread (the writer goes on changing this one)."""
+        return dataclasses.replace(self, trail_W=collections.deque(self.trail_W, maxlen=TRAIL_POSES))
+
+
+@dataclasses.dataclass
+class MapState:
+    """One map of the store: the map itself and everything kept beside it.
+
+    Written only by the writer thread; `map` only under `lock`, which readers hold too. `labels`
+    and `objects` are replaced, never changed in place, so a reader may take them without the lock.
+    """
+
+    map_id: str
+    map: SemanticMap
+    labels: dict[int, str]
+    objects: list[MapObject]  # the inventory of the last checkpoint
+    agents: dict[str, AgentInfo]
+    checkpoint_seq: int
+    last_checkpoint_s: float  # time.monotonic() of the last checkpoint
+    lock: threading.Lock
+    pending: int = 0  # observations queued, not yet answered
+    failed: str | None = None  # why the map cannot be used until it is reloaded (the log holds it all)
+
+    @classmethod
+    def empty(cls, map_id: str, settings: MapSettings, now_s: float) -> MapState:
+        return cls(map_id=map_id, map=SemanticMap(settings), labels={}, objects=[], agents={}, checkpoint_seq=0,
+                   last_checkpoint_s=now_s, lock=threading.Lock())
+
+    @property
+    def settings(self) -> MapSettings:
+        return self.map.settings
+
+    def agent(self, agent_id: str) -> AgentInfo:
+        info = self.agents.get(agent_id)
+        return info if info is not None else self.agents.setdefault(agent_id, AgentInfo(agent_id))
+
+    def check_usable(self) -> None:
+        if self.failed is not None:
+            raise StoreError(f"map {self.map_id!r} is unavailable: {self.failed}")
+
+    def validate(self, observation: VoxelObservation, seq: int) -> None:
+        """Raise ObservationError (or StoreError) if applying `observation` as `seq` would fail:
+        called before it is logged, so nothing that is logged can fail to apply."""
+        self.check_usable()
+        if seq > MAX_SEQ:
+            raise StoreError(f"map {self.map_id!r} has reached its maximum sequence number {MAX_SEQ}")
+        self.map.check(observation)
+        classes = np.unique(observation.class_id)
+        unknown = [int(c) for c in classes if c != UNLABELED and int(c) not in self.labels]
+        if unknown:
+            shown = ", ".join(map(str, unknown[:10])) + (" ..." if len(unknown) > 10 else "")
+            raise ObservationError(
+                f"class id(s) {shown} are not registered labels of map {self.map_id!r}; register the names "
+                f"first (POST /v1/maps/{self.map_id}/labels, or Store.register_labels) and use the ids it returns")
+
+    def record(self, observation: VoxelObservation, seq: int, now_s: float) -> None:
+        """The agent's bookkeeping after `observation` was applied as `seq`."""
+        info = self.agent(observation.agent_id)
+        info.observations += 1
+        info.last_seq, info.last_stamp_s, info.last_seen_s = seq, observation.stamp_s, now_s
+        if observation.T_W_S is not None:  # a frame says where its camera was: the agent's latest pose
+            info.set_pose(observation.T_W_S, observation.stamp_s, now_s)

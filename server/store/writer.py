@@ -1,0 +1,290 @@
+"""The store's one writer thread: group commit, apply, acknowledge; checkpoints.
+
+Each batch of waiting observations is validated completely, logged in one transaction, and only
+after the COMMIT applied to the maps in memory and acknowledged (docs/ARCHITECTURE.md "The
+store"). Whatever else changes the database (creating a map, registering labels, a checkpoint)
+runs in this thread too, as a call (`Writer.call`), so one connection writes and the order of
+writes is the order of the queue.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import queue
+import sqlite3
+import threading
+import time
+from collections.abc import Callable
+from concurrent.futures import Future
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+from tcsm.schemas.codec import packb
+from tcsm.schemas.frame import ObservationError
+from tcsm.schemas.voxels import VoxelObservation
+from tcsm.server.objects import carry_over, find_objects
+from tcsm.server.serializer import encode_blocks
+from tcsm.server.store import schema
+from tcsm.server.store.state import Ack, MapState, StoreError
+
+MAX_GROUP = 64  # observations per transaction at most
+log = logging.getLogger("tcsm.store")
+
+
+@dataclasses.dataclass
+class Entry:
+    """An observation waiting for the writer, and the future its Ack goes to."""
+
+    map_id: str
+    observation: VoxelObservation
+    future: Future
+
+
+class Writer:
+    """The thread that owns the write connection of one database and the maps' states in memory."""
+
+    def __init__(self, path: Path, connection: sqlite3.Connection, maps: dict[str, MapState], *,
+                 checkpoint_every_observations: int, checkpoint_every_s: float) -> None:
+        self.path = path
+        self.connection = connection
+        self.maps = maps
+        self.checkpoint_every_observations = checkpoint_every_observations
+        self.checkpoint_every_s = checkpoint_every_s
+        self.listeners: list[Callable[[set[str]], None]] = []
+        self.commits = 0  # ingest transactions committed (observations per commit shows group commit)
+        self.closed = False
+        self._queue: queue.Queue = queue.Queue()
+        self._thread = threading.Thread(target=self._run, name="tcsm-store-writer", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------ from other threads
+    def put(self, item: Entry) -> None:
+        if self.closed:
+            raise StoreError("the store is closed")
+        self._queue.put(item)
+
+    def call(self, fn: Callable, *args) -> Any:
+        """Run fn(*args) in the writer thread, in queue order, and return what it returns."""
+        future: Future = Future()
+        self.put((fn, args, future))
+        return future.result()
+
+    def stop(self) -> None:
+        self.closed = True
+        self._queue.put(None)
+        self._thread.join()
+
+    # ------------------------------------------------------------------ the thread
+    def _run(self) -> None:
+        item = None
+        while True:
+            if item is None:
+                try:
+                    item = self._queue.get(timeout=min(1.0, self.checkpoint_every_s))
+                except queue.Empty:
+                    self._checkpoints_due()
+                    continue
+            if item is None:
+                return
+            if isinstance(item, tuple):
+                fn, args, future = item
+                try:
+                    future.set_result(fn(*args))
+                except BaseException as error:  # noqa: BLE001 - handed to the caller
+                    future.set_exception(error)
+                item = None
+                continue
+            # Group commit: every observation already waiting joins this transaction.
+            batch, item = [item], None
+            while len(batch) < MAX_GROUP:
+                try:
+                    following = self._queue.get_nowait()
+                except queue.Empty:
+                    break
+                if not isinstance(following, Entry):
+                    item = following  # a call or the stop: it runs right after this batch
+                    break
+                batch.append(following)
+            try:
+                self._ingest(batch)
+            except Exception as error:  # noqa: BLE001 - the writer must outlive any one batch
+                log.exception("ingest of %d observation(s) failed", len(batch))
+                for entry in batch:
+                    if not entry.future.done():
+                        entry.future.set_exception(error)
+            finally:
+                for entry in batch:
+                    if entry.map_id in self.maps:
+                        self.maps[entry.map_id].pending -= 1
+            if item is None and self.closed:
+                return
+
+    def _ingest(self, batch: list[Entry]) -> None:
+        """Validate and log the whole batch in one transaction, then apply, then acknowledge."""
+        accepted: list[tuple[Entry, int]] = []
+        duplicates: list[tuple[Entry, int]] = []
+        next_seq = {map_id: state.map.seq + 1 for map_id, state in self.maps.items()}
+        seen: dict[tuple, int] = {}
+        c = self.connection
+        try:
+            c.execute("BEGIN IMMEDIATE")
+            for entry in batch:
+                obs = entry.observation
+                key = (entry.map_id, obs.agent_id, obs.agent_seq)
+                try:
+                    self.state(entry.map_id).validate(obs, next_seq[entry.map_id])
+                except (KeyError, ObservationError, StoreError) as error:
+                    entry.future.set_exception(error)
+                    continue
+                logged = seen.get(key) or schema.logged_seq(c, *key)
+                if logged is not None:
+                    duplicates.append((entry, logged))
+                    continue
+                seq = next_seq[entry.map_id]
+                next_seq[entry.map_id] = seq + 1
+                seen[key] = seq
+                schema.log_observation(c, entry.map_id, seq, obs, packb(obs.to_wire()))
+                accepted.append((entry, seq))
+            for map_id in {entry.map_id for entry, _ in accepted}:
+                c.execute("UPDATE maps SET seq = ? WHERE id = ?", (next_seq[map_id] - 1, map_id))
+            c.execute("COMMIT")
+            self.commits += 1
+        except sqlite3.Error as error:
+            self.rollback()
+            failure = StoreError(f"could not log {len(batch)} observation(s) in {self.path}: {error}; "
+                                 "nothing was written")
+            for entry in batch:
+                if not entry.future.done():
+                    entry.future.set_exception(failure)
+            return
+        self._apply(accepted)
+        for entry, seq in duplicates:
+            entry.future.set_result(Ack(entry.map_id, seq, True))
+        applied = {entry.map_id for entry, _ in accepted}
+        if applied:
+            for listener in list(self.listeners):
+                listener(applied)
+        for map_id in applied:
+            self._maybe_checkpoint(self.maps[map_id])
+
+    def _apply(self, accepted: list[tuple[Entry, int]]) -> None:
+        """Apply what was committed and acknowledge it. Validation makes a failure here a bug or
+        an exhausted machine (memory); then the map is reloaded from the database, which holds
+        every committed observation, and the error is reported, never swallowed."""
+        now_s = time.time()
+        reloaded: set[str] = set()
+        for entry, seq in accepted:
+            state = self.maps[entry.map_id]
+            if entry.map_id in reloaded:  # the reload replayed this observation from the log
+                state.record(entry.observation, seq, now_s)
+                entry.future.set_result(Ack(entry.map_id, seq, False))
+                continue
+            try:
+                with state.lock:
+                    result = state.map.integrate(entry.observation, seq=seq)
+            except Exception as error:  # noqa: BLE001 - reported to the caller, the map reloaded
+                log.exception("applying observation seq %d of map %r failed", seq, entry.map_id)
+                reloaded.add(entry.map_id)
+                entry.future.set_exception(self._reload(state, seq, error))
+                continue
+            state.record(entry.observation, seq, now_s)
+            entry.future.set_result(Ack(entry.map_id, seq, False, result.voxels_updated))
+
+    def _reload(self, state: MapState, seq: int, error: Exception) -> StoreError:
+        """Rebuild a map whose apply failed from the database; mark it failed if that fails too."""
+        what = f"observation seq {seq} of map {state.map_id!r} was logged but applying it failed ({error!r})"
+        state.failed = f"{what}; reloading it from the database"
+        try:
+            with state.lock:
+                state.map, state.checkpoint_seq = schema.read_map(self.connection, state.map_id)
+        except Exception as reload_error:  # noqa: BLE001 - the map stays failed, the log holds it all
+            state.failed = (f"{what}, and reloading it from the database failed too ({reload_error!r}); the "
+                            "log holds every acknowledged observation: restart the server")
+            return StoreError(state.failed)
+        state.failed = None
+        return StoreError(f"{what}; the map was reloaded from the database, which holds it (a retry is "
+                          "answered as a duplicate)")
+
+    def state(self, map_id: str) -> MapState:
+        try:
+            return self.maps[map_id]
+        except KeyError:
+            raise KeyError(f"no map {map_id!r}; maps: {', '.join(sorted(self.maps)) or 'none'}") from None
+
+    @contextmanager
+    def transaction(self, what: str, hint: str = ""):
+        """BEGIN IMMEDIATE ... COMMIT; on any SQLite error roll back and raise StoreError."""
+        c = self.connection
+        try:
+            c.execute("BEGIN IMMEDIATE")
+            yield c
+            c.execute("COMMIT")
+        except sqlite3.Error as error:
+            self.rollback()
+            raise StoreError(f"{what} failed in {self.path}: {error}{hint}") from None
+
+    def rollback(self) -> None:
+        try:
+            self.connection.execute("ROLLBACK")
+        except sqlite3.Error:
+            pass  # no transaction was open
+
+    # ------------------------------------------------------------------ checkpoints
+    def _maybe_checkpoint(self, state: MapState) -> None:
+        due_by_count = state.map.seq - state.checkpoint_seq >= self.checkpoint_every_observations
+        due_by_time = time.monotonic() - state.last_checkpoint_s >= self.checkpoint_every_s
+        if due_by_count or due_by_time:
+            self.checkpoint(state.map_id)
+
+    def _checkpoints_due(self) -> None:
+        """Checkpoint the maps whose last checkpoint is older than checkpoint_every_s (when idle)."""
+        for state in list(self.maps.values()):
+            if (state.failed is None and state.map.seq > state.checkpoint_seq
+                    and time.monotonic() - state.last_checkpoint_s >= self.checkpoint_every_s):
+                try:
+                    self.checkpoint(state.map_id)
+                except StoreError as error:  # the log still holds everything; the next one retries
+                    log.warning("%s", error)
+
+    def checkpoint_all(self) -> None:
+        """Every usable map (a failed one is left to the log, which the next start replays)."""
+        for state in list(self.maps.values()):
+            if state.failed is None:
+                self.checkpoint(state.map_id)
+
+    def checkpoint(self, map_id: str) -> None:
+        """Changed blocks, the inventory, poses, the checkpoint seq and the log trim, in one transaction."""
+        state = self.state(map_id)
+        state.check_usable()
+        semantic_map = state.map
+        if semantic_map.seq == state.checkpoint_seq:
+            if any(a.T_W_S is not None for a in state.agents.values()):
+                with self.transaction(f"saving agent poses of map {map_id!r}") as c:
+                    schema.write_poses(c, state)
+            state.last_checkpoint_s = time.monotonic()
+            return
+        rows = [(map_id, *block, semantic_map.seq, count, payload) for block, payload, count in encode_blocks(
+            semantic_map.voxel_state(semantic_map.changed_blocks(since_seq=state.checkpoint_seq)))]
+        objects = self.inventory(state)
+        with self.transaction(f"checkpoint of map {map_id!r}", "; the log still holds every observation") as c:
+            c.executemany(
+                "INSERT OR REPLACE INTO blocks (map_id, bi, bj, bk, seq, voxels, payload) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                rows)
+            schema.write_objects(c, state, objects)
+            c.execute("UPDATE maps SET checkpoint_seq = ? WHERE id = ?", (semantic_map.seq, map_id))
+            schema.write_poses(c, state)
+            c.execute("UPDATE observations SET payload = NULL WHERE map_id = ? AND seq <= ? AND payload IS NOT NULL",
+                      (map_id, semantic_map.seq))
+        state.checkpoint_seq = semantic_map.seq
+        state.last_checkpoint_s = time.monotonic()
+        state.objects = objects
+
+    def inventory(self, state: MapState) -> list:
+        """This checkpoint's objects: ids, first-seen seqs and agents carried over from the last."""
+        objects = find_objects(state.map)
+        next_id = max((o.object_id for o in state.objects), default=0) + 1
+        carry_over(objects, state.objects, state.settings.voxel_size_m, next_id)
+        schema.add_agents(self.connection, state.map_id, objects)
+        return objects
