@@ -271,6 +271,9 @@ def test_tcsm_agent_prints_a_line_per_step_and_a_summary_per_task(map_server):
     assert len(summaries) == 2 and len(steps) >= 2 * 12  # at least the two sweeps
     assert "goal already in memory: no" in summaries[0]
     assert re.match(r"2 tasks: SR [01]\.\d\d, SPL \d\.\d\d, SuccSPL \d\.\d\d", lines[-1])
+    # Its frames told the server where it was: a pose and a trail for the dashboard, no heartbeat needed.
+    (robot,) = MapClient.http(map_server.url).agents("cli").agents
+    assert robot.agent_id == "robot-1" and robot.T_W_S is not None and len(robot.trail_W) >= 2 * 12
     quiet = subprocess.run([*command, "--quiet", "--tasks", "1"], capture_output=True, text=True, timeout=300)
     assert quiet.returncode == 0 and not any("step" in line and "task 1 step" in line for line in quiet.stdout.splitlines())
     assert "goal already in memory: yes, seen by this agent in an earlier task" in quiet.stdout
