@@ -1,4 +1,5 @@
-"""The navigation agent, the simulator and the evaluation harness.
+"""The simulator, the ObjectNav agent and the evaluation harness (docs/ARCHITECTURE.md "Layout").
 
-Empty until the simulator and agent issues land; it exists so the distribution's layout is final.
+The agent keeps no map of its own: everything it knows across tasks comes from a tcsm server,
+through `tcsm.client`; it never imports `tcsm.server`.
 """

@@ -1,6 +1,6 @@
 """Pinhole camera model, poses `T_W_S`, and back-projection of depth images into the world.
 
-Conventions (ARCHITECTURE.md "Frames, units, names"):
+Conventions (docs/ARCHITECTURE.md "Frames, units, names"):
 - camera frame `S` is OpenCV's: x right, y down, z forward; depth is the z coordinate of the
   point in `S` (what RGB-D cameras report), in metres;
 - pixel (row v, column u) has its centre at image coordinates (u, v), as in OpenCV, so a camera

@@ -1,4 +1,4 @@
-"""The zenoh key space of tcsm (ARCHITECTURE.md "Zenoh key space"): every key is built here.
+"""The zenoh key space of tcsm (docs/ARCHITECTURE.md "Zenoh key space"): every key is built here.
 
 | key expression | who | what |
 |---|---|---|

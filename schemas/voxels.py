@@ -4,7 +4,7 @@
   `block_index = voxel_index >> 3` (an arithmetic shift, so it floors for negative indices too).
 - A voxel index packs into one int64 key (`pack_keys`): 21 bits per axis, so every axis spans
   [-2**20, 2**20) voxels: +-52 km at 5 cm voxels, +-10.4 km at 1 cm.
-- A `VoxelObservation` is a frame reduced to one row per (voxel, class) group (ARCHITECTURE.md
+- A `VoxelObservation` is a frame reduced to one row per (voxel, class) group (docs/ARCHITECTURE.md
   "The TCSM update"): applying it to a map gives the same result as applying the frame.
 """
 

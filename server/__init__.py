@@ -1,4 +1,4 @@
-"""The tcsm server: the semantic map (TCSM update and queries), and later persistence and transports."""
+"""The tcsm server: the semantic map, its store, the queries, and the REST and zenoh transports."""
 
 from tcsm.server.map import MapSettings, SemanticMap
 

@@ -1,6 +1,6 @@
 """The zenoh bus of `tcsm serve`: observations in, deltas out, every REST query as a queryable.
 
-ARCHITECTURE.md "Zenoh key space" (keys built in `tcsm.schemas.keys`). The server's session runs
+docs/ARCHITECTURE.md "Zenoh key space" (keys built in `tcsm.schemas.keys`). The server's session runs
 in router mode, so agents connect to it with no other process. zenoh callbacks only put work on
 a queue; worker threads decode, call the same MapService as REST and reply, so both transports
 give the same answers and the same error messages. A server declares its queryables and

@@ -1,6 +1,6 @@
 """Short-term memory: the bird's-eye grids a planner needs, derived from a map on request.
 
-ARCHITECTURE.md "Short-term memory". For a box in the world's x-y plane, an agent height profile
+docs/ARCHITECTURE.md "Short-term memory". For a box in the world's x-y plane, an agent height profile
 and optionally the agent's position, every grid has one cell per map voxel column:
 `grid[i, j]` covers x in [x0 + i r, x0 + (i + 1) r) and y in [y0 + j r, y0 + (j + 1) r), where
 r is the voxel size and (x0, y0) the corner of the voxel column holding the box's minimum corner.

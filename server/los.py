@@ -1,6 +1,6 @@
 """Line of sight (paper Eq. 6): pairwise tests and the viewshed that is BLOS's proxy goal region.
 
-ARCHITECTURE.md "Line of sight". `LoS(p, q)` in 2-D is clear when the segment p -> q, in the
+docs/ARCHITECTURE.md "Line of sight". `LoS(p, q)` in 2-D is clear when the segment p -> q, in the
 x-y plane, crosses no wall cell other than the cells holding p and q themselves (a target is often
 on or in a wall: a TV, a shelf); in 3-D, when it crosses no occupied voxel other than those holding
 p and q. Both walk the exact set of cells (voxels) the segment passes through (Amanatides-Woo);

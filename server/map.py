@@ -1,11 +1,13 @@
 """`SemanticMap`: the Temporally Consistent Semantic Map of one environment, in memory.
 
 A sparse voxel hash whose voxels hold a small class -> confidence dictionary, updated by the
-confidence-weighted rule of ARCHITECTURE.md (paper Eq. 1-2) or the replacement baseline. The
+confidence-weighted rule (docs/ARCHITECTURE.md "The TCSM update", paper Eq. 1-2) or the
+replacement baseline. The
 cost of integrating a frame depends on the frame, not on the size of the map (hash lookups,
 no scans); queries scan the voxel pool with numba kernels.
 
-Not thread-safe: one owner (the map's actor) calls it.
+Not thread-safe: the store's writer thread applies observations while it holds the map's lock,
+and readers hold the same lock (docs/ARCHITECTURE.md "Concurrency").
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The literal reference implementation of the TCSM update (ARCHITECTURE.md, paper Eq. 1-2).
+"""The literal reference implementation of the TCSM update (docs/ARCHITECTURE.md "The TCSM update", paper Eq. 1-2).
 
 Plain Python dicts, one pixel at a time, written to be read against the equations rather than to
 be fast. It is the oracle of the property tests: `SemanticMap` must agree with it to 1e-5 on

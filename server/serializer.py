@@ -1,6 +1,6 @@
 """Block payloads: the compact, compressed form in which the store keeps a map's voxels.
 
-A map is written as one payload per 8x8x8 block (ARCHITECTURE.md "Persistence", table `blocks`).
+A map is written as one payload per 8x8x8 block (docs/ARCHITECTURE.md "The store", table `blocks`).
 The serializer knows nothing of integration: it turns a `VoxelState` into payloads and back,
 exactly (confidences stay float32 bit for bit).
 

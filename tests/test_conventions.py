@@ -1,4 +1,4 @@
-"""The project's layout rules (ARCHITECTURE.md "Layout"), and the README held to the code."""
+"""The project's layout rules (docs/ARCHITECTURE.md "Layout"), and the README held to the code."""
 
 from __future__ import annotations
 
@@ -18,15 +18,28 @@ from tcsm.schemas.cli import build_parser
 ROOT = Path(__file__).resolve().parent.parent
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 README = (ROOT / "README.md").read_text()
-FOLDERS = {"schemas": "tcsm.schemas", "server": "tcsm.server", "client": "tcsm.client", "agent": "tcsm.agent"}
-# What each package may import from the project (ARCHITECTURE.md's layout table).
-ALLOWED_PROJECT_IMPORTS = {
-    "schemas": {"tcsm.schemas"},
-    "server": {"tcsm.schemas", "tcsm.server"},
-    "client": {"tcsm.schemas", "tcsm.client"},
-    "agent": {"tcsm.schemas", "tcsm.client", "tcsm.agent"},
-}
-SCHEMAS_THIRD_PARTY = {"numpy", "pydantic", "msgpack", "embreex"}
+ARCHITECTURE = (ROOT / "docs" / "ARCHITECTURE.md").read_text()
+
+
+def layout_table() -> dict[str, tuple[str, set[str], set[str] | None]]:
+    """docs/ARCHITECTURE.md's layout table: folder -> (package, the tcsm packages it may import,
+    the only third-party imports it may use, or None where any declared dependency will do)."""
+    section = re.search(r"^## Layout\n(.*?)(?=^## )", ARCHITECTURE, re.M | re.S)
+    assert section, "docs/ARCHITECTURE.md has no '## Layout' section"
+    rows = {}
+    for line in section.group(1).splitlines():
+        cells = [cell.strip() for cell in line.strip().strip("|").split("|")]
+        if len(cells) != 5 or not cells[0].startswith("`"):
+            continue
+        folder, package, _, project, other = cells
+        third_party = set(re.findall(r"`([\w.]+)`", other)) if other.endswith("only") else None
+        rows[folder.strip("`/")] = (package.strip("`"), set(re.findall(r"`(tcsm\.\w+)`", project)), third_party)
+    assert rows, "docs/ARCHITECTURE.md's layout table has no rows"
+    return rows
+
+
+LAYOUT = layout_table()
+FOLDERS = {folder: package for folder, (package, _, _) in LAYOUT.items()}
 
 
 def python_files(folder: str):
@@ -78,17 +91,35 @@ def test_ruff_rejects_a_bare_import(tmp_path):
     assert result.stdout.count("TID251") == 2
 
 
+def test_the_layout_table_names_every_package_pyproject_maps():
+    package_dir = PYPROJECT["tool"]["setuptools"]["package-dir"]
+    assert {package: folder for folder, package in FOLDERS.items()} == package_dir
+
+
 @pytest.mark.parametrize("folder", sorted(FOLDERS))
 def test_packages_import_only_what_the_architecture_allows(folder):
+    _, allowed, third_party = LAYOUT[folder]
     stdlib = set(sys.stdlib_module_names) | {"__future__"}
     for path in python_files(folder):
         for module in imported_modules(path):
             top = module.split(".")[0]
             if top == "tcsm":
                 package = ".".join(module.split(".")[:2])
-                assert package in ALLOWED_PROJECT_IMPORTS[folder], f"{path.relative_to(ROOT)} imports {module}"
-            elif folder == "schemas":
-                assert top in stdlib | SCHEMAS_THIRD_PARTY, f"{path.relative_to(ROOT)} imports {module}"
+                assert package in allowed, f"{path.relative_to(ROOT)} imports {module}"
+            elif third_party is not None:
+                assert top in stdlib | third_party, f"{path.relative_to(ROOT)} imports {module}"
+
+
+def test_every_reference_to_the_architecture_names_a_section_it_has():
+    sections = set(re.findall(r"^## (.+)$", ARCHITECTURE, re.M))
+    for path in sorted(ROOT.glob("*/**/*.py")):
+        if path.relative_to(ROOT).parts[0] in {"build", "dist"} or path.name == "test_conventions.py":
+            continue
+        text = path.read_text()
+        assert "ARCHITECTURE.md" not in text.replace("docs/ARCHITECTURE.md", ""), (
+            f"{path.relative_to(ROOT)} cites ARCHITECTURE.md without its path, docs/ARCHITECTURE.md")
+        for cited in re.findall(r'docs/ARCHITECTURE\.md\s+"([^"]+)"', text):
+            assert cited in sections, f'{path.relative_to(ROOT)} cites docs/ARCHITECTURE.md "{cited}", which it lacks'
 
 
 def cli_commands() -> dict:

@@ -1,4 +1,4 @@
-"""The fast map against the literal reference implementation (ARCHITECTURE.md "The TCSM update")."""
+"""The fast map against the literal reference implementation (docs/ARCHITECTURE.md "The TCSM update")."""
 
 from __future__ import annotations
 

@@ -1,10 +1,10 @@
 """The store's one writer thread: group commit, apply, acknowledge; checkpoints.
 
 Each batch of waiting observations is validated completely, logged in one transaction, and only
-after the COMMIT applied to the maps in memory and acknowledged (docs/ARCHITECTURE.md "The
-store"). Whatever else changes the database (creating a map, registering labels, a checkpoint)
-runs in this thread too, as a call (`Writer.call`), so one connection writes and the order of
-writes is the order of the queue.
+after the COMMIT applied to the maps in memory and acknowledged (docs/ARCHITECTURE.md
+"The store"). Whatever else changes the database (creating a map, registering labels, a
+checkpoint) runs in this thread too, as a call (`Writer.call`), so one connection writes and
+the order of writes is the order of the queue.
 """
 
 from __future__ import annotations
