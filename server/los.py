@@ -142,6 +142,8 @@ def _viewshed(wall, is_target, target_cells, target_xy, ring, range_cells, visib
         for r in range(ring.shape[0]):
             ei, ej = ti + ring[r, 0], tj + ring[r, 1]
             i, j = ti, tj
+            # The cell walk of `_walk_2d`, written out: this one marks every cell it passes
+            # (until a wall) instead of answering for its end, and stays inside the grid.
             step_i, t_dx, t_x = _axis_start(tx, ei + 0.5 - tx)
             step_j, t_dy, t_y = _axis_start(ty, ej + 0.5 - ty)
             for _ in range(abs(ei - ti) + abs(ej - tj)):
