@@ -22,6 +22,10 @@ from tcsm.schemas import api
 from tcsm.schemas.frame import Frame
 from tcsm.schemas.voxels import VoxelObservation
 
+# Every default is the API's: the operation's model (tcsm.schemas.operations) states it once.
+_CREATE, _VOXELS, _SEMANTIC = api.defaults(api.MapCreate), api.defaults(api.VoxelsQuery), api.defaults(api.SemanticQuery)
+_OBJECTS, _LAYERS, _EXPORT = api.defaults(api.ObjectsQuery), api.defaults(api.LayersQuery), api.defaults(api.ExportQuery)
+
 
 def _csv(values) -> str | None:
     return None if values is None else ",".join(repr(float(v)) for v in values)
@@ -54,8 +58,8 @@ class MapClient:
         self.close()
 
     # ------------------------------------------------------------------ maps
-    def create_map(self, map_id: str, *, voxel_size_m: float = 0.05, rule: str = "weighted", gamma: float = 0.2,
-                   max_classes: int = 8) -> api.MapPublic:
+    def create_map(self, map_id: str, *, voxel_size_m: float = _CREATE["voxel_size_m"], rule: str = _CREATE["rule"],
+                   gamma: float = _CREATE["gamma"], max_classes: int = _CREATE["max_classes"]) -> api.MapPublic:
         spec = api.MapCreate(id=map_id, voxel_size_m=voxel_size_m, rule=rule, gamma=gamma, max_classes=max_classes)
         return api.MapPublic.model_validate(self.transport.call("create_map", map_id, body=spec.model_dump()))
 
@@ -107,8 +111,9 @@ class MapClient:
         self.transport.call("pose", map_id, agent_id=agent_id, body=body)
 
     # ------------------------------------------------------------------ queries
-    def voxels(self, map_id: str, *, box=None, label: str | int | None = None, min_confidence: float = 0.0,
-               since_seq: int = 0, fields=api.DEFAULT_VOXEL_FIELDS) -> dict[str, Any]:
+    def voxels(self, map_id: str, *, box=None, label: str | int | None = None,
+               min_confidence: float = _VOXELS["min_confidence"], since_seq: int = _VOXELS["since_seq"],
+               fields=api.DEFAULT_VOXEL_FIELDS) -> dict[str, Any]:
         params = {"box": _csv(box), "label": label, "min_confidence": min_confidence, "since_seq": since_seq,
                   "fields": ",".join(fields)}
         return self.transport.call("voxels", map_id, params=_present(params))
@@ -117,18 +122,20 @@ class MapClient:
         x, y, z = (float(v) for v in point_W)
         return api.VoxelPublic.model_validate(self.transport.call("voxel", map_id, params={"x": x, "y": y, "z": z}))
 
-    def semantic(self, map_id: str, label: str | int, *, min_confidence: float = 0.0, box=None) -> dict[str, Any]:
+    def semantic(self, map_id: str, label: str | int, *, min_confidence: float = _SEMANTIC["min_confidence"],
+                 box=None) -> dict[str, Any]:
         params = {"label": label, "min_confidence": min_confidence, "box": _csv(box)}
         return self.transport.call("semantic", map_id, params=_present(params))
 
     def objects(self, map_id: str, label: str | int | None = None, *, near_W=None, radius_m: float | None = None,
-                min_confidence: float = 0.3) -> api.ObjectsPublic:
+                min_confidence: float = _OBJECTS["min_confidence"]) -> api.ObjectsPublic:
         params = {"label": label, "near": _csv(near_W), "radius_m": radius_m, "min_confidence": min_confidence}
         return api.ObjectsPublic.model_validate(self.transport.call("objects", map_id, params=_present(params)))
 
-    def layers(self, map_id: str, box, *, agent_xy_W=None, classes=(), floor_z_m: float = 0.0,
-               step_height_m: float = 0.2, agent_height_m: float = 0.88, wall_min_height_m: float = 1.5,
-               seed_radius_m: float = 1.5, wall_labels=("wall",)) -> dict[str, Any]:
+    def layers(self, map_id: str, box, *, agent_xy_W=None, classes=(), floor_z_m: float = _LAYERS["floor_z_m"],
+               step_height_m: float = _LAYERS["step_height_m"], agent_height_m: float = _LAYERS["agent_height_m"],
+               wall_min_height_m: float = _LAYERS["wall_min_height_m"],
+               seed_radius_m: float = _LAYERS["seed_radius_m"], wall_labels=api.DEFAULT_WALL_LABELS) -> dict[str, Any]:
         params = {"box": _csv(box), "agent": _csv(agent_xy_W), "classes": ",".join(map(str, classes)) or None,
                   "floor_z_m": floor_z_m, "step_height_m": step_height_m, "agent_height_m": agent_height_m,
                   "wall_min_height_m": wall_min_height_m, "seed_radius_m": seed_radius_m,
@@ -150,7 +157,7 @@ class MapClient:
     def agents(self, map_id: str) -> api.AgentsPublic:
         return api.AgentsPublic.model_validate(self.transport.call("agents", map_id))
 
-    def export(self, map_id: str, format: str = "ply") -> bytes:  # noqa: A002 - the REST parameter's name
+    def export(self, map_id: str, format: str = _EXPORT["format"]) -> bytes:  # noqa: A002 - the REST parameter's name
         return self.transport.call("export", map_id, params={"format": format})
 
     def snapshot(self, map_id: str) -> dict[str, Any]:

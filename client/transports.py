@@ -1,19 +1,19 @@
 """How a MapClient reaches the server: over HTTP (httpx) or over zenoh, with the same operations.
 
-Each operation has one entry in `OPERATIONS`: its REST route and its zenoh key. Both transports
-ask for msgpack answers and decode them with `tcsm.schemas.codec`; both raise TcsmError with the
-server's status and message.
+Both transports route a call by the operation table (`tcsm.schemas.operations`): its REST route,
+its zenoh key, its body kind and whether it is safe to retry. Both ask for msgpack answers and
+decode them with `tcsm.schemas.codec`; both raise TcsmError with the server's status and message.
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
 from typing import Any
 
 from tcsm.schemas import keys
 from tcsm.schemas.codec import CodecError, packb, unpackb
+from tcsm.schemas.operations import OPERATIONS
 
 
 class TcsmError(Exception):
@@ -30,37 +30,6 @@ class NoServerError(TcsmError):
 
     def __init__(self, detail: str) -> None:
         super().__init__(503, detail)
-
-
-@dataclass(frozen=True)
-class Operation:
-    method: str  # HTTP
-    path: str  # HTTP, formatted with map_id and agent_id
-    zenoh: str  # "q/<query>", "admin/<op>", "ingest", "put:pose" or "maps"
-    safe_to_retry: bool = True  # reads, and writes made idempotent by agent_seq
-    json_body: bool = False  # REST routes whose bodies are plain JSON models
-
-
-OPERATIONS = {
-    "list_maps": Operation("GET", "/v1/maps", "maps"),
-    "create_map": Operation("POST", "/v1/maps", "admin/create", safe_to_retry=False, json_body=True),
-    "delete_map": Operation("DELETE", "/v1/maps/{map_id}", "admin/delete", safe_to_retry=False),
-    "checkpoint": Operation("POST", "/v1/maps/{map_id}/checkpoint", "admin/checkpoint"),
-    "stats": Operation("GET", "/v1/maps/{map_id}", "q/stats"),
-    "labels": Operation("GET", "/v1/maps/{map_id}/labels", "q/labels"),
-    "register_labels": Operation("POST", "/v1/maps/{map_id}/labels", "admin/labels", json_body=True),
-    "ingest": Operation("POST", "/v1/maps/{map_id}/observations", "ingest"),
-    "voxels": Operation("GET", "/v1/maps/{map_id}/voxels", "q/voxels"),
-    "voxel": Operation("GET", "/v1/maps/{map_id}/voxel", "q/voxel"),
-    "semantic": Operation("GET", "/v1/maps/{map_id}/semantic", "q/semantic"),
-    "objects": Operation("GET", "/v1/maps/{map_id}/objects", "q/objects"),
-    "layers": Operation("GET", "/v1/maps/{map_id}/layers", "q/layers"),
-    "los": Operation("POST", "/v1/maps/{map_id}/los", "q/los"),
-    "agents": Operation("GET", "/v1/maps/{map_id}/agents", "q/agents"),
-    "export": Operation("GET", "/v1/maps/{map_id}/export", "q/export"),
-    "pose": Operation("POST", "/v1/maps/{map_id}/agents/{agent_id}/pose", "put:pose", json_body=True),
-    "snapshot": Operation("GET", "", "q/snapshot"),  # zenoh only: what a replica starts from
-}
 
 
 def _error_detail(data: bytes) -> tuple[int | None, str]:
@@ -94,7 +63,7 @@ class HttpTransport:
         path = operation.path.format(map_id=map_id, agent_id=agent_id)
         if body is None:
             content, headers = None, {}
-        elif operation.json_body:
+        elif operation.body == "json":
             content, headers = json.dumps(body).encode(), {"content-type": "application/json"}
         else:
             content, headers = packb(body), {"content-type": "application/msgpack"}
@@ -147,17 +116,19 @@ class ZenohTransport:
     def call(self, name: str, map_id: str | None = None, *, params: dict | None = None, body: Any = None,
              agent_id: str | None = None) -> Any:
         operation = OPERATIONS[name]
+        if not operation.zenoh:
+            raise TcsmError(400, f"{name} is only offered over REST")
         payload = None if body is None else packb(body)
-        if operation.zenoh == "put:pose":
+        kind, what = operation.key_kind
+        if kind == "put":
             self.session.put(keys.pose(map_id, agent_id), payload)
             return None
-        if operation.zenoh == "maps":
+        if kind == "maps":
             replies = self._get(keys.MAPS, {"accept": "msgpack"}, None, all_replies=True)
             maps = []
             for tree in replies:
                 maps.extend(tree["maps"])
             return {"maps": sorted(maps, key=lambda m: m["id"])}
-        kind, _, what = operation.zenoh.partition("/")
         key = keys.ingest(map_id) if kind == "ingest" else (keys.query(map_id, what) if kind == "q"
                                                             else keys.admin(map_id, what))
         wanted = {"accept": "msgpack", **{k: str(v) for k, v in (params or {}).items()}}

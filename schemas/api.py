@@ -8,7 +8,7 @@ Array-bearing answers (voxels, semantic clouds, layers, line of sight) are wire 
 from __future__ import annotations
 
 import re
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
@@ -209,14 +209,22 @@ class LayersPublic(_Model):
 Point = Annotated[list[float], Field(min_length=2, max_length=3)]
 
 
+DEFAULT_WALL_LABELS = ("wall",)
+
+
 class HeightProfile(_Model):
-    """How the wall layer used by 2-D line of sight is derived (see the layers route)."""
+    """How the wall layer used by 2-D line of sight is derived (see the layers route); the defaults
+    are Habitat's ObjectNav agent, and every other statement of them (the layers query, the
+    server's LayerParams, MapClient) is read from here."""
 
     floor_z_m: float = 0.0
     step_height_m: float = 0.2
     agent_height_m: float = 0.88
     wall_min_height_m: float = 1.5
-    wall_labels: list[str] = Field(default_factory=lambda: ["wall"])
+    wall_labels: list[str] = Field(default_factory=lambda: list(DEFAULT_WALL_LABELS))
+
+
+DEFAULT_PROFILE = HeightProfile()
 
 
 class LosRequest(HeightProfile):
@@ -298,3 +306,81 @@ class Health(_Model):
     status: Literal["ok"]
     maps: int
     version: str
+
+
+# ---------------------------------------------------------------------- query parameters
+# One model per operation with query parameters (tcsm.schemas.operations): REST reads them from
+# the query string, the bus from the selector's parameters (strings either way), and each
+# parameter's default and limits are stated here only.
+class _Query(BaseModel):
+    """Query parameters; unknown ones are ignored (as REST always has)."""
+
+
+Box6 = Annotated[str | None, Field(description="x_min,y_min,z_min,x_max,y_max,z_max in metres")]
+LabelRef = Field(description="a label name or class id")
+Confidence = Annotated[float, Field(ge=0, le=1)]
+
+
+class VoxelsQuery(_Query):
+    box: Box6 = None
+    label: Annotated[str | None, LabelRef] = None
+    min_confidence: Confidence = 0.0
+    since_seq: int = Field(0, ge=0)
+    fields: str = Field(",".join(DEFAULT_VOXEL_FIELDS), description="comma-separated: " + ", ".join(VOXEL_FIELDS))
+
+    def field_names(self) -> tuple[str, ...]:
+        return tuple(f.strip() for f in self.fields.split(",") if f.strip())
+
+
+class VoxelQuery(_Query):
+    x: float
+    y: float
+    z: float
+
+
+class SemanticQuery(_Query):
+    label: Annotated[str, LabelRef]
+    min_confidence: Confidence = 0.0
+    box: Box6 = None
+
+
+class ObjectsQuery(_Query):
+    label: str | None = None
+    near: str | None = Field(None, description="x,y,z: sort by distance to this point")
+    radius_m: float | None = Field(None, gt=0)
+    min_confidence: Confidence = 0.3  # also the confidence of the inventory kept at checkpoints
+
+
+class LayersQuery(_Query):
+    box: str = Field(description="x_min,y_min,x_max,y_max in metres")
+    floor_z_m: float = DEFAULT_PROFILE.floor_z_m
+    step_height_m: float = Field(DEFAULT_PROFILE.step_height_m, ge=0)
+    agent_height_m: float = Field(DEFAULT_PROFILE.agent_height_m, gt=0)
+    wall_min_height_m: float = DEFAULT_PROFILE.wall_min_height_m
+    agent: str | None = Field(None, description="x,y of the agent: navigable only where it can reach")
+    seed_radius_m: float = Field(1.5, ge=0)
+    classes: str | None = Field(None, description="comma-separated labels for best_confidence")
+    wall_labels: str = Field(",".join(DEFAULT_WALL_LABELS), description="comma-separated wall class names")
+
+    def profile(self) -> HeightProfile:
+        return HeightProfile(floor_z_m=self.floor_z_m, step_height_m=self.step_height_m,
+                             agent_height_m=self.agent_height_m, wall_min_height_m=self.wall_min_height_m,
+                             wall_labels=[w for w in self.wall_labels.split(",") if w])
+
+    def class_names(self) -> list[str]:
+        return [c for c in (self.classes or "").split(",") if c]
+
+
+class ExportQuery(_Query):
+    format: Literal["ply", "sqlite"] = "ply"
+
+
+class TopDownQuery(_Query):
+    z_min_m: float = Field(-0.1, description="the slice's lowest voxel centre, m")
+    z_max_m: float = Field(2.0, description="the slice's highest voxel centre, m (below the ceiling: 2.0)")
+
+
+def defaults(model: type[BaseModel]) -> dict[str, Any]:
+    """The defaults of a model's optional fields, by name (for signatures that restate none)."""
+    return {name: field.get_default(call_default_factory=True) for name, field in model.model_fields.items()
+            if not field.is_required()}

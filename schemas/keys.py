@@ -12,6 +12,7 @@
 | `tcsm/@/maps` | every server answers | the maps it owns |
 | `tcsm/@/servers/<server>` | servers declare | a liveliness token: the server is up |
 
+The queries and admin operations are those of the operation table (`tcsm.schemas.operations`).
 Map and agent ids are zenoh key chunks (`tcsm.schemas.api.check_id`). A server owns the maps that
 match its patterns (shell globs like `lab-*`), declared as key expressions (`lab-$*`).
 """
@@ -19,11 +20,12 @@ match its patterns (shell globs like `lab-*`), declared as key expressions (`lab
 from __future__ import annotations
 
 from tcsm.schemas.api import check_id
+from tcsm.schemas.operations import OPERATIONS
 
 ROOT = "tcsm"
-QUERIES = ("stats", "labels", "voxels", "voxel", "semantic", "objects", "layers", "los", "agents", "snapshot",
-           "export")
-ADMIN_OPS = ("create", "delete", "labels", "checkpoint")
+# The operation table's queries and admin operations, in its order.
+QUERIES = tuple(op.key_kind[1] for op in OPERATIONS.values() if op.key_kind[0] == "q")
+ADMIN_OPS = tuple(op.key_kind[1] for op in OPERATIONS.values() if op.key_kind[0] == "admin")
 MAPS = f"{ROOT}/@/maps"
 SERVERS = f"{ROOT}/@/servers/*"  # every server's liveliness token
 

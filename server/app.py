@@ -16,14 +16,13 @@ import tempfile
 import time
 from importlib.metadata import version
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
-import numpy as np
 from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel
 from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -31,10 +30,12 @@ from starlette.routing import Match
 
 from tcsm.schemas import api
 from tcsm.schemas.codec import CodecError, dumps_json, loads_json, packb, unpackb
+from tcsm.schemas.operations import OPERATIONS
 from tcsm.server.auth import AuthError, Authority, Token, load_tokens
 from tcsm.server.dashboard import EventHub, page_router
 from tcsm.server.metrics import Metrics
-from tcsm.server.service import MapService, ServiceError, parse_numbers
+from tcsm.server.operations import describe, read_body, route
+from tcsm.server.service import MapService, ServiceError
 from tcsm.server.settings import ServerSettings
 from tcsm.server.store import Store
 
@@ -178,14 +179,14 @@ queries_router = APIRouter(prefix="/v1/maps/{map_id}", tags=["queries"], respons
 agents_router = APIRouter(prefix="/v1/maps/{map_id}", tags=["agents"], responses=ERRORS)
 
 
-@maps_router.post("", status_code=201, response_model=api.MapPublic)
+@route(maps_router, "create_map")
 def create_map(request: Request, spec: api.MapCreate, service: ServiceDep, caller: CallerDep):
     """Create a map; its voxel size, rule, gamma and max_classes are fixed for its life."""
     request.app.state.authority.check(caller, "admin", spec.id)
     return answer(request, service.create_map(spec), 201)
 
 
-@maps_router.get("", response_model=api.MapList)
+@route(maps_router, "list_maps")
 def list_maps(request: Request, service: ServiceDep, caller: CallerDep):
     """Every map the caller's token covers, with settings and statistics."""
     request.app.state.authority.check(caller, "read")
@@ -197,20 +198,20 @@ def list_maps(request: Request, service: ServiceDep, caller: CallerDep):
     return answer(request, api.MapList(maps=infos))
 
 
-@maps_router.get("/{map_id}", response_model=api.MapPublic)
+@route(maps_router, "stats")
 def get_map(request: Request, map_id: ReadMap, service: ServiceDep):
     """One map's settings and statistics at its current seq."""
     return answer(request, service.map_info(map_id))
 
 
-@maps_router.delete("/{map_id}", status_code=204)
+@route(maps_router, "delete_map")
 def delete_map(map_id: AdminMap, service: ServiceDep):
     """Delete a map and everything stored of it."""
     service.delete_map(map_id)
     return Response(status_code=204)
 
 
-@maps_router.post("/{map_id}/checkpoint", response_model=api.MapPublic)
+@route(maps_router, "checkpoint")
 def checkpoint_map(request: Request, map_id: AdminMap, service: ServiceDep):
     """Checkpoint the map now: changed blocks, objects and poses written, the log trimmed."""
     return answer(request, service.checkpoint(map_id))
@@ -225,7 +226,7 @@ OBSERVATION_BODY = {
 }
 
 
-@observations_router.post("/observations", response_model=api.ObservationAck, openapi_extra=OBSERVATION_BODY)
+@route(observations_router, "ingest", openapi_extra=OBSERVATION_BODY)
 async def post_observation(request: Request, map_id: WriteMap, service: ServiceDep, caller: CallerDep):
     """Ingest a frame or voxel observation; answers with its seq once it is durable. Retrying
     with the same (agent_id, agent_seq) is harmless: the answer says duplicate."""
@@ -246,110 +247,72 @@ async def post_observation(request: Request, map_id: WriteMap, service: ServiceD
     return response
 
 
-@observations_router.get("/labels", response_model=api.LabelsPublic)
+@route(observations_router, "labels")
 def get_labels(request: Request, map_id: ReadMap, service: ServiceDep):
     """The map's label vocabulary: class id -> name."""
     return answer(request, service.labels(map_id))
 
 
-@observations_router.post("/labels", response_model=api.LabelsPublic)
+@route(observations_router, "register_labels")
 def post_labels(request: Request, map_id: WriteMap, names: api.LabelsCreate, service: ServiceDep):
     """Register label names (open vocabulary); existing names keep their ids."""
     return answer(request, service.register_labels(map_id, names.names))
 
 
-Box6 = Annotated[str | None, Query(description="x_min,y_min,z_min,x_max,y_max,z_max in metres")]
-
-
-@queries_router.get("/voxels", response_model=api.VoxelsPublic)
-def get_voxels(request: Request, map_id: ReadMap, service: ServiceDep, box: Box6 = None,
-               label: Annotated[str | None, Query(description="a label name or class id")] = None,
-               min_confidence: Annotated[float, Query(ge=0, le=1)] = 0.0,
-               since_seq: Annotated[int, Query(ge=0)] = 0,
-               fields: Annotated[str, Query(description="comma-separated: " + ", ".join(api.VOXEL_FIELDS))]
-               = ",".join(api.DEFAULT_VOXEL_FIELDS)):
+@route(queries_router, "voxels")
+def get_voxels(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.VoxelsQuery, Query()]):
     """Voxels in a box, of a label, above a confidence or changed after a seq (bounded in size)."""
-    wanted = tuple(f.strip() for f in fields.split(",") if f.strip())
-    return answer(request, service.voxels(map_id, parse_numbers(box, (6,), "box"), label, min_confidence,
-                                          since_seq, wanted))
+    return answer(request, service.voxels(map_id, query))
 
 
-@queries_router.get("/voxel", response_model=api.VoxelPublic)
-def get_voxel(request: Request, map_id: ReadMap, service: ServiceDep, x: float, y: float, z: float):
+@route(queries_router, "voxel")
+def get_voxel(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.VoxelQuery, Query()]):
     """The full class -> confidence dictionary of the voxel holding the point (x, y, z)."""
-    return answer(request, service.voxel(map_id, (x, y, z)))
+    return answer(request, service.voxel(map_id, (query.x, query.y, query.z)))
 
 
-@queries_router.get("/semantic", response_model=api.SemanticPublic)
+@route(queries_router, "semantic")
 def get_semantic(request: Request, map_id: ReadMap, service: ServiceDep,
-                 label: Annotated[str, Query(description="a label name or class id")],
-                 min_confidence: Annotated[float, Query(ge=0, le=1)] = 0.0, box: Box6 = None):
+                 query: Annotated[api.SemanticQuery, Query()]):
     """The semantic point cloud of one class: voxel centres and confidences."""
-    return answer(request, service.semantic(map_id, label, min_confidence, parse_numbers(box, (6,), "box")))
+    return answer(request, service.semantic(map_id, query))
 
 
-@queries_router.get("/objects", response_model=api.ObjectsPublic)
-def get_objects(request: Request, map_id: ReadMap, service: ServiceDep, label: str | None = None,
-                near: Annotated[str | None, Query(description="x,y,z: sort by distance to this point")] = None,
-                radius_m: Annotated[float | None, Query(gt=0)] = None,
-                min_confidence: Annotated[float, Query(ge=0, le=1)] = 0.3):
+@route(queries_router, "objects")
+def get_objects(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.ObjectsQuery, Query()]):
     """Objects (connected components of one class) as the map is now, optionally near a point."""
-    return answer(request, service.objects(map_id, label, parse_numbers(near, (3,), "near"), radius_m,
-                                           min_confidence))
+    return answer(request, service.objects(map_id, query))
 
 
-@queries_router.get("/layers", response_model=api.LayersPublic)
-def get_layers(request: Request, map_id: ReadMap, service: ServiceDep,
-               box: Annotated[str, Query(description="x_min,y_min,x_max,y_max in metres")],
-               floor_z_m: float = 0.0, step_height_m: Annotated[float, Query(ge=0)] = 0.2,
-               agent_height_m: Annotated[float, Query(gt=0)] = 0.88, wall_min_height_m: float = 1.5,
-               agent: Annotated[str | None, Query(description="x,y of the agent: navigable only where it can "
-                                                              "reach")] = None,
-               seed_radius_m: Annotated[float, Query(ge=0)] = 1.5,
-               classes: Annotated[str | None, Query(description="comma-separated labels for best_confidence")]
-               = None,
-               wall_labels: Annotated[str, Query(description="comma-separated wall class names")] = "wall"):
+@route(queries_router, "layers")
+def get_layers(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.LayersQuery, Query()]):
     """The planner's bird's-eye layers for a box: navigable, obstacle, wall, frontier, explored."""
-    profile = api.HeightProfile(floor_z_m=floor_z_m, step_height_m=step_height_m, agent_height_m=agent_height_m,
-                                wall_min_height_m=wall_min_height_m,
-                                wall_labels=[w for w in wall_labels.split(",") if w])
-    agent_xy = parse_numbers(agent, (2,), "agent")
-    wanted = [c for c in (classes or "").split(",") if c]
-    return answer(request, service.layers(map_id, parse_numbers(box, (4,), "box"), profile, agent_xy,
-                                          seed_radius_m, wanted))
+    return answer(request, service.layers(map_id, query))
 
 
-@queries_router.post("/los", response_model=api.PairwisePublic | api.ViewshedPublic,
-                     openapi_extra=body_schema(api.LosRequest, "A line-of-sight request, as JSON or as msgpack "
-                                                               "(where origins and targets may be (N, 2|3) arrays)."))
+@route(queries_router, "los", openapi_extra=body_schema(api.LosRequest, "A line-of-sight request, as JSON or as "
+                                                         "msgpack (where origins and targets may be (N, 2|3) arrays)."))
 async def post_los(request: Request, map_id: ReadMap, service: ServiceDep):
     """Line of sight: pairwise (origins x targets) or the viewshed of targets (BLOS's proxy region)."""
     tree = await decode_body(request, "a line-of-sight request")
-    if isinstance(tree, dict):
-        tree = {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in tree.items()}
-    try:
-        query = api.LosRequest.model_validate(tree)
-    except ValidationError as error:
-        raise ServiceError("; ".join(_describe({**e, "loc": ("body", *e["loc"])}) for e in error.errors()),
-                           422) from None
-    return answer(request, await run_in_threadpool(service.los, map_id, query))
+    return answer(request, await run_in_threadpool(service.los, map_id, read_body(OPERATIONS["los"], tree)))
 
 
-@queries_router.get("/export", responses={200: {"content": {"application/octet-stream": {}}}})
-def export_map(map_id: ReadMap, service: ServiceDep, format: Literal["ply", "sqlite"] = "ply"):  # noqa: A002
+@route(queries_router, "export", responses={200: {"content": {"application/octet-stream": {}}}})
+def export_map(map_id: ReadMap, service: ServiceDep, query: Annotated[api.ExportQuery, Query()]):
     """The map as binary PLY (voxel centres, label, confidence, colour) or a one-map SQLite file."""
     directory = Path(tempfile.mkdtemp(prefix="tcsm-export-"))
     try:
-        path, seq = service.export(map_id, format, directory)
+        path, seq = service.export(map_id, query.format, directory)
     except BaseException:
         shutil.rmtree(directory, ignore_errors=True)
         raise
-    return FileResponse(path, filename=f"{map_id}.{format}", media_type="application/octet-stream",
+    return FileResponse(path, filename=f"{map_id}.{query.format}", media_type="application/octet-stream",
                         headers={"X-TCSM-Seq": str(seq)},
                         background=BackgroundTask(shutil.rmtree, directory, ignore_errors=True))
 
 
-@agents_router.post("/agents/{agent_id}/pose", response_model=api.AgentPublic)
+@route(agents_router, "pose")
 def post_pose(request: Request, map_id: WriteMap, agent_id: str, pose: api.PoseCreate, service: ServiceDep,
               caller: CallerDep):
     """An agent's pose heartbeat (kept in memory, saved at checkpoints)."""
@@ -357,7 +320,7 @@ def post_pose(request: Request, map_id: WriteMap, agent_id: str, pose: api.PoseC
     return answer(request, service.set_pose(map_id, agent_id, pose))
 
 
-@agents_router.get("/agents", response_model=api.AgentsPublic)
+@route(agents_router, "agents")
 def get_agents(request: Request, map_id: ReadMap, service: ServiceDep):
     """Every agent of the map: last pose, last seen, observation count."""
     return answer(request, service.agents(map_id))
@@ -366,13 +329,13 @@ def get_agents(request: Request, map_id: ReadMap, service: ServiceDep):
 health_router = APIRouter(tags=["service"])
 
 
-@health_router.get("/healthz", response_model=api.Health)
+@route(health_router, "healthz")
 def healthz(request: Request, service: ServiceDep):
     """Liveness: the server is up and its store answers (no token needed)."""
     return answer(request, api.Health(status="ok", maps=len(service.map_ids()), version=version("tcsm")))
 
 
-@health_router.get("/metrics", responses={200: {"content": {"text/plain": {}}}})
+@route(health_router, "metrics", responses={200: {"content": {"text/plain": {}}}})
 def metrics(request: Request, caller: CallerDep):
     """Prometheus metrics: ingest and request latency, queue depth, voxels, observations per second."""
     request.app.state.authority.check(caller, "read")
@@ -430,9 +393,9 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
         if error.status_code == 405:
             # FastAPI has one route per method; Allow must list the methods of them all.
             methods: set[str] = set()
-            for route in app.router.routes:
-                if route.matches(request.scope)[0] != Match.NONE:
-                    methods |= getattr(route, "methods", set())
+            for candidate in app.router.routes:
+                if candidate.matches(request.scope)[0] != Match.NONE:
+                    methods |= getattr(candidate, "methods", set())
             headers["Allow"] = ", ".join(sorted(methods))
         return JSONResponse({"detail": error.detail}, status_code=error.status_code, headers=headers)
 
@@ -446,19 +409,9 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
 
     @app.exception_handler(RequestValidationError)
     async def validation_error(_request, error: RequestValidationError):
-        return error_response(422, "; ".join(_describe(e) for e in error.errors()))
+        return error_response(422, "; ".join(describe(e) for e in error.errors()))
 
     app.add_middleware(RequestTimer, owner=app)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     return app
 
-
-def _describe(error: dict) -> str:
-    where = ".".join(str(p) for p in error.get("loc", ()) if p != "body") or "request"
-    if error.get("loc", ("",))[0] == "query":
-        where = f"query parameter {'.'.join(str(p) for p in error['loc'][1:])!r}"
-    elif error.get("loc", ("",))[0] == "path":
-        where = f"path parameter {'.'.join(str(p) for p in error['loc'][1:])!r}"
-    elif error.get("loc", ("",))[0] == "body":
-        where = f"body field {'.'.join(str(p) for p in error['loc'][1:]) or '(root)'!r}"
-    return f"{where}: {error.get('msg', 'invalid')}"

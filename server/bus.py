@@ -35,7 +35,9 @@ from pydantic import BaseModel, ValidationError
 
 from tcsm.schemas import api, keys
 from tcsm.schemas.codec import CodecError, dumps_json, packb
-from tcsm.server.service import MapService, ServiceError, decode_payload, parse_numbers
+from tcsm.schemas.operations import BY_ZENOH, OPERATIONS, Operation
+from tcsm.server.operations import read_body, read_params
+from tcsm.server.service import MapService, ServiceError, decode_payload
 from tcsm.server.settings import ServerSettings
 
 log = logging.getLogger("tcsm.bus")
@@ -180,19 +182,19 @@ class Bus:
                 raise ServiceError(f"accept must be json or msgpack, got {accept!r}", 422)
             body = decode_payload(query.payload.to_bytes()) if query.payload else None
             if key == keys.MAPS:
-                answer: Any = api.MapList(maps=[self.service.map_info(m) for m in self.owned_maps()])
+                map_id, op = None, OPERATIONS["list_maps"]
             else:
                 map_id, kind, rest = keys.parse(key)
-                answer = self._dispatch(map_id, kind, rest[0] if rest else "", params, body)
+                op = _operation(kind, rest[0] if rest else "")
+            answer = HANDLERS[op.name](self, map_id, read_params(op, params), body)
         except ServiceError as error:
             query.reply_err(zenoh.ZBytes(json.dumps({"status": error.status, "detail": error.message}).encode()),
                             encoding=JSON)
             return
-        except (CodecError, ValidationError, ValueError) as error:
-            detail = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in error.errors()) \
-                if isinstance(error, ValidationError) else str(error)
-            query.reply_err(zenoh.ZBytes(json.dumps({"status": 422 if not isinstance(error, CodecError) else 400,
-                                                     "detail": detail}).encode()), encoding=JSON)
+        except (CodecError, ValueError) as error:
+            status = 400 if isinstance(error, CodecError) else 422
+            query.reply_err(zenoh.ZBytes(json.dumps({"status": status, "detail": str(error)}).encode()),
+                            encoding=JSON)
             return
         except Exception as error:  # noqa: BLE001 - a reply, not a dead worker
             log.exception("query %s", key)
@@ -206,72 +208,6 @@ class Bus:
         as_json = accept == "json" or (accept is None and isinstance(answer, BaseModel))
         query.reply(query.key_expr, zenoh.ZBytes(dumps_json(tree).encode() if as_json else packb(tree)),
                     encoding=JSON if as_json else MSGPACK)
-
-    def _dispatch(self, map_id: str, kind: str, name: str, params: dict, body: Any) -> Any:
-        service = self.service
-        if kind == "ingest":
-            if body is None:
-                raise ServiceError("an ingest query carries the observation as its payload", 400)
-            return service.ingest(map_id, body)[0]
-        if kind == "admin":
-            if name == "create":
-                spec = api.MapCreate.model_validate({**(body or {}), "id": map_id})
-                return service.create_map(spec)
-            if name == "delete":
-                service.delete_map(map_id)
-                self._forget(map_id)
-                return api.MapDeleted(id=map_id)
-            if name == "labels":
-                return service.register_labels(map_id, api.LabelsCreate.model_validate(body).names)
-            if name == "checkpoint":
-                return service.checkpoint(map_id)
-            raise ServiceError(f"unknown admin operation {name!r}; operations: {', '.join(keys.ADMIN_OPS)}", 404)
-        if kind != "q":
-            raise ServiceError(f"{kind!r} is not something tcsm answers", 404)
-        number = _number(params)
-        if name == "stats":
-            return service.map_info(map_id)
-        if name == "labels":
-            return service.labels(map_id)
-        if name == "agents":
-            return service.agents(map_id)
-        if name == "voxels":
-            fields = tuple(f for f in params.get("fields", ",".join(api.DEFAULT_VOXEL_FIELDS)).split(",") if f)
-            return service.voxels(map_id, parse_numbers(params.get("box"), (6,), "box"), params.get("label"),
-                                  number("min_confidence", 0.0), int(number("since_seq", 0)), fields)
-        if name == "voxel":
-            return service.voxel(map_id, (number("x"), number("y"), number("z")))
-        if name == "semantic":
-            if "label" not in params:
-                raise ServiceError("the semantic query needs label=", 422)
-            return service.semantic(map_id, params["label"], number("min_confidence", 0.0),
-                                    parse_numbers(params.get("box"), (6,), "box"))
-        if name == "objects":
-            radius = params.get("radius_m")
-            return service.objects(map_id, params.get("label"), parse_numbers(params.get("near"), (3,), "near"),
-                                   None if radius is None else number("radius_m"), number("min_confidence", 0.3))
-        if name == "layers":
-            profile = api.HeightProfile(**{k: number(k) for k in ("floor_z_m", "step_height_m", "agent_height_m",
-                                                                   "wall_min_height_m") if k in params},
-                                        wall_labels=[w for w in params.get("wall_labels", "wall").split(",") if w])
-            box = parse_numbers(params.get("box"), (4,), "box")
-            if box is None:
-                raise ServiceError("the layers query needs box=x_min,y_min,x_max,y_max", 422)
-            return service.layers(map_id, box, profile, parse_numbers(params.get("agent"), (2,), "agent"),
-                                  number("seed_radius_m", 1.5), [c for c in params.get("classes", "").split(",") if c])
-        if name == "los":
-            tree = {k: v.tolist() if isinstance(v, np.ndarray) else v for k, v in (body or {}).items()}
-            return service.los(map_id, api.LosRequest.model_validate(tree))
-        if name == "snapshot":
-            return service.snapshot(map_id)
-        if name == "export":
-            directory = Path(tempfile.mkdtemp(prefix="tcsm-export-"))
-            try:
-                path, _ = service.export(map_id, params.get("format", "ply"), directory)
-                return path.read_bytes()
-            finally:
-                shutil.rmtree(directory, ignore_errors=True)
-        raise ServiceError(f"unknown query {name!r}; queries: {', '.join(keys.QUERIES)}", 404)
 
     # ------------------------------------------------------------------ deltas
     def _forget(self, map_id: str) -> None:
@@ -315,18 +251,66 @@ class Bus:
         self._published[map_id] = seq
 
 
-def _number(params: dict):
-    def number(name: str, default: float | None = None) -> float:
-        text = params.get(name)
-        if text is None:
-            if default is None:
-                raise ServiceError(f"the query needs {name}=", 422)
-            return default
-        try:
-            value = float(text)
-        except ValueError:
-            raise ServiceError(f"{name} must be a number, got {text!r}", 422) from None
-        if not np.isfinite(value):
-            raise ServiceError(f"{name} must be finite, got {text!r}", 422)
-        return value
-    return number
+def _operation(kind: str, name: str) -> Operation:
+    """The operation a query key names (tcsm/<map>/<kind>/<name>); 404 saying what there is."""
+    op = BY_ZENOH.get(f"{kind}/{name}" if name else kind)
+    if op is not None and kind in ("q", "admin", "ingest"):
+        return op
+    if kind == "admin":
+        raise ServiceError(f"unknown admin operation {name!r}; operations: {', '.join(keys.ADMIN_OPS)}", 404)
+    if kind == "q":
+        raise ServiceError(f"unknown query {name!r}; queries: {', '.join(keys.QUERIES)}", 404)
+    raise ServiceError(f"{kind!r} is not something tcsm answers", 404)
+
+
+def _list_maps(bus: Bus, map_id: None, query: None, body: Any) -> api.MapList:
+    return api.MapList(maps=[bus.service.map_info(m) for m in bus.owned_maps()])
+
+
+def _create_map(bus: Bus, map_id: str, query: None, body: Any) -> api.MapPublic:
+    return bus.service.create_map(read_body(OPERATIONS["create_map"], {**(body or {}), "id": map_id}))
+
+
+def _delete_map(bus: Bus, map_id: str, query: None, body: Any) -> api.MapDeleted:
+    bus.service.delete_map(map_id)
+    bus._forget(map_id)
+    return api.MapDeleted(id=map_id)
+
+
+def _ingest(bus: Bus, map_id: str, query: None, body: Any) -> api.ObservationAck:
+    if body is None:
+        raise ServiceError("an ingest query carries the observation as its payload", 400)
+    return bus.service.ingest(map_id, body)[0]
+
+
+def _export(bus: Bus, map_id: str, query: api.ExportQuery, body: Any) -> bytes:
+    directory = Path(tempfile.mkdtemp(prefix="tcsm-export-"))
+    try:
+        path, _ = bus.service.export(map_id, query.format, directory)
+        return path.read_bytes()
+    finally:
+        shutil.rmtree(directory, ignore_errors=True)
+
+
+# What the bus answers: one handler per operation with a query key (tcsm.schemas.operations),
+# called with the map id, the parameters read into the operation's model and the decoded payload.
+HANDLERS = {
+    "list_maps": _list_maps,
+    "create_map": _create_map,
+    "delete_map": _delete_map,
+    "stats": lambda bus, map_id, query, body: bus.service.map_info(map_id),
+    "labels": lambda bus, map_id, query, body: bus.service.labels(map_id),
+    "register_labels": lambda bus, map_id, query, body: bus.service.register_labels(
+        map_id, read_body(OPERATIONS["register_labels"], body).names),
+    "checkpoint": lambda bus, map_id, query, body: bus.service.checkpoint(map_id),
+    "ingest": _ingest,
+    "voxels": lambda bus, map_id, query, body: bus.service.voxels(map_id, query),
+    "voxel": lambda bus, map_id, query, body: bus.service.voxel(map_id, (query.x, query.y, query.z)),
+    "semantic": lambda bus, map_id, query, body: bus.service.semantic(map_id, query),
+    "objects": lambda bus, map_id, query, body: bus.service.objects(map_id, query),
+    "layers": lambda bus, map_id, query, body: bus.service.layers(map_id, query),
+    "los": lambda bus, map_id, query, body: bus.service.los(map_id, read_body(OPERATIONS["los"], body or {})),
+    "agents": lambda bus, map_id, query, body: bus.service.agents(map_id),
+    "snapshot": lambda bus, map_id, query, body: bus.service.snapshot(map_id),
+    "export": _export,
+}

@@ -27,6 +27,7 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import HTMLResponse, Response, StreamingResponse
 
 from tcsm.schemas import api
+from tcsm.server.operations import route
 from tcsm.server.service import MapService
 
 STATIC = files("tcsm.server") / "static"
@@ -85,15 +86,13 @@ def page_router(get_service, allowed, answer, errors: dict) -> APIRouter:
         return Response((STATIC / asset).read_bytes(), media_type=ASSETS[asset],
                         headers={"Cache-Control": "no-cache"})
 
-    @router.get("/v1/maps/{map_id}/topdown", response_model=api.TopDownPublic, tags=["queries"])
+    @route(router, "topdown", tags=["queries"])
     def top_down(request: Request, map_id: read_map, service: service_dep,
-                 z_min_m: Annotated[float, Query(description="the slice's lowest voxel centre, m")] = -0.1,
-                 z_max_m: Annotated[float, Query(description="the slice's highest voxel centre, m (below the "
-                                                             "ceiling: 2.0)")] = 2.0):
+                 query: Annotated[api.TopDownQuery, Query()]):
         """The map from above: per voxel column, the label of its highest voxel in the height slice."""
-        return answer(request, service.top_down(map_id, z_min_m, z_max_m))
+        return answer(request, service.top_down(map_id, query))
 
-    @router.get("/v1/maps/{map_id}/health", response_model=api.MapHealthPublic, tags=["queries"])
+    @route(router, "health", tags=["queries"])
     def health(request: Request, map_id: read_map, service: service_dep):
         """How the map's service is doing: size, queue, observations per second, recent latencies."""
         info = service.map_info(map_id)
@@ -104,8 +103,7 @@ def page_router(get_service, allowed, answer, errors: dict) -> APIRouter:
             queue_depth=info.queue_depth, observations_per_s=metrics.rate.per_second(map_id),
             ingest_ms_p50=ingest[0], ingest_ms_p90=ingest[1], query_ms_p50=query[0], query_ms_p90=query[1]))
 
-    @router.get("/v1/maps/{map_id}/events", tags=["queries"],
-                responses={200: {"content": {"text/event-stream": {}}}})
+    @route(router, "events", tags=["queries"], responses={200: {"content": {"text/event-stream": {}}}})
     async def events(request: Request, map_id: read_map, service: service_dep):
         """Server-sent events: `change` (seq, voxels) whenever observations were applied to the map,
         at most every 0.1 s; a comment every 10 s; the stream ends after 60 s (reconnect)."""

@@ -31,6 +31,7 @@ import numba
 import numpy as np
 from scipy import ndimage
 
+from tcsm.schemas import api
 from tcsm.server.map import SemanticMap
 
 MAX_GRID_CELLS = 4_000_000
@@ -82,16 +83,19 @@ class Grid:
         return np.floor(points[:, :2] / self.resolution_m).astype(np.int64) - np.array([self.i0, self.j0])
 
 
+_PROFILE = api.DEFAULT_PROFILE
+
+
 @dataclass(frozen=True)
 class LayerParams:
-    """An agent height profile and what to derive (defaults: Habitat's ObjectNav agent)."""
+    """An agent height profile and what to derive (defaults: the API's, Habitat's ObjectNav agent)."""
 
-    floor_z_m: float = 0.0
-    step_height_m: float = 0.2
-    agent_height_m: float = 0.88
-    wall_min_height_m: float = 1.5
+    floor_z_m: float = _PROFILE.floor_z_m
+    step_height_m: float = _PROFILE.step_height_m
+    agent_height_m: float = _PROFILE.agent_height_m
+    wall_min_height_m: float = _PROFILE.wall_min_height_m
     agent_xy_W: tuple[float, float] | None = None
-    seed_radius_m: float = 1.5
+    seed_radius_m: float = api.defaults(api.LayersQuery)["seed_radius_m"]
     wall_classes: tuple[int, ...] = ()
     classes: tuple[int, ...] = ()
 

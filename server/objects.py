@@ -13,10 +13,11 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from tcsm.schemas import api
 from tcsm.schemas.voxels import pack_keys
 from tcsm.server.map import SemanticMap
 
-DEFAULT_MIN_CONFIDENCE = 0.3
+DEFAULT_MIN_CONFIDENCE = api.defaults(api.ObjectsQuery)["min_confidence"]  # the objects query's
 DEFAULT_MIN_VOXELS = 3
 # Half of the 26 neighbour offsets: each pair of neighbours is found once.
 _FORWARD_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)

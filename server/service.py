@@ -255,17 +255,16 @@ class MapService:
 
     # ------------------------------------------------------------------ queries
     @_unknown_map_is_404
-    def voxels(self, map_id: str, box: tuple | None = None, label: str | None = None,
-               min_confidence: float = 0.0, since_seq: int = 0,
-               fields: tuple[str, ...] = api.DEFAULT_VOXEL_FIELDS) -> dict:
+    def voxels(self, map_id: str, query: api.VoxelsQuery) -> dict:
+        box, fields = parse_numbers(query.box, (6,), "box"), query.field_names()
         settings = self._settings(map_id)
         unknown = sorted(set(fields) - set(api.VOXEL_FIELDS))
         if unknown or not fields:
             raise Invalid(f"fields must be some of {', '.join(api.VOXEL_FIELDS)}, got {', '.join(fields) or 'none'}")
-        class_id = None if label is None else self.resolve_label(map_id, label)
+        class_id = None if query.label is None else self.resolve_label(map_id, query.label)
         lo, hi = _box3(box)
-        cloud = self._read(map_id, lambda m: m.voxels(lo, hi, label=class_id, min_confidence=min_confidence,
-                                                      since_seq=since_seq))
+        cloud = self._read(map_id, lambda m: m.voxels(lo, hi, label=class_id, min_confidence=query.min_confidence,
+                                                      since_seq=query.since_seq))
         self._check_size(len(cloud))
         columns = {"index": lambda: cloud.index.astype(np.int32, copy=False),
                    "label": lambda: cloud.label.astype(np.uint16, copy=False),
@@ -286,11 +285,12 @@ class MapService:
                 "confidence": cloud.confidence.astype(np.float32, copy=False)}
 
     @_unknown_map_is_404
-    def semantic(self, map_id: str, label: str, min_confidence: float = 0.0, box: tuple | None = None) -> dict:
+    def semantic(self, map_id: str, query: api.SemanticQuery) -> dict:
+        box = parse_numbers(query.box, (6,), "box")
         self._settings(map_id)
-        class_id = self.resolve_label(map_id, label)
+        class_id = self.resolve_label(map_id, query.label)
         lo, hi = _box3(box)
-        cloud = self._read(map_id, lambda m: m.semantic(class_id, min_confidence=min_confidence, box_min_W=lo,
+        cloud = self._read(map_id, lambda m: m.semantic(class_id, min_confidence=query.min_confidence, box_min_W=lo,
                                                         box_max_W=hi))
         self._check_size(len(cloud))
         return {"seq": cloud.seq, "label": class_id, "label_name": self.store.labels(map_id).get(class_id),
@@ -313,9 +313,10 @@ class MapService:
             names={str(c): names.get(c) for c in info.classes}, hits=info.hits, last_seq=info.last_seq)
 
     @_unknown_map_is_404
-    def objects(self, map_id: str, label: str | None = None, near_W: tuple | None = None,
-                radius_m: float | None = None, min_confidence: float = 0.3) -> api.ObjectsPublic:
+    def objects(self, map_id: str, query: api.ObjectsQuery) -> api.ObjectsPublic:
+        near_W = parse_numbers(query.near, (3,), "near")
         self._settings(map_id)
+        label, radius_m, min_confidence = query.label, query.radius_m, query.min_confidence
         class_id = None if label is None else self.resolve_label(map_id, label)
         if radius_m is not None and near_W is None:
             raise Invalid("radius_m needs a point: give near=x,y,z")
@@ -336,12 +337,12 @@ class MapService:
         return api.ObjectsPublic(seq=seq, objects=out)
 
     @_unknown_map_is_404
-    def layers(self, map_id: str, box: tuple[float, float, float, float], profile: api.HeightProfile,
-               agent_xy_W: tuple[float, float] | None = None, seed_radius_m: float = 1.5,
-               classes: list[str] = ()) -> dict:
+    def layers(self, map_id: str, query: api.LayersQuery) -> dict:
+        agent_xy_W = parse_numbers(query.agent, (2,), "agent")
+        box = parse_numbers(query.box, (4,), "box")
         settings = self._settings(map_id)
-        class_ids = [self.resolve_label(map_id, c) for c in classes]
-        params = self._params(map_id, profile, agent_xy_W=agent_xy_W, seed_radius_m=seed_radius_m,
+        class_ids = [self.resolve_label(map_id, c) for c in query.class_names()]
+        params = self._params(map_id, query.profile(), agent_xy_W=agent_xy_W, seed_radius_m=query.seed_radius_m,
                               classes=tuple(class_ids))
         grid = self._grid(box, settings.voxel_size_m)
         layers = self._read(map_id, lambda m: compute_layers(m, grid, params))
@@ -353,10 +354,11 @@ class MapService:
         return tree
 
     @_unknown_map_is_404
-    def top_down(self, map_id: str, z_min_m: float, z_max_m: float) -> dict:
+    def top_down(self, map_id: str, query: api.TopDownQuery) -> dict:
         """The map from above: per voxel column of the map's extent (all its voxels), the label of
         its highest voxel with a centre in [z_min_m, z_max_m] (UNLABELED where none); the
         dashboard's image."""
+        z_min_m, z_max_m = query.z_min_m, query.z_max_m
         if not (math.isfinite(z_min_m) and math.isfinite(z_max_m)) or z_min_m > z_max_m:
             raise Invalid(f"the height slice must be finite with z_min_m <= z_max_m, got [{z_min_m}, {z_max_m}]")
         settings = self._settings(map_id)
