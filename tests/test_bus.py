@@ -167,6 +167,22 @@ def test_best_effort_puts_are_ingested_and_bad_payloads_never_stop_the_bus(clien
     assert "tcsm_bus_rejected_total" in http.transport.client.get("/metrics").text
 
 
+def test_bad_query_parameters_are_refused_in_the_same_words_over_both_transports(clients):
+    http, bus = clients
+    make_map(http, "strict")
+    refusals = [lambda c: c.objects("strict", min_confidence=2), lambda c: c.export("strict", "obj"),
+                lambda c: c.layers("strict", (0, 0, 1, 1), step_height_m=-1),
+                lambda c: c.transport.call("semantic", "strict", params={"min_confidence": "x"})]
+    for refusal in refusals:
+        answers = []
+        for client in (http, bus):
+            with pytest.raises(TcsmError) as refused:
+                refusal(client)
+            answers.append((refused.value.status, refused.value.detail))
+        assert answers[0] == answers[1] and answers[0][0] == 422, answers
+        assert answers[0][1].startswith("query parameter"), answers
+
+
 def test_liveliness_shows_who_is_up(clients, bus_server):
     http, bus = clients
     make_map(http, "alive")
