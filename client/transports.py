@@ -100,15 +100,12 @@ class ZenohTransport:
                  retries: int = 3) -> None:
         import zenoh
 
+        from tcsm.schemas.zenoh_config import zenoh_config
+
         self._zenoh = zenoh
         self._own_session = session is None
         if session is None:
-            config = zenoh.Config()
-            config.insert_json5("mode", json.dumps("client" if connect else "peer"))
-            config.insert_json5("scouting/multicast/enabled", "false")
-            if connect:
-                config.insert_json5("connect/endpoints", json.dumps(connect))
-            session = zenoh.open(config)
+            session = zenoh.open(zenoh_config("client" if connect else "peer", connect=connect or ()))
         self.session = session
         self.timeout_s = timeout_s
         self.retries = retries

@@ -36,6 +36,7 @@ from pydantic import BaseModel, ValidationError
 from tcsm.schemas import api, keys
 from tcsm.schemas.codec import CodecError, dumps_json, packb
 from tcsm.schemas.operations import BY_ZENOH, OPERATIONS, Operation
+from tcsm.schemas.zenoh_config import zenoh_config
 from tcsm.server.operations import read_body, read_params
 from tcsm.server.service import MapService, ServiceError, decode_payload
 from tcsm.server.settings import ServerSettings
@@ -48,19 +49,11 @@ JSON = zenoh.Encoding.APPLICATION_JSON
 MSGPACK = zenoh.Encoding("application/msgpack")
 
 
-def zenoh_config(settings: ServerSettings) -> zenoh.Config:
-    """The server's session config: the JSON5 file if given, then router mode and the endpoints."""
-    config = zenoh.Config.from_file(str(settings.zenoh_config)) if settings.zenoh_config else zenoh.Config()
-    config.insert_json5("mode", json.dumps("router"))
-    if settings.zenoh_listen:
-        config.insert_json5("listen/endpoints", json.dumps(settings.zenoh_listen))
-    elif not settings.zenoh_config:
-        config.insert_json5("listen/endpoints", json.dumps([DEFAULT_ENDPOINT]))
-    if settings.zenoh_connect:
-        config.insert_json5("connect/endpoints", json.dumps(settings.zenoh_connect))
-    if not settings.zenoh_config:  # loopback by default: no multicast scouting
-        config.insert_json5("scouting/multicast/enabled", "false")
-    return config
+def session_config(settings: ServerSettings) -> zenoh.Config:
+    """The server's session config: the JSON5 file if given, then router mode and the endpoints
+    (without either, the default endpoint)."""
+    listen = settings.zenoh_listen or ([] if settings.zenoh_config else [DEFAULT_ENDPOINT])
+    return zenoh_config("router", listen=listen, connect=settings.zenoh_connect, file=settings.zenoh_config)
 
 
 class Bus:
@@ -71,7 +64,7 @@ class Bus:
         self.metrics = metrics
         self.patterns = [p.strip() for p in settings.maps.split(",") if p.strip()]
         chunks = [keys.map_pattern(p) for p in self.patterns]
-        self.session = zenoh.open(zenoh_config(settings))
+        self.session = zenoh.open(session_config(settings))
         self.server_id = settings.server_id or str(self.session.zid())
         self._work: queue.Queue = queue.Queue()
         self._samples = threading.Semaphore(MAX_PENDING_SAMPLES)

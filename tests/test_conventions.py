@@ -26,7 +26,8 @@ ALLOWED_PROJECT_IMPORTS = {
     "client": {"tcsm.schemas", "tcsm.client"},
     "agent": {"tcsm.schemas", "tcsm.client", "tcsm.agent"},
 }
-SCHEMAS_THIRD_PARTY = {"numpy", "pydantic", "msgpack", "embreex"}
+# zenoh: tcsm.schemas.zenoh_config, the one session config builder of the server and the client.
+SCHEMAS_THIRD_PARTY = {"numpy", "pydantic", "msgpack", "embreex", "zenoh"}
 
 
 def python_files(folder: str):

@@ -3,7 +3,6 @@ user/password on loopback, with certificates made here by openssl; and the other
 
 from __future__ import annotations
 
-import json
 import shutil
 import subprocess
 import time
@@ -15,6 +14,7 @@ from server_process import ServerProcess, free_port
 
 from tcsm.client import MapClient, TcsmError
 from tcsm.schemas import keys
+from tcsm.schemas.zenoh_config import zenoh_config
 
 DEPLOY = Path(__file__).parent.parent / "deploy"
 
@@ -41,17 +41,13 @@ def make_certificates(folder: Path) -> None:
 
 def client_config(endpoint: str, folder: Path, *, user: str | None, password: str | None,
                   certificate: bool = True) -> zenoh.Config:
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps("client"))
-    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    config.insert_json5("scouting/multicast/enabled", "false")
     tls = {"root_ca_certificate": str(folder / "ca.pem"), "enable_mtls": certificate}
     if certificate:
         tls |= {"connect_certificate": str(folder / "robot.pem"), "connect_private_key": str(folder / "robot-key.pem")}
-    config.insert_json5("transport/link/tls", json.dumps(tls))
+    settings = {"transport/link/tls": tls}
     if user is not None:
-        config.insert_json5("transport/auth/usrpwd", json.dumps({"user": user, "password": password}))
-    return config
+        settings["transport/auth/usrpwd"] = {"user": user, "password": password}
+    return zenoh_config("client", connect=[endpoint], settings=settings)
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is needed to make the test certificates")
