@@ -6,8 +6,6 @@ import argparse
 import contextlib
 import itertools
 import shutil
-import socket
-import subprocess
 import sys
 import threading
 import time
@@ -29,6 +27,7 @@ from tcsm.agent.noise import PRESETS
 from tcsm.agent.scene import GOAL_CATEGORIES, Scene
 from tcsm.agent.sim import Simulator
 from tcsm.client import MapClient
+from tcsm.client.local import LocalServer
 
 
 @dataclass
@@ -130,27 +129,13 @@ def run_agent(args: argparse.Namespace) -> int:
     return 0
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @contextlib.contextmanager
 def local_server(db: Path, port: int | None = None):
-    """`tcsm serve` (REST only, loopback) on `db` in a child process for the length of the block;
-    yields its URL once it answers. `tcsm demo` and `tcsm eval` run their agents against it."""
-    port = port or _free_port()
-    url = f"http://127.0.0.1:{port}"
-    server = subprocess.Popen([sys.executable, "-m", "tcsm.schemas.cli", "serve", "--port", str(port), "--db",
-                               str(db), "--no-zenoh", "--log-level", "warning"])
-    try:
-        with MapClient.http(url, retries=20, timeout_s=60) as client:
-            client.list_maps()  # waits (with retries) until the server answers
-        yield url
-    finally:
-        server.terminate()
-        server.wait(timeout=120)
+    """`tcsm serve` (REST only, loopback) on `db` in a child process for the length of the block
+    (`tcsm.client.local.LocalServer`, its output on this terminal); yields its URL once it answers.
+    `tcsm demo` and `tcsm eval` run their agents against it."""
+    with LocalServer(db, port=port, capture_output=False, startup_timeout_s=600, stop_timeout_s=120) as server:
+        yield server.url
 
 
 def run_demo(args: argparse.Namespace) -> int:
