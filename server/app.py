@@ -1,7 +1,10 @@
 """The REST map service: a FastAPI app over one store (`create_app`), served by `tcsm serve`.
 
-Handlers only decode, validate and hand work to the MapService (`tcsm.server.service`), whose
-store applies writes in its writer thread and runs queries under each map's lock. Every answer
+Each route's method, path, status and answer model come from the operation table
+(`tcsm.schemas.operations`, through `tcsm.server.operations.route`), and a route with query
+parameters reads them into the table's model for it. Handlers only decode, validate and hand
+work to the MapService (`tcsm.server.service`), whose store applies writes in its writer thread
+and runs queries under each map's lock. Every answer
 that reflects map state carries the seq it reflects (in the body, and for exports in the
 `X-TCSM-Seq` header). Array-bearing answers come as msgpack when the request says
 `Accept: application/msgpack`, as JSON (arrays as base64, `tcsm.schemas.codec`) otherwise.

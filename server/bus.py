@@ -3,9 +3,12 @@
 ARCHITECTURE.md "Zenoh key space" (keys built in `tcsm.schemas.keys`). The server's session runs
 in router mode, so agents connect to it with no other process. zenoh callbacks only put work on
 a queue; worker threads decode, call the same MapService as REST and reply, so both transports
-give the same answers and the same error messages. A server declares its queryables and
-subscribers only for the maps it owns (`maps` patterns), so several servers share one network
-and every put and query reaches the owner; a query for a map nobody owns gets no reply at once.
+give the same answers and the same error messages: each query key is an operation of the table
+(`tcsm.schemas.operations`), answered by its entry in `HANDLERS`, with the selector's parameters
+read into the operation's model as REST reads its query string. A server declares its
+queryables and subscribers only for the maps it owns (`maps` patterns), so several servers share
+one network and every put and query reaches the owner; a query for a map nobody owns gets no
+reply at once.
 
 Replies are JSON for answers without arrays and msgpack for answers with arrays, unless the
 query says `accept=json` or `accept=msgpack`; errors are `reply_err` with the JSON
