@@ -33,7 +33,7 @@ def test_bench_cli_writes_a_row_per_voxel_size(tmp_path):
 
 
 def test_flatness_check_builds_the_large_map_from_copies():
-    from tcsm.server.bench import bench_flatness, bench_voxel_size
+    from tcsm.bench.map import bench_flatness, bench_voxel_size
     from tcsm.server.bench_scene import bench_scene
 
     scene = bench_scene(copies=1, seed=0)

@@ -18,15 +18,20 @@ from tcsm.schemas.cli import build_parser
 ROOT = Path(__file__).resolve().parent.parent
 PYPROJECT = tomllib.loads((ROOT / "pyproject.toml").read_text())
 README = (ROOT / "README.md").read_text()
-FOLDERS = {"schemas": "tcsm.schemas", "server": "tcsm.server", "client": "tcsm.client", "agent": "tcsm.agent"}
-# What each package may import from the project (ARCHITECTURE.md's layout table).
+FOLDERS = {"schemas": "tcsm.schemas", "server": "tcsm.server", "client": "tcsm.client", "agent": "tcsm.agent",
+           "bench": "tcsm.bench"}
+# What each package may import from the project (ARCHITECTURE.md's layout table). The benchmarks
+# are the top of the graph: they may import everything, nothing imports them.
 ALLOWED_PROJECT_IMPORTS = {
     "schemas": {"tcsm.schemas"},
     "server": {"tcsm.schemas", "tcsm.server"},
     "client": {"tcsm.schemas", "tcsm.client"},
     "agent": {"tcsm.schemas", "tcsm.client", "tcsm.agent"},
+    "bench": {"tcsm.schemas", "tcsm.server", "tcsm.client", "tcsm.agent", "tcsm.bench"},
 }
 SCHEMAS_THIRD_PARTY = {"numpy", "pydantic", "msgpack", "embreex"}
+# Third-party packages only the benchmarks need (the `bench` extra): no other package imports them.
+BENCH_ONLY_THIRD_PARTY = {"psutil", "playwright"}
 
 
 def python_files(folder: str):
@@ -89,6 +94,8 @@ def test_packages_import_only_what_the_architecture_allows(folder):
                 assert package in ALLOWED_PROJECT_IMPORTS[folder], f"{path.relative_to(ROOT)} imports {module}"
             elif folder == "schemas":
                 assert top in stdlib | SCHEMAS_THIRD_PARTY, f"{path.relative_to(ROOT)} imports {module}"
+            if folder != "bench":
+                assert top not in BENCH_ONLY_THIRD_PARTY, f"{path.relative_to(ROOT)} imports {module}"
 
 
 def cli_commands() -> dict:

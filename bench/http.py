@@ -117,7 +117,7 @@ def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_vox
     import httpx
     from tqdm import tqdm
 
-    from tcsm.server.bench import RENDER_BATCH, _frame
+    from tcsm.bench.map import RENDER_BATCH, _frame
     from tcsm.server.bench_scene import BENCH_CLASSES, BENCH_INTRINSICS, frame_stream
 
     port = _free_port()

@@ -25,9 +25,9 @@ def bench_zenoh(scene, directory: Path, *, frames: int = 200, clients: int = 4, 
     import zenoh
     from tqdm import tqdm
 
+    from tcsm.bench.http import _free_port, _stats_ms, at_once, start_server
+    from tcsm.bench.map import _frame
     from tcsm.schemas import keys
-    from tcsm.server.bench import _frame
-    from tcsm.server.bench_http import _free_port, _stats_ms, at_once, start_server
     from tcsm.server.bench_scene import BENCH_CLASSES, BENCH_INTRINSICS, frame_stream
     from tcsm.server.map import MapSettings, reduce_frame
 

@@ -27,8 +27,8 @@ def bench_dashboard(scene, directory: Path, *, target_voxels: int = 188_000, max
     from playwright.sync_api import sync_playwright
     from tqdm import tqdm
 
-    from tcsm.server.bench import RENDER_BATCH, _frame
-    from tcsm.server.bench_http import MSGPACK, _compact, _free_port, _stats_ms, start_server
+    from tcsm.bench.http import MSGPACK, _compact, _free_port, _stats_ms, start_server
+    from tcsm.bench.map import RENDER_BATCH, _frame
     from tcsm.server.bench_scene import BENCH_CLASSES, BENCH_INTRINSICS, frame_stream
 
     if not Path(CHROMIUM).exists():

@@ -1,0 +1,196 @@
+"""`tcsm bench`: the map rows of the paper's Table 5, measured on ray-cast frames of furnished rooms.
+
+This module is the command line: its options, which benchmark runs, the machine it ran on and the
+JSON report. The map's figures are measured by `tcsm.bench.map`; `--http`, `--zenoh` and
+`--dashboard` run `tcsm.bench.http`, `tcsm.bench.zenoh` and `tcsm.bench.dashboard` instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from tcsm.bench.map import (
+    PAPER_VOXELS,
+    bench_flatness,
+    bench_store,
+    bench_voxel_size,
+    format_table,
+)
+
+
+def machine() -> dict:
+    import numba
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "numpy": np.__version__, "numba": numba.__version__, "platform": platform.platform()}
+
+
+def resident_bytes() -> int | None:
+    try:
+        import psutil
+    except ImportError:
+        return None
+    return int(psutil.Process().memory_info().rss)
+
+
+def _voxel_sizes(text: str) -> list[float]:
+    try:
+        sizes = [float(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"voxel sizes must be numbers separated by commas, got {text!r}") from None
+    if not sizes or any(not 0.005 <= s <= 1.0 for s in sizes):
+        raise argparse.ArgumentTypeError(f"voxel sizes must be in [0.005, 1] metres, got {text!r}")
+    return sizes
+
+
+def _count(minimum: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
+        return value
+    return parse
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "bench", help="measure the map: update per frame, queries, memory (the paper's Table 5 rows)",
+        description=__doc__.split("\n\n")[0],
+    )
+    parser.add_argument("--voxel-sizes", type=_voxel_sizes, default=[0.02, 0.05, 0.08, 0.10],
+                        help="comma-separated voxel sizes in metres (default 0.02,0.05,0.08,0.10)")
+    parser.add_argument("--max-frames", type=_count(1), default=800,
+                        help="stop a voxel size after this many frames even below its voxel count "
+                             "(default 800: two passes through the apartment)")
+    parser.add_argument("--reference-frames", type=_count(0), default=2,
+                        help="frames to time the literal reference implementation on, per voxel size (default 2)")
+    parser.add_argument("--flat-voxels", type=_count(0), default=1_200_000,
+                        help="voxels of the large map in the cost-vs-map-size check at 0.05 m; 0 skips it "
+                             "(default 1200000)")
+    parser.add_argument("--probe-frames", type=_count(1), default=30,
+                        help="frames timed in the cost-vs-map-size check (default 30)")
+    parser.add_argument("--store", action=argparse.BooleanOptionalAction, default=True,
+                        help="also stream each voxel size through the store (durable frames/s, file bytes per "
+                             "voxel, restart time); --no-store skips it")
+    parser.add_argument("--store-dir", default=".", help="where the store benchmark writes its databases (default .)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the apartment and the noise (default 0)")
+    parser.add_argument("--quick", action="store_true",
+                        help="a short run: 0.05 and 0.10 m, 1 reference frame, a 400k-voxel large map")
+    parser.add_argument("--http", action="store_true",
+                        help="instead, measure the REST service over loopback: a real `tcsm serve`, frame "
+                             "acknowledgement latency, query latency, 4 clients at once (databases in --store-dir)")
+    parser.add_argument("--zenoh", action="store_true",
+                        help="instead, measure the zenoh bus: a real `tcsm serve`, acknowledgement-to-delta latency, "
+                             "voxel observations per second from 4 clients, queries over zenoh beside REST")
+    parser.add_argument("--dashboard", action="store_true",
+                        help="instead, measure the dashboard in Chromium: a 188k-voxel map's first draw, updates "
+                             "drawn per second with 4 agents streaming (needs playwright and chromium)")
+    parser.add_argument("--json", metavar="PATH", help="also write the results as JSON to PATH ('-' for stdout)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tcsm.server.bench_scene import bench_scene
+
+    voxel_sizes = args.voxel_sizes
+    reference_frames, flat_voxels, probe_frames = args.reference_frames, args.flat_voxels, args.probe_frames
+    if args.quick:
+        voxel_sizes, reference_frames, flat_voxels, probe_frames = [0.05, 0.10], 1, 400_000, 10
+    progress = sys.stderr.isatty()
+    try:
+        scene = bench_scene(copies=1, seed=args.seed)
+    except ImportError as error:  # the ray caster's embreex is an extra
+        print(f"tcsm bench: {error}", file=sys.stderr)
+        return 1
+    result: dict = {"command": "tcsm " + " ".join(sys.argv[1:]),
+                    "machine": machine(), "rows": [], "flatness": None, "store": []}
+    if args.dashboard:
+        from tcsm.bench.dashboard import bench_dashboard, format_dashboard
+
+        directory = Path(args.store_dir)
+        directory.mkdir(parents=True, exist_ok=True)
+        result["dashboard"] = bench_dashboard(scene, directory, max_frames=args.max_frames, progress=progress,
+                                              reloads=2 if args.quick else 5, stream_s=5.0 if args.quick else 10.0)
+        print(format_dashboard(result["dashboard"]))
+        _write_json(args.json, result)
+        return 0
+    if args.zenoh:
+        from tcsm.bench.zenoh import bench_zenoh, format_zenoh
+
+        directory = Path(args.store_dir)
+        directory.mkdir(parents=True, exist_ok=True)
+        result["zenoh"] = bench_zenoh(scene, directory, frames=40 if args.quick else 200, progress=progress)
+        print(format_zenoh(result["zenoh"]))
+        _write_json(args.json, result)
+        return 0
+    if args.http:
+        from tcsm.bench.http import bench_http, format_http
+
+        directory = Path(args.store_dir)
+        directory.mkdir(parents=True, exist_ok=True)
+        result["http"] = bench_http(scene, directory, max_frames=args.max_frames, progress=progress,
+                                    concurrent_frames=40 if args.quick else 160,
+                                    query_repeats=5 if args.quick else 20)
+        print(format_http(result["http"]))
+        _write_json(args.json, result)
+        return 0
+    built_at_5cm = None
+    for voxel_size_m in voxel_sizes:
+        row, semantic_map = bench_voxel_size(scene, voxel_size_m, max_frames=args.max_frames,
+                                             reference_frames=reference_frames, query_repeats=20,
+                                             progress=progress)
+        result["rows"].append(row)
+        print(f"{voxel_size_m:.2f} m: {row['voxels']} voxels after {row['frames']} frames, "
+              f"{row['update_ms_median']:.2f} ms per frame", file=sys.stderr)
+        if abs(voxel_size_m - 0.05) < 1e-9:
+            built_at_5cm = semantic_map
+        del semantic_map
+    if flat_voxels > 0:
+        if built_at_5cm is None:
+            row, built_at_5cm = bench_voxel_size(scene, 0.05, max_frames=args.max_frames, reference_frames=0,
+                                                 query_repeats=1, progress=progress)
+        result["flatness"] = bench_flatness(scene, built_at_5cm, small_voxels=PAPER_VOXELS[0.10],
+                                            large_voxels=flat_voxels, probe_frames=probe_frames,
+                                            progress=progress)
+    if args.store:
+        directory = Path(args.store_dir)
+        directory.mkdir(parents=True, exist_ok=True)
+        for voxel_size_m in voxel_sizes:
+            row = bench_store(scene, voxel_size_m, directory, max_frames=args.max_frames, progress=progress)
+            result["store"].append(row)
+            print(f"store {voxel_size_m:.2f} m: {row['durable_frames_per_s']:.0f} durable frames/s, "
+                  f"{row['file_bytes_per_voxel']:.1f} file bytes/voxel, restart {row['restart_s']:.2f} s "
+                  f"(databases in {directory})", file=sys.stderr)
+    result["resident_bytes"] = resident_bytes()
+    print(format_table(result))
+    _write_json(args.json, result)
+    return 0
+
+
+def _write_json(destination: str | None, result: dict) -> None:
+    if not destination:
+        return
+    text = json.dumps(result, indent=2)
+    if destination == "-":
+        print(text)
+    else:
+        Path(destination).write_text(text + "\n")
+        print(f"results written to {destination}", file=sys.stderr)
