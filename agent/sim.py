@@ -69,10 +69,11 @@ class NavGrid:
         self.shape = tuple(np.ceil((high + 0.5 - self.origin) / resolution_m).astype(int).tolist())
         xs = self.origin[0] + (np.arange(self.shape[0]) + 0.5) * resolution_m
         ys = self.origin[1] + (np.arange(self.shape[1]) + 0.5) * resolution_m
+        self.xs, self.ys = xs, ys
         gx, gy = np.meshgrid(xs, ys, indexing="ij")
         floor = np.zeros(self.shape, bool)
         for room in scene.rooms:
-            floor |= _inside_polygon(room.polygon, gx, gy)
+            floor |= self.cells_in(room.polygon)
         blocked = np.zeros(self.shape, bool)
         centers, sizes, yaws, ids = scene.boxes()
         for center, size, yaw, instance in zip(centers, sizes, yaws, ids, strict=True):
@@ -87,7 +88,11 @@ class NavGrid:
         # From a cell's centre to the nearest blocked cell's edge (half a cell before its centre).
         clearance = ndimage.distance_transform_edt(~blocked) * resolution_m - resolution_m / 2
         self.navigable = self.free & (clearance >= radius_m)
-        self.xs, self.ys = xs, ys
+
+    def cells_in(self, polygon: np.ndarray) -> np.ndarray:
+        """Bool grid of the cells whose centre lies inside the (N, 2) polygon (even-odd rule)."""
+        gx, gy = np.meshgrid(self.xs, self.ys, indexing="ij")
+        return _inside_polygon(polygon, gx, gy)
 
     def cell(self, xy) -> tuple[int, int]:
         i, j = np.floor((np.asarray(xy, float) - self.origin) / self.resolution_m).astype(int)
