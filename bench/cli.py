@@ -108,7 +108,7 @@ def register(subparsers) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tcsm.server.bench_scene import bench_scene
+    from tcsm.bench.frames import bench_house
 
     voxel_sizes = args.voxel_sizes
     reference_frames, flat_voxels, probe_frames = args.reference_frames, args.flat_voxels, args.probe_frames
@@ -116,45 +116,21 @@ def run(args: argparse.Namespace) -> int:
         voxel_sizes, reference_frames, flat_voxels, probe_frames = [0.05, 0.10], 1, 400_000, 10
     progress = sys.stderr.isatty()
     try:
-        scene = bench_scene(copies=1, seed=args.seed)
+        house = bench_house(seed=args.seed)
     except ImportError as error:  # the ray caster's embreex is an extra
         print(f"tcsm bench: {error}", file=sys.stderr)
         return 1
     result: dict = {"command": "tcsm " + " ".join(sys.argv[1:]),
                     "machine": machine(), "rows": [], "flatness": None, "store": []}
-    if args.dashboard:
-        from tcsm.bench.dashboard import bench_dashboard, format_dashboard
-
-        directory = Path(args.store_dir)
-        directory.mkdir(parents=True, exist_ok=True)
-        result["dashboard"] = bench_dashboard(scene, directory, max_frames=args.max_frames, progress=progress,
-                                              reloads=2 if args.quick else 5, stream_s=5.0 if args.quick else 10.0)
-        print(format_dashboard(result["dashboard"]))
-        _write_json(args.json, result)
-        return 0
-    if args.zenoh:
-        from tcsm.bench.zenoh import bench_zenoh, format_zenoh
-
-        directory = Path(args.store_dir)
-        directory.mkdir(parents=True, exist_ok=True)
-        result["zenoh"] = bench_zenoh(scene, directory, frames=40 if args.quick else 200, progress=progress)
-        print(format_zenoh(result["zenoh"]))
-        _write_json(args.json, result)
-        return 0
-    if args.http:
-        from tcsm.bench.http import bench_http, format_http
-
-        directory = Path(args.store_dir)
-        directory.mkdir(parents=True, exist_ok=True)
-        result["http"] = bench_http(scene, directory, max_frames=args.max_frames, progress=progress,
-                                    concurrent_frames=40 if args.quick else 160,
-                                    query_repeats=5 if args.quick else 20)
-        print(format_http(result["http"]))
+    if args.dashboard or args.zenoh or args.http:
+        name, row, report = _service_bench(args, house, progress)
+        result[name] = row
+        print(report)
         _write_json(args.json, result)
         return 0
     built_at_5cm = None
     for voxel_size_m in voxel_sizes:
-        row, semantic_map = bench_voxel_size(scene, voxel_size_m, max_frames=args.max_frames,
+        row, semantic_map = bench_voxel_size(house, voxel_size_m, max_frames=args.max_frames,
                                              reference_frames=reference_frames, query_repeats=20,
                                              progress=progress)
         result["rows"].append(row)
@@ -165,16 +141,16 @@ def run(args: argparse.Namespace) -> int:
         del semantic_map
     if flat_voxels > 0:
         if built_at_5cm is None:
-            row, built_at_5cm = bench_voxel_size(scene, 0.05, max_frames=args.max_frames, reference_frames=0,
+            row, built_at_5cm = bench_voxel_size(house, 0.05, max_frames=args.max_frames, reference_frames=0,
                                                  query_repeats=1, progress=progress)
-        result["flatness"] = bench_flatness(scene, built_at_5cm, small_voxels=PAPER_VOXELS[0.10],
+        result["flatness"] = bench_flatness(house, built_at_5cm, small_voxels=PAPER_VOXELS[0.10],
                                             large_voxels=flat_voxels, probe_frames=probe_frames,
                                             progress=progress)
     if args.store:
         directory = Path(args.store_dir)
         directory.mkdir(parents=True, exist_ok=True)
         for voxel_size_m in voxel_sizes:
-            row = bench_store(scene, voxel_size_m, directory, max_frames=args.max_frames, progress=progress)
+            row = bench_store(house, voxel_size_m, directory, max_frames=args.max_frames, progress=progress)
             result["store"].append(row)
             print(f"store {voxel_size_m:.2f} m: {row['durable_frames_per_s']:.0f} durable frames/s, "
                   f"{row['file_bytes_per_voxel']:.1f} file bytes/voxel, restart {row['restart_s']:.2f} s "
@@ -183,6 +159,29 @@ def run(args: argparse.Namespace) -> int:
     print(format_table(result))
     _write_json(args.json, result)
     return 0
+
+
+def _service_bench(args: argparse.Namespace, house, progress: bool) -> tuple[str, dict, str]:
+    """The one of --dashboard, --zenoh and --http asked for (in that order): its name, its
+    results and its report."""
+    directory = Path(args.store_dir)
+    directory.mkdir(parents=True, exist_ok=True)
+    if args.dashboard:
+        from tcsm.bench.dashboard import bench_dashboard, format_dashboard
+
+        row = bench_dashboard(house, directory, max_frames=args.max_frames, progress=progress,
+                              reloads=2 if args.quick else 5, stream_s=5.0 if args.quick else 10.0)
+        return "dashboard", row, format_dashboard(row)
+    if args.zenoh:
+        from tcsm.bench.zenoh import bench_zenoh, format_zenoh
+
+        row = bench_zenoh(house, directory, frames=40 if args.quick else 200, progress=progress)
+        return "zenoh", row, format_zenoh(row)
+    from tcsm.bench.http import bench_http, format_http
+
+    row = bench_http(house, directory, max_frames=args.max_frames, progress=progress,
+                     concurrent_frames=40 if args.quick else 160, query_repeats=5 if args.quick else 20)
+    return "http", row, format_http(row)
 
 
 def _write_json(destination: str | None, result: dict) -> None:

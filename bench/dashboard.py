@@ -1,6 +1,6 @@
 """`tcsm bench --dashboard`: the dashboard in Chromium against a real `tcsm serve`.
 
-1. A map of about 188k voxels (the bench apartment's ray-cast frames), then the page opened on it:
+1. A map of about 188k voxels (the bench's frames of the simulator's apartment), then the page opened on it:
    time from navigation to the first complete draw (all five requests answered, the image painted,
    the canvas drawn), and the page's own draw time (`window.tcsmDashboard.lastRenderMs`), over
    several reloads.
@@ -21,15 +21,16 @@ import numpy as np
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 
 
-def bench_dashboard(scene, directory: Path, *, target_voxels: int = 188_000, max_frames: int = 800,
+def bench_dashboard(house, directory: Path, *, target_voxels: int = 188_000, max_frames: int = 800,
                     reloads: int = 5, agents: int = 4, stream_s: float = 10.0, progress: bool = False) -> dict:
     import httpx
     from playwright.sync_api import sync_playwright
     from tqdm import tqdm
 
+    from tcsm.agent.scene import CATEGORIES
+    from tcsm.bench.frames import frame_stream
     from tcsm.bench.http import MSGPACK, _compact, _free_port, _stats_ms, start_server
-    from tcsm.bench.map import RENDER_BATCH, _frame
-    from tcsm.server.bench_scene import BENCH_CLASSES, BENCH_INTRINSICS, frame_stream
+    from tcsm.bench.map import RENDER_BATCH
 
     if not Path(CHROMIUM).exists():
         raise RuntimeError(f"no Chromium at {CHROMIUM}: apt-get install -y chromium")
@@ -39,21 +40,21 @@ def bench_dashboard(scene, directory: Path, *, target_voxels: int = 188_000, max
     try:
         with httpx.Client(base_url=url, timeout=60.0) as client:
             client.post("/v1/maps", json={"id": "bench", "voxel_size_m": 0.05}).raise_for_status()
-            client.post("/v1/maps/bench/labels", json={"names": list(BENCH_CLASSES)}).raise_for_status()
-            stream = frame_stream(scene, BENCH_INTRINSICS)
+            client.post("/v1/maps/bench/labels", json={"names": list(CATEGORIES)}).raise_for_status()
+            stream = frame_stream(house)
             sent, voxels = 0, 0
             bar = tqdm(total=target_voxels, desc="filling the map", unit="voxel", unit_scale=True,
                        disable=not progress, leave=False)
             while voxels < target_voxels and sent < max_frames:
                 for k in range(RENDER_BATCH):
-                    body = _compact(_frame(next(stream), sent + k), "filler", sent + k)
+                    body = _compact(next(stream), "filler", sent + k)
                     client.post("/v1/maps/bench/observations", content=body, headers=MSGPACK).raise_for_status()
                 sent += RENDER_BATCH
                 voxels = client.get("/v1/maps/bench").json()["voxels"]
                 bar.update(min(voxels, target_voxels) - bar.n)
             bar.close()
             client.post("/v1/maps/bench/checkpoint").raise_for_status()
-            frames = [[_frame(next(stream), k) for k in range(30)] for _ in range(agents)]
+            frames = [[next(stream) for _ in range(30)] for _ in range(agents)]
 
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])

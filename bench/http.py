@@ -1,7 +1,7 @@
 """`tcsm bench --http`: the REST service's figures over loopback, against a real `tcsm serve`.
 
 It starts `tcsm serve` on a free loopback port with a fresh database (synchronous=FULL), streams
-the benchmark's frames (`tcsm.server.bench_scene`) as msgpack until the 0.05 m map holds the
+the benchmark's frames (`tcsm.bench.frames`) as msgpack until the 0.05 m map holds the
 paper's 188k voxels, timing each frame from request to acknowledgement; then times the planner's
 queries on that map (semantic cloud, all voxels, layers of a 20 m x 20 m box, a viewshed), each
 answered as msgpack and decoded; then four clients posting at once, for sustained acknowledged
@@ -46,6 +46,11 @@ def _compact(frame: Frame, agent_id: str, agent_seq: int) -> bytes:
 def _stats_ms(times_s: list[float]) -> dict:
     ms = np.asarray(times_s) * 1e3
     return {"median_ms": float(np.median(ms)), "p90_ms": float(np.percentile(ms, 90)), "n": len(ms)}
+
+
+def latency_row(figure: str, stats: dict, *more: str) -> str:
+    """A markdown table row: the figure, its median and p90 ms (from `_stats_ms`), more cells."""
+    return "".join([f"| {figure} | {stats['median_ms']:.2f} | {stats['p90_ms']:.2f} |", *(f" {m} |" for m in more)])
 
 
 def _timed(client, method: str, path: str, repeats: int, **kwargs) -> tuple[dict, dict]:
@@ -111,14 +116,15 @@ def at_once(clients: int, work) -> float:
     return time.perf_counter() - start
 
 
-def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_voxels: int = 188_000,
+def bench_http(house, directory: Path, *, voxel_size_m: float = 0.05, target_voxels: int = 188_000,
                max_frames: int = 800, query_repeats: int = 20, clients: int = 4, concurrent_frames: int = 160,
                progress: bool = False) -> dict:
     import httpx
     from tqdm import tqdm
 
-    from tcsm.bench.map import RENDER_BATCH, _frame
-    from tcsm.server.bench_scene import BENCH_CLASSES, BENCH_INTRINSICS, frame_stream
+    from tcsm.agent.scene import CATEGORIES, STRUCTURE
+    from tcsm.bench.frames import frame_stream
+    from tcsm.bench.map import RENDER_BATCH
 
     port = _free_port()
     url = f"http://127.0.0.1:{port}"
@@ -126,16 +132,16 @@ def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_vox
     try:
         with httpx.Client(base_url=url, timeout=60.0) as client:
             client.post("/v1/maps", json={"id": "bench", "voxel_size_m": voxel_size_m}).raise_for_status()
-            ids = client.post("/v1/maps/bench/labels", json={"names": list(BENCH_CLASSES)}).json()["labels"]
-            assert [ids[str(i)] for i in range(len(BENCH_CLASSES))] == list(BENCH_CLASSES)
+            ids = client.post("/v1/maps/bench/labels", json={"names": list(CATEGORIES)}).json()["labels"]
+            assert [ids[str(i)] for i in range(len(CATEGORIES))] == list(CATEGORIES)
 
             # 1. One client: request -> acknowledgement per frame, until the map holds the target.
-            stream = frame_stream(scene, BENCH_INTRINSICS)
+            stream = frame_stream(house)
             sent, voxels, ack_times, phases = 0, 0, [], []
             bar = tqdm(total=target_voxels, desc="http ingest", unit="voxel", unit_scale=True, disable=not progress,
                        leave=False)
             while voxels < target_voxels and sent < max_frames:
-                bodies = [_compact(_frame(next(stream), sent + i), "bench", sent + i)
+                bodies = [_compact(next(stream), "bench", sent + i)
                           for i in range(min(RENDER_BATCH, max_frames - sent))]
                 for body in bodies:
                     start = time.perf_counter()
@@ -154,7 +160,7 @@ def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_vox
             # 2. Queries on that map, once its checkpoint is written (a checkpoint of 188k voxels
             # takes the writer a second and a core; the queries are timed apart from it).
             info = client.post("/v1/maps/bench/checkpoint").json()
-            furniture = {k: v for k, v in info["per_class"].items() if k not in ("floor", "wall", "ceiling", "rug")}
+            furniture = {k: v for k, v in info["per_class"].items() if k not in STRUCTURE}
             semantic_class = max(furniture, key=furniture.get)
             semantic, cloud = _timed(client, "GET", "/v1/maps/bench/semantic", query_repeats,
                                      params={"label": semantic_class})
@@ -175,7 +181,7 @@ def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_vox
 
         # 3. Several clients at once, each its own connection and agent.
         per_client = concurrent_frames // clients
-        bodies = [[_compact(_frame(next(stream), k), f"client-{c}", k) for k in range(per_client)]
+        bodies = [[_compact(next(stream), f"client-{c}", k) for k in range(per_client)]
                   for c in range(clients)]
         def post_all(c: int, barrier: threading.Barrier) -> None:
             with httpx.Client(base_url=url, timeout=60.0) as own:
@@ -201,19 +207,17 @@ def bench_http(scene, directory: Path, *, voxel_size_m: float = 0.05, target_vox
 
 def format_http(row: dict) -> str:
     lines = ["| figure | median ms | p90 ms | size |", "|---|---|---|---|"]
-    lines.append(f"| frame ingested and acknowledged | {row['ingest_ack']['median_ms']:.2f} | "
-                 f"{row['ingest_ack']['p90_ms']:.2f} | {row['frames']} frames of {row['frame_body_bytes'] / 2**20:.2f} MiB |")
+    lines.append(latency_row("frame ingested and acknowledged", row["ingest_ack"],
+                             f"{row['frames']} frames of {row['frame_body_bytes'] / 2**20:.2f} MiB"))
     server = row["ingest_ack"]["server_median_ms"]
     lines.append(f"| of which in the server: receive, reduce, commit | {server['receive']:.2f}, {server['reduce']:.2f}, "
                  f"{server['commit']:.2f} | | median of each |")
-    lines.append(f"| semantic point cloud ({row['semantic']['class']}) | {row['semantic']['median_ms']:.2f} | "
-                 f"{row['semantic']['p90_ms']:.2f} | {row['semantic']['voxels']} voxels |")
-    lines.append(f"| all voxels | {row['all_voxels']['median_ms']:.2f} | {row['all_voxels']['p90_ms']:.2f} | "
-                 f"{row['all_voxels']['voxels']} voxels |")
-    lines.append(f"| layers, 20 m x 20 m | {row['layers_20m']['median_ms']:.2f} | {row['layers_20m']['p90_ms']:.2f} | "
-                 f"{row['layers_20m']['cells']} cells |")
-    lines.append(f"| viewshed, {row['viewshed']['range_m']} m | {row['viewshed']['median_ms']:.2f} | "
-                 f"{row['viewshed']['p90_ms']:.2f} | {row['viewshed']['targets']} targets |")
+    lines.append(latency_row(f"semantic point cloud ({row['semantic']['class']})", row["semantic"],
+                             f"{row['semantic']['voxels']} voxels"))
+    lines.append(latency_row("all voxels", row["all_voxels"], f"{row['all_voxels']['voxels']} voxels"))
+    lines.append(latency_row("layers, 20 m x 20 m", row["layers_20m"], f"{row['layers_20m']['cells']} cells"))
+    lines.append(latency_row(f"viewshed, {row['viewshed']['range_m']} m", row["viewshed"],
+                             f"{row['viewshed']['targets']} targets"))
     c = row["concurrent"]
     lines.append(f"\n{c['clients']} clients at once: {c['acknowledged_frames_per_s']:.0f} acknowledged frames/s "
                  f"({c['frames']} frames in {c['seconds']:.2f} s)")

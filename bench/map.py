@@ -1,7 +1,7 @@
 """The map rows of the paper's Table 5, measured on ray-cast frames of furnished rooms.
 
-For each voxel size it fuses the benchmark's frame stream (`tcsm.server.bench_scene`: 640x480,
-HFOV 79 deg, camera at 0.88 m, a robot sweeping and walking through a furnished apartment) until
+For each voxel size it fuses the benchmark's frame stream (`tcsm.bench.frames`: the simulator's
+640x480 camera, HFOV 79 deg, at 0.88 m, touring its procedural apartment room by room) until
 the map holds the paper's voxel count for that size, then measures the semantic update per frame,
 the all-voxel and one-class point cloud queries, the map's memory, and the literal reference
 implementation on the same frames. A last check integrates the same frames into a small and a
@@ -25,8 +25,10 @@ from tcsm.server.serializer import concatenate, decode_block, encode_blocks
 PAPER_VOXELS = {0.02: 1_190_000, 0.05: 188_000, 0.08: 80_000, 0.10: 49_000}
 # Observed surface behind the paper's counts (about 480 m^2), for voxel sizes not in the table.
 SURFACE_M2 = 476.0
-STRUCTURE_CLASSES = ("floor", "wall", "ceiling", "rug")
 RENDER_BATCH = 32
+# The flatness check's large map holds copies of a built map this far apart in y: farther than
+# any generated apartment is wide, so no two copies share a voxel.
+COPY_SPACING_M = 50.0
 
 
 def target_voxels(voxel_size_m: float) -> int:
@@ -34,15 +36,6 @@ def target_voxels(voxel_size_m: float) -> int:
         if abs(size - voxel_size_m) < 1e-9:
             return count
     return int(round(SURFACE_M2 / voxel_size_m**2))
-
-
-def _frame(rendered, agent_seq: int) -> Frame:
-    from tcsm.server.bench_scene import BENCH_INTRINSICS, MAX_RANGE_M, MIN_RANGE_M
-
-    depth_m, labels, confidences, T_W_S = rendered
-    return Frame(depth=depth_m, labels=labels, confidences=confidences, intrinsics=BENCH_INTRINSICS,
-                 T_W_S=T_W_S, agent_id="bench", agent_seq=agent_seq, stamp_s=agent_seq * 0.1,
-                 min_depth_m=MIN_RANGE_M, max_depth_m=MAX_RANGE_M)
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -55,12 +48,13 @@ def _median_ms(fn, repeats: int) -> float:
     return float(np.median(times) * 1e3)
 
 
-def bench_voxel_size(scene, voxel_size_m: float, *, max_frames: int, reference_frames: int,
+def bench_voxel_size(house, voxel_size_m: float, *, max_frames: int, reference_frames: int,
                      query_repeats: int, progress: bool) -> tuple[dict, SemanticMap]:
     """Fuse the stream until the paper's voxel count; measure update, queries, memory, reference."""
     from tqdm import tqdm
 
-    from tcsm.server.bench_scene import BENCH_CLASSES, BENCH_INTRINSICS, frame_stream
+    from tcsm.agent.scene import CATEGORIES, STRUCTURE
+    from tcsm.bench.frames import frame_stream
 
     target = target_voxels(voxel_size_m)
     semantic_map = SemanticMap(voxel_size_m=voxel_size_m)
@@ -68,12 +62,12 @@ def bench_voxel_size(scene, voxel_size_m: float, *, max_frames: int, reference_f
     kept: list[Frame] = []
     bar = tqdm(total=target, desc=f"{voxel_size_m:.2f} m", unit="voxel", unit_scale=True, disable=not progress,
                leave=False)
-    stream = frame_stream(scene, BENCH_INTRINSICS)
+    stream = frame_stream(house)
     agent_seq = 0
     while semantic_map.n_voxels < target and agent_seq < max_frames:
         # Render a batch, then fuse it: interleaving the renderer with the map, its cache and thread
         # traffic would be timed as the map's (see docs/PERFORMANCE.md).
-        batch = [_frame(next(stream), agent_seq + i) for i in range(min(RENDER_BATCH, max_frames - agent_seq))]
+        batch = [next(stream) for _ in range(min(RENDER_BATCH, max_frames - agent_seq))]
         for frame in batch:
             start = time.perf_counter()
             semantic_map.integrate(frame)
@@ -90,7 +84,7 @@ def bench_voxel_size(scene, voxel_size_m: float, *, max_frames: int, reference_f
     steady = np.array(update_ms[1:] or update_ms)
 
     counts = semantic_map.counts().per_class
-    furniture = {s: n for s, n in counts.items() if BENCH_CLASSES[s] not in STRUCTURE_CLASSES}
+    furniture = {s: n for s, n in counts.items() if CATEGORIES[s] not in STRUCTURE}
     semantic_class = max(furniture, key=furniture.get) if furniture else max(counts, key=counts.get)
     all_ms = _median_ms(semantic_map.voxels, query_repeats)
     semantic_ms = _median_ms(lambda: semantic_map.semantic(semantic_class), query_repeats)
@@ -132,7 +126,7 @@ def bench_voxel_size(scene, voxel_size_m: float, *, max_frames: int, reference_f
         "update_ms_p90": float(np.percentile(steady, 90)),
         "all_voxels_query_ms": all_ms,
         "semantic_query_ms": semantic_ms,
-        "semantic_query_class": BENCH_CLASSES[semantic_class],
+        "semantic_query_class": CATEGORIES[semantic_class],
         "semantic_query_voxels": counts.get(semantic_class, 0),
         "map_bytes": semantic_map.nbytes,
         "bytes_per_voxel": semantic_map.nbytes / max(1, semantic_map.n_voxels),
@@ -148,30 +142,30 @@ def bench_voxel_size(scene, voxel_size_m: float, *, max_frames: int, reference_f
     return row, semantic_map
 
 
-def bench_flatness(scene, built: SemanticMap, *, small_voxels: int, large_voxels: int, probe_frames: int,
+def bench_flatness(house, built: SemanticMap, *, small_voxels: int, large_voxels: int, probe_frames: int,
                    progress: bool) -> dict:
     """The same frames integrated into a small and a large map at the same voxel size.
 
     Both maps first take the stream's first frames (until the small map holds `small_voxels`); the
     large one before that receives shifted copies of `built`'s voxels (a whole apartment each,
-    50 m apart) up to `large_voxels`. Then the next `probe_frames` frames are timed in both.
+    `COPY_SPACING_M` apart) up to `large_voxels`. Then the next `probe_frames` frames are timed in both.
     """
     from tqdm import tqdm
 
-    from tcsm.server.bench_scene import BENCH_INTRINSICS, COPY_OFFSET_M, frame_stream
+    from tcsm.bench.frames import frame_stream
 
     voxel_size_m = built.settings.voxel_size_m
-    stream = frame_stream(scene, BENCH_INTRINSICS)
+    stream = frame_stream(house)
     warm: list[Frame] = []
     small = SemanticMap(voxel_size_m=voxel_size_m)
     while small.n_voxels < small_voxels:
-        warm.append(_frame(next(stream), len(warm)))
+        warm.append(next(stream))
         small.integrate(warm[-1])
-    probe = [_frame(next(stream), len(warm) + i) for i in range(probe_frames)]
+    probe = [next(stream) for _ in range(probe_frames)]
 
     large = SemanticMap(voxel_size_m=voxel_size_m)
     cloud = built.voxels()
-    shift_voxels = int(round(COPY_OFFSET_M / voxel_size_m))
+    shift_voxels = int(round(COPY_SPACING_M / voxel_size_m))
     copies = 0
     with tqdm(total=large_voxels, desc="large map", unit="voxel", unit_scale=True, disable=not progress,
               leave=False) as bar:
@@ -211,7 +205,7 @@ def bench_flatness(scene, built: SemanticMap, *, small_voxels: int, large_voxels
     }
 
 
-def bench_store(scene, voxel_size_m: float, directory: Path, *, max_frames: int, submitters: int = 4,
+def bench_store(house, voxel_size_m: float, directory: Path, *, max_frames: int, submitters: int = 4,
                 progress: bool) -> dict:
     """The same stream through the store: durable frames per second (synchronous=FULL, acks after
     the commit, `submitters` threads sending at once), the file's bytes per voxel after the
@@ -221,7 +215,7 @@ def bench_store(scene, voxel_size_m: float, directory: Path, *, max_frames: int,
 
     from tqdm import tqdm
 
-    from tcsm.server.bench_scene import BENCH_INTRINSICS, frame_stream
+    from tcsm.bench.frames import frame_stream
     from tcsm.server.store import Store
 
     target = target_voxels(voxel_size_m)
@@ -230,15 +224,15 @@ def bench_store(scene, voxel_size_m: float, directory: Path, *, max_frames: int,
         Path(f"{path}{suffix}").unlink(missing_ok=True)
     store = Store(path)
     store.create_map("bench", MapSettings(voxel_size_m=voxel_size_m))
-    stream = frame_stream(scene, BENCH_INTRINSICS)
+    stream = frame_stream(house)
     sent, voxels, ingest_s = 0, 0, 0.0
-    store.ingest("bench", _frame(next(stream), 0))  # compile and warm up, untimed
+    store.ingest("bench", next(stream))  # compile and warm up, untimed
     sent = 1
     bar = tqdm(total=target, desc=f"store {voxel_size_m:.2f} m", unit="voxel", unit_scale=True,
                disable=not progress, leave=False)
     with ThreadPoolExecutor(submitters) as pool:
         while voxels < target and sent < max_frames:
-            batch = [_frame(next(stream), sent + i) for i in range(min(RENDER_BATCH, max_frames - sent))]
+            batch = [next(stream) for _ in range(min(RENDER_BATCH, max_frames - sent))]
             start = time.perf_counter()
             list(pool.map(lambda frame: store.ingest("bench", frame), batch))
             ingest_s += time.perf_counter() - start

@@ -19,29 +19,29 @@ import numpy as np
 from tcsm.schemas.codec import packb, unpackb
 
 
-def bench_zenoh(scene, directory: Path, *, frames: int = 200, clients: int = 4, query_repeats: int = 30,
+def bench_zenoh(house, directory: Path, *, frames: int = 200, clients: int = 4, query_repeats: int = 30,
                 progress: bool = False) -> dict:
     import httpx
     import zenoh
     from tqdm import tqdm
 
+    from tcsm.agent.scene import CATEGORIES, STRUCTURE
+    from tcsm.bench.frames import frame_stream
     from tcsm.bench.http import _free_port, _stats_ms, at_once, start_server
-    from tcsm.bench.map import _frame
     from tcsm.schemas import keys
-    from tcsm.server.bench_scene import BENCH_CLASSES, BENCH_INTRINSICS, frame_stream
     from tcsm.server.map import MapSettings, reduce_frame
 
     path = directory / "zenoh-bench.db"
     port, zenoh_port = _free_port(), _free_port()
     endpoint = f"tcp/127.0.0.1:{zenoh_port}"
     settings = MapSettings(voxel_size_m=0.05)
-    stream = frame_stream(scene, BENCH_INTRINSICS)
+    stream = frame_stream(house)
     bar = tqdm(total=frames + clients * (frames // clients), desc="reducing frames", disable=not progress,
                leave=False)
     bodies = []
     for k in range(frames + clients * (frames // clients)):
         agent = "bench" if k < frames else f"client-{(k - frames) % clients}"
-        bodies.append((agent, packb(reduce_frame(_frame(next(stream), k), settings).to_wire() | {
+        bodies.append((agent, packb(reduce_frame(next(stream), settings).to_wire() | {
             "agent_id": agent, "agent_seq": k})))
         bar.update()
     bar.close()
@@ -51,7 +51,7 @@ def bench_zenoh(scene, directory: Path, *, frames: int = 200, clients: int = 4, 
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60,
                           headers={"accept": "application/msgpack"}) as rest:
             _get(session, keys.admin("bench", "create"), payload=packb({"voxel_size_m": 0.05}))
-            _get(session, keys.admin("bench", "labels"), payload=packb({"names": list(BENCH_CLASSES)}))
+            _get(session, keys.admin("bench", "labels"), payload=packb({"names": list(CATEGORIES)}))
             arrived: dict[int, float] = {}
             arrival = threading.Condition()
 
@@ -97,7 +97,7 @@ def bench_zenoh(scene, directory: Path, *, frames: int = 200, clients: int = 4, 
             # 3. The same queries over both transports, after a checkpoint.
             _get(session, keys.admin("bench", "checkpoint"))
             info = _get(session, keys.query("bench", "stats"))
-            furniture = {k: v for k, v in info["per_class"].items() if k not in ("floor", "wall", "ceiling", "rug")}
+            furniture = {k: v for k, v in info["per_class"].items() if k not in STRUCTURE}
             label = max(furniture, key=furniture.get)
             snapshot = _get(session, keys.query("bench", "snapshot"))
             centre = (snapshot["index"][:, :2].min(axis=0) + snapshot["index"][:, :2].max(axis=0)) / 2 * 0.05
@@ -157,13 +157,13 @@ def _get(session, key: str, params: dict | None = None, payload: bytes | None = 
 
 
 def format_zenoh(row: dict) -> str:
+    from tcsm.bench.http import latency_row
+
     lines = [f"voxel observations of {row['observation_body_bytes'] / 1024:.0f} KiB (median), "
              f"{row['observations']} posted one at a time, map of {row['voxels']} voxels at the end", "",
              "| figure | median ms | p90 ms |", "|---|---|---|",
-             f"| ingest acknowledged over zenoh | {row['ingest_ack']['median_ms']:.2f} | "
-             f"{row['ingest_ack']['p90_ms']:.2f} |",
-             f"| acknowledgement -> delta received | {row['ack_to_delta']['median_ms']:.2f} | "
-             f"{row['ack_to_delta']['p90_ms']:.2f} |"]
+             latency_row("ingest acknowledged over zenoh", row["ingest_ack"]),
+             latency_row("acknowledgement -> delta received", row["ack_to_delta"])]
     for name, by in row["queries"].items():
         lines.append(f"| {name}: zenoh / REST | {by['zenoh']['median_ms']:.2f} / {by['rest']['median_ms']:.2f} | "
                      f"{by['zenoh']['p90_ms']:.2f} / {by['rest']['p90_ms']:.2f} |")

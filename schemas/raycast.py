@@ -1,7 +1,7 @@
 """Ray-casting renderer of depth and per-pixel ids for scenes made of triangles (boxes, meshes).
 
-Shared by the map benchmark (`tcsm.server`) and the simulator (`tcsm.agent`), which may not import
-each other. Rays are cast by Intel Embree through `embreex`, an optional dependency
+The simulator's camera (`tcsm.agent.sim`), which renders the benchmarks' frames too (`tcsm.bench`).
+Rays are cast by Intel Embree through `embreex`, an optional dependency
 (`pip install 'tcsm[sim]'`): it is imported only when a `RayCaster` is built, so the rest of
 `tcsm.schemas` keeps needing numpy alone.
 

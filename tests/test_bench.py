@@ -1,9 +1,32 @@
-"""`tcsm bench` end to end on a tiny configuration: the real CLI, renderer, map and reference."""
+"""`tcsm bench` end to end on a tiny configuration (the real CLI, renderer, map and reference), and
+its frames: the simulator's camera touring its apartment, through its noise model."""
 
 from __future__ import annotations
 
 import json
 import subprocess
+
+import numpy as np
+import pytest
+
+from tcsm.agent.scene import CATEGORIES
+from tcsm.agent.sim import CAMERA, camera_pose
+from tcsm.agent.tour import camera_tour
+from tcsm.schemas import UNLABELED
+
+
+@pytest.fixture(scope="module")
+def house():
+    from tcsm.bench.frames import bench_house
+
+    return bench_house(seed=0)
+
+
+def first_frames(house, n):
+    from tcsm.bench.frames import frame_stream
+
+    stream = frame_stream(house)
+    return [next(stream) for _ in range(n)]
 
 
 def test_bench_cli_writes_a_row_per_voxel_size(tmp_path):
@@ -32,13 +55,11 @@ def test_bench_cli_writes_a_row_per_voxel_size(tmp_path):
     assert "| 0.10 m | 3 |" in result.stdout and f"results written to {out}" in result.stderr
 
 
-def test_flatness_check_builds_the_large_map_from_copies():
+def test_flatness_check_builds_the_large_map_from_copies(house):
     from tcsm.bench.map import bench_flatness, bench_voxel_size
-    from tcsm.server.bench_scene import bench_scene
 
-    scene = bench_scene(copies=1, seed=0)
-    _, built = bench_voxel_size(scene, 0.1, max_frames=3, reference_frames=0, query_repeats=1, progress=False)
-    flat = bench_flatness(scene, built, small_voxels=2_000, large_voxels=3 * built.n_voxels, probe_frames=2,
+    _, built = bench_voxel_size(house, 0.1, max_frames=3, reference_frames=0, query_repeats=1, progress=False)
+    flat = bench_flatness(house, built, small_voxels=2_000, large_voxels=3 * built.n_voxels, probe_frames=2,
                           progress=False)
     assert flat["small_map_voxels"] >= 2_000
     assert flat["large_map_voxels"] >= 3 * built.n_voxels
@@ -50,3 +71,49 @@ def test_bench_refuses_bad_options_with_a_message():
                           (["--voxel-sizes", "3"], "[0.005, 1] metres")):
         result = subprocess.run(["tcsm", "bench", *args], capture_output=True, text=True, timeout=60, check=False)
         assert result.returncode == 2 and message in result.stderr, result.stderr
+
+
+def test_frames_are_the_simulators_camera_on_its_tour_through_its_noise_model(house):
+    from tcsm.bench.frames import MAP_OFFSET_FROM_SIM_M, bench_house
+
+    simulator = house.simulator
+    tour = camera_tour(simulator.scene, simulator.grid, seed=0)
+    frames = first_frames(house, 3)
+    again = first_frames(bench_house(seed=0), 3)
+    for k, (frame, other) in enumerate(zip(frames, again, strict=True)):
+        for name in ("depth", "labels", "confidences", "T_W_S"):
+            np.testing.assert_array_equal(getattr(frame, name), getattr(other, name))
+        assert frame.intrinsics == CAMERA and frame.agent_id == "bench" and frame.agent_seq == k
+        assert frame.depth.dtype == np.float32 and frame.depth.shape == (480, 640)
+        assert frame.labels.dtype == np.uint16 and frame.confidences.dtype == np.float32
+        T_sim = camera_pose(*tour[k])
+        np.testing.assert_allclose(frame.T_W_S[:3, :3], T_sim[:3, :3])
+        np.testing.assert_allclose(frame.T_W_S[:3, 3], T_sim[:3, 3] + MAP_OFFSET_FROM_SIM_M)
+        valid = frame.depth > 0
+        assert valid.mean() > 0.9  # a closed flat: nearly every pixel sees something within 10 m
+        assert frame.depth[valid].min() >= 0.1 and frame.depth.max() <= 10.0
+        assert np.all(frame.labels[~valid] == UNLABELED) and np.all(frame.confidences[~valid] == 0.0)
+        labelled = frame.labels != UNLABELED
+        assert np.all(frame.labels[labelled] < len(CATEGORIES))
+        assert 0.0 <= frame.confidences.min() and frame.confidences.max() <= 1.0
+        # the noise model's confidences, not the ground truth's certainty
+        assert frame.confidences[labelled].mean() < 0.99
+    other_seed = first_frames(bench_house(seed=1), 1)[0]
+    assert not np.array_equal(other_seed.depth, frames[0].depth)
+
+
+def test_stream_goes_on_with_the_next_tour(house, monkeypatch):
+    import tcsm.bench.frames as bench_frames
+
+    tours = {}
+
+    def short_tour(scene, grid, seed):
+        tours[seed] = camera_tour(scene, grid, seed)[:2]
+        return tours[seed]
+    monkeypatch.setattr(bench_frames, "camera_tour", short_tour)
+    stream = bench_frames.frame_stream(house)
+    frames = [next(stream) for _ in range(5)]
+    expected = [tours[0][0], tours[0][1], tours[1][0], tours[1][1], tours[2][0]]
+    for frame, (x, y, _) in zip(frames, expected, strict=True):
+        np.testing.assert_allclose(frame.T_W_S[:2, 3], np.array([x, y]) + bench_frames.MAP_OFFSET_FROM_SIM_M[:2])
+    assert [f.agent_seq for f in frames] == list(range(5))

@@ -1,4 +1,4 @@
-"""The ray caster (tcsm.schemas.raycast) and the benchmark's apartments and frame stream."""
+"""The ray caster (tcsm.schemas.raycast)."""
 
 from __future__ import annotations
 
@@ -11,8 +11,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import tcsm.server.bench_scene as bench
-from tcsm.schemas import UNLABELED
 from tcsm.schemas.camera import Intrinsics, pixel_rays_S
 from tcsm.schemas.raycast import EMBREEX_MISSING, RayCaster, boxes_to_triangles
 
@@ -175,133 +173,3 @@ def test_yaw_turns_the_box_about_z():
     vertices = triangles.reshape(-1, 3)
     np.testing.assert_allclose(vertices.min(axis=0), [0.5, 0.0, 2.0], atol=1e-6)
     np.testing.assert_allclose(vertices.max(axis=0), [1.5, 4.0, 4.0], atol=1e-6)
-
-
-# ---------------------------------------------------------------- benchmark scene
-
-@pytest.fixture(scope="module")
-def two_apartments():
-    return bench.bench_scene(copies=2, seed=0)
-
-
-def first_frames(scene, n):
-    stream = bench.frame_stream(scene, INTRINSICS)
-    return [next(stream) for _ in range(n)]
-
-
-def test_class_table_names_the_structure_and_the_furniture():
-    for name in ("floor", "wall", "ceiling", "table", "chair", "sofa", "bed", "cabinet", "shelf",
-                 "tv_monitor", "plant", "toilet", "sink", "refrigerator"):
-        assert name in bench.BENCH_CLASSES
-    assert len(set(bench.BENCH_CLASSES)) == len(bench.BENCH_CLASSES) < UNLABELED
-    for name, others in bench.CONFUSABLE.items():
-        assert name not in others and set(others) <= set(bench.BENCH_CLASSES)
-
-
-def test_apartment_is_a_furnished_flat_of_several_rooms(two_apartments):
-    scene = two_apartments
-    assert 4 <= len(scene.room_names) <= 6
-    assert 80 <= scene.floor_area_m2 <= 130
-    names = [bench.BENCH_CLASSES[c] for c in scene.instance_class[scene.instance_copy == 0]]
-    furniture = [n for n in names if n not in ("floor", "wall", "ceiling")]
-    assert 20 <= len(furniture) <= 45
-    assert {"bed", "toilet", "refrigerator", "sofa", "tv_monitor"} <= set(furniture)
-    assert scene.copies == 2
-    np.testing.assert_array_equal(scene.origins_W[1] - scene.origins_W[0], [50.0, 0.0, 0.0])
-
-
-def test_trajectory_is_level_sweeps_and_short_steps_at_camera_height(two_apartments):
-    scene = two_apartments
-    rows = scene.trajectories[0]
-    assert 200 <= len(rows) <= 600
-    steps = np.linalg.norm(np.diff(rows[:, :2], axis=0), axis=1)
-    turns = np.abs((np.diff(rows[:, 2]) + math.pi) % (2 * math.pi) - math.pi)
-    assert steps.max() <= 0.25 + 1e-9 and turns.max() <= math.radians(30) + 1e-9
-    assert np.all(np.abs(rows[:, 3]) <= math.radians(10) + 1e-9)
-    assert (rows[:, 3] != 0).sum() >= 12  # some sweeps are pitched
-    poses = scene.poses(0)
-    floor_z = scene.origins_W[0, 2]
-    np.testing.assert_allclose(poses[:, 2, 3], floor_z + 0.88)
-    level = rows[:, 3] == 0
-    np.testing.assert_allclose(poses[level, 2, 2], 0.0, atol=1e-12)  # camera z horizontal
-    np.testing.assert_allclose(poses[level, :3, 1], np.tile([0, 0, -1], (level.sum(), 1)),
-                               atol=1e-12)  # camera y = down
-    for T_W_S in poses[::25]:
-        np.testing.assert_allclose(T_W_S[:3, :3].T @ T_W_S[:3, :3], np.eye(3), atol=1e-12)
-        assert np.linalg.det(T_W_S[:3, :3]) == pytest.approx(1.0)
-
-
-def test_camera_never_stands_inside_or_against_furniture(two_apartments):
-    scene = two_apartments
-    boxes = scene.boxes_W[scene.instance_copy[scene.box_instance] == 0]
-    camera_z = scene.origins_W[0, 2] + 0.88
-    positions = scene.poses(0)[:, :2, 3]
-    for cx, cy, cz, sx, sy, sz, yaw in boxes:
-        if not cz - sz / 2 <= camera_z <= cz + sz / 2:
-            continue
-        c, s = math.cos(yaw), math.sin(yaw)
-        dx, dy = positions[:, 0] - cx, positions[:, 1] - cy
-        lx, ly = np.abs(c * dx + s * dy) - sx / 2, np.abs(-s * dx + c * dy) - sy / 2
-        distance = np.hypot(np.maximum(lx, 0), np.maximum(ly, 0))
-        assert distance.min() > 0.3, (cx, cy, sx, sy)
-
-
-def test_frame_stream_is_reproducible_and_has_the_documented_types(two_apartments):
-    frames = first_frames(two_apartments, 3)
-    again = first_frames(bench.bench_scene(copies=2, seed=0), 3)
-    for (depth_m, labels, confidences, T_W_S), other in zip(frames, again, strict=True):
-        for a, b in zip((depth_m, labels, confidences, T_W_S), other, strict=True):
-            np.testing.assert_array_equal(a, b)
-        assert depth_m.dtype == np.float32 and depth_m.shape == (480, 640)
-        assert labels.dtype == np.uint16 and labels.shape == (480, 640)
-        assert confidences.dtype == np.float32 and confidences.shape == (480, 640)
-        assert T_W_S.dtype == np.float64 and T_W_S.shape == (4, 4)
-        valid = depth_m > 0
-        assert valid.mean() > 0.9  # a closed flat: nearly every pixel sees something within 10 m
-        assert depth_m[valid].min() >= 0.1 and depth_m.max() <= 10.0
-        assert np.all(labels[~valid] == UNLABELED) and np.all(confidences[~valid] == 0.0)
-        labelled = labels != UNLABELED
-        assert np.all(labels[labelled] < len(bench.BENCH_CLASSES))
-        assert confidences[labelled].min() >= 0.4 and confidences[labelled].max() <= 0.95
-        assert np.all(confidences[~labelled] == 0.0)
-        assert 0.02 < 1 - labelled[valid].mean() < 0.1  # ~5% of hit pixels are UNLABELED
-    other_seed = first_frames(bench.bench_scene(copies=1, seed=1), 1)[0]
-    assert not np.array_equal(other_seed[0], frames[0][0])
-
-
-def test_segmentation_confuses_about_a_tenth_of_the_pixels(two_apartments):
-    scene = two_apartments
-    wrong, total = 0, 0
-    confidence_right, confidence_wrong = [], []
-    for k, T_W_S in enumerate(scene.poses(0)[::40]):
-        depth_m, ids = scene.caster.render(INTRINSICS, T_W_S, max_range_m=10.0)
-        _, labels, confidences = bench.noisy_segmentation(
-            scene, depth_m, ids, np.random.default_rng([0, 2, k]))
-        labelled = labels != UNLABELED
-        truth = scene.instance_class[ids[labelled]]
-        is_wrong = labels[labelled] != truth
-        wrong += is_wrong.sum()
-        total += labelled.sum()
-        confidence_right.append(confidences[labelled][~is_wrong])
-        confidence_wrong.append(confidences[labelled][is_wrong])
-    assert 0.05 < wrong / total < 0.15
-    assert np.mean(np.concatenate(confidence_wrong)) < np.mean(np.concatenate(confidence_right))
-
-
-def test_copies_never_see_each_other(two_apartments):
-    scene = two_apartments
-    for copy in (0, 1):
-        for T_W_S in scene.poses(copy)[::12]:
-            # far beyond the benchmark's 10 m: the flats are closed, rays never leave them
-            _, ids = scene.caster.render(SMALL, T_W_S, max_range_m=1000.0)
-            assert np.all(ids >= 0)
-            assert np.all(scene.instance_copy[ids] == copy)
-
-
-def test_stream_goes_on_with_shifted_trajectories(two_apartments):
-    scene = two_apartments
-    first, shifted = scene.poses(0, 0), scene.poses(0, 1)
-    offsets = np.linalg.norm(shifted[:, :3, 3] - first[:, :3, 3], axis=1)
-    assert 0 < offsets.max() <= math.sqrt(2) * 0.1 + 1e-9
-    assert not np.allclose(shifted[:, :3, :3], first[:, :3, :3])
-    assert scene.frames_per_pass == sum(len(t) for t in scene.trajectories)
