@@ -79,7 +79,7 @@ def register(subparsers) -> None:
                         help="comma-separated voxel sizes in metres (default 0.02,0.05,0.08,0.10)")
     parser.add_argument("--max-frames", type=_count(1), default=800,
                         help="stop a voxel size after this many frames even below its voxel count "
-                             "(default 800: two passes through the apartment)")
+                             "(default 800: about two tours of the apartment)")
     parser.add_argument("--reference-frames", type=_count(0), default=2,
                         help="frames to time the literal reference implementation on, per voxel size (default 2)")
     parser.add_argument("--flat-voxels", type=_count(0), default=1_200_000,

@@ -6,7 +6,8 @@ paper's 188k voxels, timing each frame from request to acknowledgement; then tim
 queries on that map (semantic cloud, all voxels, layers of a 20 m x 20 m box, a viewshed), each
 answered as msgpack and decoded; then four clients posting at once, for sustained acknowledged
 frames per second. Frames travel as a robot sends them: depth in uint16 millimetres, labels
-uint16, confidences uint8 (1.2 MiB a frame); they are rendered and encoded before the clock starts.
+uint16, confidences uint8 (1.47 MiB a frame at 640x480); they are rendered and encoded before the
+clock starts.
 """
 
 from __future__ import annotations
