@@ -52,6 +52,8 @@ def camera_tour(scene: Scene, grid: NavGrid, seed: int = 0) -> np.ndarray:
 
 def _sweep_spots(scene: Scene, grid: NavGrid, rng: np.random.Generator) -> list[np.ndarray]:
     """One spot per reachable room (the centre of a drawn cell), in the scene's room order."""
+    if not grid.navigable.any():
+        return []
     regions, _ = ndimage.label(grid.navigable)
     sizes = np.bincount(regions.ravel())
     sizes[0] = 0  # label 0 is everything not navigable

@@ -10,7 +10,8 @@ import pytest
 from scipy import ndimage
 
 from tcsm.agent.generator import generate_house
-from tcsm.agent.sim import FORWARD_M, TURN_RAD, Simulator
+from tcsm.agent.scene import Room, Scene, Wall
+from tcsm.agent.sim import FORWARD_M, TURN_RAD, NavGrid, Simulator
 from tcsm.agent.tour import SWEEP_TURNS, _clear, camera_tour
 
 
@@ -63,6 +64,14 @@ def test_the_seed_chooses_the_tour(simulator):
     np.testing.assert_array_equal(camera_tour(scene, grid, 3), camera_tour(scene, grid, 3))
     first, other = camera_tour(scene, grid, 3), camera_tour(scene, grid, 4)
     assert first.shape != other.shape or not np.allclose(first, other)
+
+
+def test_a_house_with_no_room_to_stand_in_has_no_tour():
+    corners = np.array([[0.0, 0.0], [0.3, 0.0], [0.3, 0.3], [0.0, 0.3]])  # narrower than the body
+    walls = [Wall(corners[k], corners[(k + 1) % 4]) for k in range(4)]
+    scene = Scene("closet", [Room("room-0", "bathroom", corners)], walls, [], [])
+    with pytest.raises(ValueError, match="no navigable room"):
+        camera_tour(scene, NavGrid(scene))
 
 
 def test_a_straight_line_never_cuts_the_corner_of_a_blocked_cell():
