@@ -40,6 +40,8 @@ def layout_table() -> dict[str, tuple[str, set[str], set[str] | None]]:
 
 LAYOUT = layout_table()
 FOLDERS = {folder: package for folder, (package, _, _) in LAYOUT.items()}
+# Third-party packages only the benchmarks need (the `bench` extra): no other package imports them.
+BENCH_ONLY_THIRD_PARTY = {"psutil", "playwright"}
 
 
 def python_files(folder: str):
@@ -108,6 +110,8 @@ def test_packages_import_only_what_the_architecture_allows(folder):
                 assert package in allowed, f"{path.relative_to(ROOT)} imports {module}"
             elif third_party is not None:
                 assert top in stdlib | third_party, f"{path.relative_to(ROOT)} imports {module}"
+            if folder != "bench":
+                assert top not in BENCH_ONLY_THIRD_PARTY, f"{path.relative_to(ROOT)} imports {module}"
 
 
 def test_every_reference_to_the_architecture_names_a_section_it_has():

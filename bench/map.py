@@ -1,7 +1,7 @@
-"""`tcsm bench`: the map rows of the paper's Table 5, measured on ray-cast frames of furnished rooms.
+"""The map rows of the paper's Table 5, measured on ray-cast frames of furnished rooms.
 
-For each voxel size it fuses the benchmark's frame stream (`tcsm.server.bench_scene`: 640x480,
-HFOV 79 deg, camera at 0.88 m, a robot sweeping and walking through a furnished apartment) until
+For each voxel size it fuses the benchmark's frame stream (`tcsm.bench.frames`: the simulator's
+640x480 camera, HFOV 79 deg, at 0.88 m, touring its procedural apartment room by room) until
 the map holds the paper's voxel count for that size, then measures the semantic update per frame,
 the all-voxel and one-class point cloud queries, the map's memory, and the literal reference
 implementation on the same frames. A last check integrates the same frames into a small and a
@@ -10,11 +10,6 @@ large map (49k and 1.2M voxels at 5 cm) to show that a frame's cost does not gro
 
 from __future__ import annotations
 
-import argparse
-import json
-import os
-import platform
-import sys
 import time
 from pathlib import Path
 
@@ -26,15 +21,14 @@ from tcsm.server.map import MapSettings, SemanticMap
 from tcsm.server.reference import ReferenceMap
 from tcsm.server.serializer import concatenate, decode_block, encode_blocks
 
-# The paper's Table 5 (RTX 3090 + 64 cores): voxels after 12 tasks, and the map rows' figures.
+# The paper's Table 5 (RTX 3090 + 64 cores): voxels after 12 tasks.
 PAPER_VOXELS = {0.02: 1_190_000, 0.05: 188_000, 0.08: 80_000, 0.10: 49_000}
-PAPER_UPDATE_MS = {0.02: 434.0, 0.05: 81.0}
-PAPER_QUERY_MS_188K = {"all": 249.0, "semantic": 90.0}
-PAPER_MEMORY_188K_BYTES = 6.3e9
 # Observed surface behind the paper's counts (about 480 m^2), for voxel sizes not in the table.
 SURFACE_M2 = 476.0
-STRUCTURE_CLASSES = ("floor", "wall", "ceiling", "rug")
 RENDER_BATCH = 32
+# The flatness check's large map holds copies of a built map this far apart in y: farther than
+# any generated apartment is wide, so no two copies share a voxel.
+COPY_SPACING_M = 50.0
 
 
 def target_voxels(voxel_size_m: float) -> int:
@@ -42,15 +36,6 @@ def target_voxels(voxel_size_m: float) -> int:
         if abs(size - voxel_size_m) < 1e-9:
             return count
     return int(round(SURFACE_M2 / voxel_size_m**2))
-
-
-def _frame(rendered, agent_seq: int) -> Frame:
-    from tcsm.server.bench_scene import BENCH_INTRINSICS, MAX_RANGE_M, MIN_RANGE_M
-
-    depth_m, labels, confidences, T_W_S = rendered
-    return Frame(depth=depth_m, labels=labels, confidences=confidences, intrinsics=BENCH_INTRINSICS,
-                 T_W_S=T_W_S, agent_id="bench", agent_seq=agent_seq, stamp_s=agent_seq * 0.1,
-                 min_depth_m=MIN_RANGE_M, max_depth_m=MAX_RANGE_M)
 
 
 def _median_ms(fn, repeats: int) -> float:
@@ -63,12 +48,13 @@ def _median_ms(fn, repeats: int) -> float:
     return float(np.median(times) * 1e3)
 
 
-def bench_voxel_size(scene, voxel_size_m: float, *, max_frames: int, reference_frames: int,
+def bench_voxel_size(house, voxel_size_m: float, *, max_frames: int, reference_frames: int,
                      query_repeats: int, progress: bool) -> tuple[dict, SemanticMap]:
     """Fuse the stream until the paper's voxel count; measure update, queries, memory, reference."""
     from tqdm import tqdm
 
-    from tcsm.server.bench_scene import BENCH_CLASSES, BENCH_INTRINSICS, frame_stream
+    from tcsm.agent.scene import CATEGORIES, STRUCTURE
+    from tcsm.bench.frames import frame_stream
 
     target = target_voxels(voxel_size_m)
     semantic_map = SemanticMap(voxel_size_m=voxel_size_m)
@@ -76,12 +62,12 @@ def bench_voxel_size(scene, voxel_size_m: float, *, max_frames: int, reference_f
     kept: list[Frame] = []
     bar = tqdm(total=target, desc=f"{voxel_size_m:.2f} m", unit="voxel", unit_scale=True, disable=not progress,
                leave=False)
-    stream = frame_stream(scene, BENCH_INTRINSICS)
+    stream = frame_stream(house)
     agent_seq = 0
     while semantic_map.n_voxels < target and agent_seq < max_frames:
         # Render a batch, then fuse it: interleaving the renderer with the map, its cache and thread
         # traffic would be timed as the map's (see docs/PERFORMANCE.md).
-        batch = [_frame(next(stream), agent_seq + i) for i in range(min(RENDER_BATCH, max_frames - agent_seq))]
+        batch = [next(stream) for _ in range(min(RENDER_BATCH, max_frames - agent_seq))]
         for frame in batch:
             start = time.perf_counter()
             semantic_map.integrate(frame)
@@ -98,7 +84,7 @@ def bench_voxel_size(scene, voxel_size_m: float, *, max_frames: int, reference_f
     steady = np.array(update_ms[1:] or update_ms)
 
     counts = semantic_map.counts().per_class
-    furniture = {s: n for s, n in counts.items() if BENCH_CLASSES[s] not in STRUCTURE_CLASSES}
+    furniture = {s: n for s, n in counts.items() if CATEGORIES[s] not in STRUCTURE}
     semantic_class = max(furniture, key=furniture.get) if furniture else max(counts, key=counts.get)
     all_ms = _median_ms(semantic_map.voxels, query_repeats)
     semantic_ms = _median_ms(lambda: semantic_map.semantic(semantic_class), query_repeats)
@@ -140,7 +126,7 @@ def bench_voxel_size(scene, voxel_size_m: float, *, max_frames: int, reference_f
         "update_ms_p90": float(np.percentile(steady, 90)),
         "all_voxels_query_ms": all_ms,
         "semantic_query_ms": semantic_ms,
-        "semantic_query_class": BENCH_CLASSES[semantic_class],
+        "semantic_query_class": CATEGORIES[semantic_class],
         "semantic_query_voxels": counts.get(semantic_class, 0),
         "map_bytes": semantic_map.nbytes,
         "bytes_per_voxel": semantic_map.nbytes / max(1, semantic_map.n_voxels),
@@ -156,30 +142,30 @@ def bench_voxel_size(scene, voxel_size_m: float, *, max_frames: int, reference_f
     return row, semantic_map
 
 
-def bench_flatness(scene, built: SemanticMap, *, small_voxels: int, large_voxels: int, probe_frames: int,
+def bench_flatness(house, built: SemanticMap, *, small_voxels: int, large_voxels: int, probe_frames: int,
                    progress: bool) -> dict:
     """The same frames integrated into a small and a large map at the same voxel size.
 
     Both maps first take the stream's first frames (until the small map holds `small_voxels`); the
     large one before that receives shifted copies of `built`'s voxels (a whole apartment each,
-    50 m apart) up to `large_voxels`. Then the next `probe_frames` frames are timed in both.
+    `COPY_SPACING_M` apart) up to `large_voxels`. Then the next `probe_frames` frames are timed in both.
     """
     from tqdm import tqdm
 
-    from tcsm.server.bench_scene import BENCH_INTRINSICS, COPY_OFFSET_M, frame_stream
+    from tcsm.bench.frames import frame_stream
 
     voxel_size_m = built.settings.voxel_size_m
-    stream = frame_stream(scene, BENCH_INTRINSICS)
+    stream = frame_stream(house)
     warm: list[Frame] = []
     small = SemanticMap(voxel_size_m=voxel_size_m)
     while small.n_voxels < small_voxels:
-        warm.append(_frame(next(stream), len(warm)))
+        warm.append(next(stream))
         small.integrate(warm[-1])
-    probe = [_frame(next(stream), len(warm) + i) for i in range(probe_frames)]
+    probe = [next(stream) for _ in range(probe_frames)]
 
     large = SemanticMap(voxel_size_m=voxel_size_m)
     cloud = built.voxels()
-    shift_voxels = int(round(COPY_OFFSET_M / voxel_size_m))
+    shift_voxels = int(round(COPY_SPACING_M / voxel_size_m))
     copies = 0
     with tqdm(total=large_voxels, desc="large map", unit="voxel", unit_scale=True, disable=not progress,
               leave=False) as bar:
@@ -219,7 +205,7 @@ def bench_flatness(scene, built: SemanticMap, *, small_voxels: int, large_voxels
     }
 
 
-def bench_store(scene, voxel_size_m: float, directory: Path, *, max_frames: int, submitters: int = 4,
+def bench_store(house, voxel_size_m: float, directory: Path, *, max_frames: int, submitters: int = 4,
                 progress: bool) -> dict:
     """The same stream through the store: durable frames per second (synchronous=FULL, acks after
     the commit, `submitters` threads sending at once), the file's bytes per voxel after the
@@ -229,7 +215,8 @@ def bench_store(scene, voxel_size_m: float, directory: Path, *, max_frames: int,
 
     from tqdm import tqdm
 
-    from tcsm.server.bench_scene import BENCH_CLASSES, BENCH_INTRINSICS, frame_stream
+    from tcsm.agent.scene import CATEGORIES
+    from tcsm.bench.frames import frame_stream
     from tcsm.server.store import Store
 
     target = target_voxels(voxel_size_m)
@@ -238,16 +225,16 @@ def bench_store(scene, voxel_size_m: float, directory: Path, *, max_frames: int,
         Path(f"{path}{suffix}").unlink(missing_ok=True)
     store = Store(path)
     store.create_map("bench", MapSettings(voxel_size_m=voxel_size_m))
-    store.register_labels("bench", list(BENCH_CLASSES))  # ids 0.. in the scene's class order
-    stream = frame_stream(scene, BENCH_INTRINSICS)
+    store.register_labels("bench", list(CATEGORIES))  # ids 0.. in the simulator's class order
+    stream = frame_stream(house)
     sent, voxels, ingest_s = 0, 0, 0.0
-    store.ingest("bench", _frame(next(stream), 0))  # compile and warm up, untimed
+    store.ingest("bench", next(stream))  # compile and warm up, untimed
     sent = 1
     bar = tqdm(total=target, desc=f"store {voxel_size_m:.2f} m", unit="voxel", unit_scale=True,
                disable=not progress, leave=False)
     with ThreadPoolExecutor(submitters) as pool:
         while voxels < target and sent < max_frames:
-            batch = [_frame(next(stream), sent + i) for i in range(min(RENDER_BATCH, max_frames - sent))]
+            batch = [next(stream) for _ in range(min(RENDER_BATCH, max_frames - sent))]
             start = time.perf_counter()
             list(pool.map(lambda frame: store.ingest("bench", frame), batch))
             ingest_s += time.perf_counter() - start
@@ -276,29 +263,6 @@ def bench_store(scene, voxel_size_m: float, directory: Path, *, max_frames: int,
         "closing_checkpoint_s": close_s, "file_bytes": file_bytes, "file_bytes_per_voxel": file_bytes / max(1, voxels),
         "restart_s": restart_s, "restart_voxels": reopened_voxels, "path": str(path),
     }
-
-
-def machine() -> dict:
-    import numba
-
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
-            "numpy": np.__version__, "numba": numba.__version__, "platform": platform.platform()}
-
-
-def resident_bytes() -> int | None:
-    try:
-        import psutil
-    except ImportError:
-        return None
-    return int(psutil.Process().memory_info().rss)
 
 
 def format_table(result: dict) -> str:
@@ -339,151 +303,3 @@ def format_table(result: dict) -> str:
     if result.get("resident_bytes"):
         lines.append(f"Process resident memory at the end: {result['resident_bytes'] / 2**20:.0f} MiB")
     return "\n".join(lines)
-
-
-def _voxel_sizes(text: str) -> list[float]:
-    try:
-        sizes = [float(x) for x in text.split(",") if x.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"voxel sizes must be numbers separated by commas, got {text!r}") from None
-    if not sizes or any(not 0.005 <= s <= 1.0 for s in sizes):
-        raise argparse.ArgumentTypeError(f"voxel sizes must be in [0.005, 1] metres, got {text!r}")
-    return sizes
-
-
-def _count(minimum: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"must be a whole number, got {text!r}") from None
-        if value < minimum:
-            raise argparse.ArgumentTypeError(f"must be >= {minimum}, got {value}")
-        return value
-    return parse
-
-
-def register(subparsers) -> None:
-    parser = subparsers.add_parser(
-        "bench", help="measure the map: update per frame, queries, memory (the paper's Table 5 rows)",
-        description=__doc__.split("\n\n")[0],
-    )
-    parser.add_argument("--voxel-sizes", type=_voxel_sizes, default=[0.02, 0.05, 0.08, 0.10],
-                        help="comma-separated voxel sizes in metres (default 0.02,0.05,0.08,0.10)")
-    parser.add_argument("--max-frames", type=_count(1), default=800,
-                        help="stop a voxel size after this many frames even below its voxel count "
-                             "(default 800: two passes through the apartment)")
-    parser.add_argument("--reference-frames", type=_count(0), default=2,
-                        help="frames to time the literal reference implementation on, per voxel size (default 2)")
-    parser.add_argument("--flat-voxels", type=_count(0), default=1_200_000,
-                        help="voxels of the large map in the cost-vs-map-size check at 0.05 m; 0 skips it "
-                             "(default 1200000)")
-    parser.add_argument("--probe-frames", type=_count(1), default=30,
-                        help="frames timed in the cost-vs-map-size check (default 30)")
-    parser.add_argument("--store", action=argparse.BooleanOptionalAction, default=True,
-                        help="also stream each voxel size through the store (durable frames/s, file bytes per "
-                             "voxel, restart time); --no-store skips it")
-    parser.add_argument("--store-dir", default=".", help="where the store benchmark writes its databases (default .)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the apartment and the noise (default 0)")
-    parser.add_argument("--quick", action="store_true",
-                        help="a short run: 0.05 and 0.10 m, 1 reference frame, a 400k-voxel large map")
-    parser.add_argument("--http", action="store_true",
-                        help="instead, measure the REST service over loopback: a real `tcsm serve`, frame "
-                             "acknowledgement latency, query latency, 4 clients at once (databases in --store-dir)")
-    parser.add_argument("--zenoh", action="store_true",
-                        help="instead, measure the zenoh bus: a real `tcsm serve`, acknowledgement-to-delta latency, "
-                             "voxel observations per second from 4 clients, queries over zenoh beside REST")
-    parser.add_argument("--dashboard", action="store_true",
-                        help="instead, measure the dashboard in Chromium: a 188k-voxel map's first draw, updates "
-                             "drawn per second with 4 agents streaming (needs playwright and chromium)")
-    parser.add_argument("--json", metavar="PATH", help="also write the results as JSON to PATH ('-' for stdout)")
-    parser.set_defaults(func=run)
-
-
-def run(args: argparse.Namespace) -> int:
-    from tcsm.server.bench_scene import bench_scene
-
-    voxel_sizes = args.voxel_sizes
-    reference_frames, flat_voxels, probe_frames = args.reference_frames, args.flat_voxels, args.probe_frames
-    if args.quick:
-        voxel_sizes, reference_frames, flat_voxels, probe_frames = [0.05, 0.10], 1, 400_000, 10
-    progress = sys.stderr.isatty()
-    try:
-        scene = bench_scene(copies=1, seed=args.seed)
-    except ImportError as error:  # the ray caster's embreex is an extra
-        print(f"tcsm bench: {error}", file=sys.stderr)
-        return 1
-    result: dict = {"command": "tcsm " + " ".join(sys.argv[1:]),
-                    "machine": machine(), "rows": [], "flatness": None, "store": []}
-    if args.dashboard:
-        from tcsm.server.bench_dashboard import bench_dashboard, format_dashboard
-
-        directory = Path(args.store_dir)
-        directory.mkdir(parents=True, exist_ok=True)
-        result["dashboard"] = bench_dashboard(scene, directory, max_frames=args.max_frames, progress=progress,
-                                              reloads=2 if args.quick else 5, stream_s=5.0 if args.quick else 10.0)
-        print(format_dashboard(result["dashboard"]))
-        _write_json(args.json, result)
-        return 0
-    if args.zenoh:
-        from tcsm.server.bench_zenoh import bench_zenoh, format_zenoh
-
-        directory = Path(args.store_dir)
-        directory.mkdir(parents=True, exist_ok=True)
-        result["zenoh"] = bench_zenoh(scene, directory, frames=40 if args.quick else 200, progress=progress)
-        print(format_zenoh(result["zenoh"]))
-        _write_json(args.json, result)
-        return 0
-    if args.http:
-        from tcsm.server.bench_http import bench_http, format_http
-
-        directory = Path(args.store_dir)
-        directory.mkdir(parents=True, exist_ok=True)
-        result["http"] = bench_http(scene, directory, max_frames=args.max_frames, progress=progress,
-                                    concurrent_frames=40 if args.quick else 160,
-                                    query_repeats=5 if args.quick else 20)
-        print(format_http(result["http"]))
-        _write_json(args.json, result)
-        return 0
-    built_at_5cm = None
-    for voxel_size_m in voxel_sizes:
-        row, semantic_map = bench_voxel_size(scene, voxel_size_m, max_frames=args.max_frames,
-                                             reference_frames=reference_frames, query_repeats=20,
-                                             progress=progress)
-        result["rows"].append(row)
-        print(f"{voxel_size_m:.2f} m: {row['voxels']} voxels after {row['frames']} frames, "
-              f"{row['update_ms_median']:.2f} ms per frame", file=sys.stderr)
-        if abs(voxel_size_m - 0.05) < 1e-9:
-            built_at_5cm = semantic_map
-        del semantic_map
-    if flat_voxels > 0:
-        if built_at_5cm is None:
-            row, built_at_5cm = bench_voxel_size(scene, 0.05, max_frames=args.max_frames, reference_frames=0,
-                                                 query_repeats=1, progress=progress)
-        result["flatness"] = bench_flatness(scene, built_at_5cm, small_voxels=PAPER_VOXELS[0.10],
-                                            large_voxels=flat_voxels, probe_frames=probe_frames,
-                                            progress=progress)
-    if args.store:
-        directory = Path(args.store_dir)
-        directory.mkdir(parents=True, exist_ok=True)
-        for voxel_size_m in voxel_sizes:
-            row = bench_store(scene, voxel_size_m, directory, max_frames=args.max_frames, progress=progress)
-            result["store"].append(row)
-            print(f"store {voxel_size_m:.2f} m: {row['durable_frames_per_s']:.0f} durable frames/s, "
-                  f"{row['file_bytes_per_voxel']:.1f} file bytes/voxel, restart {row['restart_s']:.2f} s "
-                  f"(databases in {directory})", file=sys.stderr)
-    result["resident_bytes"] = resident_bytes()
-    print(format_table(result))
-    _write_json(args.json, result)
-    return 0
-
-
-def _write_json(destination: str | None, result: dict) -> None:
-    if not destination:
-        return
-    text = json.dumps(result, indent=2)
-    if destination == "-":
-        print(text)
-    else:
-        Path(destination).write_text(text + "\n")
-        print(f"results written to {destination}", file=sys.stderr)

@@ -19,39 +19,40 @@ import numpy as np
 from tcsm.schemas.codec import packb, unpackb
 
 
-def bench_zenoh(scene, directory: Path, *, frames: int = 200, clients: int = 4, query_repeats: int = 30,
+def bench_zenoh(house, directory: Path, *, frames: int = 200, clients: int = 4, query_repeats: int = 30,
                 progress: bool = False) -> dict:
     import httpx
     import zenoh
     from tqdm import tqdm
 
+    from tcsm.agent.scene import CATEGORIES, STRUCTURE
+    from tcsm.bench.frames import frame_stream
+    from tcsm.bench.http import _stats_ms, at_once, start_server
+    from tcsm.client.local import free_port
     from tcsm.schemas import keys
-    from tcsm.server.bench import _frame
-    from tcsm.server.bench_http import _free_port, _stats_ms, at_once, start_server
-    from tcsm.server.bench_scene import BENCH_CLASSES, BENCH_INTRINSICS, frame_stream
+    from tcsm.schemas.zenoh_config import zenoh_config
     from tcsm.server.map import MapSettings, reduce_frame
 
     path = directory / "zenoh-bench.db"
-    port, zenoh_port = _free_port(), _free_port()
-    endpoint = f"tcp/127.0.0.1:{zenoh_port}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     settings = MapSettings(voxel_size_m=0.05)
-    stream = frame_stream(scene, BENCH_INTRINSICS)
+    stream = frame_stream(house)
     bar = tqdm(total=frames + clients * (frames // clients), desc="reducing frames", disable=not progress,
                leave=False)
     bodies = []
     for k in range(frames + clients * (frames // clients)):
         agent = "bench" if k < frames else f"client-{(k - frames) % clients}"
-        bodies.append((agent, packb(reduce_frame(_frame(next(stream), k), settings).to_wire() | {
+        bodies.append((agent, packb(reduce_frame(next(stream), settings).to_wire() | {
             "agent_id": agent, "agent_seq": k})))
         bar.update()
     bar.close()
-    server = start_server(path, port, "--zenoh-listen", endpoint)
+    server = start_server(path, "--zenoh-listen", endpoint)
     try:
-        session = zenoh.open(_client_config(endpoint))
-        with httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=60,
+        session = zenoh.open(zenoh_config("client", connect=[endpoint]))
+        with httpx.Client(base_url=server.url, timeout=60,
                           headers={"accept": "application/msgpack"}) as rest:
             _get(session, keys.admin("bench", "create"), payload=packb({"voxel_size_m": 0.05}))
-            _get(session, keys.admin("bench", "labels"), payload=packb({"names": list(BENCH_CLASSES)}))
+            _get(session, keys.admin("bench", "labels"), payload=packb({"names": list(CATEGORIES)}))
             arrived: dict[int, float] = {}
             arrival = threading.Condition()
 
@@ -85,7 +86,7 @@ def bench_zenoh(scene, directory: Path, *, frames: int = 200, clients: int = 4, 
             per_client = frames // clients
             groups = [[b for a, b in bodies[frames:] if a == f"client-{c}"] for c in range(clients)]
             def post_all(c: int, barrier: threading.Barrier) -> None:
-                own = zenoh.open(_client_config(endpoint))
+                own = zenoh.open(zenoh_config("client", connect=[endpoint]))
                 try:
                     barrier.wait()
                     for body in groups[c]:
@@ -97,7 +98,7 @@ def bench_zenoh(scene, directory: Path, *, frames: int = 200, clients: int = 4, 
             # 3. The same queries over both transports, after a checkpoint.
             _get(session, keys.admin("bench", "checkpoint"))
             info = _get(session, keys.query("bench", "stats"))
-            furniture = {k: v for k, v in info["per_class"].items() if k not in ("floor", "wall", "ceiling", "rug")}
+            furniture = {k: v for k, v in info["per_class"].items() if k not in STRUCTURE}
             label = max(furniture, key=furniture.get)
             snapshot = _get(session, keys.query("bench", "snapshot"))
             centre = (snapshot["index"][:, :2].min(axis=0) + snapshot["index"][:, :2].max(axis=0)) / 2 * 0.05
@@ -118,8 +119,7 @@ def bench_zenoh(scene, directory: Path, *, frames: int = 200, clients: int = 4, 
                     compared.setdefault(name, {})[transport] = _stats_ms(times)
         session.close()
     finally:
-        server.terminate()
-        server.wait(timeout=60)
+        server.stop(timeout_s=60)
     return {
         "voxel_size_m": 0.05, "observations": frames, "voxels": info["voxels"],
         "observation_body_bytes": int(np.median([len(b) for _, b in bodies])),
@@ -129,18 +129,6 @@ def bench_zenoh(scene, directory: Path, *, frames: int = 200, clients: int = 4, 
                        "acknowledged_observations_per_s": per_client * clients / concurrent_s},
         "queries": compared, "semantic_class": label, "path": str(path),
     }
-
-
-def _client_config(endpoint: str):
-    import json
-
-    import zenoh
-
-    config = zenoh.Config()
-    config.insert_json5("mode", json.dumps("client"))
-    config.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    config.insert_json5("scouting/multicast/enabled", "false")
-    return config
 
 
 def _get(session, key: str, params: dict | None = None, payload: bytes | None = None):
@@ -157,13 +145,13 @@ def _get(session, key: str, params: dict | None = None, payload: bytes | None = 
 
 
 def format_zenoh(row: dict) -> str:
+    from tcsm.bench.http import latency_row
+
     lines = [f"voxel observations of {row['observation_body_bytes'] / 1024:.0f} KiB (median), "
              f"{row['observations']} posted one at a time, map of {row['voxels']} voxels at the end", "",
              "| figure | median ms | p90 ms |", "|---|---|---|",
-             f"| ingest acknowledged over zenoh | {row['ingest_ack']['median_ms']:.2f} | "
-             f"{row['ingest_ack']['p90_ms']:.2f} |",
-             f"| acknowledgement -> delta received | {row['ack_to_delta']['median_ms']:.2f} | "
-             f"{row['ack_to_delta']['p90_ms']:.2f} |"]
+             latency_row("ingest acknowledged over zenoh", row["ingest_ack"]),
+             latency_row("acknowledgement -> delta received", row["ack_to_delta"])]
     for name, by in row["queries"].items():
         lines.append(f"| {name}: zenoh / REST | {by['zenoh']['median_ms']:.2f} / {by['rest']['median_ms']:.2f} | "
                      f"{by['zenoh']['p90_ms']:.2f} / {by['rest']['p90_ms']:.2f} |")
