@@ -2,7 +2,7 @@
 
 A SCENE argument is a tcsm scene file (`tcsm sim house -o FILE` writes one), a ProcTHOR house
 JSON (with `--assets` pointing at ProcTHOR's asset database), or `seed:N` for the procedural
-apartment of seed N.
+apartment of seed N (`tcsm.agent.scenes.load_scene` reads it).
 """
 
 from __future__ import annotations
@@ -15,29 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from tcsm.agent.generator import generate_house
+from tcsm.agent.procthor import load_house
 from tcsm.agent.scene import CATEGORIES, Scene, SceneFormatError
-
-
-def load_scene(text: str, assets: str | None) -> Scene:
-    """A scene from a file or `seed:N`; ValueError saying what is wrong."""
-    if text.startswith("seed:"):
-        from tcsm.agent.generator import generate_house
-
-        try:
-            return generate_house(int(text[5:]))
-        except ValueError:
-            raise ValueError(f"{text!r}: a seed is a whole number, e.g. seed:3") from None
-    path = Path(text)
-    if not path.is_file():
-        raise ValueError(f"{path} does not exist (a SCENE is a scene file, a ProcTHOR house or seed:N)")
-    data = json.loads(path.read_text())
-    if isinstance(data, dict) and "format" in data:
-        return Scene.from_json(data)
-    if assets is None:
-        raise ValueError(f"{path} looks like a ProcTHOR house: give --assets, ProcTHOR's asset-database.json")
-    from tcsm.agent.procthor import load_house
-
-    return load_house(path, assets)
+from tcsm.agent.scenes import load_scene
 
 
 def top_down_png(scene: Scene, out: Path) -> None:
@@ -114,14 +95,10 @@ def run_sim(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     if args.sim_command == "house":
         if args.procthor:
-            from tcsm.agent.procthor import load_house
-
             if not args.assets:
                 raise ValueError("--procthor needs --assets, ProcTHOR's asset-database.json")
             scene = load_house(args.procthor, args.assets)
         else:
-            from tcsm.agent.generator import generate_house
-
             scene = generate_house(args.seed, args.rooms)
         scene.save(args.output)
         counts = {c: len(scene.instances_of(c)) for c in ("chair", "bed", "plant", "toilet", "tv_monitor", "sofa")}

@@ -156,10 +156,10 @@ def units(experiment: str, size: Size, perception: str | None = None, assets: st
 
 def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
     """Run one unit against the server at `url`; its episode records. `progress.put(1)` per episode."""
-    from tcsm.agent.cli import load_scene
     from tcsm.agent.episodes import make_episodes, task_sequences
     from tcsm.agent.navigator import AgentSettings
     from tcsm.agent.run import run_episode
+    from tcsm.agent.scenes import load_scene
     from tcsm.agent.sim import Simulator
     from tcsm.client import MapClient
 
@@ -468,7 +468,7 @@ def run_eval(args: argparse.Namespace) -> int:
         return 2
     names = EXPERIMENTS if args.experiment == "all" else (args.experiment,)
     try:
-        from tcsm.agent.cli import load_scene
+        from tcsm.agent.scenes import load_scene
 
         for scene in size.scenes:
             load_scene(scene, assets)

@@ -27,6 +27,7 @@ from tcsm.agent.episodes import (
 from tcsm.agent.navigator import MEMORY_MODES, AgentSettings, NavAgent
 from tcsm.agent.noise import PRESETS
 from tcsm.agent.scene import GOAL_CATEGORIES, Scene
+from tcsm.agent.scenes import load_scene
 from tcsm.agent.sim import Simulator
 from tcsm.client import MapClient
 
@@ -86,8 +87,6 @@ def _client(args) -> MapClient:
 
 
 def run_agent(args: argparse.Namespace) -> int:
-    from tcsm.agent.cli import load_scene
-
     try:
         scene = load_scene(args.scene, args.assets)
     except ValueError as error:

@@ -1,0 +1,32 @@
+"""Scene specs: the one place a `SCENE` argument (`tcsm sim`, `tcsm agent`, `tcsm eval`) becomes a
+`Scene`. A spec is `seed:N` (the procedural apartment of seed N, `tcsm.agent.generator`), a tcsm
+scene file (`tcsm.agent.scene`), or a ProcTHOR house JSON with ProcTHOR's asset database
+(`tcsm.agent.procthor`).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from tcsm.agent.generator import generate_house
+from tcsm.agent.procthor import load_house
+from tcsm.agent.scene import Scene
+
+
+def load_scene(spec: str, assets: str | None) -> Scene:
+    """The scene a spec names; ValueError saying what is wrong."""
+    if spec.startswith("seed:"):
+        try:
+            return generate_house(int(spec[5:]))
+        except ValueError:
+            raise ValueError(f"{spec!r}: a seed is a whole number, e.g. seed:3") from None
+    path = Path(spec)
+    if not path.is_file():
+        raise ValueError(f"{path} does not exist (a SCENE is a scene file, a ProcTHOR house or seed:N)")
+    data = json.loads(path.read_text())
+    if isinstance(data, dict) and "format" in data:
+        return Scene.from_json(data)
+    if assets is None:
+        raise ValueError(f"{path} looks like a ProcTHOR house: give --assets, ProcTHOR's asset-database.json")
+    return load_house(path, assets)
