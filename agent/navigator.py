@@ -61,6 +61,8 @@ class TaskResult:
 
 @dataclass
 class AgentSettings:
+    """How an agent senses, plans and walks; README's "Agent settings" table says the same."""
+
     memory: str = "persistent"
     max_steps: int = 500
     layer_radius_m: float = 10.0
@@ -68,11 +70,34 @@ class AgentSettings:
     min_confidence: float = 0.5
     stop_distance_m: float = 0.9
     stop_pixels: int = 300
+    # Metres inside `stop_distance_m` the approach aims: standing that close to a goal point and
+    # facing it without seeing the goal close, the agent rejects it as a false detection.
+    approach_margin_m: float = 0.1
+    # Metres beyond `stop_distance_m` within which the agent turns to face a known goal point
+    # instead of planning to it.
+    face_margin_m: float = 0.3
+    # Degrees: a goal point within this of the heading is faced.
+    face_tolerance_deg: float = 20.0
     blos: bool = True  # False: the paper's base strategy (no beyond-line-of-sight planning)
     blos_range_m: float = 3.0
+    # Points: the goal's points are thinned to every (count // this)-th for the viewshed request
+    # (this to twice this many when there are more).
+    blos_target_points: int = 400
     lookahead_m: float = 1.0
     blind_radius_m: float = 1.4
     plan_margin_m: float = 0.18  # the body's radius, cell centre to obstacle cell centre
+    # Metres around the body that are free for planning even within `plan_margin_m` of an
+    # obstacle: the body may stand there, and its path must start somewhere.
+    body_free_radius_m: float = 0.15
+    # Grid cells: iterations of the binary opening of unexplored space; unexplored pockets
+    # narrower than about twice this (sparse far floor's pinholes) are no frontier.
+    frontier_opening_cells: int = 3
+    # Metres: a frontier target chosen before is kept while the agent is farther than this from it.
+    explore_target_reached_m: float = 0.5
+    # Metres: a new exploration target lies farther than this from the agent's trace.
+    explore_trace_clearance_m: float = 0.5
+    # Metres around a target given up on (stuck, or no path) in which no target is chosen again.
+    blacklist_radius_m: float = 0.6
     min_object_voxels: int = 30
     landmark_reached_m: float = 2.0
 
@@ -211,17 +236,19 @@ class NavAgent:
         assumed = (distance_to_cells(trace, grid.resolution_m) <= s.blind_radius_m) & ~obstacle
         navigable = layers["navigable"] | assumed
         # Sparse far floor leaves pinholes that are not worth a trip: only open unexplored space counts.
-        unexplored = ndimage.binary_opening(~layers["explored"] & ~assumed, iterations=3)
+        unexplored = ndimage.binary_opening(~layers["explored"] & ~assumed,
+                                           iterations=s.frontier_opening_cells)
         frontier_cells = navigable & ndimage.binary_dilation(unexplored)
         # A* keeps the body's radius and a little from obstacles; the value map's mask is th_obs.
-        free = planning_mask(navigable, obstacle, grid.resolution_m, s.plan_margin_m) | _disc(grid, xy, 0.15)
+        free = planning_mask(navigable, obstacle, grid.resolution_m, s.plan_margin_m) \
+            | _disc(grid, xy, s.body_free_radius_m)
         # 4-connected: every cell of the component is then reachable by A*, which cuts no corners.
         components, _ = ndimage.label(free)
         reachable = components == components[here] if grid.contains(here) and components[here] else free
         # Cells given up on (stuck or unreachable before) are no target, but paths may cross them.
         wanted = reachable.copy()
         for bad in self._blacklist:
-            wanted &= ~_disc(grid, bad, 0.6)
+            wanted &= ~_disc(grid, bad, s.blacklist_radius_m)
         points, confidence = self._goal_points(self._goal)
         classes = self._classes_in_map()
         decision: Decision = self.reasoner.decide(self._goal, classes)
@@ -230,27 +257,28 @@ class NavAgent:
             points = self._object_points(points, xy)
         if decision.action == "Approach" and len(points):
             nearest = points[np.argmin(np.linalg.norm(points[:, :2] - xy, axis=1))]
-            if np.linalg.norm(nearest[:2] - xy) <= s.stop_distance_m + 0.3:
+            if np.linalg.norm(nearest[:2] - xy) <= s.stop_distance_m + s.face_margin_m:
                 # Next to it: face it, and the stop check decides; facing it and not seeing it
                 # close means the map's goal there was a false detection: look elsewhere.
                 heading = math.atan2(nearest[1] - xy[1], nearest[0] - xy[0])
                 turn = (heading - observation.yaw_rad + math.pi) % (2 * math.pi) - math.pi
-                if abs(turn) > math.radians(20):
+                if abs(turn) > math.radians(s.face_tolerance_deg):
                     result.decisions.append("face")
                     return self._step("turn_left" if turn > 0 else "turn_right", result)
-                if np.linalg.norm(nearest[:2] - xy) <= s.stop_distance_m - 0.1:
+                if np.linalg.norm(nearest[:2] - xy) <= s.stop_distance_m - s.approach_margin_m:
                     self._rejected.append(points[:, :2].mean(axis=0))
                     result.decisions.append("reject")
                     return self._step("turn_left", result)
             semantic = cells_of(points, grid)
-            near_goal = (distance_to_cells(semantic, grid.resolution_m) <= s.stop_distance_m - 0.1) & wanted
+            near_goal = wanted & (distance_to_cells(semantic, grid.resolution_m)
+                                  <= s.stop_distance_m - s.approach_margin_m)
             if near_goal.any():
                 values = value_map(grid, obstacle, semantic=semantic, trajectory=None)
                 target = best_cell(values, near_goal)
                 result.decisions.append("approach")
             elif s.blos:  # known but out of reach: beyond line of sight (the base strategy explores on)
-                shed = self.client.viewshed(self._map_id, points[:: max(1, len(points) // 400)], s.blos_range_m,
-                                            box=box)
+                targets = points[:: max(1, len(points) // s.blos_target_points)]
+                shed = self.client.viewshed(self._map_id, targets, s.blos_range_m, box=box)
                 proxy = shed["visible"] & wanted
                 if proxy.any():
                     v_blos = blos_value(grid, proxy, points[:, :2].mean(axis=0), confidence)
@@ -266,19 +294,21 @@ class NavAgent:
                     direction = landmark - xy
                     intuition = (xy, direction / np.linalg.norm(direction))
             kept = self._explore_target
-            if kept is not None and np.linalg.norm(kept - xy) > 0.5 and grid.contains(grid.cell(kept)) \
-                    and wanted[grid.cell(kept)] and frontier_cells[grid.cell(kept)]:
+            if kept is not None and np.linalg.norm(kept - xy) > s.explore_target_reached_m \
+                    and grid.contains(grid.cell(kept)) and wanted[grid.cell(kept)] \
+                    and frontier_cells[grid.cell(kept)]:
                 target = grid.cell(kept)  # keep walking to the frontier chosen before: no dithering
             else:
                 frontier = frontier_cells & reachable
                 values = value_map(grid, obstacle, frontier=frontier, trajectory=trace, intuition=intuition)
-                candidates = wanted & (distance_to_cells(trace, grid.resolution_m) > 0.5)
+                away = distance_to_cells(trace, grid.resolution_m) > s.explore_trace_clearance_m
+                candidates = wanted & away
                 target = best_cell(values, candidates if candidates.any() else wanted)
                 self._explore_target = None if target is None else grid.center(target)
             result.decisions.append("explore")
         if target is None:
             return self._recover(result, "no target")
-        walkable = reachable | _disc(grid, xy, 0.15)
+        walkable = reachable | _disc(grid, xy, s.body_free_radius_m)
         path = astar(walkable, here, target,
                      cost=clearance_cost(obstacle, grid.resolution_m, margin_m=s.plan_margin_m))
         if path is None or len(path) < 2:
@@ -349,7 +379,7 @@ class NavAgent:
             xy = observation.xy
             if np.linalg.norm(grid.center(path[-1]) - xy) < 0.2:
                 break  # arrived
-            aim = _lookahead(grid, free, path, xy, s.lookahead_m)
+            aim = _lookahead(grid, free, path, xy, s.lookahead_m, s.body_free_radius_m)
             heading = math.atan2(aim[1] - xy[1], aim[0] - xy[0])
             turn = (heading - observation.yaw_rad + math.pi) % (2 * math.pi) - math.pi
             # Half a 30 deg turn plus a little: one turn more would leave the aim as far off on the other side.
@@ -386,11 +416,12 @@ class NavAgent:
         return observation
 
 
-def _lookahead(grid: Grid, free: np.ndarray, path, xy: np.ndarray, lookahead_m: float) -> np.ndarray:
+def _lookahead(grid: Grid, free: np.ndarray, path, xy: np.ndarray, lookahead_m: float,
+               body_free_radius_m: float) -> np.ndarray:
     """The farthest cell of the path, past the one nearest the body, within `lookahead_m` of xy
     that a straight line over free cells reaches from the body (the next path cell when none
-    does). The first 0.15 m of the line are not checked: the body itself may stand within the
-    planning margin."""
+    does). The first `body_free_radius_m` of the line are not checked: the body itself may stand
+    within the planning margin."""
     centres = grid.center(np.asarray(path))
     nearest = int(np.argmin(np.linalg.norm(centres - xy, axis=1)))
     aim = centres[min(nearest + 1, len(path) - 1)]
@@ -398,10 +429,10 @@ def _lookahead(grid: Grid, free: np.ndarray, path, xy: np.ndarray, lookahead_m: 
         length = float(np.linalg.norm(centre - xy))
         if length > lookahead_m:
             break
-        if length <= 0.15:
+        if length <= body_free_radius_m:
             aim = centre
             continue
-        t = np.linspace(0.15 / length, 1.0, max(2, int(length / (grid.resolution_m / 2)) + 1))
+        t = np.linspace(body_free_radius_m / length, 1.0, max(2, int(length / (grid.resolution_m / 2)) + 1))
         ij = np.floor((xy + t[:, None] * (centre - xy) - grid.origin) / grid.resolution_m).astype(int)
         inside = (ij[:, 0] >= 0) & (ij[:, 0] < grid.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < grid.shape[1])
         if inside.all() and free[ij[:, 0], ij[:, 1]].all():
