@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 
 from tcsm.agent.episodes import spl
-from tcsm.agent.evaluate import EXPERIMENTS, SIZES, bootstrap, metrics, units
+from tcsm.agent.experiments import EXPERIMENTS, SIZES, units
+from tcsm.agent.stats import bootstrap, metrics
 
 
 def episode(success: bool, geodesic_m: float, path_m: float) -> dict:

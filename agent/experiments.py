@@ -1,0 +1,112 @@
+"""The designs of `tcsm eval`'s experiments: their sizes (`Size`, `SIZES`) and their units.
+
+A *unit* is what must run in order against one map server: a sequence of tasks in one scene under
+one condition (a memory mode, an update rule and gamma, a strategy, a number of agents, a
+perception preset). `units(experiment, size)` lists an experiment's units; `tcsm.agent.evaluate`
+runs them.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import asdict, dataclass
+
+EXPERIMENTS = ("psm", "memory-size", "multi-agent", "ablation", "gamma")
+
+
+@dataclass(frozen=True)
+class Size:
+    """How big each experiment is."""
+
+    scenes: tuple[str, ...]
+    seeds: tuple[int, ...]
+    tasks: int  # tasks per sequence (psm, ablation, gamma) and per agent count (multi-agent)
+    max_steps: int
+    memory_sizes: tuple[int, ...]
+    held_out: int
+    agent_counts: tuple[int, ...]
+    gammas: tuple[float, ...]
+    presets: tuple[str, ...]
+    factorial_scenes: int = 1
+    perception: str = "good"
+
+
+SIZES = {
+    # CI's smoke run: every experiment, a few short episodes.
+    "smoke": Size(scenes=("seed:3",), seeds=(0,), tasks=1, max_steps=25, memory_sizes=(0, 1), held_out=1,
+                  agent_counts=(1, 2), gammas=(0.2, 0.8), presets=("good",)),
+    # `--quick`: about 25 minutes on a 2-core machine with 2 workers.
+    "quick": Size(scenes=("seed:3", "seed:1"), seeds=(0,), tasks=4, max_steps=300, memory_sizes=(0, 1, 5, 10),
+                  held_out=3, agent_counts=(1, 2, 4), gammas=(0.2, 0.4, 0.6, 0.8), presets=("good", "noisy")),
+    # `--full`: the paper's grid, for a bigger machine (hours on 2 cores).
+    "full": Size(scenes=("seed:1", "seed:3", "seed:4", "seed:5", "seed:6"), seeds=(0, 1, 2), tasks=10,
+                 max_steps=500, memory_sizes=(0, 1, 5, 10, 20, 40), held_out=10, agent_counts=(1, 2, 4),
+                 gammas=(0.2, 0.4, 0.6, 0.8), presets=("good", "glee-like", "noisy"), factorial_scenes=5),
+}
+
+
+@dataclass(frozen=True)
+class Unit:
+    experiment: str
+    condition: str  # the row of the experiment's table
+    scene: str
+    seed: int
+    memory: str = "persistent"
+    rule: str = "weighted"
+    gamma: float = 0.2
+    blos: bool = True
+    agents: int = 1
+    perception: str = "good"
+    tasks: int = 4  # per agent
+    max_steps: int = 300
+    memory_sizes: tuple[int, ...] = ()
+    held_out: int = 0
+    assets: str | None = None  # ProcTHOR's asset database, for a ProcTHOR house
+
+    @property
+    def key(self) -> str:
+        """Names the unit and its every parameter: a unit run with other settings is another unit."""
+        digest = hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:8]
+        return f"{self.experiment}|{self.condition}|{self.scene}|{self.seed}|{digest}"
+
+    @property
+    def map_prefix(self) -> str:
+        return "eval-" + hashlib.sha1(self.key.encode()).hexdigest()[:12]
+
+    @property
+    def episodes(self) -> int:
+        if self.experiment == "memory-size":
+            return max(self.memory_sizes) + self.held_out * len(self.memory_sizes)
+        return self.tasks * self.agents
+
+
+def units(experiment: str, size: Size, perception: str | None = None, assets: str | None = None) -> list[Unit]:
+    """The units of one experiment at one size. `psm` and `memory-size` run in every scene; the
+    factorial designs (multi-agent, ablation, gamma) in the first `factorial_scenes`."""
+    preset = perception or size.perception
+    scenes = size.scenes if experiment in ("psm", "memory-size") else size.scenes[:size.factorial_scenes]
+    base = [dict(scene=scene, seed=seed, tasks=size.tasks, max_steps=size.max_steps, perception=preset, assets=assets)
+            for scene in scenes for seed in size.seeds]
+    out: list[Unit] = []
+    for b in base:
+        if experiment == "psm":
+            out += [Unit("psm", memory, memory=memory, **b) for memory in ("stateless", "persistent")]
+        elif experiment == "memory-size":
+            out.append(Unit("memory-size", "memory-size", memory_sizes=size.memory_sizes, held_out=size.held_out, **b))
+        elif experiment == "multi-agent":
+            out.append(Unit("multi-agent", "stateless", memory="stateless", **b))
+            out += [Unit("multi-agent", f"{n} agent{'s' if n > 1 else ''}", agents=n, **b) for n in size.agent_counts]
+        elif experiment == "ablation":
+            for memory in ("stateless", "persistent"):
+                for rule in ("replace", "weighted"):
+                    for blos in (False, True):
+                        name = f"{rule} / {'BLOS' if blos else 'base'} / {memory}"
+                        out.append(Unit("ablation", name, memory=memory, rule=rule, blos=blos, **b))
+        elif experiment == "gamma":
+            for p in size.presets:
+                for gamma in size.gammas:
+                    out.append(Unit("gamma", f"gamma {gamma:g} / {p}", gamma=gamma, **{**b, "perception": p}))
+        else:
+            raise ValueError(f"unknown experiment {experiment!r}; experiments: {', '.join(EXPERIMENTS)}, all")
+    return out
