@@ -1,4 +1,3 @@
-"""The navigation agent, the simulator and the evaluation harness.
-
-Empty until the simulator and agent issues land; it exists so the distribution's layout is final.
+"""The simulator, the ObjectNav agent and the evaluation harness (`tcsm sim`, `tcsm agent`,
+`tcsm demo`, `tcsm eval`); README's "Layout" names what each part holds.
 """
