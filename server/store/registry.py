@@ -262,5 +262,5 @@ class Store:
             for _, class_id, name in rows:
                 table[class_id] = name
                 by_name[name] = class_id
-            state.labels = table
+            state.set_labels(table)
         return [by_name[n] for n in names]

@@ -79,6 +79,19 @@ class MapState:
     lock: threading.Lock
     pending: int = 0  # observations queued, not yet answered
     failed: str | None = None  # why the map cannot be used until it is reloaded (the log holds it all)
+    # registered[c]: class id c may be observed (a registered label, or UNLABELED). A lookup per
+    # row instead of a sort: the writer checks every observation's classes, one at a time.
+    registered: np.ndarray = dataclasses.field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.set_labels(self.labels)
+
+    def set_labels(self, labels: dict[int, str]) -> None:
+        """Replace the label table (never changed in place: readers take it without the lock)."""
+        registered = np.zeros(UNLABELED + 1, dtype=bool)
+        registered[list(labels)] = True
+        registered[UNLABELED] = True
+        self.labels, self.registered = labels, registered
 
     @classmethod
     def empty(cls, map_id: str, settings: MapSettings, now_s: float) -> MapState:
@@ -104,9 +117,9 @@ class MapState:
         if seq > MAX_SEQ:
             raise StoreError(f"map {self.map_id!r} has reached its maximum sequence number {MAX_SEQ}")
         self.map.check(observation)
-        classes = np.unique(observation.class_id)
-        unknown = [int(c) for c in classes if c != UNLABELED and int(c) not in self.labels]
-        if unknown:
+        outside = observation.class_id[~self.registered[observation.class_id]]
+        if outside.size:
+            unknown = np.unique(outside).tolist()
             shown = ", ".join(map(str, unknown[:10])) + (" ..." if len(unknown) > 10 else "")
             raise ObservationError(
                 f"class id(s) {shown} are not registered labels of map {self.map_id!r}; register the names "
