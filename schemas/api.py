@@ -7,22 +7,17 @@ Array-bearing answers (voxels, semantic clouds, layers, line of sight) are wire 
 
 from __future__ import annotations
 
-import re
 from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
+from tcsm.schemas.ids import ID_PATTERN, ID_RULE, is_valid_id
 from tcsm.schemas.voxels import RULES
-
-ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,128}$"
-ID_RULE = "1-128 characters of letters, digits, '-', '_' or '.' (safe as a zenoh key chunk)"
-_ID = re.compile(ID_PATTERN)
-
 
 
 def check_id(value: str, what: str = "map id") -> str:
     """Return `value` if it is a valid map or agent id; ValueError saying the rule otherwise."""
-    if not isinstance(value, str) or not _ID.match(value):
+    if not is_valid_id(value):
         raise ValueError(f"{what} {value!r} is invalid: use {ID_RULE}")
     return value
 

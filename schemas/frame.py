@@ -14,7 +14,6 @@ A frame carries, per pixel, a depth, a class id and the segmenter's confidence i
 from __future__ import annotations
 
 import math
-import re
 import time
 from dataclasses import dataclass, field
 
@@ -22,13 +21,13 @@ import numpy as np
 
 from tcsm.schemas.camera import Intrinsics, IntrinsicsError, validate_pose
 from tcsm.schemas.codec import CodecError, array_from_wire, array_to_wire
+from tcsm.schemas.ids import ID_RULE, is_valid_id
 
 UNLABELED = 65535
 MAX_CLASS_ID = UNLABELED - 1
 DEFAULT_MIN_DEPTH_M = 0.1
 DEFAULT_MAX_DEPTH_M = 10.0
 
-_ID_PATTERN = re.compile(r"^[A-Za-z0-9_.\-]{1,128}$")
 
 
 class ObservationError(ValueError):
@@ -37,10 +36,8 @@ class ObservationError(ValueError):
 
 def validate_agent(agent_id, agent_seq, stamp_s) -> None:
     """Check the agent identity fields shared by frames and voxel observations."""
-    if not isinstance(agent_id, str) or not _ID_PATTERN.match(agent_id):
-        raise ObservationError(
-            f"agent_id must be 1-128 characters of letters, digits, '-', '_' or '.', got {agent_id!r}"
-        )
+    if not is_valid_id(agent_id):
+        raise ObservationError(f"agent_id must be {ID_RULE}, got {agent_id!r}")
     if isinstance(agent_seq, bool) or not isinstance(agent_seq, (int, np.integer)) or agent_seq < 0:
         raise ObservationError(f"agent_seq must be an integer >= 0, got {agent_seq!r}")
     if isinstance(stamp_s, bool) or not isinstance(stamp_s, (int, float)) or not math.isfinite(stamp_s):

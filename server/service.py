@@ -199,7 +199,7 @@ class MapService:
         """A class id from a name or an id (given as an int or a string of digits)."""
         names = self.store.labels(map_id)
         text = str(label).strip()
-        if text.isdigit():
+        if text.isascii() and text.isdigit():  # not "²": str.isdigit says yes, int() says no
             class_id = int(text)
             if class_id >= UNLABELED:
                 raise Invalid(f"label {class_id} is not a class id; ids are 0..{UNLABELED - 1}")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -153,6 +154,20 @@ def test_voxel_observation_groups_pixels_per_voxel_and_class():
     assert rows[1][0] == 6 and rows[1][1] == pytest.approx(0.2) and rows[1][2] == pytest.approx(expected_rest)
     assert rows[2][0] == 3 and rows[UNLABELED][0] == 3
     assert obs.class_id.tolist() == [1, 2, UNLABELED]  # order of each group's first pixel
+
+
+def test_an_id_is_the_whole_string():
+    from tcsm.schemas.api import check_id
+    from tcsm.schemas.ids import is_valid_id
+
+    assert is_valid_id("robot-1.a_b") and is_valid_id("x" * 128)
+    for bad in ("robot-1\n", "home\n", "", "x" * 129, "a b", "a/b", None, 7):
+        assert not is_valid_id(bad), bad
+    newline_id = "home\n"
+    with pytest.raises(ValueError, match=re.escape(f"map id {newline_id!r} is invalid")):
+        check_id("home\n")
+    with pytest.raises(ObservationError, match="agent_id must be"):
+        frame(agent_id="robot-1\n")
 
 
 def test_voxel_observation_validation():

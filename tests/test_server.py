@@ -347,6 +347,11 @@ def test_bad_requests_elsewhere_get_a_clear_4xx_and_change_nothing(http):
         (lambda: http.post("/v1/maps/nope/observations", content=packb(frame_tree()), headers=MSGPACK), 404, "no map 'nope'"),
         (lambda: http.get("/v1/maps/bad id!"), 422, "map id 'bad id!' is invalid"),
         (lambda: http.post("/v1/maps", json={"id": "bad/id"}), 422, "letters, digits"),
+        # A trailing newline is not the id without it (a regex's `$` matches before one).
+        (lambda: http.post("/v1/maps", json={"id": f"{map_id}\n"}), 422, "is invalid"),
+        # A Unicode digit is a digit to str.isdigit but not to int(): a label name, not an id.
+        (lambda: http.get(f"/v1/maps/{map_id}/semantic", params={"label": "\u00b2"}), 404, "has no label '\u00b2'"),
+        (lambda: http.get(f"/v1/maps/{map_id}/objects", params={"label": "\u00b2"}), 404, "has no label '\u00b2'"),
         (lambda: http.post("/v1/maps", json={"id": "neg", "voxel_size_m": -0.05}), 422, "voxel_size_m"),
         (lambda: http.post("/v1/maps", json={"id": map_id}), 409, "exists already"),
         (lambda: http.get(f"/v1/maps/{map_id}/voxels", params={"box": "1,1,1,0,0,0"}), 422, "exceeds its maximum"),
