@@ -55,8 +55,15 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from tcsm.server.app import create_app
-    from tcsm.server.store import StoreError
+    from tcsm.server.store import StoreError, migrate
 
+    try:
+        # Here, not first in the lifespan: a refused database (a newer schema, not SQLite, no
+        # permission) is then one line and exit status 1, not a traceback from uvicorn's startup.
+        migrate(settings.db)
+    except StoreError as error:
+        print(f"tcsm serve: {error}", file=sys.stderr)
+        return 1
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         app = create_app(settings)

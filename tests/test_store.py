@@ -120,6 +120,12 @@ def test_a_database_from_a_newer_tcsm_is_refused(db_path):
                            "VALUES ('tcsm', 'm999_from_the_future', '2030-01-01')")
     with pytest.raises(StoreError, match="newer tcsm.*m999_from_the_future"):
         Store(db_path)
+    # tcsm serve says so in one line, and exits with status 1: no traceback.
+    served = subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "serve", "--db", str(db_path), "--no-zenoh",
+                             "--port", "1"], capture_output=True, text=True, timeout=60)
+    assert served.returncode == 1, served.stderr
+    assert served.stderr.startswith("tcsm serve: ") and "newer tcsm" in served.stderr
+    assert "Traceback" not in served.stderr and len(served.stderr.strip().splitlines()) == 1
 
 
 def test_maps_are_created_listed_and_deleted(db_path):

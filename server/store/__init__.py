@@ -22,8 +22,8 @@ run in parallel (numba's kernels release the GIL).
 """
 
 from tcsm.server.store.registry import DEFAULT_PATH, SYNCHRONOUS, Store
-from tcsm.server.store.schema import read_map
+from tcsm.server.store.schema import migrate, read_map
 from tcsm.server.store.state import TRAIL_POSES, Ack, AgentInfo, MapExists, MapState, StoreError
 
 __all__ = ["DEFAULT_PATH", "SYNCHRONOUS", "TRAIL_POSES", "Ack", "AgentInfo", "MapExists", "MapState", "Store",
-           "StoreError", "read_map"]
+           "StoreError", "migrate", "read_map"]
