@@ -29,6 +29,7 @@ from tcsm.server.layers import Grid, LayerError
 
 MAX_PAIRS = 1_000_000
 MAX_VIEWSHED_TARGETS = 1024
+MAX_VIEWSHED_STEPS = 200_000_000  # cell steps of all rays together: about half a second of the kernel
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -163,12 +164,23 @@ def _viewshed(wall, is_target, target_cells, target_xy, ring, range_cells, visib
 
 
 def _ring(range_cells: float) -> np.ndarray:
-    """Cell offsets (K, 2) of the digital circle at the range, one cell past it so rays reach it."""
+    """Cell offsets (K, 2) of the digital circle at the range, one cell past it so rays reach it:
+    the cells whose centre lies at a distance in [range + 0.5, range + 1.5), row by row (di, then
+    dj ascending). Each row's candidates are the few columns around the circle's two crossings,
+    so memory grows with the circumference, not with the disc's area (a dense (2r+1)^2 grid was
+    1.7 GB at 4096 cells)."""
+    inner, outer = range_cells + 0.5, range_cells + 1.5
     r = int(math.ceil(range_cells)) + 1
-    di, dj = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
-    distance = np.hypot(di, dj)
-    on_ring = (distance >= range_cells + 0.5) & (distance < range_cells + 1.5)
-    return np.column_stack([di[on_ring], dj[on_ring]]).astype(np.int64)
+    rows = []
+    for di in range(-r, r + 1):
+        lo = math.sqrt(max(0.0, inner * inner - di * di))
+        hi = math.sqrt(max(0.0, outer * outer - di * di))
+        side = np.arange(max(0, math.floor(lo) - 1), min(r, math.ceil(hi) + 1) + 1)
+        dj = np.unique(np.concatenate([-side, side]))
+        distance = np.hypot(di, dj)
+        dj = dj[(distance >= inner) & (distance < outer)]
+        rows.append(np.column_stack([np.full(len(dj), di), dj]))
+    return np.concatenate(rows).astype(np.int64)
 
 
 def viewshed(wall: np.ndarray, grid: Grid, targets_W: np.ndarray, range_m: float) -> np.ndarray:
@@ -184,11 +196,18 @@ def viewshed(wall: np.ndarray, grid: Grid, targets_W: np.ndarray, range_m: float
     if len(keep) > MAX_VIEWSHED_TARGETS:
         raise LayerError(f"the targets' outline has {len(keep)} cells; at most {MAX_VIEWSHED_TARGETS} are allowed: "
                          "send the points of fewer objects")
+    range_cells = range_m / grid.resolution_m
+    ring = _ring(range_cells)  # at most about 26k cells (4096 cells of range)
+    # Every ray is walked to the range: the request's cost, bounded before the walk.
+    steps = len(keep) * len(ring) * (int(range_cells) + 2)
+    if steps > MAX_VIEWSHED_STEPS:
+        raise LayerError(f"a viewshed of {len(keep)} target cells at range_m {range_m} ({range_cells:.0f} cells) "
+                         f"walks about {steps:.2g} cells; at most {MAX_VIEWSHED_STEPS:.2g} are allowed: ask for a "
+                         "smaller range_m or send the points of fewer objects")
     visible = np.zeros((grid.nx, grid.ny), dtype=np.bool_)
     inside = np.all((cells >= 0) & (cells < np.array([grid.nx, grid.ny])), axis=1)
     visible[cells[inside, 0], cells[inside, 1]] = True  # a target's cell sees it
-    range_cells = range_m / grid.resolution_m
-    _viewshed(wall, visible.copy(), cells[keep], xy[keep], _ring(range_cells), range_cells, visible)
+    _viewshed(wall, visible.copy(), cells[keep], xy[keep], ring, range_cells, visible)
     return visible
 
 

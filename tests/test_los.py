@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tcsm.server import los
 from tcsm.server.layers import Grid, LayerError
 from tcsm.server.los import pairwise_2d, pairwise_3d, viewshed
 
@@ -161,3 +162,31 @@ def test_bad_los_requests_say_what_is_wrong():
         viewshed(wall, grid, np.zeros((1, 2)), -1.0)
     with pytest.raises(LayerError, match="pairs; at most"):
         pairwise_2d(wall, grid, np.zeros((1001, 2)), np.zeros((1000, 2)))
+
+
+def dense_ring(range_cells: float) -> np.ndarray:
+    """The ring as its definition says it: every cell of the (2r+1)^2 square, kept by distance."""
+    r = int(math.ceil(range_cells)) + 1
+    di, dj = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
+    distance = np.hypot(di, dj)
+    on_ring = (distance >= range_cells + 0.5) & (distance < range_cells + 1.5)
+    return np.column_stack([di[on_ring], dj[on_ring]]).astype(np.int64)
+
+
+@given(st.floats(0.0, 400.0))
+@settings(max_examples=60, deadline=None)
+def test_the_viewsheds_ring_is_the_digital_circle_without_the_disc(range_cells):
+    # Built row by row around the circle's crossings: the same cells in the same order as the
+    # dense definition, which at the 4096-cell limit allocated 1.7 GB for one small request.
+    assert np.array_equal(los._ring(range_cells), dense_ring(range_cells))
+
+
+def test_a_viewshed_too_costly_to_walk_is_refused_before_it_runs():
+    grid = Grid(0, 0, 20, 20, 0.05)
+    wall = np.zeros((20, 20), dtype=np.bool_)
+    one = np.array([[0.5, 0.5]])
+    assert viewshed(wall, grid, one, 204.7).all()  # a 1 m box, one target, 4094 cells: ~1e8 steps, allowed
+    row = np.column_stack([np.linspace(0.0, 0.95, 20), np.full(20, 0.5)])  # 20 outline cells
+    with pytest.raises(LayerError, match=r"walks about .* cells; at most 2e\+08 are allowed: ask for a smaller range_m"):
+        viewshed(wall, grid, row, 204.7)
+    assert viewshed(wall, grid, row, 3.0).all()

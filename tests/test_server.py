@@ -366,6 +366,10 @@ def test_bad_requests_elsewhere_get_a_clear_4xx_and_change_nothing(http):
         (lambda: http.post(f"/v1/maps/{map_id}/los", json={"targets": [[0, 0, 0, 0]]}), 422, "body field 'targets.0'"),
         (lambda: http.post(f"/v1/maps/{map_id}/los", content=b"\xc1", headers=MSGPACK), 400, "not a valid msgpack"),
         (lambda: http.post(f"/v1/maps/{map_id}/los", json={"form": "viewshed", "targets": [[0, 0]]}), 422, "range_m"),
+        # A small body asking for a long walk: refused by its cost before the walk (issue 15).
+        (lambda: http.post(f"/v1/maps/{map_id}/los", json={
+            "form": "viewshed", "targets": [[0.05 * k, 0.5] for k in range(20)], "range_m": 204.7,
+            "box": [0, 0, 1, 1]}), 422, "ask for a smaller range_m"),
         (lambda: http.post(f"/v1/maps/{map_id}/agents/robot-1/pose", json={"T_W_S": [[1, 0], [0, 1]]}), 422, "T_W_S"),
         (lambda: http.get(f"/v1/maps/{map_id}/objects", params={"radius_m": 1}), 422, "needs a point"),
     ]
