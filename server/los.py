@@ -29,7 +29,8 @@ from tcsm.server.layers import Grid, LayerError
 
 MAX_PAIRS = 1_000_000
 MAX_VIEWSHED_TARGETS = 1024
-MAX_VIEWSHED_STEPS = 200_000_000  # cell steps of all rays together: about half a second of the kernel
+# Cell steps of all the walks of one request together: about half a second of the kernels here.
+MAX_WALK_STEPS = 200_000_000
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -77,6 +78,9 @@ def pairwise_2d(wall: np.ndarray, grid: Grid, origins_W: np.ndarray, targets_W: 
     """(N, M) bool: does origin a see target b past the wall cells of `grid`?"""
     origins, targets = _points(origins_W, "origins"), _points(targets_W, "targets")
     _check_pairs(len(origins), len(targets))
+    _check_walk(len(origins) * len(targets), grid.nx + grid.ny,
+                f"line of sight of {len(origins)} x {len(targets)} pairs across {grid.nx} x {grid.ny} cells",
+                "ask for fewer pairs, or pairs closer together")
     offset = np.array([grid.i0, grid.j0], dtype=np.float64)
     out = np.zeros((len(origins), len(targets)), dtype=np.bool_)
     _pairwise_2d(wall, origins[:, :2] / grid.resolution_m - offset, targets[:, :2] / grid.resolution_m - offset, out)
@@ -125,6 +129,9 @@ def pairwise_3d(occupied: np.ndarray, corner_index: np.ndarray, voxel_size_m: fl
     occupancy grid whose [0, 0, 0] is the voxel `corner_index`."""
     origins, targets = _points(origins_W, "origins", dims=3), _points(targets_W, "targets", dims=3)
     _check_pairs(len(origins), len(targets))
+    _check_walk(len(origins) * len(targets), sum(occupied.shape),
+                f"3d line of sight of {len(origins)} x {len(targets)} pairs across {list(occupied.shape)} voxels",
+                "ask for fewer pairs, or pairs closer together")
     offset = np.asarray(corner_index, dtype=np.float64)
     out = np.zeros((len(origins), len(targets)), dtype=np.bool_)
     _pairwise_3d(occupied, origins / voxel_size_m - offset, targets / voxel_size_m - offset, out)
@@ -199,11 +206,9 @@ def viewshed(wall: np.ndarray, grid: Grid, targets_W: np.ndarray, range_m: float
     range_cells = range_m / grid.resolution_m
     ring = _ring(range_cells)  # at most about 26k cells (4096 cells of range)
     # Every ray is walked to the range: the request's cost, bounded before the walk.
-    steps = len(keep) * len(ring) * (int(range_cells) + 2)
-    if steps > MAX_VIEWSHED_STEPS:
-        raise LayerError(f"a viewshed of {len(keep)} target cells at range_m {range_m} ({range_cells:.0f} cells) "
-                         f"walks about {steps:.2g} cells; at most {MAX_VIEWSHED_STEPS:.2g} are allowed: ask for a "
-                         "smaller range_m or send the points of fewer objects")
+    _check_walk(len(keep) * len(ring), int(range_cells) + 2,
+                f"a viewshed of {len(keep)} target cells at range_m {range_m} ({range_cells:.0f} cells)",
+                "ask for a smaller range_m or send the points of fewer objects")
     visible = np.zeros((grid.nx, grid.ny), dtype=np.bool_)
     inside = np.all((cells >= 0) & (cells < np.array([grid.nx, grid.ny])), axis=1)
     visible[cells[inside, 0], cells[inside, 1]] = True  # a target's cell sees it
@@ -236,6 +241,14 @@ def _points(points, name: str, dims: int = 2) -> np.ndarray:
     if not np.all(np.isfinite(array)):
         raise LayerError(f"{name} must be finite numbers")
     return array
+
+
+def _check_walk(rays: int, cells_per_ray: int, what: str, ask: str) -> None:
+    """Refuse a request whose walks would take more than MAX_WALK_STEPS cell steps, before they run
+    (a cell walk crosses at most |di| + |dj| (+ |dk|) cells)."""
+    steps = rays * cells_per_ray
+    if steps > MAX_WALK_STEPS:
+        raise LayerError(f"{what} walks up to {steps:.2g} cells; at most {MAX_WALK_STEPS:.2g} are allowed: {ask}")
 
 
 def _check_pairs(n_origins: int, n_targets: int) -> None:

@@ -187,6 +187,23 @@ def test_a_viewshed_too_costly_to_walk_is_refused_before_it_runs():
     one = np.array([[0.5, 0.5]])
     assert viewshed(wall, grid, one, 204.7).all()  # a 1 m box, one target, 4094 cells: ~1e8 steps, allowed
     row = np.column_stack([np.linspace(0.0, 0.95, 20), np.full(20, 0.5)])  # 20 outline cells
-    with pytest.raises(LayerError, match=r"walks about .* cells; at most 2e\+08 are allowed: ask for a smaller range_m"):
+    with pytest.raises(LayerError, match=r"walks up to .* cells; at most 2e\+08 are allowed: ask for a smaller range_m"):
         viewshed(wall, grid, row, 204.7)
     assert viewshed(wall, grid, row, 3.0).all()
+
+
+def test_line_of_sight_too_costly_to_walk_is_refused_before_it_runs():
+    # 500 x 500 pairs across a 100 m x 100 m grid of 10 cm cells: up to 5e8 cell steps (the issue's
+    # 1000 x 1000 took 52 s); half as many pairs on half the grid is fine.
+    grid = Grid(0, 0, 1000, 1000, 0.1)
+    wall = np.zeros((1000, 1000), dtype=np.bool_)
+    rng = np.random.default_rng(0)
+    origins, targets = rng.uniform(0, 100, (500, 2)), rng.uniform(0, 100, (500, 2))
+    with pytest.raises(LayerError, match=r"500 x 500 pairs across 1000 x 1000 cells walks up to 5e\+08 cells"):
+        pairwise_2d(wall, grid, origins, targets)
+    small = Grid(0, 0, 500, 500, 0.1)
+    assert pairwise_2d(np.zeros((500, 500), dtype=np.bool_), small, origins[:200] / 2, targets[:200] / 2).all()
+    occupied = np.zeros((400, 400, 40), dtype=np.bool_)
+    with pytest.raises(LayerError, match="3d line of sight of 500 x 500 pairs"):
+        pairwise_3d(occupied, (0, 0, 0), 0.1, np.column_stack([origins / 3, np.ones(500)]),
+                    np.column_stack([targets / 3, np.ones(500)]))
