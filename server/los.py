@@ -77,10 +77,7 @@ def _pairwise_2d(wall, origins, targets, out):
 def pairwise_2d(wall: np.ndarray, grid: Grid, origins_W: np.ndarray, targets_W: np.ndarray) -> np.ndarray:
     """(N, M) bool: does origin a see target b past the wall cells of `grid`?"""
     origins, targets = _points(origins_W, "origins"), _points(targets_W, "targets")
-    _check_pairs(len(origins), len(targets))
-    _check_walk(len(origins) * len(targets), grid.nx + grid.ny,
-                f"line of sight of {len(origins)} x {len(targets)} pairs across {grid.nx} x {grid.ny} cells",
-                "ask for fewer pairs, or pairs closer together")
+    check_pairwise(len(origins), len(targets), (grid.nx, grid.ny))
     offset = np.array([grid.i0, grid.j0], dtype=np.float64)
     out = np.zeros((len(origins), len(targets)), dtype=np.bool_)
     _pairwise_2d(wall, origins[:, :2] / grid.resolution_m - offset, targets[:, :2] / grid.resolution_m - offset, out)
@@ -128,10 +125,7 @@ def pairwise_3d(occupied: np.ndarray, corner_index: np.ndarray, voxel_size_m: fl
     """(N, M) bool: does origin a see target b past the occupied voxels? `occupied` is a dense
     occupancy grid whose [0, 0, 0] is the voxel `corner_index`."""
     origins, targets = _points(origins_W, "origins", dims=3), _points(targets_W, "targets", dims=3)
-    _check_pairs(len(origins), len(targets))
-    _check_walk(len(origins) * len(targets), sum(occupied.shape),
-                f"3d line of sight of {len(origins)} x {len(targets)} pairs across {list(occupied.shape)} voxels",
-                "ask for fewer pairs, or pairs closer together")
+    check_pairwise(len(origins), len(targets), occupied.shape)
     offset = np.asarray(corner_index, dtype=np.float64)
     out = np.zeros((len(origins), len(targets)), dtype=np.bool_)
     _pairwise_3d(occupied, origins / voxel_size_m - offset, targets / voxel_size_m - offset, out)
@@ -206,7 +200,7 @@ def viewshed(wall: np.ndarray, grid: Grid, targets_W: np.ndarray, range_m: float
     range_cells = range_m / grid.resolution_m
     ring = _ring(range_cells)  # at most about 26k cells (4096 cells of range)
     # Every ray is walked to the range: the request's cost, bounded before the walk.
-    _check_walk(len(keep) * len(ring), int(range_cells) + 2,
+    check_walk(len(keep) * len(ring), int(range_cells) + 2,
                 f"a viewshed of {len(keep)} target cells at range_m {range_m} ({range_cells:.0f} cells)",
                 "ask for a smaller range_m or send the points of fewer objects")
     visible = np.zeros((grid.nx, grid.ny), dtype=np.bool_)
@@ -243,7 +237,7 @@ def _points(points, name: str, dims: int = 2) -> np.ndarray:
     return array
 
 
-def _check_walk(rays: int, cells_per_ray: int, what: str, ask: str) -> None:
+def check_walk(rays: int, cells_per_ray: int, what: str, ask: str) -> None:
     """Refuse a request whose walks would take more than MAX_WALK_STEPS cell steps, before they run
     (a cell walk crosses at most |di| + |dj| (+ |dk|) cells)."""
     steps = rays * cells_per_ray
@@ -251,7 +245,16 @@ def _check_walk(rays: int, cells_per_ray: int, what: str, ask: str) -> None:
         raise LayerError(f"{what} walks up to {steps:.2g} cells; at most {MAX_WALK_STEPS:.2g} are allowed: {ask}")
 
 
-def _check_pairs(n_origins: int, n_targets: int) -> None:
+def check_pairwise(n_origins: int, n_targets: int, cells_across) -> None:
+    """Refuse pairwise line of sight over a grid of `cells_across` (2 or 3 sizes) that is too many
+    pairs or too long a walk, before the grid is even built."""
+    check_pairs(n_origins, n_targets)
+    check_walk(n_origins * n_targets, int(sum(cells_across)),
+               f"line of sight of {n_origins} x {n_targets} pairs across {' x '.join(map(str, cells_across))} cells",
+               "ask for fewer pairs, or pairs closer together")
+
+
+def check_pairs(n_origins: int, n_targets: int) -> None:
     if n_origins * n_targets > MAX_PAIRS:
         raise LayerError(f"{n_origins} origins x {n_targets} targets = {n_origins * n_targets} pairs; at most "
                          f"{MAX_PAIRS} are allowed")

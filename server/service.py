@@ -28,7 +28,7 @@ from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import VoxelObservation, observation_from_wire
 from tcsm.server.export import export_sqlite, write_ply
 from tcsm.server.layers import MAX_GRID_CELLS, Grid, LayerError, LayerParams, compute_layers
-from tcsm.server.los import pairwise_2d, pairwise_3d, viewshed
+from tcsm.server.los import check_pairwise, pairwise_2d, pairwise_3d, viewshed
 from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
 from tcsm.server.objects import MapObject
 from tcsm.server.store import AgentInfo, MapExists, Store, StoreError
@@ -392,9 +392,6 @@ class MapService:
             if request.origins is None:
                 raise Invalid("the pairwise form needs origins (and targets)")
             origins = _points(request.origins, "origins")
-            if len(origins) * len(targets) > 1_000_000:
-                raise Invalid(f"{len(origins)} origins x {len(targets)} targets = {len(origins) * len(targets)} "
-                              "pairs; at most 1000000 are allowed")
             if request.dims == "3d":
                 if origins.shape[1] != 3 or targets.shape[1] != 3:
                     raise Invalid("3d line of sight needs (x, y, z) origins and targets")
@@ -405,6 +402,8 @@ class MapService:
                 if int(np.prod(shape)) > MAX_OCCUPANCY_VOXELS:
                     raise Invalid(f"the points span {shape.tolist()} voxels; at most {MAX_OCCUPANCY_VOXELS} are "
                                   "allowed for 3d line of sight")
+                # Before the occupancy grid is built: the walks' cost is known from its shape.
+                _checked(check_pairwise, len(origins), len(targets), shape.tolist())
 
                 def occupancy(m: SemanticMap):
                     cloud = m.voxels(lo * vs, (hi + 1) * vs)
@@ -419,6 +418,7 @@ class MapService:
             both = np.vstack([origins[:, :2], targets[:, :2]])
             box = (*(both.min(axis=0) - vs), *(both.max(axis=0) + vs))
             grid = self._grid(box, vs)
+            _checked(check_pairwise, len(origins), len(targets), (grid.nx, grid.ny))  # before the wall layer
             layers, seq = self._wall_layer(map_id, grid, request)
             return {"seq": seq, "clear": pairwise_2d(layers, grid, origins, targets)}
         if request.range_m is None:
@@ -529,6 +529,14 @@ class MapService:
                                wall_classes=wall_classes, **extra)
         except LayerError as error:
             raise Invalid(str(error)) from None
+
+
+def _checked(check, *args) -> None:
+    """Run a line-of-sight cost check; its LayerError as a 422."""
+    try:
+        check(*args)
+    except LayerError as error:
+        raise Invalid(str(error)) from None
 
 
 def _box3(box) -> tuple:

@@ -204,6 +204,6 @@ def test_line_of_sight_too_costly_to_walk_is_refused_before_it_runs():
     small = Grid(0, 0, 500, 500, 0.1)
     assert pairwise_2d(np.zeros((500, 500), dtype=np.bool_), small, origins[:200] / 2, targets[:200] / 2).all()
     occupied = np.zeros((400, 400, 40), dtype=np.bool_)
-    with pytest.raises(LayerError, match="3d line of sight of 500 x 500 pairs"):
+    with pytest.raises(LayerError, match="line of sight of 500 x 500 pairs across 400 x 400 x 40 cells walks up to"):
         pairwise_3d(occupied, (0, 0, 0), 0.1, np.column_stack([origins / 3, np.ones(500)]),
                     np.column_stack([targets / 3, np.ones(500)]))
