@@ -45,7 +45,8 @@ class MapClient:
 
     @classmethod
     def zenoh(cls, *, session=None, connect: list[str] | None = None, **options) -> MapClient:
-        """Over zenoh: an open session, or endpoints to connect to (e.g. ["tcp/127.0.0.1:7447"])."""
+        """Over zenoh: an open session, or endpoints to connect to (e.g. ["tcp/127.0.0.1:7447"]);
+        options: token, timeout_s, retries."""
         return cls(ZenohTransport(session=session, connect=connect, **options))
 
     def close(self) -> None:

@@ -27,9 +27,10 @@ log = logging.getLogger("tcsm.replica")
 class MapReplica:
     """The voxels (index, label, confidence) of one map, as of `seq`."""
 
-    def __init__(self, map_id: str, *, session=None, connect: list[str] | None = None, timeout_s: float = 30.0):
+    def __init__(self, map_id: str, *, session=None, connect: list[str] | None = None, token: str | None = None,
+                 timeout_s: float = 30.0):
         self.map_id = map_id
-        self.transport = ZenohTransport(session=session, connect=connect, timeout_s=timeout_s)
+        self.transport = ZenohTransport(session=session, connect=connect, token=token, timeout_s=timeout_s)
         self.seq = 0
         self.resyncs = 0
         self.deltas_applied = 0

@@ -96,8 +96,8 @@ class HttpTransport:
 class ZenohTransport:
     """The same operations over a zenoh session: queries to the map's owner, puts for poses."""
 
-    def __init__(self, *, session=None, connect: list[str] | None = None, timeout_s: float = 30.0,
-                 retries: int = 3) -> None:
+    def __init__(self, *, session=None, connect: list[str] | None = None, token: str | None = None,
+                 timeout_s: float = 30.0, retries: int = 3) -> None:
         import zenoh
 
         from tcsm.schemas.zenoh_config import zenoh_config
@@ -107,6 +107,8 @@ class ZenohTransport:
         if session is None:
             session = zenoh.open(zenoh_config("client" if connect else "peer", connect=connect or ()))
         self.session = session
+        # The credential travels as each query's and put's attachment, as REST's Authorization header.
+        self.attachment = f"Bearer {token}".encode() if token else None
         self.timeout_s = timeout_s
         self.retries = retries
 
@@ -118,7 +120,7 @@ class ZenohTransport:
         payload = None if body is None else packb(body)
         kind, what = operation.key_kind
         if kind == "put":
-            self.session.put(keys.pose(map_id, agent_id), payload)
+            self.session.put(keys.pose(map_id, agent_id), payload, attachment=self.attachment)
             return None
         if kind == "maps":
             replies = self._get(keys.MAPS, {"accept": "msgpack"}, None, all_replies=True)
@@ -148,6 +150,8 @@ class ZenohTransport:
             options["consolidation"] = zenoh.ConsolidationMode.NONE
         if payload is not None:
             options["payload"] = payload
+        if self.attachment is not None:
+            options["attachment"] = self.attachment
         answers = []
         for reply in self.session.get(selector, **options):
             if reply.ok is not None:

@@ -42,6 +42,9 @@ class Operation:
     answer: Any = None  # the answer's model (REST's response_model)
     status: int = 200  # REST's status on success
     safe_to_retry: bool = True  # reads, and writes made idempotent by agent_seq
+    # What a token needs (tcsm.server.auth): "read" queries, "write" observations, poses and labels,
+    # "admin" creating, deleting and checkpointing maps; None: anyone. Both transports check it.
+    scope: Literal["read", "write", "admin"] | None = "read"
 
     @property
     def key_kind(self) -> tuple[str, str]:
@@ -54,14 +57,15 @@ MAP = "/v1/maps/{map_id}"
 _ALL = (
     Operation("list_maps", "GET", "/v1/maps", "maps", answer=api.MapList),
     Operation("create_map", "POST", "/v1/maps", "admin/create", body="json", body_model=api.MapCreate,
-              answer=api.MapPublic, status=201, safe_to_retry=False),
-    Operation("delete_map", "DELETE", MAP, "admin/delete", status=204, safe_to_retry=False),
+              answer=api.MapPublic, status=201, safe_to_retry=False, scope="admin"),
+    Operation("delete_map", "DELETE", MAP, "admin/delete", status=204, safe_to_retry=False, scope="admin"),
     Operation("stats", "GET", MAP, "q/stats", answer=api.MapPublic),
     Operation("labels", "GET", f"{MAP}/labels", "q/labels", answer=api.LabelsPublic),
     Operation("register_labels", "POST", f"{MAP}/labels", "admin/labels", body="json", body_model=api.LabelsCreate,
-              answer=api.LabelsPublic),
-    Operation("checkpoint", "POST", f"{MAP}/checkpoint", "admin/checkpoint", answer=api.MapPublic),
-    Operation("ingest", "POST", f"{MAP}/observations", "ingest", body="wire", answer=api.ObservationAck),
+              answer=api.LabelsPublic, scope="write"),
+    Operation("checkpoint", "POST", f"{MAP}/checkpoint", "admin/checkpoint", answer=api.MapPublic, scope="admin"),
+    Operation("ingest", "POST", f"{MAP}/observations", "ingest", body="wire", answer=api.ObservationAck,
+              scope="write"),
     Operation("voxels", "GET", f"{MAP}/voxels", "q/voxels", params=api.VoxelsQuery, answer=api.VoxelsPublic),
     Operation("voxel", "GET", f"{MAP}/voxel", "q/voxel", params=api.VoxelQuery, answer=api.VoxelPublic),
     Operation("semantic", "GET", f"{MAP}/semantic", "q/semantic", params=api.SemanticQuery,
@@ -74,12 +78,12 @@ _ALL = (
     Operation("snapshot", None, None, "q/snapshot", answer=api.SnapshotPublic),  # what a replica starts from
     Operation("export", "GET", f"{MAP}/export", "q/export", params=api.ExportQuery),  # a file
     Operation("pose", "POST", f"{MAP}/agents/{{agent_id}}/pose", "put:pose", body="json", body_model=api.PoseCreate,
-              answer=api.AgentPublic),
+              answer=api.AgentPublic, scope="write"),
     # The dashboard's and the operator's: REST only.
     Operation("topdown", "GET", f"{MAP}/topdown", None, params=api.TopDownQuery, answer=api.TopDownPublic),
     Operation("health", "GET", f"{MAP}/health", None, answer=api.MapHealthPublic),
     Operation("events", "GET", f"{MAP}/events", None),  # server-sent events
-    Operation("healthz", "GET", "/healthz", None, answer=api.Health),
+    Operation("healthz", "GET", "/healthz", None, answer=api.Health, scope=None),
     Operation("metrics", "GET", "/metrics", None),  # Prometheus text
 )
 OPERATIONS: dict[str, Operation] = {op.name: op for op in _ALL}

@@ -366,7 +366,7 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
         if settings.zenoh:
             from tcsm.server.bus import Bus
 
-            bus = Bus(app.state.service, settings, app.state.metrics)
+            bus = Bus(app.state.service, settings, app.state.metrics, app.state.authority)
             app.state.service.owns = bus.owns
         app.state.bus = bus
         try:

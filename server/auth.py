@@ -12,6 +12,11 @@ A tokens file is TOML with one `[[token]]` table per token:
 `admin` includes `write` and `read`; `write` does not include `read`. Missing or unknown token:
 401. A valid token without the scope or the map: 403. A write whose agent_id is not the token's
 agent (when the token names one): 403.
+
+The credential is `Bearer <secret>` on both transports: REST's `Authorization` header, and on the
+zenoh bus the attachment of every query and put. What each operation needs is its `scope` in the
+operation table (`tcsm.schemas.operations`), and both transports check it with `Authority`, so a
+refusal has the same status and words on both.
 """
 
 from __future__ import annotations
@@ -95,12 +100,15 @@ class Authority:
     def enabled(self) -> bool:
         return self.tokens is not None
 
-    def identify(self, authorization: str | None) -> Token | None:
-        """The token of an `Authorization: Bearer ...` header (None when auth is off)."""
+    def identify(self, authorization: str | bytes | None) -> Token | None:
+        """The token of a credential, `Bearer <secret>` (None when auth is off)."""
         if self.tokens is None:
             return None
+        if isinstance(authorization, bytes):
+            authorization = authorization.decode("utf-8", "replace")
         if not authorization or not authorization.startswith("Bearer "):
-            raise AuthError(401, "this server needs a token: send the header 'Authorization: Bearer <token>'")
+            raise AuthError(401, "this server needs a token: send 'Bearer <token>' as the Authorization header "
+                                 "(REST) or as the attachment of the query or put (zenoh)")
         secret = authorization[len("Bearer "):].strip().encode()
         found = None
         for token in self.tokens:  # compare with every token, in constant time each

@@ -10,6 +10,16 @@ queryables and subscribers only for the maps it owns (`maps` patterns), so sever
 one network and every put and query reaches the owner; a query for a map nobody owns gets no
 reply at once.
 
+Access: with tokens configured (`tokens_file`), every query and every put carries its credential
+as its zenoh attachment, `Bearer <secret>` (the value of REST's Authorization header), checked by
+the same `Authority` against the operation's scope (`tcsm.schemas.operations`) before its payload
+is decoded; a refused query gets REST's status and message, a refused put is logged and counted.
+Liveliness tokens cannot carry an attachment, so they only set the online flag of agents an
+authenticated write has made known. Deltas cannot ask a subscriber for a credential either, so a
+server with tokens publishes them only when told to (`zenoh_deltas`), for a network whose router
+admits only the fleet (deploy/zenoh-router.json5). Without tokens, `tcsm serve` refuses to listen
+beyond loopback unless `insecure` is set, as for REST (`check_session`).
+
 Replies are JSON for answers without arrays and msgpack for answers with arrays, unless the
 query says `accept=json` or `accept=msgpack`; errors are `reply_err` with the JSON
 `{"status": <HTTP status>, "detail": <the REST message>}`.
@@ -40,9 +50,10 @@ from tcsm.schemas import api, keys
 from tcsm.schemas.codec import CodecError, dumps_json, packb
 from tcsm.schemas.operations import BY_ZENOH, OPERATIONS, Operation
 from tcsm.schemas.zenoh_config import zenoh_config
+from tcsm.server.auth import AuthError, Authority, Token
 from tcsm.server.operations import read_body, read_params
 from tcsm.server.service import MapService, ServiceError, decode_payload
-from tcsm.server.settings import ServerSettings
+from tcsm.server.settings import ServerSettings, is_loopback_host
 
 log = logging.getLogger("tcsm.bus")
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -59,12 +70,60 @@ def session_config(settings: ServerSettings) -> zenoh.Config:
     return zenoh_config("router", listen=listen, connect=settings.zenoh_connect, file=settings.zenoh_config)
 
 
+def _endpoints(config: zenoh.Config, key: str) -> list[str]:
+    """A config's endpoints for the router (zenoh keeps either a list or one list per mode)."""
+    value = json.loads(config.get_json(key))
+    return list(value.get("router", []) if isinstance(value, dict) else value or [])
+
+
+def endpoint_is_loopback(endpoint: str) -> bool:
+    """`tcp/127.0.0.1:7447`, `tls/[::1]:7447`, `tcp/localhost:7447`, a unix socket: only this machine."""
+    protocol, _, address = endpoint.partition("/")
+    if protocol.startswith("unix"):
+        return True
+    host = address.split("#", 1)[0].split("?", 1)[0].rpartition(":")[0].strip("[]")
+    return is_loopback_host(host)
+
+
+def check_session(settings: ServerSettings) -> None:
+    """ValueError saying what is wrong with the bus's settings before the server starts: a listen
+    endpoint beyond loopback without tokens (unless insecure), or an endpoint whose protocol the
+    config file's `transport/link/protocols` does not allow."""
+    try:
+        config = session_config(settings)
+    except zenoh.ZError as error:
+        raise ValueError(f"the zenoh config is not valid: {error}") from None
+    listen = _endpoints(config, "listen/endpoints")
+    exposed = [e for e in listen if not endpoint_is_loopback(e)]
+    if exposed and settings.tokens_file is None and not settings.insecure:
+        raise ValueError(f"refusing to listen for zenoh on {', '.join(exposed)}, which is not loopback, without "
+                         "access tokens: give --tokens-file FILE (see the README's Access section), listen on "
+                         "loopback (--zenoh-listen tcp/127.0.0.1:7447), or --insecure to let anyone who can "
+                         "reach it read and write every map")
+    allowed = json.loads(config.get_json("transport/link/protocols") or "null")
+    if allowed:
+        for endpoint in listen + _endpoints(config, "connect/endpoints"):
+            if endpoint.partition("/")[0] not in allowed:
+                raise ValueError(f"zenoh endpoint {endpoint} uses a protocol the zenoh config "
+                                 f"{settings.zenoh_config} does not allow (transport/link/protocols: "
+                                 f"{', '.join(allowed)}); give an endpoint of those, or none to use the file's")
+
+
+def credential(attachment) -> bytes | None:
+    """A query's or sample's credential: its attachment, if it has one."""
+    return None if attachment is None else attachment.to_bytes()
+
+
 class Bus:
     """The server's zenoh session and everything declared on it."""
 
-    def __init__(self, service: MapService, settings: ServerSettings, metrics) -> None:
+    def __init__(self, service: MapService, settings: ServerSettings, metrics, authority: Authority) -> None:
         self.service = service
         self.metrics = metrics
+        self.authority = authority
+        # A subscriber shows no credential: with tokens, deltas go out only when told (see above).
+        self.publishes_deltas = settings.zenoh_deltas if settings.zenoh_deltas is not None \
+            else not authority.enabled
         self.patterns = [p.strip() for p in settings.maps.split(",") if p.strip()]
         chunks = [keys.map_pattern(p) for p in self.patterns]
         self.session = zenoh.open(session_config(settings))
@@ -92,7 +151,8 @@ class Bus:
             self._published[map_id] = service.store.read(map_id, lambda m: m.seq)
         self._threads = [threading.Thread(target=self._work_loop, name=f"tcsm-bus-{n}", daemon=True)
                          for n in range(WORKERS)]
-        self._threads.append(threading.Thread(target=self._delta_loop, name="tcsm-deltas", daemon=True))
+        if self.publishes_deltas:
+            self._threads.append(threading.Thread(target=self._delta_loop, name="tcsm-deltas", daemon=True))
         for thread in self._threads:
             thread.start()
 
@@ -152,8 +212,12 @@ class Bus:
         try:
             map_id, kind, rest = keys.parse(key)
             if kind == "alive":
-                self.service.set_online(map_id, rest[0], sample.kind == zenoh.SampleKind.PUT)
+                if not self.authority.enabled or rest[0] in {a.agent_id for a in self.service.store.agents(map_id)}:
+                    self.service.set_online(map_id, rest[0], sample.kind == zenoh.SampleKind.PUT)
                 return
+            token = self.authority.identify(credential(sample.attachment))
+            self.authority.check(token, "write", map_id)
+            self.authority.check_agent(token, rest[0])
             tree = decode_payload(sample.payload.to_bytes())
             if kind == "obs":
                 agent_id = tree.get("agent_id") if isinstance(tree, dict) else None
@@ -164,6 +228,9 @@ class Bus:
                 self.metrics.observed(map_id, 0.0, ack.duplicate)
             elif kind == "agents":
                 self.service.set_pose(map_id, rest[0], api.PoseCreate.model_validate(tree))
+        except AuthError as error:
+            self.metrics.bus_rejected.labels("unauthorized").inc()
+            log.warning("refused a sample on %s: %s", key, error.message)
         except (ServiceError, CodecError, ValidationError, ValueError) as error:
             message = error.message if isinstance(error, ServiceError) else str(error)
             self.metrics.bus_rejected.labels("invalid").inc()
@@ -174,16 +241,19 @@ class Bus:
         params = dict(query.parameters)
         accept = params.pop("accept", None)
         try:
-            if accept not in (None, "json", "msgpack"):
-                raise ServiceError(f"accept must be json or msgpack, got {accept!r}", 422)
-            body = decode_payload(query.payload.to_bytes()) if query.payload else None
             if key == keys.MAPS:
                 map_id, op = None, OPERATIONS["list_maps"]
             else:
                 map_id, kind, rest = keys.parse(key)
                 op = _operation(kind, rest[0] if rest else "")
-            answer = HANDLERS[op.name](self, map_id, read_params(op, params), body)
-        except ServiceError as error:
+            # Who asks comes first, as on REST: a refused caller costs no decoding.
+            token = self.authority.identify(credential(query.attachment))
+            self.authority.check(token, op.scope, map_id)
+            if accept not in (None, "json", "msgpack"):
+                raise ServiceError(f"accept must be json or msgpack, got {accept!r}", 422)
+            body = decode_payload(query.payload.to_bytes()) if query.payload else None
+            answer = HANDLERS[op.name](self, token, map_id, read_params(op, params), body)
+        except (ServiceError, AuthError) as error:
             query.reply_err(zenoh.ZBytes(json.dumps({"status": error.status, "detail": error.message}).encode()),
                             encoding=JSON)
             return
@@ -259,27 +329,28 @@ def _operation(kind: str, name: str) -> Operation:
     raise ServiceError(f"{kind!r} is not something tcsm answers", 404)
 
 
-def _list_maps(bus: Bus, map_id: None, query: None, body: Any) -> api.MapList:
-    return api.MapList(maps=[bus.service.map_info(m) for m in bus.owned_maps()])
+def _list_maps(bus: Bus, token: Token | None, map_id: None, query: None, body: Any) -> api.MapList:
+    return api.MapList(maps=[bus.service.map_info(m) for m in bus.owned_maps() if token is None or token.covers(m)])
 
 
-def _create_map(bus: Bus, map_id: str, query: None, body: Any) -> api.MapPublic:
+def _create_map(bus: Bus, token: Token | None, map_id: str, query: None, body: Any) -> api.MapPublic:
     return bus.service.create_map(read_body(OPERATIONS["create_map"], {**(body or {}), "id": map_id}))
 
 
-def _delete_map(bus: Bus, map_id: str, query: None, body: Any) -> api.MapDeleted:
+def _delete_map(bus: Bus, token: Token | None, map_id: str, query: None, body: Any) -> api.MapDeleted:
     bus.service.delete_map(map_id)
     bus._forget(map_id)
     return api.MapDeleted(id=map_id)
 
 
-def _ingest(bus: Bus, map_id: str, query: None, body: Any) -> api.ObservationAck:
+def _ingest(bus: Bus, token: Token | None, map_id: str, query: None, body: Any) -> api.ObservationAck:
     if body is None:
         raise ServiceError("an ingest query carries the observation as its payload", 400)
+    bus.authority.check_agent(token, body.get("agent_id") if isinstance(body, dict) else None)
     return bus.service.ingest(map_id, body)[0]
 
 
-def _export(bus: Bus, map_id: str, query: api.ExportQuery, body: Any) -> bytes:
+def _export(bus: Bus, token: Token | None, map_id: str, query: api.ExportQuery, body: Any) -> bytes:
     directory = Path(tempfile.mkdtemp(prefix="tcsm-export-"))
     try:
         path, _ = bus.service.export(map_id, query.format, directory)
@@ -289,24 +360,25 @@ def _export(bus: Bus, map_id: str, query: api.ExportQuery, body: Any) -> bytes:
 
 
 # What the bus answers: one handler per operation with a query key (tcsm.schemas.operations),
-# called with the map id, the parameters read into the operation's model and the decoded payload.
+# called with the caller's token (None without tokens), the map id, the parameters read into the
+# operation's model and the decoded payload.
 HANDLERS = {
     "list_maps": _list_maps,
     "create_map": _create_map,
     "delete_map": _delete_map,
-    "stats": lambda bus, map_id, query, body: bus.service.map_info(map_id),
-    "labels": lambda bus, map_id, query, body: bus.service.labels(map_id),
-    "register_labels": lambda bus, map_id, query, body: bus.service.register_labels(
+    "stats": lambda bus, token, map_id, query, body: bus.service.map_info(map_id),
+    "labels": lambda bus, token, map_id, query, body: bus.service.labels(map_id),
+    "register_labels": lambda bus, token, map_id, query, body: bus.service.register_labels(
         map_id, read_body(OPERATIONS["register_labels"], body).names),
-    "checkpoint": lambda bus, map_id, query, body: bus.service.checkpoint(map_id),
+    "checkpoint": lambda bus, token, map_id, query, body: bus.service.checkpoint(map_id),
     "ingest": _ingest,
-    "voxels": lambda bus, map_id, query, body: bus.service.voxels(map_id, query),
-    "voxel": lambda bus, map_id, query, body: bus.service.voxel(map_id, (query.x, query.y, query.z)),
-    "semantic": lambda bus, map_id, query, body: bus.service.semantic(map_id, query),
-    "objects": lambda bus, map_id, query, body: bus.service.objects(map_id, query),
-    "layers": lambda bus, map_id, query, body: bus.service.layers(map_id, query),
-    "los": lambda bus, map_id, query, body: bus.service.los(map_id, read_body(OPERATIONS["los"], body or {})),
-    "agents": lambda bus, map_id, query, body: bus.service.agents(map_id),
-    "snapshot": lambda bus, map_id, query, body: bus.service.snapshot(map_id),
+    "voxels": lambda bus, token, map_id, query, body: bus.service.voxels(map_id, query),
+    "voxel": lambda bus, token, map_id, query, body: bus.service.voxel(map_id, (query.x, query.y, query.z)),
+    "semantic": lambda bus, token, map_id, query, body: bus.service.semantic(map_id, query),
+    "objects": lambda bus, token, map_id, query, body: bus.service.objects(map_id, query),
+    "layers": lambda bus, token, map_id, query, body: bus.service.layers(map_id, query),
+    "los": lambda bus, token, map_id, query, body: bus.service.los(map_id, read_body(OPERATIONS["los"], body or {})),
+    "agents": lambda bus, token, map_id, query, body: bus.service.agents(map_id),
+    "snapshot": lambda bus, token, map_id, query, body: bus.service.snapshot(map_id),
     "export": _export,
 }

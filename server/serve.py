@@ -26,7 +26,7 @@ def register(subparsers) -> None:
                         help="a TOML file of settings (keys as the setting names), e.g. tcsm.toml")
     for name, field in ServerSettings.model_fields.items():
         help_text = f"{field.description} (default: {field.default})"
-        if field.annotation is bool:
+        if field.annotation in (bool, bool | None):
             parser.add_argument(_flag(name), dest=name, action=argparse.BooleanOptionalAction, default=None,
                                 help=help_text)
             continue
@@ -52,6 +52,14 @@ def run(args: argparse.Namespace) -> int:
               "access tokens: give --tokens-file FILE (see the README's Access section), or --insecure to "
               "serve every map to anyone who can reach this address", file=sys.stderr)
         return 2
+    if settings.zenoh:
+        from tcsm.server.bus import check_session
+
+        try:
+            check_session(settings)
+        except ValueError as error:
+            print(f"tcsm serve: {error}", file=sys.stderr)
+            return 2
     import uvicorn
 
     from tcsm.server.app import create_app

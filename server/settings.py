@@ -43,6 +43,10 @@ class ServerSettings(BaseSettings):
     zenoh_connect: list[str] = Field([], description="zenoh endpoints to connect to (routers, other servers)")
     zenoh_config: Path | None = Field(None, description="a zenoh JSON5 config file; the endpoint settings "
                                                          "override its endpoints")
+    zenoh_deltas: bool | None = Field(None, description="publish voxel deltas on tcsm/<map>/delta (unset: yes "
+                                                        "without tokens, no with tokens, as subscribers show no "
+                                                        "credential; yes when the zenoh router admits only "
+                                                        "the fleet)")
     maps: str = Field("*", description="the maps this server owns: comma-separated ids or globs (lab-*)")
     server_id: str | None = Field(None, description="this server's name on the bus (default: its zenoh id)")
 
@@ -57,12 +61,17 @@ class ServerSettings(BaseSettings):
 
     @property
     def loopback(self) -> bool:
-        if self.host == "localhost":
-            return True
-        try:
-            return ipaddress.ip_address(self.host).is_loopback
-        except ValueError:
-            return False
+        return is_loopback_host(self.host)
+
+
+def is_loopback_host(host: str) -> bool:
+    """127.0.0.0/8, ::1 or localhost: only this machine can reach it."""
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
 
 
 def load_settings(config_file: Path | str | None = None, **flags) -> ServerSettings:

@@ -1,14 +1,24 @@
-"""Who may do what: every route of a server with a tokens file, with every kind of caller."""
+"""Who may do what: every route and every zenoh key of a server with a tokens file, with every
+kind of caller. What each operation needs is its scope in the operation table, for both."""
 
 from __future__ import annotations
+
+import json
+import time
 
 import httpx
 import numpy as np
 import pytest
 import store_child
-from server_process import ServerProcess
+import zenoh
+from server_process import ServerProcess, free_port, wait_until
 
+from tcsm.client import MapClient, TcsmError
+from tcsm.client.transports import ZenohTransport
+from tcsm.schemas import keys
 from tcsm.schemas.codec import packb
+from tcsm.schemas.operations import OPERATIONS
+from tcsm.schemas.zenoh_config import zenoh_config
 from tcsm.server.auth import load_tokens
 
 TOKENS = """
@@ -47,35 +57,63 @@ def frame_body(agent_id: str = "robot-1", agent_seq: int = 0) -> bytes:
     return packb(tree)
 
 
-# (method, path, scope, request keyword arguments)
+# (operation, map id, request keyword arguments): each route with a map, on REST.
 ROUTES = [
-    ("POST", "/v1/maps", "admin", {"json": {"id": "home-new"}}),
-    ("GET", "/v1/maps/home", "read", {}),
-    ("DELETE", "/v1/maps/home-doomed", "admin", {}),
-    ("POST", "/v1/maps/home/checkpoint", "admin", {}),
-    ("POST", "/v1/maps/home/observations", "write", {"content": frame_body(), "headers": MSGPACK}),
-    ("GET", "/v1/maps/home/labels", "read", {}),
-    ("POST", "/v1/maps/home/labels", "write", {"json": {"names": ["chair"]}}),
-    ("GET", "/v1/maps/home/voxels", "read", {}),
-    ("GET", "/v1/maps/home/voxel", "read", {"params": {"x": 0, "y": 0, "z": 0}}),
-    ("GET", "/v1/maps/home/semantic", "read", {"params": {"label": "chair"}}),
-    ("GET", "/v1/maps/home/objects", "read", {}),
-    ("GET", "/v1/maps/home/layers", "read", {"params": {"box": "0,0,1,1"}}),
-    ("GET", "/v1/maps/home/topdown", "read", {}),
-    ("GET", "/v1/maps/home/health", "read", {}),
-    ("POST", "/v1/maps/home/los", "read", {"json": {"origins": [[0, 0]], "targets": [[1, 1]]}}),
-    ("GET", "/v1/maps/home/export", "read", {"params": {"format": "ply"}}),
-    ("POST", "/v1/maps/home/agents/robot-1/pose", "write", {"json": {"T_W_S": np.eye(4).tolist()}}),
-    ("GET", "/v1/maps/home/agents", "read", {}),
+    ("create_map", "home-new", {"json": {"id": "home-new"}}),
+    ("stats", "home", {}),
+    ("delete_map", "home-doomed", {}),
+    ("checkpoint", "home", {}),
+    ("ingest", "home", {"content": frame_body(), "headers": MSGPACK}),
+    ("labels", "home", {}),
+    ("register_labels", "home", {"json": {"names": ["chair"]}}),
+    ("voxels", "home", {}),
+    ("voxel", "home", {"params": {"x": 0, "y": 0, "z": 0}}),
+    ("semantic", "home", {"params": {"label": "chair"}}),
+    ("objects", "home", {}),
+    ("layers", "home", {"params": {"box": "0,0,1,1"}}),
+    ("topdown", "home", {}),
+    ("health", "home", {}),
+    ("los", "home", {"json": {"origins": [[0, 0]], "targets": [[1, 1]]}}),
+    ("export", "home", {"params": {"format": "ply"}}),
+    ("pose", "home", {"json": {"T_W_S": np.eye(4).tolist()}}),
+    ("agents", "home", {}),
+]
+# (operation, map id, selector parameters, payload tree): each zenoh key with a map, on the bus.
+BUS_CALLS = [
+    ("create_map", "home-new", None, {}),
+    ("stats", "home", None, None),
+    ("delete_map", "home-doomed", None, None),
+    ("checkpoint", "home", None, None),
+    ("ingest", "home", None, "frame"),
+    ("labels", "home", None, None),
+    ("register_labels", "home", None, {"names": ["chair"]}),
+    ("voxels", "home", None, None),
+    ("voxel", "home", {"x": 0, "y": 0, "z": 0}, None),
+    ("semantic", "home", {"label": "chair"}, None),
+    ("objects", "home", None, None),
+    ("layers", "home", {"box": "0,0,1,1"}, None),
+    ("los", "home", None, {"origins": [[0, 0]], "targets": [[1, 1]]}),
+    ("export", "home", {"format": "ply"}, None),
+    ("agents", "home", None, None),
+    ("snapshot", "home", None, None),
 ]
 HAS = {"admin": {"admin", "write", "read"}, "reader": {"read"}, "robot-1": {"write"}}
+
+
+def test_the_tests_cover_every_operation_with_a_map_on_both_transports():
+    with_map = {op.name for op in OPERATIONS.values() if op.path and "{map_id}" in op.path and op.name != "events"}
+    assert {name for name, _, _ in ROUTES} | {"create_map"} == with_map | {"create_map"}
+    on_bus = {op.name for op in OPERATIONS.values() if op.zenoh and op.key_kind[0] in ("q", "admin", "ingest")}
+    assert {name for name, _, _, _ in BUS_CALLS} == on_bus
 
 
 @pytest.fixture(scope="module")
 def guarded_server(tmp_path_factory):
     folder = tmp_path_factory.mktemp("auth")
     (folder / "tokens.toml").write_text(TOKENS)
-    server = ServerProcess(folder / "tcsm.db", "--tokens-file", str(folder / "tokens.toml"))
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    server = ServerProcess(folder / "tcsm.db", "--tokens-file", str(folder / "tokens.toml"), "--zenoh-listen", endpoint)
+    server.endpoint = endpoint
     with httpx.Client(base_url=server.url, headers={"authorization": f"Bearer {SECRET['admin']}"}) as admin:
         for map_id in ("home", "lab"):
             assert admin.post("/v1/maps", json={"id": map_id, "voxel_size_m": 0.1}).status_code == 201
@@ -92,16 +130,18 @@ def call(server, method, path, token=None, **kwargs) -> httpx.Response:
     return httpx.request(method, server.url + path, headers=headers, timeout=30, **kwargs)
 
 
-def prepare(server, path):
-    """Each allowed call gets a target that exists (a map to delete, a fresh observation)."""
-    if path == "/v1/maps/home-doomed":
+def prepare(server, name):
+    """Each allowed call gets a target that exists (a map to delete) or does not (a map to create)."""
+    if name == "delete_map":
         call(server, "POST", "/v1/maps", SECRET["admin"], json={"id": "home-doomed"})
-    if path == "/v1/maps":
+    if name == "create_map":
         call(server, "DELETE", "/v1/maps/home-new", SECRET["admin"])
 
 
-@pytest.mark.parametrize(("method", "path", "scope", "kwargs"), ROUTES, ids=[f"{m} {p}" for m, p, _, _ in ROUTES])
-def test_every_route_checks_the_token_its_scope_and_its_maps(guarded_server, method, path, scope, kwargs):
+@pytest.mark.parametrize(("name", "map_id", "kwargs"), ROUTES, ids=[name for name, _, _ in ROUTES])
+def test_every_route_checks_the_token_its_scope_and_its_maps(guarded_server, name, map_id, kwargs):
+    op = OPERATIONS[name]
+    method, path, scope = op.method, op.path.format(map_id=map_id, agent_id="robot-1"), op.scope
     missing = call(guarded_server, method, path, **kwargs)
     assert missing.status_code == 401 and "needs a token" in missing.json()["detail"]
     assert missing.headers["www-authenticate"] == "Bearer"
@@ -110,15 +150,115 @@ def test_every_route_checks_the_token_its_scope_and_its_maps(guarded_server, met
     # lab-only has every scope but not the home maps
     elsewhere = call(guarded_server, method, path, SECRET["lab-only"], **kwargs)
     assert elsewhere.status_code == 403 and "does not cover map 'home" in elsewhere.json()["detail"]
-    for name, scopes in HAS.items():
-        prepare(guarded_server, path)
-        response = call(guarded_server, method, path, SECRET[name], **kwargs)
+    for caller, scopes in HAS.items():
+        prepare(guarded_server, name)
+        response = call(guarded_server, method, path, SECRET[caller], **kwargs)
         if scope in scopes:
-            assert response.status_code not in (401, 403), (name, response.text)
+            assert response.status_code not in (401, 403), (caller, response.text)
             assert response.status_code < 500
         else:
-            assert response.status_code == 403, (name, response.text)
+            assert response.status_code == 403, (caller, response.text)
             assert f"lacks the {scope!r} scope" in response.json()["detail"]
+
+
+def bus_call(server, name, map_id, params, body, token=None):
+    """One operation over the bus with a credential (or none); the TcsmError it raises, or None."""
+    payload = frame_body() if body == "frame" else body
+    transport = ZenohTransport(connect=[server.endpoint], token=token, timeout_s=20, retries=0)
+    try:
+        if body == "frame":  # already msgpack: send it as it is
+            session, op = transport.session, OPERATIONS[name]
+            replies = list(session.get(zenoh.Selector(keys.ingest(map_id), {"accept": "msgpack"}), payload=payload,
+                                       attachment=transport.attachment, timeout=20))
+            assert replies, name
+            if replies[0].err is not None:
+                tree = json.loads(replies[0].err.payload.to_bytes())
+                return TcsmError(tree["status"], tree["detail"])
+            assert op.scope == "write"
+            return None
+        transport.call(name, map_id, params=params, body=payload)
+    except TcsmError as error:
+        return error
+    finally:
+        transport.close()
+    return None
+
+
+@pytest.mark.parametrize(("name", "map_id", "params", "body"), BUS_CALLS, ids=[c[0] for c in BUS_CALLS])
+def test_every_zenoh_key_checks_the_same_token_scope_and_maps_in_the_same_words(guarded_server, name, map_id,
+                                                                                params, body):
+    scope = OPERATIONS[name].scope
+    missing = bus_call(guarded_server, name, map_id, params, body)
+    assert missing is not None and missing.status == 401, missing
+    assert missing.detail == ("this server needs a token: send 'Bearer <token>' as the Authorization header (REST) "
+                              "or as the attachment of the query or put (zenoh)")
+    unknown = bus_call(guarded_server, name, map_id, params, body, "not-a-token-of-this-server")
+    assert (unknown.status, unknown.detail) == (401, "unknown token")
+    elsewhere = bus_call(guarded_server, name, map_id, params, body, SECRET["lab-only"])
+    assert elsewhere.status == 403 and f"token 'lab-only' does not cover map {map_id!r}" == elsewhere.detail
+    for caller, scopes in HAS.items():
+        prepare(guarded_server, name)
+        refused = bus_call(guarded_server, name, map_id, params, body, SECRET[caller])
+        if scope in scopes:
+            assert refused is None or (refused.status not in (401, 403) and refused.status < 500), (caller, refused)
+        else:
+            assert refused is not None and refused.status == 403, (caller, refused)
+            assert refused.detail == f"token {caller!r} lacks the {scope!r} scope"
+
+
+def test_zenoh_puts_without_the_right_token_change_nothing(guarded_server):
+    """Observations and poses put on the bus: only with a write token for the map and the agent."""
+    def seq():
+        return call(guarded_server, "GET", "/v1/maps/home", SECRET["admin"]).json()["seq"]
+
+    def agents():
+        listed = call(guarded_server, "GET", "/v1/maps/home/agents", SECRET["admin"]).json()["agents"]
+        return {a["agent_id"]: a for a in listed}
+
+    before, robot_2 = seq(), agents().get("robot-2", {}).get("observations", 0)
+    session = zenoh.open(zenoh_config("client", connect=[guarded_server.endpoint]))
+    try:
+        frame = frame_body("robot-1", 900)
+        pose = packb({"T_W_S": (np.eye(4) * 2).tolist()})
+        for attachment in (None, b"Bearer not-a-token-of-this-server", f"Bearer {SECRET['reader']}".encode(),
+                           f"Bearer {SECRET['lab-only']}".encode()):
+            session.put(keys.observations("home", "robot-1"), frame, attachment=attachment)
+            session.put(keys.pose("home", "robot-1"), pose, attachment=attachment)
+        # robot-1's token writes as robot-1 only
+        session.put(keys.observations("home", "robot-2"), frame_body("robot-2", 901),
+                    attachment=f"Bearer {SECRET['robot-1']}".encode())
+        # A liveliness token cannot carry a credential: it marks no unknown agent online.
+        alive = session.liveliness().declare_token(keys.alive("home", "intruder"))
+        # The one allowed put, last: once it is in, the refused ones before it were seen and dropped.
+        session.put(keys.observations("home", "robot-1"), frame, attachment=f"Bearer {SECRET['robot-1']}".encode())
+        wait_until(lambda: seq() == before + 1, 20, "the authorised put")
+        after = agents()
+        assert after["robot-1"]["T_W_S"] != (np.eye(4) * 2).tolist()  # no refused pose was taken
+        assert after.get("robot-2", {}).get("observations", 0) == robot_2
+        assert "intruder" not in after
+        alive.undeclare()
+    finally:
+        session.close()
+    metrics = call(guarded_server, "GET", "/metrics", SECRET["reader"]).text
+    assert 'reason="unauthorized"' in metrics
+
+
+def test_a_server_with_tokens_publishes_no_deltas_unless_told(guarded_server):
+    """A subscriber cannot show a credential, so with tokens the deltas are off (zenoh_deltas)."""
+    received = []
+    session = zenoh.open(zenoh_config("client", connect=[guarded_server.endpoint]))
+    try:
+        subscriber = session.declare_subscriber(keys.delta("home"), received.append)
+        before = call(guarded_server, "GET", "/v1/maps/home", SECRET["admin"]).json()["seq"]
+        replies = list(session.get(keys.ingest("home"), payload=frame_body("robot-1", 950), timeout=20,
+                                   attachment=f"Bearer {SECRET['robot-1']}".encode()))
+        assert replies and replies[0].ok is not None
+        assert call(guarded_server, "GET", "/v1/maps/home", SECRET["admin"]).json()["seq"] == before + 1
+        time.sleep(2.0)  # with deltas on, one goes out within a second of a change
+        assert received == []
+        subscriber.undeclare()
+    finally:
+        session.close()
 
 
 def test_a_write_as_another_agent_is_refused(guarded_server):
@@ -158,3 +298,22 @@ def test_a_bad_tokens_file_is_refused_with_the_reason(tmp_path):
         path.write_text(text)
         with pytest.raises(ValueError, match=reason.replace("[", r"\[")):
             load_tokens(path)
+
+
+def test_a_write_over_zenoh_as_another_agent_and_a_listing_are_checked_as_on_rest(guarded_server):
+    error = bus_call(guarded_server, "ingest", "home", None, "frame", SECRET["robot-1"])  # robot-1 as robot-1
+    assert error is None
+    transport = ZenohTransport(connect=[guarded_server.endpoint], token=SECRET["robot-1"], timeout_s=20, retries=0)
+    try:
+        with pytest.raises(TcsmError) as refused:
+            transport.call("ingest", "home", body={**store_child.stream_frame(3).to_wire(), "agent_id": "robot-2"})
+        assert refused.value.status == 403
+        assert refused.value.detail == "token 'robot-1' writes as agent 'robot-1', not 'robot-2'"
+    finally:
+        transport.close()
+    with MapClient.zenoh(connect=[guarded_server.endpoint], token=SECRET["lab-only"], timeout_s=20) as lab:
+        assert {m["id"] for m in lab.transport.call("list_maps")["maps"]} == {"lab"}
+    with MapClient.zenoh(connect=[guarded_server.endpoint], timeout_s=20) as nobody:
+        with pytest.raises(TcsmError) as refused:
+            nobody.transport.call("list_maps")
+        assert refused.value.status == 401
