@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import itertools
+import os
 import shutil
 import sys
 import threading
@@ -27,7 +28,7 @@ from tcsm.agent.noise import PRESETS
 from tcsm.agent.scene import GOAL_CATEGORIES, Scene
 from tcsm.agent.scenes import load_scene
 from tcsm.agent.sim import Simulator
-from tcsm.client import MapClient
+from tcsm.client import MapClient, TcsmError
 from tcsm.client.local import LocalServer
 
 
@@ -81,8 +82,8 @@ def print_record(record: EpisodeRecord, index: int) -> None:
 
 def _client(args) -> MapClient:
     if args.zenoh:
-        return MapClient.zenoh(connect=[args.zenoh])
-    return MapClient.http(args.server)
+        return MapClient.zenoh(connect=[args.zenoh], token=args.token)
+    return MapClient.http(args.server, token=args.token)
 
 
 def run_agent(args: argparse.Namespace) -> int:
@@ -106,6 +107,18 @@ def run_agent(args: argparse.Namespace) -> int:
         print(f"tcsm agent: scene {scene.name} has no reachable {args.goal or 'goal'}", file=sys.stderr)
         return 2
     settings = AgentSettings(memory=args.memory, max_steps=args.max_steps)
+    try:
+        records = _run_episodes(args, simulator, episodes, settings)
+    except TcsmError as error:
+        print(f"tcsm agent: the server refused: {error.status} {error.detail}", file=sys.stderr)
+        return 1
+    totals = summary((r.success, r.episode.geodesic_m, r.path_length_m) for r in records)
+    print(f"{len(records)} tasks: SR {totals['sr']:.2f}, SPL {totals['spl']:.2f}, SuccSPL {totals['succ_spl']:.2f}")
+    return 0
+
+
+def _run_episodes(args: argparse.Namespace, simulator: Simulator, episodes, settings: AgentSettings
+                  ) -> list[EpisodeRecord]:
     records = []
     with _client(args) as client:
         for index, episode in enumerate(episodes):
@@ -123,9 +136,7 @@ def run_agent(args: argparse.Namespace) -> int:
                                  on_step=None if args.quiet else progress)
             print_record(record, index)
             records.append(record)
-    totals = summary((r.success, r.episode.geodesic_m, r.path_length_m) for r in records)
-    print(f"{len(records)} tasks: SR {totals['sr']:.2f}, SPL {totals['spl']:.2f}, SuccSPL {totals['succ_spl']:.2f}")
-    return 0
+    return records
 
 
 @contextlib.contextmanager
@@ -198,6 +209,8 @@ def register_agent(subparsers) -> None:
     parser.add_argument("--perception", choices=PRESETS, default="glee-like", help="noise preset (default glee-like)")
     parser.add_argument("--server", default="http://127.0.0.1:8000", help="the server's REST URL")
     parser.add_argument("--zenoh", default=None, metavar="ENDPOINT", help="use zenoh instead, e.g. tcp/127.0.0.1:7447")
+    parser.add_argument("--token", default=os.environ.get("TCSM_TOKEN"), help="the access token, for a server "
+                        "with a tokens file, over REST or zenoh (default: $TCSM_TOKEN)")
     parser.add_argument("--agent-id", default="robot-1", help="this agent's id (default robot-1)")
     parser.add_argument("--max-steps", type=int, default=500, help="step budget per task (default 500)")
     parser.add_argument("--seed", type=int, default=0, help="task and noise seed (default 0)")

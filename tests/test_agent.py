@@ -5,6 +5,7 @@ from __future__ import annotations
 import heapq
 import json
 import math
+import os
 import re
 import subprocess
 import sys
@@ -340,20 +341,27 @@ def test_http_perception_speaks_its_documented_protocol():
         server.shutdown()
 
 
-def test_tcsm_agent_runs_over_zenoh_too(tmp_path):
+def test_tcsm_agent_runs_over_zenoh_too_with_its_token(tmp_path):
     from server_process import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    server = ServerProcess(tmp_path / "tcsm.db", "--zenoh-listen", endpoint)
+    (tmp_path / "tokens.toml").write_text('[[token]]\nname = "robot"\nsecret = "robot-secret-0123456789"\n'
+                                          'scopes = ["admin"]\nmaps = ["bus"]\n')
+    server = ServerProcess(tmp_path / "tcsm.db", "--zenoh-listen", endpoint, "--tokens-file",
+                           str(tmp_path / "tokens.toml"))
+    command = [sys.executable, "-m", "tcsm.schemas.cli", "agent", "--zenoh", endpoint, "--map", "bus", "--scene",
+               "seed:3", "--goal", "chair", "--tasks", "1", "--max-steps", "20", "--perception", "perfect", "--quiet"]
     try:
-        with MapClient.http(server.url) as client:
+        with MapClient.http(server.url, token="robot-secret-0123456789") as client:
             client.create_map("bus", voxel_size_m=0.05)
-        done = subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "agent", "--zenoh", endpoint, "--map", "bus",
-                               "--scene", "seed:3", "--goal", "chair", "--tasks", "1", "--max-steps", "20",
-                               "--perception", "perfect", "--quiet"], capture_output=True, text=True, timeout=300)
+        refused = subprocess.run(command, capture_output=True, text=True, timeout=300, env={**os.environ,
+                                                                                          "TCSM_TOKEN": ""})
+        assert refused.returncode == 1 and "the server refused: 401" in refused.stderr, refused.stderr
+        done = subprocess.run([*command, "--token", "robot-secret-0123456789"], capture_output=True, text=True,
+                              timeout=300)
         assert done.returncode == 0, done.stderr
         assert re.search(r"task 1 \[robot-1\] find chair: (success|failure), \d+ steps", done.stdout)
-        with MapClient.http(server.url) as client:  # what it posted over zenoh is in the map
+        with MapClient.http(server.url, token="robot-secret-0123456789") as client:  # what it posted over zenoh
             stats = client.stats("bus")
             assert stats.observations >= 13 and stats.agents == 1
     finally:
