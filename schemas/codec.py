@@ -31,11 +31,18 @@ Every malformed input raises CodecError, whose message names the field path (``d
 Decoded arrays are zero-copy views of the received bytes and therefore read-only; call
 ``.copy()`` to get one you can write to.
 
-Memory: ``unpackb`` and ``loads_json`` reject input over ``max_bytes`` before decoding, and a
-msgpack length header cannot claim more elements than the payload has bytes. The Python objects
-of a decoded tree can still cost tens of times the payload (an empty list is one byte on the wire
-and about 60 in memory), so endpoints facing untrusted peers should set ``max_bytes`` to what
-they can afford divided by about 64; arrays cost only their own bytes.
+Memory: ``unpackb`` and ``loads_json`` refuse, before decoding anything, input over ``max_bytes``
+and input of more than ``max_elements`` elements (LimitError). Every value, map key and container
+counts as one element (``{"a": [1, 2]}`` is five); an array counts as its map, keys, dtype, shape
+list and shape entries (about ten), whatever its size. The Python objects of a decoded tree cost
+up to about 70 bytes an element (an empty list is one byte on the wire and 56 in memory) plus the
+bytes of its strings and arrays, so ``max_elements`` bounds what a hostile payload can expand to.
+msgpack is counted by a scan of its headers that skips the bytes of strings and bins (about 0.1 us
+an element, only for payloads longer than ``max_elements`` bytes, since every element takes at
+least one); JSON by counting its ``,`` ``:`` ``[`` and ``{`` (an upper bound: those characters
+inside strings count too). A msgpack length header cannot claim more elements than the payload
+has bytes, and nesting is at most MAX_DEPTH deep (msgpack's own stack and Python's recursion limit
+stop deeper input while it is decoded, at a cost of one container a level).
 """
 
 from __future__ import annotations
@@ -54,9 +61,11 @@ __all__ = [
     "ALLOWED_DTYPES",
     "ARRAY_KEYS",
     "DEFAULT_MAX_BYTES",
+    "DEFAULT_MAX_ELEMENTS",
     "MAX_DEPTH",
     "MAX_NDIM",
     "CodecError",
+    "LimitError",
     "array_from_wire",
     "array_to_wire",
     "dumps_json",
@@ -83,6 +92,7 @@ ARRAY_KEYS = frozenset({"dtype", "shape", "data"})
 MAX_NDIM = 8
 MAX_DEPTH = 256
 DEFAULT_MAX_BYTES = 256 * 2**20
+DEFAULT_MAX_ELEMENTS = 16 * 2**20
 
 _ROOT = "payload"
 _INT_MIN = -(2**63)
@@ -97,6 +107,16 @@ _ENCODABLE_TEXT = (
 
 class CodecError(ValueError):
     """A message that cannot be encoded or decoded; the text names the field and what is allowed."""
+
+
+class LimitError(CodecError):
+    """A payload over a decoding limit, refused before it is decoded: `limit` names the argument
+    (``max_bytes`` or ``max_elements``), `allowed` its value and `found` what the payload has
+    (for ``max_elements``, a lower bound: counting stops past the limit)."""
+
+    def __init__(self, message: str, limit: str, allowed: int, found: int) -> None:
+        super().__init__(message)
+        self.limit, self.allowed, self.found = limit, allowed, found
 
 
 # Paths are kept as (parent, part) links and formatted only when an error needs one.
@@ -332,11 +352,85 @@ def _check_scalar(value: Any, parent: tuple | None, key: str | int | None, form:
 
 def _check_size(n: int, max_bytes: int) -> None:
     if n > max_bytes:
-        raise CodecError(f"payload has {n} bytes; at most max_bytes={max_bytes} are allowed")
+        raise LimitError(f"payload has {n} bytes; at most max_bytes={max_bytes} are allowed", "max_bytes",
+                         max_bytes, n)
 
 
-def unpackb(data: bytes, *, max_bytes: int = DEFAULT_MAX_BYTES) -> Any:
-    """Decode msgpack made by packb (or any peer following the array form) into a tree."""
+def _too_many_elements(found: int, max_elements: int, counted: str = "") -> LimitError:
+    return LimitError(f"payload has more than {max_elements} elements (values, map keys and containers{counted}); "
+                      f"at most max_elements={max_elements} are allowed: send long lists of numbers as arrays",
+                      "max_elements", max_elements, found)
+
+
+def _msgpack_fixed_sizes() -> tuple[int, ...]:
+    """Per first byte, the whole size of a scalar of fixed size (0: a container, str, bin or ext)."""
+    sizes = [0] * 256
+    for b in [*range(0x00, 0x80), *range(0xE0, 0x100), 0xC0, 0xC2, 0xC3]:
+        sizes[b] = 1  # fixint, nil, false, true
+    for b in range(0xA0, 0xC0):
+        sizes[b] = 1 + (b & 0x1F)  # fixstr
+    for b, size in {0xCA: 5, 0xCB: 9, 0xCC: 2, 0xCD: 3, 0xCE: 5, 0xCF: 9, 0xD0: 2, 0xD1: 3, 0xD2: 5, 0xD3: 9,
+                    0xD4: 3, 0xD5: 4, 0xD6: 6, 0xD7: 10, 0xD8: 18}.items():
+        sizes[b] = size  # floats, ints, fixext
+    return tuple(sizes)
+
+
+_MSGPACK_FIXED = _msgpack_fixed_sizes()
+# First byte -> (bytes of the length that follows, what the length counts): 0 bytes of data (str,
+# bin), 1 bytes of data after a type byte (ext), 2 array elements, 3 map entries.
+_MSGPACK_SIZED = {0xC4: (1, 0), 0xC5: (2, 0), 0xC6: (4, 0), 0xC7: (1, 1), 0xC8: (2, 1), 0xC9: (4, 1),
+                  0xD9: (1, 0), 0xDA: (2, 0), 0xDB: (4, 0), 0xDC: (2, 2), 0xDD: (4, 2), 0xDE: (2, 3), 0xDF: (4, 3)}
+
+
+def _check_msgpack_elements(data: bytes | bytearray | memoryview, max_elements: int) -> None:
+    """Count the elements of one msgpack object by its headers, without decoding it, and refuse
+    it past max_elements. Malformed input (0xc1, truncation) ends the count: msgpack reports it."""
+    if isinstance(data, memoryview):
+        data = data.cast("B") if data.format != "B" else data
+    fixed, sized = _MSGPACK_FIXED, _MSGPACK_SIZED
+    n, i, elements, pending = len(data), 0, 0, 1
+    while pending and i < n:
+        b = data[i]
+        elements += 1
+        if elements > max_elements:
+            raise _too_many_elements(elements, max_elements)
+        pending -= 1
+        size = fixed[b]
+        if size:
+            i += size
+        elif b < 0xA0:  # fixmap (0x80-0x8f) or fixarray (0x90-0x9f)
+            pending += 2 * (b & 0x0F) if b < 0x90 else b & 0x0F
+            i += 1
+        else:
+            spec = sized.get(b)
+            if spec is None:
+                return
+            width, kind = spec
+            length = int.from_bytes(data[i + 1:i + 1 + width], "big")
+            i += 1 + width
+            if kind == 0:
+                i += length
+            elif kind == 1:
+                i += 1 + length
+            else:
+                pending += length if kind == 2 else 2 * length
+
+
+def _check_json_elements(text: str | bytes | bytearray, max_elements: int) -> None:
+    """Refuse JSON that may hold more than max_elements elements, by counting the characters that
+    open or separate them (C-speed passes over the text, nothing decoded): an array or object of
+    k > 0 elements has its bracket and k - 1 commas, an object's entries one colon each. Those
+    characters inside strings are counted too, so this is an upper bound (and exact without them)."""
+    def count(mark: str) -> int:
+        return text.count(mark if isinstance(text, str) else mark.encode())
+    bound = 1 + count(",") + count(":") + count("[") - count("[]") + count("{") - count("{}")
+    if bound > max_elements:
+        raise _too_many_elements(bound, max_elements, ", counted by the , : [ and { of the text")
+
+
+def unpackb(data: bytes, *, max_bytes: int = DEFAULT_MAX_BYTES, max_elements: int = DEFAULT_MAX_ELEMENTS) -> Any:
+    """Decode msgpack made by packb (or any peer following the array form) into a tree; LimitError
+    before decoding when it is over max_bytes or max_elements."""
     if isinstance(data, memoryview):
         n = data.nbytes
     elif isinstance(data, (bytes, bytearray)):
@@ -344,6 +438,8 @@ def unpackb(data: bytes, *, max_bytes: int = DEFAULT_MAX_BYTES) -> Any:
     else:
         raise CodecError(f"payload must be bytes, got {type(data).__name__}")
     _check_size(n, max_bytes)
+    if n > max_elements:  # else it cannot hold more: every element takes a byte at least
+        _check_msgpack_elements(data, max_elements)
     try:
         # No length header may claim more than the payload could hold, so a short hostile
         # payload cannot make msgpack preallocate a huge list, dict, str or bin.
@@ -381,8 +477,10 @@ def _parse_float(text: str) -> float:
     return value
 
 
-def loads_json(text: str | bytes, *, max_bytes: int = DEFAULT_MAX_BYTES) -> Any:
-    """Decode JSON made by dumps_json (array data in base64) into a tree."""
+def loads_json(text: str | bytes, *, max_bytes: int = DEFAULT_MAX_BYTES,
+               max_elements: int = DEFAULT_MAX_ELEMENTS) -> Any:
+    """Decode JSON made by dumps_json (array data in base64) into a tree; LimitError before
+    decoding when it is over max_bytes or may hold more than max_elements elements."""
     if isinstance(text, str):
         # UTF-8 is never shorter than the character count; encode only when it could matter.
         n = len(text)
@@ -393,6 +491,8 @@ def loads_json(text: str | bytes, *, max_bytes: int = DEFAULT_MAX_BYTES) -> Any:
     else:
         raise CodecError(f"payload must be str or bytes, got {type(text).__name__}")
     _check_size(n, max_bytes)
+    if n > max_elements:
+        _check_json_elements(text, max_elements)
     try:
         tree = json.loads(text, parse_constant=_reject_constant, parse_float=_parse_float)
     except CodecError:

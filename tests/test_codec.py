@@ -19,6 +19,7 @@ from tcsm.schemas.codec import (
     DEFAULT_MAX_BYTES,
     MAX_DEPTH,
     CodecError,
+    LimitError,
     array_from_wire,
     array_to_wire,
     dumps_json,
@@ -472,3 +473,107 @@ def test_non_bytes_payloads_are_codec_errors():
         loads_json(3)
     assert_message(exc, "payload must be str or bytes, got int")
     assert unpackb(memoryview(packb([1]))) == [1]
+
+
+# --------------------------------------------------------------------------- element limits
+TREES = st.recursive(
+    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats(allow_nan=False, allow_infinity=False)
+    | st.text(max_size=5),
+    lambda children: st.lists(children, max_size=6) | st.dictionaries(st.text(max_size=4), children, max_size=5),
+    max_leaves=40,
+)
+
+
+def elements(tree) -> int:
+    """The codec's definition: every value, map key and container is one element."""
+    if isinstance(tree, dict):
+        return 1 + sum(1 + elements(v) for v in tree.values())
+    if isinstance(tree, list):
+        return 1 + sum(elements(v) for v in tree)
+    return 1
+
+
+def peak_bytes(fn) -> int:
+    tracemalloc.start()
+    try:
+        fn()
+        return tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+
+
+@SETTINGS
+@given(TREES, st.integers(1, 60))
+def test_msgpack_is_refused_exactly_when_it_has_more_elements_than_allowed(tree, max_elements):
+    payload = packb(tree)
+    if elements(tree) <= max_elements:
+        assert unpackb(payload, max_elements=max_elements) == tree
+    else:
+        with pytest.raises(LimitError) as exc:
+            unpackb(payload, max_elements=max_elements)
+        assert exc.value.limit == "max_elements" and exc.value.found > max_elements
+        assert_message(exc, f"at most max_elements={max_elements}", "send long lists of numbers as arrays")
+
+
+@SETTINGS
+@given(TREES, st.integers(1, 60))
+def test_json_is_refused_when_it_has_more_elements_than_allowed_and_counted_exactly_without_marks_in_strings(
+        tree, max_elements):
+    text = dumps_json(tree)
+    exact = not any(mark in string for string in _strings(tree) for mark in ",:[{")
+    try:
+        decoded = loads_json(text, max_elements=max_elements)
+    except LimitError as exc:
+        assert exc.limit == "max_elements"
+        assert not exact or elements(tree) > max_elements  # the bound never refuses a tree it counts exactly
+    else:
+        assert elements(tree) <= max_elements  # never lets more through
+        assert decoded == json.loads(text)
+
+
+def _strings(tree):
+    if isinstance(tree, dict):
+        for key, value in tree.items():
+            yield key
+            yield from _strings(value)
+    elif isinstance(tree, list):
+        for value in tree:
+            yield from _strings(value)
+    elif isinstance(tree, str):
+        yield tree
+
+
+def test_arrays_count_as_a_few_elements_whatever_their_size():
+    payload = {"depth": np.zeros((480, 640), np.float32), "labels": np.zeros((480, 640), np.uint16)}
+    assert unpackb(packb(payload), max_elements=30)["depth"].shape == (480, 640)
+    assert loads_json(dumps_json(payload), max_elements=30)["labels"].shape == (480, 640)
+    with pytest.raises(LimitError):
+        unpackb(packb(payload), max_elements=10)
+
+
+@pytest.mark.parametrize("form", ["msgpack", "json"])
+def test_a_body_of_empty_lists_is_refused_before_anything_is_built(form):
+    # The hostile review's body: 16 MiB of empty lists, 1.4 GB and 94 s in the server before.
+    n = 2**24 - 5
+    payload = (b"\xdd" + n.to_bytes(4, "big") + b"\x90" * n) if form == "msgpack" else b"[" + b"[]," * (n // 3) + b"[]]"
+    decode = unpackb if form == "msgpack" else loads_json
+    with pytest.raises(LimitError) as exc:
+        decode(payload, max_elements=100_000)
+    assert exc.value.found > 100_000
+    peak = peak_bytes(lambda: pytest.raises(LimitError, decode, payload, max_elements=100_000))
+    assert peak < 2**20, f"refusing it allocated {peak} bytes"
+
+
+def test_malformed_msgpack_stops_the_count_and_is_reported_by_msgpack():
+    for payload, needle in [(b"\x92\xc1\x01", "reserved type byte 0xc1"),  # the count stops at 0xc1
+                            (b"\x01" + b"\x90" * 20, "not valid msgpack")]:  # what follows the object is not counted
+        with pytest.raises(CodecError) as exc:
+            unpackb(payload, max_elements=2)
+        assert not isinstance(exc.value, LimitError)
+        assert_message(exc, needle)
+
+
+def test_the_size_limit_is_a_limit_error_naming_max_bytes():
+    with pytest.raises(LimitError) as exc:
+        unpackb(bytes(100), max_bytes=10)
+    assert (exc.value.limit, exc.value.allowed, exc.value.found) == ("max_bytes", 10, 100)
