@@ -68,6 +68,7 @@ __all__ = [
     "LimitError",
     "array_from_wire",
     "array_to_wire",
+    "check_elements",
     "dumps_json",
     "loads_json",
     "packb",
@@ -428,6 +429,18 @@ def _check_json_elements(text: str | bytes | bytearray, max_elements: int) -> No
         raise _too_many_elements(bound, max_elements, ", counted by the , : [ and { of the text")
 
 
+def check_elements(payload: str | bytes | bytearray | memoryview, *, max_elements: int, form: str) -> None:
+    """Refuse (LimitError) a msgpack or JSON (`form`) payload of more than max_elements elements
+    without decoding it: what unpackb and loads_json do first, for code that decodes JSON itself."""
+    n = payload.nbytes if isinstance(payload, memoryview) else len(payload)
+    if n <= max_elements:  # every element takes a byte at least
+        return
+    if form == "msgpack":
+        _check_msgpack_elements(payload, max_elements)
+    else:
+        _check_json_elements(payload, max_elements)
+
+
 def unpackb(data: bytes, *, max_bytes: int = DEFAULT_MAX_BYTES, max_elements: int = DEFAULT_MAX_ELEMENTS) -> Any:
     """Decode msgpack made by packb (or any peer following the array form) into a tree; LimitError
     before decoding when it is over max_bytes or max_elements."""
@@ -438,8 +451,7 @@ def unpackb(data: bytes, *, max_bytes: int = DEFAULT_MAX_BYTES, max_elements: in
     else:
         raise CodecError(f"payload must be bytes, got {type(data).__name__}")
     _check_size(n, max_bytes)
-    if n > max_elements:  # else it cannot hold more: every element takes a byte at least
-        _check_msgpack_elements(data, max_elements)
+    check_elements(data, max_elements=max_elements, form="msgpack")
     try:
         # No length header may claim more than the payload could hold, so a short hostile
         # payload cannot make msgpack preallocate a huge list, dict, str or bin.
@@ -491,8 +503,7 @@ def loads_json(text: str | bytes, *, max_bytes: int = DEFAULT_MAX_BYTES,
     else:
         raise CodecError(f"payload must be str or bytes, got {type(text).__name__}")
     _check_size(n, max_bytes)
-    if n > max_elements:
-        _check_json_elements(text, max_elements)
+    check_elements(text, max_elements=max_elements, form="json")
     try:
         tree = json.loads(text, parse_constant=_reject_constant, parse_float=_parse_float)
     except CodecError:

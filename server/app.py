@@ -13,6 +13,7 @@ that reflects map state carries the seq it reflects (in the body, and for export
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import shutil
 import tempfile
@@ -24,6 +25,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
+from fastapi.routing import APIRoute
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from pydantic import BaseModel
 from starlette.background import BackgroundTask
@@ -32,13 +34,13 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from tcsm.schemas import api
-from tcsm.schemas.codec import CodecError, dumps_json, loads_json, packb, unpackb
+from tcsm.schemas.codec import CodecError, dumps_json, packb
 from tcsm.schemas.operations import OPERATIONS
 from tcsm.server.auth import AuthError, Authority, Token, load_tokens
 from tcsm.server.dashboard import EventHub, page_router
 from tcsm.server.metrics import Metrics
 from tcsm.server.operations import describe, read_body, route
-from tcsm.server.service import MapService, ServiceError
+from tcsm.server.service import MapService, ServiceError, body_too_large
 from tcsm.server.settings import ServerSettings
 from tcsm.server.store import Store
 
@@ -76,7 +78,7 @@ class BodyLimit:
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        message = f"the request body is larger than the limit of {self.limit} bytes (setting max_body_bytes)"
+        message = body_too_large(self.limit)
         for name, value in scope["headers"]:
             if name == b"content-length":
                 try:
@@ -123,18 +125,41 @@ class RequestTimer:
 
 
 async def decode_body(request: Request, what: str) -> Any:
-    """The request body as a wire tree, from msgpack or JSON (415 for other types, 400 if it
-    does not decode)."""
+    """The request body as a wire tree, from msgpack or JSON (415 for other types, 413 over the
+    body limits, 400 if it does not decode), decoded in a worker thread: the event loop answers
+    other requests meanwhile."""
     media = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if media not in MSGPACK_TYPES and media != "application/json":
         raise ServiceError(f"{what} must be sent as application/msgpack or application/json, "
                            f"not {media or 'no content type'!r}", 415)
     body = await request.body()
+    form = "msgpack" if media in MSGPACK_TYPES else "json"
     try:
-        return unpackb(body) if media in MSGPACK_TYPES else loads_json(body)
+        return await run_in_threadpool(request.app.state.service.decode_body, body, form)
     except CodecError as error:
         kind = "JSON" if media == "application/json" else "msgpack"
         raise ServiceError(f"the body is not a valid {kind} {what.split(' ', 1)[1]}: {error}", 400) from None
+
+
+class JsonOffTheLoop(APIRoute):
+    """A route whose body FastAPI reads into a pydantic model gets its JSON checked against the
+    body limits and parsed in a worker thread, and FastAPI uses that parse (Starlette's
+    `Request.json()` keeps it in `_json`): FastAPI's own parse is json.loads on the event loop,
+    where a large body of empty lists stops every other request while it expands."""
+
+    def get_route_handler(self):
+        handler = super().get_route_handler()
+
+        async def parse_off_the_loop(request: Request) -> Response:
+            media = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
+            if self.body_field is not None and (media == "application/json" or media.endswith("+json")):
+                body = await request.body()
+                if body:
+                    request.app.state.service.check_json_body(body)
+                    with contextlib.suppress(ValueError, RecursionError):  # FastAPI parses it again and says why
+                        request._json = await run_in_threadpool(json.loads, body)
+            return await handler(request)
+        return parse_off_the_loop
 
 
 def body_schema(model: type[BaseModel], description: str) -> dict:
@@ -176,10 +201,11 @@ AdminMap = Annotated[str, Depends(allowed("admin"))]
 
 
 # ---------------------------------------------------------------------- routes
-maps_router = APIRouter(prefix="/v1/maps", tags=["maps"], responses=ERRORS)
-observations_router = APIRouter(prefix="/v1/maps/{map_id}", tags=["observations"], responses=ERRORS)
-queries_router = APIRouter(prefix="/v1/maps/{map_id}", tags=["queries"], responses=ERRORS)
-agents_router = APIRouter(prefix="/v1/maps/{map_id}", tags=["agents"], responses=ERRORS)
+maps_router = APIRouter(prefix="/v1/maps", tags=["maps"], responses=ERRORS, route_class=JsonOffTheLoop)
+observations_router = APIRouter(prefix="/v1/maps/{map_id}", tags=["observations"], responses=ERRORS,
+                                route_class=JsonOffTheLoop)
+queries_router = APIRouter(prefix="/v1/maps/{map_id}", tags=["queries"], responses=ERRORS, route_class=JsonOffTheLoop)
+agents_router = APIRouter(prefix="/v1/maps/{map_id}", tags=["agents"], responses=ERRORS, route_class=JsonOffTheLoop)
 
 
 @route(maps_router, "create_map")
@@ -358,7 +384,9 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
                       checkpoint_every_s=settings.checkpoint_every_s)
         app.state.store = store
         app.state.service = MapService(store, max_query_voxels=settings.max_query_voxels,
-                                       ingest_timeout_s=settings.ingest_timeout_s)
+                                       ingest_timeout_s=settings.ingest_timeout_s,
+                                       max_body_bytes=settings.max_body_bytes,
+                                       max_body_elements=settings.max_body_elements)
         app.state.metrics = Metrics(store)
         app.state.events = EventHub()
         store.add_listener(app.state.events.applied)

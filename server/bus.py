@@ -41,7 +41,7 @@ from tcsm.schemas.codec import CodecError, dumps_json, packb
 from tcsm.schemas.operations import BY_ZENOH, OPERATIONS, Operation
 from tcsm.schemas.zenoh_config import zenoh_config
 from tcsm.server.operations import read_body, read_params
-from tcsm.server.service import MapService, ServiceError, decode_payload
+from tcsm.server.service import MapService, ServiceError
 from tcsm.server.settings import ServerSettings
 
 log = logging.getLogger("tcsm.bus")
@@ -146,6 +146,12 @@ class Bus:
                 finally:
                     self._samples.release()
 
+    def _decode(self, payload: zenoh.ZBytes) -> Any:
+        """A payload as a wire tree: over max_body_bytes refused before it is copied out of zenoh,
+        then decoded within REST's limits (MapService.decode_body), in this worker thread."""
+        self.service.check_body_size(len(payload))
+        return self.service.decode_body(payload.to_bytes())
+
     def _take(self, sample) -> None:
         """A best-effort observation, a pose or a liveliness change: applied or logged and counted."""
         key = str(sample.key_expr)
@@ -154,7 +160,7 @@ class Bus:
             if kind == "alive":
                 self.service.set_online(map_id, rest[0], sample.kind == zenoh.SampleKind.PUT)
                 return
-            tree = decode_payload(sample.payload.to_bytes())
+            tree = self._decode(sample.payload)
             if kind == "obs":
                 agent_id = tree.get("agent_id") if isinstance(tree, dict) else None
                 if agent_id != rest[0]:
@@ -166,7 +172,7 @@ class Bus:
                 self.service.set_pose(map_id, rest[0], api.PoseCreate.model_validate(tree))
         except (ServiceError, CodecError, ValidationError, ValueError) as error:
             message = error.message if isinstance(error, ServiceError) else str(error)
-            self.metrics.bus_rejected.labels("invalid").inc()
+            self.metrics.bus_rejected.labels("too_large" if getattr(error, "status", None) == 413 else "invalid").inc()
             log.warning("rejected a sample on %s: %s", key, message)
 
     def _answer(self, query) -> None:
@@ -176,7 +182,7 @@ class Bus:
         try:
             if accept not in (None, "json", "msgpack"):
                 raise ServiceError(f"accept must be json or msgpack, got {accept!r}", 422)
-            body = decode_payload(query.payload.to_bytes()) if query.payload else None
+            body = self._decode(query.payload) if query.payload else None
             if key == keys.MAPS:
                 map_id, op = None, OPERATIONS["list_maps"]
             else:

@@ -23,7 +23,7 @@ import numpy as np
 
 from tcsm.schemas import api
 from tcsm.schemas.camera import IntrinsicsError, PoseError, validate_pose
-from tcsm.schemas.codec import CodecError, loads_json, unpackb
+from tcsm.schemas.codec import CodecError, LimitError, check_elements, loads_json, unpackb
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import VoxelObservation, observation_from_wire
 from tcsm.server.export import export_sqlite, write_ply
@@ -104,22 +104,63 @@ def parse_numbers(text: str | None, count: tuple[int, ...], name: str) -> tuple[
     return values
 
 
-def decode_payload(data: bytes) -> Any:
-    """A payload without a declared type (zenoh): JSON if it starts like a JSON object, else
-    msgpack. CodecError if it is neither."""
-    if data[:1].isspace() or data[:1] == b"{":
-        return loads_json(data)
-    return unpackb(data)
+def body_too_large(max_body_bytes: int) -> str:
+    """What a body over max_body_bytes is told, over REST (`tcsm.server.app.BodyLimit`) and zenoh."""
+    return f"the request body is larger than the limit of {max_body_bytes} bytes (setting max_body_bytes)"
+
+
+def too_many_elements(max_body_elements: int) -> str:
+    return (f"the request body has more than {max_body_elements} elements (values, map keys, lists and maps; setting "
+            "max_body_elements): send long lists of numbers as arrays (the wire format's dtype/shape/data), or "
+            "fewer of them")
 
 
 class MapService:
     """Everything a transport can ask of the maps of one store."""
 
-    def __init__(self, store: Store, *, max_query_voxels: int = 2_000_000, ingest_timeout_s: float = 30.0) -> None:
+    def __init__(self, store: Store, *, max_query_voxels: int = 2_000_000, ingest_timeout_s: float = 30.0,
+                 max_body_bytes: int = 32 * 2**20, max_body_elements: int = 1_000_000) -> None:
         self.store = store
         self.max_query_voxels = max_query_voxels
         self.ingest_timeout_s = ingest_timeout_s
+        self.max_body_bytes = max_body_bytes
+        self.max_body_elements = max_body_elements
         self.owns: Callable[[str], bool] = lambda map_id: True  # the bus narrows it to this server's maps
+
+    # ------------------------------------------------------------------ bodies
+    def check_body_size(self, n_bytes: int) -> None:
+        """413 for a body over max_body_bytes (before it is even copied)."""
+        if n_bytes > self.max_body_bytes:
+            raise ServiceError(body_too_large(self.max_body_bytes), 413)
+
+    def decode_body(self, data: bytes, form: str | None = None) -> Any:
+        """A request body as a wire tree, for every transport: `form` "msgpack" or "json" (None, as
+        on zenoh: JSON if it starts like a JSON object, else msgpack). Over max_body_bytes or
+        max_body_elements it is a 413 before anything is decoded, so that its decoding costs at most
+        about 70 bytes an element; CodecError if it does not decode (each transport says so in its
+        words). Blocking: transports call it off their event loop."""
+        self.check_body_size(len(data))
+        if form is None:
+            form = "json" if data[:1].isspace() or data[:1] == b"{" else "msgpack"
+        decode = unpackb if form == "msgpack" else loads_json
+        try:
+            return decode(data, max_bytes=self.max_body_bytes, max_elements=self.max_body_elements)
+        except LimitError as error:
+            raise self._limit_error(error) from None
+
+    def check_json_body(self, data: bytes) -> None:
+        """413 for a JSON body that another parser (FastAPI's, for its pydantic bodies) would expand
+        past max_body_bytes or max_body_elements."""
+        self.check_body_size(len(data))
+        try:
+            check_elements(data, max_elements=self.max_body_elements, form="json")
+        except LimitError as error:
+            raise self._limit_error(error) from None
+
+    def _limit_error(self, error: LimitError) -> ServiceError:
+        if error.limit == "max_bytes":
+            return ServiceError(body_too_large(self.max_body_bytes), 413)
+        return ServiceError(too_many_elements(self.max_body_elements), 413)
 
     # ------------------------------------------------------------------ maps
     def create_map(self, spec: api.MapCreate) -> api.MapPublic:

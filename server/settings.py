@@ -30,6 +30,8 @@ class ServerSettings(BaseSettings):
     tokens_file: Path | None = Field(None, description="TOML file of access tokens (see Access)")
     insecure: bool = Field(False, description="allow a non-loopback bind without tokens")
     max_body_bytes: int = Field(32 * 2**20, ge=1024, description="largest request body; larger ones get 413")
+    max_body_elements: int = Field(1_000_000, ge=1000, description="most elements (values, map keys, lists, "
+                                                                    "maps) in a request body; more get 413")
     max_query_voxels: int = Field(2_000_000, ge=1, description="largest voxel answer; larger queries get 422")
     ingest_timeout_s: float = Field(30.0, gt=0, description="longest wait for an observation's commit")
     synchronous: Literal["FULL", "NORMAL"] = Field("FULL", description="SQLite synchronous mode")
