@@ -35,6 +35,9 @@ from tcsm.schemas import api
 from tcsm.server.map import SemanticMap
 
 MAX_GRID_CELLS = 4_000_000
+# Cells of the per-class confidence grids of one request together (float32 each: 64 MB), so that a
+# box at MAX_GRID_CELLS can have four classes, a quarter of it sixteen.
+MAX_CLASS_CELLS = 4 * MAX_GRID_CELLS
 
 
 class LayerError(ValueError):
@@ -165,6 +168,7 @@ def compute_layers(semantic_map: SemanticMap, grid: Grid, params: LayerParams) -
     vs = semantic_map.settings.voxel_size_m
     if not math.isclose(grid.resolution_m, vs):
         raise LayerError(f"the grid's resolution {grid.resolution_m} m is not the map's voxel size {vs} m")
+    check_classes(grid, len(params.classes))
     top_m = max(params.agent_height_m, params.wall_min_height_m + vs)
     x1, y1 = grid.box_max_W
     x0, y0 = grid.origin_W
@@ -191,6 +195,14 @@ def compute_layers(semantic_map: SemanticMap, grid: Grid, params: LayerParams) -
     return Layers(grid=grid, seq=semantic_map.seq, navigable=navigable, obstacle=obstacle, wall=wall,
                   frontier=frontier, explored=explored, floor=floor,
                   best_confidence={int(c): best[n] for n, c in enumerate(classes.tolist())})
+
+
+def check_classes(grid: Grid, n_classes: int) -> None:
+    """Refuse best_confidence grids for more class cells than MAX_CLASS_CELLS, before allocating them."""
+    cells = grid.nx * grid.ny
+    if cells * n_classes > MAX_CLASS_CELLS:
+        raise LayerError(f"the box's {cells} cells x {n_classes} classes = {cells * n_classes} class cells; at most "
+                         f"{MAX_CLASS_CELLS} are allowed: ask for fewer classes or a smaller box")
 
 
 def _connected_to(navigable: np.ndarray, grid: Grid, agent_xy_W, seed_radius_m: float) -> np.ndarray:

@@ -88,6 +88,15 @@ class VoxelCloud:
         return int(self.index.shape[0])
 
 
+class TooManyVoxels(ValueError):
+    """A voxel query matching more than its `max_voxels`: `found` of them, refused before any was
+    gathered."""
+
+    def __init__(self, found: int, max_voxels: int) -> None:
+        super().__init__(f"the query matches {found} voxels, more than max_voxels={max_voxels}")
+        self.found, self.max_voxels = found, max_voxels
+
+
 @dataclass(frozen=True)
 class VoxelInfo:
     """The full state of one voxel."""
@@ -400,9 +409,11 @@ class SemanticMap:
         return int(self._state[K.S_BLOCKS])
 
     def voxels(self, box_min_W=None, box_max_W=None, *, label: int | None = None,
-               min_confidence: float = 0.0, since_seq: int = 0) -> VoxelCloud:
+               min_confidence: float = 0.0, since_seq: int = 0, max_voxels: int | None = None) -> VoxelCloud:
         """Voxels whose centre lies in the box (all when no box), optionally only those of one
-        label, with at least `min_confidence`, or changed after `since_seq`."""
+        label, with at least `min_confidence`, or changed after `since_seq`. More than `max_voxels`
+        of them: TooManyVoxels, counted before the cloud is built (the count costs 4 bytes a voxel
+        of the map, the cloud about 60 a voxel of it)."""
         use_box = box_min_W is not None or box_max_W is not None
         lo = np.full(3, -np.inf) if box_min_W is None else np.asarray(box_min_W, dtype=np.float64).reshape(3)
         hi = np.full(3, np.inf) if box_max_W is None else np.asarray(box_max_W, dtype=np.float64).reshape(3)
@@ -416,11 +427,14 @@ class SemanticMap:
         rows = K.select_voxels(self.n_voxels, self._voxels, self.settings.max_classes, self._ocls, self._oconf,
                                lo, hi, use_box, label_filter, float(min_confidence), int(since_seq) + 1,
                                self.settings.voxel_size_m)
+        if max_voxels is not None and len(rows) > max_voxels:
+            raise TooManyVoxels(len(rows), max_voxels)
         return self._cloud(rows)
 
-    def semantic(self, label: int, *, min_confidence: float = 0.0, box_min_W=None, box_max_W=None) -> VoxelCloud:
+    def semantic(self, label: int, *, min_confidence: float = 0.0, box_min_W=None, box_max_W=None,
+                 max_voxels: int | None = None) -> VoxelCloud:
         """The semantic point cloud of one class: voxels whose label (argmax) is `label`."""
-        return self.voxels(box_min_W, box_max_W, label=label, min_confidence=min_confidence)
+        return self.voxels(box_min_W, box_max_W, label=label, min_confidence=min_confidence, max_voxels=max_voxels)
 
     def _cloud(self, rows: np.ndarray) -> VoxelCloud:
         index, labels, confidence, hits, last_seq = K.gather_voxels(rows, self._voxels, self.settings.max_classes,

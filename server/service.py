@@ -29,7 +29,7 @@ from tcsm.schemas.voxels import VoxelObservation, observation_from_wire
 from tcsm.server.export import export_sqlite, write_ply
 from tcsm.server.layers import MAX_GRID_CELLS, Grid, LayerError, LayerParams, compute_layers
 from tcsm.server.los import check_pairwise, pairwise_2d, pairwise_3d, viewshed
-from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
+from tcsm.server.map import MapSettings, SemanticMap, TooManyVoxels, reduce_frame
 from tcsm.server.objects import MapObject
 from tcsm.server.store import AgentInfo, MapExists, Store, StoreError
 
@@ -299,8 +299,7 @@ class MapService:
         class_id = None if query.label is None else self.resolve_label(map_id, query.label)
         lo, hi = _box3(box)
         cloud = self._read(map_id, lambda m: m.voxels(lo, hi, label=class_id, min_confidence=query.min_confidence,
-                                                      since_seq=query.since_seq))
-        self._check_size(len(cloud))
+                                                      since_seq=query.since_seq, max_voxels=self.max_query_voxels))
         columns = {"index": lambda: cloud.index.astype(np.int32, copy=False),
                    "label": lambda: cloud.label.astype(np.uint16, copy=False),
                    "confidence": lambda: cloud.confidence.astype(np.float32, copy=False),
@@ -326,8 +325,7 @@ class MapService:
         class_id = self.resolve_label(map_id, query.label)
         lo, hi = _box3(box)
         cloud = self._read(map_id, lambda m: m.semantic(class_id, min_confidence=query.min_confidence, box_min_W=lo,
-                                                        box_max_W=hi))
-        self._check_size(len(cloud))
+                                                        box_max_W=hi, max_voxels=self.max_query_voxels))
         return {"seq": cloud.seq, "label": class_id, "label_name": self.store.labels(map_id).get(class_id),
                 "count": len(cloud), "points_W": cloud.centers_W.astype(np.float32),
                 "confidence": cloud.confidence.astype(np.float32), "index": cloud.index}
@@ -376,7 +374,7 @@ class MapService:
         agent_xy_W = parse_numbers(query.agent, (2,), "agent")
         box = parse_numbers(query.box, (4,), "box")
         settings = self._settings(map_id)
-        class_ids = [self.resolve_label(map_id, c) for c in query.class_names()]
+        class_ids = list(dict.fromkeys(self.resolve_label(map_id, c) for c in query.class_names()))
         params = self._params(map_id, query.profile(), agent_xy_W=agent_xy_W, seed_radius_m=query.seed_radius_m,
                               classes=tuple(class_ids))
         grid = self._grid(box, settings.voxel_size_m)
@@ -412,8 +410,9 @@ class MapService:
         in_slice = (centre_z >= z_min_m - 1e-9) & (centre_z <= z_max_m + 1e-9)
         index, label = index[in_slice], label[in_slice]
         shape = hi - lo + 1
-        if int(shape[0]) * int(shape[1]) > MAX_GRID_CELLS:
-            raise Invalid(f"the map spans {shape[0]} x {shape[1]} columns, more than {MAX_GRID_CELLS} cells")
+        if int(shape[0]) * int(shape[1]) > MAX_GRID_CELLS:  # before the image is allocated
+            raise Invalid(f"the map spans {shape[0]} x {shape[1]} voxel columns, more than {MAX_GRID_CELLS} cells for "
+                          "its top-down image; ask for the layers of a box instead")
         order = np.argsort(index[:, 2], kind="stable")  # lowest first: the highest voxel is written last
         column = (index[order, 0] - lo[0]) * shape[1] + (index[order, 1] - lo[1])
         labels = np.full(int(shape[0]) * int(shape[1]), UNLABELED, np.uint16)
@@ -546,13 +545,11 @@ class MapService:
     def _read(self, map_id: str, fn):
         try:
             return self.store.read(map_id, fn)
+        except TooManyVoxels as error:  # counted before the answer was built
+            raise Invalid(f"the query matches {error.found} voxels, more than the limit of {self.max_query_voxels} "
+                          "(setting max_query_voxels); narrow it with a box, a label or min_confidence") from None
         except ValueError as error:  # LayerError and the map's own argument checks
             raise Invalid(str(error)) from None
-
-    def _check_size(self, n: int) -> None:
-        if n > self.max_query_voxels:
-            raise Invalid(f"the query matches {n} voxels, more than the limit of {self.max_query_voxels} "
-                          "(setting max_query_voxels); narrow it with a box, a label or min_confidence")
 
     def _grid(self, box, voxel_size_m: float) -> Grid:
         try:
