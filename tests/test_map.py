@@ -360,3 +360,27 @@ def test_reduce_frame_equals_the_schemas_voxel_observation(data, map_settings, h
     for a, b in zip(_rows(got), _rows(expected), strict=True):
         assert a.shape == b.shape
         assert np.allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_a_voxel_query_over_max_voxels_is_refused_before_its_cloud_is_built():
+    import tracemalloc
+
+    semantic_map = SemanticMap(MapSettings(voxel_size_m=0.1))
+    index = np.stack(np.meshgrid(*[np.arange(40)] * 3, indexing="ij"), -1).reshape(-1, 3).astype(np.int32)
+    n = len(index)
+    labels = (np.arange(n) % 2).astype(np.uint16)
+    semantic_map.integrate(VoxelObservation(index, labels, np.ones(n, np.uint32), np.full(n, 0.5), np.zeros(n), 0.1,
+                                            "weighted", 0.2, "a", 0), seq=1)
+    assert len(semantic_map.voxels(max_voxels=n)) == n
+    assert len(semantic_map.semantic(1, max_voxels=n // 2)) == n // 2
+    tracemalloc.start()
+    try:
+        with pytest.raises(map_module.TooManyVoxels) as refused:
+            semantic_map.voxels(max_voxels=n - 1)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert (refused.value.found, refused.value.max_voxels) == (n, n - 1)
+    assert peak < 16 * n, f"refusing {n} voxels allocated {peak} bytes; their cloud is about {60 * n}"
+    with pytest.raises(map_module.TooManyVoxels):
+        semantic_map.semantic(0, max_voxels=n // 2 - 1)
