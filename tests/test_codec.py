@@ -577,3 +577,28 @@ def test_the_size_limit_is_a_limit_error_naming_max_bytes():
     with pytest.raises(LimitError) as exc:
         unpackb(bytes(100), max_bytes=10)
     assert (exc.value.limit, exc.value.allowed, exc.value.found) == ("max_bytes", 10, 100)
+
+
+def test_every_legitimate_payload_of_tcsm_passes_the_servers_element_limit_with_room():
+    import store_child
+
+    from tcsm.server.settings import ServerSettings
+
+    limit = ServerSettings.model_fields["max_body_elements"].default
+    frame = store_child.stream_frame(0)
+    line = [[0.1 * i, 0.2, 0.3] for i in range(1000)]
+    payloads = {
+        "frame": frame.to_wire(),
+        "frame in JSON": frame.to_wire(binary=False),
+        "1000 x 1000 line of sight as lists": {"form": "pairwise", "origins": line, "targets": line},
+        "100000 viewshed targets as lists (the model's most)": {"form": "viewshed", "range_m": 3.0,
+                                                                "targets": [[0.01 * i, 0.5] for i in range(100_000)]},
+        "10000 label names": {"names": [f"class-{i}" for i in range(10_000)]},
+    }
+    for name, tree in payloads.items():
+        for encode, decode in ((packb, unpackb), (dumps_json, loads_json)):
+            if name == "frame in JSON" and encode is packb:
+                continue
+            payload = encode(tree)
+            decode(payload, max_elements=limit // 2)  # room to spare: half the limit is enough
+    assert elements(payloads["1000 x 1000 line of sight as lists"]) < limit // 100
