@@ -160,7 +160,7 @@ def test_every_attack_is_refused_with_its_limit_while_the_server_stays_small_and
     seq = t.http.get(f"/v1/maps/{t.map_id}").json()["seq"]
     for name, (attack, status, words) in attacks(t).items():
         answer: dict = {}
-        attacker = threading.Thread(target=lambda a=attack: answer.update(reply=a()))
+        attacker = threading.Thread(target=lambda a=attack, out=answer: out.update(reply=a()))
         attacker.start()
         ingested = t.ingest()  # meanwhile, an agent goes on mapping
         attacker.join(TIMEOUT_S)
