@@ -52,7 +52,7 @@ from tcsm.schemas.operations import BY_ZENOH, OPERATIONS, Operation
 from tcsm.schemas.zenoh_config import zenoh_config
 from tcsm.server.auth import AuthError, Authority, Token
 from tcsm.server.operations import read_body, read_params
-from tcsm.server.service import MapService, ServiceError, decode_payload
+from tcsm.server.service import MapService, ServiceError
 from tcsm.server.settings import ServerSettings, is_loopback_host
 
 log = logging.getLogger("tcsm.bus")
@@ -206,6 +206,12 @@ class Bus:
                 finally:
                     self._samples.release()
 
+    def _decode(self, payload: zenoh.ZBytes) -> Any:
+        """A payload as a wire tree: over max_body_bytes refused before it is copied out of zenoh,
+        then decoded within REST's limits (MapService.decode_body), in this worker thread."""
+        self.service.check_body_size(len(payload))
+        return self.service.decode_body(payload.to_bytes())
+
     def _take(self, sample) -> None:
         """A best-effort observation, a pose or a liveliness change: applied or logged and counted."""
         key = str(sample.key_expr)
@@ -218,7 +224,7 @@ class Bus:
             token = self.authority.identify(credential(sample.attachment))
             self.authority.check(token, "write", map_id)
             self.authority.check_agent(token, rest[0])
-            tree = decode_payload(sample.payload.to_bytes())
+            tree = self._decode(sample.payload)
             if kind == "obs":
                 agent_id = tree.get("agent_id") if isinstance(tree, dict) else None
                 if agent_id != rest[0]:
@@ -233,7 +239,7 @@ class Bus:
             log.warning("refused a sample on %s: %s", key, error.message)
         except (ServiceError, CodecError, ValidationError, ValueError) as error:
             message = error.message if isinstance(error, ServiceError) else str(error)
-            self.metrics.bus_rejected.labels("invalid").inc()
+            self.metrics.bus_rejected.labels("too_large" if getattr(error, "status", None) == 413 else "invalid").inc()
             log.warning("rejected a sample on %s: %s", key, message)
 
     def _answer(self, query) -> None:
@@ -251,7 +257,7 @@ class Bus:
             self.authority.check(token, op.scope, map_id)
             if accept not in (None, "json", "msgpack"):
                 raise ServiceError(f"accept must be json or msgpack, got {accept!r}", 422)
-            body = decode_payload(query.payload.to_bytes()) if query.payload else None
+            body = self._decode(query.payload) if query.payload else None
             answer = HANDLERS[op.name](self, token, map_id, read_params(op, params), body)
         except (ServiceError, AuthError) as error:
             query.reply_err(zenoh.ZBytes(json.dumps({"status": error.status, "detail": error.message}).encode()),

@@ -23,13 +23,13 @@ import numpy as np
 
 from tcsm.schemas import api
 from tcsm.schemas.camera import IntrinsicsError, PoseError, validate_pose
-from tcsm.schemas.codec import CodecError, loads_json, unpackb
+from tcsm.schemas.codec import CodecError, LimitError, check_elements, loads_json, unpackb
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import VoxelObservation, observation_from_wire
 from tcsm.server.export import export_sqlite, write_ply
 from tcsm.server.layers import MAX_GRID_CELLS, Grid, LayerError, LayerParams, compute_layers
 from tcsm.server.los import check_pairwise, pairwise_2d, pairwise_3d, viewshed
-from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
+from tcsm.server.map import MapSettings, SemanticMap, TooManyVoxels, reduce_frame
 from tcsm.server.objects import MapObject
 from tcsm.server.store import AgentInfo, MapExists, Store, StoreError
 
@@ -104,22 +104,63 @@ def parse_numbers(text: str | None, count: tuple[int, ...], name: str) -> tuple[
     return values
 
 
-def decode_payload(data: bytes) -> Any:
-    """A payload without a declared type (zenoh): JSON if it starts like a JSON object, else
-    msgpack. CodecError if it is neither."""
-    if data[:1].isspace() or data[:1] == b"{":
-        return loads_json(data)
-    return unpackb(data)
+def body_too_large(max_body_bytes: int) -> str:
+    """What a body over max_body_bytes is told, over REST (`tcsm.server.app.BodyLimit`) and zenoh."""
+    return f"the request body is larger than the limit of {max_body_bytes} bytes (setting max_body_bytes)"
+
+
+def too_many_elements(max_body_elements: int) -> str:
+    return (f"the request body has more than {max_body_elements} elements (values, map keys, lists and maps; setting "
+            "max_body_elements): send long lists of numbers as arrays (the wire format's dtype/shape/data), or "
+            "fewer of them")
 
 
 class MapService:
     """Everything a transport can ask of the maps of one store."""
 
-    def __init__(self, store: Store, *, max_query_voxels: int = 2_000_000, ingest_timeout_s: float = 30.0) -> None:
+    def __init__(self, store: Store, *, max_query_voxels: int = 2_000_000, ingest_timeout_s: float = 30.0,
+                 max_body_bytes: int = 32 * 2**20, max_body_elements: int = 1_000_000) -> None:
         self.store = store
         self.max_query_voxels = max_query_voxels
         self.ingest_timeout_s = ingest_timeout_s
+        self.max_body_bytes = max_body_bytes
+        self.max_body_elements = max_body_elements
         self.owns: Callable[[str], bool] = lambda map_id: True  # the bus narrows it to this server's maps
+
+    # ------------------------------------------------------------------ bodies
+    def check_body_size(self, n_bytes: int) -> None:
+        """413 for a body over max_body_bytes (before it is even copied)."""
+        if n_bytes > self.max_body_bytes:
+            raise ServiceError(body_too_large(self.max_body_bytes), 413)
+
+    def decode_body(self, data: bytes, form: str | None = None) -> Any:
+        """A request body as a wire tree, for every transport: `form` "msgpack" or "json" (None, as
+        on zenoh: JSON if it starts like a JSON object, else msgpack). Over max_body_bytes or
+        max_body_elements it is a 413 before anything is decoded, so that its decoding costs at most
+        about 70 bytes an element; CodecError if it does not decode (each transport says so in its
+        words). Blocking: transports call it off their event loop."""
+        self.check_body_size(len(data))
+        if form is None:
+            form = "json" if data[:1].isspace() or data[:1] == b"{" else "msgpack"
+        decode = unpackb if form == "msgpack" else loads_json
+        try:
+            return decode(data, max_bytes=self.max_body_bytes, max_elements=self.max_body_elements)
+        except LimitError as error:
+            raise self._limit_error(error) from None
+
+    def check_json_body(self, data: bytes) -> None:
+        """413 for a JSON body that another parser (FastAPI's, for its pydantic bodies) would expand
+        past max_body_bytes or max_body_elements."""
+        self.check_body_size(len(data))
+        try:
+            check_elements(data, max_elements=self.max_body_elements, form="json")
+        except LimitError as error:
+            raise self._limit_error(error) from None
+
+    def _limit_error(self, error: LimitError) -> ServiceError:
+        if error.limit == "max_bytes":
+            return ServiceError(body_too_large(self.max_body_bytes), 413)
+        return ServiceError(too_many_elements(self.max_body_elements), 413)
 
     # ------------------------------------------------------------------ maps
     def create_map(self, spec: api.MapCreate) -> api.MapPublic:
@@ -258,8 +299,7 @@ class MapService:
         class_id = None if query.label is None else self.resolve_label(map_id, query.label)
         lo, hi = _box3(box)
         cloud = self._read(map_id, lambda m: m.voxels(lo, hi, label=class_id, min_confidence=query.min_confidence,
-                                                      since_seq=query.since_seq))
-        self._check_size(len(cloud))
+                                                      since_seq=query.since_seq, max_voxels=self.max_query_voxels))
         columns = {"index": lambda: cloud.index.astype(np.int32, copy=False),
                    "label": lambda: cloud.label.astype(np.uint16, copy=False),
                    "confidence": lambda: cloud.confidence.astype(np.float32, copy=False),
@@ -285,8 +325,7 @@ class MapService:
         class_id = self.resolve_label(map_id, query.label)
         lo, hi = _box3(box)
         cloud = self._read(map_id, lambda m: m.semantic(class_id, min_confidence=query.min_confidence, box_min_W=lo,
-                                                        box_max_W=hi))
-        self._check_size(len(cloud))
+                                                        box_max_W=hi, max_voxels=self.max_query_voxels))
         return {"seq": cloud.seq, "label": class_id, "label_name": self.store.labels(map_id).get(class_id),
                 "count": len(cloud), "points_W": cloud.centers_W.astype(np.float32),
                 "confidence": cloud.confidence.astype(np.float32), "index": cloud.index}
@@ -335,7 +374,7 @@ class MapService:
         agent_xy_W = parse_numbers(query.agent, (2,), "agent")
         box = parse_numbers(query.box, (4,), "box")
         settings = self._settings(map_id)
-        class_ids = [self.resolve_label(map_id, c) for c in query.class_names()]
+        class_ids = list(dict.fromkeys(self.resolve_label(map_id, c) for c in query.class_names()))
         params = self._params(map_id, query.profile(), agent_xy_W=agent_xy_W, seed_radius_m=query.seed_radius_m,
                               classes=tuple(class_ids))
         grid = self._grid(box, settings.voxel_size_m)
@@ -371,8 +410,9 @@ class MapService:
         in_slice = (centre_z >= z_min_m - 1e-9) & (centre_z <= z_max_m + 1e-9)
         index, label = index[in_slice], label[in_slice]
         shape = hi - lo + 1
-        if int(shape[0]) * int(shape[1]) > MAX_GRID_CELLS:
-            raise Invalid(f"the map spans {shape[0]} x {shape[1]} columns, more than {MAX_GRID_CELLS} cells")
+        if int(shape[0]) * int(shape[1]) > MAX_GRID_CELLS:  # before the image is allocated
+            raise Invalid(f"the map spans {shape[0]} x {shape[1]} voxel columns, more than {MAX_GRID_CELLS} cells for "
+                          "its top-down image; ask for the layers of a box instead")
         order = np.argsort(index[:, 2], kind="stable")  # lowest first: the highest voxel is written last
         column = (index[order, 0] - lo[0]) * shape[1] + (index[order, 1] - lo[1])
         labels = np.full(int(shape[0]) * int(shape[1]), UNLABELED, np.uint16)
@@ -505,13 +545,11 @@ class MapService:
     def _read(self, map_id: str, fn):
         try:
             return self.store.read(map_id, fn)
+        except TooManyVoxels as error:  # counted before the answer was built
+            raise Invalid(f"the query matches {error.found} voxels, more than the limit of {self.max_query_voxels} "
+                          "(setting max_query_voxels); narrow it with a box, a label or min_confidence") from None
         except ValueError as error:  # LayerError and the map's own argument checks
             raise Invalid(str(error)) from None
-
-    def _check_size(self, n: int) -> None:
-        if n > self.max_query_voxels:
-            raise Invalid(f"the query matches {n} voxels, more than the limit of {self.max_query_voxels} "
-                          "(setting max_query_voxels); narrow it with a box, a label or min_confidence")
 
     def _grid(self, box, voxel_size_m: float) -> Grid:
         try:
