@@ -346,16 +346,22 @@ def metrics(request: Request, caller: CallerDep):
 
 
 # ---------------------------------------------------------------------- the app
+def open_store(settings: ServerSettings) -> Store:
+    """The store of settings.db, claimed for this process (DatabaseInUse if another holds it)."""
+    return Store(settings.db, synchronous=settings.synchronous,
+                 checkpoint_every_observations=settings.checkpoint_every_observations,
+                 checkpoint_every_s=settings.checkpoint_every_s)
+
+
 def create_app(settings: ServerSettings | None = None) -> FastAPI:
-    """The REST app over the store at settings.db; the store opens and closes with the app."""
+    """The REST app over the store at settings.db; the store opens with the app (unless `tcsm
+    serve` has opened it first, as app.state.store) and closes with it."""
     settings = settings or ServerSettings()
     tokens = load_tokens(settings.tokens_file) if settings.tokens_file is not None else None
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
-        store = Store(settings.db, synchronous=settings.synchronous,
-                      checkpoint_every_observations=settings.checkpoint_every_observations,
-                      checkpoint_every_s=settings.checkpoint_every_s)
+        store = getattr(app.state, "store", None) or open_store(settings)
         app.state.store = store
         app.state.service = MapService(store, max_query_voxels=settings.max_query_voxels,
                                        ingest_timeout_s=settings.ingest_timeout_s)

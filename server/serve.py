@@ -54,27 +54,30 @@ def run(args: argparse.Namespace) -> int:
         return 2
     import uvicorn
 
-    from tcsm.server.app import create_app
-    from tcsm.server.store import StoreError, migrate
+    from tcsm.server.app import create_app, open_store
+    from tcsm.server.store import StoreError
 
-    try:
-        # Here, not first in the lifespan: a refused database (a newer schema, not SQLite, no
-        # permission) is then one line and exit status 1, not a traceback from uvicorn's startup.
-        migrate(settings.db)
-    except StoreError as error:
-        print(f"tcsm serve: {error}", file=sys.stderr)
-        return 1
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         app = create_app(settings)
     except ValueError as error:
         print(f"tcsm serve: {error}", file=sys.stderr)
         return 2
-    print(f"tcsm serve: {settings.db} on http://{settings.host}:{settings.port} (API docs at /docs)", flush=True)
     try:
+        # Here, not in the lifespan: a refused database (claimed by another server, a newer schema,
+        # not SQLite, no permission) is then one line and exit status 1, not a traceback from
+        # uvicorn's startup, and the claim is taken before anything touches the file.
+        app.state.store = store = open_store(settings)
+    except StoreError as error:
+        print(f"tcsm serve: {error}", file=sys.stderr)
+        return 1
+    try:
+        print(f"tcsm serve: {settings.db} on http://{settings.host}:{settings.port} (API docs at /docs)", flush=True)
         uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level, workers=1,
                     timeout_graceful_shutdown=10)
     except StoreError as error:
         print(f"tcsm serve: {error}", file=sys.stderr)
         return 1
+    finally:
+        store.close()  # done already by the lifespan unless uvicorn never started it
     return 0

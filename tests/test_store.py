@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import random
+import shutil
+import signal
 import sqlite3
 import subprocess
 import sys
@@ -16,7 +19,7 @@ import pytest
 import store_child
 
 from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
-from tcsm.server.store import MapExists, Store, StoreError, schema
+from tcsm.server.store import DatabaseInUse, MapExists, Store, StoreError, schema
 
 CHILD = Path(__file__).with_name("store_child.py")
 
@@ -51,15 +54,24 @@ def test_checkpoint_then_a_fresh_process_loads_identical_voxels(fresh_store, db_
     for i in range(30, 40):  # a log tail after the checkpoint, replayed at start-up
         fresh_store.ingest("home", store_child.stream_frame(i))
     expected = fresh_store.read("home", state_arrays)
-    dump = tmp_path / "loaded.npz"
+    # The files as a crash would leave them (the tail in the log only), copied while the store is
+    # idle: a second store may not open the file itself while this one holds it.
+    crashed = tmp_path / "crashed"
+    crashed.mkdir()
+    for suffix in ("", "-wal"):
+        shutil.copy(f"{db_path}{suffix}", crashed / f"tcsm.db{suffix}")
+    fresh_store.close()
     code = ("import sys, numpy as np; from tcsm.server.store import Store; s = Store(sys.argv[1]); "
             "st = s.read('home', lambda m: m.voxel_state()); "
-            "np.savez(sys.argv[2], seq=s.read('home', lambda m: m.seq), **{k: getattr(st, k) for k in "
-            "('index', 'hits', 'last_seq', 'classes', 'confidences')})")
-    subprocess.run([sys.executable, "-c", code, str(db_path), str(dump)], check=True, timeout=120)
-    loaded = dict(np.load(dump))
-    assert int(loaded.pop("seq")) == 40
-    assert_same_state(expected, loaded)
+            "np.savez(sys.argv[2], seq=s.read('home', lambda m: m.seq), "
+            "checkpoint_seq=s.checkpoint_seq('home'), **{k: getattr(st, k) for k in "
+            "('index', 'hits', 'last_seq', 'classes', 'confidences')}); s.close()")
+    for path, checkpoint_seq in ((crashed / "tcsm.db", 30), (db_path, 40)):  # a replayed tail; closed cleanly
+        dump = tmp_path / "loaded.npz"
+        subprocess.run([sys.executable, "-c", code, str(path), str(dump)], check=True, timeout=120)
+        loaded = dict(np.load(dump))
+        assert (int(loaded.pop("seq")), int(loaded.pop("checkpoint_seq"))) == (40, checkpoint_seq)
+        assert_same_state(expected, loaded)
     assert_same_state(expected, state_arrays(store_child.reference_map(40)))
 
 
@@ -232,3 +244,63 @@ def test_a_map_whose_reload_fails_refuses_requests_until_restarted(fresh_store, 
     fresh_store.close()
     with Store(db_path) as restarted:  # the log held the observation that failed to apply
         assert restarted.read("home", lambda m: m.seq) == 2
+
+
+# ---------------------------------------------------------------------- one store per database
+def holder_of(db_path: Path) -> dict:
+    return json.loads(Path(f"{db_path}.lock").read_text())
+
+
+def test_a_second_store_on_a_claimed_file_is_refused_naming_the_holder_and_changes_nothing(fresh_store, db_path):
+    for i in range(5):
+        fresh_store.ingest("home", store_child.stream_frame(i))
+    before = fresh_store.read("home", state_arrays)
+    files_before = {p.name: p.read_bytes() for p in db_path.parent.iterdir()}
+    with pytest.raises(DatabaseInUse) as refused:
+        Store(db_path)
+    holder = holder_of(db_path)
+    assert holder["pid"] == os.getpid()
+    assert str(refused.value).startswith(f"{db_path} is in use by pid {os.getpid()} on host {holder['host']} "
+                                         f"since {holder['since']}; stop that server first")
+    assert {p.name: p.read_bytes() for p in db_path.parent.iterdir()} == files_before
+    # The holder goes on as if nothing happened: it ingests, checkpoints and closes.
+    assert fresh_store.ingest("home", store_child.stream_frame(5)).seq == 6
+    fresh_store.checkpoint()
+    assert_same_state(before, state_arrays(store_child.reference_map(5)))
+    fresh_store.close()
+    assert Path(f"{db_path}.lock").read_text() == ""  # a clean close leaves no claim
+    with Store(db_path) as reopened:
+        assert reopened.read("home", lambda m: m.seq) == 6
+        assert holder_of(db_path)["pid"] == os.getpid()
+
+
+def test_the_claim_of_a_killed_process_is_taken_over_and_reported(db_path, caplog):
+    child = subprocess.Popen([sys.executable, str(CHILD), str(db_path), "1000000"], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        assert child.stdout.readline().strip() == "ready", child.stderr.read()
+        acked = [child.stdout.readline().split() for _ in range(5)]
+        with pytest.raises(DatabaseInUse, match=f"in use by pid {child.pid} "):
+            Store(db_path)
+        child.send_signal(signal.SIGKILL)
+        child.wait(timeout=60)
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait()
+    with caplog.at_level("WARNING", logger="tcsm.store"), Store(db_path) as store:
+        assert store.read(store_child.MAP_ID, lambda m: m.seq) >= int(acked[-1][2])
+        assert holder_of(db_path)["pid"] == os.getpid()
+    assert any(f"took over the stale claim of pid {child.pid} " in r.getMessage() for r in caplog.records)
+
+
+def test_an_empty_file_is_not_taken_for_an_empty_database(db_path):
+    db_path.touch()
+    with pytest.raises(StoreError, match=r"tcsm.db is an empty file, not a tcsm database \(perhaps it was "
+                                         r"truncated\); restore it from a backup, or delete it"):
+        Store(db_path)
+    assert db_path.stat().st_size == 0 and not Path(f"{db_path}-wal").exists()
+    assert Path(f"{db_path}.lock").read_text() == ""  # refused, and the claim given back
+    db_path.unlink()
+    with Store(db_path) as store:
+        assert store.map_ids() == []

@@ -6,6 +6,7 @@ writer thread, the schema created and upgraded by sqlite-utils migrations. By co
 - `state`: `MapState`, what is kept in memory per map (the map, its labels, objects, agents,
   lock, checkpoint bookkeeping, pending count), `AgentInfo`, `Ack` and the errors;
 - `writer`: the writer thread: group commit, apply after the commit, acknowledge, checkpoints;
+- `claim`: `Claim`, one store per database file (an flock on `<db>.lock` naming its holder);
 - `registry`: `Store`, the maps of one file and what callers may ask of them.
 
 Write path: `ingest` hands the observation to the writer thread, which takes every observation
@@ -21,9 +22,10 @@ half-applied observation, readers never wait for a commit's fsync, and readers o
 run in parallel (numba's kernels release the GIL).
 """
 
+from tcsm.server.store.claim import DatabaseInUse
 from tcsm.server.store.registry import DEFAULT_PATH, SYNCHRONOUS, Store
 from tcsm.server.store.schema import migrate, read_map
 from tcsm.server.store.state import TRAIL_POSES, Ack, AgentInfo, MapExists, MapState, StoreError
 
-__all__ = ["DEFAULT_PATH", "SYNCHRONOUS", "TRAIL_POSES", "Ack", "AgentInfo", "MapExists", "MapState", "Store",
+__all__ = ["DEFAULT_PATH", "SYNCHRONOUS", "TRAIL_POSES", "Ack", "AgentInfo", "DatabaseInUse", "MapExists", "MapState", "Store",
            "StoreError", "migrate", "read_map"]

@@ -21,6 +21,7 @@ from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
 from tcsm.server.objects import DEFAULT_MIN_CONFIDENCE, MapObject, carry_over, find_objects
 from tcsm.server.store import schema
+from tcsm.server.store.claim import Claim
 from tcsm.server.store.state import Ack, AgentInfo, MapExists, MapState, StoreError
 from tcsm.server.store.writer import Entry, Writer
 
@@ -42,6 +43,20 @@ class Store:
         # A map exists once it is in this dict: the writer adds a map's state whole and deletes it first.
         self._maps: dict[str, MapState] = {}
         self._readers = threading.local()
+        # Before anything reads or writes the file: a second store on it changes nothing.
+        self._claim = Claim(self.path)
+        try:
+            self._open(checkpoint_every_observations, checkpoint_every_s)
+        except BaseException:
+            self._claim.release()
+            raise
+
+    def _open(self, checkpoint_every_observations: int, checkpoint_every_s: float) -> None:
+        if self.path.is_file() and self.path.stat().st_size == 0:
+            # SQLite would take it as a new database and tcsm would serve no maps from a file that
+            # perhaps held them: a truncated copy, a disk that filled while it was written.
+            raise StoreError(f"{self.path} is an empty file, not a tcsm database (perhaps it was truncated); "
+                             f"restore it from a backup, or delete it to start with no maps")
         schema.migrate(self.path)
         try:
             connection = self._connect()
@@ -212,6 +227,7 @@ class Store:
             failure = error
         self._writer.stop()
         self._writer.connection.close()
+        self._claim.release()
         if failure is not None:
             raise failure
 
