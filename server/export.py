@@ -18,6 +18,7 @@ import numpy as np
 
 from tcsm.server.map import SemanticMap
 from tcsm.server.store import DEFAULT_PATH, Store, StoreError, read_map
+from tcsm.server.store.claim import Claim
 
 FORMATS = ("ply", "sqlite")
 PER_MAP_TABLES = ("labels", "blocks", "observations", "agents", "objects")
@@ -84,10 +85,12 @@ def export_sqlite(db_path: Path, map_id: str | None, out_path: Path) -> None:
 
 
 def import_sqlite(db_path: Path, source_path: Path, map_id: str | None, as_id: str | None) -> list[str]:
-    """Copy maps (all, or one, optionally renamed) of an exported file into a database. Run it on
-    a database that no server has open: a running server would not see the imported maps."""
+    """Copy maps (all, or one, optionally renamed) of an exported file into a database that no
+    server has open (DatabaseInUse naming the server otherwise: it would not see the imported maps,
+    and its checkpoints would write over them)."""
     Store(db_path).close()  # creates or upgrades the schema, refuses a newer one
     Store(source_path).close()
+    claim = Claim(db_path)  # held while this writes, so that no server starts meanwhile
     connection = sqlite3.connect(db_path)
     try:
         connection.execute("ATTACH DATABASE ? AS source", (f"file:{source_path}?mode=ro",))
@@ -114,6 +117,7 @@ def import_sqlite(db_path: Path, source_path: Path, map_id: str | None, as_id: s
         return imported
     finally:
         connection.close()
+        claim.release()
 
 
 def run_export(args: argparse.Namespace) -> int:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sqlite3
 import subprocess
 import threading
@@ -69,6 +70,12 @@ def test_sqlite_export_of_one_map_imports_back_under_another_id(filled_db, tmp_p
     assert seq == seq2 and np.array_equal(cloud.index, cloud2.index) and np.array_equal(cloud.confidence, cloud2.confidence)
     again = tcsm("import", snapshot, "--db", target, "--map", "home", "--as", "house")
     assert again.returncode == 1 and "map 'house' exists" in again.stderr
+    with Store(target) as holder:  # a server has it open: the import would write under its feet
+        busy = tcsm("import", snapshot, "--db", target, "--map", "home", "--as", "flat")
+        assert busy.returncode == 1 and f"is in use by pid {os.getpid()} " in busy.stderr, busy.stderr
+        assert holder.map_ids() == ["house"]
+    with Store(target) as reopened:
+        assert reopened.map_ids() == ["house"]
 
 
 @pytest.mark.slow

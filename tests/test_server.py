@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import signal
+import socket
 import sqlite3
 import subprocess
 import sys
@@ -502,3 +503,69 @@ def _plain(tree):
     if isinstance(tree, np.ndarray):
         return [tree.dtype.str, list(tree.shape), tree.tobytes()]
     return tree
+
+
+# ---------------------------------------------------------------------- one server per database
+def serve_once(db, *flags, timeout_s=STARTUP_TIMEOUT_S) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "serve", "--no-zenoh", "--db", str(db),
+                           "--port", "0", *flags], capture_output=True, text=True, timeout=timeout_s)
+
+
+def test_a_second_server_on_the_same_database_exits_naming_the_first_which_keeps_serving(tmp_path):
+    db = tmp_path / "tcsm.db"
+    first = ServerProcess(db, "--checkpoint-every-s", "3600")
+    try:
+        with httpx.Client(base_url=first.url, timeout=30) as http:
+            map_id = new_map(http)
+            for i in range(3):
+                post_frame(http, map_id, store_child.stream_frame(i))
+            before = sorted_voxels(http, map_id)
+            second = serve_once(db)
+            assert second.returncode == 1, second.stderr
+            lines = second.stderr.strip().splitlines()
+            assert lines == [f"tcsm serve: {db} is in use by pid {first.process.pid} on host "
+                             f"{socket.gethostname()} since {lines[0].split(' since ')[1].split(';')[0]}; stop that "
+                             f"server first (one server per database: {db}.lock names it)"]
+            # The first still serves, and what it acknowledged is there and stays there.
+            for i in range(3, 6):
+                assert post_frame(http, map_id, store_child.stream_frame(i)).json()["seq"] == i + 1
+            assert state(http, map_id)[0] == 6
+            assert http.post(f"/v1/maps/{map_id}/checkpoint").status_code == 200
+        assert first.stop() == CLEAN_EXIT[signal.SIGTERM]
+    finally:
+        first.stop()
+    again = ServerProcess(db)
+    try:
+        with httpx.Client(base_url=again.url, timeout=30) as http:
+            assert state(http, map_id)[0] == 6
+            assert sorted_voxels(http, map_id).keys() == before.keys()
+    finally:
+        again.stop()
+
+
+def test_a_killed_servers_claim_is_taken_over_by_the_next_start(tmp_path):
+    db = tmp_path / "tcsm.db"
+    killed = ServerProcess(db, "--checkpoint-every-s", "3600")
+    with httpx.Client(base_url=killed.url, timeout=30) as http:
+        map_id = new_map(http)
+        for i in range(4):
+            post_frame(http, map_id, store_child.stream_frame(i))
+    killed.stop(signal.SIGKILL)
+    successor = ServerProcess(db)
+    try:
+        with httpx.Client(base_url=successor.url, timeout=30) as http:
+            assert state(http, map_id)[0] == 4
+    finally:
+        successor.stop()
+    said = successor.process.stderr.read()
+    assert f"took over the stale claim of pid {killed.process.pid} " in said, said
+
+
+def test_an_empty_database_file_is_refused_in_one_line(tmp_path):
+    (tmp_path / "tcsm.db").touch()
+    result = serve_once(tmp_path / "tcsm.db")
+    assert result.returncode == 1
+    assert result.stderr.strip().splitlines() == [
+        f"tcsm serve: {tmp_path / 'tcsm.db'} is an empty file, not a tcsm database (perhaps it was truncated); "
+        "restore it from a backup, or delete it to start with no maps"]
+    assert (tmp_path / "tcsm.db").stat().st_size == 0

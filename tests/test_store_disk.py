@@ -86,7 +86,7 @@ def test_a_read_only_disk_gives_a_clear_error_and_the_data_stays(small_disk):
             store.ingest("crash", store_child.stream_frame(i))
     remount(small_disk, "ro")
     try:
-        with pytest.raises(StoreError, match=r"cannot open .*tcsm.db: .*(readonly|read-only|unable to open)"):
+        with pytest.raises(StoreError, match=r"cannot open .*tcsm.db: .*(readonly|read-only|Read-only file system|unable to open)"):
             Store(small_disk / "tcsm.db")
     finally:
         remount(small_disk, "rw")
