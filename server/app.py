@@ -24,7 +24,7 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import FileResponse, JSONResponse, Response
-from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import BaseModel
 from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
@@ -96,6 +96,34 @@ class BodyLimit:
                     raise HTTPException(413, message)
             return event
         return await self.app(scope, limited_receive, send)
+
+
+def host_name(header: str) -> str:
+    """A Host header's name, lowercase, without its port ("[::1]:8000" -> "::1")."""
+    header = header.strip().lower()
+    if header.startswith("["):
+        return header[1:].partition("]")[0]
+    return header.rpartition(":")[0] if header.count(":") == 1 else header
+
+
+class HostCheck:
+    """ASGI middleware: 400 for a Host the server does not answer to (settings.accepted_hosts), so
+    that a web page cannot reach a tokenless loopback server through a name of its own rebound to
+    127.0.0.1 (DNS rebinding). A request without Host (HTTP/1.0) comes from no browser; it passes."""
+
+    def __init__(self, app, accepted: frozenset[str] | None) -> None:
+        self.app = app
+        self.accepted = accepted
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or self.accepted is None:
+            return await self.app(scope, receive, send)
+        host = next((v.decode("latin-1") for k, v in scope["headers"] if k == b"host"), None)
+        if host is not None and host_name(host) not in self.accepted:
+            message = (f"this server does not answer to Host {host[:100]!r}; it answers to "
+                       f"{', '.join(sorted(self.accepted))} (setting allowed_hosts)")
+            return await error_response(400, message)(scope, receive, send)
+        return await self.app(scope, receive, send)
 
 
 class RequestTimer:
@@ -340,9 +368,11 @@ def healthz(request: Request, service: ServiceDep):
 
 @route(health_router, "metrics", responses={200: {"content": {"text/plain": {}}}})
 def metrics(request: Request, caller: CallerDep):
-    """Prometheus metrics: ingest and request latency, queue depth, voxels, observations per second."""
+    """Prometheus metrics: ingest and request latency, queue depth, voxels, observations per second
+    (with tokens: a read token's, of the maps it covers)."""
     request.app.state.authority.check(caller, "read")
-    return Response(generate_latest(request.app.state.metrics.registry), media_type=CONTENT_TYPE_LATEST)
+    metrics: Metrics = request.app.state.metrics
+    return Response(metrics.exposition(None if caller is None else caller.covers), media_type=CONTENT_TYPE_LATEST)
 
 
 # ---------------------------------------------------------------------- the app
@@ -422,5 +452,6 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
 
     app.add_middleware(RequestTimer, owner=app)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_middleware(HostCheck, accepted=settings.accepted_hosts)
     return app
 

@@ -5,10 +5,11 @@ from __future__ import annotations
 import collections
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
-from prometheus_client import CollectorRegistry, Counter, Histogram
-from prometheus_client.core import GaugeMetricFamily
+from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
+from prometheus_client.core import GaugeMetricFamily, Metric
 
 from tcsm.server.store import Store
 
@@ -72,6 +73,20 @@ class _MapCollector:
         yield from (voxels, seq, depth, rate)
 
 
+class _Covered:
+    """A registry's metrics with the samples labelled with an uncovered map left out."""
+
+    def __init__(self, registry: CollectorRegistry, covers: Callable[[str], bool]) -> None:
+        self.registry = registry
+        self.covers = covers
+
+    def collect(self):
+        for metric in self.registry.collect():
+            covered = Metric(metric.name, metric.documentation, metric.type, metric.unit)
+            covered.samples = [s for s in metric.samples if "map" not in s.labels or self.covers(s.labels["map"])]
+            yield covered
+
+
 class Metrics:
     """Everything /metrics shows."""
 
@@ -94,6 +109,13 @@ class Metrics:
             lambda: collections.deque(maxlen=RECENT))
         self.recent_query: dict[str, collections.deque] = collections.defaultdict(
             lambda: collections.deque(maxlen=RECENT))
+
+    def exposition(self, covers: Callable[[str], bool] | None = None) -> bytes:
+        """The Prometheus text of every metric, with the per-map series only of the maps `covers`
+        (None: of every map): a token sees of other maps not even their ids."""
+        if covers is None:
+            return generate_latest(self.registry)
+        return generate_latest(_Covered(self.registry, covers))
 
     def queried(self, map_id: str, seconds: float) -> None:
         self.recent_query[map_id].append(seconds)

@@ -31,7 +31,8 @@ def register(subparsers) -> None:
                                 help=help_text)
             continue
         if typing.get_origin(field.annotation) is list:
-            parser.add_argument(_flag(name), dest=name, action="append", default=None, metavar="ENDPOINT",
+            parser.add_argument(_flag(name), dest=name, action="append", default=None,
+                                metavar="ENDPOINT" if name.startswith("zenoh") else name.split("_")[-1].upper()[:-1],
                                 help=help_text + "; repeat for several")
             continue
         choices = typing.get_args(field.annotation) if typing.get_origin(field.annotation) is typing.Literal else None
@@ -55,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
     import uvicorn
 
     from tcsm.server.app import create_app, open_store
+    from tcsm.server.connections import protocol_class
     from tcsm.server.store import StoreError
 
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -74,7 +76,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         print(f"tcsm serve: {settings.db} on http://{settings.host}:{settings.port} (API docs at /docs)", flush=True)
         uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level, workers=1,
-                    timeout_graceful_shutdown=10)
+                    timeout_graceful_shutdown=10, timeout_keep_alive=settings.keep_alive_timeout_s,
+                    http=protocol_class(settings))
     except StoreError as error:
         print(f"tcsm serve: {error}", file=sys.stderr)
         return 1

@@ -45,6 +45,30 @@ class ServerSettings(BaseSettings):
                                                          "override its endpoints")
     maps: str = Field("*", description="the maps this server owns: comma-separated ids or globs (lab-*)")
     server_id: str | None = Field(None, description="this server's name on the bus (default: its zenoh id)")
+    keep_alive_timeout_s: float = Field(5.0, gt=0, description="close a keep-alive connection idle this long "
+                                                                "after a response")
+    request_header_timeout_s: float = Field(10.0, gt=0, description="close a connection that has not sent a "
+                                                                    "request's headers this long after it opened "
+                                                                    "or after its last response")
+    max_connections: int = Field(1000, ge=1, description="HTTP connections open at once; more get 503 and are "
+                                                         "closed")
+    allowed_hosts: list[str] = Field([], description="Host header names (no port) that are answered, others "
+                                                     "get 400; none given: 127.0.0.1, localhost and ::1 on a "
+                                                     "loopback host, any on 0.0.0.0 or ::, else host itself; "
+                                                     "* for any")
+
+    @property
+    def accepted_hosts(self) -> frozenset[str] | None:
+        """The Host names answered (lowercase, no port), None for any: allowed_hosts, else from host.
+        A browser page from any site can send requests to a loopback server by rebinding its
+        own name to 127.0.0.1, with that name as Host: checking Host stops it."""
+        if self.allowed_hosts:
+            return None if "*" in self.allowed_hosts else frozenset(h.lower().strip("[]") for h in self.allowed_hosts)
+        if self.loopback:
+            return frozenset({"127.0.0.1", "localhost", "::1", self.host.lower()})
+        if self.host in ("0.0.0.0", "::", ""):
+            return None  # every address of the machine: its names are not known here (tokens guard it)
+        return frozenset({self.host.lower().strip("[]")})
 
     @classmethod
     def settings_customise_sources(cls, settings_cls: type[BaseSettings], init_settings: PydanticBaseSettingsSource,

@@ -146,6 +146,23 @@ def test_listing_shows_only_the_maps_a_token_covers_and_health_needs_no_token(gu
     assert call(guarded_server, "GET", "/metrics", SECRET["robot-1"]).status_code == 403
 
 
+def test_metrics_show_only_the_maps_a_token_covers(guarded_server):
+    assert call(guarded_server, "POST", "/v1/maps/lab/observations", SECRET["lab-only"],
+                content=frame_body("robot-9", 0), headers=MSGPACK).status_code == 200
+
+    def series_maps(secret) -> set[str]:
+        text = call(guarded_server, "GET", "/metrics", secret).text
+        return {line.split('map="', 1)[1].split('"', 1)[0] for line in text.splitlines() if 'map="' in line}
+    everything = series_maps(SECRET["admin"])
+    assert {"home", "lab"} <= everything
+    assert series_maps(SECRET["reader"]) == {m for m in everything if m.startswith("home")}
+    lab_only = call(guarded_server, "GET", "/metrics", SECRET["lab-only"]).text
+    assert series_maps(SECRET["lab-only"]) == {"lab"}
+    # Its series are all there: the gauges and the ingest it made, and the maps' shared ones.
+    for name in ("tcsm_voxels{", "tcsm_seq{", "tcsm_ingest_latency_seconds_count{", "tcsm_request_latency_seconds"):
+        assert name in lab_only, name
+
+
 def test_a_bad_tokens_file_is_refused_with_the_reason(tmp_path):
     path = tmp_path / "tokens.toml"
     for text, reason in [

@@ -569,3 +569,68 @@ def test_an_empty_database_file_is_refused_in_one_line(tmp_path):
         f"tcsm serve: {tmp_path / 'tcsm.db'} is an empty file, not a tcsm database (perhaps it was truncated); "
         "restore it from a backup, or delete it to start with no maps"]
     assert (tmp_path / "tcsm.db").stat().st_size == 0
+
+
+# ---------------------------------------------------------------------- connections and Host
+def read_until_closed(sock: socket.socket, limit_s: float = 60.0) -> bytes:
+    """Everything the server sends until it closes the connection (TimeoutError if it does not
+    within limit_s, a liveness bound only)."""
+    sock.settimeout(limit_s)
+    received = b""
+    while chunk := sock.recv(65536):
+        received += chunk
+    return received
+
+
+def test_idle_and_slow_connections_are_closed_and_the_server_still_answers(tmp_path):
+    server = ServerProcess(tmp_path / "tcsm.db", "--request-header-timeout-s", "5", "--keep-alive-timeout-s", "1",
+                           "--max-connections", "8")
+    try:
+        port = server.port
+        silent = [socket.create_connection(("127.0.0.1", port)) for _ in range(5)]
+        slow = [socket.create_connection(("127.0.0.1", port)) for _ in range(3)]
+        for sock in slow:  # headers begun, never finished
+            sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\nX-Slow: ")
+        # Eight open: the ninth is told why it is refused, and closed.
+        with socket.create_connection(("127.0.0.1", port)) as extra:
+            refused = read_until_closed(extra)
+        assert refused.startswith(b"HTTP/1.1 503 ") and b"(setting max_connections)" in refused
+        for sock in silent + slow:
+            assert read_until_closed(sock) == b""  # closed, having answered nothing
+            sock.close()
+        # A keep-alive connection idle after its response is closed too, once it has its answer.
+        with socket.create_connection(("127.0.0.1", port)) as kept:
+            kept.sendall(b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n")
+            answered = read_until_closed(kept)
+        assert answered.startswith(b"HTTP/1.1 200 ") and answered.endswith(b"}")
+        # Requests in a row on one connection are not cut, and the server answers as before.
+        with httpx.Client(base_url=server.url, timeout=30) as http:
+            map_id = new_map(http)
+            for i in range(5):
+                assert post_frame(http, map_id, store_child.stream_frame(i)).status_code == 200
+            assert state(http, map_id)[0] == 5
+    finally:
+        server.stop()
+
+
+def test_only_the_hosts_of_the_bind_address_are_answered(running_server):
+    port = running_server.port
+    for host in (f"127.0.0.1:{port}", f"localhost:{port}", f"[::1]:{port}", "LOCALHOST"):
+        assert httpx.get(f"{running_server.url}/healthz", headers={"host": host}).status_code == 200, host
+    for host in (f"attacker.example:{port}", "127.0.0.1.attacker.example", "localhost.:80", "[::2]"):
+        rebound = httpx.get(f"{running_server.url}/v1/maps", headers={"host": host})
+        assert rebound.status_code == 400, host
+        assert rebound.json()["detail"] == (f"this server does not answer to Host {host!r}; it answers to 127.0.0.1, "
+                                            f"::1, localhost (setting allowed_hosts)")
+    # The dashboard's page and its API calls come with the address it was opened at.
+    assert httpx.get(f"{running_server.url}/").status_code in (200, 307)
+
+
+def test_allowed_hosts_replace_the_default(tmp_path):
+    server = ServerProcess(tmp_path / "tcsm.db", "--allowed-hosts", "127.0.0.1", "--allowed-hosts", "tcsm.lan")
+    try:
+        assert httpx.get(f"{server.url}/healthz", headers={"host": "tcsm.lan:8000"}).status_code == 200
+        refused = httpx.get(f"{server.url}/healthz", headers={"host": "localhost"})
+        assert refused.status_code == 400 and "it answers to 127.0.0.1, tcsm.lan" in refused.json()["detail"]
+    finally:
+        server.stop()
