@@ -32,6 +32,7 @@ import numpy as np
 from scipy import ndimage
 
 from tcsm.schemas import api
+from tcsm.schemas.voxels import KEY_OFFSET, MAX_VOXEL_COORD, MIN_VOXEL_COORD
 from tcsm.server.map import SemanticMap
 
 MAX_GRID_CELLS = 4_000_000
@@ -63,6 +64,10 @@ class Grid:
         i0, j0 = math.floor(x_min / resolution_m), math.floor(y_min / resolution_m)
         nx = math.floor(x_max / resolution_m) - i0 + 1
         ny = math.floor(y_max / resolution_m) - j0 + 1
+        if min(i0, j0) < MIN_VOXEL_COORD or max(i0 + nx, j0 + ny) > MAX_VOXEL_COORD + 1:
+            reach_m = KEY_OFFSET * resolution_m
+            raise LayerError(f"the box must lie within the map's range, x and y in [{-reach_m:.0f}, {reach_m:.0f}] m "
+                             f"at {resolution_m} m voxels, got min ({x_min}, {y_min}) and max ({x_max}, {y_max})")
         if nx * ny > max_cells:
             raise LayerError(f"the box is {nx} x {ny} = {nx * ny} cells at {resolution_m} m; at most {max_cells} "
                              "are allowed: ask for a smaller box")
@@ -156,8 +161,12 @@ def _columns(index, label, confidence, i0, j0, nx, ny, k_floor_lo, k_floor_hi, k
 
 
 def _band(low_m: float, high_m: float, voxel_size_m: float) -> tuple[int, int]:
-    """The voxel z indices whose centres lie in [low_m, high_m]."""
-    return math.ceil(low_m / voxel_size_m - 0.5 - 1e-9), math.floor(high_m / voxel_size_m - 0.5 + 1e-9)
+    """The voxel z indices whose centres lie in [low_m, high_m], clipped to just outside the map's
+    range (the same voxels, and numbers the kernel's int64 holds however high the band)."""
+    def clip(k: float) -> float:
+        return min(max(k, MIN_VOXEL_COORD - 1.0), MAX_VOXEL_COORD + 1.0)
+    return (math.ceil(clip(low_m / voxel_size_m - 0.5 - 1e-9)),
+            math.floor(clip(high_m / voxel_size_m - 0.5 + 1e-9)))
 
 
 def compute_layers(semantic_map: SemanticMap, grid: Grid, params: LayerParams) -> Layers:

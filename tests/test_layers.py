@@ -74,7 +74,7 @@ def reference_layers(semantic_map: SemanticMap, grid: Grid, p: LayerParams):
 
 @settings(max_examples=60, deadline=None, derandomize=True)
 @given(seed=st.integers(0, 2**31), n=st.integers(1, 400), with_agent=st.booleans(),
-       floor_z=st.sampled_from([0.0, 0.05, -0.1]))
+       floor_z=st.sampled_from([0.0, 0.05, -0.1, 1e18, -1e18, 1e308, -1e308]))  # far ones: nothing there
 def test_layers_match_the_literal_reference(seed, n, with_agent, floor_z):
     rng = np.random.default_rng(seed)
     index = np.unique(np.column_stack([rng.integers(-3, 15, n), rng.integers(-3, 15, n), rng.integers(-3, 20, n)]),
@@ -125,3 +125,5 @@ def test_bad_layer_requests_say_what_is_wrong():
         LayerParams(agent_height_m=0.1, step_height_m=0.2)
     with pytest.raises(LayerError, match="finite"):
         Grid.for_box(0.0, 0.0, float("nan"), 1.0, VOXEL_M)
+    with pytest.raises(LayerError, match=r"the box must lie within the map's range, x and y in \[-10486, 10486\] m"):
+        Grid.for_box(1e18, 0.0, 1e18, 1.0, VOXEL_M)
