@@ -125,5 +125,5 @@ def test_bad_layer_requests_say_what_is_wrong():
         LayerParams(agent_height_m=0.1, step_height_m=0.2)
     with pytest.raises(LayerError, match="finite"):
         Grid.for_box(0.0, 0.0, float("nan"), 1.0, VOXEL_M)
-    with pytest.raises(LayerError, match=r"the box must lie within the map's range, x and y in \[-10486, 10486\] m"):
+    with pytest.raises(LayerError, match=r"the box must lie within the map's range, x and y in \[-104858, 104858\] m"):
         Grid.for_box(1e18, 0.0, 1e18, 1.0, VOXEL_M)
