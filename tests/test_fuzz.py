@@ -10,6 +10,7 @@ the others hold valid values, so each example reaches the code that reads that o
 from __future__ import annotations
 
 import json
+import os
 import urllib.parse
 
 import httpx
@@ -26,7 +27,10 @@ from tcsm.schemas.operations import OPERATIONS, Operation
 
 MAP = "fuzz"
 NAMES = ["wall", "chair", "sofa", "tv_monitor", "bed", "plant", "table"]
-EXAMPLES = 25
+# Bounded and repeatable by default; TCSM_FUZZ_EXAMPLES=500 TCSM_FUZZ_RANDOM=1 for a longer, new sweep.
+EXAMPLES = int(os.environ.get("TCSM_FUZZ_EXAMPLES", "25"))
+FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=not os.environ.get("TCSM_FUZZ_RANDOM"),
+                suppress_health_check=[HealthCheck.too_slow])
 # A valid value of each required query parameter (the others keep their defaults).
 VALID_PARAMS = {"x": "0", "y": "0", "z": "0", "label": "chair", "box": "-2,-2,2,2"}
 POSE = {"T_W_S": np.eye(4).tolist()}
@@ -56,7 +60,10 @@ BUS_CASES = [(op.name, name) for op in OPERATIONS.values() if op.key_kind[0] in 
 @pytest.fixture(scope="module")
 def fuzzed_server(tmp_path_factory):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    server = ServerProcess(tmp_path_factory.mktemp("fuzz") / "tcsm.db", "--zenoh-listen", endpoint, capture_output=False)
+    # Its output goes to pytest's capture, not to a pipe nobody reads while it runs: a server that
+    # logs a traceback per example would fill the pipe, block in its logging and time every query out.
+    server = ServerProcess(tmp_path_factory.mktemp("fuzz") / "tcsm.db", "--zenoh-listen", endpoint,
+                           capture_output=False)
     with httpx.Client(base_url=server.url, timeout=60) as http:
         assert http.post("/v1/maps", json={"id": MAP, "voxel_size_m": 0.1}).status_code == 201
         assert http.post(f"/v1/maps/{MAP}/labels", json={"names": NAMES}).status_code == 200
@@ -109,7 +116,7 @@ def rest_request(op: Operation, values: dict[str, str]) -> dict:
 
 
 @pytest.mark.parametrize(("name", "parameter"), REST_CASES, ids=[f"{n}-{p}" for n, p in REST_CASES])
-@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@FUZZ
 @given(value=HOSTILE)
 def test_no_rest_parameter_gets_a_5xx(http, name, parameter, value):
     op = OPERATIONS[name]
@@ -129,7 +136,7 @@ def bus_key(op: Operation, map_id: str) -> str:
 
 
 @pytest.mark.parametrize(("name", "parameter"), BUS_CASES, ids=[f"{n}-{p}" for n, p in BUS_CASES])
-@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@FUZZ
 @given(value=HOSTILE)
 def test_no_bus_parameter_gets_a_500(session, name, parameter, value):
     op = OPERATIONS[name]
