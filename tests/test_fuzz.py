@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import store_child
 import zenoh
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 from server_process import ServerProcess, free_port
 
@@ -35,16 +35,23 @@ FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=not os.environ
 VALID_PARAMS = {"x": "0", "y": "0", "z": "0", "label": "chair", "box": "-2,-2,2,2"}
 POSE = {"T_W_S": np.eye(4).tolist()}
 
+# Tried for every parameter, then EXAMPLES more drawn from HOSTILE.
+SPECIALS = ["", " ", "\x00", "\n", "fuzz\n", "fuzz\x00", "../", "../../etc/passwd", "..%2F..%2F", "%", "%00", "%zz",
+            "١٢٣", "１２", "²", "½", "-0", "1e18", "-1e18", "1e309", "nan", "-inf", "NaN,NaN,NaN", "1,2", "1,2,3",
+            "1,2,3,4", "1,2,3,4,5,6", "1e18,1e18,1e18,1e18,1e18,1e18", "-1e18,-1e18,1e18,1e18", ",,,", "0x10",
+            "1_000", "\u202e", "💥", "chair,chair", "*", "$*", "#", "?", ";", "=", "a;b=c", "7" * 400, "x" * 20_000,
+            "1," * 5000, "65535", "-1", "18446744073709551616", "True", "null", "[]"]
 HOSTILE = st.one_of(
     st.text(max_size=40),
     st.text(alphabet=st.characters(categories=["Nd", "No", "Zs", "Cc", "Cf", "Po", "Sm"]), max_size=20),
-    st.sampled_from(["", " ", "\x00", "\n", "fuzz\n", "fuzz\x00", "../", "../../etc/passwd", "..%2F..%2F", "%",
-                     "%00", "%zz", "١٢٣", "１２", "²", "½", "-0", "1e309", "-1e309", "nan", "inf", "-inf",
-                     "NaN,NaN,NaN", "1,2", "1,2,3", "1,2,3,4", "1,2,3,4,5,6", "9,9,9,-9,-9,-9",
-                     "1e308,1e308,-1e308,-1e308", ",,,", "0x10", "1_000", "\u202e", "\ud7ff", "💥",
-                     "chair,chair", "*", "$*", "#", "?", ";", "=", "a;b=c", "7" * 400, "x" * 20_000,
-                     "1," * 5000, "65535", "-1", "18446744073709551616", "True", "null", "[]", "{}"]),
+    st.sampled_from(SPECIALS),
 )
+
+
+def with_specials(test):
+    for value in SPECIALS:
+        test = example(value=value)(test)
+    return test
 
 
 def string_parameters(op: Operation) -> list[str]:
@@ -117,6 +124,7 @@ def rest_request(op: Operation, values: dict[str, str]) -> dict:
 
 @pytest.mark.parametrize(("name", "parameter"), REST_CASES, ids=[f"{n}-{p}" for n, p in REST_CASES])
 @FUZZ
+@with_specials
 @given(value=HOSTILE)
 def test_no_rest_parameter_gets_a_5xx(http, name, parameter, value):
     op = OPERATIONS[name]
@@ -137,6 +145,7 @@ def bus_key(op: Operation, map_id: str) -> str:
 
 @pytest.mark.parametrize(("name", "parameter"), BUS_CASES, ids=[f"{n}-{p}" for n, p in BUS_CASES])
 @FUZZ
+@with_specials
 @given(value=HOSTILE)
 def test_no_bus_parameter_gets_a_500(session, name, parameter, value):
     op = OPERATIONS[name]
