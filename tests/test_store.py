@@ -304,3 +304,11 @@ def test_an_empty_file_is_not_taken_for_an_empty_database(db_path):
     db_path.unlink()
     with Store(db_path) as store:
         assert store.map_ids() == []
+
+
+def test_a_symlink_to_a_claimed_database_leads_to_the_same_claim(fresh_store, db_path, tmp_path):
+    link = tmp_path / "elsewhere.db"
+    link.symlink_to(db_path)
+    with pytest.raises(DatabaseInUse, match=f"elsewhere.db is in use by pid {os.getpid()} "):
+        Store(link)
+    assert fresh_store.ingest("home", store_child.stream_frame(0)).seq == 1

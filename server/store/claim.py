@@ -30,7 +30,9 @@ class DatabaseInUse(StoreError):
 
 
 def lock_path(db_path: Path) -> Path:
-    return db_path.with_name(db_path.name + ".lock")
+    """The lock file beside the file itself: a symlink to a database leads to its claim too."""
+    real = db_path.resolve()
+    return real.with_name(real.name + ".lock")
 
 
 def _describe(holder: dict) -> str:
