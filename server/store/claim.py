@@ -77,7 +77,7 @@ class Claim:
                         "database; its acknowledged observations are in the log and are replayed now)",
                         self.db_path, _describe(stale))
         self.holder = {"pid": os.getpid(), "host": socket.gethostname(),
-                       "since": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")}
+                       "since": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds")}
         self._write(json.dumps(self.holder) + "\n")
 
     def _write(self, text: str) -> None:
