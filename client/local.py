@@ -12,6 +12,7 @@ import signal
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -44,9 +45,10 @@ def free_port() -> int:
 
 class LocalServer:
     """`tcsm serve --db DB FLAGS...` on 127.0.0.1:`port` (a free one unless given), REST only unless
-    a flag asks for the bus; `url` once it answers /healthz. Its output is kept (for the message
-    if it dies) unless `capture_output` is false (then it goes to this process's). A context
-    manager: the block's end stops it."""
+    a flag asks for the bus; `url` once it answers /healthz. Its output is kept in a temporary
+    file (`output()`, and the message if it dies; a file, not a pipe, so a server that logs a lot
+    never blocks on a pipe nobody reads) unless `capture_output` is false (then it goes to this
+    process's). A context manager: the block's end stops it."""
 
     def __init__(self, db: Path, *flags: str, port: int | None = None, env: dict | None = None,
                  cwd: Path | None = None, capture_output: bool = True, startup_timeout_s: float = STARTUP_TIMEOUT_S,
@@ -59,8 +61,8 @@ class LocalServer:
             flags = ("--no-zenoh", *flags)
         command = [sys.executable, "-m", "tcsm.schemas.cli", "serve", "--port", str(self.port), "--db", str(db),
                    "--log-level", "warning", *flags]
-        output = subprocess.PIPE if capture_output else None
-        self.process = subprocess.Popen(command, stdout=output, stderr=output, text=True,
+        self._output = tempfile.TemporaryFile("w+") if capture_output else None
+        self.process = subprocess.Popen(command, stdout=self._output, stderr=self._output, text=True,
                                         env={**os.environ, **(env or {})}, cwd=cwd)
         try:
             wait_until(self._answers, startup_timeout_s, "tcsm serve answering /healthz")
@@ -70,12 +72,20 @@ class LocalServer:
 
     def _answers(self) -> bool:
         if self.process.poll() is not None:
-            said = self.process.stderr.read() if self.process.stderr else "(see its output above)"
+            said = self.output() if self._output else "(see its output above)"
             raise RuntimeError(f"tcsm serve exited with {self.process.returncode}: {said}")
         try:
             return httpx.get(f"{self.url}/healthz", timeout=1.0).status_code == 200
         except httpx.TransportError:
             return False
+
+    def output(self) -> str:
+        """What the server has printed so far (stdout and stderr), when it is captured."""
+        if self._output is None:
+            return ""
+        self._output.flush()
+        self._output.seek(0)
+        return self._output.read()
 
     def stop(self, sig: int = signal.SIGTERM, timeout_s: float | None = None) -> int:
         """Signal the server and wait (killing it after `timeout_s`, default stop_timeout_s); the

@@ -67,10 +67,7 @@ BUS_CASES = [(op.name, name) for op in OPERATIONS.values() if op.key_kind[0] in 
 @pytest.fixture(scope="module")
 def fuzzed_server(tmp_path_factory):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    # Its output goes to pytest's capture, not to a pipe nobody reads while it runs: a server that
-    # logs a traceback per example would fill the pipe, block in its logging and time every query out.
-    server = ServerProcess(tmp_path_factory.mktemp("fuzz") / "tcsm.db", "--zenoh-listen", endpoint,
-                           capture_output=False)
+    server = ServerProcess(tmp_path_factory.mktemp("fuzz") / "tcsm.db", "--zenoh-listen", endpoint)
     with httpx.Client(base_url=server.url, timeout=60) as http:
         assert http.post("/v1/maps", json={"id": MAP, "voxel_size_m": 0.1}).status_code == 201
         assert http.post(f"/v1/maps/{MAP}/labels", json={"names": NAMES}).status_code == 200

@@ -557,7 +557,7 @@ def test_a_killed_servers_claim_is_taken_over_by_the_next_start(tmp_path):
             assert state(http, map_id)[0] == 4
     finally:
         successor.stop()
-    said = successor.process.stderr.read()
+    said = successor.output()
     assert f"took over the stale claim of pid {killed.process.pid} " in said, said
 
 
