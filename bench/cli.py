@@ -1,8 +1,9 @@
 """`tcsm bench`: the map rows of the paper's Table 5, measured on ray-cast frames of furnished rooms.
 
 This module is the command line: its options, which benchmark runs, the machine it ran on and the
-JSON report. The map's figures are measured by `tcsm.bench.map`; `--http`, `--zenoh` and
-`--dashboard` run `tcsm.bench.http`, `tcsm.bench.zenoh` and `tcsm.bench.dashboard` instead.
+JSON report. The map's figures are measured by `tcsm.bench.map`; `--http`, `--zenoh`,
+`--dashboard` and `--fleet` run `tcsm.bench.http`, `tcsm.bench.zenoh`, `tcsm.bench.dashboard` and
+`tcsm.bench.fleet` instead.
 """
 
 from __future__ import annotations
@@ -103,6 +104,15 @@ def register(subparsers) -> None:
     parser.add_argument("--dashboard", action="store_true",
                         help="instead, measure the dashboard in Chromium: a 188k-voxel map's first draw, updates "
                              "drawn per second with 4 agents streaming (needs playwright and chromium)")
+    parser.add_argument("--fleet", action="store_true",
+                        help="instead, a fleet's load with faults: agents posting over REST and zenoh at once, a "
+                             "dashboard watching, heavy queries, replicas following, the server SIGKILLed and "
+                             "restarted; checks that no acknowledged observation is lost (databases in --store-dir)")
+    parser.add_argument("--fleet-agents", type=_count(1), default=16,
+                        help="agents of --fleet, half over REST, half over zenoh (default 16)")
+    parser.add_argument("--fleet-kills", type=_count(0), default=10, help="SIGKILLs of --fleet (default 10)")
+    parser.add_argument("--fleet-kill-every-s", type=float, default=6.0,
+                        help="mean seconds of load between --fleet's kills (default 6)")
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON to PATH ('-' for stdout)")
     parser.set_defaults(func=run)
 
@@ -115,13 +125,24 @@ def run(args: argparse.Namespace) -> int:
     if args.quick:
         voxel_sizes, reference_frames, flat_voxels, probe_frames = [0.05, 0.10], 1, 400_000, 10
     progress = sys.stderr.isatty()
+    result: dict = {"command": "tcsm " + " ".join(sys.argv[1:]), "machine": machine()}
+    if args.fleet:  # synthetic observations: no frames to render
+        from tcsm.bench.fleet import format_fleet, run_fleet
+
+        directory = Path(args.store_dir)
+        directory.mkdir(parents=True, exist_ok=True)
+        kills, every_s = (3, 3.0) if args.quick else (args.fleet_kills, args.fleet_kill_every_s)
+        result["fleet"] = row = run_fleet(directory, agents=args.fleet_agents, kills=kills, kill_every_s=every_s,
+                                          seed=args.seed, progress=progress)
+        print(format_fleet(row))
+        _write_json(args.json, result)
+        return 1 if row["violations"] else 0
     try:
         house = bench_house(seed=args.seed)
     except ImportError as error:  # the ray caster's embreex is an extra
         print(f"tcsm bench: {error}", file=sys.stderr)
         return 1
-    result: dict = {"command": "tcsm " + " ".join(sys.argv[1:]),
-                    "machine": machine(), "rows": [], "flatness": None, "store": []}
+    result.update(rows=[], flatness=None, store=[])
     if args.dashboard or args.zenoh or args.http:
         name, row, report = _service_bench(args, house, progress)
         result[name] = row
