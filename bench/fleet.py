@@ -20,6 +20,7 @@ test runs it with CI sizes, `tcsm bench --fleet` with full ones.
 
 from __future__ import annotations
 
+import itertools
 import json
 import random
 import signal
@@ -41,7 +42,8 @@ NAMES = ["wall", "chair", "sofa", "table", "bed", "plant", "tv_monitor", "sink"]
 VOXELS_PER_OBSERVATION = 8
 STRIP_VOXELS = VOXELS_PER_OBSERVATION + 2  # an agent's strip in x, with a gap to the next one's
 ROWS = 200  # an agent's observations fill rows in y, then the next layer up in z
-RETRY_PAUSE_S = 0.05
+RETRY_PAUSE_S = 0.05  # doubled on every failed attempt up to RETRY_PAUSE_MAX_S, as a polite client does:
+RETRY_PAUSE_MAX_S = 0.5  # a fleet retrying flat out would slow the restart it waits for
 OBSERVATION_DEADLINE_S = 90.0  # an agent gives up on one observation after this (a violation)
 # A reply the client saw as "nobody answered": the REST transport's message when the connection
 # failed (retries=0 here, so every attempt is seen), or zenoh's NoServerError.
@@ -142,7 +144,7 @@ def run_agent(client: MapClient, who: str, agent: int, class_id: int, ledger: Le
     while not stop.is_set() and (max_observations is None or agent_seq < max_observations):
         obs = observation(agent, agent_seq, class_id)
         first_try = time.monotonic()
-        while True:
+        for attempt in itertools.count():
             start = time.monotonic()
             try:
                 ack = client.post_observation(MAP_ID, obs)
@@ -154,7 +156,7 @@ def run_agent(client: MapClient, who: str, agent: int, class_id: int, ledger: Le
                 if time.monotonic() - first_try > OBSERVATION_DEADLINE_S:
                     ledger.violation(f"{obs.agent_id}/{agent_seq} not acknowledged within {OBSERVATION_DEADLINE_S} s")
                     return
-                time.sleep(RETRY_PAUSE_S)
+                time.sleep(min(RETRY_PAUSE_S * 2**attempt, RETRY_PAUSE_MAX_S))
                 continue
             ledger.count(who, "ok")
             ledger.timed(who, time.monotonic() - start)
@@ -370,13 +372,15 @@ def run_fleet(directory: Path, *, agents: int = 16, kills: int = 5, kill_every_s
             restarts.append({"acknowledged_before": len(acked), "answering_s": answering_s,
                              **{f"down_s {who}": when - killed_at for who, when in sorted(first.items())}})
         time.sleep(kill_every_s if settle_s is None else settle_s)
+        # The watchers first, while events still flow: the dashboard's stream is idle once the
+        # load stops, and would only notice the stop at its next heartbeat.
+        stop_watchers.set()
+        for thread in watchers:
+            thread.join(timeout=60)
         stop_load.set()
         for thread in threads:
             thread.join(timeout=OBSERVATION_DEADLINE_S + 10)
         load_s = time.monotonic() - started
-        stop_watchers.set()
-        for thread in watchers:
-            thread.join(timeout=60)
 
         # The load has stopped: the final seq, the replicas, the served map, then the log.
         final = call_until_answered(lambda: admin.stats(MAP_ID))
