@@ -387,13 +387,14 @@ def run_fleet(directory: Path, *, agents: int = 16, kills: int = 5, kill_every_s
         snapshot = call_until_answered(lambda: planners["zenoh"].snapshot(MAP_ID))
         if snapshot["seq"] != final.seq:
             ledger.violation(f"the snapshot is at seq {snapshot['seq']}, the map at {final.seq}, with no load")
-        converged, resyncs = 0, sum(r.resyncs for r in followers)
+        converged = 0
         for replica in followers:
             problem = compare_replica(replica, snapshot, final.seq, timeout_s=60.0)
             if problem:
                 ledger.violation(problem)
             else:
                 converged += 1
+        resyncs = sum(r.resyncs for r in followers)
         acked = ledger.acked_now()
         ledger.checked("at the end", *check_served(admin, acked))
         if final.seq != len(acked):
