@@ -71,6 +71,16 @@ def _count(minimum: int):
     return parse
 
 
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a number of seconds, got {text!r}") from None
+    if not 0.1 <= value <= 3600:
+        raise argparse.ArgumentTypeError(f"must be in [0.1, 3600] seconds, got {value}")
+    return value
+
+
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
         "bench", help="measure the map: update per frame, queries, memory (the paper's Table 5 rows)",
@@ -111,7 +121,7 @@ def register(subparsers) -> None:
     parser.add_argument("--fleet-agents", type=_count(1), default=16,
                         help="agents of --fleet, half over REST, half over zenoh (default 16)")
     parser.add_argument("--fleet-kills", type=_count(0), default=10, help="SIGKILLs of --fleet (default 10)")
-    parser.add_argument("--fleet-kill-every-s", type=float, default=6.0,
+    parser.add_argument("--fleet-kill-every-s", type=_seconds, default=6.0,
                         help="mean seconds of load between --fleet's kills (default 6)")
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON to PATH ('-' for stdout)")
     parser.set_defaults(func=run)

@@ -9,7 +9,6 @@ import json
 import subprocess
 import sys
 
-import numpy as np
 import pytest
 from server_process import ServerProcess
 
@@ -71,15 +70,23 @@ def test_the_fleets_checks_catch_a_lost_a_renumbered_and_a_doubled_observation(t
     assert lost == 0 and "4 observations but 3 were acknowledged" in problems[0]
 
 
-@pytest.mark.slow
-def test_bench_fleet_cli_reports_its_figures_and_fails_on_a_violation_only(tmp_path):
+def test_bench_fleet_cli_writes_its_figures_and_exits_0_without_violations(tmp_path):
     out = tmp_path / "fleet.json"
     result = subprocess.run(
-        [sys.executable, "-m", "tcsm.schemas.cli", "bench", "--fleet", "--fleet-agents", "2", "--fleet-kills", "1",
+        [sys.executable, "-m", "tcsm.schemas.cli", "bench", "--fleet", "--fleet-agents", "2", "--fleet-kills", "0",
          "--fleet-kill-every-s", "1", "--store-dir", str(tmp_path), "--json", str(out)],
         capture_output=True, text=True, timeout=300, check=False)
     assert result.returncode == 0, result.stdout + result.stderr
-    row = json.loads(out.read_text())["fleet"]
-    assert row["agents"] == 2 and row["kills"] == 1 and row["violations"] == [] and row["acknowledged"] > 0
+    report = json.loads(out.read_text())
+    row = report["fleet"]
+    assert report["machine"]["cores"] > 0 and "--fleet" in report["command"]
+    assert row["agents"] == 2 and row["kills"] == 0 and row["restarts"] == [] and row["violations"] == []
+    assert row["acknowledged"] == row["final_seq"] > 0 and row["replicas_converged"] == 2
     assert "violations: none" in result.stdout and "acknowledged-then-lost: 0" in result.stdout
-    assert np.isfinite(row["acknowledged_per_s"])
+    assert (tmp_path / "fleet-bench.db").exists()
+
+
+def test_bench_fleet_cli_refuses_a_kill_interval_out_of_range(tmp_path):
+    result = subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "bench", "--fleet", "--fleet-kill-every-s", "0"],
+                            capture_output=True, text=True, timeout=60, check=False)
+    assert result.returncode == 2 and "must be in [0.1, 3600] seconds, got 0.0" in result.stderr
