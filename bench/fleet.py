@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tcsm.client import MapClient, MapReplica, NoServerError, TcsmError
+from tcsm.client import MapClient, MapReplica, NoReplyError, TcsmError
 from tcsm.client.local import LocalServer, free_port, wait_until
 from tcsm.schemas.voxels import VoxelObservation, pack_keys
 
@@ -45,11 +45,9 @@ ROWS = 200  # an agent's observations fill rows in y, then the next layer up in 
 RETRY_PAUSE_S = 0.05  # doubled on every failed attempt up to RETRY_PAUSE_MAX_S, as a polite client does:
 RETRY_PAUSE_MAX_S = 0.5  # a fleet retrying flat out would slow the restart it waits for
 OBSERVATION_DEADLINE_S = 90.0  # an agent gives up on one observation after this (a violation)
-# A reply the client saw as "nobody answered": the REST transport's message when the connection
-# failed (retries=0 here, so every attempt is seen), or zenoh's NoServerError.
-UNREACHABLE_PREFIX = "cannot reach "
-# ok; nobody answered; the server's documented 503; a stream cut by the kill. Anything else is a violation.
-EXPECTED_OUTCOMES = ("ok", "unreachable", "503", "disconnected")
+# ok; no reply (the server was down, starting, or killed with the request in flight); the
+# server's documented 503; a stream cut by the kill. Anything else is a violation.
+EXPECTED_OUTCOMES = ("ok", "no reply", "503", "disconnected")
 
 
 def observation_voxels(agent: np.ndarray, agent_seq: np.ndarray) -> np.ndarray:
@@ -73,11 +71,10 @@ def observation(agent: int, agent_seq: int, class_id: int) -> VoxelObservation:
 
 
 def outcome_of(error: TcsmError) -> str:
-    """How a failed call is counted: `unreachable` (no server answered: it was down or starting),
-    `503` (the server said it cannot serve now: documented, retry), or `<status>` (a violation)."""
-    if isinstance(error, NoServerError) or (error.status == 503 and error.detail.startswith(UNREACHABLE_PREFIX)):
-        return "unreachable"
-    return str(error.status)
+    """How a failed call is counted: `no reply` (the client's NoReplyError: nothing answered in
+    time; with retries=0 every attempt is seen), `503` (the server said it cannot serve now:
+    documented, retry), or `<status>` (a violation)."""
+    return "no reply" if isinstance(error, NoReplyError) else str(error.status)
 
 
 def percentiles_ms(seconds: list[float]) -> dict:
@@ -151,7 +148,7 @@ def run_agent(client: MapClient, who: str, agent: int, class_id: int, ledger: Le
             except TcsmError as error:
                 outcome = outcome_of(error)
                 ledger.count(who, outcome, error.detail)
-                if outcome not in ("unreachable", "503"):
+                if outcome not in ("no reply", "503"):
                     break  # a refusal: retrying would not change it (the ledger has it as a violation)
                 if time.monotonic() - first_try > OBSERVATION_DEADLINE_S:
                     ledger.violation(f"{obs.agent_id}/{agent_seq} not acknowledged within {OBSERVATION_DEADLINE_S} s")
@@ -195,7 +192,7 @@ def watch_dashboard(url: str, ledger: Ledger, stop: threading.Event, state: dict
                             state["seq"] = max(state["seq"], seq)
                             state["events"] += 1
             except httpx.ConnectError:
-                ledger.count("dashboard", "unreachable")
+                ledger.count("dashboard", "no reply")
             except (httpx.RemoteProtocolError, httpx.ReadError, httpx.ReadTimeout):
                 ledger.count("dashboard", "disconnected")  # the server was killed mid-stream
             stop.wait(0.2)
@@ -293,7 +290,7 @@ def call_until_answered(call, timeout_s: float = 60.0):
         try:
             return call()
         except TcsmError as error:
-            if outcome_of(error) not in ("unreachable", "503") or time.monotonic() > deadline:
+            if outcome_of(error) not in ("no reply", "503") or time.monotonic() > deadline:
                 raise
             time.sleep(0.1)
 
@@ -357,6 +354,9 @@ def run_fleet(directory: Path, *, agents: int = 16, kills: int = 5, kill_every_s
         started = time.monotonic()
         for thread in threads + watchers:
             thread.start()
+        # Kills land under load: both kinds of agent are acknowledged before the first (the
+        # server's first observation loads its kernels, which a loaded machine makes slow).
+        wait_until(lambda: _first_acks_after(ledger, started, min(agents, 2)), 60.0, "the fleet's first acknowledgements")
         for kill in tqdm(range(kills), desc="kills", disable=not progress, leave=False):
             time.sleep(kill_every_s * rng.uniform(0.6, 1.4))
             killed_at = time.monotonic()
@@ -458,10 +458,10 @@ def format_fleet(row: dict) -> str:
              *(f"SIGKILL -> the next acknowledgement, {key.removeprefix('restart_down_s_').replace('_', ' ')}: "
                f"{_ms(stats, 'p50_ms')} ms p50, {_ms(stats, 'max_ms')} ms max"
                for key, stats in row.items() if key.startswith("restart_down_s_")),
-             "", "| calls | ok | unreachable | 503 | stream broken | other |", "|---|---|---|---|---|---|"]
+             "", "| calls | ok | no reply | 503 | stream broken | other |", "|---|---|---|---|---|---|"]
     for who, counts in row["outcomes"].items():
         other = sum(v for k, v in counts.items() if k not in EXPECTED_OUTCOMES)
-        lines.append(f"| {who} | {counts.get('ok', 0)} | {counts.get('unreachable', 0)} | {counts.get('503', 0)} | "
+        lines.append(f"| {who} | {counts.get('ok', 0)} | {counts.get('no reply', 0)} | {counts.get('503', 0)} | "
                      f"{counts.get('disconnected', 0)} | {other} |")
     lines += ["", "| latency of a successful call | n | p50 ms | p90 ms | p99 ms | max ms |", "|---|---|---|---|---|---|"]
     for who, stats in [*row["latency"].items(), ("observation, first try -> ack (retries included)", row["until_ack"])]:

@@ -3,6 +3,6 @@ map fed by the delta stream. It imports only `tcsm.schemas` of tcsm (never the s
 
 from tcsm.client.map_client import MapClient
 from tcsm.client.replica import MapReplica
-from tcsm.client.transports import NoServerError, TcsmError
+from tcsm.client.transports import NoReplyError, NoServerError, TcsmError
 
-__all__ = ["MapClient", "MapReplica", "NoServerError", "TcsmError"]
+__all__ = ["MapClient", "MapReplica", "NoReplyError", "NoServerError", "TcsmError"]

@@ -4,7 +4,10 @@ It subscribes to `tcsm/<map>/delta` first, then fetches a snapshot, so no change
 the two. A delta carries the current state of the voxels changed in `seq_from..seq_to`, so one
 that overlaps what the replica has is applied as it is; one that starts after `seq + 1` means
 deltas were missed (the replica was paused, the network dropped some, the server restarted) and
-the replica fetches a fresh snapshot before it applies more (`resyncs` counts those).
+the replica fetches a fresh snapshot before it applies more (`resyncs` counts those). A server
+that comes up (its liveliness token appears: a restart, or this session reconnecting) makes it
+fetch one too: the deltas published while its session was away are not followed by a gap it
+could see if the load stopped meanwhile.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ class MapReplica:
         self._changed = threading.Condition(self._lock)
         self._inbox: queue.Queue = queue.Queue()
         self._subscriber = None
+        self._servers = self.transport.session.liveliness().declare_subscriber(keys.SERVERS, self._on_server)
         self._stopped = False
         self._thread = threading.Thread(target=self._run, name=f"tcsm-replica-{map_id}", daemon=True)
         self.resume()
@@ -77,6 +81,7 @@ class MapReplica:
 
     def close(self) -> None:
         self.pause()
+        self._servers.undeclare()
         self._stopped = True
         self._inbox.put(None)
         self._thread.join(timeout=10)
@@ -87,6 +92,10 @@ class MapReplica:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+    def _on_server(self, sample) -> None:
+        if sample.kind == self.transport._zenoh.SampleKind.PUT:  # a zenoh callback: enqueue only
+            self._inbox.put("check")
 
     # ------------------------------------------------------------------ the applying thread
     def _run(self) -> None:

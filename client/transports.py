@@ -25,11 +25,17 @@ class TcsmError(Exception):
         self.detail = detail
 
 
-class NoServerError(TcsmError):
-    """Nobody on the zenoh network owns the map (or no server is reachable)."""
+class NoReplyError(TcsmError):
+    """No answer came: the server could not be reached, or did not reply within the timeout (it
+    may have been killed with the request in flight). A 503: an observation is safe to resend
+    with the same agent_seq."""
 
     def __init__(self, detail: str) -> None:
         super().__init__(503, detail)
+
+
+class NoServerError(NoReplyError):
+    """Nobody on the zenoh network owns the map (or no server is reachable)."""
 
 
 def _error_detail(data: bytes) -> tuple[int | None, str]:
@@ -38,6 +44,9 @@ def _error_detail(data: bytes) -> tuple[int | None, str]:
         return body.get("status"), str(body.get("detail", body))
     except (ValueError, AttributeError):
         return None, data.decode("utf-8", "replace")
+
+
+ZENOH_TIMEOUT = "Timeout"  # the error reply zenoh itself makes for a query whose timeout passed
 
 
 class HttpTransport:
@@ -74,7 +83,7 @@ class HttpTransport:
                                                headers=headers)
             except self._httpx.TransportError as error:
                 if attempt + 1 == attempts:
-                    raise TcsmError(503, f"cannot reach {self.client.base_url}: {error}") from None
+                    raise NoReplyError(f"cannot reach {self.client.base_url}: {error}") from None
                 time.sleep(self.backoff_s * 2**attempt)
                 continue
             if response.status_code == 503 and attempt + 1 < attempts:
@@ -161,6 +170,10 @@ class ZenohTransport:
                     answers.append(json.loads(data))
             else:
                 status, detail = _error_detail(reply.err.payload.to_bytes())
+                if status is None and detail == ZENOH_TIMEOUT:
+                    # zenoh's own reply when the timeout passes with the query unanswered: the
+                    # server may have taken it and died, or be slow; not a server error.
+                    raise NoReplyError(f"no reply to {key} within {self.timeout_s} s")
                 raise TcsmError(status or 500, detail)
         if not answers and not all_replies:
             map_id = key.split("/")[1]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 import time
@@ -11,12 +12,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 import store_child
+import zenoh
 from server_process import ServerProcess, free_port, wait_until
 
-from tcsm.client import MapClient, MapReplica, NoServerError, TcsmError
+from tcsm.client import MapClient, MapReplica, NoReplyError, NoServerError, TcsmError
 from tcsm.schemas import keys
 from tcsm.schemas.codec import dumps_json, packb
 from tcsm.schemas.voxels import VoxelObservation
+from tcsm.schemas.zenoh_config import zenoh_config
 
 NAMES = ["wall", "chair", "sofa", "tv_monitor", "bed", "plant", "table"]
 HERE = Path(__file__).parent
@@ -277,3 +280,38 @@ def test_the_http_client_retries_then_says_it_cannot_reach_the_server():
             client.stats("home")
         assert unreachable.value.status == 503 and "cannot reach" in unreachable.value.detail
         assert time.monotonic() - started >= 0.2 * (1 + 2)  # it waited between its two retries
+
+
+def test_a_zenoh_query_nobody_answers_in_time_is_a_503_no_reply_and_is_retried():
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    held = []  # queries kept unanswered, as by a server killed with them in flight
+    with zenoh.open(zenoh_config("router", listen=[endpoint])) as silent:
+        queryable = silent.declare_queryable(keys.query("slow", "stats"), held.append)
+        with MapClient.zenoh(connect=[endpoint], timeout_s=0.5, retries=1) as client:
+            with pytest.raises(NoReplyError) as no_reply:
+                client.stats("slow")
+        queryable.undeclare()
+    assert no_reply.value.status == 503 and "no reply to tcsm/slow/q/stats within 0.5 s" in no_reply.value.detail
+    assert len(held) == 2  # the first attempt and its retry: a 503 is safe to retry
+
+
+def test_a_replica_catches_up_with_a_restarted_server_after_the_load_stopped(tmp_path):
+    db, endpoint = tmp_path / "restarted.db", f"tcp/127.0.0.1:{free_port()}"
+    server = ServerProcess(db, "--zenoh-listen", endpoint)
+    try:
+        with MapClient.http(server.url) as http:
+            make_map(http, "restarted")
+            with MapReplica("restarted", connect=[endpoint]) as replica:
+                assert replica.wait_for(http.post_frame("restarted", store_child.stream_frame(0)).seq, 30)
+                server.stop(signal.SIGKILL)
+                server = ServerProcess(db, "--zenoh-listen", endpoint, port=server.port)
+                # One observation, acknowledged before the replica's session finds the new router
+                # again: its delta goes nowhere, and no later delta shows the replica a gap.
+                last = http.post_frame("restarted", store_child.stream_frame(1)).seq
+                assert replica.wait_for(last, 30) and replica.resyncs >= 1
+                mine, theirs = replica.voxels(), http.voxels("restarted")
+                mine_order, order = np.lexsort(mine["index"].T[::-1]), np.lexsort(theirs["index"].T[::-1])
+                for name in ("index", "label", "confidence"):
+                    assert np.array_equal(mine[name][mine_order], theirs[name][order]), name
+    finally:
+        server.stop()

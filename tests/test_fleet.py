@@ -12,13 +12,22 @@ import sys
 import pytest
 from server_process import ServerProcess
 
-from tcsm.bench.fleet import MAP_ID, NAMES, check_log, check_served, observation, run_fleet
+from tcsm.bench.fleet import (
+    MAP_ID,
+    NAMES,
+    check_log,
+    check_served,
+    format_fleet,
+    observation,
+    run_fleet,
+)
 from tcsm.client import MapClient
 
 
 @pytest.mark.slow
 def test_a_fleet_under_repeated_sigkills_loses_no_acknowledged_observation(tmp_path):
     row = run_fleet(tmp_path, agents=16, kills=3, kill_every_s=2.0, query_every_s=1.0, replicas=2, settle_s=1.5)
+    print(format_fleet(row))  # shown when an assertion fails
     assert row["violations"] == [] and row["unexpected"] == [] and row["acknowledged_lost"] == 0
     # Every kill landed under load, and both transports were acknowledged again after each restart.
     assert len(row["restarts"]) == 3
@@ -27,8 +36,8 @@ def test_a_fleet_under_repeated_sigkills_loses_no_acknowledged_observation(tmp_p
     assert all({"down_s agent rest", "down_s agent zenoh"} <= set(r) for r in row["restarts"])
     agents = {who: counts for who, counts in row["outcomes"].items() if who.startswith("agent")}
     assert set(agents) == {"agent rest", "agent zenoh"}
-    assert all(counts["ok"] > 0 and counts["unreachable"] > 0 for counts in agents.values())  # the kills were felt
-    assert set().union(*row["outcomes"].values()) <= {"ok", "unreachable", "503", "disconnected"}
+    assert all(counts["ok"] > 0 and counts["no reply"] > 0 for counts in agents.values())  # the kills were felt
+    assert set().union(*row["outcomes"].values()) <= {"ok", "no reply", "503", "disconnected"}
     # The map is exactly what was acknowledged, and everyone following it caught up.
     assert row["final_seq"] == row["acknowledged"]
     assert row["voxels"] == 8 * row["acknowledged"]
