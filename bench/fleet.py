@@ -309,10 +309,11 @@ def compare_replica(replica: MapReplica, snapshot: dict, seq: int, timeout_s: fl
 
 def run_fleet(directory: Path, *, agents: int = 16, kills: int = 5, kill_every_s: float = 5.0,
               query_every_s: float = 3.0, replicas: int = 2, settle_s: float | None = None,
-              seed: int = 0, progress: bool = False) -> dict:
+              request_timeout_s: float = 30.0, seed: int = 0, progress: bool = False) -> dict:
     """The fleet's run: load, `kills` SIGKILLs about `kill_every_s` apart (each restarted at once
     on the same database and ports), `settle_s` more load (default kill_every_s), then the final
-    checks. Returns the figures and `violations`."""
+    checks. `request_timeout_s` is every client's (a zenoh query taken by a server killed before
+    it replied waits that long). Returns the figures and `violations`."""
     from tqdm import tqdm
 
     db = directory / "fleet-bench.db"
@@ -338,14 +339,14 @@ def run_fleet(directory: Path, *, agents: int = 16, kills: int = 5, kill_every_s
         followers = [MapReplica(MAP_ID, connect=[endpoint]) for _ in range(replicas)]
         for agent in range(agents):
             over = "rest" if agent % 2 == 0 else "zenoh"
-            client = (MapClient.http(server.url, retries=0) if over == "rest"
-                      else MapClient.zenoh(connect=[endpoint], retries=0, timeout_s=30.0))
+            client = (MapClient.http(server.url, retries=0, timeout_s=request_timeout_s) if over == "rest"
+                      else MapClient.zenoh(connect=[endpoint], retries=0, timeout_s=request_timeout_s))
             clients.append(client)
             threads.append(threading.Thread(
                 target=run_agent, args=(client, f"agent {over}", agent, class_ids[NAMES[agent % len(NAMES)]],
                                         ledger, stop_load, None), name=f"fleet-agent-{agent}", daemon=True))
-        planners = {"rest": MapClient.http(server.url, retries=0),
-                    "zenoh": MapClient.zenoh(connect=[endpoint], retries=0, timeout_s=30.0)}
+        planners = {"rest": MapClient.http(server.url, retries=0, timeout_s=request_timeout_s),
+                    "zenoh": MapClient.zenoh(connect=[endpoint], retries=0, timeout_s=request_timeout_s)}
         clients.extend(planners.values())
         watchers = [threading.Thread(target=watch_dashboard, args=(server.url, ledger, stop_watchers, dashboard),
                                      name="fleet-dashboard", daemon=True),

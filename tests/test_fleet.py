@@ -26,7 +26,8 @@ from tcsm.client import MapClient
 
 @pytest.mark.slow
 def test_a_fleet_under_repeated_sigkills_loses_no_acknowledged_observation(tmp_path):
-    row = run_fleet(tmp_path, agents=16, kills=3, kill_every_s=2.0, query_every_s=1.0, replicas=2, settle_s=1.5)
+    row = run_fleet(tmp_path, agents=16, kills=3, kill_every_s=2.0, query_every_s=1.0, replicas=2, settle_s=1.5,
+                    request_timeout_s=10.0)
     print(format_fleet(row))  # shown when an assertion fails
     assert row["violations"] == [] and row["unexpected"] == [] and row["acknowledged_lost"] == 0
     # Every kill landed under load, and both transports were acknowledged again after each restart.
@@ -79,6 +80,7 @@ def test_the_fleets_checks_catch_a_lost_a_renumbered_and_a_doubled_observation(t
     assert lost == 0 and "4 observations but 3 were acknowledged" in problems[0]
 
 
+@pytest.mark.slow
 def test_bench_fleet_cli_writes_its_figures_and_exits_0_without_violations(tmp_path):
     out = tmp_path / "fleet.json"
     result = subprocess.run(
