@@ -22,6 +22,7 @@ import numpy as np
 from tcsm.schemas.camera import pixel_rays_S
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import (
+    BLOCK_SHIFT,
     KEY_OFFSET,
     MAX_VOXEL_COORD,
     MIN_VOXEL_COORD,
@@ -116,6 +117,24 @@ class VoxelState:
 
     def __len__(self) -> int:
         return int(self.index.shape[0])
+
+
+@dataclass(frozen=True)
+class VoxelRows:
+    """Voxels' full state as copied out of the pool, unsorted (`VoxelState` once sorted)."""
+
+    keys: np.ndarray  # (N,) packed voxel keys
+    hits: np.ndarray
+    last_seq: np.ndarray
+    classes: np.ndarray
+    confidences: np.ndarray
+
+    def sorted(self) -> VoxelState:
+        """By block, then by voxel index."""
+        block_of = pack_keys(unpack_keys(self.keys) >> BLOCK_SHIFT)
+        order = np.lexsort((self.keys, block_of))
+        return VoxelState(index=unpack_keys(self.keys[order]), hits=self.hits[order], last_seq=self.last_seq[order],
+                          classes=self.classes[order], confidences=self.confidences[order])
 
 
 @dataclass(frozen=True)
@@ -477,17 +496,38 @@ class SemanticMap:
     def voxel_state(self, blocks=None) -> VoxelState:
         """Every voxel's full state, or that of the voxels in the given (N, 3) block indices,
         sorted by block, then by voxel index."""
-        block_of = K.voxel_block_keys(self.n_voxels, self._voxels)
-        if blocks is None:
-            rows = np.arange(self.n_voxels, dtype=np.int32)
-        else:
-            wanted = pack_keys(np.asarray(blocks, dtype=np.int32).reshape(-1, 3))
-            rows = np.flatnonzero(np.isin(block_of, wanted)).astype(np.int32)
+        return self.voxel_rows(blocks).sorted()
+
+    def voxel_rows(self, blocks=None) -> VoxelRows:
+        """`voxel_state` not yet sorted: a copy of the rows, cheap enough to take under the map's
+        lock (a checkpoint sorts and encodes it afterwards, without the lock)."""
+        rows = self._rows_in_blocks(blocks)
         keys, hits, last_seq, classes, confidences = K.export_rows(rows, self._voxels, self._ocls, self._oconf,
                                                                     self.settings.max_classes)
-        order = np.lexsort((keys, block_of[rows]))
-        return VoxelState(index=unpack_keys(keys[order]), hits=hits[order], last_seq=last_seq[order],
-                          classes=classes[order], confidences=confidences[order])
+        return VoxelRows(keys=keys, hits=hits, last_seq=last_seq, classes=classes, confidences=confidences)
+
+    def voxels_in_blocks(self, blocks, *, min_confidence: float = 0.0) -> VoxelCloud:
+        """The voxels of the given blocks (packed block keys, sorted) whose label confidence is at
+        least `min_confidence`, in pool order."""
+        rows = self._rows_in_blocks(np.asarray(blocks, dtype=np.int64), packed=True)
+        cloud = self._cloud(rows)
+        if min_confidence > 0.0:
+            keep = cloud.confidence.astype(np.float64) >= float(min_confidence)  # as `voxels` compares
+            cloud = VoxelCloud(index=cloud.index[keep], centers_W=cloud.centers_W[keep], label=cloud.label[keep],
+                               confidence=cloud.confidence[keep], hits=cloud.hits[keep],
+                               last_seq=cloud.last_seq[keep], seq=cloud.seq)
+        return cloud
+
+    def _rows_in_blocks(self, blocks, packed: bool = False) -> np.ndarray:
+        if blocks is None:
+            return np.arange(self.n_voxels, dtype=np.int32)
+        wanted = np.asarray(blocks, dtype=np.int64) if packed else \
+            np.unique(pack_keys(np.asarray(blocks, dtype=np.int32).reshape(-1, 3)))
+        if len(wanted) == 0:
+            return np.zeros(0, np.int32)
+        block_of = K.voxel_block_keys(self.n_voxels, self._voxels)
+        at = np.minimum(np.searchsorted(wanted, block_of), len(wanted) - 1)
+        return np.flatnonzero(wanted[at] == block_of).astype(np.int32)
 
     def load_voxel_state(self, state: VoxelState) -> None:
         """Set the given voxels to exactly this state (the store's load path); seq is unchanged."""
@@ -524,4 +564,4 @@ class SemanticMap:
 
 
 __all__ = ["RULES", "IntegrationResult", "MapCounts", "MapSettings", "SemanticMap", "VoxelCloud", "VoxelInfo",
-           "VoxelState"]
+           "VoxelRows", "VoxelState"]

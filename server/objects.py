@@ -1,12 +1,17 @@
 """The object inventory: connected components of each class in a map.
 
 An object is a 26-connected set of voxels whose label (argmax class) is the same and whose
-confidence in it is at least `min_confidence`. The store keeps the inventory in its `objects`
-table at every checkpoint, which is where a person asks "where is the TV?".
+confidence in it is at least `min_confidence`. `find_objects` computes them from scratch;
+`ObjectInventory` keeps the default inventory up to date from the blocks changed since it was
+last brought up to date (issue 15: a query or a checkpoint of a 2M-voxel map no longer recomputes
+every component). The store keeps the inventory in its `objects` table at every checkpoint, which
+is where a person asks "where is the TV?".
 """
 
 from __future__ import annotations
 
+import threading
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -14,14 +19,18 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from tcsm.schemas import api
-from tcsm.schemas.voxels import pack_keys
-from tcsm.server.map import SemanticMap
+from tcsm.schemas.frame import UNLABELED
+from tcsm.schemas.voxels import BLOCK_SHIFT, pack_keys, voxel_centers
+from tcsm.server.map import SemanticMap, VoxelCloud
 
 DEFAULT_MIN_CONFIDENCE = api.defaults(api.ObjectsQuery)["min_confidence"]  # the objects query's
 DEFAULT_MIN_VOXELS = 3
 # Half of the 26 neighbour offsets: each pair of neighbours is found once.
 _FORWARD_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
                              if (i, j, k) > (0, 0, 0)], dtype=np.int32)
+_ALL_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], dtype=np.int32)
+# carry_over: a box covering more grid cells than this is matched against every box instead.
+MAX_CELLS_PER_BOX = 64
 
 
 @dataclass
@@ -41,89 +50,363 @@ class MapObject:
     agents: list[str] = field(default_factory=list)
     object_id: int | None = None
 
+    def copy(self) -> MapObject:
+        """A copy whose ids, seqs and agents may be changed (`carry_over` does) without changing
+        this one; the arrays are shared, as nobody changes them in place."""
+        twin = object.__new__(MapObject)
+        twin.__dict__.update(self.__dict__)
+        return twin
+
+
+@dataclass(frozen=True)
+class _Components:
+    """Connected components of some voxels: per voxel its component (0..n-1, numbered in order
+    of each component's first voxel), per component its statistics."""
+
+    component: np.ndarray  # (N,) per voxel
+    label: np.ndarray  # per component
+    sizes: np.ndarray
+    centroid: np.ndarray  # (n, 3)
+    low: np.ndarray  # (n, 3) lowest voxel centre
+    high: np.ndarray
+    mean_confidence: np.ndarray
+    max_confidence: np.ndarray
+    first_seq: np.ndarray
+    last_seq: np.ndarray
+    seq_starts: np.ndarray  # component c's distinct seqs are seqs[seq_starts[c]:seq_starts[c + 1]]
+    seqs: np.ndarray
+    first_key: np.ndarray  # per component its smallest packed voxel key
+
+
+def unique_pairs(first: np.ndarray, second: np.ndarray) -> np.ndarray:
+    """The distinct (first, second) pairs (M, 2) int64, sorted by first, then second."""
+    order = np.lexsort((second, first))
+    a, b = first[order], second[order]
+    keep = np.r_[True, (a[1:] != a[:-1]) | (b[1:] != b[:-1])] if len(a) else np.zeros(0, bool)
+    return np.stack([a[keep], b[keep]], axis=1).astype(np.int64)
+
+
+def _components(index: np.ndarray, label: np.ndarray, confidence: np.ndarray, last_seq: np.ndarray,
+                voxel_size_m: float) -> _Components:
+    """The 26-connected components of voxels of one label each (index (N, 3) int32, unique)."""
+    count = len(index)
+    keys = pack_keys(index)
+    order = np.argsort(keys)
+    sorted_keys = keys[order]
+    rows, cols = [], []
+    if count:
+        for offset in _FORWARD_OFFSETS:
+            neighbour = pack_keys(index + offset)
+            at = np.minimum(np.searchsorted(sorted_keys, neighbour), count - 1)
+            hit = np.flatnonzero(sorted_keys[at] == neighbour)
+            other = order[at[hit]]
+            same = label[hit] == label[other]
+            rows.append(hit[same])
+            cols.append(other[same])
+    rows_ = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+    cols_ = np.concatenate(cols) if cols else np.zeros(0, np.int64)
+    graph = coo_matrix((np.ones(len(rows_), np.int8), (rows_, cols_)), shape=(count, count))
+    _, component = connected_components(graph, directed=False)
+    # Per-component statistics in one pass over the voxels sorted by component.
+    by_component = np.argsort(component, kind="stable")
+    sorted_component = component[by_component]
+    starts = np.flatnonzero(np.r_[True, sorted_component[1:] != sorted_component[:-1]]) if count else \
+        np.zeros(0, np.int64)
+    sizes = np.diff(np.r_[starts, count])
+    centers = voxel_centers(index[by_component], voxel_size_m)
+    conf = confidence[by_component].astype(np.float64)
+    seqs = last_seq[by_component].astype(np.int64)
+    if count:
+        centroid = np.add.reduceat(centers, starts) / sizes[:, None]
+        low, high = np.minimum.reduceat(centers, starts), np.maximum.reduceat(centers, starts)
+        mean_c, max_c = np.add.reduceat(conf, starts) / sizes, np.maximum.reduceat(conf, starts)
+        first, last = np.minimum.reduceat(seqs, starts), np.maximum.reduceat(seqs, starts)
+        first_key = np.minimum.reduceat(keys[by_component], starts)
+    else:
+        centroid = low = high = np.zeros((0, 3))
+        mean_c = max_c = np.zeros(0)
+        first = last = first_key = np.zeros(0, np.int64)
+    # Distinct seqs per component: unique (component, seq) pairs, in component order.
+    pairs = unique_pairs(sorted_component.astype(np.int64), seqs)
+    seq_starts = np.searchsorted(pairs[:, 0], np.arange(len(sizes) + 1))
+    return _Components(component=component, label=label[by_component[starts]] if count else np.zeros(0, np.uint16),
+                       sizes=sizes, centroid=centroid, low=low, high=high, mean_confidence=mean_c,
+                       max_confidence=max_c, first_seq=first, last_seq=last, seq_starts=seq_starts,
+                       seqs=pairs[:, 1], first_key=first_key)
+
+
+def _object(found: _Components, c: int, voxel_size_m: float) -> MapObject:
+    return MapObject(
+        label=int(found.label[c]), centroid_W=found.centroid[c], bbox_min_W=found.low[c] - voxel_size_m / 2,
+        bbox_max_W=found.high[c] + voxel_size_m / 2, mean_confidence=float(found.mean_confidence[c]),
+        max_confidence=float(found.max_confidence[c]), voxels=int(found.sizes[c]),
+        first_seen_seq=int(found.first_seq[c]), last_seen_seq=int(found.last_seq[c]),
+        voxel_seqs=found.seqs[found.seq_starts[c]:found.seq_starts[c + 1]].astype(np.uint32))
+
 
 def find_objects(semantic_map: SemanticMap, *, label: int | None = None,
                  min_confidence: float = DEFAULT_MIN_CONFIDENCE,
                  min_voxels: int = DEFAULT_MIN_VOXELS) -> list[MapObject]:
     """The objects of a map (of one class if `label` is given), largest first within each class,
     classes in id order."""
-    cloud = semantic_map.voxels(label=label, min_confidence=min_confidence)
-    voxel_size_m = semantic_map.settings.voxel_size_m
-    objects: list[MapObject] = []
-    for label in np.unique(cloud.label).tolist():
-        if label == 65535:
-            continue
-        members = np.flatnonzero(cloud.label == label)
-        index = cloud.index[members]
-        keys = pack_keys(index)
-        order = np.argsort(keys)
-        sorted_keys = keys[order]
-        rows, cols = [], []
-        for offset in _FORWARD_OFFSETS:
-            neighbour = pack_keys(index + offset)
-            at = np.minimum(np.searchsorted(sorted_keys, neighbour), len(sorted_keys) - 1)
-            hit = sorted_keys[at] == neighbour
-            rows.append(np.flatnonzero(hit))
-            cols.append(order[at[hit]])
-        rows_, cols_ = np.concatenate(rows), np.concatenate(cols)
-        graph = coo_matrix((np.ones(len(rows_), np.int8), (rows_, cols_)), shape=(len(members), len(members)))
-        _, component = connected_components(graph, directed=False)
-        # Per-component statistics in one pass over the members sorted by component.
-        order = np.argsort(component, kind="stable")
-        sorted_component = component[order]
-        starts = np.flatnonzero(np.r_[True, sorted_component[1:] != sorted_component[:-1]])
-        sizes = np.diff(np.r_[starts, len(order)])
-        centers = cloud.centers_W[members][order]
-        confidence = cloud.confidence[members][order].astype(np.float64)
-        seqs = cloud.last_seq[members][order].astype(np.int64)
-        centroid = np.add.reduceat(centers, starts) / sizes[:, None]
-        low, high = np.minimum.reduceat(centers, starts), np.maximum.reduceat(centers, starts)
-        mean_c = np.add.reduceat(confidence, starts) / sizes
-        max_c = np.maximum.reduceat(confidence, starts)
-        first, last = np.minimum.reduceat(seqs, starts), np.maximum.reduceat(seqs, starts)
-        for c in np.argsort(-sizes, kind="stable"):
-            if sizes[c] < min_voxels:
-                break
-            objects.append(MapObject(
-                label=int(label), centroid_W=centroid[c], bbox_min_W=low[c] - voxel_size_m / 2,
-                bbox_max_W=high[c] + voxel_size_m / 2, mean_confidence=float(mean_c[c]),
-                max_confidence=float(max_c[c]), voxels=int(sizes[c]), first_seen_seq=int(first[c]),
-                last_seen_seq=int(last[c]), voxel_seqs=np.unique(seqs[starts[c]:starts[c] + sizes[c]]),
-            ))
-    return objects
+    return objects_of_cloud(semantic_map.voxels(label=label, min_confidence=min_confidence),
+                            semantic_map.settings.voxel_size_m, min_voxels=min_voxels)
+
+
+def objects_of_cloud(cloud: VoxelCloud, voxel_size_m: float, *, min_voxels: int = DEFAULT_MIN_VOXELS) -> list[MapObject]:
+    """`find_objects` of voxels already selected (copied out of a map, so this runs without its lock)."""
+    labelled = cloud.label != UNLABELED
+    found = _components(cloud.index[labelled], cloud.label[labelled], cloud.confidence[labelled],
+                        cloud.last_seq[labelled], voxel_size_m)
+    # Classes in id order, largest first, ties in order of each component's first voxel.
+    ranked = np.lexsort((np.arange(len(found.sizes)), -found.sizes, found.label))
+    return [_object(found, int(c), voxel_size_m) for c in ranked if found.sizes[c] >= min_voxels]
+
+
+def block_neighbourhood(blocks: np.ndarray) -> np.ndarray:
+    """Packed keys (sorted, unique) of the given (N, 3) blocks and their 26 neighbours."""
+    blocks = np.asarray(blocks, dtype=np.int32).reshape(-1, 3)
+    return np.unique(pack_keys((blocks[:, None, :] + _ALL_OFFSETS[None]).reshape(-1, 3)))
+
+
+@dataclass
+class _Block:
+    """The inventory's voxels of one block: those that qualify (labelled, confident enough), each
+    with its component."""
+
+    index: np.ndarray
+    label: np.ndarray
+    confidence: np.ndarray
+    last_seq: np.ndarray
+    component: np.ndarray
+
+    def take(self, rows) -> _Block:
+        return _Block(self.index[rows], self.label[rows], self.confidence[rows], self.last_seq[rows],
+                      self.component[rows])
+
+
+@dataclass
+class _Component:
+    stats: MapObject
+    blocks: np.ndarray  # packed keys of the blocks its voxels are in
+    first_key: int  # its smallest voxel key: the tie-break of the listing's order
+
+
+class ObjectInventory:
+    """The objects of one map at `min_confidence` (the default inventory), brought up to date from
+    the blocks changed since it last was.
+
+    A change to a voxel can only change components that have a voxel in its block or a
+    neighbouring block (26-connectivity reaches one voxel across a block face). So an update takes
+    the qualifying voxels of the changed blocks and their neighbours, fresh from the map, plus the
+    voxels outside those blocks of every component that had a voxel inside (unchanged, kept here),
+    and computes the components of that region alone: every component it finds is whole (one that
+    reached further would have been taken in), and every component outside it is unchanged. Cost:
+    the region's voxels, not the map's. Callers hold `lock` across `update` and `objects`.
+    """
+
+    def __init__(self, voxel_size_m: float, *, min_confidence: float = DEFAULT_MIN_CONFIDENCE,
+                 min_voxels: int = DEFAULT_MIN_VOXELS) -> None:
+        self.voxel_size_m = voxel_size_m
+        self.min_confidence = min_confidence
+        self.min_voxels = min_voxels
+        self.lock = threading.Lock()
+        self.reset(None)
+
+    def reset(self, source: object) -> None:
+        """Forget everything; `source` is the map this inventory follows from now on."""
+        self.source = source
+        self.seq = 0
+        self._blocks: dict[int, _Block] = {}
+        self._components: dict[int, _Component] = {}
+        self._next_component = 0
+        self._listing: list[MapObject] | None = []
+        self._agent_of: dict[int, str] = {}
+
+    def changes_since(self, semantic_map: SemanticMap) -> tuple[np.ndarray, VoxelCloud] | None:
+        """What `update` needs from the map (call under the map's lock; costs a scan of the map and
+        a copy of the changed blocks' neighbourhood), or None if nothing changed."""
+        if semantic_map is not self.source:
+            self.reset(semantic_map)
+        if semantic_map.seq == self.seq:
+            return None
+        blocks = block_neighbourhood(semantic_map.changed_blocks(since_seq=self.seq))
+        return blocks, semantic_map.voxels_in_blocks(blocks, min_confidence=self.min_confidence)
+
+    def update(self, blocks: np.ndarray, cloud: VoxelCloud,
+               agents_of: Callable[[list[int]], dict[int, str]] | None = None) -> None:
+        """Bring the inventory to `cloud.seq`: `blocks` are the packed keys of the changed blocks
+        and their neighbours, `cloud` every voxel of those blocks that qualifies (`changes_since`).
+        `agents_of(seqs)` names the agent of each observation seq (the store's log)."""
+        touched: set[int] = set()
+        for key in blocks.tolist():
+            block = self._blocks.pop(key, None)
+            if block is not None:
+                touched.update(np.unique(block.component).tolist())
+        # The voxels outside `blocks` of the components that had a voxel inside.
+        outside_keys: set[int] = set()
+        for c in touched:
+            outside_keys.update(self._components.pop(c).blocks.tolist())
+        outside_keys.difference_update(blocks.tolist())
+        touched_ids = np.fromiter(touched, dtype=np.int64, count=len(touched))
+        parts = []
+        for key in outside_keys:
+            block = self._blocks[key]
+            mine = np.isin(block.component, touched_ids)
+            parts.append(block.take(mine))
+            if mine.all():
+                del self._blocks[key]
+            else:
+                self._blocks[key] = block.take(~mine)
+        qualifying = cloud.label != UNLABELED
+        region = [_Block(cloud.index[qualifying], cloud.label[qualifying], cloud.confidence[qualifying],
+                         cloud.last_seq[qualifying], np.zeros(int(qualifying.sum()), np.int64))] + parts
+        index = np.concatenate([b.index for b in region])
+        label = np.concatenate([b.label for b in region])
+        confidence = np.concatenate([b.confidence for b in region])
+        last_seq = np.concatenate([b.last_seq for b in region])
+        found = _components(index, label, confidence, last_seq, self.voxel_size_m)
+        ids = self._next_component + np.arange(len(found.sizes), dtype=np.int64)
+        self._next_component += len(found.sizes)
+        component = ids[found.component]
+        # Back into the blocks, and each new component's blocks and smallest key.
+        block_keys = pack_keys(index >> BLOCK_SHIFT)
+        by_block = np.argsort(block_keys, kind="stable")
+        sorted_blocks = block_keys[by_block]
+        starts = np.flatnonzero(np.r_[True, sorted_blocks[1:] != sorted_blocks[:-1]]) if len(index) else []
+        ends = np.r_[starts[1:], len(index)] if len(index) else []
+        for start, end in zip(list(starts), list(ends), strict=True):
+            rows = by_block[start:end]
+            key = int(sorted_blocks[start])
+            block = _Block(index[rows], label[rows], confidence[rows], last_seq[rows], component[rows])
+            kept = self._blocks.get(key)
+            if kept is not None:
+                block = _Block(*(np.concatenate([getattr(kept, f), getattr(block, f)])
+                                 for f in ("index", "label", "confidence", "last_seq", "component")))
+            self._blocks[key] = block
+        pairs = unique_pairs(found.component.astype(np.int64), block_keys)
+        block_starts = np.searchsorted(pairs[:, 0], np.arange(len(found.sizes) + 1))
+        new_seqs = sorted({int(s) for s in found.seqs.tolist()} - self._agent_of.keys())
+        if agents_of is not None and new_seqs:
+            self._agent_of.update(agents_of(new_seqs))
+        agent_of = self._agent_of
+        for c in range(len(found.sizes)):
+            stats = _object(found, c, self.voxel_size_m)
+            stats.agents = sorted({agent_of[s] for s in stats.voxel_seqs.tolist() if s in agent_of})
+            self._components[int(ids[c])] = _Component(stats, pairs[block_starts[c]:block_starts[c + 1], 1],
+                                                       int(found.first_key[c]))
+        self.seq = cloud.seq
+        self._listing = None
+
+    def objects(self) -> list[MapObject]:
+        """The objects (at least `min_voxels` voxels) as of `seq`, in `find_objects`' order (ties
+        by smallest voxel key): copies, free to change."""
+        if self._listing is None:
+            kept = [c for c in self._components.values() if c.stats.voxels >= self.min_voxels]
+            kept.sort(key=lambda c: (c.stats.label, -c.stats.voxels, c.first_key))
+            self._listing = [c.stats for c in kept]
+        return [o.copy() for o in self._listing]
+
+
+def _cell_ranges(low: np.ndarray, high: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
+    return np.floor(low / cell_m).astype(np.int64), np.floor(high / cell_m).astype(np.int64)
+
+
+def _cells(low_cell: np.ndarray, high_cell: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(cell key, box) for every grid cell each of `boxes` covers."""
+    extent = high_cell[boxes] - low_cell[boxes] + 1
+    counts = np.prod(extent, axis=1)
+    owner = np.repeat(boxes, counts)
+    local = np.arange(int(counts.sum())) - np.repeat(np.cumsum(counts) - counts, counts)
+    ex = np.repeat(extent, counts, axis=0)
+    cx = low_cell[owner, 0] + local % ex[:, 0]
+    cy = low_cell[owner, 1] + (local // ex[:, 0]) % ex[:, 1]
+    cz = low_cell[owner, 2] + local // (ex[:, 0] * ex[:, 1])
+    # Distinct cells get distinct keys unless the grid spans 2^21 cells a side (then only extra
+    # candidates, which the exact test drops).
+    key = ((cx & 0x1FFFFF) << 42) | ((cy & 0x1FFFFF) << 21) | (cz & 0x1FFFFF)
+    return key, owner
+
+
+def overlapping_pairs(a_min: np.ndarray, a_max: np.ndarray, b_min: np.ndarray, b_max: np.ndarray,
+                      a_label: np.ndarray, b_label: np.ndarray) -> np.ndarray:
+    """(i, j) pairs, sorted, of boxes a[i] and b[j] of the same label that overlap (closed
+    intervals), found by hashing (label, cell) of the boxes into a grid of cells about as large as
+    a typical box: near-linear in the number of boxes, where comparing each with each grew with
+    their product."""
+    if len(a_min) == 0 or len(b_min) == 0:
+        return np.zeros((0, 2), np.int64)
+    extents = np.concatenate([(a_max - a_min).max(axis=1), (b_max - b_min).max(axis=1)])
+    cell_m = max(float(np.median(extents)), 1e-6)
+    a_low, a_high = _cell_ranges(a_min, a_max, cell_m)
+    b_low, b_high = _cell_ranges(b_min, b_max, cell_m)
+    a_big = np.prod(a_high - a_low + 1, axis=1) > MAX_CELLS_PER_BOX
+    b_big = np.prod(b_high - b_low + 1, axis=1) > MAX_CELLS_PER_BOX
+    a_cell, a_owner = _cells(a_low, a_high, np.flatnonzero(~a_big))
+    b_cell, b_owner = _cells(b_low, b_high, np.flatnonzero(~b_big))
+    # The label in the key too: only boxes of one label are candidates. (Wrapping multiplication
+    # may make two keys equal: an extra candidate, which the exact test drops.)
+    a_cell = a_cell * 0x9E3779B1 + a_label[a_owner].astype(np.int64)
+    b_cell = b_cell * 0x9E3779B1 + b_label[b_owner].astype(np.int64)
+    order = np.argsort(b_cell, kind="stable")
+    b_cell, b_owner = b_cell[order], b_owner[order]
+    first, last = np.searchsorted(b_cell, a_cell, "left"), np.searchsorted(b_cell, a_cell, "right")
+    hits = last - first
+    i = np.repeat(a_owner, hits)
+    j = b_owner[np.repeat(first, hits) + np.arange(int(hits.sum())) - np.repeat(np.cumsum(hits) - hits, hits)]
+    # A box too big for the grid meets every box of the other side (there are few such boxes).
+    big_pairs = [np.stack([i, j], axis=1)]
+    for k in np.flatnonzero(a_big):
+        big_pairs.append(np.stack([np.full(len(b_min), k), np.arange(len(b_min))], axis=1))
+    for k in np.flatnonzero(b_big):
+        big_pairs.append(np.stack([np.arange(len(a_min)), np.full(len(a_min), k)], axis=1))
+    both = np.concatenate(big_pairs).astype(np.int64)
+    pairs = unique_pairs(both[:, 0], both[:, 1])
+    i, j = pairs[:, 0], pairs[:, 1]
+    overlap = (np.all(a_min[i] <= b_max[j], axis=1) & np.all(b_min[j] <= a_max[i], axis=1)
+               & (a_label[i] == b_label[j]))
+    return pairs[overlap]
 
 
 def carry_over(current: list[MapObject], previous: list[MapObject], margin_m: float, next_id: int) -> int:
     """Give each current object the id, first-seen seq and agents of the previous objects of its
     class that it overlaps (objects persist across checkpoints); new ones get new ids.
-    Returns the next free id."""
-    by_label: dict[int, list[MapObject]] = {}
-    for old in previous:
-        by_label.setdefault(old.label, []).append(old)
-    for label in sorted({obj.label for obj in current}):
-        mine = [obj for obj in current if obj.label == label]
-        olds = by_label.get(label, [])
-        if olds:
-            old_min = np.array([o.bbox_min_W for o in olds]) - margin_m
-            old_max = np.array([o.bbox_max_W for o in olds]) + margin_m
-            old_rank = np.array([(o.first_seen_seq, o.object_id) for o in olds])
-            available = np.ones(len(olds), dtype=bool)
-        for start in range(0, len(mine), 256):  # bounded (chunk x previous) overlap matrices
-            chunk = mine[start:start + 256]
-            if olds:
-                lo = np.array([o.bbox_min_W for o in chunk])
-                hi = np.array([o.bbox_max_W for o in chunk])
-                overlap = (np.all(lo[:, None, :] <= old_max[None], axis=2)
-                           & np.all(old_min[None] <= hi[:, None, :], axis=2))
-            for k, obj in enumerate(chunk):
-                matches = np.flatnonzero(overlap[k] & available) if olds else []
-                if len(matches):
-                    oldest = matches[np.lexsort((old_rank[matches, 1], old_rank[matches, 0]))[0]]
-                    available[oldest] = False
-                    obj.object_id = olds[oldest].object_id
-                    obj.first_seen_seq = min(obj.first_seen_seq, int(old_rank[matches, 0].min()))
-                    obj.agents = sorted(set(obj.agents).union(*(olds[m].agents for m in matches)))
-                else:
-                    obj.object_id = next_id
-                    next_id += 1
+    Returns the next free id.
+
+    In order, each current object takes the oldest (first seen, then smallest id) previous object
+    of its class that overlaps its box (the previous box grown by `margin_m`) and that no object
+    before it took; its first-seen seq and agents are those of every such object it overlaps
+    (`tcsm.server.reference.carry_over` is this, literally)."""
+    if not current:
+        return next_id
+    if previous:
+        old_min = np.array([o.bbox_min_W for o in previous]) - margin_m
+        old_max = np.array([o.bbox_max_W for o in previous]) + margin_m
+        old_label = np.array([o.label for o in previous])
+        old_rank = np.array([(o.first_seen_seq, o.object_id) for o in previous], dtype=np.int64)
+        new_min = np.array([o.bbox_min_W for o in current])
+        new_max = np.array([o.bbox_max_W for o in current])
+        new_label = np.array([o.label for o in current])
+        pairs = overlapping_pairs(new_min, new_max, old_min, old_max, new_label, old_label)
+        # Per current object its candidates, oldest first.
+        pairs = pairs[np.lexsort((old_rank[pairs[:, 1], 1], old_rank[pairs[:, 1], 0], pairs[:, 0]))]
+        starts = np.searchsorted(pairs[:, 0], np.arange(len(current) + 1))
+        candidates = pairs[:, 1].tolist()
+    else:
+        starts, candidates = np.zeros(len(current) + 1, np.int64), []
+    available = [True] * len(previous)
+    starts = starts.tolist()
+    # Classes in id order, each class's objects in list order: the order the ids are handed out.
+    for k in sorted(range(len(current)), key=lambda k: current[k].label):
+        obj = current[k]
+        matches = [m for m in candidates[starts[k]:starts[k + 1]] if available[m]]
+        if matches:
+            oldest = previous[matches[0]]
+            available[matches[0]] = False
+            obj.object_id = oldest.object_id
+            obj.first_seen_seq = min(obj.first_seen_seq, oldest.first_seen_seq)
+            obj.agents = sorted(set(obj.agents).union(*(previous[m].agents for m in matches)))
+        else:
+            obj.object_id = next_id
+            next_id += 1
     return next_id

@@ -5,11 +5,16 @@ be fast. It is the oracle of the property tests: `SemanticMap` must agree with i
 every input where no voxel exceeds `max_classes` (and here it also agrees beyond that, since both
 evict per pixel). The arithmetic of back-projection follows `tcsm.schemas.camera.backproject`
 term by term, so both give the same voxels.
+
+It also holds the quadratic object matching (`carry_over`) that `tcsm.server.objects` replaced
+with a spatial hash, as the oracle of that one's property test.
 """
 
 from __future__ import annotations
 
 import math
+
+import numpy as np
 
 from tcsm.schemas.frame import UNLABELED, Frame
 
@@ -85,3 +90,42 @@ class ReferenceMap:
                 weakest = min(classes, key=lambda k: (classes[k], -k))  # ties: larger class id
                 del classes[weakest]
             classes[s] = c
+
+
+def carry_over(current: list, previous: list, margin_m: float, next_id: int) -> int:
+    """Give each current object the id, first-seen seq and agents of the previous objects of its
+    class that it overlaps (objects persist across checkpoints); new ones get new ids.
+    Returns the next free id.
+
+    The quadratic original of `tcsm.server.objects.carry_over` (each current object against every
+    previous one of its class), kept as the oracle of its property test."""
+    by_label: dict[int, list] = {}
+    for old in previous:
+        by_label.setdefault(old.label, []).append(old)
+    for label in sorted({obj.label for obj in current}):
+        mine = [obj for obj in current if obj.label == label]
+        olds = by_label.get(label, [])
+        if olds:
+            old_min = np.array([o.bbox_min_W for o in olds]) - margin_m
+            old_max = np.array([o.bbox_max_W for o in olds]) + margin_m
+            old_rank = np.array([(o.first_seen_seq, o.object_id) for o in olds])
+            available = np.ones(len(olds), dtype=bool)
+        for start in range(0, len(mine), 256):  # bounded (chunk x previous) overlap matrices
+            chunk = mine[start:start + 256]
+            if olds:
+                lo = np.array([o.bbox_min_W for o in chunk])
+                hi = np.array([o.bbox_max_W for o in chunk])
+                overlap = (np.all(lo[:, None, :] <= old_max[None], axis=2)
+                           & np.all(old_min[None] <= hi[:, None, :], axis=2))
+            for k, obj in enumerate(chunk):
+                matches = np.flatnonzero(overlap[k] & available) if olds else []
+                if len(matches):
+                    oldest = matches[np.lexsort((old_rank[matches, 1], old_rank[matches, 0]))[0]]
+                    available[oldest] = False
+                    obj.object_id = olds[oldest].object_id
+                    obj.first_seen_seq = min(obj.first_seen_seq, int(old_rank[matches, 0].min()))
+                    obj.agents = sorted(set(obj.agents).union(*(olds[m].agents for m in matches)))
+                else:
+                    obj.object_id = next_id
+                    next_id += 1
+    return next_id

@@ -19,7 +19,7 @@ import numpy as np
 from tcsm.schemas.frame import MAX_CLASS_ID, Frame, ObservationError
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
-from tcsm.server.objects import DEFAULT_MIN_CONFIDENCE, MapObject, carry_over, find_objects
+from tcsm.server.objects import DEFAULT_MIN_CONFIDENCE, MapObject, carry_over, objects_of_cloud
 from tcsm.server.store import schema
 from tcsm.server.store.state import Ack, AgentInfo, MapExists, MapState, StoreError
 from tcsm.server.store.writer import Entry, Writer
@@ -162,22 +162,31 @@ class Store:
                      min_confidence: float = DEFAULT_MIN_CONFIDENCE) -> tuple[list[MapObject], int]:
         """The objects of the map as it is now (of one class id if given) and the seq they reflect.
         Ids, first-seen seqs and agents carry over from the last checkpoint's inventory; objects
-        new since then get ids the next checkpoint will give them if nothing else appears."""
-        def select(semantic_map: SemanticMap):
-            return find_objects(semantic_map, label=label, min_confidence=min_confidence), semantic_map.seq
-        objects, seq = self.read(map_id, select)
+        new since then get ids the next checkpoint will give them if nothing else appears.
+
+        At the default min_confidence this is the inventory the store keeps up to date from the
+        blocks changed since it was last asked (`MapState.live_objects`); at another, the
+        components are computed afresh from a copy of the qualifying voxels, outside the map's lock."""
         state = self._state(map_id)
+        state.check_usable()
+        if min_confidence == DEFAULT_MIN_CONFIDENCE:
+            reader = self._reader()
+            objects, seq = state.live_objects(lambda seqs: schema.agents_of(reader, map_id, seqs))
+            return [o for o in objects if label is None or o.label == label], seq
+        cloud = self.read(map_id, lambda m: m.voxels(label=label, min_confidence=min_confidence))
+        objects = objects_of_cloud(cloud, state.settings.voxel_size_m)
         previous = state.objects
         next_id = max((o.object_id for o in previous), default=0) + 1
         carry_over(objects, [o for o in previous if label is None or o.label == label],
                    state.settings.voxel_size_m, next_id)
         schema.add_agents(self._reader(), map_id, objects)
-        return objects, seq
+        return objects, cloud.seq
 
     # ------------------------------------------------------------------ reads
     def read(self, map_id: str, fn: Callable[[SemanticMap], Any]) -> Any:
         """Run fn(map) in this thread under the map's lock: it sees every acknowledged observation
-        and no half-applied one."""
+        and no half-applied one. The writer waits meanwhile, so fn should only copy what its
+        query needs (the voxels of a box, of a label) and leave the work to after."""
         state = self._state(map_id)
         state.check_usable()
         with state.lock:
@@ -193,11 +202,12 @@ class Store:
 
     # ------------------------------------------------------------------ lifecycle
     def checkpoint(self, map_id: str | None = None) -> None:
-        """Write the changed blocks of one map (or all) and trim their log, now."""
+        """Write the changed blocks of one map (or all) and trim their log, now (prepared in this
+        thread, committed by the writer's)."""
         if map_id is None:
-            self._writer.call(self._writer.checkpoint_all)
+            self._writer.checkpoint_all()
         else:
-            self._writer.call(self._writer.checkpoint, map_id)
+            self._writer.checkpoint(map_id)
 
     def close(self) -> None:
         """Checkpoint every map and stop the writer thread (clean shutdown). If the checkpoint
@@ -206,8 +216,9 @@ class Store:
         if self._writer.closed:
             return
         failure = None
+        self._writer.stop_checkpoints()
         try:
-            self._writer.call(self._writer.checkpoint_all)
+            self._writer.checkpoint_all()
         except StoreError as error:
             failure = error
         self._writer.stop()

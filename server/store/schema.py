@@ -201,14 +201,20 @@ def object_from_row(row) -> MapObject:
                      voxel_seqs=np.zeros(0, np.uint32), agents=json.loads(agents), object_id=object_id)
 
 
-def add_agents(connection: sqlite3.Connection, map_id: str, objects: list[MapObject]) -> None:
-    """Add to each object the agents of the observations that last saw its voxels."""
-    seqs = sorted({int(s) for o in objects for s in o.voxel_seqs})
+def agents_of(connection: sqlite3.Connection, map_id: str, seqs) -> dict[int, str]:
+    """The agent of each of these observation seqs (that the log holds)."""
+    seqs = sorted({int(s) for s in seqs})
     agent_of: dict[int, str] = {}
     for start in range(0, len(seqs), 500):
         chunk = seqs[start:start + 500]
         agent_of.update(connection.execute(
             f"SELECT seq, agent_id FROM observations WHERE map_id = ? AND seq IN ({', '.join('?' * len(chunk))})",
             (map_id, *chunk)))
+    return agent_of
+
+
+def add_agents(connection: sqlite3.Connection, map_id: str, objects: list[MapObject]) -> None:
+    """Add to each object the agents of the observations that last saw its voxels."""
+    agent_of = agents_of(connection, map_id, [s for o in objects for s in o.voxel_seqs.tolist()])
     for o in objects:
         o.agents = sorted(set(o.agents) | {agent_of[int(s)] for s in o.voxel_seqs if int(s) in agent_of})

@@ -11,7 +11,7 @@ import numpy as np
 from tcsm.schemas.frame import UNLABELED, ObservationError
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.map import MAX_SEQ, MapSettings, SemanticMap
-from tcsm.server.objects import MapObject
+from tcsm.server.objects import MapObject, ObjectInventory, carry_over
 
 TRAIL_POSES = 300
 
@@ -65,8 +65,11 @@ class AgentInfo:
 class MapState:
     """One map of the store: the map itself and everything kept beside it.
 
-    Written only by the writer thread; `map` only under `lock`, which readers hold too. `labels`
-    and `objects` are replaced, never changed in place, so a reader may take them without the lock.
+    Written only by the writer thread; `map` only under `lock`, which readers hold too, but only
+    long enough to copy what they need (docs/ARCHITECTURE.md "Concurrency"). `labels` and
+    `objects` are replaced, never changed in place, so a reader may take them without the lock.
+    `inventory` is the default object inventory of the map as it is, kept up to date by whoever
+    asks for it (a query, a checkpoint) under its own lock.
     """
 
     map_id: str
@@ -82,9 +85,16 @@ class MapState:
     # registered[c]: class id c may be observed (a registered label, or UNLABELED). A lookup per
     # row instead of a sort: the writer checks every observation's classes, one at a time.
     registered: np.ndarray = dataclasses.field(init=False, repr=False)
+    inventory: ObjectInventory = dataclasses.field(init=False, repr=False)
+    checkpoint_lock: threading.Lock = dataclasses.field(init=False, repr=False)  # one checkpoint at a time
+    checkpoint_scheduled: bool = False  # the writer handed one to the checkpoint thread
+    # (inventory seq, the checkpoint's objects they were matched to, the objects with carried-over ids)
+    _carried: tuple | None = dataclasses.field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.set_labels(self.labels)
+        self.inventory = ObjectInventory(self.settings.voxel_size_m)
+        self.checkpoint_lock = threading.Lock()
 
     def set_labels(self, labels: dict[int, str]) -> None:
         """Replace the label table (never changed in place: readers take it without the lock)."""
@@ -132,3 +142,32 @@ class MapState:
         info.last_seq, info.last_stamp_s, info.last_seen_s = seq, observation.stamp_s, now_s
         if observation.T_W_S is not None:  # a frame says where its camera was: the agent's latest pose
             info.set_pose(observation.T_W_S, observation.stamp_s, now_s)
+
+    def refresh_inventory(self, agents_of, also=None) -> tuple[int, object]:
+        """Bring `inventory` up to the map as it is; returns its seq and `also(map)`, called at
+        that same seq. Under the map's lock only the changed blocks' neighbourhood is copied (and
+        whatever `also` copies); the components are computed after. Call with `inventory.lock`."""
+        inventory = self.inventory
+        with self.lock:
+            changes = inventory.changes_since(self.map)
+            extra = also(self.map) if also is not None else None
+            seq = self.map.seq
+        if changes is not None:
+            inventory.update(*changes, agents_of=agents_of)
+        return seq, extra
+
+    def live_objects(self, agents_of) -> tuple[list[MapObject], int]:
+        """The objects of the map as it is now and the seq they reflect, their ids, first-seen
+        seqs and agents carried over from the last checkpoint's inventory (objects new since then
+        get the ids the next checkpoint will give them if nothing else appears). Shared between
+        callers until the map or the checkpoint changes: not to be changed."""
+        with self.inventory.lock:
+            seq, _ = self.refresh_inventory(agents_of)
+            previous, carried = self.objects, self._carried
+            if carried is not None and carried[0] == seq and carried[1] is previous:
+                return carried[2], seq
+            objects = self.inventory.objects()
+        next_id = max((o.object_id for o in previous), default=0) + 1
+        carry_over(objects, previous, self.settings.voxel_size_m, next_id)
+        self._carried = (seq, previous, objects)
+        return objects, seq

@@ -5,6 +5,12 @@ after the COMMIT applied to the maps in memory and acknowledged (docs/ARCHITECTU
 "The store"). Whatever else changes the database (creating a map, registering labels, a
 checkpoint) runs in this thread too, as a call (`Writer.call`), so one connection writes and
 the order of writes is the order of the queue.
+
+A checkpoint is prepared outside this thread (`Writer.checkpoint`, in the caller's thread or the
+checkpoint thread the writer hands due ones to): under the map's lock it copies only the changed
+blocks' rows and the inventory's changed region, then sorts, encodes and matches objects without
+the lock, and only its one transaction runs in this thread, between batches. So ingest never waits
+for a checkpoint's encoding (issue 15).
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ import sqlite3
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import Future
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -24,7 +30,7 @@ from typing import Any
 from tcsm.schemas.codec import packb
 from tcsm.schemas.frame import ObservationError
 from tcsm.schemas.voxels import VoxelObservation
-from tcsm.server.objects import carry_over, find_objects
+from tcsm.server.objects import carry_over
 from tcsm.server.serializer import encode_blocks
 from tcsm.server.store import schema
 from tcsm.server.store.state import Ack, MapState, StoreError
@@ -56,6 +62,10 @@ class Writer:
         self.commits = 0  # ingest transactions committed (observations per commit shows group commit)
         self.closed = False
         self._queue: queue.Queue = queue.Queue()
+        self._checkpointer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tcsm-checkpoint")
+        self._scheduling = True  # False once the store closes: no new background checkpoints
+        self._reader: sqlite3.Connection | None = None  # the checkpoints' read-only connection
+        self._reader_lock = threading.Lock()
         self._thread = threading.Thread(target=self._run, name="tcsm-store-writer", daemon=True)
         self._thread.start()
 
@@ -71,10 +81,20 @@ class Writer:
         self.put((fn, args, future))
         return future.result()
 
+    def stop_checkpoints(self) -> None:
+        """Schedule no more background checkpoints and wait for the one running (the writer must
+        still be running: it commits it)."""
+        self._scheduling = False
+        self._checkpointer.shutdown(wait=True)
+
     def stop(self) -> None:
         self.closed = True
         self._queue.put(None)
         self._thread.join()
+        with self._reader_lock:
+            if self._reader is not None:
+                self._reader.close()  # it holds the -shm file open for writing
+                self._reader = None
 
     # ------------------------------------------------------------------ the thread
     def _run(self) -> None:
@@ -236,17 +256,36 @@ class Writer:
         due_by_count = state.map.seq - state.checkpoint_seq >= self.checkpoint_every_observations
         due_by_time = time.monotonic() - state.last_checkpoint_s >= self.checkpoint_every_s
         if due_by_count or due_by_time:
-            self.checkpoint(state.map_id)
+            self._schedule(state)
 
     def _checkpoints_due(self) -> None:
         """Checkpoint the maps whose last checkpoint is older than checkpoint_every_s (when idle)."""
         for state in list(self.maps.values()):
             if (state.failed is None and state.map.seq > state.checkpoint_seq
                     and time.monotonic() - state.last_checkpoint_s >= self.checkpoint_every_s):
-                try:
-                    self.checkpoint(state.map_id)
-                except StoreError as error:  # the log still holds everything; the next one retries
-                    log.warning("%s", error)
+                self._schedule(state)
+
+    def _schedule(self, state: MapState) -> None:
+        """Hand a checkpoint of this map to the checkpoint thread (in the writer thread)."""
+        if state.checkpoint_scheduled or not self._scheduling:
+            return
+        state.checkpoint_scheduled = True
+        try:
+            self._checkpointer.submit(self._background_checkpoint, state)
+        except RuntimeError:  # shut down meanwhile: the close checkpoints every map itself
+            state.checkpoint_scheduled = False
+
+    def _background_checkpoint(self, state: MapState) -> None:
+        try:
+            if self.maps.get(state.map_id) is state:
+                self.checkpoint(state.map_id)
+        except StoreError as error:  # the log still holds everything; the next one retries
+            log.warning("%s", error)
+        except Exception:  # noqa: BLE001 - the checkpoint thread must outlive any one map
+            log.exception("checkpoint of map %r failed", state.map_id)
+        finally:
+            state.last_checkpoint_s = time.monotonic()  # a failing one is retried later, not at once
+            state.checkpoint_scheduled = False
 
     def checkpoint_all(self) -> None:
         """Every usable map (a failed one is left to the log, which the next start replays)."""
@@ -255,36 +294,67 @@ class Writer:
                 self.checkpoint(state.map_id)
 
     def checkpoint(self, map_id: str) -> None:
-        """Changed blocks, the inventory, poses, the checkpoint seq and the log trim, in one transaction."""
+        """Changed blocks, the inventory, poses, the checkpoint seq and the log trim, in one
+        transaction. Called in any thread but the writer's (which commits what this prepares)."""
+        if threading.current_thread() is self._thread:
+            raise RuntimeError("a checkpoint is prepared outside the writer thread, which commits it")
         state = self.state(map_id)
-        state.check_usable()
-        semantic_map = state.map
-        if semantic_map.seq == state.checkpoint_seq:
+        with state.checkpoint_lock:
+            state.check_usable()
+            work = self._prepare(state)
+            self.call(self._commit, state, work)
+
+    def _prepare(self, state: MapState) -> tuple | None:
+        """(seq, block rows, objects) of a checkpoint of the map as it is; None if nothing changed
+        since the last. The map's lock is held only to copy the changed rows."""
+        since_seq = state.checkpoint_seq
+
+        def changed_rows(semantic_map):
+            if semantic_map.seq == since_seq:
+                return None
+            return semantic_map.voxel_rows(semantic_map.changed_blocks(since_seq=since_seq))
+
+        with state.inventory.lock:
+            seq, changed = state.refresh_inventory(self._agents_of(state.map_id), also=changed_rows)
+            if changed is None:
+                return None
+            objects = state.inventory.objects()
+        rows = [(state.map_id, *block, seq, count, payload)
+                for block, payload, count in encode_blocks(changed.sorted())]
+        next_id = max((o.object_id for o in state.objects), default=0) + 1
+        carry_over(objects, state.objects, state.settings.voxel_size_m, next_id)
+        return seq, rows, objects
+
+    def _commit(self, state: MapState, work: tuple | None) -> None:
+        """The checkpoint's one transaction (in the writer thread)."""
+        map_id = state.map_id
+        if self.maps.get(map_id) is not state:
+            return  # deleted (or reloaded) meanwhile: nothing to write of it
+        if work is None:
             if any(a.T_W_S is not None for a in state.agents.values()):
                 with self.transaction(f"saving agent poses of map {map_id!r}") as c:
                     schema.write_poses(c, state)
             state.last_checkpoint_s = time.monotonic()
             return
-        rows = [(map_id, *block, semantic_map.seq, count, payload) for block, payload, count in encode_blocks(
-            semantic_map.voxel_state(semantic_map.changed_blocks(since_seq=state.checkpoint_seq)))]
-        objects = self.inventory(state)
+        seq, rows, objects = work
         with self.transaction(f"checkpoint of map {map_id!r}", "; the log still holds every observation") as c:
             c.executemany(
                 "INSERT OR REPLACE INTO blocks (map_id, bi, bj, bk, seq, voxels, payload) VALUES (?, ?, ?, ?, ?, ?, ?)",
                 rows)
             schema.write_objects(c, state, objects)
-            c.execute("UPDATE maps SET checkpoint_seq = ? WHERE id = ?", (semantic_map.seq, map_id))
+            c.execute("UPDATE maps SET checkpoint_seq = ? WHERE id = ?", (seq, map_id))
             schema.write_poses(c, state)
             c.execute("UPDATE observations SET payload = NULL WHERE map_id = ? AND seq <= ? AND payload IS NOT NULL",
-                      (map_id, semantic_map.seq))
-        state.checkpoint_seq = semantic_map.seq
+                      (map_id, seq))
+        state.checkpoint_seq = seq
         state.last_checkpoint_s = time.monotonic()
         state.objects = objects
 
-    def inventory(self, state: MapState) -> list:
-        """This checkpoint's objects: ids, first-seen seqs and agents carried over from the last."""
-        objects = find_objects(state.map)
-        next_id = max((o.object_id for o in state.objects), default=0) + 1
-        carry_over(objects, state.objects, state.settings.voxel_size_m, next_id)
-        schema.add_agents(self.connection, state.map_id, objects)
-        return objects
+    def _agents_of(self, map_id: str):
+        """agents_of(seqs) for the inventory, over the checkpoints' read-only connection."""
+        def agents_of(seqs):
+            with self._reader_lock:
+                if self._reader is None:
+                    self._reader = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, check_same_thread=False)
+                return schema.agents_of(self._reader, map_id, seqs)
+        return agents_of
