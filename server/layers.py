@@ -32,7 +32,7 @@ import numpy as np
 from scipy import ndimage
 
 from tcsm.schemas import api
-from tcsm.server.map import SemanticMap
+from tcsm.server.map import SemanticMap, VoxelCloud
 
 MAX_GRID_CELLS = 4_000_000
 
@@ -161,15 +161,27 @@ def _band(low_m: float, high_m: float, voxel_size_m: float) -> tuple[int, int]:
 
 
 def compute_layers(semantic_map: SemanticMap, grid: Grid, params: LayerParams) -> Layers:
-    """The layers of `grid` under `params`, from the map as it is (call under the map's lock)."""
-    vs = semantic_map.settings.voxel_size_m
+    """The layers of `grid` under `params`, from the map as it is."""
+    return layers_of_cloud(semantic_map.voxels(*layers_box(grid, params, semantic_map.settings.voxel_size_m)),
+                           semantic_map.settings.voxel_size_m, grid, params)
+
+
+def layers_box(grid: Grid, params: LayerParams, vs: float) -> tuple[tuple, tuple]:
+    """The box (min corner, max corner) of the voxels the layers of `grid` read: what a caller
+    copies out of the map under its lock before `layers_of_cloud` works without it."""
     if not math.isclose(grid.resolution_m, vs):
         raise LayerError(f"the grid's resolution {grid.resolution_m} m is not the map's voxel size {vs} m")
     top_m = max(params.agent_height_m, params.wall_min_height_m + vs)
     x1, y1 = grid.box_max_W
     x0, y0 = grid.origin_W
     z0 = params.floor_z_m - params.step_height_m - vs
-    cloud = semantic_map.voxels((x0, y0, z0), (x1, y1, params.floor_z_m + top_m + vs))
+    return (x0, y0, z0), (x1, y1, params.floor_z_m + top_m + vs)
+
+
+def layers_of_cloud(cloud: VoxelCloud, vs: float, grid: Grid, params: LayerParams) -> Layers:
+    """The layers of `grid` from the voxels of `layers_box` (`cloud.seq` is the seq they reflect)."""
+    layers_box(grid, params, vs)  # the resolution check
+    top_m = max(params.agent_height_m, params.wall_min_height_m + vs)
     floor_lo, floor_hi = _band(params.floor_z_m - params.step_height_m, params.floor_z_m + params.step_height_m, vs)
     _, obstacle_hi = _band(params.floor_z_m, params.floor_z_m + params.agent_height_m, vs)
     tall_lo, tall_hi = _band(params.floor_z_m + params.wall_min_height_m - vs,
@@ -188,7 +200,7 @@ def compute_layers(semantic_map: SemanticMap, grid: Grid, params: LayerParams) -
     unexplored = np.pad(~explored, 1, constant_values=False)
     next_to_unexplored = (unexplored[:-2, 1:-1] | unexplored[2:, 1:-1] | unexplored[1:-1, :-2] | unexplored[1:-1, 2:])
     frontier = navigable & next_to_unexplored
-    return Layers(grid=grid, seq=semantic_map.seq, navigable=navigable, obstacle=obstacle, wall=wall,
+    return Layers(grid=grid, seq=cloud.seq, navigable=navigable, obstacle=obstacle, wall=wall,
                   frontier=frontier, explored=explored, floor=floor,
                   best_confidence={int(c): best[n] for n, c in enumerate(classes.tolist())})
 

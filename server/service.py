@@ -27,7 +27,14 @@ from tcsm.schemas.codec import CodecError, loads_json, unpackb
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import VoxelObservation, observation_from_wire
 from tcsm.server.export import export_sqlite, write_ply
-from tcsm.server.layers import MAX_GRID_CELLS, Grid, LayerError, LayerParams, compute_layers
+from tcsm.server.layers import (
+    MAX_GRID_CELLS,
+    Grid,
+    LayerError,
+    LayerParams,
+    layers_box,
+    layers_of_cloud,
+)
 from tcsm.server.los import check_pairwise, pairwise_2d, pairwise_3d, viewshed
 from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
 from tcsm.server.objects import MapObject
@@ -339,7 +346,7 @@ class MapService:
         params = self._params(map_id, query.profile(), agent_xy_W=agent_xy_W, seed_radius_m=query.seed_radius_m,
                               classes=tuple(class_ids))
         grid = self._grid(box, settings.voxel_size_m)
-        layers = self._read(map_id, lambda m: compute_layers(m, grid, params))
+        layers = self._layers(map_id, grid, params)
         names = self.store.labels(map_id)
         tree = {"seq": layers.seq, "grid": _grid_tree(grid)}
         for name in ("navigable", "obstacle", "wall", "frontier", "explored", "floor"):
@@ -405,16 +412,14 @@ class MapService:
                 # Before the occupancy grid is built: the walks' cost is known from its shape.
                 _checked(check_pairwise, len(origins), len(targets), shape.tolist())
 
-                def occupancy(m: SemanticMap):
-                    cloud = m.voxels(lo * vs, (hi + 1) * vs)
-                    occupied = np.zeros(tuple(shape.tolist()), dtype=np.bool_)
-                    cells = cloud.index.astype(np.int64) - lo
-                    inside = np.all((cells >= 0) & (cells < shape), axis=1)
-                    occupied[tuple(cells[inside].T)] = True
-                    return occupied, m.seq
-                occupied, seq = self._read(map_id, occupancy)
+                # Under the map's lock only the box's voxels are copied; the grid and walks come after.
+                cloud = self._read(map_id, lambda m: m.voxels(lo * vs, (hi + 1) * vs))
+                occupied = np.zeros(tuple(shape.tolist()), dtype=np.bool_)
+                cells = cloud.index.astype(np.int64) - lo
+                inside = np.all((cells >= 0) & (cells < shape), axis=1)
+                occupied[tuple(cells[inside].T)] = True
                 clear = pairwise_3d(occupied, lo, vs, origins, targets)
-                return {"seq": seq, "clear": clear}
+                return {"seq": cloud.seq, "clear": clear}
             both = np.vstack([origins[:, :2], targets[:, :2]])
             box = (*(both.min(axis=0) - vs), *(both.max(axis=0) + vs))
             grid = self._grid(box, vs)
@@ -438,9 +443,17 @@ class MapService:
         return {"seq": seq, "grid": _grid_tree(grid), "visible": visible}
 
     def _wall_layer(self, map_id: str, grid: Grid, profile: api.HeightProfile) -> tuple[np.ndarray, int]:
-        params = self._params(map_id, profile)
-        layers = self._read(map_id, lambda m: compute_layers(m, grid, params))
+        layers = self._layers(map_id, grid, self._params(map_id, profile))
         return layers.wall, layers.seq
+
+    def _layers(self, map_id: str, grid: Grid, params: LayerParams):
+        """The layers of a grid: under the map's lock only the voxels of their box are copied."""
+        try:
+            box = layers_box(grid, params, self._settings(map_id).voxel_size_m)
+            cloud = self._read(map_id, lambda m: m.voxels(*box))
+            return layers_of_cloud(cloud, self._settings(map_id).voxel_size_m, grid, params)
+        except LayerError as error:
+            raise Invalid(str(error)) from None
 
     # ------------------------------------------------------------------ agents
     @_unknown_map_is_404
