@@ -2,13 +2,26 @@
 
 from __future__ import annotations
 
+import statistics
+import threading
+import time
+
 import numpy as np
 import pytest
 import sqlite_utils
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from tcsm.schemas import ObservationError, VoxelObservation
+from tcsm.server import reference
 from tcsm.server.map import MapSettings, SemanticMap
-from tcsm.server.objects import find_objects
+from tcsm.server.objects import (
+    MapObject,
+    ObjectInventory,
+    carry_over,
+    find_objects,
+    overlapping_pairs,
+)
 from tcsm.server.store import Store
 
 SETTINGS = MapSettings(voxel_size_m=0.1)
@@ -80,3 +93,172 @@ def test_the_store_refuses_class_ids_that_are_not_registered_labels(tmp_path):
         assert store.register_labels("home", ["sink"]) == [ids[1]]
         with pytest.raises(ValueError, match="non-empty string"):
             store.register_labels("home", [""])
+
+
+# ---------------------------------------------------------------- the incremental inventory
+def _stats(objects):
+    """Objects as comparable tuples (sums in another order differ in the last bits)."""
+    return sorted((o.label, o.voxels, *np.round(o.centroid_W, 9), *np.round(o.bbox_min_W, 9),
+                   *np.round(o.bbox_max_W, 9), round(o.mean_confidence, 9), round(o.max_confidence, 6),
+                   o.first_seen_seq, o.last_seen_seq, tuple(o.voxel_seqs.tolist()), tuple(o.agents)) for o in objects)
+
+
+# Each observation is a few voxels near a random corner of an 18^3 box around the origin (27 blocks),
+# so it changes a block or a few and leaves the rest: components cross block faces, and with three
+# labels and confidences either side of the inventory's 0.3 voxels join, leave and change label
+# (merging and splitting components) as observations pile up.
+_offset = st.tuples(st.integers(0, 3), st.integers(0, 3), st.integers(0, 3), st.integers(0, 2),
+                    st.sampled_from([0.1, 0.25, 0.5, 0.9]))
+_observation = st.tuples(st.tuples(*[st.integers(-9, 5)] * 3),
+                         st.lists(_offset, min_size=1, max_size=30, unique_by=lambda v: v[:3]))
+_observations = st.lists(_observation, min_size=1, max_size=25)
+
+
+@given(_observations, st.data())
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+def test_the_incremental_inventory_equals_the_components_from_scratch(batches, data):
+    semantic_map = SemanticMap(SETTINGS)
+    inventory = ObjectInventory(SETTINGS.voxel_size_m)
+    agent_of = {}
+    for k, (corner, batch) in enumerate(batches):
+        index = np.array([v[:3] for v in batch], np.int32) + np.array(corner, np.int32)
+        obs = VoxelObservation(
+            voxel_index=index, class_id=np.array([v[3] for v in batch], np.uint16), n=np.ones(len(batch), np.uint32),
+            first_confidence=np.array([v[4] for v in batch]), rest_weighted=np.zeros(len(batch)),
+            voxel_size_m=SETTINGS.voxel_size_m, rule=SETTINGS.rule, gamma=SETTINGS.gamma, agent_id=f"robot-{k % 2}",
+            agent_seq=k)
+        agent_of[semantic_map.integrate(obs).seq] = obs.agent_id
+        if data.draw(st.booleans(), label="bring the inventory up to date now"):
+            changes = inventory.changes_since(semantic_map)
+            inventory.update(*changes, agents_of=lambda seqs: {s: agent_of[s] for s in seqs})
+            expected = find_objects(semantic_map)
+            for o in expected:
+                o.agents = sorted({agent_of[int(s)] for s in o.voxel_seqs})
+            assert _stats(inventory.objects()) == _stats(expected)
+            assert inventory.seq == semantic_map.seq
+            assert inventory.changes_since(semantic_map) is None
+    # And in find_objects' order: classes in id order, largest first.
+    changes = inventory.changes_since(semantic_map)
+    if changes is not None:
+        inventory.update(*changes)
+    listed = [(o.label, -o.voxels) for o in inventory.objects()]
+    assert listed == sorted(listed)
+
+
+def test_the_inventory_merges_across_a_block_face_and_splits_again():
+    # The old object lies wholly in block 0; the voxels that join it (then cut it) are in block 1.
+    semantic_map = SemanticMap(SETTINGS)
+    inventory = ObjectInventory(SETTINGS.voxel_size_m)
+    steps = [[cube((5, 0, 0), 3, 1)], [cube((8, 0, 0), 2, 1)], [cube((8, 0, 0), 1, 2)],
+             [cube((8, 0, 0), 2, 2), cube((10, 0, 0), 2, 1)]]
+    for k, parts in enumerate(steps):
+        semantic_map.integrate(observation(parts, agent_seq=k))
+        inventory.update(*inventory.changes_since(semantic_map))
+        assert _stats(inventory.objects()) == _stats(find_objects(semantic_map)), f"after step {k}"
+
+
+def test_the_inventory_starts_again_for_a_reloaded_map():
+    semantic_map = SemanticMap(SETTINGS)
+    semantic_map.integrate(observation([cube((0, 0, 0), 3, 1)]))
+    inventory = ObjectInventory(SETTINGS.voxel_size_m)
+    inventory.update(*inventory.changes_since(semantic_map))
+    reloaded = SemanticMap(SETTINGS)
+    reloaded.integrate(observation([cube((20, 0, 0), 2, 2)]))
+    inventory.update(*inventory.changes_since(reloaded))
+    assert [(o.label, o.voxels) for o in inventory.objects()] == [(2, 8)]
+
+
+# ---------------------------------------------------------------- carry_over
+def _box_object(label, low, size, first_seen, object_id=None, agents=()):
+    low = np.asarray(low, np.float64) * 0.1
+    return MapObject(label=label, centroid_W=low, bbox_min_W=low, bbox_max_W=low + np.asarray(size) * 0.1,
+                     mean_confidence=0.5, max_confidence=0.5, voxels=1, first_seen_seq=first_seen,
+                     last_seen_seq=first_seen, voxel_seqs=np.zeros(0, np.uint32), agents=list(agents),
+                     object_id=object_id)
+
+
+_box = st.tuples(st.integers(0, 2), st.tuples(*[st.integers(-20, 20)] * 3),
+                 st.tuples(*[st.integers(0, 6)] * 2, st.sampled_from([0, 1, 3, 40])), st.integers(1, 9))
+
+
+@given(st.lists(_box, max_size=40), st.lists(_box, max_size=40), st.sampled_from([0.0, 0.05, 0.3]))
+@settings(max_examples=150, deadline=None)
+def test_carry_over_by_grid_gives_the_quadratic_ones_ids(current, previous, margin_m):
+    old = [_box_object(label, low, size, first, object_id=100 + k, agents=[f"a{k % 3}"])
+           for k, (label, low, size, first) in enumerate(previous)]
+
+    def fresh():
+        return [_box_object(label, low, size, first + 5, agents=[f"b{k % 2}"])
+                for k, (label, low, size, first) in enumerate(current)]
+    fast, slow = fresh(), fresh()
+    assert carry_over(fast, old, margin_m, 500) == reference.carry_over(slow, old, margin_m, 500)
+    assert [(o.object_id, o.first_seen_seq, o.agents) for o in fast] == \
+        [(o.object_id, o.first_seen_seq, o.agents) for o in slow]
+
+
+def test_overlapping_pairs_finds_a_box_too_big_for_the_grid():
+    small = np.array([[0.0, 0, 0], [5, 5, 5]]), np.array([[0.1, 0.1, 0.1], [5.1, 5.1, 5.1]])
+    big = np.array([[-100.0, -100, -100]]), np.array([[100.0, 100, 100]])
+    pairs = overlapping_pairs(*small, *big, np.zeros(2, int), np.zeros(1, int))
+    assert pairs.tolist() == [[0, 0], [1, 0]]
+    assert overlapping_pairs(*small, *big, np.zeros(2, int), np.ones(1, int)).tolist() == []  # another label
+
+
+# ---------------------------------------------------------------- readers never stall the writer
+@pytest.mark.slow
+def test_ingest_latency_stays_near_alone_while_objects_los_and_checkpoints_run(tmp_path):
+    # A noisy map of 300k voxels and 10k objects: before issue 15, the objects query computed every
+    # component under the map's lock (about a second here) and a checkpoint did that and encoded
+    # every changed block in the writer thread, so a small observation waited up to both: its
+    # median latency rose tens of times over. Now they copy what they need under the lock
+    # (milliseconds) and compute after, the checkpoint's transaction alone runs in the writer. The
+    # bound, 5x, leaves room for what the readers still share with the writer on a 2-core machine
+    # (the GIL, memory bandwidth, the disk) while failing the old code by far.
+    from tcsm.bench.noisy import build_noisy_map, ingest_latencies_ms, small_observations
+    from tcsm.schemas import api
+    from tcsm.server.service import MapService
+
+    with Store(tmp_path / "tcsm.db", checkpoint_every_observations=10**9, checkpoint_every_s=10**9) as store:
+        build_noisy_map(store, "noisy", 300_000)
+        service = MapService(store)
+        store.checkpoint("noisy")
+        probes = small_observations(200, seed=1)
+        ingest_latencies_ms(store, "noisy", [next(probes) for _ in range(3)])  # warm
+        alone = ingest_latencies_ms(store, "noisy", [next(probes) for _ in range(30)])
+        rng = np.random.default_rng(2)
+        los = api.LosRequest(dims="3d", origins=(rng.uniform(0.1, 9.0, (300, 3)) * [1, 1, 0.2]).tolist(),
+                             targets=(rng.uniform(0.1, 9.0, (300, 3)) * [1, 1, 0.2]).tolist())
+        stop, started = threading.Event(), [threading.Event() for _ in range(3)]
+        runs = [0, 0, 0]
+        errors = []
+
+        def loop(k, work):
+            try:
+                while not stop.is_set():
+                    started[k].set()
+                    work()
+                    runs[k] += 1
+            except Exception as error:  # noqa: BLE001 - reported by the test below
+                errors.append(error)
+                started[k].set()
+
+        heavy = [lambda: store.live_objects("noisy") and store.live_objects("noisy", min_confidence=0.5),
+                 lambda: service.los("noisy", los), lambda: store.checkpoint("noisy")]
+        threads = [threading.Thread(target=loop, args=(k, work)) for k, work in enumerate(heavy)]
+        for thread in threads:
+            thread.start()
+        try:
+            assert all(event.wait(timeout=120) for event in started)
+            during = []
+            for obs in [next(probes) for _ in range(30)]:
+                during += ingest_latencies_ms(store, "noisy", [obs])
+                time.sleep(0.02)  # spread the probes over the readers' work
+        finally:
+            stop.set()
+            for thread in threads:
+                thread.join(timeout=300)
+        assert not errors
+        assert min(runs) >= 1, f"the heavy readers ran {runs} times"  # they really ran beside the probes
+        ratio = statistics.median(during) / statistics.median(alone)
+        assert ratio < 5, (f"ingest median {statistics.median(during):.1f} ms beside the readers vs "
+                           f"{statistics.median(alone):.1f} ms alone")
