@@ -210,10 +210,12 @@ def test_ingest_latency_stays_near_alone_while_objects_los_and_checkpoints_run(t
     # A noisy map of 300k voxels and 10k objects: before issue 15, the objects query computed every
     # component under the map's lock (about a second here) and a checkpoint did that and encoded
     # every changed block in the writer thread, so a small observation waited up to both: its
-    # median latency rose tens of times over. Now they copy what they need under the lock
-    # (milliseconds) and compute after, the checkpoint's transaction alone runs in the writer. The
-    # bound, 5x, leaves room for what the readers still share with the writer on a 2-core machine
-    # (the GIL, memory bandwidth, the disk) while failing the old code by far.
+    # median latency rose about 4000 times (2457 ms vs 0.6 ms, measured with this test on the old
+    # code). Now they copy what they need under the lock (milliseconds) and compute after; only the
+    # checkpoint's transaction runs in the writer. The bound, 20x, is what the writer still shares
+    # with the readers in one process: the GIL, which a busy reader hands over every 5 ms (the
+    # switch interval), a floor that alone is 6-8x an ingest of 0.6-0.8 ms on this disk; so 20x
+    # passes the new code with room on a shared 2-core machine and fails the old by two hundredfold.
     from tcsm.bench.noisy import build_noisy_map, ingest_latencies_ms, small_observations
     from tcsm.schemas import api
     from tcsm.server.service import MapService
@@ -260,5 +262,5 @@ def test_ingest_latency_stays_near_alone_while_objects_los_and_checkpoints_run(t
         assert not errors
         assert min(runs) >= 1, f"the heavy readers ran {runs} times"  # they really ran beside the probes
         ratio = statistics.median(during) / statistics.median(alone)
-        assert ratio < 5, (f"ingest median {statistics.median(during):.1f} ms beside the readers vs "
+        assert ratio < 20, (f"ingest median {statistics.median(during):.1f} ms beside the readers vs "
                            f"{statistics.median(alone):.1f} ms alone")
