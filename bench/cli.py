@@ -103,12 +103,26 @@ def register(subparsers) -> None:
     parser.add_argument("--dashboard", action="store_true",
                         help="instead, measure the dashboard in Chromium: a 188k-voxel map's first draw, updates "
                              "drawn per second with 4 agents streaming (needs playwright and chromium)")
+    parser.add_argument("--noisy", action="store_true",
+                        help="instead, measure readers against the writer on a noisy 2M-voxel map built from voxel "
+                             "observations: the objects query cold and warm, checkpoints, ingest latency alone and "
+                             "beside a heavy query and checkpoints (database in --store-dir; --quick: 300k voxels)")
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON to PATH ('-' for stdout)")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from tcsm.bench.frames import bench_house
+
+    if args.noisy:  # no rendering: the map is built from voxel observations
+        from tcsm.bench.noisy import bench_noisy
+
+        directory = Path(args.store_dir)
+        directory.mkdir(parents=True, exist_ok=True)
+        row = bench_noisy(directory, target_voxels=300_000 if args.quick else 2_000_000, seed=args.seed,
+                          progress=lambda line: print(line, file=sys.stderr))
+        _write_json(args.json, {"command": "tcsm " + " ".join(sys.argv[1:]), "machine": machine(), "noisy": row})
+        return 0
 
     voxel_sizes = args.voxel_sizes
     reference_frames, flat_voxels, probe_frames = args.reference_frames, args.flat_voxels, args.probe_frames
