@@ -10,8 +10,10 @@ is where a person asks "where is the TV?".
 
 from __future__ import annotations
 
+import gc
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -31,6 +33,20 @@ _FORWARD_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) f
 _ALL_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], dtype=np.int32)
 # carry_over: a box covering more grid cells than this is matched against every box instead.
 MAX_CELLS_PER_BOX = 64
+
+
+@contextmanager
+def no_cyclic_gc() -> Iterator[None]:
+    """Pause the cyclic garbage collector while tens of thousands of objects (none in a cycle) are
+    made: otherwise each batch of them starts a collection over every object of the server, which
+    cost 9 times the making itself (a 68k-object inventory: 1.1 s instead of 0.12 s)."""
+    enabled = gc.isenabled()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if enabled:
+            gc.enable()
 
 
 @dataclass
@@ -160,7 +176,8 @@ def objects_of_cloud(cloud: VoxelCloud, voxel_size_m: float, *, min_voxels: int 
                         cloud.last_seq[labelled], voxel_size_m)
     # Classes in id order, largest first, ties in order of each component's first voxel.
     ranked = np.lexsort((np.arange(len(found.sizes)), -found.sizes, found.label))
-    return [_object(found, int(c), voxel_size_m) for c in ranked if found.sizes[c] >= min_voxels]
+    with no_cyclic_gc():
+        return [_object(found, int(c), voxel_size_m) for c in ranked if found.sizes[c] >= min_voxels]
 
 
 def block_neighbourhood(blocks: np.ndarray) -> np.ndarray:
@@ -290,22 +307,24 @@ class ObjectInventory:
         if agents_of is not None and new_seqs:
             self._agent_of.update(agents_of(new_seqs))
         agent_of = self._agent_of
-        for c in range(len(found.sizes)):
-            stats = _object(found, c, self.voxel_size_m)
-            stats.agents = sorted({agent_of[s] for s in stats.voxel_seqs.tolist() if s in agent_of})
-            self._components[int(ids[c])] = _Component(stats, pairs[block_starts[c]:block_starts[c + 1], 1],
-                                                       int(found.first_key[c]))
+        with no_cyclic_gc():
+            for c in range(len(found.sizes)):
+                stats = _object(found, c, self.voxel_size_m)
+                stats.agents = sorted({agent_of[s] for s in stats.voxel_seqs.tolist() if s in agent_of})
+                self._components[int(ids[c])] = _Component(stats, pairs[block_starts[c]:block_starts[c + 1], 1],
+                                                           int(found.first_key[c]))
         self.seq = cloud.seq
         self._listing = None
 
     def objects(self) -> list[MapObject]:
         """The objects (at least `min_voxels` voxels) as of `seq`, in `find_objects`' order (ties
         by smallest voxel key): copies, free to change."""
-        if self._listing is None:
-            kept = [c for c in self._components.values() if c.stats.voxels >= self.min_voxels]
-            kept.sort(key=lambda c: (c.stats.label, -c.stats.voxels, c.first_key))
-            self._listing = [c.stats for c in kept]
-        return [o.copy() for o in self._listing]
+        with no_cyclic_gc():
+            if self._listing is None:
+                kept = [c for c in self._components.values() if c.stats.voxels >= self.min_voxels]
+                kept.sort(key=lambda c: (c.stats.label, -c.stats.voxels, c.first_key))
+                self._listing = [c.stats for c in kept]
+            return [o.copy() for o in self._listing]
 
 
 def _cell_ranges(low: np.ndarray, high: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
@@ -379,34 +398,44 @@ def carry_over(current: list[MapObject], previous: list[MapObject], margin_m: fl
     (`tcsm.server.reference.carry_over` is this, literally)."""
     if not current:
         return next_id
+    with no_cyclic_gc():
+        return _carry_over(current, previous, margin_m, next_id)
+
+
+def _carry_over(current: list[MapObject], previous: list[MapObject], margin_m: float, next_id: int) -> int:
+    order = sorted(range(len(current)), key=lambda k: current[k].label)  # the order ids are handed out
+    taken: list[int | None] = [None] * len(current)  # per current object the previous one it takes
     if previous:
-        old_min = np.array([o.bbox_min_W for o in previous]) - margin_m
-        old_max = np.array([o.bbox_max_W for o in previous]) + margin_m
+        old_min = np.stack([o.bbox_min_W for o in previous]) - margin_m
+        old_max = np.stack([o.bbox_max_W for o in previous]) + margin_m
         old_label = np.array([o.label for o in previous])
         old_rank = np.array([(o.first_seen_seq, o.object_id) for o in previous], dtype=np.int64)
-        new_min = np.array([o.bbox_min_W for o in current])
-        new_max = np.array([o.bbox_max_W for o in current])
-        new_label = np.array([o.label for o in current])
-        pairs = overlapping_pairs(new_min, new_max, old_min, old_max, new_label, old_label)
+        pairs = overlapping_pairs(np.stack([o.bbox_min_W for o in current]), np.stack([o.bbox_max_W for o in current]),
+                                  old_min, old_max, np.array([o.label for o in current]), old_label)
         # Per current object its candidates, oldest first.
         pairs = pairs[np.lexsort((old_rank[pairs[:, 1], 1], old_rank[pairs[:, 1], 0], pairs[:, 0]))]
-        starts = np.searchsorted(pairs[:, 0], np.arange(len(current) + 1))
+        starts = np.searchsorted(pairs[:, 0], np.arange(len(current) + 1)).tolist()
         candidates = pairs[:, 1].tolist()
-    else:
-        starts, candidates = np.zeros(len(current) + 1, np.int64), []
-    available = [True] * len(previous)
-    starts = starts.tolist()
-    # Classes in id order, each class's objects in list order: the order the ids are handed out.
-    for k in sorted(range(len(current)), key=lambda k: current[k].label):
-        obj = current[k]
-        matches = [m for m in candidates[starts[k]:starts[k + 1]] if available[m]]
-        if matches:
-            oldest = previous[matches[0]]
-            available[matches[0]] = False
-            obj.object_id = oldest.object_id
-            obj.first_seen_seq = min(obj.first_seen_seq, oldest.first_seen_seq)
-            obj.agents = sorted(set(obj.agents).union(*(previous[m].agents for m in matches)))
-        else:
-            obj.object_id = next_id
+        # A current object none of whose candidates is another's takes its oldest whatever the
+        # order; only the others need the greedy walk, in order, among themselves.
+        shared = np.bincount(pairs[:, 1], minlength=len(previous)) > 1
+        contested = np.zeros(len(current), bool)
+        contested[pairs[shared[pairs[:, 1]], 0]] = True
+        available = [True] * len(previous)
+        for k in order:
+            mine = candidates[starts[k]:starts[k + 1]]
+            if contested[k]:
+                mine = [m for m in mine if available[m]]
+            if mine:
+                taken[k] = mine[0]
+                available[mine[0]] = False
+                obj, oldest = current[k], previous[mine[0]]
+                obj.object_id = oldest.object_id
+                obj.first_seen_seq = min(obj.first_seen_seq, oldest.first_seen_seq)
+                if len(mine) > 1 or oldest.agents != obj.agents:
+                    obj.agents = sorted(set(obj.agents).union(*(previous[m].agents for m in mine)))
+    for k in order:
+        if taken[k] is None:
+            current[k].object_id = next_id
             next_id += 1
     return next_id

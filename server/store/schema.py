@@ -29,7 +29,7 @@ from sqlite_utils.migrations import Migrations
 from tcsm.schemas.codec import unpackb
 from tcsm.schemas.voxels import observation_from_wire
 from tcsm.server.map import MapSettings, SemanticMap
-from tcsm.server.objects import MapObject
+from tcsm.server.objects import MapObject, no_cyclic_gc
 from tcsm.server.serializer import concatenate, decode_block
 from tcsm.server.store.state import AgentInfo, MapState, StoreError
 
@@ -183,13 +183,28 @@ def write_poses(connection: sqlite3.Connection, state: MapState) -> None:
          for a in state.agents.values() if a.T_W_S is not None])
 
 
-def write_objects(connection: sqlite3.Connection, state: MapState, objects: list[MapObject]) -> None:
-    connection.execute("DELETE FROM objects WHERE map_id = ?", (state.map_id,))
+def object_rows(state: MapState, objects: list[MapObject]) -> dict[int, tuple]:
+    """The `objects` rows of an inventory, by object id (built outside the writer thread)."""
+    with no_cyclic_gc():
+        return {o.object_id: (state.map_id, o.object_id, o.label, state.labels.get(o.label), *o.centroid_W.tolist(),
+                              *o.bbox_min_W.tolist(), *o.bbox_max_W.tolist(), o.mean_confidence, o.max_confidence,
+                              o.voxels, o.first_seen_seq, o.last_seen_seq, json.dumps(o.agents)) for o in objects}
+
+
+def write_objects(connection: sqlite3.Connection, map_id: str, rows: dict[int, tuple],
+                  previous: dict[int, tuple] | None) -> None:
+    """Make the map's `objects` rows `rows`; given the rows written last (`previous`), only
+    those that changed are written (a checkpoint after a small change rewrites a few of 50k)."""
+    if previous is None:
+        connection.execute("DELETE FROM objects WHERE map_id = ?", (map_id,))
+        changed = list(rows.values())
+    else:
+        gone = [(map_id, i) for i in previous.keys() - rows.keys()]
+        connection.executemany("DELETE FROM objects WHERE map_id = ? AND object_id = ?", gone)
+        changed = [row for i, row in rows.items() if previous.get(i) != row]
     connection.executemany(
-        f"INSERT INTO objects ({', '.join(OBJECT_COLUMNS)}) VALUES ({', '.join('?' * len(OBJECT_COLUMNS))})",
-        [(state.map_id, o.object_id, o.label, state.labels.get(o.label), *o.centroid_W.tolist(),
-          *o.bbox_min_W.tolist(), *o.bbox_max_W.tolist(), o.mean_confidence, o.max_confidence, o.voxels,
-          o.first_seen_seq, o.last_seen_seq, json.dumps(o.agents)) for o in objects])
+        f"INSERT OR REPLACE INTO objects ({', '.join(OBJECT_COLUMNS)}) VALUES ({', '.join('?' * len(OBJECT_COLUMNS))})",
+        changed)
 
 
 def object_from_row(row) -> MapObject:

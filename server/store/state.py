@@ -88,6 +88,8 @@ class MapState:
     inventory: ObjectInventory = dataclasses.field(init=False, repr=False)
     checkpoint_lock: threading.Lock = dataclasses.field(init=False, repr=False)  # one checkpoint at a time
     checkpoint_scheduled: bool = False  # the writer handed one to the checkpoint thread
+    # The `objects` rows the last checkpoint wrote (None: not known, the next rewrites them all).
+    object_rows: dict | None = dataclasses.field(default=None, init=False, repr=False)
     # (inventory seq, the checkpoint's objects they were matched to, the objects with carried-over ids)
     _carried: tuple | None = dataclasses.field(default=None, init=False, repr=False)
 

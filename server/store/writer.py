@@ -305,7 +305,7 @@ class Writer:
             self.call(self._commit, state, work)
 
     def _prepare(self, state: MapState) -> tuple | None:
-        """(seq, block rows, objects) of a checkpoint of the map as it is; None if nothing changed
+        """(seq, block rows, objects, their rows) of a checkpoint of the map as it is; None if nothing changed
         since the last. The map's lock is held only to copy the changed rows."""
         since_seq = state.checkpoint_seq
 
@@ -323,7 +323,7 @@ class Writer:
                 for block, payload, count in encode_blocks(changed.sorted())]
         next_id = max((o.object_id for o in state.objects), default=0) + 1
         carry_over(objects, state.objects, state.settings.voxel_size_m, next_id)
-        return seq, rows, objects
+        return seq, rows, objects, schema.object_rows(state, objects)
 
     def _commit(self, state: MapState, work: tuple | None) -> None:
         """The checkpoint's one transaction (in the writer thread)."""
@@ -336,19 +336,19 @@ class Writer:
                     schema.write_poses(c, state)
             state.last_checkpoint_s = time.monotonic()
             return
-        seq, rows, objects = work
+        seq, rows, objects, object_rows = work
         with self.transaction(f"checkpoint of map {map_id!r}", "; the log still holds every observation") as c:
             c.executemany(
                 "INSERT OR REPLACE INTO blocks (map_id, bi, bj, bk, seq, voxels, payload) VALUES (?, ?, ?, ?, ?, ?, ?)",
                 rows)
-            schema.write_objects(c, state, objects)
+            schema.write_objects(c, map_id, object_rows, state.object_rows)
             c.execute("UPDATE maps SET checkpoint_seq = ? WHERE id = ?", (seq, map_id))
             schema.write_poses(c, state)
             c.execute("UPDATE observations SET payload = NULL WHERE map_id = ? AND seq <= ? AND payload IS NOT NULL",
                       (map_id, seq))
         state.checkpoint_seq = seq
         state.last_checkpoint_s = time.monotonic()
-        state.objects = objects
+        state.objects, state.object_rows = objects, object_rows
 
     def _agents_of(self, map_id: str):
         """agents_of(seqs) for the inventory, over the checkpoints' read-only connection."""
