@@ -85,6 +85,8 @@ def ingest_latencies_ms(store, map_id: str, observations) -> list[float]:
 def bench_noisy(directory: Path, *, target_voxels: int = 2_000_000, probes: int = 40, seed: int = 0,
                 progress=print) -> dict:
     """Build the map in a fresh store in `directory` and measure; returns the figures."""
+    from tcsm.schemas import api
+    from tcsm.server.service import MapService
     from tcsm.server.store import Store
 
     path = Path(directory) / "tcsm-bench-noisy.db"
@@ -126,26 +128,34 @@ def bench_noisy(directory: Path, *, target_voxels: int = 2_000_000, probes: int 
         alone = ingest_latencies_ms(store, "noisy", [next(probe) for _ in range(probes)])
         results["ingest_alone_median_ms"] = statistics.median(alone)
 
-        # The heavy readers: the whole inventory and a checkpoint, again and again, beside the ingest.
+        # The heavy readers, again and again beside the ingest: the objects (the kept inventory, then
+        # at another confidence, from scratch), 3-D line of sight of 300 x 300 pairs across the
+        # slab, and checkpoints.
+        service = MapService(store)
+        rng = np.random.default_rng(seed + 2)
+        extent_m = (target_voxels / SLAB_HEIGHT_VOXELS) ** 0.5 * SETTINGS.voxel_size_m
+        corner_W = np.array([extent_m, extent_m, SLAB_HEIGHT_VOXELS * SETTINGS.voxel_size_m])
+        los = api.LosRequest(dims="3d", origins=(rng.uniform(0.0, 1.0, (300, 3)) * corner_W).tolist(),
+                             targets=(rng.uniform(0.0, 1.0, (300, 3)) * corner_W).tolist())
         stop = threading.Event()
-        heavy = {"objects": 0, "checkpoints": 0}
+        heavy = {"objects": 0, "los": 0, "checkpoints": 0}
 
-        def objects_loop():
+        def loop(name, work):
             while not stop.is_set():
-                store.live_objects("noisy", min_confidence=0.5)  # not the kept inventory: from scratch
-                heavy["objects"] += 1
+                work()
+                heavy[name] += 1
 
-        def checkpoint_loop():
-            while not stop.is_set():
-                store.checkpoint("noisy")
-                heavy["checkpoints"] += 1
-
-        threads = [threading.Thread(target=objects_loop), threading.Thread(target=checkpoint_loop)]
+        works = {"objects": lambda: (store.live_objects("noisy"), store.live_objects("noisy", min_confidence=0.5)),
+                 "los": lambda: service.los("noisy", los), "checkpoints": lambda: store.checkpoint("noisy")}
+        threads = [threading.Thread(target=loop, args=item) for item in works.items()]
         for thread in threads:
             thread.start()
         time.sleep(0.5)
         try:
-            during = ingest_latencies_ms(store, "noisy", [next(probe) for _ in range(probes)])
+            during = []
+            for obs in [next(probe) for _ in range(probes)]:
+                during += ingest_latencies_ms(store, "noisy", [obs])
+                time.sleep(0.05)  # spread the probes over the readers' work
         finally:
             stop.set()
             for thread in threads:

@@ -302,6 +302,27 @@ class SemanticMap:
         else:
             raise AssertionError(f"unknown kernel status {status}")
 
+    def snapshot(self) -> SemanticMap:
+        """A copy of the map as it is, to read in another thread while this one changes: the used
+        part of each array, copied at memory speed (a 2M-voxel map is 64 MB of voxel records), so
+        a reader holds the map's lock for a copy and does its work without it."""
+        twin = object.__new__(SemanticMap)
+        twin.settings, twin.seq, twin._rule_code = self.settings, self.seq, self._rule_code
+        twin._state = self._state.copy()
+        twin._voxels = self._voxels[:self.n_voxels].copy()
+        twin._vkeys = twin._voxels["key"]
+        twin._v_table = self._v_table.copy()
+        twin._block_keys = self._block_keys[:self.n_blocks].copy()
+        twin._b_table = self._b_table.copy()
+        overflow = int(self._state[K.S_OVERFLOW])
+        twin._ocls, twin._oconf = self._ocls[:overflow].copy(), self._oconf[:overflow].copy()
+        twin._touched = np.empty(0, dtype=np.int32)
+        twin._keys = np.empty(0, dtype=np.int64)
+        twin._rows = np.empty(0, dtype=np.int32)
+        twin._recent_keys = np.full(1 << K.RECENT_BITS, -1, dtype=np.int64)
+        twin._recent_rows = np.zeros(1 << K.RECENT_BITS, dtype=np.int32)
+        return twin
+
     # ---------------------------------------------------------------- update
     def integrate(self, observation: Frame | VoxelObservation, *, seq: int | None = None) -> IntegrationResult:
         """Apply one observation under the next sequence number and say what changed."""

@@ -240,11 +240,12 @@ class ObjectInventory:
         self._listing: list[MapObject] | None = []
         self._agent_of: dict[int, str] = {}
 
-    def changes_since(self, semantic_map: SemanticMap) -> tuple[np.ndarray, VoxelCloud] | None:
-        """What `update` needs from the map (call under the map's lock; costs a scan of the map and
-        a copy of the changed blocks' neighbourhood), or None if nothing changed."""
-        if semantic_map is not self.source:
-            self.reset(semantic_map)
+    def changes_since(self, semantic_map: SemanticMap, source: object = None) -> tuple[np.ndarray, VoxelCloud] | None:
+        """What `update` needs from the map, or None if nothing changed since `seq`. `source` is
+        the map `semantic_map` is a snapshot of (itself if None): another than before starts the
+        inventory again (the store reloaded the map)."""
+        if (semantic_map if source is None else source) is not self.source:
+            self.reset(semantic_map if source is None else source)
         if semantic_map.seq == self.seq:
             return None
         blocks = block_neighbourhood(semantic_map.changed_blocks(since_seq=self.seq))

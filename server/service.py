@@ -412,8 +412,9 @@ class MapService:
                 # Before the occupancy grid is built: the walks' cost is known from its shape.
                 _checked(check_pairwise, len(origins), len(targets), shape.tolist())
 
-                # Under the map's lock only the box's voxels are copied; the grid and walks come after.
-                cloud = self._read(map_id, lambda m: m.voxels(lo * vs, (hi + 1) * vs))
+                # Under the map's lock only a snapshot is taken (a copy at memory speed, cheaper
+                # than selecting a box as large as these usually are); the grid and walks come after.
+                cloud = self._read(map_id, lambda m: m.snapshot()).voxels(lo * vs, (hi + 1) * vs)
                 occupied = np.zeros(tuple(shape.tolist()), dtype=np.bool_)
                 cells = cloud.index.astype(np.int64) - lo
                 inside = np.all((cells >= 0) & (cells < shape), axis=1)

@@ -166,14 +166,15 @@ class Store:
 
         At the default min_confidence this is the inventory the store keeps up to date from the
         blocks changed since it was last asked (`MapState.live_objects`); at another, the
-        components are computed afresh from a copy of the qualifying voxels, outside the map's lock."""
+        components are computed afresh from a snapshot of the map, outside the map's lock."""
         state = self._state(map_id)
         state.check_usable()
         if min_confidence == DEFAULT_MIN_CONFIDENCE:
             reader = self._reader()
             objects, seq = state.live_objects(lambda seqs: schema.agents_of(reader, map_id, seqs))
             return [o for o in objects if label is None or o.label == label], seq
-        cloud = self.read(map_id, lambda m: m.voxels(label=label, min_confidence=min_confidence))
+        snapshot = self.read(map_id, lambda m: m.snapshot())  # a copy at memory speed; the rest without the lock
+        cloud = snapshot.voxels(label=label, min_confidence=min_confidence)
         objects = objects_of_cloud(cloud, state.settings.voxel_size_m)
         previous = state.objects
         next_id = max((o.object_id for o in previous), default=0) + 1

@@ -146,17 +146,20 @@ class MapState:
             info.set_pose(observation.T_W_S, observation.stamp_s, now_s)
 
     def refresh_inventory(self, agents_of, also=None) -> tuple[int, object]:
-        """Bring `inventory` up to the map as it is; returns its seq and `also(map)`, called at
-        that same seq. Under the map's lock only the changed blocks' neighbourhood is copied (and
-        whatever `also` copies); the components are computed after. Call with `inventory.lock`."""
+        """Bring `inventory` up to the map as it is; returns its seq and `also(snapshot)` of the
+        map at that same seq. The map's lock is held only to take a snapshot (a copy at memory
+        speed); the changed blocks, the components and `also` are worked out after. Call with
+        `inventory.lock` held."""
         inventory = self.inventory
         with self.lock:
-            changes = inventory.changes_since(self.map)
-            extra = also(self.map) if also is not None else None
-            seq = self.map.seq
+            source = self.map
+            if inventory.source is source and inventory.seq == source.seq and also is None:
+                return source.seq, None
+            snapshot = source.snapshot()
+        changes = inventory.changes_since(snapshot, source)
         if changes is not None:
             inventory.update(*changes, agents_of=agents_of)
-        return seq, extra
+        return snapshot.seq, also(snapshot) if also is not None else None
 
     def live_objects(self, agents_of) -> tuple[list[MapObject], int]:
         """The objects of the map as it is now and the seq they reflect, their ids, first-seen

@@ -19,6 +19,7 @@ import dataclasses
 import logging
 import queue
 import sqlite3
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -36,6 +37,11 @@ from tcsm.server.store import schema
 from tcsm.server.store.state import Ack, MapState, StoreError
 
 MAX_GROUP = 64  # observations per transaction at most
+# An ingest passes the GIL between threads about four times (the caller, the writer, SQLite's
+# fsync, the caller again); beside a reader busy in Python each pass waits up to the interpreter's
+# switch interval, 5 ms by default, which made a 1 ms ingest take 20 ms beside an objects query
+# (issue 15). At 1 ms the readers lose little (a thread switch costs microseconds).
+GIL_SWITCH_INTERVAL_S = 0.001
 log = logging.getLogger("tcsm.store")
 
 
@@ -66,6 +72,7 @@ class Writer:
         self._scheduling = True  # False once the store closes: no new background checkpoints
         self._reader: sqlite3.Connection | None = None  # the checkpoints' read-only connection
         self._reader_lock = threading.Lock()
+        sys.setswitchinterval(min(sys.getswitchinterval(), GIL_SWITCH_INTERVAL_S))
         self._thread = threading.Thread(target=self._run, name="tcsm-store-writer", daemon=True)
         self._thread.start()
 
