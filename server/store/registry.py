@@ -189,8 +189,8 @@ class Store:
         and no half-applied one. The writer waits meanwhile, so fn should only copy what its
         query needs (the voxels of a box, of a label) and leave the work to after."""
         state = self._state(map_id)
-        state.check_usable()
         with state.lock:
+            state.check_usable()  # under the lock: a failed apply marks the map before letting it go
             return fn(state.map)
 
     def _reader(self) -> sqlite3.Connection:

@@ -152,6 +152,7 @@ class MapState:
         `inventory.lock` held."""
         inventory = self.inventory
         with self.lock:
+            self.check_usable()  # under the lock: a map that failed to apply is not to be copied
             source = self.map
             if inventory.source is source and inventory.seq == source.seq and also is None:
                 return source.seq, None

@@ -210,7 +210,13 @@ class Writer:
                 continue
             try:
                 with state.lock:
-                    result = state.map.integrate(entry.observation, seq=seq)
+                    try:
+                        result = state.map.integrate(entry.observation, seq=seq)
+                    except BaseException:
+                        # Marked before the lock is let go: no reader, and above all no checkpoint,
+                        # may take the half-applied map (a checkpoint would make it durable).
+                        state.failed = f"applying observation seq {seq} failed; reloading the map"
+                        raise
             except Exception as error:  # noqa: BLE001 - reported to the caller, the map reloaded
                 log.exception("applying observation seq %d of map %r failed", seq, entry.map_id)
                 reloaded.add(entry.map_id)
