@@ -360,3 +360,37 @@ def test_reduce_frame_equals_the_schemas_voxel_observation(data, map_settings, h
     for a, b in zip(_rows(got), _rows(expected), strict=True):
         assert a.shape == b.shape
         assert np.allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_a_snapshot_is_the_map_at_its_seq_and_stays_so_while_the_map_changes():
+    # Readers and checkpoints take a snapshot under the map's lock and work on it after.
+    rng = np.random.default_rng(3)
+
+    def observation(k):
+        index = rng.integers(-40, 40, size=(3000, 3)).astype(np.int32)
+        index = np.unique(index, axis=0)
+        return VoxelObservation(
+            voxel_index=index, class_id=rng.integers(0, 12, len(index)).astype(np.uint16),
+            n=np.ones(len(index), np.uint32), first_confidence=rng.uniform(0, 1, len(index)),
+            rest_weighted=np.zeros(len(index)), voxel_size_m=0.05, rule="weighted", gamma=0.2, agent_id="a",
+            agent_seq=k)
+    semantic_map = SemanticMap(MapSettings(voxel_size_m=0.05, max_classes=4), initial_voxels=64)
+    for k in range(4):
+        semantic_map.integrate(observation(k))  # grows its pools, fills overflow rows
+    snapshot = semantic_map.snapshot()
+    before = semantic_map.voxel_state()
+    for k in range(4, 8):
+        semantic_map.integrate(observation(k))
+    after = snapshot.voxel_state()
+    for field in ("index", "hits", "last_seq", "classes", "confidences"):
+        assert np.array_equal(getattr(after, field), getattr(before, field))
+    assert snapshot.seq == 4 and semantic_map.seq == 8
+    assert len(semantic_map.voxel_state()) > len(after)  # the map went on (new voxels), the snapshot did not
+    probe = tuple(int(x) for x in before.index[0])
+    assert snapshot.voxel_by_index(probe).classes == {
+        int(c): pytest.approx(float(v)) for c, v in zip(before.classes[0], before.confidences[0], strict=True)
+        if c != UNLABELED}
+    # It is a whole map: it can be changed too, and that leaves the original alone.
+    state_of_map = semantic_map.voxel_state()
+    snapshot.integrate(observation(8))
+    assert snapshot.seq == 5 and np.array_equal(semantic_map.voxel_state().confidences, state_of_map.confidences)
