@@ -211,11 +211,12 @@ def test_ingest_latency_stays_near_alone_while_objects_los_and_checkpoints_run(t
     # component under the map's lock (about a second here) and a checkpoint did that and encoded
     # every changed block in the writer thread, so a small observation waited up to both: its
     # median latency rose about 4000 times (2457 ms vs 0.6 ms, measured with this test on the old
-    # code). Now they copy what they need under the lock (milliseconds) and compute after; only the
-    # checkpoint's transaction runs in the writer. The bound, 20x, is what the writer still shares
-    # with the readers in one process: the GIL, which a busy reader hands over every 5 ms (the
-    # switch interval), a floor that alone is 6-8x an ingest of 0.6-0.8 ms on this disk; so 20x
-    # passes the new code with room on a shared 2-core machine and fails the old by two hundredfold.
+    # code). Now they copy what they need under the lock (a snapshot: milliseconds) and compute
+    # after; only the checkpoint's transaction runs in the writer. The bound, 20x, is what the
+    # writer still shares with three busy readers in one process on two cores: the GIL (each of an
+    # ingest's four or so hand-offs between threads waits up to the 1 ms switch interval, against
+    # an ingest of 0.6-0.8 ms alone here) and the snapshots' copies; measured 5-17x on this shared
+    # machine, so 20x passes the new code and fails the old two hundredfold.
     from tcsm.bench.noisy import build_noisy_map, ingest_latencies_ms, small_observations
     from tcsm.schemas import api
     from tcsm.server.service import MapService
