@@ -325,7 +325,11 @@ class MapService:
             raise Invalid(f"near must be finite numbers, got {list(near_W)}")
         if not 0.0 <= min_confidence <= 1.0:
             raise Invalid(f"min_confidence must be in [0, 1], got {min_confidence}")
-        found, seq = self.store.live_objects(map_id, class_id, min_confidence=min_confidence)
+        try:
+            found, seq = self.store.live_objects(map_id, class_id, min_confidence=min_confidence,
+                                                 max_voxels=self.max_query_voxels)
+        except ValueError as error:  # the from-scratch path's bound
+            raise Invalid(str(error)) from None
         names = self.store.labels(map_id)
         out = []
         for o in found:

@@ -168,6 +168,23 @@ def test_the_inventory_starts_again_for_a_reloaded_map():
     assert [(o.label, o.voxels) for o in inventory.objects()] == [(2, 8)]
 
 
+def test_objects_at_another_confidence_are_bounded_and_the_kept_inventory_is_not(tmp_path):
+    from tcsm.schemas import api
+    from tcsm.server.service import Invalid, MapService
+
+    with Store(tmp_path / "tcsm.db") as store:
+        store.create_map("home", SETTINGS)
+        (tv,) = store.register_labels("home", ["tv_monitor"])
+        store.ingest("home", observation([cube((0, 0, 0), 3, tv)]))  # 27 voxels
+        service = MapService(store, max_query_voxels=20)
+        with pytest.raises(Invalid, match=r"from 27 voxels, more than the limit of 20 \(setting max_query_voxels\)"):
+            service.objects("home", api.ObjectsQuery(min_confidence=0.5))
+        answer = service.objects("home", api.ObjectsQuery())  # the default: kept up to date, no bound needed
+        assert [o.voxels for o in answer.objects] == [27] and answer.seq == 1
+        assert [o.voxels for o in MapService(store).objects("home", api.ObjectsQuery(min_confidence=0.5)).objects] \
+            == [27]
+
+
 # ---------------------------------------------------------------- carry_over
 def _box_object(label, low, size, first_seen, object_id=None, agents=()):
     low = np.asarray(low, np.float64) * 0.1

@@ -158,15 +158,16 @@ class Store:
         wanted = label if isinstance(label, int) else next((i for i, n in state.labels.items() if n == label), None)
         return [o for o in found if o.label == wanted]
 
-    def live_objects(self, map_id: str, label: int | None = None, *,
-                     min_confidence: float = DEFAULT_MIN_CONFIDENCE) -> tuple[list[MapObject], int]:
+    def live_objects(self, map_id: str, label: int | None = None, *, min_confidence: float = DEFAULT_MIN_CONFIDENCE,
+                     max_voxels: int | None = None) -> tuple[list[MapObject], int]:
         """The objects of the map as it is now (of one class id if given) and the seq they reflect.
         Ids, first-seen seqs and agents carry over from the last checkpoint's inventory; objects
         new since then get ids the next checkpoint will give them if nothing else appears.
 
         At the default min_confidence this is the inventory the store keeps up to date from the
         blocks changed since it was last asked (`MapState.live_objects`); at another, the
-        components are computed afresh from a snapshot of the map, outside the map's lock."""
+        components are computed afresh from a snapshot of the map, outside the map's lock, from at
+        most `max_voxels` qualifying voxels (ValueError beyond: that is the cost to bound)."""
         state = self._state(map_id)
         state.check_usable()
         if min_confidence == DEFAULT_MIN_CONFIDENCE:
@@ -175,6 +176,11 @@ class Store:
             return [o for o in objects if label is None or o.label == label], seq
         snapshot = self.read(map_id, lambda m: m.snapshot())  # a copy at memory speed; the rest without the lock
         cloud = snapshot.voxels(label=label, min_confidence=min_confidence)
+        if max_voxels is not None and len(cloud) > max_voxels:
+            raise ValueError(
+                f"objects at min_confidence {min_confidence} are computed from scratch from {len(cloud)} voxels, "
+                f"more than the limit of {max_voxels} (setting max_query_voxels); ask for one label, or at the "
+                f"default min_confidence {DEFAULT_MIN_CONFIDENCE}, whose inventory the store keeps up to date")
         objects = objects_of_cloud(cloud, state.settings.voxel_size_m)
         previous = state.objects
         next_id = max((o.object_id for o in previous), default=0) + 1
