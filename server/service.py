@@ -27,7 +27,14 @@ from tcsm.schemas.codec import CodecError, LimitError, check_elements, loads_jso
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import VoxelObservation, observation_from_wire
 from tcsm.server.export import export_sqlite, write_ply
-from tcsm.server.layers import MAX_GRID_CELLS, Grid, LayerError, LayerParams, compute_layers
+from tcsm.server.layers import (
+    MAX_GRID_CELLS,
+    Grid,
+    LayerError,
+    LayerParams,
+    layers_box,
+    layers_of_cloud,
+)
 from tcsm.server.los import check_pairwise, pairwise_2d, pairwise_3d, viewshed
 from tcsm.server.map import MapSettings, SemanticMap, TooManyVoxels, reduce_frame
 from tcsm.server.objects import MapObject
@@ -357,7 +364,11 @@ class MapService:
             raise Invalid(f"near must be finite numbers, got {list(near_W)}")
         if not 0.0 <= min_confidence <= 1.0:
             raise Invalid(f"min_confidence must be in [0, 1], got {min_confidence}")
-        found, seq = self.store.live_objects(map_id, class_id, min_confidence=min_confidence)
+        try:
+            found, seq = self.store.live_objects(map_id, class_id, min_confidence=min_confidence,
+                                                 max_voxels=self.max_query_voxels)
+        except ValueError as error:  # the from-scratch path's bound
+            raise Invalid(str(error)) from None
         names = self.store.labels(map_id)
         out = []
         for o in found:
@@ -378,7 +389,7 @@ class MapService:
         params = self._params(map_id, query.profile(), agent_xy_W=agent_xy_W, seed_radius_m=query.seed_radius_m,
                               classes=tuple(class_ids))
         grid = self._grid(box, settings.voxel_size_m)
-        layers = self._read(map_id, lambda m: compute_layers(m, grid, params))
+        layers = self._layers(map_id, grid, params)
         names = self.store.labels(map_id)
         tree = {"seq": layers.seq, "grid": _grid_tree(grid)}
         for name in ("navigable", "obstacle", "wall", "frontier", "explored", "floor"):
@@ -445,16 +456,15 @@ class MapService:
                 # Before the occupancy grid is built: the walks' cost is known from its shape.
                 _checked(check_pairwise, len(origins), len(targets), shape.tolist())
 
-                def occupancy(m: SemanticMap):
-                    cloud = m.voxels(lo * vs, (hi + 1) * vs)
-                    occupied = np.zeros(tuple(shape.tolist()), dtype=np.bool_)
-                    cells = cloud.index.astype(np.int64) - lo
-                    inside = np.all((cells >= 0) & (cells < shape), axis=1)
-                    occupied[tuple(cells[inside].T)] = True
-                    return occupied, m.seq
-                occupied, seq = self._read(map_id, occupancy)
+                # Under the map's lock only a snapshot is taken (a copy at memory speed, cheaper
+                # than selecting a box as large as these usually are); the grid and walks come after.
+                cloud = self._read(map_id, lambda m: m.snapshot()).voxels(lo * vs, (hi + 1) * vs)
+                occupied = np.zeros(tuple(shape.tolist()), dtype=np.bool_)
+                cells = cloud.index.astype(np.int64) - lo
+                inside = np.all((cells >= 0) & (cells < shape), axis=1)
+                occupied[tuple(cells[inside].T)] = True
                 clear = pairwise_3d(occupied, lo, vs, origins, targets)
-                return {"seq": seq, "clear": clear}
+                return {"seq": cloud.seq, "clear": clear}
             both = np.vstack([origins[:, :2], targets[:, :2]])
             box = (*(both.min(axis=0) - vs), *(both.max(axis=0) + vs))
             grid = self._grid(box, vs)
@@ -478,9 +488,17 @@ class MapService:
         return {"seq": seq, "grid": _grid_tree(grid), "visible": visible}
 
     def _wall_layer(self, map_id: str, grid: Grid, profile: api.HeightProfile) -> tuple[np.ndarray, int]:
-        params = self._params(map_id, profile)
-        layers = self._read(map_id, lambda m: compute_layers(m, grid, params))
+        layers = self._layers(map_id, grid, self._params(map_id, profile))
         return layers.wall, layers.seq
+
+    def _layers(self, map_id: str, grid: Grid, params: LayerParams):
+        """The layers of a grid: under the map's lock only the voxels of their box are copied."""
+        try:
+            box = layers_box(grid, params, self._settings(map_id).voxel_size_m)
+            cloud = self._read(map_id, lambda m: m.voxels(*box))
+            return layers_of_cloud(cloud, self._settings(map_id).voxel_size_m, grid, params)
+        except LayerError as error:
+            raise Invalid(str(error)) from None
 
     # ------------------------------------------------------------------ agents
     @_unknown_map_is_404

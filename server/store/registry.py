@@ -19,7 +19,7 @@ import numpy as np
 from tcsm.schemas.frame import MAX_CLASS_ID, Frame, ObservationError
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
-from tcsm.server.objects import DEFAULT_MIN_CONFIDENCE, MapObject, carry_over, find_objects
+from tcsm.server.objects import DEFAULT_MIN_CONFIDENCE, MapObject, carry_over, objects_of_cloud
 from tcsm.server.store import schema
 from tcsm.server.store.claim import Claim
 from tcsm.server.store.state import Ack, AgentInfo, MapExists, MapState, StoreError
@@ -173,29 +173,45 @@ class Store:
         wanted = label if isinstance(label, int) else next((i for i, n in state.labels.items() if n == label), None)
         return [o for o in found if o.label == wanted]
 
-    def live_objects(self, map_id: str, label: int | None = None, *,
-                     min_confidence: float = DEFAULT_MIN_CONFIDENCE) -> tuple[list[MapObject], int]:
+    def live_objects(self, map_id: str, label: int | None = None, *, min_confidence: float = DEFAULT_MIN_CONFIDENCE,
+                     max_voxels: int | None = None) -> tuple[list[MapObject], int]:
         """The objects of the map as it is now (of one class id if given) and the seq they reflect.
         Ids, first-seen seqs and agents carry over from the last checkpoint's inventory; objects
-        new since then get ids the next checkpoint will give them if nothing else appears."""
-        def select(semantic_map: SemanticMap):
-            return find_objects(semantic_map, label=label, min_confidence=min_confidence), semantic_map.seq
-        objects, seq = self.read(map_id, select)
+        new since then get ids the next checkpoint will give them if nothing else appears.
+
+        At the default min_confidence this is the inventory the store keeps up to date from the
+        blocks changed since it was last asked (`MapState.live_objects`); at another, the
+        components are computed afresh from a snapshot of the map, outside the map's lock, from at
+        most `max_voxels` qualifying voxels (ValueError beyond: that is the cost to bound)."""
         state = self._state(map_id)
+        state.check_usable()
+        if min_confidence == DEFAULT_MIN_CONFIDENCE:
+            reader = self._reader()
+            objects, seq = state.live_objects(lambda seqs: schema.agents_of(reader, map_id, seqs))
+            return [o for o in objects if label is None or o.label == label], seq
+        snapshot = self.read(map_id, lambda m: m.snapshot())  # a copy at memory speed; the rest without the lock
+        cloud = snapshot.voxels(label=label, min_confidence=min_confidence)
+        if max_voxels is not None and len(cloud) > max_voxels:
+            raise ValueError(
+                f"objects at min_confidence {min_confidence} are computed from scratch from {len(cloud)} voxels, "
+                f"more than the limit of {max_voxels} (setting max_query_voxels); ask for one label, or at the "
+                f"default min_confidence {DEFAULT_MIN_CONFIDENCE}, whose inventory the store keeps up to date")
+        objects = objects_of_cloud(cloud, state.settings.voxel_size_m)
         previous = state.objects
         next_id = max((o.object_id for o in previous), default=0) + 1
         carry_over(objects, [o for o in previous if label is None or o.label == label],
                    state.settings.voxel_size_m, next_id)
         schema.add_agents(self._reader(), map_id, objects)
-        return objects, seq
+        return objects, cloud.seq
 
     # ------------------------------------------------------------------ reads
     def read(self, map_id: str, fn: Callable[[SemanticMap], Any]) -> Any:
         """Run fn(map) in this thread under the map's lock: it sees every acknowledged observation
-        and no half-applied one."""
+        and no half-applied one. The writer waits meanwhile, so fn should only copy what its
+        query needs (the voxels of a box, of a label) and leave the work to after."""
         state = self._state(map_id)
-        state.check_usable()
         with state.lock:
+            state.check_usable()  # under the lock: a failed apply marks the map before letting it go
             return fn(state.map)
 
     def _reader(self) -> sqlite3.Connection:
@@ -208,11 +224,12 @@ class Store:
 
     # ------------------------------------------------------------------ lifecycle
     def checkpoint(self, map_id: str | None = None) -> None:
-        """Write the changed blocks of one map (or all) and trim their log, now."""
+        """Write the changed blocks of one map (or all) and trim their log, now (prepared in this
+        thread, committed by the writer's)."""
         if map_id is None:
-            self._writer.call(self._writer.checkpoint_all)
+            self._writer.checkpoint_all()
         else:
-            self._writer.call(self._writer.checkpoint, map_id)
+            self._writer.checkpoint(map_id)
 
     def close(self) -> None:
         """Checkpoint every map and stop the writer thread (clean shutdown). If the checkpoint
@@ -221,8 +238,9 @@ class Store:
         if self._writer.closed:
             return
         failure = None
+        self._writer.stop_checkpoints()
         try:
-            self._writer.call(self._writer.checkpoint_all)
+            self._writer.checkpoint_all()
         except StoreError as error:
             failure = error
         self._writer.stop()
