@@ -43,6 +43,17 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def process_memory_mb(pid: int) -> dict[str, int]:
+    """VmRSS (now) and VmHWM (the peak so far) of a process, in MB (Linux's /proc)."""
+    out = {}
+    with open(f"/proc/{pid}/status") as status:
+        for line in status:
+            name, _, value = line.partition(":")
+            if name in ("VmRSS", "VmHWM"):
+                out[name] = int(value.split()[0]) // 1024
+    return out
+
+
 class LocalServer:
     """`tcsm serve --db DB FLAGS...` on 127.0.0.1:`port` (a free one unless given), REST only unless
     a flag asks for the bus; `url` once it answers /healthz. Its output is kept in a temporary

@@ -18,19 +18,9 @@ from pathlib import Path
 import httpx
 import zenoh
 
-from tcsm.client.local import LocalServer, free_port
+from tcsm.client.local import LocalServer, free_port, process_memory_mb
 from tcsm.schemas import keys
 from tcsm.schemas.zenoh_config import zenoh_config
-
-
-def memory_mb(pid: int) -> dict[str, int]:
-    out = {}
-    with open(f"/proc/{pid}/status") as status:
-        for line in status:
-            name, _, value = line.partition(":")
-            if name in ("VmRSS", "VmHWM"):
-                out[name] = int(value.split()[0]) // 1024
-    return out
 
 
 def main() -> None:
@@ -48,7 +38,7 @@ def main() -> None:
         pid = server.process.pid
         http.post("/v1/maps", json={"id": "m", "voxel_size_m": 0.1}).raise_for_status()
         session = zenoh.open(zenoh_config("client", connect=[endpoint]))
-        baseline = memory_mb(pid)
+        baseline = process_memory_mb(pid)
         result: dict = {}
 
         def attack() -> None:
@@ -72,7 +62,7 @@ def main() -> None:
         attacker.join()
         session.close()
         print(json.dumps({"mib": args.mib, "via": args.via, **result, "slowest_healthz_s": round(slowest_healthz_s, 2),
-                          "baseline_mb": baseline, "after_mb": memory_mb(pid)}))
+                          "baseline_mb": baseline, "after_mb": process_memory_mb(pid)}))
 
 
 if __name__ == "__main__":

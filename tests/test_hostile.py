@@ -14,6 +14,7 @@ import store_child
 import zenoh
 from server_process import ServerProcess, free_port, wait_until
 
+from tcsm.client.local import process_memory_mb
 from tcsm.schemas import keys
 from tcsm.schemas.codec import packb
 from tcsm.schemas.voxels import VoxelObservation
@@ -33,17 +34,6 @@ def empty_lists(n_bytes: int) -> bytes:
     """A msgpack array32 of empty lists, n_bytes long: one byte on the wire, 56 in memory each."""
     n = n_bytes - 5
     return b"\xdd" + n.to_bytes(4, "big") + b"\x90" * n
-
-
-def memory_mb(pid: int) -> dict[str, int]:
-    """VmRSS (now) and VmHWM (the peak so far) of a process, in MB."""
-    out = {}
-    with open(f"/proc/{pid}/status") as status:
-        for line in status:
-            name, _, value = line.partition(":")
-            if name in ("VmRSS", "VmHWM"):
-                out[name] = int(value.split()[0]) // 1024
-    return out
 
 
 class Target:
@@ -156,7 +146,7 @@ def test_every_attack_is_refused_with_its_limit_while_the_server_stays_small_and
     assert t.http.get(f"/v1/maps/{t.map_id}/layers", params={"box": "0,0,1,1", "classes": "chair"}).status_code == 200
     assert t.http.get(f"/v1/maps/{t.map_id}/voxels", params={"box": "0,0,0,0.2,0.2,0.2"}).status_code == 200
     assert t.zenoh_get(keys.query(t.map_id, "stats"), b"")[0] == 200
-    baseline = memory_mb(t.pid)
+    baseline = process_memory_mb(t.pid)
     seq = t.http.get(f"/v1/maps/{t.map_id}").json()["seq"]
     for name, (attack, status, words) in attacks(t).items():
         answer: dict = {}
@@ -169,14 +159,14 @@ def test_every_attack_is_refused_with_its_limit_while_the_server_stays_small_and
         assert got_status == status and words in detail, (name, got_status, detail)
         assert ingested.status_code == 200 and ingested.json()["seq"] == seq + 1, (name, ingested.text)
         seq += 1
-        memory = memory_mb(t.pid)
+        memory = process_memory_mb(t.pid)
         assert memory["VmHWM"] < baseline["VmHWM"] + ALLOWED_GROWTH_MB, (name, baseline, memory)
     assert t.http.get("/healthz").status_code == 200
 
 
 def test_oversized_best_effort_puts_are_dropped_and_counted_and_the_bus_goes_on(target):
     t = target
-    before = memory_mb(t.pid)
+    before = process_memory_mb(t.pid)
 
     def rejected_too_large() -> float:
         for line in t.http.get("/metrics").text.splitlines():
@@ -192,4 +182,4 @@ def test_oversized_best_effort_puts_are_dropped_and_counted_and_the_bus_goes_on(
     frame = store_child.stream_frame(10_000)
     t.session.put(keys.observations(t.map_id, frame.agent_id), packb(frame.to_wire()), **block)
     wait_until(lambda: t.http.get(f"/v1/maps/{t.map_id}").json()["seq"] == seq + 1, TIMEOUT_S, "the next put ingested")
-    assert memory_mb(t.pid)["VmHWM"] < before["VmHWM"] + ALLOWED_GROWTH_MB
+    assert process_memory_mb(t.pid)["VmHWM"] < before["VmHWM"] + ALLOWED_GROWTH_MB
