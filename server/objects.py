@@ -204,14 +204,14 @@ class _Block:
 
 @dataclass
 class _Component:
-    stats: MapObject
+    stats: MapObject  # its object (object_id None while it has fewer than min_voxels voxels)
     blocks: np.ndarray  # packed keys of the blocks its voxels are in
     first_key: int  # its smallest voxel key: the tie-break of the listing's order
 
 
 class ObjectInventory:
     """The objects of one map at `min_confidence` (the default inventory), brought up to date from
-    the blocks changed since it last was.
+    the blocks changed since it last was, ids and all.
 
     A change to a voxel can only change components that have a voxel in its block or a
     neighbouring block (26-connectivity reaches one voxel across a block face). So an update takes
@@ -219,26 +219,40 @@ class ObjectInventory:
     voxels outside those blocks of every component that had a voxel inside (unchanged, kept here),
     and computes the components of that region alone: every component it finds is whole (one that
     reached further would have been taken in), and every component outside it is unchanged. Cost:
-    the region's voxels, not the map's. Callers hold `lock` across `update` and `objects`.
+    the region's voxels, not the map's.
+
+    Ids live on the components: one outside the region keeps its object (id, first-seen seq,
+    agents) untouched; the objects found in the region take theirs from the objects they replace
+    (`carry_over`, in the region only), or from `baseline()` (the last checkpoint's objects) at
+    the first update after a reset, which covers the whole map; new ones get new ids. Each id an
+    update gives, changes or drops is marked, so a checkpoint writes only those rows
+    (`changed_objects`, `committed`). Callers hold `lock` across `update`, `objects` and those.
     """
 
     def __init__(self, voxel_size_m: float, *, min_confidence: float = DEFAULT_MIN_CONFIDENCE,
-                 min_voxels: int = DEFAULT_MIN_VOXELS) -> None:
+                 min_voxels: int = DEFAULT_MIN_VOXELS, baseline: Callable[[], list[MapObject]] | None = None) -> None:
         self.voxel_size_m = voxel_size_m
         self.min_confidence = min_confidence
         self.min_voxels = min_voxels
+        self.baseline = baseline if baseline is not None else list
         self.lock = threading.Lock()
+        self.next_id = 1  # kept across resets: an id once given is never given to another object
+        self.updates = 0
+        self._changed: dict[int, int] = {}  # object id -> the update that last gave, changed or dropped it
         self.reset(None)
 
     def reset(self, source: object) -> None:
-        """Forget everything; `source` is the map this inventory follows from now on."""
+        """Forget the components; `source` is the map this inventory follows from now on (its
+        first update takes ids from `baseline()`)."""
         self.source = source
         self.seq = 0
         self._blocks: dict[int, _Block] = {}
         self._components: dict[int, _Component] = {}
         self._next_component = 0
-        self._listing: list[MapObject] | None = []
         self._agent_of: dict[int, str] = {}
+        self._by_label: dict[int, dict[int, _Component]] = {}  # the objects' components per label
+        self._listings: dict[int, list[MapObject]] = {}  # per label in listing order; dropped when it changes
+        self._by_id: dict[int, MapObject] = {}
 
     def changes_since(self, semantic_map: SemanticMap, source: object = None) -> tuple[np.ndarray, VoxelCloud] | None:
         """What `update` needs from the map, or None if nothing changed since `seq`. `source` is
@@ -263,8 +277,9 @@ class ObjectInventory:
                 touched.update(np.unique(block.component).tolist())
         # The voxels outside `blocks` of the components that had a voxel inside.
         outside_keys: set[int] = set()
-        for c in touched:
-            outside_keys.update(self._components.pop(c).blocks.tolist())
+        replaced = {c: self._components.pop(c) for c in touched}
+        for gone in replaced.values():
+            outside_keys.update(gone.blocks.tolist())
         outside_keys.difference_update(blocks.tolist())
         touched_ids = np.fromiter(touched, dtype=np.int64, count=len(touched))
         parts = []
@@ -309,23 +324,80 @@ class ObjectInventory:
             self._agent_of.update(agents_of(new_seqs))
         agent_of = self._agent_of
         with no_cyclic_gc():
+            found_components = []
             for c in range(len(found.sizes)):
                 stats = _object(found, c, self.voxel_size_m)
                 stats.agents = sorted({agent_of[s] for s in stats.voxel_seqs.tolist() if s in agent_of})
-                self._components[int(ids[c])] = _Component(stats, pairs[block_starts[c]:block_starts[c + 1], 1],
-                                                           int(found.first_key[c]))
+                found_components.append(_Component(stats, pairs[block_starts[c]:block_starts[c + 1], 1],
+                                                   int(found.first_key[c])))
+            self._carry_ids(replaced, found_components)
+            for c, kept in zip(ids.tolist(), found_components, strict=True):
+                self._components[c] = kept
+                if kept.stats.object_id is not None:
+                    self._by_label.setdefault(kept.stats.label, {})[c] = kept
         self.seq = cloud.seq
-        self._listing = None
 
-    def objects(self) -> list[MapObject]:
-        """The objects (at least `min_voxels` voxels) as of `seq`, in `find_objects`' order (ties
-        by smallest voxel key): copies, free to change."""
-        with no_cyclic_gc():
-            if self._listing is None:
-                kept = [c for c in self._components.values() if c.stats.voxels >= self.min_voxels]
-                kept.sort(key=lambda c: (c.stats.label, -c.stats.voxels, c.first_key))
-                self._listing = [c.stats for c in kept]
-            return [o.copy() for o in self._listing]
+    def _carry_ids(self, replaced: dict[int, _Component], found: list[_Component]) -> None:
+        """Give the objects found by an update their ids: those of the objects they replace, or of
+        the baseline at the first update after a reset (`carry_over`: in the listing's order, each
+        takes the oldest one it overlaps), new ones else; and mark every id given or dropped."""
+        self.updates += 1
+        previous = []
+        for key, gone in replaced.items():
+            if gone.stats.object_id is not None:
+                previous.append(gone.stats)
+                del self._by_id[gone.stats.object_id]
+                mine = self._by_label[gone.stats.label]
+                del mine[key]
+                if not mine:
+                    del self._by_label[gone.stats.label]
+                self._listings.pop(gone.stats.label, None)
+        if self.seq == 0:
+            baseline = self.baseline()
+            previous = previous + baseline
+            self.next_id = max(self.next_id, max((o.object_id for o in baseline), default=0) + 1)
+        objects = [c for c in found if c.stats.voxels >= self.min_voxels]
+        objects.sort(key=lambda c: (c.stats.label, -c.stats.voxels, c.first_key))
+        self.next_id = carry_over([c.stats for c in objects], previous, self.voxel_size_m, self.next_id)
+        for o in previous:
+            self._changed[o.object_id] = self.updates
+        for c in objects:
+            o = c.stats
+            self._by_id[o.object_id] = o
+            self._changed[o.object_id] = self.updates
+            self._listings.pop(o.label, None)
+
+    def objects(self, label: int | None = None) -> list[MapObject]:
+        """The objects (at least `min_voxels` voxels) as of `seq`, of one class if `label` is
+        given, in `find_objects`' order (ties by smallest voxel key). The objects are the
+        inventory's own, shared: not to be changed. Cost: the classes that changed since the last
+        call are sorted again; the rest is the list of the answer."""
+        if label is not None:
+            return list(self._listing(label))
+        listed: list[MapObject] = []
+        for each in sorted(self._by_label):
+            listed.extend(self._listing(each))
+        return listed
+
+    def _listing(self, label: int) -> list[MapObject]:
+        listing = self._listings.get(label)
+        if listing is None:
+            ranked = sorted(self._by_label.get(label, {}).values(), key=lambda c: (-c.stats.voxels, c.first_key))
+            listing = self._listings[label] = [c.stats for c in ranked]
+        return listing
+
+    def changed_objects(self) -> tuple[dict[int, int], list[MapObject], list[int]]:
+        """What changed in the objects since the last `committed`: the marks to hand back to it,
+        the objects given or changed, and the ids dropped."""
+        marks = dict(self._changed)
+        by_id = self._by_id
+        return marks, [by_id[i] for i in marks if i in by_id], [i for i in marks if i not in by_id]
+
+    def committed(self, marks: dict[int, int]) -> None:
+        """The changes `changed_objects` returned as `marks` are on disk (unless changed again since)."""
+        for object_id, update in marks.items():
+            if self._changed.get(object_id) == update:
+                del self._changed[object_id]
 
 
 def _cell_ranges(low: np.ndarray, high: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:

@@ -176,8 +176,9 @@ class Store:
     def live_objects(self, map_id: str, label: int | None = None, *, min_confidence: float = DEFAULT_MIN_CONFIDENCE,
                      max_voxels: int | None = None) -> tuple[list[MapObject], int]:
         """The objects of the map as it is now (of one class id if given) and the seq they reflect.
-        Ids, first-seen seqs and agents carry over from the last checkpoint's inventory; objects
-        new since then get ids the next checkpoint will give them if nothing else appears.
+        Ids, first-seen seqs and agents carry over from the objects each replaces: at the default
+        min_confidence from the inventory as it was before the change, at another from the last
+        checkpoint's inventory.
 
         At the default min_confidence this is the inventory the store keeps up to date from the
         blocks changed since it was last asked (`MapState.live_objects`); at another, the
@@ -187,8 +188,7 @@ class Store:
         state.check_usable()
         if min_confidence == DEFAULT_MIN_CONFIDENCE:
             reader = self._reader()
-            objects, seq = state.live_objects(lambda seqs: schema.agents_of(reader, map_id, seqs))
-            return [o for o in objects if label is None or o.label == label], seq
+            return state.live_objects(lambda seqs: schema.agents_of(reader, map_id, seqs), label)
         snapshot = self.read(map_id, lambda m: m.snapshot())  # a copy at memory speed; the rest without the lock
         cloud = snapshot.voxels(label=label, min_confidence=min_confidence)
         if max_voxels is not None and len(cloud) > max_voxels:

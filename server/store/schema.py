@@ -183,28 +183,22 @@ def write_poses(connection: sqlite3.Connection, state: MapState) -> None:
          for a in state.agents.values() if a.T_W_S is not None])
 
 
-def object_rows(state: MapState, objects: list[MapObject]) -> dict[int, tuple]:
-    """The `objects` rows of an inventory, by object id (built outside the writer thread)."""
+def object_rows(state: MapState, objects: list[MapObject]) -> list[tuple]:
+    """The `objects` rows of these objects (built outside the writer thread)."""
     with no_cyclic_gc():
-        return {o.object_id: (state.map_id, o.object_id, o.label, state.labels.get(o.label), *o.centroid_W.tolist(),
-                              *o.bbox_min_W.tolist(), *o.bbox_max_W.tolist(), o.mean_confidence, o.max_confidence,
-                              o.voxels, o.first_seen_seq, o.last_seen_seq, json.dumps(o.agents)) for o in objects}
+        return [(state.map_id, o.object_id, o.label, state.labels.get(o.label), *o.centroid_W.tolist(),
+                 *o.bbox_min_W.tolist(), *o.bbox_max_W.tolist(), o.mean_confidence, o.max_confidence,
+                 o.voxels, o.first_seen_seq, o.last_seen_seq, json.dumps(o.agents)) for o in objects]
 
 
-def write_objects(connection: sqlite3.Connection, map_id: str, rows: dict[int, tuple],
-                  previous: dict[int, tuple] | None) -> None:
-    """Make the map's `objects` rows `rows`; given the rows written last (`previous`), only
-    those that changed are written (a checkpoint after a small change rewrites a few of 50k)."""
-    if previous is None:
-        connection.execute("DELETE FROM objects WHERE map_id = ?", (map_id,))
-        changed = list(rows.values())
-    else:
-        gone = [(map_id, i) for i in previous.keys() - rows.keys()]
-        connection.executemany("DELETE FROM objects WHERE map_id = ? AND object_id = ?", gone)
-        changed = [row for i, row in rows.items() if previous.get(i) != row]
+def write_objects(connection: sqlite3.Connection, map_id: str, rows: list[tuple], gone_ids: list[int]) -> None:
+    """Write the rows of the objects given or changed since the last checkpoint and delete those
+    gone (the inventory marks both): a checkpoint after a small change writes a few of 50k."""
+    connection.executemany("DELETE FROM objects WHERE map_id = ? AND object_id = ?",
+                           [(map_id, i) for i in gone_ids])
     connection.executemany(
         f"INSERT OR REPLACE INTO objects ({', '.join(OBJECT_COLUMNS)}) VALUES ({', '.join('?' * len(OBJECT_COLUMNS))})",
-        changed)
+        rows)
 
 
 def object_from_row(row) -> MapObject:

@@ -11,7 +11,7 @@ import numpy as np
 from tcsm.schemas.frame import UNLABELED, ObservationError
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.map import MAX_SEQ, MapSettings, SemanticMap
-from tcsm.server.objects import MapObject, ObjectInventory, carry_over
+from tcsm.server.objects import MapObject, ObjectInventory
 
 TRAIL_POSES = 300
 
@@ -68,8 +68,9 @@ class MapState:
     Written only by the writer thread; `map` only under `lock`, which readers hold too, but only
     long enough to copy what they need (docs/ARCHITECTURE.md "Concurrency"). `labels` and
     `objects` are replaced, never changed in place, so a reader may take them without the lock.
-    `inventory` is the default object inventory of the map as it is, kept up to date by whoever
-    asks for it (a query, a checkpoint) under its own lock.
+    `inventory` is the default object inventory of the map as it is, ids and all, kept up to date
+    by whoever asks for it (a query, a checkpoint) under its own lock; after a reset it takes its
+    ids from `objects`.
     """
 
     map_id: str
@@ -88,14 +89,10 @@ class MapState:
     inventory: ObjectInventory = dataclasses.field(init=False, repr=False)
     checkpoint_lock: threading.Lock = dataclasses.field(init=False, repr=False)  # one checkpoint at a time
     checkpoint_scheduled: bool = False  # the writer handed one to the checkpoint thread
-    # The `objects` rows the last checkpoint wrote (None: not known, the next rewrites them all).
-    object_rows: dict | None = dataclasses.field(default=None, init=False, repr=False)
-    # (inventory seq, the checkpoint's objects they were matched to, the objects with carried-over ids)
-    _carried: tuple | None = dataclasses.field(default=None, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self.set_labels(self.labels)
-        self.inventory = ObjectInventory(self.settings.voxel_size_m)
+        self.inventory = ObjectInventory(self.settings.voxel_size_m, baseline=lambda: self.objects)
         self.checkpoint_lock = threading.Lock()
 
     def set_labels(self, labels: dict[int, str]) -> None:
@@ -162,18 +159,11 @@ class MapState:
             inventory.update(*changes, agents_of=agents_of)
         return snapshot.seq, also(snapshot) if also is not None else None
 
-    def live_objects(self, agents_of) -> tuple[list[MapObject], int]:
-        """The objects of the map as it is now and the seq they reflect, their ids, first-seen
-        seqs and agents carried over from the last checkpoint's inventory (objects new since then
-        get the ids the next checkpoint will give them if nothing else appears). Shared between
-        callers until the map or the checkpoint changes: not to be changed."""
+    def live_objects(self, agents_of, label: int | None = None) -> tuple[list[MapObject], int]:
+        """The objects of the map as it is now (of one class id if given) and the seq they
+        reflect. Their ids, first-seen seqs and agents are the inventory's: carried over from
+        update to update, and from the last checkpoint's inventory after a restart. The objects
+        are shared between callers: not to be changed."""
         with self.inventory.lock:
             seq, _ = self.refresh_inventory(agents_of)
-            previous, carried = self.objects, self._carried
-            if carried is not None and carried[0] == seq and carried[1] is previous:
-                return carried[2], seq
-            objects = self.inventory.objects()
-        next_id = max((o.object_id for o in previous), default=0) + 1
-        carry_over(objects, previous, self.settings.voxel_size_m, next_id)
-        self._carried = (seq, previous, objects)
-        return objects, seq
+            return self.inventory.objects(label), seq

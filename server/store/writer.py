@@ -31,7 +31,6 @@ from typing import Any
 from tcsm.schemas.codec import packb
 from tcsm.schemas.frame import ObservationError
 from tcsm.schemas.voxels import VoxelObservation
-from tcsm.server.objects import carry_over
 from tcsm.server.serializer import encode_blocks
 from tcsm.server.store import schema
 from tcsm.server.store.state import Ack, MapState, StoreError
@@ -316,9 +315,13 @@ class Writer:
             state.check_usable()
             work = self._prepare(state)
             self.call(self._commit, state, work)
+            if work is not None:
+                with state.inventory.lock:
+                    state.inventory.committed(work[-1])
 
     def _prepare(self, state: MapState) -> tuple | None:
-        """(seq, block rows, objects, their rows) of a checkpoint of the map as it is; None if nothing changed
+        """(seq, block rows, objects, rows of the objects changed, ids of those gone, the
+        inventory's marks of them) of a checkpoint of the map as it is; None if nothing changed
         since the last. The map's lock is held only to copy the changed rows."""
         since_seq = state.checkpoint_seq
 
@@ -332,11 +335,10 @@ class Writer:
             if changed is None:
                 return None
             objects = state.inventory.objects()
+            marks, changed_objects, gone_ids = state.inventory.changed_objects()
         rows = [(state.map_id, *block, seq, count, payload)
                 for block, payload, count in encode_blocks(changed.sorted())]
-        next_id = max((o.object_id for o in state.objects), default=0) + 1
-        carry_over(objects, state.objects, state.settings.voxel_size_m, next_id)
-        return seq, rows, objects, schema.object_rows(state, objects)
+        return seq, rows, objects, schema.object_rows(state, changed_objects), gone_ids, marks
 
     def _commit(self, state: MapState, work: tuple | None) -> None:
         """The checkpoint's one transaction (in the writer thread)."""
@@ -349,19 +351,19 @@ class Writer:
                     schema.write_poses(c, state)
             state.last_checkpoint_s = time.monotonic()
             return
-        seq, rows, objects, object_rows = work
+        seq, rows, objects, object_rows, gone_ids, _ = work
         with self.transaction(f"checkpoint of map {map_id!r}", "; the log still holds every observation") as c:
             c.executemany(
                 "INSERT OR REPLACE INTO blocks (map_id, bi, bj, bk, seq, voxels, payload) VALUES (?, ?, ?, ?, ?, ?, ?)",
                 rows)
-            schema.write_objects(c, map_id, object_rows, state.object_rows)
+            schema.write_objects(c, map_id, object_rows, gone_ids)
             c.execute("UPDATE maps SET checkpoint_seq = ? WHERE id = ?", (seq, map_id))
             schema.write_poses(c, state)
             c.execute("UPDATE observations SET payload = NULL WHERE map_id = ? AND seq <= ? AND payload IS NOT NULL",
                       (map_id, seq))
         state.checkpoint_seq = seq
         state.last_checkpoint_s = time.monotonic()
-        state.objects, state.object_rows = objects, object_rows
+        state.objects = objects
 
     def _agents_of(self, map_id: str):
         """agents_of(seqs) for the inventory, over the checkpoints' read-only connection."""
