@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pytest
 import sqlite_utils
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from tcsm.schemas import ObservationError, VoxelObservation
@@ -97,10 +97,54 @@ def test_the_store_refuses_class_ids_that_are_not_registered_labels(tmp_path):
 
 # ---------------------------------------------------------------- the incremental inventory
 def _stats(objects):
-    """Objects as comparable tuples (sums in another order differ in the last bits)."""
+    """Objects as comparable tuples (sums in another order differ in the last bits); not their
+    ids, first-seen seqs and agents, which carry over from the objects they replace."""
     return sorted((o.label, o.voxels, *np.round(o.centroid_W, 9), *np.round(o.bbox_min_W, 9),
                    *np.round(o.bbox_max_W, 9), round(o.mean_confidence, 9), round(o.max_confidence, 6),
-                   o.first_seen_seq, o.last_seen_seq, tuple(o.voxel_seqs.tolist()), tuple(o.agents)) for o in objects)
+                   o.last_seen_seq, tuple(o.voxel_seqs.tolist())) for o in objects)
+
+
+def _overlap_counts(current, previous, margin_m):
+    """Per current object how many previous ones of its class its box overlaps (grown by the
+    margin), and per previous one how many current ones: each with each, as plainly as can be."""
+    mine, theirs = [0] * len(current), [0] * len(previous)
+    for k, new in enumerate(current):
+        for m, old in enumerate(previous):
+            if new.label == old.label and np.all(new.bbox_min_W <= old.bbox_max_W + margin_m) \
+                    and np.all(old.bbox_min_W - margin_m <= new.bbox_max_W):
+                mine[k] += 1
+                theirs[m] += 1
+    return mine, theirs
+
+
+def _check_ids(inventory, before, next_id_before, expected):
+    """The inventory's ids after an update against the reference semantics: `carry_over` of the
+    objects from scratch (`expected`, in listing order) against the objects before the update.
+    Where no object overlaps two and none is overlapped twice (no merge, split or contest: then
+    the order of matching decides, and the inventory, which matches only the objects an update
+    found against those they replace, may differ from matching the whole map), ids, first-seen
+    seqs and agents are the reference's exactly; in every case ids are unique, old or new, and
+    an object is never younger nor seen by fewer agents than its voxels say."""
+    got = inventory.objects()
+    ids = [o.object_id for o in got]
+    assert len(set(ids)) == len(ids)
+    old_ids = {o.object_id for o in before}
+    assert all(i in old_ids or next_id_before <= i < inventory.next_id for i in ids)
+    # The objects from scratch in the inventory's order (find_objects breaks ties of size by pool
+    # order, the inventory by smallest voxel key): the order carry_over hands ids out in.
+    scratch: dict[tuple, list[MapObject]] = {}
+    for o in expected:
+        scratch.setdefault(_stats([o])[0], []).append(o)
+    expected = [scratch[_stats([o])[0]].pop() for o in got]
+    for o, fresh in zip(got, expected, strict=True):
+        assert o.first_seen_seq <= fresh.first_seen_seq and set(fresh.agents) <= set(o.agents)
+    mine, theirs = _overlap_counts(expected, before, SETTINGS.voxel_size_m)
+    if max(mine + theirs, default=0) <= 1:
+        assert reference.carry_over(expected, before, SETTINGS.voxel_size_m, next_id_before) == inventory.next_id
+        assert sorted((o.object_id, o.first_seen_seq, tuple(o.agents)) for o in got) == \
+            sorted((o.object_id, o.first_seen_seq, tuple(o.agents)) for o in expected)
+        return True
+    return False
 
 
 # Each observation is a few voxels near a random corner of an 18^3 box around the origin (27 blocks),
@@ -119,7 +163,7 @@ _observations = st.lists(_observation, min_size=1, max_size=25)
 def test_the_incremental_inventory_equals_the_components_from_scratch(batches, data):
     semantic_map = SemanticMap(SETTINGS)
     inventory = ObjectInventory(SETTINGS.voxel_size_m)
-    agent_of = {}
+    agent_of, exact = {}, []
     for k, (corner, batch) in enumerate(batches):
         index = np.array([v[:3] for v in batch], np.int32) + np.array(corner, np.int32)
         obs = VoxelObservation(
@@ -129,14 +173,19 @@ def test_the_incremental_inventory_equals_the_components_from_scratch(batches, d
             agent_seq=k)
         agent_of[semantic_map.integrate(obs).seq] = obs.agent_id
         if data.draw(st.booleans(), label="bring the inventory up to date now"):
+            before, next_id_before = inventory.objects(), inventory.next_id
             changes = inventory.changes_since(semantic_map)
             inventory.update(*changes, agents_of=lambda seqs: {s: agent_of[s] for s in seqs})
             expected = find_objects(semantic_map)
             for o in expected:
                 o.agents = sorted({agent_of[int(s)] for s in o.voxel_seqs})
             assert _stats(inventory.objects()) == _stats(expected)
+            exact.append(_check_ids(inventory, before, next_id_before, expected))
             assert inventory.seq == semantic_map.seq
             assert inventory.changes_since(semantic_map) is None
+            for label in {o.label for o in expected} | {7}:  # one class's listing is the whole one's part
+                assert inventory.objects(label) == [o for o in inventory.objects() if o.label == label]
+    event(f"updates whose ids were checked exactly: {sum(exact)} of {len(exact)}")
     # And in find_objects' order: classes in id order, largest first.
     changes = inventory.changes_since(semantic_map)
     if changes is not None:
@@ -155,6 +204,61 @@ def test_the_inventory_merges_across_a_block_face_and_splits_again():
         semantic_map.integrate(observation(parts, agent_seq=k))
         inventory.update(*inventory.changes_since(semantic_map))
         assert _stats(inventory.objects()) == _stats(find_objects(semantic_map)), f"after step {k}"
+
+
+def test_ids_live_on_the_components_through_a_merge_and_a_split_and_far_objects_are_left_alone():
+    semantic_map = SemanticMap(SETTINGS)
+    inventory = ObjectInventory(SETTINGS.voxel_size_m)
+    agent_of = {}
+
+    def step(parts, agent_id):
+        agent_of[semantic_map.integrate(observation(parts, agent_id, len(agent_of))).seq] = agent_id
+        inventory.update(*inventory.changes_since(semantic_map), agents_of=lambda seqs: {s: agent_of[s] for s in seqs})
+        return sorted(inventory.objects(1), key=lambda o: o.centroid_W[0])  # class 1, along x
+
+    (a,) = step([cube((0, 0, 0), 3, 1), cube((40, 40, 0), 3, 2)], "robot-1")  # A, and F far away
+    (far,) = inventory.objects(2)
+    assert (a.object_id, far.object_id) == (1, 2)
+    a_again, b = step([cube((4, 0, 0), 3, 1)], "robot-2")  # B beside A (their boxes touch): a new object
+    assert (a_again.object_id, b.object_id, b.first_seen_seq) == (1, 3, 2)
+    assert inventory.objects(2)[0] is far  # outside the change: the very object, no work
+    # One voxel (confidence 0.5) bridges A and B: one object, with the older one's id and first seen.
+    (merged,) = step([(np.array([[3, 0, 0]], np.int32), np.array([1], np.uint16), np.array([0.5]))], "robot-3")
+    assert (merged.object_id, merged.first_seen_seq, merged.voxels) == (1, 1, 55)
+    assert merged.agents == ["robot-1", "robot-2", "robot-3"]
+    # The bridge turns to class 2 (a single voxel, no object): A keeps the id, B is new again.
+    parts = step([(np.array([[3, 0, 0]], np.int32), np.array([2], np.uint16), np.array([0.9]))], "robot-4")
+    assert [(o.object_id, o.first_seen_seq, o.voxels) for o in parts] == [(1, 1, 27), (4, 2, 27)]
+    assert parts[0].agents == ["robot-1", "robot-2", "robot-3"] and parts[1].agents == ["robot-2"]
+    assert inventory.objects(2)[0] is far and inventory.next_id == 5
+
+
+def test_a_checkpoint_writes_the_changed_objects_rows_and_deletes_the_gone_ones(tmp_path):
+    path = tmp_path / "tcsm.db"
+
+    def rows():
+        return sorted((r["object_id"], r["label"], r["voxels"]) for r in
+                      sqlite_utils.Database(path).query("select object_id, label, voxels from objects"))
+
+    def listed(store):
+        names = store.labels("home")
+        return sorted((o.object_id, names[o.label], o.voxels) for o in store.live_objects("home")[0])
+
+    with Store(path) as store:
+        store.create_map("home", SETTINGS)
+        tv, sofa = store.register_labels("home", ["tv_monitor", "sofa"])
+        store.ingest("home", observation([cube((0, 0, 0), 3, tv, 0.5), cube((40, 0, 0), 2, sofa)], "robot-1", 0))
+        store.checkpoint()
+        assert rows() == listed(store) == [(1, "tv_monitor", 27), (2, "sofa", 8)]
+        # The TV's voxels turn into a sofa: its row goes, a new object's comes; the far sofa is kept.
+        store.ingest("home", observation([cube((0, 0, 0), 3, sofa, 0.9)], "robot-1", 1))
+        store.checkpoint()
+        assert rows() == listed(store) == [(2, "sofa", 8), (3, "sofa", 27)]
+    with Store(path) as store:  # after a restart the inventory takes the checkpoint's ids again
+        assert listed(store) == [(2, "sofa", 8), (3, "sofa", 27)]
+        store.ingest("home", observation([cube((40, 2, 0), 2, sofa)], "robot-2", 0))  # the far sofa grows
+        store.checkpoint()
+        assert rows() == listed(store) == [(2, "sofa", 16), (3, "sofa", 27)]
 
 
 def test_the_inventory_starts_again_for_a_reloaded_map():
