@@ -86,6 +86,7 @@ def bench_noisy(directory: Path, *, target_voxels: int = 2_000_000, probes: int 
                 progress=print) -> dict:
     """Build the map in a fresh store in `directory` and measure; returns the figures."""
     from tcsm.schemas import api
+    from tcsm.schemas.codec import dumps_json
     from tcsm.server.service import MapService
     from tcsm.server.store import Store
 
@@ -121,9 +122,29 @@ def bench_noisy(directory: Path, *, target_voxels: int = 2_000_000, probes: int 
         start = time.perf_counter()
         store.checkpoint("noisy")
         results["checkpoint_after_one_observation_s"] = time.perf_counter() - start
+        # One class after one more small observation (the inventory's update, then that class's listing).
+        one_class = objects[0].label
+        ingest_latencies_ms(store, "noisy", [next(probe)])
+        start = time.perf_counter()
+        found, _ = store.live_objects("noisy", one_class)
+        results["objects_one_class_after_one_observation_ms"] = (time.perf_counter() - start) * 1e3
+        results["objects_one_class"] = len(found)
+        store.checkpoint("noisy")
+        # The whole listing as the REST route answers it: pydantic models, then the JSON encoding.
+        service = MapService(store)
+        start = time.perf_counter()
+        listing = service.objects("noisy", api.ObjectsQuery())
+        results["objects_service_listing_ms"] = (time.perf_counter() - start) * 1e3
+        start = time.perf_counter()
+        encoded = dumps_json(listing.model_dump(mode="json"))
+        results["objects_listing_json_ms"] = (time.perf_counter() - start) * 1e3
+        results["objects_listing_json_bytes"] = len(encoded)
         progress(f"objects after one observation {results['objects_after_one_observation_ms']:.0f} ms, "
-                 f"unchanged {results['objects_warm_ms']:.1f} ms; checkpoint after one "
-                 f"{results['checkpoint_after_one_observation_s']:.3f} s")
+                 f"unchanged {results['objects_warm_ms']:.1f} ms, one class ({len(found)} objects) after one "
+                 f"{results['objects_one_class_after_one_observation_ms']:.1f} ms; checkpoint after one "
+                 f"{results['checkpoint_after_one_observation_s']:.3f} s; the whole listing through the service "
+                 f"{results['objects_service_listing_ms']:.0f} ms + JSON {results['objects_listing_json_ms']:.0f} ms "
+                 f"({len(encoded) / 1e6:.1f} MB)")
 
         alone = ingest_latencies_ms(store, "noisy", [next(probe) for _ in range(probes)])
         results["ingest_alone_median_ms"] = statistics.median(alone)
@@ -131,7 +152,6 @@ def bench_noisy(directory: Path, *, target_voxels: int = 2_000_000, probes: int 
         # The heavy readers, again and again beside the ingest: the objects (the kept inventory, then
         # at another confidence, from scratch), 3-D line of sight of 300 x 300 pairs across the
         # slab, and checkpoints.
-        service = MapService(store)
         rng = np.random.default_rng(seed + 2)
         extent_m = (target_voxels / SLAB_HEIGHT_VOXELS) ** 0.5 * SETTINGS.voxel_size_m
         corner_W = np.array([extent_m, extent_m, SLAB_HEIGHT_VOXELS * SETTINGS.voxel_size_m])

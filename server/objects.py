@@ -22,7 +22,7 @@ from scipy.sparse.csgraph import connected_components
 
 from tcsm.schemas import api
 from tcsm.schemas.frame import UNLABELED
-from tcsm.schemas.voxels import BLOCK_SHIFT, pack_keys, voxel_centers
+from tcsm.schemas.voxels import BLOCK_SHIFT, pack_keys, unpack_keys, voxel_centers
 from tcsm.server.map import SemanticMap, VoxelCloud
 
 DEFAULT_MIN_CONFIDENCE = api.defaults(api.ObjectsQuery)["min_confidence"]  # the objects query's
@@ -213,13 +213,14 @@ class ObjectInventory:
     """The objects of one map at `min_confidence` (the default inventory), brought up to date from
     the blocks changed since it last was, ids and all.
 
-    A change to a voxel can only change components that have a voxel in its block or a
-    neighbouring block (26-connectivity reaches one voxel across a block face). So an update takes
-    the qualifying voxels of the changed blocks and their neighbours, fresh from the map, plus the
-    voxels outside those blocks of every component that had a voxel inside (unchanged, kept here),
-    and computes the components of that region alone: every component it finds is whole (one that
-    reached further would have been taken in), and every component outside it is unchanged. Cost:
-    the region's voxels, not the map's.
+    A change to a voxel can only change the components that have a voxel in its block or one
+    voxel from it (26-connectivity): in the changed block, or in the one-voxel shell of the
+    neighbouring blocks around it. So an update takes the qualifying voxels of the changed blocks,
+    fresh from the map, plus every kept voxel of every component with a voxel in a changed block
+    or its shell (unchanged outside the changed blocks, kept here), and computes the components of
+    that region alone: every component it finds is whole (one that reached further would have
+    been taken in), and every component outside it is unchanged. Cost: the region's voxels, not
+    the map's.
 
     Ids live on the components: one outside the region keeps its object (id, first-seen seq,
     agents) untouched; the objects found in the region take theirs from the objects they replace
@@ -262,19 +263,30 @@ class ObjectInventory:
             self.reset(semantic_map if source is None else source)
         if semantic_map.seq == self.seq:
             return None
-        blocks = block_neighbourhood(semantic_map.changed_blocks(since_seq=self.seq))
+        blocks = np.unique(pack_keys(semantic_map.changed_blocks(since_seq=self.seq)))
         return blocks, semantic_map.voxels_in_blocks(blocks, min_confidence=self.min_confidence)
 
     def update(self, blocks: np.ndarray, cloud: VoxelCloud,
                agents_of: Callable[[list[int]], dict[int, str]] | None = None) -> None:
-        """Bring the inventory to `cloud.seq`: `blocks` are the packed keys of the changed blocks
-        and their neighbours, `cloud` every voxel of those blocks that qualifies (`changes_since`).
+        """Bring the inventory to `cloud.seq`: `blocks` are the packed keys (sorted) of the
+        changed blocks, `cloud` every voxel of those blocks that qualifies (`changes_since`).
         `agents_of(seqs)` names the agent of each observation seq (the store's log)."""
         touched: set[int] = set()
         for key in blocks.tolist():
             block = self._blocks.pop(key, None)
             if block is not None:
                 touched.update(np.unique(block.component).tolist())
+        # The kept voxels one voxel from a changed block: their components may join the change.
+        near = [self._blocks[key] for key in np.setdiff1d(block_neighbourhood(unpack_keys(blocks)), blocks).tolist()
+                if key in self._blocks]
+        if near:
+            index = np.concatenate([b.index for b in near])
+            shell = np.zeros(len(index), bool)
+            for offset in _ALL_OFFSETS:
+                neighbour = pack_keys((index + offset) >> BLOCK_SHIFT)
+                at = np.minimum(np.searchsorted(blocks, neighbour), len(blocks) - 1)
+                shell |= blocks[at] == neighbour
+            touched.update(np.unique(np.concatenate([b.component for b in near])[shell]).tolist())
         # The voxels outside `blocks` of the components that had a voxel inside.
         outside_keys: set[int] = set()
         replaced = {c: self._components.pop(c) for c in touched}
