@@ -10,6 +10,7 @@ is where a person asks "where is the TV?".
 
 from __future__ import annotations
 
+import bisect
 import gc
 import threading
 from collections.abc import Callable, Iterator
@@ -251,8 +252,9 @@ class ObjectInventory:
         self._components: dict[int, _Component] = {}
         self._next_component = 0
         self._agent_of: dict[int, str] = {}
-        self._by_label: dict[int, dict[int, _Component]] = {}  # the objects' components per label
-        self._listings: dict[int, list[MapObject]] = {}  # per label in listing order; dropped when it changes
+        # Per label its objects in listing order, and their sort keys (-voxels, smallest voxel key;
+        # unique, as components share no voxel): an update inserts and removes by bisection.
+        self._by_label: dict[int, tuple[list[tuple[int, int]], list[MapObject]]] = {}
         self._by_id: dict[int, MapObject] = {}
 
     def changes_since(self, semantic_map: SemanticMap, source: object = None) -> tuple[np.ndarray, VoxelCloud] | None:
@@ -345,8 +347,6 @@ class ObjectInventory:
             self._carry_ids(replaced, found_components)
             for c, kept in zip(ids.tolist(), found_components, strict=True):
                 self._components[c] = kept
-                if kept.stats.object_id is not None:
-                    self._by_label.setdefault(kept.stats.label, {})[c] = kept
         self.seq = cloud.seq
 
     def _carry_ids(self, replaced: dict[int, _Component], found: list[_Component]) -> None:
@@ -355,15 +355,16 @@ class ObjectInventory:
         takes the oldest one it overlaps), new ones else; and mark every id given or dropped."""
         self.updates += 1
         previous = []
-        for key, gone in replaced.items():
-            if gone.stats.object_id is not None:
-                previous.append(gone.stats)
-                del self._by_id[gone.stats.object_id]
-                mine = self._by_label[gone.stats.label]
-                del mine[key]
-                if not mine:
-                    del self._by_label[gone.stats.label]
-                self._listings.pop(gone.stats.label, None)
+        for gone in replaced.values():
+            o = gone.stats
+            if o.object_id is not None:
+                previous.append(o)
+                del self._by_id[o.object_id]
+                keys, listed = self._by_label[o.label]
+                at = bisect.bisect_left(keys, (-o.voxels, gone.first_key))
+                del keys[at], listed[at]
+                if not keys:
+                    del self._by_label[o.label]
         if self.seq == 0:
             baseline = self.baseline()
             previous = previous + baseline
@@ -377,26 +378,21 @@ class ObjectInventory:
             o = c.stats
             self._by_id[o.object_id] = o
             self._changed[o.object_id] = self.updates
-            self._listings.pop(o.label, None)
+            keys, listed = self._by_label.setdefault(o.label, ([], []))
+            at = bisect.bisect_left(keys, (-o.voxels, c.first_key))
+            keys.insert(at, (-o.voxels, c.first_key))
+            listed.insert(at, o)
 
     def objects(self, label: int | None = None) -> list[MapObject]:
         """The objects (at least `min_voxels` voxels) as of `seq`, of one class if `label` is
         given, in `find_objects`' order (ties by smallest voxel key). The objects are the
-        inventory's own, shared: not to be changed. Cost: the classes that changed since the last
-        call are sorted again; the rest is the list of the answer."""
+        inventory's own, shared: not to be changed. Cost: a copy of the answer's list."""
         if label is not None:
-            return list(self._listing(label))
+            return list(self._by_label[label][1]) if label in self._by_label else []
         listed: list[MapObject] = []
         for each in sorted(self._by_label):
-            listed.extend(self._listing(each))
+            listed.extend(self._by_label[each][1])
         return listed
-
-    def _listing(self, label: int) -> list[MapObject]:
-        listing = self._listings.get(label)
-        if listing is None:
-            ranked = sorted(self._by_label.get(label, {}).values(), key=lambda c: (-c.stats.voxels, c.first_key))
-            listing = self._listings[label] = [c.stats for c in ranked]
-        return listing
 
     def changed_objects(self) -> tuple[dict[int, int], list[MapObject], list[int]]:
         """What changed in the objects since the last `committed`: the marks to hand back to it,

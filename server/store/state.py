@@ -144,20 +144,26 @@ class MapState:
 
     def refresh_inventory(self, agents_of, also=None) -> tuple[int, object]:
         """Bring `inventory` up to the map as it is; returns its seq and `also(snapshot)` of the
-        map at that same seq. The map's lock is held only to take a snapshot (a copy at memory
-        speed); the changed blocks, the components and `also` are worked out after. Call with
+        map at that same seq. The map's lock is held only for a copy: of the changed blocks'
+        qualifying voxels when only a kept inventory is brought up to date, else a snapshot of
+        the map (memory speed); the components and `also` are worked out after. Call with
         `inventory.lock` held."""
         inventory = self.inventory
         with self.lock:
             self.check_usable()  # under the lock: a map that failed to apply is not to be copied
             source = self.map
-            if inventory.source is source and inventory.seq == source.seq and also is None:
-                return source.seq, None
-            snapshot = source.snapshot()
-        changes = inventory.changes_since(snapshot, source)
+            seq = source.seq
+            if also is None and inventory.source is source and inventory.seq > 0:
+                # Only the inventory, kept before: copy the changed blocks' voxels (a copy of the
+                # change; a snapshot copies the map, 60 ms at 2M voxels).
+                snapshot, changes = None, inventory.changes_since(source)
+            else:
+                snapshot = source.snapshot()
+        if snapshot is not None:
+            changes = inventory.changes_since(snapshot, source)
         if changes is not None:
             inventory.update(*changes, agents_of=agents_of)
-        return snapshot.seq, also(snapshot) if also is not None else None
+        return seq, also(snapshot) if also is not None else None
 
     def live_objects(self, agents_of, label: int | None = None) -> tuple[list[MapObject], int]:
         """The objects of the map as it is now (of one class id if given) and the seq they
