@@ -4,8 +4,9 @@ An object is a 26-connected set of voxels whose label (argmax class) is the same
 confidence in it is at least `min_confidence`. `find_objects` computes them from scratch;
 `ObjectInventory` keeps the default inventory up to date from the blocks changed since it was
 last brought up to date (issue 15: a query or a checkpoint of a 2M-voxel map no longer recomputes
-every component). The store keeps the inventory in its `objects` table at every checkpoint, which
-is where a person asks "where is the TV?".
+every component), its objects' ids with them (only the objects an update found are matched, by
+`carry_over`). The store keeps the inventory in its `objects` table at every checkpoint, which is
+where a person asks "where is the TV?".
 """
 
 from __future__ import annotations
@@ -66,13 +67,6 @@ class MapObject:
     voxel_seqs: np.ndarray = field(repr=False)  # the distinct last seqs of its voxels
     agents: list[str] = field(default_factory=list)
     object_id: int | None = None
-
-    def copy(self) -> MapObject:
-        """A copy whose ids, seqs and agents may be changed (`carry_over` does) without changing
-        this one; the arrays are shared, as nobody changes them in place."""
-        twin = object.__new__(MapObject)
-        twin.__dict__.update(self.__dict__)
-        return twin
 
 
 @dataclass(frozen=True)
