@@ -4,12 +4,14 @@ An object is a 26-connected set of voxels whose label (argmax class) is the same
 confidence in it is at least `min_confidence`. `find_objects` computes them from scratch;
 `ObjectInventory` keeps the default inventory up to date from the blocks changed since it was
 last brought up to date (issue 15: a query or a checkpoint of a 2M-voxel map no longer recomputes
-every component). The store keeps the inventory in its `objects` table at every checkpoint, which
-is where a person asks "where is the TV?".
+every component), its objects' ids with them (only the objects an update found are matched, by
+`carry_over`). The store keeps the inventory in its `objects` table at every checkpoint, which is
+where a person asks "where is the TV?".
 """
 
 from __future__ import annotations
 
+import bisect
 import gc
 import threading
 from collections.abc import Callable, Iterator
@@ -22,7 +24,7 @@ from scipy.sparse.csgraph import connected_components
 
 from tcsm.schemas import api
 from tcsm.schemas.frame import UNLABELED
-from tcsm.schemas.voxels import BLOCK_SHIFT, pack_keys, voxel_centers
+from tcsm.schemas.voxels import BLOCK_SHIFT, pack_keys, unpack_keys, voxel_centers
 from tcsm.server.map import SemanticMap, VoxelCloud
 
 DEFAULT_MIN_CONFIDENCE = api.defaults(api.ObjectsQuery)["min_confidence"]  # the objects query's
@@ -65,13 +67,6 @@ class MapObject:
     voxel_seqs: np.ndarray = field(repr=False)  # the distinct last seqs of its voxels
     agents: list[str] = field(default_factory=list)
     object_id: int | None = None
-
-    def copy(self) -> MapObject:
-        """A copy whose ids, seqs and agents may be changed (`carry_over` does) without changing
-        this one; the arrays are shared, as nobody changes them in place."""
-        twin = object.__new__(MapObject)
-        twin.__dict__.update(self.__dict__)
-        return twin
 
 
 @dataclass(frozen=True)
@@ -204,41 +199,57 @@ class _Block:
 
 @dataclass
 class _Component:
-    stats: MapObject
+    stats: MapObject  # its object (object_id None while it has fewer than min_voxels voxels)
     blocks: np.ndarray  # packed keys of the blocks its voxels are in
     first_key: int  # its smallest voxel key: the tie-break of the listing's order
 
 
 class ObjectInventory:
     """The objects of one map at `min_confidence` (the default inventory), brought up to date from
-    the blocks changed since it last was.
+    the blocks changed since it last was, ids and all.
 
-    A change to a voxel can only change components that have a voxel in its block or a
-    neighbouring block (26-connectivity reaches one voxel across a block face). So an update takes
-    the qualifying voxels of the changed blocks and their neighbours, fresh from the map, plus the
-    voxels outside those blocks of every component that had a voxel inside (unchanged, kept here),
-    and computes the components of that region alone: every component it finds is whole (one that
-    reached further would have been taken in), and every component outside it is unchanged. Cost:
-    the region's voxels, not the map's. Callers hold `lock` across `update` and `objects`.
+    A change to a voxel can only change the components that have a voxel in its block or one
+    voxel from it (26-connectivity): in the changed block, or in the one-voxel shell of the
+    neighbouring blocks around it. So an update takes the qualifying voxels of the changed blocks,
+    fresh from the map, plus every kept voxel of every component with a voxel in a changed block
+    or its shell (unchanged outside the changed blocks, kept here), and computes the components of
+    that region alone: every component it finds is whole (one that reached further would have
+    been taken in), and every component outside it is unchanged. Cost: the region's voxels, not
+    the map's.
+
+    Ids live on the components: one outside the region keeps its object (id, first-seen seq,
+    agents) untouched; the objects found in the region take theirs from the objects they replace
+    (`carry_over`, in the region only), or from `baseline()` (the last checkpoint's objects) at
+    the first update after a reset, which covers the whole map; new ones get new ids. Each id an
+    update gives, changes or drops is marked, so a checkpoint writes only those rows
+    (`changed_objects`, `committed`). Callers hold `lock` across `update`, `objects` and those.
     """
 
     def __init__(self, voxel_size_m: float, *, min_confidence: float = DEFAULT_MIN_CONFIDENCE,
-                 min_voxels: int = DEFAULT_MIN_VOXELS) -> None:
+                 min_voxels: int = DEFAULT_MIN_VOXELS, baseline: Callable[[], list[MapObject]] | None = None) -> None:
         self.voxel_size_m = voxel_size_m
         self.min_confidence = min_confidence
         self.min_voxels = min_voxels
+        self.baseline = baseline if baseline is not None else list
         self.lock = threading.Lock()
+        self.next_id = 1  # kept across resets: an id once given is never given to another object
+        self.updates = 0
+        self._changed: dict[int, int] = {}  # object id -> the update that last gave, changed or dropped it
         self.reset(None)
 
     def reset(self, source: object) -> None:
-        """Forget everything; `source` is the map this inventory follows from now on."""
+        """Forget the components; `source` is the map this inventory follows from now on (its
+        first update takes ids from `baseline()`)."""
         self.source = source
         self.seq = 0
         self._blocks: dict[int, _Block] = {}
         self._components: dict[int, _Component] = {}
         self._next_component = 0
-        self._listing: list[MapObject] | None = []
         self._agent_of: dict[int, str] = {}
+        # Per label its objects in listing order, and their sort keys (-voxels, smallest voxel key;
+        # unique, as components share no voxel): an update inserts and removes by bisection.
+        self._by_label: dict[int, tuple[list[tuple[int, int]], list[MapObject]]] = {}
+        self._by_id: dict[int, MapObject] = {}
 
     def changes_since(self, semantic_map: SemanticMap, source: object = None) -> tuple[np.ndarray, VoxelCloud] | None:
         """What `update` needs from the map, or None if nothing changed since `seq`. `source` is
@@ -248,23 +259,35 @@ class ObjectInventory:
             self.reset(semantic_map if source is None else source)
         if semantic_map.seq == self.seq:
             return None
-        blocks = block_neighbourhood(semantic_map.changed_blocks(since_seq=self.seq))
+        blocks = np.unique(pack_keys(semantic_map.changed_blocks(since_seq=self.seq)))
         return blocks, semantic_map.voxels_in_blocks(blocks, min_confidence=self.min_confidence)
 
     def update(self, blocks: np.ndarray, cloud: VoxelCloud,
                agents_of: Callable[[list[int]], dict[int, str]] | None = None) -> None:
-        """Bring the inventory to `cloud.seq`: `blocks` are the packed keys of the changed blocks
-        and their neighbours, `cloud` every voxel of those blocks that qualifies (`changes_since`).
+        """Bring the inventory to `cloud.seq`: `blocks` are the packed keys (sorted) of the
+        changed blocks, `cloud` every voxel of those blocks that qualifies (`changes_since`).
         `agents_of(seqs)` names the agent of each observation seq (the store's log)."""
         touched: set[int] = set()
         for key in blocks.tolist():
             block = self._blocks.pop(key, None)
             if block is not None:
                 touched.update(np.unique(block.component).tolist())
+        # The kept voxels one voxel from a changed block: their components may join the change.
+        near = [self._blocks[key] for key in np.setdiff1d(block_neighbourhood(unpack_keys(blocks)), blocks).tolist()
+                if key in self._blocks]
+        if near:
+            index = np.concatenate([b.index for b in near])
+            shell = np.zeros(len(index), bool)
+            for offset in _ALL_OFFSETS:
+                neighbour = pack_keys((index + offset) >> BLOCK_SHIFT)
+                at = np.minimum(np.searchsorted(blocks, neighbour), len(blocks) - 1)
+                shell |= blocks[at] == neighbour
+            touched.update(np.unique(np.concatenate([b.component for b in near])[shell]).tolist())
         # The voxels outside `blocks` of the components that had a voxel inside.
         outside_keys: set[int] = set()
-        for c in touched:
-            outside_keys.update(self._components.pop(c).blocks.tolist())
+        replaced = {c: self._components.pop(c) for c in touched}
+        for gone in replaced.values():
+            outside_keys.update(gone.blocks.tolist())
         outside_keys.difference_update(blocks.tolist())
         touched_ids = np.fromiter(touched, dtype=np.int64, count=len(touched))
         parts = []
@@ -309,23 +332,74 @@ class ObjectInventory:
             self._agent_of.update(agents_of(new_seqs))
         agent_of = self._agent_of
         with no_cyclic_gc():
+            found_components = []
             for c in range(len(found.sizes)):
                 stats = _object(found, c, self.voxel_size_m)
                 stats.agents = sorted({agent_of[s] for s in stats.voxel_seqs.tolist() if s in agent_of})
-                self._components[int(ids[c])] = _Component(stats, pairs[block_starts[c]:block_starts[c + 1], 1],
-                                                           int(found.first_key[c]))
+                found_components.append(_Component(stats, pairs[block_starts[c]:block_starts[c + 1], 1],
+                                                   int(found.first_key[c])))
+            self._carry_ids(replaced, found_components)
+            for c, kept in zip(ids.tolist(), found_components, strict=True):
+                self._components[c] = kept
         self.seq = cloud.seq
-        self._listing = None
 
-    def objects(self) -> list[MapObject]:
-        """The objects (at least `min_voxels` voxels) as of `seq`, in `find_objects`' order (ties
-        by smallest voxel key): copies, free to change."""
-        with no_cyclic_gc():
-            if self._listing is None:
-                kept = [c for c in self._components.values() if c.stats.voxels >= self.min_voxels]
-                kept.sort(key=lambda c: (c.stats.label, -c.stats.voxels, c.first_key))
-                self._listing = [c.stats for c in kept]
-            return [o.copy() for o in self._listing]
+    def _carry_ids(self, replaced: dict[int, _Component], found: list[_Component]) -> None:
+        """Give the objects found by an update their ids: those of the objects they replace, or of
+        the baseline at the first update after a reset (`carry_over`: in the listing's order, each
+        takes the oldest one it overlaps), new ones else; and mark every id given or dropped."""
+        self.updates += 1
+        previous = []
+        for gone in replaced.values():
+            o = gone.stats
+            if o.object_id is not None:
+                previous.append(o)
+                del self._by_id[o.object_id]
+                keys, listed = self._by_label[o.label]
+                at = bisect.bisect_left(keys, (-o.voxels, gone.first_key))
+                del keys[at], listed[at]
+                if not keys:
+                    del self._by_label[o.label]
+        if self.seq == 0:
+            baseline = self.baseline()
+            previous = previous + baseline
+            self.next_id = max(self.next_id, max((o.object_id for o in baseline), default=0) + 1)
+        objects = [c for c in found if c.stats.voxels >= self.min_voxels]
+        objects.sort(key=lambda c: (c.stats.label, -c.stats.voxels, c.first_key))
+        self.next_id = carry_over([c.stats for c in objects], previous, self.voxel_size_m, self.next_id)
+        for o in previous:
+            self._changed[o.object_id] = self.updates
+        for c in objects:
+            o = c.stats
+            self._by_id[o.object_id] = o
+            self._changed[o.object_id] = self.updates
+            keys, listed = self._by_label.setdefault(o.label, ([], []))
+            at = bisect.bisect_left(keys, (-o.voxels, c.first_key))
+            keys.insert(at, (-o.voxels, c.first_key))
+            listed.insert(at, o)
+
+    def objects(self, label: int | None = None) -> list[MapObject]:
+        """The objects (at least `min_voxels` voxels) as of `seq`, of one class if `label` is
+        given, in `find_objects`' order (ties by smallest voxel key). The objects are the
+        inventory's own, shared: not to be changed. Cost: a copy of the answer's list."""
+        if label is not None:
+            return list(self._by_label[label][1]) if label in self._by_label else []
+        listed: list[MapObject] = []
+        for each in sorted(self._by_label):
+            listed.extend(self._by_label[each][1])
+        return listed
+
+    def changed_objects(self) -> tuple[dict[int, int], list[MapObject], list[int]]:
+        """What changed in the objects since the last `committed`: the marks to hand back to it,
+        the objects given or changed, and the ids dropped."""
+        marks = dict(self._changed)
+        by_id = self._by_id
+        return marks, [by_id[i] for i in marks if i in by_id], [i for i in marks if i not in by_id]
+
+    def committed(self, marks: dict[int, int]) -> None:
+        """The changes `changed_objects` returned as `marks` are on disk (unless changed again since)."""
+        for object_id, update in marks.items():
+            if self._changed.get(object_id) == update:
+                del self._changed[object_id]
 
 
 def _cell_ranges(low: np.ndarray, high: np.ndarray, cell_m: float) -> tuple[np.ndarray, np.ndarray]:
