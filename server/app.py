@@ -34,7 +34,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from tcsm.schemas import api
-from tcsm.schemas.codec import CodecError, dumps_json, packb
+from tcsm.schemas.codec import CodecError, encode_answer
 from tcsm.schemas.operations import OPERATIONS
 from tcsm.server.auth import AuthError, Authority, Token, load_tokens
 from tcsm.server.dashboard import EventHub, page_router
@@ -57,10 +57,9 @@ def wants_msgpack(request: Request) -> bool:
 
 def answer(request: Request, body: Any, status_code: int = 200) -> Response:
     """Encode an answer (a pydantic model or a wire tree) as msgpack or JSON."""
-    tree = body.model_dump(mode="json") if isinstance(body, BaseModel) else body
-    if wants_msgpack(request):
-        return Response(packb(tree), status_code=status_code, media_type="application/msgpack")
-    return Response(dumps_json(tree), status_code=status_code, media_type="application/json")
+    as_msgpack = wants_msgpack(request)
+    return Response(encode_answer(body, as_msgpack=as_msgpack), status_code=status_code,
+                    media_type="application/msgpack" if as_msgpack else "application/json")
 
 
 def error_response(status: int, message: str) -> JSONResponse:

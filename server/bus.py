@@ -47,7 +47,7 @@ import zenoh
 from pydantic import BaseModel, ValidationError
 
 from tcsm.schemas import api, keys
-from tcsm.schemas.codec import CodecError, dumps_json, packb
+from tcsm.schemas.codec import CodecError, encode_answer, packb
 from tcsm.schemas.operations import BY_ZENOH, OPERATIONS, Operation
 from tcsm.schemas.zenoh_config import zenoh_config
 from tcsm.server.auth import AuthError, Authority, Token
@@ -276,9 +276,8 @@ class Bus:
         if isinstance(answer, bytes):
             query.reply(query.key_expr, zenoh.ZBytes(answer), encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
             return
-        tree = answer.model_dump(mode="json") if isinstance(answer, BaseModel) else answer
         as_json = accept == "json" or (accept is None and isinstance(answer, BaseModel))
-        query.reply(query.key_expr, zenoh.ZBytes(dumps_json(tree).encode() if as_json else packb(tree)),
+        query.reply(query.key_expr, zenoh.ZBytes(encode_answer(answer, as_msgpack=not as_json)),
                     encoding=JSON if as_json else MSGPACK)
 
     # ------------------------------------------------------------------ deltas

@@ -23,6 +23,7 @@ from tcsm.schemas.codec import (
     array_from_wire,
     array_to_wire,
     dumps_json,
+    encode_answer,
     loads_json,
     packb,
     unpackb,
@@ -602,3 +603,23 @@ def test_every_legitimate_payload_of_tcsm_passes_the_servers_element_limit_with_
             payload = encode(tree)
             decode(payload, max_elements=limit // 2)  # room to spare: half the limit is enough
     assert elements(payloads["1000 x 1000 line of sight as lists"]) < limit // 100
+
+
+FINITE = st.floats(allow_nan=False, allow_infinity=False)
+
+
+@SETTINGS
+@given(st.lists(st.tuples(st.integers(0, 2**40), st.text(max_size=12), st.lists(FINITE, min_size=3, max_size=3),
+                          st.floats(0, 1), st.lists(st.text(max_size=8), max_size=3)), max_size=8))
+def test_a_model_answer_encodes_to_what_its_dump_encodes_to(rows):
+    """The fast path of answers (pydantic's and msgpack's encoders) against the tree walk."""
+    from tcsm.schemas import api
+
+    model = api.ObjectsPublic(seq=len(rows), objects=[
+        api.ObjectPublic(object_id=i, label=i % 7, label_name=name, centroid_W=xyz, bbox_min_W=xyz, bbox_max_W=xyz,
+                         mean_confidence=c, max_confidence=c, voxels=3, first_seen_seq=1, last_seen_seq=i,
+                         agents=agents) for i, name, xyz, c, agents in rows])
+    tree = model.model_dump(mode="json")
+    assert encode_answer(model, as_msgpack=True) == packb(tree)
+    assert json.loads(encode_answer(model, as_msgpack=False)) == json.loads(dumps_json(tree))
+    assert loads_json(encode_answer(model, as_msgpack=False)) == tree
