@@ -86,7 +86,7 @@ def bench_noisy(directory: Path, *, target_voxels: int = 2_000_000, probes: int 
                 progress=print) -> dict:
     """Build the map in a fresh store in `directory` and measure; returns the figures."""
     from tcsm.schemas import api
-    from tcsm.schemas.codec import dumps_json
+    from tcsm.schemas.codec import encode_answer
     from tcsm.server.service import MapService
     from tcsm.server.store import Store
 
@@ -136,7 +136,7 @@ def bench_noisy(directory: Path, *, target_voxels: int = 2_000_000, probes: int 
         listing = service.objects("noisy", api.ObjectsQuery())
         results["objects_service_listing_ms"] = (time.perf_counter() - start) * 1e3
         start = time.perf_counter()
-        encoded = dumps_json(listing.model_dump(mode="json"))
+        encoded = encode_answer(listing, as_msgpack=False)  # as tcsm.server.app answers
         results["objects_listing_json_ms"] = (time.perf_counter() - start) * 1e3
         results["objects_listing_json_bytes"] = len(encoded)
         progress(f"objects after one observation {results['objects_after_one_observation_ms']:.0f} ms, "
