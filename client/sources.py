@@ -1,0 +1,516 @@
+"""Recordings as streams of `Frame`s: RGB-D dataset folders (TUM RGB-D, 7-Scenes / 3DMatch,
+ScanNet exports, tcsm's own layout) read with no glue, for `tcsm ingest` and for a user's loop.
+
+    source = open_source("rgbd_dataset_freiburg1_xyz")     # the format is detected from the path
+    for frame in source.frames():                            # tcsm.schemas.Frame, geometry only
+        client.post_frame("office", frame)
+    source.skipped                                           # Counter: reason -> frames skipped
+
+Every reader is a `Source`: `frames()` yields frames in recording order, each with `agent_seq`
+its index in the recording (so a rerun posts the same agent_seq again, which the map recognises
+as a duplicate), and counts in `skipped` the frames it could not use, by reason. A recording that
+cannot be read at all (missing files, no frames, depth and intrinsics of different sizes) raises
+`SourceError`, naming the file and what was expected.
+
+Formats are a table (`FORMATS`): each row says how to recognise a path and how to open it;
+`detect(path)` takes the first row that recognises it. Another reader (a rosbag2 one) adds a row
+with `register_format`.
+
+Depth in a PNG is `depth_scale` units per metre (TUM 5000, the others 1000 = millimetres); class
+ids in a label PNG are the recording's own, which `LabelMap` names (and `tcsm ingest` registers
+as the map's labels, translating each frame's ids to the map's).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections import Counter
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from tcsm.schemas.camera import Intrinsics, IntrinsicsError, PoseError, validate_pose
+from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, DEFAULT_MIN_DEPTH_M, UNLABELED, Frame
+from tcsm.schemas.ids import is_valid_id
+
+MILLIMETRES_PER_M = 1000.0
+TUM_DEPTH_SCALE = 5000.0  # TUM RGB-D: "the depth images are scaled by a factor of 5000"
+TUM_MAX_POSE_GAP_S = 0.02  # TUM's associate.py: --max_difference 0.02 s
+TUM_QUATERNION_ROUNDING = 1e-3
+
+# Skip reasons: the keys of Source.skipped (and of the ingest summary).
+SKIP_NOT_RIGID = "pose is not a rigid transform"
+SKIP_NO_POSE = "no pose"
+
+
+class SourceError(ValueError):
+    """A recording that cannot be read: says which file and what was expected."""
+
+
+@runtime_checkable
+class Source(Protocol):
+    """A recording: its frames in order, and what it had to skip."""
+
+    format: str
+    path: Path
+    skipped: Counter
+
+    def __len__(self) -> int:
+        """The frames `frames()` will try to yield (after the stride), for a progress bar."""
+
+    def frames(self) -> Iterator[Frame]:
+        """The recording's frames; a frame it cannot use is counted in `skipped`, not yielded."""
+
+
+@dataclass(frozen=True)
+class SourceOptions:
+    """How to read a recording: `depth_scale` in depth units per metre (None: the format's),
+    depth limits in metres, every `stride`-th frame, the camera (None: the recording's) and the
+    agent id the frames carry (None: `ingest-<folder name>`)."""
+
+    depth_scale: float | None = None
+    min_depth_m: float = DEFAULT_MIN_DEPTH_M
+    max_depth_m: float = DEFAULT_MAX_DEPTH_M
+    stride: int = 1
+    intrinsics: Intrinsics | None = None
+    agent_id: str | None = None
+
+    def __post_init__(self) -> None:
+        if isinstance(self.stride, bool) or not isinstance(self.stride, int) or self.stride < 1:
+            raise SourceError(f"stride must be an integer >= 1, got {self.stride!r}")
+        if self.depth_scale is not None and not (math.isfinite(self.depth_scale) and self.depth_scale > 0):
+            raise SourceError(f"depth scale must be a number > 0 (units per metre), got {self.depth_scale!r}")
+        if self.agent_id is not None and not is_valid_id(self.agent_id):
+            raise SourceError(f"agent id {self.agent_id!r} must be 1-128 letters, digits, '-', '_' or '.'")
+
+
+def agent_id_for(path: Path) -> str:
+    """The default agent id of a recording: `ingest-` and its name, reduced to the id rule, so that
+    two recordings ingested into one map do not take each other's frames for duplicates."""
+    name = re.sub(r"[^A-Za-z0-9_.-]+", "-", Path(path).resolve().name).strip("-") or "recording"
+    return f"ingest-{name}"[:128]
+
+
+# ---------------------------------------------------------------------- reading files
+def read_png(path: Path, *, what: str) -> np.ndarray:
+    """A single-channel 8- or 16-bit PNG as uint8 or uint16, exactly as stored."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as image:
+            mode = image.mode
+            array = np.asarray(image)
+    except FileNotFoundError:
+        raise SourceError(f"{what} {path} does not exist") from None
+    except OSError as error:
+        raise SourceError(f"{what} {path} is not a readable PNG: {error}") from None
+    if mode.startswith("I;16"):
+        return array.astype(np.uint16, copy=False)
+    if mode == "I" and array.size and 0 <= array.min() and array.max() <= 65535:  # older Pillows
+        return array.astype(np.uint16)
+    if mode == "L":
+        return array
+    raise SourceError(f"{what} {path} is a {mode} image; it must be one channel of 8 or 16 bits")
+
+
+def read_depth_png(path: Path) -> np.ndarray:
+    depth = read_png(path, what="depth image")
+    if depth.dtype != np.uint16:
+        raise SourceError(f"depth image {path} has 8 bits per pixel; depth PNGs must be 16-bit")
+    return depth
+
+
+def read_matrix(path: Path, shape: tuple[int, int], *, what: str) -> np.ndarray:
+    """A whitespace-separated matrix of numbers (as 3DMatch, 7-Scenes and ScanNet write them)."""
+    try:
+        numbers = np.array(path.read_text().split(), dtype=np.float64)
+    except FileNotFoundError:
+        raise SourceError(f"{what} {path} does not exist") from None
+    except ValueError as error:
+        raise SourceError(f"{what} {path} must hold numbers only: {error}") from None
+    if numbers.size != shape[0] * shape[1]:
+        raise SourceError(f"{what} {path} must hold a {shape[0]}x{shape[1]} matrix, found {numbers.size} numbers")
+    return numbers.reshape(shape)
+
+
+def intrinsics_from_matrix(K: np.ndarray, width: int, height: int, *, source: Path) -> Intrinsics:
+    """Pinhole intrinsics from a 3x3 (or the top-left of a 4x4) camera matrix."""
+    try:
+        return Intrinsics(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=width, height=height)
+    except IntrinsicsError as error:
+        raise SourceError(f"camera matrix {source}: {error}") from None
+
+
+def read_intrinsics_json(path: Path) -> Intrinsics:
+    """tcsm's intrinsics file: {"fx", "fy", "cx", "cy", "width", "height"} in pixels."""
+    try:
+        spec = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise SourceError(f"intrinsics file {path} does not exist") from None
+    except ValueError as error:
+        raise SourceError(f"intrinsics file {path} is not JSON: {error}") from None
+    keys = {"fx", "fy", "cx", "cy", "width", "height"}
+    if not isinstance(spec, dict) or not keys <= set(spec):
+        raise SourceError(f"intrinsics file {path} must be a JSON object with {', '.join(sorted(keys))}")
+    try:
+        return Intrinsics(**{k: spec[k] for k in keys})
+    except IntrinsicsError as error:
+        raise SourceError(f"intrinsics file {path}: {error}") from None
+
+
+class LabelMap(dict):
+    """Class id (as in a recording's label images) -> name, from a JSON object {"3": "chair"} or
+    lines `3 chair`."""
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> LabelMap:
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except FileNotFoundError:
+            raise SourceError(f"label map {path} does not exist") from None
+        try:
+            pairs = json.loads(text).items() if text.lstrip().startswith("{") else (
+                line.split(None, 1) for line in text.splitlines() if line.strip() and not line.startswith("#"))
+            labels = cls()
+            for key, name in pairs:
+                class_id = int(key)
+                if not 0 <= class_id < UNLABELED or not str(name).strip():
+                    raise ValueError(f"class id {key!r} must be 0-{UNLABELED - 1} with a name")
+                labels[class_id] = str(name).strip()
+        except (ValueError, AttributeError, TypeError) as error:
+            raise SourceError(f"label map {path} must be a JSON object {{\"3\": \"chair\"}} or lines "
+                              f"'3 chair': {error}") from None
+        if not labels:
+            raise SourceError(f"label map {path} names no classes")
+        return labels
+
+    def translation(self, map_ids: dict[str, int]) -> np.ndarray:
+        """A lookup table (65536 uint16) from the recording's class ids to the map's (`map_ids`:
+        name -> the map's class id); ids the label map does not name become UNLABELED."""
+        table = np.full(UNLABELED + 1, UNLABELED, dtype=np.uint16)
+        for class_id, name in self.items():
+            table[class_id] = map_ids[name]
+        return table
+
+
+# ---------------------------------------------------------------------- frames from files
+def make_frame(depth: np.ndarray, depth_scale: float, intrinsics: Intrinsics, T_W_S, *, agent_id: str,
+               agent_seq: int, stamp_s: float | None, labels: np.ndarray | None, options: SourceOptions,
+               where: str, skipped: Counter) -> Frame | None:
+    """A Frame of a depth image in `depth_scale` units per metre (uint16 or float32) and optional
+    class ids, or None (counted in `skipped`) if the pose is not a rigid transform. Sizes that
+    disagree with the intrinsics raise SourceError naming `where`. Shared by every reader."""
+    expected = (intrinsics.height, intrinsics.width)
+    if depth.shape != expected:
+        raise SourceError(f"{where}: depth is {depth.shape[1]}x{depth.shape[0]} but the intrinsics say "
+                          f"{intrinsics.width}x{intrinsics.height}")
+    if labels is not None and labels.shape != depth.shape:
+        raise SourceError(f"{where}: labels are {labels.shape[1]}x{labels.shape[0]} but depth is "
+                          f"{depth.shape[1]}x{depth.shape[0]}")
+    try:
+        pose = validate_pose(T_W_S)
+    except PoseError:
+        skipped[SKIP_NOT_RIGID] += 1
+        return None
+    if depth.dtype == np.uint16 and depth_scale == MILLIMETRES_PER_M:
+        depth_for_frame = depth  # the frame's own uint16 millimetres: no conversion, no rounding
+    else:
+        depth_for_frame = (depth.astype(np.float64) / depth_scale).astype(np.float32)
+    if labels is None:
+        labels = np.full(depth.shape, UNLABELED, dtype=np.uint16)
+        confidences = np.zeros(depth.shape, dtype=np.uint8)  # geometry only: never read
+    else:
+        labels = labels.astype(np.uint16, copy=False)
+        confidences = np.full(depth.shape, 255, dtype=np.uint8)  # the recording's labels, taken as certain
+    frame_kwargs = {} if stamp_s is None else {"stamp_s": stamp_s}
+    return Frame(depth=depth_for_frame, labels=labels, confidences=confidences, intrinsics=intrinsics,
+                 T_W_S=pose, agent_id=agent_id, agent_seq=agent_seq, min_depth_m=options.min_depth_m,
+                 max_depth_m=options.max_depth_m, **frame_kwargs)
+
+
+@dataclass
+class FrameFiles:
+    """One frame of a folder recording: its index in the recording and where its parts are."""
+
+    index: int
+    depth: Path
+    pose: Callable[[], np.ndarray | None]  # read lazily; None = no pose for this frame
+    labels: Path | None = None
+    stamp_s: float | None = None
+
+
+@dataclass
+class FolderSource:
+    """A recording of image files: what every folder format is once its files are listed."""
+
+    format: str
+    path: Path
+    files: list[FrameFiles]
+    intrinsics: Intrinsics | None  # None: a 3x3 matrix whose size comes from the first depth image
+    depth_scale: float
+    options: SourceOptions
+    camera_matrix: tuple[np.ndarray, Path] | None = None
+    no_pose_reason: str = SKIP_NO_POSE
+    skipped: Counter = field(default_factory=Counter)
+
+    def __post_init__(self) -> None:
+        if not self.files:
+            raise SourceError(f"{self.path} holds no frames of a {self.format} recording")
+        self.agent_id = self.options.agent_id or agent_id_for(self.path)
+        if self.options.depth_scale is not None:
+            self.depth_scale = self.options.depth_scale
+        if self.options.intrinsics is not None:
+            self.intrinsics = self.options.intrinsics
+
+    def __len__(self) -> int:
+        return len(self.files[:: self.options.stride])
+
+    def frames(self) -> Iterator[Frame]:
+        for files in self.files[:: self.options.stride]:
+            depth = read_depth_png(files.depth)
+            if self.intrinsics is None:
+                K, where = self.camera_matrix
+                self.intrinsics = intrinsics_from_matrix(K, depth.shape[1], depth.shape[0], source=where)
+            pose = files.pose()
+            if pose is None:
+                self.skipped[self.no_pose_reason] += 1
+                continue
+            labels = read_png(files.labels, what="label image") if files.labels else None
+            frame = make_frame(depth, self.depth_scale, self.intrinsics, pose, agent_id=self.agent_id,
+                               agent_seq=files.index, stamp_s=files.stamp_s, labels=labels,
+                               options=self.options, where=str(files.depth), skipped=self.skipped)
+            if frame is not None:
+                yield frame
+
+
+def _pose_file(path: Path) -> Callable[[], np.ndarray | None]:
+    def read() -> np.ndarray | None:
+        if not path.exists():
+            return None
+        return read_matrix(path, (4, 4), what="pose")
+    return read
+
+
+def _numbered(paths, pattern: str) -> list[tuple[int, Path]]:
+    """Files whose name matches `pattern` (one group: the frame number), sorted by number."""
+    found = []
+    for p in paths:
+        match = re.fullmatch(pattern, p.name)
+        if match:
+            found.append((int(match.group(1)), p))
+    return sorted(found)
+
+
+# ---------------------------------------------------------------------- 3DMatch / 7-Scenes
+SEVEN_SCENES_DEPTH = r"frame-(\d+)\.depth\.png"
+
+
+def _threedmatch_sequences(path: Path) -> list[Path]:
+    if any(path.glob("frame-*.depth.png")):
+        return [path]
+    return sorted(p for p in path.glob("seq-*") if p.is_dir() and any(p.glob("frame-*.depth.png")))
+
+
+def looks_like_3dmatch(path: Path) -> bool:
+    return path.is_dir() and bool(_threedmatch_sequences(path))
+
+
+def open_3dmatch(path: Path, options: SourceOptions) -> FolderSource:
+    """A 3DMatch scene (`camera-intrinsics.txt` and `seq-XX/frame-XXXXXX.{depth.png,pose.txt}`) or
+    one of its sequences, or a 7-Scenes sequence with a camera-intrinsics.txt written beside it.
+    The frames of every sequence in order; agent_seq runs on across sequences."""
+    sequences = _threedmatch_sequences(path)
+    K_file = next((p / "camera-intrinsics.txt" for p in (path, path.parent) if (p / "camera-intrinsics.txt").exists()),
+                  None)
+    if K_file is None and options.intrinsics is None:
+        raise SourceError(f"no camera-intrinsics.txt in {path} or its parent (3DMatch keeps one per scene; for a "
+                          "7-Scenes sequence write one: '585 0 320 / 0 585 240 / 0 0 1', or give --intrinsics)")
+    files = []
+    for sequence in sequences:
+        for _, depth in _numbered(sequence.iterdir(), SEVEN_SCENES_DEPTH):
+            pose = depth.with_name(depth.name.replace(".depth.png", ".pose.txt"))
+            files.append(FrameFiles(index=len(files), depth=depth, pose=_pose_file(pose)))
+    matrix = (read_matrix(K_file, (3, 3), what="camera matrix"), K_file) if K_file else None
+    return FolderSource("3dmatch", path, files, None, MILLIMETRES_PER_M, options, camera_matrix=matrix)
+
+
+# ---------------------------------------------------------------------- ScanNet export
+def looks_like_scannet(path: Path) -> bool:
+    return all((path / name).is_dir() for name in ("depth", "pose", "intrinsic"))
+
+
+def open_scannet(path: Path, options: SourceOptions) -> FolderSource:
+    """A ScanNet export (the SensReader's `depth/N.png`, `pose/N.txt`, `intrinsic/intrinsic_depth.txt`).
+    Poses of lost tracking (ScanNet writes -inf) are not rigid transforms: skipped and counted."""
+    K_file = path / "intrinsic" / "intrinsic_depth.txt"
+    matrix = None
+    if options.intrinsics is None:
+        matrix = (read_matrix(K_file, (4, 4), what="depth camera matrix"), K_file)
+    files = [FrameFiles(index=n, depth=depth, pose=_pose_file(path / "pose" / f"{n}.txt"))
+             for n, depth in _numbered((path / "depth").iterdir(), r"(\d+)\.png")]
+    return FolderSource("scannet", path, files, None, MILLIMETRES_PER_M, options, camera_matrix=matrix)
+
+
+# ---------------------------------------------------------------------- TUM RGB-D
+# TUM's published intrinsics of its three Kinects (the depth images are registered to the colour
+# camera, so these are the depth's too): https://cvg.cit.tum.de/data/datasets/rgbd-dataset/file_formats
+TUM_INTRINSICS = {
+    "freiburg1": (517.3, 516.5, 318.6, 255.3),
+    "freiburg2": (520.9, 521.0, 325.1, 249.7),
+    "freiburg3": (535.4, 539.2, 320.1, 247.6),
+}
+
+
+def looks_like_tum(path: Path) -> bool:
+    return (path / "depth.txt").is_file()
+
+
+def _tum_lines(path: Path, columns: int) -> list[list[str]]:
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise SourceError(f"{path} does not exist (a TUM RGB-D sequence has depth.txt and groundtruth.txt)") from None
+    rows = []
+    for number, line in enumerate(text.splitlines(), 1):
+        if not line.strip() or line.startswith("#"):
+            continue
+        row = line.split()
+        if len(row) != columns:
+            raise SourceError(f"{path} line {number} has {len(row)} fields, expected {columns}: {line!r}")
+        rows.append(row)
+    return rows
+
+
+def open_tum(path: Path, options: SourceOptions) -> FolderSource:
+    """A TUM RGB-D sequence: `depth.txt` (stamp, file), `groundtruth.txt` (stamp tx ty tz qx qy qz
+    qw, the colour camera's optical frame in the world), depth scaled by 5000 per metre. Each depth
+    image takes the ground-truth pose nearest its stamp; none within 0.02 s: skipped and counted.
+    Intrinsics: `intrinsics.json` in the folder, --intrinsics, or TUM's published ones of the
+    freiburg1/2/3 camera named in the folder's name."""
+    try:
+        depth_rows = [(float(s), path / name) for s, name in _tum_lines(path / "depth.txt", 2)]
+        truth = np.array(_tum_lines(path / "groundtruth.txt", 8), dtype=np.float64).reshape(-1, 8)
+    except ValueError as error:
+        raise SourceError(f"{path}: a stamp or pose is not a number: {error}") from None
+    truth = truth[np.argsort(truth[:, 0], kind="stable")]
+    intrinsics = None
+    if (path / "intrinsics.json").exists():
+        intrinsics = read_intrinsics_json(path / "intrinsics.json")
+    elif options.intrinsics is None:
+        camera = re.search(r"freiburg[123]", path.resolve().name)
+        if not camera:
+            raise SourceError(f"{path}: no intrinsics.json and the folder's name names no TUM camera (freiburg1, 2 "
+                              "or 3); give --intrinsics FILE")
+        fx, fy, cx, cy = TUM_INTRINSICS[camera.group(0)]
+        intrinsics = Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, width=640, height=480)
+    reason = f"no ground-truth pose within {TUM_MAX_POSE_GAP_S} s of the depth stamp"
+
+    def nearest_pose(stamp_s: float) -> Callable[[], np.ndarray | None]:
+        def read():
+            if not len(truth):
+                return None
+            i = int(np.searchsorted(truth[:, 0], stamp_s))
+            best = min((j for j in (i - 1, i) if 0 <= j < len(truth)), key=lambda j: abs(truth[j, 0] - stamp_s))
+            if abs(truth[best, 0] - stamp_s) > TUM_MAX_POSE_GAP_S:
+                return None
+            q = truth[best, 4:8]
+            norm = float(np.linalg.norm(q))
+            # groundtruth.txt rounds to 4 decimals, so its quaternions miss unit norm by up to ~2e-4:
+            # renormalise those; one further off is no rotation, and validate_pose says so.
+            if abs(norm - 1.0) < TUM_QUATERNION_ROUNDING:
+                q = q / norm
+            return (truth[best, 1:4], q)
+        return read
+
+    files = [FrameFiles(index=i, depth=depth, pose=nearest_pose(stamp), stamp_s=stamp)
+             for i, (stamp, depth) in enumerate(depth_rows)]
+    return FolderSource("tum", path, files, intrinsics, TUM_DEPTH_SCALE, options, no_pose_reason=reason)
+
+
+# ---------------------------------------------------------------------- tcsm's own layout
+OWN_DEPTH = r"(.+)-depth\.png"
+
+
+def looks_like_own(path: Path) -> bool:
+    return (path / "intrinsics.json").is_file() and any(path.glob("*-depth.png"))
+
+
+def open_own(path: Path, options: SourceOptions) -> FolderSource:
+    """tcsm's folder layout (README "Getting real data in"): `intrinsics.json`, per frame
+    `NAME-depth.png` (16-bit, millimetres unless intrinsics.json says "depth_scale"),
+    `NAME-pose.txt` (4x4 T_W_S) and optionally `NAME-labels.png` (8- or 16-bit class ids named by
+    `labels.json`); frames in the order of NAME."""
+    intrinsics = read_intrinsics_json(path / "intrinsics.json")
+    scale = json.loads((path / "intrinsics.json").read_text()).get("depth_scale", MILLIMETRES_PER_M)
+    files = []
+    for depth in sorted(p for p in path.iterdir() if re.fullmatch(OWN_DEPTH, p.name)):
+        name = depth.name[: -len("-depth.png")]
+        labels = path / f"{name}-labels.png"
+        files.append(FrameFiles(index=len(files), depth=depth, pose=_pose_file(path / f"{name}-pose.txt"),
+                                labels=labels if labels.exists() else None))
+    return FolderSource("folder", path, files, intrinsics, float(scale), options)
+
+
+# ---------------------------------------------------------------------- the format table
+@dataclass(frozen=True)
+class Format:
+    """A recording format: `looks_like(path)` recognises it, `open(path, options)` reads it."""
+
+    looks_like: Callable[[Path], bool]
+    open: Callable[[Path, SourceOptions], Source]
+    description: str
+
+
+# In detection order: the first format that recognises a path reads it. A reader in another module
+# (the rosbag2 one: `.db3` / `.mcap` files and bag folders) adds its row with `register_format`,
+# called where that module is imported; `tcsm ingest` imports every reader module it knows before
+# it detects.
+FORMATS: dict[str, Format] = {
+    "tum": Format(looks_like_tum, open_tum, "TUM RGB-D: depth.txt, groundtruth.txt, depth/*.png (5000 per metre)"),
+    "3dmatch": Format(looks_like_3dmatch, open_3dmatch,
+                      "7-Scenes / 3DMatch: camera-intrinsics.txt, [seq-XX/]frame-XXXXXX.depth.png + .pose.txt"),
+    "scannet": Format(looks_like_scannet, open_scannet, "ScanNet export: depth/, pose/, intrinsic/"),
+    "folder": Format(looks_like_own, open_own,
+                     "tcsm's layout: intrinsics.json, NAME-depth.png, NAME-pose.txt [, NAME-labels.png, labels.json]"),
+}
+
+
+def register_format(name: str, fmt: Format, *, before: str | None = None) -> None:
+    """Add a format to the table (detected before `before`, or last)."""
+    rows = [(k, v) for k, v in FORMATS.items() if k != name]
+    at = next((i for i, (k, _) in enumerate(rows) if k == before), len(rows))
+    rows.insert(at, (name, fmt))
+    FORMATS.clear()
+    FORMATS.update(rows)
+
+
+def detect(path: str | Path) -> str:
+    """The name of the format of the recording at `path`, or SourceError listing what is known."""
+    path = Path(path)
+    if not path.exists():
+        raise SourceError(f"{path} does not exist")
+    for name, fmt in FORMATS.items():
+        if fmt.looks_like(path):
+            return name
+    if path.is_dir() and not any(path.iterdir()):
+        raise SourceError(f"{path} is an empty folder: there is nothing to ingest")
+    known = "; ".join(f"{name} ({fmt.description})" for name, fmt in FORMATS.items())
+    raise SourceError(f"{path} is no recording format tcsm knows; it reads {known}")
+
+
+def open_source(path: str | Path, format: str | None = None, **options) -> Source:  # noqa: A002 - the CLI's name
+    """The recording at `path` as a Source, its format detected unless named; `options` are
+    SourceOptions' fields (depth_scale, max_depth_m, stride, intrinsics, agent_id, ...)."""
+    path = Path(path)
+    name = format or detect(path)
+    if name not in FORMATS:
+        raise SourceError(f"unknown format {name!r}; known: {', '.join(FORMATS)}")
+    if not path.exists():
+        raise SourceError(f"{path} does not exist")
+    return FORMATS[name].open(path, SourceOptions(**options))
