@@ -257,6 +257,7 @@ class FolderSource:
     options: SourceOptions
     camera_matrix: tuple[np.ndarray, Path] | None = None
     no_pose_reason: str = SKIP_NO_POSE
+    label_map: LabelMap | None = None  # names of the class ids of the label images, if the recording has them
     skipped: Counter = field(default_factory=Counter)
 
     def __post_init__(self) -> None:
@@ -454,7 +455,8 @@ def open_own(path: Path, options: SourceOptions) -> FolderSource:
         labels = path / f"{name}-labels.png"
         files.append(FrameFiles(index=len(files), depth=depth, pose=_pose_file(path / f"{name}-pose.txt"),
                                 labels=labels if labels.exists() else None))
-    return FolderSource("folder", path, files, intrinsics, float(scale), options)
+    label_map = LabelMap.from_file(path / "labels.json") if (path / "labels.json").exists() else None
+    return FolderSource("folder", path, files, intrinsics, float(scale), options, label_map=label_map)
 
 
 # ---------------------------------------------------------------------- the format table

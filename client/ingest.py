@@ -1,0 +1,246 @@
+"""`tcsm ingest`: a recording (`tcsm.client.sources`) posted into a map, through a running server
+or straight into a database file, with progress and a summary of what was fused and skipped.
+
+Every frame goes through `MapClient` (voxelized here, `post_voxels`: the same map as the frame,
+a much smaller body). With `--db` a `tcsm serve` child on a free loopback port owns the file for
+the run (`tcsm.client.local.LocalServer`), so the file is written by the server's one writer with
+its log -> commit -> ack contract, and the client package never imports the server's. An
+observation's `agent_seq` is its index in the recording, so a rerun, or a retry after a server
+restart, is recognised as a duplicate: nothing is fused twice and nothing is lost.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tcsm.client.map_client import MapClient
+from tcsm.client.sources import (
+    FORMATS,
+    LabelMap,
+    Source,
+    SourceError,
+    open_source,
+    read_intrinsics_json,
+)
+from tcsm.client.transports import NoReplyError, TcsmError
+from tcsm.schemas import api
+from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, UNLABELED, Frame, ObservationError
+
+DEFAULT_RETRY_FOR_S = 60.0
+PLAIN_LINES = 10  # progress lines printed over a run when stderr is not a terminal
+
+
+@dataclass
+class IngestSummary:
+    """What an ingest did: frames acknowledged (new and duplicates), frames skipped by reason,
+    the map's voxels afterwards and the time taken."""
+
+    map_id: str
+    frames: int = 0
+    duplicates: int = 0
+    skipped: Counter = field(default_factory=Counter)
+    voxels: int = 0
+    elapsed_s: float = 0.0
+
+    def lines(self) -> list[str]:
+        rate = self.frames / self.elapsed_s if self.elapsed_s > 0 else 0.0
+        out = [f"{self.frames} frames into map {self.map_id} ({self.duplicates} already there) in "
+               f"{self.elapsed_s:.1f} s ({rate:.1f} frames/s); the map has {self.voxels} voxels"]
+        if self.skipped:
+            out.append(f"skipped {sum(self.skipped.values())}: " + skipped_text(self.skipped))
+        return out
+
+
+def skipped_text(skipped: Counter) -> str:
+    return ", ".join(f"{count} {reason}" for reason, count in sorted(skipped.items()))
+
+
+class Progress:
+    """Frames done, frames/s and skips: a tqdm bar on a terminal, else a few plain lines."""
+
+    def __init__(self, total: int, stream=None) -> None:
+        self.stream = stream or sys.stderr
+        self.total = total
+        self.start = time.monotonic()
+        self.bar = None
+        self.every = max(1, total // PLAIN_LINES)
+        self.shown = -1
+        if self.stream.isatty():
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, unit="frame", file=self.stream, desc="ingest")
+
+    def update(self, done: int, skipped: Counter) -> None:
+        if self.bar is not None:
+            self.bar.update(done - self.bar.n)
+            if skipped:
+                self.bar.set_postfix_str(f"skipped {skipped_text(skipped)}", refresh=False)
+        elif done != self.shown and (done % self.every == 0 or done == self.total):
+            self.shown = done
+            rate = done / max(time.monotonic() - self.start, 1e-9)
+            line = f"ingest: {done}/{self.total} frames, {rate:.1f} frames/s"
+            print(line + (f", skipped {skipped_text(skipped)}" if skipped else ""), file=self.stream, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def ensure_map(client: MapClient, map_id: str, voxel_size_m: float | None) -> api.MapPublic:
+    """The map's stats, creating it (at `voxel_size_m`, or the API's default) if it does not exist."""
+    try:
+        info = client.stats(map_id)
+    except TcsmError as error:
+        if error.status != 404:
+            raise
+        spec = {} if voxel_size_m is None else {"voxel_size_m": voxel_size_m}
+        client.create_map(map_id, **spec)
+        return client.stats(map_id)
+    if voxel_size_m is not None and abs(info.voxel_size_m - voxel_size_m) > 1e-12:
+        raise SourceError(f"map {map_id} exists with voxel size {info.voxel_size_m} m, not the {voxel_size_m} m "
+                          "asked for (a map's voxel size is fixed at creation): drop --voxel-size-m or name another map")
+    return info
+
+
+def relabel(frame: Frame, table: np.ndarray | None) -> Frame:
+    """The frame with the map's class ids (`table`: recording id -> map id), or geometry only."""
+    if table is None:
+        if np.all(frame.labels == UNLABELED):
+            return frame
+        return dataclasses.replace(frame, labels=np.full(frame.labels.shape, UNLABELED, dtype=np.uint16))
+    return dataclasses.replace(frame, labels=table[frame.labels])
+
+
+def post_until_acknowledged(client: MapClient, map_id: str, frame: Frame, retry_for_s: float) -> api.ObservationAck:
+    """Post, resending the same observation while the server cannot be reached (a restart): its
+    agent_seq makes a resend of one already logged a duplicate."""
+    deadline = time.monotonic() + retry_for_s
+    pause_s = 0.2
+    while True:
+        try:
+            return client.post_voxels(map_id, frame)
+        except NoReplyError:
+            if time.monotonic() + pause_s > deadline:
+                raise
+            time.sleep(pause_s)
+            pause_s = min(2.0 * pause_s, 2.0)
+
+
+def ingest(source: Source, client: MapClient, map_id: str, *, label_map: LabelMap | None = None,
+           voxel_size_m: float | None = None, retry_for_s: float = DEFAULT_RETRY_FOR_S,
+           progress: Progress | None = None) -> IngestSummary:
+    """Post every frame of `source` into `map_id` (created if missing). With a label map its names
+    are registered as the map's labels and each frame's class ids translated; without one the
+    frames are fused as geometry (UNLABELED)."""
+    started = time.monotonic()
+    summary = IngestSummary(map_id=map_id, skipped=source.skipped)
+    ensure_map(client, map_id, voxel_size_m)
+    table = label_map.translation(client.register_labels(map_id, sorted(set(label_map.values())))) if label_map else None
+    done = 0
+    try:
+        for frame in source.frames():
+            ack = post_until_acknowledged(client, map_id, relabel(frame, table), retry_for_s)
+            summary.frames += 1
+            summary.duplicates += ack.duplicate
+            done = summary.frames + sum(source.skipped.values())
+            if progress:
+                progress.update(done, source.skipped)
+        if progress:
+            progress.update(done, source.skipped)
+    finally:
+        if progress:
+            progress.close()
+        summary.elapsed_s = time.monotonic() - started
+    summary.voxels = client.stats(map_id).voxels
+    return summary
+
+
+# ---------------------------------------------------------------------- the command
+def register(subparsers) -> None:
+    parser = subparsers.add_parser(
+        "ingest", help="post a recording (RGB-D dataset folder) into a map",
+        description="Read a recording and post its frames into a map, through a running server (--server) or "
+                    "straight into a database file (--db). Rerunning is harmless: frames already there are "
+                    "recognised as duplicates.")
+    parser.add_argument("source", metavar="SOURCE", type=Path, help="the recording: a folder of a known format")
+    parser.add_argument("--map", required=True, dest="map_id", help="the map (created if missing)")
+    target = parser.add_mutually_exclusive_group()
+    target.add_argument("--server", default=None, help="REST URL of a running server (default http://127.0.0.1:8000)")
+    target.add_argument("--db", type=Path, default=None, help="a database file to write instead (no server may hold it)")
+    parser.add_argument("--token", default=os.environ.get("TCSM_TOKEN"),
+                        help="the access token, for a server with a tokens file (default: $TCSM_TOKEN)")
+    parser.add_argument("--format", default=None, help=f"the recording's format: {', '.join(FORMATS)} (default: detected)")
+    parser.add_argument("--depth-scale", type=float, default=None,
+                        help="depth units per metre (default: the format's, TUM 5000, else 1000)")
+    parser.add_argument("--max-depth-m", type=float, default=None, help=f"ignore depth beyond this (default {DEFAULT_MAX_DEPTH_M:g})")
+    parser.add_argument("--stride", type=int, default=1, help="take every N-th frame (default 1)")
+    parser.add_argument("--label-map", type=Path, default=None,
+                        help="class id -> name of the label images (JSON or 'ID NAME' lines); default the "
+                             "folder's labels.json, else geometry only")
+    parser.add_argument("--intrinsics", type=Path, default=None,
+                        help="an intrinsics JSON (fx, fy, cx, cy, width, height) instead of the recording's")
+    parser.add_argument("--agent-id", default=None, help="the frames' agent id (default ingest-<folder name>)")
+    parser.add_argument("--voxel-size-m", type=float, default=None,
+                        help="voxel size of the map if it is created (default the API's, 0.05)")
+    parser.add_argument("--retry-for-s", type=float, default=DEFAULT_RETRY_FOR_S,
+                        help=f"keep resending a frame this long while the server is unreachable (default {DEFAULT_RETRY_FOR_S:g})")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        return _run(args)
+    except SourceError as error:
+        print(f"tcsm ingest: {error}", file=sys.stderr)
+        return 2
+    except (TcsmError, ObservationError) as error:
+        print(f"tcsm ingest: {error}", file=sys.stderr)
+        return 1
+
+
+def _run(args: argparse.Namespace) -> int:
+    options = {"stride": args.stride, "agent_id": args.agent_id, "depth_scale": args.depth_scale}
+    if args.max_depth_m is not None:
+        options["max_depth_m"] = args.max_depth_m
+    if args.intrinsics is not None:
+        options["intrinsics"] = read_intrinsics_json(args.intrinsics)
+    source = open_source(args.source, args.format, **options)
+    label_map = LabelMap.from_file(args.label_map) if args.label_map else getattr(source, "label_map", None)
+    if args.db is None:
+        return _ingest_into(MapClient.http(args.server or "http://127.0.0.1:8000", token=args.token), source,
+                            label_map, args)
+    from tcsm.client.local import LocalServer
+
+    try:
+        server = LocalServer(args.db)
+    except RuntimeError as error:  # the database is refused: held by a server, a newer schema, ...
+        print(f"tcsm ingest: cannot open {args.db}: {error}", file=sys.stderr)
+        return 1
+    with server:
+        return _ingest_into(MapClient.http(server.url), source, label_map, args)
+
+
+def _ingest_into(client: MapClient, source: Source, label_map, args: argparse.Namespace) -> int:
+    print(f"tcsm ingest: {source.path} ({source.format}, {len(source)} frames) into map {args.map_id}", file=sys.stderr)
+    with client:
+        try:
+            summary = ingest(source, client, args.map_id, label_map=label_map, voxel_size_m=args.voxel_size_m,
+                             retry_for_s=args.retry_for_s, progress=Progress(len(source)))
+        except KeyboardInterrupt:
+            print("tcsm ingest: interrupted; rerun the same command to go on (frames already posted are "
+                  f"duplicates). Skipped so far: {skipped_text(source.skipped) or 'none'}", file=sys.stderr)
+            return 130
+    for line in summary.lines():
+        print(line)
+    where = args.db if args.db is not None else (args.server or "http://127.0.0.1:8000")
+    print(f"written to map {args.map_id} of {where}")
+    return 0
