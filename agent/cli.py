@@ -66,21 +66,35 @@ def top_down_png(scene: Scene, out: Path) -> None:
     plt.close(fig)
 
 
-def view_pngs(view, labels: np.ndarray, prefix: Path) -> list[Path]:
+def view_files(view, labels: np.ndarray, prefix: Path) -> list[Path]:
+    """A rendered view as a frame of tcsm's folder layout (README "Getting real data in"), so that
+    `tcsm ingest` reads it: PREFIX-depth.png (16-bit millimetres, 0 = nothing), PREFIX-labels.png
+    (16-bit class ids), PREFIX-pose.txt (T_W_S), and beside them intrinsics.json and labels.json;
+    plus pictures for people: PREFIX-depth-colour.png, PREFIX-rgb.png, PREFIX-labels-colour.png."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from PIL import Image
 
-    from tcsm.agent.sim import MAX_DEPTH_M, PALETTE
+    from tcsm.agent.sim import CAMERA, MAX_DEPTH_M, PALETTE
     from tcsm.schemas.frame import UNLABELED
 
-    paths = [Path(f"{prefix}-depth.png"), Path(f"{prefix}-rgb.png"), Path(f"{prefix}-labels.png")]
+    prefix = Path(prefix)
+    paths = [Path(f"{prefix}-{name}") for name in ("depth.png", "labels.png", "pose.txt", "depth-colour.png",
+                                                   "rgb.png", "labels-colour.png")]
+    paths += [prefix.parent / "intrinsics.json", prefix.parent / "labels.json"]
+    depth_mm = np.clip(np.round(np.nan_to_num(view.depth_m, nan=0.0) * 1000.0), 0, 65535).astype(np.uint16)
+    Image.fromarray(depth_mm).save(paths[0])
+    Image.fromarray(labels.astype(np.uint16)).save(paths[1])
+    np.savetxt(paths[2], view.T_W_S, fmt="%.9f")
     depth = np.where(view.depth_m > 0, view.depth_m, np.nan)
-    plt.imsave(paths[0], depth, cmap="viridis", vmin=0.0, vmax=MAX_DEPTH_M)
-    plt.imsave(paths[1], view.rgb)
+    plt.imsave(paths[3], depth, cmap="viridis", vmin=0.0, vmax=MAX_DEPTH_M)
+    plt.imsave(paths[4], view.rgb)
     coloured = np.where((labels == UNLABELED)[..., None], 0, PALETTE[labels % len(PALETTE)]).astype(np.uint8)
-    plt.imsave(paths[2], coloured)
+    plt.imsave(paths[5], coloured)
+    paths[6].write_text(json.dumps({**CAMERA.as_dict(), "depth_scale": 1000}, indent=1))
+    paths[7].write_text(json.dumps({str(i): name for i, name in enumerate(CATEGORIES)}, indent=1))
     return paths
 
 
@@ -119,7 +133,7 @@ def _run(args: argparse.Namespace) -> int:
         body = sim.spawn(args.x, args.y, math.radians(args.yaw_deg))
         view = sim.render(body)
         labels, _ = SegmentationNoise(args.noise, seed=args.seed)(view.instance, view.class_id, view.depth_m)
-        paths = view_pngs(view, labels, args.output)
+        paths = view_files(view, labels, args.output)
         print(f"view from ({args.x}, {args.y}) at {args.yaw_deg} deg written to {', '.join(map(str, paths))}")
         return 0
     from tcsm.agent.episodes import make_episodes
@@ -180,7 +194,7 @@ def register(subparsers) -> None:
     house.add_argument("--assets", help="ProcTHOR's asset-database.json (with --procthor)")
     house.add_argument("-o", "--output", type=Path, required=True, help="the scene file to write")
     for name, help_text in (("show", "a top-down PNG of rooms, walls, doors and objects"),
-                            ("view", "render a view: depth, rgb and labels PNGs"),
+                            ("view", "render a view: a frame of tcsm's folder layout, and pictures"),
                             ("episodes", "list ObjectNav episodes"),
                             ("bench", "time the camera and the noise model")):
         sub = commands.add_parser(name, help=help_text)
@@ -195,7 +209,9 @@ def register(subparsers) -> None:
             sub.add_argument("--noise", default="glee-like", help="segmentation noise preset (default glee-like)")
             sub.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
             sub.add_argument("-o", "--output", type=Path, required=True,
-                             help="file prefix: PREFIX-depth.png, PREFIX-rgb.png, PREFIX-labels.png")
+                             help="file prefix: PREFIX-depth.png (16-bit mm), PREFIX-labels.png (class ids), "
+                                  "PREFIX-pose.txt, pictures PREFIX-{depth-colour,rgb,labels-colour}.png, and "
+                                  "intrinsics.json, labels.json beside them: a folder `tcsm ingest` reads")
         if name == "bench":
             sub.add_argument("--frames", type=int, default=240, help="frames to render (default 240)")
             sub.add_argument("--noise", default="glee-like", help="segmentation noise preset (default glee-like)")

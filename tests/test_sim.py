@@ -27,6 +27,7 @@ from tcsm.agent.generator import generate_house
 from tcsm.agent.noise import PRESETS, SegmentationNoise
 from tcsm.agent.procthor import load_house
 from tcsm.agent.scene import (
+    CATEGORIES,
     CLASS_ID,
     FLOOR_ID,
     GOAL_CATEGORIES,
@@ -320,8 +321,20 @@ def test_the_sim_command_makes_shows_renders_and_lists(tmp_path):
     viewed = sim("view", str(tmp_path / "h.json"), "--x", str(start[0]), "--y", str(start[1]), "-o",
                  str(tmp_path / "v"))
     assert viewed.returncode == 0, viewed.stderr
-    for name in ("depth", "rgb", "labels"):
+    for name in ("depth", "rgb", "labels", "depth-colour", "labels-colour"):
         assert (tmp_path / f"v-{name}.png").stat().st_size > 1000
+    # The view is a frame of tcsm's own folder layout: 16-bit millimetres, class ids, pose, camera.
+    from tcsm.agent.sim import camera_pose
+    from tcsm.client.sources import open_source
+
+    source = open_source(tmp_path)
+    (frame,) = list(source.frames())
+    assert source.format == "folder" and frame.intrinsics == CAMERA and frame.depth.dtype == np.uint16
+    expected_T_W_S = camera_pose(start[0], start[1], 0.0)
+    np.testing.assert_allclose(frame.T_W_S, expected_T_W_S, atol=1e-8)
+    rendered = Simulator(Scene.load(tmp_path / "h.json")).render(expected_T_W_S).depth_m
+    np.testing.assert_array_equal(frame.depth, np.round(rendered * 1000).astype(np.uint16))
+    assert set(source.label_map.values()) == set(CATEGORIES) and (frame.labels != UNLABELED).any()
     timed = sim("bench", "seed:4", "--frames", "24", "--json", str(tmp_path / "b.json"))
     assert timed.returncode == 0 and json.loads((tmp_path / "b.json").read_text())["frames"] == 23
     refused = sim("view", "seed:4", "--x", "-50", "--y", "0", "-o", str(tmp_path / "w"))
