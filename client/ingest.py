@@ -120,14 +120,15 @@ def relabel(frame: Frame, table: np.ndarray | None) -> Frame:
     return dataclasses.replace(frame, labels=table[frame.labels])
 
 
-def post_until_acknowledged(client: MapClient, map_id: str, frame: Frame, retry_for_s: float) -> api.ObservationAck:
-    """Post, resending the same observation while the server cannot be reached (a restart): its
-    agent_seq makes a resend of one already logged a duplicate."""
+def until_reachable(call, retry_for_s: float):
+    """`call()`, called again while the server cannot be reached (a restart), for up to
+    `retry_for_s`. Safe for what ingest sends: a resent observation carries the same agent_seq,
+    so one already logged is acknowledged as a duplicate."""
     deadline = time.monotonic() + retry_for_s
     pause_s = 0.2
     while True:
         try:
-            return client.post_voxels(map_id, frame)
+            return call()
         except NoReplyError:
             if time.monotonic() + pause_s > deadline:
                 raise
@@ -143,12 +144,16 @@ def ingest(source: Source, client: MapClient, map_id: str, *, label_map: LabelMa
     frames are fused as geometry (UNLABELED)."""
     started = time.monotonic()
     summary = IngestSummary(map_id=map_id, skipped=source.skipped)
-    ensure_map(client, map_id, voxel_size_m)
-    table = label_map.translation(client.register_labels(map_id, sorted(set(label_map.values())))) if label_map else None
+    until_reachable(lambda: ensure_map(client, map_id, voxel_size_m), retry_for_s)
+    table = None
+    if label_map:
+        names = sorted(set(label_map.values()))
+        table = label_map.translation(until_reachable(lambda: client.register_labels(map_id, names), retry_for_s))
     done = 0
     try:
         for frame in source.frames():
-            ack = post_until_acknowledged(client, map_id, relabel(frame, table), retry_for_s)
+            observation = relabel(frame, table)
+            ack = until_reachable(lambda: client.post_voxels(map_id, observation), retry_for_s)  # noqa: B023 - called at once
             summary.frames += 1
             summary.duplicates += ack.duplicate
             done = summary.frames + sum(source.skipped.values())
@@ -160,7 +165,7 @@ def ingest(source: Source, client: MapClient, map_id: str, *, label_map: LabelMa
         if progress:
             progress.close()
         summary.elapsed_s = time.monotonic() - started
-    summary.voxels = client.stats(map_id).voxels
+    summary.voxels = until_reachable(lambda: client.stats(map_id), retry_for_s).voxels
     return summary
 
 

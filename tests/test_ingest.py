@@ -1,0 +1,331 @@
+"""Recordings into maps: the folder readers of `tcsm.client.sources` on real Kinect frames (3DMatch
+seq-01 frames 0-2, tests/data/3dmatch-sample) and on TUM / ScanNet / tcsm-layout folders made
+from them, and `tcsm ingest` into a database file and into a running `tcsm serve`."""
+
+from __future__ import annotations
+
+import json
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from tcsm.client import MapClient
+from tcsm.client.local import LocalServer, free_port, wait_until
+from tcsm.client.sources import (
+    SKIP_NO_POSE,
+    SKIP_NOT_RIGID,
+    LabelMap,
+    SourceError,
+    detect,
+    open_source,
+)
+from tcsm.schemas.camera import Intrinsics
+from tcsm.schemas.frame import UNLABELED, Frame
+from tcsm.server.map import SemanticMap
+from tcsm.server.store import Store
+
+ROOT = Path(__file__).resolve().parent.parent
+SAMPLE = ROOT / "tests" / "data" / "3dmatch-sample"
+VOXEL_SIZE_M = 0.05
+N_FRAMES = 3
+
+
+# ---------------------------------------------------------------------- the sample, read by hand
+def sample_depth_mm(i: int) -> np.ndarray:
+    return np.asarray(Image.open(SAMPLE / "seq-01" / f"frame-{i:06d}.depth.png"))
+
+
+def sample_pose(i: int) -> np.ndarray:
+    return np.loadtxt(SAMPLE / "seq-01" / f"frame-{i:06d}.pose.txt")
+
+
+SAMPLE_K = np.loadtxt(SAMPLE / "camera-intrinsics.txt")
+SAMPLE_INTRINSICS = Intrinsics(fx=SAMPLE_K[0, 0], fy=SAMPLE_K[1, 1], cx=SAMPLE_K[0, 2], cy=SAMPLE_K[1, 2],
+                               width=640, height=480)
+
+
+def direct_frame(i: int, labels: np.ndarray | None = None) -> Frame:
+    depth = sample_depth_mm(i)
+    return Frame(depth=depth, labels=np.full(depth.shape, UNLABELED, np.uint16) if labels is None else labels,
+                 confidences=np.full(depth.shape, 255, np.uint8), intrinsics=SAMPLE_INTRINSICS, T_W_S=sample_pose(i),
+                 agent_id="direct", agent_seq=i)
+
+
+@pytest.fixture(scope="module")
+def direct_map() -> SemanticMap:
+    """The sample's frames integrated directly, as SemanticMap.integrate takes them."""
+    semantic_map = SemanticMap(voxel_size_m=VOXEL_SIZE_M)
+    for i in range(N_FRAMES):
+        semantic_map.integrate(direct_frame(i))
+    return semantic_map
+
+
+def assert_same_voxels(state, expected) -> None:
+    np.testing.assert_array_equal(state.index, expected.index)
+    np.testing.assert_array_equal(state.hits, expected.hits)
+    np.testing.assert_array_equal(state.last_seq, expected.last_seq)
+    np.testing.assert_array_equal(state.classes, expected.classes)
+    np.testing.assert_allclose(state.confidences, expected.confidences, atol=1e-6)
+
+
+def tcsm(*args: str, timeout_s: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", *args], capture_output=True, text=True,
+                          timeout=timeout_s, cwd=ROOT)
+
+
+def map_state(db: Path, map_id: str):
+    with Store(db) as store:
+        return store.read(map_id, lambda m: m.voxel_state()), store.labels(map_id)
+
+
+# ---------------------------------------------------------------------- 3DMatch
+def test_the_3dmatch_reader_yields_the_files_frames_exactly():
+    assert detect(SAMPLE) == "3dmatch" and detect(SAMPLE / "seq-01") == "3dmatch"
+    source = open_source(SAMPLE)
+    frames = list(source.frames())
+    assert len(source) == N_FRAMES and [f.agent_seq for f in frames] == [0, 1, 2] and not source.skipped
+    assert {f.agent_id for f in frames} == {"ingest-3dmatch-sample"}
+    for i, frame in enumerate(frames):
+        assert frame.intrinsics == SAMPLE_INTRINSICS and frame.depth.dtype == np.uint16
+        np.testing.assert_array_equal(frame.depth, sample_depth_mm(i))  # 16 bits, not a byte rounded
+        np.testing.assert_array_equal(frame.T_W_S, sample_pose(i))
+        assert (frame.labels == UNLABELED).all()
+    assert [f.agent_seq for f in open_source(SAMPLE, stride=2).frames()] == [0, 2]
+
+
+def test_the_fused_surface_is_where_the_depth_says(direct_map):
+    # Back-projected by hand (OpenCV pinhole, camera-to-world poses), independently of tcsm.
+    clouds = []
+    v, u = np.mgrid[0:480, 0:640]
+    for i in range(N_FRAMES):
+        z = sample_depth_mm(i) / 1000.0
+        valid = (z >= 0.1) & (z <= 10.0)
+        p_S = np.stack([(u - SAMPLE_K[0, 2]) * z / SAMPLE_K[0, 0], (v - SAMPLE_K[1, 2]) * z / SAMPLE_K[1, 1], z], -1)
+        T = sample_pose(i)
+        clouds.append(p_S[valid] @ T[:3, :3].T + T[:3, 3])
+    centres = direct_map.voxels().centers_W
+    distance, _ = cKDTree(np.concatenate(clouds)).query(centres)
+    # Every occupied voxel holds a measured point, so its centre is within half a diagonal of one.
+    assert len(centres) > 10_000 and distance.max() <= VOXEL_SIZE_M * np.sqrt(3) / 2 + 1e-9
+    # And the other way: the voxels of the measured points are the map's (a handful may differ
+    # where a point lies on a voxel face and the two back-projections round differently).
+    measured = {tuple(i) for i in np.floor(np.concatenate(clouds) / VOXEL_SIZE_M).astype(np.int64)}
+    fused = {tuple(i) for i in direct_map.voxels().index}
+    assert len(measured ^ fused) <= 1e-3 * len(fused)
+
+
+def test_ingest_into_a_database_gives_the_direct_map_and_a_rerun_changes_nothing(tmp_path, direct_map):
+    db = tmp_path / "office.db"
+    first = tcsm("ingest", str(SAMPLE), "--map", "office", "--db", str(db))
+    assert first.returncode == 0, first.stderr
+    assert f"{N_FRAMES} frames into map office (0 already there)" in first.stdout
+    assert f"the map has {direct_map.n_voxels} voxels" in first.stdout
+    assert re.search(r"ingest: 3/3 frames, [\d.]+ frames/s", first.stderr)  # plain lines: no terminal
+    state, labels = map_state(db, "office")
+    assert_same_voxels(state, direct_map.voxel_state())
+    again = tcsm("ingest", str(SAMPLE), "--map", "office", "--db", str(db))
+    assert again.returncode == 0 and f"{N_FRAMES} frames into map office ({N_FRAMES} already there)" in again.stdout
+    assert_same_voxels(map_state(db, "office")[0], direct_map.voxel_state())
+
+
+def test_ingest_through_a_server_survives_its_restart(tmp_path, direct_map):
+    db, port = tmp_path / "served.db", free_port()
+    with LocalServer(db, port=port) as server:
+        part = tcsm("ingest", str(SAMPLE), "--map", "office", "--server", server.url, "--stride", "2")
+        assert part.returncode == 0 and "2 frames into map office (0 already there)" in part.stdout, part.stderr
+    # The server is down when the full ingest starts; it comes back on the same port meanwhile.
+    ingest = subprocess.Popen([sys.executable, "-m", "tcsm.schemas.cli", "ingest", str(SAMPLE), "--map", "office",
+                               "--server", f"http://127.0.0.1:{port}", "--retry-for-s", "120"],
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    try:
+        # Its first line comes just before it first calls the server: it is trying while none answers.
+        assert "into map office" in ingest.stderr.readline()
+        with LocalServer(db, port=port) as server:
+            out, err = ingest.communicate(timeout=240)
+            assert ingest.returncode == 0, err
+            assert "3 frames into map office (2 already there)" in out
+            with MapClient.http(server.url) as client:
+                cloud = client.voxels("office", fields=("index",))
+                assert client.stats("office").voxels == direct_map.n_voxels
+        expected = direct_map.voxels().index
+        assert {tuple(i) for i in cloud["index"]} == {tuple(i) for i in expected}
+    finally:
+        if ingest.poll() is None:
+            ingest.kill()
+            ingest.wait()
+
+
+# ---------------------------------------------------------------------- other layouts, from the sample
+def rotation_matrix_to_xyzw(T: np.ndarray) -> np.ndarray:
+    return Rotation.from_matrix(T[:3, :3]).as_quat()  # scipy's order is (x, y, z, w)
+
+
+def test_the_tum_reader_scales_by_5000_and_takes_the_nearest_ground_truth(tmp_path):
+    folder = tmp_path / "rgbd_dataset_freiburg1_sample"
+    (folder / "depth").mkdir(parents=True)
+    depth_stamps = [100.0, 100.033, 100.066, 105.0]  # the last has no ground truth near it
+    lines = []
+    for k, stamp in enumerate(depth_stamps):
+        Image.fromarray((sample_depth_mm(k % N_FRAMES).astype(np.uint32) * 5).astype(np.uint16)).save(
+            folder / "depth" / f"{stamp:.6f}.png")
+        lines.append(f"{stamp:.6f} depth/{stamp:.6f}.png")
+    (folder / "depth.txt").write_text("# depth maps\n# file: 'sample'\n# timestamp filename\n" + "\n".join(lines) + "\n")
+    truth = ["# ground truth trajectory\n# timestamp tx ty tz qx qy qz qw"]
+    for k, stamp in enumerate(depth_stamps[:3]):
+        T = sample_pose(k)
+        for offset in (-0.012, 0.004, 0.015):  # the nearest is 4 ms after; the others are other poses
+            pose = T if offset == 0.004 else np.eye(4)
+            q = rotation_matrix_to_xyzw(pose)
+            truth.append(f"{stamp + offset:.4f} " + " ".join(f"{x:.4f}" for x in (*pose[:3, 3], *q)))
+    (folder / "groundtruth.txt").write_text("\n".join(truth) + "\n")
+    assert detect(folder) == "tum"
+    source = open_source(folder)
+    frames = list(source.frames())
+    assert [f.agent_seq for f in frames] == [0, 1, 2]
+    assert source.skipped == {"no ground-truth pose within 0.02 s of the depth stamp": 1}
+    assert source.format == "tum" and frames[0].intrinsics.fx == 517.3  # freiburg1's published camera
+    for k, frame in enumerate(frames):
+        assert frame.stamp_s == depth_stamps[k]
+        np.testing.assert_allclose(frame.depth_m(), sample_depth_mm(k) / 1000.0, atol=1e-6)
+        np.testing.assert_allclose(frame.T_W_S, sample_pose(k), atol=2e-4)  # the file's 4 decimals
+    # Another scale is an option; a folder named after no TUM camera needs its intrinsics given.
+    scaled = next(open_source(folder, depth_scale=1000.0).frames())
+    np.testing.assert_allclose(scaled.depth_m(), sample_depth_mm(0) * 5 / 1000.0, atol=1e-5)
+    renamed = tmp_path / "sample"
+    shutil.copytree(folder, renamed)
+    with pytest.raises(SourceError, match="--intrinsics"):
+        open_source(renamed)
+    assert next(open_source(renamed, intrinsics=SAMPLE_INTRINSICS).frames()).intrinsics == SAMPLE_INTRINSICS
+
+
+def test_the_scannet_reader_skips_lost_tracking(tmp_path):
+    for name in ("depth", "pose", "intrinsic"):
+        (tmp_path / name).mkdir()
+    K = np.eye(4)
+    K[:3, :3] = SAMPLE_K
+    np.savetxt(tmp_path / "intrinsic" / "intrinsic_depth.txt", K)
+    for n in range(N_FRAMES + 1):
+        Image.fromarray(sample_depth_mm(n % N_FRAMES)).save(tmp_path / "depth" / f"{n}.png")
+        pose = sample_pose(n) if n < N_FRAMES else np.full((4, 4), -np.inf)  # ScanNet's lost tracking
+        np.savetxt(tmp_path / "pose" / f"{n}.txt", pose)
+    assert detect(tmp_path) == "scannet"
+    source = open_source(tmp_path)
+    frames = list(source.frames())
+    assert source.skipped == {SKIP_NOT_RIGID: 1} and [f.agent_seq for f in frames] == [0, 1, 2]
+    semantic_map = SemanticMap(voxel_size_m=VOXEL_SIZE_M)
+    direct = SemanticMap(voxel_size_m=VOXEL_SIZE_M)
+    for i, frame in enumerate(frames):
+        assert frame.intrinsics == SAMPLE_INTRINSICS  # size from the depth image, camera from the 4x4
+        semantic_map.integrate(frame)
+        direct.integrate(direct_frame(i))
+    assert_same_voxels(semantic_map.voxel_state(), direct.voxel_state())
+
+
+def write_own_layout(folder: Path, *, labels: bool) -> None:
+    """The sample in tcsm's own layout, labelled near (< 1.5 m) and far when asked."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "intrinsics.json").write_text(json.dumps(SAMPLE_INTRINSICS.as_dict()))
+    for i in range(N_FRAMES):
+        depth = sample_depth_mm(i)
+        Image.fromarray(depth).save(folder / f"view{i:03d}-depth.png")
+        np.savetxt(folder / f"view{i:03d}-pose.txt", sample_pose(i))
+        if labels:
+            Image.fromarray(np.where(depth < 1500, 7, 9).astype(np.uint8)).save(folder / f"view{i:03d}-labels.png")
+    if labels:
+        (folder / "labels.json").write_text(json.dumps({"7": "near", "9": "far"}))
+
+
+def test_the_own_layout_with_labels_registers_them_as_the_maps(tmp_path):
+    folder = tmp_path / "room"
+    write_own_layout(folder, labels=True)
+    assert detect(folder) == "folder"
+    db = tmp_path / "room.db"
+    result = tcsm("ingest", str(folder), "--map", "room", "--db", str(db), "--voxel-size-m", "0.1")
+    assert result.returncode == 0, result.stderr
+    state, labels = map_state(db, "room")
+    by_name = {name: class_id for class_id, name in labels.items()}
+    expected = SemanticMap(voxel_size_m=0.1)
+    for i in range(N_FRAMES):
+        depth = sample_depth_mm(i)
+        ids = np.where(depth < 1500, by_name["near"], by_name["far"]).astype(np.uint16)
+        expected.integrate(direct_frame(i, labels=ids))
+    assert {"near", "far"} <= set(by_name)
+    assert_same_voxels(state, expected.voxel_state())
+    assert set(np.unique(state.classes[:, 0])) == {by_name["near"], by_name["far"]}
+
+
+def test_a_label_map_file_names_classes_and_unnamed_ids_are_geometry(tmp_path):
+    folder = tmp_path / "room"
+    write_own_layout(folder, labels=True)
+    (folder / "labels.json").unlink()
+    (tmp_path / "classes.txt").write_text("# id name\n7 near\n")
+    label_map = LabelMap.from_file(tmp_path / "classes.txt")
+    assert label_map == {7: "near"}
+    table = label_map.translation({"near": 0})
+    assert table[7] == 0 and table[9] == UNLABELED
+    db = tmp_path / "room.db"
+    result = tcsm("ingest", str(folder), "--map", "room", "--db", str(db), "--label-map", str(tmp_path / "classes.txt"))
+    assert result.returncode == 0, result.stderr
+    state, labels = map_state(db, "room")
+    assert labels == {0: "near"} and set(np.unique(state.classes[:, 0])) == {0, UNLABELED}
+    # Without any label map the same folder is geometry only.
+    plain = tcsm("ingest", str(folder), "--map", "plain", "--db", str(db))
+    assert plain.returncode == 0, plain.stderr
+    assert set(np.unique(map_state(db, "plain")[0].classes[:, 0])) == {UNLABELED}
+
+
+# ---------------------------------------------------------------------- bad recordings
+def test_bad_recordings_are_refused_or_skipped_with_the_reason(tmp_path):
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    refused = tcsm("ingest", str(empty), "--map", "m", "--db", str(tmp_path / "m.db"))
+    assert refused.returncode == 2 and "empty folder" in refused.stderr and not (tmp_path / "m.db").exists()
+    missing = tcsm("ingest", str(tmp_path / "nowhere"), "--map", "m", "--db", str(tmp_path / "m.db"))
+    assert missing.returncode == 2 and "does not exist" in missing.stderr
+    (tmp_path / "junk").mkdir()
+    (tmp_path / "junk" / "notes.txt").write_text("hello")
+    with pytest.raises(SourceError, match=r"no recording format tcsm knows; it reads tum .*3dmatch"):
+        detect(tmp_path / "junk")
+    with pytest.raises(SourceError, match="unknown format 'bag'"):
+        open_source(SAMPLE, "bag")
+
+    folder = tmp_path / "room"
+    write_own_layout(folder, labels=False)
+    (folder / "view001-pose.txt").unlink()  # no pose: skipped
+    (folder / "view002-pose.txt").write_text(" ".join(["2"] * 16))  # not rigid: skipped
+    db = tmp_path / "room.db"
+    result = tcsm("ingest", str(folder), "--map", "room", "--db", str(db))
+    assert result.returncode == 0, result.stderr
+    assert "1 frames into map room" in result.stdout
+    assert f"skipped 2: 1 {SKIP_NO_POSE}, 1 {SKIP_NOT_RIGID}" in result.stdout
+
+    (folder / "intrinsics.json").write_text(json.dumps({**SAMPLE_INTRINSICS.as_dict(), "width": 320}))
+    wrong_size = tcsm("ingest", str(folder), "--map", "room", "--db", str(db))
+    assert wrong_size.returncode == 2
+    assert "view000-depth.png: depth is 640x480 but the intrinsics say 320x480" in wrong_size.stderr
+
+
+# ---------------------------------------------------------------------- the README
+def readme_snippet(heading: str) -> str:
+    readme = (ROOT / "README.md").read_text()
+    section = re.search(rf"^#+ {re.escape(heading)}\n(.*?)(?=^#+ |\Z)", readme, re.M | re.S).group(1)
+    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
+
+
+def test_the_readme_snippet_reads_a_folder_and_posts_its_frames(tmp_path, direct_map, monkeypatch):
+    snippet = readme_snippet("Getting real data in")
+    assert len([line for line in snippet.splitlines() if line.strip() and not line.startswith("from")]) <= 3
+    monkeypatch.chdir(ROOT)  # the snippet names the sample from the repository's root
+    with LocalServer(tmp_path / "readme.db") as server:
+        exec(compile(snippet, "README.md", "exec"), {"url": server.url})  # as written, in the repo's root
+        with MapClient.http(server.url) as client:
+            wait_until(lambda: client.stats("office").observations == N_FRAMES, 30, "the snippet's frames")
+            assert client.stats("office").voxels == direct_map.n_voxels
