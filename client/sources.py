@@ -469,10 +469,14 @@ class Format:
     description: str
 
 
-# In detection order: the first format that recognises a path reads it. A reader in another module
-# (the rosbag2 one: `.db3` / `.mcap` files and bag folders) adds its row with `register_format`,
-# called where that module is imported; `tcsm ingest` imports every reader module it knows before
-# it detects.
+# In detection order: the first format that recognises a path reads it. A reader in a module of its
+# own (the rosbag2 one, `tcsm.client.sources_rosbag`, which imports this module's common pieces:
+# Source, SourceOptions, SourceError, make_frame, the SKIP_* reasons) gets its row here, with
+# functions that import that module when called, so `open_source` and `tcsm ingest` know it
+# without importing it first, e.g.
+#     "rosbag2": Format(_looks_like_rosbag2, _open_rosbag2, "rosbag2: .db3 / .mcap files or a bag folder"),
+# listed first (a bag folder holds no depth PNGs, so the order only matters for speed). A user's
+# own reader can be added at run time with `register_format`.
 FORMATS: dict[str, Format] = {
     "tum": Format(looks_like_tum, open_tum, "TUM RGB-D: depth.txt, groundtruth.txt, depth/*.png (5000 per metre)"),
     "3dmatch": Format(looks_like_3dmatch, open_3dmatch,

@@ -5,6 +5,7 @@ from them, and `tcsm ingest` into a database file and into a running `tcsm serve
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -77,8 +78,9 @@ def assert_same_voxels(state, expected) -> None:
 
 
 def tcsm(*args: str, timeout_s: float = 240) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != "TCSM_TOKEN"}  # --token's default
     return subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", *args], capture_output=True, text=True,
-                          timeout=timeout_s, cwd=ROOT)
+                          timeout=timeout_s, cwd=ROOT, env=env)
 
 
 def map_state(db: Path, map_id: str):
@@ -161,6 +163,18 @@ def test_ingest_through_a_server_survives_its_restart(tmp_path, direct_map):
         if ingest.poll() is None:
             ingest.kill()
             ingest.wait()
+
+
+def test_ingest_into_a_server_with_tokens_needs_one(tmp_path):
+    secret = "ingest-secret-0123456789"
+    (tmp_path / "tokens.toml").write_text(f'[[token]]\nname = "lab"\nsecret = "{secret}"\nscopes = ["admin"]\n'
+                                          'maps = ["office"]\n')
+    with LocalServer(tmp_path / "t.db", "--tokens-file", str(tmp_path / "tokens.toml")) as server:
+        refused = tcsm("ingest", str(SAMPLE), "--map", "office", "--server", server.url, "--stride", "3")
+        assert refused.returncode == 1 and "401" in refused.stderr
+        allowed = tcsm("ingest", str(SAMPLE), "--map", "office", "--server", server.url, "--stride", "3",
+                       "--token", secret)
+        assert allowed.returncode == 0 and "1 frames into map office" in allowed.stdout, allowed.stderr
 
 
 # ---------------------------------------------------------------------- other layouts, from the sample
