@@ -240,6 +240,10 @@ def _ingest_into(client: MapClient, source: Source, label_map, args: argparse.Na
         try:
             summary = ingest(source, client, args.map_id, label_map=label_map, voxel_size_m=args.voxel_size_m,
                              retry_for_s=args.retry_for_s, progress=Progress(len(source)))
+        except SourceError as error:
+            print(f"tcsm ingest: {error}; the frames before it are in the map, and a rerun once it is fixed "
+                  "goes on from there (frames already posted are duplicates)", file=sys.stderr)
+            return 2
         except KeyboardInterrupt:
             print("tcsm ingest: interrupted; rerun the same command to go on (frames already posted are "
                   f"duplicates). Skipped so far: {skipped_text(source.skipped) or 'none'}", file=sys.stderr)

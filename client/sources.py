@@ -449,6 +449,9 @@ def open_own(path: Path, options: SourceOptions) -> FolderSource:
     `labels.json`); frames in the order of NAME."""
     intrinsics = read_intrinsics_json(path / "intrinsics.json")
     scale = json.loads((path / "intrinsics.json").read_text()).get("depth_scale", MILLIMETRES_PER_M)
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (math.isfinite(scale) and scale > 0):
+        raise SourceError(f"{path / 'intrinsics.json'}: depth_scale must be a number > 0 (depth units per metre), "
+                          f"got {scale!r}")
     files = []
     for depth in sorted(p for p in path.iterdir() if re.fullmatch(OWN_DEPTH, p.name)):
         name = depth.name[: -len("-depth.png")]

@@ -325,6 +325,27 @@ def test_bad_recordings_are_refused_or_skipped_with_the_reason(tmp_path):
     wrong_size = tcsm("ingest", str(folder), "--map", "room", "--db", str(db))
     assert wrong_size.returncode == 2
     assert "view000-depth.png: depth is 640x480 but the intrinsics say 320x480" in wrong_size.stderr
+    assert "a rerun once it is fixed goes on" in wrong_size.stderr
+
+
+def test_unreadable_files_are_named_with_what_was_expected(tmp_path):
+    write_own_layout(tmp_path, labels=False)
+    Image.fromarray((sample_depth_mm(0) // 256).astype(np.uint8)).save(tmp_path / "view000-depth.png")
+    with pytest.raises(SourceError, match="view000-depth.png has 8 bits per pixel; depth PNGs must be 16-bit"):
+        next(open_source(tmp_path).frames())
+    (tmp_path / "view000-depth.png").write_bytes(b"not a png")
+    with pytest.raises(SourceError, match="view000-depth.png is not a readable PNG"):
+        next(open_source(tmp_path).frames())
+    Image.fromarray(sample_depth_mm(0)).save(tmp_path / "view000-depth.png")
+    (tmp_path / "view001-pose.txt").write_text("1 0 0")
+    with pytest.raises(SourceError, match="view001-pose.txt must hold a 4x4 matrix, found 3 numbers"):
+        list(open_source(tmp_path).frames())[1:]
+    (tmp_path / "intrinsics.json").write_text(json.dumps({**SAMPLE_INTRINSICS.as_dict(), "depth_scale": "mm"}))
+    with pytest.raises(SourceError, match="depth_scale must be a number > 0"):
+        open_source(tmp_path)
+    (tmp_path / "intrinsics.json").write_text(json.dumps({"fx": 500}))
+    with pytest.raises(SourceError, match="must be a JSON object with cx, cy, fx, fy, height, width"):
+        open_source(tmp_path)
 
 
 # ---------------------------------------------------------------------- the README
