@@ -101,6 +101,12 @@ def test_the_3dmatch_reader_yields_the_files_frames_exactly():
         np.testing.assert_array_equal(frame.T_W_S, sample_pose(i))
         assert (frame.labels == UNLABELED).all()
     assert [f.agent_seq for f in open_source(SAMPLE, stride=2).frames()] == [0, 2]
+    # One sequence of a scene (camera-intrinsics.txt in the parent), and the depth limit as an option.
+    (one,) = list(open_source(SAMPLE / "seq-01", max_depth_m=2.0, stride=3).frames())
+    np.testing.assert_array_equal(one.depth, frames[0].depth)
+    assert one.max_depth_m == 2.0 and 0 < one.valid_mask().sum() < frames[0].valid_mask().sum()
+    with pytest.raises(SourceError, match="intrinsic_depth.txt does not exist"):
+        open_source(SAMPLE, "scannet")  # --format overrides detection, and says what that format lacks
 
 
 def test_the_fused_surface_is_where_the_depth_says(direct_map):
