@@ -1,0 +1,147 @@
+"""The rosbag2 reader (tcsm.client.rosbag) on bags written by rosbags' writer from three real
+Kinect frames (tests/data/3dmatch-sample): the same map as integrating the frames directly, and a
+clear error for each kind of bad bag."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import ros_samples as rs
+
+from tcsm.client.ros_messages import RosDataError
+from tcsm.client.rosbag import RosbagSource, is_rosbag
+from tcsm.schemas.frame import Frame
+from tcsm.server.map import SemanticMap
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return rs.sample_frames()
+
+
+def integrated(frames: list[Frame]) -> SemanticMap:
+    semantic_map = SemanticMap()
+    for frame in frames:
+        semantic_map.integrate(frame)
+    return semantic_map
+
+
+def assert_same_map(a: SemanticMap, b: SemanticMap) -> None:
+    sa, sb = a.voxel_rows().sorted(), b.voxel_rows().sorted()
+    assert len(sa) > 10_000  # three real frames at 5 cm fill tens of thousands of voxels
+    for name in ("index", "hits", "last_seq", "classes"):
+        assert np.array_equal(getattr(sa, name), getattr(sb, name)), name
+    np.testing.assert_allclose(sa.confidences, sb.confidences, atol=1e-6)
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_a_bag_gives_the_map_of_integrating_its_frames_directly(tmp_path, frames, storage):
+    bag = rs.write_bag(tmp_path / "bag", storage, rs.sample_messages(frames))
+    assert bag.suffix == {"sqlite3": ".db3", "mcap": ".mcap"}[storage] and is_rosbag(bag)
+    source = RosbagSource(bag)  # every topic and frame found by listing the bag
+    assert (source.depth_topic, source.camera_info_topic) == (rs.DEPTH_TOPIC, rs.INFO_TOPIC)
+    assert (source.labels_topic, source.confidence_topic) == (rs.LABELS_TOPIC, rs.CONFIDENCE_TOPIC)
+    read = list(source.frames())
+    expected = rs.direct_frames(frames, labelled=True)
+    assert [f.agent_seq for f in read] == [0, 1, 2] and not source.skipped
+    for got, want in zip(read, expected, strict=True):
+        # the pose went through a static, an interpolated dynamic and a static link of the TF tree
+        np.testing.assert_allclose(got.T_W_S, want.T_W_S, atol=1e-9)
+        assert got.stamp_s == want.stamp_s and got.depth.dtype == np.uint16
+    assert_same_map(integrated(read), integrated(expected))
+    # the bag directory opens as well as its storage file
+    assert len(list(RosbagSource(tmp_path / "bag").frames())) == 3
+
+
+def test_float_depth_and_no_labels_give_geometry_in_metres(tmp_path, frames):
+    bag = rs.write_bag(tmp_path / "bag", "mcap", rs.sample_messages(frames, labelled=False, depth_encoding="32FC1"))
+    source = RosbagSource(bag)
+    assert source.labels_topic is None and source.confidence_topic is None
+    read = list(source.frames())
+    expected = [Frame(depth=f.depth_mm.astype(np.float32) / 1000, labels=d.labels, confidences=d.confidences,
+                      intrinsics=d.intrinsics, T_W_S=f.T_W_S, agent_id="rosbag", agent_seq=i, stamp_s=d.stamp_s)
+                for i, (f, d) in enumerate(zip(frames, rs.direct_frames(frames, labelled=False), strict=True))]
+    assert_same_map(integrated(read), integrated(expected))
+    assert integrated(read).counts().per_class == {}
+
+
+def test_a_depth_image_without_a_transform_within_the_tolerance_is_skipped(tmp_path, frames):
+    messages = [m for m in rs.sample_messages(frames, labelled=False)]
+    late_ns = frames[-1].stamp_ns + 5_000_000_000
+    messages.append((rs.DEPTH_TOPIC, rs.IMAGE, late_ns, rs.image(frames[0].depth_mm, "16UC1", late_ns)))
+    bag = rs.write_bag(tmp_path / "bag", "sqlite3", messages)
+    source = RosbagSource(bag)
+    assert [f.agent_seq for f in source.frames()] == [0, 1, 2]
+    assert dict(source.skipped) == {"no transform world -> camera_depth_optical_frame within 0.05 s of the depth stamp": 1}
+    # a tolerance wider than the gap takes the last sample's pose instead
+    assert len(list(RosbagSource(bag, tf_tolerance_s=6.0).frames())) == 4
+    # stride: every second depth image, agent_seq still its index in the bag
+    assert [f.agent_seq for f in RosbagSource(bag, stride=2).frames()] == [0, 2]
+
+
+def test_a_named_topic_that_is_not_there_lists_the_topics_there_are(tmp_path, frames):
+    bag = rs.write_bag(tmp_path / "bag", "mcap", rs.sample_messages(frames[:1]))
+    with pytest.raises(RosDataError, match=r"depth topic /kinect/depth is not in .*its topics are: "
+                                           r".*/camera/depth/image_raw \(sensor_msgs/msg/Image\).*/tf_static"):
+        RosbagSource(bag, depth_topic="/kinect/depth")
+    with pytest.raises(RosDataError, match="camera info topic /tf is tf2_msgs/msg/TFMessage, not sensor_msgs/msg/CameraInfo"):
+        RosbagSource(bag, camera_info_topic="/tf")
+    with pytest.raises(RosDataError, match="world frame 'map' is not in the TF tree.*camera_link"):
+        list(RosbagSource(bag, world_frame="map").frames())
+
+
+def test_a_bag_without_a_depth_topic_says_how_to_name_one(tmp_path, frames):
+    messages = [m for m in rs.sample_messages(frames[:1], labelled=False) if m[0] != rs.DEPTH_TOPIC]
+    messages.append(("/camera/image", rs.IMAGE, rs.FIRST_STAMP_NS, rs.image(frames[0].depth_mm, "16UC1",
+                                                                            rs.FIRST_STAMP_NS)))
+    with pytest.raises(RosDataError, match=r"no sensor_msgs/msg/Image topic named like depth: name the depth topic "
+                                           r"with --depth-topic; its topics are: /camera/depth/camera_info"):
+        RosbagSource(rs.write_bag(tmp_path / "bag", "sqlite3", messages))
+    # named, it is read
+    read = list(RosbagSource(tmp_path / "bag", depth_topic="/camera/image").frames())
+    assert len(read) == 1
+
+
+def test_an_empty_bag_is_refused(tmp_path):
+    from rosbags.rosbag2 import Writer
+
+    with Writer(tmp_path / "empty", version=9) as writer:
+        writer.add_connection(rs.DEPTH_TOPIC, rs.IMAGE, typestore=rs.typestore())
+    with pytest.raises(RosDataError, match=r"is an empty bag: it has no messages \(topics: /camera/depth/image_raw"):
+        RosbagSource(tmp_path / "empty")
+    with pytest.raises(RosDataError, match="does not exist"):
+        RosbagSource(tmp_path / "nowhere.mcap")
+
+
+def test_depth_and_camera_info_of_different_sizes_are_refused(tmp_path, frames):
+    small = rs.camera_info(rs.FIRST_STAMP_NS, width=320, height=240)
+    bag = rs.write_bag(tmp_path / "bag", "sqlite3", rs.sample_messages(frames[:1], info=small))
+    with pytest.raises(RosDataError, match=r"depth on /camera/depth/image_raw is 640x480 but camera info on "
+                                           r"/camera/depth/camera_info says 320x240"):
+        list(RosbagSource(bag).frames())
+
+
+def test_a_transform_that_is_not_rigid_is_refused(tmp_path, frames):
+    messages = rs.sample_messages(frames[:1])
+    stamp = frames[0].stamp_ns
+    bad = rs.tf_message([rs.transform(np.eye(4), stamp, rs.ODOM, rs.LINK, quaternion_xyzw=[0.0, 0.0, 0.0, 0.5])])
+    messages.append(("/tf", rs.TF, stamp, bad))
+    bag = rs.write_bag(tmp_path / "bag", "mcap", messages)
+    with pytest.raises(RosDataError, match=r"transform odom -> camera_link on /tf at stamp .* is not a rigid transform.*"
+                                           r"norm 0.5"):
+        list(RosbagSource(bag).frames())
+
+
+def test_a_distorted_camera_is_refused_unless_undistort_is_asked_for(tmp_path, frames):
+    distorted = rs.camera_info(rs.FIRST_STAMP_NS, d=(0.05, -0.01, 0.0, 0.0, 0.0))
+    bag = rs.write_bag(tmp_path / "bag", "sqlite3", rs.sample_messages(frames[:1], info=distorted))
+    with pytest.raises(RosDataError, match=r"is distorted \(plumb_bob with d = \[0.05, -0.01.*give --undistort"):
+        list(RosbagSource(bag).frames())
+    pytest.importorskip("cv2")
+    (frame,) = RosbagSource(bag, undistort=True).frames()
+    direct = rs.direct_frames(frames[:1], labelled=True)[0]
+    # the undistorted depth is the same picture, pixels moved outwards from the centre
+    assert frame.depth.shape == direct.depth.shape
+    assert frame.depth[240, 320] == direct.depth[240, 320]
+    assert not np.array_equal(frame.depth, direct.depth)
+    assert abs(int(np.count_nonzero(frame.depth)) - int(np.count_nonzero(direct.depth))) < 0.1 * direct.depth.size
