@@ -27,6 +27,7 @@ TF_OFFSET_NS = 20_000_000  # the dynamic samples bracket each depth stamp by 20 
 TF_SWING_RAD, TF_SWING_M = 0.05, 0.03  # how far the bracketing samples are from the pose
 WORLD, ODOM, LINK, OPTICAL = "world", "odom", "camera_link", "camera_depth_optical_frame"
 CLASSES = 4  # the synthetic segmenter's classes: depth bands of one metre
+CLASS_NAMES = ["near", "middle", "far", "farthest"]
 
 
 def _matrix(R: np.ndarray, t) -> np.ndarray:
@@ -189,7 +190,7 @@ def sample_messages(frames: list[SampleFrame], *, labelled: bool = True, depth_e
         depth = f.depth_mm if depth_encoding == "16UC1" else (f.depth_mm.astype(np.float32) / 1000)
         messages.append((DEPTH_TOPIC, IMAGE, f.stamp_ns + 1, image(depth, depth_encoding, f.stamp_ns, pad_bytes=64)))
         if labelled:
-            labels8 = np.where(f.labels == UNLABELED, 255, f.labels).astype(np.uint8)
+            labels8 = np.where(f.labels == UNLABELED, 0, f.labels).astype(np.uint8)  # no depth there: ignored
             messages.append((LABELS_TOPIC, IMAGE, f.stamp_ns + 2, image(labels8, "mono8", f.stamp_ns)))
             messages.append((CONFIDENCE_TOPIC, IMAGE, f.stamp_ns + 3, image(f.confidences, "32FC1", f.stamp_ns)))
     return messages

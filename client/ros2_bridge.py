@@ -1,0 +1,275 @@
+"""`tcsm bridge ros2`: a robot's live ROS 2 topics into a map, through zenoh-bridge-ros2dds.
+
+What the bridge puts on zenoh (eclipse-zenoh/zenoh-plugin-ros2dds, README "Easy multi-robots via
+Namespace configuration", and src/ros2_utils.rs `ros2_name_to_key_expr`): each ROS 2 topic is
+one zenoh key, the topic's name without its leading `/` (`/camera/depth/image_raw` ->
+`camera/depth/image_raw`), prefixed with the bridge's `namespace` when one is configured
+(`namespace: "/bot1"` -> `bot1/camera/depth/image_raw`, and `bot1/tf`, `bot1/tf_static`). Each
+sample's payload is the DDS sample as it was on the wire (src/route_publisher.rs
+`route_dds_message_to_zenoh` puts the raw sample): the CDR serialisation with its 4-byte
+encapsulation header (`00 01 00 00` for little-endian CDR, src/dds_utils.rs `CDR_HEADER_LE`), which
+rosbags' `deserialize_cdr` reads as it is. Topics with transient-local durability (`/tf_static`)
+are published with a zenoh-ext publication cache, so this bridge subscribes to them with an
+advanced subscriber that asks for that history and gets the static transforms sent before it
+started.
+
+Depth, labels and confidences are paired by stamp, the pose of the depth's optical frame is looked
+up in the TF tree once a transform newer than the depth's stamp has come (or `tf_wait_s` passed),
+and each frame is posted with `MapClient.post_frame` (its retries). A frame's `agent_seq` is its
+depth stamp in nanoseconds, so a restarted bridge that sees an image again posts a duplicate.
+"""
+
+from __future__ import annotations
+
+import os
+import queue
+import sys
+import time
+from collections import Counter, deque
+from dataclasses import dataclass
+
+import zenoh
+import zenoh.ext
+
+from tcsm.client.ros_messages import (
+    CAMERA_INFO,
+    IMAGE,
+    TF_MESSAGE,
+    RosDataError,
+    StampSync,
+    TfBuffer,
+    camera_from_info,
+    frame_from_images,
+    stamp_ns,
+    typestore,
+)
+from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, DEFAULT_MIN_DEPTH_M
+
+# zenoh-bridge-ros2dds listens on 7447 in router mode (its README, "Zenoh communications")
+DEFAULT_BRIDGE_ENDPOINT = "tcp/127.0.0.1:7447"
+QUEUE_SIZE = 256  # messages waiting for the worker; beyond, the newest are dropped and counted
+
+
+@dataclass
+class BridgeKeys:
+    """The zenoh keys of the topics (zenoh-bridge-ros2dds: the topic name without its leading `/`)."""
+
+    depth: str
+    camera_info: str
+    labels: str | None = None
+    confidences: str | None = None
+    tf: str = "tf"
+    tf_static: str | None = None  # default: the tf key + "_static" (a namespace stays in front)
+
+    def __post_init__(self) -> None:
+        if self.tf_static is None:
+            self.tf_static = f"{self.tf}_static"
+
+    def roles(self) -> dict[str, tuple[str, str]]:
+        """key -> (role, message type)"""
+        roles = {self.depth: ("depth", IMAGE), self.camera_info: ("camera_info", CAMERA_INFO),
+                 self.tf: ("tf", TF_MESSAGE), self.tf_static: ("tf_static", TF_MESSAGE)}
+        if self.labels:
+            roles[self.labels] = ("labels", IMAGE)
+        if self.confidences:
+            roles[self.confidences] = ("confidences", IMAGE)
+        return roles
+
+
+class Ros2Bridge:
+    """Subscribes to the keys on a zenoh session and posts frames to `map_id` through `client`."""
+
+    def __init__(self, session: zenoh.Session, client, map_id: str, keys: BridgeKeys, *,
+                 agent_id: str = "ros2-bridge", world_frame: str | None = None, camera_frame: str | None = None,
+                 max_rate_hz: float | None = None, tf_tolerance_s: float = 0.05, tf_wait_s: float = 0.5,
+                 undistort: bool = False, min_depth_m: float = DEFAULT_MIN_DEPTH_M,
+                 max_depth_m: float = DEFAULT_MAX_DEPTH_M) -> None:
+        self.client, self.map_id, self.keys, self.agent_id = client, map_id, keys, agent_id
+        self.world_frame, self.camera_frame = world_frame, camera_frame
+        self.min_period_ns = int(1e9 / max_rate_hz) if max_rate_hz else 0
+        self.tf_wait_s, self.undistort = tf_wait_s, undistort
+        self.min_depth_m, self.max_depth_m = min_depth_m, max_depth_m
+        self.tf = TfBuffer(tf_tolerance_s)
+        self.camera = None
+        self.roles = keys.roles()
+        self.sync = StampSync(tuple(r for r in ("depth", "labels", "confidences") if r == "depth" or getattr(keys, r)))
+        self.pending: deque = deque()  # (stamp, {role: msg}, arrival monotonic s), waiting for TF
+        self.skipped: Counter[str] = Counter()
+        self.posted = 0
+        self.last_posted_ns: int | None = None
+        self.inbox: queue.Queue = queue.Queue(QUEUE_SIZE)
+        self._subscribers = []
+        for key in self.roles:
+            handler = self._handler(key)
+            if self.roles[key][0] == "tf_static":
+                # the bridge's publication cache of transient-local topics answers this history query
+                self._subscribers.append(zenoh.ext.declare_advanced_subscriber(
+                    session, key, handler, history=zenoh.ext.HistoryConfig(detect_late_publishers=True)))
+            else:
+                self._subscribers.append(session.declare_subscriber(key, handler))
+
+    def _handler(self, key: str):
+        def on_sample(sample) -> None:  # only hands the bytes on (zenoh-python's guidance)
+            try:
+                self.inbox.put_nowait((key, sample.payload.to_bytes()))
+            except queue.Full:
+                self.skipped["message dropped: the bridge fell behind"] += 1
+        return on_sample
+
+    def close(self) -> None:
+        for subscriber in self._subscribers:
+            subscriber.undeclare()
+        self._subscribers.clear()
+
+    def run(self, *, max_frames: int | None = None, duration_s: float | None = None, progress=None) -> None:
+        """Work until `max_frames` frames are posted or `duration_s` has passed (both optional:
+        until interrupted otherwise)."""
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        while (max_frames is None or self.posted < max_frames) and (deadline is None or time.monotonic() < deadline):
+            try:
+                key, payload = self.inbox.get(timeout=0.05)
+            except queue.Empty:
+                pass
+            else:
+                self._receive(key, payload)
+            self._drain(max_frames)
+            if progress is not None:
+                progress(self)
+
+    def _receive(self, key: str, payload: bytes) -> None:
+        role, msgtype = self.roles[key]
+        try:
+            msg = typestore().deserialize_cdr(payload, msgtype)
+        except Exception as error:  # noqa: BLE001 - a foreign publisher's bytes: count, never stop
+            self.skipped[f"{key}: not a CDR {msgtype} ({type(error).__name__})"] += 1
+            return
+        try:
+            if role in ("tf", "tf_static"):
+                self.tf.add_message(msg, static=role == "tf_static", topic=key)
+            elif role == "camera_info":
+                self.camera = camera_from_info(msg, key, undistort=self.undistort)
+            else:
+                complete = self.sync.add(role, stamp_ns(msg.header), msg)
+                if complete is not None:
+                    self.pending.append((*complete, time.monotonic()))
+        except RosDataError as error:
+            if role == "camera_info":
+                raise  # a distorted camera without --undistort: every frame would be wrong
+            self.skipped[str(error).split(":")[0]] += 1
+        self.skipped.update(self.sync.skipped)
+        self.sync.skipped.clear()
+
+    def _drain(self, max_frames: int | None) -> None:
+        now = time.monotonic()
+        while self.pending and (max_frames is None or self.posted < max_frames):
+            stamp, msgs, arrived_s = self.pending[0]
+            waited = now - arrived_s >= self.tf_wait_s
+            if not waited and (self.tf.newest_ns < stamp or self.camera is None):
+                return  # a transform after the stamp may still come, to interpolate between
+            self.pending.popleft()
+            self._post(stamp, msgs)
+
+    def _post(self, stamp: int, msgs: dict) -> None:
+        if self.camera is None:
+            self.skipped["no camera info yet"] += 1
+            return
+        if self.last_posted_ns is not None and stamp - self.last_posted_ns < self.min_period_ns:
+            self.skipped["over the rate limit"] += 1
+            return
+        depth = msgs["depth"]
+        camera_frame = self.camera_frame or depth.header.frame_id.lstrip("/")
+        world_frame = self.world_frame or self.tf.root(camera_frame)
+        T_W_S = self.tf.lookup(world_frame, camera_frame, stamp)
+        if T_W_S is None:
+            self.skipped[f"no transform {world_frame} -> {camera_frame} within "
+                         f"{self.tf.tolerance_ns * 1e-9:g} s of the depth stamp"] += 1
+            return
+        try:
+            frame = frame_from_images(depth, self.camera, T_W_S, agent_id=self.agent_id, agent_seq=stamp,
+                                      labels_msg=msgs.get("labels"), confidence_msg=msgs.get("confidences"),
+                                      topics={"depth": self.keys.depth, "camera_info": self.keys.camera_info,
+                                              "labels": self.keys.labels, "confidences": self.keys.confidences},
+                                      min_depth_m=self.min_depth_m, max_depth_m=self.max_depth_m)
+        except (RosDataError, ValueError) as error:
+            self.skipped[str(error)] += 1
+            return
+        self.client.post_frame(self.map_id, frame)
+        self.posted += 1
+        self.last_posted_ns = stamp
+
+
+def run_bridge(args) -> int:
+    """Subscribe to a robot's ROS 2 topics as zenoh-bridge-ros2dds exposes them and post frames."""
+    from tcsm.client import MapClient
+    from tcsm.schemas.zenoh_config import zenoh_config
+
+    keys = BridgeKeys(depth=args.depth, camera_info=args.camera_info, labels=args.labels,
+                      confidences=args.confidence, tf=args.tf, tf_static=args.tf_static)
+    options = {"token": args.token} if args.token else {}
+    config = zenoh_config("client", connect=args.connect or [DEFAULT_BRIDGE_ENDPOINT])
+    with zenoh.open(config) as session, MapClient.http(args.server, **options) as client:
+        bridge = Ros2Bridge(session, client, args.map, keys, agent_id=args.agent_id, world_frame=args.world_frame,
+                            camera_frame=args.camera_frame, max_rate_hz=args.max_rate_hz,
+                            tf_tolerance_s=args.tf_tolerance_s, undistort=args.undistort,
+                            max_depth_m=args.max_depth_m)
+        print(f"tcsm bridge ros2: {', '.join(sorted(bridge.roles))} -> map {args.map} at {args.server} "
+              f"as {args.agent_id}", flush=True)
+        last_line = [0.0]
+
+        def progress(b: Ros2Bridge) -> None:
+            if time.monotonic() - last_line[0] >= 5.0:
+                last_line[0] = time.monotonic()
+                print(f"posted {b.posted} frames; skipped {dict(b.skipped) or 'none'}", flush=True)
+
+        try:
+            bridge.run(max_frames=args.max_frames, duration_s=args.duration_s, progress=progress)
+        except RosDataError as error:
+            print(f"tcsm bridge ros2: {error}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            pass
+        finally:
+            bridge.close()
+        print(f"posted {bridge.posted} frames to map {args.map}; skipped: "
+              f"{', '.join(f'{n} {why}' for why, n in bridge.skipped.items()) or 'none'}", flush=True)
+    return 0
+
+
+def register(subparsers) -> None:
+    parser = subparsers.add_parser("bridge", help="live robot topics into a map (ROS 2 over zenoh)")
+    kinds = parser.add_subparsers(dest="kind", required=True)
+    ros2 = kinds.add_parser("ros2", help="ROS 2 topics as zenoh-bridge-ros2dds exposes them",
+                            description=run_bridge.__doc__)
+    ros2.add_argument("--map", required=True, help="the map to post to (it must exist)")
+    ros2.add_argument("--depth", required=True, metavar="KEY", help="the depth image's key (16UC1 mm or 32FC1 m), "
+                      "e.g. camera/depth/image_raw for /camera/depth/image_raw")
+    ros2.add_argument("--camera-info", required=True, metavar="KEY", help="the depth camera's CameraInfo key")
+    ros2.add_argument("--labels", default=None, metavar="KEY", help="the label image's key (mono16 or mono8 class "
+                      "ids, same stamps as the depth); without it the frames are geometry only")
+    ros2.add_argument("--confidence", default=None, metavar="KEY", help="the confidence image's key (mono8 or 32FC1)")
+    ros2.add_argument("--tf", default="tf", metavar="KEY", help="the /tf key (default tf; bot1/tf for a bridge "
+                      "with namespace /bot1)")
+    ros2.add_argument("--tf-static", default=None, metavar="KEY", help="the /tf_static key (default: the --tf key "
+                      "followed by _static)")
+    ros2.add_argument("--world-frame", default=None, help="the map's frame in the TF tree (default: the root of the "
+                      "camera's tree)")
+    ros2.add_argument("--camera-frame", default=None, help="the camera's optical frame (default: the depth images' "
+                      "frame_id)")
+    ros2.add_argument("--tf-tolerance-s", type=float, default=0.05, help="how far from a depth stamp a transform may "
+                      "be (default 0.05); a frame with none is skipped and counted")
+    ros2.add_argument("--max-rate-hz", type=float, default=None, help="post at most this many frames per second of "
+                      "depth stamps (default: every frame)")
+    ros2.add_argument("--undistort", action="store_true", help="undistort images of a distorted camera (OpenCV); "
+                      "without it such a camera is refused")
+    ros2.add_argument("--max-depth-m", type=float, default=DEFAULT_MAX_DEPTH_M, help="depth beyond is ignored "
+                      f"(default {DEFAULT_MAX_DEPTH_M})")
+    ros2.add_argument("--agent-id", default="ros2-bridge", help="the agent id the frames are posted as "
+                      "(default ros2-bridge)")
+    ros2.add_argument("--server", default="http://127.0.0.1:8000", help="the server's REST URL")
+    ros2.add_argument("--token", default=os.environ.get("TCSM_TOKEN"), help="the access token, for a server with a "
+                      "tokens file (default: $TCSM_TOKEN)")
+    ros2.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help="the zenoh endpoint of "
+                      f"zenoh-bridge-ros2dds, e.g. tcp/robot:7447 (repeatable; default {DEFAULT_BRIDGE_ENDPOINT})")
+    ros2.add_argument("--max-frames", type=int, default=None, help="stop after posting this many frames")
+    ros2.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds")
+    ros2.set_defaults(func=run_bridge)
