@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+import tcsm.client.rosbag  # noqa: F401 - adds the rosbag2 row to the format table
 from tcsm.client.map_client import MapClient
 from tcsm.client.sources import (
     FORMATS,
@@ -176,7 +177,7 @@ def register(subparsers) -> None:
         description="Read a recording and post its frames into a map, through a running server (--server) or "
                     "straight into a database file (--db). Rerunning is harmless: frames already there are "
                     "recognised as duplicates.")
-    parser.add_argument("source", metavar="SOURCE", type=Path, help="the recording: a folder of a known format")
+    parser.add_argument("source", metavar="SOURCE", type=Path, help="the recording: a folder of a known format or a ROS bag")
     parser.add_argument("--map", required=True, dest="map_id", help="the map (created if missing)")
     target = parser.add_mutually_exclusive_group()
     target.add_argument("--server", default=None, help="REST URL of a running server (default http://127.0.0.1:8000)")
@@ -198,6 +199,17 @@ def register(subparsers) -> None:
                         help="voxel size of the map if it is created (default the API's, 0.05)")
     parser.add_argument("--retry-for-s", type=float, default=DEFAULT_RETRY_FOR_S,
                         help=f"keep resending a frame this long while the server is unreachable (default {DEFAULT_RETRY_FOR_S:g})")
+    ros = parser.add_argument_group("ROS bags (rosbag2 .db3 / .mcap, ROS 1 .bag); not named: found by listing the bag")
+    ros.add_argument("--depth-topic", default=None, help="the depth image topic (16UC1 mm or 32FC1 m)")
+    ros.add_argument("--camera-info-topic", default=None, help="its CameraInfo topic (default: the one beside it)")
+    ros.add_argument("--labels-topic", default=None, help="the label image topic (mono16 or mono8 class ids)")
+    ros.add_argument("--confidence-topic", default=None, help="the confidence image topic (mono8 or 32FC1)")
+    ros.add_argument("--world-frame", default=None, help="the map's TF frame (default: the root of the camera's tree)")
+    ros.add_argument("--camera-frame", default=None, help="the camera's optical frame (default: the depth frame_id)")
+    ros.add_argument("--tf-tolerance-s", type=float, default=None,
+                     help="how far from a depth stamp a transform may be (default 0.05); none: skipped and counted")
+    ros.add_argument("--undistort", action="store_true", help="undistort a distorted camera (OpenCV) instead of "
+                     "refusing it")
     parser.set_defaults(func=run)
 
 
@@ -218,6 +230,8 @@ def _run(args: argparse.Namespace) -> int:
         options["max_depth_m"] = args.max_depth_m
     if args.intrinsics is not None:
         options["intrinsics"] = read_intrinsics_json(args.intrinsics)
+    rosbag = {name: getattr(args, name) for name in tcsm.client.rosbag.ROSBAG_OPTIONS}
+    options["rosbag"] = {name: value for name, value in rosbag.items() if value not in (None, False)}
     source = open_source(args.source, args.format, **options)
     label_map = LabelMap.from_file(args.label_map) if args.label_map else getattr(source, "label_map", None)
     if args.db is None:

@@ -15,7 +15,8 @@ started.
 
 Depth, labels and confidences are paired by stamp, the pose of the depth's optical frame is looked
 up in the TF tree once a transform newer than the depth's stamp has come (or `tf_wait_s` passed),
-and each frame is posted with `MapClient.post_frame` (its retries). A frame's `agent_seq` is its
+and each frame is posted as `tcsm ingest` posts (`tcsm.client.ingest.until_reachable` around
+`MapClient.post_voxels`: resent while the server restarts). A frame's `agent_seq` is its
 depth stamp in nanoseconds, so a restarted bridge that sees an image again posts a duplicate.
 """
 
@@ -31,6 +32,7 @@ from dataclasses import dataclass
 import zenoh
 import zenoh.ext
 
+from tcsm.client.ingest import DEFAULT_RETRY_FOR_S, until_reachable
 from tcsm.client.ros_messages import (
     CAMERA_INFO,
     IMAGE,
@@ -83,7 +85,8 @@ class Ros2Bridge:
                  agent_id: str = "ros2-bridge", world_frame: str | None = None, camera_frame: str | None = None,
                  max_rate_hz: float | None = None, tf_tolerance_s: float = 0.05, tf_wait_s: float = 0.5,
                  undistort: bool = False, min_depth_m: float = DEFAULT_MIN_DEPTH_M,
-                 max_depth_m: float = DEFAULT_MAX_DEPTH_M) -> None:
+                 max_depth_m: float = DEFAULT_MAX_DEPTH_M, retry_for_s: float = DEFAULT_RETRY_FOR_S) -> None:
+        self.retry_for_s = retry_for_s
         self.client, self.map_id, self.keys, self.agent_id = client, map_id, keys, agent_id
         self.world_frame, self.camera_frame = world_frame, camera_frame
         self.min_period_ns = int(1e9 / max_rate_hz) if max_rate_hz else 0
@@ -193,7 +196,8 @@ class Ros2Bridge:
         except (RosDataError, ValueError) as error:
             self.skipped[str(error)] += 1
             return
-        self.client.post_frame(self.map_id, frame)
+        # as tcsm ingest posts: reduced here, resent while the server restarts (a duplicate is harmless)
+        until_reachable(lambda: self.client.post_voxels(self.map_id, frame), self.retry_for_s)
         self.posted += 1
         self.last_posted_ns = stamp
 
@@ -211,7 +215,7 @@ def run_bridge(args) -> int:
         bridge = Ros2Bridge(session, client, args.map, keys, agent_id=args.agent_id, world_frame=args.world_frame,
                             camera_frame=args.camera_frame, max_rate_hz=args.max_rate_hz,
                             tf_tolerance_s=args.tf_tolerance_s, undistort=args.undistort,
-                            max_depth_m=args.max_depth_m)
+                            max_depth_m=args.max_depth_m, retry_for_s=args.retry_for_s)
         print(f"tcsm bridge ros2: {', '.join(sorted(bridge.roles))} -> map {args.map} at {args.server} "
               f"as {args.agent_id}", flush=True)
         last_line = [0.0]
@@ -270,6 +274,8 @@ def register(subparsers) -> None:
                       "tokens file (default: $TCSM_TOKEN)")
     ros2.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help="the zenoh endpoint of "
                       f"zenoh-bridge-ros2dds, e.g. tcp/robot:7447 (repeatable; default {DEFAULT_BRIDGE_ENDPOINT})")
+    ros2.add_argument("--retry-for-s", type=float, default=DEFAULT_RETRY_FOR_S, help="keep resending a frame this "
+                      f"long while the server is unreachable (default {DEFAULT_RETRY_FOR_S:g})")
     ros2.add_argument("--max-frames", type=int, default=None, help="stop after posting this many frames")
     ros2.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds")
     ros2.set_defaults(func=run_bridge)

@@ -18,6 +18,7 @@ from functools import cache
 
 import numpy as np
 
+from tcsm.client.sources import SourceError
 from tcsm.schemas.camera import Intrinsics
 from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, DEFAULT_MIN_DEPTH_M, UNLABELED, Frame
 
@@ -35,7 +36,7 @@ QUATERNION_NORM_TOLERANCE = 1e-3
 UNDISTORTABLE_MODELS = ("plumb_bob", "rational_polynomial", "equidistant")
 
 
-class RosDataError(ValueError):
+class RosDataError(SourceError):
     """A recording or a live stream whose messages cannot become frames; says what and where."""
 
 

@@ -26,6 +26,7 @@ from tcsm.client.ros_messages import (
     stamp_ns,
     typestore,
 )
+from tcsm.client.sources import Format, SourceOptions, agent_id_for, register_format
 from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, DEFAULT_MIN_DEPTH_M, Frame
 
 ROSBAG_SUFFIXES = (".db3", ".mcap", ".bag")
@@ -41,10 +42,12 @@ def is_rosbag(path: str | Path) -> bool:
 
 
 class RosbagSource:
-    """The frames of one recording; `frames()` yields them in the bag's order, `skipped` counts the
-    depth images that gave none, by reason."""
+    """The frames of one recording (a `tcsm.client.sources.Source`); `frames()` yields them in the
+    bag's order, `skipped` counts the depth images that gave none, by reason."""
 
-    def __init__(self, path: str | Path, *, agent_id: str = "rosbag", depth_topic: str | None = None,
+    format = "rosbag2"
+
+    def __init__(self, path: str | Path, *, agent_id: str | None = None, depth_topic: str | None = None,
                  camera_info_topic: str | None = None, labels_topic: str | None = None,
                  confidence_topic: str | None = None, world_frame: str | None = None,
                  camera_frame: str | None = None, tf_tolerance_s: float = 0.05, stride: int = 1,
@@ -57,7 +60,8 @@ class RosbagSource:
             raise RosDataError(f"{self.path} does not exist")
         if stride < 1:
             raise RosDataError(f"stride must be >= 1, got {stride}")
-        self.agent_id, self.stride, self.undistort = agent_id, stride, undistort
+        self.agent_id = agent_id or agent_id_for(self.path)
+        self.stride, self.undistort = stride, undistort
         self.min_depth_m, self.max_depth_m = min_depth_m, max_depth_m
         self.world_frame, self.camera_frame = world_frame, camera_frame
         self.tf_tolerance_s = tf_tolerance_s
@@ -65,7 +69,10 @@ class RosbagSource:
         try:
             with AnyReader([self.path], default_typestore=typestore()) as reader:
                 self.topics = {c.topic: c.msgtype for c in reader.connections}
-                self.message_count = sum(c.msgcount for c in reader.connections)
+                self.counts = Counter()
+                for c in reader.connections:
+                    self.counts[c.topic] += c.msgcount
+                self.message_count = sum(self.counts.values())
         except AnyReaderError as error:
             raise RosDataError(f"{self.path} is not a readable ROS bag: {error}") from None
         if self.message_count == 0:
@@ -81,6 +88,10 @@ class RosbagSource:
         if "/tf" not in self.topics and "/tf_static" not in self.topics:
             raise RosDataError(f"{self.path} has neither /tf nor /tf_static, so no camera pose; "
                                f"its topics are: {self._topic_list()}")
+
+    def __len__(self) -> int:
+        """The depth images `frames()` will try (after the stride), for a progress bar."""
+        return (self.counts[self.depth_topic] + self.stride - 1) // self.stride
 
     def _topic_list(self) -> str:
         return ", ".join(f"{topic} ({msgtype})" for topic, msgtype in sorted(self.topics.items()))
@@ -217,3 +228,25 @@ class RosbagSource:
         return frame_from_images(depth, camera, T_W_S, agent_id=self.agent_id, agent_seq=agent_seq,
                                  labels_msg=msgs.get("labels"), confidence_msg=msgs.get("confidences"),
                                  topics=topics, min_depth_m=self.min_depth_m, max_depth_m=self.max_depth_m)
+
+
+# the keyword arguments of RosbagSource that `SourceOptions.rosbag` may carry (tcsm ingest's flags)
+ROSBAG_OPTIONS = ("depth_topic", "camera_info_topic", "labels_topic", "confidence_topic", "world_frame",
+                  "camera_frame", "tf_tolerance_s", "undistort")
+
+
+def open_rosbag(path: Path, options: SourceOptions) -> RosbagSource:
+    """The rosbag2 row of `tcsm.client.sources.FORMATS`: a bag read with `options`."""
+    unknown = sorted(set(options.rosbag) - set(ROSBAG_OPTIONS))
+    if unknown:
+        raise RosDataError(f"unknown rosbag option(s) {', '.join(unknown)}; known: {', '.join(ROSBAG_OPTIONS)}")
+    if options.depth_scale is not None or options.intrinsics is not None:
+        raise RosDataError("a ROS bag says its depth scale (16UC1 mm, 32FC1 m) and camera (CameraInfo) itself: "
+                           "--depth-scale and --intrinsics do not apply to it")
+    return RosbagSource(path, agent_id=options.agent_id, stride=options.stride, min_depth_m=options.min_depth_m,
+                        max_depth_m=options.max_depth_m, **options.rosbag)
+
+
+register_format("rosbag2", Format(is_rosbag, open_rosbag, "ROS 2 bag: a .db3 or .mcap file or a bag folder with "
+                                  "metadata.yaml (ROS 1 .bag too); depth, camera info, /tf, /tf_static"),
+                before="tum")

@@ -79,6 +79,8 @@ class SourceOptions:
     stride: int = 1
     intrinsics: Intrinsics | None = None
     agent_id: str | None = None
+    # the rosbag2 reader's own (tcsm.client.rosbag.ROSBAG_OPTIONS: topics, frames, TF tolerance, undistort)
+    rosbag: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if isinstance(self.stride, bool) or not isinstance(self.stride, int) or self.stride < 1:

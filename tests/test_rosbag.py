@@ -4,12 +4,18 @@ clear error for each kind of bad bag."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import ros_samples as rs
 
+from tcsm.client import MapClient
+from tcsm.client.local import LocalServer
 from tcsm.client.ros_messages import RosDataError
 from tcsm.client.rosbag import RosbagSource, is_rosbag
+from tcsm.client.sources import detect, open_source
 from tcsm.schemas.frame import Frame
 from tcsm.server.map import SemanticMap
 
@@ -38,9 +44,10 @@ def assert_same_map(a: SemanticMap, b: SemanticMap) -> None:
 def test_a_bag_gives_the_map_of_integrating_its_frames_directly(tmp_path, frames, storage):
     bag = rs.write_bag(tmp_path / "bag", storage, rs.sample_messages(frames))
     assert bag.suffix == {"sqlite3": ".db3", "mcap": ".mcap"}[storage] and is_rosbag(bag)
-    source = RosbagSource(bag)  # every topic and frame found by listing the bag
+    source = RosbagSource(bag, agent_id="rosbag")  # every topic and frame found by listing the bag
     assert (source.depth_topic, source.camera_info_topic) == (rs.DEPTH_TOPIC, rs.INFO_TOPIC)
     assert (source.labels_topic, source.confidence_topic) == (rs.LABELS_TOPIC, rs.CONFIDENCE_TOPIC)
+    assert len(source) == 3 and source.format == "rosbag2"
     read = list(source.frames())
     expected = rs.direct_frames(frames, labelled=True)
     assert [f.agent_seq for f in read] == [0, 1, 2] and not source.skipped
@@ -145,3 +152,25 @@ def test_a_distorted_camera_is_refused_unless_undistort_is_asked_for(tmp_path, f
     assert frame.depth[240, 320] == direct.depth[240, 320]
     assert not np.array_equal(frame.depth, direct.depth)
     assert abs(int(np.count_nonzero(frame.depth)) - int(np.count_nonzero(direct.depth))) < 0.1 * direct.depth.size
+
+
+def test_tcsm_ingest_detects_a_bag_and_fuses_what_integrating_it_directly_does(tmp_path, frames):
+    bag = rs.write_bag(tmp_path / "bag", "mcap", rs.sample_messages(frames))
+    assert detect(bag) == "rosbag2" and detect(tmp_path / "bag") == "rosbag2"
+    db = tmp_path / "ingested.db"
+    result = subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "ingest", str(bag), "--map", "kinect",
+                             "--db", str(db), "--depth-topic", rs.DEPTH_TOPIC, "--tf-tolerance-s", "0.03",
+                             "--voxel-size-m", "0.05"], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "(rosbag2, 3 frames)" in result.stderr
+    # no --label-map: the labels are the segmenter's own ids, so the frames are fused as geometry
+    expected = integrated(rs.direct_frames(frames, labelled=False))
+    want = expected.voxel_rows().sorted()
+    with LocalServer(db, "--max-query-voxels", "1000000") as server, MapClient.http(server.url) as http:
+        got = http.voxels("kinect", fields=("index", "hits"))
+    order = np.lexsort(np.asarray(got["index"]).T[::-1])
+    assert np.array_equal(np.asarray(got["index"])[order], want.index[np.lexsort(want.index.T[::-1])])
+    assert np.array_equal(np.asarray(got["hits"])[order], want.hits[np.lexsort(want.index.T[::-1])])
+    # a bag option the readers do not know is refused with the list of known ones
+    with pytest.raises(RosDataError, match="unknown rosbag option"):
+        open_source(bag, rosbag={"depth": "/x"})
