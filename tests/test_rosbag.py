@@ -7,15 +7,25 @@ from __future__ import annotations
 import re
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import ros_samples as rs
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation, Slerp
 
 from tcsm.client import MapClient
 from tcsm.client.local import LocalServer
-from tcsm.client.ros_messages import RosDataError
+from tcsm.client.ros_messages import (
+    CONFIDENCE_ENCODINGS,
+    LABEL_ENCODINGS,
+    RosDataError,
+    TfBuffer,
+    image_array,
+)
 from tcsm.client.rosbag import RosbagSource, is_rosbag
 from tcsm.client.sources import detect, open_source
 from tcsm.schemas.frame import Frame
@@ -189,3 +199,44 @@ def test_the_readme_snippet_reads_a_bag_and_posts_its_frames(tmp_path, frames, m
         exec(compile(snippet, "README.md", "exec"), {"url": server.url})  # as written
         with MapClient.http(server.url) as client:
             assert client.stats("lab").voxels == integrated(rs.direct_frames(frames, labelled=False)).n_voxels
+
+
+@settings(max_examples=60, deadline=None)
+@given(q0=st.lists(st.floats(-1, 1), min_size=4, max_size=4), q1=st.lists(st.floats(-1, 1), min_size=4, max_size=4),
+       fraction=st.floats(0, 1), t0=st.lists(st.floats(-10, 10), min_size=3, max_size=3),
+       t1=st.lists(st.floats(-10, 10), min_size=3, max_size=3))
+def test_a_transform_between_two_samples_is_scipys_slerp_and_the_lerp_of_the_translations(q0, q1, fraction, t0, t1):
+    q0, q1 = np.array(q0), np.array(q1)
+    assume(np.linalg.norm(q0) > 0.1 and np.linalg.norm(q1) > 0.1)
+    q0, q1 = q0 / np.linalg.norm(q0), q1 / np.linalg.norm(q1)
+    tf = TfBuffer(tolerance_s=1.0)
+    for stamp, q, t in ((0, q0, t0), (1_000_000, q1, t1)):
+        T = np.eye(4)
+        T[:3, 3] = t
+        tf.add_message(rs.tf_message([rs.transform(T, stamp, "odom", "base", quaternion_xyzw=q)]), static=False, topic="/tf")
+    stamp = int(round(fraction * 1_000_000))
+    got = tf.lookup("odom", "base", stamp)
+    f = stamp / 1_000_000
+    want = Slerp([0.0, 1.0], Rotation.from_quat([q0, q1]))([f]).as_matrix()[0]
+    np.testing.assert_allclose(got[:3, :3], want, atol=1e-7)
+    np.testing.assert_allclose(got[:3, 3], (1 - f) * np.array(t0) + f * np.array(t1), atol=1e-9)
+    # and the inverse lookup is the inverse transform
+    np.testing.assert_allclose(tf.lookup("base", "odom", stamp), np.linalg.inv(got), atol=1e-9)
+
+
+@pytest.mark.parametrize(("encoding", "dtype", "big_endian"), [("mono16", np.uint16, True), ("mono16", np.uint16, False),
+                                                                ("mono8", np.uint8, False), ("32FC1", np.float32, True)])
+def test_images_are_read_whatever_their_byte_order_and_row_padding(encoding, dtype, big_endian):
+    values = (np.arange(12, dtype=np.float64).reshape(3, 4) * 7 % 251).astype(dtype)
+    raw = values.astype(values.dtype.newbyteorder(">" if big_endian else "<")).view(np.uint8).reshape(3, -1)
+    padded = np.hstack([raw, np.full((3, 5), 0xAB, np.uint8)])
+    msg = rs.typestore().types["sensor_msgs/msg/Image"](
+        header=rs.header(0, "cam"), height=3, width=4, encoding=encoding, is_bigendian=int(big_endian),
+        step=padded.shape[1], data=padded.reshape(-1))
+    encodings = {**LABEL_ENCODINGS, **CONFIDENCE_ENCODINGS}
+    got = image_array(msg, "labels", encodings, "/x")
+    assert got.dtype == dtype and got.dtype.isnative and np.array_equal(got, values)
+    with pytest.raises(RosDataError, match=r"labels image on /x has encoding 'rgb8'; allowed: mono16"):
+        image_array(replace(msg, encoding="rgb8"), "labels", LABEL_ENCODINGS, "/x")
+    with pytest.raises(RosDataError, match=r"has \d+ bytes, but height 3 x step \d+ for width 4"):
+        image_array(replace(msg, data=padded.reshape(-1)[:-1]), "labels", encodings, "/x")
