@@ -88,10 +88,11 @@ class Camera:
 
 
 def camera_from_info(msg, topic: str, *, undistort: bool = False) -> Camera:
-    """A sensor_msgs/CameraInfo as a `Camera`; a distorted one is refused unless `undistort`."""
-    k = [float(v) for v in msg.k]
+    """A sensor_msgs/CameraInfo as a `Camera`; a distorted one is refused unless `undistort`.
+    (ROS 1's CameraInfo names its matrices in capitals: K, D.)"""
+    k = [float(v) for v in (msg.k if hasattr(msg, "k") else msg.K)]
     intrinsics = Intrinsics(fx=k[0], fy=k[4], cx=k[2], cy=k[5], width=int(msg.width), height=int(msg.height))
-    d = np.asarray(msg.d, dtype=np.float64)
+    d = np.asarray(msg.d if hasattr(msg, "d") else msg.D, dtype=np.float64)
     if not np.any(d):
         return Camera(intrinsics)
     if not undistort:

@@ -10,6 +10,7 @@ pose exactly) and `camera_link -> camera_depth_optical_frame` (static, REP 103's
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cache
 from pathlib import Path
 
 import numpy as np
@@ -194,3 +195,47 @@ def sample_messages(frames: list[SampleFrame], *, labelled: bool = True, depth_e
             messages.append((LABELS_TOPIC, IMAGE, f.stamp_ns + 2, image(labels8, "mono8", f.stamp_ns)))
             messages.append((CONFIDENCE_TOPIC, IMAGE, f.stamp_ns + 3, image(f.confidences, "32FC1", f.stamp_ns)))
     return messages
+
+
+@cache
+def ros1_typestore():
+    """rosbags' Noetic types, and tf2_msgs/TFMessage, which that store lacks."""
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    store = get_typestore(Stores.ROS1_NOETIC)
+    store.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", TF))
+    return store
+
+
+def as_ros1(msg):
+    """The ROS 1 message of a ROS 2 one (a Header has a `seq`, CameraInfo's matrices are capitals)."""
+    cls = ros1_typestore().types[msg.__msgtype__]
+    fields = {}
+    for name in cls.__dataclass_fields__:
+        if name == "__msgtype__":
+            continue
+        if name == "seq":
+            fields[name] = 0
+            continue
+        value = getattr(msg, name.lower())
+        if hasattr(value, "__msgtype__"):
+            value = as_ros1(value)
+        elif isinstance(value, list):
+            value = [as_ros1(v) if hasattr(v, "__msgtype__") else v for v in value]
+        fields[name] = value
+    return cls(**fields)
+
+
+def write_bag1(path: Path, messages: list[tuple[str, str, int, object]]) -> Path:
+    """A ROS 1 bag of the same (topic, msgtype, log time ns, ROS 2 message) list, rosbags' writer."""
+    from rosbags.rosbag1 import Writer
+
+    ros1 = ros1_typestore()
+    with Writer(path) as writer:
+        connections = {}
+        for topic, msgtype, _, _ in messages:
+            if topic not in connections:
+                connections[topic] = writer.add_connection(topic, msgtype, typestore=ros1)
+        for topic, msgtype, log_ns, msg in sorted(messages, key=lambda m: m[2]):
+            writer.write(connections[topic], log_ns, bytes(ros1.serialize_ros1(as_ros1(msg), msgtype)))
+    return path

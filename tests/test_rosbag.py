@@ -72,6 +72,13 @@ def test_a_bag_gives_the_map_of_integrating_its_frames_directly(tmp_path, frames
     assert len(list(RosbagSource(tmp_path / "bag").frames())) == 3
 
 
+def test_a_ros1_bag_gives_the_same_map(tmp_path, frames):
+    bag = rs.write_bag1(tmp_path / "kinect.bag", rs.sample_messages(frames))
+    assert detect(bag) == "rosbag2"  # the one ROS row reads both
+    read = list(RosbagSource(bag).frames())
+    assert_same_map(integrated(read), integrated(rs.direct_frames(frames, labelled=True)))
+
+
 def test_float_depth_and_no_labels_give_geometry_in_metres(tmp_path, frames):
     bag = rs.write_bag(tmp_path / "bag", "mcap", rs.sample_messages(frames, labelled=False, depth_encoding="32FC1"))
     source = RosbagSource(bag)
