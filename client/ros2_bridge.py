@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import zenoh
 import zenoh.ext
 
-from tcsm.client.ingest import DEFAULT_RETRY_FOR_S, until_reachable
+from tcsm.client.ingest import DEFAULT_RETRY_FOR_S, relabel, until_reachable
 from tcsm.client.ros_messages import (
     CAMERA_INFO,
     IMAGE,
@@ -45,6 +45,8 @@ from tcsm.client.ros_messages import (
     stamp_ns,
     typestore,
 )
+from tcsm.client.sources import LabelMap, SourceError
+from tcsm.client.transports import TcsmError
 from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, DEFAULT_MIN_DEPTH_M
 
 # zenoh-bridge-ros2dds listens on 7447 in router mode (its README, "Zenoh communications")
@@ -85,8 +87,15 @@ class Ros2Bridge:
                  agent_id: str = "ros2-bridge", world_frame: str | None = None, camera_frame: str | None = None,
                  max_rate_hz: float | None = None, tf_tolerance_s: float = 0.05, tf_wait_s: float = 0.5,
                  undistort: bool = False, min_depth_m: float = DEFAULT_MIN_DEPTH_M,
-                 max_depth_m: float = DEFAULT_MAX_DEPTH_M, retry_for_s: float = DEFAULT_RETRY_FOR_S) -> None:
+                 max_depth_m: float = DEFAULT_MAX_DEPTH_M, retry_for_s: float = DEFAULT_RETRY_FOR_S,
+                 label_map: LabelMap | None = None) -> None:
         self.retry_for_s = retry_for_s
+        # as tcsm ingest: the segmenter's ids translated to the map's labels, or geometry only
+        self.label_table = None
+        if label_map:
+            names = sorted(set(label_map.values()))
+            self.label_table = label_map.translation(
+                until_reachable(lambda: client.register_labels(map_id, names), retry_for_s))
         self.client, self.map_id, self.keys, self.agent_id = client, map_id, keys, agent_id
         self.world_frame, self.camera_frame = world_frame, camera_frame
         self.min_period_ns = int(1e9 / max_rate_hz) if max_rate_hz else 0
@@ -155,10 +164,10 @@ class Ros2Bridge:
                 complete = self.sync.add(role, stamp_ns(msg.header), msg)
                 if complete is not None:
                     self.pending.append((*complete, time.monotonic()))
-        except RosDataError as error:
+        except RosDataError:
             if role == "camera_info":
                 raise  # a distorted camera without --undistort: every frame would be wrong
-            self.skipped[str(error).split(":")[0]] += 1
+            self.skipped[f"a transform on {key} that is not rigid"] += 1
         self.skipped.update(self.sync.skipped)
         self.sync.skipped.clear()
 
@@ -197,7 +206,8 @@ class Ros2Bridge:
             self.skipped[str(error)] += 1
             return
         # as tcsm ingest posts: reduced here, resent while the server restarts (a duplicate is harmless)
-        until_reachable(lambda: self.client.post_voxels(self.map_id, frame), self.retry_for_s)
+        observation = relabel(frame, self.label_table)
+        until_reachable(lambda: self.client.post_voxels(self.map_id, observation), self.retry_for_s)
         self.posted += 1
         self.last_posted_ns = stamp
 
@@ -211,31 +221,59 @@ def run_bridge(args) -> int:
                       confidences=args.confidence, tf=args.tf, tf_static=args.tf_static)
     options = {"token": args.token} if args.token else {}
     config = zenoh_config("client", connect=args.connect or [DEFAULT_BRIDGE_ENDPOINT])
-    with zenoh.open(config) as session, MapClient.http(args.server, **options) as client:
+    try:
+        label_map = LabelMap.from_file(args.label_map) if args.label_map else None
+    except SourceError as error:
+        print(f"tcsm bridge ros2: {error}", file=sys.stderr)
+        return 2
+    with MapClient.http(args.server, **options) as client:
+        try:
+            until_reachable(lambda: client.stats(args.map), args.retry_for_s)  # a map that is not there: now
+        except TcsmError as error:
+            print(f"tcsm bridge ros2: {error}", file=sys.stderr)
+            return 1
+        try:
+            session = zenoh.open(config)
+        except zenoh.ZError as error:
+            print(f"tcsm bridge ros2: cannot reach zenoh-bridge-ros2dds at {', '.join(args.connect or [DEFAULT_BRIDGE_ENDPOINT])}"
+                  f": {error}", file=sys.stderr)
+            return 1
+        with session:
+            return _bridge(session, client, keys, label_map, args)
+
+
+def _bridge(session: zenoh.Session, client, keys: BridgeKeys, label_map, args) -> int:
+    try:
         bridge = Ros2Bridge(session, client, args.map, keys, agent_id=args.agent_id, world_frame=args.world_frame,
                             camera_frame=args.camera_frame, max_rate_hz=args.max_rate_hz,
                             tf_tolerance_s=args.tf_tolerance_s, undistort=args.undistort,
-                            max_depth_m=args.max_depth_m, retry_for_s=args.retry_for_s)
-        print(f"tcsm bridge ros2: {', '.join(sorted(bridge.roles))} -> map {args.map} at {args.server} "
-              f"as {args.agent_id}", flush=True)
-        last_line = [0.0]
+                            max_depth_m=args.max_depth_m, retry_for_s=args.retry_for_s, label_map=label_map)
+    except TcsmError as error:  # the label names refused
+        print(f"tcsm bridge ros2: {error}", file=sys.stderr)
+        return 1
+    print(f"tcsm bridge ros2: {', '.join(sorted(bridge.roles))} -> map {args.map} at {args.server} "
+          f"as {args.agent_id}", flush=True)
+    last_line = [0.0]
 
-        def progress(b: Ros2Bridge) -> None:
-            if time.monotonic() - last_line[0] >= 5.0:
-                last_line[0] = time.monotonic()
-                print(f"posted {b.posted} frames; skipped {dict(b.skipped) or 'none'}", flush=True)
+    def progress(b: Ros2Bridge) -> None:
+        if time.monotonic() - last_line[0] >= 5.0:
+            last_line[0] = time.monotonic()
+            print(f"posted {b.posted} frames; skipped {dict(b.skipped) or 'none'}", flush=True)
 
-        try:
-            bridge.run(max_frames=args.max_frames, duration_s=args.duration_s, progress=progress)
-        except RosDataError as error:
-            print(f"tcsm bridge ros2: {error}", file=sys.stderr)
-            return 2
-        except KeyboardInterrupt:
-            pass
-        finally:
-            bridge.close()
-        print(f"posted {bridge.posted} frames to map {args.map}; skipped: "
-              f"{', '.join(f'{n} {why}' for why, n in bridge.skipped.items()) or 'none'}", flush=True)
+    try:
+        bridge.run(max_frames=args.max_frames, duration_s=args.duration_s, progress=progress)
+    except SourceError as error:  # a RosDataError: a camera it cannot use
+        print(f"tcsm bridge ros2: {error}", file=sys.stderr)
+        return 2
+    except TcsmError as error:  # the server refused a frame (e.g. a class id out of range)
+        print(f"tcsm bridge ros2: {error}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        pass
+    finally:
+        bridge.close()
+    print(f"posted {bridge.posted} frames to map {args.map}; skipped: "
+          f"{', '.join(f'{n} {why}' for why, n in bridge.skipped.items()) or 'none'}", flush=True)
     return 0
 
 
@@ -250,6 +288,9 @@ def register(subparsers) -> None:
     ros2.add_argument("--camera-info", required=True, metavar="KEY", help="the depth camera's CameraInfo key")
     ros2.add_argument("--labels", default=None, metavar="KEY", help="the label image's key (mono16 or mono8 class "
                       "ids, same stamps as the depth); without it the frames are geometry only")
+    ros2.add_argument("--label-map", default=None, metavar="FILE", help="class id -> name of the label images "
+                      "(JSON {\"3\": \"chair\"} or '3 chair' lines), registered as the map's labels; without it "
+                      "the frames are fused as geometry, as tcsm ingest does")
     ros2.add_argument("--confidence", default=None, metavar="KEY", help="the confidence image's key (mono8 or 32FC1)")
     ros2.add_argument("--tf", default="tf", metavar="KEY", help="the /tf key (default tf; bot1/tf for a bridge "
                       "with namespace /bot1)")

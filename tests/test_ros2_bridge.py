@@ -5,6 +5,7 @@ from a publication cache, as the bridge does for transient-local topics)."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 
@@ -34,11 +35,11 @@ def key(topic: str) -> str:
     return f"{NAMESPACE}/{topic.lstrip('/')}"
 
 
-def start_bridge(endpoint: str, url: str, map_id: str, *flags: str) -> subprocess.Popen:
+def start_bridge(endpoint: str, url: str, map_id: str, *flags: str, label_map=None) -> subprocess.Popen:
     command = [sys.executable, "-m", "tcsm.schemas.cli", "bridge", "ros2", "--map", map_id, "--server", url,
                "--connect", endpoint, "--depth", key(rs.DEPTH_TOPIC), "--camera-info", key(rs.INFO_TOPIC),
                "--labels", key(rs.LABELS_TOPIC), "--confidence", key(rs.CONFIDENCE_TOPIC), "--tf", key("/tf"),
-               "--agent-id", "bot1", *flags]
+               "--agent-id", "bot1", *(["--label-map", str(label_map)] if label_map else []), *flags]
     bridge = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert bridge.stdout.readline().startswith("tcsm bridge ros2: "), bridge.stderr.read()
     return bridge
@@ -70,7 +71,11 @@ def test_the_bridge_posts_the_frames_of_live_topics_as_integrating_them_directly
         static = zenoh.ext.declare_advanced_publisher(robot, key("/tf_static"), cache=zenoh.ext.CacheConfig(),
                                                       publisher_detection=True)
         static.put(rs.serialize(rs.static_tf(), rs.TF))
-        bridge = start_bridge(endpoint, server.url, "bridged", "--max-frames", "3", "--duration-s", "60")
+        # the segmenter's ids named, as for tcsm ingest: the names are the map's already, so the ids stay
+        label_map = tmp_path / "labels.json"
+        label_map.write_text(json.dumps({str(i): name for i, name in enumerate(rs.CLASS_NAMES)}))
+        bridge = start_bridge(endpoint, server.url, "bridged", "--max-frames", "3", "--duration-s", "60",
+                              label_map=label_map)
         try:
             publish(robot, frames, bridge)
             out, err = bridge.communicate(timeout=60)
@@ -86,6 +91,7 @@ def test_the_bridge_posts_the_frames_of_live_topics_as_integrating_them_directly
             assert np.array_equal(np.asarray(direct[name]), np.asarray(bridged[name])), name
         np.testing.assert_allclose(bridged["confidence"], direct["confidence"], atol=1e-6)
         assert [a.agent_id for a in http.agents("bridged").agents] == ["bot1"]
+        assert http.stats("bridged").per_class == http.stats("direct").per_class != {}
 
         # at most 6 frames a second of depth stamps: of stamps 0, 0.1 and 0.2 s the middle one goes
         bridge = start_bridge(endpoint, server.url, "limited", "--max-rate-hz", "6", "--max-frames", "2",
@@ -117,3 +123,10 @@ def test_a_distorted_camera_stops_the_bridge_with_a_clear_message(server):
         assert bridge.returncode == 2
         assert "is distorted (plumb_bob" in err and "give --undistort" in err
         assert http.stats("distorted").seq == 0
+
+
+def test_a_map_that_does_not_exist_stops_the_bridge_at_once(server):
+    result = subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "bridge", "ros2", "--map", "nowhere",
+                             "--server", server.url, "--connect", f"tcp/127.0.0.1:{free_port()}", "--depth", "d",
+                             "--camera-info", "c", "--duration-s", "30"], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 1 and "nowhere" in result.stderr and "Traceback" not in result.stderr
