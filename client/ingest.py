@@ -22,8 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
-import tcsm.client.rosbag  # noqa: F401 - adds the rosbag2 row to the format table
 from tcsm.client.map_client import MapClient
+from tcsm.client.rosbag import ROSBAG_OPTIONS
 from tcsm.client.sources import (
     FORMATS,
     LabelMap,
@@ -230,7 +230,7 @@ def _run(args: argparse.Namespace) -> int:
         options["max_depth_m"] = args.max_depth_m
     if args.intrinsics is not None:
         options["intrinsics"] = read_intrinsics_json(args.intrinsics)
-    rosbag = {name: getattr(args, name) for name in tcsm.client.rosbag.ROSBAG_OPTIONS}
+    rosbag = {name: getattr(args, name) for name in ROSBAG_OPTIONS}
     options["rosbag"] = {name: value for name, value in rosbag.items() if value not in (None, False)}
     source = open_source(args.source, args.format, **options)
     label_map = LabelMap.from_file(args.label_map) if args.label_map else getattr(source, "label_map", None)
@@ -254,6 +254,10 @@ def _ingest_into(client: MapClient, source: Source, label_map, args: argparse.Na
         try:
             summary = ingest(source, client, args.map_id, label_map=label_map, voxel_size_m=args.voxel_size_m,
                              retry_for_s=args.retry_for_s, progress=Progress(len(source)))
+        except SourceError as error:
+            print(f"tcsm ingest: {error}; the frames before it are in the map, and a rerun once it is fixed "
+                  "goes on from there (frames already posted are duplicates)", file=sys.stderr)
+            return 2
         except KeyboardInterrupt:
             print("tcsm ingest: interrupted; rerun the same command to go on (frames already posted are "
                   f"duplicates). Skipped so far: {skipped_text(source.skipped) or 'none'}", file=sys.stderr)

@@ -26,7 +26,7 @@ from tcsm.client.ros_messages import (
     stamp_ns,
     typestore,
 )
-from tcsm.client.sources import Format, SourceOptions, agent_id_for, register_format
+from tcsm.client.sources import SourceOptions, agent_id_for
 from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, DEFAULT_MIN_DEPTH_M, Frame
 
 ROSBAG_SUFFIXES = (".db3", ".mcap", ".bag")
@@ -236,7 +236,7 @@ ROSBAG_OPTIONS = ("depth_topic", "camera_info_topic", "labels_topic", "confidenc
 
 
 def open_rosbag(path: Path, options: SourceOptions) -> RosbagSource:
-    """The rosbag2 row of `tcsm.client.sources.FORMATS`: a bag read with `options`."""
+    """The `rosbag2` row of `tcsm.client.sources.FORMATS`: a bag read with `options`."""
     unknown = sorted(set(options.rosbag) - set(ROSBAG_OPTIONS))
     if unknown:
         raise RosDataError(f"unknown rosbag option(s) {', '.join(unknown)}; known: {', '.join(ROSBAG_OPTIONS)}")
@@ -246,7 +246,3 @@ def open_rosbag(path: Path, options: SourceOptions) -> RosbagSource:
     return RosbagSource(path, agent_id=options.agent_id, stride=options.stride, min_depth_m=options.min_depth_m,
                         max_depth_m=options.max_depth_m, **options.rosbag)
 
-
-register_format("rosbag2", Format(is_rosbag, open_rosbag, "ROS 2 bag: a .db3 or .mcap file or a bag folder with "
-                                  "metadata.yaml (ROS 1 .bag too); depth, camera info, /tf, /tf_static"),
-                before="tum")

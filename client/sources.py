@@ -451,6 +451,9 @@ def open_own(path: Path, options: SourceOptions) -> FolderSource:
     `labels.json`); frames in the order of NAME."""
     intrinsics = read_intrinsics_json(path / "intrinsics.json")
     scale = json.loads((path / "intrinsics.json").read_text()).get("depth_scale", MILLIMETRES_PER_M)
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (math.isfinite(scale) and scale > 0):
+        raise SourceError(f"{path / 'intrinsics.json'}: depth_scale must be a number > 0 (depth units per metre), "
+                          f"got {scale!r}")
     files = []
     for depth in sorted(p for p in path.iterdir() if re.fullmatch(OWN_DEPTH, p.name)):
         name = depth.name[: -len("-depth.png")]
@@ -471,11 +474,27 @@ class Format:
     description: str
 
 
-# In detection order: the first format that recognises a path reads it. A reader in another module
-# (the rosbag2 one: `.db3` / `.mcap` files and bag folders) adds its row with `register_format`,
-# called where that module is imported; `tcsm ingest` imports every reader module it knows before
-# it detects.
+# In detection order: the first format that recognises a path reads it. A reader in a module of its
+# own (the ROS one, `tcsm.client.rosbag`, which imports this module's common pieces) gets its row
+# here, with functions that import that module when called, so `open_source` and `tcsm ingest`
+# know it without importing it first; listed first (a bag folder holds no depth PNGs, so the order
+# only matters for speed). A user's own reader can be added at run time with `register_format`.
+def _looks_like_rosbag(path: Path) -> bool:
+    from tcsm.client.rosbag import is_rosbag  # imports rosbags only when a bag is opened
+
+    return is_rosbag(path)
+
+
+def _open_rosbag(path: Path, options: SourceOptions) -> Source:
+    from tcsm.client.rosbag import open_rosbag
+
+    return open_rosbag(path, options)
+
+
 FORMATS: dict[str, Format] = {
+    "rosbag2": Format(_looks_like_rosbag, _open_rosbag,
+                      "ROS bag: a rosbag2 .db3 or .mcap file, a bag folder with metadata.yaml, or a ROS 1 .bag; "
+                      "depth, camera info, /tf, /tf_static (tcsm.client.rosbag)"),
     "tum": Format(looks_like_tum, open_tum, "TUM RGB-D: depth.txt, groundtruth.txt, depth/*.png (5000 per metre)"),
     "3dmatch": Format(looks_like_3dmatch, open_3dmatch,
                       "7-Scenes / 3DMatch: camera-intrinsics.txt, [seq-XX/]frame-XXXXXX.depth.png + .pose.txt"),

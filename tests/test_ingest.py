@@ -5,6 +5,7 @@ from them, and `tcsm ingest` into a database file and into a running `tcsm serve
 from __future__ import annotations
 
 import json
+import os
 import re
 import shutil
 import subprocess
@@ -77,8 +78,9 @@ def assert_same_voxels(state, expected) -> None:
 
 
 def tcsm(*args: str, timeout_s: float = 240) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k != "TCSM_TOKEN"}  # --token's default
     return subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", *args], capture_output=True, text=True,
-                          timeout=timeout_s, cwd=ROOT)
+                          timeout=timeout_s, cwd=ROOT, env=env)
 
 
 def map_state(db: Path, map_id: str):
@@ -99,6 +101,12 @@ def test_the_3dmatch_reader_yields_the_files_frames_exactly():
         np.testing.assert_array_equal(frame.T_W_S, sample_pose(i))
         assert (frame.labels == UNLABELED).all()
     assert [f.agent_seq for f in open_source(SAMPLE, stride=2).frames()] == [0, 2]
+    # One sequence of a scene (camera-intrinsics.txt in the parent), and the depth limit as an option.
+    (one,) = list(open_source(SAMPLE / "seq-01", max_depth_m=2.0, stride=3).frames())
+    np.testing.assert_array_equal(one.depth, frames[0].depth)
+    assert one.max_depth_m == 2.0 and 0 < one.valid_mask().sum() < frames[0].valid_mask().sum()
+    with pytest.raises(SourceError, match="intrinsic_depth.txt does not exist"):
+        open_source(SAMPLE, "scannet")  # --format overrides detection, and says what that format lacks
 
 
 def test_the_fused_surface_is_where_the_depth_says(direct_map):
@@ -161,6 +169,18 @@ def test_ingest_through_a_server_survives_its_restart(tmp_path, direct_map):
         if ingest.poll() is None:
             ingest.kill()
             ingest.wait()
+
+
+def test_ingest_into_a_server_with_tokens_needs_one(tmp_path):
+    secret = "ingest-secret-0123456789"
+    (tmp_path / "tokens.toml").write_text(f'[[token]]\nname = "lab"\nsecret = "{secret}"\nscopes = ["admin"]\n'
+                                          'maps = ["office"]\n')
+    with LocalServer(tmp_path / "t.db", "--tokens-file", str(tmp_path / "tokens.toml")) as server:
+        refused = tcsm("ingest", str(SAMPLE), "--map", "office", "--server", server.url, "--stride", "3")
+        assert refused.returncode == 1 and "401" in refused.stderr
+        allowed = tcsm("ingest", str(SAMPLE), "--map", "office", "--server", server.url, "--stride", "3",
+                       "--token", secret)
+        assert allowed.returncode == 0 and "1 frames into map office" in allowed.stdout, allowed.stderr
 
 
 # ---------------------------------------------------------------------- other layouts, from the sample
@@ -292,7 +312,7 @@ def test_bad_recordings_are_refused_or_skipped_with_the_reason(tmp_path):
     assert missing.returncode == 2 and "does not exist" in missing.stderr
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "notes.txt").write_text("hello")
-    with pytest.raises(SourceError, match=r"no recording format tcsm knows; it reads tum .*3dmatch"):
+    with pytest.raises(SourceError, match=r"no recording format tcsm knows; it reads rosbag2 .*tum .*3dmatch"):
         detect(tmp_path / "junk")
     with pytest.raises(SourceError, match="unknown format 'bag'"):
         open_source(SAMPLE, "bag")
@@ -311,6 +331,27 @@ def test_bad_recordings_are_refused_or_skipped_with_the_reason(tmp_path):
     wrong_size = tcsm("ingest", str(folder), "--map", "room", "--db", str(db))
     assert wrong_size.returncode == 2
     assert "view000-depth.png: depth is 640x480 but the intrinsics say 320x480" in wrong_size.stderr
+    assert "a rerun once it is fixed goes on" in wrong_size.stderr
+
+
+def test_unreadable_files_are_named_with_what_was_expected(tmp_path):
+    write_own_layout(tmp_path, labels=False)
+    Image.fromarray((sample_depth_mm(0) // 256).astype(np.uint8)).save(tmp_path / "view000-depth.png")
+    with pytest.raises(SourceError, match="view000-depth.png has 8 bits per pixel; depth PNGs must be 16-bit"):
+        next(open_source(tmp_path).frames())
+    (tmp_path / "view000-depth.png").write_bytes(b"not a png")
+    with pytest.raises(SourceError, match="view000-depth.png is not a readable PNG"):
+        next(open_source(tmp_path).frames())
+    Image.fromarray(sample_depth_mm(0)).save(tmp_path / "view000-depth.png")
+    (tmp_path / "view001-pose.txt").write_text("1 0 0")
+    with pytest.raises(SourceError, match="view001-pose.txt must hold a 4x4 matrix, found 3 numbers"):
+        list(open_source(tmp_path).frames())[1:]
+    (tmp_path / "intrinsics.json").write_text(json.dumps({**SAMPLE_INTRINSICS.as_dict(), "depth_scale": "mm"}))
+    with pytest.raises(SourceError, match="depth_scale must be a number > 0"):
+        open_source(tmp_path)
+    (tmp_path / "intrinsics.json").write_text(json.dumps({"fx": 500}))
+    with pytest.raises(SourceError, match="must be a JSON object with cx, cy, fx, fy, height, width"):
+        open_source(tmp_path)
 
 
 # ---------------------------------------------------------------------- the README
