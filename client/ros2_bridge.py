@@ -190,7 +190,16 @@ class Ros2Bridge:
             return
         depth = msgs["depth"]
         camera_frame = self.camera_frame or depth.header.frame_id.lstrip("/")
-        world_frame = self.world_frame or self.tf.root(camera_frame)
+        world_frame = self.world_frame
+        if world_frame is None:
+            # live, the tree grows as transforms come: until a moving link joins the camera's
+            # static ones, the root of its tree is the robot, not the world
+            chain = self.tf.chain(camera_frame)
+            if all(self.tf.edges[f].static for f in chain[:-1]):
+                self.skipped[f"no moving transform above {camera_frame} in the TF tree yet "
+                             "(name the world frame with --world-frame)"] += 1
+                return
+            world_frame = chain[-1]
         T_W_S = self.tf.lookup(world_frame, camera_frame, stamp)
         if T_W_S is None:
             self.skipped[f"no transform {world_frame} -> {camera_frame} within "

@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -45,10 +46,11 @@ def start_bridge(endpoint: str, url: str, map_id: str, *flags: str, label_map=No
     return bridge
 
 
-def publish(session: zenoh.Session, frames, bridge: subprocess.Popen) -> None:
+def publish(session: zenoh.Session, frames, bridge: subprocess.Popen, *, tf: bool = True) -> None:
     """The sample's messages in stamp order, each on its topic's key as the bridge lays it out."""
     publishers = {}
-    for topic, msgtype, _, msg in sorted(rs.sample_messages(frames)[1:], key=lambda m: m[2]):
+    messages = [m for m in rs.sample_messages(frames)[1:] if tf or m[0] != "/tf"]
+    for topic, msgtype, _, msg in sorted(messages, key=lambda m: m[2]):
         if topic not in publishers:
             publishers[topic] = session.declare_publisher(key(topic), congestion_control=zenoh.CongestionControl.BLOCK)
             wait_until(lambda p=publishers[topic]: p.matching_status or bridge.poll() is not None, 30,
@@ -104,6 +106,19 @@ def test_the_bridge_posts_the_frames_of_live_topics_as_integrating_them_directly
                 bridge.kill()
         assert bridge.returncode == 0, err
         assert "posted 2 frames to map limited; skipped: 1 over the rate limit" in out
+
+        # a depth image 5 s after the last transform: waited for (0.5 s), then skipped and counted
+        bridge = start_bridge(endpoint, server.url, "limited", "--world-frame", "world", "--duration-s", "4")
+        try:
+            late = replace(frames[0], stamp_ns=frames[-1].stamp_ns + 5_000_000_000)
+            publish(robot, [late], bridge, tf=False)
+            out, err = bridge.communicate(timeout=60)
+        finally:
+            if bridge.poll() is None:
+                bridge.kill()
+        assert bridge.returncode == 0, err
+        assert ("posted 0 frames to map limited; skipped: 1 no transform world -> camera_depth_optical_frame "
+                "within 0.05 s of the depth stamp") in out
         static.undeclare()
 
 
