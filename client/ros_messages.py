@@ -172,7 +172,7 @@ def slerp(q0: np.ndarray, q1: np.ndarray, fraction: float) -> np.ndarray:
     dot = float(np.dot(q0, q1))
     if dot < 0.0:
         q1, dot = -q1, -dot
-    if dot > 0.9995:  # nearly parallel: the normalised lerp is exact to float precision
+    if dot > 1.0 - 1e-10:  # within 3e-5 rad: sin(theta) vanishes; the normalised lerp is off by < 1e-14
         q = q0 + fraction * (q1 - q0)
         return q / np.linalg.norm(q)
     theta = math.acos(dot)

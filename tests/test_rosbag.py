@@ -208,14 +208,18 @@ def test_the_readme_snippet_reads_a_bag_and_posts_its_frames(tmp_path, frames, m
             assert client.stats("lab").voxels == integrated(rs.direct_frames(frames, labelled=False)).n_voxels
 
 
-@settings(max_examples=60, deadline=None)
-@given(q0=st.lists(st.floats(-1, 1), min_size=4, max_size=4), q1=st.lists(st.floats(-1, 1), min_size=4, max_size=4),
-       fraction=st.floats(0, 1), t0=st.lists(st.floats(-10, 10), min_size=3, max_size=3),
-       t1=st.lists(st.floats(-10, 10), min_size=3, max_size=3))
-def test_a_transform_between_two_samples_is_scipys_slerp_and_the_lerp_of_the_translations(q0, q1, fraction, t0, t1):
-    q0, q1 = np.array(q0), np.array(q1)
-    assume(np.linalg.norm(q0) > 0.1 and np.linalg.norm(q1) > 0.1)
-    q0, q1 = q0 / np.linalg.norm(q0), q1 / np.linalg.norm(q1)
+@settings(max_examples=100, deadline=None)
+@given(q0=st.lists(st.floats(-1, 1), min_size=4, max_size=4), axis=st.lists(st.floats(-1, 1), min_size=3, max_size=3),
+       angle=st.one_of(st.floats(0, 1e-3), st.floats(1e-3, 0.07), st.floats(0, 3.1)), fraction=st.floats(0, 1),
+       t0=st.lists(st.floats(-10, 10), min_size=3, max_size=3), t1=st.lists(st.floats(-10, 10), min_size=3, max_size=3))
+def test_a_transform_between_two_samples_is_scipys_slerp_and_the_lerp_of_the_translations(q0, axis, angle, fraction,
+                                                                                          t0, t1):
+    q0, axis = np.array(q0), np.array(axis)
+    assume(np.linalg.norm(q0) > 0.1 and np.linalg.norm(axis) > 0.1)
+    q0 = q0 / np.linalg.norm(q0)
+    # the second sample turned by `angle` from the first, tiny angles included (the nearly parallel
+    # case); below pi, where the shorter way round is one way
+    q1 = (Rotation.from_rotvec(axis / np.linalg.norm(axis) * angle) * Rotation.from_quat(q0)).as_quat()
     tf = TfBuffer(tolerance_s=1.0)
     for stamp, q, t in ((0, q0, t0), (1_000_000, q1, t1)):
         T = np.eye(4)
