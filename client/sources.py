@@ -79,6 +79,8 @@ class SourceOptions:
     stride: int = 1
     intrinsics: Intrinsics | None = None
     agent_id: str | None = None
+    # the rosbag2 reader's own (tcsm.client.rosbag.ROSBAG_OPTIONS: topics, frames, TF tolerance, undistort)
+    rosbag: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if isinstance(self.stride, bool) or not isinstance(self.stride, int) or self.stride < 1:
@@ -473,14 +475,26 @@ class Format:
 
 
 # In detection order: the first format that recognises a path reads it. A reader in a module of its
-# own (the rosbag2 one, `tcsm.client.sources_rosbag`, which imports this module's common pieces:
-# Source, SourceOptions, SourceError, make_frame, the SKIP_* reasons) gets its row here, with
-# functions that import that module when called, so `open_source` and `tcsm ingest` know it
-# without importing it first, e.g.
-#     "rosbag2": Format(_looks_like_rosbag2, _open_rosbag2, "rosbag2: .db3 / .mcap files or a bag folder"),
-# listed first (a bag folder holds no depth PNGs, so the order only matters for speed). A user's
-# own reader can be added at run time with `register_format`.
+# own (the ROS one, `tcsm.client.rosbag`, which imports this module's common pieces) gets its row
+# here, with functions that import that module when called, so `open_source` and `tcsm ingest`
+# know it without importing it first; listed first (a bag folder holds no depth PNGs, so the order
+# only matters for speed). A user's own reader can be added at run time with `register_format`.
+def _looks_like_rosbag(path: Path) -> bool:
+    from tcsm.client.rosbag import is_rosbag  # imports rosbags only when a bag is opened
+
+    return is_rosbag(path)
+
+
+def _open_rosbag(path: Path, options: SourceOptions) -> Source:
+    from tcsm.client.rosbag import open_rosbag
+
+    return open_rosbag(path, options)
+
+
 FORMATS: dict[str, Format] = {
+    "rosbag2": Format(_looks_like_rosbag, _open_rosbag,
+                      "ROS bag: a rosbag2 .db3 or .mcap file, a bag folder with metadata.yaml, or a ROS 1 .bag; "
+                      "depth, camera info, /tf, /tf_static (tcsm.client.rosbag)"),
     "tum": Format(looks_like_tum, open_tum, "TUM RGB-D: depth.txt, groundtruth.txt, depth/*.png (5000 per metre)"),
     "3dmatch": Format(looks_like_3dmatch, open_3dmatch,
                       "7-Scenes / 3DMatch: camera-intrinsics.txt, [seq-XX/]frame-XXXXXX.depth.png + .pose.txt"),

@@ -312,7 +312,7 @@ def test_bad_recordings_are_refused_or_skipped_with_the_reason(tmp_path):
     assert missing.returncode == 2 and "does not exist" in missing.stderr
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "notes.txt").write_text("hello")
-    with pytest.raises(SourceError, match=r"no recording format tcsm knows; it reads tum .*3dmatch"):
+    with pytest.raises(SourceError, match=r"no recording format tcsm knows; it reads rosbag2 .*tum .*3dmatch"):
         detect(tmp_path / "junk")
     with pytest.raises(SourceError, match="unknown format 'bag'"):
         open_source(SAMPLE, "bag")
