@@ -13,7 +13,9 @@ are published with a zenoh-ext publication cache, so this bridge subscribes to t
 advanced subscriber that asks for that history and gets the static transforms sent before it
 started.
 
-Depth, labels and confidences are paired by stamp, the pose of the depth's optical frame is looked
+Depth, labels and confidences are paired by stamp; each depth image takes the camera info of its
+own stamp (waited for as long as a transform is; a driver whose camera info is latched or rare
+gets the newest before the image from then on); the pose of the depth's optical frame is looked
 up in the TF tree once a transform newer than the depth's stamp has come (or `tf_wait_s` passed),
 and each frame is posted as `tcsm ingest` posts (`tcsm.client.ingest.until_reachable` around
 `MapClient.post_voxels`: resent while the server restarts). A frame's `agent_seq` is its
@@ -51,6 +53,7 @@ from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, DEFAULT_MIN_DEPTH_M
 
 # zenoh-bridge-ros2dds listens on 7447 in router mode (its README, "Zenoh communications")
 DEFAULT_BRIDGE_ENDPOINT = "tcp/127.0.0.1:7447"
+MAX_CAMERAS = 64  # camera infos kept by stamp
 QUEUE_SIZE = 256  # messages waiting for the worker; beyond, the newest are dropped and counted
 
 
@@ -102,7 +105,12 @@ class Ros2Bridge:
         self.tf_wait_s, self.undistort = tf_wait_s, undistort
         self.min_depth_m, self.max_depth_m = min_depth_m, max_depth_m
         self.tf = TfBuffer(tf_tolerance_s)
-        self.camera = None
+        # The camera infos by stamp (the newest MAX_CAMERAS): a depth image takes the one of its own
+        # stamp, as a driver stamps them together, else the newest before it (a latched or rare one).
+        self.cameras: dict[int, object] = {}
+        # Until a depth image has waited in vain for a camera info of its stamp, assume the driver
+        # stamps one per image (zenoh orders samples per key, not across the depth and info keys).
+        self.camera_per_image = True
         self.roles = keys.roles()
         self.sync = StampSync(tuple(r for r in ("depth", "labels", "confidences") if r == "depth" or getattr(keys, r)))
         self.pending: deque = deque()  # (stamp, {role: msg}, arrival monotonic s), waiting for TF
@@ -159,7 +167,9 @@ class Ros2Bridge:
             if role in ("tf", "tf_static"):
                 self.tf.add_message(msg, static=role == "tf_static", topic=key)
             elif role == "camera_info":
-                self.camera = camera_from_info(msg, key, undistort=self.undistort)
+                self.cameras[stamp_ns(msg.header)] = camera_from_info(msg, key, undistort=self.undistort)
+                if len(self.cameras) > MAX_CAMERAS:
+                    del self.cameras[min(self.cameras)]
             else:
                 complete = self.sync.add(role, stamp_ns(msg.header), msg)
                 if complete is not None:
@@ -176,13 +186,31 @@ class Ros2Bridge:
         while self.pending and (max_frames is None or self.posted < max_frames):
             stamp, msgs, arrived_s = self.pending[0]
             waited = now - arrived_s >= self.tf_wait_s
-            if not waited and (self.tf.newest_ns < stamp or self.camera is None):
-                return  # a transform after the stamp may still come, to interpolate between
+            if not waited and (self.tf.newest_ns < stamp or not self._camera_settled(stamp)):
+                return  # a transform (or the camera info) of the stamp may still come
+            if self.cameras and stamp not in self.cameras:
+                self.camera_per_image = False  # a latched or rare camera info: take the newest before
             self.pending.popleft()
             self._post(stamp, msgs)
 
+    def _camera_settled(self, stamp: int) -> bool:
+        """Whether the camera info for a depth stamp is here: one of that stamp, or the newest
+        before it when the driver does not stamp one per image, or a stream already past it."""
+        return bool(self.cameras) and (stamp in self.cameras or not self.camera_per_image or max(self.cameras) > stamp)
+
+    def camera_for(self, stamp: int):
+        """The camera info of a depth stamp: of that stamp, else the newest before it, else the
+        oldest there is (None before any)."""
+        if stamp in self.cameras:
+            return self.cameras[stamp]
+        before = [s for s in self.cameras if s <= stamp]
+        if before:
+            return self.cameras[max(before)]
+        return self.cameras[min(self.cameras)] if self.cameras else None
+
     def _post(self, stamp: int, msgs: dict) -> None:
-        if self.camera is None:
+        camera = self.camera_for(stamp)
+        if camera is None:
             self.skipped["no camera info yet"] += 1
             return
         if self.last_posted_ns is not None and stamp - self.last_posted_ns < self.min_period_ns:
@@ -206,7 +234,7 @@ class Ros2Bridge:
                          f"{self.tf.tolerance_ns * 1e-9:g} s of the depth stamp"] += 1
             return
         try:
-            frame = frame_from_images(depth, self.camera, T_W_S, agent_id=self.agent_id, agent_seq=stamp,
+            frame = frame_from_images(depth, camera, T_W_S, agent_id=self.agent_id, agent_seq=stamp,
                                       labels_msg=msgs.get("labels"), confidence_msg=msgs.get("confidences"),
                                       topics={"depth": self.keys.depth, "camera_info": self.keys.camera_info,
                                               "labels": self.keys.labels, "confidences": self.keys.confidences},

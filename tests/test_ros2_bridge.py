@@ -145,3 +145,52 @@ def test_a_map_that_does_not_exist_stops_the_bridge_at_once(server):
                              "--server", server.url, "--connect", f"tcp/127.0.0.1:{free_port()}", "--depth", "d",
                              "--camera-info", "c", "--duration-s", "30"], capture_output=True, text=True, timeout=60)
     assert result.returncode == 1 and "nowhere" in result.stderr and "Traceback" not in result.stderr
+
+
+ZOOM = 0.05  # each frame 5% more zoomed than the last: the latest camera info would give another map
+
+
+def test_each_depth_image_takes_the_camera_info_of_its_own_stamp(server):
+    """Camera infos are matched to depth images by stamp, not the latest received: here every
+    frame has its own intrinsics and all camera infos come before any depth image."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    frames = rs.sample_frames()
+    per_frame = [replace(rs.intrinsics(), fx=rs.intrinsics().fx * (1 + ZOOM * i), fy=rs.intrinsics().fy * (1 + ZOOM * i))
+                 for i in range(len(frames))]
+    with zenoh.open(zenoh_config("router", listen=[endpoint])) as robot, MapClient.http(server.url) as http:
+        for map_id in ("zoom-direct", "zoom-bridged"):
+            http.create_map(map_id, voxel_size_m=0.05)
+        for frame, K in zip(rs.direct_frames(frames, labelled=False), per_frame, strict=True):
+            http.post_frame("zoom-direct", replace(frame, intrinsics=K))
+        static = zenoh.ext.declare_advanced_publisher(robot, key("/tf_static"), cache=zenoh.ext.CacheConfig(),
+                                                      publisher_detection=True)
+        static.put(rs.serialize(rs.static_tf(), rs.TF))
+        command = [sys.executable, "-m", "tcsm.schemas.cli", "bridge", "ros2", "--map", "zoom-bridged", "--server",
+                   server.url, "--connect", endpoint, "--depth", key(rs.DEPTH_TOPIC), "--camera-info",
+                   key(rs.INFO_TOPIC), "--tf", key("/tf"), "--agent-id", "rosbag", "--max-frames", "3",
+                   "--duration-s", "60"]
+        bridge = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        try:
+            assert bridge.stdout.readline().startswith("tcsm bridge ros2: "), bridge.stderr.read()
+            messages = [m for m in rs.sample_messages(frames, labelled=False)[1:] if m[0] != rs.INFO_TOPIC]
+            infos = [(rs.INFO_TOPIC, rs.INFO, f.stamp_ns, rs.camera_info(f.stamp_ns, K))
+                     for f, K in zip(frames, per_frame, strict=True)]
+            publishers = {}
+            for topic, msgtype, _, msg in infos + sorted(messages, key=lambda m: m[2]):  # every camera info first
+                if topic not in publishers:
+                    publishers[topic] = robot.declare_publisher(key(topic),
+                                                                congestion_control=zenoh.CongestionControl.BLOCK)
+                    wait_until(lambda p=publishers[topic]: p.matching_status or bridge.poll() is not None, 30,
+                               f"the bridge subscribed to {key(topic)}")
+                publishers[topic].put(rs.serialize(msg, msgtype))
+            out, err = bridge.communicate(timeout=60)
+        finally:
+            if bridge.poll() is None:
+                bridge.kill()
+        assert bridge.returncode == 0, err
+        assert "posted 3 frames to map zoom-bridged; skipped: none" in out
+        direct = http.voxels("zoom-direct", fields=EVERY)
+        bridged = http.voxels("zoom-bridged", fields=EVERY)
+        for name in ("index", "hits", "last_seq"):
+            assert np.array_equal(np.asarray(direct[name]), np.asarray(bridged[name])), name
+        static.undeclare()
