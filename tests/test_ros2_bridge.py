@@ -36,25 +36,21 @@ def key(topic: str) -> str:
     return f"{NAMESPACE}/{topic.lstrip('/')}"
 
 
-def start_bridge(endpoint: str, url: str, map_id: str, *flags: str, label_map=None, labelled: bool = True,
-                 agent_id: str = "bot1") -> subprocess.Popen:
-    segmenter = ["--labels", key(rs.LABELS_TOPIC), "--confidence", key(rs.CONFIDENCE_TOPIC)] if labelled else []
+def start_bridge(endpoint: str, url: str, map_id: str, *flags: str, label_map=None) -> subprocess.Popen:
     command = [sys.executable, "-m", "tcsm.schemas.cli", "bridge", "ros2", "--map", map_id, "--server", url,
                "--connect", endpoint, "--depth", key(rs.DEPTH_TOPIC), "--camera-info", key(rs.INFO_TOPIC),
-               *segmenter, "--tf", key("/tf"), "--agent-id", agent_id,
-               *(["--label-map", str(label_map)] if label_map else []), *flags]
+               "--labels", key(rs.LABELS_TOPIC), "--confidence", key(rs.CONFIDENCE_TOPIC), "--tf", key("/tf"),
+               "--agent-id", "bot1", *(["--label-map", str(label_map)] if label_map else []), *flags]
     bridge = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert bridge.stdout.readline().startswith("tcsm bridge ros2: "), bridge.stderr.read()
     return bridge
 
 
-def publish(session: zenoh.Session, frames, bridge: subprocess.Popen, *, tf: bool = True, messages=None) -> None:
-    """The sample's messages in stamp order (or `messages` in their order), each on its topic's key
-    as the bridge lays it out."""
+def publish(session: zenoh.Session, frames, bridge: subprocess.Popen, *, tf: bool = True) -> None:
+    """The sample's messages in stamp order, each on its topic's key as the bridge lays it out."""
     publishers = {}
-    if messages is None:
-        messages = sorted((m for m in rs.sample_messages(frames)[1:] if tf or m[0] != "/tf"), key=lambda m: m[2])
-    for topic, msgtype, _, msg in messages:
+    messages = [m for m in rs.sample_messages(frames)[1:] if tf or m[0] != "/tf"]
+    for topic, msgtype, _, msg in sorted(messages, key=lambda m: m[2]):
         if topic not in publishers:
             publishers[topic] = session.declare_publisher(key(topic), congestion_control=zenoh.CongestionControl.BLOCK)
             wait_until(lambda p=publishers[topic]: p.matching_status or bridge.poll() is not None, 30,
@@ -169,13 +165,24 @@ def test_each_depth_image_takes_the_camera_info_of_its_own_stamp(server):
         static = zenoh.ext.declare_advanced_publisher(robot, key("/tf_static"), cache=zenoh.ext.CacheConfig(),
                                                       publisher_detection=True)
         static.put(rs.serialize(rs.static_tf(), rs.TF))
-        bridge = start_bridge(endpoint, server.url, "zoom-bridged", "--max-frames", "3", "--duration-s", "60",
-                              labelled=False, agent_id="rosbag")
+        command = [sys.executable, "-m", "tcsm.schemas.cli", "bridge", "ros2", "--map", "zoom-bridged", "--server",
+                   server.url, "--connect", endpoint, "--depth", key(rs.DEPTH_TOPIC), "--camera-info",
+                   key(rs.INFO_TOPIC), "--tf", key("/tf"), "--agent-id", "rosbag", "--max-frames", "3",
+                   "--duration-s", "60"]
+        bridge = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:
+            assert bridge.stdout.readline().startswith("tcsm bridge ros2: "), bridge.stderr.read()
             messages = [m for m in rs.sample_messages(frames, labelled=False)[1:] if m[0] != rs.INFO_TOPIC]
             infos = [(rs.INFO_TOPIC, rs.INFO, f.stamp_ns, rs.camera_info(f.stamp_ns, K))
                      for f, K in zip(frames, per_frame, strict=True)]
-            publish(robot, frames, bridge, messages=infos + sorted(messages, key=lambda m: m[2]))  # infos first
+            publishers = {}
+            for topic, msgtype, _, msg in infos + sorted(messages, key=lambda m: m[2]):  # every camera info first
+                if topic not in publishers:
+                    publishers[topic] = robot.declare_publisher(key(topic),
+                                                                congestion_control=zenoh.CongestionControl.BLOCK)
+                    wait_until(lambda p=publishers[topic]: p.matching_status or bridge.poll() is not None, 30,
+                               f"the bridge subscribed to {key(topic)}")
+                publishers[topic].put(rs.serialize(msg, msgtype))
             out, err = bridge.communicate(timeout=60)
         finally:
             if bridge.poll() is None:
