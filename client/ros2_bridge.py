@@ -131,7 +131,7 @@ class Ros2Bridge:
     def _handler(self, key: str):
         def on_sample(sample) -> None:  # only hands the bytes on (zenoh-python's guidance)
             try:
-                self.inbox.put_nowait((key, sample.payload.to_bytes()))
+                self.inbox.put_nowait((key, sample.payload.to_bytes(), time.monotonic()))
             except queue.Full:
                 self.skipped["message dropped: the bridge fell behind"] += 1
         return on_sample
@@ -147,16 +147,18 @@ class Ros2Bridge:
         deadline = None if duration_s is None else time.monotonic() + duration_s
         while (max_frames is None or self.posted < max_frames) and (deadline is None or time.monotonic() < deadline):
             try:
-                key, payload = self.inbox.get(timeout=0.05)
+                self._receive(*self.inbox.get(timeout=0.05))
+                # Everything that has arrived is read before a frame is judged to have waited long
+                # enough: a transform queued while the last frame was being posted must count.
+                for _ in range(QUEUE_SIZE):
+                    self._receive(*self.inbox.get_nowait())
             except queue.Empty:
                 pass
-            else:
-                self._receive(key, payload)
             self._drain(max_frames)
             if progress is not None:
                 progress(self)
 
-    def _receive(self, key: str, payload: bytes) -> None:
+    def _receive(self, key: str, payload: bytes, arrived_s: float) -> None:
         role, msgtype = self.roles[key]
         try:
             msg = typestore().deserialize_cdr(payload, msgtype)
@@ -173,7 +175,7 @@ class Ros2Bridge:
             else:
                 complete = self.sync.add(role, stamp_ns(msg.header), msg)
                 if complete is not None:
-                    self.pending.append((*complete, time.monotonic()))
+                    self.pending.append((*complete, arrived_s))
         except RosDataError:
             if role == "camera_info":
                 raise  # a distorted camera without --undistort: every frame would be wrong
@@ -182,7 +184,7 @@ class Ros2Bridge:
         self.sync.skipped.clear()
 
     def _drain(self, max_frames: int | None) -> None:
-        now = time.monotonic()
+        now = time.monotonic()  # not renewed after a post: what came meanwhile is not read yet
         while self.pending and (max_frames is None or self.posted < max_frames):
             stamp, msgs, arrived_s = self.pending[0]
             waited = now - arrived_s >= self.tf_wait_s

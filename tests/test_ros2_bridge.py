@@ -6,6 +6,7 @@ from a publication cache, as the bridge does for transient-local topics)."""
 from __future__ import annotations
 
 import json
+import signal
 import subprocess
 import sys
 from dataclasses import replace
@@ -36,41 +37,79 @@ def key(topic: str) -> str:
     return f"{NAMESPACE}/{topic.lstrip('/')}"
 
 
-def start_bridge(endpoint: str, url: str, map_id: str, *flags: str, label_map=None) -> subprocess.Popen:
+def start_bridge(endpoint: str, url: str, map_id: str, *flags: str, label_map=None, labelled: bool = True,
+                 agent_id: str = "bot1") -> subprocess.Popen:
+    segmenter = ["--labels", key(rs.LABELS_TOPIC), "--confidence", key(rs.CONFIDENCE_TOPIC)] if labelled else []
     command = [sys.executable, "-m", "tcsm.schemas.cli", "bridge", "ros2", "--map", map_id, "--server", url,
                "--connect", endpoint, "--depth", key(rs.DEPTH_TOPIC), "--camera-info", key(rs.INFO_TOPIC),
-               "--labels", key(rs.LABELS_TOPIC), "--confidence", key(rs.CONFIDENCE_TOPIC), "--tf", key("/tf"),
-               "--agent-id", "bot1", *(["--label-map", str(label_map)] if label_map else []), *flags]
+               *segmenter, "--tf", key("/tf"), "--agent-id", agent_id,
+               *(["--label-map", str(label_map)] if label_map else []), *flags]
     bridge = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     assert bridge.stdout.readline().startswith("tcsm bridge ros2: "), bridge.stderr.read()
     return bridge
 
 
-def publish(session: zenoh.Session, frames, bridge: subprocess.Popen, *, tf: bool = True) -> None:
-    """The sample's messages in stamp order, each on its topic's key as the bridge lays it out."""
-    publishers = {}
-    messages = [m for m in rs.sample_messages(frames)[1:] if tf or m[0] != "/tf"]
-    for topic, msgtype, _, msg in sorted(messages, key=lambda m: m[2]):
-        if topic not in publishers:
-            publishers[topic] = session.declare_publisher(key(topic), congestion_control=zenoh.CongestionControl.BLOCK)
-            wait_until(lambda p=publishers[topic]: p.matching_status or bridge.poll() is not None, 30,
+class Robot:
+    """zenoh-bridge-ros2dds's side: one publisher per topic for the whole test. Each sample waits
+    until its publisher matches a subscriber (`matching_status.matching`: the status object itself
+    is always true), and a bridge that has stopped is seen gone before the next starts, so that a
+    match is the running bridge's and no sample is sent before it listens."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self.publishers: dict[str, zenoh.Publisher] = {}
+
+    def publish(self, bridge: subprocess.Popen, frames=(), *, tf: bool = True, messages=None) -> None:
+        """The frames' messages in stamp order (or `messages` in their order), each on its topic's
+        key as the bridge lays it out."""
+        if messages is None:
+            messages = sorted((m for m in rs.sample_messages(frames)[1:] if tf or m[0] != "/tf"), key=lambda m: m[2])
+        try:
+            self._put(bridge, messages)
+        except BaseException:
+            bridge.kill()
+            raise
+
+    def _put(self, bridge: subprocess.Popen, messages) -> None:
+        for topic, msgtype, _, msg in messages:
+            if topic not in self.publishers:
+                self.publishers[topic] = self.session.declare_publisher(
+                    key(topic), congestion_control=zenoh.CongestionControl.BLOCK)
+            publisher = self.publishers[topic]
+            wait_until(lambda p=publisher: p.matching_status.matching or bridge.poll() is not None, 30,
                        f"the bridge subscribed to {key(topic)}")
-        payload = rs.serialize(msg, msgtype)
-        assert payload[:4] == CDR_HEADER_LE  # what the bridge carries: the DDS sample, header and all
-        publishers[topic].put(payload)
+            payload = rs.serialize(msg, msgtype)
+            assert payload[:4] == CDR_HEADER_LE  # what the bridge carries: the DDS sample, header and all
+            publisher.put(payload)
+
+    def finish(self, bridge: subprocess.Popen, *, interrupt: bool = False, returncode: int = 0) -> tuple[str, str]:
+        """The bridge's output once it has stopped (at --max-frames or --duration-s, or Ctrl-C),
+        and its subscriptions are gone."""
+        try:
+            if interrupt:
+                bridge.send_signal(signal.SIGINT)
+            out, err = bridge.communicate(timeout=60)
+        finally:
+            if bridge.poll() is None:
+                bridge.kill()
+        wait_until(lambda: not any(p.matching_status.matching for p in self.publishers.values()), 30,
+                   "the stopped bridge's subscriptions gone")
+        assert bridge.returncode == returncode, err
+        return out, err
 
 
 def test_the_bridge_posts_the_frames_of_live_topics_as_integrating_them_directly_would(server, tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     frames = rs.sample_frames()
-    with zenoh.open(zenoh_config("router", listen=[endpoint])) as robot, MapClient.http(server.url) as http:
+    with zenoh.open(zenoh_config("router", listen=[endpoint])) as session, MapClient.http(server.url) as http:
+        robot = Robot(session)
         for map_id in ("direct", "bridged", "limited"):
             http.create_map(map_id, voxel_size_m=0.05)
             assert http.register_labels(map_id, rs.CLASS_NAMES) == {n: i for i, n in enumerate(rs.CLASS_NAMES)}
         for frame in rs.direct_frames(frames, labelled=True):
             http.post_frame("direct", frame)
         # /tf_static is latched: published before the bridge starts, it must still reach it
-        static = zenoh.ext.declare_advanced_publisher(robot, key("/tf_static"), cache=zenoh.ext.CacheConfig(),
+        static = zenoh.ext.declare_advanced_publisher(session, key("/tf_static"), cache=zenoh.ext.CacheConfig(),
                                                       publisher_detection=True)
         static.put(rs.serialize(rs.static_tf(), rs.TF))
         # the segmenter's ids named, as for tcsm ingest: the names are the map's already, so the ids stay
@@ -78,13 +117,8 @@ def test_the_bridge_posts_the_frames_of_live_topics_as_integrating_them_directly
         label_map.write_text(json.dumps({str(i): name for i, name in enumerate(rs.CLASS_NAMES)}))
         bridge = start_bridge(endpoint, server.url, "bridged", "--max-frames", "3", "--duration-s", "60",
                               label_map=label_map)
-        try:
-            publish(robot, frames, bridge)
-            out, err = bridge.communicate(timeout=60)
-        finally:
-            if bridge.poll() is None:
-                bridge.kill()
-        assert bridge.returncode == 0, err
+        robot.publish(bridge, frames)
+        out, _ = robot.finish(bridge)
         assert "posted 3 frames to map bridged; skipped: none" in out
         direct = http.voxels("direct", fields=EVERY)
         bridged = http.voxels("bridged", fields=EVERY)
@@ -98,44 +132,32 @@ def test_the_bridge_posts_the_frames_of_live_topics_as_integrating_them_directly
         # at most 6 frames a second of depth stamps: of stamps 0, 0.1 and 0.2 s the middle one goes
         bridge = start_bridge(endpoint, server.url, "limited", "--max-rate-hz", "6", "--max-frames", "2",
                               "--duration-s", "60")
-        try:
-            publish(robot, frames, bridge)
-            out, err = bridge.communicate(timeout=60)
-        finally:
-            if bridge.poll() is None:
-                bridge.kill()
-        assert bridge.returncode == 0, err
+        robot.publish(bridge, frames)
+        out, _ = robot.finish(bridge)
         assert "posted 2 frames to map limited; skipped: 1 over the rate limit" in out
 
-        # a depth image 5 s after the last transform: waited for (0.5 s), then skipped and counted
-        bridge = start_bridge(endpoint, server.url, "limited", "--world-frame", "world", "--duration-s", "4")
-        try:
-            late = replace(frames[0], stamp_ns=frames[-1].stamp_ns + 5_000_000_000)
-            publish(robot, [late], bridge, tf=False)
-            out, err = bridge.communicate(timeout=60)
-        finally:
-            if bridge.poll() is None:
-                bridge.kill()
-        assert bridge.returncode == 0, err
-        assert ("posted 0 frames to map limited; skipped: 1 no transform world -> camera_depth_optical_frame "
-                "within 0.05 s of the depth stamp") in out
+        # a depth image 5 s after the last transform: waited for (0.5 s), then skipped and counted; the
+        # bridge runs until interrupted (Ctrl-C), as a user runs it, once its progress line shows the skip
+        bridge = start_bridge(endpoint, server.url, "limited", "--world-frame", "world", "--duration-s", "60")
+        late = replace(frames[0], stamp_ns=frames[-1].stamp_ns + 5_000_000_000)
+        robot.publish(bridge, [late], tf=False)
+        skip = "no transform world -> camera_depth_optical_frame within 0.05 s of the depth stamp"
+        progress = next((line for line in bridge.stdout if skip in line), None)  # a line each 5 s, EOF at 60 s
+        out, _ = robot.finish(bridge, interrupt=True)
+        assert progress == f"posted 0 frames; skipped {{'{skip}': 1}}\n"
+        assert f"posted 0 frames to map limited; skipped: 1 {skip}" in out
         static.undeclare()
 
 
 def test_a_distorted_camera_stops_the_bridge_with_a_clear_message(server):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    with zenoh.open(zenoh_config("router", listen=[endpoint])) as robot, MapClient.http(server.url) as http:
+    with zenoh.open(zenoh_config("router", listen=[endpoint])) as session, MapClient.http(server.url) as http:
+        robot = Robot(session)
         http.create_map("distorted", voxel_size_m=0.05)
         bridge = start_bridge(endpoint, server.url, "distorted", "--duration-s", "30")
-        try:
-            publisher = robot.declare_publisher(key(rs.INFO_TOPIC), congestion_control=zenoh.CongestionControl.BLOCK)
-            wait_until(lambda: publisher.matching_status, 30, "the bridge subscribed to the camera info")
-            publisher.put(rs.serialize(rs.camera_info(rs.FIRST_STAMP_NS, d=(0.1, 0.0, 0.0, 0.0, 0.0)), rs.INFO))
-            out, err = bridge.communicate(timeout=40)
-        finally:
-            if bridge.poll() is None:
-                bridge.kill()
-        assert bridge.returncode == 2
+        info = (rs.INFO_TOPIC, rs.INFO, rs.FIRST_STAMP_NS, rs.camera_info(rs.FIRST_STAMP_NS, d=(0.1, 0.0, 0.0, 0.0, 0.0)))
+        robot.publish(bridge, messages=[info])
+        _, err = robot.finish(bridge, returncode=2)
         assert "is distorted (plumb_bob" in err and "give --undistort" in err
         assert http.stats("distorted").seq == 0
 
@@ -157,37 +179,22 @@ def test_each_depth_image_takes_the_camera_info_of_its_own_stamp(server):
     frames = rs.sample_frames()
     per_frame = [replace(rs.intrinsics(), fx=rs.intrinsics().fx * (1 + ZOOM * i), fy=rs.intrinsics().fy * (1 + ZOOM * i))
                  for i in range(len(frames))]
-    with zenoh.open(zenoh_config("router", listen=[endpoint])) as robot, MapClient.http(server.url) as http:
+    with zenoh.open(zenoh_config("router", listen=[endpoint])) as session, MapClient.http(server.url) as http:
+        robot = Robot(session)
         for map_id in ("zoom-direct", "zoom-bridged"):
             http.create_map(map_id, voxel_size_m=0.05)
         for frame, K in zip(rs.direct_frames(frames, labelled=False), per_frame, strict=True):
             http.post_frame("zoom-direct", replace(frame, intrinsics=K))
-        static = zenoh.ext.declare_advanced_publisher(robot, key("/tf_static"), cache=zenoh.ext.CacheConfig(),
+        static = zenoh.ext.declare_advanced_publisher(session, key("/tf_static"), cache=zenoh.ext.CacheConfig(),
                                                       publisher_detection=True)
         static.put(rs.serialize(rs.static_tf(), rs.TF))
-        command = [sys.executable, "-m", "tcsm.schemas.cli", "bridge", "ros2", "--map", "zoom-bridged", "--server",
-                   server.url, "--connect", endpoint, "--depth", key(rs.DEPTH_TOPIC), "--camera-info",
-                   key(rs.INFO_TOPIC), "--tf", key("/tf"), "--agent-id", "rosbag", "--max-frames", "3",
-                   "--duration-s", "60"]
-        bridge = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        try:
-            assert bridge.stdout.readline().startswith("tcsm bridge ros2: "), bridge.stderr.read()
-            messages = [m for m in rs.sample_messages(frames, labelled=False)[1:] if m[0] != rs.INFO_TOPIC]
-            infos = [(rs.INFO_TOPIC, rs.INFO, f.stamp_ns, rs.camera_info(f.stamp_ns, K))
-                     for f, K in zip(frames, per_frame, strict=True)]
-            publishers = {}
-            for topic, msgtype, _, msg in infos + sorted(messages, key=lambda m: m[2]):  # every camera info first
-                if topic not in publishers:
-                    publishers[topic] = robot.declare_publisher(key(topic),
-                                                                congestion_control=zenoh.CongestionControl.BLOCK)
-                    wait_until(lambda p=publishers[topic]: p.matching_status or bridge.poll() is not None, 30,
-                               f"the bridge subscribed to {key(topic)}")
-                publishers[topic].put(rs.serialize(msg, msgtype))
-            out, err = bridge.communicate(timeout=60)
-        finally:
-            if bridge.poll() is None:
-                bridge.kill()
-        assert bridge.returncode == 0, err
+        bridge = start_bridge(endpoint, server.url, "zoom-bridged", "--max-frames", "3", "--duration-s", "60",
+                              labelled=False, agent_id="rosbag")
+        messages = [m for m in rs.sample_messages(frames, labelled=False)[1:] if m[0] != rs.INFO_TOPIC]
+        infos = [(rs.INFO_TOPIC, rs.INFO, f.stamp_ns, rs.camera_info(f.stamp_ns, K))
+                 for f, K in zip(frames, per_frame, strict=True)]
+        robot.publish(bridge, messages=infos + sorted(messages, key=lambda m: m[2]))  # infos first
+        out, _ = robot.finish(bridge)
         assert "posted 3 frames to map zoom-bridged; skipped: none" in out
         direct = http.voxels("zoom-direct", fields=EVERY)
         bridged = http.voxels("zoom-bridged", fields=EVERY)
