@@ -130,12 +130,19 @@ class Bus:
         self.server_id = settings.server_id or str(self.session.zid())
         self._work: queue.Queue = queue.Queue()
         self._samples = threading.Semaphore(MAX_PENDING_SAMPLES)
+        # As REST holds at most max_connections connections, the bus holds at most as many queries
+        # waiting or being answered; more are refused at once, so a flood cannot queue without bound.
+        self._queries = threading.Semaphore(settings.max_connections)
+        self._query_refusal = zenoh.ZBytes(json.dumps({
+            "status": 503, "detail": f"too many queries: this server holds at most {settings.max_connections} "
+                                     "waiting or being answered (setting max_connections); retry when one has "
+                                     "been answered"}).encode())
         self._stopping = threading.Event()
         self._changed = threading.Event()
         self._published: dict[str, int] = {}
         self._publishers: dict[str, Any] = {}
         self._declared = []
-        enqueue_query = self._work.put
+        enqueue_query = self._on_query
         for chunk in chunks:
             owned = keys.owner_keys(chunk)
             for name in ("queries", "admin", "ingest"):
@@ -184,6 +191,14 @@ class Bus:
             return
         self._work.put(sample)
 
+    def _on_query(self, query) -> None:
+        if not self._queries.acquire(blocking=False):
+            self.metrics.bus_rejected.labels("overloaded").inc()
+            query.reply_err(self._query_refusal, encoding=JSON)
+            query.drop()
+            return
+        self._work.put(query)
+
     def _on_applied(self, map_ids) -> None:
         self._changed.set()
 
@@ -198,6 +213,7 @@ class Bus:
                     self._answer(item)
                 finally:
                     item.drop()
+                    self._queries.release()
             else:
                 try:
                     self._take(item)

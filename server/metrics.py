@@ -98,7 +98,7 @@ class Metrics:
             ["map"], buckets=LATENCY_BUCKETS_S, registry=self.registry)
         self.observations = Counter("tcsm_observations", "observations acknowledged", ["map", "duplicate"],
                                     registry=self.registry)
-        self.bus_rejected = Counter("tcsm_bus_rejected", "zenoh samples dropped: invalid or overloaded", ["reason"],
+        self.bus_rejected = Counter("tcsm_bus_rejected", "zenoh samples dropped and queries refused: invalid or overloaded", ["reason"],
                                     registry=self.registry)
         self.request_latency = Histogram(
             "tcsm_request_latency_seconds", "HTTP request latency by route", ["method", "route"],

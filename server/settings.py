@@ -56,8 +56,9 @@ class ServerSettings(BaseSettings):
     request_header_timeout_s: float = Field(10.0, gt=0, description="close a connection that has not sent a "
                                                                     "request's headers this long after it opened "
                                                                     "or after its last response")
-    max_connections: int = Field(1000, ge=1, description="HTTP connections open at once; more get 503 and are "
-                                                         "closed")
+    max_connections: int = Field(1000, ge=1, description="HTTP connections open at once, and zenoh queries "
+                                                         "waiting or being answered; more get 503 (and a "
+                                                         "connection is closed)")
     allowed_hosts: list[str] = Field([], description="Host header names (no port) that are answered, others "
                                                      "get 400; none given: 127.0.0.1, localhost and ::1 on a "
                                                      "loopback host, any on 0.0.0.0 or ::, else host itself; "

@@ -315,3 +315,33 @@ def test_a_replica_catches_up_with_a_restarted_server_after_the_load_stopped(tmp
                     assert np.array_equal(mine[name][mine_order], theirs[name][order]), name
     finally:
         server.stop()
+
+
+def test_a_flood_of_queries_beyond_max_connections_is_refused_at_once_and_the_bus_answers_after(tmp_path):
+    """The bus holds at most max_connections queries waiting or being answered (REST's limit on
+    connections): a burst beyond gets 503 in those words, each query exactly one reply."""
+    server = BusServer(tmp_path / "tcsm.db", "--max-connections", "2")
+    try:
+        with MapClient.http(server.url) as http, \
+                zenoh.open(zenoh_config("client", connect=[server.endpoint])) as session:
+            make_map(http, "busy")
+            for i in range(3):
+                http.post_frame("busy", store_child.stream_frame(i))
+            # sent together, without waiting for replies: two are held, the others arrive meanwhile
+            pending = [session.get(keys.query("busy", "voxels"), timeout=60) for _ in range(40)]
+            replies = [list(handler) for handler in pending]
+            assert all(len(r) == 1 for r in replies)
+            errors = [json.loads(r[0].err.payload.to_bytes()) for r in replies if r[0].err is not None]
+            assert 0 < len(errors) < 40
+            assert all(e == {"status": 503, "detail": "too many queries: this server holds at most 2 waiting or "
+                             "being answered (setting max_connections); retry when one has been answered"}
+                       for e in errors)
+            # nothing stuck: with the burst over, one at a time is answered, and the refusals counted
+            for _ in range(5):
+                assert [r.err for r in session.get(keys.query("busy", "voxels"), timeout=60)] == [None]
+            metrics = http.transport.client.get("/metrics").text
+            overloaded = next(line for line in metrics.splitlines()
+                              if line.startswith("tcsm_bus_rejected_total") and 'reason="overloaded"' in line)
+            assert float(overloaded.split()[-1]) == len(errors)
+    finally:
+        server.stop()
