@@ -114,12 +114,13 @@ def _run(args: argparse.Namespace) -> int:
             scene = load_house(args.procthor, args.assets)
         else:
             scene = generate_house(args.seed, args.rooms)
+        scene = _changed(scene, args)
         scene.save(args.output)
         counts = {c: len(scene.instances_of(c)) for c in ("chair", "bed", "plant", "toilet", "tv_monitor", "sofa")}
         print(f"{scene.name}: {len(scene.rooms)} rooms ({', '.join(r.type for r in scene.rooms)}), "
               f"{len(scene.doors)} doors, {len(scene.objects)} objects; goals {counts}; written to {args.output}")
         return 0
-    scene = load_scene(args.scene, args.assets)
+    scene = _changed(load_scene(args.scene, args.assets), args)
     if args.sim_command == "show":
         top_down_png(scene, args.output)
         print(f"top view of {scene.name} written to {args.output}")
@@ -149,6 +150,20 @@ def _run(args: argparse.Namespace) -> int:
         Path(args.json).write_text(json.dumps([e.to_json() for e in episodes], indent=1))
         print(f"episodes written to {args.json}", file=sys.stderr)
     return 0
+
+
+def _changed(scene: Scene, args: argparse.Namespace) -> Scene:
+    """The scene as `--change SEED` (with `--move/--remove/--add`) changes it, printing what changed."""
+    if args.change is None:
+        return scene
+    from tcsm.agent.changes import change_scene
+
+    changed, record = change_scene(scene, args.change, move=args.move, remove=args.remove, add=args.add)
+    print(f"{scene.name} changed with seed {args.change}: {len(record.of_kind('moved'))} moved, "
+          f"{len(record.of_kind('removed'))} removed, {len(record.of_kind('added'))} added")
+    for change in record.changes:
+        print(f"  {change.describe()}")
+    return changed
 
 
 def _bench(scene: Scene, sim, args: argparse.Namespace) -> int:
@@ -193,6 +208,7 @@ def register(subparsers) -> None:
     house.add_argument("--procthor", type=Path, help="convert this ProcTHOR house instead")
     house.add_argument("--assets", help="ProcTHOR's asset-database.json (with --procthor)")
     house.add_argument("-o", "--output", type=Path, required=True, help="the scene file to write")
+    _change_options(house)
     for name, help_text in (("show", "a top-down PNG of rooms, walls, doors and objects"),
                             ("view", "render a view: a frame of tcsm's folder layout, and pictures"),
                             ("episodes", "list ObjectNav episodes"),
@@ -200,6 +216,7 @@ def register(subparsers) -> None:
         sub = commands.add_parser(name, help=help_text)
         sub.add_argument("scene", metavar="SCENE", help="a scene file, a ProcTHOR house, or seed:N")
         sub.add_argument("--assets", help="ProcTHOR's asset-database.json (for a ProcTHOR house)")
+        _change_options(sub)
         if name == "show":
             sub.add_argument("-o", "--output", type=Path, required=True, help="the PNG to write")
         if name == "view":
@@ -221,3 +238,11 @@ def register(subparsers) -> None:
             sub.add_argument("--seed", type=int, default=0, help="episode seed (default 0)")
             sub.add_argument("--json", help="also write them as JSON to this path")
     parser.set_defaults(func=run_sim)
+
+
+def _change_options(parser) -> None:
+    parser.add_argument("--change", type=int, default=None, metavar="SEED",
+                        help="change the house first, deterministically from SEED (tcsm.agent.changes)")
+    parser.add_argument("--move", type=int, default=2, help="with --change: objects to move (default 2)")
+    parser.add_argument("--remove", type=int, default=0, help="with --change: objects to remove (default 0)")
+    parser.add_argument("--add", type=int, default=0, help="with --change: goal objects to add (default 0)")
