@@ -24,6 +24,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy import ndimage
 
+from tcsm.agent.episodes import SUCCESS_DISTANCE_M, Episode, make_episodes
 from tcsm.agent.scene import GOAL_CATEGORIES, Box, Scene, SceneObject, inside_polygon
 
 MIN_MOVE_M = 2.0
@@ -33,7 +34,6 @@ DOOR_CLEARANCE_M = 0.3  # beyond half the door's width, either side
 KEPT_FLOOR_FRACTION = 0.9
 ON_FLOOR_M = 0.02  # an object whose lowest box starts this low stands on the floor
 PLACEMENT_ATTEMPTS = 150
-SUCCESS_REACH_M = 1.0  # tcsm.agent.episodes.SUCCESS_DISTANCE_M (not imported: episodes imports this module)
 
 
 @dataclass(frozen=True)
@@ -76,6 +76,63 @@ class SceneChange:
 
     def to_json(self) -> dict:
         return {"scene": self.scene, "seed": self.seed, "changes": [asdict(c) for c in self.changes]}
+
+
+@dataclass(frozen=True)
+class DynamicTask:
+    """One task of a sequence in a changing house: the episode, the house as it is during it, what
+    changed just before it (None for the first), and whether an instance of its goal class was
+    moved or removed by that change (memory of it may point at a place it no longer is)."""
+
+    episode: Episode
+    scene: Scene
+    change: SceneChange | None
+    goal_moved: bool
+
+
+# A goal is asked this many times in a row, the house changing between (its instances moved
+# first), so that all but the first ask for an object memory saw elsewhere.
+ASKS_PER_GOAL = 3
+
+
+def dynamic_sequence(scene: Scene, length: int, seed: int, *, move: int = 2, remove: int = 0,
+                     add: int = 0) -> list[DynamicTask]:
+    """`length` tasks in a house that changes between them, the same for the same scene and seed.
+    Goals come in runs of `ASKS_PER_GOAL` (the classes in a shuffled order, then again); before
+    each task but the first the house changes (`change_scene` with seed `seed * 1000 + task`,
+    moving the previous task's goal class first), so a run's later tasks ask for an object that
+    moved. Each task starts from its own navigable start in the house as it is then."""
+    from tcsm.agent.sim import NavGrid
+
+    if length < 1:
+        raise ValueError(f"a sequence has at least one task, got {length}")
+    rng = np.random.default_rng([19, seed])
+    order = [GOAL_CATEGORIES[int(k)] for k in rng.permutation(len(GOAL_CATEGORIES))]
+    tasks: list[DynamicTask] = []
+    current, change, previous_goal = scene, None, None
+    wanted = 0  # index into the goal runs
+    for index in range(length):
+        if index:
+            current, change = change_scene(current, seed * 1000 + index, move=move, remove=remove, add=add,
+                                           prefer=(previous_goal,))
+        grid = NavGrid(current)
+        episode = None
+        for _ in range(len(order) * ASKS_PER_GOAL):  # a class the house lacks (or cannot reach) is skipped
+            goal = order[(wanted // ASKS_PER_GOAL) % len(order)]
+            try:
+                (episode,) = make_episodes(current, grid, 1, seed=seed * 1000 + index, goals=(goal,))
+                break
+            except ValueError:
+                wanted = (wanted // ASKS_PER_GOAL + 1) * ASKS_PER_GOAL
+        if episode is None:
+            raise ValueError(f"scene {scene.name!r} has no reachable goal after {index} changes")
+        wanted += 1
+        episode = Episode(current.name, index, episode.start_xy, episode.start_yaw_rad, episode.goal,
+                          episode.geodesic_m)
+        tasks.append(DynamicTask(episode, current, change,
+                                 change is not None and episode.goal in change.categories_gone))
+        previous_goal = episode.goal
+    return tasks
 
 
 def change_scene(scene: Scene, seed: int, *, move: int = 2, remove: int = 0, add: int = 0,
@@ -232,7 +289,7 @@ def _reachable_near(grid, largest: np.ndarray, corners: np.ndarray) -> bool:
     low, high = corners.min(axis=0), corners.max(axis=0)
     dx = np.maximum(np.maximum(low[0] - gx, gx - high[0]), 0)
     dy = np.maximum(np.maximum(low[1] - gy, gy - high[1]), 0)
-    return bool((largest & (np.hypot(dx, dy) <= SUCCESS_REACH_M - grid.resolution_m)).any())
+    return bool((largest & (np.hypot(dx, dy) <= SUCCESS_DISTANCE_M - grid.resolution_m)).any())
 
 
 def _on_floor(obj: SceneObject) -> bool:
