@@ -7,6 +7,10 @@ stops: fetch the layers around it and the goal's semantic points; the reasoner s
 the goal is known but no navigable cell near it can be reached, BLOS (Eq. 7-9) picks a cell of
 the viewshed's proxy region; A* plans to it; the agent walks a few steps posting each observation,
 then plans again. It stops when it sees the goal close (goal pixels within `stop_distance_m`).
+Arriving where memory put its goal (within `stop_distance_m - approach_margin_m`, facing it)
+and not seeing it close in the current frame's own labels, it records a *stale goal visit* (in
+the step log's decisions and `TaskResult.stale_goal_visits`), leaves that object aside for the
+rest of the task and searches on: the goal moved, was removed, or was a false detection.
 It detects being stuck (no progress over several moves) and recovers by turning away and
 blacklisting the cell it was heading for.
 
@@ -57,6 +61,8 @@ class TaskResult:
     goal_seen_by: list[str] = field(default_factory=list)  # who had seen the goal objects known at the start
     decisions: list[str] = field(default_factory=list)
     posted: int = 0
+    # Where memory put the goal and the agent, there, did not see it (x, y of each visit).
+    stale_goal_visits: list[tuple[float, float]] = field(default_factory=list)
 
 
 @dataclass
@@ -71,7 +77,7 @@ class AgentSettings:
     stop_distance_m: float = 0.9
     stop_pixels: int = 300
     # Metres inside `stop_distance_m` the approach aims: standing that close to a goal point and
-    # facing it without seeing the goal close, the agent rejects it as a false detection.
+    # facing it without seeing the goal close, the agent records a stale goal visit.
     approach_margin_m: float = 0.1
     # Metres beyond `stop_distance_m` within which the agent turns to face a known goal point
     # instead of planning to it.
@@ -265,9 +271,16 @@ class NavAgent:
                 if abs(turn) > math.radians(s.face_tolerance_deg):
                     result.decisions.append("face")
                     return self._step("turn_left" if turn > 0 else "turn_right", result)
-                if np.linalg.norm(nearest[:2] - xy) <= s.stop_distance_m - s.approach_margin_m:
-                    self._rejected.append(points[:, :2].mean(axis=0))
-                    result.decisions.append("reject")
+                if np.linalg.norm(nearest[:2] - xy) <= s.stop_distance_m - s.approach_margin_m \
+                        and not self._sees_goal_close(observation):
+                    # Where memory put the goal, facing it, and this frame's own labels do not show
+                    # it close: the goal moved, was removed, or was a false detection. Record the
+                    # visit and search on; the frame posted from here is what lets a map with
+                    # free-space decay forget it.
+                    where = points[:, :2].mean(axis=0)
+                    self._rejected.append(where)
+                    result.stale_goal_visits.append((float(where[0]), float(where[1])))
+                    result.decisions.append("stale goal visit")
                     return self._step("turn_left", result)
             semantic = cells_of(points, grid)
             near_goal = wanted & (distance_to_cells(semantic, grid.resolution_m)

@@ -44,6 +44,7 @@ class EpisodeRecord:
     used_blos: bool
     map_id: str
     goal_seen_by: list[str]
+    stale_goal_visits: int = 0  # arrivals where memory put the goal and it was not there
 
 
 def run_episode(client: MapClient, simulator: Simulator, episode: Episode, map_id: str, *, agent_id: str,
@@ -59,7 +60,7 @@ def run_episode(client: MapClient, simulator: Simulator, episode: Episode, map_i
     success = succeeded(simulator.grid, region, (state.x, state.y), state.stopped, state.steps)
     return EpisodeRecord(agent_id, episode, success, result.steps, result.path_length_m,
                          spl(success, episode.geodesic_m, result.path_length_m), result.goal_known_at_start,
-                         result.used_blos, map_id, result.goal_seen_by)
+                         result.used_blos, map_id, result.goal_seen_by, len(result.stale_goal_visits))
 
 
 def ensure_map(client: MapClient, map_id: str) -> None:
@@ -76,7 +77,8 @@ def print_record(record: EpisodeRecord, index: int) -> None:
         memory = "yes, " + ("seen by " + ", ".join(others) if others else "seen by this agent in an earlier task")
     print(f"task {index + 1} [{record.agent_id}] find {e.goal}: {'success' if record.success else 'failure'}, "
           f"{record.steps} steps, {record.path_length_m:.1f} m walked (shortest {e.geodesic_m:.1f} m), "
-          f"SPL {record.spl:.2f}, goal already in memory: {memory}{', BLOS' if record.used_blos else ''}",
+          f"SPL {record.spl:.2f}, goal already in memory: {memory}{', BLOS' if record.used_blos else ''}"
+          f"{f', {record.stale_goal_visits} stale goal visits' if record.stale_goal_visits else ''}",
           flush=True)
 
 
