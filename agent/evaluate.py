@@ -19,12 +19,17 @@ Experiments:
   memory (Table 3).
 - `gamma`: gamma x perception preset, persistent memory (Table 4's design, our noise presets in
   place of segmentation models).
+- `dynamic`: task sequences in a house that changes between tasks (`tcsm.agent.changes`: objects
+  moved, removed, added; goals asked again after they moved), `stateless` vs `persistent / off`
+  (the paper's update) vs `persistent / decay` (a map created with `free_space="decay"`, which
+  forgets what its frames see through); SR, SPL and stale goal visits (issue 17).
 """
 
 from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import inspect
 import multiprocessing
 import queue
 import sys
@@ -45,6 +50,7 @@ from tcsm.agent.scenes import load_scene
 
 def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
     """Run one unit against the server at `url`; its episode records. `progress.put(1)` per episode."""
+    from tcsm.agent.changes import dynamic_sequence
     from tcsm.agent.episodes import make_episodes, task_sequences
     from tcsm.agent.navigator import AgentSettings
     from tcsm.agent.run import run_episode
@@ -55,11 +61,14 @@ def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
     simulator = Simulator(scene)
     records: list[dict] = []
     lock = threading.Lock()
+    free_space: dict[str, str] = {}  # per map, the free-space update the server says it has
+    knows_free_space = "free_space" in inspect.signature(MapClient.create_map).parameters
 
     def settings(memory: str) -> AgentSettings:
         return AgentSettings(memory=memory, max_steps=unit.max_steps, blos=unit.blos)
 
-    def record(client_record, task_index: int, memory: str, memory_tasks: int | None, started: float) -> None:
+    def record(client_record, task_index: int, memory: str, memory_tasks: int | None, started: float,
+               goal_moved: bool = False) -> None:
         e = client_record.episode
         row = dict(experiment=unit.experiment, unit=unit.key, condition=unit.condition, scene=unit.scene,
                    seed=unit.seed, task_index=task_index, agent_id=client_record.agent_id, memory=memory,
@@ -68,7 +77,8 @@ def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
                    success=int(client_record.success), steps=client_record.steps,
                    path_length_m=client_record.path_length_m, geodesic_m=e.geodesic_m, spl=client_record.spl,
                    goal_in_memory=int(client_record.goal_known_at_start), used_blos=int(client_record.used_blos),
-                   duration_s=time.monotonic() - started)
+                   duration_s=time.monotonic() - started, free_space=free_space[client_record.map_id],
+                   stale_goal_visits=client_record.stale_goal_visits, goal_moved=int(goal_moved))
         with lock:
             records.append(row)
         if progress is not None:
@@ -76,7 +86,12 @@ def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
 
     with MapClient.http(url, timeout_s=120) as client:
         def fresh_map(map_id: str) -> str:
-            client.create_map(map_id, rule=unit.rule, gamma=unit.gamma)
+            # free_space is passed only when it is not the paper's update, and only to a client
+            # that knows it: before free-space decay a `decay` unit runs with the paper's update,
+            # which its rows' free_space column (what the server says the map has) shows.
+            wanted = {"free_space": unit.free_space} if unit.free_space != "off" and knows_free_space else {}
+            info = client.create_map(map_id, rule=unit.rule, gamma=unit.gamma, **wanted)
+            free_space[map_id] = getattr(info, "free_space", "off")  # the rows say what the map did
             return map_id
 
         if unit.experiment == "memory-size":
@@ -99,18 +114,25 @@ def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
                     record(r, h, "read-only", n, started)
             return records
 
-        sequences = task_sequences(scene, simulator.grid, unit.agents, unit.tasks, seed=unit.seed)
+        # Per agent, its tasks: (episode, the simulator of the house as it is then, goal moved).
+        if unit.changes:
+            moved, removed, added = unit.changes
+            changing = dynamic_sequence(scene, unit.tasks, unit.seed, move=moved, remove=removed, add=added)
+            sequences = [[(t.episode, Simulator(t.scene), t.goal_moved) for t in changing]]
+        else:
+            sequences = [[(e, simulator, False) for e in sequence]
+                         for sequence in task_sequences(scene, simulator.grid, unit.agents, unit.tasks, seed=unit.seed)]
         shared = fresh_map(unit.map_prefix) if unit.memory == "persistent" else None
 
         def one(agent: int, index: int) -> None:
-            episode = sequences[agent][index]
+            episode, house, goal_moved = sequences[agent][index]
             map_id = shared or fresh_map(f"{unit.map_prefix}-a{agent}-t{index}")
             started = time.monotonic()
             with MapClient.http(url, timeout_s=120) as own:
-                r = run_episode(own, simulator, episode, map_id, agent_id=f"robot-{agent + 1}",
+                r = run_episode(own, house, episode, map_id, agent_id=f"robot-{agent + 1}",
                                 settings=settings(unit.memory), perception=unit.perception,
                                 seed=unit.seed * 1000 + agent * 100 + index)
-            record(r, index, unit.memory, None, started)
+            record(r, index, unit.memory, None, started, goal_moved)
             if shared is None:
                 client.delete_map(map_id)  # a stateless task's map is thrown away with the task
 
@@ -155,7 +177,7 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.seeds:
         size = replace(size, seeds=tuple(args.seeds))
     if args.tasks:
-        size = replace(size, tasks=args.tasks)
+        size = replace(size, tasks=args.tasks, dynamic_tasks=args.tasks)
     if args.max_steps:
         size = replace(size, max_steps=args.max_steps)
     if args.workers < 1:

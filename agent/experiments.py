@@ -2,7 +2,7 @@
 
 A *unit* is what must run in order against one map server: a sequence of tasks in one scene under
 one condition (a memory mode, an update rule and gamma, a strategy, a number of agents, a
-perception preset). `units(experiment, size)` lists an experiment's units; `tcsm.agent.evaluate`
+perception preset, a free-space update, a changing house). `units(experiment, size)` lists an experiment's units; `tcsm.agent.evaluate`
 runs them.
 """
 
@@ -12,7 +12,9 @@ import hashlib
 import json
 from dataclasses import asdict, dataclass
 
-EXPERIMENTS = ("psm", "memory-size", "multi-agent", "ablation", "gamma")
+EXPERIMENTS = ("psm", "memory-size", "multi-agent", "ablation", "gamma", "dynamic")
+# The map's free-space update (issue 17): `off` the paper's, `decay` forgets what is seen through.
+FREE_SPACE_MODES = ("off", "decay")
 
 
 @dataclass(frozen=True)
@@ -30,19 +32,23 @@ class Size:
     presets: tuple[str, ...]
     factorial_scenes: int = 1
     perception: str = "good"
+    dynamic_tasks: int = 8  # tasks per sequence in a changing house (dynamic)
+    changes: tuple[int, int, int] = (2, 1, 1)  # objects moved, removed, added between two tasks (dynamic)
 
 
 SIZES = {
     # CI's smoke run: every experiment, a few short episodes.
     "smoke": Size(scenes=("seed:3",), seeds=(0,), tasks=1, max_steps=25, memory_sizes=(0, 1), held_out=1,
-                  agent_counts=(1, 2), gammas=(0.2, 0.8), presets=("good",)),
+                  agent_counts=(1, 2), gammas=(0.2, 0.8), presets=("good",), dynamic_tasks=2),
     # `--quick`: about 25 minutes on a 2-core machine with 2 workers.
     "quick": Size(scenes=("seed:3", "seed:1"), seeds=(0,), tasks=4, max_steps=300, memory_sizes=(0, 1, 5, 10),
-                  held_out=3, agent_counts=(1, 2, 4), gammas=(0.2, 0.4, 0.6, 0.8), presets=("good", "noisy")),
+                  held_out=3, agent_counts=(1, 2, 4), gammas=(0.2, 0.4, 0.6, 0.8), presets=("good", "noisy"),
+                  dynamic_tasks=8),
     # `--full`: the paper's grid, for a bigger machine (hours on 2 cores).
     "full": Size(scenes=("seed:1", "seed:3", "seed:4", "seed:5", "seed:6"), seeds=(0, 1, 2), tasks=10,
                  max_steps=500, memory_sizes=(0, 1, 5, 10, 20, 40), held_out=10, agent_counts=(1, 2, 4),
-                 gammas=(0.2, 0.4, 0.6, 0.8), presets=("good", "glee-like", "noisy"), factorial_scenes=5),
+                 gammas=(0.2, 0.4, 0.6, 0.8), presets=("good", "glee-like", "noisy"), factorial_scenes=5,
+                 dynamic_tasks=12),
 }
 
 
@@ -63,11 +69,16 @@ class Unit:
     memory_sizes: tuple[int, ...] = ()
     held_out: int = 0
     assets: str | None = None  # ProcTHOR's asset database, for a ProcTHOR house
+    free_space: str = "off"  # the map's free-space update (FREE_SPACE_MODES)
+    changes: tuple[int, ...] = ()  # (moved, removed, added) between two tasks: a changing house (dynamic)
 
     @property
     def key(self) -> str:
         """Names the unit and its every parameter: a unit run with other settings is another unit."""
-        digest = hashlib.sha1(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:8]
+        # Parameters added after results were first recorded enter the key only when set, so the
+        # units of earlier runs keep their keys and a rerun in their --out resumes them.
+        parameters = {k: v for k, v in asdict(self).items() if not (k in _LATER and v == _LATER[k])}
+        digest = hashlib.sha1(json.dumps(parameters, sort_keys=True).encode()).hexdigest()[:8]
         return f"{self.experiment}|{self.condition}|{self.scene}|{self.seed}|{digest}"
 
     @property
@@ -81,11 +92,14 @@ class Unit:
         return self.tasks * self.agents
 
 
+_LATER = {"free_space": "off", "changes": ()}
+
+
 def units(experiment: str, size: Size, perception: str | None = None, assets: str | None = None) -> list[Unit]:
     """The units of one experiment at one size. `psm` and `memory-size` run in every scene; the
     factorial designs (multi-agent, ablation, gamma) in the first `factorial_scenes`."""
     preset = perception or size.perception
-    scenes = size.scenes if experiment in ("psm", "memory-size") else size.scenes[:size.factorial_scenes]
+    scenes = size.scenes if experiment in ("psm", "memory-size", "dynamic") else size.scenes[:size.factorial_scenes]
     base = [dict(scene=scene, seed=seed, tasks=size.tasks, max_steps=size.max_steps, perception=preset, assets=assets)
             for scene in scenes for seed in size.seeds]
     out: list[Unit] = []
@@ -107,6 +121,10 @@ def units(experiment: str, size: Size, perception: str | None = None, assets: st
             for p in size.presets:
                 for gamma in size.gammas:
                     out.append(Unit("gamma", f"gamma {gamma:g} / {p}", gamma=gamma, **{**b, "perception": p}))
+        elif experiment == "dynamic":
+            changing = {**b, "tasks": size.dynamic_tasks, "changes": tuple(size.changes)}
+            out.append(Unit("dynamic", "stateless", memory="stateless", **changing))
+            out += [Unit("dynamic", f"persistent / {mode}", free_space=mode, **changing) for mode in FREE_SPACE_MODES]
         else:
             raise ValueError(f"unknown experiment {experiment!r}; experiments: {', '.join(EXPERIMENTS)}, all")
     return out

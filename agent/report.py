@@ -13,7 +13,7 @@ from sqlite_utils import Database
 
 from tcsm.agent.experiments import EXPERIMENTS, SIZES, units
 from tcsm.agent.results import load_records, load_runs, write_csv
-from tcsm.agent.stats import bootstrap, metrics
+from tcsm.agent.stats import bootstrap, bootstrap_mean, metrics
 
 
 def _cell(value: float, interval: tuple[float, float]) -> str:
@@ -29,6 +29,20 @@ def _table(groups: list[tuple[str, list[dict]]], first: str) -> list[str]:
         m, ci = metrics(rows), bootstrap(rows)
         lines.append(f"| {name} | {m['episodes']} | {_cell(m['sr'], ci['sr'])} | {_cell(m['spl'], ci['spl'])} | "
                      f"{_cell(m['succ_spl'], ci['succ_spl'])} |")
+    return lines
+
+
+def _dynamic_table(groups: list[tuple[str, list[dict]]]) -> list[str]:
+    lines = ["| memory / free space | map free space | episodes | SR % [95% CI] | SPL % [95% CI] | "
+             "stale goal visits per episode [95% CI] | episodes with one |", "|---|---|---|---|---|---|---|"]
+    for name, rows in groups:
+        m, ci = metrics(rows), bootstrap(rows)
+        stale = [r["stale_goal_visits"] or 0 for r in rows]
+        low, high = bootstrap_mean(stale)
+        maps = ", ".join(sorted({r["free_space"] or "off" for r in rows}))
+        lines.append(f"| {name} | {maps} | {m['episodes']} | {_cell(m['sr'], ci['sr'])} | "
+                     f"{_cell(m['spl'], ci['spl'])} | {sum(stale) / len(stale):.2f} [{low:.2f}, {high:.2f}] | "
+                     f"{sum(1 for v in stale if v)} |")
     return lines
 
 
@@ -127,6 +141,20 @@ def report(out: Path, db: Database) -> Path:
     if gamma:
         lines += ["## Gamma and perception (Table 4's design)", ""]
         lines += _table(_grouped(gamma, lambda r: r["condition"]), "gamma / perception")
+        lines.append("")
+
+    dynamic = by_experiment["dynamic"]
+    if dynamic:
+        lines += ["## Changing houses (dynamic)", "",
+                  "Task sequences in houses that change between tasks (objects moved, removed and added; a goal "
+                  "asked again after its instances moved). A stale goal visit: the agent arrived where its "
+                  "memory put the goal and did not see it there (moved, removed, or a false detection), and "
+                  "searched on. `map free space` is what the server says the maps had.", ""]
+        lines += _dynamic_table(_grouped(dynamic, lambda r: r["condition"]))
+        moved = [r for r in dynamic if r["goal_moved"]]
+        if moved:
+            lines += ["", "Only the tasks whose goal had just moved (or lost an instance):", ""]
+            lines += _dynamic_table(_grouped(moved, lambda r: r["condition"]))
         lines.append("")
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")

@@ -7,8 +7,9 @@ Three tables (the parent process is their only writer):
   partial records are dropped);
 - `episodes`: one row per episode, the columns of `EPISODE_COLUMNS`.
 
-`tcsm eval` resumes from an existing database, so these tables keep their columns: a new column
-needs a migration of databases written before it.
+`tcsm eval` resumes from an existing database, so these tables keep their columns: a column added
+later is added to a database written before it when it is opened (`open_results`), its old rows
+holding NULL there.
 """
 
 from __future__ import annotations
@@ -24,13 +25,15 @@ from sqlite_utils import Database
 
 # The episodes table: scene, task index, agent, memory mode, rule, gamma, strategy, perception,
 # agents, memory size (prior tasks), goal, success, steps, path length, geodesic distance, SPL,
-# whether the goal was in memory at the start, whether BLOS was used, wall time.
+# whether the goal was in memory at the start, whether BLOS was used, wall time; then, added for the
+# changing houses (dynamic): the map's free-space update, the stale goal visits, and whether the
+# goal had moved (or an instance gone) just before the task.
 EPISODE_COLUMNS = {
     "run_id": int, "experiment": str, "unit": str, "condition": str, "scene": str, "seed": int,
     "task_index": int, "agent_id": str, "memory": str, "rule": str, "gamma": float, "strategy": str,
     "perception": str, "agents": int, "memory_tasks": int, "goal": str, "success": int, "steps": int,
     "path_length_m": float, "geodesic_m": float, "spl": float, "goal_in_memory": int, "used_blos": int,
-    "duration_s": float,
+    "duration_s": float, "free_space": str, "stale_goal_visits": int, "goal_moved": int,
 }
 
 
@@ -42,6 +45,10 @@ def open_results(path: Path) -> Database:
     db["units"].create({"unit": str, "experiment": str, "run_id": int, "episodes": int, "finished": str},
                        pk="unit", if_not_exists=True)
     db["episodes"].create(EPISODE_COLUMNS, if_not_exists=True)
+    present = db["episodes"].columns_dict
+    for name, kind in EPISODE_COLUMNS.items():  # a database from before a column was added
+        if name not in present:
+            db["episodes"].add_column(name, kind)
     return db
 
 

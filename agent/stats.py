@@ -32,3 +32,12 @@ def bootstrap(records: list[dict], *, resamples: int = 2000, seed: int = 0) -> d
     succ_b = np.divide(spl_b, sr_b, out=np.zeros_like(spl_b), where=sr_b > 0)
     return {k: (float(np.percentile(v, 2.5)), float(np.percentile(v, 97.5)))
             for k, v in (("sr", sr_b), ("spl", spl_b), ("succ_spl", succ_b))}
+
+
+def bootstrap_mean(values: list[float], *, resamples: int = 2000, seed: int = 0) -> tuple[float, float]:
+    """The 95% percentile-bootstrap interval of a mean (a count per episode, say), resampling episodes."""
+    if not values:
+        return (math.nan, math.nan)
+    array = np.asarray(values, float)
+    means = array[np.random.default_rng(seed).integers(0, len(array), size=(resamples, len(array)))].mean(axis=1)
+    return (float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5)))
