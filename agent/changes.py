@@ -181,16 +181,18 @@ def change_scene(scene: Scene, seed: int, *, move: int = 2, remove: int = 0, add
     templates = [o for o in changed.objects if o.category in GOAL_CATEGORIES and _on_floor(o)
                  and not _carries(changed, o)]
     added = 0
+    next_id = max([o.id for o in scene.objects] + [0]) + 1  # above the removed ones too: no id names two objects
     for _ in range(3 * add):
         if added >= add or not templates:
             break
         template = templates[int(rng.integers(len(templates)))]
-        new = SceneObject(max([o.id for o in changed.objects] + [0]) + 1, template.category,
+        new = SceneObject(next_id, template.category,
                           copy.deepcopy(template.boxes), None)
         placed = checker.place(rng, new, away_from=None)
         if placed is None:
             continue
         new.boxes, new.room = placed
+        next_id += 1
         changed.objects.append(new)
         checker.refresh()
         added += 1
