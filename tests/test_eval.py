@@ -46,6 +46,12 @@ def test_every_experiment_has_its_conditions():
     assert {u.agents for u in units("multi-agent", size)} == {1, 2, 4}
     assert len({u.condition for u in units("ablation", size)}) == 8
     assert len({u.condition for u in units("gamma", size)}) == len(size.gammas) * len(size.presets)
+    dynamic = units("dynamic", size)
+    assert {u.condition for u in dynamic} == {"stateless", "persistent / off", "persistent / decay"}
+    assert {(u.memory, u.free_space) for u in dynamic} == {("stateless", "off"), ("persistent", "off"),
+                                                          ("persistent", "decay")}
+    assert all(u.changes == size.changes and u.tasks == size.dynamic_tasks for u in dynamic)
+    assert {u.scene for u in dynamic} == set(size.scenes)
     assert SIZES["full"].memory_sizes == (0, 1, 5, 10, 20, 40)
     keys = [u.key for e in EXPERIMENTS for u in units(e, size)]
     assert len(keys) == len(set(keys))
@@ -78,8 +84,18 @@ def test_a_smoke_run_of_every_experiment_records_reports_and_resumes(tmp_path):
     # A stateless agent never starts with its goal in memory.
     assert not any(r[8] for r in rows if r[0] == "stateless")
     report = (out / "report.md").read_text()
-    for heading in ("Persistent shared memory", "Memory size", "Multiple agents", "Ablation", "Gamma"):
+    for heading in ("Persistent shared memory", "Memory size", "Multiple agents", "Ablation", "Gamma",
+                    "Changing houses"):
         assert f"## {heading}" in report
+    # The changing houses: the maps' free-space update as the server reported it, visits counted,
+    # the second task of each sequence asking again for a goal that moved.
+    dynamic = db.execute("SELECT condition, free_space, stale_goal_visits, goal_moved, task_index FROM episodes "
+                         "WHERE experiment = 'dynamic'").fetchall()
+    assert {r[0] for r in dynamic} == {"stateless", "persistent / off", "persistent / decay"}
+    assert all(r[1] in ("off", "decay") and r[2] >= 0 for r in dynamic)
+    assert all(r[1] == "off" for r in dynamic if r[0] != "persistent / decay")
+    assert {r[3] for r in dynamic if r[4] == 1} == {1} and {r[3] for r in dynamic if r[4] == 0} == {0}
+    assert "| persistent / off | off |" in report
     assert "| persistent |" in report and "| N = 1 |" in report and "| 2 agents |" in report
     for plot in ("psm-by-task.png", "memory-size.png"):
         assert (out / plot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -99,6 +115,31 @@ def test_a_smoke_run_of_every_experiment_records_reports_and_resumes(tmp_path):
     assert db.execute("SELECT DISTINCT run_id FROM episodes WHERE unit = ?", (unit,)).fetchall() == [(run_id + 1,)]
     assert db.execute("SELECT COUNT(*) FROM episodes WHERE unit != ? AND run_id != ?", (unit, run_id)).fetchone() == (0,)
     assert db.execute("SELECT COUNT(*) FROM runs").fetchone() == (2,)
+
+
+def test_a_results_database_from_before_the_dynamic_columns_gains_them_on_open(tmp_path):
+    from tcsm.agent.results import EPISODE_COLUMNS, load_records, open_results
+
+    old_columns = {k: v for k, v in EPISODE_COLUMNS.items() if k not in ("free_space", "stale_goal_visits",
+                                                                       "goal_moved")}
+    path = tmp_path / "results.db"
+    old = sqlite3.connect(path)
+    old.execute(f"CREATE TABLE episodes ({', '.join(old_columns)})")
+    old.execute("INSERT INTO episodes (experiment, success, spl) VALUES ('psm', 1, 0.5)")
+    old.commit()
+    old.close()
+    db = open_results(path)
+    assert set(db["episodes"].columns_dict) == set(EPISODE_COLUMNS)
+    (row,) = load_records(db)
+    assert row["experiment"] == "psm" and row["success"] == 1 and row["stale_goal_visits"] is None
+    open_results(path)  # opening again changes nothing
+    assert set(db["episodes"].columns_dict) == set(EPISODE_COLUMNS)
+
+
+def test_the_units_of_the_earlier_experiments_keep_their_keys():
+    # A rerun in an --out written before `dynamic` existed resumes its finished units.
+    (unit,) = [u for u in units("psm", SIZES["quick"]) if u.condition == "stateless" and u.scene == "seed:3"]
+    assert unit.key == "psm|stateless|seed:3|0|55baa900"
 
 
 def test_bad_arguments_are_refused_with_the_reason(tmp_path):
