@@ -179,7 +179,7 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.tasks:
         size = replace(size, tasks=args.tasks, dynamic_tasks=args.tasks)
     if args.max_steps:
-        size = replace(size, max_steps=args.max_steps)
+        size = replace(size, max_steps=args.max_steps, dynamic_max_steps=None)
     if args.workers < 1:
         print("tcsm eval: --workers must be at least 1", file=sys.stderr)
         return 2
@@ -260,7 +260,7 @@ def register(subparsers) -> None:
                                    description=run_eval.__doc__)
     parser.add_argument("experiment", choices=(*EXPERIMENTS, "all"), help="the experiment, or all")
     sizes = parser.add_mutually_exclusive_group()
-    sizes.add_argument("--quick", action="store_true", help="the default size (all: about 25 min on 2 cores)")
+    sizes.add_argument("--quick", action="store_true", help="the default size (all: about 35 min on 2 cores)")
     sizes.add_argument("--full", action="store_true", help="the paper's grid, for a bigger machine")
     sizes.add_argument("--smoke", action="store_true", help="a few short episodes per experiment (CI)")
     parser.add_argument("--out", default="tcsm-eval", help="results directory (default ./tcsm-eval); rerun to resume")

@@ -34,13 +34,15 @@ class Size:
     perception: str = "good"
     dynamic_tasks: int = 8  # tasks per sequence in a changing house (dynamic)
     changes: tuple[int, int, int] = (2, 1, 1)  # objects moved, removed, added between two tasks (dynamic)
+    dynamic_max_steps: int | None = None  # dynamic's step budget, when not max_steps (smoke: CI's time)
 
 
 SIZES = {
     # CI's smoke run: every experiment, a few short episodes.
     "smoke": Size(scenes=("seed:3",), seeds=(0,), tasks=1, max_steps=25, memory_sizes=(0, 1), held_out=1,
-                  agent_counts=(1, 2), gammas=(0.2, 0.8), presets=("good",), dynamic_tasks=2),
-    # `--quick`: about 25 minutes on a 2-core machine with 2 workers.
+                  agent_counts=(1, 2), gammas=(0.2, 0.8), presets=("good",), dynamic_tasks=2,
+                  dynamic_max_steps=15),
+    # `--quick`: about 35 minutes on a 2-core machine with 2 workers (dynamic alone: under 10).
     "quick": Size(scenes=("seed:3", "seed:1"), seeds=(0,), tasks=4, max_steps=300, memory_sizes=(0, 1, 5, 10),
                   held_out=3, agent_counts=(1, 2, 4), gammas=(0.2, 0.4, 0.6, 0.8), presets=("good", "noisy"),
                   dynamic_tasks=8),
@@ -122,7 +124,8 @@ def units(experiment: str, size: Size, perception: str | None = None, assets: st
                 for gamma in size.gammas:
                     out.append(Unit("gamma", f"gamma {gamma:g} / {p}", gamma=gamma, **{**b, "perception": p}))
         elif experiment == "dynamic":
-            changing = {**b, "tasks": size.dynamic_tasks, "changes": tuple(size.changes)}
+            changing = {**b, "tasks": size.dynamic_tasks, "changes": tuple(size.changes),
+                        "max_steps": size.dynamic_max_steps or size.max_steps}
             out.append(Unit("dynamic", "stateless", memory="stateless", **changing))
             out += [Unit("dynamic", f"persistent / {mode}", free_space=mode, **changing) for mode in FREE_SPACE_MODES]
         else:
