@@ -156,13 +156,7 @@ class Frame:
                              optional=("stamp_s", "min_depth_m", "max_depth_m"))
         for name in ("depth", "labels", "confidences"):
             fields[name] = wire_array(fields[name], name)
-        intrinsics = fields["intrinsics"]
-        if not isinstance(intrinsics, dict) or set(intrinsics) != {"fx", "fy", "cx", "cy", "width", "height"}:
-            raise ObservationError("intrinsics must be a map with exactly fx, fy, cx, cy, width, height")
-        try:
-            fields["intrinsics"] = Intrinsics(**intrinsics)
-        except IntrinsicsError as error:
-            raise ObservationError(str(error)) from None
+        fields["intrinsics"] = intrinsics_from_wire(fields["intrinsics"])
         pose = fields["T_W_S"]
         if isinstance(pose, dict):
             if set(pose) != {"translation", "quaternion_xyzw"}:
@@ -176,6 +170,16 @@ class Frame:
         """Pixels whose depth is finite, > 0 and within [min_depth_m, max_depth_m]."""
         d = self.depth_m()
         return (d > 0.0) & (d >= self.min_depth_m) & (d <= self.max_depth_m)
+
+
+def intrinsics_from_wire(intrinsics) -> Intrinsics:
+    """Intrinsics from their wire map (`Intrinsics.as_dict`); ObservationError names what is wrong."""
+    if not isinstance(intrinsics, dict) or set(intrinsics) != {"fx", "fy", "cx", "cy", "width", "height"}:
+        raise ObservationError("intrinsics must be a map with exactly fx, fy, cx, cy, width, height")
+    try:
+        return Intrinsics(**intrinsics)
+    except IntrinsicsError as error:
+        raise ObservationError(str(error)) from None
 
 
 def wire_fields(obj, kind: str, *, required: tuple, optional: tuple) -> dict:

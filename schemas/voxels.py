@@ -15,12 +15,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tcsm.schemas.camera import PoseError, backproject, validate_pose
+from tcsm.schemas.camera import Intrinsics, PoseError, backproject, validate_pose
 from tcsm.schemas.codec import array_to_wire
 from tcsm.schemas.frame import (
     UNLABELED,
     Frame,
     ObservationError,
+    intrinsics_from_wire,
     validate_agent,
     wire_array,
     wire_fields,
@@ -34,6 +35,14 @@ MIN_VOXEL_COORD = -KEY_OFFSET
 MAX_VOXEL_COORD = KEY_OFFSET - 1
 
 RULES = ("weighted", "replace")
+
+# Free-space evidence (the map setting `free_space`; docs/ARCHITECTURE.md "Free space"). `off` is
+# the paper's update; with `decay` an observation lowers the voxels its depth saw through.
+FREE_SPACE_MODES = ("off", "decay")
+FREE_SPACE_CELL_PX = 4  # the free-space image's cells: 4 x 4 pixels, each its nearest depth
+FREE_SPACE_DECAY = 0.5  # delta: a voxel seen through keeps (1 - delta) of each class confidence
+FREE_SPACE_MIN_CONFIDENCE = 0.1  # tau: a voxel whose label confidence falls below is removed
+FREE_SPACE_NOISE_FRACTION = 0.02  # depth noise, a fraction of the range: seen through beyond z + s + 2% z
 
 
 def voxel_index(points_W: np.ndarray, voxel_size_m: float) -> np.ndarray:
@@ -104,7 +113,11 @@ class VoxelObservation:
     was built for; a map refuses one built for other settings.
 
     `T_W_S` is the camera pose of the frame it was reduced from, if any (None for one built by
-    other means): the map does not use it, the store records it as the agent's pose.
+    other means): the store records it as the agent's pose. For a map with `free_space` `decay`,
+    `free_depth_mm` is the frame's free-space image (`free_space_image`: per 4 x 4 pixel cell its
+    nearest depth in whole millimetres, 0 where a pixel was invalid) and `intrinsics` its camera,
+    from which the map finds the voxels the frame saw through; an observation without them
+    clears nothing.
     """
 
     voxel_index: np.ndarray
@@ -120,6 +133,8 @@ class VoxelObservation:
     stamp_s: float = 0.0
     meta: dict = field(default_factory=dict)
     T_W_S: np.ndarray | None = None
+    free_depth_mm: np.ndarray | None = None
+    intrinsics: Intrinsics | None = None
 
     def __post_init__(self) -> None:
         rule, gamma = validate_rule(self.rule, self.gamma)
@@ -142,6 +157,17 @@ class VoxelObservation:
                 object.__setattr__(self, "T_W_S", validate_pose(self.T_W_S))
             except PoseError as error:
                 raise ObservationError(str(error)) from None
+        if (self.free_depth_mm is None) != (self.intrinsics is None) or (
+                self.free_depth_mm is not None and self.T_W_S is None):
+            raise ObservationError("free_depth_mm needs intrinsics and T_W_S (the camera that saw the free space), "
+                                   "and intrinsics need free_depth_mm")
+        if self.free_depth_mm is not None:
+            free = _as_array("free_depth_mm", self.free_depth_mm, (np.uint16,))
+            cells = free_space_shape(self.intrinsics)
+            if free.shape != cells:
+                raise ObservationError(f"free_depth_mm must have shape {cells} (the {self.intrinsics.height}x"
+                                       f"{self.intrinsics.width} image in cells of {FREE_SPACE_CELL_PX} pixels), "
+                                       f"got {free.shape}")
         columns = {
             "class_id": (np.uint16,),
             "n": (np.uint32,),
@@ -179,6 +205,9 @@ class VoxelObservation:
                     agent_seq=self.agent_seq, stamp_s=self.stamp_s)
         if self.T_W_S is not None:
             tree["T_W_S"] = self.T_W_S.tolist()
+        if self.free_depth_mm is not None:
+            tree["free_depth_mm"] = array_to_wire(self.free_depth_mm, binary=binary)
+            tree["intrinsics"] = self.intrinsics.as_dict()
         return tree
 
     @classmethod
@@ -186,16 +215,21 @@ class VoxelObservation:
         """Validate a decoded wire tree into a VoxelObservation."""
         fields = wire_fields(obj, "voxels", required=cls._ARRAYS + ("voxel_size_m", "rule", "gamma", "agent_id",
                                                                     "agent_seq"),
-                             optional=("stamp_s", "T_W_S"))
+                             optional=("stamp_s", "T_W_S", "free_depth_mm", "intrinsics"))
         for name in cls._ARRAYS:
             fields[name] = wire_array(fields[name], name)
+        if "free_depth_mm" in fields:
+            fields["free_depth_mm"] = wire_array(fields["free_depth_mm"], "free_depth_mm")
+        if "intrinsics" in fields:
+            fields["intrinsics"] = intrinsics_from_wire(fields["intrinsics"])
         return cls(**fields)
 
     @classmethod
     def from_frame(cls, frame: Frame, voxel_size_m: float, rule: str = "weighted",
-                   gamma: float = 0.2) -> VoxelObservation:
+                   gamma: float = 0.2, free_space: str = "off") -> VoxelObservation:
         """Reduce a frame to its voxel observation for a map with these settings."""
         rule, gamma = validate_rule(rule, gamma)
+        free_space = validate_free_space(free_space)
         pixel = np.flatnonzero(frame.valid_mask())
         points_W = backproject(frame.depth_m(), frame.intrinsics, frame.T_W_S).reshape(-1, 3)[pixel]
         keys = pack_keys(voxel_index(points_W, voxel_size_m))
@@ -267,7 +301,37 @@ class VoxelObservation:
             agent_seq=frame.agent_seq,
             stamp_s=frame.stamp_s,
             T_W_S=frame.T_W_S,
+            free_depth_mm=free_space_image(frame) if free_space == "decay" else None,
+            intrinsics=frame.intrinsics if free_space == "decay" else None,
         )
+
+
+def validate_free_space(free_space: str) -> str:
+    if free_space not in FREE_SPACE_MODES:
+        raise ObservationError(f"free_space must be one of {', '.join(FREE_SPACE_MODES)}; got {free_space!r}")
+    return free_space
+
+
+def free_space_shape(intrinsics: Intrinsics) -> tuple[int, int]:
+    """The free-space image's (rows, columns) of cells for an image."""
+    return (-(-intrinsics.height // FREE_SPACE_CELL_PX), -(-intrinsics.width // FREE_SPACE_CELL_PX))
+
+
+def free_space_image(frame: Frame) -> np.ndarray:
+    """The frame's free-space image, the slow obvious way (the server's numba kernel computes the
+    same): per cell of FREE_SPACE_CELL_PX x FREE_SPACE_CELL_PX pixels, the nearest depth in whole
+    millimetres (rounded down, at most 65535) when every pixel of the cell is valid, else 0."""
+    cell = FREE_SPACE_CELL_PX
+    depth = frame.depth_m()
+    valid = frame.valid_mask()
+    rows, cols = free_space_shape(frame.intrinsics)
+    out = np.zeros((rows, cols), dtype=np.uint16)
+    for a in range(rows):
+        for b in range(cols):
+            window = (slice(a * cell, (a + 1) * cell), slice(b * cell, (b + 1) * cell))
+            if valid[window].all():
+                out[a, b] = min(math.floor(float(depth[window].min()) * 1000.0), 65535)
+    return out
 
 
 def _as_array(name: str, value, dtypes: tuple) -> np.ndarray:

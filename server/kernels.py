@@ -13,7 +13,12 @@ Storage (owned by `tcsm.server.map.SemanticMap` and passed in as arrays):
   multiplicative hashing with range reduction, so a table can have any size) from packed voxel
   and block keys to rows.
 - `state` int64: [voxels, blocks, overflow rows, touched voxels, valid pixels, out-of-range].
-- `recent_keys`/`recent_rows`: a direct-mapped cache of recent voxel lookups (rows never move).
+- `block_bits`: per block 512 bits (8 uint64), which of its voxels exist, so the free-space pass
+  visits a block's voxels without probing the hash for the absent ones.
+- `owner`: per overflow row, the voxel row that uses it (so both pools stay dense when a voxel
+  is removed).
+- `recent_keys`/`recent_rows`: a direct-mapped cache of recent voxel lookups (a voxel's row
+  changes only when the free-space pass removes voxels, which updates the cache).
 
 A frame is applied in three passes: `frame_keys` (back-projection and voxel keys, branch-free so
 it vectorises, and term by term the arithmetic of `tcsm.schemas.camera.backproject`),
@@ -35,7 +40,14 @@ import numba as nb
 import numpy as np
 
 from tcsm.schemas.frame import UNLABELED
-from tcsm.schemas.voxels import BLOCK_SHIFT, KEY_BITS, KEY_OFFSET, MAX_VOXEL_COORD, MIN_VOXEL_COORD
+from tcsm.schemas.voxels import (
+    BLOCK_SHIFT,
+    BLOCK_SIZE,
+    KEY_BITS,
+    KEY_OFFSET,
+    MAX_VOXEL_COORD,
+    MIN_VOXEL_COORD,
+)
 
 INLINE = 2
 EMPTY = -1
@@ -103,9 +115,19 @@ def _block_key(key):
     return pack_key(i >> BLOCK_SHIFT, j >> BLOCK_SHIFT, k >> BLOCK_SHIFT)
 
 
+@inline
+def _bit_in_block(key):
+    """The voxel's position 0..511 in its block (x major, then y, then z)."""
+    i = ((key >> (2 * KEY_BITS)) - KEY_OFFSET) & (BLOCK_SIZE - 1)
+    j = (((key >> KEY_BITS) & _KEY_MASK) - KEY_OFFSET) & (BLOCK_SIZE - 1)
+    k = ((key & _KEY_MASK) - KEY_OFFSET) & (BLOCK_SIZE - 1)
+    return np.int64((i << (2 * BLOCK_SHIFT)) | (j << BLOCK_SHIFT) | k)
+
+
 @jit
-def _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit, b_limit):
-    """Add voxel `key` (absent, its hash slot given); its row, or -status when a pool must grow."""
+def _create_voxel(key, slot, voxels, vtable, block_keys, block_bits, btable, state, v_limit, b_limit):
+    """Add voxel `key` (absent, its hash slot given) and set its bit in its block's occupancy;
+    its row, or -status when a pool must grow."""
     bkey = _block_key(key)
     b, bslot = _find(btable, block_keys, bkey)
     if b == EMPTY and state[S_BLOCKS] >= b_limit:
@@ -116,7 +138,10 @@ def _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit,
         b = state[S_BLOCKS]
         state[S_BLOCKS] += 1
         block_keys[b] = bkey
+        block_bits[b, :] = 0
         btable[bslot] = b
+    bit = _bit_in_block(key)
+    block_bits[b, bit >> 6] |= np.uint64(1) << np.uint64(bit & 63)
     v = state[S_VOXELS]
     state[S_VOXELS] += 1
     voxels[v].key = key
@@ -159,7 +184,8 @@ def _set_entry(voxels, v, j, s, c, ocls, oconf):
 
 
 @jit
-def _blend_rare(voxels, v, s, old_weight, blend_value, insert_value, max_classes, ocls, oconf, state, o_limit):
+def _blend_rare(voxels, v, s, old_weight, blend_value, insert_value, max_classes, ocls, oconf, owner, state,
+                o_limit):
     """c_s <- old_weight * c_s + blend_value when voxel v holds class s, else add s at insert_value
     (evicting the lowest confidence, ties to the larger class id, when the dictionary is full).
 
@@ -184,6 +210,7 @@ def _blend_rare(voxels, v, s, old_weight, blend_value, insert_value, max_classes
             ocls[o, :] = EMPTY_CLASS
             oconf[o, :] = 0.0
             voxels[v].overflow = o
+            owner[o] = v
         _set_entry(voxels, v, n, s, insert_value, ocls, oconf)
         return True
     j_min = np.int64(0)
@@ -227,8 +254,8 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, min_depth_m, max_d
 
 
 @jit
-def resolve_rows(keys, width, seq, start, voxels, vkeys, block_keys, vtable, btable, recent_keys, recent_rows,
-                 state, touched, rows, v_limit, b_limit):
+def resolve_rows(keys, width, seq, start, voxels, vkeys, block_keys, block_bits, vtable, btable, recent_keys,
+                 recent_rows, state, touched, rows, v_limit, b_limit):
     """Pool row of every pixel's voxel into `rows` (-1 for invalid pixels) from pixel `start`,
     creating new voxels, counting hits and recording each voxel's first touch under `seq`;
     (status, pixel).
@@ -282,7 +309,8 @@ def resolve_rows(keys, width, seq, start, voxels, vkeys, block_keys, vtable, bta
                     if slot == table_size:
                         slot = 0
                 if v == EMPTY:
-                    v = _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit, b_limit)
+                    v = _create_voxel(key, slot, voxels, vtable, block_keys, block_bits, btable, state, v_limit,
+                                      b_limit)
                     if v < 0:
                         status, end = -v, p
                         break
@@ -305,7 +333,7 @@ def resolve_rows(keys, width, seq, start, voxels, vkeys, block_keys, vtable, bta
 
 @jit
 def integrate_pixels(rows, labels, confidences, confidence_scale, rule, gamma, max_classes, start, voxels,
-                     ocls, oconf, state, o_limit):
+                     ocls, oconf, owner, state, o_limit):
     """Apply a frame's pixels in pixel order to their voxels (Eq. 1-2) from pixel `start`;
     (status, pixel). `rows` come from `resolve_rows`, which also counted the hits.
 
@@ -345,7 +373,7 @@ def integrate_pixels(rows, labels, confidences, confidence_scale, rule, gamma, m
             run_v, run_j, run_s, run_c = v, 0, s, keep * np.float64(voxels[v].conf0) + gamma * c
         elif voxels[v].cls1 == s:
             run_v, run_j, run_s, run_c = v, 1, s, keep * np.float64(voxels[v].conf1) + gamma * c
-        elif not _blend_rare(voxels, v, s, keep, gamma * c, c, max_classes, ocls, oconf, state, o_limit):
+        elif not _blend_rare(voxels, v, s, keep, gamma * c, c, max_classes, ocls, oconf, owner, state, o_limit):
             return STATUS_GROW_OVERFLOW, p
     if run_v >= 0:
         if run_j == 0:
@@ -357,8 +385,8 @@ def integrate_pixels(rows, labels, confidences, confidence_scale, rule, gamma, m
 
 @jit
 def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rule, gamma, max_classes,
-                   start, voxels, vkeys, ocls, oconf, block_keys, vtable, btable, recent_keys, recent_rows, state,
-                   touched, v_limit, b_limit, o_limit):
+                   start, voxels, vkeys, ocls, oconf, owner, block_keys, block_bits, vtable, btable, recent_keys,
+                   recent_rows, state, touched, v_limit, b_limit, o_limit):
     """Apply voxel-observation rows in order from row `start` (closed form of Eq. 2); (status, row)."""
     keep = 1.0 - gamma
     table_size = vtable.shape[0]
@@ -381,7 +409,8 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
                 if slot == table_size:
                     slot = 0
             if v == EMPTY:
-                v = _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit, b_limit)
+                v = _create_voxel(key, slot, voxels, vtable, block_keys, block_bits, btable, state, v_limit,
+                                      b_limit)
                 if v < 0:
                     return -v, r
             recent_keys[c_slot] = key
@@ -403,7 +432,7 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
                     voxels[v].cls0 = s
                     voxels[v].conf0 = first + rest_weighted[r]
                 elif not _blend_rare(voxels, v, s, keep**count, gamma * first + rest_weighted[r],
-                                     first + rest_weighted[r], max_classes, ocls, oconf, state, o_limit):
+                                     first + rest_weighted[r], max_classes, ocls, oconf, owner, state, o_limit):
                     return STATUS_GROW_OVERFLOW, r
         voxels[v].hits += count
         state[S_VALID] += count
@@ -555,15 +584,16 @@ def export_rows(rows, voxels, ocls, oconf, max_classes):
 
 
 @jit
-def import_rows(keys, hits, seqs, classes, confidences, start, voxels, vkeys, ocls, oconf, block_keys, vtable,
-                btable, state, v_limit, b_limit, o_limit):
+def import_rows(keys, hits, seqs, classes, confidences, start, voxels, vkeys, ocls, oconf, owner, block_keys,
+                block_bits, vtable, btable, state, v_limit, b_limit, o_limit):
     """Set voxels (created if absent) to exactly the given state, from row `start`; (status, row)."""
     max_classes = classes.shape[1]
     for r in range(start, keys.shape[0]):
         key = keys[r]
         v, slot = _find(vtable, vkeys, key)
         if v == EMPTY:
-            v = _create_voxel(key, slot, voxels, vtable, block_keys, btable, state, v_limit, b_limit)
+            v = _create_voxel(key, slot, voxels, vtable, block_keys, block_bits, btable, state, v_limit,
+                                      b_limit)
             if v < 0:
                 return -v, r
         needs_overflow = max_classes > INLINE and classes[r, INLINE] != EMPTY_CLASS
@@ -571,6 +601,7 @@ def import_rows(keys, hits, seqs, classes, confidences, start, voxels, vkeys, oc
             if state[S_OVERFLOW] >= o_limit:
                 return STATUS_GROW_OVERFLOW, r
             voxels[v].overflow = state[S_OVERFLOW]
+            owner[state[S_OVERFLOW]] = v
             state[S_OVERFLOW] += 1
         voxels[v].hits = hits[r]
         voxels[v].last_seq = seqs[r]
@@ -727,3 +758,241 @@ def merge_groups(key_a, class_a, n_a, first_a, rest_a, key_b, class_b, n_b, firs
                 out_rest[f] = keep ** m * out_rest[f] + gamma * keep ** (m - 1) * firsts[g] + rests[g]
                 out_n[f] += m
     return count
+
+
+# ---------------------------------------------------------------------- free space (map setting `decay`)
+@jit
+def free_space_image(depth, depth_scale, min_depth_m, max_depth_m, cell_px, out_mm):
+    """Per cell of `cell_px` x `cell_px` pixels (the last row and column of cells may hold fewer),
+    the nearest depth of its pixels in whole millimetres (rounded down, at most 65535), or 0 when
+    any pixel of the cell is invalid: every pixel of a cell saw empty space up to that depth."""
+    height, width = depth.shape
+    for a in range(out_mm.shape[0]):
+        for b in range(out_mm.shape[1]):
+            nearest = np.inf
+            complete = True
+            for row in range(a * cell_px, min(height, (a + 1) * cell_px)):
+                for col in range(b * cell_px, min(width, (b + 1) * cell_px)):
+                    d = np.float64(depth[row, col]) * depth_scale
+                    if not (d > 0.0 and d >= min_depth_m and d <= max_depth_m):
+                        complete = False
+                    elif d < nearest:
+                        nearest = d
+            out_mm[a, b] = np.uint16(min(np.floor(nearest * 1000.0), 65535.0)) if complete else 0
+
+
+@jit
+def seen_through_rows(free_mm, cell_px, width, height, fx, fy, cx, cy, T_W_S, voxel_size_m, noise_fraction, seq,
+                      block_lo, block_hi, voxels, vkeys, vtable, block_keys, block_bits, btable, n_blocks):
+    """Rows of the voxels that a free-space image saw through and that this observation (`seq`)
+    did not hit: a voxel whose centre, in the camera frame at depth z > 0, projects to the pixel
+    (row, col) = (floor(fy y / z + cy + 0.5), floor(fx x / z + cx + 0.5)) inside the image, whose
+    cell's depth d > 0 satisfies d > z + voxel_size_m + noise_fraction * z.
+
+    Only the blocks within [block_lo, block_hi] (the frustum's box) are visited: looked up one by
+    one, or the map's blocks scanned when it has fewer, so the cost follows the frustum, not the
+    map. Within a block, the occupancy bits name its voxels; only a voxel that passes the test is
+    looked up in the hash."""
+    r00, r01, r02, t0 = T_W_S[0, 0], T_W_S[0, 1], T_W_S[0, 2], T_W_S[0, 3]
+    r10, r11, r12, t1 = T_W_S[1, 0], T_W_S[1, 1], T_W_S[1, 2], T_W_S[1, 3]
+    r20, r21, r22, t2 = T_W_S[2, 0], T_W_S[2, 1], T_W_S[2, 2], T_W_S[2, 3]
+    out = np.empty(1024, dtype=np.int32)
+    count = 0
+    span = (block_hi[0] - block_lo[0] + 1) * (block_hi[1] - block_lo[1] + 1) * (block_hi[2] - block_lo[2] + 1)
+    by_lookup = span <= n_blocks
+    visits = span if by_lookup else n_blocks
+    table_size = vtable.shape[0]
+    for n in range(visits):
+        if by_lookup:
+            rest = n
+            bk = block_lo[2] + rest % (block_hi[2] - block_lo[2] + 1)
+            rest //= block_hi[2] - block_lo[2] + 1
+            bj = block_lo[1] + rest % (block_hi[1] - block_lo[1] + 1)
+            bi = block_lo[0] + rest // (block_hi[1] - block_lo[1] + 1)
+            b, _ = _find(btable, block_keys, pack_key(bi, bj, bk))
+            if b == EMPTY:
+                continue
+        else:
+            b = n
+            bkey = block_keys[b]
+            bi = (bkey >> (2 * KEY_BITS)) - KEY_OFFSET
+            bj = ((bkey >> KEY_BITS) & _KEY_MASK) - KEY_OFFSET
+            bk = (bkey & _KEY_MASK) - KEY_OFFSET
+            if (bi < block_lo[0] or bi > block_hi[0] or bj < block_lo[1] or bj > block_hi[1]
+                    or bk < block_lo[2] or bk > block_hi[2]):
+                continue
+        for w in range(8):
+            word = block_bits[b, w]
+            if word == 0:
+                continue
+            for bit in range(64):
+                if (word >> np.uint64(bit)) & np.uint64(1) == 0:
+                    continue
+                position = w * 64 + bit
+                vi = (bi << BLOCK_SHIFT) + (position >> (2 * BLOCK_SHIFT))
+                vj = (bj << BLOCK_SHIFT) + ((position >> BLOCK_SHIFT) & (BLOCK_SIZE - 1))
+                vk = (bk << BLOCK_SHIFT) + (position & (BLOCK_SIZE - 1))
+                dx = (np.float64(vi) + 0.5) * voxel_size_m - t0
+                dy = (np.float64(vj) + 0.5) * voxel_size_m - t1
+                dz = (np.float64(vk) + 0.5) * voxel_size_m - t2
+                z = r02 * dx + r12 * dy + r22 * dz
+                if not z > 0.0:
+                    continue
+                x = r00 * dx + r10 * dy + r20 * dz
+                y = r01 * dx + r11 * dy + r21 * dz
+                col = np.floor(fx * x / z + cx + 0.5)
+                row = np.floor(fy * y / z + cy + 0.5)
+                if not (col >= 0.0 and col < width and row >= 0.0 and row < height):
+                    continue
+                mm = free_mm[np.int64(row) // cell_px, np.int64(col) // cell_px]
+                if mm == 0 or not np.float64(mm) * 0.001 > z + voxel_size_m + noise_fraction * z:
+                    continue
+                key = pack_key(vi, vj, vk)
+                hash32 = (np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)
+                slot = np.int64((hash32 * np.uint64(table_size)) >> np.uint64(32))
+                while True:
+                    v = np.int64(vtable[slot])
+                    if v == EMPTY or vkeys[v] == key:
+                        break
+                    slot += 1
+                    if slot == table_size:
+                        slot = 0
+                if v == EMPTY or voxels[v].last_seq == seq:
+                    continue  # hit in the same observation: a hit wins
+                if count == out.shape[0]:
+                    grown = np.empty(2 * count, dtype=np.int32)
+                    grown[:count] = out
+                    out = grown
+                out[count] = v
+                count += 1
+    return out[:count].copy()
+
+
+@jit
+def decay_rows(rows, keep, min_confidence, seq, voxels, ocls, oconf, max_classes):
+    """Multiply the confidences of these voxels by `keep` (1 - decay); each whose label confidence
+    (computed before rounding to float32) falls below `min_confidence` is returned to be removed,
+    the others take `seq` as their last seq."""
+    removed = np.empty(rows.shape[0], dtype=np.int32)
+    count = 0
+    for t in range(rows.shape[0]):
+        v = rows[t]
+        best = 0.0
+        for j in range(max_classes):
+            s, c = _entry(voxels, v, j, ocls, oconf)
+            if s == EMPTY_CLASS:
+                break
+            c = keep * c
+            if c > best:
+                best = c
+            _set_entry(voxels, v, j, s, c, ocls, oconf)
+        if best < min_confidence:
+            removed[count] = v
+            count += 1
+        else:
+            voxels[v].last_seq = seq
+    return removed[:count].copy()
+
+
+@inline
+def _home(key, size):
+    hash32 = (np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)
+    return np.int64((hash32 * np.uint64(size)) >> np.uint64(32))
+
+
+@jit
+def _delete_slot(table, pool_keys, s):
+    """Empty slot s of a linear-probing table, shifting back the entries after it that would no
+    longer be found (so no tombstones)."""
+    size = table.shape[0]
+    j = s
+    while True:
+        j += 1
+        if j == size:
+            j = 0
+        row = table[j]
+        if row == EMPTY:
+            break
+        home = _home(pool_keys[row], size)
+        # the entry at j stays if its home lies cyclically in (s, j]
+        if (s < j and s < home <= j) or (s > j and (home > s or home <= j)):
+            continue
+        table[s] = row
+        s = j
+    table[s] = EMPTY
+
+
+@jit
+def remove_voxels(rows, voxels, vkeys, vtable, block_keys, block_bits, btable, ocls, oconf, owner, recent_keys,
+                  recent_rows, state):
+    """Remove voxels (pool rows, each once) keeping every pool dense: the last voxel moves into a
+    removed one's row (and the last overflow row, the last block likewise); a block left with no
+    voxel is removed. Returns the packed keys of the removed voxels."""
+    order = np.sort(rows)[::-1]  # from the last row down: the voxel moved in is never one still to go
+    removed_keys = np.empty(order.shape[0], dtype=np.int64)
+    for t in range(order.shape[0]):
+        r = np.int64(order[t])
+        key = voxels[r].key
+        removed_keys[t] = key
+        _, slot = _find(vtable, vkeys, key)
+        _delete_slot(vtable, vkeys, slot)
+        c = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(64 - RECENT_BITS))
+        if recent_keys[c] == key:
+            recent_keys[c] = -1
+        o = voxels[r].overflow
+        if o >= 0:
+            last_o = state[S_OVERFLOW] - 1
+            if o != last_o:
+                ocls[o, :] = ocls[last_o, :]
+                oconf[o, :] = oconf[last_o, :]
+                u = owner[last_o]
+                voxels[u].overflow = o
+                owner[o] = u
+            state[S_OVERFLOW] -= 1
+        bkey = _block_key(key)
+        b, bslot = _find(btable, block_keys, bkey)
+        bit = _bit_in_block(key)
+        block_bits[b, bit >> 6] &= ~(np.uint64(1) << np.uint64(bit & 63))
+        empty = True
+        for w in range(8):
+            if block_bits[b, w] != 0:
+                empty = False
+        if empty:
+            _delete_slot(btable, block_keys, bslot)
+            last_b = state[S_BLOCKS] - 1
+            if b != last_b:
+                moved = block_keys[last_b]
+                _, moved_slot = _find(btable, block_keys, moved)
+                block_keys[b] = moved
+                block_bits[b, :] = block_bits[last_b, :]
+                btable[moved_slot] = b
+            state[S_BLOCKS] -= 1
+        last = state[S_VOXELS] - 1
+        if r != last:
+            moved_key = voxels[last].key
+            _, moved_slot = _find(vtable, vkeys, moved_key)
+            voxels[r].key = moved_key
+            voxels[r].hits = voxels[last].hits
+            voxels[r].last_seq = voxels[last].last_seq
+            voxels[r].conf0 = voxels[last].conf0
+            voxels[r].conf1 = voxels[last].conf1
+            voxels[r].cls0 = voxels[last].cls0
+            voxels[r].cls1 = voxels[last].cls1
+            voxels[r].overflow = voxels[last].overflow
+            vtable[moved_slot] = r
+            if voxels[r].overflow >= 0:
+                owner[voxels[r].overflow] = r
+            c = np.int64((np.uint64(moved_key) * _HASH_MULTIPLIER) >> np.uint64(64 - RECENT_BITS))
+            if recent_keys[c] == moved_key:
+                recent_rows[c] = r
+        state[S_VOXELS] -= 1
+    return removed_keys
+
+
+@jit
+def find_voxels(table, vkeys, keys):
+    """Pool rows of packed keys, -1 where absent."""
+    rows = np.empty(keys.shape[0], dtype=np.int64)
+    for t in range(keys.shape[0]):
+        rows[t], _ = _find(table, vkeys, keys[t])
+    return rows

@@ -23,11 +23,17 @@ from tcsm.schemas.camera import pixel_rays_S
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import (
     BLOCK_SHIFT,
+    FREE_SPACE_CELL_PX,
+    FREE_SPACE_DECAY,
+    FREE_SPACE_MIN_CONFIDENCE,
+    FREE_SPACE_MODES,
+    FREE_SPACE_NOISE_FRACTION,
     KEY_OFFSET,
     MAX_VOXEL_COORD,
     MIN_VOXEL_COORD,
     RULES,
     VoxelObservation,
+    free_space_shape,
     pack_keys,
     unpack_keys,
     validate_rule,
@@ -48,12 +54,15 @@ class MapSettings:
     rule: str = "weighted"
     gamma: float = 0.2
     max_classes: int = 8
+    free_space: str = "off"  # one of FREE_SPACE_MODES: the paper's update, or `decay`
 
     def __post_init__(self) -> None:
         if isinstance(self.voxel_size_m, bool) or not isinstance(self.voxel_size_m, (int, float)) \
                 or not math.isfinite(self.voxel_size_m) or not 0.001 <= self.voxel_size_m <= 10.0:
             raise ValueError(f"voxel_size_m must be a number in [0.001, 10] metres, got {self.voxel_size_m!r}")
         rule, gamma = validate_rule(self.rule, self.gamma)
+        if self.free_space not in FREE_SPACE_MODES:
+            raise ValueError(f"free_space must be one of {', '.join(FREE_SPACE_MODES)}, got {self.free_space!r}")
         object.__setattr__(self, "voxel_size_m", float(self.voxel_size_m))
         object.__setattr__(self, "gamma", gamma)
         if isinstance(self.max_classes, bool) or not isinstance(self.max_classes, int) \
@@ -67,10 +76,11 @@ class IntegrationResult:
 
     seq: int
     valid_pixels: int
-    voxels_updated: int
+    voxels_updated: int  # hit by this observation
     voxels_created: int
     out_of_range: int
-    touched_rows: np.ndarray  # pool rows of the voxels this observation changed
+    voxels_seen_through: int = 0  # free space `decay`: lowered, not hit
+    voxels_removed: int = 0  # of those, removed (their keys are in `SemanticMap.removed_since`)
 
 
 @dataclass(frozen=True)
@@ -87,6 +97,11 @@ class VoxelCloud:
 
     def __len__(self) -> int:
         return int(self.index.shape[0])
+
+
+class RemovalsForgotten(LookupError):
+    """Asked which voxels were removed since a seq older than the map still remembers
+    (`SemanticMap.removals_horizon`): start again from the whole map."""
 
 
 class TooManyVoxels(ValueError):
@@ -233,10 +248,20 @@ def reduce_frame(frame: Frame, settings: MapSettings) -> VoxelObservation:
                                np.empty(size, np.int32), *groups)
         groups = tuple(a[:count] for a in groups)
     group_keys, classes, n, first, rest = groups
+    decay = settings.free_space == "decay"
     return VoxelObservation(voxel_index=unpack_keys(group_keys), class_id=classes, n=n, first_confidence=first,
                             rest_weighted=rest, voxel_size_m=settings.voxel_size_m, rule=settings.rule,
                             gamma=settings.gamma, agent_id=frame.agent_id, agent_seq=frame.agent_seq,
-                            stamp_s=frame.stamp_s, T_W_S=frame.T_W_S)
+                            stamp_s=frame.stamp_s, T_W_S=frame.T_W_S,
+                            free_depth_mm=free_space_image(frame) if decay else None,
+                            intrinsics=frame.intrinsics if decay else None)
+
+
+def free_space_image(frame: Frame) -> np.ndarray:
+    """`tcsm.schemas.voxels.free_space_image` in numba."""
+    out = np.empty(free_space_shape(frame.intrinsics), dtype=np.uint16)
+    K.free_space_image(frame.depth, frame.depth_scale, frame.min_depth_m, frame.max_depth_m, FREE_SPACE_CELL_PX, out)
+    return out
 
 
 class SemanticMap:
@@ -256,6 +281,11 @@ class SemanticMap:
         self._rows = np.empty(0, dtype=np.int32)
         self._recent_keys = np.full(1 << K.RECENT_BITS, -1, dtype=np.int64)
         self._recent_rows = np.zeros(1 << K.RECENT_BITS, dtype=np.int32)
+        # The voxels removed by free space, as (packed key, seq) after `removals_horizon`: what
+        # changed blocks and deltas need to know of voxels that are no longer there.
+        self._removed_keys = np.zeros(0, dtype=np.int64)
+        self._removed_seqs = np.zeros(0, dtype=np.int64)
+        self.removals_horizon = 0
         self._alloc_voxels(max(16, initial_voxels))
         self._alloc_blocks(max(16, initial_voxels // 32))
         self._alloc_overflow(max(16, initial_voxels // 8))
@@ -273,9 +303,11 @@ class SemanticMap:
     def _alloc_blocks(self, capacity: int) -> None:
         n = int(self._state[K.S_BLOCKS])
         block_keys = np.empty(capacity, dtype=np.int64)
+        block_bits = np.zeros((capacity, 8), dtype=np.uint64)
         if getattr(self, "_block_keys", None) is not None:
             block_keys[:n] = self._block_keys[:n]
-        self._block_keys = block_keys
+            block_bits[:n] = self._block_bits[:n]
+        self._block_keys, self._block_bits = block_keys, block_bits
         self._b_table = self._table_for(capacity, block_keys, n)
 
     def _alloc_overflow(self, capacity: int) -> None:
@@ -283,10 +315,12 @@ class SemanticMap:
         n = int(self._state[K.S_OVERFLOW])
         ocls = np.empty((capacity, width), dtype=np.uint16)
         oconf = np.empty((capacity, width), dtype=np.float32)
+        owner = np.empty(capacity, dtype=np.int32)
         if getattr(self, "_ocls", None) is not None:
             ocls[:n] = self._ocls[:n]
             oconf[:n] = self._oconf[:n]
-        self._ocls, self._oconf = ocls, oconf
+            owner[:n] = self._owner[:n]
+        self._ocls, self._oconf, self._owner = ocls, oconf, owner
 
     @staticmethod
     def _table_for(pool_capacity: int, pool_keys: np.ndarray, count: int) -> np.ndarray:
@@ -322,9 +356,13 @@ class SemanticMap:
         twin._vkeys = twin._voxels["key"]
         twin._v_table = self._v_table.copy()
         twin._block_keys = self._block_keys[:self.n_blocks].copy()
+        twin._block_bits = self._block_bits[:self.n_blocks].copy()
         twin._b_table = self._b_table.copy()
         overflow = int(self._state[K.S_OVERFLOW])
         twin._ocls, twin._oconf = self._ocls[:overflow].copy(), self._oconf[:overflow].copy()
+        twin._owner = self._owner[:overflow].copy()
+        twin._removed_keys, twin._removed_seqs = self._removed_keys, self._removed_seqs  # replaced, never changed
+        twin.removals_horizon = self.removals_horizon
         twin._touched = np.empty(0, dtype=np.int32)
         twin._keys = np.empty(0, dtype=np.int64)
         twin._rows = np.empty(0, dtype=np.int32)
@@ -363,8 +401,8 @@ class SemanticMap:
                 if not resolved[0]:
                     status, position = K.resolve_rows(
                         keys, f.intrinsics.width, next_seq, start, self._voxels, self._vkeys, self._block_keys,
-                        self._v_table, self._b_table, self._recent_keys, self._recent_rows, self._state,
-                        self._touched, rows, v_limit, b_limit,
+                        self._block_bits, self._v_table, self._b_table, self._recent_keys, self._recent_rows,
+                        self._state, self._touched, rows, v_limit, b_limit,
                     )
                     if status != K.STATUS_DONE:
                         return status, position
@@ -372,8 +410,12 @@ class SemanticMap:
                     start = 0
                 return K.integrate_pixels(
                     rows, labels, confidences, f.confidence_scale, self._rule_code, settings.gamma,
-                    settings.max_classes, start, self._voxels, self._ocls, self._oconf, self._state, o_limit,
+                    settings.max_classes, start, self._voxels, self._ocls, self._oconf, self._owner, self._state,
+                    o_limit,
                 )
+
+            def free_space():
+                return (free_space_image(f), f.intrinsics, f.T_W_S) if settings.free_space == "decay" else None
         elif isinstance(observation, VoxelObservation):
             self._check_voxel_observation(observation)
             work = len(observation)
@@ -383,9 +425,16 @@ class SemanticMap:
                 return K.integrate_rows(
                     o.voxel_index, o.class_id, o.n, o.first_confidence, o.rest_weighted, next_seq,
                     self._rule_code, settings.gamma, settings.max_classes, start, self._voxels, self._vkeys,
-                    self._ocls, self._oconf, self._block_keys, self._v_table, self._b_table, self._recent_keys,
-                    self._recent_rows, self._state, self._touched, v_limit, b_limit, o_limit,
+                    self._ocls, self._oconf, self._owner, self._block_keys, self._block_bits, self._v_table,
+                    self._b_table, self._recent_keys, self._recent_rows, self._state, self._touched, v_limit,
+                    b_limit, o_limit,
                 )
+
+            def free_space():
+                o = observation
+                if settings.free_space != "decay" or o.free_depth_mm is None:
+                    return None
+                return o.free_depth_mm, o.intrinsics, o.T_W_S
         else:
             raise TypeError(f"integrate takes a Frame or a VoxelObservation, got {type(observation).__name__}")
 
@@ -401,16 +450,70 @@ class SemanticMap:
             if status == K.STATUS_DONE:
                 break
             self._grow(status)
-        touched_count = int(self._state[K.S_TOUCHED])
+        voxels_created = int(self._state[K.S_VOXELS]) - voxels_before
+        free = free_space()
+        seen_through, removed = self._clear(*free, next_seq) if free is not None else (0, 0)
         self.seq = next_seq
         return IntegrationResult(
             seq=next_seq,
             valid_pixels=int(self._state[K.S_VALID]),
-            voxels_updated=touched_count,
-            voxels_created=int(self._state[K.S_VOXELS]) - voxels_before,
+            voxels_updated=int(self._state[K.S_TOUCHED]),
+            voxels_created=voxels_created,
             out_of_range=int(self._state[K.S_OUT_OF_RANGE]) - out_of_range_before,
-            touched_rows=self._touched[:touched_count].copy(),
+            voxels_seen_through=seen_through,
+            voxels_removed=removed,
         )
+
+    def _clear(self, free_mm: np.ndarray, intrinsics, T_W_S: np.ndarray, seq: int) -> tuple[int, int]:
+        """Free-space evidence (docs/ARCHITECTURE.md "Free space"): every voxel this observation
+        saw through and did not hit keeps (1 - FREE_SPACE_DECAY) of its confidences; one whose
+        label confidence falls below FREE_SPACE_MIN_CONFIDENCE is removed. (seen through, removed)"""
+        s = self.settings
+        far_m = float(free_mm.max(initial=0)) * 0.001
+        if far_m <= 0.0 or self.n_voxels == 0:
+            return 0, 0
+        # The frustum's box: the camera and its image corners at the farthest free depth.
+        corners_S = np.array([[(u - intrinsics.cx) / intrinsics.fx * far_m, (v - intrinsics.cy) / intrinsics.fy * far_m,
+                               far_m] for u in (-0.5, intrinsics.width - 0.5) for v in (-0.5, intrinsics.height - 0.5)])
+        corners_W = np.vstack([T_W_S[:3, 3], corners_S @ T_W_S[:3, :3].T + T_W_S[:3, 3]])
+        lo = np.floor(corners_W.min(axis=0) / s.voxel_size_m) - 1
+        hi = np.floor(corners_W.max(axis=0) / s.voxel_size_m) + 1
+        block_lo = (np.clip(lo, MIN_VOXEL_COORD, MAX_VOXEL_COORD).astype(np.int64) >> BLOCK_SHIFT)
+        block_hi = (np.clip(hi, MIN_VOXEL_COORD, MAX_VOXEL_COORD).astype(np.int64) >> BLOCK_SHIFT)
+        rows = K.seen_through_rows(
+            free_mm, FREE_SPACE_CELL_PX, intrinsics.width, intrinsics.height, intrinsics.fx, intrinsics.fy,
+            intrinsics.cx, intrinsics.cy, np.ascontiguousarray(T_W_S, dtype=np.float64), s.voxel_size_m,
+            FREE_SPACE_NOISE_FRACTION, seq, block_lo, block_hi, self._voxels, self._vkeys, self._v_table,
+            self._block_keys, self._block_bits, self._b_table, self.n_blocks)
+        if len(rows) == 0:
+            return 0, 0
+        doomed = K.decay_rows(rows, 1.0 - FREE_SPACE_DECAY, FREE_SPACE_MIN_CONFIDENCE, seq, self._voxels, self._ocls,
+                              self._oconf, s.max_classes)
+        if len(doomed):
+            keys = K.remove_voxels(doomed, self._voxels, self._vkeys, self._v_table, self._block_keys,
+                                   self._block_bits, self._b_table, self._ocls, self._oconf, self._owner,
+                                   self._recent_keys, self._recent_rows, self._state)
+            self._removed_keys = np.concatenate([self._removed_keys, keys])
+            self._removed_seqs = np.concatenate([self._removed_seqs, np.full(len(keys), seq, np.int64)])
+        return len(rows), len(doomed)
+
+    # ---------------------------------------------------------------- removals
+    def removed_since(self, since_seq: int) -> np.ndarray:
+        """Packed keys of the voxels removed after `since_seq` (and not created again since);
+        RemovalsForgotten if `since_seq` is older than `removals_horizon`."""
+        if since_seq < self.removals_horizon:
+            raise RemovalsForgotten(f"removals before seq {self.removals_horizon} are forgotten; asked since "
+                                    f"{since_seq}")
+        keys = np.unique(self._removed_keys[self._removed_seqs > since_seq])
+        if len(keys) == 0:
+            return keys
+        return keys[K.find_voxels(self._v_table, self._vkeys, keys) < 0]
+
+    def forget_removals(self, through_seq: int) -> None:
+        """Forget the removals up to `through_seq` (the store, once a checkpoint covers them)."""
+        keep = self._removed_seqs > through_seq
+        self._removed_keys, self._removed_seqs = self._removed_keys[keep], self._removed_seqs[keep]
+        self.removals_horizon = max(self.removals_horizon, int(through_seq))
 
     def check(self, observation: Frame | VoxelObservation) -> None:
         """Raise ObservationError if `integrate` would refuse this observation (without applying it)."""
@@ -520,12 +623,19 @@ class SemanticMap:
                          per_class={int(v): int(c) for v, c in zip(values, numbers, strict=True)}, seq=self.seq)
 
     def changed_blocks(self, since_seq: int = 0) -> np.ndarray:
-        """Block indices (N, 3) int32, sorted, of the blocks with a voxel changed after `since_seq`.
+        """Block indices (N, 3) int32, sorted, of the blocks with a voxel changed or removed after
+        `since_seq` (RemovalsForgotten when removals since then are forgotten; since 0 is every
+        block there is).
 
-        Derived from each voxel's last seq, so every consumer (the store's checkpoints, the delta
-        stream) asks for what changed since its own last seq and nobody clears flags.
+        Derived from each voxel's last seq and the removals, so every consumer (the store's
+        checkpoints, the object inventory) asks for what changed since its own last seq and nobody
+        clears flags.
         """
         keys = K.changed_block_keys(self.n_voxels, self._voxels, int(since_seq) + 1)
+        if since_seq > 0:
+            removed = self.removed_since(since_seq)
+            if len(removed):
+                keys = np.concatenate([keys, pack_keys(unpack_keys(removed) >> BLOCK_SHIFT)])
         return unpack_keys(np.unique(keys))
 
     def voxel_state(self, blocks=None) -> VoxelState:
@@ -575,8 +685,8 @@ class SemanticMap:
         while True:
             status, position = K.import_rows(
                 keys, state.hits, state.last_seq, state.classes, state.confidences, position, self._voxels,
-                self._vkeys, self._ocls, self._oconf, self._block_keys, self._v_table, self._b_table,
-                self._state, *self._limits(),
+                self._vkeys, self._ocls, self._oconf, self._owner, self._block_keys, self._block_bits,
+                self._v_table, self._b_table, self._state, *self._limits(),
             )
             if status == K.STATUS_DONE:
                 return
@@ -589,14 +699,15 @@ class SemanticMap:
         Leaves out what does not grow with the map: the per-frame scratch (16 bytes per pixel of
         the largest observation so far) and the 384 KiB cache of recent voxel lookups.
         """
-        arrays = [self._voxels, self._ocls, self._oconf, self._block_keys, self._v_table, self._b_table, self._state]
+        arrays = [self._voxels, self._ocls, self._oconf, self._owner, self._block_keys, self._block_bits,
+                  self._v_table, self._b_table, self._state]
         return int(sum(a.nbytes for a in arrays))
 
     def __repr__(self) -> str:
         s = self.settings
         return (f"SemanticMap(voxel_size_m={s.voxel_size_m}, rule={s.rule!r}, gamma={s.gamma}, "
-                f"max_classes={s.max_classes}, voxels={self.n_voxels}, seq={self.seq})")
+                f"max_classes={s.max_classes}, free_space={s.free_space!r}, voxels={self.n_voxels}, seq={self.seq})")
 
 
-__all__ = ["RULES", "IntegrationResult", "MapCounts", "MapSettings", "SemanticMap", "VoxelCloud", "VoxelInfo",
+__all__ = ["RULES", "IntegrationResult", "RemovalsForgotten", "MapCounts", "MapSettings", "SemanticMap", "VoxelCloud", "VoxelInfo",
            "VoxelRows", "VoxelState"]

@@ -17,6 +17,12 @@ import math
 import numpy as np
 
 from tcsm.schemas.frame import UNLABELED, Frame
+from tcsm.schemas.voxels import (
+    FREE_SPACE_CELL_PX,
+    FREE_SPACE_DECAY,
+    FREE_SPACE_MIN_CONFIDENCE,
+    FREE_SPACE_NOISE_FRACTION,
+)
 
 
 class ReferenceVoxel:
@@ -39,11 +45,12 @@ class ReferenceMap:
     """voxel index (i, j, k) -> ReferenceVoxel, updated pixel by pixel."""
 
     def __init__(self, voxel_size_m: float = 0.05, rule: str = "weighted", gamma: float = 0.2,
-                 max_classes: int = 8) -> None:
+                 max_classes: int = 8, free_space: str = "off") -> None:
         self.voxel_size_m = voxel_size_m
         self.rule = rule
         self.gamma = gamma
         self.max_classes = max_classes
+        self.free_space = free_space
         self.voxels: dict[tuple[int, int, int], ReferenceVoxel] = {}
         self.seq = 0
 
@@ -78,6 +85,52 @@ class ReferenceMap:
                     continue  # geometry only
                 c = float(confidences[row][col]) * confidence_scale
                 self._update(voxel.classes, s, c)
+        if self.free_space == "decay":
+            self._clear(frame)
+
+    def _clear(self, frame: Frame) -> None:
+        """Free space, voxel by voxel and pixel by pixel: a voxel not hit by this frame whose
+        centre projects into the image at depth z, onto a cell of FREE_SPACE_CELL_PX x
+        FREE_SPACE_CELL_PX pixels that are all valid and whose depths, in whole millimetres, all
+        exceed z + voxel_size_m + FREE_SPACE_NOISE_FRACTION z, was seen through: each of its
+        confidences is multiplied by 1 - FREE_SPACE_DECAY, and it is removed when its label
+        confidence falls below FREE_SPACE_MIN_CONFIDENCE (at once if it holds no class)."""
+        T = frame.T_W_S.tolist()
+        fx, fy = frame.intrinsics.fx, frame.intrinsics.fy
+        cx, cy = frame.intrinsics.cx, frame.intrinsics.cy
+        width, height = frame.intrinsics.width, frame.intrinsics.height
+        depth = frame.depth.tolist()
+        cell = FREE_SPACE_CELL_PX
+        for index, voxel in list(self.voxels.items()):
+            if voxel.last_seq == self.seq:
+                continue  # hit by this frame: a hit wins
+            # the centre in the camera frame: R^T (c - t), term by term as the kernel does
+            d = [(index[i] + 0.5) * self.voxel_size_m - T[i][3] for i in range(3)]
+            x, y, z = (T[0][a] * d[0] + T[1][a] * d[1] + T[2][a] * d[2] for a in range(3))
+            if not z > 0.0:
+                continue
+            col = math.floor(fx * x / z + cx + 0.5)
+            row = math.floor(fy * y / z + cy + 0.5)
+            if not (0 <= col < width and 0 <= row < height):
+                continue
+            beyond = z + self.voxel_size_m + FREE_SPACE_NOISE_FRACTION * z
+            a, b = row // cell, col // cell
+            seen_through = True
+            for r in range(a * cell, min(height, (a + 1) * cell)):
+                for q in range(b * cell, min(width, (b + 1) * cell)):
+                    pixel_m = float(depth[r][q]) * frame.depth_scale
+                    if not (pixel_m > 0.0 and pixel_m >= frame.min_depth_m and pixel_m <= frame.max_depth_m):
+                        seen_through = False  # a pixel that saw nothing says nothing
+                    elif not min(math.floor(pixel_m * 1000.0), 65535) * 0.001 > beyond:
+                        seen_through = False
+            if not seen_through:
+                continue
+            for s in voxel.classes:
+                voxel.classes[s] *= 1.0 - FREE_SPACE_DECAY
+            if max(voxel.classes.values(), default=0.0) < FREE_SPACE_MIN_CONFIDENCE:
+                del self.voxels[index]
+            else:
+                voxel.last_seq = self.seq
 
     def _update(self, classes: dict[int, float], s: int, c: float) -> None:
         if self.rule == "replace":

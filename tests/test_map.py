@@ -313,7 +313,7 @@ def test_frame_cost_does_not_scan_the_map():
         voxel_size_m=0.05, rule="weighted", gamma=0.2, agent_id="bulk", agent_seq=0)
     fast.integrate(bulk)
     result = fast.integrate(frame)
-    assert result.voxels_updated == len(result.touched_rows) <= 16
+    assert result.voxels_updated <= 16
     assert fast.n_voxels == 100_000 + result.voxels_created
 
 

@@ -1,0 +1,163 @@
+"""Free-space evidence (map setting `free_space`, docs/ARCHITECTURE.md "Free space"): the fast map
+against the literal reference, the pools kept consistent while voxels are removed, and `off`
+exactly the paper's update."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from test_map import CLASSES, assert_same_as_reference, frames, make_frame, poses
+
+from tcsm.schemas import Intrinsics, VoxelObservation
+from tcsm.schemas.voxels import (
+    BLOCK_SHIFT,
+    FREE_SPACE_CELL_PX,
+    free_space_image,
+    pack_keys,
+    unpack_keys,
+)
+from tcsm.server import kernels as K
+from tcsm.server.map import MapSettings, RemovalsForgotten, SemanticMap
+from tcsm.server.map import free_space_image as fast_free_space_image
+from tcsm.server.reference import ReferenceMap
+
+
+def assert_pools_consistent(fast: SemanticMap) -> None:
+    """What removal must keep: every voxel found at its row, the blocks exactly those of the
+    voxels with their occupancy bits, every overflow row owned by the voxel that points at it."""
+    n = fast.n_voxels
+    keys = fast._vkeys[:n]
+    assert len(np.unique(keys)) == n
+    assert np.array_equal(K.find_voxels(fast._v_table, fast._vkeys, keys), np.arange(n))
+    assert int((fast._v_table >= 0).sum()) == n
+    blocks = pack_keys(unpack_keys(keys) >> BLOCK_SHIFT)
+    assert sorted(fast._block_keys[:fast.n_blocks].tolist()) == sorted(set(blocks.tolist()))
+    assert int((fast._b_table >= 0).sum()) == fast.n_blocks
+    assert np.array_equal(K.find_voxels(fast._b_table, fast._block_keys, fast._block_keys[:fast.n_blocks]),
+                          np.arange(fast.n_blocks))
+    bits = np.zeros((fast.n_blocks, 8), np.uint64)
+    block_row = {int(k): b for b, k in enumerate(fast._block_keys[:fast.n_blocks].tolist())}
+    for key, block in zip(keys.tolist(), blocks.tolist(), strict=True):
+        i, j, k = (unpack_keys(np.array([key]))[0] & 7).tolist()
+        position = (i << 6) | (j << 3) | k
+        bits[block_row[block], position >> 6] |= np.uint64(1) << np.uint64(position & 63)
+    assert np.array_equal(bits, fast._block_bits[:fast.n_blocks])
+    overflow = fast._voxels["overflow"][:n]
+    used = overflow[overflow >= 0]
+    assert sorted(used.tolist()) == list(range(int(fast._state[K.S_OVERFLOW])))
+    assert all(fast._owner[o] == r for r, o in enumerate(overflow.tolist()) if o >= 0)
+
+
+@st.composite
+def looks_again(draw):
+    """A camera that looks at a scene, then looks again from about the same place, at depths
+    drawn anew: nearer surfaces that are now seen beyond get cleared."""
+    height = draw(st.integers(4, 9))
+    width = draw(st.integers(4, 12))
+    T = draw(poses())
+    intrinsics = Intrinsics(fx=draw(st.floats(2.0, 20.0)), fy=draw(st.floats(2.0, 20.0)),
+                            cx=draw(st.floats(-1.0, width)), cy=draw(st.floats(-1.0, height)),
+                            width=width, height=height)
+    looks = []
+    for agent_seq in range(draw(st.integers(2, 5))):
+        n = height * width
+        depth = np.array(draw(st.lists(st.one_of(st.floats(0.3, 4.0), st.sampled_from([0.0, np.nan, 12.0])),
+                                       min_size=n, max_size=n)), np.float32).reshape(height, width)
+        if draw(st.booleans()):
+            depth[:] = draw(st.floats(0.3, 4.0))  # a flat wall, near or far
+        labels = np.array(draw(st.lists(st.sampled_from(CLASSES), min_size=n, max_size=n)),
+                          np.uint16).reshape(height, width)
+        confidences = np.array(draw(st.lists(st.floats(0.0, 1.0, width=32), min_size=n, max_size=n)),
+                               np.float32).reshape(height, width)
+        pose = T.copy()
+        if draw(st.booleans()):
+            pose[:3, 3] += draw(st.lists(st.floats(-0.3, 0.3), min_size=3, max_size=3))
+        looks.append(make_frame(depth, labels, confidences, pose, intrinsics, agent_seq=agent_seq))
+    return looks
+
+
+MAP_SETTINGS = st.fixed_dictionaries({
+    "voxel_size_m": st.sampled_from([0.05, 0.1, 0.25]),
+    "rule": st.sampled_from(["weighted", "replace"]),
+    "gamma": st.floats(0.01, 1.0),
+})
+
+
+@pytest.mark.parametrize("as_voxel_observations", [False, True], ids=["frames", "voxel-observations"])
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(looks=looks_again(), map_settings=MAP_SETTINGS)
+def test_decay_matches_the_reference(as_voxel_observations, looks, map_settings):
+    fast = SemanticMap(MapSettings(max_classes=8, free_space="decay", **map_settings), initial_voxels=16)
+    reference = ReferenceMap(max_classes=8, free_space="decay", **map_settings)
+    for frame in looks:
+        fast.integrate(VoxelObservation.from_frame(frame, free_space="decay", **map_settings)
+                       if as_voxel_observations else frame)
+        reference.integrate(frame)
+        assert_pools_consistent(fast)
+    assert_same_as_reference(fast, reference)
+
+
+@settings(max_examples=60, deadline=None)
+@given(data=st.data(), height=st.integers(1, 13), width=st.integers(1, 13))
+def test_the_free_space_image_is_the_nearest_depth_of_complete_cells(data, height, width):
+    frame = data.draw(frames(height, width))
+    expected = free_space_image(frame)
+    assert expected.shape == (-(-height // FREE_SPACE_CELL_PX), -(-width // FREE_SPACE_CELL_PX))
+    assert np.array_equal(fast_free_space_image(frame), expected)
+
+
+def test_a_chair_carried_away_is_forgotten_and_a_hit_wins_over_a_look_through():
+    """A wall 2 m away with a chair 1 m in front of it; the chair goes: four looks at the bare
+    wall remove it (0.9 -> 0.45 -> 0.225 -> 0.1125 -> 0.056 < 0.1), while the wall stays."""
+    chair, wall = 3, 1
+
+    def look(agent_seq, with_chair):
+        depth = np.full((48, 64), 2.0, np.float32)
+        labels = np.full((48, 64), wall, np.uint16)
+        if with_chair:
+            depth[16:32, 24:40] = 1.0
+            labels[16:32, 24:40] = chair
+        K_ = Intrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48)
+        return make_frame(depth, labels, np.full((48, 64), 0.9, np.float32), np.eye(4), K_, agent_seq=agent_seq)
+
+    fast = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="decay"))
+    fast.integrate(look(0, True))
+    chair_voxels = fast.counts().per_class[chair]
+    assert chair_voxels > 20
+    results = [fast.integrate(look(i, False)) for i in range(1, 5)]
+    assert [r.voxels_removed for r in results] == [0, 0, 0, chair_voxels]
+    assert all(r.voxels_seen_through == chair_voxels for r in results)
+    assert chair not in fast.counts().per_class and fast.counts().per_class[wall] > 0
+    assert len(fast.removed_since(1)) == chair_voxels
+    assert len(fast.changed_blocks(since_seq=4)) > 0  # the blocks the chair left
+    assert_pools_consistent(fast)
+    # the same four looks on an `off` map change nothing of the chair
+    off = SemanticMap(MapSettings(voxel_size_m=0.05))
+    for i in range(5):
+        off.integrate(look(i, i == 0))
+    assert off.counts().per_class[chair] == chair_voxels
+    # seen through and hit in one frame: the hit wins (the chair is back, and a frame that
+    # both sees it and sees past it elsewhere leaves it)
+    fast.integrate(look(5, True))
+    assert fast.counts().per_class[chair] == chair_voxels
+    assert len(fast.removed_since(5)) == 0  # created again: no longer removed
+
+
+def test_removals_are_forgotten_up_to_a_checkpoint():
+    fast = SemanticMap(MapSettings(voxel_size_m=0.1, free_space="decay"))
+    K_ = Intrinsics(fx=8.0, fy=8.0, cx=3.5, cy=3.5, width=8, height=8)
+    ones = np.ones((8, 8), np.uint16)
+    fast.integrate(make_frame(np.full((8, 8), 1.0, np.float32), ones, np.full((8, 8), 0.15, np.float32),
+                              np.eye(4), K_))
+    fast.integrate(make_frame(np.full((8, 8), 3.0, np.float32), ones, np.full((8, 8), 0.9, np.float32),
+                              np.eye(4), K_, agent_seq=1))
+    assert len(fast.removed_since(1)) > 0
+    fast.forget_removals(2)
+    assert len(fast.removed_since(2)) == 0
+    with pytest.raises(RemovalsForgotten):
+        fast.removed_since(1)
+    with pytest.raises(RemovalsForgotten):
+        fast.changed_blocks(since_seq=1)
+    assert len(fast.changed_blocks(since_seq=0)) == fast.n_blocks  # from scratch: every block
