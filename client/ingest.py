@@ -35,6 +35,7 @@ from tcsm.client.sources import (
 from tcsm.client.transports import NoReplyError, TcsmError
 from tcsm.schemas import api
 from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, UNLABELED, Frame, ObservationError
+from tcsm.schemas.voxels import DEFAULT_FREE_SPACE, FREE_SPACE_MODES
 
 DEFAULT_RETRY_FOR_S = 60.0
 PLAIN_LINES = 10  # progress lines printed over a run when stderr is not a terminal
@@ -96,19 +97,25 @@ class Progress:
             self.bar.close()
 
 
-def ensure_map(client: MapClient, map_id: str, voxel_size_m: float | None) -> api.MapPublic:
-    """The map's stats, creating it (at `voxel_size_m`, or the API's default) if it does not exist."""
+def ensure_map(client: MapClient, map_id: str, voxel_size_m: float | None,
+               free_space: str | None = None) -> api.MapPublic:
+    """The map's stats, creating it (at `voxel_size_m` with `free_space`, or the API's defaults)
+    if it does not exist."""
     try:
         info = client.stats(map_id)
     except TcsmError as error:
         if error.status != 404:
             raise
-        spec = {} if voxel_size_m is None else {"voxel_size_m": voxel_size_m}
+        spec = {name: value for name, value in (("voxel_size_m", voxel_size_m), ("free_space", free_space))
+                if value is not None}
         client.create_map(map_id, **spec)
         return client.stats(map_id)
     if voxel_size_m is not None and abs(info.voxel_size_m - voxel_size_m) > 1e-12:
         raise SourceError(f"map {map_id} exists with voxel size {info.voxel_size_m} m, not the {voxel_size_m} m "
                           "asked for (a map's voxel size is fixed at creation): drop --voxel-size-m or name another map")
+    if free_space is not None and info.free_space != free_space:
+        raise SourceError(f"map {map_id} exists with free space {info.free_space}, not the {free_space} asked for "
+                          "(fixed at creation): drop --free-space or name another map")
     return info
 
 
@@ -138,14 +145,14 @@ def until_reachable(call, retry_for_s: float):
 
 
 def ingest(source: Source, client: MapClient, map_id: str, *, label_map: LabelMap | None = None,
-           voxel_size_m: float | None = None, retry_for_s: float = DEFAULT_RETRY_FOR_S,
-           progress: Progress | None = None) -> IngestSummary:
+           voxel_size_m: float | None = None, free_space: str | None = None,
+           retry_for_s: float = DEFAULT_RETRY_FOR_S, progress: Progress | None = None) -> IngestSummary:
     """Post every frame of `source` into `map_id` (created if missing). With a label map its names
     are registered as the map's labels and each frame's class ids translated; without one the
     frames are fused as geometry (UNLABELED)."""
     started = time.monotonic()
     summary = IngestSummary(map_id=map_id, skipped=source.skipped)
-    until_reachable(lambda: ensure_map(client, map_id, voxel_size_m), retry_for_s)
+    until_reachable(lambda: ensure_map(client, map_id, voxel_size_m, free_space), retry_for_s)
     table = None
     if label_map:
         names = sorted(set(label_map.values()))
@@ -197,6 +204,9 @@ def register(subparsers) -> None:
     parser.add_argument("--agent-id", default=None, help="the frames' agent id (default ingest-<folder name>)")
     parser.add_argument("--voxel-size-m", type=float, default=None,
                         help="voxel size of the map if it is created (default the API's, 0.05)")
+    parser.add_argument("--free-space", choices=FREE_SPACE_MODES, default=None,
+                        help=f"free space of the map if it is created: off (the paper's update) or decay (what a frame "
+                             f"sees through fades and goes); default the API's, {DEFAULT_FREE_SPACE}")
     parser.add_argument("--retry-for-s", type=float, default=DEFAULT_RETRY_FOR_S,
                         help=f"keep resending a frame this long while the server is unreachable (default {DEFAULT_RETRY_FOR_S:g})")
     ros = parser.add_argument_group("ROS bags (rosbag2 .db3 / .mcap, ROS 1 .bag); not named: found by listing the bag")
@@ -253,7 +263,7 @@ def _ingest_into(client: MapClient, source: Source, label_map, args: argparse.Na
     with client:
         try:
             summary = ingest(source, client, args.map_id, label_map=label_map, voxel_size_m=args.voxel_size_m,
-                             retry_for_s=args.retry_for_s, progress=Progress(len(source)))
+                             free_space=args.free_space, retry_for_s=args.retry_for_s, progress=Progress(len(source)))
         except SourceError as error:
             print(f"tcsm ingest: {error}; the frames before it are in the map, and a rerun once it is fixed "
                   "goes on from there (frames already posted are duplicates)", file=sys.stderr)

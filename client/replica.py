@@ -4,7 +4,9 @@ It subscribes to `tcsm/<map>/delta` first, then fetches a snapshot, so no change
 the two. A delta carries the current state of the voxels changed in `seq_from..seq_to`, so one
 that overlaps what the replica has is applied as it is; one that starts after `seq + 1` means
 deltas were missed (the replica was paused, the network dropped some, the server restarted) and
-the replica fetches a fresh snapshot before it applies more (`resyncs` counts those). A server
+the replica fetches a fresh snapshot before it applies more (`resyncs` counts those). A delta's
+`removed` names the voxels the server removed in that range (a map with free space `decay`):
+the replica drops them. A server
 that comes up (its liveliness token appears: a restart, or this session reconnecting) makes it
 fetch one too: the deltas published while its session was away are not followed by a gap it
 could see if the load stopped meanwhile.
@@ -142,7 +144,11 @@ class MapReplica:
             if seq_to <= self.seq:
                 return
         incoming = pack_keys(delta["index"])
+        removed = pack_keys(delta["removed"]) if "removed" in delta else np.zeros(0, np.int64)
         with self._changed:
+            if len(removed):  # voxels the server's free space removed: this copy forgets them too
+                keep = ~np.isin(self._keys, removed)
+                self._keys, self._label, self._confidence = self._keys[keep], self._label[keep], self._confidence[keep]
             position = np.searchsorted(self._keys, incoming)
             known = position < len(self._keys)
             known[known] = self._keys[position[known]] == incoming[known]

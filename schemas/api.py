@@ -12,7 +12,7 @@ from typing import Annotated, Any, Literal
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from tcsm.schemas.ids import ID_PATTERN, ID_RULE, is_valid_id
-from tcsm.schemas.voxels import RULES
+from tcsm.schemas.voxels import DEFAULT_FREE_SPACE, FREE_SPACE_MODES, RULES
 
 
 def check_id(value: str, what: str = "map id") -> str:
@@ -52,6 +52,9 @@ class MapCreate(_Model):
     rule: Literal[RULES] = Field("weighted", description="update rule: weighted (Eq. 2) or replace")  # type: ignore[valid-type]
     gamma: float = Field(0.2, gt=0, le=1, description="the weighted rule's gamma")
     max_classes: int = Field(8, ge=1, le=64, description="classes kept per voxel")
+    free_space: Literal[FREE_SPACE_MODES] = Field(  # type: ignore[valid-type]
+        DEFAULT_FREE_SPACE, description="off: the paper's update (voxels are only added); decay: voxels an "
+                                        "observation sees through lose confidence and are removed")
 
 
 class MapPublic(_Model):
@@ -62,6 +65,7 @@ class MapPublic(_Model):
     rule: str
     gamma: float
     max_classes: int
+    free_space: str
     seq: int
     checkpoint_seq: int
     voxels: int
@@ -144,6 +148,8 @@ class VoxelsPublic(_Model):
     confidence: WireArray | None = Field(None, description="(N,) float32, the label's confidence")
     hits: WireArray | None = Field(None, description="(N,) uint32 pixel hits")
     last_seq: WireArray | None = Field(None, description="(N,) uint32, the last seq that saw the voxel")
+    removed: WireArray | None = Field(None, description="(M, 3) int32: with since_seq > 0, the voxels removed "
+                                                        "after it (free space), in the box if one is given")
 
 
 class SemanticPublic(_Model):

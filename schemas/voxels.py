@@ -39,6 +39,7 @@ RULES = ("weighted", "replace")
 # Free-space evidence (the map setting `free_space`; docs/ARCHITECTURE.md "Free space"). `off` is
 # the paper's update; with `decay` an observation lowers the voxels its depth saw through.
 FREE_SPACE_MODES = ("off", "decay")
+DEFAULT_FREE_SPACE = "off"  # new maps (see the README's "Free space" for why)
 FREE_SPACE_CELL_PX = 4  # the free-space image's cells: 4 x 4 pixels, each its nearest depth
 FREE_SPACE_DECAY = 0.5  # delta: a voxel seen through keeps (1 - delta) of each class confidence
 FREE_SPACE_MIN_CONFIDENCE = 0.1  # tau: a voxel whose label confidence falls below is removed
@@ -318,20 +319,21 @@ def free_space_shape(intrinsics: Intrinsics) -> tuple[int, int]:
 
 
 def free_space_image(frame: Frame) -> np.ndarray:
-    """The frame's free-space image, the slow obvious way (the server's numba kernel computes the
-    same): per cell of FREE_SPACE_CELL_PX x FREE_SPACE_CELL_PX pixels, the nearest depth in whole
-    millimetres (rounded down, at most 65535) when every pixel of the cell is valid, else 0."""
+    """The frame's free-space image (the server's numba kernel computes the same): per cell of
+    FREE_SPACE_CELL_PX x FREE_SPACE_CELL_PX pixels (fewer in the last row and column of cells), the
+    nearest depth in whole millimetres (rounded down, at most 65535) when every pixel of the cell
+    is valid, else 0."""
     cell = FREE_SPACE_CELL_PX
-    depth = frame.depth_m()
-    valid = frame.valid_mask()
     rows, cols = free_space_shape(frame.intrinsics)
-    out = np.zeros((rows, cols), dtype=np.uint16)
-    for a in range(rows):
-        for b in range(cols):
-            window = (slice(a * cell, (a + 1) * cell), slice(b * cell, (b + 1) * cell))
-            if valid[window].all():
-                out[a, b] = min(math.floor(float(depth[window].min()) * 1000.0), 65535)
-    return out
+    depth = np.full((rows * cell, cols * cell), np.inf)  # the padding: beyond any depth, and valid
+    valid = np.ones(depth.shape, dtype=bool)
+    height, width = frame.depth.shape
+    depth[:height, :width] = frame.depth_m()
+    valid[:height, :width] = frame.valid_mask()
+    depth = depth.reshape(rows, cell, cols, cell)
+    complete = valid.reshape(rows, cell, cols, cell).all(axis=(1, 3))
+    nearest = np.where(complete, depth.min(axis=(1, 3)), 0.0)
+    return np.minimum(np.floor(nearest * 1000.0), 65535.0).astype(np.uint16)
 
 
 def _as_array(name: str, value, dtypes: tuple) -> np.ndarray:

@@ -49,8 +49,10 @@ from pydantic import BaseModel, ValidationError
 from tcsm.schemas import api, keys
 from tcsm.schemas.codec import CodecError, encode_answer, packb
 from tcsm.schemas.operations import BY_ZENOH, OPERATIONS, Operation
+from tcsm.schemas.voxels import unpack_keys
 from tcsm.schemas.zenoh_config import zenoh_config
 from tcsm.server.auth import AuthError, Authority, Token
+from tcsm.server.map import RemovalsForgotten
 from tcsm.server.operations import read_body, read_params
 from tcsm.server.service import MapService, ServiceError
 from tcsm.server.settings import ServerSettings, is_loopback_host
@@ -320,9 +322,16 @@ class Bus:
 
         def changed(semantic_map):
             if semantic_map.seq == last:
-                return semantic_map.seq, None
-            return semantic_map.seq, semantic_map.voxels(since_seq=last)
-        seq, cloud = self.service.store.read(map_id, changed)
+                return semantic_map.seq, None, None, None
+            try:
+                removed, seq_from = semantic_map.removed_since(last), last + 1
+            except RemovalsForgotten:
+                # Fell behind the removals the map remembers: a delta that starts beyond the seq
+                # any replica can have, so each fetches a snapshot (see MapReplica).
+                horizon = semantic_map.removals_horizon
+                removed, seq_from = semantic_map.removed_since(horizon), horizon + 2
+            return semantic_map.seq, semantic_map.voxels(since_seq=last), unpack_keys(removed), seq_from
+        seq, cloud, removed, seq_from = self.service.store.read(map_id, changed)
         if cloud is None:
             return
         publisher = self._publishers.get(map_id)
@@ -332,9 +341,10 @@ class Bus:
                                                        reliability=zenoh.Reliability.RELIABLE)
             self._publishers[map_id] = publisher
         publisher.put(zenoh.ZBytes(packb({
-            "map_id": map_id, "seq_from": last + 1, "seq_to": seq, "count": len(cloud),
+            "map_id": map_id, "seq_from": seq_from, "seq_to": seq, "count": len(cloud),
             "index": cloud.index.astype(np.int32, copy=False), "label": cloud.label.astype(np.uint16, copy=False),
-            "confidence": cloud.confidence.astype(np.float32, copy=False)})), encoding=MSGPACK)
+            "confidence": cloud.confidence.astype(np.float32, copy=False),
+            "removed": removed.astype(np.int32, copy=False)})), encoding=MSGPACK)
         self._published[map_id] = seq
 
 

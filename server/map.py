@@ -23,6 +23,7 @@ from tcsm.schemas.camera import pixel_rays_S
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import (
     BLOCK_SHIFT,
+    DEFAULT_FREE_SPACE,
     FREE_SPACE_CELL_PX,
     FREE_SPACE_DECAY,
     FREE_SPACE_MIN_CONFIDENCE,
@@ -54,7 +55,7 @@ class MapSettings:
     rule: str = "weighted"
     gamma: float = 0.2
     max_classes: int = 8
-    free_space: str = "off"  # one of FREE_SPACE_MODES: the paper's update, or `decay`
+    free_space: str = DEFAULT_FREE_SPACE  # one of FREE_SPACE_MODES: the paper's update, or `decay`
 
     def __post_init__(self) -> None:
         if isinstance(self.voxel_size_m, bool) or not isinstance(self.voxel_size_m, (int, float)) \
@@ -500,7 +501,10 @@ class SemanticMap:
     # ---------------------------------------------------------------- removals
     def removed_since(self, since_seq: int) -> np.ndarray:
         """Packed keys of the voxels removed after `since_seq` (and not created again since);
-        RemovalsForgotten if `since_seq` is older than `removals_horizon`."""
+        RemovalsForgotten if `since_seq` is older than `removals_horizon`. An `off` map removes
+        nothing, so it always answers (none)."""
+        if self.settings.free_space == "off":
+            return np.zeros(0, dtype=np.int64)
         if since_seq < self.removals_horizon:
             raise RemovalsForgotten(f"removals before seq {self.removals_horizon} are forgotten; asked since "
                                     f"{since_seq}")

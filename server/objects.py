@@ -25,7 +25,7 @@ from scipy.sparse.csgraph import connected_components
 from tcsm.schemas import api
 from tcsm.schemas.frame import UNLABELED
 from tcsm.schemas.voxels import BLOCK_SHIFT, pack_keys, unpack_keys, voxel_centers
-from tcsm.server.map import SemanticMap, VoxelCloud
+from tcsm.server.map import RemovalsForgotten, SemanticMap, VoxelCloud
 
 DEFAULT_MIN_CONFIDENCE = api.defaults(api.ObjectsQuery)["min_confidence"]  # the objects query's
 DEFAULT_MIN_VOXELS = 3
@@ -259,7 +259,12 @@ class ObjectInventory:
             self.reset(semantic_map if source is None else source)
         if semantic_map.seq == self.seq:
             return None
-        blocks = np.unique(pack_keys(semantic_map.changed_blocks(since_seq=self.seq)))
+        try:
+            changed = semantic_map.changed_blocks(since_seq=self.seq)
+        except RemovalsForgotten:  # asked too seldom to follow removals: from the whole map again
+            self.reset(self.source)
+            changed = semantic_map.changed_blocks(since_seq=0)
+        blocks = np.unique(pack_keys(changed))
         return blocks, semantic_map.voxels_in_blocks(blocks, min_confidence=self.min_confidence)
 
     def update(self, blocks: np.ndarray, cloud: VoxelCloud,

@@ -25,7 +25,7 @@ from tcsm.schemas import api
 from tcsm.schemas.camera import IntrinsicsError, PoseError, validate_pose
 from tcsm.schemas.codec import CodecError, LimitError, check_elements, loads_json, unpackb
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
-from tcsm.schemas.voxels import VoxelObservation, observation_from_wire
+from tcsm.schemas.voxels import VoxelObservation, observation_from_wire, unpack_keys, voxel_centers
 from tcsm.server.export import export_sqlite, write_ply
 from tcsm.server.layers import (
     MAX_GRID_CELLS,
@@ -36,7 +36,7 @@ from tcsm.server.layers import (
     layers_of_cloud,
 )
 from tcsm.server.los import check_pairwise, pairwise_2d, pairwise_3d, viewshed
-from tcsm.server.map import MapSettings, SemanticMap, TooManyVoxels, reduce_frame
+from tcsm.server.map import MapSettings, RemovalsForgotten, SemanticMap, TooManyVoxels, reduce_frame
 from tcsm.server.objects import MapObject
 from tcsm.server.store import AgentInfo, MapExists, Store, StoreError
 
@@ -176,7 +176,7 @@ class MapService:
                            "that owns it")
         try:
             settings = MapSettings(voxel_size_m=spec.voxel_size_m, rule=spec.rule, gamma=spec.gamma,
-                                   max_classes=spec.max_classes)
+                                   max_classes=spec.max_classes, free_space=spec.free_space)
         except ValueError as error:
             raise Invalid(str(error)) from None
         try:
@@ -209,7 +209,7 @@ class MapService:
         agents = self.store.agents(map_id)
         return api.MapPublic(
             id=map_id, voxel_size_m=settings.voxel_size_m, rule=settings.rule, gamma=settings.gamma,
-            max_classes=settings.max_classes, seq=counts.seq, checkpoint_seq=self.store.checkpoint_seq(map_id),
+            max_classes=settings.max_classes, free_space=settings.free_space, seq=counts.seq, checkpoint_seq=self.store.checkpoint_seq(map_id),
             voxels=counts.voxels, blocks=counts.blocks, memory_bytes=nbytes, labels=len(names), agents=len(agents),
             observations=sum(a.observations for a in agents), queue_depth=self.store.queue_depth(map_id),
             per_class={names.get(c, str(c)): n for c, n in counts.per_class.items()},
@@ -305,8 +305,16 @@ class MapService:
             raise Invalid(f"fields must be some of {', '.join(api.VOXEL_FIELDS)}, got {', '.join(fields) or 'none'}")
         class_id = None if query.label is None else self.resolve_label(map_id, query.label)
         lo, hi = _box3(box)
-        cloud = self._read(map_id, lambda m: m.voxels(lo, hi, label=class_id, min_confidence=query.min_confidence,
-                                                      since_seq=query.since_seq, max_voxels=self.max_query_voxels))
+
+        def read(m: SemanticMap):
+            cloud = m.voxels(lo, hi, label=class_id, min_confidence=query.min_confidence, since_seq=query.since_seq,
+                             max_voxels=self.max_query_voxels)
+            return cloud, (unpack_keys(m.removed_since(query.since_seq)) if query.since_seq > 0 else None)
+        try:
+            cloud, removed = self._read(map_id, read)
+        except RemovalsForgotten as error:
+            raise Invalid(f"since_seq {query.since_seq} is older than the removals map {map_id} remembers ({error}); "
+                          "ask since_seq=0 for the whole map") from None
         columns = {"index": lambda: cloud.index.astype(np.int32, copy=False),
                    "label": lambda: cloud.label.astype(np.uint16, copy=False),
                    "confidence": lambda: cloud.confidence.astype(np.float32, copy=False),
@@ -314,6 +322,10 @@ class MapService:
                    "last_seq": lambda: cloud.last_seq.astype(np.uint32, copy=False)}
         tree = {"seq": cloud.seq, "voxel_size_m": settings.voxel_size_m, "count": len(cloud)}
         tree.update({name: columns[name]() for name in api.VOXEL_FIELDS if name in fields})
+        if removed is not None:
+            centres = voxel_centers(removed, settings.voxel_size_m)
+            inside = np.all((centres >= lo) & (centres <= hi), axis=1) if lo is not None else slice(None)
+            tree["removed"] = removed[inside].astype(np.int32, copy=False)
         return tree
 
     @_unknown_map_is_404

@@ -77,7 +77,12 @@ def m003_agent_poses(db: sqlite_utils.Database) -> None:
     db["agents"].add_column("pose_stamp_s", float)
 
 
-KNOWN_MIGRATIONS = ("m001_initial", "m002_objects", "m003_agent_poses")
+@migrations()
+def m004_free_space(db: sqlite_utils.Database) -> None:
+    db["maps"].add_column("free_space", str, not_null_default="off")  # maps made before it: the paper's update
+
+
+KNOWN_MIGRATIONS = ("m001_initial", "m002_objects", "m003_agent_poses", "m004_free_space")
 OBJECT_COLUMNS = ("map_id", "object_id", "label_id", "label", "x", "y", "z", "min_x", "min_y", "min_z", "max_x",
                   "max_y", "max_z", "mean_confidence", "max_confidence", "voxels", "first_seen_seq",
                   "last_seen_seq", "agents")
@@ -106,12 +111,14 @@ def read_map(connection: sqlite3.Connection, map_id: str) -> tuple[SemanticMap, 
     """A map as the database holds it: its blocks, then its log after the checkpoint replayed in
     seq order; and its checkpoint seq. Reads only, so it works beside a running store (WAL)."""
     row = connection.execute(
-        "SELECT voxel_size_m, rule, gamma, max_classes, checkpoint_seq FROM maps WHERE id = ?", (map_id,)).fetchone()
+        "SELECT voxel_size_m, rule, gamma, max_classes, free_space, checkpoint_seq FROM maps WHERE id = ?",
+        (map_id,)).fetchone()
     if row is None:
         maps = [r[0] for r in connection.execute("SELECT id FROM maps ORDER BY id")]
         raise KeyError(f"no map {map_id!r}; maps: {', '.join(maps) or 'none'}")
-    voxel_size_m, rule, gamma, max_classes, checkpoint_seq = row
-    semantic_map = SemanticMap(MapSettings(voxel_size_m=voxel_size_m, rule=rule, gamma=gamma, max_classes=max_classes))
+    voxel_size_m, rule, gamma, max_classes, free_space, checkpoint_seq = row
+    semantic_map = SemanticMap(MapSettings(voxel_size_m=voxel_size_m, rule=rule, gamma=gamma, max_classes=max_classes,
+                                           free_space=free_space))
     states = [decode_block((bi, bj, bk), payload, max_classes) for bi, bj, bk, payload in connection.execute(
         "SELECT bi, bj, bk, payload FROM blocks WHERE map_id = ?", (map_id,))]
     semantic_map.load_voxel_state(concatenate(states, max_classes))
@@ -119,6 +126,8 @@ def read_map(connection: sqlite3.Connection, map_id: str) -> tuple[SemanticMap, 
     for seq, payload in connection.execute(
             "SELECT seq, payload FROM observations WHERE map_id = ? AND seq > ? ORDER BY seq", (map_id, checkpoint_seq)):
         semantic_map.integrate(observation_from_wire(unpackb(payload)), seq=seq)
+    # what was removed before the checkpoint is in its blocks, not known one by one
+    semantic_map.forget_removals(checkpoint_seq)
     return semantic_map, checkpoint_seq
 
 
@@ -136,9 +145,10 @@ def read_state(connection: sqlite3.Connection, map_id: str) -> MapState:
 
 def insert_map(connection: sqlite3.Connection, map_id: str, settings: MapSettings) -> None:
     connection.execute(
-        "INSERT INTO maps (id, voxel_size_m, rule, gamma, max_classes, seq, checkpoint_seq, created_s) "
-        "VALUES (?, ?, ?, ?, ?, 0, 0, ?)",
-        (map_id, settings.voxel_size_m, settings.rule, settings.gamma, settings.max_classes, time.time()))
+        "INSERT INTO maps (id, voxel_size_m, rule, gamma, max_classes, free_space, seq, checkpoint_seq, created_s) "
+        "VALUES (?, ?, ?, ?, ?, ?, 0, 0, ?)",
+        (map_id, settings.voxel_size_m, settings.rule, settings.gamma, settings.max_classes, settings.free_space,
+         time.time()))
 
 
 def delete_map_rows(connection: sqlite3.Connection, map_id: str) -> None:

@@ -328,7 +328,8 @@ class Writer:
         def changed_rows(semantic_map):
             if semantic_map.seq == since_seq:
                 return None
-            return semantic_map.voxel_rows(semantic_map.changed_blocks(since_seq=since_seq))
+            blocks = semantic_map.changed_blocks(since_seq=since_seq)
+            return blocks, semantic_map.voxel_rows(blocks)
 
         with state.inventory.lock:
             seq, changed = state.refresh_inventory(self._agents_of(state.map_id), also=changed_rows)
@@ -336,9 +337,13 @@ class Writer:
                 return None
             objects = state.inventory.objects()
             marks, changed_objects, gone_ids = state.inventory.changed_objects()
+        blocks, voxel_rows = changed
         rows = [(state.map_id, *block, seq, count, payload)
-                for block, payload, count in encode_blocks(changed.sorted())]
-        return seq, rows, objects, schema.object_rows(state, changed_objects), gone_ids, marks
+                for block, payload, count in encode_blocks(voxel_rows.sorted())]
+        # a changed block with no voxel left (free space removed them all) loses its row
+        emptied = {tuple(b) for b in blocks.tolist()} - {row[1:4] for row in rows}
+        gone_blocks = [(state.map_id, *block) for block in sorted(emptied)]
+        return seq, rows, gone_blocks, objects, schema.object_rows(state, changed_objects), gone_ids, marks
 
     def _commit(self, state: MapState, work: tuple | None) -> None:
         """The checkpoint's one transaction (in the writer thread)."""
@@ -351,19 +356,24 @@ class Writer:
                     schema.write_poses(c, state)
             state.last_checkpoint_s = time.monotonic()
             return
-        seq, rows, objects, object_rows, gone_ids, _ = work
+        seq, rows, gone_blocks, objects, object_rows, gone_ids, _ = work
         with self.transaction(f"checkpoint of map {map_id!r}", "; the log still holds every observation") as c:
             c.executemany(
                 "INSERT OR REPLACE INTO blocks (map_id, bi, bj, bk, seq, voxels, payload) VALUES (?, ?, ?, ?, ?, ?, ?)",
                 rows)
+            c.executemany("DELETE FROM blocks WHERE map_id = ? AND bi = ? AND bj = ? AND bk = ?", gone_blocks)
             schema.write_objects(c, map_id, object_rows, gone_ids)
             c.execute("UPDATE maps SET checkpoint_seq = ? WHERE id = ?", (seq, map_id))
             schema.write_poses(c, state)
             c.execute("UPDATE observations SET payload = NULL WHERE map_id = ? AND seq <= ? AND payload IS NOT NULL",
                       (map_id, seq))
-        state.checkpoint_seq = seq
+        previous_seq, state.checkpoint_seq = state.checkpoint_seq, seq
         state.last_checkpoint_s = time.monotonic()
         state.objects = objects
+        # Removals up to the checkpoint before this one are forgotten: those since it are what a
+        # consumer a little behind (the delta stream, the inventory) may still ask for.
+        with state.lock:
+            state.map.forget_removals(previous_seq)
 
     def _agents_of(self, map_id: str):
         """agents_of(seqs) for the inventory, over the checkpoints' read-only connection."""
