@@ -1,7 +1,7 @@
 """The crash harness: a child process that ingests a deterministic stream into a store, printing
 each acknowledgement until it is killed or the stream ends, and the checks made after the kills.
 
-    python tests/store_child.py DB_PATH COUNT
+    python tests/store_child.py DB_PATH COUNT [FREE_SPACE]
 
 The child resumes the stream a few observations before the last one the store logged: those come
 back as duplicates with their original seq (the retries a restarted robot would send).
@@ -16,6 +16,7 @@ import sqlite3
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,14 +26,14 @@ from tcsm.server.map import MapSettings
 from tcsm.server.store import Store
 
 MAP_ID = "crash"
-SETTINGS = MapSettings(voxel_size_m=0.1, max_classes=4)
+SETTINGS = MapSettings(voxel_size_m=0.1, max_classes=4)  # free space `decay`: the same with free_space="decay"
 HEIGHT, WIDTH = 24, 32
 NAMES = ["floor", "wall", "chair", "table", "sofa", "bed", "plant"]  # class ids 0..6: the stream uses 1..6
 
 
-def create_map(store: Store, map_id: str = MAP_ID) -> None:
+def create_map(store: Store, map_id: str = MAP_ID, free_space: str = "off") -> None:
     """A map with the stream's settings and labels (the store refuses unregistered class ids)."""
-    store.create_map(map_id, SETTINGS)
+    store.create_map(map_id, replace(SETTINGS, free_space=free_space))
     store.register_labels(map_id, NAMES)
 
 
@@ -51,10 +52,10 @@ def stream_frame(i: int) -> Frame:
                  agent_seq=i, stamp_s=float(i))
 
 
-def main(path: str, count: int) -> None:
+def main(path: str, count: int, free_space: str) -> None:
     store = Store(path, checkpoint_every_observations=17, checkpoint_every_s=3600)
     if MAP_ID not in store.map_ids():
-        create_map(store)
+        create_map(store, free_space=free_space)
     with sqlite3.connect(path) as connection:
         (logged,) = connection.execute("SELECT max(agent_seq) FROM observations WHERE map_id = ? AND agent_id = ?",
                                        (MAP_ID, "robot-1")).fetchone()
@@ -69,11 +70,11 @@ def main(path: str, count: int) -> None:
 
 
 def run_child(db_path: Path, count: int, kill_after_acks: int | None,
-              rng: random.Random) -> tuple[list[tuple[int, int]], bool]:
+              rng: random.Random, free_space: str = "off") -> tuple[list[tuple[int, int]], bool]:
     """Start a child; SIGKILL it after `kill_after_acks` acknowledgements of new observations and
     a random delay (None: let it finish); return the (i, seq) it acknowledged, and whether it was
     killed (False when it finished the stream first)."""
-    child = subprocess.Popen([sys.executable, __file__, str(db_path), str(count)], stdout=subprocess.PIPE,
+    child = subprocess.Popen([sys.executable, __file__, str(db_path), str(count), free_space], stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True)
     acks = []
     fresh = 0  # acks of observations new to the store (retries of logged ones do not count)
@@ -110,6 +111,7 @@ def check_store_after_crashes(db_path: Path, acked: dict[int, int]) -> int:
         integrity = connection.execute("PRAGMA integrity_check").fetchone()[0]
         logged = connection.execute(
             "SELECT agent_seq, seq FROM observations WHERE map_id = ? ORDER BY seq", (MAP_ID,)).fetchall()
+        (free_space,) = connection.execute("SELECT free_space FROM maps WHERE id = ?", (MAP_ID,)).fetchone()
     if integrity != "ok":
         raise AssertionError(f"integrity_check says {integrity}")
     if [seq for _, seq in logged] != list(range(1, len(logged) + 1)) or [i for i, _ in logged] != list(
@@ -120,7 +122,7 @@ def check_store_after_crashes(db_path: Path, acked: dict[int, int]) -> int:
         raise AssertionError(f"acknowledged observations lost or renumbered: {lost[:10]}")
     with Store(db_path) as store:
         seq, state = store.read(MAP_ID, lambda m: (m.seq, m.voxel_state()))
-    expected = reference_map(len(logged)).voxel_state()
+    expected = reference_map(len(logged), free_space).voxel_state()
     if seq != len(logged) or any(not np.array_equal(getattr(state, f), getattr(expected, f)) for f in
                                  ("index", "hits", "last_seq", "classes", "confidences")):
         raise AssertionError("the loaded map differs from the reference replay of the log")
@@ -128,15 +130,16 @@ def check_store_after_crashes(db_path: Path, acked: dict[int, int]) -> int:
 
 
 if __name__ == "__main__":
-    main(sys.argv[1], int(sys.argv[2]))
+    main(sys.argv[1], int(sys.argv[2]), sys.argv[3] if len(sys.argv) > 3 else "off")
 
 
-def reference_map(count: int):
+def reference_map(count: int, free_space: str = "off"):
     """What a store's map must be after the first `count` observations of the stream: the stream
     reduced to voxel observations (as the store logs them) applied in order."""
     from tcsm.server.map import SemanticMap, reduce_frame
 
-    semantic_map = SemanticMap(SETTINGS)
+    settings = replace(SETTINGS, free_space=free_space)
+    semantic_map = SemanticMap(settings)
     for i in range(count):
-        semantic_map.integrate(reduce_frame(stream_frame(i), SETTINGS))
+        semantic_map.integrate(reduce_frame(stream_frame(i), settings))
     return semantic_map

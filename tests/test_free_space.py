@@ -4,12 +4,17 @@ exactly the paper's update."""
 
 from __future__ import annotations
 
+import hashlib
+
 import numpy as np
 import pytest
+import store_child
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from test_bus import BusServer
 from test_map import CLASSES, assert_same_as_reference, frames, make_frame, poses
 
+from tcsm.client import MapClient, MapReplica
 from tcsm.schemas import Intrinsics, VoxelObservation
 from tcsm.schemas.voxels import (
     BLOCK_SHIFT,
@@ -161,3 +166,84 @@ def test_removals_are_forgotten_up_to_a_checkpoint():
     with pytest.raises(RemovalsForgotten):
         fast.changed_blocks(since_seq=1)
     assert len(fast.changed_blocks(since_seq=0)) == fast.n_blocks  # from scratch: every block
+
+
+# ---------------------------------------------------------------------- the paper's update, unchanged
+# sha256 of the voxel state after the 30 frames of `store_child`'s stream (odd ones as frames, even
+# ones as voxel observations), computed by the last commit before free space existed (416eeda):
+# `off` must stay bit for bit the paper's update.
+BEFORE_FREE_SPACE = {
+    "weighted": ("b71f7a8420efb20af6d7946a3f559f2c0f573edd75744b18a9f6009cf9670972", 22636),
+    "replace": ("1332d75ace5ebe72be24e5932db2ea8775a27d50ad5a9786a26ad6b782f6accb", 22636),
+}
+
+
+@pytest.mark.parametrize("rule", ["weighted", "replace"])
+def test_off_is_bit_for_bit_the_update_before_free_space(rule):
+    fast = SemanticMap(MapSettings(voxel_size_m=0.05, rule=rule))
+    for i in range(30):
+        frame = store_child.stream_frame(i)
+        fast.integrate(frame if i % 2 else VoxelObservation.from_frame(frame, 0.05, rule, 0.2))
+    state = fast.voxel_state()
+    digest = hashlib.sha256()
+    for array in (state.index, state.hits, state.last_seq, state.classes, state.confidences):
+        digest.update(np.ascontiguousarray(array).tobytes())
+    assert (digest.hexdigest(), len(state)) == BEFORE_FREE_SPACE[rule]
+
+
+# ---------------------------------------------------------------------- through the server
+def chair_look(agent_seq: int, with_chair: bool, wall: int, chair: int):
+    """A wall 2 m ahead, and a chair 1 m ahead in the middle of the picture if `with_chair`."""
+    depth = np.full((48, 64), 2.0, np.float32)
+    labels = np.full((48, 64), wall, np.uint16)
+    if with_chair:
+        depth[16:32, 24:40] = 1.0
+        labels[16:32, 24:40] = chair
+    intrinsics = Intrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48)
+    return make_frame(depth, labels, np.full((48, 64), 0.9, np.float32), np.eye(4), intrinsics, agent_seq=agent_seq)
+
+
+def test_a_decay_map_forgets_over_rest_and_zenoh_its_replica_too_and_after_a_restart(tmp_path):
+    server = BusServer(tmp_path / "tcsm.db")
+    try:
+        with MapClient.http(server.url) as http, MapClient.zenoh(connect=[server.endpoint]) as bus:
+            refused = http.transport.client.post("/v1/maps", json={"id": "bad", "free_space": "sometimes"})
+            assert refused.status_code == 422 and "free_space" in refused.text and "decay" in refused.text
+            assert http.create_map("moved", voxel_size_m=0.05, free_space="decay").free_space == "decay"
+            assert http.create_map("kept", voxel_size_m=0.05).free_space == "off"
+            ids = {map_id: http.register_labels(map_id, ["wall", "chair"]) for map_id in ("moved", "kept")}
+            with MapReplica("moved", connect=[server.endpoint]) as replica:
+                for map_id in ("moved", "kept"):
+                    ids_ = ids[map_id]
+                    http.post_frame(map_id, chair_look(0, True, ids_["wall"], ids_["chair"]))
+                chair_voxels = http.stats("moved").per_class["chair"]
+                assert chair_voxels > 20 and [o.label_name for o in http.objects("moved", "chair").objects] == ["chair"]
+                # four looks at the bare wall, by every path: frames and client-reduced voxel observations,
+                # over REST and zenoh
+                posts = [http.post_frame, bus.post_voxels, bus.post_frame, http.post_voxels]
+                for agent_seq, post in enumerate(posts, start=1):
+                    for map_id in ("moved", "kept"):
+                        post(map_id, chair_look(agent_seq, False, ids[map_id]["wall"], ids[map_id]["chair"]))
+                assert "chair" not in http.stats("moved").per_class
+                assert http.stats("kept").per_class["chair"] == chair_voxels  # `off`: the paper's memory
+                assert http.objects("moved", "chair").objects == []
+                removed = http.voxels("moved", since_seq=1)["removed"]
+                assert len(removed) == chair_voxels and len(http.voxels("kept", since_seq=1)["removed"]) == 0
+                assert len(http.voxels("moved", since_seq=5)["removed"]) == 0
+                assert replica.wait_for(5)
+                snapshot = bus.snapshot("moved")
+                mine = replica.voxels()
+                assert len(mine["index"]) == len(snapshot["index"]) == http.stats("moved").voxels
+                assert set(map(tuple, mine["index"].tolist())) == set(map(tuple, snapshot["index"].tolist()))
+                assert ids["moved"]["chair"] not in set(mine["label"].tolist())
+            before = http.voxels("moved", fields=("index", "label", "confidence", "hits", "last_seq"))
+        server.stop()
+        server = BusServer(tmp_path / "tcsm.db")
+        with MapClient.http(server.url) as http:
+            after = http.voxels("moved", fields=("index", "label", "confidence", "hits", "last_seq"))
+            in_order = [np.lexsort(np.asarray(v["index"]).T[::-1]) for v in (before, after)]
+            for name in ("index", "label", "confidence", "hits", "last_seq"):
+                assert np.array_equal(np.asarray(before[name])[in_order[0]], np.asarray(after[name])[in_order[1]]), name
+            assert http.stats("moved").free_space == "decay" and "chair" not in http.stats("moved").per_class
+    finally:
+        server.stop()

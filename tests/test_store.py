@@ -156,21 +156,25 @@ def test_maps_are_created_listed_and_deleted(db_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed", [1, 2])
-def test_kill_9_at_random_moments_keeps_every_acknowledged_observation(db_path, seed):
+@pytest.mark.parametrize(("seed", "free_space"), [(1, "off"), (2, "decay")])
+def test_kill_9_at_random_moments_keeps_every_acknowledged_observation(db_path, seed, free_space):
     # 2 x 11 = 22 SIGKILLs, each after a random number of new acks and a random delay, so some
-    # land inside a commit and some inside a checkpoint (every 17 observations).
+    # land inside a commit and some inside a checkpoint (every 17 observations). With free space
+    # `decay` the stream removes voxels too (about 8800 of 400 frames): checkpoints delete and
+    # the log's replay removes them again.
     rng = random.Random(seed)
     acked: dict[int, int] = {}
     kills = 0
     for _ in range(11):
-        acks, killed = store_child.run_child(db_path, 400, kill_after_acks=rng.randint(1, 20), rng=rng)
+        acks, killed = store_child.run_child(db_path, 400, kill_after_acks=rng.randint(1, 20), rng=rng,
+                                             free_space=free_space)
         kills += killed
         for i, seq in acks:
             assert acked.setdefault(i, seq) == seq, "an observation changed seq across a restart"
     assert kills == 11
     assert store_child.check_store_after_crashes(db_path, acked) >= max(acked) + 1
-    acks, killed = store_child.run_child(db_path, 400, kill_after_acks=None, rng=rng)  # finishes cleanly
+    acks, killed = store_child.run_child(db_path, 400, kill_after_acks=None, rng=rng,
+                                         free_space=free_space)  # finishes cleanly
     for i, seq in acks:
         assert acked.setdefault(i, seq) == seq
     assert not killed and store_child.check_store_after_crashes(db_path, acked) == 400
