@@ -20,6 +20,7 @@ import numpy as np
 from tcsm.bench.map import (
     PAPER_VOXELS,
     bench_flatness,
+    bench_free_space,
     bench_store,
     bench_voxel_size,
     format_table,
@@ -191,6 +192,12 @@ def run(args: argparse.Namespace) -> int:
         result["flatness"] = bench_flatness(house, built_at_5cm, small_voxels=PAPER_VOXELS[0.10],
                                             large_voxels=flat_voxels, probe_frames=probe_frames,
                                             progress=progress)
+        result["flatness_decay"] = bench_flatness(house, built_at_5cm, small_voxels=PAPER_VOXELS[0.10],
+                                                  large_voxels=flat_voxels, probe_frames=probe_frames,
+                                                  progress=progress, free_space="decay")
+    result["free_space"] = row = bench_free_space(house, 0.05, frames=60 if args.quick else 200, progress=progress)
+    print(f"free space 0.05 m: off {row['off_ms_median']:.2f} ms, decay {row['decay_ms_median']:.2f} ms per frame "
+          f"({row['ratio']:.2f}x)", file=sys.stderr)
     if args.store:
         directory = Path(args.store_dir)
         directory.mkdir(parents=True, exist_ok=True)

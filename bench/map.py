@@ -143,7 +143,7 @@ def bench_voxel_size(house, voxel_size_m: float, *, max_frames: int, reference_f
 
 
 def bench_flatness(house, built: SemanticMap, *, small_voxels: int, large_voxels: int, probe_frames: int,
-                   progress: bool) -> dict:
+                   progress: bool, free_space: str = "off") -> dict:
     """The same frames integrated into a small and a large map at the same voxel size.
 
     Both maps first take the stream's first frames (until the small map holds `small_voxels`); the
@@ -155,15 +155,16 @@ def bench_flatness(house, built: SemanticMap, *, small_voxels: int, large_voxels
     from tcsm.bench.frames import frame_stream
 
     voxel_size_m = built.settings.voxel_size_m
+    settings = MapSettings(voxel_size_m=voxel_size_m, free_space=free_space)
     stream = frame_stream(house)
     warm: list[Frame] = []
-    small = SemanticMap(voxel_size_m=voxel_size_m)
+    small = SemanticMap(settings)
     while small.n_voxels < small_voxels:
         warm.append(next(stream))
         small.integrate(warm[-1])
     probe = [next(stream) for _ in range(probe_frames)]
 
-    large = SemanticMap(voxel_size_m=voxel_size_m)
+    large = SemanticMap(settings)
     cloud = built.voxels()
     shift_voxels = int(round(COPY_SPACING_M / voxel_size_m))
     copies = 0
@@ -196,12 +197,56 @@ def bench_flatness(house, built: SemanticMap, *, small_voxels: int, large_voxels
     large_ms = timed(large)
     return {
         "voxel_size_m": voxel_size_m,
+        "free_space": free_space,
         "probe_frames": probe_frames,
         "small_map_voxels": voxels_small_before,
         "large_map_voxels": voxels_large_before,
         "small_map_update_ms_median": float(np.median(small_ms)),
         "large_map_update_ms_median": float(np.median(large_ms)),
         "ratio": float(np.median(large_ms) / np.median(small_ms)),
+    }
+
+
+def bench_free_space(house, voxel_size_m: float, *, frames: int, progress: bool) -> dict:
+    """The update with free space `off` and `decay` side by side: the stream's frames, each
+    integrated into one map of each (which goes first alternates, so neither gets the warmer
+    caches), the decay map's cost including its free-space image and clearing."""
+    from tqdm import tqdm
+
+    from tcsm.bench.frames import frame_stream
+
+    maps = {mode: SemanticMap(MapSettings(voxel_size_m=voxel_size_m, free_space=mode)) for mode in ("off", "decay")}
+    times: dict[str, list[float]] = {mode: [] for mode in maps}
+    seen_through = removed = 0
+    stream = frame_stream(house)
+    done = 0
+    with tqdm(total=frames, desc=f"free space {voxel_size_m:.2f} m", unit="frame", disable=not progress,
+              leave=False) as bar:
+        while done < frames:
+            batch = [next(stream) for _ in range(min(RENDER_BATCH, frames - done))]
+            for frame in batch:
+                order = ("off", "decay") if done % 2 == 0 else ("decay", "off")
+                for mode in order:
+                    start = time.perf_counter()
+                    result = maps[mode].integrate(frame)
+                    times[mode].append((time.perf_counter() - start) * 1e3)
+                    if mode == "decay":
+                        seen_through += result.voxels_seen_through
+                        removed += result.voxels_removed
+                done += 1
+                bar.update(1)
+    # the first frame of each pays numba's compilation (or cache load)
+    off_ms, decay_ms = (float(np.median(times[mode][1:] or times[mode])) for mode in ("off", "decay"))
+    return {
+        "voxel_size_m": voxel_size_m,
+        "frames": frames,
+        "off_ms_median": off_ms,
+        "decay_ms_median": decay_ms,
+        "ratio": decay_ms / off_ms,
+        "off_voxels": maps["off"].n_voxels,
+        "decay_voxels": maps["decay"].n_voxels,
+        "seen_through_per_frame": seen_through / frames,
+        "removed_per_frame": removed / frames,
     }
 
 
@@ -291,11 +336,22 @@ def format_table(result: dict) -> str:
                 f"| {row['voxel_size_m']:.2f} m | {row['frames']} | {row['voxels'] / 1e3:.0f}k | "
                 f"{row['durable_frames_per_s']:.0f} ({row['commits']}) | {row['file_bytes_per_voxel']:.1f} | "
                 f"{row['restart_s']:.2f} ({row['restart_voxels'] / 1e3:.0f}k) |")
-    flat = result.get("flatness")
-    if flat:
+    free = result.get("free_space")
+    if free:
+        lines += ["", "| free space | voxel | frames | off ms/frame | decay ms/frame (x off) | voxels off / decay | "
+                  "seen through, removed per frame |", "|---|---|---|---|---|---|---|"]
+        lines.append(
+            f"| side by side | {free['voxel_size_m']:.2f} m | {free['frames']} | {free['off_ms_median']:.2f} | "
+            f"{free['decay_ms_median']:.2f} ({free['ratio']:.2f}x) | {free['off_voxels'] / 1e3:.0f}k / "
+            f"{free['decay_voxels'] / 1e3:.0f}k | {free['seen_through_per_frame']:.0f}, "
+            f"{free['removed_per_frame']:.0f} |")
+    for flat in (result.get("flatness"), result.get("flatness_decay")):
+        if not flat:
+            continue
         lines.append("")
         lines.append(
-            f"Per-frame cost vs map size at {flat['voxel_size_m']:.2f} m: {flat['small_map_update_ms_median']:.2f} ms "
+            f"Per-frame cost vs map size at {flat['voxel_size_m']:.2f} m, free space {flat['free_space']}: "
+            f"{flat['small_map_update_ms_median']:.2f} ms "
             f"on a {flat['small_map_voxels'] / 1e3:.0f}k-voxel map, {flat['large_map_update_ms_median']:.2f} ms on a "
             f"{flat['large_map_voxels'] / 1e6:.2f}M-voxel map (ratio {flat['ratio']:.2f}, "
             f"{flat['probe_frames']} frames)"
