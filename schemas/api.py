@@ -350,6 +350,8 @@ class ObjectsQuery(_Query):
     near: str | None = Field(None, description="x,y,z: sort by distance to this point")
     radius_m: float | None = Field(None, gt=0)
     min_confidence: Confidence = 0.3  # also the confidence of the inventory kept at checkpoints
+    seen_since_seq: int = Field(0, ge=0, description="only objects confirmed after this seq: one of their voxels "
+                                                     "hit by a later observation (last_seen_seq > it)")
 
 
 class LayersQuery(_Query):

@@ -52,7 +52,6 @@ from tcsm.schemas.operations import BY_ZENOH, OPERATIONS, Operation
 from tcsm.schemas.voxels import unpack_keys
 from tcsm.schemas.zenoh_config import zenoh_config
 from tcsm.server.auth import AuthError, Authority, Token
-from tcsm.server.map import RemovalsForgotten
 from tcsm.server.operations import read_body, read_params
 from tcsm.server.service import MapService, ServiceError
 from tcsm.server.settings import ServerSettings, is_loopback_host
@@ -323,14 +322,13 @@ class Bus:
         def changed(semantic_map):
             if semantic_map.seq == last:
                 return semantic_map.seq, None, None, None
-            try:
-                removed, seq_from = semantic_map.removed_since(last), last + 1
-            except RemovalsForgotten:
-                # Fell behind the removals the map remembers: a delta that starts beyond the seq
-                # any replica can have, so each fetches a snapshot (see MapReplica).
-                horizon = semantic_map.removals_horizon
-                removed, seq_from = semantic_map.removed_since(horizon), horizon + 2
-            return semantic_map.seq, semantic_map.voxels(since_seq=last), unpack_keys(removed), seq_from
+            since = last
+            if since < semantic_map.removals_horizon and semantic_map.settings.free_space != "off":
+                # Fell behind what the map remembers of free space: a delta that starts beyond the
+                # seq any replica can have, so each fetches a snapshot (see MapReplica).
+                since = semantic_map.removals_horizon + 1
+            return (semantic_map.seq, semantic_map.voxels(since_seq=since),
+                    unpack_keys(semantic_map.removed_since(since)), since + 1)
         seq, cloud, removed, seq_from = self.service.store.read(map_id, changed)
         if cloud is None:
             return

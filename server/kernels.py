@@ -468,12 +468,15 @@ def _overflow_label(o, best_s, best_c, ocls, oconf):
 
 @jit
 def select_voxels(n_voxels, voxels, max_classes, ocls, oconf, lo_W, hi_W, use_box, label_filter,
-                  min_confidence, min_seq, voxel_size_m):
+                  min_confidence, min_seq, voxel_size_m, candidates):
     """Rows of voxels whose centre is in [lo_W, hi_W] (if use_box), whose label is label_filter
-    (if >= 0), whose label confidence >= min_confidence and whose last seq >= min_seq."""
-    selected = np.empty(n_voxels, dtype=np.int32)
+    (if >= 0), whose label confidence >= min_confidence and whose last seq >= min_seq: among the
+    first n_voxels rows, or among the rows `candidates` when n_voxels < 0."""
+    total = n_voxels if n_voxels >= 0 else candidates.shape[0]
+    selected = np.empty(total, dtype=np.int32)
     count = 0
-    for v in range(n_voxels):
+    for t in range(total):
+        v = t if n_voxels >= 0 else np.int64(candidates[t])
         if voxels[v].last_seq < min_seq:
             continue
         if label_filter >= 0:
@@ -869,10 +872,10 @@ def seen_through_rows(free_mm, cell_px, width, height, fx, fy, cx, cy, T_W_S, vo
 
 
 @jit
-def decay_rows(rows, keep, min_confidence, seq, voxels, ocls, oconf, max_classes):
+def decay_rows(rows, keep, min_confidence, voxels, ocls, oconf, max_classes):
     """Multiply the confidences of these voxels by `keep` (1 - decay); each whose label confidence
-    (computed before rounding to float32) falls below `min_confidence` is returned to be removed,
-    the others take `seq` as their last seq."""
+    (computed before rounding to float32) falls below `min_confidence` is returned to be removed.
+    Their last seq stays the last that hit them (the map logs what free space changed)."""
     removed = np.empty(rows.shape[0], dtype=np.int32)
     count = 0
     for t in range(rows.shape[0]):
@@ -889,8 +892,6 @@ def decay_rows(rows, keep, min_confidence, seq, voxels, ocls, oconf, max_classes
         if best < min_confidence:
             removed[count] = v
             count += 1
-        else:
-            voxels[v].last_seq = seq
     return removed[:count].copy()
 
 

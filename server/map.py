@@ -282,10 +282,12 @@ class SemanticMap:
         self._rows = np.empty(0, dtype=np.int32)
         self._recent_keys = np.full(1 << K.RECENT_BITS, -1, dtype=np.int64)
         self._recent_rows = np.zeros(1 << K.RECENT_BITS, dtype=np.int32)
-        # The voxels removed by free space, as (packed key, seq) after `removals_horizon`: what
-        # changed blocks and deltas need to know of voxels that are no longer there.
-        self._removed_keys = np.zeros(0, dtype=np.int64)
-        self._removed_seqs = np.zeros(0, dtype=np.int64)
+        # What free space changed after `removals_horizon`, as (packed key, seq, removed): the
+        # voxels it lowered keep their last seq (the last that hit them) and those it removed have
+        # none, so changed blocks, deltas and `voxels(since_seq)` learn of both from here.
+        self._free_keys = np.zeros(0, dtype=np.int64)
+        self._free_seqs = np.zeros(0, dtype=np.int64)
+        self._free_removed = np.zeros(0, dtype=bool)
         self.removals_horizon = 0
         self._alloc_voxels(max(16, initial_voxels))
         self._alloc_blocks(max(16, initial_voxels // 32))
@@ -362,7 +364,8 @@ class SemanticMap:
         overflow = int(self._state[K.S_OVERFLOW])
         twin._ocls, twin._oconf = self._ocls[:overflow].copy(), self._oconf[:overflow].copy()
         twin._owner = self._owner[:overflow].copy()
-        twin._removed_keys, twin._removed_seqs = self._removed_keys, self._removed_seqs  # replaced, never changed
+        twin._free_keys, twin._free_seqs, twin._free_removed = self._free_keys, self._free_seqs, self._free_removed
+        # (replaced, never changed in place)
         twin.removals_horizon = self.removals_horizon
         twin._touched = np.empty(0, dtype=np.int32)
         twin._keys = np.empty(0, dtype=np.int64)
@@ -488,14 +491,18 @@ class SemanticMap:
             self._block_keys, self._block_bits, self._b_table, self.n_blocks)
         if len(rows) == 0:
             return 0, 0
-        doomed = K.decay_rows(rows, 1.0 - FREE_SPACE_DECAY, FREE_SPACE_MIN_CONFIDENCE, seq, self._voxels, self._ocls,
+        keys = self._vkeys[rows]
+        doomed = K.decay_rows(rows, 1.0 - FREE_SPACE_DECAY, FREE_SPACE_MIN_CONFIDENCE, self._voxels, self._ocls,
                               self._oconf, s.max_classes)
+        removed = np.zeros(len(rows), dtype=bool)
         if len(doomed):
-            keys = K.remove_voxels(doomed, self._voxels, self._vkeys, self._v_table, self._block_keys,
+            gone = K.remove_voxels(doomed, self._voxels, self._vkeys, self._v_table, self._block_keys,
                                    self._block_bits, self._b_table, self._ocls, self._oconf, self._owner,
                                    self._recent_keys, self._recent_rows, self._state)
-            self._removed_keys = np.concatenate([self._removed_keys, keys])
-            self._removed_seqs = np.concatenate([self._removed_seqs, np.full(len(keys), seq, np.int64)])
+            removed = np.isin(keys, gone)
+        self._free_keys = np.concatenate([self._free_keys, keys])
+        self._free_seqs = np.concatenate([self._free_seqs, np.full(len(keys), seq, np.int64)])
+        self._free_removed = np.concatenate([self._free_removed, removed])
         return len(rows), len(doomed)
 
     # ---------------------------------------------------------------- removals
@@ -503,20 +510,27 @@ class SemanticMap:
         """Packed keys of the voxels removed after `since_seq` (and not created again since);
         RemovalsForgotten if `since_seq` is older than `removals_horizon`. An `off` map removes
         nothing, so it always answers (none)."""
+        return self._free_since(since_seq, removed=True)
+
+    def _free_since(self, since_seq: int, *, removed: bool) -> np.ndarray:
+        """Free space's changes after `since_seq`: the keys of voxels it removed (and not created
+        again since), or the pool rows of the voxels it lowered that are still there."""
         if self.settings.free_space == "off":
-            return np.zeros(0, dtype=np.int64)
+            return np.zeros(0, dtype=np.int64 if removed else np.int32)
         if since_seq < self.removals_horizon:
-            raise RemovalsForgotten(f"removals before seq {self.removals_horizon} are forgotten; asked since "
-                                    f"{since_seq}")
-        keys = np.unique(self._removed_keys[self._removed_seqs > since_seq])
-        if len(keys) == 0:
-            return keys
-        return keys[K.find_voxels(self._v_table, self._vkeys, keys) < 0]
+            raise RemovalsForgotten(f"what free space changed before seq {self.removals_horizon} is forgotten; "
+                                    f"asked since {since_seq}")
+        after = self._free_seqs > since_seq
+        keys = np.unique(self._free_keys[after & self._free_removed] if removed else self._free_keys[after])
+        rows = K.find_voxels(self._v_table, self._vkeys, keys)
+        return keys[rows < 0] if removed else rows[rows >= 0].astype(np.int32)
 
     def forget_removals(self, through_seq: int) -> None:
-        """Forget the removals up to `through_seq` (the store, once a checkpoint covers them)."""
-        keep = self._removed_seqs > through_seq
-        self._removed_keys, self._removed_seqs = self._removed_keys[keep], self._removed_seqs[keep]
+        """Forget free space's changes up to `through_seq` (the store, once a checkpoint covers
+        them)."""
+        keep = self._free_seqs > through_seq
+        self._free_keys, self._free_seqs, self._free_removed = \
+            self._free_keys[keep], self._free_seqs[keep], self._free_removed[keep]
         self.removals_horizon = max(self.removals_horizon, int(through_seq))
 
     def check(self, observation: Frame | VoxelObservation) -> None:
@@ -571,9 +585,17 @@ class SemanticMap:
             raise ValueError(f"label must be a class id in [0, {UNLABELED - 1}], got {label}")
         if not 0.0 <= float(min_confidence) <= 1.0:
             raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
+        no_rows = np.zeros(0, dtype=np.int32)
         rows = K.select_voxels(self.n_voxels, self._voxels, self.settings.max_classes, self._ocls, self._oconf,
                                lo, hi, use_box, label_filter, float(min_confidence), int(since_seq) + 1,
-                               self.settings.voxel_size_m)
+                               self.settings.voxel_size_m, no_rows)
+        if since_seq > 0 and self.settings.free_space != "off":
+            # and the voxels free space lowered since then, which kept their last seq
+            lowered = np.setdiff1d(self._free_since(since_seq, removed=False), rows).astype(np.int32)
+            lowered = K.select_voxels(-1, self._voxels, self.settings.max_classes, self._ocls, self._oconf, lo, hi,
+                                      use_box, label_filter, float(min_confidence), 0, self.settings.voxel_size_m,
+                                      lowered)
+            rows = np.sort(np.concatenate([rows, lowered])).astype(np.int32)
         if max_voxels is not None and len(rows) > max_voxels:
             raise TooManyVoxels(len(rows), max_voxels)
         return self._cloud(rows)
@@ -636,10 +658,9 @@ class SemanticMap:
         clears flags.
         """
         keys = K.changed_block_keys(self.n_voxels, self._voxels, int(since_seq) + 1)
-        if since_seq > 0:
-            removed = self.removed_since(since_seq)
-            if len(removed):
-                keys = np.concatenate([keys, pack_keys(unpack_keys(removed) >> BLOCK_SHIFT)])
+        if since_seq > 0 and self.settings.free_space != "off":
+            free = np.concatenate([self.removed_since(since_seq), self._vkeys[self._free_since(since_seq, removed=False)]])
+            keys = np.concatenate([keys, pack_keys(unpack_keys(free) >> BLOCK_SHIFT)])
         return unpack_keys(np.unique(keys))
 
     def voxel_state(self, blocks=None) -> VoxelState:

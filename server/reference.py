@@ -128,9 +128,7 @@ class ReferenceMap:
             for s in voxel.classes:
                 voxel.classes[s] *= 1.0 - FREE_SPACE_DECAY
             if max(voxel.classes.values(), default=0.0) < FREE_SPACE_MIN_CONFIDENCE:
-                del self.voxels[index]
-            else:
-                voxel.last_seq = self.seq
+                del self.voxels[index]  # a voxel kept keeps its last seq: the last that hit it
 
     def _update(self, classes: dict[int, float], s: int, c: float) -> None:
         if self.rule == "replace":
