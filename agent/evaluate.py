@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
-import inspect
 import multiprocessing
 import queue
 import sys
@@ -62,7 +61,6 @@ def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
     records: list[dict] = []
     lock = threading.Lock()
     free_space: dict[str, str] = {}  # per map, the free-space update the server says it has
-    knows_free_space = "free_space" in inspect.signature(MapClient.create_map).parameters
 
     def settings(memory: str) -> AgentSettings:
         return AgentSettings(memory=memory, max_steps=unit.max_steps, blos=unit.blos)
@@ -86,12 +84,8 @@ def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
 
     with MapClient.http(url, timeout_s=120) as client:
         def fresh_map(map_id: str) -> str:
-            # free_space is passed only when it is not the paper's update, and only to a client
-            # that knows it: before free-space decay a `decay` unit runs with the paper's update,
-            # which its rows' free_space column (what the server says the map has) shows.
-            wanted = {"free_space": unit.free_space} if unit.free_space != "off" and knows_free_space else {}
-            info = client.create_map(map_id, rule=unit.rule, gamma=unit.gamma, **wanted)
-            free_space[map_id] = getattr(info, "free_space", "off")  # the rows say what the map did
+            info = client.create_map(map_id, rule=unit.rule, gamma=unit.gamma, free_space=unit.free_space)
+            free_space[map_id] = info.free_space  # the rows say what the server says the map does
             return map_id
 
         if unit.experiment == "memory-size":

@@ -3,7 +3,6 @@ stale goal visits against a real server."""
 
 from __future__ import annotations
 
-import inspect
 import subprocess
 import sys
 from pathlib import Path
@@ -225,19 +224,28 @@ def test_the_agent_records_a_stale_goal_visit_where_its_goal_was_and_searches_on
     assert len(result.stale_goal_visits) == len({tuple(np.round(v, 0)) for v in result.stale_goal_visits})
 
 
+def voxels_near(client, map_id: str, label: str, xy) -> int:
+    """The voxels of the map's `label` objects within a metre of xy."""
+    return sum(o.voxels for o in client.objects(map_id, label).objects
+               if np.linalg.norm(np.asarray(o.centroid_W[:2]) - xy) < 1.0)
+
+
 @pytest.mark.slow
-@pytest.mark.skipif("free_space" not in inspect.signature(MapClient.create_map).parameters,
-                    reason="MapClient.create_map has no free_space yet (issue 17's map side, on main): "
-                           "un-skip when it lands")
-def test_with_free_space_decay_the_stale_goal_visit_lets_the_map_forget(map_server):
+@pytest.mark.parametrize("free_space", ["off", "decay"])
+def test_with_free_space_decay_the_stale_goal_visit_lets_the_map_forget(map_server, free_space):
     scene, after, episode, change = moved_toilet()
     moved_simulator = Simulator(after)
     (second,) = make_episodes(after, moved_simulator.grid, 1, seed=3, goals=("toilet",))
+    map_id = f"toilet-{free_space}"
     with MapClient.http(map_server.url) as client:
-        client.create_map("forgets", free_space="decay")
-        run_task(client, Simulator(scene), episode, "forgets", "robot-1")
-        result, _, _ = run_task(client, moved_simulator, second, "forgets", "robot-1")
-        assert result.stale_goal_visits
-        toilets = client.objects("forgets", "toilet").objects
-    # The frames posted from where the toilet was cleared it: no toilet object is left there.
-    assert toilets and all(np.linalg.norm(np.asarray(o.centroid_W[:2]) - change.old_xy) > 1.0 for o in toilets)
+        client.create_map(map_id, free_space=free_space)
+        run_task(client, Simulator(scene), episode, map_id, "robot-1")
+        seen = voxels_near(client, map_id, "toilet", change.old_xy)
+        result, _, found = run_task(client, moved_simulator, second, map_id, "robot-1")
+        left = voxels_near(client, map_id, "toilet", change.old_xy)
+        now = voxels_near(client, map_id, "toilet", change.new_xy)
+    assert seen > 100 and now > 100 and found and result.stale_goal_visits
+    if free_space == "off":  # the paper's update never forgets: the toilet stays where it was seen
+        assert left == seen
+    else:  # the frames posted around the stale visit saw through most of it
+        assert left < 0.5 * seen, (seen, left)
