@@ -2,8 +2,8 @@
 
 A *unit* is what must run in order against one map server: a sequence of tasks in one scene under
 one condition (a memory mode, an update rule and gamma, a strategy, a number of agents, a
-perception preset, a free-space update, a changing house). `units(experiment, size)` lists an experiment's units; `tcsm.agent.evaluate`
-runs them.
+perception preset, a free-space update, a changing house). `units(experiment, size)` lists an
+experiment's units; `tcsm.agent.evaluate` runs them.
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ import hashlib
 import json
 from dataclasses import asdict, dataclass
 
+from tcsm.schemas.voxels import FREE_SPACE_MODES
+
 EXPERIMENTS = ("psm", "memory-size", "multi-agent", "ablation", "gamma", "dynamic")
-# The map's free-space update (issue 17): `off` the paper's, `decay` forgets what is seen through.
-FREE_SPACE_MODES = ("off", "decay")
 
 
 @dataclass(frozen=True)
