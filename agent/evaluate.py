@@ -9,7 +9,8 @@ deleted, its partial records dropped). At the end `tcsm.agent.report` writes `<o
 `<out>/episodes.csv` and the plots.
 
 Experiments:
-- `psm`: task sequences per scene, `stateless` vs `persistent` memory (Table 1, Table 2's first rows).
+- `psm`: task sequences per scene, `stateless` vs `persistent` memory (Table 1, Table 2's first rows),
+  and `persistent / decay` (a map that forgets what it sees through, in a house that never changes).
 - `memory-size`: a map prefilled with the observations of N prior tasks, held-out tasks run
   read-only on it, N in the size's `memory_sizes` (Fig. 3). The prefill grows one map; the
   held-out tasks never write, so each N is measured on the same map as it grows.

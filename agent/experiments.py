@@ -108,6 +108,8 @@ def units(experiment: str, size: Size, perception: str | None = None, assets: st
     for b in base:
         if experiment == "psm":
             out += [Unit("psm", memory, memory=memory, **b) for memory in ("stateless", "persistent")]
+            # Forgetting in a house that does not change must cost nothing beyond noise (issue 17).
+            out.append(Unit("psm", "persistent / decay", free_space="decay", **b))
         elif experiment == "memory-size":
             out.append(Unit("memory-size", "memory-size", memory_sizes=size.memory_sizes, held_out=size.held_out, **b))
         elif experiment == "multi-agent":

@@ -90,13 +90,13 @@ def report(out: Path, db: Database) -> Path:
     psm = by_experiment["psm"]
     if psm:
         lines += ["## Persistent shared memory (Table 1)", ""]
-        lines += _table(_grouped(psm, lambda r: r["memory"]), "memory")
+        lines += _table(_grouped(psm, lambda r: r["condition"]), "memory")
         lines += ["", "Per task index along a sequence (SR % / SPL %): memory at work shows as a rise.", ""]
         indices = sorted({r["task_index"] for r in psm})
         lines.append("| memory | " + " | ".join(f"task {i + 1}" for i in indices) + " |")
         lines.append("|---|" + "---|" * len(indices))
         fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-        for memory, rows in _grouped(psm, lambda r: r["memory"]):
+        for memory, rows in _grouped(psm, lambda r: r["condition"]):
             per = [metrics([r for r in rows if r["task_index"] == i]) for i in indices]
             lines.append(f"| {memory} | " + " | ".join(f"{100 * m['sr']:.0f} / {100 * m['spl']:.0f}" for m in per) + " |")
             for ax, key in zip(axes, ("sr", "spl"), strict=True):

@@ -42,7 +42,7 @@ def test_spl_sr_and_succ_spl_on_hand_made_records():
 
 def test_every_experiment_has_its_conditions():
     size = SIZES["quick"]
-    assert {u.condition for u in units("psm", size)} == {"stateless", "persistent"}
+    assert {u.condition for u in units("psm", size)} == {"stateless", "persistent", "persistent / decay"}
     assert {u.agents for u in units("multi-agent", size)} == {1, 2, 4}
     assert len({u.condition for u in units("ablation", size)}) == 8
     assert len({u.condition for u in units("gamma", size)}) == len(size.gammas) * len(size.presets)
@@ -96,6 +96,11 @@ def test_a_smoke_run_of_every_experiment_records_reports_and_resumes(tmp_path):
     assert all(r[1] == "off" for r in dynamic if r[0] != "persistent / decay")
     assert {r[3] for r in dynamic if r[4] == 1} == {1} and {r[3] for r in dynamic if r[4] == 0} == {0}
     assert "| persistent / off | off |" in report
+    # Every map was made with its condition's free space, and the rows say which.
+    assert dict(db.execute("SELECT condition, free_space FROM episodes WHERE experiment = 'psm'")) == {
+        "stateless": "off", "persistent": "off", "persistent / decay": "decay"}
+    assert {r[1] for r in dynamic if r[0] == "persistent / decay"} == {"decay"}
+    assert "| persistent / decay |" in report
     assert "| persistent |" in report and "| N = 1 |" in report and "| 2 agents |" in report
     for plot in ("psm-by-task.png", "memory-size.png"):
         assert (out / plot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -161,7 +166,7 @@ def test_a_procthor_house_is_a_scene_too(tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     db = sqlite3.connect(out / "results.db")
     rows = db.execute("SELECT scene, memory, steps FROM episodes").fetchall()
-    assert sorted(r[1] for r in rows) == ["persistent", "stateless"]
+    assert sorted(r[1] for r in rows) == ["persistent", "persistent", "stateless"]
     assert all(r[0].endswith("procthor_train_1.json") and 0 < r[2] <= 15 for r in rows)
     missing = tcsm_eval("psm", "--smoke", "--out", str(tmp_path / "other"),
                         "--scenes", str(data / "houses" / "procthor_train_1.json"))
