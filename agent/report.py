@@ -51,8 +51,9 @@ def _grouped(records: list[dict], key) -> list[tuple[str, list[dict]]]:
     groups: dict[str, list[dict]] = {}
     for r in records:
         groups.setdefault(key(r), []).append(r)
-    order = {name: k for k, name in enumerate(
-        [*("stateless", "persistent"), *(u.condition for e in EXPERIMENTS for u in units(e, SIZES["full"]))])}
+    order: dict[str, int] = {}
+    for name in ("stateless", "persistent", "persistent / off", *(u.condition for e in EXPERIMENTS for u in units(e, SIZES["full"]))):
+        order.setdefault(name, len(order))  # a name's first place: "stateless" recurs in later experiments
     return sorted(groups.items(), key=lambda g: (order.get(g[0], len(order)), str(g[0])))
 
 
