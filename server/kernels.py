@@ -873,23 +873,27 @@ def seen_through_rows(free_mm, cell_px, width, height, fx, fy, cx, cy, T_W_S, vo
 
 @jit
 def decay_rows(rows, keep, min_confidence, voxels, ocls, oconf, max_classes):
-    """Multiply the confidences of these voxels by `keep` (1 - decay); each whose label confidence
-    (computed before rounding to float32) falls below `min_confidence` is returned to be removed.
-    Their last seq stays the last that hit them (the map logs what free space changed)."""
+    """Multiply the confidences and the hits (rounded down) of these voxels by `keep` (1 - decay);
+    each whose hits reach 0, or whose label confidence (computed before rounding to float32) falls
+    below `min_confidence`, is returned to be removed. Their last seq stays the last that hit them
+    (the map logs what free space changed)."""
     removed = np.empty(rows.shape[0], dtype=np.int32)
     count = 0
     for t in range(rows.shape[0]):
         v = rows[t]
+        voxels[v].hits = np.uint32(np.floor(keep * np.float64(voxels[v].hits)))
         best = 0.0
+        labelled = False
         for j in range(max_classes):
             s, c = _entry(voxels, v, j, ocls, oconf)
             if s == EMPTY_CLASS:
                 break
+            labelled = True
             c = keep * c
             if c > best:
                 best = c
             _set_entry(voxels, v, j, s, c, ocls, oconf)
-        if best < min_confidence:
+        if voxels[v].hits == 0 or (labelled and best < min_confidence):
             removed[count] = v
             count += 1
     return removed[:count].copy()

@@ -93,8 +93,9 @@ class ReferenceMap:
         centre projects into the image at depth z, onto a cell of FREE_SPACE_CELL_PX x
         FREE_SPACE_CELL_PX pixels that are all valid and whose depths, in whole millimetres, all
         exceed z + voxel_size_m + FREE_SPACE_NOISE_FRACTION z, was seen through: each of its
-        confidences is multiplied by 1 - FREE_SPACE_DECAY, and it is removed when its label
-        confidence falls below FREE_SPACE_MIN_CONFIDENCE (at once if it holds no class)."""
+        confidences and its hits (rounded down) are multiplied by 1 - FREE_SPACE_DECAY, and it is
+        removed when its hits reach 0 or its label confidence falls below
+        FREE_SPACE_MIN_CONFIDENCE."""
         T = frame.T_W_S.tolist()
         fx, fy = frame.intrinsics.fx, frame.intrinsics.fy
         cx, cy = frame.intrinsics.cx, frame.intrinsics.cy
@@ -127,7 +128,8 @@ class ReferenceMap:
                 continue
             for s in voxel.classes:
                 voxel.classes[s] *= 1.0 - FREE_SPACE_DECAY
-            if max(voxel.classes.values(), default=0.0) < FREE_SPACE_MIN_CONFIDENCE:
+            voxel.hits = math.floor((1.0 - FREE_SPACE_DECAY) * voxel.hits)
+            if voxel.hits == 0 or (voxel.classes and max(voxel.classes.values()) < FREE_SPACE_MIN_CONFIDENCE):
                 del self.voxels[index]  # a voxel kept keeps its last seq: the last that hit it
 
     def _update(self, classes: dict[int, float], s: int, c: float) -> None:

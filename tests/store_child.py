@@ -26,7 +26,7 @@ from tcsm.server.map import MapSettings
 from tcsm.server.store import Store
 
 MAP_ID = "crash"
-SETTINGS = MapSettings(voxel_size_m=0.1, max_classes=4)  # free space `decay`: the same with free_space="decay"
+SETTINGS = MapSettings(voxel_size_m=0.1, max_classes=4, free_space="off")  # or with free_space="decay"
 HEIGHT, WIDTH = 24, 32
 NAMES = ["floor", "wall", "chair", "table", "sofa", "bed", "plant"]  # class ids 0..6: the stream uses 1..6
 

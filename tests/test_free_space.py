@@ -115,7 +115,8 @@ def test_the_free_space_image_is_the_nearest_depth_of_complete_cells(data, heigh
 
 def test_a_chair_carried_away_is_forgotten_and_a_hit_wins_over_a_look_through():
     """A wall 2 m away with a chair 1 m in front of it; the chair goes: four looks at the bare
-    wall remove it (0.9 -> 0.45 -> 0.225 -> 0.1125 -> 0.056 < 0.1), while the wall stays."""
+    wall remove it (confidence 0.9 -> 0.45 -> 0.225 -> 0.1125 -> 0.056 < 0.1; a voxel of 4-7 pixel
+    hits has none left after three), while the wall stays."""
     chair, wall = 3, 1
 
     def look(agent_seq, with_chair):
@@ -132,14 +133,16 @@ def test_a_chair_carried_away_is_forgotten_and_a_hit_wins_over_a_look_through():
     chair_voxels = fast.counts().per_class[chair]
     assert chair_voxels > 20
     results = [fast.integrate(look(i, False)) for i in range(1, 5)]
-    assert [r.voxels_removed for r in results] == [0, 0, 0, chair_voxels]
-    assert all(r.voxels_seen_through == chair_voxels for r in results)
+    removed = [r.voxels_removed for r in results]
+    assert removed[:2] == [0, 0] and removed[2] > 0 and sum(removed) == chair_voxels
+    assert [r.voxels_seen_through for r in results] == [chair_voxels, chair_voxels, chair_voxels,
+                                                         chair_voxels - removed[2]]
     assert chair not in fast.counts().per_class and fast.counts().per_class[wall] > 0
     assert len(fast.removed_since(1)) == chair_voxels
     assert len(fast.changed_blocks(since_seq=4)) > 0  # the blocks the chair left
     assert_pools_consistent(fast)
     # the same four looks on an `off` map change nothing of the chair
-    off = SemanticMap(MapSettings(voxel_size_m=0.05))
+    off = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="off"))
     for i in range(5):
         off.integrate(look(i, i == 0))
     assert off.counts().per_class[chair] == chair_voxels
@@ -180,7 +183,7 @@ BEFORE_FREE_SPACE = {
 
 @pytest.mark.parametrize("rule", ["weighted", "replace"])
 def test_off_is_bit_for_bit_the_update_before_free_space(rule):
-    fast = SemanticMap(MapSettings(voxel_size_m=0.05, rule=rule))
+    fast = SemanticMap(MapSettings(voxel_size_m=0.05, rule=rule, free_space="off"))
     for i in range(30):
         frame = store_child.stream_frame(i)
         fast.integrate(frame if i % 2 else VoxelObservation.from_frame(frame, 0.05, rule, 0.2))
@@ -210,7 +213,7 @@ def test_a_decay_map_forgets_over_rest_and_zenoh_its_replica_too_and_after_a_res
             refused = http.transport.client.post("/v1/maps", json={"id": "bad", "free_space": "sometimes"})
             assert refused.status_code == 422 and "free_space" in refused.text and "decay" in refused.text
             assert http.create_map("moved", voxel_size_m=0.05, free_space="decay").free_space == "decay"
-            assert http.create_map("kept", voxel_size_m=0.05).free_space == "off"
+            assert http.create_map("kept", voxel_size_m=0.05, free_space="off").free_space == "off"
             ids = {map_id: http.register_labels(map_id, ["wall", "chair"]) for map_id in ("moved", "kept")}
             with MapReplica("moved", connect=[server.endpoint]) as replica:
                 for map_id in ("moved", "kept"):

@@ -109,8 +109,13 @@ def test_the_3dmatch_reader_yields_the_files_frames_exactly():
         open_source(SAMPLE, "scannet")  # --format overrides detection, and says what that format lacks
 
 
-def test_the_fused_surface_is_where_the_depth_says(direct_map):
-    # Back-projected by hand (OpenCV pinhole, camera-to-world poses), independently of tcsm.
+def test_the_fused_surface_is_where_the_depth_says():
+    # Back-projected by hand (OpenCV pinhole, camera-to-world poses), independently of tcsm; the
+    # paper's update, which keeps every voxel a frame hit (free space would remove some that a
+    # later frame of these real ones sees through: 1-hit voxels at depth edges).
+    direct_map = SemanticMap(voxel_size_m=VOXEL_SIZE_M, free_space="off")
+    for i in range(N_FRAMES):
+        direct_map.integrate(direct_frame(i))
     clouds = []
     v, u = np.mgrid[0:480, 0:640]
     for i in range(N_FRAMES):
@@ -144,7 +149,7 @@ def test_ingest_into_a_database_gives_the_direct_map_and_a_rerun_changes_nothing
     assert_same_voxels(map_state(db, "office")[0], direct_map.voxel_state())
 
 
-def test_ingest_through_a_server_survives_its_restart(tmp_path, direct_map):
+def test_ingest_through_a_server_survives_its_restart(tmp_path):
     db, port = tmp_path / "served.db", free_port()
     with LocalServer(db, port=port) as server:
         part = tcsm("ingest", str(SAMPLE), "--map", "office", "--server", server.url, "--stride", "2")
@@ -162,8 +167,14 @@ def test_ingest_through_a_server_survives_its_restart(tmp_path, direct_map):
             assert "3 frames into map office (2 already there)" in out
             with MapClient.http(server.url) as client:
                 cloud = client.voxels("office", fields=("index",))
-                assert client.stats("office").voxels == direct_map.n_voxels
-        expected = direct_map.voxels().index
+                voxels = client.stats("office").voxels
+        # The server took frames 0 and 2, then 1: with free space (decay, the default) the order
+        # matters, so the map is the frames applied in that order.
+        in_server_order = SemanticMap(voxel_size_m=VOXEL_SIZE_M)
+        for i in (0, 2, 1):
+            in_server_order.integrate(direct_frame(i))
+        assert voxels == in_server_order.n_voxels
+        expected = in_server_order.voxels().index
         assert {tuple(i) for i in cloud["index"]} == {tuple(i) for i in expected}
     finally:
         if ingest.poll() is None:

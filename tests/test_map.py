@@ -97,6 +97,7 @@ SETTINGS = st.fixed_dictionaries({
     "voxel_size_m": st.sampled_from([0.1, 0.25, 0.5, 1.0]),
     "rule": st.sampled_from(["weighted", "replace"]),
     "gamma": st.floats(0.01, 1.0),
+    "free_space": st.just("off"),  # the paper's update (free space: tests/test_free_space.py)
 })
 
 
