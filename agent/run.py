@@ -30,6 +30,7 @@ from tcsm.agent.scenes import load_scene
 from tcsm.agent.sim import Simulator
 from tcsm.client import MapClient, TcsmError
 from tcsm.client.local import LocalServer
+from tcsm.schemas.voxels import DEFAULT_FREE_SPACE, FREE_SPACE_MODES
 
 
 @dataclass
@@ -63,9 +64,9 @@ def run_episode(client: MapClient, simulator: Simulator, episode: Episode, map_i
                          result.used_blos, map_id, result.goal_seen_by, len(result.stale_goal_visits))
 
 
-def ensure_map(client: MapClient, map_id: str) -> None:
+def ensure_map(client: MapClient, map_id: str, free_space: str = DEFAULT_FREE_SPACE) -> None:
     if map_id not in {m.id for m in client.list_maps()}:
-        client.create_map(map_id, voxel_size_m=0.05)
+        client.create_map(map_id, voxel_size_m=0.05, free_space=free_space)
 
 
 def print_record(record: EpisodeRecord, index: int) -> None:
@@ -126,7 +127,7 @@ def _run_episodes(args: argparse.Namespace, simulator: Simulator, episodes, sett
         for index, episode in enumerate(episodes):
             map_id = args.map if args.memory != "stateless" else f"{args.map}-task-{index + 1}"
             if args.memory != "read-only":
-                ensure_map(client, map_id)
+                ensure_map(client, map_id, args.free_space)
 
             steps = itertools.count(1)
 
@@ -167,7 +168,7 @@ def run_demo(args: argparse.Namespace) -> int:
             print(f"tcsm demo: {scene.name}, {len(scene.rooms)} rooms ({', '.join(r.type for r in scene.rooms)}), "
                   f"{len(scene.objects)} objects; server at {url}, database {db}", flush=True)
             print(f"watch it live: {url}/?map=home (the dashboard)", flush=True)
-            client.create_map("home", voxel_size_m=0.05)
+            client.create_map("home", voxel_size_m=0.05, free_space=args.free_space)
             sequences = task_sequences(scene, simulator.grid, 2, args.tasks, seed=args.seed)
             settings = AgentSettings(memory="persistent", max_steps=args.max_steps)
             records: list[EpisodeRecord] = []
@@ -217,7 +218,14 @@ def register_agent(subparsers) -> None:
     parser.add_argument("--max-steps", type=int, default=500, help="step budget per task (default 500)")
     parser.add_argument("--seed", type=int, default=0, help="task and noise seed (default 0)")
     parser.add_argument("--quiet", action="store_true", help="no progress line per step, only the summaries")
+    _free_space_option(parser, "a map it creates")
     parser.set_defaults(func=run_agent)
+
+
+def _free_space_option(parser, which: str) -> None:
+    parser.add_argument("--free-space", choices=FREE_SPACE_MODES, default=DEFAULT_FREE_SPACE,
+                        help=f"free space of {which}: decay (what a frame sees through fades and goes) or off (the "
+                             f"paper's update); default {DEFAULT_FREE_SPACE}")
 
 
 def register_demo(subparsers) -> None:
@@ -229,5 +237,6 @@ def register_demo(subparsers) -> None:
     parser.add_argument("--perception", choices=PRESETS, default="good", help="noise preset (default good)")
     parser.add_argument("--max-steps", type=int, default=300, help="step budget per task (default 300)")
     parser.add_argument("--port", type=int, default=None, help="the server's port (default: a free one)")
+    _free_space_option(parser, "the demo's map")
     parser.set_defaults(func=run_demo)
 
