@@ -804,7 +804,6 @@ def seen_through_rows(free_mm, cell_px, width, height, fx, fy, cx, cy, T_W_S, vo
     span = (block_hi[0] - block_lo[0] + 1) * (block_hi[1] - block_lo[1] + 1) * (block_hi[2] - block_lo[2] + 1)
     by_lookup = span <= n_blocks
     visits = span if by_lookup else n_blocks
-    table_size = vtable.shape[0]
     for n in range(visits):
         if by_lookup:
             rest = n
@@ -850,16 +849,7 @@ def seen_through_rows(free_mm, cell_px, width, height, fx, fy, cx, cy, T_W_S, vo
                 mm = free_mm[np.int64(row) // cell_px, np.int64(col) // cell_px]
                 if mm == 0 or not np.float64(mm) * 0.001 > z + voxel_size_m + noise_fraction * z:
                     continue
-                key = pack_key(vi, vj, vk)
-                hash32 = (np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)
-                slot = np.int64((hash32 * np.uint64(table_size)) >> np.uint64(32))
-                while True:
-                    v = np.int64(vtable[slot])
-                    if v == EMPTY or vkeys[v] == key:
-                        break
-                    slot += 1
-                    if slot == table_size:
-                        slot = 0
+                v, _ = _find(vtable, vkeys, pack_key(vi, vj, vk))  # a few per frame: the helper's cost is nothing
                 if v == EMPTY or voxels[v].last_seq == seq:
                     continue  # hit in the same observation: a hit wins
                 if count == out.shape[0]:

@@ -113,6 +113,17 @@ def test_the_free_space_image_is_the_nearest_depth_of_complete_cells(data, heigh
     assert np.array_equal(fast_free_space_image(frame), expected)
 
 
+def chair_look(agent_seq: int, with_chair: bool, wall: int, chair: int):
+    """A wall 2 m ahead, and a chair 1 m ahead in the middle of the picture if `with_chair`."""
+    depth = np.full((48, 64), 2.0, np.float32)
+    labels = np.full((48, 64), wall, np.uint16)
+    if with_chair:
+        depth[16:32, 24:40] = 1.0
+        labels[16:32, 24:40] = chair
+    intrinsics = Intrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48)
+    return make_frame(depth, labels, np.full((48, 64), 0.9, np.float32), np.eye(4), intrinsics, agent_seq=agent_seq)
+
+
 def test_a_chair_carried_away_is_forgotten_and_a_hit_wins_over_a_look_through():
     """A wall 2 m away with a chair 1 m in front of it; the chair goes: four looks at the bare
     wall remove it (confidence 0.9 -> 0.45 -> 0.225 -> 0.1125 -> 0.056 < 0.1; a voxel of 4-7 pixel
@@ -120,13 +131,7 @@ def test_a_chair_carried_away_is_forgotten_and_a_hit_wins_over_a_look_through():
     chair, wall = 3, 1
 
     def look(agent_seq, with_chair):
-        depth = np.full((48, 64), 2.0, np.float32)
-        labels = np.full((48, 64), wall, np.uint16)
-        if with_chair:
-            depth[16:32, 24:40] = 1.0
-            labels[16:32, 24:40] = chair
-        K_ = Intrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48)
-        return make_frame(depth, labels, np.full((48, 64), 0.9, np.float32), np.eye(4), K_, agent_seq=agent_seq)
+        return chair_look(agent_seq, with_chair, wall, chair)
 
     fast = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="decay"))
     fast.integrate(look(0, True))
@@ -195,17 +200,6 @@ def test_off_is_bit_for_bit_the_update_before_free_space(rule):
 
 
 # ---------------------------------------------------------------------- through the server
-def chair_look(agent_seq: int, with_chair: bool, wall: int, chair: int):
-    """A wall 2 m ahead, and a chair 1 m ahead in the middle of the picture if `with_chair`."""
-    depth = np.full((48, 64), 2.0, np.float32)
-    labels = np.full((48, 64), wall, np.uint16)
-    if with_chair:
-        depth[16:32, 24:40] = 1.0
-        labels[16:32, 24:40] = chair
-    intrinsics = Intrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48)
-    return make_frame(depth, labels, np.full((48, 64), 0.9, np.float32), np.eye(4), intrinsics, agent_seq=agent_seq)
-
-
 def test_a_decay_map_forgets_over_rest_and_zenoh_its_replica_too_and_after_a_restart(tmp_path):
     server = BusServer(tmp_path / "tcsm.db")
     try:
