@@ -57,7 +57,7 @@ def bench_voxel_size(house, voxel_size_m: float, *, max_frames: int, reference_f
     from tcsm.bench.frames import frame_stream
 
     target = target_voxels(voxel_size_m)
-    semantic_map = SemanticMap(voxel_size_m=voxel_size_m)
+    semantic_map = SemanticMap(voxel_size_m=voxel_size_m, free_space="off")  # the paper's update, as Table 5
     update_ms: list[float] = []
     kept: list[Frame] = []
     bar = tqdm(total=target, desc=f"{voxel_size_m:.2f} m", unit="voxel", unit_scale=True, disable=not progress,
@@ -104,7 +104,7 @@ def bench_voxel_size(house, voxel_size_m: float, *, max_frames: int, reference_f
     reference_ms = fast_same_ms = None
     if kept:
         reference = ReferenceMap(voxel_size_m=voxel_size_m)
-        fast = SemanticMap(voxel_size_m=voxel_size_m)
+        fast = SemanticMap(voxel_size_m=voxel_size_m, free_space="off")
         times_reference, times_fast = [], []
         for frame in kept:
             start = time.perf_counter()
@@ -269,7 +269,7 @@ def bench_store(house, voxel_size_m: float, directory: Path, *, max_frames: int,
     for suffix in ("", "-wal", "-shm"):
         Path(f"{path}{suffix}").unlink(missing_ok=True)
     store = Store(path)
-    store.create_map("bench", MapSettings(voxel_size_m=voxel_size_m))
+    store.create_map("bench", MapSettings(voxel_size_m=voxel_size_m, free_space="off"))
     store.register_labels("bench", list(CATEGORIES))  # ids 0.. in the simulator's class order
     stream = frame_stream(house)
     sent, voxels, ingest_s = 0, 0, 0.0
