@@ -1,8 +1,9 @@
 """`tcsm sim`: make a house, look at it from above, render a view, list episodes.
 
 A SCENE argument is a tcsm scene file (`tcsm sim house -o FILE` writes one), a ProcTHOR house
-JSON (with `--assets` pointing at ProcTHOR's asset database), or `seed:N` for the procedural
-apartment of seed N (`tcsm.agent.scenes.load_scene` reads it).
+JSON (with `--assets` pointing at ProcTHOR's asset database), `seed:N` for the procedural
+apartment of seed N, or `seed:N:large` for the large home of seed N (`tcsm.agent.scenes.load_scene`
+reads them).
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tcsm.agent.generator import generate_house
+from tcsm.agent.generator import HOUSE_KINDS, generate_house
 from tcsm.agent.procthor import load_house
 from tcsm.agent.scene import CATEGORIES, Scene, SceneFormatError
 from tcsm.agent.scenes import load_scene
@@ -113,7 +114,10 @@ def _run(args: argparse.Namespace) -> int:
                 raise ValueError("--procthor needs --assets, ProcTHOR's asset-database.json")
             scene = load_house(args.procthor, args.assets)
         else:
-            scene = generate_house(args.seed, args.rooms)
+            if args.rooms is not None and args.kind != "apartment":
+                raise ValueError("--rooms is for apartments: a large home's seed chooses its 12-20 rooms")
+            scene = generate_house(args.seed, args.rooms) if args.kind == "apartment" \
+                else HOUSE_KINDS[args.kind](args.seed)
         scene = _changed(scene, args)
         scene.save(args.output)
         counts = {c: len(scene.instances_of(c)) for c in ("chair", "bed", "plant", "toilet", "tv_monitor", "sofa")}
@@ -202,9 +206,12 @@ def register(subparsers) -> None:
     parser = subparsers.add_parser("sim", help="the simulator: make, show and render houses, list episodes",
                                    description=__doc__.split("\n\n")[0])
     commands = parser.add_subparsers(dest="sim_command", metavar="SIM_COMMAND", required=True)
-    house = commands.add_parser("house", help="make a procedural apartment (or convert a ProcTHOR house)")
-    house.add_argument("--seed", type=int, default=0, help="the apartment's seed (default 0)")
-    house.add_argument("--rooms", type=int, default=None, help="3-10 rooms (default: the seed chooses)")
+    house = commands.add_parser("house", help="make a procedural apartment or large home (or convert a ProcTHOR house)")
+    house.add_argument("--seed", type=int, default=0, help="the house's seed (default 0)")
+    house.add_argument("--kind", choices=tuple(HOUSE_KINDS), default="apartment",
+                       help="apartment (3-10 rooms, seed:N) or large (HM3D's scale: 12-20 rooms off a corridor, "
+                            "150-300 m², seed:N:large); default apartment")
+    house.add_argument("--rooms", type=int, default=None, help="an apartment's 3-10 rooms (default: the seed chooses)")
     house.add_argument("--procthor", type=Path, help="convert this ProcTHOR house instead")
     house.add_argument("--assets", help="ProcTHOR's asset-database.json (with --procthor)")
     house.add_argument("-o", "--output", type=Path, required=True, help="the scene file to write")
@@ -214,7 +221,7 @@ def register(subparsers) -> None:
                             ("episodes", "list ObjectNav episodes"),
                             ("bench", "time the camera and the noise model")):
         sub = commands.add_parser(name, help=help_text)
-        sub.add_argument("scene", metavar="SCENE", help="a scene file, a ProcTHOR house, or seed:N")
+        sub.add_argument("scene", metavar="SCENE", help="a scene file, a ProcTHOR house, seed:N or seed:N:large")
         sub.add_argument("--assets", help="ProcTHOR's asset-database.json (for a ProcTHOR house)")
         _change_options(sub)
         if name == "show":

@@ -1,11 +1,16 @@
-"""A procedural apartment generator: seeded and deterministic (the same seed, the same house).
+"""Procedural houses, seeded and deterministic (the same seed, the same house): apartments
+(`generate_house`) and large homes at HM3D's scale (`generate_large_home`, `seed:N:large`).
 
-The footprint is split (binary space partition) into 3-10 rectangular rooms of at least 2.4 m a
+An apartment's footprint is split (binary space partition) into 3-10 rectangular rooms of at least 2.4 m a
 side; rooms get types by size (the largest is the living room, the smallest a bathroom, ...);
 doors join rooms that share at least 1.2 m of wall, along a random spanning tree (so every room
 is reachable) plus a few extra doors; furniture is placed by per-room-type priors, against walls
 or free-standing, with 0.3 m of clearance and door areas kept free. Some rooms hold several
 instances of a goal class (chairs at tables), and some houses lack some goal classes.
+
+A large home (150-300 m², 12-20 rooms) is laid out around a corridor instead (its docstring
+says how); it is furnished by the same priors, so common classes come in several instances
+(a bed per bedroom, a toilet per bathroom, chairs in the kitchen, dining room and office).
 """
 
 from __future__ import annotations
@@ -72,6 +77,132 @@ def generate_house(seed: int, n_rooms: int | None = None) -> Scene:
     doors = _doors(rng, rects, rooms, walls)
     objects = _furnish(rng, rects, rooms, doors)
     return Scene(name=f"apartment-{seed}", rooms=rooms, walls=walls, doors=doors, objects=objects)
+
+
+def generate_large_home(seed: int) -> Scene:
+    """A furnished home at HM3D's scale: 150-300 m², 12-20 rooms, a corridor, rooms reached only
+    through other rooms.
+
+    A living wing spans the west end (its north part sometimes a kitchen reached only through
+    the living room); east of it a corridor runs to the east wall with a strip of rooms either
+    side, each room's door on the corridor; deep strip rooms are split into a front room and a
+    back room reached only through it (a bedroom's en-suite bathroom, a dining room's kitchen).
+    A few extra doors join neighbours. Seeded and deterministic, as `generate_house`."""
+    rng = np.random.default_rng([2027, seed])
+    for _attempt in range(200):
+        plan = _large_plan(rng)
+        if plan is not None:
+            break
+    else:  # pragma: no cover - the draws above succeed within a few attempts for every seed tried
+        raise ValueError(f"no large home of 12-20 rooms came out of seed {seed}")
+    rects, types, pairs = plan
+    rooms = [Room(f"room-{k}", types[k], _polygon(rects[k])) for k in range(len(rects))]
+    walls = _walls(rects)
+    doors = _place_doors(rng, rects, rooms, walls, pairs)
+    objects = _furnish(rng, rects, rooms, doors)
+    return Scene(name=f"home-{seed}", rooms=rooms, walls=walls, doors=doors, objects=objects)
+
+
+LARGE_AREA_M2 = (150.0, 300.0)
+LARGE_ROOMS = (12, 20)
+CORRIDOR_WIDTH_M = 1.4
+# Strip rooms' widths along the corridor, and the depth a room needs to hold a back room.
+STRIP_ROOM_M = (2.6, 4.4)
+BACK_ROOM_MIN_DEPTH_M = 2 * MIN_SIDE_M + 0.1
+# The types a room behind a front room of each type may have (none: no back room).
+BACK_ROOM = {"bedroom": ("bathroom", "office", "bathroom"), "dining_room": ("kitchen",), "office": ("bedroom",),
+             "kitchen": ("dining_room",), "bathroom": ()}
+
+
+def _large_plan(rng):
+    """One draw of a large home's rooms: (rects, types, door pairs), or None when the draw misses
+    LARGE_AREA_M2 or LARGE_ROOMS."""
+    def tenth(v):
+        return round(v * 10) / 10
+
+    depth = tenth(rng.uniform(10.0, 13.5))
+    width = tenth(rng.uniform(15.0, 24.0))
+    if not LARGE_AREA_M2[0] <= width * depth <= LARGE_AREA_M2[1]:
+        return None
+    living_w = tenth(rng.uniform(4.6, 6.2))
+    south = tenth(rng.uniform(0.4, 0.6) * (depth - CORRIDOR_WIDTH_M))
+    corridor = (living_w, south, width, south + CORRIDOR_WIDTH_M)
+    rects = []
+    types = []
+    pairs = []
+
+    def add(rect, kind):
+        rects.append(tuple(float(v) for v in rect))
+        types.append(kind)
+        return len(rects) - 1
+    # The living wing: the living room, and behind it (north) sometimes a kitchen only it reaches.
+    # The living room keeps the corridor's end on its east wall.
+    lowest_cut = max(6.5, corridor[3] + 1.0)
+    kitchen_in_wing = depth - lowest_cut >= MIN_SIDE_M and rng.random() < 0.5
+    if kitchen_in_wing:
+        cut = tenth(rng.uniform(lowest_cut, depth - MIN_SIDE_M))
+        living = add((0.0, 0.0, living_w, cut), "living_room")
+        pairs.append((living, add((0.0, cut, living_w, depth), "kitchen")))
+    else:
+        living = add((0.0, 0.0, living_w, depth), "living_room")
+    hall = add(corridor, "hallway")
+    pairs.append((living, hall))
+    # The strips: front rooms on the corridor, some with a back room.
+    fronts = []  # (index, strip side, strip depth)
+    for y0, y1, side in ((0.0, south, "south"), (south + CORRIDOR_WIDTH_M, depth, "north")):
+        x = living_w
+        while width - x > 0.01:
+            left = width - x
+            if left <= 2 * STRIP_ROOM_M[0]:
+                w = left
+            else:
+                w = round(rng.uniform(STRIP_ROOM_M[0], min(STRIP_ROOM_M[1], left - STRIP_ROOM_M[0])) * 20) / 20
+            fronts.append((add((x, y0, x + w, y1), ""), side))
+            x += w
+    # Types by size: the largest front room is the dining room (the kitchen, when the wing has
+    # none), the two smallest are bathrooms, one an office, the rest bedrooms.
+    by_area = sorted((k for k, _ in fronts), key=lambda k: -_area(rects[k]))
+    for rank, k in enumerate(by_area):
+        if rank == 0:
+            types[k] = "dining_room" if kitchen_in_wing else "kitchen"
+        elif rank >= len(by_area) - 2:
+            types[k] = "bathroom"
+        elif rank == 2:
+            types[k] = "office"
+        else:
+            types[k] = "bedroom"
+    for k, side in fronts:
+        pairs.append((hall, k))
+        x0, y0, x1, y1 = rects[k]
+        choices = BACK_ROOM[types[k]]
+        if not choices or y1 - y0 < BACK_ROOM_MIN_DEPTH_M or rng.random() < 0.2:
+            continue
+        behind = choices[int(rng.integers(len(choices)))]
+        if behind in ("kitchen", "dining_room") and behind in types:  # one kitchen, one dining room
+            continue
+        front_depth = tenth(rng.uniform(MIN_SIDE_M, (y1 - y0) - MIN_SIDE_M))
+        if side == "south":  # the corridor is north of the strip: the back room is to the south
+            rects[k] = (x0, y1 - front_depth, x1, y1)
+            back = (x0, y0, x1, y1 - front_depth)
+        else:
+            rects[k] = (x0, y0, x1, y0 + front_depth)
+            back = (x0, y0 + front_depth, x1, y1)
+        pairs.append((k, add(back, behind)))
+    # A few extra doors between neighbours that share enough wall, for loops.
+    linked = {frozenset(p) for p in pairs}
+    for i in range(len(rects)):
+        for j in range(i + 1, len(rects)):
+            if frozenset((i, j)) in linked or hall in (i, j) or not _shared_edge(rects[i], rects[j]):
+                continue
+            if rng.random() < 0.12:
+                pairs.append((i, j))
+    if not LARGE_ROOMS[0] <= len(rects) <= LARGE_ROOMS[1] or "bedroom" not in types:
+        return None
+    return rects, types, pairs
+
+
+# The procedural houses a `seed:N:KIND` scene spec names (`tcsm.agent.scenes`), by kind.
+HOUSE_KINDS = {"apartment": generate_house, "large": generate_large_home}
 
 
 def _area(rect) -> float:
@@ -148,8 +279,9 @@ def _shared_edge(r, s):
 
 
 def _doors(rng, rects, rooms, walls) -> list[Door]:
+    """Doors along a random spanning tree of the rooms that share enough wall, plus a few more."""
     n = len(rects)
-    edges = [(i, j, e) for i in range(n) for j in range(i + 1, n) if (e := _shared_edge(rects[i], rects[j]))]
+    edges = [(i, j) for i in range(n) for j in range(i + 1, n) if _shared_edge(rects[i], rects[j])]
     rng.shuffle(edges)
     parent = list(range(n))
 
@@ -159,14 +291,20 @@ def _doors(rng, rects, rooms, walls) -> list[Door]:
             k = parent[k]
         return k
     chosen = []
-    for i, j, e in edges:
+    for i, j in edges:
         if root(i) != root(j):
             parent[root(i)] = root(j)
-            chosen.append((i, j, e))
+            chosen.append((i, j))
         elif rng.random() < 0.2:
-            chosen.append((i, j, e))
+            chosen.append((i, j))
+    return _place_doors(rng, rects, rooms, walls, chosen)
+
+
+def _place_doors(rng, rects, rooms, walls, pairs) -> list[Door]:
+    """A door in the shared wall of each pair of rooms (indices into `rects`), the wall opened."""
     doors = []
-    for i, j, (kind, c, a, b) in chosen:
+    for i, j in pairs:
+        kind, c, a, b = _shared_edge(rects[i], rects[j])
         position = rng.uniform(a + DOOR_WIDTH_M / 2 + 0.15, b - DOOR_WIDTH_M / 2 - 0.15)
         center = np.array((c, position) if kind == "v" else (position, c))
         doors.append(Door(center, DOOR_WIDTH_M, (rooms[i].id, rooms[j].id)))

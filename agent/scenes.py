@@ -1,5 +1,6 @@
 """Scene specs: the one place a `SCENE` argument (`tcsm sim`, `tcsm agent`, `tcsm eval`) becomes a
-`Scene`. A spec is `seed:N` (the procedural apartment of seed N, `tcsm.agent.generator`), a tcsm
+`Scene`. A spec is `seed:N` (the procedural apartment of seed N, `tcsm.agent.generator`),
+`seed:N:large` (the large home of seed N: HM3D's scale, 12-20 rooms off a corridor), a tcsm
 scene file (`tcsm.agent.scene`), or a ProcTHOR house JSON with ProcTHOR's asset database
 (`tcsm.agent.procthor`).
 """
@@ -9,7 +10,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from tcsm.agent.generator import generate_house
+from tcsm.agent.generator import HOUSE_KINDS
 from tcsm.agent.procthor import load_house
 from tcsm.agent.scene import Scene
 
@@ -17,10 +18,16 @@ from tcsm.agent.scene import Scene
 def load_scene(spec: str, assets: str | None) -> Scene:
     """The scene a spec names; ValueError saying what is wrong."""
     if spec.startswith("seed:"):
+        seed, _, kind = spec[5:].partition(":")
+        make = HOUSE_KINDS.get(kind or "apartment")
+        if make is None:
+            raise ValueError(f"{spec!r}: the kinds of procedural house are {', '.join(HOUSE_KINDS)} "
+                             f"(seed:N is an apartment, seed:N:large a large home)")
         try:
-            return generate_house(int(spec[5:]))
+            number = int(seed)
         except ValueError:
-            raise ValueError(f"{spec!r}: a seed is a whole number, e.g. seed:3") from None
+            raise ValueError(f"{spec!r}: a seed is a whole number, e.g. seed:3 or seed:3:large") from None
+        return make(number)
     path = Path(spec)
     if not path.is_file():
         raise ValueError(f"{path} does not exist (a SCENE is a scene file, a ProcTHOR house or seed:N)")

@@ -23,7 +23,7 @@ from tcsm.agent.episodes import (
     summary,
     task_sequences,
 )
-from tcsm.agent.generator import generate_house
+from tcsm.agent.generator import generate_house, generate_large_home
 from tcsm.agent.noise import PRESETS, SegmentationNoise
 from tcsm.agent.procthor import load_house
 from tcsm.agent.scene import (
@@ -40,6 +40,7 @@ from tcsm.agent.scene import (
     SceneObject,
     Wall,
 )
+from tcsm.agent.scenes import load_scene
 from tcsm.agent.sim import BODY_RADIUS_M, CAMERA, BodyState, Simulator
 from tcsm.schemas.frame import UNLABELED
 
@@ -143,6 +144,45 @@ def test_the_same_seed_gives_the_same_house_and_every_room_is_reachable():
     assert any(len(s) < len(GOAL_CATEGORIES) for s in goal_sets)  # some houses lack some goals
     assert set().union(*goal_sets) == set(GOAL_CATEGORIES) and len(others) >= 15
     assert max(len(generate_house(s).instances_of("chair")) for s in range(12)) >= 3  # several of a goal
+
+
+def test_a_large_home_has_hm3d_scale_a_corridor_and_rooms_reached_only_through_others():
+    assert load_scene("seed:4:large", None).to_json() == generate_large_home(4).to_json()
+    assert load_scene("seed:4", None).to_json() == generate_house(4).to_json()  # apartments unchanged
+    assert generate_large_home(4).to_json() != generate_large_home(5).to_json()
+    inner_rooms = 0
+    for seed in range(6):
+        scene = generate_large_home(seed)
+        areas = [np.ptp(r.polygon[:, 0]) * np.ptp(r.polygon[:, 1]) for r in scene.rooms]
+        assert 12 <= len(scene.rooms) <= 20 and 150 <= sum(areas) <= 300, seed
+        types = [r.type for r in scene.rooms]
+        assert types.count("hallway") == 1 and types.count("kitchen") == 1 and types.count("bedroom") >= 2
+        hall = scene.rooms[types.index("hallway")].id
+        neighbours: dict[str, set[str]] = {r.id: set() for r in scene.rooms}
+        for door in scene.doors:
+            a, b = door.rooms
+            neighbours[a].add(b)
+            neighbours[b].add(a)
+        # The doors join every room; some rooms have no door on the corridor, only through another room.
+        linked, frontier = {hall}, [hall]
+        while frontier:
+            for other in neighbours[frontier.pop()] - linked:
+                linked.add(other)
+                frontier.append(other)
+        assert linked == set(neighbours), seed
+        inner_rooms += sum(1 for r in scene.rooms if r.id != hall and hall not in neighbours[r.id])
+        # Every room's floor is reachable on the navigable grid; common goals come several times.
+        sim = Simulator(scene)
+        components, _ = ndimage.label(sim.grid.navigable)
+        main = np.argmax(np.bincount(components.ravel())[1:]) + 1
+        for room in scene.rooms:
+            assert (sim.grid.navigable & _room_mask(sim.grid, room) & (components == main)).any(), (seed, room.type)
+        assert max(len(scene.instances_of(c)) for c in ("chair", "bed", "toilet")) >= 3, seed
+    assert inner_rooms >= 6 * 2
+    with pytest.raises(ValueError, match="kinds of procedural house are apartment, large"):
+        load_scene("seed:4:castle", None)
+    with pytest.raises(ValueError, match="a seed is a whole number"):
+        load_scene("seed:x:large", None)
 
 
 def _room_mask(grid, room):
