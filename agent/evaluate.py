@@ -77,7 +77,9 @@ def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
                    path_length_m=client_record.path_length_m, geodesic_m=e.geodesic_m, spl=client_record.spl,
                    goal_in_memory=int(client_record.goal_known_at_start), used_blos=int(client_record.used_blos),
                    duration_s=time.monotonic() - started, free_space=free_space[client_record.map_id],
-                   stale_goal_visits=client_record.stale_goal_visits, goal_moved=int(goal_moved))
+                   stale_goal_visits=client_record.stale_goal_visits, goal_moved=int(goal_moved),
+                   explored_m2=client_record.explored_m2, blos_plans=client_record.blos_plans,
+                   unconfirmed_sightings=client_record.unconfirmed_sightings)
         with lock:
             records.append(row)
         if progress is not None:
@@ -167,7 +169,8 @@ def run_eval(args: argparse.Namespace) -> int:
 
     size = SIZES["full" if args.full else "smoke" if args.smoke else "quick"]
     if args.scenes:  # files as absolute paths: the workers and a resumed run may start elsewhere
-        size = replace(size, scenes=tuple(s if s.startswith("seed:") else str(Path(s).resolve()) for s in args.scenes))
+        size = replace(size, scenes=tuple(s if s.startswith("seed:") else str(Path(s).resolve()) for s in args.scenes),
+                       dynamic_scenes=None)
     assets = str(Path(args.assets).resolve()) if args.assets else None
     if args.seeds:
         size = replace(size, seeds=tuple(args.seeds))

@@ -35,6 +35,8 @@ class Size:
     dynamic_tasks: int = 8  # tasks per sequence in a changing house (dynamic)
     changes: tuple[int, int, int] = (2, 1, 1)  # objects moved, removed, added between two tasks (dynamic)
     dynamic_max_steps: int | None = None  # dynamic's step budget, when not max_steps (smoke: CI's time)
+    ablation_presets: tuple[str, ...] = ()  # perception presets the ablation runs under besides `perception`
+    dynamic_scenes: tuple[str, ...] | None = None  # dynamic's houses, when not scenes
 
 
 SIZES = {
@@ -42,15 +44,20 @@ SIZES = {
     "smoke": Size(scenes=("seed:3",), seeds=(0,), tasks=1, max_steps=25, memory_sizes=(0, 1), held_out=1,
                   agent_counts=(1, 2), gammas=(0.2, 0.8), presets=("good",), dynamic_tasks=2,
                   dynamic_max_steps=15),
-    # `--quick`: about 35 minutes on a 2-core machine with 2 workers (dynamic alone: under 10).
-    "quick": Size(scenes=("seed:3", "seed:1"), seeds=(0,), tasks=4, max_steps=300, memory_sizes=(0, 1, 5, 10),
-                  held_out=3, agent_counts=(1, 2, 4), gammas=(0.2, 0.4, 0.6, 0.8), presets=("good", "noisy"),
-                  dynamic_tasks=8),
+    # `--quick`: the paper's regime at a size this machine runs: large homes (HM3D's scale), 500
+    # steps, glee-like perception; the ablation under noisy perception too. `dynamic` stays in the
+    # apartments it was measured in (issue 17).
+    "quick": Size(scenes=("seed:0:large", "seed:1:large", "seed:2:large", "seed:3:large"), seeds=(0,), tasks=6,
+                  max_steps=500, memory_sizes=(0, 1, 3, 6), held_out=3, agent_counts=(1, 2, 4),
+                  gammas=(0.2, 0.8), presets=("glee-like", "noisy"), perception="glee-like",
+                  ablation_presets=("noisy",), factorial_scenes=1, dynamic_tasks=8,
+                  dynamic_scenes=("seed:3", "seed:1"), dynamic_max_steps=300),
     # `--full`: the paper's grid, for a bigger machine (hours on 2 cores).
-    "full": Size(scenes=("seed:1", "seed:3", "seed:4", "seed:5", "seed:6"), seeds=(0, 1, 2), tasks=10,
+    "full": Size(scenes=tuple(f"seed:{k}:large" for k in range(8)), seeds=(0, 1, 2), tasks=10,
                  max_steps=500, memory_sizes=(0, 1, 5, 10, 20, 40), held_out=10, agent_counts=(1, 2, 4),
-                 gammas=(0.2, 0.4, 0.6, 0.8), presets=("good", "glee-like", "noisy"), factorial_scenes=5,
-                 dynamic_tasks=12),
+                 gammas=(0.2, 0.4, 0.6, 0.8), presets=("good", "glee-like", "noisy"), perception="glee-like",
+                 ablation_presets=("noisy",), factorial_scenes=5, dynamic_tasks=12,
+                 dynamic_scenes=("seed:1", "seed:3", "seed:4", "seed:5", "seed:6")),
 }
 
 
@@ -98,10 +105,13 @@ _LATER = {"free_space": "off", "changes": ()}
 
 
 def units(experiment: str, size: Size, perception: str | None = None, assets: str | None = None) -> list[Unit]:
-    """The units of one experiment at one size. `psm` and `memory-size` run in every scene; the
-    factorial designs (multi-agent, ablation, gamma) in the first `factorial_scenes`."""
+    """The units of one experiment at one size. `psm` runs in every scene; memory-size and the
+    factorial designs (multi-agent, ablation, gamma) in the first `factorial_scenes`; `dynamic` in
+    `dynamic_scenes` (default: every scene)."""
     preset = perception or size.perception
-    scenes = size.scenes if experiment in ("psm", "memory-size", "dynamic") else size.scenes[:size.factorial_scenes]
+    scenes = size.scenes if experiment == "psm" else size.scenes[:size.factorial_scenes]
+    if experiment == "dynamic":
+        scenes = size.dynamic_scenes or size.scenes
     base = [dict(scene=scene, seed=seed, tasks=size.tasks, max_steps=size.max_steps, perception=preset, assets=assets)
             for scene in scenes for seed in size.seeds]
     out: list[Unit] = []
@@ -119,8 +129,13 @@ def units(experiment: str, size: Size, perception: str | None = None, assets: st
             for memory in ("stateless", "persistent"):
                 for rule in ("replace", "weighted"):
                     for blos in (False, True):
-                        name = f"{rule} / {'BLOS' if blos else 'base'} / {memory}"
-                        out.append(Unit("ablation", name, memory=memory, rule=rule, blos=blos, **b))
+                        # The size's perception, and `ablation_presets` beyond it (the update rule
+                        # should matter where perception is noisy).
+                        for p in dict.fromkeys((preset, *(() if perception else size.ablation_presets))):
+                            name = f"{rule} / {'BLOS' if blos else 'base'} / {memory}"
+                            name += f" / {p}" if p != preset else ""
+                            out.append(Unit("ablation", name, memory=memory, rule=rule, blos=blos,
+                                            **{**b, "perception": p}))
         elif experiment == "gamma":
             for p in size.presets:
                 for gamma in size.gammas:

@@ -2,11 +2,23 @@
 environment comes from the map server; per task it keeps only its trajectory trace and its plan.
 
 Per task: a 360 deg sweep (12 turns of 30 deg, posting every frame), then plan and act until it
-stops: fetch the layers around it and the goal's semantic points; the reasoner says `Explore` or
-`Approach` (and a landmark); the value map (Eq. 3-5, `tcsm.agent.planning`) picks a cell, or, when
-the goal is known but no navigable cell near it can be reached, BLOS (Eq. 7-9) picks a cell of
-the viewshed's proxy region; A* plans to it; the agent walks a few steps posting each observation,
-then plans again. It stops when it sees the goal close (goal pixels within `stop_distance_m`).
+stops: fetch the layers around it (and around the goal objects the map is sure of) and the
+goal's semantic points; the reasoner says `Explore` or `Approach` (and a landmark).
+- Approach: among the remembered instances of the goal class, the one of least path length
+  (Dijkstra over the planning grid, from the agent) over mean confidence; one not reachable in
+  the layers yet by its straight-line distance times `detour_factor`. The choice is kept unless
+  another is clearly better (`goal_switch_ratio`), and the step log says which and why. The
+  value map (Eq. 3-5, `tcsm.agent.planning`) picks a cell near it, or, when no navigable cell near
+  it can be reached, BLOS (Eq. 7-9) picks a cell of the viewshed's proxy region.
+- Explore: frontier clusters (reachable navigable cells next to open unexplored space, away from
+  the trace) are ranked by expected gain (unexplored m² within `frontier_gain_radius_m`) over
+  path length (plus `frontier_path_offset_m`), raised up to 1.5x towards the reasoner's landmark;
+  the agent walks to the nearest cell of the best cluster and keeps it until there.
+A* plans to the target; the agent walks a few steps posting each observation, then plans again.
+It stops when it sees the goal close (goal pixels within `stop_distance_m`) *and confirms it*:
+a look away and back (two turns, no distance) gives a second frame from the same place, and
+only when that frame's own labels show the goal close too does it call stop; otherwise it counts
+an unconfirmed sighting and searches on (one frame's mislabelled patch is no goal).
 Arriving where memory put its goal (within `stop_distance_m - approach_margin_m`, facing it)
 and not seeing it close in the current frame's own labels, it records a *stale goal visit* (in
 the step log's decisions and `TaskResult.stale_goal_visits`), leaves that object aside for the
@@ -38,6 +50,7 @@ from tcsm.agent.planning import (
     clearance_cost,
     distance_to_cells,
     fuse_blos,
+    path_lengths,
     planning_mask,
     value_map,
 )
@@ -63,6 +76,10 @@ class TaskResult:
     posted: int = 0
     # Where memory put the goal and the agent, there, did not see it (x, y of each visit).
     stale_goal_visits: list[tuple[float, float]] = field(default_factory=list)
+    blos_plans: int = 0  # plans whose target BLOS chose
+    # Frames that showed the goal close whose confirming look (the next frame from the same
+    # place) did not: the agent did not stop there.
+    unconfirmed_sightings: int = 0
 
 
 @dataclass
@@ -106,6 +123,17 @@ class AgentSettings:
     blacklist_radius_m: float = 0.6
     min_object_voxels: int = 30
     landmark_reached_m: float = 2.0
+    # Remembered goal objects are ranked by path length over confidence; one not reachable in the
+    # layers (yet) by its straight-line distance times this.
+    detour_factor: float = 1.5
+    # The goal object chosen before is kept unless another's cost is below this fraction of its.
+    goal_switch_ratio: float = 0.8
+    # Metres: a frontier's expected gain counts the unexplored cells within this of it.
+    frontier_gain_radius_m: float = 1.5
+    # Metres added to a frontier's path length: a frontier at the agent's feet is not free.
+    frontier_path_offset_m: float = 1.0
+    # Frontier clusters of fewer cells are no target.
+    min_frontier_cells: int = 6
 
 
 class NavAgent:
@@ -138,6 +166,7 @@ class NavAgent:
         self._blacklist: list[np.ndarray] = []
         self._rejected: list[np.ndarray] = []  # goal objects that were not there when the agent looked
         self._explore_target: np.ndarray | None = None
+        self._goal_choice_xy: np.ndarray | None = None  # the remembered goal object headed for
         start_steps = self._start_steps = self.body.steps
         known = self._confident_objects(goal)
         result = TaskResult(goal, map_id, 0, 0.0, False, bool(known), False,
@@ -150,9 +179,12 @@ class NavAgent:
             observation = self._step("turn_left", result)
         while self.body.steps - start_steps < s.max_steps - 1:
             if self._sees_goal_close(observation):
-                self.body.act("stop")
-                result.stopped = True
-                break
+                observation, confirmed = self._confirm(observation, result)
+                if confirmed:
+                    self.body.act("stop")
+                    result.stopped = True
+                    break
+                continue
             observation = self._plan_and_walk(observation, result, start_steps)
         result.steps = self.body.steps - start_steps
         result.path_length_m = self.body.path_length_m - start_length
@@ -216,6 +248,20 @@ class NavAgent:
         ranges = observation.depth_m[mask] * np.sqrt(1.0 + ((u - k.cx) / k.fx) ** 2)
         return float(np.percentile(ranges, 10)) <= self.settings.stop_distance_m
 
+    def _confirm(self, observation: Observation, result: TaskResult) -> tuple[Observation, bool]:
+        """The goal was seen close: look away and back (two turns, no distance walked) and say
+        whether the frame from the same place shows it close too, with its own labels."""
+        result.decisions.append("confirm")
+        looked = self._step("turn_left", result)
+        again = self._step("turn_right", result)
+        if looked is observation or again is looked:  # out of budget: no second look, no stop
+            return again, False
+        if self._sees_goal_close(again):
+            return again, True
+        result.unconfirmed_sightings += 1
+        result.decisions.append("unconfirmed sighting")
+        return again, False
+
     def _goal_points(self, goal: str) -> tuple[np.ndarray, float]:
         """The goal's semantic points in the map and their best confidence (0 when none)."""
         try:
@@ -231,7 +277,11 @@ class NavAgent:
     def _plan_and_walk(self, observation: Observation, result: TaskResult, start_steps: int) -> Observation:
         s = self.settings
         xy = observation.xy
-        box = (xy[0] - s.layer_radius_m, xy[1] - s.layer_radius_m, xy[0] + s.layer_radius_m, xy[1] + s.layer_radius_m)
+        # The goal objects the map is sure of (not found missing before): the layers cover them
+        # too, so that their path lengths can be compared.
+        objects = [o for o in self._confident_objects(self._goal)
+                   if all(np.linalg.norm(np.asarray(o.centroid_W[:2]) - r) > 1.0 for r in self._rejected)]
+        box = _layers_box(xy, s.layer_radius_m, objects)
         layers = self.client.layers(self._map_id, box)
         grid = Grid.from_answer(layers)
         obstacle = layers["obstacle"] | layers["wall"]
@@ -251,17 +301,21 @@ class NavAgent:
         # 4-connected: every cell of the component is then reachable by A*, which cuts no corners.
         components, _ = ndimage.label(free)
         reachable = components == components[here] if grid.contains(here) and components[here] else free
+        walkable = reachable | _disc(grid, xy, s.body_free_radius_m)
+        path_m = path_lengths(walkable, here, grid.resolution_m)
         # Cells given up on (stuck or unreachable before) are no target, but paths may cross them.
         wanted = reachable.copy()
         for bad in self._blacklist:
             wanted &= ~_disc(grid, bad, s.blacklist_radius_m)
-        points, confidence = self._goal_points(self._goal)
+        points, _ = self._goal_points(self._goal)
         classes = self._classes_in_map()
         decision: Decision = self.reasoner.decide(self._goal, classes)
         target = None
+        choice = None
         if decision.action == "Approach" and len(points):
-            points = self._object_points(points, xy)
-        if decision.action == "Approach" and len(points):
+            choice = self._choose_goal(objects, points, grid, path_m, wanted, xy)
+        if choice is not None:
+            points = choice.points
             nearest = points[np.argmin(np.linalg.norm(points[:, :2] - xy, axis=1))]
             if np.linalg.norm(nearest[:2] - xy) <= s.stop_distance_m + s.face_margin_m:
                 # Next to it: face it, and the stop check decides; facing it and not seeing it
@@ -279,26 +333,26 @@ class NavAgent:
                     # free-space decay forget it.
                     where = points[:, :2].mean(axis=0)
                     self._rejected.append(where)
+                    self._goal_choice_xy = None
                     result.stale_goal_visits.append((float(where[0]), float(where[1])))
                     result.decisions.append("stale goal visit")
                     return self._step("turn_left", result)
             semantic = cells_of(points, grid)
-            near_goal = wanted & (distance_to_cells(semantic, grid.resolution_m)
-                                  <= s.stop_distance_m - s.approach_margin_m)
-            if near_goal.any():
+            if choice.near.any():
                 values = value_map(grid, obstacle, semantic=semantic, trajectory=None)
-                target = best_cell(values, near_goal)
-                result.decisions.append("approach")
+                target = best_cell(values, choice.near)
+                result.decisions.append(f"approach ({choice.why()})")
             elif s.blos:  # known but out of reach: beyond line of sight (the base strategy explores on)
                 targets = points[:: max(1, len(points) // s.blos_target_points)]
                 shed = self.client.viewshed(self._map_id, targets, s.blos_range_m, box=box)
                 proxy = shed["visible"] & wanted
                 if proxy.any():
-                    v_blos = blos_value(grid, proxy, points[:, :2].mean(axis=0), confidence)
+                    v_blos = blos_value(grid, proxy, points[:, :2].mean(axis=0), choice.confidence)
                     values = fuse_blos(v_blos, grid, obstacle, trajectory=trace)
                     target = best_cell(values, proxy)
                     result.used_blos = True
-                    result.decisions.append("blos")
+                    result.blos_plans += 1
+                    result.decisions.append(f"blos ({choice.why()})")
         if target is None:
             intuition = None
             if decision.landmark and decision.landmark in classes and decision.landmark != self._goal:
@@ -311,17 +365,21 @@ class NavAgent:
                     and grid.contains(grid.cell(kept)) and wanted[grid.cell(kept)] \
                     and frontier_cells[grid.cell(kept)]:
                 target = grid.cell(kept)  # keep walking to the frontier chosen before: no dithering
+                result.decisions.append("explore (the frontier chosen before)")
             else:
-                frontier = frontier_cells & reachable
-                values = value_map(grid, obstacle, frontier=frontier, trajectory=trace, intuition=intuition)
                 away = distance_to_cells(trace, grid.resolution_m) > s.explore_trace_clearance_m
-                candidates = wanted & away
-                target = best_cell(values, candidates if candidates.any() else wanted)
+                target, why = self._choose_frontier(grid, frontier_cells & wanted & away, unexplored, path_m,
+                                                    xy, intuition)
+                if target is None:  # no frontier left to walk to: the value map's best cell (Eq. 3-5)
+                    values = value_map(grid, obstacle, frontier=frontier_cells & reachable, trajectory=trace,
+                                       intuition=intuition)
+                    candidates = wanted & away
+                    target = best_cell(values, candidates if candidates.any() else wanted)
+                    why = "no frontier: the value map's best cell"
                 self._explore_target = None if target is None else grid.center(target)
-            result.decisions.append("explore")
+                result.decisions.append(f"explore ({why})")
         if target is None:
             return self._recover(result, "no target")
-        walkable = reachable | _disc(grid, xy, s.body_free_radius_m)
         path = astar(walkable, here, target,
                      cost=clearance_cost(obstacle, grid.resolution_m, margin_m=s.plan_margin_m))
         if path is None or len(path) < 2:
@@ -329,16 +387,66 @@ class NavAgent:
             return self._recover(result, "no path")
         return self._walk(grid, walkable, path, result, start_steps, grid.center(target))
 
-    def _object_points(self, points: np.ndarray, xy: np.ndarray) -> np.ndarray:
-        """The goal points of the nearest goal object the map is sure of (enough voxels, not
-        rejected before): single-frame false detections make no such object."""
-        objects = [o for o in self._confident_objects(self._goal)
-                   if all(np.linalg.norm(np.asarray(o.centroid_W[:2]) - r) > 1.0 for r in self._rejected)]
-        if not objects:
-            return points[:0]
-        obj = min(objects, key=lambda o: np.linalg.norm(np.asarray(o.centroid_W[:2]) - xy))
-        low, high = np.asarray(obj.bbox_min_W) - 0.05, np.asarray(obj.bbox_max_W) + 0.05
-        return points[np.all((points >= low) & (points <= high), axis=1)]
+    def _choose_goal(self, objects: list, points: np.ndarray, grid: Grid, path_m: np.ndarray, wanted: np.ndarray,
+                     xy: np.ndarray) -> GoalChoice | None:
+        """The remembered goal object to head for: least path length over mean confidence (the
+        one chosen before unless another is clearly better); None when the map is sure of none."""
+        s = self.settings
+        reach_m = s.stop_distance_m - s.approach_margin_m
+        options = []
+        for o in objects:
+            low, high = np.asarray(o.bbox_min_W) - 0.05, np.asarray(o.bbox_max_W) + 0.05
+            mine = points[np.all((points >= low) & (points <= high), axis=1)]
+            if not len(mine):
+                continue
+            near = _within(cells_of(mine, grid), reach_m, grid.resolution_m) & wanted
+            length = float(path_m[near].min()) if near.any() else math.inf
+            centroid = np.asarray(o.centroid_W[:2], float)
+            # Not reachable in the layers (yet): the straight line, with a detour, stands in.
+            estimate = length if math.isfinite(length) else s.detour_factor * float(np.linalg.norm(centroid - xy))
+            confidence = max(float(o.mean_confidence), 1e-3)
+            options.append(GoalChoice(mine, centroid, near, length, confidence, estimate / confidence, len(objects)))
+        if not options:
+            return None
+        best = min(options, key=lambda c: c.cost)
+        if self._goal_choice_xy is not None:
+            before = [c for c in options if np.linalg.norm(c.centroid_xy - self._goal_choice_xy) <= 0.5]
+            if before and best.cost >= s.goal_switch_ratio * before[0].cost:
+                best = before[0]
+        self._goal_choice_xy = best.centroid_xy
+        return best
+
+    def _choose_frontier(self, grid: Grid, frontier: np.ndarray, unexplored: np.ndarray, path_m: np.ndarray,
+                         xy: np.ndarray, intuition) -> tuple[tuple[int, int] | None, str]:
+        """The nearest cell of the frontier cluster of best expected gain (unexplored m² near it)
+        over path length, raised towards the intuition direction; (None, why) when there is none."""
+        s = self.settings
+        r = grid.resolution_m
+        reached = frontier & np.isfinite(path_m)
+        labels, count = ndimage.label(reached, structure=np.ones((3, 3), bool))
+        if count == 0:
+            return None, "no frontier"
+        index = np.arange(1, count + 1)
+        sizes = ndimage.sum_labels(reached, labels, index)
+        width = 2 * int(round(s.frontier_gain_radius_m / r)) + 1
+        # Per cell, the unexplored area in the square around it; a cluster's gain is their mean
+        # times the cluster's length in cells (its cells' share of that area, roughly).
+        around_m2 = ndimage.uniform_filter(unexplored.astype(np.float32), size=width) * (width * r) ** 2
+        gain_m2 = ndimage.mean(around_m2, labels, index) * np.sqrt(sizes)
+        length_m = ndimage.minimum(path_m, labels, index)
+        positions = ndimage.minimum_position(path_m, labels, index)
+        utility = gain_m2 / (np.asarray(length_m) + s.frontier_path_offset_m)
+        if intuition is not None:
+            origin, direction = intuition
+            centres = grid.center(np.asarray(positions))
+            offsets = centres - origin
+            norms = np.maximum(np.linalg.norm(offsets, axis=1), 1e-9)
+            utility *= 1.0 + 0.5 * np.clip(offsets @ direction / norms, 0.0, 1.0)
+        utility[sizes < s.min_frontier_cells] = -np.inf
+        k = int(np.argmax(utility))
+        if not np.isfinite(utility[k]):
+            return None, "no frontier"
+        return tuple(int(v) for v in positions[k]), f"frontier of {gain_m2[k]:.0f} m² at {length_m[k]:.1f} m"
 
     def _landmark_xy(self, label: str, xy: np.ndarray) -> np.ndarray | None:
         """Where the nearest landmark object the map is sure of lies, if it is farther than
@@ -456,3 +564,44 @@ def _lookahead(grid: Grid, free: np.ndarray, path, xy: np.ndarray, lookahead_m: 
 def _disc(grid: Grid, xy, radius_m: float) -> np.ndarray:
     gx, gy = grid.centres()
     return (gx - xy[0]) ** 2 + (gy - xy[1]) ** 2 <= radius_m ** 2
+
+
+@dataclass
+class GoalChoice:
+    """A remembered goal object the agent may head for, and why."""
+
+    points: np.ndarray  # its semantic points
+    centroid_xy: np.ndarray
+    near: np.ndarray  # wanted cells from which it can be reached (stop distance less the margin)
+    path_m: float  # path length to the nearest of them (inf: none in the layers)
+    confidence: float  # its mean confidence
+    cost: float  # path length (or detoured straight line) over confidence: the least is chosen
+    known: int  # goal objects the map is sure of
+
+    def why(self) -> str:
+        path = f"path {self.path_m:.1f} m" if math.isfinite(self.path_m) else "no path in the layers yet"
+        return (f"the goal at ({self.centroid_xy[0]:.1f}, {self.centroid_xy[1]:.1f}): {path}, confidence "
+                f"{self.confidence:.2f}, best of {self.known} known")
+
+
+def _layers_box(xy: np.ndarray, radius_m: float, objects: list) -> tuple[float, float, float, float]:
+    """The square of `radius_m` around the agent, grown to hold the given objects (1.5 m around each)."""
+    low, high = xy - radius_m, xy + radius_m
+    for o in objects:
+        low = np.minimum(low, np.asarray(o.bbox_min_W[:2]) - 1.5)
+        high = np.maximum(high, np.asarray(o.bbox_max_W[:2]) + 1.5)
+    return float(low[0]), float(low[1]), float(high[0]), float(high[1])
+
+
+def _within(mask: np.ndarray, radius_m: float, resolution_m: float) -> np.ndarray:
+    """The cells within `radius_m` of a cell of `mask` (a distance transform of its window only)."""
+    out = np.zeros(mask.shape, bool)
+    cells = np.argwhere(mask)
+    if not len(cells):
+        return out
+    pad = int(math.ceil(radius_m / resolution_m)) + 1
+    lo = np.maximum(cells.min(axis=0) - pad, 0)
+    hi = np.minimum(cells.max(axis=0) + pad + 1, mask.shape)
+    window = mask[lo[0]:hi[0], lo[1]:hi[1]]
+    out[lo[0]:hi[0], lo[1]:hi[1]] = ndimage.distance_transform_edt(~window) * resolution_m <= radius_m
+    return out

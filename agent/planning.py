@@ -199,6 +199,43 @@ def _astar(free, cost, si, sj, gi, gj, max_expansions):
     return came
 
 
+def path_lengths(free: np.ndarray, start: tuple[int, int], resolution_m: float) -> np.ndarray:
+    """Shortest-path metres from `start` to every cell over `free` cells (8-connected, no corner
+    cutting, as `astar`); inf where no path goes. One Dijkstra answers every target at once: the
+    agent ranks remembered goals and frontiers by it."""
+    if not (0 <= start[0] < free.shape[0] and 0 <= start[1] < free.shape[1]) or not free[start]:
+        return np.full(free.shape, np.inf)
+    return _dijkstra(np.ascontiguousarray(free, np.bool_), start[0], start[1]) * resolution_m
+
+
+@numba.njit(cache=True)
+def _dijkstra(free, si, sj):
+    nx, ny = free.shape
+    sqrt2 = math.sqrt(2.0)
+    best = np.full((nx, ny), np.inf)
+    best[si, sj] = 0.0
+    heap = [(0.0, si * ny + sj)]
+    while len(heap):
+        g, flat = heapq.heappop(heap)
+        i, j = flat // ny, flat % ny
+        if g > best[i, j]:
+            continue
+        for di in range(-1, 2):
+            for dj in range(-1, 2):
+                if di == 0 and dj == 0:
+                    continue
+                a, b = i + di, j + dj
+                if a < 0 or a >= nx or b < 0 or b >= ny or not free[a, b]:
+                    continue
+                if di != 0 and dj != 0 and not (free[i + di, j] and free[i, j + dj]):
+                    continue
+                step = sqrt2 if di != 0 and dj != 0 else 1.0
+                if g + step < best[a, b]:
+                    best[a, b] = g + step
+                    heapq.heappush(heap, (g + step, a * ny + b))
+    return best
+
+
 def clearance_cost(obstacle: np.ndarray, resolution_m: float, *, margin_m: float, band_m: float = 0.3,
                    weight: float = 4.0) -> np.ndarray:
     """A* cell costs that keep paths off obstacles where there is room: 1 beyond `margin_m +

@@ -23,13 +23,50 @@ def _cell(value: float, interval: tuple[float, float]) -> str:
 
 
 def _table(groups: list[tuple[str, list[dict]]], first: str) -> list[str]:
-    lines = [f"| {first} | episodes | SR % [95% CI] | SPL % [95% CI] | SuccSPL % [95% CI] |",
-             "|---|---|---|---|---|"]
+    lines = [f"| {first} | episodes | SR % [95% CI] | SPL % [95% CI] | SuccSPL % [95% CI] | mean steps | "
+             "steps per m² explored | BLOS plans per episode | unconfirmed sightings per episode |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, rows in groups:
         m, ci = metrics(rows), bootstrap(rows)
         lines.append(f"| {name} | {m['episodes']} | {_cell(m['sr'], ci['sr'])} | {_cell(m['spl'], ci['spl'])} | "
-                     f"{_cell(m['succ_spl'], ci['succ_spl'])} |")
+                     f"{_cell(m['succ_spl'], ci['succ_spl'])} | {_behaviour(rows)} |")
     return lines
+
+
+def _behaviour(rows: list[dict]) -> str:
+    """Mean steps, steps per m² explored (over the episodes that explored), BLOS plans and
+    unconfirmed sightings per episode; "-" where the records predate the column."""
+    steps = sum(r["steps"] for r in rows) / len(rows)
+    explored = [r for r in rows if r.get("explored_m2")]
+    per_m2 = f"{sum(r['steps'] for r in explored) / sum(r['explored_m2'] for r in explored):.2f}" if explored else "-"
+    counts = []
+    for key in ("blos_plans", "unconfirmed_sightings"):
+        values = [r.get(key) for r in rows]
+        counts.append("-" if any(v is None for v in values) else f"{sum(values) / len(values):.2f}")
+    return f"{steps:.0f} | {per_m2} | {counts[0]} | {counts[1]}"
+
+
+def _paired(records: list[dict], condition: str, baseline: str, same=("scene", "seed", "task_index", "agent_id")
+            ) -> tuple[int, dict[str, tuple[float, float, float]]]:
+    """`condition` minus `baseline` on the same tasks: (pairs, {sr, spl: (mean, low, high)}) in
+    fractions, the intervals a bootstrap over the pairs."""
+    base = {tuple(r[k] for k in same): r for r in records if r["condition"] == baseline}
+    pairs = [(r, base[key]) for r in records if r["condition"] == condition
+             and (key := tuple(r[k] for k in same)) in base]
+    out = {}
+    for metric in ("success", "spl"):
+        differences = [float(a[metric]) - float(b[metric]) for a, b in pairs]
+        low, high = bootstrap_mean(differences)
+        out["sr" if metric == "success" else "spl"] = (sum(differences) / len(differences) if pairs else math.nan,
+                                                      low, high)
+    return len(pairs), out
+
+
+def _gain(value: tuple[float, float, float]) -> str:
+    mean, low, high = value
+    if math.isnan(mean):
+        return "-"
+    return f"{100 * mean:+.1f} [{100 * low:+.0f}, {100 * high:+.0f}]"
 
 
 def _dynamic_table(groups: list[tuple[str, list[dict]]]) -> list[str]:
@@ -92,6 +129,12 @@ def report(out: Path, db: Database) -> Path:
     if psm:
         lines += ["## Persistent shared memory (Table 1)", ""]
         lines += _table(_grouped(psm, lambda r: r["condition"]), "memory")
+        lines += ["", "Gains over stateless on the same tasks (percentage points; brackets: bootstrap 95% "
+                  "intervals over the task pairs):", "", "| memory | task pairs | SR gain | SPL gain |",
+                  "|---|---|---|---|"]
+        for condition in sorted({r["condition"] for r in psm} - {"stateless"}):
+            n, gain = _paired(psm, condition, "stateless")
+            lines.append(f"| {condition} | {n} | {_gain(gain['sr'])} | {_gain(gain['spl'])} |")
         lines += ["", "Per task index along a sequence (SR % / SPL %): memory at work shows as a rise.", ""]
         indices = sorted({r["task_index"] for r in psm})
         lines.append("| memory | " + " | ".join(f"task {i + 1}" for i in indices) + " |")
@@ -136,6 +179,20 @@ def report(out: Path, db: Database) -> Path:
     if ablation:
         lines += ["## Ablation (Table 3)", "", "Update rule / strategy / memory.", ""]
         lines += _table(_grouped(ablation, lambda r: r["condition"]), "rule / strategy / memory")
+        lines += ["", "BLOS against the base strategy on the same tasks (percentage points; brackets: bootstrap "
+                  "95% intervals over the task pairs); episodes where BLOS fired, and the gain on those alone:",
+                  "", "| rule / memory / perception | task pairs | BLOS fired in | SR gain | SPL gain | "
+                  "SPL gain where it fired |", "|---|---|---|---|---|---|"]
+        for rule, memory, perception in sorted({(r["rule"], r["memory"], r["perception"]) for r in ablation}):
+            rows = [dict(r, condition=r["strategy"]) for r in ablation
+                    if (r["rule"], r["memory"], r["perception"]) == (rule, memory, perception)]
+            n, gain = _paired(rows, "BLOS", "base")
+            fired = [r for r in rows if r["strategy"] == "BLOS" and r["used_blos"]]
+            keys = {(r["scene"], r["seed"], r["task_index"], r["agent_id"]) for r in fired}
+            _, gain_fired = _paired([r for r in rows if (r["scene"], r["seed"], r["task_index"], r["agent_id"]) in keys],
+                                    "BLOS", "base")
+            lines.append(f"| {rule} / {memory} / {perception} | {n} | {len(fired)} | {_gain(gain['sr'])} | "
+                         f"{_gain(gain['spl'])} | {_gain(gain_fired['spl'])} |")
         lines.append("")
 
     gamma = by_experiment["gamma"]

@@ -46,6 +46,14 @@ class EpisodeRecord:
     map_id: str
     goal_seen_by: list[str]
     stale_goal_visits: int = 0  # arrivals where memory put the goal and it was not there
+    explored_m2: float | None = None  # floor the episode added to the map's explored layer (None: read-only)
+    blos_plans: int = 0  # plans whose target BLOS chose
+    unconfirmed_sightings: int = 0  # close sightings of the goal a second look did not confirm
+
+    @property
+    def steps_per_m2(self) -> float | None:
+        """Steps per m² of floor explored: how much walking exploration costs (None: nothing explored)."""
+        return self.steps / self.explored_m2 if self.explored_m2 else None
 
 
 def run_episode(client: MapClient, simulator: Simulator, episode: Episode, map_id: str, *, agent_id: str,
@@ -56,12 +64,28 @@ def run_episode(client: MapClient, simulator: Simulator, episode: Episode, map_i
     body = SimulatedBody(simulator, state)
     agent = NavAgent(client, body, SimulatedPerception(perception, seed=seed), agent_id=agent_id,
                      reasoner=reasoner, settings=settings, on_step=on_step)
+    explored_before = None if settings.memory == "read-only" else explored_m2(client, map_id, simulator.scene)
     result = agent.run_task(episode.goal, map_id)
     region = success_region(simulator.scene, simulator.grid, episode.goal)
     success = succeeded(simulator.grid, region, (state.x, state.y), state.stopped, state.steps)
+    explored = None if explored_before is None else explored_m2(client, map_id, simulator.scene) - explored_before
     return EpisodeRecord(agent_id, episode, success, result.steps, result.path_length_m,
                          spl(success, episode.geodesic_m, result.path_length_m), result.goal_known_at_start,
-                         result.used_blos, map_id, result.goal_seen_by, len(result.stale_goal_visits))
+                         result.used_blos, map_id, result.goal_seen_by, len(result.stale_goal_visits),
+                         explored, result.blos_plans, result.unconfirmed_sightings)
+
+
+def explored_m2(client: MapClient, map_id: str, scene: Scene) -> float:
+    """The floor area of the scene the map's explored layer holds (m²). With other agents on the
+    same map, an episode's difference counts what they explored meanwhile too."""
+    low, high = scene.bounds_xy()
+    try:
+        layers = client.layers(map_id, (float(low[0]), float(low[1]), float(high[0]), float(high[1])))
+    except TcsmError as error:
+        if error.status == 404:  # not created yet (a read-only task on a missing map)
+            return 0.0
+        raise
+    return float(layers["explored"].sum()) * float(layers["grid"]["resolution_m"]) ** 2
 
 
 def ensure_map(client: MapClient, map_id: str, free_space: str = DEFAULT_FREE_SPACE) -> None:
@@ -79,7 +103,9 @@ def print_record(record: EpisodeRecord, index: int) -> None:
     print(f"task {index + 1} [{record.agent_id}] find {e.goal}: {'success' if record.success else 'failure'}, "
           f"{record.steps} steps, {record.path_length_m:.1f} m walked (shortest {e.geodesic_m:.1f} m), "
           f"SPL {record.spl:.2f}, goal already in memory: {memory}{', BLOS' if record.used_blos else ''}"
-          f"{f', {record.stale_goal_visits} stale goal visits' if record.stale_goal_visits else ''}",
+          f"{f', {record.stale_goal_visits} stale goal visits' if record.stale_goal_visits else ''}"
+          f"{f', {record.unconfirmed_sightings} unconfirmed sightings' if record.unconfirmed_sightings else ''}"
+          f"{f', explored {record.explored_m2:.0f} m² ({record.steps_per_m2:.1f} steps per m²)' if record.steps_per_m2 else ''}",
           flush=True)
 
 

@@ -14,11 +14,14 @@ from http.server import BaseHTTPRequestHandler, HTTPServer
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from server_process import ServerProcess
 
+from tcsm.agent.body import SimulatedBody, SimulatedPerception
 from tcsm.agent.episodes import make_episodes
 from tcsm.agent.generator import generate_house
-from tcsm.agent.navigator import AgentSettings
+from tcsm.agent.navigator import AgentSettings, NavAgent
 from tcsm.agent.planning import (
     Grid,
     astar,
@@ -27,6 +30,7 @@ from tcsm.agent.planning import (
     clearance_cost,
     distance_to_cells,
     fuse_blos,
+    path_lengths,
     planning_mask,
     value_map,
 )
@@ -34,6 +38,7 @@ from tcsm.agent.reasoner import LlmReasoner, RuleReasoner
 from tcsm.agent.run import run_episode
 from tcsm.agent.sim import Simulator
 from tcsm.client import MapClient
+from tcsm.schemas.api import ObjectPublic
 from tcsm.server.layers import Grid as ServerGrid
 from tcsm.server.los import viewshed
 
@@ -189,6 +194,112 @@ class ChatHandler(BaseHTTPRequestHandler):
         pass
 
 
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), shape=st.tuples(st.integers(1, 14), st.integers(1, 14)),
+       density=st.floats(0.0, 0.5))
+def test_path_lengths_are_the_literal_dijkstras_over_free_cells(seed, shape, density):
+    rng = np.random.default_rng(seed)
+    free = rng.random(shape) >= density
+    start = (int(rng.integers(shape[0])), int(rng.integers(shape[1])))
+    got = path_lengths(free, start, 0.05)
+    if not free[start]:
+        assert np.isinf(got).all()
+        return
+    sources = np.zeros(shape, bool)
+    sources[start] = True
+    expected = brute_force_distances(free, sources, 0.05)
+    assert np.array_equal(np.isinf(got), np.isinf(expected))
+    assert np.allclose(got[np.isfinite(got)], expected[np.isfinite(expected)])
+
+
+def brute_force_distances(navigable: np.ndarray, sources: np.ndarray, r: float) -> np.ndarray:
+    """Dijkstra by hand with a heap, 8 neighbours, no corner cutting."""
+    distance = np.full(navigable.shape, np.inf)
+    heap = [(0.0, int(i), int(j)) for i, j in np.argwhere(sources & navigable)]
+    for _, i, j in heap:
+        distance[i, j] = 0.0
+    heapq.heapify(heap)
+    while heap:
+        d, i, j = heapq.heappop(heap)
+        if d > distance[i, j]:
+            continue
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                a, b = i + di, j + dj
+                if (di, dj) == (0, 0) or not (0 <= a < navigable.shape[0] and 0 <= b < navigable.shape[1]):
+                    continue
+                if not navigable[a, b] or (di and dj and not (navigable[i + di, j] and navigable[i, j + dj])):
+                    continue
+                if d + r * (math.sqrt(2) if di and dj else 1.0) < distance[a, b] - 1e-12:
+                    distance[a, b] = d + r * (math.sqrt(2) if di and dj else 1.0)
+                    heapq.heappush(heap, (distance[a, b], a, b))
+    return distance
+
+
+def _object(x: float, y: float, confidence: float) -> ObjectPublic:
+    return ObjectPublic(object_id=None, label=0, label_name="chair", centroid_W=[x, y, 0.4],
+                        bbox_min_W=[x - 0.2, y - 0.2, 0.0], bbox_max_W=[x + 0.2, y + 0.2, 0.9],
+                        mean_confidence=confidence, max_confidence=confidence, voxels=100, first_seen_seq=1,
+                        last_seen_seq=1, agents=["robot-1"])
+
+
+def test_the_agent_heads_for_the_remembered_goal_of_shortest_path_over_confidence():
+    # A 6 x 4 m grid; a wall at x = 3 m with a gap only at its north end (y > 3.4 m). The agent at
+    # (2.5, 0.5): a chair 1.7 m away in straight line behind the wall (a 6-7 m walk round it), and
+    # one 2.0 m away on its own side.
+    grid = Grid(np.zeros(2), 0.05, (120, 80))
+    free = np.ones(grid.shape, bool)
+    free[58:62, :68] = False
+    agent = NavAgent(None, None, None)
+    agent._goal_choice_xy = None
+    xy = np.array([2.5, 0.5])
+    behind, beside = _object(4.2, 0.5, 0.9), _object(2.5, 2.5, 0.9)
+    points = np.array([[4.2, 0.5, 0.4], [4.15, 0.55, 0.5], [2.5, 2.5, 0.4], [2.55, 2.45, 0.5]])
+    field = path_lengths(free, grid.cell(xy), grid.resolution_m)
+    choice = agent._choose_goal([behind, beside], points, grid, field, free, xy)
+    assert np.allclose(choice.centroid_xy, (2.5, 2.5)) and 1.0 < choice.path_m < 1.5
+    assert "path 1." in choice.why() and "best of 2 known" in choice.why()
+    # Confidence weighs the path: a doubtful chair beside loses to a sure one behind the wall
+    # only when its path over confidence is longer (here 1.2 / 0.15 = 8 against 5.7 / 0.9 = 6.4).
+    agent._goal_choice_xy = None
+    choice = agent._choose_goal([behind, _object(2.5, 2.5, 0.15)], points, grid, field, free, xy)
+    assert np.allclose(choice.centroid_xy, (4.2, 0.5)) and 5.5 < choice.path_m < 7.5
+    # The choice is kept unless another is clearly better: no dithering between two instances.
+    near_tie = agent._choose_goal([behind, _object(2.5, 2.5, 0.22)], points, grid, field, free, xy)
+    assert np.allclose(near_tie.centroid_xy, (4.2, 0.5))
+    agent._goal_choice_xy = None
+    assert np.allclose(agent._choose_goal([behind, _object(2.5, 2.5, 0.22)], points, grid, field, free, xy)
+                       .centroid_xy, (2.5, 2.5))
+    # An object outside the layers ranks by its straight line times the detour factor.
+    agent._goal_choice_xy = None
+    far = agent._choose_goal([_object(20.0, 0.5, 0.9)], np.array([[20.0, 0.5, 0.4]]), grid, field, free, xy)
+    assert not far.near.any() and math.isinf(far.path_m) and math.isclose(far.cost, 1.5 * 17.5 / 0.9)
+
+
+def test_the_agent_explores_the_frontier_of_most_gain_per_metre_of_path():
+    grid = Grid(np.zeros(2), 0.05, (200, 60))
+    free = np.ones(grid.shape, bool)
+    unexplored = np.zeros(grid.shape, bool)
+    # Near (1 m walk): a frontier onto a 0.5 m pocket; far (8 m walk): onto 3 m of unexplored.
+    unexplored[40:50, 50:60] = True
+    unexplored[170:200, 0:60] = True
+    frontier = np.zeros(grid.shape, bool)
+    frontier[40:50, 49] = True
+    frontier[169, :] = True
+    agent = NavAgent(None, None, None)
+    xy = np.array([2.2, 1.0])
+    field = path_lengths(free, grid.cell(xy), grid.resolution_m)
+    target, why = agent._choose_frontier(grid, frontier, unexplored, field, xy, None)
+    assert target[0] == 169 and why.startswith("frontier of") and " at 6." in why
+    # Nothing to gain anywhere else: the near one.
+    unexplored[170:200] = False
+    target, _ = agent._choose_frontier(grid, frontier, unexplored, field, xy, None)
+    assert 40 <= target[0] < 50
+    # Unreachable frontiers are none.
+    assert agent._choose_frontier(grid, frontier, unexplored, np.full(grid.shape, np.inf), xy, None) \
+        == (None, "no frontier")
+
+
 def test_the_llm_reasoner_speaks_openai_chat_and_falls_back_to_the_rule():
     server = HTTPServer(("127.0.0.1", 0), ChatHandler)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
@@ -224,10 +335,10 @@ def map_server(tmp_path_factory):
 
 @pytest.mark.slow
 def test_shared_memory_makes_the_second_search_for_a_chair_shorter(map_server):
-    # A chair 4.1 m away whose room the first agent's exploration reaches late.
-    scene = generate_house(1)
+    # A chair 4.9 m away whose room the first agent's exploration reaches late.
+    scene = generate_house(0)
     simulator = Simulator(scene)
-    (episode,) = make_episodes(scene, simulator.grid, 1, seed=1, min_geodesic_m=2.0, goals=("chair",))
+    (episode,) = make_episodes(scene, simulator.grid, 1, seed=0, min_geodesic_m=3.0, goals=("chair",))
     settings = AgentSettings(max_steps=300)
     with MapClient.http(map_server.url) as client:
         for map_id in ("shared", "fresh-1", "fresh-2"):
@@ -258,6 +369,58 @@ def test_shared_memory_makes_the_second_search_for_a_chair_shorter(map_server):
         after = client.stats("shared")
         assert reader.success and reader.goal_known_at_start and reader.steps < first.steps
         assert (after.seq, after.voxels, after.observations) == (before.seq, before.voxels, before.observations)
+
+
+class MislabelsInFrames:
+    """A segmenter (the ground truth) that, in the frames listed (counted from 0), labels
+    everything within a metre as the goal: a mislabelled patch close by."""
+
+    def __init__(self, goal: str, frames: set[int]) -> None:
+        self.inner = SimulatedPerception("perfect")
+        self.classes = self.inner.classes
+        self.goal, self.frames, self.frame = goal, frames, 0
+
+    def segment(self, observation):
+        labels, confidences = self.inner.segment(observation)
+        if self.frame in self.frames:
+            close = (observation.depth_m > 0) & (observation.depth_m < 1.0)
+            labels, confidences = labels.copy(), confidences.copy()
+            labels[close], confidences[close] = self.classes.index(self.goal), 0.9
+        self.frame += 1
+        return labels, confidences
+
+
+def _facing_a_wall(simulator: Simulator) -> tuple[float, float, float]:
+    """A navigable pose whose view is mostly within a metre (a wall or furniture close ahead)."""
+    for i, j in np.argwhere(simulator.grid.navigable)[::37]:
+        x, y = simulator.grid.center((i, j))
+        for yaw in np.linspace(-math.pi, math.pi, 8, endpoint=False):
+            view = simulator.render(simulator.spawn(float(x), float(y), float(yaw)))
+            if ((view.depth_m > 0) & (view.depth_m < 1.0)).sum() > 20_000:
+                return float(x), float(y), float(yaw)
+    raise AssertionError("no pose faces a wall")
+
+
+@pytest.mark.slow
+def test_the_agent_stops_only_when_a_second_look_confirms_the_goal(map_server):
+    simulator = Simulator(generate_house(3))
+    x, y, yaw = _facing_a_wall(simulator)
+    with MapClient.http(map_server.url) as client:
+        results = {}
+        for name, frames in (("once", {0}), ("twice", {0, 2})):
+            client.create_map(f"confirm-{name}")
+            body = SimulatedBody(simulator, simulator.spawn(x, y, yaw))
+            agent = NavAgent(client, body, MislabelsInFrames("bed", frames), settings=AgentSettings(max_steps=40))
+            results[name] = (agent.run_task("bed", f"confirm-{name}"), body)
+    # Mislabelled in one frame only: the look away and back does not confirm it; no stop, the search goes on.
+    once, body = results["once"]
+    assert once.decisions[:2] == ["confirm", "unconfirmed sighting"] and once.unconfirmed_sightings == 1
+    assert not (once.stopped and once.steps <= 3) and body.steps > 3
+    # Seen again from the same place (frame 2: after the turn away, frame 1, and back): stop there,
+    # two turns later, having walked nowhere.
+    twice, body = results["twice"]
+    assert twice.stopped and twice.decisions == ["confirm"] and twice.unconfirmed_sightings == 0
+    assert twice.steps == 3 and twice.path_length_m == 0.0
 
 
 @pytest.mark.slow

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from tcsm.agent.episodes import spl
-from tcsm.agent.experiments import EXPERIMENTS, SIZES, units
+from tcsm.agent.experiments import EXPERIMENTS, SIZES, Unit, units
 from tcsm.agent.stats import bootstrap, metrics
 
 
@@ -44,14 +44,24 @@ def test_every_experiment_has_its_conditions():
     size = SIZES["quick"]
     assert {u.condition for u in units("psm", size)} == {"stateless", "persistent", "persistent / decay"}
     assert {u.agents for u in units("multi-agent", size)} == {1, 2, 4}
-    assert len({u.condition for u in units("ablation", size)}) == 8
+    ablation = units("ablation", size)
+    assert len({u.condition for u in ablation}) == 8 * (1 + len(size.ablation_presets)) == 16
+    assert {u.perception for u in ablation if u.condition.endswith(" / noisy")} == {"noisy"}
+    assert {u.perception for u in ablation if not u.condition.endswith(" / noisy")} == {"glee-like"}
+    # The paper's regime: large homes, 500 steps, glee-like perception.
+    for experiment in ("psm", "memory-size", "multi-agent"):
+        assert all(u.scene.endswith(":large") and u.max_steps == 500 and u.perception == "glee-like"
+                   for u in units(experiment, size)), experiment
+    assert len(units("psm", size)) == 3 * len(size.scenes)
+    assert {u.perception for u in units("psm", size, "noisy")} == {"noisy"}  # --perception overrides
+    assert {u.perception for u in units("ablation", size, "good")} == {"good"}
     assert len({u.condition for u in units("gamma", size)}) == len(size.gammas) * len(size.presets)
     dynamic = units("dynamic", size)
     assert {u.condition for u in dynamic} == {"stateless", "persistent / off", "persistent / decay"}
     assert {(u.memory, u.free_space) for u in dynamic} == {("stateless", "off"), ("persistent", "off"),
                                                           ("persistent", "decay")}
     assert all(u.changes == size.changes and u.tasks == size.dynamic_tasks for u in dynamic)
-    assert {u.scene for u in dynamic} == set(size.scenes)
+    assert {u.scene for u in dynamic} == set(size.dynamic_scenes) == {"seed:3", "seed:1"}
     assert SIZES["full"].memory_sizes == (0, 1, 5, 10, 20, 40)
     keys = [u.key for e in EXPERIMENTS for u in units(e, size)]
     assert len(keys) == len(set(keys))
@@ -143,7 +153,8 @@ def test_a_results_database_from_before_the_dynamic_columns_gains_them_on_open(t
 
 def test_the_units_of_the_earlier_experiments_keep_their_keys():
     # A rerun in an --out written before `dynamic` existed resumes its finished units.
-    (unit,) = [u for u in units("psm", SIZES["quick"]) if u.condition == "stateless" and u.scene == "seed:3"]
+    # (the quick size of then: its psm stateless unit in apartment 3).
+    unit = Unit("psm", "stateless", "seed:3", 0, memory="stateless", tasks=4, max_steps=300, perception="good")
     assert unit.key == "psm|stateless|seed:3|0|55baa900"
 
 
