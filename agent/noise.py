@@ -90,25 +90,35 @@ class SegmentationNoise:
             labels[seen] = class_id[seen]
             confidences[seen] = 1.0
             return labels, confidences
-        ids, inverse, pixels = np.unique(instance.reshape(-1), return_inverse=True, return_counts=True)
+        # Per instance by counting, not sorting: ids are small integers (-1: nothing), shifted by one.
+        shifted = instance.reshape(-1).astype(np.intp) + 1
+        counts = np.bincount(shifted)
+        present = np.flatnonzero(counts)  # ascending ids, as the draws below have always gone
+        class_of = np.zeros(len(counts), np.intp)
+        class_of[shifted] = class_id.reshape(-1)  # an instance has one class
+        is_structure = np.isin(class_of, [CLASS_ID[c] for c in STRUCTURE])
+        # Only objects large enough to be detected need their median depth: sort just their pixels.
+        needs_depth = np.zeros(len(counts), bool)
+        needs_depth[present] = ~is_structure[present] & (counts[present] >= p.min_pixels)
+        needs_depth[0] = False
+        chosen = np.flatnonzero(needs_depth[shifted])
+        chosen = chosen[np.argsort(shifted[chosen], kind="stable")]
+        run_ends = np.cumsum(np.where(needs_depth, counts, 0))
         flat_depth = depth_m.reshape(-1)
-        order = np.argsort(inverse, kind="stable")
-        starts = np.r_[0, np.cumsum(pixels)[:-1]]
-        reported = np.full(len(ids), UNLABELED, np.uint16)
-        confidence = np.zeros(len(ids), np.float32)
-        for k, instance_id in enumerate(ids.tolist()):
-            if instance_id < 0:
+        reported = np.full(len(counts), UNLABELED, np.uint16)
+        confidence = np.zeros(len(counts), np.float32)
+        for k in present.tolist():
+            if k == 0:  # no instance
                 continue
-            members = order[starts[k]:starts[k] + pixels[k]]
-            truth = CATEGORIES[int(class_id.reshape(-1)[members[0]])]
-            distance = float(np.median(flat_depth[members]))
+            truth = CATEGORIES[int(class_of[k])]
             if truth in STRUCTURE:
                 chance = 0.99
-            elif pixels[k] < p.min_pixels:
+            elif counts[k] < p.min_pixels:
                 chance = 0.0
             else:
+                distance = float(np.median(flat_depth[chosen[run_ends[k] - counts[k]:run_ends[k]]]))
                 chance = (p.detect_max / (1 + np.exp((distance - p.detect_range_m) / p.detect_falloff_m))
-                          * min(1.0, pixels[k] / p.full_view_pixels))
+                          * min(1.0, counts[k] / p.full_view_pixels))
             if rng.random() >= chance:
                 continue
             label = truth
@@ -117,8 +127,8 @@ class SegmentationNoise:
             a, b = p.right_beta if label == truth else p.wrong_beta
             reported[k] = CLASS_ID[label]
             confidence[k] = rng.beta(a, b) if b > 0 else 1.0
-        labels = reported[inverse].reshape(instance.shape)
-        confidences = confidence[inverse].reshape(instance.shape)
+        labels = reported[shifted].reshape(instance.shape)
+        confidences = confidence[shifted].reshape(instance.shape)
         if p.bleed_px:
             labels, confidences = self._bleed(instance, labels, confidences)
         for _ in range(rng.poisson(p.false_positives)):
@@ -131,7 +141,7 @@ class SegmentationNoise:
     def _bleed(self, instance, labels, confidences):
         """Labels spill across instance boundaries: near an edge, a pixel takes a shifted neighbour's."""
         p, rng = self.params, self.rng
-        edge = ndimage.morphological_gradient(instance, size=3) != 0
+        edge = boundaries(instance)
         near_edge = ndimage.binary_dilation(edge, iterations=p.bleed_px)
         dy, dx = rng.integers(-p.bleed_px, p.bleed_px + 1, size=2)
         shifted_labels = np.roll(labels, (int(dy), int(dx)), axis=(0, 1))
@@ -146,3 +156,15 @@ class SegmentationNoise:
         disc = (yy - cy) ** 2 + (xx - cx) ** 2 <= radius ** 2
         labels[disc] = CLASS_ID[str(rng.choice(OBJECT_CLASSES))]
         confidences[disc] = rng.beta(*self.params.wrong_beta)
+
+
+def boundaries(instance: np.ndarray) -> np.ndarray:
+    """Pixels with a 3x3 neighbour of another instance: where `morphological_gradient(instance,
+    size=3)` is not 0, by eight shifted comparisons instead of two 3x3 filters."""
+    edge = np.zeros(instance.shape, bool)
+    for a, b in ((np.s_[1:, :], np.s_[:-1, :]), (np.s_[:, 1:], np.s_[:, :-1]),
+                 (np.s_[1:, 1:], np.s_[:-1, :-1]), (np.s_[1:, :-1], np.s_[:-1, 1:])):
+        differs = instance[a] != instance[b]
+        edge[a] |= differs
+        edge[b] |= differs
+    return edge

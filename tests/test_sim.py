@@ -11,6 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import ndimage
 
 from tcsm.agent.episodes import (
@@ -24,7 +26,7 @@ from tcsm.agent.episodes import (
     task_sequences,
 )
 from tcsm.agent.generator import generate_house, generate_large_home
-from tcsm.agent.noise import PRESETS, SegmentationNoise
+from tcsm.agent.noise import PRESETS, SegmentationNoise, boundaries
 from tcsm.agent.procthor import load_house
 from tcsm.agent.scene import (
     CATEGORIES,
@@ -310,6 +312,13 @@ def test_noise_presets_move_the_confusion_statistics_in_the_documented_direction
         assert stats[name]["right_confidence"] > stats[name]["wrong_confidence"] > 0, name
     with pytest.raises(ValueError, match="unknown noise preset"):
         SegmentationNoise("psychedelic")
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 10_000), shape=st.tuples(st.integers(1, 12), st.integers(1, 12)), ids=st.integers(1, 4))
+def test_instance_boundaries_are_where_the_3x3_morphological_gradient_is_not_zero(seed, shape, ids):
+    instance = np.random.default_rng(seed).integers(-1, ids, size=shape).astype(np.int32)
+    assert np.array_equal(boundaries(instance), ndimage.morphological_gradient(instance, size=3) != 0)
 
 
 def test_the_sample_procthor_house_loads_with_its_rooms_doors_and_objects():
