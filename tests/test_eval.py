@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import re
 import sqlite3
 import subprocess
 import sys
@@ -112,6 +113,17 @@ def test_a_smoke_run_of_every_experiment_records_reports_and_resumes(tmp_path):
     assert {r[1] for r in dynamic if r[0] == "persistent / decay"} == {"decay"}
     assert "| persistent / decay |" in report
     assert "| persistent |" in report and "| N = 1 |" in report and "| 2 agents |" in report
+    # What the agent did: the floor each posting episode added to its map, BLOS plans, unconfirmed
+    # sightings; the read-only episodes explore nothing.
+    behaviour = db.execute("SELECT memory, explored_m2, blos_plans, unconfirmed_sightings, used_blos FROM episodes"
+                           ).fetchall()
+    assert all(e is None for m, e, _, _, _ in behaviour if m == "read-only")
+    assert all(e is not None and e >= 0 for m, e, _, _, _ in behaviour if m != "read-only")
+    assert any(e > 1.0 for m, e, _, _, _ in behaviour if m == "stateless")
+    assert all(b >= 0 and u >= 0 and (b > 0) == bool(used) for _, _, b, u, used in behaviour)
+    assert "steps per m² explored" in report and "| memory | task pairs | SR gain | SPL gain |" in report
+    assert re.search(r"\| persistent \| 1 \| [+-]\d+\.\d \[[+-]\d+, [+-]\d+\] \|", report), report
+    assert "BLOS fired in" in report and "| weighted / persistent / good |" in report
     for plot in ("psm-by-task.png", "memory-size.png"):
         assert (out / plot).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with (out / "episodes.csv").open() as f:
