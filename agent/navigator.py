@@ -20,7 +20,8 @@ a look away and back (two turns, no distance) gives a second frame from the same
 only when that frame's own labels show the goal close too does it call stop; otherwise it counts
 an unconfirmed sighting and searches on (one frame's mislabelled patch is no goal).
 Arriving where memory put its goal (within `stop_distance_m - approach_margin_m`, facing it)
-and not seeing it close in the current frame's own labels, it records a *stale goal visit* (in
+and not seeing it close in the current frame's own labels, it looks again (away and back); not
+seeing it in that frame either, it records a *stale goal visit* (in
 the step log's decisions and `TaskResult.stale_goal_visits`), leaves that object aside for the
 rest of the task and searches on: the goal moved, was removed, or was a false detection.
 It detects being stuck (no progress over several moves) and recovers by turning away and
@@ -94,7 +95,7 @@ class AgentSettings:
     stop_distance_m: float = 0.9
     stop_pixels: int = 300
     # Metres inside `stop_distance_m` the approach aims: standing that close to a goal point and
-    # facing it without seeing the goal close, the agent records a stale goal visit.
+    # facing it without seeing the goal close, in two frames, the agent records a stale goal visit.
     approach_margin_m: float = 0.1
     # Metres beyond `stop_distance_m` within which the agent turns to face a known goal point
     # instead of planning to it.
@@ -252,15 +253,21 @@ class NavAgent:
         """The goal was seen close: look away and back (two turns, no distance walked) and say
         whether the frame from the same place shows it close too, with its own labels."""
         result.decisions.append("confirm")
-        looked = self._step("turn_left", result)
-        again = self._step("turn_right", result)
-        if looked is observation or again is looked:  # out of budget: no second look, no stop
-            return again, False
+        again = self._look_away_and_back(observation, result)
+        if again is None:  # out of budget: no second look, no stop
+            return self._last, False
         if self._sees_goal_close(again):
             return again, True
         result.unconfirmed_sightings += 1
         result.decisions.append("unconfirmed sighting")
         return again, False
+
+    def _look_away_and_back(self, observation: Observation, result: TaskResult) -> Observation | None:
+        """A second frame from the same place: a turn away and one back (two steps, no distance);
+        None when the step budget has no room for it."""
+        looked = self._step("turn_left", result)
+        again = self._step("turn_right", result)
+        return None if looked is observation or again is looked else again
 
     def _goal_points(self, goal: str) -> tuple[np.ndarray, float]:
         """The goal's semantic points in the map and their best confidence (0 when none)."""
@@ -328,9 +335,14 @@ class NavAgent:
                 if np.linalg.norm(nearest[:2] - xy) <= s.stop_distance_m - s.approach_margin_m \
                         and not self._sees_goal_close(observation):
                     # Where memory put the goal, facing it, and this frame's own labels do not show
-                    # it close: the goal moved, was removed, or was a false detection. Record the
-                    # visit and search on; the frame posted from here is what lets a map with
-                    # free-space decay forget it.
+                    # it close. One frame can miss what is there: look again from here first.
+                    result.decisions.append("look again")
+                    again = self._look_away_and_back(observation, result)
+                    if again is None or self._sees_goal_close(again):
+                        return again or self._last  # there after all: the stop check confirms it
+                    # Twice not there: the goal moved, was removed, or was a false detection.
+                    # Record the visit and search on; the frames posted from here are what let a
+                    # map with free-space decay forget it.
                     where = points[:, :2].mean(axis=0)
                     self._rejected.append(where)
                     self._goal_choice_xy = None
