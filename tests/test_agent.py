@@ -14,6 +14,7 @@ from http.server import BaseHTTPRequestHandler, HTTPServer
 
 import numpy as np
 import pytest
+from grid_reference import brute_force_distances
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from server_process import ServerProcess
@@ -210,30 +211,6 @@ def test_path_lengths_are_the_literal_dijkstras_over_free_cells(seed, shape, den
     expected = brute_force_distances(free, sources, 0.05)
     assert np.array_equal(np.isinf(got), np.isinf(expected))
     assert np.allclose(got[np.isfinite(got)], expected[np.isfinite(expected)])
-
-
-def brute_force_distances(navigable: np.ndarray, sources: np.ndarray, r: float) -> np.ndarray:
-    """Dijkstra by hand with a heap, 8 neighbours, no corner cutting."""
-    distance = np.full(navigable.shape, np.inf)
-    heap = [(0.0, int(i), int(j)) for i, j in np.argwhere(sources & navigable)]
-    for _, i, j in heap:
-        distance[i, j] = 0.0
-    heapq.heapify(heap)
-    while heap:
-        d, i, j = heapq.heappop(heap)
-        if d > distance[i, j]:
-            continue
-        for di in (-1, 0, 1):
-            for dj in (-1, 0, 1):
-                a, b = i + di, j + dj
-                if (di, dj) == (0, 0) or not (0 <= a < navigable.shape[0] and 0 <= b < navigable.shape[1]):
-                    continue
-                if not navigable[a, b] or (di and dj and not (navigable[i + di, j] and navigable[i, j + dj])):
-                    continue
-                if d + r * (math.sqrt(2) if di and dj else 1.0) < distance[a, b] - 1e-12:
-                    distance[a, b] = d + r * (math.sqrt(2) if di and dj else 1.0)
-                    heapq.heappush(heap, (distance[a, b], a, b))
-    return distance
 
 
 def _object(x: float, y: float, confidence: float) -> ObjectPublic:
