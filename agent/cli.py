@@ -190,7 +190,7 @@ def _bench(scene: Scene, sim, args: argparse.Namespace) -> int:
             render_ms.append((middle - start) * 1e3)
             noise_ms.append((time.perf_counter() - middle) * 1e3)
     render_ms, noise_ms = render_ms[1:], noise_ms[1:]  # the first builds the ray bundle
-    result = {"scene": scene.name, "frames": len(render_ms), "triangles": sim.caster.n_triangles,
+    result = {"scene": scene.name, "frames": len(render_ms), "triangles": sim.renderer.n_triangles,
               "render_ms_median": float(np.median(render_ms)), "render_ms_p90": float(np.percentile(render_ms, 90)),
               "noise_ms_median": float(np.median(noise_ms)), "noise_ms_p90": float(np.percentile(noise_ms, 90)),
               "noise": args.noise}

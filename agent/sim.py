@@ -2,8 +2,8 @@
 
 Faithful to Habitat's ObjectNav setup: a 640x480 camera with a 79 deg horizontal field of view at
 0.88 m, depth 0.1-10 m, a body of radius 0.18 m, actions `move_forward` (0.25 m), `turn_left` /
-`turn_right` (30 deg) and `stop`. Rendering is ray casting with embree (`tcsm.schemas.raycast`)
-through rays computed once per camera. Collisions: the body may stand only on navigable cells
+`turn_right` (30 deg) and `stop`. Rendering is a z-buffer rasteriser (`tcsm.agent.render`): what
+a ray through every pixel centre would hit. Collisions: the body may stand only on navigable cells
 (`NavGrid`: room floor where a 0.18 m disc touches nothing); a blocked step slides along the
 obstacle (its x or y part alone, as far as it goes) or stops, as Habitat's sliding does.
 Several bodies can share one Simulator (they do not collide with each other).
@@ -17,10 +17,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
+from tcsm.agent.render import NO_HIT_ID, Renderer, boxes_to_triangles
 from tcsm.agent.scene import CATEGORIES, CLASS_ID, FLOOR_ID, Scene
 from tcsm.schemas.camera import Intrinsics
 from tcsm.schemas.frame import UNLABELED
-from tcsm.schemas.raycast import NO_HIT_ID, RayCaster, boxes_to_triangles
 
 CAMERA = Intrinsics.from_hfov(640, 480, 79.0)
 CAMERA_HEIGHT_M = 0.88
@@ -121,7 +121,7 @@ class BodyState:
 
 
 class Simulator:
-    """A scene, its ray caster and its navigable grid, shared by any number of bodies."""
+    """A scene, its renderer and its navigable grid, shared by any number of bodies."""
 
     def __init__(self, scene: Scene) -> None:
         self.scene = scene
@@ -131,7 +131,7 @@ class Simulator:
         edges1, edges2 = triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0]
         normals = np.cross(edges1, edges2)
         self.triangle_normal = normals / np.linalg.norm(normals, axis=1, keepdims=True)
-        self.caster = RayCaster(triangles, np.arange(len(triangles), dtype=np.int32))
+        self.renderer = Renderer(triangles, np.arange(len(triangles), dtype=np.int32))
         self.instance_class = {int(i): CLASS_ID[scene.category_of(int(i))] for i in np.unique(ids)}
         # Per triangle, with one more entry for "nothing" (index -1): everything a pixel needs.
         self._triangle_instance = np.append(self.triangle_instance, -1).astype(np.int32)
@@ -147,12 +147,13 @@ class Simulator:
         """The camera's view from a body (at CAMERA_HEIGHT_M) or from a T_W_S."""
         T_W_S = (camera_pose(body_or_pose.x, body_or_pose.y, body_or_pose.yaw_rad)
                  if isinstance(body_or_pose, BodyState) else np.asarray(body_or_pose, float))
-        depth, triangle = self.caster.render(CAMERA, T_W_S, max_range_m=MAX_DEPTH_M)
+        depth, triangle = self.renderer.render_triangles(CAMERA, T_W_S, max_range_m=MAX_DEPTH_M)
         too_near = depth < MIN_DEPTH_M
         depth[too_near] = 0.0
         triangle[too_near] = NO_HIT_ID  # -1 picks the trailing "nothing" entry of each table
-        return View(depth, self._triangle_instance[triangle], self._triangle_class[triangle],
-                    self._triangle_rgb[triangle], T_W_S)
+        # np.take: a quarter of the time of fancy indexing for a (T + 1, 3) table
+        return View(depth, np.take(self._triangle_instance, triangle), np.take(self._triangle_class, triangle),
+                    np.take(self._triangle_rgb, triangle, axis=0), T_W_S)
 
     # ------------------------------------------------------------------ bodies
     def spawn(self, x: float, y: float, yaw_rad: float = 0.0, agent_id: str = "robot-1") -> BodyState:

@@ -1,4 +1,4 @@
-"""`tcsm bench`: the map rows of the paper's Table 5, measured on ray-cast frames of furnished rooms.
+"""`tcsm bench`: the map rows of the paper's Table 5, measured on rendered frames of furnished rooms.
 
 This module is the command line: its options, which benchmark runs, the machine it ran on and the
 JSON report. The map's figures are measured by `tcsm.bench.map`; `--http`, `--zenoh`,
@@ -162,11 +162,7 @@ def run(args: argparse.Namespace) -> int:
         print(format_fleet(row))
         _write_json(args.json, result)
         return 1 if row["violations"] else 0
-    try:
-        house = bench_house(seed=args.seed)
-    except ImportError as error:  # the ray caster's embreex is an extra
-        print(f"tcsm bench: {error}", file=sys.stderr)
-        return 1
+    house = bench_house(seed=args.seed)
     result.update(rows=[], flatness=None, store=[])
     if args.dashboard or args.zenoh or args.http:
         name, row, report = _service_bench(args, house, progress)

@@ -42,7 +42,7 @@ class BenchHouse:
 
 
 def bench_house(seed: int = 0) -> BenchHouse:
-    """The seeded apartment (ImportError without embreex, the ray caster's extra)."""
+    """The seeded apartment."""
     return BenchHouse(Simulator(generate_house(seed, BENCH_ROOMS)), seed)
 
 

@@ -1,4 +1,4 @@
-"""The map rows of the paper's Table 5, measured on ray-cast frames of furnished rooms.
+"""The map rows of the paper's Table 5, measured on rendered frames of furnished rooms.
 
 For each voxel size it fuses the benchmark's frame stream (`tcsm.bench.frames`: the simulator's
 640x480 camera, HFOV 79 deg, at 0.88 m, touring its procedural apartment room by room) until

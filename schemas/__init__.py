@@ -1,8 +1,7 @@
 """The shared vocabulary of tcsm: camera model, frames, voxel indexing, voxel observations, codecs.
 
 Everything both the server and the agents need lives here; it depends on numpy, pydantic and
-msgpack only (and, lazily, embreex for the ray caster in `tcsm.schemas.raycast` and zenoh for the
-session configs of `tcsm.schemas.zenoh_config`).
+msgpack only (and, lazily, zenoh for the session configs of `tcsm.schemas.zenoh_config`).
 """
 
 from tcsm.schemas.camera import Intrinsics, PoseError, validate_pose

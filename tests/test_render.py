@@ -1,9 +1,8 @@
-"""The ray caster (tcsm.schemas.raycast)."""
+"""The renderer (tcsm.agent.render): a z-buffer rasteriser held to a literal ray caster."""
 
 from __future__ import annotations
 
 import math
-import sys
 from collections import Counter
 
 import numpy as np
@@ -11,8 +10,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from tcsm.agent.render import NEAR_M, Renderer, boxes_to_triangles
 from tcsm.schemas.camera import Intrinsics, pixel_rays_S
-from tcsm.schemas.raycast import EMBREEX_MISSING, RayCaster, boxes_to_triangles
 
 INTRINSICS = Intrinsics.from_hfov(640, 480, 79.0)
 SMALL = Intrinsics(fx=60.0, fy=55.0, cx=39.5, cy=29.5, width=80, height=60)
@@ -29,9 +28,9 @@ def looking(position, yaw_rad, pitch_rad=0.0) -> np.ndarray:
     return T_W_S
 
 
-def box_caster(center, size, yaw=0.0, box_id=7) -> RayCaster:
+def box_caster(center, size, yaw=0.0, box_id=7) -> Renderer:
     triangles, box_of_triangle = boxes_to_triangles([center], [size], [yaw])
-    return RayCaster(triangles, np.full(len(box_of_triangle), box_id, dtype=np.int32))
+    return Renderer(triangles, np.full(len(box_of_triangle), box_id, dtype=np.int32))
 
 
 def plane_depth(intrinsics, T_W_S, normal_W, offset):
@@ -99,29 +98,96 @@ def test_max_range_applies_to_the_z_depth():
     assert depth_m.max() <= max_range_m
 
 
-def test_camera_rays_are_cached_per_intrinsics():
-    caster = box_caster(center=(3.5, 0.0, 0.0), size=(1.0, 4.0, 3.0))
-    first, _ = caster.render(SMALL, looking((0, 0, 0), 0.0))
-    rays = caster._rays[SMALL]
-    second, _ = caster.render(SMALL, looking((0, 0, 0), 0.1))
-    assert caster._rays[SMALL] is rays and len(caster._rays) == 1
-    assert not np.array_equal(first, second)
+def test_a_box_around_the_camera_is_seen_from_inside_and_the_near_plane_cuts_a_face():
+    # Inside a closed box every ray hits its inner faces: no back-face culling.
+    caster = box_caster(center=(0.0, 0.0, 0.0), size=(4.0, 6.0, 3.0))
+    depth_m, ids = caster.render(SMALL, looking((0, 0, 0), 0.0), max_range_m=10.0)
+    np.testing.assert_allclose(depth_m[SMALL.height // 2, SMALL.width // 2], 2.0, atol=1e-5)
+    assert np.all(ids == 7) and np.all(depth_m > 0)
+    # A wall crossing the near plane (one end behind the camera) is drawn where it is in front.
+    wall = box_caster(center=(0.0, 1.0, 0.0), size=(10.0, 0.1, 3.0), box_id=2)
+    depth_m, ids = wall.render(SMALL, looking((0, 0, 0), 0.3), max_range_m=10.0)
+    seen = ids == 2
+    assert 0 < seen.sum() < seen.size
+    np.testing.assert_allclose(depth_m[seen], reference_render(wall, SMALL, looking((0, 0, 0), 0.3))[0][seen],
+                               rtol=1e-5)
 
 
-def test_missing_embreex_says_how_to_install_it(monkeypatch):
-    monkeypatch.setitem(sys.modules, "embreex", None)
-    monkeypatch.setitem(sys.modules, "embreex.rtcore_scene", None)
-    monkeypatch.setitem(sys.modules, "embreex.mesh_construction", None)
-    triangles, box_of_triangle = boxes_to_triangles([(0, 0, 0)], [(1, 1, 1)], [0.0])
-    with pytest.raises(ImportError, match=r"pip install 'tcsm\[sim\]'"):
-        RayCaster(triangles, box_of_triangle)
-    assert EMBREEX_MISSING == "ray casting needs embreex: pip install 'tcsm[sim]'"
+def test_the_nearest_of_two_overlapping_boxes_wins_whatever_their_order():
+    triangles, box_of = boxes_to_triangles([(4.0, 0.0, 0.0), (6.0, 0.0, 0.0)], [(1.0, 2.0, 2.0), (1.0, 8.0, 8.0)],
+                                           [0.0, 0.0])
+    for order in (np.arange(len(triangles)), np.arange(len(triangles))[::-1]):
+        depth_m, ids = Renderer(triangles[order], box_of[order]).render(SMALL, looking((0, 0, 0), 0.0))
+        assert ids[SMALL.height // 2, SMALL.width // 2] == 0
+        assert depth_m[SMALL.height // 2, SMALL.width // 2] == pytest.approx(3.5, abs=1e-5)
+        assert set(np.unique(ids)) == {0, 1}
+
+
+def reference_render(renderer: Renderer, intrinsics: Intrinsics, T_W_S, max_range_m=10.0):
+    """The literal definition: one ray through every pixel centre, intersected with every
+    triangle (Moller-Trumbore, float64), the nearest hit kept. Also returns, per pixel, how far
+    (in barycentric units) the ray passes from the nearest triangle's edge, and the gap to the
+    second-nearest hit's depth (where the two could swap under rounding)."""
+    x_over_z, y_over_z = pixel_rays_S(intrinsics)
+    rays = np.stack([x_over_z, y_over_z, np.ones_like(x_over_z)], axis=-1).reshape(-1, 3) @ T_W_S[:3, :3].T
+    origin = T_W_S[:3, 3]
+    tri = renderer._triangles_W
+    e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
+    h = np.cross(rays[:, None, :], e2[None])  # (P, T, 3)
+    det = np.einsum("tk,ptk->pt", e1, h)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inverse = 1.0 / det
+        s = origin - tri[:, 0]
+        b1 = np.einsum("tk,ptk->pt", s, h) * inverse
+        q = np.cross(s, e1)
+        b2 = np.einsum("pk,tk->pt", rays, q) * inverse
+        z = np.einsum("tk,tk->t", e2, q)[None, :] * inverse  # the ray's t, which is the z-depth here
+    margin = np.minimum(np.minimum(b1, b2), 1 - b1 - b2)
+    hit = np.isfinite(z) & (margin >= 0) & (z >= NEAR_M) & (z <= max_range_m)
+    z = np.where(hit, z, np.inf)
+    order = np.argsort(z, axis=1)
+    pixels = np.arange(len(rays))
+    nearest, second = order[:, 0], order[:, 1] if z.shape[1] > 1 else order[:, 0]
+    depth = z[pixels, nearest]
+    found = np.isfinite(depth)
+    ids = np.where(found, renderer.triangle_ids[nearest], -1)
+    edge_margin = np.where(found, margin[pixels, nearest], np.inf)
+    with np.errstate(invalid="ignore"):  # inf - inf where nothing is hit
+        tie_gap = z[pixels, second] - depth
+    shape = (intrinsics.height, intrinsics.width)
+    return (np.where(found, depth, 0.0).reshape(shape), ids.reshape(shape), edge_margin.reshape(shape),
+            tie_gap.reshape(shape))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 6).flatmap(lambda n: st.tuples(
+    st.lists(st.tuples(st.floats(-3, 3), st.floats(-3, 3), st.floats(-1, 2)), min_size=n, max_size=n),
+    st.lists(st.tuples(*[st.floats(0.05, 3)] * 3), min_size=n, max_size=n),
+    st.lists(st.floats(-3.2, 3.2), min_size=n, max_size=n))),
+    st.tuples(st.floats(-2, 2), st.floats(-2, 2), st.floats(0, 1.5)), st.floats(-3.2, 3.2), st.floats(-0.6, 0.6),
+    st.floats(1.0, 10.0))
+def test_the_rasteriser_sees_what_a_ray_through_each_pixel_centre_hits(boxes, position, yaw, pitch, max_range_m):
+    centers, sizes, yaws = (np.array(a, dtype=np.float64) for a in boxes)
+    triangles, box_of = boxes_to_triangles(centers, sizes, yaws)
+    renderer = Renderer(triangles, box_of)
+    T_W_S = looking(position, yaw, pitch)
+    depth_m, ids = renderer.render(SMALL, T_W_S, max_range_m=max_range_m)
+    expected_depth, expected_ids, edge_margin, tie_gap = reference_render(renderer, SMALL, T_W_S, max_range_m)
+    # Pixel centres within rounding of a triangle's edge, or of the range, may go either way.
+    clear = ((edge_margin > 1e-6) | (edge_margin == np.inf)) & (np.abs(expected_depth - max_range_m) > 1e-6)
+    clear &= ~((expected_ids == -1) & (ids != -1) & (depth_m > max_range_m - 1e-5))
+    np.testing.assert_array_equal(ids[clear] == -1, expected_ids[clear] == -1)
+    hit = clear & (expected_ids != -1)
+    np.testing.assert_allclose(depth_m[hit], expected_depth[hit], rtol=1e-5, atol=1e-6)
+    # Another box may win only where two surfaces meet at the same depth.
+    swapped = hit & (ids != expected_ids)
+    assert np.all(tie_gap[swapped] < 1e-5 * expected_depth[swapped] + 1e-6)
 
 
 def test_bad_geometry_is_refused_with_the_shapes():
     triangles, box_of_triangle = boxes_to_triangles([(0, 0, 0)], [(1, 1, 1)], [0.0])
     with pytest.raises(ValueError, match=r"triangle_ids must have shape \(12,\)"):
-        RayCaster(triangles, box_of_triangle[:5])
+        Renderer(triangles, box_of_triangle[:5])
     with pytest.raises(ValueError, match=r"sizes must have shape \(1, 3\)"):
         boxes_to_triangles([(0, 0, 0)], [(1, 1)], [0.0])
 
