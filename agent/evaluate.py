@@ -201,7 +201,8 @@ def run_eval(args: argparse.Namespace) -> int:
     for u in todo:  # an unfinished unit starts again from nothing
         drop_episodes(db, u.key)
     print(f"tcsm eval: {len(todo_all)} units of {', '.join(names)}, {len(finished & {u.key for u in todo_all})} "
-          f"already done; results in {out}", flush=True)
+          f"already done, {len({u.run_key for u in todo})} to run (a unit the same as another runs once); "
+          f"results in {out}", flush=True)
     if todo:
         from tcsm.agent.run import local_server
 
@@ -224,21 +225,30 @@ def run_eval(args: argparse.Namespace) -> int:
 
 
 def _run_units(todo: list[Unit], url: str, db: Database, run_id: int, workers: int, tqdm) -> None:
+    """Run each distinct unit once (`Unit.run_key`) in the worker pool; record its episodes under
+    every unit it stands for."""
+    same: dict[str, list[Unit]] = {}
+    for u in todo:
+        same.setdefault(u.run_key, []).append(u)
     context = multiprocessing.get_context("spawn")
     manager = context.Manager()
     progress = manager.Queue()
-    bar = tqdm(total=sum(u.episodes for u in todo), unit="episode", desc="tcsm eval", dynamic_ncols=True)
+    bar = tqdm(total=sum(group[0].episodes for group in same.values()), unit="episode", desc="tcsm eval",
+               dynamic_ncols=True)
     try:
         with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-            pending = {pool.submit(_worker, u, url, progress): u for u in todo}
+            pending = {pool.submit(_worker, group[0], url, progress): group for group in same.values()}
             while pending:
                 done, _ = concurrent.futures.wait(pending, timeout=0.5)
                 _drain(progress, bar)
                 for future in done:
-                    unit = pending.pop(future)
-                    key, rows = future.result()  # a failed unit stops the run; a rerun resumes it
-                    record_unit(db, run_id, key, unit.experiment, rows)
-                    bar.set_postfix_str(f"{unit.experiment}: {unit.condition}")
+                    group = pending.pop(future)
+                    _, rows = future.result()  # a failed unit stops the run; a rerun resumes it
+                    for unit in group:
+                        record_unit(db, run_id, unit.key, unit.experiment,
+                                    [{**row, "experiment": unit.experiment, "unit": unit.key,
+                                      "condition": unit.condition} for row in rows])
+                    bar.set_postfix_str(" = ".join(f"{u.experiment}: {u.condition}" for u in group))
             _drain(progress, bar)
     finally:
         bar.close()

@@ -91,6 +91,14 @@ class Unit:
         return f"{self.experiment}|{self.condition}|{self.scene}|{self.seed}|{digest}"
 
     @property
+    def run_key(self) -> str:
+        """What the unit runs, whatever experiment and row it stands for: two units with the same
+        run key (psm's persistent row and the ablation's weighted / BLOS / persistent in the same
+        house, say) are run once and recorded under both."""
+        parameters = {k: v for k, v in asdict(self).items() if k not in ("experiment", "condition")}
+        return json.dumps(parameters, sort_keys=True)
+
+    @property
     def map_prefix(self) -> str:
         return "eval-" + hashlib.sha1(self.key.encode()).hexdigest()[:12]
 

@@ -66,6 +66,20 @@ def test_every_experiment_has_its_conditions():
     assert SIZES["full"].memory_sizes == (0, 1, 5, 10, 20, 40)
     keys = [u.key for e in EXPERIMENTS for u in units(e, size)]
     assert len(keys) == len(set(keys))
+    # Rows that are the same run stand for each other and run once: in the first house psm's
+    # stateless and persistent rows are the ablation's weighted / BLOS ones and multi-agent's
+    # stateless and 1-agent rows; gamma 0.2 is the ablation's weighted / BLOS / persistent.
+    same: dict[str, set[str]] = {}
+    for e in EXPERIMENTS:
+        for u in units(e, size):
+            same.setdefault(u.run_key, set()).add(f"{u.experiment}: {u.condition}" + (f" in {u.scene}" if e == "psm" else ""))
+    shared = sorted(sorted(g) for g in same.values() if len(g) > 1)
+    assert shared == [
+        ["ablation: weighted / BLOS / persistent", "gamma: gamma 0.2 / glee-like", "multi-agent: 1 agent",
+         "psm: persistent in seed:0:large"],
+        ["ablation: weighted / BLOS / persistent / noisy", "gamma: gamma 0.2 / noisy"],
+        ["ablation: weighted / BLOS / stateless", "multi-agent: stateless", "psm: stateless in seed:0:large"]]
+    assert len(same) == len(keys) - 6
     with pytest.raises(ValueError, match="unknown experiment"):
         units("vibes", size)
 
@@ -129,6 +143,17 @@ def test_a_smoke_run_of_every_experiment_records_reports_and_resumes(tmp_path):
     with (out / "episodes.csv").open() as f:
         assert len(list(csv.DictReader(f))) == sum(expected.values())
     assert "report:" in done.stdout and "SR %" in done.stdout
+    # A run that stands for several units ran once: their rows are the same episodes.
+    smoke_units = [u for e in EXPERIMENTS for u in units(e, SIZES["smoke"])]
+    runs: dict[str, list] = {}
+    for u in smoke_units:
+        runs.setdefault(u.run_key, []).append(u)
+    assert f"{len(runs)} to run" in done.stdout and len(runs) < len(smoke_units)
+    for group in (g for g in runs.values() if len(g) > 1):
+        seen = [db.execute("SELECT task_index, goal, steps, spl, experiment, condition FROM episodes WHERE unit = ? "
+                           "ORDER BY task_index, agent_id", (u.key,)).fetchall() for u in group]
+        assert all([r[:4] for r in rows] == [r[:4] for r in seen[0]] for rows in seen)
+        assert [{(r[4], r[5]) for r in rows} for rows in seen] == [{(u.experiment, u.condition)} for u in group]
 
     # Resume: a unit left unfinished (its row gone, a partial record left) runs again; the rest do not.
     (unit,) = db.execute("SELECT unit FROM units WHERE unit LIKE 'multi-agent|2 agents|%'").fetchone()
