@@ -269,10 +269,10 @@ class NavAgent:
         again = self._step("turn_right", result)
         return None if looked is observation or again is looked else again
 
-    def _goal_points(self, goal: str) -> tuple[np.ndarray, float]:
-        """The goal's semantic points in the map and their best confidence (0 when none)."""
+    def _semantic_points(self, label: str) -> tuple[np.ndarray, float]:
+        """A class's semantic points in the map and their best confidence (0 when none)."""
         try:
-            cloud = self.client.semantic(self._map_id, goal, min_confidence=self.settings.min_confidence)
+            cloud = self.client.semantic(self._map_id, label, min_confidence=self.settings.min_confidence)
         except TcsmError as error:
             if error.status == 404:  # the label is not registered yet: nothing known
                 return np.zeros((0, 3)), 0.0
@@ -314,8 +314,8 @@ class NavAgent:
         wanted = reachable.copy()
         for bad in self._blacklist:
             wanted &= ~_disc(grid, bad, s.blacklist_radius_m)
-        points, _ = self._goal_points(self._goal)
-        classes = self._classes_in_map()
+        points, goal_confidence = self._semantic_points(self._goal)
+        classes = self._classes_in_map(goal_confidence)
         decision: Decision = self.reasoner.decide(self._goal, classes)
         target = None
         choice = None
@@ -480,21 +480,17 @@ class NavAgent:
             raise
         return [o for o in objects if o.voxels >= self.settings.min_object_voxels]
 
-    def _classes_in_map(self) -> dict[str, float]:
-        """The best confidence the map holds for the goal and its usual companions (the classes
-        the reasoner weighs), from their semantic clouds."""
-        best: dict[str, float] = {}
+    def _classes_in_map(self, goal_confidence: float) -> dict[str, float]:
+        """The best confidence the map holds for the goal (asked already) and its usual
+        companions (the classes the reasoner weighs), from their semantic clouds."""
+        best = {self._goal: goal_confidence} if goal_confidence > 0 else {}
         per_class = self.client.stats(self._map_id).per_class
-        for label in (self._goal, *COMPANIONS.get(self._goal, ())):
+        for label in COMPANIONS.get(self._goal, ()):
             if per_class.get(label):
-                _, confidence = self._points_of(label)
+                _, confidence = self._semantic_points(label)
                 if confidence > 0:
                     best[label] = confidence
         return best
-
-    def _points_of(self, label: str) -> tuple[np.ndarray, float]:
-        cloud = self.client.semantic(self._map_id, label, min_confidence=self.settings.min_confidence)
-        return cloud["points_W"], float(cloud["confidence"].max()) if cloud["count"] else 0.0
 
     def _walk(self, grid: Grid, free: np.ndarray, path, result: TaskResult, start_steps: int,
               target_xy) -> Observation:
