@@ -140,11 +140,16 @@ def report(out: Path, db: Database) -> Path:
         lines.append("| memory | " + " | ".join(f"task {i + 1}" for i in indices) + " |")
         lines.append("|---|" + "---|" * len(indices))
         fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-        for memory, rows in _grouped(psm, lambda r: r["condition"]):
+        groups = _grouped(psm, lambda r: r["condition"])
+        for k, (memory, rows) in enumerate(groups):
             per = [metrics([r for r in rows if r["task_index"] == i]) for i in indices]
             lines.append(f"| {memory} | " + " | ".join(f"{100 * m['sr']:.0f} / {100 * m['spl']:.0f}" for m in per) + " |")
+            # Rows often tie (SR 100 for all): each condition a little aside, in its own marker
+            # and line, so that none hides another.
+            dodge = 0.08 * (k - (len(groups) - 1) / 2)
             for ax, key in zip(axes, ("sr", "spl"), strict=True):
-                ax.plot([i + 1 for i in indices], [100 * m[key] for m in per], "o-", label=memory)
+                ax.plot([i + 1 + dodge for i in indices], [100 * m[key] for m in per], "os^dv"[k % 5],
+                        linestyle=("-", "--", ":", "-.")[k % 4], label=memory)
         for ax, key in zip(axes, ("SR %", "SPL %"), strict=True):
             _percent_axes(ax, "task index in the sequence", key)
         _save(plt, fig, out / "psm-by-task.png")
