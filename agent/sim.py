@@ -21,6 +21,7 @@ from tcsm.agent.render import NO_HIT_ID, Renderer, boxes_to_triangles
 from tcsm.agent.scene import CATEGORIES, CLASS_ID, FLOOR_ID, Scene
 from tcsm.schemas.camera import Intrinsics
 from tcsm.schemas.frame import UNLABELED
+from tcsm.schemas.palette import colour_table
 
 CAMERA = Intrinsics.from_hfov(640, 480, 79.0)
 CAMERA_HEIGHT_M = 0.88
@@ -30,10 +31,8 @@ FORWARD_M = 0.25
 TURN_RAD = math.radians(30.0)
 ACTIONS = ("move_forward", "turn_left", "turn_right", "stop")
 GRID_M = 0.05
-# Stable, distinct colours per category for the RGB image and the PNGs.
-PALETTE = np.array([[(int(255 * (0.35 + 0.6 * ((k * 0.618034) % 1.0))), int(255 * (0.35 + 0.6 * ((k * 0.414) % 1.0))),
-                      int(255 * (0.35 + 0.6 * ((k * 0.732) % 1.0))))] for k in range(len(CATEGORIES))],
-                   dtype=np.uint8).reshape(-1, 3)
+# The project's palette (tcsm.schemas.palette) over the categories, for the RGB image and the PNGs.
+PALETTE = colour_table(dict(enumerate(CATEGORIES)))
 
 
 def camera_pose(x: float, y: float, yaw_rad: float, height_m: float = CAMERA_HEIGHT_M) -> np.ndarray:

@@ -106,6 +106,9 @@ class LabelsCreate(_Model):
 class LabelsPublic(_Model):
     seq: int
     labels: dict[str, str] = Field(description="class id (as a string) -> name")
+    colours: dict[str, list[int]] = Field(default_factory=dict, description=(
+        "class id (as a string) -> its sRGB colour [r, g, b] (tcsm.schemas.palette: greys for floor, wall and "
+        "ceiling, perceptually spaced colours for the others in the order the map first used them)"))
 
 
 class VoxelPublic(_Model):
@@ -272,6 +275,8 @@ class AgentPublic(_Model):
     trail_W: list[list[float]] = Field(default_factory=list,
                                        description="its last positions (x, y, z), oldest first, from frames and "
                                                    "poses since the server started")
+    colour: list[int] = Field(default_factory=lambda: [0, 0, 0],
+                              description="its sRGB colour [r, g, b], never a class colour (tcsm.schemas.palette)")
 
 
 class TopDownPublic(_Model):

@@ -9,52 +9,52 @@ consistent snapshot taken through SQLite's backup API.
 from __future__ import annotations
 
 import argparse
-import colorsys
 import sqlite3
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from tcsm.schemas.frame import UNLABELED
+from tcsm.schemas.palette import colour_table
 from tcsm.server.map import SemanticMap
 from tcsm.server.store import DEFAULT_PATH, Store, StoreError, read_map
 from tcsm.server.store.claim import Claim
 
 FORMATS = ("ply", "sqlite")
 PER_MAP_TABLES = ("labels", "blocks", "observations", "agents", "objects")
-PLY_DTYPE = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("label", "<u2"), ("confidence", "<f4"),
+# int32 labels: Open3D's tensor reader drops ushort properties; int32 is read by it, trimesh and plyfile.
+PLY_DTYPE = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("label", "<i4"), ("confidence", "<f4"),
                       ("red", "u1"), ("green", "u1"), ("blue", "u1")])
+UNLABELED_GREY = (64, 64, 64)  # geometry without a class
 
 
-def class_colours(labels: np.ndarray) -> np.ndarray:
-    """A stable colour (N, 3) uint8 per class id: hues spaced by the golden ratio."""
-    classes, inverse = np.unique(labels, return_inverse=True)
-    hues = (classes.astype(np.float64) * 0.618033988749895) % 1.0
-    rgb = np.array([colorsys.hsv_to_rgb(h, 0.65, 0.95) for h in hues.tolist()], dtype=np.float64).reshape(-1, 3)
-    return np.round(rgb * 255).astype(np.uint8)[inverse.reshape(-1)]
-
-
-def write_ply(semantic_map: SemanticMap, path: Path) -> int:
-    """Every voxel centre with its label, confidence and class colour, as binary PLY; the count."""
+def write_ply(semantic_map: SemanticMap, path: Path, names: dict[int, str]) -> int:
+    """Every voxel centre with its label, confidence and class colour (`tcsm.schemas.palette`), as
+    binary PLY with the class names in the header's comments; the count."""
     cloud = semantic_map.voxels()
     vertices = np.empty(len(cloud), PLY_DTYPE)
     for axis, name in enumerate("xyz"):
         vertices[name] = cloud.centers_W[:, axis]
     vertices["label"] = cloud.label
     vertices["confidence"] = cloud.confidence
-    colours = class_colours(cloud.label)
+    table = np.vstack([colour_table(names, missing=UNLABELED_GREY), np.array([UNLABELED_GREY], np.uint8)])
+    rows = np.where(cloud.label == UNLABELED, len(table) - 1, np.minimum(cloud.label, len(table) - 2))
+    colours = table[rows]
     for axis, name in enumerate(("red", "green", "blue")):
         vertices[name] = colours[:, axis]
+    classes = "".join(f"comment class {class_id} {name}\n" for class_id, name in sorted(names.items()))
     header = (
         "ply\nformat binary_little_endian 1.0\n"
         f"comment tcsm map, voxel_size_m {semantic_map.settings.voxel_size_m}, seq {semantic_map.seq}\n"
-        "comment label 65535 = geometry without a class\n"
+        f"comment label {UNLABELED} = geometry without a class; the class names follow as 'class <id> <name>'\n"
+        f"{classes}"
         f"element vertex {len(vertices)}\n"
-        "property double x\nproperty double y\nproperty double z\nproperty ushort label\nproperty float confidence\n"
+        "property double x\nproperty double y\nproperty double z\nproperty int label\nproperty float confidence\n"
         "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n"
     )
     with open(path, "wb") as out:
-        out.write(header.encode("ascii"))
+        out.write(header.encode("utf-8"))
         out.write(vertices.tobytes())
     return len(vertices)
 
@@ -130,9 +130,10 @@ def run_export(args: argparse.Namespace) -> int:
             connection = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
             try:
                 semantic_map, _ = read_map(connection, args.map)
+                names = dict(connection.execute("SELECT class_id, name FROM labels WHERE map_id = ?", (args.map,)))
             finally:
                 connection.close()
-            count = write_ply(semantic_map, out_path)
+            count = write_ply(semantic_map, out_path, names)
             print(f"{count} voxels of map {args.map!r} (seq {semantic_map.seq}) written to {out_path}", file=sys.stderr)
         else:
             export_sqlite(db_path, args.map, out_path)

@@ -25,6 +25,7 @@ from tcsm.schemas import api
 from tcsm.schemas.camera import IntrinsicsError, PoseError, validate_pose
 from tcsm.schemas.codec import CodecError, LimitError, check_elements, loads_json, unpackb
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
+from tcsm.schemas.palette import agent_colour, class_colours
 from tcsm.schemas.voxels import VoxelObservation, observation_from_wire, unpack_keys, voxel_centers
 from tcsm.server.export import export_sqlite, write_ply
 from tcsm.server.layers import (
@@ -229,7 +230,7 @@ class MapService:
     def labels(self, map_id: str) -> api.LabelsPublic:
         self._settings(map_id)
         seq = self._read(map_id, lambda m: m.seq)
-        return api.LabelsPublic(seq=seq, labels={str(k): v for k, v in sorted(self.store.labels(map_id).items())})
+        return _labels_public(seq, self.store.labels(map_id))
 
     @_unknown_map_is_404
     def register_labels(self, map_id: str, names: list[str]) -> api.LabelsPublic:
@@ -530,7 +531,8 @@ class MapService:
                 raise ValueError(f"stamp_s must be a finite number, got {pose.stamp_s}")
         except ValueError as error:
             raise Invalid(str(error)) from None
-        return _agent_public(self.store.set_pose(map_id, agent_id, T_W_S, pose.stamp_s))
+        agent = self.store.set_pose(map_id, agent_id, T_W_S, pose.stamp_s)
+        return _agent_public(agent, [a.agent_id for a in self.store.agents(map_id)].index(agent_id))
 
     @_unknown_map_is_404
     def set_online(self, map_id: str, agent_id: str, online: bool) -> None:
@@ -541,7 +543,7 @@ class MapService:
     def agents(self, map_id: str) -> api.AgentsPublic:
         self._settings(map_id)
         seq = self._read(map_id, lambda m: m.seq)
-        return api.AgentsPublic(seq=seq, agents=[_agent_public(a) for a in self.store.agents(map_id)])
+        return api.AgentsPublic(seq=seq, agents=[_agent_public(a, k) for k, a in enumerate(self.store.agents(map_id))])
 
     # ------------------------------------------------------------------ export
     @_unknown_map_is_404
@@ -554,7 +556,8 @@ class MapService:
         path = Path(name)
         os.close(handle)
         if fmt == "ply":
-            seq = self._read(map_id, lambda m: (write_ply(m, path), m.seq)[1])
+            names = self.store.labels(map_id)
+            seq = self._read(map_id, lambda m: (write_ply(m, path, names), m.seq)[1])
             return path, seq
         path.unlink()
         seq = self._read(map_id, lambda m: m.seq)
@@ -640,7 +643,15 @@ def _object_public(o: MapObject, names: dict[int, str], distance: float | None) 
         last_seen_seq=o.last_seen_seq, agents=list(o.agents), distance_m=distance)
 
 
-def _agent_public(a: AgentInfo) -> api.AgentPublic:
+def _agent_public(a: AgentInfo, index: int) -> api.AgentPublic:
+    """`index`: the agent's place among the map's agents by id, which picks its colour."""
     return api.AgentPublic(agent_id=a.agent_id, observations=a.observations, last_seq=a.last_seq,
                            last_stamp_s=a.last_stamp_s, last_seen_s=a.last_seen_s, T_W_S=a.T_W_S,
-                           pose_stamp_s=a.pose_stamp_s, online=a.online, trail_W=[list(p) for p in a.trail_W])
+                           pose_stamp_s=a.pose_stamp_s, online=a.online, trail_W=[list(p) for p in a.trail_W],
+                           colour=list(agent_colour(index)))
+
+
+def _labels_public(seq: int, names: dict[int, str]) -> api.LabelsPublic:
+    colours = class_colours(names)
+    return api.LabelsPublic(seq=seq, labels={str(k): v for k, v in sorted(names.items())},
+                            colours={str(k): list(colours[k]) for k in sorted(names)})

@@ -14,6 +14,7 @@ from server_process import ServerProcess
 
 from tcsm.client import MapClient
 from tcsm.schemas.codec import array_from_wire
+from tcsm.schemas.palette import agent_colour, class_colours
 from tcsm.schemas.voxels import VoxelObservation
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -235,3 +236,59 @@ def test_with_tokens_the_page_asks_for_a_read_token_and_keeps_it_for_the_session
         page.close()
     finally:
         secured.stop()
+
+
+def test_the_api_docs_load_with_every_address_but_the_servers_blocked(server, browser):
+    # A robot with no internet: anything the pages ask of another address is refused (and noted).
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    elsewhere: list[str] = []
+
+    def only_the_server(route):
+        if route.request.url.startswith(server.url):
+            route.continue_()
+        else:
+            elsewhere.append(route.request.url)
+            route.abort()
+    page.route("**/*", only_the_server)
+    page.goto(f"{server.url}/docs")
+    page.wait_for_selector(".swagger-ui .info .title", timeout=15_000)
+    assert "tcsm" in page.locator(".swagger-ui .info .title").inner_text()
+    page.wait_for_selector(".opblock-summary-path[data-path='/v1/maps/{map_id}/observations']", timeout=15_000)
+    page.screenshot(path=str(ARTIFACTS / "docs-offline.png"))
+    page.goto(f"{server.url}/redoc")
+    page.wait_for_selector("h1", timeout=15_000)
+    assert "tcsm" in page.locator("h1").first.inner_text()
+    page.wait_for_function("() => document.body.innerText.includes('/v1/maps/{map_id}/observations')", timeout=15_000)
+    assert elsewhere == [], elsewhere
+    page.close()
+    assert httpx.get(f"{server.url}/docs-assets/nothing.js").status_code == 404
+
+
+def test_the_page_colours_classes_and_agents_with_the_servers_palette(server, browser):
+    with MapClient.http(server.url) as client:
+        client.create_map("palette", voxel_size_m=VOXEL_M)
+        register(client, "palette")
+        client.post_observation("palette", room_voxels(1))
+        labels = httpx.get(f"{server.url}/v1/maps/palette/labels").json()
+        assert labels["colours"] == {str(k): list(v) for k, v in class_colours(dict(enumerate(NAMES))).items()}
+        agents = httpx.get(f"{server.url}/v1/maps/palette/agents").json()["agents"]
+        assert [a["colour"] for a in agents] == [list(agent_colour(0))]
+        assert agents[0]["colour"] not in labels["colours"].values()
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(f"{server.url}/?map=palette")
+        page.wait_for_function("window.tcsmDashboard.renders > 0", timeout=15_000)
+        # (Asked of the page as it is: a live update may rebuild the legend at any moment.)
+        expected = "rgb({}, {}, {})".format(*labels["colours"][str(CHAIR)])
+        page.wait_for_function("""(expected) => {
+            const swatch = document.querySelector("#legend li[data-label='chair'] .swatch");
+            return swatch && getComputedStyle(swatch).backgroundColor === expected; }""", arg=expected, timeout=5_000)
+        # The drawn map uses the same colours: the chair's and the floor's are on the canvas.
+        drawn = page.evaluate("""() => {
+            const c = document.getElementById('map-canvas');
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            const seen = new Set();
+            for (let p = 0; p < d.length; p += 4) if (d[p + 3] === 255) seen.add(`${d[p]},${d[p + 1]},${d[p + 2]}`);
+            return [...seen]; }""")
+        for class_id in (FLOOR, CHAIR):
+            assert ",".join(map(str, labels["colours"][str(class_id)])) in drawn
+        page.close()

@@ -1,4 +1,4 @@
-"""`tcsm export` / `tcsm import`: PLY read back by trimesh, consistent snapshots while writing."""
+"""`tcsm export` / `tcsm import`: PLY read back by trimesh, plyfile and Open3D, consistent snapshots while writing."""
 
 from __future__ import annotations
 
@@ -9,10 +9,14 @@ import threading
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
+import plyfile
 import pytest
 import store_child
 import trimesh
 
+from tcsm.schemas.frame import UNLABELED
+from tcsm.schemas.palette import class_colours
 from tcsm.server.store import Store
 
 CHILD = Path(__file__).with_name("store_child.py")
@@ -55,6 +59,28 @@ def test_ply_export_is_read_back_by_trimesh_with_the_same_points_and_labels(fill
     same_label = vertex["label"] == vertex["label"][0]
     colours = np.stack([vertex["red"], vertex["green"], vertex["blue"]], 1)
     assert (colours[same_label] == colours[0]).all() and len(np.unique(colours, axis=0)) > 1
+    # The class names are in the header, and each class has the palette's colour for this map.
+    names = dict(enumerate(store_child.NAMES))
+    palette = class_colours(names)
+    header = out.read_bytes().split(b"end_header\n")[0].decode()
+    assert all(f"comment class {k} {name}\n" in header for k, name in names.items())
+    for label in np.unique(cloud.label):
+        expected = (64, 64, 64) if label == UNLABELED else palette[int(label)]
+        assert {tuple(c) for c in colours[cloud.label == label]} == {expected}
+
+
+def test_ply_export_labels_are_read_by_plyfile_and_open3d_tensor_io(filled_db, tmp_path):
+    out = tmp_path / "home.ply"
+    assert tcsm("export", "--db", filled_db, "--map", "home", "-o", out).returncode == 0
+    _, cloud = map_state(filled_db, "home")
+    vertex = plyfile.PlyData.read(out)["vertex"]
+    assert vertex["label"].dtype == np.int32 and np.array_equal(vertex["label"], cloud.label)
+    assert [c[len("class "):] for c in plyfile.PlyData.read(out).comments if c.startswith("class ")] == [
+        f"{k} {name}" for k, name in enumerate(store_child.NAMES)]
+    points = o3d.t.io.read_point_cloud(str(out))
+    assert "label" in points.point  # its tensor reader drops ushort properties, not int
+    np.testing.assert_array_equal(points.point["label"].numpy().reshape(-1), cloud.label)
+    np.testing.assert_allclose(points.point["positions"].numpy(), cloud.centers_W, atol=1e-9)
 
 
 def test_sqlite_export_of_one_map_imports_back_under_another_id(filled_db, tmp_path):

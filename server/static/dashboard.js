@@ -6,7 +6,7 @@
 const $ = (id) => document.getElementById(id);
 const state = {
   mapId: null, token: sessionStorage.getItem("tcsm-token") || "",
-  top: null, image: null, names: {}, counts: {}, layers: null, objects: [], agents: [], selected: null,
+  top: null, image: null, names: {}, colours: {}, counts: {}, layers: null, objects: [], agents: [], selected: null,
   view: { scale: 4, x: 0, y: 0 }, fitted: false, stream: null,
 };
 // For tests and the curious: how many live updates were drawn, when the page loaded, the last render time.
@@ -35,18 +35,13 @@ function status(text, error = false) {
   $("status").className = error ? "error" : "";
 }
 
-// ------------------------------------------------------------------ colours: stable per class name
-function colour(name) {
-  let h = 2166136261;
-  for (const ch of name) h = Math.imul(h ^ ch.charCodeAt(0), 16777619) >>> 0;
-  const hue = (h % 360), light = name === "floor" ? 30 : name === "wall" ? 70 : 55;
-  return hsl(hue, name === "floor" || name === "wall" ? 8 : 65, light);
-}
-function hsl(h, s, l) {
-  s /= 100; l /= 100;
-  const k = (n) => (n + h / 30) % 12, a = s * Math.min(l, 1 - l);
-  const f = (n) => Math.round(255 * (l - a * Math.max(-1, Math.min(k(n) - 3, 9 - k(n), 1))));
-  return [f(0), f(8), f(4)];
+// ------------------------------------------------------------------ colours: the server's palette
+// (tcsm.schemas.palette): the labels answer gives each class id its colour, the agents answer each
+// agent its own; nothing here invents a colour but the grey of a class the page has no colour for.
+const UNKNOWN_RGB = [128, 128, 128];
+function classColour(name) {
+  for (const [id, n] of Object.entries(state.names)) if (n === name) return state.colours[id] || UNKNOWN_RGB;
+  return UNKNOWN_RGB;
 }
 const css = (rgb) => `rgb(${rgb[0]},${rgb[1]},${rgb[2]})`;
 
@@ -86,6 +81,7 @@ async function refresh(what = {}) {
         api(`/v1/maps/${id}/agents`), api(`/v1/maps/${id}/health`)]);
       state.top = { grid: top.grid, labels: wireArray(top.labels) };
       state.names = labels.labels;
+      state.colours = labels.colours;
       state.counts = info.per_class;
       state.agents = agents.agents;
       const wantObjects = what.objects || Date.now() - (state.objectsAt || 0) > 5000;  // objects are the costly query
@@ -140,14 +136,13 @@ function paintImage() {  // the top-down labels (and the chosen layers) into an 
   if (!nx || !ny) return;
   const context = canvas.getContext("2d");
   const pixels = context.createImageData(nx, ny);
-  const rgb = {};
-  for (const [id, name] of Object.entries(state.names)) rgb[id] = colour(name);
+  const rgb = state.colours;
   const out = pixels.data, data = labels.data;
   for (let i = 0; i < nx; i++) {
     for (let j = 0; j < ny; j++) {
       const label = data[i * ny + j];
       if (label === 65535) continue;
-      const c = rgb[label] || [128, 128, 128];
+      const c = rgb[label] || UNKNOWN_RGB;
       const p = ((ny - 1 - j) * nx + i) * 4;  // image rows run down, y runs up
       out[p] = c[0]; out[p + 1] = c[1]; out[p + 2] = c[2]; out[p + 3] = 255;
     }
@@ -201,7 +196,7 @@ function draw() {
   context.drawImage(state.image, v.x, v.y, g.shape[0] * v.scale, g.shape[1] * v.scale);
   // Agents: trail, position, heading (the camera's optical axis is T_W_S's third column).
   for (const agent of state.agents) {
-    const c = css(colour(agent.agent_id));
+    const c = css(agent.colour);
     if (agent.trail_W.length > 1) {
       context.strokeStyle = c; context.lineWidth = 2; context.beginPath();
       agent.trail_W.forEach((p, k) => { const [sx, sy] = toScreen(p[0], p[1]); k ? context.lineTo(sx, sy) : context.moveTo(sx, sy); });
@@ -233,7 +228,7 @@ function escape(text) {
 function legend() {
   const rows = Object.entries(state.counts).sort((a, b) => b[1] - a[1]);
   $("legend").innerHTML = rows.map(([name, n]) => `<li data-label="${escape(name)}"><span class="swatch" ` +
-    `style="background:${css(colour(name))}"></span>${escape(name)}<span class="count">${n.toLocaleString()}</span></li>`).join("");
+    `style="background:${css(classColour(name))}"></span>${escape(name)}<span class="count">${n.toLocaleString()}</span></li>`).join("");
 }
 
 function agentList() {
@@ -241,7 +236,7 @@ function agentList() {
   $("agents").innerHTML = state.agents.map((a) => {
     const up = a.online || (a.last_seen_s && now - a.last_seen_s < 10);
     const seen = a.last_seen_s ? `${Math.max(0, now - a.last_seen_s).toFixed(0)} s ago` : "never";
-    return `<li data-agent="${escape(a.agent_id)}"><span class="swatch" style="background:${css(colour(a.agent_id))}"></span>` +
+    return `<li data-agent="${escape(a.agent_id)}"><span class="swatch" style="background:${css(a.colour)}"></span>` +
       `${escape(a.agent_id)} <span class="${up ? "up" : "down"}">${up ? "up" : "down"}</span>` +
       `<span class="count">${a.observations} obs, ${seen}</span></li>`;
   }).join("");
@@ -265,7 +260,7 @@ function objectList() {
     const size = o.bbox_max_W.map((v, k) => (v - o.bbox_min_W[k]).toFixed(2)).join(" x ");
     const ago = now != null ? `${now - o.last_seen_seq} obs ago` : `seq ${o.last_seen_seq}`;
     return `<li data-object="${o.object_id}" class="${o.object_id === state.selected ? "selected" : ""}">` +
-      `<span class="swatch" style="background:${css(colour(o.label_name || String(o.label)))}"></span> ` +
+      `<span class="swatch" style="background:${css(state.colours[o.label] || UNKNOWN_RGB)}"></span> ` +
       `<b>${escape(o.label_name || o.label)}</b> #${o.object_id} conf ${o.max_confidence.toFixed(2)}` +
       `<div class="meta">${size} m, ${o.voxels} voxels, last seen ${ago}, by ${escape(o.agents.join(", ") || "-")}</div></li>`;
   }).join("");
