@@ -440,7 +440,8 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
             store.close()  # checkpoints every map
             log.info("checkpointed every map and closed %s", settings.db)
 
-    app = FastAPI(title="tcsm", version=version("tcsm"), lifespan=lifespan,
+    # /docs and /redoc are tcsm.server.dashboard's pages, on packaged assets (FastAPI's use a CDN).
+    app = FastAPI(title="tcsm", version=version("tcsm"), lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="Persistent shared semantic memory for embodied agents: a Temporally Consistent "
                               "Semantic Map per environment, over HTTP.")
     app.state.settings = settings

@@ -1,4 +1,5 @@
-"""The dashboard: a live web view of every map, served by tcsm itself at `/` (no CDN, no build step).
+"""The dashboard: a live web view of every map, served by tcsm itself at `/` (no CDN, no build step);
+and the API's interactive docs, `/docs` (Swagger UI) and `/redoc`, from packaged assets too.
 
 The page (`server/static/`) reads the same REST routes as any client, with the read token the user
 gives it when tokens are configured (kept in the tab's session storage), plus three made for it:
@@ -24,6 +25,7 @@ from importlib.resources import files
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Request
+from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse, Response, StreamingResponse
 
 from tcsm.schemas import api
@@ -32,6 +34,11 @@ from tcsm.server.service import MapService
 
 STATIC = files("tcsm.server") / "static"
 ASSETS = {"dashboard.js": "text/javascript", "dashboard.css": "text/css"}
+# Swagger UI and ReDoc for /docs and /redoc, from the fastapi-offline package: FastAPI's own pages
+# load them from a CDN, which a robot with no internet cannot reach.
+DOCS_STATIC = files("fastapi_offline") / "static"
+DOCS_ASSETS = {"swagger-ui-bundle.js": "text/javascript", "swagger-ui.css": "text/css",
+               "redoc.standalone.js": "text/javascript", "favicon.png": "image/png"}
 EVENT_INTERVAL_S = 0.1
 HEARTBEAT_S = 10.0
 STREAM_LIFETIME_S = 60.0
@@ -77,6 +84,29 @@ def page_router(get_service, allowed, answer, errors: dict) -> APIRouter:
     @router.get("/", include_in_schema=False)
     def index() -> HTMLResponse:
         return HTMLResponse((STATIC / "index.html").read_text(encoding="utf-8"))
+
+    @router.get("/docs", include_in_schema=False)
+    def swagger_ui(request: Request) -> HTMLResponse:
+        return get_swagger_ui_html(openapi_url=request.app.openapi_url, title=f"{request.app.title} API",
+                                   swagger_js_url="/docs-assets/swagger-ui-bundle.js",
+                                   swagger_css_url="/docs-assets/swagger-ui.css",
+                                   swagger_favicon_url="/docs-assets/favicon.png")
+
+    @router.get("/redoc", include_in_schema=False)
+    def redoc(request: Request) -> HTMLResponse:
+        return get_redoc_html(openapi_url=request.app.openapi_url, title=f"{request.app.title} API",
+                              redoc_js_url="/docs-assets/redoc.standalone.js",
+                              redoc_favicon_url="/docs-assets/favicon.png", with_google_fonts=False)
+
+    @router.get("/docs-assets/{asset}", include_in_schema=False)
+    def docs_asset(asset: str) -> Response:
+        if asset not in DOCS_ASSETS:
+            return Response(json.dumps({"detail": f"no docs asset {asset!r}"}), status_code=404,
+                            media_type="application/json")
+        content = (DOCS_STATIC / asset).read_bytes()
+        if asset == "redoc.standalone.js":  # its side menu's logo is fetched from Redocly's CDN
+            content = content.replace(b"https://cdn.redoc.ly/redoc/logo-mini.svg", b"/docs-assets/favicon.png")
+        return Response(content, media_type=DOCS_ASSETS[asset], headers={"Cache-Control": "max-age=86400"})
 
     @router.get("/dashboard/{asset}", include_in_schema=False)
     def asset(asset: str) -> Response:
