@@ -8,6 +8,7 @@ import socket
 import sqlite3
 import subprocess
 import sys
+from pathlib import Path
 
 import httpx
 import msgpack
@@ -401,6 +402,11 @@ def test_a_body_over_the_limit_gets_413(tmp_path, declared):
 
 
 # ---------------------------------------------------------------------- start, stop, settings
+def wal_bytes(db: Path) -> int:
+    wal = db.with_name(db.name + "-wal")
+    return wal.stat().st_size if wal.exists() else 0
+
+
 def test_sigterm_checkpoints_every_map(tmp_path):
     server = ServerProcess(tmp_path / "tcsm.db", "--checkpoint-every-s", "3600")
     with httpx.Client(base_url=server.url, timeout=30) as http:
@@ -409,7 +415,11 @@ def test_sigterm_checkpoints_every_map(tmp_path):
             for i in range(4):
                 post_frame(http, map_id, store_child.stream_frame(i))
         http.post(f"/v1/maps/{maps[0]}/agents/robot-1/pose", json={"T_W_S": np.eye(4).tolist()})
+        for map_id in maps:  # reads open a connection in each server thread that serves one
+            assert http.get(f"/v1/maps/{map_id}/objects").status_code == 200
+        assert (tmp_path / "tcsm.db-wal").stat().st_size > 100_000
     assert server.stop(signal.SIGTERM) == CLEAN_EXIT[signal.SIGTERM]
+    assert wal_bytes(tmp_path / "tcsm.db") == 0  # folded into the database and truncated on the way out
     with sqlite3.connect(tmp_path / "tcsm.db") as connection:
         rows = connection.execute("SELECT id, seq, checkpoint_seq FROM maps ORDER BY id").fetchall()
         assert rows == [(m, 4, 4) for m in sorted(maps)]
@@ -425,6 +435,10 @@ def test_sigint_stops_cleanly_and_a_restart_serves_the_same_map(tmp_path):
             post_frame(http, map_id, store_child.stream_frame(i))
         before = sorted_voxels(http, map_id)
     assert server.stop(signal.SIGINT) == CLEAN_EXIT[signal.SIGINT]
+    assert wal_bytes(tmp_path / "tcsm.db") == 0
+    started = server.output()  # where everything is, at start
+    assert f"tcsm serve: {tmp_path / 'tcsm.db'} on {server.url}\n  dashboard: {server.url}/\n" in started
+    assert f"API docs:  {server.url}/docs and {server.url}/redoc" in started and "zenoh:     off (--no-zenoh)" in started
     again = ServerProcess(tmp_path / "tcsm.db")
     try:
         with httpx.Client(base_url=again.url, timeout=30) as http:

@@ -43,6 +43,8 @@ class Store:
         # A map exists once it is in this dict: the writer adds a map's state whole and deletes it first.
         self._maps: dict[str, MapState] = {}
         self._readers = threading.local()
+        self._reader_connections: list[sqlite3.Connection] = []  # every thread's, to close them on close()
+        self._readers_lock = threading.Lock()
         # Before anything reads or writes the file: a second store on it changes nothing.
         self._claim = Claim(self.path)
         try:
@@ -220,6 +222,8 @@ class Store:
         if connection is None:
             connection = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, check_same_thread=False)
             self._readers.connection = connection
+            with self._readers_lock:
+                self._reader_connections.append(connection)
         return connection
 
     # ------------------------------------------------------------------ lifecycle
@@ -244,6 +248,16 @@ class Store:
         except StoreError as error:
             failure = error
         self._writer.stop()
+        # SQLite removes the -wal when the last connection closes, not before: close the readers
+        # (one per thread that read), then fold the log into the file and truncate it.
+        with self._readers_lock:
+            for connection in self._reader_connections:
+                connection.close()
+            self._reader_connections.clear()
+        try:
+            self._writer.connection.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+        except sqlite3.Error as error:  # a full disk: the log stays, and the next start replays it
+            failure = failure or StoreError(f"cannot checkpoint the log of {self.path}: {error}")
         self._writer.connection.close()
         self._claim.release()
         if failure is not None:
