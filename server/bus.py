@@ -77,6 +77,12 @@ def _endpoints(config: zenoh.Config, key: str) -> list[str]:
     return list(value.get("router", []) if isinstance(value, dict) else value or [])
 
 
+def session_endpoints(settings: ServerSettings) -> tuple[list[str], list[str]]:
+    """The endpoints the server's session listens on and connects to, as its config says."""
+    config = session_config(settings)
+    return _endpoints(config, "listen/endpoints"), _endpoints(config, "connect/endpoints")
+
+
 def endpoint_is_loopback(endpoint: str) -> bool:
     """`tcp/127.0.0.1:7447`, `tls/[::1]:7447`, `tcp/localhost:7447`, a unix socket: only this machine."""
     protocol, _, address = endpoint.partition("/")

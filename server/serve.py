@@ -41,6 +41,22 @@ def register(subparsers) -> None:
     parser.set_defaults(func=run)
 
 
+def start_lines(settings) -> str:
+    """What `tcsm serve` prints when it starts: where its database, dashboard, docs and bus are."""
+    host = f"[{settings.host}]" if ":" in settings.host else settings.host
+    url = f"http://{host}:{settings.port}"
+    lines = [f"tcsm serve: {settings.db} on {url}", f"  dashboard: {url}/", f"  API docs:  {url}/docs and {url}/redoc"]
+    if settings.zenoh:
+        from tcsm.server.bus import session_endpoints
+
+        listen, connect = session_endpoints(settings)
+        lines.append(f"  zenoh:     router listening on {', '.join(listen) or 'nothing'}"
+                     + (f", connecting to {', '.join(connect)}" if connect else ""))
+    else:
+        lines.append("  zenoh:     off (--no-zenoh)")
+    return "\n".join(lines)
+
+
 def run(args: argparse.Namespace) -> int:
     flags = {name: getattr(args, name) for name in ServerSettings.model_fields}
     try:
@@ -82,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"tcsm serve: {error}", file=sys.stderr)
         return 1
     try:
-        print(f"tcsm serve: {settings.db} on http://{settings.host}:{settings.port} (API docs at /docs)", flush=True)
+        print(start_lines(settings), flush=True)
         uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level, workers=1,
                     timeout_graceful_shutdown=10, timeout_keep_alive=settings.keep_alive_timeout_s,
                     http=protocol_class(settings))

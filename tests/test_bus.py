@@ -298,6 +298,9 @@ def test_a_zenoh_query_nobody_answers_in_time_is_a_503_no_reply_and_is_retried()
 def test_a_replica_catches_up_with_a_restarted_server_after_the_load_stopped(tmp_path):
     db, endpoint = tmp_path / "restarted.db", f"tcp/127.0.0.1:{free_port()}"
     server = ServerProcess(db, "--zenoh-listen", endpoint)
+    # It says at start where its dashboard and its bus are.
+    assert f"dashboard: {server.url}/" in server.output()
+    assert f"zenoh:     router listening on {endpoint}" in server.output()
     try:
         with MapClient.http(server.url) as http:
             make_map(http, "restarted")
