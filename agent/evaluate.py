@@ -44,6 +44,7 @@ from tcsm.agent.experiments import EXPERIMENTS, SIZES, Unit, units
 from tcsm.agent.report import report
 from tcsm.agent.results import drop_episodes, finished_units, open_results, record_unit, start_run
 from tcsm.agent.scenes import load_scene
+from tcsm.client.progress import Progress
 
 # ---------------------------------------------------------------------------------------- running
 
@@ -163,8 +164,6 @@ def _worker(unit: Unit, url: str, progress) -> tuple[str, list[dict]]:
 
 def run_eval(args: argparse.Namespace) -> int:
     """Run an experiment (or all), resuming where an earlier run in the same --out stopped."""
-    from tqdm import tqdm
-
     from tcsm.client import MapClient, TcsmError
 
     size = SIZES["full" if args.full else "smoke" if args.smoke else "quick"]
@@ -215,7 +214,7 @@ def run_eval(args: argparse.Namespace) -> int:
                             client.delete_map(map_id)
                         except TcsmError:
                             pass
-            _run_units(todo, url, db, run_id, args.workers, tqdm)
+            _run_units(todo, url, db, run_id, args.workers)
     path = report(out, db)
     print(f"report: {path}; episodes: {out / 'episodes.csv'}; database: {out / 'results.db'}")
     for line in path.read_text().splitlines():
@@ -224,7 +223,7 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_units(todo: list[Unit], url: str, db: Database, run_id: int, workers: int, tqdm) -> None:
+def _run_units(todo: list[Unit], url: str, db: Database, run_id: int, workers: int) -> None:
     """Run each distinct unit once (`Unit.run_key`) in the worker pool; record its episodes under
     every unit it stands for."""
     same: dict[str, list[Unit]] = {}
@@ -233,8 +232,7 @@ def _run_units(todo: list[Unit], url: str, db: Database, run_id: int, workers: i
     context = multiprocessing.get_context("spawn")
     manager = context.Manager()
     progress = manager.Queue()
-    bar = tqdm(total=sum(group[0].episodes for group in same.values()), unit="episode", desc="tcsm eval",
-               dynamic_ncols=True)
+    bar = Progress(sum(group[0].episodes for group in same.values()), "tcsm eval", "episode")
     try:
         with concurrent.futures.ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
             pending = {pool.submit(_worker, group[0], url, progress): group for group in same.values()}

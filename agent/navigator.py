@@ -57,6 +57,7 @@ from tcsm.agent.planning import (
 )
 from tcsm.agent.reasoner import COMPANIONS, Decision, RuleReasoner
 from tcsm.client import MapClient, TcsmError
+from tcsm.schemas.api import AGENT_MIN_CONFIDENCE, AGENT_OBJECT_MIN_VOXELS
 from tcsm.schemas.frame import UNLABELED, Frame
 
 MEMORY_MODES = ("persistent", "stateless", "read-only")
@@ -91,7 +92,7 @@ class AgentSettings:
     max_steps: int = 500
     layer_radius_m: float = 10.0
     steps_per_plan: int = 8
-    min_confidence: float = 0.5
+    min_confidence: float = AGENT_MIN_CONFIDENCE
     stop_distance_m: float = 0.9
     stop_pixels: int = 300
     # Metres inside `stop_distance_m` the approach aims: standing that close to a goal point and
@@ -122,7 +123,7 @@ class AgentSettings:
     explore_trace_clearance_m: float = 0.5
     # Metres around a target given up on (stuck, or no path) in which no target is chosen again.
     blacklist_radius_m: float = 0.6
-    min_object_voxels: int = 30
+    min_object_voxels: int = AGENT_OBJECT_MIN_VOXELS
     landmark_reached_m: float = 2.0
     # Remembered goal objects are ranked by path length over confidence; one not reachable in the
     # layers (yet) by its straight-line distance times this.

@@ -30,6 +30,7 @@ from tcsm.agent.scenes import load_scene
 from tcsm.agent.sim import Simulator
 from tcsm.client import MapClient, TcsmError
 from tcsm.client.local import LocalServer
+from tcsm.client.progress import Progress
 from tcsm.schemas.voxels import DEFAULT_FREE_SPACE, FREE_SPACE_MODES
 
 
@@ -208,11 +209,13 @@ def run_demo(args: argparse.Namespace) -> int:
                         with lock:
                             print_record(record, index)
                             records.append(record)
+                            bar.update()
             threads = [threading.Thread(target=agent, args=(f"robot-{k + 1}", sequences[k])) for k in range(2)]
-            for thread in threads:
-                thread.start()
-            for thread in threads:
-                thread.join()
+            with Progress(sum(len(s) for s in sequences), "tcsm demo", "task") as bar:
+                for thread in threads:
+                    thread.start()
+                for thread in threads:
+                    thread.join()
             totals = summary((r.success, r.episode.geodesic_m, r.path_length_m) for r in records)
             known = sum(r.goal_known_at_start for r in records)
             print(f"\n{len(records)} tasks by 2 agents sharing one map in {time.monotonic() - started:.0f} s: "

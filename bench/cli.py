@@ -149,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
     reference_frames, flat_voxels, probe_frames = args.reference_frames, args.flat_voxels, args.probe_frames
     if args.quick:
         voxel_sizes, reference_frames, flat_voxels, probe_frames = [0.05, 0.10], 1, 400_000, 10
-    progress = sys.stderr.isatty()
+    progress = True  # tcsm.client.progress: a bar on a terminal, plain lines in a log
     result: dict = {"command": "tcsm " + " ".join(sys.argv[1:]), "machine": machine()}
     if args.fleet:  # synthetic observations: no frames to render
         from tcsm.bench.fleet import format_fleet, run_fleet

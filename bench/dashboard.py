@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from tcsm.client.progress import Progress
+
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 
 
@@ -25,7 +27,6 @@ def bench_dashboard(house, directory: Path, *, target_voxels: int = 188_000, max
                     reloads: int = 5, agents: int = 4, stream_s: float = 10.0, progress: bool = False) -> dict:
     import httpx
     from playwright.sync_api import sync_playwright
-    from tqdm import tqdm
 
     from tcsm.agent.scene import CATEGORIES
     from tcsm.bench.frames import frame_stream
@@ -42,8 +43,8 @@ def bench_dashboard(house, directory: Path, *, target_voxels: int = 188_000, max
             client.post("/v1/maps/bench/labels", json={"names": list(CATEGORIES)}).raise_for_status()
             stream = frame_stream(house)
             sent, voxels = 0, 0
-            bar = tqdm(total=target_voxels, desc="filling the map", unit="voxel", unit_scale=True,
-                       disable=not progress, leave=False)
+            bar = Progress(total=target_voxels, desc="filling the map", unit="voxel", unit_scale=True,
+                       enabled=progress, leave=False)
             while voxels < target_voxels and sent < max_frames:
                 for k in range(RENDER_BATCH):
                     body = _compact(next(stream), "filler", sent + k)

@@ -34,6 +34,7 @@ import numpy as np
 
 from tcsm.client import MapClient, MapReplica, NoReplyError, TcsmError
 from tcsm.client.local import LocalServer, free_port, wait_until
+from tcsm.client.progress import Progress
 from tcsm.schemas.voxels import VoxelObservation, pack_keys
 
 MAP_ID = "fleet"
@@ -314,8 +315,6 @@ def run_fleet(directory: Path, *, agents: int = 16, kills: int = 5, kill_every_s
     on the same database and ports), `settle_s` more load (default kill_every_s), then the final
     checks. `request_timeout_s` is every client's (a zenoh query taken by a server killed before
     it replied waits that long). Returns the figures and `violations`."""
-    from tqdm import tqdm
-
     db = directory / "fleet-bench.db"
     for suffix in ("", "-wal", "-shm"):
         Path(f"{db}{suffix}").unlink(missing_ok=True)
@@ -358,20 +357,22 @@ def run_fleet(directory: Path, *, agents: int = 16, kills: int = 5, kill_every_s
         # Kills land under load: both kinds of agent are acknowledged before the first (the
         # server's first observation loads its kernels, which a loaded machine makes slow).
         wait_until(lambda: _first_acks_after(ledger, started, min(agents, 2)), 60.0, "the fleet's first acknowledgements")
-        for kill in tqdm(range(kills), desc="kills", disable=not progress, leave=False):
-            time.sleep(kill_every_s * rng.uniform(0.6, 1.4))
-            killed_at = time.monotonic()
-            server.stop(signal.SIGKILL)
-            acked = ledger.acked_now()  # the server is dead: nothing more gets acknowledged
-            ledger.checked(f"after kill {kill + 1}", *check_log(db, acked, exact=False))
-            restarted_at = time.monotonic()
-            server = LocalServer(db, *flags, port=port, capture_output=False)
-            answering_s = time.monotonic() - restarted_at
-            ledger.checked(f"after restart {kill + 1}", *check_served(admin, acked))
-            first = wait_until(lambda t=restarted_at: _first_acks_after(ledger, t, min(agents, 2)), 60.0,
-                               "an acknowledgement over each transport after the restart")
-            restarts.append({"acknowledged_before": len(acked), "answering_s": answering_s,
-                             **{f"down_s {who}": when - killed_at for who, when in sorted(first.items())}})
+        with Progress(kills, "kills", "kill", enabled=progress, leave=False) as bar:
+            for kill in range(kills):
+                time.sleep(kill_every_s * rng.uniform(0.6, 1.4))
+                killed_at = time.monotonic()
+                server.stop(signal.SIGKILL)
+                acked = ledger.acked_now()  # the server is dead: nothing more gets acknowledged
+                ledger.checked(f"after kill {kill + 1}", *check_log(db, acked, exact=False))
+                restarted_at = time.monotonic()
+                server = LocalServer(db, *flags, port=port, capture_output=False)
+                answering_s = time.monotonic() - restarted_at
+                ledger.checked(f"after restart {kill + 1}", *check_served(admin, acked))
+                first = wait_until(lambda t=restarted_at: _first_acks_after(ledger, t, min(agents, 2)), 60.0,
+                                   "an acknowledgement over each transport after the restart")
+                restarts.append({"acknowledged_before": len(acked), "answering_s": answering_s,
+                                 **{f"down_s {who}": when - killed_at for who, when in sorted(first.items())}})
+                bar.update()
         time.sleep(kill_every_s if settle_s is None else settle_s)
         # The watchers first, while events still flow: the dashboard's stream is idle once the
         # load stops, and would only notice the stop at its next heartbeat.

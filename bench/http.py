@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from tcsm.client.local import LocalServer
+from tcsm.client.progress import Progress
 from tcsm.schemas.codec import packb, unpackb
 from tcsm.schemas.frame import Frame
 
@@ -99,7 +100,6 @@ def bench_http(house, directory: Path, *, voxel_size_m: float = 0.05, target_vox
                max_frames: int = 800, query_repeats: int = 20, clients: int = 4, concurrent_frames: int = 160,
                progress: bool = False) -> dict:
     import httpx
-    from tqdm import tqdm
 
     from tcsm.agent.scene import CATEGORIES, STRUCTURE
     from tcsm.bench.frames import frame_stream
@@ -116,7 +116,7 @@ def bench_http(house, directory: Path, *, voxel_size_m: float = 0.05, target_vox
             # 1. One client: request -> acknowledgement per frame, until the map holds the target.
             stream = frame_stream(house)
             sent, voxels, ack_times, phases = 0, 0, [], []
-            bar = tqdm(total=target_voxels, desc="http ingest", unit="voxel", unit_scale=True, disable=not progress,
+            bar = Progress(total=target_voxels, desc="http ingest", unit="voxel", unit_scale=True, enabled=progress,
                        leave=False)
             while voxels < target_voxels and sent < max_frames:
                 bodies = [_compact(next(stream), "bench", sent + i)

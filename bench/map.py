@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tcsm.client.progress import Progress
 from tcsm.schemas.frame import Frame
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.map import MapSettings, SemanticMap
@@ -51,8 +52,6 @@ def _median_ms(fn, repeats: int) -> float:
 def bench_voxel_size(house, voxel_size_m: float, *, max_frames: int, reference_frames: int,
                      query_repeats: int, progress: bool) -> tuple[dict, SemanticMap]:
     """Fuse the stream until the paper's voxel count; measure update, queries, memory, reference."""
-    from tqdm import tqdm
-
     from tcsm.agent.scene import CATEGORIES, STRUCTURE
     from tcsm.bench.frames import frame_stream
 
@@ -60,7 +59,7 @@ def bench_voxel_size(house, voxel_size_m: float, *, max_frames: int, reference_f
     semantic_map = SemanticMap(voxel_size_m=voxel_size_m, free_space="off")  # the paper's update, as Table 5
     update_ms: list[float] = []
     kept: list[Frame] = []
-    bar = tqdm(total=target, desc=f"{voxel_size_m:.2f} m", unit="voxel", unit_scale=True, disable=not progress,
+    bar = Progress(total=target, desc=f"{voxel_size_m:.2f} m", unit="voxel", unit_scale=True, enabled=progress,
                leave=False)
     stream = frame_stream(house)
     agent_seq = 0
@@ -150,8 +149,6 @@ def bench_flatness(house, built: SemanticMap, *, small_voxels: int, large_voxels
     large one before that receives shifted copies of `built`'s voxels (a whole apartment each,
     `COPY_SPACING_M` apart) up to `large_voxels`. Then the next `probe_frames` frames are timed in both.
     """
-    from tqdm import tqdm
-
     from tcsm.bench.frames import frame_stream
 
     voxel_size_m = built.settings.voxel_size_m
@@ -168,7 +165,7 @@ def bench_flatness(house, built: SemanticMap, *, small_voxels: int, large_voxels
     cloud = built.voxels()
     shift_voxels = int(round(COPY_SPACING_M / voxel_size_m))
     copies = 0
-    with tqdm(total=large_voxels, desc="large map", unit="voxel", unit_scale=True, disable=not progress,
+    with Progress(total=large_voxels, desc="large map", unit="voxel", unit_scale=True, enabled=progress,
               leave=False) as bar:
         while large.n_voxels + small.n_voxels < large_voxels:
             copies += 1
@@ -211,8 +208,6 @@ def bench_free_space(house, voxel_size_m: float, *, frames: int, progress: bool)
     """The update with free space `off` and `decay` side by side: the stream's frames, each
     integrated into one map of each (which goes first alternates, so neither gets the warmer
     caches), the decay map's cost including its free-space image and clearing."""
-    from tqdm import tqdm
-
     from tcsm.bench.frames import frame_stream
 
     maps = {mode: SemanticMap(MapSettings(voxel_size_m=voxel_size_m, free_space=mode)) for mode in ("off", "decay")}
@@ -220,7 +215,7 @@ def bench_free_space(house, voxel_size_m: float, *, frames: int, progress: bool)
     seen_through = removed = 0
     stream = frame_stream(house)
     done = 0
-    with tqdm(total=frames, desc=f"free space {voxel_size_m:.2f} m", unit="frame", disable=not progress,
+    with Progress(total=frames, desc=f"free space {voxel_size_m:.2f} m", unit="frame", enabled=progress,
               leave=False) as bar:
         while done < frames:
             batch = [next(stream) for _ in range(min(RENDER_BATCH, frames - done))]
@@ -258,8 +253,6 @@ def bench_store(house, voxel_size_m: float, directory: Path, *, max_frames: int,
     import sqlite3
     from concurrent.futures import ThreadPoolExecutor
 
-    from tqdm import tqdm
-
     from tcsm.agent.scene import CATEGORIES
     from tcsm.bench.frames import frame_stream
     from tcsm.server.store import Store
@@ -275,8 +268,8 @@ def bench_store(house, voxel_size_m: float, directory: Path, *, max_frames: int,
     sent, voxels, ingest_s = 0, 0, 0.0
     store.ingest("bench", next(stream))  # compile and warm up, untimed
     sent = 1
-    bar = tqdm(total=target, desc=f"store {voxel_size_m:.2f} m", unit="voxel", unit_scale=True,
-               disable=not progress, leave=False)
+    bar = Progress(total=target, desc=f"store {voxel_size_m:.2f} m", unit="voxel", unit_scale=True,
+               enabled=progress, leave=False)
     with ThreadPoolExecutor(submitters) as pool:
         while voxels < target and sent < max_frames:
             batch = [next(stream) for _ in range(min(RENDER_BATCH, max_frames - sent))]

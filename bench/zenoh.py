@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tcsm.client.progress import Progress
 from tcsm.schemas.codec import packb, unpackb
 
 
@@ -23,7 +24,6 @@ def bench_zenoh(house, directory: Path, *, frames: int = 200, clients: int = 4, 
                 progress: bool = False) -> dict:
     import httpx
     import zenoh
-    from tqdm import tqdm
 
     from tcsm.agent.scene import CATEGORIES, STRUCTURE
     from tcsm.bench.frames import frame_stream
@@ -37,7 +37,7 @@ def bench_zenoh(house, directory: Path, *, frames: int = 200, clients: int = 4, 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     settings = MapSettings(voxel_size_m=0.05)
     stream = frame_stream(house)
-    bar = tqdm(total=frames + clients * (frames // clients), desc="reducing frames", disable=not progress,
+    bar = Progress(total=frames + clients * (frames // clients), desc="reducing frames", enabled=progress,
                leave=False)
     bodies = []
     for k in range(frames + clients * (frames // clients)):

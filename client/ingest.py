@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from tcsm.client.map_client import MapClient
+from tcsm.client.progress import Progress
 from tcsm.client.rosbag import ROSBAG_OPTIONS
 from tcsm.client.sources import (
     FORMATS,
@@ -38,7 +39,6 @@ from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, UNLABELED, Frame, Observatio
 from tcsm.schemas.voxels import DEFAULT_FREE_SPACE, FREE_SPACE_MODES
 
 DEFAULT_RETRY_FOR_S = 60.0
-PLAIN_LINES = 10  # progress lines printed over a run when stderr is not a terminal
 
 
 @dataclass
@@ -64,37 +64,6 @@ class IngestSummary:
 
 def skipped_text(skipped: Counter) -> str:
     return ", ".join(f"{count} {reason}" for reason, count in sorted(skipped.items()))
-
-
-class Progress:
-    """Frames done, frames/s and skips: a tqdm bar on a terminal, else a few plain lines."""
-
-    def __init__(self, total: int, stream=None) -> None:
-        self.stream = stream or sys.stderr
-        self.total = total
-        self.start = time.monotonic()
-        self.bar = None
-        self.every = max(1, total // PLAIN_LINES)
-        self.shown = -1
-        if self.stream.isatty():
-            from tqdm import tqdm
-
-            self.bar = tqdm(total=total, unit="frame", file=self.stream, desc="ingest")
-
-    def update(self, done: int, skipped: Counter) -> None:
-        if self.bar is not None:
-            self.bar.update(done - self.bar.n)
-            if skipped:
-                self.bar.set_postfix_str(f"skipped {skipped_text(skipped)}", refresh=False)
-        elif done != self.shown and (done % self.every == 0 or done == self.total):
-            self.shown = done
-            rate = done / max(time.monotonic() - self.start, 1e-9)
-            line = f"ingest: {done}/{self.total} frames, {rate:.1f} frames/s"
-            print(line + (f", skipped {skipped_text(skipped)}" if skipped else ""), file=self.stream, flush=True)
-
-    def close(self) -> None:
-        if self.bar is not None:
-            self.bar.close()
 
 
 def ensure_map(client: MapClient, map_id: str, voxel_size_m: float | None,
@@ -166,9 +135,11 @@ def ingest(source: Source, client: MapClient, map_id: str, *, label_map: LabelMa
             summary.duplicates += ack.duplicate
             done = summary.frames + sum(source.skipped.values())
             if progress:
-                progress.update(done, source.skipped)
+                progress.update(done - progress.n)
+                if source.skipped:
+                    progress.set_postfix_str(f"skipped {skipped_text(source.skipped)}", refresh=False)
         if progress:
-            progress.update(done, source.skipped)
+            progress.update(done - progress.n)
     finally:
         if progress:
             progress.close()
@@ -263,7 +234,7 @@ def _ingest_into(client: MapClient, source: Source, label_map, args: argparse.Na
     with client:
         try:
             summary = ingest(source, client, args.map_id, label_map=label_map, voxel_size_m=args.voxel_size_m,
-                             free_space=args.free_space, retry_for_s=args.retry_for_s, progress=Progress(len(source)))
+                             free_space=args.free_space, retry_for_s=args.retry_for_s, progress=Progress(len(source), "ingest", "frame"))
         except SourceError as error:
             print(f"tcsm ingest: {error}; the frames before it are in the map, and a rerun once it is fixed "
                   "goes on from there (frames already posted are duplicates)", file=sys.stderr)

@@ -350,6 +350,12 @@ class SemanticQuery(_Query):
     box: Box6 = None
 
 
+# The confidence an agent trusts (pixels, voxels, objects) and the size it takes for an object of
+# the inventory: the navigator's defaults, and the dashboard's object list unless told to show all.
+AGENT_MIN_CONFIDENCE = 0.5
+AGENT_OBJECT_MIN_VOXELS = 30
+
+
 class ObjectsQuery(_Query):
     label: str | None = None
     near: str | None = Field(None, description="x,y,z: sort by distance to this point")
@@ -357,6 +363,7 @@ class ObjectsQuery(_Query):
     min_confidence: Confidence = 0.3  # also the confidence of the inventory kept at checkpoints
     seen_since_seq: int = Field(0, ge=0, description="only objects confirmed after this seq: one of their voxels "
                                                      "hit by a later observation (last_seen_seq > it)")
+    min_voxels: int = Field(1, ge=1, description="only objects of at least this many voxels")
 
 
 class LayersQuery(_Query):

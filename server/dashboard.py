@@ -29,6 +29,7 @@ from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse, Response, StreamingResponse
 
 from tcsm.schemas import api
+from tcsm.schemas.palette import STRUCTURE_CLASSES
 from tcsm.server.operations import route
 from tcsm.server.service import MapService
 
@@ -83,7 +84,12 @@ def page_router(get_service, allowed, answer, errors: dict) -> APIRouter:
 
     @router.get("/", include_in_schema=False)
     def index() -> HTMLResponse:
-        return HTMLResponse((STATIC / "index.html").read_text(encoding="utf-8"))
+        # The object list's defaults are what an agent considers an object (tcsm.schemas.api).
+        page = (STATIC / "index.html").read_text(encoding="utf-8")
+        for key, value in (("min_confidence", api.AGENT_MIN_CONFIDENCE), ("min_voxels", api.AGENT_OBJECT_MIN_VOXELS),
+                           ("structure", ",".join(STRUCTURE_CLASSES))):
+            page = page.replace("{{" + key + "}}", str(value))
+        return HTMLResponse(page)
 
     @router.get("/docs", include_in_schema=False)
     def swagger_ui(request: Request) -> HTMLResponse:

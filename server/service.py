@@ -386,7 +386,8 @@ class MapService:
         out = []
         for o in found:
             distance = None if near_W is None else float(np.linalg.norm(o.centroid_W - np.asarray(near_W)))
-            if (radius_m is not None and distance > radius_m) or o.last_seen_seq <= query.seen_since_seq:
+            if ((radius_m is not None and distance > radius_m) or o.last_seen_seq <= query.seen_since_seq
+                    or o.voxels < query.min_voxels):
                 continue
             out.append(_object_public(o, names, distance))
         if near_W is not None:

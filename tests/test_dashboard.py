@@ -14,7 +14,8 @@ from server_process import ServerProcess
 
 from tcsm.client import MapClient
 from tcsm.schemas.codec import array_from_wire
-from tcsm.schemas.palette import agent_colour, class_colours
+from tcsm.schemas.api import AGENT_MIN_CONFIDENCE, AGENT_OBJECT_MIN_VOXELS
+from tcsm.schemas.palette import STRUCTURE_CLASSES, agent_colour, class_colours
 from tcsm.schemas.voxels import VoxelObservation
 
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -135,11 +136,11 @@ def test_the_page_draws_a_map_follows_it_live_and_finds_objects(server, browser)
         # Searching an object lists it; choosing it highlights (and centres) it.
         page.wait_for_function("window.tcsmDashboard.renders > 0")
         page.fill("#object-search", "chai")
-        item = page.locator("#objects li").first
+        item = page.locator("#objects li[data-object]").first
         item.wait_for(timeout=5_000)
-        assert "chair" in item.inner_text() and page.locator("#objects li").count() == 1
+        assert "chair" in item.inner_text() and page.locator("#objects li[data-object]").count() == 1
         item.click()
-        assert "selected" in page.locator("#objects li").first.get_attribute("class")
+        assert "selected" in page.locator("#objects li[data-object]").first.get_attribute("class")
         highlight = page.evaluate("""() => {
             const c = document.getElementById('map-canvas');
             const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
@@ -291,4 +292,43 @@ def test_the_page_colours_classes_and_agents_with_the_servers_palette(server, br
             return [...seen]; }""")
         for class_id in (FLOOR, CHAIR):
             assert ",".join(map(str, labels["colours"][str(class_id)])) in drawn
+        page.close()
+
+
+def test_the_object_list_shows_what_an_agent_considers_grouped_by_class(server, browser):
+    with MapClient.http(server.url) as client:
+        client.create_map("inventory", voxel_size_m=VOXEL_M)
+        register(client, "inventory")
+        client.post_observation("inventory", room_voxels(1, chair_at=(20, 20)))
+        chair = np.array([(50 + a, 50 + b, k) for a in range(8) for b in range(8) for k in range(1, 18)])
+        speck = np.array([(30 + a, 60 + b, k) for a in range(2) for b in range(2) for k in range(1, 3)])  # 8 voxels
+        client.post_observation("inventory", voxel_observation(np.concatenate([chair, speck]), np.concatenate(
+            [np.full(len(chair), CHAIR), np.full(len(speck), TABLE)]), 2))
+        client.checkpoint("inventory")
+        everything = client.objects("inventory", min_confidence=0.3).objects
+        considered = client.objects("inventory", min_confidence=AGENT_MIN_CONFIDENCE).objects
+        considered = [o for o in considered if o.voxels >= AGENT_OBJECT_MIN_VOXELS and o.label_name not in
+                      STRUCTURE_CLASSES]
+        assert {o.label_name for o in everything} >= {"floor", "wall", "chair", "table"}
+        assert sorted(o.label_name for o in considered) == ["chair", "chair"]  # what the navigator would take
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(f"{server.url}/?map=inventory")
+        page.wait_for_selector("#objects li[data-group='chair']", timeout=15_000)
+
+        def groups() -> dict[str, int]:
+            return {g.get_attribute("data-group"): int(g.locator(":scope > .count").inner_text())
+                    for g in page.locator("#objects li.group").all()}
+        assert groups() == {"chair": 2}
+        assert page.locator("#object-count").inner_text() == "2"
+        assert page.locator("#objects li[data-group='chair'] li[data-object]").count() == 2
+        page.check("#all-objects")
+        page.wait_for_selector("#objects li[data-group='floor']", timeout=5_000)
+        shown = groups()
+        expected: dict[str, int] = {}
+        for o in everything:
+            expected[o.label_name] = expected.get(o.label_name, 0) + 1
+        assert shown == expected and shown["table"] == 1
+        page.uncheck("#all-objects")
+        page.wait_for_function("() => !document.querySelector(\"#objects li[data-group='floor']\")", timeout=5_000)
+        assert groups() == {"chair": 2}
         page.close()

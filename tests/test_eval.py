@@ -143,6 +143,8 @@ def test_a_smoke_run_of_every_experiment_records_reports_and_resumes(tmp_path):
     with (out / "episodes.csv").open() as f:
         assert len(list(csv.DictReader(f))) == sum(expected.values())
     assert "report:" in done.stdout and "SR %" in done.stdout
+    # Not a terminal: progress as plain lines, the last at the whole.
+    assert re.search(r"tcsm eval: (\d+)/\1 episodes \(100%\)", done.stderr), done.stderr[-2000:]
     # A run that stands for several units ran once: their rows are the same episodes.
     smoke_units = [u for e in EXPERIMENTS for u in units(e, SIZES["smoke"])]
     runs: dict[str, list] = {}

@@ -141,7 +141,7 @@ def test_ingest_into_a_database_gives_the_direct_map_and_a_rerun_changes_nothing
     assert first.returncode == 0, first.stderr
     assert f"{N_FRAMES} frames into map office (0 already there)" in first.stdout
     assert f"the map has {direct_map.n_voxels} voxels" in first.stdout
-    assert re.search(r"ingest: 3/3 frames, [\d.]+ frames/s", first.stderr)  # plain lines: no terminal
+    assert re.search(r"ingest: 3/3 frames \(100%\), \d+ s, [\d.]+ frames/s", first.stderr)  # plain lines: no terminal
     state, labels = map_state(db, "office")
     assert_same_voxels(state, direct_map.voxel_state())
     again = tcsm("ingest", str(SAMPLE), "--map", "office", "--db", str(db))

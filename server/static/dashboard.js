@@ -104,9 +104,17 @@ async function refresh(what = {}) {
   return refreshing;
 }
 
+// The object list: by default what an agent considers an object (the page's data attributes carry
+// tcsm.schemas.api's thresholds); "every object" shows the whole inventory, structure included.
+const PAGE = document.body.dataset;
+const AGENT_VIEW = { minConfidence: Number(PAGE.minConfidence), minVoxels: Number(PAGE.minVoxels),
+                     structure: new Set((PAGE.structure || "").split(",")) };
 async function loadObjects() {
-  const answer = await api(`/v1/maps/${encodeURIComponent(state.mapId)}/objects`);
-  state.objects = answer.objects;
+  const all = $("all-objects").checked;
+  const filter = all ? "" : `?min_confidence=${AGENT_VIEW.minConfidence}&min_voxels=${AGENT_VIEW.minVoxels}`;
+  const answer = await api(`/v1/maps/${encodeURIComponent(state.mapId)}/objects${filter}`);
+  state.objects = all ? answer.objects
+    : answer.objects.filter((o) => !AGENT_VIEW.structure.has(o.label_name || String(o.label)));
   state.objectsAt = Date.now();
   objectList();
 }
@@ -255,14 +263,26 @@ function healthPanel(h) {
 function objectList() {
   const query = $("object-search").value.trim().toLowerCase();
   const now = window.tcsmDashboard.seq;
-  const shown = state.objects.filter((o) => !query || (o.label_name || String(o.label)).toLowerCase().includes(query));
-  $("objects").innerHTML = shown.slice(0, 300).map((o) => {
-    const size = o.bbox_max_W.map((v, k) => (v - o.bbox_min_W[k]).toFixed(2)).join(" x ");
-    const ago = now != null ? `${now - o.last_seen_seq} obs ago` : `seq ${o.last_seen_seq}`;
-    return `<li data-object="${o.object_id}" class="${o.object_id === state.selected ? "selected" : ""}">` +
-      `<span class="swatch" style="background:${css(state.colours[o.label] || UNKNOWN_RGB)}"></span> ` +
-      `<b>${escape(o.label_name || o.label)}</b> #${o.object_id} conf ${o.max_confidence.toFixed(2)}` +
-      `<div class="meta">${size} m, ${o.voxels} voxels, last seen ${ago}, by ${escape(o.agents.join(", ") || "-")}</div></li>`;
+  const name = (o) => o.label_name || String(o.label);
+  const shown = state.objects.filter((o) => !query || name(o).toLowerCase().includes(query));
+  $("object-count").textContent = `${shown.length}`;
+  // Grouped by class, the classes with most objects first; a class's objects by size.
+  const groups = new Map();
+  for (const o of shown) (groups.get(name(o)) || groups.set(name(o), []).get(name(o))).push(o);
+  const ordered = [...groups.entries()].sort((a, b) => b[1].length - a[1].length || a[0].localeCompare(b[0]));
+  let listed = 0;
+  $("objects").innerHTML = ordered.map(([label, objects]) => {
+    const items = objects.sort((a, b) => b.voxels - a.voxels).slice(0, Math.max(0, 300 - listed)).map((o) => {
+      const size = o.bbox_max_W.map((v, k) => (v - o.bbox_min_W[k]).toFixed(2)).join(" x ");
+      const ago = now != null ? `${now - o.last_seen_seq} obs ago` : `seq ${o.last_seen_seq}`;
+      return `<li data-object="${o.object_id}" class="${o.object_id === state.selected ? "selected" : ""}">` +
+        `<b>${escape(label)}</b> #${o.object_id} conf ${o.max_confidence.toFixed(2)}` +
+        `<div class="meta">${size} m, ${o.voxels} voxels, last seen ${ago}, by ${escape(o.agents.join(", ") || "-")}</div></li>`;
+    });
+    listed += items.length;
+    return `<li class="group" data-group="${escape(label)}"><span class="swatch" ` +
+      `style="background:${css(state.colours[objects[0].label] || UNKNOWN_RGB)}"></span>${escape(label)}` +
+      `<span class="count">${objects.length}</span><ul>${items.join("")}</ul></li>`;
   }).join("");
 }
 
@@ -328,6 +348,7 @@ function wire() {
   for (const input of [$("z-min"), $("z-max")]) input.addEventListener("change", () => refresh());
   $("fit").addEventListener("click", () => { fit(); draw(); });
   $("object-search").addEventListener("input", objectList);
+  $("all-objects").addEventListener("change", () => loadObjects().then(draw));
   $("objects").addEventListener("click", (e) => {
     const item = e.target.closest("[data-object]");
     if (item) choose(Number(item.dataset.object));
