@@ -13,8 +13,8 @@ import pytest
 from server_process import ServerProcess
 
 from tcsm.client import MapClient
-from tcsm.schemas.codec import array_from_wire
 from tcsm.schemas.api import AGENT_MIN_CONFIDENCE, AGENT_OBJECT_MIN_VOXELS
+from tcsm.schemas.codec import array_from_wire
 from tcsm.schemas.palette import STRUCTURE_CLASSES, agent_colour, class_colours
 from tcsm.schemas.voxels import VoxelObservation
 
