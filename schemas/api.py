@@ -279,13 +279,18 @@ class AgentPublic(_Model):
                               description="its sRGB colour [r, g, b], never a class colour (tcsm.schemas.palette)")
 
 
+TOP_K_NONE = -(2**31)  # top_k of a column with no voxel in the slice
+
+
 class TopDownPublic(_Model):
     """The map from above: `labels` (nx, ny) uint16 holds each column's highest label in the height
-    slice (65535: none); cell [i, j] is the voxel column at grid origin + (i, j) voxels."""
+    slice (65535: none) and `top_k` (nx, ny) int32 that voxel's z index (TOP_K_NONE: none); cell
+    [i, j] is the voxel column at grid origin + (i, j) voxels."""
 
     seq: int
     grid: GridPublic
     labels: WireArray
+    top_k: WireArray
 
 
 class MapHealthPublic(_Model):
@@ -393,6 +398,7 @@ class ExportQuery(_Query):
 class TopDownQuery(_Query):
     z_min_m: float = Field(-0.1, description="the slice's lowest voxel centre, m")
     z_max_m: float = Field(2.0, description="the slice's highest voxel centre, m (below the ceiling: 2.0)")
+    min_confidence: Confidence = Field(0.0, description="only voxels whose label has at least this confidence")
 
 
 def defaults(model: type[BaseModel]) -> dict[str, Any]:

@@ -424,15 +424,16 @@ class MapService:
 
         def read(semantic_map: SemanticMap):
             cloud = semantic_map.voxels()
-            return cloud.index, cloud.label, semantic_map.seq
-        index, label, seq = self._read(map_id, read)
+            return cloud.index, cloud.label, cloud.confidence, semantic_map.seq
+        index, label, confidence, seq = self._read(map_id, read)
         if len(index) == 0:
             grid_tree = {"origin_W": [0.0, 0.0], "resolution_m": vs, "shape": [0, 0]}
-            return {"seq": seq, "grid": grid_tree, "labels": np.zeros((0, 0), np.uint16)}
+            return {"seq": seq, "grid": grid_tree, "labels": np.zeros((0, 0), np.uint16),
+                    "top_k": np.zeros((0, 0), np.int32)}
         # The image spans the whole map whatever the slice, so that changing the slice moves nothing.
         lo, hi = index[:, :2].min(axis=0), index[:, :2].max(axis=0)
         centre_z = (index[:, 2] + 0.5) * vs
-        in_slice = (centre_z >= z_min_m - 1e-9) & (centre_z <= z_max_m + 1e-9)
+        in_slice = (centre_z >= z_min_m - 1e-9) & (centre_z <= z_max_m + 1e-9) & (confidence >= query.min_confidence)
         index, label = index[in_slice], label[in_slice]
         shape = hi - lo + 1
         if int(shape[0]) * int(shape[1]) > MAX_GRID_CELLS:  # before the image is allocated
@@ -444,9 +445,12 @@ class MapService:
         # The last of each column in `order` is its highest voxel.
         last = np.unique(column[::-1], return_index=True)[1]
         labels[column[::-1][last]] = label[order][::-1][last]
+        top_k = np.full(int(shape[0]) * int(shape[1]), api.TOP_K_NONE, np.int32)
+        top_k[column[::-1][last]] = index[order, 2][::-1][last]
         grid_tree = {"origin_W": [float(lo[0] * vs), float(lo[1] * vs)], "resolution_m": vs,
                      "shape": [int(shape[0]), int(shape[1])]}
-        return {"seq": seq, "grid": grid_tree, "labels": labels.reshape(int(shape[0]), int(shape[1]))}
+        return {"seq": seq, "grid": grid_tree, "labels": labels.reshape(int(shape[0]), int(shape[1])),
+                "top_k": top_k.reshape(int(shape[0]), int(shape[1]))}
 
     @_unknown_map_is_404
     def los(self, map_id: str, request: api.LosRequest) -> dict:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+import re
 import shutil
+import signal
 import time
 from pathlib import Path
 
@@ -332,3 +334,129 @@ def test_the_object_list_shows_what_an_agent_considers_grouped_by_class(server, 
         page.wait_for_function("() => !document.querySelector(\"#objects li[data-group='floor']\")", timeout=5_000)
         assert groups() == {"chair": 2}
         page.close()
+
+
+def colour_pixels(page, rgb) -> int:
+    """How many canvas pixels have exactly this colour."""
+    return page.evaluate("""(rgb) => {
+        const c = document.getElementById('map-canvas');
+        const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+        let n = 0;
+        for (let p = 0; p < d.length; p += 4) if (d[p] === rgb[0] && d[p + 1] === rgb[1] && d[p + 2] === rgb[2]) n++;
+        return n; }""", list(rgb))
+
+
+def test_an_unknown_map_says_so_and_shows_no_other(server, browser):
+    with MapClient.http(server.url) as client:
+        client.create_map("elsewhere", voxel_size_m=VOXEL_M)
+        register(client, "elsewhere")
+        client.post_observation("elsewhere", room_voxels(1))
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.goto(f"{server.url}/?map=nosuchmap")
+    page.wait_for_function("() => document.getElementById('status').textContent.includes(\"no map 'nosuchmap'\")",
+                           timeout=15_000)
+    assert "elsewhere" in page.locator("#status").inner_text() and "error" in page.locator("#status").get_attribute("class")
+    assert page.locator("#map-picker").input_value() == "" and drawn_pixels(page) == 0
+    page.select_option("#map-picker", "elsewhere")  # choosing one opens it, and the address says which
+    page.wait_for_function("window.tcsmDashboard.renders > 0", timeout=15_000)
+    assert page.url.endswith("?map=elsewhere") and drawn_pixels(page) > 10_000
+    page.close()
+
+
+def test_legend_hides_and_solos_a_class_the_cursor_reads_the_column_and_the_bar_is_to_scale(server, browser):
+    with MapClient.http(server.url) as client:
+        client.create_map("legend", voxel_size_m=VOXEL_M)
+        register(client, "legend")
+        client.post_observation("legend", room_voxels(1, chair_at=(40, 40)))
+    colours = {name: tuple(c) for name, c in zip(NAMES, class_colours(dict(enumerate(NAMES))).values(), strict=True)}
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.goto(f"{server.url}/?map=legend")
+    page.wait_for_function("window.tcsmDashboard.renders > 0", timeout=15_000)
+    page.evaluate("() => { state.stream && state.stream.abort(); }")  # no live redraws from here: a still page
+    assert colour_pixels(page, colours["chair"]) > 100 and colour_pixels(page, colours["wall"]) > 100
+    page.click("#legend li[data-label='chair']")
+    assert colour_pixels(page, colours["chair"]) == 0  # really gone from the drawing
+    assert "hidden" in page.locator("#legend li[data-label='chair']").get_attribute("class")
+    page.click("#legend li[data-label='chair']")
+    assert colour_pixels(page, colours["chair"]) > 100
+    page.click("#legend li[data-label='floor']", modifiers=["Shift"])  # the floor alone
+    assert colour_pixels(page, colours["floor"]) > 1000
+    assert colour_pixels(page, colours["chair"]) == 0 and colour_pixels(page, colours["wall"]) == 0
+    page.click("#legend li[data-label='floor']", modifiers=["Shift"])  # and back to every class
+    assert colour_pixels(page, colours["wall"]) > 100
+
+    # The cursor over the chair's middle: world coordinates, and its column's top voxel as the
+    # map's own voxel answer gives it.
+    x, y = (40 + 4) * VOXEL_M + 0.01, (40 + 4) * VOXEL_M + 0.01
+    sx, sy, ratio = page.evaluate(f"() => [...toScreen({x}, {y}), window.devicePixelRatio || 1]")
+    box = page.locator("#map-canvas").bounding_box()
+    page.mouse.move(box["x"] + sx / ratio, box["y"] + sy / ratio)
+    page.wait_for_function("window.tcsmDashboard.hover !== null && window.tcsmDashboard.hover !== undefined",
+                           timeout=5_000)
+    hover = page.evaluate("window.tcsmDashboard.hover")
+    top = (17 + 0.5) * VOXEL_M  # the chair's voxels are k = 1..17: its top voxel's centre
+    answer = httpx.get(f"{server.url}/v1/maps/legend/voxel", params={"x": x, "y": y, "z": top}).json()
+    assert hover["index"] == answer["index"] and answer["index"][2] == 17 and hover["label"] == "chair"
+    assert hover["confidence"] == pytest.approx(answer["classes"][str(CHAIR)])
+    assert hover["hits"] == answer["hits"] and hover["last_seq"] == answer["last_seq"]
+    assert hover["z_m"] == pytest.approx(answer["center_W"][2])
+    cursor = page.locator("#cursor").inner_text()
+    shown = [float(v) for v in re.findall(r"[-\d.]+(?= m)", cursor)]
+    assert shown == pytest.approx([x, y], abs=VOXEL_M)
+    assert "chair" in page.locator("#column").inner_text()
+
+    # The scale bar's length is its metres at the drawing's scale.
+    bar = page.evaluate("window.tcsmDashboard.scaleBar")
+    one_metre = page.evaluate("() => toScreen(1, 0)[0] - toScreen(0, 0)[0]")
+    assert bar["pixels"] == pytest.approx(bar["metres"] * one_metre) and str(bar["metres"])[0] in "125"
+    page.close()
+
+
+@pytest.mark.parametrize("size", [(800, 600), (1920, 1080)])
+def test_the_controls_and_panels_never_cover_the_map(server, browser, size):
+    with MapClient.http(server.url) as client:
+        if "layout" not in {m.id for m in client.list_maps()}:
+            client.create_map("layout", voxel_size_m=VOXEL_M)
+            register(client, "layout")
+            client.post_observation("layout", room_voxels(1))
+    width, height = size
+    page = browser.new_page(viewport={"width": width, "height": height})
+    page.goto(f"{server.url}/?map=layout")
+    page.wait_for_function("window.tcsmDashboard.renders > 0", timeout=15_000)
+    canvas = page.locator("#map-canvas").bounding_box()
+
+    def overlaps(a, b) -> bool:
+        return not (a["x"] + a["width"] <= b["x"] or b["x"] + b["width"] <= a["x"]
+                    or a["y"] + a["height"] <= b["y"] or b["y"] + b["height"] <= a["y"])
+    for selector in ("#controls", "aside", "header"):
+        assert not overlaps(page.locator(selector).bounding_box(), canvas), (selector, size)
+    assert canvas["width"] * canvas["height"] >= 0.4 * width * height, canvas  # the map keeps most of the window
+    page.screenshot(path=str(ARTIFACTS / f"dashboard-{width}x{height}.png"))
+    page.close()
+
+
+def test_the_page_says_when_the_server_is_gone_and_recovers_when_it_is_back(tmp_path, browser):
+    db = tmp_path / "restart.db"
+    first = ServerProcess(db)
+    with MapClient.http(first.url) as client:
+        client.create_map("home", voxel_size_m=VOXEL_M)
+        register(client, "home")
+        client.post_observation("home", room_voxels(1))
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.goto(f"{first.url}/?map=home")
+    page.wait_for_function("window.tcsmDashboard.renders > 0", timeout=15_000)
+    first.stop(signal.SIGINT)
+    page.wait_for_function("() => document.getElementById('status').textContent.includes('does not answer')",
+                           timeout=15_000)
+    renders = page.evaluate("window.tcsmDashboard.renders")
+    again = ServerProcess(db, port=first.port)
+    try:
+        with MapClient.http(again.url) as client:
+            client.post_observation("home", voxel_observation(np.array([(5, 5, 1)]), np.array([TABLE]), 2))
+        page.wait_for_function(f"window.tcsmDashboard.renders > {renders}", timeout=20_000)
+        page.wait_for_function("() => !document.getElementById('status').classList.contains('error')", timeout=20_000)
+        assert "home: seq 2" in page.locator("#status").inner_text()
+        assert "table" in label_counts(page)
+    finally:
+        page.close()
+        again.stop()

@@ -6,7 +6,7 @@
 const $ = (id) => document.getElementById(id);
 const state = {
   mapId: null, token: sessionStorage.getItem("tcsm-token") || "",
-  top: null, image: null, names: {}, colours: {}, counts: {}, layers: null, objects: [], agents: [], selected: null,
+  top: null, image: null, names: {}, colours: {}, counts: {}, hidden: new Set(), layers: null, objects: [], agents: [], selected: null,
   view: { scale: 4, x: 0, y: 0 }, fitted: false, stream: null,
 };
 // For tests and the curious: how many live updates were drawn, when the page loaded, the last render time.
@@ -15,10 +15,24 @@ window.tcsmDashboard = { loadedAt: Date.now(), updates: 0, renders: 0, lastRende
 // ------------------------------------------------------------------ talking to the server
 async function api(path) {
   const headers = state.token ? { Authorization: `Bearer ${state.token}` } : {};
-  const response = await fetch(path, { headers });
+  let response;
+  try {
+    response = await fetch(path, { headers });
+  } catch (error) {  // no answer at all: the server is down or restarting
+    state.down = true;
+    throw new Error("the server does not answer (stopped or restarting?): trying again every 5 s");
+  }
+  if (state.down) { state.down = false; setTimeout(() => refresh({ objects: true }), 0); }  // it is back
   if (response.status === 401 || response.status === 403) {
     $("token-form").hidden = false;
-    throw new Error(`${response.status}: ${(await response.json()).detail}`);
+    const detail = (await response.json()).detail;
+    throw new Error(response.status === 401 ? `401: the server wants a read token: enter one above (${detail})`
+      : `403: the token may not read this (${detail})`);
+  }
+  if (response.status === 404 && state.mapId && path.startsWith(`/v1/maps/${encodeURIComponent(state.mapId)}`)) {
+    const gone = state.mapId;
+    state.mapId = null;
+    throw new Error(`map '${gone}' is gone (deleted): pick another`);
   }
   if (!response.ok) throw new Error(`${path}: ${response.status} ${(await response.text()).slice(0, 200)}`);
   return response.json();
@@ -39,6 +53,7 @@ function status(text, error = false) {
 // (tcsm.schemas.palette): the labels answer gives each class id its colour, the agents answer each
 // agent its own; nothing here invents a colour but the grey of a class the page has no colour for.
 const UNKNOWN_RGB = [128, 128, 128];
+const TOP_K_NONE = -(2 ** 31);  // tcsm.schemas.api.TOP_K_NONE
 function classColour(name) {
   for (const [id, n] of Object.entries(state.names)) if (n === name) return state.colours[id] || UNKNOWN_RGB;
   return UNKNOWN_RGB;
@@ -54,12 +69,23 @@ async function loadMaps() {
     picker.innerHTML = ids.map((id) => `<option value="${escape(id)}">${escape(id)}</option>`).join("");
   }
   const wanted = new URLSearchParams(location.search).get("map");
-  if (!state.mapId && ids.length) await selectMap(ids.includes(wanted) ? wanted : ids[0]);
+  if (!state.mapId && wanted && !ids.includes(wanted)) {  // say so; never show another map instead
+    picker.value = "";
+    state.top = null; draw();
+    status(`no map '${wanted}' on this server` + (ids.length ? `; its maps: ${ids.join(", ")}` : "") +
+      " (it will open when it exists)", true);
+    return;
+  }
+  if (!state.mapId && ids.length) await selectMap(wanted || ids[0]);
   if (!ids.length) status("no maps yet: create one with POST /v1/maps");
 }
 
 async function selectMap(mapId) {
   state.mapId = mapId;
+  state.hidden = new Set();
+  const url = new URL(location.href);
+  url.searchParams.set("map", mapId);  // a reload opens the same map
+  history.replaceState(null, "", url);
   state.fitted = false;
   state.selected = null;
   $("map-picker").value = mapId;
@@ -75,11 +101,11 @@ async function refresh(what = {}) {
     try {
       const started = performance.now();
       const id = encodeURIComponent(state.mapId);
-      const z = `z_min_m=${$("z-min").value}&z_max_m=${$("z-max").value}`;
+      const z = `z_min_m=${$("z-min").value}&z_max_m=${$("z-max").value}&min_confidence=${$("min-confidence").value || 0}`;
       const [top, info, labels, agents, health] = await Promise.all([
         api(`/v1/maps/${id}/topdown?${z}`), api(`/v1/maps/${id}`), api(`/v1/maps/${id}/labels`),
         api(`/v1/maps/${id}/agents`), api(`/v1/maps/${id}/health`)]);
-      state.top = { grid: top.grid, labels: wireArray(top.labels) };
+      state.top = { grid: top.grid, labels: wireArray(top.labels), topK: wireArray(top.top_k), seq: top.seq };
       state.names = labels.labels;
       state.colours = labels.colours;
       state.counts = info.per_class;
@@ -149,7 +175,7 @@ function paintImage() {  // the top-down labels (and the chosen layers) into an 
   for (let i = 0; i < nx; i++) {
     for (let j = 0; j < ny; j++) {
       const label = data[i * ny + j];
-      if (label === 65535) continue;
+      if (label === 65535 || state.hidden.has(label)) continue;
       const c = rgb[label] || UNKNOWN_RGB;
       const p = ((ny - 1 - j) * nx + i) * 4;  // image rows run down, y runs up
       out[p] = c[0]; out[p + 1] = c[1]; out[p + 2] = c[2]; out[p + 3] = 255;
@@ -219,6 +245,7 @@ function draw() {
     context.lineTo(sx + 16 * Math.cos(heading), sy - 16 * Math.sin(heading)); context.strokeStyle = c;
     context.lineWidth = 3; context.stroke();
   }
+  scaleBar(context);
   const chosen = state.objects.find((o) => o.object_id === state.selected);
   if (chosen) {
     const [ax, ay] = toScreen(chosen.bbox_min_W[0], chosen.bbox_max_W[1]);
@@ -228,15 +255,78 @@ function draw() {
   }
 }
 
+function scaleBar(context) {  // a bar of 1, 2 or 5 x 10^k m, about a tenth of the canvas wide
+  const canvas = $("map-canvas"), pxPerM = state.view.scale / state.top.grid.resolution_m;
+  const wanted = canvas.width / 8 / pxPerM, power = 10 ** Math.floor(Math.log10(wanted));
+  const metres = [1, 2, 5, 10].map((k) => k * power).find((m) => m >= wanted) || 10 * power;
+  const length = metres * pxPerM, ratio = window.devicePixelRatio || 1, x = 12 * ratio, y = canvas.height - 14 * ratio;
+  context.fillStyle = "rgba(14, 15, 18, 0.7)";
+  context.fillRect(x - 6 * ratio, y - 18 * ratio, length + 12 * ratio, 26 * ratio);
+  context.fillStyle = "#eee";
+  context.fillRect(x, y, length, 3 * ratio);
+  context.font = `${11 * ratio}px system-ui, sans-serif`;
+  context.fillText(metres >= 1 ? `${metres} m` : `${Math.round(metres * 100)} cm`, x, y - 5 * ratio);
+  window.tcsmDashboard.scaleBar = { metres, pixels: length };
+}
+
+function toWorld(sx, sy) {  // canvas pixels to world metres (the inverse of toScreen)
+  const g = state.top.grid, v = state.view;
+  const px = (sx - v.x) / v.scale, py = (sy - v.y) / v.scale;
+  return [g.origin_W[0] + px * g.resolution_m, g.origin_W[1] + (g.shape[1] - py) * g.resolution_m];
+}
+
+let hoverTimer = null;
+function hover(sx, sy) {  // the world coordinates under the cursor, and the column's top voxel
+  if (!state.top || !state.top.grid.shape[0]) return;
+  const [x, y] = toWorld(sx, sy), g = state.top.grid;
+  $("cursor").textContent = `x ${x.toFixed(2)} m, y ${y.toFixed(2)} m`;
+  const i = Math.floor((x - g.origin_W[0]) / g.resolution_m), j = Math.floor((y - g.origin_W[1]) / g.resolution_m);
+  const inside = i >= 0 && j >= 0 && i < g.shape[0] && j < g.shape[1];
+  const k = inside ? state.top.topK.data[i * g.shape[1] + j] : TOP_K_NONE;
+  clearTimeout(hoverTimer);
+  if (k === TOP_K_NONE) { $("column").textContent = "no voxel here"; window.tcsmDashboard.hover = null; return; }
+  hoverTimer = setTimeout(async () => {  // one request per pause of the cursor, not per pixel moved
+    const r = g.resolution_m, ci = Math.round(g.origin_W[0] / r) + i, cj = Math.round(g.origin_W[1] / r) + j;
+    const at = [(ci + 0.5) * r, (cj + 0.5) * r, (k + 0.5) * r];
+    try {
+      const v = await api(`/v1/maps/${encodeURIComponent(state.mapId)}/voxel?x=${at[0]}&y=${at[1]}&z=${at[2]}`);
+      const confidence = v.classes[String(v.label)] || 0;
+      const ago = state.top.seq - v.last_seq;
+      $("column").textContent = `${v.label_name || v.label}, confidence ${confidence.toFixed(2)}, ` +
+        `top at ${v.center_W[2].toFixed(2)} m, ${v.hits} hits, last seen seq ${v.last_seq} (${ago} obs ago)`;
+      window.tcsmDashboard.hover = { index: v.index, label: v.label_name, confidence, z_m: v.center_W[2], hits: v.hits,
+                                     last_seq: v.last_seq };
+    } catch (error) { $("column").textContent = String(error.message || error); }
+  }, 80);
+}
+
 // ------------------------------------------------------------------ panels
 function escape(text) {
   return String(text).replace(/[&<>"']/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" }[c]));
 }
 
-function legend() {
+function idOf(name) {
+  for (const [id, n] of Object.entries(state.names)) if (n === name) return Number(id);
+  return null;
+}
+
+function legend() {  // click: hide or show a class; shift-click: that class alone (again: all)
   const rows = Object.entries(state.counts).sort((a, b) => b[1] - a[1]);
-  $("legend").innerHTML = rows.map(([name, n]) => `<li data-label="${escape(name)}"><span class="swatch" ` +
-    `style="background:${css(classColour(name))}"></span>${escape(name)}<span class="count">${n.toLocaleString()}</span></li>`).join("");
+  $("legend").innerHTML = rows.map(([name, n]) => `<li data-label="${escape(name)}" ` +
+    `class="${state.hidden.has(idOf(name)) ? "hidden" : ""}" title="click: hide or show; shift-click: this class alone">` +
+    `<span class="swatch" style="background:${css(classColour(name))}"></span>${escape(name)}` +
+    `<span class="count">${n.toLocaleString()}</span></li>`).join("");
+}
+
+function toggleClass(name, solo) {
+  const id = idOf(name), ids = Object.keys(state.names).map(Number);
+  if (id === null) return;
+  if (solo) {
+    const alone = ids.every((k) => k === id || state.hidden.has(k)) && !state.hidden.has(id);
+    state.hidden = new Set(alone ? [] : ids.filter((k) => k !== id));
+  } else if (state.hidden.has(id)) state.hidden.delete(id);
+  else state.hidden.add(id);
+  legend(); paintImage(); draw();
 }
 
 function agentList() {
@@ -306,7 +396,8 @@ async function listen() {
     try {
       const headers = state.token ? { Authorization: `Bearer ${state.token}` } : {};
       const response = await fetch(`/v1/maps/${encodeURIComponent(mapId)}/events`, { headers, signal: controller.signal });
-      if (response.status === 404) { status(`${mapId} is gone (deleted)`, true); state.mapId = null; return; }
+      if (response.status === 404) { status(`map '${mapId}' is gone (deleted): pick another`, true); state.mapId = null; return; }
+      if (response.ok && state.down) { state.down = false; refresh({ objects: true }); }  // the server is back
       if (!response.ok) throw new Error(`events: ${response.status}`);
       const reader = response.body.pipeThrough(new TextDecoderStream()).getReader();
       let buffer = "";
@@ -326,7 +417,8 @@ async function listen() {
       }
     } catch (error) {
       if (controller.signal.aborted) return;
-      status(`event stream: ${error.message || error}; reconnecting`, true);
+      state.down = true;
+      status("the server does not answer (stopped or restarting?): reconnecting", true);
     }
     await new Promise((resolve) => setTimeout(resolve, 500));
   }
@@ -347,6 +439,15 @@ function wire() {
   for (const box of document.querySelectorAll("[data-layer]")) box.addEventListener("change", () => refresh());
   for (const input of [$("z-min"), $("z-max")]) input.addEventListener("change", () => refresh());
   $("fit").addEventListener("click", () => { fit(); draw(); });
+  $("min-confidence").addEventListener("change", () => refresh());
+  $("legend").addEventListener("click", (e) => {
+    const item = e.target.closest("[data-label]");
+    if (item) toggleClass(item.dataset.label, e.shiftKey);
+  });
+  for (const swatch of document.querySelectorAll("[data-swatch]")) {
+    const [r, g, b] = LAYER_RGBA[swatch.dataset.swatch];
+    swatch.style.background = css([r, g, b]);
+  }
   $("object-search").addEventListener("input", objectList);
   $("all-objects").addEventListener("change", () => loadObjects().then(draw));
   $("objects").addEventListener("click", (e) => {
@@ -357,6 +458,11 @@ function wire() {
   let drag = null;
   canvas.addEventListener("mousedown", (e) => { drag = [e.clientX, e.clientY]; });
   window.addEventListener("mouseup", () => { drag = null; });
+  canvas.addEventListener("mousemove", (e) => {
+    if (drag) return;
+    const ratio = window.devicePixelRatio || 1;
+    hover(e.offsetX * ratio, e.offsetY * ratio);
+  });
   window.addEventListener("mousemove", (e) => {
     if (!drag) return;
     const ratio = window.devicePixelRatio || 1;
