@@ -1,9 +1,9 @@
-"""`tcsm export` and `tcsm import`: a map out of the store as a PLY point cloud or a SQLite file,
-and a SQLite export back into a store.
+"""`tcsm export` and `tcsm import`: a map out of the store as a PLY point cloud, a rerun recording or
+a SQLite file, and a SQLite export back into a store.
 
-Both read the database with their own connection, so they work while a server writes it (WAL):
-the PLY holds the map as the database holds it (blocks plus replayed log), the SQLite export is a
-consistent snapshot taken through SQLite's backup API.
+All read the database with their own connection, so they work while a server writes it (WAL):
+the PLY and the recording hold the map as the database holds it (blocks plus replayed log), the
+SQLite export is a consistent snapshot taken through SQLite's backup API.
 """
 
 from __future__ import annotations
@@ -16,12 +16,15 @@ from pathlib import Path
 import numpy as np
 
 from tcsm.schemas.frame import UNLABELED
-from tcsm.schemas.palette import colour_table
+from tcsm.schemas.palette import agent_colour, class_colours, colour_table
 from tcsm.server.map import SemanticMap
+from tcsm.server.objects import find_objects
 from tcsm.server.store import DEFAULT_PATH, Store, StoreError, read_map
 from tcsm.server.store.claim import Claim
+from tcsm.server.store.schema import read_state
 
-FORMATS = ("ply", "sqlite")
+FORMATS = ("ply", "sqlite", "rrd")
+RERUN_MISSING = "a rerun recording needs the rerun-sdk package: pip install 'tcsm[rerun]'"
 PER_MAP_TABLES = ("labels", "blocks", "observations", "agents", "objects")
 # int32 labels: Open3D's tensor reader drops ushort properties; int32 is read by it, trimesh and plyfile.
 PLY_DTYPE = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("label", "<i4"), ("confidence", "<f4"),
@@ -57,6 +60,46 @@ def write_ply(semantic_map: SemanticMap, path: Path, names: dict[int, str]) -> i
         out.write(header.encode("utf-8"))
         out.write(vertices.tobytes())
     return len(vertices)
+
+
+def write_rrd(semantic_map: SemanticMap, path: Path, names: dict[int, str], agents=(), *,
+              map_id: str = "map") -> int:
+    """A rerun recording of the map (`rerun-sdk`, the `rerun` extra): every voxel as a point of its
+    class (an annotation context names and colours the classes as the palette does; each point
+    carries its confidence), the objects as labelled boxes, each agent's last pose as a point and
+    an arrow along its heading, in a Z-up world frame; the count of voxels."""
+    try:
+        import rerun as rr
+    except ImportError as error:
+        raise ImportError(RERUN_MISSING) from error
+    colours = class_colours(names)
+    cloud = semantic_map.voxels()
+    recording = rr.RecordingStream("tcsm", recording_id=f"{map_id}-seq-{semantic_map.seq}")
+    recording.save(str(path))
+    recording.log("map", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    classes = [rr.AnnotationInfo(id=k, label=name, color=colours[k]) for k, name in sorted(names.items())]
+    classes.append(rr.AnnotationInfo(id=UNLABELED, label="unlabelled", color=UNLABELED_GREY))
+    recording.log("map", rr.AnnotationContext(classes), static=True)
+    recording.log("map/voxels", rr.Points3D(cloud.centers_W, class_ids=cloud.label,
+                                            radii=semantic_map.settings.voxel_size_m / 2),
+                  rr.AnyValues(confidence=cloud.confidence), static=True)
+    objects = find_objects(semantic_map)
+    if objects:
+        low = np.array([o.bbox_min_W for o in objects])
+        high = np.array([o.bbox_max_W for o in objects])
+        recording.log("map/objects", rr.Boxes3D(
+            centers=(low + high) / 2, half_sizes=(high - low) / 2, class_ids=[o.label for o in objects],
+            labels=[f"{names.get(o.label, o.label)} {o.max_confidence:.2f}" for o in objects]), static=True)
+    for k, agent in enumerate(sorted(agents, key=lambda a: a.agent_id)):
+        if agent.T_W_S is None:
+            continue
+        T = np.asarray(agent.T_W_S, float)
+        entity = f"map/agents/{agent.agent_id}"
+        recording.log(entity, rr.Points3D([T[:3, 3]], colors=[agent_colour(k)], radii=0.15, labels=[agent.agent_id]),
+                      rr.Arrows3D(origins=[T[:3, 3]], vectors=[0.5 * T[:3, 2]], colors=[agent_colour(k)]), static=True)
+    recording.flush()
+    recording.disconnect()
+    return len(cloud)
 
 
 def export_sqlite(db_path: Path, map_id: str | None, out_path: Path) -> None:
@@ -135,11 +178,20 @@ def run_export(args: argparse.Namespace) -> int:
                 connection.close()
             count = write_ply(semantic_map, out_path, names)
             print(f"{count} voxels of map {args.map!r} (seq {semantic_map.seq}) written to {out_path}", file=sys.stderr)
+        elif args.format == "rrd":
+            connection = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+            try:
+                state = read_state(connection, args.map)
+            finally:
+                connection.close()
+            count = write_rrd(state.map, out_path, state.labels, state.agents.values(), map_id=args.map)
+            print(f"{count} voxels of map {args.map!r} (seq {state.map.seq}) written to {out_path} (open it with "
+                  f"`rerun {out_path}`)", file=sys.stderr)
         else:
             export_sqlite(db_path, args.map, out_path)
             print(f"snapshot of {'map ' + repr(args.map) if args.map else 'every map'} written to {out_path}",
                   file=sys.stderr)
-    except (KeyError, FileExistsError, StoreError, sqlite3.Error) as error:
+    except (KeyError, FileExistsError, StoreError, sqlite3.Error, ImportError) as error:
         print(f"tcsm export: {error.args[0] if isinstance(error, KeyError) else error}", file=sys.stderr)
         return 1
     return 0
@@ -160,14 +212,15 @@ def run_import(args: argparse.Namespace) -> int:
 
 
 def register_export(subparsers) -> None:
-    parser = subparsers.add_parser("export", help="write a map as a PLY point cloud or a SQLite snapshot",
+    parser = subparsers.add_parser("export", help="write a map as a PLY point cloud, a rerun recording or a SQLite snapshot",
                                    description=__doc__.split("\n\n")[0])
     parser.add_argument("--db", default=DEFAULT_PATH, help=f"the database (default {DEFAULT_PATH})")
-    parser.add_argument("--map", help="the map to export (required for ply; sqlite exports every map without it)")
-    parser.add_argument("--format", choices=FORMATS, default="ply", help="ply (default) or sqlite")
+    parser.add_argument("--map", help="the map to export (required for ply and rrd; sqlite exports every map without it)")
+    parser.add_argument("--format", choices=FORMATS, default="ply",
+                        help="ply (default), rrd (a rerun recording: pip install 'tcsm[rerun]') or sqlite")
     parser.add_argument("-o", "--output", required=True, help="the file to write")
     parser.set_defaults(func=lambda args: run_export(args) if args.map or args.format == "sqlite"
-                        else parser.error("--map is required for --format ply"))
+                        else parser.error(f"--map is required for --format {args.format}"))
 
 
 def register_import(subparsers) -> None:

@@ -134,3 +134,50 @@ def test_export_says_what_is_wrong(filled_db, tmp_path):
     assert no_map.returncode == 2 and "--map is required" in no_map.stderr
     no_db = tcsm("export", "--db", tmp_path / "none.db", "--map", "home", "-o", tmp_path / "x.ply")
     assert no_db.returncode == 1 and "no database" in no_db.stderr
+
+
+def test_rrd_export_is_read_back_by_rerun_with_the_voxels_classes_objects_and_agents(filled_db, tmp_path):
+    import pyarrow as pa
+    import rerun.chunk
+
+    from tcsm.server.objects import find_objects
+
+    with Store(filled_db) as store:  # a pose for an agent, so the recording has one to show
+        T = np.eye(4)
+        T[:3, 3] = (0.5, 0.25, 0.88)
+        store.set_pose("home", "robot-1", T.tolist(), None)
+    out = tmp_path / "home.rrd"
+    result = tcsm("export", "--db", filled_db, "--map", "home", "--format", "rrd", "-o", out)
+    assert result.returncode == 0, result.stderr
+    seq, cloud = map_state(filled_db, "home")
+    assert f"{len(cloud)} voxels of map 'home' (seq {seq}) written to {out}" in result.stderr
+    columns: dict[str, dict] = {}
+    for chunk in rerun.chunk.RrdReader(out).store().stream():
+        batch = chunk.to_record_batch()
+        entity = str(chunk.entity_path)
+        for name in batch.schema.names:
+            columns.setdefault(entity, {})[name] = batch.column(name)
+    voxels = columns["/map/voxels"]
+
+    def values(column) -> np.ndarray:
+        return np.asarray(pa.concat_arrays([c for c in column.chunks] if hasattr(column, "chunks") else [column])
+                          .flatten().to_numpy(zero_copy_only=False))
+    (positions,) = [c for n, c in voxels.items() if n.endswith("positions")]
+    (class_ids,) = [c for n, c in voxels.items() if n.endswith("class_ids")]
+    np.testing.assert_allclose(np.stack(values(positions)), cloud.centers_W.astype(np.float32), atol=1e-6)
+    assert np.array_equal(values(class_ids), cloud.label)
+    (confidence,) = [c for n, c in voxels.items() if n.endswith("confidence")]
+    np.testing.assert_allclose(values(confidence), cloud.confidence, rtol=1e-6)
+    # The classes are named and coloured as the palette does.
+    (context,) = [c for n, c in columns["/map"].items() if "AnnotationContext" in n]
+    text = str(context.to_pylist())
+    palette = class_colours(dict(enumerate(store_child.NAMES)))
+    assert all(f"'{name}'" in text for name in store_child.NAMES) and "'unlabelled'" in text
+    for k in range(len(store_child.NAMES)):
+        r, g, b = palette[k]
+        assert str((r << 24) | (g << 16) | (b << 8) | 0xFF) in text  # rerun's RGBA as one u32
+    with Store(filled_db) as store:
+        objects = store.read("home", lambda m: find_objects(m))
+    (labels,) = [c for n, c in columns["/map/objects"].items() if n.endswith("labels")]
+    assert len(values(labels)) == len(objects) > 0
+    assert any(n.endswith("positions") for n in columns["/map/agents/robot-1"])
