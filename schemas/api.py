@@ -38,6 +38,62 @@ class WireArray(_Model):
     data: str
 
 
+class IntrinsicsWire(_Model):
+    """Pinhole intrinsics in pixels, (cx, cy) in OpenCV pixel-centre coordinates."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+
+Pose = Annotated[list[list[float]], Field(min_length=4, max_length=4, description="T_W_S, a 4x4 rigid transform "
+                                          "(row-major), or {translation: [x, y, z], quaternion_xyzw: [...]}")]
+
+
+class FrameObservation(_Model):
+    """`POST .../observations` with a frame: depth (H, W) float32 metres or uint16 millimetres,
+    labels (H, W) uint16 class ids (65535: no class), confidences (H, W) float32 in [0, 1]. Arrays
+    are {dtype, shape, data}: data is raw bytes in msgpack and base64 in JSON."""
+
+    kind: Literal["frame"]
+    depth: WireArray
+    labels: WireArray
+    confidences: WireArray
+    intrinsics: IntrinsicsWire
+    T_W_S: Pose
+    agent_id: str
+    agent_seq: int
+    stamp_s: float | None = None
+    min_depth_m: float | None = None
+    max_depth_m: float | None = None
+
+
+class VoxelsObservation(_Model):
+    """`POST .../observations` with a frame already reduced to voxels (tcsm.schemas.voxels):
+    voxel_index (N, 3) int32, class_id (N,) uint16, n (N,) uint32 pixels per voxel and class,
+    first_confidence (N,) float64, rest_weighted (N,) float64; for free-space decay also
+    free_depth_mm and intrinsics."""
+
+    kind: Literal["voxels"]
+    voxel_index: WireArray
+    class_id: WireArray
+    n: WireArray
+    first_confidence: WireArray
+    rest_weighted: WireArray
+    voxel_size_m: float
+    rule: str
+    gamma: float
+    agent_id: str
+    agent_seq: int
+    stamp_s: float | None = None
+    T_W_S: Pose | None = None
+    free_depth_mm: WireArray | None = None
+    intrinsics: IntrinsicsWire | None = None
+
+
 class ErrorPublic(BaseModel):
     """Every error: what was wrong and what is allowed."""
 

@@ -24,10 +24,12 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, FastAPI, Header, HTTPException, Query, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.routing import APIRoute
 from prometheus_client import CONTENT_TYPE_LATEST
 from pydantic import BaseModel
+from pydantic.json_schema import models_json_schema
 from starlette.background import BackgroundTask
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException as StarletteHTTPException
@@ -273,13 +275,50 @@ def checkpoint_map(request: Request, map_id: AdminMap, service: ServiceDep):
     return answer(request, service.checkpoint(map_id))
 
 
+# The observation body is read by hand (msgpack or JSON, a frame or voxels): its schema is the two
+# wire models of tcsm.schemas.api, put into the description's components by `openapi` below.
+WIRE_MODELS = (api.FrameObservation, api.VoxelsObservation)
 OBSERVATION_BODY = {
     "requestBody": {
         "required": True,
-        "description": "A frame or a voxel observation (see the README's wire format).",
-        "content": {t: {"schema": {"type": "object"}} for t in ("application/msgpack", "application/json")},
+        "description": "A frame or a voxel observation (the README's wire format), as msgpack (arrays' data as "
+                       "raw bytes) or JSON (arrays' data as base64).",
+        "content": {t: {"schema": {
+            "oneOf": [{"$ref": f"#/components/schemas/{m.__name__}"} for m in WIRE_MODELS],
+            "discriminator": {"propertyName": "kind", "mapping": {
+                "frame": "#/components/schemas/FrameObservation",
+                "voxels": "#/components/schemas/VoxelsObservation"}}}}
+            for t in ("application/msgpack", "application/json")},
     }
 }
+
+
+def openapi_description(app: FastAPI) -> dict:
+    """FastAPI's description, plus what it cannot see: the wire models of the observation body,
+    the bearer scheme (optional: a server without a tokens file asks for none), and msgpack as a
+    second form of every answer (sent when the request's Accept asks for it)."""
+    if app.openapi_schema:
+        return app.openapi_schema
+    schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
+    _, definitions = models_json_schema([(m, "validation") for m in WIRE_MODELS],
+                                        ref_template="#/components/schemas/{model}")
+    components = schema.setdefault("components", {})
+    components.setdefault("schemas", {}).update(definitions["$defs"])
+    components["securitySchemes"] = {"bearer": {
+        "type": "http", "scheme": "bearer",
+        "description": "an access token of the server's tokens file (README: Access); none without one"}}
+    schema["security"] = [{}, {"bearer": []}]
+    for item in schema["paths"].values():
+        for operation in item.values():
+            for code, response in operation.get("responses", {}).items():
+                content = response.get("content", {})
+                if code.startswith("2") and "application/json" in content:
+                    content.setdefault("application/msgpack", {
+                        "schema": content["application/json"].get("schema", {}),
+                        "example": "the same answer as msgpack (arrays' data as raw bytes), with Accept: "
+                                   "application/msgpack"})
+    app.openapi_schema = schema
+    return schema
 
 
 @route(observations_router, "ingest", openapi_extra=OBSERVATION_BODY)
@@ -478,6 +517,7 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
     async def validation_error(_request, error: RequestValidationError):
         return error_response(422, "; ".join(describe(e) for e in error.errors()))
 
+    app.openapi = lambda: openapi_description(app)
     app.add_middleware(RequestTimer, owner=app)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.add_middleware(HostCheck, accepted=settings.accepted_hosts)

@@ -47,3 +47,39 @@ def test_no_5xx_and_answers_conform_to_the_schema(server_url):
             case.call_and_validate(checks=CHECKS)
 
         conforms()
+
+
+def test_the_description_types_the_observation_body_names_the_bearer_scheme_and_msgpack_answers(server_url):
+    import store_child
+
+    from tcsm.schemas import api
+    from tcsm.schemas.codec import dumps_json
+    from tcsm.schemas.voxels import VoxelObservation
+
+    described = httpx.get(f"{server_url}/openapi.json").json()
+    body = described["paths"]["/v1/maps/{map_id}/observations"]["post"]["requestBody"]["content"]
+    for media in ("application/json", "application/msgpack"):
+        assert [r["$ref"] for r in body[media]["schema"]["oneOf"]] == [
+            "#/components/schemas/FrameObservation", "#/components/schemas/VoxelsObservation"]
+    schemas = described["components"]["schemas"]
+    assert {"depth", "labels", "confidences", "intrinsics", "T_W_S", "agent_id", "agent_seq"} <= set(
+        schemas["FrameObservation"]["required"])
+    assert described["components"]["securitySchemes"]["bearer"] == {
+        "type": "http", "scheme": "bearer", "description": described["components"]["securitySchemes"]["bearer"]
+        ["description"]}
+    assert {"bearer": []} in described["security"] and {} in described["security"]
+    voxels_answer = described["paths"]["/v1/maps/{map_id}/voxels"]["get"]["responses"]["200"]["content"]
+    assert {"application/json", "application/msgpack"} <= set(voxels_answer)
+    # The models are the wire: a real frame and a real voxel observation, as JSON, validate.
+    frame = store_child.stream_frame(0)
+    api.FrameObservation.model_validate_json(dumps_json(frame.to_wire(binary=False)))
+    voxels = VoxelObservation.from_frame(frame, voxel_size_m=0.1)
+    api.VoxelsObservation.model_validate_json(dumps_json(voxels.to_wire(binary=False)))
+    # And the server takes what the description says: the JSON frame is ingested.
+    with httpx.Client(base_url=server_url, timeout=30) as http:
+        assert http.post("/v1/maps", json={"id": "typed", "voxel_size_m": 0.1}).status_code == 201
+        http.post("/v1/maps/typed/labels", json={"names": store_child.NAMES})
+        for observation in (frame, voxels):
+            answer = http.post("/v1/maps/typed/observations", content=dumps_json(observation.to_wire(binary=False)),
+                               headers={"content-type": "application/json"})
+            assert answer.status_code == 200, answer.text
