@@ -460,3 +460,27 @@ def test_the_page_says_when_the_server_is_gone_and_recovers_when_it_is_back(tmp_
     finally:
         page.close()
         again.stop()
+
+
+def test_an_agent_is_drawn_from_its_frames_poses_and_a_deleted_map_says_so(server, browser):
+    import store_child
+
+    with MapClient.http(server.url) as client:
+        client.create_map("frames", voxel_size_m=store_child.SETTINGS.voxel_size_m)
+        client.register_labels("frames", store_child.NAMES)
+        for i in range(4):  # frames alone (no pose calls): their T_W_S are the agent's poses
+            client.post_frame("frames", store_child.stream_frame(i))
+        agents = client.agents("frames").agents
+        assert [a.agent_id for a in agents] == ["robot-1"] and len(agents[0].trail_W) == 4
+        colour = tuple(agents[0].colour)
+        assert colour not in {tuple(c) for c in class_colours(dict(enumerate(store_child.NAMES))).values()}
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(f"{server.url}/?map=frames")
+        page.wait_for_selector("#agents li[data-agent='robot-1']", timeout=15_000)
+        page.evaluate("() => { state.stream && state.stream.abort(); }")
+        assert colour_pixels(page, colour) > 30  # its trail and its disc, in its own colour
+        client.delete_map("frames")
+        page.evaluate("() => refresh()")
+        page.wait_for_function("() => document.getElementById('status').textContent.includes(\"map 'frames' is gone\")",
+                               timeout=10_000)
+        page.close()
