@@ -19,12 +19,10 @@ import numpy as np
 from tcsm.client.map_client import MapClient
 from tcsm.client.replica import MapReplica
 from tcsm.client.transports import TcsmError
-from tcsm.schemas.frame import UNLABELED
-from tcsm.schemas.palette import class_colours
+from tcsm.schemas.rerun_log import log_classes, log_voxels
 
 RERUN_MISSING = "tcsm rerun needs the rerun-sdk package: pip install 'tcsm[rerun]'"
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-UNLABELED_GREY = (64, 64, 64)
 
 
 def stream(map_id: str, recording, *, connect: list[str], token: str | None = None, every_s: float = 0.5,
@@ -34,9 +32,8 @@ def stream(map_id: str, recording, *, connect: list[str], token: str | None = No
     import rerun as rr
 
     client = MapClient.zenoh(connect=connect, token=token)
-    logged, names, last_seq = 0, None, -1
+    logged, names, last_seq, entities = 0, None, -1, set()
     started = time.monotonic()
-    recording.log("map", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     voxel_size_m = client.stats(map_id).voxel_size_m
     with client, MapReplica(map_id, connect=connect, token=token) as replica:
         try:
@@ -47,14 +44,11 @@ def stream(map_id: str, recording, *, connect: list[str], token: str | None = No
                     labels = client.labels(map_id)
                     if labels != names:  # a class registered since: name and colour it
                         names = labels
-                        colours = class_colours(names)
-                        classes = [rr.AnnotationInfo(id=k, label=n, color=colours[k]) for k, n in sorted(names.items())]
-                        classes.append(rr.AnnotationInfo(id=UNLABELED, label="unlabelled", color=UNLABELED_GREY))
-                        recording.log("map", rr.AnnotationContext(classes), static=True)
+                        log_classes(recording, names)
                     recording.set_time("seq", sequence=last_seq)
                     centres = (state["index"].astype(np.float64) + 0.5) * voxel_size_m
-                    recording.log("map/voxels", rr.Points3D(centres, class_ids=state["label"], radii=voxel_size_m / 2),
-                                  rr.AnyValues(confidence=state["confidence"]))
+                    entities = log_voxels(recording, centres, state["label"], state["confidence"], names, voxel_size_m,
+                                          static=False, previous=entities)
                     for agent in client.agents(map_id).agents:
                         entity = f"map/agents/{agent.agent_id}"
                         if agent.trail_W:

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from tcsm.schemas.frame import UNLABELED
-from tcsm.schemas.palette import agent_colour, class_colours, colour_table
+from tcsm.schemas.palette import agent_colour, colour_table
+from tcsm.schemas.rerun_log import log_classes, log_voxels
 from tcsm.server.map import SemanticMap
 from tcsm.server.objects import find_objects
 from tcsm.server.store import DEFAULT_PATH, Store, StoreError, read_map
@@ -64,25 +65,20 @@ def write_ply(semantic_map: SemanticMap, path: Path, names: dict[int, str]) -> i
 
 def write_rrd(semantic_map: SemanticMap, path: Path, names: dict[int, str], agents=(), *,
               map_id: str = "map") -> int:
-    """A rerun recording of the map (`rerun-sdk`, the `rerun` extra): every voxel as a point of its
-    class (an annotation context names and colours the classes as the palette does; each point
-    carries its confidence), the objects as labelled boxes, each agent's last pose as a point and
-    an arrow along its heading, in a Z-up world frame; the count of voxels."""
+    """A rerun recording of the map (`rerun-sdk`, the `rerun` extra): the voxels as
+    `tcsm.schemas.rerun_log` draws them (a point entity per class, the palette's names and
+    colours, each point's confidence), the objects as labelled boxes, each agent's last pose as a
+    point and an arrow along its heading, in a Z-up world frame; the count of voxels."""
     try:
         import rerun as rr
     except ImportError as error:
         raise ImportError(RERUN_MISSING) from error
-    colours = class_colours(names)
     cloud = semantic_map.voxels()
     recording = rr.RecordingStream("tcsm", recording_id=f"{map_id}-seq-{semantic_map.seq}")
     recording.save(str(path))
-    recording.log("map", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-    classes = [rr.AnnotationInfo(id=k, label=name, color=colours[k]) for k, name in sorted(names.items())]
-    classes.append(rr.AnnotationInfo(id=UNLABELED, label="unlabelled", color=UNLABELED_GREY))
-    recording.log("map", rr.AnnotationContext(classes), static=True)
-    recording.log("map/voxels", rr.Points3D(cloud.centers_W, class_ids=cloud.label,
-                                            radii=semantic_map.settings.voxel_size_m / 2),
-                  rr.AnyValues(confidence=cloud.confidence), static=True)
+    log_classes(recording, names)
+    log_voxels(recording, cloud.centers_W, cloud.label, cloud.confidence, names, semantic_map.settings.voxel_size_m,
+               static=True)
     objects = find_objects(semantic_map)
     if objects:
         low = np.array([o.bbox_min_W for o in objects])

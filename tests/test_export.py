@@ -157,17 +157,26 @@ def test_rrd_export_is_read_back_by_rerun_with_the_voxels_classes_objects_and_ag
         entity = str(chunk.entity_path)
         for name in batch.schema.names:
             columns.setdefault(entity, {})[name] = batch.column(name)
-    voxels = columns["/map/voxels"]
 
     def values(column) -> np.ndarray:
         return np.asarray(pa.concat_arrays([c for c in column.chunks] if hasattr(column, "chunks") else [column])
                           .flatten().to_numpy(zero_copy_only=False))
-    (positions,) = [c for n, c in voxels.items() if n.endswith("positions")]
-    (class_ids,) = [c for n, c in voxels.items() if n.endswith("class_ids")]
-    np.testing.assert_allclose(np.stack(values(positions)), cloud.centers_W.astype(np.float32), atol=1e-6)
-    assert np.array_equal(values(class_ids), cloud.label)
-    (confidence,) = [c for n, c in voxels.items() if n.endswith("confidence")]
-    np.testing.assert_allclose(values(confidence), cloud.confidence, rtol=1e-6)
+
+    def column(entity: str, suffix: str):
+        (found,) = [c for n, c in columns[entity].items() if n.endswith(suffix)]
+        return values(found)
+    # One entity per class (a class is one click to hide in the viewer), together every voxel.
+    classes = sorted(e for e in columns if e.startswith("/map/voxels/"))
+    names = {**dict(enumerate(store_child.NAMES)), UNLABELED: "unlabelled"}
+    assert classes == sorted(f"/map/voxels/{names[int(k)]}" for k in np.unique(cloud.label))
+    positions = np.concatenate([np.stack(column(e, "positions")) for e in classes])
+    class_ids = np.concatenate([column(e, "class_ids") for e in classes])
+    confidence = np.concatenate([column(e, "confidence") for e in classes])
+    order, expected = np.lexsort(positions.T[::-1]), np.lexsort(cloud.centers_W.T[::-1])
+    np.testing.assert_allclose(positions[order], cloud.centers_W[expected].astype(np.float32), atol=1e-6)
+    assert np.array_equal(class_ids[order], cloud.label[expected])
+    np.testing.assert_allclose(confidence[order], cloud.confidence[expected], rtol=1e-6)
+    assert all(set(column(f"/map/voxels/{names[int(k)]}", "class_ids")) == {k} for k in np.unique(cloud.label))
     # The classes are named and coloured as the palette does.
     (context,) = [c for n, c in columns["/map"].items() if "AnnotationContext" in n]
     text = str(context.to_pylist())
@@ -178,6 +187,5 @@ def test_rrd_export_is_read_back_by_rerun_with_the_voxels_classes_objects_and_ag
         assert str((r << 24) | (g << 16) | (b << 8) | 0xFF) in text  # rerun's RGBA as one u32
     with Store(filled_db) as store:
         objects = store.read("home", lambda m: find_objects(m))
-    (labels,) = [c for n, c in columns["/map/objects"].items() if n.endswith("labels")]
-    assert len(values(labels)) == len(objects) > 0
+    assert len(column("/map/objects", "labels")) == len(objects) > 0
     assert any(n.endswith("positions") for n in columns["/map/agents/robot-1"])

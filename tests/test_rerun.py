@@ -36,15 +36,15 @@ def test_the_live_map_grows_in_the_recording_as_frames_arrive(tmp_path):
     finally:
         server.stop()
     assert f"to {out}" in said
-    states: list[tuple[int, int]] = []
+    points_at: dict[int, int] = {}  # seq -> voxels logged at it, over the classes' entities
     for chunk in rerun.chunk.RrdReader(out).store().stream():
-        if str(chunk.entity_path) != "/map/voxels":
+        if not str(chunk.entity_path).startswith("/map/voxels/"):
             continue
         batch = chunk.to_record_batch()
         (positions,) = [n for n in batch.schema.names if n.endswith("positions")]
-        seq_column = batch.column("seq").to_pylist()
-        for row, seq in enumerate(seq_column):
-            states.append((seq, len(batch.column(positions)[row])))
+        for row, seq in enumerate(batch.column("seq").to_pylist()):
+            points_at[seq] = points_at.get(seq, 0) + len(batch.column(positions)[row])
+    states = list(points_at.items())
     states.sort()
     assert len(states) >= 3, states  # the map logged as it grew, not once
     assert [s for s, _ in states] == sorted({s for s, _ in states})
