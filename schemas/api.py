@@ -53,7 +53,16 @@ Pose = Annotated[list[list[float]], Field(min_length=4, max_length=4, descriptio
                                           "(row-major), or {translation: [x, y, z], quaternion_xyzw: [...]}")]
 
 
-class FrameObservation(_Model):
+class _ObservationWire(_Model):
+    """What every observation says of its agent: who, its own sequence number (a retry with the
+    same pair is a duplicate), and its own clock."""
+
+    agent_id: str
+    agent_seq: int
+    stamp_s: float | None = None
+
+
+class FrameObservation(_ObservationWire):
     """`POST .../observations` with a frame: depth (H, W) float32 metres or uint16 millimetres,
     labels (H, W) uint16 class ids (65535: no class), confidences (H, W) float32 in [0, 1]. Arrays
     are {dtype, shape, data}: data is raw bytes in msgpack and base64 in JSON."""
@@ -64,14 +73,11 @@ class FrameObservation(_Model):
     confidences: WireArray
     intrinsics: IntrinsicsWire
     T_W_S: Pose
-    agent_id: str
-    agent_seq: int
-    stamp_s: float | None = None
     min_depth_m: float | None = None
     max_depth_m: float | None = None
 
 
-class VoxelsObservation(_Model):
+class VoxelsObservation(_ObservationWire):
     """`POST .../observations` with a frame already reduced to voxels (tcsm.schemas.voxels):
     voxel_index (N, 3) int32, class_id (N,) uint16, n (N,) uint32 pixels per voxel and class,
     first_confidence (N,) float64, rest_weighted (N,) float64; for free-space decay also
@@ -86,9 +92,6 @@ class VoxelsObservation(_Model):
     voxel_size_m: float
     rule: str
     gamma: float
-    agent_id: str
-    agent_seq: int
-    stamp_s: float | None = None
     T_W_S: Pose | None = None
     free_depth_mm: WireArray | None = None
     intrinsics: IntrinsicsWire | None = None
