@@ -236,6 +236,17 @@ def test_with_tokens_the_page_asks_for_a_read_token_and_keeps_it_for_the_session
         page.reload()  # a reload in the same tab keeps the session's token
         page.wait_for_function("window.tcsmDashboard.renders > 0", timeout=15_000)
         assert page.locator("#token-form").is_hidden()
+        # The token expires: the server comes back with a tokens file that no longer has it.
+        secured.stop(signal.SIGINT)
+        (tmp_path / "tokens.toml").write_text(TOKENS.replace("viewer-secret-0123456789", "viewer-secret-renewed-4567"))
+        secured = ServerProcess(tmp_path / "tcsm.db", "--tokens-file", str(tmp_path / "tokens.toml"), port=secured.port)
+        page.wait_for_selector("#token-form:not([hidden])", timeout=20_000)
+        page.wait_for_function("() => document.getElementById('status').textContent.includes('401')", timeout=10_000)
+        renders = page.evaluate("window.tcsmDashboard.renders")
+        page.fill("#token", "viewer-secret-renewed-4567")
+        page.click("#token-form button")
+        page.wait_for_function(f"window.tcsmDashboard.renders > {renders}", timeout=15_000)
+        assert page.locator("#token-form").is_hidden() and label_counts(page)["chair"] == 8 * 8 * 17
         page.close()
     finally:
         secured.stop()

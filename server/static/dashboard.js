@@ -397,6 +397,11 @@ async function listen() {
       const headers = state.token ? { Authorization: `Bearer ${state.token}` } : {};
       const response = await fetch(`/v1/maps/${encodeURIComponent(mapId)}/events`, { headers, signal: controller.signal });
       if (response.status === 404) { status(`map '${mapId}' is gone (deleted): pick another`, true); state.mapId = null; return; }
+      if (response.status === 401 || response.status === 403) {  // a token expired or was refused
+        $("token-form").hidden = false;
+        status(`${response.status}: the server refuses this page's token: enter one above`, true);
+        return;  // the token form's submit starts the stream again
+      }
       if (response.ok && state.down) { state.down = false; refresh({ objects: true }); }  // the server is back
       if (!response.ok) throw new Error(`events: ${response.status}`);
       const reader = response.body.pipeThrough(new TextDecoderStream()).getReader();
