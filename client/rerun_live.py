@@ -20,9 +20,10 @@ from tcsm.client.map_client import MapClient
 from tcsm.client.replica import MapReplica
 from tcsm.client.transports import TcsmError
 from tcsm.schemas.rerun_log import log_classes, log_voxels
+from tcsm.schemas.zenoh_config import DEFAULT_SERVER_ENDPOINT
 
 RERUN_MISSING = "tcsm rerun needs the rerun-sdk package: pip install 'tcsm[rerun]'"
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_ENDPOINT = DEFAULT_SERVER_ENDPOINT
 
 
 def stream(map_id: str, recording, *, connect: list[str], token: str | None = None, every_s: float = 0.5,

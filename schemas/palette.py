@@ -18,6 +18,7 @@ import numpy as np
 
 STRUCTURE_CLASSES = ("floor", "wall", "ceiling")
 STRUCTURE_GREYS = {"floor": (88, 88, 88), "wall": (168, 168, 168), "ceiling": (208, 208, 208)}
+UNLABELED_GREY = (64, 64, 64)  # geometry without a class (label 65535)
 CLASS_COLOURS_N = 40  # distinct class colours; a map with more cycles through them
 AGENT_COLOURS_N = 8
 

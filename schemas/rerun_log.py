@@ -10,9 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 from tcsm.schemas.frame import UNLABELED
-from tcsm.schemas.palette import class_colours
+from tcsm.schemas.palette import UNLABELED_GREY, class_colours
 
-UNLABELED_GREY = (64, 64, 64)
 UNLABELED_NAME = "unlabelled"
 
 

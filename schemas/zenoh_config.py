@@ -11,6 +11,9 @@ from typing import Any
 
 import zenoh
 
+# Where `tcsm serve` listens for zenoh unless told otherwise, and where its clients look for it.
+DEFAULT_SERVER_ENDPOINT = "tcp/127.0.0.1:7447"
+
 
 def zenoh_config(mode: str, *, listen: Iterable[str] = (), connect: Iterable[str] = (),
                  file: str | Path | None = None, settings: dict[str, Any] | None = None) -> zenoh.Config:

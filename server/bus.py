@@ -50,14 +50,14 @@ from tcsm.schemas import api, keys
 from tcsm.schemas.codec import CodecError, encode_answer, packb
 from tcsm.schemas.operations import BY_ZENOH, OPERATIONS, Operation
 from tcsm.schemas.voxels import unpack_keys
-from tcsm.schemas.zenoh_config import zenoh_config
+from tcsm.schemas.zenoh_config import DEFAULT_SERVER_ENDPOINT, zenoh_config
 from tcsm.server.auth import AuthError, Authority, Token
 from tcsm.server.operations import read_body, read_params
 from tcsm.server.service import MapService, ServiceError
 from tcsm.server.settings import ServerSettings, is_loopback_host
 
 log = logging.getLogger("tcsm.bus")
-DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+DEFAULT_ENDPOINT = DEFAULT_SERVER_ENDPOINT
 WORKERS = 4
 MAX_PENDING_SAMPLES = 256  # best-effort observations waiting beyond this are dropped (and counted)
 JSON = zenoh.Encoding.APPLICATION_JSON

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from tcsm.schemas.frame import UNLABELED
-from tcsm.schemas.palette import agent_colour, colour_table
+from tcsm.schemas.palette import UNLABELED_GREY, agent_colour, colour_table
 from tcsm.schemas.rerun_log import log_classes, log_voxels
 from tcsm.server.map import SemanticMap
 from tcsm.server.objects import find_objects
@@ -30,7 +30,6 @@ PER_MAP_TABLES = ("labels", "blocks", "observations", "agents", "objects")
 # int32 labels: Open3D's tensor reader drops ushort properties; int32 is read by it, trimesh and plyfile.
 PLY_DTYPE = np.dtype([("x", "<f8"), ("y", "<f8"), ("z", "<f8"), ("label", "<i4"), ("confidence", "<f4"),
                       ("red", "u1"), ("green", "u1"), ("blue", "u1")])
-UNLABELED_GREY = (64, 64, 64)  # geometry without a class
 
 
 def write_ply(semantic_map: SemanticMap, path: Path, names: dict[int, str]) -> int:
