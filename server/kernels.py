@@ -102,8 +102,17 @@ def _find(table, pool_keys, key):
 def rebuild_table(table, pool_keys, count):
     """Fill a hash table with the first `count` rows of a pool."""
     table[:] = EMPTY
+    size = table.shape[0]
     for row in range(count):
-        _, s = _find(table, pool_keys, pool_keys[row])
+        # The probe of `_find`, written out (a call per row cost more than the insert); the keys
+        # of a pool are distinct, so the first empty slot is the row's.
+        key = pool_keys[row]
+        hash32 = (np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)
+        s = np.int64((hash32 * np.uint64(size)) >> np.uint64(32))
+        while table[s] != EMPTY:
+            s += 1
+            if s == size:
+                s = 0
         table[s] = row
 
 
@@ -236,7 +245,7 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, min_depth_m, max_d
         base = row * width
         for col in range(width):
             d = np.float64(depth[row, col]) * depth_scale
-            valid = d > 0.0 and d >= min_depth_m and d <= max_depth_m
+            valid = (d > 0.0) & (d >= min_depth_m) & (d <= max_depth_m)
             d = d if valid else 0.0
             x = x_over_z[col] * d
             y = y_factor * d
@@ -244,13 +253,16 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, min_depth_m, max_d
             fi = np.floor((r00 * x + r01 * y + r02 * z + t0) / voxel_size_m)
             fj = np.floor((r10 * x + r11 * y + r12 * z + t1) / voxel_size_m)
             fk = np.floor((r20 * x + r21 * y + r22 * z + t2) / voxel_size_m)
-            in_range = (fi >= MIN_VOXEL_COORD and fi <= MAX_VOXEL_COORD and fj >= MIN_VOXEL_COORD
-                        and fj <= MAX_VOXEL_COORD and fk >= MIN_VOXEL_COORD and fk <= MAX_VOXEL_COORD)
-            fi = fi if in_range else 0.0
-            fj = fj if in_range else 0.0
-            fk = fk if in_range else 0.0
-            key = pack_key(np.int64(fi), np.int64(fj), np.int64(fk))
-            keys[base + col] = key if (valid and in_range) else (np.int64(-1) if not valid else np.int64(-2))
+            in_range = ((fi >= MIN_VOXEL_COORD) & (fi <= MAX_VOXEL_COORD) & (fj >= MIN_VOXEL_COORD)
+                        & (fj <= MAX_VOXEL_COORD) & (fk >= MIN_VOXEL_COORD) & (fk <= MAX_VOXEL_COORD))
+            # In range, a coordinate fits an int32; converting through int32 lets the loop
+            # vectorise on AVX2, which has no float64 -> int64 conversion (a fifth faster).
+            i = np.int64(np.int32(fi if in_range else 0.0))
+            j = np.int64(np.int32(fj if in_range else 0.0))
+            k = np.int64(np.int32(fk if in_range else 0.0))
+            key = pack_key(i, j, k)
+            invalid = np.int64(-1) if not valid else np.int64(-2)
+            keys[base + col] = key if (valid & in_range) else invalid
 
 
 @jit
@@ -273,6 +285,8 @@ def resolve_rows(keys, width, seq, start, voxels, vkeys, block_keys, block_bits,
     v = np.int64(-1)
     run_hits = 0  # pixels of the current run in voxel v, added to its hits when the run ends
     table_size = vtable.shape[0]
+    last_bkey = np.int64(-1)  # the block of the last voxel created, and its row
+    last_b = np.int64(-1)
     for p in range(start, keys.shape[0]):
         key = keys[p]
         if key < 0:
@@ -309,11 +323,51 @@ def resolve_rows(keys, width, seq, start, voxels, vkeys, block_keys, block_bits,
                     if slot == table_size:
                         slot = 0
                 if v == EMPTY:
-                    v = _create_voxel(key, slot, voxels, vtable, block_keys, block_bits, btable, state, v_limit,
-                                      b_limit)
-                    if v < 0:
-                        status, end = -v, p
+                    # `_create_voxel` written out, with the block of the last voxel created kept:
+                    # a frame creates its new voxels surface patch by patch, mostly in one block
+                    # after another, and the call cost more than the creation (issue 20).
+                    bkey = _block_key(key)
+                    if bkey != last_bkey:
+                        block_size = btable.shape[0]
+                        hash32 = (np.uint64(bkey) * _HASH_MULTIPLIER) >> np.uint64(32)
+                        bslot = np.int64((hash32 * np.uint64(block_size)) >> np.uint64(32))
+                        while True:
+                            b = np.int64(btable[bslot])
+                            if b == EMPTY or block_keys[b] == bkey:
+                                break
+                            bslot += 1
+                            if bslot == block_size:
+                                bslot = 0
+                        if b == EMPTY and state[S_BLOCKS] >= b_limit:
+                            status, end = STATUS_GROW_BLOCKS, p
+                            break
+                        if state[S_VOXELS] >= v_limit:
+                            status, end = STATUS_GROW_VOXELS, p
+                            break
+                        if b == EMPTY:
+                            b = state[S_BLOCKS]
+                            state[S_BLOCKS] += 1
+                            block_keys[b] = bkey
+                            for word in range(8):
+                                block_bits[b, word] = 0
+                            btable[bslot] = b
+                        last_bkey, last_b = bkey, b
+                    elif state[S_VOXELS] >= v_limit:
+                        status, end = STATUS_GROW_VOXELS, p
                         break
+                    bit = _bit_in_block(key)
+                    block_bits[last_b, bit >> 6] |= np.uint64(1) << np.uint64(bit & 63)
+                    v = state[S_VOXELS]
+                    state[S_VOXELS] += 1
+                    voxels[v].key = key
+                    voxels[v].hits = 0
+                    voxels[v].last_seq = 0
+                    voxels[v].conf0 = 0.0
+                    voxels[v].conf1 = 0.0
+                    voxels[v].cls0 = EMPTY_CLASS
+                    voxels[v].cls1 = EMPTY_CLASS
+                    voxels[v].overflow = EMPTY
+                    vtable[slot] = v
                 recent_keys[c] = key
                 recent_rows[c] = v
             if voxels[v].last_seq != seq:
@@ -373,6 +427,12 @@ def integrate_pixels(rows, labels, confidences, confidence_scale, rule, gamma, m
             run_v, run_j, run_s, run_c = v, 0, s, keep * np.float64(voxels[v].conf0) + gamma * c
         elif voxels[v].cls1 == s:
             run_v, run_j, run_s, run_c = v, 1, s, keep * np.float64(voxels[v].conf1) + gamma * c
+        elif voxels[v].cls0 == EMPTY_CLASS:  # a new entry in a free inline slot: D_v[s] <- c
+            voxels[v].cls0 = s
+            run_v, run_j, run_s, run_c = v, 0, s, c
+        elif voxels[v].cls1 == EMPTY_CLASS and max_classes >= 2:
+            voxels[v].cls1 = s
+            run_v, run_j, run_s, run_c = v, 1, s, c
         elif not _blend_rare(voxels, v, s, keep, gamma * c, c, max_classes, ocls, oconf, owner, state, o_limit):
             return STATUS_GROW_OVERFLOW, p
     if run_v >= 0:
@@ -390,6 +450,8 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
     """Apply voxel-observation rows in order from row `start` (closed form of Eq. 2); (status, row)."""
     keep = 1.0 - gamma
     table_size = vtable.shape[0]
+    last_bkey = np.int64(-1)  # the block of the last voxel created, and its row
+    last_b = np.int64(-1)
     for r in range(start, index.shape[0]):
         key = pack_key(index[r, 0], index[r, 1], index[r, 2])
         s = np.int64(class_id[r])
@@ -409,10 +471,46 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
                 if slot == table_size:
                     slot = 0
             if v == EMPTY:
-                v = _create_voxel(key, slot, voxels, vtable, block_keys, block_bits, btable, state, v_limit,
-                                      b_limit)
-                if v < 0:
-                    return -v, r
+                # `_create_voxel` written out, as in `resolve_rows`.
+                bkey = _block_key(key)
+                if bkey != last_bkey:
+                    block_size = btable.shape[0]
+                    hash32 = (np.uint64(bkey) * _HASH_MULTIPLIER) >> np.uint64(32)
+                    bslot = np.int64((hash32 * np.uint64(block_size)) >> np.uint64(32))
+                    while True:
+                        b = np.int64(btable[bslot])
+                        if b == EMPTY or block_keys[b] == bkey:
+                            break
+                        bslot += 1
+                        if bslot == block_size:
+                            bslot = 0
+                    if b == EMPTY and state[S_BLOCKS] >= b_limit:
+                        return STATUS_GROW_BLOCKS, r
+                    if state[S_VOXELS] >= v_limit:
+                        return STATUS_GROW_VOXELS, r
+                    if b == EMPTY:
+                        b = state[S_BLOCKS]
+                        state[S_BLOCKS] += 1
+                        block_keys[b] = bkey
+                        for word in range(8):
+                            block_bits[b, word] = 0
+                        btable[bslot] = b
+                    last_bkey, last_b = bkey, b
+                elif state[S_VOXELS] >= v_limit:
+                    return STATUS_GROW_VOXELS, r
+                bit = _bit_in_block(key)
+                block_bits[last_b, bit >> 6] |= np.uint64(1) << np.uint64(bit & 63)
+                v = state[S_VOXELS]
+                state[S_VOXELS] += 1
+                voxels[v].key = key
+                voxels[v].hits = 0
+                voxels[v].last_seq = 0
+                voxels[v].conf0 = 0.0
+                voxels[v].conf1 = 0.0
+                voxels[v].cls0 = EMPTY_CLASS
+                voxels[v].cls1 = EMPTY_CLASS
+                voxels[v].overflow = EMPTY
+                vtable[slot] = v
             recent_keys[c_slot] = key
             recent_rows[c_slot] = v
         count = np.int64(n[r])
@@ -431,6 +529,9 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
                 elif voxels[v].cls0 == EMPTY_CLASS:
                     voxels[v].cls0 = s
                     voxels[v].conf0 = first + rest_weighted[r]
+                elif voxels[v].cls1 == EMPTY_CLASS and max_classes >= 2:
+                    voxels[v].cls1 = s
+                    voxels[v].conf1 = first + rest_weighted[r]
                 elif not _blend_rare(voxels, v, s, keep**count, gamma * first + rest_weighted[r],
                                      first + rest_weighted[r], max_classes, ocls, oconf, owner, state, o_limit):
                     return STATUS_GROW_OVERFLOW, r

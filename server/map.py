@@ -265,6 +265,12 @@ def free_space_image(frame: Frame) -> np.ndarray:
     return out
 
 
+def _copy_records(source: np.ndarray, destination: np.ndarray) -> None:
+    """Copy voxel records as bytes: numpy copies a structured array field by field, ten times
+    slower (40 ms for a million records, which a pool growth or a snapshot waited for)."""
+    destination.view(np.uint8)[:] = source.view(np.uint8)
+
+
 class SemanticMap:
     """A TCSM: `integrate` frames or voxel observations, query voxels and semantic clouds."""
 
@@ -298,7 +304,7 @@ class SemanticMap:
         n = int(self._state[K.S_VOXELS])
         voxels = np.empty(capacity, dtype=K.VOXEL_DTYPE)
         if getattr(self, "_voxels", None) is not None:
-            voxels[:n] = self._voxels[:n]
+            _copy_records(self._voxels[:n], voxels[:n])
         self._voxels = voxels
         self._vkeys = voxels["key"]  # a strided view of the same records, for the hash lookups
         self._v_table = self._table_for(capacity, self._vkeys, n)
@@ -338,9 +344,13 @@ class SemanticMap:
             self._ocls.shape[0] if self.settings.max_classes > K.INLINE else 1 << 62,
         )
 
-    def _grow(self, status: int) -> None:
+    def _grow(self, status: int, expected_voxels: int = 0) -> None:
+        """Grow the pool a kernel ran out of: by POOL_GROWTH, or for the voxel pool to hold
+        `expected_voxels` (what the rest of the observation will create, at its rate so far) if
+        more, so a frame that creates most of its voxels grows the pool once or twice instead of
+        once per quarter (each growth copies the pool and rebuilds its table)."""
         if status == K.STATUS_GROW_VOXELS:
-            self._alloc_voxels(int(self._voxels.shape[0] * POOL_GROWTH) + 1)
+            self._alloc_voxels(max(int(self._voxels.shape[0] * POOL_GROWTH) + 1, expected_voxels))
         elif status == K.STATUS_GROW_BLOCKS:
             self._alloc_blocks(int(self._block_keys.shape[0] * POOL_GROWTH) + 1)
         elif status == K.STATUS_GROW_OVERFLOW:
@@ -355,7 +365,8 @@ class SemanticMap:
         twin = object.__new__(SemanticMap)
         twin.settings, twin.seq, twin._rule_code = self.settings, self.seq, self._rule_code
         twin._state = self._state.copy()
-        twin._voxels = self._voxels[:self.n_voxels].copy()
+        twin._voxels = np.empty(self.n_voxels, dtype=K.VOXEL_DTYPE)
+        _copy_records(self._voxels[:self.n_voxels], twin._voxels)
         twin._vkeys = twin._voxels["key"]
         twin._v_table = self._v_table.copy()
         twin._block_keys = self._block_keys[:self.n_blocks].copy()
@@ -453,7 +464,9 @@ class SemanticMap:
             status, position = run(position, *self._limits())
             if status == K.STATUS_DONE:
                 break
-            self._grow(status)
+            created = int(self._state[K.S_VOXELS]) - voxels_before
+            rate = created / max(1, position)  # per pixel or row so far
+            self._grow(status, int(self._state[K.S_VOXELS] + 1.1 * rate * (work - position)) + 1)
         voxels_created = int(self._state[K.S_VOXELS]) - voxels_before
         free = free_space()
         seen_through, removed = self._clear(*free, next_seq) if free is not None else (0, 0)
