@@ -87,8 +87,9 @@ def register(subparsers) -> None:
         "bench", help="measure the map: update per frame, queries, memory (the paper's Table 5 rows)",
         description=__doc__.split("\n\n")[0],
     )
-    parser.add_argument("--voxel-sizes", type=_voxel_sizes, default=[0.02, 0.05, 0.08, 0.10],
-                        help="comma-separated voxel sizes in metres (default 0.02,0.05,0.08,0.10)")
+    parser.add_argument("--voxel-sizes", type=_voxel_sizes, default=None,
+                        help="comma-separated voxel sizes in metres (default 0.02,0.05,0.08,0.10; with --frames or "
+                             "--peers 0.05,0.02)")
     parser.add_argument("--max-frames", type=_count(1), default=800,
                         help="stop a voxel size after this many frames even below its voxel count "
                              "(default 800: about two tours of the apartment)")
@@ -128,6 +129,21 @@ def register(subparsers) -> None:
                         help="instead, measure readers against the writer on a noisy 2M-voxel map built from voxel "
                              "observations: the objects query cold and warm, checkpoints, ingest latency alone and "
                              "beside a heavy query and checkpoints (database in --store-dir; --quick: 300k voxels)")
+    parser.add_argument("--frames", choices=("bench", "real", "all"), default=None,
+                        help="instead, fuse frame streams with fresh maps, passes interleaved: `bench` (the "
+                             "apartment stream's first --stream-frames frames), `real` (real Kinect frames, "
+                             "creation-heavy: see --real-frames) or `all`; with the key-computation bound and the "
+                             "cost of creating voxels (default with --peers: all)")
+    parser.add_argument("--peers", action="store_true",
+                        help="with --frames: run Open3D's VoxelBlockGrid and ScalableTSDFVolume on the same frames "
+                             "in the same run and report ratios (needs the extra: pip install 'tcsm[peers]')")
+    parser.add_argument("--real-frames", metavar="DIR", default=None,
+                        help="the recording --frames real replays (any folder `tcsm ingest` reads; default the "
+                             "repository's tests/data/3dmatch-sample: three frames of 3DMatch seq-01)")
+    parser.add_argument("--passes", type=_count(1), default=5,
+                        help="timed passes of --frames over each stream, interleaved across systems (default 5)")
+    parser.add_argument("--stream-frames", type=_count(1), default=200,
+                        help="frames of the bench stream in --frames bench (default 200)")
     parser.add_argument("--json", metavar="PATH", help="also write the results as JSON to PATH ('-' for stdout)")
     parser.set_defaults(func=run)
 
@@ -145,7 +161,9 @@ def run(args: argparse.Namespace) -> int:
         _write_json(args.json, {"command": "tcsm " + " ".join(sys.argv[1:]), "machine": machine(), "noisy": row})
         return 0
 
-    voxel_sizes = args.voxel_sizes
+    if args.frames or args.peers:
+        return _frames_bench(args)
+    voxel_sizes = args.voxel_sizes or [0.02, 0.05, 0.08, 0.10]
     reference_frames, flat_voxels, probe_frames = args.reference_frames, args.flat_voxels, args.probe_frames
     if args.quick:
         voxel_sizes, reference_frames, flat_voxels, probe_frames = [0.05, 0.10], 1, 400_000, 10
@@ -205,6 +223,40 @@ def run(args: argparse.Namespace) -> int:
                   f"(databases in {directory})", file=sys.stderr)
     result["resident_bytes"] = resident_bytes()
     print(format_table(result))
+    _write_json(args.json, result)
+    return 0
+
+
+def _frames_bench(args: argparse.Namespace) -> int:
+    """--frames / --peers: the streams side by side (tcsm.bench.peers)."""
+    from tcsm.bench import peers
+
+    if args.peers:
+        try:
+            peers.open3d_module()
+        except peers.PeersMissing as missing:
+            print(f"tcsm bench: {missing}", file=sys.stderr)
+            return 1
+    which = args.frames or "all"
+    streams = {}
+    if which in ("real", "all"):
+        try:
+            streams["real"] = peers.real_frames(args.real_frames or peers.REAL_FRAMES_DIR)
+        except (FileNotFoundError, ValueError) as error:
+            print(f"tcsm bench: {error}", file=sys.stderr)
+            return 1
+    if which in ("bench", "all"):
+        streams["bench"] = peers.bench_stream_frames(args.stream_frames, seed=args.seed)
+    passes = 1 if args.quick else args.passes
+    result = {"command": "tcsm " + " ".join(sys.argv[1:]), "machine": machine(), "frames": []}
+    for voxel_size_m in args.voxel_sizes or [0.05, 0.02]:
+        for name, frames in streams.items():
+            row = peers.compare_stream(name, frames, voxel_size_m, passes=passes, peers=args.peers)
+            result["frames"].append(row)
+            print(f"{name} {voxel_size_m:.2f} m: tcsm {row['ms_per_frame']['tcsm']:.2f} ms per frame"
+                  + "".join(f", {other} {ms:.2f}" for other, ms in row["ms_per_frame"].items() if other != "tcsm"),
+                  file=sys.stderr)
+    print(peers.format_peers(result["frames"]))
     _write_json(args.json, result)
     return 0
 

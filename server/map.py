@@ -210,6 +210,19 @@ def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray, rows: slice 
                  voxel_size_m, keys)
 
 
+def _frame_keys_in_halves(frame: Frame, voxel_size_m: float, keys: np.ndarray) -> None:
+    """`frame_keys` of a large frame in two halves at once (the lower in a helper thread; the
+    kernel releases the GIL): the keys are the larger part of a frame's cost."""
+    height, width = frame.depth.shape
+    if frame.depth.size < PARALLEL_MIN_PIXELS or height < 2:
+        frame_keys(frame, voxel_size_m, keys)
+        return
+    half = height // 2
+    lower = _reduce_helpers.submit(frame_keys, frame, voxel_size_m, keys[half * width:], slice(half, height))
+    frame_keys(frame, voxel_size_m, keys[:half * width], slice(0, half))
+    lower.result()
+
+
 def _reduce_rows(frame: Frame, settings: MapSettings, rows: slice, copy: bool) -> tuple:
     """The (voxel, class) groups of some rows of a frame: key, class, n, first, rest arrays (views
     of this thread's scratch unless `copy`)."""
@@ -402,7 +415,7 @@ class SemanticMap:
             if self._keys.shape[0] < work:
                 self._keys = np.empty(work, dtype=np.int64)
             keys = self._keys[:work]
-            frame_keys(f, settings.voxel_size_m, keys)
+            _frame_keys_in_halves(f, settings.voxel_size_m, keys)
 
             if self._rows.shape[0] < work:
                 self._rows = np.empty(work, dtype=np.int32)

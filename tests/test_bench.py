@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -117,3 +118,57 @@ def test_stream_goes_on_with_the_next_tour(house, monkeypatch):
     for frame, (x, y, _) in zip(frames, expected, strict=True):
         np.testing.assert_allclose(frame.T_W_S[:2, 3], np.array([x, y]) + bench_frames.MAP_OFFSET_FROM_SIM_M[:2])
     assert [f.agent_seq for f in frames] == list(range(5))
+
+
+def test_bench_peers_runs_open3d_beside_tcsm_on_the_real_frames(tmp_path):
+    # Real Kinect frames (tests/data/3dmatch-sample), tcsm and Open3D's two voxel maps in one run.
+    out = tmp_path / "peers.json"
+    result = subprocess.run(
+        ["tcsm", "bench", "--peers", "--frames", "real", "--passes", "1", "--voxel-sizes", "0.1",
+         "--json", str(out)], capture_output=True, text=True, timeout=600, check=False)
+    assert result.returncode == 0, result.stderr
+    (row,) = json.loads(out.read_text())["frames"]
+    assert (row["stream"], row["frames"], row["passes"], row["voxel_size_m"]) == ("real", 3, 1, 0.1)
+    systems = {"tcsm", "VoxelBlockGrid", "ScalableTSDFVolume"}
+    assert set(row["ms_per_frame"]) == set(row["extract_ms"]) == set(row["what_each_computes"]) == systems
+    assert all(ms > 0 for ms in row["ms_per_frame"].values())
+    # every system fused the frames: tcsm's voxels, VoxelBlockGrid's blocks (real depth, 0.1-4 m)
+    assert row["sizes"]["tcsm"]["voxels"] > 500 and row["sizes"]["VoxelBlockGrid"]["blocks"] > 10
+    assert row["sizes"]["tcsm"]["map_bytes"] > 0 and row["sizes"]["VoxelBlockGrid"]["map_bytes"] > 0
+    for name in ("VoxelBlockGrid", "ScalableTSDFVolume"):
+        ratio = row["ratios"][name]
+        assert ratio["ms_per_frame"] == pytest.approx(row["ms_per_frame"]["tcsm"] / row["ms_per_frame"][name])
+        assert ratio["extract"] > 0
+    assert row["key_bound_ms"] > 0 and row["tcsm_over_key_bound"] > 1  # the bound is one of tcsm's passes
+    creation = row["creation"]
+    assert creation["voxels_created"] > 500 and creation["creating_ms"] > 0 and creation["existing_ms"] > 0
+    assert "| real, 3 frames x 1 | 0.10 m |" in result.stdout and "What each computes:" in result.stdout
+
+
+def test_bench_peers_without_open3d_says_how_to_install_it(tmp_path):
+    # open3d made unimportable in the child: the command stops at once and names the extra.
+    code = ("import sys; sys.modules['open3d'] = None; from tcsm.schemas.cli import main; "
+            "sys.exit(main(['bench', '--peers', '--frames', 'real']))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
+    assert result.returncode == 1
+    assert "Open3D is not installed" in result.stderr and "pip install 'tcsm[peers]'" in result.stderr
+    missing = subprocess.run(["tcsm", "bench", "--frames", "real", "--real-frames", str(tmp_path / "nothing")],
+                             capture_output=True, text=True, timeout=120, check=False)
+    assert missing.returncode == 1 and "no real frames at" in missing.stderr and "--real-frames" in missing.stderr
+
+
+def test_real_frames_carry_labels_that_follow_the_world_not_the_image():
+    # The stand-in segmentation: a point's class is its 0.4 m world cube's, the same in every frame.
+    from tcsm.bench.peers import REAL_CLASSES, real_frames
+    from tcsm.schemas.camera import backproject
+
+    frames = real_frames()
+    assert len(frames) == 3 and all(f.max_depth_m == 4.0 and f.min_depth_m == 0.1 for f in frames)
+    by_cube: dict = {}
+    for frame in frames:
+        points_W = backproject(frame.depth_m(), frame.intrinsics, frame.T_W_S)
+        valid = frame.valid_mask()
+        cubes = np.floor(points_W[valid] / 0.4).astype(np.int64)
+        for cube, label in zip(map(tuple, cubes[::97].tolist()), frame.labels[valid][::97].tolist(), strict=True):
+            assert by_cube.setdefault(cube, label) == label
+    assert 4 <= len(set(by_cube.values())) <= REAL_CLASSES
