@@ -20,14 +20,15 @@ Storage (owned by `tcsm.server.map.SemanticMap` and passed in as arrays):
 - `recent_keys`/`recent_rows`: a direct-mapped cache of recent voxel lookups (a voxel's row
   changes only when the free-space pass removes voxels, which updates the cache).
 
-A frame is applied in three passes: `frame_keys` (back-projection and voxel keys, branch-free so
-it vectorises, and term by term the arithmetic of `tcsm.schemas.camera.backproject`),
-`resolve_rows` (each pixel's voxel row: the voxel of the left neighbour or of the pixel above is
-reused, a small cache of recent voxels answers most other lookups, the hash table the rest), then
-`integrate_pixels` (Eq. 2 in pixel order). The hot loops are written out by hand: calling any
-helper that takes arrays, inlined or not, made them 10-30x slower (numba reference-counts the
-arrays on each call), so only the rare paths (creating a voxel, a class outside the inline
-entries, eviction) call functions.
+A frame is applied in two passes: `frame_keys` (back-projection and voxel keys, branch-free so
+it vectorises, and term by term the arithmetic of `tcsm.schemas.camera.backproject`), then
+`integrate_pixels` (in pixel order, each pixel's voxel row: the voxel of the left neighbour or of
+the pixel above is reused, a small cache of recent voxels answers most other lookups, the hash
+table the rest, creating the absent; then Eq. 2). The hot loops are written out by hand: calling
+any helper that takes arrays, inlined or not, made them 10-30x slower (numba reference-counts the
+arrays on each call; creating a voxel through `_create_voxel` cost 130 ns, written out almost
+nothing), so only the rare paths (a class outside the inline entries, eviction, loading a map)
+call functions.
 
 A kernel that would exceed a capacity returns (status, position) before changing anything for
 that pixel or row; the caller grows the pools and calls again from that position, so the update
@@ -266,28 +267,39 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, min_depth_m, max_d
 
 
 @jit
-def resolve_rows(keys, width, seq, start, voxels, vkeys, block_keys, block_bits, vtable, btable, recent_keys,
-                 recent_rows, state, touched, rows, v_limit, b_limit):
-    """Pool row of every pixel's voxel into `rows` (-1 for invalid pixels) from pixel `start`,
-    creating new voxels, counting hits and recording each voxel's first touch under `seq`;
-    (status, pixel).
+def integrate_pixels(keys, width, labels, confidences, confidence_scale, rule, gamma, max_classes, seq, start, end,
+                     voxels, vkeys, ocls, oconf, owner, block_keys, block_bits, vtable, btable, recent_keys,
+                     recent_rows, state, touched, rows, v_limit, b_limit, o_limit):
+    """Apply a frame's pixels `start` to `end` in pixel order (Eq. 1-2); (status, pixel).
 
-    Neighbouring pixels mostly share a voxel: a pixel in the voxel of its left neighbour or of the
-    pixel above it (resolved already in this frame) needs no hash lookup, which keeps the cost of
-    a frame nearly independent of the size of the map (a lookup in a large table misses the caches).
+    Each valid pixel's voxel is found or created (its pool row into `rows`, -1 for invalid
+    pixels), its hit counted, its first touch in this frame recorded under `seq`, then its class
+    applied. Neighbouring pixels mostly share a voxel: a pixel in the voxel of its left neighbour
+    or of the pixel above it needs no hash lookup, which keeps the cost of a frame nearly
+    independent of the size of the map (a lookup in a large table misses the caches), and a run
+    of pixels of one class in one voxel blends in a register and is written back once (the
+    per-pixel rule, rounded to float32 once per run instead of once per pixel). One pass: two
+    (rows, then classes) cost a third more.
     """
+    flat_labels = labels.reshape(-1)
+    flat_confidences = confidences.reshape(-1)
+    keep = 1.0 - gamma
     n_touched = state[S_TOUCHED]
     n_valid = state[S_VALID]
     n_out_of_range = state[S_OUT_OF_RANGE]
     status = STATUS_DONE
-    end = keys.shape[0]
+    stop = end
     cache_key = np.int64(-1)
     v = np.int64(-1)
     run_hits = 0  # pixels of the current run in voxel v, added to its hits when the run ends
+    run_v = np.int64(-1)  # voxel, inline entry, class and running confidence of the current class run
+    run_j = np.int64(0)
+    run_s = np.int64(-1)
+    run_c = 0.0
     table_size = vtable.shape[0]
     last_bkey = np.int64(-1)  # the block of the last voxel created, and its row
     last_b = np.int64(-1)
-    for p in range(start, keys.shape[0]):
+    for p in range(start, end):
         key = keys[p]
         if key < 0:
             rows[p] = -1
@@ -301,146 +313,122 @@ def resolve_rows(keys, width, seq, start, voxels, vkeys, block_keys, block_bits,
             cache_key = key
             if p >= width and keys[p - width] == key:
                 v = np.int64(rows[p - width])  # touched already in this frame
-                rows[p] = v
-                run_hits += 1
-                n_valid += 1
-                continue
-            # A small direct-mapped cache of recent lookups (voxels of the last frames) answers
-            # most of the rest from L2 instead of the large table.
-            c = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(64 - RECENT_BITS))
-            if recent_keys[c] == key:
-                v = np.int64(recent_rows[c])
             else:
-                # The probe of `_find`, written out: a helper taking arrays costs reference
-                # counting on every call, which numba does not remove in this loop.
-                hash32 = (np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)
-                slot = np.int64((hash32 * np.uint64(table_size)) >> np.uint64(32))
-                while True:
-                    v = np.int64(vtable[slot])
-                    if v == EMPTY or vkeys[v] == key:
-                        break
-                    slot += 1
-                    if slot == table_size:
-                        slot = 0
-                if v == EMPTY:
-                    # `_create_voxel` written out, with the block of the last voxel created kept:
-                    # a frame creates its new voxels surface patch by patch, mostly in one block
-                    # after another, and the call cost more than the creation (issue 20).
-                    bkey = _block_key(key)
-                    if bkey != last_bkey:
-                        block_size = btable.shape[0]
-                        hash32 = (np.uint64(bkey) * _HASH_MULTIPLIER) >> np.uint64(32)
-                        bslot = np.int64((hash32 * np.uint64(block_size)) >> np.uint64(32))
-                        while True:
-                            b = np.int64(btable[bslot])
-                            if b == EMPTY or block_keys[b] == bkey:
+                # A small direct-mapped cache of recent lookups (voxels of the last frames) answers
+                # most of the rest from L2 instead of the large table.
+                c_slot = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(64 - RECENT_BITS))
+                if recent_keys[c_slot] == key:
+                    v = np.int64(recent_rows[c_slot])
+                else:
+                    # The probe of `_find`, written out: a helper taking arrays costs reference
+                    # counting on every call, which numba does not remove in this loop.
+                    hash32 = (np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)
+                    slot = np.int64((hash32 * np.uint64(table_size)) >> np.uint64(32))
+                    while True:
+                        v = np.int64(vtable[slot])
+                        if v == EMPTY or vkeys[v] == key:
+                            break
+                        slot += 1
+                        if slot == table_size:
+                            slot = 0
+                    if v == EMPTY:
+                        # `_create_voxel` written out, with the block of the last voxel created
+                        # kept: a frame creates its new voxels surface patch by patch, mostly in
+                        # one block after another, and the call cost more than the creation.
+                        bkey = _block_key(key)
+                        if bkey != last_bkey:
+                            block_size = btable.shape[0]
+                            hash32 = (np.uint64(bkey) * _HASH_MULTIPLIER) >> np.uint64(32)
+                            bslot = np.int64((hash32 * np.uint64(block_size)) >> np.uint64(32))
+                            while True:
+                                b = np.int64(btable[bslot])
+                                if b == EMPTY or block_keys[b] == bkey:
+                                    break
+                                bslot += 1
+                                if bslot == block_size:
+                                    bslot = 0
+                            if b == EMPTY and state[S_BLOCKS] >= b_limit:
+                                status, stop = STATUS_GROW_BLOCKS, p
                                 break
-                            bslot += 1
-                            if bslot == block_size:
-                                bslot = 0
-                        if b == EMPTY and state[S_BLOCKS] >= b_limit:
-                            status, end = STATUS_GROW_BLOCKS, p
+                            if state[S_VOXELS] >= v_limit:
+                                status, stop = STATUS_GROW_VOXELS, p
+                                break
+                            if b == EMPTY:
+                                b = state[S_BLOCKS]
+                                state[S_BLOCKS] += 1
+                                block_keys[b] = bkey
+                                for word in range(8):
+                                    block_bits[b, word] = 0
+                                btable[bslot] = b
+                            last_bkey, last_b = bkey, b
+                        elif state[S_VOXELS] >= v_limit:
+                            status, stop = STATUS_GROW_VOXELS, p
                             break
-                        if state[S_VOXELS] >= v_limit:
-                            status, end = STATUS_GROW_VOXELS, p
-                            break
-                        if b == EMPTY:
-                            b = state[S_BLOCKS]
-                            state[S_BLOCKS] += 1
-                            block_keys[b] = bkey
-                            for word in range(8):
-                                block_bits[b, word] = 0
-                            btable[bslot] = b
-                        last_bkey, last_b = bkey, b
-                    elif state[S_VOXELS] >= v_limit:
-                        status, end = STATUS_GROW_VOXELS, p
-                        break
-                    bit = _bit_in_block(key)
-                    block_bits[last_b, bit >> 6] |= np.uint64(1) << np.uint64(bit & 63)
-                    v = state[S_VOXELS]
-                    state[S_VOXELS] += 1
-                    voxels[v].key = key
-                    voxels[v].hits = 0
-                    voxels[v].last_seq = 0
-                    voxels[v].conf0 = 0.0
-                    voxels[v].conf1 = 0.0
-                    voxels[v].cls0 = EMPTY_CLASS
-                    voxels[v].cls1 = EMPTY_CLASS
-                    voxels[v].overflow = EMPTY
-                    vtable[slot] = v
-                recent_keys[c] = key
-                recent_rows[c] = v
-            if voxels[v].last_seq != seq:
-                voxels[v].last_seq = seq
-                touched[n_touched] = v
-                n_touched += 1
+                        bit = _bit_in_block(key)
+                        block_bits[last_b, bit >> 6] |= np.uint64(1) << np.uint64(bit & 63)
+                        v = state[S_VOXELS]
+                        state[S_VOXELS] += 1
+                        voxels[v].key = key
+                        voxels[v].hits = 0
+                        voxels[v].last_seq = 0
+                        voxels[v].conf0 = 0.0
+                        voxels[v].conf1 = 0.0
+                        voxels[v].cls0 = EMPTY_CLASS
+                        voxels[v].cls1 = EMPTY_CLASS
+                        voxels[v].overflow = EMPTY
+                        vtable[slot] = v
+                    recent_keys[c_slot] = key
+                    recent_rows[c_slot] = v
+                if voxels[v].last_seq != seq:
+                    voxels[v].last_seq = seq
+                    touched[n_touched] = v
+                    n_touched += 1
         rows[p] = v
+        s = np.int64(flat_labels[p])
+        if s != UNLABELED:
+            c = np.float64(flat_confidences[p]) * confidence_scale
+            if v == run_v and s == run_s:
+                run_c = keep * run_c + gamma * c
+            else:
+                if run_v >= 0:
+                    if run_j == 0:
+                        voxels[run_v].conf0 = run_c
+                    else:
+                        voxels[run_v].conf1 = run_c
+                    run_v = -1
+                if rule == RULE_REPLACE:
+                    voxels[v].cls0 = s
+                    voxels[v].conf0 = c
+                    voxels[v].cls1 = EMPTY_CLASS
+                elif voxels[v].cls0 == s:
+                    run_v, run_j, run_s, run_c = v, 0, s, keep * np.float64(voxels[v].conf0) + gamma * c
+                elif voxels[v].cls1 == s:
+                    run_v, run_j, run_s, run_c = v, 1, s, keep * np.float64(voxels[v].conf1) + gamma * c
+                elif voxels[v].cls0 == EMPTY_CLASS:  # a new entry in a free inline slot: D_v[s] <- c
+                    voxels[v].cls0 = s
+                    run_v, run_j, run_s, run_c = v, 0, s, c
+                elif voxels[v].cls1 == EMPTY_CLASS and max_classes >= 2:
+                    voxels[v].cls1 = s
+                    run_v, run_j, run_s, run_c = v, 1, s, c
+                elif not _blend_rare(voxels, v, s, keep, gamma * c, c, max_classes, ocls, oconf, owner, state,
+                                     o_limit):
+                    # Pixel p is left for the call after the growth: its voxel exists and is
+                    # touched (found again then), its hit is not counted yet.
+                    status, stop = STATUS_GROW_OVERFLOW, p
+                    break
         run_hits += 1
         n_valid += 1
     if run_hits:
         voxels[v].hits += run_hits
-    state[S_TOUCHED] = n_touched
-    state[S_VALID] = n_valid
-    state[S_OUT_OF_RANGE] = n_out_of_range
-    return status, end
-
-
-@jit
-def integrate_pixels(rows, labels, confidences, confidence_scale, rule, gamma, max_classes, start, voxels,
-                     ocls, oconf, owner, state, o_limit):
-    """Apply a frame's pixels in pixel order to their voxels (Eq. 1-2) from pixel `start`;
-    (status, pixel). `rows` come from `resolve_rows`, which also counted the hits.
-
-    A run of pixels of one class in one voxel (the common case: neighbouring pixels) blends in a
-    register and is written back once: the per-pixel rule, rounded to float32 once per run
-    instead of once per pixel.
-    """
-    flat_labels = labels.reshape(-1)
-    flat_confidences = confidences.reshape(-1)
-    keep = 1.0 - gamma
-    run_v = np.int64(-1)  # voxel, inline entry and running confidence of the current run
-    run_j = np.int64(0)
-    run_s = np.int64(-1)
-    run_c = 0.0
-    for p in range(start, rows.shape[0]):
-        v = np.int64(rows[p])
-        if v < 0:
-            continue
-        s = np.int64(flat_labels[p])
-        if s == UNLABELED:
-            continue
-        c = np.float64(flat_confidences[p]) * confidence_scale
-        if v == run_v and s == run_s:
-            run_c = keep * run_c + gamma * c
-            continue
-        if run_v >= 0:
-            if run_j == 0:
-                voxels[run_v].conf0 = run_c
-            else:
-                voxels[run_v].conf1 = run_c
-            run_v = -1
-        if rule == RULE_REPLACE:
-            voxels[v].cls0 = s
-            voxels[v].conf0 = c
-            voxels[v].cls1 = EMPTY_CLASS
-        elif voxels[v].cls0 == s:
-            run_v, run_j, run_s, run_c = v, 0, s, keep * np.float64(voxels[v].conf0) + gamma * c
-        elif voxels[v].cls1 == s:
-            run_v, run_j, run_s, run_c = v, 1, s, keep * np.float64(voxels[v].conf1) + gamma * c
-        elif voxels[v].cls0 == EMPTY_CLASS:  # a new entry in a free inline slot: D_v[s] <- c
-            voxels[v].cls0 = s
-            run_v, run_j, run_s, run_c = v, 0, s, c
-        elif voxels[v].cls1 == EMPTY_CLASS and max_classes >= 2:
-            voxels[v].cls1 = s
-            run_v, run_j, run_s, run_c = v, 1, s, c
-        elif not _blend_rare(voxels, v, s, keep, gamma * c, c, max_classes, ocls, oconf, owner, state, o_limit):
-            return STATUS_GROW_OVERFLOW, p
     if run_v >= 0:
         if run_j == 0:
             voxels[run_v].conf0 = run_c
         else:
             voxels[run_v].conf1 = run_c
-    return STATUS_DONE, rows.shape[0]
+    state[S_TOUCHED] = n_touched
+    state[S_VALID] = n_valid
+    state[S_OUT_OF_RANGE] = n_out_of_range
+    return status, stop
 
 
 @jit
@@ -456,7 +444,7 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
         key = pack_key(index[r, 0], index[r, 1], index[r, 2])
         s = np.int64(class_id[r])
         # The recent-voxel cache, the probe of `_find` and the inline entries written out, as in
-        # `resolve_rows`.
+        # `integrate_pixels`.
         c_slot = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(64 - RECENT_BITS))
         if recent_keys[c_slot] == key:
             v = np.int64(recent_rows[c_slot])
@@ -471,7 +459,7 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
                 if slot == table_size:
                     slot = 0
             if v == EMPTY:
-                # `_create_voxel` written out, as in `resolve_rows`.
+                # `_create_voxel` written out, as in `integrate_pixels`.
                 bkey = _block_key(key)
                 if bkey != last_bkey:
                     block_size = btable.shape[0]

@@ -422,24 +422,14 @@ class SemanticMap:
             rows = self._rows[:work]
             labels = np.ascontiguousarray(f.labels)  # the kernel reads them flat
             confidences = np.ascontiguousarray(f.confidences)
-            resolved = [False]
 
             def run(start, v_limit, b_limit, o_limit):
-                # Two passes: find (or create) each pixel's voxel, then update the dictionaries.
-                if not resolved[0]:
-                    status, position = K.resolve_rows(
-                        keys, f.intrinsics.width, next_seq, start, self._voxels, self._vkeys, self._block_keys,
-                        self._block_bits, self._v_table, self._b_table, self._recent_keys, self._recent_rows,
-                        self._state, self._touched, rows, v_limit, b_limit,
-                    )
-                    if status != K.STATUS_DONE:
-                        return status, position
-                    resolved[0] = True
-                    start = 0
                 return K.integrate_pixels(
-                    rows, labels, confidences, f.confidence_scale, self._rule_code, settings.gamma,
-                    settings.max_classes, start, self._voxels, self._ocls, self._oconf, self._owner, self._state,
-                    o_limit,
+                    keys, f.intrinsics.width, labels, confidences, f.confidence_scale, self._rule_code,
+                    settings.gamma, settings.max_classes, next_seq, start, work, self._voxels, self._vkeys,
+                    self._ocls, self._oconf, self._owner, self._block_keys, self._block_bits, self._v_table,
+                    self._b_table, self._recent_keys, self._recent_rows, self._state, self._touched, rows, v_limit,
+                    b_limit, o_limit,
                 )
 
             def free_space():
