@@ -210,17 +210,41 @@ def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray, rows: slice 
                  voxel_size_m, keys)
 
 
-def _frame_keys_in_halves(frame: Frame, voxel_size_m: float, keys: np.ndarray) -> None:
-    """`frame_keys` of a large frame in two halves at once (the lower in a helper thread; the
-    kernel releases the GIL): the keys are the larger part of a frame's cost."""
-    height, width = frame.depth.shape
-    if frame.depth.size < PARALLEL_MIN_PIXELS or height < 2:
-        frame_keys(frame, voxel_size_m, keys)
-        return
-    half = height // 2
-    lower = _reduce_helpers.submit(frame_keys, frame, voxel_size_m, keys[half * width:], slice(half, height))
-    frame_keys(frame, voxel_size_m, keys[:half * width], slice(0, half))
-    lower.result()
+# A large frame's keys are computed in row bands, all but the first in this helper thread, ahead
+# of the pixel pass that consumes them: the keys are a frame's largest cost, and both kernels
+# release the GIL, so on two cores the keys overlap the rest of the frame.
+KEY_BANDS = 4
+_key_helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tcsm-keys")
+
+
+class _FrameKeys:
+    """The keys of a frame, band by band: `until(pixel)` waits for the band holding `pixel` and
+    returns where that band ends; `close()` waits for every band (the buffer is reused)."""
+
+    def __init__(self, frame: Frame, voxel_size_m: float, keys: np.ndarray) -> None:
+        height, width = frame.depth.shape
+        bands = KEY_BANDS if frame.depth.size >= PARALLEL_MIN_PIXELS and height >= KEY_BANDS else 1
+        rows = [height * band // bands for band in range(bands + 1)]
+        self.ends = [row * width for row in rows[1:]]
+
+        def compute(band: int) -> None:
+            frame_keys(frame, voxel_size_m, keys[rows[band] * width:rows[band + 1] * width],
+                       slice(rows[band], rows[band + 1]))
+
+        self._pending = [_key_helper.submit(compute, band) for band in range(1, bands)]
+        compute(0)
+
+    def until(self, pixel: int) -> int:
+        for band, end in enumerate(self.ends):
+            if pixel < end:
+                if band:
+                    self._pending[band - 1].result()
+                return end
+        return self.ends[-1]
+
+    def close(self) -> None:
+        for pending in self._pending:
+            pending.result()
 
 
 def _reduce_rows(frame: Frame, settings: MapSettings, rows: slice, copy: bool) -> tuple:
@@ -415,7 +439,7 @@ class SemanticMap:
             if self._keys.shape[0] < work:
                 self._keys = np.empty(work, dtype=np.int64)
             keys = self._keys[:work]
-            _frame_keys_in_halves(f, settings.voxel_size_m, keys)
+            bands = _FrameKeys(f, settings.voxel_size_m, keys)
 
             if self._rows.shape[0] < work:
                 self._rows = np.empty(work, dtype=np.int32)
@@ -424,13 +448,18 @@ class SemanticMap:
             confidences = np.ascontiguousarray(f.confidences)
 
             def run(start, v_limit, b_limit, o_limit):
-                return K.integrate_pixels(
-                    keys, f.intrinsics.width, labels, confidences, f.confidence_scale, self._rule_code,
-                    settings.gamma, settings.max_classes, next_seq, start, work, self._voxels, self._vkeys,
-                    self._ocls, self._oconf, self._owner, self._block_keys, self._block_bits, self._v_table,
-                    self._b_table, self._recent_keys, self._recent_rows, self._state, self._touched, rows, v_limit,
-                    b_limit, o_limit,
-                )
+                while start < work:  # band by band, as their keys are ready
+                    end = bands.until(start)
+                    status, start = K.integrate_pixels(
+                        keys, f.intrinsics.width, labels, confidences, f.confidence_scale, self._rule_code,
+                        settings.gamma, settings.max_classes, next_seq, start, end, self._voxels, self._vkeys,
+                        self._ocls, self._oconf, self._owner, self._block_keys, self._block_bits, self._v_table,
+                        self._b_table, self._recent_keys, self._recent_rows, self._state, self._touched, rows,
+                        v_limit, b_limit, o_limit,
+                    )
+                    if status != K.STATUS_DONE:
+                        return status, start
+                return K.STATUS_DONE, work
 
             def free_space():
                 return (free_space_image(f), f.intrinsics, f.T_W_S) if settings.free_space == "decay" else None
@@ -463,13 +492,17 @@ class SemanticMap:
         self._state[K.S_TOUCHED] = 0
         self._state[K.S_VALID] = 0
         position = 0
-        while True:
-            status, position = run(position, *self._limits())
-            if status == K.STATUS_DONE:
-                break
-            created = int(self._state[K.S_VOXELS]) - voxels_before
-            rate = created / max(1, position)  # per pixel or row so far
-            self._grow(status, int(self._state[K.S_VOXELS] + 1.1 * rate * (work - position)) + 1)
+        try:
+            while True:
+                status, position = run(position, *self._limits())
+                if status == K.STATUS_DONE:
+                    break
+                created = int(self._state[K.S_VOXELS]) - voxels_before
+                rate = created / max(1, position)  # per pixel or row so far
+                self._grow(status, int(self._state[K.S_VOXELS] + 1.1 * rate * (work - position)) + 1)
+        finally:
+            if isinstance(observation, Frame):
+                bands.close()  # no band may still be writing into the keys the next frame reuses
         voxels_created = int(self._state[K.S_VOXELS]) - voxels_before
         free = free_space()
         seen_through, removed = self._clear(*free, next_seq) if free is not None else (0, 0)

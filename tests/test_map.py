@@ -419,3 +419,30 @@ def test_a_snapshot_is_the_map_at_its_seq_and_stays_so_while_the_map_changes():
     state_of_map = semantic_map.voxel_state()
     snapshot.integrate(observation(8))
     assert snapshot.seq == 5 and np.array_equal(semantic_map.voxel_state().confidences, state_of_map.confidences)
+
+
+def test_real_frames_in_key_bands_with_pool_growth_equal_one_band_and_the_reference(monkeypatch):
+    # A 640x480 Kinect frame's keys come in bands from a helper thread while the pixel pass runs;
+    # a pool that must grow stops the pass mid-band. Neither may change the map: the same as one
+    # band with pools big enough, and as the literal reference on the first frame.
+    from tcsm.bench.peers import real_frames
+
+    frames = real_frames()
+    settings_ = MapSettings(voxel_size_m=0.05, free_space="off")
+    banded = SemanticMap(settings_, initial_voxels=16)  # grows many times, inside bands
+    for frame in frames:
+        result = banded.integrate(frame)
+    assert map_module.KEY_BANDS > 1 and result.valid_pixels > 100_000
+    monkeypatch.setattr(map_module, "KEY_BANDS", 1)
+    whole = SemanticMap(settings_, initial_voxels=1 << 16)
+    for frame in frames:
+        whole.integrate(frame)
+    a, b = banded.voxel_state(), whole.voxel_state()
+    assert len(a) == len(b) > 4_000
+    for name in ("index", "hits", "last_seq", "classes", "confidences"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    reference = ReferenceMap(voxel_size_m=0.05)
+    reference.integrate(frames[0])
+    first = SemanticMap(settings_, initial_voxels=16)
+    first.integrate(frames[0])
+    assert_same_as_reference(first, reference)
