@@ -46,11 +46,13 @@ BENCH_STREAM_FRAMES = 200
 VBG_BLOCK_RESOLUTION = 8
 VBG_INITIAL_BLOCKS = 20_000  # the hash map grows beyond it when a stream needs more
 TRUNCATION_VOXELS = 8.0
+EMPTY_PEER_FRACTION = 0.1
 INSTALL_PEERS = "pip install 'tcsm[peers]'  (Open3D, about 400 MB)"
 
 WHAT_EACH_COMPUTES = {
     "tcsm": "the TCSM update per pixel (Eq. 1-2: a class -> confidence dictionary per voxel, hits, last "
-            "seq) of the surface voxels every valid pixel falls in; keys on 2 threads, the rest on one",
+            "seq) of the surface voxels every valid pixel falls in; the voxel keys of 3 of 4 row bands by a helper "
+            "thread ahead of the pixel pass (2 threads), the rest on one",
     "VoxelBlockGrid": "Open3D tensor VoxelBlockGrid (CPU): TSDF + weight per voxel of the 8^3 blocks within "
                       "the truncation band (8 voxels) of the frame's surface, voxel-centric (each voxel projected "
                       "into the depth image); a float32 label attribute is allocated beside them, which Open3D's "
@@ -246,10 +248,10 @@ def compare_stream(stream: str, frames: list[Frame], voxel_size_m: float, *, pas
                     if not warm_up:
                         times[system.name].append(time.perf_counter() - start)
                 start = time.perf_counter()
-                system.extract()
+                points = system.extract()
                 if not warm_up:
                     extract_ms[system.name].append((time.perf_counter() - start) * 1e3)
-                sizes[system.name] = system.size()
+                sizes[system.name] = {**system.size(), "points_extracted": points}
             for frame in frames:
                 start = time.perf_counter()
                 frame_keys(frame, voxel_size_m, keys[:frame.depth.size])
@@ -273,12 +275,18 @@ def compare_stream(stream: str, frames: list[Frame], voxel_size_m: float, *, pas
     }
     if peers:
         tcsm_size = sizes["tcsm"]
+        # A peer whose surface holds under a tenth of tcsm's surface voxels did not fuse the frames:
+        # reported, not compared. (Open3D 0.20's pip wheel: ScalableTSDFVolume keeps almost
+        # nothing, 11 points of the real frames at 0.05 m where VoxelBlockGrid extracts 3,816, and
+        # none of a flat wall at 1 m, where UniformTSDFVolume gives 1,064.)
+        row["empty_peers"] = [name for name in ms if name != "tcsm"
+                              and sizes[name]["points_extracted"] < EMPTY_PEER_FRACTION * tcsm_size["voxels"]]
         row["ratios"] = {
             name: {"ms_per_frame": ms["tcsm"] / ms[name],
                    "extract": row["extract_ms"]["tcsm"] / row["extract_ms"][name],
                    **({"map_bytes": tcsm_size["map_bytes"] / sizes[name]["map_bytes"]}
                       if sizes[name].get("map_bytes") else {})}
-            for name in ms if name != "tcsm"
+            for name in ms if name != "tcsm" and name not in row["empty_peers"]
         }
     return row
 
@@ -307,6 +315,10 @@ def _timed(fn: Callable[[], object]) -> float:
     return time.perf_counter() - start
 
 
+def _ratio(ratios: dict, name: str, field: str = "ms_per_frame") -> str:
+    return f"{ratios[name][field]:.2f}" if field in ratios.get(name, {}) else "(empty map)"
+
+
 def format_peers(rows: list[dict]) -> str:
     lines = []
     peers = any("ratios" in row for row in rows)
@@ -324,13 +336,18 @@ def format_peers(rows: list[dict]) -> str:
         bound = f"{row['key_bound_ms']:.2f} ({row['tcsm_over_key_bound']:.1f}x)"
         create = f"{creation['ratio']:.2f} ({creation['voxels_created']:,})"
         if peers:
-            vbg, scalable = row["ratios"]["VoxelBlockGrid"], row["ratios"]["ScalableTSDFVolume"]
+            ratios = row["ratios"]
             lines.append(
                 f"| {stream} | {row['voxel_size_m']:.2f} m | {ms['tcsm']:.2f} | {ms['VoxelBlockGrid']:.2f} | "
-                f"{ms['ScalableTSDFVolume']:.2f} | {vbg['ms_per_frame']:.2f} | {scalable['ms_per_frame']:.3f} | "
-                f"{vbg.get('map_bytes', float('nan')):.3f} | {vbg['extract']:.3f} | {bound} | {create} |")
+                f"{ms['ScalableTSDFVolume']:.2f} | {_ratio(ratios, 'VoxelBlockGrid')} | "
+                f"{_ratio(ratios, 'ScalableTSDFVolume')} | {_ratio(ratios, 'VoxelBlockGrid', 'map_bytes')} | "
+                f"{_ratio(ratios, 'VoxelBlockGrid', 'extract')} | {bound} | {create} |")
         else:
             lines.append(f"| {stream} | {row['voxel_size_m']:.2f} m | {ms['tcsm']:.2f} | {bound} | {create} |")
     names = {name: text for row in rows for name, text in row["what_each_computes"].items()}
     lines += ["", "What each computes:"] + [f"- {name}: {text}" for name, text in names.items()]
+    empty = sorted({name for row in rows for name in row.get("empty_peers", [])})
+    if empty:
+        lines.append(f"- not compared, {', '.join(empty)}: its map stayed (nearly) empty, under a tenth of tcsm's "
+                     "surface voxels extracted, so it did not do the work it was timed on")
     return "\n".join(lines)

@@ -764,7 +764,7 @@ class SemanticMap:
             )
             if status == K.STATUS_DONE:
                 return
-            self._grow(status)
+            self._grow(status, int(self._state[K.S_VOXELS]) + len(keys) - position)  # at most every row new
 
     @property
     def nbytes(self) -> int:

@@ -135,8 +135,11 @@ def test_bench_peers_runs_open3d_beside_tcsm_on_the_real_frames(tmp_path):
     # every system fused the frames: tcsm's voxels, VoxelBlockGrid's blocks (real depth, 0.1-4 m)
     assert row["sizes"]["tcsm"]["voxels"] > 500 and row["sizes"]["VoxelBlockGrid"]["blocks"] > 10
     assert row["sizes"]["tcsm"]["map_bytes"] > 0 and row["sizes"]["VoxelBlockGrid"]["map_bytes"] > 0
-    for name in ("VoxelBlockGrid", "ScalableTSDFVolume"):
-        ratio = row["ratios"][name]
+    assert row["sizes"]["VoxelBlockGrid"]["points_extracted"] > 0.5 * row["sizes"]["tcsm"]["voxels"]
+    # a peer is compared only if it fused the frames (Open3D 0.20's ScalableTSDFVolume keeps almost nothing)
+    assert set(row["ratios"]) | set(row["empty_peers"]) == {"VoxelBlockGrid", "ScalableTSDFVolume"}
+    assert "VoxelBlockGrid" in row["ratios"]
+    for name, ratio in row["ratios"].items():
         assert ratio["ms_per_frame"] == pytest.approx(row["ms_per_frame"]["tcsm"] / row["ms_per_frame"][name])
         assert ratio["extract"] > 0
     assert row["key_bound_ms"] > 0 and row["tcsm_over_key_bound"] > 1  # the bound is one of tcsm's passes
