@@ -135,11 +135,14 @@ if __name__ == "__main__":
 
 def reference_map(count: int, free_space: str = "off"):
     """What a store's map must be after the first `count` observations of the stream: the stream
-    reduced to voxel observations (as the store logs them) applied in order."""
+    reduced to voxel observations, in the form the store logs them (`log_format.log_form`: float32
+    confidences), applied in order."""
     from tcsm.server.map import SemanticMap, reduce_frame
+    from tcsm.server.store import log_format
 
     settings = replace(SETTINGS, free_space=free_space)
     semantic_map = SemanticMap(settings)
     for i in range(count):
-        semantic_map.integrate(reduce_frame(stream_frame(i), settings))
+        _, logged = log_format.log_form(reduce_frame(stream_frame(i), settings))
+        semantic_map.integrate(logged)
     return semantic_map

@@ -20,7 +20,7 @@ from tcsm.schemas.frame import MAX_CLASS_ID, Frame, ObservationError
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
 from tcsm.server.objects import DEFAULT_MIN_CONFIDENCE, MapObject, carry_over, objects_of_cloud
-from tcsm.server.store import schema
+from tcsm.server.store import log_format, schema
 from tcsm.server.store.claim import Claim
 from tcsm.server.store.state import Ack, AgentInfo, MapExists, MapState, StoreError
 from tcsm.server.store.writer import Entry, Writer
@@ -123,12 +123,14 @@ class Store:
                 # Reduced here, in the caller's thread (numba releases the GIL), to the voxel observation
                 # that is logged and applied: a tenth of the frame's bytes, and replay is exact.
                 observation = reduce_frame(observation, state.settings)
+            # Encoded here too, off the writer thread; the writer applies what the log replays.
+            payload, observation = log_format.log_form(observation)
         except (KeyError, ObservationError) as error:
             future.set_exception(error)
             return future
         state.pending += 1
         try:
-            self._writer.put(Entry(map_id, observation, future))
+            self._writer.put(Entry(map_id, observation, payload, future))
         except StoreError:
             state.pending -= 1
             raise

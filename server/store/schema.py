@@ -6,8 +6,9 @@ Tables (docs/ARCHITECTURE.md "The store"):
 - `blocks`: the map at its last checkpoint, one compressed payload per 8x8x8 block
   (`tcsm.server.serializer`);
 - `observations`: the log. Every accepted observation gets a row (map, seq, agent, agent_seq)
-  that stays, so a retry is recognised for ever; its payload (the msgpack wire form of its voxel
-  observation) is kept until a checkpoint has written its effect into `blocks`;
+  that stays, so a retry is recognised for ever; its payload (its voxel observation in the format
+  `log_format` names, `tcsm.server.store.log_format`) is kept until a checkpoint has written its
+  effect into `blocks`;
 - `agents`: per map and agent, the last seq, stamp and pose, and the number of observations;
 - `objects`: the object inventory at the last checkpoint (`tcsm.server.objects`).
 
@@ -26,11 +27,10 @@ import numpy as np
 import sqlite_utils
 from sqlite_utils.migrations import Migrations
 
-from tcsm.schemas.codec import unpackb
-from tcsm.schemas.voxels import observation_from_wire
 from tcsm.server.map import MapSettings, SemanticMap
 from tcsm.server.objects import MapObject, no_cyclic_gc
 from tcsm.server.serializer import concatenate, decode_block
+from tcsm.server.store import log_format
 from tcsm.server.store.state import AgentInfo, MapState, StoreError
 
 MIGRATION_SET = "tcsm"
@@ -82,7 +82,14 @@ def m004_free_space(db: sqlite_utils.Database) -> None:
     db["maps"].add_column("free_space", str, not_null_default="off")  # maps made before it: the paper's update
 
 
-KNOWN_MIGRATIONS = ("m001_initial", "m002_objects", "m003_agent_poses", "m004_free_space")
+@migrations()
+def m005_log_format(db: sqlite_utils.Database) -> None:
+    # The rows logged before it hold the msgpack wire form. A tcsm without this migration refuses
+    # the file (a newer schema) rather than misread the compact rows logged after it.
+    db["observations"].add_column("log_format", str, not_null_default=log_format.WIRE)
+
+
+KNOWN_MIGRATIONS = ("m001_initial", "m002_objects", "m003_agent_poses", "m004_free_space", "m005_log_format")
 OBJECT_COLUMNS = ("map_id", "object_id", "label_id", "label", "x", "y", "z", "min_x", "min_y", "min_z", "max_x",
                   "max_y", "max_z", "mean_confidence", "max_confidence", "voxels", "first_seen_seq",
                   "last_seen_seq", "agents")
@@ -123,9 +130,11 @@ def read_map(connection: sqlite3.Connection, map_id: str) -> tuple[SemanticMap, 
         "SELECT bi, bj, bk, payload FROM blocks WHERE map_id = ?", (map_id,))]
     semantic_map.load_voxel_state(concatenate(states, max_classes))
     semantic_map.seq = checkpoint_seq
-    for seq, payload in connection.execute(
-            "SELECT seq, payload FROM observations WHERE map_id = ? AND seq > ? ORDER BY seq", (map_id, checkpoint_seq)):
-        semantic_map.integrate(observation_from_wire(unpackb(payload)), seq=seq)
+    for seq, row_format, payload in connection.execute(
+            "SELECT seq, log_format, payload FROM observations WHERE map_id = ? AND seq > ? ORDER BY seq",
+            (map_id, checkpoint_seq)):
+        observation = log_format.decode(row_format, payload, f"observation seq {seq} of map {map_id!r}")
+        semantic_map.integrate(observation, seq=seq)
     # what was removed before the checkpoint is in its blocks, not known one by one
     semantic_map.forget_removals(checkpoint_seq)
     return semantic_map, checkpoint_seq
@@ -158,13 +167,15 @@ def delete_map_rows(connection: sqlite3.Connection, map_id: str) -> None:
 
 
 def log_observation(connection: sqlite3.Connection, map_id: str, seq: int, observation, payload: bytes) -> None:
-    """The observation's log row and its agent's row (last seq, stamp and pose), in the caller's
-    transaction: an agent's pose is as durable as its observations."""
+    """The observation's log row (its compact payload, `log_format.log_form`) and its agent's row
+    (last seq, stamp and pose), in the caller's transaction: an agent's pose is as durable as its
+    observations."""
     now = time.time()
     connection.execute(
-        "INSERT INTO observations (map_id, seq, agent_id, agent_seq, stamp_s, kind, received_s, payload) "
-        "VALUES (?, ?, ?, ?, ?, 'voxels', ?, ?)",
-        (map_id, seq, observation.agent_id, observation.agent_seq, observation.stamp_s, now, payload))
+        "INSERT INTO observations (map_id, seq, agent_id, agent_seq, stamp_s, kind, received_s, log_format, payload) "
+        "VALUES (?, ?, ?, ?, ?, 'voxels', ?, ?, ?)",
+        (map_id, seq, observation.agent_id, observation.agent_seq, observation.stamp_s, now, log_format.COMPACT,
+         payload))
     pose = None if observation.T_W_S is None else json.dumps(observation.T_W_S.tolist())
     connection.execute(
         "INSERT INTO agents (map_id, agent_id, last_seq, last_stamp_s, last_seen_s, observations, pose, pose_stamp_s) "

@@ -28,7 +28,6 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from tcsm.schemas.codec import packb
 from tcsm.schemas.frame import ObservationError
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.serializer import encode_blocks
@@ -46,10 +45,12 @@ log = logging.getLogger("tcsm.store")
 
 @dataclasses.dataclass
 class Entry:
-    """An observation waiting for the writer, and the future its Ack goes to."""
+    """An observation waiting for the writer, its log payload, and the future its Ack goes to.
+    `observation` is the one `payload` replays to (`log_format.log_form`): the writer applies it."""
 
     map_id: str
     observation: VoxelObservation
+    payload: bytes
     future: Future
 
 
@@ -171,7 +172,7 @@ class Writer:
                 seq = next_seq[entry.map_id]
                 next_seq[entry.map_id] = seq + 1
                 seen[key] = seq
-                schema.log_observation(c, entry.map_id, seq, obs, packb(obs.to_wire()))
+                schema.log_observation(c, entry.map_id, seq, obs, entry.payload)
                 accepted.append((entry, seq))
             for map_id in {entry.map_id for entry, _ in accepted}:
                 c.execute("UPDATE maps SET seq = ? WHERE id = ?", (next_seq[map_id] - 1, map_id))
