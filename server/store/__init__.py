@@ -3,6 +3,7 @@
 docs/ARCHITECTURE.md "The store": one database file, WAL, `synchronous=FULL` by default, one
 writer thread, the schema created and upgraded by sqlite-utils migrations. By concern:
 - `schema`: the tables, their migrations, and reading and writing a map's rows;
+- `log_format`: the log's payloads (the compact form logged, the wire form of older logs read);
 - `state`: `MapState`, what is kept in memory per map (the map, its labels, objects, agents,
   lock, checkpoint bookkeeping, pending count), `AgentInfo`, `Ack` and the errors;
 - `writer`: the writer thread: group commit, apply after the commit, acknowledge, checkpoints;
