@@ -20,7 +20,7 @@ from tcsm.schemas.frame import Frame
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.map import MapSettings, SemanticMap
 from tcsm.server.reference import ReferenceMap
-from tcsm.server.serializer import concatenate, decode_block, encode_blocks
+from tcsm.server.serializer import decode_blocks, encode_blocks
 
 # The paper's Table 5 (RTX 3090 + 64 cores): voxels after 12 tasks.
 PAPER_VOXELS = {0.02: 1_190_000, 0.05: 188_000, 0.08: 80_000, 0.10: 49_000}
@@ -95,7 +95,7 @@ def bench_voxel_size(house, voxel_size_m: float, *, max_frames: int, reference_f
     start = time.perf_counter()
     reloaded = SemanticMap(semantic_map.settings)
     max_classes = semantic_map.settings.max_classes
-    reloaded.load_voxel_state(concatenate([decode_block(b, p, max_classes) for b, p, _ in payloads], max_classes))
+    reloaded.load_voxel_state(decode_blocks(((b, p) for b, p, _ in payloads), max_classes))
     reload_s = time.perf_counter() - start
     payload_bytes = sum(len(p) for _, p, _ in payloads)
     del payloads, reloaded

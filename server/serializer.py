@@ -24,6 +24,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from tcsm.schemas.frame import UNLABELED
+from tcsm.server import kernels as K
 from tcsm.server.map import VoxelState
 
 FORMAT_VERSION = 1
@@ -113,6 +114,43 @@ def decode_block(block_index, payload: bytes, max_classes: int) -> VoxelState:
     index = np.stack([(local >> 6) & _LOCAL_MASK, (local >> 3) & _LOCAL_MASK, local & _LOCAL_MASK], axis=1)
     return VoxelState(index=(index.astype(np.int32) + origin), hits=hits, last_seq=last_seq, classes=classes,
                       confidences=confidences)
+
+
+def decode_blocks(blocks, max_classes: int) -> VoxelState:
+    """`concatenate` of the `decode_block` of every (block index, payload) of `blocks`, in one
+    compiled pass over all of them: a restart decodes tens of thousands of blocks, and a few dozen
+    numpy calls per block were most of its time (1.2M voxels: 2.7 s to load). A payload that
+    `decode_block` would refuse is refused with its message."""
+    blocks = list(blocks)
+    raws = []
+    for block_index, payload in blocks:
+        if not payload or payload[0] != FORMAT_VERSION:
+            decode_block(block_index, payload, max_classes)  # raises the version's PayloadError
+        try:
+            raws.append(zlib.decompress(memoryview(payload)[1:]))
+        except zlib.error:
+            decode_block(block_index, payload, max_classes)  # raises the corrupt payload's PayloadError
+            raise
+    starts = np.zeros(len(raws) + 1, dtype=np.int64)
+    np.cumsum([len(raw) for raw in raws], out=starts[1:])
+    buffer = np.frombuffer(b"".join(raws), dtype=np.uint8)
+    voxels = np.zeros(len(raws), dtype=np.int64)
+    entries = np.zeros(len(raws), dtype=np.int64)
+    bad = K.block_payload_sizes(buffer, starts, max_classes, voxels, entries)
+    if bad >= 0:
+        decode_block(*blocks[bad], max_classes)  # raises that block's PayloadError
+        raise AssertionError(f"block {tuple(blocks[bad][0])} was refused in bulk but decodes alone")
+    n = int(voxels.sum())
+    origins = np.array([block for block, _ in blocks], dtype=np.int32).reshape(-1, 3) << BLOCK_SHIFT
+    index = np.empty((n, 3), dtype=np.int32)
+    hits = np.empty(n, dtype=np.uint32)
+    last_seq = np.empty(n, dtype=np.uint32)
+    classes = np.full((n, max_classes), UNLABELED, dtype=np.uint16)
+    confidence_bits = np.zeros((n, max_classes), dtype=np.uint32)
+    K.decode_block_payloads(buffer, starts, origins, voxels, entries, index, hits, last_seq, classes,
+                            confidence_bits)
+    return VoxelState(index=index, hits=hits, last_seq=last_seq, classes=classes,
+                      confidences=confidence_bits.view(np.float32))
 
 
 def concatenate(states: list[VoxelState], max_classes: int) -> VoxelState:

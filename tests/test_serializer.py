@@ -7,7 +7,13 @@ import pytest
 
 from tcsm.schemas import UNLABELED, Frame, Intrinsics
 from tcsm.server.map import SemanticMap
-from tcsm.server.serializer import PayloadError, concatenate, decode_block, encode_blocks
+from tcsm.server.serializer import (
+    PayloadError,
+    concatenate,
+    decode_block,
+    decode_blocks,
+    encode_blocks,
+)
 
 
 def random_map(max_classes: int, seed: int = 0, frames: int = 4) -> SemanticMap:
@@ -79,3 +85,35 @@ def test_corrupt_payloads_raise_payload_error():
         decode_block(block, payload[:1] + b"not zlib at all", 8)
     with pytest.raises(PayloadError, match="more than the map's max_classes"):
         decode_block(block, payload, 1)
+
+
+@pytest.mark.parametrize("max_classes", [1, 2, 3, 8])
+def test_blocks_decoded_at_once_equal_one_by_one_bit_for_bit(max_classes):
+    # The restart's bulk decoder against the per-block one (the format's reading of record).
+    payloads = list(encode_blocks(random_map(max_classes, seed=3, frames=6).voxel_state()))
+    one_by_one = concatenate([decode_block(b, p, max_classes) for b, p, _ in payloads], max_classes)
+    at_once = decode_blocks(((b, p) for b, p, _ in payloads), max_classes)
+    assert len(at_once) == len(one_by_one) > 1000
+    for name in ("index", "hits", "last_seq", "classes", "confidences"):
+        a, b = getattr(at_once, name), getattr(one_by_one, name)
+        assert a.dtype == b.dtype and np.array_equal(a.view(np.uint8), b.view(np.uint8)), name
+    empty = decode_blocks([], max_classes)
+    assert len(empty) == 0 and empty.classes.shape == (0, max_classes)
+
+
+def test_corrupt_payloads_among_many_raise_the_payload_error_of_that_block():
+    import zlib
+
+    payloads = [(b, p) for b, p, _ in encode_blocks(random_map(8).voxel_state())]
+    block, payload = next((b, p) for b, p in payloads if (decode_block(b, p, 8).classes[:, 1] != UNLABELED).any())
+    raw = zlib.decompress(payload[1:])
+    for damaged, match in ((bytes([9]) + payload[1:], "format version 9"),
+                           (payload[:-5], "corrupt or truncated"),
+                           (payload[:1] + b"not zlib at all", "corrupt or truncated"),
+                           (payload[:1] + zlib.compress(raw[:-3]), "corrupt or truncated"),
+                           (payload[:1] + zlib.compress(raw + b"xx"), "trailing bytes")):
+        with pytest.raises(PayloadError, match=match) as refused:
+            decode_blocks(payloads[:3] + [(block, damaged)] + payloads[3:], 8)
+        assert str(tuple(block)) in str(refused.value) or "format version" in str(refused.value)
+    with pytest.raises(PayloadError, match="more than the map's max_classes"):
+        decode_blocks(payloads, 1)

@@ -29,7 +29,7 @@ from sqlite_utils.migrations import Migrations
 
 from tcsm.server.map import MapSettings, SemanticMap
 from tcsm.server.objects import MapObject, no_cyclic_gc
-from tcsm.server.serializer import concatenate, decode_block
+from tcsm.server.serializer import decode_blocks
 from tcsm.server.store import log_format
 from tcsm.server.store.state import AgentInfo, MapState, StoreError
 
@@ -126,9 +126,8 @@ def read_map(connection: sqlite3.Connection, map_id: str) -> tuple[SemanticMap, 
     voxel_size_m, rule, gamma, max_classes, free_space, checkpoint_seq = row
     semantic_map = SemanticMap(MapSettings(voxel_size_m=voxel_size_m, rule=rule, gamma=gamma, max_classes=max_classes,
                                            free_space=free_space))
-    states = [decode_block((bi, bj, bk), payload, max_classes) for bi, bj, bk, payload in connection.execute(
-        "SELECT bi, bj, bk, payload FROM blocks WHERE map_id = ?", (map_id,))]
-    semantic_map.load_voxel_state(concatenate(states, max_classes))
+    semantic_map.load_voxel_state(decode_blocks((((bi, bj, bk), payload) for bi, bj, bk, payload in connection.execute(
+        "SELECT bi, bj, bk, payload FROM blocks WHERE map_id = ?", (map_id,))), max_classes))
     semantic_map.seq = checkpoint_seq
     for seq, row_format, payload in connection.execute(
             "SELECT seq, log_format, payload FROM observations WHERE map_id = ? AND seq > ? ORDER BY seq",
