@@ -272,8 +272,8 @@ def integrate_pixels(keys, width, labels, confidences, confidence_scale, rule, g
                      recent_rows, state, touched, rows, v_limit, b_limit, o_limit):
     """Apply a frame's pixels `start` to `end` in pixel order (Eq. 1-2); (status, pixel).
 
-    Each valid pixel's voxel is found or created (its pool row into `rows`, -1 for invalid
-    pixels), its hit counted, its first touch in this frame recorded under `seq`, then its class
+    Each valid pixel's voxel is found or created (its pool row into `rows`; an invalid pixel's
+    is left as it was), its hit counted, its first touch in this frame recorded under `seq`, then its class
     applied. Neighbouring pixels mostly share a voxel: a pixel in the voxel of its left neighbour
     or of the pixel above it needs no hash lookup, which keeps the cost of a frame nearly
     independent of the size of the map (a lookup in a large table misses the caches), and a run
@@ -301,8 +301,7 @@ def integrate_pixels(keys, width, labels, confidences, confidence_scale, rule, g
     last_b = np.int64(-1)
     for p in range(start, end):
         key = keys[p]
-        if key < 0:
-            rows[p] = -1
+        if key < 0:  # its row is never read: only a valid pixel's row is looked up, by the one below
             if key == -2:
                 n_out_of_range += 1
             continue
