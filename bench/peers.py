@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import os
 import time
-from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -301,18 +300,14 @@ def creation_cost(frames: list[Frame], voxel_size_m: float, *, repeats: int) -> 
     for _ in range(repeats):
         for frame in chosen:
             semantic_map = SemanticMap(settings)
-            creating.append(_timed(lambda: semantic_map.integrate(frame)))  # noqa: B023 - called at once
+            for times in (creating, existing):  # the first creates every voxel, the second none
+                start = time.perf_counter()
+                semantic_map.integrate(frame)
+                times.append(time.perf_counter() - start)
             created.append(semantic_map.n_voxels)
-            existing.append(_timed(lambda: semantic_map.integrate(frame)))  # noqa: B023
     return {"frames": len(chosen), "creating_ms": float(np.median(creating) * 1e3),
             "existing_ms": float(np.median(existing) * 1e3), "voxels_created": int(np.median(created)),
             "ratio": float(np.median(creating) / np.median(existing))}
-
-
-def _timed(fn: Callable[[], object]) -> float:
-    start = time.perf_counter()
-    fn()
-    return time.perf_counter() - start
 
 
 def _ratio(ratios: dict, name: str, field: str = "ms_per_frame") -> str:

@@ -30,9 +30,10 @@ arrays on each call; creating a voxel through `_create_voxel` cost 130 ns, writt
 nothing), so only the rare paths (a class outside the inline entries, eviction, loading a map)
 call functions.
 
-A kernel that would exceed a capacity returns (status, position) before changing anything for
-that pixel or row; the caller grows the pools and calls again from that position, so the update
-order is the pixel order whatever the growth.
+A kernel that would exceed a capacity returns (status, position) before applying that pixel or
+row (at most its voxel was found or created and marked touched, which the call after the growth
+finds again); the caller grows the pools and calls again from that position, so the update order
+is the pixel order whatever the growth.
 """
 
 from __future__ import annotations
