@@ -300,7 +300,9 @@ def integrate_pixels(keys, width, labels, confidences, confidence_scale, rule, g
     table_size = vtable.shape[0]
     last_bkey = np.int64(-1)  # the block of the last voxel created, and its row
     last_b = np.int64(-1)
-    for p in range(start, end):
+    for pixel in range(start, end):
+        # Unsigned, so indexing needs no check for negative indices (a sixth of the pass).
+        p = np.uint64(pixel)
         key = keys[p]
         if key < 0:  # its row is never read: only a valid pixel's row is looked up, by the one below
             if key == -2:
@@ -311,8 +313,8 @@ def integrate_pixels(keys, width, labels, confidences, confidence_scale, rule, g
                 voxels[v].hits += run_hits
                 run_hits = 0
             cache_key = key
-            if p >= width and keys[p - width] == key:
-                v = np.int64(rows[p - width])  # touched already in this frame
+            if pixel >= width and keys[p - np.uint64(width)] == key:
+                v = np.int64(rows[p - np.uint64(width)])  # touched already in this frame
             else:
                 # A small direct-mapped cache of recent lookups (voxels of the last frames) answers
                 # most of the rest from L2 instead of the large table.
@@ -348,10 +350,10 @@ def integrate_pixels(keys, width, labels, confidences, confidence_scale, rule, g
                                 if bslot == block_size:
                                     bslot = 0
                             if b == EMPTY and state[S_BLOCKS] >= b_limit:
-                                status, stop = STATUS_GROW_BLOCKS, p
+                                status, stop = STATUS_GROW_BLOCKS, pixel
                                 break
                             if state[S_VOXELS] >= v_limit:
-                                status, stop = STATUS_GROW_VOXELS, p
+                                status, stop = STATUS_GROW_VOXELS, pixel
                                 break
                             if b == EMPTY:
                                 b = state[S_BLOCKS]
@@ -362,7 +364,7 @@ def integrate_pixels(keys, width, labels, confidences, confidence_scale, rule, g
                                 btable[bslot] = b
                             last_bkey, last_b = bkey, b
                         elif state[S_VOXELS] >= v_limit:
-                            status, stop = STATUS_GROW_VOXELS, p
+                            status, stop = STATUS_GROW_VOXELS, pixel
                             break
                         bit = _bit_in_block(key)
                         block_bits[last_b, bit >> 6] |= np.uint64(1) << np.uint64(bit & 63)
@@ -414,7 +416,7 @@ def integrate_pixels(keys, width, labels, confidences, confidence_scale, rule, g
                                      o_limit):
                     # Pixel p is left for the call after the growth: its voxel exists and is
                     # touched (found again then), its hit is not counted yet.
-                    status, stop = STATUS_GROW_OVERFLOW, p
+                    status, stop = STATUS_GROW_OVERFLOW, pixel
                     break
         run_hits += 1
         n_valid += 1

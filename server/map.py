@@ -12,6 +12,7 @@ and readers hold the same lock (docs/ARCHITECTURE.md "Concurrency").
 
 from __future__ import annotations
 
+import functools
 import math
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -19,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tcsm.schemas.camera import pixel_rays_S
+from tcsm.schemas.camera import Intrinsics, pixel_rays_S
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import (
     BLOCK_SHIFT,
@@ -201,13 +202,22 @@ PARALLEL_MIN_PIXELS = 1 << 16
 _reduce_helpers = ThreadPoolExecutor(max_workers=2, thread_name_prefix="tcsm-reduce")
 
 
+@functools.lru_cache(maxsize=16)
+def _ray_factors(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """`pixel_rays_S` as one row of x / z and one column of y / z, contiguous: a camera's rays
+    are the same every frame, and recomputing them cost a twentieth of a frame's update."""
+    x_over_z, y_over_z = pixel_rays_S(intrinsics)
+    x_row, y_column = np.ascontiguousarray(x_over_z[0]), np.ascontiguousarray(y_over_z[:, 0])
+    x_row.flags.writeable = y_column.flags.writeable = False
+    return x_row, y_column
+
+
 def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray, rows: slice = slice(None)) -> None:
     """The packed voxel key of every pixel of `rows` into `keys` (-1 invalid pixel, -2 outside
     the key range)."""
-    x_over_z, y_over_z = pixel_rays_S(frame.intrinsics)
-    K.frame_keys(frame.depth[rows], frame.depth_scale, np.ascontiguousarray(x_over_z[0]),
-                 np.ascontiguousarray(y_over_z[rows, 0]), frame.T_W_S, frame.min_depth_m, frame.max_depth_m,
-                 voxel_size_m, keys)
+    x_row, y_column = _ray_factors(frame.intrinsics)
+    K.frame_keys(frame.depth[rows], frame.depth_scale, x_row, y_column[rows], frame.T_W_S, frame.min_depth_m,
+                 frame.max_depth_m, voxel_size_m, keys)
 
 
 # A large frame's keys are computed in row bands, all but the first in this helper thread, ahead
