@@ -21,7 +21,8 @@ Storage (owned by `tcsm.server.map.SemanticMap` and passed in as arrays):
   changes only when the free-space pass removes voxels, which updates the cache).
 
 A frame is applied in two passes: `frame_keys` (back-projection and voxel keys, branch-free so
-it vectorises, and term by term the arithmetic of `tcsm.schemas.camera.backproject`), then
+it vectorises, in float32 with the few pixels near a voxel boundary recomputed in float64, so
+every key is that of `tcsm.schemas.camera.backproject`'s float64 arithmetic), then
 `integrate_pixels` (in pixel order, each pixel's voxel row: the voxel of the left neighbour or of
 the pixel above is reused, a small cache of recent voxels answers most other lookups, the hash
 table the rest, creating the absent; then Eq. 2). The hot loops are written out by hand: calling
@@ -234,37 +235,93 @@ def _blend_rare(voxels, v, s, old_weight, blend_value, insert_value, max_classes
     return True
 
 
+# float32 keys: |q32 - q64| <= 9u S for the coordinate q in voxels (u = 2^-24, S the sum of its
+# terms' magnitudes: 6u from the rounded inputs and products, 3u from the three additions; q64's own
+# error is 2^-29 times smaller); KEY_ERROR_FACTOR takes 16u, and KEY_ERROR_FLOOR covers the rounding
+# of the comparisons near q = 0.
+KEY_ERROR_FACTOR = 16.0 * 2.0 ** -24
+KEY_ERROR_FLOOR = 1e-6
+NEAR_BOUNDARY = -3
+
+
 @jit
-def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, min_depth_m, max_depth_m, voxel_size_m,
-               keys):
-    """Packed voxel key of every pixel into `keys` (row-major); -1 invalid, -2 out of range."""
+def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, valid_raw_hi, voxel_size_m, keys):
+    """Packed voxel key of every pixel into `keys` (row-major); -1 invalid, -2 out of range.
+
+    A pixel is valid when its raw depth lies in [valid_raw_lo, valid_raw_hi] (`valid_raw_range`:
+    exactly the pixels whose depth in metres, d = raw * depth_scale in float64, is > 0 and in
+    [min_depth_m, max_depth_m]). Its key is floor(p / voxel_size_m) of its point p computed in
+    float64 term by term as `tcsm.schemas.camera.backproject` does. The loop computes it in
+    float32 (twice the lanes of float64, and no division), bounds the float32 error, and
+    recomputes in float64 the few pixels whose coordinates lie within that bound of a voxel
+    boundary (about one in a thousand), so every key is the float64 one.
+    """
     height, width = depth.shape
+    f32 = np.float32
     r00, r01, r02, t0 = T_W_S[0, 0], T_W_S[0, 1], T_W_S[0, 2], T_W_S[0, 3]
     r10, r11, r12, t1 = T_W_S[1, 0], T_W_S[1, 1], T_W_S[1, 2], T_W_S[1, 3]
     r20, r21, r22, t2 = T_W_S[2, 0], T_W_S[2, 1], T_W_S[2, 2], T_W_S[2, 3]
+    a00, a01, a02, b0 = f32(r00), f32(r01), f32(r02), f32(t0 / voxel_size_m)
+    a10, a11, a12, b1 = f32(r10), f32(r11), f32(r12), f32(t1 / voxel_size_m)
+    a20, a21, a22, b2 = f32(r20), f32(r21), f32(r22), f32(t2 / voxel_size_m)
+    scale = f32(depth_scale / voxel_size_m)
+    r_max = max(abs(r00), abs(r01), abs(r02), abs(r10), abs(r11), abs(r12), abs(r20), abs(r21), abs(r22))
+    t_max = max(abs(t0), abs(t1), abs(t2)) / voxel_size_m
+    x32 = np.empty(width, np.float32)
+    x_max = 0.0
+    for col in range(width):
+        x32[col] = f32(x_over_z[col])
+        x_max = max(x_max, abs(x_over_z[col]))
+    error_floor = f32(KEY_ERROR_FACTOR * t_max + KEY_ERROR_FLOOR)
+    lo = f32(valid_raw_lo)
+    hi = f32(valid_raw_hi)
     for row in range(height):
-        y_factor = y_over_z[row]
-        base = row * width
-        for col in range(width):
-            d = np.float64(depth[row, col]) * depth_scale
-            valid = (d > 0.0) & (d >= min_depth_m) & (d <= max_depth_m)
-            d = d if valid else 0.0
-            x = x_over_z[col] * d
+        y_factor = f32(y_over_z[row])
+        # error bound per unit of d / voxel_size_m on this row: |x| + |y| + |z| <= d (|x/z| + |y/z| + 1)
+        error_per_d = f32(KEY_ERROR_FACTOR * r_max * (x_max + abs(y_over_z[row]) + 1.0) * 1.01)
+        base = np.uint64(row * width)
+        n_near = 0
+        for c in range(width):
+            col = np.uint64(c)  # unsigned: no checks for negative indices, so the loop vectorises
+            raw = f32(depth[np.uint64(row), col])
+            valid = (raw > 0) & (raw >= lo) & (raw <= hi)
+            d = raw * scale if valid else f32(0.0)
+            x = x32[col] * d
             y = y_factor * d
-            z = d
-            fi = np.floor((r00 * x + r01 * y + r02 * z + t0) / voxel_size_m)
-            fj = np.floor((r10 * x + r11 * y + r12 * z + t1) / voxel_size_m)
-            fk = np.floor((r20 * x + r21 * y + r22 * z + t2) / voxel_size_m)
+            qi = a00 * x + a01 * y + a02 * d + b0
+            qj = a10 * x + a11 * y + a12 * d + b1
+            qk = a20 * x + a21 * y + a22 * d + b2
+            fi = np.floor(qi)
+            fj = np.floor(qj)
+            fk = np.floor(qk)
+            error = d * error_per_d + error_floor
+            # written so that NaN counts as near (then recomputed)
+            clear = ((qi - fi > error) & (qi - fi < 1 - error) & (qj - fj > error) & (qj - fj < 1 - error)
+                     & (qk - fk > error) & (qk - fk < 1 - error))
             in_range = ((fi >= MIN_VOXEL_COORD) & (fi <= MAX_VOXEL_COORD) & (fj >= MIN_VOXEL_COORD)
                         & (fj <= MAX_VOXEL_COORD) & (fk >= MIN_VOXEL_COORD) & (fk <= MAX_VOXEL_COORD))
             # In range, a coordinate fits an int32; converting through int32 lets the loop
-            # vectorise on AVX2, which has no float64 -> int64 conversion (a fifth faster).
-            i = np.int64(np.int32(fi if in_range else 0.0))
-            j = np.int64(np.int32(fj if in_range else 0.0))
-            k = np.int64(np.int32(fk if in_range else 0.0))
-            key = pack_key(i, j, k)
-            invalid = np.int64(-1) if not valid else np.int64(-2)
-            keys[base + col] = key if (valid & in_range) else invalid
+            # vectorise on AVX2, which has no float -> int64 conversion.
+            i = np.int64(np.int32(fi if in_range else f32(0.0)))
+            j = np.int64(np.int32(fj if in_range else f32(0.0)))
+            k = np.int64(np.int32(fk if in_range else f32(0.0)))
+            key = pack_key(i, j, k) if in_range else np.int64(-2)
+            near = valid & ~clear
+            n_near += near
+            keys[base + col] = np.int64(NEAR_BOUNDARY) if near else (key if valid else np.int64(-1))
+        if n_near:
+            for col in range(width):
+                if keys[base + col] == NEAR_BOUNDARY:  # the float64 arithmetic of backproject
+                    d = np.float64(depth[row, col]) * depth_scale
+                    x = x_over_z[col] * d
+                    y = y_over_z[row] * d
+                    z = d
+                    fi = np.floor((r00 * x + r01 * y + r02 * z + t0) / voxel_size_m)
+                    fj = np.floor((r10 * x + r11 * y + r12 * z + t1) / voxel_size_m)
+                    fk = np.floor((r20 * x + r21 * y + r22 * z + t2) / voxel_size_m)
+                    in_range = ((fi >= MIN_VOXEL_COORD) & (fi <= MAX_VOXEL_COORD) & (fj >= MIN_VOXEL_COORD)
+                                & (fj <= MAX_VOXEL_COORD) & (fk >= MIN_VOXEL_COORD) & (fk <= MAX_VOXEL_COORD))
+                    keys[base + col] = pack_key(np.int64(fi), np.int64(fj), np.int64(fk)) if in_range else -2
 
 
 @jit

@@ -212,12 +212,34 @@ def _ray_factors(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     return x_row, y_column
 
 
+@functools.lru_cache(maxsize=64)
+def valid_raw_range(depth_dtype: np.dtype, depth_scale: float, min_depth_m: float,
+                    max_depth_m: float) -> tuple[float, float]:
+    """[lo, hi] such that a raw depth value (as float32) is valid exactly when lo <= raw <= hi:
+    when d = raw * depth_scale in float64 is > 0 and in [min_depth_m, max_depth_m], as
+    `Frame.valid_mask` says (d grows with raw, so the valid raws are an interval)."""
+    if np.dtype(depth_dtype) == np.uint16:
+        d = np.arange(1 << 16, dtype=np.float64) * depth_scale
+        valid = np.flatnonzero((d > 0.0) & (d >= min_depth_m) & (d <= max_depth_m))
+        return (float(valid[0]), float(valid[-1])) if valid.size else (1.0, 0.0)
+    # float32 metres: the smallest float32 >= min_depth_m and > 0, the largest <= max_depth_m
+    lo = np.float32(min_depth_m)
+    if float(lo) < min_depth_m:
+        lo = np.nextafter(lo, np.float32(np.inf))
+    lo = max(lo, np.nextafter(np.float32(0.0), np.float32(1.0)))
+    hi = np.float32(max_depth_m)
+    if float(hi) > max_depth_m:
+        hi = np.nextafter(hi, np.float32(-np.inf))
+    return float(lo), float(hi)
+
+
 def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray, rows: slice = slice(None)) -> None:
     """The packed voxel key of every pixel of `rows` into `keys` (-1 invalid pixel, -2 outside
     the key range)."""
     x_row, y_column = _ray_factors(frame.intrinsics)
-    K.frame_keys(frame.depth[rows], frame.depth_scale, x_row, y_column[rows], frame.T_W_S, frame.min_depth_m,
-                 frame.max_depth_m, voxel_size_m, keys)
+    lo, hi = valid_raw_range(frame.depth.dtype, frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
+    K.frame_keys(frame.depth[rows], frame.depth_scale, x_row, y_column[rows], frame.T_W_S, lo, hi, voxel_size_m,
+                 keys)
 
 
 # A large frame's keys are computed in row bands, all but the first in this helper thread, ahead

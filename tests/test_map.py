@@ -446,3 +446,60 @@ def test_real_frames_in_key_bands_with_pool_growth_equal_one_band_and_the_refere
     first = SemanticMap(settings_, initial_voxels=16)
     first.integrate(frames[0])
     assert_same_as_reference(first, reference)
+
+
+def float64_keys(frame: Frame, voxel_size_m: float) -> np.ndarray:
+    """The keys `frame_keys` must give: floor(p / voxel_size_m) of `backproject`'s float64
+    points, -1 for invalid pixels, -2 outside the key range."""
+    from tcsm.schemas.camera import backproject
+    from tcsm.schemas.voxels import MAX_VOXEL_COORD, MIN_VOXEL_COORD, pack_keys
+
+    with np.errstate(invalid="ignore"):
+        index = np.floor(backproject(frame.depth_m(), frame.intrinsics, frame.T_W_S) / voxel_size_m).reshape(-1, 3)
+    valid = frame.valid_mask().reshape(-1)
+    in_range = valid & np.all((index >= MIN_VOXEL_COORD) & (index <= MAX_VOXEL_COORD), axis=1)
+    keys = np.where(valid, -2, -1).astype(np.int64)
+    keys[in_range] = pack_keys(index[in_range].astype(np.int64))
+    return keys
+
+
+def test_frame_keys_are_the_float64_voxels_on_voxel_boundaries():
+    # The keys are computed in float32 and recomputed in float64 near a voxel boundary. Here
+    # every point lies on or within rounding of a boundary (depths and offsets in whole voxels,
+    # rays through whole voxels), where float32 alone picks the wrong voxel for many pixels.
+    for voxel_size_m in (0.05, 0.02, 0.03, 0.1, 0.0125, 0.07):
+        height, width = 24, 32
+        intrinsics = Intrinsics(fx=width / 2, fy=width / 2, cx=width / 2, cy=height / 2, width=width, height=height)
+        depth_mm = (np.arange(height * width).reshape(height, width) % 40 + 1) * round(voxel_size_m * 1000)
+        for T_W_S in (np.eye(4), pose_at([3 * voxel_size_m, -7 * voxel_size_m, 101 * voxel_size_m], angle=np.pi / 2)):
+            for depth in (depth_mm.astype(np.uint16), (depth_mm * 0.001).astype(np.float32)):
+                frame = make_frame(depth, np.zeros((height, width), np.uint16), np.zeros((height, width), np.uint8),
+                                   T_W_S=T_W_S, intrinsics=intrinsics)
+                keys = np.empty(height * width, np.int64)
+                map_module.frame_keys(frame, voxel_size_m, keys)
+                assert np.array_equal(keys, float64_keys(frame, voxel_size_m)), (voxel_size_m, depth.dtype)
+
+
+def pose_at(t, angle=0.0):
+    T = np.eye(4)
+    T[:3, :3] = quaternion_to_rotation(np.array([0.0, 0.0, np.sin(angle / 2), np.cos(angle / 2)]))
+    T[:3, 3] = t
+    return T
+
+
+@settings(max_examples=200, deadline=None)
+@given(data=st.data(), voxel_size_m=st.sampled_from([0.01, 0.02, 0.03, 0.05, 0.1, 0.25, 1.0]),
+       height=st.integers(1, 6), width=st.integers(1, 8), whole_voxels=st.booleans())
+def test_frame_keys_are_the_float64_voxels(data, voxel_size_m, height, width, whole_voxels):
+    frame = data.draw(frames(height, width))
+    T_W_S = frame.T_W_S.copy()
+    if whole_voxels:  # the camera on a voxel corner, far from the origin: float32's worst case
+        T_W_S[:3, 3] = np.array(data.draw(st.lists(st.integers(-20_000, 20_000), min_size=3, max_size=3))) * voxel_size_m
+    # depth limits between representable depths too: validity must be float64's, raw by raw
+    min_depth_m = data.draw(st.sampled_from([0.0, 0.05, 0.1, 0.3337, 1.0000001]))
+    max_depth_m = data.draw(st.sampled_from([4.0, 3.9999, 12.0, 1.0005, 2.0000001]))
+    frame = make_frame(frame.depth, frame.labels, frame.confidences, T_W_S=T_W_S, intrinsics=frame.intrinsics,
+                       min_depth_m=min_depth_m, max_depth_m=max_depth_m)
+    keys = np.empty(height * width, np.int64)
+    map_module.frame_keys(frame, voxel_size_m, keys)
+    assert np.array_equal(keys, float64_keys(frame, voxel_size_m))
