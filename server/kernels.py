@@ -272,8 +272,10 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, vali
     for col in range(width):
         x32[col] = f32(x_over_z[col])
         x_max = max(x_max, abs(x_over_z[col]))
+    # No range check: a coordinate outside the key range (|q| >= 2^20 voxels) has an error bound
+    # above 1, so its pixel is always recomputed in float64, which checks the range.
     error_floor = f32(KEY_ERROR_FACTOR * t_max + KEY_ERROR_FLOOR)
-    lo = f32(valid_raw_lo)
+    lo = f32(valid_raw_lo)  # > 0
     hi = f32(valid_raw_hi)
     for row in range(height):
         y_factor = f32(y_over_z[row])
@@ -284,7 +286,7 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, vali
         for c in range(width):
             col = np.uint64(c)  # unsigned: no checks for negative indices, so the loop vectorises
             raw = f32(depth[np.uint64(row), col])
-            valid = (raw > 0) & (raw >= lo) & (raw <= hi)
+            valid = (raw >= lo) & (raw <= hi)  # false for NaN
             d = raw * scale if valid else f32(0.0)
             x = x32[col] * d
             y = y_factor * d
@@ -294,20 +296,17 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, vali
             fi = np.floor(qi)
             fj = np.floor(qj)
             fk = np.floor(qk)
-            error = d * error_per_d + error_floor
-            # written so that NaN counts as near (then recomputed)
-            clear = ((qi - fi > error) & (qi - fi < 1 - error) & (qj - fj > error) & (qj - fj < 1 - error)
-                     & (qk - fk > error) & (qk - fk < 1 - error))
-            in_range = ((fi >= MIN_VOXEL_COORD) & (fi <= MAX_VOXEL_COORD) & (fj >= MIN_VOXEL_COORD)
-                        & (fj <= MAX_VOXEL_COORD) & (fk >= MIN_VOXEL_COORD) & (fk <= MAX_VOXEL_COORD))
-            # In range, a coordinate fits an int32; converting through int32 lets the loop
-            # vectorise on AVX2, which has no float -> int64 conversion.
-            i = np.int64(np.int32(fi if in_range else f32(0.0)))
-            j = np.int64(np.int32(fj if in_range else f32(0.0)))
-            k = np.int64(np.int32(fk if in_range else f32(0.0)))
-            key = pack_key(i, j, k) if in_range else np.int64(-2)
-            near = valid & ~clear
+            # each coordinate's distance to the nearest voxel boundary (NaN: near)
+            to_boundary = min(f32(0.5) - np.abs(qi - fi - f32(0.5)),
+                              min(f32(0.5) - np.abs(qj - fj - f32(0.5)), f32(0.5) - np.abs(qk - fk - f32(0.5))))
+            near = valid & ~(to_boundary > d * error_per_d + error_floor)
             n_near += near
+            # Offset in float32 (exact below 2^24), converted through int32: AVX2 has no float ->
+            # int64 conversion, and this lets the loop vectorise.
+            i = np.int64(np.int32(fi + f32(KEY_OFFSET)))
+            j = np.int64(np.int32(fj + f32(KEY_OFFSET)))
+            k = np.int64(np.int32(fk + f32(KEY_OFFSET)))
+            key = (i << (2 * KEY_BITS)) | (j << KEY_BITS) | k
             keys[base + col] = np.int64(NEAR_BOUNDARY) if near else (key if valid else np.int64(-1))
         if n_near:
             for col in range(width):

@@ -480,6 +480,25 @@ def test_frame_keys_are_the_float64_voxels_on_voxel_boundaries():
                 assert np.array_equal(keys, float64_keys(frame, voxel_size_m)), (voxel_size_m, depth.dtype)
 
 
+def test_frame_keys_at_the_edge_of_the_key_range_are_float64_and_say_out_of_range():
+    from tcsm.schemas.voxels import KEY_OFFSET
+
+    voxel_size_m = 0.05
+    height, width = 12, 16
+    intrinsics = Intrinsics(fx=8.0, fy=8.0, cx=8.0, cy=6.0, width=width, height=height)
+    depth = (np.arange(height * width).reshape(height, width) % 9 * 250 + 100).astype(np.uint16)
+    # looking along +x from 1 m inside the edge: the far pixels fall outside the key range
+    T_W_S = pose_at([(KEY_OFFSET - 20) * voxel_size_m, 0.0, 0.0])
+    T_W_S[:3, :3] = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]
+    frame = make_frame(depth, np.zeros((height, width), np.uint16), np.zeros((height, width), np.uint8),
+                       T_W_S=T_W_S, intrinsics=intrinsics)
+    keys = np.empty(height * width, np.int64)
+    map_module.frame_keys(frame, voxel_size_m, keys)
+    expected = float64_keys(frame, voxel_size_m)
+    assert np.count_nonzero(expected == -2) > 0 and np.count_nonzero(expected >= 0) > 0
+    assert np.array_equal(keys, expected)
+
+
 def pose_at(t, angle=0.0):
     T = np.eye(4)
     T[:3, :3] = quaternion_to_rotation(np.array([0.0, 0.0, np.sin(angle / 2), np.cos(angle / 2)]))
