@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import functools
 import math
+import os
+import queue
 import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -242,14 +244,14 @@ def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray, rows: slice 
                  keys)
 
 
-# A large frame's keys are computed in row bands, all but the first in this helper thread, ahead
-# of the pixel pass that consumes them: the keys are a frame's largest cost, and both kernels
-# release the GIL, so on two cores the keys overlap the rest of the frame.
+# A large frame's keys are computed in row bands, the first by the caller, the rest in order by
+# one helper thread, ahead of the pixel pass that consumes them (both kernels release the GIL, so
+# on two cores the keys overlap the pixel pass). Measured on the real frames, four equal bands
+# beat a smaller first band (the pass then waits for the helper to wake) and more bands.
 KEY_BANDS = 4
-_key_helper = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tcsm-keys")
 
 
-class _FrameKeys:
+class _KeyBands:
     """The keys of a frame, band by band: `until(pixel)` waits for the band holding `pixel` and
     returns where that band ends; `close()` waits for every band (the buffer is reused)."""
 
@@ -257,26 +259,79 @@ class _FrameKeys:
         height, width = frame.depth.shape
         bands = KEY_BANDS if frame.depth.size >= PARALLEL_MIN_PIXELS and height >= KEY_BANDS else 1
         rows = [height * band // bands for band in range(bands + 1)]
+        self._frame, self._voxel_size_m, self._keys, self._rows, self._width = frame, voxel_size_m, keys, rows, width
         self.ends = [row * width for row in rows[1:]]
+        self._done = 1  # bands whose keys are in `keys`
+        self._error: BaseException | None = None
+        self._condition = threading.Condition()
+        if len(self.ends) > 1:
+            _key_helper().put(self)
+        self._compute(0)
 
-        def compute(band: int) -> None:
-            frame_keys(frame, voxel_size_m, keys[rows[band] * width:rows[band + 1] * width],
-                       slice(rows[band], rows[band + 1]))
+    def _compute(self, band: int) -> None:
+        start, end = self._rows[band], self._rows[band + 1]
+        frame_keys(self._frame, self._voxel_size_m, self._keys[start * self._width:end * self._width],
+                   slice(start, end))
 
-        self._pending = [_key_helper.submit(compute, band) for band in range(1, bands)]
-        compute(0)
+    def compute_rest(self) -> None:
+        """The bands after the first, in the helper thread."""
+        try:
+            for band in range(1, len(self.ends)):
+                self._compute(band)
+                with self._condition:
+                    self._done = band + 1
+                    self._condition.notify()
+        except BaseException as error:  # raised in the caller's thread by `until` or `close`
+            with self._condition:
+                self._error = error
+                self._condition.notify()
+
+    def _wait(self, bands: int) -> None:
+        if self._done < bands:
+            with self._condition:
+                while self._done < bands and self._error is None:
+                    self._condition.wait()
+        if self._error is not None:
+            raise self._error
 
     def until(self, pixel: int) -> int:
         for band, end in enumerate(self.ends):
             if pixel < end:
-                if band:
-                    self._pending[band - 1].result()
+                self._wait(band + 1)
                 return end
         return self.ends[-1]
 
     def close(self) -> None:
-        for pending in self._pending:
-            pending.result()
+        self._wait(len(self.ends))
+
+
+_key_jobs: queue.SimpleQueue | None = None
+_key_jobs_lock = threading.Lock()
+
+
+def _key_helper() -> queue.SimpleQueue:
+    """The queue of the thread that computes key bands, started on first use (and again in a
+    forked child, which has no threads)."""
+    global _key_jobs
+    with _key_jobs_lock:
+        if _key_jobs is None:
+            jobs: queue.SimpleQueue = queue.SimpleQueue()
+
+            def work() -> None:
+                while True:
+                    jobs.get().compute_rest()
+
+            threading.Thread(target=work, name="tcsm-keys", daemon=True).start()
+            _key_jobs = jobs
+        return _key_jobs
+
+
+def _forget_key_helper() -> None:
+    global _key_jobs, _key_jobs_lock
+    _key_jobs, _key_jobs_lock = None, threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_key_helper)
 
 
 def _reduce_rows(frame: Frame, settings: MapSettings, rows: slice, copy: bool) -> tuple:
@@ -353,7 +408,7 @@ class SemanticMap:
         self._rule_code = K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE
         self._state = np.zeros(K.STATE_SIZE, dtype=np.int64)
         self._touched = np.empty(0, dtype=np.int32)
-        self._keys = np.empty(0, dtype=np.int64)
+        self._keys = self._keys_other = np.empty(0, dtype=np.int64)
         self._rows = np.empty(0, dtype=np.int32)
         self._recent_keys = np.full(1 << K.RECENT_BITS, -1, dtype=np.int64)
         self._recent_rows = np.zeros(1 << K.RECENT_BITS, dtype=np.int32)
@@ -448,7 +503,7 @@ class SemanticMap:
         # (replaced, never changed in place)
         twin.removals_horizon = self.removals_horizon
         twin._touched = np.empty(0, dtype=np.int32)
-        twin._keys = np.empty(0, dtype=np.int64)
+        twin._keys = twin._keys_other = np.empty(0, dtype=np.int64)
         twin._rows = np.empty(0, dtype=np.int32)
         twin._recent_keys = np.full(1 << K.RECENT_BITS, -1, dtype=np.int64)
         twin._recent_rows = np.zeros(1 << K.RECENT_BITS, dtype=np.int32)
@@ -470,8 +525,13 @@ class SemanticMap:
             f = observation
             if self._keys.shape[0] < work:
                 self._keys = np.empty(work, dtype=np.int64)
+                self._keys_other = np.empty(work, dtype=np.int64)
+            # Two key buffers taken in turn: the helper thread writes a frame's keys into lines the
+            # pixel pass read two frames ago, no longer in that core's cache, so the writes need
+            # no invalidation across cores (a fifth of the keys' time).
+            self._keys, self._keys_other = self._keys_other, self._keys
             keys = self._keys[:work]
-            bands = _FrameKeys(f, settings.voxel_size_m, keys)
+            bands = _KeyBands(f, settings.voxel_size_m, keys)
 
             if self._rows.shape[0] < work:
                 self._rows = np.empty(work, dtype=np.int32)
