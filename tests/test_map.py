@@ -522,3 +522,46 @@ def test_frame_keys_are_the_float64_voxels(data, voxel_size_m, height, width, wh
     keys = np.empty(height * width, np.int64)
     map_module.frame_keys(frame, voxel_size_m, keys)
     assert np.array_equal(keys, float64_keys(frame, voxel_size_m))
+
+
+def test_an_error_in_the_key_helper_reaches_the_caller_and_the_helper_keeps_working(monkeypatch):
+    from tcsm.bench.peers import real_frames
+
+    frame = real_frames()[0]
+    compute_keys = map_module.frame_keys
+
+    def failing_after_the_first_band(frame, voxel_size_m, keys, rows=slice(None)):
+        if rows.start:  # a band of the helper thread
+            raise RuntimeError("band failed")
+        compute_keys(frame, voxel_size_m, keys, rows)
+
+    monkeypatch.setattr(map_module, "frame_keys", failing_after_the_first_band)
+    with pytest.raises(RuntimeError, match="band failed"):
+        SemanticMap(MapSettings(voxel_size_m=0.05)).integrate(frame)
+    monkeypatch.setattr(map_module, "frame_keys", compute_keys)
+    semantic_map = SemanticMap(MapSettings(voxel_size_m=0.05))
+    assert semantic_map.integrate(frame).valid_pixels > 100_000
+
+
+def _integrate_in_child(result):
+    from tcsm.bench.peers import real_frames
+
+    result.put(SemanticMap(MapSettings(voxel_size_m=0.05)).integrate(real_frames()[0]).valid_pixels)
+
+
+def test_a_forked_child_integrates_large_frames():
+    # The key helper is a thread, which a forked child does not inherit: the child starts its own.
+    import multiprocessing
+
+    from tcsm.bench.peers import real_frames
+
+    SemanticMap(MapSettings(voxel_size_m=0.05)).integrate(real_frames()[0])  # the helper runs here
+    context = multiprocessing.get_context("fork")
+    result = context.Queue()
+    child = context.Process(target=_integrate_in_child, args=(result,))
+    child.start()
+    child.join(timeout=120)
+    if child.is_alive():
+        child.kill()
+        pytest.fail("the forked child hung integrating a frame")
+    assert child.exitcode == 0 and result.get(timeout=5) > 100_000
