@@ -23,9 +23,9 @@ Storage (owned by `tcsm.server.map.SemanticMap` and passed in as arrays):
 A frame is applied in two passes: `frame_keys` (back-projection and voxel keys, branch-free so
 it vectorises, in float32 with the few pixels near a voxel boundary recomputed in float64, so
 every key is that of `tcsm.schemas.camera.backproject`'s float64 arithmetic), then
-`integrate_pixels` (in pixel order, each pixel's voxel row: the voxel of the left neighbour or of
-the pixel above is reused, a small cache of recent voxels answers most other lookups, the hash
-table the rest, creating the absent; then Eq. 2). The hot loops are written out by hand: calling
+`integrate_pixels` (in pixel order, each pixel's voxel row: the voxel of the left neighbour is
+reused, a small cache of recent voxels answers most other lookups, the pixel above most of the
+rest, the hash table the others, creating the absent; then Eq. 2). The hot loops are written out by hand: calling
 any helper that takes arrays, inlined or not, made them 10-30x slower (numba reference-counts the
 arrays on each call; creating a voxel through `_create_voxel` cost 130 ns, written out almost
 nothing), so only the rare paths (a class outside the inline entries, eviction, loading a map)
@@ -369,78 +369,79 @@ def integrate_pixels(keys, width, labels, confidences, confidence_scale, rule, g
                 voxels[v].hits += run_hits
                 run_hits = 0
             cache_key = key
-            if pixel >= width and keys[p - np.uint64(width)] == key:
+            # A small direct-mapped cache of recent lookups (voxels of this and the last frames)
+            # answers most from L2 instead of the large table; the pixel above, most of the rest
+            # (a voxel of this frame whose slot another took). Asked first, the cache's hits are
+            # predictable where the pixel above's are not (a tenth faster on real frames).
+            c_slot = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(64 - RECENT_BITS))
+            if recent_keys[c_slot] == key:
+                v = np.int64(recent_rows[c_slot])
+            elif pixel >= width and keys[p - np.uint64(width)] == key:
                 v = np.int64(rows[p - np.uint64(width)])  # touched already in this frame
             else:
-                # A small direct-mapped cache of recent lookups (voxels of the last frames) answers
-                # most of the rest from L2 instead of the large table.
-                c_slot = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(64 - RECENT_BITS))
-                if recent_keys[c_slot] == key:
-                    v = np.int64(recent_rows[c_slot])
-                else:
-                    # The probe of `_find`, written out: a helper taking arrays costs reference
-                    # counting on every call, which numba does not remove in this loop.
-                    hash32 = (np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)
-                    slot = np.int64((hash32 * np.uint64(table_size)) >> np.uint64(32))
-                    while True:
-                        v = np.int64(vtable[slot])
-                        if v == EMPTY or vkeys[v] == key:
+                # The probe of `_find`, written out: a helper taking arrays costs reference
+                # counting on every call, which numba does not remove in this loop.
+                hash32 = (np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(32)
+                slot = np.int64((hash32 * np.uint64(table_size)) >> np.uint64(32))
+                while True:
+                    v = np.int64(vtable[slot])
+                    if v == EMPTY or vkeys[v] == key:
+                        break
+                    slot += 1
+                    if slot == table_size:
+                        slot = 0
+                if v == EMPTY:
+                    # `_create_voxel` written out, with the block of the last voxel created
+                    # kept: a frame creates its new voxels surface patch by patch, mostly in
+                    # one block after another, and the call cost more than the creation.
+                    bkey = _block_key(key)
+                    if bkey != last_bkey:
+                        block_size = btable.shape[0]
+                        hash32 = (np.uint64(bkey) * _HASH_MULTIPLIER) >> np.uint64(32)
+                        bslot = np.int64((hash32 * np.uint64(block_size)) >> np.uint64(32))
+                        while True:
+                            b = np.int64(btable[bslot])
+                            if b == EMPTY or block_keys[b] == bkey:
+                                break
+                            bslot += 1
+                            if bslot == block_size:
+                                bslot = 0
+                        if b == EMPTY and state[S_BLOCKS] >= b_limit:
+                            status, stop = STATUS_GROW_BLOCKS, pixel
                             break
-                        slot += 1
-                        if slot == table_size:
-                            slot = 0
-                    if v == EMPTY:
-                        # `_create_voxel` written out, with the block of the last voxel created
-                        # kept: a frame creates its new voxels surface patch by patch, mostly in
-                        # one block after another, and the call cost more than the creation.
-                        bkey = _block_key(key)
-                        if bkey != last_bkey:
-                            block_size = btable.shape[0]
-                            hash32 = (np.uint64(bkey) * _HASH_MULTIPLIER) >> np.uint64(32)
-                            bslot = np.int64((hash32 * np.uint64(block_size)) >> np.uint64(32))
-                            while True:
-                                b = np.int64(btable[bslot])
-                                if b == EMPTY or block_keys[b] == bkey:
-                                    break
-                                bslot += 1
-                                if bslot == block_size:
-                                    bslot = 0
-                            if b == EMPTY and state[S_BLOCKS] >= b_limit:
-                                status, stop = STATUS_GROW_BLOCKS, pixel
-                                break
-                            if state[S_VOXELS] >= v_limit:
-                                status, stop = STATUS_GROW_VOXELS, pixel
-                                break
-                            if b == EMPTY:
-                                b = state[S_BLOCKS]
-                                state[S_BLOCKS] += 1
-                                block_keys[b] = bkey
-                                for word in range(8):
-                                    block_bits[b, word] = 0
-                                btable[bslot] = b
-                            last_bkey, last_b = bkey, b
-                        elif state[S_VOXELS] >= v_limit:
+                        if state[S_VOXELS] >= v_limit:
                             status, stop = STATUS_GROW_VOXELS, pixel
                             break
-                        bit = _bit_in_block(key)
-                        block_bits[last_b, bit >> 6] |= np.uint64(1) << np.uint64(bit & 63)
-                        v = state[S_VOXELS]
-                        state[S_VOXELS] += 1
-                        voxels[v].key = key
-                        voxels[v].hits = 0
-                        voxels[v].last_seq = 0
-                        voxels[v].conf0 = 0.0
-                        voxels[v].conf1 = 0.0
-                        voxels[v].cls0 = EMPTY_CLASS
-                        voxels[v].cls1 = EMPTY_CLASS
-                        voxels[v].overflow = EMPTY
-                        vtable[slot] = v
-                    recent_keys[c_slot] = key
-                    recent_rows[c_slot] = v
-                if voxels[v].last_seq != seq:
-                    voxels[v].last_seq = seq
-                    touched[n_touched] = v
-                    n_touched += 1
+                        if b == EMPTY:
+                            b = state[S_BLOCKS]
+                            state[S_BLOCKS] += 1
+                            block_keys[b] = bkey
+                            for word in range(8):
+                                block_bits[b, word] = 0
+                            btable[bslot] = b
+                        last_bkey, last_b = bkey, b
+                    elif state[S_VOXELS] >= v_limit:
+                        status, stop = STATUS_GROW_VOXELS, pixel
+                        break
+                    bit = _bit_in_block(key)
+                    block_bits[last_b, bit >> 6] |= np.uint64(1) << np.uint64(bit & 63)
+                    v = state[S_VOXELS]
+                    state[S_VOXELS] += 1
+                    voxels[v].key = key
+                    voxels[v].hits = 0
+                    voxels[v].last_seq = 0
+                    voxels[v].conf0 = 0.0
+                    voxels[v].conf1 = 0.0
+                    voxels[v].cls0 = EMPTY_CLASS
+                    voxels[v].cls1 = EMPTY_CLASS
+                    voxels[v].overflow = EMPTY
+                    vtable[slot] = v
+                recent_keys[c_slot] = key
+                recent_rows[c_slot] = v
+            if voxels[v].last_seq != seq:
+                voxels[v].last_seq = seq
+                touched[n_touched] = v
+                n_touched += 1
         rows[p] = v
         s = np.int64(flat_labels[p])
         if s != UNLABELED:
