@@ -684,7 +684,8 @@ class SemanticMap:
             raise ObservationError(f"an observation is a Frame or a VoxelObservation, got {type(observation).__name__}")
 
     def _check_range(self, frame: Frame) -> None:
-        reach_m = float(np.max(np.abs(frame.T_W_S[:3, 3]))) + frame.max_depth_m
+        t = frame.T_W_S[:3, 3].tolist()  # three floats: numpy's reductions cost more than they do
+        reach_m = max(abs(t[0]), abs(t[1]), abs(t[2])) + frame.max_depth_m
         limit_m = KEY_OFFSET * self.settings.voxel_size_m
         if reach_m >= limit_m:
             raise ObservationError(
