@@ -24,8 +24,8 @@ A frame is applied in two passes: `frame_keys` (back-projection and voxel keys, 
 it vectorises, in float32 with the few pixels near a voxel boundary recomputed in float64, so
 every key is that of `tcsm.schemas.camera.backproject`'s float64 arithmetic), then
 `integrate_pixels` (in pixel order, each pixel's voxel row: the voxel of the left neighbour is
-reused, a small cache of recent voxels answers most other lookups, the pixel above most of the
-rest, the hash table the others, creating the absent; then Eq. 2). The hot loops are written out by hand: calling
+reused, a small cache of recent voxels answers most other lookups, the hash table the others,
+creating the absent; then Eq. 2). The hot loops are written out by hand: calling
 any helper that takes arrays, inlined or not, made them 10-30x slower (numba reference-counts the
 arrays on each call; creating a voxel through `_create_voxel` cost 130 ns, written out almost
 nothing), so only the rare paths (a class outside the inline entries, eviction, loading a map)
@@ -324,19 +324,19 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, vali
 
 
 @jit
-def integrate_pixels(keys, width, labels, confidences, confidence_scale, rule, gamma, max_classes, seq, start, end,
+def integrate_pixels(keys, labels, confidences, confidence_scale, rule, gamma, max_classes, seq, start, end,
                      voxels, vkeys, ocls, oconf, owner, block_keys, block_bits, vtable, btable, recent_keys,
-                     recent_rows, state, touched, rows, v_limit, b_limit, o_limit):
+                     recent_rows, state, touched, v_limit, b_limit, o_limit):
     """Apply a frame's pixels `start` to `end` in pixel order (Eq. 1-2); (status, pixel).
 
-    Each valid pixel's voxel is found or created (its pool row into `rows`; an invalid pixel's
-    is left as it was), its hit counted, its first touch in this frame recorded under `seq`, then its class
-    applied. Neighbouring pixels mostly share a voxel: a pixel in the voxel of its left neighbour
-    or of the pixel above it needs no hash lookup, which keeps the cost of a frame nearly
-    independent of the size of the map (a lookup in a large table misses the caches), and a run
-    of pixels of one class in one voxel blends in a register and is written back once (the
-    per-pixel rule, rounded to float32 once per run instead of once per pixel). One pass: two
-    (rows, then classes) cost a third more.
+    Each valid pixel's voxel is found or created, its hit counted, its first touch in this frame
+    recorded under `seq`, then its class applied. Neighbouring pixels mostly share a voxel: a
+    pixel in the voxel of its left neighbour needs no lookup, and the cache of recent voxels
+    answers nearly all others (on the real frames 87-98% of the changes of voxel along a row),
+    which keeps the cost of a frame nearly independent of the size of the map (a lookup in a
+    large table misses the caches). A run of pixels of one class in one voxel blends in a
+    register and is written back once (the per-pixel rule, rounded to float32 once per run
+    instead of once per pixel). One pass: two (rows, then classes) cost a third more.
     """
     flat_labels = labels.reshape(-1)
     flat_confidences = confidences.reshape(-1)
@@ -370,14 +370,12 @@ def integrate_pixels(keys, width, labels, confidences, confidence_scale, rule, g
                 run_hits = 0
             cache_key = key
             # A small direct-mapped cache of recent lookups (voxels of this and the last frames)
-            # answers most from L2 instead of the large table; the pixel above, most of the rest
-            # (a voxel of this frame whose slot another took). Asked first, the cache's hits are
-            # predictable where the pixel above's are not (a tenth faster on real frames).
+            # answers most from L1 or L2 instead of the large table. (Asking the pixel above
+            # before the table, which needs every pixel's row stored, cost 3-8% more on every
+            # stream than the probes it saved.)
             c_slot = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(64 - RECENT_BITS))
             if recent_keys[c_slot] == key:
                 v = np.int64(recent_rows[c_slot])
-            elif pixel >= width and keys[p - np.uint64(width)] == key:
-                v = np.int64(rows[p - np.uint64(width)])  # touched already in this frame
             else:
                 # The probe of `_find`, written out: a helper taking arrays costs reference
                 # counting on every call, which numba does not remove in this loop.
@@ -442,7 +440,6 @@ def integrate_pixels(keys, width, labels, confidences, confidence_scale, rule, g
                 voxels[v].last_seq = seq
                 touched[n_touched] = v
                 n_touched += 1
-        rows[p] = v
         s = np.int64(flat_labels[p])
         if s != UNLABELED:
             c = np.float64(flat_confidences[p]) * confidence_scale

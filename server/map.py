@@ -409,7 +409,6 @@ class SemanticMap:
         self._state = np.zeros(K.STATE_SIZE, dtype=np.int64)
         self._touched = np.empty(0, dtype=np.int32)
         self._keys = self._keys_other = np.empty(0, dtype=np.int64)
-        self._rows = np.empty(0, dtype=np.int32)
         self._recent_keys = np.full(1 << K.RECENT_BITS, -1, dtype=np.int64)
         self._recent_rows = np.zeros(1 << K.RECENT_BITS, dtype=np.int32)
         # What free space changed after `removals_horizon`, as (packed key, seq, removed): the
@@ -504,7 +503,6 @@ class SemanticMap:
         twin.removals_horizon = self.removals_horizon
         twin._touched = np.empty(0, dtype=np.int32)
         twin._keys = twin._keys_other = np.empty(0, dtype=np.int64)
-        twin._rows = np.empty(0, dtype=np.int32)
         twin._recent_keys = np.full(1 << K.RECENT_BITS, -1, dtype=np.int64)
         twin._recent_rows = np.zeros(1 << K.RECENT_BITS, dtype=np.int32)
         return twin
@@ -533,9 +531,6 @@ class SemanticMap:
             keys = self._keys[:work]
             bands = _KeyBands(f, settings.voxel_size_m, keys)
 
-            if self._rows.shape[0] < work:
-                self._rows = np.empty(work, dtype=np.int32)
-            rows = self._rows[:work]
             labels = np.ascontiguousarray(f.labels)  # the kernel reads them flat
             confidences = np.ascontiguousarray(f.confidences)
 
@@ -543,11 +538,10 @@ class SemanticMap:
                 while start < work:  # band by band, as their keys are ready
                     end = bands.until(start)
                     status, start = K.integrate_pixels(
-                        keys, f.intrinsics.width, labels, confidences, f.confidence_scale, self._rule_code,
-                        settings.gamma, settings.max_classes, next_seq, start, end, self._voxels, self._vkeys,
-                        self._ocls, self._oconf, self._owner, self._block_keys, self._block_bits, self._v_table,
-                        self._b_table, self._recent_keys, self._recent_rows, self._state, self._touched, rows,
-                        v_limit, b_limit, o_limit,
+                        keys, labels, confidences, f.confidence_scale, self._rule_code, settings.gamma,
+                        settings.max_classes, next_seq, start, end, self._voxels, self._vkeys, self._ocls,
+                        self._oconf, self._owner, self._block_keys, self._block_bits, self._v_table, self._b_table,
+                        self._recent_keys, self._recent_rows, self._state, self._touched, v_limit, b_limit, o_limit,
                     )
                     if status != K.STATUS_DONE:
                         return status, start
