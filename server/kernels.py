@@ -242,6 +242,7 @@ def _blend_rare(voxels, v, s, old_weight, blend_value, insert_value, max_classes
 KEY_ERROR_FACTOR = 16.0 * 2.0 ** -24
 KEY_ERROR_FLOOR = 1e-6
 NEAR_BOUNDARY = -3
+KEY_CHUNK = 16  # pixels of a row that `frame_keys` skips at once when none is valid
 
 
 @jit
@@ -277,37 +278,72 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, vali
     error_floor = f32(KEY_ERROR_FACTOR * t_max + KEY_ERROR_FLOOR)
     lo = f32(valid_raw_lo)  # > 0
     hi = f32(valid_raw_hi)
+    n_chunks = width // KEY_CHUNK
+    run_lo = np.empty(n_chunks + 1, np.int64)
+    run_hi = np.empty(n_chunks + 1, np.int64)
+    check_row = True
     for row in range(height):
         y_factor = f32(y_over_z[row])
         # error bound per unit of d / voxel_size_m on this row: |x| + |y| + |z| <= d (|x/z| + |y/z| + 1)
         error_per_d = f32(KEY_ERROR_FACTOR * r_max * (x_max + abs(y_over_z[row]) + 1.0) * 1.01)
         base = np.uint64(row * width)
         n_near = 0
-        for c in range(width):
-            col = np.uint64(c)  # unsigned: no checks for negative indices, so the loop vectorises
-            raw = f32(depth[np.uint64(row), col])
-            valid = (raw >= lo) & (raw <= hi)  # false for NaN
-            d = raw * scale if valid else f32(0.0)
-            x = x32[col] * d
-            y = y_factor * d
-            qi = a00 * x + a01 * y + a02 * d + b0
-            qj = a10 * x + a11 * y + a12 * d + b1
-            qk = a20 * x + a21 * y + a22 * d + b2
-            fi = np.floor(qi)
-            fj = np.floor(qj)
-            fk = np.floor(qk)
-            # each coordinate's distance to the nearest voxel boundary (NaN: near)
-            to_boundary = min(f32(0.5) - np.abs(qi - fi - f32(0.5)),
-                              min(f32(0.5) - np.abs(qj - fj - f32(0.5)), f32(0.5) - np.abs(qk - fk - f32(0.5))))
-            near = valid & ~(to_boundary > d * error_per_d + error_floor)
-            n_near += near
-            # Offset in float32 (exact below 2^24), converted through int32: AVX2 has no float ->
-            # int64 conversion, and this lets the loop vectorise.
-            i = np.int64(np.int32(fi + f32(KEY_OFFSET)))
-            j = np.int64(np.int32(fj + f32(KEY_OFFSET)))
-            k = np.int64(np.int32(fk + f32(KEY_OFFSET)))
-            key = (i << (2 * KEY_BITS)) | (j << KEY_BITS) | k
-            keys[base + col] = np.int64(NEAR_BOUNDARY) if near else (key if valid else np.int64(-1))
+        # The runs of chunks that hold a valid pixel: real depth has large invalid areas (half the
+        # pixels of the real frames, nearly all in whole chunks). The rows after a row without an
+        # invalid chunk are checked only every 16th, so a frame valid everywhere pays nothing.
+        n_runs = 0
+        if check_row or (row & 15) == 0:
+            check_row = False
+            run_start = -1
+            for chunk in range(n_chunks):
+                c0 = chunk * KEY_CHUNK
+                any_valid = False
+                for c in range(KEY_CHUNK):
+                    raw = f32(depth[np.uint64(row), np.uint64(c0 + c)])
+                    any_valid |= (raw >= lo) & (raw <= hi)
+                if any_valid:
+                    if run_start < 0:
+                        run_start = c0
+                    continue
+                check_row = True
+                if run_start >= 0:
+                    run_lo[n_runs], run_hi[n_runs] = run_start, c0
+                    n_runs += 1
+                    run_start = -1
+                for c in range(KEY_CHUNK):
+                    keys[base + np.uint64(c0 + c)] = -1
+            if run_start >= 0 or n_chunks * KEY_CHUNK < width:  # the last run, and a partial chunk
+                run_lo[n_runs], run_hi[n_runs] = run_start if run_start >= 0 else n_chunks * KEY_CHUNK, width
+                n_runs += 1
+        else:
+            run_lo[0], run_hi[0] = 0, width
+            n_runs = 1
+        for run in range(n_runs):
+            for c in range(run_lo[run], run_hi[run]):
+                col = np.uint64(c)  # unsigned: no checks for negative indices, so the loop vectorises
+                raw = f32(depth[np.uint64(row), col])
+                valid = (raw >= lo) & (raw <= hi)  # false for NaN
+                d = raw * scale if valid else f32(0.0)
+                x = x32[col] * d
+                y = y_factor * d
+                qi = a00 * x + a01 * y + a02 * d + b0
+                qj = a10 * x + a11 * y + a12 * d + b1
+                qk = a20 * x + a21 * y + a22 * d + b2
+                fi = np.floor(qi)
+                fj = np.floor(qj)
+                fk = np.floor(qk)
+                # each coordinate's distance to the nearest voxel boundary (NaN: near)
+                to_boundary = min(f32(0.5) - np.abs(qi - fi - f32(0.5)),
+                                  min(f32(0.5) - np.abs(qj - fj - f32(0.5)), f32(0.5) - np.abs(qk - fk - f32(0.5))))
+                near = valid & ~(to_boundary > d * error_per_d + error_floor)
+                n_near += near
+                # Offset in float32 (exact below 2^24), converted through int32: AVX2 has no float ->
+                # int64 conversion, and this lets the loop vectorise.
+                i = np.int64(np.int32(fi + f32(KEY_OFFSET)))
+                j = np.int64(np.int32(fj + f32(KEY_OFFSET)))
+                k = np.int64(np.int32(fk + f32(KEY_OFFSET)))
+                key = (i << (2 * KEY_BITS)) | (j << KEY_BITS) | k
+                keys[base + col] = np.int64(NEAR_BOUNDARY) if near else (key if valid else np.int64(-1))
         if n_near:
             for col in range(width):
                 if keys[base + col] == NEAR_BOUNDARY:  # the float64 arithmetic of backproject

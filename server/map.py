@@ -244,16 +244,18 @@ def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray, rows: slice 
                  keys)
 
 
-# A large frame's keys are computed in row bands, the first by the caller, the rest in order by
-# one helper thread, ahead of the pixel pass that consumes them (both kernels release the GIL, so
-# on two cores the keys overlap the pixel pass). Measured on the real frames, four equal bands
-# beat a smaller first band (the pass then waits for the helper to wake) and more bands.
-KEY_BANDS = 4
+# A large frame's keys are computed in row bands, ahead of the pixel pass that consumes them in
+# order, by the caller and one helper thread (both kernels release the GIL, so on two cores the
+# keys overlap the pixel pass). Each takes the first band no one has taken: the caller takes band
+# 0 and then, whenever the pass needs a band no one has started, computes it itself, so the pass
+# never waits for the helper to wake (30-100 us in a VM); it waits only for a band the helper is
+# computing. Small bands let the pass start early; each costs about 10 us of Python.
+KEY_BANDS = 8
 
 
 class _KeyBands:
-    """The keys of a frame, band by band: `until(pixel)` waits for the band holding `pixel` and
-    returns where that band ends; `close()` waits for every band (the buffer is reused)."""
+    """The keys of a frame, band by band: `until(pixel)` makes sure the band holding `pixel` is
+    computed and returns where it ends; `close()` waits for the helper (the buffer is reused)."""
 
     def __init__(self, frame: Frame, voxel_size_m: float, keys: np.ndarray) -> None:
         height, width = frame.depth.shape
@@ -261,10 +263,12 @@ class _KeyBands:
         rows = [height * band // bands for band in range(bands + 1)]
         self._frame, self._voxel_size_m, self._keys, self._rows, self._width = frame, voxel_size_m, keys, rows, width
         self.ends = [row * width for row in rows[1:]]
-        self._done = 1  # bands whose keys are in `keys`
+        self._taken = 1  # bands [0, taken) are computed or being computed (band 0 by the caller)
+        self._done = [False] * bands
+        self._helper_band = -1  # the band the helper is computing
         self._error: BaseException | None = None
         self._condition = threading.Condition()
-        if len(self.ends) > 1:
+        if bands > 1:
             _key_helper().put(self)
         self._compute(0)
 
@@ -272,37 +276,51 @@ class _KeyBands:
         start, end = self._rows[band], self._rows[band + 1]
         frame_keys(self._frame, self._voxel_size_m, self._keys[start * self._width:end * self._width],
                    slice(start, end))
+        self._done[band] = True
 
     def compute_rest(self) -> None:
-        """The bands after the first, in the helper thread."""
+        """In the helper thread: the bands no one has taken, in order."""
         try:
-            for band in range(1, len(self.ends)):
+            while True:
+                with self._condition:
+                    if self._taken == len(self.ends):
+                        return
+                    self._helper_band = band = self._taken
+                    self._taken += 1
                 self._compute(band)
                 with self._condition:
-                    self._done = band + 1
+                    self._helper_band = -1
                     self._condition.notify()
         except BaseException as error:  # raised in the caller's thread by `until` or `close`
             with self._condition:
                 self._error = error
+                self._helper_band = -1
+                self._taken = len(self.ends)
                 self._condition.notify()
 
-    def _wait(self, bands: int) -> None:
-        if self._done < bands:
+    def until(self, pixel: int) -> int:
+        band = next((band for band, end in enumerate(self.ends) if pixel < end), len(self.ends) - 1)
+        if not self._done[band]:
             with self._condition:
-                while self._done < bands and self._error is None:
-                    self._condition.wait()
+                compute_here = self._taken == band and self._error is None  # the bands before are done
+                if compute_here:
+                    self._taken += 1
+                else:
+                    while not self._done[band] and self._error is None:
+                        self._condition.wait()
+            if compute_here:
+                self._compute(band)
         if self._error is not None:
             raise self._error
-
-    def until(self, pixel: int) -> int:
-        for band, end in enumerate(self.ends):
-            if pixel < end:
-                self._wait(band + 1)
-                return end
-        return self.ends[-1]
+        return self.ends[band]
 
     def close(self) -> None:
-        self._wait(len(self.ends))
+        with self._condition:
+            self._taken = len(self.ends)  # the helper takes no more bands of this frame
+            while self._helper_band >= 0:
+                self._condition.wait()
+        if self._error is not None:
+            raise self._error
 
 
 _key_jobs: queue.SimpleQueue | None = None

@@ -524,6 +524,80 @@ def test_frame_keys_are_the_float64_voxels(data, voxel_size_m, height, width, wh
     assert np.array_equal(keys, float64_keys(frame, voxel_size_m))
 
 
+@settings(max_examples=60, deadline=None)
+@given(data=st.data(), voxel_size_m=st.sampled_from([0.02, 0.05, 0.1]), width=st.sampled_from([16, 48, 70]),
+       uint16_depth=st.booleans())
+def test_frame_keys_skip_only_chunks_without_a_valid_pixel(data, voxel_size_m, width, uint16_depth):
+    # `frame_keys` skips whole chunks of KEY_CHUNK pixels without a valid depth, and checks a
+    # row for them only after a row that had one (and every 16th row). Rows here are valid
+    # everywhere, or hold invalid chunks with a valid pixel left in some, at any position in the
+    # chunk, so a chunk skipped wrongly, or a row not computed after an unchecked one, gives a
+    # key that differs from float64's.
+    from tcsm.server.kernels import KEY_CHUNK
+
+    height = 40
+    rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
+    depth_m = rng.uniform(0.3, 3.5, (height, width))
+    for row in range(height):
+        kind = data.draw(st.sampled_from(["valid", "invalid chunks", "one valid pixel per chunk", "tail"]))
+        if kind == "valid":
+            continue
+        if kind == "tail":  # only the partial chunk at the end of the row holds valid pixels
+            depth_m[row, :width - width % KEY_CHUNK] = 0.0
+            continue
+        chunks = rng.random(width // KEY_CHUNK + 1) < 0.6
+        for chunk in np.flatnonzero(chunks):
+            lo, hi = chunk * KEY_CHUNK, min(width, (chunk + 1) * KEY_CHUNK)
+            keep = depth_m[row, lo:hi].copy()
+            depth_m[row, lo:hi] = rng.choice([0.0, 9.0, np.nan])  # missing, or beyond max_depth_m
+            if kind == "one valid pixel per chunk" and hi > lo:
+                spot = int(rng.integers(lo, hi))
+                depth_m[row, spot] = keep[spot - lo]
+    depth = np.nan_to_num(depth_m * 1000).astype(np.uint16) if uint16_depth else depth_m.astype(np.float32)
+    intrinsics = Intrinsics(fx=width * 0.8, fy=width * 0.8, cx=width / 2, cy=height / 2, width=width, height=height)
+    frame = make_frame(depth, np.zeros((height, width), np.uint16), np.zeros((height, width), np.uint8),
+                       T_W_S=pose_at([1.0, -2.0, 0.5], angle=0.3), intrinsics=intrinsics, max_depth_m=4.0)
+    keys = np.empty(height * width, np.int64)
+    map_module.frame_keys(frame, voxel_size_m, keys)
+    expected = float64_keys(frame, voxel_size_m)
+    assert np.count_nonzero(expected == -1) > 0 or not np.any(depth_m == 0)
+    assert np.array_equal(keys, expected)
+
+
+def test_the_pixel_pass_computes_the_keys_itself_while_the_helper_is_busy():
+    # The caller takes every band no one has taken, so a frame never waits for the helper to
+    # wake: with the helper held by another job, the caller computes all the bands and the map
+    # is the same. (Waiting for the helper here would hang until the job is released.)
+    import threading
+
+    from tcsm.bench.peers import real_frames
+
+    frame = real_frames()[0]
+    release, started = threading.Event(), threading.Event()
+
+    class Blocker:
+        def compute_rest(self):
+            started.set()
+            release.wait(timeout=60)
+
+    map_module._key_helper().put(Blocker())
+    assert started.wait(timeout=10)
+    try:
+        alone = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="off"))
+        finished = threading.Event()
+        worker = threading.Thread(target=lambda: (alone.integrate(frame), finished.set()), daemon=True)
+        worker.start()
+        assert finished.wait(timeout=30), "the frame waited for the busy helper"
+    finally:
+        release.set()
+    helped = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="off"))
+    helped.integrate(frame)
+    a, b = alone.voxel_state(), helped.voxel_state()
+    assert len(a) == len(b) > 4_000
+    for name in ("index", "hits", "last_seq", "classes", "confidences"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
 def test_an_error_in_the_key_helper_reaches_the_caller_and_the_helper_keeps_working(monkeypatch):
     from tcsm.bench.peers import real_frames
 
