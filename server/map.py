@@ -255,13 +255,20 @@ KEY_BANDS = 8
 
 class _KeyBands:
     """The keys of a frame, band by band: `until(pixel)` makes sure the band holding `pixel` is
-    computed and returns where it ends; `close()` waits for the helper (the buffer is reused)."""
+    computed and returns where the computed bands from it end; `close()` waits for the helper
+    (the buffer is reused)."""
 
     def __init__(self, frame: Frame, voxel_size_m: float, keys: np.ndarray) -> None:
         height, width = frame.depth.shape
         bands = KEY_BANDS if frame.depth.size >= PARALLEL_MIN_PIXELS and height >= KEY_BANDS else 1
         rows = [height * band // bands for band in range(bands + 1)]
-        self._frame, self._voxel_size_m, self._keys, self._rows, self._width = frame, voxel_size_m, keys, rows, width
+        self._keys, self._rows, self._width = keys, rows, width
+        # the arguments of `K.frame_keys` but the rows, looked up once per frame
+        x_row, self._y_column = _ray_factors(frame.intrinsics)
+        lo, hi = valid_raw_range(frame.depth.dtype, frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
+        self._depth = frame.depth
+        self._arguments = (frame.depth_scale, x_row)
+        self._rest = (frame.T_W_S, lo, hi, voxel_size_m)
         self.ends = [row * width for row in rows[1:]]
         self._taken = 1  # bands [0, taken) are computed or being computed (band 0 by the caller)
         self._done = [False] * bands
@@ -274,8 +281,8 @@ class _KeyBands:
 
     def _compute(self, band: int) -> None:
         start, end = self._rows[band], self._rows[band + 1]
-        frame_keys(self._frame, self._voxel_size_m, self._keys[start * self._width:end * self._width],
-                   slice(start, end))
+        K.frame_keys(self._depth[start:end], *self._arguments, self._y_column[start:end], *self._rest,
+                     self._keys[start * self._width:end * self._width])
         self._done[band] = True
 
     def compute_rest(self) -> None:
@@ -312,6 +319,8 @@ class _KeyBands:
                 self._compute(band)
         if self._error is not None:
             raise self._error
+        while band + 1 < len(self.ends) and self._done[band + 1]:  # one pass call for all the ready bands
+            band += 1
         return self.ends[band]
 
     def close(self) -> None:

@@ -599,22 +599,34 @@ def test_the_pixel_pass_computes_the_keys_itself_while_the_helper_is_busy():
 
 
 def test_an_error_in_the_key_helper_reaches_the_caller_and_the_helper_keeps_working(monkeypatch):
+    import threading
+
     from tcsm.bench.peers import real_frames
+    from tcsm.server import kernels
 
-    frame = real_frames()[0]
-    compute_keys = map_module.frame_keys
+    frames = real_frames()
+    compute_keys = kernels.frame_keys
+    calls = []
 
-    def failing_after_the_first_band(frame, voxel_size_m, keys, rows=slice(None)):
-        if rows.start:  # a band of the helper thread
+    def failing_after_the_first_band(*arguments):
+        calls.append(threading.current_thread().name)
+        if len(calls) > 1:  # every band after the caller's first, in whichever thread takes it
             raise RuntimeError("band failed")
-        compute_keys(frame, voxel_size_m, keys, rows)
+        compute_keys(*arguments)
 
-    monkeypatch.setattr(map_module, "frame_keys", failing_after_the_first_band)
+    monkeypatch.setattr(kernels, "frame_keys", failing_after_the_first_band)
     with pytest.raises(RuntimeError, match="band failed"):
-        SemanticMap(MapSettings(voxel_size_m=0.05)).integrate(frame)
-    monkeypatch.setattr(map_module, "frame_keys", compute_keys)
+        SemanticMap(MapSettings(voxel_size_m=0.05)).integrate(frames[0])
+
+    def recording(*arguments):
+        calls.append(threading.current_thread().name)
+        compute_keys(*arguments)
+
+    monkeypatch.setattr(kernels, "frame_keys", recording)
+    calls.clear()
     semantic_map = SemanticMap(MapSettings(voxel_size_m=0.05))
-    assert semantic_map.integrate(frame).valid_pixels > 100_000
+    assert all(semantic_map.integrate(frame).valid_pixels > 100_000 for frame in frames)
+    assert "tcsm-keys" in calls  # the helper took bands again
 
 
 def _integrate_in_child(result):
