@@ -17,8 +17,9 @@ Storage (owned by `tcsm.server.map.SemanticMap` and passed in as arrays):
   visits a block's voxels without probing the hash for the absent ones.
 - `owner`: per overflow row, the voxel row that uses it (so both pools stay dense when a voxel
   is removed).
-- `recent_keys`/`recent_rows`: a direct-mapped cache of recent voxel lookups (a voxel's row
-  changes only when the free-space pass removes voxels, which updates the cache).
+- `recent_keys`/`recent_rows`: a direct-mapped cache of recent voxel lookups, a power of two of
+  entries (its size read from the array; a voxel's row changes only when the free-space pass
+  removes voxels, which updates the cache).
 
 A frame is applied in two passes: `frame_keys` (back-projection and voxel keys, branch-free so
 it vectorises, in float32 with the few pixels near a voxel boundary recomputed in float64, so
@@ -70,13 +71,27 @@ STATUS_GROW_OVERFLOW = 3
 
 S_VOXELS, S_BLOCKS, S_OVERFLOW, S_TOUCHED, S_VALID, S_OUT_OF_RANGE = range(6)
 STATE_SIZE = 6
-RECENT_BITS = 15
+# The recent-voxel cache holds a power of two of entries, from 2^12 to 2^15, 2^13 in a new map
+# (the map sizes it to the voxels its frames touch: small enough to stay in L2 when they touch few).
+RECENT_MIN_BITS = 12
+RECENT_INITIAL_BITS = 13
+RECENT_MAX_BITS = 15
 
 _HASH_MULTIPLIER = np.uint64(0x9E3779B97F4A7C15)
 _KEY_MASK = (1 << KEY_BITS) - 1
 
 jit = nb.njit(nogil=True, cache=True, error_model="numpy")
 inline = nb.njit(nogil=True, cache=True, error_model="numpy", inline="always")
+
+
+@inline
+def _recent_shift(size):
+    """64 - log2(size) for a power-of-two cache size: the cache slot of a key is the top bits of
+    its multiplicative hash."""
+    bits = 0
+    while (1 << bits) < size:
+        bits += 1
+    return np.uint64(64 - bits)
 
 
 @inline
@@ -99,6 +114,18 @@ def _find(table, pool_keys, key):
         s += 1
         if s == size:
             s = 0
+
+
+@jit
+def move_recent(old_keys, old_rows, recent_keys, recent_rows):
+    """Put the entries of one recent-voxel cache into another of a different size."""
+    recent_shift = _recent_shift(recent_keys.shape[0])
+    for t in range(old_keys.shape[0]):
+        key = old_keys[t]
+        if key >= 0:
+            c = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> recent_shift)
+            recent_keys[c] = key
+            recent_rows[c] = old_rows[t]
 
 
 @jit
@@ -376,6 +403,7 @@ def integrate_pixels(keys, labels, confidences, confidence_scale, rule, gamma, m
     """
     flat_labels = labels.reshape(-1)
     flat_confidences = confidences.reshape(-1)
+    recent_shift = _recent_shift(recent_keys.shape[0])
     keep = 1.0 - gamma
     n_touched = state[S_TOUCHED]
     n_valid = state[S_VALID]
@@ -409,7 +437,7 @@ def integrate_pixels(keys, labels, confidences, confidence_scale, rule, gamma, m
             # answers most from L1 or L2 instead of the large table. (Asking the pixel above
             # before the table, which needs every pixel's row stored, cost 3-8% more on every
             # stream than the probes it saved.)
-            c_slot = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(64 - RECENT_BITS))
+            c_slot = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> recent_shift)
             if recent_keys[c_slot] == key:
                 v = np.int64(recent_rows[c_slot])
             else:
@@ -528,6 +556,7 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
                    start, voxels, vkeys, ocls, oconf, owner, block_keys, block_bits, vtable, btable, recent_keys,
                    recent_rows, state, touched, v_limit, b_limit, o_limit):
     """Apply voxel-observation rows in order from row `start` (closed form of Eq. 2); (status, row)."""
+    recent_shift = _recent_shift(recent_keys.shape[0])
     keep = 1.0 - gamma
     table_size = vtable.shape[0]
     last_bkey = np.int64(-1)  # the block of the last voxel created, and its row
@@ -537,7 +566,7 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
         s = np.int64(class_id[r])
         # The recent-voxel cache, the probe of `_find` and the inline entries written out, as in
         # `integrate_pixels`.
-        c_slot = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(64 - RECENT_BITS))
+        c_slot = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> recent_shift)
         if recent_keys[c_slot] == key:
             v = np.int64(recent_rows[c_slot])
         else:
@@ -1105,6 +1134,7 @@ def remove_voxels(rows, voxels, vkeys, vtable, block_keys, block_bits, btable, o
     removed one's row (and the last overflow row, the last block likewise); a block left with no
     voxel is removed. Returns the packed keys of the removed voxels."""
     order = np.sort(rows)[::-1]  # from the last row down: the voxel moved in is never one still to go
+    recent_shift = _recent_shift(recent_keys.shape[0])
     removed_keys = np.empty(order.shape[0], dtype=np.int64)
     for t in range(order.shape[0]):
         r = np.int64(order[t])
@@ -1112,7 +1142,7 @@ def remove_voxels(rows, voxels, vkeys, vtable, block_keys, block_bits, btable, o
         removed_keys[t] = key
         _, slot = _find(vtable, vkeys, key)
         _delete_slot(vtable, vkeys, slot)
-        c = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> np.uint64(64 - RECENT_BITS))
+        c = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> recent_shift)
         if recent_keys[c] == key:
             recent_keys[c] = -1
         o = voxels[r].overflow
@@ -1158,7 +1188,7 @@ def remove_voxels(rows, voxels, vkeys, vtable, block_keys, block_bits, btable, o
             vtable[moved_slot] = r
             if voxels[r].overflow >= 0:
                 owner[voxels[r].overflow] = r
-            c = np.int64((np.uint64(moved_key) * _HASH_MULTIPLIER) >> np.uint64(64 - RECENT_BITS))
+            c = np.int64((np.uint64(moved_key) * _HASH_MULTIPLIER) >> recent_shift)
             if recent_keys[c] == moved_key:
                 recent_rows[c] = r
         state[S_VOXELS] -= 1

@@ -436,8 +436,8 @@ class SemanticMap:
         self._state = np.zeros(K.STATE_SIZE, dtype=np.int64)
         self._touched = np.empty(0, dtype=np.int32)
         self._keys = self._keys_other = np.empty(0, dtype=np.int64)
-        self._recent_keys = np.full(1 << K.RECENT_BITS, -1, dtype=np.int64)
-        self._recent_rows = np.zeros(1 << K.RECENT_BITS, dtype=np.int32)
+        self._recent_demand = 0.0  # voxels a frame touches, the recent maximum decaying slowly
+        self._size_recent(1 << K.RECENT_INITIAL_BITS)
         # What free space changed after `removals_horizon`, as (packed key, seq, removed): the
         # voxels it lowered keep their last seq (the last that hit them) and those it removed have
         # none, so changed blocks, deltas and `voxels(since_seq)` learn of both from here.
@@ -487,6 +487,29 @@ class SemanticMap:
         K.rebuild_table(table, pool_keys, count)
         return table
 
+    def _size_recent(self, size: int) -> None:
+        """A recent-voxel cache of `size` entries (a power of two), holding what the one it
+        replaces held (an emptied cache would cost the next frame a probe per voxel)."""
+        old = getattr(self, "_recent_keys", None)
+        recent_keys = np.full(size, -1, dtype=np.int64)
+        recent_rows = np.zeros(size, dtype=np.int32)
+        if old is not None:
+            K.move_recent(old, self._recent_rows, recent_keys, recent_rows)
+        self._recent_keys, self._recent_rows = recent_keys, recent_rows
+
+    def _fit_recent(self, touched: int) -> None:
+        """Size the recent-voxel cache to twice the voxels recent frames touched: a cache that
+        fits in L2 answers faster (the real Kinect frames at 0.05 m touch 4,000 voxels each and
+        their update takes 5-7% less with 2^13 entries than with 2^15), and one too small for the
+        frames misses. It grows at once and shrinks only to a quarter or less, so frames that
+        touch few voxels now and then keep it."""
+        self._recent_demand = max(float(touched), 0.875 * self._recent_demand)
+        bits = math.ceil(math.log2(2 * self._recent_demand + 1))
+        wanted = 1 << min(K.RECENT_MAX_BITS, max(K.RECENT_MIN_BITS, bits))
+        size = self._recent_keys.shape[0]
+        if wanted > size or 4 * wanted <= size:
+            self._size_recent(wanted)
+
     def _limits(self) -> tuple[int, int, int]:
         return (
             min(self._voxels.shape[0], int(self._v_table.shape[0] * MAX_HASH_LOAD)),
@@ -530,8 +553,8 @@ class SemanticMap:
         twin.removals_horizon = self.removals_horizon
         twin._touched = np.empty(0, dtype=np.int32)
         twin._keys = twin._keys_other = np.empty(0, dtype=np.int64)
-        twin._recent_keys = np.full(1 << K.RECENT_BITS, -1, dtype=np.int64)
-        twin._recent_rows = np.zeros(1 << K.RECENT_BITS, dtype=np.int32)
+        twin._recent_demand = self._recent_demand
+        twin._size_recent(self._recent_keys.shape[0])
         return twin
 
     # ---------------------------------------------------------------- update
@@ -617,13 +640,15 @@ class SemanticMap:
             if isinstance(observation, Frame):
                 bands.close()  # no band may still be writing into the keys the next frame reuses
         voxels_created = int(self._state[K.S_VOXELS]) - voxels_before
+        voxels_updated = int(self._state[K.S_TOUCHED])
+        self._fit_recent(voxels_updated)
         free = free_space()
         seen_through, removed = self._clear(*free, next_seq) if free is not None else (0, 0)
         self.seq = next_seq
         return IntegrationResult(
             seq=next_seq,
             valid_pixels=int(self._state[K.S_VALID]),
-            voxels_updated=int(self._state[K.S_TOUCHED]),
+            voxels_updated=voxels_updated,
             voxels_created=voxels_created,
             out_of_range=int(self._state[K.S_OUT_OF_RANGE]) - out_of_range_before,
             voxels_seen_through=seen_through,

@@ -598,6 +598,60 @@ def test_the_pixel_pass_computes_the_keys_itself_while_the_helper_is_busy():
         assert np.array_equal(getattr(a, name), getattr(b, name)), name
 
 
+def test_the_recent_voxel_cache_fits_the_frames_and_never_changes_the_map(monkeypatch):
+    # The cache holds twice the voxels recent frames touched, between 2^12 and 2^15 entries (2^13
+    # in a new map): at 0.05 m a frame of the apartment touches about 9,000 voxels, one of the
+    # real frames 4,000. Whatever its size, and across its resizing, the map is what a map with a
+    # fixed cache gives.
+    from tcsm.bench.peers import bench_stream_frames, real_frames
+    from tcsm.server import kernels
+
+    frames = bench_stream_frames(1) + real_frames() * 4
+    fitted = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="off"))
+    assert fitted._recent_keys.shape[0] == 1 << 13
+    sizes = []
+    for frame in frames:
+        fitted.integrate(frame)
+        sizes.append(fitted._recent_keys.shape[0])
+    assert sizes[0] == 1 << 15  # grown at once
+    assert sizes[-1] == 1 << 13 and sizes[3] == 1 << 15  # shrunk, but not at the first smaller frames
+    monkeypatch.setattr(kernels, "RECENT_MIN_BITS", 15)
+    monkeypatch.setattr(kernels, "RECENT_INITIAL_BITS", 15)
+    fixed = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="off"))
+    for frame in frames:
+        fixed.integrate(frame)
+    assert fixed._recent_keys.shape[0] == 1 << 15
+    a, b = fitted.voxel_state(), fixed.voxel_state()
+    assert len(a) > 10_000
+    for name in ("index", "hits", "last_seq", "classes", "confidences"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_a_resized_recent_voxel_cache_keeps_its_entries():
+    from tcsm.server import kernels
+
+    rng = np.random.default_rng(3)
+    old_keys = np.full(1 << 13, -1, np.int64)
+    old_rows = np.zeros(1 << 13, np.int32)
+    keys = rng.choice(1 << 40, 3_000, replace=False)
+    with np.errstate(over="ignore"):  # the hash multiplies modulo 2^64
+        old_slots = (keys.astype(np.uint64) * kernels._HASH_MULTIPLIER) >> np.uint64(64 - 13)
+    old_keys[old_slots.astype(np.int64)] = keys
+    old_rows[old_slots.astype(np.int64)] = keys % 1000
+    for bits in (12, 15):
+        new_keys = np.full(1 << bits, -1, np.int64)
+        new_rows = np.zeros(1 << bits, np.int32)
+        kernels.move_recent(old_keys, old_rows, new_keys, new_rows)
+        held = old_keys[old_keys >= 0]
+        with np.errstate(over="ignore"):
+            slots = (held.astype(np.uint64) * kernels._HASH_MULTIPLIER) >> np.uint64(64 - bits)
+        assert np.all(np.isin(new_keys[new_keys >= 0], held))  # only old entries, each at its slot
+        assert np.array_equal(new_rows[slots[new_keys[slots] == held].astype(np.int64)],
+                              (held[new_keys[slots] == held] % 1000).astype(np.int32))
+        # every old entry survives but where another old entry took its new slot
+        assert np.count_nonzero(new_keys >= 0) == len(np.unique(slots))
+
+
 def test_an_error_in_the_key_helper_reaches_the_caller_and_the_helper_keeps_working(monkeypatch):
     import threading
 
