@@ -12,6 +12,7 @@ and readers hold the same lock (docs/ARCHITECTURE.md "Concurrency").
 
 from __future__ import annotations
 
+import bisect
 import functools
 import math
 import os
@@ -306,7 +307,7 @@ class _KeyBands:
                 self._condition.notify()
 
     def until(self, pixel: int) -> int:
-        band = next((band for band, end in enumerate(self.ends) if pixel < end), len(self.ends) - 1)
+        band = min(bisect.bisect_right(self.ends, pixel), len(self.ends) - 1)
         if not self._done[band]:
             with self._condition:
                 compute_here = self._taken == band and self._error is None  # the bands before are done
@@ -585,14 +586,16 @@ class SemanticMap:
             confidences = np.ascontiguousarray(f.confidences)
 
             def run(start, v_limit, b_limit, o_limit):
+                # the arguments gathered once per call (the pools change only between calls)
+                frame_arguments = (keys, labels, confidences, f.confidence_scale, self._rule_code,
+                                   settings.gamma, settings.max_classes, next_seq)
+                map_arguments = (self._voxels, self._vkeys, self._ocls, self._oconf, self._owner,
+                                 self._block_keys, self._block_bits, self._v_table, self._b_table,
+                                 self._recent_keys, self._recent_rows, self._state, self._touched,
+                                 v_limit, b_limit, o_limit)
+                integrate_pixels, until = K.integrate_pixels, bands.until
                 while start < work:  # band by band, as their keys are ready
-                    end = bands.until(start)
-                    status, start = K.integrate_pixels(
-                        keys, labels, confidences, f.confidence_scale, self._rule_code, settings.gamma,
-                        settings.max_classes, next_seq, start, end, self._voxels, self._vkeys, self._ocls,
-                        self._oconf, self._owner, self._block_keys, self._block_bits, self._v_table, self._b_table,
-                        self._recent_keys, self._recent_rows, self._state, self._touched, v_limit, b_limit, o_limit,
-                    )
+                    status, start = integrate_pixels(*frame_arguments, start, until(start), *map_arguments)
                     if status != K.STATUS_DONE:
                         return status, start
                 return K.STATUS_DONE, work
