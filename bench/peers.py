@@ -50,8 +50,8 @@ INSTALL_PEERS = "pip install 'tcsm[peers]'  (Open3D, about 400 MB)"
 
 WHAT_EACH_COMPUTES = {
     "tcsm": "the TCSM update per pixel (Eq. 1-2: a class -> confidence dictionary per voxel, hits, last "
-            "seq) of the surface voxels every valid pixel falls in; the voxel keys of 3 of 4 row bands by a helper "
-            "thread ahead of the pixel pass (2 threads), the rest on one",
+            "seq) of the surface voxels every valid pixel falls in; the voxel keys in 8 row bands by a helper "
+            "thread and the caller ahead of the pixel pass (2 threads), the pass on one",
     "VoxelBlockGrid": "Open3D tensor VoxelBlockGrid (CPU): TSDF + weight per voxel of the 8^3 blocks within "
                       "the truncation band (8 voxels) of the frame's surface, voxel-centric (each voxel projected "
                       "into the depth image); a float32 label attribute is allocated beside them, which Open3D's "

@@ -912,8 +912,8 @@ class SemanticMap:
     def nbytes(self) -> int:
         """Bytes held by the map's arrays (allocated capacity, not just what is used).
 
-        Leaves out what does not grow with the map: the per-frame scratch (16 bytes per pixel of
-        the largest observation so far) and the 384 KiB cache of recent voxel lookups.
+        Leaves out what does not grow with the map: the per-frame scratch (20 bytes per pixel of
+        the largest observation so far) and the cache of recent voxel lookups (48-384 KiB).
         """
         arrays = [self._voxels, self._ocls, self._oconf, self._owner, self._block_keys, self._block_bits,
                   self._v_table, self._b_table, self._state]
