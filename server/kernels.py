@@ -23,7 +23,8 @@ Storage (owned by `tcsm.server.map.SemanticMap` and passed in as arrays):
 
 A frame is applied in two passes: `frame_keys` (back-projection and voxel keys, branch-free so
 it vectorises, in float32 with the few pixels near a voxel boundary recomputed in float64, so
-every key is that of `tcsm.schemas.camera.backproject`'s float64 arithmetic), then
+every key is that of `tcsm.schemas.camera.backproject`'s float64 arithmetic; chunks of a row
+without a valid depth skipped), then
 `integrate_pixels` (in pixel order, each pixel's voxel row: the voxel of the left neighbour is
 reused, a small cache of recent voxels answers most other lookups, the hash table the others,
 creating the absent; then Eq. 2). The hot loops are written out by hand: calling

@@ -236,11 +236,17 @@ def valid_raw_range(depth_dtype: np.dtype, depth_scale: float, min_depth_m: floa
     return float(lo), float(hi)
 
 
+def _key_arguments(frame: Frame) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """A frame's x / z row, y / z column and raw depth bounds, as `K.frame_keys` takes them."""
+    x_row, y_column = _ray_factors(frame.intrinsics)
+    lo, hi = valid_raw_range(frame.depth.dtype, frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
+    return x_row, y_column, lo, hi
+
+
 def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray, rows: slice = slice(None)) -> None:
     """The packed voxel key of every pixel of `rows` into `keys` (-1 invalid pixel, -2 outside
     the key range)."""
-    x_row, y_column = _ray_factors(frame.intrinsics)
-    lo, hi = valid_raw_range(frame.depth.dtype, frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
+    x_row, y_column, lo, hi = _key_arguments(frame)
     K.frame_keys(frame.depth[rows], frame.depth_scale, x_row, y_column[rows], frame.T_W_S, lo, hi, voxel_size_m,
                  keys)
 
@@ -265,8 +271,7 @@ class _KeyBands:
         rows = [height * band // bands for band in range(bands + 1)]
         self._keys, self._rows, self._width = keys, rows, width
         # the arguments of `K.frame_keys` but the rows, looked up once per frame
-        x_row, self._y_column = _ray_factors(frame.intrinsics)
-        lo, hi = valid_raw_range(frame.depth.dtype, frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
+        x_row, self._y_column, lo, hi = _key_arguments(frame)
         self._depth = frame.depth
         self._arguments = (frame.depth_scale, x_row)
         self._rest = (frame.T_W_S, lo, hi, voxel_size_m)
