@@ -68,8 +68,14 @@ class PeersMissing(RuntimeError):
 def open3d_module():
     try:
         import open3d
-    except ImportError:
+    except ModuleNotFoundError:
         raise PeersMissing(f"--peers runs Open3D beside tcsm, and Open3D is not installed: {INSTALL_PEERS}") from None
+    except ImportError as error:  # installed, but a library it links is not on this machine
+        from tcsm.bench.system_libraries import missing_library_hint
+
+        hint = missing_library_hint(error)
+        raise PeersMissing(f"--peers runs Open3D beside tcsm, and Open3D is installed but cannot load ({error})"
+                           + (f": {hint}" if hint else "")) from None
     return open3d
 
 

@@ -12,7 +12,7 @@ PIP_CONSTRAINT= "$venv/bin/pip" install -q '.[test]'
     echo "# Known-good versions of everything \`pip install -e '.[test]'\` brings, for CI (.ci/run installs"
     echo "# with these as constraints). Refreshed on purpose by scripts/refresh_constraints.sh, never by"
     echo "# CI itself: see the README's \"Refreshing CI's pinned versions\". pyproject.toml keeps the ranges."
-    "$venv/bin/pip" freeze --exclude tcsm
+    "$venv/bin/pip" freeze --all --exclude tcsm --exclude pip  # --all: setuptools, which the tests use
 } > .ci/constraints.txt
 rm -rf "$(dirname "$venv")"
 git --no-pager diff --stat -- .ci/constraints.txt

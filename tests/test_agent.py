@@ -7,10 +7,12 @@ import json
 import math
 import os
 import re
+import shutil
 import subprocess
 import sys
 import threading
 from http.server import BaseHTTPRequestHandler, HTTPServer
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -424,16 +426,21 @@ def test_tcsm_agent_prints_a_line_per_step_and_a_summary_per_task(map_server):
 
 @pytest.mark.slow
 def test_tcsm_demo_runs_two_agents_on_one_map_and_keeps_the_database(tmp_path):
-    command = [sys.executable, "-m", "tcsm.schemas.cli", "demo", "--dir", str(tmp_path / "demo"), "--tasks", "1",
-               "--max-steps", "60"]
-    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    # Run as the Quick start runs it, in a checkout (a git repository with tcsm's .gitignore).
+    checkout = tmp_path / "checkout"
+    checkout.mkdir()
+    shutil.copy(Path(__file__).parent.parent / ".gitignore", checkout / ".gitignore")
+    subprocess.run(["git", "init", "-q"], cwd=checkout, check=True, timeout=60)
+    command = [sys.executable, "-m", "tcsm.schemas.cli", "demo", "--tasks", "1", "--max-steps", "60"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=checkout)
     assert done.returncode == 0, done.stderr
     out = done.stdout
     assert re.search(r"task 1 \[robot-1\] find \w+: (success|failure), \d+ steps.*SPL \d\.\d\d, goal already in memory", out)
     assert re.search(r"task 1 \[robot-2\] find \w+: (success|failure)", out)
     assert re.search(r"2 tasks by 2 agents sharing one map in \d+ s: SR", out)
-    db = tmp_path / "demo" / "tcsm-demo.db"
+    db = Path("tcsm-demo") / "tcsm-demo.db"
     assert f"the database stays in {db}; to look at it again: tcsm serve --db {db}" in out
+    db = checkout / db
     assert re.search(r"watch it live: http://127\.0\.0\.1:\d+/\?map=home", out)
     # The database holds both agents' observations, readable by a fresh server.
     server = ServerProcess(db)
@@ -444,6 +451,11 @@ def test_tcsm_demo_runs_two_agents_on_one_map_and_keeps_the_database(tmp_path):
             assert {a.agent_id for a in client.agents("home").agents} == {"robot-1", "robot-2"}
     finally:
         server.stop()
+    # Nothing the demo and the server left (the database, its lock, its folder) shows as a change.
+    left = subprocess.run(["git", "status", "--porcelain", "--untracked-files=all"], cwd=checkout,
+                          capture_output=True, text=True, check=True, timeout=60).stdout.splitlines()
+    assert (checkout / "tcsm-demo" / "tcsm-demo.db.lock").exists()
+    assert left == ["?? .gitignore"], left
 
 
 def test_http_perception_speaks_its_documented_protocol():

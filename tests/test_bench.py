@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 
+import needs
 import numpy as np
 import pytest
 
@@ -122,6 +123,7 @@ def test_stream_goes_on_with_the_next_tour(house, monkeypatch):
 
 def test_bench_peers_runs_open3d_beside_tcsm_on_the_real_frames(tmp_path):
     # Real Kinect frames (tests/data/3dmatch-sample), tcsm and Open3D's two voxel maps in one run.
+    needs.module("open3d", "pip install -e '.[test]'")
     out = tmp_path / "peers.json"
     result = subprocess.run(
         ["tcsm", "bench", "--peers", "--frames", "real", "--passes", "1", "--voxel-sizes", "0.1",

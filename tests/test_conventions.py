@@ -172,6 +172,13 @@ def test_quick_start_is_two_commands_and_ci_runs_the_test_one():
     ci = (ROOT / ".ci" / "run").read_text()
     assert install_and_test in ci, ".ci/run must run the README's test command verbatim"
     assert 'PIP_CONSTRAINT="$PWD/.ci/constraints.txt"' in ci, ".ci/run must install CI's pinned versions"
+    # A fresh Debian machine has neither Chromium nor the libusb that Open3D links: the test line
+    # installs them, then checks every library the dependencies link before a test trips on one.
+    packages = re.search(r"apt-get install -y ([\w.+ -]+?) &&", install_and_test)
+    assert packages and {"chromium", "libusb-1.0-0"} <= set(packages.group(1).split()), install_and_test
+    assert install_and_test.index("pip install") < install_and_test.index("python -m tcsm.bench.system_libraries") \
+        < install_and_test.index("pytest")
+    assert "\nexport TCSM_TESTS_MUST_RUN=1\n" in ci, ".ci/run must make every test run (tests/needs.py)"
 
 
 def declared_requirements(extra: str) -> list[Requirement]:

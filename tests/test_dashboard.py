@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import os
 import re
-import shutil
 import signal
 import time
 from pathlib import Path
 
 import httpx
+import needs
 import numpy as np
 import pytest
 from server_process import ServerProcess
@@ -20,15 +19,7 @@ from tcsm.schemas.codec import array_from_wire
 from tcsm.schemas.palette import STRUCTURE_CLASSES, agent_colour, class_colours
 from tcsm.schemas.voxels import VoxelObservation
 
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARTIFACTS = Path(__file__).resolve().parent.parent / "artifacts"  # screenshots, kept after the run (gitignored)
-
-if not Path(CHROMIUM).exists():
-    if os.environ.get("CI") == "true":
-        raise RuntimeError(f"Chromium is missing ({CHROMIUM}): .ci/run installs it with apt-get install -y chromium")
-    pytest.skip("Chromium is not installed (apt-get install -y chromium)", allow_module_level=True)
-playwright = pytest.importorskip("playwright.sync_api") if os.environ.get("CI") != "true" \
-    else __import__("playwright.sync_api", fromlist=["sync_playwright"])
 
 VOXEL_M = 0.05
 FLOOR, WALL, CHAIR, TABLE = range(4)
@@ -68,8 +59,10 @@ def server(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def browser():
+    executable = needs.chromium()
+    playwright = needs.module("playwright.sync_api", "pip install -e '.[test]'")
     with playwright.sync_playwright() as p:
-        chromium = p.chromium.launch(executable_path=CHROMIUM, args=["--no-sandbox"])
+        chromium = p.chromium.launch(executable_path=executable, args=["--no-sandbox"])
         yield chromium
         chromium.close()
 

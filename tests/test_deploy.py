@@ -5,24 +5,36 @@ non-loopback address (it never leaves the machine); and the other deploy files."
 
 from __future__ import annotations
 
+import json
 import os
+import posixpath
+import re
 import shlex
 import shutil
+import signal
 import socket
 import subprocess
 import sys
+import sysconfig
 import time
+import tomllib
 from pathlib import Path
 
+import httpx
 import pytest
 import zenoh
-from server_process import ServerProcess, free_port
+from server_process import CLEAN_EXIT, STARTUP_TIMEOUT_S, ServerProcess, free_port, wait_until
 
 from tcsm.client import MapClient, TcsmError
 from tcsm.schemas import keys
 from tcsm.schemas.zenoh_config import zenoh_config
+from tcsm.server.settings import ServerSettings, load_settings
+from tcsm.server.store import Store
 
-DEPLOY = Path(__file__).parent.parent / "deploy"
+ROOT = Path(__file__).parent.parent
+DEPLOY = ROOT / "deploy"
+PYPROJECT_PACKAGE_FOLDERS = sorted(set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+                                       ["package-dir"].values()))
 
 
 def openssl(*args: str, cwd: Path) -> None:
@@ -136,22 +148,36 @@ def test_an_endpoint_the_zenoh_config_does_not_allow_is_one_line_not_a_crash(tmp
     assert "uses a protocol the zenoh config" in result.stderr and "transport/link/protocols: tls" in result.stderr
 
 
-def containerfile_env() -> dict[str, str]:
-    """The ENV instruction of deploy/Containerfile, as the container gets it."""
+def containerfile() -> list[tuple[str, str]]:
+    """deploy/Containerfile's instructions, (keyword, the rest), continuation lines joined."""
     text = (DEPLOY / "Containerfile").read_text().replace("\\\n", " ")
-    (line,) = [line for line in text.splitlines() if line.startswith("ENV ")]
-    return dict(word.split("=", 1) for word in shlex.split(line[len("ENV "):]))
+    return [(line.split(None, 1)[0], line.split(None, 1)[1]) for line in text.splitlines()
+            if line.strip() and not line.startswith("#")]
+
+
+def containerfile_env() -> dict[str, str]:
+    """The ENV instructions of deploy/Containerfile, as the container gets them."""
+    return {name: value for keyword, rest in containerfile() if keyword == "ENV"
+            for name, value in (word.split("=", 1) for word in shlex.split(rest))}
+
+
+def containerfile_command() -> list[str]:
+    (command,) = [json.loads(rest) for keyword, rest in containerfile() if keyword == "CMD"]
+    return command
 
 
 @needs_own_address
 def test_the_containerfile_settings_refuse_a_client_without_a_token_from_the_network(tmp_path):
     env = containerfile_env()
-    assert env["TCSM_HOST"] == "0.0.0.0" and env["TCSM_ZENOH_LISTEN"] == '["tcp/0.0.0.0:7447"]'
+    assert env["TCSM_ZENOH_LISTEN"] == '["tcp/0.0.0.0:7447"]'
+    assert containerfile_command() == ["tcsm", "serve", "--config", "/etc/tcsm/tcsm.toml"]
+    assert load_settings(DEPLOY / "tcsm.toml").host == "0.0.0.0"  # the image's /etc/tcsm/tcsm.toml
     (tmp_path / "tokens.toml").write_text(TOKENS)
     zenoh_port = free_port()
+    # The volume and the tokens file the container is run with (/data, /etc/tcsm/tokens.toml).
     env |= {"TCSM_DB": str(tmp_path / "tcsm.db"), "TCSM_TOKENS_FILE": str(tmp_path / "tokens.toml"),
             "TCSM_ZENOH_LISTEN": env["TCSM_ZENOH_LISTEN"].replace("7447", str(zenoh_port))}
-    server = ServerProcess(tmp_path / "tcsm.db", "--zenoh", env=env)
+    server = ServerProcess(tmp_path / "tcsm.db", "--zenoh", "--config", str(DEPLOY / "tcsm.toml"), env=env)
     url, endpoint = f"http://{OWN_ADDRESS}:{server.port}", f"tcp/{OWN_ADDRESS}:{zenoh_port}"
     try:
         MapClient.http(url, token=ADMIN).create_map("home")
@@ -170,10 +196,12 @@ def test_the_containerfile_settings_refuse_a_client_without_a_token_from_the_net
         assert MapClient.http(url, token=ADMIN).stats("home").id == "home"
     finally:
         server.stop()
-    # Without the tokens file the same settings do not start.
+    # Without a tokens file the same settings do not start.
+    untokened = tmp_path / "untokened.toml"
+    untokened.write_text((DEPLOY / "tcsm.toml").read_text().replace("\ntokens_file =", "\n# tokens_file ="))
     env.pop("TCSM_TOKENS_FILE")
-    result = serve(env=env)
-    assert result.returncode == 2 and "not a loopback address" in result.stderr
+    result = serve("--config", str(untokened), env=env)
+    assert result.returncode == 2 and "not a loopback address" in result.stderr, result.stderr
 
 
 def unit_command() -> list[str]:
@@ -250,12 +278,130 @@ def test_the_fleet_router_config_lets_in_only_clients_with_certificate_and_passw
 def test_the_other_deploy_files_name_what_exists():
     unit = (DEPLOY / "tcsm.service").read_text()
     assert "ExecStart=/usr/local/bin/tcsm serve" in unit and "KillSignal=SIGTERM" in unit
-    container = (DEPLOY / "Containerfile").read_text()
-    for folder in ("schemas", "server", "client", "agent"):
-        assert f"COPY {folder} {folder}" in container
-    assert 'CMD ["tcsm", "serve"]' in container
     users = (DEPLOY / "zenoh-users.txt").read_text().split()
     router = (DEPLOY / "zenoh-router.json5").read_text()
     for line in users:
         assert f'"{line.split(":")[0]}"' in router, line
     assert keys.delta("m").replace("/m/", "/*/") in router  # the delta key the ACL speaks of
+
+
+def image_path(image: Path, path: str, workdir: str = "/") -> Path:
+    """Where the image's `path` (absolute, or relative to `workdir`) lies in `image`, its filesystem here."""
+    return image / posixpath.join(workdir, path).lstrip("/")
+
+
+def fresh_venv_seeing_this_environment(venv: Path) -> None:
+    """A venv with nothing installed (not even pip) whose path ends with this environment's
+    site-packages, so its pip and the dependencies are found without an index. A .pth line adds a
+    path without running that folder's own .pth files, so this checkout's editable tcsm (a .pth
+    finder) stays out: the venv's tcsm is whatever is installed into it."""
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
+    (site_packages,) = (venv / "lib").glob("python*/site-packages")
+    paths = sorted({sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]})
+    (site_packages / "this-environment.pth").write_text("\n".join(paths) + "\n")
+
+
+@pytest.mark.slow
+def test_the_container_image_installs_from_what_its_copy_lines_copy_and_serves(tmp_path):
+    """The Containerfile's Python part as the image builds it: only what its COPY lines copy, put
+    where they put it (under `image`, the image's filesystem here), then its RUN line's `pip install
+    .` into a fresh venv, then its CMD with its ENV against a fresh database. The base image cannot
+    be pulled here, so the venv sees this environment's packages for the dependencies (no index is
+    asked, no network used): what is tested is that tcsm itself builds, installs and serves from
+    the copied files alone."""
+    image, workdir, ran_pip = tmp_path / "image", "/", False
+    venv = tmp_path / "venv"
+    for keyword, rest in containerfile():
+        if keyword == "WORKDIR":
+            workdir = rest.strip()
+            image_path(image, workdir).mkdir(parents=True, exist_ok=True)
+        elif keyword == "COPY":
+            *sources, destination = shlex.split(rest)
+            target = image_path(image, destination, workdir)
+            for source in sources:
+                into = target / Path(source).name if destination.endswith("/") else target
+                into.parent.mkdir(parents=True, exist_ok=True)
+                (shutil.copytree if (ROOT / source).is_dir() else shutil.copy)(ROOT / source, into)
+        elif keyword == "RUN":
+            assert rest.startswith("pip install --no-cache-dir . &&"), rest
+            fresh_venv_seeing_this_environment(venv)
+            installed = subprocess.run([str(venv / "bin" / "python"), "-m", "pip", "install", "--no-cache-dir", "--no-index",
+                                        "--no-build-isolation", "."], cwd=image_path(image, workdir),
+                                       capture_output=True, text=True, timeout=600, check=False)
+            assert installed.returncode == 0, installed.stdout[-3000:] + installed.stderr[-3000:]
+            ran_pip = True
+    assert ran_pip
+    # Every package pyproject.toml maps was copied (the image once lacked bench/ and could not build).
+    for folder in PYPROJECT_PACKAGE_FOLDERS:
+        assert (image_path(image, "/src") / folder).is_dir(), f"the Containerfile does not COPY {folder}/"
+    # The venv's tcsm is the one installed from the copy, static files and all, not this checkout's.
+    where = subprocess.run([str(venv / "bin" / "python"), "-c", "import tcsm.server, tcsm.bench; print(tcsm.server.__file__)"],
+                           capture_output=True, text=True, timeout=60, check=True).stdout.strip()
+    assert where.startswith(str(venv)) and (Path(where).parent / "static" / "index.html").is_file(), where
+    # The CMD with the ENV, the image's paths mapped; the tokens file and the port as `podman run` gives them.
+    (image / "etc/tcsm/tokens.toml").write_text(TOKENS)
+    command = containerfile_command()
+    assert command[0] == "tcsm"
+    arguments = [str(image_path(image, a)) if a.startswith("/") and image_path(image, a).exists() else a
+                 for a in command[1:]]
+    port, zenoh_port = free_port(), free_port()
+    env = {**os.environ, **containerfile_env(), "TCSM_PORT": str(port),
+           "TCSM_TOKENS_FILE": str(image / "etc/tcsm/tokens.toml")}
+    env["TCSM_ZENOH_LISTEN"] = env["TCSM_ZENOH_LISTEN"].replace("7447", str(zenoh_port))
+    data = image_path(image, workdir)
+    server = subprocess.Popen([str(venv / "bin" / "tcsm"), *arguments], cwd=data, env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.STDOUT, text=True)
+    url = f"http://127.0.0.1:{port}"
+    try:
+        def answers() -> bool:
+            assert server.poll() is None, server.stdout.read()
+            try:
+                return httpx.get(f"{url}/healthz", timeout=1.0).status_code == 200
+            except httpx.TransportError:
+                return False
+
+        wait_until(answers, STARTUP_TIMEOUT_S, "the container's tcsm serve answering /healthz")
+        with MapClient.http(url) as nobody:
+            refused_then_allowed(nobody, "home")  # every interface, so tokens
+        with MapClient.http(url, token=ADMIN) as admin:
+            admin.create_map("home")
+            assert admin.stats("home").id == "home"
+        assert "tcsm dashboard" in httpx.get(f"{url}/", timeout=10).text.lower()
+        assert httpx.get(f"{url}/docs", timeout=10).status_code == 200
+    finally:
+        server.send_signal(signal.SIGTERM)
+        try:
+            said = server.communicate(timeout=60)[0]
+        except subprocess.TimeoutExpired:
+            server.kill()
+            raise
+    assert server.returncode in CLEAN_EXIT.values(), said
+    assert "Traceback" not in said and f"tcsm serve: tcsm.db on http://0.0.0.0:{port}" in said, said
+    with Store(data / "tcsm.db") as store:  # the map is in the volume's database, checkpointed
+        assert store.map_ids() == ["home"]
+
+
+def test_the_sample_settings_file_lists_every_setting_with_its_default_and_loads():
+    """deploy/tcsm.toml, which the systemd unit and the container read: every setting once, each
+    with its description; its values are the defaults but for the two a fleet's server changes."""
+    text = (DEPLOY / "tcsm.toml").read_text()
+    comments = " ".join(line.lstrip("# ").strip() for line in text.splitlines() if line.startswith("#"))
+    written = tomllib.loads(text)
+    deployed = {"host": "0.0.0.0", "tokens_file": "/etc/tcsm/tokens.toml"}
+    for name, field in ServerSettings.model_fields.items():
+        assert " ".join(field.description.split()) in comments, f"deploy/tcsm.toml does not describe {name}"
+        lines = re.findall(rf"^(#? ?){name} = ", text, re.M)
+        assert len(lines) == 1, f"deploy/tcsm.toml names {name} {len(lines)} times"
+        if name in deployed:
+            assert written[name] == deployed[name]
+        elif field.default is None:
+            assert name not in written and lines == ["# "], f"{name} has no default to write: commented out"
+        else:
+            default = str(field.default) if isinstance(field.default, Path) else field.default
+            assert written[name] == default, f"deploy/tcsm.toml sets {name} = {written[name]!r}, not its default"
+    assert set(written) <= set(ServerSettings.model_fields)
+    settings = load_settings(DEPLOY / "tcsm.toml")
+    assert settings.host == "0.0.0.0" and settings.tokens_file == Path("/etc/tcsm/tokens.toml")
+    assert "--config /etc/tcsm/tcsm.toml" in " ".join(unit_command())
+    assert "--config /etc/tcsm/tcsm.toml" in " ".join(containerfile_command())
+    assert ("COPY", "deploy/tcsm.toml /etc/tcsm/tcsm.toml") in containerfile()

@@ -8,8 +8,8 @@ import subprocess
 import threading
 from pathlib import Path
 
+import needs
 import numpy as np
-import open3d as o3d
 import plyfile
 import pytest
 import store_child
@@ -77,6 +77,7 @@ def test_ply_export_labels_are_read_by_plyfile_and_open3d_tensor_io(filled_db, t
     assert vertex["label"].dtype == np.int32 and np.array_equal(vertex["label"], cloud.label)
     assert [c[len("class "):] for c in plyfile.PlyData.read(out).comments if c.startswith("class ")] == [
         f"{k} {name}" for k, name in enumerate(store_child.NAMES)]
+    o3d = needs.module("open3d", "pip install -e '.[test]'")
     points = o3d.t.io.read_point_cloud(str(out))
     assert "label" in points.point  # its tensor reader drops ushort properties, not int
     np.testing.assert_array_equal(points.point["label"].numpy().reshape(-1), cloud.label)

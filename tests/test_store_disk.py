@@ -1,6 +1,7 @@
 """The store on a full disk and on a read-only disk: clear errors, no corruption, nothing lost.
 
-The disks are small tmpfs mounts (the tests run as root in CI; elsewhere they skip unless CI=true).
+The disks are small tmpfs mounts, which need root: without it the tests skip, saying so (they fail
+instead where every test must run, as in .ci/run: tests/needs.py).
 """
 
 from __future__ import annotations
@@ -11,6 +12,7 @@ import sqlite3
 import subprocess
 from pathlib import Path
 
+import needs
 import numpy as np
 import pytest
 import store_child
@@ -25,10 +27,7 @@ def small_disk(tmp_path):
     result = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1536k", "tmpfs", str(mount)],
                             capture_output=True, text=True, check=False)
     if result.returncode != 0:
-        message = f"cannot mount a small tmpfs (needs root): {result.stderr.strip()}"
-        if os.environ.get("CI") == "true":
-            pytest.fail(message)
-        pytest.skip(message)
+        needs.missing(f"cannot mount a small tmpfs (needs root): {result.stderr.strip()}")
     try:
         yield mount
     finally:
