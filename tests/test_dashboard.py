@@ -459,7 +459,10 @@ def test_the_page_says_when_the_server_is_gone_and_recovers_when_it_is_back(tmp_
             client.post_observation("home", voxel_observation(np.array([(5, 5, 1)]), np.array([TABLE]), 2))
         page.wait_for_function(f"window.tcsmDashboard.renders > {renders}", timeout=20_000)
         page.wait_for_function("() => !document.getElementById('status').classList.contains('error')", timeout=20_000)
-        assert "home: seq 2" in page.locator("#status").inner_text()
+        # The first render after the restart may be of seq 1 (fetched before the post): the page
+        # must then follow the map to seq 2 by itself.
+        page.wait_for_function("() => document.getElementById('status').textContent.includes('home: seq 2')",
+                               timeout=20_000)
         assert "table" in label_counts(page)
     finally:
         page.close()

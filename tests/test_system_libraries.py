@@ -52,20 +52,20 @@ def check(site: Path, requirement: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture
 def site(tmp_path) -> Path:
-    """Two distributions: `fakecv` (an extension linking a system library this machine lacks, named
-    like Open3D's libusb, and one it bundles) and `fakeml`, required by fakecv's `ml` extra only,
-    whose extension links another missing library."""
+    """Two distributions: `fakecv` (an extension linking a system library no machine has, named
+    as Debian names libraries, and one it bundles) and `fakeml`, required by fakecv's `ml` extra
+    only, whose extension links another missing library."""
     build, site = tmp_path / "build", tmp_path / "site"
     build.mkdir()
-    libusb = compile_library(build, "libusb-1.0.so.0")
+    system = compile_library(build, "libtcsm-absent-1.0.so.0")
     absent = compile_library(build, "libtcsmabsent7.so.3")
     bundled = compile_library(build, "libfakecv_bundled.so.1")
-    extension = compile_library(build, "_core.cpython-311-x86_64-linux-gnu.so", links=[libusb, bundled])
+    extension = compile_library(build, "_core.cpython-311-x86_64-linux-gnu.so", links=[system, bundled])
     ml_extension = compile_library(build, "_ml.cpython-311-x86_64-linux-gnu.so", links=[absent])
     install_distribution(site, "fakecv", {"fakecv/_core.so": extension, "fakecv.libs/libfakecv_bundled.so.1": bundled},
                          requires=['fakeml; extra == "ml"', "numpy"])
     install_distribution(site, "fakeml", {"fakeml/_ml.so": ml_extension})
-    for library in (libusb, absent, bundled):
+    for library in (system, absent, bundled):
         library.unlink()  # gone from the machine, as on a fresh one
     return site
 
@@ -73,9 +73,9 @@ def site(tmp_path) -> Path:
 def test_a_library_an_extension_links_and_the_machine_lacks_is_named_with_its_debian_package(site):
     result = check(site, "fakecv")
     assert result.returncode == 1, result.stdout + result.stderr
-    assert "libusb-1.0.so.0: Debian package libusb-1.0-0" in result.stderr
+    assert "libtcsm-absent-1.0.so.0: Debian package libtcsm-absent-1.0-0" in result.stderr
     assert "fakecv 1.0" in result.stderr and "fakecv/_core.so" in result.stderr
-    assert "apt-get install -y libusb-1.0-0" in result.stderr
+    assert "apt-get install -y libtcsm-absent-1.0-0" in result.stderr
     # The library the distribution ships itself is not the system's to provide; numpy's are all there.
     assert "libfakecv_bundled" not in result.stderr and "numpy" not in result.stderr
     assert "libtcsmabsent7" not in result.stderr  # fakeml is required by the ml extra only
@@ -85,7 +85,7 @@ def test_an_extras_requirements_are_checked_too(site):
     result = check(site, "fakecv[ml]")
     assert result.returncode == 1
     assert "libtcsmabsent7.so.3: Debian package libtcsmabsent7-3" in result.stderr and "fakeml 1.0" in result.stderr
-    assert "libusb-1.0.so.0" in result.stderr
+    assert "libtcsm-absent-1.0.so.0" in result.stderr
 
 
 def test_a_closure_whose_libraries_all_resolve_passes(tmp_path):
