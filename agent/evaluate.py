@@ -163,8 +163,14 @@ def _worker(unit: Unit, url: str, progress) -> tuple[str, list[dict]]:
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    """Run an experiment (or all), resuming where an earlier run in the same --out stopped."""
+    """Run an experiment (or all), resuming where an earlier run in the same --out stopped; or
+    `fidelity`: the map measured against the simulator's truth after camera tours."""
     from tcsm.client import MapClient, TcsmError
+
+    if args.experiment == "fidelity":
+        from tcsm.agent.fidelity import run_fidelity
+
+        return run_fidelity(args)
 
     size = SIZES["full" if args.full else "smoke" if args.smoke else "quick"]
     if args.scenes:  # files as absolute paths: the workers and a resumed run may start elsewhere
@@ -264,7 +270,9 @@ def _drain(progress, bar) -> None:
 def register(subparsers) -> None:
     parser = subparsers.add_parser("eval", help="rerun the paper's experiments in the simulator",
                                    description=run_eval.__doc__)
-    parser.add_argument("experiment", choices=(*EXPERIMENTS, "all"), help="the experiment, or all")
+    parser.add_argument("experiment", choices=(*EXPERIMENTS, "all", "fidelity"),
+                        help="the experiment, or all of them; or fidelity: the map against the simulator's truth "
+                             "after camera tours, under every perception preset and free-space update")
     sizes = parser.add_mutually_exclusive_group()
     sizes.add_argument("--quick", action="store_true", help="the default size: large homes, 500 steps, glee-like (all: about 38 min on 2 cores)")
     sizes.add_argument("--full", action="store_true", help="the paper's grid, for a bigger machine")
