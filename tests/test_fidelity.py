@@ -10,6 +10,7 @@ import sys
 from collections import Counter, defaultdict
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -91,6 +92,7 @@ def test_matching_counts_split_missed_false_and_confused_objects_and_the_surface
     assert summary["objects_per_instance"] == 3 / 2
 
 
+@pytest.mark.slow
 def test_tcsm_eval_fidelity_measures_real_maps_against_the_truth(tmp_path):
     out = tmp_path / "fidelity"
     done = subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "eval", "fidelity", "--smoke", "--out", str(out)],
