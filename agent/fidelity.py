@@ -309,6 +309,11 @@ def _figure(value: float | None, percent: bool = True) -> str:
     return f"{100 * value:.1f}" if percent else f"{value:.2f}"
 
 
+def house_name(scene: str) -> str:
+    """A scene as the report names it: seed:N as it is, a file by its name without the suffix."""
+    return scene if scene.startswith("seed:") else Path(scene).stem
+
+
 def write_report(out: Path, rows: list[dict]) -> Path:
     """fidelity.md from the runs' records (as fidelity.json holds them)."""
     lines = ["# tcsm eval fidelity", "",
@@ -321,13 +326,13 @@ def write_report(out: Path, rows: list[dict]) -> Path:
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
         s = row["summary"]
-        lines.append(f"| {row['scene']} | {row['perception']} | {row['free_space']} | {row['frames']} | "
+        lines.append(f"| {row['house']} | {row['perception']} | {row['free_space']} | {row['frames']} | "
                      f"{s['instances']} | {_figure(s['recall'])} | {_figure(s['precision'])} | "
                      f"{_figure(s['objects_per_instance'], percent=False)} | {s['false_objects']} | "
                      f"{_figure(s['present'])} | {_figure(s['right'])} | {_figure(s['wrong'])} |")
     lines += ["", "Per class (goal classes, then the other furniture the houses hold):", ""]
     for row in rows:
-        lines += [f"### {row['scene']}, {row['perception']}, {row['free_space']}", "",
+        lines += [f"### {row['house']}, {row['perception']}, {row['free_space']}", "",
                   "| class | instances | found | objects | false | objects / instance | surface present % | right % |",
                   "|---|---|---|---|---|---|---|---|"]
         for name, c in row["classes"].items():
@@ -412,10 +417,10 @@ def run_fidelity(args: argparse.Namespace) -> int:
             started = time.monotonic()
             fidelity, frames = run_tour(run, client, f"fidelity-{k}", assets)
             client.delete_map(f"fidelity-{k}")
-            name = f"fidelity-{k}-{Path(run.scene).stem if not run.scene.startswith('seed:') else run.scene}"
-            plot_path = out / (name.replace(":", "-") + f"-{run.perception}-{run.free_space}.png")
-            plot(fidelity, f"{run.scene}, {run.perception}, free space {run.free_space}: {frames} frames", plot_path)
-            rows.append({**asdict(run), "frames": frames, "seconds": round(time.monotonic() - started, 1),
+            house = house_name(run.scene)
+            plot_path = out / f"fidelity-{k}-{house.replace(':', '-')}-{run.perception}-{run.free_space}.png"
+            plot(fidelity, f"{house}, {run.perception}, free space {run.free_space}: {frames} frames", plot_path)
+            rows.append({**asdict(run), "house": house, "frames": frames, "seconds": round(time.monotonic() - started, 1),
                          "summary": fidelity.summary(), "plot": plot_path.name,
                          "classes": {n: asdict(c) for n, c in fidelity.classes.items()}})
             bar.update(1)
