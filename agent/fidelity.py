@@ -36,8 +36,8 @@ import numpy as np
 from tcsm.agent.scene import CATEGORIES, CLASS_ID, GOAL_CATEGORIES, STRUCTURE, Scene
 from tcsm.schemas.api import AGENT_MIN_CONFIDENCE, AGENT_OBJECT_MIN_VOXELS
 from tcsm.schemas.camera import backproject
-from tcsm.schemas.frame import UNLABELED, Frame
-from tcsm.schemas.voxels import FREE_SPACE_MODES, pack_keys, voxel_centers, voxel_index
+from tcsm.schemas.frame import Frame
+from tcsm.schemas.voxels import FREE_SPACE_MODES, pack_keys, unpack_keys, voxel_centers, voxel_index
 
 VOXEL_SIZE_M = 0.05
 STRUCTURE_IDS = frozenset(CLASS_ID[name] for name in STRUCTURE)
@@ -94,9 +94,11 @@ class TruthAccumulator:
         instances = instance.reshape(-1)[pixel].astype(np.int64)
         # The class of every instance seen, the structure's too (the scene lists its objects only).
         reduced = _reduce(keys, instances, np.ones(keys.size, np.int64))
-        for inst in np.unique(reduced[1]):
-            if int(inst) not in self.class_of_instance:
-                self.class_of_instance[int(inst)] = int(class_id.reshape(-1)[pixel][np.argmax(instances == inst)])
+        unknown = [int(i) for i in np.unique(reduced[1]) if int(i) not in self.class_of_instance]
+        if unknown:
+            classes = class_id.reshape(-1)[pixel]
+            for inst in unknown:
+                self.class_of_instance[inst] = int(classes[np.argmax(instances == inst)])
         self._pending.append(reduced)
         if len(self._pending) >= self.MERGE_EVERY_FRAMES:
             self._merge()
@@ -107,8 +109,6 @@ class TruthAccumulator:
         self._pending = []
 
     def truth(self) -> Truth:
-        from tcsm.schemas.voxels import unpack_keys
-
         self._merge()
         voxel_keys, voxel_instance = majority(*self._merged)
         classes = np.array([self.class_of_instance[int(i)] for i in voxel_instance], np.int64)
@@ -245,6 +245,7 @@ class FidelityRun:
 def run_tour(run: FidelityRun, client, map_id: str, assets: str | None = None, seed: int = 0) -> tuple[Fidelity, int]:
     """Post `run`'s camera tour to a fresh map `map_id` as the navigator posts, and measure it;
     the fidelity and the number of frames."""
+    from tcsm.agent.navigator import perceived_frame
     from tcsm.agent.noise import SegmentationNoise
     from tcsm.agent.scenes import load_scene
     from tcsm.agent.sim import CAMERA, Simulator, camera_pose
@@ -262,11 +263,8 @@ def run_tour(run: FidelityRun, client, map_id: str, assets: str | None = None, s
     for agent_seq, (x, y, yaw_rad) in enumerate(poses):
         view = simulator.render(camera_pose(x, y, yaw_rad))
         labels, confidences = noise(view.instance, view.class_id, view.depth_m)
-        posted = np.where(labels == UNLABELED, UNLABELED, table[np.minimum(labels, len(table) - 1)]).astype(np.uint16)
-        depth_mm = np.clip(np.round(view.depth_m * 1000.0), 0, 65535).astype(np.uint16)
-        frame = Frame(depth=depth_mm, labels=posted, confidences=np.round(confidences * 255).astype(np.uint8),
-                      intrinsics=CAMERA, T_W_S=view.T_W_S, agent_id="tour", agent_seq=agent_seq,
-                      stamp_s=float(agent_seq))
+        frame = perceived_frame(view.depth_m, labels, confidences, table, CAMERA, view.T_W_S, "tour", agent_seq,
+                                float(agent_seq))
         client.post_frame(map_id, frame)
         truth.add(frame, view.instance, view.class_id)
     voxels = client.voxels(map_id, fields=("index", "label"))

@@ -64,6 +64,17 @@ MEMORY_MODES = ("persistent", "stateless", "read-only")
 SWEEP_TURNS = 12
 
 
+def perceived_frame(depth_m: np.ndarray, labels: np.ndarray, confidences: np.ndarray, label_ids: np.ndarray,
+                    intrinsics, T_W_S: np.ndarray, agent_id: str, agent_seq: int, stamp_s: float) -> Frame:
+    """The frame an agent posts of what it perceived: depth in whole millimetres, the perception's
+    labels (indices into its classes) as the map's ids (`label_ids`, per class), confidences as
+    bytes. `tcsm eval fidelity` posts its tours through this too, so it measures what agents send."""
+    ids = np.where(labels == UNLABELED, UNLABELED, label_ids[np.minimum(labels, len(label_ids) - 1)]).astype(np.uint16)
+    depth_mm = np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
+    return Frame(depth=depth_mm, labels=ids, confidences=np.round(confidences * 255).astype(np.uint8),
+                 intrinsics=intrinsics, T_W_S=T_W_S, agent_id=agent_id, agent_seq=agent_seq, stamp_s=stamp_s)
+
+
 @dataclass
 class TaskResult:
     goal: str
@@ -220,12 +231,8 @@ class NavAgent:
         return observation
 
     def _post(self, observation: Observation, labels: np.ndarray, confidences: np.ndarray) -> None:
-        table = self._label_table()
-        ids = np.where(labels == UNLABELED, UNLABELED, table[np.minimum(labels, len(table) - 1)]).astype(np.uint16)
-        depth_mm = np.clip(np.round(observation.depth_m * 1000.0), 0, 65535).astype(np.uint16)
-        frame = Frame(depth=depth_mm, labels=ids, confidences=np.round(confidences * 255).astype(np.uint8),
-                      intrinsics=observation.intrinsics, T_W_S=observation.T_W_S, agent_id=self.agent_id,
-                      agent_seq=self.agent_seq, stamp_s=time.time())
+        frame = perceived_frame(observation.depth_m, labels, confidences, self._label_table(), observation.intrinsics,
+                                observation.T_W_S, self.agent_id, self.agent_seq, time.time())
         self.agent_seq += 1
         self.client.post_frame(self._map_id, frame)
 
