@@ -8,15 +8,15 @@ from __future__ import annotations
 
 import importlib
 import os
-import shutil
 from pathlib import Path
 from types import ModuleType
 from typing import NoReturn
 
 import pytest
 
+from tcsm.bench.dashboard import CHROMIUM  # Debian's, where the dashboard bench looks too
+
 MUST_RUN = os.environ.get("TCSM_TESTS_MUST_RUN") == "1"
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 
 
 def missing(reason: str) -> NoReturn:
