@@ -45,6 +45,7 @@ from tcsm.agent.report import report
 from tcsm.agent.results import drop_episodes, finished_units, open_results, record_unit, start_run
 from tcsm.agent.scenes import load_scene
 from tcsm.client.progress import Progress
+from tcsm.schemas.voxels import DEFAULT_DEPTH_EDGE_RATIO
 
 # ---------------------------------------------------------------------------------------- running
 
@@ -171,6 +172,10 @@ def run_eval(args: argparse.Namespace) -> int:
         from tcsm.agent.fidelity import run_fidelity
 
         return run_fidelity(args)
+    if args.depth_edge_ratio is not None:
+        print("tcsm eval: --depth-edge-ratio is an option of `tcsm eval fidelity` only (the other experiments' maps "
+              "take the map default)", file=sys.stderr)
+        return 2
 
     size = SIZES["full" if args.full else "smoke" if args.smoke else "quick"]
     if args.scenes:  # files as absolute paths: the workers and a resumed run may start elsewhere
@@ -287,5 +292,8 @@ def register(subparsers) -> None:
     parser.add_argument("--perception", default=None, choices=("perfect", "good", "glee-like", "noisy"),
                         help="noise preset (default good; the gamma experiment sweeps its own)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    parser.add_argument("--depth-edge-ratio", nargs="+", type=float, default=None, metavar="RATIO",
+                        help="fidelity only: the maps' depth_edge_ratio, one tour per value (default: the map default "
+                             f"{DEFAULT_DEPTH_EDGE_RATIO}; 0 keeps every label)")
     parser.set_defaults(func=run_eval)
 

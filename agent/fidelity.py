@@ -37,7 +37,15 @@ from tcsm.agent.scene import CATEGORIES, CLASS_ID, GOAL_CATEGORIES, STRUCTURE, S
 from tcsm.schemas.api import AGENT_MIN_CONFIDENCE, AGENT_OBJECT_MIN_VOXELS
 from tcsm.schemas.camera import backproject
 from tcsm.schemas.frame import Frame
-from tcsm.schemas.voxels import FREE_SPACE_MODES, pack_keys, unpack_keys, voxel_centers, voxel_index
+from tcsm.schemas.voxels import (
+    DEFAULT_DEPTH_EDGE_RATIO,
+    FREE_SPACE_MODES,
+    MAX_DEPTH_EDGE_RATIO,
+    pack_keys,
+    unpack_keys,
+    voxel_centers,
+    voxel_index,
+)
 
 VOXEL_SIZE_M = 0.05
 STRUCTURE_IDS = frozenset(CLASS_ID[name] for name in STRUCTURE)
@@ -240,6 +248,7 @@ class FidelityRun:
     perception: str
     free_space: str
     poses: int | None = None  # the tour's first poses only (None: all)
+    depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO
 
 
 def run_tour(run: FidelityRun, client, map_id: str, assets: str | None = None, seed: int = 0) -> tuple[Fidelity, int]:
@@ -254,7 +263,8 @@ def run_tour(run: FidelityRun, client, map_id: str, assets: str | None = None, s
     scene = load_scene(run.scene, assets)
     simulator = Simulator(scene)
     noise = SegmentationNoise(run.perception, seed=seed)
-    client.create_map(map_id, voxel_size_m=VOXEL_SIZE_M, free_space=run.free_space)
+    client.create_map(map_id, voxel_size_m=VOXEL_SIZE_M, free_space=run.free_space,
+                      depth_edge_ratio=run.depth_edge_ratio)
     ids = client.register_labels(map_id, list(CATEGORIES))
     table = np.array([ids[c] for c in CATEGORIES], np.uint16)
     class_of_label = {int(table[k]): k for k in range(len(CATEGORIES))}
@@ -296,9 +306,11 @@ FIDELITY_SIZES = {
 }
 
 
-def fidelity_runs(size: FidelitySize, scenes=None, perception: str | None = None) -> list[FidelityRun]:
-    return [FidelityRun(scene, preset, free_space, size.poses) for scene in (scenes or size.scenes)
-            for preset in ((perception,) if perception else size.presets) for free_space in size.free_space]
+def fidelity_runs(size: FidelitySize, scenes=None, perception: str | None = None,
+                  depth_edge_ratios=None) -> list[FidelityRun]:
+    return [FidelityRun(scene, preset, free_space, size.poses, ratio) for scene in (scenes or size.scenes)
+            for preset in ((perception,) if perception else size.presets) for free_space in size.free_space
+            for ratio in (depth_edge_ratios or (DEFAULT_DEPTH_EDGE_RATIO,))]
 
 
 def _figure(value: float | None, percent: bool = True) -> str:
@@ -319,18 +331,20 @@ def write_report(out: Path, rows: list[dict]) -> Path:
              "Objects are the agent's view (the inventory at the navigator's confidence and size); figures over the "
              "goal classes. Surface: shares of the true voxels (percent) the map holds, holds with the true class, "
              "holds with another.", "",
-             "| house | perception | free space | frames | instances | recall % | precision % | objects / instance "
-             "| false objects | surface present % | right % | wrong % |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| house | perception | free space | depth edge ratio | frames | instances | recall % | precision % "
+             "| objects / instance | false objects | surface present % | right % | wrong % |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for row in rows:
         s = row["summary"]
-        lines.append(f"| {row['house']} | {row['perception']} | {row['free_space']} | {row['frames']} | "
+        lines.append(f"| {row['house']} | {row['perception']} | {row['free_space']} | "
+                     f"{row.get('depth_edge_ratio', 0.0):g} | {row['frames']} | "
                      f"{s['instances']} | {_figure(s['recall'])} | {_figure(s['precision'])} | "
                      f"{_figure(s['objects_per_instance'], percent=False)} | {s['false_objects']} | "
                      f"{_figure(s['present'])} | {_figure(s['right'])} | {_figure(s['wrong'])} |")
     lines += ["", "Per class (goal classes, then the other furniture the houses hold):", ""]
     for row in rows:
-        lines += [f"### {row['house']}, {row['perception']}, {row['free_space']}", "",
+        lines += [f"### {row['house']}, {row['perception']}, {row['free_space']}, depth edge ratio "
+                  f"{row.get('depth_edge_ratio', 0.0):g}", "",
                   "| class | instances | found | objects | false | objects / instance | surface present % | right % |",
                   "|---|---|---|---|---|---|---|---|"]
         for name, c in row["classes"].items():
@@ -396,7 +410,12 @@ def run_fidelity(args: argparse.Namespace) -> int:
 
     size = FIDELITY_SIZES["full" if args.full else "smoke" if args.smoke else "quick"]
     assets = str(Path(args.assets).resolve()) if args.assets else None
-    runs = fidelity_runs(size, args.scenes, args.perception)
+    ratios = getattr(args, "depth_edge_ratio", None)
+    if ratios and not all(0.0 <= r <= MAX_DEPTH_EDGE_RATIO for r in ratios):
+        print(f"tcsm eval: --depth-edge-ratio takes values in [0, {MAX_DEPTH_EDGE_RATIO:g}], got {ratios}",
+              file=sys.stderr)
+        return 2
+    runs = fidelity_runs(size, args.scenes, args.perception, ratios)
     try:
         for scene in {r.scene for r in runs}:
             load_scene(scene, assets)
@@ -406,7 +425,8 @@ def run_fidelity(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     print(f"tcsm eval fidelity: {len(runs)} tours ({len({r.scene for r in runs})} houses x "
-          f"{len({r.perception for r in runs})} presets x {len(size.free_space)} free-space updates); results in {out}",
+          f"{len({r.perception for r in runs})} presets x {len(size.free_space)} free-space updates x "
+          f"{len({r.depth_edge_ratio for r in runs})} depth edge ratios); results in {out}",
           flush=True)
     rows = []
     with tempfile.TemporaryDirectory() as maps, local_server(Path(maps) / "maps.db") as url, \
@@ -416,8 +436,10 @@ def run_fidelity(args: argparse.Namespace) -> int:
             fidelity, frames = run_tour(run, client, f"fidelity-{k}", assets)
             client.delete_map(f"fidelity-{k}")
             house = house_name(run.scene)
-            plot_path = out / f"fidelity-{k}-{house.replace(':', '-')}-{run.perception}-{run.free_space}.png"
-            plot(fidelity, f"{house}, {run.perception}, free space {run.free_space}: {frames} frames", plot_path)
+            plot_path = (out / f"fidelity-{k}-{house.replace(':', '-')}-{run.perception}-{run.free_space}-"
+                               f"edge{run.depth_edge_ratio:g}.png")
+            plot(fidelity, f"{house}, {run.perception}, free space {run.free_space}, depth edge ratio "
+                           f"{run.depth_edge_ratio:g}: {frames} frames", plot_path)
             rows.append({**asdict(run), "house": house, "frames": frames, "seconds": round(time.monotonic() - started, 1),
                          "summary": fidelity.summary(), "plot": plot_path.name,
                          "classes": {n: asdict(c) for n, c in fidelity.classes.items()}})

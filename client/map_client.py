@@ -61,9 +61,10 @@ class MapClient:
     # ------------------------------------------------------------------ maps
     def create_map(self, map_id: str, *, voxel_size_m: float = _CREATE["voxel_size_m"], rule: str = _CREATE["rule"],
                    gamma: float = _CREATE["gamma"], max_classes: int = _CREATE["max_classes"],
-                   free_space: str = _CREATE["free_space"]) -> api.MapPublic:
+                   free_space: str = _CREATE["free_space"],
+                   depth_edge_ratio: float = _CREATE["depth_edge_ratio"]) -> api.MapPublic:
         spec = api.MapCreate(id=map_id, voxel_size_m=voxel_size_m, rule=rule, gamma=gamma, max_classes=max_classes,
-                             free_space=free_space)
+                             free_space=free_space, depth_edge_ratio=depth_edge_ratio)
         return api.MapPublic.model_validate(self.transport.call("create_map", map_id, body=spec.model_dump()))
 
     def list_maps(self) -> list[api.MapPublic]:
@@ -103,7 +104,7 @@ class MapClient:
         the much smaller voxel observation: the map's result is the same."""
         settings = self._settings.get(map_id) or self.stats(map_id)
         observation = VoxelObservation.from_frame(frame, settings.voxel_size_m, settings.rule, settings.gamma,
-                                                  settings.free_space)
+                                                  settings.free_space, settings.depth_edge_ratio)
         return self.post_observation(map_id, observation)
 
     def post_observation(self, map_id: str, observation: Frame | VoxelObservation) -> api.ObservationAck:

@@ -12,7 +12,13 @@ from typing import Annotated, Any, Literal
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
 from tcsm.schemas.ids import ID_PATTERN, ID_RULE, is_valid_id
-from tcsm.schemas.voxels import DEFAULT_FREE_SPACE, FREE_SPACE_MODES, RULES
+from tcsm.schemas.voxels import (
+    DEFAULT_DEPTH_EDGE_RATIO,
+    DEFAULT_FREE_SPACE,
+    FREE_SPACE_MODES,
+    MAX_DEPTH_EDGE_RATIO,
+    RULES,
+)
 
 
 def check_id(value: str, what: str = "map id") -> str:
@@ -81,7 +87,7 @@ class VoxelsObservation(_ObservationWire):
     """`POST .../observations` with a frame already reduced to voxels (tcsm.schemas.voxels):
     voxel_index (N, 3) int32, class_id (N,) uint16, n (N,) uint32 pixels per voxel and class,
     first_confidence (N,) float64, rest_weighted (N,) float64; for free-space decay also
-    free_depth_mm and intrinsics."""
+    free_depth_mm and intrinsics; depth_edge_ratio as the map's (`VoxelObservation.from_frame`)."""
 
     kind: Literal["voxels"]
     voxel_index: WireArray
@@ -95,6 +101,8 @@ class VoxelsObservation(_ObservationWire):
     T_W_S: Pose | None = None
     free_depth_mm: WireArray | None = None
     intrinsics: IntrinsicsWire | None = None
+    depth_edge_ratio: float = Field(0.0, description="the depth_edge_ratio the frame was reduced with (its "
+                                                     "labels dropped at depth edges); the map's own, or refused")
 
 
 class ErrorPublic(BaseModel):
@@ -114,6 +122,11 @@ class MapCreate(_Model):
     free_space: Literal[FREE_SPACE_MODES] = Field(  # type: ignore[valid-type]
         DEFAULT_FREE_SPACE, description="off: the paper's update (voxels are only added); decay: voxels an "
                                         "observation sees through lose confidence and are removed")
+    depth_edge_ratio: float = Field(
+        DEFAULT_DEPTH_EDGE_RATIO, ge=0, le=MAX_DEPTH_EDGE_RATIO,
+        description="a pixel whose 5 x 5 neighbourhood's depth spans more than this share of its depth (a depth "
+                    "edge, where a segmenter's mask bleeds onto what lies behind) adds its geometry but not its "
+                    "label; 0 keeps every label (the paper's update)")
 
 
 class MapPublic(_Model):
@@ -125,6 +138,7 @@ class MapPublic(_Model):
     gamma: float
     max_classes: int
     free_space: str
+    depth_edge_ratio: float
     seq: int
     checkpoint_seq: int
     voxels: int

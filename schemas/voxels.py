@@ -45,6 +45,16 @@ FREE_SPACE_DECAY = 0.5  # delta: a voxel seen through keeps (1 - delta) of each 
 FREE_SPACE_MIN_CONFIDENCE = 0.1  # tau: a voxel whose label confidence falls below is removed
 FREE_SPACE_NOISE_FRACTION = 0.02  # depth noise, a fraction of the range: seen through beyond z + s + 2% z
 
+# Labels at depth edges (the map setting `depth_edge_ratio`; docs/ARCHITECTURE.md
+# "Labels at depth edges"). A segmenter's mask and the depth image disagree by a pixel or two at an object's
+# silhouette, so the pixels there carry the object's label onto the wall behind it (or the wall's
+# onto the object): fused over frames, these become thin false objects. A pixel whose
+# neighbourhood's depth spans more than `depth_edge_ratio` of its own depth keeps its depth
+# (geometry and free space) but gives no label.
+DEPTH_EDGE_RADIUS_PX = 2  # the neighbourhood: (2 r + 1) x (2 r + 1) pixels, the valid ones
+DEFAULT_DEPTH_EDGE_RATIO = 0.05  # new maps; 0 keeps every label (the paper's update)
+MAX_DEPTH_EDGE_RATIO = 10.0
+
 
 def voxel_index(points_W: np.ndarray, voxel_size_m: float) -> np.ndarray:
     """int32 (N, 3) voxel indices of world points; raises ObservationError outside the key range."""
@@ -110,8 +120,10 @@ class VoxelObservation:
     pixels i = 2..n of gamma * (1 - gamma)**(n - i) * c_i. Rows with class `UNLABELED` carry
     geometry only (n pixel hits, confidences 0). For rule `replace`, each voxel has one labelled row, the class
     and confidence of its last labelled pixel, with n = its number of labelled pixels and
-    rest_weighted = 0. A voxel observation is only valid for the rule, gamma and voxel size it
-    was built for; a map refuses one built for other settings.
+    rest_weighted = 0. A voxel observation is only valid for the rule, gamma, voxel size and
+    `depth_edge_ratio` (the labels it dropped at depth edges) it was built for; a map refuses one
+    built for other settings, except that any map takes one of ratio 0 (made without the rule: by
+    hand, from a point cloud).
 
     `T_W_S` is the camera pose of the frame it was reduced from, if any (None for one built by
     other means): the store records it as the agent's pose. For a map with `free_space` `decay`,
@@ -136,9 +148,13 @@ class VoxelObservation:
     T_W_S: np.ndarray | None = None
     free_depth_mm: np.ndarray | None = None
     intrinsics: Intrinsics | None = None
+    # the labels dropped at depth edges by the reduction; 0 (also when the wire form has none, as
+    # observations made before the rule): every label kept
+    depth_edge_ratio: float = 0.0
 
     def __post_init__(self) -> None:
         rule, gamma = validate_rule(self.rule, self.gamma)
+        object.__setattr__(self, "depth_edge_ratio", validate_depth_edge_ratio(self.depth_edge_ratio))
         object.__setattr__(self, "rule", rule)
         object.__setattr__(self, "gamma", gamma)
         if not (isinstance(self.voxel_size_m, (int, float)) and math.isfinite(self.voxel_size_m)
@@ -203,7 +219,7 @@ class VoxelObservation:
         tree = {"kind": "voxels"}
         tree.update({name: array_to_wire(getattr(self, name), binary=binary) for name in self._ARRAYS})
         tree.update(voxel_size_m=self.voxel_size_m, rule=self.rule, gamma=self.gamma, agent_id=self.agent_id,
-                    agent_seq=self.agent_seq, stamp_s=self.stamp_s)
+                    agent_seq=self.agent_seq, stamp_s=self.stamp_s, depth_edge_ratio=self.depth_edge_ratio)
         if self.T_W_S is not None:
             tree["T_W_S"] = self.T_W_S.tolist()
         if self.free_depth_mm is not None:
@@ -216,7 +232,7 @@ class VoxelObservation:
         """Validate a decoded wire tree into a VoxelObservation."""
         fields = wire_fields(obj, "voxels", required=cls._ARRAYS + ("voxel_size_m", "rule", "gamma", "agent_id",
                                                                     "agent_seq"),
-                             optional=("stamp_s", "T_W_S", "free_depth_mm", "intrinsics"))
+                             optional=("stamp_s", "T_W_S", "free_depth_mm", "intrinsics", "depth_edge_ratio"))
         for name in cls._ARRAYS:
             fields[name] = wire_array(fields[name], name)
         if "free_depth_mm" in fields:
@@ -227,14 +243,16 @@ class VoxelObservation:
 
     @classmethod
     def from_frame(cls, frame: Frame, voxel_size_m: float, rule: str = "weighted",
-                   gamma: float = 0.2, free_space: str = "off") -> VoxelObservation:
+                   gamma: float = 0.2, free_space: str = "off",
+                   depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO) -> VoxelObservation:
         """Reduce a frame to its voxel observation for a map with these settings."""
         rule, gamma = validate_rule(rule, gamma)
         free_space = validate_free_space(free_space)
+        depth_edge_ratio = validate_depth_edge_ratio(depth_edge_ratio)
         pixel = np.flatnonzero(frame.valid_mask())
         points_W = backproject(frame.depth_m(), frame.intrinsics, frame.T_W_S).reshape(-1, 3)[pixel]
         keys = pack_keys(voxel_index(points_W, voxel_size_m))
-        labels = frame.labels.reshape(-1)[pixel]
+        labels = edge_free_labels(frame, depth_edge_ratio).reshape(-1)[pixel]
         confidences = frame.confidences_float().reshape(-1)[pixel]
         # Sort by (voxel, class), stable so each group keeps pixel order.
         order = np.lexsort((labels, keys))
@@ -304,7 +322,42 @@ class VoxelObservation:
             T_W_S=frame.T_W_S,
             free_depth_mm=free_space_image(frame) if free_space == "decay" else None,
             intrinsics=frame.intrinsics if free_space == "decay" else None,
+            depth_edge_ratio=depth_edge_ratio,
         )
+
+
+def validate_depth_edge_ratio(ratio) -> float:
+    if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not math.isfinite(ratio) \
+            or not 0.0 <= ratio <= MAX_DEPTH_EDGE_RATIO:
+        raise ObservationError(f"depth_edge_ratio must be a number in [0, {MAX_DEPTH_EDGE_RATIO:g}] (0 keeps every "
+                               f"label), got {ratio!r}")
+    return float(ratio)
+
+
+def depth_edges(frame: Frame, depth_edge_ratio: float) -> np.ndarray:
+    """(H, W) bool: the valid pixels at a depth edge, whose labels the map does not take. A pixel is
+    at a depth edge when the valid depths of its (2 r + 1)^2 neighbourhood (r = DEPTH_EDGE_RADIUS_PX,
+    clipped at the image's border, the pixel itself included) span more than `depth_edge_ratio`
+    times its own depth: max - min > ratio * d. A ratio of 0 marks none."""
+    valid = frame.valid_mask()
+    if depth_edge_ratio == 0.0:
+        return np.zeros(valid.shape, dtype=bool)
+    r = DEPTH_EDGE_RADIUS_PX
+    depth = frame.depth_m()
+    low = np.pad(np.where(valid, depth, np.inf), r, constant_values=np.inf)
+    high = np.pad(np.where(valid, depth, -np.inf), r, constant_values=-np.inf)
+    window = (2 * r + 1, 2 * r + 1)
+    nearest = np.lib.stride_tricks.sliding_window_view(low, window).min(axis=(2, 3))
+    farthest = np.lib.stride_tricks.sliding_window_view(high, window).max(axis=(2, 3))
+    with np.errstate(invalid="ignore"):
+        return valid & (farthest - nearest > depth_edge_ratio * depth)
+
+
+def edge_free_labels(frame: Frame, depth_edge_ratio: float) -> np.ndarray:
+    """The frame's labels with UNLABELED at its depth edges (`depth_edges`)."""
+    if depth_edge_ratio == 0.0:
+        return frame.labels
+    return np.where(depth_edges(frame, depth_edge_ratio), np.uint16(UNLABELED), frame.labels).astype(np.uint16)
 
 
 def validate_free_space(free_space: str) -> str:

@@ -48,6 +48,7 @@ from tcsm.schemas.frame import UNLABELED
 from tcsm.schemas.voxels import (
     BLOCK_SHIFT,
     BLOCK_SIZE,
+    DEPTH_EDGE_RADIUS_PX,
     KEY_BITS,
     KEY_OFFSET,
     MAX_VOXEL_COORD,
@@ -993,6 +994,76 @@ def free_space_image(depth, depth_scale, min_depth_m, max_depth_m, cell_px, out_
                     elif d < nearest:
                         nearest = d
             out_mm[a, b] = np.uint16(min(np.floor(nearest * 1000.0), 65535.0)) if complete else 0
+
+
+# min and max without NaN checks, so that LLVM vectorises them: their inputs are depths or +-inf,
+# never NaN (the validity test, which NaN depth must fail, stays in a kernel without these flags)
+_min_max_jit = nb.njit(nogil=True, cache=True, error_model="numpy", fastmath={"nnan", "nsz"})
+_EDGE_SPAN = 2 * DEPTH_EDGE_RADIUS_PX + 1  # a compile-time constant: the window loops unroll
+
+
+@_min_max_jit
+def _edge_row_window(low_row, high_row, width, low_out, high_out):
+    for col in range(width):
+        low, high = low_row[col], high_row[col]
+        for b in range(1, _EDGE_SPAN):
+            low = min(low, low_row[col + b])
+            high = max(high, high_row[col + b])
+        low_out[col] = low
+        high_out[col] = high
+
+
+@_min_max_jit
+def _edge_column_window(low_ring, high_ring, ring_rows, n_rows, width, low_out, high_out):
+    low_out[:] = low_ring[ring_rows[0]]
+    high_out[:] = high_ring[ring_rows[0]]
+    for k in range(1, n_rows):
+        low_in, high_in = low_ring[ring_rows[k]], high_ring[ring_rows[k]]
+        for col in range(width):
+            low_out[col] = min(low_out[col], low_in[col])
+            high_out[col] = max(high_out[col], high_in[col])
+
+
+@jit
+def edge_free_labels(depth, labels, depth_scale, min_depth_m, max_depth_m, ratio, row_start, row_end, out):
+    """`tcsm.schemas.voxels.edge_free_labels`: the labels with UNLABELED at the valid pixels whose
+    (2 r + 1)^2 neighbourhood (r = DEPTH_EDGE_RADIUS_PX) of valid depths spans more than `ratio`
+    times their depth. Min and max are separable (and exact in any order): each row's min and max
+    over the window's columns go into a ring of 2 r + 1 rows, and a pixel's window is the min and
+    max over the ring at its column. Invalid pixels are +inf to the min and -inf to the max.
+    Computes rows [row_start, row_end) into `out` (row_end - row_start rows), reading the rows
+    within r of them."""
+    height, width = depth.shape
+    r = DEPTH_EDGE_RADIUS_PX
+    low_ring = np.empty((_EDGE_SPAN, width), np.float64)
+    high_ring = np.empty((_EDGE_SPAN, width), np.float64)
+    low_row = np.full(width + 2 * r, np.inf)
+    high_row = np.full(width + 2 * r, -np.inf)
+    low_window = np.empty(width, np.float64)
+    high_window = np.empty(width, np.float64)
+    ring_rows = np.empty(_EDGE_SPAN, np.int64)
+    for row in range(max(0, row_start - r), min(height, row_end + r) + r):
+        if row < min(height, row_end + r):
+            for col in range(width):
+                d = np.float64(depth[row, col]) * depth_scale
+                valid = d > 0.0 and d >= min_depth_m and d <= max_depth_m
+                low_row[col + r] = d if valid else np.inf
+                high_row[col + r] = d if valid else -np.inf
+            ring = row % _EDGE_SPAN
+            _edge_row_window(low_row, high_row, width, low_ring[ring], high_ring[ring])
+        centre = row - r
+        if centre < row_start or centre >= row_end:
+            continue
+        first, last = max(0, centre - r), min(height - 1, centre + r)
+        for k in range(last - first + 1):
+            ring_rows[k] = (first + k) % _EDGE_SPAN
+        _edge_column_window(low_ring, high_ring, ring_rows, last - first + 1, width, low_window, high_window)
+        for col in range(width):
+            label = labels[centre, col]
+            d = np.float64(depth[centre, col]) * depth_scale
+            if d > 0.0 and d >= min_depth_m and d <= max_depth_m and high_window[col] - low_window[col] > ratio * d:
+                label = UNLABELED
+            out[centre - row_start, col] = label
 
 
 @jit

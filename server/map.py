@@ -27,6 +27,7 @@ from tcsm.schemas.camera import Intrinsics, pixel_rays_S
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import (
     BLOCK_SHIFT,
+    DEFAULT_DEPTH_EDGE_RATIO,
     DEFAULT_FREE_SPACE,
     FREE_SPACE_CELL_PX,
     FREE_SPACE_DECAY,
@@ -41,6 +42,7 @@ from tcsm.schemas.voxels import (
     free_space_shape,
     pack_keys,
     unpack_keys,
+    validate_depth_edge_ratio,
     validate_rule,
     voxel_centers,
 )
@@ -60,6 +62,8 @@ class MapSettings:
     gamma: float = 0.2
     max_classes: int = 8
     free_space: str = DEFAULT_FREE_SPACE  # one of FREE_SPACE_MODES: the paper's update, or `decay`
+    # labels dropped at pixels whose neighbourhood's depth spans more than this share of their depth
+    depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO
 
     def __post_init__(self) -> None:
         if isinstance(self.voxel_size_m, bool) or not isinstance(self.voxel_size_m, (int, float)) \
@@ -73,6 +77,10 @@ class MapSettings:
         if isinstance(self.max_classes, bool) or not isinstance(self.max_classes, int) \
                 or not 1 <= self.max_classes <= 64:
             raise ValueError(f"max_classes must be an integer in [1, 64], got {self.max_classes!r}")
+        try:
+            object.__setattr__(self, "depth_edge_ratio", validate_depth_edge_ratio(self.depth_edge_ratio))
+        except ObservationError as error:
+            raise ValueError(str(error)) from None
 
 
 @dataclass(frozen=True)
@@ -378,10 +386,21 @@ def _reduce_rows(frame: Frame, settings: MapSettings, rows: slice, copy: bool) -
     if np.any(keys == -2):
         raise ObservationError(f"frame reaches outside the map's range of +-{KEY_OFFSET * settings.voxel_size_m:.0f} m")
     count = K.frame_groups(
-        keys, width, np.ascontiguousarray(frame.labels[rows]), np.ascontiguousarray(frame.confidences[rows]),
+        keys, width, edge_free_labels(frame, settings.depth_edge_ratio, rows), np.ascontiguousarray(frame.confidences[rows]),
         frame.confidence_scale, settings.gamma, K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE,
         scratch.generation, scratch.table, scratch.table_generation, *scratch.groups)
     return tuple(a[:count].copy() if copy else a[:count] for a in scratch.groups[:5])
+
+
+def edge_free_labels(frame: Frame, depth_edge_ratio: float, rows: slice = slice(None)) -> np.ndarray:
+    """`tcsm.schemas.voxels.edge_free_labels` of some rows, in numba (2 ms for 640 x 480)."""
+    if depth_edge_ratio == 0.0:
+        return np.ascontiguousarray(frame.labels[rows])
+    start, end, _ = rows.indices(frame.intrinsics.height)
+    out = np.empty((max(0, end - start), frame.intrinsics.width), dtype=np.uint16)
+    K.edge_free_labels(frame.depth, frame.labels, frame.depth_scale, frame.min_depth_m, frame.max_depth_m,
+                       depth_edge_ratio, start, end, out)
+    return out
 
 
 def reduce_frame(frame: Frame, settings: MapSettings) -> VoxelObservation:
@@ -412,7 +431,8 @@ def reduce_frame(frame: Frame, settings: MapSettings) -> VoxelObservation:
                             gamma=settings.gamma, agent_id=frame.agent_id, agent_seq=frame.agent_seq,
                             stamp_s=frame.stamp_s, T_W_S=frame.T_W_S,
                             free_depth_mm=free_space_image(frame) if decay else None,
-                            intrinsics=frame.intrinsics if decay else None)
+                            intrinsics=frame.intrinsics if decay else None,
+                            depth_edge_ratio=settings.depth_edge_ratio)
 
 
 def free_space_image(frame: Frame) -> np.ndarray:
@@ -587,7 +607,8 @@ class SemanticMap:
             keys = self._keys[:work]
             bands = _KeyBands(f, settings.voxel_size_m, keys)
 
-            labels = np.ascontiguousarray(f.labels)  # the kernel reads them flat
+            # the kernel reads them flat; computed while the helper thread computes the first keys
+            labels = edge_free_labels(f, settings.depth_edge_ratio)
             confidences = np.ascontiguousarray(f.confidences)
 
             def run(start, v_limit, b_limit, o_limit):
@@ -749,11 +770,16 @@ class SemanticMap:
 
     def _check_voxel_observation(self, obs: VoxelObservation) -> None:
         s = self.settings
-        if obs.rule != s.rule or abs(obs.gamma - s.gamma) > 1e-12 or abs(obs.voxel_size_m - s.voxel_size_m) > 1e-12:
+        # An observation with depth_edge_ratio 0 was made without the rule (by hand, from a point
+        # cloud, by a client from before it): it has no depth image whose edges it could have
+        # dropped, so any map takes it. Another ratio than the map's was reduced for another map.
+        if obs.rule != s.rule or abs(obs.gamma - s.gamma) > 1e-12 or abs(obs.voxel_size_m - s.voxel_size_m) > 1e-12 \
+                or (obs.depth_edge_ratio != 0.0 and abs(obs.depth_edge_ratio - s.depth_edge_ratio) > 1e-12):
             raise ObservationError(
                 f"voxel observation was built for rule={obs.rule}, gamma={obs.gamma}, "
-                f"voxel_size_m={obs.voxel_size_m} but this map has rule={s.rule}, gamma={s.gamma}, "
-                f"voxel_size_m={s.voxel_size_m}; rebuild it with the map's settings"
+                f"voxel_size_m={obs.voxel_size_m}, depth_edge_ratio={obs.depth_edge_ratio} but this map has "
+                f"rule={s.rule}, gamma={s.gamma}, voxel_size_m={s.voxel_size_m}, "
+                f"depth_edge_ratio={s.depth_edge_ratio}; rebuild it with the map's settings"
             )
 
     # ---------------------------------------------------------------- queries
@@ -927,7 +953,7 @@ class SemanticMap:
     def __repr__(self) -> str:
         s = self.settings
         return (f"SemanticMap(voxel_size_m={s.voxel_size_m}, rule={s.rule!r}, gamma={s.gamma}, "
-                f"max_classes={s.max_classes}, free_space={s.free_space!r}, voxels={self.n_voxels}, seq={self.seq})")
+                f"max_classes={s.max_classes}, free_space={s.free_space!r}, depth_edge_ratio={s.depth_edge_ratio}, voxels={self.n_voxels}, seq={self.seq})")
 
 
 __all__ = ["RULES", "IntegrationResult", "RemovalsForgotten", "MapCounts", "MapSettings", "SemanticMap", "VoxelCloud", "VoxelInfo",

@@ -18,6 +18,8 @@ import numpy as np
 
 from tcsm.schemas.frame import UNLABELED, Frame
 from tcsm.schemas.voxels import (
+    DEFAULT_DEPTH_EDGE_RATIO,
+    DEPTH_EDGE_RADIUS_PX,
     FREE_SPACE_CELL_PX,
     FREE_SPACE_DECAY,
     FREE_SPACE_MIN_CONFIDENCE,
@@ -45,8 +47,10 @@ class ReferenceMap:
     """voxel index (i, j, k) -> ReferenceVoxel, updated pixel by pixel."""
 
     def __init__(self, voxel_size_m: float = 0.05, rule: str = "weighted", gamma: float = 0.2,
-                 max_classes: int = 8, free_space: str = "off") -> None:
+                 max_classes: int = 8, free_space: str = "off",
+                 depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO) -> None:
         self.voxel_size_m = voxel_size_m
+        self.depth_edge_ratio = depth_edge_ratio
         self.rule = rule
         self.gamma = gamma
         self.max_classes = max_classes
@@ -81,12 +85,26 @@ class ReferenceMap:
                 voxel.hits += 1
                 voxel.last_seq = self.seq
                 s = labels[row][col]
-                if s == UNLABELED:
+                if s == UNLABELED or self._at_depth_edge(frame, depth, row, col, d):
                     continue  # geometry only
                 c = float(confidences[row][col]) * confidence_scale
                 self._update(voxel.classes, s, c)
         if self.free_space == "decay":
             self._clear(frame)
+
+    def _at_depth_edge(self, frame: Frame, depth: list, row: int, col: int, d: float) -> bool:
+        """Whether the valid depths of the pixel's (2 r + 1)^2 neighbourhood (clipped at the border)
+        span more than depth_edge_ratio times its depth d."""
+        if self.depth_edge_ratio == 0.0:
+            return False
+        r = DEPTH_EDGE_RADIUS_PX
+        nearest = farthest = d
+        for a in range(max(0, row - r), min(frame.intrinsics.height, row + r + 1)):
+            for b in range(max(0, col - r), min(frame.intrinsics.width, col + r + 1)):
+                q = float(depth[a][b]) * frame.depth_scale
+                if q > 0.0 and q >= frame.min_depth_m and q <= frame.max_depth_m:
+                    nearest, farthest = min(nearest, q), max(farthest, q)
+        return farthest - nearest > self.depth_edge_ratio * d
 
     def _clear(self, frame: Frame) -> None:
         """Free space, voxel by voxel and pixel by pixel: a voxel not hit by this frame whose

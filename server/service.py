@@ -177,7 +177,8 @@ class MapService:
                            "that owns it")
         try:
             settings = MapSettings(voxel_size_m=spec.voxel_size_m, rule=spec.rule, gamma=spec.gamma,
-                                   max_classes=spec.max_classes, free_space=spec.free_space)
+                                   max_classes=spec.max_classes, free_space=spec.free_space,
+                                   depth_edge_ratio=spec.depth_edge_ratio)
         except ValueError as error:
             raise Invalid(str(error)) from None
         try:
@@ -210,7 +211,8 @@ class MapService:
         agents = self.store.agents(map_id)
         return api.MapPublic(
             id=map_id, voxel_size_m=settings.voxel_size_m, rule=settings.rule, gamma=settings.gamma,
-            max_classes=settings.max_classes, free_space=settings.free_space, seq=counts.seq, checkpoint_seq=self.store.checkpoint_seq(map_id),
+            max_classes=settings.max_classes, free_space=settings.free_space,
+            depth_edge_ratio=settings.depth_edge_ratio, seq=counts.seq, checkpoint_seq=self.store.checkpoint_seq(map_id),
             voxels=counts.voxels, blocks=counts.blocks, memory_bytes=nbytes, labels=len(names), agents=len(agents),
             observations=sum(a.observations for a in agents), queue_depth=self.store.queue_depth(map_id),
             per_class={names.get(c, str(c)): n for c, n in counts.per_class.items()},

@@ -37,8 +37,10 @@ def create_map(store: Store, map_id: str = MAP_ID, free_space: str = "off") -> N
     store.register_labels(map_id, NAMES)
 
 
-def stream_frame(i: int) -> Frame:
-    """Observation i of the stream: a small noisy frame from a pose on a circle."""
+def stream_frame(i: int, *, tiled: bool = True) -> Frame:
+    """Observation i of the stream: a small noisy frame from a pose on a circle. Not `tiled`: the
+    stream as it was before the map dropped labels at depth edges, every pixel's depth drawn
+    alone (an edge nearly everywhere)."""
     rng = np.random.default_rng([7, i])
     yaw = 0.3 * i
     T = np.eye(4)
@@ -46,7 +48,14 @@ def stream_frame(i: int) -> Frame:
     T[:3, :3] = np.array([[np.sin(yaw), 0.0, np.cos(yaw)], [-np.cos(yaw), 0.0, np.sin(yaw)], [0.0, -1.0, 0.0]])
     T[:3, 3] = [0.05 * (i % 7), 0.03 * (i % 5), 0.9]
     labels = rng.choice(np.array([1, 2, 3, 4, 5, 6, UNLABELED], np.uint16), (HEIGHT, WIDTH))
-    return Frame(depth=rng.uniform(0.5, 4.0, (HEIGHT, WIDTH)).astype(np.float32), labels=labels,
+    # surfaces in tiles of 8 x 8 pixels, 0.5-4 m away, with 0.5% noise: the labels inside a tile
+    # are away from the depth edges between tiles, so the map keeps them (depth_edge_ratio)
+    if tiled:
+        tiles = np.kron(rng.uniform(0.5, 4.0, (HEIGHT // 8, WIDTH // 8)), np.ones((8, 8)))
+        depth = tiles * rng.uniform(0.995, 1.005, (HEIGHT, WIDTH))
+    else:
+        depth = rng.uniform(0.5, 4.0, (HEIGHT, WIDTH))
+    return Frame(depth=depth.astype(np.float32), labels=labels,
                  confidences=rng.random((HEIGHT, WIDTH), dtype=np.float32),
                  intrinsics=Intrinsics.from_hfov(WIDTH, HEIGHT, 79.0), T_W_S=T, agent_id="robot-1",
                  agent_seq=i, stamp_s=float(i))

@@ -133,7 +133,8 @@ def test_a_chair_carried_away_is_forgotten_and_a_hit_wins_over_a_look_through():
     def look(agent_seq, with_chair):
         return chair_look(agent_seq, with_chair, wall, chair)
 
-    fast = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="decay"))
+    # every label kept: the chair's 16 x 16 pixels would lose their rim at the depth edge
+    fast = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="decay", depth_edge_ratio=0.0))
     fast.integrate(look(0, True))
     chair_voxels = fast.counts().per_class[chair]
     assert chair_voxels > 20
@@ -147,7 +148,7 @@ def test_a_chair_carried_away_is_forgotten_and_a_hit_wins_over_a_look_through():
     assert len(fast.changed_blocks(since_seq=4)) > 0  # the blocks the chair left
     assert_pools_consistent(fast)
     # the same four looks on an `off` map change nothing of the chair
-    off = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="off"))
+    off = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="off", depth_edge_ratio=0.0))
     for i in range(5):
         off.integrate(look(i, i == 0))
     assert off.counts().per_class[chair] == chair_voxels
@@ -179,7 +180,7 @@ def test_removals_are_forgotten_up_to_a_checkpoint():
 # ---------------------------------------------------------------------- the paper's update, unchanged
 # sha256 of the voxel state after the 30 frames of `store_child`'s stream (odd ones as frames, even
 # ones as voxel observations), computed by the last commit before free space existed (416eeda):
-# `off` must stay bit for bit the paper's update.
+# `off` with every label kept (depth_edge_ratio 0) must stay bit for bit the paper's update.
 BEFORE_FREE_SPACE = {
     "weighted": ("b71f7a8420efb20af6d7946a3f559f2c0f573edd75744b18a9f6009cf9670972", 22636),
     "replace": ("1332d75ace5ebe72be24e5932db2ea8775a27d50ad5a9786a26ad6b782f6accb", 22636),
@@ -188,10 +189,10 @@ BEFORE_FREE_SPACE = {
 
 @pytest.mark.parametrize("rule", ["weighted", "replace"])
 def test_off_is_bit_for_bit_the_update_before_free_space(rule):
-    fast = SemanticMap(MapSettings(voxel_size_m=0.05, rule=rule, free_space="off"))
+    fast = SemanticMap(MapSettings(voxel_size_m=0.05, rule=rule, free_space="off", depth_edge_ratio=0.0))
     for i in range(30):
-        frame = store_child.stream_frame(i)
-        fast.integrate(frame if i % 2 else VoxelObservation.from_frame(frame, 0.05, rule, 0.2))
+        frame = store_child.stream_frame(i, tiled=False)
+        fast.integrate(frame if i % 2 else VoxelObservation.from_frame(frame, 0.05, rule, 0.2, depth_edge_ratio=0.0))
     state = fast.voxel_state()
     digest = hashlib.sha256()
     for array in (state.index, state.hits, state.last_seq, state.classes, state.confidences):
@@ -206,8 +207,10 @@ def test_a_decay_map_forgets_over_rest_and_zenoh_its_replica_too_and_after_a_res
         with MapClient.http(server.url) as http, MapClient.zenoh(connect=[server.endpoint]) as bus:
             refused = http.transport.client.post("/v1/maps", json={"id": "bad", "free_space": "sometimes"})
             assert refused.status_code == 422 and "free_space" in refused.text and "decay" in refused.text
-            assert http.create_map("moved", voxel_size_m=0.05, free_space="decay").free_space == "decay"
-            assert http.create_map("kept", voxel_size_m=0.05, free_space="off").free_space == "off"
+            # every label kept (the chair's rim would be a depth edge): this is about free space
+            assert http.create_map("moved", voxel_size_m=0.05, free_space="decay",
+                                   depth_edge_ratio=0.0).free_space == "decay"
+            assert http.create_map("kept", voxel_size_m=0.05, free_space="off", depth_edge_ratio=0.0).free_space == "off"
             ids = {map_id: http.register_labels(map_id, ["wall", "chair"]) for map_id in ("moved", "kept")}
             with MapReplica("moved", connect=[server.endpoint]) as replica:
                 for map_id in ("moved", "kept"):

@@ -47,7 +47,9 @@ class Target:
         self.http = httpx.Client(base_url=self.server.url, timeout=TIMEOUT_S)
         self.session = zenoh.open(zenoh_config("client", connect=[self.endpoint]))
         self.map_id = "home"
-        assert self.http.post("/v1/maps", json={"id": self.map_id, "voxel_size_m": 0.05}).status_code == 201
+        # free space off: the agent's frames look through the cube, and it must stay past max_query_voxels
+        assert self.http.post("/v1/maps", json={"id": self.map_id, "voxel_size_m": 0.05, "free_space": "off"}
+                              ).status_code == 201
         assert self.http.post(f"/v1/maps/{self.map_id}/labels", json={"names": NAMES}).status_code == 200
         index = np.stack(np.meshgrid(*[np.arange(30)] * 3, indexing="ij"), -1).reshape(-1, 3).astype(np.int32)
         n = len(index)

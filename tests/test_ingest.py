@@ -290,7 +290,10 @@ def test_the_own_layout_with_labels_registers_them_as_the_maps(tmp_path):
         expected.integrate(direct_frame(i, labels=ids))
     assert {"near", "far"} <= set(by_name)
     assert_same_voxels(state, expected.voxel_state())
-    assert set(np.unique(state.classes[:, 0])) == {by_name["near"], by_name["far"]}
+    first = state.classes[:, 0]
+    assert set(np.unique(first)) == {by_name["near"], by_name["far"], UNLABELED}
+    # the voxels only depth edges reached hold geometry only (depth_edge_ratio): a few
+    assert 0 < np.mean(first == UNLABELED) < 0.15
 
 
 def test_a_label_map_file_names_classes_and_unnamed_ids_are_geometry(tmp_path):

@@ -98,6 +98,8 @@ SETTINGS = st.fixed_dictionaries({
     "rule": st.sampled_from(["weighted", "replace"]),
     "gamma": st.floats(0.01, 1.0),
     "free_space": st.just("off"),  # the paper's update (free space: tests/test_free_space.py)
+    # mostly every label kept: these random depths are edges nearly everywhere (tests/test_depth_edges.py)
+    "depth_edge_ratio": st.sampled_from([0.0, 0.0, 0.0, 0.05, 1.0]),
 })
 
 

@@ -19,7 +19,8 @@ from tcsm.server.serializer import (
 def random_map(max_classes: int, seed: int = 0, frames: int = 4) -> SemanticMap:
     rng = np.random.default_rng(seed)
     height, width = 30, 40
-    semantic_map = SemanticMap(voxel_size_m=0.1, max_classes=max_classes, initial_voxels=64)
+    # every label kept: each pixel's depth is drawn alone, an edge nearly everywhere
+    semantic_map = SemanticMap(voxel_size_m=0.1, max_classes=max_classes, depth_edge_ratio=0.0, initial_voxels=64)
     for agent_seq in range(frames):
         T = np.eye(4)
         T[:3, 3] = rng.uniform(-3, 3, 3)

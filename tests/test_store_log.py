@@ -89,7 +89,7 @@ def test_the_compact_form_keeps_rows_their_order_and_float32_confidences(observa
 @given(st.lists(observations(), min_size=1, max_size=4), st.sampled_from(["weighted", "replace"]),
        st.floats(0.05, 1.0))
 def test_applying_the_logged_form_is_within_the_update_tolerance(stream, rule, gamma):
-    settings_ = replace(MAP_SETTINGS, rule=rule, gamma=gamma)
+    settings_ = replace(MAP_SETTINGS, rule=rule, gamma=gamma, depth_edge_ratio=0.0)  # observations made by hand
     exact, logged = SemanticMap(settings_), SemanticMap(settings_)
     for seq, observation in enumerate(stream, 1):
         observation = replace(observation, rule=rule, gamma=gamma)
@@ -142,13 +142,16 @@ def test_the_map_reloaded_from_the_file_equals_the_live_map_bit_for_bit(tmp_path
 
 def old_database(path, observations_: list[VoxelObservation]) -> None:
     """A database as tcsm wrote it before the compact log: schema m001-m004, each observation's
-    payload its msgpack wire form, logged as the writer then did."""
+    payload its msgpack wire form, logged as the writer then did (reduced with every label kept)."""
     db = sqlite_utils.Database(path)
     db.execute("PRAGMA journal_mode=WAL")
     schema.migrations.apply(db, stop_before="m005_log_format")
     db.close()
     with sqlite3.connect(path) as c:
-        schema.insert_map(c, store_child.MAP_ID, MAP_SETTINGS)
+        s = MAP_SETTINGS  # the maps row as it then was
+        c.execute("INSERT INTO maps (id, voxel_size_m, rule, gamma, max_classes, free_space, seq, checkpoint_seq, "
+                  "created_s) VALUES (?, ?, ?, ?, ?, ?, 0, 0, 0)",
+                  (store_child.MAP_ID, s.voxel_size_m, s.rule, s.gamma, s.max_classes, s.free_space))
         c.executemany("INSERT INTO labels (map_id, class_id, name) VALUES (?, ?, ?)",
                       [(store_child.MAP_ID, i, name) for i, name in enumerate(store_child.NAMES)])
         for seq, observation in enumerate(observations_, 1):
@@ -163,13 +166,15 @@ def old_database(path, observations_: list[VoxelObservation]) -> None:
 
 def test_a_log_written_before_the_compact_form_replays_exactly_and_grows_in_it(tmp_path):
     path = tmp_path / "old.db"
-    stream = [reduce_frame(store_child.stream_frame(i), MAP_SETTINGS) for i in range(20)]
+    old_settings = replace(MAP_SETTINGS, depth_edge_ratio=0.0)  # before the rule, every label was kept
+    stream = [reduce_frame(store_child.stream_frame(i), old_settings) for i in range(20)]
     old_database(path, stream[:12])
-    expected = SemanticMap(MAP_SETTINGS)
+    expected = SemanticMap(old_settings)
     for seq, observation in enumerate(stream[:12], 1):
         expected.integrate(observation, seq=seq)  # the wire form is exact: float64 confidences
     with Store(path, **NO_CHECKPOINT) as store:
         assert_same_state(state_of(expected), store.read(store_child.MAP_ID, state_of))
+        assert store.settings(store_child.MAP_ID) == old_settings  # the migration: a map made before it keeps all
         assert store.ingest(store_child.MAP_ID, stream[3]).duplicate  # the old rows still answer retries
         for observation in stream[12:]:
             store.ingest(store_child.MAP_ID, observation)

@@ -45,7 +45,7 @@ DELTA_LIMIT = 127  # the largest |voxel delta| of a row that is not a jump row (
 COMPACT_FIELDS = ("rows", "voxel_delta", "jump_rows", "jump_voxels", "classes", "class_of_row", "n",
                   "first_confidence", "rest_weighted", "voxel_size_m", "rule", "gamma", "agent_id", "agent_seq",
                   "stamp_s")
-OPTIONAL_FIELDS = ("T_W_S", "free_depth_mm", "intrinsics")
+OPTIONAL_FIELDS = ("T_W_S", "free_depth_mm", "intrinsics", "depth_edge_ratio")  # absent ratio: 0, every label
 
 
 def narrowest_unsigned(largest: int) -> type:
@@ -83,6 +83,8 @@ def encode(observation: VoxelObservation) -> bytes:
     if observation.free_depth_mm is not None:
         tree["free_depth_mm"] = observation.free_depth_mm
         tree["intrinsics"] = observation.intrinsics.as_dict()
+    if observation.depth_edge_ratio:
+        tree["depth_edge_ratio"] = observation.depth_edge_ratio
     return packb(tree)
 
 
@@ -129,7 +131,8 @@ def decode_compact(payload: bytes) -> VoxelObservation:
         "first_confidence": _array(tree, "first_confidence", (np.float32,), (rows,)).astype(np.float64),
         "rest_weighted": _array(tree, "rest_weighted", (np.float32,), (rows,)).astype(np.float64),
     }
-    for name in ("voxel_size_m", "rule", "gamma", "agent_id", "agent_seq", "stamp_s", "T_W_S", "free_depth_mm"):
+    for name in ("voxel_size_m", "rule", "gamma", "agent_id", "agent_seq", "stamp_s", "T_W_S", "free_depth_mm",
+                 "depth_edge_ratio"):
         if name in tree:
             fields[name] = tree[name]
     if "T_W_S" in fields:

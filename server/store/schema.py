@@ -89,7 +89,13 @@ def m005_log_format(db: sqlite_utils.Database) -> None:
     db["observations"].add_column("log_format", str, not_null_default=log_format.WIRE)
 
 
-KNOWN_MIGRATIONS = ("m001_initial", "m002_objects", "m003_agent_poses", "m004_free_space", "m005_log_format")
+@migrations()
+def m006_depth_edge_ratio(db: sqlite_utils.Database) -> None:
+    db["maps"].add_column("depth_edge_ratio", float, not_null_default=0.0)  # maps made before it kept every label
+
+
+KNOWN_MIGRATIONS = ("m001_initial", "m002_objects", "m003_agent_poses", "m004_free_space", "m005_log_format",
+                    "m006_depth_edge_ratio")
 OBJECT_COLUMNS = ("map_id", "object_id", "label_id", "label", "x", "y", "z", "min_x", "min_y", "min_z", "max_x",
                   "max_y", "max_z", "mean_confidence", "max_confidence", "voxels", "first_seen_seq",
                   "last_seen_seq", "agents")
@@ -118,14 +124,15 @@ def read_map(connection: sqlite3.Connection, map_id: str) -> tuple[SemanticMap, 
     """A map as the database holds it: its blocks, then its log after the checkpoint replayed in
     seq order; and its checkpoint seq. Reads only, so it works beside a running store (WAL)."""
     row = connection.execute(
-        "SELECT voxel_size_m, rule, gamma, max_classes, free_space, checkpoint_seq FROM maps WHERE id = ?",
+        "SELECT voxel_size_m, rule, gamma, max_classes, free_space, depth_edge_ratio, checkpoint_seq FROM maps "
+        "WHERE id = ?",
         (map_id,)).fetchone()
     if row is None:
         maps = [r[0] for r in connection.execute("SELECT id FROM maps ORDER BY id")]
         raise KeyError(f"no map {map_id!r}; maps: {', '.join(maps) or 'none'}")
-    voxel_size_m, rule, gamma, max_classes, free_space, checkpoint_seq = row
+    voxel_size_m, rule, gamma, max_classes, free_space, depth_edge_ratio, checkpoint_seq = row
     semantic_map = SemanticMap(MapSettings(voxel_size_m=voxel_size_m, rule=rule, gamma=gamma, max_classes=max_classes,
-                                           free_space=free_space))
+                                           free_space=free_space, depth_edge_ratio=depth_edge_ratio))
     semantic_map.load_voxel_state(decode_blocks((((bi, bj, bk), payload) for bi, bj, bk, payload in connection.execute(
         "SELECT bi, bj, bk, payload FROM blocks WHERE map_id = ?", (map_id,))), max_classes))
     semantic_map.seq = checkpoint_seq
@@ -153,10 +160,10 @@ def read_state(connection: sqlite3.Connection, map_id: str) -> MapState:
 
 def insert_map(connection: sqlite3.Connection, map_id: str, settings: MapSettings) -> None:
     connection.execute(
-        "INSERT INTO maps (id, voxel_size_m, rule, gamma, max_classes, free_space, seq, checkpoint_seq, created_s) "
-        "VALUES (?, ?, ?, ?, ?, ?, 0, 0, ?)",
+        "INSERT INTO maps (id, voxel_size_m, rule, gamma, max_classes, free_space, depth_edge_ratio, seq, "
+        "checkpoint_seq, created_s) VALUES (?, ?, ?, ?, ?, ?, ?, 0, 0, ?)",
         (map_id, settings.voxel_size_m, settings.rule, settings.gamma, settings.max_classes, settings.free_space,
-         time.time()))
+         settings.depth_edge_ratio, time.time()))
 
 
 def delete_map_rows(connection: sqlite3.Connection, map_id: str) -> None:
