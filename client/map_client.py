@@ -134,10 +134,10 @@ class MapClient:
 
     def objects(self, map_id: str, label: str | int | None = None, *, near_W=None, radius_m: float | None = None,
                 min_confidence: float = _OBJECTS["min_confidence"],
-                seen_since_seq: int = _OBJECTS["seen_since_seq"], min_voxels: int = _OBJECTS["min_voxels"]
-                ) -> api.ObjectsPublic:
+                seen_since_seq: int = _OBJECTS["seen_since_seq"], min_voxels: int = _OBJECTS["min_voxels"],
+                structure: bool = _OBJECTS["structure"]) -> api.ObjectsPublic:
         params = {"label": label, "near": _csv(near_W), "radius_m": radius_m, "min_confidence": min_confidence,
-                  "seen_since_seq": seen_since_seq, "min_voxels": min_voxels}
+                  "seen_since_seq": seen_since_seq, "min_voxels": min_voxels, "structure": structure or None}
         return api.ObjectsPublic.model_validate(self.transport.call("objects", map_id, params=_present(params)))
 
     def layers(self, map_id: str, box, *, agent_xy_W=None, classes=(), floor_z_m: float = _LAYERS["floor_z_m"],

@@ -287,6 +287,9 @@ Point = Annotated[list[float], Field(min_length=2, max_length=3)]
 
 
 DEFAULT_WALL_LABELS = ("wall",)
+# The house's structure, by label name (any case): not objects unless asked for (`structure`, or
+# by `label`). A house has one floor, not 40 floor fragments between the furniture.
+STRUCTURE_LABELS = ("wall", "floor", "ceiling")
 
 
 class HeightProfile(_Model):
@@ -442,6 +445,8 @@ class ObjectsQuery(_Query):
     seen_since_seq: int = Field(0, ge=0, description="only objects confirmed after this seq: one of their voxels "
                                                      "hit by a later observation (last_seen_seq > it)")
     min_voxels: int = Field(1, ge=1, description="only objects of at least this many voxels")
+    structure: bool = Field(False, description="also the structure classes (labels named wall, floor or ceiling), "
+                                               "which are not objects unless asked for (or named by `label`)")
 
 
 class LayersQuery(_Query):

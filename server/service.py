@@ -385,11 +385,13 @@ class MapService:
         except ValueError as error:  # the from-scratch path's bound
             raise Invalid(str(error)) from None
         names = self.store.labels(map_id)
+        structure = set() if query.structure or class_id is not None else {
+            c for c, name in names.items() if name.lower() in api.STRUCTURE_LABELS}
         out = []
         for o in found:
             distance = None if near_W is None else float(np.linalg.norm(o.centroid_W - np.asarray(near_W)))
             if ((radius_m is not None and distance > radius_m) or o.last_seen_seq <= query.seen_since_seq
-                    or o.voxels < query.min_voxels):
+                    or o.voxels < query.min_voxels or o.label in structure):
                 continue
             out.append(_object_public(o, names, distance))
         if near_W is not None:

@@ -98,6 +98,18 @@ def test_zenoh_and_rest_ingest_give_identical_maps_and_every_query_the_same_answ
         same_arrays(client_a.viewshed("by-rest", [[1, 1, 1]], 1.5), client_b.viewshed("by-rest", [[1, 1, 1]], 1.5),
                     ("visible",))
         assert client_a.agents("by-rest").agents[0].observations == client_b.agents("by-rest").agents[0].observations
+    # Floors and walls are structure, not objects, unless asked for (or named): on both transports.
+    http.create_map("structure", voxel_size_m=0.1)
+    http.register_labels("structure", ["ceiling", "Floor", "wall", "chair", "sofa", "table", "bed"])  # stream: 1..6
+    for i in range(15):
+        http.post_frame("structure", store_child.stream_frame(i))
+    for client in (http, bus):
+        every = {(o.label_name, o.voxels) for o in client.objects("structure", structure=True).objects}
+        furniture = {(o.label_name, o.voxels) for o in client.objects("structure").objects}
+        floors_and_walls = {(o.label_name, o.voxels) for name in ("Floor", "wall")
+                            for o in client.objects("structure", name).objects}
+        assert {name for name, _ in floors_and_walls} == {"Floor", "wall"}
+        assert furniture and furniture == every - floors_and_walls
         assert client_a.export("by-rest", "ply") == client_b.export("by-rest", "ply")
     assert {"by-rest", "by-zenoh"} <= {m.id for m in bus.list_maps()}
 

@@ -229,7 +229,7 @@ def test_a_decay_map_forgets_over_rest_and_zenoh_its_replica_too_and_after_a_res
                 kept_chair = http.objects("kept", "chair").objects
                 assert [o.last_seen_seq for o in kept_chair] == [1]
                 assert http.objects("kept", "chair", seen_since_seq=1).objects == []
-                assert {o.label_name for o in http.objects("kept", seen_since_seq=4).objects} == {"wall"}
+                assert {o.label_name for o in http.objects("kept", seen_since_seq=4, structure=True).objects} == {"wall"}
                 assert http.stats("kept").per_class["chair"] == chair_voxels  # `off`: the paper's memory
                 assert http.objects("moved", "chair").objects == []
                 removed = http.voxels("moved", since_seq=1)["removed"]
