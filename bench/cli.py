@@ -211,7 +211,8 @@ def run(args: argparse.Namespace) -> int:
                                                   progress=progress, free_space="decay")
     result["free_space"] = row = bench_free_space(house, 0.05, frames=60 if args.quick else 200, progress=progress)
     print(f"free space 0.05 m: off {row['off_ms_median']:.2f} ms, decay {row['decay_ms_median']:.2f} ms per frame "
-          f"({row['ratio']:.2f}x)", file=sys.stderr)
+          f"({row['ratio']:.2f}x), a new map's (decay, labels dropped at depth edges) {row['default_ms_median']:.2f} ms "
+          f"({row['default_ratio']:.2f}x)", file=sys.stderr)
     if args.store:
         directory = Path(args.store_dir)
         directory.mkdir(parents=True, exist_ok=True)

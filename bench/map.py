@@ -17,7 +17,7 @@ import numpy as np
 
 from tcsm.client.progress import Progress
 from tcsm.schemas.frame import Frame
-from tcsm.schemas.voxels import VoxelObservation
+from tcsm.schemas.voxels import DEFAULT_DEPTH_EDGE_RATIO, VoxelObservation
 from tcsm.server.map import MapSettings, SemanticMap
 from tcsm.server.reference import ReferenceMap
 from tcsm.server.serializer import decode_blocks, encode_blocks
@@ -56,7 +56,7 @@ def bench_voxel_size(house, voxel_size_m: float, *, max_frames: int, reference_f
     from tcsm.bench.frames import frame_stream
 
     target = target_voxels(voxel_size_m)
-    semantic_map = SemanticMap(voxel_size_m=voxel_size_m, free_space="off")  # the paper's update, as Table 5
+    semantic_map = SemanticMap(voxel_size_m=voxel_size_m, free_space="off", depth_edge_ratio=0.0)  # the paper's update, as Table 5
     update_ms: list[float] = []
     kept: list[Frame] = []
     bar = Progress(total=target, desc=f"{voxel_size_m:.2f} m", unit="voxel", unit_scale=True, enabled=progress,
@@ -103,7 +103,7 @@ def bench_voxel_size(house, voxel_size_m: float, *, max_frames: int, reference_f
     reference_ms = fast_same_ms = None
     if kept:
         reference = ReferenceMap(voxel_size_m=voxel_size_m)
-        fast = SemanticMap(voxel_size_m=voxel_size_m, free_space="off")
+        fast = SemanticMap(voxel_size_m=voxel_size_m, free_space="off", depth_edge_ratio=0.0)
         times_reference, times_fast = [], []
         for frame in kept:
             start = time.perf_counter()
@@ -152,7 +152,7 @@ def bench_flatness(house, built: SemanticMap, *, small_voxels: int, large_voxels
     from tcsm.bench.frames import frame_stream
 
     voxel_size_m = built.settings.voxel_size_m
-    settings = MapSettings(voxel_size_m=voxel_size_m, free_space=free_space)
+    settings = MapSettings(voxel_size_m=voxel_size_m, free_space=free_space, depth_edge_ratio=0.0)
     stream = frame_stream(house)
     warm: list[Frame] = []
     small = SemanticMap(settings)
@@ -205,12 +205,16 @@ def bench_flatness(house, built: SemanticMap, *, small_voxels: int, large_voxels
 
 
 def bench_free_space(house, voxel_size_m: float, *, frames: int, progress: bool) -> dict:
-    """The update with free space `off` and `decay` side by side: the stream's frames, each
-    integrated into one map of each (which goes first alternates, so neither gets the warmer
-    caches), the decay map's cost including its free-space image and clearing."""
+    """The update with free space `off` and `decay`, and with a new map's settings (`decay` and
+    `depth_edge_ratio`), side by side: the stream's frames, each integrated into one map of each
+    (each goes first in turn, so none gets the warmer caches), the decay map's cost including its
+    free-space image and clearing, the default's the depth-edge pass too."""
     from tcsm.bench.frames import frame_stream
 
-    maps = {mode: SemanticMap(MapSettings(voxel_size_m=voxel_size_m, free_space=mode)) for mode in ("off", "decay")}
+    # the paper's update; with decay; and a new map's settings (decay, labels dropped at depth edges)
+    maps = {mode: SemanticMap(MapSettings(voxel_size_m=voxel_size_m, free_space=free_space, depth_edge_ratio=ratio))
+            for mode, free_space, ratio in (("off", "off", 0.0), ("decay", "decay", 0.0),
+                                            ("default", "decay", DEFAULT_DEPTH_EDGE_RATIO))}
     times: dict[str, list[float]] = {mode: [] for mode in maps}
     seen_through = removed = 0
     stream = frame_stream(house)
@@ -220,7 +224,7 @@ def bench_free_space(house, voxel_size_m: float, *, frames: int, progress: bool)
         while done < frames:
             batch = [next(stream) for _ in range(min(RENDER_BATCH, frames - done))]
             for frame in batch:
-                order = ("off", "decay") if done % 2 == 0 else ("decay", "off")
+                order = list(maps)[done % 3:] + list(maps)[:done % 3]  # each goes first in turn
                 for mode in order:
                     start = time.perf_counter()
                     result = maps[mode].integrate(frame)
@@ -231,13 +235,15 @@ def bench_free_space(house, voxel_size_m: float, *, frames: int, progress: bool)
                 done += 1
                 bar.update(1)
     # the first frame of each pays numba's compilation (or cache load)
-    off_ms, decay_ms = (float(np.median(times[mode][1:] or times[mode])) for mode in ("off", "decay"))
+    off_ms, decay_ms, default_ms = (float(np.median(times[mode][1:] or times[mode])) for mode in maps)
     return {
         "voxel_size_m": voxel_size_m,
         "frames": frames,
         "off_ms_median": off_ms,
         "decay_ms_median": decay_ms,
         "ratio": decay_ms / off_ms,
+        "default_ms_median": default_ms,  # decay and depth_edge_ratio, a new map's settings
+        "default_ratio": default_ms / off_ms,
         "off_voxels": maps["off"].n_voxels,
         "decay_voxels": maps["decay"].n_voxels,
         "seen_through_per_frame": seen_through / frames,
@@ -262,7 +268,7 @@ def bench_store(house, voxel_size_m: float, directory: Path, *, max_frames: int,
     for suffix in ("", "-wal", "-shm"):
         Path(f"{path}{suffix}").unlink(missing_ok=True)
     store = Store(path)
-    store.create_map("bench", MapSettings(voxel_size_m=voxel_size_m, free_space="off"))
+    store.create_map("bench", MapSettings(voxel_size_m=voxel_size_m, free_space="off", depth_edge_ratio=0.0))
     store.register_labels("bench", list(CATEGORIES))  # ids 0.. in the simulator's class order
     stream = frame_stream(house)
     sent, voxels, ingest_s = 0, 0, 0.0

@@ -21,7 +21,7 @@ import numpy as np
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.map import MapSettings
 
-SETTINGS = MapSettings(voxel_size_m=0.05, free_space="off")
+SETTINGS = MapSettings(voxel_size_m=0.05, free_space="off", depth_edge_ratio=0.0)
 CLASSES = 80
 CUBE_VOXELS = 3  # the side of a cluster of one label
 NOISE_SHARE = 0.08  # voxels relabelled at random

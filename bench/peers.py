@@ -117,7 +117,7 @@ class TcsmSystem:
     name = "tcsm"
 
     def __init__(self, voxel_size_m: float) -> None:
-        self.settings = MapSettings(voxel_size_m=voxel_size_m, free_space="off")  # the paper's update
+        self.settings = MapSettings(voxel_size_m=voxel_size_m, free_space="off", depth_edge_ratio=0.0)  # the paper's update
 
     def fresh(self) -> None:
         self.map = SemanticMap(self.settings)
@@ -300,7 +300,7 @@ def creation_cost(frames: list[Frame], voxel_size_m: float, *, repeats: int) -> 
     """Per frame of the stream (up to 8, spread along it): integrate it into a fresh map (it
     creates every voxel it touches, and the pools grow from their initial size), then again into
     that map (it creates none). Medians over frames and repeats, and their ratio."""
-    settings = MapSettings(voxel_size_m=voxel_size_m, free_space="off")
+    settings = MapSettings(voxel_size_m=voxel_size_m, free_space="off", depth_edge_ratio=0.0)
     chosen = frames[::max(1, len(frames) // 8)][:8]
     creating, existing, created = [], [], []
     for _ in range(repeats):

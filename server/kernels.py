@@ -1067,12 +1067,31 @@ def edge_free_labels(depth, labels, depth_scale, min_depth_m, max_depth_m, ratio
 
 
 @jit
+def _footprint_seen_through(free_mm, cell_px, width, height, u, v, radius_px, beyond_m):
+    """Whether every cell under the voxel's footprint (the pixels within radius_px of its
+    projected centre (u, v), clipped to the image) saw empty space beyond `beyond_m`."""
+    col_lo = max(0, np.int64(np.floor(u - radius_px + 0.5)))
+    col_hi = min(width - 1, np.int64(np.floor(u + radius_px + 0.5)))
+    row_lo = max(0, np.int64(np.floor(v - radius_px + 0.5)))
+    row_hi = min(height - 1, np.int64(np.floor(v + radius_px + 0.5)))
+    for a in range(row_lo // cell_px, row_hi // cell_px + 1):
+        for b in range(col_lo // cell_px, col_hi // cell_px + 1):
+            mm = free_mm[a, b]
+            if mm == 0 or not np.float64(mm) * 0.001 > beyond_m:
+                return False
+    return True
+
+
+@jit
 def seen_through_rows(free_mm, cell_px, width, height, fx, fy, cx, cy, T_W_S, voxel_size_m, noise_fraction, seq,
                       block_lo, block_hi, voxels, vkeys, vtable, block_keys, block_bits, btable, n_blocks):
     """Rows of the voxels that a free-space image saw through and that this observation (`seq`)
-    did not hit: a voxel whose centre, in the camera frame at depth z > 0, projects to the pixel
-    (row, col) = (floor(fy y / z + cy + 0.5), floor(fx x / z + cx + 0.5)) inside the image, whose
-    cell's depth d > 0 satisfies d > z + voxel_size_m + noise_fraction * z.
+    did not hit: a voxel whose centre, in the camera frame at depth z > 0, projects to
+    (u, v) = (fx x / z + cx, fy y / z + cy), the pixel (floor(v + 0.5), floor(u + 0.5)) inside the
+    image, and every cell under its footprint (the pixels within r = (sqrt(3) / 2) voxel_size_m
+    max(fx, fy) / z of (u, v), clipped to the image) has a depth d > 0 with
+    d > z + voxel_size_m + noise_fraction * z. The centre's cell is tested first: it fails for
+    nearly every voxel, so the footprint is looked at for the few that pass.
 
     Only the blocks within [block_lo, block_hi] (the frustum's box) are visited: looked up one by
     one, or the map's blocks scanned when it has fewer, so the cost follows the frustum, not the
@@ -1081,6 +1100,7 @@ def seen_through_rows(free_mm, cell_px, width, height, fx, fy, cx, cy, T_W_S, vo
     r00, r01, r02, t0 = T_W_S[0, 0], T_W_S[0, 1], T_W_S[0, 2], T_W_S[0, 3]
     r10, r11, r12, t1 = T_W_S[1, 0], T_W_S[1, 1], T_W_S[1, 2], T_W_S[1, 3]
     r20, r21, r22, t2 = T_W_S[2, 0], T_W_S[2, 1], T_W_S[2, 2], T_W_S[2, 3]
+    radius_m = 0.5 * np.sqrt(3.0) * voxel_size_m  # the voxel's bounding sphere
     out = np.empty(1024, dtype=np.int32)
     count = 0
     span = (block_hi[0] - block_lo[0] + 1) * (block_hi[1] - block_lo[1] + 1) * (block_hi[2] - block_lo[2] + 1)
@@ -1128,8 +1148,12 @@ def seen_through_rows(free_mm, cell_px, width, height, fx, fy, cx, cy, T_W_S, vo
                 row = np.floor(fy * y / z + cy + 0.5)
                 if not (col >= 0.0 and col < width and row >= 0.0 and row < height):
                     continue
+                beyond_m = z + voxel_size_m + noise_fraction * z
                 mm = free_mm[np.int64(row) // cell_px, np.int64(col) // cell_px]
-                if mm == 0 or not np.float64(mm) * 0.001 > z + voxel_size_m + noise_fraction * z:
+                if mm == 0 or not np.float64(mm) * 0.001 > beyond_m:
+                    continue
+                if not _footprint_seen_through(free_mm, cell_px, width, height, fx * x / z + cx,
+                                                             fy * y / z + cy, radius_m * max(fx, fy) / z, beyond_m):
                     continue
                 v, _ = _find(vtable, vkeys, pack_key(vi, vj, vk))  # a few per frame: the helper's cost is nothing
                 if v == EMPTY or voxels[v].last_seq == seq:

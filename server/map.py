@@ -394,7 +394,7 @@ def _reduce_rows(frame: Frame, settings: MapSettings, rows: slice, copy: bool) -
 
 def edge_free_labels(frame: Frame, depth_edge_ratio: float, rows: slice = slice(None)) -> np.ndarray:
     """`tcsm.schemas.voxels.edge_free_labels` of some rows, in numba (2 ms for 640 x 480)."""
-    if depth_edge_ratio == 0.0:
+    if depth_edge_ratio == 0.0 or not np.any(frame.labels[rows] != UNLABELED):  # no label to drop (0.1 ms)
         return np.ascontiguousarray(frame.labels[rows])
     start, end, _ = rows.indices(frame.intrinsics.height)
     out = np.empty((max(0, end - start), frame.intrinsics.width), dtype=np.uint16)

@@ -108,9 +108,11 @@ class ReferenceMap:
 
     def _clear(self, frame: Frame) -> None:
         """Free space, voxel by voxel and pixel by pixel: a voxel not hit by this frame whose
-        centre projects into the image at depth z, onto a cell of FREE_SPACE_CELL_PX x
-        FREE_SPACE_CELL_PX pixels that are all valid and whose depths, in whole millimetres, all
-        exceed z + voxel_size_m + FREE_SPACE_NOISE_FRACTION z, was seen through: each of its
+        centre projects into the image at depth z, and whose footprint (the pixels within
+        r = (sqrt(3) / 2) voxel_size_m max(fx, fy) / z of its centre's projection, its bounding
+        sphere's, clipped to the image) lies on cells of FREE_SPACE_CELL_PX x FREE_SPACE_CELL_PX
+        pixels that are all valid and whose depths, in whole millimetres, all exceed
+        z + voxel_size_m + FREE_SPACE_NOISE_FRACTION z, was seen through: each of its
         confidences and its hits (rounded down) are multiplied by 1 - FREE_SPACE_DECAY, and it is
         removed when its hits reach 0 or its label confidence falls below
         FREE_SPACE_MIN_CONFIDENCE."""
@@ -128,20 +130,25 @@ class ReferenceMap:
             x, y, z = (T[0][a] * d[0] + T[1][a] * d[1] + T[2][a] * d[2] for a in range(3))
             if not z > 0.0:
                 continue
-            col = math.floor(fx * x / z + cx + 0.5)
-            row = math.floor(fy * y / z + cy + 0.5)
+            u, v = fx * x / z + cx, fy * y / z + cy
+            col, row = math.floor(u + 0.5), math.floor(v + 0.5)
             if not (0 <= col < width and 0 <= row < height):
                 continue
             beyond = z + self.voxel_size_m + FREE_SPACE_NOISE_FRACTION * z
-            a, b = row // cell, col // cell
+            radius_px = 0.5 * math.sqrt(3.0) * self.voxel_size_m * max(fx, fy) / z
+            col_lo, col_hi = max(0, math.floor(u - radius_px + 0.5)), min(width - 1, math.floor(u + radius_px + 0.5))
+            row_lo, row_hi = max(0, math.floor(v - radius_px + 0.5)), min(height - 1, math.floor(v + radius_px + 0.5))
             seen_through = True
-            for r in range(a * cell, min(height, (a + 1) * cell)):
-                for q in range(b * cell, min(width, (b + 1) * cell)):
-                    pixel_m = float(depth[r][q]) * frame.depth_scale
-                    if not (pixel_m > 0.0 and pixel_m >= frame.min_depth_m and pixel_m <= frame.max_depth_m):
-                        seen_through = False  # a pixel that saw nothing says nothing
-                    elif not min(math.floor(pixel_m * 1000.0), 65535) * 0.001 > beyond:
-                        seen_through = False
+            for a in range(row_lo // cell, row_hi // cell + 1):  # every cell under the footprint
+                for b in range(col_lo // cell, col_hi // cell + 1):
+                    for r in range(a * cell, min(height, (a + 1) * cell)):
+                        for q in range(b * cell, min(width, (b + 1) * cell)):
+                            pixel_m = float(depth[r][q]) * frame.depth_scale
+                            if not (pixel_m > 0.0 and pixel_m >= frame.min_depth_m
+                                    and pixel_m <= frame.max_depth_m):
+                                seen_through = False  # a pixel that saw nothing says nothing
+                            elif not min(math.floor(pixel_m * 1000.0), 65535) * 0.001 > beyond:
+                                seen_through = False
             if not seen_through:
                 continue
             for s in voxel.classes:

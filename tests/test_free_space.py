@@ -5,6 +5,7 @@ exactly the paper's update."""
 from __future__ import annotations
 
 import hashlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from test_bus import BusServer
 from test_map import CLASSES, assert_same_as_reference, frames, make_frame, poses
 
 from tcsm.client import MapClient, MapReplica
+from tcsm.client.sources import read_depth_png
 from tcsm.schemas import Intrinsics, VoxelObservation
 from tcsm.schemas.voxels import (
     BLOCK_SHIFT,
@@ -252,3 +254,36 @@ def test_a_decay_map_forgets_over_rest_and_zenoh_its_replica_too_and_after_a_res
             assert http.stats("moved").free_space == "decay" and "chair" not in http.stats("moved").per_class
     finally:
         server.stop()
+
+
+# ---------------------------------------------------------------------- real, static frames
+ROOT = Path(__file__).resolve().parents[1]
+REAL_SEQUENCES = {  # (depth images, focal length, at most this share of the `off` map's voxels removed)
+    "3dmatch": (sorted((ROOT / "tests" / "data" / "3dmatch-sample" / "seq-01").glob("*.depth.png")), 570.342, 0.001),
+    "7scenes": (sorted((ROOT.parent / "shared" / "data" / "7scenes-sample" / "seq-01").glob("*.depth.png")), 585.0,
+                0.01),
+}
+
+
+@pytest.mark.parametrize("name", sorted(REAL_SEQUENCES))
+def test_decay_forgets_next_to_nothing_of_a_real_static_room(name):
+    # Real Kinect frames of rooms that do not change: what decay removes is what the map loses
+    # of real surface. The centre-cell test of a voxel's projection removed 0.8% (3DMatch) and
+    # 4.7% (7-Scenes) of the voxels here, the silhouettes and grazing surfaces; testing every
+    # cell under the voxel's footprint removes 0.02% and 0.5% (7-Scenes' poses are KinectFusion's,
+    # not exactly consistent: some of what it removes was seen through by a pose a little off).
+    paths, focal, most = REAL_SEQUENCES[name]
+    assert paths, f"the {name} frames are missing"
+    maps = {mode: SemanticMap(MapSettings(voxel_size_m=0.05, free_space=mode)) for mode in ("off", "decay")}
+    for i, path in enumerate(paths):
+        depth = read_depth_png(path)
+        T = np.loadtxt(str(path).replace(".depth.png", ".pose.txt"))
+        u, _, vt = np.linalg.svd(T[:3, :3])  # the nearest rotation: real rotations are orthonormal to ~1e-4
+        T[:3, :3] = u @ vt
+        frame = make_frame(np.where(depth == 65535, 0, depth).astype(np.uint16), np.full(depth.shape, 65535, np.uint16),
+                           np.zeros(depth.shape, np.float32), T,
+                           Intrinsics(fx=focal, fy=focal, cx=320.0, cy=240.0, width=640, height=480), agent_seq=i)
+        for semantic_map in maps.values():
+            semantic_map.integrate(frame)
+    kept, all_ = maps["decay"].n_voxels, maps["off"].n_voxels
+    assert all_ > 9000 and 1 - kept / all_ <= most, (kept, all_)
