@@ -172,9 +172,9 @@ def run_eval(args: argparse.Namespace) -> int:
         from tcsm.agent.fidelity import run_fidelity
 
         return run_fidelity(args)
-    if args.depth_edge_ratio is not None:
-        print("tcsm eval: --depth-edge-ratio is an option of `tcsm eval fidelity` only (the other experiments' maps "
-              "take the map default)", file=sys.stderr)
+    if args.depth_edge_ratio is not None or args.changed:
+        print("tcsm eval: --depth-edge-ratio and --changed are options of `tcsm eval fidelity` only",
+              file=sys.stderr)
         return 2
 
     size = SIZES["full" if args.full else "smoke" if args.smoke else "quick"]
@@ -292,6 +292,9 @@ def register(subparsers) -> None:
     parser.add_argument("--perception", default=None, choices=("perfect", "good", "glee-like", "noisy"),
                         help="noise preset (default good; the gamma experiment sweeps its own)")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    parser.add_argument("--changed", action="store_true",
+                        help="fidelity only: tour each house, change it as dynamic does (objects moved, removed, "
+                             "added), tour it again, and measure the share of what left that the map forgot")
     parser.add_argument("--depth-edge-ratio", nargs="+", type=float, default=None, metavar="RATIO",
                         help="fidelity only: the maps' depth_edge_ratio, one tour per value (default: the map default "
                              f"{DEFAULT_DEPTH_EDGE_RATIO}; 0 keeps every label)")

@@ -241,6 +241,60 @@ def measure(truth: Truth, map_keys: np.ndarray, map_class: np.ndarray, objects: 
     return Fidelity(classes, objects, boxes)
 
 
+# ------------------------------------------------------------------------------ forgetting
+@dataclass
+class Forgetting:
+    """What a map forgot of the instances that left their place (moved or removed) between two
+    tours: of those the first tour's map found (`gone`), those whose old place the second tour
+    looked at in at least `min_looks` frames (`looked_at`), and of those the ones the map no
+    longer holds there (`forgotten`: no object of their class overlaps their old box)."""
+
+    gone: int = 0
+    looked_at: int = 0
+    forgotten: int = 0
+    min_looks: int = 4
+    looks: dict[int, int] = field(default_factory=dict)  # instance id -> frames of the second tour
+
+    @property
+    def share(self) -> float | None:
+        return self.forgotten / self.looked_at if self.looked_at else None
+
+
+def looked_at_box(depth_m: np.ndarray, camera, T_W_S: np.ndarray, low_W: np.ndarray, high_W: np.ndarray) -> bool:
+    """Whether a camera (depth image, pose) saw through the centre of a box: it projects into the
+    image at depth z > 0 and the depth there is beyond the box's far half (z + half its size)."""
+    centre_W = 0.5 * (low_W + high_W)
+    x, y, z = T_W_S[:3, :3].T @ (centre_W - T_W_S[:3, 3])
+    if not z > 0.0:
+        return False
+    col, row = int(np.floor(camera.fx * x / z + camera.cx + 0.5)), int(np.floor(camera.fy * y / z + camera.cy + 0.5))
+    if not (0 <= col < camera.width and 0 <= row < camera.height):
+        return False
+    d = float(depth_m[row, col])
+    return bool(d > z + 0.5 * float(np.max(high_W - low_W)))
+
+
+def forgotten(before: Fidelity, gone_ids: list[int], looks: dict[int, int], objects_after: list[ObjectMatch],
+              min_looks: int = 4) -> Forgetting:
+    """`Forgetting` of the instances `gone_ids` (moved or removed after the tour `before`
+    measured), given how many frames of the second tour looked at each one's old place and the
+    map's objects after it."""
+    result = Forgetting(min_looks=min_looks, looks={i: looks.get(i, 0) for i in gone_ids})
+    found = {m.instance for m in before.matches if m.instance != NO_INSTANCE}
+    for inst in gone_ids:
+        if inst not in found or inst not in before.instance_boxes:
+            continue
+        result.gone += 1
+        if looks.get(inst, 0) < min_looks:
+            continue
+        result.looked_at += 1
+        class_id, low, high = before.instance_boxes[inst]
+        still = any(o.class_id == class_id and np.all(o.bbox_min_W < high) and np.all(low < o.bbox_max_W)
+                    for o in objects_after)
+        result.forgotten += int(not still)
+    return result
+
+
 # ------------------------------------------------------------------------------------ a run
 @dataclass(frozen=True)
 class FidelityRun:
@@ -249,11 +303,17 @@ class FidelityRun:
     free_space: str
     poses: int | None = None  # the tour's first poses only (None: all)
     depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO
+    changed: bool = False  # tour, change the house as `dynamic` does, tour again; measure what was forgotten
 
 
-def run_tour(run: FidelityRun, client, map_id: str, assets: str | None = None, seed: int = 0) -> tuple[Fidelity, int]:
+def run_tour(run: FidelityRun, client, map_id: str, assets: str | None = None,
+             seed: int = 0) -> tuple[Fidelity, int, Forgetting | None]:
     """Post `run`'s camera tour to a fresh map `map_id` as the navigator posts, and measure it;
-    the fidelity and the number of frames."""
+    the fidelity, the number of frames and (a `changed` run: the house changed after the tour as
+    `tcsm eval dynamic` changes it, then toured again, the fidelity measured against the house
+    as it is now) what the map forgot of what left."""
+    from tcsm.agent.changes import change_scene
+    from tcsm.agent.experiments import SIZES
     from tcsm.agent.navigator import perceived_frame
     from tcsm.agent.noise import SegmentationNoise
     from tcsm.agent.scenes import load_scene
@@ -261,30 +321,53 @@ def run_tour(run: FidelityRun, client, map_id: str, assets: str | None = None, s
     from tcsm.agent.tour import camera_tour
 
     scene = load_scene(run.scene, assets)
-    simulator = Simulator(scene)
     noise = SegmentationNoise(run.perception, seed=seed)
     client.create_map(map_id, voxel_size_m=VOXEL_SIZE_M, free_space=run.free_space,
                       depth_edge_ratio=run.depth_edge_ratio)
     ids = client.register_labels(map_id, list(CATEGORIES))
     table = np.array([ids[c] for c in CATEGORIES], np.uint16)
     class_of_label = {int(table[k]): k for k in range(len(CATEGORIES))}
-    truth = TruthAccumulator(scene)
-    poses = camera_tour(scene, simulator.grid, seed=seed)[:run.poses]
-    for agent_seq, (x, y, yaw_rad) in enumerate(poses):
-        view = simulator.render(camera_pose(x, y, yaw_rad))
-        labels, confidences = noise(view.instance, view.class_id, view.depth_m)
-        frame = perceived_frame(view.depth_m, labels, confidences, table, CAMERA, view.T_W_S, "tour", agent_seq,
-                                float(agent_seq))
-        client.post_frame(map_id, frame)
-        truth.add(frame, view.instance, view.class_id)
-    voxels = client.voxels(map_id, fields=("index", "label"))
-    index = np.asarray(voxels["index"]).reshape(-1, 3).astype(np.int32)
-    label = np.asarray(voxels["label"]).astype(np.int64)
-    map_class = np.array([class_of_label.get(int(v), -1) for v in label], np.int64) if label.size else label
-    found = client.objects(map_id, min_confidence=AGENT_MIN_CONFIDENCE, min_voxels=AGENT_OBJECT_MIN_VOXELS).objects
-    objects = [ObjectMatch(class_of_label.get(o.label, -1), np.array(o.bbox_min_W), np.array(o.bbox_max_W))
-               for o in found if class_of_label.get(o.label, -1) not in STRUCTURE_IDS]
-    return measure(truth.truth(), pack_keys(index), map_class, objects), len(poses)
+    agent_seq = 0
+
+    def tour(house: Scene, watch: dict[int, tuple[np.ndarray, np.ndarray]]) -> tuple[TruthAccumulator, dict, int]:
+        nonlocal agent_seq
+        simulator = Simulator(house)
+        truth = TruthAccumulator(house)
+        looks = dict.fromkeys(watch, 0)
+        poses = camera_tour(house, simulator.grid, seed=seed)[:run.poses]
+        for x, y, yaw_rad in poses:
+            view = simulator.render(camera_pose(x, y, yaw_rad))
+            labels, confidences = noise(view.instance, view.class_id, view.depth_m)
+            frame = perceived_frame(view.depth_m, labels, confidences, table, CAMERA, view.T_W_S, "tour", agent_seq,
+                                    float(agent_seq))
+            agent_seq += 1
+            client.post_frame(map_id, frame)
+            truth.add(frame, view.instance, view.class_id)
+            for inst, (low, high) in watch.items():
+                looks[inst] += looked_at_box(view.depth_m, CAMERA, view.T_W_S, low, high)
+        return truth, looks, len(poses)
+
+    def measured(truth: TruthAccumulator) -> tuple[Fidelity, list[ObjectMatch]]:
+        voxels = client.voxels(map_id, fields=("index", "label"))
+        index = np.asarray(voxels["index"]).reshape(-1, 3).astype(np.int32)
+        label = np.asarray(voxels["label"]).astype(np.int64)
+        map_class = np.array([class_of_label.get(int(v), -1) for v in label], np.int64) if label.size else label
+        found = client.objects(map_id, min_confidence=AGENT_MIN_CONFIDENCE, min_voxels=AGENT_OBJECT_MIN_VOXELS).objects
+        objects = [ObjectMatch(class_of_label.get(o.label, -1), np.array(o.bbox_min_W), np.array(o.bbox_max_W))
+                   for o in found if class_of_label.get(o.label, -1) not in STRUCTURE_IDS]
+        return measure(truth.truth(), pack_keys(index), map_class, objects), objects
+
+    truth, _, frames = tour(scene, {})
+    if not run.changed:
+        return measured(truth)[0], frames, None
+    before, _ = measured(truth)
+    moved, removed, added = SIZES["quick"].changes  # as `tcsm eval dynamic` changes a house
+    changed, change = change_scene(scene, seed, move=moved, remove=removed, add=added)
+    gone = [c.id for c in change.changes if c.kind in ("moved", "removed")]
+    watch = {i: before.instance_boxes[i][1:] for i in gone if i in before.instance_boxes}
+    truth, looks, more = tour(changed, watch)
+    after, objects = measured(truth)
+    return after, frames + more, forgotten(before, gone, looks, objects)
 
 
 # ---------------------------------------------------------------------------- tcsm eval fidelity
@@ -307,8 +390,8 @@ FIDELITY_SIZES = {
 
 
 def fidelity_runs(size: FidelitySize, scenes=None, perception: str | None = None,
-                  depth_edge_ratios=None) -> list[FidelityRun]:
-    return [FidelityRun(scene, preset, free_space, size.poses, ratio) for scene in (scenes or size.scenes)
+                  depth_edge_ratios=None, changed: bool = False) -> list[FidelityRun]:
+    return [FidelityRun(scene, preset, free_space, size.poses, ratio, changed) for scene in (scenes or size.scenes)
             for preset in ((perception,) if perception else size.presets) for free_space in size.free_space
             for ratio in (depth_edge_ratios or (DEFAULT_DEPTH_EDGE_RATIO,))]
 
@@ -341,6 +424,19 @@ def write_report(out: Path, rows: list[dict]) -> Path:
                      f"{s['instances']} | {_figure(s['recall'])} | {_figure(s['precision'])} | "
                      f"{_figure(s['objects_per_instance'], percent=False)} | {s['false_objects']} | "
                      f"{_figure(s['present'])} | {_figure(s['right'])} | {_figure(s['wrong'])} |")
+    changed = [row for row in rows if row.get("forgetting")]
+    if changed:
+        lines += ["", "Changed houses (`--changed`: toured, changed as `tcsm eval dynamic` changes them, toured again; "
+                  "the figures above are against the house as it is now). Of the instances that left their place "
+                  "and that the first tour's map found: those whose old place the second tour looked at in at least "
+                  f"{changed[0]['forgetting']['min_looks']} frames, and the share of those the map no longer holds there:",
+                  "", "| house | perception | free space | depth edge ratio | gone | looked at | forgotten % |",
+                  "|---|---|---|---|---|---|---|"]
+        for row in changed:
+            f = row["forgetting"]
+            share = f["forgotten"] / f["looked_at"] if f["looked_at"] else None
+            lines.append(f"| {row['house']} | {row['perception']} | {row['free_space']} | "
+                         f"{row.get('depth_edge_ratio', 0.0):g} | {f['gone']} | {f['looked_at']} | {_figure(share)} |")
     lines += ["", "Per class (goal classes, then the other furniture the houses hold):", ""]
     for row in rows:
         lines += [f"### {row['house']}, {row['perception']}, {row['free_space']}, depth edge ratio "
@@ -415,7 +511,7 @@ def run_fidelity(args: argparse.Namespace) -> int:
         print(f"tcsm eval: --depth-edge-ratio takes values in [0, {MAX_DEPTH_EDGE_RATIO:g}], got {ratios}",
               file=sys.stderr)
         return 2
-    runs = fidelity_runs(size, args.scenes, args.perception, ratios)
+    runs = fidelity_runs(size, args.scenes, args.perception, ratios, getattr(args, "changed", False))
     try:
         for scene in {r.scene for r in runs}:
             load_scene(scene, assets)
@@ -433,7 +529,7 @@ def run_fidelity(args: argparse.Namespace) -> int:
             MapClient.http(url, timeout_s=120) as client, Progress(len(runs), "tcsm eval fidelity", "tour") as bar:
         for k, run in enumerate(runs):
             started = time.monotonic()
-            fidelity, frames = run_tour(run, client, f"fidelity-{k}", assets)
+            fidelity, frames, forgetting = run_tour(run, client, f"fidelity-{k}", assets)
             client.delete_map(f"fidelity-{k}")
             house = house_name(run.scene)
             plot_path = (out / f"fidelity-{k}-{house.replace(':', '-')}-{run.perception}-{run.free_space}-"
@@ -442,7 +538,8 @@ def run_fidelity(args: argparse.Namespace) -> int:
                            f"{run.depth_edge_ratio:g}: {frames} frames", plot_path)
             rows.append({**asdict(run), "house": house, "frames": frames, "seconds": round(time.monotonic() - started, 1),
                          "summary": fidelity.summary(), "plot": plot_path.name,
-                         "classes": {n: asdict(c) for n, c in fidelity.classes.items()}})
+                         "classes": {n: asdict(c) for n, c in fidelity.classes.items()},
+                         "forgetting": None if forgetting is None else asdict(forgetting)})
             bar.update(1)
     (out / "fidelity.json").write_text(json.dumps(rows, indent=1) + "\n")
     path = write_report(out, rows)

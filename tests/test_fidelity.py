@@ -14,7 +14,18 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tcsm.agent.fidelity import NO_INSTANCE, VOXEL_SIZE_M, ObjectMatch, Truth, majority, measure
+from tcsm.agent.fidelity import (
+    NO_INSTANCE,
+    VOXEL_SIZE_M,
+    Fidelity,
+    ObjectMatch,
+    Truth,
+    forgotten,
+    looked_at_box,
+    majority,
+    measure,
+)
+from tcsm.agent.sim import CAMERA, camera_pose
 from tcsm.agent.scene import CLASS_ID
 from tcsm.schemas.voxels import pack_keys, voxel_centers
 
@@ -92,16 +103,46 @@ def test_matching_counts_split_missed_false_and_confused_objects_and_the_surface
     assert summary["objects_per_instance"] == 3 / 2
 
 
+def test_a_camera_looks_at_a_box_when_its_centre_projects_inside_and_the_depth_lies_beyond_it():
+    T_W_S = camera_pose(0.0, 0.0, 0.0)  # at (0, 0, 0.88), looking along +x
+    low, high = np.array([1.8, -0.2, 0.68]), np.array([2.2, 0.2, 1.08])  # 2 m ahead, at eye height
+    far, near = np.full((CAMERA.height, CAMERA.width), 4.0), np.full((CAMERA.height, CAMERA.width), 2.1)
+    assert looked_at_box(far, CAMERA, T_W_S, low, high)  # the wall behind: the box's place seen through
+    assert not looked_at_box(near, CAMERA, T_W_S, low, high)  # something still there
+    assert not looked_at_box(far, CAMERA, camera_pose(0.0, 0.0, np.pi), low, high)  # behind the camera
+    assert not looked_at_box(far, CAMERA, camera_pose(0.0, 0.0, 1.2), low, high)  # outside the image
+
+
+def test_forgetting_counts_the_found_instances_looked_at_and_the_ones_no_object_holds_any_more():
+    boxes = {1: (CHAIR, np.zeros(3), np.ones(3)), 2: (CHAIR, np.full(3, 5.0), np.full(3, 6.0)),
+             3: (TABLE, np.full(3, 10.0), np.full(3, 11.0)), 4: (CHAIR, np.full(3, 20.0), np.full(3, 21.0))}
+    before = Fidelity({}, [ObjectMatch(CHAIR, np.zeros(3), np.ones(3), 1), ObjectMatch(CHAIR, np.full(3, 5.0),
+                                                                                        np.full(3, 6.0), 2),
+                           ObjectMatch(TABLE, np.full(3, 10.0), np.full(3, 11.0), 3)], boxes)
+    after = [ObjectMatch(CHAIR, np.full(3, 5.5), np.full(3, 5.8)),  # chair 2 still held where it stood
+             ObjectMatch(CHAIR, np.full(3, 10.2), np.full(3, 10.8))]  # a chair where the table stood: not a table
+    # 1 forgotten; 2 still held; 3 (a table) forgotten; 4 never found; 3's old place looked at too little
+    result = forgotten(before, [1, 2, 3, 4], {1: 5, 2: 4, 3: 9, 4: 9}, after, min_looks=4)
+    assert (result.gone, result.looked_at, result.forgotten, result.share) == (3, 3, 2, 2 / 3)
+    assert forgotten(before, [1, 2, 3], {1: 5, 2: 3, 3: 0}, after).looked_at == 1
+    assert forgotten(before, [], {}, after).share is None
+
+
 @pytest.mark.slow
 def test_tcsm_eval_fidelity_measures_real_maps_against_the_truth(tmp_path):
     out = tmp_path / "fidelity"
-    done = subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "eval", "fidelity", "--smoke", "--out", str(out)],
-                          capture_output=True, text=True, timeout=600)
+    # --changed: the house toured, changed as `dynamic` changes it, toured again (40 poses each)
+    done = subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "eval", "fidelity", "--smoke", "--changed",
+                           "--out", str(out)], capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     rows = json.loads((out / "fidelity.json").read_text())
-    assert [(r["scene"], r["perception"], r["free_space"], r["frames"]) for r in rows] == [
-        ("seed:3", "good", "off", 40), ("seed:3", "good", "decay", 40)]
+    assert [(r["scene"], r["perception"], r["free_space"], r["depth_edge_ratio"], r["frames"]) for r in rows] == [
+        ("seed:3", "good", "off", 0.05, 80), ("seed:3", "good", "decay", 0.05, 80)]
     off, decay = rows
+    for row in rows:  # seed:3's change moves and removes 3 instances; `off` forgets none of them
+        f = row["forgetting"]
+        assert f["gone"] <= 3 and set(f["looks"]) and 0 <= f["forgotten"] <= f["looked_at"] <= f["gone"]
+    assert off["forgetting"]["forgotten"] == 0
     # The truth's voxels are the map's keys: a map that forgets nothing holds every one of them.
     assert off["summary"]["present"] == 1.0 and off["classes"]["all"]["true_voxels"] > 10_000
     assert decay["summary"]["present"] <= 1.0 and decay["classes"]["all"]["true_voxels"] == off["classes"]["all"]["true_voxels"]
@@ -112,8 +153,8 @@ def test_tcsm_eval_fidelity_measures_real_maps_against_the_truth(tmp_path):
         assert s["right"] + s["wrong"] == s["present"] or abs(s["right"] + s["wrong"] - s["present"]) < 1e-12
         assert (out / row["plot"]).stat().st_size > 10_000
     report = (out / "fidelity.md").read_text()
-    assert "| seed:3 | good | off | 40 |" in report and "| seed:3 | good | decay | 40 |" in report
-    assert "| seed:3 | good | off | 40 |" in done.stdout
+    assert "| seed:3 | good | off | 0.05 | 80 |" in report and "| seed:3 | good | decay | 0.05 | 80 |" in report
+    assert "| seed:3 | good | off | 0.05 | 80 |" in done.stdout and "Changed houses" in report
     bad = subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "eval", "fidelity", "--smoke", "--scenes",
                           str(tmp_path / "no-such-house.json"), "--out", str(out)], capture_output=True, text=True,
                          timeout=120)
