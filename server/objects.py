@@ -1,7 +1,12 @@
 """The object inventory: connected components of each class in a map.
 
-An object is a 26-connected set of voxels whose label (argmax class) is the same and whose
-confidence in it is at least `min_confidence`. `find_objects` computes them from scratch;
+An object is a set of voxels whose label (argmax class) is the same and whose confidence in it is
+at least `min_confidence`, connected through voxels at most `OBJECT_REACH_VOXELS` apart (per axis:
+the Chebyshev distance of their indices), so gaps of up to two voxels (10 cm at 0.05 m) do not
+split one object: the gaps occlusion leaves, a chair's seat from its legs, a label missing on a
+band of depth edges (issue 30: on glee-like tours this took the apartments' objects per true
+instance from 1.27 and 1.20 to 1.09 and 1.00, recall unchanged). `reach_voxels=1` is plain
+26-connectivity. `find_objects` computes them from scratch;
 `ObjectInventory` keeps the default inventory up to date from the blocks changed since it was
 last brought up to date (issue 15: a query or a checkpoint of a 2M-voxel map no longer recomputes
 every component), its objects' ids with them (only the objects an update found are matched, by
@@ -19,19 +24,28 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from tcsm.schemas import api
 from tcsm.schemas.frame import UNLABELED
-from tcsm.schemas.voxels import BLOCK_SHIFT, pack_keys, unpack_keys, voxel_centers
+from tcsm.schemas.voxels import (
+    BLOCK_SHIFT,
+    BLOCK_SIZE,
+    KEY_BITS,
+    KEY_OFFSET,
+    MAX_VOXEL_COORD,
+    MIN_VOXEL_COORD,
+    pack_keys,
+    unpack_keys,
+    voxel_centers,
+)
+from tcsm.server.kernels import jit, pack_key
 from tcsm.server.map import RemovalsForgotten, SemanticMap, VoxelCloud
 
 DEFAULT_MIN_CONFIDENCE = api.defaults(api.ObjectsQuery)["min_confidence"]  # the objects query's
 DEFAULT_MIN_VOXELS = 3
-# Half of the 26 neighbour offsets: each pair of neighbours is found once.
-_FORWARD_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)
-                             if (i, j, k) > (0, 0, 0)], dtype=np.int32)
+# Voxels of one class at most this far apart (per axis, in voxels) are one object. At most
+# BLOCK_SIZE: the inventory's region then stays within the changed blocks' neighbours.
+OBJECT_REACH_VOXELS = 3
 _ALL_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], dtype=np.int32)
 # carry_over: a box covering more grid cells than this is matched against every box instead.
 MAX_CELLS_PER_BOX = 64
@@ -97,27 +111,90 @@ def unique_pairs(first: np.ndarray, second: np.ndarray) -> np.ndarray:
     return np.stack([a[keep], b[keep]], axis=1).astype(np.int64)
 
 
+@jit
+def _root(parent, p):
+    """The root of sorted position p (path halving)."""
+    while parent[p] != p:
+        parent[p] = parent[parent[p]]
+        p = parent[p]
+    return p
+
+
+@jit
+def link_components(sorted_keys, order, label, reach_voxels, component_out):
+    """Per voxel its component in `component_out`: voxels of one label at most `reach_voxels`
+    apart per axis are linked; components are numbered 0.. in the order of their first voxel.
+    Returns their number. `sorted_keys` are the voxels' packed keys in ascending order, `order`
+    their rows (the argsort), `label` per row.
+
+    A sweep instead of a hash: a voxel's neighbours at offset (di, dj, *) are the run of sorted
+    keys from (i + di, j + dj, k - reach) to (i + di, j + dj, k + reach), and that run's start
+    only moves forward as the sweep does, so per (di, dj) of the forward half one pointer follows
+    it: ((2 reach + 1)^2 + 1) / 2 pointers, each key visited a few times, in cache order. The
+    union-find's root is each component's first row."""
+    n = sorted_keys.shape[0]
+    side = 2 * reach_voxels + 1
+    columns = (side * side + 1) // 2  # (0, 0) and the (di, dj) after it
+    pointer = np.zeros(columns, np.int64)
+    parent = np.arange(n)
+    mask = (np.int64(1) << KEY_BITS) - 1
+    for p in range(n):
+        key = sorted_keys[p]
+        i = (key >> (2 * KEY_BITS)) - KEY_OFFSET
+        j = ((key >> KEY_BITS) & mask) - KEY_OFFSET
+        k = (key & mask) - KEY_OFFSET
+        own = label[order[p]]
+        column = 0
+        for di in range(0, reach_voxels + 1):
+            for dj in range(-reach_voxels, reach_voxels + 1):
+                if di == 0 and dj < 0:
+                    continue  # the other half: found from the other voxel
+                a, b = i + di, j + dj
+                low_k = k + 1 if di == 0 and dj == 0 else max(k - reach_voxels, MIN_VOXEL_COORD)
+                high_k = min(k + reach_voxels, MAX_VOXEL_COORD)
+                if a > MAX_VOXEL_COORD or b < MIN_VOXEL_COORD or b > MAX_VOXEL_COORD or low_k > high_k:
+                    column += 1
+                    continue
+                first, last = pack_key(a, b, low_k), pack_key(a, b, high_k)
+                q = pointer[column]
+                while q < n and sorted_keys[q] < first:
+                    q += 1
+                pointer[column] = q
+                while q < n and sorted_keys[q] <= last:
+                    if label[order[q]] == own:
+                        x, y = _root(parent, p), _root(parent, q)
+                        if x != y:
+                            if order[x] < order[y]:
+                                parent[y] = x
+                            else:
+                                parent[x] = y
+                    q += 1
+                column += 1
+    position = np.empty(n, np.int64)
+    for p in range(n):
+        position[order[p]] = p
+    count = 0
+    for r in range(n):
+        root = order[_root(parent, position[r])]
+        if root == r:
+            component_out[r] = count
+            count += 1
+        else:
+            component_out[r] = component_out[root]  # the root (the first row) came before
+    return count
+
+
 def _components(index: np.ndarray, label: np.ndarray, confidence: np.ndarray, last_seq: np.ndarray,
-                voxel_size_m: float) -> _Components:
-    """The 26-connected components of voxels of one label each (index (N, 3) int32, unique)."""
+                voxel_size_m: float, reach_voxels: int = OBJECT_REACH_VOXELS) -> _Components:
+    """The components of voxels of one label each (index (N, 3) int32, unique), linked through
+    voxels at most `reach_voxels` apart (`link_components`)."""
     count = len(index)
+    if not 1 <= reach_voxels <= BLOCK_SIZE:
+        raise ValueError(f"reach_voxels must be in [1, {BLOCK_SIZE}], got {reach_voxels}")
     keys = pack_keys(index)
     order = np.argsort(keys)
-    sorted_keys = keys[order]
-    rows, cols = [], []
-    if count:
-        for offset in _FORWARD_OFFSETS:
-            neighbour = pack_keys(index + offset)
-            at = np.minimum(np.searchsorted(sorted_keys, neighbour), count - 1)
-            hit = np.flatnonzero(sorted_keys[at] == neighbour)
-            other = order[at[hit]]
-            same = label[hit] == label[other]
-            rows.append(hit[same])
-            cols.append(other[same])
-    rows_ = np.concatenate(rows) if rows else np.zeros(0, np.int64)
-    cols_ = np.concatenate(cols) if cols else np.zeros(0, np.int64)
-    graph = coo_matrix((np.ones(len(rows_), np.int8), (rows_, cols_)), shape=(count, count))
-    _, component = connected_components(graph, directed=False)
+    component = np.empty(count, np.int64)
+    link_components(keys[order], order, np.ascontiguousarray(label), int(reach_voxels), component)
     # Per-component statistics in one pass over the voxels sorted by component.
     by_component = np.argsort(component, kind="stable")
     sorted_component = component[by_component]
@@ -156,19 +233,20 @@ def _object(found: _Components, c: int, voxel_size_m: float) -> MapObject:
 
 
 def find_objects(semantic_map: SemanticMap, *, label: int | None = None,
-                 min_confidence: float = DEFAULT_MIN_CONFIDENCE,
-                 min_voxels: int = DEFAULT_MIN_VOXELS) -> list[MapObject]:
+                 min_confidence: float = DEFAULT_MIN_CONFIDENCE, min_voxels: int = DEFAULT_MIN_VOXELS,
+                 reach_voxels: int = OBJECT_REACH_VOXELS) -> list[MapObject]:
     """The objects of a map (of one class if `label` is given), largest first within each class,
     classes in id order."""
     return objects_of_cloud(semantic_map.voxels(label=label, min_confidence=min_confidence),
-                            semantic_map.settings.voxel_size_m, min_voxels=min_voxels)
+                            semantic_map.settings.voxel_size_m, min_voxels=min_voxels, reach_voxels=reach_voxels)
 
 
-def objects_of_cloud(cloud: VoxelCloud, voxel_size_m: float, *, min_voxels: int = DEFAULT_MIN_VOXELS) -> list[MapObject]:
+def objects_of_cloud(cloud: VoxelCloud, voxel_size_m: float, *, min_voxels: int = DEFAULT_MIN_VOXELS,
+                     reach_voxels: int = OBJECT_REACH_VOXELS) -> list[MapObject]:
     """`find_objects` of voxels already selected (copied out of a map, so this runs without its lock)."""
     labelled = cloud.label != UNLABELED
     found = _components(cloud.index[labelled], cloud.label[labelled], cloud.confidence[labelled],
-                        cloud.last_seq[labelled], voxel_size_m)
+                        cloud.last_seq[labelled], voxel_size_m, reach_voxels)
     # Classes in id order, largest first, ties in order of each component's first voxel.
     ranked = np.lexsort((np.arange(len(found.sizes)), -found.sizes, found.label))
     with no_cyclic_gc():
@@ -208,9 +286,9 @@ class ObjectInventory:
     """The objects of one map at `min_confidence` (the default inventory), brought up to date from
     the blocks changed since it last was, ids and all.
 
-    A change to a voxel can only change the components that have a voxel in its block or one
-    voxel from it (26-connectivity): in the changed block, or in the one-voxel shell of the
-    neighbouring blocks around it. So an update takes the qualifying voxels of the changed blocks,
+    A change to a voxel can only change the components that have a voxel in its block or within
+    `reach_voxels` of it: in the changed block, or in the shell `reach_voxels` deep of the
+    neighbouring blocks around it (`reach_voxels` <= the block size keeps the shell in them). So an update takes the qualifying voxels of the changed blocks,
     fresh from the map, plus every kept voxel of every component with a voxel in a changed block
     or its shell (unchanged outside the changed blocks, kept here), and computes the components of
     that region alone: every component it finds is whole (one that reached further would have
@@ -226,8 +304,17 @@ class ObjectInventory:
     """
 
     def __init__(self, voxel_size_m: float, *, min_confidence: float = DEFAULT_MIN_CONFIDENCE,
-                 min_voxels: int = DEFAULT_MIN_VOXELS, baseline: Callable[[], list[MapObject]] | None = None) -> None:
+                 min_voxels: int = DEFAULT_MIN_VOXELS, baseline: Callable[[], list[MapObject]] | None = None,
+                 reach_voxels: int = OBJECT_REACH_VOXELS) -> None:
+        if not 1 <= reach_voxels <= BLOCK_SIZE:
+            raise ValueError(f"reach_voxels must be in [1, {BLOCK_SIZE}], got {reach_voxels}")
         self.voxel_size_m = voxel_size_m
+        self.reach_voxels = reach_voxels
+        # A voxel lies within reach of a block if one of these offsets takes it into the block
+        # (per axis: -reach, 0 or +reach, as the block is a box at least reach wide).
+        self._shell_offsets = np.array([(i, j, k) for i in (-reach_voxels, 0, reach_voxels)
+                                        for j in (-reach_voxels, 0, reach_voxels)
+                                        for k in (-reach_voxels, 0, reach_voxels)], dtype=np.int32)
         self.min_confidence = min_confidence
         self.min_voxels = min_voxels
         self.baseline = baseline if baseline is not None else list
@@ -277,13 +364,13 @@ class ObjectInventory:
             block = self._blocks.pop(key, None)
             if block is not None:
                 touched.update(np.unique(block.component).tolist())
-        # The kept voxels one voxel from a changed block: their components may join the change.
+        # The kept voxels within reach of a changed block: their components may join the change.
         near = [self._blocks[key] for key in np.setdiff1d(block_neighbourhood(unpack_keys(blocks)), blocks).tolist()
                 if key in self._blocks]
         if near:
             index = np.concatenate([b.index for b in near])
             shell = np.zeros(len(index), bool)
-            for offset in _ALL_OFFSETS:
+            for offset in self._shell_offsets:
                 neighbour = pack_keys((index + offset) >> BLOCK_SHIFT)
                 at = np.minimum(np.searchsorted(blocks, neighbour), len(blocks) - 1)
                 shell |= blocks[at] == neighbour
@@ -311,7 +398,7 @@ class ObjectInventory:
         label = np.concatenate([b.label for b in region])
         confidence = np.concatenate([b.confidence for b in region])
         last_seq = np.concatenate([b.last_seq for b in region])
-        found = _components(index, label, confidence, last_seq, self.voxel_size_m)
+        found = _components(index, label, confidence, last_seq, self.voxel_size_m, self.reach_voxels)
         ids = self._next_component + np.arange(len(found.sizes), dtype=np.int64)
         self._next_component += len(found.sizes)
         component = ids[found.component]

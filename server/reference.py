@@ -207,3 +207,27 @@ def carry_over(current: list, previous: list, margin_m: float, next_id: int) -> 
                     obj.object_id = next_id
                     next_id += 1
     return next_id
+
+
+def components(index, label, reach_voxels: int) -> list[int]:
+    """Per voxel (a list of (i, j, k), unique) its object's number: voxels of one label at most
+    `reach_voxels` apart on every axis are one object, numbered in the order of their first
+    voxel. The literal definition (every voxel against every other, a search from each voxel not
+    yet numbered), the oracle of `tcsm.server.objects.link_components`."""
+    index = [tuple(int(v) for v in voxel) for voxel in index]
+    label = [int(v) for v in label]
+    number = [-1] * len(index)
+    count = 0
+    for first in range(len(index)):
+        if number[first] != -1:
+            continue
+        number[first], todo = count, [first]
+        while todo:
+            voxel = todo.pop()
+            for other in range(len(index)):
+                if (number[other] == -1 and label[other] == label[voxel]
+                        and max(abs(a - b) for a, b in zip(index[voxel], index[other])) <= reach_voxels):
+                    number[other] = count
+                    todo.append(other)
+        count += 1
+    return number

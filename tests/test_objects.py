@@ -15,11 +15,13 @@ from hypothesis import strategies as st
 from tcsm.schemas import ObservationError, VoxelObservation
 from tcsm.server import reference
 from tcsm.server.map import MapSettings, SemanticMap
+from tcsm.schemas.voxels import MAX_VOXEL_COORD, MIN_VOXEL_COORD, pack_keys
 from tcsm.server.objects import (
     MapObject,
     ObjectInventory,
     carry_over,
     find_objects,
+    link_components,
     overlapping_pairs,
 )
 from tcsm.server.store import Store
@@ -41,7 +43,7 @@ def observation(parts, agent_id="robot-1", agent_seq=0) -> VoxelObservation:
         agent_seq=agent_seq)
 
 
-def test_components_per_class_with_26_connectivity_and_filters():
+def test_components_per_class_and_filters():
     semantic_map = SemanticMap(SETTINGS)
     semantic_map.integrate(observation([
         cube((0, 0, 0), 3, 3), cube((3, 3, 3), 2, 3),  # touch at a corner: one object of 27 + 8
@@ -55,6 +57,32 @@ def test_components_per_class_with_26_connectivity_and_filters():
     assert big.bbox_min_W == pytest.approx([0, 0, 0]) and big.bbox_max_W == pytest.approx([0.5, 0.5, 0.5])
     assert big.max_confidence == pytest.approx(0.9) and big.first_seen_seq == big.last_seen_seq == 1
     assert objects[1].centroid_W == pytest.approx([1.1, 0.1, 0.1])
+
+
+_voxels = st.lists(st.tuples(st.integers(-6, 6), st.integers(-6, 6), st.integers(-3, 3), st.integers(0, 2)),
+                   max_size=120, unique_by=lambda v: v[:3])
+
+
+@given(_voxels, st.integers(1, 4), st.sampled_from([(0, 0, 0), (MIN_VOXEL_COORD, MAX_VOXEL_COORD - 6, 0),
+                                                    (MAX_VOXEL_COORD - 6, MIN_VOXEL_COORD + 6, MAX_VOXEL_COORD - 3)]))
+@settings(max_examples=300, deadline=None)
+def test_objects_link_voxels_of_one_class_within_reach_as_the_literal_definition_does(voxels, reach, corner):
+    # Near the key space's edges too, where a neighbour's coordinate would leave it.
+    index = np.array([v[:3] for v in voxels], np.int32).reshape(-1, 3) + np.array(corner, np.int32)
+    label = np.array([v[3] for v in voxels], np.uint16)
+    component = np.empty(len(index), np.int64)
+    count = link_components(np.sort(pack_keys(index)), np.argsort(pack_keys(index)), label, reach, component)
+    expected = reference.components(index, label, reach)
+    assert component.tolist() == expected and count == len(set(expected))
+
+
+def test_a_gap_of_two_voxels_is_one_object_and_three_are_two():
+    semantic_map = SemanticMap(SETTINGS)
+    semantic_map.integrate(observation([cube((0, 0, 0), 3, 1), cube((5, 0, 0), 3, 1),  # 2 empty columns
+                                        cube((11, 0, 0), 3, 1),  # 3 empty columns: another object
+                                        cube((0, 5, 0), 3, 2)]))  # another class, 2 away: another
+    assert [(o.label, o.voxels) for o in find_objects(semantic_map)] == [(1, 54), (1, 27), (2, 27)]
+    assert [o.voxels for o in find_objects(semantic_map, reach_voxels=1)] == [27, 27, 27, 27]
 
 
 def test_inventory_persists_ids_first_seen_and_agents_across_checkpoints(tmp_path):
@@ -158,11 +186,11 @@ _observation = st.tuples(st.tuples(*[st.integers(-9, 5)] * 3),
 _observations = st.lists(_observation, min_size=1, max_size=25)
 
 
-@given(_observations, st.data())
+@given(_observations, st.sampled_from([1, 3, 8]), st.data())
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-def test_the_incremental_inventory_equals_the_components_from_scratch(batches, data):
+def test_the_incremental_inventory_equals_the_components_from_scratch(batches, reach, data):
     semantic_map = SemanticMap(SETTINGS)
-    inventory = ObjectInventory(SETTINGS.voxel_size_m)
+    inventory = ObjectInventory(SETTINGS.voxel_size_m, reach_voxels=reach)
     agent_of, exact = {}, []
     for k, (corner, batch) in enumerate(batches):
         index = np.array([v[:3] for v in batch], np.int32) + np.array(corner, np.int32)
@@ -176,7 +204,7 @@ def test_the_incremental_inventory_equals_the_components_from_scratch(batches, d
             before, next_id_before = inventory.objects(), inventory.next_id
             changes = inventory.changes_since(semantic_map)
             inventory.update(*changes, agents_of=lambda seqs: {s: agent_of[s] for s in seqs})
-            expected = find_objects(semantic_map)
+            expected = find_objects(semantic_map, reach_voxels=reach)
             for o in expected:
                 o.agents = sorted({agent_of[int(s)] for s in o.voxel_seqs})
             assert _stats(inventory.objects()) == _stats(expected)
@@ -208,7 +236,7 @@ def test_the_inventory_merges_across_a_block_face_and_splits_again():
 
 def test_ids_live_on_the_components_through_a_merge_and_a_split_and_far_objects_are_left_alone():
     semantic_map = SemanticMap(SETTINGS)
-    inventory = ObjectInventory(SETTINGS.voxel_size_m)
+    inventory = ObjectInventory(SETTINGS.voxel_size_m, reach_voxels=1)  # B, a voxel from A, is another object
     agent_of = {}
 
     def step(parts, agent_id):
