@@ -226,7 +226,7 @@ def components(index, label, reach_voxels: int) -> list[int]:
             voxel = todo.pop()
             for other in range(len(index)):
                 if (number[other] == -1 and label[other] == label[voxel]
-                        and max(abs(a - b) for a, b in zip(index[voxel], index[other])) <= reach_voxels):
+                        and max(abs(a - b) for a, b in zip(index[voxel], index[other], strict=True)) <= reach_voxels):
                     number[other] = count
                     todo.append(other)
         count += 1

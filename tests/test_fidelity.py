@@ -25,8 +25,8 @@ from tcsm.agent.fidelity import (
     majority,
     measure,
 )
-from tcsm.agent.sim import CAMERA, camera_pose
 from tcsm.agent.scene import CLASS_ID
+from tcsm.agent.sim import CAMERA, camera_pose
 from tcsm.schemas.voxels import pack_keys, voxel_centers
 
 CHAIR, TABLE, FLOOR = CLASS_ID["chair"], CLASS_ID["table"], CLASS_ID["floor"]

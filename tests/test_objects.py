@@ -13,9 +13,9 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from tcsm.schemas import ObservationError, VoxelObservation
+from tcsm.schemas.voxels import MAX_VOXEL_COORD, MIN_VOXEL_COORD, pack_keys
 from tcsm.server import reference
 from tcsm.server.map import MapSettings, SemanticMap
-from tcsm.schemas.voxels import MAX_VOXEL_COORD, MIN_VOXEL_COORD, pack_keys
 from tcsm.server.objects import (
     MapObject,
     ObjectInventory,
