@@ -1,12 +1,13 @@
 """The object inventory: connected components of each class in a map.
 
 An object is a set of voxels whose label (argmax class) is the same and whose confidence in it is
-at least `min_confidence`, connected through voxels at most `OBJECT_REACH_VOXELS` apart (per axis:
-the Chebyshev distance of their indices), so gaps of up to two voxels (10 cm at 0.05 m) do not
-split one object: the gaps occlusion leaves, a chair's seat from its legs, a label missing on a
-band of depth edges (issue 30: on glee-like tours this took the apartments' objects per true
-instance from 1.27 and 1.20 to 1.09 and 1.00, recall unchanged). `reach_voxels=1` is plain
-26-connectivity. `find_objects` computes them from scratch;
+at least `min_confidence`, connected through voxels at most `reach_voxels` apart (per axis: the
+Chebyshev distance of their indices); `OBJECT_REACH_VOXELS` = 1, 26-connectivity, by measurement
+(issue 30: on glee-like tours of four houses a reach of 3, bridging gaps of two voxels, took the
+objects per found instance from 1.16 to 1.04 but the instance recall from 0.98 to 0.93 and the
+false objects from 12 to 13: it joins neighbouring instances of a class, chairs at a table, as
+often as it joins an instance's fragments, and fragments under the size threshold into objects).
+`find_objects` computes them from scratch;
 `ObjectInventory` keeps the default inventory up to date from the blocks changed since it was
 last brought up to date (issue 15: a query or a checkpoint of a 2M-voxel map no longer recomputes
 every component), its objects' ids with them (only the objects an update found are matched, by
@@ -43,9 +44,10 @@ from tcsm.server.map import RemovalsForgotten, SemanticMap, VoxelCloud
 
 DEFAULT_MIN_CONFIDENCE = api.defaults(api.ObjectsQuery)["min_confidence"]  # the objects query's
 DEFAULT_MIN_VOXELS = 3
-# Voxels of one class at most this far apart (per axis, in voxels) are one object. At most
-# BLOCK_SIZE: the inventory's region then stays within the changed blocks' neighbours.
-OBJECT_REACH_VOXELS = 3
+# Voxels of one class at most this far apart (per axis, in voxels) are one object (the module's
+# docstring says why 1). At most BLOCK_SIZE: the inventory's region then stays within the changed
+# blocks' neighbours.
+OBJECT_REACH_VOXELS = 1
 _ALL_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], dtype=np.int32)
 # carry_over: a box covering more grid cells than this is matched against every box instead.
 MAX_CELLS_PER_BOX = 64

@@ -76,13 +76,15 @@ def test_objects_link_voxels_of_one_class_within_reach_as_the_literal_definition
     assert component.tolist() == expected and count == len(set(expected))
 
 
-def test_a_gap_of_two_voxels_is_one_object_and_three_are_two():
+def test_with_a_reach_of_3_a_gap_of_two_voxels_is_one_object_and_three_are_two():
     semantic_map = SemanticMap(SETTINGS)
     semantic_map.integrate(observation([cube((0, 0, 0), 3, 1), cube((5, 0, 0), 3, 1),  # 2 empty columns
                                         cube((11, 0, 0), 3, 1),  # 3 empty columns: another object
                                         cube((0, 5, 0), 3, 2)]))  # another class, 2 away: another
-    assert [(o.label, o.voxels) for o in find_objects(semantic_map)] == [(1, 54), (1, 27), (2, 27)]
-    assert [o.voxels for o in find_objects(semantic_map, reach_voxels=1)] == [27, 27, 27, 27]
+    assert [(o.label, o.voxels) for o in find_objects(semantic_map, reach_voxels=3)] == [(1, 54), (1, 27), (2, 27)]
+    assert [o.voxels for o in find_objects(semantic_map)] == [27, 27, 27, 27]  # the default: 26-connectivity
+    with pytest.raises(ValueError, match="reach_voxels"):
+        ObjectInventory(SETTINGS.voxel_size_m, reach_voxels=9)
 
 
 def test_inventory_persists_ids_first_seen_and_agents_across_checkpoints(tmp_path):
@@ -236,7 +238,7 @@ def test_the_inventory_merges_across_a_block_face_and_splits_again():
 
 def test_ids_live_on_the_components_through_a_merge_and_a_split_and_far_objects_are_left_alone():
     semantic_map = SemanticMap(SETTINGS)
-    inventory = ObjectInventory(SETTINGS.voxel_size_m, reach_voxels=1)  # B, a voxel from A, is another object
+    inventory = ObjectInventory(SETTINGS.voxel_size_m)
     agent_of = {}
 
     def step(parts, agent_id):
