@@ -26,7 +26,7 @@ from tcsm.server.reference import ReferenceMap
 ROOT = Path(__file__).resolve().parents[1]
 REAL_FRAMES = [  # (depth images, focal length): 3DMatch (a cluttered office at 3 m), 7-Scenes (2 m)
     (sorted((ROOT / "tests" / "data" / "3dmatch-sample" / "seq-01").glob("*.depth.png")), 570.342),
-    (sorted((ROOT.parent / "shared" / "data" / "7scenes-sample" / "seq-01").glob("*.depth.png"))[:5], 585.0),
+    (sorted((ROOT / "tests" / "data" / "7scenes-sample" / "seq-01").glob("*.depth.png"))[:5], 585.0),
 ]
 
 

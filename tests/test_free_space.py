@@ -260,7 +260,7 @@ def test_a_decay_map_forgets_over_rest_and_zenoh_its_replica_too_and_after_a_res
 ROOT = Path(__file__).resolve().parents[1]
 REAL_SEQUENCES = {  # (depth images, focal length, at most this share of the `off` map's voxels removed)
     "3dmatch": (sorted((ROOT / "tests" / "data" / "3dmatch-sample" / "seq-01").glob("*.depth.png")), 570.342, 0.001),
-    "7scenes": (sorted((ROOT.parent / "shared" / "data" / "7scenes-sample" / "seq-01").glob("*.depth.png")), 585.0,
+    "7scenes": (sorted((ROOT / "tests" / "data" / "7scenes-sample" / "seq-01").glob("*.depth.png")), 585.0,
                 0.01),
 }
 
