@@ -311,7 +311,7 @@ def test_the_object_list_shows_what_an_agent_considers_grouped_by_class(server, 
         client.post_observation("inventory", voxel_observation(np.concatenate([chair, speck]), np.concatenate(
             [np.full(len(chair), CHAIR), np.full(len(speck), TABLE)]), 2))
         client.checkpoint("inventory")
-        everything = client.objects("inventory", min_confidence=0.3).objects
+        everything = client.objects("inventory", min_confidence=0.3, structure=True).objects
         considered = client.objects("inventory", min_confidence=AGENT_MIN_CONFIDENCE).objects
         considered = [o for o in considered if o.voxels >= AGENT_OBJECT_MIN_VOXELS and o.label_name not in
                       STRUCTURE_CLASSES]

@@ -137,7 +137,8 @@ const AGENT_VIEW = { minConfidence: Number(PAGE.minConfidence), minVoxels: Numbe
                      structure: new Set((PAGE.structure || "").split(",")) };
 async function loadObjects() {
   const all = $("all-objects").checked;
-  const filter = all ? "" : `?min_confidence=${AGENT_VIEW.minConfidence}&min_voxels=${AGENT_VIEW.minVoxels}`;
+  // The server leaves structure (wall, floor, ceiling) out unless asked: "every object" asks.
+  const filter = all ? "?structure=true" : `?min_confidence=${AGENT_VIEW.minConfidence}&min_voxels=${AGENT_VIEW.minVoxels}`;
   const answer = await api(`/v1/maps/${encodeURIComponent(state.mapId)}/objects${filter}`);
   state.objects = all ? answer.objects
     : answer.objects.filter((o) => !AGENT_VIEW.structure.has(o.label_name || String(o.label)));
