@@ -287,9 +287,6 @@ Point = Annotated[list[float], Field(min_length=2, max_length=3)]
 
 
 DEFAULT_WALL_LABELS = ("wall",)
-# The house's structure, by label name (any case): not objects unless asked for (`structure`, or
-# by `label`). A house has one floor, not 40 floor fragments between the furniture.
-STRUCTURE_LABELS = ("wall", "floor", "ceiling")
 
 
 class HeightProfile(_Model):

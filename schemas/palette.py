@@ -16,6 +16,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+# The house's structure, by label name (any case): grey in the palette, and not objects in the
+# objects answer unless asked for (`structure=true`, or named by `label`).
 STRUCTURE_CLASSES = ("floor", "wall", "ceiling")
 STRUCTURE_GREYS = {"floor": (88, 88, 88), "wall": (168, 168, 168), "ceiling": (208, 208, 208)}
 UNLABELED_GREY = (64, 64, 64)  # geometry without a class (label 65535)

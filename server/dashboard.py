@@ -29,7 +29,6 @@ from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import HTMLResponse, Response, StreamingResponse
 
 from tcsm.schemas import api
-from tcsm.schemas.palette import STRUCTURE_CLASSES
 from tcsm.server.operations import route
 from tcsm.server.service import MapService
 
@@ -86,8 +85,7 @@ def page_router(get_service, allowed, answer, errors: dict) -> APIRouter:
     def index() -> HTMLResponse:
         # The object list's defaults are what an agent considers an object (tcsm.schemas.api).
         page = (STATIC / "index.html").read_text(encoding="utf-8")
-        for key, value in (("min_confidence", api.AGENT_MIN_CONFIDENCE), ("min_voxels", api.AGENT_OBJECT_MIN_VOXELS),
-                           ("structure", ",".join(STRUCTURE_CLASSES))):
+        for key, value in (("min_confidence", api.AGENT_MIN_CONFIDENCE), ("min_voxels", api.AGENT_OBJECT_MIN_VOXELS)):
             page = page.replace("{{" + key + "}}", str(value))
         return HTMLResponse(page)
 

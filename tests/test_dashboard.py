@@ -16,7 +16,7 @@ from server_process import ServerProcess
 from tcsm.client import MapClient
 from tcsm.schemas.api import AGENT_MIN_CONFIDENCE, AGENT_OBJECT_MIN_VOXELS
 from tcsm.schemas.codec import array_from_wire
-from tcsm.schemas.palette import STRUCTURE_CLASSES, agent_colour, class_colours
+from tcsm.schemas.palette import agent_colour, class_colours
 from tcsm.schemas.voxels import VoxelObservation
 
 ARTIFACTS = Path(__file__).resolve().parent.parent / "artifacts"  # screenshots, kept after the run (gitignored)
@@ -313,8 +313,7 @@ def test_the_object_list_shows_what_an_agent_considers_grouped_by_class(server, 
         client.checkpoint("inventory")
         everything = client.objects("inventory", min_confidence=0.3, structure=True).objects
         considered = client.objects("inventory", min_confidence=AGENT_MIN_CONFIDENCE).objects
-        considered = [o for o in considered if o.voxels >= AGENT_OBJECT_MIN_VOXELS and o.label_name not in
-                      STRUCTURE_CLASSES]
+        considered = [o for o in considered if o.voxels >= AGENT_OBJECT_MIN_VOXELS]  # the server left out structure
         assert {o.label_name for o in everything} >= {"floor", "wall", "chair", "table"}
         assert sorted(o.label_name for o in considered) == ["chair", "chair"]  # what the navigator would take
         page = browser.new_page(viewport={"width": 1280, "height": 800})

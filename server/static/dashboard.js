@@ -131,17 +131,15 @@ async function refresh(what = {}) {
 }
 
 // The object list: by default what an agent considers an object (the page's data attributes carry
-// tcsm.schemas.api's thresholds); "every object" shows the whole inventory, structure included.
+// tcsm.schemas.api's thresholds; the server leaves structure, wall, floor and ceiling, out unless
+// asked); "every object" shows the whole inventory, structure included.
 const PAGE = document.body.dataset;
-const AGENT_VIEW = { minConfidence: Number(PAGE.minConfidence), minVoxels: Number(PAGE.minVoxels),
-                     structure: new Set((PAGE.structure || "").split(",")) };
+const AGENT_VIEW = { minConfidence: Number(PAGE.minConfidence), minVoxels: Number(PAGE.minVoxels) };
 async function loadObjects() {
   const all = $("all-objects").checked;
-  // The server leaves structure (wall, floor, ceiling) out unless asked: "every object" asks.
   const filter = all ? "?structure=true" : `?min_confidence=${AGENT_VIEW.minConfidence}&min_voxels=${AGENT_VIEW.minVoxels}`;
   const answer = await api(`/v1/maps/${encodeURIComponent(state.mapId)}/objects${filter}`);
-  state.objects = all ? answer.objects
-    : answer.objects.filter((o) => !AGENT_VIEW.structure.has(o.label_name || String(o.label)));
+  state.objects = answer.objects;
   state.objectsAt = Date.now();
   objectList();
 }
