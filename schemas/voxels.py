@@ -338,19 +338,20 @@ def depth_edges(frame: Frame, depth_edge_ratio: float) -> np.ndarray:
     """(H, W) bool: the valid pixels at a depth edge, whose labels the map does not take. A pixel is
     at a depth edge when the valid depths of its (2 r + 1)^2 neighbourhood (r = DEPTH_EDGE_RADIUS_PX,
     clipped at the image's border, the pixel itself included) span more than `depth_edge_ratio`
-    times its own depth: max - min > ratio * d. A ratio of 0 marks none."""
+    times its own depth: max - min > ratio * d, in the image's raw units (millimetres or metres:
+    the scale cancels), float64. A ratio of 0 marks none."""
     valid = frame.valid_mask()
     if depth_edge_ratio == 0.0:
         return np.zeros(valid.shape, dtype=bool)
     r = DEPTH_EDGE_RADIUS_PX
-    depth = frame.depth_m()
-    low = np.pad(np.where(valid, depth, np.inf), r, constant_values=np.inf)
-    high = np.pad(np.where(valid, depth, -np.inf), r, constant_values=-np.inf)
+    raw = frame.depth.astype(np.float64)
+    low = np.pad(np.where(valid, raw, np.inf), r, constant_values=np.inf)
+    high = np.pad(np.where(valid, raw, -np.inf), r, constant_values=-np.inf)
     window = (2 * r + 1, 2 * r + 1)
     nearest = np.lib.stride_tricks.sliding_window_view(low, window).min(axis=(2, 3))
     farthest = np.lib.stride_tricks.sliding_window_view(high, window).max(axis=(2, 3))
     with np.errstate(invalid="ignore"):
-        return valid & (farthest - nearest > depth_edge_ratio * depth)
+        return valid & (farthest - nearest > depth_edge_ratio * raw)
 
 
 def edge_free_labels(frame: Frame, depth_edge_ratio: float) -> np.ndarray:

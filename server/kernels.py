@@ -996,74 +996,74 @@ def free_space_image(depth, depth_scale, min_depth_m, max_depth_m, cell_px, out_
             out_mm[a, b] = np.uint16(min(np.floor(nearest * 1000.0), 65535.0)) if complete else 0
 
 
-# min and max without NaN checks, so that LLVM vectorises them: their inputs are depths or +-inf,
-# never NaN (the validity test, which NaN depth must fail, stays in a kernel without these flags)
-_min_max_jit = nb.njit(nogil=True, cache=True, error_model="numpy", fastmath={"nnan", "nsz"})
 _EDGE_SPAN = 2 * DEPTH_EDGE_RADIUS_PX + 1  # a compile-time constant: the window loops unroll
-
-
-@_min_max_jit
-def _edge_row_window(low_row, high_row, width, low_out, high_out):
-    for col in range(width):
-        low, high = low_row[col], high_row[col]
-        for b in range(1, _EDGE_SPAN):
-            low = min(low, low_row[col + b])
-            high = max(high, high_row[col + b])
-        low_out[col] = low
-        high_out[col] = high
-
-
-@_min_max_jit
-def _edge_column_window(low_ring, high_ring, ring_rows, n_rows, width, low_out, high_out):
-    low_out[:] = low_ring[ring_rows[0]]
-    high_out[:] = high_ring[ring_rows[0]]
-    for k in range(1, n_rows):
-        low_in, high_in = low_ring[ring_rows[k]], high_ring[ring_rows[k]]
-        for col in range(width):
-            low_out[col] = min(low_out[col], low_in[col])
-            high_out[col] = max(high_out[col], high_in[col])
+if _EDGE_SPAN != 5:  # edge_free_labels' column pass names its five ring rows
+    raise ImportError(f"edge_free_labels is written for a 5 x 5 window, not {_EDGE_SPAN} x {_EDGE_SPAN}")
 
 
 @jit
-def edge_free_labels(depth, labels, depth_scale, min_depth_m, max_depth_m, ratio, row_start, row_end, out):
+def edge_free_labels(depth, labels, valid_raw_lo, valid_raw_hi, low_identity, high_identity, ratio, row_start,
+                     row_end, out):
     """`tcsm.schemas.voxels.edge_free_labels`: the labels with UNLABELED at the valid pixels whose
-    (2 r + 1)^2 neighbourhood (r = DEPTH_EDGE_RADIUS_PX) of valid depths spans more than `ratio`
-    times their depth. Min and max are separable (and exact in any order): each row's min and max
-    over the window's columns go into a ring of 2 r + 1 rows, and a pixel's window is the min and
-    max over the ring at its column. Invalid pixels are +inf to the min and -inf to the max.
-    Computes rows [row_start, row_end) into `out` (row_end - row_start rows), reading the rows
-    within r of them."""
+    (2 r + 1)^2 neighbourhood (r = DEPTH_EDGE_RADIUS_PX) of valid raw depths spans more than
+    `ratio` times their raw depth (the depth scale cancels). In the image's own dtype (uint16
+    millimetres: 16 lanes to a vector), an invalid pixel being the identity of min
+    (`low_identity`: +inf, or the dtype's max) and of max (`high_identity`: -inf, or 0); a raw value
+    is valid when valid_raw_lo <= raw <= valid_raw_hi (`tcsm.server.map.valid_raw_range`). Min and
+    max are separable (and exact in any order): each row's min and max over the window's columns
+    go into a ring of 2 r + 1 rows, and a pixel's window is the min and max over the ring at its
+    column. Computes rows [row_start, row_end) into `out`, reading the rows within r of them."""
     height, width = depth.shape
     r = DEPTH_EDGE_RADIUS_PX
-    low_ring = np.empty((_EDGE_SPAN, width), np.float64)
-    high_ring = np.empty((_EDGE_SPAN, width), np.float64)
-    low_row = np.full(width + 2 * r, np.inf)
-    high_row = np.full(width + 2 * r, -np.inf)
-    low_window = np.empty(width, np.float64)
-    high_window = np.empty(width, np.float64)
-    ring_rows = np.empty(_EDGE_SPAN, np.int64)
-    for row in range(max(0, row_start - r), min(height, row_end + r) + r):
-        if row < min(height, row_end + r):
+    low_ring = np.empty((_EDGE_SPAN, width), depth.dtype)
+    high_ring = np.empty((_EDGE_SPAN, width), depth.dtype)
+    low_row = np.full(width + 2 * r, low_identity, depth.dtype)
+    high_row = np.full(width + 2 * r, high_identity, depth.dtype)
+    low_window = np.empty(width, depth.dtype)
+    high_window = np.empty(width, depth.dtype)
+    first_row, last_row = max(0, row_start - r), min(height, row_end + r)
+    for row in range(first_row, last_row + r):
+        if row < last_row:
             for col in range(width):
-                d = np.float64(depth[row, col]) * depth_scale
-                valid = d > 0.0 and d >= min_depth_m and d <= max_depth_m
-                low_row[col + r] = d if valid else np.inf
-                high_row[col + r] = d if valid else -np.inf
-            ring = row % _EDGE_SPAN
-            _edge_row_window(low_row, high_row, width, low_ring[ring], high_ring[ring])
+                raw = depth[row, col]
+                valid = (raw >= valid_raw_lo) & (raw <= valid_raw_hi)
+                low_row[col + r] = raw if valid else low_identity
+                high_row[col + r] = raw if valid else high_identity
+            low_out, high_out = low_ring[row % _EDGE_SPAN], high_ring[row % _EDGE_SPAN]
+            for col in range(width):
+                low, high = low_row[col], high_row[col]
+                for b in range(1, _EDGE_SPAN):
+                    low = min(low, low_row[col + b])
+                    high = max(high, high_row[col + b])
+                low_out[col] = low
+                high_out[col] = high
         centre = row - r
         if centre < row_start or centre >= row_end:
             continue
         first, last = max(0, centre - r), min(height - 1, centre + r)
-        for k in range(last - first + 1):
-            ring_rows[k] = (first + k) % _EDGE_SPAN
-        _edge_column_window(low_ring, high_ring, ring_rows, last - first + 1, width, low_window, high_window)
+        if last - first + 1 == _EDGE_SPAN:
+            # Five ring rows named, not indexed through an array: so the column loop vectorises
+            # (3x faster than a loop over the ring's rows inside it).
+            r0, r1, r2 = first % _EDGE_SPAN, (first + 1) % _EDGE_SPAN, (first + 2) % _EDGE_SPAN
+            r3, r4 = (first + 3) % _EDGE_SPAN, (first + 4) % _EDGE_SPAN
+            for col in range(width):
+                low_window[col] = min(min(min(low_ring[r0, col], low_ring[r1, col]),
+                                          min(low_ring[r2, col], low_ring[r3, col])), low_ring[r4, col])
+                high_window[col] = max(max(max(high_ring[r0, col], high_ring[r1, col]),
+                                           max(high_ring[r2, col], high_ring[r3, col])), high_ring[r4, col])
+        else:  # the image's first and last r rows: fewer rows in the window
+            low_window[:] = low_ring[first % _EDGE_SPAN]
+            high_window[:] = high_ring[first % _EDGE_SPAN]
+            for k in range(first + 1, last + 1):
+                for col in range(width):
+                    low_window[col] = min(low_window[col], low_ring[k % _EDGE_SPAN, col])
+                    high_window[col] = max(high_window[col], high_ring[k % _EDGE_SPAN, col])
+        out_row = out[centre - row_start]
         for col in range(width):
-            label = labels[centre, col]
-            d = np.float64(depth[centre, col]) * depth_scale
-            if d > 0.0 and d >= min_depth_m and d <= max_depth_m and high_window[col] - low_window[col] > ratio * d:
-                label = UNLABELED
-            out[centre - row_start, col] = label
+            raw = depth[centre, col]
+            edge = ((raw >= valid_raw_lo) & (raw <= valid_raw_hi)
+                    & (np.float64(high_window[col]) - np.float64(low_window[col]) > ratio * np.float64(raw)))
+            out_row[col] = UNLABELED if edge else labels[centre, col]
 
 
 @jit

@@ -393,13 +393,16 @@ def _reduce_rows(frame: Frame, settings: MapSettings, rows: slice, copy: bool) -
 
 
 def edge_free_labels(frame: Frame, depth_edge_ratio: float, rows: slice = slice(None)) -> np.ndarray:
-    """`tcsm.schemas.voxels.edge_free_labels` of some rows, in numba (2 ms for 640 x 480)."""
+    """`tcsm.schemas.voxels.edge_free_labels` of some rows, in numba (about 1 ms for 640 x 480)."""
     if depth_edge_ratio == 0.0 or not np.any(frame.labels[rows] != UNLABELED):  # no label to drop (0.1 ms)
         return np.ascontiguousarray(frame.labels[rows])
     start, end, _ = rows.indices(frame.intrinsics.height)
     out = np.empty((max(0, end - start), frame.intrinsics.width), dtype=np.uint16)
-    K.edge_free_labels(frame.depth, frame.labels, frame.depth_scale, frame.min_depth_m, frame.max_depth_m,
-                       depth_edge_ratio, start, end, out)
+    lo, hi = valid_raw_range(frame.depth.dtype, frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
+    identities = (np.inf, -np.inf) if frame.depth.dtype == np.float32 else (np.iinfo(frame.depth.dtype).max, 0)
+    low_identity, high_identity = (frame.depth.dtype.type(v) for v in identities)
+    K.edge_free_labels(frame.depth, frame.labels, frame.depth.dtype.type(lo), frame.depth.dtype.type(hi), low_identity,
+                       high_identity, depth_edge_ratio, start, end, out)
     return out
 
 

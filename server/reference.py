@@ -94,17 +94,18 @@ class ReferenceMap:
 
     def _at_depth_edge(self, frame: Frame, depth: list, row: int, col: int, d: float) -> bool:
         """Whether the valid depths of the pixel's (2 r + 1)^2 neighbourhood (clipped at the border)
-        span more than depth_edge_ratio times its depth d."""
+        span more than depth_edge_ratio times its depth, in the image's raw units (`depth` holds
+        them; d, the pixel's depth in metres, only says that it is valid)."""
         if self.depth_edge_ratio == 0.0:
             return False
         r = DEPTH_EDGE_RADIUS_PX
-        nearest = farthest = d
+        own = nearest = farthest = float(depth[row][col])
         for a in range(max(0, row - r), min(frame.intrinsics.height, row + r + 1)):
             for b in range(max(0, col - r), min(frame.intrinsics.width, col + r + 1)):
-                q = float(depth[a][b]) * frame.depth_scale
-                if q > 0.0 and q >= frame.min_depth_m and q <= frame.max_depth_m:
+                q = float(depth[a][b])
+                if q * frame.depth_scale > 0.0 and frame.min_depth_m <= q * frame.depth_scale <= frame.max_depth_m:
                     nearest, farthest = min(nearest, q), max(farthest, q)
-        return farthest - nearest > self.depth_edge_ratio * d
+        return farthest - nearest > self.depth_edge_ratio * own
 
     def _clear(self, frame: Frame) -> None:
         """Free space, voxel by voxel and pixel by pixel: a voxel not hit by this frame whose
