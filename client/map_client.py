@@ -20,6 +20,7 @@ import numpy as np
 from tcsm.client.transports import HttpTransport, ZenohTransport
 from tcsm.schemas import api
 from tcsm.schemas.frame import Frame
+from tcsm.schemas.palette import structure_ids
 from tcsm.schemas.voxels import VoxelObservation
 
 # Every default is the API's: the operation's model (tcsm.schemas.operations) states it once.
@@ -37,6 +38,9 @@ class MapClient:
     def __init__(self, transport) -> None:
         self.transport = transport
         self._settings: dict[str, api.MapPublic] = {}
+        # per map, the structure class ids post_voxels reduces with: learnt from the map's labels on
+        # the first post, and from what this client registers
+        self._structure: dict[str, tuple[int, ...]] = {}
 
     @classmethod
     def http(cls, url: str = "http://127.0.0.1:8000", **options) -> MapClient:
@@ -72,6 +76,7 @@ class MapClient:
 
     def delete_map(self, map_id: str) -> None:
         self._settings.pop(map_id, None)
+        self._structure.pop(map_id, None)
         self.transport.call("delete_map", map_id)
 
     def stats(self, map_id: str) -> api.MapPublic:
@@ -92,6 +97,7 @@ class MapClient:
         answer = api.LabelsPublic.model_validate(self.transport.call("register_labels", map_id,
                                                                      body={"names": list(names)}))
         by_name = {v: int(k) for k, v in answer.labels.items()}
+        self._structure[map_id] = structure_ids({int(k): v for k, v in answer.labels.items()})
         return {name: by_name[name] for name in names}
 
     # ------------------------------------------------------------------ observations
@@ -103,8 +109,13 @@ class MapClient:
         """Voxelize the frame here (`VoxelObservation.from_frame`, with the map's settings) and send
         the much smaller voxel observation: the map's result is the same."""
         settings = self._settings.get(map_id) or self.stats(map_id)
+        structure = ()
+        if settings.free_space == "decay":
+            if map_id not in self._structure:
+                self._structure[map_id] = structure_ids(self.labels(map_id))
+            structure = self._structure[map_id]
         observation = VoxelObservation.from_frame(frame, settings.voxel_size_m, settings.rule, settings.gamma,
-                                                  settings.free_space, settings.depth_edge_ratio)
+                                                  settings.free_space, settings.depth_edge_ratio, structure)
         return self.post_observation(map_id, observation)
 
     def post_observation(self, map_id: str, observation: Frame | VoxelObservation) -> api.ObservationAck:

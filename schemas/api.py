@@ -87,7 +87,9 @@ class VoxelsObservation(_ObservationWire):
     """`POST .../observations` with a frame already reduced to voxels (tcsm.schemas.voxels):
     voxel_index (N, 3) int32, class_id (N,) uint16, n (N,) uint32 pixels per voxel and class,
     first_confidence (N,) float64, rest_weighted (N,) float64; for free-space decay also
-    free_depth_mm and intrinsics; depth_edge_ratio as the map's (`VoxelObservation.from_frame`)."""
+    free_depth_mm and intrinsics, and for cross-class free space free_structure with the
+    structure_class_ids it was made with; depth_edge_ratio as the map's
+    (`VoxelObservation.from_frame`)."""
 
     kind: Literal["voxels"]
     voxel_index: WireArray
@@ -101,6 +103,10 @@ class VoxelsObservation(_ObservationWire):
     T_W_S: Pose | None = None
     free_depth_mm: WireArray | None = None
     intrinsics: IntrinsicsWire | None = None
+    free_structure: WireArray | None = Field(None, description="(rows, columns) uint8 of free_depth_mm's cells: 1 "
+                                                               "where every pixel saw a structure class")
+    structure_class_ids: WireArray | None = Field(None, description="uint16: the map's structure class ids "
+                                                                    "free_structure was made with")
     depth_edge_ratio: float = Field(0.0, description="the depth_edge_ratio the frame was reduced with (its "
                                                      "labels dropped at depth edges); the map's own, or refused")
 

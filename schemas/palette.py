@@ -20,6 +20,13 @@ import numpy as np
 # objects answer unless asked for (`structure=true`, or named by `label`).
 STRUCTURE_CLASSES = ("floor", "wall", "ceiling")
 STRUCTURE_GREYS = {"floor": (88, 88, 88), "wall": (168, 168, 168), "ceiling": (208, 208, 208)}
+
+
+def structure_ids(labels: Mapping[int, str]) -> tuple[int, ...]:
+    """The class ids of a label table (class id -> name) whose names are structure classes."""
+    return tuple(sorted(c for c, name in labels.items() if name.lower() in STRUCTURE_CLASSES))
+
+
 UNLABELED_GREY = (64, 64, 64)  # geometry without a class (label 65535)
 CLASS_COLOURS_N = 40  # distinct class colours; a map with more cycles through them
 AGENT_COLOURS_N = 8

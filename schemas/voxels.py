@@ -44,6 +44,7 @@ FREE_SPACE_CELL_PX = 4  # the free-space image's cells: 4 x 4 pixels, each its n
 FREE_SPACE_DECAY = 0.5  # delta: a voxel seen through keeps (1 - delta) of each class confidence
 FREE_SPACE_MIN_CONFIDENCE = 0.1  # tau: a voxel whose label confidence falls below is removed
 FREE_SPACE_NOISE_FRACTION = 0.02  # depth noise, a fraction of the range: seen through beyond z + s + 2% z
+MAX_STRUCTURE_CLASSES = 64  # an observation's structure class ids (palette.STRUCTURE_CLASSES: 3 names)
 
 # Labels at depth edges (the map setting `depth_edge_ratio`; docs/ARCHITECTURE.md
 # "Labels at depth edges"). A segmenter's mask and the depth image disagree by a pixel or two at an object's
@@ -148,6 +149,9 @@ class VoxelObservation:
     T_W_S: np.ndarray | None = None
     free_depth_mm: np.ndarray | None = None
     intrinsics: Intrinsics | None = None
+    # cross-class free space: `free_structure_image` and the structure class ids it was made with
+    free_structure: np.ndarray | None = None
+    structure_class_ids: np.ndarray | None = None
     # the labels dropped at depth edges by the reduction; 0 (also when the wire form has none, as
     # observations made before the rule): every label kept
     depth_edge_ratio: float = 0.0
@@ -185,6 +189,21 @@ class VoxelObservation:
                 raise ObservationError(f"free_depth_mm must have shape {cells} (the {self.intrinsics.height}x"
                                        f"{self.intrinsics.width} image in cells of {FREE_SPACE_CELL_PX} pixels), "
                                        f"got {free.shape}")
+        if (self.free_structure is None) != (self.structure_class_ids is None) or (
+                self.free_structure is not None and self.free_depth_mm is None):
+            raise ObservationError("free_structure needs structure_class_ids and free_depth_mm, and "
+                                   "structure_class_ids need free_structure")
+        if self.free_structure is not None:
+            structure = _as_array("free_structure", self.free_structure, (np.uint8,))
+            if structure.shape != self.free_depth_mm.shape:
+                raise ObservationError(f"free_structure must have free_depth_mm's shape {self.free_depth_mm.shape}, "
+                                       f"got {structure.shape}")
+            if structure.size and int(structure.max()) > 1:
+                raise ObservationError("free_structure must hold 0 or 1 in every cell")
+            ids = _as_array("structure_class_ids", self.structure_class_ids, (np.uint16,))
+            if ids.ndim != 1 or ids.shape[0] > MAX_STRUCTURE_CLASSES:
+                raise ObservationError(f"structure_class_ids must be a list of at most {MAX_STRUCTURE_CLASSES} "
+                                       f"class ids, got shape {ids.shape}")
         columns = {
             "class_id": (np.uint16,),
             "n": (np.uint32,),
@@ -213,6 +232,7 @@ class VoxelObservation:
         return int(self.voxel_index.shape[0])
 
     _ARRAYS = ("voxel_index", "class_id", "n", "first_confidence", "rest_weighted")
+    _FREE_ARRAYS = ("free_depth_mm", "free_structure", "structure_class_ids")
 
     def to_wire(self, *, binary: bool = True) -> dict:
         """The observation as a wire tree for `tcsm.schemas.codec`."""
@@ -225,6 +245,9 @@ class VoxelObservation:
         if self.free_depth_mm is not None:
             tree["free_depth_mm"] = array_to_wire(self.free_depth_mm, binary=binary)
             tree["intrinsics"] = self.intrinsics.as_dict()
+        if self.free_structure is not None:
+            tree["free_structure"] = array_to_wire(self.free_structure, binary=binary)
+            tree["structure_class_ids"] = array_to_wire(self.structure_class_ids, binary=binary)
         return tree
 
     @classmethod
@@ -232,11 +255,10 @@ class VoxelObservation:
         """Validate a decoded wire tree into a VoxelObservation."""
         fields = wire_fields(obj, "voxels", required=cls._ARRAYS + ("voxel_size_m", "rule", "gamma", "agent_id",
                                                                     "agent_seq"),
-                             optional=("stamp_s", "T_W_S", "free_depth_mm", "intrinsics", "depth_edge_ratio"))
-        for name in cls._ARRAYS:
-            fields[name] = wire_array(fields[name], name)
-        if "free_depth_mm" in fields:
-            fields["free_depth_mm"] = wire_array(fields["free_depth_mm"], "free_depth_mm")
+                             optional=("stamp_s", "T_W_S", "intrinsics", "depth_edge_ratio") + cls._FREE_ARRAYS)
+        for name in cls._ARRAYS + cls._FREE_ARRAYS:
+            if name in fields:
+                fields[name] = wire_array(fields[name], name)
         if "intrinsics" in fields:
             fields["intrinsics"] = intrinsics_from_wire(fields["intrinsics"])
         return cls(**fields)
@@ -244,8 +266,11 @@ class VoxelObservation:
     @classmethod
     def from_frame(cls, frame: Frame, voxel_size_m: float, rule: str = "weighted",
                    gamma: float = 0.2, free_space: str = "off",
-                   depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO) -> VoxelObservation:
-        """Reduce a frame to its voxel observation for a map with these settings."""
+                   depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO,
+                   structure_class_ids=()) -> VoxelObservation:
+        """Reduce a frame to its voxel observation for a map with these settings; a `decay` map's
+        `structure_class_ids` (its labels named in palette.STRUCTURE_CLASSES) give it cross-class
+        free space."""
         rule, gamma = validate_rule(rule, gamma)
         free_space = validate_free_space(free_space)
         depth_edge_ratio = validate_depth_edge_ratio(depth_edge_ratio)
@@ -320,9 +345,8 @@ class VoxelObservation:
             agent_seq=frame.agent_seq,
             stamp_s=frame.stamp_s,
             T_W_S=frame.T_W_S,
-            free_depth_mm=free_space_image(frame) if free_space == "decay" else None,
-            intrinsics=frame.intrinsics if free_space == "decay" else None,
             depth_edge_ratio=depth_edge_ratio,
+            **free_space_fields(frame, free_space, depth_edge_ratio, structure_class_ids),
         )
 
 
@@ -367,6 +391,19 @@ def validate_free_space(free_space: str) -> str:
     return free_space
 
 
+def free_space_fields(frame: Frame, free_space: str, depth_edge_ratio: float, structure_class_ids) -> dict:
+    """A voxel observation's free-space fields for a map with these settings: none for `off`; the
+    free-space image and its camera for `decay`, and the structure image with the ids it was made
+    with when the map has structure classes."""
+    if free_space != "decay":
+        return {}
+    fields = {"free_depth_mm": free_space_image(frame), "intrinsics": frame.intrinsics}
+    if len(structure_class_ids):
+        fields.update(free_structure=free_structure_image(frame, structure_class_ids, depth_edge_ratio),
+                      structure_class_ids=structure_ids_array(structure_class_ids))
+    return fields
+
+
 def free_space_shape(intrinsics: Intrinsics) -> tuple[int, int]:
     """The free-space image's (rows, columns) of cells for an image."""
     return (-(-intrinsics.height // FREE_SPACE_CELL_PX), -(-intrinsics.width // FREE_SPACE_CELL_PX))
@@ -388,6 +425,26 @@ def free_space_image(frame: Frame) -> np.ndarray:
     complete = valid.reshape(rows, cell, cols, cell).all(axis=(1, 3))
     nearest = np.where(complete, depth.min(axis=(1, 3)), 0.0)
     return np.minimum(np.floor(nearest * 1000.0), 65535.0).astype(np.uint16)
+
+
+def structure_ids_array(structure_class_ids) -> np.ndarray:
+    """The class ids a map counts as structure (its labels named in palette.STRUCTURE_CLASSES), as
+    the sorted uint16 array observations carry."""
+    return np.unique(np.asarray(list(structure_class_ids), dtype=np.uint16))
+
+
+def free_structure_image(frame: Frame, structure_class_ids, depth_edge_ratio: float) -> np.ndarray:
+    """uint8 per free-space cell (`free_space_shape`): 1 where every pixel of the cell is valid and
+    labelled, after depth edges (`edge_free_labels`), with one of `structure_class_ids`, else 0.
+    Where such a cell lies behind a voxel of another class, the floor or wall was seen where an
+    object stood (docs/ARCHITECTURE.md "Free space")."""
+    cell = FREE_SPACE_CELL_PX
+    rows, cols = free_space_shape(frame.intrinsics)
+    structure = np.ones((rows * cell, cols * cell), dtype=bool)  # the padding: no pixel, no objection
+    height, width = frame.depth.shape
+    labels = edge_free_labels(frame, depth_edge_ratio)
+    structure[:height, :width] = frame.valid_mask() & np.isin(labels, structure_ids_array(structure_class_ids))
+    return structure.reshape(rows, cell, cols, cell).all(axis=(1, 3)).astype(np.uint8)
 
 
 def _as_array(name: str, value, dtypes: tuple) -> np.ndarray:

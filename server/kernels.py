@@ -996,6 +996,25 @@ def free_space_image(depth, depth_scale, min_depth_m, max_depth_m, cell_px, out_
             out_mm[a, b] = np.uint16(min(np.floor(nearest * 1000.0), 65535.0)) if complete else 0
 
 
+@jit
+def free_structure_image(depth, labels, depth_scale, min_depth_m, max_depth_m, structure_ids, cell_px, out):
+    """`tcsm.schemas.voxels.free_structure_image` of edge-free labels: per cell 1 when every pixel
+    is valid and labelled with one of `structure_ids`, else 0."""
+    height, width = depth.shape
+    for a in range(out.shape[0]):
+        for b in range(out.shape[1]):
+            structure = True
+            for row in range(a * cell_px, min(height, (a + 1) * cell_px)):
+                for col in range(b * cell_px, min(width, (b + 1) * cell_px)):
+                    d = np.float64(depth[row, col]) * depth_scale
+                    known = False
+                    for t in range(structure_ids.shape[0]):
+                        known |= labels[row, col] == structure_ids[t]
+                    if not (known and d > 0.0 and d >= min_depth_m and d <= max_depth_m):
+                        structure = False
+            out[a, b] = np.uint8(1) if structure else np.uint8(0)
+
+
 _EDGE_SPAN = 2 * DEPTH_EDGE_RADIUS_PX + 1  # a compile-time constant: the window loops unroll
 if _EDGE_SPAN != 5:  # edge_free_labels' column pass names its five ring rows
     raise ImportError(f"edge_free_labels is written for a 5 x 5 window, not {_EDGE_SPAN} x {_EDGE_SPAN}")
@@ -1083,15 +1102,41 @@ def _footprint_seen_through(free_mm, cell_px, width, height, u, v, radius_px, be
 
 
 @jit
-def seen_through_rows(free_mm, cell_px, width, height, fx, fy, cx, cy, T_W_S, voxel_size_m, noise_fraction, seq,
-                      block_lo, block_hi, voxels, vkeys, vtable, block_keys, block_bits, btable, n_blocks):
+def _footprint_structure(free_structure, cell_px, width, height, u, v, radius_px):
+    """Whether every cell under the footprint (as `_footprint_seen_through`) saw only structure."""
+    col_lo = max(0, np.int64(np.floor(u - radius_px + 0.5)))
+    col_hi = min(width - 1, np.int64(np.floor(u + radius_px + 0.5)))
+    row_lo = max(0, np.int64(np.floor(v - radius_px + 0.5)))
+    row_hi = min(height - 1, np.int64(np.floor(v + radius_px + 0.5)))
+    for a in range(row_lo // cell_px, row_hi // cell_px + 1):
+        for b in range(col_lo // cell_px, col_hi // cell_px + 1):
+            if free_structure[a, b] == 0:
+                return False
+    return True
+
+
+@jit
+def _label_of(voxels, v, ocls, oconf):
+    s, c = _best_of_two(voxels[v].cls0, voxels[v].conf0, voxels[v].cls1, voxels[v].conf1)
+    if voxels[v].overflow >= 0:
+        s, c = _overflow_label(voxels[v].overflow, s, c, ocls, oconf)
+    return s
+
+
+@jit
+def seen_through_rows(free_mm, free_structure, structure_ids, cell_px, width, height, fx, fy, cx, cy, T_W_S,
+                      voxel_size_m, noise_fraction, seq, block_lo, block_hi, voxels, vkeys, vtable, block_keys,
+                      block_bits, btable, n_blocks, ocls, oconf):
     """Rows of the voxels that a free-space image saw through and that this observation (`seq`)
     did not hit: a voxel whose centre, in the camera frame at depth z > 0, projects to
     (u, v) = (fx x / z + cx, fy y / z + cy), the pixel (floor(v + 0.5), floor(u + 0.5)) inside the
     image, and every cell under its footprint (the pixels within r = (sqrt(3) / 2) voxel_size_m
     max(fx, fy) / z of (u, v), clipped to the image) has a depth d > 0 with
     d > z + voxel_size_m + noise_fraction * z. The centre's cell is tested first: it fails for
-    nearly every voxel, so the footprint is looked at for the few that pass.
+    nearly every voxel, so the footprint is looked at for the few that pass. Or across classes,
+    when `free_structure` has cells (else it is 0 x 0): the centre's cell has d > z +
+    noise_fraction * z, every cell under the footprint saw only structure, and the voxel's label
+    is a class that is not in `structure_ids`.
 
     Only the blocks within [block_lo, block_hi] (the frustum's box) are visited: looked up one by
     one, or the map's blocks scanned when it has fewer, so the cost follows the frustum, not the
@@ -1148,16 +1193,28 @@ def seen_through_rows(free_mm, cell_px, width, height, fx, fy, cx, cy, T_W_S, vo
                 row = np.floor(fy * y / z + cy + 0.5)
                 if not (col >= 0.0 and col < width and row >= 0.0 and row < height):
                     continue
-                beyond_m = z + voxel_size_m + noise_fraction * z
-                mm = free_mm[np.int64(row) // cell_px, np.int64(col) // cell_px]
-                if mm == 0 or not np.float64(mm) * 0.001 > beyond_m:
+                cell_row, cell_col = np.int64(row) // cell_px, np.int64(col) // cell_px
+                mm = free_mm[cell_row, cell_col]
+                if mm == 0:
                     continue
-                if not _footprint_seen_through(free_mm, cell_px, width, height, fx * x / z + cx,
-                                                             fy * y / z + cy, radius_m * max(fx, fy) / z, beyond_m):
+                free_m = np.float64(mm) * 0.001
+                u_px, v_px = fx * x / z + cx, fy * y / z + cy
+                radius_px = radius_m * max(fx, fy) / z
+                beyond_m = z + voxel_size_m + noise_fraction * z
+                through = free_m > beyond_m and _footprint_seen_through(free_mm, cell_px, width, height, u_px,
+                                                                        v_px, radius_px, beyond_m)
+                across = (not through and free_structure.shape[0] > 0 and free_structure[cell_row, cell_col] != 0
+                          and free_m > z + noise_fraction * z
+                          and _footprint_structure(free_structure, cell_px, width, height, u_px, v_px, radius_px))
+                if not (through or across):
                     continue
                 v, _ = _find(vtable, vkeys, pack_key(vi, vj, vk))  # a few per frame: the helper's cost is nothing
                 if v == EMPTY or voxels[v].last_seq == seq:
                     continue  # hit in the same observation: a hit wins
+                if across:
+                    label = _label_of(voxels, v, ocls, oconf)
+                    if label == UNLABELED or _is_structure(label, structure_ids):
+                        continue
                 if count == out.shape[0]:
                     grown = np.empty(2 * count, dtype=np.int32)
                     grown[:count] = out
@@ -1165,6 +1222,66 @@ def seen_through_rows(free_mm, cell_px, width, height, fx, fy, cx, cy, T_W_S, vo
                 out[count] = v
                 count += 1
     return out[:count].copy()
+
+
+@jit
+def _is_structure(label, structure_ids):
+    structure = False
+    for t in range(structure_ids.shape[0]):
+        structure |= label == np.int64(structure_ids[t])
+    return structure
+
+
+@jit
+def structure_hit_rows(touched, free_structure, structure_ids, cell_px, width, height, fx, fy, cx, cy, T_W_S,
+                       voxel_size_m, voxels, ocls, oconf):
+    """Of the voxels this observation hit (`touched` rows), those whose label is a class that is
+    not structure and whose footprint (as `seen_through_rows`') saw only structure: every pixel
+    that hit them was the floor or a wall (a point inside a voxel projects inside its footprint)."""
+    r00, r01, r02, t0 = T_W_S[0, 0], T_W_S[0, 1], T_W_S[0, 2], T_W_S[0, 3]
+    r10, r11, r12, t1 = T_W_S[1, 0], T_W_S[1, 1], T_W_S[1, 2], T_W_S[1, 3]
+    r20, r21, r22, t2 = T_W_S[2, 0], T_W_S[2, 1], T_W_S[2, 2], T_W_S[2, 3]
+    radius_m = 0.5 * np.sqrt(3.0) * voxel_size_m
+    out = np.empty(touched.shape[0], dtype=np.int32)
+    count = 0
+    for t in range(touched.shape[0]):
+        v = touched[t]
+        label = _label_of(voxels, v, ocls, oconf)
+        if label == UNLABELED or _is_structure(label, structure_ids):
+            continue
+        key = voxels[v].key
+        dx = (np.float64((key >> (2 * KEY_BITS)) - KEY_OFFSET) + 0.5) * voxel_size_m - t0
+        dy = (np.float64(((key >> KEY_BITS) & _KEY_MASK) - KEY_OFFSET) + 0.5) * voxel_size_m - t1
+        dz = (np.float64((key & _KEY_MASK) - KEY_OFFSET) + 0.5) * voxel_size_m - t2
+        z = r02 * dx + r12 * dy + r22 * dz
+        if not z > 0.0:
+            continue
+        x = r00 * dx + r10 * dy + r20 * dz
+        y = r01 * dx + r11 * dy + r21 * dz
+        u_px, v_px = fx * x / z + cx, fy * y / z + cy
+        col, row = np.floor(u_px + 0.5), np.floor(v_px + 0.5)
+        if not (col >= 0.0 and col < width and row >= 0.0 and row < height):
+            continue
+        if free_structure[np.int64(row) // cell_px, np.int64(col) // cell_px] == 0:
+            continue
+        if not _footprint_structure(free_structure, cell_px, width, height, u_px, v_px, radius_m * max(fx, fy) / z):
+            continue
+        out[count] = v
+        count += 1
+    return out[:count].copy()
+
+
+@jit
+def decay_classes(rows, keep, structure_ids, voxels, ocls, oconf, max_classes):
+    """Multiply the confidences of these voxels' classes that are not structure by `keep`."""
+    for t in range(rows.shape[0]):
+        v = rows[t]
+        for j in range(max_classes):
+            s, c = _entry(voxels, v, j, ocls, oconf)
+            if s == EMPTY_CLASS:
+                break
+            if not _is_structure(s, structure_ids):
+                _set_entry(voxels, v, j, s, keep * c, ocls, oconf)
 
 
 @jit

@@ -41,6 +41,7 @@ from tcsm.schemas.voxels import (
     VoxelObservation,
     free_space_shape,
     pack_keys,
+    structure_ids_array,
     unpack_keys,
     validate_depth_edge_ratio,
     validate_rule,
@@ -377,7 +378,7 @@ os.register_at_fork(after_in_child=_forget_key_helper)
 
 def _reduce_rows(frame: Frame, settings: MapSettings, rows: slice, copy: bool) -> tuple:
     """The (voxel, class) groups of some rows of a frame: key, class, n, first, rest arrays (views
-    of this thread's scratch unless `copy`)."""
+    of this thread's scratch unless `copy`), and the rows' edge-free labels."""
     width = frame.intrinsics.width
     n_pixels = len(range(*rows.indices(frame.intrinsics.height))) * width
     scratch = _reduce_scratch.arrays(n_pixels)
@@ -385,11 +386,12 @@ def _reduce_rows(frame: Frame, settings: MapSettings, rows: slice, copy: bool) -
     frame_keys(frame, settings.voxel_size_m, keys, rows)
     if np.any(keys == -2):
         raise ObservationError(f"frame reaches outside the map's range of +-{KEY_OFFSET * settings.voxel_size_m:.0f} m")
+    labels = edge_free_labels(frame, settings.depth_edge_ratio, rows)
     count = K.frame_groups(
-        keys, width, edge_free_labels(frame, settings.depth_edge_ratio, rows), np.ascontiguousarray(frame.confidences[rows]),
+        keys, width, labels, np.ascontiguousarray(frame.confidences[rows]),
         frame.confidence_scale, settings.gamma, K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE,
         scratch.generation, scratch.table, scratch.table_generation, *scratch.groups)
-    return tuple(a[:count].copy() if copy else a[:count] for a in scratch.groups[:5])
+    return tuple(a[:count].copy() if copy else a[:count] for a in scratch.groups[:5]) + (labels,)
 
 
 def edge_free_labels(frame: Frame, depth_edge_ratio: float, rows: slice = slice(None)) -> np.ndarray:
@@ -406,17 +408,19 @@ def edge_free_labels(frame: Frame, depth_edge_ratio: float, rows: slice = slice(
     return out
 
 
-def reduce_frame(frame: Frame, settings: MapSettings) -> VoxelObservation:
-    """The frame's voxel observation for a map with these settings: what
-    `VoxelObservation.from_frame` computes, in a few milliseconds (numba, without the GIL)."""
+def reduce_frame(frame: Frame, settings: MapSettings, structure_class_ids=()) -> VoxelObservation:
+    """The frame's voxel observation for a map with these settings (and, for cross-class free
+    space, its structure class ids): what `VoxelObservation.from_frame` computes, in a few
+    milliseconds (numba, without the GIL)."""
     height = frame.intrinsics.height
     if frame.depth.size < PARALLEL_MIN_PIXELS or height < 2:
-        groups = _reduce_rows(frame, settings, slice(0, height), copy=True)
+        *groups, labels = _reduce_rows(frame, settings, slice(0, height), copy=True)
     else:
         half = height // 2
         lower = _reduce_helpers.submit(_reduce_rows, frame, settings, slice(half, height), True)
-        upper = _reduce_rows(frame, settings, slice(0, half), False)
-        lower_groups = lower.result()
+        *upper, upper_labels = _reduce_rows(frame, settings, slice(0, half), False)
+        *lower_groups, lower_labels = lower.result()
+        labels = np.vstack([upper_labels, lower_labels])
         total = len(upper[0]) + len(lower_groups[0])
         size = 16
         while size < 2 * total:
@@ -433,9 +437,27 @@ def reduce_frame(frame: Frame, settings: MapSettings) -> VoxelObservation:
                             rest_weighted=rest, voxel_size_m=settings.voxel_size_m, rule=settings.rule,
                             gamma=settings.gamma, agent_id=frame.agent_id, agent_seq=frame.agent_seq,
                             stamp_s=frame.stamp_s, T_W_S=frame.T_W_S,
-                            free_depth_mm=free_space_image(frame) if decay else None,
-                            intrinsics=frame.intrinsics if decay else None,
-                            depth_edge_ratio=settings.depth_edge_ratio)
+                            depth_edge_ratio=settings.depth_edge_ratio,
+                            **(free_space_fields(frame, structure_class_ids, labels) if decay else {}))
+
+
+def free_space_fields(frame: Frame, structure_class_ids, edge_free: np.ndarray | None = None) -> dict:
+    """`tcsm.schemas.voxels.free_space_fields` of a `decay` map, in numba; `edge_free`: the frame's
+    labels after depth edges, if computed."""
+    fields = {"free_depth_mm": free_space_image(frame), "intrinsics": frame.intrinsics}
+    if len(structure_class_ids):
+        ids = structure_ids_array(structure_class_ids)
+        if edge_free is None:
+            raise ValueError("free_space_fields with structure classes needs the frame's edge-free labels")
+        structure = np.empty(free_space_shape(frame.intrinsics), dtype=np.uint8)
+        K.free_structure_image(frame.depth, edge_free, frame.depth_scale, frame.min_depth_m, frame.max_depth_m, ids,
+                               FREE_SPACE_CELL_PX, structure)
+        fields.update(free_structure=structure, structure_class_ids=ids)
+    return fields
+
+
+_NO_STRUCTURE = np.zeros((0, 0), dtype=np.uint8)  # an observation without cross-class free space
+_NO_STRUCTURE_IDS = np.zeros(0, dtype=np.uint16)
 
 
 def free_space_image(frame: Frame) -> np.ndarray:
@@ -587,8 +609,11 @@ class SemanticMap:
         return twin
 
     # ---------------------------------------------------------------- update
-    def integrate(self, observation: Frame | VoxelObservation, *, seq: int | None = None) -> IntegrationResult:
-        """Apply one observation under the next sequence number and say what changed."""
+    def integrate(self, observation: Frame | VoxelObservation, *, seq: int | None = None,
+                  structure_class_ids=()) -> IntegrationResult:
+        """Apply one observation under the next sequence number and say what changed. A frame's
+        `structure_class_ids` (the map's labels named in palette.STRUCTURE_CLASSES) give a
+        `decay` map cross-class free space; a voxel observation carries its own."""
         next_seq = self.seq + 1
         if seq is not None and seq != next_seq:
             raise ValueError(f"seq must be the map's next sequence number {next_seq}, got {seq}")
@@ -630,7 +655,11 @@ class SemanticMap:
                 return K.STATUS_DONE, work
 
             def free_space():
-                return (free_space_image(f), f.intrinsics, f.T_W_S) if settings.free_space == "decay" else None
+                if settings.free_space != "decay":
+                    return None
+                fields = free_space_fields(f, structure_class_ids, labels)
+                return (fields["free_depth_mm"], f.intrinsics, f.T_W_S, fields.get("free_structure"),
+                        fields.get("structure_class_ids"))
         elif isinstance(observation, VoxelObservation):
             self._check_voxel_observation(observation)
             work = len(observation)
@@ -649,7 +678,7 @@ class SemanticMap:
                 o = observation
                 if settings.free_space != "decay" or o.free_depth_mm is None:
                     return None
-                return o.free_depth_mm, o.intrinsics, o.T_W_S
+                return o.free_depth_mm, o.intrinsics, o.T_W_S, o.free_structure, o.structure_class_ids
         else:
             raise TypeError(f"integrate takes a Frame or a VoxelObservation, got {type(observation).__name__}")
 
@@ -675,7 +704,7 @@ class SemanticMap:
         voxels_updated = int(self._state[K.S_TOUCHED])
         self._fit_recent(voxels_updated)
         free = free_space()
-        seen_through, removed = self._clear(*free, next_seq) if free is not None else (0, 0)
+        seen_through, removed = self._clear(*free, seq=next_seq) if free is not None else (0, 0)
         self.seq = next_seq
         return IntegrationResult(
             seq=next_seq,
@@ -687,11 +716,23 @@ class SemanticMap:
             voxels_removed=removed,
         )
 
-    def _clear(self, free_mm: np.ndarray, intrinsics, T_W_S: np.ndarray, seq: int) -> tuple[int, int]:
+    def _clear(self, free_mm: np.ndarray, intrinsics, T_W_S: np.ndarray, free_structure: np.ndarray | None,
+               structure_class_ids: np.ndarray | None, seq: int) -> tuple[int, int]:
         """Free-space evidence (docs/ARCHITECTURE.md "Free space"): every voxel this observation
-        saw through and did not hit keeps (1 - FREE_SPACE_DECAY) of its confidences; one whose
-        label confidence falls below FREE_SPACE_MIN_CONFIDENCE is removed. (seen through, removed)"""
+        saw through (or, across classes, saw structure behind) and did not hit keeps
+        (1 - FREE_SPACE_DECAY) of its confidences; one whose label confidence falls below
+        FREE_SPACE_MIN_CONFIDENCE is removed. (seen through, removed)"""
         s = self.settings
+        pose = np.ascontiguousarray(T_W_S, dtype=np.float64)
+        if free_structure is not None:
+            # Hit only by the floor or a wall, a voxel of another class loses that class: the floor
+            # seen where an object stood, in the voxels the floor's surface passes through.
+            hit = K.structure_hit_rows(self._touched[:int(self._state[K.S_TOUCHED])], free_structure,
+                                       structure_class_ids, FREE_SPACE_CELL_PX, intrinsics.width, intrinsics.height,
+                                       intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, pose,
+                                       s.voxel_size_m, self._voxels, self._ocls, self._oconf)
+            K.decay_classes(hit, 1.0 - FREE_SPACE_DECAY, structure_class_ids, self._voxels, self._ocls, self._oconf,
+                            s.max_classes)
         far_m = float(free_mm.max(initial=0)) * 0.001
         if far_m <= 0.0 or self.n_voxels == 0:
             return 0, 0
@@ -703,11 +744,12 @@ class SemanticMap:
         hi = np.floor(corners_W.max(axis=0) / s.voxel_size_m) + 1
         block_lo = (np.clip(lo, MIN_VOXEL_COORD, MAX_VOXEL_COORD).astype(np.int64) >> BLOCK_SHIFT)
         block_hi = (np.clip(hi, MIN_VOXEL_COORD, MAX_VOXEL_COORD).astype(np.int64) >> BLOCK_SHIFT)
+        if free_structure is None:
+            free_structure, structure_class_ids = _NO_STRUCTURE, _NO_STRUCTURE_IDS
         rows = K.seen_through_rows(
-            free_mm, FREE_SPACE_CELL_PX, intrinsics.width, intrinsics.height, intrinsics.fx, intrinsics.fy,
-            intrinsics.cx, intrinsics.cy, np.ascontiguousarray(T_W_S, dtype=np.float64), s.voxel_size_m,
-            FREE_SPACE_NOISE_FRACTION, seq, block_lo, block_hi, self._voxels, self._vkeys, self._v_table,
-            self._block_keys, self._block_bits, self._b_table, self.n_blocks)
+            free_mm, free_structure, structure_class_ids, FREE_SPACE_CELL_PX, intrinsics.width, intrinsics.height, intrinsics.fx, intrinsics.fy,
+            intrinsics.cx, intrinsics.cy, pose, s.voxel_size_m, FREE_SPACE_NOISE_FRACTION, seq, block_lo, block_hi, self._voxels, self._vkeys, self._v_table,
+            self._block_keys, self._block_bits, self._b_table, self.n_blocks, self._ocls, self._oconf)
         if len(rows) == 0:
             return 0, 0
         keys = self._vkeys[rows]

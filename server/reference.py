@@ -48,8 +48,9 @@ class ReferenceMap:
 
     def __init__(self, voxel_size_m: float = 0.05, rule: str = "weighted", gamma: float = 0.2,
                  max_classes: int = 8, free_space: str = "off",
-                 depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO) -> None:
+                 depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO, structure_class_ids=()) -> None:
         self.voxel_size_m = voxel_size_m
+        self.structure_class_ids = frozenset(int(s) for s in structure_class_ids)
         self.depth_edge_ratio = depth_edge_ratio
         self.rule = rule
         self.gamma = gamma
@@ -116,16 +117,29 @@ class ReferenceMap:
         z + voxel_size_m + FREE_SPACE_NOISE_FRACTION z, was seen through: each of its
         confidences and its hits (rounded down) are multiplied by 1 - FREE_SPACE_DECAY, and it is
         removed when its hits reach 0 or its label confidence falls below
-        FREE_SPACE_MIN_CONFIDENCE."""
+        FREE_SPACE_MIN_CONFIDENCE.
+
+        Or, across classes (structure seen where an object stood): a voxel whose label is a class
+        not in structure_class_ids, whose footprint lies on cells whose pixels are all valid and
+        all labelled (after depth edges) with structure classes, and whose centre's cell's depths
+        all exceed z + FREE_SPACE_NOISE_FRACTION z: the ray went past its centre to the floor or
+        wall behind it (the voxel's own extent is not asked for: the floor is within it). And a
+        voxel this frame hit whose label is such a class and whose footprint lies on such cells
+        (every pixel that hit it saw structure) keeps (1 - FREE_SPACE_DECAY) of the confidences of
+        its classes that are not structure: the floor's surface passes through the voxels an
+        object stood on."""
         T = frame.T_W_S.tolist()
         fx, fy = frame.intrinsics.fx, frame.intrinsics.fy
         cx, cy = frame.intrinsics.cx, frame.intrinsics.cy
         width, height = frame.intrinsics.width, frame.intrinsics.height
         depth = frame.depth.tolist()
+        labels = frame.labels.tolist()
         cell = FREE_SPACE_CELL_PX
         for index, voxel in list(self.voxels.items()):
-            if voxel.last_seq == self.seq:
-                continue  # hit by this frame: a hit wins
+            hit = voxel.last_seq == self.seq  # hit by this frame: a hit wins, but for its classes below
+            if hit and not (self.structure_class_ids and voxel.classes
+                            and voxel.label not in self.structure_class_ids):
+                continue
             # the centre in the camera frame: R^T (c - t), term by term as the kernel does
             d = [(index[i] + 0.5) * self.voxel_size_m - T[i][3] for i in range(3)]
             x, y, z = (T[0][a] * d[0] + T[1][a] * d[1] + T[2][a] * d[2] for a in range(3))
@@ -139,17 +153,20 @@ class ReferenceMap:
             radius_px = 0.5 * math.sqrt(3.0) * self.voxel_size_m * max(fx, fy) / z
             col_lo, col_hi = max(0, math.floor(u - radius_px + 0.5)), min(width - 1, math.floor(u + radius_px + 0.5))
             row_lo, row_hi = max(0, math.floor(v - radius_px + 0.5)), min(height - 1, math.floor(v + radius_px + 0.5))
-            seen_through = True
-            for a in range(row_lo // cell, row_hi // cell + 1):  # every cell under the footprint
-                for b in range(col_lo // cell, col_hi // cell + 1):
-                    for r in range(a * cell, min(height, (a + 1) * cell)):
-                        for q in range(b * cell, min(width, (b + 1) * cell)):
-                            pixel_m = float(depth[r][q]) * frame.depth_scale
-                            if not (pixel_m > 0.0 and pixel_m >= frame.min_depth_m
-                                    and pixel_m <= frame.max_depth_m):
-                                seen_through = False  # a pixel that saw nothing says nothing
-                            elif not min(math.floor(pixel_m * 1000.0), 65535) * 0.001 > beyond:
-                                seen_through = False
+            footprint = [(a, b) for a in range(row_lo // cell, row_hi // cell + 1)
+                         for b in range(col_lo // cell, col_hi // cell + 1)]
+            if hit:
+                if all(self._cell_structure(frame, depth, labels, a, b) for a, b in footprint):
+                    for s in voxel.classes:
+                        if s not in self.structure_class_ids:
+                            voxel.classes[s] *= 1.0 - FREE_SPACE_DECAY
+                continue
+            seen_through = all(self._cell_beyond(frame, depth, a, b, beyond) for a, b in footprint)
+            if not seen_through and self.structure_class_ids and voxel.classes \
+                    and voxel.label not in self.structure_class_ids:
+                seen_through = (self._cell_beyond(frame, depth, row // cell, col // cell,
+                                                  z + FREE_SPACE_NOISE_FRACTION * z)
+                                and all(self._cell_structure(frame, depth, labels, a, b) for a, b in footprint))
             if not seen_through:
                 continue
             for s in voxel.classes:
@@ -157,6 +174,34 @@ class ReferenceMap:
             voxel.hits = math.floor((1.0 - FREE_SPACE_DECAY) * voxel.hits)
             if voxel.hits == 0 or (voxel.classes and max(voxel.classes.values()) < FREE_SPACE_MIN_CONFIDENCE):
                 del self.voxels[index]  # a voxel kept keeps its last seq: the last that hit it
+
+    def _cell_pixels(self, frame: Frame, a: int, b: int):
+        cell = FREE_SPACE_CELL_PX
+        for r in range(a * cell, min(frame.intrinsics.height, (a + 1) * cell)):
+            for q in range(b * cell, min(frame.intrinsics.width, (b + 1) * cell)):
+                yield r, q
+
+    def _valid_m(self, frame: Frame, depth: list, r: int, q: int) -> float | None:
+        pixel_m = float(depth[r][q]) * frame.depth_scale
+        return pixel_m if pixel_m > 0.0 and frame.min_depth_m <= pixel_m <= frame.max_depth_m else None
+
+    def _cell_beyond(self, frame: Frame, depth: list, a: int, b: int, beyond_m: float) -> bool:
+        """Every pixel of cell (a, b) valid (a pixel that saw nothing says nothing), each depth in
+        whole millimetres beyond `beyond_m`."""
+        for r, q in self._cell_pixels(frame, a, b):
+            pixel_m = self._valid_m(frame, depth, r, q)
+            if pixel_m is None or not min(math.floor(pixel_m * 1000.0), 65535) * 0.001 > beyond_m:
+                return False
+        return True
+
+    def _cell_structure(self, frame: Frame, depth: list, labels: list, a: int, b: int) -> bool:
+        """Every pixel of cell (a, b) valid and labelled, not at a depth edge, with a structure class."""
+        for r, q in self._cell_pixels(frame, a, b):
+            pixel_m = self._valid_m(frame, depth, r, q)
+            if pixel_m is None or labels[r][q] not in self.structure_class_ids \
+                    or self._at_depth_edge(frame, depth, r, q, pixel_m):
+                return False
+        return True
 
     def _update(self, classes: dict[int, float], s: int, c: float) -> None:
         if self.rule == "replace":

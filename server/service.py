@@ -25,7 +25,7 @@ from tcsm.schemas import api
 from tcsm.schemas.camera import IntrinsicsError, PoseError, validate_pose
 from tcsm.schemas.codec import CodecError, LimitError, check_elements, loads_json, unpackb
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
-from tcsm.schemas.palette import STRUCTURE_CLASSES, agent_colour, class_colours
+from tcsm.schemas.palette import agent_colour, class_colours, structure_ids
 from tcsm.schemas.voxels import VoxelObservation, observation_from_wire, unpack_keys, voxel_centers
 from tcsm.server.export import export_sqlite, write_ply
 from tcsm.server.layers import (
@@ -271,7 +271,7 @@ class MapService:
         try:
             observation = observation_from_wire(tree)
             if isinstance(observation, Frame):
-                observation = reduce_frame(observation, settings)
+                observation = reduce_frame(observation, settings, self.store.structure_class_ids(map_id))
         except (ObservationError, CodecError, PoseError, IntrinsicsError) as error:
             raise Invalid(str(error)) from None
         except (TypeError, ValueError) as error:
@@ -385,8 +385,7 @@ class MapService:
         except ValueError as error:  # the from-scratch path's bound
             raise Invalid(str(error)) from None
         names = self.store.labels(map_id)
-        structure = set() if query.structure or class_id is not None else {
-            c for c, name in names.items() if name.lower() in STRUCTURE_CLASSES}
+        structure = set() if query.structure or class_id is not None else set(structure_ids(names))
         out = []
         for o in found:
             distance = None if near_W is None else float(np.linalg.norm(o.centroid_W - np.asarray(near_W)))

@@ -45,7 +45,8 @@ DELTA_LIMIT = 127  # the largest |voxel delta| of a row that is not a jump row (
 COMPACT_FIELDS = ("rows", "voxel_delta", "jump_rows", "jump_voxels", "classes", "class_of_row", "n",
                   "first_confidence", "rest_weighted", "voxel_size_m", "rule", "gamma", "agent_id", "agent_seq",
                   "stamp_s")
-OPTIONAL_FIELDS = ("T_W_S", "free_depth_mm", "intrinsics", "depth_edge_ratio")  # absent ratio: 0, every label
+OPTIONAL_FIELDS = ("T_W_S", "free_depth_mm", "intrinsics", "depth_edge_ratio",  # absent ratio: 0, every label
+                   "free_structure_bits", "structure_class_ids")  # free_structure, a bit per cell (np.packbits)
 
 
 def narrowest_unsigned(largest: int) -> type:
@@ -85,6 +86,9 @@ def encode(observation: VoxelObservation) -> bytes:
         tree["intrinsics"] = observation.intrinsics.as_dict()
     if observation.depth_edge_ratio:
         tree["depth_edge_ratio"] = observation.depth_edge_ratio
+    if observation.free_structure is not None:
+        tree["free_structure_bits"] = np.packbits(observation.free_structure, axis=None)
+        tree["structure_class_ids"] = observation.structure_class_ids
     return packb(tree)
 
 
@@ -139,6 +143,13 @@ def decode_compact(payload: bytes) -> VoxelObservation:
         fields["T_W_S"] = np.asarray(fields["T_W_S"], dtype=np.float64)
     if "intrinsics" in tree:
         fields["intrinsics"] = intrinsics_from_wire(tree["intrinsics"])
+    if "free_structure_bits" in tree or "structure_class_ids" in tree:
+        cells = fields.get("free_depth_mm")
+        if not isinstance(cells, np.ndarray) or cells.ndim != 2 or "structure_class_ids" not in tree:
+            raise ObservationError("free_structure_bits need free_depth_mm and structure_class_ids")
+        bits = _array(tree, "free_structure_bits", (np.uint8,), (-(-cells.size // 8),))
+        fields["free_structure"] = np.unpackbits(bits, count=cells.size).reshape(cells.shape)
+        fields["structure_class_ids"] = tree["structure_class_ids"]
     return VoxelObservation(**fields)
 
 

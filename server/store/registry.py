@@ -122,7 +122,7 @@ class Store:
             if isinstance(observation, Frame):
                 # Reduced here, in the caller's thread (numba releases the GIL), to the voxel observation
                 # that is logged and applied: a tenth of the frame's bytes, and replay is exact.
-                observation = reduce_frame(observation, state.settings)
+                observation = reduce_frame(observation, state.settings, state.structure_class_ids)
             # Encoded here too, off the writer thread; the writer applies what the log replays.
             payload, observation = log_format.log_form(observation)
         except (KeyError, ObservationError) as error:
@@ -167,6 +167,10 @@ class Store:
     def labels(self, map_id: str) -> dict[int, str]:
         """The map's registered labels, class id -> name."""
         return dict(self._state(map_id).labels)  # replaced, never changed in place, by the writer
+
+    def structure_class_ids(self, map_id: str) -> tuple[int, ...]:
+        """The class ids of the map's labels named in palette.STRUCTURE_CLASSES."""
+        return self._state(map_id).structure_class_ids
 
     def objects(self, map_id: str, label: int | str | None = None) -> list[MapObject]:
         """The object inventory of the last checkpoint, optionally of one class (id or name)."""

@@ -9,6 +9,7 @@ import threading
 import numpy as np
 
 from tcsm.schemas.frame import UNLABELED, ObservationError
+from tcsm.schemas.palette import structure_ids
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.map import MAX_SEQ, MapSettings, SemanticMap
 from tcsm.server.objects import MapObject, ObjectInventory
@@ -86,6 +87,7 @@ class MapState:
     # registered[c]: class id c may be observed (a registered label, or UNLABELED). A lookup per
     # row instead of a sort: the writer checks every observation's classes, one at a time.
     registered: np.ndarray = dataclasses.field(init=False, repr=False)
+    structure_class_ids: tuple[int, ...] = dataclasses.field(init=False, repr=False)  # palette.structure_ids
     inventory: ObjectInventory = dataclasses.field(init=False, repr=False)
     checkpoint_lock: threading.Lock = dataclasses.field(init=False, repr=False)  # one checkpoint at a time
     checkpoint_scheduled: bool = False  # the writer handed one to the checkpoint thread
@@ -100,7 +102,7 @@ class MapState:
         registered = np.zeros(UNLABELED + 1, dtype=bool)
         registered[list(labels)] = True
         registered[UNLABELED] = True
-        self.labels, self.registered = labels, registered
+        self.labels, self.registered, self.structure_class_ids = labels, registered, structure_ids(labels)
 
     @classmethod
     def empty(cls, map_id: str, settings: MapSettings, now_s: float) -> MapState:
