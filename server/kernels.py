@@ -1116,14 +1116,6 @@ def _footprint_structure(free_structure, cell_px, width, height, u, v, radius_px
 
 
 @jit
-def _label_of(voxels, v, ocls, oconf):
-    s, c = _best_of_two(voxels[v].cls0, voxels[v].conf0, voxels[v].cls1, voxels[v].conf1)
-    if voxels[v].overflow >= 0:
-        s, c = _overflow_label(voxels[v].overflow, s, c, ocls, oconf)
-    return s
-
-
-@jit
 def seen_through_rows(free_mm, free_structure, structure_ids, cell_px, width, height, fx, fy, cx, cy, T_W_S,
                       voxel_size_m, noise_fraction, seq, block_lo, block_hi, voxels, vkeys, vtable, block_keys,
                       block_bits, btable, n_blocks, ocls, oconf):
@@ -1135,8 +1127,9 @@ def seen_through_rows(free_mm, free_structure, structure_ids, cell_px, width, he
     d > z + voxel_size_m + noise_fraction * z. The centre's cell is tested first: it fails for
     nearly every voxel, so the footprint is looked at for the few that pass. Or across classes,
     when `free_structure` has cells (else it is 0 x 0): the centre's cell has d > z +
-    noise_fraction * z, every cell under the footprint saw only structure, and the voxel's label
-    is a class that is not in `structure_ids`.
+    noise_fraction * z, every cell under the footprint saw only structure, and the voxel holds a
+    class that is not in `structure_ids`; such a voxel that also holds a structure class is
+    returned apart (the second array): only its other classes are lowered.
 
     Only the blocks within [block_lo, block_hi] (the frustum's box) are visited: looked up one by
     one, or the map's blocks scanned when it has fewer, so the cost follows the frustum, not the
@@ -1148,6 +1141,8 @@ def seen_through_rows(free_mm, free_structure, structure_ids, cell_px, width, he
     radius_m = 0.5 * np.sqrt(3.0) * voxel_size_m  # the voxel's bounding sphere
     out = np.empty(1024, dtype=np.int32)
     count = 0
+    partial = np.empty(64, dtype=np.int32)
+    n_partial = 0
     span = (block_hi[0] - block_lo[0] + 1) * (block_hi[1] - block_lo[1] + 1) * (block_hi[2] - block_lo[2] + 1)
     by_lookup = span <= n_blocks
     visits = span if by_lookup else n_blocks
@@ -1212,8 +1207,16 @@ def seen_through_rows(free_mm, free_structure, structure_ids, cell_px, width, he
                 if v == EMPTY or voxels[v].last_seq == seq:
                     continue  # hit in the same observation: a hit wins
                 if across:
-                    label = _label_of(voxels, v, ocls, oconf)
-                    if label == UNLABELED or _is_structure(label, structure_ids):
+                    other, structure = _holds_classes(voxels, v, structure_ids, ocls, oconf)
+                    if not other:
+                        continue
+                    if structure:  # the floor itself, or a wall: only its other classes are lowered
+                        if n_partial == partial.shape[0]:
+                            grown = np.empty(2 * n_partial, dtype=np.int32)
+                            grown[:n_partial] = partial
+                            partial = grown
+                        partial[n_partial] = v
+                        n_partial += 1
                         continue
                 if count == out.shape[0]:
                     grown = np.empty(2 * count, dtype=np.int32)
@@ -1221,7 +1224,7 @@ def seen_through_rows(free_mm, free_structure, structure_ids, cell_px, width, he
                     out = grown
                 out[count] = v
                 count += 1
-    return out[:count].copy()
+    return out[:count].copy(), partial[:n_partial].copy()
 
 
 @jit
@@ -1233,11 +1236,27 @@ def _is_structure(label, structure_ids):
 
 
 @jit
+def _holds_classes(voxels, v, structure_ids, ocls, oconf):
+    """Whether the voxel holds a class that is not structure, and whether it holds one that is."""
+    other = False
+    structure = False
+    for j in range(INLINE + ocls.shape[1]):
+        s, _ = _entry(voxels, v, j, ocls, oconf)
+        if s == EMPTY_CLASS:
+            break
+        if _is_structure(s, structure_ids):
+            structure = True
+        else:
+            other = True
+    return other, structure
+
+
+@jit
 def structure_hit_rows(touched, free_structure, structure_ids, cell_px, width, height, fx, fy, cx, cy, T_W_S,
                        voxel_size_m, voxels, ocls, oconf):
-    """Of the voxels this observation hit (`touched` rows), those whose label is a class that is
-    not structure and whose footprint (as `seen_through_rows`') saw only structure: every pixel
-    that hit them was the floor or a wall (a point inside a voxel projects inside its footprint)."""
+    """Of the voxels this observation hit (`touched` rows), those that hold a class that is not
+    structure and whose footprint (as `seen_through_rows`') saw only structure: every pixel that
+    hit them was the floor or a wall (a point inside a voxel projects inside its footprint)."""
     r00, r01, r02, t0 = T_W_S[0, 0], T_W_S[0, 1], T_W_S[0, 2], T_W_S[0, 3]
     r10, r11, r12, t1 = T_W_S[1, 0], T_W_S[1, 1], T_W_S[1, 2], T_W_S[1, 3]
     r20, r21, r22, t2 = T_W_S[2, 0], T_W_S[2, 1], T_W_S[2, 2], T_W_S[2, 3]
@@ -1246,8 +1265,8 @@ def structure_hit_rows(touched, free_structure, structure_ids, cell_px, width, h
     count = 0
     for t in range(touched.shape[0]):
         v = touched[t]
-        label = _label_of(voxels, v, ocls, oconf)
-        if label == UNLABELED or _is_structure(label, structure_ids):
+        other, _ = _holds_classes(voxels, v, structure_ids, ocls, oconf)
+        if not other:
             continue
         key = voxels[v].key
         dx = (np.float64((key >> (2 * KEY_BITS)) - KEY_OFFSET) + 0.5) * voxel_size_m - t0

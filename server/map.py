@@ -746,16 +746,20 @@ class SemanticMap:
         block_hi = (np.clip(hi, MIN_VOXEL_COORD, MAX_VOXEL_COORD).astype(np.int64) >> BLOCK_SHIFT)
         if free_structure is None:
             free_structure, structure_class_ids = _NO_STRUCTURE, _NO_STRUCTURE_IDS
-        rows = K.seen_through_rows(
-            free_mm, free_structure, structure_class_ids, FREE_SPACE_CELL_PX, intrinsics.width, intrinsics.height, intrinsics.fx, intrinsics.fy,
-            intrinsics.cx, intrinsics.cy, pose, s.voxel_size_m, FREE_SPACE_NOISE_FRACTION, seq, block_lo, block_hi, self._voxels, self._vkeys, self._v_table,
-            self._block_keys, self._block_bits, self._b_table, self.n_blocks, self._ocls, self._oconf)
-        if len(rows) == 0:
+        rows, lowered = K.seen_through_rows(
+            free_mm, free_structure, structure_class_ids, FREE_SPACE_CELL_PX, intrinsics.width, intrinsics.height,
+            intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, pose, s.voxel_size_m, FREE_SPACE_NOISE_FRACTION,
+            seq, block_lo, block_hi, self._voxels, self._vkeys, self._v_table, self._block_keys, self._block_bits,
+            self._b_table, self.n_blocks, self._ocls, self._oconf)
+        if len(rows) + len(lowered) == 0:
             return 0, 0
-        keys = self._vkeys[rows]
+        # structure voxels with another class seen behind: that class is lowered, the voxel stays
+        K.decay_classes(lowered, 1.0 - FREE_SPACE_DECAY, structure_class_ids, self._voxels, self._ocls, self._oconf,
+                        s.max_classes)
+        keys = np.concatenate([self._vkeys[rows], self._vkeys[lowered]])
         doomed = K.decay_rows(rows, 1.0 - FREE_SPACE_DECAY, FREE_SPACE_MIN_CONFIDENCE, self._voxels, self._ocls,
                               self._oconf, s.max_classes)
-        removed = np.zeros(len(rows), dtype=bool)
+        removed = np.zeros(len(keys), dtype=bool)
         if len(doomed):
             gone = K.remove_voxels(doomed, self._voxels, self._vkeys, self._v_table, self._block_keys,
                                    self._block_bits, self._b_table, self._ocls, self._oconf, self._owner,
@@ -764,7 +768,7 @@ class SemanticMap:
         self._free_keys = np.concatenate([self._free_keys, keys])
         self._free_seqs = np.concatenate([self._free_seqs, np.full(len(keys), seq, np.int64)])
         self._free_removed = np.concatenate([self._free_removed, removed])
-        return len(rows), len(doomed)
+        return len(keys), len(doomed)
 
     # ---------------------------------------------------------------- removals
     def removed_since(self, since_seq: int) -> np.ndarray:

@@ -119,15 +119,15 @@ class ReferenceMap:
         removed when its hits reach 0 or its label confidence falls below
         FREE_SPACE_MIN_CONFIDENCE.
 
-        Or, across classes (structure seen where an object stood): a voxel whose label is a class
-        not in structure_class_ids, whose footprint lies on cells whose pixels are all valid and
-        all labelled (after depth edges) with structure classes, and whose centre's cell's depths
-        all exceed z + FREE_SPACE_NOISE_FRACTION z: the ray went past its centre to the floor or
-        wall behind it (the voxel's own extent is not asked for: the floor is within it). And a
-        voxel this frame hit whose label is such a class and whose footprint lies on such cells
-        (every pixel that hit it saw structure) keeps (1 - FREE_SPACE_DECAY) of the confidences of
-        its classes that are not structure: the floor's surface passes through the voxels an
-        object stood on."""
+        Or, across classes (structure seen where an object stood): a voxel that holds a class not
+        in structure_class_ids, whose footprint lies on cells whose pixels are all valid and all
+        labelled (after depth edges) with structure classes, and whose centre's cell's depths all
+        exceed z + FREE_SPACE_NOISE_FRACTION z: the ray went past its centre to the floor or wall
+        behind it (the voxel's own extent is not asked for: the floor is within it). Such a voxel
+        is seen through, unless it also holds a structure class: then, as a voxel this frame hit
+        whose footprint lies on such cells (every pixel that hit it saw structure: the floor's
+        surface passes through the voxels an object stood on), it keeps (1 - FREE_SPACE_DECAY) of
+        the confidences of its classes that are not structure, and nothing else changes."""
         T = frame.T_W_S.tolist()
         fx, fy = frame.intrinsics.fx, frame.intrinsics.fy
         cx, cy = frame.intrinsics.cx, frame.intrinsics.cy
@@ -137,8 +137,8 @@ class ReferenceMap:
         cell = FREE_SPACE_CELL_PX
         for index, voxel in list(self.voxels.items()):
             hit = voxel.last_seq == self.seq  # hit by this frame: a hit wins, but for its classes below
-            if hit and not (self.structure_class_ids and voxel.classes
-                            and voxel.label not in self.structure_class_ids):
+            other = any(s not in self.structure_class_ids for s in voxel.classes)
+            if hit and not (self.structure_class_ids and other):
                 continue
             # the centre in the camera frame: R^T (c - t), term by term as the kernel does
             d = [(index[i] + 0.5) * self.voxel_size_m - T[i][3] for i in range(3)]
@@ -157,16 +157,16 @@ class ReferenceMap:
                          for b in range(col_lo // cell, col_hi // cell + 1)]
             if hit:
                 if all(self._cell_structure(frame, depth, labels, a, b) for a, b in footprint):
-                    for s in voxel.classes:
-                        if s not in self.structure_class_ids:
-                            voxel.classes[s] *= 1.0 - FREE_SPACE_DECAY
+                    self._lower_other_classes(voxel)
                 continue
             seen_through = all(self._cell_beyond(frame, depth, a, b, beyond) for a, b in footprint)
-            if not seen_through and self.structure_class_ids and voxel.classes \
-                    and voxel.label not in self.structure_class_ids:
-                seen_through = (self._cell_beyond(frame, depth, row // cell, col // cell,
-                                                  z + FREE_SPACE_NOISE_FRACTION * z)
-                                and all(self._cell_structure(frame, depth, labels, a, b) for a, b in footprint))
+            if not seen_through and self.structure_class_ids and other \
+                    and self._cell_beyond(frame, depth, row // cell, col // cell, z + FREE_SPACE_NOISE_FRACTION * z) \
+                    and all(self._cell_structure(frame, depth, labels, a, b) for a, b in footprint):
+                if any(s in self.structure_class_ids for s in voxel.classes):
+                    self._lower_other_classes(voxel)  # the floor itself, or a wall: it stays
+                    continue
+                seen_through = True
             if not seen_through:
                 continue
             for s in voxel.classes:
@@ -174,6 +174,11 @@ class ReferenceMap:
             voxel.hits = math.floor((1.0 - FREE_SPACE_DECAY) * voxel.hits)
             if voxel.hits == 0 or (voxel.classes and max(voxel.classes.values()) < FREE_SPACE_MIN_CONFIDENCE):
                 del self.voxels[index]  # a voxel kept keeps its last seq: the last that hit it
+
+    def _lower_other_classes(self, voxel: ReferenceVoxel) -> None:
+        for s in voxel.classes:
+            if s not in self.structure_class_ids:
+                voxel.classes[s] *= 1.0 - FREE_SPACE_DECAY
 
     def _cell_pixels(self, frame: Frame, a: int, b: int):
         cell = FREE_SPACE_CELL_PX

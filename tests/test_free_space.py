@@ -26,9 +26,13 @@ from tcsm.schemas.voxels import (
     unpack_keys,
 )
 from tcsm.server import kernels as K
-from tcsm.server.map import MapSettings, RemovalsForgotten, SemanticMap
+from tcsm.server import map as map_module
+from tcsm.server.map import MapSettings, RemovalsForgotten, SemanticMap, reduce_frame
 from tcsm.server.map import free_space_image as fast_free_space_image
+from tcsm.server.store import log_format
 from tcsm.server.reference import ReferenceMap
+
+FLOOR = 1  # a structure class in these tests
 
 
 def assert_pools_consistent(fast: SemanticMap) -> None:
@@ -76,6 +80,11 @@ def looks_again(draw):
             depth[:] = draw(st.floats(0.3, 4.0))  # a flat wall, near or far
         labels = np.array(draw(st.lists(st.sampled_from(CLASSES), min_size=n, max_size=n)),
                           np.uint16).reshape(height, width)
+        if draw(st.booleans()):  # mostly the floor (class 1): cross-class free space has cells to go on
+            keep = np.array(draw(st.lists(st.booleans(), min_size=n, max_size=n))).reshape(height, width)
+            labels = np.where(keep & draw(st.booleans()), labels, np.uint16(FLOOR)).astype(np.uint16)
+            if looks and draw(st.booleans()):  # the last look's surfaces, up to a voxel further: the floor now
+                depth = looks[-1].depth + np.float32(draw(st.floats(0.0, 0.3)))
         confidences = np.array(draw(st.lists(st.floats(0.0, 1.0, width=32), min_size=n, max_size=n)),
                                np.float32).reshape(height, width)
         pose = T.copy()
@@ -92,18 +101,49 @@ MAP_SETTINGS = st.fixed_dictionaries({
 })
 
 
+STRUCTURE = st.sampled_from([(), (FLOOR,), (FLOOR, 7)])  # the map's structure class ids
+
+
 @pytest.mark.parametrize("as_voxel_observations", [False, True], ids=["frames", "voxel-observations"])
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(looks=looks_again(), map_settings=MAP_SETTINGS)
-def test_decay_matches_the_reference(as_voxel_observations, looks, map_settings):
+@given(looks=looks_again(), map_settings=MAP_SETTINGS, structure=STRUCTURE)
+def test_decay_matches_the_reference(as_voxel_observations, looks, map_settings, structure):
     fast = SemanticMap(MapSettings(max_classes=8, free_space="decay", **map_settings), initial_voxels=16)
-    reference = ReferenceMap(max_classes=8, free_space="decay", **map_settings)
+    reference = ReferenceMap(max_classes=8, free_space="decay", structure_class_ids=structure, **map_settings)
     for frame in looks:
-        fast.integrate(VoxelObservation.from_frame(frame, free_space="decay", **map_settings)
-                       if as_voxel_observations else frame)
+        if as_voxel_observations:  # reduced by the client (numpy), then through the log's compact form
+            observation = VoxelObservation.from_frame(frame, free_space="decay", structure_class_ids=structure,
+                                                      **map_settings)
+            fast.integrate(log_format.log_form(observation)[1])
+        else:
+            fast.integrate(frame, structure_class_ids=structure)
         reference.integrate(frame)
         assert_pools_consistent(fast)
     assert_same_as_reference(fast, reference)
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data(), height=st.integers(1, 13), width=st.integers(1, 13), in_halves=st.booleans(),
+       structure=STRUCTURE, depth_edge_ratio=st.sampled_from([0.0, 0.05]))
+def test_the_servers_free_space_fields_are_the_clients(data, height, width, in_halves, structure, depth_edge_ratio):
+    # The server's numba reduction (frames posted whole) and the client's numpy one (voxel
+    # observations) must carry the same free-space and structure images.
+    frame = data.draw(frames(height, width))
+    settings_ = MapSettings(voxel_size_m=0.1, free_space="decay", depth_edge_ratio=depth_edge_ratio)
+    expected = VoxelObservation.from_frame(frame, 0.1, free_space="decay", depth_edge_ratio=depth_edge_ratio,
+                                           structure_class_ids=structure)
+    threshold = map_module.PARALLEL_MIN_PIXELS
+    map_module.PARALLEL_MIN_PIXELS = 0 if in_halves else threshold
+    try:
+        got = reduce_frame(frame, settings_, structure)
+    finally:
+        map_module.PARALLEL_MIN_PIXELS = threshold
+    assert np.array_equal(got.free_depth_mm, expected.free_depth_mm)
+    if structure:
+        assert np.array_equal(got.free_structure, expected.free_structure)
+        assert got.structure_class_ids.tolist() == expected.structure_class_ids.tolist() == sorted(structure)
+    else:
+        assert got.free_structure is None and expected.free_structure is None
 
 
 @settings(max_examples=60, deadline=None)
@@ -159,6 +199,59 @@ def test_a_chair_carried_away_is_forgotten_and_a_hit_wins_over_a_look_through():
     fast.integrate(look(5, True))
     assert fast.counts().per_class[chair] == chair_voxels
     assert len(fast.removed_since(5)) == 0  # created again: no longer removed
+
+
+def floor_look(agent_seq: int, with_chair: bool, floor: int = FLOOR, chair: int = 3, x_m: float = 0.0):
+    """A camera 1.2 m above a floor (z = 0, z up) pitched 35 degrees down, looking along +y at a
+    box 0.5 x 0.5 x 0.4 m (a chair, in full view) standing on the floor 1.2 m ahead if `with_chair`."""
+    width, height = 160, 120
+    intrinsics = Intrinsics(fx=240.0, fy=240.0, cx=79.5, cy=59.5, width=width, height=height)
+    pitch = np.deg2rad(35.0)
+    forward, right = np.array([0.0, np.cos(pitch), -np.sin(pitch)]), np.array([1.0, 0.0, 0.0])
+    R = np.stack([right, np.cross(forward, right), forward], axis=1)  # columns: the camera's x, y (down), z
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, [x_m, 0.0, 1.2]
+    u, v = np.meshgrid(np.arange(width), np.arange(height))
+    rays_W = np.stack([(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy,
+                       np.ones(u.shape)], -1) @ R.T  # per pixel, the world direction of depth 1
+    origin = T[:3, 3]
+    depth = np.where(rays_W[..., 2] < 0, -origin[2] / np.minimum(rays_W[..., 2], -1e-12), np.inf)
+    labels = np.full((height, width), floor, np.uint16)
+    if with_chair:
+        low, high = np.array([-0.25, 1.2, 0.0]), np.array([0.25, 1.7, 0.4])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            near, far = (low - origin) / rays_W, (high - origin) / rays_W
+        enter = np.nanmax(np.minimum(near, far), axis=-1)
+        leave = np.nanmin(np.maximum(near, far), axis=-1)
+        box = (enter <= leave) & (leave > 0) & (enter < depth)
+        depth[box], labels[box] = enter[box], chair
+    depth = np.where(depth < 8.0, depth, 0.0).astype(np.float32)
+    return make_frame(depth, labels, np.full((height, width), 0.9, np.float32), T, intrinsics, agent_seq=agent_seq)
+
+
+def test_the_floor_seen_where_a_chair_stood_clears_its_lowest_voxels():
+    """A chair on the floor, then the floor without it. Seen through, the chair's upper voxels go;
+    its lowest two layers cannot be (the floor is within a voxel and the noise margin behind
+    them, and the floor's own surface passes through the lowest) unless the map knows the floor
+    is structure: the floor seen alone where the chair was clears them. A chair that stays
+    loses nothing."""
+    chair = 3
+
+    def chair_voxels(structure, looks_with_chair):
+        semantic_map = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="decay"))
+        for i in range(12):  # a step sideways between looks, so the voxels are seen from a few places
+            semantic_map.integrate(floor_look(i, i < looks_with_chair, x_m=0.05 * (i % 3)),
+                                   structure_class_ids=structure)
+        cloud = semantic_map.voxels()
+        assert semantic_map.counts().per_class[FLOOR] > 1500
+        return cloud.index[cloud.label == chair]
+
+    everywhere = chair_voxels((), 12)
+    assert len(everywhere) > 100 and everywhere[:, 2].min() == 0
+    left = chair_voxels((), 3)
+    assert 0 < len(left) < len(everywhere) // 3 and set(left[:, 2].tolist()) <= {0, 1}  # the lowest layers
+    assert len(chair_voxels((FLOOR,), 3)) == 0
+    assert np.array_equal(chair_voxels((FLOOR,), 12), everywhere)  # a chair that stays is kept whole
 
 
 def test_removals_are_forgotten_up_to_a_checkpoint():
@@ -252,6 +345,27 @@ def test_a_decay_map_forgets_over_rest_and_zenoh_its_replica_too_and_after_a_res
             for name in ("index", "label", "confidence", "hits", "last_seq"):
                 assert np.array_equal(np.asarray(before[name])[in_order[0]], np.asarray(after[name])[in_order[1]]), name
             assert http.stats("moved").free_space == "decay" and "chair" not in http.stats("moved").per_class
+    finally:
+        server.stop()
+
+
+def test_the_server_knows_the_floor_by_its_name_on_every_path(tmp_path):
+    # Structure is known by label name (palette.STRUCTURE_CLASSES): the server reduces frames
+    # with the map's floor id, the client its voxel observations, over REST and zenoh alike.
+    server = BusServer(tmp_path / "tcsm.db")
+    try:
+        with MapClient.http(server.url) as http, MapClient.zenoh(connect=[server.endpoint]) as bus:
+            http.create_map("room", voxel_size_m=0.05, free_space="decay")
+            ids = http.register_labels("room", ["chair", "sofa", "Floor"])
+            assert ids["Floor"] != FLOOR  # not the tests' own id: the server finds it by name
+            for i in range(3):
+                http.post_frame("room", floor_look(i, True, ids["Floor"], ids["chair"], x_m=0.05 * i))
+            assert http.stats("room").per_class["chair"] > 100
+            posts = [http.post_frame, bus.post_voxels, bus.post_frame, http.post_voxels]
+            for i in range(3, 11):
+                posts[i % 4]("room", floor_look(i, False, ids["Floor"], ids["chair"], x_m=0.05 * (i % 3)))
+            assert "chair" not in http.stats("room").per_class
+            assert http.objects("room", "chair").objects == []
     finally:
         server.stop()
 
