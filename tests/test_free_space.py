@@ -29,8 +29,8 @@ from tcsm.server import kernels as K
 from tcsm.server import map as map_module
 from tcsm.server.map import MapSettings, RemovalsForgotten, SemanticMap, reduce_frame
 from tcsm.server.map import free_space_image as fast_free_space_image
-from tcsm.server.store import log_format
 from tcsm.server.reference import ReferenceMap
+from tcsm.server.store import log_format
 
 FLOOR = 1  # a structure class in these tests
 
