@@ -205,17 +205,21 @@ def bench_flatness(house, built: SemanticMap, *, small_voxels: int, large_voxels
 
 
 def bench_free_space(house, voxel_size_m: float, *, frames: int, progress: bool) -> dict:
-    """The update with free space `off` and `decay`, and with a new map's settings (`decay` and
-    `depth_edge_ratio`), side by side: the stream's frames, each integrated into one map of each
+    """The update with free space `off` and `decay`, and with a new map's settings (`decay`,
+    `depth_edge_ratio`, and the structure classes of its labels), side by side: the stream's frames, each integrated into one map of each
     (each goes first in turn, so none gets the warmer caches), the decay map's cost including its
     free-space image and clearing, the default's the depth-edge pass too."""
+    from tcsm.agent.scene import CATEGORIES
     from tcsm.bench.frames import frame_stream
+    from tcsm.schemas.palette import structure_ids
 
     # the paper's update; with decay; and a new map's settings (decay, labels dropped at depth edges)
     maps = {mode: SemanticMap(MapSettings(voxel_size_m=voxel_size_m, free_space=free_space, depth_edge_ratio=ratio))
             for mode, free_space, ratio in (("off", "off", 0.0), ("decay", "decay", 0.0),
                                             ("default", "decay", DEFAULT_DEPTH_EDGE_RATIO))}
     times: dict[str, list[float]] = {mode: [] for mode in maps}
+    # a new map served with the simulator's labels knows its floor and walls: cross-class free space
+    structure = structure_ids(dict(enumerate(CATEGORIES)))
     seen_through = removed = 0
     stream = frame_stream(house)
     done = 0
@@ -227,7 +231,7 @@ def bench_free_space(house, voxel_size_m: float, *, frames: int, progress: bool)
                 order = list(maps)[done % 3:] + list(maps)[:done % 3]  # each goes first in turn
                 for mode in order:
                     start = time.perf_counter()
-                    result = maps[mode].integrate(frame)
+                    result = maps[mode].integrate(frame, structure_class_ids=structure if mode == "default" else ())
                     times[mode].append((time.perf_counter() - start) * 1e3)
                     if mode == "decay":
                         seen_through += result.voxels_seen_through
