@@ -11,6 +11,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BaseModel, ConfigDict, Field
 
+from tcsm.schemas.frame import MAX_AGENT_SEQ
 from tcsm.schemas.ids import ID_PATTERN, ID_RULE, is_valid_id
 from tcsm.schemas.voxels import (
     DEFAULT_DEPTH_EDGE_RATIO,
@@ -64,7 +65,7 @@ class _ObservationWire(_Model):
     same pair is a duplicate), and its own clock."""
 
     agent_id: str
-    agent_seq: int
+    agent_seq: int = Field(ge=0, le=MAX_AGENT_SEQ)
     stamp_s: float | None = None
 
 

@@ -34,14 +34,21 @@ class ObservationError(ValueError):
     """An observation (frame or voxel observation) that cannot be integrated; says why."""
 
 
-def validate_agent(agent_id, agent_seq, stamp_s) -> None:
-    """Check the agent identity fields shared by frames and voxel observations."""
+MAX_AGENT_SEQ = 2**63 - 1  # the store's agent_seq column is a signed 64-bit integer
+
+
+def validate_agent(agent_id, agent_seq, stamp_s) -> tuple[int, float]:
+    """Check the agent identity fields shared by frames and voxel observations; the agent_seq and
+    stamp_s as Python int and float (what the store binds: SQLite's integers are signed 64-bit)."""
     if not is_valid_id(agent_id):
         raise ObservationError(f"agent_id must be {ID_RULE}, got {agent_id!r}")
-    if isinstance(agent_seq, bool) or not isinstance(agent_seq, (int, np.integer)) or agent_seq < 0:
-        raise ObservationError(f"agent_seq must be an integer >= 0, got {agent_seq!r}")
-    if isinstance(stamp_s, bool) or not isinstance(stamp_s, (int, float)) or not math.isfinite(stamp_s):
+    if isinstance(agent_seq, (bool, np.bool_)) or not isinstance(agent_seq, (int, np.integer)) \
+            or not 0 <= agent_seq <= MAX_AGENT_SEQ:
+        raise ObservationError(f"agent_seq must be an integer in [0, {MAX_AGENT_SEQ}] (2^63 - 1), got {agent_seq!r}")
+    if isinstance(stamp_s, (bool, np.bool_)) or not isinstance(stamp_s, (int, float, np.integer, np.floating)) \
+            or not math.isfinite(stamp_s):
         raise ObservationError(f"stamp_s must be a finite number of seconds, got {stamp_s!r}")
+    return int(agent_seq), float(stamp_s)
 
 
 @dataclass(frozen=True)
@@ -105,7 +112,9 @@ class Frame:
         except ValueError as error:
             raise ObservationError(str(error)) from None
         object.__setattr__(self, "T_W_S", pose)
-        validate_agent(self.agent_id, self.agent_seq, self.stamp_s)
+        agent_seq, stamp_s = validate_agent(self.agent_id, self.agent_seq, self.stamp_s)
+        object.__setattr__(self, "agent_seq", agent_seq)
+        object.__setattr__(self, "stamp_s", stamp_s)
         object.__setattr__(self, "agent_seq", int(self.agent_seq))
         object.__setattr__(self, "stamp_s", float(self.stamp_s))
         object.__setattr__(self, "min_depth_m", float(self.min_depth_m))

@@ -164,7 +164,9 @@ class VoxelObservation:
         if not (isinstance(self.voxel_size_m, (int, float)) and math.isfinite(self.voxel_size_m)
                 and self.voxel_size_m > 0):
             raise ObservationError(f"voxel_size_m must be a positive number, got {self.voxel_size_m!r}")
-        validate_agent(self.agent_id, self.agent_seq, self.stamp_s)
+        agent_seq, stamp_s = validate_agent(self.agent_id, self.agent_seq, self.stamp_s)
+        object.__setattr__(self, "agent_seq", agent_seq)
+        object.__setattr__(self, "stamp_s", stamp_s)
         index = _as_array("voxel_index", self.voxel_index, (np.int32,))
         if index.ndim != 2 or index.shape[1] != 3:
             raise ObservationError(f"voxel_index must have shape (N, 3), got {index.shape}")

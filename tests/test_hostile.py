@@ -97,7 +97,14 @@ def attacks(t: Target) -> dict:
     """name -> (the attack: () -> (status, detail), the status and the words it must get back)."""
     m = t.map_id
     line = np.column_stack([np.linspace(0.0, 100.0, 1000), np.full(1000, 0.5)])  # 1000 points across 100 m
+    one = VoxelObservation(np.zeros((1, 3), np.int32), np.full(1, 1, np.uint16), np.ones(1, np.uint32), np.full(1, 0.5),
+                           np.zeros(1), 0.05, "weighted", 0.2, "intruder", 0).to_wire()
+    past_sqlite = packb(one | {"agent_seq": 2**63})  # SQLite's integers are signed 64-bit
     return {
+        "agent_seq 2^63 over REST (a 500 once, its transaction left open: every writer got 503)": (
+            lambda: rest(t.post(f"/v1/maps/{m}/observations", past_sqlite)), 422, "agent_seq must be an integer in"),
+        "agent_seq 2^63 over zenoh": (
+            lambda: t.zenoh_get(keys.ingest(m), past_sqlite), 422, "agent_seq must be an integer in"),
         "16 MiB of empty lists over REST": (
             lambda: rest(t.post(f"/v1/maps/{m}/observations", empty_lists(16 * 2**20))), 413, "max_body_elements"),
         "16 MiB of empty lists in JSON, to a route FastAPI parses": (

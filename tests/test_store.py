@@ -17,7 +17,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import store_child
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
+from tcsm.schemas.frame import ObservationError
+from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
 from tcsm.server.store import DatabaseInUse, MapExists, Store, StoreError, schema
 
@@ -316,3 +320,29 @@ def test_a_symlink_to_a_claimed_database_leads_to_the_same_claim(fresh_store, db
     with pytest.raises(DatabaseInUse, match=f"elsewhere.db is in use by pid {os.getpid()} "):
         Store(link)
     assert fresh_store.ingest("home", store_child.stream_frame(0)).seq == 1
+
+
+AGENT_SEQS = st.one_of(st.integers(-2, 2**64 + 2), st.sampled_from([0, 2**63 - 1, 2**63, 2**64 - 1, 2**64]),
+                       st.sampled_from([np.int64(2**63 - 1), np.uint64(2**63), np.uint64(5), True]))
+STAMPS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-2**70, 2**70),
+                   st.sampled_from([np.float32(1.5), np.int64(-1), np.float64(1e308)]))
+
+
+@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(agent_seq=AGENT_SEQS, stamp_s=STAMPS, agent_id=st.sampled_from(["a", "robot-1", "x" * 128, "x" * 129, "", "é"]))
+def test_no_observation_at_its_fields_limits_poisons_the_writer(fresh_store, agent_seq, stamp_s, agent_id):
+    # Each value is refused by the observation's own checks (an ObservationError: the client's
+    # 422) or logged; never a failed transaction left open for every writer after it.
+    try:
+        observation = VoxelObservation(np.zeros((1, 3), np.int32), np.full(1, 1, np.uint16), np.ones(1, np.uint32),
+                                       np.full(1, 0.5), np.zeros(1), 0.1, "weighted", 0.2, agent_id, agent_seq,
+                                       stamp_s=stamp_s)
+    except ObservationError:
+        observation = None
+    if observation is not None:
+        assert type(observation.agent_seq) is int and type(observation.stamp_s) is float
+        ack = fresh_store.ingest("home", observation)
+        assert fresh_store.ingest("home", observation).seq == ack.seq  # and found again as a duplicate
+    innocent = store_child.stream_frame(0)
+    innocent = dataclasses.replace(innocent, agent_id="innocent", agent_seq=fresh_store.read("home", lambda m: m.seq))
+    assert not fresh_store.ingest("home", innocent).duplicate

@@ -178,8 +178,10 @@ class Writer:
                 c.execute("UPDATE maps SET seq = ? WHERE id = ?", (next_seq[map_id] - 1, map_id))
             c.execute("COMMIT")
             self.commits += 1
-        except sqlite3.Error as error:
+        except Exception as error:  # noqa: BLE001 - whatever failed, the transaction must not stay open
             self.rollback()
+            if not isinstance(error, sqlite3.Error):
+                log.exception("logging a batch of %d observation(s) failed", len(batch))
             failure = StoreError(f"could not log {len(batch)} observation(s) in {self.path}: {error}; "
                                  "nothing was written")
             for entry in batch:
@@ -257,6 +259,9 @@ class Writer:
         except sqlite3.Error as error:
             self.rollback()
             raise StoreError(f"{what} failed in {self.path}: {error}{hint}") from None
+        except BaseException:
+            self.rollback()  # whatever failed, the transaction must not stay open for the next writer
+            raise
 
     def rollback(self) -> None:
         try:
