@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import re
 import shutil
 import tempfile
 import time
@@ -99,6 +100,41 @@ class BodyLimit:
                     raise HTTPException(413, message)
             return event
         return await self.app(scope, limited_receive, send)
+
+
+class AuthFirst:
+    """ASGI middleware: a request to an operation of the table (`tcsm.schemas.operations`) is
+    authenticated, and its scope checked on the path's map, before anything reads its body: a
+    caller without a valid token gets its 401 (or 403) at once, and its connection is closed
+    with the body unread, so a large or slow body costs the server nothing. The routes check
+    again (the map of a body, the agent of a token): this check only comes first."""
+
+    def __init__(self, app, authority: Authority) -> None:
+        self.app = app
+        self.authority = authority
+        self.routes = [(op.method, re.compile("^" + re.escape(op.path).replace(r"\{map_id\}", "(?P<map_id>[^/]+)")
+                                              .replace(r"\{agent_id\}", "[^/]+") + "$"), op.scope)
+                       for op in OPERATIONS.values() if op.method is not None]
+
+    async def __call__(self, scope, receive, send):
+        if scope["type"] != "http" or not self.authority.enabled:
+            return await self.app(scope, receive, send)
+        needed = next(((pattern.match(scope["path"]), op_scope) for method, pattern, op_scope in self.routes
+                       if method == scope["method"] and pattern.match(scope["path"])), None)
+        if needed is None or needed[1] is None:
+            return await self.app(scope, receive, send)
+        match, op_scope = needed
+        authorization = next((v for k, v in scope["headers"] if k == b"authorization"), None)
+        try:
+            token = self.authority.identify(authorization)
+            self.authority.check(token, op_scope, match.groupdict().get("map_id"))
+        except AuthError as error:
+            response = error_response(error.status, error.message)
+            if error.status == 401:
+                response.headers["WWW-Authenticate"] = "Bearer"
+            response.headers["Connection"] = "close"  # the body stays unread: no keep-alive after it
+            return await response(scope, receive, send)
+        return await self.app(scope, receive, send)
 
 
 def host_name(header: str) -> str:
@@ -520,6 +556,7 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
     app.openapi = lambda: openapi_description(app)
     app.add_middleware(RequestTimer, owner=app)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_middleware(AuthFirst, authority=app.state.authority)  # before the body is read, or its limit
     app.add_middleware(HostCheck, accepted=settings.accepted_hosts)
     return app
 

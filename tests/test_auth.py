@@ -334,3 +334,37 @@ def test_a_write_over_zenoh_as_another_agent_and_a_listing_are_checked_as_on_res
         with pytest.raises(TcsmError) as refused:
             nobody.transport.call("list_maps")
         assert refused.value.status == 401
+
+
+@pytest.mark.parametrize("token, path, status", [
+    (None, "/v1/maps/home/labels", 401),
+    ("not-a-token", "/v1/maps/home/observations", 401),
+    (SECRET["reader"], "/v1/maps/home/observations", 403),  # read only
+    (SECRET["robot-1"], "/v1/maps/lab/labels", 403),  # not its map
+])
+def test_a_caller_without_the_right_token_is_refused_before_its_body_is_sent(guarded_server, token, path, status):
+    # A body 28 MB long by its header, of which only 1 KB is ever sent (a slow sender, or one
+    # that would make the server parse 28 MB first): the answer comes with the rest unsent, and
+    # the server closes the connection.
+    import socket
+    from urllib.parse import urlsplit
+
+    url = urlsplit(guarded_server.url)
+    head = (f"POST {path} HTTP/1.1\r\nHost: {url.hostname}:{url.port}\r\ncontent-type: application/json\r\n"
+            f"content-length: {28 * 2**20}\r\n" + (f"authorization: Bearer {token}\r\n" if token else "") + "\r\n")
+    with socket.create_connection((url.hostname, url.port), timeout=20) as sock:
+        sock.sendall(head.encode() + b'{"names": [' + b'"x", ' * 200)
+        answer = b""
+        while b"\r\n\r\n" not in answer or not answer.rstrip().endswith(b"}"):
+            chunk = sock.recv(65536)  # a timeout here: the server waited for the body
+            if not chunk:
+                break
+            answer += chunk
+        assert answer.startswith(f"HTTP/1.1 {status}".encode()), answer[:200]
+        assert (b"needs a token" in answer or b"unknown token" in answer) if status == 401 else b"token" in answer
+        sock.settimeout(20)
+        rest = b""
+        while chunk := sock.recv(65536):  # closed by the server: recv returns b""
+            rest += chunk
+    # and the server goes on answering
+    assert call(guarded_server, "GET", "/v1/maps/home", SECRET["reader"]).status_code == 200
