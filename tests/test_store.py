@@ -346,3 +346,26 @@ def test_no_observation_at_its_fields_limits_poisons_the_writer(fresh_store, age
     innocent = store_child.stream_frame(0)
     innocent = dataclasses.replace(innocent, agent_id="innocent", agent_seq=fresh_store.read("home", lambda m: m.seq))
     assert not fresh_store.ingest("home", innocent).duplicate
+
+
+def test_a_hard_link_to_a_claimed_database_leads_to_the_same_claim(fresh_store, db_path, tmp_path):
+    # A second name of the same file would open its own -wal beside it: two writers, one file.
+    link = tmp_path / "linked.db"
+    os.link(db_path, link)
+    with pytest.raises(DatabaseInUse, match="linked.db is in use by another process"):
+        Store(link)
+    assert fresh_store.ingest("home", store_child.stream_frame(0)).seq == 1
+    assert not Path(f"{link}-wal").exists()
+
+
+def test_a_lock_file_made_a_symlink_is_refused_and_its_target_untouched(db_path, tmp_path):
+    victim = tmp_path / "precious.txt"
+    victim.write_text("do not truncate me\n")
+    Path(f"{db_path}.lock").symlink_to(victim)
+    with pytest.raises(StoreError, match=r"tcsm.db.lock: it is a symlink: remove it"):
+        Store(db_path)
+    assert victim.read_text() == "do not truncate me\n"
+    assert not db_path.exists()  # the claim made no empty file it would then refuse
+    Path(f"{db_path}.lock").unlink()
+    with Store(db_path) as store:
+        assert store.map_ids() == []

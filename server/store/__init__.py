@@ -7,7 +7,7 @@ writer thread, the schema created and upgraded by sqlite-utils migrations. By co
 - `state`: `MapState`, what is kept in memory per map (the map, its labels, objects, agents,
   lock, checkpoint bookkeeping, pending count), `AgentInfo`, `Ack` and the errors;
 - `writer`: the writer thread: group commit, apply after the commit, acknowledge, checkpoints;
-- `claim`: `Claim`, one store per database file (an flock on `<db>.lock` naming its holder);
+- `claim`: `Claim`, one store per database file (an flock on the file itself; `<db>.lock` names its holder);
 - `registry`: `Store`, the maps of one file and what callers may ask of them.
 
 Write path: `ingest` hands the observation to the writer thread, which takes every observation

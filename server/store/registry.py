@@ -54,7 +54,7 @@ class Store:
             raise
 
     def _open(self, checkpoint_every_observations: int, checkpoint_every_s: float) -> None:
-        if self.path.is_file() and self.path.stat().st_size == 0:
+        if not self._claim.created and self.path.is_file() and self.path.stat().st_size == 0:
             # SQLite would take it as a new database and tcsm would serve no maps from a file that
             # perhaps held them: a truncated copy, a disk that filled while it was written.
             raise StoreError(f"{self.path} is an empty file, not a tcsm database (perhaps it was truncated); "
