@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import re
 
-ID_CHARS = r"[A-Za-z0-9_.\-]{1,128}"
+# Not "." or "..": an id is a path segment of the REST routes (and of files named after maps).
+ID_CHARS = r"(?!\.\.?$)[A-Za-z0-9_.\-]{1,128}"
 ID_PATTERN = f"^{ID_CHARS}$"  # as the OpenAPI schema says it (ECMA `$` never matches before a newline)
-ID_RULE = "1-128 characters of letters, digits, '-', '_' or '.' (safe as a zenoh key chunk)"
+ID_RULE = "1-128 characters of letters, digits, '-', '_' or '.', not '.' or '..' (safe as a zenoh key chunk)"
 _ID = re.compile(ID_CHARS)
 
 

@@ -160,9 +160,13 @@ def test_an_id_is_the_whole_string():
     from tcsm.schemas.api import check_id
     from tcsm.schemas.ids import is_valid_id
 
-    assert is_valid_id("robot-1.a_b") and is_valid_id("x" * 128)
-    for bad in ("robot-1\n", "home\n", "", "x" * 129, "a b", "a/b", None, 7):
+    assert is_valid_id("robot-1.a_b") and is_valid_id("x" * 128) and is_valid_id("...") and is_valid_id(".a")
+    for bad in ("robot-1\n", "home\n", "", "x" * 129, "a b", "a/b", None, 7, ".", "..", "..\n"):
         assert not is_valid_id(bad), bad
+    # the OpenAPI pattern (ECMA: a lookahead too) says the same
+    from tcsm.schemas.ids import ID_PATTERN
+    for value in ("robot-1.a_b", "...", ".", "..", "a/b"):
+        assert bool(re.fullmatch(ID_PATTERN, value)) == is_valid_id(value), value
     newline_id = "home\n"
     with pytest.raises(ValueError, match=re.escape(f"map id {newline_id!r} is invalid")):
         check_id("home\n")
