@@ -127,8 +127,9 @@ class MapService:
     """Everything a transport can ask of the maps of one store."""
 
     def __init__(self, store: Store, *, max_query_voxels: int = 2_000_000, ingest_timeout_s: float = 30.0,
-                 max_body_bytes: int = 32 * 2**20, max_body_elements: int = 1_000_000) -> None:
+                 max_body_bytes: int = 32 * 2**20, max_body_elements: int = 1_000_000, max_maps: int = 1000) -> None:
         self.store = store
+        self.max_maps = max_maps
         self.max_query_voxels = max_query_voxels
         self.ingest_timeout_s = ingest_timeout_s
         self.max_body_bytes = max_body_bytes
@@ -181,6 +182,10 @@ class MapService:
                                    depth_edge_ratio=spec.depth_edge_ratio)
         except ValueError as error:
             raise Invalid(str(error)) from None
+        held = self.store.map_ids()
+        if spec.id not in held and len(held) >= self.max_maps:
+            raise Conflict(f"this server holds its limit of {self.max_maps} maps (setting max_maps); delete one "
+                           f"first, or create {spec.id!r} on another server")
         try:
             self.store.create_map(spec.id, settings)
         except MapExists as error:

@@ -360,3 +360,23 @@ def test_a_flood_of_queries_beyond_max_connections_is_refused_at_once_and_the_bu
             assert float(overloaded.split()[-1]) == len(errors)
     finally:
         server.stop()
+
+
+def test_a_server_at_its_map_limit_refuses_one_more_on_both_transports(tmp_path):
+    server = BusServer(tmp_path / "tcsm.db", "--max-maps", "2")
+    try:
+        with MapClient.http(server.url) as http, MapClient.zenoh(connect=[server.endpoint]) as bus:
+            http.create_map("a")
+            bus.create_map("b")
+            for client in (http, bus):
+                with pytest.raises(TcsmError) as refused:
+                    client.create_map("c")
+                assert refused.value.status == 409 and "limit of 2 maps (setting max_maps)" in str(refused.value)
+            with pytest.raises(TcsmError) as again:  # a map that exists is still "exists", not the limit
+                http.create_map("a")
+            assert again.value.status == 409 and "max_maps" not in str(again.value)
+            http.delete_map("a")
+            assert bus.create_map("c").id == "c"
+            assert sorted(m.id for m in http.list_maps()) == ["b", "c"]
+    finally:
+        server.stop()
