@@ -49,6 +49,7 @@ from tcsm.schemas.voxels import (
     BLOCK_SHIFT,
     BLOCK_SIZE,
     DEPTH_EDGE_RADIUS_PX,
+    FREE_SPACE_CELL_PX,
     KEY_BITS,
     KEY_OFFSET,
     MAX_VOXEL_COORD,
@@ -976,43 +977,50 @@ def merge_groups(key_a, class_a, n_a, first_a, rest_a, key_b, class_b, n_b, firs
 
 
 # ---------------------------------------------------------------------- free space (map setting `decay`)
+_FREE_CELL = FREE_SPACE_CELL_PX  # a compile-time constant: the cell of a column is a shift
+
+
 @jit
-def free_space_image(depth, depth_scale, min_depth_m, max_depth_m, cell_px, out_mm):
+def free_space_image(depth, labels, depth_scale, min_depth_m, max_depth_m, structure_table, cell_px, out_mm,
+                     out_structure):
     """Per cell of `cell_px` x `cell_px` pixels (the last row and column of cells may hold fewer),
     the nearest depth of its pixels in whole millimetres (rounded down, at most 65535), or 0 when
-    any pixel of the cell is invalid: every pixel of a cell saw empty space up to that depth."""
+    any pixel of the cell is invalid: every pixel of a cell saw empty space up to that depth. With
+    a `structure_table` (uint8 per class id, 1 for structure; empty: none), also
+    `tcsm.schemas.voxels.free_structure_image` of the (edge-free) `labels` into `out_structure`:
+    1 where every pixel of the cell is valid and structure. One pass, row by row."""
     height, width = depth.shape
+    if cell_px != _FREE_CELL:
+        raise ValueError("free_space_image is compiled for FREE_SPACE_CELL_PX")
+    cells = out_mm.shape[1]
+    nearest = np.empty(cells, np.float64)
+    complete = np.empty(cells, np.bool_)
+    structure = np.empty(cells, np.bool_)
+    with_structure = structure_table.shape[0] > 0
     for a in range(out_mm.shape[0]):
-        for b in range(out_mm.shape[1]):
-            nearest = np.inf
-            complete = True
-            for row in range(a * cell_px, min(height, (a + 1) * cell_px)):
-                for col in range(b * cell_px, min(width, (b + 1) * cell_px)):
+        nearest[:] = np.inf
+        complete[:] = True
+        structure[:] = True
+        for row in range(a * cell_px, min(height, (a + 1) * cell_px)):
+            if with_structure:
+                for col in range(width):
+                    b = col // _FREE_CELL
                     d = np.float64(depth[row, col]) * depth_scale
-                    if not (d > 0.0 and d >= min_depth_m and d <= max_depth_m):
-                        complete = False
-                    elif d < nearest:
-                        nearest = d
-            out_mm[a, b] = np.uint16(min(np.floor(nearest * 1000.0), 65535.0)) if complete else 0
-
-
-@jit
-def free_structure_image(depth, labels, depth_scale, min_depth_m, max_depth_m, structure_ids, cell_px, out):
-    """`tcsm.schemas.voxels.free_structure_image` of edge-free labels: per cell 1 when every pixel
-    is valid and labelled with one of `structure_ids`, else 0."""
-    height, width = depth.shape
-    for a in range(out.shape[0]):
-        for b in range(out.shape[1]):
-            structure = True
-            for row in range(a * cell_px, min(height, (a + 1) * cell_px)):
-                for col in range(b * cell_px, min(width, (b + 1) * cell_px)):
+                    valid = (d > 0.0) & (d >= min_depth_m) & (d <= max_depth_m)
+                    nearest[b] = min(nearest[b], d if valid else np.inf)
+                    complete[b] &= valid
+                    structure[b] &= valid & (structure_table[labels[row, col]] != 0)
+            else:  # branch-free, so it vectorises
+                for col in range(width):
+                    b = col // _FREE_CELL
                     d = np.float64(depth[row, col]) * depth_scale
-                    known = False
-                    for t in range(structure_ids.shape[0]):
-                        known |= labels[row, col] == structure_ids[t]
-                    if not (known and d > 0.0 and d >= min_depth_m and d <= max_depth_m):
-                        structure = False
-            out[a, b] = np.uint8(1) if structure else np.uint8(0)
+                    valid = (d > 0.0) & (d >= min_depth_m) & (d <= max_depth_m)
+                    nearest[b] = min(nearest[b], d if valid else np.inf)
+                    complete[b] &= valid
+        for b in range(cells):
+            out_mm[a, b] = np.uint16(min(np.floor(nearest[b] * 1000.0), 65535.0)) if complete[b] else 0
+            if with_structure:
+                out_structure[a, b] = np.uint8(1) if structure[b] else np.uint8(0)
 
 
 _EDGE_SPAN = 2 * DEPTH_EDGE_RADIUS_PX + 1  # a compile-time constant: the window loops unroll

@@ -441,30 +441,35 @@ def reduce_frame(frame: Frame, settings: MapSettings, structure_class_ids=()) ->
                             **(free_space_fields(frame, structure_class_ids, labels) if decay else {}))
 
 
-def free_space_fields(frame: Frame, structure_class_ids, edge_free: np.ndarray | None = None) -> dict:
-    """`tcsm.schemas.voxels.free_space_fields` of a `decay` map, in numba; `edge_free`: the frame's
-    labels after depth edges, if computed."""
-    fields = {"free_depth_mm": free_space_image(frame), "intrinsics": frame.intrinsics}
-    if len(structure_class_ids):
-        ids = structure_ids_array(structure_class_ids)
-        if edge_free is None:
-            raise ValueError("free_space_fields with structure classes needs the frame's edge-free labels")
-        structure = np.empty(free_space_shape(frame.intrinsics), dtype=np.uint8)
-        K.free_structure_image(frame.depth, edge_free, frame.depth_scale, frame.min_depth_m, frame.max_depth_m, ids,
-                               FREE_SPACE_CELL_PX, structure)
-        fields.update(free_structure=structure, structure_class_ids=ids)
-    return fields
-
-
 _NO_STRUCTURE = np.zeros((0, 0), dtype=np.uint8)  # an observation without cross-class free space
 _NO_STRUCTURE_IDS = np.zeros(0, dtype=np.uint16)
+_NO_STRUCTURE_TABLE = np.zeros(0, dtype=np.uint8)
+
+
+def free_space_fields(frame: Frame, structure_class_ids, edge_free: np.ndarray | None = None) -> dict:
+    """`tcsm.schemas.voxels.free_space_fields` of a `decay` map, in numba (one pass over the
+    image); `edge_free`: the frame's labels after depth edges, needed with structure classes."""
+    cells = free_space_shape(frame.intrinsics)
+    free_mm = np.empty(cells, dtype=np.uint16)
+    if not len(structure_class_ids):
+        K.free_space_image(frame.depth, frame.labels, frame.depth_scale, frame.min_depth_m, frame.max_depth_m,
+                           _NO_STRUCTURE_TABLE, FREE_SPACE_CELL_PX, free_mm, _NO_STRUCTURE)
+        return {"free_depth_mm": free_mm, "intrinsics": frame.intrinsics}
+    if edge_free is None:
+        raise ValueError("free_space_fields with structure classes needs the frame's edge-free labels")
+    ids = structure_ids_array(structure_class_ids)
+    table = np.zeros(UNLABELED + 1, dtype=np.uint8)
+    table[ids] = 1
+    structure = np.empty(cells, dtype=np.uint8)
+    K.free_space_image(frame.depth, edge_free, frame.depth_scale, frame.min_depth_m, frame.max_depth_m, table,
+                       FREE_SPACE_CELL_PX, free_mm, structure)
+    return {"free_depth_mm": free_mm, "intrinsics": frame.intrinsics, "free_structure": structure,
+            "structure_class_ids": ids}
 
 
 def free_space_image(frame: Frame) -> np.ndarray:
     """`tcsm.schemas.voxels.free_space_image` in numba."""
-    out = np.empty(free_space_shape(frame.intrinsics), dtype=np.uint16)
-    K.free_space_image(frame.depth, frame.depth_scale, frame.min_depth_m, frame.max_depth_m, FREE_SPACE_CELL_PX, out)
-    return out
+    return free_space_fields(frame, ())["free_depth_mm"]
 
 
 def _copy_records(source: np.ndarray, destination: np.ndarray) -> None:
