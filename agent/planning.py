@@ -26,6 +26,10 @@ import numba
 import numpy as np
 from scipy import ndimage
 
+from tcsm.schemas.numba_cache import ensure_cache
+
+ensure_cache(__file__)  # before the first cached kernel is decorated
+
 TH_OBS_M = 0.25
 
 

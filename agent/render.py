@@ -21,6 +21,9 @@ import numba
 import numpy as np
 
 from tcsm.schemas.camera import Intrinsics, validate_pose
+from tcsm.schemas.numba_cache import ensure_cache
+
+ensure_cache(__file__)  # before the first cached kernel is decorated
 
 NO_HIT_ID = -1
 NEAR_M = 1e-3

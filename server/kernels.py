@@ -45,6 +45,7 @@ import numba as nb
 import numpy as np
 
 from tcsm.schemas.frame import UNLABELED
+from tcsm.schemas.numba_cache import ensure_cache
 from tcsm.schemas.voxels import (
     BLOCK_SHIFT,
     BLOCK_SIZE,
@@ -55,6 +56,8 @@ from tcsm.schemas.voxels import (
     MAX_VOXEL_COORD,
     MIN_VOXEL_COORD,
 )
+
+ensure_cache(__file__)  # before the first cached kernel is decorated
 
 INLINE = 2
 EMPTY = -1

@@ -32,8 +32,11 @@ import numpy as np
 from scipy import ndimage
 
 from tcsm.schemas import api
+from tcsm.schemas.numba_cache import ensure_cache
 from tcsm.schemas.voxels import KEY_OFFSET, MAX_VOXEL_COORD, MIN_VOXEL_COORD
 from tcsm.server.map import SemanticMap, VoxelCloud
+
+ensure_cache(__file__)  # before the first cached kernel is decorated
 
 MAX_GRID_CELLS = 4_000_000
 # Cells of the per-class confidence grids of one request together (float32 each: 64 MB), so that a

@@ -25,7 +25,10 @@ import math
 import numba
 import numpy as np
 
+from tcsm.schemas.numba_cache import ensure_cache
 from tcsm.server.layers import Grid, LayerError
+
+ensure_cache(__file__)  # before the first cached kernel is decorated
 
 MAX_PAIRS = 1_000_000
 MAX_VIEWSHED_TARGETS = 1024

@@ -1,0 +1,71 @@
+"""numba's on-disk cache where neither the package's folder nor the user's cache folder can be
+written (a package installed by root, run by a service user without a home): the kernels still
+compile, cached in a private folder, with a warning (`tcsm.schemas.numba_cache`). The read-only
+places are a tmpfs remounted read-only, which needs root (as tests/test_store_disk.py)."""
+
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import needs
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+KERNEL = textwrap.dedent('''
+    import numba
+    {guard}
+    @numba.njit(cache=True)
+    def twice(x):
+        return 2 * x
+    ''')
+
+
+@pytest.fixture
+def read_only_places(tmp_path):
+    mount = tmp_path / "ro"
+    mount.mkdir()
+    result = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mount)], capture_output=True,
+                            text=True, check=False)
+    if result.returncode != 0:
+        needs.missing(f"cannot mount a small tmpfs (needs root): {result.stderr.strip()}")
+    try:
+        (mount / "home").mkdir()
+        guard = "from tcsm.schemas.numba_cache import ensure_cache\nensure_cache(__file__)"
+        (mount / "guarded.py").write_text(KERNEL.format(guard=guard))
+        (mount / "plain.py").write_text(KERNEL.format(guard=""))
+        subprocess.run(["mount", "-o", "remount,ro", str(mount)], check=True)
+        yield mount
+    finally:
+        subprocess.run(["umount", "-l", str(mount)], check=False)
+
+
+def run_kernel(mount: Path, module: str) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "XDG_"))}
+    env["HOME"] = str(mount / "home")  # numba's user-wide cache: ~/.cache/numba, read-only here
+    code = f"import sys; sys.path.insert(0, {str(mount)!r}); import {module}; print({module}.twice(21))"
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300,
+                          check=False)
+
+
+def test_kernels_compile_where_no_cache_folder_can_be_written(read_only_places):
+    plain = run_kernel(read_only_places, "plain")  # what numba does alone: refuses at import
+    assert plain.returncode != 0 and "no locator available" in plain.stderr, plain.stderr[-500:]
+    guarded = run_kernel(read_only_places, "guarded")
+    assert guarded.returncode == 0 and guarded.stdout.strip() == "42", guarded.stderr[-500:]
+    assert "cached in /" in guarded.stderr and "NUMBA_CACHE_DIR" in guarded.stderr
+
+
+def test_every_module_that_caches_kernels_ensures_a_cache_first():
+    for folder in ("schemas", "server", "client", "agent", "bench"):
+        for path in sorted((ROOT / folder).rglob("*.py")):
+            text = path.read_text()
+            cached = [m.start() for m in re.finditer(r"cache=True", text)]
+            if not cached or path.name == "numba_cache.py":
+                continue
+            guard = text.find("\nensure_cache(__file__)")
+            assert 0 <= guard < cached[0], f"{path.relative_to(ROOT)} caches kernels without ensure_cache(__file__) first"
