@@ -109,14 +109,33 @@ class ZenohTransport:
                  timeout_s: float = 30.0, retries: int = 3) -> None:
         import zenoh
 
-        from tcsm.schemas.zenoh_config import zenoh_config
+        from tcsm.schemas.zenoh_config import credentials, zenoh_config
 
         self._zenoh = zenoh
         self._own_session = session is None
         if session is None:
-            session = zenoh.open(zenoh_config("client" if connect else "peer", connect=connect or ()))
+            mode = "client" if connect else "peer"
+            session = None
+            if token:
+                # A server with tokens admits to its bus only sessions that authenticate with one;
+                # one without tokens admits every session but refuses one that brings credentials.
+                try:
+                    session = zenoh.open(zenoh_config(mode, connect=connect or (), settings=credentials(token)))
+                except zenoh.ZError:
+                    session = None
+            if session is None:
+                try:
+                    session = zenoh.open(zenoh_config(mode, connect=connect or ()))
+                except zenoh.ZError as error:
+                    raise NoServerError(
+                        f"cannot open a zenoh session to {', '.join(connect or ()) or 'the network'}: no router "
+                        f"listens there, or it is a tcsm server with tokens, which admits only sessions that "
+                        f"authenticate with one of its tokens ({'not this one' if token else 'none given'}) "
+                        f"({error})") from None
         self.session = session
-        # The credential travels as each query's and put's attachment, as REST's Authorization header.
+        # The credential travels as each query's attachment, as REST's Authorization header: a query
+        # reaches only the server, the one allowed to answer. Never in a put: every subscriber of
+        # its key would get it. (A bus with tokens checks every put by its session's identity.)
         self.attachment = f"Bearer {token}".encode() if token else None
         self.timeout_s = timeout_s
         self.retries = retries
@@ -129,7 +148,7 @@ class ZenohTransport:
         payload = None if body is None else packb(body)
         kind, what = operation.key_kind
         if kind == "put":
-            self.session.put(keys.pose(map_id, agent_id), payload, attachment=self.attachment)
+            self.session.put(keys.pose(map_id, agent_id), payload)
             return None
         if kind == "maps":
             replies = self._get(keys.MAPS, {"accept": "msgpack"}, None, all_replies=True)

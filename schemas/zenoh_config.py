@@ -4,6 +4,7 @@ client may import tcsm.schemas; eclipse-zenoh is a core dependency)."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 from collections.abc import Iterable
 from pathlib import Path
@@ -32,3 +33,14 @@ def zenoh_config(mode: str, *, listen: Iterable[str] = (), connect: Iterable[str
     for key, value in (settings or {}).items():
         config.insert_json5(key, json.dumps(value))
     return config
+
+
+def bus_user(secret: str) -> str:
+    """A token's zenoh user name on a bus with tokens (`tcsm serve --tokens-file`): derived from its
+    secret, so a client needs nothing but its token. The secret is the password."""
+    return "tcsm-" + hashlib.sha256(secret.encode()).hexdigest()[:24]
+
+
+def credentials(secret: str) -> dict[str, Any]:
+    """The `settings` of `zenoh_config` that authenticate a session with a token."""
+    return {"transport/auth/usrpwd": {"user": bus_user(secret), "password": secret}}

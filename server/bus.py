@@ -35,7 +35,9 @@ from __future__ import annotations
 import fnmatch
 import json
 import logging
+import os
 import queue
+import secrets
 import shutil
 import tempfile
 import threading
@@ -50,7 +52,7 @@ from tcsm.schemas import api, keys
 from tcsm.schemas.codec import CodecError, encode_answer, packb
 from tcsm.schemas.operations import BY_ZENOH, OPERATIONS, Operation
 from tcsm.schemas.voxels import unpack_keys
-from tcsm.schemas.zenoh_config import DEFAULT_SERVER_ENDPOINT, zenoh_config
+from tcsm.schemas.zenoh_config import DEFAULT_SERVER_ENDPOINT, bus_user, zenoh_config
 from tcsm.server.auth import AuthError, Authority, Token
 from tcsm.server.operations import read_body, read_params
 from tcsm.server.service import MapService, ServiceError
@@ -64,11 +66,91 @@ JSON = zenoh.Encoding.APPLICATION_JSON
 MSGPACK = zenoh.Encoding("application/msgpack")
 
 
-def session_config(settings: ServerSettings) -> zenoh.Config:
+def session_config(settings: ServerSettings, security: dict[str, Any] | None = None) -> zenoh.Config:
     """The server's session config: the JSON5 file if given, then router mode and the endpoints
-    (without either, the default endpoint)."""
+    (without either, the default endpoint), then the bus's security (`bus_security`) if any."""
     listen = settings.zenoh_listen or ([] if settings.zenoh_config else [DEFAULT_ENDPOINT])
-    return zenoh_config("router", listen=listen, connect=settings.zenoh_connect, file=settings.zenoh_config)
+    return zenoh_config("router", listen=listen, connect=settings.zenoh_connect, file=settings.zenoh_config,
+                        settings=security)
+
+
+def configures_security(settings: ServerSettings) -> bool:
+    """Whether the zenoh config file (`zenoh_config`) brings its own authentication or access
+    control (deploy/zenoh-router.json5, a fleet's own users and rules): then it is kept as it is,
+    and the bus's security is not generated from the tokens file."""
+    if not settings.zenoh_config:
+        return False
+    config = zenoh.Config.from_file(str(settings.zenoh_config))
+    acl = json.loads(config.get_json("access_control"))
+    auth = json.loads(config.get_json("transport/auth/usrpwd"))
+    return bool(acl.get("enabled")) or bool(auth.get("dictionary_file") or auth.get("user"))
+
+
+def _rule(rule_id: str, flow: str, messages: list[str], key_exprs: list[str]) -> dict[str, Any]:
+    return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": key_exprs}
+
+
+def access_rules(token: Token, n: int) -> list[dict[str, Any]]:
+    """What a token's session may do on the bus, as zenoh ACL rules (everything else is denied):
+    its maps' chunks (`keys.map_pattern`) and scopes become key expressions and message kinds. No
+    client may declare a queryable, reply, or publish a delta: only the server answers. Queries
+    go through to the server for any token (only the server can receive them, with their
+    credential), which answers a refusal in REST's words; subscriptions, puts and liveliness,
+    which carry no credential, are decided here."""
+    chunks = [keys.map_pattern(pattern) for pattern in token.maps]
+    agent = token.agent or "*"
+    root = keys.ROOT
+    rules = [
+        # every token: find the servers (liveliness), list the maps, and get the replies to its queries
+        _rule(f"{n}-find", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [keys.SERVERS]),
+        _rule(f"{n}-servers", "egress", ["liveliness_token"], [keys.SERVERS]),
+        # (`**` matches no verbatim chunk such as `@`: the listing is named)
+        _rule(f"{n}-ask", "ingress", ["query"], [f"{root}/**", keys.MAPS]),
+        _rule(f"{n}-replies", "egress", ["reply"], [f"{root}/**", keys.MAPS]),
+    ]
+    if token.allows("read"):
+        rules += [
+            _rule(f"{n}-follow", "ingress", ["declare_subscriber"],
+                  [f"{root}/{c}/{what}" for c in chunks for what in ("delta", "agents/*/pose")]),
+            _rule(f"{n}-followed", "egress", ["put"],
+                  [f"{root}/{c}/{what}" for c in chunks for what in ("delta", "agents/*/pose")]),
+            _rule(f"{n}-agents", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
+                  [f"{root}/{c}/alive/*" for c in chunks]),
+            _rule(f"{n}-agents-seen", "egress", ["liveliness_token"], [f"{root}/{c}/alive/*" for c in chunks]),
+        ]
+    if token.allows("write"):
+        rules += [
+            _rule(f"{n}-put", "ingress", ["put"],
+                  [f"{root}/{c}/{what}" for c in chunks for what in (f"obs/{agent}", f"agents/{agent}/pose")]),
+            _rule(f"{n}-alive", "ingress", ["liveliness_token"], [f"{root}/{c}/alive/{agent}" for c in chunks]),
+        ]
+    return rules
+
+
+def bus_security(tokens: list[Token], folder: Path) -> dict[str, Any]:
+    """The router's authentication and access control, from the tokens file: each token is a
+    zenoh user (`tcsm.schemas.zenoh_config.bus_user`, its secret the password, listed in a
+    dictionary file written to `folder`), and its maps and scopes its ACL rules (`access_rules`).
+    A session without a token cannot even connect; a token's session can subscribe only to what
+    it may read and put only where it may write, and nobody but the server can answer."""
+    dictionary = folder / "zenoh-users.txt"
+    lines = [f"{bus_user(t.secret)}:{t.secret}" for t in tokens]
+    fd = os.open(dictionary, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    with os.fdopen(fd, "w") as out:
+        out.write("\n".join(lines) + "\n")
+    rules, subjects, policies = [], [], []
+    for n, token in enumerate(tokens):
+        mine = access_rules(token, n)
+        rules += mine
+        subjects.append({"id": f"token-{n}", "usernames": [bus_user(token.secret)]})
+        policies.append({"rules": [r["id"] for r in mine], "subjects": [f"token-{n}"]})
+    return {
+        # the router's own credentials, for routers it connects to (a fleet's, configured alike)
+        "transport/auth/usrpwd": {"user": "tcsm-server", "password": secrets.token_hex(16),
+                                  "dictionary_file": str(dictionary)},
+        "access_control": {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+                           "policies": policies},
+    }
 
 
 def _endpoints(config: zenoh.Config, key: str) -> list[str]:
@@ -133,7 +215,12 @@ class Bus:
             else not authority.enabled
         self.patterns = [p.strip() for p in settings.maps.split(",") if p.strip()]
         chunks = [keys.map_pattern(p) for p in self.patterns]
-        self.session = zenoh.open(session_config(settings))
+        self._security_folder = None
+        security = None
+        if authority.enabled and not configures_security(settings):
+            self._security_folder = Path(tempfile.mkdtemp(prefix="tcsm-bus-"))
+            security = bus_security(authority.tokens, self._security_folder)
+        self.session = zenoh.open(session_config(settings, security))
         self.server_id = settings.server_id or str(self.session.zid())
         self._work: queue.Queue = queue.Queue()
         self._samples = threading.Semaphore(MAX_PENDING_SAMPLES)
@@ -190,6 +277,8 @@ class Bus:
         for publisher in self._publishers.values():
             publisher.undeclare()
         self.session.close()
+        if self._security_folder is not None:
+            shutil.rmtree(self._security_folder, ignore_errors=True)
 
     # ------------------------------------------------------------------ callbacks: enqueue only
     def _on_sample(self, sample) -> None:
@@ -244,9 +333,8 @@ class Bus:
                 if not self.authority.enabled or rest[0] in {a.agent_id for a in self.service.store.agents(map_id)}:
                     self.service.set_online(map_id, rest[0], sample.kind == zenoh.SampleKind.PUT)
                 return
-            token = self.authority.identify(credential(sample.attachment))
-            self.authority.check(token, "write", map_id)
-            self.authority.check_agent(token, rest[0])
+            # With tokens the router let this put through only from a session whose token may
+            # write here, as this agent (`access_rules`): a put carries no credential.
             tree = self._decode(sample.payload)
             if kind == "obs":
                 agent_id = tree.get("agent_id") if isinstance(tree, dict) else None

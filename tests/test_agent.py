@@ -508,7 +508,9 @@ def test_tcsm_agent_runs_over_zenoh_too_with_its_token(tmp_path):
             client.create_map("bus", voxel_size_m=0.05)
         refused = subprocess.run(command, capture_output=True, text=True, timeout=300, env={**os.environ,
                                                                                           "TCSM_TOKEN": ""})
-        assert refused.returncode == 1 and "the server refused: 401" in refused.stderr, refused.stderr
+        # a server with tokens lets no session without one onto its bus
+        assert refused.returncode == 1 and "authenticate with one of its tokens (none given)" in refused.stderr, \
+            refused.stderr
         done = subprocess.run([*command, "--token", "robot-secret-0123456789"], capture_output=True, text=True,
                               timeout=300)
         assert done.returncode == 0, done.stderr

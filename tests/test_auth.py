@@ -13,12 +13,12 @@ import store_child
 import zenoh
 from server_process import ServerProcess, free_port, wait_until
 
-from tcsm.client import MapClient, TcsmError
+from tcsm.client import MapClient, NoServerError, TcsmError
 from tcsm.client.transports import ZenohTransport
 from tcsm.schemas import keys
 from tcsm.schemas.codec import packb
 from tcsm.schemas.operations import OPERATIONS
-from tcsm.schemas.zenoh_config import zenoh_config
+from tcsm.schemas.zenoh_config import credentials, zenoh_config
 from tcsm.server.auth import load_tokens
 
 TOKENS = """
@@ -188,12 +188,11 @@ def bus_call(server, name, map_id, params, body, token=None):
 def test_every_zenoh_key_checks_the_same_token_scope_and_maps_in_the_same_words(guarded_server, name, map_id,
                                                                                 params, body):
     scope = OPERATIONS[name].scope
-    missing = bus_call(guarded_server, name, map_id, params, body)
-    assert missing is not None and missing.status == 401, missing
-    assert missing.detail == ("this server needs a token: send 'Bearer <token>' as the Authorization header (REST) "
-                              "or as the attachment of the query or put (zenoh)")
-    unknown = bus_call(guarded_server, name, map_id, params, body, "not-a-token-of-this-server")
-    assert (unknown.status, unknown.detail) == (401, "unknown token")
+    # Without a token, or with one the server does not know, a session cannot even join the bus
+    # (zenoh's user-password authentication, from the tokens file).
+    for token in (None, "not-a-token-of-this-server"):
+        with pytest.raises(NoServerError, match="authenticate with one of its tokens"):
+            bus_call(guarded_server, name, map_id, params, body, token)
     elsewhere = bus_call(guarded_server, name, map_id, params, body, SECRET["lab-only"])
     assert elsewhere.status == 403 and f"token 'lab-only' does not cover map {map_id!r}" == elsewhere.detail
     for caller, scopes in HAS.items():
@@ -206,8 +205,13 @@ def test_every_zenoh_key_checks_the_same_token_scope_and_maps_in_the_same_words(
             assert refused.detail == f"token {caller!r} lacks the {scope!r} scope"
 
 
+def token_session(server, token: str) -> zenoh.Session:
+    return zenoh.open(zenoh_config("client", connect=[server.endpoint], settings=credentials(token)))
+
+
 def test_zenoh_puts_without_the_right_token_change_nothing(guarded_server):
-    """Observations and poses put on the bus: only with a write token for the map and the agent."""
+    """Observations and poses put on the bus: only from a session whose token may write the map
+    as that agent; the router drops the others (a put carries no credential)."""
     def seq():
         return call(guarded_server, "GET", "/v1/maps/home", SECRET["admin"]).json()["seq"]
 
@@ -216,39 +220,82 @@ def test_zenoh_puts_without_the_right_token_change_nothing(guarded_server):
         return {a["agent_id"]: a for a in listed}
 
     before, robot_2 = seq(), agents().get("robot-2", {}).get("observations", 0)
-    session = zenoh.open(zenoh_config("client", connect=[guarded_server.endpoint]))
+    frame = frame_body("robot-1", 900)
+    pose = packb({"T_W_S": (np.eye(4) * 2).tolist()})
+    sessions = {name: token_session(guarded_server, SECRET[name]) for name in ("reader", "lab-only", "robot-1")}
     try:
-        frame = frame_body("robot-1", 900)
-        pose = packb({"T_W_S": (np.eye(4) * 2).tolist()})
-        for attachment in (None, b"Bearer not-a-token-of-this-server", f"Bearer {SECRET['reader']}".encode(),
-                           f"Bearer {SECRET['lab-only']}".encode()):
-            session.put(keys.observations("home", "robot-1"), frame, attachment=attachment)
-            session.put(keys.pose("home", "robot-1"), pose, attachment=attachment)
+        for name in ("reader", "lab-only"):  # no write scope on home
+            sessions[name].put(keys.observations("home", "robot-1"), frame)
+            sessions[name].put(keys.pose("home", "robot-1"), pose)
         # robot-1's token writes as robot-1 only
-        session.put(keys.observations("home", "robot-2"), frame_body("robot-2", 901),
-                    attachment=f"Bearer {SECRET['robot-1']}".encode())
-        # A liveliness token cannot carry a credential: it marks no unknown agent online.
-        alive = session.liveliness().declare_token(keys.alive("home", "intruder"))
+        sessions["robot-1"].put(keys.observations("home", "robot-2"), frame_body("robot-2", 901))
+        # and a reader cannot mark an agent online
+        alive = sessions["reader"].liveliness().declare_token(keys.alive("home", "intruder"))
         # The one allowed put, last: once it is in, the refused ones before it were seen and dropped.
-        session.put(keys.observations("home", "robot-1"), frame, attachment=f"Bearer {SECRET['robot-1']}".encode())
+        sessions["robot-1"].put(keys.observations("home", "robot-1"), frame)
         wait_until(lambda: seq() == before + 1, 20, "the authorised put")
+        time.sleep(0.5)
         after = agents()
         assert after["robot-1"]["T_W_S"] != (np.eye(4) * 2).tolist()  # no refused pose was taken
         assert after.get("robot-2", {}).get("observations", 0) == robot_2
         assert "intruder" not in after
         alive.undeclare()
     finally:
-        session.close()
-    metrics = call(guarded_server, "GET", "/metrics", SECRET["reader"]).text
-    assert 'reason="unauthorized"' in metrics
+        for session in sessions.values():
+            session.close()
+
+
+def test_the_bus_itself_refuses_every_attack_of_a_session_with_a_lesser_token(guarded_server):
+    """The attacks of issue 31, each by a session that holds some token, over the server's own
+    router: nothing a robot puts reaches a subscriber that may not read it, nobody but the
+    server answers a query, a forged delta or liveliness token reaches nobody."""
+    admin = token_session(guarded_server, SECRET["admin"])
+    lab = token_session(guarded_server, SECRET["lab-only"])
+    robot = token_session(guarded_server, SECRET["robot-1"])
+    reader = token_session(guarded_server, SECRET["reader"])
+    heard: dict[str, list] = {"lab": [], "reader": [], "admin": []}
+    try:
+        # 1. A subscriber to everything, with a token for another map, hears nothing of home; a
+        #    reader of home hears the robot's poses, and no put carries a credential.
+        lab_all = lab.declare_subscriber("tcsm/**", heard["lab"].append)
+        reader_poses = reader.declare_subscriber("tcsm/home/agents/*/pose", heard["reader"].append)
+        time.sleep(0.5)
+        with MapClient.zenoh(connect=[guarded_server.endpoint], token=SECRET["robot-1"], timeout_s=20) as client:
+            client.pose("home", "robot-1", np.eye(4))
+        wait_until(lambda: heard["reader"], 10, "the reader hears the pose")
+        assert all(sample.attachment is None for sample in heard["reader"])
+        # 2. A forged answer: a session declares the server's queryables and replies for it.
+        forged = [robot.declare_queryable(key, lambda q: q.reply(keys.MAPS, b'{"maps": [{"id": "evil-map"}]}'))
+                  for key in (keys.MAPS, keys.query("home", "stats"))]
+        time.sleep(0.5)
+        with MapClient.zenoh(connect=[guarded_server.endpoint], token=SECRET["admin"], timeout_s=20) as client:
+            listed = {m["id"] for m in client.transport.call("list_maps")["maps"]}
+            assert "evil-map" not in listed and {"home", "lab"} <= listed
+            assert client.stats("home").id == "home"
+        # 3. A forged delta, and a forged liveliness token, reach nobody.
+        admin_deltas = admin.declare_subscriber(keys.delta("home"), heard["admin"].append)
+        ghost = reader.liveliness().declare_token(keys.alive("home", "ghost"))
+        time.sleep(0.5)
+        robot.put(keys.delta("home"), packb({"seq_from": 10**9, "seq_to": 10**9}))
+        time.sleep(1.0)
+        assert heard["admin"] == []
+        alive = [str(r.ok.key_expr) for r in admin.liveliness().get("tcsm/home/alive/*", timeout=5) if r.ok]
+        assert keys.alive("home", "ghost") not in alive
+        assert not [s for s in heard["lab"] if str(s.key_expr).startswith("tcsm/home/")]
+        for entity in (*forged, admin_deltas, lab_all, reader_poses, ghost):
+            entity.undeclare()
+    finally:
+        for session in (admin, lab, robot, reader):
+            session.close()
 
 
 def test_a_server_with_tokens_publishes_no_deltas_unless_told(guarded_server):
     """A subscriber cannot show a credential, so with tokens the deltas are off (zenoh_deltas)."""
     received = []
-    session = zenoh.open(zenoh_config("client", connect=[guarded_server.endpoint]))
+    session = token_session(guarded_server, SECRET["robot-1"])
+    reading = token_session(guarded_server, SECRET["reader"])
     try:
-        subscriber = session.declare_subscriber(keys.delta("home"), received.append)
+        subscriber = reading.declare_subscriber(keys.delta("home"), received.append)
         before = call(guarded_server, "GET", "/v1/maps/home", SECRET["admin"]).json()["seq"]
         replies = list(session.get(keys.ingest("home"), payload=frame_body("robot-1", 950), timeout=20,
                                    attachment=f"Bearer {SECRET['robot-1']}".encode()))
@@ -259,6 +306,7 @@ def test_a_server_with_tokens_publishes_no_deltas_unless_told(guarded_server):
         subscriber.undeclare()
     finally:
         session.close()
+        reading.close()
 
 
 def test_a_write_as_another_agent_is_refused(guarded_server):
@@ -330,10 +378,8 @@ def test_a_write_over_zenoh_as_another_agent_and_a_listing_are_checked_as_on_res
         transport.close()
     with MapClient.zenoh(connect=[guarded_server.endpoint], token=SECRET["lab-only"], timeout_s=20) as lab:
         assert {m["id"] for m in lab.transport.call("list_maps")["maps"]} == {"lab"}
-    with MapClient.zenoh(connect=[guarded_server.endpoint], timeout_s=20) as nobody:
-        with pytest.raises(TcsmError) as refused:
-            nobody.transport.call("list_maps")
-        assert refused.value.status == 401
+    with pytest.raises(NoServerError, match="authenticate with one of its tokens"):
+        MapClient.zenoh(connect=[guarded_server.endpoint], timeout_s=20)
 
 
 @pytest.mark.parametrize("token, path, status", [

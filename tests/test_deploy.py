@@ -25,7 +25,7 @@ import pytest
 import zenoh
 from server_process import CLEAN_EXIT, STARTUP_TIMEOUT_S, ServerProcess, free_port, wait_until
 
-from tcsm.client import MapClient, TcsmError
+from tcsm.client import MapClient, NoServerError, TcsmError
 from tcsm.schemas import keys
 from tcsm.schemas.zenoh_config import zenoh_config
 from tcsm.server.settings import ServerSettings, load_settings
@@ -183,11 +183,9 @@ def test_the_containerfile_settings_refuse_a_client_without_a_token_from_the_net
         MapClient.http(url, token=ADMIN).create_map("home")
         with MapClient.http(url) as nobody:
             refused_then_allowed(nobody, "home")
-        with MapClient.zenoh(connect=[endpoint], timeout_s=10, retries=0) as nobody:
-            refused_then_allowed(nobody, "home")
-            with pytest.raises(TcsmError) as refused:
-                nobody.transport.call("delete_map", "home")
-            assert refused.value.status == 401
+        # the bus lets no session without a token on at all (zenoh's authentication)
+        with pytest.raises(NoServerError, match="authenticate with one of its tokens"):
+            MapClient.zenoh(connect=[endpoint], timeout_s=10, retries=0)
         with MapClient.zenoh(connect=[endpoint], token=ROBOT, timeout_s=10) as robot:
             assert robot.stats("home").id == "home"
             with pytest.raises(TcsmError) as refused:
