@@ -10,15 +10,16 @@ queryables and subscribers only for the maps it owns (`maps` patterns), so sever
 one network and every put and query reaches the owner; a query for a map nobody owns gets no
 reply at once.
 
-Access: with tokens configured (`tokens_file`), every query and every put carries its credential
-as its zenoh attachment, `Bearer <secret>` (the value of REST's Authorization header), checked by
-the same `Authority` against the operation's scope (`tcsm.schemas.operations`) before its payload
-is decoded; a refused query gets REST's status and message, a refused put is logged and counted.
-Liveliness tokens cannot carry an attachment, so they only set the online flag of agents an
-authenticated write has made known. Deltas cannot ask a subscriber for a credential either, so a
-server with tokens publishes them only when told to (`zenoh_deltas`), for a network whose router
-admits only the fleet (deploy/zenoh-router.json5). Without tokens, `tcsm serve` refuses to listen
-beyond loopback unless `insecure` is set, as for REST (`check_session`).
+Access: with tokens configured (`tokens_file`), the router authenticates every session with a
+token and its access control, generated from the tokens file (`bus_security`, `access_rules`),
+decides subscriptions, puts and liveliness, which carry no credential; only the server may
+declare queryables, reply or publish deltas. Every query carries its credential as its zenoh
+attachment, `Bearer <secret>` (the value of REST's Authorization header), checked by the same
+`Authority` against the operation's scope (`tcsm.schemas.operations`) before its payload is
+decoded; a refused query gets REST's status and message. A zenoh config file with its own users
+or rules is kept instead (`configures_security`). A server with tokens publishes deltas only
+when told to (`zenoh_deltas`). Without tokens, `tcsm serve` refuses to listen beyond loopback
+unless `insecure` is set, as for REST (`check_session`).
 
 Replies are JSON for answers without arrays and msgpack for answers with arrays, unless the
 query says `accept=json` or `accept=msgpack`; errors are `reply_err` with the JSON
