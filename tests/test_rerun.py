@@ -26,12 +26,19 @@ def test_the_live_map_grows_in_the_recording_as_frames_arrive(tmp_path):
             follower = subprocess.Popen([sys.executable, "-m", "tcsm.schemas.cli", "rerun", "home", "--connect", endpoint,
                                          "--save", str(out), "--for-s", "12", "--every-s", "0.2"],
                                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-            # Frames arrive while it follows (it needs a moment to connect and load rerun).
+            # Frames arrive while it follows: once it has logged the map as it is (loading rerun and
+            # connecting take a few seconds, more on a loaded machine).
+            said_first = []
+            for line in follower.stdout:
+                said_first.append(line)
+                if " at seq " in line:
+                    break
             for i in range(1, 5):
                 time.sleep(1.5)
                 client.post_frame("home", store_child.stream_frame(i))
             final = client.stats("home")
             said, _ = follower.communicate(timeout=60)
+            said = "".join(said_first) + said
             assert follower.returncode == 0, said
     finally:
         server.stop()

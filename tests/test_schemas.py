@@ -57,7 +57,7 @@ def frame(**overrides):
     ({"T_W_S": ([0, 0, np.inf], [0, 0, 0, 1])}, "translation has a non-finite number"),
     ({"T_W_S": ([0, 0, 0], [0, 0, 0, 2])}, "unit norm"),
     ({"agent_id": "robot/1"}, "agent_id must be"),
-    ({"agent_seq": -1}, "agent_seq must be an integer >= 0"),
+    ({"agent_seq": -1}, "agent_seq must be an integer in \\[0, "),
     ({"stamp_s": math.nan}, "stamp_s must be a finite number"),
     ({"min_depth_m": 3.0, "max_depth_m": 2.0}, "must not exceed max_depth_m"),
     ({"depth": [[1.0]]}, "depth must be a numpy array"),

@@ -539,7 +539,7 @@ def test_a_second_server_on_the_same_database_exits_naming_the_first_which_keeps
             lines = second.stderr.strip().splitlines()
             assert lines == [f"tcsm serve: {db} is in use by pid {first.process.pid} on host "
                              f"{socket.gethostname()} since {lines[0].split(' since ')[1].split(';')[0]}; stop that "
-                             f"server first (one server per database: {db}.lock names it)"]
+                             "server first (one server per database file, whatever its name)"]
             # The first still serves, and what it acknowledged is there and stays there.
             for i in range(3, 6):
                 assert post_frame(http, map_id, store_child.stream_frame(i)).json()["seq"] == i + 1
