@@ -6,7 +6,9 @@ that overlaps what the replica has is applied as it is; one that starts after `s
 deltas were missed (the replica was paused, the network dropped some, the server restarted) and
 the replica fetches a fresh snapshot before it applies more (`resyncs` counts those). A delta's
 `removed` names the voxels the server removed in that range (a map with free space `decay`):
-the replica drops them. A server
+the replica drops them. A delta that claims a seq beyond what the server answers it has (a
+stats query) is refused and counted (`deltas_refused`): on a bus without tokens anyone can put
+on the delta key (with tokens the router lets only the server publish there). A server
 that comes up (its liveliness token appears: a restart, or this session reconnecting) makes it
 fetch one too: the deltas published while its session was away are not followed by a gap it
 could see if the load stopped meanwhile.
@@ -39,6 +41,8 @@ class MapReplica:
         self.seq = 0
         self.resyncs = 0
         self.deltas_applied = 0
+        self.deltas_refused = 0  # claimed a seq the server does not have: not the server's
+        self._server_seq = 0  # the last seq the server itself said it has (a snapshot, stats)
         self._keys = np.zeros(0, np.int64)  # sorted packed voxel keys
         self._label = np.zeros(0, np.uint16)
         self._confidence = np.zeros(0, np.float32)
@@ -130,6 +134,7 @@ class MapReplica:
                 self._label = snapshot["label"][order].copy()
                 self._confidence = snapshot["confidence"][order].copy()
                 self.seq = int(snapshot["seq"])
+                self._server_seq = max(self._server_seq, self.seq)
                 if not first:
                     self.resyncs += 1
             self._changed.notify_all()
@@ -138,6 +143,15 @@ class MapReplica:
         seq_from, seq_to = int(delta["seq_from"]), int(delta["seq_to"])
         if seq_to <= self.seq:
             return  # already in the snapshot
+        if seq_to > self._server_seq:
+            # Anyone on an open bus can put on the delta key: a delta is taken only up to the seq the
+            # server answers that it has (one stats query per delta that goes beyond the last).
+            self._server_seq = max(self._server_seq, int(self.transport.call("stats", self.map_id)["seq"]))
+            if seq_to > self._server_seq:
+                self.deltas_refused += 1
+                log.warning("map %s: refused a delta claiming seq %d..%d, beyond the server's %d: not the server's",
+                            self.map_id, seq_from, seq_to, self._server_seq)
+                return
         if seq_from > self.seq + 1:
             log.info("map %s: deltas %d..%d missed; resyncing", self.map_id, self.seq + 1, seq_from - 1)
             self._resync()

@@ -380,3 +380,28 @@ def test_a_server_at_its_map_limit_refuses_one_more_on_both_transports(tmp_path)
             assert sorted(m.id for m in http.list_maps()) == ["b", "c"]
     finally:
         server.stop()
+
+
+def test_a_replica_refuses_a_forged_delta_and_goes_on_following_the_server(tmp_path):
+    # Issue 31's attack: on an open bus, a delta put with seq 10^9 and two voxels was applied and
+    # every real delta after it ignored (resyncs 0).
+    server = BusServer(tmp_path / "tcsm.db", "--zenoh-deltas")
+    try:
+        with MapClient.http(server.url) as http:
+            http.create_map("home", voxel_size_m=0.1)
+            http.register_labels("home", store_child.NAMES)
+            http.post_frame("home", store_child.stream_frame(0))
+            with MapReplica("home", connect=[server.endpoint]) as replica, \
+                    zenoh.open(zenoh_config("client", connect=[server.endpoint])) as forger:
+                assert replica.wait_for(1)
+                forged = {"seq_from": 10**9, "seq_to": 10**9, "index": np.array([[900, 900, 900], [901, 900, 900]],
+                                                                                 np.int32),
+                          "label": np.zeros(2, np.uint16), "confidence": np.ones(2, np.float32)}
+                forger.put(keys.delta("home"), packb(forged))
+                wait_until(lambda: replica.deltas_refused == 1, 20, "the forged delta refused")
+                assert replica.seq == 1 and (900, 900, 900) not in set(map(tuple, replica.voxels()["index"].tolist()))
+                ack = http.post_frame("home", store_child.stream_frame(1))  # the real ones go on
+                assert replica.wait_for(ack.seq) and replica.deltas_applied >= 1
+                assert len(replica.voxels()["index"]) == http.stats("home").voxels
+    finally:
+        server.stop()
