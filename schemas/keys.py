@@ -84,6 +84,18 @@ def owner_keys(chunk: str) -> dict[str, str]:
             "alive": f"{ROOT}/{chunk}/alive/*"}
 
 
+def token_keys(chunk: str, agent: str = "*") -> dict[str, str]:
+    """What a client of the maps matching a `map_pattern` chunk follows (deltas, every agent's
+    poses and liveliness) and, as agent `agent` (`*`: any), puts (its observations and pose) and
+    declares (its liveliness): the key expressions of the bus's access rules."""
+    return {"delta": f"{ROOT}/{chunk}/delta", "poses": f"{ROOT}/{chunk}/agents/*/pose",
+            "alive": f"{ROOT}/{chunk}/alive/*", "observations_of": f"{ROOT}/{chunk}/obs/{agent}",
+            "pose_of": f"{ROOT}/{chunk}/agents/{agent}/pose", "alive_of": f"{ROOT}/{chunk}/alive/{agent}"}
+
+
+EVERYTHING = f"{ROOT}/**"  # every tcsm key but the listing (`**` matches no verbatim chunk such as `@`)
+
+
 def parse(key: str) -> tuple[str, str, tuple[str, ...]]:
     """(map id, kind, rest) of a tcsm key, e.g. ("home", "q", ("stats",)); ValueError otherwise."""
     parts = key.split("/")

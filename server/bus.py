@@ -16,8 +16,9 @@ decides subscriptions, puts and liveliness, which carry no credential; only the 
 declare queryables, reply or publish deltas. Every query carries its credential as its zenoh
 attachment, `Bearer <secret>` (the value of REST's Authorization header), checked by the same
 `Authority` against the operation's scope (`tcsm.schemas.operations`) before its payload is
-decoded; a refused query gets REST's status and message. A zenoh config file with its own users
-or rules is kept instead (`configures_security`). A server with tokens publishes deltas only
+decoded; a refused query gets REST's status and message. The tokens file is the one access system:
+a zenoh config file brings the transport (TLS, mutual TLS, endpoints), and with tokens one with its
+own users or access control is refused (`own_security`). A server with tokens publishes deltas only
 when told to (`zenoh_deltas`). Without tokens, `tcsm serve` refuses to listen beyond loopback
 unless `insecure` is set, as for REST (`check_session`).
 
@@ -75,16 +76,21 @@ def session_config(settings: ServerSettings, security: dict[str, Any] | None = N
                         settings=security)
 
 
-def configures_security(settings: ServerSettings) -> bool:
-    """Whether the zenoh config file (`zenoh_config`) brings its own authentication or access
-    control (deploy/zenoh-router.json5, a fleet's own users and rules): then it is kept as it is,
-    and the bus's security is not generated from the tokens file."""
+def own_security(settings: ServerSettings) -> list[str]:
+    """The sections of the zenoh config file (`zenoh_config`) that bring their own authentication
+    or access control. With a tokens file these are generated from it (`bus_security`): one access
+    system, not two kept in step by hand, so `check_session` refuses a file that has them."""
     if not settings.zenoh_config:
-        return False
+        return []
     config = zenoh.Config.from_file(str(settings.zenoh_config))
     acl = json.loads(config.get_json("access_control"))
     auth = json.loads(config.get_json("transport/auth/usrpwd"))
-    return bool(acl.get("enabled")) or bool(auth.get("dictionary_file") or auth.get("user"))
+    sections = []
+    if acl.get("enabled"):
+        sections.append("access_control")
+    if auth.get("dictionary_file") or auth.get("user"):
+        sections.append("transport/auth/usrpwd")
+    return sections
 
 
 def _rule(rule_id: str, flow: str, messages: list[str], key_exprs: list[str]) -> dict[str, Any]:
@@ -98,32 +104,29 @@ def access_rules(token: Token, n: int) -> list[dict[str, Any]]:
     go through to the server for any token (only the server can receive them, with their
     credential), which answers a refusal in REST's words; subscriptions, puts and liveliness,
     which carry no credential, are decided here."""
-    chunks = [keys.map_pattern(pattern) for pattern in token.maps]
     agent = token.agent or "*"
-    root = keys.ROOT
+    mine = [keys.token_keys(keys.map_pattern(pattern), agent) for pattern in token.maps]
+    asked = [keys.EVERYTHING, keys.MAPS]
     rules = [
         # every token: find the servers (liveliness), list the maps, and get the replies to its queries
         _rule(f"{n}-find", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [keys.SERVERS]),
         _rule(f"{n}-servers", "egress", ["liveliness_token"], [keys.SERVERS]),
-        # (`**` matches no verbatim chunk such as `@`: the listing is named)
-        _rule(f"{n}-ask", "ingress", ["query"], [f"{root}/**", keys.MAPS]),
-        _rule(f"{n}-replies", "egress", ["reply"], [f"{root}/**", keys.MAPS]),
+        _rule(f"{n}-ask", "ingress", ["query"], asked),
+        _rule(f"{n}-replies", "egress", ["reply"], asked),
     ]
     if token.allows("read"):
+        followed = [k[what] for k in mine for what in ("delta", "poses")]
+        alive = [k["alive"] for k in mine]
         rules += [
-            _rule(f"{n}-follow", "ingress", ["declare_subscriber"],
-                  [f"{root}/{c}/{what}" for c in chunks for what in ("delta", "agents/*/pose")]),
-            _rule(f"{n}-followed", "egress", ["put"],
-                  [f"{root}/{c}/{what}" for c in chunks for what in ("delta", "agents/*/pose")]),
-            _rule(f"{n}-agents", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
-                  [f"{root}/{c}/alive/*" for c in chunks]),
-            _rule(f"{n}-agents-seen", "egress", ["liveliness_token"], [f"{root}/{c}/alive/*" for c in chunks]),
+            _rule(f"{n}-follow", "ingress", ["declare_subscriber"], followed),
+            _rule(f"{n}-followed", "egress", ["put"], followed),
+            _rule(f"{n}-agents", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], alive),
+            _rule(f"{n}-agents-seen", "egress", ["liveliness_token"], alive),
         ]
     if token.allows("write"):
         rules += [
-            _rule(f"{n}-put", "ingress", ["put"],
-                  [f"{root}/{c}/{what}" for c in chunks for what in (f"obs/{agent}", f"agents/{agent}/pose")]),
-            _rule(f"{n}-alive", "ingress", ["liveliness_token"], [f"{root}/{c}/alive/{agent}" for c in chunks]),
+            _rule(f"{n}-put", "ingress", ["put"], [k[what] for k in mine for what in ("observations_of", "pose_of")]),
+            _rule(f"{n}-alive", "ingress", ["liveliness_token"], [k["alive_of"] for k in mine]),
         ]
     return rules
 
@@ -146,7 +149,9 @@ def bus_security(tokens: list[Token], folder: Path) -> dict[str, Any]:
         subjects.append({"id": f"token-{n}", "usernames": [bus_user(token.secret)]})
         policies.append({"rules": [r["id"] for r in mine], "subjects": [f"token-{n}"]})
     return {
-        # the router's own credentials, for routers it connects to (a fleet's, configured alike)
+        # The router's own credentials, unused: zenoh's user-password authenticates only the side
+        # that connects, so a router that connects to another has no subject for that link and
+        # denies it; servers with tokens are not yet one bus (docs/ARCHITECTURE.md, Access).
         "transport/auth/usrpwd": {"user": "tcsm-server", "password": secrets.token_hex(16),
                                   "dictionary_file": str(dictionary)},
         "access_control": {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
@@ -190,6 +195,11 @@ def check_session(settings: ServerSettings) -> None:
                          "access tokens: give --tokens-file FILE (see the README's Access section), listen on "
                          "loopback (--zenoh-listen tcp/127.0.0.1:7447), or --insecure to let anyone who can "
                          "reach it read and write every map")
+    if settings.tokens_file is not None and (sections := own_security(settings)):
+        raise ValueError(f"the zenoh config {settings.zenoh_config} has its own {' and '.join(sections)}: with a "
+                         "tokens file, tcsm serve generates the bus's users and access control from the tokens "
+                         "(README, Access); remove those sections and keep the file for the transport (TLS, "
+                         "endpoints)")
     allowed = json.loads(config.get_json("transport/link/protocols") or "null")
     if allowed:
         for endpoint in listen + _endpoints(config, "connect/endpoints"):
@@ -218,7 +228,7 @@ class Bus:
         chunks = [keys.map_pattern(p) for p in self.patterns]
         self._security_folder = None
         security = None
-        if authority.enabled and not configures_security(settings):
+        if authority.enabled:
             self._security_folder = Path(tempfile.mkdtemp(prefix="tcsm-bus-"))
             security = bus_security(authority.tokens, self._security_folder)
         self.session = zenoh.open(session_config(settings, security))
@@ -346,9 +356,6 @@ class Bus:
                 self.metrics.observed(map_id, 0.0, ack.duplicate)
             elif kind == "agents":
                 self.service.set_pose(map_id, rest[0], api.PoseCreate.model_validate(tree))
-        except AuthError as error:
-            self.metrics.bus_rejected.labels("unauthorized").inc()
-            log.warning("refused a sample on %s: %s", key, error.message)
         except (ServiceError, CodecError, ValidationError, ValueError) as error:
             message = error.message if isinstance(error, ServiceError) else str(error)
             self.metrics.bus_rejected.labels("too_large" if getattr(error, "status", None) == 413 else "invalid").inc()

@@ -26,8 +26,8 @@ import zenoh
 from server_process import CLEAN_EXIT, STARTUP_TIMEOUT_S, ServerProcess, free_port, wait_until
 
 from tcsm.client import MapClient, NoServerError, TcsmError
-from tcsm.schemas import keys
-from tcsm.schemas.zenoh_config import zenoh_config
+from tcsm.schemas.zenoh_config import credentials, zenoh_config
+from tcsm.server.bus import own_security
 from tcsm.server.settings import ServerSettings, load_settings
 from tcsm.server.store import Store
 
@@ -59,15 +59,13 @@ def make_certificates(folder: Path, router_ip: str = "127.0.0.1") -> None:
                 "-out", f"{name}.pem", "-days", "2", "-extfile", f"{name}.ext", cwd=folder)
 
 
-def client_config(endpoint: str, folder: Path, *, user: str | None, password: str | None,
-                  certificate: bool = True) -> zenoh.Config:
+def client_config(endpoint: str, folder: Path, *, token: str | None, certificate: bool = True) -> zenoh.Config:
+    """A robot's session: the CA, its certificate (unless not), and its tcsm token (unless None)."""
     tls = {"root_ca_certificate": str(folder / "ca.pem"), "enable_mtls": certificate}
     if certificate:
         tls |= {"connect_certificate": str(folder / "robot.pem"), "connect_private_key": str(folder / "robot-key.pem")}
-    settings = {"transport/link/tls": tls}
-    if user is not None:
-        settings["transport/auth/usrpwd"] = {"user": user, "password": password}
-    return zenoh_config("client", connect=[endpoint], settings=settings)
+    return zenoh_config("client", connect=[endpoint],
+                        settings={"transport/link/tls": tls, **(credentials(token) if token else {})})
 
 
 def write_router_config(folder: Path, listen: str) -> Path:
@@ -76,7 +74,6 @@ def write_router_config(folder: Path, listen: str) -> Path:
     for placeholder, actual in [("/etc/tcsm/tls/ca.pem", folder / "ca.pem"),
                                 ("/etc/tcsm/tls/router.pem", folder / "router.pem"),
                                 ("/etc/tcsm/tls/router-key.pem", folder / "router-key.pem"),
-                                ("/etc/tcsm/zenoh-users.txt", DEPLOY / "zenoh-users.txt"),
                                 ("tls/0.0.0.0:7447", listen)]:
         assert placeholder in text, placeholder
         text = text.replace(placeholder, str(actual))
@@ -230,11 +227,11 @@ def test_the_systemd_unit_as_shipped_needs_tokens_and_refuses_a_client_without_o
     endpoint = f"tls/{OWN_ADDRESS}:{zenoh_port}"
     try:
         MapClient.http(server.url, token=ADMIN).create_map("home")
-        # Through the router's TLS and password, but with no tcsm token: refused by tcsm.
-        session = zenoh.open(client_config(endpoint, tmp_path, user="robot-1", password="change-me-robot-1"))
+        # Through the router's TLS, but with no tcsm token: not on the bus at all.
+        with pytest.raises(zenoh.ZError):
+            zenoh.open(client_config(endpoint, tmp_path, token=None)).close()
+        session = zenoh.open(client_config(endpoint, tmp_path, token=ROBOT))
         try:
-            with MapClient.zenoh(session=session, timeout_s=10, retries=0) as nobody:
-                refused_then_allowed(nobody, "home")
             with MapClient.zenoh(session=session, token=ROBOT, timeout_s=10) as robot:
                 assert robot.stats("home").id == "home"
         finally:
@@ -244,27 +241,28 @@ def test_the_systemd_unit_as_shipped_needs_tokens_and_refuses_a_client_without_o
 
 
 @needs_openssl
-def test_the_fleet_router_config_lets_in_only_clients_with_certificate_and_password(tmp_path):
+def test_the_router_config_with_tokens_lets_in_only_clients_with_a_certificate_and_a_token(tmp_path):
     make_certificates(tmp_path)
     endpoint = f"tls/127.0.0.1:{free_port()}"
     write_router_config(tmp_path, endpoint)
-    server = ServerProcess(tmp_path / "tcsm.db", "--zenoh-config", str(tmp_path / "router.json5"))
+    (tmp_path / "tokens.toml").write_text(TOKENS)
+    server = ServerProcess(tmp_path / "tcsm.db", "--zenoh-config", str(tmp_path / "router.json5"),
+                           "--tokens-file", str(tmp_path / "tokens.toml"))
     try:
-        MapClient.http(server.url).create_map("home")
-        # With the certificate and a user's password: in, and the ACL lets it query.
-        session = zenoh.open(client_config(endpoint, tmp_path, user="robot-1", password="change-me-robot-1"))
+        MapClient.http(server.url, token=ADMIN).create_map("home")
+        # With the certificate and a token: in, and the token decides what it may do.
+        session = zenoh.open(client_config(endpoint, tmp_path, token=ROBOT))
         try:
-            with MapClient.zenoh(session=session, timeout_s=10) as client:
+            with MapClient.zenoh(session=session, token=ROBOT, timeout_s=10) as client:
                 assert client.stats("home").id == "home"
-                # The ACL keeps agents from creating maps (admin is for servers).
-                with pytest.raises(TcsmError):
+                with pytest.raises(TcsmError) as refused:
                     client.transport.call("create_map", "lab", body={})
-            assert [m["id"] for m in MapClient.http(server.url).transport.call("list_maps")["maps"]] == ["home"]
+                assert refused.value.status == 403
+            assert [m.id for m in MapClient.http(server.url, token=ADMIN).list_maps()] == ["home"]
         finally:
             session.close()
-        # Without a password, with a wrong one, without a client certificate: not in.
-        for options in [dict(user=None, password=None), dict(user="robot-1", password="wrong"),
-                        dict(user="robot-1", password="change-me-robot-1", certificate=False)]:
+        # Without a token, with a wrong one, without a client certificate: not in.
+        for options in [dict(token=None), dict(token="not-a-token-0123456789"), dict(token=ROBOT, certificate=False)]:
             started = time.monotonic()
             with pytest.raises(zenoh.ZError):
                 zenoh.open(client_config(endpoint, tmp_path, **options)).close()
@@ -273,14 +271,30 @@ def test_the_fleet_router_config_lets_in_only_clients_with_certificate_and_passw
         server.stop()
 
 
+def test_a_zenoh_config_with_its_own_users_or_rules_is_refused_beside_a_tokens_file(tmp_path):
+    (tmp_path / "tokens.toml").write_text(TOKENS)
+    for name, section in [("acl", '"access_control": {"enabled": true, "default_permission": "allow", "rules": [], '
+                                  '"subjects": [], "policies": []}'),
+                          ("users", '"transport": {"auth": {"usrpwd": {"user": "me", "password": "pw"}}}')]:
+        (tmp_path / f"{name}.json5").write_text("{" + section + "}")
+        result = serve("--zenoh", "--zenoh-config", str(tmp_path / f"{name}.json5"),
+                       "--tokens-file", str(tmp_path / "tokens.toml"), "--db", str(tmp_path / "tcsm.db"))
+        expected = "access_control" if name == "acl" else "transport/auth/usrpwd"
+        assert result.returncode == 2 and f"has its own {expected}" in result.stderr, result.stderr
+        assert "Traceback" not in result.stderr
+    # Without tokens the file is the fleet's own affair, and the server starts.
+    server = ServerProcess(tmp_path / "tcsm.db", "--zenoh-config", str(tmp_path / "acl.json5"),
+                           "--zenoh-listen", f"tcp/127.0.0.1:{free_port()}")
+    try:
+        assert MapClient.http(server.url).list_maps() == []
+    finally:
+        server.stop()
+
+
 def test_the_other_deploy_files_name_what_exists():
     unit = (DEPLOY / "tcsm.service").read_text()
     assert "ExecStart=/usr/local/bin/tcsm serve" in unit and "KillSignal=SIGTERM" in unit
-    users = (DEPLOY / "zenoh-users.txt").read_text().split()
-    router = (DEPLOY / "zenoh-router.json5").read_text()
-    for line in users:
-        assert f'"{line.split(":")[0]}"' in router, line
-    assert keys.delta("m").replace("/m/", "/*/") in router  # the delta key the ACL speaks of
+    assert own_security(ServerSettings(zenoh_config=DEPLOY / "zenoh-router.json5")) == []  # the tokens decide
 
 
 def image_path(image: Path, path: str, workdir: str = "/") -> Path:
