@@ -743,15 +743,21 @@ def gather_voxels(rows, voxels, max_classes, ocls, oconf):
 
 
 @jit
-def voxel_labels(n_voxels, voxels, max_classes, ocls, oconf):
-    """The label (argmax class, UNLABELED when empty) of every voxel."""
-    out = np.empty(n_voxels, dtype=np.uint16)
-    for v in range(n_voxels):
+def relabel_rows(rows, voxels, ocls, oconf, row_label, class_counts):
+    """Keep each voxel's label (`row_label`) and the voxels of each label (`class_counts`) for
+    these rows, after something changed their classes: counts kept, not recounted."""
+    for t in range(rows.shape[0]):
+        v = rows[t]
         s, c = _best_of_two(voxels[v].cls0, voxels[v].conf0, voxels[v].cls1, voxels[v].conf1)
         if voxels[v].overflow >= 0:
             s, c = _overflow_label(voxels[v].overflow, s, c, ocls, oconf)
-        out[v] = s
-    return out
+        old = np.int64(row_label[v])
+        if s != old:
+            if old != UNLABELED:
+                class_counts[old] -= 1
+            if s != UNLABELED:
+                class_counts[s] += 1
+            row_label[v] = s
 
 
 @jit
@@ -1372,10 +1378,10 @@ def _delete_slot(table, pool_keys, s):
 
 @jit
 def remove_voxels(rows, voxels, vkeys, vtable, block_keys, block_bits, btable, ocls, oconf, owner, recent_keys,
-                  recent_rows, state):
+                  recent_rows, state, row_label, class_counts):
     """Remove voxels (pool rows, each once) keeping every pool dense: the last voxel moves into a
-    removed one's row (and the last overflow row, the last block likewise); a block left with no
-    voxel is removed. Returns the packed keys of the removed voxels."""
+    removed one's row (and the last overflow row, the last block likewise; its label with it); a
+    block left with no voxel is removed. Returns the packed keys of the removed voxels."""
     order = np.sort(rows)[::-1]  # from the last row down: the voxel moved in is never one still to go
     recent_shift = _recent_shift(recent_keys.shape[0])
     removed_keys = np.empty(order.shape[0], dtype=np.int64)
@@ -1383,6 +1389,8 @@ def remove_voxels(rows, voxels, vkeys, vtable, block_keys, block_bits, btable, o
         r = np.int64(order[t])
         key = voxels[r].key
         removed_keys[t] = key
+        if row_label[r] != UNLABELED:
+            class_counts[np.int64(row_label[r])] -= 1
         _, slot = _find(vtable, vkeys, key)
         _delete_slot(vtable, vkeys, slot)
         c = np.int64((np.uint64(key) * _HASH_MULTIPLIER) >> recent_shift)
@@ -1429,11 +1437,13 @@ def remove_voxels(rows, voxels, vkeys, vtable, block_keys, block_bits, btable, o
             voxels[r].cls1 = voxels[last].cls1
             voxels[r].overflow = voxels[last].overflow
             vtable[moved_slot] = r
+            row_label[r] = row_label[last]
             if voxels[r].overflow >= 0:
                 owner[voxels[r].overflow] = r
             c = np.int64((np.uint64(moved_key) * _HASH_MULTIPLIER) >> recent_shift)
             if recent_keys[c] == moved_key:
                 recent_rows[c] = r
+        row_label[last] = UNLABELED  # rows beyond the pool's voxels are unlabelled
         state[S_VOXELS] -= 1
     return removed_keys
 

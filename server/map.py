@@ -501,6 +501,7 @@ class SemanticMap:
         self._free_seqs = np.zeros(0, dtype=np.int64)
         self._free_removed = np.zeros(0, dtype=bool)
         self.removals_horizon = 0
+        self._class_counts = np.zeros(UNLABELED + 1, dtype=np.int64)
         self._alloc_voxels(max(16, initial_voxels))
         self._alloc_blocks(max(16, initial_voxels // 32))
         self._alloc_overflow(max(16, initial_voxels // 8))
@@ -509,9 +510,13 @@ class SemanticMap:
     def _alloc_voxels(self, capacity: int) -> None:
         n = int(self._state[K.S_VOXELS])
         voxels = np.empty(capacity, dtype=K.VOXEL_DTYPE)
+        # Each voxel's label and the voxels of each label, kept by the kernels that change them
+        # (`_relabel`), so counts cost nothing to read (UNLABELED beyond the pool's voxels).
+        row_label = np.full(capacity, UNLABELED, dtype=np.uint16)
         if getattr(self, "_voxels", None) is not None:
             _copy_records(self._voxels[:n], voxels[:n])
-        self._voxels = voxels
+            row_label[:n] = self._row_label[:n]
+        self._voxels, self._row_label = voxels, row_label
         self._vkeys = voxels["key"]  # a strided view of the same records, for the hash lookups
         self._v_table = self._table_for(capacity, self._vkeys, n)
 
@@ -597,6 +602,8 @@ class SemanticMap:
         twin._voxels = np.empty(self.n_voxels, dtype=K.VOXEL_DTYPE)
         _copy_records(self._voxels[:self.n_voxels], twin._voxels)
         twin._vkeys = twin._voxels["key"]
+        twin._row_label = self._row_label[:self.n_voxels].copy()
+        twin._class_counts = self._class_counts.copy()
         twin._v_table = self._v_table.copy()
         twin._block_keys = self._block_keys[:self.n_blocks].copy()
         twin._block_bits = self._block_bits[:self.n_blocks].copy()
@@ -707,6 +714,7 @@ class SemanticMap:
                 bands.close()  # no band may still be writing into the keys the next frame reuses
         voxels_created = int(self._state[K.S_VOXELS]) - voxels_before
         voxels_updated = int(self._state[K.S_TOUCHED])
+        self._relabel(self._touched[:voxels_updated])
         self._fit_recent(voxels_updated)
         free = free_space()
         seen_through, removed = self._clear(*free, seq=next_seq) if free is not None else (0, 0)
@@ -738,6 +746,7 @@ class SemanticMap:
                                        s.voxel_size_m, self._voxels, self._ocls, self._oconf)
             K.decay_classes(hit, 1.0 - FREE_SPACE_DECAY, structure_class_ids, self._voxels, self._ocls, self._oconf,
                             s.max_classes)
+            self._relabel(hit)
         far_m = float(free_mm.max(initial=0)) * 0.001
         if far_m <= 0.0 or self.n_voxels == 0:
             return 0, 0
@@ -764,11 +773,14 @@ class SemanticMap:
         keys = np.concatenate([self._vkeys[rows], self._vkeys[lowered]])
         doomed = K.decay_rows(rows, 1.0 - FREE_SPACE_DECAY, FREE_SPACE_MIN_CONFIDENCE, self._voxels, self._ocls,
                               self._oconf, s.max_classes)
+        self._relabel(lowered)
+        self._relabel(rows)
         removed = np.zeros(len(keys), dtype=bool)
         if len(doomed):
             gone = K.remove_voxels(doomed, self._voxels, self._vkeys, self._v_table, self._block_keys,
                                    self._block_bits, self._b_table, self._ocls, self._oconf, self._owner,
-                                   self._recent_keys, self._recent_rows, self._state)
+                                   self._recent_keys, self._recent_rows, self._state, self._row_label,
+                                   self._class_counts)
             removed = np.isin(keys, gone)
         self._free_keys = np.concatenate([self._free_keys, keys])
         self._free_seqs = np.concatenate([self._free_seqs, np.full(len(keys), seq, np.int64)])
@@ -917,12 +929,15 @@ class SemanticMap:
         return VoxelInfo(index=tuple(int(x) for x in unpack_keys(np.array([key]))[0]), classes=classes,
                          label=label, hits=int(voxel["hits"]), last_seq=int(voxel["last_seq"]), seq=self.seq)
 
+    def _relabel(self, rows: np.ndarray) -> None:
+        K.relabel_rows(rows, self._voxels, self._ocls, self._oconf, self._row_label, self._class_counts)
+
     def counts(self) -> MapCounts:
-        """Voxels, blocks and the number of voxels labelled with each class."""
-        labels = K.voxel_labels(self.n_voxels, self._voxels, self.settings.max_classes, self._ocls, self._oconf)
-        values, numbers = np.unique(labels[labels != UNLABELED], return_counts=True)
+        """Voxels, blocks and the number of voxels labelled with each class: kept as the map
+        changes, so reading them costs the same for a map of any size."""
+        (labelled,) = np.nonzero(self._class_counts)
         return MapCounts(voxels=self.n_voxels, blocks=self.n_blocks,
-                         per_class={int(v): int(c) for v, c in zip(values, numbers, strict=True)}, seq=self.seq)
+                         per_class={int(c): int(self._class_counts[c]) for c in labelled}, seq=self.seq)
 
     def changed_blocks(self, since_seq: int = 0) -> np.ndarray:
         """Block indices (N, 3) int32, sorted, of the blocks with a voxel changed or removed after
@@ -990,8 +1005,9 @@ class SemanticMap:
                 self._v_table, self._b_table, self._state, *self._limits(),
             )
             if status == K.STATUS_DONE:
-                return
+                break
             self._grow(status, int(self._state[K.S_VOXELS]) + len(keys) - position)  # at most every row new
+        self._relabel(K.find_voxels(self._v_table, self._vkeys, keys).astype(np.int32))
 
     @property
     def nbytes(self) -> int:

@@ -13,7 +13,7 @@ import store_child
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_bus import BusServer
-from test_map import CLASSES, assert_same_as_reference, frames, make_frame, poses
+from test_map import CLASSES, assert_counts_kept, assert_same_as_reference, frames, make_frame, poses
 
 from tcsm.client import MapClient, MapReplica
 from tcsm.client.sources import read_depth_png
@@ -59,6 +59,7 @@ def assert_pools_consistent(fast: SemanticMap) -> None:
     used = overflow[overflow >= 0]
     assert sorted(used.tolist()) == list(range(int(fast._state[K.S_OVERFLOW])))
     assert all(fast._owner[o] == r for r, o in enumerate(overflow.tolist()) if o >= 0)
+    assert_counts_kept(fast)
 
 
 @st.composite

@@ -91,6 +91,14 @@ def assert_same_as_reference(fast: SemanticMap, reference: ReferenceMap) -> None
         assert index in reference.voxels
         if label != UNLABELED:
             assert label in reference.voxels[index].classes
+    assert_counts_kept(fast)
+
+
+def assert_counts_kept(fast: SemanticMap) -> None:
+    """The counts the map keeps as it changes are those of its voxels' labels, counted afresh."""
+    labels = fast.voxels().label
+    values, numbers = np.unique(labels[labels != UNLABELED], return_counts=True)
+    assert fast.counts().per_class == dict(zip(values.tolist(), numbers.tolist(), strict=True))
 
 
 SETTINGS = st.fixed_dictionaries({
