@@ -13,7 +13,14 @@ import store_child
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_bus import BusServer
-from test_map import CLASSES, assert_counts_kept, assert_same_as_reference, frames, make_frame, poses
+from test_map import (
+    CLASSES,
+    assert_counts_kept,
+    assert_same_as_reference,
+    frames,
+    make_frame,
+    poses,
+)
 
 from tcsm.client import MapClient, MapReplica
 from tcsm.client.sources import read_depth_png
