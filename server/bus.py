@@ -2,7 +2,8 @@
 
 docs/ARCHITECTURE.md "Zenoh key space" (keys built in `tcsm.schemas.keys`). The server's session runs
 in router mode, so agents connect to it with no other process. zenoh callbacks only put work on
-a queue; worker threads decode, call the same MapService as REST and reply, so both transports
+a queue (ingests, puts and acknowledged, in one of their own, so that no query delays them); worker
+threads decode, call the same MapService as REST and reply, so both transports
 give the same answers and the same error messages: each query key is an operation of the table
 (`tcsm.schemas.operations`), answered by its entry in `HANDLERS`, with the selector's parameters
 read into the operation's model as REST reads its query string. A server declares its
@@ -62,7 +63,8 @@ from tcsm.server.settings import ServerSettings, is_loopback_host
 
 log = logging.getLogger("tcsm.bus")
 DEFAULT_ENDPOINT = DEFAULT_SERVER_ENDPOINT
-WORKERS = 4
+WORKERS = 4  # answer queries
+INGEST_WORKERS = 2  # take observations and poses (puts and acknowledged ingests), apart from queries
 MAX_PENDING_SAMPLES = 256  # best-effort observations waiting beyond this are dropped (and counted)
 JSON = zenoh.Encoding.APPLICATION_JSON
 MSGPACK = zenoh.Encoding("application/msgpack")
@@ -233,11 +235,15 @@ class Bus:
             security = bus_security(authority.tokens, self._security_folder)
         self.session = zenoh.open(session_config(settings, security))
         self.server_id = settings.server_id or str(self.session.zid())
+        # Ingests wait in their own queue, for their own workers: a burst of heavy queries delays
+        # no observation in line behind it.
         self._work: queue.Queue = queue.Queue()
+        self._ingests: queue.Queue = queue.Queue()
         self._samples = threading.Semaphore(MAX_PENDING_SAMPLES)
         # As REST holds at most max_connections connections, the bus holds at most as many queries
         # waiting or being answered; more are refused at once, so a flood cannot queue without bound.
         self._queries = threading.Semaphore(settings.max_connections)
+        self._ingest_queries = threading.Semaphore(settings.max_connections)  # their own lane, as their queue
         self._query_refusal = zenoh.ZBytes(json.dumps({
             "status": 503, "detail": f"too many queries: this server holds at most {settings.max_connections} "
                                      "waiting or being answered (setting max_connections); retry when one has "
@@ -261,8 +267,10 @@ class Bus:
         service.store.add_listener(self._on_applied)
         for map_id in self.owned_maps():
             self._published[map_id] = service.store.read(map_id, lambda m: m.seq)
-        self._threads = [threading.Thread(target=self._work_loop, name=f"tcsm-bus-{n}", daemon=True)
-                         for n in range(WORKERS)]
+        self._threads = [threading.Thread(target=self._work_loop, args=(self._work,), name=f"tcsm-bus-{n}",
+                                          daemon=True) for n in range(WORKERS)]
+        self._threads += [threading.Thread(target=self._work_loop, args=(self._ingests,), name=f"tcsm-ingest-{n}",
+                                           daemon=True) for n in range(INGEST_WORKERS)]
         if self.publishes_deltas:
             self._threads.append(threading.Thread(target=self._delta_loop, name="tcsm-deltas", daemon=True))
         for thread in self._threads:
@@ -280,6 +288,8 @@ class Bus:
         self.service.store.remove_listener(self._on_applied)
         for _ in range(WORKERS):
             self._work.put(None)
+        for _ in range(INGEST_WORKERS):
+            self._ingests.put(None)
         for thread in self._threads:
             thread.join(timeout=10)
         self._token.undeclare()
@@ -296,23 +306,24 @@ class Bus:
         if not self._samples.acquire(blocking=False):
             self.metrics.bus_rejected.labels("overloaded").inc()
             return
-        self._work.put(sample)
+        self._ingests.put(sample)
 
     def _on_query(self, query) -> None:
-        if not self._queries.acquire(blocking=False):
+        ingest = str(query.key_expr).endswith("/ingest")
+        if not (self._ingest_queries if ingest else self._queries).acquire(blocking=False):
             self.metrics.bus_rejected.labels("overloaded").inc()
             query.reply_err(self._query_refusal, encoding=JSON)
             query.drop()
             return
-        self._work.put(query)
+        (self._ingests if ingest else self._work).put(query)
 
     def _on_applied(self, map_ids) -> None:
         self._changed.set()
 
     # ------------------------------------------------------------------ workers
-    def _work_loop(self) -> None:
+    def _work_loop(self, work: queue.Queue) -> None:
         while True:
-            item = self._work.get()
+            item = work.get()
             if item is None:
                 return
             if isinstance(item, zenoh.Query):
@@ -320,7 +331,7 @@ class Bus:
                     self._answer(item)
                 finally:
                     item.drop()
-                    self._queries.release()
+                    (self._ingest_queries if work is self._ingests else self._queries).release()
             else:
                 try:
                     self._take(item)

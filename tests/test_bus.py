@@ -6,6 +6,7 @@ import json
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -403,5 +404,35 @@ def test_a_replica_refuses_a_forged_delta_and_goes_on_following_the_server(tmp_p
                 ack = http.post_frame("home", store_child.stream_frame(1))  # the real ones go on
                 assert replica.wait_for(ack.seq) and replica.deltas_applied >= 1
                 assert len(replica.voxels()["index"]) == http.stats("home").voxels
+    finally:
+        server.stop()
+
+
+def test_an_acknowledged_ingest_overtakes_a_backlog_of_heavy_queries(tmp_path):
+    """Ingests have their own queue and workers on the bus: one sent behind 24 heavy queries is
+    answered before most of them, where in one shared queue it waited for all but the last few."""
+    server = BusServer(tmp_path / "tcsm.db", "--max-query-voxels", "1000000")
+    try:
+        with MapClient.http(server.url) as http, \
+                zenoh.open(zenoh_config("client", connect=[server.endpoint])) as session:
+            make_map(http, "busy")
+            for i in range(12):
+                http.post_frame("busy", store_child.stream_frame(i))
+            order: list[str] = []
+            lock = threading.Lock()
+
+            def replied(name):
+                def on_reply(reply) -> None:
+                    with lock:
+                        order.append(name if reply.err is None else f"{name} failed")
+                return on_reply
+            for _ in range(24):
+                session.get(keys.query("busy", "export") + "?format=ply", replied("query"), timeout=120)
+            tree = store_child.stream_frame(12).to_wire()
+            session.get(keys.ingest("busy"), replied("ingest"), payload=packb(tree), timeout=120)
+            wait_until(lambda: len(order) == 25, 120, "every reply")
+            assert "query failed" not in order and "ingest failed" not in order
+            assert order.index("ingest") < 12, order  # queries answered before the ingest's acknowledgement
+            assert http.stats("busy").seq == 13
     finally:
         server.stop()
