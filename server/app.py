@@ -496,7 +496,8 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
         app.state.service = MapService(store, max_query_voxels=settings.max_query_voxels,
                                        ingest_timeout_s=settings.ingest_timeout_s,
                                        max_body_bytes=settings.max_body_bytes,
-                                       max_body_elements=settings.max_body_elements, max_maps=settings.max_maps)
+                                       max_body_elements=settings.max_body_elements, max_maps=settings.max_maps,
+                                       max_labels=settings.max_labels)
         app.state.metrics = Metrics(store)
         app.state.events = EventHub()
         store.add_listener(app.state.events.applied)

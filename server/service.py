@@ -39,7 +39,7 @@ from tcsm.server.layers import (
 from tcsm.server.los import check_pairwise, pairwise_2d, pairwise_3d, viewshed
 from tcsm.server.map import MapSettings, RemovalsForgotten, SemanticMap, TooManyVoxels, reduce_frame
 from tcsm.server.objects import MapObject
-from tcsm.server.store import AgentInfo, MapExists, Store, StoreError
+from tcsm.server.store import AgentInfo, MapExists, Store, StoreError, TooManyLabels
 
 MAX_OCCUPANCY_VOXELS = 64_000_000
 
@@ -127,9 +127,11 @@ class MapService:
     """Everything a transport can ask of the maps of one store."""
 
     def __init__(self, store: Store, *, max_query_voxels: int = 2_000_000, ingest_timeout_s: float = 30.0,
-                 max_body_bytes: int = 32 * 2**20, max_body_elements: int = 1_000_000, max_maps: int = 1000) -> None:
+                 max_body_bytes: int = 32 * 2**20, max_body_elements: int = 1_000_000, max_maps: int = 1000,
+                 max_labels: int = 4096) -> None:
         self.store = store
         self.max_maps = max_maps
+        self.max_labels = max_labels
         self.max_query_voxels = max_query_voxels
         self.ingest_timeout_s = ingest_timeout_s
         self.max_body_bytes = max_body_bytes
@@ -243,7 +245,9 @@ class MapService:
     def register_labels(self, map_id: str, names: list[str]) -> api.LabelsPublic:
         self._settings(map_id)
         try:
-            self.store.register_labels(map_id, names)
+            self.store.register_labels(map_id, names, max_labels=self.max_labels)
+        except TooManyLabels as error:
+            raise Conflict(str(error)) from None
         except ValueError as error:
             raise Invalid(str(error)) from None
         except StoreError as error:

@@ -383,6 +383,24 @@ def test_a_server_at_its_map_limit_refuses_one_more_on_both_transports(tmp_path)
         server.stop()
 
 
+def test_a_map_at_its_label_limit_refuses_more_names_on_both_transports_and_keeps_its_own(tmp_path):
+    server = BusServer(tmp_path / "tcsm.db", "--max-labels", "3")
+    try:
+        with MapClient.http(server.url) as http, MapClient.zenoh(connect=[server.endpoint]) as bus:
+            http.create_map("home", voxel_size_m=0.1)
+            assert http.register_labels("home", ["wall", "chair"]) == {"wall": 0, "chair": 1}
+            for client in (http, bus):
+                with pytest.raises(TcsmError) as refused:
+                    client.register_labels("home", ["sofa", "bed"])
+                assert refused.value.status == 409 and str(refused.value).endswith(
+                    "map 'home' holds 2 labels and 2 new would pass its limit of 3 (setting max_labels)")
+            assert http.labels("home") == {0: "wall", 1: "chair"}  # the refused ones registered none
+            assert bus.register_labels("home", ["chair", "sofa"]) == {"chair": 1, "sofa": 2}  # known names are free
+            assert http.register_labels("home", ["wall", "sofa"]) == {"wall": 0, "sofa": 2}
+    finally:
+        server.stop()
+
+
 def test_a_replica_refuses_a_forged_delta_and_goes_on_following_the_server(tmp_path):
     # Issue 31's attack: on an open bus, a delta put with seq 10^9 and two voxels was applied and
     # every real delta after it ignored (resyncs 0).

@@ -30,6 +30,10 @@ SYNCHRONOUS = ("FULL", "NORMAL")
 MAX_LABEL_CHARS = 200
 
 
+class TooManyLabels(ValueError):
+    """A registration that would pass the map's limit of label names."""
+
+
 class Store:
     """The maps of one SQLite file, with a writer thread that logs, applies and checkpoints."""
 
@@ -160,9 +164,10 @@ class Store:
         self._writer.listeners.remove(fn)
 
     # ------------------------------------------------------------------ labels and objects
-    def register_labels(self, map_id: str, names: list[str]) -> list[int]:
-        """Class ids of label names, registering new names (open vocabulary); kept in `labels`."""
-        return self._writer.call(self._register_labels, map_id, list(names))
+    def register_labels(self, map_id: str, names: list[str], *, max_labels: int = MAX_CLASS_ID + 1) -> list[int]:
+        """Class ids of label names, registering new names (open vocabulary); kept in `labels`.
+        TooManyLabels (nothing registered) if the map would hold more than `max_labels` names."""
+        return self._writer.call(self._register_labels, map_id, list(names), max_labels)
 
     def labels(self, map_id: str) -> dict[int, str]:
         """The map's registered labels, class id -> name."""
@@ -295,7 +300,7 @@ class Store:
             schema.delete_map_rows(c, map_id)
         del self._maps[map_id]
 
-    def _register_labels(self, map_id: str, names: list[str]) -> list[int]:
+    def _register_labels(self, map_id: str, names: list[str], max_labels: int) -> list[int]:
         state = self._state(map_id)
         for name in names:
             if not isinstance(name, str) or not name.strip() or len(name) > MAX_LABEL_CHARS:
@@ -303,6 +308,9 @@ class Store:
                                  f"characters, got {name!r}")
         by_name = {n: i for i, n in state.labels.items()}
         new = [n for n in dict.fromkeys(names) if n not in by_name]
+        if len(by_name) + len(new) > max_labels:
+            raise TooManyLabels(f"map {map_id!r} holds {len(by_name)} labels and {len(new)} new would pass its limit "
+                                f"of {max_labels} (setting max_labels)")
         if new:
             # After every id in use, named or not, so a name never takes an id frames already use.
             used = set(state.labels) | set(state.map.counts().per_class)
