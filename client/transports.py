@@ -49,6 +49,14 @@ def _error_detail(data: bytes) -> tuple[int | None, str]:
 ZENOH_TIMEOUT = "Timeout"  # the error reply zenoh itself makes for a query whose timeout passed
 
 
+def _retry_after_s(response, most_s: float = 10.0) -> float:
+    """A 503's Retry-After in seconds (0 without one), at most `most_s`: the server's word on when."""
+    try:
+        return min(most_s, max(0.0, float(response.headers.get("retry-after", 0))))
+    except ValueError:  # an HTTP date: not what tcsm sends
+        return 0.0
+
+
 class HttpTransport:
     """The REST API over httpx, with retries of what is safe to retry."""
 
@@ -87,7 +95,7 @@ class HttpTransport:
                 time.sleep(self.backoff_s * 2**attempt)
                 continue
             if response.status_code == 503 and attempt + 1 < attempts:
-                time.sleep(self.backoff_s * 2**attempt)
+                time.sleep(max(self.backoff_s * 2**attempt, _retry_after_s(response)))
                 continue
             if response.status_code >= 400:
                 _, detail = _error_detail(response.content)

@@ -497,7 +497,8 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
                                        ingest_timeout_s=settings.ingest_timeout_s,
                                        max_body_bytes=settings.max_body_bytes,
                                        max_body_elements=settings.max_body_elements, max_maps=settings.max_maps,
-                                       max_labels=settings.max_labels)
+                                       max_labels=settings.max_labels,
+                                       max_voxels_in_flight=settings.max_voxels_in_flight)
         app.state.metrics = Metrics(store)
         app.state.events = EventHub()
         store.add_listener(app.state.events.applied)
@@ -528,7 +529,10 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
 
     @app.exception_handler(ServiceError)
     async def service_error(_request, error: ServiceError):
-        return error_response(error.status, error.message)
+        response = error_response(error.status, error.message)
+        if error.retry_after_s is not None:
+            response.headers["Retry-After"] = str(error.retry_after_s)
+        return response
 
     @app.exception_handler(StarletteHTTPException)
     async def http_error(request: Request, error: StarletteHTTPException):

@@ -27,6 +27,7 @@ from tcsm.schemas.codec import CodecError, LimitError, check_elements, loads_jso
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.palette import agent_colour, class_colours, structure_ids
 from tcsm.schemas.voxels import VoxelObservation, observation_from_wire, unpack_keys, voxel_centers
+from tcsm.server.admission import Admission, Busy
 from tcsm.server.export import export_sqlite, write_ply
 from tcsm.server.layers import (
     MAX_GRID_CELLS,
@@ -49,9 +50,10 @@ class ServiceError(Exception):
 
     status = 400
 
-    def __init__(self, message: str, status: int | None = None) -> None:
+    def __init__(self, message: str, status: int | None = None, *, retry_after_s: int | None = None) -> None:
         super().__init__(message)
         self.message = message
+        self.retry_after_s = retry_after_s  # REST's Retry-After, for a 503 that will pass
         if status is not None:
             self.status = status
 
@@ -98,6 +100,22 @@ def _unknown_map_is_404(method):
     return wrapped
 
 
+def _heavy(method):
+    """A query that scans the map's voxels: admitted by its cost, the voxels the map holds, within
+    the budget for all queries in flight (`tcsm.server.admission`); 503 with Retry-After if no
+    room came within the wait."""
+    @functools.wraps(method)
+    def wrapped(self, map_id, *args, **kwargs):
+        self._settings(map_id)
+        cost = self._read(map_id, lambda m: m.n_voxels)
+        try:
+            with self.admission.admit(cost):  # (only the admission raises Busy)
+                return method(self, map_id, *args, **kwargs)
+        except Busy as error:
+            raise Unavailable(error.message, retry_after_s=error.retry_after_s) from None
+    return wrapped
+
+
 def parse_numbers(text: str | None, count: tuple[int, ...], name: str) -> tuple[float, ...] | None:
     """`1.5,2,-3` -> (1.5, 2.0, -3.0); 422 naming the parameter when it is not `count` numbers."""
     if text is None:
@@ -128,8 +146,10 @@ class MapService:
 
     def __init__(self, store: Store, *, max_query_voxels: int = 2_000_000, ingest_timeout_s: float = 30.0,
                  max_body_bytes: int = 32 * 2**20, max_body_elements: int = 1_000_000, max_maps: int = 1000,
-                 max_labels: int = 4096) -> None:
+                 max_labels: int = 4096,
+                 max_voxels_in_flight: int = 4_000_000) -> None:
         self.store = store
+        self.admission = Admission(max_voxels_in_flight)
         self.max_maps = max_maps
         self.max_labels = max_labels
         self.max_query_voxels = max_query_voxels
@@ -309,6 +329,7 @@ class MapService:
 
     # ------------------------------------------------------------------ queries
     @_unknown_map_is_404
+    @_heavy
     def voxels(self, map_id: str, query: api.VoxelsQuery) -> dict:
         box, fields = parse_numbers(query.box, (6,), "box"), query.field_names()
         settings = self._settings(map_id)
@@ -341,6 +362,7 @@ class MapService:
         return tree
 
     @_unknown_map_is_404
+    @_heavy
     def snapshot(self, map_id: str) -> dict:
         """Every voxel (index, label, confidence) and the seq they reflect, with no size limit."""
         settings = self._settings(map_id)
@@ -350,6 +372,7 @@ class MapService:
                 "confidence": cloud.confidence.astype(np.float32, copy=False)}
 
     @_unknown_map_is_404
+    @_heavy
     def semantic(self, map_id: str, query: api.SemanticQuery) -> dict:
         box = parse_numbers(query.box, (6,), "box")
         self._settings(map_id)
@@ -407,6 +430,7 @@ class MapService:
         return api.ObjectsPublic(seq=seq, objects=out)
 
     @_unknown_map_is_404
+    @_heavy
     def layers(self, map_id: str, query: api.LayersQuery) -> dict:
         agent_xy_W = parse_numbers(query.agent, (2,), "agent")
         box = parse_numbers(query.box, (4,), "box")
@@ -424,6 +448,7 @@ class MapService:
         return tree
 
     @_unknown_map_is_404
+    @_heavy
     def top_down(self, map_id: str, query: api.TopDownQuery) -> dict:
         """The map from above: per voxel column of the map's extent (all its voxels), the label of
         its highest voxel with a centre in [z_min_m, z_max_m] (UNLABELED where none); the
@@ -465,6 +490,7 @@ class MapService:
                 "top_k": top_k.reshape(int(shape[0]), int(shape[1]))}
 
     @_unknown_map_is_404
+    @_heavy
     def los(self, map_id: str, request: api.LosRequest) -> dict:
         settings = self._settings(map_id)
         vs = settings.voxel_size_m
@@ -564,6 +590,7 @@ class MapService:
 
     # ------------------------------------------------------------------ export
     @_unknown_map_is_404
+    @_heavy
     def export(self, map_id: str, fmt: str, directory: Path) -> tuple[Path, int]:
         """Write the map as PLY or as a one-map SQLite file into `directory`; the path and seq."""
         self._settings(map_id)
