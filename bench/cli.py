@@ -129,6 +129,10 @@ def register(subparsers) -> None:
                         help="instead, measure readers against the writer on a noisy 2M-voxel map built from voxel "
                              "observations: the objects query cold and warm, checkpoints, ingest latency alone and "
                              "beside a heavy query and checkpoints (database in --store-dir; --quick: 300k voxels)")
+    parser.add_argument("--readers", action="store_true",
+                        help="instead, ingest latency over REST and zenoh while 8 clients ask for the heaviest "
+                             "queries (topdown, layers of the whole map) of a 4M-voxel map, without and with "
+                             "admission by cost (database in --store-dir; --quick: 1M voxels)")
     parser.add_argument("--frames", choices=("bench", "real", "all"), default=None,
                         help="instead, fuse frame streams with fresh maps, passes interleaved: `bench` (the "
                              "apartment stream's first --stream-frames frames), `real` (real Kinect frames, "
@@ -159,6 +163,16 @@ def run(args: argparse.Namespace) -> int:
         row = bench_noisy(directory, target_voxels=300_000 if args.quick else 2_000_000, seed=args.seed,
                           progress=lambda line: print(line, file=sys.stderr))
         _write_json(args.json, {"command": "tcsm " + " ".join(sys.argv[1:]), "machine": machine(), "noisy": row})
+        return 0
+
+    if args.readers:
+        from tcsm.bench.readers import bench_readers, format_readers
+
+        directory = Path(args.store_dir)
+        directory.mkdir(parents=True, exist_ok=True)
+        row = bench_readers(directory, target_voxels=1_000_000 if args.quick else 4_000_000, seed=args.seed)
+        print(format_readers(row))
+        _write_json(args.json, {"command": "tcsm " + " ".join(sys.argv[1:]), "machine": machine(), "readers": row})
         return 0
 
     if args.frames or args.peers:

@@ -92,6 +92,11 @@ class MapClient:
         answer = api.LabelsPublic.model_validate(self.transport.call("labels", map_id))
         return {int(k): v for k, v in answer.labels.items()}
 
+    def retire_label(self, map_id: str, name: str) -> dict[int, str]:
+        """Retire a label no voxel holds as its label (an admin's); the labels that remain."""
+        answer = api.LabelsPublic.model_validate(self.transport.call("retire_label", map_id, params={"name": name}))
+        return {int(k): v for k, v in answer.labels.items()}
+
     def register_labels(self, map_id: str, names: list[str]) -> dict[str, int]:
         """Class ids of the names, registering the new ones."""
         answer = api.LabelsPublic.model_validate(self.transport.call("register_labels", map_id,

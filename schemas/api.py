@@ -183,6 +183,12 @@ class LabelsCreate(_Model):
     names: list[str] = Field(min_length=1, max_length=4096)
 
 
+class RetireLabelQuery(_Model):
+    """A label to retire: no voxel may hold it as its label; its class id is never given again."""
+
+    name: str = Field(min_length=1, max_length=200)
+
+
 class LabelsPublic(_Model):
     seq: int
     labels: dict[str, str] = Field(description="class id (as a string) -> name")

@@ -6,7 +6,7 @@
 | `tcsm/<map>/ingest` | agents get | an observation; the reply is its acknowledgement, after the commit |
 | `tcsm/<map>/delta` | the owner publishes | voxels changed in seq_from..seq_to: index, label, confidence |
 | `tcsm/<map>/q/<query>` | the owner answers | stats, labels, voxels, voxel, semantic, objects, layers, los, agents, snapshot, export |
-| `tcsm/<map>/admin/<op>` | the owner answers | create, delete, labels (register names), checkpoint |
+| `tcsm/<map>/admin/<op>` | the owner answers | create, delete, labels (register names), retire-label, checkpoint |
 | `tcsm/<map>/agents/<agent>/pose` | agents put | a pose heartbeat |
 | `tcsm/<map>/alive/<agent>` | agents declare | a liveliness token: the agent is up |
 | `tcsm/@/maps` | every server answers | the maps it owns |

@@ -63,6 +63,8 @@ _ALL = (
     Operation("labels", "GET", f"{MAP}/labels", "q/labels", answer=api.LabelsPublic),
     Operation("register_labels", "POST", f"{MAP}/labels", "admin/labels", body="json", body_model=api.LabelsCreate,
               answer=api.LabelsPublic, scope="write"),
+    Operation("retire_label", "DELETE", f"{MAP}/labels", "admin/retire-label", params=api.RetireLabelQuery,
+              answer=api.LabelsPublic, safe_to_retry=False, scope="admin"),
     Operation("checkpoint", "POST", f"{MAP}/checkpoint", "admin/checkpoint", answer=api.MapPublic, scope="admin"),
     Operation("ingest", "POST", f"{MAP}/observations", "ingest", body="wire", answer=api.ObservationAck,
               scope="write"),

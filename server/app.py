@@ -390,6 +390,14 @@ def post_labels(request: Request, map_id: WriteMap, names: api.LabelsCreate, ser
     return answer(request, service.register_labels(map_id, names.names))
 
 
+@route(observations_router, "retire_label")
+def delete_label(request: Request, map_id: AdminMap, service: ServiceDep,
+                 query: Annotated[api.RetireLabelQuery, Query()]):
+    """Retire a label no voxel holds as its label (409 if some do): its name is forgotten and its
+    class id never given again; the labels that remain."""
+    return answer(request, service.retire_label(map_id, query.name))
+
+
 @route(queries_router, "voxels")
 def get_voxels(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.VoxelsQuery, Query()]):
     """Voxels in a box, of a label, above a confidence or changed after a seq (bounded in size)."""

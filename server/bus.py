@@ -512,6 +512,7 @@ HANDLERS = {
     "labels": lambda bus, token, map_id, query, body: bus.service.labels(map_id),
     "register_labels": lambda bus, token, map_id, query, body: bus.service.register_labels(
         map_id, read_body(OPERATIONS["register_labels"], body).names),
+    "retire_label": lambda bus, token, map_id, query, body: bus.service.retire_label(map_id, query.name),
     "checkpoint": lambda bus, token, map_id, query, body: bus.service.checkpoint(map_id),
     "ingest": _ingest,
     "voxels": lambda bus, token, map_id, query, body: bus.service.voxels(map_id, query),

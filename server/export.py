@@ -168,7 +168,8 @@ def run_export(args: argparse.Namespace) -> int:
             connection = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
             try:
                 semantic_map, _ = read_map(connection, args.map)
-                names = dict(connection.execute("SELECT class_id, name FROM labels WHERE map_id = ?", (args.map,)))
+                names = dict(connection.execute("SELECT class_id, name FROM labels WHERE map_id = ? AND name IS NOT NULL",
+                                                (args.map,)))
             finally:
                 connection.close()
             count = write_ply(semantic_map, out_path, names)

@@ -376,9 +376,9 @@ def _forget_key_helper() -> None:
 os.register_at_fork(after_in_child=_forget_key_helper)
 
 
-def _reduce_rows(frame: Frame, settings: MapSettings, rows: slice, copy: bool) -> tuple:
+def _reduce_rows(frame: Frame, settings: MapSettings, rows: slice, copy: bool, labels_out: np.ndarray) -> tuple:
     """The (voxel, class) groups of some rows of a frame: key, class, n, first, rest arrays (views
-    of this thread's scratch unless `copy`), and the rows' edge-free labels."""
+    of this thread's scratch unless `copy`); the rows' edge-free labels go to `labels_out`."""
     width = frame.intrinsics.width
     n_pixels = len(range(*rows.indices(frame.intrinsics.height))) * width
     scratch = _reduce_scratch.arrays(n_pixels)
@@ -386,20 +386,25 @@ def _reduce_rows(frame: Frame, settings: MapSettings, rows: slice, copy: bool) -
     frame_keys(frame, settings.voxel_size_m, keys, rows)
     if np.any(keys == -2):
         raise ObservationError(f"frame reaches outside the map's range of +-{KEY_OFFSET * settings.voxel_size_m:.0f} m")
-    labels = edge_free_labels(frame, settings.depth_edge_ratio, rows)
+    labels = edge_free_labels(frame, settings.depth_edge_ratio, rows, out=labels_out)
     count = K.frame_groups(
         keys, width, labels, np.ascontiguousarray(frame.confidences[rows]),
         frame.confidence_scale, settings.gamma, K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE,
         scratch.generation, scratch.table, scratch.table_generation, *scratch.groups)
-    return tuple(a[:count].copy() if copy else a[:count] for a in scratch.groups[:5]) + (labels,)
+    return tuple(a[:count].copy() if copy else a[:count] for a in scratch.groups[:5])
 
 
-def edge_free_labels(frame: Frame, depth_edge_ratio: float, rows: slice = slice(None)) -> np.ndarray:
+def edge_free_labels(frame: Frame, depth_edge_ratio: float, rows: slice = slice(None),
+                     out: np.ndarray | None = None) -> np.ndarray:
     """`tcsm.schemas.voxels.edge_free_labels` of some rows, in numba (about 1 ms for 640 x 480)."""
     if depth_edge_ratio == 0.0 or not np.any(frame.labels[rows] != UNLABELED):  # no label to drop (0.1 ms)
-        return np.ascontiguousarray(frame.labels[rows])
+        if out is None:
+            return np.ascontiguousarray(frame.labels[rows])
+        out[...] = frame.labels[rows]
+        return out
     start, end, _ = rows.indices(frame.intrinsics.height)
-    out = np.empty((max(0, end - start), frame.intrinsics.width), dtype=np.uint16)
+    if out is None:
+        out = np.empty((max(0, end - start), frame.intrinsics.width), dtype=np.uint16)
     lo, hi = valid_raw_range(frame.depth.dtype, frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
     identities = (np.inf, -np.inf) if frame.depth.dtype == np.float32 else (np.iinfo(frame.depth.dtype).max, 0)
     low_identity, high_identity = (frame.depth.dtype.type(v) for v in identities)
@@ -413,14 +418,14 @@ def reduce_frame(frame: Frame, settings: MapSettings, structure_class_ids=()) ->
     space, its structure class ids): what `VoxelObservation.from_frame` computes, in a few
     milliseconds (numba, without the GIL)."""
     height = frame.intrinsics.height
+    labels = np.empty((height, frame.intrinsics.width), dtype=np.uint16)  # edge-free, each half writes its rows
     if frame.depth.size < PARALLEL_MIN_PIXELS or height < 2:
-        *groups, labels = _reduce_rows(frame, settings, slice(0, height), copy=True)
+        groups = _reduce_rows(frame, settings, slice(0, height), True, labels)
     else:
         half = height // 2
-        lower = _reduce_helpers.submit(_reduce_rows, frame, settings, slice(half, height), True)
-        *upper, upper_labels = _reduce_rows(frame, settings, slice(0, half), False)
-        *lower_groups, lower_labels = lower.result()
-        labels = np.vstack([upper_labels, lower_labels])
+        lower = _reduce_helpers.submit(_reduce_rows, frame, settings, slice(half, height), True, labels[half:])
+        upper = _reduce_rows(frame, settings, slice(0, half), False, labels[:half])
+        lower_groups = lower.result()
         total = len(upper[0]) + len(lower_groups[0])
         size = 16
         while size < 2 * total:
@@ -446,6 +451,14 @@ _NO_STRUCTURE_IDS = np.zeros(0, dtype=np.uint16)
 _NO_STRUCTURE_TABLE = np.zeros(0, dtype=np.uint8)
 
 
+@functools.lru_cache(maxsize=64)
+def _structure_table(ids: tuple[int, ...]) -> np.ndarray:
+    """table[c] = 1 for the structure class ids (a map's few, kept: not 64 KB made per frame)."""
+    table = np.zeros(UNLABELED + 1, dtype=np.uint8)
+    table[list(ids)] = 1
+    return table
+
+
 def free_space_fields(frame: Frame, structure_class_ids, edge_free: np.ndarray | None = None) -> dict:
     """`tcsm.schemas.voxels.free_space_fields` of a `decay` map, in numba (one pass over the
     image); `edge_free`: the frame's labels after depth edges, needed with structure classes."""
@@ -458,8 +471,7 @@ def free_space_fields(frame: Frame, structure_class_ids, edge_free: np.ndarray |
     if edge_free is None:
         raise ValueError("free_space_fields with structure classes needs the frame's edge-free labels")
     ids = structure_ids_array(structure_class_ids)
-    table = np.zeros(UNLABELED + 1, dtype=np.uint8)
-    table[ids] = 1
+    table = _structure_table(tuple(ids.tolist()))
     structure = np.empty(cells, dtype=np.uint8)
     K.free_space_image(frame.depth, edge_free, frame.depth_scale, frame.min_depth_m, frame.max_depth_m, table,
                        FREE_SPACE_CELL_PX, free_mm, structure)

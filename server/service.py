@@ -40,7 +40,7 @@ from tcsm.server.layers import (
 from tcsm.server.los import check_pairwise, pairwise_2d, pairwise_3d, viewshed
 from tcsm.server.map import MapSettings, RemovalsForgotten, SemanticMap, TooManyVoxels, reduce_frame
 from tcsm.server.objects import MapObject
-from tcsm.server.store import AgentInfo, MapExists, Store, StoreError, TooManyLabels
+from tcsm.server.store import AgentInfo, LabelInUse, MapExists, Store, StoreError, TooManyLabels
 
 MAX_OCCUPANCY_VOXELS = 64_000_000
 
@@ -270,6 +270,24 @@ class MapService:
             raise Conflict(str(error)) from None
         except ValueError as error:
             raise Invalid(str(error)) from None
+        except StoreError as error:
+            raise Unavailable(str(error)) from None
+        return self.labels(map_id)
+
+    @_unknown_map_is_404
+    def retire_label(self, map_id: str, name: str) -> api.LabelsPublic:
+        """Forget a label no voxel holds as its label; its class id is never given again."""
+        self._settings(map_id)
+        names = self.store.labels(map_id)
+        if name not in names.values():
+            known = ", ".join(sorted(names.values())) or "none registered"
+            raise NotFound(f"map {map_id!r} has no label {name!r}; its labels: {known}")
+        try:
+            self.store.retire_label(map_id, name)
+        except LabelInUse as error:
+            raise Conflict(str(error)) from None
+        except ValueError as error:  # retired meanwhile
+            raise NotFound(str(error)) from None
         except StoreError as error:
             raise Unavailable(str(error)) from None
         return self.labels(map_id)

@@ -66,6 +66,7 @@ ROUTES = [
     ("ingest", "home", {"content": frame_body(), "headers": MSGPACK}),
     ("labels", "home", {}),
     ("register_labels", "home", {"json": {"names": ["chair"]}}),
+    ("retire_label", "home", {"params": {"name": "doomed-label"}}),
     ("voxels", "home", {}),
     ("voxel", "home", {"params": {"x": 0, "y": 0, "z": 0}}),
     ("semantic", "home", {"params": {"label": "chair"}}),
@@ -87,6 +88,7 @@ BUS_CALLS = [
     ("ingest", "home", None, "frame"),
     ("labels", "home", None, None),
     ("register_labels", "home", None, {"names": ["chair"]}),
+    ("retire_label", "home", {"name": "doomed-label"}, None),
     ("voxels", "home", None, None),
     ("voxel", "home", {"x": 0, "y": 0, "z": 0}, None),
     ("semantic", "home", {"label": "chair"}, None),
@@ -136,6 +138,8 @@ def prepare(server, name):
         call(server, "POST", "/v1/maps", SECRET["admin"], json={"id": "home-doomed"})
     if name == "create_map":
         call(server, "DELETE", "/v1/maps/home-new", SECRET["admin"])
+    if name == "retire_label":
+        call(server, "POST", "/v1/maps/home/labels", SECRET["admin"], json={"names": ["doomed-label"]})
 
 
 @pytest.mark.parametrize(("name", "map_id", "kwargs"), ROUTES, ids=[name for name, _, _ in ROUTES])

@@ -177,3 +177,21 @@ def test_real_frames_carry_labels_that_follow_the_world_not_the_image():
         for cube, label in zip(map(tuple, cubes[::97].tolist()), frame.labels[valid][::97].tolist(), strict=True):
             assert by_cube.setdefault(cube, label) == label
     assert 4 <= len(set(by_cube.values())) <= REAL_CLASSES
+
+
+def test_bench_readers_measures_ingest_beside_eight_heavy_readers_with_and_without_admission(tmp_path):
+    from tcsm.bench.readers import bench_readers, format_readers
+
+    # 300k voxels against a budget shrunk to 400k: two heavy readers at a time, the rest wait.
+    row = bench_readers(tmp_path, target_voxels=300_000, probes=6, max_voxels_in_flight=400_000)
+    assert row["voxels"] >= 300_000 and [run["admission"] for run in row["runs"]] == [False, True]
+    for run in row["runs"]:
+        for name in ("rest", "zenoh"):
+            assert run[f"{name} idle"]["n"] == run[f"{name} loaded"]["n"] == 3
+        assert set(run["outcomes"]) == {"rest layers", "rest topdown", "zenoh layers"}
+        assert set().union(*run["outcomes"].values()) <= {"ok", "503"}
+    off, on = row["runs"]
+    assert off["refused_per_s"] == 0  # without admission nobody is refused
+    assert on["answered_per_s"] > 0
+    text = format_readers(row)
+    assert "| on | zenoh |" in text and "| off | rest |" in text

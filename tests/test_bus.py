@@ -454,3 +454,44 @@ def test_an_acknowledged_ingest_overtakes_a_backlog_of_heavy_queries(tmp_path):
             assert http.stats("busy").seq == 13
     finally:
         server.stop()
+
+
+def test_a_label_no_voxel_holds_is_retired_and_its_id_never_given_again_even_after_a_restart(tmp_path):
+    server = BusServer(tmp_path / "tcsm.db")
+    try:
+        with MapClient.http(server.url) as http, MapClient.zenoh(connect=[server.endpoint]) as bus:
+            http.create_map("home", voxel_size_m=0.1)
+            ids = http.register_labels("home", ["wall", "chair", "sofa", "typo"])
+            index = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]], np.int32)
+            n = len(index)
+            http.post_observation("home", VoxelObservation(index, np.full(n, ids["chair"], np.uint16),
+                                                           np.ones(n, np.uint32), np.full(n, 0.8), np.zeros(n), 0.1,
+                                                           "weighted", 0.2, "robot-1", 0, time.time()))
+            for client in (http, bus):
+                with pytest.raises(TcsmError) as in_use:
+                    client.retire_label("home", "chair")
+                assert in_use.value.status == 409 and str(in_use.value).endswith(
+                    "3 voxels of map 'home' are labelled 'chair'; a label is retired only once no voxel holds it "
+                    "as its label")
+            assert http.retire_label("home", "typo") == {ids["wall"]: "wall", ids["chair"]: "chair",
+                                                          ids["sofa"]: "sofa"}
+            assert bus.retire_label("home", "sofa") == {ids["wall"]: "wall", ids["chair"]: "chair"}
+            with pytest.raises(TcsmError) as gone:
+                bus.retire_label("home", "sofa")
+            assert gone.value.status == 404 and "has no label 'sofa'" in str(gone.value)
+            # The retired ids are not registered: an observation with one is refused.
+            with pytest.raises(TcsmError) as refused:
+                http.post_observation("home", VoxelObservation(
+                    index[:1], np.full(1, ids["typo"], np.uint16), np.ones(1, np.uint32), np.full(1, 0.8), np.zeros(1),
+                    0.1, "weighted", 0.2, "robot-1", 1, time.time()))
+            assert refused.value.status == 422 and "not registered labels" in str(refused.value)
+            assert http.register_labels("home", ["sofa"]) == {"sofa": max(ids.values()) + 1}  # a new id
+    finally:
+        server.stop()
+    server = BusServer(tmp_path / "tcsm.db")
+    try:
+        with MapClient.http(server.url) as http:
+            assert http.register_labels("home", ["bed"]) == {"bed": max(ids.values()) + 2}  # retired ids kept
+            assert set(http.labels("home").values()) == {"wall", "chair", "sofa", "bed"}
+    finally:
+        server.stop()

@@ -24,9 +24,9 @@ run in parallel (numba's kernels release the GIL).
 """
 
 from tcsm.server.store.claim import DatabaseInUse
-from tcsm.server.store.registry import DEFAULT_PATH, SYNCHRONOUS, Store, TooManyLabels
+from tcsm.server.store.registry import DEFAULT_PATH, SYNCHRONOUS, LabelInUse, Store, TooManyLabels
 from tcsm.server.store.schema import migrate, read_map
 from tcsm.server.store.state import TRAIL_POSES, Ack, AgentInfo, MapExists, MapState, StoreError
 
-__all__ = ["DEFAULT_PATH", "SYNCHRONOUS", "TRAIL_POSES", "Ack", "AgentInfo", "DatabaseInUse", "MapExists", "MapState", "Store",
+__all__ = ["DEFAULT_PATH", "SYNCHRONOUS", "TRAIL_POSES", "Ack", "AgentInfo", "DatabaseInUse", "LabelInUse", "MapExists", "MapState", "Store",
            "StoreError", "TooManyLabels", "migrate", "read_map"]

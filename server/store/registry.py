@@ -34,6 +34,10 @@ class TooManyLabels(ValueError):
     """A registration that would pass the map's limit of label names."""
 
 
+class LabelInUse(ValueError):
+    """A label some voxels hold as their label cannot be retired."""
+
+
 class Store:
     """The maps of one SQLite file, with a writer thread that logs, applies and checkpoints."""
 
@@ -169,6 +173,11 @@ class Store:
         TooManyLabels (nothing registered) if the map would hold more than `max_labels` names."""
         return self._writer.call(self._register_labels, map_id, list(names), max_labels)
 
+    def retire_label(self, map_id: str, name: str) -> int:
+        """Forget a label name that no voxel holds as its label (LabelInUse if some do; ValueError if
+        the map has no such name); its class id is never given again. The class id retired."""
+        return self._writer.call(self._retire_label, map_id, name)
+
     def labels(self, map_id: str) -> dict[int, str]:
         """The map's registered labels, class id -> name."""
         return dict(self._state(map_id).labels)  # replaced, never changed in place, by the writer
@@ -300,6 +309,23 @@ class Store:
             schema.delete_map_rows(c, map_id)
         del self._maps[map_id]
 
+    def _retire_label(self, map_id: str, name: str) -> int:
+        state = self._state(map_id)
+        by_name = {n: i for i, n in state.labels.items()}
+        if name not in by_name:
+            raise ValueError(f"map {map_id!r} has no label {name!r}")
+        class_id = by_name[name]
+        # (the writer's thread is the one that changes the map: its counts hold still here)
+        held = state.map.counts().per_class.get(class_id, 0)
+        if held:
+            raise LabelInUse(f"{held} voxels of map {map_id!r} are labelled {name!r}; a label is retired only once "
+                             "no voxel holds it as its label")
+        with self._writer.transaction(f"retiring label {name!r} of map {map_id!r}") as c:
+            c.execute("UPDATE labels SET name = NULL WHERE map_id = ? AND class_id = ?", (map_id, class_id))
+        state.retired = state.retired | {class_id}
+        state.set_labels({i: n for i, n in state.labels.items() if i != class_id})
+        return class_id
+
     def _register_labels(self, map_id: str, names: list[str], max_labels: int) -> list[int]:
         state = self._state(map_id)
         for name in names:
@@ -313,7 +339,7 @@ class Store:
                                 f"of {max_labels} (setting max_labels)")
         if new:
             # After every id in use, named or not, so a name never takes an id frames already use.
-            used = set(state.labels) | set(state.map.counts().per_class)
+            used = set(state.labels) | state.retired | set(state.map.counts().per_class)
             next_id = max(used, default=-1) + 1
             if next_id + len(new) > MAX_CLASS_ID + 1:
                 raise ValueError(f"map {map_id!r} has no class ids left for {len(new)} new label(s)")

@@ -2,7 +2,8 @@
 
 Tables (docs/ARCHITECTURE.md "The store"):
 - `maps`: settings, the current seq and the seq of the last checkpoint;
-- `labels`: each map's open vocabulary (class id <-> name);
+- `labels`: each map's open vocabulary (class id <-> name; a retired label's name is NULL, its id
+  never given again);
 - `blocks`: the map at its last checkpoint, one compressed payload per 8x8x8 block
   (`tcsm.server.serializer`);
 - `observations`: the log. Every accepted observation gets a row (map, seq, agent, agent_seq)
@@ -94,8 +95,16 @@ def m006_depth_edge_ratio(db: sqlite_utils.Database) -> None:
     db["maps"].add_column("depth_edge_ratio", float, not_null_default=0.0)  # maps made before it kept every label
 
 
+@migrations()
+def m007_retired_labels(db: sqlite_utils.Database) -> None:
+    # No change of shape: from here a retired label keeps its row with name NULL, so that its class
+    # id is never given again. A tcsm without this migration refuses the file rather than read a
+    # NULL name as a label.
+    pass
+
+
 KNOWN_MIGRATIONS = ("m001_initial", "m002_objects", "m003_agent_poses", "m004_free_space", "m005_log_format",
-                    "m006_depth_edge_ratio")
+                    "m006_depth_edge_ratio", "m007_retired_labels")
 OBJECT_COLUMNS = ("map_id", "object_id", "label_id", "label", "x", "y", "z", "min_x", "min_y", "min_z", "max_x",
                   "max_y", "max_z", "mean_confidence", "max_confidence", "voxels", "first_seen_seq",
                   "last_seen_seq", "agents")
@@ -149,12 +158,14 @@ def read_map(connection: sqlite3.Connection, map_id: str) -> tuple[SemanticMap, 
 def read_state(connection: sqlite3.Connection, map_id: str) -> MapState:
     """Everything the store keeps in memory of one map, from the database."""
     semantic_map, checkpoint_seq = read_map(connection, map_id)
-    labels = dict(connection.execute("SELECT class_id, name FROM labels WHERE map_id = ?", (map_id,)))
+    rows = connection.execute("SELECT class_id, name FROM labels WHERE map_id = ?", (map_id,)).fetchall()
+    labels = {class_id: name for class_id, name in rows if name is not None}
+    retired = frozenset(class_id for class_id, name in rows if name is None)
     objects = [object_from_row(row) for row in connection.execute(
         f"SELECT {', '.join(OBJECT_COLUMNS)} FROM objects WHERE map_id = ?", (map_id,))]
     agents = {row[0]: AgentInfo(row[0], row[1], row[2], row[3], row[4], json.loads(row[5]) if row[5] else None, row[6])
               for row in connection.execute(f"SELECT {AGENT_COLUMNS} FROM agents WHERE map_id = ?", (map_id,))}
-    return MapState(map_id=map_id, map=semantic_map, labels=labels, objects=objects, agents=agents,
+    return MapState(map_id=map_id, map=semantic_map, labels=labels, retired=retired, objects=objects, agents=agents,
                     checkpoint_seq=checkpoint_seq, last_checkpoint_s=time.monotonic(), lock=threading.Lock())
 
 

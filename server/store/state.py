@@ -82,6 +82,7 @@ class MapState:
     checkpoint_seq: int
     last_checkpoint_s: float  # time.monotonic() of the last checkpoint
     lock: threading.Lock
+    retired: frozenset[int] = frozenset()  # class ids of retired labels: never given again
     pending: int = 0  # observations queued, not yet answered
     failed: str | None = None  # why the map cannot be used until it is reloaded (the log holds it all)
     # registered[c]: class id c may be observed (a registered label, or UNLABELED). A lookup per
