@@ -59,6 +59,8 @@ class IngestSummary:
                f"{self.elapsed_s:.1f} s ({rate:.1f} frames/s); the map has {self.voxels} voxels"]
         if self.skipped:
             out.append(f"skipped {sum(self.skipped.values())}: " + skipped_text(self.skipped))
+            for reason, example in sorted(getattr(self.skipped, "examples", {}).items()):
+                out.append(f"  {reason}, for example {example}")
         return out
 
 
@@ -245,6 +247,10 @@ def _ingest_into(client: MapClient, source: Source, label_map, args: argparse.Na
             return 130
     for line in summary.lines():
         print(line)
+    if summary.frames == 0:
+        print(f"tcsm ingest: no frame of {source.path} got into map {args.map_id}"
+              + (f" (skipped: {skipped_text(source.skipped)})" if source.skipped else ""), file=sys.stderr)
+        return 1
     where = args.db if args.db is not None else (args.server or "http://127.0.0.1:8000")
     print(f"written to map {args.map_id} of {where}")
     return 0

@@ -28,7 +28,7 @@ import os
 import queue
 import sys
 import time
-from collections import Counter, deque
+from collections import deque
 from dataclasses import dataclass
 
 import zenoh
@@ -47,7 +47,7 @@ from tcsm.client.ros_messages import (
     stamp_ns,
     typestore,
 )
-from tcsm.client.sources import LabelMap, SourceError
+from tcsm.client.sources import LabelMap, Skips, SourceError
 from tcsm.client.transports import TcsmError
 from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, DEFAULT_MIN_DEPTH_M
 
@@ -114,7 +114,7 @@ class Ros2Bridge:
         self.roles = keys.roles()
         self.sync = StampSync(tuple(r for r in ("depth", "labels", "confidences") if r == "depth" or getattr(keys, r)))
         self.pending: deque = deque()  # (stamp, {role: msg}, arrival monotonic s), waiting for TF
-        self.skipped: Counter[str] = Counter()
+        self.skipped = Skips()
         self.posted = 0
         self.last_posted_ns: int | None = None
         self.inbox: queue.Queue = queue.Queue(QUEUE_SIZE)

@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import bisect
 import math
-from collections import Counter
 from dataclasses import dataclass, field
 from functools import cache
 
 import numpy as np
 
-from tcsm.client.sources import SourceError
+from tcsm.client.sources import Skips, SourceError
 from tcsm.schemas.camera import Intrinsics
 from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, DEFAULT_MIN_DEPTH_M, UNLABELED, Frame
 
@@ -301,7 +300,7 @@ class StampSync:
         self.roles = roles  # "depth" first, then "labels" and/or "confidences"
         self.max_pending = max_pending
         self.pending: dict[str, dict[int, object]] = {role: {} for role in roles}
-        self.skipped: Counter[str] = Counter()
+        self.skipped = Skips()
 
     def add(self, role: str, stamp: int, msg) -> tuple[int, dict] | None:
         """Add one image; the complete set ({role: msg}) of its stamp when this completes it."""

@@ -26,7 +26,7 @@ from tcsm.client.ros_messages import (
     stamp_ns,
     typestore,
 )
-from tcsm.client.sources import SourceOptions, agent_id_for
+from tcsm.client.sources import Skips, SourceOptions, agent_id_for
 from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, DEFAULT_MIN_DEPTH_M, Frame
 
 ROSBAG_SUFFIXES = (".db3", ".mcap", ".bag")
@@ -65,7 +65,7 @@ class RosbagSource:
         self.min_depth_m, self.max_depth_m = min_depth_m, max_depth_m
         self.world_frame, self.camera_frame = world_frame, camera_frame
         self.tf_tolerance_s = tf_tolerance_s
-        self.skipped: Counter[str] = Counter()
+        self.skipped = Skips()
         try:
             with AnyReader([self.path], default_typestore=typestore()) as reader:
                 self.topics = {c.topic: c.msgtype for c in reader.connections}

@@ -43,6 +43,19 @@ TUM_DEPTH_SCALE = 5000.0  # TUM RGB-D: "the depth images are scaled by a factor 
 TUM_MAX_POSE_GAP_S = 0.02  # TUM's associate.py: --max_difference 0.02 s
 TUM_QUATERNION_ROUNDING = 1e-3
 
+class Skips(Counter):
+    """Frames skipped, by reason (a Counter), with one example of each reason's numbers."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.examples: dict[str, str] = {}
+
+    def add(self, reason: str, example: str | None = None) -> None:
+        self[reason] += 1
+        if example is not None:
+            self.examples.setdefault(reason, example)
+
+
 # Skip reasons: the keys of Source.skipped (and of the ingest summary).
 SKIP_NOT_RIGID = "pose is not a rigid transform"
 SKIP_NO_POSE = "no pose"
@@ -58,7 +71,7 @@ class Source(Protocol):
 
     format: str
     path: Path
-    skipped: Counter
+    skipped: Skips
 
     def __len__(self) -> int:
         """The frames `frames()` will try to yield (after the stride), for a progress bar."""
@@ -204,7 +217,7 @@ class LabelMap(dict):
 # ---------------------------------------------------------------------- frames from files
 def make_frame(depth: np.ndarray, depth_scale: float, intrinsics: Intrinsics, T_W_S, *, agent_id: str,
                agent_seq: int, stamp_s: float | None, labels: np.ndarray | None, options: SourceOptions,
-               where: str, skipped: Counter) -> Frame | None:
+               where: str, skipped: Skips) -> Frame | None:
     """A Frame of a depth image in `depth_scale` units per metre (uint16 or float32) and optional
     class ids, or None (counted in `skipped`) if the pose is not a rigid transform. Sizes that
     disagree with the intrinsics raise SourceError naming `where`. Shared by every reader."""
@@ -217,8 +230,8 @@ def make_frame(depth: np.ndarray, depth_scale: float, intrinsics: Intrinsics, T_
                           f"{depth.shape[1]}x{depth.shape[0]}")
     try:
         pose = validate_pose(T_W_S)
-    except PoseError:
-        skipped[SKIP_NOT_RIGID] += 1
+    except PoseError as error:
+        skipped.add(SKIP_NOT_RIGID, f"{where}: {error}")
         return None
     if depth.dtype == np.uint16 and depth_scale == MILLIMETRES_PER_M:
         depth_for_frame = depth  # the frame's own uint16 millimetres: no conversion, no rounding
@@ -260,7 +273,7 @@ class FolderSource:
     camera_matrix: tuple[np.ndarray, Path] | None = None
     no_pose_reason: str = SKIP_NO_POSE
     label_map: LabelMap | None = None  # names of the class ids of the label images, if the recording has them
-    skipped: Counter = field(default_factory=Counter)
+    skipped: Skips = field(default_factory=Skips)
 
     def __post_init__(self) -> None:
         if not self.files:

@@ -19,7 +19,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-ORTHONORMAL_TOLERANCE = 1e-4
+# How far a pose's rotation may be from orthonormal (max |R^T R - I|, and a quaternion's norm from
+# 1): real trajectories are orthonormal only to a few 1e-4 (the 7-Scenes sample: 3.7e-4, from
+# KinectFusion's tracking), a robot's TF tree through float32 messages and rounded text files to
+# about 1e-3. Within it the rotation is replaced by the nearest one (SVD); beyond it, it is a
+# scale or a shear, not a pose.
+ORTHONORMAL_TOLERANCE = 1e-2
 
 
 class PoseError(ValueError):
@@ -96,7 +101,9 @@ def quaternion_to_rotation(q_xyzw) -> np.ndarray:
 def validate_pose(T_W_S, *, field: str = "T_W_S") -> np.ndarray:
     """Return `T_W_S` as a float64 4x4 rigid transform, or raise PoseError saying what is wrong.
 
-    Accepts a 4x4 matrix, or a pair (translation xyz, quaternion xyzw).
+    Accepts a 4x4 matrix, or a pair (translation xyz, quaternion xyzw). A rotation orthonormal
+    within ORTHONORMAL_TOLERANCE is made exactly orthonormal (the nearest rotation); a scale, a
+    shear, a reflection or a non-finite number is refused, named.
     """
     if isinstance(T_W_S, (tuple, list)) and len(T_W_S) == 2 and np.size(T_W_S[0]) == 3:
         translation = np.asarray(T_W_S[0], dtype=np.float64).reshape(3)
@@ -117,13 +124,17 @@ def validate_pose(T_W_S, *, field: str = "T_W_S") -> np.ndarray:
     if not np.allclose(matrix[3], [0.0, 0.0, 0.0, 1.0], atol=ORTHONORMAL_TOLERANCE, rtol=0):
         raise PoseError(f"{field}: last row must be [0, 0, 0, 1], got {matrix[3].tolist()}")
     rotation = matrix[:3, :3]
-    error = float(np.max(np.abs(rotation.T @ rotation - np.eye(3))))
-    if error > ORTHONORMAL_TOLERANCE:
-        raise PoseError(
-            f"{field}: rotation is not orthonormal (max |R^T R - I| = {error:.3g}, allowed {ORTHONORMAL_TOLERANCE})"
-        )
     if np.linalg.det(rotation) < 0:
         raise PoseError(f"{field}: rotation is a reflection (det R < 0), not a rotation")
+    error = float(np.max(np.abs(rotation.T @ rotation - np.eye(3))))
+    u, singular, vt = np.linalg.svd(rotation)
+    if error > ORTHONORMAL_TOLERANCE:
+        spread = float(singular.max() - singular.min())
+        kind = (f"it scales by {float(singular.mean()):.4g}" if spread <= ORTHONORMAL_TOLERANCE
+                else f"it shears or scales unequally (singular values {', '.join(f'{s:.4g}' for s in singular)})")
+        raise PoseError(f"{field}: rotation is not orthonormal: {kind}; max |R^T R - I| = {error:.3g}, allowed "
+                        f"{ORTHONORMAL_TOLERANCE} (a pose is a rotation and a translation)")
+    matrix[:3, :3] = u @ vt  # the nearest rotation: what real trajectories' rounding meant
     matrix[3] = [0.0, 0.0, 0.0, 1.0]
     return matrix
 

@@ -135,6 +135,33 @@ def test_the_fused_surface_is_where_the_depth_says():
     assert len(measured ^ fused) <= 1e-3 * len(fused)
 
 
+SEVEN_SCENES = ROOT / "tests" / "data" / "7scenes-sample"
+
+
+def test_the_40_real_7scenes_frames_all_get_in_and_the_surface_is_where_their_depth_says(tmp_path):
+    # KinectFusion's poses, orthonormal only to 3.7e-4 (a real trajectory): every frame gets in.
+    db = tmp_path / "real.db"
+    result = tcsm("ingest", str(SEVEN_SCENES), "--map", "real", "--db", str(db), "--voxel-size-m", str(VOXEL_SIZE_M))
+    assert result.returncode == 0, result.stderr
+    assert "40 frames into map real (0 already there)" in result.stdout and "skipped" not in result.stdout
+    state, _ = map_state(db, "real")
+    K = np.loadtxt(SEVEN_SCENES / "camera-intrinsics.txt")
+    v, u = np.mgrid[0:480, 0:640]
+    clouds = []
+    for path in sorted((SEVEN_SCENES / "seq-01").glob("frame-*.depth.png")):
+        raw = np.asarray(Image.open(path))
+        z = raw / 1000.0
+        valid = (raw != 65535) & (z >= 0.1) & (z <= 10.0)  # 65535: 7-Scenes' pixel without depth
+        p_S = np.stack([(u - K[0, 2]) * z / K[0, 0], (v - K[1, 2]) * z / K[1, 1], z], -1)
+        T = np.loadtxt(str(path).replace(".depth.png", ".pose.txt"))
+        clouds.append(p_S[valid] @ T[:3, :3].T + T[:3, 3])
+    centres = (state.index + 0.5) * VOXEL_SIZE_M
+    distance, _ = cKDTree(np.concatenate(clouds)).query(centres)
+    # Every voxel holds a measured point (the file's rotations, not made orthonormal, move a point
+    # at 4 m by under a millimetre).
+    assert len(centres) > 5_000 and distance.max() <= VOXEL_SIZE_M * np.sqrt(3) / 2 + 1e-3
+
+
 def test_ingest_into_a_database_gives_the_direct_map_and_a_rerun_changes_nothing(tmp_path, direct_map):
     db = tmp_path / "office.db"
     first = tcsm("ingest", str(SAMPLE), "--map", "office", "--db", str(db))
@@ -340,6 +367,15 @@ def test_bad_recordings_are_refused_or_skipped_with_the_reason(tmp_path):
     assert result.returncode == 0, result.stderr
     assert "1 frames into map room" in result.stdout
     assert f"skipped 2: 1 {SKIP_NO_POSE}, 1 {SKIP_NOT_RIGID}" in result.stdout
+    # each reason with one example of its numbers
+    assert (f"  {SKIP_NOT_RIGID}, for example {folder / 'view002-depth.png'}: T_W_S: last row must be [0, 0, 0, 1], "
+            "got [2.0, 2.0, 2.0, 2.0]") in result.stdout
+    # A recording none of whose frames gets in: a failure, saying why.
+    for view in ("view000", "view002"):
+        (folder / f"{view}-pose.txt").write_text(" ".join(["2"] * 16))
+    nothing = tcsm("ingest", str(folder), "--map", "nothing", "--db", str(db))
+    assert nothing.returncode == 1 and "written to map" not in nothing.stdout
+    assert f"no frame of {folder} got into map nothing (skipped: 1 {SKIP_NO_POSE}, 2 {SKIP_NOT_RIGID})" in nothing.stderr
 
     (folder / "intrinsics.json").write_text(json.dumps({**SAMPLE_INTRINSICS.as_dict(), "width": 320}))
     wrong_size = tcsm("ingest", str(folder), "--map", "room", "--db", str(db))
