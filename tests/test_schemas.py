@@ -18,7 +18,7 @@ from tcsm.schemas import (
     VoxelObservation,
     validate_pose,
 )
-from tcsm.schemas.camera import IntrinsicsError, backproject, quaternion_to_rotation
+from tcsm.schemas.camera import IntrinsicsError, PoseError, backproject, quaternion_to_rotation
 from tcsm.schemas.codec import dumps_json, loads_json, packb, unpackb
 from tcsm.schemas.voxels import (
     MAX_VOXEL_COORD,
@@ -250,3 +250,30 @@ def test_a_weighted_sum_an_ulp_over_one_is_still_a_valid_voxel_observation():
     assert observation(1.0 + 2e-16).rest_weighted[0] > 1.0
     with pytest.raises(ObservationError, match="rest_weighted must be in"):
         observation(1.01)
+
+
+UNIT_QUATERNIONS = st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(
+    lambda q: np.linalg.norm(q) > 0.1).map(lambda q: np.asarray(q) / np.linalg.norm(q))
+
+
+@given(q=UNIT_QUATERNIONS, noise=st.lists(st.floats(-1.0, 1.0), min_size=9, max_size=9),
+       size=st.sampled_from([0.0, 1e-6, 1e-4, 3.7e-4, 1e-3]), translation=st.lists(st.floats(-50, 50), min_size=3,
+                                                                                   max_size=3))
+def test_a_real_trajectorys_rotation_is_taken_as_the_nearest_rotation(q, noise, size, translation):
+    rotation = quaternion_to_rotation(q)
+    T = np.eye(4)
+    T[:3, :3] = rotation + size * np.asarray(noise).reshape(3, 3)  # what rounding and tracking leave
+    T[:3, 3] = translation
+    pose = validate_pose(T)
+    R = pose[:3, :3]
+    assert np.abs(R.T @ R - np.eye(3)).max() < 1e-12 and np.linalg.det(R) == pytest.approx(1.0, abs=1e-12)
+    assert np.abs(R - rotation).max() <= 6 * size + 1e-12  # the nearest rotation: no farther than the noise
+    assert np.array_equal(pose[:3, 3], T[:3, 3]) and np.array_equal(pose[3], [0, 0, 0, 1])
+
+
+@given(q=UNIT_QUATERNIONS, scale=st.floats(0.5, 2.0).filter(lambda s: abs(s * s - 1) > 0.011))
+def test_a_scaled_rotation_is_refused_and_named(q, scale):
+    T = np.eye(4)
+    T[:3, :3] = scale * quaternion_to_rotation(q)
+    with pytest.raises(PoseError, match=f"rotation is not orthonormal: it scales by {scale:.4g}"):
+        validate_pose(T)
