@@ -35,6 +35,7 @@ from tcsm.client.sources import (
 )
 from tcsm.client.transports import NoReplyError, TcsmError
 from tcsm.schemas import api
+from tcsm.schemas.camera import PoseError, validate_pose
 from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import DEFAULT_FREE_SPACE, FREE_SPACE_MODES
 
@@ -52,6 +53,7 @@ class IngestSummary:
     skipped: Counter = field(default_factory=Counter)
     voxels: int = 0
     elapsed_s: float = 0.0
+    unnamed_labels: list[int] = field(default_factory=list)  # the recording's class ids named class-<id>
 
     def lines(self) -> list[str]:
         rate = self.frames / self.elapsed_s if self.elapsed_s > 0 else 0.0
@@ -61,6 +63,11 @@ class IngestSummary:
             out.append(f"skipped {sum(self.skipped.values())}: " + skipped_text(self.skipped))
             for reason, example in sorted(getattr(self.skipped, "examples", {}).items()):
                 out.append(f"  {reason}, for example {example}")
+        if self.unnamed_labels:
+            shown = ", ".join(f"class-{c}" for c in self.unnamed_labels[:8]) + (
+                " ..." if len(self.unnamed_labels) > 8 else "")
+            out.append(f"warning: the recording's labels have no names (no --label-map, no labels.json): "
+                       f"{len(self.unnamed_labels)} class ids registered as {shown}; give --label-map to name them")
         return out
 
 
@@ -99,6 +106,50 @@ def relabel(frame: Frame, table: np.ndarray | None) -> Frame:
     return dataclasses.replace(frame, labels=table[frame.labels])
 
 
+UNNAMED_LABEL = "class-{}"  # the name of a recording's class id that no label map names
+
+# The rotation that takes a recording's up to the map's +z (`--up`, named by which way one of the
+# recording's axes points): a right-handed turn.
+UP_AXES = {
+    "z-up": np.eye(3),
+    "z-down": np.diag([1.0, -1.0, -1.0]),  # half a turn about x
+    "y-up": np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]]),  # a quarter turn about x: +y -> +z
+    "y-down": np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]]),  # a camera's own axes: -y -> +z
+    "x-up": np.array([[0, 0, -1.0], [0, 1, 0], [1, 0, 0]]),  # a quarter turn about y: +x -> +z
+    "x-down": np.array([[0, 0, 1.0], [0, 1, 0], [-1, 0, 0]]),
+}
+
+
+def world_from_up(up: str) -> np.ndarray:
+    """T_world_recording (4x4) of a recording whose world is `up` (z-up, y-down, ...: UP_AXES)."""
+    if up not in UP_AXES:
+        raise SourceError(f"--up must be one of {', '.join(UP_AXES)}, got {up!r}")
+    T = np.eye(4)
+    T[:3, :3] = UP_AXES[up]
+    return T
+
+
+def read_world_from_recording(text: str) -> np.ndarray:
+    """T_world_recording from 16 numbers (a row-major 4x4), or 7 (tx ty tz qx qy qz qw), given
+    as the text itself or as a file holding them; SourceError saying what it got otherwise."""
+    path = Path(text)
+    words = (path.read_text() if path.is_file() else text).replace(",", " ").split()
+    try:
+        numbers = [float(w) for w in words]
+    except ValueError:
+        raise SourceError(f"--world-from-recording takes 16 numbers (a 4x4) or 7 (tx ty tz qx qy qz qw), or a file "
+                          f"of them; got {text!r}") from None
+    try:
+        if len(numbers) == 16:
+            return validate_pose(np.array(numbers).reshape(4, 4), field="--world-from-recording")
+        if len(numbers) == 7:
+            return validate_pose((numbers[:3], numbers[3:]), field="--world-from-recording")
+    except PoseError as error:
+        raise SourceError(str(error)) from None
+    raise SourceError(f"--world-from-recording takes 16 numbers (a 4x4) or 7 (tx ty tz qx qy qz qw), got "
+                      f"{len(numbers)}")
+
+
 def until_reachable(call, retry_for_s: float):
     """`call()`, called again while the server cannot be reached (a restart), for up to
     `retry_for_s`. Safe for what ingest sends: a resent observation carries the same agent_seq,
@@ -117,10 +168,13 @@ def until_reachable(call, retry_for_s: float):
 
 def ingest(source: Source, client: MapClient, map_id: str, *, label_map: LabelMap | None = None,
            voxel_size_m: float | None = None, free_space: str | None = None,
-           retry_for_s: float = DEFAULT_RETRY_FOR_S, progress: Progress | None = None) -> IngestSummary:
-    """Post every frame of `source` into `map_id` (created if missing). With a label map its names
-    are registered as the map's labels and each frame's class ids translated; without one the
-    frames are fused as geometry (UNLABELED)."""
+           retry_for_s: float = DEFAULT_RETRY_FOR_S, progress: Progress | None = None,
+           T_world_recording: np.ndarray | None = None) -> IngestSummary:
+    """Post every frame of `source` into `map_id` (created if missing), each pose first taken into
+    the map's z-up world by `T_world_recording` (`world_from_up`, `read_world_from_recording`).
+    With a label map its names are registered as the map's labels and each frame's class ids
+    translated; without one, class ids the frames carry are registered as `class-<id>` (listed in
+    the summary's `unnamed_labels`, and its warning), never dropped."""
     started = time.monotonic()
     summary = IngestSummary(map_id=map_id, skipped=source.skipped)
     until_reachable(lambda: ensure_map(client, map_id, voxel_size_m, free_space), retry_for_s)
@@ -128,10 +182,24 @@ def ingest(source: Source, client: MapClient, map_id: str, *, label_map: LabelMa
     if label_map:
         names = sorted(set(label_map.values()))
         table = label_map.translation(until_reachable(lambda: client.register_labels(map_id, names), retry_for_s))
+    unnamed = np.full(UNLABELED + 1, UNLABELED, dtype=np.uint16)  # recording id -> map id, as they appear
     done = 0
     try:
         for frame in source.frames():
-            observation = relabel(frame, table)
+            if T_world_recording is not None:
+                frame = dataclasses.replace(frame, T_W_S=T_world_recording @ frame.T_W_S)
+            if table is None:
+                ids = np.unique(frame.labels)
+                new = [int(c) for c in ids if c != UNLABELED and unnamed[c] == UNLABELED]
+                if new:
+                    given = until_reachable(lambda: client.register_labels(  # noqa: B023 - called at once
+                        map_id, [UNNAMED_LABEL.format(c) for c in new]), retry_for_s)  # noqa: B023
+                    for c in new:
+                        unnamed[c] = given[UNNAMED_LABEL.format(c)]
+                    summary.unnamed_labels += new
+                observation = relabel(frame, unnamed if summary.unnamed_labels else None)
+            else:
+                observation = relabel(frame, table)
             ack = until_reachable(lambda: client.post_voxels(map_id, observation), retry_for_s)  # noqa: B023 - called at once
             summary.frames += 1
             summary.duplicates += ack.duplicate
@@ -174,6 +242,14 @@ def register(subparsers) -> None:
                              "folder's labels.json, else geometry only")
     parser.add_argument("--intrinsics", type=Path, default=None,
                         help="an intrinsics JSON (fx, fy, cx, cy, width, height) instead of the recording's")
+    world = parser.add_mutually_exclusive_group()
+    world.add_argument("--up", default=None, choices=tuple(UP_AXES),
+                       help="which way the recording's world is up, turned to the map's z-up (default z-up). A "
+                            "reconstruction's world is its own: the 7-Scenes sample's is y-down, the 3DMatch "
+                            "sample's about y-up")
+    world.add_argument("--world-from-recording", default=None, metavar="POSE",
+                       help="the map's world from the recording's, applied to every pose: 16 numbers (a row-major "
+                            "4x4), 7 (tx ty tz qx qy qz qw), or a file of them")
     parser.add_argument("--agent-id", default=None, help="the frames' agent id (default ingest-<folder name>)")
     parser.add_argument("--voxel-size-m", type=float, default=None,
                         help="voxel size of the map if it is created (default the API's, 0.05)")
@@ -215,11 +291,12 @@ def _run(args: argparse.Namespace) -> int:
         options["intrinsics"] = read_intrinsics_json(args.intrinsics)
     rosbag = {name: getattr(args, name) for name in ROSBAG_OPTIONS}
     options["rosbag"] = {name: value for name, value in rosbag.items() if value not in (None, False)}
+    world = _world(args)  # before anything is opened: a bad pose is a usage error
     source = open_source(args.source, args.format, **options)
     label_map = LabelMap.from_file(args.label_map) if args.label_map else getattr(source, "label_map", None)
     if args.db is None:
         return _ingest_into(MapClient.http(args.server or "http://127.0.0.1:8000", token=args.token), source,
-                            label_map, args)
+                            label_map, args, world)
     from tcsm.client.local import LocalServer
 
     try:
@@ -228,15 +305,23 @@ def _run(args: argparse.Namespace) -> int:
         print(f"tcsm ingest: cannot open {args.db}: {error}", file=sys.stderr)
         return 1
     with server:
-        return _ingest_into(MapClient.http(server.url), source, label_map, args)
+        return _ingest_into(MapClient.http(server.url), source, label_map, args, world)
 
 
-def _ingest_into(client: MapClient, source: Source, label_map, args: argparse.Namespace) -> int:
+def _world(args: argparse.Namespace) -> np.ndarray | None:
+    if args.world_from_recording is not None:
+        return read_world_from_recording(args.world_from_recording)
+    return None if args.up in (None, "z-up") else world_from_up(args.up)
+
+
+def _ingest_into(client: MapClient, source: Source, label_map, args: argparse.Namespace,
+                 world: np.ndarray | None) -> int:
     print(f"tcsm ingest: {source.path} ({source.format}, {len(source)} frames) into map {args.map_id}", file=sys.stderr)
     with client:
         try:
             summary = ingest(source, client, args.map_id, label_map=label_map, voxel_size_m=args.voxel_size_m,
-                             free_space=args.free_space, retry_for_s=args.retry_for_s, progress=Progress(len(source), "ingest", "frame"))
+                             free_space=args.free_space, retry_for_s=args.retry_for_s,
+                             progress=Progress(len(source), "ingest", "frame"), T_world_recording=world)
         except SourceError as error:
             print(f"tcsm ingest: {error}; the frames before it are in the map, and a rerun once it is fixed "
                   "goes on from there (frames already posted are duplicates)", file=sys.stderr)

@@ -323,7 +323,7 @@ def test_the_own_layout_with_labels_registers_them_as_the_maps(tmp_path):
     assert 0 < np.mean(first == UNLABELED) < 0.15
 
 
-def test_a_label_map_file_names_classes_and_unnamed_ids_are_geometry(tmp_path):
+def test_a_label_map_file_names_classes_and_without_one_ids_are_named_class_id(tmp_path):
     folder = tmp_path / "room"
     write_own_layout(folder, labels=True)
     (folder / "labels.json").unlink()
@@ -337,10 +337,14 @@ def test_a_label_map_file_names_classes_and_unnamed_ids_are_geometry(tmp_path):
     assert result.returncode == 0, result.stderr
     state, labels = map_state(db, "room")
     assert labels == {0: "near"} and set(np.unique(state.classes[:, 0])) == {0, UNLABELED}
-    # Without any label map the same folder is geometry only.
+    # Without any label map the class ids are kept, named class-<id>, and the summary says so.
     plain = tcsm("ingest", str(folder), "--map", "plain", "--db", str(db))
     assert plain.returncode == 0, plain.stderr
-    assert set(np.unique(map_state(db, "plain")[0].classes[:, 0])) == {UNLABELED}
+    assert ("warning: the recording's labels have no names (no --label-map, no labels.json): 2 class ids registered "
+            "as class-7, class-9; give --label-map to name them") in plain.stdout
+    state, labels = map_state(db, "plain")
+    assert sorted(labels.values()) == ["class-7", "class-9"]
+    assert set(np.unique(state.classes[:, 0])) - {UNLABELED} == set(labels)  # the labels, not dropped
 
 
 # ---------------------------------------------------------------------- bad recordings
@@ -420,3 +424,56 @@ def test_the_readme_snippet_reads_a_folder_and_posts_its_frames(tmp_path, direct
         with MapClient.http(server.url) as client:
             wait_until(lambda: client.stats("office").observations == N_FRAMES, 30, "the snippet's frames")
             assert client.stats("office").voxels == direct_map.n_voxels
+
+
+# ---------------------------------------------------------------------- the recording's world
+def write_level_room(folder: Path, T_recording_world: np.ndarray) -> None:
+    """Four level views of a 6 m x 4 m room (the simulator, z up), in tcsm's own layout, with
+    their poses in a recording's world: `T_recording_world @ T_W_S`."""
+    from test_sim import one_room
+
+    from tcsm.agent.sim import CAMERA, BodyState, Simulator
+
+    folder.mkdir(parents=True)
+    (folder / "intrinsics.json").write_text(json.dumps(CAMERA.as_dict()))
+    sim = Simulator(one_room())
+    for k, yaw in enumerate((0.0, 1.6, 3.1, 4.7)):
+        view = sim.render(BodyState(3.0, 2.0, yaw))
+        Image.fromarray(np.round(view.depth_m * 1000).astype(np.uint16)).save(folder / f"view{k:03d}-depth.png")
+        np.savetxt(folder / f"view{k:03d}-pose.txt", T_recording_world @ view.T_W_S)
+
+
+def floor_height_m(db: Path, map_id: str) -> float:
+    """The height of the map's most populated voxel layer: the floor's, in a room seen level."""
+    state, _ = map_state(db, map_id)
+    layers, counts = np.unique(state.index[:, 2], return_counts=True)
+    return float((layers[np.argmax(counts)] + 0.5) * VOXEL_SIZE_M)
+
+
+@pytest.mark.parametrize("up", ["y-down", "y-up"])
+def test_a_recording_whose_world_is_not_z_up_gets_its_floor_where_it_is_with_up(tmp_path, up):
+    from tcsm.client.ingest import world_from_up
+
+    level = tmp_path / "level"
+    write_level_room(level, np.eye(4))
+    turned = tmp_path / "turned"
+    write_level_room(turned, np.linalg.inv(world_from_up(up)))  # the same room in a y-down / y-up world
+    db = tmp_path / "m.db"
+    for folder, map_id, flags in [(level, "level", []), (turned, "turned", []), (turned, "up", ["--up", up])]:
+        result = tcsm("ingest", str(folder), "--map", map_id, "--db", str(db), "--voxel-size-m", str(VOXEL_SIZE_M),
+                      *flags)
+        assert result.returncode == 0, result.stderr
+    assert abs(floor_height_m(db, "level")) < VOXEL_SIZE_M  # the floor at z = 0
+    assert abs(floor_height_m(db, "up")) < VOXEL_SIZE_M
+    assert abs(floor_height_m(db, "turned")) > 0.5  # without it the floor is a wall
+    level_state, _ = map_state(db, "level")
+    up_state, _ = map_state(db, "up")
+    np.testing.assert_array_equal(up_state.index, level_state.index)  # the same map, layers and all
+    # The same world given as a pose instead: 7 numbers (translation, quaternion xyzw).
+    quaternion = Rotation.from_matrix(world_from_up(up)[:3, :3]).as_quat()
+    result = tcsm("ingest", str(turned), "--map", "pose", "--db", str(db), "--voxel-size-m", str(VOXEL_SIZE_M),
+                  "--world-from-recording", " ".join(["0", "0", "0", *map(str, quaternion)]))
+    assert result.returncode == 0, result.stderr
+    assert abs(floor_height_m(db, "pose")) < VOXEL_SIZE_M
+    refused = tcsm("ingest", str(turned), "--map", "bad", "--db", str(db), "--world-from-recording", "1 2 3")
+    assert refused.returncode == 2 and "takes 16 numbers (a 4x4) or 7 (tx ty tz qx qy qz qw), got 3" in refused.stderr
