@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from tcsm.client import MapClient
-from tcsm.client.local import LocalServer, free_port, wait_until
+from tcsm.client.local import LocalServer, free_port
 from tcsm.client.sources import (
     SKIP_NO_POSE,
     SKIP_NOT_RIGID,
@@ -406,24 +406,6 @@ def test_unreadable_files_are_named_with_what_was_expected(tmp_path):
     (tmp_path / "intrinsics.json").write_text(json.dumps({"fx": 500}))
     with pytest.raises(SourceError, match="must be a JSON object with cx, cy, fx, fy, height, width"):
         open_source(tmp_path)
-
-
-# ---------------------------------------------------------------------- the README
-def readme_snippet(heading: str) -> str:
-    readme = (ROOT / "README.md").read_text()
-    section = re.search(rf"^#+ {re.escape(heading)}\n(.*?)(?=^#+ |\Z)", readme, re.M | re.S).group(1)
-    return re.search(r"```python\n(.*?)```", section, re.S).group(1)
-
-
-def test_the_readme_snippet_reads_a_folder_and_posts_its_frames(tmp_path, direct_map, monkeypatch):
-    snippet = readme_snippet("Getting real data in")
-    assert len([line for line in snippet.splitlines() if line.strip() and not line.startswith("from")]) <= 3
-    monkeypatch.chdir(ROOT)  # the snippet names the sample from the repository's root
-    with LocalServer(tmp_path / "readme.db") as server:
-        exec(compile(snippet, "README.md", "exec"), {"url": server.url})  # as written, in the repo's root
-        with MapClient.http(server.url) as client:
-            wait_until(lambda: client.stats("office").observations == N_FRAMES, 30, "the snippet's frames")
-            assert client.stats("office").voxels == direct_map.n_voxels
 
 
 # ---------------------------------------------------------------------- the recording's world

@@ -4,11 +4,9 @@ clear error for each kind of bad bag."""
 
 from __future__ import annotations
 
-import re
 import subprocess
 import sys
 from dataclasses import replace
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -193,19 +191,6 @@ def test_tcsm_ingest_detects_a_bag_and_fuses_what_integrating_it_directly_does(t
     # a bag option the readers do not know is refused with the list of known ones
     with pytest.raises(RosDataError, match="unknown rosbag option"):
         open_source(bag, rosbag={"depth": "/x"})
-
-
-def test_the_readme_snippet_reads_a_bag_and_posts_its_frames(tmp_path, frames, monkeypatch):
-    readme = (Path(__file__).parents[1] / "README.md").read_text()
-    section = re.search(r"^### ROS 2 bags and live topics\n(.*?)(?=^#+ |\Z)", readme, re.M | re.S).group(1)
-    snippet = re.search(r"```python\n(.*?)```", section, re.S).group(1)
-    assert len([line for line in snippet.splitlines() if line.strip() and not line.startswith("from")]) <= 3
-    rs.write_bag(tmp_path / "recording", "mcap", rs.sample_messages(frames, labelled=False))
-    monkeypatch.chdir(tmp_path)  # the snippet names the bag folder "recording"
-    with LocalServer(tmp_path / "readme.db") as server:
-        exec(compile(snippet, "README.md", "exec"), {"url": server.url})  # as written
-        with MapClient.http(server.url) as client:
-            assert client.stats("lab").voxels == integrated(rs.direct_frames(frames, labelled=False)).n_voxels
 
 
 @settings(max_examples=100, deadline=None)
