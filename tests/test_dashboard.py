@@ -16,6 +16,7 @@ from server_process import ServerProcess
 from tcsm.client import MapClient
 from tcsm.schemas.api import AGENT_MIN_CONFIDENCE, AGENT_OBJECT_MIN_VOXELS
 from tcsm.schemas.codec import array_from_wire
+from tcsm.schemas.frame import UNLABELED
 from tcsm.schemas.palette import agent_colour, class_colours
 from tcsm.schemas.voxels import VoxelObservation
 
@@ -490,3 +491,35 @@ def test_an_agent_is_drawn_from_its_frames_poses_and_a_deleted_map_says_so(serve
         page.wait_for_function("() => document.getElementById('status').textContent.includes(\"map 'frames' is gone\")",
                                timeout=10_000)
         page.close()
+
+
+def test_a_geometry_only_map_is_drawn_grey_by_height_in_the_legend_and_read_by_name(server, browser):
+    # Most real recordings have no segmenter: every voxel is geometry (label 65535).
+    with MapClient.http(server.url) as client:
+        client.create_map("bare", voxel_size_m=VOXEL_M)
+        index = room_voxels(1).voxel_index
+        client.post_observation("bare", voxel_observation(index, np.full(len(index), UNLABELED), 1))
+        voxels = client.stats("bare").voxels
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.goto(f"{server.url}/?map=bare")
+    page.wait_for_function("window.tcsmDashboard.renders > 0", timeout=15_000)
+    page.evaluate("() => { state.stream && state.stream.abort(); }")
+    assert label_counts(page) == {"geometry": voxels}
+    # the floor's columns dark (their top at 0.025 m), the walls' and the chair's lighter (higher)
+    floor_grey, wall_grey = page.evaluate("() => [geometryShade(0), geometryShade(29)]")
+    assert floor_grey[0] < wall_grey[0]
+    assert colour_pixels(page, floor_grey) > 10_000 and colour_pixels(page, wall_grey) > 100
+    page.screenshot(path=str(ARTIFACTS / "dashboard-geometry-only.png"))
+    page.click("#legend li[data-label='geometry']")  # hidden like any class
+    assert colour_pixels(page, floor_grey) == 0 and colour_pixels(page, wall_grey) == 0
+    page.click("#legend li[data-label='geometry']")
+    assert colour_pixels(page, floor_grey) > 10_000
+    x, y = 20 * VOXEL_M + 0.01, 20 * VOXEL_M + 0.01  # over the floor
+    sx, sy, ratio = page.evaluate(f"() => [...toScreen({x}, {y}), window.devicePixelRatio || 1]")
+    box = page.locator("#map-canvas").bounding_box()
+    page.mouse.move(box["x"] + sx / ratio, box["y"] + sy / ratio)
+    page.wait_for_function("window.tcsmDashboard.hover !== null && window.tcsmDashboard.hover !== undefined",
+                           timeout=5_000)
+    assert page.evaluate("window.tcsmDashboard.hover")["label"] == "geometry"
+    assert page.locator("#column").inner_text().startswith("geometry, ")
+    page.close()

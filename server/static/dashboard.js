@@ -54,7 +54,17 @@ function status(text, error = false) {
 // agent its own; nothing here invents a colour but the grey of a class the page has no colour for.
 const UNKNOWN_RGB = [128, 128, 128];
 const TOP_K_NONE = -(2 ** 31);  // tcsm.schemas.api.TOP_K_NONE
+// Voxels without a class (label 65535: most real recordings, which have no segmenter) are a class
+// too: "geometry", grey shaded by the height of the column's top (dark low, light high).
+const GEOMETRY = 65535, GEOMETRY_NAME = "geometry", GEOMETRY_RGB = [150, 150, 150];
+function geometryShade(k) {  // the grey of a column whose top voxel (z index k) has no class
+  const r = state.top.grid.resolution_m, low = Number($("z-min").value) || 0, high = Number($("z-max").value) || 2;
+  const t = Math.min(1, Math.max(0, ((k + 0.5) * r - low) / Math.max(high - low, r)));
+  const g = Math.round(70 + 150 * t);
+  return [g, g, g];
+}
 function classColour(name) {
+  if (name === GEOMETRY_NAME) return GEOMETRY_RGB;
   for (const [id, n] of Object.entries(state.names)) if (n === name) return state.colours[id] || UNKNOWN_RGB;
   return UNKNOWN_RGB;
 }
@@ -108,7 +118,9 @@ async function refresh(what = {}) {
       state.top = { grid: top.grid, labels: wireArray(top.labels), topK: wireArray(top.top_k), seq: top.seq };
       state.names = labels.labels;
       state.colours = labels.colours;
-      state.counts = info.per_class;
+      state.counts = { ...info.per_class };
+      const labelled = Object.values(info.per_class).reduce((a, b) => a + b, 0);
+      if (info.voxels > labelled) state.counts[GEOMETRY_NAME] = info.voxels - labelled;
       state.agents = agents.agents;
       const wantObjects = what.objects || Date.now() - (state.objectsAt || 0) > 5000;  // objects are the costly query
       const layersOn = activeLayers().length > 0;
@@ -170,12 +182,12 @@ function paintImage() {  // the top-down labels (and the chosen layers) into an 
   const context = canvas.getContext("2d");
   const pixels = context.createImageData(nx, ny);
   const rgb = state.colours;
-  const out = pixels.data, data = labels.data;
+  const out = pixels.data, data = labels.data, topK = state.top.topK.data;
   for (let i = 0; i < nx; i++) {
     for (let j = 0; j < ny; j++) {
-      const label = data[i * ny + j];
-      if (label === 65535 || state.hidden.has(label)) continue;
-      const c = rgb[label] || UNKNOWN_RGB;
+      const label = data[i * ny + j], k = topK[i * ny + j];
+      if (k === TOP_K_NONE || state.hidden.has(label)) continue;
+      const c = label === GEOMETRY ? geometryShade(k) : (rgb[label] || UNKNOWN_RGB);
       const p = ((ny - 1 - j) * nx + i) * 4;  // image rows run down, y runs up
       out[p] = c[0]; out[p + 1] = c[1]; out[p + 2] = c[2]; out[p + 3] = 255;
     }
@@ -291,9 +303,10 @@ function hover(sx, sy) {  // the world coordinates under the cursor, and the col
       const v = await api(`/v1/maps/${encodeURIComponent(state.mapId)}/voxel?x=${at[0]}&y=${at[1]}&z=${at[2]}`);
       const confidence = v.classes[String(v.label)] || 0;
       const ago = state.top.seq - v.last_seq;
-      $("column").textContent = `${v.label_name || v.label}, confidence ${confidence.toFixed(2)}, ` +
+      const name = v.label === GEOMETRY ? GEOMETRY_NAME : (v.label_name || v.label);
+      $("column").textContent = `${name}, confidence ${confidence.toFixed(2)}, ` +
         `top at ${v.center_W[2].toFixed(2)} m, ${v.hits} hits, last seen seq ${v.last_seq} (${ago} obs ago)`;
-      window.tcsmDashboard.hover = { index: v.index, label: v.label_name, confidence, z_m: v.center_W[2], hits: v.hits,
+      window.tcsmDashboard.hover = { index: v.index, label: name, confidence, z_m: v.center_W[2], hits: v.hits,
                                      last_seq: v.last_seq };
     } catch (error) { $("column").textContent = String(error.message || error); }
   }, 80);
@@ -305,6 +318,7 @@ function escape(text) {
 }
 
 function idOf(name) {
+  if (name === GEOMETRY_NAME) return GEOMETRY;
   for (const [id, n] of Object.entries(state.names)) if (n === name) return Number(id);
   return null;
 }
@@ -318,7 +332,7 @@ function legend() {  // click: hide or show a class; shift-click: that class alo
 }
 
 function toggleClass(name, solo) {
-  const id = idOf(name), ids = Object.keys(state.names).map(Number);
+  const id = idOf(name), ids = Object.keys(state.counts).map(idOf).filter((k) => k !== null);
   if (id === null) return;
   if (solo) {
     const alone = ids.every((k) => k === id || state.hidden.has(k)) && !state.hidden.has(id);
