@@ -235,6 +235,9 @@ def register(subparsers) -> None:
     parser.add_argument("--format", default=None, help=f"the recording's format: {', '.join(FORMATS)} (default: detected)")
     parser.add_argument("--depth-scale", type=float, default=None,
                         help="depth units per metre (default: the format's, TUM 5000, else 1000)")
+    parser.add_argument("--invalid-depth", type=int, default=None,
+                        help="a raw depth value meaning no reading, beside 0 (default the format's: 3dmatch 65535, "
+                             "as 7-Scenes writes)")
     parser.add_argument("--max-depth-m", type=float, default=None, help=f"ignore depth beyond this (default {DEFAULT_MAX_DEPTH_M:g})")
     parser.add_argument("--stride", type=int, default=1, help="take every N-th frame (default 1)")
     parser.add_argument("--label-map", type=Path, default=None,
@@ -284,7 +287,8 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    options = {"stride": args.stride, "agent_id": args.agent_id, "depth_scale": args.depth_scale}
+    options = {"stride": args.stride, "agent_id": args.agent_id, "depth_scale": args.depth_scale,
+               "invalid_depth": args.invalid_depth}
     if args.max_depth_m is not None:
         options["max_depth_m"] = args.max_depth_m
     if args.intrinsics is not None:

@@ -92,6 +92,7 @@ class SourceOptions:
     stride: int = 1
     intrinsics: Intrinsics | None = None
     agent_id: str | None = None
+    invalid_depth: int | None = None  # a raw depth value meaning no reading (None: the format's; 0 always is)
     # the rosbag2 reader's own (tcsm.client.rosbag.ROSBAG_OPTIONS: topics, frames, TF tolerance, undistort)
     rosbag: dict = field(default_factory=dict)
 
@@ -133,11 +134,24 @@ def read_png(path: Path, *, what: str) -> np.ndarray:
     raise SourceError(f"{what} {path} is a {mode} image; it must be one channel of 8 or 16 bits")
 
 
-def read_depth_png(path: Path) -> np.ndarray:
+def read_depth_image(path: Path) -> tuple[np.ndarray, bool]:
+    """A depth image: 16-bit PNG or PGM (uint16, in the recording's depth units), or one channel of
+    32-bit float, TIFF or PNG (float32 metres); (depth, in metres)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as image:
+            if image.mode == "F":
+                return np.asarray(image, dtype=np.float32), True
+    except FileNotFoundError:
+        raise SourceError(f"depth image {path} does not exist") from None
+    except OSError as error:
+        raise SourceError(f"depth image {path} is not a readable image: {error}") from None
     depth = read_png(path, what="depth image")
     if depth.dtype != np.uint16:
-        raise SourceError(f"depth image {path} has 8 bits per pixel; depth PNGs must be 16-bit")
-    return depth
+        raise SourceError(f"depth image {path} has 8 bits per pixel; depth images must be 16-bit integers or "
+                          "32-bit floats (metres)")
+    return depth, False
 
 
 def read_matrix(path: Path, shape: tuple[int, int], *, what: str) -> np.ndarray:
@@ -273,6 +287,7 @@ class FolderSource:
     camera_matrix: tuple[np.ndarray, Path] | None = None
     no_pose_reason: str = SKIP_NO_POSE
     label_map: LabelMap | None = None  # names of the class ids of the label images, if the recording has them
+    invalid_depth: int | None = None  # the raw depth value that means no reading (beside 0), the format's
     skipped: Skips = field(default_factory=Skips)
 
     def __post_init__(self) -> None:
@@ -288,8 +303,11 @@ class FolderSource:
         return len(self.files[:: self.options.stride])
 
     def frames(self) -> Iterator[Frame]:
+        invalid = self.options.invalid_depth if self.options.invalid_depth is not None else self.invalid_depth
         for files in self.files[:: self.options.stride]:
-            depth = read_depth_png(files.depth)
+            depth, in_metres = read_depth_image(files.depth)
+            if invalid is not None and not in_metres:
+                depth = np.where(depth == invalid, 0, depth).astype(np.uint16)  # no reading, as 0 is
             if self.intrinsics is None:
                 K, where = self.camera_matrix
                 self.intrinsics = intrinsics_from_matrix(K, depth.shape[1], depth.shape[0], source=where)
@@ -298,7 +316,8 @@ class FolderSource:
                 self.skipped[self.no_pose_reason] += 1
                 continue
             labels = read_png(files.labels, what="label image") if files.labels else None
-            frame = make_frame(depth, self.depth_scale, self.intrinsics, pose, agent_id=self.agent_id,
+            frame = make_frame(depth, 1.0 if in_metres else self.depth_scale, self.intrinsics, pose,
+                               agent_id=self.agent_id,
                                agent_seq=files.index, stamp_s=files.stamp_s, labels=labels,
                                options=self.options, where=str(files.depth), skipped=self.skipped)
             if frame is not None:
@@ -325,6 +344,7 @@ def _numbered(paths, pattern: str) -> list[tuple[int, Path]]:
 
 # ---------------------------------------------------------------------- 3DMatch / 7-Scenes
 SEVEN_SCENES_DEPTH = r"frame-(\d+)\.depth\.png"
+SEVEN_SCENES_INVALID_DEPTH = 65535
 
 
 def _threedmatch_sequences(path: Path) -> list[Path]:
@@ -353,7 +373,9 @@ def open_3dmatch(path: Path, options: SourceOptions) -> FolderSource:
             pose = depth.with_name(depth.name.replace(".depth.png", ".pose.txt"))
             files.append(FrameFiles(index=len(files), depth=depth, pose=_pose_file(pose)))
     matrix = (read_matrix(K_file, (3, 3), what="camera matrix"), K_file) if K_file else None
-    return FolderSource("3dmatch", path, files, None, MILLIMETRES_PER_M, options, camera_matrix=matrix)
+    # 7-Scenes writes 65535 where the Kinect had no reading (0 in 3DMatch's own frames)
+    return FolderSource("3dmatch", path, files, None, MILLIMETRES_PER_M, options, camera_matrix=matrix,
+                        invalid_depth=SEVEN_SCENES_INVALID_DEPTH)
 
 
 # ---------------------------------------------------------------------- ScanNet export
@@ -403,6 +425,26 @@ def _tum_lines(path: Path, columns: int) -> list[list[str]]:
     return rows
 
 
+def _nearest_pose(truth: np.ndarray, stamp_s: float) -> Callable[[], tuple | None]:
+    """The pose of a trajectory (rows stamp tx ty tz qx qy qz qw, sorted by stamp) nearest a stamp,
+    read when asked; None if none is within TUM_MAX_POSE_GAP_S."""
+    def read():
+        if not len(truth):
+            return None
+        i = int(np.searchsorted(truth[:, 0], stamp_s))
+        best = min((j for j in (i - 1, i) if 0 <= j < len(truth)), key=lambda j: abs(truth[j, 0] - stamp_s))
+        if abs(truth[best, 0] - stamp_s) > TUM_MAX_POSE_GAP_S:
+            return None
+        q = truth[best, 4:8]
+        norm = float(np.linalg.norm(q))
+        # text files round to 4 decimals, so their quaternions miss unit norm by up to ~2e-4:
+        # renormalise those; one further off is no rotation, and validate_pose says so.
+        if abs(norm - 1.0) < TUM_QUATERNION_ROUNDING:
+            q = q / norm
+        return (truth[best, 1:4], q)
+    return read
+
+
 def open_tum(path: Path, options: SourceOptions) -> FolderSource:
     """A TUM RGB-D sequence: `depth.txt` (stamp, file), `groundtruth.txt` (stamp tx ty tz qx qy qz
     qw, the colour camera's optical frame in the world), depth scaled by 5000 per metre. Each depth
@@ -426,35 +468,18 @@ def open_tum(path: Path, options: SourceOptions) -> FolderSource:
         fx, fy, cx, cy = TUM_INTRINSICS[camera.group(0)]
         intrinsics = Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, width=640, height=480)
     reason = f"no ground-truth pose within {TUM_MAX_POSE_GAP_S} s of the depth stamp"
-
-    def nearest_pose(stamp_s: float) -> Callable[[], np.ndarray | None]:
-        def read():
-            if not len(truth):
-                return None
-            i = int(np.searchsorted(truth[:, 0], stamp_s))
-            best = min((j for j in (i - 1, i) if 0 <= j < len(truth)), key=lambda j: abs(truth[j, 0] - stamp_s))
-            if abs(truth[best, 0] - stamp_s) > TUM_MAX_POSE_GAP_S:
-                return None
-            q = truth[best, 4:8]
-            norm = float(np.linalg.norm(q))
-            # groundtruth.txt rounds to 4 decimals, so its quaternions miss unit norm by up to ~2e-4:
-            # renormalise those; one further off is no rotation, and validate_pose says so.
-            if abs(norm - 1.0) < TUM_QUATERNION_ROUNDING:
-                q = q / norm
-            return (truth[best, 1:4], q)
-        return read
-
-    files = [FrameFiles(index=i, depth=depth, pose=nearest_pose(stamp), stamp_s=stamp)
+    files = [FrameFiles(index=i, depth=depth, pose=_nearest_pose(truth, stamp), stamp_s=stamp)
              for i, (stamp, depth) in enumerate(depth_rows)]
     return FolderSource("tum", path, files, intrinsics, TUM_DEPTH_SCALE, options, no_pose_reason=reason)
 
 
 # ---------------------------------------------------------------------- tcsm's own layout
-OWN_DEPTH = r"(.+)-depth\.png"
+OWN_DEPTH = r"(.+)-depth\.(png|pgm|tiff?)"
+OWN_TRAJECTORY = "trajectory.txt"
 
 
 def looks_like_own(path: Path) -> bool:
-    return (path / "intrinsics.json").is_file() and any(path.glob("*-depth.png"))
+    return (path / "intrinsics.json").is_file() and any(re.fullmatch(OWN_DEPTH, p.name) for p in path.iterdir())
 
 
 def open_own(path: Path, options: SourceOptions) -> FolderSource:
@@ -467,14 +492,33 @@ def open_own(path: Path, options: SourceOptions) -> FolderSource:
     if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (math.isfinite(scale) and scale > 0):
         raise SourceError(f"{path / 'intrinsics.json'}: depth_scale must be a number > 0 (depth units per metre), "
                           f"got {scale!r}")
+    trajectory = None
+    if (path / OWN_TRAJECTORY).exists():
+        try:
+            trajectory = np.array(_tum_lines(path / OWN_TRAJECTORY, 8), dtype=np.float64).reshape(-1, 8)
+        except ValueError as error:
+            raise SourceError(f"{path / OWN_TRAJECTORY}: a stamp or pose is not a number: {error}") from None
+        trajectory = trajectory[np.argsort(trajectory[:, 0], kind="stable")]
     files = []
     for depth in sorted(p for p in path.iterdir() if re.fullmatch(OWN_DEPTH, p.name)):
-        name = depth.name[: -len("-depth.png")]
+        name = re.fullmatch(OWN_DEPTH, depth.name).group(1)
         labels = path / f"{name}-labels.png"
-        files.append(FrameFiles(index=len(files), depth=depth, pose=_pose_file(path / f"{name}-pose.txt"),
-                                labels=labels if labels.exists() else None))
+        if trajectory is None:
+            pose, stamp_s = _pose_file(path / f"{name}-pose.txt"), None
+        else:
+            try:
+                stamp_s = float(name)
+            except ValueError:
+                raise SourceError(f"{depth}: with a {OWN_TRAJECTORY}, a frame's NAME is its stamp in seconds (as "
+                                  f"the trajectory's first column), got {name!r}") from None
+            pose = _nearest_pose(trajectory, stamp_s)
+        files.append(FrameFiles(index=len(files), depth=depth, pose=pose, labels=labels if labels.exists() else None,
+                                stamp_s=stamp_s))
     label_map = LabelMap.from_file(path / "labels.json") if (path / "labels.json").exists() else None
-    return FolderSource("folder", path, files, intrinsics, float(scale), options, label_map=label_map)
+    reason = SKIP_NO_POSE if trajectory is None else \
+        f"no pose of {OWN_TRAJECTORY} within {TUM_MAX_POSE_GAP_S} s of the frame's stamp"
+    return FolderSource("folder", path, files, intrinsics, float(scale), options, label_map=label_map,
+                        no_pose_reason=reason)
 
 
 # ---------------------------------------------------------------------- the format table

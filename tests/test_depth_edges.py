@@ -11,7 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tcsm.client.sources import read_depth_png
+from tcsm.client.sources import read_depth_image
 from tcsm.schemas import UNLABELED, Frame, Intrinsics, ObservationError, VoxelObservation
 from tcsm.schemas.voxels import (
     DEFAULT_DEPTH_EDGE_RATIO,
@@ -144,7 +144,7 @@ def test_on_real_kinect_frames_the_default_keeps_most_labels_and_a_lower_ratio_w
     # drop a third of them on 3DMatch (the noise). Fewer would mean the rule does nothing.
     assert paths, "the real frames are missing"
     for path in paths:
-        depth = read_depth_png(path)
+        depth, _ = read_depth_image(path)
         frame = frame_of(np.where(depth == 65535, 0, depth).astype(np.uint16), focal=focal)
         valid = frame.valid_mask().sum()
         share = depth_edges(frame, DEFAULT_DEPTH_EDGE_RATIO).sum() / valid

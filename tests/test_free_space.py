@@ -23,7 +23,7 @@ from test_map import (
 )
 
 from tcsm.client import MapClient, MapReplica
-from tcsm.client.sources import read_depth_png
+from tcsm.client.sources import read_depth_image
 from tcsm.schemas import Intrinsics, VoxelObservation
 from tcsm.schemas.voxels import (
     BLOCK_SHIFT,
@@ -398,7 +398,7 @@ def test_decay_forgets_next_to_nothing_of_a_real_static_room(name):
     assert paths, f"the {name} frames are missing"
     maps = {mode: SemanticMap(MapSettings(voxel_size_m=0.05, free_space=mode)) for mode in ("off", "decay")}
     for i, path in enumerate(paths):
-        depth = read_depth_png(path)
+        depth, _ = read_depth_image(path)
         T = np.loadtxt(str(path).replace(".depth.png", ".pose.txt"))
         u, _, vt = np.linalg.svd(T[:3, :3])  # the nearest rotation: real rotations are orthonormal to ~1e-4
         T[:3, :3] = u @ vt

@@ -459,3 +459,51 @@ def test_a_recording_whose_world_is_not_z_up_gets_its_floor_where_it_is_with_up(
     assert abs(floor_height_m(db, "pose")) < VOXEL_SIZE_M
     refused = tcsm("ingest", str(turned), "--map", "bad", "--db", str(db), "--world-from-recording", "1 2 3")
     assert refused.returncode == 2 and "takes 16 numbers (a 4x4) or 7 (tx ty tz qx qy qz qw), got 3" in refused.stderr
+
+
+def test_pgm_and_float_depth_with_a_trajectory_file_give_the_map_of_the_png_frames(tmp_path):
+    """tcsm's own layout in the other forms real data comes in: 16-bit PGM, 32-bit float TIFF in
+    metres, and a TUM-style trajectory.txt (stamp tx ty tz qx qy qz qw) instead of pose files."""
+    png = tmp_path / "png"
+    write_own_layout(png, labels=False)
+    stamps = [1305031102.175 + 0.1 * i for i in range(N_FRAMES)]
+    for kind in ("pgm", "tiff"):
+        folder = tmp_path / kind
+        folder.mkdir()
+        (folder / "intrinsics.json").write_text(json.dumps(SAMPLE_INTRINSICS.as_dict()))
+        rows = []
+        for i, stamp in enumerate(stamps):
+            depth = sample_depth_mm(i)
+            image = Image.fromarray(depth) if kind == "pgm" else Image.fromarray(depth.astype(np.float32) / 1000.0)
+            image.save(folder / f"{stamp:.6f}-depth.{kind}")
+            T = sample_pose(i)
+            quaternion = Rotation.from_matrix(T[:3, :3]).as_quat()
+            rows.append(" ".join(f"{v:.9f}" for v in [stamp + 0.004, *T[:3, 3], *quaternion]))
+        (folder / "trajectory.txt").write_text("# timestamp tx ty tz qx qy qz qw\n" + "\n".join(rows) + "\n")
+    db = tmp_path / "m.db"
+    for kind in ("png", "pgm", "tiff"):
+        result = tcsm("ingest", str(tmp_path / kind), "--map", kind, "--db", str(db), "--voxel-size-m", "0.05")
+        assert result.returncode == 0, result.stderr
+        assert f"{N_FRAMES} frames into map {kind}" in result.stdout
+    png_state, _ = map_state(db, "png")
+    for kind in ("pgm", "tiff"):
+        state, _ = map_state(db, kind)
+        # the same voxels; a float metre rounds back to the millimetre for a handful of face points
+        ours, theirs = {tuple(i) for i in state.index}, {tuple(i) for i in png_state.index}
+        assert len(ours ^ theirs) <= 1e-3 * len(theirs)
+
+
+def test_7scenes_pixels_without_a_reading_are_not_points_at_65_m(tmp_path):
+    # 7-Scenes writes 65535 where the Kinect had no reading (the sample's copy has them as 0): a
+    # sequence with them, as the dataset ships it.
+    sequence = tmp_path / "seq-01"
+    sequence.mkdir()
+    shutil.copy(SEVEN_SCENES / "camera-intrinsics.txt", tmp_path)
+    raw = np.asarray(Image.open(SEVEN_SCENES / "seq-01" / "frame-000900.depth.png")).copy()
+    raw[raw == 0] = 65535
+    Image.fromarray(raw).save(sequence / "frame-000000.depth.png")
+    shutil.copy(SEVEN_SCENES / "seq-01" / "frame-000900.pose.txt", sequence / "frame-000000.pose.txt")
+    (frame,) = open_source(tmp_path, max_depth_m=100.0).frames()
+    assert (raw == 65535).sum() > 10_000 and not frame.valid_mask()[raw == 65535].any()
+    (kept,) = open_source(tmp_path, max_depth_m=100.0, invalid_depth=1).frames()
+    assert kept.valid_mask()[raw == 65535].all()  # another invalid value given: 65535 is a reading again
