@@ -12,7 +12,7 @@ import numpy as np
 from tcsm.schemas.frame import UNLABELED
 from tcsm.schemas.palette import UNLABELED_GREY, class_colours
 
-UNLABELED_NAME = "unlabelled"
+UNLABELED_NAME = "geometry"  # voxels without a class, as the dashboard names them
 
 
 def class_entity(name: str) -> str:

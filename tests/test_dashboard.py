@@ -500,6 +500,11 @@ def test_a_geometry_only_map_is_drawn_grey_by_height_in_the_legend_and_read_by_n
         index = room_voxels(1).voxel_index
         client.post_observation("bare", voxel_observation(index, np.full(len(index), UNLABELED), 1))
         voxels = client.stats("bare").voxels
+        # and the planner's layers read its geometry by height: the floor navigable, the walls walls
+        layers = client.layers("bare", box=(0.0, 0.0, 3.95, 3.95))
+        wall, navigable, obstacle = (np.asarray(layers[name]) for name in ("wall", "navigable", "obstacle"))
+        assert wall[0, :].all() and wall[:, 0].all() and navigable[20:35, 20:35].all()
+        assert obstacle[40:48, 40:48].all() and not obstacle[20:35, 20:35].any()  # the chair's column, not the floor
     page = browser.new_page(viewport={"width": 1280, "height": 800})
     page.goto(f"{server.url}/?map=bare")
     page.wait_for_function("window.tcsmDashboard.renders > 0", timeout=15_000)

@@ -168,7 +168,7 @@ def test_rrd_export_is_read_back_by_rerun_with_the_voxels_classes_objects_and_ag
         return values(found)
     # One entity per class (a class is one click to hide in the viewer), together every voxel.
     classes = sorted(e for e in columns if e.startswith("/map/voxels/"))
-    names = {**dict(enumerate(store_child.NAMES)), UNLABELED: "unlabelled"}
+    names = {**dict(enumerate(store_child.NAMES)), UNLABELED: "geometry"}
     assert classes == sorted(f"/map/voxels/{names[int(k)]}" for k in np.unique(cloud.label))
     positions = np.concatenate([np.stack(column(e, "positions")) for e in classes])
     class_ids = np.concatenate([column(e, "class_ids") for e in classes])
@@ -182,7 +182,7 @@ def test_rrd_export_is_read_back_by_rerun_with_the_voxels_classes_objects_and_ag
     (context,) = [c for n, c in columns["/map"].items() if "AnnotationContext" in n]
     text = str(context.to_pylist())
     palette = class_colours(dict(enumerate(store_child.NAMES)))
-    assert all(f"'{name}'" in text for name in store_child.NAMES) and "'unlabelled'" in text
+    assert all(f"'{name}'" in text for name in store_child.NAMES) and "'geometry'" in text
     for k in range(len(store_child.NAMES)):
         r, g, b = palette[k]
         assert str((r << 24) | (g << 16) | (b << 8) | 0xFF) in text  # rerun's RGBA as one u32
