@@ -150,6 +150,35 @@ def read_world_from_recording(text: str) -> np.ndarray:
                       f"{len(numbers)}")
 
 
+class Labeller:
+    """A recording's class ids -> the map's, the one rule of `tcsm ingest` and `tcsm bridge`: with a
+    label map its names are registered and the ids translated (ids it does not name: geometry);
+    without one, each id the frames carry is registered as `class-<id>` when it first appears
+    (`unnamed` lists them), so no label is dropped for want of a name."""
+
+    def __init__(self, client: MapClient, map_id: str, label_map: LabelMap | None, retry_for_s: float) -> None:
+        self.client, self.map_id, self.retry_for_s = client, map_id, retry_for_s
+        self.unnamed: list[int] = []
+        self.table = None
+        if label_map:
+            names = sorted(set(label_map.values()))
+            self.table = label_map.translation(until_reachable(lambda: client.register_labels(map_id, names),
+                                                               retry_for_s))
+        self._ids = np.full(UNLABELED + 1, UNLABELED, dtype=np.uint16)  # without one: recording id -> map id
+
+    def __call__(self, frame: Frame) -> Frame:
+        if self.table is not None:
+            return relabel(frame, self.table)
+        new = [int(c) for c in np.unique(frame.labels) if c != UNLABELED and self._ids[c] == UNLABELED]
+        if new:
+            names = [UNNAMED_LABEL.format(c) for c in new]
+            given = until_reachable(lambda: self.client.register_labels(self.map_id, names), self.retry_for_s)
+            for c, name in zip(new, names, strict=True):
+                self._ids[c] = given[name]
+            self.unnamed += new
+        return relabel(frame, self._ids if self.unnamed else None)
+
+
 def until_reachable(call, retry_for_s: float):
     """`call()`, called again while the server cannot be reached (a restart), for up to
     `retry_for_s`. Safe for what ingest sends: a resent observation carries the same agent_seq,
@@ -178,28 +207,14 @@ def ingest(source: Source, client: MapClient, map_id: str, *, label_map: LabelMa
     started = time.monotonic()
     summary = IngestSummary(map_id=map_id, skipped=source.skipped)
     until_reachable(lambda: ensure_map(client, map_id, voxel_size_m, free_space), retry_for_s)
-    table = None
-    if label_map:
-        names = sorted(set(label_map.values()))
-        table = label_map.translation(until_reachable(lambda: client.register_labels(map_id, names), retry_for_s))
-    unnamed = np.full(UNLABELED + 1, UNLABELED, dtype=np.uint16)  # recording id -> map id, as they appear
+    labeller = Labeller(client, map_id, label_map, retry_for_s)
+    summary.unnamed_labels = labeller.unnamed
     done = 0
     try:
         for frame in source.frames():
             if T_world_recording is not None:
                 frame = dataclasses.replace(frame, T_W_S=T_world_recording @ frame.T_W_S)
-            if table is None:
-                ids = np.unique(frame.labels)
-                new = [int(c) for c in ids if c != UNLABELED and unnamed[c] == UNLABELED]
-                if new:
-                    given = until_reachable(lambda: client.register_labels(  # noqa: B023 - called at once
-                        map_id, [UNNAMED_LABEL.format(c) for c in new]), retry_for_s)  # noqa: B023
-                    for c in new:
-                        unnamed[c] = given[UNNAMED_LABEL.format(c)]
-                    summary.unnamed_labels += new
-                observation = relabel(frame, unnamed if summary.unnamed_labels else None)
-            else:
-                observation = relabel(frame, table)
+            observation = labeller(frame)
             ack = until_reachable(lambda: client.post_voxels(map_id, observation), retry_for_s)  # noqa: B023 - called at once
             summary.frames += 1
             summary.duplicates += ack.duplicate

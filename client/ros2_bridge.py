@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import zenoh
 import zenoh.ext
 
-from tcsm.client.ingest import DEFAULT_RETRY_FOR_S, relabel, until_reachable
+from tcsm.client.ingest import DEFAULT_RETRY_FOR_S, Labeller, until_reachable
 from tcsm.client.ros_messages import (
     CAMERA_INFO,
     IMAGE,
@@ -93,12 +93,8 @@ class Ros2Bridge:
                  max_depth_m: float = DEFAULT_MAX_DEPTH_M, retry_for_s: float = DEFAULT_RETRY_FOR_S,
                  label_map: LabelMap | None = None) -> None:
         self.retry_for_s = retry_for_s
-        # as tcsm ingest: the segmenter's ids translated to the map's labels, or geometry only
-        self.label_table = None
-        if label_map:
-            names = sorted(set(label_map.values()))
-            self.label_table = label_map.translation(
-                until_reachable(lambda: client.register_labels(map_id, names), retry_for_s))
+        # as tcsm ingest: the segmenter's ids translated to the map's labels, or named class-<id>
+        self.labeller = Labeller(client, map_id, label_map, retry_for_s)
         self.client, self.map_id, self.keys, self.agent_id = client, map_id, keys, agent_id
         self.world_frame, self.camera_frame = world_frame, camera_frame
         self.min_period_ns = int(1e9 / max_rate_hz) if max_rate_hz else 0
@@ -245,7 +241,7 @@ class Ros2Bridge:
             self.skipped[str(error)] += 1
             return
         # as tcsm ingest posts: reduced here, resent while the server restarts (a duplicate is harmless)
-        observation = relabel(frame, self.label_table)
+        observation = self.labeller(frame)
         until_reachable(lambda: self.client.post_voxels(self.map_id, observation), self.retry_for_s)
         self.posted += 1
         self.last_posted_ns = stamp
@@ -313,6 +309,9 @@ def _bridge(session: zenoh.Session, client, keys: BridgeKeys, label_map, args) -
         bridge.close()
     print(f"posted {bridge.posted} frames to map {args.map}; skipped: "
           f"{', '.join(f'{n} {why}' for why, n in bridge.skipped.items()) or 'none'}", flush=True)
+    if bridge.labeller.unnamed:
+        print(f"warning: the labels had no names (no --label-map): class ids registered as "
+              f"{', '.join(f'class-{c}' for c in bridge.labeller.unnamed)}; give --label-map to name them", flush=True)
     return 0
 
 
