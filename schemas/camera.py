@@ -25,6 +25,7 @@ import numpy as np
 # about 1e-3. Within it the rotation is replaced by the nearest one (SVD); beyond it, it is a
 # scale or a shear, not a pose.
 ORTHONORMAL_TOLERANCE = 1e-2
+EXACTLY_ORTHONORMAL = 1e-12  # what the nearest rotation leaves in float64: taken as it is
 
 
 class PoseError(ValueError):
@@ -127,6 +128,9 @@ def validate_pose(T_W_S, *, field: str = "T_W_S") -> np.ndarray:
     if np.linalg.det(rotation) < 0:
         raise PoseError(f"{field}: rotation is a reflection (det R < 0), not a rotation")
     error = float(np.max(np.abs(rotation.T @ rotation - np.eye(3))))
+    if error <= EXACTLY_ORTHONORMAL:  # already a rotation to rounding: kept as it is (so this is idempotent)
+        matrix[3] = [0.0, 0.0, 0.0, 1.0]
+        return matrix
     u, singular, vt = np.linalg.svd(rotation)
     if error > ORTHONORMAL_TOLERANCE:
         spread = float(singular.max() - singular.min())

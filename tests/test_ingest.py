@@ -28,7 +28,7 @@ from tcsm.client.sources import (
     detect,
     open_source,
 )
-from tcsm.schemas.camera import Intrinsics
+from tcsm.schemas.camera import Intrinsics, validate_pose
 from tcsm.schemas.frame import UNLABELED, Frame
 from tcsm.server.map import SemanticMap
 from tcsm.server.store import Store
@@ -98,7 +98,9 @@ def test_the_3dmatch_reader_yields_the_files_frames_exactly():
     for i, frame in enumerate(frames):
         assert frame.intrinsics == SAMPLE_INTRINSICS and frame.depth.dtype == np.uint16
         np.testing.assert_array_equal(frame.depth, sample_depth_mm(i))  # 16 bits, not a byte rounded
-        np.testing.assert_array_equal(frame.T_W_S, sample_pose(i))
+        # the file's pose, made exactly orthonormal (its rotation is to 1e-6: it moves by as much)
+        np.testing.assert_array_equal(frame.T_W_S, validate_pose(sample_pose(i)))
+        np.testing.assert_allclose(frame.T_W_S, sample_pose(i), atol=1e-5)
         assert (frame.labels == UNLABELED).all()
     assert [f.agent_seq for f in open_source(SAMPLE, stride=2).frames()] == [0, 2]
     # One sequence of a scene (camera-intrinsics.txt in the parent), and the depth limit as an option.
@@ -391,10 +393,10 @@ def test_bad_recordings_are_refused_or_skipped_with_the_reason(tmp_path):
 def test_unreadable_files_are_named_with_what_was_expected(tmp_path):
     write_own_layout(tmp_path, labels=False)
     Image.fromarray((sample_depth_mm(0) // 256).astype(np.uint8)).save(tmp_path / "view000-depth.png")
-    with pytest.raises(SourceError, match="view000-depth.png has 8 bits per pixel; depth PNGs must be 16-bit"):
+    with pytest.raises(SourceError, match="view000-depth.png has 8 bits per pixel; depth images must be 16-bit integers or 32-bit floats"):
         next(open_source(tmp_path).frames())
     (tmp_path / "view000-depth.png").write_bytes(b"not a png")
-    with pytest.raises(SourceError, match="view000-depth.png is not a readable PNG"):
+    with pytest.raises(SourceError, match="view000-depth.png is not a readable image"):
         next(open_source(tmp_path).frames())
     Image.fromarray(sample_depth_mm(0)).save(tmp_path / "view000-depth.png")
     (tmp_path / "view001-pose.txt").write_text("1 0 0")
