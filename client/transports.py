@@ -137,7 +137,8 @@ class ZenohTransport:
                 except zenoh.ZError as error:
                     raise NoServerError(
                         f"cannot open a zenoh session to {', '.join(connect or ()) or 'the network'}: no router "
-                        f"listens there, or it is a tcsm server with tokens, which admits only sessions that "
+                        f"listens there, or it holds its limit of sessions (setting max_bus_sessions), "
+                        f"or it is a tcsm server with tokens, which admits only sessions that "
                         f"authenticate with one of its tokens ({'not this one' if token else 'none given'}) "
                         f"({error})") from None
         self.session = session

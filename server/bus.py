@@ -74,8 +74,12 @@ def session_config(settings: ServerSettings, security: dict[str, Any] | None = N
     """The server's session config: the JSON5 file if given, then router mode and the endpoints
     (without either, the default endpoint), then the bus's security (`bus_security`) if any."""
     listen = settings.zenoh_listen or ([] if settings.zenoh_config else [DEFAULT_ENDPOINT])
+    limits = {"transport/unicast/max_sessions": settings.max_bus_sessions,
+              # Shared memory off: tcsm's payloads are plain bytes, which never travel by it, and a
+              # router with it on stops accepting sessions after about 350 (zenoh 1.x), whoever opens them.
+              "transport/shared_memory/enabled": False}
     return zenoh_config("router", listen=listen, connect=settings.zenoh_connect, file=settings.zenoh_config,
-                        settings=security)
+                        settings={**limits, **(security or {})})
 
 
 def own_security(settings: ServerSettings) -> list[str]:

@@ -64,6 +64,8 @@ class ServerSettings(BaseSettings):
     max_connections: int = Field(1000, ge=1, description="HTTP connections open at once, and zenoh queries "
                                                          "waiting or being answered; more get 503 (and a "
                                                          "connection is closed)")
+    max_bus_sessions: int = Field(1000, ge=1, description="zenoh sessions connected to the server's router at "
+                                                          "once; one more cannot connect")
     allowed_hosts: list[str] = Field([], description="Host header names (no port) that are answered, others "
                                                      "get 400; none given: 127.0.0.1, localhost and ::1 on a "
                                                      "loopback host, any on 0.0.0.0 or ::, else host itself; "

@@ -363,6 +363,41 @@ def test_a_flood_of_queries_beyond_max_connections_is_refused_at_once_and_the_bu
         server.stop()
 
 
+def test_many_idle_sessions_lock_no_one_out_and_the_router_holds_max_bus_sessions(tmp_path):
+    """An attack from the field: 351 idle sessions from one process used to keep every other
+    process off the bus (a router with shared memory on). Now the router admits sessions up to
+    max_bus_sessions, whoever opens them, and refuses one more with an error that names it."""
+    limit = 362
+    server = BusServer(tmp_path / "tcsm.db", "--max-bus-sessions", str(limit))
+    idle = []
+    try:
+        MapClient.http(server.url).create_map("open")
+        for _ in range(limit - 1):  # one place left, for another process
+            idle.append(zenoh.open(zenoh_config("client", connect=[server.endpoint])))
+        other = subprocess.run([sys.executable, "-c", "import sys; from tcsm.client import MapClient; "
+                                "print([m.id for m in MapClient.zenoh(connect=[sys.argv[1]]).list_maps()])",
+                                server.endpoint], capture_output=True, text=True, timeout=120)
+        assert other.returncode == 0, other.stderr
+        assert other.stdout.strip() == "['open']"
+        idle.append(zenoh.open(zenoh_config("client", connect=[server.endpoint])))  # the last place
+        with pytest.raises(NoServerError, match=r"holds its limit of sessions \(setting max_bus_sessions\)"):
+            MapClient.zenoh(connect=[server.endpoint])
+        idle.pop().close()
+        wait_until(lambda: _can_connect(server.endpoint), 20, "a session closed making room")
+    finally:
+        for session in idle:
+            session.close()
+        server.stop()
+
+
+def _can_connect(endpoint: str) -> bool:
+    try:
+        with MapClient.zenoh(connect=[endpoint]) as client:
+            return [m.id for m in client.list_maps()] == ["open"]
+    except NoServerError:
+        return False
+
+
 def test_a_server_at_its_map_limit_refuses_one_more_on_both_transports(tmp_path):
     server = BusServer(tmp_path / "tcsm.db", "--max-maps", "2")
     try:
