@@ -50,7 +50,8 @@ class MapClient:
     @classmethod
     def zenoh(cls, *, session=None, connect: list[str] | None = None, **options) -> MapClient:
         """Over zenoh: an open session, or endpoints to connect to (e.g. ["tcp/127.0.0.1:7447"]);
-        options: token, timeout_s, retries."""
+        options: token, server_key (the server's `ed25519:...` key, or a list of keys: only replies
+        signed by one of them are taken), timeout_s, retries."""
         return cls(ZenohTransport(session=session, connect=connect, **options))
 
     def close(self) -> None:

@@ -8,7 +8,9 @@ the replica fetches a fresh snapshot before it applies more (`resyncs` counts th
 `removed` names the voxels the server removed in that range (a map with free space `decay`):
 the replica drops them. A delta that claims a seq beyond what the server answers it has (a
 stats query) is refused and counted (`deltas_refused`): on a bus without tokens anyone can put
-on the delta key (with tokens the router lets only the server publish there). A server
+on the delta key (with tokens the router lets only the server publish there). Given the server's
+key (`server_key`), the replica takes only deltas and snapshots the server signed
+(`tcsm.schemas.signing`), and counts the others in `deltas_refused`. A server
 that comes up (its liveliness token appears: a restart, or this session reconnecting) makes it
 fetch one too: the deltas published while its session was away are not followed by a gap it
 could see if the load stopped meanwhile.
@@ -35,9 +37,12 @@ class MapReplica:
     """The voxels (index, label, confidence) of one map, as of `seq`."""
 
     def __init__(self, map_id: str, *, session=None, connect: list[str] | None = None, token: str | None = None,
-                 timeout_s: float = 30.0):
+                 server_key: str | list[str] | None = None, timeout_s: float = 30.0):
         self.map_id = map_id
-        self.transport = ZenohTransport(session=session, connect=connect, token=token, timeout_s=timeout_s)
+        # With the server's key (its `ed25519:...`, from `tcsm serve`'s start lines or /healthz), only
+        # deltas and snapshots the server signed are taken: nobody else on the bus can forge them.
+        self.transport = ZenohTransport(session=session, connect=connect, token=token, server_key=server_key,
+                                        timeout_s=timeout_s)
         self.seq = 0
         self.resyncs = 0
         self.deltas_applied = 0
@@ -116,7 +121,9 @@ class MapReplica:
                 elif item == "check":
                     self._resync()
                 else:
-                    self._apply(unpackb(item.payload.to_bytes()))
+                    payload = item.payload.to_bytes()
+                    if self._signed_by_the_server(payload, item.attachment):
+                        self._apply(unpackb(payload))
             except CodecError as error:
                 log.warning("a delta of map %s did not decode: %s", self.map_id, error)
             except Exception:  # noqa: BLE001 - keep following; the next gap resyncs
@@ -124,6 +131,16 @@ class MapReplica:
                 if not self._stopped:
                     time.sleep(0.5)
                     self._inbox.put("check")
+
+    def _signed_by_the_server(self, payload: bytes, attachment) -> bool:
+        verifier = self.transport.verifier
+        if verifier is None:
+            return True  # no key given: the seq check below is all a replica can do
+        if verifier.verify(keys.delta(self.map_id), payload, None if attachment is None else attachment.to_bytes()):
+            return True
+        self.deltas_refused += 1
+        log.warning("map %s: refused a delta not signed by the server's key", self.map_id)
+        return False
 
     def _resync(self, first: bool = False) -> None:
         snapshot = self.transport.call("snapshot", self.map_id)

@@ -8,12 +8,16 @@ decode them with `tcsm.schemas.codec`; both raise TcsmError with the server's st
 from __future__ import annotations
 
 import json
+import logging
 import time
 from typing import Any
 
 from tcsm.schemas import keys
 from tcsm.schemas.codec import CodecError, packb, unpackb
 from tcsm.schemas.operations import OPERATIONS
+from tcsm.schemas.signing import NONCE_PARAMETER, Verifier, new_nonce
+
+log = logging.getLogger("tcsm.client")
 
 
 class TcsmError(Exception):
@@ -114,12 +118,16 @@ class ZenohTransport:
     """The same operations over a zenoh session: queries to the map's owner, puts for poses."""
 
     def __init__(self, *, session=None, connect: list[str] | None = None, token: str | None = None,
-                 timeout_s: float = 30.0, retries: int = 3) -> None:
+                 server_key: str | list[str] | None = None, timeout_s: float = 30.0, retries: int = 3) -> None:
         import zenoh
 
         from tcsm.schemas.zenoh_config import credentials, zenoh_config
 
         self._zenoh = zenoh
+        # With the server's key, a reply counts only if the server signed it for this query: on an
+        # open bus anyone may declare a queryable on the server's keys (tcsm.schemas.signing).
+        self.verifier = None if server_key is None else Verifier(server_key)
+        self.replies_refused = 0  # replies not signed by a trusted server key, set aside
         self._own_session = session is None
         if session is None:
             mode = "client" if connect else "peer"
@@ -171,8 +179,7 @@ class ZenohTransport:
         attempts = 1 + (self.retries if operation.safe_to_retry else 0)
         for attempt in range(attempts):
             try:
-                (answer,) = self._get(key, wanted, payload)
-                return answer
+                return self._get(key, wanted, payload)[0]
             except TcsmError as error:
                 if error.status != 503 or attempt + 1 == attempts or isinstance(error, NoServerError):
                     raise
@@ -181,18 +188,30 @@ class ZenohTransport:
 
     def _get(self, key: str, params: dict, payload: bytes | None, *, all_replies: bool = False) -> list:
         zenoh = self._zenoh
+        nonce = ""
+        if self.verifier is not None:
+            nonce = new_nonce()
+            params = {**params, NONCE_PARAMETER: nonce}
         selector = zenoh.Selector(key, params)
         options = {"timeout": self.timeout_s}
-        if all_replies:
+        if all_replies or self.verifier is not None:
+            # Every reply, not zenoh's one per key: a forged one must not hide the server's.
             options["consolidation"] = zenoh.ConsolidationMode.NONE
         if payload is not None:
             options["payload"] = payload
         if self.attachment is not None:
             options["attachment"] = self.attachment
-        answers = []
+        answers, errors = [], []
         for reply in self.session.get(selector, **options):
             if reply.ok is not None:
                 data = reply.ok.payload.to_bytes()
+                if self.verifier is not None:
+                    signature = reply.ok.attachment
+                    if not self.verifier.verify(str(reply.ok.key_expr), data,
+                                                None if signature is None else signature.to_bytes(), nonce):
+                        self.replies_refused += 1
+                        log.warning("set aside a reply on %s not signed by the server's key", key)
+                        continue
                 if str(reply.ok.encoding).startswith("application/octet-stream"):
                     answers.append(data)
                     continue
@@ -205,9 +224,15 @@ class ZenohTransport:
                 if status is None and detail == ZENOH_TIMEOUT:
                     # zenoh's own reply when the timeout passes with the query unanswered: the
                     # server may have taken it and died, or be slow; not a server error.
-                    raise NoReplyError(f"no reply to {key} within {self.timeout_s} s")
-                raise TcsmError(status or 500, detail)
+                    errors.append(NoReplyError(f"no reply to {key} within {self.timeout_s} s"))
+                else:  # error replies carry no signature: one counts only if no answer came
+                    errors.append(TcsmError(status or 500, detail))
+        if errors and not answers:
+            raise errors[0]
         if not answers and not all_replies:
+            if self.replies_refused and self.verifier is not None:
+                raise NoServerError(f"no reply to {key} signed by the server's key within {self.timeout_s} s "
+                                    f"(set aside {self.replies_refused} replies so far that were not)")
             map_id = key.split("/")[1]
             raise NoServerError(f"no tcsm server on this zenoh network owns map {map_id!r} (no reply to {key} "
                                 f"within {self.timeout_s} s)")

@@ -403,6 +403,8 @@ class Health(_Model):
     status: Literal["ok"]
     maps: int
     version: str
+    server_key: str = Field(description="the public key that signs the server's zenoh replies and deltas "
+                                        "(give it to MapClient.zenoh / MapReplica as server_key)")
 
 
 # ---------------------------------------------------------------------- query parameters

@@ -471,7 +471,8 @@ health_router = APIRouter(tags=["service"])
 @route(health_router, "healthz")
 def healthz(request: Request, service: ServiceDep):
     """Liveness: the server is up and its store answers (no token needed)."""
-    return answer(request, api.Health(status="ok", maps=len(service.map_ids()), version=version("tcsm")))
+    return answer(request, api.Health(status="ok", maps=len(service.map_ids()), version=version("tcsm"),
+                                      server_key=service.signer.public_key))
 
 
 @route(health_router, "metrics", responses={200: {"content": {"text/plain": {}}}})

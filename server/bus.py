@@ -54,6 +54,7 @@ from pydantic import BaseModel, ValidationError
 from tcsm.schemas import api, keys
 from tcsm.schemas.codec import CodecError, encode_answer, packb
 from tcsm.schemas.operations import BY_ZENOH, OPERATIONS, Operation
+from tcsm.schemas.signing import NONCE_PARAMETER
 from tcsm.schemas.voxels import unpack_keys
 from tcsm.schemas.zenoh_config import DEFAULT_SERVER_ENDPOINT, bus_user, zenoh_config
 from tcsm.server.auth import AuthError, Authority, Token
@@ -68,6 +69,7 @@ INGEST_WORKERS = 2  # take observations and poses (puts and acknowledged ingests
 MAX_PENDING_SAMPLES = 256  # best-effort observations waiting beyond this are dropped (and counted)
 JSON = zenoh.Encoding.APPLICATION_JSON
 MSGPACK = zenoh.Encoding("application/msgpack")
+MAX_NONCE_CHARS = 64
 
 
 def session_config(settings: ServerSettings, security: dict[str, Any] | None = None) -> zenoh.Config:
@@ -380,6 +382,7 @@ class Bus:
         key = str(query.key_expr)
         params = dict(query.parameters)
         accept = params.pop("accept", None)
+        nonce = params.pop(NONCE_PARAMETER, "")
         try:
             if key == keys.MAPS:
                 map_id, op = None, OPERATIONS["list_maps"]
@@ -391,6 +394,8 @@ class Bus:
             self.authority.check(token, op.scope, map_id)
             if accept not in (None, "json", "msgpack"):
                 raise ServiceError(f"accept must be json or msgpack, got {accept!r}", 422)
+            if len(nonce) > MAX_NONCE_CHARS:
+                raise ServiceError(f"nonce must be at most {MAX_NONCE_CHARS} characters, got {len(nonce)}", 422)
             body = self._decode(query.payload) if query.payload else None
             answer = HANDLERS[op.name](self, token, map_id, read_params(op, params), body)
         except (ServiceError, AuthError) as error:
@@ -408,11 +413,14 @@ class Bus:
                             encoding=JSON)
             return
         if isinstance(answer, bytes):
-            query.reply(query.key_expr, zenoh.ZBytes(answer), encoding=zenoh.Encoding.APPLICATION_OCTET_STREAM)
-            return
-        as_json = accept == "json" or (accept is None and isinstance(answer, BaseModel))
-        query.reply(query.key_expr, zenoh.ZBytes(encode_answer(answer, as_msgpack=not as_json)),
-                    encoding=JSON if as_json else MSGPACK)
+            payload, encoding = answer, zenoh.Encoding.APPLICATION_OCTET_STREAM
+        else:
+            as_json = accept == "json" or (accept is None and isinstance(answer, BaseModel))
+            payload, encoding = encode_answer(answer, as_msgpack=not as_json), JSON if as_json else MSGPACK
+        # Signed, so a client holding the server's key can tell this reply from one anyone on the
+        # bus could send (tcsm.schemas.signing); the nonce makes it this query's.
+        query.reply(query.key_expr, zenoh.ZBytes(payload), encoding=encoding,
+                    attachment=self.service.signer.sign(key, payload, nonce))
 
     # ------------------------------------------------------------------ deltas
     def _forget(self, map_id: str) -> None:
@@ -455,11 +463,13 @@ class Bus:
                                                        congestion_control=zenoh.CongestionControl.BLOCK,
                                                        reliability=zenoh.Reliability.RELIABLE)
             self._publishers[map_id] = publisher
-        publisher.put(zenoh.ZBytes(packb({
+        payload = packb({
             "map_id": map_id, "seq_from": seq_from, "seq_to": seq, "count": len(cloud),
             "index": cloud.index.astype(np.int32, copy=False), "label": cloud.label.astype(np.uint16, copy=False),
             "confidence": cloud.confidence.astype(np.float32, copy=False),
-            "removed": removed.astype(np.int32, copy=False)})), encoding=MSGPACK)
+            "removed": removed.astype(np.int32, copy=False)})
+        publisher.put(zenoh.ZBytes(payload), encoding=MSGPACK,
+                      attachment=self.service.signer.sign(keys.delta(map_id), payload))
         self._published[map_id] = seq
 
 

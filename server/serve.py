@@ -41,8 +41,9 @@ def register(subparsers) -> None:
     parser.set_defaults(func=run)
 
 
-def start_lines(settings) -> str:
-    """What `tcsm serve` prints when it starts: where its database, dashboard, docs and bus are."""
+def start_lines(settings, server_key: str) -> str:
+    """What `tcsm serve` prints when it starts: where its database, dashboard, docs and bus are,
+    and the key that signs what it sends on the bus."""
     host = f"[{settings.host}]" if ":" in settings.host else settings.host
     url = f"http://{host}:{settings.port}"
     lines = [f"tcsm serve: {settings.db} on {url}", f"  dashboard: {url}/", f"  API docs:  {url}/docs and {url}/redoc"]
@@ -52,6 +53,7 @@ def start_lines(settings) -> str:
         listen, connect = session_endpoints(settings)
         lines.append(f"  zenoh:     router listening on {', '.join(listen) or 'nothing'}"
                      + (f", connecting to {', '.join(connect)}" if connect else ""))
+        lines.append(f"  signed by: {server_key}")
     else:
         lines.append("  zenoh:     off (--no-zenoh)")
     return "\n".join(lines)
@@ -79,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
     import uvicorn
 
+    from tcsm.schemas.signing import Signer
     from tcsm.server.app import create_app, open_store
     from tcsm.server.connections import protocol_class
     from tcsm.server.store import StoreError
@@ -98,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"tcsm serve: {error}", file=sys.stderr)
         return 1
     try:
-        print(start_lines(settings), flush=True)
+        print(start_lines(settings, Signer(store.signing_key()).public_key), flush=True)
         uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level, workers=1,
                     timeout_graceful_shutdown=10, timeout_keep_alive=settings.keep_alive_timeout_s,
                     http=protocol_class(settings))

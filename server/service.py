@@ -26,6 +26,7 @@ from tcsm.schemas.camera import IntrinsicsError, PoseError, validate_pose
 from tcsm.schemas.codec import CodecError, LimitError, check_elements, loads_json, unpackb
 from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.palette import agent_colour, class_colours, structure_ids
+from tcsm.schemas.signing import Signer
 from tcsm.schemas.voxels import VoxelObservation, observation_from_wire, unpack_keys, voxel_centers
 from tcsm.server.admission import Admission, Busy
 from tcsm.server.export import export_sqlite, write_ply
@@ -149,6 +150,7 @@ class MapService:
                  max_labels: int = 4096,
                  max_voxels_in_flight: int = 4_000_000) -> None:
         self.store = store
+        self.signer = Signer(store.signing_key())  # signs what the bus sends (tcsm.schemas.signing)
         self.admission = Admission(max_voxels_in_flight)
         self.max_maps = max_maps
         self.max_labels = max_labels

@@ -10,6 +10,7 @@ import threading
 import time
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 import store_child
@@ -457,6 +458,82 @@ def test_a_replica_refuses_a_forged_delta_and_goes_on_following_the_server(tmp_p
                 ack = http.post_frame("home", store_child.stream_frame(1))  # the real ones go on
                 assert replica.wait_for(ack.seq) and replica.deltas_applied >= 1
                 assert len(replica.voxels()["index"]) == http.stats("home").voxels
+    finally:
+        server.stop()
+
+
+def _forged_delta(seq: int) -> bytes:
+    return packb({"map_id": "home", "seq_from": seq, "seq_to": seq, "count": 2,
+                  "index": np.array([[900, 900, 900], [901, 900, 900]], np.int32),
+                  "label": np.zeros(2, np.uint16), "confidence": np.ones(2, np.float32),
+                  "removed": np.zeros((0, 3), np.int32)})
+
+
+def _holds_forged_voxels(replica: MapReplica) -> bool:
+    return (900, 900, 900) in set(map(tuple, replica.voxels()["index"].tolist()))
+
+
+def test_with_the_servers_key_only_what_the_server_signed_is_taken(tmp_path):
+    """On an open bus anyone may answer for the server or put a delta within the server's seqs,
+    which no seq check can tell from the server's. Given the server's key (its /healthz and start
+    lines), clients and replicas set aside every reply and delta the server did not sign."""
+    server = BusServer(tmp_path / "tcsm.db", "--no-zenoh-deltas")
+    try:
+        server_key = httpx.get(f"{server.url}/healthz").json()["server_key"]
+        assert server_key.startswith("ed25519:") and f"signed by: {server_key}" in server.process.output()
+        with MapClient.http(server.url) as http, \
+                zenoh.open(zenoh_config("client", connect=[server.endpoint])) as forger:
+            http.create_map("home", voxel_size_m=0.1)
+            http.register_labels("home", store_child.NAMES)
+            http.post_frame("home", store_child.stream_frame(0))
+            evil = b'{"maps": [{"id": "evil-map", "voxel_size_m": 0.1}]}'
+            answering = [forger.declare_queryable(keys.MAPS, lambda q: q.reply(keys.MAPS, evil)),
+                         forger.declare_queryable(keys.query("home", "stats"),
+                                                  lambda q: q.reply(q.key_expr, b'{"seq": 1000000000}'))]
+            with MapClient.zenoh(connect=[server.endpoint]) as trusting:  # no key: the forgery is taken
+                assert "evil-map" in [m["id"] for m in trusting.transport.call("list_maps")["maps"]]
+            with MapClient.zenoh(connect=[server.endpoint], server_key=server_key) as keyed:
+                assert [m.id for m in keyed.list_maps()] == ["home"]
+                assert keyed.stats("home").seq == 1
+                assert keyed.transport.replies_refused == 2
+            for queryable in answering:
+                queryable.undeclare()
+            # A delta within the server's seqs: the server is at 2 (this server publishes no deltas,
+            # so the forger's is the only one), and the replica without the key takes it.
+            with MapReplica("home", connect=[server.endpoint]) as trusting, \
+                    MapReplica("home", connect=[server.endpoint], server_key=server_key) as keyed:
+                assert trusting.wait_for(1) and keyed.wait_for(1)
+                http.post_frame("home", store_child.stream_frame(1))
+                forger.put(keys.delta("home"), _forged_delta(2))
+                wait_until(lambda: trusting.seq == 2 and keyed.deltas_refused == 1, 20, "the forged delta arriving")
+                assert _holds_forged_voxels(trusting)
+                assert keyed.seq == 1 and not _holds_forged_voxels(keyed)
+            with pytest.raises(ValueError, match=r"a server key is ed25519:<base64 of 32 bytes>"):
+                MapClient.zenoh(connect=[server.endpoint], server_key="ed25519:c2hvcnQ=")
+    finally:
+        server.stop()
+
+
+def test_a_replica_with_the_servers_key_follows_its_signed_deltas(tmp_path):
+    server = BusServer(tmp_path / "tcsm.db", "--zenoh-deltas")
+    try:
+        server_key = httpx.get(f"{server.url}/healthz").json()["server_key"]
+        with MapClient.http(server.url) as http:
+            http.create_map("home", voxel_size_m=0.1)
+            http.register_labels("home", store_child.NAMES)
+            http.post_frame("home", store_child.stream_frame(0))
+            with MapReplica("home", connect=[server.endpoint], server_key=server_key) as replica:
+                assert replica.wait_for(1)
+                for i in (1, 2):
+                    ack = http.post_frame("home", store_child.stream_frame(i))
+                assert replica.wait_for(ack.seq) and replica.deltas_applied >= 1 and replica.deltas_refused == 0
+                assert len(replica.voxels()["index"]) == http.stats("home").voxels
+        server.stop()
+        restarted = ServerProcess(tmp_path / "tcsm.db", "--zenoh-listen", server.endpoint)
+        try:  # the key is the database's: the same after a restart
+            assert httpx.get(f"{restarted.url}/healthz").json()["server_key"] == server_key
+        finally:
+            restarted.stop()
     finally:
         server.stop()
 

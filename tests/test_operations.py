@@ -48,7 +48,9 @@ def test_the_table_is_consistent():
         assert (op.method is None) == (op.path is None), op.name
         assert op.key_kind[0] in ("q", "admin", "ingest", "put", "maps", ""), op.name
         assert (op.body == "json") <= (op.body_model is not None), f"{op.name}: a JSON body needs its model"
-        assert (op.params is None) or op.method == "GET", f"{op.name}: query parameters on a {op.method}"
+        # A write's input is its body; a DELETE has none, so it names what it deletes in its query
+        # (a label's name may hold any character: not a path segment).
+        assert (op.params is None) or op.method in ("GET", "DELETE"), f"{op.name}: query parameters on a {op.method}"
 
 
 def test_every_route_is_an_operation_of_the_table_and_every_operation_has_its_route():

@@ -236,6 +236,11 @@ class Store:
             state.check_usable()  # under the lock: a failed apply marks the map before letting it go
             return fn(state.map)
 
+    def signing_key(self) -> bytes:
+        """The server's private signing key (made with the database; tcsm.schemas.signing)."""
+        (key,) = self._reader().execute("SELECT signing_key FROM server WHERE id = 1").fetchone()
+        return bytes(key)
+
     def _reader(self) -> sqlite3.Connection:
         """This thread's read-only connection (WAL readers never block the writer)."""
         connection = getattr(self._readers, "connection", None)

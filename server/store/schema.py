@@ -11,7 +11,8 @@ Tables (docs/ARCHITECTURE.md "The store"):
   `log_format` names, `tcsm.server.store.log_format`) is kept until a checkpoint has written its
   effect into `blocks`;
 - `agents`: per map and agent, the last seq, stamp and pose, and the number of observations;
-- `objects`: the object inventory at the last checkpoint (`tcsm.server.objects`).
+- `objects`: the object inventory at the last checkpoint (`tcsm.server.objects`);
+- `server`: one row, the server's signing key (`tcsm.schemas.signing`).
 
 Everything here reads or writes through a connection it is given; the writer owns the one that
 writes.
@@ -28,6 +29,7 @@ import numpy as np
 import sqlite_utils
 from sqlite_utils.migrations import Migrations
 
+from tcsm.schemas.signing import new_private_key
 from tcsm.server.map import MapSettings, SemanticMap
 from tcsm.server.objects import MapObject, no_cyclic_gc
 from tcsm.server.serializer import decode_blocks
@@ -103,8 +105,16 @@ def m007_retired_labels(db: sqlite_utils.Database) -> None:
     pass
 
 
+@migrations()
+def m008_server_key(db: sqlite_utils.Database) -> None:
+    # The server's signing key (tcsm.schemas.signing), made once with the database so that replicas
+    # which pinned its public key keep trusting the server across restarts.
+    db["server"].create({"id": int, "signing_key": bytes}, pk="id")
+    db["server"].insert({"id": 1, "signing_key": new_private_key()})
+
+
 KNOWN_MIGRATIONS = ("m001_initial", "m002_objects", "m003_agent_poses", "m004_free_space", "m005_log_format",
-                    "m006_depth_edge_ratio", "m007_retired_labels")
+                    "m006_depth_edge_ratio", "m007_retired_labels", "m008_server_key")
 OBJECT_COLUMNS = ("map_id", "object_id", "label_id", "label", "x", "y", "z", "min_x", "min_y", "min_z", "max_x",
                   "max_y", "max_z", "mean_confidence", "max_confidence", "voxels", "first_seen_seq",
                   "last_seen_seq", "agents")
