@@ -594,8 +594,8 @@ class MapService:
                 raise ValueError(f"stamp_s must be a finite number, got {pose.stamp_s}")
         except ValueError as error:
             raise Invalid(str(error)) from None
-        agent = self.store.set_pose(map_id, agent_id, T_W_S, pose.stamp_s)
-        return _agent_public(agent, [a.agent_id for a in self.store.agents(map_id)].index(agent_id))
+        agent, rank = self.store.set_pose(map_id, agent_id, T_W_S, pose.stamp_s)
+        return _agent_public(agent, rank)
 
     @_unknown_map_is_404
     def set_online(self, map_id: str, agent_id: str, online: bool) -> None:

@@ -12,6 +12,7 @@ import sqlite3
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -369,3 +370,40 @@ def test_a_lock_file_made_a_symlink_is_refused_and_its_target_untouched(db_path,
     Path(f"{db_path}.lock").unlink()
     with Store(db_path) as store:
         assert store.map_ids() == []
+
+
+def test_a_pose_costs_the_same_among_twenty_thousand_agents(tmp_path):
+    """Issue 31: a pose cost time in proportion to the map's agents (its colour was found by
+    sorting them all), so 10^5 agent ids took the pose rate from 120/s to 7/s. Its rank is now a
+    bisection of the ids kept in order; the colour it answers is still the agent's in the list."""
+    from tcsm.schemas import api
+    from tcsm.server.service import MapService
+
+    store = Store(tmp_path / "agents.db")
+    try:
+        service = MapService(store)
+        store.create_map("few")
+        store.create_map("many")
+        ids = [f"robot-{i:05d}" for i in range(20_000)]
+        random.Random(0).shuffle(ids)
+        for agent_id in ids:
+            store.set_pose("many", agent_id, np.eye(4))
+        pose = api.PoseCreate(T_W_S=np.eye(4).tolist())
+        service.set_pose("few", "robot-00000", pose)
+
+        def seconds_for_poses(map_id: str) -> float:
+            started = time.perf_counter()
+            for _ in range(300):
+                service.set_pose(map_id, "robot-00000", pose)
+            return time.perf_counter() - started
+
+        many = min(seconds_for_poses("many") for _ in range(3))
+        few = min(seconds_for_poses("few") for _ in range(3))
+        assert many / few < 3, f"a pose among 20,000 agents costs {many / few:.1f}x one among one"
+        listed = service.agents("many").agents
+        assert [a.agent_id for a in listed] == sorted(ids)
+        for k in (0, 1, 7_777, 19_999):
+            assert service.set_pose("many", listed[k].agent_id, pose).colour == listed[k].colour
+        assert service.set_pose("many", "robot-0", pose).colour == service.agents("many").agents[0].colour
+    finally:
+        store.close()

@@ -145,12 +145,15 @@ class Store:
         return future
 
     # ------------------------------------------------------------------ agents
-    def set_pose(self, map_id: str, agent_id: str, T_W_S: np.ndarray, stamp_s: float | None = None) -> AgentInfo:
-        """Record an agent's pose heartbeat. Poses are kept in memory and written at checkpoints:
-        a pose is superseded by the next one within seconds, so it is not worth an fsync."""
-        info = self._state(map_id).agent(agent_id)
+    def set_pose(self, map_id: str, agent_id: str, T_W_S: np.ndarray,
+                 stamp_s: float | None = None) -> tuple[AgentInfo, int]:
+        """Record an agent's pose heartbeat; the agent as it is now and its rank among the map's
+        agents by id. Poses are kept in memory and written at checkpoints: a pose is superseded
+        by the next one within seconds, so it is not worth an fsync."""
+        state = self._state(map_id)
+        info = state.agent(agent_id)
         info.set_pose(T_W_S, stamp_s, time.time())
-        return info.copy()
+        return info.copy(), state.agent_rank(agent_id)
 
     def set_online(self, map_id: str, agent_id: str, online: bool) -> None:
         """Whether an agent is up (its liveliness token), kept in memory only."""

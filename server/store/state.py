@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 import collections
 import dataclasses
 import threading
@@ -92,8 +93,14 @@ class MapState:
     inventory: ObjectInventory = dataclasses.field(init=False, repr=False)
     checkpoint_lock: threading.Lock = dataclasses.field(init=False, repr=False)  # one checkpoint at a time
     checkpoint_scheduled: bool = False  # the writer handed one to the checkpoint thread
+    # The agents' ids in order, so an agent's rank (its colour) costs a bisection, not a sort of
+    # them all: a pose must cost the same with 10^5 agents as with one.
+    agent_ids: list[str] = dataclasses.field(init=False, repr=False)
+    agents_lock: threading.Lock = dataclasses.field(init=False, repr=False)  # a new agent at a time
 
     def __post_init__(self) -> None:
+        self.agent_ids = sorted(self.agents)
+        self.agents_lock = threading.Lock()
         self.set_labels(self.labels)
         self.inventory = ObjectInventory(self.settings.voxel_size_m, baseline=lambda: self.objects)
         self.checkpoint_lock = threading.Lock()
@@ -116,7 +123,17 @@ class MapState:
 
     def agent(self, agent_id: str) -> AgentInfo:
         info = self.agents.get(agent_id)
-        return info if info is not None else self.agents.setdefault(agent_id, AgentInfo(agent_id))
+        if info is not None:
+            return info
+        with self.agents_lock:
+            if agent_id not in self.agents:
+                bisect.insort(self.agent_ids, agent_id)
+                self.agents[agent_id] = AgentInfo(agent_id)
+            return self.agents[agent_id]
+
+    def agent_rank(self, agent_id: str) -> int:
+        """The agent's place among the map's agents by id (which picks its colour)."""
+        return bisect.bisect_left(self.agent_ids, agent_id)
 
     def check_usable(self) -> None:
         if self.failed is not None:
