@@ -7,7 +7,11 @@ label and a confidence per pixel (`UNLABELED` where nothing was detected). Per v
   depth and the visibility factor `min(1, pixels / full_view_pixels)` with how little of it shows
   (below `min_pixels` it is never detected);
 - a detected instance is confused, with probability `confusion`, with a similar class
-  (`SIMILAR`: chair/sofa/armchair, tv_monitor/cabinet/picture, ...);
+  (`SIMILAR`: chair/sofa/armchair, tv_monitor/cabinet/picture, ...); with `confusion_frames` > 0
+  the confusion persists: the same instance is reported as the same wrong class in the next
+  views that detect it, for a number of frames drawn from a geometric distribution with that mean (a real
+  segmenter's mistake comes from how the object looks, so it repeats while the view is alike,
+  which is what lets a false label gather confidence in a map; 0: each frame draws afresh);
 - confidences are Beta-distributed, one draw per instance plus per-pixel jitter: right labels
   from `right_beta`, wrong ones from `wrong_beta` (lower);
 - the labels bleed `bleed_px` pixels across instance boundaries;
@@ -54,6 +58,7 @@ class NoiseParams:
     pixel_jitter: float = 0.03
     bleed_px: int = 2
     false_positives: float = 0.3
+    confusion_frames: float = 0.0  # mean further frames a confusion persists (0: drawn afresh each frame)
 
 
 PRESETS = {
@@ -76,7 +81,10 @@ class SegmentationNoise:
                 raise ValueError(f"unknown noise preset {preset!r}; presets: {', '.join(PRESETS)}")
             preset = PRESETS[preset]
         self.params = replace(preset, **overrides)
+        if self.params.confusion_frames < 0:
+            raise ValueError(f"confusion_frames must be >= 0, got {self.params.confusion_frames}")
         self.rng = np.random.default_rng(seed)
+        self._held: dict[int, tuple[str, int]] = {}  # instance id -> (its wrong label, frames it still holds)
 
     def __call__(self, instance: np.ndarray, class_id: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray,
                                                                                               np.ndarray]:
@@ -122,8 +130,17 @@ class SegmentationNoise:
             if rng.random() >= chance:
                 continue
             label = truth
-            if truth in SIMILAR and rng.random() < p.confusion:
+            held = self._held.pop(k - 1, None) if p.confusion_frames else None
+            if held is not None:
+                label, frames_left = held
+                if frames_left > 1:
+                    self._held[k - 1] = (label, frames_left - 1)
+            elif truth in SIMILAR and rng.random() < p.confusion:
                 label = str(rng.choice(SIMILAR[truth]))
+                if p.confusion_frames:
+                    frames = int(rng.geometric(1.0 / (1.0 + p.confusion_frames))) - 1  # mean confusion_frames
+                    if frames:
+                        self._held[k - 1] = (label, frames)
             a, b = p.right_beta if label == truth else p.wrong_beta
             reported[k] = CLASS_ID[label]
             confidence[k] = rng.beta(a, b) if b > 0 else 1.0

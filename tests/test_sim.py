@@ -289,6 +289,43 @@ def test_noise_presets_move_the_confusion_statistics_in_the_documented_direction
         SegmentationNoise("psychedelic")
 
 
+def repeated_confusions(confusion_frames: float) -> tuple[int, int]:
+    """Over a slow turn on the spot (the same objects in view frame after frame): of the objects
+    confused in one frame and detected in the next, how many carry the same wrong label again."""
+    scene = generate_house(0)
+    sim = Simulator(scene)
+    noise = SegmentationNoise("glee-like", seed=3, confusion=0.3, confusion_frames=confusion_frames)
+    start = make_episodes(scene, sim.grid, 1, seed=2)[0].start_xy
+    confused_before: dict[int, int] = {}
+    again = pairs = 0
+    for step in range(48):
+        view = sim.render(BodyState(*start, step * 0.05))
+        labels, _ = noise(view.instance, view.class_id, view.depth_m)
+        confused_now = {}
+        for instance in np.unique(view.instance[view.instance >= 10]).tolist():
+            pixels = view.instance == instance
+            reported = np.bincount(labels[pixels]).argmax()
+            if reported == UNLABELED:
+                continue
+            if instance in confused_before:
+                pairs += 1
+                again += int(reported == confused_before[instance])
+            if reported != view.class_id[pixels][0]:
+                confused_now[instance] = int(reported)
+        confused_before = confused_now
+    return again, pairs
+
+
+def test_a_persistent_confusion_repeats_in_the_next_views_and_a_fresh_one_seldom_does():
+    fresh_again, fresh_pairs = repeated_confusions(0.0)
+    held_again, held_pairs = repeated_confusions(4.0)
+    assert fresh_pairs >= 10 and held_pairs >= 10
+    assert fresh_again / fresh_pairs < 0.4  # a new draw: confused again (0.3), the same way (1 of 1-3)
+    assert held_again / held_pairs > 0.6  # mean 4 more frames: 4 of 5 go on
+    with pytest.raises(ValueError, match="confusion_frames must be >= 0"):
+        SegmentationNoise("glee-like", confusion_frames=-1)
+
+
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 10_000), shape=st.tuples(st.integers(1, 12), st.integers(1, 12)), ids=st.integers(1, 4))
 def test_instance_boundaries_are_where_the_3x3_morphological_gradient_is_not_zero(seed, shape, ids):
