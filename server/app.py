@@ -507,7 +507,8 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
                                        max_body_bytes=settings.max_body_bytes,
                                        max_body_elements=settings.max_body_elements, max_maps=settings.max_maps,
                                        max_labels=settings.max_labels,
-                                       max_voxels_in_flight=settings.max_voxels_in_flight)
+                                       max_voxels_in_flight=settings.max_voxels_in_flight,
+                                       admission_wait_s=settings.admission_wait_s)
         app.state.metrics = Metrics(store)
         app.state.events = EventHub()
         store.add_listener(app.state.events.applied)

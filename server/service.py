@@ -148,10 +148,10 @@ class MapService:
     def __init__(self, store: Store, *, max_query_voxels: int = 2_000_000, ingest_timeout_s: float = 30.0,
                  max_body_bytes: int = 32 * 2**20, max_body_elements: int = 1_000_000, max_maps: int = 1000,
                  max_labels: int = 4096,
-                 max_voxels_in_flight: int = 4_000_000) -> None:
+                 max_voxels_in_flight: int = 4_000_000, admission_wait_s: float = 1.0) -> None:
         self.store = store
         self.signer = Signer(store.signing_key())  # signs what the bus sends (tcsm.schemas.signing)
-        self.admission = Admission(max_voxels_in_flight)
+        self.admission = Admission(max_voxels_in_flight, admission_wait_s)
         self.max_maps = max_maps
         self.max_labels = max_labels
         self.max_query_voxels = max_query_voxels

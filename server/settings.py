@@ -35,7 +35,9 @@ class ServerSettings(BaseSettings):
     max_query_voxels: int = Field(2_000_000, ge=1, description="largest voxel answer; larger queries get 422")
     max_maps: int = Field(1000, ge=1, description="most maps the server holds; creating one more gets 409")
     max_voxels_in_flight: int = Field(4_000_000, ge=1, description="most voxels the heavy queries in flight "
-                                      "scan together (each its map's); one more waits 1 s, then gets 503")
+                                      "scan together (each its map's); one more waits admission_wait_s, then gets 503")
+    admission_wait_s: float = Field(1.0, ge=0, description="longest a heavy query waits for room within "
+                                    "max_voxels_in_flight before its 503")
     max_labels: int = Field(4096, ge=1, le=65535, description="most label names a map holds; registering more "
                                                                "gets 409")
     ingest_timeout_s: float = Field(30.0, gt=0, description="longest wait for an observation's commit")

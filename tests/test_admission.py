@@ -89,8 +89,10 @@ def big_map(client: MapClient, map_id: str, n: int = 400_000) -> None:
 
 def test_heavy_queries_beyond_the_budget_get_503_with_retry_after_over_rest_and_zenoh_at_once(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    # A budget of one voxel: one heavy query at a time, the others wait 1 s for it.
-    server = ServerProcess(tmp_path / "tcsm.db", "--zenoh-listen", endpoint, "--max-voxels-in-flight", "1")
+    # A budget of one voxel and no wait: one heavy query at a time, the others refused at once
+    # (with a wait, how many get in depends on how fast this machine answers each).
+    server = ServerProcess(tmp_path / "tcsm.db", "--zenoh-listen", endpoint, "--max-voxels-in-flight", "1",
+                           "--admission-wait-s", "0")
     try:
         with MapClient.http(server.url) as http, zenoh.open(zenoh_config("client", connect=[endpoint])) as session:
             big_map(http, "big")
