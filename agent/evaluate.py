@@ -81,7 +81,8 @@ def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
                    duration_s=time.monotonic() - started, free_space=free_space[client_record.map_id],
                    stale_goal_visits=client_record.stale_goal_visits, goal_moved=int(goal_moved),
                    explored_m2=client_record.explored_m2, blos_plans=client_record.blos_plans,
-                   unconfirmed_sightings=client_record.unconfirmed_sightings)
+                   unconfirmed_sightings=client_record.unconfirmed_sightings,
+                   set_aside_from_afar=client_record.set_aside_from_afar)
         with lock:
             records.append(row)
         if progress is not None:

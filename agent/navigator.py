@@ -62,6 +62,11 @@ from tcsm.schemas.frame import UNLABELED, Frame
 
 MEMORY_MODES = ("persistent", "stateless", "read-only")
 SWEEP_TURNS = 12
+# Metres: a remembered goal point counts as in view when the frame's depth at its pixel reaches
+# to within this of it (or beyond: nothing stands in front of it).
+OCCLUSION_TOLERANCE_M = 0.15
+# Pixels: goal pixels this close to where a remembered goal point projects count as the goal there.
+GOAL_PIXEL_SLACK_PX = 3
 
 
 def perceived_frame(depth_m: np.ndarray, labels: np.ndarray, confidences: np.ndarray, label_ids: np.ndarray,
@@ -89,6 +94,9 @@ class TaskResult:
     posted: int = 0
     # Where memory put the goal and the agent, there, did not see it (x, y of each visit).
     stale_goal_visits: list[tuple[float, float]] = field(default_factory=list)
+    # Remembered goals set aside from afar: their place was in view, unhidden, in `check_looks`
+    # frames that showed no goal there (x, y of each), so the agent did not walk to them.
+    set_aside_from_afar: list[tuple[float, float]] = field(default_factory=list)
     blos_plans: int = 0  # plans whose target BLOS chose
     # Frames that showed the goal close whose confirming look (the next frame from the same
     # place) did not: the agent did not stop there.
@@ -147,6 +155,15 @@ class AgentSettings:
     frontier_path_offset_m: float = 1.0
     # Frontier clusters of fewer cells are no target.
     min_frontier_cells: int = 6
+    # Metres: a remembered goal whose place is in view within this range, unhidden and large in
+    # the frame, is checked from afar: `check_looks` such frames with no goal pixels where it
+    # projects set it aside without walking to it (0: off, every remembered goal is walked to).
+    check_from_afar_m: float = 3.0
+    check_looks: int = 2
+    # A look counts only if this many of the goal's remembered points are in view and unhidden,
+    # spread over at least this many pixels (their box): a small or far view may miss what is there.
+    check_min_points: int = 20
+    check_min_pixels: int = 2000
 
 
 class NavAgent:
@@ -180,6 +197,9 @@ class NavAgent:
         self._rejected: list[np.ndarray] = []  # goal objects that were not there when the agent looked
         self._explore_target: np.ndarray | None = None
         self._goal_choice_xy: np.ndarray | None = None  # the remembered goal object headed for
+        self._heading_for: GoalChoice | None = None  # its choice, checked from afar on the way
+        self._absent_looks = 0  # frames in a row that showed its place and no goal there
+        self._checked: Observation | None = None  # the last frame checked (a frame counts once)
         start_steps = self._start_steps = self.body.steps
         known = self._confident_objects(goal)
         result = TaskResult(goal, map_id, 0, 0.0, False, bool(known), False,
@@ -277,6 +297,59 @@ class NavAgent:
         again = self._step("turn_right", result)
         return None if looked is observation or again is looked else again
 
+    def _set_aside_from_afar(self, observation: Observation, result: TaskResult) -> bool:
+        """Check the remembered goal headed for in this frame; True when it is set aside now:
+        its place was in view `check_looks` frames in a row with no goal pixels there. Most of a
+        persistent agent's loss is walking to a remembered goal that is not there (moved,
+        removed, a false detection); seen from afar, it costs no walk. The frames posted meanwhile
+        are what let a map with free-space decay forget it."""
+        s = self.settings
+        if not s.check_from_afar_m or observation is self._checked:
+            return False
+        self._checked = observation
+        look = self._goal_absent_in_view(observation, self._heading_for.points)
+        if look is None:
+            return False  # not a look: out of view, hidden, too small or too far
+        self._absent_looks = self._absent_looks + 1 if look else 0
+        if self._absent_looks < s.check_looks:
+            return False
+        where = self._heading_for.centroid_xy
+        self._rejected.append(where)
+        self._goal_choice_xy = self._heading_for = None
+        self._absent_looks = 0
+        result.set_aside_from_afar.append((float(where[0]), float(where[1])))
+        result.decisions.append("set aside from afar")
+        return True
+
+    def _goal_absent_in_view(self, observation: Observation, points_W: np.ndarray) -> bool | None:
+        """Whether this frame shows the remembered goal points' place without the goal (True),
+        with it (False), or is no look at it (None): fewer than `check_min_points` of them in
+        view beyond `stop_distance_m` and within `check_from_afar_m`, unhidden (the frame's depth
+        reaches them), or spread over fewer than `check_min_pixels`."""
+        s, k, T_W_S = self.settings, observation.intrinsics, observation.T_W_S
+        p_S = (np.asarray(points_W, float) - T_W_S[:3, 3]) @ T_W_S[:3, :3]  # R^T (p_W - t)
+        z = p_S[:, 2]
+        ahead = (z > s.stop_distance_m) & (z <= s.check_from_afar_m)
+        if ahead.sum() < s.check_min_points:
+            return None
+        p_S, z = p_S[ahead], z[ahead]
+        u = np.round(k.fx * p_S[:, 0] / z + k.cx).astype(np.int64)
+        v = np.round(k.fy * p_S[:, 1] / z + k.cy).astype(np.int64)
+        inside = (u >= 0) & (u < k.width) & (v >= 0) & (v < k.height)
+        u, v, z = u[inside], v[inside], z[inside]
+        depth = observation.depth_m[v, u]
+        unhidden = np.isfinite(depth) & (depth > 0) & (depth >= z - OCCLUSION_TOLERANCE_M)
+        if unhidden.sum() < s.check_min_points:
+            return None
+        u, v = u[unhidden], v[unhidden]
+        if (int(u.max() - u.min()) + 1) * (int(v.max() - v.min()) + 1) < s.check_min_pixels:
+            return None
+        labels, confidences = self._segment(observation)
+        goal = self.perception.classes.index(self._goal)
+        near_goal = ndimage.binary_dilation((labels == goal) & (confidences >= s.min_confidence),
+                                            iterations=GOAL_PIXEL_SLACK_PX)
+        return not bool(near_goal[v, u].any())
+
     def _semantic_points(self, label: str) -> tuple[np.ndarray, float]:
         """A class's semantic points in the map and their best confidence (0 when none)."""
         try:
@@ -329,6 +402,12 @@ class NavAgent:
         choice = None
         if decision.action == "Approach" and len(points):
             choice = self._choose_goal(objects, points, grid, path_m, wanted, xy)
+        if choice is None or self._heading_for is None \
+                or np.linalg.norm(choice.centroid_xy - self._heading_for.centroid_xy) > 0.5:
+            self._absent_looks = 0  # a new goal to check (or none)
+        self._heading_for = choice
+        if choice is not None and self._set_aside_from_afar(observation, result):
+            return observation  # plan again without it
         if choice is not None:
             points = choice.points
             nearest = points[np.argmin(np.linalg.norm(points[:, :2] - xy, axis=1))]
@@ -513,6 +592,8 @@ class NavAgent:
         while moves < s.steps_per_plan and turns < SWEEP_TURNS:
             if self.body.steps - start_steps >= s.max_steps - 1 or self._sees_goal_close(observation):
                 return observation
+            if self._heading_for is not None and self._set_aside_from_afar(observation, result):
+                return observation  # plan again without it
             xy = observation.xy
             if np.linalg.norm(grid.center(path[-1]) - xy) < 0.2:
                 break  # arrived

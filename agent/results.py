@@ -29,14 +29,15 @@ from sqlite_utils import Database
 # changing houses (dynamic): the map's free-space update, the stale goal visits, and whether the
 # goal had moved (or an instance gone) just before the task; then, added for houses at HM3D's
 # scale (issue 18): the floor area the episode added to the map's explored layer, the plans BLOS
-# chose, and the close sightings of the goal that a second look did not confirm.
+# chose, and the close sightings of the goal that a second look did not confirm; then the
+# remembered goals set aside from afar (issue 33).
 EPISODE_COLUMNS = {
     "run_id": int, "experiment": str, "unit": str, "condition": str, "scene": str, "seed": int,
     "task_index": int, "agent_id": str, "memory": str, "rule": str, "gamma": float, "strategy": str,
     "perception": str, "agents": int, "memory_tasks": int, "goal": str, "success": int, "steps": int,
     "path_length_m": float, "geodesic_m": float, "spl": float, "goal_in_memory": int, "used_blos": int,
     "duration_s": float, "free_space": str, "stale_goal_visits": int, "goal_moved": int,
-    "explored_m2": float, "blos_plans": int, "unconfirmed_sightings": int,
+    "explored_m2": float, "blos_plans": int, "unconfirmed_sightings": int, "set_aside_from_afar": int,
 }
 
 

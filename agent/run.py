@@ -50,6 +50,7 @@ class EpisodeRecord:
     explored_m2: float | None = None  # floor the episode added to the map's explored layer (None: read-only)
     blos_plans: int = 0  # plans whose target BLOS chose
     unconfirmed_sightings: int = 0  # close sightings of the goal a second look did not confirm
+    set_aside_from_afar: int = 0  # remembered goals seen missing from afar, not walked to
 
     @property
     def steps_per_m2(self) -> float | None:
@@ -73,7 +74,8 @@ def run_episode(client: MapClient, simulator: Simulator, episode: Episode, map_i
     return EpisodeRecord(agent_id, episode, success, result.steps, result.path_length_m,
                          spl(success, episode.geodesic_m, result.path_length_m), result.goal_known_at_start,
                          result.used_blos, map_id, result.goal_seen_by, len(result.stale_goal_visits),
-                         explored, result.blos_plans, result.unconfirmed_sightings)
+                         explored, result.blos_plans, result.unconfirmed_sightings,
+                         len(result.set_aside_from_afar))
 
 
 def explored_m2(client: MapClient, map_id: str, scene: Scene) -> float:
@@ -105,6 +107,7 @@ def print_record(record: EpisodeRecord, index: int) -> None:
           f"{record.steps} steps, {record.path_length_m:.1f} m walked (shortest {e.geodesic_m:.1f} m), "
           f"SPL {record.spl:.2f}, goal already in memory: {memory}{', BLOS' if record.used_blos else ''}"
           f"{f', {record.stale_goal_visits} stale goal visits' if record.stale_goal_visits else ''}"
+          f"{f', {record.set_aside_from_afar} set aside from afar' if record.set_aside_from_afar else ''}"
           f"{f', {record.unconfirmed_sightings} unconfirmed sightings' if record.unconfirmed_sightings else ''}"
           f"{f', explored {record.explored_m2:.0f} m² ({record.steps_per_m2:.1f} steps per m²)' if record.steps_per_m2 else ''}",
           flush=True)

@@ -177,12 +177,14 @@ def map_server(tmp_path_factory):
     server.stop()
 
 
-def run_task(client, simulator: Simulator, episode, map_id: str, agent_id: str):
-    """One task as `tcsm.agent.run.run_episode` runs it, keeping the TaskResult and the step log."""
+def run_task(client, simulator: Simulator, episode, map_id: str, agent_id: str, *, from_afar: bool = False):
+    """One task as `tcsm.agent.run.run_episode` runs it, keeping the TaskResult and the step log;
+    without `from_afar`, remembered goals are not checked from afar (every one is walked to)."""
     state = simulator.spawn(*episode.start_xy, episode.start_yaw_rad, agent_id=agent_id)
     log: list[tuple[str, tuple[float, float], str]] = []
+    settings = AgentSettings(max_steps=300) if from_afar else AgentSettings(max_steps=300, check_from_afar_m=0.0)
     agent = NavAgent(client, SimulatedBody(simulator, state), SimulatedPerception("perfect"), agent_id=agent_id,
-                     settings=AgentSettings(max_steps=300),
+                     settings=settings,
                      on_step=lambda action, o, mode: log.append((action, (float(o.xy[0]), float(o.xy[1])), mode)))
     result = agent.run_task(episode.goal, map_id)
     region = success_region(simulator.scene, simulator.grid, episode.goal)
@@ -222,6 +224,31 @@ def test_the_agent_records_a_stale_goal_visit_where_its_goal_was_and_searches_on
     assert found_again, result.decisions  # and found it where it is now
     # Counted once per place: the object set aside is not visited again in the task.
     assert len(result.stale_goal_visits) == len({tuple(np.round(v, 0)) for v in result.stale_goal_visits})
+
+
+@pytest.mark.slow
+def test_a_remembered_goal_seen_missing_from_afar_is_set_aside_without_walking_to_it(map_server):
+    """Issue 33: most of a persistent agent's loss was walking to a remembered goal that is not
+    there. Checked from afar, the moved toilet's old place in view twice without a toilet sets it
+    aside where it was seen, before the agent stands at it, and the search goes on to where it is."""
+    scene, after, episode, change = moved_toilet()
+    moved_simulator = Simulator(after)
+    # A start 4.5 m from the old place (seed 3's is 1.3 m: no "afar" to check from).
+    (second,) = make_episodes(after, moved_simulator.grid, 1, seed=14, goals=("toilet",))
+    assert np.linalg.norm(np.array(second.start_xy) - change.old_xy) > 4.0
+    with MapClient.http(map_server.url) as client:
+        client.create_map("from-afar")
+        run_task(client, Simulator(scene), episode, "from-afar", "robot-1", from_afar=True)
+        result, log, found_again = run_task(client, moved_simulator, second, "from-afar", "robot-1", from_afar=True)
+    assert result.goal_known_at_start
+    assert result.set_aside_from_afar and not result.stale_goal_visits, result.decisions
+    where = np.array(result.set_aside_from_afar[0])
+    assert np.linalg.norm(where - change.old_xy) < 1.0 < np.linalg.norm(where - change.new_xy)
+    modes = [mode for _, _, mode in log]
+    until = modes.index("set aside from afar") if "set aside from afar" in modes else len(log)
+    closest_m = min(np.linalg.norm(np.array(xy) - change.old_xy) for _, xy, _ in log[:until + 1])
+    assert closest_m > AgentSettings().stop_distance_m, closest_m  # it never stood at the old place
+    assert found_again, result.decisions
 
 
 def voxels_near(client, map_id: str, label: str, xy) -> int:
