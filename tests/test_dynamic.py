@@ -238,7 +238,8 @@ def test_a_remembered_goal_seen_missing_from_afar_is_set_aside_without_walking_t
     assert np.linalg.norm(np.array(second.start_xy) - change.old_xy) > 4.0
     with MapClient.http(map_server.url) as client:
         client.create_map("from-afar")
-        run_task(client, Simulator(scene), episode, "from-afar", "robot-1", from_afar=True)
+        first, _, found = run_task(client, Simulator(scene), episode, "from-afar", "robot-1", from_afar=True)
+        assert found and not first.set_aside_from_afar  # a goal that is there is never set aside
         result, log, found_again = run_task(client, moved_simulator, second, "from-afar", "robot-1", from_afar=True)
     assert result.goal_known_at_start
     assert result.set_aside_from_afar and not result.stale_goal_visits, result.decisions
