@@ -159,9 +159,13 @@ class AgentSettings:
     # the frame, is checked from afar: `check_looks` such frames with no goal pixels where it
     # projects set it aside without walking to it (0: off, every remembered goal is walked to).
     check_from_afar_m: float = 3.0
-    check_looks: int = 2
-    # A look counts only if this many of the goal's remembered points are in view and unhidden,
-    # spread over at least this many pixels (their box): a small or far view may miss what is there.
+    # Three, not two: glee-like perception misses a share of what it sees, so over 18 tasks in
+    # houses 0-2 two looks set aside 5 remembered goals (3 of them real), three none.
+    check_looks: int = 3
+    # A look counts only if this share of the goal's remembered points (and at least
+    # `check_min_points`) is in view and unhidden, spread over at least `check_min_pixels` (their
+    # box): a segmenter misses much of what it sees small or in part.
+    check_min_share: float = 0.5
     check_min_points: int = 20
     check_min_pixels: int = 2000
 
@@ -199,6 +203,7 @@ class NavAgent:
         self._goal_choice_xy: np.ndarray | None = None  # the remembered goal object headed for
         self._heading_for: GoalChoice | None = None  # its choice, checked from afar on the way
         self._absent_looks = 0  # frames in a row that showed its place and no goal there
+        self._seen_there: list[np.ndarray] = []  # remembered goals a look from afar showed: never set aside
         self._checked: Observation | None = None  # the last frame checked (a frame counts once)
         start_steps = self._start_steps = self.body.steps
         known = self._confident_objects(goal)
@@ -307,13 +312,21 @@ class NavAgent:
         if not s.check_from_afar_m or observation is self._checked:
             return False
         self._checked = observation
+        where = self._heading_for.centroid_xy
+        if any(np.linalg.norm(where - seen) <= 0.5 for seen in self._seen_there):
+            return False
         look = self._goal_absent_in_view(observation, self._heading_for.points)
         if look is None:
             return False  # not a look: out of view, hidden, too small or too far
-        self._absent_looks = self._absent_looks + 1 if look else 0
+        if not look:
+            # Seen there once: misses after are the segmenter's (it misses a share of what it
+            # sees, so a run of misses comes along any long approach); the walk decides.
+            self._seen_there.append(where)
+            self._absent_looks = 0
+            return False
+        self._absent_looks += 1
         if self._absent_looks < s.check_looks:
             return False
-        where = self._heading_for.centroid_xy
         self._rejected.append(where)
         self._goal_choice_xy = self._heading_for = None
         self._absent_looks = 0
@@ -323,14 +336,15 @@ class NavAgent:
 
     def _goal_absent_in_view(self, observation: Observation, points_W: np.ndarray) -> bool | None:
         """Whether this frame shows the remembered goal points' place without the goal (True),
-        with it (False), or is no look at it (None): fewer than `check_min_points` of them in
-        view beyond `stop_distance_m` and within `check_from_afar_m`, unhidden (the frame's depth
-        reaches them), or spread over fewer than `check_min_pixels`."""
+        with it (False), or is no look at it (None): fewer than `check_min_share` of them (or
+        `check_min_points`) in view beyond `stop_distance_m` and within `check_from_afar_m`,
+        unhidden (the frame's depth reaches them), or spread over fewer than `check_min_pixels`."""
         s, k, T_W_S = self.settings, observation.intrinsics, observation.T_W_S
         p_S = (np.asarray(points_W, float) - T_W_S[:3, 3]) @ T_W_S[:3, :3]  # R^T (p_W - t)
         z = p_S[:, 2]
         ahead = (z > s.stop_distance_m) & (z <= s.check_from_afar_m)
-        if ahead.sum() < s.check_min_points:
+        enough = max(s.check_min_points, int(np.ceil(s.check_min_share * len(points_W))))
+        if ahead.sum() < enough:
             return None
         p_S, z = p_S[ahead], z[ahead]
         u = np.round(k.fx * p_S[:, 0] / z + k.cx).astype(np.int64)
@@ -339,7 +353,7 @@ class NavAgent:
         u, v, z = u[inside], v[inside], z[inside]
         depth = observation.depth_m[v, u]
         unhidden = np.isfinite(depth) & (depth > 0) & (depth >= z - OCCLUSION_TOLERANCE_M)
-        if unhidden.sum() < s.check_min_points:
+        if unhidden.sum() < enough:
             return None
         u, v = u[unhidden], v[unhidden]
         if (int(u.max() - u.min()) + 1) * (int(v.max() - v.min()) + 1) < s.check_min_pixels:

@@ -179,10 +179,13 @@ def map_server(tmp_path_factory):
 
 def run_task(client, simulator: Simulator, episode, map_id: str, agent_id: str, *, from_afar: bool = False):
     """One task as `tcsm.agent.run.run_episode` runs it, keeping the TaskResult and the step log;
-    without `from_afar`, remembered goals are not checked from afar (every one is walked to)."""
+    without `from_afar`, remembered goals are not checked from afar (every one is walked to); with
+    it, two looks set one aside (perception here is perfect: the default three are for a
+    segmenter that misses a share of what it sees)."""
     state = simulator.spawn(*episode.start_xy, episode.start_yaw_rad, agent_id=agent_id)
     log: list[tuple[str, tuple[float, float], str]] = []
-    settings = AgentSettings(max_steps=300) if from_afar else AgentSettings(max_steps=300, check_from_afar_m=0.0)
+    settings = AgentSettings(max_steps=300, check_looks=2) if from_afar \
+        else AgentSettings(max_steps=300, check_from_afar_m=0.0)
     agent = NavAgent(client, SimulatedBody(simulator, state), SimulatedPerception("perfect"), agent_id=agent_id,
                      settings=settings,
                      on_step=lambda action, o, mode: log.append((action, (float(o.xy[0]), float(o.xy[1])), mode)))
