@@ -24,8 +24,9 @@ def _cell(value: float, interval: tuple[float, float]) -> str:
 
 def _table(groups: list[tuple[str, list[dict]]], first: str) -> list[str]:
     lines = [f"| {first} | episodes | SR % [95% CI] | SPL % [95% CI] | SuccSPL % [95% CI] | mean steps | "
-             "steps per m² explored | BLOS plans per episode | unconfirmed sightings per episode |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "steps per m² explored | BLOS plans per episode | unconfirmed sightings per episode | "
+             "goals set aside from afar per episode |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, rows in groups:
         m, ci = metrics(rows), bootstrap(rows)
         lines.append(f"| {name} | {m['episodes']} | {_cell(m['sr'], ci['sr'])} | {_cell(m['spl'], ci['spl'])} | "
@@ -34,16 +35,17 @@ def _table(groups: list[tuple[str, list[dict]]], first: str) -> list[str]:
 
 
 def _behaviour(rows: list[dict]) -> str:
-    """Mean steps, steps per m² explored (over the episodes that explored), BLOS plans and
-    unconfirmed sightings per episode; "-" where the records predate the column."""
+    """Mean steps, steps per m² explored (over the episodes that explored), BLOS plans,
+    unconfirmed sightings and remembered goals set aside from afar per episode; "-" where the
+    records predate the column."""
     steps = sum(r["steps"] for r in rows) / len(rows)
     explored = [r for r in rows if r.get("explored_m2")]
     per_m2 = f"{sum(r['steps'] for r in explored) / sum(r['explored_m2'] for r in explored):.2f}" if explored else "-"
     counts = []
-    for key in ("blos_plans", "unconfirmed_sightings"):
+    for key in ("blos_plans", "unconfirmed_sightings", "set_aside_from_afar"):
         values = [r.get(key) for r in rows]
         counts.append("-" if any(v is None for v in values) else f"{sum(values) / len(values):.2f}")
-    return f"{steps:.0f} | {per_m2} | {counts[0]} | {counts[1]}"
+    return f"{steps:.0f} | {per_m2} | {' | '.join(counts)}"
 
 
 def _paired(records: list[dict], condition: str, baseline: str, same=("scene", "seed", "task_index", "agent_id")

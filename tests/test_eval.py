@@ -131,6 +131,8 @@ def test_a_smoke_run_of_every_experiment_records_reports_and_resumes(tmp_path):
     # sightings; the read-only episodes explore nothing.
     behaviour = db.execute("SELECT memory, explored_m2, blos_plans, unconfirmed_sightings, used_blos FROM episodes"
                            ).fetchall()
+    assert all(n is not None and n >= 0 for (n,) in db.execute("SELECT set_aside_from_afar FROM episodes"))
+    assert "goals set aside from afar per episode |" in report
     assert all(e is None for m, e, _, _, _ in behaviour if m == "read-only")
     assert all(e is not None and e >= 0 for m, e, _, _, _ in behaviour if m != "read-only")
     assert any(e > 1.0 for m, e, _, _, _ in behaviour if m == "stateless")
