@@ -98,13 +98,16 @@ def write_rrd(semantic_map: SemanticMap, path: Path, names: dict[int, str], agen
 
 
 def export_sqlite(db_path: Path, map_id: str | None, out_path: Path) -> None:
-    """A consistent snapshot of the database (through the backup API), reduced to one map if asked."""
+    """A consistent snapshot of the database (through the backup API), reduced to one map if asked,
+    without the server's signing key (a store that opens the file makes its own)."""
     if out_path.exists():
         raise FileExistsError(f"{out_path} exists; choose another file or remove it")
     source = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
     target = sqlite3.connect(out_path)
     try:
         source.backup(target)
+        with target:  # the server's signing key is its alone: whoever holds it can sign as the server
+            target.execute("DELETE FROM server")
         if map_id is not None:
             if target.execute("SELECT 1 FROM maps WHERE id = ?", (map_id,)).fetchone() is None:
                 raise KeyError(f"no map {map_id!r} in {db_path}")
@@ -112,7 +115,7 @@ def export_sqlite(db_path: Path, map_id: str | None, out_path: Path) -> None:
                 for table in PER_MAP_TABLES:
                     target.execute(f"DELETE FROM {table} WHERE map_id != ?", (map_id,))
                 target.execute("DELETE FROM maps WHERE id != ?", (map_id,))
-            target.execute("VACUUM")
+        target.execute("VACUUM")  # the deleted rows' pages too
     except BaseException:
         target.close()
         out_path.unlink(missing_ok=True)

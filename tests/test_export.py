@@ -105,6 +105,22 @@ def test_sqlite_export_of_one_map_imports_back_under_another_id(filled_db, tmp_p
         assert reopened.map_ids() == ["house"]
 
 
+def test_a_sqlite_export_holds_no_signing_key_and_a_store_on_it_makes_its_own(filled_db, tmp_path):
+    """The server signs its bus replies and deltas with a key kept in its database; an export
+    (a read token can ask for one) must not carry it, or its holder could sign as the server."""
+    with Store(filled_db) as store:
+        server_key = store.signing_key()
+    for flags, name in ((("--map", "home"), "one.db"), ((), "all.db")):
+        out = tmp_path / name
+        assert tcsm("export", "--db", filled_db, *flags, "--format", "sqlite", "-o", out).returncode == 0
+        with sqlite3.connect(out) as connection:
+            assert connection.execute("SELECT count(*) FROM server").fetchone() == (0,)
+        with Store(out) as opened:
+            assert len(opened.signing_key()) == 32 and opened.signing_key() != server_key
+    with Store(filled_db) as store:
+        assert store.signing_key() == server_key  # its own stays as it was
+
+
 @pytest.mark.slow
 def test_snapshot_taken_while_the_store_writes_is_a_consistent_prefix(tmp_path):
     path = tmp_path / "tcsm.db"

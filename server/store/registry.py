@@ -70,6 +70,7 @@ class Store:
         schema.migrate(self.path)
         try:
             connection = self._connect()
+            schema.ensure_signing_key(connection)
             for (map_id,) in connection.execute("SELECT id FROM maps ORDER BY id").fetchall():
                 self._maps[map_id] = schema.read_state(connection, map_id)
         except sqlite3.Error as error:

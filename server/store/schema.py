@@ -107,10 +107,15 @@ def m007_retired_labels(db: sqlite_utils.Database) -> None:
 
 @migrations()
 def m008_server_key(db: sqlite_utils.Database) -> None:
-    # The server's signing key (tcsm.schemas.signing), made once with the database so that replicas
-    # which pinned its public key keep trusting the server across restarts.
+    # The server's signing key (tcsm.schemas.signing): one row, made by the first store that opens
+    # the file (`ensure_signing_key`) and kept, so that replicas which pinned its public key keep
+    # trusting the server across restarts. Exports leave it out.
     db["server"].create({"id": int, "signing_key": bytes}, pk="id")
-    db["server"].insert({"id": 1, "signing_key": new_private_key()})
+
+
+def ensure_signing_key(connection: sqlite3.Connection) -> None:
+    """Make the server's signing key if the file has none (a new database, an exported copy)."""
+    connection.execute("INSERT OR IGNORE INTO server (id, signing_key) VALUES (1, ?)", (new_private_key(),))
 
 
 KNOWN_MIGRATIONS = ("m001_initial", "m002_objects", "m003_agent_poses", "m004_free_space", "m005_log_format",
