@@ -1,8 +1,11 @@
 """ObjectNav episodes and their metrics, as Habitat defines them.
 
 Geodesic distances are shortest paths over the navigable grid (8-connected, steps of r and
-r sqrt 2, scipy's Dijkstra). A goal category's success region is the navigable cells within
-SUCCESS_DISTANCE_M (1.0 m, horizontally) of an instance of it; an episode starts on a navigable
+r sqrt 2, scipy's Dijkstra). A goal category's success region is its *viewpoints*, as HM3D's
+ObjectNav defines them: the navigable cells within SUCCESS_DISTANCE_M (1.0 m, horizontally) of
+an instance of it from which the instance can be seen (here: a sight line from the cell's centre
+to the nearest point of the instance's footprint or to a box's centre that crosses no wall; a
+cell within 1 m of a chair on the other side of a wall is not a viewpoint). An episode starts on a navigable
 cell from which that region is reachable, and its geodesic distance is the shortest path from
 the start to the region. Success: `stop` inside the region within MAX_STEPS (500) steps.
 SPL = S * l / max(p, l) per episode (l the geodesic distance, p the path walked); SR and SPL are
@@ -18,8 +21,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from tcsm.agent.scene import GOAL_CATEGORIES, Scene
-from tcsm.agent.sim import NavGrid
+from tcsm.agent.scene import GOAL_CATEGORIES, Scene, SceneObject
+from tcsm.agent.sim import NavGrid, Simulator, camera_pose
 
 SUCCESS_DISTANCE_M = 1.0
 MAX_STEPS = 500
@@ -63,21 +66,78 @@ def grid_graph(grid: NavGrid):
 
 
 def success_region(scene: Scene, grid: NavGrid, goal: str) -> np.ndarray:
-    """Navigable cells within SUCCESS_DISTANCE_M of an instance of `goal` (bool grid)."""
-    near = np.zeros(grid.navigable.shape, bool)
-    gx, gy = np.meshgrid(grid.xs, grid.ys, indexing="ij")
+    """The viewpoints of `goal`: navigable cells within SUCCESS_DISTANCE_M of an instance of it
+    with a sight line to it that crosses no wall (bool grid)."""
+    region = np.zeros(grid.navigable.shape, bool)
+    walls = wall_pieces(scene)
     for obj in scene.instances_of(goal):
-        footprint = np.zeros(grid.navigable.shape, bool)
-        for box in obj.boxes:
-            c, s = math.cos(box.yaw_rad), math.sin(box.yaw_rad)
-            dx, dy = gx - box.center[0], gy - box.center[1]
-            u, v = c * dx + s * dy, -s * dx + c * dy
-            # Distance from the cell centre to the box's footprint rectangle.
-            outside_u = np.maximum(np.abs(u) - box.size[0] / 2, 0)
-            outside_v = np.maximum(np.abs(v) - box.size[1] / 2, 0)
-            footprint |= np.hypot(outside_u, outside_v) <= SUCCESS_DISTANCE_M
-        near |= footprint
-    return near & grid.navigable
+        region |= viewpoints(grid, obj, walls)
+    return region
+
+
+def viewpoints(grid: NavGrid, obj: SceneObject, walls: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """One instance's viewpoints (bool grid): navigable cells within SUCCESS_DISTANCE_M of its
+    footprint, with a sight line to its footprint's nearest point or to a box's centre that
+    crosses none of `walls` (`wall_pieces`)."""
+    gx, gy = np.meshgrid(grid.xs, grid.ys, indexing="ij")
+    distance = np.full(grid.navigable.shape, np.inf)
+    nearest = np.zeros((*grid.navigable.shape, 2))
+    for box in obj.boxes:
+        c, s = math.cos(box.yaw_rad), math.sin(box.yaw_rad)
+        dx, dy = gx - box.center[0], gy - box.center[1]
+        u, v = c * dx + s * dy, -s * dx + c * dy
+        # The footprint rectangle's nearest point to the cell centre, and the distance to it.
+        nu = np.clip(u, -box.size[0] / 2, box.size[0] / 2)
+        nv = np.clip(v, -box.size[1] / 2, box.size[1] / 2)
+        d = np.hypot(u - nu, v - nv)
+        closer = d < distance
+        distance = np.where(closer, d, distance)
+        nearest[closer] = np.stack([box.center[0] + c * nu - s * nv, box.center[1] + s * nu + c * nv], -1)[closer]
+    region = np.zeros(grid.navigable.shape, bool)
+    cells = np.argwhere((distance <= SUCCESS_DISTANCE_M) & grid.navigable)
+    if len(cells) == 0:
+        return region
+    eyes = np.stack([grid.xs[cells[:, 0]], grid.ys[cells[:, 1]]], -1)
+    seen = ~crosses_wall(eyes, nearest[cells[:, 0], cells[:, 1]], walls)
+    for box in obj.boxes:
+        seen |= ~crosses_wall(eyes, np.broadcast_to(box.center[:2], eyes.shape), walls)
+    region[cells[seen, 0], cells[seen, 1]] = True
+    return region
+
+
+def wall_pieces(scene: Scene) -> tuple[np.ndarray, np.ndarray]:
+    """The walls as (N, 2) starts and ends of their solid pieces (the door openings left out)."""
+    starts, ends = [], []
+    for wall in scene.walls:
+        length = wall.length_m
+        if length == 0:
+            continue
+        direction = (np.asarray(wall.end, float) - wall.start) / length
+        at = 0.0
+        for a, b in sorted(wall.openings) + [(length, length)]:
+            if a > at:
+                starts.append(wall.start + direction * at)
+                ends.append(wall.start + direction * a)
+            at = max(at, b)
+    if not starts:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    return np.array(starts, float), np.array(ends, float)
+
+
+def crosses_wall(a: np.ndarray, b: np.ndarray, walls: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Whether each segment a[k] -> b[k] ((K, 2) each) properly crosses a wall piece: (K,) bool."""
+    starts, ends = walls
+    if len(starts) == 0 or len(a) == 0:
+        return np.zeros(len(a), bool)
+
+    def side(p, q, r):  # the sign of the turn p -> q -> r, broadcast (K, 1) against (1, N)
+        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
+                       - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+
+    a, b = a[:, None, :], b[:, None, :]
+    s, e = starts[None], ends[None]
+    crossing = (side(a, b, s) * side(a, b, e) < 0) & (side(s, e, a) * side(s, e, b) < 0)
+    return crossing.any(axis=1)
 
 
 def succeeded(grid: NavGrid, region: np.ndarray, xy, stopped: bool, steps: int) -> bool:
@@ -130,6 +190,55 @@ def make_episodes(scene: Scene, grid: NavGrid, count: int, seed: int = 0, *, min
         xy = grid.center(cell)
         episodes.append(Episode(scene.name, len(episodes), (float(xy[0]), float(xy[1])),
                                 float(rng.uniform(-math.pi, math.pi)), goal, float(field[cell[0], cell[1]])))
+    return episodes
+
+
+# BLOS scenarios (`blos_episodes`): the goal large in the first frame (a segmenter can report
+# it) and 4-8 m away: beyond the floor a first frame maps densely (at 0.88 m a pixel row spans
+# more than a 5 cm voxel of floor past about 5 m), so the map holds the goal before it connects
+# the floor to it.
+BLOS_SEEN_PIXELS = 1500
+BLOS_DISTANCE_M = (4.0, 8.0)
+
+
+def blos_episodes(simulator: Simulator, count: int, seed: int = 0, goals=GOAL_CATEGORIES) -> list[Episode]:
+    """`count` episodes built for the paper's "BLOS conditions and disconnected navigable regions":
+    each starts facing an instance of its goal BLOS_DISTANCE_M away, across a room or through a
+    doorway (the sight line crosses no wall), that fills at least BLOS_SEEN_PIXELS of the first
+    frame. Whether the map then holds the goal before it connects the floor to it is the run's to
+    find: episodes record `used_blos`, whether BLOS planned."""
+    scene, grid = simulator.scene, simulator.grid
+    rng = np.random.default_rng([13, seed])
+    graph = grid_graph(grid)
+    walls = wall_pieces(scene)
+    instances = [obj for goal in goals for obj in scene.instances_of(goal)]
+    starts = np.argwhere(grid.navigable)
+    if not instances or not len(starts):
+        raise ValueError(f"scene {scene.name!r} has no instance of {', '.join(goals)} to build BLOS episodes on")
+    to_goal: dict[str, np.ndarray] = {}
+    episodes: list[Episode] = []
+    for _ in range(3000 * count):
+        if len(episodes) == count:
+            break
+        obj = instances[int(rng.integers(len(instances)))]
+        cell = starts[int(rng.integers(len(starts)))]
+        xy = grid.center(cell)
+        center = np.mean([box.center[:2] for box in obj.boxes], axis=0)
+        if not BLOS_DISTANCE_M[0] <= float(np.linalg.norm(center - xy)) <= BLOS_DISTANCE_M[1] \
+                or crosses_wall(xy[None], center[None], walls)[0]:
+            continue
+        if obj.category not in to_goal:
+            to_goal[obj.category] = distance_to(grid, success_region(scene, grid, obj.category), graph)
+        geodesic_m = float(to_goal[obj.category][cell[0], cell[1]])
+        if not np.isfinite(geodesic_m) or geodesic_m < 1.0:
+            continue
+        yaw = math.atan2(center[1] - xy[1], center[0] - xy[0])
+        view = simulator.render(camera_pose(float(xy[0]), float(xy[1]), yaw))
+        if int((view.instance == obj.id).sum()) >= BLOS_SEEN_PIXELS:
+            episodes.append(Episode(scene.name, len(episodes), (float(xy[0]), float(xy[1])), yaw, obj.category,
+                                    geodesic_m))
+    if len(episodes) < count:
+        raise ValueError(f"found only {len(episodes)} of {count} BLOS episodes in scene {scene.name!r}")
     return episodes
 
 

@@ -24,6 +24,9 @@ Experiments:
   moved, removed, added; goals asked again after they moved), `stateless` vs `persistent / off`
   (the paper's update) vs `persistent / decay` (a map created with `free_space="decay"`, which
   forgets what its frames see through); SR, SPL and stale goal visits (issue 17).
+- `blos`: scenarios built for beyond-line-of-sight navigation (`tcsm.agent.episodes.blos_episodes`:
+  the start faces the goal 4-8 m away across a room or through a doorway, before the map joins
+  its floor), each on a map of its own, `BLOS` against `base` on the same scenarios (issue 33).
 """
 
 from __future__ import annotations
@@ -41,6 +44,7 @@ from pathlib import Path
 from sqlite_utils import Database
 
 from tcsm.agent.experiments import EXPERIMENTS, SIZES, Unit, units
+from tcsm.agent.noise import PRESETS
 from tcsm.agent.report import report
 from tcsm.agent.results import drop_episodes, finished_units, open_results, record_unit, start_run
 from tcsm.agent.scenes import load_scene
@@ -53,7 +57,7 @@ from tcsm.schemas.voxels import DEFAULT_DEPTH_EDGE_RATIO
 def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
     """Run one unit against the server at `url`; its episode records. `progress.put(1)` per episode."""
     from tcsm.agent.changes import dynamic_sequence
-    from tcsm.agent.episodes import make_episodes, task_sequences
+    from tcsm.agent.episodes import blos_episodes, make_episodes, task_sequences
     from tcsm.agent.navigator import AgentSettings
     from tcsm.agent.run import run_episode
     from tcsm.agent.sim import Simulator
@@ -115,7 +119,9 @@ def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
             return records
 
         # Per agent, its tasks: (episode, the simulator of the house as it is then, goal moved).
-        if unit.changes:
+        if unit.episode_set == "blos":
+            sequences = [[(e, simulator, False) for e in blos_episodes(simulator, unit.tasks, seed=unit.seed)]]
+        elif unit.changes:
             moved, removed, added = unit.changes
             changing = dynamic_sequence(scene, unit.tasks, unit.seed, move=moved, remove=removed, add=added)
             sequences = [[(t.episode, Simulator(t.scene), t.goal_moved) for t in changing]]
@@ -200,6 +206,14 @@ def run_eval(args: argparse.Namespace) -> int:
         print(f"tcsm eval: {error}", file=sys.stderr)
         return 2
     todo_all = [u for name in names for u in units(name, size, args.perception, assets)]
+    if args.conditions:
+        known = dict.fromkeys(u.condition for u in todo_all)
+        unknown = [c for c in args.conditions if c not in known]
+        if unknown:
+            print(f"tcsm eval: no row {', '.join(map(repr, unknown))} in {', '.join(names)}; its rows: "
+                  f"{', '.join(known)}", file=sys.stderr)
+            return 2
+        todo_all = [u for u in todo_all if u.condition in args.conditions]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     db = open_results(out / "results.db")
@@ -214,7 +228,15 @@ def run_eval(args: argparse.Namespace) -> int:
     print(f"tcsm eval: {len(todo_all)} units of {', '.join(names)}, {len(finished & {u.key for u in todo_all})} "
           f"already done, {len({u.run_key for u in todo})} to run (a unit the same as another runs once); "
           f"results in {out}", flush=True)
-    if todo:
+    if todo and args.cluster:
+        from tcsm.agent.cluster import ClusterError
+
+        try:
+            _run_units_on_cluster(todo, db, run_id, args.cluster)
+        except ClusterError as error:
+            print(f"tcsm eval: {error}; the units done are recorded, rerun to resume", file=sys.stderr)
+            return 1
+    elif todo:
         from tcsm.agent.run import local_server
 
         with local_server(out / "maps.db") as url:
@@ -235,12 +257,42 @@ def run_eval(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_units(todo: list[Unit], url: str, db: Database, run_id: int, workers: int) -> None:
-    """Run each distinct unit once (`Unit.run_key`) in the worker pool; record its episodes under
-    every unit it stands for."""
+def _same_runs(todo: list[Unit]) -> dict[str, list[Unit]]:
+    """The units by what they run (`Unit.run_key`): each group runs once."""
     same: dict[str, list[Unit]] = {}
     for u in todo:
         same.setdefault(u.run_key, []).append(u)
+    return same
+
+
+def _record_group(db: Database, run_id: int, group: list[Unit], rows: list[dict]) -> None:
+    """One run's episodes, recorded under every unit it stands for."""
+    for unit in group:
+        record_unit(db, run_id, unit.key, unit.experiment,
+                    [{**row, "experiment": unit.experiment, "unit": unit.key, "condition": unit.condition}
+                     for row in rows])
+
+
+def _run_units_on_cluster(todo: list[Unit], db: Database, run_id: int, address: str) -> None:
+    """Each distinct unit once as a task of the Ray cluster at `address` (`tcsm.agent.cluster`);
+    recorded as each comes back."""
+    from tcsm.agent.cluster import run_on_cluster
+
+    groups = list(_same_runs(todo).values())
+    bar = Progress(sum(group[0].episodes for group in groups), "tcsm eval", "episode")
+    try:
+        for index, rows in run_on_cluster(address, [group[0] for group in groups]):
+            _record_group(db, run_id, groups[index], rows)
+            bar.update(groups[index][0].episodes)
+            bar.set_postfix_str(" = ".join(f"{u.experiment}: {u.condition}" for u in groups[index]))
+    finally:
+        bar.close()
+
+
+def _run_units(todo: list[Unit], url: str, db: Database, run_id: int, workers: int) -> None:
+    """Run each distinct unit once (`Unit.run_key`) in the worker pool; record its episodes under
+    every unit it stands for."""
+    same = _same_runs(todo)
     context = multiprocessing.get_context("spawn")
     manager = context.Manager()
     progress = manager.Queue()
@@ -254,10 +306,7 @@ def _run_units(todo: list[Unit], url: str, db: Database, run_id: int, workers: i
                 for future in done:
                     group = pending.pop(future)
                     _, rows = future.result()  # a failed unit stops the run; a rerun resumes it
-                    for unit in group:
-                        record_unit(db, run_id, unit.key, unit.experiment,
-                                    [{**row, "experiment": unit.experiment, "unit": unit.key,
-                                      "condition": unit.condition} for row in rows])
+                    _record_group(db, run_id, group, rows)
                     bar.set_postfix_str(" = ".join(f"{u.experiment}: {u.condition}" for u in group))
             _drain(progress, bar)
     finally:
@@ -290,9 +339,16 @@ def register(subparsers) -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=None, help="task seeds (default: the size's)")
     parser.add_argument("--tasks", type=int, default=None, help="tasks per sequence (default: the size's)")
     parser.add_argument("--max-steps", type=int, default=None, help="step budget per episode (default: the size's)")
-    parser.add_argument("--perception", default=None, choices=("perfect", "good", "glee-like", "noisy"),
-                        help="noise preset (default good; the gamma experiment sweeps its own)")
+    parser.add_argument("--perception", default=None, choices=PRESETS,
+                        help="noise preset (default: the size's; the gamma experiment sweeps its own)")
+    parser.add_argument("--conditions", nargs="+", default=None, metavar="ROW",
+                        help="run only these rows of the experiment's table (e.g. stateless), as the report names "
+                             "them; the default is every row")
     parser.add_argument("--workers", type=int, default=2, help="worker processes (default 2)")
+    parser.add_argument("--cluster", default=None, metavar="ADDRESS",
+                        help="run the units as tasks of the Ray cluster at ADDRESS (its head's host:port, "
+                             "ray://host:port, or auto), each with a server of its own; results gathered here, "
+                             "resumable as a local run (needs the cluster extra on every node)")
     parser.add_argument("--changed", action="store_true",
                         help="fidelity only: tour each house, change it as dynamic does (objects moved, removed, "
                              "added), tour it again, and measure the share of what left that the map forgot")

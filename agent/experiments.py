@@ -14,7 +14,7 @@ from dataclasses import asdict, dataclass
 
 from tcsm.schemas.voxels import FREE_SPACE_MODES
 
-EXPERIMENTS = ("psm", "memory-size", "multi-agent", "ablation", "gamma", "dynamic")
+EXPERIMENTS = ("psm", "memory-size", "multi-agent", "ablation", "gamma", "dynamic", "blos")
 
 
 @dataclass(frozen=True)
@@ -37,19 +37,22 @@ class Size:
     dynamic_max_steps: int | None = None  # dynamic's step budget, when not max_steps (smoke: CI's time)
     ablation_presets: tuple[str, ...] = ()  # perception presets the ablation runs under besides `perception`
     dynamic_scenes: tuple[str, ...] | None = None  # dynamic's houses, when not scenes
+    blos_tasks: int = 4  # BLOS scenarios per house (blos: `tcsm.agent.episodes.blos_episodes`)
 
 
 SIZES = {
     # CI's smoke run: every experiment, a few short episodes.
     "smoke": Size(scenes=("seed:3",), seeds=(0,), tasks=1, max_steps=25, memory_sizes=(0, 1), held_out=1,
                   agent_counts=(1, 2), gammas=(0.2, 0.8), presets=("good",), dynamic_tasks=2,
-                  dynamic_max_steps=15),
-    # `--quick`: the paper's regime at a size this machine runs: large homes (HM3D's scale), 500
-    # steps, glee-like perception; the ablation under noisy perception too. `dynamic` stays in the
-    # apartments it was measured in (issue 17).
+                  dynamic_max_steps=15, blos_tasks=1),
+    # `--quick`: the paper's regime at a size this machine runs (issue 33, docs/RESULTS.md "The
+    # HM3D regime"): large homes (HM3D's scale), HM3D's episode rules (500 steps, a stop within
+    # 1 m of a viewpoint), hm3d-like perception, calibrated on the stateless agent alone to HM3D's
+    # stateless SR; the ablation under noisy perception too. `dynamic` stays in the apartments it
+    # was measured in (issue 17).
     "quick": Size(scenes=("seed:0:large", "seed:1:large", "seed:2:large", "seed:3:large"), seeds=(0,), tasks=6,
                   max_steps=500, memory_sizes=(0, 1, 3, 6), held_out=3, agent_counts=(1, 2, 4),
-                  gammas=(0.2, 0.8), presets=("glee-like", "noisy"), perception="glee-like",
+                  gammas=(0.2, 0.8), presets=("hm3d-like", "noisy"), perception="hm3d-like",
                   ablation_presets=("noisy",), factorial_scenes=1, dynamic_tasks=8,
                   dynamic_scenes=("seed:3", "seed:1"), dynamic_max_steps=300),
     # `--full`: the paper's grid, for a bigger machine (hours on 2 cores).
@@ -80,6 +83,7 @@ class Unit:
     assets: str | None = None  # ProcTHOR's asset database, for a ProcTHOR house
     free_space: str = "off"  # the map's free-space update (FREE_SPACE_MODES)
     changes: tuple[int, ...] = ()  # (moved, removed, added) between two tasks: a changing house (dynamic)
+    episode_set: str = "tasks"  # "tasks": task sequences; "blos": BLOS scenarios (blos_episodes), a map each
 
     @property
     def key(self) -> str:
@@ -109,15 +113,15 @@ class Unit:
         return self.tasks * self.agents
 
 
-_LATER = {"free_space": "off", "changes": ()}
+_LATER = {"free_space": "off", "changes": (), "episode_set": "tasks"}
 
 
 def units(experiment: str, size: Size, perception: str | None = None, assets: str | None = None) -> list[Unit]:
     """The units of one experiment at one size. `psm` runs in every scene; memory-size and the
     factorial designs (multi-agent, ablation, gamma) in the first `factorial_scenes`; `dynamic` in
-    `dynamic_scenes` (default: every scene)."""
+    `dynamic_scenes` (default: every scene); `blos` in every scene."""
     preset = perception or size.perception
-    scenes = size.scenes if experiment == "psm" else size.scenes[:size.factorial_scenes]
+    scenes = size.scenes if experiment in ("psm", "blos") else size.scenes[:size.factorial_scenes]
     if experiment == "dynamic":
         scenes = size.dynamic_scenes or size.scenes
     base = [dict(scene=scene, seed=seed, tasks=size.tasks, max_steps=size.max_steps, perception=preset, assets=assets)
@@ -148,6 +152,11 @@ def units(experiment: str, size: Size, perception: str | None = None, assets: st
             for p in size.presets:
                 for gamma in size.gammas:
                     out.append(Unit("gamma", f"gamma {gamma:g} / {p}", gamma=gamma, **{**b, "perception": p}))
+        elif experiment == "blos":
+            # Scenarios built for BLOS (a goal in view 4-8 m away, its floor not yet mapped), each
+            # on a map of its own: BLOS against the base strategy where the paper says it matters.
+            scenarios = {**b, "tasks": size.blos_tasks, "episode_set": "blos"}
+            out += [Unit("blos", name, memory="stateless", blos=name == "BLOS", **scenarios) for name in ("base", "BLOS")]
         elif experiment == "dynamic":
             changing = {**b, "tasks": size.dynamic_tasks, "changes": tuple(size.changes),
                         "max_steps": size.dynamic_max_steps or size.max_steps}

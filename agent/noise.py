@@ -20,8 +20,10 @@ label and a confidence per pixel (`UNLABELED` where nothing was detected). Per v
 Floors and walls are segmented too (`floor`, `wall`), detected nearly always.
 
 Presets (`PRESETS`): `perfect` (the ground truth, confidence 1), `good`, `glee-like` (what the
-paper's segmenter does on HM3D, roughly) and `noisy`; each changes the parameters in the same
-direction (less detection, more confusion, more false positives, closer confidences).
+paper's segmenter does on HM3D, roughly), `hm3d-like` (the regime `tcsm eval --quick` runs in:
+nearer reach, small objects missed, look-alike misreadings that persist over views) and `noisy`;
+each changes the parameters in the same direction (less detection, more confusion, more false
+positives, closer confidences).
 """
 
 from __future__ import annotations
@@ -60,6 +62,14 @@ class NoiseParams:
     false_positives: float = 0.3
     confusion_frames: float = 0.0  # mean further frames a confusion persists (0: drawn afresh each frame)
 
+    @property
+    def confused_share(self) -> float:
+        """The long-run share of a look-alike's detections reported as another class: a fresh
+        detection starts a misreading with probability `confusion`, which then holds for
+        1 + `confusion_frames` detections on average (so persistence raises the share too)."""
+        c, k = self.confusion, self.confusion_frames
+        return c * (1 + k) / (1 + c * k)
+
 
 PRESETS = {
     "perfect": NoiseParams(detect_max=1.0, detect_range_m=1e9, full_view_pixels=1, min_pixels=1, confusion=0.0,
@@ -67,6 +77,11 @@ PRESETS = {
     "good": NoiseParams(detect_max=0.97, detect_range_m=7.0, confusion=0.04, right_beta=(12.0, 1.5),
                         wrong_beta=(3.0, 5.0), bleed_px=1, false_positives=0.1),
     "glee-like": NoiseParams(),
+    # The regime of `tcsm eval --quick` (issue 33; docs/RESULTS.md "The HM3D regime" gives the
+    # reasons): an open-vocabulary segmenter on real indoor frames, calibrated on the stateless
+    # agent alone to HM3D's stateless SR.
+    "hm3d-like": NoiseParams(detect_max=0.9, detect_range_m=3.0, full_view_pixels=6000, min_pixels=100,
+                             confusion=0.06, confusion_frames=6.0, false_positives=0.5),
     "noisy": NoiseParams(detect_max=0.8, detect_range_m=3.5, confusion=0.25, right_beta=(5.0, 3.0),
                          wrong_beta=(4.0, 3.0), bleed_px=4, false_positives=1.0),
 }

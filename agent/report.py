@@ -71,6 +71,26 @@ def _gain(value: tuple[float, float, float]) -> str:
     return f"{100 * mean:+.1f} [{100 * low:+.0f}, {100 * high:+.0f}]"
 
 
+def _blos_gains(records: list[dict], first: str) -> list[str]:
+    """BLOS against the base strategy on the same tasks, per rule, memory and perception: the
+    task pairs, the episodes where BLOS fired, the gains, and the SPL gain on those alone."""
+    lines = ["BLOS against the base strategy on the same tasks (percentage points; brackets: bootstrap "
+             "95% intervals over the task pairs); episodes where BLOS fired, and the gain on those alone:",
+             "", f"| {first} | task pairs | BLOS fired in | SR gain | SPL gain | SPL gain where it fired |",
+             "|---|---|---|---|---|---|"]
+    same = ("scene", "seed", "task_index", "agent_id")
+    for rule, memory, perception in sorted({(r["rule"], r["memory"], r["perception"]) for r in records}):
+        rows = [dict(r, condition=r["strategy"]) for r in records
+                if (r["rule"], r["memory"], r["perception"]) == (rule, memory, perception)]
+        n, gain = _paired(rows, "BLOS", "base")
+        fired = [r for r in rows if r["strategy"] == "BLOS" and r["used_blos"]]
+        keys = {tuple(r[k] for k in same) for r in fired}
+        _, gain_fired = _paired([r for r in rows if tuple(r[k] for k in same) in keys], "BLOS", "base")
+        lines.append(f"| {rule} / {memory} / {perception} | {n} | {len(fired)} | {_gain(gain['sr'])} | "
+                     f"{_gain(gain['spl'])} | {_gain(gain_fired['spl'])} |")
+    return lines
+
+
 def _dynamic_table(groups: list[tuple[str, list[dict]]]) -> list[str]:
     lines = ["| memory / free space | map free space | episodes | SR % [95% CI] | SPL % [95% CI] | "
              "stale goal visits per episode [95% CI] | episodes with one |", "|---|---|---|---|---|---|---|"]
@@ -186,21 +206,16 @@ def report(out: Path, db: Database) -> Path:
     if ablation:
         lines += ["## Ablation (Table 3)", "", "Update rule / strategy / memory.", ""]
         lines += _table(_grouped(ablation, lambda r: r["condition"]), "rule / strategy / memory")
-        lines += ["", "BLOS against the base strategy on the same tasks (percentage points; brackets: bootstrap "
-                  "95% intervals over the task pairs); episodes where BLOS fired, and the gain on those alone:",
-                  "", "| rule / memory / perception | task pairs | BLOS fired in | SR gain | SPL gain | "
-                  "SPL gain where it fired |", "|---|---|---|---|---|---|"]
-        for rule, memory, perception in sorted({(r["rule"], r["memory"], r["perception"]) for r in ablation}):
-            rows = [dict(r, condition=r["strategy"]) for r in ablation
-                    if (r["rule"], r["memory"], r["perception"]) == (rule, memory, perception)]
-            n, gain = _paired(rows, "BLOS", "base")
-            fired = [r for r in rows if r["strategy"] == "BLOS" and r["used_blos"]]
-            keys = {(r["scene"], r["seed"], r["task_index"], r["agent_id"]) for r in fired}
-            _, gain_fired = _paired([r for r in rows if (r["scene"], r["seed"], r["task_index"], r["agent_id"]) in keys],
-                                    "BLOS", "base")
-            lines.append(f"| {rule} / {memory} / {perception} | {n} | {len(fired)} | {_gain(gain['sr'])} | "
-                         f"{_gain(gain['spl'])} | {_gain(gain_fired['spl'])} |")
-        lines.append("")
+        lines += [""] + _blos_gains(ablation, "rule / memory / perception") + [""]
+
+    blos = by_experiment["blos"]
+    if blos:
+        lines += ["## BLOS scenarios", "",
+                  "Scenarios built for beyond-line-of-sight navigation: each starts facing its goal 4-8 m away "
+                  "across a room or through a doorway, on a map of its own; BLOS against the base strategy on "
+                  "the same scenarios.", ""]
+        lines += _table(_grouped(blos, lambda r: r["condition"]), "strategy")
+        lines += [""] + _blos_gains(blos, "rule / memory / perception") + [""]
 
     gamma = by_experiment["gamma"]
     if gamma:

@@ -48,10 +48,10 @@ def test_every_experiment_has_its_conditions():
     ablation = units("ablation", size)
     assert len({u.condition for u in ablation}) == 8 * (1 + len(size.ablation_presets)) == 16
     assert {u.perception for u in ablation if u.condition.endswith(" / noisy")} == {"noisy"}
-    assert {u.perception for u in ablation if not u.condition.endswith(" / noisy")} == {"glee-like"}
-    # The paper's regime: large homes, 500 steps, glee-like perception.
+    assert {u.perception for u in ablation if not u.condition.endswith(" / noisy")} == {"hm3d-like"}
+    # The paper's regime: large homes, 500 steps, hm3d-like perception (docs/RESULTS.md).
     for experiment in ("psm", "memory-size", "multi-agent"):
-        assert all(u.scene.endswith(":large") and u.max_steps == 500 and u.perception == "glee-like"
+        assert all(u.scene.endswith(":large") and u.max_steps == 500 and u.perception == "hm3d-like"
                    for u in units(experiment, size)), experiment
     assert len(units("psm", size)) == 3 * len(size.scenes)
     assert {u.perception for u in units("psm", size, "noisy")} == {"noisy"}  # --perception overrides
@@ -75,7 +75,7 @@ def test_every_experiment_has_its_conditions():
             same.setdefault(u.run_key, set()).add(f"{u.experiment}: {u.condition}" + (f" in {u.scene}" if e == "psm" else ""))
     shared = sorted(sorted(g) for g in same.values() if len(g) > 1)
     assert shared == [
-        ["ablation: weighted / BLOS / persistent", "gamma: gamma 0.2 / glee-like", "multi-agent: 1 agent",
+        ["ablation: weighted / BLOS / persistent", "gamma: gamma 0.2 / hm3d-like", "multi-agent: 1 agent",
          "psm: persistent in seed:0:large"],
         ["ablation: weighted / BLOS / persistent / noisy", "gamma: gamma 0.2 / noisy"],
         ["ablation: weighted / BLOS / stateless", "multi-agent: stateless", "psm: stateless in seed:0:large"]]
@@ -110,7 +110,7 @@ def test_a_smoke_run_of_every_experiment_records_reports_and_resumes(tmp_path):
     assert not any(r[8] for r in rows if r[0] == "stateless")
     report = (out / "report.md").read_text()
     for heading in ("Persistent shared memory", "Memory size", "Multiple agents", "Ablation", "Gamma",
-                    "Changing houses"):
+                    "Changing houses", "BLOS scenarios"):
         assert f"## {heading}" in report
     # The changing houses: the maps' free-space update as the server reported it, visits counted,
     # the second task of each sequence asking again for a goal that moved.
@@ -206,6 +206,8 @@ def test_bad_arguments_are_refused_with_the_reason(tmp_path):
     assert bad.returncode == 2 and "not allowed with" in bad.stderr
     bad = tcsm_eval("vibes")
     assert bad.returncode == 2 and "invalid choice" in bad.stderr
+    bad = tcsm_eval("psm", "--smoke", "--out", str(tmp_path), "--conditions", "stateles")
+    assert bad.returncode == 2 and "no row 'stateles' in psm; its rows: stateless, persistent" in bad.stderr
     assert not (tmp_path / "results.db").exists()
 
 

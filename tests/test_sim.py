@@ -254,13 +254,13 @@ def noise_statistics(preset: str) -> dict:
     scene = generate_house(0)
     sim = Simulator(scene)
     noise = SegmentationNoise(preset, seed=1)
-    starts = make_episodes(scene, sim.grid, 6, seed=2)
+    starts = make_episodes(scene, sim.grid, 24, seed=2)
     labelled = correct = objects = detected = 0
     right_conf, wrong_conf = [], []
     for episode in starts:
         body = BodyState(*episode.start_xy, 0.0)
-        for turn in range(4):
-            body.yaw_rad = turn * math.pi / 2
+        for turn in range(8):  # enough views that no one large confused object decides the share
+            body.yaw_rad = turn * math.pi / 4
             view = sim.render(body)
             labels, confidences = noise(view.instance, view.class_id, view.depth_m)
             is_object = (view.instance >= 10)
@@ -281,9 +281,11 @@ def test_noise_presets_move_the_confusion_statistics_in_the_documented_direction
     stats = {name: noise_statistics(name) for name in PRESETS}
     assert stats["perfect"]["confusion"] == 0.0 and stats["perfect"]["detection"] == 1.0
     assert stats["perfect"]["right_confidence"] == 1.0
-    assert stats["good"]["confusion"] < stats["glee-like"]["confusion"] < stats["noisy"]["confusion"]
-    assert stats["good"]["detection"] > stats["glee-like"]["detection"] > stats["noisy"]["detection"]
-    for name in ("good", "glee-like", "noisy"):
+    order = ("good", "glee-like", "hm3d-like", "noisy")
+    confusion = [stats[name]["confusion"] for name in order]
+    detection = [stats[name]["detection"] for name in order]
+    assert confusion == sorted(confusion) and detection == sorted(detection, reverse=True), stats
+    for name in order:
         assert stats[name]["right_confidence"] > stats[name]["wrong_confidence"] > 0, name
     with pytest.raises(ValueError, match="unknown noise preset"):
         SegmentationNoise("psychedelic")
@@ -314,6 +316,25 @@ def repeated_confusions(confusion_frames: float) -> tuple[int, int]:
                 confused_now[instance] = int(reported)
         confused_before = confused_now
     return again, pairs
+
+
+@pytest.mark.parametrize("preset", ["glee-like", "hm3d-like"])
+def test_the_share_of_confused_detections_is_the_one_the_parameters_say(preset):
+    # One chair filling a near view, detected frame after frame: the share of its detections
+    # reported as another class, over many frames, against NoiseParams.confused_share.
+    instance = np.full((120, 160), 10, np.int32)
+    class_id = np.full(instance.shape, CLASS_ID["chair"], np.uint16)
+    depth = np.full(instance.shape, 1.5, np.float32)
+    noise = SegmentationNoise(preset, seed=5, false_positives=0.0, bleed_px=0, full_view_pixels=1)
+    confused = detected = 0
+    for _ in range(4000):
+        labels, _ = noise(instance, class_id, depth)
+        reported = int(np.bincount(labels.reshape(-1)).argmax())
+        if reported != UNLABELED:
+            detected += 1
+            confused += int(reported != CLASS_ID["chair"])
+    share = noise.params.confused_share
+    assert detected > 3000 and abs(confused / detected - share) < 0.03, (confused / detected, share)
 
 
 def test_a_persistent_confusion_repeats_in_the_next_views_and_a_fresh_one_seldom_does():
