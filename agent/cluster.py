@@ -56,8 +56,7 @@ def run_on_cluster(address: str, todo: list[Unit]) -> Iterator[tuple[int, list[d
     yielded, so they are recorded."""
     ray = _ray()
     try:
-        ray.init(address=address, log_to_driver=False, configure_logging=False,
-                 runtime_env={"env_vars": {"PYTHONWARNINGS": "ignore"}})
+        ray.init(address=address, log_to_driver=False, configure_logging=False)
     except (ConnectionError, RuntimeError, ValueError) as error:
         raise ClusterError(f"cannot join the Ray cluster at {address}: {error}") from error
     try:

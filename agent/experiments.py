@@ -48,17 +48,19 @@ SIZES = {
     # `--quick`: the paper's regime at a size this machine runs (issue 33, docs/RESULTS.md "The
     # HM3D regime"): large homes (HM3D's scale), HM3D's episode rules (500 steps, a stop within
     # 1 m of a viewpoint), hm3d-like perception, calibrated on the stateless agent alone to HM3D's
-    # stateless SR; the ablation under noisy perception too. `dynamic` stays in the apartments it
-    # was measured in (issue 17).
+    # stateless SR. The ablation under noisy perception too is `--full`'s (its failures run the
+    # whole 500 steps: within the hour, the quick set cannot hold it). `dynamic` stays in the
+    # apartments it was measured in (issue 17).
     "quick": Size(scenes=("seed:0:large", "seed:1:large", "seed:2:large", "seed:3:large"), seeds=(0,), tasks=6,
                   max_steps=500, memory_sizes=(0, 1, 3, 6), held_out=3, agent_counts=(1, 2, 4),
                   gammas=(0.2, 0.8), presets=("hm3d-like", "noisy"), perception="hm3d-like",
-                  ablation_presets=("noisy",), factorial_scenes=1, dynamic_tasks=8,
+                  factorial_scenes=1, dynamic_tasks=8,
                   dynamic_scenes=("seed:3", "seed:1"), dynamic_max_steps=300),
     # `--full`: the paper's grid, for a bigger machine (hours on 2 cores).
     "full": Size(scenes=tuple(f"seed:{k}:large" for k in range(8)), seeds=(0, 1, 2), tasks=10,
                  max_steps=500, memory_sizes=(0, 1, 5, 10, 20, 40), held_out=10, agent_counts=(1, 2, 4),
-                 gammas=(0.2, 0.4, 0.6, 0.8), presets=("good", "glee-like", "noisy"), perception="glee-like",
+                 gammas=(0.2, 0.4, 0.6, 0.8), presets=("good", "glee-like", "hm3d-like", "noisy"),
+                 perception="hm3d-like",
                  ablation_presets=("noisy",), factorial_scenes=5, dynamic_tasks=12,
                  dynamic_scenes=("seed:1", "seed:3", "seed:4", "seed:5", "seed:6")),
 }

@@ -80,8 +80,8 @@ PRESETS = {
     # The regime of `tcsm eval --quick` (issue 33; docs/RESULTS.md "The HM3D regime" gives the
     # reasons): an open-vocabulary segmenter on real indoor frames, calibrated on the stateless
     # agent alone to HM3D's stateless SR.
-    "hm3d-like": NoiseParams(detect_max=0.9, detect_range_m=3.0, full_view_pixels=6000, min_pixels=100,
-                             confusion=0.06, confusion_frames=6.0, false_positives=0.5),
+    "hm3d-like": NoiseParams(detect_max=0.8, detect_range_m=2.5, full_view_pixels=6000, min_pixels=100,
+                             confusion=0.1, confusion_frames=6.0, false_positives=0.5),
     "noisy": NoiseParams(detect_max=0.8, detect_range_m=3.5, confusion=0.25, right_beta=(5.0, 3.0),
                          wrong_beta=(4.0, 3.0), bleed_px=4, false_positives=1.0),
 }

@@ -46,9 +46,11 @@ def test_every_experiment_has_its_conditions():
     assert {u.condition for u in units("psm", size)} == {"stateless", "persistent", "persistent / decay"}
     assert {u.agents for u in units("multi-agent", size)} == {1, 2, 4}
     ablation = units("ablation", size)
-    assert len({u.condition for u in ablation}) == 8 * (1 + len(size.ablation_presets)) == 16
-    assert {u.perception for u in ablation if u.condition.endswith(" / noisy")} == {"noisy"}
-    assert {u.perception for u in ablation if not u.condition.endswith(" / noisy")} == {"hm3d-like"}
+    assert len({u.condition for u in ablation}) == 8 and {u.perception for u in ablation} == {"hm3d-like"}
+    full = units("ablation", SIZES["full"])  # the ablation under noisy perception too
+    assert len({u.condition for u in full}) == 8 * (1 + len(SIZES["full"].ablation_presets)) == 16
+    assert {u.perception for u in full if u.condition.endswith(" / noisy")} == {"noisy"}
+    assert {u.perception for u in full if not u.condition.endswith(" / noisy")} == {"hm3d-like"}
     # The paper's regime: large homes, 500 steps, hm3d-like perception (docs/RESULTS.md).
     for experiment in ("psm", "memory-size", "multi-agent"):
         assert all(u.scene.endswith(":large") and u.max_steps == 500 and u.perception == "hm3d-like"
@@ -77,9 +79,8 @@ def test_every_experiment_has_its_conditions():
     assert shared == [
         ["ablation: weighted / BLOS / persistent", "gamma: gamma 0.2 / hm3d-like", "multi-agent: 1 agent",
          "psm: persistent in seed:0:large"],
-        ["ablation: weighted / BLOS / persistent / noisy", "gamma: gamma 0.2 / noisy"],
         ["ablation: weighted / BLOS / stateless", "multi-agent: stateless", "psm: stateless in seed:0:large"]]
-    assert len(same) == len(keys) - 6
+    assert len(same) == len(keys) - 5
     with pytest.raises(ValueError, match="unknown experiment"):
         units("vibes", size)
 

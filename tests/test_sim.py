@@ -16,6 +16,10 @@ from hypothesis import strategies as st
 from scipy import ndimage
 
 from tcsm.agent.episodes import (
+    BLOS_DISTANCE_M,
+    BLOS_SEEN_PIXELS,
+    blos_episodes,
+    crosses_wall,
     distance_to,
     grid_graph,
     make_episodes,
@@ -24,6 +28,7 @@ from tcsm.agent.episodes import (
     success_region,
     summary,
     task_sequences,
+    wall_pieces,
 )
 from tcsm.agent.generator import generate_house, generate_large_home
 from tcsm.agent.noise import PRESETS, SegmentationNoise, boundaries
@@ -205,6 +210,52 @@ def two_rooms() -> Scene:
     return Scene("two-rooms", rooms, walls, [Door(np.array([3.0, 1.45]), 0.9, ("room-0", "room-1"))], [bed, chair])
 
 
+def test_success_needs_a_viewpoint_of_the_goal_not_a_cell_behind_its_wall():
+    # HM3D's rule: within 1 m of the goal *and* seeing it. A chair in the bedroom against the
+    # wall that the door pierces higher up.
+    scene = two_rooms()
+    scene.objects.append(SceneObject(12, "chair", [Box(np.array([3.4, 0.5, 0.45]), np.array([0.45, 0.45, 0.9]))],
+                                     "room-1"))
+    sim = Simulator(scene)
+    grid = sim.grid
+    region = success_region(scene, grid, "chair")
+    behind_the_wall = (2.7, 0.5)  # 0.48 m from the chair, the wall between
+    through_the_door = (2.8, 1.5)  # 0.86 m from it, the sight line passing the door at y 1.09
+    beside_it = (3.9, 0.5)
+    for xy in (behind_the_wall, through_the_door, beside_it):
+        assert grid.navigable[grid.cell(xy)], xy
+    assert not region[grid.cell(behind_the_wall)]
+    assert region[grid.cell(through_the_door)] and region[grid.cell(beside_it)]
+    # What the rule takes away is only cells across the wall: room-0's cells near the chair, whose
+    # sight lines meet the wall below the door.
+    gx, gy = np.meshgrid(grid.xs, grid.ys, indexing="ij")
+    lo, hi = np.array([3.175, 0.275]), np.array([3.625, 0.725])
+    near = np.hypot(np.maximum(lo[0] - gx, 0) + np.maximum(gx - hi[0], 0),
+                    np.maximum(lo[1] - gy, 0) + np.maximum(gy - hi[1], 0)) <= 1.0
+    lost = near & grid.navigable & ~success_region(scene, grid, "chair")
+    x, y = gx[lost], gy[lost]
+    meets_wall_at_y = y + (3.0 - x) * (0.5 - y) / (3.4 - x)  # the sight line to the chair's centre
+    assert lost.any() and (x < 3.0).all() and (meets_wall_at_y < 1.0 + 1e-6).all()
+
+
+def test_blos_scenarios_face_a_goal_in_view_across_a_room():
+    scene = generate_large_home(1)
+    sim = Simulator(scene)
+    episodes = blos_episodes(sim, 3, seed=0)
+    assert blos_episodes(sim, 3, seed=0) == episodes and len(episodes) == 3  # seeded
+    walls = wall_pieces(scene)
+    for e in episodes:
+        view = sim.render(BodyState(*e.start_xy, e.start_yaw_rad))
+        shown = {o.id: int((view.instance == o.id).sum()) for o in scene.instances_of(e.goal)}
+        seen = [i for i, n in shown.items() if n >= BLOS_SEEN_PIXELS]
+        assert seen, (e, shown)
+        obj = next(o for o in scene.objects if o.id in seen)
+        center = np.mean([b.center[:2] for b in obj.boxes], axis=0)
+        assert BLOS_DISTANCE_M[0] <= np.linalg.norm(center - e.start_xy) <= BLOS_DISTANCE_M[1] + 1e-9 or len(seen) > 1
+        assert not crosses_wall(np.array([e.start_xy]), center[None], walls)[0] or len(seen) > 1
+        assert e.geodesic_m >= 1.0
+
+
 def test_episodes_are_reachable_and_their_geodesic_distances_match_a_brute_force_search():
     scene = two_rooms()
     sim = Simulator(scene)
@@ -281,11 +332,15 @@ def test_noise_presets_move_the_confusion_statistics_in_the_documented_direction
     stats = {name: noise_statistics(name) for name in PRESETS}
     assert stats["perfect"]["confusion"] == 0.0 and stats["perfect"]["detection"] == 1.0
     assert stats["perfect"]["right_confidence"] == 1.0
-    order = ("good", "glee-like", "hm3d-like", "noisy")
+    order = ("good", "glee-like", "noisy")
     confusion = [stats[name]["confusion"] for name in order]
     detection = [stats[name]["detection"] for name in order]
     assert confusion == sorted(confusion) and detection == sorted(detection, reverse=True), stats
-    for name in order:
+    # hm3d-like is glee-like made harder where HM3D is (nearer reach, small objects missed,
+    # misreadings that persist): more confusion and less detection than glee-like.
+    assert stats["hm3d-like"]["confusion"] > stats["glee-like"]["confusion"]
+    assert stats["hm3d-like"]["detection"] < stats["glee-like"]["detection"]
+    for name in (*order, "hm3d-like"):
         assert stats[name]["right_confidence"] > stats[name]["wrong_confidence"] > 0, name
     with pytest.raises(ValueError, match="unknown noise preset"):
         SegmentationNoise("psychedelic")
