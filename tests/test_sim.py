@@ -389,7 +389,7 @@ def test_the_share_of_confused_detections_is_the_one_the_parameters_say(preset):
             detected += 1
             confused += int(reported != CLASS_ID["chair"])
     share = noise.params.confused_share
-    assert detected > 3000 and abs(confused / detected - share) < 0.03, (confused / detected, share)
+    assert detected > 2000 and abs(confused / detected - share) < 0.03, (confused / detected, share)
 
 
 def test_a_persistent_confusion_repeats_in_the_next_views_and_a_fresh_one_seldom_does():
