@@ -313,11 +313,12 @@ def map_server(tmp_path_factory):
 
 
 @pytest.mark.slow
-def test_shared_memory_makes_the_second_search_for_a_chair_shorter(map_server):
-    # A chair 4.9 m away whose room the first agent's exploration reaches late.
+def test_shared_memory_makes_the_second_search_for_a_bed_shorter(map_server):
+    # A bed 12.3 m away whose room the first agent's exploration reaches late (171 steps; the
+    # second agent, which remembers it, 91).
     scene = generate_house(0)
     simulator = Simulator(scene)
-    (episode,) = make_episodes(scene, simulator.grid, 1, seed=0, min_geodesic_m=3.0, goals=("chair",))
+    (episode,) = make_episodes(scene, simulator.grid, 1, seed=2, min_geodesic_m=3.0, goals=("bed",))
     settings = AgentSettings(max_steps=300)
     with MapClient.http(map_server.url) as client:
         for map_id in ("shared", "fresh-1", "fresh-2"):
