@@ -193,12 +193,13 @@ def make_episodes(scene: Scene, grid: NavGrid, count: int, seed: int = 0, *, min
     return episodes
 
 
-# BLOS scenarios (`blos_episodes`): the goal large in the first frame (a segmenter can report
-# it) and 4-8 m away: beyond the floor a first frame maps densely (at 0.88 m a pixel row spans
-# more than a 5 cm voxel of floor past about 5 m), so the map holds the goal before it connects
-# the floor to it.
-BLOS_SEEN_PIXELS = 1500
-BLOS_DISTANCE_M = (4.0, 8.0)
+# BLOS scenarios (`blos_episodes`): the goal in the first frame (enough pixels for an object
+# report, `tcsm.agent.run.post_glance`, which the map starts with) and 7-14 m away: beyond the
+# floor the agent's first sweep maps densely (at 0.88 m a pixel row spans more than a 5 cm voxel
+# of floor past about 5 m). At 4-8 m the sweep joined the floor to the goal before BLOS could
+# plan (it planned in none of 32 scenarios in the quick houses).
+BLOS_SEEN_PIXELS = 800
+BLOS_DISTANCE_M = (7.0, 14.0)
 
 
 def blos_episodes(simulator: Simulator, count: int, seed: int = 0, goals=GOAL_CATEGORIES) -> list[Episode]:

@@ -25,8 +25,9 @@ Experiments:
   (the paper's update) vs `persistent / decay` (a map created with `free_space="decay"`, which
   forgets what its frames see through); SR, SPL and stale goal visits (issue 17).
 - `blos`: scenarios built for beyond-line-of-sight navigation (`tcsm.agent.episodes.blos_episodes`:
-  the start faces the goal 4-8 m away across a room or through a doorway, before the map joins
-  its floor), each on a map of its own, `BLOS` against `base` on the same scenarios (issue 33).
+  the start faces the goal 7-14 m away across a room or through a doorway; the map starts with an
+  earlier robot's report of the goal, its points alone, `tcsm.agent.run.post_glance`, and none of
+  the floor to it), each on a map of its own, `BLOS` against `base` on the same scenarios (issue 33).
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
     from tcsm.agent.changes import dynamic_sequence
     from tcsm.agent.episodes import blos_episodes, make_episodes, task_sequences
     from tcsm.agent.navigator import AgentSettings
-    from tcsm.agent.run import run_episode
+    from tcsm.agent.run import post_glance, run_episode
     from tcsm.agent.sim import Simulator
     from tcsm.client import MapClient
 
@@ -133,6 +134,8 @@ def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
         def one(agent: int, index: int) -> None:
             episode, house, goal_moved = sequences[agent][index]
             map_id = shared or fresh_map(f"{unit.map_prefix}-a{agent}-t{index}")
+            if unit.episode_set == "blos":
+                post_glance(client, house, episode, map_id)  # the goal remembered, its floor not yet joined
             started = time.monotonic()
             with MapClient.http(url, timeout_s=120) as own:
                 r = run_episode(own, house, episode, map_id, agent_id=f"robot-{agent + 1}",

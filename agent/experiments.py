@@ -155,7 +155,7 @@ def units(experiment: str, size: Size, perception: str | None = None, assets: st
                 for gamma in size.gammas:
                     out.append(Unit("gamma", f"gamma {gamma:g} / {p}", gamma=gamma, **{**b, "perception": p}))
         elif experiment == "blos":
-            # Scenarios built for BLOS (a goal in view 4-8 m away, its floor not yet mapped), each
+            # Scenarios built for BLOS (a remembered goal in view 7-14 m away, its floor not mapped), each
             # on a map of its own: BLOS against the base strategy where the paper says it matters.
             scenarios = {**b, "tasks": size.blos_tasks, "episode_set": "blos"}
             out += [Unit("blos", name, memory="stateless", blos=name == "BLOS", **scenarios) for name in ("base", "BLOS")]

@@ -211,9 +211,10 @@ def report(out: Path, db: Database) -> Path:
     blos = by_experiment["blos"]
     if blos:
         lines += ["## BLOS scenarios", "",
-                  "Scenarios built for beyond-line-of-sight navigation: each starts facing its goal 4-8 m away "
-                  "across a room or through a doorway, on a map of its own; BLOS against the base strategy on "
-                  "the same scenarios.", ""]
+                  "Scenarios built for beyond-line-of-sight navigation: each starts facing its goal 7-14 m away "
+                  "across a room or through a doorway, on a map of its own that holds the goal's points "
+                  "(an earlier robot's report) and none of the floor to it; BLOS against the base strategy "
+                  "on the same scenarios.", ""]
         lines += _table(_grouped(blos, lambda r: r["condition"]), "strategy")
         lines += [""] + _blos_gains(blos, "rule / memory / perception") + [""]
 

@@ -13,6 +13,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from tcsm.agent.body import SimulatedBody, SimulatedPerception
 from tcsm.agent.episodes import (
     Episode,
@@ -56,6 +58,27 @@ class EpisodeRecord:
     def steps_per_m2(self) -> float | None:
         """Steps per m² of floor explored: how much walking exploration costs (None: nothing explored)."""
         return self.steps / self.explored_m2 if self.explored_m2 else None
+
+
+def post_glance(client: MapClient, simulator: Simulator, episode: Episode, map_id: str, *,
+                agent_id: str = "glance") -> None:
+    """Post to `map_id` what an earlier robot reported from the episode's start: the goal's pixels
+    of the view from there, perfectly labelled, and nothing else (depth 0, no return, elsewhere:
+    an object report, no floor). A BLOS scenario's premise: the goal is remembered, the floor to
+    it is not in the map."""
+    from tcsm.agent.navigator import perceived_frame
+    from tcsm.agent.noise import SegmentationNoise
+    from tcsm.agent.scene import CATEGORIES
+    from tcsm.agent.sim import CAMERA, camera_pose
+
+    view = simulator.render(camera_pose(*episode.start_xy, episode.start_yaw_rad))
+    labels, confidences = SegmentationNoise("perfect")(view.instance, view.class_id, view.depth_m)
+    goal = labels == CATEGORIES.index(episode.goal)
+    depth_m = np.where(goal, view.depth_m, 0.0)
+    ids = client.register_labels(map_id, list(CATEGORIES))
+    table = np.array([ids[c] for c in CATEGORIES], np.uint16)
+    client.post_frame(map_id, perceived_frame(depth_m, labels, confidences, table, CAMERA, view.T_W_S,
+                                              agent_id, 0, time.time()))
 
 
 def run_episode(client: MapClient, simulator: Simulator, episode: Episode, map_id: str, *, agent_id: str,

@@ -22,8 +22,8 @@ from hypothesis import strategies as st
 from server_process import ServerProcess
 
 from tcsm.agent.body import SimulatedBody, SimulatedPerception
-from tcsm.agent.episodes import make_episodes
-from tcsm.agent.generator import generate_house
+from tcsm.agent.episodes import blos_episodes, make_episodes
+from tcsm.agent.generator import generate_house, generate_large_home
 from tcsm.agent.navigator import AgentSettings, NavAgent
 from tcsm.agent.planning import (
     Grid,
@@ -38,7 +38,7 @@ from tcsm.agent.planning import (
     value_map,
 )
 from tcsm.agent.reasoner import LlmReasoner, RuleReasoner
-from tcsm.agent.run import run_episode
+from tcsm.agent.run import post_glance, run_episode
 from tcsm.agent.sim import Simulator
 from tcsm.client import MapClient
 from tcsm.schemas.api import ObjectPublic
@@ -349,6 +349,22 @@ def test_shared_memory_makes_the_second_search_for_a_bed_shorter(map_server):
         after = client.stats("shared")
         assert reader.success and reader.goal_known_at_start and reader.steps < first.steps
         assert (after.seq, after.voxels, after.observations) == (before.seq, before.voxels, before.observations)
+
+
+def test_a_blos_scenario_starts_with_its_goal_remembered_and_no_floor_to_it(map_server):
+    # The premise of `tcsm eval blos`: an earlier robot's report of the goal (its points only), so
+    # the map holds the goal and none of the floor that would connect it.
+    simulator = Simulator(generate_large_home(1))
+    (episode,) = blos_episodes(simulator, 1, seed=0)
+    with MapClient.http(map_server.url) as client:
+        client.create_map("blos")
+        post_glance(client, simulator, episode, "blos")
+        objects = client.objects("blos").objects
+        assert objects and {o.label_name for o in objects} == {episode.goal}
+        goal = max(objects, key=lambda o: o.voxels)
+        x, y = goal.centroid_W[:2]
+        layers = client.layers("blos", (x - 3, y - 3, x + 3, y + 3))
+        assert layers["obstacle"].any() and not layers["navigable"].any()
 
 
 class MislabelsInFrames:
