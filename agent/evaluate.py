@@ -332,7 +332,7 @@ def register(subparsers) -> None:
                         help="the experiment, or all of them; or fidelity: the map against the simulator's truth "
                              "after camera tours, under every perception preset and free-space update")
     sizes = parser.add_mutually_exclusive_group()
-    sizes.add_argument("--quick", action="store_true", help="the default size: large homes, 500 steps, glee-like (all: about 38 min on 2 cores)")
+    sizes.add_argument("--quick", action="store_true", help="the default size: large homes, 500 steps, hm3d-like (all: about 35 min on 2 cores)")
     sizes.add_argument("--full", action="store_true", help="the paper's grid, for a bigger machine")
     sizes.add_argument("--smoke", action="store_true", help="a few short episodes per experiment (CI)")
     parser.add_argument("--out", default="tcsm-eval", help="results directory (default ./tcsm-eval); rerun to resume")

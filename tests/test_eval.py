@@ -101,14 +101,16 @@ def test_a_smoke_run_of_every_experiment_records_reports_and_resumes(tmp_path):
     assert per_experiment == expected
     (run_id, code, config), = db.execute("SELECT run_id, code_version, config FROM runs")
     assert code.startswith("0.") and '"command": "tcsm eval all --smoke' in config and '"max_steps": 25' in config
-    rows = db.execute("SELECT memory, agents, rule, strategy, steps, geodesic_m, spl, success, goal_in_memory "
-                      "FROM episodes").fetchall()
+    rows = db.execute("SELECT memory, agents, rule, strategy, steps, geodesic_m, spl, success, goal_in_memory, "
+                      "experiment FROM episodes").fetchall()
     assert all(0 < steps <= 25 and geodesic > 0 and 0 <= s <= 1 and (s > 0) <= success
-               for _, _, _, _, steps, geodesic, s, success, _ in rows)
+               for _, _, _, _, steps, geodesic, s, success, _, _ in rows)
     assert {r[0] for r in rows} == {"stateless", "persistent", "prefill", "read-only"}
     assert {r[2] for r in rows} == {"weighted", "replace"} and {r[3] for r in rows} == {"base", "BLOS"}
-    # A stateless agent never starts with its goal in memory.
-    assert not any(r[8] for r in rows if r[0] == "stateless")
+    # A stateless agent never starts with its goal in memory, but in a BLOS scenario, whose map
+    # starts with an earlier robot's report of the goal, it always does.
+    assert not any(r[8] for r in rows if r[0] == "stateless" and r[9] != "blos")
+    assert all(r[8] for r in rows if r[9] == "blos")
     report = (out / "report.md").read_text()
     for heading in ("Persistent shared memory", "Memory size", "Multiple agents", "Ablation", "Gamma",
                     "Changing houses", "BLOS scenarios"):
