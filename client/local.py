@@ -18,7 +18,7 @@ from pathlib import Path
 
 import httpx
 
-STARTUP_TIMEOUT_S = 60.0
+STARTUP_TIMEOUT_S = 120.0  # a first start after an install compiles the kernels first (tcsm.server.warmup)
 POLL_S = 0.02
 
 

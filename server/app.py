@@ -46,6 +46,7 @@ from tcsm.server.operations import describe, read_body, route
 from tcsm.server.service import MapService, ServiceError, body_too_large
 from tcsm.server.settings import ServerSettings
 from tcsm.server.store import Store
+from tcsm.server.warmup import warm_kernels
 
 log = logging.getLogger("tcsm.server")
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
@@ -500,6 +501,12 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
 
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI):
+        # Before the first request: the first observation after an install would otherwise
+        # compile the kernels inside it (16 s here; tcsm.server.warmup).
+        warm_s = warm_kernels()
+        if warm_s > 2.0:
+            log.warning("compiled the map's kernels in %.1f s before serving (the first start after an install; "
+                        "numba caches them)", warm_s)
         store = getattr(app.state, "store", None) or open_store(settings)
         app.state.store = store
         app.state.service = MapService(store, max_query_voxels=settings.max_query_voxels,

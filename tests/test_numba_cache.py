@@ -13,6 +13,7 @@ import textwrap
 from pathlib import Path
 
 import needs
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -69,3 +70,39 @@ def test_every_module_that_caches_kernels_ensures_a_cache_first():
                 continue
             guard = text.find("\nensure_cache(__file__)")
             assert 0 <= guard < cached[0], f"{path.relative_to(ROOT)} caches kernels without ensure_cache(__file__) first"
+
+
+def kernels_in(cache: Path) -> set[str]:
+    """The kernels numba has compiled into `cache` (its index files, `<module>.<function>-<line>...`)."""
+    return {p.name.split("-")[0] for p in cache.rglob("*.nbi")}
+
+
+def test_the_server_compiles_its_kernels_before_it_answers_not_in_the_first_request(tmp_path):
+    # A fresh install: nothing cached. The first real frame (a Kinect frame of the 3DMatch sample,
+    # labelled) must find the ingest and query kernels compiled already, not compile them inside
+    # its request (16 s here before, past httpx's default 5 s timeout).
+    from test_ingest import direct_frame
+
+    from tcsm.client import MapClient
+    from tcsm.client.local import LocalServer
+
+    cache = tmp_path / "numba-cache"
+    cache.mkdir()
+    with LocalServer(tmp_path / "m.db", env={"NUMBA_CACHE_DIR": str(cache)}, startup_timeout_s=300) as server:
+        before = kernels_in(cache)
+        assert {"kernels.frame_keys", "kernels.integrate_rows", "kernels.free_space_image",
+                "kernels.seen_through_rows", "kernels.decay_rows", "objects.link_components",
+                "layers._columns"} <= before, sorted(before)
+        with MapClient.http(server.url) as client:
+            client.create_map("office")
+            ids = client.register_labels("office", ["chair", "wall"])
+            frame = direct_frame(0)
+            columns = np.broadcast_to(np.arange(frame.depth.shape[1])[None, :], frame.depth.shape)
+            labels = np.where(columns < 320, ids["chair"], ids["wall"])
+            client.post_frame("office", direct_frame(0, labels.astype(np.uint16)))
+            client.objects("office")
+            client.semantic("office", "chair")
+            client.layers("office", (-2, -2, 2, 2))
+        compiled_in_requests = kernels_in(cache) - before
+        assert not compiled_in_requests, sorted(compiled_in_requests)
+        assert "compiled the map's kernels" in server.output()
