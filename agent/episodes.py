@@ -194,10 +194,11 @@ def make_episodes(scene: Scene, grid: NavGrid, count: int, seed: int = 0, *, min
 
 
 # BLOS scenarios (`blos_episodes`): the goal in the first frame (enough pixels for an object
-# report, `tcsm.agent.run.post_glance`, which the map starts with) and 7-14 m away: beyond the
+# report, `tcsm.agent.run.post_glance`, which the map starts with) and 7-14 m away, beyond the
 # floor the agent's first sweep maps densely (at 0.88 m a pixel row spans more than a 5 cm voxel
-# of floor past about 5 m). At 4-8 m the sweep joined the floor to the goal before BLOS could
-# plan (it planned in none of 32 scenarios in the quick houses).
+# of floor past about 5 m). Measured (docs/RESULTS.md, "BLOS scenarios"): at 4-8 m on an empty
+# map BLOS planned in 0 of 16 quick scenarios (nothing was remembered until the floor to it was
+# mapped); as here, in 1 of 16 (the sweep's sparse far floor still joins the goal most times).
 BLOS_SEEN_PIXELS = 800
 BLOS_DISTANCE_M = (7.0, 14.0)
 
@@ -206,8 +207,9 @@ def blos_episodes(simulator: Simulator, count: int, seed: int = 0, goals=GOAL_CA
     """`count` episodes built for the paper's "BLOS conditions and disconnected navigable regions":
     each starts facing an instance of its goal BLOS_DISTANCE_M away, across a room or through a
     doorway (the sight line crosses no wall), that fills at least BLOS_SEEN_PIXELS of the first
-    frame. Whether the map then holds the goal before it connects the floor to it is the run's to
-    find: episodes record `used_blos`, whether BLOS planned."""
+    frame. The run starts each on a map holding only the goal's points (`post_glance`); whether
+    the floor to it stays unconnected long enough for BLOS to plan is the run's to find: episodes
+    record `used_blos`."""
     scene, grid = simulator.scene, simulator.grid
     rng = np.random.default_rng([13, seed])
     graph = grid_graph(grid)
