@@ -210,7 +210,8 @@ def register(subparsers) -> None:
     house.add_argument("--seed", type=int, default=0, help="the house's seed (default 0)")
     house.add_argument("--kind", choices=tuple(HOUSE_KINDS), default="apartment",
                        help="apartment (3-10 rooms, seed:N) or large (HM3D's scale: 12-20 rooms off a corridor, "
-                            "150-300 m², seed:N:large); default apartment")
+                            "150-300 m², seed:N:large) or hm3d (that home furnished as HM3D's: seed:N:hm3d); "
+                            "default apartment")
     house.add_argument("--rooms", type=int, default=None, help="an apartment's 3-10 rooms (default: the seed chooses)")
     house.add_argument("--procthor", type=Path, help="convert this ProcTHOR house instead")
     house.add_argument("--assets", help="ProcTHOR's asset-database.json (with --procthor)")
@@ -221,7 +222,7 @@ def register(subparsers) -> None:
                             ("episodes", "list ObjectNav episodes"),
                             ("bench", "time the camera and the noise model")):
         sub = commands.add_parser(name, help=help_text)
-        sub.add_argument("scene", metavar="SCENE", help="a scene file, a ProcTHOR house, seed:N or seed:N:large")
+        sub.add_argument("scene", metavar="SCENE", help="a scene file, a ProcTHOR house, seed:N, seed:N:large or seed:N:hm3d")
         sub.add_argument("--assets", help="ProcTHOR's asset-database.json (for a ProcTHOR house)")
         _change_options(sub)
         if name == "show":

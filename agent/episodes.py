@@ -4,8 +4,9 @@ Geodesic distances are shortest paths over the navigable grid (8-connected, step
 r sqrt 2, scipy's Dijkstra). A goal category's success region is its *viewpoints*, as HM3D's
 ObjectNav defines them: the navigable cells within SUCCESS_DISTANCE_M (1.0 m, horizontally) of
 an instance of it from which the instance can be seen (here: a sight line from the cell's centre
-to the nearest point of the instance's footprint or to a box's centre that crosses no wall; a
-cell within 1 m of a chair on the other side of a wall is not a viewpoint). An episode starts on a navigable
+to the nearest point of the instance's footprint or to a box's centre that crosses no wall and
+no furniture taller than TALL_M; a cell within 1 m of a chair on the other side of a wall or
+behind a wardrobe is not a viewpoint). An episode starts on a navigable
 cell from which that region is reachable, and its geodesic distance is the shortest path from
 the start to the region. Success: `stop` inside the region within MAX_STEPS (500) steps.
 SPL = S * l / max(p, l) per episode (l the geodesic distance, p the path walked); SR and SPL are
@@ -15,13 +16,14 @@ their means; SuccSPL = SPL / SR (the mean SPL of the successes).
 from __future__ import annotations
 
 import math
+import zlib
 from dataclasses import asdict, dataclass
 
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from tcsm.agent.scene import GOAL_CATEGORIES, Scene, SceneObject
+from tcsm.agent.scene import GOAL_CATEGORIES, TALL_M, Scene, SceneObject
 from tcsm.agent.sim import NavGrid, Simulator, camera_pose
 
 SUCCESS_DISTANCE_M = 1.0
@@ -67,12 +69,31 @@ def grid_graph(grid: NavGrid):
 
 def success_region(scene: Scene, grid: NavGrid, goal: str) -> np.ndarray:
     """The viewpoints of `goal`: navigable cells within SUCCESS_DISTANCE_M of an instance of it
-    with a sight line to it that crosses no wall (bool grid)."""
+    with a sight line to it that crosses no wall and no furniture taller than the camera
+    (`sight_blockers`) (bool grid)."""
     region = np.zeros(grid.navigable.shape, bool)
-    walls = wall_pieces(scene)
     for obj in scene.instances_of(goal):
-        region |= viewpoints(grid, obj, walls)
+        region |= viewpoints(grid, obj, sight_blockers(scene, obj))
     return region
+
+
+def sight_blockers(scene: Scene, seen: SceneObject) -> tuple[np.ndarray, np.ndarray]:
+    """What hides `seen` from a standing camera, as pieces for `crosses_wall`: the walls' solid
+    pieces and the footprint edges of every other object whose top is TALL_M or more."""
+    starts, ends = wall_pieces(scene)
+    more_starts, more_ends = [starts], [ends]
+    for obj in scene.objects:
+        if obj.id == seen.id:
+            continue
+        for box in obj.boxes:
+            if box.center[2] + box.size[2] / 2 < TALL_M:
+                continue
+            c, s = math.cos(box.yaw_rad), math.sin(box.yaw_rad)
+            hx, hy = box.size[0] / 2, box.size[1] / 2
+            corners = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]]) @ np.array([[c, s], [-s, c]]) + box.center[:2]
+            more_starts.append(corners)
+            more_ends.append(np.roll(corners, -1, axis=0))
+    return np.concatenate(more_starts), np.concatenate(more_ends)
 
 
 def viewpoints(grid: NavGrid, obj: SceneObject, walls: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
@@ -248,8 +269,9 @@ def blos_episodes(simulator: Simulator, count: int, seed: int = 0, goals=GOAL_CA
 def task_sequences(scene: Scene, grid: NavGrid, sequences: int, length: int, seed: int = 0) -> list[list[Episode]]:
     """Sequences of `length` tasks in one scene, for the persistent-memory experiments: in each,
     the goals cycle through the scene's reachable goal categories in a shuffled order (so a
-    later task may look for what an earlier one saw), each task from its own start."""
-    rng = np.random.default_rng([11, seed])
+    later task may look for what an earlier one saw), each task from its own start. The order
+    is drawn from the seed and the scene's name: houses with the same goals do not share it."""
+    rng = np.random.default_rng([11, seed, zlib.crc32(scene.name.encode())])
     pool = make_episodes(scene, grid, sequences * length * 3, seed=seed)
     by_goal: dict[str, list[Episode]] = {}
     for episode in pool:

@@ -46,18 +46,19 @@ SIZES = {
                   agent_counts=(1, 2), gammas=(0.2, 0.8), presets=("good",), dynamic_tasks=2,
                   dynamic_max_steps=15, blos_tasks=1),
     # `--quick`: the paper's regime at a size this machine runs (issue 33, docs/RESULTS.md "The
-    # HM3D regime"): large homes (HM3D's scale), HM3D's episode rules (500 steps, a stop within
+    # HM3D regime"): large homes (HM3D's scale) furnished as HM3D's are (clutter, sizes, goals
+    # hidden behind tall furniture: `seed:N:hm3d`), HM3D's episode rules (500 steps, a stop within
     # 1 m of a viewpoint), hm3d-like perception, calibrated on the stateless agent alone to HM3D's
     # stateless SR. The ablation under noisy perception too is `--full`'s (its failures run the
     # whole 500 steps: within the hour, the quick set cannot hold it). `dynamic` stays in the
     # apartments it was measured in (issue 17).
-    "quick": Size(scenes=("seed:0:large", "seed:1:large", "seed:2:large", "seed:3:large"), seeds=(0,), tasks=6,
+    "quick": Size(scenes=("seed:0:hm3d", "seed:1:hm3d", "seed:2:hm3d", "seed:3:hm3d"), seeds=(0,), tasks=6,
                   max_steps=500, memory_sizes=(0, 1, 3, 6), held_out=3, agent_counts=(1, 2, 4),
                   gammas=(0.2, 0.8), presets=("hm3d-like", "noisy"), perception="hm3d-like",
                   factorial_scenes=1, dynamic_tasks=8,
                   dynamic_scenes=("seed:3", "seed:1"), dynamic_max_steps=300),
     # `--full`: the paper's grid, for a bigger machine (hours on 2 cores).
-    "full": Size(scenes=tuple(f"seed:{k}:large" for k in range(8)), seeds=(0, 1, 2), tasks=10,
+    "full": Size(scenes=tuple(f"seed:{k}:hm3d" for k in range(8)), seeds=(0, 1, 2), tasks=10,
                  max_steps=500, memory_sizes=(0, 1, 5, 10, 20, 40), held_out=10, agent_counts=(1, 2, 4),
                  gammas=(0.2, 0.4, 0.6, 0.8), presets=("good", "glee-like", "hm3d-like", "noisy"),
                  perception="hm3d-like",

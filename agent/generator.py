@@ -11,15 +11,31 @@ instances of a goal class (chairs at tables), and some houses lack some goal cla
 A large home (150-300 m², 12-20 rooms) is laid out around a corridor instead (its docstring
 says how); it is furnished by the same priors, so common classes come in several instances
 (a bed per bedroom, a toilet per bathroom, chairs in the kitchen, dining room and office).
+
+An HM3D-like home (`generate_hm3d_home`, `seed:N:hm3d`) is the same large home furnished as
+HM3D's scanned homes are (`HM3D_FURNISHING`): clutter on the floor, goal instances of HM3D's
+spread of sizes (small potted plants, single beds, small monitors), tall furniture (wardrobes,
+free-standing shelves) and some goals placed where their room's doors do not see them.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from tcsm.agent.scene import FIRST_OBJECT_ID, Box, Door, Room, Scene, SceneObject, Wall
+from tcsm.agent.scene import (
+    FIRST_OBJECT_ID,
+    GOAL_CATEGORIES,
+    TALL_M,
+    Box,
+    Door,
+    Room,
+    Scene,
+    SceneObject,
+    Wall,
+)
 
 MIN_SIDE_M = 2.4
 DOOR_WIDTH_M = 0.9
@@ -52,6 +68,46 @@ FURNITURE = {
                ("plant", (0.4, 0.4, 1.0), "wall", (0, 1), 0.5), ("cabinet", (0.8, 0.45, 0.8), "wall", (0, 1), 0.4)],
     "hallway": [("shelf", (0.8, 0.3, 1.0), "wall", (0, 1), 0.4), ("plant", (0.4, 0.4, 1.0), "wall", (0, 1), 0.4)],
 }
+@dataclass(frozen=True)
+class Furnishing:
+    """How rooms are furnished beyond FURNITURE's priors (the default: exactly by them)."""
+
+    # Per room type, rows of FURNITURE's form placed before its own rows (tall furniture, so that
+    # the goals after them can hide behind it) and after them (plants on the tables).
+    first: dict = field(default_factory=dict)
+    last: dict = field(default_factory=dict)
+    # Floor clutter: (category, (w, d, h) m) kinds, and the mean count per m² of room by type.
+    clutter: tuple = ()
+    clutter_per_m2: dict = field(default_factory=dict)
+    # Per goal category, the (footprint, height) scale ranges each instance's size is drawn from.
+    sizes: dict = field(default_factory=dict)
+    # The share of goal instances (on the floor or against a wall) placed where no door of their
+    # room sees them (behind tall furniture), when such a spot is found.
+    hidden_share: float = 0.0
+
+
+# HM3D's homes against our large homes' priors (issue 33, docs/RESULTS.md "The HM3D regime"):
+# scanned homes are lived in. Their floors carry boxes, baskets, bags and stools; HM3D's goal
+# instances come in a wide spread of sizes (the "plant" class is mostly small pots, beds include
+# singles, tv_monitor includes desk monitors); bedrooms have wardrobes and living rooms shelving
+# that stand taller than the camera; and a goal is often out of sight from its room's door.
+HM3D_FURNISHING = Furnishing(
+    first={"bedroom": [("wardrobe", (1.0, 0.6, 2.0), "wall", (1, 1), 0.7)],
+           "living_room": [("shelf", (1.2, 0.4, 1.8), "free", (0, 1), 0.5)],
+           "office": [("shelf", (1.0, 0.4, 1.8), "free", (0, 1), 0.4)],
+           "dining_room": [("cabinet", (1.0, 0.5, 1.9), "wall", (0, 1), 0.5)]},
+    last={"living_room": [("plant", (0.3, 0.3, 0.35), "on:table", (0, 1), 0.4)],
+          "kitchen": [("plant", (0.25, 0.25, 0.3), "on:table", (0, 1), 0.3)],
+          "dining_room": [("plant", (0.3, 0.3, 0.35), "on:table", (0, 1), 0.4)],
+          "office": [("plant", (0.25, 0.25, 0.3), "on:desk", (0, 1), 0.3)]},
+    clutter=(("box", (0.45, 0.35, 0.35)), ("box", (0.6, 0.4, 0.5)), ("basket", (0.4, 0.4, 0.35)),
+             ("bag", (0.4, 0.25, 0.45)), ("stool", (0.35, 0.35, 0.45))),
+    clutter_per_m2={"living_room": 0.2, "bedroom": 0.25, "office": 0.25, "kitchen": 0.12, "dining_room": 0.12,
+                    "bathroom": 0.08, "hallway": 0.08},
+    sizes={"plant": ((0.6, 1.3), (0.35, 1.2)), "tv_monitor": ((0.55, 1.3), (0.55, 1.3)),
+           "bed": ((0.6, 1.1), (0.9, 1.2)), "sofa": ((0.75, 1.25), (0.9, 1.1)), "chair": ((0.9, 1.15), (0.9, 1.1))},
+    hidden_share=0.4,
+)
 TYPE_ORDER = ("living_room", "kitchen", "bedroom", "bathroom", "bedroom", "dining_room", "office", "bathroom",
               "bedroom", "hallway")
 
@@ -79,7 +135,7 @@ def generate_house(seed: int, n_rooms: int | None = None) -> Scene:
     return Scene(name=f"apartment-{seed}", rooms=rooms, walls=walls, doors=doors, objects=objects)
 
 
-def generate_large_home(seed: int) -> Scene:
+def generate_large_home(seed: int, furnishing: Furnishing | None = None) -> Scene:
     """A furnished home at HM3D's scale: 150-300 m², 12-20 rooms, a corridor, rooms reached only
     through other rooms.
 
@@ -87,7 +143,8 @@ def generate_large_home(seed: int) -> Scene:
     the living room); east of it a corridor runs to the east wall with a strip of rooms either
     side, each room's door on the corridor; deep strip rooms are split into a front room and a
     back room reached only through it (a bedroom's en-suite bathroom, a dining room's kitchen).
-    A few extra doors join neighbours. Seeded and deterministic, as `generate_house`."""
+    A few extra doors join neighbours. Seeded and deterministic, as `generate_house`; the same
+    seed gives the same plan whatever the `furnishing`."""
     rng = np.random.default_rng([2027, seed])
     for _attempt in range(200):
         plan = _large_plan(rng)
@@ -99,8 +156,17 @@ def generate_large_home(seed: int) -> Scene:
     rooms = [Room(f"room-{k}", types[k], _polygon(rects[k])) for k in range(len(rects))]
     walls = _walls(rects)
     doors = _place_doors(rng, rects, rooms, walls, pairs)
-    objects = _furnish(rng, rects, rooms, doors)
-    return Scene(name=f"home-{seed}", rooms=rooms, walls=walls, doors=doors, objects=objects)
+    if furnishing is None:
+        return Scene(name=f"home-{seed}", rooms=rooms, walls=walls, doors=doors,
+                     objects=_furnish(rng, rects, rooms, doors))
+    objects = _furnish(np.random.default_rng([2028, seed]), rects, rooms, doors, furnishing)
+    return Scene(name=f"hm3d-home-{seed}", rooms=rooms, walls=walls, doors=doors, objects=objects)
+
+
+def generate_hm3d_home(seed: int) -> Scene:
+    """The large home of `seed` furnished as HM3D's homes are (HM3D_FURNISHING): the same plan
+    as `generate_large_home(seed)`, other furniture."""
+    return generate_large_home(seed, HM3D_FURNISHING)
 
 
 LARGE_AREA_M2 = (150.0, 300.0)
@@ -202,7 +268,7 @@ def _large_plan(rng):
 
 
 # The procedural houses a `seed:N:KIND` scene spec names (`tcsm.agent.scenes`), by kind.
-HOUSE_KINDS = {"apartment": generate_house, "large": generate_large_home}
+HOUSE_KINDS = {"apartment": generate_house, "large": generate_large_home, "hm3d": generate_hm3d_home}
 
 
 def _area(rect) -> float:
@@ -318,35 +384,43 @@ def _place_doors(rng, rects, rooms, walls, pairs) -> list[Door]:
     return doors
 
 
-def _furnish(rng, rects, rooms, doors) -> list[SceneObject]:
+def _furnish(rng, rects, rooms, doors, furnishing: Furnishing = Furnishing()) -> list[SceneObject]:
     objects: list[SceneObject] = []
     next_id = FIRST_OBJECT_ID
     for rect, room in zip(rects, rooms, strict=True):
         room_doors = [d for d in doors if room.id in d.rooms]
         taken: list[np.ndarray] = [_door_zone(d) for d in room_doors]
         placed: list[np.ndarray] = []  # footprints on the floor, for the connectivity check
+        tall: list[np.ndarray] = []  # footprints of furniture taller than the camera, for hiding goals
+        eyes = [inside_door(d, rect) for d in room_doors]
         last_of: dict[str, SceneObject] = {}
-        for category, size, placement, (low, high), probability in FURNITURE[room.type]:
+        rows = list(furnishing.first.get(room.type, ())) + FURNITURE[room.type] + list(furnishing.last.get(room.type, ()))
+        count = rng.poisson(furnishing.clutter_per_m2.get(room.type, 0.0) * _area(rect)) if furnishing.clutter else 0
+        for k in range(count):  # clutter: one row per item, a kind drawn for each
+            category, size = furnishing.clutter[int(rng.integers(len(furnishing.clutter)))]
+            rows.append((category, size, "wall" if k % 2 else "free", (1, 1), 1.0))
+        for category, size, placement, (low, high), probability in rows:
             if rng.random() > probability:
                 continue
             for _ in range(int(rng.integers(low, high + 1))):
+                drawn = _drawn_size(rng, size, furnishing.sizes.get(category))
                 boxes = None
                 for _attempt in range(40):
                     if placement == "around-table":
                         if "table" not in last_of:
                             break
-                        center, yaw = _beside(rng, last_of["table"], size)
+                        center, yaw = _beside(rng, last_of["table"], drawn)
                     elif placement.startswith("on:"):
                         below = last_of.get(placement[3:])
                         if below is None:
                             break
                         base = below.boxes[0]
-                        center = np.array([base.center[0], base.center[1], base.size[2] + size[2] / 2])
-                        boxes = [Box(center, np.array(size, float), base.yaw_rad)]
+                        center = np.array([base.center[0], base.center[1], base.size[2] + drawn[2] / 2])
+                        boxes = [Box(center, np.array(drawn, float), base.yaw_rad)]
                         break
                     else:
-                        center, yaw = _spot(rng, rect, size, placement == "wall")
-                    boxes = _shape(category, center, np.array(size, float), yaw)
+                        center, yaw = _spot(rng, rect, drawn, placement == "wall")
+                    boxes = _shape(category, center, np.array(drawn, float), yaw)
                     footprint = _footprint(boxes[0], 0.02 if placement == "around-table" else CLEARANCE_M)
                     if (_inside_rect(footprint, rect) and not any(_overlap(footprint, t) for t in taken)
                             and _doors_stay_connected(rect, placed + [_footprint(boxes[0], 0.0)], room_doors)):
@@ -360,8 +434,73 @@ def _furnish(rng, rects, rooms, doors) -> list[SceneObject]:
                 if not placement.startswith("on:"):
                     taken.append(_footprint(boxes[0], 0.0))
                     placed.append(_footprint(boxes[0], 0.0))
+                    if boxes[0].size[2] >= TALL_M:
+                        tall.append(_footprint(boxes[0], 0.0))
                 last_of[category] = obj
+                # (hidden_share first: the default furnishing draws nothing more than FURNITURE's.)
+                if (furnishing.hidden_share and category in GOAL_CATEGORIES and eyes
+                        and not placement.startswith(("on:", "around")) and rng.random() < furnishing.hidden_share):
+                    screen = _screen(rng, boxes[0], rect, eyes, taken, placed, tall, room_doors)
+                    if screen is not None:
+                        objects.append(SceneObject(next_id, "shelf", [screen], room.id))
+                        next_id += 1
+                        for kept in (taken, placed, tall):
+                            kept.append(_footprint(screen, 0.0))
     return objects
+
+
+SCREEN_SIZE_M = (1.2, 0.4, 1.8)  # the tall shelf a hidden goal stands behind
+
+
+def _screen(rng, goal: Box, rect, eyes, taken, placed, tall, room_doors) -> Box | None:
+    """A tall shelf between a goal and its room's doors, so that no door sees the goal (every
+    sight line from `eyes` to it blocked), the doors still connected; None when no spot does."""
+    w, d, h = SCREEN_SIZE_M
+    target = goal.center[:2]
+    for _attempt in range(40):
+        eye = eyes[int(rng.integers(len(eyes)))]
+        line = eye - target
+        length = float(np.linalg.norm(line))
+        if length < 1.6:
+            return None
+        # Across the sight line (snapped to the room's axes, so its footprint is exact).
+        yaw = 0.0 if abs(line[1]) >= abs(line[0]) else math.pi / 2
+        along = rng.uniform(0.8, min(1.6, length - 0.6))
+        xy = target + line / length * along + rng.normal(0.0, 0.15, 2)
+        screen = Box(np.array([xy[0], xy[1], h / 2]), np.array([w, d, h]), yaw)
+        footprint = _footprint(screen, 0.0)
+        clear = _footprint(screen, CLEARANCE_M / 2)
+        if (_inside_rect(_footprint(screen, CLEARANCE_M), rect) and not any(_overlap(clear, t) for t in taken)
+                and _unseen(target, eyes, tall + [footprint])
+                and _doors_stay_connected(rect, placed + [footprint], room_doors)):
+            return screen
+    return None
+
+
+def _drawn_size(rng, size, ranges) -> tuple[float, float, float]:
+    """An instance's size: the prior's, scaled by draws from (footprint, height) ranges."""
+    if ranges is None:
+        return size
+    (f_low, f_high), (h_low, h_high) = ranges
+    f, h = rng.uniform(f_low, f_high), rng.uniform(h_low, h_high)
+    return (round(size[0] * f, 2), round(size[1] * f, 2), round(size[2] * h, 2))
+
+
+def inside_door(door: Door, rect) -> np.ndarray:
+    """Where one stands half a metre into the room from a door's centre."""
+    x0, y0, x1, y1 = rect
+    return np.clip(door.center, [x0 + 0.5, y0 + 0.5], [x1 - 0.5, y1 - 0.5])
+
+
+def _unseen(target_xy, eyes, tall) -> bool:
+    """Whether every sight line from `eyes` to `target_xy` passes through a tall footprint."""
+    for eye in eyes:
+        along = np.linspace(0.0, 1.0, 60)[:, None]
+        line = eye + along * (np.asarray(target_xy) - eye)
+        if not any(((line[:, 0] > f[0]) & (line[:, 0] < f[2]) & (line[:, 1] > f[1]) & (line[:, 1] < f[3])).any()
+                   for f in tall):
+            return False
+    return True
 
 
 def _doors_stay_connected(rect, footprints, room_doors, body_m: float = 0.25, cell_m: float = 0.05) -> bool:

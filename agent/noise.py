@@ -37,12 +37,14 @@ from tcsm.agent.scene import CATEGORIES, CLASS_ID, STRUCTURE
 from tcsm.schemas.frame import UNLABELED
 
 SIMILAR = {
-    "chair": ("sofa", "armchair"), "sofa": ("chair", "armchair", "bed"), "armchair": ("chair", "sofa"),
+    "chair": ("sofa", "armchair", "stool"), "sofa": ("chair", "armchair", "bed"), "armchair": ("chair", "sofa"),
     "bed": ("sofa",), "tv_monitor": ("cabinet", "picture"), "cabinet": ("tv_monitor", "dresser", "shelf"),
     "picture": ("tv_monitor",), "table": ("desk", "counter"), "desk": ("table",), "counter": ("table", "cabinet"),
     "dresser": ("cabinet", "nightstand"), "nightstand": ("dresser", "cabinet"), "shelf": ("cabinet",),
     "toilet": ("sink", "bathtub"), "sink": ("toilet", "counter"), "bathtub": ("toilet",),
     "plant": ("lamp",), "lamp": ("plant",), "refrigerator": ("cabinet",), "stove": ("counter",),
+    "stool": ("chair",), "wardrobe": ("cabinet", "refrigerator"), "box": ("cabinet",), "basket": ("bin",),
+    "bag": ("box",),
 }
 OBJECT_CLASSES = tuple(c for c in CATEGORIES if c not in STRUCTURE)
 

@@ -33,6 +33,7 @@ GOAL_CATEGORIES = ("chair", "bed", "plant", "toilet", "tv_monitor", "sofa")
 CATEGORIES = GOAL_CATEGORIES + (
     "table", "cabinet", "sink", "refrigerator", "shelf", "desk", "dresser", "nightstand", "stove", "bathtub",
     "shower", "washing_machine", "armchair", "lamp", "counter", "bin", "picture", "object",
+    "wardrobe", "box", "basket", "bag", "stool",
     "floor", "wall", "ceiling",
 )
 CLASS_ID = {name: i for i, name in enumerate(CATEGORIES)}
@@ -40,6 +41,9 @@ STRUCTURE = ("floor", "wall", "ceiling")
 # Instance ids of the structure (objects are numbered from FIRST_OBJECT_ID).
 FLOOR_ID, WALL_ID, CEILING_ID = 0, 1, 2
 FIRST_OBJECT_ID = 10
+# Furniture whose top is at least this high hides what stands behind it from a standing camera
+# (0.88 m): a goal behind it is not in view (`tcsm.agent.episodes.sight_blockers`).
+TALL_M = 1.2
 
 
 class SceneFormatError(ValueError):

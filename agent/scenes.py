@@ -1,6 +1,7 @@
 """Scene specs: the one place a `SCENE` argument (`tcsm sim`, `tcsm agent`, `tcsm eval`) becomes a
 `Scene`. A spec is `seed:N` (the procedural apartment of seed N, `tcsm.agent.generator`),
-`seed:N:large` (the large home of seed N: HM3D's scale, 12-20 rooms off a corridor), a tcsm
+`seed:N:large` (the large home of seed N: HM3D's scale, 12-20 rooms off a corridor),
+`seed:N:hm3d` (that home furnished as HM3D's homes are: clutter, sizes, hidden goals), a tcsm
 scene file (`tcsm.agent.scene`), or a ProcTHOR house JSON with ProcTHOR's asset database
 (`tcsm.agent.procthor`).
 """
@@ -22,7 +23,7 @@ def load_scene(spec: str, assets: str | None) -> Scene:
         make = HOUSE_KINDS.get(kind or "apartment")
         if make is None:
             raise ValueError(f"{spec!r}: the kinds of procedural house are {', '.join(HOUSE_KINDS)} "
-                             f"(seed:N is an apartment, seed:N:large a large home)")
+                             f"(seed:N is an apartment, seed:N:large a large home, seed:N:hm3d one furnished as HM3D's)")
         try:
             number = int(seed)
         except ValueError:

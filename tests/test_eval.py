@@ -53,7 +53,7 @@ def test_every_experiment_has_its_conditions():
     assert {u.perception for u in full if not u.condition.endswith(" / noisy")} == {"hm3d-like"}
     # The paper's regime: large homes, 500 steps, hm3d-like perception (docs/RESULTS.md).
     for experiment in ("psm", "memory-size", "multi-agent"):
-        assert all(u.scene.endswith(":large") and u.max_steps == 500 and u.perception == "hm3d-like"
+        assert all(u.scene.endswith(":hm3d") and u.max_steps == 500 and u.perception == "hm3d-like"
                    for u in units(experiment, size)), experiment
     assert len(units("psm", size)) == 3 * len(size.scenes)
     assert {u.perception for u in units("psm", size, "noisy")} == {"noisy"}  # --perception overrides
@@ -78,8 +78,8 @@ def test_every_experiment_has_its_conditions():
     shared = sorted(sorted(g) for g in same.values() if len(g) > 1)
     assert shared == [
         ["ablation: weighted / BLOS / persistent", "gamma: gamma 0.2 / hm3d-like", "multi-agent: 1 agent",
-         "psm: persistent in seed:0:large"],
-        ["ablation: weighted / BLOS / stateless", "multi-agent: stateless", "psm: stateless in seed:0:large"]]
+         "psm: persistent in seed:0:hm3d"],
+        ["ablation: weighted / BLOS / stateless", "multi-agent: stateless", "psm: stateless in seed:0:hm3d"]]
     assert len(same) == len(keys) - 5
     with pytest.raises(ValueError, match="unknown experiment"):
         units("vibes", size)

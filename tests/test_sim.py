@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import subprocess
@@ -23,6 +24,7 @@ from tcsm.agent.episodes import (
     distance_to,
     grid_graph,
     make_episodes,
+    sight_blockers,
     spl,
     succeeded,
     success_region,
@@ -30,7 +32,12 @@ from tcsm.agent.episodes import (
     task_sequences,
     wall_pieces,
 )
-from tcsm.agent.generator import generate_house, generate_large_home
+from tcsm.agent.generator import (
+    generate_hm3d_home,
+    generate_house,
+    generate_large_home,
+    inside_door,
+)
 from tcsm.agent.noise import PRESETS, SegmentationNoise, boundaries
 from tcsm.agent.procthor import load_house
 from tcsm.agent.scene import (
@@ -238,6 +245,66 @@ def test_success_needs_a_viewpoint_of_the_goal_not_a_cell_behind_its_wall():
     assert lost.any() and (x < 3.0).all() and (meets_wall_at_y < 1.0 + 1e-6).all()
 
 
+def test_a_goal_behind_tall_furniture_is_not_seen_from_behind_it():
+    # A chair against the south wall, a 1.8 m shelf 0.8 m north of it: cells north of the shelf
+    # within 1 m of the chair do not see it; a 0.6 m box in the same place hides nothing.
+    chair = SceneObject(10, "chair", [Box(np.array([3.0, 0.4, 0.45]), np.array([0.45, 0.45, 0.9]))], "room-0")
+    for height, hides in ((1.8, True), (0.6, False)):
+        screen = SceneObject(11, "shelf", [Box(np.array([3.0, 1.2, height / 2]), np.array([1.6, 0.3, height]))],
+                             "room-0")
+        scene = one_room([chair, screen])
+        grid = Simulator(scene).grid
+        region = success_region(scene, grid, "chair")
+        behind = (3.0, 1.6)  # 1.0 m from the chair's centre, 0.78 m from its footprint, the shelf between
+        assert grid.navigable[grid.cell(behind)]
+        assert region[grid.cell(behind)] != hides
+        assert region[grid.cell((3.8, 0.4))]  # beside it, in plain view
+        # The tall shelf adds its four edges to what hides the chair; nothing hides the shelf
+        # from itself, and the chair is lower than TALL_M.
+        assert len(sight_blockers(scene, chair)[0]) == len(wall_pieces(scene)[0]) + (4 if hides else 0)
+        assert len(sight_blockers(scene, screen)[0]) == len(wall_pieces(scene)[0])
+
+
+def test_hm3d_homes_are_the_large_homes_lived_in():
+    for seed in (0, 2):
+        large, hm3d = generate_large_home(seed), generate_hm3d_home(seed)
+        assert generate_hm3d_home(seed).to_json() == hm3d.to_json()  # seeded
+        # The same plan: rooms, walls and doors.
+        assert [(r.id, r.type) for r in hm3d.rooms] == [(r.id, r.type) for r in large.rooms]
+        assert all(np.array_equal(a.polygon, b.polygon) for a, b in zip(hm3d.rooms, large.rooms, strict=True))
+        assert [tuple(d.center) for d in hm3d.doors] == [tuple(d.center) for d in large.doors]
+        # Clutter on the floor, tall furniture, and more than the large home holds.
+        categories = [o.category for o in hm3d.objects]
+        assert sum(c in ("box", "basket", "bag", "stool") for c in categories) >= 15
+        assert "wardrobe" in categories and len(hm3d.objects) > 1.4 * len(large.objects)
+        # HM3D's spread of goal sizes: plants from small pots up.
+        plant_heights = [o.boxes[0].size[2] for o in hm3d.instances_of("plant")]
+        assert min(plant_heights) < 0.7 or len(plant_heights) < 2
+        # Some goals no door of their room sees, and each of them still has viewpoints that
+        # the corridor reaches.
+        sim = Simulator(hm3d)
+        graph = grid_graph(sim.grid)
+        hallway = next(r for r in hm3d.rooms if r.type == "hallway")
+        start = sim.grid.cell(hallway.polygon.mean(axis=0))
+        hidden = 0
+        for obj in (o for o in hm3d.objects if o.category in GOAL_CATEGORIES):
+            room = next(r for r in hm3d.rooms if r.id == obj.room)
+            rect = (*room.polygon.min(axis=0), *room.polygon.max(axis=0))
+            eyes = np.array([inside_door(d, rect) for d in hm3d.doors if obj.room in d.rooms])
+            center = np.broadcast_to(obj.boxes[0].center[:2], eyes.shape)
+            if crosses_wall(eyes, center, sight_blockers(hm3d, obj)).all():
+                hidden += 1
+                region = success_region(Scene(hm3d.name, hm3d.rooms, hm3d.walls, hm3d.doors,
+                                              [o for o in hm3d.objects if o.category != obj.category or o is obj]),
+                                        sim.grid, obj.category)
+                assert np.isfinite(distance_to(sim.grid, region, graph)[start]), obj
+        assert hidden >= 2, seed
+    assert load_scene("seed:2:hm3d", None).name == "hm3d-home-2"
+    # The large homes are as the easy regime measured them: furnishing them is unchanged.
+    large_json = json.dumps(generate_large_home(0).to_json(), sort_keys=True, default=str)
+    assert hashlib.sha1(large_json.encode()).hexdigest()[:16] == "89fdd6d05235a0ea"
+
+
 def test_blos_scenarios_face_a_goal_in_view_across_a_room():
     scene = generate_large_home(1)
     sim = Simulator(scene)
@@ -285,6 +352,12 @@ def test_task_sequences_and_success_checks():
     goals = {e.goal for e in sequences[0]}
     assert len(goals) >= 3 and all(e.geodesic_m >= 1.0 for s in sequences for e in s)
     assert task_sequences(scene, sim.grid, 2, 8, seed=1) == sequences  # seeded
+    # Another house with the same goals draws another order from the same seed.
+    orders = set()
+    for seed in range(4):
+        house = generate_house(seed)
+        orders.add(tuple(e.goal for e in task_sequences(house, Simulator(house).grid, 1, 6, seed=1)[0]))
+    assert len(orders) >= 3
     episode = sequences[0][0]
     region = success_region(scene, sim.grid, episode.goal)
     inside = sim.grid.center(np.argwhere(region)[0])
