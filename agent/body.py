@@ -60,11 +60,16 @@ class Body(Protocol):
 
 
 class Perception(Protocol):
-    """Labels (uint16 class ids of `classes`' order, UNLABELED for nothing) and confidences."""
+    """Labels (uint16 class ids of `classes`' order, UNLABELED for nothing) and confidences, and
+    what the segmenter is known to find: `recall(category, distance_m, pixels)`, the chance an
+    object in view at that distance, that large in the frame, is reported as itself (None: not
+    known; the agent then assumes `AgentSettings.assumed_recall`)."""
 
     classes: tuple[str, ...]
 
     def segment(self, observation: Observation) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def recall(self, category: str, distance_m: float, pixels: float) -> float | None: ...
 
 
 class SimulatedBody:
@@ -108,6 +113,10 @@ class SimulatedPerception:
         instance, class_id = observation.truth
         return self.noise(instance, class_id, observation.depth_m)
 
+    def recall(self, category: str, distance_m: float, pixels: float) -> float:
+        """The noise model's own recall: what a deployment measures of its segmenter."""
+        return self.noise.params.recall(category, distance_m, pixels)
+
 
 class HttpPerception:
     """An external segmentation service (the protocol is in this module's docstring)."""
@@ -133,3 +142,6 @@ class HttpPerception:
         if np.any((labels != UNLABELED) & (labels >= len(self.classes))):
             raise ValueError("the segmentation service answered a label index outside its classes")
         return labels, np.clip(confidences, 0.0, 1.0)
+
+    def recall(self, category: str, distance_m: float, pixels: float) -> None:
+        return None  # the service does not say

@@ -94,8 +94,9 @@ class TaskResult:
     posted: int = 0
     # Where memory put the goal and the agent, there, did not see it (x, y of each visit).
     stale_goal_visits: list[tuple[float, float]] = field(default_factory=list)
-    # Remembered goals set aside from afar: their place was in view, unhidden, in `check_looks`
-    # frames that showed no goal there (x, y of each), so the agent did not walk to them.
+    # Remembered goals set aside from afar: their place was in view, unhidden, in frames that
+    # showed no goal there, enough of them that a goal there would have been reported
+    # (`check_miss_chance`) (x, y of each), so the agent did not walk to them.
     set_aside_from_afar: list[tuple[float, float]] = field(default_factory=list)
     blos_plans: int = 0  # plans whose target BLOS chose
     # Frames that showed the goal close whose confirming look (the next frame from the same
@@ -156,12 +157,18 @@ class AgentSettings:
     # Frontier clusters of fewer cells are no target.
     min_frontier_cells: int = 6
     # Metres: a remembered goal whose place is in view within this range, unhidden and large in
-    # the frame, is checked from afar: `check_looks` such frames with no goal pixels where it
-    # projects set it aside without walking to it (0: off, every remembered goal is walked to).
+    # the frame, is checked from afar: frames with no goal pixels where it projects set it aside
+    # without walking to it once a goal there would have been missed in all of them with at most
+    # `check_miss_chance` (0: off, every remembered goal is walked to).
     check_from_afar_m: float = 3.0
-    # Three, not two: glee-like perception misses a share of what it sees, so over 18 tasks in
-    # houses 0-2 two looks set aside 5 remembered goals (3 of them real), three none.
-    check_looks: int = 3
+    # Each look's chance to miss a goal that is there is 1 - the perception's recall at that
+    # distance and size (`Perception.recall`): a segmenter that misses much needs many looks, a
+    # perfect one one. Under hm3d-like perception a fixed three looks set real goals aside (three
+    # misses in a row at 2-3 m are common there).
+    check_miss_chance: float = 0.05
+    # The recall assumed of a perception that does not say its own: three looks, the count
+    # that set no real goal aside over 18 glee-like tasks (two set aside 3 real ones).
+    assumed_recall: float = 0.63
     # A look counts only if this share of the goal's remembered points (and at least
     # `check_min_points`) is in view and unhidden, spread over at least `check_min_pixels` (their
     # box): a segmenter misses much of what it sees small or in part.
@@ -202,7 +209,7 @@ class NavAgent:
         self._explore_target: np.ndarray | None = None
         self._goal_choice_xy: np.ndarray | None = None  # the remembered goal object headed for
         self._heading_for: GoalChoice | None = None  # its choice, checked from afar on the way
-        self._absent_looks = 0  # frames in a row that showed its place and no goal there
+        self._missed_chance = 1.0  # the chance a goal there was missed in every look since
         self._seen_there: list[np.ndarray] = []  # remembered goals a look from afar showed: never set aside
         self._checked: Observation | None = None  # the last frame checked (a frame counts once)
         start_steps = self._start_steps = self.body.steps
@@ -304,7 +311,8 @@ class NavAgent:
 
     def _set_aside_from_afar(self, observation: Observation, result: TaskResult) -> bool:
         """Check the remembered goal headed for in this frame; True when it is set aside now:
-        its place was in view `check_looks` frames in a row with no goal pixels there. Most of a
+        its place was in view in frames with no goal pixels there, as many as it takes that a goal
+        there would have been missed in all with at most `check_miss_chance`. Most of a
         persistent agent's loss is walking to a remembered goal that is not there (moved,
         removed, a false detection); seen from afar, it costs no walk. The frames posted meanwhile
         are what let a map with free-space decay forget it."""
@@ -318,27 +326,29 @@ class NavAgent:
         look = self._goal_absent_in_view(observation, self._heading_for.points)
         if look is None:
             return False  # not a look: out of view, hidden, too small or too far
-        if not look:
+        absent, recall = look
+        if not absent:
             # Seen there once: misses after are the segmenter's (it misses a share of what it
             # sees, so a run of misses comes along any long approach); the walk decides.
             self._seen_there.append(where)
-            self._absent_looks = 0
+            self._missed_chance = 1.0
             return False
-        self._absent_looks += 1
-        if self._absent_looks < s.check_looks:
+        self._missed_chance *= 1.0 - recall
+        if self._missed_chance > s.check_miss_chance:
             return False
         self._rejected.append(where)
         self._goal_choice_xy = self._heading_for = None
-        self._absent_looks = 0
+        self._missed_chance = 1.0
         result.set_aside_from_afar.append((float(where[0]), float(where[1])))
         result.decisions.append("set aside from afar")
         return True
 
-    def _goal_absent_in_view(self, observation: Observation, points_W: np.ndarray) -> bool | None:
-        """Whether this frame shows the remembered goal points' place without the goal (True),
-        with it (False), or is no look at it (None): fewer than `check_min_share` of them (or
+    def _goal_absent_in_view(self, observation: Observation, points_W: np.ndarray) -> tuple[bool, float] | None:
+        """Whether this frame shows the remembered goal points' place without the goal (True, ...),
+        with it (False, ...), or is no look at it (None): fewer than `check_min_share` of them (or
         `check_min_points`) in view beyond `stop_distance_m` and within `check_from_afar_m`,
-        unhidden (the frame's depth reaches them), or spread over fewer than `check_min_pixels`."""
+        unhidden (the frame's depth reaches them), or spread over fewer than `check_min_pixels`.
+        With it, the perception's recall of a goal there, at that distance and size."""
         s, k, T_W_S = self.settings, observation.intrinsics, observation.T_W_S
         p_S = (np.asarray(points_W, float) - T_W_S[:3, 3]) @ T_W_S[:3, :3]  # R^T (p_W - t)
         z = p_S[:, 2]
@@ -356,13 +366,16 @@ class NavAgent:
         if unhidden.sum() < enough:
             return None
         u, v = u[unhidden], v[unhidden]
-        if (int(u.max() - u.min()) + 1) * (int(v.max() - v.min()) + 1) < s.check_min_pixels:
+        pixels = (int(u.max() - u.min()) + 1) * (int(v.max() - v.min()) + 1)
+        if pixels < s.check_min_pixels:
             return None
         labels, confidences = self._segment(observation)
         goal = self.perception.classes.index(self._goal)
         near_goal = ndimage.binary_dilation((labels == goal) & (confidences >= s.min_confidence),
                                             iterations=GOAL_PIXEL_SLACK_PX)
-        return not bool(near_goal[v, u].any())
+        known = getattr(self.perception, "recall", None)
+        recall = known(self._goal, float(np.median(z[unhidden])), pixels) if known is not None else None
+        return not bool(near_goal[v, u].any()), s.assumed_recall if recall is None else recall
 
     def _semantic_points(self, label: str) -> tuple[np.ndarray, float]:
         """A class's semantic points in the map and their best confidence (0 when none)."""
@@ -418,7 +431,7 @@ class NavAgent:
             choice = self._choose_goal(objects, points, grid, path_m, wanted, xy)
         if choice is None or self._heading_for is None \
                 or np.linalg.norm(choice.centroid_xy - self._heading_for.centroid_xy) > 0.5:
-            self._absent_looks = 0  # a new goal to check (or none)
+            self._missed_chance = 1.0  # a new goal to check (or none)
         self._heading_for = choice
         if choice is not None and self._set_aside_from_afar(observation, result):
             return observation  # plan again without it

@@ -28,6 +28,7 @@ positives, closer confidences).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -71,6 +72,16 @@ class NoiseParams:
         1 + `confusion_frames` detections on average (so persistence raises the share too)."""
         c, k = self.confusion, self.confusion_frames
         return c * (1 + k) / (1 + c * k)
+
+    def recall(self, category: str, distance_m: float, pixels: float) -> float:
+        """The chance that an instance of `category` in view at `distance_m` (its median depth),
+        showing `pixels` pixels, is reported as itself: detected, and not misread as a look-alike
+        (its long-run share, `confused_share`)."""
+        if pixels < self.min_pixels:
+            return 0.0
+        detected = (self.detect_max / (1 + math.exp((distance_m - self.detect_range_m) / self.detect_falloff_m))
+                    * min(1.0, pixels / self.full_view_pixels))
+        return detected * (1.0 - self.confused_share) if category in SIMILAR else detected
 
 
 PRESETS = {

@@ -177,16 +177,17 @@ def map_server(tmp_path_factory):
     server.stop()
 
 
-def run_task(client, simulator: Simulator, episode, map_id: str, agent_id: str, *, from_afar: bool = False):
+def run_task(client, simulator: Simulator, episode, map_id: str, agent_id: str, *, from_afar: bool = False,
+             perception=None):
     """One task as `tcsm.agent.run.run_episode` runs it, keeping the TaskResult and the step log;
     without `from_afar`, remembered goals are not checked from afar (every one is walked to); with
-    it, two looks set one aside (perception here is perfect: the default three are for a
-    segmenter that misses a share of what it sees)."""
+    it, one look sets one aside (perception here is perfect: its recall is 1)."""
     state = simulator.spawn(*episode.start_xy, episode.start_yaw_rad, agent_id=agent_id)
     log: list[tuple[str, tuple[float, float], str]] = []
-    settings = AgentSettings(max_steps=300, check_looks=2) if from_afar \
+    settings = AgentSettings(max_steps=300) if from_afar \
         else AgentSettings(max_steps=300, check_from_afar_m=0.0)
-    agent = NavAgent(client, SimulatedBody(simulator, state), SimulatedPerception("perfect"), agent_id=agent_id,
+    agent = NavAgent(client, SimulatedBody(simulator, state), perception or SimulatedPerception("perfect"),
+                     agent_id=agent_id,
                      settings=settings,
                      on_step=lambda action, o, mode: log.append((action, (float(o.xy[0]), float(o.xy[1])), mode)))
     result = agent.run_task(episode.goal, map_id)
@@ -253,6 +254,40 @@ def test_a_remembered_goal_seen_missing_from_afar_is_set_aside_without_walking_t
     closest_m = min(np.linalg.norm(np.array(xy) - change.old_xy) for _, xy, _ in log[:until + 1])
     assert closest_m > AgentSettings().stop_distance_m, closest_m  # it never stood at the old place
     assert found_again, result.decisions
+
+
+class ClaimsRecall(SimulatedPerception):
+    """Perfect labels from a segmenter that says it finds only `recall` of what is in view."""
+
+    def __init__(self, recall: float) -> None:
+        super().__init__("perfect")
+        self.claimed = recall
+
+    def recall(self, category, distance_m, pixels):
+        return self.claimed
+
+
+def test_a_segmenter_that_misses_much_needs_more_looks_before_a_goal_is_set_aside(map_server):
+    """Each look without the goal is evidence in proportion to the perception's recall: claiming
+    recall 1, the looks on the way set the moved toilet aside from 3 m; claiming 0.2, 14 looks
+    would be needed (0.8^14 < 0.05), so the agent walks to the old place and finds it empty there
+    (the map's free space off, so that only the agent can give the toilet up)."""
+    scene, after, episode, change = moved_toilet()
+    moved_simulator = Simulator(after)
+    (second,) = make_episodes(after, moved_simulator.grid, 1, seed=14, goals=("toilet",))
+    results = {}
+    with MapClient.http(map_server.url) as client:
+        for claimed in (1.0, 0.2):
+            map_id = f"claims-{claimed}"
+            client.create_map(map_id, free_space="off")
+            run_task(client, Simulator(scene), episode, map_id, "robot-1", from_afar=True)
+            results[claimed], _, found = run_task(client, moved_simulator, second, map_id, "robot-1",
+                                                  from_afar=True, perception=ClaimsRecall(claimed))
+            assert results[claimed].goal_known_at_start and found
+    assert results[1.0].set_aside_from_afar and not results[1.0].stale_goal_visits
+    assert results[0.2].stale_goal_visits and not results[0.2].set_aside_from_afar
+    (visited,) = results[0.2].stale_goal_visits
+    assert np.linalg.norm(np.array(visited) - change.old_xy) < 1.0
 
 
 def voxels_near(client, map_id: str, label: str, xy) -> int:

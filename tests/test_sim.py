@@ -465,6 +465,25 @@ def test_the_share_of_confused_detections_is_the_one_the_parameters_say(preset):
     assert detected > 2000 and abs(confused / detected - share) < 0.03, (confused / detected, share)
 
 
+@pytest.mark.parametrize(("preset", "distance_m", "pixels"), [("glee-like", 4.0, 1500), ("hm3d-like", 2.5, 3000),
+                                                           ("hm3d-like", 1.2, 9000)])
+def test_recall_is_the_share_of_frames_that_report_an_object_as_itself(preset, distance_m, pixels):
+    # What the agent's check from afar counts on (Perception.recall): a chair of `pixels` at
+    # `distance_m`, reported as a chair in that share of frames.
+    instance = np.zeros((120, 160), np.int32)
+    instance.reshape(-1)[:pixels] = 10
+    class_id = np.where(instance == 10, CLASS_ID["chair"], CLASS_ID["floor"]).astype(np.uint16)
+    depth = np.full(instance.shape, distance_m, np.float32)
+    noise = SegmentationNoise(preset, seed=7, false_positives=0.0, bleed_px=0)
+    frames = 4000
+    reported_right = sum(int(np.bincount(noise(instance, class_id, depth)[0][instance == 10]).argmax())
+                         == CLASS_ID["chair"] for _ in range(frames))
+    recall = noise.params.recall("chair", distance_m, pixels)
+    assert 0.05 < recall < 0.95 and abs(reported_right / frames - recall) < 0.03, (reported_right / frames, recall)
+    assert noise.params.recall("chair", distance_m, noise.params.min_pixels - 1) == 0.0
+    assert PRESETS["perfect"].recall("chair", 9.0, 1) == 1.0
+
+
 def test_a_persistent_confusion_repeats_in_the_next_views_and_a_fresh_one_seldom_does():
     fresh_again, fresh_pairs = repeated_confusions(0.0)
     held_again, held_pairs = repeated_confusions(4.0)
