@@ -16,12 +16,16 @@ label and a confidence per pixel (`UNLABELED` where nothing was detected). Per v
   from `right_beta`, wrong ones from `wrong_beta` (lower);
 - the labels bleed `bleed_px` pixels across instance boundaries;
 - `false_positives` blobs per frame (Poisson mean) of a random object class, with wrong-label
-  confidences, radius 10-40 px.
+  confidences, radius 10-40 px; with `false_positive_frames` > 0 a blob that falls on an object
+  stays on it: the next views that show the object show the blob on it again (at the centre of
+  its visible pixels, within them), for a number of frames drawn as a confusion's (a segmenter's
+  hallucination comes from how a surface looks, so it repeats while the view is alike).
 Floors and walls are segmented too (`floor`, `wall`), detected nearly always.
 
 Presets (`PRESETS`): `perfect` (the ground truth, confidence 1), `good`, `glee-like` (what the
 paper's segmenter does on HM3D, roughly), `hm3d-like` (the regime `tcsm eval --quick` runs in:
-nearer reach, small objects missed, look-alike misreadings that persist over views) and `noisy`;
+nearer reach, small objects missed, look-alike misreadings and false positives that persist over
+views) and `noisy`;
 each changes the parameters in the same direction (less detection, more confusion, more false
 positives, closer confidences).
 """
@@ -34,7 +38,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy import ndimage
 
-from tcsm.agent.scene import CATEGORIES, CLASS_ID, STRUCTURE
+from tcsm.agent.scene import CATEGORIES, CLASS_ID, FIRST_OBJECT_ID, STRUCTURE
 from tcsm.schemas.frame import UNLABELED
 
 SIMILAR = {
@@ -64,6 +68,7 @@ class NoiseParams:
     bleed_px: int = 2
     false_positives: float = 0.3
     confusion_frames: float = 0.0  # mean further frames a confusion persists (0: drawn afresh each frame)
+    false_positive_frames: float = 0.0  # mean further frames a false blob on an object persists (0: never)
 
     @property
     def confused_share(self) -> float:
@@ -94,7 +99,7 @@ PRESETS = {
     # reasons): an open-vocabulary segmenter on real indoor frames, calibrated on the stateless
     # agent alone to HM3D's stateless SR.
     "hm3d-like": NoiseParams(detect_max=0.8, detect_range_m=2.5, full_view_pixels=6000, min_pixels=100,
-                             confusion=0.1, confusion_frames=6.0, false_positives=0.5),
+                             confusion=0.1, confusion_frames=6.0, false_positives=0.5, false_positive_frames=3.0),
     "noisy": NoiseParams(detect_max=0.8, detect_range_m=3.5, confusion=0.25, right_beta=(5.0, 3.0),
                          wrong_beta=(4.0, 3.0), bleed_px=4, false_positives=1.0),
 }
@@ -109,10 +114,13 @@ class SegmentationNoise:
                 raise ValueError(f"unknown noise preset {preset!r}; presets: {', '.join(PRESETS)}")
             preset = PRESETS[preset]
         self.params = replace(preset, **overrides)
-        if self.params.confusion_frames < 0:
-            raise ValueError(f"confusion_frames must be >= 0, got {self.params.confusion_frames}")
+        for name in ("confusion_frames", "false_positive_frames"):
+            if getattr(self.params, name) < 0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self.params, name)}")
         self.rng = np.random.default_rng(seed)
         self._held: dict[int, tuple[str, int]] = {}  # instance id -> (its wrong label, frames it still holds)
+        # Object instance id -> (a false blob's class id, radius px, frames it still holds).
+        self._false_held: dict[int, tuple[int, int, int]] = {}
 
     def __call__(self, instance: np.ndarray, class_id: np.ndarray, depth_m: np.ndarray) -> tuple[np.ndarray,
                                                                                               np.ndarray]:
@@ -176,8 +184,9 @@ class SegmentationNoise:
         confidences = confidence[shifted].reshape(instance.shape)
         if p.bleed_px:
             labels, confidences = self._bleed(instance, labels, confidences)
+        self._held_blobs(instance, labels, confidences)
         for _ in range(rng.poisson(p.false_positives)):
-            self._blob(labels, confidences)
+            self._blob(instance, labels, confidences)
         if p.pixel_jitter:
             jitter = rng.normal(0.0, p.pixel_jitter, confidences.shape).astype(np.float32)
             confidences = np.where(labels != UNLABELED, np.clip(confidences + jitter, 0.01, 1.0), 0.0)
@@ -193,14 +202,37 @@ class SegmentationNoise:
         shifted_conf = np.roll(confidences, (int(dy), int(dx)), axis=(0, 1))
         return np.where(near_edge, shifted_labels, labels), np.where(near_edge, shifted_conf, confidences)
 
-    def _blob(self, labels, confidences) -> None:
+    def _blob(self, instance, labels, confidences) -> None:
         rng = self.rng
         height, width = labels.shape
         cy, cx, radius = rng.integers(0, height), rng.integers(0, width), rng.integers(10, 41)
         yy, xx = np.ogrid[:height, :width]
         disc = (yy - cy) ** 2 + (xx - cx) ** 2 <= radius ** 2
-        labels[disc] = CLASS_ID[str(rng.choice(OBJECT_CLASSES))]
+        label = CLASS_ID[str(rng.choice(OBJECT_CLASSES))]
+        labels[disc] = label
         confidences[disc] = rng.beta(*self.params.wrong_beta)
+        on = int(instance[cy, cx])
+        if self.params.false_positive_frames and on >= FIRST_OBJECT_ID and on not in self._false_held:
+            frames = int(rng.geometric(1.0 / (1.0 + self.params.false_positive_frames))) - 1
+            if frames:
+                self._false_held[on] = (label, int(radius), frames)
+
+    def _held_blobs(self, instance, labels, confidences) -> None:
+        """The false blobs held on objects, drawn again on those of them this view shows."""
+        if not self._false_held:
+            return
+        for on, (label, radius, frames) in list(self._false_held.items()):
+            ys, xs = np.nonzero(instance == on)
+            if len(ys) < self.params.min_pixels:
+                continue  # not in view: the blob waits for the object
+            cy, cx = int(ys.mean()), int(xs.mean())
+            near = (ys - cy) ** 2 + (xs - cx) ** 2 <= radius ** 2
+            labels[ys[near], xs[near]] = label
+            confidences[ys[near], xs[near]] = self.rng.beta(*self.params.wrong_beta)
+            if frames > 1:
+                self._false_held[on] = (label, radius, frames - 1)
+            else:
+                del self._false_held[on]
 
 
 def boundaries(instance: np.ndarray) -> np.ndarray:

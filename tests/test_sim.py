@@ -7,6 +7,7 @@ import json
 import math
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -482,6 +483,36 @@ def test_recall_is_the_share_of_frames_that_report_an_object_as_itself(preset, d
     assert 0.05 < recall < 0.95 and abs(reported_right / frames - recall) < 0.03, (reported_right / frames, recall)
     assert noise.params.recall("chair", distance_m, noise.params.min_pixels - 1) == 0.0
     assert PRESETS["perfect"].recall("chair", 9.0, 1) == 1.0
+
+
+@pytest.mark.parametrize("held", [0.0, 3.0])
+def test_a_false_blob_on_an_object_stays_on_it_for_as_many_frames_as_the_parameters_say(held):
+    # A table filling the left half of the view, wall on the right. The first frame throws
+    # blobs; after it, none are thrown: what shows on the table later is a held blob.
+    instance = np.ones((120, 160), np.int32)
+    instance[:, :80] = 10
+    class_id = np.where(instance == 10, CLASS_ID["table"], CLASS_ID["wall"]).astype(np.uint16)
+    depth = np.full(instance.shape, 2.0, np.float32)
+    on_table = instance == 10
+
+    def false_on_table(labels):
+        return bool(((labels != CLASS_ID["table"]) & (labels != UNLABELED) & on_table).any())
+    repeats, trials = [], 0
+    for seed in range(400):
+        noise = SegmentationNoise("glee-like", seed=seed, confusion=0.0, bleed_px=0, false_positives=4.0,
+                                  false_positive_frames=held)
+        if not false_on_table(noise(instance, class_id, depth)[0]):
+            continue
+        trials += 1
+        noise.params = replace(noise.params, false_positives=0.0)
+        repeats.append(sum(false_on_table(noise(instance, class_id, depth)[0]) for _ in range(25)))
+    assert trials > 200
+    if held:
+        assert abs(np.mean(repeats) - held) < 0.6, np.mean(repeats)
+    else:
+        assert max(repeats) == 0
+    with pytest.raises(ValueError, match="false_positive_frames must be >= 0"):
+        SegmentationNoise("glee-like", false_positive_frames=-1)
 
 
 def test_a_persistent_confusion_repeats_in_the_next_views_and_a_fresh_one_seldom_does():
