@@ -34,6 +34,7 @@ from dataclasses import dataclass
 import zenoh
 import zenoh.ext
 
+from tcsm.client import ros2_publish
 from tcsm.client.ingest import DEFAULT_RETRY_FOR_S, Labeller, until_reachable
 from tcsm.client.ros_messages import (
     CAMERA_INFO,
@@ -358,3 +359,4 @@ def register(subparsers) -> None:
     ros2.add_argument("--max-frames", type=int, default=None, help="stop after posting this many frames")
     ros2.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds")
     ros2.set_defaults(func=run_bridge)
+    ros2_publish.register(kinds)
