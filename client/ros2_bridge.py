@@ -60,7 +60,10 @@ QUEUE_SIZE = 256  # messages waiting for the worker; beyond, the newest are drop
 
 @dataclass
 class BridgeKeys:
-    """The zenoh keys of the topics (zenoh-bridge-ros2dds: the topic name without its leading `/`)."""
+    """The topics, by the names they have on zenoh: zenoh-bridge-ros2dds's keys (the topic name
+    without its leading `/`, behind the bridge's namespace), or under rmw_zenoh (`middleware`) the
+    ROS topic names, whose keys are `<domain>/<topic>/<DDS type>/<type hash>` (any hash: a
+    robot's distribution may define a type otherwise, and the CDR decoder is the judge)."""
 
     depth: str
     camera_info: str
@@ -68,20 +71,35 @@ class BridgeKeys:
     confidences: str | None = None
     tf: str = "tf"
     tf_static: str | None = None  # default: the tf key + "_static" (a namespace stays in front)
+    middleware: str = "bridge"
+    domain_id: int = 0
 
     def __post_init__(self) -> None:
         if self.tf_static is None:
             self.tf_static = f"{self.tf}_static"
+        if self.middleware not in ros2_publish.MIDDLEWARES:
+            raise ValueError(f"the ROS middleware is one of {', '.join(ros2_publish.MIDDLEWARES)}, "
+                             f"got {self.middleware!r}")
+
+    def key(self, topic: str, msgtype: str) -> str:
+        topic = topic.strip("/")
+        if self.middleware == "bridge":
+            return topic
+        return f"{self.domain_id}/{topic}/{ros2_publish.dds_type(msgtype)}/*"
 
     def roles(self) -> dict[str, tuple[str, str]]:
-        """key -> (role, message type)"""
-        roles = {self.depth: ("depth", IMAGE), self.camera_info: ("camera_info", CAMERA_INFO),
-                 self.tf: ("tf", TF_MESSAGE), self.tf_static: ("tf_static", TF_MESSAGE)}
+        """zenoh key -> (role, message type)"""
+        topics = [(self.depth, "depth", IMAGE), (self.camera_info, "camera_info", CAMERA_INFO),
+                  (self.tf, "tf", TF_MESSAGE), (self.tf_static, "tf_static", TF_MESSAGE)]
         if self.labels:
-            roles[self.labels] = ("labels", IMAGE)
+            topics.append((self.labels, "labels", IMAGE))
         if self.confidences:
-            roles[self.confidences] = ("confidences", IMAGE)
-        return roles
+            topics.append((self.confidences, "confidences", IMAGE))
+        return {self.key(topic, msgtype): (role, msgtype) for topic, role, msgtype in topics}
+
+    def topic_of(self, role: str) -> str | None:
+        return {"depth": self.depth, "camera_info": self.camera_info, "labels": self.labels,
+                "confidences": self.confidences}[role]
 
 
 class Ros2Bridge:
@@ -235,8 +253,8 @@ class Ros2Bridge:
         try:
             frame = frame_from_images(depth, camera, T_W_S, agent_id=self.agent_id, agent_seq=stamp,
                                       labels_msg=msgs.get("labels"), confidence_msg=msgs.get("confidences"),
-                                      topics={"depth": self.keys.depth, "camera_info": self.keys.camera_info,
-                                              "labels": self.keys.labels, "confidences": self.keys.confidences},
+                                      topics={role: self.keys.topic_of(role)
+                                              for role in ("depth", "camera_info", "labels", "confidences")},
                                       min_depth_m=self.min_depth_m, max_depth_m=self.max_depth_m)
         except (RosDataError, ValueError) as error:
             self.skipped[str(error)] += 1
@@ -254,7 +272,8 @@ def run_bridge(args) -> int:
     from tcsm.schemas.zenoh_config import zenoh_config
 
     keys = BridgeKeys(depth=args.depth, camera_info=args.camera_info, labels=args.labels,
-                      confidences=args.confidence, tf=args.tf, tf_static=args.tf_static)
+                      confidences=args.confidence, tf=args.tf, tf_static=args.tf_static,
+                      middleware=args.ros_middleware, domain_id=args.domain_id)
     options = {"token": args.token} if args.token else {}
     config = zenoh_config("client", connect=args.connect or [DEFAULT_BRIDGE_ENDPOINT])
     try:
@@ -354,6 +373,11 @@ def register(subparsers) -> None:
                       "tokens file (default: $TCSM_TOKEN)")
     ros2.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help="the zenoh endpoint of "
                       f"zenoh-bridge-ros2dds, e.g. tcp/robot:7447 (repeatable; default {DEFAULT_BRIDGE_ENDPOINT})")
+    ros2.add_argument("--ros-middleware", choices=ros2_publish.MIDDLEWARES, default="bridge", help="bridge: the "
+                      "keys of zenoh-bridge-ros2dds (default); rmw_zenoh: a robot on ROS 2's zenoh middleware, the "
+                      "KEYs then its topic names")
+    ros2.add_argument("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", "0")),
+                      help="the ROS domain (rmw_zenoh; default $ROS_DOMAIN_ID or 0)")
     ros2.add_argument("--retry-for-s", type=float, default=DEFAULT_RETRY_FOR_S, help="keep resending a frame this "
                       f"long while the server is unreachable (default {DEFAULT_RETRY_FOR_S:g})")
     ros2.add_argument("--max-frames", type=int, default=None, help="stop after posting this many frames")
