@@ -528,3 +528,48 @@ def test_a_geometry_only_map_is_drawn_grey_by_height_in_the_legend_and_read_by_n
     assert page.evaluate("window.tcsmDashboard.hover")["label"] == "geometry"
     assert page.locator("#column").inner_text().startswith("geometry, ")
     page.close()
+
+
+@pytest.mark.parametrize("size", [(800, 600), (1920, 1080)])
+def test_ago_advances_a_silent_agent_goes_down_a_click_picks_and_the_first_hover_moves_nothing(server, browser, size):
+    map_id = f"asked-{size[0]}"
+    with MapClient.http(server.url) as client:
+        client.create_map(map_id, voxel_size_m=VOXEL_M)
+        register(client, map_id)
+        client.post_observation(map_id, room_voxels(1, chair_at=(40, 40)))
+        client.pose(map_id, "robot-1", np.eye(4))
+        (chair,) = client.objects(map_id, "chair").objects
+    width, height = size
+    page = browser.new_page(viewport={"width": width, "height": height})
+    page.clock.install()  # the page's clock, moved on below without waiting
+    page.goto(f"{server.url}/?map={map_id}")
+    page.wait_for_selector("#agents li[data-agent='robot-1']", timeout=15_000)
+    page.evaluate("() => { state.stream && state.stream.abort(); }")  # a still page: only the clock moves
+    agent = page.locator("#agents li[data-agent='robot-1']")
+    assert "up" in agent.inner_text() and re.search(r"\b[0-3] s ago", agent.inner_text()), agent.inner_text()
+    page.clock.run_for(4_000)
+    assert re.search(r"\b[4-7] s ago", agent.inner_text()), agent.inner_text()  # with no event at all
+    page.clock.run_for(10_000)
+    assert "down" in agent.inner_text() and re.search(r"\b1[4-7] s ago", agent.inner_text()), agent.inner_text()
+
+    # The first hover writes the readout: nothing around it moves.
+    canvas_before = page.locator("#map-canvas").bounding_box()
+    box = canvas_before
+    sx, sy, ratio = page.evaluate(f"() => [...toScreen({44 * VOXEL_M}, {44 * VOXEL_M}), window.devicePixelRatio || 1]")
+    page.mouse.move(box["x"] + sx / ratio, box["y"] + sy / ratio)
+    page.clock.run_for(200)
+    page.wait_for_function("() => window.tcsmDashboard.hover", timeout=5_000)
+    assert page.locator("#map-canvas").bounding_box() == canvas_before
+
+    # A click on the chair picks it: selected in the list, outlined on the map; a click on bare
+    # floor picks nothing.
+    page.mouse.click(box["x"] + sx / ratio, box["y"] + sy / ratio)
+    assert page.evaluate("window.tcsmDashboard.clicked.object") == chair.object_id
+    assert page.locator(f"#objects li[data-object='{chair.object_id}']").get_attribute("class") == "selected"
+    assert colour_pixels(page, (255, 204, 51)) > 20  # the selection's outline (#fc3)
+    page.screenshot(path=str(ARTIFACTS / f"dashboard-picked-{width}x{height}.png"))
+    fx, fy = page.evaluate(f"() => toScreen({10 * VOXEL_M}, {70 * VOXEL_M})")
+    page.mouse.click(box["x"] + fx / ratio, box["y"] + fy / ratio)
+    assert page.evaluate("window.tcsmDashboard.clicked.object") is None
+    assert page.locator("#objects li.selected").count() == 0
+    page.close()

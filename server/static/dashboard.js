@@ -242,19 +242,23 @@ function draw() {
   // Agents: trail, position, heading (the camera's optical axis is T_W_S's third column).
   for (const agent of state.agents) {
     const c = css(agent.colour);
-    if (agent.trail_W.length > 1) {
-      context.strokeStyle = c; context.lineWidth = 2; context.beginPath();
+    const ratio = window.devicePixelRatio || 1;
+    if (agent.trail_W.length > 1) {  // a dark outline under the colour: readable over any class
+      context.beginPath();
       agent.trail_W.forEach((p, k) => { const [sx, sy] = toScreen(p[0], p[1]); k ? context.lineTo(sx, sy) : context.moveTo(sx, sy); });
-      context.stroke();
+      context.lineJoin = "round"; context.lineCap = "round";
+      context.strokeStyle = "#000"; context.lineWidth = 6 * ratio; context.stroke();
+      context.strokeStyle = c; context.lineWidth = 3 * ratio; context.stroke();
     }
     if (!agent.T_W_S) continue;
     const T = agent.T_W_S, [sx, sy] = toScreen(T[0][3], T[1][3]);
     const heading = Math.atan2(T[1][2], T[0][2]);
-    context.fillStyle = c; context.strokeStyle = "#000"; context.lineWidth = 1;
-    context.beginPath(); context.arc(sx, sy, 6, 0, 2 * Math.PI); context.fill(); context.stroke();
-    context.beginPath(); context.moveTo(sx, sy);
-    context.lineTo(sx + 16 * Math.cos(heading), sy - 16 * Math.sin(heading)); context.strokeStyle = c;
-    context.lineWidth = 3; context.stroke();
+    const hx = sx + 18 * ratio * Math.cos(heading), hy = sy - 18 * ratio * Math.sin(heading);
+    context.beginPath(); context.moveTo(sx, sy); context.lineTo(hx, hy);
+    context.strokeStyle = "#000"; context.lineWidth = 7 * ratio; context.stroke();
+    context.strokeStyle = c; context.lineWidth = 4 * ratio; context.stroke();
+    context.fillStyle = c; context.strokeStyle = "#000"; context.lineWidth = 2.5 * ratio;
+    context.beginPath(); context.arc(sx, sy, 7 * ratio, 0, 2 * Math.PI); context.fill(); context.stroke();
   }
   scaleBar(context);
   const chosen = state.objects.find((o) => o.object_id === state.selected);
@@ -342,10 +346,13 @@ function toggleClass(name, solo) {
   legend(); paintImage(); draw();
 }
 
+// An agent is up while it holds a liveliness token or was seen within AGENT_DOWN_S; the list is
+// redrawn every second, so "ago" advances and an agent that stopped turns down without any event.
+const AGENT_DOWN_S = 10;
 function agentList() {
   const now = Date.now() / 1000;
   $("agents").innerHTML = state.agents.map((a) => {
-    const up = a.online || (a.last_seen_s && now - a.last_seen_s < 10);
+    const up = a.online || (a.last_seen_s && now - a.last_seen_s < AGENT_DOWN_S);
     const seen = a.last_seen_s ? `${Math.max(0, now - a.last_seen_s).toFixed(0)} s ago` : "never";
     return `<li data-agent="${escape(a.agent_id)}"><span class="swatch" style="background:${css(a.colour)}"></span>` +
       `${escape(a.agent_id)} <span class="${up ? "up" : "down"}">${up ? "up" : "down"}</span>` +
@@ -389,10 +396,23 @@ function objectList() {
   }).join("");
 }
 
-function choose(objectId) {
+function pick(sx, sy) {  // the object whose box from above holds the point (the smallest, when boxes nest)
+  if (!state.top || !state.top.grid.shape[0]) return;
+  const [x, y] = toWorld(sx, sy);
+  const under = state.objects.filter((o) => o.bbox_min_W[0] <= x && x <= o.bbox_max_W[0] &&
+    o.bbox_min_W[1] <= y && y <= o.bbox_max_W[1] && !state.hidden.has(o.label));
+  const area = (o) => (o.bbox_max_W[0] - o.bbox_min_W[0]) * (o.bbox_max_W[1] - o.bbox_min_W[1]);
+  under.sort((a, b) => area(a) - area(b));
+  state.clicked = [x, y];
+  window.tcsmDashboard.clicked = { x, y, object: under.length ? under[0].object_id : null };
+  if (under.length) choose(under[0].object_id, { centre: false });
+  else { state.selected = null; objectList(); draw(); }
+}
+
+function choose(objectId, { centre = true } = {}) {
   state.selected = objectId;
   const o = state.objects.find((x) => x.object_id === objectId);
-  if (o) {  // centre it
+  if (o && centre) {  // centre it
     const canvas = $("map-canvas"), [sx, sy] = toScreen(o.centroid_W[0], o.centroid_W[1]);
     state.view.x += canvas.width / 2 - sx; state.view.y += canvas.height / 2 - sy;
   }
@@ -474,7 +494,13 @@ function wire() {
   });
   const canvas = $("map-canvas");
   let drag = null;
-  canvas.addEventListener("mousedown", (e) => { drag = [e.clientX, e.clientY]; });
+  let pressed = null;
+  canvas.addEventListener("mousedown", (e) => { drag = [e.clientX, e.clientY]; pressed = [e.clientX, e.clientY]; });
+  canvas.addEventListener("click", (e) => {  // a click, not the end of a drag: pick the object there
+    if (!pressed || Math.hypot(e.clientX - pressed[0], e.clientY - pressed[1]) > 4) return;
+    const ratio = window.devicePixelRatio || 1;
+    pick(e.offsetX * ratio, e.offsetY * ratio);
+  });
   window.addEventListener("mouseup", () => { drag = null; });
   canvas.addEventListener("mousemove", (e) => {
     if (drag) return;
@@ -497,6 +523,7 @@ function wire() {
   }, { passive: false });
   window.addEventListener("resize", draw);
   setInterval(() => loadMaps().catch(() => {}), 5000);  // new maps appear in the picker
+  setInterval(agentList, 1000);
 }
 
 wire();
