@@ -489,6 +489,11 @@ class TopDownQuery(_Query):
     z_min_m: float = Field(-0.1, description="the slice's lowest voxel centre, m")
     z_max_m: float = Field(2.0, description="the slice's highest voxel centre, m (below the ceiling: 2.0)")
     min_confidence: Confidence = Field(0.0, description="only voxels whose label has at least this confidence")
+    hide: str = Field("", max_length=4096, description="comma-separated labels (names or class ids) left out: "
+                      "a column shows what lies below them (65535: the voxels without a class)")
+
+    def hidden(self) -> list[str]:
+        return [c.strip() for c in self.hide.split(",") if c.strip()]
 
 
 def defaults(model: type[BaseModel]) -> dict[str, Any]:

@@ -478,6 +478,8 @@ class MapService:
             raise Invalid(f"the height slice must be finite with z_min_m <= z_max_m, got [{z_min_m}, {z_max_m}]")
         settings = self._settings(map_id)
         vs = settings.voxel_size_m
+        hidden = np.array([UNLABELED if c == str(UNLABELED) else self.resolve_label(map_id, c)
+                           for c in query.hidden()], np.int64)
 
         def read(semantic_map: SemanticMap):
             cloud = semantic_map.voxels()
@@ -491,6 +493,8 @@ class MapService:
         lo, hi = index[:, :2].min(axis=0), index[:, :2].max(axis=0)
         centre_z = (index[:, 2] + 0.5) * vs
         in_slice = (centre_z >= z_min_m - 1e-9) & (centre_z <= z_max_m + 1e-9) & (confidence >= query.min_confidence)
+        if len(hidden):  # what lies below a hidden class shows through
+            in_slice &= ~np.isin(label, hidden)
         index, label = index[in_slice], label[in_slice]
         shape = hi - lo + 1
         if int(shape[0]) * int(shape[1]) > MAX_GRID_CELLS:  # before the image is allocated

@@ -378,15 +378,20 @@ def test_legend_hides_and_solos_a_class_the_cursor_reads_the_column_and_the_bar_
     page.wait_for_function("window.tcsmDashboard.renders > 0", timeout=15_000)
     page.evaluate("() => { state.stream && state.stream.abort(); }")  # no live redraws from here: a still page
     assert colour_pixels(page, colours["chair"]) > 100 and colour_pixels(page, colours["wall"]) > 100
-    page.click("#legend li[data-label='chair']")
+
+    def click(label: str, **options) -> None:  # and wait for the server's answer without the hidden classes
+        renders = page.evaluate("window.tcsmDashboard.renders")
+        page.click(f"#legend li[data-label='{label}']", **options)
+        page.wait_for_function(f"window.tcsmDashboard.renders > {renders}", timeout=10_000)
+    click("chair")
     assert colour_pixels(page, colours["chair"]) == 0  # really gone from the drawing
     assert "hidden" in page.locator("#legend li[data-label='chair']").get_attribute("class")
-    page.click("#legend li[data-label='chair']")
+    click("chair")
     assert colour_pixels(page, colours["chair"]) > 100
-    page.click("#legend li[data-label='floor']", modifiers=["Shift"])  # the floor alone
+    click("floor", modifiers=["Shift"])  # the floor alone
     assert colour_pixels(page, colours["floor"]) > 1000
     assert colour_pixels(page, colours["chair"]) == 0 and colour_pixels(page, colours["wall"]) == 0
-    page.click("#legend li[data-label='floor']", modifiers=["Shift"])  # and back to every class
+    click("floor", modifiers=["Shift"])  # and back to every class
     assert colour_pixels(page, colours["wall"]) > 100
 
     # The cursor over the chair's middle: world coordinates, and its column's top voxel as the
@@ -515,10 +520,14 @@ def test_a_geometry_only_map_is_drawn_grey_by_height_in_the_legend_and_read_by_n
     assert floor_grey[0] < wall_grey[0]
     assert colour_pixels(page, floor_grey) > 10_000 and colour_pixels(page, wall_grey) > 100
     page.screenshot(path=str(ARTIFACTS / "dashboard-geometry-only.png"))
-    page.click("#legend li[data-label='geometry']")  # hidden like any class
-    assert colour_pixels(page, floor_grey) == 0 and colour_pixels(page, wall_grey) == 0
-    page.click("#legend li[data-label='geometry']")
-    assert colour_pixels(page, floor_grey) > 10_000
+    for shown in (False, True):  # hidden like any class (the server leaves class 65535 out), then back
+        renders = page.evaluate("window.tcsmDashboard.renders")
+        page.click("#legend li[data-label='geometry']")
+        page.wait_for_function(f"window.tcsmDashboard.renders > {renders}", timeout=10_000)
+        if shown:
+            assert colour_pixels(page, floor_grey) > 10_000
+        else:
+            assert colour_pixels(page, floor_grey) == 0 and colour_pixels(page, wall_grey) == 0
     x, y = 20 * VOXEL_M + 0.01, 20 * VOXEL_M + 0.01  # over the floor
     sx, sy, ratio = page.evaluate(f"() => [...toScreen({x}, {y}), window.devicePixelRatio || 1]")
     box = page.locator("#map-canvas").bounding_box()
@@ -572,4 +581,35 @@ def test_ago_advances_a_silent_agent_goes_down_a_click_picks_and_the_first_hover
     page.mouse.click(box["x"] + fx / ratio, box["y"] + fy / ratio)
     assert page.evaluate("window.tcsmDashboard.clicked.object") is None
     assert page.locator("#objects li.selected").count() == 0
+    page.close()
+
+
+def test_a_hidden_class_shows_what_lies_below_it(server, browser):
+    with MapClient.http(server.url) as client:
+        client.create_map("below", voxel_size_m=VOXEL_M)
+        register(client, "below")
+        client.post_observation("below", room_voxels(1, chair_at=(40, 40)))
+    top = httpx.get(f"{server.url}/v1/maps/below/topdown").json()
+    hidden = httpx.get(f"{server.url}/v1/maps/below/topdown", params={"hide": "chair"}).json()
+    labels, under = array_from_wire(top["labels"]), array_from_wire(hidden["labels"])
+    assert (labels == CHAIR).sum() == 64 and (under == CHAIR).sum() == 0
+    assert np.all(under[labels == CHAIR] == FLOOR)  # the floor below the chair
+    assert np.array_equal(under[labels != CHAIR], labels[labels != CHAIR])
+    by_id = httpx.get(f"{server.url}/v1/maps/below/topdown", params={"hide": f"{CHAIR},{WALL}"}).json()
+    assert set(np.unique(array_from_wire(by_id["labels"])).tolist()) == {FLOOR}  # the floor spans the map
+    unknown = httpx.get(f"{server.url}/v1/maps/below/topdown", params={"hide": "sofa"})
+    assert unknown.status_code == 404 and "no label 'sofa'" in unknown.json()["detail"]
+
+    colours = {name: tuple(c) for name, c in zip(NAMES, class_colours(dict(enumerate(NAMES))).values(), strict=True)}
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.goto(f"{server.url}/?map=below")
+    page.wait_for_function("window.tcsmDashboard.renders > 0", timeout=15_000)
+    page.evaluate("() => { state.stream && state.stream.abort(); }")
+    floor_before, chair_before = colour_pixels(page, colours["floor"]), colour_pixels(page, colours["chair"])
+    renders = page.evaluate("window.tcsmDashboard.renders")
+    page.click("#legend li[data-label='chair']")
+    page.wait_for_function(f"window.tcsmDashboard.renders > {renders}", timeout=10_000)
+    # where the chair was, the floor: no black hole
+    assert colour_pixels(page, colours["chair"]) == 0
+    assert colour_pixels(page, colours["floor"]) == pytest.approx(floor_before + chair_before, rel=0.02)
     page.close()

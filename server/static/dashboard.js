@@ -111,7 +111,9 @@ async function refresh(what = {}) {
     try {
       const started = performance.now();
       const id = encodeURIComponent(state.mapId);
-      const z = `z_min_m=${$("z-min").value}&z_max_m=${$("z-max").value}&min_confidence=${$("min-confidence").value || 0}`;
+      // Hidden classes are left out by the server, so each column shows what lies below them.
+      const z = `z_min_m=${$("z-min").value}&z_max_m=${$("z-max").value}&min_confidence=${$("min-confidence").value || 0}` +
+        `&hide=${[...state.hidden].join(",")}`;
       const [top, info, labels, agents, health] = await Promise.all([
         api(`/v1/maps/${id}/topdown?${z}`), api(`/v1/maps/${id}`), api(`/v1/maps/${id}/labels`),
         api(`/v1/maps/${id}/agents`), api(`/v1/maps/${id}/health`)]);
@@ -343,7 +345,8 @@ function toggleClass(name, solo) {
     state.hidden = new Set(alone ? [] : ids.filter((k) => k !== id));
   } else if (state.hidden.has(id)) state.hidden.delete(id);
   else state.hidden.add(id);
-  legend(); paintImage(); draw();
+  legend(); paintImage(); draw();  // gone at once; then the server's answer shows what lies below
+  refresh();
 }
 
 // An agent is up while it holds a liveliness token or was seen within AGENT_DOWN_S; the list is
