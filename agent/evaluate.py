@@ -39,6 +39,7 @@ import queue
 import sys
 import threading
 import time
+import zlib
 from dataclasses import asdict, replace
 from pathlib import Path
 
@@ -53,6 +54,14 @@ from tcsm.client.progress import Progress
 from tcsm.schemas.voxels import DEFAULT_DEPTH_EDGE_RATIO
 
 # ---------------------------------------------------------------------------------------- running
+
+
+def perception_seed(unit: Unit, *parts) -> int:
+    """The noise model's seed for one episode of a unit: drawn from the house, the seed and the
+    episode's place in the unit, so that two houses' task k do not share their segmentation
+    noise (with a seed from the task index alone, every house's first task saw the same early
+    draws: the same false blobs in its first sweep)."""
+    return zlib.crc32("|".join(map(str, (unit.scene, unit.seed, *parts))).encode())
 
 
 def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
@@ -109,13 +118,15 @@ def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
                 while done < n:
                     started = time.monotonic()
                     r = run_episode(client, simulator, prefill[done], map_id, agent_id="prefill",
-                                    settings=settings("persistent"), perception=unit.perception, seed=done)
+                                    settings=settings("persistent"), perception=unit.perception,
+                                    seed=perception_seed(unit, "prefill", done))
                     record(r, done, "prefill", None, started)
                     done += 1
                 for h, episode in enumerate(held_out):
                     started = time.monotonic()
                     r = run_episode(client, simulator, episode, map_id, agent_id="held-out",
-                                    settings=settings("read-only"), perception=unit.perception, seed=10_000 + h)
+                                    settings=settings("read-only"), perception=unit.perception,
+                                    seed=perception_seed(unit, "held-out", n, h))
                     record(r, h, "read-only", n, started)
             return records
 
@@ -140,7 +151,7 @@ def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
             with MapClient.http(url, timeout_s=120) as own:
                 r = run_episode(own, house, episode, map_id, agent_id=f"robot-{agent + 1}",
                                 settings=settings(unit.memory), perception=unit.perception,
-                                seed=unit.seed * 1000 + agent * 100 + index)
+                                seed=perception_seed(unit, agent, index))
             record(r, index, unit.memory, None, started, goal_moved)
             if shared is None:
                 client.delete_map(map_id)  # a stateless task's map is thrown away with the task

@@ -26,6 +26,7 @@ from tcsm.schemas.voxels import VoxelObservation
 # Every default is the API's: the operation's model (tcsm.schemas.operations) states it once.
 _CREATE, _VOXELS, _SEMANTIC = api.defaults(api.MapCreate), api.defaults(api.VoxelsQuery), api.defaults(api.SemanticQuery)
 _OBJECTS, _LAYERS, _EXPORT = api.defaults(api.ObjectsQuery), api.defaults(api.LayersQuery), api.defaults(api.ExportQuery)
+_NEAREST = api.defaults(api.NearestQuery)
 
 
 def _csv(values) -> str | None:
@@ -156,6 +157,17 @@ class MapClient:
         params = {"label": label, "near": _csv(near_W), "radius_m": radius_m, "min_confidence": min_confidence,
                   "seen_since_seq": seen_since_seq, "min_voxels": min_voxels, "structure": structure or None}
         return api.ObjectsPublic.model_validate(self.transport.call("objects", map_id, params=_present(params)))
+
+    def nearest(self, map_id: str, label: str | int, near_W, *, limit: int = _NEAREST["limit"],
+                reach_m: float = _NEAREST["reach_m"], detour_m: float = _NEAREST["detour_m"], min_confidence: float = _NEAREST["min_confidence"],
+                min_voxels: int = _NEAREST["min_voxels"], floor_z_m: float = _NEAREST["floor_z_m"],
+                seed_radius_m: float = _NEAREST["seed_radius_m"]) -> api.NearestPublic:
+        """The objects of `label` nearest `near_W` (x, y or x, y, z): by the walk over the navigable
+        layer where the layers have one (`distance_by` "path"), else by the straight line."""
+        params = {"label": label, "near": _csv(near_W), "limit": limit, "reach_m": reach_m, "detour_m": detour_m,
+                  "min_confidence": min_confidence, "min_voxels": min_voxels, "floor_z_m": floor_z_m,
+                  "seed_radius_m": seed_radius_m}
+        return api.NearestPublic.model_validate(self.transport.call("nearest", map_id, params=params))
 
     def layers(self, map_id: str, box, *, agent_xy_W=None, classes=(), floor_z_m: float = _LAYERS["floor_z_m"],
                step_height_m: float = _LAYERS["step_height_m"], agent_height_m: float = _LAYERS["agent_height_m"],

@@ -274,6 +274,18 @@ class ObjectsPublic(_Model):
     objects: list[ObjectPublic]
 
 
+class NearestObjectPublic(ObjectPublic):
+    distance_by: Literal["path", "straight"] = Field(
+        description="path: distance_m is the walk over the navigable layer to a cell within reach_m of the object; "
+                    "straight: no such walk in the layers, distance_m is the straight line to its centroid")
+
+
+class NearestPublic(_Model):
+    seq: int
+    near_W: list[float]
+    objects: list[NearestObjectPublic]
+
+
 class GridPublic(_Model):
     """A bird's-eye grid: cell [i, j] covers x in [x0 + i r, x0 + (i+1) r), y likewise."""
 
@@ -459,6 +471,29 @@ class ObjectsQuery(_Query):
     min_voxels: int = Field(1, ge=1, description="only objects of at least this many voxels")
     structure: bool = Field(False, description="also the structure classes (labels named wall, floor or ceiling), "
                                                "which are not objects unless asked for (or named by `label`)")
+
+
+class NearestQuery(_Query):
+    label: str = Field(description="the class wanted (a name or a class id)")
+    near: str = Field(description="x,y (or x,y,z) in metres: the robot or point asked from")
+    limit: int = Field(5, ge=1, le=100, description="at most this many objects, nearest first")
+    reach_m: float = Field(1.0, gt=0, le=5.0, description="an object is reached from a navigable cell within this "
+                                                           "of its box from above (ObjectNav's 1 m)")
+    detour_m: float = Field(10.0, ge=0, le=100.0, description="the walk may leave the box around the start and the "
+                                                              "objects by this much (its layers' box)")
+    min_confidence: Confidence = AGENT_MIN_CONFIDENCE
+    min_voxels: int = Field(AGENT_OBJECT_MIN_VOXELS, ge=1)
+    floor_z_m: float = DEFAULT_PROFILE.floor_z_m
+    step_height_m: float = Field(DEFAULT_PROFILE.step_height_m, ge=0)
+    agent_height_m: float = Field(DEFAULT_PROFILE.agent_height_m, gt=0)
+    wall_min_height_m: float = DEFAULT_PROFILE.wall_min_height_m
+    seed_radius_m: float = Field(1.5, ge=0, description="the walk starts on navigable floor within this of `near`")
+    wall_labels: str = Field(",".join(DEFAULT_WALL_LABELS), description="comma-separated wall class names")
+
+    def profile(self) -> HeightProfile:
+        return HeightProfile(floor_z_m=self.floor_z_m, step_height_m=self.step_height_m,
+                             agent_height_m=self.agent_height_m, wall_min_height_m=self.wall_min_height_m,
+                             wall_labels=[w for w in self.wall_labels.split(",") if w])
 
 
 class LayersQuery(_Query):

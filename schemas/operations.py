@@ -74,6 +74,7 @@ _ALL = (
               answer=api.SemanticPublic),
     Operation("objects", "GET", f"{MAP}/objects", "q/objects", params=api.ObjectsQuery, answer=api.ObjectsPublic),
     Operation("layers", "GET", f"{MAP}/layers", "q/layers", params=api.LayersQuery, answer=api.LayersPublic),
+    Operation("nearest", "GET", f"{MAP}/nearest", "q/nearest", params=api.NearestQuery, answer=api.NearestPublic),
     Operation("los", "POST", f"{MAP}/los", "q/los", body="wire", body_model=api.LosRequest,
               answer=api.PairwisePublic | api.ViewshedPublic),
     Operation("agents", "GET", f"{MAP}/agents", "q/agents", answer=api.AgentsPublic),

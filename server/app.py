@@ -424,6 +424,13 @@ def get_objects(request: Request, map_id: ReadMap, service: ServiceDep, query: A
     return answer(request, service.objects(map_id, query))
 
 
+@route(queries_router, "nearest")
+def get_nearest(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.NearestQuery, Query()]):
+    """The objects of a class nearest a point: by the walk over the navigable layer where there is one, else by
+    the straight line."""
+    return answer(request, service.nearest(map_id, query))
+
+
 @route(queries_router, "layers")
 def get_layers(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.LayersQuery, Query()]):
     """The planner's bird's-eye layers for a box: navigable, obstacle, wall, frontier, explored."""

@@ -534,6 +534,7 @@ HANDLERS = {
     "semantic": lambda bus, token, map_id, query, body: bus.service.semantic(map_id, query),
     "objects": lambda bus, token, map_id, query, body: bus.service.objects(map_id, query),
     "layers": lambda bus, token, map_id, query, body: bus.service.layers(map_id, query),
+    "nearest": lambda bus, token, map_id, query, body: bus.service.nearest(map_id, query),
     "los": lambda bus, token, map_id, query, body: bus.service.los(map_id, read_body(OPERATIONS["los"], body or {})),
     "agents": lambda bus, token, map_id, query, body: bus.service.agents(map_id),
     "snapshot": lambda bus, token, map_id, query, body: bus.service.snapshot(map_id),

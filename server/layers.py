@@ -247,3 +247,49 @@ def _connected_to(navigable: np.ndarray, grid: Grid, agent_xy_W, seed_radius_m: 
     seeds = np.unique(components[i_lo:i_hi, j_lo:j_hi][near])
     seeds = seeds[seeds > 0]
     return np.isin(components, seeds)
+
+
+def path_lengths(navigable: np.ndarray, grid: Grid, start_xy_W, seed_radius_m: float) -> np.ndarray:
+    """Metres of the shortest 8-connected walk over navigable cells from a start (through the
+    navigable cell nearest it, when one is within seed_radius_m) to each cell (inf where none
+    leads); a diagonal step may not cut a corner of a cell that is not navigable."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    r = grid.resolution_m
+    cells = np.argwhere(navigable)
+    distances = np.full(navigable.shape, np.inf)
+    if not len(cells):
+        return distances
+    node = np.full(navigable.shape, -1, np.int64)
+    node[cells[:, 0], cells[:, 1]] = np.arange(len(cells))
+    rows, cols, weights = [], [], []
+    for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
+        target = cells + (di, dj)
+        inside = (target[:, 0] >= 0) & (target[:, 0] < grid.nx) & (target[:, 1] >= 0) & (target[:, 1] < grid.ny)
+        ok = inside.copy()
+        ok[inside] = navigable[target[inside, 0], target[inside, 1]]
+        if di and dj:  # both cells the diagonal passes beside must be navigable too
+            ok[ok] &= navigable[cells[ok, 0] + di, cells[ok, 1]] & navigable[cells[ok, 0], cells[ok, 1] + dj]
+        rows.append(node[cells[ok, 0], cells[ok, 1]])
+        cols.append(node[target[ok, 0], target[ok, 1]])
+        weights.append(np.full(int(ok.sum()), r * (math.sqrt(2) if di and dj else 1.0)))
+    x, y = start_xy_W
+    centres = (cells + (grid.i0, grid.j0) + 0.5) * r
+    offset = np.hypot(centres[:, 0] - x, centres[:, 1] - y)
+    # The walk begins at the navigable cell nearest the start (not at every cell within the radius:
+    # that would step through a wall beside the robot), if one is within seed_radius_m.
+    nearest = int(np.argmin(offset))
+    if offset[nearest] > max(seed_radius_m, r / math.sqrt(2)):
+        return distances
+    seeds = np.array([nearest])
+    # The start as one more node, joined to the seed by its straight offset (a sparse graph drops
+    # zero weights: an offset of 0 is a nanometre).
+    start = len(cells)
+    rows.append(np.full(len(seeds), start))
+    cols.append(seeds)
+    weights.append(np.maximum(offset[seeds], 1e-9))
+    rows, cols, weights = map(np.concatenate, (rows, cols, weights))
+    graph = coo_matrix((weights, (rows, cols)), shape=(start + 1, start + 1)).tocsr()
+    distances[cells[:, 0], cells[:, 1]] = dijkstra(graph, directed=False, indices=start)[:start]
+    return distances

@@ -37,6 +37,7 @@ from tcsm.server.layers import (
     LayerParams,
     layers_box,
     layers_of_cloud,
+    path_lengths,
 )
 from tcsm.server.los import check_pairwise, pairwise_2d, pairwise_3d, viewshed
 from tcsm.server.map import MapSettings, RemovalsForgotten, SemanticMap, TooManyVoxels, reduce_frame
@@ -451,6 +452,40 @@ class MapService:
 
     @_unknown_map_is_404
     @_heavy
+    def nearest(self, map_id: str, query: api.NearestQuery) -> api.NearestPublic:
+        """The objects of a class nearest a point, by the walk over the navigable layer where the
+        layers have one (to a navigable cell within reach_m of the object's box from above), else by
+        the straight line; nearest first. One answer for agents and the dashboard alike."""
+        near = parse_numbers(query.near, (2, 3), "near")
+        found = self.objects(map_id, api.ObjectsQuery(label=query.label, min_confidence=query.min_confidence,
+                                                      min_voxels=query.min_voxels))
+        settings = self._settings(map_id)
+        x, y = near[0], near[1]
+        walk = None
+        if found.objects:
+            margin = query.reach_m + query.detour_m
+            low = np.min([o.bbox_min_W[:2] for o in found.objects] + [[x, y]], axis=0) - margin
+            high = np.max([o.bbox_max_W[:2] for o in found.objects] + [[x, y]], axis=0) + margin
+            try:
+                grid = Grid.for_box(*low, *high, settings.voxel_size_m)
+            except LayerError:
+                grid = None  # a box too large to walk: straight lines
+            if grid is not None:
+                params = self._params(map_id, query.profile(), agent_xy_W=(x, y), seed_radius_m=query.seed_radius_m,
+                                      classes=())
+                layers = self._layers(map_id, grid, params)
+                walk = (grid, path_lengths(layers.navigable, grid, (x, y), query.seed_radius_m), layers.wall)
+        out = []
+        for o in found.objects:
+            straight = float(np.hypot(o.centroid_W[0] - x, o.centroid_W[1] - y))
+            path = _walk_to_box(walk, o.bbox_min_W, o.bbox_max_W, query.reach_m) if walk else math.inf
+            by, distance = ("path", path) if math.isfinite(path) else ("straight", straight)
+            out.append(api.NearestObjectPublic(**{**o.model_dump(), "distance_m": distance, "distance_by": by}))
+        out.sort(key=lambda o: o.distance_m)
+        return api.NearestPublic(seq=found.seq, near_W=list(near), objects=out[:query.limit])
+
+    @_unknown_map_is_404
+    @_heavy
     def layers(self, map_id: str, query: api.LayersQuery) -> dict:
         agent_xy_W = parse_numbers(query.agent, (2,), "agent")
         box = parse_numbers(query.box, (4,), "box")
@@ -697,6 +732,40 @@ def _points(points, name: str) -> np.ndarray:
     if not np.all(np.isfinite(array)):
         raise Invalid(f"{name} must be finite numbers")
     return array
+
+
+def _walk_to_box(walk, bbox_min_W, bbox_max_W, reach_m: float) -> float:
+    """The shortest walk (grid, path lengths, wall layer) to a cell whose centre is within reach_m
+    of a box from above with no wall between (inf when none is reached): a chair behind a wall is
+    not reached from the wall's other side."""
+    grid, lengths, wall = walk
+    r = grid.resolution_m
+    lo = np.floor((np.asarray(bbox_min_W[:2]) - reach_m) / r).astype(int) - (grid.i0, grid.j0)
+    hi = np.floor((np.asarray(bbox_max_W[:2]) + reach_m) / r).astype(int) - (grid.i0, grid.j0) + 1
+    lo, hi = np.maximum(lo, 0), np.minimum(hi, (grid.nx, grid.ny))
+    if np.any(lo >= hi):
+        return math.inf
+    ii, jj = np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]), indexing="ij")
+    cx, cy = (grid.i0 + ii + 0.5) * r, (grid.j0 + jj + 0.5) * r
+    dx = np.maximum(np.maximum(bbox_min_W[0] - cx, cx - bbox_max_W[0]), 0.0)
+    dy = np.maximum(np.maximum(bbox_min_W[1] - cy, cy - bbox_max_W[1]), 0.0)
+    window = lengths[lo[0]:hi[0], lo[1]:hi[1]]
+    within = (np.hypot(dx, dy) <= reach_m) & np.isfinite(window)
+    if not within.any():
+        return math.inf
+    # The sight line from each such cell to the box's nearest point, sampled every half cell short of
+    # the box: blocked where it meets a wall cell.
+    sx, sy = cx[within], cy[within]
+    ex, ey = np.clip(sx, bbox_min_W[0], bbox_max_W[0]), np.clip(sy, bbox_min_W[1], bbox_max_W[1])
+    steps = int(np.ceil((reach_m + r) / (r / 2))) + 1
+    t = np.linspace(0.0, 1.0, steps)[None, :]
+    px, py = sx[:, None] + t * (ex - sx)[:, None], sy[:, None] + t * (ey - sy)[:, None]
+    pi = np.clip(np.floor(px / r).astype(int) - grid.i0, 0, grid.nx - 1)
+    pj = np.clip(np.floor(py / r).astype(int) - grid.j0, 0, grid.ny - 1)
+    inside_box = (px >= bbox_min_W[0]) & (px <= bbox_max_W[0]) & (py >= bbox_min_W[1]) & (py <= bbox_max_W[1])
+    blocked = (wall[pi, pj] & ~inside_box).any(axis=1)
+    seen = window[within][~blocked]
+    return float(seen.min()) if len(seen) else math.inf
 
 
 def _grid_tree(grid: Grid) -> dict:
