@@ -613,3 +613,42 @@ def test_a_hidden_class_shows_what_lies_below_it(server, browser):
     assert colour_pixels(page, colours["chair"]) == 0
     assert colour_pixels(page, colours["floor"]) == pytest.approx(floor_before + chair_before, rel=0.02)
     page.close()
+
+
+def test_nearest_to_an_agent_or_a_clicked_point_is_the_servers_answer(server, browser):
+    from test_nearest import NAMES as ROOM_NAMES
+    from test_nearest import two_rooms
+
+    with MapClient.http(server.url) as client:
+        client.create_map("walk", voxel_size_m=VOXEL_M)
+        client.register_labels("walk", ROOM_NAMES)
+        client.post_observation("walk", two_rooms())
+        T = np.eye(4)
+        T[:3, 3] = (2.5, 1.0, 0.9)
+        client.pose("walk", "robot-1", T)
+        by_server = client.nearest("walk", "chair", (2.5, 1.0))
+    page = browser.new_page(viewport={"width": 1280, "height": 800})
+    page.goto(f"{server.url}/?map=walk")
+    page.wait_for_selector("#nearest-from option[value='agent:robot-1']", state="attached", timeout=15_000)
+    page.evaluate("() => { state.stream && state.stream.abort(); }")
+    page.fill("#nearest-label", "chair")
+    page.select_option("#nearest-from", "agent:robot-1")
+    page.click("#nearest-form button")
+    page.wait_for_function("() => window.tcsmDashboard.nearest", timeout=10_000)
+    items = page.locator("#nearest li").all_inner_texts()
+    assert [int(re.search(r"#(\d+)", t).group(1)) for t in items] == [o.object_id for o in by_server.objects]
+    assert "walk" in items[0] and f"{by_server.objects[1].distance_m:.1f} m" in items[1]
+    page.screenshot(path=str(ARTIFACTS / "dashboard-nearest-1280x800.png"))
+    # From a point clicked east of the wall, the east chair comes first.
+    box = page.locator("#map-canvas").bounding_box()
+    sx, sy, ratio = page.evaluate("() => [...toScreen(5.5, 1.0), window.devicePixelRatio || 1]")
+    page.mouse.click(box["x"] + sx / ratio, box["y"] + sy / ratio)
+    page.select_option("#nearest-from", "click")
+    page.evaluate("() => { window.tcsmDashboard.nearest = null; }")
+    page.click("#nearest-form button")
+    page.wait_for_function("() => window.tcsmDashboard.nearest", timeout=10_000)
+    first = page.evaluate("window.tcsmDashboard.nearest.objects[0]")
+    assert first["centroid_W"][0] > 3.0 and first["distance_by"] == "path"
+    page.locator("#nearest li").first.click()  # picks it, as a click in the object list does
+    assert page.evaluate("state.selected") == first["object_id"]
+    page.close()

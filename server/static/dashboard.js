@@ -353,6 +353,7 @@ function toggleClass(name, solo) {
 // redrawn every second, so "ago" advances and an agent that stopped turns down without any event.
 const AGENT_DOWN_S = 10;
 function agentList() {
+  nearestSources();
   const now = Date.now() / 1000;
   $("agents").innerHTML = state.agents.map((a) => {
     const up = a.online || (a.last_seen_s && now - a.last_seen_s < AGENT_DOWN_S);
@@ -410,6 +411,45 @@ function pick(sx, sy) {  // the object whose box from above holds the point (the
   window.tcsmDashboard.clicked = { x, y, object: under.length ? under[0].object_id : null };
   if (under.length) choose(under[0].object_id, { centre: false });
   else { state.selected = null; objectList(); draw(); }
+}
+
+// "Nearest X": the server's nearest query (the one agents ask), from a chosen agent's position or
+// the point last clicked on the map; by the walk where the layers have one.
+function nearestSources() {
+  const select = $("nearest-from"), chosen = select.value;
+  const options = [`<option value="click">the point clicked on the map</option>`].concat(state.agents
+    .filter((a) => a.T_W_S || a.trail_W.length)
+    .map((a) => `<option value="agent:${escape(a.agent_id)}">${escape(a.agent_id)}</option>`));
+  if (select.innerHTML !== options.join("")) { select.innerHTML = options.join(""); select.value = chosen || "click"; }
+  if (!select.value) select.value = "click";
+  $("label-names").innerHTML = Object.values(state.names).map((n) => `<option value="${escape(n)}">`).join("");
+}
+
+async function findNearest() {
+  const from = $("nearest-from").value, label = $("nearest-label").value.trim();
+  let at = null;
+  if (from === "click") at = state.clicked;
+  else {
+    const agent = state.agents.find((a) => `agent:${a.agent_id}` === from);
+    if (agent && agent.T_W_S) at = [agent.T_W_S[0][3], agent.T_W_S[1][3]];
+    else if (agent && agent.trail_W.length) at = agent.trail_W[agent.trail_W.length - 1].slice(0, 2);
+  }
+  if (!at) { $("nearest").innerHTML = `<li class="meta">click a point on the map first</li>`; return; }
+  try {
+    const answer = await api(`/v1/maps/${encodeURIComponent(state.mapId)}/nearest?label=${encodeURIComponent(label)}` +
+      `&near=${at[0]},${at[1]}`);
+    window.tcsmDashboard.nearest = answer;
+    state.objects = mergeObjects(state.objects, answer.objects);
+    $("nearest").innerHTML = answer.objects.length ? answer.objects.map((o) =>
+      `<li data-object="${o.object_id}"><b>${escape(o.label_name || o.label)}</b> #${o.object_id} ` +
+      `${o.distance_m.toFixed(1)} m ${o.distance_by === "path" ? "walk" : "straight line (no walk in the layers)"}` +
+      `</li>`).join("") : `<li class="meta">no ${escape(label)} the map is sure of</li>`;
+  } catch (error) { $("nearest").innerHTML = `<li class="meta">${escape(error.message || error)}</li>`; }
+}
+
+function mergeObjects(known, more) {  // the nearest answer's objects can be picked like the list's
+  const ids = new Set(known.map((o) => o.object_id));
+  return known.concat(more.filter((o) => !ids.has(o.object_id)));
 }
 
 function choose(objectId, { centre = true } = {}) {
@@ -491,6 +531,11 @@ function wire() {
   }
   $("object-search").addEventListener("input", objectList);
   $("all-objects").addEventListener("change", () => loadObjects().then(draw));
+  $("nearest-form").addEventListener("submit", (e) => { e.preventDefault(); findNearest(); });
+  $("nearest").addEventListener("click", (e) => {
+    const item = e.target.closest("[data-object]");
+    if (item) choose(Number(item.dataset.object));
+  });
   $("objects").addEventListener("click", (e) => {
     const item = e.target.closest("[data-object]");
     if (item) choose(Number(item.dataset.object));
