@@ -372,7 +372,7 @@ class AgentPublic(_Model):
     online: bool = Field(False, description="the agent holds a zenoh liveliness token on this map")
     trail_W: list[list[float]] = Field(default_factory=list,
                                        description="its last positions (x, y, z), oldest first, from frames and "
-                                                   "poses since the server started")
+                                                   "poses, kept with its pose at checkpoints: a restart keeps them")
     colour: list[int] = Field(default_factory=lambda: [0, 0, 0],
                               description="its sRGB colour [r, g, b], never a class colour (tcsm.schemas.palette)")
 

@@ -209,6 +209,8 @@ def test_an_agents_pose_comes_from_its_frames_and_survives_a_restart(fresh_store
     with Store(db_path) as reopened:
         (again,) = reopened.agents("home")
         assert np.allclose(again.T_W_S, frames[-1].T_W_S) and again.pose_stamp_s == frames[-1].stamp_s
+        # and its trail, which the dashboard and Foxglove draw: written with the poses as the store closed
+        assert np.allclose(list(again.trail_W), [f.T_W_S[:3, 3] for f in frames])
 
 
 def test_a_voxel_observation_without_a_pose_keeps_the_agents_last_one(fresh_store):

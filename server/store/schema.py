@@ -20,6 +20,7 @@ writes.
 
 from __future__ import annotations
 
+import collections
 import json
 import sqlite3
 import threading
@@ -34,7 +35,7 @@ from tcsm.server.map import MapSettings, SemanticMap
 from tcsm.server.objects import MapObject, no_cyclic_gc
 from tcsm.server.serializer import decode_blocks
 from tcsm.server.store import log_format
-from tcsm.server.store.state import AgentInfo, MapState, StoreError
+from tcsm.server.store.state import TRAIL_POSES, AgentInfo, MapState, StoreError
 
 MIGRATION_SET = "tcsm"
 migrations = Migrations(MIGRATION_SET)
@@ -113,17 +114,24 @@ def m008_server_key(db: sqlite_utils.Database) -> None:
     db["server"].create({"id": int, "signing_key": bytes}, pk="id")
 
 
+@migrations()
+def m009_agent_trails(db: sqlite_utils.Database) -> None:
+    # An agent's last TRAIL_POSES positions (JSON [[x, y, z], ...], oldest first), written with its
+    # pose at checkpoints: its trail outlives a restart (the dashboard's, Foxglove's).
+    db["agents"].add_column("trail", str)
+
+
 def ensure_signing_key(connection: sqlite3.Connection) -> None:
     """Make the server's signing key if the file has none (a new database, an exported copy)."""
     connection.execute("INSERT OR IGNORE INTO server (id, signing_key) VALUES (1, ?)", (new_private_key(),))
 
 
 KNOWN_MIGRATIONS = ("m001_initial", "m002_objects", "m003_agent_poses", "m004_free_space", "m005_log_format",
-                    "m006_depth_edge_ratio", "m007_retired_labels", "m008_server_key")
+                    "m006_depth_edge_ratio", "m007_retired_labels", "m008_server_key", "m009_agent_trails")
 OBJECT_COLUMNS = ("map_id", "object_id", "label_id", "label", "x", "y", "z", "min_x", "min_y", "min_z", "max_x",
                   "max_y", "max_z", "mean_confidence", "max_confidence", "voxels", "first_seen_seq",
                   "last_seen_seq", "agents")
-AGENT_COLUMNS = "agent_id, observations, last_seq, last_stamp_s, last_seen_s, pose, pose_stamp_s"
+AGENT_COLUMNS = "agent_id, observations, last_seq, last_stamp_s, last_seen_s, pose, pose_stamp_s, trail"
 
 
 def migrate(path) -> None:
@@ -178,7 +186,8 @@ def read_state(connection: sqlite3.Connection, map_id: str) -> MapState:
     retired = frozenset(class_id for class_id, name in rows if name is None)
     objects = [object_from_row(row) for row in connection.execute(
         f"SELECT {', '.join(OBJECT_COLUMNS)} FROM objects WHERE map_id = ?", (map_id,))]
-    agents = {row[0]: AgentInfo(row[0], row[1], row[2], row[3], row[4], json.loads(row[5]) if row[5] else None, row[6])
+    agents = {row[0]: AgentInfo(row[0], row[1], row[2], row[3], row[4], json.loads(row[5]) if row[5] else None, row[6],
+                                trail_W=collections.deque(json.loads(row[7]) if row[7] else [], maxlen=TRAIL_POSES))
               for row in connection.execute(f"SELECT {AGENT_COLUMNS} FROM agents WHERE map_id = ?", (map_id,))}
     return MapState(map_id=map_id, map=semantic_map, labels=labels, retired=retired, objects=objects, agents=agents,
                     checkpoint_seq=checkpoint_seq, last_checkpoint_s=time.monotonic(), lock=threading.Lock())
@@ -226,13 +235,13 @@ def logged_seq(connection: sqlite3.Connection, map_id: str, agent_id: str, agent
 
 
 def write_poses(connection: sqlite3.Connection, state: MapState) -> None:
-    """The agents' latest poses (heartbeats are kept in memory between checkpoints)."""
+    """The agents' latest poses and trails (heartbeats are kept in memory between checkpoints)."""
     connection.executemany(
         "INSERT INTO agents (map_id, agent_id, last_seq, last_stamp_s, last_seen_s, observations, pose, "
-        "pose_stamp_s) VALUES (?, ?, 0, NULL, ?, 0, ?, ?) ON CONFLICT (map_id, agent_id) DO UPDATE SET "
+        "pose_stamp_s, trail) VALUES (?, ?, 0, NULL, ?, 0, ?, ?, ?) ON CONFLICT (map_id, agent_id) DO UPDATE SET "
         "last_seen_s = max(coalesce(last_seen_s, 0), excluded.last_seen_s), pose = excluded.pose, "
-        "pose_stamp_s = excluded.pose_stamp_s",
-        [(state.map_id, a.agent_id, a.last_seen_s, json.dumps(a.T_W_S), a.pose_stamp_s)
+        "pose_stamp_s = excluded.pose_stamp_s, trail = excluded.trail",
+        [(state.map_id, a.agent_id, a.last_seen_s, json.dumps(a.T_W_S), a.pose_stamp_s, json.dumps(list(a.trail_W)))
          for a in state.agents.values() if a.T_W_S is not None])
 
 
