@@ -7,7 +7,8 @@ structure classes (floor, wall, ceiling) are greys and take no colour from the o
 colours are perceptually spaced: each is the sRGB colour farthest, in CIELAB, from those already
 chosen (greedy farthest-point sampling over a 17^3 grid of sRGB colours, starting from a fixed
 blue), leaving out greys and colours too dark or too light to tell apart on a map. Agent colours
-are chosen the same way, after the class colours, so each is far from every class colour.
+are chosen the same way before the class colours (from a vivid magenta), so they are the most
+distinct of all and each class colour is far from every agent's.
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ def structure_ids(labels: Mapping[int, str]) -> tuple[int, ...]:
 UNLABELED_GREY = (64, 64, 64)  # geometry without a class (label 65535)
 CLASS_COLOURS_N = 40  # distinct class colours; a map with more cycles through them
 AGENT_COLOURS_N = 8
+AGENT_CLEARANCE = 30.0  # CIELAB distance every class colour keeps from every agent colour
 
 
 def _srgb_to_lab(rgb: np.ndarray) -> np.ndarray:
@@ -54,15 +56,23 @@ def _farthest_points() -> tuple[np.ndarray, np.ndarray]:
     # Start far from the greys too: the greys are "chosen" first, and not returned.
     chosen_lab = [_srgb_to_lab(np.array(list(STRUCTURE_GREYS.values()), float))]
     nearest = np.min(np.linalg.norm(lab[:, None, :] - chosen_lab[0][None], axis=2), axis=1)
-    first = int(np.argmin(np.linalg.norm(grid - np.array([31.875, 95.625, 223.125]), axis=1)))  # a clear blue
-    picks = [first]
-    nearest = np.minimum(nearest, np.linalg.norm(lab - lab[first], axis=1))
-    while len(picks) < CLASS_COLOURS_N + AGENT_COLOURS_N:
-        k = int(np.argmax(nearest))
-        picks.append(k)
-        nearest = np.minimum(nearest, np.linalg.norm(lab - lab[k], axis=1))
+    # The agents first, from a vivid magenta: they get the most distinct colours (the first picks of
+    # farthest-point sampling), so a robot never looks like the sofa under it; then the classes,
+    # from a clear blue, each far from the agents' colours and the classes' before it.
+    picks = []
+    for start, count in (((255.0, 0.0, 191.25), AGENT_COLOURS_N), ((31.875, 95.625, 223.125), CLASS_COLOURS_N)):
+        if picks:  # the classes keep AGENT_CLEARANCE from every agent colour
+            to_agents = np.min(np.linalg.norm(lab[:, None, :] - lab[picks][None], axis=2), axis=1)
+            nearest = np.where(to_agents < AGENT_CLEARANCE, -np.inf, nearest)
+        first = int(np.argmin(np.linalg.norm(grid - np.array(start), axis=1) + np.where(np.isinf(nearest), 1e9, 0)))
+        picks.append(first)
+        nearest = np.minimum(nearest, np.linalg.norm(lab - lab[first], axis=1))
+        for _ in range(count - 1):
+            k = int(np.argmax(nearest))
+            picks.append(k)
+            nearest = np.minimum(nearest, np.linalg.norm(lab - lab[k], axis=1))
     colours = np.round(grid[picks]).astype(np.uint8)
-    return colours[:CLASS_COLOURS_N], colours[CLASS_COLOURS_N:]
+    return colours[AGENT_COLOURS_N:], colours[:AGENT_COLOURS_N]
 
 
 CLASS_PALETTE, AGENT_PALETTE = _farthest_points()
