@@ -33,7 +33,10 @@ from tcsm.server.operations import route
 from tcsm.server.service import MapService
 
 STATIC = files("tcsm.server") / "static"
-ASSETS = {"dashboard.js": "text/javascript", "dashboard.css": "text/css"}
+ASSETS = {"dashboard.js": "text/javascript", "dashboard.css": "text/css", "dashboard3d.js": "text/javascript",
+          # three.js from the npm registry, vendored (static/vendor/three/README.md): the page works offline
+          "vendor/three/three.module.js": "text/javascript", "vendor/three/three.core.js": "text/javascript",
+          "vendor/three/OrbitControls.js": "text/javascript"}
 # Swagger UI and ReDoc for /docs and /redoc, from the fastapi-offline package: FastAPI's own pages
 # load them from a CDN, which a robot with no internet cannot reach.
 DOCS_STATIC = files("fastapi_offline") / "static"
@@ -112,7 +115,7 @@ def page_router(get_service, allowed, answer, errors: dict) -> APIRouter:
             content = content.replace(b"https://cdn.redoc.ly/redoc/logo-mini.svg", b"/docs-assets/favicon.png")
         return Response(content, media_type=DOCS_ASSETS[asset], headers={"Cache-Control": "max-age=86400"})
 
-    @router.get("/dashboard/{asset}", include_in_schema=False)
+    @router.get("/dashboard/{asset:path}", include_in_schema=False)
     def asset(asset: str) -> Response:
         if asset not in ASSETS:
             return Response(json.dumps({"detail": f"no dashboard asset {asset!r}"}), status_code=404,

@@ -652,3 +652,68 @@ def test_nearest_to_an_agent_or_a_clicked_point_is_the_servers_answer(server, br
     page.locator("#nearest li").first.click()  # picks it, as a click in the object list does
     assert page.evaluate("state.selected") == first["object_id"]
     page.close()
+
+
+def webgl_pixels(page) -> int:
+    """How many pixels of the 3-D view are not its background."""
+    return page.evaluate("""() => {
+        const gl = document.querySelector('#view3d canvas');
+        const c = document.createElement('canvas'); c.width = gl.width; c.height = gl.height;
+        const x = c.getContext('2d'); x.drawImage(gl, 0, 0);
+        const d = x.getImageData(0, 0, c.width, c.height).data;
+        let n = 0;
+        for (let p = 0; p < d.length; p += 4) if (d[p] !== 14 || d[p + 1] !== 15 || d[p + 2] !== 18) n++;
+        return n; }""")
+
+
+@pytest.mark.parametrize("size", [(800, 600), (1920, 1080)])
+def test_the_3d_view_draws_the_voxels_objects_and_agents_without_the_ceiling(server, browser, size):
+    map_id = f"three-d-{size[0]}"
+    with MapClient.http(server.url) as client:
+        client.create_map(map_id, voxel_size_m=VOXEL_M)
+        register(client, map_id)
+        (ceiling_id,) = client.register_labels(map_id, ["ceiling"]).values()
+        room = room_voxels(1)
+        i, j = np.meshgrid(np.arange(80), np.arange(80), indexing="ij")
+        ceiling = np.stack([i.ravel(), j.ravel(), np.full(i.size, 50)], axis=1)
+        index = np.concatenate([room.voxel_index, ceiling])
+        labels = np.concatenate([room.class_id, np.full(len(ceiling), ceiling_id)])
+        client.post_observation(map_id, voxel_observation(index, labels, 1))
+        T = np.eye(4)
+        T[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]  # looking along +x, level (optical axes)
+        T[:3, 3] = (1.0, 2.0, 0.9)
+        client.pose(map_id, "robot-1", T)
+        total = client.stats(map_id).voxels
+        chair_voxels = client.stats(map_id).per_class["chair"]
+    page = browser.new_page(viewport={"width": size[0], "height": size[1]})
+    page.goto(f"{server.url}/?map={map_id}")
+    page.wait_for_function("window.tcsmDashboard.renders > 0", timeout=15_000)
+    page.evaluate("() => { state.stream && state.stream.abort(); }")
+    page.click("#view-3d")
+    page.wait_for_function("() => window.tcsmDashboard.view3d.firstDrawMs !== null", timeout=60_000)
+    drawn = page.evaluate("window.tcsmDashboard.view3d")
+    assert drawn["voxels"] == total and drawn["drawn"] == total - len(ceiling)  # the ceiling hidden by default
+    assert drawn["agents"] == 1 and drawn["objects"] >= 1
+    assert page.locator("#map-canvas").is_hidden() and page.locator("#view3d canvas").is_visible()
+    covered = webgl_pixels(page)
+    assert covered > 0.1 * size[0] * size[1] * 0.5, covered
+    page.screenshot(path=str(ARTIFACTS / f"dashboard-3d-{size[0]}x{size[1]}.png"))
+    # The legend hides a class in 3-D too; the ceiling comes back when asked for.
+    loads = page.evaluate("window.tcsmDashboard.view3d.lastLoadMs")
+    page.click("#legend li[data-label='chair']")
+    page.wait_for_function(f"() => window.tcsmDashboard.view3d.drawn === {total - len(ceiling) - chair_voxels}",
+                           timeout=30_000)
+    page.check("#show-ceiling")
+    page.wait_for_function(f"() => window.tcsmDashboard.view3d.drawn === {total - chair_voxels}", timeout=30_000)
+    assert loads is not None
+    # It orbits: frames keep coming while the camera turns.
+    frames = page.evaluate("window.tcsmDashboard.view3d.frames")
+    box = page.locator("#view3d").bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.mouse.down()
+    page.mouse.move(box["x"] + box["width"] / 2 + 120, box["y"] + box["height"] / 2, steps=10)
+    page.mouse.up()
+    page.wait_for_function(f"() => window.tcsmDashboard.view3d.frames > {frames + 5}", timeout=10_000)
+    page.click("#view-3d")  # back to the top view
+    assert page.locator("#map-canvas").is_visible() and page.locator("#view3d").is_hidden()
+    page.close()
