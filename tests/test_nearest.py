@@ -96,6 +96,19 @@ def test_the_nearest_chair_is_the_one_the_robot_can_walk_to_first(server):
             assert error.value.status == status and says in str(error.value), (params, str(error.value))
 
 
+def test_an_object_keeps_its_id_whatever_it_is_asked_at(server):
+    # The dashboard lists the agent's view of every class (confidence 0.5, computed afresh) and asks
+    # nearest for one class: the same chair must be the same id in both, and in the inventory.
+    process, _ = server
+    with MapClient.http(process.url) as client:
+        inventory = {o.object_id for o in client.objects("home", "chair").objects}
+        every = {o.object_id for o in client.objects("home", min_confidence=0.5, min_voxels=30).objects
+                 if o.label_name == "chair"}
+        one_class = {o.object_id for o in client.objects("home", "chair", min_confidence=0.5).objects}
+        nearest = {o.object_id for o in client.nearest("home", "chair", (2.5, 1.0)).objects}
+        assert len(inventory) == 2 and inventory == every == one_class == nearest
+
+
 def test_with_no_walk_in_the_layers_the_nearest_is_by_the_straight_line(server):
     process, _ = server
     with MapClient.http(process.url) as client:

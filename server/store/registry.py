@@ -203,8 +203,8 @@ class Store:
                      max_voxels: int | None = None) -> tuple[list[MapObject], int]:
         """The objects of the map as it is now (of one class id if given) and the seq they reflect.
         Ids, first-seen seqs and agents carry over from the objects each replaces: at the default
-        min_confidence from the inventory as it was before the change, at another from the last
-        checkpoint's inventory.
+        min_confidence from the inventory as it was before the change, at another from the
+        inventory as it is now.
 
         At the default min_confidence this is the inventory the store keeps up to date from the
         blocks changed since it was last asked (`MapState.live_objects`); at another, the
@@ -223,7 +223,12 @@ class Store:
                 f"more than the limit of {max_voxels} (setting max_query_voxels); ask for one label, or at the "
                 f"default min_confidence {DEFAULT_MIN_CONFIDENCE}, whose inventory the store keeps up to date")
         objects = objects_of_cloud(cloud, state.settings.voxel_size_m)
-        previous = state.objects
+        # Ids from the live inventory (not the last checkpoint's, which a new map has not got): the
+        # same object keeps its id whichever confidence and label it is asked at.
+        reader = self._reader()
+        with state.inventory.lock:
+            state.refresh_inventory(lambda seqs: schema.agents_of(reader, map_id, seqs))
+            previous = state.inventory.objects(None)
         next_id = max((o.object_id for o in previous), default=0) + 1
         carry_over(objects, [o for o in previous if label is None or o.label == label],
                    state.settings.voxel_size_m, next_id)
