@@ -1,5 +1,5 @@
-// The dashboard's 3-D view (three.js, vendored): the map's voxels as instanced cubes in the palette's
-// colours, the classes the legend hides left out (the ceiling hidden by default), the objects as
+// The dashboard's 3-D view (three.js, vendored): the map's voxels as points a voxel wide in the
+// palette's colours, the classes the legend hides left out (the ceiling hidden by default), the objects as
 // boxes, the agents as camera frustums with their trails. It reads the page's state (dashboard.js)
 // and the same REST routes; it loads the voxels when shown and again when the map's seq moves.
 import * as THREE from "three";
@@ -21,10 +21,6 @@ function init() {
   host.appendChild(view.renderer.domElement);
   view.scene = new THREE.Scene();
   view.scene.background = new THREE.Color(0x0e0f12);
-  view.scene.add(new THREE.HemisphereLight(0xffffff, 0x404040, 2.2));
-  const sun = new THREE.DirectionalLight(0xffffff, 1.5);
-  sun.position.set(3, 2, 10);
-  view.scene.add(sun);
   view.camera = new THREE.PerspectiveCamera(55, 1, 0.05, 500);
   view.camera.up.set(0, 0, 1);  // the map is z-up
   view.controls = new OrbitControls(view.camera, view.renderer.domElement);
@@ -92,26 +88,30 @@ function build(index, label, voxelM, newMap) {
   const hidden = hiddenClasses(), n = label.length;
   let shown = 0;
   for (let k = 0; k < n; k++) if (!hidden.has(label[k])) shown++;
-  const cubes = new THREE.InstancedMesh(new THREE.BoxGeometry(voxelM, voxelM, voxelM),
-    new THREE.MeshLambertMaterial(), Math.max(shown, 1));
-  const matrix = new THREE.Matrix4(), colour = new THREE.Color();
+  // One point per voxel, a voxel wide on screen at its distance (square sprites): a 200k-voxel map
+  // orbits smoothly even on a software renderer, where 200k cubes (2.4M triangles) crawl.
+  const positions = new Float32Array(3 * shown), colours = new Float32Array(3 * shown);
+  const colour = new THREE.Color();
   const lo = [Infinity, Infinity, Infinity], hi = [-Infinity, -Infinity, -Infinity];
   let m = 0;
   for (let k = 0; k < n; k++) {
     const c = label[k];
     if (hidden.has(c)) continue;
     const x = (index[3 * k] + 0.5) * voxelM, y = (index[3 * k + 1] + 0.5) * voxelM, z = (index[3 * k + 2] + 0.5) * voxelM;
-    matrix.makeTranslation(x, y, z);
-    cubes.setMatrixAt(m, matrix);
+    positions[3 * m] = x; positions[3 * m + 1] = y; positions[3 * m + 2] = z;
     const rgb = c === GEOMETRY ? GEOMETRY_RGB : (state.colours[c] || UNKNOWN_RGB);
     colour.setRGB(rgb[0] / 255, rgb[1] / 255, rgb[2] / 255, THREE.SRGBColorSpace);
-    cubes.setColorAt(m, colour);
+    colours[3 * m] = colour.r; colours[3 * m + 1] = colour.g; colours[3 * m + 2] = colour.b;
     lo[0] = Math.min(lo[0], x); lo[1] = Math.min(lo[1], y); lo[2] = Math.min(lo[2], z);
     hi[0] = Math.max(hi[0], x); hi[1] = Math.max(hi[1], y); hi[2] = Math.max(hi[2], z);
     m++;
   }
-  cubes.count = m;
-  group.add(cubes);
+  const geometry = new THREE.BufferGeometry();
+  geometry.setAttribute("position", new THREE.BufferAttribute(positions, 3));
+  geometry.setAttribute("color", new THREE.BufferAttribute(colours, 3));
+  const points = new THREE.Points(geometry, new THREE.PointsMaterial({ size: voxelM * 1.2, sizeAttenuation: true,
+                                                                       vertexColors: true }));
+  group.add(points);
   // The objects: a box each in its class colour.
   for (const o of state.objects) {
     if (hidden.has(o.label)) continue;
