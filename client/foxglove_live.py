@@ -213,9 +213,13 @@ class FoxgloveChannels:
         return len(state["label"])
 
 
+def _say(line: str) -> None:
+    print(line, flush=True)  # at once, into a pipe too: the address line is what a user or a script waits for
+
+
 def stream(map_id: str, *, connect: list[str], token: str | None = None, host: str = "127.0.0.1",
            port: int | None = DEFAULT_PORT, save: str | None = None, every_s: float = 0.5, for_s: float | None = None,
-           once: bool = False, progress=print) -> int:
+           once: bool = False, progress=_say) -> int:
     """Serve (port None: no server) and/or record (`save`) the map each time its seq moves, for
     `for_s` seconds (None: until interrupted; `once`: the first state only); the states logged."""
     import foxglove

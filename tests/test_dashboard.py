@@ -615,20 +615,22 @@ def test_a_hidden_class_shows_what_lies_below_it(server, browser):
     page.close()
 
 
-def test_nearest_to_an_agent_or_a_clicked_point_is_the_servers_answer(server, browser):
+@pytest.mark.parametrize("size", [(800, 600), (1920, 1080)])
+def test_nearest_to_an_agent_or_a_clicked_point_is_the_servers_answer(server, browser, size):
     from test_nearest import NAMES as ROOM_NAMES
     from test_nearest import two_rooms
 
+    map_id = f"walk-{size[0]}"
     with MapClient.http(server.url) as client:
-        client.create_map("walk", voxel_size_m=VOXEL_M)
-        client.register_labels("walk", ROOM_NAMES)
-        client.post_observation("walk", two_rooms())
+        client.create_map(map_id, voxel_size_m=VOXEL_M)
+        client.register_labels(map_id, ROOM_NAMES)
+        client.post_observation(map_id, two_rooms())
         T = np.eye(4)
         T[:3, 3] = (2.5, 1.0, 0.9)
-        client.pose("walk", "robot-1", T)
-        by_server = client.nearest("walk", "chair", (2.5, 1.0))
-    page = browser.new_page(viewport={"width": 1280, "height": 800})
-    page.goto(f"{server.url}/?map=walk")
+        client.pose(map_id, "robot-1", T)
+        by_server = client.nearest(map_id, "chair", (2.5, 1.0))
+    page = browser.new_page(viewport={"width": size[0], "height": size[1]})
+    page.goto(f"{server.url}/?map={map_id}")
     page.wait_for_selector("#nearest-from option[value='agent:robot-1']", state="attached", timeout=15_000)
     page.evaluate("() => { state.stream && state.stream.abort(); }")
     page.fill("#nearest-label", "chair")
@@ -638,7 +640,7 @@ def test_nearest_to_an_agent_or_a_clicked_point_is_the_servers_answer(server, br
     items = page.locator("#nearest li").all_inner_texts()
     assert [int(re.search(r"#(\d+)", t).group(1)) for t in items] == [o.object_id for o in by_server.objects]
     assert "walk" in items[0] and f"{by_server.objects[1].distance_m:.1f} m" in items[1]
-    page.screenshot(path=str(ARTIFACTS / "dashboard-nearest-1280x800.png"))
+    page.screenshot(path=str(ARTIFACTS / f"dashboard-nearest-{size[0]}x{size[1]}.png"))
     # From a point clicked east of the wall, the east chair comes first.
     box = page.locator("#map-canvas").bounding_box()
     sx, sy, ratio = page.evaluate("() => [...toScreen(5.5, 1.0), window.devicePixelRatio || 1]")

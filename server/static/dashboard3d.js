@@ -8,9 +8,13 @@ import { OrbitControls } from "/dashboard/vendor/three/OrbitControls.js";
 const CAMERA_HFOV_RAD = (79 * Math.PI) / 180;  // a frustum drawn as the simulator's and a Kinect's camera
 const FRUSTUM_M = 0.5;
 const RELOAD_S = 2.0;  // at most one voxel reload per this while the map changes
+// While the camera moves, at most this many voxels are drawn (a uniform sample: the points are
+// stored in a shuffled order and the first ones drawn), all of them once it stops: a software
+// renderer draws about 2.4M points a second (docs/PERFORMANCE.md), so orbiting stays near 30 fps.
+const MOTION_POINTS = 60_000;
 const view = {
   on: false, renderer: null, scene: null, camera: null, controls: null, content: null,
-  mapId: null, seq: null, loading: false, loadedAt: 0, showCeiling: false,
+  mapId: null, seq: null, loading: false, loadedAt: 0, showCeiling: false, points: null, moving: false, dirty: true,
 };
 window.tcsmDashboard.view3d = { firstDrawMs: null, voxels: 0, drawn: 0, frames: 0, objects: 0, agents: 0 };
 
@@ -25,13 +29,23 @@ function init() {
   view.camera.up.set(0, 0, 1);  // the map is z-up
   view.controls = new OrbitControls(view.camera, view.renderer.domElement);
   view.controls.enableDamping = false;
+  view.controls.addEventListener("start", () => { view.moving = true; });
+  view.controls.addEventListener("end", () => { view.moving = false; view.dirty = true; });
+  view.controls.addEventListener("change", () => { view.dirty = true; });
   resize();
   window.addEventListener("resize", resize);
+  // Drawn when something changed (the camera, the content, the size), not every frame: an idle
+  // view costs nothing.
   const frame = () => {
     if (view.on) {
+      const moving = view.moving || view.controls.autoRotate;
       view.controls.update();
-      view.renderer.render(view.scene, view.camera);
-      window.tcsmDashboard.view3d.frames += 1;
+      if (view.dirty || moving) {
+        if (view.points) view.points.geometry.setDrawRange(0, moving ? MOTION_POINTS : Infinity);
+        view.renderer.render(view.scene, view.camera);
+        view.dirty = false;
+        window.tcsmDashboard.view3d.frames += 1;
+      }
     }
     requestAnimationFrame(frame);
   };
@@ -45,6 +59,7 @@ function resize() {
   view.renderer.setSize(width, height, false);
   view.camera.aspect = width / height;
   view.camera.updateProjectionMatrix();
+  view.dirty = true;
 }
 
 function hiddenClasses() {  // the legend's hidden classes, and the ceiling unless asked for
@@ -106,12 +121,14 @@ function build(index, label, voxelM, newMap) {
     hi[0] = Math.max(hi[0], x); hi[1] = Math.max(hi[1], y); hi[2] = Math.max(hi[2], z);
     m++;
   }
+  shuffle(positions, colours, m);
   const geometry = new THREE.BufferGeometry();
   geometry.setAttribute("position", new THREE.BufferAttribute(positions, 3));
   geometry.setAttribute("color", new THREE.BufferAttribute(colours, 3));
   const points = new THREE.Points(geometry, new THREE.PointsMaterial({ size: voxelM * 1.2, sizeAttenuation: true,
                                                                        vertexColors: true }));
   group.add(points);
+  view.points = points;
   // The objects: a box each in its class colour.
   for (const o of state.objects) {
     if (hidden.has(o.label)) continue;
@@ -132,8 +149,9 @@ function build(index, label, voxelM, newMap) {
   }
   view.scene.add(group);
   view.content = group;
+  view.dirty = true;
   const stats = window.tcsmDashboard.view3d;
-  stats.voxels = n; stats.drawn = m; stats.objects = state.objects.filter((o) => !hidden.has(o.label)).length;
+  stats.voxels = n; stats.drawn = m; stats.motionPoints = Math.min(m, MOTION_POINTS); stats.objects = state.objects.filter((o) => !hidden.has(o.label)).length;
   stats.agents = state.agents.length;
   if (newMap && m) {  // look at the map from above its south-west, once per map
     const centre = new THREE.Vector3((lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, (lo[2] + hi[2]) / 2);
@@ -141,6 +159,18 @@ function build(index, label, voxelM, newMap) {
     view.controls.target.copy(centre);
     view.camera.position.set(centre.x - 0.6 * span, centre.y - 0.8 * span, centre.z + 0.9 * span);
     view.controls.update();
+  }
+}
+
+function shuffle(positions, colours, count) {  // in place, the same order every time (a fixed seed)
+  let seed = 20261224;
+  for (let k = count - 1; k > 0; k--) {
+    seed = (Math.imul(seed, 1664525) + 1013904223) >>> 0;
+    const j = seed % (k + 1);
+    for (let a = 0; a < 3; a++) {
+      const p = positions[3 * k + a]; positions[3 * k + a] = positions[3 * j + a]; positions[3 * j + a] = p;
+      const c = colours[3 * k + a]; colours[3 * k + a] = colours[3 * j + a]; colours[3 * j + a] = c;
+    }
   }
 }
 
