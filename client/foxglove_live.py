@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import threading
 import time
 
 import numpy as np
@@ -226,8 +227,13 @@ def stream(map_id: str, *, connect: list[str], token: str | None = None, host: s
 
     context = foxglove.Context()
     channels = FoxgloveChannels(context)
-    server = foxglove.start_server(name=f"tcsm {map_id}", host=host, port=port, context=context) \
-        if port is not None else None
+    subscribed = threading.Event()
+
+    class Listener(foxglove.ServerListener):
+        def on_subscribe(self, client, channel) -> None:  # a newcomer gets the map as it is, not the next change
+            subscribed.set()
+    server = foxglove.start_server(name=f"tcsm {map_id}", host=host, port=port, context=context,
+                                   server_listener=Listener()) if port is not None else None
     writer = foxglove.open_mcap(save, allow_overwrite=True, context=context) if save else None
     if server is not None:
         progress(f"tcsm foxglove: {map_id} on ws://{host}:{server.port} (Foxglove: Open connection)")
@@ -241,7 +247,8 @@ def stream(map_id: str, *, connect: list[str], token: str | None = None, host: s
             replica.wait_for(client.stats(map_id).seq, timeout_s=30.0)
             while for_s is None or time.monotonic() - started < for_s:
                 state = replica.voxels()
-                if state["seq"] != last_seq:
+                if state["seq"] != last_seq or subscribed.is_set():
+                    subscribed.clear()
                     last_seq = state["seq"]
                     names = client.labels(map_id)
                     count = channels.log(client, map_id, state, names, voxel_size_m)

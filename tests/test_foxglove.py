@@ -120,6 +120,10 @@ def test_foxglove_sees_the_map_live_and_an_mcap_file_holds_it(server, tmp_path):
     try:
         line = follower.stdout.readline()
         assert line.startswith(f"tcsm foxglove: home on ws://127.0.0.1:{port}"), line + follower.stdout.read()
+        # Connect only after the map was logged: a client that comes later gets the map as it is
+        # (logged again on its subscription), not only the next change.
+        logged = follower.stdout.readline()
+        assert " at seq " in logged, logged
         messages = asyncio.run(receive_all(port))
     finally:
         follower.kill()
