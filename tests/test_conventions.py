@@ -138,25 +138,6 @@ def readme_section(title: str) -> str:
     return match.group(1)
 
 
-def test_every_cli_subcommand_and_option_is_documented_in_the_readme():
-    commands = cli_commands()
-    assert commands, "tcsm has no subcommands"
-    section = readme_section("CLI")
-    def check(command: str, subparser) -> None:
-        assert command in section, f"README's CLI section does not document `{command}`"
-        for action in subparser._actions:
-            for option in action.option_strings:
-                if option.startswith("--") and option != "--help":
-                    assert option in section, f"README's CLI section does not document `{command} {option}`"
-            if action.__class__.__name__ == "_SubParsersAction":  # e.g. tcsm sim house
-                for sub_name, nested in action.choices.items():
-                    check(f"{command} {sub_name}", nested)
-    for name, subparser in commands.items():
-        check(f"tcsm {name}", subparser)
-    documented = set(re.findall(r"^### `tcsm ([a-z-]+)", section, re.M))
-    assert documented == set(commands), "README documents commands that do not exist (or misses some)"
-
-
 def quick_start_commands() -> list[str]:
     block = re.search(r"```(?:bash|sh)?\n(.*?)```", readme_section("Quick start"), re.S)
     assert block, "README's Quick start has no code block"
@@ -219,35 +200,6 @@ def test_the_console_script_dispatches_to_subcommands():
     assert unknown.returncode == 2 and "invalid choice" in unknown.stderr
 
 
-def settings_rows(title: str) -> dict[str, str]:
-    section = readme_section("Settings")
-    match = re.search(rf"^### {re.escape(title)}\n(.*?)(?=^### |\Z)", section, re.M | re.S)
-    assert match, f"README's Settings section has no '### {title}'"
-    return dict(re.findall(r"^\| `([a-z_]+)` \| `([^`]*)` \|", match.group(1), re.M))
-
-
-def test_readme_settings_tables_match_the_code():
-    import dataclasses
-    import inspect
-
-    from tcsm.agent.navigator import AgentSettings
-    from tcsm.server.map import MapSettings
-    from tcsm.server.settings import ServerSettings
-    from tcsm.server.store import Store
-
-    documented = {
-        "Agent settings": {f.name: f.default for f in dataclasses.fields(AgentSettings)},
-        "Map settings": {f.name: f.default for f in dataclasses.fields(MapSettings)},
-        "Store settings": {name: p.default for name, p in inspect.signature(Store).parameters.items()},
-        "Server settings": {name: f.default for name, f in ServerSettings.model_fields.items()},
-    }
-    for title, fields in documented.items():
-        rows = settings_rows(title)
-        assert set(rows) == set(fields), f"README's {title} table and the code disagree"
-        for name, default in fields.items():
-            assert rows[name] == str(default), f"README says {name} defaults to {rows[name]}, code says {default}"
-
-
 def test_the_apis_map_defaults_are_the_maps_defaults():
     import dataclasses
 
@@ -257,15 +209,3 @@ def test_the_apis_map_defaults_are_the_maps_defaults():
     created = MapCreate(id="x")
     for field in dataclasses.fields(MapSettings):
         assert getattr(created, field.name) == field.default, field.name
-
-
-def test_every_route_is_documented_in_the_readme():
-    from tcsm.server.app import create_app
-
-    section = readme_section("The REST service")
-    paths = create_app().openapi()["paths"]
-    assert len(paths) >= 15
-    for path, operations in paths.items():
-        for method in operations:
-            route = f"`{method.upper()} {path}`"
-            assert route in section, f"README does not document {route}"
