@@ -122,7 +122,9 @@ def test_every_reference_to_the_architecture_names_a_section_it_has():
         text = path.read_text()
         assert "ARCHITECTURE.md" not in text.replace("docs/ARCHITECTURE.md", ""), (
             f"{path.relative_to(ROOT)} cites ARCHITECTURE.md without its path, docs/ARCHITECTURE.md")
-        for cited in re.findall(r'docs/ARCHITECTURE\.md\s+"([^"]+)"', text):
+        # A citation may wrap onto the next line of its comment or docstring.
+        for cited in re.findall(r'docs/ARCHITECTURE\.md\s+(?:#\s*)?"([^"]+)"', text):
+            cited = " ".join(re.sub(r"\n\s*#", " ", cited).split())
             assert cited in sections, f'{path.relative_to(ROOT)} cites docs/ARCHITECTURE.md "{cited}", which it lacks'
 
 
