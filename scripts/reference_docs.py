@@ -22,6 +22,7 @@ import inspect
 import os
 import sys
 import textwrap
+import typing
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -112,11 +113,20 @@ def _parameters_table(parameters: list[dict]) -> list[str]:
     return rows
 
 
+def _annotation(annotation) -> str:
+    """A field's type in words: `weighted` or `replace` for a Literal, list[float], str or None."""
+    if typing.get_origin(annotation) is typing.Literal:
+        return " or ".join(f"`{value}`" for value in typing.get_args(annotation))
+    if isinstance(annotation, type):
+        return annotation.__name__
+    return str(annotation).replace("typing.", "")
+
+
 def _model_table(model) -> list[str]:
     rows = ["| field | type | default | meaning |\n", "|---|---|---|---|\n"]
     for name, field in model.model_fields.items():
         default = "required" if field.is_required() else f"`{field.default}`"
-        kind = getattr(field.annotation, "__name__", None) or str(field.annotation)
+        kind = _annotation(field.annotation)
         rows.append(f"| `{name}` | {_cell(kind)} | {_cell(default)} | {_cell(field.description or '')} |\n")
     return rows
 

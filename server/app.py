@@ -276,7 +276,10 @@ agents_router = APIRouter(prefix="/v1/maps/{map_id}", tags=["agents"], responses
 
 @route(maps_router, "create_map")
 def create_map(request: Request, spec: api.MapCreate, service: ServiceDep, caller: CallerDep):
-    """Create a map; its voxel size, rule, gamma and max_classes are fixed for its life."""
+    """Create a map; its voxel size, rule, gamma and max_classes are fixed for its life.
+
+    The body: `{id, voxel_size_m, rule, gamma, max_classes, free_space, depth_edge_ratio}` (ids:
+    1-128 letters, digits, `-`, `_`, `.`)."""
     request.app.state.authority.check(caller, "admin", spec.id)
     return answer(request, service.create_map(spec), 201)
 
@@ -295,7 +298,10 @@ def list_maps(request: Request, service: ServiceDep, caller: CallerDep):
 
 @route(maps_router, "stats")
 def get_map(request: Request, map_id: ReadMap, service: ServiceDep):
-    """One map's settings and statistics at its current seq."""
+    """One map's settings and statistics at its current seq.
+
+    One map: settings, seq, checkpoint seq, voxels, blocks, memory, labels, agents, observations,
+    queue depth, voxels per label."""
     return answer(request, service.map_info(map_id))
 
 
@@ -387,7 +393,9 @@ def get_labels(request: Request, map_id: ReadMap, service: ServiceDep):
 
 @route(observations_router, "register_labels")
 def post_labels(request: Request, map_id: WriteMap, names: api.LabelsCreate, service: ServiceDep):
-    """Register label names (open vocabulary); existing names keep their ids."""
+    """Register label names (open vocabulary); existing names keep their ids.
+
+    Register names `{names: [...]}` (at most `max_labels` per map: 409 beyond)."""
     return answer(request, service.register_labels(map_id, names.names))
 
 
@@ -395,13 +403,21 @@ def post_labels(request: Request, map_id: WriteMap, names: api.LabelsCreate, ser
 def delete_label(request: Request, map_id: AdminMap, service: ServiceDep,
                  query: Annotated[api.RetireLabelQuery, Query()]):
     """Retire a label no voxel holds as its label (409 if some do): its name is forgotten and its
-    class id never given again; the labels that remain."""
+    class id never given again; the labels that remain.
+
+    Retire the label `name=`: only one no voxel holds as its label (409 says how many do); its name
+    is forgotten and its class id never given again."""
     return answer(request, service.retire_label(map_id, query.name))
 
 
 @route(queries_router, "voxels")
 def get_voxels(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.VoxelsQuery, Query()]):
-    """Voxels in a box, of a label, above a confidence or changed after a seq (bounded in size)."""
+    """Voxels in a box, of a label, above a confidence or changed after a seq (bounded in size).
+
+    Voxels filtered by `box=x0,y0,z0,x1,y1,z1`, `label`, `min_confidence`, `since_seq` (with it,
+    also `removed`: the voxels free space removed after it); `fields` picks the arrays from `index`,
+    `label`, `confidence`, `hits`, `last_seq` (default the first three); more than
+    `max_query_voxels` is a 422 that says so."""
     return answer(request, service.voxels(map_id, query))
 
 
@@ -414,40 +430,77 @@ def get_voxel(request: Request, map_id: ReadMap, service: ServiceDep, query: Ann
 @route(queries_router, "semantic")
 def get_semantic(request: Request, map_id: ReadMap, service: ServiceDep,
                  query: Annotated[api.SemanticQuery, Query()]):
-    """The semantic point cloud of one class: voxel centres and confidences."""
+    """The semantic point cloud of one class: voxel centres and confidences.
+
+    `?label=`: the semantic point cloud (`points_W`, `confidence`, `index`), with `min_confidence`,
+    `box`."""
     return answer(request, service.semantic(map_id, query))
 
 
 @route(queries_router, "objects")
 def get_objects(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.ObjectsQuery, Query()]):
-    """Objects (connected components of one class) as the map is now, optionally near a point."""
+    """Objects (connected components of one class) as the map is now, optionally near a point.
+
+    Objects as the map is now: connected components of one class with centroid, box, confidences,
+    voxels, first seen seq, last seen seq (the last *confirmation*: the last observation that hit
+    one of its voxels; free space never counts), agents; `label`, `near=x,y,z` (sorts by distance),
+    `radius_m`, `seen_since_seq` (only objects confirmed after it), `min_voxels` (only objects of at
+    least that many voxels; the agent takes 30 at `min_confidence` 0.5,
+    `tcsm.schemas.api.AGENT_OBJECT_MIN_VOXELS`), `structure` (`true`: also the labels named wall,
+    floor or ceiling, which are structure, not objects, and left out unless asked for or named by
+    `label`), `min_confidence` (0.3: the inventory the store keeps up to date from the blocks that
+    changed; at another, computed from scratch from at most `max_query_voxels` voxels, a 422
+    beyond)."""
     return answer(request, service.objects(map_id, query))
 
 
 @route(queries_router, "nearest")
 def get_nearest(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.NearestQuery, Query()]):
-    """The objects of a class nearest a point: by the walk over the navigable layer where there is one, else by
-    the straight line."""
+    """The objects of a class nearest a point: by the walk over the navigable layer where there is
+    one, else by the straight line.
+
+    The objects of `label` nearest `near=x,y[,z]`, nearest first (`limit`, 5): by the walk over the
+    navigable layer (8-connected, from the navigable cell nearest `near` within `seed_radius_m`) to
+    a cell within `reach_m` (1.0) of the object's box from above with no wall between, `distance_by`
+    `path`; where the layers hold no such walk (within `detour_m`, 10, of the box around the start
+    and the objects), by the straight line to its centroid, `distance_by` `straight`. The objects an
+    agent considers (`min_confidence` 0.5, `min_voxels` 30); the height profile as `layers`'. One
+    answer for agents and the dashboard."""
     return answer(request, service.nearest(map_id, query))
 
 
 @route(queries_router, "layers")
 def get_layers(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.LayersQuery, Query()]):
-    """The planner's bird's-eye layers for a box: navigable, obstacle, wall, frontier, explored."""
+    """The planner's bird's-eye layers for a box: navigable, obstacle, wall, frontier, explored.
+
+    Bird's-eye grids for `box=x0,y0,x1,y1`: `navigable`, `obstacle`, `wall`, `frontier`, `explored`,
+    `floor`, and `best_confidence` per label in `classes=`; height profile `floor_z_m` (0),
+    `step_height_m` (0.2), `agent_height_m` (0.88), `wall_min_height_m` (1.5), `wall_labels`
+    (`wall`); with `agent=x,y`, navigable only where the agent can reach (seeded within
+    `seed_radius_m`, 1.5)."""
     return answer(request, service.layers(map_id, query))
 
 
 @route(queries_router, "los", openapi_extra=body_schema(api.LosRequest, "A line-of-sight request, as JSON or as "
                                                          "msgpack (where origins and targets may be (N, 2|3) arrays)."))
 async def post_los(request: Request, map_id: ReadMap, service: ServiceDep):
-    """Line of sight: pairwise (origins x targets) or the viewshed of targets (BLOS's proxy region)."""
+    """Line of sight: pairwise (origins x targets) or the viewshed of targets (BLOS's proxy region).
+
+    Line of sight: `{"origins": [...], "targets": [...]}` -> `clear` (N x M bool), `dims` `2d`
+    (walls) or `3d` (occupied voxels); or `{"form": "viewshed", "targets": [...], "range_m": 3}` ->
+    the `visible` grid of cells that see a target (BLOS's proxy region; intersect it with
+    `navigable`); as JSON, or msgpack with `origins` and `targets` as (N, 2 or 3) arrays ; the
+    walks' cost (pairs x cells across, or viewshed rays x range cells) is checked before they run:
+    beyond 2e8 cell steps a 422 says to ask for less."""
     tree = await decode_body(request, "a line-of-sight request")
     return answer(request, await run_in_threadpool(service.los, map_id, read_body(OPERATIONS["los"], tree)))
 
 
 @route(queries_router, "export", responses={200: {"content": {"application/octet-stream": {}}}})
 def export_map(map_id: ReadMap, service: ServiceDep, query: Annotated[api.ExportQuery, Query()]):
-    """The map as binary PLY (voxel centres, label, confidence, colour) or a one-map SQLite file."""
+    """The map as binary PLY (voxel centres, label, confidence, colour) or a one-map SQLite file.
+
+    `?format=ply` or `sqlite`: the map as a file."""
     directory = Path(tempfile.mkdtemp(prefix="tcsm-export-"))
     try:
         path, seq = service.export(map_id, query.format, directory)
@@ -462,14 +515,20 @@ def export_map(map_id: ReadMap, service: ServiceDep, query: Annotated[api.Export
 @route(agents_router, "pose")
 def post_pose(request: Request, map_id: WriteMap, agent_id: str, pose: api.PoseCreate, service: ServiceDep,
               caller: CallerDep):
-    """An agent's pose heartbeat (kept in memory, saved at checkpoints)."""
+    """An agent's pose heartbeat (kept in memory, saved at checkpoints).
+
+    A pose heartbeat: `{T_W_S}` (4x4) or `{translation, quaternion_xyzw}`, `stamp_s`."""
     request.app.state.authority.check_agent(caller, agent_id)
     return answer(request, service.set_pose(map_id, agent_id, pose))
 
 
 @route(agents_router, "agents")
 def get_agents(request: Request, map_id: ReadMap, service: ServiceDep):
-    """Every agent of the map: last pose, last seen, observation count."""
+    """Every agent of the map: last pose, last seen, observation count.
+
+    Every agent: last pose (from its frames and pose heartbeats), last seen, observations, last seq,
+    `trail_W` (its last 300 positions, kept with its pose at checkpoints and at shutdown: a restart
+    keeps them)."""
     return answer(request, service.agents(map_id))
 
 
@@ -478,7 +537,9 @@ health_router = APIRouter(tags=["service"])
 
 @route(health_router, "healthz")
 def healthz(request: Request, service: ServiceDep):
-    """Liveness: the server is up and its store answers (no token needed)."""
+    """Liveness: the server is up and its store answers (no token needed).
+
+    Liveness."""
     return answer(request, api.Health(status="ok", maps=len(service.map_ids()), version=version("tcsm"),
                                       server_key=service.signer.public_key))
 
@@ -486,7 +547,11 @@ def healthz(request: Request, service: ServiceDep):
 @route(health_router, "metrics", responses={200: {"content": {"text/plain": {}}}})
 def metrics(request: Request, caller: CallerDep):
     """Prometheus metrics: ingest and request latency, queue depth, voxels, observations per second
-    (with tokens: a read token's, of the maps it covers)."""
+    (with tokens: a read token's, of the maps it covers).
+
+    Prometheus: `tcsm_ingest_latency_seconds`, `tcsm_request_latency_seconds` (per route),
+    `tcsm_queue_depth`, `tcsm_voxels`, `tcsm_seq`, `tcsm_observations_per_second`,
+    `tcsm_observations_total`."""
     request.app.state.authority.check(caller, "read")
     metrics: Metrics = request.app.state.metrics
     return Response(metrics.exposition(None if caller is None else caller.covers), media_type=CONTENT_TYPE_LATEST)

@@ -126,12 +126,22 @@ def page_router(get_service, allowed, answer, errors: dict) -> APIRouter:
     @route(router, "topdown", tags=["queries"])
     def top_down(request: Request, map_id: read_map, service: service_dep,
                  query: Annotated[api.TopDownQuery, Query()]):
-        """The map from above: per voxel column, the label of its highest voxel in the height slice."""
+        """The map from above: per voxel column, the label of its highest voxel in the height slice.
+
+        The map from above: `labels` (nx, ny) uint16, per voxel column the label of its highest
+        voxel with a centre in `z_min_m` (-0.1) .. `z_max_m` (2.0) and a label confidence of at
+        least `min_confidence` (0), leaving out the labels in `hide` (names or class ids,
+        comma-separated; 65535 for the voxels without a class: a column then shows what lies below
+        them), 65535 where none, and `top_k` (nx, ny) int32 that voxel's z index (-2147483648 where
+        none); the grid spans the whole map."""
         return answer(request, service.top_down(map_id, query))
 
     @route(router, "health", tags=["queries"])
     def health(request: Request, map_id: read_map, service: service_dep):
-        """How the map's service is doing: size, queue, observations per second, recent latencies."""
+        """How the map's service is doing: size, queue, observations per second, recent latencies.
+
+        Seq, voxels, blocks, observations, queue depth, observations per second (last 10 s), p50 /
+        p90 of the last 200 ingests and GET queries in ms."""
         info = service.map_info(map_id)
         metrics = request.app.state.metrics
         ingest, query = metrics.recent_ms(map_id, "ingest"), metrics.recent_ms(map_id, "query")
@@ -143,7 +153,11 @@ def page_router(get_service, allowed, answer, errors: dict) -> APIRouter:
     @route(router, "events", tags=["queries"], responses={200: {"content": {"text/event-stream": {}}}})
     async def events(request: Request, map_id: read_map, service: service_dep):
         """Server-sent events: `change` (seq, voxels) whenever observations were applied to the map,
-        at most every 0.1 s; a comment every 10 s; the stream ends after 60 s (reconnect)."""
+        at most every 0.1 s; a comment every 10 s; the stream ends after 60 s (reconnect).
+
+        Server-sent events: `event: change` with `{seq, voxels}` at once and whenever observations
+        were applied (at most every 0.1 s); a comment every 10 s; the stream ends after 60 s
+        (reconnect)."""
         info = service.map_info(map_id)  # 404 before the stream starts for an unknown map
         hub: EventHub = request.app.state.events
 
