@@ -82,7 +82,7 @@ def open3d_module():
 # ---------------------------------------------------------------------------------- streams
 def real_frames(path: Path | str = REAL_FRAMES_DIR) -> list[Frame]:
     """The recording's frames with depth limited to 0.1-4 m and world-cube labels (see above)."""
-    from tcsm.client.sources import open_source
+    from tcsm.client.recordings import open_source
 
     path = Path(path)
     if not path.exists():

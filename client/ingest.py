@@ -1,5 +1,5 @@
-"""`tcsm ingest`: a recording (`tcsm.client.sources`) posted into a map, through a running server
-or straight into a database file, with progress and a summary of what was fused and skipped.
+"""`tcsm ingest`: a recording (`tcsm.client.recordings`) posted into a map, through a running
+server or straight into a database file, with progress and a summary of what was fused and skipped.
 
 Every frame goes through `MapClient` (voxelized here, `post_voxels`: the same map as the frame,
 a much smaller body). With `--db` a `tcsm serve` child on a free loopback port owns the file for
@@ -24,15 +24,9 @@ import numpy as np
 
 from tcsm.client.map_client import MapClient
 from tcsm.client.progress import Progress
-from tcsm.client.rosbag import ROSBAG_OPTIONS
-from tcsm.client.sources import (
-    FORMATS,
-    LabelMap,
-    Source,
-    SourceError,
-    open_source,
-    read_intrinsics_json,
-)
+from tcsm.client.recordings.base import LabelMap, Source, SourceError, read_intrinsics_json
+from tcsm.client.recordings.formats import FORMATS, open_source
+from tcsm.client.recordings.rosbag import ROSBAG_OPTIONS
 from tcsm.client.transports import NoReplyError, TcsmError
 from tcsm.schemas import api
 from tcsm.schemas.camera import PoseError, validate_pose

@@ -27,8 +27,8 @@ import ros_samples as rs  # noqa: E402
 from tcsm.client import MapClient  # noqa: E402
 from tcsm.client.ingest import ingest  # noqa: E402
 from tcsm.client.local import LocalServer  # noqa: E402
-from tcsm.client.rosbag import RosbagSource  # noqa: E402
-from tcsm.client.sources import LabelMap  # noqa: E402
+from tcsm.client.recordings import LabelMap  # noqa: E402
+from tcsm.client.recordings.rosbag import RosbagSource  # noqa: E402
 
 
 class MemorySource:

@@ -21,7 +21,7 @@ from PIL import Image
 from tcsm.client import MapClient
 from tcsm.client.ingest import ingest
 from tcsm.client.local import LocalServer
-from tcsm.client.sources import open_source
+from tcsm.client.recordings import open_source
 
 SAMPLE = Path(__file__).resolve().parent.parent / "tests" / "data" / "3dmatch-sample"
 

@@ -17,7 +17,7 @@ import numpy as np
 from PIL import Image
 from scipy.spatial.transform import Rotation
 
-from tcsm.client.ros_messages import typestore
+from tcsm.client.ros.messages import typestore
 from tcsm.schemas.camera import Intrinsics
 from tcsm.schemas.frame import UNLABELED, Frame
 

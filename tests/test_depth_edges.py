@@ -11,7 +11,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from tcsm.client.sources import read_depth_image
+from tcsm.client.recordings.base import read_depth_image
 from tcsm.schemas import UNLABELED, Frame, Intrinsics, ObservationError, VoxelObservation
 from tcsm.schemas.voxels import (
     DEFAULT_DEPTH_EDGE_RATIO,

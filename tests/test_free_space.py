@@ -23,7 +23,7 @@ from test_map import (
 )
 
 from tcsm.client import MapClient, MapReplica
-from tcsm.client.sources import read_depth_image
+from tcsm.client.recordings.base import read_depth_image
 from tcsm.schemas import Intrinsics, VoxelObservation
 from tcsm.schemas.voxels import (
     BLOCK_SHIFT,

@@ -1,6 +1,6 @@
-"""Recordings into maps: the folder readers of `tcsm.client.sources` on real Kinect frames (3DMatch
-seq-01 frames 0-2, tests/data/3dmatch-sample) and on TUM / ScanNet / tcsm-layout folders made
-from them, and `tcsm ingest` into a database file and into a running `tcsm serve`."""
+"""Recordings into maps: the folder readers of `tcsm.client.recordings` on real Kinect frames
+(3DMatch seq-01 frames 0-2, tests/data/3dmatch-sample) and on TUM / ScanNet / tcsm-layout folders
+made from them, and `tcsm ingest` into a database file and into a running `tcsm serve`."""
 
 from __future__ import annotations
 
@@ -20,14 +20,8 @@ from scipy.spatial.transform import Rotation
 
 from tcsm.client import MapClient
 from tcsm.client.local import LocalServer, free_port
-from tcsm.client.sources import (
-    SKIP_NO_POSE,
-    SKIP_NOT_RIGID,
-    LabelMap,
-    SourceError,
-    detect,
-    open_source,
-)
+from tcsm.client.recordings import LabelMap, SourceError, detect, open_source
+from tcsm.client.recordings.base import SKIP_NO_POSE, SKIP_NOT_RIGID
 from tcsm.schemas.camera import Intrinsics, validate_pose
 from tcsm.schemas.frame import UNLABELED, Frame
 from tcsm.server.map import SemanticMap

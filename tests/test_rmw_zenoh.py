@@ -26,7 +26,7 @@ from server_process import free_port, wait_until
 
 from tcsm.client import MapClient
 from tcsm.client.local import LocalServer
-from tcsm.client.ros2_publish import (
+from tcsm.client.ros.publish import (
     OCCUPANCY_GRID,
     SESSION_SETTINGS,
     MapRosPublisher,

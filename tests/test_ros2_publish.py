@@ -23,7 +23,7 @@ from server_process import free_port
 
 from tcsm.client import MapClient
 from tcsm.client.local import LocalServer
-from tcsm.client.ros2_publish import (
+from tcsm.client.ros.publish import (
     MARKER_ARRAY,
     OCCUPANCY_GRID,
     POINT_CLOUD2,

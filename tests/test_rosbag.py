@@ -1,6 +1,6 @@
-"""The rosbag2 reader (tcsm.client.rosbag) on bags written by rosbags' writer from three real
-Kinect frames (tests/data/3dmatch-sample): the same map as integrating the frames directly, and a
-clear error for each kind of bad bag."""
+"""The rosbag2 reader (tcsm.client.recordings.rosbag) on bags written by rosbags' writer from three
+real Kinect frames (tests/data/3dmatch-sample): the same map as integrating the frames directly,
+and a clear error for each kind of bad bag."""
 
 from __future__ import annotations
 
@@ -17,15 +17,15 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from tcsm.client import MapClient
 from tcsm.client.local import LocalServer
-from tcsm.client.ros_messages import (
+from tcsm.client.recordings import detect, open_source
+from tcsm.client.recordings.rosbag import RosbagSource, is_rosbag
+from tcsm.client.ros.messages import (
     CONFIDENCE_ENCODINGS,
     LABEL_ENCODINGS,
     RosDataError,
     TfBuffer,
     image_array,
 )
-from tcsm.client.rosbag import RosbagSource, is_rosbag
-from tcsm.client.sources import detect, open_source
 from tcsm.schemas.frame import Frame
 from tcsm.server.map import SemanticMap
 

@@ -585,7 +585,7 @@ def test_the_sim_command_makes_shows_renders_and_lists(tmp_path):
         assert (tmp_path / f"v-{name}.png").stat().st_size > 1000
     # The view is a frame of tcsm's own folder layout: 16-bit millimetres, class ids, pose, camera.
     from tcsm.agent.sim import camera_pose
-    from tcsm.client.sources import open_source
+    from tcsm.client.recordings import open_source
 
     source = open_source(tmp_path)
     (frame,) = list(source.frames())

@@ -34,9 +34,10 @@ from dataclasses import dataclass
 import zenoh
 import zenoh.ext
 
-from tcsm.client import ros2_publish
 from tcsm.client.ingest import DEFAULT_RETRY_FOR_S, Labeller, until_reachable
-from tcsm.client.ros_messages import (
+from tcsm.client.recordings.base import LabelMap, Skips, SourceError
+from tcsm.client.ros import publish
+from tcsm.client.ros.messages import (
     CAMERA_INFO,
     IMAGE,
     TF_MESSAGE,
@@ -48,7 +49,6 @@ from tcsm.client.ros_messages import (
     stamp_ns,
     typestore,
 )
-from tcsm.client.sources import LabelMap, Skips, SourceError
 from tcsm.client.transports import TcsmError
 from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, DEFAULT_MIN_DEPTH_M
 
@@ -77,15 +77,15 @@ class BridgeKeys:
     def __post_init__(self) -> None:
         if self.tf_static is None:
             self.tf_static = f"{self.tf}_static"
-        if self.middleware not in ros2_publish.MIDDLEWARES:
-            raise ValueError(f"the ROS middleware is one of {', '.join(ros2_publish.MIDDLEWARES)}, "
+        if self.middleware not in publish.MIDDLEWARES:
+            raise ValueError(f"the ROS middleware is one of {', '.join(publish.MIDDLEWARES)}, "
                              f"got {self.middleware!r}")
 
     def key(self, topic: str, msgtype: str) -> str:
         topic = topic.strip("/")
         if self.middleware == "bridge":
             return topic
-        return f"{self.domain_id}/{topic}/{ros2_publish.dds_type(msgtype)}/*"
+        return f"{self.domain_id}/{topic}/{publish.dds_type(msgtype)}/*"
 
     def roles(self) -> dict[str, tuple[str, str]]:
         """zenoh key -> (role, message type)"""
@@ -373,7 +373,7 @@ def register(subparsers) -> None:
                       "tokens file (default: $TCSM_TOKEN)")
     ros2.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help="the zenoh endpoint of "
                       f"zenoh-bridge-ros2dds, e.g. tcp/robot:7447 (repeatable; default {DEFAULT_BRIDGE_ENDPOINT})")
-    ros2.add_argument("--ros-middleware", choices=ros2_publish.MIDDLEWARES, default="bridge", help="bridge: the "
+    ros2.add_argument("--ros-middleware", choices=publish.MIDDLEWARES, default="bridge", help="bridge: the "
                       "keys of zenoh-bridge-ros2dds (default); rmw_zenoh: a robot on ROS 2's zenoh middleware, the "
                       "KEYs then its topic names")
     ros2.add_argument("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", "0")),
@@ -383,4 +383,4 @@ def register(subparsers) -> None:
     ros2.add_argument("--max-frames", type=int, default=None, help="stop after posting this many frames")
     ros2.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds")
     ros2.set_defaults(func=run_bridge)
-    ros2_publish.register(kinds)
+    publish.register(kinds)

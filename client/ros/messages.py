@@ -1,7 +1,7 @@
-"""ROS 2 messages into tcsm frames, shared by the rosbag2 reader (`tcsm.client.rosbag`) and the live
-bridge (`tcsm.client.ros2_bridge`): sensor_msgs/Image and CameraInfo into arrays and intrinsics,
-tf2_msgs/TFMessage into a TF buffer that interpolates, and the pairing of depth, labels and
-confidences by stamp. Messages are decoded with rosbags' type store: no ROS installation.
+"""ROS 2 messages into tcsm frames, shared by the rosbag2 reader
+(`tcsm.client.recordings.rosbag`) and the live bridge (`tcsm.client.ros.bridge`):
+sensor_msgs/Image and CameraInfo into arrays and intrinsics, tf2_msgs/TFMessage into a TF buffer
+that interpolates, and the pairing of depth, labels and confidences by stamp. Messages are decoded with rosbags' type store: no ROS installation.
 
 Conventions (REP 103, REP 105, REP 118): a camera's optical frame is OpenCV's (x right, y down,
 z forward), which is tcsm's `S`; depth images are `16UC1` millimetres or `32FC1` metres; a
@@ -17,7 +17,7 @@ from functools import cache
 
 import numpy as np
 
-from tcsm.client.sources import Skips, SourceError
+from tcsm.client.recordings.base import Skips, SourceError
 from tcsm.schemas.camera import Intrinsics
 from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, DEFAULT_MIN_DEPTH_M, UNLABELED, Frame
 

@@ -14,7 +14,8 @@ from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
-from tcsm.client.ros_messages import (
+from tcsm.client.recordings.base import Skips, SourceOptions, agent_id_for
+from tcsm.client.ros.messages import (
     CAMERA_INFO,
     IMAGE,
     TF_MESSAGE,
@@ -26,7 +27,6 @@ from tcsm.client.ros_messages import (
     stamp_ns,
     typestore,
 )
-from tcsm.client.sources import Skips, SourceOptions, agent_id_for
 from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, DEFAULT_MIN_DEPTH_M, Frame
 
 ROSBAG_SUFFIXES = (".db3", ".mcap", ".bag")
@@ -42,7 +42,7 @@ def is_rosbag(path: str | Path) -> bool:
 
 
 class RosbagSource:
-    """The frames of one recording (a `tcsm.client.sources.Source`); `frames()` yields them in the
+    """The frames of one recording (a `tcsm.client.recordings.Source`); `frames()` yields them in the
     bag's order, `skipped` counts the depth images that gave none, by reason."""
 
     format = "rosbag2"
@@ -236,7 +236,7 @@ ROSBAG_OPTIONS = ("depth_topic", "camera_info_topic", "labels_topic", "confidenc
 
 
 def open_rosbag(path: Path, options: SourceOptions) -> RosbagSource:
-    """The `rosbag2` row of `tcsm.client.sources.FORMATS`: a bag read with `options`."""
+    """The `rosbag2` row of `tcsm.client.recordings.formats.FORMATS`: a bag read with `options`."""
     unknown = sorted(set(options.rosbag) - set(ROSBAG_OPTIONS))
     if unknown:
         raise RosDataError(f"unknown rosbag option(s) {', '.join(unknown)}; known: {', '.join(ROSBAG_OPTIONS)}")
