@@ -1,5 +1,6 @@
 """`tcsm ingest`: a recording (`tcsm.client.recordings`) posted into a map, through a running
-server or straight into a database file, with progress and a summary of what was fused and skipped.
+server or straight into a database file, with progress and a summary of what was fused and
+skipped.
 
 Every frame goes through `MapClient` (voxelized here, `post_voxels`: the same map as the frame,
 a much smaller body). With `--db` a `tcsm serve` child on a free loopback port owns the file for

@@ -35,6 +35,7 @@ import zenoh
 import zenoh.ext
 
 from tcsm.client.ingest import DEFAULT_RETRY_FOR_S, Labeller, until_reachable
+from tcsm.client.map_client import MapClient
 from tcsm.client.recordings.base import LabelMap, Skips, SourceError
 from tcsm.client.ros import publish
 from tcsm.client.ros.messages import (
@@ -51,6 +52,7 @@ from tcsm.client.ros.messages import (
 )
 from tcsm.client.transports import TcsmError
 from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, DEFAULT_MIN_DEPTH_M
+from tcsm.schemas.zenoh_config import zenoh_config
 
 # zenoh-bridge-ros2dds listens on 7447 in router mode (its README, "Zenoh communications")
 DEFAULT_BRIDGE_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -106,10 +108,11 @@ class Ros2Bridge:
     """Subscribes to the keys on a zenoh session and posts frames to `map_id` through `client`."""
 
     def __init__(self, session: zenoh.Session, client, map_id: str, keys: BridgeKeys, *,
-                 agent_id: str = "ros2-bridge", world_frame: str | None = None, camera_frame: str | None = None,
-                 max_rate_hz: float | None = None, tf_tolerance_s: float = 0.05, tf_wait_s: float = 0.5,
-                 undistort: bool = False, min_depth_m: float = DEFAULT_MIN_DEPTH_M,
-                 max_depth_m: float = DEFAULT_MAX_DEPTH_M, retry_for_s: float = DEFAULT_RETRY_FOR_S,
+                 agent_id: str = "ros2-bridge", world_frame: str | None = None,
+                 camera_frame: str | None = None, max_rate_hz: float | None = None,
+                 tf_tolerance_s: float = 0.05, tf_wait_s: float = 0.5, undistort: bool = False,
+                 min_depth_m: float = DEFAULT_MIN_DEPTH_M, max_depth_m: float = DEFAULT_MAX_DEPTH_M,
+                 retry_for_s: float = DEFAULT_RETRY_FOR_S,
                  label_map: LabelMap | None = None) -> None:
         self.retry_for_s = retry_for_s
         # as tcsm ingest: the segmenter's ids translated to the map's labels, or named class-<id>
@@ -120,14 +123,16 @@ class Ros2Bridge:
         self.tf_wait_s, self.undistort = tf_wait_s, undistort
         self.min_depth_m, self.max_depth_m = min_depth_m, max_depth_m
         self.tf = TfBuffer(tf_tolerance_s)
-        # The camera infos by stamp (the newest MAX_CAMERAS): a depth image takes the one of its own
-        # stamp, as a driver stamps them together, else the newest before it (a latched or rare one).
+        # The camera infos by stamp (the newest MAX_CAMERAS): a depth image takes the one of its
+        # own stamp, as a driver stamps them together, else the newest before it (a latched or
+        # rare one).
         self.cameras: dict[int, object] = {}
         # Until a depth image has waited in vain for a camera info of its stamp, assume the driver
         # stamps one per image (zenoh orders samples per key, not across the depth and info keys).
         self.camera_per_image = True
         self.roles = keys.roles()
-        self.sync = StampSync(tuple(r for r in ("depth", "labels", "confidences") if r == "depth" or getattr(keys, r)))
+        self.sync = StampSync(tuple(r for r in ("depth", "labels", "confidences")
+                                    if r == "depth" or getattr(keys, r)))
         self.pending: deque = deque()  # (stamp, {role: msg}, arrival monotonic s), waiting for TF
         self.skipped = Skips()
         self.posted = 0
@@ -137,9 +142,11 @@ class Ros2Bridge:
         for key in self.roles:
             handler = self._handler(key)
             if self.roles[key][0] == "tf_static":
-                # the bridge's publication cache of transient-local topics answers this history query
+                # the bridge's publication cache of transient-local topics answers this history
+                # query
+                history = zenoh.ext.HistoryConfig(detect_late_publishers=True)
                 self._subscribers.append(zenoh.ext.declare_advanced_subscriber(
-                    session, key, handler, history=zenoh.ext.HistoryConfig(detect_late_publishers=True)))
+                    session, key, handler, history=history))
             else:
                 self._subscribers.append(session.declare_subscriber(key, handler))
 
@@ -156,11 +163,13 @@ class Ros2Bridge:
             subscriber.undeclare()
         self._subscribers.clear()
 
-    def run(self, *, max_frames: int | None = None, duration_s: float | None = None, progress=None) -> None:
+    def run(self, *, max_frames: int | None = None, duration_s: float | None = None,
+            progress=None) -> None:
         """Work until `max_frames` frames are posted or `duration_s` has passed (both optional:
         until interrupted otherwise)."""
         deadline = None if duration_s is None else time.monotonic() + duration_s
-        while (max_frames is None or self.posted < max_frames) and (deadline is None or time.monotonic() < deadline):
+        while (max_frames is None or self.posted < max_frames) and (
+                deadline is None or time.monotonic() < deadline):
             try:
                 self._receive(*self.inbox.get(timeout=0.05))
                 # Everything that has arrived is read before a frame is judged to have waited long
@@ -184,7 +193,8 @@ class Ros2Bridge:
             if role in ("tf", "tf_static"):
                 self.tf.add_message(msg, static=role == "tf_static", topic=key)
             elif role == "camera_info":
-                self.cameras[stamp_ns(msg.header)] = camera_from_info(msg, key, undistort=self.undistort)
+                camera = camera_from_info(msg, key, undistort=self.undistort)
+                self.cameras[stamp_ns(msg.header)] = camera
                 if len(self.cameras) > MAX_CAMERAS:
                     del self.cameras[min(self.cameras)]
             else:
@@ -206,14 +216,16 @@ class Ros2Bridge:
             if not waited and (self.tf.newest_ns < stamp or not self._camera_settled(stamp)):
                 return  # a transform (or the camera info) of the stamp may still come
             if self.cameras and stamp not in self.cameras:
-                self.camera_per_image = False  # a latched or rare camera info: take the newest before
+                # a latched or rare camera info: take the newest before
+                self.camera_per_image = False
             self.pending.popleft()
             self._post(stamp, msgs)
 
     def _camera_settled(self, stamp: int) -> bool:
         """Whether the camera info for a depth stamp is here: one of that stamp, or the newest
         before it when the driver does not stamp one per image, or a stream already past it."""
-        return bool(self.cameras) and (stamp in self.cameras or not self.camera_per_image or max(self.cameras) > stamp)
+        return bool(self.cameras) and (stamp in self.cameras or not self.camera_per_image
+                                       or max(self.cameras) > stamp)
 
     def camera_for(self, stamp: int):
         """The camera info of a depth stamp: of that stamp, else the newest before it, else the
@@ -251,15 +263,17 @@ class Ros2Bridge:
                          f"{self.tf.tolerance_ns * 1e-9:g} s of the depth stamp"] += 1
             return
         try:
-            frame = frame_from_images(depth, camera, T_W_S, agent_id=self.agent_id, agent_seq=stamp,
-                                      labels_msg=msgs.get("labels"), confidence_msg=msgs.get("confidences"),
-                                      topics={role: self.keys.topic_of(role)
-                                              for role in ("depth", "camera_info", "labels", "confidences")},
+            topics = {role: self.keys.topic_of(role)
+                      for role in ("depth", "camera_info", "labels", "confidences")}
+            frame = frame_from_images(depth, camera, T_W_S, agent_id=self.agent_id,
+                                      agent_seq=stamp, labels_msg=msgs.get("labels"),
+                                      confidence_msg=msgs.get("confidences"), topics=topics,
                                       min_depth_m=self.min_depth_m, max_depth_m=self.max_depth_m)
         except (RosDataError, ValueError) as error:
             self.skipped[str(error)] += 1
             return
-        # as tcsm ingest posts: reduced here, resent while the server restarts (a duplicate is harmless)
+        # as tcsm ingest posts: reduced here, resent while the server restarts (a duplicate is
+        # harmless)
         observation = self.labeller(frame)
         until_reachable(lambda: self.client.post_voxels(self.map_id, observation), self.retry_for_s)
         self.posted += 1
@@ -268,14 +282,12 @@ class Ros2Bridge:
 
 def run_bridge(args) -> int:
     """Subscribe to a robot's ROS 2 topics as zenoh-bridge-ros2dds exposes them and post frames."""
-    from tcsm.client import MapClient
-    from tcsm.schemas.zenoh_config import zenoh_config
-
     keys = BridgeKeys(depth=args.depth, camera_info=args.camera_info, labels=args.labels,
                       confidences=args.confidence, tf=args.tf, tf_static=args.tf_static,
                       middleware=args.ros_middleware, domain_id=args.domain_id)
     options = {"token": args.token} if args.token else {}
-    config = zenoh_config("client", connect=args.connect or [DEFAULT_BRIDGE_ENDPOINT])
+    endpoints = args.connect or [DEFAULT_BRIDGE_ENDPOINT]
+    config = zenoh_config("client", connect=endpoints)
     try:
         label_map = LabelMap.from_file(args.label_map) if args.label_map else None
     except SourceError as error:
@@ -283,15 +295,16 @@ def run_bridge(args) -> int:
         return 2
     with MapClient.http(args.server, **options) as client:
         try:
-            until_reachable(lambda: client.stats(args.map), args.retry_for_s)  # a map that is not there: now
+            # a map that is not there: now
+            until_reachable(lambda: client.stats(args.map), args.retry_for_s)
         except TcsmError as error:
             print(f"tcsm bridge ros2: {error}", file=sys.stderr)
             return 1
         try:
             session = zenoh.open(config)
         except zenoh.ZError as error:
-            print(f"tcsm bridge ros2: cannot reach zenoh-bridge-ros2dds at {', '.join(args.connect or [DEFAULT_BRIDGE_ENDPOINT])}"
-                  f": {error}", file=sys.stderr)
+            print(f"tcsm bridge ros2: cannot reach zenoh-bridge-ros2dds at "
+                  f"{', '.join(endpoints)}: {error}", file=sys.stderr)
             return 1
         with session:
             return _bridge(session, client, keys, label_map, args)
@@ -299,10 +312,11 @@ def run_bridge(args) -> int:
 
 def _bridge(session: zenoh.Session, client, keys: BridgeKeys, label_map, args) -> int:
     try:
-        bridge = Ros2Bridge(session, client, args.map, keys, agent_id=args.agent_id, world_frame=args.world_frame,
-                            camera_frame=args.camera_frame, max_rate_hz=args.max_rate_hz,
-                            tf_tolerance_s=args.tf_tolerance_s, undistort=args.undistort,
-                            max_depth_m=args.max_depth_m, retry_for_s=args.retry_for_s, label_map=label_map)
+        bridge = Ros2Bridge(session, client, args.map, keys, agent_id=args.agent_id,
+                            world_frame=args.world_frame, camera_frame=args.camera_frame,
+                            max_rate_hz=args.max_rate_hz, tf_tolerance_s=args.tf_tolerance_s,
+                            undistort=args.undistort, max_depth_m=args.max_depth_m,
+                            retry_for_s=args.retry_for_s, label_map=label_map)
     except TcsmError as error:  # the label names refused
         print(f"tcsm bridge ros2: {error}", file=sys.stderr)
         return 1
@@ -331,56 +345,73 @@ def _bridge(session: zenoh.Session, client, keys: BridgeKeys, label_map, args) -
           f"{', '.join(f'{n} {why}' for why, n in bridge.skipped.items()) or 'none'}", flush=True)
     if bridge.labeller.unnamed:
         print(f"warning: the labels had no names (no --label-map): class ids registered as "
-              f"{', '.join(f'class-{c}' for c in bridge.labeller.unnamed)}; give --label-map to name them", flush=True)
+              f"{', '.join(f'class-{c}' for c in bridge.labeller.unnamed)}; give --label-map to "
+              "name them", flush=True)
     return 0
 
 
 def register(subparsers) -> None:
+    """`tcsm bridge`: `ros2` (topics into a map, here) and `ros2-out` (the map into ROS 2,
+    `tcsm.client.ros.publish`)."""
     parser = subparsers.add_parser("bridge", help="live robot topics into a map (ROS 2 over zenoh)")
     kinds = parser.add_subparsers(dest="kind", required=True)
     ros2 = kinds.add_parser("ros2", help="ROS 2 topics as zenoh-bridge-ros2dds exposes them",
                             description=run_bridge.__doc__)
-    ros2.add_argument("--map", required=True, help="the map to post to (it must exist)")
-    ros2.add_argument("--depth", required=True, metavar="KEY", help="the depth image's key (16UC1 mm or 32FC1 m), "
-                      "e.g. camera/depth/image_raw for /camera/depth/image_raw")
-    ros2.add_argument("--camera-info", required=True, metavar="KEY", help="the depth camera's CameraInfo key")
-    ros2.add_argument("--labels", default=None, metavar="KEY", help="the label image's key (mono16 or mono8 class "
-                      "ids, same stamps as the depth); without it the frames are geometry only")
-    ros2.add_argument("--label-map", default=None, metavar="FILE", help="class id -> name of the label images "
-                      "(JSON {\"3\": \"chair\"} or '3 chair' lines), registered as the map's labels; without it "
-                      "the frames are fused as geometry, as tcsm ingest does")
-    ros2.add_argument("--confidence", default=None, metavar="KEY", help="the confidence image's key (mono8 or 32FC1)")
-    ros2.add_argument("--tf", default="tf", metavar="KEY", help="the /tf key (default tf; bot1/tf for a bridge "
-                      "with namespace /bot1)")
-    ros2.add_argument("--tf-static", default=None, metavar="KEY", help="the /tf_static key (default: the --tf key "
-                      "followed by _static)")
-    ros2.add_argument("--world-frame", default=None, help="the map's frame in the TF tree (default: the root of the "
-                      "camera's tree)")
-    ros2.add_argument("--camera-frame", default=None, help="the camera's optical frame (default: the depth images' "
-                      "frame_id)")
-    ros2.add_argument("--tf-tolerance-s", type=float, default=0.05, help="how far from a depth stamp a transform may "
-                      "be (default 0.05); a frame with none is skipped and counted")
-    ros2.add_argument("--max-rate-hz", type=float, default=None, help="post at most this many frames per second of "
-                      "depth stamps (default: every frame)")
-    ros2.add_argument("--undistort", action="store_true", help="undistort images of a distorted camera (OpenCV); "
-                      "without it such a camera is refused")
-    ros2.add_argument("--max-depth-m", type=float, default=DEFAULT_MAX_DEPTH_M, help="depth beyond is ignored "
-                      f"(default {DEFAULT_MAX_DEPTH_M})")
-    ros2.add_argument("--agent-id", default="ros2-bridge", help="the agent id the frames are posted as "
-                      "(default ros2-bridge)")
-    ros2.add_argument("--server", default="http://127.0.0.1:8000", help="the server's REST URL")
-    ros2.add_argument("--token", default=os.environ.get("TCSM_TOKEN"), help="the access token, for a server with a "
-                      "tokens file (default: $TCSM_TOKEN)")
-    ros2.add_argument("--connect", action="append", default=None, metavar="ENDPOINT", help="the zenoh endpoint of "
-                      f"zenoh-bridge-ros2dds, e.g. tcp/robot:7447 (repeatable; default {DEFAULT_BRIDGE_ENDPOINT})")
-    ros2.add_argument("--ros-middleware", choices=publish.MIDDLEWARES, default="bridge", help="bridge: the "
-                      "keys of zenoh-bridge-ros2dds (default); rmw_zenoh: a robot on ROS 2's zenoh middleware, the "
-                      "KEYs then its topic names")
-    ros2.add_argument("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", "0")),
-                      help="the ROS domain (rmw_zenoh; default $ROS_DOMAIN_ID or 0)")
-    ros2.add_argument("--retry-for-s", type=float, default=DEFAULT_RETRY_FOR_S, help="keep resending a frame this "
-                      f"long while the server is unreachable (default {DEFAULT_RETRY_FOR_S:g})")
-    ros2.add_argument("--max-frames", type=int, default=None, help="stop after posting this many frames")
-    ros2.add_argument("--duration-s", type=float, default=None, help="stop after this many seconds")
+    _topic_arguments(ros2)
+    _run_arguments(ros2)
     ros2.set_defaults(func=run_bridge)
     publish.register(kinds)
+
+
+def _topic_arguments(ros2) -> None:
+    """What to read: the keys, the frames, the camera."""
+    add = ros2.add_argument
+    add("--map", required=True, help="the map to post to (it must exist)")
+    add("--depth", required=True, metavar="KEY", help="the depth image's key (16UC1 mm or 32FC1 "
+        "m), e.g. camera/depth/image_raw for /camera/depth/image_raw")
+    add("--camera-info", required=True, metavar="KEY", help="the depth camera's CameraInfo key")
+    add("--labels", default=None, metavar="KEY", help="the label image's key (mono16 or mono8 "
+        "class ids, same stamps as the depth); without it the frames are geometry only")
+    add("--label-map", default=None, metavar="FILE", help="class id -> name of the label images "
+        "(JSON {\"3\": \"chair\"} or '3 chair' lines), registered as the map's labels; without "
+        "it the frames are fused as geometry, as tcsm ingest does")
+    add("--confidence", default=None, metavar="KEY", help="the confidence image's key (mono8 or "
+        "32FC1)")
+    add("--tf", default="tf", metavar="KEY", help="the /tf key (default tf; bot1/tf for a bridge "
+        "with namespace /bot1)")
+    add("--tf-static", default=None, metavar="KEY", help="the /tf_static key (default: the --tf "
+        "key followed by _static)")
+    add("--world-frame", default=None, help="the map's frame in the TF tree (default: the root of "
+        "the camera's tree)")
+    add("--camera-frame", default=None, help="the camera's optical frame (default: the depth "
+        "images' frame_id)")
+    add("--tf-tolerance-s", type=float, default=0.05, help="how far from a depth stamp a "
+        "transform may be (default 0.05); a frame with none is skipped and counted")
+    add("--max-rate-hz", type=float, default=None, help="post at most this many frames per second "
+        "of depth stamps (default: every frame)")
+    add("--undistort", action="store_true", help="undistort images of a distorted camera "
+        "(OpenCV); without it such a camera is refused")
+    add("--max-depth-m", type=float, default=DEFAULT_MAX_DEPTH_M, help="depth beyond is ignored "
+        f"(default {DEFAULT_MAX_DEPTH_M})")
+    add("--agent-id", default="ros2-bridge", help="the agent id the frames are posted as "
+        "(default ros2-bridge)")
+
+
+def _run_arguments(ros2) -> None:
+    """Where to post and reach the robot, and for how long."""
+    add = ros2.add_argument
+    add("--server", default="http://127.0.0.1:8000", help="the server's REST URL")
+    add("--token", default=os.environ.get("TCSM_TOKEN"), help="the access token, for a server "
+        "with a tokens file (default: $TCSM_TOKEN)")
+    add("--connect", action="append", default=None, metavar="ENDPOINT", help="the zenoh endpoint "
+        "of zenoh-bridge-ros2dds, e.g. tcp/robot:7447 (repeatable; default "
+        f"{DEFAULT_BRIDGE_ENDPOINT})")
+    add("--ros-middleware", choices=publish.MIDDLEWARES, default="bridge", help="bridge: the "
+        "keys of zenoh-bridge-ros2dds (default); rmw_zenoh: a robot on ROS 2's zenoh middleware, "
+        "the KEYs then its topic names")
+    add("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", "0")),
+        help="the ROS domain (rmw_zenoh; default $ROS_DOMAIN_ID or 0)")
+    add("--retry-for-s", type=float, default=DEFAULT_RETRY_FOR_S, help="keep resending a frame "
+        f"this long while the server is unreachable (default {DEFAULT_RETRY_FOR_S:g})")
+    add("--max-frames", type=int, default=None, help="stop after posting this many frames")
+    add("--duration-s", type=float, default=None, help="stop after this many seconds")
