@@ -13,7 +13,8 @@ parent's `__init__` first, but a package whose `__init__` re-exports its own sub
 with each of them, which it is not: the `__init__` imports the submodule, the submodule never
 needs the `__init__`. What that rule cannot see (an `__init__` that imports, through other
 packages, a module that imports one of its submodules) is what
-`test_every_client_module_imports_first_in_a_fresh_interpreter` catches by running the imports.
+`test_every_client_module_imports_first_in_a_fresh_interpreter` catches by running the imports
+(and `test_first_imports_find_an_init_that_reaches_back_into_its_importer` shows it does).
 """
 
 from __future__ import annotations
@@ -142,13 +143,15 @@ def test_the_detector_finds_a_loop_and_spares_a_re_exporting_init(tmp_path):
 
 
 CLIENT_MODULES = sorted(m for m in module_files(PACKAGE_DIR, ROOT) if m.startswith("tcsm.client"))
-# Imports each module first, in one interpreter: every tcsm module is forgotten before the next,
-# so each one is the first of tcsm imported (numpy and the rest stay loaded: they are not ours).
+# Imports each module first, in one interpreter: every module of the package (argv[2]) is
+# forgotten before the next, so each one is the first of it imported (numpy and the rest stay
+# loaded: they are not ours).
 FIRST_IMPORTS = """
 import importlib, json, sys
+names, top = json.loads(sys.argv[1]), sys.argv[2]
 failures = {}
-for name in json.loads(sys.argv[1]):
-    for loaded in [m for m in sys.modules if m == "tcsm" or m.startswith("tcsm.")]:
+for name in names:
+    for loaded in [m for m in sys.modules if m == top or m.startswith(top + ".")]:
         del sys.modules[loaded]
     try:
         importlib.import_module(name)
@@ -158,10 +161,30 @@ print(json.dumps(failures))
 """
 
 
+def first_import_failures(modules: list[str], top: str, path: Path = ROOT) -> dict[str, str]:
+    result = subprocess.run([sys.executable, "-c", FIRST_IMPORTS, json.dumps(modules), top],
+                            capture_output=True, text=True, check=True, cwd=path)
+    return json.loads(result.stdout.splitlines()[-1])
+
+
 def test_every_client_module_imports_first_in_a_fresh_interpreter():
-    result = subprocess.run([sys.executable, "-c", FIRST_IMPORTS, json.dumps(CLIENT_MODULES)],
-                            capture_output=True, text=True, check=True, cwd=ROOT)
-    assert json.loads(result.stdout.splitlines()[-1]) == {}
+    assert first_import_failures(CLIENT_MODULES, "tcsm") == {}
+
+
+def test_first_imports_find_an_init_that_reaches_back_into_its_importer(tmp_path):
+    # The trap the graph's rule spares: rec/__init__ imports rec.reader, which imports ros.m,
+    # which imports rec.base; importing ros.m first runs rec/__init__ while ros.m is half-built.
+    (tmp_path / "trap" / "rec").mkdir(parents=True)
+    (tmp_path / "trap" / "ros").mkdir()
+    for init in ("trap", "trap/ros"):
+        (tmp_path / init / "__init__.py").write_text("")
+    (tmp_path / "trap" / "rec" / "__init__.py").write_text("from trap.rec.reader import R\n")
+    (tmp_path / "trap" / "rec" / "base.py").write_text("B = 1\n")
+    (tmp_path / "trap" / "rec" / "reader.py").write_text("from trap.ros.m import M\nR = M\n")
+    (tmp_path / "trap" / "ros" / "m.py").write_text("from trap.rec.base import B\nM = B\n")
+    assert cycles(import_graph({"trap": "trap"}, tmp_path)) == []
+    failures = first_import_failures(["trap.rec", "trap.ros.m"], "trap", tmp_path)
+    assert list(failures) == ["trap.ros.m"] and "partially initialized" in failures["trap.ros.m"]
 
 
 def test_the_recordings_and_ingest_import_no_ros_library():
