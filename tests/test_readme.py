@@ -80,9 +80,9 @@ def test_the_readme_walkthrough_runs_as_written_and_does_what_it_says(root_like,
             elif language == "bash":
                 for command in (c for c in code.splitlines() if c.strip() and not c.startswith("#")):
                     if command.startswith("tcsm serve"):
-                        server = subprocess.Popen(tcsm_command(command), stdout=subprocess.DEVNULL,
-                                                  stderr=subprocess.DEVNULL)
-                        wait_until(lambda: _answers("http://127.0.0.1:8000"), 60, where)
+                        log = (root_like / "serve.log").open("w")
+                        server = subprocess.Popen(tcsm_command(command), stdout=log, stderr=log)
+                        wait_until(lambda: _answers("http://127.0.0.1:8000", server), 60, where)
                     else:
                         result = subprocess.run(tcsm_command(command), capture_output=True, text=True,
                                                 timeout=300, check=False)
@@ -107,7 +107,9 @@ def test_the_readme_walkthrough_runs_as_written_and_does_what_it_says(root_like,
             server.wait(timeout=60)
 
 
-def _answers(url: str) -> bool:
+def _answers(url: str, server: subprocess.Popen) -> bool:
+    if server.poll() is not None:
+        raise RuntimeError(f"tcsm serve exited with {server.returncode}: {Path('serve.log').read_text()}")
     try:
         return httpx.get(f"{url}/healthz", timeout=1.0).status_code == 200
     except httpx.TransportError:
