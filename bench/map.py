@@ -18,7 +18,8 @@ import numpy as np
 from tcsm.client.progress import Progress
 from tcsm.schemas.frame import Frame
 from tcsm.schemas.voxels import DEFAULT_DEPTH_EDGE_RATIO, VoxelObservation
-from tcsm.server.map import MapSettings, SemanticMap
+from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import MapSettings
 from tcsm.server.reference import ReferenceMap
 from tcsm.server.serializer import decode_blocks, encode_blocks
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from tcsm.schemas.voxels import VoxelObservation
-from tcsm.server.map import MapSettings
+from tcsm.server.map_types import MapSettings
 
 SETTINGS = MapSettings(voxel_size_m=0.05, free_space="off", depth_edge_ratio=0.0)
 CLASSES = 80

@@ -33,7 +33,9 @@ import numpy as np
 from tcsm.client.progress import Progress
 from tcsm.schemas.camera import backproject
 from tcsm.schemas.frame import Frame
-from tcsm.server.map import MapSettings, SemanticMap, frame_keys
+from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import MapSettings
+from tcsm.server.reduction import frame_keys
 
 REAL_FRAMES_DIR = Path(__file__).resolve().parents[1] / "tests" / "data" / "3dmatch-sample"
 REAL_MIN_DEPTH_M = 0.1

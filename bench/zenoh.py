@@ -31,7 +31,8 @@ def bench_zenoh(house, directory: Path, *, frames: int = 200, clients: int = 4, 
     from tcsm.client.local import free_port
     from tcsm.schemas import keys
     from tcsm.schemas.zenoh_config import zenoh_config
-    from tcsm.server.map import MapSettings, reduce_frame
+    from tcsm.server.map_types import MapSettings
+    from tcsm.server.reduction import reduce_frame
 
     path = directory / "zenoh-bench.db"
     endpoint = f"tcp/127.0.0.1:{free_port()}"

@@ -34,7 +34,8 @@ from scipy import ndimage
 from tcsm.schemas import api
 from tcsm.schemas.numba_cache import ensure_cache
 from tcsm.schemas.voxels import KEY_OFFSET, MAX_VOXEL_COORD, MIN_VOXEL_COORD
-from tcsm.server.map import SemanticMap, VoxelCloud
+from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import VoxelCloud
 
 ensure_cache(__file__)  # before the first cached kernel is decorated
 

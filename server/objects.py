@@ -40,7 +40,8 @@ from tcsm.schemas.voxels import (
     voxel_centers,
 )
 from tcsm.server.kernels import jit, pack_key
-from tcsm.server.map import RemovalsForgotten, SemanticMap, VoxelCloud
+from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import RemovalsForgotten, VoxelCloud
 
 DEFAULT_MIN_CONFIDENCE = api.defaults(api.ObjectsQuery)["min_confidence"]  # the objects query's
 DEFAULT_MIN_VOXELS = 3

@@ -25,7 +25,7 @@ import numpy as np
 
 from tcsm.schemas.frame import UNLABELED
 from tcsm.server import kernels as K
-from tcsm.server.map import VoxelState
+from tcsm.server.map_types import VoxelState
 
 FORMAT_VERSION = 1
 BLOCK_SHIFT = 3

@@ -40,8 +40,10 @@ from tcsm.server.layers import (
     path_lengths,
 )
 from tcsm.server.los import check_pairwise, pairwise_2d, pairwise_3d, viewshed
-from tcsm.server.map import MapSettings, RemovalsForgotten, SemanticMap, TooManyVoxels, reduce_frame
+from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import MapSettings, RemovalsForgotten, TooManyVoxels
 from tcsm.server.objects import MapObject
+from tcsm.server.reduction import reduce_frame
 from tcsm.server.store import AgentInfo, LabelInUse, MapExists, Store, StoreError, TooManyLabels
 
 MAX_OCCUPANCY_VOXELS = 64_000_000

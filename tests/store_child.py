@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from tcsm.schemas import UNLABELED, Frame, Intrinsics
-from tcsm.server.map import MapSettings
+from tcsm.server.map_types import MapSettings
 from tcsm.server.store import Store
 
 MAP_ID = "crash"
@@ -146,7 +146,8 @@ def reference_map(count: int, free_space: str = "off"):
     """What a store's map must be after the first `count` observations of the stream: the stream
     reduced to voxel observations, in the form the store logs them (`log_format.log_form`: float32
     confidences), applied in order."""
-    from tcsm.server.map import SemanticMap, reduce_frame
+    from tcsm.server.map import SemanticMap
+    from tcsm.server.reduction import reduce_frame
     from tcsm.server.store import log_format
 
     settings = replace(SETTINGS, free_space=free_space)

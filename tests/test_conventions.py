@@ -231,7 +231,7 @@ def test_readme_settings_tables_match_the_code():
     import inspect
 
     from tcsm.agent.navigator import AgentSettings
-    from tcsm.server.map import MapSettings
+    from tcsm.server.map_types import MapSettings
     from tcsm.server.settings import ServerSettings
     from tcsm.server.store import Store
 
@@ -252,7 +252,7 @@ def test_the_apis_map_defaults_are_the_maps_defaults():
     import dataclasses
 
     from tcsm.schemas.api import MapCreate
-    from tcsm.server.map import MapSettings
+    from tcsm.server.map_types import MapSettings
 
     created = MapCreate(id="x")
     for field in dataclasses.fields(MapSettings):

@@ -19,8 +19,10 @@ from tcsm.schemas.voxels import (
     depth_edges,
     edge_free_labels,
 )
-from tcsm.server import map as map_module
-from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
+from tcsm.server import reduction
+from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import MapSettings
+from tcsm.server.reduction import reduce_frame
 from tcsm.server.reference import ReferenceMap
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,10 +75,10 @@ RATIOS = st.sampled_from([0.0, 0.01, DEFAULT_DEPTH_EDGE_RATIO, 0.3, 10.0])
 @given(frame=edgy_frames(), ratio=RATIOS, data=st.data())
 def test_the_kernel_is_the_schemas_rule_on_any_rows(frame, ratio, data):
     expected = edge_free_labels(frame, ratio)
-    assert np.array_equal(map_module.edge_free_labels(frame, ratio), expected)
+    assert np.array_equal(reduction.edge_free_labels(frame, ratio), expected)
     start = data.draw(st.integers(0, frame.intrinsics.height))
     end = data.draw(st.integers(start, frame.intrinsics.height))
-    assert np.array_equal(map_module.edge_free_labels(frame, ratio, slice(start, end)), expected[start:end])
+    assert np.array_equal(reduction.edge_free_labels(frame, ratio, slice(start, end)), expected[start:end])
     # what the rule drops is labels at valid pixels, never anything else
     dropped = (expected == UNLABELED) & (frame.labels != UNLABELED)
     assert np.array_equal(dropped, depth_edges(frame, ratio) & (frame.labels != UNLABELED))
@@ -101,12 +103,12 @@ def test_frames_and_their_voxel_observations_make_the_references_map(frame, rati
     settings_ = {"voxel_size_m": 0.25, "rule": rule, "gamma": 0.3, "depth_edge_ratio": ratio}
     reference = ReferenceMap(free_space="off", **settings_)
     reference.integrate(frame)
-    threshold = map_module.PARALLEL_MIN_PIXELS
-    map_module.PARALLEL_MIN_PIXELS = 0 if in_halves else threshold
+    threshold = reduction.PARALLEL_MIN_PIXELS
+    reduction.PARALLEL_MIN_PIXELS = 0 if in_halves else threshold
     try:
         reduced = reduce_frame(frame, MapSettings(free_space="off", **settings_))
     finally:
-        map_module.PARALLEL_MIN_PIXELS = threshold
+        reduction.PARALLEL_MIN_PIXELS = threshold
     from_schemas = VoxelObservation.from_frame(frame, free_space="off", **settings_)
     for observation in (frame, reduced, from_schemas):
         fast = SemanticMap(MapSettings(free_space="off", **settings_))
@@ -150,7 +152,7 @@ def test_on_real_kinect_frames_the_default_keeps_most_labels_and_a_lower_ratio_w
         share = depth_edges(frame, DEFAULT_DEPTH_EDGE_RATIO).sum() / valid
         assert 0.02 < share < 0.15, (path.name, share)
         assert depth_edges(frame, 0.02).sum() / valid > 1.5 * share
-        assert np.array_equal(map_module.edge_free_labels(frame, DEFAULT_DEPTH_EDGE_RATIO),
+        assert np.array_equal(reduction.edge_free_labels(frame, DEFAULT_DEPTH_EDGE_RATIO),
                               edge_free_labels(frame, DEFAULT_DEPTH_EDGE_RATIO))
 
 

@@ -33,9 +33,11 @@ from tcsm.schemas.voxels import (
     unpack_keys,
 )
 from tcsm.server import kernels as K
-from tcsm.server import map as map_module
-from tcsm.server.map import MapSettings, RemovalsForgotten, SemanticMap, reduce_frame
-from tcsm.server.map import free_space_image as fast_free_space_image
+from tcsm.server import reduction
+from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import MapSettings, RemovalsForgotten
+from tcsm.server.reduction import free_space_image as fast_free_space_image
+from tcsm.server.reduction import reduce_frame
 from tcsm.server.reference import ReferenceMap
 from tcsm.server.store import log_format
 
@@ -140,12 +142,12 @@ def test_the_servers_free_space_fields_are_the_clients(data, height, width, in_h
     settings_ = MapSettings(voxel_size_m=0.1, free_space="decay", depth_edge_ratio=depth_edge_ratio)
     expected = VoxelObservation.from_frame(frame, 0.1, free_space="decay", depth_edge_ratio=depth_edge_ratio,
                                            structure_class_ids=structure)
-    threshold = map_module.PARALLEL_MIN_PIXELS
-    map_module.PARALLEL_MIN_PIXELS = 0 if in_halves else threshold
+    threshold = reduction.PARALLEL_MIN_PIXELS
+    reduction.PARALLEL_MIN_PIXELS = 0 if in_halves else threshold
     try:
         got = reduce_frame(frame, settings_, structure)
     finally:
-        map_module.PARALLEL_MIN_PIXELS = threshold
+        reduction.PARALLEL_MIN_PIXELS = threshold
     assert np.array_equal(got.free_depth_mm, expected.free_depth_mm)
     if structure:
         assert np.array_equal(got.free_structure, expected.free_structure)

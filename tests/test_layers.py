@@ -9,7 +9,8 @@ from hypothesis import strategies as st
 
 from tcsm.schemas import VoxelObservation
 from tcsm.server.layers import Grid, LayerError, LayerParams, compute_layers
-from tcsm.server.map import MapSettings, SemanticMap
+from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import MapSettings
 
 VOXEL_M = 0.1
 WALL, CHAIR, SOFA = 0, 1, 2

@@ -11,8 +11,10 @@ from hypothesis import strategies as st
 
 from tcsm.schemas import UNLABELED, Frame, Intrinsics, ObservationError, VoxelObservation
 from tcsm.schemas.camera import quaternion_to_rotation
-from tcsm.server import map as map_module
-from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
+from tcsm.server import reduction
+from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import MapSettings, TooManyVoxels
+from tcsm.server.reduction import reduce_frame
 from tcsm.server.reference import ReferenceMap
 
 TOLERANCE = 1e-5
@@ -358,12 +360,12 @@ def test_reduce_frame_equals_the_schemas_voxel_observation(data, map_settings, h
     # also when the frame is reduced in two halves at once and merged (as big frames are).
     frame = data.draw(frames(height, width))
     expected = VoxelObservation.from_frame(frame, **map_settings)
-    threshold = map_module.PARALLEL_MIN_PIXELS
-    map_module.PARALLEL_MIN_PIXELS = 0 if in_halves else threshold
+    threshold = reduction.PARALLEL_MIN_PIXELS
+    reduction.PARALLEL_MIN_PIXELS = 0 if in_halves else threshold
     try:
         got = reduce_frame(frame, MapSettings(**map_settings))
     finally:
-        map_module.PARALLEL_MIN_PIXELS = threshold
+        reduction.PARALLEL_MIN_PIXELS = threshold
     assert np.array_equal(got.T_W_S, frame.T_W_S) and np.array_equal(expected.T_W_S, frame.T_W_S)
     if map_settings["rule"] == "weighted":  # same row order too (each group's first pixel)
         assert np.array_equal(got.voxel_index, expected.voxel_index)
@@ -386,14 +388,14 @@ def test_a_voxel_query_over_max_voxels_is_refused_before_its_cloud_is_built():
     assert len(semantic_map.semantic(1, max_voxels=n // 2)) == n // 2
     tracemalloc.start()
     try:
-        with pytest.raises(map_module.TooManyVoxels) as refused:
+        with pytest.raises(TooManyVoxels) as refused:
             semantic_map.voxels(max_voxels=n - 1)
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
     assert (refused.value.found, refused.value.max_voxels) == (n, n - 1)
     assert peak < 16 * n, f"refusing {n} voxels allocated {peak} bytes; their cloud is about {60 * n}"
-    with pytest.raises(map_module.TooManyVoxels):
+    with pytest.raises(TooManyVoxels):
         semantic_map.semantic(0, max_voxels=n // 2 - 1)
 
 
@@ -442,8 +444,8 @@ def test_real_frames_in_key_bands_with_pool_growth_equal_one_band_and_the_refere
     banded = SemanticMap(settings_, initial_voxels=16)  # grows many times, inside bands
     for frame in frames:
         result = banded.integrate(frame)
-    assert map_module.KEY_BANDS > 1 and result.valid_pixels > 100_000
-    monkeypatch.setattr(map_module, "KEY_BANDS", 1)
+    assert reduction.KEY_BANDS > 1 and result.valid_pixels > 100_000
+    monkeypatch.setattr(reduction, "KEY_BANDS", 1)
     whole = SemanticMap(settings_, initial_voxels=1 << 16)
     for frame in frames:
         whole.integrate(frame)
@@ -486,7 +488,7 @@ def test_frame_keys_are_the_float64_voxels_on_voxel_boundaries():
                 frame = make_frame(depth, np.zeros((height, width), np.uint16), np.zeros((height, width), np.uint8),
                                    T_W_S=T_W_S, intrinsics=intrinsics)
                 keys = np.empty(height * width, np.int64)
-                map_module.frame_keys(frame, voxel_size_m, keys)
+                reduction.frame_keys(frame, voxel_size_m, keys)
                 assert np.array_equal(keys, float64_keys(frame, voxel_size_m)), (voxel_size_m, depth.dtype)
 
 
@@ -503,7 +505,7 @@ def test_frame_keys_at_the_edge_of_the_key_range_are_float64_and_say_out_of_rang
     frame = make_frame(depth, np.zeros((height, width), np.uint16), np.zeros((height, width), np.uint8),
                        T_W_S=T_W_S, intrinsics=intrinsics)
     keys = np.empty(height * width, np.int64)
-    map_module.frame_keys(frame, voxel_size_m, keys)
+    reduction.frame_keys(frame, voxel_size_m, keys)
     expected = float64_keys(frame, voxel_size_m)
     assert np.count_nonzero(expected == -2) > 0 and np.count_nonzero(expected >= 0) > 0
     assert np.array_equal(keys, expected)
@@ -530,7 +532,7 @@ def test_frame_keys_are_the_float64_voxels(data, voxel_size_m, height, width, wh
     frame = make_frame(frame.depth, frame.labels, frame.confidences, T_W_S=T_W_S, intrinsics=frame.intrinsics,
                        min_depth_m=min_depth_m, max_depth_m=max_depth_m)
     keys = np.empty(height * width, np.int64)
-    map_module.frame_keys(frame, voxel_size_m, keys)
+    reduction.frame_keys(frame, voxel_size_m, keys)
     assert np.array_equal(keys, float64_keys(frame, voxel_size_m))
 
 
@@ -568,7 +570,7 @@ def test_frame_keys_skip_only_chunks_without_a_valid_pixel(data, voxel_size_m, w
     frame = make_frame(depth, np.zeros((height, width), np.uint16), np.zeros((height, width), np.uint8),
                        T_W_S=pose_at([1.0, -2.0, 0.5], angle=0.3), intrinsics=intrinsics, max_depth_m=4.0)
     keys = np.empty(height * width, np.int64)
-    map_module.frame_keys(frame, voxel_size_m, keys)
+    reduction.frame_keys(frame, voxel_size_m, keys)
     expected = float64_keys(frame, voxel_size_m)
     assert np.count_nonzero(expected == -1) > 0 or not np.any(depth_m == 0)
     assert np.array_equal(keys, expected)
@@ -590,7 +592,7 @@ def test_the_pixel_pass_computes_the_keys_itself_while_the_helper_is_busy():
             started.set()
             release.wait(timeout=60)
 
-    map_module._key_helper().put(Blocker())
+    reduction._key_helper().put(Blocker())
     assert started.wait(timeout=10)
     try:
         alone = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="off"))

@@ -15,7 +15,8 @@ from hypothesis import strategies as st
 from tcsm.schemas import ObservationError, VoxelObservation
 from tcsm.schemas.voxels import MAX_VOXEL_COORD, MIN_VOXEL_COORD, pack_keys
 from tcsm.server import reference
-from tcsm.server.map import MapSettings, SemanticMap
+from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import MapSettings
 from tcsm.server.objects import (
     MapObject,
     ObjectInventory,

@@ -19,7 +19,9 @@ from server_process import CLEAN_EXIT, STARTUP_TIMEOUT_S, ServerProcess, wait_un
 
 from tcsm.schemas.codec import array_to_wire, dumps_json, loads_json, packb, unpackb
 from tcsm.schemas.voxels import VoxelObservation
-from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
+from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import MapSettings
+from tcsm.server.reduction import reduce_frame
 
 NAMES = ["wall", "chair", "sofa", "tv_monitor", "bed", "plant", "table"]  # ids 0..6; frames use 1..6
 MSGPACK = {"content-type": "application/msgpack"}

@@ -23,7 +23,9 @@ from hypothesis import strategies as st
 
 from tcsm.schemas.frame import ObservationError
 from tcsm.schemas.voxels import VoxelObservation
-from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
+from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import MapSettings
+from tcsm.server.reduction import reduce_frame
 from tcsm.server.store import DatabaseInUse, MapExists, Store, StoreError, schema
 
 CHILD = Path(__file__).with_name("store_child.py")

@@ -17,7 +17,9 @@ from hypothesis import strategies as st
 from tcsm.schemas import UNLABELED
 from tcsm.schemas.codec import packb, unpackb
 from tcsm.schemas.voxels import MAX_VOXEL_COORD, MIN_VOXEL_COORD, VoxelObservation
-from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
+from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import MapSettings
+from tcsm.server.reduction import reduce_frame
 from tcsm.server.store import Store, StoreError, log_format, schema
 
 MAP_SETTINGS = MapSettings(voxel_size_m=0.1, max_classes=4, free_space="off")

@@ -18,8 +18,10 @@ import numpy as np
 
 from tcsm.schemas.frame import MAX_CLASS_ID, Frame, ObservationError
 from tcsm.schemas.voxels import VoxelObservation
-from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
+from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import MapSettings
 from tcsm.server.objects import DEFAULT_MIN_CONFIDENCE, MapObject, carry_over, objects_of_cloud
+from tcsm.server.reduction import reduce_frame
 from tcsm.server.store import log_format, schema
 from tcsm.server.store.claim import Claim
 from tcsm.server.store.state import Ack, AgentInfo, MapExists, MapState, StoreError

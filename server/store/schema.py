@@ -31,7 +31,8 @@ import sqlite_utils
 from sqlite_utils.migrations import Migrations
 
 from tcsm.schemas.signing import new_private_key
-from tcsm.server.map import MapSettings, SemanticMap
+from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import MapSettings
 from tcsm.server.objects import MapObject, no_cyclic_gc
 from tcsm.server.serializer import decode_blocks
 from tcsm.server.store import log_format

@@ -12,7 +12,8 @@ import numpy as np
 from tcsm.schemas.frame import UNLABELED, ObservationError
 from tcsm.schemas.palette import structure_ids
 from tcsm.schemas.voxels import VoxelObservation
-from tcsm.server.map import MAX_SEQ, MapSettings, SemanticMap
+from tcsm.server.map import MAX_SEQ, SemanticMap
+from tcsm.server.map_types import MapSettings
 from tcsm.server.objects import MapObject, ObjectInventory
 
 TRAIL_POSES = 300

@@ -1,0 +1,153 @@
+"""The settings of a `tcsm.server.map.SemanticMap` and the types its calls return or raise:
+`MapSettings` (fixed when a map is created), `IntegrationResult`, `VoxelCloud`, `VoxelInfo`,
+`VoxelState` / `VoxelRows` (what the store writes and loads back), `MapCounts`, and the query
+errors `RemovalsForgotten` and `TooManyVoxels`."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from tcsm.schemas.frame import ObservationError
+from tcsm.schemas.voxels import (
+    BLOCK_SHIFT,
+    DEFAULT_DEPTH_EDGE_RATIO,
+    DEFAULT_FREE_SPACE,
+    FREE_SPACE_MODES,
+    pack_keys,
+    unpack_keys,
+    validate_depth_edge_ratio,
+    validate_rule,
+)
+
+
+@dataclass(frozen=True)
+class MapSettings:
+    """Settings fixed when a map is created."""
+
+    voxel_size_m: float = 0.05
+    rule: str = "weighted"
+    gamma: float = 0.2
+    max_classes: int = 8
+    free_space: str = DEFAULT_FREE_SPACE  # one of FREE_SPACE_MODES: the paper's update, or `decay`
+    # labels dropped at pixels whose neighbourhood's depth spans more than this share of their depth
+    depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO
+
+    def __post_init__(self) -> None:
+        if isinstance(self.voxel_size_m, bool) or not isinstance(self.voxel_size_m, (int, float)) \
+                or not math.isfinite(self.voxel_size_m) or not 0.001 <= self.voxel_size_m <= 10.0:
+            raise ValueError(f"voxel_size_m must be a number in [0.001, 10] metres, got {self.voxel_size_m!r}")
+        rule, gamma = validate_rule(self.rule, self.gamma)
+        if self.free_space not in FREE_SPACE_MODES:
+            raise ValueError(f"free_space must be one of {', '.join(FREE_SPACE_MODES)}, got {self.free_space!r}")
+        object.__setattr__(self, "voxel_size_m", float(self.voxel_size_m))
+        object.__setattr__(self, "gamma", gamma)
+        if isinstance(self.max_classes, bool) or not isinstance(self.max_classes, int) \
+                or not 1 <= self.max_classes <= 64:
+            raise ValueError(f"max_classes must be an integer in [1, 64], got {self.max_classes!r}")
+        try:
+            object.__setattr__(self, "depth_edge_ratio", validate_depth_edge_ratio(self.depth_edge_ratio))
+        except ObservationError as error:
+            raise ValueError(str(error)) from None
+
+
+@dataclass(frozen=True)
+class IntegrationResult:
+    """What one integrate call did."""
+
+    seq: int
+    valid_pixels: int
+    voxels_updated: int  # hit by this observation
+    voxels_created: int
+    out_of_range: int
+    voxels_seen_through: int = 0  # free space `decay`: lowered, not hit
+    voxels_removed: int = 0  # of those, removed (their keys are in `SemanticMap.removed_since`)
+
+
+@dataclass(frozen=True)
+class VoxelCloud:
+    """Voxels as arrays: index (N, 3) int32, centers_W (N, 3) float64, label, confidence, ..."""
+
+    index: np.ndarray
+    centers_W: np.ndarray
+    label: np.ndarray
+    confidence: np.ndarray
+    hits: np.ndarray
+    last_seq: np.ndarray
+    seq: int
+
+    def __len__(self) -> int:
+        return int(self.index.shape[0])
+
+
+class RemovalsForgotten(LookupError):
+    """Asked which voxels were removed since a seq older than the map still remembers
+    (`SemanticMap.removals_horizon`): start again from the whole map."""
+
+
+class TooManyVoxels(ValueError):
+    """A voxel query matching more than its `max_voxels`: `found` of them, refused before any was
+    gathered."""
+
+    def __init__(self, found: int, max_voxels: int) -> None:
+        super().__init__(f"the query matches {found} voxels, more than max_voxels={max_voxels}")
+        self.found, self.max_voxels = found, max_voxels
+
+
+@dataclass(frozen=True)
+class VoxelInfo:
+    """The full state of one voxel."""
+
+    index: tuple[int, int, int]
+    classes: dict[int, float]
+    label: int
+    hits: int
+    last_seq: int
+    seq: int
+
+
+@dataclass(frozen=True)
+class VoxelState:
+    """The complete state of some voxels as arrays: what the store writes and loads back.
+
+    `classes` and `confidences` are (N, max_classes); a voxel's entries come first and unused ones
+    hold class UNLABELED with confidence 0.
+    """
+
+    index: np.ndarray  # (N, 3) int32
+    hits: np.ndarray  # (N,) uint32
+    last_seq: np.ndarray  # (N,) uint32
+    classes: np.ndarray  # (N, max_classes) uint16
+    confidences: np.ndarray  # (N, max_classes) float32
+
+    def __len__(self) -> int:
+        return int(self.index.shape[0])
+
+
+@dataclass(frozen=True)
+class VoxelRows:
+    """Voxels' full state as copied out of the pool, unsorted (`VoxelState` once sorted)."""
+
+    keys: np.ndarray  # (N,) packed voxel keys
+    hits: np.ndarray
+    last_seq: np.ndarray
+    classes: np.ndarray
+    confidences: np.ndarray
+
+    def sorted(self) -> VoxelState:
+        """By block, then by voxel index."""
+        block_of = pack_keys(unpack_keys(self.keys) >> BLOCK_SHIFT)
+        order = np.lexsort((self.keys, block_of))
+        return VoxelState(index=unpack_keys(self.keys[order]), hits=self.hits[order], last_seq=self.last_seq[order],
+                          classes=self.classes[order], confidences=self.confidences[order])
+
+
+@dataclass(frozen=True)
+class MapCounts:
+    voxels: int
+    blocks: int
+    per_class: dict[int, int]
+    seq: int
+

@@ -1,0 +1,329 @@
+"""A `Frame` reduced for a map, fast (numba, without the GIL): every pixel's voxel key
+(`frame_keys`, and `KeyBands` for the map's pixel pass), the labels after depth edges
+(`edge_free_labels`), the free-space images (`free_space_fields`) and the whole voxel observation
+(`reduce_frame`), each what its numpy definition in `tcsm.schemas.voxels` computes."""
+
+from __future__ import annotations
+
+import bisect
+import functools
+import os
+import queue
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from tcsm.schemas.camera import Intrinsics, pixel_rays_S
+from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
+from tcsm.schemas.voxels import (
+    FREE_SPACE_CELL_PX,
+    KEY_OFFSET,
+    VoxelObservation,
+    free_space_shape,
+    structure_ids_array,
+    unpack_keys,
+)
+from tcsm.server import kernels as K
+from tcsm.server.map_types import MapSettings
+
+
+class _ReduceScratch(threading.local):
+    """Per-thread scratch of `reduce_frame`, reused from frame to frame (allocating it afresh cost
+    more than the reduction); it grows to the largest slice of a frame seen."""
+
+    def arrays(self, n_pixels: int):
+        if getattr(self, "capacity", 0) < n_pixels:
+            size = 16
+            while size < 2 * n_pixels:
+                size *= 2
+            self.capacity = n_pixels
+            self.generation = 0
+            self.keys = np.empty(n_pixels, dtype=np.int64)
+            self.table = np.empty(size, dtype=np.int32)
+            self.table_generation = np.zeros(size, dtype=np.int32)
+            self.groups = (np.empty(n_pixels, np.int64), np.empty(n_pixels, np.uint16), np.empty(n_pixels, np.uint32),
+                           np.empty(n_pixels, np.float64), np.empty(n_pixels, np.float64),
+                           np.empty(n_pixels, np.int32))
+        self.generation += 1
+        if self.generation == 2**31 - 1:
+            self.table_generation[:] = 0
+            self.generation = 1
+        return self
+
+
+_reduce_scratch = _ReduceScratch()
+# Frames of at least this many pixels are reduced in two halves at once (the second in a helper
+# thread: the kernels release the GIL), then merged: a 640x480 frame in about 60% of the time.
+PARALLEL_MIN_PIXELS = 1 << 16
+_reduce_helpers = ThreadPoolExecutor(max_workers=2, thread_name_prefix="tcsm-reduce")
+
+
+@functools.lru_cache(maxsize=16)
+def _ray_factors(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """`pixel_rays_S` as one row of x / z and one column of y / z, contiguous: a camera's rays
+    are the same every frame, and recomputing them cost a twentieth of a frame's update."""
+    x_over_z, y_over_z = pixel_rays_S(intrinsics)
+    x_row, y_column = np.ascontiguousarray(x_over_z[0]), np.ascontiguousarray(y_over_z[:, 0])
+    x_row.flags.writeable = y_column.flags.writeable = False
+    return x_row, y_column
+
+
+@functools.lru_cache(maxsize=64)
+def valid_raw_range(depth_dtype: np.dtype, depth_scale: float, min_depth_m: float,
+                    max_depth_m: float) -> tuple[float, float]:
+    """[lo, hi] such that a raw depth value (as float32) is valid exactly when lo <= raw <= hi:
+    when d = raw * depth_scale in float64 is > 0 and in [min_depth_m, max_depth_m], as
+    `Frame.valid_mask` says (d grows with raw, so the valid raws are an interval)."""
+    if np.dtype(depth_dtype) == np.uint16:
+        d = np.arange(1 << 16, dtype=np.float64) * depth_scale
+        valid = np.flatnonzero((d > 0.0) & (d >= min_depth_m) & (d <= max_depth_m))
+        return (float(valid[0]), float(valid[-1])) if valid.size else (1.0, 0.0)
+    # float32 metres: the smallest float32 >= min_depth_m and > 0, the largest <= max_depth_m
+    lo = np.float32(min_depth_m)
+    if float(lo) < min_depth_m:
+        lo = np.nextafter(lo, np.float32(np.inf))
+    lo = max(lo, np.nextafter(np.float32(0.0), np.float32(1.0)))
+    hi = np.float32(max_depth_m)
+    if float(hi) > max_depth_m:
+        hi = np.nextafter(hi, np.float32(-np.inf))
+    return float(lo), float(hi)
+
+
+def _key_arguments(frame: Frame) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """A frame's x / z row, y / z column and raw depth bounds, as `K.frame_keys` takes them."""
+    x_row, y_column = _ray_factors(frame.intrinsics)
+    lo, hi = valid_raw_range(frame.depth.dtype, frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
+    return x_row, y_column, lo, hi
+
+
+def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray, rows: slice = slice(None)) -> None:
+    """The packed voxel key of every pixel of `rows` into `keys` (-1 invalid pixel, -2 outside
+    the key range)."""
+    x_row, y_column, lo, hi = _key_arguments(frame)
+    K.frame_keys(frame.depth[rows], frame.depth_scale, x_row, y_column[rows], frame.T_W_S, lo, hi, voxel_size_m,
+                 keys)
+
+
+# A large frame's keys are computed in row bands, ahead of the pixel pass that consumes them in
+# order, by the caller and one helper thread (both kernels release the GIL, so on two cores the
+# keys overlap the pixel pass). Each takes the first band no one has taken: the caller takes band
+# 0 and then, whenever the pass needs a band no one has started, computes it itself, so the pass
+# never waits for the helper to wake (30-100 us in a VM); it waits only for a band the helper is
+# computing. Small bands let the pass start early; each costs about 10 us of Python.
+KEY_BANDS = 8
+
+
+class KeyBands:
+    """The keys of a frame, band by band: `until(pixel)` makes sure the band holding `pixel` is
+    computed and returns where the computed bands from it end; `close()` waits for the helper
+    (the buffer is reused)."""
+
+    def __init__(self, frame: Frame, voxel_size_m: float, keys: np.ndarray) -> None:
+        height, width = frame.depth.shape
+        bands = KEY_BANDS if frame.depth.size >= PARALLEL_MIN_PIXELS and height >= KEY_BANDS else 1
+        rows = [height * band // bands for band in range(bands + 1)]
+        self._keys, self._rows, self._width = keys, rows, width
+        # the arguments of `K.frame_keys` but the rows, looked up once per frame
+        x_row, self._y_column, lo, hi = _key_arguments(frame)
+        self._depth = frame.depth
+        self._arguments = (frame.depth_scale, x_row)
+        self._rest = (frame.T_W_S, lo, hi, voxel_size_m)
+        self.ends = [row * width for row in rows[1:]]
+        self._taken = 1  # bands [0, taken) are computed or being computed (band 0 by the caller)
+        self._done = [False] * bands
+        self._helper_band = -1  # the band the helper is computing
+        self._error: BaseException | None = None
+        self._condition = threading.Condition()
+        if bands > 1:
+            _key_helper().put(self)
+        self._compute(0)
+
+    def _compute(self, band: int) -> None:
+        start, end = self._rows[band], self._rows[band + 1]
+        K.frame_keys(self._depth[start:end], *self._arguments, self._y_column[start:end], *self._rest,
+                     self._keys[start * self._width:end * self._width])
+        self._done[band] = True
+
+    def compute_rest(self) -> None:
+        """In the helper thread: the bands no one has taken, in order."""
+        try:
+            while True:
+                with self._condition:
+                    if self._taken == len(self.ends):
+                        return
+                    self._helper_band = band = self._taken
+                    self._taken += 1
+                self._compute(band)
+                with self._condition:
+                    self._helper_band = -1
+                    self._condition.notify()
+        except BaseException as error:  # raised in the caller's thread by `until` or `close`
+            with self._condition:
+                self._error = error
+                self._helper_band = -1
+                self._taken = len(self.ends)
+                self._condition.notify()
+
+    def until(self, pixel: int) -> int:
+        band = min(bisect.bisect_right(self.ends, pixel), len(self.ends) - 1)
+        if not self._done[band]:
+            with self._condition:
+                compute_here = self._taken == band and self._error is None  # the bands before are done
+                if compute_here:
+                    self._taken += 1
+                else:
+                    while not self._done[band] and self._error is None:
+                        self._condition.wait()
+            if compute_here:
+                self._compute(band)
+        if self._error is not None:
+            raise self._error
+        while band + 1 < len(self.ends) and self._done[band + 1]:  # one pass call for all the ready bands
+            band += 1
+        return self.ends[band]
+
+    def close(self) -> None:
+        with self._condition:
+            self._taken = len(self.ends)  # the helper takes no more bands of this frame
+            while self._helper_band >= 0:
+                self._condition.wait()
+        if self._error is not None:
+            raise self._error
+
+
+_key_jobs: queue.SimpleQueue | None = None
+_key_jobs_lock = threading.Lock()
+
+
+def _key_helper() -> queue.SimpleQueue:
+    """The queue of the thread that computes key bands, started on first use (and again in a
+    forked child, which has no threads)."""
+    global _key_jobs
+    with _key_jobs_lock:
+        if _key_jobs is None:
+            jobs: queue.SimpleQueue = queue.SimpleQueue()
+
+            def work() -> None:
+                while True:
+                    jobs.get().compute_rest()
+
+            threading.Thread(target=work, name="tcsm-keys", daemon=True).start()
+            _key_jobs = jobs
+        return _key_jobs
+
+
+def _forget_key_helper() -> None:
+    global _key_jobs, _key_jobs_lock
+    _key_jobs, _key_jobs_lock = None, threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_key_helper)
+
+
+def _reduce_rows(frame: Frame, settings: MapSettings, rows: slice, copy: bool, labels_out: np.ndarray) -> tuple:
+    """The (voxel, class) groups of some rows of a frame: key, class, n, first, rest arrays (views
+    of this thread's scratch unless `copy`); the rows' edge-free labels go to `labels_out`."""
+    width = frame.intrinsics.width
+    n_pixels = len(range(*rows.indices(frame.intrinsics.height))) * width
+    scratch = _reduce_scratch.arrays(n_pixels)
+    keys = scratch.keys[:n_pixels]
+    frame_keys(frame, settings.voxel_size_m, keys, rows)
+    if np.any(keys == -2):
+        raise ObservationError(f"frame reaches outside the map's range of +-{KEY_OFFSET * settings.voxel_size_m:.0f} m")
+    labels = edge_free_labels(frame, settings.depth_edge_ratio, rows, out=labels_out)
+    count = K.frame_groups(
+        keys, width, labels, np.ascontiguousarray(frame.confidences[rows]),
+        frame.confidence_scale, settings.gamma, K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE,
+        scratch.generation, scratch.table, scratch.table_generation, *scratch.groups)
+    return tuple(a[:count].copy() if copy else a[:count] for a in scratch.groups[:5])
+
+
+def edge_free_labels(frame: Frame, depth_edge_ratio: float, rows: slice = slice(None),
+                     out: np.ndarray | None = None) -> np.ndarray:
+    """`tcsm.schemas.voxels.edge_free_labels` of some rows, in numba (about 1 ms for 640 x 480)."""
+    if depth_edge_ratio == 0.0 or not np.any(frame.labels[rows] != UNLABELED):  # no label to drop (0.1 ms)
+        if out is None:
+            return np.ascontiguousarray(frame.labels[rows])
+        out[...] = frame.labels[rows]
+        return out
+    start, end, _ = rows.indices(frame.intrinsics.height)
+    if out is None:
+        out = np.empty((max(0, end - start), frame.intrinsics.width), dtype=np.uint16)
+    lo, hi = valid_raw_range(frame.depth.dtype, frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
+    identities = (np.inf, -np.inf) if frame.depth.dtype == np.float32 else (np.iinfo(frame.depth.dtype).max, 0)
+    low_identity, high_identity = (frame.depth.dtype.type(v) for v in identities)
+    K.edge_free_labels(frame.depth, frame.labels, frame.depth.dtype.type(lo), frame.depth.dtype.type(hi), low_identity,
+                       high_identity, depth_edge_ratio, start, end, out)
+    return out
+
+
+def reduce_frame(frame: Frame, settings: MapSettings, structure_class_ids=()) -> VoxelObservation:
+    """The frame's voxel observation for a map with these settings (and, for cross-class free
+    space, its structure class ids): what `VoxelObservation.from_frame` computes, in a few
+    milliseconds (numba, without the GIL)."""
+    height = frame.intrinsics.height
+    labels = np.empty((height, frame.intrinsics.width), dtype=np.uint16)  # edge-free, each half writes its rows
+    if frame.depth.size < PARALLEL_MIN_PIXELS or height < 2:
+        groups = _reduce_rows(frame, settings, slice(0, height), True, labels)
+    else:
+        half = height // 2
+        lower = _reduce_helpers.submit(_reduce_rows, frame, settings, slice(half, height), True, labels[half:])
+        upper = _reduce_rows(frame, settings, slice(0, half), False, labels[:half])
+        lower_groups = lower.result()
+        total = len(upper[0]) + len(lower_groups[0])
+        size = 16
+        while size < 2 * total:
+            size *= 2
+        groups = (np.empty(total, np.int64), np.empty(total, np.uint16), np.empty(total, np.uint32),
+                  np.empty(total, np.float64), np.empty(total, np.float64))
+        count = K.merge_groups(*upper, *lower_groups, settings.gamma,
+                               K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE,
+                               np.empty(size, np.int32), *groups)
+        groups = tuple(a[:count] for a in groups)
+    group_keys, classes, n, first, rest = groups
+    decay = settings.free_space == "decay"
+    return VoxelObservation(voxel_index=unpack_keys(group_keys), class_id=classes, n=n, first_confidence=first,
+                            rest_weighted=rest, voxel_size_m=settings.voxel_size_m, rule=settings.rule,
+                            gamma=settings.gamma, agent_id=frame.agent_id, agent_seq=frame.agent_seq,
+                            stamp_s=frame.stamp_s, T_W_S=frame.T_W_S,
+                            depth_edge_ratio=settings.depth_edge_ratio,
+                            **(free_space_fields(frame, structure_class_ids, labels) if decay else {}))
+
+
+NO_STRUCTURE = np.zeros((0, 0), dtype=np.uint8)  # an observation without cross-class free space
+_NO_STRUCTURE_TABLE = np.zeros(0, dtype=np.uint8)
+
+
+@functools.lru_cache(maxsize=64)
+def _structure_table(ids: tuple[int, ...]) -> np.ndarray:
+    """table[c] = 1 for the structure class ids (a map's few, kept: not 64 KB made per frame)."""
+    table = np.zeros(UNLABELED + 1, dtype=np.uint8)
+    table[list(ids)] = 1
+    return table
+
+
+def free_space_fields(frame: Frame, structure_class_ids, edge_free: np.ndarray | None = None) -> dict:
+    """`tcsm.schemas.voxels.free_space_fields` of a `decay` map, in numba (one pass over the
+    image); `edge_free`: the frame's labels after depth edges, needed with structure classes."""
+    cells = free_space_shape(frame.intrinsics)
+    free_mm = np.empty(cells, dtype=np.uint16)
+    if not len(structure_class_ids):
+        K.free_space_image(frame.depth, frame.labels, frame.depth_scale, frame.min_depth_m, frame.max_depth_m,
+                           _NO_STRUCTURE_TABLE, FREE_SPACE_CELL_PX, free_mm, NO_STRUCTURE)
+        return {"free_depth_mm": free_mm, "intrinsics": frame.intrinsics}
+    if edge_free is None:
+        raise ValueError("free_space_fields with structure classes needs the frame's edge-free labels")
+    ids = structure_ids_array(structure_class_ids)
+    table = _structure_table(tuple(ids.tolist()))
+    structure = np.empty(cells, dtype=np.uint8)
+    K.free_space_image(frame.depth, edge_free, frame.depth_scale, frame.min_depth_m, frame.max_depth_m, table,
+                       FREE_SPACE_CELL_PX, free_mm, structure)
+    return {"free_depth_mm": free_mm, "intrinsics": frame.intrinsics, "free_structure": structure,
+            "structure_class_ids": ids}
+
+
+def free_space_image(frame: Frame) -> np.ndarray:
+    """`tcsm.schemas.voxels.free_space_image` in numba."""
+    return free_space_fields(frame, ())["free_depth_mm"]
+
