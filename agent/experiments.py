@@ -12,7 +12,7 @@ import hashlib
 import json
 from dataclasses import asdict, dataclass
 
-from tcsm.schemas.voxels import FREE_SPACE_MODES
+from tcsm.schemas.voxels import DEFAULT_GAMMA, DEFAULT_RULE, FREE_SPACE_MODES
 
 EXPERIMENTS = ("psm", "memory-size", "multi-agent", "ablation", "gamma", "dynamic", "blos")
 
@@ -74,8 +74,8 @@ class Unit:
     scene: str
     seed: int
     memory: str = "persistent"
-    rule: str = "weighted"
-    gamma: float = 0.2
+    rule: str = DEFAULT_RULE
+    gamma: float = DEFAULT_GAMMA
     blos: bool = True
     agents: int = 1
     perception: str = "good"

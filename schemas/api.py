@@ -16,8 +16,15 @@ from tcsm.schemas.ids import ID_PATTERN, ID_RULE, is_valid_id
 from tcsm.schemas.voxels import (
     DEFAULT_DEPTH_EDGE_RATIO,
     DEFAULT_FREE_SPACE,
+    DEFAULT_GAMMA,
+    DEFAULT_MAX_CLASSES,
+    DEFAULT_RULE,
+    DEFAULT_VOXEL_SIZE_M,
     FREE_SPACE_MODES,
+    MAX_CLASSES_LIMIT,
     MAX_DEPTH_EDGE_RATIO,
+    MAX_VOXEL_SIZE_M,
+    MIN_VOXEL_SIZE_M,
     RULES,
 )
 
@@ -122,10 +129,13 @@ class MapCreate(_Model):
     """A new map's id and settings (fixed for the map's life)."""
 
     id: MapId
-    voxel_size_m: float = Field(0.05, ge=0.001, le=10, description="voxel edge length in metres")
-    rule: Literal[RULES] = Field("weighted", description="update rule: weighted (Eq. 2) or replace")  # type: ignore[valid-type]
-    gamma: float = Field(0.2, gt=0, le=1, description="the weighted rule's gamma")
-    max_classes: int = Field(8, ge=1, le=64, description="classes kept per voxel")
+    voxel_size_m: float = Field(DEFAULT_VOXEL_SIZE_M, ge=MIN_VOXEL_SIZE_M, le=MAX_VOXEL_SIZE_M,
+                                description="voxel edge length in metres")
+    rule: Literal[RULES] = Field(  # type: ignore[valid-type]
+        DEFAULT_RULE, description="update rule: weighted (Eq. 2) or replace")
+    gamma: float = Field(DEFAULT_GAMMA, gt=0, le=1, description="the weighted rule's gamma")
+    max_classes: int = Field(DEFAULT_MAX_CLASSES, ge=1, le=MAX_CLASSES_LIMIT,
+                             description="classes kept per voxel")
     free_space: Literal[FREE_SPACE_MODES] = Field(  # type: ignore[valid-type]
         DEFAULT_FREE_SPACE, description="off: the paper's update (voxels are only added); decay: voxels an "
                                         "observation sees through lose confidence and are removed")

@@ -36,6 +36,17 @@ MAX_VOXEL_COORD = KEY_OFFSET - 1
 
 RULES = ("weighted", "replace")
 
+# A map's settings when its creator names none, and their bounds: the one definition that the
+# API's `MapCreate`, the server's `MapSettings`, the reduction, the literal reference and the
+# agent's experiments take. The paper's update: 5 cm voxels, the weighted rule with gamma 0.2 and
+# at most 8 classes per voxel (`DEFAULT_FREE_SPACE` and `DEFAULT_DEPTH_EDGE_RATIO` are below).
+DEFAULT_VOXEL_SIZE_M = 0.05
+MIN_VOXEL_SIZE_M, MAX_VOXEL_SIZE_M = 0.001, 10
+DEFAULT_RULE = "weighted"
+DEFAULT_GAMMA = 0.2
+DEFAULT_MAX_CLASSES = 8
+MAX_CLASSES_LIMIT = 64  # the most classes a map may keep per voxel
+
 # Free-space evidence (the map setting `free_space`; docs/ARCHITECTURE.md "Free space"). `off` is
 # the paper's update; with `decay` an observation lowers the voxels its depth saw through.
 FREE_SPACE_MODES = ("off", "decay")
@@ -266,8 +277,8 @@ class VoxelObservation:
         return cls(**fields)
 
     @classmethod
-    def from_frame(cls, frame: Frame, voxel_size_m: float, rule: str = "weighted",
-                   gamma: float = 0.2, free_space: str = "off",
+    def from_frame(cls, frame: Frame, voxel_size_m: float, rule: str = DEFAULT_RULE,
+                   gamma: float = DEFAULT_GAMMA, free_space: str = "off",
                    depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO,
                    structure_class_ids=()) -> VoxelObservation:
         """Reduce a frame to its voxel observation for a map with these settings; a `decay` map's

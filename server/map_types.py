@@ -15,7 +15,14 @@ from tcsm.schemas.voxels import (
     BLOCK_SHIFT,
     DEFAULT_DEPTH_EDGE_RATIO,
     DEFAULT_FREE_SPACE,
+    DEFAULT_GAMMA,
+    DEFAULT_MAX_CLASSES,
+    DEFAULT_RULE,
+    DEFAULT_VOXEL_SIZE_M,
     FREE_SPACE_MODES,
+    MAX_CLASSES_LIMIT,
+    MAX_VOXEL_SIZE_M,
+    MIN_VOXEL_SIZE_M,
     pack_keys,
     unpack_keys,
     validate_depth_edge_ratio,
@@ -27,26 +34,29 @@ from tcsm.schemas.voxels import (
 class MapSettings:
     """Settings fixed when a map is created."""
 
-    voxel_size_m: float = 0.05
-    rule: str = "weighted"
-    gamma: float = 0.2
-    max_classes: int = 8
+    voxel_size_m: float = DEFAULT_VOXEL_SIZE_M
+    rule: str = DEFAULT_RULE
+    gamma: float = DEFAULT_GAMMA
+    max_classes: int = DEFAULT_MAX_CLASSES
     free_space: str = DEFAULT_FREE_SPACE  # one of FREE_SPACE_MODES: the paper's update, or `decay`
     # labels dropped at pixels whose neighbourhood's depth spans more than this share of their depth
     depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO
 
     def __post_init__(self) -> None:
         if isinstance(self.voxel_size_m, bool) or not isinstance(self.voxel_size_m, (int, float)) \
-                or not math.isfinite(self.voxel_size_m) or not 0.001 <= self.voxel_size_m <= 10.0:
-            raise ValueError(f"voxel_size_m must be a number in [0.001, 10] metres, got {self.voxel_size_m!r}")
+                or not math.isfinite(self.voxel_size_m) \
+                or not MIN_VOXEL_SIZE_M <= self.voxel_size_m <= MAX_VOXEL_SIZE_M:
+            raise ValueError(f"voxel_size_m must be a number in [{MIN_VOXEL_SIZE_M}, {MAX_VOXEL_SIZE_M}] "
+                             f"metres, got {self.voxel_size_m!r}")
         rule, gamma = validate_rule(self.rule, self.gamma)
         if self.free_space not in FREE_SPACE_MODES:
             raise ValueError(f"free_space must be one of {', '.join(FREE_SPACE_MODES)}, got {self.free_space!r}")
         object.__setattr__(self, "voxel_size_m", float(self.voxel_size_m))
         object.__setattr__(self, "gamma", gamma)
         if isinstance(self.max_classes, bool) or not isinstance(self.max_classes, int) \
-                or not 1 <= self.max_classes <= 64:
-            raise ValueError(f"max_classes must be an integer in [1, 64], got {self.max_classes!r}")
+                or not 1 <= self.max_classes <= MAX_CLASSES_LIMIT:
+            raise ValueError(f"max_classes must be an integer in [1, {MAX_CLASSES_LIMIT}], "
+                             f"got {self.max_classes!r}")
         try:
             object.__setattr__(self, "depth_edge_ratio", validate_depth_edge_ratio(self.depth_edge_ratio))
         except ObservationError as error:

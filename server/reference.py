@@ -19,6 +19,10 @@ import numpy as np
 from tcsm.schemas.frame import UNLABELED, Frame
 from tcsm.schemas.voxels import (
     DEFAULT_DEPTH_EDGE_RATIO,
+    DEFAULT_GAMMA,
+    DEFAULT_MAX_CLASSES,
+    DEFAULT_RULE,
+    DEFAULT_VOXEL_SIZE_M,
     DEPTH_EDGE_RADIUS_PX,
     FREE_SPACE_CELL_PX,
     FREE_SPACE_DECAY,
@@ -46,8 +50,8 @@ class ReferenceVoxel:
 class ReferenceMap:
     """voxel index (i, j, k) -> ReferenceVoxel, updated pixel by pixel."""
 
-    def __init__(self, voxel_size_m: float = 0.05, rule: str = "weighted", gamma: float = 0.2,
-                 max_classes: int = 8, free_space: str = "off",
+    def __init__(self, voxel_size_m: float = DEFAULT_VOXEL_SIZE_M, rule: str = DEFAULT_RULE,
+                 gamma: float = DEFAULT_GAMMA, max_classes: int = DEFAULT_MAX_CLASSES, free_space: str = "off",
                  depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO, structure_class_ids=()) -> None:
         self.voxel_size_m = voxel_size_m
         self.structure_class_ids = frozenset(int(s) for s in structure_class_ids)
