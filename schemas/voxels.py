@@ -280,17 +280,132 @@ class VoxelObservation:
     def from_frame(cls, frame: Frame, voxel_size_m: float, rule: str = DEFAULT_RULE,
                    gamma: float = DEFAULT_GAMMA, free_space: str = "off",
                    depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO,
-                   structure_class_ids=()) -> VoxelObservation:
+                   structure_class_ids=(), steps: ReductionSteps | None = None) -> VoxelObservation:
         """Reduce a frame to its voxel observation for a map with these settings; a `decay` map's
         `structure_class_ids` (its labels named in palette.STRUCTURE_CLASSES) give it cross-class
-        free space."""
+        free space. The one definition of the reduction: `steps` computes its steps, numpy's
+        (`ReductionSteps`) by default, the server's numba kernels in `tcsm.server.reduction`."""
         rule, gamma = validate_rule(rule, gamma)
         free_space = validate_free_space(free_space)
         depth_edge_ratio = validate_depth_edge_ratio(depth_edge_ratio)
+        steps = NUMPY_STEPS if steps is None else steps
+        (keys, class_id, n, first, rest), edge_free = steps.groups(frame, voxel_size_m, rule, gamma,
+                                                                    depth_edge_ratio)
+        free: dict = {}
+        if free_space == "decay":
+            structure_ids = structure_ids_array(structure_class_ids)
+            free_depth_mm, structure = steps.free_space_images(frame, edge_free, structure_ids)
+            free.update(free_depth_mm=free_depth_mm, intrinsics=frame.intrinsics)
+            if structure is not None:
+                free.update(free_structure=structure, structure_class_ids=structure_ids)
+        return cls(voxel_index=unpack_keys(keys), class_id=class_id, n=n, first_confidence=first,
+                   rest_weighted=rest, voxel_size_m=float(voxel_size_m), rule=rule, gamma=gamma,
+                   agent_id=frame.agent_id, agent_seq=frame.agent_seq, stamp_s=frame.stamp_s,
+                   T_W_S=frame.T_W_S, depth_edge_ratio=depth_edge_ratio, **free)
+
+
+def validate_depth_edge_ratio(ratio) -> float:
+    if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not math.isfinite(ratio) \
+            or not 0.0 <= ratio <= MAX_DEPTH_EDGE_RATIO:
+        raise ObservationError(f"depth_edge_ratio must be a number in [0, {MAX_DEPTH_EDGE_RATIO:g}] (0 keeps every "
+                               f"label), got {ratio!r}")
+    return float(ratio)
+
+
+def depth_edges(frame: Frame, depth_edge_ratio: float) -> np.ndarray:
+    """(H, W) bool: the valid pixels at a depth edge, whose labels the map does not take. A pixel is
+    at a depth edge when the valid depths of its (2 r + 1)^2 neighbourhood (r = DEPTH_EDGE_RADIUS_PX,
+    clipped at the image's border, the pixel itself included) span more than `depth_edge_ratio`
+    times its own depth: max - min > ratio * d, in the image's raw units (millimetres or metres:
+    the scale cancels), float64. A ratio of 0 marks none."""
+    valid = frame.valid_mask()
+    if depth_edge_ratio == 0.0:
+        return np.zeros(valid.shape, dtype=bool)
+    r = DEPTH_EDGE_RADIUS_PX
+    raw = frame.depth.astype(np.float64)
+    low = np.pad(np.where(valid, raw, np.inf), r, constant_values=np.inf)
+    high = np.pad(np.where(valid, raw, -np.inf), r, constant_values=-np.inf)
+    window = (2 * r + 1, 2 * r + 1)
+    nearest = np.lib.stride_tricks.sliding_window_view(low, window).min(axis=(2, 3))
+    farthest = np.lib.stride_tricks.sliding_window_view(high, window).max(axis=(2, 3))
+    with np.errstate(invalid="ignore"):
+        return valid & (farthest - nearest > depth_edge_ratio * raw)
+
+
+def edge_free_labels(frame: Frame, depth_edge_ratio: float) -> np.ndarray:
+    """The frame's labels with UNLABELED at its depth edges (`depth_edges`)."""
+    if depth_edge_ratio == 0.0:
+        return frame.labels
+    return np.where(depth_edges(frame, depth_edge_ratio), np.uint16(UNLABELED), frame.labels).astype(np.uint16)
+
+
+def validate_free_space(free_space: str) -> str:
+    if free_space not in FREE_SPACE_MODES:
+        raise ObservationError(f"free_space must be one of {', '.join(FREE_SPACE_MODES)}; got {free_space!r}")
+    return free_space
+
+
+def free_space_shape(intrinsics: Intrinsics) -> tuple[int, int]:
+    """The free-space image's (rows, columns) of cells for an image."""
+    return (-(-intrinsics.height // FREE_SPACE_CELL_PX), -(-intrinsics.width // FREE_SPACE_CELL_PX))
+
+
+def free_space_image(frame: Frame) -> np.ndarray:
+    """The frame's free-space image (the server's numba kernel computes the same): per cell of
+    FREE_SPACE_CELL_PX x FREE_SPACE_CELL_PX pixels (fewer in the last row and column of cells), the
+    nearest depth in whole millimetres (rounded down, at most 65535) when every pixel of the cell
+    is valid, else 0."""
+    cell = FREE_SPACE_CELL_PX
+    rows, cols = free_space_shape(frame.intrinsics)
+    depth = np.full((rows * cell, cols * cell), np.inf)  # the padding: beyond any depth, and valid
+    valid = np.ones(depth.shape, dtype=bool)
+    height, width = frame.depth.shape
+    depth[:height, :width] = frame.depth_m()
+    valid[:height, :width] = frame.valid_mask()
+    depth = depth.reshape(rows, cell, cols, cell)
+    complete = valid.reshape(rows, cell, cols, cell).all(axis=(1, 3))
+    nearest = np.where(complete, depth.min(axis=(1, 3)), 0.0)
+    return np.minimum(np.floor(nearest * 1000.0), 65535.0).astype(np.uint16)
+
+
+def structure_ids_array(structure_class_ids) -> np.ndarray:
+    """The class ids a map counts as structure (its labels named in palette.STRUCTURE_CLASSES), as
+    the sorted uint16 array observations carry."""
+    return np.unique(np.asarray(list(structure_class_ids), dtype=np.uint16))
+
+
+def free_structure_image(frame: Frame, edge_free: np.ndarray, structure_ids: np.ndarray) -> np.ndarray:
+    """uint8 per free-space cell (`free_space_shape`): 1 where every pixel of the cell is valid and
+    labelled, after depth edges (`edge_free`: the frame's `edge_free_labels`), with one of
+    `structure_ids` (`structure_ids_array`), else 0.
+    Where such a cell lies behind a voxel of another class, the floor or wall was seen where an
+    object stood (docs/ARCHITECTURE.md "Free space")."""
+    cell = FREE_SPACE_CELL_PX
+    rows, cols = free_space_shape(frame.intrinsics)
+    structure = np.ones((rows * cell, cols * cell), dtype=bool)  # the padding: no pixel, no objection
+    height, width = frame.depth.shape
+    structure[:height, :width] = frame.valid_mask() & np.isin(edge_free, structure_ids)
+    return structure.reshape(rows, cell, cols, cell).all(axis=(1, 3)).astype(np.uint8)
+
+
+class ReductionSteps:
+    """How the steps of a frame's reduction (`VoxelObservation.from_frame`) are computed: here in
+    numpy, the definition, and all a client or an agent needs. The server's subclass
+    (`tcsm.server.reduction.FastSteps`) computes the same numbers with numba kernels, about 50
+    times faster; tests/test_map.py, tests/test_free_space.py and tests/test_depth_edges.py hold
+    the two equal."""
+
+    def groups(self, frame: Frame, voxel_size_m: float, rule: str, gamma: float,
+               depth_edge_ratio: float) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+        """The frame's (voxel, class) groups as (packed voxel key int64, class uint16, n uint32,
+        first confidence float64, rest weighted float64), one row per `VoxelObservation` row (under
+        the weighted rule in the order of each group's first pixel), with the frame's labels after
+        depth edges (`edge_free_labels`)."""
         pixel = np.flatnonzero(frame.valid_mask())
         points_W = backproject(frame.depth_m(), frame.intrinsics, frame.T_W_S).reshape(-1, 3)[pixel]
         keys = pack_keys(voxel_index(points_W, voxel_size_m))
-        labels = edge_free_labels(frame, depth_edge_ratio).reshape(-1)[pixel]
+        edge_free = edge_free_labels(frame, depth_edge_ratio)
+        labels = edge_free.reshape(-1)[pixel]
         confidences = frame.confidences_float().reshape(-1)[pixel]
         # Sort by (voxel, class), stable so each group keeps pixel order.
         order = np.lexsort((labels, keys))
@@ -345,119 +460,20 @@ class VoxelObservation:
         rest = np.where(geometry_only, 0.0, rest)
         # Rows in the order of each group's first pixel (the order the per-pixel loop meets them).
         row_order = np.argsort(first_pixel, kind="stable")
-        return cls(
-            voxel_index=unpack_keys(group_keys[row_order]),
-            class_id=group_labels[row_order].astype(np.uint16),
-            n=group_n[row_order].astype(np.uint32),
-            first_confidence=np.asarray(first_conf, dtype=np.float64)[row_order],
-            rest_weighted=np.asarray(rest, dtype=np.float64)[row_order],
-            voxel_size_m=float(voxel_size_m),
-            rule=rule,
-            gamma=gamma,
-            agent_id=frame.agent_id,
-            agent_seq=frame.agent_seq,
-            stamp_s=frame.stamp_s,
-            T_W_S=frame.T_W_S,
-            depth_edge_ratio=depth_edge_ratio,
-            **free_space_fields(frame, free_space, depth_edge_ratio, structure_class_ids),
-        )
+        return (group_keys[row_order], group_labels[row_order].astype(np.uint16),
+                group_n[row_order].astype(np.uint32), np.asarray(first_conf, dtype=np.float64)[row_order],
+                np.asarray(rest, dtype=np.float64)[row_order]), edge_free
+
+    def free_space_images(self, frame: Frame, edge_free: np.ndarray,
+                          structure_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The frame's free-space image (`free_space_image`) and, when the map has structure
+        classes (`structure_ids`, as `structure_ids_array` gives them), its structure image
+        (`free_structure_image`); None without them."""
+        structure = free_structure_image(frame, edge_free, structure_ids) if len(structure_ids) else None
+        return free_space_image(frame), structure
 
 
-def validate_depth_edge_ratio(ratio) -> float:
-    if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not math.isfinite(ratio) \
-            or not 0.0 <= ratio <= MAX_DEPTH_EDGE_RATIO:
-        raise ObservationError(f"depth_edge_ratio must be a number in [0, {MAX_DEPTH_EDGE_RATIO:g}] (0 keeps every "
-                               f"label), got {ratio!r}")
-    return float(ratio)
-
-
-def depth_edges(frame: Frame, depth_edge_ratio: float) -> np.ndarray:
-    """(H, W) bool: the valid pixels at a depth edge, whose labels the map does not take. A pixel is
-    at a depth edge when the valid depths of its (2 r + 1)^2 neighbourhood (r = DEPTH_EDGE_RADIUS_PX,
-    clipped at the image's border, the pixel itself included) span more than `depth_edge_ratio`
-    times its own depth: max - min > ratio * d, in the image's raw units (millimetres or metres:
-    the scale cancels), float64. A ratio of 0 marks none."""
-    valid = frame.valid_mask()
-    if depth_edge_ratio == 0.0:
-        return np.zeros(valid.shape, dtype=bool)
-    r = DEPTH_EDGE_RADIUS_PX
-    raw = frame.depth.astype(np.float64)
-    low = np.pad(np.where(valid, raw, np.inf), r, constant_values=np.inf)
-    high = np.pad(np.where(valid, raw, -np.inf), r, constant_values=-np.inf)
-    window = (2 * r + 1, 2 * r + 1)
-    nearest = np.lib.stride_tricks.sliding_window_view(low, window).min(axis=(2, 3))
-    farthest = np.lib.stride_tricks.sliding_window_view(high, window).max(axis=(2, 3))
-    with np.errstate(invalid="ignore"):
-        return valid & (farthest - nearest > depth_edge_ratio * raw)
-
-
-def edge_free_labels(frame: Frame, depth_edge_ratio: float) -> np.ndarray:
-    """The frame's labels with UNLABELED at its depth edges (`depth_edges`)."""
-    if depth_edge_ratio == 0.0:
-        return frame.labels
-    return np.where(depth_edges(frame, depth_edge_ratio), np.uint16(UNLABELED), frame.labels).astype(np.uint16)
-
-
-def validate_free_space(free_space: str) -> str:
-    if free_space not in FREE_SPACE_MODES:
-        raise ObservationError(f"free_space must be one of {', '.join(FREE_SPACE_MODES)}; got {free_space!r}")
-    return free_space
-
-
-def free_space_fields(frame: Frame, free_space: str, depth_edge_ratio: float, structure_class_ids) -> dict:
-    """A voxel observation's free-space fields for a map with these settings: none for `off`; the
-    free-space image and its camera for `decay`, and the structure image with the ids it was made
-    with when the map has structure classes."""
-    if free_space != "decay":
-        return {}
-    fields = {"free_depth_mm": free_space_image(frame), "intrinsics": frame.intrinsics}
-    if len(structure_class_ids):
-        fields.update(free_structure=free_structure_image(frame, structure_class_ids, depth_edge_ratio),
-                      structure_class_ids=structure_ids_array(structure_class_ids))
-    return fields
-
-
-def free_space_shape(intrinsics: Intrinsics) -> tuple[int, int]:
-    """The free-space image's (rows, columns) of cells for an image."""
-    return (-(-intrinsics.height // FREE_SPACE_CELL_PX), -(-intrinsics.width // FREE_SPACE_CELL_PX))
-
-
-def free_space_image(frame: Frame) -> np.ndarray:
-    """The frame's free-space image (the server's numba kernel computes the same): per cell of
-    FREE_SPACE_CELL_PX x FREE_SPACE_CELL_PX pixels (fewer in the last row and column of cells), the
-    nearest depth in whole millimetres (rounded down, at most 65535) when every pixel of the cell
-    is valid, else 0."""
-    cell = FREE_SPACE_CELL_PX
-    rows, cols = free_space_shape(frame.intrinsics)
-    depth = np.full((rows * cell, cols * cell), np.inf)  # the padding: beyond any depth, and valid
-    valid = np.ones(depth.shape, dtype=bool)
-    height, width = frame.depth.shape
-    depth[:height, :width] = frame.depth_m()
-    valid[:height, :width] = frame.valid_mask()
-    depth = depth.reshape(rows, cell, cols, cell)
-    complete = valid.reshape(rows, cell, cols, cell).all(axis=(1, 3))
-    nearest = np.where(complete, depth.min(axis=(1, 3)), 0.0)
-    return np.minimum(np.floor(nearest * 1000.0), 65535.0).astype(np.uint16)
-
-
-def structure_ids_array(structure_class_ids) -> np.ndarray:
-    """The class ids a map counts as structure (its labels named in palette.STRUCTURE_CLASSES), as
-    the sorted uint16 array observations carry."""
-    return np.unique(np.asarray(list(structure_class_ids), dtype=np.uint16))
-
-
-def free_structure_image(frame: Frame, structure_class_ids, depth_edge_ratio: float) -> np.ndarray:
-    """uint8 per free-space cell (`free_space_shape`): 1 where every pixel of the cell is valid and
-    labelled, after depth edges (`edge_free_labels`), with one of `structure_class_ids`, else 0.
-    Where such a cell lies behind a voxel of another class, the floor or wall was seen where an
-    object stood (docs/ARCHITECTURE.md "Free space")."""
-    cell = FREE_SPACE_CELL_PX
-    rows, cols = free_space_shape(frame.intrinsics)
-    structure = np.ones((rows * cell, cols * cell), dtype=bool)  # the padding: no pixel, no objection
-    height, width = frame.depth.shape
-    labels = edge_free_labels(frame, depth_edge_ratio)
-    structure[:height, :width] = frame.valid_mask() & np.isin(labels, structure_ids_array(structure_class_ids))
-    return structure.reshape(rows, cell, cols, cell).all(axis=(1, 3)).astype(np.uint8)
+NUMPY_STEPS = ReductionSteps()
 
 
 def _as_array(name: str, value, dtypes: tuple) -> np.ndarray:

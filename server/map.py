@@ -29,6 +29,7 @@ from tcsm.schemas.voxels import (
     MIN_VOXEL_COORD,
     VoxelObservation,
     pack_keys,
+    structure_ids_array,
     unpack_keys,
     voxel_centers,
 )
@@ -44,7 +45,7 @@ from tcsm.server.map_types import (
     VoxelRows,
     VoxelState,
 )
-from tcsm.server.reduction import NO_STRUCTURE, KeyBands, edge_free_labels, free_space_fields
+from tcsm.server.reduction import FAST_STEPS, NO_STRUCTURE, KeyBands, edge_free_labels
 
 MAX_SEQ = 2**32 - 1  # last-seen seqs are stored as uint32 per voxel
 MAX_HASH_LOAD = 0.7
@@ -249,9 +250,9 @@ class SemanticMap:
             def free_space():
                 if settings.free_space != "decay":
                     return None
-                fields = free_space_fields(f, structure_class_ids, labels)
-                return (fields["free_depth_mm"], f.intrinsics, f.T_W_S, fields.get("free_structure"),
-                        fields.get("structure_class_ids"))
+                structure_ids = structure_ids_array(structure_class_ids)
+                free_mm, structure = FAST_STEPS.free_space_images(f, labels, structure_ids)
+                return free_mm, f.intrinsics, f.T_W_S, structure, None if structure is None else structure_ids
         elif isinstance(observation, VoxelObservation):
             self._check_voxel_observation(observation)
             work = len(observation)

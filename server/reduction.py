@@ -1,7 +1,8 @@
 """A `Frame` reduced for a map, fast (numba, without the GIL): every pixel's voxel key
 (`frame_keys`, and `KeyBands` for the map's pixel pass), the labels after depth edges
-(`edge_free_labels`), the free-space images (`free_space_fields`) and the whole voxel observation
-(`reduce_frame`), each what its numpy definition in `tcsm.schemas.voxels` computes."""
+(`edge_free_labels`), and the steps of the reduction to a voxel observation (`FastSteps`), which
+`VoxelObservation.from_frame`, the one definition of the reduction, runs for `reduce_frame`.
+Each computes what its numpy definition in `tcsm.schemas.voxels` does."""
 
 from __future__ import annotations
 
@@ -19,10 +20,9 @@ from tcsm.schemas.frame import UNLABELED, Frame, ObservationError
 from tcsm.schemas.voxels import (
     FREE_SPACE_CELL_PX,
     KEY_OFFSET,
+    ReductionSteps,
     VoxelObservation,
     free_space_shape,
-    structure_ids_array,
-    unpack_keys,
 )
 from tcsm.server import kernels as K
 from tcsm.server.map_types import MapSettings
@@ -221,20 +221,22 @@ def _forget_key_helper() -> None:
 os.register_at_fork(after_in_child=_forget_key_helper)
 
 
-def _reduce_rows(frame: Frame, settings: MapSettings, rows: slice, copy: bool, labels_out: np.ndarray) -> tuple:
-    """The (voxel, class) groups of some rows of a frame: key, class, n, first, rest arrays (views
-    of this thread's scratch unless `copy`); the rows' edge-free labels go to `labels_out`."""
+def _reduce_rows(frame: Frame, voxel_size_m: float, rule: int, gamma: float, depth_edge_ratio: float,
+                 rows: slice, copy: bool, labels_out: np.ndarray) -> tuple:
+    """The (voxel, class) groups of some rows of a frame (`rule`: K.RULE_WEIGHTED or
+    K.RULE_REPLACE): key, class, n, first, rest arrays (views of this thread's scratch unless
+    `copy`); the rows' edge-free labels go to `labels_out`."""
     width = frame.intrinsics.width
     n_pixels = len(range(*rows.indices(frame.intrinsics.height))) * width
     scratch = _reduce_scratch.arrays(n_pixels)
     keys = scratch.keys[:n_pixels]
-    frame_keys(frame, settings.voxel_size_m, keys, rows)
+    frame_keys(frame, voxel_size_m, keys, rows)
     if np.any(keys == -2):
-        raise ObservationError(f"frame reaches outside the map's range of +-{KEY_OFFSET * settings.voxel_size_m:.0f} m")
-    labels = edge_free_labels(frame, settings.depth_edge_ratio, rows, out=labels_out)
+        raise ObservationError(f"frame reaches outside the map's range of +-{KEY_OFFSET * voxel_size_m:.0f} m")
+    labels = edge_free_labels(frame, depth_edge_ratio, rows, out=labels_out)
     count = K.frame_groups(
         keys, width, labels, np.ascontiguousarray(frame.confidences[rows]),
-        frame.confidence_scale, settings.gamma, K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE,
+        frame.confidence_scale, gamma, rule,
         scratch.generation, scratch.table, scratch.table_generation, *scratch.groups)
     return tuple(a[:count].copy() if copy else a[:count] for a in scratch.groups[:5])
 
@@ -258,39 +260,6 @@ def edge_free_labels(frame: Frame, depth_edge_ratio: float, rows: slice = slice(
     return out
 
 
-def reduce_frame(frame: Frame, settings: MapSettings, structure_class_ids=()) -> VoxelObservation:
-    """The frame's voxel observation for a map with these settings (and, for cross-class free
-    space, its structure class ids): what `VoxelObservation.from_frame` computes, in a few
-    milliseconds (numba, without the GIL)."""
-    height = frame.intrinsics.height
-    labels = np.empty((height, frame.intrinsics.width), dtype=np.uint16)  # edge-free, each half writes its rows
-    if frame.depth.size < PARALLEL_MIN_PIXELS or height < 2:
-        groups = _reduce_rows(frame, settings, slice(0, height), True, labels)
-    else:
-        half = height // 2
-        lower = _reduce_helpers.submit(_reduce_rows, frame, settings, slice(half, height), True, labels[half:])
-        upper = _reduce_rows(frame, settings, slice(0, half), False, labels[:half])
-        lower_groups = lower.result()
-        total = len(upper[0]) + len(lower_groups[0])
-        size = 16
-        while size < 2 * total:
-            size *= 2
-        groups = (np.empty(total, np.int64), np.empty(total, np.uint16), np.empty(total, np.uint32),
-                  np.empty(total, np.float64), np.empty(total, np.float64))
-        count = K.merge_groups(*upper, *lower_groups, settings.gamma,
-                               K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE,
-                               np.empty(size, np.int32), *groups)
-        groups = tuple(a[:count] for a in groups)
-    group_keys, classes, n, first, rest = groups
-    decay = settings.free_space == "decay"
-    return VoxelObservation(voxel_index=unpack_keys(group_keys), class_id=classes, n=n, first_confidence=first,
-                            rest_weighted=rest, voxel_size_m=settings.voxel_size_m, rule=settings.rule,
-                            gamma=settings.gamma, agent_id=frame.agent_id, agent_seq=frame.agent_seq,
-                            stamp_s=frame.stamp_s, T_W_S=frame.T_W_S,
-                            depth_edge_ratio=settings.depth_edge_ratio,
-                            **(free_space_fields(frame, structure_class_ids, labels) if decay else {}))
-
-
 NO_STRUCTURE = np.zeros((0, 0), dtype=np.uint8)  # an observation without cross-class free space
 _NO_STRUCTURE_TABLE = np.zeros(0, dtype=np.uint8)
 
@@ -303,27 +272,56 @@ def _structure_table(ids: tuple[int, ...]) -> np.ndarray:
     return table
 
 
-def free_space_fields(frame: Frame, structure_class_ids, edge_free: np.ndarray | None = None) -> dict:
-    """`tcsm.schemas.voxels.free_space_fields` of a `decay` map, in numba (one pass over the
-    image); `edge_free`: the frame's labels after depth edges, needed with structure classes."""
-    cells = free_space_shape(frame.intrinsics)
-    free_mm = np.empty(cells, dtype=np.uint16)
-    if not len(structure_class_ids):
-        K.free_space_image(frame.depth, frame.labels, frame.depth_scale, frame.min_depth_m, frame.max_depth_m,
-                           _NO_STRUCTURE_TABLE, FREE_SPACE_CELL_PX, free_mm, NO_STRUCTURE)
-        return {"free_depth_mm": free_mm, "intrinsics": frame.intrinsics}
-    if edge_free is None:
-        raise ValueError("free_space_fields with structure classes needs the frame's edge-free labels")
-    ids = structure_ids_array(structure_class_ids)
-    table = _structure_table(tuple(ids.tolist()))
-    structure = np.empty(cells, dtype=np.uint8)
-    K.free_space_image(frame.depth, edge_free, frame.depth_scale, frame.min_depth_m, frame.max_depth_m, table,
-                       FREE_SPACE_CELL_PX, free_mm, structure)
-    return {"free_depth_mm": free_mm, "intrinsics": frame.intrinsics, "free_structure": structure,
-            "structure_class_ids": ids}
+class FastSteps(ReductionSteps):
+    """The reduction's steps (`tcsm.schemas.voxels.ReductionSteps`, their numpy definition) in
+    numba kernels, without the GIL: a frame of PARALLEL_MIN_PIXELS or more is grouped in two
+    halves at once, then merged."""
+
+    def groups(self, frame: Frame, voxel_size_m: float, rule: str, gamma: float,
+               depth_edge_ratio: float) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+        rule_code = K.RULE_WEIGHTED if rule == "weighted" else K.RULE_REPLACE
+        height = frame.intrinsics.height
+        labels = np.empty((height, frame.intrinsics.width), dtype=np.uint16)  # each half writes its rows
+        if frame.depth.size < PARALLEL_MIN_PIXELS or height < 2:
+            rows = slice(0, height)
+            return _reduce_rows(frame, voxel_size_m, rule_code, gamma, depth_edge_ratio, rows, True, labels), labels
+        half = height // 2
+        lower = _reduce_helpers.submit(_reduce_rows, frame, voxel_size_m, rule_code, gamma, depth_edge_ratio,
+                                       slice(half, height), True, labels[half:])
+        upper = _reduce_rows(frame, voxel_size_m, rule_code, gamma, depth_edge_ratio, slice(0, half), False,
+                             labels[:half])
+        lower_groups = lower.result()
+        total = len(upper[0]) + len(lower_groups[0])
+        size = 16
+        while size < 2 * total:
+            size *= 2
+        groups = (np.empty(total, np.int64), np.empty(total, np.uint16), np.empty(total, np.uint32),
+                  np.empty(total, np.float64), np.empty(total, np.float64))
+        count = K.merge_groups(*upper, *lower_groups, gamma, rule_code, np.empty(size, np.int32), *groups)
+        return tuple(a[:count] for a in groups), labels
+
+    def free_space_images(self, frame: Frame, edge_free: np.ndarray,
+                          structure_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """In one pass over the image."""
+        cells = free_space_shape(frame.intrinsics)
+        free_mm = np.empty(cells, dtype=np.uint16)
+        if not len(structure_ids):
+            K.free_space_image(frame.depth, frame.labels, frame.depth_scale, frame.min_depth_m, frame.max_depth_m,
+                               _NO_STRUCTURE_TABLE, FREE_SPACE_CELL_PX, free_mm, NO_STRUCTURE)
+            return free_mm, None
+        structure = np.empty(cells, dtype=np.uint8)
+        K.free_space_image(frame.depth, edge_free, frame.depth_scale, frame.min_depth_m, frame.max_depth_m,
+                           _structure_table(tuple(structure_ids.tolist())), FREE_SPACE_CELL_PX, free_mm, structure)
+        return free_mm, structure
 
 
-def free_space_image(frame: Frame) -> np.ndarray:
-    """`tcsm.schemas.voxels.free_space_image` in numba."""
-    return free_space_fields(frame, ())["free_depth_mm"]
+FAST_STEPS = FastSteps()
 
+
+def reduce_frame(frame: Frame, settings: MapSettings, structure_class_ids=()) -> VoxelObservation:
+    """The frame's voxel observation for a map with these settings (and, for cross-class free
+    space, its structure class ids): `VoxelObservation.from_frame` with the fast steps, in a few
+    milliseconds."""
+    return VoxelObservation.from_frame(frame, settings.voxel_size_m, settings.rule, settings.gamma,
+                                       settings.free_space, settings.depth_edge_ratio, structure_class_ids,
+                                       steps=FAST_STEPS)

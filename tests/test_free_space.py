@@ -36,7 +36,6 @@ from tcsm.server import kernels as K
 from tcsm.server import reduction
 from tcsm.server.map import SemanticMap
 from tcsm.server.map_types import MapSettings, RemovalsForgotten
-from tcsm.server.reduction import free_space_image as fast_free_space_image
 from tcsm.server.reduction import reduce_frame
 from tcsm.server.reference import ReferenceMap
 from tcsm.server.store import log_format
@@ -162,7 +161,8 @@ def test_the_free_space_image_is_the_nearest_depth_of_complete_cells(data, heigh
     frame = data.draw(frames(height, width))
     expected = free_space_image(frame)
     assert expected.shape == (-(-height // FREE_SPACE_CELL_PX), -(-width // FREE_SPACE_CELL_PX))
-    assert np.array_equal(fast_free_space_image(frame), expected)
+    fast, structure = reduction.FAST_STEPS.free_space_images(frame, frame.labels, np.zeros(0, np.uint16))
+    assert np.array_equal(fast, expected) and structure is None
 
 
 def chair_look(agent_seq: int, with_chair: bool, wall: int, chair: int):
