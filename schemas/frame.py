@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tcsm.schemas.camera import Intrinsics, IntrinsicsError, validate_pose
-from tcsm.schemas.codec import CodecError, array_from_wire, array_to_wire
+from tcsm.schemas.camera import Intrinsics, validate_pose
+from tcsm.schemas.codec import array_to_wire
 from tcsm.schemas.ids import ID_RULE, is_valid_id
 
 UNLABELED = 65535
@@ -115,8 +115,6 @@ class Frame:
         agent_seq, stamp_s = validate_agent(self.agent_id, self.agent_seq, self.stamp_s)
         object.__setattr__(self, "agent_seq", agent_seq)
         object.__setattr__(self, "stamp_s", stamp_s)
-        object.__setattr__(self, "agent_seq", int(self.agent_seq))
-        object.__setattr__(self, "stamp_s", float(self.stamp_s))
         object.__setattr__(self, "min_depth_m", float(self.min_depth_m))
         object.__setattr__(self, "max_depth_m", float(self.max_depth_m))
 
@@ -139,7 +137,8 @@ class Frame:
         return self.confidences.astype(np.float64) * self.confidence_scale
 
     def to_wire(self, *, binary: bool = True) -> dict:
-        """The frame as a wire tree (arrays as {dtype, shape, data}) for `tcsm.schemas.codec`."""
+        """The frame as a wire tree (arrays as {dtype, shape, data}) for `tcsm.schemas.codec`;
+        `tcsm.schemas.voxels.observation_from_wire` decodes it."""
         return {
             "kind": "frame",
             "depth": array_to_wire(self.depth, binary=binary),
@@ -154,66 +153,7 @@ class Frame:
             "max_depth_m": self.max_depth_m,
         }
 
-    @classmethod
-    def from_wire(cls, obj) -> Frame:
-        """Validate a decoded wire tree into a Frame; ObservationError names what is wrong.
-
-        `T_W_S` may be a 4x4 nested list or {"translation": [x, y, z], "quaternion_xyzw": [...]}.
-        """
-        fields = wire_fields(obj, "frame", required=("depth", "labels", "confidences", "intrinsics", "T_W_S",
-                                                     "agent_id", "agent_seq"),
-                             optional=("stamp_s", "min_depth_m", "max_depth_m"))
-        for name in ("depth", "labels", "confidences"):
-            fields[name] = wire_array(fields[name], name)
-        fields["intrinsics"] = intrinsics_from_wire(fields["intrinsics"])
-        pose = fields["T_W_S"]
-        if isinstance(pose, dict):
-            if set(pose) != {"translation", "quaternion_xyzw"}:
-                raise ObservationError("T_W_S as a map must have exactly translation and quaternion_xyzw")
-            fields["T_W_S"] = (pose["translation"], pose["quaternion_xyzw"])
-        elif isinstance(pose, np.ndarray):
-            fields["T_W_S"] = np.asarray(pose, dtype=np.float64)
-        return cls(**fields)
-
     def valid_mask(self) -> np.ndarray:
         """Pixels whose depth is finite, > 0 and within [min_depth_m, max_depth_m]."""
         d = self.depth_m()
         return (d > 0.0) & (d >= self.min_depth_m) & (d <= self.max_depth_m)
-
-
-def intrinsics_from_wire(intrinsics) -> Intrinsics:
-    """Intrinsics from their wire map (`Intrinsics.as_dict`); ObservationError names what is wrong."""
-    if not isinstance(intrinsics, dict) or set(intrinsics) != {"fx", "fy", "cx", "cy", "width", "height"}:
-        raise ObservationError("intrinsics must be a map with exactly fx, fy, cx, cy, width, height")
-    try:
-        return Intrinsics(**intrinsics)
-    except IntrinsicsError as error:
-        raise ObservationError(str(error)) from None
-
-
-def wire_fields(obj, kind: str, *, required: tuple, optional: tuple) -> dict:
-    """The fields of a wire tree of this kind, checked for missing and unknown names."""
-    if not isinstance(obj, dict):
-        raise ObservationError(f"a {kind} must be a map of fields, got {type(obj).__name__}")
-    fields = {k: v for k, v in obj.items() if k != "kind"}
-    if obj.get("kind", kind) != kind:
-        raise ObservationError(f"expected kind {kind!r}, got {obj.get('kind')!r}")
-    missing = [name for name in required if name not in fields]
-    if missing:
-        raise ObservationError(f"{kind} is missing field(s): {', '.join(missing)}")
-    unknown = sorted(set(fields) - set(required) - set(optional))
-    if unknown:
-        raise ObservationError(
-            f"{kind} has unknown field(s): {', '.join(unknown)}; allowed: {', '.join(required + optional)}"
-        )
-    return fields
-
-
-def wire_array(value, name: str) -> np.ndarray:
-    """An array field of a decoded wire tree (already an ndarray, or a still-encoded array map)."""
-    if isinstance(value, np.ndarray):
-        return value
-    try:
-        return array_from_wire(value, field=name)
-    except CodecError as error:
-        raise ObservationError(str(error)) from None

@@ -10,22 +10,15 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from tcsm.schemas.camera import Intrinsics, PoseError, backproject, validate_pose
-from tcsm.schemas.codec import array_to_wire
-from tcsm.schemas.frame import (
-    UNLABELED,
-    Frame,
-    ObservationError,
-    intrinsics_from_wire,
-    validate_agent,
-    wire_array,
-    wire_fields,
-)
+from tcsm.schemas.camera import Intrinsics, IntrinsicsError, PoseError, backproject, validate_pose
+from tcsm.schemas.codec import CodecError, array_from_wire, array_to_wire
+from tcsm.schemas.frame import UNLABELED, Frame, ObservationError, validate_agent
 
 BLOCK_SIZE = 8
 BLOCK_SHIFT = 3
@@ -241,6 +234,22 @@ class VoxelObservation:
         if rest.size and not (np.all(rest >= 0.0) and np.all(rest <= 1.0 + RANGE_TOLERANCE)):
             raise ObservationError("rest_weighted must be in [0, 1] in every labelled row")
 
+    @classmethod
+    def of_validated_fields(cls, **fields) -> VoxelObservation:
+        """The observation of fields that a VoxelObservation already validated, not checked again:
+        the store's log form of an observation it has just validated (`log_form`), so that an
+        observation is validated once, where it comes in."""
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = set(fields) - set(names)
+        if unknown:
+            raise TypeError(f"VoxelObservation has no field(s) {', '.join(sorted(unknown))}")
+        observation = object.__new__(cls)
+        for name, f in names.items():
+            value = fields[name] if name in fields else (
+                f.default if f.default is not dataclasses.MISSING else f.default_factory())
+            object.__setattr__(observation, name, value)
+        return observation
+
     def __len__(self) -> int:
         return int(self.voxel_index.shape[0])
 
@@ -262,19 +271,6 @@ class VoxelObservation:
             tree["free_structure"] = array_to_wire(self.free_structure, binary=binary)
             tree["structure_class_ids"] = array_to_wire(self.structure_class_ids, binary=binary)
         return tree
-
-    @classmethod
-    def from_wire(cls, obj) -> VoxelObservation:
-        """Validate a decoded wire tree into a VoxelObservation."""
-        fields = wire_fields(obj, "voxels", required=cls._ARRAYS + ("voxel_size_m", "rule", "gamma", "agent_id",
-                                                                    "agent_seq"),
-                             optional=("stamp_s", "T_W_S", "intrinsics", "depth_edge_ratio") + cls._FREE_ARRAYS)
-        for name in cls._ARRAYS + cls._FREE_ARRAYS:
-            if name in fields:
-                fields[name] = wire_array(fields[name], name)
-        if "intrinsics" in fields:
-            fields["intrinsics"] = intrinsics_from_wire(fields["intrinsics"])
-        return cls(**fields)
 
     @classmethod
     def from_frame(cls, frame: Frame, voxel_size_m: float, rule: str = DEFAULT_RULE,
@@ -485,11 +481,74 @@ def _as_array(name: str, value, dtypes: tuple) -> np.ndarray:
     return value
 
 
+# ------------------------------------------------------------------------- the wire
+# An observation's one way in: the codec (`unpackb`, `loads_json`) turns bytes into a tree whose
+# arrays are numpy arrays, then `observation_from_wire` turns the tree into a Frame or a
+# VoxelObservation, whose constructor validates it, once. Every transport (REST, the bus) and the
+# store's `wire` log rows come this way.
+
+_WIRE_FIELDS = {  # kind -> (required fields, optional fields), the wire tree's `kind` aside
+    "frame": (("depth", "labels", "confidences", "intrinsics", "T_W_S", "agent_id", "agent_seq"),
+              ("stamp_s", "min_depth_m", "max_depth_m")),
+    "voxels": (VoxelObservation._ARRAYS + ("voxel_size_m", "rule", "gamma", "agent_id", "agent_seq"),
+               ("stamp_s", "T_W_S", "intrinsics", "depth_edge_ratio") + VoxelObservation._FREE_ARRAYS),
+}
+_WIRE_ARRAYS = {
+    "frame": ("depth", "labels", "confidences"),
+    "voxels": VoxelObservation._ARRAYS + VoxelObservation._FREE_ARRAYS,
+}
+
+
 def observation_from_wire(obj) -> Frame | VoxelObservation:
-    """A frame or a voxel observation from a decoded wire tree, by its `kind` field."""
+    """A frame or a voxel observation from a decoded wire tree, by its `kind` field;
+    ObservationError names what is wrong. A frame's `T_W_S` may be a 4x4 nested list or
+    {"translation": [x, y, z], "quaternion_xyzw": [...]}."""
     kind = obj.get("kind") if isinstance(obj, dict) else None
-    if kind == "frame":
-        return Frame.from_wire(obj)
+    if kind not in _WIRE_FIELDS:
+        raise ObservationError(f"an observation must have kind 'frame' or 'voxels', got {kind!r}")
+    required, optional = _WIRE_FIELDS[kind]
+    fields = {k: v for k, v in obj.items() if k != "kind"}
+    missing = [name for name in required if name not in fields]
+    if missing:
+        raise ObservationError(f"{kind} is missing field(s): {', '.join(missing)}")
+    unknown = sorted(set(fields) - set(required) - set(optional))
+    if unknown:
+        raise ObservationError(
+            f"{kind} has unknown field(s): {', '.join(unknown)}; allowed: {', '.join(required + optional)}"
+        )
+    for name in _WIRE_ARRAYS[kind]:
+        if name in fields:
+            fields[name] = _wire_array(fields[name], name)
+    if "intrinsics" in fields:
+        fields["intrinsics"] = intrinsics_from_wire(fields["intrinsics"])
     if kind == "voxels":
-        return VoxelObservation.from_wire(obj)
-    raise ObservationError(f"an observation must have kind 'frame' or 'voxels', got {kind!r}")
+        return VoxelObservation(**fields)
+    pose = fields["T_W_S"]
+    if isinstance(pose, dict):
+        if set(pose) != {"translation", "quaternion_xyzw"}:
+            raise ObservationError("T_W_S as a map must have exactly translation and quaternion_xyzw")
+        fields["T_W_S"] = (pose["translation"], pose["quaternion_xyzw"])
+    elif isinstance(pose, np.ndarray):
+        fields["T_W_S"] = np.asarray(pose, dtype=np.float64)
+    return Frame(**fields)
+
+
+def intrinsics_from_wire(intrinsics) -> Intrinsics:
+    """Intrinsics from their wire map (`Intrinsics.as_dict`); ObservationError names what is wrong."""
+    if not isinstance(intrinsics, dict) or set(intrinsics) != {"fx", "fy", "cx", "cy", "width", "height"}:
+        raise ObservationError("intrinsics must be a map with exactly fx, fy, cx, cy, width, height")
+    try:
+        return Intrinsics(**intrinsics)
+    except IntrinsicsError as error:
+        raise ObservationError(str(error)) from None
+
+
+def _wire_array(value, name: str) -> np.ndarray:
+    """An array field of a wire tree: already an ndarray when the codec decoded the tree, still a
+    {dtype, shape, data} map in a tree built in Python (`to_wire()`)."""
+    if isinstance(value, np.ndarray):
+        return value
+    try:
+        return array_from_wire(value, field=name)
+    except CodecError as error:
+        raise ObservationError(str(error)) from None

@@ -28,11 +28,12 @@ import msgpack
 import numpy as np
 
 from tcsm.schemas.codec import CodecError, packb, unpackb
-from tcsm.schemas.frame import ObservationError, intrinsics_from_wire
+from tcsm.schemas.frame import ObservationError
 from tcsm.schemas.voxels import (
     MAX_VOXEL_COORD,
     MIN_VOXEL_COORD,
     VoxelObservation,
+    intrinsics_from_wire,
     observation_from_wire,
 )
 from tcsm.server import kernels as K
@@ -101,8 +102,10 @@ def _array(tree: dict, name: str, dtypes: tuple[type, ...], shape: tuple) -> np.
     return value
 
 
-def decode_compact(payload: bytes) -> VoxelObservation:
-    """The voxel observation of a compact payload; ObservationError or CodecError if malformed."""
+def decode_compact(payload: bytes, *, validated: bool = False) -> VoxelObservation:
+    """The voxel observation of a compact payload; ObservationError or CodecError if malformed.
+    `validated`: the payload was just encoded from a validated observation (`log_form`), whose
+    fields are not checked again."""
     tree = unpackb(payload)
     if not isinstance(tree, dict) or not set(COMPACT_FIELDS) <= set(tree) <= set(COMPACT_FIELDS + OPTIONAL_FIELDS):
         keys = sorted(tree) if isinstance(tree, dict) else type(tree).__name__
@@ -150,7 +153,7 @@ def decode_compact(payload: bytes) -> VoxelObservation:
         bits = _array(tree, "free_structure_bits", (np.uint8,), (-(-cells.size // 8),))
         fields["free_structure"] = np.unpackbits(bits, count=cells.size).reshape(cells.shape)
         fields["structure_class_ids"] = tree["structure_class_ids"]
-    return VoxelObservation(**fields)
+    return VoxelObservation.of_validated_fields(**fields) if validated else VoxelObservation(**fields)
 
 
 def decode(log_format: str, payload: bytes, what: str) -> VoxelObservation:
@@ -172,6 +175,7 @@ def decode(log_format: str, payload: bytes, what: str) -> VoxelObservation:
 
 def log_form(observation: VoxelObservation) -> tuple[bytes, VoxelObservation]:
     """The payload the store logs for an observation, and the observation that payload replays to
-    (what the writer applies, so the map in memory is the map a restart rebuilds)."""
+    (what the writer applies, so the map in memory is the map a restart rebuilds). `observation`
+    was validated where it came in (its constructor), so its log form is not checked again."""
     payload = encode(observation)
-    return payload, decode_compact(payload)
+    return payload, decode_compact(payload, validated=True)
