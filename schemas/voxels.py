@@ -370,7 +370,8 @@ def structure_ids_array(structure_class_ids) -> np.ndarray:
     return np.unique(np.asarray(list(structure_class_ids), dtype=np.uint16))
 
 
-def free_structure_image(frame: Frame, edge_free: np.ndarray, structure_ids: np.ndarray) -> np.ndarray:
+def free_structure_image(frame: Frame, edge_free: np.ndarray,
+                         structure_ids: np.ndarray) -> np.ndarray:
     """uint8 per free-space cell (`free_space_shape`): 1 where every pixel of the cell is valid and
     labelled, after depth edges (`edge_free`: the frame's `edge_free_labels`), with one of
     `structure_ids` (`structure_ids_array`), else 0.
@@ -408,9 +409,9 @@ class ReductionSteps:
         keys_sorted, labels_sorted = keys[order], labels[order]
         conf_sorted = confidences[order]
         if order.size:
-            starts = np.flatnonzero(
-                np.r_[True, (keys_sorted[1:] != keys_sorted[:-1]) | (labels_sorted[1:] != labels_sorted[:-1])]
-            )
+            changed = (keys_sorted[1:] != keys_sorted[:-1]) \
+                | (labels_sorted[1:] != labels_sorted[:-1])
+            starts = np.flatnonzero(np.r_[True, changed])
         else:
             starts = np.zeros(0, dtype=np.int64)
         counts = np.diff(np.r_[starts, order.size]).astype(np.int64)
@@ -441,7 +442,8 @@ class ReductionSteps:
                 winners = by_voxel[is_last]
                 keep[lab_idx] = False
                 keep[winners] = True
-                voxel_start = np.flatnonzero(np.r_[True, group_keys[by_voxel][1:] != group_keys[by_voxel][:-1]])
+                voxel_keys = group_keys[by_voxel]
+                voxel_start = np.flatnonzero(np.r_[True, voxel_keys[1:] != voxel_keys[:-1]])
                 totals = np.add.reduceat(counts[by_voxel], voxel_start)
                 n_labelled[winners] = totals
                 first_conf = first_conf.copy()
@@ -457,7 +459,8 @@ class ReductionSteps:
         # Rows in the order of each group's first pixel (the order the per-pixel loop meets them).
         row_order = np.argsort(first_pixel, kind="stable")
         return (group_keys[row_order], group_labels[row_order].astype(np.uint16),
-                group_n[row_order].astype(np.uint32), np.asarray(first_conf, dtype=np.float64)[row_order],
+                group_n[row_order].astype(np.uint32),
+                np.asarray(first_conf, dtype=np.float64)[row_order],
                 np.asarray(rest, dtype=np.float64)[row_order]), edge_free
 
     def free_space_images(self, frame: Frame, edge_free: np.ndarray,
@@ -465,7 +468,9 @@ class ReductionSteps:
         """The frame's free-space image (`free_space_image`) and, when the map has structure
         classes (`structure_ids`, as `structure_ids_array` gives them), its structure image
         (`free_structure_image`); None without them."""
-        structure = free_structure_image(frame, edge_free, structure_ids) if len(structure_ids) else None
+        structure = None
+        if len(structure_ids):
+            structure = free_structure_image(frame, edge_free, structure_ids)
         return free_space_image(frame), structure
 
 
@@ -490,8 +495,10 @@ def _as_array(name: str, value, dtypes: tuple) -> np.ndarray:
 _WIRE_FIELDS = {  # kind -> (required fields, optional fields), the wire tree's `kind` aside
     "frame": (("depth", "labels", "confidences", "intrinsics", "T_W_S", "agent_id", "agent_seq"),
               ("stamp_s", "min_depth_m", "max_depth_m")),
-    "voxels": (VoxelObservation._ARRAYS + ("voxel_size_m", "rule", "gamma", "agent_id", "agent_seq"),
-               ("stamp_s", "T_W_S", "intrinsics", "depth_edge_ratio") + VoxelObservation._FREE_ARRAYS),
+    "voxels": (VoxelObservation._ARRAYS
+               + ("voxel_size_m", "rule", "gamma", "agent_id", "agent_seq"),
+               ("stamp_s", "T_W_S", "intrinsics", "depth_edge_ratio")
+               + VoxelObservation._FREE_ARRAYS),
 }
 _WIRE_ARRAYS = {
     "frame": ("depth", "labels", "confidences"),
@@ -513,9 +520,8 @@ def observation_from_wire(obj) -> Frame | VoxelObservation:
         raise ObservationError(f"{kind} is missing field(s): {', '.join(missing)}")
     unknown = sorted(set(fields) - set(required) - set(optional))
     if unknown:
-        raise ObservationError(
-            f"{kind} has unknown field(s): {', '.join(unknown)}; allowed: {', '.join(required + optional)}"
-        )
+        raise ObservationError(f"{kind} has unknown field(s): {', '.join(unknown)}; "
+                               f"allowed: {', '.join(required + optional)}")
     for name in _WIRE_ARRAYS[kind]:
         if name in fields:
             fields[name] = _wire_array(fields[name], name)
@@ -526,7 +532,8 @@ def observation_from_wire(obj) -> Frame | VoxelObservation:
     pose = fields["T_W_S"]
     if isinstance(pose, dict):
         if set(pose) != {"translation", "quaternion_xyzw"}:
-            raise ObservationError("T_W_S as a map must have exactly translation and quaternion_xyzw")
+            raise ObservationError("T_W_S as a map must have exactly translation and "
+                                   "quaternion_xyzw")
         fields["T_W_S"] = (pose["translation"], pose["quaternion_xyzw"])
     elif isinstance(pose, np.ndarray):
         fields["T_W_S"] = np.asarray(pose, dtype=np.float64)
@@ -534,9 +541,12 @@ def observation_from_wire(obj) -> Frame | VoxelObservation:
 
 
 def intrinsics_from_wire(intrinsics) -> Intrinsics:
-    """Intrinsics from their wire map (`Intrinsics.as_dict`); ObservationError names what is wrong."""
-    if not isinstance(intrinsics, dict) or set(intrinsics) != {"fx", "fy", "cx", "cy", "width", "height"}:
-        raise ObservationError("intrinsics must be a map with exactly fx, fy, cx, cy, width, height")
+    """Intrinsics from their wire map (`Intrinsics.as_dict`); ObservationError names what is
+    wrong."""
+    names = {"fx", "fy", "cx", "cy", "width", "height"}
+    if not isinstance(intrinsics, dict) or set(intrinsics) != names:
+        raise ObservationError("intrinsics must be a map with exactly fx, fy, cx, cy, width, "
+                               "height")
     try:
         return Intrinsics(**intrinsics)
     except IntrinsicsError as error:

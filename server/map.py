@@ -252,7 +252,8 @@ class SemanticMap:
                     return None
                 structure_ids = structure_ids_array(structure_class_ids)
                 free_mm, structure = FAST_STEPS.free_space_images(f, labels, structure_ids)
-                return free_mm, f.intrinsics, f.T_W_S, structure, None if structure is None else structure_ids
+                ids = None if structure is None else structure_ids
+                return free_mm, f.intrinsics, f.T_W_S, structure, ids
         elif isinstance(observation, VoxelObservation):
             self._check_voxel_observation(observation)
             work = len(observation)

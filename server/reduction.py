@@ -42,9 +42,9 @@ class _ReduceScratch(threading.local):
             self.keys = np.empty(n_pixels, dtype=np.int64)
             self.table = np.empty(size, dtype=np.int32)
             self.table_generation = np.zeros(size, dtype=np.int32)
-            self.groups = (np.empty(n_pixels, np.int64), np.empty(n_pixels, np.uint16), np.empty(n_pixels, np.uint32),
-                           np.empty(n_pixels, np.float64), np.empty(n_pixels, np.float64),
-                           np.empty(n_pixels, np.int32))
+            self.groups = (np.empty(n_pixels, np.int64), np.empty(n_pixels, np.uint16),
+                           np.empty(n_pixels, np.uint32), np.empty(n_pixels, np.float64),
+                           np.empty(n_pixels, np.float64), np.empty(n_pixels, np.int32))
         self.generation += 1
         if self.generation == 2**31 - 1:
             self.table_generation[:] = 0
@@ -93,16 +93,22 @@ def valid_raw_range(depth_dtype: np.dtype, depth_scale: float, min_depth_m: floa
 def _key_arguments(frame: Frame) -> tuple[np.ndarray, np.ndarray, float, float]:
     """A frame's x / z row, y / z column and raw depth bounds, as `K.frame_keys` takes them."""
     x_row, y_column = _ray_factors(frame.intrinsics)
-    lo, hi = valid_raw_range(frame.depth.dtype, frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
-    return x_row, y_column, lo, hi
+    return (x_row, y_column) + _raw_range(frame)
 
 
-def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray, rows: slice = slice(None)) -> None:
+def _raw_range(frame: Frame) -> tuple[float, float]:
+    """`valid_raw_range` of the frame's depth encoding and limits."""
+    return valid_raw_range(frame.depth.dtype, frame.depth_scale, frame.min_depth_m,
+                           frame.max_depth_m)
+
+
+def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray,
+               rows: slice = slice(None)) -> None:
     """The packed voxel key of every pixel of `rows` into `keys` (-1 invalid pixel, -2 outside
     the key range)."""
     x_row, y_column, lo, hi = _key_arguments(frame)
-    K.frame_keys(frame.depth[rows], frame.depth_scale, x_row, y_column[rows], frame.T_W_S, lo, hi, voxel_size_m,
-                 keys)
+    K.frame_keys(frame.depth[rows], frame.depth_scale, x_row, y_column[rows], frame.T_W_S, lo, hi,
+                 voxel_size_m, keys)
 
 
 # A large frame's keys are computed in row bands, ahead of the pixel pass that consumes them in
@@ -141,8 +147,8 @@ class KeyBands:
 
     def _compute(self, band: int) -> None:
         start, end = self._rows[band], self._rows[band + 1]
-        K.frame_keys(self._depth[start:end], *self._arguments, self._y_column[start:end], *self._rest,
-                     self._keys[start * self._width:end * self._width])
+        K.frame_keys(self._depth[start:end], *self._arguments, self._y_column[start:end],
+                     *self._rest, self._keys[start * self._width:end * self._width])
         self._done[band] = True
 
     def compute_rest(self) -> None:
@@ -169,7 +175,8 @@ class KeyBands:
         band = min(bisect.bisect_right(self.ends, pixel), len(self.ends) - 1)
         if not self._done[band]:
             with self._condition:
-                compute_here = self._taken == band and self._error is None  # the bands before are done
+                # the bands before are done
+                compute_here = self._taken == band and self._error is None
                 if compute_here:
                     self._taken += 1
                 else:
@@ -179,7 +186,8 @@ class KeyBands:
                 self._compute(band)
         if self._error is not None:
             raise self._error
-        while band + 1 < len(self.ends) and self._done[band + 1]:  # one pass call for all the ready bands
+        # one pass call for all the ready bands
+        while band + 1 < len(self.ends) and self._done[band + 1]:
             band += 1
         return self.ends[band]
 
@@ -221,8 +229,8 @@ def _forget_key_helper() -> None:
 os.register_at_fork(after_in_child=_forget_key_helper)
 
 
-def _reduce_rows(frame: Frame, voxel_size_m: float, rule: int, gamma: float, depth_edge_ratio: float,
-                 rows: slice, copy: bool, labels_out: np.ndarray) -> tuple:
+def _reduce_rows(frame: Frame, voxel_size_m: float, rule: int, gamma: float,
+                 depth_edge_ratio: float, rows: slice, copy: bool, labels_out: np.ndarray) -> tuple:
     """The (voxel, class) groups of some rows of a frame (`rule`: K.RULE_WEIGHTED or
     K.RULE_REPLACE): key, class, n, first, rest arrays (views of this thread's scratch unless
     `copy`); the rows' edge-free labels go to `labels_out`."""
@@ -232,7 +240,8 @@ def _reduce_rows(frame: Frame, voxel_size_m: float, rule: int, gamma: float, dep
     keys = scratch.keys[:n_pixels]
     frame_keys(frame, voxel_size_m, keys, rows)
     if np.any(keys == -2):
-        raise ObservationError(f"frame reaches outside the map's range of +-{KEY_OFFSET * voxel_size_m:.0f} m")
+        raise ObservationError(f"frame reaches outside the map's range of "
+                               f"+-{KEY_OFFSET * voxel_size_m:.0f} m")
     labels = edge_free_labels(frame, depth_edge_ratio, rows, out=labels_out)
     count = K.frame_groups(
         keys, width, labels, np.ascontiguousarray(frame.confidences[rows]),
@@ -244,7 +253,8 @@ def _reduce_rows(frame: Frame, voxel_size_m: float, rule: int, gamma: float, dep
 def edge_free_labels(frame: Frame, depth_edge_ratio: float, rows: slice = slice(None),
                      out: np.ndarray | None = None) -> np.ndarray:
     """`tcsm.schemas.voxels.edge_free_labels` of some rows, in numba (about 1 ms for 640 x 480)."""
-    if depth_edge_ratio == 0.0 or not np.any(frame.labels[rows] != UNLABELED):  # no label to drop (0.1 ms)
+    # no label to drop (0.1 ms)
+    if depth_edge_ratio == 0.0 or not np.any(frame.labels[rows] != UNLABELED):
         if out is None:
             return np.ascontiguousarray(frame.labels[rows])
         out[...] = frame.labels[rows]
@@ -252,10 +262,11 @@ def edge_free_labels(frame: Frame, depth_edge_ratio: float, rows: slice = slice(
     start, end, _ = rows.indices(frame.intrinsics.height)
     if out is None:
         out = np.empty((max(0, end - start), frame.intrinsics.width), dtype=np.uint16)
-    lo, hi = valid_raw_range(frame.depth.dtype, frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
-    identities = (np.inf, -np.inf) if frame.depth.dtype == np.float32 else (np.iinfo(frame.depth.dtype).max, 0)
-    low_identity, high_identity = (frame.depth.dtype.type(v) for v in identities)
-    K.edge_free_labels(frame.depth, frame.labels, frame.depth.dtype.type(lo), frame.depth.dtype.type(hi), low_identity,
+    lo, hi = _raw_range(frame)
+    raw = frame.depth.dtype
+    identities = (np.inf, -np.inf) if raw == np.float32 else (np.iinfo(raw).max, 0)
+    low_identity, high_identity = (raw.type(v) for v in identities)
+    K.edge_free_labels(frame.depth, frame.labels, raw.type(lo), raw.type(hi), low_identity,
                        high_identity, depth_edge_ratio, start, end, out)
     return out
 
@@ -281,15 +292,15 @@ class FastSteps(ReductionSteps):
                depth_edge_ratio: float) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
         rule_code = K.RULE_WEIGHTED if rule == "weighted" else K.RULE_REPLACE
         height = frame.intrinsics.height
-        labels = np.empty((height, frame.intrinsics.width), dtype=np.uint16)  # each half writes its rows
+        # the edge-free labels: each half writes its rows
+        labels = np.empty((height, frame.intrinsics.width), dtype=np.uint16)
+        settings = (voxel_size_m, rule_code, gamma, depth_edge_ratio)
         if frame.depth.size < PARALLEL_MIN_PIXELS or height < 2:
-            rows = slice(0, height)
-            return _reduce_rows(frame, voxel_size_m, rule_code, gamma, depth_edge_ratio, rows, True, labels), labels
+            return _reduce_rows(frame, *settings, slice(0, height), True, labels), labels
         half = height // 2
-        lower = _reduce_helpers.submit(_reduce_rows, frame, voxel_size_m, rule_code, gamma, depth_edge_ratio,
-                                       slice(half, height), True, labels[half:])
-        upper = _reduce_rows(frame, voxel_size_m, rule_code, gamma, depth_edge_ratio, slice(0, half), False,
-                             labels[:half])
+        lower = _reduce_helpers.submit(_reduce_rows, frame, *settings, slice(half, height), True,
+                                       labels[half:])
+        upper = _reduce_rows(frame, *settings, slice(0, half), False, labels[:half])
         lower_groups = lower.result()
         total = len(upper[0]) + len(lower_groups[0])
         size = 16
@@ -297,7 +308,8 @@ class FastSteps(ReductionSteps):
             size *= 2
         groups = (np.empty(total, np.int64), np.empty(total, np.uint16), np.empty(total, np.uint32),
                   np.empty(total, np.float64), np.empty(total, np.float64))
-        count = K.merge_groups(*upper, *lower_groups, gamma, rule_code, np.empty(size, np.int32), *groups)
+        count = K.merge_groups(*upper, *lower_groups, gamma, rule_code, np.empty(size, np.int32),
+                               *groups)
         return tuple(a[:count] for a in groups), labels
 
     def free_space_images(self, frame: Frame, edge_free: np.ndarray,
@@ -305,13 +317,15 @@ class FastSteps(ReductionSteps):
         """In one pass over the image."""
         cells = free_space_shape(frame.intrinsics)
         free_mm = np.empty(cells, dtype=np.uint16)
+        limits = (frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
         if not len(structure_ids):
-            K.free_space_image(frame.depth, frame.labels, frame.depth_scale, frame.min_depth_m, frame.max_depth_m,
-                               _NO_STRUCTURE_TABLE, FREE_SPACE_CELL_PX, free_mm, NO_STRUCTURE)
+            K.free_space_image(frame.depth, frame.labels, *limits, _NO_STRUCTURE_TABLE,
+                               FREE_SPACE_CELL_PX, free_mm, NO_STRUCTURE)
             return free_mm, None
         structure = np.empty(cells, dtype=np.uint8)
-        K.free_space_image(frame.depth, edge_free, frame.depth_scale, frame.min_depth_m, frame.max_depth_m,
-                           _structure_table(tuple(structure_ids.tolist())), FREE_SPACE_CELL_PX, free_mm, structure)
+        table = _structure_table(tuple(structure_ids.tolist()))
+        K.free_space_image(frame.depth, edge_free, *limits, table, FREE_SPACE_CELL_PX, free_mm,
+                           structure)
         return free_mm, structure
 
 
@@ -323,5 +337,5 @@ def reduce_frame(frame: Frame, settings: MapSettings, structure_class_ids=()) ->
     space, its structure class ids): `VoxelObservation.from_frame` with the fast steps, in a few
     milliseconds."""
     return VoxelObservation.from_frame(frame, settings.voxel_size_m, settings.rule, settings.gamma,
-                                       settings.free_space, settings.depth_edge_ratio, structure_class_ids,
-                                       steps=FAST_STEPS)
+                                       settings.free_space, settings.depth_edge_ratio,
+                                       structure_class_ids, steps=FAST_STEPS)

@@ -51,7 +51,8 @@ class ReferenceMap:
     """voxel index (i, j, k) -> ReferenceVoxel, updated pixel by pixel."""
 
     def __init__(self, voxel_size_m: float = DEFAULT_VOXEL_SIZE_M, rule: str = DEFAULT_RULE,
-                 gamma: float = DEFAULT_GAMMA, max_classes: int = DEFAULT_MAX_CLASSES, free_space: str = "off",
+                 gamma: float = DEFAULT_GAMMA, max_classes: int = DEFAULT_MAX_CLASSES,
+                 free_space: str = "off",
                  depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO, structure_class_ids=()) -> None:
         self.voxel_size_m = voxel_size_m
         self.structure_class_ids = frozenset(int(s) for s in structure_class_ids)

@@ -78,7 +78,8 @@ def test_the_kernel_is_the_schemas_rule_on_any_rows(frame, ratio, data):
     assert np.array_equal(reduction.edge_free_labels(frame, ratio), expected)
     start = data.draw(st.integers(0, frame.intrinsics.height))
     end = data.draw(st.integers(start, frame.intrinsics.height))
-    assert np.array_equal(reduction.edge_free_labels(frame, ratio, slice(start, end)), expected[start:end])
+    assert np.array_equal(reduction.edge_free_labels(frame, ratio, slice(start, end)),
+                          expected[start:end])
     # what the rule drops is labels at valid pixels, never anything else
     dropped = (expected == UNLABELED) & (frame.labels != UNLABELED)
     assert np.array_equal(dropped, depth_edges(frame, ratio) & (frame.labels != UNLABELED))

@@ -161,7 +161,8 @@ def test_the_free_space_image_is_the_nearest_depth_of_complete_cells(data, heigh
     frame = data.draw(frames(height, width))
     expected = free_space_image(frame)
     assert expected.shape == (-(-height // FREE_SPACE_CELL_PX), -(-width // FREE_SPACE_CELL_PX))
-    fast, structure = reduction.FAST_STEPS.free_space_images(frame, frame.labels, np.zeros(0, np.uint16))
+    no_structure = np.zeros(0, np.uint16)
+    fast, structure = reduction.FAST_STEPS.free_space_images(frame, frame.labels, no_structure)
     assert np.array_equal(fast, expected) and structure is None
 
 

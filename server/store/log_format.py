@@ -153,7 +153,9 @@ def decode_compact(payload: bytes, *, validated: bool = False) -> VoxelObservati
         bits = _array(tree, "free_structure_bits", (np.uint8,), (-(-cells.size // 8),))
         fields["free_structure"] = np.unpackbits(bits, count=cells.size).reshape(cells.shape)
         fields["structure_class_ids"] = tree["structure_class_ids"]
-    return VoxelObservation.of_validated_fields(**fields) if validated else VoxelObservation(**fields)
+    if validated:
+        return VoxelObservation.of_validated_fields(**fields)
+    return VoxelObservation(**fields)
 
 
 def decode(log_format: str, payload: bytes, what: str) -> VoxelObservation:
