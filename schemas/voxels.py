@@ -1,4 +1,5 @@
-"""Voxel and block indexing, update-rule names, and voxel observations.
+"""Voxel and block indexing, update-rule names and a map's defaults, voxel observations, the
+reduction of a frame to one, and the one decoder of an observation's wire tree.
 
 - `voxel_index = floor(p_W / voxel_size_m)` as int32 triples; blocks are 8x8x8 voxels and
   `block_index = voxel_index >> 3` (an arithmetic shift, so it floors for negative indices too).
@@ -6,6 +7,9 @@
   [-2**20, 2**20) voxels: +-52 km at 5 cm voxels, +-10.4 km at 1 cm.
 - A `VoxelObservation` is a frame reduced to one row per (voxel, class) group (docs/ARCHITECTURE.md
   "The TCSM update"): applying it to a map gives the same result as applying the frame.
+  `VoxelObservation.from_frame` is the one definition of that reduction; its steps are computed
+  by `ReductionSteps` here (numpy) or by the server's numba subclass.
+- `observation_from_wire` turns a decoded wire tree into a Frame or a VoxelObservation.
 """
 
 from __future__ import annotations
@@ -279,8 +283,10 @@ class VoxelObservation:
                    structure_class_ids=(), steps: ReductionSteps | None = None) -> VoxelObservation:
         """Reduce a frame to its voxel observation for a map with these settings; a `decay` map's
         `structure_class_ids` (its labels named in palette.STRUCTURE_CLASSES) give it cross-class
-        free space. The one definition of the reduction: `steps` computes its steps, numpy's
-        (`ReductionSteps`) by default, the server's numba kernels in `tcsm.server.reduction`."""
+        free space. `free_space` is `off` unless given (an observation without free-space images,
+        which any map takes), not a new map's DEFAULT_FREE_SPACE: pass the map's. The one
+        definition of the reduction: `steps` computes its steps, numpy's (`ReductionSteps`) by
+        default, the server's numba kernels in `tcsm.server.reduction`."""
         rule, gamma = validate_rule(rule, gamma)
         free_space = validate_free_space(free_space)
         depth_edge_ratio = validate_depth_edge_ratio(depth_edge_ratio)
