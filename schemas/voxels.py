@@ -1,4 +1,5 @@
-"""Voxel and block indexing, update-rule names, and voxel observations.
+"""Voxel and block indexing, update-rule names and a map's defaults, voxel observations, the
+reduction of a frame to one, and the one decoder of an observation's wire tree.
 
 - `voxel_index = floor(p_W / voxel_size_m)` as int32 triples; blocks are 8x8x8 voxels and
   `block_index = voxel_index >> 3` (an arithmetic shift, so it floors for negative indices too).
@@ -6,26 +7,22 @@
   [-2**20, 2**20) voxels: +-52 km at 5 cm voxels, +-10.4 km at 1 cm.
 - A `VoxelObservation` is a frame reduced to one row per (voxel, class) group (docs/ARCHITECTURE.md
   "The TCSM update"): applying it to a map gives the same result as applying the frame.
+  `VoxelObservation.from_frame` is the one definition of that reduction; its steps are computed
+  by `ReductionSteps` here (numpy) or by the server's numba subclass.
+- `observation_from_wire` turns a decoded wire tree into a Frame or a VoxelObservation.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from tcsm.schemas.camera import Intrinsics, PoseError, backproject, validate_pose
-from tcsm.schemas.codec import array_to_wire
-from tcsm.schemas.frame import (
-    UNLABELED,
-    Frame,
-    ObservationError,
-    intrinsics_from_wire,
-    validate_agent,
-    wire_array,
-    wire_fields,
-)
+from tcsm.schemas.camera import Intrinsics, IntrinsicsError, PoseError, backproject, validate_pose
+from tcsm.schemas.codec import CodecError, array_from_wire, array_to_wire
+from tcsm.schemas.frame import UNLABELED, Frame, ObservationError, validate_agent
 
 BLOCK_SIZE = 8
 BLOCK_SHIFT = 3
@@ -35,6 +32,17 @@ MIN_VOXEL_COORD = -KEY_OFFSET
 MAX_VOXEL_COORD = KEY_OFFSET - 1
 
 RULES = ("weighted", "replace")
+
+# A map's settings when its creator names none, and their bounds: the one definition that the
+# API's `MapCreate`, the server's `MapSettings`, the reduction, the literal reference and the
+# agent's experiments take. The paper's update: 5 cm voxels, the weighted rule with gamma 0.2 and
+# at most 8 classes per voxel (`DEFAULT_FREE_SPACE` and `DEFAULT_DEPTH_EDGE_RATIO` are below).
+DEFAULT_VOXEL_SIZE_M = 0.05
+MIN_VOXEL_SIZE_M, MAX_VOXEL_SIZE_M = 0.001, 10
+DEFAULT_RULE = "weighted"
+DEFAULT_GAMMA = 0.2
+DEFAULT_MAX_CLASSES = 8
+MAX_CLASSES_LIMIT = 64  # the most classes a map may keep per voxel
 
 # Free-space evidence (the map setting `free_space`; docs/ARCHITECTURE.md "Free space"). `off` is
 # the paper's update; with `decay` an observation lowers the voxels its depth saw through.
@@ -230,6 +238,22 @@ class VoxelObservation:
         if rest.size and not (np.all(rest >= 0.0) and np.all(rest <= 1.0 + RANGE_TOLERANCE)):
             raise ObservationError("rest_weighted must be in [0, 1] in every labelled row")
 
+    @classmethod
+    def of_validated_fields(cls, **fields) -> VoxelObservation:
+        """The observation of fields that a VoxelObservation already validated, not checked again:
+        the store's log form of an observation it has just validated (`log_form`), so that an
+        observation is validated once, where it comes in."""
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = set(fields) - set(names)
+        if unknown:
+            raise TypeError(f"VoxelObservation has no field(s) {', '.join(sorted(unknown))}")
+        observation = object.__new__(cls)
+        for name, f in names.items():
+            value = fields[name] if name in fields else (
+                f.default if f.default is not dataclasses.MISSING else f.default_factory())
+            object.__setattr__(observation, name, value)
+        return observation
+
     def __len__(self) -> int:
         return int(self.voxel_index.shape[0])
 
@@ -253,103 +277,33 @@ class VoxelObservation:
         return tree
 
     @classmethod
-    def from_wire(cls, obj) -> VoxelObservation:
-        """Validate a decoded wire tree into a VoxelObservation."""
-        fields = wire_fields(obj, "voxels", required=cls._ARRAYS + ("voxel_size_m", "rule", "gamma", "agent_id",
-                                                                    "agent_seq"),
-                             optional=("stamp_s", "T_W_S", "intrinsics", "depth_edge_ratio") + cls._FREE_ARRAYS)
-        for name in cls._ARRAYS + cls._FREE_ARRAYS:
-            if name in fields:
-                fields[name] = wire_array(fields[name], name)
-        if "intrinsics" in fields:
-            fields["intrinsics"] = intrinsics_from_wire(fields["intrinsics"])
-        return cls(**fields)
-
-    @classmethod
-    def from_frame(cls, frame: Frame, voxel_size_m: float, rule: str = "weighted",
-                   gamma: float = 0.2, free_space: str = "off",
+    def from_frame(cls, frame: Frame, voxel_size_m: float, rule: str = DEFAULT_RULE,
+                   gamma: float = DEFAULT_GAMMA, free_space: str = "off",
                    depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO,
-                   structure_class_ids=()) -> VoxelObservation:
+                   structure_class_ids=(), steps: ReductionSteps | None = None) -> VoxelObservation:
         """Reduce a frame to its voxel observation for a map with these settings; a `decay` map's
         `structure_class_ids` (its labels named in palette.STRUCTURE_CLASSES) give it cross-class
-        free space."""
+        free space. `free_space` is `off` unless given (an observation without free-space images,
+        which any map takes), not a new map's DEFAULT_FREE_SPACE: pass the map's. The one
+        definition of the reduction: `steps` computes its steps, numpy's (`ReductionSteps`) by
+        default, the server's numba kernels in `tcsm.server.reduction`."""
         rule, gamma = validate_rule(rule, gamma)
         free_space = validate_free_space(free_space)
         depth_edge_ratio = validate_depth_edge_ratio(depth_edge_ratio)
-        pixel = np.flatnonzero(frame.valid_mask())
-        points_W = backproject(frame.depth_m(), frame.intrinsics, frame.T_W_S).reshape(-1, 3)[pixel]
-        keys = pack_keys(voxel_index(points_W, voxel_size_m))
-        labels = edge_free_labels(frame, depth_edge_ratio).reshape(-1)[pixel]
-        confidences = frame.confidences_float().reshape(-1)[pixel]
-        # Sort by (voxel, class), stable so each group keeps pixel order.
-        order = np.lexsort((labels, keys))
-        keys_sorted, labels_sorted = keys[order], labels[order]
-        conf_sorted = confidences[order]
-        if order.size:
-            starts = np.flatnonzero(
-                np.r_[True, (keys_sorted[1:] != keys_sorted[:-1]) | (labels_sorted[1:] != labels_sorted[:-1])]
-            )
-        else:
-            starts = np.zeros(0, dtype=np.int64)
-        counts = np.diff(np.r_[starts, order.size]).astype(np.int64)
-        group_of = np.repeat(np.arange(starts.size), counts)
-        position = np.arange(order.size) - starts[group_of]  # 0-based position i - 1
-        first_pixel = order[starts]
-        first_conf = conf_sorted[starts] if starts.size else np.zeros(0)
-        n_of = counts[group_of]
-        if rule == "weighted":
-            weight = gamma * (1.0 - gamma) ** (n_of - 1 - position)
-            weight[position == 0] = 0.0
-            rest = np.bincount(group_of, weights=weight * conf_sorted, minlength=starts.size)
-            group_keys, group_labels, group_n = keys_sorted[starts], labels_sorted[starts], counts
-        else:
-            group_keys, group_labels = keys_sorted[starts], labels_sorted[starts]
-            group_n, rest = counts, np.zeros(starts.size)
-            # replace: per voxel keep one labelled row, its last labelled pixel's class.
-            last_pixel = order[starts + counts - 1]
-            last_conf = conf_sorted[starts + counts - 1]
-            labelled = group_labels != UNLABELED
-            lab_idx = np.flatnonzero(labelled)
-            keep = np.ones(starts.size, dtype=bool)
-            n_labelled = np.zeros(starts.size, dtype=np.int64)
-            if lab_idx.size:
-                # among the labelled groups of a voxel, the one whose last pixel is latest wins
-                by_voxel = lab_idx[np.lexsort((last_pixel[lab_idx], group_keys[lab_idx]))]
-                is_last = np.r_[group_keys[by_voxel][1:] != group_keys[by_voxel][:-1], True]
-                winners = by_voxel[is_last]
-                keep[lab_idx] = False
-                keep[winners] = True
-                voxel_start = np.flatnonzero(np.r_[True, group_keys[by_voxel][1:] != group_keys[by_voxel][:-1]])
-                totals = np.add.reduceat(counts[by_voxel], voxel_start)
-                n_labelled[winners] = totals
-                first_conf = first_conf.copy()
-                first_conf[winners] = last_conf[winners]
-            group_n = np.where(labelled, n_labelled, counts)
-            group_keys, group_labels = group_keys[keep], group_labels[keep]
-            group_n, rest, first_conf = group_n[keep], rest[keep], first_conf[keep]
-            first_pixel = first_pixel[keep]
-        # UNLABELED rows carry geometry only: their confidences are 0.
-        geometry_only = group_labels == UNLABELED
-        first_conf = np.where(geometry_only, 0.0, first_conf)
-        rest = np.where(geometry_only, 0.0, rest)
-        # Rows in the order of each group's first pixel (the order the per-pixel loop meets them).
-        row_order = np.argsort(first_pixel, kind="stable")
-        return cls(
-            voxel_index=unpack_keys(group_keys[row_order]),
-            class_id=group_labels[row_order].astype(np.uint16),
-            n=group_n[row_order].astype(np.uint32),
-            first_confidence=np.asarray(first_conf, dtype=np.float64)[row_order],
-            rest_weighted=np.asarray(rest, dtype=np.float64)[row_order],
-            voxel_size_m=float(voxel_size_m),
-            rule=rule,
-            gamma=gamma,
-            agent_id=frame.agent_id,
-            agent_seq=frame.agent_seq,
-            stamp_s=frame.stamp_s,
-            T_W_S=frame.T_W_S,
-            depth_edge_ratio=depth_edge_ratio,
-            **free_space_fields(frame, free_space, depth_edge_ratio, structure_class_ids),
-        )
+        steps = NUMPY_STEPS if steps is None else steps
+        (keys, class_id, n, first, rest), edge_free = steps.groups(frame, voxel_size_m, rule, gamma,
+                                                                    depth_edge_ratio)
+        free: dict = {}
+        if free_space == "decay":
+            structure_ids = structure_ids_array(structure_class_ids)
+            free_depth_mm, structure = steps.free_space_images(frame, edge_free, structure_ids)
+            free.update(free_depth_mm=free_depth_mm, intrinsics=frame.intrinsics)
+            if structure is not None:
+                free.update(free_structure=structure, structure_class_ids=structure_ids)
+        return cls(voxel_index=unpack_keys(keys), class_id=class_id, n=n, first_confidence=first,
+                   rest_weighted=rest, voxel_size_m=float(voxel_size_m), rule=rule, gamma=gamma,
+                   agent_id=frame.agent_id, agent_seq=frame.agent_seq, stamp_s=frame.stamp_s,
+                   T_W_S=frame.T_W_S, depth_edge_ratio=depth_edge_ratio, **free)
 
 
 def validate_depth_edge_ratio(ratio) -> float:
@@ -393,19 +347,6 @@ def validate_free_space(free_space: str) -> str:
     return free_space
 
 
-def free_space_fields(frame: Frame, free_space: str, depth_edge_ratio: float, structure_class_ids) -> dict:
-    """A voxel observation's free-space fields for a map with these settings: none for `off`; the
-    free-space image and its camera for `decay`, and the structure image with the ids it was made
-    with when the map has structure classes."""
-    if free_space != "decay":
-        return {}
-    fields = {"free_depth_mm": free_space_image(frame), "intrinsics": frame.intrinsics}
-    if len(structure_class_ids):
-        fields.update(free_structure=free_structure_image(frame, structure_class_ids, depth_edge_ratio),
-                      structure_class_ids=structure_ids_array(structure_class_ids))
-    return fields
-
-
 def free_space_shape(intrinsics: Intrinsics) -> tuple[int, int]:
     """The free-space image's (rows, columns) of cells for an image."""
     return (-(-intrinsics.height // FREE_SPACE_CELL_PX), -(-intrinsics.width // FREE_SPACE_CELL_PX))
@@ -435,18 +376,111 @@ def structure_ids_array(structure_class_ids) -> np.ndarray:
     return np.unique(np.asarray(list(structure_class_ids), dtype=np.uint16))
 
 
-def free_structure_image(frame: Frame, structure_class_ids, depth_edge_ratio: float) -> np.ndarray:
+def free_structure_image(frame: Frame, edge_free: np.ndarray,
+                         structure_ids: np.ndarray) -> np.ndarray:
     """uint8 per free-space cell (`free_space_shape`): 1 where every pixel of the cell is valid and
-    labelled, after depth edges (`edge_free_labels`), with one of `structure_class_ids`, else 0.
+    labelled, after depth edges (`edge_free`: the frame's `edge_free_labels`), with one of
+    `structure_ids` (`structure_ids_array`), else 0.
     Where such a cell lies behind a voxel of another class, the floor or wall was seen where an
     object stood (docs/ARCHITECTURE.md "Free space")."""
     cell = FREE_SPACE_CELL_PX
     rows, cols = free_space_shape(frame.intrinsics)
     structure = np.ones((rows * cell, cols * cell), dtype=bool)  # the padding: no pixel, no objection
     height, width = frame.depth.shape
-    labels = edge_free_labels(frame, depth_edge_ratio)
-    structure[:height, :width] = frame.valid_mask() & np.isin(labels, structure_ids_array(structure_class_ids))
+    structure[:height, :width] = frame.valid_mask() & np.isin(edge_free, structure_ids)
     return structure.reshape(rows, cell, cols, cell).all(axis=(1, 3)).astype(np.uint8)
+
+
+class ReductionSteps:
+    """How the steps of a frame's reduction (`VoxelObservation.from_frame`) are computed: here in
+    numpy, the definition, and all a client or an agent needs. The server's subclass
+    (`tcsm.server.reduction.FastSteps`) computes the same numbers with numba kernels, about 50
+    times faster; tests/test_map.py, tests/test_free_space.py and tests/test_depth_edges.py hold
+    the two equal."""
+
+    def groups(self, frame: Frame, voxel_size_m: float, rule: str, gamma: float,
+               depth_edge_ratio: float) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+        """The frame's (voxel, class) groups as (packed voxel key int64, class uint16, n uint32,
+        first confidence float64, rest weighted float64), one row per `VoxelObservation` row (under
+        the weighted rule in the order of each group's first pixel), with the frame's labels after
+        depth edges (`edge_free_labels`)."""
+        pixel = np.flatnonzero(frame.valid_mask())
+        points_W = backproject(frame.depth_m(), frame.intrinsics, frame.T_W_S).reshape(-1, 3)[pixel]
+        keys = pack_keys(voxel_index(points_W, voxel_size_m))
+        edge_free = edge_free_labels(frame, depth_edge_ratio)
+        labels = edge_free.reshape(-1)[pixel]
+        confidences = frame.confidences_float().reshape(-1)[pixel]
+        # Sort by (voxel, class), stable so each group keeps pixel order.
+        order = np.lexsort((labels, keys))
+        keys_sorted, labels_sorted = keys[order], labels[order]
+        conf_sorted = confidences[order]
+        if order.size:
+            changed = (keys_sorted[1:] != keys_sorted[:-1]) \
+                | (labels_sorted[1:] != labels_sorted[:-1])
+            starts = np.flatnonzero(np.r_[True, changed])
+        else:
+            starts = np.zeros(0, dtype=np.int64)
+        counts = np.diff(np.r_[starts, order.size]).astype(np.int64)
+        group_of = np.repeat(np.arange(starts.size), counts)
+        position = np.arange(order.size) - starts[group_of]  # 0-based position i - 1
+        first_pixel = order[starts]
+        first_conf = conf_sorted[starts] if starts.size else np.zeros(0)
+        n_of = counts[group_of]
+        if rule == "weighted":
+            weight = gamma * (1.0 - gamma) ** (n_of - 1 - position)
+            weight[position == 0] = 0.0
+            rest = np.bincount(group_of, weights=weight * conf_sorted, minlength=starts.size)
+            group_keys, group_labels, group_n = keys_sorted[starts], labels_sorted[starts], counts
+        else:
+            group_keys, group_labels = keys_sorted[starts], labels_sorted[starts]
+            group_n, rest = counts, np.zeros(starts.size)
+            # replace: per voxel keep one labelled row, its last labelled pixel's class.
+            last_pixel = order[starts + counts - 1]
+            last_conf = conf_sorted[starts + counts - 1]
+            labelled = group_labels != UNLABELED
+            lab_idx = np.flatnonzero(labelled)
+            keep = np.ones(starts.size, dtype=bool)
+            n_labelled = np.zeros(starts.size, dtype=np.int64)
+            if lab_idx.size:
+                # among the labelled groups of a voxel, the one whose last pixel is latest wins
+                by_voxel = lab_idx[np.lexsort((last_pixel[lab_idx], group_keys[lab_idx]))]
+                is_last = np.r_[group_keys[by_voxel][1:] != group_keys[by_voxel][:-1], True]
+                winners = by_voxel[is_last]
+                keep[lab_idx] = False
+                keep[winners] = True
+                voxel_keys = group_keys[by_voxel]
+                voxel_start = np.flatnonzero(np.r_[True, voxel_keys[1:] != voxel_keys[:-1]])
+                totals = np.add.reduceat(counts[by_voxel], voxel_start)
+                n_labelled[winners] = totals
+                first_conf = first_conf.copy()
+                first_conf[winners] = last_conf[winners]
+            group_n = np.where(labelled, n_labelled, counts)
+            group_keys, group_labels = group_keys[keep], group_labels[keep]
+            group_n, rest, first_conf = group_n[keep], rest[keep], first_conf[keep]
+            first_pixel = first_pixel[keep]
+        # UNLABELED rows carry geometry only: their confidences are 0.
+        geometry_only = group_labels == UNLABELED
+        first_conf = np.where(geometry_only, 0.0, first_conf)
+        rest = np.where(geometry_only, 0.0, rest)
+        # Rows in the order of each group's first pixel (the order the per-pixel loop meets them).
+        row_order = np.argsort(first_pixel, kind="stable")
+        return (group_keys[row_order], group_labels[row_order].astype(np.uint16),
+                group_n[row_order].astype(np.uint32),
+                np.asarray(first_conf, dtype=np.float64)[row_order],
+                np.asarray(rest, dtype=np.float64)[row_order]), edge_free
+
+    def free_space_images(self, frame: Frame, edge_free: np.ndarray,
+                          structure_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """The frame's free-space image (`free_space_image`) and, when the map has structure
+        classes (`structure_ids`, as `structure_ids_array` gives them), its structure image
+        (`free_structure_image`); None without them."""
+        structure = None
+        if len(structure_ids):
+            structure = free_structure_image(frame, edge_free, structure_ids)
+        return free_space_image(frame), structure
+
+
+NUMPY_STEPS = ReductionSteps()
 
 
 def _as_array(name: str, value, dtypes: tuple) -> np.ndarray:
@@ -458,11 +492,79 @@ def _as_array(name: str, value, dtypes: tuple) -> np.ndarray:
     return value
 
 
+# ------------------------------------------------------------------------- the wire
+# An observation's one way in: the codec (`unpackb`, `loads_json`) turns bytes into a tree whose
+# arrays are numpy arrays, then `observation_from_wire` turns the tree into a Frame or a
+# VoxelObservation, whose constructor validates it, once. Every transport (REST, the bus) and the
+# store's `wire` log rows come this way.
+
+_WIRE_FIELDS = {  # kind -> (required fields, optional fields), the wire tree's `kind` aside
+    "frame": (("depth", "labels", "confidences", "intrinsics", "T_W_S", "agent_id", "agent_seq"),
+              ("stamp_s", "min_depth_m", "max_depth_m")),
+    "voxels": (VoxelObservation._ARRAYS
+               + ("voxel_size_m", "rule", "gamma", "agent_id", "agent_seq"),
+               ("stamp_s", "T_W_S", "intrinsics", "depth_edge_ratio")
+               + VoxelObservation._FREE_ARRAYS),
+}
+_WIRE_ARRAYS = {
+    "frame": ("depth", "labels", "confidences"),
+    "voxels": VoxelObservation._ARRAYS + VoxelObservation._FREE_ARRAYS,
+}
+
+
 def observation_from_wire(obj) -> Frame | VoxelObservation:
-    """A frame or a voxel observation from a decoded wire tree, by its `kind` field."""
+    """A frame or a voxel observation from a decoded wire tree, by its `kind` field;
+    ObservationError names what is wrong. A frame's `T_W_S` may be a 4x4 nested list or
+    {"translation": [x, y, z], "quaternion_xyzw": [...]}."""
     kind = obj.get("kind") if isinstance(obj, dict) else None
-    if kind == "frame":
-        return Frame.from_wire(obj)
+    if kind not in _WIRE_FIELDS:
+        raise ObservationError(f"an observation must have kind 'frame' or 'voxels', got {kind!r}")
+    required, optional = _WIRE_FIELDS[kind]
+    fields = {k: v for k, v in obj.items() if k != "kind"}
+    missing = [name for name in required if name not in fields]
+    if missing:
+        raise ObservationError(f"{kind} is missing field(s): {', '.join(missing)}")
+    unknown = sorted(set(fields) - set(required) - set(optional))
+    if unknown:
+        raise ObservationError(f"{kind} has unknown field(s): {', '.join(unknown)}; "
+                               f"allowed: {', '.join(required + optional)}")
+    for name in _WIRE_ARRAYS[kind]:
+        if name in fields:
+            fields[name] = _wire_array(fields[name], name)
+    if "intrinsics" in fields:
+        fields["intrinsics"] = intrinsics_from_wire(fields["intrinsics"])
     if kind == "voxels":
-        return VoxelObservation.from_wire(obj)
-    raise ObservationError(f"an observation must have kind 'frame' or 'voxels', got {kind!r}")
+        return VoxelObservation(**fields)
+    pose = fields["T_W_S"]
+    if isinstance(pose, dict):
+        if set(pose) != {"translation", "quaternion_xyzw"}:
+            raise ObservationError("T_W_S as a map must have exactly translation and "
+                                   "quaternion_xyzw")
+        fields["T_W_S"] = (pose["translation"], pose["quaternion_xyzw"])
+    elif isinstance(pose, np.ndarray):
+        fields["T_W_S"] = np.asarray(pose, dtype=np.float64)
+    return Frame(**fields)
+
+
+def intrinsics_from_wire(intrinsics) -> Intrinsics:
+    """Intrinsics from their wire map (`Intrinsics.as_dict`); ObservationError names what is
+    wrong."""
+    names = {"fx", "fy", "cx", "cy", "width", "height"}
+    if not isinstance(intrinsics, dict) or set(intrinsics) != names:
+        raise ObservationError("intrinsics must be a map with exactly fx, fy, cx, cy, width, "
+                               "height")
+    try:
+        return Intrinsics(**intrinsics)
+    except IntrinsicsError as error:
+        raise ObservationError(str(error)) from None
+
+
+def _wire_array(value, name: str) -> np.ndarray:
+    """An array field of a wire tree: already an ndarray when the codec decoded the tree, still a
+    {dtype, shape, data} map in a tree built in Python (`to_wire()`)."""
+    if isinstance(value, np.ndarray):
+        return value
+    try:
+        return array_from_wire(value, field=name)
+    except CodecError as error:
+        raise ObservationError(str(error)) from None

@@ -206,7 +206,7 @@ def test_the_apis_map_defaults_are_the_maps_defaults():
     import dataclasses
 
     from tcsm.schemas.api import MapCreate
-    from tcsm.server.map import MapSettings
+    from tcsm.server.map_types import MapSettings
 
     created = MapCreate(id="x")
     for field in dataclasses.fields(MapSettings):
