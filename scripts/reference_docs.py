@@ -239,7 +239,7 @@ def _dataclass_rows(cls) -> list[tuple[str, object, str]]:
 
 def settings_reference() -> str:
     from tcsm.agent.nav.navigator import AgentSettings
-    from tcsm.server.map_settings import MapSettings
+    from tcsm.server.map_types import MapSettings
     from tcsm.server.settings import ServerSettings
     from tcsm.server.store import Store
 

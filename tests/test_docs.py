@@ -66,7 +66,7 @@ def test_the_settings_reference_has_every_setting_with_its_default():
     import inspect
 
     from tcsm.agent.nav.navigator import AgentSettings
-    from tcsm.server.map_settings import MapSettings
+    from tcsm.server.map_types import MapSettings
     from tcsm.server.settings import ServerSettings
     from tcsm.server.store import Store
 
