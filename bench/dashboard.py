@@ -31,7 +31,7 @@ def bench_dashboard(house, directory: Path, *, target_voxels: int = 188_000, max
     import httpx
     from playwright.sync_api import sync_playwright
 
-    from tcsm.agent.scene import CATEGORIES
+    from tcsm.agent.sim.scene import CATEGORIES
     from tcsm.bench.frames import frame_stream
     from tcsm.bench.http import MSGPACK, _compact, _stats_ms, start_server
     from tcsm.bench.map import RENDER_BATCH

@@ -1,11 +1,11 @@
 """The frames every benchmark fuses: the simulator's procedural apartment, toured by its camera.
 
-The house is the simulator's generator's (`tcsm.agent.generator.generate_house`, `BENCH_ROOMS`
+The house is the simulator's generator's (`tcsm.agent.sim.generator.generate_house`, `BENCH_ROOMS`
 rooms: about 110-140 m² of floor, near the house behind the paper's voxel counts); the camera is
-the simulator's (`tcsm.agent.sim`: 640x480, HFOV 79 deg, 0.88 m above the floor, depth 0.1-10 m);
-the camera walks `tcsm.agent.tour.camera_tour` (a 360 deg sweep in every room, 0.25 m steps and
+the simulator's (`tcsm.agent.sim.simulator`: 640x480, HFOV 79 deg, 0.88 m above the floor, depth 0.1-10 m);
+the camera walks `tcsm.agent.nav.tour.camera_tour` (a 360 deg sweep in every room, 0.25 m steps and
 30 deg turns between them); the labels and confidences are the simulator's segmentation noise
-model's (`tcsm.agent.noise`, preset `NOISE_PRESET`). The stream goes through tour 0, then tour 1
+model's (`tcsm.agent.sim.noise`, preset `NOISE_PRESET`). The stream goes through tour 0, then tour 1
 (other sweep spots, first room and heading), and so on for ever; the same seed gives the same
 frames.
 """
@@ -18,10 +18,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tcsm.agent.generator import generate_house
-from tcsm.agent.noise import SegmentationNoise
-from tcsm.agent.sim import CAMERA, MAX_DEPTH_M, MIN_DEPTH_M, Simulator, camera_pose
-from tcsm.agent.tour import camera_tour
+from tcsm.agent.nav.tour import camera_tour
+from tcsm.agent.sim.generator import generate_house
+from tcsm.agent.sim.noise import SegmentationNoise
+from tcsm.agent.sim.simulator import CAMERA, MAX_DEPTH_M, MIN_DEPTH_M, Simulator, camera_pose
 from tcsm.schemas.frame import Frame
 
 BENCH_ROOMS = 10  # the generator's largest apartments

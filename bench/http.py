@@ -101,7 +101,7 @@ def bench_http(house, directory: Path, *, voxel_size_m: float = 0.05, target_vox
                progress: bool = False) -> dict:
     import httpx
 
-    from tcsm.agent.scene import CATEGORIES, STRUCTURE
+    from tcsm.agent.sim.scene import CATEGORIES, STRUCTURE
     from tcsm.bench.frames import frame_stream
     from tcsm.bench.map import RENDER_BATCH
 

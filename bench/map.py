@@ -52,7 +52,7 @@ def _median_ms(fn, repeats: int) -> float:
 def bench_voxel_size(house, voxel_size_m: float, *, max_frames: int, reference_frames: int,
                      query_repeats: int, progress: bool) -> tuple[dict, SemanticMap]:
     """Fuse the stream until the paper's voxel count; measure update, queries, memory, reference."""
-    from tcsm.agent.scene import CATEGORIES, STRUCTURE
+    from tcsm.agent.sim.scene import CATEGORIES, STRUCTURE
     from tcsm.bench.frames import frame_stream
 
     target = target_voxels(voxel_size_m)
@@ -209,7 +209,7 @@ def bench_free_space(house, voxel_size_m: float, *, frames: int, progress: bool)
     `depth_edge_ratio`, and the structure classes of its labels), side by side: the stream's frames, each integrated into one map of each
     (each goes first in turn, so none gets the warmer caches), the decay map's cost including its
     free-space image and clearing, the default's the depth-edge pass too."""
-    from tcsm.agent.scene import CATEGORIES
+    from tcsm.agent.sim.scene import CATEGORIES
     from tcsm.bench.frames import frame_stream
     from tcsm.schemas.palette import structure_ids
 
@@ -263,7 +263,7 @@ def bench_store(house, voxel_size_m: float, directory: Path, *, max_frames: int,
     import sqlite3
     from concurrent.futures import ThreadPoolExecutor
 
-    from tcsm.agent.scene import CATEGORIES
+    from tcsm.agent.sim.scene import CATEGORIES
     from tcsm.bench.frames import frame_stream
     from tcsm.server.store import Store
 

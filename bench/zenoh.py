@@ -25,7 +25,7 @@ def bench_zenoh(house, directory: Path, *, frames: int = 200, clients: int = 4, 
     import httpx
     import zenoh
 
-    from tcsm.agent.scene import CATEGORIES, STRUCTURE
+    from tcsm.agent.sim.scene import CATEGORIES, STRUCTURE
     from tcsm.bench.frames import frame_stream
     from tcsm.bench.http import _stats_ms, at_once, start_server
     from tcsm.client.local import free_port

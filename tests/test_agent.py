@@ -21,11 +21,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from server_process import ServerProcess
 
-from tcsm.agent.body import SimulatedBody, SimulatedPerception
-from tcsm.agent.episodes import blos_episodes, make_episodes
-from tcsm.agent.generator import generate_house, generate_large_home
-from tcsm.agent.navigator import AgentSettings, NavAgent
-from tcsm.agent.planning import (
+from tcsm.agent.nav.body import SimulatedBody, SimulatedPerception
+from tcsm.agent.nav.navigator import AgentSettings, NavAgent
+from tcsm.agent.nav.planning import (
     Grid,
     astar,
     best_cell,
@@ -37,9 +35,11 @@ from tcsm.agent.planning import (
     planning_mask,
     value_map,
 )
-from tcsm.agent.reasoner import LlmReasoner, RuleReasoner
-from tcsm.agent.run import post_glance, run_episode
-from tcsm.agent.sim import Simulator
+from tcsm.agent.nav.reasoner import LlmReasoner, RuleReasoner
+from tcsm.agent.nav.runner import post_glance, run_episode
+from tcsm.agent.sim.episodes import blos_episodes, make_episodes
+from tcsm.agent.sim.generator import generate_house, generate_large_home
+from tcsm.agent.sim.simulator import Simulator
 from tcsm.client import MapClient
 from tcsm.schemas.api import ObjectPublic
 from tcsm.server.layers import Grid as ServerGrid
@@ -476,8 +476,8 @@ def test_tcsm_demo_runs_two_agents_on_one_map_and_keeps_the_database(tmp_path):
 
 
 def test_http_perception_speaks_its_documented_protocol():
-    from tcsm.agent.body import HttpPerception, Observation
-    from tcsm.agent.sim import CAMERA
+    from tcsm.agent.nav.body import HttpPerception, Observation
+    from tcsm.agent.sim.simulator import CAMERA
     from tcsm.schemas.codec import packb, unpackb
 
     seen = []

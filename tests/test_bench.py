@@ -11,9 +11,9 @@ import needs
 import numpy as np
 import pytest
 
-from tcsm.agent.scene import CATEGORIES
-from tcsm.agent.sim import CAMERA, camera_pose
-from tcsm.agent.tour import camera_tour
+from tcsm.agent.nav.tour import camera_tour
+from tcsm.agent.sim.scene import CATEGORIES
+from tcsm.agent.sim.simulator import CAMERA, camera_pose
 from tcsm.schemas import UNLABELED
 
 

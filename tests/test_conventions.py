@@ -230,7 +230,7 @@ def test_readme_settings_tables_match_the_code():
     import dataclasses
     import inspect
 
-    from tcsm.agent.navigator import AgentSettings
+    from tcsm.agent.nav.navigator import AgentSettings
     from tcsm.server.map import MapSettings
     from tcsm.server.settings import ServerSettings
     from tcsm.server.store import Store

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 from server_process import ServerProcess
 
-from tcsm.agent.body import SimulatedBody, SimulatedPerception
-from tcsm.agent.changes import MIN_MOVE_M, change_scene, dynamic_sequence
-from tcsm.agent.episodes import make_episodes, success_region
-from tcsm.agent.generator import generate_house
-from tcsm.agent.navigator import AgentSettings, NavAgent
-from tcsm.agent.procthor import load_house
-from tcsm.agent.scene import GOAL_CATEGORIES, Scene, inside_polygon
-from tcsm.agent.sim import NavGrid, Simulator
+from tcsm.agent.nav.body import SimulatedBody, SimulatedPerception
+from tcsm.agent.nav.navigator import AgentSettings, NavAgent
+from tcsm.agent.sim.changes import MIN_MOVE_M, change_scene, dynamic_sequence
+from tcsm.agent.sim.episodes import make_episodes, success_region
+from tcsm.agent.sim.generator import generate_house
+from tcsm.agent.sim.procthor import load_house
+from tcsm.agent.sim.scene import GOAL_CATEGORIES, Scene, inside_polygon
+from tcsm.agent.sim.simulator import NavGrid, Simulator
 from tcsm.client import MapClient
 
 PROCTHOR = Path(__file__).parent / "data" / "procthor"
@@ -179,7 +179,7 @@ def map_server(tmp_path_factory):
 
 def run_task(client, simulator: Simulator, episode, map_id: str, agent_id: str, *, from_afar: bool = False,
              perception=None):
-    """One task as `tcsm.agent.run.run_episode` runs it, keeping the TaskResult and the step log;
+    """One task as `tcsm.agent.nav.runner.run_episode` runs it, keeping the TaskResult and the step log;
     without `from_afar`, remembered goals are not checked from afar (every one is walked to); with
     it, one look sets one aside (perception here is perfect: its recall is 1)."""
     state = simulator.spawn(*episode.start_xy, episode.start_yaw_rad, agent_id=agent_id)

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
-from tcsm.agent.episodes import spl
-from tcsm.agent.experiments import EXPERIMENTS, SIZES, Unit, units
-from tcsm.agent.stats import bootstrap, metrics
+from tcsm.agent.eval.experiments import EXPERIMENTS, SIZES, Unit, units
+from tcsm.agent.eval.stats import bootstrap, metrics
+from tcsm.agent.sim.episodes import spl
 
 
 def episode(success: bool, geodesic_m: float, path_m: float) -> dict:
@@ -177,7 +177,7 @@ def test_a_smoke_run_of_every_experiment_records_reports_and_resumes(tmp_path):
 
 
 def test_a_results_database_from_before_the_dynamic_columns_gains_them_on_open(tmp_path):
-    from tcsm.agent.results import EPISODE_COLUMNS, load_records, open_results
+    from tcsm.agent.eval.results import EPISODE_COLUMNS, load_records, open_results
 
     old_columns = {k: v for k, v in EPISODE_COLUMNS.items() if k not in ("free_space", "stale_goal_visits",
                                                                        "goal_moved")}

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from tcsm.agent.experiments import SIZES, units
+from tcsm.agent.eval.experiments import SIZES, units
 
 RAY = shutil.which("ray", path=str(Path(sys.executable).parent))
 

@@ -1,4 +1,4 @@
-"""The fidelity measurement (`tcsm.agent.fidelity`, `tcsm eval fidelity`): its truth reduction
+"""The fidelity measurement (`tcsm.agent.eval.fidelity`, `tcsm eval fidelity`): its truth reduction
 against a literal reference, its matching on a house built by hand, and the command end to end on
 a real server with a rendered tour."""
 
@@ -14,7 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tcsm.agent.fidelity import (
+from tcsm.agent.eval.fidelity import (
     NO_INSTANCE,
     VOXEL_SIZE_M,
     Fidelity,
@@ -25,8 +25,8 @@ from tcsm.agent.fidelity import (
     majority,
     measure,
 )
-from tcsm.agent.scene import CLASS_ID
-from tcsm.agent.sim import CAMERA, camera_pose
+from tcsm.agent.sim.scene import CLASS_ID
+from tcsm.agent.sim.simulator import CAMERA, camera_pose
 from tcsm.schemas.voxels import pack_keys, voxel_centers
 
 CHAIR, TABLE, FLOOR = CLASS_ID["chair"], CLASS_ID["table"], CLASS_ID["floor"]

@@ -416,7 +416,7 @@ def write_level_room(folder: Path, T_recording_world: np.ndarray) -> None:
     their poses in a recording's world: `T_recording_world @ T_W_S`."""
     from test_sim import one_room
 
-    from tcsm.agent.sim import CAMERA, BodyState, Simulator
+    from tcsm.agent.sim.simulator import CAMERA, BodyState, Simulator
 
     folder.mkdir(parents=True)
     (folder / "intrinsics.json").write_text(json.dumps(CAMERA.as_dict()))

@@ -1,4 +1,4 @@
-"""The renderer (tcsm.agent.render): a z-buffer rasteriser held to a literal ray caster."""
+"""The renderer (tcsm.agent.sim.render): a z-buffer rasteriser held to a literal ray caster."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from tcsm.agent.render import NEAR_M, Renderer, boxes_to_triangles
+from tcsm.agent.sim.render import NEAR_M, Renderer, boxes_to_triangles
 from tcsm.schemas.camera import Intrinsics, pixel_rays_S
 
 INTRINSICS = Intrinsics.from_hfov(640, 480, 79.0)

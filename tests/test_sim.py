@@ -17,7 +17,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import ndimage
 
-from tcsm.agent.episodes import (
+from tcsm.agent.sim.episodes import (
     BLOS_DISTANCE_M,
     BLOS_SEEN_PIXELS,
     blos_episodes,
@@ -33,15 +33,15 @@ from tcsm.agent.episodes import (
     task_sequences,
     wall_pieces,
 )
-from tcsm.agent.generator import (
+from tcsm.agent.sim.generator import (
     generate_hm3d_home,
     generate_house,
     generate_large_home,
     inside_door,
 )
-from tcsm.agent.noise import PRESETS, SegmentationNoise, boundaries
-from tcsm.agent.procthor import load_house
-from tcsm.agent.scene import (
+from tcsm.agent.sim.noise import PRESETS, SegmentationNoise, boundaries
+from tcsm.agent.sim.procthor import load_house
+from tcsm.agent.sim.scene import (
     CATEGORIES,
     CLASS_ID,
     FLOOR_ID,
@@ -55,8 +55,8 @@ from tcsm.agent.scene import (
     SceneObject,
     Wall,
 )
-from tcsm.agent.scenes import load_scene
-from tcsm.agent.sim import BODY_RADIUS_M, CAMERA, BodyState, Simulator
+from tcsm.agent.sim.scene_spec import load_scene
+from tcsm.agent.sim.simulator import BODY_RADIUS_M, CAMERA, BodyState, Simulator
 from tcsm.schemas.frame import UNLABELED
 
 PROCTHOR = Path(__file__).parent / "data" / "procthor"  # a copy of the sample house and the asset database
@@ -201,7 +201,7 @@ def test_a_large_home_has_hm3d_scale_a_corridor_and_rooms_reached_only_through_o
 
 
 def _room_mask(grid, room):
-    from tcsm.agent.sim import _inside_polygon
+    from tcsm.agent.sim.simulator import _inside_polygon
 
     gx, gy = np.meshgrid(grid.xs, grid.ys, indexing="ij")
     return _inside_polygon(room.polygon, gx, gy)
@@ -584,7 +584,7 @@ def test_the_sim_command_makes_shows_renders_and_lists(tmp_path):
     for name in ("depth", "rgb", "labels", "depth-colour", "labels-colour"):
         assert (tmp_path / f"v-{name}.png").stat().st_size > 1000
     # The view is a frame of tcsm's own folder layout: 16-bit millimetres, class ids, pose, camera.
-    from tcsm.agent.sim import camera_pose
+    from tcsm.agent.sim.simulator import camera_pose
     from tcsm.client.sources import open_source
 
     source = open_source(tmp_path)

@@ -1,4 +1,4 @@
-"""The camera tour (tcsm.agent.tour): every reachable room swept, in the simulator's moves."""
+"""The camera tour (tcsm.agent.nav.tour): every reachable room swept, in the simulator's moves."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
-from tcsm.agent.generator import generate_house
-from tcsm.agent.scene import Room, Scene, Wall
-from tcsm.agent.sim import FORWARD_M, TURN_RAD, NavGrid, Simulator
-from tcsm.agent.tour import SWEEP_TURNS, _clear, camera_tour
+from tcsm.agent.nav.tour import SWEEP_TURNS, _clear, camera_tour
+from tcsm.agent.sim.generator import generate_house
+from tcsm.agent.sim.scene import Room, Scene, Wall
+from tcsm.agent.sim.simulator import FORWARD_M, TURN_RAD, NavGrid, Simulator
 
 
 @pytest.fixture(scope="module")

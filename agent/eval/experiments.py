@@ -3,7 +3,7 @@
 A *unit* is what must run in order against one map server: a sequence of tasks in one scene under
 one condition (a memory mode, an update rule and gamma, a strategy, a number of agents, a
 perception preset, a free-space update, a changing house). `units(experiment, size)` lists an
-experiment's units; `tcsm.agent.evaluate` runs them.
+experiment's units; `tcsm.agent.eval.cli` runs them.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ class Size:
     dynamic_max_steps: int | None = None  # dynamic's step budget, when not max_steps (smoke: CI's time)
     ablation_presets: tuple[str, ...] = ()  # perception presets the ablation runs under besides `perception`
     dynamic_scenes: tuple[str, ...] | None = None  # dynamic's houses, when not scenes
-    blos_tasks: int = 4  # BLOS scenarios per house (blos: `tcsm.agent.episodes.blos_episodes`)
+    blos_tasks: int = 4  # BLOS scenarios per house (blos: `tcsm.agent.sim.episodes.blos_episodes`)
 
 
 SIZES = {

@@ -1,11 +1,11 @@
 """`tcsm eval`: the paper's experiments (Tables 1-4, Fig. 3) rerun in the simulator; the runner
 and the command.
 
-An experiment is a list of units (`tcsm.agent.experiments`). Units run in worker processes
+An experiment is a list of units (`tcsm.agent.eval.experiments`). Units run in worker processes
 against one `tcsm serve` the harness starts on `<out>/maps.db`; each unit uses its own maps. The
 parent process is the only writer of the results database `<out>/results.db`
-(`tcsm.agent.results`); a rerun resumes, an unfinished unit starting again from scratch (its maps
-deleted, its partial records dropped). At the end `tcsm.agent.report` writes `<out>/report.md`,
+(`tcsm.agent.eval.results`); a rerun resumes, an unfinished unit starting again from scratch (its maps
+deleted, its partial records dropped). At the end `tcsm.agent.eval.report` writes `<out>/report.md`,
 `<out>/episodes.csv` and the plots.
 
 Experiments:
@@ -20,13 +20,13 @@ Experiments:
   memory (Table 3).
 - `gamma`: gamma x perception preset, persistent memory (Table 4's design, our noise presets in
   place of segmentation models).
-- `dynamic`: task sequences in a house that changes between tasks (`tcsm.agent.changes`: objects
+- `dynamic`: task sequences in a house that changes between tasks (`tcsm.agent.sim.changes`: objects
   moved, removed, added; goals asked again after they moved), `stateless` vs `persistent / off`
   (the paper's update) vs `persistent / decay` (a map created with `free_space="decay"`, which
   forgets what its frames see through); SR, SPL and stale goal visits (issue 17).
-- `blos`: scenarios built for beyond-line-of-sight navigation (`tcsm.agent.episodes.blos_episodes`:
+- `blos`: scenarios built for beyond-line-of-sight navigation (`tcsm.agent.sim.episodes.blos_episodes`:
   the start faces the goal 7-14 m away across a room or through a doorway; the map starts with an
-  earlier robot's report of the goal, its points alone, `tcsm.agent.run.post_glance`, and none of
+  earlier robot's report of the goal, its points alone, `tcsm.agent.nav.runner.post_glance`, and none of
   the floor to it), each on a map of its own, `BLOS` against `base` on the same scenarios (issue 33).
 """
 
@@ -45,11 +45,17 @@ from pathlib import Path
 
 from sqlite_utils import Database
 
-from tcsm.agent.experiments import EXPERIMENTS, SIZES, Unit, units
-from tcsm.agent.noise import PRESETS
-from tcsm.agent.report import report
-from tcsm.agent.results import drop_episodes, finished_units, open_results, record_unit, start_run
-from tcsm.agent.scenes import load_scene
+from tcsm.agent.eval.experiments import EXPERIMENTS, SIZES, Unit, units
+from tcsm.agent.eval.report import report
+from tcsm.agent.eval.results import (
+    drop_episodes,
+    finished_units,
+    open_results,
+    record_unit,
+    start_run,
+)
+from tcsm.agent.sim.noise import PRESETS
+from tcsm.agent.sim.scene_spec import load_scene
 from tcsm.client.progress import Progress
 from tcsm.schemas.voxels import DEFAULT_DEPTH_EDGE_RATIO
 
@@ -66,11 +72,11 @@ def perception_seed(unit: Unit, *parts) -> int:
 
 def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
     """Run one unit against the server at `url`; its episode records. `progress.put(1)` per episode."""
-    from tcsm.agent.changes import dynamic_sequence
-    from tcsm.agent.episodes import blos_episodes, make_episodes, task_sequences
-    from tcsm.agent.navigator import AgentSettings
-    from tcsm.agent.run import post_glance, run_episode
-    from tcsm.agent.sim import Simulator
+    from tcsm.agent.nav.navigator import AgentSettings
+    from tcsm.agent.nav.runner import post_glance, run_episode
+    from tcsm.agent.sim.changes import dynamic_sequence
+    from tcsm.agent.sim.episodes import blos_episodes, make_episodes, task_sequences
+    from tcsm.agent.sim.simulator import Simulator
     from tcsm.client import MapClient
 
     scene = load_scene(unit.scene, unit.assets)
@@ -190,7 +196,7 @@ def run_eval(args: argparse.Namespace) -> int:
     from tcsm.client import MapClient, TcsmError
 
     if args.experiment == "fidelity":
-        from tcsm.agent.fidelity import run_fidelity
+        from tcsm.agent.eval.fidelity import run_fidelity
 
         return run_fidelity(args)
     if args.depth_edge_ratio is not None or args.changed:
@@ -243,7 +249,7 @@ def run_eval(args: argparse.Namespace) -> int:
           f"already done, {len({u.run_key for u in todo})} to run (a unit the same as another runs once); "
           f"results in {out}", flush=True)
     if todo and args.cluster:
-        from tcsm.agent.cluster import ClusterError
+        from tcsm.agent.eval.cluster import ClusterError
 
         try:
             _run_units_on_cluster(todo, db, run_id, args.cluster)
@@ -251,7 +257,7 @@ def run_eval(args: argparse.Namespace) -> int:
             print(f"tcsm eval: {error}; the units done are recorded, rerun to resume", file=sys.stderr)
             return 1
     elif todo:
-        from tcsm.agent.run import local_server
+        from tcsm.agent.nav.runner import local_server
 
         with local_server(out / "maps.db") as url:
             with MapClient.http(url, timeout_s=60) as client:
@@ -288,9 +294,9 @@ def _record_group(db: Database, run_id: int, group: list[Unit], rows: list[dict]
 
 
 def _run_units_on_cluster(todo: list[Unit], db: Database, run_id: int, address: str) -> None:
-    """Each distinct unit once as a task of the Ray cluster at `address` (`tcsm.agent.cluster`);
+    """Each distinct unit once as a task of the Ray cluster at `address` (`tcsm.agent.eval.cluster`);
     recorded as each comes back."""
-    from tcsm.agent.cluster import run_on_cluster
+    from tcsm.agent.eval.cluster import run_on_cluster
 
     groups = list(_same_runs(todo).values())
     bar = Progress(sum(group[0].episodes for group in groups), "tcsm eval", "episode")

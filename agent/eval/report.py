@@ -11,9 +11,9 @@ from pathlib import Path
 
 from sqlite_utils import Database
 
-from tcsm.agent.experiments import EXPERIMENTS, SIZES, units
-from tcsm.agent.results import load_records, load_runs, write_csv
-from tcsm.agent.stats import bootstrap, bootstrap_mean, metrics
+from tcsm.agent.eval.experiments import EXPERIMENTS, SIZES, units
+from tcsm.agent.eval.results import load_records, load_runs, write_csv
+from tcsm.agent.eval.stats import bootstrap, bootstrap_mean, metrics
 
 
 def _cell(value: float, interval: tuple[float, float]) -> str:

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tcsm.agent.scene import (
+from tcsm.agent.sim.scene import (
     FIRST_OBJECT_ID,
     Box,
     Door,

@@ -15,9 +15,9 @@ import math
 import numpy as np
 from scipy import ndimage
 
-from tcsm.agent.planning import astar
-from tcsm.agent.scene import Scene
-from tcsm.agent.sim import FORWARD_M, TURN_RAD, NavGrid
+from tcsm.agent.nav.planning import astar
+from tcsm.agent.sim.scene import Scene
+from tcsm.agent.sim.simulator import FORWARD_M, TURN_RAD, NavGrid
 
 SWEEP_TURNS = 12  # 12 x 30 deg: one full turn
 # A sweep spot is drawn among the room's navigable cells at least this fraction as far from

@@ -1,6 +1,6 @@
 """The statistics of `tcsm eval`'s reports: SR, SPL and SuccSPL of episode records, and their
 bootstrap confidence intervals. A record is a dict with `success` (0 or 1) and `spl`, as the
-results database's `episodes` rows are (`tcsm.agent.results`).
+results database's `episodes` rows are (`tcsm.agent.eval.results`).
 """
 
 from __future__ import annotations

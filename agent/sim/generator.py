@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tcsm.agent.scene import (
+from tcsm.agent.sim.scene import (
     FIRST_OBJECT_ID,
     GOAL_CATEGORIES,
     TALL_M,
@@ -267,7 +267,7 @@ def _large_plan(rng):
     return rects, types, pairs
 
 
-# The procedural houses a `seed:N:KIND` scene spec names (`tcsm.agent.scenes`), by kind.
+# The procedural houses a `seed:N:KIND` scene spec names (`tcsm.agent.sim.scene_spec`), by kind.
 HOUSE_KINDS = {"apartment": generate_house, "large": generate_large_home, "hm3d": generate_hm3d_home}
 
 

@@ -14,7 +14,7 @@ import json
 import logging
 from dataclasses import dataclass
 
-log = logging.getLogger("tcsm.agent.reasoner")
+log = logging.getLogger("tcsm.agent.nav.reasoner")
 
 COMPANIONS = {
     "chair": ("table", "desk"), "bed": ("nightstand", "dresser"), "plant": ("sofa", "shelf"),

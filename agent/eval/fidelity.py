@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tcsm.agent.scene import CATEGORIES, CLASS_ID, GOAL_CATEGORIES, STRUCTURE, Scene
+from tcsm.agent.sim.scene import CATEGORIES, CLASS_ID, GOAL_CATEGORIES, STRUCTURE, Scene
 from tcsm.schemas.api import AGENT_MIN_CONFIDENCE, AGENT_OBJECT_MIN_VOXELS
 from tcsm.schemas.camera import backproject
 from tcsm.schemas.frame import Frame
@@ -312,13 +312,13 @@ def run_tour(run: FidelityRun, client, map_id: str, assets: str | None = None,
     the fidelity, the number of frames and (a `changed` run: the house changed after the tour as
     `tcsm eval dynamic` changes it, then toured again, the fidelity measured against the house
     as it is now) what the map forgot of what left."""
-    from tcsm.agent.changes import change_scene
-    from tcsm.agent.experiments import SIZES
-    from tcsm.agent.navigator import perceived_frame
-    from tcsm.agent.noise import SegmentationNoise
-    from tcsm.agent.scenes import load_scene
-    from tcsm.agent.sim import CAMERA, Simulator, camera_pose
-    from tcsm.agent.tour import camera_tour
+    from tcsm.agent.eval.experiments import SIZES
+    from tcsm.agent.nav.navigator import perceived_frame
+    from tcsm.agent.nav.tour import camera_tour
+    from tcsm.agent.sim.changes import change_scene
+    from tcsm.agent.sim.noise import SegmentationNoise
+    from tcsm.agent.sim.scene_spec import load_scene
+    from tcsm.agent.sim.simulator import CAMERA, Simulator, camera_pose
 
     scene = load_scene(run.scene, assets)
     noise = SegmentationNoise(run.perception, seed=seed)
@@ -410,7 +410,7 @@ def house_name(scene: str) -> str:
 def write_report(out: Path, rows: list[dict]) -> Path:
     """fidelity.md from the runs' records (as fidelity.json holds them)."""
     lines = ["# tcsm eval fidelity", "",
-             "The map against the simulator's ground truth after a camera tour of each house (`tcsm.agent.fidelity`). "
+             "The map against the simulator's ground truth after a camera tour of each house (`tcsm.agent.eval.fidelity`). "
              "Objects are the agent's view (the inventory at the navigator's confidence and size); figures over the "
              "goal classes. Surface: shares of the true voxels (percent) the map holds, holds with the true class, "
              "holds with another.", "",
@@ -464,7 +464,7 @@ def plot(fidelity: Fidelity, title: str, path: Path) -> None:
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
-    from tcsm.agent.sim import PALETTE
+    from tcsm.agent.sim.simulator import PALETTE
 
     fig, axes = plt.subplots(1, 2, figsize=(13, 6.5), sharex=True, sharey=True)
     for class_id, low, high in fidelity.instance_boxes.values():
@@ -499,8 +499,8 @@ def plot(fidelity: Fidelity, title: str, path: Path) -> None:
 def run_fidelity(args: argparse.Namespace) -> int:
     """`tcsm eval fidelity`: tours posted to fresh maps under each preset and free-space update,
     each map measured against the truth; fidelity.md, fidelity.json and the plots in --out."""
-    from tcsm.agent.run import local_server
-    from tcsm.agent.scenes import load_scene
+    from tcsm.agent.nav.runner import local_server
+    from tcsm.agent.sim.scene_spec import load_scene
     from tcsm.client import MapClient
     from tcsm.client.progress import Progress
 

@@ -24,8 +24,8 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from tcsm.agent.episodes import SUCCESS_DISTANCE_M, Episode, make_episodes
-from tcsm.agent.scene import GOAL_CATEGORIES, Box, Scene, SceneObject, inside_polygon
+from tcsm.agent.sim.episodes import SUCCESS_DISTANCE_M, Episode, make_episodes
+from tcsm.agent.sim.scene import GOAL_CATEGORIES, Box, Scene, SceneObject, inside_polygon
 
 MIN_MOVE_M = 2.0
 WALL_CLEARANCE_M = 0.1  # from the wall's face
@@ -102,7 +102,7 @@ def dynamic_sequence(scene: Scene, length: int, seed: int, *, move: int = 2, rem
     each task but the first the house changes (`change_scene` with seed `seed * 1000 + task`,
     moving the previous task's goal class first), so a run's later tasks ask for an object that
     moved. Each task starts from its own navigable start in the house as it is then."""
-    from tcsm.agent.sim import NavGrid
+    from tcsm.agent.sim.simulator import NavGrid
 
     if length < 1:
         raise ValueError(f"a sequence has at least one task, got {length}")
@@ -204,7 +204,7 @@ class _Checker:
     """Where an object may go in a scene, and the navigable grid's reach to keep."""
 
     def __init__(self, scene: Scene) -> None:
-        from tcsm.agent.sim import NavGrid
+        from tcsm.agent.sim.simulator import NavGrid
 
         self.scene = scene
         grid = NavGrid(scene)
@@ -212,7 +212,7 @@ class _Checker:
 
     def refresh(self) -> None:
         """After a removal or an addition: the reach to keep is the scene's as it is now."""
-        from tcsm.agent.sim import NavGrid
+        from tcsm.agent.sim.simulator import NavGrid
 
         self._reach = self._reach_of(NavGrid(self.scene))
 
@@ -223,7 +223,7 @@ class _Checker:
 
     def place(self, rng, obj: SceneObject, away_from) -> tuple[list[Box], str] | None:
         """Boxes and room of a valid new place for `obj` (it is not changed), or None."""
-        from tcsm.agent.sim import NavGrid
+        from tcsm.agent.sim.simulator import NavGrid
 
         rooms = self.scene.rooms
         others = [o for o in self.scene.objects if o.id != obj.id]

@@ -23,8 +23,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 
-from tcsm.agent.scene import GOAL_CATEGORIES, TALL_M, Scene, SceneObject
-from tcsm.agent.sim import NavGrid, Simulator, camera_pose
+from tcsm.agent.sim.scene import GOAL_CATEGORIES, TALL_M, Scene, SceneObject
+from tcsm.agent.sim.simulator import NavGrid, Simulator, camera_pose
 
 SUCCESS_DISTANCE_M = 1.0
 MAX_STEPS = 500
@@ -215,7 +215,7 @@ def make_episodes(scene: Scene, grid: NavGrid, count: int, seed: int = 0, *, min
 
 
 # BLOS scenarios (`blos_episodes`): the goal in the first frame (enough pixels for an object
-# report, `tcsm.agent.run.post_glance`, which the map starts with) and 7-14 m away, beyond the
+# report, `tcsm.agent.nav.runner.post_glance`, which the map starts with) and 7-14 m away, beyond the
 # floor the agent's first sweep maps densely (at 0.88 m a pixel row spans more than a 5 cm voxel
 # of floor past about 5 m). Measured (docs/RESULTS.md, "BLOS scenarios"): at 4-8 m on an empty
 # map BLOS planned in 0 of 16 quick scenarios (nothing was remembered until the floor to it was

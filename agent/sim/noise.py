@@ -38,7 +38,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy import ndimage
 
-from tcsm.agent.scene import CATEGORIES, CLASS_ID, FIRST_OBJECT_ID, STRUCTURE
+from tcsm.agent.sim.scene import CATEGORIES, CLASS_ID, FIRST_OBJECT_ID, STRUCTURE
 from tcsm.schemas.frame import UNLABELED
 
 SIMILAR = {

@@ -42,7 +42,7 @@ STRUCTURE = ("floor", "wall", "ceiling")
 FLOOR_ID, WALL_ID, CEILING_ID = 0, 1, 2
 FIRST_OBJECT_ID = 10
 # Furniture whose top is at least this high hides what stands behind it from a standing camera
-# (0.88 m): a goal behind it is not in view (`tcsm.agent.episodes.sight_blockers`).
+# (0.88 m): a goal behind it is not in view (`tcsm.agent.sim.episodes.sight_blockers`).
 TALL_M = 1.2
 
 

@@ -8,7 +8,7 @@ goal's semantic points; the reasoner says `Explore` or `Approach` (and a landmar
   (Dijkstra over the planning grid, from the agent) over mean confidence; one not reachable in
   the layers yet by its straight-line distance times `detour_factor`. The choice is kept unless
   another is clearly better (`goal_switch_ratio`), and the step log says which and why. The
-  value map (Eq. 3-5, `tcsm.agent.planning`) picks a cell near it, or, when no navigable cell near
+  value map (Eq. 3-5, `tcsm.agent.nav.planning`) picks a cell near it, or, when no navigable cell near
   it can be reached, BLOS (Eq. 7-9) picks a cell of the viewshed's proxy region.
 - Explore: frontier clusters (reachable navigable cells next to open unexplored space, away from
   the trace) are ranked by expected gain (unexplored m² within `frontier_gain_radius_m`) over
@@ -41,8 +41,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy import ndimage
 
-from tcsm.agent.body import Body, Observation, Perception
-from tcsm.agent.planning import (
+from tcsm.agent.nav.body import Body, Observation, Perception
+from tcsm.agent.nav.planning import (
     Grid,
     astar,
     best_cell,
@@ -55,7 +55,7 @@ from tcsm.agent.planning import (
     planning_mask,
     value_map,
 )
-from tcsm.agent.reasoner import COMPANIONS, Decision, RuleReasoner
+from tcsm.agent.nav.reasoner import COMPANIONS, Decision, RuleReasoner
 from tcsm.client import MapClient, TcsmError
 from tcsm.schemas.api import AGENT_MIN_CONFIDENCE, AGENT_OBJECT_MIN_VOXELS
 from tcsm.schemas.frame import UNLABELED, Frame

@@ -18,8 +18,8 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-from tcsm.agent.experiments import Unit
-from tcsm.agent.results import code_version
+from tcsm.agent.eval.experiments import Unit
+from tcsm.agent.eval.results import code_version
 
 CPUS_PER_UNIT = 1  # one agent process; its server mostly waits on it
 
@@ -38,8 +38,8 @@ def _ray():
 
 def run_unit_alone(unit: Unit, driver_version: str) -> list[dict]:
     """One unit on this node, against a server of its own on a temporary database."""
-    from tcsm.agent.evaluate import run_unit
-    from tcsm.agent.run import local_server
+    from tcsm.agent.eval.cli import run_unit
+    from tcsm.agent.nav.runner import local_server
 
     here = code_version()
     if here != driver_version:

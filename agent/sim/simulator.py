@@ -2,7 +2,7 @@
 
 Faithful to Habitat's ObjectNav setup: a 640x480 camera with a 79 deg horizontal field of view at
 0.88 m, depth 0.1-10 m, a body of radius 0.18 m, actions `move_forward` (0.25 m), `turn_left` /
-`turn_right` (30 deg) and `stop`. Rendering is a z-buffer rasteriser (`tcsm.agent.render`): what
+`turn_right` (30 deg) and `stop`. Rendering is a z-buffer rasteriser (`tcsm.agent.sim.render`): what
 a ray through every pixel centre would hit. Collisions: the body may stand only on navigable cells
 (`NavGrid`: room floor where a 0.18 m disc touches nothing); a blocked step slides along the
 obstacle (its x or y part alone, as far as it goes) or stops, as Habitat's sliding does.
@@ -17,8 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from tcsm.agent.render import NO_HIT_ID, Renderer, boxes_to_triangles
-from tcsm.agent.scene import CATEGORIES, CLASS_ID, FLOOR_ID, Scene
+from tcsm.agent.sim.render import NO_HIT_ID, Renderer, boxes_to_triangles
+from tcsm.agent.sim.scene import CATEGORIES, CLASS_ID, FLOOR_ID, Scene
 from tcsm.schemas.camera import Intrinsics
 from tcsm.schemas.frame import UNLABELED
 from tcsm.schemas.palette import colour_table

@@ -2,7 +2,7 @@
 
 A SCENE argument is a tcsm scene file (`tcsm sim house -o FILE` writes one), a ProcTHOR house
 JSON (with `--assets` pointing at ProcTHOR's asset database), `seed:N` for the procedural
-apartment of seed N, or `seed:N:large` for the large home of seed N (`tcsm.agent.scenes.load_scene`
+apartment of seed N, or `seed:N:large` for the large home of seed N (`tcsm.agent.sim.scene_spec.load_scene`
 reads them).
 """
 
@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from tcsm.agent.generator import HOUSE_KINDS, generate_house
-from tcsm.agent.procthor import load_house
-from tcsm.agent.scene import CATEGORIES, Scene, SceneFormatError
-from tcsm.agent.scenes import load_scene
+from tcsm.agent.sim.generator import HOUSE_KINDS, generate_house
+from tcsm.agent.sim.procthor import load_house
+from tcsm.agent.sim.scene import CATEGORIES, Scene, SceneFormatError
+from tcsm.agent.sim.scene_spec import load_scene
 
 
 def top_down_png(scene: Scene, out: Path) -> None:
@@ -30,7 +30,7 @@ def top_down_png(scene: Scene, out: Path) -> None:
     import matplotlib.pyplot as plt
     from matplotlib.patches import Polygon
 
-    from tcsm.agent.sim import PALETTE
+    from tcsm.agent.sim.simulator import PALETTE
 
     low, high = scene.bounds_xy()
     size = high - low
@@ -78,7 +78,7 @@ def view_files(view, labels: np.ndarray, prefix: Path) -> list[Path]:
     import matplotlib.pyplot as plt
     from PIL import Image
 
-    from tcsm.agent.sim import CAMERA, MAX_DEPTH_M, PALETTE
+    from tcsm.agent.sim.simulator import CAMERA, MAX_DEPTH_M, PALETTE
     from tcsm.schemas.frame import UNLABELED
 
     prefix = Path(prefix)
@@ -129,11 +129,11 @@ def _run(args: argparse.Namespace) -> int:
         top_down_png(scene, args.output)
         print(f"top view of {scene.name} written to {args.output}")
         return 0
-    from tcsm.agent.sim import Simulator
+    from tcsm.agent.sim.simulator import Simulator
 
     sim = Simulator(scene)
     if args.sim_command == "view":
-        from tcsm.agent.noise import SegmentationNoise
+        from tcsm.agent.sim.noise import SegmentationNoise
 
         body = sim.spawn(args.x, args.y, math.radians(args.yaw_deg))
         view = sim.render(body)
@@ -141,7 +141,7 @@ def _run(args: argparse.Namespace) -> int:
         paths = view_files(view, labels, args.output)
         print(f"view from ({args.x}, {args.y}) at {args.yaw_deg} deg written to {', '.join(map(str, paths))}")
         return 0
-    from tcsm.agent.episodes import make_episodes
+    from tcsm.agent.sim.episodes import make_episodes
 
     if args.sim_command == "bench":
         return _bench(scene, sim, args)
@@ -160,7 +160,7 @@ def _changed(scene: Scene, args: argparse.Namespace) -> Scene:
     """The scene as `--change SEED` (with `--move/--remove/--add`) changes it, printing what changed."""
     if args.change is None:
         return scene
-    from tcsm.agent.changes import change_scene
+    from tcsm.agent.sim.changes import change_scene
 
     changed, record = change_scene(scene, args.change, move=args.move, remove=args.remove, add=args.add)
     print(f"{scene.name} changed with seed {args.change}: {len(record.of_kind('moved'))} moved, "
@@ -174,9 +174,9 @@ def _bench(scene: Scene, sim, args: argparse.Namespace) -> int:
     """Frames rendered from episode starts, 12 headings each: render alone, and with the noise model."""
     import time
 
-    from tcsm.agent.episodes import make_episodes
-    from tcsm.agent.noise import SegmentationNoise
-    from tcsm.agent.sim import BodyState
+    from tcsm.agent.sim.episodes import make_episodes
+    from tcsm.agent.sim.noise import SegmentationNoise
+    from tcsm.agent.sim.simulator import BodyState
 
     noise = SegmentationNoise(args.noise, seed=0)
     render_ms, noise_ms = [], []
@@ -250,7 +250,7 @@ def register(subparsers) -> None:
 
 def _change_options(parser) -> None:
     parser.add_argument("--change", type=int, default=None, metavar="SEED",
-                        help="change the house first, deterministically from SEED (tcsm.agent.changes)")
+                        help="change the house first, deterministically from SEED (tcsm.agent.sim.changes)")
     parser.add_argument("--move", type=int, default=2, help="with --change: objects to move (default 2)")
     parser.add_argument("--remove", type=int, default=0, help="with --change: objects to remove (default 0)")
     parser.add_argument("--add", type=int, default=0, help="with --change: goal objects to add (default 0)")

@@ -1,9 +1,9 @@
 """Scene specs: the one place a `SCENE` argument (`tcsm sim`, `tcsm agent`, `tcsm eval`) becomes a
-`Scene`. A spec is `seed:N` (the procedural apartment of seed N, `tcsm.agent.generator`),
+`Scene`. A spec is `seed:N` (the procedural apartment of seed N, `tcsm.agent.sim.generator`),
 `seed:N:large` (the large home of seed N: HM3D's scale, 12-20 rooms off a corridor),
 `seed:N:hm3d` (that home furnished as HM3D's homes are: clutter, sizes, hidden goals), a tcsm
-scene file (`tcsm.agent.scene`), or a ProcTHOR house JSON with ProcTHOR's asset database
-(`tcsm.agent.procthor`).
+scene file (`tcsm.agent.sim.scene`), or a ProcTHOR house JSON with ProcTHOR's asset database
+(`tcsm.agent.sim.procthor`).
 """
 
 from __future__ import annotations
@@ -11,9 +11,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from tcsm.agent.generator import HOUSE_KINDS
-from tcsm.agent.procthor import load_house
-from tcsm.agent.scene import Scene
+from tcsm.agent.sim.generator import HOUSE_KINDS
+from tcsm.agent.sim.procthor import load_house
+from tcsm.agent.sim.scene import Scene
 
 
 def load_scene(spec: str, assets: str | None) -> Scene:

@@ -80,7 +80,7 @@ class SimulatedBody:
         self.state = state
 
     def observe(self) -> Observation:
-        from tcsm.agent.sim import CAMERA
+        from tcsm.agent.sim.simulator import CAMERA
 
         view = self.simulator.render(self.state)
         return Observation(view.depth_m, view.rgb, view.T_W_S, CAMERA, (view.instance, view.class_id))
@@ -101,8 +101,8 @@ class SimulatedPerception:
     """The simulator's segmentation noise model on its ground truth."""
 
     def __init__(self, preset: str = "glee-like", seed: int = 0) -> None:
-        from tcsm.agent.noise import SegmentationNoise
-        from tcsm.agent.scene import CATEGORIES
+        from tcsm.agent.sim.noise import SegmentationNoise
+        from tcsm.agent.sim.scene import CATEGORIES
 
         self.classes = CATEGORIES
         self.noise = SegmentationNoise(preset, seed=seed)
