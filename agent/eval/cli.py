@@ -37,15 +37,14 @@ import concurrent.futures
 import multiprocessing
 import queue
 import sys
-import threading
-import time
-import zlib
 from dataclasses import asdict, replace
 from pathlib import Path
 
 from sqlite_utils import Database
 
+from tcsm.agent.eval.cluster import ClusterError, run_on_cluster
 from tcsm.agent.eval.experiments import EXPERIMENTS, SIZES, Unit, units
+from tcsm.agent.eval.fidelity import run_fidelity
 from tcsm.agent.eval.report import report
 from tcsm.agent.eval.results import (
     drop_episodes,
@@ -54,133 +53,13 @@ from tcsm.agent.eval.results import (
     record_unit,
     start_run,
 )
+from tcsm.agent.eval.runner import run_unit
+from tcsm.agent.nav.runner import local_server
 from tcsm.agent.sim.noise import PRESETS
 from tcsm.agent.sim.scene_spec import load_scene
+from tcsm.client import MapClient, TcsmError
 from tcsm.client.progress import Progress
 from tcsm.schemas.voxels import DEFAULT_DEPTH_EDGE_RATIO
-
-# ---------------------------------------------------------------------------------------- running
-
-
-def perception_seed(unit: Unit, *parts) -> int:
-    """The noise model's seed for one episode of a unit: drawn from the house, the seed and the
-    episode's place in the unit, so that two houses' task k do not share their segmentation
-    noise (with a seed from the task index alone, every house's first task saw the same early
-    draws: the same false blobs in its first sweep)."""
-    return zlib.crc32("|".join(map(str, (unit.scene, unit.seed, *parts))).encode())
-
-
-def run_unit(unit: Unit, url: str, progress=None) -> list[dict]:
-    """Run one unit against the server at `url`; its episode records. `progress.put(1)` per episode."""
-    from tcsm.agent.nav.navigator import AgentSettings
-    from tcsm.agent.nav.runner import post_glance, run_episode
-    from tcsm.agent.sim.changes import dynamic_sequence
-    from tcsm.agent.sim.episodes import blos_episodes, make_episodes, task_sequences
-    from tcsm.agent.sim.simulator import Simulator
-    from tcsm.client import MapClient
-
-    scene = load_scene(unit.scene, unit.assets)
-    simulator = Simulator(scene)
-    records: list[dict] = []
-    lock = threading.Lock()
-    free_space: dict[str, str] = {}  # per map, the free-space update the server says it has
-
-    def settings(memory: str) -> AgentSettings:
-        return AgentSettings(memory=memory, max_steps=unit.max_steps, blos=unit.blos)
-
-    def record(client_record, task_index: int, memory: str, memory_tasks: int | None, started: float,
-               goal_moved: bool = False) -> None:
-        e = client_record.episode
-        row = dict(experiment=unit.experiment, unit=unit.key, condition=unit.condition, scene=unit.scene,
-                   seed=unit.seed, task_index=task_index, agent_id=client_record.agent_id, memory=memory,
-                   rule=unit.rule, gamma=unit.gamma, strategy="BLOS" if unit.blos else "base",
-                   perception=unit.perception, agents=unit.agents, memory_tasks=memory_tasks, goal=e.goal,
-                   success=int(client_record.success), steps=client_record.steps,
-                   path_length_m=client_record.path_length_m, geodesic_m=e.geodesic_m, spl=client_record.spl,
-                   goal_in_memory=int(client_record.goal_known_at_start), used_blos=int(client_record.used_blos),
-                   duration_s=time.monotonic() - started, free_space=free_space[client_record.map_id],
-                   stale_goal_visits=client_record.stale_goal_visits, goal_moved=int(goal_moved),
-                   explored_m2=client_record.explored_m2, blos_plans=client_record.blos_plans,
-                   unconfirmed_sightings=client_record.unconfirmed_sightings,
-                   set_aside_from_afar=client_record.set_aside_from_afar)
-        with lock:
-            records.append(row)
-        if progress is not None:
-            progress.put(1)
-
-    with MapClient.http(url, timeout_s=120) as client:
-        def fresh_map(map_id: str) -> str:
-            info = client.create_map(map_id, rule=unit.rule, gamma=unit.gamma, free_space=unit.free_space)
-            free_space[map_id] = info.free_space  # the rows say what the server says the map does
-            return map_id
-
-        if unit.experiment == "memory-size":
-            prefill = task_sequences(scene, simulator.grid, 1, max(unit.memory_sizes), seed=unit.seed)[0] \
-                if max(unit.memory_sizes) else []
-            held_out = make_episodes(scene, simulator.grid, unit.held_out, seed=unit.seed + 1000)
-            map_id = fresh_map(unit.map_prefix)
-            done = 0
-            for n in sorted(unit.memory_sizes):
-                while done < n:
-                    started = time.monotonic()
-                    r = run_episode(client, simulator, prefill[done], map_id, agent_id="prefill",
-                                    settings=settings("persistent"), perception=unit.perception,
-                                    seed=perception_seed(unit, "prefill", done))
-                    record(r, done, "prefill", None, started)
-                    done += 1
-                for h, episode in enumerate(held_out):
-                    started = time.monotonic()
-                    r = run_episode(client, simulator, episode, map_id, agent_id="held-out",
-                                    settings=settings("read-only"), perception=unit.perception,
-                                    seed=perception_seed(unit, "held-out", n, h))
-                    record(r, h, "read-only", n, started)
-            return records
-
-        # Per agent, its tasks: (episode, the simulator of the house as it is then, goal moved).
-        if unit.episode_set == "blos":
-            sequences = [[(e, simulator, False) for e in blos_episodes(simulator, unit.tasks, seed=unit.seed)]]
-        elif unit.changes:
-            moved, removed, added = unit.changes
-            changing = dynamic_sequence(scene, unit.tasks, unit.seed, move=moved, remove=removed, add=added)
-            sequences = [[(t.episode, Simulator(t.scene), t.goal_moved) for t in changing]]
-        else:
-            sequences = [[(e, simulator, False) for e in sequence]
-                         for sequence in task_sequences(scene, simulator.grid, unit.agents, unit.tasks, seed=unit.seed)]
-        shared = fresh_map(unit.map_prefix) if unit.memory == "persistent" else None
-
-        def one(agent: int, index: int) -> None:
-            episode, house, goal_moved = sequences[agent][index]
-            map_id = shared or fresh_map(f"{unit.map_prefix}-a{agent}-t{index}")
-            if unit.episode_set == "blos":
-                post_glance(client, house, episode, map_id)  # the goal remembered, its floor not yet joined
-            started = time.monotonic()
-            with MapClient.http(url, timeout_s=120) as own:
-                r = run_episode(own, house, episode, map_id, agent_id=f"robot-{agent + 1}",
-                                settings=settings(unit.memory), perception=unit.perception,
-                                seed=perception_seed(unit, agent, index))
-            record(r, index, unit.memory, None, started, goal_moved)
-            if shared is None:
-                client.delete_map(map_id)  # a stateless task's map is thrown away with the task
-
-        for index in range(unit.tasks):  # synchronized batches: every agent's task `index` at once
-            if unit.agents == 1:
-                one(0, index)
-                continue
-            errors: list[BaseException] = []
-
-            def guarded(agent: int, index: int = index, errors: list = errors) -> None:
-                try:
-                    one(agent, index)
-                except BaseException as error:  # re-raised in the unit's thread below
-                    errors.append(error)
-            threads = [threading.Thread(target=guarded, args=(a,)) for a in range(unit.agents)]
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
-            if errors:
-                raise errors[0]
-    return records
 
 
 def _worker(unit: Unit, url: str, progress) -> tuple[str, list[dict]]:
@@ -193,11 +72,7 @@ def _worker(unit: Unit, url: str, progress) -> tuple[str, list[dict]]:
 def run_eval(args: argparse.Namespace) -> int:
     """Run an experiment (or all), resuming where an earlier run in the same --out stopped; or
     `fidelity`: the map measured against the simulator's truth after camera tours."""
-    from tcsm.client import MapClient, TcsmError
-
     if args.experiment == "fidelity":
-        from tcsm.agent.eval.fidelity import run_fidelity
-
         return run_fidelity(args)
     if args.depth_edge_ratio is not None or args.changed:
         print("tcsm eval: --depth-edge-ratio and --changed are options of `tcsm eval fidelity` only",
@@ -249,16 +124,12 @@ def run_eval(args: argparse.Namespace) -> int:
           f"already done, {len({u.run_key for u in todo})} to run (a unit the same as another runs once); "
           f"results in {out}", flush=True)
     if todo and args.cluster:
-        from tcsm.agent.eval.cluster import ClusterError
-
         try:
             _run_units_on_cluster(todo, db, run_id, args.cluster)
         except ClusterError as error:
             print(f"tcsm eval: {error}; the units done are recorded, rerun to resume", file=sys.stderr)
             return 1
     elif todo:
-        from tcsm.agent.nav.runner import local_server
-
         with local_server(out / "maps.db") as url:
             with MapClient.http(url, timeout_s=60) as client:
                 existing = {m.id for m in client.list_maps()}
@@ -296,8 +167,6 @@ def _record_group(db: Database, run_id: int, group: list[Unit], rows: list[dict]
 def _run_units_on_cluster(todo: list[Unit], db: Database, run_id: int, address: str) -> None:
     """Each distinct unit once as a task of the Ray cluster at `address` (`tcsm.agent.eval.cluster`);
     recorded as each comes back."""
-    from tcsm.agent.eval.cluster import run_on_cluster
-
     groups = list(_same_runs(todo).values())
     bar = Progress(sum(group[0].episodes for group in groups), "tcsm eval", "episode")
     try:

@@ -20,6 +20,8 @@ from pathlib import Path
 
 from tcsm.agent.eval.experiments import Unit
 from tcsm.agent.eval.results import code_version
+from tcsm.agent.eval.runner import run_unit
+from tcsm.agent.nav.runner import local_server
 
 CPUS_PER_UNIT = 1  # one agent process; its server mostly waits on it
 
@@ -38,9 +40,6 @@ def _ray():
 
 def run_unit_alone(unit: Unit, driver_version: str) -> list[dict]:
     """One unit on this node, against a server of its own on a temporary database."""
-    from tcsm.agent.eval.cli import run_unit
-    from tcsm.agent.nav.runner import local_server
-
     here = code_version()
     if here != driver_version:
         raise ClusterError(f"this node runs tcsm {here}, the driver {driver_version}: install the same version")
