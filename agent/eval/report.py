@@ -139,104 +139,142 @@ def report(out: Path, db: Database) -> Path:
 
     records = load_records(db)
     write_csv(out / "episodes.csv", records)
-    lines = ["# tcsm eval report", ""]
-    for run in load_runs(db):
-        c = json.loads(run["config"])
-        lines.append(f"- run {run['run_id']}, {run['started']}, tcsm {run['code_version']}: `{c['command']}`")
-    lines += ["", "SR, SPL and SuccSPL in percent; brackets: bootstrap 95% confidence intervals over episodes. "
-              "SuccSPL is the SPL of the successful episodes (SPL / SR).", ""]
+    lines = _preamble(load_runs(db))
     by_experiment = {e: [r for r in records if r["experiment"] == e] for e in EXPERIMENTS}
-
-    psm = by_experiment["psm"]
-    if psm:
-        lines += ["## Persistent shared memory (Table 1)", ""]
-        lines += _table(_grouped(psm, lambda r: r["condition"]), "memory")
-        lines += ["", "Gains over stateless on the same tasks (percentage points; brackets: bootstrap 95% "
-                  "intervals over the task pairs):", "", "| memory | task pairs | SR gain | SPL gain |",
-                  "|---|---|---|---|"]
-        for condition in sorted({r["condition"] for r in psm} - {"stateless"}):
-            n, gain = _paired(psm, condition, "stateless")
-            lines.append(f"| {condition} | {n} | {_gain(gain['sr'])} | {_gain(gain['spl'])} |")
-        lines += ["", "Per task index along a sequence (SR % / SPL %): memory at work shows as a rise.", ""]
-        indices = sorted({r["task_index"] for r in psm})
-        lines.append("| memory | " + " | ".join(f"task {i + 1}" for i in indices) + " |")
-        lines.append("|---|" + "---|" * len(indices))
-        fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
-        groups = _grouped(psm, lambda r: r["condition"])
-        for k, (memory, rows) in enumerate(groups):
-            per = [metrics([r for r in rows if r["task_index"] == i]) for i in indices]
-            lines.append(f"| {memory} | " + " | ".join(f"{100 * m['sr']:.0f} / {100 * m['spl']:.0f}" for m in per) + " |")
-            # Rows often tie (SR 100 for all): each condition a little aside, in its own marker
-            # and line, so that none hides another.
-            dodge = 0.08 * (k - (len(groups) - 1) / 2)
-            for ax, key in zip(axes, ("sr", "spl"), strict=True):
-                ax.plot([i + 1 + dodge for i in indices], [100 * m[key] for m in per], "os^dv"[k % 5],
-                        linestyle=("-", "--", ":", "-.")[k % 4], label=memory)
-        for ax, key in zip(axes, ("SR %", "SPL %"), strict=True):
-            _percent_axes(ax, "task index in the sequence", key)
-        _save(plt, fig, out / "psm-by-task.png")
-        lines += ["", "![SR and SPL per task index](psm-by-task.png)", ""]
-
-    sizes = [r for r in by_experiment["memory-size"] if r["memory"] == "read-only"]
-    if sizes:
-        lines += ["## Memory size (Fig. 3)", "",
-                  "Held-out tasks, read-only, on a map prefilled with the observations of N prior tasks.", ""]
-        groups = sorted(_grouped(sizes, lambda r: r["memory_tasks"]), key=lambda g: g[0])
-        lines += _table([(f"N = {n}", rows) for n, rows in groups], "prior tasks")
-        fig, ax = plt.subplots(figsize=(5, 3.5))
-        xs = [n for n, _ in groups]
-        for key, label in (("sr", "SR"), ("spl", "SPL")):
-            values = [100 * metrics(rows)[key] for _, rows in groups]
-            cis = [bootstrap(rows)[key] for _, rows in groups]
-            low = [v - 100 * c[0] for v, c in zip(values, cis, strict=True)]
-            high = [100 * c[1] - v for v, c in zip(values, cis, strict=True)]
-            ax.errorbar(xs, values, yerr=[low, high], marker="o", capsize=3, label=label)
-        _percent_axes(ax, "prior tasks in memory (N)", "%")
-        _save(plt, fig, out / "memory-size.png")
-        lines += ["", "![SR and SPL against memory size](memory-size.png)", ""]
-
-    multi = by_experiment["multi-agent"]
-    if multi:
-        lines += ["## Multiple agents (Table 2)", "",
-                  "Agents at once against one map, tasks in synchronized batches, memory kept across batches.", ""]
-        lines += _table(_grouped(multi, lambda r: r["condition"]), "agents")
-        lines.append("")
-
-    ablation = by_experiment["ablation"]
-    if ablation:
-        lines += ["## Ablation (Table 3)", "", "Update rule / strategy / memory.", ""]
-        lines += _table(_grouped(ablation, lambda r: r["condition"]), "rule / strategy / memory")
-        lines += [""] + _blos_gains(ablation, "rule / memory / perception") + [""]
-
-    blos = by_experiment["blos"]
-    if blos:
-        lines += ["## BLOS scenarios", "",
-                  "Scenarios built for beyond-line-of-sight navigation: each starts facing its goal 7-14 m away "
-                  "across a room or through a doorway, on a map of its own that holds the goal's points "
-                  "(an earlier robot's report) and none of the floor to it; BLOS against the base strategy "
-                  "on the same scenarios.", ""]
-        lines += _table(_grouped(blos, lambda r: r["condition"]), "strategy")
-        lines += [""] + _blos_gains(blos, "rule / memory / perception") + [""]
-
-    gamma = by_experiment["gamma"]
-    if gamma:
-        lines += ["## Gamma and perception (Table 4's design)", ""]
-        lines += _table(_grouped(gamma, lambda r: r["condition"]), "gamma / perception")
-        lines.append("")
-
-    dynamic = by_experiment["dynamic"]
-    if dynamic:
-        lines += ["## Changing houses (dynamic)", "",
-                  "Task sequences in houses that change between tasks (objects moved, removed and added; a goal "
-                  "asked again after its instances moved). A stale goal visit: the agent arrived where its "
-                  "memory put the goal and did not see it there (moved, removed, or a false detection), and "
-                  "searched on. `map free space` is what the server says the maps had.", ""]
-        lines += _dynamic_table(_grouped(dynamic, lambda r: r["condition"]))
-        moved = [r for r in dynamic if r["goal_moved"]]
-        if moved:
-            lines += ["", "Only the tasks whose goal had just moved (or lost an instance):", ""]
-            lines += _dynamic_table(_grouped(moved, lambda r: r["condition"]))
-        lines.append("")
+    lines += _psm_section(by_experiment["psm"], plt, out)
+    lines += _memory_size_section(by_experiment["memory-size"], plt, out)
+    lines += _multi_agent_section(by_experiment["multi-agent"])
+    lines += _ablation_section(by_experiment["ablation"])
+    lines += _blos_section(by_experiment["blos"])
+    lines += _gamma_section(by_experiment["gamma"])
+    lines += _dynamic_section(by_experiment["dynamic"])
     path = out / "report.md"
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def _preamble(runs: list[dict]) -> list[str]:
+    """The title, one line per invocation of `tcsm eval`, and how to read the tables."""
+    lines = ["# tcsm eval report", ""]
+    for run in runs:
+        c = json.loads(run["config"])
+        lines.append(f"- run {run['run_id']}, {run['started']}, tcsm {run['code_version']}: `{c['command']}`")
+    return lines + ["", "SR, SPL and SuccSPL in percent; brackets: bootstrap 95% confidence intervals over "
+                    "episodes. SuccSPL is the SPL of the successful episodes (SPL / SR).", ""]
+
+
+def _psm_section(psm: list[dict], plt, out: Path) -> list[str]:
+    """Table 1: per memory mode, the gains over stateless, and SR / SPL per task index (a plot too)."""
+    if not psm:
+        return []
+    lines = ["## Persistent shared memory (Table 1)", ""]
+    lines += _table(_grouped(psm, lambda r: r["condition"]), "memory")
+    lines += ["", "Gains over stateless on the same tasks (percentage points; brackets: bootstrap 95% "
+              "intervals over the task pairs):", "", "| memory | task pairs | SR gain | SPL gain |",
+              "|---|---|---|---|"]
+    for condition in sorted({r["condition"] for r in psm} - {"stateless"}):
+        n, gain = _paired(psm, condition, "stateless")
+        lines.append(f"| {condition} | {n} | {_gain(gain['sr'])} | {_gain(gain['spl'])} |")
+    lines += ["", "Per task index along a sequence (SR % / SPL %): memory at work shows as a rise.", ""]
+    return lines + _psm_by_task(psm, plt, out)
+
+
+def _psm_by_task(psm: list[dict], plt, out: Path) -> list[str]:
+    """SR / SPL per task index along a sequence, per memory mode: a table and psm-by-task.png."""
+    indices = sorted({r["task_index"] for r in psm})
+    lines = ["| memory | " + " | ".join(f"task {i + 1}" for i in indices) + " |",
+             "|---|" + "---|" * len(indices)]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    groups = _grouped(psm, lambda r: r["condition"])
+    for k, (memory, rows) in enumerate(groups):
+        per = [metrics([r for r in rows if r["task_index"] == i]) for i in indices]
+        lines.append(f"| {memory} | "
+                     + " | ".join(f"{100 * m['sr']:.0f} / {100 * m['spl']:.0f}" for m in per) + " |")
+        # Rows often tie (SR 100 for all): each condition a little aside, in its own marker
+        # and line, so that none hides another.
+        dodge = 0.08 * (k - (len(groups) - 1) / 2)
+        for ax, key in zip(axes, ("sr", "spl"), strict=True):
+            ax.plot([i + 1 + dodge for i in indices], [100 * m[key] for m in per], "os^dv"[k % 5],
+                    linestyle=("-", "--", ":", "-.")[k % 4], label=memory)
+    for ax, key in zip(axes, ("SR %", "SPL %"), strict=True):
+        _percent_axes(ax, "task index in the sequence", key)
+    _save(plt, fig, out / "psm-by-task.png")
+    return lines + ["", "![SR and SPL per task index](psm-by-task.png)", ""]
+
+
+def _memory_size_section(records: list[dict], plt, out: Path) -> list[str]:
+    """Fig. 3: the held-out tasks per number of prior tasks in memory, a table and memory-size.png."""
+    sizes = [r for r in records if r["memory"] == "read-only"]
+    if not sizes:
+        return []
+    lines = ["## Memory size (Fig. 3)", "",
+             "Held-out tasks, read-only, on a map prefilled with the observations of N prior tasks.", ""]
+    groups = sorted(_grouped(sizes, lambda r: r["memory_tasks"]), key=lambda g: g[0])
+    lines += _table([(f"N = {n}", rows) for n, rows in groups], "prior tasks")
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    xs = [n for n, _ in groups]
+    for key, label in (("sr", "SR"), ("spl", "SPL")):
+        values = [100 * metrics(rows)[key] for _, rows in groups]
+        cis = [bootstrap(rows)[key] for _, rows in groups]
+        low = [v - 100 * c[0] for v, c in zip(values, cis, strict=True)]
+        high = [100 * c[1] - v for v, c in zip(values, cis, strict=True)]
+        ax.errorbar(xs, values, yerr=[low, high], marker="o", capsize=3, label=label)
+    _percent_axes(ax, "prior tasks in memory (N)", "%")
+    _save(plt, fig, out / "memory-size.png")
+    return lines + ["", "![SR and SPL against memory size](memory-size.png)", ""]
+
+
+def _multi_agent_section(multi: list[dict]) -> list[str]:
+    """Table 2: agents at once against one map."""
+    if not multi:
+        return []
+    return ["## Multiple agents (Table 2)", "",
+            "Agents at once against one map, tasks in synchronized batches, memory kept across batches.", "",
+            *_table(_grouped(multi, lambda r: r["condition"]), "agents"), ""]
+
+
+def _ablation_section(ablation: list[dict]) -> list[str]:
+    """Table 3: update rule, strategy and memory, and what BLOS gains over the base strategy."""
+    if not ablation:
+        return []
+    return ["## Ablation (Table 3)", "", "Update rule / strategy / memory.", "",
+            *_table(_grouped(ablation, lambda r: r["condition"]), "rule / strategy / memory"),
+            "", *_blos_gains(ablation, "rule / memory / perception"), ""]
+
+
+def _blos_section(blos: list[dict]) -> list[str]:
+    """The scenarios built for BLOS: BLOS against the base strategy on the same scenarios."""
+    if not blos:
+        return []
+    return ["## BLOS scenarios", "",
+            "Scenarios built for beyond-line-of-sight navigation: each starts facing its goal 7-14 m away "
+            "across a room or through a doorway, on a map of its own that holds the goal's points "
+            "(an earlier robot's report) and none of the floor to it; BLOS against the base strategy "
+            "on the same scenarios.", "",
+            *_table(_grouped(blos, lambda r: r["condition"]), "strategy"),
+            "", *_blos_gains(blos, "rule / memory / perception"), ""]
+
+
+def _gamma_section(gamma: list[dict]) -> list[str]:
+    """Table 4's design: gamma x perception preset."""
+    if not gamma:
+        return []
+    return ["## Gamma and perception (Table 4's design)", "",
+            *_table(_grouped(gamma, lambda r: r["condition"]), "gamma / perception"), ""]
+
+
+def _dynamic_section(dynamic: list[dict]) -> list[str]:
+    """The changing houses: SR, SPL and stale goal visits, then the tasks whose goal had just moved."""
+    if not dynamic:
+        return []
+    lines = ["## Changing houses (dynamic)", "",
+             "Task sequences in houses that change between tasks (objects moved, removed and added; a goal "
+             "asked again after its instances moved). A stale goal visit: the agent arrived where its "
+             "memory put the goal and did not see it there (moved, removed, or a false detection), and "
+             "searched on. `map free space` is what the server says the maps had.", ""]
+    lines += _dynamic_table(_grouped(dynamic, lambda r: r["condition"]))
+    moved = [r for r in dynamic if r["goal_moved"]]
+    if moved:
+        lines += ["", "Only the tasks whose goal had just moved (or lost an instance):", ""]
+        lines += _dynamic_table(_grouped(moved, lambda r: r["condition"]))
+    return lines + [""]
