@@ -8,8 +8,8 @@ goal's semantic points; the reasoner says `Explore` or `Approach` (and a landmar
   (Dijkstra over the planning grid, from the agent) over mean confidence; one not reachable in
   the layers yet by its straight-line distance times `detour_factor`. The choice is kept unless
   another is clearly better (`goal_switch_ratio`), and the step log says which and why. The
-  value map (Eq. 3-5, `tcsm.agent.nav.planning`) picks a cell near it, or, when no navigable cell near
-  it can be reached, BLOS (Eq. 7-9) picks a cell of the viewshed's proxy region.
+  value map (Eq. 3-5, `tcsm.agent.nav.planning`) picks a cell near it, or, when no navigable cell
+  near it can be reached, BLOS (Eq. 7-9) picks a cell of the viewshed's proxy region.
 - Explore: frontier clusters (reachable navigable cells next to open unexplored space, away from
   the trace) are ranked by expected gain (unexplored m² within `frontier_gain_radius_m`) over
   path length (plus `frontier_path_offset_m`), raised up to 1.5x towards the reasoner's landmark;
@@ -390,12 +390,47 @@ class NavAgent:
 
     # ------------------------------------------------------------------ planning
     def _plan_and_walk(self, observation: Observation, result: TaskResult, start_steps: int) -> Observation:
-        s = self.settings
+        """One plan: the map around the body, the goal to head for (or a frontier to explore), the
+        path there, and the walk along it (or a turn next to the goal, or a recovery)."""
         xy = observation.xy
-        # The goal objects the map is sure of (not found missing before): the layers cover them
-        # too, so that their path lengths can be compared.
-        objects = [o for o in self._confident_objects(self._goal)
-                   if all(np.linalg.norm(np.asarray(o.centroid_W[:2]) - r) > 1.0 for r in self._rejected)]
+        objects = self._goal_objects()
+        around = self._surroundings(xy, objects)
+        points, goal_confidence = self._semantic_points(self._goal)
+        classes = self._classes_in_map(goal_confidence)
+        decision: Decision = self.reasoner.decide(self._goal, classes)
+        choice = self._head_for(decision, objects, points, around, xy)
+        if choice is not None and self._set_aside_from_afar(observation, result):
+            return observation  # plan again without it
+        target = None
+        if choice is not None:
+            acted, step = self._next_to_goal(choice, observation, result)
+            if acted:
+                return step
+            target = self._goal_target(choice, around, result)
+        if target is None:
+            target = self._exploration_target(decision, classes, around, xy, result)
+        if target is None:
+            return self._recover(result, "no target")
+        grid = around.grid
+        margin_m = self.settings.plan_margin_m
+        cost = clearance_cost(around.obstacle, grid.resolution_m, margin_m=margin_m)
+        path = astar(around.walkable, around.here, target, cost=cost)
+        if path is None or len(path) < 2:
+            self._blacklist.append(grid.center(target))
+            return self._recover(result, "no path")
+        return self._walk(grid, around.walkable, path, result, start_steps, grid.center(target))
+
+    def _goal_objects(self) -> list:
+        """The goal objects the map is sure of (not found missing before): the layers cover them
+        too, so that their path lengths can be compared."""
+        return [o for o in self._confident_objects(self._goal)
+                if all(np.linalg.norm(np.asarray(o.centroid_W[:2]) - r) > 1.0
+                       for r in self._rejected)]
+
+    def _surroundings(self, xy: np.ndarray, objects: list) -> Surroundings:
+        """The map's layers around the body (and the given objects), and what planning makes of
+        them."""
+        s = self.settings
         box = _layers_box(xy, s.layer_radius_m, objects)
         layers = self.client.layers(self._map_id, box)
         grid = Grid.from_answer(layers)
@@ -409,7 +444,7 @@ class NavAgent:
         # Sparse far floor leaves pinholes that are not worth a trip: only open unexplored space counts.
         unexplored = ndimage.binary_opening(~layers["explored"] & ~assumed,
                                            iterations=s.frontier_opening_cells)
-        frontier_cells = navigable & ndimage.binary_dilation(unexplored)
+        frontier = navigable & ndimage.binary_dilation(unexplored)
         # A* keeps the body's radius and a little from obstacles; the value map's mask is th_obs.
         free = planning_mask(navigable, obstacle, grid.resolution_m, s.plan_margin_m) \
             | _disc(grid, xy, s.body_free_radius_m)
@@ -422,96 +457,117 @@ class NavAgent:
         wanted = reachable.copy()
         for bad in self._blacklist:
             wanted &= ~_disc(grid, bad, s.blacklist_radius_m)
-        points, goal_confidence = self._semantic_points(self._goal)
-        classes = self._classes_in_map(goal_confidence)
-        decision: Decision = self.reasoner.decide(self._goal, classes)
-        target = None
+        return Surroundings(box, grid, here, obstacle, trace, unexplored, frontier, reachable,
+                            walkable, path_m, wanted)
+
+    def _head_for(self, decision: Decision, objects: list, points: np.ndarray, around: Surroundings,
+                  xy: np.ndarray) -> GoalChoice | None:
+        """The remembered goal to head for, if the reasoner says approach and the map has one."""
         choice = None
         if decision.action == "Approach" and len(points):
-            choice = self._choose_goal(objects, points, grid, path_m, wanted, xy)
+            choice = self._choose_goal(objects, points, around.grid, around.path_m, around.wanted,
+                                       xy)
         if choice is None or self._heading_for is None \
                 or np.linalg.norm(choice.centroid_xy - self._heading_for.centroid_xy) > 0.5:
             self._missed_chance = 1.0  # a new goal to check (or none)
         self._heading_for = choice
-        if choice is not None and self._set_aside_from_afar(observation, result):
-            return observation  # plan again without it
-        if choice is not None:
-            points = choice.points
-            nearest = points[np.argmin(np.linalg.norm(points[:, :2] - xy, axis=1))]
-            if np.linalg.norm(nearest[:2] - xy) <= s.stop_distance_m + s.face_margin_m:
-                # Next to it: face it, and the stop check decides; facing it and not seeing it
-                # close means the map's goal there was a false detection: look elsewhere.
-                heading = math.atan2(nearest[1] - xy[1], nearest[0] - xy[0])
-                turn = (heading - observation.yaw_rad + math.pi) % (2 * math.pi) - math.pi
-                if abs(turn) > math.radians(s.face_tolerance_deg):
-                    result.decisions.append("face")
-                    return self._step("turn_left" if turn > 0 else "turn_right", result)
-                if np.linalg.norm(nearest[:2] - xy) <= s.stop_distance_m - s.approach_margin_m \
-                        and not self._sees_goal_close(observation):
-                    # Where memory put the goal, facing it, and this frame's own labels do not show
-                    # it close. One frame can miss what is there: look again from here first.
-                    result.decisions.append("look again")
-                    again = self._look_away_and_back(observation, result)
-                    if again is None or self._sees_goal_close(again):
-                        return again or self._last  # there after all: the stop check confirms it
-                    # Twice not there: the goal moved, was removed, or was a false detection.
-                    # Record the visit and search on; the frames posted from here are what let a
-                    # map with free-space decay forget it.
-                    where = points[:, :2].mean(axis=0)
-                    self._rejected.append(where)
-                    self._goal_choice_xy = None
-                    result.stale_goal_visits.append((float(where[0]), float(where[1])))
-                    result.decisions.append("stale goal visit")
-                    return self._step("turn_left", result)
-            semantic = cells_of(points, grid)
-            if choice.near.any():
-                values = value_map(grid, obstacle, semantic=semantic, trajectory=None)
-                target = best_cell(values, choice.near)
-                result.decisions.append(f"approach ({choice.why()})")
-            elif s.blos:  # known but out of reach: beyond line of sight (the base strategy explores on)
-                targets = points[:: max(1, len(points) // s.blos_target_points)]
-                shed = self.client.viewshed(self._map_id, targets, s.blos_range_m, box=box)
-                proxy = shed["visible"] & wanted
-                if proxy.any():
-                    v_blos = blos_value(grid, proxy, points[:, :2].mean(axis=0), choice.confidence)
-                    values = fuse_blos(v_blos, grid, obstacle, trajectory=trace)
-                    target = best_cell(values, proxy)
-                    result.used_blos = True
-                    result.blos_plans += 1
-                    result.decisions.append(f"blos ({choice.why()})")
-        if target is None:
-            intuition = None
-            if decision.landmark and decision.landmark in classes and decision.landmark != self._goal:
-                landmark = self._landmark_xy(decision.landmark, xy)
-                if landmark is not None:
-                    direction = landmark - xy
-                    intuition = (xy, direction / np.linalg.norm(direction))
-            kept = self._explore_target
-            if kept is not None and np.linalg.norm(kept - xy) > s.explore_target_reached_m \
-                    and grid.contains(grid.cell(kept)) and wanted[grid.cell(kept)] \
-                    and frontier_cells[grid.cell(kept)]:
-                target = grid.cell(kept)  # keep walking to the frontier chosen before: no dithering
-                result.decisions.append("explore (the frontier chosen before)")
-            else:
-                away = distance_to_cells(trace, grid.resolution_m) > s.explore_trace_clearance_m
-                target, why = self._choose_frontier(grid, frontier_cells & wanted & away, unexplored, path_m,
-                                                    xy, intuition)
-                if target is None:  # no frontier left to walk to: the value map's best cell (Eq. 3-5)
-                    values = value_map(grid, obstacle, frontier=frontier_cells & reachable, trajectory=trace,
-                                       intuition=intuition)
-                    candidates = wanted & away
-                    target = best_cell(values, candidates if candidates.any() else wanted)
-                    why = "no frontier: the value map's best cell"
-                self._explore_target = None if target is None else grid.center(target)
-                result.decisions.append(f"explore ({why})")
-        if target is None:
-            return self._recover(result, "no target")
-        path = astar(walkable, here, target,
-                     cost=clearance_cost(obstacle, grid.resolution_m, margin_m=s.plan_margin_m))
-        if path is None or len(path) < 2:
-            self._blacklist.append(grid.center(target))
-            return self._recover(result, "no path")
-        return self._walk(grid, walkable, path, result, start_steps, grid.center(target))
+        return choice
+
+    def _next_to_goal(self, choice: GoalChoice, observation: Observation, result: TaskResult
+                      ) -> tuple[bool, Observation | None]:
+        """Next to the chosen goal: face it, or look again where it does not show close; whether
+        it acted, and the observation after. Not next to it (or facing it, close): no action."""
+        s, xy = self.settings, observation.xy
+        points = choice.points
+        nearest = points[np.argmin(np.linalg.norm(points[:, :2] - xy, axis=1))]
+        if np.linalg.norm(nearest[:2] - xy) > s.stop_distance_m + s.face_margin_m:
+            return False, None
+        # Next to it: face it, and the stop check decides; facing it and not seeing it
+        # close means the map's goal there was a false detection: look elsewhere.
+        heading = math.atan2(nearest[1] - xy[1], nearest[0] - xy[0])
+        turn = (heading - observation.yaw_rad + math.pi) % (2 * math.pi) - math.pi
+        if abs(turn) > math.radians(s.face_tolerance_deg):
+            result.decisions.append("face")
+            return True, self._step("turn_left" if turn > 0 else "turn_right", result)
+        if np.linalg.norm(nearest[:2] - xy) > s.stop_distance_m - s.approach_margin_m \
+                or self._sees_goal_close(observation):
+            return False, None
+        # Where memory put the goal, facing it, and this frame's own labels do not show
+        # it close. One frame can miss what is there: look again from here first.
+        result.decisions.append("look again")
+        again = self._look_away_and_back(observation, result)
+        if again is None or self._sees_goal_close(again):
+            return True, again or self._last  # there after all: the stop check confirms it
+        # Twice not there: the goal moved, was removed, or was a false detection.
+        # Record the visit and search on; the frames posted from here are what let a
+        # map with free-space decay forget it.
+        where = points[:, :2].mean(axis=0)
+        self._rejected.append(where)
+        self._goal_choice_xy = None
+        result.stale_goal_visits.append((float(where[0]), float(where[1])))
+        result.decisions.append("stale goal visit")
+        return True, self._step("turn_left", result)
+
+    def _goal_target(self, choice: GoalChoice, around: Surroundings, result: TaskResult
+                     ) -> tuple[int, int] | None:
+        """The cell to walk to for the chosen goal: near it (Eq. 3-5), or, when no reachable cell
+        is near it, in its viewshed (BLOS, Eq. 7-9; the base strategy explores on instead)."""
+        s, grid, points = self.settings, around.grid, choice.points
+        if choice.near.any():
+            values = value_map(grid, around.obstacle, semantic=cells_of(points, grid),
+                               trajectory=None)
+            result.decisions.append(f"approach ({choice.why()})")
+            return best_cell(values, choice.near)
+        if not s.blos:
+            return None
+        targets = points[:: max(1, len(points) // s.blos_target_points)]
+        shed = self.client.viewshed(self._map_id, targets, s.blos_range_m, box=around.box)
+        proxy = shed["visible"] & around.wanted
+        if not proxy.any():
+            return None
+        v_blos = blos_value(grid, proxy, points[:, :2].mean(axis=0), choice.confidence)
+        values = fuse_blos(v_blos, grid, around.obstacle, trajectory=around.trace)
+        result.used_blos = True
+        result.blos_plans += 1
+        result.decisions.append(f"blos ({choice.why()})")
+        return best_cell(values, proxy)
+
+    def _exploration_target(self, decision: Decision, classes: dict[str, float],
+                            around: Surroundings, xy: np.ndarray, result: TaskResult
+                            ) -> tuple[int, int] | None:
+        """The cell to explore towards: the frontier chosen before while it still is one, else a
+        new frontier, else the value map's best cell (Eq. 3-5)."""
+        s, grid = self.settings, around.grid
+        intuition = self._intuition(decision, classes, xy)
+        kept = self._explore_target
+        if kept is not None and np.linalg.norm(kept - xy) > s.explore_target_reached_m \
+                and grid.contains(grid.cell(kept)) and around.wanted[grid.cell(kept)] \
+                and around.frontier[grid.cell(kept)]:
+            result.decisions.append("explore (the frontier chosen before)")
+            return grid.cell(kept)  # keep walking to the frontier chosen before: no dithering
+        away = distance_to_cells(around.trace, grid.resolution_m) > s.explore_trace_clearance_m
+        target, why = self._choose_frontier(grid, around.frontier & around.wanted & away,
+                                            around.unexplored, around.path_m, xy, intuition)
+        if target is None:  # no frontier left to walk to: the value map's best cell (Eq. 3-5)
+            values = value_map(grid, around.obstacle, frontier=around.frontier & around.reachable,
+                               trajectory=around.trace, intuition=intuition)
+            candidates = around.wanted & away
+            target = best_cell(values, candidates if candidates.any() else around.wanted)
+            why = "no frontier: the value map's best cell"
+        self._explore_target = None if target is None else grid.center(target)
+        result.decisions.append(f"explore ({why})")
+        return target
+
+    def _intuition(self, decision: Decision, classes: dict[str, float], xy: np.ndarray):
+        """The reasoner's landmark as a direction from the body (Eq. 5's V_intu), or None."""
+        landmark_label = decision.landmark
+        if not (landmark_label and landmark_label in classes and landmark_label != self._goal):
+            return None
+        landmark = self._landmark_xy(decision.landmark, xy)
+        if landmark is None:
+            return None
+        direction = landmark - xy
+        return xy, direction / np.linalg.norm(direction)
 
     def _choose_goal(self, objects: list, points: np.ndarray, grid: Grid, path_m: np.ndarray, wanted: np.ndarray,
                      xy: np.ndarray) -> GoalChoice | None:
@@ -706,6 +762,24 @@ class GoalChoice:
         path = f"path {self.path_m:.1f} m" if math.isfinite(self.path_m) else "no path in the layers yet"
         return (f"the goal at ({self.centroid_xy[0]:.1f}, {self.centroid_xy[1]:.1f}): {path}, confidence "
                 f"{self.confidence:.2f}, best of {self.known} known")
+
+
+@dataclass
+class Surroundings:
+    """The map around the body as one plan sees it: the layers' grid and the cell masks made from
+    them."""
+
+    box: tuple[float, float, float, float]  # the layers' box in x-y (world, metres)
+    grid: Grid
+    here: tuple[int, int]  # the body's cell
+    obstacle: np.ndarray  # obstacle or wall
+    trace: np.ndarray  # the cells the body has been in
+    unexplored: np.ndarray  # open unexplored space (pinholes opened away)
+    frontier: np.ndarray  # navigable cells next to unexplored space
+    reachable: np.ndarray  # the free cells A* reaches from the body
+    walkable: np.ndarray  # reachable, and the body's own disc
+    path_m: np.ndarray  # path length from the body to every cell (inf: none)
+    wanted: np.ndarray  # reachable cells not given up on: the targets allowed
 
 
 def _layers_box(xy: np.ndarray, radius_m: float, objects: list) -> tuple[float, float, float, float]:
