@@ -1,12 +1,12 @@
-"""`tcsm eval`: the paper's experiments (Tables 1-4, Fig. 3) rerun in the simulator; the runner
-and the command.
+"""`tcsm eval`: the paper's experiments (Tables 1-4, Fig. 3) rerun in the simulator; the command
+(one unit's runner is `tcsm.agent.eval.runner`).
 
 An experiment is a list of units (`tcsm.agent.eval.experiments`). Units run in worker processes
 against one `tcsm serve` the harness starts on `<out>/maps.db`; each unit uses its own maps. The
 parent process is the only writer of the results database `<out>/results.db`
-(`tcsm.agent.eval.results`); a rerun resumes, an unfinished unit starting again from scratch (its maps
-deleted, its partial records dropped). At the end `tcsm.agent.eval.report` writes `<out>/report.md`,
-`<out>/episodes.csv` and the plots.
+(`tcsm.agent.eval.results`); a rerun resumes, an unfinished unit starting again from scratch (its
+maps deleted, its partial records dropped). At the end `tcsm.agent.eval.report` writes
+`<out>/report.md`, `<out>/episodes.csv` and the plots.
 
 Experiments:
 - `psm`: task sequences per scene, `stateless` vs `persistent` memory (Table 1, Table 2's first rows),
@@ -24,10 +24,11 @@ Experiments:
   moved, removed, added; goals asked again after they moved), `stateless` vs `persistent / off`
   (the paper's update) vs `persistent / decay` (a map created with `free_space="decay"`, which
   forgets what its frames see through); SR, SPL and stale goal visits (issue 17).
-- `blos`: scenarios built for beyond-line-of-sight navigation (`tcsm.agent.sim.episodes.blos_episodes`:
-  the start faces the goal 7-14 m away across a room or through a doorway; the map starts with an
-  earlier robot's report of the goal, its points alone, `tcsm.agent.nav.runner.post_glance`, and none of
-  the floor to it), each on a map of its own, `BLOS` against `base` on the same scenarios (issue 33).
+- `blos`: scenarios built for beyond-line-of-sight navigation
+  (`tcsm.agent.sim.episodes.blos_episodes`: the start faces the goal 7-14 m away across a room or
+  through a doorway; the map starts with an earlier robot's report of the goal, its points alone,
+  `tcsm.agent.nav.runner.post_glance`, and none of the floor to it), each on a map of its own,
+  `BLOS` against `base` on the same scenarios (issue 33).
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ from pathlib import Path
 from sqlite_utils import Database
 
 from tcsm.agent.eval.cluster import ClusterError, run_on_cluster
-from tcsm.agent.eval.experiments import EXPERIMENTS, SIZES, Unit, units
+from tcsm.agent.eval.experiments import EXPERIMENTS, SIZES, Size, Unit, units
 from tcsm.agent.eval.fidelity import run_fidelity
 from tcsm.agent.eval.report import report
 from tcsm.agent.eval.results import (
@@ -69,16 +70,44 @@ def _worker(unit: Unit, url: str, progress) -> tuple[str, list[dict]]:
 # ---------------------------------------------------------------------------------------- command
 
 
+class Refused(ValueError):
+    """Arguments `tcsm eval` refuses, and why (exit status 2)."""
+
+
 def run_eval(args: argparse.Namespace) -> int:
     """Run an experiment (or all), resuming where an earlier run in the same --out stopped; or
     `fidelity`: the map measured against the simulator's truth after camera tours."""
     if args.experiment == "fidelity":
         return run_fidelity(args)
-    if args.depth_edge_ratio is not None or args.changed:
-        print("tcsm eval: --depth-edge-ratio and --changed are options of `tcsm eval fidelity` only",
-              file=sys.stderr)
+    names = EXPERIMENTS if args.experiment == "all" else (args.experiment,)
+    try:
+        size, assets = _size(args)
+        todo_all = _chosen_units(names, size, args.perception, assets, args.conditions)
+    except Refused as error:
+        print(f"tcsm eval: {error}", file=sys.stderr)
         return 2
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    db = open_results(out / "results.db")
+    run_id, todo = _start_run(db, args, names, size, todo_all, out)
+    if todo and args.cluster:
+        try:
+            _run_units_on_cluster(todo, db, run_id, args.cluster)
+        except ClusterError as error:
+            print(f"tcsm eval: {error}; the units done are recorded, rerun to resume", file=sys.stderr)
+            return 1
+    elif todo:
+        _run_units_locally(todo, out, db, run_id, args.workers)
+    _print_report(out, report(out, db))
+    return 0
 
+
+def _size(args: argparse.Namespace) -> tuple[Size, str | None]:
+    """The size the options choose, changed by the options that override its parts; the ProcTHOR
+    asset database's absolute path. Refused: the options of `tcsm eval fidelity` alone, no
+    worker."""
+    if args.depth_edge_ratio is not None or args.changed:
+        raise Refused("--depth-edge-ratio and --changed are options of `tcsm eval fidelity` only")
     size = SIZES["full" if args.full else "smoke" if args.smoke else "quick"]
     if args.scenes:  # files as absolute paths: the workers and a resumed run may start elsewhere
         size = replace(size, scenes=tuple(s if s.startswith("seed:") else str(Path(s).resolve()) for s in args.scenes),
@@ -91,27 +120,34 @@ def run_eval(args: argparse.Namespace) -> int:
     if args.max_steps:
         size = replace(size, max_steps=args.max_steps, dynamic_max_steps=None)
     if args.workers < 1:
-        print("tcsm eval: --workers must be at least 1", file=sys.stderr)
-        return 2
-    names = EXPERIMENTS if args.experiment == "all" else (args.experiment,)
+        raise Refused("--workers must be at least 1")
+    return size, assets
+
+
+def _chosen_units(names, size: Size, perception: str | None, assets: str | None,
+                  conditions: list[str] | None) -> list[Unit]:
+    """The experiments' units, only the rows `conditions` names if it names any. Refused: a scene
+    that does not load, a row the experiments do not have."""
     try:
         for scene in size.scenes:
             load_scene(scene, assets)
     except ValueError as error:
-        print(f"tcsm eval: {error}", file=sys.stderr)
-        return 2
-    todo_all = [u for name in names for u in units(name, size, args.perception, assets)]
-    if args.conditions:
-        known = dict.fromkeys(u.condition for u in todo_all)
-        unknown = [c for c in args.conditions if c not in known]
-        if unknown:
-            print(f"tcsm eval: no row {', '.join(map(repr, unknown))} in {', '.join(names)}; its rows: "
-                  f"{', '.join(known)}", file=sys.stderr)
-            return 2
-        todo_all = [u for u in todo_all if u.condition in args.conditions]
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    db = open_results(out / "results.db")
+        raise Refused(str(error)) from error
+    todo_all = [u for name in names for u in units(name, size, perception, assets)]
+    if not conditions:
+        return todo_all
+    known = dict.fromkeys(u.condition for u in todo_all)
+    unknown = [c for c in conditions if c not in known]
+    if unknown:
+        raise Refused(f"no row {', '.join(map(repr, unknown))} in {', '.join(names)}; its rows: "
+                      f"{', '.join(known)}")
+    return [u for u in todo_all if u.condition in conditions]
+
+
+def _start_run(db: Database, args: argparse.Namespace, names, size: Size, todo_all: list[Unit],
+               out: Path) -> tuple[int, list[Unit]]:
+    """Record this invocation; its run id and the units not finished before (their partial
+    records dropped), said on the terminal."""
     finished = finished_units(db)
     todo = [u for u in todo_all if u.key not in finished]
     config = {"command": "tcsm eval " + " ".join(sys.argv[2:]) if sys.argv[1:2] == ["eval"] else str(vars(args)),
@@ -123,29 +159,31 @@ def run_eval(args: argparse.Namespace) -> int:
     print(f"tcsm eval: {len(todo_all)} units of {', '.join(names)}, {len(finished & {u.key for u in todo_all})} "
           f"already done, {len({u.run_key for u in todo})} to run (a unit the same as another runs once); "
           f"results in {out}", flush=True)
-    if todo and args.cluster:
-        try:
-            _run_units_on_cluster(todo, db, run_id, args.cluster)
-        except ClusterError as error:
-            print(f"tcsm eval: {error}; the units done are recorded, rerun to resume", file=sys.stderr)
-            return 1
-    elif todo:
-        with local_server(out / "maps.db") as url:
-            with MapClient.http(url, timeout_s=60) as client:
-                existing = {m.id for m in client.list_maps()}
-                for u in todo:
-                    for map_id in [m for m in existing if m.startswith(u.map_prefix)]:
-                        try:
-                            client.delete_map(map_id)
-                        except TcsmError:
-                            pass
-            _run_units(todo, url, db, run_id, args.workers)
-    path = report(out, db)
+    return run_id, todo
+
+
+def _run_units_locally(todo: list[Unit], out: Path, db: Database, run_id: int, workers: int
+                       ) -> None:
+    """The units against a server of this run's own on `<out>/maps.db`, their maps from an
+    interrupted run deleted first."""
+    with local_server(out / "maps.db") as url:
+        with MapClient.http(url, timeout_s=60) as client:
+            existing = {m.id for m in client.list_maps()}
+            for u in todo:
+                for map_id in [m for m in existing if m.startswith(u.map_prefix)]:
+                    try:
+                        client.delete_map(map_id)
+                    except TcsmError:
+                        pass
+        _run_units(todo, url, db, run_id, workers)
+
+
+def _print_report(out: Path, path: Path) -> None:
+    """Where the report and the records are, and the report's headings and tables."""
     print(f"report: {path}; episodes: {out / 'episodes.csv'}; database: {out / 'results.db'}")
     for line in path.read_text().splitlines():
         if line.startswith("## ") or line.startswith("| "):
             print(line)
-    return 0
 
 
 def _same_runs(todo: list[Unit]) -> dict[str, list[Unit]]:
@@ -165,8 +203,8 @@ def _record_group(db: Database, run_id: int, group: list[Unit], rows: list[dict]
 
 
 def _run_units_on_cluster(todo: list[Unit], db: Database, run_id: int, address: str) -> None:
-    """Each distinct unit once as a task of the Ray cluster at `address` (`tcsm.agent.eval.cluster`);
-    recorded as each comes back."""
+    """Each distinct unit once as a task of the Ray cluster at `address`
+    (`tcsm.agent.eval.cluster`); recorded as each comes back."""
     groups = list(_same_runs(todo).values())
     bar = Progress(sum(group[0].episodes for group in groups), "tcsm eval", "episode")
     try:
