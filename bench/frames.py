@@ -2,7 +2,8 @@
 
 The house is the simulator's generator's (`tcsm.agent.sim.generator.generate_house`, `BENCH_ROOMS`
 rooms: about 110-140 m² of floor, near the house behind the paper's voxel counts); the camera is
-the simulator's (`tcsm.agent.sim.simulator`: 640x480, HFOV 79 deg, 0.88 m above the floor, depth 0.1-10 m);
+the simulator's (`tcsm.agent.sim.simulator`: 640x480, HFOV 79 deg, 0.88 m above the floor, depth
+0.1-10 m);
 the camera walks `tcsm.agent.nav.tour.camera_tour` (a 360 deg sweep in every room, 0.25 m steps and
 30 deg turns between them); the labels and confidences are the simulator's segmentation noise
 model's (`tcsm.agent.sim.noise`, preset `NOISE_PRESET`). The stream goes through tour 0, then tour 1

@@ -179,9 +179,9 @@ def map_server(tmp_path_factory):
 
 def run_task(client, simulator: Simulator, episode, map_id: str, agent_id: str, *, from_afar: bool = False,
              perception=None):
-    """One task as `tcsm.agent.nav.runner.run_episode` runs it, keeping the TaskResult and the step log;
-    without `from_afar`, remembered goals are not checked from afar (every one is walked to); with
-    it, one look sets one aside (perception here is perfect: its recall is 1)."""
+    """One task as `tcsm.agent.nav.runner.run_episode` runs it, keeping the TaskResult and the step
+    log; without `from_afar`, remembered goals are not checked from afar (every one is walked to);
+    with it, one look sets one aside (perception here is perfect: its recall is 1)."""
     state = simulator.spawn(*episode.start_xy, episode.start_yaw_rad, agent_id=agent_id)
     log: list[tuple[str, tuple[float, float], str]] = []
     settings = AgentSettings(max_steps=300) if from_afar \

@@ -410,7 +410,8 @@ def house_name(scene: str) -> str:
 def write_report(out: Path, rows: list[dict]) -> Path:
     """fidelity.md from the runs' records (as fidelity.json holds them)."""
     lines = ["# tcsm eval fidelity", "",
-             "The map against the simulator's ground truth after a camera tour of each house (`tcsm.agent.eval.fidelity`). "
+             "The map against the simulator's ground truth after a camera tour of each house "
+             "(`tcsm.agent.eval.fidelity`). "
              "Objects are the agent's view (the inventory at the navigator's confidence and size); figures over the "
              "goal classes. Surface: shares of the true voxels (percent) the map holds, holds with the true class, "
              "holds with another.", "",

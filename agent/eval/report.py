@@ -159,23 +159,26 @@ def _preamble(runs: list[dict]) -> list[str]:
     for run in runs:
         c = json.loads(run["config"])
         lines.append(f"- run {run['run_id']}, {run['started']}, tcsm {run['code_version']}: `{c['command']}`")
-    return lines + ["", "SR, SPL and SuccSPL in percent; brackets: bootstrap 95% confidence intervals over "
-                    "episodes. SuccSPL is the SPL of the successful episodes (SPL / SR).", ""]
+    return lines + ["", "SR, SPL and SuccSPL in percent; brackets: bootstrap 95% confidence "
+                    "intervals over episodes. SuccSPL is the SPL of the successful episodes "
+                    "(SPL / SR).", ""]
 
 
 def _psm_section(psm: list[dict], plt, out: Path) -> list[str]:
-    """Table 1: per memory mode, the gains over stateless, and SR / SPL per task index (a plot too)."""
+    """Table 1: per memory mode, the gains over stateless, and SR / SPL per task index (a plot
+    too)."""
     if not psm:
         return []
     lines = ["## Persistent shared memory (Table 1)", ""]
     lines += _table(_grouped(psm, lambda r: r["condition"]), "memory")
-    lines += ["", "Gains over stateless on the same tasks (percentage points; brackets: bootstrap 95% "
-              "intervals over the task pairs):", "", "| memory | task pairs | SR gain | SPL gain |",
-              "|---|---|---|---|"]
+    lines += ["", "Gains over stateless on the same tasks (percentage points; brackets: "
+              "bootstrap 95% intervals over the task pairs):", "",
+              "| memory | task pairs | SR gain | SPL gain |", "|---|---|---|---|"]
     for condition in sorted({r["condition"] for r in psm} - {"stateless"}):
         n, gain = _paired(psm, condition, "stateless")
         lines.append(f"| {condition} | {n} | {_gain(gain['sr'])} | {_gain(gain['spl'])} |")
-    lines += ["", "Per task index along a sequence (SR % / SPL %): memory at work shows as a rise.", ""]
+    lines += ["", "Per task index along a sequence (SR % / SPL %): memory at work shows as a "
+              "rise.", ""]
     return lines + _psm_by_task(psm, plt, out)
 
 
@@ -188,8 +191,8 @@ def _psm_by_task(psm: list[dict], plt, out: Path) -> list[str]:
     groups = _grouped(psm, lambda r: r["condition"])
     for k, (memory, rows) in enumerate(groups):
         per = [metrics([r for r in rows if r["task_index"] == i]) for i in indices]
-        lines.append(f"| {memory} | "
-                     + " | ".join(f"{100 * m['sr']:.0f} / {100 * m['spl']:.0f}" for m in per) + " |")
+        cells = " | ".join(f"{100 * m['sr']:.0f} / {100 * m['spl']:.0f}" for m in per)
+        lines.append(f"| {memory} | {cells} |")
         # Rows often tie (SR 100 for all): each condition a little aside, in its own marker
         # and line, so that none hides another.
         dodge = 0.08 * (k - (len(groups) - 1) / 2)
@@ -203,12 +206,14 @@ def _psm_by_task(psm: list[dict], plt, out: Path) -> list[str]:
 
 
 def _memory_size_section(records: list[dict], plt, out: Path) -> list[str]:
-    """Fig. 3: the held-out tasks per number of prior tasks in memory, a table and memory-size.png."""
+    """Fig. 3: the held-out tasks per number of prior tasks in memory, a table and
+    memory-size.png."""
     sizes = [r for r in records if r["memory"] == "read-only"]
     if not sizes:
         return []
     lines = ["## Memory size (Fig. 3)", "",
-             "Held-out tasks, read-only, on a map prefilled with the observations of N prior tasks.", ""]
+             "Held-out tasks, read-only, on a map prefilled with the observations of N prior "
+             "tasks.", ""]
     groups = sorted(_grouped(sizes, lambda r: r["memory_tasks"]), key=lambda g: g[0])
     lines += _table([(f"N = {n}", rows) for n, rows in groups], "prior tasks")
     fig, ax = plt.subplots(figsize=(5, 3.5))
@@ -229,7 +234,8 @@ def _multi_agent_section(multi: list[dict]) -> list[str]:
     if not multi:
         return []
     return ["## Multiple agents (Table 2)", "",
-            "Agents at once against one map, tasks in synchronized batches, memory kept across batches.", "",
+            "Agents at once against one map, tasks in synchronized batches, memory kept across "
+            "batches.", "",
             *_table(_grouped(multi, lambda r: r["condition"]), "agents"), ""]
 
 
@@ -247,10 +253,10 @@ def _blos_section(blos: list[dict]) -> list[str]:
     if not blos:
         return []
     return ["## BLOS scenarios", "",
-            "Scenarios built for beyond-line-of-sight navigation: each starts facing its goal 7-14 m away "
-            "across a room or through a doorway, on a map of its own that holds the goal's points "
-            "(an earlier robot's report) and none of the floor to it; BLOS against the base strategy "
-            "on the same scenarios.", "",
+            "Scenarios built for beyond-line-of-sight navigation: each starts facing its goal "
+            "7-14 m away across a room or through a doorway, on a map of its own that holds the "
+            "goal's points (an earlier robot's report) and none of the floor to it; BLOS against "
+            "the base strategy on the same scenarios.", "",
             *_table(_grouped(blos, lambda r: r["condition"]), "strategy"),
             "", *_blos_gains(blos, "rule / memory / perception"), ""]
 
@@ -264,14 +270,16 @@ def _gamma_section(gamma: list[dict]) -> list[str]:
 
 
 def _dynamic_section(dynamic: list[dict]) -> list[str]:
-    """The changing houses: SR, SPL and stale goal visits, then the tasks whose goal had just moved."""
+    """The changing houses: SR, SPL and stale goal visits, then the tasks whose goal had just
+    moved."""
     if not dynamic:
         return []
     lines = ["## Changing houses (dynamic)", "",
-             "Task sequences in houses that change between tasks (objects moved, removed and added; a goal "
-             "asked again after its instances moved). A stale goal visit: the agent arrived where its "
-             "memory put the goal and did not see it there (moved, removed, or a false detection), and "
-             "searched on. `map free space` is what the server says the maps had.", ""]
+             "Task sequences in houses that change between tasks (objects moved, removed and "
+             "added; a goal asked again after its instances moved). A stale goal visit: the agent "
+             "arrived where its memory put the goal and did not see it there (moved, removed, or a "
+             "false detection), and searched on. `map free space` is what the server says the maps "
+             "had.", ""]
     lines += _dynamic_table(_grouped(dynamic, lambda r: r["condition"]))
     moved = [r for r in dynamic if r["goal_moved"]]
     if moved:

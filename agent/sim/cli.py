@@ -2,8 +2,8 @@
 
 A SCENE argument is a tcsm scene file (`tcsm sim house -o FILE` writes one), a ProcTHOR house
 JSON (with `--assets` pointing at ProcTHOR's asset database), `seed:N` for the procedural
-apartment of seed N, or `seed:N:large` for the large home of seed N (`tcsm.agent.sim.scene_spec.load_scene`
-reads them).
+apartment of seed N, or `seed:N:large` for the large home of seed N
+(`tcsm.agent.sim.scene_spec.load_scene` reads them).
 """
 
 from __future__ import annotations
@@ -250,7 +250,8 @@ def register(subparsers) -> None:
 
 def _change_options(parser) -> None:
     parser.add_argument("--change", type=int, default=None, metavar="SEED",
-                        help="change the house first, deterministically from SEED (tcsm.agent.sim.changes)")
+                        help="change the house first, deterministically from SEED "
+                             "(tcsm.agent.sim.changes)")
     parser.add_argument("--move", type=int, default=2, help="with --change: objects to move (default 2)")
     parser.add_argument("--remove", type=int, default=0, help="with --change: objects to remove (default 0)")
     parser.add_argument("--add", type=int, default=0, help="with --change: goal objects to add (default 0)")

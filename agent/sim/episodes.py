@@ -214,12 +214,12 @@ def make_episodes(scene: Scene, grid: NavGrid, count: int, seed: int = 0, *, min
     return episodes
 
 
-# BLOS scenarios (`blos_episodes`): the goal in the first frame (enough pixels for an object
-# report, `tcsm.agent.nav.runner.post_glance`, which the map starts with) and 7-14 m away, beyond the
-# floor the agent's first sweep maps densely (at 0.88 m a pixel row spans more than a 5 cm voxel
-# of floor past about 5 m). Measured (docs/RESULTS.md, "BLOS scenarios"): at 4-8 m on an empty
-# map BLOS planned in 0 of 16 quick scenarios (nothing was remembered until the floor to it was
-# mapped); as here, in 1 of 16 (the sweep's sparse far floor still joins the goal most times).
+# BLOS scenarios (`blos_episodes`): the goal in the first frame (enough pixels for an object report,
+# `tcsm.agent.nav.runner.post_glance`, which the map starts with) and 7-14 m away, beyond the floor
+# the agent's first sweep maps densely (at 0.88 m a pixel row spans more than a 5 cm voxel of floor
+# past about 5 m). Measured (docs/RESULTS.md, "BLOS scenarios"): at 4-8 m on an empty map BLOS
+# planned in 0 of 16 quick scenarios (nothing was remembered until the floor to it was mapped); as
+# here, in 1 of 16 (the sweep's sparse far floor still joins the goal most times).
 BLOS_SEEN_PIXELS = 800
 BLOS_DISTANCE_M = (7.0, 14.0)
 

@@ -1,6 +1,7 @@
 """Renderer of depth and per-pixel ids for scenes made of triangles (boxes, meshes).
 
-The simulator's camera (`tcsm.agent.sim.simulator`), which renders the benchmarks' frames too (`tcsm.bench`).
+The simulator's camera (`tcsm.agent.sim.simulator`), which renders the benchmarks' frames too
+(`tcsm.bench`).
 A z-buffer rasteriser in numba: every triangle is moved into the camera frame, clipped at a
 near plane, projected, and each pixel centre it covers keeps the nearest depth. For a pinhole
 camera this is what casting one ray through every pixel centre and keeping the first hit gives
