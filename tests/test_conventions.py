@@ -269,3 +269,37 @@ def test_every_route_is_documented_in_the_readme():
         for method in operations:
             route = f"`{method.upper()} {path}`"
             assert route in section, f"README does not document {route}"
+
+
+AGENT_LAYERS = ("sim", "nav", "eval")  # tcsm.agent's subpackages: each imports only those before it
+
+
+def agent_imports(path: Path, package: str):
+    """Every module `path` (a module of `package`) imports, inside functions too, relative imports
+    resolved, and `from X import Y` as X.Y as well (Y may be a module)."""
+    for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+        if isinstance(node, ast.Import):
+            yield from (alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            parts = package.split(".")
+            base = parts[:len(parts) - node.level + 1] if node.level else []
+            module = ".".join([*base, node.module] if node.module else base)
+            yield module
+            yield from (f"{module}.{alias.name}" for alias in node.names)
+
+
+def test_inside_the_agent_the_simulator_comes_before_the_navigator_before_the_evaluation():
+    # docs/ARCHITECTURE.md "Layout": tcsm.agent.sim <- tcsm.agent.nav <- tcsm.agent.eval. An import
+    # inside a function counts: deferring an import hides a loop, it does not remove one.
+    for rank, layer in enumerate(AGENT_LAYERS):
+        later = [f"tcsm.agent.{name}" for name in AGENT_LAYERS[rank + 1:]]
+        paths = python_files(f"agent/{layer}")
+        assert paths, f"agent/{layer} has no modules"
+        for path in paths:
+            folder, *subfolders = path.parent.relative_to(ROOT).parts
+            package = ".".join((FOLDERS[folder], *subfolders))
+            for module in agent_imports(path, package):
+                for other in later:
+                    assert module != other and not module.startswith(other + "."), (
+                        f"{path.relative_to(ROOT)} imports {module}: tcsm.agent.{layer} comes "
+                        f"before {other}")
