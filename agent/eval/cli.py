@@ -62,11 +62,6 @@ from tcsm.client import MapClient, TcsmError
 from tcsm.client.progress import Progress
 from tcsm.schemas.voxels import DEFAULT_DEPTH_EDGE_RATIO
 
-
-def _worker(unit: Unit, url: str, progress) -> tuple[str, list[dict]]:
-    return unit.key, run_unit(unit, url, progress)
-
-
 # ---------------------------------------------------------------------------------------- command
 
 
@@ -214,6 +209,11 @@ def _run_units_on_cluster(todo: list[Unit], db: Database, run_id: int, address: 
             bar.set_postfix_str(" = ".join(f"{u.experiment}: {u.condition}" for u in groups[index]))
     finally:
         bar.close()
+
+
+def _worker(unit: Unit, url: str, progress) -> tuple[str, list[dict]]:
+    """A unit in a worker process (spawned: this function is sent by reference)."""
+    return unit.key, run_unit(unit, url, progress)
 
 
 def _run_units(todo: list[Unit], url: str, db: Database, run_id: int, workers: int) -> None:
