@@ -28,6 +28,7 @@ import numpy as np
 
 from tcsm.schemas import api
 from tcsm.schemas.frame import UNLABELED
+from tcsm.schemas.numba_cache import ensure_cache
 from tcsm.schemas.voxels import (
     BLOCK_SHIFT,
     BLOCK_SIZE,
@@ -39,8 +40,11 @@ from tcsm.schemas.voxels import (
     unpack_keys,
     voxel_centers,
 )
-from tcsm.server.kernels import jit, pack_key
+from tcsm.server.kernels.pools import jit, pack_key
 from tcsm.server.map import RemovalsForgotten, SemanticMap, VoxelCloud
+
+# Its kernels (`jit`) cache beside this file, which the kernels package's own call does not cover.
+ensure_cache(__file__)
 
 DEFAULT_MIN_CONFIDENCE = api.defaults(api.ObjectsQuery)["min_confidence"]  # the objects query's
 DEFAULT_MIN_VOXELS = 3

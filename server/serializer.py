@@ -24,7 +24,7 @@ from collections.abc import Iterator
 import numpy as np
 
 from tcsm.schemas.frame import UNLABELED
-from tcsm.server import kernels as K
+from tcsm.server.kernels import block_payloads
 from tcsm.server.map import VoxelState
 
 FORMAT_VERSION = 1
@@ -136,7 +136,7 @@ def decode_blocks(blocks, max_classes: int) -> VoxelState:
     buffer = np.frombuffer(b"".join(raws), dtype=np.uint8)
     voxels = np.zeros(len(raws), dtype=np.int64)
     entries = np.zeros(len(raws), dtype=np.int64)
-    bad = K.block_payload_sizes(buffer, starts, max_classes, voxels, entries)
+    bad = block_payloads.block_payload_sizes(buffer, starts, max_classes, voxels, entries)
     if bad >= 0:
         decode_block(*blocks[bad], max_classes)  # raises that block's PayloadError
         raise AssertionError(f"block {tuple(blocks[bad][0])} was refused in bulk but decodes alone")
@@ -147,7 +147,7 @@ def decode_blocks(blocks, max_classes: int) -> VoxelState:
     last_seq = np.empty(n, dtype=np.uint32)
     classes = np.full((n, max_classes), UNLABELED, dtype=np.uint16)
     confidence_bits = np.zeros((n, max_classes), dtype=np.uint32)
-    K.decode_block_payloads(buffer, starts, origins, voxels, entries, index, hits, last_seq, classes,
+    block_payloads.decode_block_payloads(buffer, starts, origins, voxels, entries, index, hits, last_seq, classes,
                             confidence_bits)
     return VoxelState(index=index, hits=hits, last_seq=last_seq, classes=classes,
                       confidences=confidence_bits.view(np.float32))

@@ -32,7 +32,7 @@ from tcsm.schemas.voxels import (
     pack_keys,
     unpack_keys,
 )
-from tcsm.server import kernels as K
+from tcsm.server.kernels import pools, queries
 from tcsm.server import map as map_module
 from tcsm.server.map import MapSettings, RemovalsForgotten, SemanticMap, reduce_frame
 from tcsm.server.map import free_space_image as fast_free_space_image
@@ -48,12 +48,12 @@ def assert_pools_consistent(fast: SemanticMap) -> None:
     n = fast.n_voxels
     keys = fast._vkeys[:n]
     assert len(np.unique(keys)) == n
-    assert np.array_equal(K.find_voxels(fast._v_table, fast._vkeys, keys), np.arange(n))
+    assert np.array_equal(queries.find_voxels(fast._v_table, fast._vkeys, keys), np.arange(n))
     assert int((fast._v_table >= 0).sum()) == n
     blocks = pack_keys(unpack_keys(keys) >> BLOCK_SHIFT)
     assert sorted(fast._block_keys[:fast.n_blocks].tolist()) == sorted(set(blocks.tolist()))
     assert int((fast._b_table >= 0).sum()) == fast.n_blocks
-    assert np.array_equal(K.find_voxels(fast._b_table, fast._block_keys, fast._block_keys[:fast.n_blocks]),
+    assert np.array_equal(queries.find_voxels(fast._b_table, fast._block_keys, fast._block_keys[:fast.n_blocks]),
                           np.arange(fast.n_blocks))
     bits = np.zeros((fast.n_blocks, 8), np.uint64)
     block_row = {int(k): b for b, k in enumerate(fast._block_keys[:fast.n_blocks].tolist())}
@@ -64,7 +64,7 @@ def assert_pools_consistent(fast: SemanticMap) -> None:
     assert np.array_equal(bits, fast._block_bits[:fast.n_blocks])
     overflow = fast._voxels["overflow"][:n]
     used = overflow[overflow >= 0]
-    assert sorted(used.tolist()) == list(range(int(fast._state[K.S_OVERFLOW])))
+    assert sorted(used.tolist()) == list(range(int(fast._state[pools.S_OVERFLOW])))
     assert all(fast._owner[o] == r for r, o in enumerate(overflow.tolist()) if o >= 0)
     assert_counts_kept(fast)
 

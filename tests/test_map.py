@@ -543,7 +543,7 @@ def test_frame_keys_skip_only_chunks_without_a_valid_pixel(data, voxel_size_m, w
     # everywhere, or hold invalid chunks with a valid pixel left in some, at any position in the
     # chunk, so a chunk skipped wrongly, or a row not computed after an unchecked one, gives a
     # key that differs from float64's.
-    from tcsm.server.kernels import KEY_CHUNK
+    from tcsm.server.kernels.update import KEY_CHUNK
 
     height = 40
     rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
@@ -614,7 +614,7 @@ def test_the_recent_voxel_cache_fits_the_frames_and_never_changes_the_map(monkey
     # real frames 4,000. Whatever its size, and across its resizing, the map is what a map with a
     # fixed cache gives.
     from tcsm.bench.peers import bench_stream_frames, real_frames
-    from tcsm.server import kernels
+    from tcsm.server.kernels import pools
 
     frames = bench_stream_frames(1) + real_frames() * 4
     fitted = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="off"))
@@ -625,8 +625,8 @@ def test_the_recent_voxel_cache_fits_the_frames_and_never_changes_the_map(monkey
         sizes.append(fitted._recent_keys.shape[0])
     assert sizes[0] == 1 << 15  # grown at once
     assert sizes[-1] == 1 << 13 and sizes[3] == 1 << 15  # shrunk, but not at the first smaller frames
-    monkeypatch.setattr(kernels, "RECENT_MIN_BITS", 15)
-    monkeypatch.setattr(kernels, "RECENT_INITIAL_BITS", 15)
+    monkeypatch.setattr(pools, "RECENT_MIN_BITS", 15)
+    monkeypatch.setattr(pools, "RECENT_INITIAL_BITS", 15)
     fixed = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="off"))
     for frame in frames:
         fixed.integrate(frame)
@@ -638,23 +638,23 @@ def test_the_recent_voxel_cache_fits_the_frames_and_never_changes_the_map(monkey
 
 
 def test_a_resized_recent_voxel_cache_keeps_its_entries():
-    from tcsm.server import kernels
+    from tcsm.server.kernels import pools
 
     rng = np.random.default_rng(3)
     old_keys = np.full(1 << 13, -1, np.int64)
     old_rows = np.zeros(1 << 13, np.int32)
     keys = rng.choice(1 << 40, 3_000, replace=False)
     with np.errstate(over="ignore"):  # the hash multiplies modulo 2^64
-        old_slots = (keys.astype(np.uint64) * kernels._HASH_MULTIPLIER) >> np.uint64(64 - 13)
+        old_slots = (keys.astype(np.uint64) * pools.HASH_MULTIPLIER) >> np.uint64(64 - 13)
     old_keys[old_slots.astype(np.int64)] = keys
     old_rows[old_slots.astype(np.int64)] = keys % 1000
     for bits in (12, 15):
         new_keys = np.full(1 << bits, -1, np.int64)
         new_rows = np.zeros(1 << bits, np.int32)
-        kernels.move_recent(old_keys, old_rows, new_keys, new_rows)
+        pools.move_recent(old_keys, old_rows, new_keys, new_rows)
         held = old_keys[old_keys >= 0]
         with np.errstate(over="ignore"):
-            slots = (held.astype(np.uint64) * kernels._HASH_MULTIPLIER) >> np.uint64(64 - bits)
+            slots = (held.astype(np.uint64) * pools.HASH_MULTIPLIER) >> np.uint64(64 - bits)
         assert np.all(np.isin(new_keys[new_keys >= 0], held))  # only old entries, each at its slot
         assert np.array_equal(new_rows[slots[new_keys[slots] == held].astype(np.int64)],
                               (held[new_keys[slots] == held] % 1000).astype(np.int32))
@@ -666,10 +666,10 @@ def test_an_error_in_the_key_helper_reaches_the_caller_and_the_helper_keeps_work
     import threading
 
     from tcsm.bench.peers import real_frames
-    from tcsm.server import kernels
+    from tcsm.server.kernels import update
 
     frames = real_frames()
-    compute_keys = kernels.frame_keys
+    compute_keys = update.frame_keys
     calls = []
 
     def failing_after_the_first_band(*arguments):
@@ -678,7 +678,7 @@ def test_an_error_in_the_key_helper_reaches_the_caller_and_the_helper_keeps_work
             raise RuntimeError("band failed")
         compute_keys(*arguments)
 
-    monkeypatch.setattr(kernels, "frame_keys", failing_after_the_first_band)
+    monkeypatch.setattr(update, "frame_keys", failing_after_the_first_band)
     with pytest.raises(RuntimeError, match="band failed"):
         SemanticMap(MapSettings(voxel_size_m=0.05)).integrate(frames[0])
 
@@ -686,7 +686,7 @@ def test_an_error_in_the_key_helper_reaches_the_caller_and_the_helper_keeps_work
         calls.append(threading.current_thread().name)
         compute_keys(*arguments)
 
-    monkeypatch.setattr(kernels, "frame_keys", recording)
+    monkeypatch.setattr(update, "frame_keys", recording)
     calls.clear()
     semantic_map = SemanticMap(MapSettings(voxel_size_m=0.05))
     assert all(semantic_map.integrate(frame).valid_pixels > 100_000 for frame in frames)

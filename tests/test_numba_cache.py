@@ -90,8 +90,8 @@ def test_the_server_compiles_its_kernels_before_it_answers_not_in_the_first_requ
     cache.mkdir()
     with LocalServer(tmp_path / "m.db", env={"NUMBA_CACHE_DIR": str(cache)}, startup_timeout_s=300) as server:
         before = kernels_in(cache)
-        assert {"kernels.frame_keys", "kernels.integrate_rows", "kernels.free_space_image",
-                "kernels.seen_through_rows", "kernels.decay_rows", "objects.link_components",
+        assert {"update.frame_keys", "update.integrate_rows", "free_space.free_space_image",
+                "free_space.seen_through_rows", "free_space.decay_rows", "objects.link_components",
                 "layers._columns"} <= before, sorted(before)
         with MapClient.http(server.url) as client:
             client.create_map("office")

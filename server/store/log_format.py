@@ -35,7 +35,7 @@ from tcsm.schemas.voxels import (
     VoxelObservation,
     observation_from_wire,
 )
-from tcsm.server import kernels as K
+from tcsm.server.kernels import log_rows
 from tcsm.server.store.state import StoreError
 
 WIRE = "wire"  # the msgpack wire form (`VoxelObservation.to_wire`), logs written before the compact form
@@ -61,11 +61,11 @@ def encode(observation: VoxelObservation) -> bytes:
     rows = len(observation)
     delta = np.empty((rows, 3), np.int8)
     jump_rows = np.empty(rows, np.uint32)
-    jumps = K.encode_voxel_deltas(observation.voxel_index, DELTA_LIMIT, delta, jump_rows)
+    jumps = log_rows.encode_voxel_deltas(observation.voxel_index, DELTA_LIMIT, delta, jump_rows)
     jump_rows = jump_rows[:jumps]
     classes = np.empty(rows, np.uint16)
     class_of_row = np.empty(rows, np.uint16)
-    distinct = K.class_positions(observation.class_id, classes, class_of_row)
+    distinct = log_rows.class_positions(observation.class_id, classes, class_of_row)
     tree = {
         "rows": rows,
         "voxel_delta": delta,
@@ -117,7 +117,7 @@ def decode_compact(payload: bytes) -> VoxelObservation:
     jump_rows = _array(tree, "jump_rows", (np.uint32,), (jumps,))
     jump_voxels = _array(tree, "jump_voxels", (np.int32,), (jumps, 3))
     voxel = np.empty((rows, 3), np.int32)
-    wrong_row = K.decode_voxel_deltas(delta, jump_rows, jump_voxels, MIN_VOXEL_COORD, MAX_VOXEL_COORD, voxel)
+    wrong_row = log_rows.decode_voxel_deltas(delta, jump_rows, jump_voxels, MIN_VOXEL_COORD, MAX_VOXEL_COORD, voxel)
     if wrong_row >= 0:
         raise ObservationError(f"the voxel indices are wrong from row {wrong_row}: jump_rows must increase strictly "
                                f"from row 0 within the rows, and every voxel lie in [{MIN_VOXEL_COORD}, "
