@@ -47,7 +47,8 @@ from tcsm.schemas.voxels import (
     validate_rule,
     voxel_centers,
 )
-from tcsm.server import kernels as K
+from tcsm.server.kernels import free_space as free_space_kernels
+from tcsm.server.kernels import observations, pools, queries, update
 
 MAX_SEQ = 2**32 - 1  # last-seen seqs are stored as uint32 per voxel
 MAX_HASH_LOAD = 0.7
@@ -246,7 +247,7 @@ def valid_raw_range(depth_dtype: np.dtype, depth_scale: float, min_depth_m: floa
 
 
 def _key_arguments(frame: Frame) -> tuple[np.ndarray, np.ndarray, float, float]:
-    """A frame's x / z row, y / z column and raw depth bounds, as `K.frame_keys` takes them."""
+    """A frame's x / z row, y / z column and raw depth bounds, as `update.frame_keys` takes them."""
     x_row, y_column = _ray_factors(frame.intrinsics)
     lo, hi = valid_raw_range(frame.depth.dtype, frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
     return x_row, y_column, lo, hi
@@ -256,7 +257,7 @@ def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray, rows: slice 
     """The packed voxel key of every pixel of `rows` into `keys` (-1 invalid pixel, -2 outside
     the key range)."""
     x_row, y_column, lo, hi = _key_arguments(frame)
-    K.frame_keys(frame.depth[rows], frame.depth_scale, x_row, y_column[rows], frame.T_W_S, lo, hi, voxel_size_m,
+    update.frame_keys(frame.depth[rows], frame.depth_scale, x_row, y_column[rows], frame.T_W_S, lo, hi, voxel_size_m,
                  keys)
 
 
@@ -279,7 +280,7 @@ class _KeyBands:
         bands = KEY_BANDS if frame.depth.size >= PARALLEL_MIN_PIXELS and height >= KEY_BANDS else 1
         rows = [height * band // bands for band in range(bands + 1)]
         self._keys, self._rows, self._width = keys, rows, width
-        # the arguments of `K.frame_keys` but the rows, looked up once per frame
+        # the arguments of `update.frame_keys` but the rows, looked up once per frame
         x_row, self._y_column, lo, hi = _key_arguments(frame)
         self._depth = frame.depth
         self._arguments = (frame.depth_scale, x_row)
@@ -296,7 +297,7 @@ class _KeyBands:
 
     def _compute(self, band: int) -> None:
         start, end = self._rows[band], self._rows[band + 1]
-        K.frame_keys(self._depth[start:end], *self._arguments, self._y_column[start:end], *self._rest,
+        update.frame_keys(self._depth[start:end], *self._arguments, self._y_column[start:end], *self._rest,
                      self._keys[start * self._width:end * self._width])
         self._done[band] = True
 
@@ -387,9 +388,9 @@ def _reduce_rows(frame: Frame, settings: MapSettings, rows: slice, copy: bool, l
     if np.any(keys == -2):
         raise ObservationError(f"frame reaches outside the map's range of +-{KEY_OFFSET * settings.voxel_size_m:.0f} m")
     labels = edge_free_labels(frame, settings.depth_edge_ratio, rows, out=labels_out)
-    count = K.frame_groups(
+    count = observations.frame_groups(
         keys, width, labels, np.ascontiguousarray(frame.confidences[rows]),
-        frame.confidence_scale, settings.gamma, K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE,
+        frame.confidence_scale, settings.gamma, pools.RULE_WEIGHTED if settings.rule == "weighted" else pools.RULE_REPLACE,
         scratch.generation, scratch.table, scratch.table_generation, *scratch.groups)
     return tuple(a[:count].copy() if copy else a[:count] for a in scratch.groups[:5])
 
@@ -408,7 +409,7 @@ def edge_free_labels(frame: Frame, depth_edge_ratio: float, rows: slice = slice(
     lo, hi = valid_raw_range(frame.depth.dtype, frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
     identities = (np.inf, -np.inf) if frame.depth.dtype == np.float32 else (np.iinfo(frame.depth.dtype).max, 0)
     low_identity, high_identity = (frame.depth.dtype.type(v) for v in identities)
-    K.edge_free_labels(frame.depth, frame.labels, frame.depth.dtype.type(lo), frame.depth.dtype.type(hi), low_identity,
+    free_space_kernels.edge_free_labels(frame.depth, frame.labels, frame.depth.dtype.type(lo), frame.depth.dtype.type(hi), low_identity,
                        high_identity, depth_edge_ratio, start, end, out)
     return out
 
@@ -432,8 +433,8 @@ def reduce_frame(frame: Frame, settings: MapSettings, structure_class_ids=()) ->
             size *= 2
         groups = (np.empty(total, np.int64), np.empty(total, np.uint16), np.empty(total, np.uint32),
                   np.empty(total, np.float64), np.empty(total, np.float64))
-        count = K.merge_groups(*upper, *lower_groups, settings.gamma,
-                               K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE,
+        count = observations.merge_groups(*upper, *lower_groups, settings.gamma,
+                               pools.RULE_WEIGHTED if settings.rule == "weighted" else pools.RULE_REPLACE,
                                np.empty(size, np.int32), *groups)
         groups = tuple(a[:count] for a in groups)
     group_keys, classes, n, first, rest = groups
@@ -465,7 +466,7 @@ def free_space_fields(frame: Frame, structure_class_ids, edge_free: np.ndarray |
     cells = free_space_shape(frame.intrinsics)
     free_mm = np.empty(cells, dtype=np.uint16)
     if not len(structure_class_ids):
-        K.free_space_image(frame.depth, frame.labels, frame.depth_scale, frame.min_depth_m, frame.max_depth_m,
+        free_space_kernels.free_space_image(frame.depth, frame.labels, frame.depth_scale, frame.min_depth_m, frame.max_depth_m,
                            _NO_STRUCTURE_TABLE, FREE_SPACE_CELL_PX, free_mm, _NO_STRUCTURE)
         return {"free_depth_mm": free_mm, "intrinsics": frame.intrinsics}
     if edge_free is None:
@@ -473,7 +474,7 @@ def free_space_fields(frame: Frame, structure_class_ids, edge_free: np.ndarray |
     ids = structure_ids_array(structure_class_ids)
     table = _structure_table(tuple(ids.tolist()))
     structure = np.empty(cells, dtype=np.uint8)
-    K.free_space_image(frame.depth, edge_free, frame.depth_scale, frame.min_depth_m, frame.max_depth_m, table,
+    free_space_kernels.free_space_image(frame.depth, edge_free, frame.depth_scale, frame.min_depth_m, frame.max_depth_m, table,
                        FREE_SPACE_CELL_PX, free_mm, structure)
     return {"free_depth_mm": free_mm, "intrinsics": frame.intrinsics, "free_structure": structure,
             "structure_class_ids": ids}
@@ -500,12 +501,12 @@ class SemanticMap:
             raise TypeError("pass either settings or keyword settings, not both")
         self.settings = settings
         self.seq = 0
-        self._rule_code = K.RULE_WEIGHTED if settings.rule == "weighted" else K.RULE_REPLACE
-        self._state = np.zeros(K.STATE_SIZE, dtype=np.int64)
+        self._rule_code = pools.RULE_WEIGHTED if settings.rule == "weighted" else pools.RULE_REPLACE
+        self._state = np.zeros(pools.STATE_SIZE, dtype=np.int64)
         self._touched = np.empty(0, dtype=np.int32)
         self._keys = self._keys_other = np.empty(0, dtype=np.int64)
         self._recent_demand = 0.0  # voxels a frame touches, the recent maximum decaying slowly
-        self._size_recent(1 << K.RECENT_INITIAL_BITS)
+        self._size_recent(1 << pools.RECENT_INITIAL_BITS)
         # What free space changed after `removals_horizon`, as (packed key, seq, removed): the
         # voxels it lowered keep their last seq (the last that hit them) and those it removed have
         # none, so changed blocks, deltas and `voxels(since_seq)` learn of both from here.
@@ -520,8 +521,8 @@ class SemanticMap:
 
     # ---------------------------------------------------------------- storage
     def _alloc_voxels(self, capacity: int) -> None:
-        n = int(self._state[K.S_VOXELS])
-        voxels = np.empty(capacity, dtype=K.VOXEL_DTYPE)
+        n = int(self._state[pools.S_VOXELS])
+        voxels = np.empty(capacity, dtype=pools.VOXEL_DTYPE)
         # Each voxel's label and the voxels of each label, kept by the kernels that change them
         # (`_relabel`), so counts cost nothing to read (UNLABELED beyond the pool's voxels).
         row_label = np.full(capacity, UNLABELED, dtype=np.uint16)
@@ -533,7 +534,7 @@ class SemanticMap:
         self._v_table = self._table_for(capacity, self._vkeys, n)
 
     def _alloc_blocks(self, capacity: int) -> None:
-        n = int(self._state[K.S_BLOCKS])
+        n = int(self._state[pools.S_BLOCKS])
         block_keys = np.empty(capacity, dtype=np.int64)
         block_bits = np.zeros((capacity, 8), dtype=np.uint64)
         if getattr(self, "_block_keys", None) is not None:
@@ -543,8 +544,8 @@ class SemanticMap:
         self._b_table = self._table_for(capacity, block_keys, n)
 
     def _alloc_overflow(self, capacity: int) -> None:
-        width = max(1, self.settings.max_classes - K.INLINE)
-        n = int(self._state[K.S_OVERFLOW])
+        width = max(1, self.settings.max_classes - pools.INLINE)
+        n = int(self._state[pools.S_OVERFLOW])
         ocls = np.empty((capacity, width), dtype=np.uint16)
         oconf = np.empty((capacity, width), dtype=np.float32)
         owner = np.empty(capacity, dtype=np.int32)
@@ -557,7 +558,7 @@ class SemanticMap:
     @staticmethod
     def _table_for(pool_capacity: int, pool_keys: np.ndarray, count: int) -> np.ndarray:
         table = np.empty(max(16, math.ceil(pool_capacity / MAX_HASH_LOAD)), dtype=np.int32)
-        K.rebuild_table(table, pool_keys, count)
+        pools.rebuild_table(table, pool_keys, count)
         return table
 
     def _size_recent(self, size: int) -> None:
@@ -567,7 +568,7 @@ class SemanticMap:
         recent_keys = np.full(size, -1, dtype=np.int64)
         recent_rows = np.zeros(size, dtype=np.int32)
         if old is not None:
-            K.move_recent(old, self._recent_rows, recent_keys, recent_rows)
+            pools.move_recent(old, self._recent_rows, recent_keys, recent_rows)
         self._recent_keys, self._recent_rows = recent_keys, recent_rows
 
     def _fit_recent(self, touched: int) -> None:
@@ -578,7 +579,7 @@ class SemanticMap:
         touch few voxels now and then keep it."""
         self._recent_demand = max(float(touched), 0.875 * self._recent_demand)
         bits = math.ceil(math.log2(2 * self._recent_demand + 1))
-        wanted = 1 << min(K.RECENT_MAX_BITS, max(K.RECENT_MIN_BITS, bits))
+        wanted = 1 << min(pools.RECENT_MAX_BITS, max(pools.RECENT_MIN_BITS, bits))
         size = self._recent_keys.shape[0]
         if wanted > size or 4 * wanted <= size:
             self._size_recent(wanted)
@@ -587,7 +588,7 @@ class SemanticMap:
         return (
             min(self._voxels.shape[0], int(self._v_table.shape[0] * MAX_HASH_LOAD)),
             min(self._block_keys.shape[0], int(self._b_table.shape[0] * MAX_HASH_LOAD)),
-            self._ocls.shape[0] if self.settings.max_classes > K.INLINE else 1 << 62,
+            self._ocls.shape[0] if self.settings.max_classes > pools.INLINE else 1 << 62,
         )
 
     def _grow(self, status: int, expected_voxels: int = 0) -> None:
@@ -595,11 +596,11 @@ class SemanticMap:
         `expected_voxels` (what the rest of the observation will create, at its rate so far) if
         more, so a frame that creates most of its voxels grows the pool once or twice instead of
         once per quarter (each growth copies the pool and rebuilds its table)."""
-        if status == K.STATUS_GROW_VOXELS:
+        if status == pools.STATUS_GROW_VOXELS:
             self._alloc_voxels(max(int(self._voxels.shape[0] * POOL_GROWTH) + 1, expected_voxels))
-        elif status == K.STATUS_GROW_BLOCKS:
+        elif status == pools.STATUS_GROW_BLOCKS:
             self._alloc_blocks(int(self._block_keys.shape[0] * POOL_GROWTH) + 1)
-        elif status == K.STATUS_GROW_OVERFLOW:
+        elif status == pools.STATUS_GROW_OVERFLOW:
             self._alloc_overflow(int(self._ocls.shape[0] * POOL_GROWTH) + 1)
         else:
             raise AssertionError(f"unknown kernel status {status}")
@@ -611,7 +612,7 @@ class SemanticMap:
         twin = object.__new__(SemanticMap)
         twin.settings, twin.seq, twin._rule_code = self.settings, self.seq, self._rule_code
         twin._state = self._state.copy()
-        twin._voxels = np.empty(self.n_voxels, dtype=K.VOXEL_DTYPE)
+        twin._voxels = np.empty(self.n_voxels, dtype=pools.VOXEL_DTYPE)
         _copy_records(self._voxels[:self.n_voxels], twin._voxels)
         twin._vkeys = twin._voxels["key"]
         twin._row_label = self._row_label[:self.n_voxels].copy()
@@ -620,7 +621,7 @@ class SemanticMap:
         twin._block_keys = self._block_keys[:self.n_blocks].copy()
         twin._block_bits = self._block_bits[:self.n_blocks].copy()
         twin._b_table = self._b_table.copy()
-        overflow = int(self._state[K.S_OVERFLOW])
+        overflow = int(self._state[pools.S_OVERFLOW])
         twin._ocls, twin._oconf = self._ocls[:overflow].copy(), self._oconf[:overflow].copy()
         twin._owner = self._owner[:overflow].copy()
         twin._free_keys, twin._free_seqs, twin._free_removed = self._free_keys, self._free_seqs, self._free_removed
@@ -671,12 +672,12 @@ class SemanticMap:
                                  self._block_keys, self._block_bits, self._v_table, self._b_table,
                                  self._recent_keys, self._recent_rows, self._state, self._touched,
                                  v_limit, b_limit, o_limit)
-                integrate_pixels, until = K.integrate_pixels, bands.until
+                integrate_pixels, until = update.integrate_pixels, bands.until
                 while start < work:  # band by band, as their keys are ready
                     status, start = integrate_pixels(*frame_arguments, start, until(start), *map_arguments)
-                    if status != K.STATUS_DONE:
+                    if status != pools.STATUS_DONE:
                         return status, start
-                return K.STATUS_DONE, work
+                return pools.STATUS_DONE, work
 
             def free_space():
                 if settings.free_space != "decay":
@@ -690,7 +691,7 @@ class SemanticMap:
 
             def run(start, v_limit, b_limit, o_limit):
                 o = observation
-                return K.integrate_rows(
+                return update.integrate_rows(
                     o.voxel_index, o.class_id, o.n, o.first_confidence, o.rest_weighted, next_seq,
                     self._rule_code, settings.gamma, settings.max_classes, start, self._voxels, self._vkeys,
                     self._ocls, self._oconf, self._owner, self._block_keys, self._block_bits, self._v_table,
@@ -708,24 +709,24 @@ class SemanticMap:
 
         if self._touched.shape[0] < work:
             self._touched = np.empty(work, dtype=np.int32)
-        voxels_before = int(self._state[K.S_VOXELS])
-        out_of_range_before = int(self._state[K.S_OUT_OF_RANGE])
-        self._state[K.S_TOUCHED] = 0
-        self._state[K.S_VALID] = 0
+        voxels_before = int(self._state[pools.S_VOXELS])
+        out_of_range_before = int(self._state[pools.S_OUT_OF_RANGE])
+        self._state[pools.S_TOUCHED] = 0
+        self._state[pools.S_VALID] = 0
         position = 0
         try:
             while True:
                 status, position = run(position, *self._limits())
-                if status == K.STATUS_DONE:
+                if status == pools.STATUS_DONE:
                     break
-                created = int(self._state[K.S_VOXELS]) - voxels_before
+                created = int(self._state[pools.S_VOXELS]) - voxels_before
                 rate = created / max(1, position)  # per pixel or row so far
-                self._grow(status, int(self._state[K.S_VOXELS] + 1.1 * rate * (work - position)) + 1)
+                self._grow(status, int(self._state[pools.S_VOXELS] + 1.1 * rate * (work - position)) + 1)
         finally:
             if isinstance(observation, Frame):
                 bands.close()  # no band may still be writing into the keys the next frame reuses
-        voxels_created = int(self._state[K.S_VOXELS]) - voxels_before
-        voxels_updated = int(self._state[K.S_TOUCHED])
+        voxels_created = int(self._state[pools.S_VOXELS]) - voxels_before
+        voxels_updated = int(self._state[pools.S_TOUCHED])
         self._relabel(self._touched[:voxels_updated])
         self._fit_recent(voxels_updated)
         free = free_space()
@@ -733,10 +734,10 @@ class SemanticMap:
         self.seq = next_seq
         return IntegrationResult(
             seq=next_seq,
-            valid_pixels=int(self._state[K.S_VALID]),
+            valid_pixels=int(self._state[pools.S_VALID]),
             voxels_updated=voxels_updated,
             voxels_created=voxels_created,
-            out_of_range=int(self._state[K.S_OUT_OF_RANGE]) - out_of_range_before,
+            out_of_range=int(self._state[pools.S_OUT_OF_RANGE]) - out_of_range_before,
             voxels_seen_through=seen_through,
             voxels_removed=removed,
         )
@@ -752,11 +753,11 @@ class SemanticMap:
         if free_structure is not None:
             # Hit only by the floor or a wall, a voxel of another class loses that class: the floor
             # seen where an object stood, in the voxels the floor's surface passes through.
-            hit = K.structure_hit_rows(self._touched[:int(self._state[K.S_TOUCHED])], free_structure,
+            hit = free_space_kernels.structure_hit_rows(self._touched[:int(self._state[pools.S_TOUCHED])], free_structure,
                                        structure_class_ids, FREE_SPACE_CELL_PX, intrinsics.width, intrinsics.height,
                                        intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, pose,
                                        s.voxel_size_m, self._voxels, self._ocls, self._oconf)
-            K.decay_classes(hit, 1.0 - FREE_SPACE_DECAY, structure_class_ids, self._voxels, self._ocls, self._oconf,
+            free_space_kernels.decay_classes(hit, 1.0 - FREE_SPACE_DECAY, structure_class_ids, self._voxels, self._ocls, self._oconf,
                             s.max_classes)
             self._relabel(hit)
         far_m = float(free_mm.max(initial=0)) * 0.001
@@ -772,7 +773,7 @@ class SemanticMap:
         block_hi = (np.clip(hi, MIN_VOXEL_COORD, MAX_VOXEL_COORD).astype(np.int64) >> BLOCK_SHIFT)
         if free_structure is None:
             free_structure, structure_class_ids = _NO_STRUCTURE, _NO_STRUCTURE_IDS
-        rows, lowered = K.seen_through_rows(
+        rows, lowered = free_space_kernels.seen_through_rows(
             free_mm, free_structure, structure_class_ids, FREE_SPACE_CELL_PX, intrinsics.width, intrinsics.height,
             intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, pose, s.voxel_size_m, FREE_SPACE_NOISE_FRACTION,
             seq, block_lo, block_hi, self._voxels, self._vkeys, self._v_table, self._block_keys, self._block_bits,
@@ -780,16 +781,16 @@ class SemanticMap:
         if len(rows) + len(lowered) == 0:
             return 0, 0
         # structure voxels with another class seen behind: that class is lowered, the voxel stays
-        K.decay_classes(lowered, 1.0 - FREE_SPACE_DECAY, structure_class_ids, self._voxels, self._ocls, self._oconf,
+        free_space_kernels.decay_classes(lowered, 1.0 - FREE_SPACE_DECAY, structure_class_ids, self._voxels, self._ocls, self._oconf,
                         s.max_classes)
         keys = np.concatenate([self._vkeys[rows], self._vkeys[lowered]])
-        doomed = K.decay_rows(rows, 1.0 - FREE_SPACE_DECAY, FREE_SPACE_MIN_CONFIDENCE, self._voxels, self._ocls,
+        doomed = free_space_kernels.decay_rows(rows, 1.0 - FREE_SPACE_DECAY, FREE_SPACE_MIN_CONFIDENCE, self._voxels, self._ocls,
                               self._oconf, s.max_classes)
         self._relabel(lowered)
         self._relabel(rows)
         removed = np.zeros(len(keys), dtype=bool)
         if len(doomed):
-            gone = K.remove_voxels(doomed, self._voxels, self._vkeys, self._v_table, self._block_keys,
+            gone = free_space_kernels.remove_voxels(doomed, self._voxels, self._vkeys, self._v_table, self._block_keys,
                                    self._block_bits, self._b_table, self._ocls, self._oconf, self._owner,
                                    self._recent_keys, self._recent_rows, self._state, self._row_label,
                                    self._class_counts)
@@ -816,7 +817,7 @@ class SemanticMap:
                                     f"asked since {since_seq}")
         after = self._free_seqs > since_seq
         keys = np.unique(self._free_keys[after & self._free_removed] if removed else self._free_keys[after])
-        rows = K.find_voxels(self._v_table, self._vkeys, keys)
+        rows = queries.find_voxels(self._v_table, self._vkeys, keys)
         return keys[rows < 0] if removed else rows[rows >= 0].astype(np.int32)
 
     def forget_removals(self, through_seq: int) -> None:
@@ -863,11 +864,11 @@ class SemanticMap:
     # ---------------------------------------------------------------- queries
     @property
     def n_voxels(self) -> int:
-        return int(self._state[K.S_VOXELS])
+        return int(self._state[pools.S_VOXELS])
 
     @property
     def n_blocks(self) -> int:
-        return int(self._state[K.S_BLOCKS])
+        return int(self._state[pools.S_BLOCKS])
 
     def voxels(self, box_min_W=None, box_max_W=None, *, label: int | None = None,
                min_confidence: float = 0.0, since_seq: int = 0, max_voxels: int | None = None) -> VoxelCloud:
@@ -886,13 +887,13 @@ class SemanticMap:
         if not 0.0 <= float(min_confidence) <= 1.0:
             raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
         no_rows = np.zeros(0, dtype=np.int32)
-        rows = K.select_voxels(self.n_voxels, self._voxels, self.settings.max_classes, self._ocls, self._oconf,
+        rows = queries.select_voxels(self.n_voxels, self._voxels, self.settings.max_classes, self._ocls, self._oconf,
                                lo, hi, use_box, label_filter, float(min_confidence), int(since_seq) + 1,
                                self.settings.voxel_size_m, no_rows)
         if since_seq > 0 and self.settings.free_space != "off":
             # and the voxels free space lowered since then, which kept their last seq
             lowered = np.setdiff1d(self._free_since(since_seq, removed=False), rows).astype(np.int32)
-            lowered = K.select_voxels(-1, self._voxels, self.settings.max_classes, self._ocls, self._oconf, lo, hi,
+            lowered = queries.select_voxels(-1, self._voxels, self.settings.max_classes, self._ocls, self._oconf, lo, hi,
                                       use_box, label_filter, float(min_confidence), 0, self.settings.voxel_size_m,
                                       lowered)
             rows = np.sort(np.concatenate([rows, lowered])).astype(np.int32)
@@ -906,7 +907,7 @@ class SemanticMap:
         return self.voxels(box_min_W, box_max_W, label=label, min_confidence=min_confidence, max_voxels=max_voxels)
 
     def _cloud(self, rows: np.ndarray) -> VoxelCloud:
-        index, labels, confidence, hits, last_seq = K.gather_voxels(rows, self._voxels, self.settings.max_classes,
+        index, labels, confidence, hits, last_seq = queries.gather_voxels(rows, self._voxels, self.settings.max_classes,
                                                                     self._ocls, self._oconf)
         return VoxelCloud(index=index, centers_W=voxel_centers(index, self.settings.voxel_size_m),
                           label=labels, confidence=confidence, hits=hits, last_seq=last_seq, seq=self.seq)
@@ -924,7 +925,7 @@ class SemanticMap:
     def voxel_by_index(self, index) -> VoxelInfo | None:
         """The full state of the voxel with this index, or None if never observed."""
         key = int(pack_keys(np.asarray(index, dtype=np.int32).reshape(1, 3))[0])
-        v = K.find_voxel(self._v_table, self._vkeys, key)
+        v = queries.find_voxel(self._v_table, self._vkeys, key)
         if v < 0:
             return None
         voxel = self._voxels[v]
@@ -934,7 +935,7 @@ class SemanticMap:
                            strict=True)
         classes: dict[int, float] = {}
         for s, c in entries:
-            if s == K.EMPTY_CLASS:
+            if s == pools.EMPTY_CLASS:
                 break
             classes[s] = c
         label = min(classes, key=lambda s: (-classes[s], s)) if classes else UNLABELED
@@ -942,7 +943,7 @@ class SemanticMap:
                          label=label, hits=int(voxel["hits"]), last_seq=int(voxel["last_seq"]), seq=self.seq)
 
     def _relabel(self, rows: np.ndarray) -> None:
-        K.relabel_rows(rows, self._voxels, self._ocls, self._oconf, self._row_label, self._class_counts)
+        queries.relabel_rows(rows, self._voxels, self._ocls, self._oconf, self._row_label, self._class_counts)
 
     def counts(self) -> MapCounts:
         """Voxels, blocks and the number of voxels labelled with each class: kept as the map
@@ -960,7 +961,7 @@ class SemanticMap:
         checkpoints, the object inventory) asks for what changed since its own last seq and nobody
         clears flags.
         """
-        keys = K.changed_block_keys(self.n_voxels, self._voxels, int(since_seq) + 1)
+        keys = queries.changed_block_keys(self.n_voxels, self._voxels, int(since_seq) + 1)
         if since_seq > 0 and self.settings.free_space != "off":
             free = np.concatenate([self.removed_since(since_seq), self._vkeys[self._free_since(since_seq, removed=False)]])
             keys = np.concatenate([keys, pack_keys(unpack_keys(free) >> BLOCK_SHIFT)])
@@ -975,7 +976,7 @@ class SemanticMap:
         """`voxel_state` not yet sorted: a copy of the rows, cheap enough to take under the map's
         lock (a checkpoint sorts and encodes it afterwards, without the lock)."""
         rows = self._rows_in_blocks(blocks)
-        keys, hits, last_seq, classes, confidences = K.export_rows(rows, self._voxels, self._ocls, self._oconf,
+        keys, hits, last_seq, classes, confidences = queries.export_rows(rows, self._voxels, self._ocls, self._oconf,
                                                                     self.settings.max_classes)
         return VoxelRows(keys=keys, hits=hits, last_seq=last_seq, classes=classes, confidences=confidences)
 
@@ -998,7 +999,7 @@ class SemanticMap:
             np.unique(pack_keys(np.asarray(blocks, dtype=np.int32).reshape(-1, 3)))
         if len(wanted) == 0:
             return np.zeros(0, np.int32)
-        block_of = K.voxel_block_keys(self.n_voxels, self._voxels)
+        block_of = queries.voxel_block_keys(self.n_voxels, self._voxels)
         at = np.minimum(np.searchsorted(wanted, block_of), len(wanted) - 1)
         return np.flatnonzero(wanted[at] == block_of).astype(np.int32)
 
@@ -1011,15 +1012,15 @@ class SemanticMap:
         keys = pack_keys(state.index)
         position = 0
         while True:
-            status, position = K.import_rows(
+            status, position = queries.import_rows(
                 keys, state.hits, state.last_seq, state.classes, state.confidences, position, self._voxels,
                 self._vkeys, self._ocls, self._oconf, self._owner, self._block_keys, self._block_bits,
                 self._v_table, self._b_table, self._state, *self._limits(),
             )
-            if status == K.STATUS_DONE:
+            if status == pools.STATUS_DONE:
                 break
-            self._grow(status, int(self._state[K.S_VOXELS]) + len(keys) - position)  # at most every row new
-        self._relabel(K.find_voxels(self._v_table, self._vkeys, keys).astype(np.int32))
+            self._grow(status, int(self._state[pools.S_VOXELS]) + len(keys) - position)  # at most every row new
+        self._relabel(queries.find_voxels(self._v_table, self._vkeys, keys).astype(np.int32))
 
     @property
     def nbytes(self) -> int:
