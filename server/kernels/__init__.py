@@ -8,4 +8,8 @@
 - `free_space`: free space (map setting `decay`): seen-through voxels, decay, removal.
 - `log_rows`: the store's compact log rows.
 - `block_payloads`: the serializer's block payloads.
+
+numba caches a kernel under the stamp of its own file only, and the kernels of every module
+inline the helpers of `pools`: after changing `pools.py` alone, delete the cached kernels
+(`server/kernels/__pycache__`) or they keep the old helpers. (An install writes every file anew.)
 """

@@ -17,7 +17,6 @@ from tcsm.schemas.voxels import (
 from tcsm.server.kernels.pools import (
     EMPTY,
     EMPTY_CLASS,
-    HASH_MULTIPLIER,
     INLINE,
     KEY_MASK,
     S_BLOCKS,
@@ -30,6 +29,7 @@ from tcsm.server.kernels.pools import (
     get_entry,
     jit,
     pack_key,
+    recent_slot,
     recent_slot_shift,
     set_entry,
 )
@@ -413,7 +413,7 @@ def remove_voxels(rows, voxels, vkeys, vtable, block_keys, block_bits, btable, o
             class_counts[np.int64(row_label[r])] -= 1
         _, slot = find_slot(vtable, vkeys, key)
         delete_slot(vtable, vkeys, slot)
-        c = np.int64((np.uint64(key) * HASH_MULTIPLIER) >> recent_shift)
+        c = recent_slot(key, recent_shift)
         if recent_keys[c] == key:
             recent_keys[c] = -1
         o = voxels[r].overflow
@@ -460,7 +460,7 @@ def remove_voxels(rows, voxels, vkeys, vtable, block_keys, block_bits, btable, o
             row_label[r] = row_label[last]
             if voxels[r].overflow >= 0:
                 owner[voxels[r].overflow] = r
-            c = np.int64((np.uint64(moved_key) * HASH_MULTIPLIER) >> recent_shift)
+            c = recent_slot(moved_key, recent_shift)
             if recent_keys[c] == moved_key:
                 recent_rows[c] = r
         row_label[last] = UNLABELED  # rows beyond the pool's voxels are unlabelled

@@ -86,16 +86,22 @@ def pack_key(i, j, k):
 
 @inline
 def home_slot(key, size):
+    """The slot where a linear-probing table of `size` slots starts looking for `key`."""
     hash32 = (np.uint64(key) * HASH_MULTIPLIER) >> np.uint64(32)
     return np.int64((hash32 * np.uint64(size)) >> np.uint64(32))
+
+
+@inline
+def recent_slot(key, recent_shift):
+    """The slot of `key` in the recent-voxel cache (`recent_shift` from `recent_slot_shift`)."""
+    return np.int64((np.uint64(key) * HASH_MULTIPLIER) >> recent_shift)
 
 
 @inline
 def find_slot(table, pool_keys, key):
     """(row, slot): the pool row of `key` or -1, and the slot where it is or would go."""
     size = table.shape[0]
-    hash32 = (np.uint64(key) * HASH_MULTIPLIER) >> np.uint64(32)
-    s = np.int64((hash32 * np.uint64(size)) >> np.uint64(32))
+    s = home_slot(key, size)
     while True:
         row = table[s]
         if row == EMPTY or pool_keys[row] == key:
@@ -112,7 +118,7 @@ def move_recent(old_keys, old_rows, recent_keys, recent_rows):
     for t in range(old_keys.shape[0]):
         key = old_keys[t]
         if key >= 0:
-            c = np.int64((np.uint64(key) * HASH_MULTIPLIER) >> recent_shift)
+            c = recent_slot(key, recent_shift)
             recent_keys[c] = key
             recent_rows[c] = old_rows[t]
 
@@ -123,11 +129,9 @@ def rebuild_table(table, pool_keys, count):
     table[:] = EMPTY
     size = table.shape[0]
     for row in range(count):
-        # The probe of `find_slot`, written out (a call per row cost more than the insert); the keys
-        # of a pool are distinct, so the first empty slot is the row's.
-        key = pool_keys[row]
-        hash32 = (np.uint64(key) * HASH_MULTIPLIER) >> np.uint64(32)
-        s = np.int64((hash32 * np.uint64(size)) >> np.uint64(32))
+        # The probe of `find_slot` without the key comparison (a call per row cost more than the
+        # insert): the keys of a pool are distinct, so the first empty slot is the row's.
+        s = home_slot(pool_keys[row], size)
         while table[s] != EMPTY:
             s += 1
             if s == size:
@@ -152,36 +156,74 @@ def bit_in_block(key):
     return np.int64((i << (2 * BLOCK_SHIFT)) | (j << BLOCK_SHIFT) | k)
 
 
-@jit
-def create_voxel(key, slot, voxels, vtable, block_keys, block_bits, btable, state, v_limit, b_limit):
-    """Add voxel `key` (absent, its hash slot given) and set its bit in its block's occupancy;
-    its row, or -status when a pool must grow."""
-    bkey = block_key_of(key)
-    b, bslot = find_slot(btable, block_keys, bkey)
-    if b == EMPTY and state[S_BLOCKS] >= b_limit:
-        return -STATUS_GROW_BLOCKS
-    if state[S_VOXELS] >= v_limit:
-        return -STATUS_GROW_VOXELS
-    if b == EMPTY:
-        b = state[S_BLOCKS]
-        state[S_BLOCKS] += 1
-        block_keys[b] = bkey
-        block_bits[b, :] = 0
-        btable[bslot] = b
-    bit = bit_in_block(key)
-    block_bits[b, bit >> 6] |= np.uint64(1) << np.uint64(bit & 63)
-    v = state[S_VOXELS]
-    state[S_VOXELS] += 1
-    voxels[v].key = key
-    voxels[v].hits = 0
-    voxels[v].last_seq = 0
-    voxels[v].conf0 = 0.0
-    voxels[v].conf1 = 0.0
-    voxels[v].cls0 = EMPTY_CLASS
-    voxels[v].cls1 = EMPTY_CLASS
-    voxels[v].overflow = EMPTY
-    vtable[slot] = v
-    return v
+@nb.njit(nogil=True, cache=True, error_model="numpy", _nrt=False)
+def find_or_create(key, voxels, vkeys, vtable, block_keys, block_bits, btable, state, v_limit, b_limit,
+                   last_bkey, last_b):
+    """(row, last_bkey, last_b): the pool row of voxel `key`, created when absent (its bit set in
+    its block's occupancy, the block created when absent), or -status, nothing changed, when a
+    pool must grow (`v_limit` voxels, `b_limit` blocks).
+
+    `last_bkey`, `last_b`: the block of the last voxel created and its row (-1, -1 at first),
+    returned updated for the next call: a frame creates its new voxels surface patch by patch,
+    mostly in one block after another, so most creations skip the block table.
+
+    The one probe and creation of the update's pixels and rows and of loading a map. Compiled
+    without numba's reference counting (`_nrt=False`: it allocates nothing and keeps no array),
+    so LLVM inlines it into the loops that call it and they pay nothing for it. As an ordinary
+    or an `inline="always"` helper, every call counted its seven arrays up and down (atomic
+    operations, not removed in these loops): 130 ns a voxel created, and a voxel observation's
+    rows took 1.4x as long.
+    """
+    table_size = vtable.shape[0]
+    slot = home_slot(key, table_size)
+    while True:
+        v = np.int64(vtable[slot])
+        if v == EMPTY or vkeys[v] == key:
+            break
+        slot += 1
+        if slot == table_size:
+            slot = 0
+    if v == EMPTY:
+        bkey = block_key_of(key)
+        b = last_b
+        bslot = np.int64(-1)
+        if bkey != last_bkey:
+            block_size = btable.shape[0]
+            bslot = home_slot(bkey, block_size)
+            while True:
+                b = np.int64(btable[bslot])
+                if b == EMPTY or block_keys[b] == bkey:
+                    break
+                bslot += 1
+                if bslot == block_size:
+                    bslot = 0
+        if b == EMPTY and state[S_BLOCKS] >= b_limit:
+            v = np.int64(-STATUS_GROW_BLOCKS)
+        elif state[S_VOXELS] >= v_limit:
+            v = np.int64(-STATUS_GROW_VOXELS)
+        else:
+            if b == EMPTY:
+                b = state[S_BLOCKS]
+                state[S_BLOCKS] += 1
+                block_keys[b] = bkey
+                for word in range(8):
+                    block_bits[b, word] = 0
+                btable[bslot] = b
+            last_bkey, last_b = bkey, b
+            bit = bit_in_block(key)
+            block_bits[b, bit >> 6] |= np.uint64(1) << np.uint64(bit & 63)
+            v = state[S_VOXELS]
+            state[S_VOXELS] += 1
+            voxels[v].key = key
+            voxels[v].hits = 0
+            voxels[v].last_seq = 0
+            voxels[v].conf0 = 0.0
+            voxels[v].conf1 = 0.0
+            voxels[v].cls0 = EMPTY_CLASS
+            voxels[v].cls1 = EMPTY_CLASS
+            voxels[v].overflow = EMPTY
+            vtable[slot] = v
+    return v, last_bkey, last_b
 
 
 @inline

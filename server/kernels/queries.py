@@ -16,7 +16,7 @@ from tcsm.server.kernels.pools import (
     STATUS_DONE,
     STATUS_GROW_OVERFLOW,
     block_key_of,
-    create_voxel,
+    find_or_create,
     find_slot,
     inline,
     jit,
@@ -186,14 +186,13 @@ def import_rows(keys, hits, seqs, classes, confidences, start, voxels, vkeys, oc
                 block_bits, vtable, btable, state, v_limit, b_limit, o_limit):
     """Set voxels (created if absent) to exactly the given state, from row `start`; (status, row)."""
     max_classes = classes.shape[1]
+    last_bkey = np.int64(-1)  # the block of the last voxel created, and its row
+    last_b = np.int64(-1)
     for r in range(start, keys.shape[0]):
-        key = keys[r]
-        v, slot = find_slot(vtable, vkeys, key)
-        if v == EMPTY:
-            v = create_voxel(key, slot, voxels, vtable, block_keys, block_bits, btable, state, v_limit,
-                                      b_limit)
-            if v < 0:
-                return -v, r
+        v, last_bkey, last_b = find_or_create(keys[r], voxels, vkeys, vtable, block_keys, block_bits, btable,
+                                              state, v_limit, b_limit, last_bkey, last_b)
+        if v < 0:
+            return -v, r
         needs_overflow = max_classes > INLINE and classes[r, INLINE] != EMPTY_CLASS
         if needs_overflow and voxels[v].overflow == EMPTY:
             if state[S_OVERFLOW] >= o_limit:

@@ -1,18 +1,18 @@
 """The TCSM update (docs/ARCHITECTURE.md "The TCSM update", paper Eq. 1-2): a frame's pixels, or
 a voxel observation's rows, applied to the pools of `tcsm.server.kernels.pools`.
 
-
 A frame is applied in two passes: `frame_keys` (back-projection and voxel keys, branch-free so
 it vectorises, in float32 with the few pixels near a voxel boundary recomputed in float64, so
 every key is that of `tcsm.schemas.camera.backproject`'s float64 arithmetic; chunks of a row
 without a valid depth skipped), then
 `integrate_pixels` (in pixel order, each pixel's voxel row: the voxel of the left neighbour is
 reused, a small cache of recent voxels answers most other lookups, the hash table the others,
-creating the absent; then Eq. 2). The hot loops are written out by hand: calling
-any helper that takes arrays, inlined or not, made them 10-30x slower (numba reference-counts the
-arrays on each call; creating a voxel through `create_voxel` cost 130 ns, written out almost
-nothing), so only the rare paths (a class outside the inline entries, eviction, loading a map)
-call functions.
+creating the absent; then Eq. 2). The hot loops are written out by hand but for the probe and
+creation of a voxel (`tcsm.server.kernels.pools.find_or_create`, compiled without reference
+counting, which LLVM inlines at no cost): any other helper that takes arrays, inlined or not,
+costs the reference counting of its arrays on every call (numba's atomic increments and
+decrements, which it does not remove in these loops: 130 ns a voxel created through such a
+helper), so only the rare paths (a class outside the inline entries, eviction) call functions.
 
 A kernel that would exceed a capacity returns (status, position) before applying that pixel or
 row (at most its voxel was found or created and marked touched, which the call after the growth
@@ -29,24 +29,19 @@ from tcsm.schemas.voxels import KEY_BITS, KEY_OFFSET, MAX_VOXEL_COORD, MIN_VOXEL
 from tcsm.server.kernels.pools import (
     EMPTY,
     EMPTY_CLASS,
-    HASH_MULTIPLIER,
     INLINE,
     RULE_REPLACE,
-    S_BLOCKS,
     S_OUT_OF_RANGE,
     S_OVERFLOW,
     S_TOUCHED,
     S_VALID,
-    S_VOXELS,
     STATUS_DONE,
-    STATUS_GROW_BLOCKS,
     STATUS_GROW_OVERFLOW,
-    STATUS_GROW_VOXELS,
-    bit_in_block,
-    block_key_of,
+    find_or_create,
     get_entry,
     jit,
     pack_key,
+    recent_slot,
     recent_slot_shift,
     set_entry,
 )
@@ -247,7 +242,6 @@ def integrate_pixels(keys, labels, confidences, confidence_scale, rule, gamma, m
     run_j = np.int64(0)
     run_s = np.int64(-1)
     run_c = 0.0
-    table_size = vtable.shape[0]
     last_bkey = np.int64(-1)  # the block of the last voxel created, and its row
     last_b = np.int64(-1)
     for pixel in range(start, end):
@@ -267,67 +261,15 @@ def integrate_pixels(keys, labels, confidences, confidence_scale, rule, gamma, m
             # answers most from L1 or L2 instead of the large table. (Asking the pixel above
             # before the table, which needs every pixel's row stored, cost 3-8% more on every
             # stream than the probes it saved.)
-            c_slot = np.int64((np.uint64(key) * HASH_MULTIPLIER) >> recent_shift)
+            c_slot = recent_slot(key, recent_shift)
             if recent_keys[c_slot] == key:
                 v = np.int64(recent_rows[c_slot])
             else:
-                # The probe of `find_slot`, written out: a helper taking arrays costs reference
-                # counting on every call, which numba does not remove in this loop.
-                hash32 = (np.uint64(key) * HASH_MULTIPLIER) >> np.uint64(32)
-                slot = np.int64((hash32 * np.uint64(table_size)) >> np.uint64(32))
-                while True:
-                    v = np.int64(vtable[slot])
-                    if v == EMPTY or vkeys[v] == key:
-                        break
-                    slot += 1
-                    if slot == table_size:
-                        slot = 0
-                if v == EMPTY:
-                    # `create_voxel` written out, with the block of the last voxel created
-                    # kept: a frame creates its new voxels surface patch by patch, mostly in
-                    # one block after another, and the call cost more than the creation.
-                    bkey = block_key_of(key)
-                    if bkey != last_bkey:
-                        block_size = btable.shape[0]
-                        hash32 = (np.uint64(bkey) * HASH_MULTIPLIER) >> np.uint64(32)
-                        bslot = np.int64((hash32 * np.uint64(block_size)) >> np.uint64(32))
-                        while True:
-                            b = np.int64(btable[bslot])
-                            if b == EMPTY or block_keys[b] == bkey:
-                                break
-                            bslot += 1
-                            if bslot == block_size:
-                                bslot = 0
-                        if b == EMPTY and state[S_BLOCKS] >= b_limit:
-                            status, stop = STATUS_GROW_BLOCKS, pixel
-                            break
-                        if state[S_VOXELS] >= v_limit:
-                            status, stop = STATUS_GROW_VOXELS, pixel
-                            break
-                        if b == EMPTY:
-                            b = state[S_BLOCKS]
-                            state[S_BLOCKS] += 1
-                            block_keys[b] = bkey
-                            for word in range(8):
-                                block_bits[b, word] = 0
-                            btable[bslot] = b
-                        last_bkey, last_b = bkey, b
-                    elif state[S_VOXELS] >= v_limit:
-                        status, stop = STATUS_GROW_VOXELS, pixel
-                        break
-                    bit = bit_in_block(key)
-                    block_bits[last_b, bit >> 6] |= np.uint64(1) << np.uint64(bit & 63)
-                    v = state[S_VOXELS]
-                    state[S_VOXELS] += 1
-                    voxels[v].key = key
-                    voxels[v].hits = 0
-                    voxels[v].last_seq = 0
-                    voxels[v].conf0 = 0.0
-                    voxels[v].conf1 = 0.0
-                    voxels[v].cls0 = EMPTY_CLASS
-                    voxels[v].cls1 = EMPTY_CLASS
-                    voxels[v].overflow = EMPTY
-                    vtable[slot] = v
+                v, last_bkey, last_b = find_or_create(key, voxels, vkeys, vtable, block_keys, block_bits,
+                                                      btable, state, v_limit, b_limit, last_bkey, last_b)
+                if v < 0:
+                    status, stop = -v, pixel
+                    break
                 recent_keys[c_slot] = key
                 recent_rows[c_slot] = v
             if voxels[v].last_seq != seq:
@@ -388,68 +330,20 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
     """Apply voxel-observation rows in order from row `start` (closed form of Eq. 2); (status, row)."""
     recent_shift = recent_slot_shift(recent_keys.shape[0])
     keep = 1.0 - gamma
-    table_size = vtable.shape[0]
     last_bkey = np.int64(-1)  # the block of the last voxel created, and its row
     last_b = np.int64(-1)
     for r in range(start, index.shape[0]):
         key = pack_key(index[r, 0], index[r, 1], index[r, 2])
         s = np.int64(class_id[r])
-        # The recent-voxel cache, the probe of `find_slot` and the inline entries written out, as in
-        # `integrate_pixels`.
-        c_slot = np.int64((np.uint64(key) * HASH_MULTIPLIER) >> recent_shift)
+        # The recent-voxel cache and the inline entries written out, as in `integrate_pixels`.
+        c_slot = recent_slot(key, recent_shift)
         if recent_keys[c_slot] == key:
             v = np.int64(recent_rows[c_slot])
         else:
-            hash32 = (np.uint64(key) * HASH_MULTIPLIER) >> np.uint64(32)
-            slot = np.int64((hash32 * np.uint64(table_size)) >> np.uint64(32))
-            while True:
-                v = np.int64(vtable[slot])
-                if v == EMPTY or vkeys[v] == key:
-                    break
-                slot += 1
-                if slot == table_size:
-                    slot = 0
-            if v == EMPTY:
-                # `create_voxel` written out, as in `integrate_pixels`.
-                bkey = block_key_of(key)
-                if bkey != last_bkey:
-                    block_size = btable.shape[0]
-                    hash32 = (np.uint64(bkey) * HASH_MULTIPLIER) >> np.uint64(32)
-                    bslot = np.int64((hash32 * np.uint64(block_size)) >> np.uint64(32))
-                    while True:
-                        b = np.int64(btable[bslot])
-                        if b == EMPTY or block_keys[b] == bkey:
-                            break
-                        bslot += 1
-                        if bslot == block_size:
-                            bslot = 0
-                    if b == EMPTY and state[S_BLOCKS] >= b_limit:
-                        return STATUS_GROW_BLOCKS, r
-                    if state[S_VOXELS] >= v_limit:
-                        return STATUS_GROW_VOXELS, r
-                    if b == EMPTY:
-                        b = state[S_BLOCKS]
-                        state[S_BLOCKS] += 1
-                        block_keys[b] = bkey
-                        for word in range(8):
-                            block_bits[b, word] = 0
-                        btable[bslot] = b
-                    last_bkey, last_b = bkey, b
-                elif state[S_VOXELS] >= v_limit:
-                    return STATUS_GROW_VOXELS, r
-                bit = bit_in_block(key)
-                block_bits[last_b, bit >> 6] |= np.uint64(1) << np.uint64(bit & 63)
-                v = state[S_VOXELS]
-                state[S_VOXELS] += 1
-                voxels[v].key = key
-                voxels[v].hits = 0
-                voxels[v].last_seq = 0
-                voxels[v].conf0 = 0.0
-                voxels[v].conf1 = 0.0
-                voxels[v].cls0 = EMPTY_CLASS
-                voxels[v].cls1 = EMPTY_CLASS
-                voxels[v].overflow = EMPTY
-                vtable[slot] = v
+            v, last_bkey, last_b = find_or_create(key, voxels, vkeys, vtable, block_keys, block_bits, btable,
+                                                  state, v_limit, b_limit, last_bkey, last_b)
+            if v < 0:
+                return -v, r
             recent_keys[c_slot] = key
             recent_rows[c_slot] = v
         count = np.int64(n[r])
