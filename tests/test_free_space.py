@@ -32,8 +32,8 @@ from tcsm.schemas.voxels import (
     pack_keys,
     unpack_keys,
 )
-from tcsm.server.kernels import pools, queries
 from tcsm.server import map as map_module
+from tcsm.server.kernels import pools, queries
 from tcsm.server.map import MapSettings, RemovalsForgotten, SemanticMap, reduce_frame
 from tcsm.server.map import free_space_image as fast_free_space_image
 from tcsm.server.reference import ReferenceMap
