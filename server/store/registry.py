@@ -16,11 +16,12 @@ from typing import Any
 
 import numpy as np
 
+import tcsm.server.store.log_format as log_format
+import tcsm.server.store.schema as schema
 from tcsm.schemas.frame import MAX_CLASS_ID, Frame, ObservationError
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.map import MapSettings, SemanticMap, reduce_frame
 from tcsm.server.objects import DEFAULT_MIN_CONFIDENCE, MapObject, carry_over, objects_of_cloud
-from tcsm.server.store import log_format, schema
 from tcsm.server.store.claim import Claim
 from tcsm.server.store.state import Ack, AgentInfo, MapExists, MapState, StoreError
 from tcsm.server.store.writer import Entry, Writer

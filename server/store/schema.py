@@ -30,11 +30,11 @@ import numpy as np
 import sqlite_utils
 from sqlite_utils.migrations import Migrations
 
+import tcsm.server.store.log_format as log_format
 from tcsm.schemas.signing import new_private_key
 from tcsm.server.map import MapSettings, SemanticMap
 from tcsm.server.objects import MapObject, no_cyclic_gc
 from tcsm.server.serializer import decode_blocks
-from tcsm.server.store import log_format
 from tcsm.server.store.state import TRAIL_POSES, AgentInfo, MapState, StoreError
 
 MIGRATION_SET = "tcsm"

@@ -28,10 +28,10 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+import tcsm.server.store.schema as schema
 from tcsm.schemas.frame import ObservationError
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.serializer import encode_blocks
-from tcsm.server.store import schema
 from tcsm.server.store.state import Ack, MapState, StoreError
 
 MAX_GROUP = 64  # observations per transaction at most
