@@ -82,7 +82,8 @@ def free_space_image(depth, labels, depth_scale, min_depth_m, max_depth_m, struc
 
 _EDGE_SPAN = 2 * DEPTH_EDGE_RADIUS_PX + 1  # a compile-time constant: the window loops unroll
 if _EDGE_SPAN != 5:  # edge_free_labels' column pass names its five ring rows
-    raise ImportError(f"edge_free_labels is written for a 5 x 5 window, not {_EDGE_SPAN} x {_EDGE_SPAN}")
+    raise ImportError(
+        f"edge_free_labels is written for a 5 x 5 window, not {_EDGE_SPAN} x {_EDGE_SPAN}")
 
 
 @jit
@@ -268,7 +269,8 @@ def seen_through_rows(free_mm, free_structure, structure_ids, cell_px, width, he
                           and _footprint_structure(free_structure, cell_px, width, height, u_px, v_px, radius_px))
                 if not (through or across):
                     continue
-                v, _ = find_slot(vtable, vkeys, pack_key(vi, vj, vk))  # a few per frame: the helper's cost is nothing
+                # a few per frame: the helper's cost is nothing
+                v, _ = find_slot(vtable, vkeys, pack_key(vi, vj, vk))
                 if v == EMPTY or voxels[v].last_seq == seq:
                     continue  # hit in the same observation: a hit wins
                 if across:
@@ -402,7 +404,8 @@ def remove_voxels(rows, voxels, vkeys, vtable, block_keys, block_bits, btable, o
     """Remove voxels (pool rows, each once) keeping every pool dense: the last voxel moves into a
     removed one's row (and the last overflow row, the last block likewise; its label with it); a
     block left with no voxel is removed. Returns the packed keys of the removed voxels."""
-    order = np.sort(rows)[::-1]  # from the last row down: the voxel moved in is never one still to go
+    # from the last row down: the voxel moved in is never one still to go
+    order = np.sort(rows)[::-1]
     recent_shift = recent_slot_shift(recent_keys.shape[0])
     removed_keys = np.empty(order.shape[0], dtype=np.int64)
     for t in range(order.shape[0]):

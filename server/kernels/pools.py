@@ -157,8 +157,8 @@ def bit_in_block(key):
 
 
 @nb.njit(nogil=True, cache=True, error_model="numpy", _nrt=False)
-def find_or_create(key, voxels, vkeys, vtable, block_keys, block_bits, btable, state, v_limit, b_limit,
-                   last_bkey, last_b):
+def find_or_create(key, voxels, vkeys, vtable, block_keys, block_bits, btable, state, v_limit,
+                   b_limit, last_bkey, last_b):
     """(row, last_bkey, last_b): the pool row of voxel `key`, created when absent (its bit set in
     its block's occupancy, the block created when absent), or -status, nothing changed, when a
     pool must grow (`v_limit` voxels, `b_limit` blocks).

@@ -184,13 +184,14 @@ def export_rows(rows, voxels, ocls, oconf, max_classes):
 @jit
 def import_rows(keys, hits, seqs, classes, confidences, start, voxels, vkeys, ocls, oconf, owner, block_keys,
                 block_bits, vtable, btable, state, v_limit, b_limit, o_limit):
-    """Set voxels (created if absent) to exactly the given state, from row `start`; (status, row)."""
+    """Set voxels (created if absent) to exactly the given state, from row `start`; (status,
+    row)."""
     max_classes = classes.shape[1]
     last_bkey = np.int64(-1)  # the block of the last voxel created, and its row
     last_b = np.int64(-1)
     for r in range(start, keys.shape[0]):
-        v, last_bkey, last_b = find_or_create(keys[r], voxels, vkeys, vtable, block_keys, block_bits, btable,
-                                              state, v_limit, b_limit, last_bkey, last_b)
+        v, last_bkey, last_b = find_or_create(keys[r], voxels, vkeys, vtable, block_keys, block_bits,
+                                              btable, state, v_limit, b_limit, last_bkey, last_b)
         if v < 0:
             return -v, r
         needs_overflow = max_classes > INLINE and classes[r, INLINE] != EMPTY_CLASS

@@ -136,7 +136,8 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, vali
     check_row = True
     for row in range(height):
         y_factor = f32(y_over_z[row])
-        # error bound per unit of d / voxel_size_m on this row: |x| + |y| + |z| <= d (|x/z| + |y/z| + 1)
+        # error bound per unit of d / voxel_size_m on this row:
+        # |x| + |y| + |z| <= d (|x/z| + |y/z| + 1)
         error_per_d = f32(KEY_ERROR_FACTOR * r_max * (x_max + abs(y_over_z[row]) + 1.0) * 1.01)
         base = np.uint64(row * width)
         n_near = 0
@@ -172,7 +173,8 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, vali
             n_runs = 1
         for run in range(n_runs):
             for c in range(run_lo[run], run_hi[run]):
-                col = np.uint64(c)  # unsigned: no checks for negative indices, so the loop vectorises
+                # unsigned: no checks for negative indices, so the loop vectorises
+                col = np.uint64(c)
                 raw = f32(depth[np.uint64(row), col])
                 valid = (raw >= lo) & (raw <= hi)  # false for NaN
                 d = raw * scale if valid else f32(0.0)
@@ -189,8 +191,8 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, vali
                                   min(f32(0.5) - np.abs(qj - fj - f32(0.5)), f32(0.5) - np.abs(qk - fk - f32(0.5))))
                 near = valid & ~(to_boundary > d * error_per_d + error_floor)
                 n_near += near
-                # Offset in float32 (exact below 2^24), converted through int32: AVX2 has no float ->
-                # int64 conversion, and this lets the loop vectorise.
+                # Offset in float32 (exact below 2^24), converted through int32: AVX2 has no
+                # float -> int64 conversion, and this lets the loop vectorise.
                 i = np.int64(np.int32(fi + f32(KEY_OFFSET)))
                 j = np.int64(np.int32(fj + f32(KEY_OFFSET)))
                 k = np.int64(np.int32(fk + f32(KEY_OFFSET)))
@@ -238,7 +240,8 @@ def integrate_pixels(keys, labels, confidences, confidence_scale, rule, gamma, m
     cache_key = np.int64(-1)
     v = np.int64(-1)
     run_hits = 0  # pixels of the current run in voxel v, added to its hits when the run ends
-    run_v = np.int64(-1)  # voxel, inline entry, class and running confidence of the current class run
+    # voxel, inline entry, class and running confidence of the current class run
+    run_v = np.int64(-1)
     run_j = np.int64(0)
     run_s = np.int64(-1)
     run_c = 0.0
@@ -248,7 +251,8 @@ def integrate_pixels(keys, labels, confidences, confidence_scale, rule, gamma, m
         # Unsigned, so indexing needs no check for negative indices (a sixth of the pass).
         p = np.uint64(pixel)
         key = keys[p]
-        if key < 0:  # its row is never read: only a valid pixel's row is looked up, by the one below
+        # An invalid pixel's row is never read: only a valid pixel's row is looked up, below.
+        if key < 0:
             if key == -2:
                 n_out_of_range += 1
             continue
@@ -265,8 +269,9 @@ def integrate_pixels(keys, labels, confidences, confidence_scale, rule, gamma, m
             if recent_keys[c_slot] == key:
                 v = np.int64(recent_rows[c_slot])
             else:
-                v, last_bkey, last_b = find_or_create(key, voxels, vkeys, vtable, block_keys, block_bits,
-                                                      btable, state, v_limit, b_limit, last_bkey, last_b)
+                v, last_bkey, last_b = find_or_create(key, voxels, vkeys, vtable, block_keys,
+                                                      block_bits, btable, state, v_limit, b_limit,
+                                                      last_bkey, last_b)
                 if v < 0:
                     status, stop = -v, pixel
                     break
@@ -296,7 +301,8 @@ def integrate_pixels(keys, labels, confidences, confidence_scale, rule, gamma, m
                     run_v, run_j, run_s, run_c = v, 0, s, keep * np.float64(voxels[v].conf0) + gamma * c
                 elif voxels[v].cls1 == s:
                     run_v, run_j, run_s, run_c = v, 1, s, keep * np.float64(voxels[v].conf1) + gamma * c
-                elif voxels[v].cls0 == EMPTY_CLASS:  # a new entry in a free inline slot: D_v[s] <- c
+                elif voxels[v].cls0 == EMPTY_CLASS:
+                    # a new entry in a free inline slot: D_v[s] <- c
                     voxels[v].cls0 = s
                     run_v, run_j, run_s, run_c = v, 0, s, c
                 elif voxels[v].cls1 == EMPTY_CLASS and max_classes >= 2:
@@ -327,7 +333,8 @@ def integrate_pixels(keys, labels, confidences, confidence_scale, rule, gamma, m
 def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rule, gamma, max_classes,
                    start, voxels, vkeys, ocls, oconf, owner, block_keys, block_bits, vtable, btable, recent_keys,
                    recent_rows, state, touched, v_limit, b_limit, o_limit):
-    """Apply voxel-observation rows in order from row `start` (closed form of Eq. 2); (status, row)."""
+    """Apply voxel-observation rows in order from row `start` (closed form of Eq. 2); (status,
+    row)."""
     recent_shift = recent_slot_shift(recent_keys.shape[0])
     keep = 1.0 - gamma
     last_bkey = np.int64(-1)  # the block of the last voxel created, and its row
@@ -340,8 +347,8 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
         if recent_keys[c_slot] == key:
             v = np.int64(recent_rows[c_slot])
         else:
-            v, last_bkey, last_b = find_or_create(key, voxels, vkeys, vtable, block_keys, block_bits, btable,
-                                                  state, v_limit, b_limit, last_bkey, last_b)
+            v, last_bkey, last_b = find_or_create(key, voxels, vkeys, vtable, block_keys, block_bits,
+                                                  btable, state, v_limit, b_limit, last_bkey, last_b)
             if v < 0:
                 return -v, r
             recent_keys[c_slot] = key
@@ -353,7 +360,8 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
                 voxels[v].conf0 = first_confidence[r]
                 voxels[v].cls1 = EMPTY_CLASS
             else:
-                # existing class: c = (1-g)^n c_0 + g (1-g)^(n-1) c_1 + rest; new: (1-g)^(n-1) c_1 + rest
+                # existing class: c = (1-g)^n c_0 + g (1-g)^(n-1) c_1 + rest;
+                # new: (1-g)^(n-1) c_1 + rest
                 first = keep ** (count - 1) * first_confidence[r]
                 if voxels[v].cls0 == s:
                     voxels[v].conf0 = keep**count * np.float64(voxels[v].conf0) + gamma * first + rest_weighted[r]
