@@ -24,7 +24,8 @@ from tcsm.schemas.voxels import (
     VoxelObservation,
     free_space_shape,
 )
-from tcsm.server import kernels as K
+from tcsm.server.kernels import free_space as free_space_kernels
+from tcsm.server.kernels import observations, pools, update
 from tcsm.server.map_types import MapSettings
 
 
@@ -91,7 +92,7 @@ def valid_raw_range(depth_dtype: np.dtype, depth_scale: float, min_depth_m: floa
 
 
 def _key_arguments(frame: Frame) -> tuple[np.ndarray, np.ndarray, float, float]:
-    """A frame's x / z row, y / z column and raw depth bounds, as `K.frame_keys` takes them."""
+    """A frame's x / z row, y / z column and raw depth bounds, as `update.frame_keys` takes them."""
     x_row, y_column = _ray_factors(frame.intrinsics)
     return (x_row, y_column) + _raw_range(frame)
 
@@ -107,7 +108,7 @@ def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray,
     """The packed voxel key of every pixel of `rows` into `keys` (-1 invalid pixel, -2 outside
     the key range)."""
     x_row, y_column, lo, hi = _key_arguments(frame)
-    K.frame_keys(frame.depth[rows], frame.depth_scale, x_row, y_column[rows], frame.T_W_S, lo, hi,
+    update.frame_keys(frame.depth[rows], frame.depth_scale, x_row, y_column[rows], frame.T_W_S, lo, hi,
                  voxel_size_m, keys)
 
 
@@ -130,7 +131,7 @@ class KeyBands:
         bands = KEY_BANDS if frame.depth.size >= PARALLEL_MIN_PIXELS and height >= KEY_BANDS else 1
         rows = [height * band // bands for band in range(bands + 1)]
         self._keys, self._rows, self._width = keys, rows, width
-        # the arguments of `K.frame_keys` but the rows, looked up once per frame
+        # the arguments of `update.frame_keys` but the rows, looked up once per frame
         x_row, self._y_column, lo, hi = _key_arguments(frame)
         self._depth = frame.depth
         self._arguments = (frame.depth_scale, x_row)
@@ -147,7 +148,7 @@ class KeyBands:
 
     def _compute(self, band: int) -> None:
         start, end = self._rows[band], self._rows[band + 1]
-        K.frame_keys(self._depth[start:end], *self._arguments, self._y_column[start:end],
+        update.frame_keys(self._depth[start:end], *self._arguments, self._y_column[start:end],
                      *self._rest, self._keys[start * self._width:end * self._width])
         self._done[band] = True
 
@@ -231,8 +232,8 @@ os.register_at_fork(after_in_child=_forget_key_helper)
 
 def _reduce_rows(frame: Frame, voxel_size_m: float, rule: int, gamma: float,
                  depth_edge_ratio: float, rows: slice, copy: bool, labels_out: np.ndarray) -> tuple:
-    """The (voxel, class) groups of some rows of a frame (`rule`: K.RULE_WEIGHTED or
-    K.RULE_REPLACE): key, class, n, first, rest arrays (views of this thread's scratch unless
+    """The (voxel, class) groups of some rows of a frame (`rule`: pools.RULE_WEIGHTED or
+    pools.RULE_REPLACE): key, class, n, first, rest arrays (views of this thread's scratch unless
     `copy`); the rows' edge-free labels go to `labels_out`."""
     width = frame.intrinsics.width
     n_pixels = len(range(*rows.indices(frame.intrinsics.height))) * width
@@ -243,7 +244,7 @@ def _reduce_rows(frame: Frame, voxel_size_m: float, rule: int, gamma: float,
         raise ObservationError(f"frame reaches outside the map's range of "
                                f"+-{KEY_OFFSET * voxel_size_m:.0f} m")
     labels = edge_free_labels(frame, depth_edge_ratio, rows, out=labels_out)
-    count = K.frame_groups(
+    count = observations.frame_groups(
         keys, width, labels, np.ascontiguousarray(frame.confidences[rows]),
         frame.confidence_scale, gamma, rule,
         scratch.generation, scratch.table, scratch.table_generation, *scratch.groups)
@@ -266,7 +267,7 @@ def edge_free_labels(frame: Frame, depth_edge_ratio: float, rows: slice = slice(
     raw = frame.depth.dtype
     identities = (np.inf, -np.inf) if raw == np.float32 else (np.iinfo(raw).max, 0)
     low_identity, high_identity = (raw.type(v) for v in identities)
-    K.edge_free_labels(frame.depth, frame.labels, raw.type(lo), raw.type(hi), low_identity,
+    free_space_kernels.edge_free_labels(frame.depth, frame.labels, raw.type(lo), raw.type(hi), low_identity,
                        high_identity, depth_edge_ratio, start, end, out)
     return out
 
@@ -290,7 +291,7 @@ class FastSteps(ReductionSteps):
 
     def groups(self, frame: Frame, voxel_size_m: float, rule: str, gamma: float,
                depth_edge_ratio: float) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
-        rule_code = K.RULE_WEIGHTED if rule == "weighted" else K.RULE_REPLACE
+        rule_code = pools.RULE_WEIGHTED if rule == "weighted" else pools.RULE_REPLACE
         height = frame.intrinsics.height
         # the edge-free labels: each half writes its rows
         labels = np.empty((height, frame.intrinsics.width), dtype=np.uint16)
@@ -308,7 +309,7 @@ class FastSteps(ReductionSteps):
             size *= 2
         groups = (np.empty(total, np.int64), np.empty(total, np.uint16), np.empty(total, np.uint32),
                   np.empty(total, np.float64), np.empty(total, np.float64))
-        count = K.merge_groups(*upper, *lower_groups, gamma, rule_code, np.empty(size, np.int32),
+        count = observations.merge_groups(*upper, *lower_groups, gamma, rule_code, np.empty(size, np.int32),
                                *groups)
         return tuple(a[:count] for a in groups), labels
 
@@ -319,12 +320,12 @@ class FastSteps(ReductionSteps):
         free_mm = np.empty(cells, dtype=np.uint16)
         limits = (frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
         if not len(structure_ids):
-            K.free_space_image(frame.depth, frame.labels, *limits, _NO_STRUCTURE_TABLE,
+            free_space_kernels.free_space_image(frame.depth, frame.labels, *limits, _NO_STRUCTURE_TABLE,
                                FREE_SPACE_CELL_PX, free_mm, NO_STRUCTURE)
             return free_mm, None
         structure = np.empty(cells, dtype=np.uint8)
         table = _structure_table(tuple(structure_ids.tolist()))
-        K.free_space_image(frame.depth, edge_free, *limits, table, FREE_SPACE_CELL_PX, free_mm,
+        free_space_kernels.free_space_image(frame.depth, edge_free, *limits, table, FREE_SPACE_CELL_PX, free_mm,
                            structure)
         return free_mm, structure
 

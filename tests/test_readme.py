@@ -82,7 +82,7 @@ def test_the_readme_walkthrough_runs_as_written_and_does_what_it_says(root_like,
                     if command.startswith("tcsm serve"):
                         log = (root_like / "serve.log").open("w")
                         server = subprocess.Popen(tcsm_command(command), stdout=log, stderr=log)
-                        wait_until(lambda: _answers("http://127.0.0.1:8000", server), 60, where)
+                        wait_until(lambda s=server: _answers("http://127.0.0.1:8000", s), 60, where)
                     else:
                         result = subprocess.run(tcsm_command(command), capture_output=True, text=True,
                                                 timeout=300, check=False)
