@@ -20,6 +20,7 @@ import ast
 import dataclasses
 import inspect
 import os
+import re
 import sys
 import textwrap
 import typing
@@ -222,6 +223,23 @@ def attribute_docstrings(cls) -> dict[str, str]:
     return docs
 
 
+def argument_docs(function) -> dict[str, str]:
+    """A function's arguments as its docstring's `Arguments:` list says them: "- `name`: text",
+    continued on lines indented further."""
+    docs: dict[str, str] = {}
+    name = None
+    for line in inspect.cleandoc(function.__doc__ or "").split("Arguments:", 1)[-1].splitlines():
+        item = re.match(r"^- `(\w+)`: (.*)$", line.strip())
+        if item:
+            name = item.group(1)
+            docs[name] = item.group(2)
+        elif name and line.startswith("  ") and line.strip():
+            docs[name] += " " + line.strip()
+        else:
+            name = None
+    return docs
+
+
 def _settings_table(rows: list[tuple[str, object, str]]) -> list[str]:
     out = ["| setting | default | meaning |\n", "|---|---|---|\n"]
     for name, default, meaning in rows:
@@ -243,28 +261,28 @@ def settings_reference() -> str:
     from tcsm.server.settings import ServerSettings
     from tcsm.server.store import Store
 
-    store_docs = attribute_docstrings(Store)
+    store_docs = argument_docs(Store.__init__)
     store_rows = []
     for name, parameter in inspect.signature(Store).parameters.items():
         if name not in store_docs:
-            raise SystemExit(f"Store's argument {name} has no attribute docstring")
+            raise SystemExit(f"Store's argument {name} is not in its docstring's Arguments")
         store_rows.append((name, parameter.default, store_docs[name]))
     server_rows = [(name, field.default, field.description or "")
                    for name, field in ServerSettings.model_fields.items()]
     out = ["# Settings reference\n", _notice("the settings models"), "\n",
-           "### Map settings\n\n",
+           "## Map settings\n\n",
            "A map's settings, fixed when it is created (`tcsm.server.MapSettings`; over REST and zenoh "
            "the fields of `create_map`'s body, with the same defaults):\n\n"]
     out += _settings_table(_dataclass_rows(MapSettings))
-    out += ["\n### Store settings\n\nArguments of `tcsm.server.store.Store`:\n\n"]
+    out += ["\n## Store settings\n\nArguments of `tcsm.server.store.Store`:\n\n"]
     out += _settings_table(store_rows)
-    out += ["\n### Server settings\n\n",
+    out += ["\n## Server settings\n\n",
             "`tcsm serve` takes each setting as a flag (`--max-body-bytes`), an environment variable "
             "(`TCSM_MAX_BODY_BYTES`) or a key of the TOML file given with `--config`, in that order "
             "of precedence (`tcsm.server.settings.ServerSettings`). "
             "[`deploy/tcsm.toml`](../deploy/tcsm.toml) is such a file with every setting.\n\n"]
     out += _settings_table(server_rows)
-    out += ["\n### Agent settings\n\n",
+    out += ["\n## Agent settings\n\n",
             "`tcsm.agent.nav.navigator.AgentSettings`, per agent (`tcsm agent` sets `memory` and "
             "`max_steps`):\n\n"]
     out += _settings_table(_dataclass_rows(AgentSettings))

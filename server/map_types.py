@@ -35,12 +35,21 @@ class MapSettings:
     """Settings fixed when a map is created."""
 
     voxel_size_m: float = DEFAULT_VOXEL_SIZE_M
+    """Voxel edge in metres; allowed: 0.001-10."""
     rule: str = DEFAULT_RULE
+    """The confidence-weighted update (Eq. 2) or the replacement baseline; allowed: `weighted`,
+    `replace`."""
     gamma: float = DEFAULT_GAMMA
+    """Weight of a new observation in the weighted update; allowed: (0, 1]."""
     max_classes: int = DEFAULT_MAX_CLASSES
-    free_space: str = DEFAULT_FREE_SPACE  # one of FREE_SPACE_MODES: the paper's update, or `decay`
-    # labels dropped at pixels whose neighbourhood's depth spans more than this share of their depth
+    """Classes a voxel keeps; a new class beyond that evicts the weakest; allowed: 1-64."""
+    free_space: str = DEFAULT_FREE_SPACE
+    """`decay`: voxels a frame sees through lose confidence and hits and are removed; `off`: the
+    paper's update (voxels are only added); allowed: `off`, `decay`."""
     depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO
+    """A pixel whose 5 x 5 neighbourhood spans more than this share of its depth (a silhouette,
+    where a segmenter's mask bleeds onto what lies behind) adds its geometry but not its label; `0`
+    keeps every label (the paper's update); allowed: 0-10."""
 
     def __post_init__(self) -> None:
         if isinstance(self.voxel_size_m, bool) or not isinstance(self.voxel_size_m, (int, float)) \

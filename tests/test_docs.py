@@ -72,7 +72,7 @@ def test_the_settings_reference_has_every_setting_with_its_default():
 
     reference = (DOCS / "SETTINGS.md").read_text()
     tables = {title: dict(re.findall(r"^\| `([a-z_]+)` \| `([^`]*)` \|", body, re.M))
-              for title, body in re.findall(r"^### (.+?)\n(.*?)(?=^### |\Z)", reference, re.M | re.S)}
+              for title, body in re.findall(r"^## (.+?)\n(.*?)(?=^## |\Z)", reference, re.M | re.S)}
     expected = {
         "Agent settings": {f.name: f.default for f in dataclasses.fields(AgentSettings)},
         "Map settings": {f.name: f.default for f in dataclasses.fields(MapSettings)},

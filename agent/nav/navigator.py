@@ -106,75 +106,94 @@ class TaskResult:
 
 @dataclass
 class AgentSettings:
-    """How an agent senses, plans and walks; README's "Agent settings" table says the same."""
+    """How an agent senses, plans and walks (docs/SETTINGS.md lists these, from the docstrings)."""
 
     memory: str = "persistent"
+    """`persistent`, `stateless` or `read-only` (docs/SIMULATION.md, "The agent")."""
     max_steps: int = 500
+    """Step budget per task, `stop` included (Habitat's)."""
     layer_radius_m: float = 10.0
+    """Half-width of the layers box fetched around the agent per plan."""
     steps_per_plan: int = 8
+    """Forward steps walked before planning again (turns do not count)."""
     min_confidence: float = AGENT_MIN_CONFIDENCE
+    """The confidence a goal must have in the map to be approached, and in view to stop."""
     stop_distance_m: float = 0.9
+    """Stop when the goal's nearest pixels (10th percentile of horizontal range) are this close."""
     stop_pixels: int = 300
-    # Metres inside `stop_distance_m` the approach aims: standing that close to a goal point and
-    # facing it without seeing the goal close, in two frames, the agent records a stale goal visit.
+    """Goal pixels in view needed to stop."""
     approach_margin_m: float = 0.1
-    # Metres beyond `stop_distance_m` within which the agent turns to face a known goal point
-    # instead of planning to it.
+    """The approach aims this far inside `stop_distance_m` of the goal; standing that close, facing
+    it and not seeing it close in two frames (a look away and back between them) is a *stale goal
+    visit* (the goal moved, was removed, or was a false detection): recorded in the step log and the
+    task's result, that object set aside for the task, the search goes on."""
     face_margin_m: float = 0.3
-    # Degrees: a goal point within this of the heading is faced.
+    """Within `stop_distance_m` plus this of a known goal point the agent turns to face it instead
+    of planning."""
     face_tolerance_deg: float = 20.0
-    blos: bool = True  # False: the paper's base strategy (no beyond-line-of-sight planning)
+    """A goal point within this angle of the heading is faced."""
+    blos: bool = True
+    """Beyond-line-of-sight planning; `False` is the paper's base strategy."""
     blos_range_m: float = 3.0
-    # Points: the goal's points are thinned to every (count // this)-th for the viewshed request
-    # (this to twice this many when there are more).
+    """The viewshed's range for BLOS's proxy region."""
     blos_target_points: int = 400
+    """The goal's points are thinned to every (count // this)-th as the viewshed's targets."""
     lookahead_m: float = 1.0
+    """Pure pursuit: aim at the farthest path cell within this, in straight free sight."""
     blind_radius_m: float = 1.4
-    plan_margin_m: float = 0.18  # the body's radius, cell centre to obstacle cell centre
-    # Metres around the body that are free for planning even within `plan_margin_m` of an
-    # obstacle: the body may stand there, and its path must start somewhere.
+    """Floor within this of the trace counts as free (the camera cannot see its own feet)."""
+    plan_margin_m: float = 0.18
+    """A*'s margin from obstacles (the body's radius); clearance costs rise within 0.3 m beyond it.
+    """
     body_free_radius_m: float = 0.15
-    # Grid cells: iterations of the binary opening of unexplored space; unexplored pockets
-    # narrower than about twice this (sparse far floor's pinholes) are no frontier.
+    """Planning counts this disc around the body as free, even within `plan_margin_m` of an
+    obstacle."""
     frontier_opening_cells: int = 3
-    # Metres: a frontier target chosen before is kept while the agent is farther than this from it.
+    """Iterations of the binary opening of unexplored space: pockets narrower than about twice this
+    many cells (sparse far floor's pinholes) are no frontier."""
     explore_target_reached_m: float = 0.5
-    # Metres: a new exploration target lies farther than this from the agent's trace.
+    """A frontier target chosen before is kept until the agent is this close to it."""
     explore_trace_clearance_m: float = 0.5
-    # Metres around a target given up on (stuck, or no path) in which no target is chosen again.
+    """A new exploration target lies farther than this from where the agent has been."""
     blacklist_radius_m: float = 0.6
+    """No target is chosen within this of a target given up on (stuck, or no path)."""
     min_object_voxels: int = AGENT_OBJECT_MIN_VOXELS
+    """A goal or landmark object needs this many voxels (one-frame false detections have fewer)."""
     landmark_reached_m: float = 2.0
-    # Remembered goal objects are ranked by path length over confidence; one not reachable in the
-    # layers (yet) by its straight-line distance times this.
+    """A landmark closer than this no longer pulls exploration."""
     detour_factor: float = 1.5
-    # The goal object chosen before is kept unless another's cost is below this fraction of its.
+    """A remembered goal with no path in the layers yet ranks by its straight-line distance times
+    this."""
     goal_switch_ratio: float = 0.8
-    # Metres: a frontier's expected gain counts the unexplored cells within this of it.
+    """The goal object chosen before is kept unless another's path-over-confidence is below this
+    fraction of its."""
     frontier_gain_radius_m: float = 1.5
-    # Metres added to a frontier's path length: a frontier at the agent's feet is not free.
+    """A frontier's expected gain counts the unexplored floor within this of it."""
     frontier_path_offset_m: float = 1.0
-    # Frontier clusters of fewer cells are no target.
+    """Added to a frontier's path length when ranking (a frontier at the agent's feet is not free).
+    """
     min_frontier_cells: int = 6
-    # Metres: a remembered goal whose place is in view within this range, unhidden and large in
-    # the frame, is checked from afar: frames with no goal pixels where it projects set it aside
-    # without walking to it once a goal there would have been missed in all of them with at most
-    # `check_miss_chance` (0: off, every remembered goal is walked to).
+    """Frontier clusters of fewer cells are no target."""
     check_from_afar_m: float = 3.0
-    # Each look's chance to miss a goal that is there is 1 - the perception's recall at that
-    # distance and size (`Perception.recall`): a segmenter that misses much needs many looks, a
-    # perfect one one. Under hm3d-like perception a fixed three looks set real goals aside (three
-    # misses in a row at 2-3 m are common there).
+    """A remembered goal whose place is in view within this range (unhidden, large in the frame) is
+    checked from afar: frames with no goal pixels where it projects set it aside without walking to
+    it, once a goal there would have been missed in all of them with at most `check_miss_chance`;
+    `0`: off."""
     check_miss_chance: float = 0.05
-    # The recall assumed of a perception that does not say its own: three looks, the count
-    # that set no real goal aside over 18 glee-like tasks (two set aside 3 real ones).
+    """How unlikely it must be that the perception missed a goal that is there in every look: each
+    look's chance to miss is 1 - the perception's recall at that distance and size
+    (`Perception.recall`), so a segmenter that misses much needs many looks (a look that shows it
+    there keeps that goal from being set aside from afar for the task)."""
     assumed_recall: float = 0.63
-    # A look counts only if this share of the goal's remembered points (and at least
-    # `check_min_points`) is in view and unhidden, spread over at least `check_min_pixels` (their
-    # box): a segmenter misses much of what it sees small or in part.
+    """The recall assumed of a perception that does not report its own (`HttpPerception`): three
+    looks."""
     check_min_share: float = 0.5
+    """The share of the goal's remembered points that must be in view and unhidden for a frame to
+    count as a look."""
     check_min_points: int = 20
+    """And at least this many of them."""
     check_min_pixels: int = 2000
+    """The pixels (their box) those points must spread over: a small view may miss what is there."""
 
 
 class NavAgent:

@@ -46,6 +46,20 @@ class Store:
 
     def __init__(self, path: str | Path = DEFAULT_PATH, *, synchronous: str = "FULL",
                  checkpoint_every_observations: int = 500, checkpoint_every_s: float = 30.0) -> None:
+        """Open the database at `path` (created if missing, its schema upgraded) and load every
+        map in it.
+
+        Arguments:
+        - `path`: The database file (WAL mode: `-wal` and `-shm` files sit beside it); allowed: a
+          file path.
+        - `synchronous`: `FULL` syncs the log to disk at every commit, so an acknowledged
+          observation survives a power cut. `NORMAL` syncs only at WAL checkpoints: faster, still
+          safe against a crash of tcsm (`kill -9`), but a power cut or OS crash can lose the last
+          acknowledged observations (never corrupt the file); allowed: `FULL`, `NORMAL`.
+        - `checkpoint_every_observations`: Checkpoint a map after this many observations; allowed:
+          >= 1.
+        - `checkpoint_every_s`: Checkpoint a map with new observations after this many seconds;
+          allowed: > 0."""
         synchronous = synchronous.upper()
         if synchronous not in SYNCHRONOUS:
             raise ValueError(f"synchronous must be one of {', '.join(SYNCHRONOUS)}, got {synchronous!r}")
