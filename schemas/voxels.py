@@ -47,7 +47,7 @@ MAX_CLASSES_LIMIT = 64  # the most classes a map may keep per voxel
 # Free-space evidence (the map setting `free_space`; docs/ARCHITECTURE.md "Free space"). `off` is
 # the paper's update; with `decay` an observation lowers the voxels its depth saw through.
 FREE_SPACE_MODES = ("off", "decay")
-DEFAULT_FREE_SPACE = "decay"  # new maps: the README's "Free space" says why
+DEFAULT_FREE_SPACE = "decay"  # new maps: docs/MAP.md's "Free space" says why
 FREE_SPACE_CELL_PX = 4  # the free-space image's cells: 4 x 4 pixels, each its nearest depth
 FREE_SPACE_DECAY = 0.5  # delta: a voxel seen through keeps (1 - delta) of each class confidence
 FREE_SPACE_MIN_CONFIDENCE = 0.1  # tau: a voxel whose label confidence falls below is removed

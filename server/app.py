@@ -324,7 +324,7 @@ WIRE_MODELS = (api.FrameObservation, api.VoxelsObservation)
 OBSERVATION_BODY = {
     "requestBody": {
         "required": True,
-        "description": "A frame or a voxel observation (the README's wire format), as msgpack (arrays' data as "
+        "description": "A frame or a voxel observation (docs/MAP.md, Wire format), as msgpack (arrays' data as "
                        "raw bytes) or JSON (arrays' data as base64).",
         "content": {t: {"schema": {
             "oneOf": [{"$ref": f"#/components/schemas/{m.__name__}"} for m in WIRE_MODELS],
@@ -349,7 +349,7 @@ def openapi_description(app: FastAPI) -> dict:
     components.setdefault("schemas", {}).update(definitions["$defs"])
     components["securitySchemes"] = {"bearer": {
         "type": "http", "scheme": "bearer",
-        "description": "an access token of the server's tokens file (README: Access); none without one"}}
+        "description": "an access token of the server's tokens file (docs/SERVER.md: Access); none without one"}}
     schema["security"] = [{}, {"bearer": []}]
     for item in schema["paths"].values():
         for operation in item.values():

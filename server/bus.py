@@ -200,13 +200,13 @@ def check_session(settings: ServerSettings) -> None:
     exposed = [e for e in listen if not endpoint_is_loopback(e)]
     if exposed and settings.tokens_file is None and not settings.insecure:
         raise ValueError(f"refusing to listen for zenoh on {', '.join(exposed)}, which is not loopback, without "
-                         "access tokens: give --tokens-file FILE (see the README's Access section), listen on "
+                         "access tokens: give --tokens-file FILE (see docs/SERVER.md, Access), listen on "
                          "loopback (--zenoh-listen tcp/127.0.0.1:7447), or --insecure to let anyone who can "
                          "reach it read and write every map")
     if settings.tokens_file is not None and (sections := own_security(settings)):
         raise ValueError(f"the zenoh config {settings.zenoh_config} has its own {' and '.join(sections)}: with a "
                          "tokens file, tcsm serve generates the bus's users and access control from the tokens "
-                         "(README, Access); remove those sections and keep the file for the transport (TLS, "
+                         "(docs/SERVER.md, Access); remove those sections and keep the file for the transport (TLS, "
                          "endpoints)")
     allowed = json.loads(config.get_json("transport/link/protocols") or "null")
     if allowed:

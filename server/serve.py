@@ -68,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if not settings.loopback and settings.tokens_file is None and not settings.insecure:
         print(f"tcsm serve: refusing to serve on {settings.host}, which is not a loopback address, without "
-              "access tokens: give --tokens-file FILE (see the README's Access section), or --insecure to "
+              "access tokens: give --tokens-file FILE (see docs/SERVER.md, Access), or --insecure to "
               "serve every map to anyone who can reach this address", file=sys.stderr)
         return 2
     if settings.zenoh:

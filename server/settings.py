@@ -19,7 +19,7 @@ _toml_file: contextvars.ContextVar[Path | None] = contextvars.ContextVar("tcsm_t
 
 
 class ServerSettings(BaseSettings):
-    """Everything `tcsm serve` can be told. The README's settings table lists exactly these."""
+    """Everything `tcsm serve` can be told. docs/SETTINGS.md lists exactly these, generated from the fields."""
 
     model_config = SettingsConfigDict(env_prefix="TCSM_", extra="forbid")
 

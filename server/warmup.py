@@ -2,7 +2,7 @@
 
 numba compiles a kernel on its first call and caches it on disk. The first time
 after an install, the first observation paid for every kernel its path touches: 16 s on the 2-core
-VM, inside the request. A client with httpx's default 5 s timeout, such as the README's snippet,
+VM, inside the request. A client with httpx's default 5 s timeout, such as the docs' snippets,
 then saw a ReadTimeout on a server that was working. `tcsm serve` now pays before it listens. It
 sends two frames through the service's own paths (ingest under each update rule and free-space
 mode, then semantic, objects, layers) on a throwaway database. Once cached, this takes a fraction

@@ -68,7 +68,7 @@ def top_down_png(scene: Scene, out: Path) -> None:
 
 
 def view_files(view, labels: np.ndarray, prefix: Path) -> list[Path]:
-    """A rendered view as a frame of tcsm's folder layout (README "Getting real data in"), so that
+    """A rendered view as a frame of tcsm's folder layout (docs/DATA.md "Getting real data in"), so that
     `tcsm ingest` reads it: PREFIX-depth.png (16-bit millimetres, 0 = nothing), PREFIX-labels.png
     (16-bit class ids), PREFIX-pose.txt (T_W_S), and beside them intrinsics.json and labels.json;
     plus pictures for people: PREFIX-depth-colour.png, PREFIX-rgb.png, PREFIX-labels-colour.png."""

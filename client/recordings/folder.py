@@ -1,4 +1,4 @@
-"""The `folder` format: tcsm's own layout (README "Getting real data in"), for a recording no
+"""The `folder` format: tcsm's own layout (docs/DATA.md "Getting real data in"), for a recording no
 dataset format describes: `intrinsics.json`, per frame `NAME-depth.png` and `NAME-pose.txt` (or
 one `trajectory.txt`), optionally `NAME-labels.png` and `labels.json`."""
 
@@ -60,7 +60,7 @@ def _trajectory(path: Path) -> np.ndarray | None:
 
 
 def open_folder(path: Path, options: SourceOptions) -> FolderSource:
-    """tcsm's folder layout (README "Getting real data in"): `intrinsics.json`, per frame
+    """tcsm's folder layout (docs/DATA.md "Getting real data in"): `intrinsics.json`, per frame
     `NAME-depth.png` (16-bit, millimetres unless intrinsics.json says "depth_scale"),
     `NAME-pose.txt` (4x4 T_W_S) and optionally `NAME-labels.png` (8- or 16-bit class ids named by
     `labels.json`); frames in the order of NAME."""
