@@ -106,3 +106,22 @@ def test_the_server_compiles_its_kernels_before_it_answers_not_in_the_first_requ
         compiled_in_requests = kernels_in(cache) - before
         assert not compiled_in_requests, sorted(compiled_in_requests)
         assert "compiled the map's kernels" in server.output()
+
+
+def test_the_kernels_cached_with_an_older_pools_are_dropped(tmp_path):
+    """Every kernel module inlines pools' helpers, and numba checks only a kernel's own file."""
+    from tcsm.server.kernels.pools import drop_caches_compiled_with_other_helpers
+
+    source, cache = tmp_path / "pools.py", tmp_path / "__pycache__"
+    cache.mkdir()
+    source.write_text("HELPER = 1\n")
+    drop_caches_compiled_with_other_helpers(source, cache)  # the first stamp
+    kept = [cache / "update.integrate_rows-1.py311.nbi", cache / "update.integrate_rows-1.py311.1.nbc"]
+    for compiled in kept:
+        compiled.write_bytes(b"compiled")
+    drop_caches_compiled_with_other_helpers(source, cache)  # pools unchanged: the kernels stay
+    assert all(compiled.exists() for compiled in kept)
+    source.write_text("HELPER = 2\n")
+    drop_caches_compiled_with_other_helpers(source, cache)  # pools changed: they go
+    assert not any(compiled.exists() for compiled in kept)
+    assert (cache / "pools.sha256").exists()

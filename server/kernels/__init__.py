@@ -9,7 +9,7 @@
 - `log_rows`: the store's compact log rows.
 - `block_payloads`: the serializer's block payloads.
 
-numba caches a kernel under the stamp of its own file only, and the kernels of every module
-inline the helpers of `pools`: after changing `pools.py` alone, delete the cached kernels
-(`server/kernels/__pycache__`) or they keep the old helpers. (An install writes every file anew.)
+numba checks a cached kernel against the stamp of its own file only, and every module here
+inlines the helpers of `pools`: `pools` drops the package's cached kernels when its own source
+changes (a digest beside them), so none keeps an old helper.
 """

@@ -26,6 +26,9 @@ Storage (owned by `tcsm.server.map.SemanticMap` and passed in as arrays):
 
 from __future__ import annotations
 
+import hashlib
+from pathlib import Path
+
 import numba as nb
 import numpy as np
 
@@ -35,6 +38,28 @@ from tcsm.schemas.voxels import BLOCK_SHIFT, BLOCK_SIZE, KEY_BITS, KEY_OFFSET
 
 # Before the first cached kernel is decorated; the package's other modules cache beside this one.
 ensure_cache(__file__)
+
+
+def drop_caches_compiled_with_other_helpers(source: Path, cache: Path) -> None:
+    """numba checks a cached kernel against the stamp of its own file only, but every module of
+    this package inlines the helpers of `source` (this file): when it changes, the kernels cached
+    in `cache` were compiled with the old helpers, so they go (and compile again once)."""
+    stamp = cache / f"{source.stem}.sha256"
+    digest = hashlib.sha256(source.read_bytes()).hexdigest()
+    try:
+        if stamp.read_text() == digest:
+            return
+    except OSError:
+        pass
+    try:
+        for compiled in [*cache.glob("*.nbi"), *cache.glob("*.nbc")]:
+            compiled.unlink(missing_ok=True)
+        stamp.write_text(digest)
+    except OSError:  # a folder this user cannot write: numba caches elsewhere (ensure_cache)
+        pass
+
+
+drop_caches_compiled_with_other_helpers(Path(__file__), Path(__file__).parent / "__pycache__")
 
 INLINE = 2
 EMPTY = -1
