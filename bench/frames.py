@@ -58,7 +58,16 @@ def frame_stream(house: BenchHouse) -> Iterator[Frame]:
             labels, confidences = noise(view.instance, view.class_id, view.depth_m)
             T_W_S = view.T_W_S.copy()
             T_W_S[:3, 3] += MAP_OFFSET_FROM_SIM_M
-            yield Frame(depth=view.depth_m, labels=labels, confidences=confidences, intrinsics=CAMERA,
-                        T_W_S=T_W_S, agent_id="bench", agent_seq=agent_seq,
-                        stamp_s=agent_seq * FRAME_INTERVAL_S, min_depth_m=MIN_DEPTH_M, max_depth_m=MAX_DEPTH_M)
+            yield Frame(
+                depth=view.depth_m,
+                labels=labels,
+                confidences=confidences,
+                intrinsics=CAMERA,
+                T_W_S=T_W_S,
+                agent_id="bench",
+                agent_seq=agent_seq,
+                stamp_s=agent_seq * FRAME_INTERVAL_S,
+                min_depth_m=MIN_DEPTH_M,
+                max_depth_m=MAX_DEPTH_M,
+            )
             agent_seq += 1

@@ -50,18 +50,32 @@ def _median_ms(fn, repeats: int) -> float:
     return float(np.median(times) * 1e3)
 
 
-def bench_voxel_size(house, voxel_size_m: float, *, max_frames: int, reference_frames: int,
-                     query_repeats: int, progress: bool) -> tuple[dict, SemanticMap]:
+def bench_voxel_size(
+    house,
+    voxel_size_m: float,
+    *,
+    max_frames: int,
+    reference_frames: int,
+    query_repeats: int,
+    progress: bool,
+) -> tuple[dict, SemanticMap]:
     """Fuse the stream until the paper's voxel count; measure update, queries, memory, reference."""
     from tcsm.agent.sim.scene import CATEGORIES, STRUCTURE
     from tcsm.bench.frames import frame_stream
 
     target = target_voxels(voxel_size_m)
-    semantic_map = SemanticMap(voxel_size_m=voxel_size_m, free_space="off", depth_edge_ratio=0.0)  # the paper's update, as Table 5
+    # the paper's update, as Table 5
+    semantic_map = SemanticMap(voxel_size_m=voxel_size_m, free_space="off", depth_edge_ratio=0.0)
     update_ms: list[float] = []
     kept: list[Frame] = []
-    bar = Progress(total=target, desc=f"{voxel_size_m:.2f} m", unit="voxel", unit_scale=True, enabled=progress,
-               leave=False)
+    bar = Progress(
+        total=target,
+        desc=f"{voxel_size_m:.2f} m",
+        unit="voxel",
+        unit_scale=True,
+        enabled=progress,
+        leave=False,
+    )
     stream = frame_stream(house)
     agent_seq = 0
     while semantic_map.n_voxels < target and agent_seq < max_frames:
@@ -142,14 +156,22 @@ def bench_voxel_size(house, voxel_size_m: float, *, max_frames: int, reference_f
     return row, semantic_map
 
 
-def bench_flatness(house, built: SemanticMap, *, small_voxels: int, large_voxels: int, probe_frames: int,
-                   progress: bool, free_space: str = "off") -> dict:
+def bench_flatness(
+    house,
+    built: SemanticMap,
+    *,
+    small_voxels: int,
+    large_voxels: int,
+    probe_frames: int,
+    progress: bool,
+    free_space: str = "off",
+) -> dict:
     """The same frames integrated into a small and a large map at the same voxel size.
 
     Both maps first take the stream's first frames (until the small map holds `small_voxels`); the
     large one before that receives shifted copies of `built`'s voxels (a whole apartment each,
-    `COPY_SPACING_M` apart) up to `large_voxels`. Then the next `probe_frames` frames are timed in both.
-    """
+    `COPY_SPACING_M` apart) up to `large_voxels`. Then the next `probe_frames` frames are timed in
+    both."""
     from tcsm.bench.frames import frame_stream
 
     voxel_size_m = built.settings.voxel_size_m
@@ -166,18 +188,34 @@ def bench_flatness(house, built: SemanticMap, *, small_voxels: int, large_voxels
     cloud = built.voxels()
     shift_voxels = int(round(COPY_SPACING_M / voxel_size_m))
     copies = 0
-    with Progress(total=large_voxels, desc="large map", unit="voxel", unit_scale=True, enabled=progress,
-              leave=False) as bar:
+    with Progress(
+        total=large_voxels,
+        desc="large map",
+        unit="voxel",
+        unit_scale=True,
+        enabled=progress,
+        leave=False,
+    ) as bar:
         while large.n_voxels + small.n_voxels < large_voxels:
             copies += 1
             index = cloud.index.copy()
-            index[:, 1] += copies * shift_voxels  # beside the stream's apartments, never overlapping
+            # beside the stream's apartments, never overlapping
+            index[:, 1] += copies * shift_voxels
             take = min(len(index), large_voxels - small.n_voxels - large.n_voxels)
-            large.integrate(VoxelObservation(
-                voxel_index=index[:take], class_id=cloud.label[:take].copy(),
-                n=np.ones(take, np.uint32), first_confidence=cloud.confidence[:take].astype(np.float64),
-                rest_weighted=np.zeros(take), voxel_size_m=voxel_size_m, rule=built.settings.rule,
-                gamma=built.settings.gamma, agent_id="bench-prefill", agent_seq=copies))
+            large.integrate(
+                VoxelObservation(
+                    voxel_index=index[:take],
+                    class_id=cloud.label[:take].copy(),
+                    n=np.ones(take, np.uint32),
+                    first_confidence=cloud.confidence[:take].astype(np.float64),
+                    rest_weighted=np.zeros(take),
+                    voxel_size_m=voxel_size_m,
+                    rule=built.settings.rule,
+                    gamma=built.settings.gamma,
+                    agent_id="bench-prefill",
+                    agent_seq=copies,
+                )
+            )
             bar.update(large.n_voxels - bar.n)
     for frame in warm:
         large.integrate(frame)
@@ -207,32 +245,48 @@ def bench_flatness(house, built: SemanticMap, *, small_voxels: int, large_voxels
 
 def bench_free_space(house, voxel_size_m: float, *, frames: int, progress: bool) -> dict:
     """The update with free space `off` and `decay`, and with a new map's settings (`decay`,
-    `depth_edge_ratio`, and the structure classes of its labels), side by side: the stream's frames, each integrated into one map of each
-    (each goes first in turn, so none gets the warmer caches), the decay map's cost including its
-    free-space image and clearing, the default's the depth-edge pass too."""
+    `depth_edge_ratio`, and the structure classes of its labels), side by side: the stream's frames,
+    each integrated into one map of each (each goes first in turn, so none gets the warmer caches),
+    the decay map's cost including its free-space image and clearing, the default's the depth-edge
+    pass too."""
     from tcsm.agent.sim.scene import CATEGORIES
     from tcsm.bench.frames import frame_stream
     from tcsm.schemas.palette import structure_ids
 
-    # the paper's update; with decay; and a new map's settings (decay, labels dropped at depth edges)
-    maps = {mode: SemanticMap(MapSettings(voxel_size_m=voxel_size_m, free_space=free_space, depth_edge_ratio=ratio))
-            for mode, free_space, ratio in (("off", "off", 0.0), ("decay", "decay", 0.0),
-                                            ("default", "decay", DEFAULT_DEPTH_EDGE_RATIO))}
+    # the paper's update; with decay; and a new map's settings (decay, labels dropped at depth
+    # edges)
+    maps = {
+        mode: SemanticMap(
+            MapSettings(voxel_size_m=voxel_size_m, free_space=free_space, depth_edge_ratio=ratio)
+        )
+        for mode, free_space, ratio in (
+            ("off", "off", 0.0),
+            ("decay", "decay", 0.0),
+            ("default", "decay", DEFAULT_DEPTH_EDGE_RATIO),
+        )
+    }
     times: dict[str, list[float]] = {mode: [] for mode in maps}
     # a new map served with the simulator's labels knows its floor and walls: cross-class free space
     structure = structure_ids(dict(enumerate(CATEGORIES)))
     seen_through = removed = 0
     stream = frame_stream(house)
     done = 0
-    with Progress(total=frames, desc=f"free space {voxel_size_m:.2f} m", unit="frame", enabled=progress,
-              leave=False) as bar:
+    with Progress(
+        total=frames,
+        desc=f"free space {voxel_size_m:.2f} m",
+        unit="frame",
+        enabled=progress,
+        leave=False,
+    ) as bar:
         while done < frames:
             batch = [next(stream) for _ in range(min(RENDER_BATCH, frames - done))]
             for frame in batch:
-                order = list(maps)[done % 3:] + list(maps)[:done % 3]  # each goes first in turn
+                order = list(maps)[done % 3 :] + list(maps)[: done % 3]  # each goes first in turn
                 for mode in order:
                     start = time.perf_counter()
-                    result = maps[mode].integrate(frame, structure_class_ids=structure if mode == "default" else ())
+                    result = maps[mode].integrate(
+                        frame, structure_class_ids=structure if mode == "default" else ()
+                    )
                     times[mode].append((time.perf_counter() - start) * 1e3)
                     if mode == "decay":
                         seen_through += result.voxels_seen_through
@@ -240,7 +294,9 @@ def bench_free_space(house, voxel_size_m: float, *, frames: int, progress: bool)
                 done += 1
                 bar.update(1)
     # the first frame of each pays numba's compilation (or cache load)
-    off_ms, decay_ms, default_ms = (float(np.median(times[mode][1:] or times[mode])) for mode in maps)
+    off_ms, decay_ms, default_ms = (
+        float(np.median(times[mode][1:] or times[mode])) for mode in maps
+    )
     return {
         "voxel_size_m": voxel_size_m,
         "frames": frames,
@@ -256,8 +312,15 @@ def bench_free_space(house, voxel_size_m: float, *, frames: int, progress: bool)
     }
 
 
-def bench_store(house, voxel_size_m: float, directory: Path, *, max_frames: int, submitters: int = 4,
-                progress: bool) -> dict:
+def bench_store(
+    house,
+    voxel_size_m: float,
+    directory: Path,
+    *,
+    max_frames: int,
+    submitters: int = 4,
+    progress: bool,
+) -> dict:
     """The same stream through the store: durable frames per second (synchronous=FULL, acks after
     the commit, `submitters` threads sending at once), the file's bytes per voxel after the
     closing checkpoint and a VACUUM, and the time to open the file again (load + replay)."""
@@ -273,14 +336,22 @@ def bench_store(house, voxel_size_m: float, directory: Path, *, max_frames: int,
     for suffix in ("", "-wal", "-shm"):
         Path(f"{path}{suffix}").unlink(missing_ok=True)
     store = Store(path)
-    store.create_map("bench", MapSettings(voxel_size_m=voxel_size_m, free_space="off", depth_edge_ratio=0.0))
+    store.create_map(
+        "bench", MapSettings(voxel_size_m=voxel_size_m, free_space="off", depth_edge_ratio=0.0)
+    )
     store.register_labels("bench", list(CATEGORIES))  # ids 0.. in the simulator's class order
     stream = frame_stream(house)
     sent, voxels, ingest_s = 0, 0, 0.0
     store.ingest("bench", next(stream))  # compile and warm up, untimed
     sent = 1
-    bar = Progress(total=target, desc=f"store {voxel_size_m:.2f} m", unit="voxel", unit_scale=True,
-               enabled=progress, leave=False)
+    bar = Progress(
+        total=target,
+        desc=f"store {voxel_size_m:.2f} m",
+        unit="voxel",
+        unit_scale=True,
+        enabled=progress,
+        leave=False,
+    )
     with ThreadPoolExecutor(submitters) as pool:
         while voxels < target and sent < max_frames:
             batch = [next(stream) for _ in range(min(RENDER_BATCH, max_frames - sent))]
@@ -299,18 +370,28 @@ def bench_store(house, voxel_size_m: float, directory: Path, *, max_frames: int,
     connection.execute("VACUUM")
     connection.execute("PRAGMA wal_checkpoint(TRUNCATE)")  # in WAL mode the VACUUM lands in the WAL
     connection.close()
-    file_bytes = sum(Path(f"{path}{suffix}").stat().st_size for suffix in ("", "-wal")
-                     if Path(f"{path}{suffix}").exists())
+    file_bytes = sum(
+        Path(f"{path}{suffix}").stat().st_size
+        for suffix in ("", "-wal")
+        if Path(f"{path}{suffix}").exists()
+    )
     start = time.perf_counter()
     reopened = Store(path)
     restart_s = time.perf_counter() - start
     reopened_voxels = reopened.read("bench", lambda m: m.n_voxels)
     reopened.close()
     return {
-        "voxel_size_m": voxel_size_m, "frames": sent, "voxels": voxels, "commits": commits,
+        "voxel_size_m": voxel_size_m,
+        "frames": sent,
+        "voxels": voxels,
+        "commits": commits,
         "durable_frames_per_s": (sent - 1) / ingest_s if ingest_s else None,
-        "closing_checkpoint_s": close_s, "file_bytes": file_bytes, "file_bytes_per_voxel": file_bytes / max(1, voxels),
-        "restart_s": restart_s, "restart_voxels": reopened_voxels, "path": str(path),
+        "closing_checkpoint_s": close_s,
+        "file_bytes": file_bytes,
+        "file_bytes_per_voxel": file_bytes / max(1, voxels),
+        "restart_s": restart_s,
+        "restart_voxels": reopened_voxels,
+        "path": str(path),
     }
 
 
@@ -322,44 +403,64 @@ def format_table(result: dict) -> str:
         "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in result["rows"]:
-        reference = (f"{row['reference_ms_per_frame']:.0f} ({row['reference_ratio']:.0f}x)"
-                     if row["reference_ms_per_frame"] else "-")
+        reference = (
+            f"{row['reference_ms_per_frame']:.0f} ({row['reference_ratio']:.0f}x)"
+            if row["reference_ms_per_frame"]
+            else "-"
+        )
         lines.append(
             f"| {row['voxel_size_m']:.2f} m | {row['frames']} | {row['voxels'] / 1e3:.0f}k "
-            f"({row['target_voxels'] / 1e3:.0f}k) | {row['update_ms_median']:.2f} / {row['update_ms_p90']:.2f} | "
-            f"{row['all_voxels_query_ms']:.2f} | {row['semantic_query_ms']:.2f} ({row['semantic_query_class']}, "
+            f"({row['target_voxels'] / 1e3:.0f}k) | {row['update_ms_median']:.2f} / "
+            f"{row['update_ms_p90']:.2f} | "
+            f"{row['all_voxels_query_ms']:.2f} | {row['semantic_query_ms']:.2f} "
+            f"({row['semantic_query_class']}, "
             f"{row['semantic_query_voxels'] / 1e3:.1f}k) | {row['map_bytes'] / 2**20:.1f} | "
             f"{row['bytes_per_voxel']:.1f} | {row['block_payload_bytes_per_voxel']:.1f} | "
             f"{row['encode_blocks_s']:.2f} / {row['reload_blocks_s']:.2f} | {reference} |"
         )
     if result.get("store"):
-        lines += ["", "| voxel | frames | voxels | durable frames/s (commits) | file bytes/voxel | restart s (voxels) |",
-                  "|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "| voxel | frames | voxels | durable frames/s (commits) | file bytes/voxel | restart s "
+            "(voxels) |",
+            "|---|---|---|---|---|---|",
+        ]
         for row in result["store"]:
             lines.append(
                 f"| {row['voxel_size_m']:.2f} m | {row['frames']} | {row['voxels'] / 1e3:.0f}k | "
-                f"{row['durable_frames_per_s']:.0f} ({row['commits']}) | {row['file_bytes_per_voxel']:.1f} | "
-                f"{row['restart_s']:.2f} ({row['restart_voxels'] / 1e3:.0f}k) |")
+                f"{row['durable_frames_per_s']:.0f} ({row['commits']}) | "
+                f"{row['file_bytes_per_voxel']:.1f} | "
+                f"{row['restart_s']:.2f} ({row['restart_voxels'] / 1e3:.0f}k) |"
+            )
     free = result.get("free_space")
     if free:
-        lines += ["", "| free space | voxel | frames | off ms/frame | decay ms/frame (x off) | voxels off / decay | "
-                  "seen through, removed per frame |", "|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "| free space | voxel | frames | off ms/frame | decay ms/frame (x off) | voxels off / "
+            "decay | seen through, removed per frame |",
+            "|---|---|---|---|---|---|---|",
+        ]
         lines.append(
-            f"| side by side | {free['voxel_size_m']:.2f} m | {free['frames']} | {free['off_ms_median']:.2f} | "
-            f"{free['decay_ms_median']:.2f} ({free['ratio']:.2f}x) | {free['off_voxels'] / 1e3:.0f}k / "
+            f"| side by side | {free['voxel_size_m']:.2f} m | {free['frames']} | "
+            f"{free['off_ms_median']:.2f} | {free['decay_ms_median']:.2f} ({free['ratio']:.2f}x) | "
+            f"{free['off_voxels'] / 1e3:.0f}k / "
             f"{free['decay_voxels'] / 1e3:.0f}k | {free['seen_through_per_frame']:.0f}, "
-            f"{free['removed_per_frame']:.0f} |")
+            f"{free['removed_per_frame']:.0f} |"
+        )
     for flat in (result.get("flatness"), result.get("flatness_decay")):
         if not flat:
             continue
         lines.append("")
         lines.append(
-            f"Per-frame cost vs map size at {flat['voxel_size_m']:.2f} m, free space {flat['free_space']}: "
-            f"{flat['small_map_update_ms_median']:.2f} ms "
-            f"on a {flat['small_map_voxels'] / 1e3:.0f}k-voxel map, {flat['large_map_update_ms_median']:.2f} ms on a "
+            f"Per-frame cost vs map size at {flat['voxel_size_m']:.2f} m, free space "
+            f"{flat['free_space']}: {flat['small_map_update_ms_median']:.2f} ms "
+            f"on a {flat['small_map_voxels'] / 1e3:.0f}k-voxel map, "
+            f"{flat['large_map_update_ms_median']:.2f} ms on a "
             f"{flat['large_map_voxels'] / 1e6:.2f}M-voxel map (ratio {flat['ratio']:.2f}, "
             f"{flat['probe_frames']} frames)"
         )
     if result.get("resident_bytes"):
-        lines.append(f"Process resident memory at the end: {result['resident_bytes'] / 2**20:.0f} MiB")
+        lines.append(
+            f"Process resident memory at the end: {result['resident_bytes'] / 2**20:.0f} MiB"
+        )
     return "\n".join(lines)

@@ -32,8 +32,16 @@ def noisy_voxels(target_voxels: int, seed: int = 0) -> tuple[np.ndarray, np.ndar
     """Index (N, 3) int32, class, confidence of a noisy slab of about `target_voxels` voxels."""
     rng = np.random.default_rng(seed)
     side = max(2, int(round((target_voxels / SLAB_HEIGHT_VOXELS) ** 0.5)))
-    grid = np.stack(np.meshgrid(np.arange(side), np.arange(side), np.arange(SLAB_HEIGHT_VOXELS), indexing="ij"),
-                    -1).reshape(-1, 3).astype(np.int32)
+    grid = (
+        np.stack(
+            np.meshgrid(
+                np.arange(side), np.arange(side), np.arange(SLAB_HEIGHT_VOXELS), indexing="ij"
+            ),
+            -1,
+        )
+        .reshape(-1, 3)
+        .astype(np.int32)
+    )
     cube = grid // CUBE_VOXELS
     cubes = cube.max(axis=0) + 1
     cube_label = rng.integers(0, CLASSES, size=int(np.prod(cubes)), dtype=np.uint16)
@@ -46,19 +54,33 @@ def noisy_voxels(target_voxels: int, seed: int = 0) -> tuple[np.ndarray, np.ndar
 
 def observation(index, label, confidence, agent_id: str, agent_seq: int) -> VoxelObservation:
     return VoxelObservation(
-        voxel_index=index, class_id=label, n=np.ones(len(index), np.uint32), first_confidence=confidence,
-        rest_weighted=np.zeros(len(index)), voxel_size_m=SETTINGS.voxel_size_m, rule=SETTINGS.rule,
-        gamma=SETTINGS.gamma, agent_id=agent_id, agent_seq=agent_seq)
+        voxel_index=index,
+        class_id=label,
+        n=np.ones(len(index), np.uint32),
+        first_confidence=confidence,
+        rest_weighted=np.zeros(len(index)),
+        voxel_size_m=SETTINGS.voxel_size_m,
+        rule=SETTINGS.rule,
+        gamma=SETTINGS.gamma,
+        agent_id=agent_id,
+        agent_seq=agent_seq,
+    )
 
 
-def build_noisy_map(store, map_id: str, target_voxels: int, *, seed: int = 0, chunk_voxels: int = 200_000) -> int:
+def build_noisy_map(
+    store, map_id: str, target_voxels: int, *, seed: int = 0, chunk_voxels: int = 200_000
+) -> int:
     """Create `map_id` in `store` and fill it with the noisy slab; returns its voxel count."""
     store.create_map(map_id, SETTINGS)
     store.register_labels(map_id, [f"class-{c}" for c in range(CLASSES)])
     index, label, confidence = noisy_voxels(target_voxels, seed)
     for k, start in enumerate(range(0, len(index), chunk_voxels)):
         part = slice(start, start + chunk_voxels)
-        store.ingest(map_id, observation(index[part], label[part], confidence[part], "builder", k), timeout_s=600)
+        store.ingest(
+            map_id,
+            observation(index[part], label[part], confidence[part], "builder", k),
+            timeout_s=600,
+        )
     return len(index)
 
 
@@ -68,9 +90,16 @@ def small_observations(count: int, seed: int, start_seq: int = 0):
     for k in range(count):
         corner = rng.integers(0, 100, size=3).astype(np.int32)
         corner[2] = rng.integers(0, SLAB_HEIGHT_VOXELS - 4)
-        index = (np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3) + corner).astype(np.int32)
-        yield observation(index, rng.integers(0, CLASSES, size=len(index), dtype=np.uint16),
-                          rng.uniform(0.2, 1.0, size=len(index)), "prober", start_seq + k)
+        index = (
+            np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3) + corner
+        ).astype(np.int32)
+        yield observation(
+            index,
+            rng.integers(0, CLASSES, size=len(index), dtype=np.uint16),
+            rng.uniform(0.2, 1.0, size=len(index)),
+            "prober",
+            start_seq + k,
+        )
 
 
 def ingest_latencies_ms(store, map_id: str, observations) -> list[float]:
@@ -82,8 +111,14 @@ def ingest_latencies_ms(store, map_id: str, observations) -> list[float]:
     return out
 
 
-def bench_noisy(directory: Path, *, target_voxels: int = 2_000_000, probes: int = 40, seed: int = 0,
-                progress=print) -> dict:
+def bench_noisy(
+    directory: Path,
+    *,
+    target_voxels: int = 2_000_000,
+    probes: int = 40,
+    seed: int = 0,
+    progress=print,
+) -> dict:
     """Build the map in a fresh store in `directory` and measure; returns the figures."""
     from tcsm.schemas import api
     from tcsm.schemas.codec import encode_answer
@@ -122,7 +157,8 @@ def bench_noisy(directory: Path, *, target_voxels: int = 2_000_000, probes: int 
         start = time.perf_counter()
         store.checkpoint("noisy")
         results["checkpoint_after_one_observation_s"] = time.perf_counter() - start
-        # One class after one more small observation (the inventory's update, then that class's listing).
+        # One class after one more small observation (the inventory's update, then that class's
+        # listing).
         one_class = objects[0].label
         ingest_latencies_ms(store, "noisy", [next(probe)])
         start = time.perf_counter()
@@ -139,24 +175,30 @@ def bench_noisy(directory: Path, *, target_voxels: int = 2_000_000, probes: int 
         encoded = encode_answer(listing, as_msgpack=False)  # as tcsm.server.app answers
         results["objects_listing_json_ms"] = (time.perf_counter() - start) * 1e3
         results["objects_listing_json_bytes"] = len(encoded)
-        progress(f"objects after one observation {results['objects_after_one_observation_ms']:.0f} ms, "
-                 f"unchanged {results['objects_warm_ms']:.1f} ms, one class ({len(found)} objects) after one "
-                 f"{results['objects_one_class_after_one_observation_ms']:.1f} ms; checkpoint after one "
-                 f"{results['checkpoint_after_one_observation_s']:.3f} s; the whole listing through the service "
-                 f"{results['objects_service_listing_ms']:.0f} ms + JSON {results['objects_listing_json_ms']:.0f} ms "
-                 f"({len(encoded) / 1e6:.1f} MB)")
+        progress(
+            f"objects after one observation {results['objects_after_one_observation_ms']:.0f} ms, "
+            f"unchanged {results['objects_warm_ms']:.1f} ms, one class ({len(found)} objects) "
+            "after one "
+            f"{results['objects_one_class_after_one_observation_ms']:.1f} ms; checkpoint after one "
+            f"{results['checkpoint_after_one_observation_s']:.3f} s; the whole listing through the "
+            f"service {results['objects_service_listing_ms']:.0f} ms + JSON "
+            f"{results['objects_listing_json_ms']:.0f} ms ({len(encoded) / 1e6:.1f} MB)"
+        )
 
         alone = ingest_latencies_ms(store, "noisy", [next(probe) for _ in range(probes)])
         results["ingest_alone_median_ms"] = statistics.median(alone)
 
-        # The heavy readers, again and again beside the ingest: the objects (the kept inventory, then
-        # at another confidence, from scratch), 3-D line of sight of 300 x 300 pairs across the
+        # The heavy readers, again and again beside the ingest: the objects (the kept inventory,
+        # then at another confidence, from scratch), 3-D line of sight of 300 x 300 pairs across the
         # slab, and checkpoints.
         rng = np.random.default_rng(seed + 2)
         extent_m = (target_voxels / SLAB_HEIGHT_VOXELS) ** 0.5 * SETTINGS.voxel_size_m
         corner_W = np.array([extent_m, extent_m, SLAB_HEIGHT_VOXELS * SETTINGS.voxel_size_m])
-        los = api.LosRequest(dims="3d", origins=(rng.uniform(0.0, 1.0, (300, 3)) * corner_W).tolist(),
-                             targets=(rng.uniform(0.0, 1.0, (300, 3)) * corner_W).tolist())
+        los = api.LosRequest(
+            dims="3d",
+            origins=(rng.uniform(0.0, 1.0, (300, 3)) * corner_W).tolist(),
+            targets=(rng.uniform(0.0, 1.0, (300, 3)) * corner_W).tolist(),
+        )
         stop = threading.Event()
         heavy = {"objects": 0, "los": 0, "checkpoints": 0}
 
@@ -165,8 +207,14 @@ def bench_noisy(directory: Path, *, target_voxels: int = 2_000_000, probes: int 
                 work()
                 heavy[name] += 1
 
-        works = {"objects": lambda: (store.live_objects("noisy"), store.live_objects("noisy", min_confidence=0.5)),
-                 "los": lambda: service.los("noisy", los), "checkpoints": lambda: store.checkpoint("noisy")}
+        works = {
+            "objects": lambda: (
+                store.live_objects("noisy"),
+                store.live_objects("noisy", min_confidence=0.5),
+            ),
+            "los": lambda: service.los("noisy", los),
+            "checkpoints": lambda: store.checkpoint("noisy"),
+        }
         threads = [threading.Thread(target=loop, args=item) for item in works.items()]
         for thread in threads:
             thread.start()
@@ -183,9 +231,14 @@ def bench_noisy(directory: Path, *, target_voxels: int = 2_000_000, probes: int 
         results["ingest_during_heavy_median_ms"] = statistics.median(during)
         results["ingest_during_heavy_max_ms"] = max(during)
         results["heavy_runs"] = heavy
-        results["ingest_ratio"] = results["ingest_during_heavy_median_ms"] / results["ingest_alone_median_ms"]
-        progress(f"ingest median alone {results['ingest_alone_median_ms']:.1f} ms, during heavy readers "
-                 f"{results['ingest_during_heavy_median_ms']:.1f} ms (x{results['ingest_ratio']:.1f}); {heavy}")
+        results["ingest_ratio"] = (
+            results["ingest_during_heavy_median_ms"] / results["ingest_alone_median_ms"]
+        )
+        progress(
+            f"ingest median alone {results['ingest_alone_median_ms']:.1f} ms, during heavy readers "
+            f"{results['ingest_during_heavy_median_ms']:.1f} ms (x{results['ingest_ratio']:.1f}); "
+            f"{heavy}"
+        )
     for suffix in ("", "-wal", "-shm"):
         Path(f"{path}{suffix}").unlink(missing_ok=True)
     return results

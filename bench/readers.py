@@ -30,15 +30,21 @@ NO_ADMISSION = 10**15  # max_voxels_in_flight beyond any map's cost
 PROBE_GAP_S = 0.5
 
 
-def _build(client: MapClient, target_voxels: int, seed: int, chunk_voxels: int = 400_000) -> tuple[int, float]:
+def _build(
+    client: MapClient, target_voxels: int, seed: int, chunk_voxels: int = 400_000
+) -> tuple[int, float]:
     """The noisy slab through REST; (voxels, the slab's side in metres)."""
-    client.create_map(MAP_ID, voxel_size_m=SETTINGS.voxel_size_m, free_space="off", depth_edge_ratio=0.0)
+    client.create_map(
+        MAP_ID, voxel_size_m=SETTINGS.voxel_size_m, free_space="off", depth_edge_ratio=0.0
+    )
     client.register_labels(MAP_ID, [f"class-{c}" for c in range(CLASSES)])
     index, label, confidence = noisy_voxels(target_voxels, seed)
     with Progress(total=len(index), desc="building the map", unit="voxel") as bar:
         for k, start in enumerate(range(0, len(index), chunk_voxels)):
             part = slice(start, start + chunk_voxels)
-            client.post_observation(MAP_ID, observation(index[part], label[part], confidence[part], "builder", k))
+            client.post_observation(
+                MAP_ID, observation(index[part], label[part], confidence[part], "builder", k)
+            )
             bar.update(len(index[part]))
     side_m = float(index[:, :2].max() + 1) * SETTINGS.voxel_size_m
     return len(index), side_m
@@ -52,15 +58,25 @@ class _Readers:
         self.outcomes: dict[str, dict[str, int]] = {}
         self.lock = threading.Lock()
         box = f"0,0,{side_m:.3f},{side_m:.3f}"
-        jobs = [("rest topdown", "http", "topdown", {}), ("rest topdown", "http", "topdown", {}),
-                ("rest layers", "http", "layers", {"box": box}), ("rest layers", "http", "layers", {"box": box})]
+        jobs = [
+            ("rest topdown", "http", "topdown", {}),
+            ("rest topdown", "http", "topdown", {}),
+            ("rest layers", "http", "layers", {"box": box}),
+            ("rest layers", "http", "layers", {"box": box}),
+        ]
         jobs += [("zenoh layers", "zenoh", "layers", {"box": box})] * 4
-        self.threads = [threading.Thread(target=self._ask, args=(job, url, endpoint), daemon=True) for job in jobs]
+        self.threads = [
+            threading.Thread(target=self._ask, args=(job, url, endpoint), daemon=True)
+            for job in jobs
+        ]
 
     def _ask(self, job, url: str, endpoint: str) -> None:
         name, transport, operation, params = job
-        client = MapClient.http(url, timeout_s=120, retries=0) if transport == "http" else \
-            MapClient.zenoh(connect=[endpoint], timeout_s=120, retries=0)
+        client = (
+            MapClient.http(url, timeout_s=120, retries=0)
+            if transport == "http"
+            else MapClient.zenoh(connect=[endpoint], timeout_s=120, retries=0)
+        )
         with client:
             deadline = time.monotonic() + 600  # bounded, whatever happens
             while not self.stop.is_set() and time.monotonic() < deadline:
@@ -107,12 +123,22 @@ def _probe(http: MapClient, bus: MapClient, observations, count: int) -> dict[st
 
 
 def _summary(latencies: list[float]) -> dict:
-    return {"p50_ms": statistics.median(latencies), "p90_ms": float(np.percentile(latencies, 90)),
-            "max_ms": max(latencies), "n": len(latencies)}
+    return {
+        "p50_ms": statistics.median(latencies),
+        "p90_ms": float(np.percentile(latencies, 90)),
+        "max_ms": max(latencies),
+        "n": len(latencies),
+    }
 
 
-def bench_readers(directory: Path, *, target_voxels: int = 4_000_000, probes: int = 40, seed: int = 0,
-                  max_voxels_in_flight: int | None = None) -> dict:
+def bench_readers(
+    directory: Path,
+    *,
+    target_voxels: int = 4_000_000,
+    probes: int = 40,
+    seed: int = 0,
+    max_voxels_in_flight: int | None = None,
+) -> dict:
     """Both runs' figures; `max_voxels_in_flight` replaces the server's default in the second."""
     db = directory / "readers.db"
     observations = small_observations(10 * probes, seed + 1)
@@ -121,26 +147,39 @@ def bench_readers(directory: Path, *, target_voxels: int = 4_000_000, probes: in
         endpoint = f"tcp/127.0.0.1:{free_port()}"
         flags = ["--zenoh-listen", endpoint]
         if not admission or max_voxels_in_flight is not None:
-            flags += ["--max-voxels-in-flight", str(max_voxels_in_flight if admission else NO_ADMISSION)]
+            flags += [
+                "--max-voxels-in-flight",
+                str(max_voxels_in_flight if admission else NO_ADMISSION),
+            ]
         # the first builds the map on a fresh database; the second serves the same one
         server = _restart(db, *flags) if admission else start_server(db, *flags)
         try:
-            with MapClient.http(server.url, timeout_s=600) as http, \
-                    MapClient.zenoh(connect=[endpoint], timeout_s=120) as bus:
+            with (
+                MapClient.http(server.url, timeout_s=600) as http,
+                MapClient.zenoh(connect=[endpoint], timeout_s=120) as bus,
+            ):
                 if not admission:
                     row["voxels"], row["side_m"] = _build(http, target_voxels, seed)
-                    http.transport.call("checkpoint", MAP_ID)  # the second server loads it, not the log
+                    # the second server loads it, not the log
+                    http.transport.call("checkpoint", MAP_ID)
                 idle = _probe(http, bus, observations, probes)
                 with _Readers(server.url, endpoint, row["side_m"]) as readers:
                     loaded = _probe(http, bus, observations, probes)
                 answered = sum(c.get("ok", 0) for c in readers.counted.values())
                 refused = sum(c.get("503", 0) for c in readers.counted.values())
-                run = {"admission": admission, "outcomes": readers.counted, "seconds": readers.seconds,
-                       "answered_per_s": answered / readers.seconds, "refused_per_s": refused / readers.seconds}
+                run = {
+                    "admission": admission,
+                    "outcomes": readers.counted,
+                    "seconds": readers.seconds,
+                    "answered_per_s": answered / readers.seconds,
+                    "refused_per_s": refused / readers.seconds,
+                }
                 for name in ("rest", "zenoh"):
                     run[f"{name} idle"] = _summary(idle[name])
                     run[f"{name} loaded"] = _summary(loaded[name])
-                    run[f"{name} ratio"] = run[f"{name} loaded"]["p50_ms"] / run[f"{name} idle"]["p50_ms"]
+                    run[f"{name} ratio"] = (
+                        run[f"{name} loaded"]["p50_ms"] / run[f"{name} idle"]["p50_ms"]
+                    )
                 row["runs"].append(run)
         finally:
             server.stop()
@@ -155,18 +194,31 @@ def _restart(db: Path, *flags: str):
 
 
 def format_readers(row: dict) -> str:
-    lines = [f"ingest of 64-voxel observations on a {row['voxels']:,}-voxel map while 8 clients ask for the heaviest "
-             "queries (4 over REST: 2 topdown, 2 layers of the whole map; 4 layers over zenoh)", "",
-             "| admission | transport | idle p50 ms | loaded p50 ms | loaded p90 ms | ratio | readers' answers/s | "
-             "readers' 503s/s |", "|---|---|---|---|---|---|---|---|"]
+    lines = [
+        f"ingest of 64-voxel observations on a {row['voxels']:,}-voxel map while 8 clients ask for "
+        "the heaviest "
+        "queries (4 over REST: 2 topdown, 2 layers of the whole map; 4 layers over zenoh)",
+        "",
+        "| admission | transport | idle p50 ms | loaded p50 ms | loaded p90 ms | ratio | readers' "
+        "answers/s | readers' 503s/s |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for run in row["runs"]:
         for name in ("rest", "zenoh"):
-            lines.append(f"| {'on' if run['admission'] else 'off'} | {name} | {run[f'{name} idle']['p50_ms']:.1f} | "
-                         f"{run[f'{name} loaded']['p50_ms']:.1f} | {run[f'{name} loaded']['p90_ms']:.1f} | "
-                         f"{run[f'{name} ratio']:.2f}x | {run['answered_per_s']:.1f} | {run['refused_per_s']:.1f} |")
+            lines.append(
+                f"| {'on' if run['admission'] else 'off'} | {name} | "
+                f"{run[f'{name} idle']['p50_ms']:.1f} | "
+                f"{run[f'{name} loaded']['p50_ms']:.1f} | {run[f'{name} loaded']['p90_ms']:.1f} | "
+                f"{run[f'{name} ratio']:.2f}x | {run['answered_per_s']:.1f} | "
+                f"{run['refused_per_s']:.1f} |"
+            )
     lines.append("")
     for run in row["runs"]:
-        lines.append(f"admission {'on' if run['admission'] else 'off'}, over {run['seconds']:.1f} s: " + "; ".join(
-            f"{who}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
-            for who, counts in sorted(run["outcomes"].items())))
+        lines.append(
+            f"admission {'on' if run['admission'] else 'off'}, over {run['seconds']:.1f} s: "
+            + "; ".join(
+                f"{who}: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items()))
+                for who, counts in sorted(run["outcomes"].items())
+            )
+        )
     return "\n".join(lines)

@@ -2,20 +2,19 @@
 
 A wheel's compiled modules link some libraries from the system rather than shipping them (Open3D
 links libusb-1.0.so.0, OpenCV libGL on some builds). On a machine without one, the failure comes
-late and far from its cause: an ImportError in whichever test imports the module first. This
-check finds every one up front. For each ELF file (extension module, shared library, bundled
-executable such as Playwright's driver) of the distributions that `tcsm[EXTRA]` requires, as
-installed, `ldd` lists what it links; a library that does not resolve, and that no installed
-distribution ships itself, is missing from the system. Each is named with the Debian package that
-provides it, and the exit status is 1, so CI stops here, naming it, before any test runs.
+late and far from its cause: an ImportError in whichever test imports the module first. This check
+finds every one up front. For each ELF file (extension module, shared library, bundled executable
+such as Playwright's driver) of the distributions that `tcsm[EXTRA]` requires, as installed, `ldd`
+lists what it links; a library that does not resolve, and that no installed distribution ships
+itself, is missing from the system. Each is named with the Debian package that provides it, and the
+exit status is 1, so CI stops here, naming it, before any test runs.
 
-    python -m tcsm.bench.system_libraries                      # tcsm[test]'s closure
-    python -m tcsm.bench.system_libraries --command chromium   # and a program the tests run
-    python -m tcsm.bench.system_libraries --list               # every system library, and its package
+    python -m tcsm.bench.system_libraries                      # tcsm[test]'s closure python -m
+    tcsm.bench.system_libraries --command chromium   # and a program the tests run python -m
+    tcsm.bench.system_libraries --list               # every system library, and its package
 
 `.ci/run` runs it after installing, before the tests. `missing_library_hint` turns an ImportError
-that names a missing library into the install line (`tcsm bench --peers` uses it).
-"""
+that names a missing library into the install line (`tcsm bench --peers` uses it)."""
 
 from __future__ import annotations
 
@@ -30,22 +29,53 @@ from importlib import metadata
 from pathlib import Path
 
 # Files that cannot be ELF objects: not read at all (a closure holds tens of thousands of them).
-NOT_ELF_SUFFIXES = {".py", ".pyc", ".pyi", ".pyx", ".pxd", ".txt", ".md", ".rst", ".json", ".js", ".mjs",
-                    ".ts", ".map", ".html", ".css", ".svg", ".png", ".jpg", ".h", ".hpp", ".c", ".cpp",
-                    ".toml", ".cfg", ".ini", ".yaml", ".yml", ".csv", ".npy", ".npz", ".typed", ".pem"}
+NOT_ELF_SUFFIXES = {
+    ".py",
+    ".pyc",
+    ".pyi",
+    ".pyx",
+    ".pxd",
+    ".txt",
+    ".md",
+    ".rst",
+    ".json",
+    ".js",
+    ".mjs",
+    ".ts",
+    ".map",
+    ".html",
+    ".css",
+    ".svg",
+    ".png",
+    ".jpg",
+    ".h",
+    ".hpp",
+    ".c",
+    ".cpp",
+    ".toml",
+    ".cfg",
+    ".ini",
+    ".yaml",
+    ".yml",
+    ".csv",
+    ".npy",
+    ".npz",
+    ".typed",
+    ".pem",
+}
 # Debian's package for the libraries seen missing on fresh machines, where the policy name (below)
 # is not the package's name or is worth stating. Checked with apt-cache when its lists are there.
 KNOWN_PACKAGES = {
-    "libusb-1.0.so.0": "libusb-1.0-0",      # Open3D
-    "libglib-2.0.so.0": "libglib2.0-0",     # OpenCV (non-headless builds), Chromium
+    "libusb-1.0.so.0": "libusb-1.0-0",  # Open3D
+    "libglib-2.0.so.0": "libglib2.0-0",  # OpenCV (non-headless builds), Chromium
     "libgthread-2.0.so.0": "libglib2.0-0",
     "libgobject-2.0.so.0": "libglib2.0-0",
-    "libGL.so.1": "libgl1",                 # Open3D's GUI module, OpenCV
+    "libGL.so.1": "libgl1",  # Open3D's GUI module, OpenCV
     "libEGL.so.1": "libegl1",
-    "libgomp.so.1": "libgomp1",             # OpenMP (Open3D, scikit builds)
+    "libgomp.so.1": "libgomp1",  # OpenMP (Open3D, scikit builds)
     "libX11.so.6": "libx11-6",
     "libxcb.so.1": "libxcb1",
-    "libtbb.so.12": "libtbb12",             # numba's TBB threading layer
+    "libtbb.so.12": "libtbb12",  # numba's TBB threading layer
 }
 # Compiled files that load only beside another framework the user installs, and link its libraries
 # (which come from that framework's wheels, never from the system): not checked.
@@ -101,7 +131,9 @@ def elf_files(distribution: metadata.Distribution) -> list[Path]:
 
 def linked_libraries(path: Path) -> dict[str, str | None]:
     """What `ldd` says `path` links: soname -> resolved path, or None where it does not resolve."""
-    result = subprocess.run(["ldd", str(path)], capture_output=True, text=True, check=False, timeout=60)
+    result = subprocess.run(
+        ["ldd", str(path)], capture_output=True, text=True, check=False, timeout=60
+    )
     libraries = {}
     for line in result.stdout.splitlines():
         match = LDD_LINE.match(line)
@@ -124,7 +156,9 @@ def apt_candidate(package: str) -> bool:
     """Whether apt can install `package` here (False also when apt's lists were never fetched)."""
     if shutil.which("apt-cache") is None:
         return False
-    result = subprocess.run(["apt-cache", "policy", package], capture_output=True, text=True, check=False)
+    result = subprocess.run(
+        ["apt-cache", "policy", package], capture_output=True, text=True, check=False
+    )
     candidate = re.search(r"Candidate:\s*(\S+)", result.stdout)
     return bool(candidate) and candidate.group(1) != "(none)"
 
@@ -132,8 +166,12 @@ def apt_candidate(package: str) -> bool:
 def debian_package(soname: str) -> tuple[str, str]:
     """The Debian package that provides `soname`, and how that was found."""
     if shutil.which("apt-file"):
-        result = subprocess.run(["apt-file", "search", "--package-only", "--regexp", f"/{re.escape(soname)}$"],
-                                capture_output=True, text=True, check=False)
+        result = subprocess.run(
+            ["apt-file", "search", "--package-only", "--regexp", f"/{re.escape(soname)}$"],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
         packages = result.stdout.split()
         if packages:
             return packages[0], "apt-file"
@@ -148,13 +186,18 @@ def debian_package(soname: str) -> tuple[str, str]:
 
 
 def missing_library_hint(error: BaseException) -> str | None:
-    """For an ImportError like "libusb-1.0.so.0: cannot open shared object file", what to install."""
+    """For an ImportError like "libusb-1.0.so.0: cannot open shared object file", what to
+    install."""
     match = re.search(r"(lib[\w.+-]+\.so[\w.]*): cannot open shared object file", str(error))
     if not match:
         return None
     package, _ = debian_package(match.group(1))
-    return (f"the system library {match.group(1)} is missing; on Debian/Ubuntu: apt-get install -y {package}"
-            if package != "?" else f"the system library {match.group(1)} is missing")
+    return (
+        f"the system library {match.group(1)} is missing; on Debian/Ubuntu: apt-get install -y "
+        f"{package}"
+        if package != "?"
+        else f"the system library {match.group(1)} is missing"
+    )
 
 
 def owning_package(path: str) -> str:
@@ -162,7 +205,9 @@ def owning_package(path: str) -> str:
     candidates = {path, str(Path(path).resolve())}
     candidates |= {"/usr" + c for c in candidates if not c.startswith("/usr/")}
     for candidate in sorted(candidates):
-        result = subprocess.run(["dpkg", "-S", candidate], capture_output=True, text=True, check=False)
+        result = subprocess.run(
+            ["dpkg", "-S", candidate], capture_output=True, text=True, check=False
+        )
         if result.returncode == 0 and result.stdout:
             return result.stdout.split(":")[0]
     return "(no package)"
@@ -170,21 +215,36 @@ def owning_package(path: str) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--requirement", default="tcsm[test]", metavar="REQ",
-                        help="the installed requirement whose closure is checked (default: tcsm[test])")
-    parser.add_argument("--command", action="append", default=[], metavar="NAME",
-                        help="a program the tests run (e.g. chromium): it must exist and its libraries resolve")
-    parser.add_argument("--list", action="store_true", help="also print every system library linked and its package")
+    parser.add_argument(
+        "--requirement",
+        default="tcsm[test]",
+        metavar="REQ",
+        help="the installed requirement whose closure is checked (default: tcsm[test])",
+    )
+    parser.add_argument(
+        "--command",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="a program the tests run (e.g. chromium): it must exist and its libraries resolve",
+    )
+    parser.add_argument(
+        "--list", action="store_true", help="also print every system library linked and its package"
+    )
     args = parser.parse_args(argv)
     if shutil.which("ldd") is None:
         print("system_libraries: ldd is missing (Debian package libc-bin)", file=sys.stderr)
         return 2
     closure = requirement_closure(args.requirement)
     if not closure:
-        print(f"system_libraries: {args.requirement} is not installed here (pip install it first)", file=sys.stderr)
+        print(
+            f"system_libraries: {args.requirement} is not installed here (pip install it first)",
+            file=sys.stderr,
+        )
         return 2
     owners: dict[Path, str] = {}
-    shipped: set[str] = set()  # every file name the closure ships: a library it bundles is not the system's
+    # every file name the closure ships: a library it bundles is not the system's
+    shipped: set[str] = set()
     for distribution in closure.values():
         label = f"{distribution.metadata['Name']} {distribution.version}"
         for relative in distribution.files or []:
@@ -217,10 +277,14 @@ def main(argv: list[str] | None = None) -> int:
         package, how = debian_package(soname)
         packages.append(package)
         users = sorted({owners[p] for p in paths})
-        problems.append(f"  {soname}: Debian package {package} ({how}); linked by {len(paths)} file(s) of "
-                        f"{', '.join(users)}, e.g. {paths[0]}")
-    print(f"system_libraries: {len(owners)} compiled files of {len(closure)} distributions "
-          f"({args.requirement}) checked with ldd")
+        problems.append(
+            f"  {soname}: Debian package {package} ({how}); linked by {len(paths)} file(s) of "
+            f"{', '.join(users)}, e.g. {paths[0]}"
+        )
+    print(
+        f"system_libraries: {len(owners)} compiled files of {len(closure)} distributions "
+        f"({args.requirement}) checked with ldd"
+    )
     if not problems:
         print("system_libraries: every library they link resolves")
         return 0
@@ -228,7 +292,10 @@ def main(argv: list[str] | None = None) -> int:
     print("\n".join(problems), file=sys.stderr)
     wanted = sorted(set(packages) | {name for name in args.command if shutil.which(name) is None})
     if wanted and "?" not in wanted:
-        print(f"On Debian/Ubuntu: apt-get update && apt-get install -y {' '.join(wanted)}", file=sys.stderr)
+        print(
+            f"On Debian/Ubuntu: apt-get update && apt-get install -y {' '.join(wanted)}",
+            file=sys.stderr,
+        )
     return 1
 
 

@@ -20,8 +20,15 @@ from tcsm.client.progress import Progress
 from tcsm.schemas.codec import packb, unpackb
 
 
-def bench_zenoh(house, directory: Path, *, frames: int = 200, clients: int = 4, query_repeats: int = 30,
-                progress: bool = False) -> dict:
+def bench_zenoh(
+    house,
+    directory: Path,
+    *,
+    frames: int = 200,
+    clients: int = 4,
+    query_repeats: int = 30,
+    progress: bool = False,
+) -> dict:
     import httpx
     import zenoh
 
@@ -38,20 +45,32 @@ def bench_zenoh(house, directory: Path, *, frames: int = 200, clients: int = 4, 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     settings = MapSettings(voxel_size_m=0.05)
     stream = frame_stream(house)
-    bar = Progress(total=frames + clients * (frames // clients), desc="reducing frames", enabled=progress,
-               leave=False)
+    bar = Progress(
+        total=frames + clients * (frames // clients),
+        desc="reducing frames",
+        enabled=progress,
+        leave=False,
+    )
     bodies = []
     for k in range(frames + clients * (frames // clients)):
         agent = "bench" if k < frames else f"client-{(k - frames) % clients}"
-        bodies.append((agent, packb(reduce_frame(next(stream), settings).to_wire() | {
-            "agent_id": agent, "agent_seq": k})))
+        bodies.append(
+            (
+                agent,
+                packb(
+                    reduce_frame(next(stream), settings).to_wire()
+                    | {"agent_id": agent, "agent_seq": k}
+                ),
+            )
+        )
         bar.update()
     bar.close()
     server = start_server(path, "--zenoh-listen", endpoint)
     try:
         session = zenoh.open(zenoh_config("client", connect=[endpoint]))
-        with httpx.Client(base_url=server.url, timeout=60,
-                          headers={"accept": "application/msgpack"}) as rest:
+        with httpx.Client(
+            base_url=server.url, timeout=60, headers={"accept": "application/msgpack"}
+        ) as rest:
             _get(session, keys.admin("bench", "create"), payload=packb({"voxel_size_m": 0.05}))
             _get(session, keys.admin("bench", "labels"), payload=packb({"names": list(CATEGORIES)}))
             arrived: dict[int, float] = {}
@@ -64,6 +83,7 @@ def bench_zenoh(house, directory: Path, *, frames: int = 200, clients: int = 4, 
                     for seq in range(int(delta["seq_from"]), int(delta["seq_to"]) + 1):
                         arrived[seq] = stamp
                     arrival.notify_all()
+
             subscriber = session.declare_subscriber(keys.delta("bench"), on_delta)
             time.sleep(0.5)  # let the subscription reach the server
 
@@ -72,8 +92,13 @@ def bench_zenoh(house, directory: Path, *, frames: int = 200, clients: int = 4, 
             ack_times = []
             for _, body in bodies[:frames]:
                 start = time.perf_counter()
-                (reply,) = list(session.get(zenoh.Selector(keys.ingest("bench"), {"accept": "msgpack"}), payload=body,
-                                            timeout=60))
+                (reply,) = list(
+                    session.get(
+                        zenoh.Selector(keys.ingest("bench"), {"accept": "msgpack"}),
+                        payload=body,
+                        timeout=60,
+                    )
+                )
                 stamp = time.perf_counter()
                 seq = unpackb(reply.ok.payload.to_bytes())["seq"]
                 acked[seq] = stamp
@@ -86,6 +111,7 @@ def bench_zenoh(house, directory: Path, *, frames: int = 200, clients: int = 4, 
             # 2. Several clients at once.
             per_client = frames // clients
             groups = [[b for a, b in bodies[frames:] if a == f"client-{c}"] for c in range(clients)]
+
             def post_all(c: int, barrier: threading.Barrier) -> None:
                 own = zenoh.open(zenoh_config("client", connect=[endpoint]))
                 try:
@@ -94,6 +120,7 @@ def bench_zenoh(house, directory: Path, *, frames: int = 200, clients: int = 4, 
                         _get(own, keys.ingest("bench"), payload=body)
                 finally:
                     own.close()
+
             concurrent_s = at_once(clients, post_all)
 
             # 3. The same queries over both transports, after a checkpoint.
@@ -102,14 +129,25 @@ def bench_zenoh(house, directory: Path, *, frames: int = 200, clients: int = 4, 
             furniture = {k: v for k, v in info["per_class"].items() if k not in STRUCTURE}
             label = max(furniture, key=furniture.get)
             snapshot = _get(session, keys.query("bench", "snapshot"))
-            centre = (snapshot["index"][:, :2].min(axis=0) + snapshot["index"][:, :2].max(axis=0)) / 2 * 0.05
+            centre = (
+                (snapshot["index"][:, :2].min(axis=0) + snapshot["index"][:, :2].max(axis=0))
+                / 2
+                * 0.05
+            )
             box = ",".join(f"{v:.3f}" for v in (*(centre - 5.0), *(centre + 5.0)))
-            queries = {"stats": ("stats", "", {}), "semantic": ("semantic", "/semantic", {"label": label}),
-                       "layers_10m": ("layers", "/layers", {"box": box})}
+            queries = {
+                "stats": ("stats", "", {}),
+                "semantic": ("semantic", "/semantic", {"label": label}),
+                "layers_10m": ("layers", "/layers", {"box": box}),
+            }
             compared = {}
             for name, (query, route, params) in queries.items():
-                calls = {"zenoh": lambda q=query, p=params: _get(session, keys.query("bench", q), p),
-                         "rest": lambda r=route, p=params: unpackb(rest.get(f"/v1/maps/bench{r}", params=p).content)}
+                calls = {
+                    "zenoh": lambda q=query, p=params: _get(session, keys.query("bench", q), p),
+                    "rest": lambda r=route, p=params: unpackb(
+                        rest.get(f"/v1/maps/bench{r}", params=p).content
+                    ),
+                }
                 for transport, call in calls.items():
                     call()
                     times = []
@@ -122,13 +160,21 @@ def bench_zenoh(house, directory: Path, *, frames: int = 200, clients: int = 4, 
     finally:
         server.stop(timeout_s=60)
     return {
-        "voxel_size_m": 0.05, "observations": frames, "voxels": info["voxels"],
+        "voxel_size_m": 0.05,
+        "observations": frames,
+        "voxels": info["voxels"],
         "observation_body_bytes": int(np.median([len(b) for _, b in bodies])),
         "ingest_ack": _stats_ms(ack_times[1:]),
         "ack_to_delta": _stats_ms(latencies[1:]),
-        "concurrent": {"clients": clients, "observations": per_client * clients, "seconds": concurrent_s,
-                       "acknowledged_observations_per_s": per_client * clients / concurrent_s},
-        "queries": compared, "semantic_class": label, "path": str(path),
+        "concurrent": {
+            "clients": clients,
+            "observations": per_client * clients,
+            "seconds": concurrent_s,
+            "acknowledged_observations_per_s": per_client * clients / concurrent_s,
+        },
+        "queries": compared,
+        "semantic_class": label,
+        "path": str(path),
     }
 
 
@@ -137,7 +183,9 @@ def _get(session, key: str, params: dict | None = None, payload: bytes | None = 
     import zenoh
 
     options = {"timeout": 60} | ({"payload": payload} if payload is not None else {})
-    replies = list(session.get(zenoh.Selector(key, {"accept": "msgpack", **(params or {})}), **options))
+    replies = list(
+        session.get(zenoh.Selector(key, {"accept": "msgpack", **(params or {})}), **options)
+    )
     if not replies:
         raise RuntimeError(f"no reply to {key}")
     if replies[0].err is not None:
@@ -148,15 +196,24 @@ def _get(session, key: str, params: dict | None = None, payload: bytes | None = 
 def format_zenoh(row: dict) -> str:
     from tcsm.bench.http import latency_row
 
-    lines = [f"voxel observations of {row['observation_body_bytes'] / 1024:.0f} KiB (median), "
-             f"{row['observations']} posted one at a time, map of {row['voxels']} voxels at the end", "",
-             "| figure | median ms | p90 ms |", "|---|---|---|",
-             latency_row("ingest acknowledged over zenoh", row["ingest_ack"]),
-             latency_row("acknowledgement -> delta received", row["ack_to_delta"])]
+    lines = [
+        f"voxel observations of {row['observation_body_bytes'] / 1024:.0f} KiB (median), "
+        f"{row['observations']} posted one at a time, map of {row['voxels']} voxels at the end",
+        "",
+        "| figure | median ms | p90 ms |",
+        "|---|---|---|",
+        latency_row("ingest acknowledged over zenoh", row["ingest_ack"]),
+        latency_row("acknowledgement -> delta received", row["ack_to_delta"]),
+    ]
     for name, by in row["queries"].items():
-        lines.append(f"| {name}: zenoh / REST | {by['zenoh']['median_ms']:.2f} / {by['rest']['median_ms']:.2f} | "
-                     f"{by['zenoh']['p90_ms']:.2f} / {by['rest']['p90_ms']:.2f} |")
+        lines.append(
+            f"| {name}: zenoh / REST | {by['zenoh']['median_ms']:.2f} / "
+            f"{by['rest']['median_ms']:.2f} | "
+            f"{by['zenoh']['p90_ms']:.2f} / {by['rest']['p90_ms']:.2f} |"
+        )
     c = row["concurrent"]
-    lines.append(f"\n{c['clients']} clients at once over zenoh: {c['acknowledged_observations_per_s']:.0f} "
-                 f"acknowledged voxel observations/s ({c['observations']} in {c['seconds']:.2f} s)")
+    lines.append(
+        f"\n{c['clients']} clients at once over zenoh: {c['acknowledged_observations_per_s']:.0f} "
+        f"acknowledged voxel observations/s ({c['observations']} in {c['seconds']:.2f} s)"
+    )
     return "\n".join(lines)

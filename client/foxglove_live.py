@@ -38,8 +38,17 @@ DEFAULT_PORT = 8765  # Foxglove's default WebSocket port
 OBJECT_ALPHA = 0.4
 TEXT_SIZE_M = 0.15
 # PointCloud fields: (name, offset, numpy type); point stride 24 bytes
-POINT_FIELDS = (("x", 0, "<f4"), ("y", 4, "<f4"), ("z", 8, "<f4"), ("red", 12, "u1"), ("green", 13, "u1"),
-                ("blue", 14, "u1"), ("alpha", 15, "u1"), ("label", 16, "<u4"), ("confidence", 20, "<f4"))
+POINT_FIELDS = (
+    ("x", 0, "<f4"),
+    ("y", 4, "<f4"),
+    ("z", 8, "<f4"),
+    ("red", 12, "u1"),
+    ("green", 13, "u1"),
+    ("blue", 14, "u1"),
+    ("alpha", 15, "u1"),
+    ("label", 16, "<u4"),
+    ("confidence", 20, "<f4"),
+)
 POINT_STRIDE = 24
 
 
@@ -52,9 +61,12 @@ def _timestamp(stamp_ns: int):
 def _pose(xyz, q_xyzw=(0.0, 0.0, 0.0, 1.0)):
     from foxglove.messages import Pose, Quaternion, Vector3
 
-    return Pose(position=Vector3(x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2])),
-                orientation=Quaternion(x=float(q_xyzw[0]), y=float(q_xyzw[1]), z=float(q_xyzw[2]),
-                                       w=float(q_xyzw[3])))
+    return Pose(
+        position=Vector3(x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2])),
+        orientation=Quaternion(
+            x=float(q_xyzw[0]), y=float(q_xyzw[1]), z=float(q_xyzw[2]), w=float(q_xyzw[3])
+        ),
+    )
 
 
 def _colour(rgb, alpha: float = 1.0):
@@ -64,17 +76,32 @@ def _colour(rgb, alpha: float = 1.0):
 
 
 def point_dtype() -> np.dtype:
-    return np.dtype({"names": [f for f, _, _ in POINT_FIELDS], "formats": [t for _, _, t in POINT_FIELDS],
-                     "offsets": [o for _, o, _ in POINT_FIELDS], "itemsize": POINT_STRIDE})
+    return np.dtype(
+        {
+            "names": [f for f, _, _ in POINT_FIELDS],
+            "formats": [t for _, _, t in POINT_FIELDS],
+            "offsets": [o for _, o, _ in POINT_FIELDS],
+            "itemsize": POINT_STRIDE,
+        }
+    )
 
 
-def voxel_cloud(index: np.ndarray, label: np.ndarray, confidence: np.ndarray, names: dict[int, str],
-                voxel_size_m: float, stamp_ns: int):
+def voxel_cloud(
+    index: np.ndarray,
+    label: np.ndarray,
+    confidence: np.ndarray,
+    names: dict[int, str],
+    voxel_size_m: float,
+    stamp_ns: int,
+):
     """A foxglove.PointCloud of voxels (index (N, 3), label, confidence): fields POINT_FIELDS."""
     from foxglove.messages import PackedElementField, PackedElementFieldNumericType, PointCloud
 
-    kinds = {"<f4": PackedElementFieldNumericType.Float32, "u1": PackedElementFieldNumericType.Uint8,
-             "<u4": PackedElementFieldNumericType.Uint32}
+    kinds = {
+        "<f4": PackedElementFieldNumericType.Float32,
+        "u1": PackedElementFieldNumericType.Uint8,
+        "<u4": PackedElementFieldNumericType.Uint32,
+    }
     points = np.zeros(len(index), point_dtype())
     centres = (np.asarray(index, np.float64) + 0.5) * voxel_size_m
     points["x"], points["y"], points["z"] = centres[:, 0], centres[:, 1], centres[:, 2]
@@ -83,12 +110,26 @@ def voxel_cloud(index: np.ndarray, label: np.ndarray, confidence: np.ndarray, na
     rgb = np.full((len(label), 3), 64, np.uint8)
     known = label < len(table)
     rgb[known] = table[label[known]]
-    points["red"], points["green"], points["blue"], points["alpha"] = rgb[:, 0], rgb[:, 1], rgb[:, 2], 255
+    points["red"], points["green"], points["blue"], points["alpha"] = (
+        rgb[:, 0],
+        rgb[:, 1],
+        rgb[:, 2],
+        255,
+    )
     points["label"] = label
     points["confidence"] = confidence
-    fields = [PackedElementField(name=name, offset=offset, type=kinds[kind]) for name, offset, kind in POINT_FIELDS]
-    return PointCloud(timestamp=_timestamp(stamp_ns), frame_id=FRAME_ID, pose=_pose((0, 0, 0)),
-                      point_stride=POINT_STRIDE, fields=fields, data=points.tobytes())
+    fields = [
+        PackedElementField(name=name, offset=offset, type=kinds[kind])
+        for name, offset, kind in POINT_FIELDS
+    ]
+    return PointCloud(
+        timestamp=_timestamp(stamp_ns),
+        frame_id=FRAME_ID,
+        pose=_pose((0, 0, 0)),
+        point_stride=POINT_STRIDE,
+        fields=fields,
+        data=points.tobytes(),
+    )
 
 
 def object_scene(objects, names: dict[int, str], stamp_ns: int):
@@ -111,16 +152,40 @@ def object_scene(objects, names: dict[int, str], stamp_ns: int):
         rgb = table[o.label] if o.label < len(table) else (64, 64, 64)
         size = np.maximum(high - low, 1e-3)
         name = o.label_name or f"class-{o.label}"
-        entities.append(SceneEntity(
-            timestamp=_timestamp(stamp_ns), frame_id=FRAME_ID, id=f"object/{o.object_id if o.object_id is not None else k}",
-            cubes=[CubePrimitive(pose=_pose((low + high) / 2), size=Vector3(x=size[0], y=size[1], z=size[2]),
-                                 color=_colour(rgb, OBJECT_ALPHA))],
-            texts=[TextPrimitive(pose=_pose(((low[0] + high[0]) / 2, (low[1] + high[1]) / 2, high[2] + TEXT_SIZE_M)),
-                                 billboard=True, font_size=TEXT_SIZE_M, scale_invariant=False,
-                                 color=_colour((255, 255, 255)), text=f"{name} {o.max_confidence:.2f}")]))
-    return SceneUpdate(deletions=[SceneEntityDeletion(timestamp=_timestamp(stamp_ns), type=SceneEntityDeletionType.All,
-                                                      id="")],
-                       entities=entities)
+        entities.append(
+            SceneEntity(
+                timestamp=_timestamp(stamp_ns),
+                frame_id=FRAME_ID,
+                id=f"object/{o.object_id if o.object_id is not None else k}",
+                cubes=[
+                    CubePrimitive(
+                        pose=_pose((low + high) / 2),
+                        size=Vector3(x=size[0], y=size[1], z=size[2]),
+                        color=_colour(rgb, OBJECT_ALPHA),
+                    )
+                ],
+                texts=[
+                    TextPrimitive(
+                        pose=_pose(
+                            ((low[0] + high[0]) / 2, (low[1] + high[1]) / 2, high[2] + TEXT_SIZE_M)
+                        ),
+                        billboard=True,
+                        font_size=TEXT_SIZE_M,
+                        scale_invariant=False,
+                        color=_colour((255, 255, 255)),
+                        text=f"{name} {o.max_confidence:.2f}",
+                    )
+                ],
+            )
+        )
+    return SceneUpdate(
+        deletions=[
+            SceneEntityDeletion(
+                timestamp=_timestamp(stamp_ns), type=SceneEntityDeletionType.All, id=""
+            )
+        ],
+        entities=entities,
+    )
 
 
 def _quaternion_xyzw(R: np.ndarray) -> tuple[float, float, float, float]:
@@ -152,18 +217,47 @@ def agent_scene(agents, stamp_ns: int):
             yaw = float(np.arctan2(forward[1], forward[0]))
             pitch = float(-np.arcsin(np.clip(forward[2], -1.0, 1.0)))
             R = _rotation_zy(yaw, pitch)
-            arrows.append(ArrowPrimitive(pose=_pose(T[:3, 3], _quaternion_xyzw(R)), shaft_length=0.4,
-                                         shaft_diameter=0.05, head_length=0.15, head_diameter=0.12,
-                                         color=_colour(agent.colour)))
-            texts.append(TextPrimitive(pose=_pose(T[:3, 3] + [0.0, 0.0, 0.3]), billboard=True, font_size=TEXT_SIZE_M,
-                                       scale_invariant=False, color=_colour(agent.colour), text=agent.agent_id))
+            arrows.append(
+                ArrowPrimitive(
+                    pose=_pose(T[:3, 3], _quaternion_xyzw(R)),
+                    shaft_length=0.4,
+                    shaft_diameter=0.05,
+                    head_length=0.15,
+                    head_diameter=0.12,
+                    color=_colour(agent.colour),
+                )
+            )
+            texts.append(
+                TextPrimitive(
+                    pose=_pose(T[:3, 3] + [0.0, 0.0, 0.3]),
+                    billboard=True,
+                    font_size=TEXT_SIZE_M,
+                    scale_invariant=False,
+                    color=_colour(agent.colour),
+                    text=agent.agent_id,
+                )
+            )
         if len(agent.trail_W) >= 2:
-            lines.append(LinePrimitive(type=LinePrimitiveLineType.LineStrip, pose=_pose((0, 0, 0)), thickness=0.05,
-                                       scale_invariant=False,
-                                       points=[Point3(x=p[0], y=p[1], z=p[2]) for p in agent.trail_W],
-                                       color=_colour(agent.colour)))
-        entities.append(SceneEntity(timestamp=_timestamp(stamp_ns), frame_id=FRAME_ID, id=f"agent/{agent.agent_id}",
-                                    arrows=arrows, lines=lines, texts=texts))
+            lines.append(
+                LinePrimitive(
+                    type=LinePrimitiveLineType.LineStrip,
+                    pose=_pose((0, 0, 0)),
+                    thickness=0.05,
+                    scale_invariant=False,
+                    points=[Point3(x=p[0], y=p[1], z=p[2]) for p in agent.trail_W],
+                    color=_colour(agent.colour),
+                )
+            )
+        entities.append(
+            SceneEntity(
+                timestamp=_timestamp(stamp_ns),
+                frame_id=FRAME_ID,
+                id=f"agent/{agent.agent_id}",
+                arrows=arrows,
+                lines=lines,
+                texts=texts,
+            )
+        )
     return SceneUpdate(entities=entities)
 
 
@@ -184,10 +278,15 @@ def agent_transforms(agents, stamp_ns: int):
             continue
         T = np.asarray(agent.T_W_S, float)
         x, y, z, w = _quaternion_xyzw(T[:3, :3])
-        out.append(FrameTransform(timestamp=_timestamp(stamp_ns), parent_frame_id=FRAME_ID,
-                                  child_frame_id=f"tcsm/{agent.agent_id}",
-                                  translation=Vector3(x=T[0, 3], y=T[1, 3], z=T[2, 3]),
-                                  rotation=Quaternion(x=x, y=y, z=z, w=w)))
+        out.append(
+            FrameTransform(
+                timestamp=_timestamp(stamp_ns),
+                parent_frame_id=FRAME_ID,
+                child_frame_id=f"tcsm/{agent.agent_id}",
+                translation=Vector3(x=T[0, 3], y=T[1, 3], z=T[2, 3]),
+                rotation=Quaternion(x=x, y=y, z=z, w=w),
+            )
+        )
     return FrameTransforms(transforms=out)
 
 
@@ -202,11 +301,22 @@ class FoxgloveChannels:
         self.agents = SceneUpdateChannel("/tcsm/agents", context=context)
         self.tf = FrameTransformsChannel("/tf", context=context)
 
-    def log(self, client: MapClient, map_id: str, state: dict, names: dict[int, str], voxel_size_m: float) -> int:
+    def log(
+        self,
+        client: MapClient,
+        map_id: str,
+        state: dict,
+        names: dict[int, str],
+        voxel_size_m: float,
+    ) -> int:
         """One map state (a replica's voxels at a seq) on every channel; the number of voxels."""
         stamp_ns = time.time_ns()
-        self.voxels.log(voxel_cloud(state["index"], state["label"], state["confidence"], names, voxel_size_m,
-                                    stamp_ns), log_time=stamp_ns)
+        self.voxels.log(
+            voxel_cloud(
+                state["index"], state["label"], state["confidence"], names, voxel_size_m, stamp_ns
+            ),
+            log_time=stamp_ns,
+        )
         self.objects.log(object_scene(client.objects(map_id), names, stamp_ns), log_time=stamp_ns)
         agents = client.agents(map_id)
         self.agents.log(agent_scene(agents, stamp_ns), log_time=stamp_ns)
@@ -215,12 +325,23 @@ class FoxgloveChannels:
 
 
 def _say(line: str) -> None:
-    print(line, flush=True)  # at once, into a pipe too: the address line is what a user or a script waits for
+    # at once, into a pipe too: the address line is what a user or a script waits for
+    print(line, flush=True)
 
 
-def stream(map_id: str, *, connect: list[str], token: str | None = None, host: str = "127.0.0.1",
-           port: int | None = DEFAULT_PORT, save: str | None = None, every_s: float = 0.5, for_s: float | None = None,
-           once: bool = False, progress=_say) -> int:
+def stream(
+    map_id: str,
+    *,
+    connect: list[str],
+    token: str | None = None,
+    host: str = "127.0.0.1",
+    port: int | None = DEFAULT_PORT,
+    save: str | None = None,
+    every_s: float = 0.5,
+    for_s: float | None = None,
+    once: bool = False,
+    progress=_say,
+) -> int:
     """Serve (port None: no server) and/or record (`save`) the map each time its seq moves, for
     `for_s` seconds (None: until interrupted; `once`: the first state only); the states logged."""
     import foxglove
@@ -230,13 +351,22 @@ def stream(map_id: str, *, connect: list[str], token: str | None = None, host: s
     subscribed = threading.Event()
 
     class Listener(foxglove.ServerListener):
-        def on_subscribe(self, client, channel) -> None:  # a newcomer gets the map as it is, not the next change
+        # a newcomer gets the map as it is, not the next change
+        def on_subscribe(self, client, channel) -> None:
             subscribed.set()
-    server = foxglove.start_server(name=f"tcsm {map_id}", host=host, port=port, context=context,
-                                   server_listener=Listener()) if port is not None else None
+
+    server = (
+        foxglove.start_server(
+            name=f"tcsm {map_id}", host=host, port=port, context=context, server_listener=Listener()
+        )
+        if port is not None
+        else None
+    )
     writer = foxglove.open_mcap(save, allow_overwrite=True, context=context) if save else None
     if server is not None:
-        progress(f"tcsm foxglove: {map_id} on ws://{host}:{server.port} (Foxglove: Open connection)")
+        progress(
+            f"tcsm foxglove: {map_id} on ws://{host}:{server.port} (Foxglove: Open connection)"
+        )
     logged, last_seq, names = 0, -1, {}
     started = time.monotonic()
     client = MapClient.zenoh(connect=connect, token=token)
@@ -272,12 +402,23 @@ def run(args: argparse.Namespace) -> int:
         print(FOXGLOVE_MISSING, file=sys.stderr)
         return 2
     if args.no_server and not args.save:
-        print("tcsm foxglove: --no-server needs --save FILE.mcap (else nothing would see the map)", file=sys.stderr)
+        print(
+            "tcsm foxglove: --no-server needs --save FILE.mcap (else nothing would see the map)",
+            file=sys.stderr,
+        )
         return 2
     try:
-        logged = stream(args.map, connect=args.connect or [DEFAULT_SERVER_ENDPOINT], token=args.token,
-                        host=args.host, port=None if args.no_server else args.port, save=args.save,
-                        every_s=args.every_s, for_s=args.for_s, once=args.once)
+        logged = stream(
+            args.map,
+            connect=args.connect or [DEFAULT_SERVER_ENDPOINT],
+            token=args.token,
+            host=args.host,
+            port=None if args.no_server else args.port,
+            save=args.save,
+            every_s=args.every_s,
+            for_s=args.for_s,
+            once=args.once,
+        )
     except TcsmError as error:
         print(f"tcsm foxglove: {error}", file=sys.stderr)
         return 1
@@ -290,20 +431,53 @@ def run(args: argparse.Namespace) -> int:
 def register(subparsers) -> None:
     import os
 
-    parser = subparsers.add_parser("foxglove", help="a live map in Foxglove (WebSocket) or an MCAP file of it",
-                                   description=__doc__.split("\n\n")[0])
+    parser = subparsers.add_parser(
+        "foxglove",
+        help="a live map in Foxglove (WebSocket) or an MCAP file of it",
+        description=__doc__.split("\n\n")[0],
+    )
     parser.add_argument("map", metavar="MAP", help="the map to show")
-    parser.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
-                        help=f"the server's zenoh endpoint (repeatable; default {DEFAULT_SERVER_ENDPOINT})")
-    parser.add_argument("--token", default=os.environ.get("TCSM_TOKEN"), help="the access token (default $TCSM_TOKEN)")
-    parser.add_argument("--host", default="127.0.0.1", help="the WebSocket server's address (default 127.0.0.1; "
-                        "0.0.0.0 for Foxglove on another machine)")
-    parser.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"its port (default {DEFAULT_PORT}; 0: any "
-                        "free port, printed)")
-    parser.add_argument("--no-server", action="store_true", help="no WebSocket server (with --save: a file only)")
-    parser.add_argument("--save", default=None, metavar="FILE.mcap", help="also record the channels to this MCAP file")
-    parser.add_argument("--every-s", type=float, default=0.5, help="how often to look for a new map state "
-                        "(default 0.5)")
-    parser.add_argument("--for-s", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"the server's zenoh endpoint (repeatable; default {DEFAULT_SERVER_ENDPOINT})",
+    )
+    parser.add_argument(
+        "--token",
+        default=os.environ.get("TCSM_TOKEN"),
+        help="the access token (default $TCSM_TOKEN)",
+    )
+    parser.add_argument(
+        "--host",
+        default="127.0.0.1",
+        help="the WebSocket server's address (default 127.0.0.1; "
+        "0.0.0.0 for Foxglove on another machine)",
+    )
+    parser.add_argument(
+        "--port",
+        type=int,
+        default=DEFAULT_PORT,
+        help=f"its port (default {DEFAULT_PORT}; 0: any free port, printed)",
+    )
+    parser.add_argument(
+        "--no-server", action="store_true", help="no WebSocket server (with --save: a file only)"
+    )
+    parser.add_argument(
+        "--save",
+        default=None,
+        metavar="FILE.mcap",
+        help="also record the channels to this MCAP file",
+    )
+    parser.add_argument(
+        "--every-s",
+        type=float,
+        default=0.5,
+        help="how often to look for a new map state (default 0.5)",
+    )
+    parser.add_argument(
+        "--for-s", type=float, default=None, help="stop after this long (default: until Ctrl-C)"
+    )
     parser.add_argument("--once", action="store_true", help="log the map as it is now and stop")
     parser.set_defaults(func=run)

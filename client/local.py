@@ -18,7 +18,8 @@ from pathlib import Path
 
 import httpx
 
-STARTUP_TIMEOUT_S = 120.0  # a first start after an install compiles the kernels first (tcsm.server.warmup)
+# a first start after an install compiles the kernels first (tcsm.server.warmup)
+STARTUP_TIMEOUT_S = 120.0
 POLL_S = 0.02
 
 
@@ -61,20 +62,45 @@ class LocalServer:
     never blocks on a pipe nobody reads) unless `capture_output` is false (then it goes to this
     process's). A context manager: the block's end stops it."""
 
-    def __init__(self, db: Path, *flags: str, port: int | None = None, env: dict | None = None,
-                 cwd: Path | None = None, capture_output: bool = True, startup_timeout_s: float = STARTUP_TIMEOUT_S,
-                 stop_timeout_s: float = 30.0) -> None:
+    def __init__(
+        self,
+        db: Path,
+        *flags: str,
+        port: int | None = None,
+        env: dict | None = None,
+        cwd: Path | None = None,
+        capture_output: bool = True,
+        startup_timeout_s: float = STARTUP_TIMEOUT_S,
+        stop_timeout_s: float = 30.0,
+    ) -> None:
         self.port = port or free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.db = db
         self.stop_timeout_s = stop_timeout_s
         if "--zenoh" not in flags and not any(f.startswith("--zenoh-") for f in flags):
             flags = ("--no-zenoh", *flags)
-        command = [sys.executable, "-m", "tcsm.schemas.cli", "serve", "--port", str(self.port), "--db", str(db),
-                   "--log-level", "warning", *flags]
+        command = [
+            sys.executable,
+            "-m",
+            "tcsm.schemas.cli",
+            "serve",
+            "--port",
+            str(self.port),
+            "--db",
+            str(db),
+            "--log-level",
+            "warning",
+            *flags,
+        ]
         self._output = tempfile.TemporaryFile("w+") if capture_output else None
-        self.process = subprocess.Popen(command, stdout=self._output, stderr=self._output, text=True,
-                                        env={**os.environ, **(env or {})}, cwd=cwd)
+        self.process = subprocess.Popen(
+            command,
+            stdout=self._output,
+            stderr=self._output,
+            text=True,
+            env={**os.environ, **(env or {})},
+            cwd=cwd,
+        )
         try:
             wait_until(self._answers, startup_timeout_s, "tcsm serve answering /healthz")
         except BaseException:

@@ -24,8 +24,16 @@ from tcsm.schemas.palette import structure_ids
 from tcsm.schemas.voxels import VoxelObservation
 
 # Every default is the API's: the operation's model (tcsm.schemas.operations) states it once.
-_CREATE, _VOXELS, _SEMANTIC = api.defaults(api.MapCreate), api.defaults(api.VoxelsQuery), api.defaults(api.SemanticQuery)
-_OBJECTS, _LAYERS, _EXPORT = api.defaults(api.ObjectsQuery), api.defaults(api.LayersQuery), api.defaults(api.ExportQuery)
+_CREATE, _VOXELS, _SEMANTIC = (
+    api.defaults(api.MapCreate),
+    api.defaults(api.VoxelsQuery),
+    api.defaults(api.SemanticQuery),
+)
+_OBJECTS, _LAYERS, _EXPORT = (
+    api.defaults(api.ObjectsQuery),
+    api.defaults(api.LayersQuery),
+    api.defaults(api.ExportQuery),
+)
 _NEAREST = api.defaults(api.NearestQuery)
 
 
@@ -65,13 +73,29 @@ class MapClient:
         self.close()
 
     # ------------------------------------------------------------------ maps
-    def create_map(self, map_id: str, *, voxel_size_m: float = _CREATE["voxel_size_m"], rule: str = _CREATE["rule"],
-                   gamma: float = _CREATE["gamma"], max_classes: int = _CREATE["max_classes"],
-                   free_space: str = _CREATE["free_space"],
-                   depth_edge_ratio: float = _CREATE["depth_edge_ratio"]) -> api.MapPublic:
-        spec = api.MapCreate(id=map_id, voxel_size_m=voxel_size_m, rule=rule, gamma=gamma, max_classes=max_classes,
-                             free_space=free_space, depth_edge_ratio=depth_edge_ratio)
-        return api.MapPublic.model_validate(self.transport.call("create_map", map_id, body=spec.model_dump()))
+    def create_map(
+        self,
+        map_id: str,
+        *,
+        voxel_size_m: float = _CREATE["voxel_size_m"],
+        rule: str = _CREATE["rule"],
+        gamma: float = _CREATE["gamma"],
+        max_classes: int = _CREATE["max_classes"],
+        free_space: str = _CREATE["free_space"],
+        depth_edge_ratio: float = _CREATE["depth_edge_ratio"],
+    ) -> api.MapPublic:
+        spec = api.MapCreate(
+            id=map_id,
+            voxel_size_m=voxel_size_m,
+            rule=rule,
+            gamma=gamma,
+            max_classes=max_classes,
+            free_space=free_space,
+            depth_edge_ratio=depth_edge_ratio,
+        )
+        return api.MapPublic.model_validate(
+            self.transport.call("create_map", map_id, body=spec.model_dump())
+        )
 
     def list_maps(self) -> list[api.MapPublic]:
         return api.MapList.model_validate(self.transport.call("list_maps")).maps
@@ -96,13 +120,16 @@ class MapClient:
 
     def retire_label(self, map_id: str, name: str) -> dict[int, str]:
         """Retire a label no voxel holds as its label (an admin's); the labels that remain."""
-        answer = api.LabelsPublic.model_validate(self.transport.call("retire_label", map_id, params={"name": name}))
+        answer = api.LabelsPublic.model_validate(
+            self.transport.call("retire_label", map_id, params={"name": name})
+        )
         return {int(k): v for k, v in answer.labels.items()}
 
     def register_labels(self, map_id: str, names: list[str]) -> dict[str, int]:
         """Class ids of the names, registering the new ones."""
-        answer = api.LabelsPublic.model_validate(self.transport.call("register_labels", map_id,
-                                                                     body={"names": list(names)}))
+        answer = api.LabelsPublic.model_validate(
+            self.transport.call("register_labels", map_id, body={"names": list(names)})
+        )
         by_name = {v: int(k) for k, v in answer.labels.items()}
         self._structure[map_id] = structure_ids({int(k): v for k, v in answer.labels.items()})
         return {name: by_name[name] for name in names}
@@ -121,12 +148,23 @@ class MapClient:
             if map_id not in self._structure:
                 self._structure[map_id] = structure_ids(self.labels(map_id))
             structure = self._structure[map_id]
-        observation = VoxelObservation.from_frame(frame, settings.voxel_size_m, settings.rule, settings.gamma,
-                                                  settings.free_space, settings.depth_edge_ratio, structure)
+        observation = VoxelObservation.from_frame(
+            frame,
+            settings.voxel_size_m,
+            settings.rule,
+            settings.gamma,
+            settings.free_space,
+            settings.depth_edge_ratio,
+            structure,
+        )
         return self.post_observation(map_id, observation)
 
-    def post_observation(self, map_id: str, observation: Frame | VoxelObservation) -> api.ObservationAck:
-        return api.ObservationAck.model_validate(self.transport.call("ingest", map_id, body=observation.to_wire()))
+    def post_observation(
+        self, map_id: str, observation: Frame | VoxelObservation
+    ) -> api.ObservationAck:
+        return api.ObservationAck.model_validate(
+            self.transport.call("ingest", map_id, body=observation.to_wire())
+        )
 
     def pose(self, map_id: str, agent_id: str, T_W_S, stamp_s: float | None = None) -> None:
         """A pose heartbeat (over zenoh a put: nothing comes back)."""
@@ -134,61 +172,147 @@ class MapClient:
         self.transport.call("pose", map_id, agent_id=agent_id, body=body)
 
     # ------------------------------------------------------------------ queries
-    def voxels(self, map_id: str, *, box=None, label: str | int | None = None,
-               min_confidence: float = _VOXELS["min_confidence"], since_seq: int = _VOXELS["since_seq"],
-               fields=api.DEFAULT_VOXEL_FIELDS) -> dict[str, Any]:
-        params = {"box": _csv(box), "label": label, "min_confidence": min_confidence, "since_seq": since_seq,
-                  "fields": ",".join(fields)}
+    def voxels(
+        self,
+        map_id: str,
+        *,
+        box=None,
+        label: str | int | None = None,
+        min_confidence: float = _VOXELS["min_confidence"],
+        since_seq: int = _VOXELS["since_seq"],
+        fields=api.DEFAULT_VOXEL_FIELDS,
+    ) -> dict[str, Any]:
+        params = {
+            "box": _csv(box),
+            "label": label,
+            "min_confidence": min_confidence,
+            "since_seq": since_seq,
+            "fields": ",".join(fields),
+        }
         return self.transport.call("voxels", map_id, params=_present(params))
 
     def voxel(self, map_id: str, point_W) -> api.VoxelPublic:
         x, y, z = (float(v) for v in point_W)
-        return api.VoxelPublic.model_validate(self.transport.call("voxel", map_id, params={"x": x, "y": y, "z": z}))
+        return api.VoxelPublic.model_validate(
+            self.transport.call("voxel", map_id, params={"x": x, "y": y, "z": z})
+        )
 
-    def semantic(self, map_id: str, label: str | int, *, min_confidence: float = _SEMANTIC["min_confidence"],
-                 box=None) -> dict[str, Any]:
+    def semantic(
+        self,
+        map_id: str,
+        label: str | int,
+        *,
+        min_confidence: float = _SEMANTIC["min_confidence"],
+        box=None,
+    ) -> dict[str, Any]:
         params = {"label": label, "min_confidence": min_confidence, "box": _csv(box)}
         return self.transport.call("semantic", map_id, params=_present(params))
 
-    def objects(self, map_id: str, label: str | int | None = None, *, near_W=None, radius_m: float | None = None,
-                min_confidence: float = _OBJECTS["min_confidence"],
-                seen_since_seq: int = _OBJECTS["seen_since_seq"], min_voxels: int = _OBJECTS["min_voxels"],
-                structure: bool = _OBJECTS["structure"]) -> api.ObjectsPublic:
-        params = {"label": label, "near": _csv(near_W), "radius_m": radius_m, "min_confidence": min_confidence,
-                  "seen_since_seq": seen_since_seq, "min_voxels": min_voxels, "structure": structure or None}
-        return api.ObjectsPublic.model_validate(self.transport.call("objects", map_id, params=_present(params)))
+    def objects(
+        self,
+        map_id: str,
+        label: str | int | None = None,
+        *,
+        near_W=None,
+        radius_m: float | None = None,
+        min_confidence: float = _OBJECTS["min_confidence"],
+        seen_since_seq: int = _OBJECTS["seen_since_seq"],
+        min_voxels: int = _OBJECTS["min_voxels"],
+        structure: bool = _OBJECTS["structure"],
+    ) -> api.ObjectsPublic:
+        params = {
+            "label": label,
+            "near": _csv(near_W),
+            "radius_m": radius_m,
+            "min_confidence": min_confidence,
+            "seen_since_seq": seen_since_seq,
+            "min_voxels": min_voxels,
+            "structure": structure or None,
+        }
+        return api.ObjectsPublic.model_validate(
+            self.transport.call("objects", map_id, params=_present(params))
+        )
 
-    def nearest(self, map_id: str, label: str | int, near_W, *, limit: int = _NEAREST["limit"],
-                reach_m: float = _NEAREST["reach_m"], detour_m: float = _NEAREST["detour_m"], min_confidence: float = _NEAREST["min_confidence"],
-                min_voxels: int = _NEAREST["min_voxels"], floor_z_m: float = _NEAREST["floor_z_m"],
-                seed_radius_m: float = _NEAREST["seed_radius_m"]) -> api.NearestPublic:
+    def nearest(
+        self,
+        map_id: str,
+        label: str | int,
+        near_W,
+        *,
+        limit: int = _NEAREST["limit"],
+        reach_m: float = _NEAREST["reach_m"],
+        detour_m: float = _NEAREST["detour_m"],
+        min_confidence: float = _NEAREST["min_confidence"],
+        min_voxels: int = _NEAREST["min_voxels"],
+        floor_z_m: float = _NEAREST["floor_z_m"],
+        seed_radius_m: float = _NEAREST["seed_radius_m"],
+    ) -> api.NearestPublic:
         """The objects of `label` nearest `near_W` (x, y or x, y, z): by the walk over the navigable
         layer where the layers have one (`distance_by` "path"), else by the straight line."""
-        params = {"label": label, "near": _csv(near_W), "limit": limit, "reach_m": reach_m, "detour_m": detour_m,
-                  "min_confidence": min_confidence, "min_voxels": min_voxels, "floor_z_m": floor_z_m,
-                  "seed_radius_m": seed_radius_m}
-        return api.NearestPublic.model_validate(self.transport.call("nearest", map_id, params=params))
+        params = {
+            "label": label,
+            "near": _csv(near_W),
+            "limit": limit,
+            "reach_m": reach_m,
+            "detour_m": detour_m,
+            "min_confidence": min_confidence,
+            "min_voxels": min_voxels,
+            "floor_z_m": floor_z_m,
+            "seed_radius_m": seed_radius_m,
+        }
+        return api.NearestPublic.model_validate(
+            self.transport.call("nearest", map_id, params=params)
+        )
 
-    def layers(self, map_id: str, box, *, agent_xy_W=None, classes=(), floor_z_m: float = _LAYERS["floor_z_m"],
-               step_height_m: float = _LAYERS["step_height_m"], agent_height_m: float = _LAYERS["agent_height_m"],
-               wall_min_height_m: float = _LAYERS["wall_min_height_m"],
-               seed_radius_m: float = _LAYERS["seed_radius_m"], wall_labels=api.DEFAULT_WALL_LABELS) -> dict[str, Any]:
-        params = {"box": _csv(box), "agent": _csv(agent_xy_W), "classes": ",".join(map(str, classes)) or None,
-                  "floor_z_m": floor_z_m, "step_height_m": step_height_m, "agent_height_m": agent_height_m,
-                  "wall_min_height_m": wall_min_height_m, "seed_radius_m": seed_radius_m,
-                  "wall_labels": ",".join(wall_labels)}
+    def layers(
+        self,
+        map_id: str,
+        box,
+        *,
+        agent_xy_W=None,
+        classes=(),
+        floor_z_m: float = _LAYERS["floor_z_m"],
+        step_height_m: float = _LAYERS["step_height_m"],
+        agent_height_m: float = _LAYERS["agent_height_m"],
+        wall_min_height_m: float = _LAYERS["wall_min_height_m"],
+        seed_radius_m: float = _LAYERS["seed_radius_m"],
+        wall_labels=api.DEFAULT_WALL_LABELS,
+    ) -> dict[str, Any]:
+        params = {
+            "box": _csv(box),
+            "agent": _csv(agent_xy_W),
+            "classes": ",".join(map(str, classes)) or None,
+            "floor_z_m": floor_z_m,
+            "step_height_m": step_height_m,
+            "agent_height_m": agent_height_m,
+            "wall_min_height_m": wall_min_height_m,
+            "seed_radius_m": seed_radius_m,
+            "wall_labels": ",".join(wall_labels),
+        }
         return self.transport.call("layers", map_id, params=_present(params))
 
     def los(self, map_id: str, origins, targets, *, dims: str = "2d", **profile) -> dict[str, Any]:
         """Pairwise line of sight: answer["clear"][a, b] says whether origin a sees target b."""
-        body = {"form": "pairwise", "dims": dims, "origins": np.asarray(origins, dtype=np.float64),
-                "targets": np.asarray(targets, dtype=np.float64), **profile}
+        body = {
+            "form": "pairwise",
+            "dims": dims,
+            "origins": np.asarray(origins, dtype=np.float64),
+            "targets": np.asarray(targets, dtype=np.float64),
+            **profile,
+        }
         return self.transport.call("los", map_id, body=body)
 
-    def viewshed(self, map_id: str, targets, range_m: float, *, box=None, **profile) -> dict[str, Any]:
+    def viewshed(
+        self, map_id: str, targets, range_m: float, *, box=None, **profile
+    ) -> dict[str, Any]:
         """The grid cells that see at least one target within range_m (BLOS's proxy region)."""
-        body = {"form": "viewshed", "targets": np.asarray(targets, dtype=np.float64), "range_m": range_m,
-                **({"box": [float(v) for v in box]} if box is not None else {}), **profile}
+        body = {
+            "form": "viewshed",
+            "targets": np.asarray(targets, dtype=np.float64),
+            "range_m": range_m,
+            **({"box": [float(v) for v in box]} if box is not None else {}),
+            **profile,
+        }
         return self.transport.call("los", map_id, body=body)
 
     def agents(self, map_id: str) -> api.AgentsPublic:

@@ -14,8 +14,17 @@ class Progress:
     """Counts `done` of `total` `unit`s. The subset of tqdm's interface the commands use: `n`,
     `update`, `set_postfix`, `set_postfix_str`, `close`, and use as a context manager."""
 
-    def __init__(self, total: int, desc: str, unit: str = "it", *, unit_scale: bool = False, leave: bool = True,
-                 enabled: bool = True, stream=None) -> None:
+    def __init__(
+        self,
+        total: int,
+        desc: str,
+        unit: str = "it",
+        *,
+        unit_scale: bool = False,
+        leave: bool = True,
+        enabled: bool = True,
+        stream=None,
+    ) -> None:
         self.stream = stream or sys.stderr
         self.total, self.desc, self.unit = total, desc, unit
         self.n = 0
@@ -28,8 +37,15 @@ class Progress:
         if enabled and self.stream.isatty():
             from tqdm import tqdm
 
-            self._bar = tqdm(total=total, desc=desc, unit=unit, unit_scale=unit_scale, leave=leave, file=self.stream,
-                             dynamic_ncols=True)
+            self._bar = tqdm(
+                total=total,
+                desc=desc,
+                unit=unit,
+                unit_scale=unit_scale,
+                leave=leave,
+                file=self.stream,
+                dynamic_ncols=True,
+            )
 
     def update(self, n: int = 1) -> None:
         self.n += n
@@ -59,8 +75,12 @@ class Progress:
         elapsed = time.monotonic() - self.start
         rate = self.n / elapsed if elapsed > 0 else 0.0
         share = f" ({100 * self.n / self.total:.0f}%)" if self.total else ""
-        print(f"{self.desc}: {self.n}/{self.total} {self.unit}s{share}, {elapsed:.0f} s, {rate:.1f} {self.unit}s/s"
-              + (f", {self.postfix}" if self.postfix else ""), file=self.stream, flush=True)
+        print(
+            f"{self.desc}: {self.n}/{self.total} {self.unit}s{share}, {elapsed:.0f} s, {rate:.1f} "
+            f"{self.unit}s/s" + (f", {self.postfix}" if self.postfix else ""),
+            file=self.stream,
+            flush=True,
+        )
 
     def __enter__(self) -> Progress:
         return self

@@ -36,13 +36,27 @@ log = logging.getLogger("tcsm.replica")
 class MapReplica:
     """The voxels (index, label, confidence) of one map, as of `seq`."""
 
-    def __init__(self, map_id: str, *, session=None, connect: list[str] | None = None, token: str | None = None,
-                 server_key: str | list[str] | None = None, timeout_s: float = 30.0):
+    def __init__(
+        self,
+        map_id: str,
+        *,
+        session=None,
+        connect: list[str] | None = None,
+        token: str | None = None,
+        server_key: str | list[str] | None = None,
+        timeout_s: float = 30.0,
+    ):
         self.map_id = map_id
-        # With the server's key (its `ed25519:...`, from `tcsm serve`'s start lines or /healthz), only
-        # deltas and snapshots the server signed are taken: nobody else on the bus can forge them.
-        self.transport = ZenohTransport(session=session, connect=connect, token=token, server_key=server_key,
-                                        timeout_s=timeout_s)
+        # With the server's key (its `ed25519:...`, from `tcsm serve`'s start lines or /healthz),
+        # only deltas and snapshots the server signed are taken: nobody else on the bus can forge
+        # them.
+        self.transport = ZenohTransport(
+            session=session,
+            connect=connect,
+            token=token,
+            server_key=server_key,
+            timeout_s=timeout_s,
+        )
         self.seq = 0
         self.resyncs = 0
         self.deltas_applied = 0
@@ -55,9 +69,13 @@ class MapReplica:
         self._changed = threading.Condition(self._lock)
         self._inbox: queue.Queue = queue.Queue()
         self._subscriber = None
-        self._servers = self.transport.session.liveliness().declare_subscriber(keys.SERVERS, self._on_server)
+        self._servers = self.transport.session.liveliness().declare_subscriber(
+            keys.SERVERS, self._on_server
+        )
         self._stopped = False
-        self._thread = threading.Thread(target=self._run, name=f"tcsm-replica-{map_id}", daemon=True)
+        self._thread = threading.Thread(
+            target=self._run, name=f"tcsm-replica-{map_id}", daemon=True
+        )
         self.resume()
         self._thread.start()
 
@@ -65,8 +83,12 @@ class MapReplica:
     def voxels(self) -> dict[str, np.ndarray | int]:
         """index (N, 3) int32, label, confidence, sorted by voxel key, and the seq they reflect."""
         with self._lock:
-            return {"seq": self.seq, "index": unpack_keys(self._keys), "label": self._label.copy(),
-                    "confidence": self._confidence.copy()}
+            return {
+                "seq": self.seq,
+                "index": unpack_keys(self._keys),
+                "label": self._label.copy(),
+                "confidence": self._confidence.copy(),
+            }
 
     def wait_for(self, seq: int, timeout_s: float = 30.0) -> bool:
         """Block until the replica reflects `seq` (True) or the timeout passes (False)."""
@@ -88,7 +110,9 @@ class MapReplica:
     def resume(self) -> None:
         """Listen again; the next delta shows the gap and triggers a resync."""
         if self._subscriber is None:
-            self._subscriber = self.transport.session.declare_subscriber(keys.delta(self.map_id), self._inbox.put)
+            self._subscriber = self.transport.session.declare_subscriber(
+                keys.delta(self.map_id), self._inbox.put
+            )
             self._inbox.put("snapshot" if self.seq == 0 else "check")
 
     def close(self) -> None:
@@ -136,7 +160,9 @@ class MapReplica:
         verifier = self.transport.verifier
         if verifier is None:
             return True  # no key given: the seq check below is all a replica can do
-        if verifier.verify(keys.delta(self.map_id), payload, None if attachment is None else attachment.to_bytes()):
+        if verifier.verify(
+            keys.delta(self.map_id), payload, None if attachment is None else attachment.to_bytes()
+        ):
             return True
         self.deltas_refused += 1
         log.warning("map %s: refused a delta not signed by the server's key", self.map_id)
@@ -161,16 +187,26 @@ class MapReplica:
         if seq_to <= self.seq:
             return  # already in the snapshot
         if seq_to > self._server_seq:
-            # Anyone on an open bus can put on the delta key: a delta is taken only up to the seq the
-            # server answers that it has (one stats query per delta that goes beyond the last).
-            self._server_seq = max(self._server_seq, int(self.transport.call("stats", self.map_id)["seq"]))
+            # Anyone on an open bus can put on the delta key: a delta is taken only up to the seq
+            # the server answers that it has (one stats query per delta that goes beyond the last).
+            self._server_seq = max(
+                self._server_seq, int(self.transport.call("stats", self.map_id)["seq"])
+            )
             if seq_to > self._server_seq:
                 self.deltas_refused += 1
-                log.warning("map %s: refused a delta claiming seq %d..%d, beyond the server's %d: not the server's",
-                            self.map_id, seq_from, seq_to, self._server_seq)
+                log.warning(
+                    "map %s: refused a delta claiming seq %d..%d, beyond the server's %d: not the "
+                    "server's",
+                    self.map_id,
+                    seq_from,
+                    seq_to,
+                    self._server_seq,
+                )
                 return
         if seq_from > self.seq + 1:
-            log.info("map %s: deltas %d..%d missed; resyncing", self.map_id, self.seq + 1, seq_from - 1)
+            log.info(
+                "map %s: deltas %d..%d missed; resyncing", self.map_id, self.seq + 1, seq_from - 1
+            )
             self._resync()
             if seq_to <= self.seq:
                 return
@@ -179,7 +215,11 @@ class MapReplica:
         with self._changed:
             if len(removed):  # voxels the server's free space removed: this copy forgets them too
                 keep = ~np.isin(self._keys, removed)
-                self._keys, self._label, self._confidence = self._keys[keep], self._label[keep], self._confidence[keep]
+                self._keys, self._label, self._confidence = (
+                    self._keys[keep],
+                    self._label[keep],
+                    self._confidence[keep],
+                )
             position = np.searchsorted(self._keys, incoming)
             known = position < len(self._keys)
             known[known] = self._keys[position[known]] == incoming[known]
@@ -191,7 +231,9 @@ class MapReplica:
                 order = np.argsort(keys_all, kind="stable")
                 self._keys = keys_all[order]
                 self._label = np.concatenate([self._label, delta["label"][new]])[order]
-                self._confidence = np.concatenate([self._confidence, delta["confidence"][new]])[order]
+                self._confidence = np.concatenate([self._confidence, delta["confidence"][new]])[
+                    order
+                ]
             self.seq = seq_to
             self.deltas_applied += 1
             self._changed.notify_all()

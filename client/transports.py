@@ -54,7 +54,8 @@ ZENOH_TIMEOUT = "Timeout"  # the error reply zenoh itself makes for a query whos
 
 
 def _retry_after_s(response, most_s: float = 10.0) -> float:
-    """A 503's Retry-After in seconds (0 without one), at most `most_s`: the server's word on when."""
+    """A 503's Retry-After in seconds (0 without one), at most `most_s`: the server's word on
+    when."""
     try:
         return min(most_s, max(0.0, float(response.headers.get("retry-after", 0))))
     except ValueError:  # an HTTP date: not what tcsm sends
@@ -64,8 +65,15 @@ def _retry_after_s(response, most_s: float = 10.0) -> float:
 class HttpTransport:
     """The REST API over httpx, with retries of what is safe to retry."""
 
-    def __init__(self, url: str, *, token: str | None = None, timeout_s: float = 30.0, retries: int = 3,
-                 backoff_s: float = 0.2) -> None:
+    def __init__(
+        self,
+        url: str,
+        *,
+        token: str | None = None,
+        timeout_s: float = 30.0,
+        retries: int = 3,
+        backoff_s: float = 0.2,
+    ) -> None:
         import httpx
 
         headers = {"accept": "application/msgpack"}
@@ -76,8 +84,15 @@ class HttpTransport:
         self.retries = retries
         self.backoff_s = backoff_s
 
-    def call(self, name: str, map_id: str | None = None, *, params: dict | None = None, body: Any = None,
-             agent_id: str | None = None) -> Any:
+    def call(
+        self,
+        name: str,
+        map_id: str | None = None,
+        *,
+        params: dict | None = None,
+        body: Any = None,
+        agent_id: str | None = None,
+    ) -> Any:
         operation = OPERATIONS[name]
         if not operation.path:
             raise TcsmError(400, f"{name} is only offered over zenoh")
@@ -91,8 +106,9 @@ class HttpTransport:
         attempts = 1 + (self.retries if operation.safe_to_retry else 0)
         for attempt in range(attempts):
             try:
-                response = self.client.request(operation.method, path, params=params, content=content,
-                                               headers=headers)
+                response = self.client.request(
+                    operation.method, path, params=params, content=content, headers=headers
+                )
             except self._httpx.TransportError as error:
                 if attempt + 1 == attempts:
                     raise NoReplyError(f"cannot reach {self.client.base_url}: {error}") from None
@@ -117,8 +133,16 @@ class HttpTransport:
 class ZenohTransport:
     """The same operations over a zenoh session: queries to the map's owner, puts for poses."""
 
-    def __init__(self, *, session=None, connect: list[str] | None = None, token: str | None = None,
-                 server_key: str | list[str] | None = None, timeout_s: float = 30.0, retries: int = 3) -> None:
+    def __init__(
+        self,
+        *,
+        session=None,
+        connect: list[str] | None = None,
+        token: str | None = None,
+        server_key: str | list[str] | None = None,
+        timeout_s: float = 30.0,
+        retries: int = 3,
+    ) -> None:
         import zenoh
 
         from tcsm.schemas.zenoh_config import credentials, zenoh_config
@@ -136,7 +160,9 @@ class ZenohTransport:
                 # A server with tokens admits to its bus only sessions that authenticate with one;
                 # one without tokens admits every session but refuses one that brings credentials.
                 try:
-                    session = zenoh.open(zenoh_config(mode, connect=connect or (), settings=credentials(token)))
+                    session = zenoh.open(
+                        zenoh_config(mode, connect=connect or (), settings=credentials(token))
+                    )
                 except zenoh.ZError:
                     session = None
             if session is None:
@@ -144,11 +170,14 @@ class ZenohTransport:
                     session = zenoh.open(zenoh_config(mode, connect=connect or ()))
                 except zenoh.ZError as error:
                     raise NoServerError(
-                        f"cannot open a zenoh session to {', '.join(connect or ()) or 'the network'}: no router "
-                        f"listens there, or it holds its limit of sessions (setting max_bus_sessions), "
+                        "cannot open a zenoh session to "
+                        f"{', '.join(connect or ()) or 'the network'}: no router "
+                        "listens there, or it holds its limit of sessions (setting "
+                        "max_bus_sessions), "
                         f"or it is a tcsm server with tokens, which admits only sessions that "
-                        f"authenticate with one of its tokens ({'not this one' if token else 'none given'}) "
-                        f"({error})") from None
+                        "authenticate with one of its tokens "
+                        f"({'not this one' if token else 'none given'}) ({error})"
+                    ) from None
         self.session = session
         # The credential travels as each query's attachment, as REST's Authorization header: a query
         # reaches only the server, the one allowed to answer. Never in a put: every subscriber of
@@ -157,8 +186,15 @@ class ZenohTransport:
         self.timeout_s = timeout_s
         self.retries = retries
 
-    def call(self, name: str, map_id: str | None = None, *, params: dict | None = None, body: Any = None,
-             agent_id: str | None = None) -> Any:
+    def call(
+        self,
+        name: str,
+        map_id: str | None = None,
+        *,
+        params: dict | None = None,
+        body: Any = None,
+        agent_id: str | None = None,
+    ) -> Any:
         operation = OPERATIONS[name]
         if not operation.zenoh:
             raise TcsmError(400, f"{name} is only offered over REST")
@@ -173,20 +209,29 @@ class ZenohTransport:
             for tree in replies:
                 maps.extend(tree["maps"])
             return {"maps": sorted(maps, key=lambda m: m["id"])}
-        key = keys.ingest(map_id) if kind == "ingest" else (keys.query(map_id, what) if kind == "q"
-                                                            else keys.admin(map_id, what))
+        key = (
+            keys.ingest(map_id)
+            if kind == "ingest"
+            else (keys.query(map_id, what) if kind == "q" else keys.admin(map_id, what))
+        )
         wanted = {"accept": "msgpack", **{k: str(v) for k, v in (params or {}).items()}}
         attempts = 1 + (self.retries if operation.safe_to_retry else 0)
         for attempt in range(attempts):
             try:
                 return self._get(key, wanted, payload)[0]
             except TcsmError as error:
-                if error.status != 503 or attempt + 1 == attempts or isinstance(error, NoServerError):
+                if (
+                    error.status != 503
+                    or attempt + 1 == attempts
+                    or isinstance(error, NoServerError)
+                ):
                     raise
                 time.sleep(0.2 * 2**attempt)
         raise AssertionError("unreachable")
 
-    def _get(self, key: str, params: dict, payload: bytes | None, *, all_replies: bool = False) -> list:
+    def _get(
+        self, key: str, params: dict, payload: bytes | None, *, all_replies: bool = False
+    ) -> list:
         zenoh = self._zenoh
         nonce = ""
         if self.verifier is not None:
@@ -207,8 +252,12 @@ class ZenohTransport:
                 data = reply.ok.payload.to_bytes()
                 if self.verifier is not None:
                     signature = reply.ok.attachment
-                    if not self.verifier.verify(str(reply.ok.key_expr), data,
-                                                None if signature is None else signature.to_bytes(), nonce):
+                    if not self.verifier.verify(
+                        str(reply.ok.key_expr),
+                        data,
+                        None if signature is None else signature.to_bytes(),
+                        nonce,
+                    ):
                         self.replies_refused += 1
                         log.warning("set aside a reply on %s not signed by the server's key", key)
                         continue
@@ -231,11 +280,15 @@ class ZenohTransport:
             raise errors[0]
         if not answers and not all_replies:
             if self.replies_refused and self.verifier is not None:
-                raise NoServerError(f"no reply to {key} signed by the server's key within {self.timeout_s} s "
-                                    f"(set aside {self.replies_refused} replies so far that were not)")
+                raise NoServerError(
+                    f"no reply to {key} signed by the server's key within {self.timeout_s} s "
+                    f"(set aside {self.replies_refused} replies so far that were not)"
+                )
             map_id = key.split("/")[1]
-            raise NoServerError(f"no tcsm server on this zenoh network owns map {map_id!r} (no reply to {key} "
-                                f"within {self.timeout_s} s)")
+            raise NoServerError(
+                f"no tcsm server on this zenoh network owns map {map_id!r} (no reply to {key} "
+                f"within {self.timeout_s} s)"
+            )
         return answers
 
     def close(self) -> None:

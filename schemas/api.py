@@ -36,8 +36,11 @@ def check_id(value: str, what: str = "map id") -> str:
     return value
 
 
-MapId = Annotated[str, AfterValidator(check_id),
-                  Field(description=f"map id: {ID_RULE}", json_schema_extra={"pattern": ID_PATTERN})]
+MapId = Annotated[
+    str,
+    AfterValidator(check_id),
+    Field(description=f"map id: {ID_RULE}", json_schema_extra={"pattern": ID_PATTERN}),
+]
 
 
 class _Model(BaseModel):
@@ -63,8 +66,15 @@ class IntrinsicsWire(_Model):
     height: int
 
 
-Pose = Annotated[list[list[float]], Field(min_length=4, max_length=4, description="T_W_S, a 4x4 rigid transform "
-                                          "(row-major), or {translation: [x, y, z], quaternion_xyzw: [...]}")]
+Pose = Annotated[
+    list[list[float]],
+    Field(
+        min_length=4,
+        max_length=4,
+        description="T_W_S, a 4x4 rigid transform "
+        "(row-major), or {translation: [x, y, z], quaternion_xyzw: [...]}",
+    ),
+]
 
 
 class _ObservationWire(_Model):
@@ -111,12 +121,19 @@ class VoxelsObservation(_ObservationWire):
     T_W_S: Pose | None = None
     free_depth_mm: WireArray | None = None
     intrinsics: IntrinsicsWire | None = None
-    free_structure: WireArray | None = Field(None, description="(rows, columns) uint8 of free_depth_mm's cells: 1 "
-                                                               "where every pixel saw a structure class")
-    structure_class_ids: WireArray | None = Field(None, description="uint16: the map's structure class ids "
-                                                                    "free_structure was made with")
-    depth_edge_ratio: float = Field(0.0, description="the depth_edge_ratio the frame was reduced with (its "
-                                                     "labels dropped at depth edges); the map's own, or refused")
+    free_structure: WireArray | None = Field(
+        None,
+        description="(rows, columns) uint8 of free_depth_mm's cells: 1 "
+        "where every pixel saw a structure class",
+    )
+    structure_class_ids: WireArray | None = Field(
+        None, description="uint16: the map's structure class ids free_structure was made with"
+    )
+    depth_edge_ratio: float = Field(
+        0.0,
+        description="the depth_edge_ratio the frame was reduced with (its "
+        "labels dropped at depth edges); the map's own, or refused",
+    )
 
 
 class ErrorPublic(BaseModel):
@@ -129,21 +146,33 @@ class MapCreate(_Model):
     """A new map's id and settings (fixed for the map's life)."""
 
     id: MapId
-    voxel_size_m: float = Field(DEFAULT_VOXEL_SIZE_M, ge=MIN_VOXEL_SIZE_M, le=MAX_VOXEL_SIZE_M,
-                                description="voxel edge length in metres")
+    voxel_size_m: float = Field(
+        DEFAULT_VOXEL_SIZE_M,
+        ge=MIN_VOXEL_SIZE_M,
+        le=MAX_VOXEL_SIZE_M,
+        description="voxel edge length in metres",
+    )
     rule: Literal[RULES] = Field(  # type: ignore[valid-type]
-        DEFAULT_RULE, description="update rule: weighted (Eq. 2) or replace")
+        DEFAULT_RULE, description="update rule: weighted (Eq. 2) or replace"
+    )
     gamma: float = Field(DEFAULT_GAMMA, gt=0, le=1, description="the weighted rule's gamma")
-    max_classes: int = Field(DEFAULT_MAX_CLASSES, ge=1, le=MAX_CLASSES_LIMIT,
-                             description="classes kept per voxel")
+    max_classes: int = Field(
+        DEFAULT_MAX_CLASSES, ge=1, le=MAX_CLASSES_LIMIT, description="classes kept per voxel"
+    )
     free_space: Literal[FREE_SPACE_MODES] = Field(  # type: ignore[valid-type]
-        DEFAULT_FREE_SPACE, description="off: the paper's update (voxels are only added); decay: voxels an "
-                                        "observation sees through lose confidence and are removed")
+        DEFAULT_FREE_SPACE,
+        description="off: the paper's update (voxels are only added); decay: voxels an "
+        "observation sees through lose confidence and are removed",
+    )
     depth_edge_ratio: float = Field(
-        DEFAULT_DEPTH_EDGE_RATIO, ge=0, le=MAX_DEPTH_EDGE_RATIO,
-        description="a pixel whose 5 x 5 neighbourhood's depth spans more than this share of its depth (a depth "
-                    "edge, where a segmenter's mask bleeds onto what lies behind) adds its geometry but not its "
-                    "label; 0 keeps every label (the paper's update)")
+        DEFAULT_DEPTH_EDGE_RATIO,
+        ge=0,
+        le=MAX_DEPTH_EDGE_RATIO,
+        description="a pixel whose 5 x 5 neighbourhood's depth spans more than this share of its "
+        "depth (a depth "
+        "edge, where a segmenter's mask bleeds onto what lies behind) adds its geometry but not "
+        "its label; 0 keeps every label (the paper's update)",
+    )
 
 
 class MapPublic(_Model):
@@ -202,9 +231,15 @@ class RetireLabelQuery(_Model):
 class LabelsPublic(_Model):
     seq: int
     labels: dict[str, str] = Field(description="class id (as a string) -> name")
-    colours: dict[str, list[int]] = Field(default_factory=dict, description=(
-        "class id (as a string) -> its sRGB colour [r, g, b] (tcsm.schemas.palette: greys for floor, wall and "
-        "ceiling, perceptually spaced colours for the others in the order the map first used them)"))
+    colours: dict[str, list[int]] = Field(
+        default_factory=dict,
+        description=(
+            "class id (as a string) -> its sRGB colour [r, g, b] (tcsm.schemas.palette: greys for "
+            "floor, wall and "
+            "ceiling, perceptually spaced colours for the others in the order the map first used "
+            "them)"
+        ),
+    )
 
 
 class VoxelPublic(_Model):
@@ -237,7 +272,8 @@ class SnapshotPublic(_Model):
 
 
 class VoxelsPublic(_Model):
-    """Voxels (N rows), with the fields asked for; a voxel's centre is (index + 0.5) * voxel_size_m."""
+    """Voxels (N rows), with the fields asked for; a voxel's centre is (index + 0.5) *
+    voxel_size_m."""
 
     seq: int
     voxel_size_m: float
@@ -246,9 +282,14 @@ class VoxelsPublic(_Model):
     label: WireArray | None = Field(None, description="(N,) uint16, 65535 = unlabelled")
     confidence: WireArray | None = Field(None, description="(N,) float32, the label's confidence")
     hits: WireArray | None = Field(None, description="(N,) uint32 pixel hits")
-    last_seq: WireArray | None = Field(None, description="(N,) uint32, the last seq that saw the voxel")
-    removed: WireArray | None = Field(None, description="(M, 3) int32: with since_seq > 0, the voxels removed "
-                                                        "after it (free space), in the box if one is given")
+    last_seq: WireArray | None = Field(
+        None, description="(N,) uint32, the last seq that saw the voxel"
+    )
+    removed: WireArray | None = Field(
+        None,
+        description="(M, 3) int32: with since_seq > 0, the voxels removed "
+        "after it (free space), in the box if one is given",
+    )
 
 
 class SemanticPublic(_Model):
@@ -286,8 +327,10 @@ class ObjectsPublic(_Model):
 
 class NearestObjectPublic(ObjectPublic):
     distance_by: Literal["path", "straight"] = Field(
-        description="path: distance_m is the walk over the navigable layer to a cell within reach_m of the object; "
-                    "straight: no such walk in the layers, distance_m is the straight line to its centroid")
+        description="path: distance_m is the walk over the navigable layer to a cell within "
+        "reach_m of the object; "
+        "straight: no such walk in the layers, distance_m is the straight line to its centroid"
+    )
 
 
 class NearestPublic(_Model):
@@ -344,11 +387,15 @@ class LosRequest(HeightProfile):
     targets' extent grown by range_m) that see at least one target within `range_m`."""
 
     form: Literal["pairwise", "viewshed"] = "pairwise"
-    dims: Literal["2d", "3d"] = Field("2d", description="2d: walls in the x-y plane; 3d: occupied voxels")
+    dims: Literal["2d", "3d"] = Field(
+        "2d", description="2d: walls in the x-y plane; 3d: occupied voxels"
+    )
     origins: list[Point] | None = Field(None, max_length=100_000)
     targets: list[Point] = Field(min_length=1, max_length=100_000)
     range_m: float | None = Field(None, gt=0)
-    box: list[float] | None = Field(None, min_length=4, max_length=4, description="x_min, y_min, x_max, y_max")
+    box: list[float] | None = Field(
+        None, min_length=4, max_length=4, description="x_min, y_min, x_max, y_max"
+    )
 
 
 class PairwisePublic(_Model):
@@ -380,11 +427,15 @@ class AgentPublic(_Model):
     T_W_S: list[list[float]] | None
     pose_stamp_s: float | None
     online: bool = Field(False, description="the agent holds a zenoh liveliness token on this map")
-    trail_W: list[list[float]] = Field(default_factory=list,
-                                       description="its last positions (x, y, z), oldest first, from frames and "
-                                                   "poses, kept with its pose at checkpoints: a restart keeps them")
-    colour: list[int] = Field(default_factory=lambda: [0, 0, 0],
-                              description="its sRGB colour [r, g, b], never a class colour (tcsm.schemas.palette)")
+    trail_W: list[list[float]] = Field(
+        default_factory=list,
+        description="its last positions (x, y, z), oldest first, from frames and "
+        "poses, kept with its pose at checkpoints: a restart keeps them",
+    )
+    colour: list[int] = Field(
+        default_factory=lambda: [0, 0, 0],
+        description="its sRGB colour [r, g, b], never a class colour (tcsm.schemas.palette)",
+    )
 
 
 TOP_K_NONE = -(2**31)  # top_k of a column with no voxel in the slice
@@ -410,7 +461,9 @@ class MapHealthPublic(_Model):
     observations: int
     queue_depth: int
     observations_per_s: float = Field(description="acknowledged over the last 10 s")
-    ingest_ms_p50: float | None = Field(description="of the last 200 observations (decode to acknowledgement)")
+    ingest_ms_p50: float | None = Field(
+        description="of the last 200 observations (decode to acknowledgement)"
+    )
     ingest_ms_p90: float | None
     query_ms_p50: float | None = Field(description="of the last 200 GET requests on the map")
     query_ms_p90: float | None
@@ -425,8 +478,10 @@ class Health(_Model):
     status: Literal["ok"]
     maps: int
     version: str
-    server_key: str = Field(description="the public key that signs the server's zenoh replies and deltas "
-                                        "(give it to MapClient.zenoh / MapReplica as server_key)")
+    server_key: str = Field(
+        description="the public key that signs the server's zenoh replies and deltas "
+        "(give it to MapClient.zenoh / MapReplica as server_key)"
+    )
 
 
 # ---------------------------------------------------------------------- query parameters
@@ -447,7 +502,9 @@ class VoxelsQuery(_Query):
     label: Annotated[str | None, LabelRef] = None
     min_confidence: Confidence = 0.0
     since_seq: int = Field(0, ge=0)
-    fields: str = Field(",".join(DEFAULT_VOXEL_FIELDS), description="comma-separated: " + ", ".join(VOXEL_FIELDS))
+    fields: str = Field(
+        ",".join(DEFAULT_VOXEL_FIELDS), description="comma-separated: " + ", ".join(VOXEL_FIELDS)
+    )
 
     def field_names(self) -> tuple[str, ...]:
         return tuple(f.strip() for f in self.fields.split(",") if f.strip())
@@ -476,34 +533,59 @@ class ObjectsQuery(_Query):
     near: str | None = Field(None, description="x,y,z: sort by distance to this point")
     radius_m: float | None = Field(None, gt=0)
     min_confidence: Confidence = 0.3  # also the confidence of the inventory kept at checkpoints
-    seen_since_seq: int = Field(0, ge=0, description="only objects confirmed after this seq: one of their voxels "
-                                                     "hit by a later observation (last_seen_seq > it)")
+    seen_since_seq: int = Field(
+        0,
+        ge=0,
+        description="only objects confirmed after this seq: one of their voxels "
+        "hit by a later observation (last_seen_seq > it)",
+    )
     min_voxels: int = Field(1, ge=1, description="only objects of at least this many voxels")
-    structure: bool = Field(False, description="also the structure classes (labels named wall, floor or ceiling), "
-                                               "which are not objects unless asked for (or named by `label`)")
+    structure: bool = Field(
+        False,
+        description="also the structure classes (labels named wall, floor or ceiling), "
+        "which are not objects unless asked for (or named by `label`)",
+    )
 
 
 class NearestQuery(_Query):
     label: str = Field(description="the class wanted (a name or a class id)")
     near: str = Field(description="x,y (or x,y,z) in metres: the robot or point asked from")
     limit: int = Field(5, ge=1, le=100, description="at most this many objects, nearest first")
-    reach_m: float = Field(1.0, gt=0, le=5.0, description="an object is reached from a navigable cell within this "
-                                                           "of its box from above (ObjectNav's 1 m)")
-    detour_m: float = Field(10.0, ge=0, le=100.0, description="the walk may leave the box around the start and the "
-                                                              "objects by this much (its layers' box)")
+    reach_m: float = Field(
+        1.0,
+        gt=0,
+        le=5.0,
+        description="an object is reached from a navigable cell within this "
+        "of its box from above (ObjectNav's 1 m)",
+    )
+    detour_m: float = Field(
+        10.0,
+        ge=0,
+        le=100.0,
+        description="the walk may leave the box around the start and the "
+        "objects by this much (its layers' box)",
+    )
     min_confidence: Confidence = AGENT_MIN_CONFIDENCE
     min_voxels: int = Field(AGENT_OBJECT_MIN_VOXELS, ge=1)
     floor_z_m: float = DEFAULT_PROFILE.floor_z_m
     step_height_m: float = Field(DEFAULT_PROFILE.step_height_m, ge=0)
     agent_height_m: float = Field(DEFAULT_PROFILE.agent_height_m, gt=0)
     wall_min_height_m: float = DEFAULT_PROFILE.wall_min_height_m
-    seed_radius_m: float = Field(1.5, ge=0, description="the walk starts on navigable floor within this of `near`")
-    wall_labels: str = Field(",".join(DEFAULT_WALL_LABELS), description="comma-separated wall class names")
+    seed_radius_m: float = Field(
+        1.5, ge=0, description="the walk starts on navigable floor within this of `near`"
+    )
+    wall_labels: str = Field(
+        ",".join(DEFAULT_WALL_LABELS), description="comma-separated wall class names"
+    )
 
     def profile(self) -> HeightProfile:
-        return HeightProfile(floor_z_m=self.floor_z_m, step_height_m=self.step_height_m,
-                             agent_height_m=self.agent_height_m, wall_min_height_m=self.wall_min_height_m,
-                             wall_labels=[w for w in self.wall_labels.split(",") if w])
+        return HeightProfile(
+            floor_z_m=self.floor_z_m,
+            step_height_m=self.step_height_m,
+            agent_height_m=self.agent_height_m,
+            wall_min_height_m=self.wall_min_height_m,
+            wall_labels=[w for w in self.wall_labels.split(",") if w],
+        )
 
 
 class LayersQuery(_Query):
@@ -512,15 +594,23 @@ class LayersQuery(_Query):
     step_height_m: float = Field(DEFAULT_PROFILE.step_height_m, ge=0)
     agent_height_m: float = Field(DEFAULT_PROFILE.agent_height_m, gt=0)
     wall_min_height_m: float = DEFAULT_PROFILE.wall_min_height_m
-    agent: str | None = Field(None, description="x,y of the agent: navigable only where it can reach")
+    agent: str | None = Field(
+        None, description="x,y of the agent: navigable only where it can reach"
+    )
     seed_radius_m: float = Field(1.5, ge=0)
     classes: str | None = Field(None, description="comma-separated labels for best_confidence")
-    wall_labels: str = Field(",".join(DEFAULT_WALL_LABELS), description="comma-separated wall class names")
+    wall_labels: str = Field(
+        ",".join(DEFAULT_WALL_LABELS), description="comma-separated wall class names"
+    )
 
     def profile(self) -> HeightProfile:
-        return HeightProfile(floor_z_m=self.floor_z_m, step_height_m=self.step_height_m,
-                             agent_height_m=self.agent_height_m, wall_min_height_m=self.wall_min_height_m,
-                             wall_labels=[w for w in self.wall_labels.split(",") if w])
+        return HeightProfile(
+            floor_z_m=self.floor_z_m,
+            step_height_m=self.step_height_m,
+            agent_height_m=self.agent_height_m,
+            wall_min_height_m=self.wall_min_height_m,
+            wall_labels=[w for w in self.wall_labels.split(",") if w],
+        )
 
     def class_names(self) -> list[str]:
         return [c for c in (self.classes or "").split(",") if c]
@@ -532,10 +622,18 @@ class ExportQuery(_Query):
 
 class TopDownQuery(_Query):
     z_min_m: float = Field(-0.1, description="the slice's lowest voxel centre, m")
-    z_max_m: float = Field(2.0, description="the slice's highest voxel centre, m (below the ceiling: 2.0)")
-    min_confidence: Confidence = Field(0.0, description="only voxels whose label has at least this confidence")
-    hide: str = Field("", max_length=4096, description="comma-separated labels (names or class ids) left out: "
-                      "a column shows what lies below them (65535: the voxels without a class)")
+    z_max_m: float = Field(
+        2.0, description="the slice's highest voxel centre, m (below the ceiling: 2.0)"
+    )
+    min_confidence: Confidence = Field(
+        0.0, description="only voxels whose label has at least this confidence"
+    )
+    hide: str = Field(
+        "",
+        max_length=4096,
+        description="comma-separated labels (names or class ids) left out: "
+        "a column shows what lies below them (65535: the voxels without a class)",
+    )
 
     def hidden(self) -> list[str]:
         return [c.strip() for c in self.hide.split(",") if c.strip()]
@@ -543,5 +641,8 @@ class TopDownQuery(_Query):
 
 def defaults(model: type[BaseModel]) -> dict[str, Any]:
     """The defaults of a model's optional fields, by name (for signatures that restate none)."""
-    return {name: field.get_default(call_default_factory=True) for name, field in model.model_fields.items()
-            if not field.is_required()}
+    return {
+        name: field.get_default(call_default_factory=True)
+        for name, field in model.model_fields.items()
+        if not field.is_required()
+    }

@@ -50,16 +50,22 @@ class Intrinsics:
     def __post_init__(self) -> None:
         for name in ("fx", "fy", "cx", "cy"):
             value = getattr(self, name)
-            if not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(value):
+            if not isinstance(value, (int, float, np.floating, np.integer)) or not math.isfinite(
+                value
+            ):
                 raise IntrinsicsError(f"intrinsics.{name} must be a finite number, got {value!r}")
             object.__setattr__(self, name, float(value))
         for name in ("fx", "fy"):
             if getattr(self, name) <= 0:
-                raise IntrinsicsError(f"intrinsics.{name} must be > 0 pixels, got {getattr(self, name)}")
+                raise IntrinsicsError(
+                    f"intrinsics.{name} must be > 0 pixels, got {getattr(self, name)}"
+                )
         for name in ("width", "height"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value <= 0:
-                raise IntrinsicsError(f"intrinsics.{name} must be a positive integer, got {value!r}")
+                raise IntrinsicsError(
+                    f"intrinsics.{name} must be a positive integer, got {value!r}"
+                )
             object.__setattr__(self, name, int(value))
 
     @classmethod
@@ -68,12 +74,18 @@ class Intrinsics:
         if not 0 < hfov_deg < 180:
             raise IntrinsicsError(f"hfov_deg must be in (0, 180), got {hfov_deg}")
         f = (width / 2.0) / math.tan(math.radians(hfov_deg) / 2.0)
-        return cls(fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, width=width, height=height)
+        return cls(
+            fx=f, fy=f, cx=(width - 1) / 2.0, cy=(height - 1) / 2.0, width=width, height=height
+        )
 
     def as_dict(self) -> dict:
         return {
-            "fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy,
-            "width": self.width, "height": self.height,
+            "fx": self.fx,
+            "fy": self.fy,
+            "cx": self.cx,
+            "cy": self.cy,
+            "width": self.width,
+            "height": self.height,
         }
 
 
@@ -117,9 +129,14 @@ def validate_pose(T_W_S, *, field: str = "T_W_S") -> np.ndarray:
     try:
         matrix = np.array(T_W_S, dtype=np.float64)
     except (TypeError, ValueError) as error:
-        raise PoseError(f"{field} must be a 4x4 matrix of numbers or (translation, quaternion): {error}") from None
+        raise PoseError(
+            f"{field} must be a 4x4 matrix of numbers or (translation, quaternion): {error}"
+        ) from None
     if matrix.shape != (4, 4):
-        raise PoseError(f"{field} must be a 4x4 matrix or (translation, quaternion xyzw), got shape {matrix.shape}")
+        raise PoseError(
+            f"{field} must be a 4x4 matrix or (translation, quaternion xyzw), got shape "
+            f"{matrix.shape}"
+        )
     if not np.all(np.isfinite(matrix)):
         raise PoseError(f"{field} has a non-finite number (NaN or inf)")
     if not np.allclose(matrix[3], [0.0, 0.0, 0.0, 1.0], atol=ORTHONORMAL_TOLERANCE, rtol=0):
@@ -128,16 +145,23 @@ def validate_pose(T_W_S, *, field: str = "T_W_S") -> np.ndarray:
     if np.linalg.det(rotation) < 0:
         raise PoseError(f"{field}: rotation is a reflection (det R < 0), not a rotation")
     error = float(np.max(np.abs(rotation.T @ rotation - np.eye(3))))
-    if error <= EXACTLY_ORTHONORMAL:  # already a rotation to rounding: kept as it is (so this is idempotent)
+    # already a rotation to rounding: kept as it is (so this is idempotent)
+    if error <= EXACTLY_ORTHONORMAL:
         matrix[3] = [0.0, 0.0, 0.0, 1.0]
         return matrix
     u, singular, vt = np.linalg.svd(rotation)
     if error > ORTHONORMAL_TOLERANCE:
         spread = float(singular.max() - singular.min())
-        kind = (f"it scales by {float(singular.mean()):.4g}" if spread <= ORTHONORMAL_TOLERANCE
-                else f"it shears or scales unequally (singular values {', '.join(f'{s:.4g}' for s in singular)})")
-        raise PoseError(f"{field}: rotation is not orthonormal: {kind}; max |R^T R - I| = {error:.3g}, allowed "
-                        f"{ORTHONORMAL_TOLERANCE} (a pose is a rotation and a translation)")
+        kind = (
+            f"it scales by {float(singular.mean()):.4g}"
+            if spread <= ORTHONORMAL_TOLERANCE
+            else "it shears or scales unequally (singular values "
+            f"{', '.join(f'{s:.4g}' for s in singular)})"
+        )
+        raise PoseError(
+            f"{field}: rotation is not orthonormal: {kind}; max |R^T R - I| = {error:.3g}, allowed "
+            f"{ORTHONORMAL_TOLERANCE} (a pose is a rotation and a translation)"
+        )
     matrix[:3, :3] = u @ vt  # the nearest rotation: what real trajectories' rounding meant
     matrix[3] = [0.0, 0.0, 0.0, 1.0]
     return matrix

@@ -154,13 +154,17 @@ def _array_to_wire(a: Any, *, binary: bool, field: str, view: bool = True) -> di
         raise CodecError(f"{field}: expected a numpy array, got {type(a).__name__}")
     name = a.dtype.name
     if name not in ALLOWED_DTYPES or a.dtype.fields is not None:
-        raise CodecError(f"{field}: dtype {a.dtype.str!r} ({name}) is not allowed; "
-                         f"allowed: {_ALLOWED_TEXT}")
+        raise CodecError(
+            f"{field}: dtype {a.dtype.str!r} ({name}) is not allowed; allowed: {_ALLOWED_TEXT}"
+        )
     if a.ndim > MAX_NDIM:
         raise CodecError(f"{field}: array has {a.ndim} dimensions; at most {MAX_NDIM} are allowed")
     little = np.ascontiguousarray(a.astype(a.dtype.newbyteorder("<"), copy=False))
-    # Inside packb and dumps_json a view, not a copy: msgpack writes a buffer as bin, base64 reads one.
-    raw = memoryview(little.reshape(-1).view(np.uint8)) if little.size and view else little.tobytes()
+    # Inside packb and dumps_json a view, not a copy: msgpack writes a buffer as bin, base64 reads
+    # one.
+    raw = (
+        memoryview(little.reshape(-1).view(np.uint8)) if little.size and view else little.tobytes()
+    )
     data: bytes | memoryview | str = raw if binary else base64.b64encode(raw).decode("ascii")
     return {"dtype": name, "shape": [int(n) for n in a.shape], "data": data}
 
@@ -173,8 +177,10 @@ def array_from_wire(obj: Any, *, field: str = "array") -> np.ndarray:
 def _array_from_wire(obj: Any, *, field: str, form: str | None) -> np.ndarray:
     """Decode one wire array; form is "msgpack" (data must be bytes), "json" (str) or None."""
     if not isinstance(obj, Mapping):
-        raise CodecError(f"{field}: an array must be a map with keys dtype, shape, data; "
-                         f"got {type(obj).__name__}")
+        raise CodecError(
+            f"{field}: an array must be a map with keys dtype, shape, data; "
+            f"got {type(obj).__name__}"
+        )
     keys = set(obj.keys())
     if keys != ARRAY_KEYS:
         missing = sorted(ARRAY_KEYS - keys)
@@ -184,8 +190,10 @@ def _array_from_wire(obj: Any, *, field: str, form: str | None) -> np.ndarray:
             problems.append(f"missing {', '.join(missing)}")
         if extra:
             problems.append(f"unexpected {', '.join(extra)}")
-        raise CodecError(f"{field}: an array must have exactly the keys dtype, shape, data "
-                         f"({'; '.join(problems)})")
+        raise CodecError(
+            f"{field}: an array must have exactly the keys dtype, shape, data "
+            f"({'; '.join(problems)})"
+        )
 
     name = obj["dtype"]
     if not isinstance(name, str) or name not in ALLOWED_DTYPES:
@@ -194,41 +202,49 @@ def _array_from_wire(obj: Any, *, field: str, form: str | None) -> np.ndarray:
 
     shape = obj["shape"]
     if not isinstance(shape, (list, tuple)):
-        raise CodecError(f"{field}: shape must be a list of non-negative ints, "
-                         f"got {type(shape).__name__}")
+        raise CodecError(
+            f"{field}: shape must be a list of non-negative ints, got {type(shape).__name__}"
+        )
     if len(shape) > MAX_NDIM:
-        raise CodecError(f"{field}: shape has {len(shape)} dimensions; "
-                         f"at most {MAX_NDIM} are allowed")
+        raise CodecError(
+            f"{field}: shape has {len(shape)} dimensions; at most {MAX_NDIM} are allowed"
+        )
     for i, n in enumerate(shape):
         if isinstance(n, (bool, np.bool_)) or not isinstance(n, (int, np.integer)) or n < 0:
-            raise CodecError(f"{field}: shape[{i}] is {n!r}; shape entries must be "
-                             "non-negative ints")
+            raise CodecError(
+                f"{field}: shape[{i}] is {n!r}; shape entries must be non-negative ints"
+            )
     shape = [int(n) for n in shape]
     count = math.prod(shape)
     nonzero_bytes = math.prod(n for n in shape if n) * dtype.itemsize
     if nonzero_bytes > _NUMPY_SIZE_LIMIT:
-        raise CodecError(f"{field}: shape {shape} of {name} is too large; "
-                         f"it must need fewer than 2**63 bytes")
+        raise CodecError(
+            f"{field}: shape {shape} of {name} is too large; it must need fewer than 2**63 bytes"
+        )
 
     data = obj["data"]
     if isinstance(data, str) and form != "msgpack":
         try:
             data = base64.b64decode(data, validate=True)
         except (binascii.Error, ValueError) as exc:
-            raise CodecError(f"{field}: data is not valid base64 ({exc}); allowed: the standard "
-                             "alphabet A-Z a-z 0-9 + / with = padding, no whitespace") from None
+            raise CodecError(
+                f"{field}: data is not valid base64 ({exc}); allowed: the standard "
+                "alphabet A-Z a-z 0-9 + / with = padding, no whitespace"
+            ) from None
         unit = "bytes after base64 decoding"
     elif isinstance(data, bytes) and form != "json":
         unit = "bytes"
     else:
         allowed = {"msgpack": "bytes (a msgpack bin)", "json": "a base64 str"}.get(
-            form, "bytes (msgpack) or a base64 str (JSON)")
+            form, "bytes (msgpack) or a base64 str (JSON)"
+        )
         raise CodecError(f"{field}: data must be {allowed}, got {type(data).__name__}")
 
     need = count * dtype.itemsize
     if len(data) != need:
-        raise CodecError(f"{field}: data has {len(data)} {unit} but shape {shape} of {name} "
-                         f"needs {need}")
+        raise CodecError(
+            f"{field}: data has {len(data)} {unit} but shape {shape} of {name} needs {need}"
+        )
     return np.frombuffer(data, dtype=dtype).reshape(shape)
 
 
@@ -238,8 +254,10 @@ def _array_from_wire(obj: Any, *, field: str, form: str | None) -> np.ndarray:
 def _to_wire_tree(value: Any, path: tuple | None, depth: int, binary: bool) -> Any:
     """Return a copy of value made only of types msgpack (binary) or json can write."""
     if depth > MAX_DEPTH:
-        raise CodecError(f"{_format_path(path)}: nested deeper than {MAX_DEPTH} levels "
-                         "(or the object contains itself)")
+        raise CodecError(
+            f"{_format_path(path)}: nested deeper than {MAX_DEPTH} levels "
+            "(or the object contains itself)"
+        )
     # bool before int: bool is an int subclass.
     if value is None or type(value) in (bool, str, float):
         pass
@@ -250,8 +268,10 @@ def _to_wire_tree(value: Any, path: tuple | None, depth: int, binary: bool) -> A
     elif isinstance(value, (int, np.integer)):
         value = int(value)
         if not _INT_MIN <= value <= _INT_MAX:
-            raise CodecError(f"{_format_path(path)}: integer {value} is out of range; "
-                             "allowed: -2**63 to 2**64 - 1")
+            raise CodecError(
+                f"{_format_path(path)}: integer {value} is out of range; "
+                "allowed: -2**63 to 2**64 - 1"
+            )
     elif isinstance(value, float) or (
         isinstance(value, np.floating) and value.dtype.name in ALLOWED_DTYPES
     ):
@@ -260,8 +280,10 @@ def _to_wire_tree(value: Any, path: tuple | None, depth: int, binary: bool) -> A
         return _array_to_wire(value, binary=binary, field=_format_path(path))
     elif isinstance(value, (bytes, bytearray)):
         if not binary:
-            raise CodecError(f"{_format_path(path)}: bytes cannot be written to JSON outside "
-                             "an array; send a uint8 array instead")
+            raise CodecError(
+                f"{_format_path(path)}: bytes cannot be written to JSON outside "
+                "an array; send a uint8 array instead"
+            )
         return bytes(value)
     elif isinstance(value, dict):
         if value.keys() == ARRAY_KEYS:
@@ -272,20 +294,27 @@ def _to_wire_tree(value: Any, path: tuple | None, depth: int, binary: bool) -> A
         out = {}
         for key, item in value.items():
             if not isinstance(key, str):
-                raise CodecError(f"{_format_path(path)}: map key {key!r} is a "
-                                 f"{type(key).__name__}; map keys must be str")
+                raise CodecError(
+                    f"{_format_path(path)}: map key {key!r} is a "
+                    f"{type(key).__name__}; map keys must be str"
+                )
             key = str.__str__(key)
             out[key] = _to_wire_tree(item, _child(path, key), depth + 1, binary)
         return out
     elif isinstance(value, (list, tuple)):
-        return [_to_wire_tree(item, _child(path, i), depth + 1, binary)
-                for i, item in enumerate(value)]
+        return [
+            _to_wire_tree(item, _child(path, i), depth + 1, binary) for i, item in enumerate(value)
+        ]
     else:
-        raise CodecError(f"{_format_path(path)}: cannot encode {type(value).__name__}; "
-                         f"allowed: {_ENCODABLE_TEXT}")
+        raise CodecError(
+            f"{_format_path(path)}: cannot encode {type(value).__name__}; "
+            f"allowed: {_ENCODABLE_TEXT}"
+        )
     if not binary and isinstance(value, float) and not math.isfinite(value):
-        raise CodecError(f"{_format_path(path)}: {value} cannot be written to JSON; "
-                         "allowed: finite floats (put NaN and infinity in an array)")
+        raise CodecError(
+            f"{_format_path(path)}: {value} cannot be written to JSON; "
+            "allowed: finite floats (put NaN and infinity in an array)"
+        )
     return value
 
 
@@ -331,8 +360,10 @@ def _from_wire_tree(value: Any, path: tuple | None, depth: int, form: str) -> An
             return _array_from_wire(value, field=_format_path(path), form=form)
         for key, item in value.items():
             if type(key) is not str:
-                raise CodecError(f"{_format_path(path)}: map key {key!r} is a "
-                                 f"{type(key).__name__}; map keys must be str")
+                raise CodecError(
+                    f"{_format_path(path)}: map key {key!r} is a "
+                    f"{type(key).__name__}; map keys must be str"
+                )
             if type(item) in (dict, list):
                 value[key] = _from_wire_tree(item, _child(path, key), depth + 1, form)
             else:
@@ -356,35 +387,64 @@ def _check_scalar(value: Any, parent: tuple | None, key: str | int | None, form:
     path = parent if key is None else _child(parent, key)
     if kind is int:
         if not _INT_MIN <= value <= _INT_MAX:
-            raise CodecError(f"{_format_path(path)}: integer {value} is out of range; "
-                             "allowed: -2**63 to 2**64 - 1")
+            raise CodecError(
+                f"{_format_path(path)}: integer {value} is out of range; "
+                "allowed: -2**63 to 2**64 - 1"
+            )
         return
-    raise CodecError(f"{_format_path(path)}: {kind.__name__} values are not allowed in a "
-                     f"{form} message; allowed: map, list, str, int, float, bool, nil"
-                     + (", bin" if form == "msgpack" else ""))
+    raise CodecError(
+        f"{_format_path(path)}: {kind.__name__} values are not allowed in a "
+        f"{form} message; allowed: map, list, str, int, float, bool, nil"
+        + (", bin" if form == "msgpack" else "")
+    )
 
 
 def _check_size(n: int, max_bytes: int) -> None:
     if n > max_bytes:
-        raise LimitError(f"payload has {n} bytes; at most max_bytes={max_bytes} are allowed", "max_bytes",
-                         max_bytes, n)
+        raise LimitError(
+            f"payload has {n} bytes; at most max_bytes={max_bytes} are allowed",
+            "max_bytes",
+            max_bytes,
+            n,
+        )
 
 
 def _too_many_elements(found: int, max_elements: int, counted: str = "") -> LimitError:
-    return LimitError(f"payload has more than {max_elements} elements (values, map keys and containers{counted}); "
-                      f"at most max_elements={max_elements} are allowed: send long lists of numbers as arrays",
-                      "max_elements", max_elements, found)
+    return LimitError(
+        f"payload has more than {max_elements} elements (values, map keys and "
+        f"containers{counted}); "
+        f"at most max_elements={max_elements} are allowed: send long lists of numbers as arrays",
+        "max_elements",
+        max_elements,
+        found,
+    )
 
 
 def _msgpack_fixed_sizes() -> tuple[int, ...]:
-    """Per first byte, the whole size of a scalar of fixed size (0: a container, str, bin or ext)."""
+    """Per first byte, the whole size of a scalar of fixed size (0: a container, str, bin or
+    ext)."""
     sizes = [0] * 256
     for b in [*range(0x00, 0x80), *range(0xE0, 0x100), 0xC0, 0xC2, 0xC3]:
         sizes[b] = 1  # fixint, nil, false, true
     for b in range(0xA0, 0xC0):
         sizes[b] = 1 + (b & 0x1F)  # fixstr
-    for b, size in {0xCA: 5, 0xCB: 9, 0xCC: 2, 0xCD: 3, 0xCE: 5, 0xCF: 9, 0xD0: 2, 0xD1: 3, 0xD2: 5, 0xD3: 9,
-                    0xD4: 3, 0xD5: 4, 0xD6: 6, 0xD7: 10, 0xD8: 18}.items():
+    for b, size in {
+        0xCA: 5,
+        0xCB: 9,
+        0xCC: 2,
+        0xCD: 3,
+        0xCE: 5,
+        0xCF: 9,
+        0xD0: 2,
+        0xD1: 3,
+        0xD2: 5,
+        0xD3: 9,
+        0xD4: 3,
+        0xD5: 4,
+        0xD6: 6,
+        0xD7: 10,
+        0xD8: 18,
+    }.items():
         sizes[b] = size  # floats, ints, fixext
     return tuple(sizes)
 
@@ -392,8 +452,21 @@ def _msgpack_fixed_sizes() -> tuple[int, ...]:
 _MSGPACK_FIXED = _msgpack_fixed_sizes()
 # First byte -> (bytes of the length that follows, what the length counts): 0 bytes of data (str,
 # bin), 1 bytes of data after a type byte (ext), 2 array elements, 3 map entries.
-_MSGPACK_SIZED = {0xC4: (1, 0), 0xC5: (2, 0), 0xC6: (4, 0), 0xC7: (1, 1), 0xC8: (2, 1), 0xC9: (4, 1),
-                  0xD9: (1, 0), 0xDA: (2, 0), 0xDB: (4, 0), 0xDC: (2, 2), 0xDD: (4, 2), 0xDE: (2, 3), 0xDF: (4, 3)}
+_MSGPACK_SIZED = {
+    0xC4: (1, 0),
+    0xC5: (2, 0),
+    0xC6: (4, 0),
+    0xC7: (1, 1),
+    0xC8: (2, 1),
+    0xC9: (4, 1),
+    0xD9: (1, 0),
+    0xDA: (2, 0),
+    0xDB: (4, 0),
+    0xDC: (2, 2),
+    0xDD: (4, 2),
+    0xDE: (2, 3),
+    0xDF: (4, 3),
+}
 
 
 def _check_msgpack_elements(data: bytes | bytearray | memoryview, max_elements: int) -> None:
@@ -420,7 +493,7 @@ def _check_msgpack_elements(data: bytes | bytearray | memoryview, max_elements: 
             if spec is None:
                 return
             width, kind = spec
-            length = int.from_bytes(data[i + 1:i + 1 + width], "big")
+            length = int.from_bytes(data[i + 1 : i + 1 + width], "big")
             i += 1 + width
             if kind == 0:
                 i += length
@@ -432,17 +505,22 @@ def _check_msgpack_elements(data: bytes | bytearray | memoryview, max_elements: 
 
 def _check_json_elements(text: str | bytes | bytearray, max_elements: int) -> None:
     """Refuse JSON that may hold more than max_elements elements, by counting the characters that
-    open or separate them (C-speed passes over the text, nothing decoded): an array or object of
-    k > 0 elements has its bracket and k - 1 commas, an object's entries one colon each. Those
-    characters inside strings are counted too, so this is an upper bound (and exact without them)."""
+    open or separate them (C-speed passes over the text, nothing decoded): an array or object of k >
+    0 elements has its bracket and k - 1 commas, an object's entries one colon each. Those
+    characters inside strings are counted too, so this is an upper bound (and exact without them).
+    """
+
     def count(mark: str) -> int:
         return text.count(mark if isinstance(text, str) else mark.encode())
+
     bound = 1 + count(",") + count(":") + count("[") - count("[]") + count("{") - count("{}")
     if bound > max_elements:
         raise _too_many_elements(bound, max_elements, ", counted by the , : [ and { of the text")
 
 
-def check_elements(payload: str | bytes | bytearray | memoryview, *, max_elements: int, form: str) -> None:
+def check_elements(
+    payload: str | bytes | bytearray | memoryview, *, max_elements: int, form: str
+) -> None:
     """Refuse (LimitError) a msgpack or JSON (`form`) payload of more than max_elements elements
     without decoding it: what unpackb and loads_json do first, for code that decodes JSON itself."""
     n = payload.nbytes if isinstance(payload, memoryview) else len(payload)
@@ -454,7 +532,9 @@ def check_elements(payload: str | bytes | bytearray | memoryview, *, max_element
         _check_json_elements(payload, max_elements)
 
 
-def unpackb(data: bytes, *, max_bytes: int = DEFAULT_MAX_BYTES, max_elements: int = DEFAULT_MAX_ELEMENTS) -> Any:
+def unpackb(
+    data: bytes, *, max_bytes: int = DEFAULT_MAX_BYTES, max_elements: int = DEFAULT_MAX_ELEMENTS
+) -> Any:
     """Decode msgpack made by packb (or any peer following the array form) into a tree; LimitError
     before decoding when it is over max_bytes or max_elements."""
     if isinstance(data, memoryview):
@@ -497,13 +577,18 @@ def _reject_constant(name: str) -> float:
 def _parse_float(text: str) -> float:
     value = float(text)
     if not math.isfinite(value):
-        raise CodecError(f"payload is not valid JSON: {text} overflows float64; "
-                         "floats must be finite")
+        raise CodecError(
+            f"payload is not valid JSON: {text} overflows float64; floats must be finite"
+        )
     return value
 
 
-def loads_json(text: str | bytes, *, max_bytes: int = DEFAULT_MAX_BYTES,
-               max_elements: int = DEFAULT_MAX_ELEMENTS) -> Any:
+def loads_json(
+    text: str | bytes,
+    *,
+    max_bytes: int = DEFAULT_MAX_BYTES,
+    max_elements: int = DEFAULT_MAX_ELEMENTS,
+) -> Any:
     """Decode JSON made by dumps_json (array data in base64) into a tree; LimitError before
     decoding when it is over max_bytes or may hold more than max_elements elements."""
     if isinstance(text, str):

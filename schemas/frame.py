@@ -29,7 +29,6 @@ DEFAULT_MIN_DEPTH_M = 0.1
 DEFAULT_MAX_DEPTH_M = 10.0
 
 
-
 class ObservationError(ValueError):
     """An observation (frame or voxel observation) that cannot be integrated; says why."""
 
@@ -42,11 +41,19 @@ def validate_agent(agent_id, agent_seq, stamp_s) -> tuple[int, float]:
     stamp_s as Python int and float (what the store binds: SQLite's integers are signed 64-bit)."""
     if not is_valid_id(agent_id):
         raise ObservationError(f"agent_id must be {ID_RULE}, got {agent_id!r}")
-    if isinstance(agent_seq, (bool, np.bool_)) or not isinstance(agent_seq, (int, np.integer)) \
-            or not 0 <= agent_seq <= MAX_AGENT_SEQ:
-        raise ObservationError(f"agent_seq must be an integer in [0, {MAX_AGENT_SEQ}] (2^63 - 1), got {agent_seq!r}")
-    if isinstance(stamp_s, (bool, np.bool_)) or not isinstance(stamp_s, (int, float, np.integer, np.floating)) \
-            or not math.isfinite(stamp_s):
+    if (
+        isinstance(agent_seq, (bool, np.bool_))
+        or not isinstance(agent_seq, (int, np.integer))
+        or not 0 <= agent_seq <= MAX_AGENT_SEQ
+    ):
+        raise ObservationError(
+            f"agent_seq must be an integer in [0, {MAX_AGENT_SEQ}] (2^63 - 1), got {agent_seq!r}"
+        )
+    if (
+        isinstance(stamp_s, (bool, np.bool_))
+        or not isinstance(stamp_s, (int, float, np.integer, np.floating))
+        or not math.isfinite(stamp_s)
+    ):
         raise ObservationError(f"stamp_s must be a finite number of seconds, got {stamp_s!r}")
     return int(agent_seq), float(stamp_s)
 
@@ -69,7 +76,8 @@ class Frame:
     def __post_init__(self) -> None:
         if not isinstance(self.intrinsics, Intrinsics):
             raise ObservationError(
-                f"intrinsics must be a tcsm.schemas.camera.Intrinsics, got {type(self.intrinsics).__name__}"
+                "intrinsics must be a tcsm.schemas.camera.Intrinsics, got "
+                f"{type(self.intrinsics).__name__}"
             )
         expected = (self.intrinsics.height, self.intrinsics.width)
         allowed = {
@@ -87,9 +95,11 @@ class Frame:
                 )
             if array.shape != expected:
                 raise ObservationError(
-                    f"{name} has shape {array.shape} but the intrinsics say (height, width) = {expected}"
+                    f"{name} has shape {array.shape} but the intrinsics say (height, width) = "
+                    f"{expected}"
                 )
-            if not array.dtype.isnative:  # e.g. big-endian from a file: the kernels need native order
+            # e.g. big-endian from a file: the kernels need native order
+            if not array.dtype.isnative:
                 object.__setattr__(self, name, array.astype(array.dtype.newbyteorder("=")))
         if self.confidences.dtype == np.float32:
             c = self.confidences
@@ -101,7 +111,12 @@ class Frame:
                 )
         for name in ("min_depth_m", "max_depth_m"):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+            if (
+                isinstance(value, bool)
+                or not isinstance(value, (int, float))
+                or not math.isfinite(value)
+                or value < 0
+            ):
                 raise ObservationError(f"{name} must be a finite number >= 0 metres, got {value!r}")
         if self.min_depth_m > self.max_depth_m:
             raise ObservationError(

@@ -1,4 +1,5 @@
-"""Map, agent and server ids: one rule for all of them, safe as a zenoh key chunk and a file name."""
+"""Map, agent and server ids: one rule for all of them, safe as a zenoh key chunk and a file
+name."""
 
 from __future__ import annotations
 
@@ -6,8 +7,12 @@ import re
 
 # Not "." or "..": an id is a path segment of the REST routes (and of files named after maps).
 ID_CHARS = r"(?!\.\.?$)[A-Za-z0-9_.\-]{1,128}"
-ID_PATTERN = f"^{ID_CHARS}$"  # as the OpenAPI schema says it (ECMA `$` never matches before a newline)
-ID_RULE = "1-128 characters of letters, digits, '-', '_' or '.', not '.' or '..' (safe as a zenoh key chunk)"
+# as the OpenAPI schema says it (ECMA `$` never matches before a newline)
+ID_PATTERN = f"^{ID_CHARS}$"
+ID_RULE = (
+    "1-128 characters of letters, digits, '-', '_' or '.', not '.' or '..' (safe as a zenoh "
+    "key chunk)"
+)
 _ID = re.compile(ID_CHARS)
 
 

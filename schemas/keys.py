@@ -3,19 +3,18 @@
 | key expression | who | what |
 |---|---|---|
 | `tcsm/<map>/obs/<agent>` | agents put | an observation (msgpack or JSON), best effort |
-| `tcsm/<map>/ingest` | agents get | an observation; the reply is its acknowledgement, after the commit |
-| `tcsm/<map>/delta` | the owner publishes | voxels changed in seq_from..seq_to: index, label, confidence |
-| `tcsm/<map>/q/<query>` | the owner answers | stats, labels, voxels, voxel, semantic, objects, layers, los, agents, snapshot, export |
-| `tcsm/<map>/admin/<op>` | the owner answers | create, delete, labels (register names), retire-label, checkpoint |
+| `tcsm/<map>/ingest` | agents get | an observation; the reply: its ack, after the commit |
+| `tcsm/<map>/delta` | the owner publishes | voxels changed in seq_from..seq_to |
+| `tcsm/<map>/q/<query>` | the owner answers | the queries (`QUERIES`) |
+| `tcsm/<map>/admin/<op>` | the owner answers | the admin operations (`ADMIN_OPS`) |
 | `tcsm/<map>/agents/<agent>/pose` | agents put | a pose heartbeat |
 | `tcsm/<map>/alive/<agent>` | agents declare | a liveliness token: the agent is up |
 | `tcsm/@/maps` | every server answers | the maps it owns |
 | `tcsm/@/servers/<server>` | servers declare | a liveliness token: the server is up |
 
-The queries and admin operations are those of the operation table (`tcsm.schemas.operations`).
-Map and agent ids are zenoh key chunks (`tcsm.schemas.api.check_id`). A server owns the maps that
-match its patterns (shell globs like `lab-*`), declared as key expressions (`lab-$*`).
-"""
+The queries and admin operations are those of the operation table (`tcsm.schemas.operations`). Map
+and agent ids are zenoh key chunks (`tcsm.schemas.api.check_id`). A server owns the maps that match
+its patterns (shell globs like `lab-*`), declared as key expressions (`lab-$*`)."""
 
 from __future__ import annotations
 
@@ -79,21 +78,32 @@ def map_pattern(glob: str) -> str:
 def owner_keys(chunk: str) -> dict[str, str]:
     """What the owner of the maps matching a `map_pattern` chunk declares: its queryables
     (queries, admin, ingest) and its subscriptions (observations, poses, liveliness)."""
-    return {"queries": f"{ROOT}/{chunk}/q/*", "admin": f"{ROOT}/{chunk}/admin/*", "ingest": f"{ROOT}/{chunk}/ingest",
-            "observations": f"{ROOT}/{chunk}/obs/*", "poses": f"{ROOT}/{chunk}/agents/*/pose",
-            "alive": f"{ROOT}/{chunk}/alive/*"}
+    return {
+        "queries": f"{ROOT}/{chunk}/q/*",
+        "admin": f"{ROOT}/{chunk}/admin/*",
+        "ingest": f"{ROOT}/{chunk}/ingest",
+        "observations": f"{ROOT}/{chunk}/obs/*",
+        "poses": f"{ROOT}/{chunk}/agents/*/pose",
+        "alive": f"{ROOT}/{chunk}/alive/*",
+    }
 
 
 def token_keys(chunk: str, agent: str = "*") -> dict[str, str]:
     """What a client of the maps matching a `map_pattern` chunk follows (deltas, every agent's
     poses and liveliness) and, as agent `agent` (`*`: any), puts (its observations and pose) and
     declares (its liveliness): the key expressions of the bus's access rules."""
-    return {"delta": f"{ROOT}/{chunk}/delta", "poses": f"{ROOT}/{chunk}/agents/*/pose",
-            "alive": f"{ROOT}/{chunk}/alive/*", "observations_of": f"{ROOT}/{chunk}/obs/{agent}",
-            "pose_of": f"{ROOT}/{chunk}/agents/{agent}/pose", "alive_of": f"{ROOT}/{chunk}/alive/{agent}"}
+    return {
+        "delta": f"{ROOT}/{chunk}/delta",
+        "poses": f"{ROOT}/{chunk}/agents/*/pose",
+        "alive": f"{ROOT}/{chunk}/alive/*",
+        "observations_of": f"{ROOT}/{chunk}/obs/{agent}",
+        "pose_of": f"{ROOT}/{chunk}/agents/{agent}/pose",
+        "alive_of": f"{ROOT}/{chunk}/alive/{agent}",
+    }
 
 
-EVERYTHING = f"{ROOT}/**"  # every tcsm key but the listing (`**` matches no verbatim chunk such as `@`)
+# every tcsm key but the listing (`**` matches no verbatim chunk such as `@`)
+EVERYTHING = f"{ROOT}/**"
 
 
 def parse(key: str) -> tuple[str, str, tuple[str, ...]]:

@@ -43,7 +43,12 @@ def ensure_cache(source_file: str) -> Path | None:
         return None
     folder = Path(tempfile.mkdtemp(prefix="tcsm-numba-cache-"))
     numba.config.CACHE_DIR = str(folder)
-    log.warning("numba can write neither beside %s nor in this user's cache folder: the compiled kernels are "
-                "cached in %s for this process only (every start compiles them again, about a minute); set "
-                "NUMBA_CACHE_DIR to a folder this user can write to keep them", Path(source_file).parent, folder)
+    log.warning(
+        "numba can write neither beside %s nor in this user's cache folder: the compiled kernels "
+        "are "
+        "cached in %s for this process only (every start compiles them again, about a minute); set "
+        "NUMBA_CACHE_DIR to a folder this user can write to keep them",
+        Path(source_file).parent,
+        folder,
+    )
     return folder

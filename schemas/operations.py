@@ -35,8 +35,8 @@ class Operation:
     # (a put on tcsm/<map>/agents/<agent>/pose), "maps" (tcsm/@/maps); None: REST only
     zenoh: str | None
     params: type[BaseModel] | None = None  # the query parameters
-    # "json": a JSON body (`body_model`); "wire": msgpack or JSON decoded by tcsm.schemas.codec (arrays
-    # allowed), validated by `body_model` if there is one
+    # "json": a JSON body (`body_model`); "wire": msgpack or JSON decoded by tcsm.schemas.codec
+    # (arrays allowed), validated by `body_model` if there is one
     body: Literal["json", "wire"] | None = None
     body_model: type[BaseModel] | None = None
     answer: Any = None  # the answer's model (REST's response_model)
@@ -56,34 +56,130 @@ class Operation:
 MAP = "/v1/maps/{map_id}"
 _ALL = (
     Operation("list_maps", "GET", "/v1/maps", "maps", answer=api.MapList),
-    Operation("create_map", "POST", "/v1/maps", "admin/create", body="json", body_model=api.MapCreate,
-              answer=api.MapPublic, status=201, safe_to_retry=False, scope="admin"),
-    Operation("delete_map", "DELETE", MAP, "admin/delete", status=204, safe_to_retry=False, scope="admin"),
+    Operation(
+        "create_map",
+        "POST",
+        "/v1/maps",
+        "admin/create",
+        body="json",
+        body_model=api.MapCreate,
+        answer=api.MapPublic,
+        status=201,
+        safe_to_retry=False,
+        scope="admin",
+    ),
+    Operation(
+        "delete_map", "DELETE", MAP, "admin/delete", status=204, safe_to_retry=False, scope="admin"
+    ),
     Operation("stats", "GET", MAP, "q/stats", answer=api.MapPublic),
     Operation("labels", "GET", f"{MAP}/labels", "q/labels", answer=api.LabelsPublic),
-    Operation("register_labels", "POST", f"{MAP}/labels", "admin/labels", body="json", body_model=api.LabelsCreate,
-              answer=api.LabelsPublic, scope="write"),
-    Operation("retire_label", "DELETE", f"{MAP}/labels", "admin/retire-label", params=api.RetireLabelQuery,
-              answer=api.LabelsPublic, safe_to_retry=False, scope="admin"),
-    Operation("checkpoint", "POST", f"{MAP}/checkpoint", "admin/checkpoint", answer=api.MapPublic, scope="admin"),
-    Operation("ingest", "POST", f"{MAP}/observations", "ingest", body="wire", answer=api.ObservationAck,
-              scope="write"),
-    Operation("voxels", "GET", f"{MAP}/voxels", "q/voxels", params=api.VoxelsQuery, answer=api.VoxelsPublic),
-    Operation("voxel", "GET", f"{MAP}/voxel", "q/voxel", params=api.VoxelQuery, answer=api.VoxelPublic),
-    Operation("semantic", "GET", f"{MAP}/semantic", "q/semantic", params=api.SemanticQuery,
-              answer=api.SemanticPublic),
-    Operation("objects", "GET", f"{MAP}/objects", "q/objects", params=api.ObjectsQuery, answer=api.ObjectsPublic),
-    Operation("layers", "GET", f"{MAP}/layers", "q/layers", params=api.LayersQuery, answer=api.LayersPublic),
-    Operation("nearest", "GET", f"{MAP}/nearest", "q/nearest", params=api.NearestQuery, answer=api.NearestPublic),
-    Operation("los", "POST", f"{MAP}/los", "q/los", body="wire", body_model=api.LosRequest,
-              answer=api.PairwisePublic | api.ViewshedPublic),
+    Operation(
+        "register_labels",
+        "POST",
+        f"{MAP}/labels",
+        "admin/labels",
+        body="json",
+        body_model=api.LabelsCreate,
+        answer=api.LabelsPublic,
+        scope="write",
+    ),
+    Operation(
+        "retire_label",
+        "DELETE",
+        f"{MAP}/labels",
+        "admin/retire-label",
+        params=api.RetireLabelQuery,
+        answer=api.LabelsPublic,
+        safe_to_retry=False,
+        scope="admin",
+    ),
+    Operation(
+        "checkpoint",
+        "POST",
+        f"{MAP}/checkpoint",
+        "admin/checkpoint",
+        answer=api.MapPublic,
+        scope="admin",
+    ),
+    Operation(
+        "ingest",
+        "POST",
+        f"{MAP}/observations",
+        "ingest",
+        body="wire",
+        answer=api.ObservationAck,
+        scope="write",
+    ),
+    Operation(
+        "voxels",
+        "GET",
+        f"{MAP}/voxels",
+        "q/voxels",
+        params=api.VoxelsQuery,
+        answer=api.VoxelsPublic,
+    ),
+    Operation(
+        "voxel", "GET", f"{MAP}/voxel", "q/voxel", params=api.VoxelQuery, answer=api.VoxelPublic
+    ),
+    Operation(
+        "semantic",
+        "GET",
+        f"{MAP}/semantic",
+        "q/semantic",
+        params=api.SemanticQuery,
+        answer=api.SemanticPublic,
+    ),
+    Operation(
+        "objects",
+        "GET",
+        f"{MAP}/objects",
+        "q/objects",
+        params=api.ObjectsQuery,
+        answer=api.ObjectsPublic,
+    ),
+    Operation(
+        "layers",
+        "GET",
+        f"{MAP}/layers",
+        "q/layers",
+        params=api.LayersQuery,
+        answer=api.LayersPublic,
+    ),
+    Operation(
+        "nearest",
+        "GET",
+        f"{MAP}/nearest",
+        "q/nearest",
+        params=api.NearestQuery,
+        answer=api.NearestPublic,
+    ),
+    Operation(
+        "los",
+        "POST",
+        f"{MAP}/los",
+        "q/los",
+        body="wire",
+        body_model=api.LosRequest,
+        answer=api.PairwisePublic | api.ViewshedPublic,
+    ),
     Operation("agents", "GET", f"{MAP}/agents", "q/agents", answer=api.AgentsPublic),
-    Operation("snapshot", None, None, "q/snapshot", answer=api.SnapshotPublic),  # what a replica starts from
+    # what a replica starts from
+    Operation("snapshot", None, None, "q/snapshot", answer=api.SnapshotPublic),
     Operation("export", "GET", f"{MAP}/export", "q/export", params=api.ExportQuery),  # a file
-    Operation("pose", "POST", f"{MAP}/agents/{{agent_id}}/pose", "put:pose", body="json", body_model=api.PoseCreate,
-              answer=api.AgentPublic, scope="write"),
+    Operation(
+        "pose",
+        "POST",
+        f"{MAP}/agents/{{agent_id}}/pose",
+        "put:pose",
+        body="json",
+        body_model=api.PoseCreate,
+        answer=api.AgentPublic,
+        scope="write",
+    ),
     # The dashboard's and the operator's: REST only.
-    Operation("topdown", "GET", f"{MAP}/topdown", None, params=api.TopDownQuery, answer=api.TopDownPublic),
+    Operation(
+        "topdown", "GET", f"{MAP}/topdown", None, params=api.TopDownQuery, answer=api.TopDownPublic
+    ),
     Operation("health", "GET", f"{MAP}/health", None, answer=api.MapHealthPublic),
     Operation("events", "GET", f"{MAP}/events", None),  # server-sent events
     Operation("healthz", "GET", "/healthz", None, answer=api.Health, scope=None),

@@ -38,12 +38,21 @@ def _srgb_to_lab(rgb: np.ndarray) -> np.ndarray:
     """CIELAB (D65) of sRGB colours (N, 3) in 0-255."""
     c = rgb / 255.0
     linear = np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
-    xyz = linear @ np.array([[0.4124564, 0.3575761, 0.1804375],
-                             [0.2126729, 0.7151522, 0.0721750],
-                             [0.0193339, 0.1191920, 0.9503041]]).T
+    xyz = (
+        linear
+        @ np.array(
+            [
+                [0.4124564, 0.3575761, 0.1804375],
+                [0.2126729, 0.7151522, 0.0721750],
+                [0.0193339, 0.1191920, 0.9503041],
+            ]
+        ).T
+    )
     xyz /= np.array([0.95047, 1.0, 1.08883])
     f = np.where(xyz > (6 / 29) ** 3, np.cbrt(xyz), xyz / (3 * (6 / 29) ** 2) + 4 / 29)
-    return np.stack([116 * f[:, 1] - 16, 500 * (f[:, 0] - f[:, 1]), 200 * (f[:, 1] - f[:, 2])], axis=1)
+    return np.stack(
+        [116 * f[:, 1] - 16, 500 * (f[:, 0] - f[:, 1]), 200 * (f[:, 1] - f[:, 2])], axis=1
+    )
 
 
 def _farthest_points() -> tuple[np.ndarray, np.ndarray]:
@@ -51,7 +60,8 @@ def _farthest_points() -> tuple[np.ndarray, np.ndarray]:
     grid = np.stack(np.meshgrid(levels, levels, levels, indexing="ij"), axis=-1).reshape(-1, 3)
     lab = _srgb_to_lab(grid)
     chroma = np.hypot(lab[:, 1], lab[:, 2])
-    usable = (chroma > 25) & (lab[:, 0] > 30) & (lab[:, 0] < 90)  # no greys, nothing near black or white
+    # no greys, nothing near black or white
+    usable = (chroma > 25) & (lab[:, 0] > 30) & (lab[:, 0] < 90)
     grid, lab = grid[usable], lab[usable]
     # Start far from the greys too: the greys are "chosen" first, and not returned.
     chosen_lab = [_srgb_to_lab(np.array(list(STRUCTURE_GREYS.values()), float))]
@@ -60,11 +70,18 @@ def _farthest_points() -> tuple[np.ndarray, np.ndarray]:
     # farthest-point sampling), so a robot never looks like the sofa under it; then the classes,
     # from a clear blue, each far from the agents' colours and the classes' before it.
     picks = []
-    for start, count in (((255.0, 0.0, 191.25), AGENT_COLOURS_N), ((31.875, 95.625, 223.125), CLASS_COLOURS_N)):
+    for start, count in (
+        ((255.0, 0.0, 191.25), AGENT_COLOURS_N),
+        ((31.875, 95.625, 223.125), CLASS_COLOURS_N),
+    ):
         if picks:  # the classes keep AGENT_CLEARANCE from every agent colour
             to_agents = np.min(np.linalg.norm(lab[:, None, :] - lab[picks][None], axis=2), axis=1)
             nearest = np.where(to_agents < AGENT_CLEARANCE, -np.inf, nearest)
-        first = int(np.argmin(np.linalg.norm(grid - np.array(start), axis=1) + np.where(np.isinf(nearest), 1e9, 0)))
+        first = int(
+            np.argmin(
+                np.linalg.norm(grid - np.array(start), axis=1) + np.where(np.isinf(nearest), 1e9, 0)
+            )
+        )
         picks.append(first)
         nearest = np.minimum(nearest, np.linalg.norm(lab - lab[first], axis=1))
         for _ in range(count - 1):
@@ -93,7 +110,9 @@ def class_colours(names_by_id: Mapping[int, str]) -> dict[int, tuple[int, int, i
     return colours
 
 
-def colour_table(names_by_id: Mapping[int, str], missing: tuple[int, int, int] = (0, 0, 0)) -> np.ndarray:
+def colour_table(
+    names_by_id: Mapping[int, str], missing: tuple[int, int, int] = (0, 0, 0)
+) -> np.ndarray:
     """(max id + 1, 3) uint8: row k is class k's colour (`missing` for ids with no name)."""
     colours = class_colours(names_by_id)
     table = np.tile(np.array(missing, np.uint8), (max(colours, default=-1) + 1, 1))

@@ -25,14 +25,25 @@ def log_classes(recording, names: dict[int, str]) -> None:
     import rerun as rr
 
     colours = class_colours(names)
-    classes = [rr.AnnotationInfo(id=k, label=name, color=colours[k]) for k, name in sorted(names.items())]
+    classes = [
+        rr.AnnotationInfo(id=k, label=name, color=colours[k]) for k, name in sorted(names.items())
+    ]
     classes.append(rr.AnnotationInfo(id=UNLABELED, label=UNLABELED_NAME, color=UNLABELED_GREY))
     recording.log("map", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     recording.log("map", rr.AnnotationContext(classes), static=True)
 
 
-def log_voxels(recording, centers_W: np.ndarray, label: np.ndarray, confidence: np.ndarray, names: dict[int, str],
-               voxel_size_m: float, *, static: bool, previous: set[str] = frozenset()) -> set[str]:
+def log_voxels(
+    recording,
+    centers_W: np.ndarray,
+    label: np.ndarray,
+    confidence: np.ndarray,
+    names: dict[int, str],
+    voxel_size_m: float,
+    *,
+    static: bool,
+    previous: set[str] = frozenset(),
+) -> set[str]:
     """The voxels, one entity per class; a class of `previous` with no voxels now is cleared.
     Returns the entities logged."""
     import rerun as rr
@@ -40,9 +51,15 @@ def log_voxels(recording, centers_W: np.ndarray, label: np.ndarray, confidence: 
     logged = set()
     for class_id in np.unique(label).tolist():
         mine = label == class_id
-        entity = class_entity(names.get(class_id, UNLABELED_NAME if class_id == UNLABELED else str(class_id)))
-        recording.log(entity, rr.Points3D(centers_W[mine], class_ids=label[mine], radii=voxel_size_m / 2),
-                      rr.AnyValues(confidence=confidence[mine]), static=static)
+        entity = class_entity(
+            names.get(class_id, UNLABELED_NAME if class_id == UNLABELED else str(class_id))
+        )
+        recording.log(
+            entity,
+            rr.Points3D(centers_W[mine], class_ids=label[mine], radii=voxel_size_m / 2),
+            rr.AnyValues(confidence=confidence[mine]),
+            static=static,
+        )
         logged.add(entity)
     for entity in previous - logged:
         recording.log(entity, rr.Clear(recursive=False), static=static)

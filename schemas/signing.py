@@ -49,7 +49,9 @@ class Signer:
 
     def __init__(self, private_key: bytes) -> None:
         self._key = Ed25519PrivateKey.from_private_bytes(private_key)
-        self.public_key = KEY_PREFIX + base64.b64encode(self._key.public_key().public_bytes_raw()).decode()
+        self.public_key = (
+            KEY_PREFIX + base64.b64encode(self._key.public_key().public_bytes_raw()).decode()
+        )
 
     def sign(self, key_expr: str, payload: bytes, nonce: str = "") -> bytes:
         return self._key.sign(_digest(key_expr, nonce, payload))
@@ -58,13 +60,20 @@ class Signer:
 def parse_public_key(text: str) -> Ed25519PublicKey:
     """`ed25519:<base64 of 32 bytes>` as a key; ValueError naming the form otherwise."""
     if not isinstance(text, str) or not text.startswith(KEY_PREFIX):
-        raise ValueError(f"a server key is {KEY_PREFIX}<base64 of 32 bytes> (as tcsm serve logs it), got {text!r}")
+        raise ValueError(
+            f"a server key is {KEY_PREFIX}<base64 of 32 bytes> (as tcsm serve logs it), got "
+            f"{text!r}"
+        )
     try:
-        raw = base64.b64decode(text[len(KEY_PREFIX):], validate=True)
+        raw = base64.b64decode(text[len(KEY_PREFIX) :], validate=True)
     except binascii.Error:
-        raise ValueError(f"a server key is {KEY_PREFIX}<base64 of 32 bytes>; {text!r} is not base64") from None
+        raise ValueError(
+            f"a server key is {KEY_PREFIX}<base64 of 32 bytes>; {text!r} is not base64"
+        ) from None
     if len(raw) != 32:
-        raise ValueError(f"a server key is {KEY_PREFIX}<base64 of 32 bytes>; {text!r} holds {len(raw)} bytes")
+        raise ValueError(
+            f"a server key is {KEY_PREFIX}<base64 of 32 bytes>; {text!r} holds {len(raw)} bytes"
+        )
     return Ed25519PublicKey.from_public_bytes(raw)
 
 
@@ -77,7 +86,9 @@ class Verifier:
             raise ValueError("server_key: give at least one key")
         self._keys = [parse_public_key(text) for text in texts]
 
-    def verify(self, key_expr: str, payload: bytes, signature: bytes | None, nonce: str = "") -> bool:
+    def verify(
+        self, key_expr: str, payload: bytes, signature: bytes | None, nonce: str = ""
+    ) -> bool:
         if signature is None or len(signature) != SIGNATURE_BYTES:
             return False
         digest = _digest(key_expr, nonce, payload)

@@ -51,11 +51,13 @@ DEFAULT_FREE_SPACE = "decay"  # new maps: docs/MAP.md's "Free space" says why
 FREE_SPACE_CELL_PX = 4  # the free-space image's cells: 4 x 4 pixels, each its nearest depth
 FREE_SPACE_DECAY = 0.5  # delta: a voxel seen through keeps (1 - delta) of each class confidence
 FREE_SPACE_MIN_CONFIDENCE = 0.1  # tau: a voxel whose label confidence falls below is removed
-FREE_SPACE_NOISE_FRACTION = 0.02  # depth noise, a fraction of the range: seen through beyond z + s + 2% z
-MAX_STRUCTURE_CLASSES = 64  # an observation's structure class ids (palette.STRUCTURE_CLASSES: 3 names)
+# depth noise, a fraction of the range: seen through beyond z + s + 2% z
+FREE_SPACE_NOISE_FRACTION = 0.02
+# an observation's structure class ids (palette.STRUCTURE_CLASSES: 3 names)
+MAX_STRUCTURE_CLASSES = 64
 
-# Labels at depth edges (the map setting `depth_edge_ratio`; docs/ARCHITECTURE.md
-# "Labels at depth edges"). A segmenter's mask and the depth image disagree by a pixel or two at an object's
+# Labels at depth edges (the map setting `depth_edge_ratio`; docs/ARCHITECTURE.md "Labels at depth
+# edges"). A segmenter's mask and the depth image disagree by a pixel or two at an object's
 # silhouette, so the pixels there carry the object's label onto the wall behind it (or the wall's
 # onto the object): fused over frames, these become thin false objects. A pixel whose
 # neighbourhood's depth spans more than `depth_edge_ratio` of its own depth keeps its depth
@@ -124,23 +126,22 @@ RANGE_TOLERANCE = 1e-9
 class VoxelObservation:
     """A frame reduced to per-(voxel, class) groups, in the order of each group's first pixel.
 
-    Row k says: voxel `voxel_index[k]` received `n[k]` pixels of class `class_id[k]`, the first
-    with confidence `first_confidence[k]`; `rest_weighted[k]` is the sum over the group's later
-    pixels i = 2..n of gamma * (1 - gamma)**(n - i) * c_i. Rows with class `UNLABELED` carry
-    geometry only (n pixel hits, confidences 0). For rule `replace`, each voxel has one labelled row, the class
-    and confidence of its last labelled pixel, with n = its number of labelled pixels and
-    rest_weighted = 0. A voxel observation is only valid for the rule, gamma, voxel size and
-    `depth_edge_ratio` (the labels it dropped at depth edges) it was built for; a map refuses one
-    built for other settings, except that any map takes one of ratio 0 (made without the rule: by
-    hand, from a point cloud).
+    Row k says: voxel `voxel_index[k]` received `n[k]` pixels of class `class_id[k]`, the first with
+    confidence `first_confidence[k]`; `rest_weighted[k]` is the sum over the group's later pixels i
+    = 2..n of gamma * (1 - gamma)**(n - i) * c_i. Rows with class `UNLABELED` carry geometry only (n
+    pixel hits, confidences 0). For rule `replace`, each voxel has one labelled row, the class and
+    confidence of its last labelled pixel, with n = its number of labelled pixels and rest_weighted
+    = 0. A voxel observation is only valid for the rule, gamma, voxel size and `depth_edge_ratio`
+    (the labels it dropped at depth edges) it was built for; a map refuses one built for other
+    settings, except that any map takes one of ratio 0 (made without the rule: by hand, from a point
+    cloud).
 
-    `T_W_S` is the camera pose of the frame it was reduced from, if any (None for one built by
-    other means): the store records it as the agent's pose. For a map with `free_space` `decay`,
+    `T_W_S` is the camera pose of the frame it was reduced from, if any (None for one built by other
+    means): the store records it as the agent's pose. For a map with `free_space` `decay`,
     `free_depth_mm` is the frame's free-space image (`free_space_image`: per 4 x 4 pixel cell its
     nearest depth in whole millimetres, 0 where a pixel was invalid) and `intrinsics` its camera,
-    from which the map finds the voxels the frame saw through; an observation without them
-    clears nothing.
-    """
+    from which the map finds the voxels the frame saw through; an observation without them clears
+    nothing."""
 
     voxel_index: np.ndarray
     class_id: np.ndarray
@@ -166,12 +167,19 @@ class VoxelObservation:
 
     def __post_init__(self) -> None:
         rule, gamma = validate_rule(self.rule, self.gamma)
-        object.__setattr__(self, "depth_edge_ratio", validate_depth_edge_ratio(self.depth_edge_ratio))
+        object.__setattr__(
+            self, "depth_edge_ratio", validate_depth_edge_ratio(self.depth_edge_ratio)
+        )
         object.__setattr__(self, "rule", rule)
         object.__setattr__(self, "gamma", gamma)
-        if not (isinstance(self.voxel_size_m, (int, float)) and math.isfinite(self.voxel_size_m)
-                and self.voxel_size_m > 0):
-            raise ObservationError(f"voxel_size_m must be a positive number, got {self.voxel_size_m!r}")
+        if not (
+            isinstance(self.voxel_size_m, (int, float))
+            and math.isfinite(self.voxel_size_m)
+            and self.voxel_size_m > 0
+        ):
+            raise ObservationError(
+                f"voxel_size_m must be a positive number, got {self.voxel_size_m!r}"
+            )
         agent_seq, stamp_s = validate_agent(self.agent_id, self.agent_seq, self.stamp_s)
         object.__setattr__(self, "agent_seq", agent_seq)
         object.__setattr__(self, "stamp_s", stamp_s)
@@ -181,39 +189,53 @@ class VoxelObservation:
         rows = index.shape[0]
         # Outside the key range a voxel's packed key would spill into its neighbour axis's bits.
         if rows and (int(index.min()) < MIN_VOXEL_COORD or int(index.max()) > MAX_VOXEL_COORD):
-            raise ObservationError(f"voxel_index must be in [{MIN_VOXEL_COORD}, {MAX_VOXEL_COORD}] on every axis "
-                                   f"(the map's range), got {int(index.min())}..{int(index.max())}")
+            raise ObservationError(
+                f"voxel_index must be in [{MIN_VOXEL_COORD}, {MAX_VOXEL_COORD}] on every axis "
+                f"(the map's range), got {int(index.min())}..{int(index.max())}"
+            )
         if self.T_W_S is not None:
             try:
                 object.__setattr__(self, "T_W_S", validate_pose(self.T_W_S))
             except PoseError as error:
                 raise ObservationError(str(error)) from None
         if (self.free_depth_mm is None) != (self.intrinsics is None) or (
-                self.free_depth_mm is not None and self.T_W_S is None):
-            raise ObservationError("free_depth_mm needs intrinsics and T_W_S (the camera that saw the free space), "
-                                   "and intrinsics need free_depth_mm")
+            self.free_depth_mm is not None and self.T_W_S is None
+        ):
+            raise ObservationError(
+                "free_depth_mm needs intrinsics and T_W_S (the camera that saw the free space), "
+                "and intrinsics need free_depth_mm"
+            )
         if self.free_depth_mm is not None:
             free = _as_array("free_depth_mm", self.free_depth_mm, (np.uint16,))
             cells = free_space_shape(self.intrinsics)
             if free.shape != cells:
-                raise ObservationError(f"free_depth_mm must have shape {cells} (the {self.intrinsics.height}x"
-                                       f"{self.intrinsics.width} image in cells of {FREE_SPACE_CELL_PX} pixels), "
-                                       f"got {free.shape}")
+                raise ObservationError(
+                    f"free_depth_mm must have shape {cells} (the {self.intrinsics.height}x"
+                    f"{self.intrinsics.width} image in cells of {FREE_SPACE_CELL_PX} pixels), "
+                    f"got {free.shape}"
+                )
         if (self.free_structure is None) != (self.structure_class_ids is None) or (
-                self.free_structure is not None and self.free_depth_mm is None):
-            raise ObservationError("free_structure needs structure_class_ids and free_depth_mm, and "
-                                   "structure_class_ids need free_structure")
+            self.free_structure is not None and self.free_depth_mm is None
+        ):
+            raise ObservationError(
+                "free_structure needs structure_class_ids and free_depth_mm, and "
+                "structure_class_ids need free_structure"
+            )
         if self.free_structure is not None:
             structure = _as_array("free_structure", self.free_structure, (np.uint8,))
             if structure.shape != self.free_depth_mm.shape:
-                raise ObservationError(f"free_structure must have free_depth_mm's shape {self.free_depth_mm.shape}, "
-                                       f"got {structure.shape}")
+                raise ObservationError(
+                    f"free_structure must have free_depth_mm's shape {self.free_depth_mm.shape}, "
+                    f"got {structure.shape}"
+                )
             if structure.size and int(structure.max()) > 1:
                 raise ObservationError("free_structure must hold 0 or 1 in every cell")
             ids = _as_array("structure_class_ids", self.structure_class_ids, (np.uint16,))
             if ids.ndim != 1 or ids.shape[0] > MAX_STRUCTURE_CLASSES:
-                raise ObservationError(f"structure_class_ids must be a list of at most {MAX_STRUCTURE_CLASSES} "
-                                       f"class ids, got shape {ids.shape}")
+                raise ObservationError(
+                    f"structure_class_ids must be a list of at most {MAX_STRUCTURE_CLASSES} "
+                    f"class ids, got shape {ids.shape}"
+                )
         columns = {
             "class_id": (np.uint16,),
             "n": (np.uint32,),
@@ -224,7 +246,8 @@ class VoxelObservation:
             array = _as_array(name, getattr(self, name), dtypes)
             if array.shape != (rows,):
                 raise ObservationError(
-                    f"{name} has shape {array.shape} but voxel_index has {rows} rows; expected ({rows},)"
+                    f"{name} has shape {array.shape} but voxel_index has {rows} rows; expected "
+                    f"({rows},)"
                 )
         if rows and int(self.n.min()) < 1:
             raise ObservationError("n must be >= 1 in every row (a group has at least one pixel)")
@@ -249,8 +272,11 @@ class VoxelObservation:
             raise TypeError(f"VoxelObservation has no field(s) {', '.join(sorted(unknown))}")
         observation = object.__new__(cls)
         for name, f in names.items():
-            value = fields[name] if name in fields else (
-                f.default if f.default is not dataclasses.MISSING else f.default_factory())
+            value = (
+                fields[name]
+                if name in fields
+                else (f.default if f.default is not dataclasses.MISSING else f.default_factory())
+            )
             object.__setattr__(observation, name, value)
         return observation
 
@@ -263,9 +289,18 @@ class VoxelObservation:
     def to_wire(self, *, binary: bool = True) -> dict:
         """The observation as a wire tree for `tcsm.schemas.codec`."""
         tree = {"kind": "voxels"}
-        tree.update({name: array_to_wire(getattr(self, name), binary=binary) for name in self._ARRAYS})
-        tree.update(voxel_size_m=self.voxel_size_m, rule=self.rule, gamma=self.gamma, agent_id=self.agent_id,
-                    agent_seq=self.agent_seq, stamp_s=self.stamp_s, depth_edge_ratio=self.depth_edge_ratio)
+        tree.update(
+            {name: array_to_wire(getattr(self, name), binary=binary) for name in self._ARRAYS}
+        )
+        tree.update(
+            voxel_size_m=self.voxel_size_m,
+            rule=self.rule,
+            gamma=self.gamma,
+            agent_id=self.agent_id,
+            agent_seq=self.agent_seq,
+            stamp_s=self.stamp_s,
+            depth_edge_ratio=self.depth_edge_ratio,
+        )
         if self.T_W_S is not None:
             tree["T_W_S"] = self.T_W_S.tolist()
         if self.free_depth_mm is not None:
@@ -277,10 +312,17 @@ class VoxelObservation:
         return tree
 
     @classmethod
-    def from_frame(cls, frame: Frame, voxel_size_m: float, rule: str = DEFAULT_RULE,
-                   gamma: float = DEFAULT_GAMMA, free_space: str = "off",
-                   depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO,
-                   structure_class_ids=(), steps: ReductionSteps | None = None) -> VoxelObservation:
+    def from_frame(
+        cls,
+        frame: Frame,
+        voxel_size_m: float,
+        rule: str = DEFAULT_RULE,
+        gamma: float = DEFAULT_GAMMA,
+        free_space: str = "off",
+        depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO,
+        structure_class_ids=(),
+        steps: ReductionSteps | None = None,
+    ) -> VoxelObservation:
         """Reduce a frame to its voxel observation for a map with these settings; a `decay` map's
         `structure_class_ids` (its labels named in palette.STRUCTURE_CLASSES) give it cross-class
         free space. `free_space` is `off` unless given (an observation without free-space images,
@@ -291,8 +333,9 @@ class VoxelObservation:
         free_space = validate_free_space(free_space)
         depth_edge_ratio = validate_depth_edge_ratio(depth_edge_ratio)
         steps = NUMPY_STEPS if steps is None else steps
-        (keys, class_id, n, first, rest), edge_free = steps.groups(frame, voxel_size_m, rule, gamma,
-                                                                    depth_edge_ratio)
+        (keys, class_id, n, first, rest), edge_free = steps.groups(
+            frame, voxel_size_m, rule, gamma, depth_edge_ratio
+        )
         free: dict = {}
         if free_space == "decay":
             structure_ids = structure_ids_array(structure_class_ids)
@@ -300,26 +343,44 @@ class VoxelObservation:
             free.update(free_depth_mm=free_depth_mm, intrinsics=frame.intrinsics)
             if structure is not None:
                 free.update(free_structure=structure, structure_class_ids=structure_ids)
-        return cls(voxel_index=unpack_keys(keys), class_id=class_id, n=n, first_confidence=first,
-                   rest_weighted=rest, voxel_size_m=float(voxel_size_m), rule=rule, gamma=gamma,
-                   agent_id=frame.agent_id, agent_seq=frame.agent_seq, stamp_s=frame.stamp_s,
-                   T_W_S=frame.T_W_S, depth_edge_ratio=depth_edge_ratio, **free)
+        return cls(
+            voxel_index=unpack_keys(keys),
+            class_id=class_id,
+            n=n,
+            first_confidence=first,
+            rest_weighted=rest,
+            voxel_size_m=float(voxel_size_m),
+            rule=rule,
+            gamma=gamma,
+            agent_id=frame.agent_id,
+            agent_seq=frame.agent_seq,
+            stamp_s=frame.stamp_s,
+            T_W_S=frame.T_W_S,
+            depth_edge_ratio=depth_edge_ratio,
+            **free,
+        )
 
 
 def validate_depth_edge_ratio(ratio) -> float:
-    if isinstance(ratio, bool) or not isinstance(ratio, (int, float)) or not math.isfinite(ratio) \
-            or not 0.0 <= ratio <= MAX_DEPTH_EDGE_RATIO:
-        raise ObservationError(f"depth_edge_ratio must be a number in [0, {MAX_DEPTH_EDGE_RATIO:g}] (0 keeps every "
-                               f"label), got {ratio!r}")
+    if (
+        isinstance(ratio, bool)
+        or not isinstance(ratio, (int, float))
+        or not math.isfinite(ratio)
+        or not 0.0 <= ratio <= MAX_DEPTH_EDGE_RATIO
+    ):
+        raise ObservationError(
+            f"depth_edge_ratio must be a number in [0, {MAX_DEPTH_EDGE_RATIO:g}] (0 keeps every "
+            f"label), got {ratio!r}"
+        )
     return float(ratio)
 
 
 def depth_edges(frame: Frame, depth_edge_ratio: float) -> np.ndarray:
     """(H, W) bool: the valid pixels at a depth edge, whose labels the map does not take. A pixel is
-    at a depth edge when the valid depths of its (2 r + 1)^2 neighbourhood (r = DEPTH_EDGE_RADIUS_PX,
-    clipped at the image's border, the pixel itself included) span more than `depth_edge_ratio`
-    times its own depth: max - min > ratio * d, in the image's raw units (millimetres or metres:
-    the scale cancels), float64. A ratio of 0 marks none."""
+    at a depth edge when the valid depths of its (2 r + 1)^2 neighbourhood (r =
+    DEPTH_EDGE_RADIUS_PX, clipped at the image's border, the pixel itself included) span more than
+    `depth_edge_ratio` times its own depth: max - min > ratio * d, in the image's raw units
+    (millimetres or metres: the scale cancels), float64. A ratio of 0 marks none."""
     valid = frame.valid_mask()
     if depth_edge_ratio == 0.0:
         return np.zeros(valid.shape, dtype=bool)
@@ -338,12 +399,16 @@ def edge_free_labels(frame: Frame, depth_edge_ratio: float) -> np.ndarray:
     """The frame's labels with UNLABELED at its depth edges (`depth_edges`)."""
     if depth_edge_ratio == 0.0:
         return frame.labels
-    return np.where(depth_edges(frame, depth_edge_ratio), np.uint16(UNLABELED), frame.labels).astype(np.uint16)
+    return np.where(
+        depth_edges(frame, depth_edge_ratio), np.uint16(UNLABELED), frame.labels
+    ).astype(np.uint16)
 
 
 def validate_free_space(free_space: str) -> str:
     if free_space not in FREE_SPACE_MODES:
-        raise ObservationError(f"free_space must be one of {', '.join(FREE_SPACE_MODES)}; got {free_space!r}")
+        raise ObservationError(
+            f"free_space must be one of {', '.join(FREE_SPACE_MODES)}; got {free_space!r}"
+        )
     return free_space
 
 
@@ -376,8 +441,9 @@ def structure_ids_array(structure_class_ids) -> np.ndarray:
     return np.unique(np.asarray(list(structure_class_ids), dtype=np.uint16))
 
 
-def free_structure_image(frame: Frame, edge_free: np.ndarray,
-                         structure_ids: np.ndarray) -> np.ndarray:
+def free_structure_image(
+    frame: Frame, edge_free: np.ndarray, structure_ids: np.ndarray
+) -> np.ndarray:
     """uint8 per free-space cell (`free_space_shape`): 1 where every pixel of the cell is valid and
     labelled, after depth edges (`edge_free`: the frame's `edge_free_labels`), with one of
     `structure_ids` (`structure_ids_array`), else 0.
@@ -385,7 +451,8 @@ def free_structure_image(frame: Frame, edge_free: np.ndarray,
     object stood (docs/ARCHITECTURE.md "Free space")."""
     cell = FREE_SPACE_CELL_PX
     rows, cols = free_space_shape(frame.intrinsics)
-    structure = np.ones((rows * cell, cols * cell), dtype=bool)  # the padding: no pixel, no objection
+    # the padding: no pixel, no objection
+    structure = np.ones((rows * cell, cols * cell), dtype=bool)
     height, width = frame.depth.shape
     structure[:height, :width] = frame.valid_mask() & np.isin(edge_free, structure_ids)
     return structure.reshape(rows, cell, cols, cell).all(axis=(1, 3)).astype(np.uint8)
@@ -398,8 +465,9 @@ class ReductionSteps:
     times faster; tests/test_map.py, tests/test_free_space.py and tests/test_depth_edges.py hold
     the two equal."""
 
-    def groups(self, frame: Frame, voxel_size_m: float, rule: str, gamma: float,
-               depth_edge_ratio: float) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    def groups(
+        self, frame: Frame, voxel_size_m: float, rule: str, gamma: float, depth_edge_ratio: float
+    ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
         """The frame's (voxel, class) groups as (packed voxel key int64, class uint16, n uint32,
         first confidence float64, rest weighted float64), one row per `VoxelObservation` row (under
         the weighted rule in the order of each group's first pixel), with the frame's labels after
@@ -415,8 +483,9 @@ class ReductionSteps:
         keys_sorted, labels_sorted = keys[order], labels[order]
         conf_sorted = confidences[order]
         if order.size:
-            changed = (keys_sorted[1:] != keys_sorted[:-1]) \
-                | (labels_sorted[1:] != labels_sorted[:-1])
+            changed = (keys_sorted[1:] != keys_sorted[:-1]) | (
+                labels_sorted[1:] != labels_sorted[:-1]
+            )
             starts = np.flatnonzero(np.r_[True, changed])
         else:
             starts = np.zeros(0, dtype=np.int64)
@@ -464,13 +533,17 @@ class ReductionSteps:
         rest = np.where(geometry_only, 0.0, rest)
         # Rows in the order of each group's first pixel (the order the per-pixel loop meets them).
         row_order = np.argsort(first_pixel, kind="stable")
-        return (group_keys[row_order], group_labels[row_order].astype(np.uint16),
-                group_n[row_order].astype(np.uint32),
-                np.asarray(first_conf, dtype=np.float64)[row_order],
-                np.asarray(rest, dtype=np.float64)[row_order]), edge_free
+        return (
+            group_keys[row_order],
+            group_labels[row_order].astype(np.uint16),
+            group_n[row_order].astype(np.uint32),
+            np.asarray(first_conf, dtype=np.float64)[row_order],
+            np.asarray(rest, dtype=np.float64)[row_order],
+        ), edge_free
 
-    def free_space_images(self, frame: Frame, edge_free: np.ndarray,
-                          structure_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    def free_space_images(
+        self, frame: Frame, edge_free: np.ndarray, structure_ids: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """The frame's free-space image (`free_space_image`) and, when the map has structure
         classes (`structure_ids`, as `structure_ids_array` gives them), its structure image
         (`free_structure_image`); None without them."""
@@ -499,12 +572,14 @@ def _as_array(name: str, value, dtypes: tuple) -> np.ndarray:
 # store's `wire` log rows come this way.
 
 _WIRE_FIELDS = {  # kind -> (required fields, optional fields), the wire tree's `kind` aside
-    "frame": (("depth", "labels", "confidences", "intrinsics", "T_W_S", "agent_id", "agent_seq"),
-              ("stamp_s", "min_depth_m", "max_depth_m")),
-    "voxels": (VoxelObservation._ARRAYS
-               + ("voxel_size_m", "rule", "gamma", "agent_id", "agent_seq"),
-               ("stamp_s", "T_W_S", "intrinsics", "depth_edge_ratio")
-               + VoxelObservation._FREE_ARRAYS),
+    "frame": (
+        ("depth", "labels", "confidences", "intrinsics", "T_W_S", "agent_id", "agent_seq"),
+        ("stamp_s", "min_depth_m", "max_depth_m"),
+    ),
+    "voxels": (
+        VoxelObservation._ARRAYS + ("voxel_size_m", "rule", "gamma", "agent_id", "agent_seq"),
+        ("stamp_s", "T_W_S", "intrinsics", "depth_edge_ratio") + VoxelObservation._FREE_ARRAYS,
+    ),
 }
 _WIRE_ARRAYS = {
     "frame": ("depth", "labels", "confidences"),
@@ -526,8 +601,10 @@ def observation_from_wire(obj) -> Frame | VoxelObservation:
         raise ObservationError(f"{kind} is missing field(s): {', '.join(missing)}")
     unknown = sorted(set(fields) - set(required) - set(optional))
     if unknown:
-        raise ObservationError(f"{kind} has unknown field(s): {', '.join(unknown)}; "
-                               f"allowed: {', '.join(required + optional)}")
+        raise ObservationError(
+            f"{kind} has unknown field(s): {', '.join(unknown)}; "
+            f"allowed: {', '.join(required + optional)}"
+        )
     for name in _WIRE_ARRAYS[kind]:
         if name in fields:
             fields[name] = _wire_array(fields[name], name)
@@ -538,8 +615,9 @@ def observation_from_wire(obj) -> Frame | VoxelObservation:
     pose = fields["T_W_S"]
     if isinstance(pose, dict):
         if set(pose) != {"translation", "quaternion_xyzw"}:
-            raise ObservationError("T_W_S as a map must have exactly translation and "
-                                   "quaternion_xyzw")
+            raise ObservationError(
+                "T_W_S as a map must have exactly translation and quaternion_xyzw"
+            )
         fields["T_W_S"] = (pose["translation"], pose["quaternion_xyzw"])
     elif isinstance(pose, np.ndarray):
         fields["T_W_S"] = np.asarray(pose, dtype=np.float64)
@@ -551,8 +629,9 @@ def intrinsics_from_wire(intrinsics) -> Intrinsics:
     wrong."""
     names = {"fx", "fy", "cx", "cy", "width", "height"}
     if not isinstance(intrinsics, dict) or set(intrinsics) != names:
-        raise ObservationError("intrinsics must be a map with exactly fx, fy, cx, cy, width, "
-                               "height")
+        raise ObservationError(
+            "intrinsics must be a map with exactly fx, fy, cx, cy, width, height"
+        )
     try:
         return Intrinsics(**intrinsics)
     except IntrinsicsError as error:

@@ -16,8 +16,14 @@ import zenoh
 DEFAULT_SERVER_ENDPOINT = "tcp/127.0.0.1:7447"
 
 
-def zenoh_config(mode: str, *, listen: Iterable[str] = (), connect: Iterable[str] = (),
-                 file: str | Path | None = None, settings: dict[str, Any] | None = None) -> zenoh.Config:
+def zenoh_config(
+    mode: str,
+    *,
+    listen: Iterable[str] = (),
+    connect: Iterable[str] = (),
+    file: str | Path | None = None,
+    settings: dict[str, Any] | None = None,
+) -> zenoh.Config:
     """A session config: the JSON5 `file` if one is given, then `mode` ("router", "peer" or
     "client"), the endpoints to listen on and to connect to, and any other `settings` (key path ->
     JSON value, e.g. {"transport/link/tls": {...}}). Without a file, multicast scouting is off:

@@ -52,7 +52,10 @@ def main() -> None:
     parser.add_argument("--storage", choices=["sqlite3", "mcap"], default="mcap")
     args = parser.parse_args()
     sample = rs.sample_frames()
-    frames = [replace(sample[i % 3], stamp_ns=rs.FIRST_STAMP_NS + i * rs.FRAME_PERIOD_NS) for i in range(args.frames)]
+    frames = [
+        replace(sample[i % 3], stamp_ns=rs.FIRST_STAMP_NS + i * rs.FRAME_PERIOD_NS)
+        for i in range(args.frames)
+    ]
     labels = LabelMap({i: name for i, name in enumerate(rs.CLASS_NAMES)})
     with tempfile.TemporaryDirectory() as tmp:
         bag = rs.write_bag(Path(tmp) / "bag", args.storage, rs.sample_messages(frames))
@@ -61,10 +64,15 @@ def main() -> None:
         decoded = list(RosbagSource(bag).frames())
         read_s = time.perf_counter() - started
         with LocalServer(Path(tmp) / "tcsm.db") as server, MapClient.http(server.url) as client:
-            ingest(MemorySource(decoded[:3]), client, "warm-up", label_map=labels)  # compiles the reduction
+            # compiles the reduction
+            ingest(MemorySource(decoded[:3]), client, "warm-up", label_map=labels)
             rates = {}
-            for name, source in (("from memory", MemorySource(decoded)), ("from the bag", RosbagSource(bag)),
-                                 ("from memory again", MemorySource(decoded)), ("from the bag again", RosbagSource(bag))):
+            for name, source in (
+                ("from memory", MemorySource(decoded)),
+                ("from the bag", RosbagSource(bag)),
+                ("from memory again", MemorySource(decoded)),
+                ("from the bag again", RosbagSource(bag)),
+            ):
                 map_id = name.replace(" ", "-")
                 summary = ingest(source, client, map_id, label_map=labels)
                 assert summary.frames == args.frames, summary

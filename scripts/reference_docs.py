@@ -32,8 +32,10 @@ HELP_COLUMNS = 100
 
 
 def _notice(what: str) -> str:
-    return (f"<!-- Generated from {what} by `python scripts/reference_docs.py`: do not edit by hand;\n"
-            "     tests/test_docs.py fails when this file is stale. -->\n")
+    return (
+        f"<!-- Generated from {what} by `python scripts/reference_docs.py`: do not edit by hand;\n"
+        "     tests/test_docs.py fails when this file is stale. -->\n"
+    )
 
 
 # ---------------------------------------------------------------------------------------- CLI
@@ -65,9 +67,13 @@ def cli_reference() -> str:
 
     for name, parser in _subcommands(root).items():
         walk(f"tcsm {name}", parser)
-    out = ["# CLI reference\n", _notice("the argparse parsers"), "\n",
-           "Every `tcsm` command and option, as `--help` prints them. What the commands are for, "
-           "with examples: the [README](../README.md) and the guides in this folder.\n\n"]
+    out = [
+        "# CLI reference\n",
+        _notice("the argparse parsers"),
+        "\n",
+        "Every `tcsm` command and option, as `--help` prints them. What the commands are for, "
+        "with examples: the [README](../README.md) and the guides in this folder.\n\n",
+    ]
     out += [f"- [`{name}`](#{name.replace(' ', '-')})\n" for name, _ in sections]
     for name, parser in sections:
         out += [f"\n## {name}\n\n```text\n", _help(parser), "```\n"]
@@ -90,8 +96,14 @@ def _schema_type(schema: dict) -> str:
 
 
 def _limits(schema: dict) -> str:
-    words = {"minimum": ">=", "exclusiveMinimum": ">", "maximum": "<=", "exclusiveMaximum": "<",
-             "minLength": "length >=", "maxLength": "length <="}
+    words = {
+        "minimum": ">=",
+        "exclusiveMinimum": ">",
+        "maximum": "<=",
+        "exclusiveMaximum": "<",
+        "minLength": "length >=",
+        "maxLength": "length <=",
+    }
     found = [f"{word} {schema[key]}" for key, word in words.items() if key in schema]
     for option in schema.get("anyOf", []):
         found += [f"{word} {option[key]}" for key, word in words.items() if key in option]
@@ -103,14 +115,22 @@ def _cell(text: str) -> str:
 
 
 def _parameters_table(parameters: list[dict]) -> list[str]:
-    rows = ["| parameter | in | type | default | limits | meaning |\n", "|---|---|---|---|---|---|\n"]
+    rows = [
+        "| parameter | in | type | default | limits | meaning |\n",
+        "|---|---|---|---|---|---|\n",
+    ]
     for parameter in parameters:
         schema = parameter.get("schema", {})
-        default = f"`{schema['default']}`" if "default" in schema else (
-            "required" if parameter.get("required") else "none")
-        rows.append(f"| `{parameter['name']}` | {parameter['in']} | {_cell(_schema_type(schema))} | "
-                    f"{_cell(default)} | {_cell(_limits(schema))} | "
-                    f"{_cell(parameter.get('description', schema.get('description', '')))} |\n")
+        default = (
+            f"`{schema['default']}`"
+            if "default" in schema
+            else ("required" if parameter.get("required") else "none")
+        )
+        rows.append(
+            f"| `{parameter['name']}` | {parameter['in']} | {_cell(_schema_type(schema))} | "
+            f"{_cell(default)} | {_cell(_limits(schema))} | "
+            f"{_cell(parameter.get('description', schema.get('description', '')))} |\n"
+        )
     return rows
 
 
@@ -128,7 +148,9 @@ def _model_table(model) -> list[str]:
     for name, field in model.model_fields.items():
         default = "required" if field.is_required() else f"`{field.default}`"
         kind = _annotation(field.annotation)
-        rows.append(f"| `{name}` | {_cell(kind)} | {_cell(default)} | {_cell(field.description or '')} |\n")
+        rows.append(
+            f"| `{name}` | {_cell(kind)} | {_cell(default)} | {_cell(field.description or '')} |\n"
+        )
     return rows
 
 
@@ -149,28 +171,36 @@ def api_reference() -> str:
 
     document = create_app().openapi()
     paths = document["paths"]
-    out = ["# REST and zenoh reference\n", _notice("the operation table (`tcsm.schemas.operations`) "
-           "and the OpenAPI document"), "\n",
-           "Every operation a client can ask of a tcsm server. Each is one row of the operation "
-           "table, from which the REST routes, the zenoh bus and `MapClient` are built, so the two "
-           "transports take the same parameters, with the same defaults, limits, scopes and error "
-           "messages. Over zenoh, a query's parameters are the key's selector parameters "
-           "(`tcsm/home/q/semantic?label=chair`). How the service behaves (errors, costs, access, "
-           "the delta stream): [SERVER.md](SERVER.md). The OpenAPI document itself is served at "
-           "`/openapi.json`, with Swagger UI at `/docs`.\n\n",
-           "| operation | REST | zenoh | scope | retried |\n", "|---|---|---|---|---|\n"]
+    out = [
+        "# REST and zenoh reference\n",
+        _notice("the operation table (`tcsm.schemas.operations`) and the OpenAPI document"),
+        "\n",
+        "Every operation a client can ask of a tcsm server. Each is one row of the operation "
+        "table, from which the REST routes, the zenoh bus and `MapClient` are built, so the two "
+        "transports take the same parameters, with the same defaults, limits, scopes and error "
+        "messages. Over zenoh, a query's parameters are the key's selector parameters "
+        "(`tcsm/home/q/semantic?label=chair`). How the service behaves (errors, costs, access, "
+        "the delta stream): [SERVER.md](SERVER.md). The OpenAPI document itself is served at "
+        "`/openapi.json`, with Swagger UI at `/docs`.\n\n",
+        "| operation | REST | zenoh | scope | retried |\n",
+        "|---|---|---|---|---|\n",
+    ]
     documented_paths: set[tuple[str, str]] = set()
     for op in OPERATIONS.values():
         rest = f"`{op.method} {op.path}`" if op.method else "none (zenoh only)"
-        out.append(f"| [`{op.name}`](#{op.name}) | {rest} | {_zenoh_key(op)} | "
-                   f"{op.scope or 'none'} | {'yes' if op.safe_to_retry else 'no'} |\n")
+        out.append(
+            f"| [`{op.name}`](#{op.name}) | {rest} | {_zenoh_key(op)} | "
+            f"{op.scope or 'none'} | {'yes' if op.safe_to_retry else 'no'} |\n"
+        )
     for op in OPERATIONS.values():
         out += [f"\n## {op.name}\n\n"]
         rest_op = paths.get(op.path, {}).get(op.method.lower(), {}) if op.method else {}
         if op.method:
             documented_paths.add((op.path, op.method.lower()))
-            out.append(f"`{op.method} {op.path}` (answers {op.status}); zenoh: {_zenoh_key(op)}; "
-                       f"scope: {op.scope or 'none'}.\n\n")
+            out.append(
+                f"`{op.method} {op.path}` (answers {op.status}); zenoh: {_zenoh_key(op)}; "
+                f"scope: {op.scope or 'none'}.\n\n"
+            )
         else:
             out.append(f"zenoh only: {_zenoh_key(op)}; scope: {op.scope or 'none'}.\n\n")
         description = rest_op.get("description") or (op.answer.__doc__ if op.answer else "") or ""
@@ -178,17 +208,30 @@ def api_reference() -> str:
             out.append(textwrap.dedent(description).strip() + "\n\n")
         parameters = [p for p in rest_op.get("parameters", []) if p["in"] == "query"]
         if not parameters and op.params is not None:
-            parameters = [{"name": name, "in": "query", "required": field.is_required(),
-                           "description": field.description or "",
-                           "schema": {"default": field.default} if not field.is_required() else {}}
-                          for name, field in op.params.model_fields.items()]
+            parameters = [
+                {
+                    "name": name,
+                    "in": "query",
+                    "required": field.is_required(),
+                    "description": field.description or "",
+                    "schema": {"default": field.default} if not field.is_required() else {},
+                }
+                for name, field in op.params.model_fields.items()
+            ]
         if parameters:
             out += _parameters_table(parameters) + ["\n"]
         if op.body:
             model = f" (`{op.body_model.__name__}`)" if op.body_model else ""
-            kind = "JSON" if op.body == "json" else (
-                "a frame or a voxel observation, msgpack or JSON ([wire format](MAP.md#wire-format))"
-                if op.body_model is None else "msgpack or JSON, arrays allowed")
+            kind = (
+                "JSON"
+                if op.body == "json"
+                else (
+                    "a frame or a voxel observation, msgpack or JSON ([wire "
+                    "format](MAP.md#wire-format))"
+                    if op.body_model is None
+                    else "msgpack or JSON, arrays allowed"
+                )
+            )
             out.append(f"Body: {kind}{model}.\n\n")
             if op.body_model is not None:
                 out += _model_table(op.body_model) + ["\n"]
@@ -196,11 +239,17 @@ def api_reference() -> str:
             for model in getattr(op.answer, "__args__", (op.answer,)):
                 fields = ", ".join(f"`{name}`" for name in model.model_fields)
                 out.append(f"Answer: `{model.__name__}` (`tcsm.schemas.api`): {fields}.\n\n")
-    rest_only = [(path, method, spec) for path, methods in paths.items()
-                 for method, spec in methods.items() if (path, method) not in documented_paths]
+    rest_only = [
+        (path, method, spec)
+        for path, methods in paths.items()
+        for method, spec in methods.items()
+        if (path, method) not in documented_paths
+    ]
     if rest_only:
-        out.append("\n## REST only\n\nRoutes of the server outside the operation table (the dashboard "
-                   "and the service's own health):\n\n| route | what |\n|---|---|\n")
+        out.append(
+            "\n## REST only\n\nRoutes of the server outside the operation table (the dashboard "
+            "and the service's own health):\n\n| route | what |\n|---|---|\n"
+        )
         for path, method, spec in rest_only:
             out.append(f"| `{method.upper()} {path}` | {_cell(spec.get('description', ''))} |\n")
     return "".join(out)
@@ -216,9 +265,13 @@ def attribute_docstrings(cls) -> dict[str, str]:
     body = tree.body[0].body
     docs = {}
     for statement, following in zip(body, body[1:], strict=False):
-        if isinstance(statement, ast.AnnAssign) and isinstance(statement.target, ast.Name) \
-                and isinstance(following, ast.Expr) and isinstance(following.value, ast.Constant) \
-                and isinstance(following.value.value, str):
+        if (
+            isinstance(statement, ast.AnnAssign)
+            and isinstance(statement.target, ast.Name)
+            and isinstance(following, ast.Expr)
+            and isinstance(following.value, ast.Constant)
+            and isinstance(following.value.value, str)
+        ):
             docs[statement.target.id] = " ".join(following.value.value.split())
     return docs
 
@@ -251,7 +304,9 @@ def _dataclass_rows(cls) -> list[tuple[str, object, str]]:
     docs = attribute_docstrings(cls)
     missing = [f.name for f in dataclasses.fields(cls) if f.name not in docs]
     if missing:
-        raise SystemExit(f"{cls.__qualname__} has settings without an attribute docstring: {missing}")
+        raise SystemExit(
+            f"{cls.__qualname__} has settings without an attribute docstring: {missing}"
+        )
     return [(f.name, f.default, docs[f.name]) for f in dataclasses.fields(cls)]
 
 
@@ -267,24 +322,34 @@ def settings_reference() -> str:
         if name not in store_docs:
             raise SystemExit(f"Store's argument {name} is not in its docstring's Arguments")
         store_rows.append((name, parameter.default, store_docs[name]))
-    server_rows = [(name, field.default, field.description or "")
-                   for name, field in ServerSettings.model_fields.items()]
-    out = ["# Settings reference\n", _notice("the settings models"), "\n",
-           "## Map settings\n\n",
-           "A map's settings, fixed when it is created (`tcsm.server.MapSettings`; over REST and zenoh "
-           "the fields of `create_map`'s body, with the same defaults):\n\n"]
+    server_rows = [
+        (name, field.default, field.description or "")
+        for name, field in ServerSettings.model_fields.items()
+    ]
+    out = [
+        "# Settings reference\n",
+        _notice("the settings models"),
+        "\n",
+        "## Map settings\n\n",
+        "A map's settings, fixed when it is created (`tcsm.server.MapSettings`; over REST and "
+        "zenoh the fields of `create_map`'s body, with the same defaults):\n\n",
+    ]
     out += _settings_table(_dataclass_rows(MapSettings))
     out += ["\n## Store settings\n\nArguments of `tcsm.server.store.Store`:\n\n"]
     out += _settings_table(store_rows)
-    out += ["\n## Server settings\n\n",
-            "`tcsm serve` takes each setting as a flag (`--max-body-bytes`), an environment variable "
-            "(`TCSM_MAX_BODY_BYTES`) or a key of the TOML file given with `--config`, in that order "
-            "of precedence (`tcsm.server.settings.ServerSettings`). "
-            "[`deploy/tcsm.toml`](../deploy/tcsm.toml) is such a file with every setting.\n\n"]
+    out += [
+        "\n## Server settings\n\n",
+        "`tcsm serve` takes each setting as a flag (`--max-body-bytes`), an environment variable "
+        "(`TCSM_MAX_BODY_BYTES`) or a key of the TOML file given with `--config`, in that order "
+        "of precedence (`tcsm.server.settings.ServerSettings`). "
+        "[`deploy/tcsm.toml`](../deploy/tcsm.toml) is such a file with every setting.\n\n",
+    ]
     out += _settings_table(server_rows)
-    out += ["\n## Agent settings\n\n",
-            "`tcsm.agent.nav.navigator.AgentSettings`, per agent (`tcsm agent` sets `memory` and "
-            "`max_steps`):\n\n"]
+    out += [
+        "\n## Agent settings\n\n",
+        "`tcsm.agent.nav.navigator.AgentSettings`, per agent (`tcsm agent` sets `memory` and "
+        "`max_steps`):\n\n",
+    ]
     out += _settings_table(_dataclass_rows(AgentSettings))
     return "".join(out)
 
@@ -294,8 +359,11 @@ REFERENCES = {"CLI.md": cli_reference, "API.md": api_reference, "SETTINGS.md": s
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--check", action="store_true",
-                        help="write nothing; exit 1 naming every file that differs from the code")
+    parser.add_argument(
+        "--check",
+        action="store_true",
+        help="write nothing; exit 1 naming every file that differs from the code",
+    )
     args = parser.parse_args(argv)
     stale = []
     for name, generate in REFERENCES.items():
@@ -309,8 +377,10 @@ def main(argv: list[str] | None = None) -> int:
             path.write_text(text)
             print(f"wrote {path.relative_to(ROOT)}")
     if stale:
-        print(f"stale: {', '.join('docs/' + s for s in stale)}; run python scripts/reference_docs.py",
-              file=sys.stderr)
+        print(
+            f"stale: {', '.join('docs/' + s for s in stale)}; run python scripts/reference_docs.py",
+            file=sys.stderr,
+        )
         return 1
     return 0
 

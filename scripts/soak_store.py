@@ -24,8 +24,12 @@ import store_child  # noqa: E402
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--kills", type=int, default=200, help="SIGKILLs to deliver (default 200)")
-    parser.add_argument("--db", default="soak.db", help="the database to soak (default soak.db; removed first)")
-    parser.add_argument("--stream", type=int, default=100_000, help="observations in the stream (default 100000)")
+    parser.add_argument(
+        "--db", default="soak.db", help="the database to soak (default soak.db; removed first)"
+    )
+    parser.add_argument(
+        "--stream", type=int, default=100_000, help="observations in the stream (default 100000)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
     db = Path(args.db)
@@ -38,15 +42,30 @@ def main() -> int:
     for kill in range(1, args.kills + 1):
         acks, killed = store_child.run_child(db, args.stream, rng.randint(1, 40), rng)
         if not killed:
-            raise SystemExit(f"the stream of {args.stream} ended before kill {kill}: give a longer --stream")
+            raise SystemExit(
+                f"the stream of {args.stream} ended before kill {kill}: give a longer --stream"
+            )
         for i, seq in acks:
             if acked.setdefault(i, seq) != seq:
                 raise SystemExit(f"observation {i} changed seq across a restart")
         if kill % 25 == 0 or kill == args.kills:
             checked = store_child.check_store_after_crashes(db, acked)
-            print(f"{kill} kills: {len(acked)} acknowledged, log prefix {checked}, intact", file=sys.stderr)
-    print(json.dumps({"kills": args.kills, "acknowledged": len(acked), "logged": checked, "integrity": "ok",
-                      "acknowledged_lost": 0, "seconds": round(time.monotonic() - start, 1)}))
+            print(
+                f"{kill} kills: {len(acked)} acknowledged, log prefix {checked}, intact",
+                file=sys.stderr,
+            )
+    print(
+        json.dumps(
+            {
+                "kills": args.kills,
+                "acknowledged": len(acked),
+                "logged": checked,
+                "integrity": "ok",
+                "acknowledged_lost": 0,
+                "seconds": round(time.monotonic() - start, 1),
+            }
+        )
+    )
     return 0
 
 

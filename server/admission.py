@@ -42,9 +42,11 @@ class Admission:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     self.refused += 1
-                    raise Busy(f"the server is answering {self.in_flight} heavy queries over "
-                               f"{self.in_flight_voxels} voxels, its limit for queries in flight (setting "
-                               f"max_voxels_in_flight = {self.budget_voxels}); retry in {RETRY_AFTER_S} s")
+                    raise Busy(
+                        f"the server is answering {self.in_flight} heavy queries over "
+                        f"{self.in_flight_voxels} voxels, its limit for queries in flight (setting "
+                        f"max_voxels_in_flight = {self.budget_voxels}); retry in {RETRY_AFTER_S} s"
+                    )
                 self._changed.wait(remaining)
             self.in_flight_voxels += cost
             self.in_flight += 1

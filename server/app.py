@@ -50,7 +50,9 @@ from tcsm.server.warmup import warm_kernels
 
 log = logging.getLogger("tcsm.server")
 MSGPACK_TYPES = ("application/msgpack", "application/x-msgpack", "application/vnd.msgpack")
-ERRORS = {status: {"model": api.ErrorPublic} for status in (400, 401, 403, 404, 409, 413, 415, 422, 503)}
+ERRORS = {
+    status: {"model": api.ErrorPublic} for status in (400, 401, 403, 404, 409, 413, 415, 422, 503)
+}
 
 
 # ---------------------------------------------------------------------- encoding
@@ -62,8 +64,11 @@ def wants_msgpack(request: Request) -> bool:
 def answer(request: Request, body: Any, status_code: int = 200) -> Response:
     """Encode an answer (a pydantic model or a wire tree) as msgpack or JSON."""
     as_msgpack = wants_msgpack(request)
-    return Response(encode_answer(body, as_msgpack=as_msgpack), status_code=status_code,
-                    media_type="application/msgpack" if as_msgpack else "application/json")
+    return Response(
+        encode_answer(body, as_msgpack=as_msgpack),
+        status_code=status_code,
+        media_type="application/msgpack" if as_msgpack else "application/json",
+    )
 
 
 def error_response(status: int, message: str) -> JSONResponse:
@@ -100,6 +105,7 @@ class BodyLimit:
                 if received > self.limit:
                     raise HTTPException(413, message)
             return event
+
         return await self.app(scope, limited_receive, send)
 
 
@@ -113,15 +119,33 @@ class AuthFirst:
     def __init__(self, app, authority: Authority) -> None:
         self.app = app
         self.authority = authority
-        self.routes = [(op.method, re.compile("^" + re.escape(op.path).replace(r"\{map_id\}", "(?P<map_id>[^/]+)")
-                                              .replace(r"\{agent_id\}", "[^/]+") + "$"), op.scope)
-                       for op in OPERATIONS.values() if op.method is not None]
+        self.routes = [
+            (
+                op.method,
+                re.compile(
+                    "^"
+                    + re.escape(op.path)
+                    .replace(r"\{map_id\}", "(?P<map_id>[^/]+)")
+                    .replace(r"\{agent_id\}", "[^/]+")
+                    + "$"
+                ),
+                op.scope,
+            )
+            for op in OPERATIONS.values()
+            if op.method is not None
+        ]
 
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http" or not self.authority.enabled:
             return await self.app(scope, receive, send)
-        needed = next(((pattern.match(scope["path"]), op_scope) for method, pattern, op_scope in self.routes
-                       if method == scope["method"] and pattern.match(scope["path"])), None)
+        needed = next(
+            (
+                (pattern.match(scope["path"]), op_scope)
+                for method, pattern, op_scope in self.routes
+                if method == scope["method"] and pattern.match(scope["path"])
+            ),
+            None,
+        )
         if needed is None or needed[1] is None:
             return await self.app(scope, receive, send)
         match, op_scope = needed
@@ -133,7 +157,8 @@ class AuthFirst:
             response = error_response(error.status, error.message)
             if error.status == 401:
                 response.headers["WWW-Authenticate"] = "Bearer"
-            response.headers["Connection"] = "close"  # the body stays unread: no keep-alive after it
+            # the body stays unread: no keep-alive after it
+            response.headers["Connection"] = "close"
             return await response(scope, receive, send)
         return await self.app(scope, receive, send)
 
@@ -149,7 +174,8 @@ def host_name(header: str) -> str:
 class HostCheck:
     """ASGI middleware: 400 for a Host the server does not answer to (settings.accepted_hosts), so
     that a web page cannot reach a tokenless loopback server through a name of its own rebound to
-    127.0.0.1 (DNS rebinding). A request without Host (HTTP/1.0) comes from no browser; it passes."""
+    127.0.0.1 (DNS rebinding). A request without Host (HTTP/1.0) comes from no browser; it passes.
+    """
 
     def __init__(self, app, accepted: frozenset[str] | None) -> None:
         self.app = app
@@ -160,8 +186,10 @@ class HostCheck:
             return await self.app(scope, receive, send)
         host = next((v.decode("latin-1") for k, v in scope["headers"] if k == b"host"), None)
         if host is not None and host_name(host) not in self.accepted:
-            message = (f"this server does not answer to Host {host[:100]!r}; it answers to "
-                       f"{', '.join(sorted(self.accepted))} (setting allowed_hosts)")
+            message = (
+                f"this server does not answer to Host {host[:100]!r}; it answers to "
+                f"{', '.join(sorted(self.accepted))} (setting allowed_hosts)"
+            )
             return await error_response(400, message)(scope, receive, send)
         return await self.app(scope, receive, send)
 
@@ -196,15 +224,20 @@ async def decode_body(request: Request, what: str) -> Any:
     other requests meanwhile."""
     media = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if media not in MSGPACK_TYPES and media != "application/json":
-        raise ServiceError(f"{what} must be sent as application/msgpack or application/json, "
-                           f"not {media or 'no content type'!r}", 415)
+        raise ServiceError(
+            f"{what} must be sent as application/msgpack or application/json, "
+            f"not {media or 'no content type'!r}",
+            415,
+        )
     body = await request.body()
     form = "msgpack" if media in MSGPACK_TYPES else "json"
     try:
         return await run_in_threadpool(request.app.state.service.decode_body, body, form)
     except CodecError as error:
         kind = "JSON" if media == "application/json" else "msgpack"
-        raise ServiceError(f"the body is not a valid {kind} {what.split(' ', 1)[1]}: {error}", 400) from None
+        raise ServiceError(
+            f"the body is not a valid {kind} {what.split(' ', 1)[1]}: {error}", 400
+        ) from None
 
 
 class JsonOffTheLoop(APIRoute):
@@ -217,22 +250,36 @@ class JsonOffTheLoop(APIRoute):
         handler = super().get_route_handler()
 
         async def parse_off_the_loop(request: Request) -> Response:
-            media = request.headers.get("content-type", "application/json").split(";")[0].strip().lower()
-            if self.body_field is not None and (media == "application/json" or media.endswith("+json")):
+            media = (
+                request.headers.get("content-type", "application/json")
+                .split(";")[0]
+                .strip()
+                .lower()
+            )
+            if self.body_field is not None and (
+                media == "application/json" or media.endswith("+json")
+            ):
                 body = await request.body()
                 if body:
                     request.app.state.service.check_json_body(body)
-                    with contextlib.suppress(ValueError, RecursionError):  # FastAPI parses it again and says why
+                    # FastAPI parses it again and says why
+                    with contextlib.suppress(ValueError, RecursionError):
                         request._json = await run_in_threadpool(json.loads, body)
             return await handler(request)
+
         return parse_off_the_loop
 
 
 def body_schema(model: type[BaseModel], description: str) -> dict:
     """OpenAPI for a body read by hand, in msgpack or JSON."""
     schema = model.model_json_schema()
-    return {"requestBody": {"required": True, "description": description,
-                            "content": {t: {"schema": schema} for t in ("application/json", "application/msgpack")}}}
+    return {
+        "requestBody": {
+            "required": True,
+            "description": description,
+            "content": {t: {"schema": schema} for t in ("application/json", "application/msgpack")},
+        }
+    }
 
 
 # ---------------------------------------------------------------------- dependencies
@@ -240,8 +287,9 @@ def get_service(request: Request) -> MapService:
     return request.app.state.service
 
 
-def get_caller(request: Request, authorization: Annotated[str | None, Header(include_in_schema=False)] = None
-               ) -> Token | None:
+def get_caller(
+    request: Request, authorization: Annotated[str | None, Header(include_in_schema=False)] = None
+) -> Token | None:
     return request.app.state.authority.identify(authorization)
 
 
@@ -251,6 +299,7 @@ CallerDep = Annotated[Token | None, Depends(get_caller)]
 
 def allowed(scope: str):
     """A dependency: the path's map id is valid and the caller may use `scope` on it."""
+
     def check(request: Request, map_id: str, caller: CallerDep) -> str:
         try:
             api.check_id(map_id)
@@ -258,6 +307,7 @@ def allowed(scope: str):
             raise ServiceError(str(error), 422) from None
         request.app.state.authority.check(caller, scope, map_id)
         return map_id
+
     return check
 
 
@@ -267,11 +317,18 @@ AdminMap = Annotated[str, Depends(allowed("admin"))]
 
 
 # ---------------------------------------------------------------------- routes
-maps_router = APIRouter(prefix="/v1/maps", tags=["maps"], responses=ERRORS, route_class=JsonOffTheLoop)
-observations_router = APIRouter(prefix="/v1/maps/{map_id}", tags=["observations"], responses=ERRORS,
-                                route_class=JsonOffTheLoop)
-queries_router = APIRouter(prefix="/v1/maps/{map_id}", tags=["queries"], responses=ERRORS, route_class=JsonOffTheLoop)
-agents_router = APIRouter(prefix="/v1/maps/{map_id}", tags=["agents"], responses=ERRORS, route_class=JsonOffTheLoop)
+maps_router = APIRouter(
+    prefix="/v1/maps", tags=["maps"], responses=ERRORS, route_class=JsonOffTheLoop
+)
+observations_router = APIRouter(
+    prefix="/v1/maps/{map_id}", tags=["observations"], responses=ERRORS, route_class=JsonOffTheLoop
+)
+queries_router = APIRouter(
+    prefix="/v1/maps/{map_id}", tags=["queries"], responses=ERRORS, route_class=JsonOffTheLoop
+)
+agents_router = APIRouter(
+    prefix="/v1/maps/{map_id}", tags=["agents"], responses=ERRORS, route_class=JsonOffTheLoop
+)
 
 
 @route(maps_router, "create_map")
@@ -324,14 +381,23 @@ WIRE_MODELS = (api.FrameObservation, api.VoxelsObservation)
 OBSERVATION_BODY = {
     "requestBody": {
         "required": True,
-        "description": "A frame or a voxel observation (docs/MAP.md, Wire format), as msgpack (arrays' data as "
-                       "raw bytes) or JSON (arrays' data as base64).",
-        "content": {t: {"schema": {
-            "oneOf": [{"$ref": f"#/components/schemas/{m.__name__}"} for m in WIRE_MODELS],
-            "discriminator": {"propertyName": "kind", "mapping": {
-                "frame": "#/components/schemas/FrameObservation",
-                "voxels": "#/components/schemas/VoxelsObservation"}}}}
-            for t in ("application/msgpack", "application/json")},
+        "description": "A frame or a voxel observation (docs/MAP.md, Wire format), as msgpack "
+        "(arrays' data as raw bytes) or JSON (arrays' data as base64).",
+        "content": {
+            t: {
+                "schema": {
+                    "oneOf": [{"$ref": f"#/components/schemas/{m.__name__}"} for m in WIRE_MODELS],
+                    "discriminator": {
+                        "propertyName": "kind",
+                        "mapping": {
+                            "frame": "#/components/schemas/FrameObservation",
+                            "voxels": "#/components/schemas/VoxelsObservation",
+                        },
+                    },
+                }
+            }
+            for t in ("application/msgpack", "application/json")
+        },
     }
 }
 
@@ -342,30 +408,44 @@ def openapi_description(app: FastAPI) -> dict:
     second form of every answer (sent when the request's Accept asks for it)."""
     if app.openapi_schema:
         return app.openapi_schema
-    schema = get_openapi(title=app.title, version=app.version, description=app.description, routes=app.routes)
-    _, definitions = models_json_schema([(m, "validation") for m in WIRE_MODELS],
-                                        ref_template="#/components/schemas/{model}")
+    schema = get_openapi(
+        title=app.title, version=app.version, description=app.description, routes=app.routes
+    )
+    _, definitions = models_json_schema(
+        [(m, "validation") for m in WIRE_MODELS], ref_template="#/components/schemas/{model}"
+    )
     components = schema.setdefault("components", {})
     components.setdefault("schemas", {}).update(definitions["$defs"])
-    components["securitySchemes"] = {"bearer": {
-        "type": "http", "scheme": "bearer",
-        "description": "an access token of the server's tokens file (docs/SERVER.md: Access); none without one"}}
+    components["securitySchemes"] = {
+        "bearer": {
+            "type": "http",
+            "scheme": "bearer",
+            "description": "an access token of the server's tokens file (docs/SERVER.md: Access); "
+            "none without one",
+        }
+    }
     schema["security"] = [{}, {"bearer": []}]
     for item in schema["paths"].values():
         for operation in item.values():
             for code, response in operation.get("responses", {}).items():
                 content = response.get("content", {})
                 if code.startswith("2") and "application/json" in content:
-                    content.setdefault("application/msgpack", {
-                        "schema": content["application/json"].get("schema", {}),
-                        "example": "the same answer as msgpack (arrays' data as raw bytes), with Accept: "
-                                   "application/msgpack"})
+                    content.setdefault(
+                        "application/msgpack",
+                        {
+                            "schema": content["application/json"].get("schema", {}),
+                            "example": "the same answer as msgpack (arrays' data as raw bytes), "
+                            "with Accept: application/msgpack",
+                        },
+                    )
     app.openapi_schema = schema
     return schema
 
 
 @route(observations_router, "ingest", openapi_extra=OBSERVATION_BODY)
-async def post_observation(request: Request, map_id: WriteMap, service: ServiceDep, caller: CallerDep):
+async def post_observation(
+    request: Request, map_id: WriteMap, service: ServiceDep, caller: CallerDep
+):
     """Ingest a frame or voxel observation; answers with its seq once it is durable. Retrying
     with the same (agent_id, agent_seq) is harmless: the answer says duplicate."""
     received = time.perf_counter()
@@ -379,9 +459,10 @@ async def post_observation(request: Request, map_id: WriteMap, service: ServiceD
     metrics.observed(map_id, time.perf_counter() - started, ack.duplicate)
     response = answer(request, ack)
     # Where the time went, for the browser's and the bench's eyes (W3C Server-Timing).
-    response.headers["Server-Timing"] = (f"receive;dur={(started - received) * 1e3:.2f}, "
-                                         f"reduce;dur={timing.reduce_s * 1e3:.2f}, "
-                                         f"commit;dur={timing.commit_s * 1e3:.2f}")
+    response.headers["Server-Timing"] = (
+        f"receive;dur={(started - received) * 1e3:.2f}, reduce;dur={timing.reduce_s * 1e3:.2f}, "
+        f"commit;dur={timing.commit_s * 1e3:.2f}"
+    )
     return response
 
 
@@ -400,8 +481,12 @@ def post_labels(request: Request, map_id: WriteMap, names: api.LabelsCreate, ser
 
 
 @route(observations_router, "retire_label")
-def delete_label(request: Request, map_id: AdminMap, service: ServiceDep,
-                 query: Annotated[api.RetireLabelQuery, Query()]):
+def delete_label(
+    request: Request,
+    map_id: AdminMap,
+    service: ServiceDep,
+    query: Annotated[api.RetireLabelQuery, Query()],
+):
     """Retire a label no voxel holds as its label (409 if some do): its name is forgotten and its
     class id never given again; the labels that remain.
 
@@ -411,7 +496,12 @@ def delete_label(request: Request, map_id: AdminMap, service: ServiceDep,
 
 
 @route(queries_router, "voxels")
-def get_voxels(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.VoxelsQuery, Query()]):
+def get_voxels(
+    request: Request,
+    map_id: ReadMap,
+    service: ServiceDep,
+    query: Annotated[api.VoxelsQuery, Query()],
+):
     """Voxels in a box, of a label, above a confidence or changed after a seq (bounded in size).
 
     Voxels filtered by `box=x0,y0,z0,x1,y1,z1`, `label`, `min_confidence`, `since_seq` (with it,
@@ -422,14 +512,23 @@ def get_voxels(request: Request, map_id: ReadMap, service: ServiceDep, query: An
 
 
 @route(queries_router, "voxel")
-def get_voxel(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.VoxelQuery, Query()]):
+def get_voxel(
+    request: Request,
+    map_id: ReadMap,
+    service: ServiceDep,
+    query: Annotated[api.VoxelQuery, Query()],
+):
     """The full class -> confidence dictionary of the voxel holding the point (x, y, z)."""
     return answer(request, service.voxel(map_id, (query.x, query.y, query.z)))
 
 
 @route(queries_router, "semantic")
-def get_semantic(request: Request, map_id: ReadMap, service: ServiceDep,
-                 query: Annotated[api.SemanticQuery, Query()]):
+def get_semantic(
+    request: Request,
+    map_id: ReadMap,
+    service: ServiceDep,
+    query: Annotated[api.SemanticQuery, Query()],
+):
     """The semantic point cloud of one class: voxel centres and confidences.
 
     `?label=`: the semantic point cloud (`points_W`, `confidence`, `index`), with `min_confidence`,
@@ -438,7 +537,12 @@ def get_semantic(request: Request, map_id: ReadMap, service: ServiceDep,
 
 
 @route(queries_router, "objects")
-def get_objects(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.ObjectsQuery, Query()]):
+def get_objects(
+    request: Request,
+    map_id: ReadMap,
+    service: ServiceDep,
+    query: Annotated[api.ObjectsQuery, Query()],
+):
     """Objects (connected components of one class) as the map is now, optionally near a point.
 
     Objects as the map is now: connected components of one class with centroid, box, confidences,
@@ -455,7 +559,12 @@ def get_objects(request: Request, map_id: ReadMap, service: ServiceDep, query: A
 
 
 @route(queries_router, "nearest")
-def get_nearest(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.NearestQuery, Query()]):
+def get_nearest(
+    request: Request,
+    map_id: ReadMap,
+    service: ServiceDep,
+    query: Annotated[api.NearestQuery, Query()],
+):
     """The objects of a class nearest a point: by the walk over the navigable layer where there is
     one, else by the straight line.
 
@@ -470,7 +579,12 @@ def get_nearest(request: Request, map_id: ReadMap, service: ServiceDep, query: A
 
 
 @route(queries_router, "layers")
-def get_layers(request: Request, map_id: ReadMap, service: ServiceDep, query: Annotated[api.LayersQuery, Query()]):
+def get_layers(
+    request: Request,
+    map_id: ReadMap,
+    service: ServiceDep,
+    query: Annotated[api.LayersQuery, Query()],
+):
     """The planner's bird's-eye layers for a box: navigable, obstacle, wall, frontier, explored.
 
     Bird's-eye grids for `box=x0,y0,x1,y1`: `navigable`, `obstacle`, `wall`, `frontier`, `explored`,
@@ -481,8 +595,15 @@ def get_layers(request: Request, map_id: ReadMap, service: ServiceDep, query: An
     return answer(request, service.layers(map_id, query))
 
 
-@route(queries_router, "los", openapi_extra=body_schema(api.LosRequest, "A line-of-sight request, as JSON or as "
-                                                         "msgpack (where origins and targets may be (N, 2|3) arrays)."))
+@route(
+    queries_router,
+    "los",
+    openapi_extra=body_schema(
+        api.LosRequest,
+        "A line-of-sight request, as JSON or as "
+        "msgpack (where origins and targets may be (N, 2|3) arrays).",
+    ),
+)
 async def post_los(request: Request, map_id: ReadMap, service: ServiceDep):
     """Line of sight: pairwise (origins x targets) or the viewshed of targets (BLOS's proxy region).
 
@@ -493,7 +614,9 @@ async def post_los(request: Request, map_id: ReadMap, service: ServiceDep):
     walks' cost (pairs x cells across, or viewshed rays x range cells) is checked before they run:
     beyond 2e8 cell steps a 422 says to ask for less."""
     tree = await decode_body(request, "a line-of-sight request")
-    return answer(request, await run_in_threadpool(service.los, map_id, read_body(OPERATIONS["los"], tree)))
+    return answer(
+        request, await run_in_threadpool(service.los, map_id, read_body(OPERATIONS["los"], tree))
+    )
 
 
 @route(queries_router, "export", responses={200: {"content": {"application/octet-stream": {}}}})
@@ -507,14 +630,24 @@ def export_map(map_id: ReadMap, service: ServiceDep, query: Annotated[api.Export
     except BaseException:
         shutil.rmtree(directory, ignore_errors=True)
         raise
-    return FileResponse(path, filename=f"{map_id}.{query.format}", media_type="application/octet-stream",
-                        headers={"X-TCSM-Seq": str(seq)},
-                        background=BackgroundTask(shutil.rmtree, directory, ignore_errors=True))
+    return FileResponse(
+        path,
+        filename=f"{map_id}.{query.format}",
+        media_type="application/octet-stream",
+        headers={"X-TCSM-Seq": str(seq)},
+        background=BackgroundTask(shutil.rmtree, directory, ignore_errors=True),
+    )
 
 
 @route(agents_router, "pose")
-def post_pose(request: Request, map_id: WriteMap, agent_id: str, pose: api.PoseCreate, service: ServiceDep,
-              caller: CallerDep):
+def post_pose(
+    request: Request,
+    map_id: WriteMap,
+    agent_id: str,
+    pose: api.PoseCreate,
+    service: ServiceDep,
+    caller: CallerDep,
+):
     """An agent's pose heartbeat (kept in memory, saved at checkpoints).
 
     A pose heartbeat: `{T_W_S}` (4x4) or `{translation, quaternion_xyzw}`, `stamp_s`."""
@@ -540,8 +673,15 @@ def healthz(request: Request, service: ServiceDep):
     """Liveness: the server is up and its store answers (no token needed).
 
     Liveness."""
-    return answer(request, api.Health(status="ok", maps=len(service.map_ids()), version=version("tcsm"),
-                                      server_key=service.signer.public_key))
+    return answer(
+        request,
+        api.Health(
+            status="ok",
+            maps=len(service.map_ids()),
+            version=version("tcsm"),
+            server_key=service.signer.public_key,
+        ),
+    )
 
 
 @route(health_router, "metrics", responses={200: {"content": {"text/plain": {}}}})
@@ -554,15 +694,21 @@ def metrics(request: Request, caller: CallerDep):
     `tcsm_observations_total`."""
     request.app.state.authority.check(caller, "read")
     metrics: Metrics = request.app.state.metrics
-    return Response(metrics.exposition(None if caller is None else caller.covers), media_type=CONTENT_TYPE_LATEST)
+    return Response(
+        metrics.exposition(None if caller is None else caller.covers),
+        media_type=CONTENT_TYPE_LATEST,
+    )
 
 
 # ---------------------------------------------------------------------- the app
 def open_store(settings: ServerSettings) -> Store:
     """The store of settings.db, claimed for this process (DatabaseInUse if another holds it)."""
-    return Store(settings.db, synchronous=settings.synchronous,
-                 checkpoint_every_observations=settings.checkpoint_every_observations,
-                 checkpoint_every_s=settings.checkpoint_every_s)
+    return Store(
+        settings.db,
+        synchronous=settings.synchronous,
+        checkpoint_every_observations=settings.checkpoint_every_observations,
+        checkpoint_every_s=settings.checkpoint_every_s,
+    )
 
 
 def create_app(settings: ServerSettings | None = None) -> FastAPI:
@@ -577,17 +723,24 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
         # compile the kernels inside it (16 s here; tcsm.server.warmup).
         warm_s = warm_kernels()
         if warm_s > 2.0:
-            log.warning("compiled the map's kernels in %.1f s before serving (the first start after an install; "
-                        "numba caches them)", warm_s)
+            log.warning(
+                "compiled the map's kernels in %.1f s before serving (the first start after an "
+                "install; numba caches them)",
+                warm_s,
+            )
         store = getattr(app.state, "store", None) or open_store(settings)
         app.state.store = store
-        app.state.service = MapService(store, max_query_voxels=settings.max_query_voxels,
-                                       ingest_timeout_s=settings.ingest_timeout_s,
-                                       max_body_bytes=settings.max_body_bytes,
-                                       max_body_elements=settings.max_body_elements, max_maps=settings.max_maps,
-                                       max_labels=settings.max_labels,
-                                       max_voxels_in_flight=settings.max_voxels_in_flight,
-                                       admission_wait_s=settings.admission_wait_s)
+        app.state.service = MapService(
+            store,
+            max_query_voxels=settings.max_query_voxels,
+            ingest_timeout_s=settings.ingest_timeout_s,
+            max_body_bytes=settings.max_body_bytes,
+            max_body_elements=settings.max_body_elements,
+            max_maps=settings.max_maps,
+            max_labels=settings.max_labels,
+            max_voxels_in_flight=settings.max_voxels_in_flight,
+            admission_wait_s=settings.admission_wait_s,
+        )
         app.state.metrics = Metrics(store)
         app.state.events = EventHub()
         store.add_listener(app.state.events.applied)
@@ -607,13 +760,25 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
             log.info("checkpointed every map and closed %s", settings.db)
 
     # /docs and /redoc are tcsm.server.dashboard's pages, on packaged assets (FastAPI's use a CDN).
-    app = FastAPI(title="tcsm", version=version("tcsm"), lifespan=lifespan, docs_url=None, redoc_url=None,
-                  description="Persistent shared semantic memory for embodied agents: a Temporally Consistent "
-                              "Semantic Map per environment, over HTTP.")
+    app = FastAPI(
+        title="tcsm",
+        version=version("tcsm"),
+        lifespan=lifespan,
+        docs_url=None,
+        redoc_url=None,
+        description="Persistent shared semantic memory for embodied agents: a Temporally "
+        "Consistent Semantic Map per environment, over HTTP.",
+    )
     app.state.settings = settings
     app.state.authority = Authority(tokens)
-    for router in (maps_router, observations_router, queries_router, agents_router, health_router,
-                   page_router(get_service, allowed, answer, ERRORS)):
+    for router in (
+        maps_router,
+        observations_router,
+        queries_router,
+        agents_router,
+        health_router,
+        page_router(get_service, allowed, answer, ERRORS),
+    ):
         app.include_router(router)
 
     @app.exception_handler(ServiceError)
@@ -633,7 +798,9 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
                 if candidate.matches(request.scope)[0] != Match.NONE:
                     methods |= getattr(candidate, "methods", set())
             headers["Allow"] = ", ".join(sorted(methods))
-        return JSONResponse({"detail": error.detail}, status_code=error.status_code, headers=headers)
+        return JSONResponse(
+            {"detail": error.detail}, status_code=error.status_code, headers=headers
+        )
 
     @app.exception_handler(AuthError)
     async def auth_error(_request, error: AuthError):
@@ -650,7 +817,7 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
     app.openapi = lambda: openapi_description(app)
     app.add_middleware(RequestTimer, owner=app)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
-    app.add_middleware(AuthFirst, authority=app.state.authority)  # before the body is read, or its limit
+    # before the body is read, or its limit
+    app.add_middleware(AuthFirst, authority=app.state.authority)
     app.add_middleware(HostCheck, accepted=settings.accepted_hosts)
     return app
-

@@ -2,22 +2,19 @@
 
 A tokens file is TOML with one `[[token]]` table per token:
 
-    [[token]]
-    name = "robot-1"            # who it is, for logs
-    secret = "a long random string"
-    scopes = ["read", "write"]  # read: queries; write: observations and poses; admin: create/delete maps
-    maps = ["home", "lab-*"]    # shell-style globs of the map ids it covers
-    agent = "robot-1"           # optional: its writes must carry this agent_id
+    [[token]] name = "robot-1"            # who it is, for logs secret = "a long random string"
+    scopes = ["read", "write"]  # read: queries; write: observations and poses; admin: create/delete
+    maps maps = ["home", "lab-*"]    # shell-style globs of the map ids it covers agent = "robot-1"
+    # optional: its writes must carry this agent_id
 
 `admin` includes `write` and `read`; `write` does not include `read`. Missing or unknown token:
 401. A valid token without the scope or the map: 403. A write whose agent_id is not the token's
-agent (when the token names one): 403.
+  agent (when the token names one): 403.
 
 The credential is `Bearer <secret>` on both transports: REST's `Authorization` header, and on the
 zenoh bus the attachment of every query and put. What each operation needs is its `scope` in the
 operation table (`tcsm.schemas.operations`), and both transports check it with `Authority`, so a
-refusal has the same status and words on both.
-"""
+refusal has the same status and words on both."""
 
 from __future__ import annotations
 
@@ -82,11 +79,21 @@ def load_tokens(path: Path) -> list[Token]:
             raise ValueError(f"{where}: scopes must be a non-empty list of {', '.join(SCOPES)}")
         maps = table.get("maps", [])
         if not isinstance(maps, list) or not maps or not all(isinstance(m, str) for m in maps):
-            raise ValueError(f"{where}: maps must be a non-empty list of map id globs (\"*\" for all)")
+            raise ValueError(
+                f'{where}: maps must be a non-empty list of map id globs ("*" for all)'
+            )
         agent = table.get("agent")
         if agent is not None and not isinstance(agent, str):
             raise ValueError(f"{where}: agent must be a string")
-        tokens.append(Token(str(table.get("name", f"token-{n + 1}")), secret, frozenset(scopes), tuple(maps), agent))
+        tokens.append(
+            Token(
+                str(table.get("name", f"token-{n + 1}")),
+                secret,
+                frozenset(scopes),
+                tuple(maps),
+                agent,
+            )
+        )
     return tokens
 
 
@@ -107,9 +114,12 @@ class Authority:
         if isinstance(authorization, bytes):
             authorization = authorization.decode("utf-8", "replace")
         if not authorization or not authorization.startswith("Bearer "):
-            raise AuthError(401, "this server needs a token: send 'Bearer <token>' as the Authorization header "
-                                 "(REST) or as the attachment of the query or put (zenoh)")
-        secret = authorization[len("Bearer "):].strip().encode()
+            raise AuthError(
+                401,
+                "this server needs a token: send 'Bearer <token>' as the Authorization header "
+                "(REST) or as the attachment of the query or put (zenoh)",
+            )
+        secret = authorization[len("Bearer ") :].strip().encode()
         found = None
         for token in self.tokens:  # compare with every token, in constant time each
             if hmac.compare_digest(token.secret.encode(), secret):
@@ -128,4 +138,6 @@ class Authority:
 
     def check_agent(self, token: Token | None, agent_id: str) -> None:
         if token is not None and token.agent is not None and agent_id != token.agent:
-            raise AuthError(403, f"token {token.name!r} writes as agent {token.agent!r}, not {agent_id!r}")
+            raise AuthError(
+                403, f"token {token.name!r} writes as agent {token.agent!r}, not {agent_id!r}"
+            )

@@ -1,37 +1,35 @@
 """The zenoh bus of `tcsm serve`: observations in, deltas out, every REST query as a queryable.
 
-docs/ARCHITECTURE.md "Zenoh key space" (keys built in `tcsm.schemas.keys`). The server's session runs
-in router mode, so agents connect to it with no other process. zenoh callbacks only put work on
+docs/ARCHITECTURE.md "Zenoh key space" (keys built in `tcsm.schemas.keys`). The server's session
+runs in router mode, so agents connect to it with no other process. zenoh callbacks only put work on
 a queue (ingests, puts and acknowledged, in one of their own, so that no query delays them); worker
-threads decode, call the same MapService as REST and reply, so both transports
-give the same answers and the same error messages: each query key is an operation of the table
+threads decode, call the same MapService as REST and reply, so both transports give the same answers
+and the same error messages: each query key is an operation of the table
 (`tcsm.schemas.operations`), answered by its entry in `HANDLERS`, with the selector's parameters
-read into the operation's model as REST reads its query string. A server declares its
-queryables and subscribers only for the maps it owns (`maps` patterns), so several servers share
-one network and every put and query reaches the owner; a query for a map nobody owns gets no
-reply at once.
+read into the operation's model as REST reads its query string. A server declares its queryables and
+subscribers only for the maps it owns (`maps` patterns), so several servers share one network and
+every put and query reaches the owner; a query for a map nobody owns gets no reply at once.
 
-Access: with tokens configured (`tokens_file`), the router authenticates every session with a
-token and its access control, generated from the tokens file (`bus_security`, `access_rules`),
-decides subscriptions, puts and liveliness, which carry no credential; only the server may
-declare queryables, reply or publish deltas. Every query carries its credential as its zenoh
-attachment, `Bearer <secret>` (the value of REST's Authorization header), checked by the same
-`Authority` against the operation's scope (`tcsm.schemas.operations`) before its payload is
-decoded; a refused query gets REST's status and message. The tokens file is the one access system:
-a zenoh config file brings the transport (TLS, mutual TLS, endpoints), and with tokens one with its
-own users or access control is refused (`own_security`). A server with tokens publishes deltas only
-when told to (`zenoh_deltas`). Without tokens, `tcsm serve` refuses to listen beyond loopback
-unless `insecure` is set, as for REST (`check_session`).
+Access: with tokens configured (`tokens_file`), the router authenticates every session with a token
+and its access control, generated from the tokens file (`bus_security`, `access_rules`), decides
+subscriptions, puts and liveliness, which carry no credential; only the server may declare
+queryables, reply or publish deltas. Every query carries its credential as its zenoh attachment,
+`Bearer <secret>` (the value of REST's Authorization header), checked by the same `Authority`
+against the operation's scope (`tcsm.schemas.operations`) before its payload is decoded; a refused
+query gets REST's status and message. The tokens file is the one access system: a zenoh config file
+brings the transport (TLS, mutual TLS, endpoints), and with tokens one with its own users or access
+control is refused (`own_security`). A server with tokens publishes deltas only when told to
+(`zenoh_deltas`). Without tokens, `tcsm serve` refuses to listen beyond loopback unless `insecure`
+is set, as for REST (`check_session`).
 
-Replies are JSON for answers without arrays and msgpack for answers with arrays, unless the
-query says `accept=json` or `accept=msgpack`; errors are `reply_err` with the JSON
-`{"status": <HTTP status>, "detail": <the REST message>}`.
+Replies are JSON for answers without arrays and msgpack for answers with arrays, unless the query
+says `accept=json` or `accept=msgpack`; errors are `reply_err` with the JSON `{"status": <HTTP
+status>, "detail": <the REST message>}`.
 
-Deltas: after the writer applies observations, a publisher thread sends, per map, the voxels
-changed since its last delta (`voxels(since_seq=last)` with the seq, read together under the
-map's lock) with `seq_from..seq_to`. While one delta is being sent, later changes wait and go out
-together in the next: under load deltas coalesce instead of queueing without bound.
-"""
+Deltas: after the writer applies observations, a publisher thread sends, per map, the voxels changed
+since its last delta (`voxels(since_seq=last)` with the seq, read together under the map's lock)
+with `seq_from..seq_to`. While one delta is being sent, later changes wait and go out together in
+the next: under load deltas coalesce instead of queueing without bound."""
 
 from __future__ import annotations
 
@@ -65,23 +63,34 @@ from tcsm.server.settings import ServerSettings, is_loopback_host
 log = logging.getLogger("tcsm.bus")
 DEFAULT_ENDPOINT = DEFAULT_SERVER_ENDPOINT
 WORKERS = 4  # answer queries
-INGEST_WORKERS = 2  # take observations and poses (puts and acknowledged ingests), apart from queries
+# take observations and poses (puts and acknowledged ingests), apart from queries
+INGEST_WORKERS = 2
 MAX_PENDING_SAMPLES = 256  # best-effort observations waiting beyond this are dropped (and counted)
 JSON = zenoh.Encoding.APPLICATION_JSON
 MSGPACK = zenoh.Encoding("application/msgpack")
 MAX_NONCE_CHARS = 64
 
 
-def session_config(settings: ServerSettings, security: dict[str, Any] | None = None) -> zenoh.Config:
+def session_config(
+    settings: ServerSettings, security: dict[str, Any] | None = None
+) -> zenoh.Config:
     """The server's session config: the JSON5 file if given, then router mode and the endpoints
     (without either, the default endpoint), then the bus's security (`bus_security`) if any."""
     listen = settings.zenoh_listen or ([] if settings.zenoh_config else [DEFAULT_ENDPOINT])
-    limits = {"transport/unicast/max_sessions": settings.max_bus_sessions,
-              # Shared memory off: tcsm's payloads are plain bytes, which never travel by it, and a
-              # router with it on stops accepting sessions after about 350 (zenoh 1.x), whoever opens them.
-              "transport/shared_memory/enabled": False}
-    return zenoh_config("router", listen=listen, connect=settings.zenoh_connect, file=settings.zenoh_config,
-                        settings={**limits, **(security or {})})
+    limits = {
+        "transport/unicast/max_sessions": settings.max_bus_sessions,
+        # Shared memory off: tcsm's payloads are plain bytes, which never travel by it, and a
+        # router with it on stops accepting sessions after about 350 (zenoh 1.x), whoever
+        # opens them.
+        "transport/shared_memory/enabled": False,
+    }
+    return zenoh_config(
+        "router",
+        listen=listen,
+        connect=settings.zenoh_connect,
+        file=settings.zenoh_config,
+        settings={**limits, **(security or {})},
+    )
 
 
 def own_security(settings: ServerSettings) -> list[str]:
@@ -102,7 +111,13 @@ def own_security(settings: ServerSettings) -> list[str]:
 
 
 def _rule(rule_id: str, flow: str, messages: list[str], key_exprs: list[str]) -> dict[str, Any]:
-    return {"id": rule_id, "permission": "allow", "flows": [flow], "messages": messages, "key_exprs": key_exprs}
+    return {
+        "id": rule_id,
+        "permission": "allow",
+        "flows": [flow],
+        "messages": messages,
+        "key_exprs": key_exprs,
+    }
 
 
 def access_rules(token: Token, n: int) -> list[dict[str, Any]]:
@@ -116,8 +131,14 @@ def access_rules(token: Token, n: int) -> list[dict[str, Any]]:
     mine = [keys.token_keys(keys.map_pattern(pattern), agent) for pattern in token.maps]
     asked = [keys.EVERYTHING, keys.MAPS]
     rules = [
-        # every token: find the servers (liveliness), list the maps, and get the replies to its queries
-        _rule(f"{n}-find", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], [keys.SERVERS]),
+        # every token: find the servers (liveliness), list the maps, and get the replies to its
+        # queries
+        _rule(
+            f"{n}-find",
+            "ingress",
+            ["declare_liveliness_subscriber", "liveliness_query"],
+            [keys.SERVERS],
+        ),
         _rule(f"{n}-servers", "egress", ["liveliness_token"], [keys.SERVERS]),
         _rule(f"{n}-ask", "ingress", ["query"], asked),
         _rule(f"{n}-replies", "egress", ["reply"], asked),
@@ -128,12 +149,22 @@ def access_rules(token: Token, n: int) -> list[dict[str, Any]]:
         rules += [
             _rule(f"{n}-follow", "ingress", ["declare_subscriber"], followed),
             _rule(f"{n}-followed", "egress", ["put"], followed),
-            _rule(f"{n}-agents", "ingress", ["declare_liveliness_subscriber", "liveliness_query"], alive),
+            _rule(
+                f"{n}-agents",
+                "ingress",
+                ["declare_liveliness_subscriber", "liveliness_query"],
+                alive,
+            ),
             _rule(f"{n}-agents-seen", "egress", ["liveliness_token"], alive),
         ]
     if token.allows("write"):
         rules += [
-            _rule(f"{n}-put", "ingress", ["put"], [k[what] for k in mine for what in ("observations_of", "pose_of")]),
+            _rule(
+                f"{n}-put",
+                "ingress",
+                ["put"],
+                [k[what] for k in mine for what in ("observations_of", "pose_of")],
+            ),
             _rule(f"{n}-alive", "ingress", ["liveliness_token"], [k["alive_of"] for k in mine]),
         ]
     return rules
@@ -160,10 +191,18 @@ def bus_security(tokens: list[Token], folder: Path) -> dict[str, Any]:
         # The router's own credentials, unused: zenoh's user-password authenticates only the side
         # that connects, so a router that connects to another has no subject for that link and
         # denies it; servers with tokens are not yet one bus (docs/ARCHITECTURE.md, Access).
-        "transport/auth/usrpwd": {"user": "tcsm-server", "password": secrets.token_hex(16),
-                                  "dictionary_file": str(dictionary)},
-        "access_control": {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-                           "policies": policies},
+        "transport/auth/usrpwd": {
+            "user": "tcsm-server",
+            "password": secrets.token_hex(16),
+            "dictionary_file": str(dictionary),
+        },
+        "access_control": {
+            "enabled": True,
+            "default_permission": "deny",
+            "rules": rules,
+            "subjects": subjects,
+            "policies": policies,
+        },
     }
 
 
@@ -180,7 +219,8 @@ def session_endpoints(settings: ServerSettings) -> tuple[list[str], list[str]]:
 
 
 def endpoint_is_loopback(endpoint: str) -> bool:
-    """`tcp/127.0.0.1:7447`, `tls/[::1]:7447`, `tcp/localhost:7447`, a unix socket: only this machine."""
+    """`tcp/127.0.0.1:7447`, `tls/[::1]:7447`, `tcp/localhost:7447`, a unix socket: only this
+    machine."""
     protocol, _, address = endpoint.partition("/")
     if protocol.startswith("unix"):
         return True
@@ -199,22 +239,29 @@ def check_session(settings: ServerSettings) -> None:
     listen = _endpoints(config, "listen/endpoints")
     exposed = [e for e in listen if not endpoint_is_loopback(e)]
     if exposed and settings.tokens_file is None and not settings.insecure:
-        raise ValueError(f"refusing to listen for zenoh on {', '.join(exposed)}, which is not loopback, without "
-                         "access tokens: give --tokens-file FILE (see docs/SERVER.md, Access), listen on "
-                         "loopback (--zenoh-listen tcp/127.0.0.1:7447), or --insecure to let anyone who can "
-                         "reach it read and write every map")
+        raise ValueError(
+            f"refusing to listen for zenoh on {', '.join(exposed)}, which is not loopback, without "
+            "access tokens: give --tokens-file FILE (see docs/SERVER.md, Access), listen on "
+            "loopback (--zenoh-listen tcp/127.0.0.1:7447), or --insecure to let anyone who can "
+            "reach it read and write every map"
+        )
     if settings.tokens_file is not None and (sections := own_security(settings)):
-        raise ValueError(f"the zenoh config {settings.zenoh_config} has its own {' and '.join(sections)}: with a "
-                         "tokens file, tcsm serve generates the bus's users and access control from the tokens "
-                         "(docs/SERVER.md, Access); remove those sections and keep the file for the transport (TLS, "
-                         "endpoints)")
+        raise ValueError(
+            f"the zenoh config {settings.zenoh_config} has its own {' and '.join(sections)}: with "
+            "a "
+            "tokens file, tcsm serve generates the bus's users and access control from the tokens "
+            "(docs/SERVER.md, Access); remove those sections and keep the file for the transport "
+            "(TLS, endpoints)"
+        )
     allowed = json.loads(config.get_json("transport/link/protocols") or "null")
     if allowed:
         for endpoint in listen + _endpoints(config, "connect/endpoints"):
             if endpoint.partition("/")[0] not in allowed:
-                raise ValueError(f"zenoh endpoint {endpoint} uses a protocol the zenoh config "
-                                 f"{settings.zenoh_config} does not allow (transport/link/protocols: "
-                                 f"{', '.join(allowed)}); give an endpoint of those, or none to use the file's")
+                raise ValueError(
+                    f"zenoh endpoint {endpoint} uses a protocol the zenoh config "
+                    f"{settings.zenoh_config} does not allow (transport/link/protocols: "
+                    f"{', '.join(allowed)}); give an endpoint of those, or none to use the file's"
+                )
 
 
 def credential(attachment) -> bytes | None:
@@ -225,13 +272,16 @@ def credential(attachment) -> bytes | None:
 class Bus:
     """The server's zenoh session and everything declared on it."""
 
-    def __init__(self, service: MapService, settings: ServerSettings, metrics, authority: Authority) -> None:
+    def __init__(
+        self, service: MapService, settings: ServerSettings, metrics, authority: Authority
+    ) -> None:
         self.service = service
         self.metrics = metrics
         self.authority = authority
         # A subscriber shows no credential: with tokens, deltas go out only when told (see above).
-        self.publishes_deltas = settings.zenoh_deltas if settings.zenoh_deltas is not None \
-            else not authority.enabled
+        self.publishes_deltas = (
+            settings.zenoh_deltas if settings.zenoh_deltas is not None else not authority.enabled
+        )
         self.patterns = [p.strip() for p in settings.maps.split(",") if p.strip()]
         chunks = [keys.map_pattern(p) for p in self.patterns]
         self._security_folder = None
@@ -247,13 +297,22 @@ class Bus:
         self._ingests: queue.Queue = queue.Queue()
         self._samples = threading.Semaphore(MAX_PENDING_SAMPLES)
         # As REST holds at most max_connections connections, the bus holds at most as many queries
-        # waiting or being answered; more are refused at once, so a flood cannot queue without bound.
+        # waiting or being answered; more are refused at once, so a flood cannot queue without
+        # bound.
         self._queries = threading.Semaphore(settings.max_connections)
-        self._ingest_queries = threading.Semaphore(settings.max_connections)  # their own lane, as their queue
-        self._query_refusal = zenoh.ZBytes(json.dumps({
-            "status": 503, "detail": f"too many queries: this server holds at most {settings.max_connections} "
-                                     "waiting or being answered (setting max_connections); retry when one has "
-                                     "been answered"}).encode())
+        # their own lane, as their queue
+        self._ingest_queries = threading.Semaphore(settings.max_connections)
+        self._query_refusal = zenoh.ZBytes(
+            json.dumps(
+                {
+                    "status": 503,
+                    "detail": "too many queries: this server holds at most "
+                    f"{settings.max_connections} "
+                    "waiting or being answered (setting max_connections); retry when one has "
+                    "been answered",
+                }
+            ).encode()
+        )
         self._stopping = threading.Event()
         self._changed = threading.Event()
         self._published: dict[str, int] = {}
@@ -266,19 +325,32 @@ class Bus:
                 self._declared.append(self.session.declare_queryable(owned[name], enqueue_query))
             for name in ("observations", "poses"):
                 self._declared.append(self.session.declare_subscriber(owned[name], self._on_sample))
-            self._declared.append(self.session.liveliness().declare_subscriber(owned["alive"], self._on_sample,
-                                                                               history=True))
+            self._declared.append(
+                self.session.liveliness().declare_subscriber(
+                    owned["alive"], self._on_sample, history=True
+                )
+            )
         self._declared.append(self.session.declare_queryable(keys.MAPS, enqueue_query))
         self._token = self.session.liveliness().declare_token(keys.server(self.server_id))
         service.store.add_listener(self._on_applied)
         for map_id in self.owned_maps():
             self._published[map_id] = service.store.read(map_id, lambda m: m.seq)
-        self._threads = [threading.Thread(target=self._work_loop, args=(self._work,), name=f"tcsm-bus-{n}",
-                                          daemon=True) for n in range(WORKERS)]
-        self._threads += [threading.Thread(target=self._work_loop, args=(self._ingests,), name=f"tcsm-ingest-{n}",
-                                           daemon=True) for n in range(INGEST_WORKERS)]
+        self._threads = [
+            threading.Thread(
+                target=self._work_loop, args=(self._work,), name=f"tcsm-bus-{n}", daemon=True
+            )
+            for n in range(WORKERS)
+        ]
+        self._threads += [
+            threading.Thread(
+                target=self._work_loop, args=(self._ingests,), name=f"tcsm-ingest-{n}", daemon=True
+            )
+            for n in range(INGEST_WORKERS)
+        ]
         if self.publishes_deltas:
-            self._threads.append(threading.Thread(target=self._delta_loop, name="tcsm-deltas", daemon=True))
+            self._threads.append(
+                threading.Thread(target=self._delta_loop, name="tcsm-deltas", daemon=True)
+            )
         for thread in self._threads:
             thread.start()
 
@@ -353,12 +425,15 @@ class Bus:
         return self.service.decode_body(payload.to_bytes())
 
     def _take(self, sample) -> None:
-        """A best-effort observation, a pose or a liveliness change: applied or logged and counted."""
+        """A best-effort observation, a pose or a liveliness change: applied or logged and
+        counted."""
         key = str(sample.key_expr)
         try:
             map_id, kind, rest = keys.parse(key)
             if kind == "alive":
-                if not self.authority.enabled or rest[0] in {a.agent_id for a in self.service.store.agents(map_id)}:
+                if not self.authority.enabled or rest[0] in {
+                    a.agent_id for a in self.service.store.agents(map_id)
+                }:
                     self.service.set_online(map_id, rest[0], sample.kind == zenoh.SampleKind.PUT)
                 return
             # With tokens the router let this put through only from a session whose token may
@@ -367,15 +442,20 @@ class Bus:
             if kind == "obs":
                 agent_id = tree.get("agent_id") if isinstance(tree, dict) else None
                 if agent_id != rest[0]:
-                    raise ServiceError(f"an observation on {key} must carry agent_id {rest[0]!r}, not {agent_id!r}",
-                                       422)
+                    raise ServiceError(
+                        f"an observation on {key} must carry agent_id {rest[0]!r}, not "
+                        f"{agent_id!r}",
+                        422,
+                    )
                 ack, _ = self.service.ingest(map_id, tree)
                 self.metrics.observed(map_id, 0.0, ack.duplicate)
             elif kind == "agents":
                 self.service.set_pose(map_id, rest[0], api.PoseCreate.model_validate(tree))
         except (ServiceError, CodecError, ValidationError, ValueError) as error:
             message = error.message if isinstance(error, ServiceError) else str(error)
-            self.metrics.bus_rejected.labels("too_large" if getattr(error, "status", None) == 413 else "invalid").inc()
+            self.metrics.bus_rejected.labels(
+                "too_large" if getattr(error, "status", None) == 413 else "invalid"
+            ).inc()
             log.warning("rejected a sample on %s: %s", key, message)
 
     def _answer(self, query) -> None:
@@ -395,32 +475,51 @@ class Bus:
             if accept not in (None, "json", "msgpack"):
                 raise ServiceError(f"accept must be json or msgpack, got {accept!r}", 422)
             if len(nonce) > MAX_NONCE_CHARS:
-                raise ServiceError(f"nonce must be at most {MAX_NONCE_CHARS} characters, got {len(nonce)}", 422)
+                raise ServiceError(
+                    f"nonce must be at most {MAX_NONCE_CHARS} characters, got {len(nonce)}", 422
+                )
             body = self._decode(query.payload) if query.payload else None
             answer = HANDLERS[op.name](self, token, map_id, read_params(op, params), body)
         except (ServiceError, AuthError) as error:
-            query.reply_err(zenoh.ZBytes(json.dumps({"status": error.status, "detail": error.message}).encode()),
-                            encoding=JSON)
+            query.reply_err(
+                zenoh.ZBytes(
+                    json.dumps({"status": error.status, "detail": error.message}).encode()
+                ),
+                encoding=JSON,
+            )
             return
         except (CodecError, ValueError) as error:
             status = 400 if isinstance(error, CodecError) else 422
-            query.reply_err(zenoh.ZBytes(json.dumps({"status": status, "detail": str(error)}).encode()),
-                            encoding=JSON)
+            query.reply_err(
+                zenoh.ZBytes(json.dumps({"status": status, "detail": str(error)}).encode()),
+                encoding=JSON,
+            )
             return
         except Exception as error:  # noqa: BLE001 - a reply, not a dead worker
             log.exception("query %s", key)
-            query.reply_err(zenoh.ZBytes(json.dumps({"status": 500, "detail": f"internal error: {error}"}).encode()),
-                            encoding=JSON)
+            query.reply_err(
+                zenoh.ZBytes(
+                    json.dumps({"status": 500, "detail": f"internal error: {error}"}).encode()
+                ),
+                encoding=JSON,
+            )
             return
         if isinstance(answer, bytes):
             payload, encoding = answer, zenoh.Encoding.APPLICATION_OCTET_STREAM
         else:
             as_json = accept == "json" or (accept is None and isinstance(answer, BaseModel))
-            payload, encoding = encode_answer(answer, as_msgpack=not as_json), JSON if as_json else MSGPACK
+            payload, encoding = (
+                encode_answer(answer, as_msgpack=not as_json),
+                JSON if as_json else MSGPACK,
+            )
         # Signed, so a client holding the server's key can tell this reply from one anyone on the
         # bus could send (tcsm.schemas.signing); the nonce makes it this query's.
-        query.reply(query.key_expr, zenoh.ZBytes(payload), encoding=encoding,
-                    attachment=self.service.signer.sign(key, payload, nonce))
+        query.reply(
+            query.key_expr,
+            zenoh.ZBytes(payload),
+            encoding=encoding,
+            attachment=self.service.signer.sign(key, payload, nonce),
+        )
 
     # ------------------------------------------------------------------ deltas
     def _forget(self, map_id: str) -> None:
@@ -452,24 +551,41 @@ class Bus:
                 # Fell behind what the map remembers of free space: a delta that starts beyond the
                 # seq any replica can have, so each fetches a snapshot (see MapReplica).
                 since = semantic_map.removals_horizon + 1
-            return (semantic_map.seq, semantic_map.voxels(since_seq=since),
-                    unpack_keys(semantic_map.removed_since(since)), since + 1)
+            return (
+                semantic_map.seq,
+                semantic_map.voxels(since_seq=since),
+                unpack_keys(semantic_map.removed_since(since)),
+                since + 1,
+            )
+
         seq, cloud, removed, seq_from = self.service.store.read(map_id, changed)
         if cloud is None:
             return
         publisher = self._publishers.get(map_id)
         if publisher is None:
-            publisher = self.session.declare_publisher(keys.delta(map_id),
-                                                       congestion_control=zenoh.CongestionControl.BLOCK,
-                                                       reliability=zenoh.Reliability.RELIABLE)
+            publisher = self.session.declare_publisher(
+                keys.delta(map_id),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
             self._publishers[map_id] = publisher
-        payload = packb({
-            "map_id": map_id, "seq_from": seq_from, "seq_to": seq, "count": len(cloud),
-            "index": cloud.index.astype(np.int32, copy=False), "label": cloud.label.astype(np.uint16, copy=False),
-            "confidence": cloud.confidence.astype(np.float32, copy=False),
-            "removed": removed.astype(np.int32, copy=False)})
-        publisher.put(zenoh.ZBytes(payload), encoding=MSGPACK,
-                      attachment=self.service.signer.sign(keys.delta(map_id), payload))
+        payload = packb(
+            {
+                "map_id": map_id,
+                "seq_from": seq_from,
+                "seq_to": seq,
+                "count": len(cloud),
+                "index": cloud.index.astype(np.int32, copy=False),
+                "label": cloud.label.astype(np.uint16, copy=False),
+                "confidence": cloud.confidence.astype(np.float32, copy=False),
+                "removed": removed.astype(np.int32, copy=False),
+            }
+        )
+        publisher.put(
+            zenoh.ZBytes(payload),
+            encoding=MSGPACK,
+            attachment=self.service.signer.sign(keys.delta(map_id), payload),
+        )
         self._published[map_id] = seq
 
 
@@ -479,27 +595,39 @@ def _operation(kind: str, name: str) -> Operation:
     if op is not None and kind in ("q", "admin", "ingest"):
         return op
     if kind == "admin":
-        raise ServiceError(f"unknown admin operation {name!r}; operations: {', '.join(keys.ADMIN_OPS)}", 404)
+        raise ServiceError(
+            f"unknown admin operation {name!r}; operations: {', '.join(keys.ADMIN_OPS)}", 404
+        )
     if kind == "q":
         raise ServiceError(f"unknown query {name!r}; queries: {', '.join(keys.QUERIES)}", 404)
     raise ServiceError(f"{kind!r} is not something tcsm answers", 404)
 
 
 def _list_maps(bus: Bus, token: Token | None, map_id: None, query: None, body: Any) -> api.MapList:
-    return api.MapList(maps=[bus.service.map_info(m) for m in bus.owned_maps() if token is None or token.covers(m)])
+    return api.MapList(
+        maps=[bus.service.map_info(m) for m in bus.owned_maps() if token is None or token.covers(m)]
+    )
 
 
-def _create_map(bus: Bus, token: Token | None, map_id: str, query: None, body: Any) -> api.MapPublic:
-    return bus.service.create_map(read_body(OPERATIONS["create_map"], {**(body or {}), "id": map_id}))
+def _create_map(
+    bus: Bus, token: Token | None, map_id: str, query: None, body: Any
+) -> api.MapPublic:
+    return bus.service.create_map(
+        read_body(OPERATIONS["create_map"], {**(body or {}), "id": map_id})
+    )
 
 
-def _delete_map(bus: Bus, token: Token | None, map_id: str, query: None, body: Any) -> api.MapDeleted:
+def _delete_map(
+    bus: Bus, token: Token | None, map_id: str, query: None, body: Any
+) -> api.MapDeleted:
     bus.service.delete_map(map_id)
     bus._forget(map_id)
     return api.MapDeleted(id=map_id)
 
 
-def _ingest(bus: Bus, token: Token | None, map_id: str, query: None, body: Any) -> api.ObservationAck:
+def _ingest(
+    bus: Bus, token: Token | None, map_id: str, query: None, body: Any
+) -> api.ObservationAck:
     if body is None:
         raise ServiceError("an ingest query carries the observation as its payload", 400)
     bus.authority.check_agent(token, body.get("agent_id") if isinstance(body, dict) else None)
@@ -525,17 +653,24 @@ HANDLERS = {
     "stats": lambda bus, token, map_id, query, body: bus.service.map_info(map_id),
     "labels": lambda bus, token, map_id, query, body: bus.service.labels(map_id),
     "register_labels": lambda bus, token, map_id, query, body: bus.service.register_labels(
-        map_id, read_body(OPERATIONS["register_labels"], body).names),
-    "retire_label": lambda bus, token, map_id, query, body: bus.service.retire_label(map_id, query.name),
+        map_id, read_body(OPERATIONS["register_labels"], body).names
+    ),
+    "retire_label": lambda bus, token, map_id, query, body: bus.service.retire_label(
+        map_id, query.name
+    ),
     "checkpoint": lambda bus, token, map_id, query, body: bus.service.checkpoint(map_id),
     "ingest": _ingest,
     "voxels": lambda bus, token, map_id, query, body: bus.service.voxels(map_id, query),
-    "voxel": lambda bus, token, map_id, query, body: bus.service.voxel(map_id, (query.x, query.y, query.z)),
+    "voxel": lambda bus, token, map_id, query, body: bus.service.voxel(
+        map_id, (query.x, query.y, query.z)
+    ),
     "semantic": lambda bus, token, map_id, query, body: bus.service.semantic(map_id, query),
     "objects": lambda bus, token, map_id, query, body: bus.service.objects(map_id, query),
     "layers": lambda bus, token, map_id, query, body: bus.service.layers(map_id, query),
     "nearest": lambda bus, token, map_id, query, body: bus.service.nearest(map_id, query),
-    "los": lambda bus, token, map_id, query, body: bus.service.los(map_id, read_body(OPERATIONS["los"], body or {})),
+    "los": lambda bus, token, map_id, query, body: bus.service.los(
+        map_id, read_body(OPERATIONS["los"], body or {})
+    ),
     "agents": lambda bus, token, map_id, query, body: bus.service.agents(map_id),
     "snapshot": lambda bus, token, map_id, query, body: bus.service.snapshot(map_id),
     "export": _export,

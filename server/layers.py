@@ -1,9 +1,9 @@
 """Short-term memory: the bird's-eye grids a planner needs, derived from a map on request.
 
-docs/ARCHITECTURE.md "Short-term memory". For a box in the world's x-y plane, an agent height profile
-and optionally the agent's position, every grid has one cell per map voxel column:
-`grid[i, j]` covers x in [x0 + i r, x0 + (i + 1) r) and y in [y0 + j r, y0 + (j + 1) r), where
-r is the voxel size and (x0, y0) the corner of the voxel column holding the box's minimum corner.
+docs/ARCHITECTURE.md "Short-term memory". For a box in the world's x-y plane, an agent height
+profile and optionally the agent's position, every grid has one cell per map voxel column: `grid[i,
+j]` covers x in [x0 + i r, x0 + (i + 1) r) and y in [y0 + j r, y0 + (j + 1) r), where r is the voxel
+size and (x0, y0) the corner of the voxel column holding the box's minimum corner.
 
 A voxel belongs to a height band by its centre's height `h` above the floor height:
 - `floor`: h in [-step_height_m, step_height_m] (a voxel at floor level);
@@ -19,8 +19,7 @@ A voxel belongs to a height band by its centre's height `h` above the floor heig
   around a robot is out of its camera's view, so the seed is a disc, not one cell);
 - `frontier`: navigable cells 4-adjacent to a cell never explored (inside the box);
 - per requested class, `best_confidence[c]`: the highest confidence among the column's voxels
-  labelled c (0 where none), the paper's PC_sem in bird's-eye form.
-"""
+  labelled c (0 where none), the paper's PC_sem in bird's-eye form."""
 
 from __future__ import annotations
 
@@ -60,24 +59,38 @@ class Grid:
     resolution_m: float
 
     @classmethod
-    def for_box(cls, x_min: float, y_min: float, x_max: float, y_max: float, resolution_m: float,
-                max_cells: int = MAX_GRID_CELLS) -> Grid:
+    def for_box(
+        cls,
+        x_min: float,
+        y_min: float,
+        x_max: float,
+        y_max: float,
+        resolution_m: float,
+        max_cells: int = MAX_GRID_CELLS,
+    ) -> Grid:
         values = (x_min, y_min, x_max, y_max)
         if not all(math.isfinite(v) for v in values):
             raise LayerError(f"the box must be finite numbers, got {list(values)}")
         if x_min > x_max or y_min > y_max:
-            raise LayerError(f"the box's minimum must not exceed its maximum, got min ({x_min}, {y_min}) "
-                             f"and max ({x_max}, {y_max})")
+            raise LayerError(
+                f"the box's minimum must not exceed its maximum, got min ({x_min}, {y_min}) "
+                f"and max ({x_max}, {y_max})"
+            )
         i0, j0 = math.floor(x_min / resolution_m), math.floor(y_min / resolution_m)
         nx = math.floor(x_max / resolution_m) - i0 + 1
         ny = math.floor(y_max / resolution_m) - j0 + 1
         if min(i0, j0) < MIN_VOXEL_COORD or max(i0 + nx, j0 + ny) > MAX_VOXEL_COORD + 1:
             reach_m = KEY_OFFSET * resolution_m
-            raise LayerError(f"the box must lie within the map's range, x and y in [{-reach_m:.0f}, {reach_m:.0f}] m "
-                             f"at {resolution_m} m voxels, got min ({x_min}, {y_min}) and max ({x_max}, {y_max})")
+            raise LayerError(
+                f"the box must lie within the map's range, x and y in [{-reach_m:.0f}, "
+                f"{reach_m:.0f}] m "
+                f"at {resolution_m} m voxels, got min ({x_min}, {y_min}) and max ({x_max}, {y_max})"
+            )
         if nx * ny > max_cells:
-            raise LayerError(f"the box is {nx} x {ny} = {nx * ny} cells at {resolution_m} m; at most {max_cells} "
-                             "are allowed: ask for a smaller box")
+            raise LayerError(
+                f"the box is {nx} x {ny} = {nx * ny} cells at {resolution_m} m; at most "
+                f"{max_cells} are allowed: ask for a smaller box"
+            )
         return cls(i0, j0, nx, ny, resolution_m)
 
     @property
@@ -92,7 +105,9 @@ class Grid:
     def cells_of(self, points_W: np.ndarray) -> np.ndarray:
         """(N, 2) int64 cell indices of world points (may lie outside the grid)."""
         points = np.asarray(points_W, dtype=np.float64)
-        return np.floor(points[:, :2] / self.resolution_m).astype(np.int64) - np.array([self.i0, self.j0])
+        return np.floor(points[:, :2] / self.resolution_m).astype(np.int64) - np.array(
+            [self.i0, self.j0]
+        )
 
 
 _PROFILE = api.DEFAULT_PROFILE
@@ -100,7 +115,8 @@ _PROFILE = api.DEFAULT_PROFILE
 
 @dataclass(frozen=True)
 class LayerParams:
-    """An agent height profile and what to derive (defaults: the API's, Habitat's ObjectNav agent)."""
+    """An agent height profile and what to derive (defaults: the API's, Habitat's ObjectNav
+    agent)."""
 
     floor_z_m: float = _PROFILE.floor_z_m
     step_height_m: float = _PROFILE.step_height_m
@@ -112,14 +128,22 @@ class LayerParams:
     classes: tuple[int, ...] = ()
 
     def __post_init__(self) -> None:
-        for name in ("floor_z_m", "step_height_m", "agent_height_m", "wall_min_height_m", "seed_radius_m"):
+        for name in (
+            "floor_z_m",
+            "step_height_m",
+            "agent_height_m",
+            "wall_min_height_m",
+            "seed_radius_m",
+        ):
             if not math.isfinite(getattr(self, name)):
                 raise LayerError(f"{name} must be a finite number, got {getattr(self, name)}")
         if self.step_height_m < 0:
             raise LayerError(f"step_height_m must be >= 0, got {self.step_height_m}")
         if self.agent_height_m <= self.step_height_m:
-            raise LayerError(f"agent_height_m ({self.agent_height_m}) must exceed step_height_m "
-                             f"({self.step_height_m})")
+            raise LayerError(
+                f"agent_height_m ({self.agent_height_m}) must exceed step_height_m "
+                f"({self.step_height_m})"
+            )
         if self.seed_radius_m < 0:
             raise LayerError(f"seed_radius_m must be >= 0, got {self.seed_radius_m}")
         if self.agent_xy_W is not None and not all(math.isfinite(v) for v in self.agent_xy_W):
@@ -142,8 +166,28 @@ class Layers:
 
 
 @numba.njit(nogil=True, cache=True)
-def _columns(index, label, confidence, i0, j0, nx, ny, k_floor_lo, k_floor_hi, k_obstacle_hi, k_tall_lo,
-             k_tall_hi, k_top, wall_classes, classes, floor, obstacle, wall, explored, best):
+def _columns(
+    index,
+    label,
+    confidence,
+    i0,
+    j0,
+    nx,
+    ny,
+    k_floor_lo,
+    k_floor_hi,
+    k_obstacle_hi,
+    k_tall_lo,
+    k_tall_hi,
+    k_top,
+    wall_classes,
+    classes,
+    floor,
+    obstacle,
+    wall,
+    explored,
+    best,
+):
     for v in range(index.shape[0]):
         i = index[v, 0] - i0
         j = index[v, 1] - j0
@@ -170,23 +214,33 @@ def _columns(index, label, confidence, i0, j0, nx, ny, k_floor_lo, k_floor_hi, k
 def _band(low_m: float, high_m: float, voxel_size_m: float) -> tuple[int, int]:
     """The voxel z indices whose centres lie in [low_m, high_m], clipped to just outside the map's
     range (the same voxels, and numbers the kernel's int64 holds however high the band)."""
+
     def clip(k: float) -> float:
         return min(max(k, MIN_VOXEL_COORD - 1.0), MAX_VOXEL_COORD + 1.0)
-    return (math.ceil(clip(low_m / voxel_size_m - 0.5 - 1e-9)),
-            math.floor(clip(high_m / voxel_size_m - 0.5 + 1e-9)))
+
+    return (
+        math.ceil(clip(low_m / voxel_size_m - 0.5 - 1e-9)),
+        math.floor(clip(high_m / voxel_size_m - 0.5 + 1e-9)),
+    )
 
 
 def compute_layers(semantic_map: SemanticMap, grid: Grid, params: LayerParams) -> Layers:
     """The layers of `grid` under `params`, from the map as it is."""
-    return layers_of_cloud(semantic_map.voxels(*layers_box(grid, params, semantic_map.settings.voxel_size_m)),
-                           semantic_map.settings.voxel_size_m, grid, params)
+    return layers_of_cloud(
+        semantic_map.voxels(*layers_box(grid, params, semantic_map.settings.voxel_size_m)),
+        semantic_map.settings.voxel_size_m,
+        grid,
+        params,
+    )
 
 
 def layers_box(grid: Grid, params: LayerParams, vs: float) -> tuple[tuple, tuple]:
     """The box (min corner, max corner) of the voxels the layers of `grid` read: what a caller
     copies out of the map under its lock before `layers_of_cloud` works without it."""
     if not math.isclose(grid.resolution_m, vs):
-        raise LayerError(f"the grid's resolution {grid.resolution_m} m is not the map's voxel size {vs} m")
+        raise LayerError(
+            f"the grid's resolution {grid.resolution_m} m is not the map's voxel size {vs} m"
+        )
     check_classes(grid, len(params.classes))
     top_m = max(params.agent_height_m, params.wall_min_height_m + vs)
     x1, y1 = grid.box_max_W
@@ -196,41 +250,81 @@ def layers_box(grid: Grid, params: LayerParams, vs: float) -> tuple[tuple, tuple
 
 
 def layers_of_cloud(cloud: VoxelCloud, vs: float, grid: Grid, params: LayerParams) -> Layers:
-    """The layers of `grid` from the voxels of `layers_box` (`cloud.seq` is the seq they reflect)."""
+    """The layers of `grid` from the voxels of `layers_box` (`cloud.seq` is the seq they
+    reflect)."""
     layers_box(grid, params, vs)  # the resolution check
     top_m = max(params.agent_height_m, params.wall_min_height_m + vs)
-    floor_lo, floor_hi = _band(params.floor_z_m - params.step_height_m, params.floor_z_m + params.step_height_m, vs)
+    floor_lo, floor_hi = _band(
+        params.floor_z_m - params.step_height_m, params.floor_z_m + params.step_height_m, vs
+    )
     _, obstacle_hi = _band(params.floor_z_m, params.floor_z_m + params.agent_height_m, vs)
-    tall_lo, tall_hi = _band(params.floor_z_m + params.wall_min_height_m - vs,
-                             params.floor_z_m + params.wall_min_height_m + vs, vs)
+    tall_lo, tall_hi = _band(
+        params.floor_z_m + params.wall_min_height_m - vs,
+        params.floor_z_m + params.wall_min_height_m + vs,
+        vs,
+    )
     _, top_k = _band(params.floor_z_m, params.floor_z_m + top_m, vs)
     shape = (grid.nx, grid.ny)
     floor, obstacle, wall, explored = (np.zeros(shape, dtype=np.bool_) for _ in range(4))
     classes = np.asarray(params.classes, dtype=np.int64)
     best = np.zeros((len(classes), *shape), dtype=np.float32)
-    _columns(cloud.index, cloud.label.astype(np.int64), cloud.confidence, grid.i0, grid.j0, grid.nx, grid.ny,
-             floor_lo, floor_hi, obstacle_hi, tall_lo, tall_hi, top_k, np.asarray(params.wall_classes, dtype=np.int64),
-             classes, floor, obstacle, wall, explored, best)
+    _columns(
+        cloud.index,
+        cloud.label.astype(np.int64),
+        cloud.confidence,
+        grid.i0,
+        grid.j0,
+        grid.nx,
+        grid.ny,
+        floor_lo,
+        floor_hi,
+        obstacle_hi,
+        tall_lo,
+        tall_hi,
+        top_k,
+        np.asarray(params.wall_classes, dtype=np.int64),
+        classes,
+        floor,
+        obstacle,
+        wall,
+        explored,
+        best,
+    )
     navigable = floor & ~obstacle & ~wall
     if params.agent_xy_W is not None:
         navigable = _connected_to(navigable, grid, params.agent_xy_W, params.seed_radius_m)
     unexplored = np.pad(~explored, 1, constant_values=False)
-    next_to_unexplored = (unexplored[:-2, 1:-1] | unexplored[2:, 1:-1] | unexplored[1:-1, :-2] | unexplored[1:-1, 2:])
+    next_to_unexplored = (
+        unexplored[:-2, 1:-1] | unexplored[2:, 1:-1] | unexplored[1:-1, :-2] | unexplored[1:-1, 2:]
+    )
     frontier = navigable & next_to_unexplored
-    return Layers(grid=grid, seq=cloud.seq, navigable=navigable, obstacle=obstacle, wall=wall,
-                  frontier=frontier, explored=explored, floor=floor,
-                  best_confidence={int(c): best[n] for n, c in enumerate(classes.tolist())})
+    return Layers(
+        grid=grid,
+        seq=cloud.seq,
+        navigable=navigable,
+        obstacle=obstacle,
+        wall=wall,
+        frontier=frontier,
+        explored=explored,
+        floor=floor,
+        best_confidence={int(c): best[n] for n, c in enumerate(classes.tolist())},
+    )
 
 
 def check_classes(grid: Grid, n_classes: int) -> None:
-    """Refuse best_confidence grids for more class cells than MAX_CLASS_CELLS, before allocating them."""
+    """Refuse best_confidence grids for more class cells than MAX_CLASS_CELLS, before allocating
+    them."""
     cells = grid.nx * grid.ny
     if cells * n_classes > MAX_CLASS_CELLS:
-        raise LayerError(f"the box's {cells} cells x {n_classes} classes = {cells * n_classes} class cells; at most "
-                         f"{MAX_CLASS_CELLS} are allowed: ask for fewer classes or a smaller box")
+        raise LayerError(
+            f"the box's {cells} cells x {n_classes} classes = {cells * n_classes} class cells; at "
+            f"most {MAX_CLASS_CELLS} are allowed: ask for fewer classes or a smaller box"
+        )
 
 
-def _connected_to(navigable: np.ndarray, grid: Grid, agent_xy_W, seed_radius_m: float) -> np.ndarray:
+def _connected_to(
+    navigable: np.ndarray, grid: Grid, agent_xy_W, seed_radius_m: float
+) -> np.ndarray:
     """The navigable cells 4-connected to a navigable cell within seed_radius_m of the agent."""
     components, _ = ndimage.label(navigable)
     r = grid.resolution_m
@@ -244,7 +338,7 @@ def _connected_to(navigable: np.ndarray, grid: Grid, agent_xy_W, seed_radius_m: 
     ii, jj = np.meshgrid(np.arange(i_lo, i_hi), np.arange(j_lo, j_hi), indexing="ij")
     centre_x = (grid.i0 + ii + 0.5) * r
     centre_y = (grid.j0 + jj + 0.5) * r
-    near = (centre_x - ax) ** 2 + (centre_y - ay) ** 2 <= seed_radius_m ** 2 + 1e-12
+    near = (centre_x - ax) ** 2 + (centre_y - ay) ** 2 <= seed_radius_m**2 + 1e-12
     seeds = np.unique(components[i_lo:i_hi, j_lo:j_hi][near])
     seeds = seeds[seeds > 0]
     return np.isin(components, seeds)
@@ -267,11 +361,19 @@ def path_lengths(navigable: np.ndarray, grid: Grid, start_xy_W, seed_radius_m: f
     rows, cols, weights = [], [], []
     for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
         target = cells + (di, dj)
-        inside = (target[:, 0] >= 0) & (target[:, 0] < grid.nx) & (target[:, 1] >= 0) & (target[:, 1] < grid.ny)
+        inside = (
+            (target[:, 0] >= 0)
+            & (target[:, 0] < grid.nx)
+            & (target[:, 1] >= 0)
+            & (target[:, 1] < grid.ny)
+        )
         ok = inside.copy()
         ok[inside] = navigable[target[inside, 0], target[inside, 1]]
         if di and dj:  # both cells the diagonal passes beside must be navigable too
-            ok[ok] &= navigable[cells[ok, 0] + di, cells[ok, 1]] & navigable[cells[ok, 0], cells[ok, 1] + dj]
+            ok[ok] &= (
+                navigable[cells[ok, 0] + di, cells[ok, 1]]
+                & navigable[cells[ok, 0], cells[ok, 1] + dj]
+            )
         rows.append(node[cells[ok, 0], cells[ok, 1]])
         cols.append(node[target[ok, 0], target[ok, 1]])
         weights.append(np.full(int(ok.sum()), r * (math.sqrt(2) if di and dj else 1.0)))

@@ -44,7 +44,11 @@ def _axis_start(origin, delta):
         return (1 if delta > 0 else -1), np.inf, np.inf
     t_per_cell = abs(1.0 / delta)
     cell = math.floor(origin)
-    return (1 if delta > 0 else -1), t_per_cell, ((cell + 1 - origin) if delta > 0 else (origin - cell)) * t_per_cell
+    return (
+        (1 if delta > 0 else -1),
+        t_per_cell,
+        ((cell + 1 - origin) if delta > 0 else (origin - cell)) * t_per_cell,
+    )
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -77,13 +81,20 @@ def _pairwise_2d(wall, origins, targets, out):
             out[a, b] = _walk_2d(wall, origins[a, 0], origins[a, 1], targets[b, 0], targets[b, 1])
 
 
-def pairwise_2d(wall: np.ndarray, grid: Grid, origins_W: np.ndarray, targets_W: np.ndarray) -> np.ndarray:
+def pairwise_2d(
+    wall: np.ndarray, grid: Grid, origins_W: np.ndarray, targets_W: np.ndarray
+) -> np.ndarray:
     """(N, M) bool: does origin a see target b past the wall cells of `grid`?"""
     origins, targets = _points(origins_W, "origins"), _points(targets_W, "targets")
     check_pairwise(len(origins), len(targets), (grid.nx, grid.ny))
     offset = np.array([grid.i0, grid.j0], dtype=np.float64)
     out = np.zeros((len(origins), len(targets)), dtype=np.bool_)
-    _pairwise_2d(wall, origins[:, :2] / grid.resolution_m - offset, targets[:, :2] / grid.resolution_m - offset, out)
+    _pairwise_2d(
+        wall,
+        origins[:, :2] / grid.resolution_m - offset,
+        targets[:, :2] / grid.resolution_m - offset,
+        out,
+    )
     return out
 
 
@@ -123,8 +134,13 @@ def _pairwise_3d(occupied, origins, targets, out):
             out[a, b] = clear
 
 
-def pairwise_3d(occupied: np.ndarray, corner_index: np.ndarray, voxel_size_m: float, origins_W: np.ndarray,
-                targets_W: np.ndarray) -> np.ndarray:
+def pairwise_3d(
+    occupied: np.ndarray,
+    corner_index: np.ndarray,
+    voxel_size_m: float,
+    origins_W: np.ndarray,
+    targets_W: np.ndarray,
+) -> np.ndarray:
     """(N, M) bool: does origin a see target b past the occupied voxels? `occupied` is a dense
     occupancy grid whose [0, 0, 0] is the voxel `corner_index`."""
     origins, targets = _points(origins_W, "origins", dims=3), _points(targets_W, "targets", dims=3)
@@ -138,7 +154,7 @@ def pairwise_3d(occupied: np.ndarray, corner_index: np.ndarray, voxel_size_m: fl
 @numba.njit(nogil=True, cache=True)
 def _viewshed(wall, is_target, target_cells, target_xy, ring, range_cells, visible):
     nx, ny = wall.shape
-    limit = range_cells ** 2 * (1.0 + 1e-9)  # a cell exactly at the range is in it
+    limit = range_cells**2 * (1.0 + 1e-9)  # a cell exactly at the range is in it
     for t in range(target_cells.shape[0]):
         ti, tj = target_cells[t, 0], target_cells[t, 1]
         tx, ty = target_xy[t, 0], target_xy[t, 1]
@@ -198,14 +214,19 @@ def viewshed(wall: np.ndarray, grid: Grid, targets_W: np.ndarray, range_m: float
     cells = np.floor(xy).astype(np.int64)
     keep = _outline(cells)
     if len(keep) > MAX_VIEWSHED_TARGETS:
-        raise LayerError(f"the targets' outline has {len(keep)} cells; at most {MAX_VIEWSHED_TARGETS} are allowed: "
-                         "send the points of fewer objects")
+        raise LayerError(
+            f"the targets' outline has {len(keep)} cells; at most {MAX_VIEWSHED_TARGETS} are "
+            "allowed: send the points of fewer objects"
+        )
     range_cells = range_m / grid.resolution_m
     ring = _ring(range_cells)  # at most about 26k cells (4096 cells of range)
     # Every ray is walked to the range: the request's cost, bounded before the walk.
-    check_walk(len(keep) * len(ring), int(range_cells) + 2,
-                f"a viewshed of {len(keep)} target cells at range_m {range_m} ({range_cells:.0f} cells)",
-                "ask for a smaller range_m or send the points of fewer objects")
+    check_walk(
+        len(keep) * len(ring),
+        int(range_cells) + 2,
+        f"a viewshed of {len(keep)} target cells at range_m {range_m} ({range_cells:.0f} cells)",
+        "ask for a smaller range_m or send the points of fewer objects",
+    )
     visible = np.zeros((grid.nx, grid.ny), dtype=np.bool_)
     inside = np.all((cells >= 0) & (cells < np.array([grid.nx, grid.ny])), axis=1)
     visible[cells[inside, 0], cells[inside, 1]] = True  # a target's cell sees it
@@ -215,9 +236,9 @@ def viewshed(wall: np.ndarray, grid: Grid, targets_W: np.ndarray, range_m: float
 
 def _outline(cells: np.ndarray) -> np.ndarray:
     """Indices of one target per distinct cell, of the cells on the outline of the set (a cell with
-    a 4-neighbour outside it). Targets in one cell see the same cells to within their offset in
-    it, and a sight line from inside the set to a cell outside leaves it through an outline cell,
-    so the outline sees what the whole set sees: a large object costs its perimeter, not its area."""
+    a 4-neighbour outside it). Targets in one cell see the same cells to within their offset in it,
+    and a sight line from inside the set to a cell outside leaves it through an outline cell, so the
+    outline sees what the whole set sees: a large object costs its perimeter, not its area."""
     unique, first = np.unique(cells, axis=0, return_index=True)
     low = unique.min(axis=0) - 1
     local = unique - low
@@ -245,19 +266,27 @@ def check_walk(rays: int, cells_per_ray: int, what: str, ask: str) -> None:
     (a cell walk crosses at most |di| + |dj| (+ |dk|) cells)."""
     steps = rays * cells_per_ray
     if steps > MAX_WALK_STEPS:
-        raise LayerError(f"{what} walks up to {steps:.2g} cells; at most {MAX_WALK_STEPS:.2g} are allowed: {ask}")
+        raise LayerError(
+            f"{what} walks up to {steps:.2g} cells; at most {MAX_WALK_STEPS:.2g} are allowed: {ask}"
+        )
 
 
 def check_pairwise(n_origins: int, n_targets: int, cells_across) -> None:
     """Refuse pairwise line of sight over a grid of `cells_across` (2 or 3 sizes) that is too many
     pairs or too long a walk, before the grid is even built."""
     check_pairs(n_origins, n_targets)
-    check_walk(n_origins * n_targets, int(sum(cells_across)),
-               f"line of sight of {n_origins} x {n_targets} pairs across {' x '.join(map(str, cells_across))} cells",
-               "ask for fewer pairs, or pairs closer together")
+    check_walk(
+        n_origins * n_targets,
+        int(sum(cells_across)),
+        f"line of sight of {n_origins} x {n_targets} pairs across "
+        f"{' x '.join(map(str, cells_across))} cells",
+        "ask for fewer pairs, or pairs closer together",
+    )
 
 
 def check_pairs(n_origins: int, n_targets: int) -> None:
     if n_origins * n_targets > MAX_PAIRS:
-        raise LayerError(f"{n_origins} origins x {n_targets} targets = {n_origins * n_targets} pairs; at most "
-                         f"{MAX_PAIRS} are allowed")
+        raise LayerError(
+            f"{n_origins} origins x {n_targets} targets = {n_origins * n_targets} pairs; at most "
+            f"{MAX_PAIRS} are allowed"
+        )

@@ -63,7 +63,9 @@ def _copy_records(source: np.ndarray, destination: np.ndarray) -> None:
 class SemanticMap:
     """A TCSM: `integrate` frames or voxel observations, query voxels and semantic clouds."""
 
-    def __init__(self, settings: MapSettings | None = None, *, initial_voxels: int = 1 << 14, **kwargs):
+    def __init__(
+        self, settings: MapSettings | None = None, *, initial_voxels: int = 1 << 14, **kwargs
+    ):
         if settings is None:
             settings = MapSettings(**kwargs)
         elif kwargs:
@@ -182,18 +184,22 @@ class SemanticMap:
         twin.settings, twin.seq, twin._rule_code = self.settings, self.seq, self._rule_code
         twin._state = self._state.copy()
         twin._voxels = np.empty(self.n_voxels, dtype=pools.VOXEL_DTYPE)
-        _copy_records(self._voxels[:self.n_voxels], twin._voxels)
+        _copy_records(self._voxels[: self.n_voxels], twin._voxels)
         twin._vkeys = twin._voxels["key"]
-        twin._row_label = self._row_label[:self.n_voxels].copy()
+        twin._row_label = self._row_label[: self.n_voxels].copy()
         twin._class_counts = self._class_counts.copy()
         twin._v_table = self._v_table.copy()
-        twin._block_keys = self._block_keys[:self.n_blocks].copy()
-        twin._block_bits = self._block_bits[:self.n_blocks].copy()
+        twin._block_keys = self._block_keys[: self.n_blocks].copy()
+        twin._block_bits = self._block_bits[: self.n_blocks].copy()
         twin._b_table = self._b_table.copy()
         overflow = int(self._state[pools.S_OVERFLOW])
         twin._ocls, twin._oconf = self._ocls[:overflow].copy(), self._oconf[:overflow].copy()
         twin._owner = self._owner[:overflow].copy()
-        twin._free_keys, twin._free_seqs, twin._free_removed = self._free_keys, self._free_seqs, self._free_removed
+        twin._free_keys, twin._free_seqs, twin._free_removed = (
+            self._free_keys,
+            self._free_seqs,
+            self._free_removed,
+        )
         # (replaced, never changed in place)
         twin.removals_horizon = self.removals_horizon
         twin._touched = np.empty(0, dtype=np.int32)
@@ -203,8 +209,13 @@ class SemanticMap:
         return twin
 
     # ---------------------------------------------------------------- update
-    def integrate(self, observation: Frame | VoxelObservation, *, seq: int | None = None,
-                  structure_class_ids=()) -> IntegrationResult:
+    def integrate(
+        self,
+        observation: Frame | VoxelObservation,
+        *,
+        seq: int | None = None,
+        structure_class_ids=(),
+    ) -> IntegrationResult:
         """Apply one observation under the next sequence number and say what changed. A frame's
         `structure_class_ids` (the map's labels named in palette.STRUCTURE_CLASSES) give a
         `decay` map cross-class free space; a voxel observation carries its own."""
@@ -235,15 +246,39 @@ class SemanticMap:
 
             def run(start, v_limit, b_limit, o_limit):
                 # the arguments gathered once per call (the pools change only between calls)
-                frame_arguments = (keys, labels, confidences, f.confidence_scale, self._rule_code,
-                                   settings.gamma, settings.max_classes, next_seq)
-                map_arguments = (self._voxels, self._vkeys, self._ocls, self._oconf, self._owner,
-                                 self._block_keys, self._block_bits, self._v_table, self._b_table,
-                                 self._recent_keys, self._recent_rows, self._state, self._touched,
-                                 v_limit, b_limit, o_limit)
+                frame_arguments = (
+                    keys,
+                    labels,
+                    confidences,
+                    f.confidence_scale,
+                    self._rule_code,
+                    settings.gamma,
+                    settings.max_classes,
+                    next_seq,
+                )
+                map_arguments = (
+                    self._voxels,
+                    self._vkeys,
+                    self._ocls,
+                    self._oconf,
+                    self._owner,
+                    self._block_keys,
+                    self._block_bits,
+                    self._v_table,
+                    self._b_table,
+                    self._recent_keys,
+                    self._recent_rows,
+                    self._state,
+                    self._touched,
+                    v_limit,
+                    b_limit,
+                    o_limit,
+                )
                 integrate_pixels, until = update.integrate_pixels, bands.until
                 while start < work:  # band by band, as their keys are ready
-                    status, start = integrate_pixels(*frame_arguments, start, until(start), *map_arguments)
+                    status, start = integrate_pixels(
+                        *frame_arguments, start, until(start), *map_arguments
+                    )
                     if status != pools.STATUS_DONE:
                         return status, start
                 return pools.STATUS_DONE, work
@@ -262,20 +297,49 @@ class SemanticMap:
             def run(start, v_limit, b_limit, o_limit):
                 o = observation
                 return update.integrate_rows(
-                    o.voxel_index, o.class_id, o.n, o.first_confidence, o.rest_weighted, next_seq,
-                    self._rule_code, settings.gamma, settings.max_classes, start, self._voxels, self._vkeys,
-                    self._ocls, self._oconf, self._owner, self._block_keys, self._block_bits, self._v_table,
-                    self._b_table, self._recent_keys, self._recent_rows, self._state, self._touched, v_limit,
-                    b_limit, o_limit,
+                    o.voxel_index,
+                    o.class_id,
+                    o.n,
+                    o.first_confidence,
+                    o.rest_weighted,
+                    next_seq,
+                    self._rule_code,
+                    settings.gamma,
+                    settings.max_classes,
+                    start,
+                    self._voxels,
+                    self._vkeys,
+                    self._ocls,
+                    self._oconf,
+                    self._owner,
+                    self._block_keys,
+                    self._block_bits,
+                    self._v_table,
+                    self._b_table,
+                    self._recent_keys,
+                    self._recent_rows,
+                    self._state,
+                    self._touched,
+                    v_limit,
+                    b_limit,
+                    o_limit,
                 )
 
             def free_space():
                 o = observation
                 if settings.free_space != "decay" or o.free_depth_mm is None:
                     return None
-                return o.free_depth_mm, o.intrinsics, o.T_W_S, o.free_structure, o.structure_class_ids
+                return (
+                    o.free_depth_mm,
+                    o.intrinsics,
+                    o.T_W_S,
+                    o.free_structure,
+                    o.structure_class_ids,
+                )
         else:
-            raise TypeError(f"integrate takes a Frame or a VoxelObservation, got {type(observation).__name__}")
+            raise TypeError(
+                f"integrate takes a Frame or a VoxelObservation, got {type(observation).__name__}"
+            )
 
         if self._touched.shape[0] < work:
             self._touched = np.empty(work, dtype=np.int32)
@@ -291,7 +355,9 @@ class SemanticMap:
                     break
                 created = int(self._state[pools.S_VOXELS]) - voxels_before
                 rate = created / max(1, position)  # per pixel or row so far
-                self._grow(status, int(self._state[pools.S_VOXELS] + 1.1 * rate * (work - position)) + 1)
+                self._grow(
+                    status, int(self._state[pools.S_VOXELS] + 1.1 * rate * (work - position)) + 1
+                )
         finally:
             if isinstance(observation, Frame):
                 bands.close()  # no band may still be writing into the keys the next frame reuses
@@ -312,8 +378,15 @@ class SemanticMap:
             voxels_removed=removed,
         )
 
-    def _clear(self, free_mm: np.ndarray, intrinsics, T_W_S: np.ndarray, free_structure: np.ndarray | None,
-               structure_class_ids: np.ndarray | None, seq: int) -> tuple[int, int]:
+    def _clear(
+        self,
+        free_mm: np.ndarray,
+        intrinsics,
+        T_W_S: np.ndarray,
+        free_structure: np.ndarray | None,
+        structure_class_ids: np.ndarray | None,
+        seq: int,
+    ) -> tuple[int, int]:
         """Free-space evidence (docs/ARCHITECTURE.md "Free space"): every voxel this observation
         saw through (or, across classes, saw structure behind) and did not hit keeps
         (1 - FREE_SPACE_DECAY) of its confidences; one whose label confidence falls below
@@ -323,47 +396,125 @@ class SemanticMap:
         if free_structure is not None:
             # Hit only by the floor or a wall, a voxel of another class loses that class: the floor
             # seen where an object stood, in the voxels the floor's surface passes through.
-            hit = free_space_kernels.structure_hit_rows(self._touched[:int(self._state[pools.S_TOUCHED])], free_structure,
-                                       structure_class_ids, FREE_SPACE_CELL_PX, intrinsics.width, intrinsics.height,
-                                       intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, pose,
-                                       s.voxel_size_m, self._voxels, self._ocls, self._oconf)
-            free_space_kernels.decay_classes(hit, 1.0 - FREE_SPACE_DECAY, structure_class_ids, self._voxels, self._ocls, self._oconf,
-                            s.max_classes)
+            hit = free_space_kernels.structure_hit_rows(
+                self._touched[: int(self._state[pools.S_TOUCHED])],
+                free_structure,
+                structure_class_ids,
+                FREE_SPACE_CELL_PX,
+                intrinsics.width,
+                intrinsics.height,
+                intrinsics.fx,
+                intrinsics.fy,
+                intrinsics.cx,
+                intrinsics.cy,
+                pose,
+                s.voxel_size_m,
+                self._voxels,
+                self._ocls,
+                self._oconf,
+            )
+            free_space_kernels.decay_classes(
+                hit,
+                1.0 - FREE_SPACE_DECAY,
+                structure_class_ids,
+                self._voxels,
+                self._ocls,
+                self._oconf,
+                s.max_classes,
+            )
             self._relabel(hit)
         far_m = float(free_mm.max(initial=0)) * 0.001
         if far_m <= 0.0 or self.n_voxels == 0:
             return 0, 0
         # The frustum's box: the camera and its image corners at the farthest free depth.
-        corners_S = np.array([[(u - intrinsics.cx) / intrinsics.fx * far_m, (v - intrinsics.cy) / intrinsics.fy * far_m,
-                               far_m] for u in (-0.5, intrinsics.width - 0.5) for v in (-0.5, intrinsics.height - 0.5)])
+        corners_S = np.array(
+            [
+                [
+                    (u - intrinsics.cx) / intrinsics.fx * far_m,
+                    (v - intrinsics.cy) / intrinsics.fy * far_m,
+                    far_m,
+                ]
+                for u in (-0.5, intrinsics.width - 0.5)
+                for v in (-0.5, intrinsics.height - 0.5)
+            ]
+        )
         corners_W = np.vstack([T_W_S[:3, 3], corners_S @ T_W_S[:3, :3].T + T_W_S[:3, 3]])
         lo = np.floor(corners_W.min(axis=0) / s.voxel_size_m) - 1
         hi = np.floor(corners_W.max(axis=0) / s.voxel_size_m) + 1
-        block_lo = (np.clip(lo, MIN_VOXEL_COORD, MAX_VOXEL_COORD).astype(np.int64) >> BLOCK_SHIFT)
-        block_hi = (np.clip(hi, MIN_VOXEL_COORD, MAX_VOXEL_COORD).astype(np.int64) >> BLOCK_SHIFT)
+        block_lo = np.clip(lo, MIN_VOXEL_COORD, MAX_VOXEL_COORD).astype(np.int64) >> BLOCK_SHIFT
+        block_hi = np.clip(hi, MIN_VOXEL_COORD, MAX_VOXEL_COORD).astype(np.int64) >> BLOCK_SHIFT
         if free_structure is None:
             free_structure, structure_class_ids = NO_STRUCTURE, _NO_STRUCTURE_IDS
         rows, lowered = free_space_kernels.seen_through_rows(
-            free_mm, free_structure, structure_class_ids, FREE_SPACE_CELL_PX, intrinsics.width, intrinsics.height,
-            intrinsics.fx, intrinsics.fy, intrinsics.cx, intrinsics.cy, pose, s.voxel_size_m, FREE_SPACE_NOISE_FRACTION,
-            seq, block_lo, block_hi, self._voxels, self._vkeys, self._v_table, self._block_keys, self._block_bits,
-            self._b_table, self.n_blocks, self._ocls, self._oconf)
+            free_mm,
+            free_structure,
+            structure_class_ids,
+            FREE_SPACE_CELL_PX,
+            intrinsics.width,
+            intrinsics.height,
+            intrinsics.fx,
+            intrinsics.fy,
+            intrinsics.cx,
+            intrinsics.cy,
+            pose,
+            s.voxel_size_m,
+            FREE_SPACE_NOISE_FRACTION,
+            seq,
+            block_lo,
+            block_hi,
+            self._voxels,
+            self._vkeys,
+            self._v_table,
+            self._block_keys,
+            self._block_bits,
+            self._b_table,
+            self.n_blocks,
+            self._ocls,
+            self._oconf,
+        )
         if len(rows) + len(lowered) == 0:
             return 0, 0
         # structure voxels with another class seen behind: that class is lowered, the voxel stays
-        free_space_kernels.decay_classes(lowered, 1.0 - FREE_SPACE_DECAY, structure_class_ids, self._voxels, self._ocls, self._oconf,
-                        s.max_classes)
+        free_space_kernels.decay_classes(
+            lowered,
+            1.0 - FREE_SPACE_DECAY,
+            structure_class_ids,
+            self._voxels,
+            self._ocls,
+            self._oconf,
+            s.max_classes,
+        )
         keys = np.concatenate([self._vkeys[rows], self._vkeys[lowered]])
-        doomed = free_space_kernels.decay_rows(rows, 1.0 - FREE_SPACE_DECAY, FREE_SPACE_MIN_CONFIDENCE, self._voxels, self._ocls,
-                              self._oconf, s.max_classes)
+        doomed = free_space_kernels.decay_rows(
+            rows,
+            1.0 - FREE_SPACE_DECAY,
+            FREE_SPACE_MIN_CONFIDENCE,
+            self._voxels,
+            self._ocls,
+            self._oconf,
+            s.max_classes,
+        )
         self._relabel(lowered)
         self._relabel(rows)
         removed = np.zeros(len(keys), dtype=bool)
         if len(doomed):
-            gone = free_space_kernels.remove_voxels(doomed, self._voxels, self._vkeys, self._v_table, self._block_keys,
-                                   self._block_bits, self._b_table, self._ocls, self._oconf, self._owner,
-                                   self._recent_keys, self._recent_rows, self._state, self._row_label,
-                                   self._class_counts)
+            gone = free_space_kernels.remove_voxels(
+                doomed,
+                self._voxels,
+                self._vkeys,
+                self._v_table,
+                self._block_keys,
+                self._block_bits,
+                self._b_table,
+                self._ocls,
+                self._oconf,
+                self._owner,
+                self._recent_keys,
+                self._recent_rows,
+                self._state,
+                self._row_label,
+                self._class_counts,
+            )
             removed = np.isin(keys, gone)
         self._free_keys = np.concatenate([self._free_keys, keys])
         self._free_seqs = np.concatenate([self._free_seqs, np.full(len(keys), seq, np.int64)])
@@ -383,10 +534,14 @@ class SemanticMap:
         if self.settings.free_space == "off":
             return np.zeros(0, dtype=np.int64 if removed else np.int32)
         if since_seq < self.removals_horizon:
-            raise RemovalsForgotten(f"what free space changed before seq {self.removals_horizon} is forgotten; "
-                                    f"asked since {since_seq}")
+            raise RemovalsForgotten(
+                f"what free space changed before seq {self.removals_horizon} is forgotten; "
+                f"asked since {since_seq}"
+            )
         after = self._free_seqs > since_seq
-        keys = np.unique(self._free_keys[after & self._free_removed] if removed else self._free_keys[after])
+        keys = np.unique(
+            self._free_keys[after & self._free_removed] if removed else self._free_keys[after]
+        )
         rows = queries.find_voxels(self._v_table, self._vkeys, keys)
         return keys[rows < 0] if removed else rows[rows >= 0].astype(np.int32)
 
@@ -394,18 +549,24 @@ class SemanticMap:
         """Forget free space's changes up to `through_seq` (the store, once a checkpoint covers
         them)."""
         keep = self._free_seqs > through_seq
-        self._free_keys, self._free_seqs, self._free_removed = \
-            self._free_keys[keep], self._free_seqs[keep], self._free_removed[keep]
+        self._free_keys, self._free_seqs, self._free_removed = (
+            self._free_keys[keep],
+            self._free_seqs[keep],
+            self._free_removed[keep],
+        )
         self.removals_horizon = max(self.removals_horizon, int(through_seq))
 
     def check(self, observation: Frame | VoxelObservation) -> None:
-        """Raise ObservationError if `integrate` would refuse this observation (without applying it)."""
+        """Raise ObservationError if `integrate` would refuse this observation (without applying
+        it)."""
         if isinstance(observation, Frame):
             self._check_range(observation)
         elif isinstance(observation, VoxelObservation):
             self._check_voxel_observation(observation)
         else:
-            raise ObservationError(f"an observation is a Frame or a VoxelObservation, got {type(observation).__name__}")
+            raise ObservationError(
+                f"an observation is a Frame or a VoxelObservation, got {type(observation).__name__}"
+            )
 
     def _check_range(self, frame: Frame) -> None:
         t = frame.T_W_S[:3, 3].tolist()  # three floats: numpy's reductions cost more than they do
@@ -413,8 +574,8 @@ class SemanticMap:
         limit_m = KEY_OFFSET * self.settings.voxel_size_m
         if reach_m >= limit_m:
             raise ObservationError(
-                f"frame reaches {reach_m:.0f} m from the origin but a map with {self.settings.voxel_size_m} m "
-                f"voxels spans +-{limit_m:.0f} m per axis"
+                f"frame reaches {reach_m:.0f} m from the origin but a map with "
+                f"{self.settings.voxel_size_m} m voxels spans +-{limit_m:.0f} m per axis"
             )
 
     def _check_voxel_observation(self, obs: VoxelObservation) -> None:
@@ -422,12 +583,19 @@ class SemanticMap:
         # An observation with depth_edge_ratio 0 was made without the rule (by hand, from a point
         # cloud, by a client from before it): it has no depth image whose edges it could have
         # dropped, so any map takes it. Another ratio than the map's was reduced for another map.
-        if obs.rule != s.rule or abs(obs.gamma - s.gamma) > 1e-12 or abs(obs.voxel_size_m - s.voxel_size_m) > 1e-12 \
-                or (obs.depth_edge_ratio != 0.0 and abs(obs.depth_edge_ratio - s.depth_edge_ratio) > 1e-12):
+        if (
+            obs.rule != s.rule
+            or abs(obs.gamma - s.gamma) > 1e-12
+            or abs(obs.voxel_size_m - s.voxel_size_m) > 1e-12
+            or (
+                obs.depth_edge_ratio != 0.0
+                and abs(obs.depth_edge_ratio - s.depth_edge_ratio) > 1e-12
+            )
+        ):
             raise ObservationError(
                 f"voxel observation was built for rule={obs.rule}, gamma={obs.gamma}, "
-                f"voxel_size_m={obs.voxel_size_m}, depth_edge_ratio={obs.depth_edge_ratio} but this map has "
-                f"rule={s.rule}, gamma={s.gamma}, voxel_size_m={s.voxel_size_m}, "
+                f"voxel_size_m={obs.voxel_size_m}, depth_edge_ratio={obs.depth_edge_ratio} but "
+                f"this map has rule={s.rule}, gamma={s.gamma}, voxel_size_m={s.voxel_size_m}, "
                 f"depth_edge_ratio={s.depth_edge_ratio}; rebuild it with the map's settings"
             )
 
@@ -440,15 +608,31 @@ class SemanticMap:
     def n_blocks(self) -> int:
         return int(self._state[pools.S_BLOCKS])
 
-    def voxels(self, box_min_W=None, box_max_W=None, *, label: int | None = None,
-               min_confidence: float = 0.0, since_seq: int = 0, max_voxels: int | None = None) -> VoxelCloud:
+    def voxels(
+        self,
+        box_min_W=None,
+        box_max_W=None,
+        *,
+        label: int | None = None,
+        min_confidence: float = 0.0,
+        since_seq: int = 0,
+        max_voxels: int | None = None,
+    ) -> VoxelCloud:
         """Voxels whose centre lies in the box (all when no box), optionally only those of one
         label, with at least `min_confidence`, or changed after `since_seq`. More than `max_voxels`
         of them: TooManyVoxels, counted before the cloud is built (the count costs 4 bytes a voxel
         of the map, the cloud about 60 a voxel of it)."""
         use_box = box_min_W is not None or box_max_W is not None
-        lo = np.full(3, -np.inf) if box_min_W is None else np.asarray(box_min_W, dtype=np.float64).reshape(3)
-        hi = np.full(3, np.inf) if box_max_W is None else np.asarray(box_max_W, dtype=np.float64).reshape(3)
+        lo = (
+            np.full(3, -np.inf)
+            if box_min_W is None
+            else np.asarray(box_min_W, dtype=np.float64).reshape(3)
+        )
+        hi = (
+            np.full(3, np.inf)
+            if box_max_W is None
+            else np.asarray(box_max_W, dtype=np.float64).reshape(3)
+        )
         if not (np.all(~np.isnan(lo)) and np.all(~np.isnan(hi))):
             raise ValueError("box corners must be numbers, not NaN")
         label_filter = -1 if label is None else int(label)
@@ -457,30 +641,73 @@ class SemanticMap:
         if not 0.0 <= float(min_confidence) <= 1.0:
             raise ValueError(f"min_confidence must be in [0, 1], got {min_confidence}")
         no_rows = np.zeros(0, dtype=np.int32)
-        rows = queries.select_voxels(self.n_voxels, self._voxels, self.settings.max_classes, self._ocls, self._oconf,
-                               lo, hi, use_box, label_filter, float(min_confidence), int(since_seq) + 1,
-                               self.settings.voxel_size_m, no_rows)
+        rows = queries.select_voxels(
+            self.n_voxels,
+            self._voxels,
+            self.settings.max_classes,
+            self._ocls,
+            self._oconf,
+            lo,
+            hi,
+            use_box,
+            label_filter,
+            float(min_confidence),
+            int(since_seq) + 1,
+            self.settings.voxel_size_m,
+            no_rows,
+        )
         if since_seq > 0 and self.settings.free_space != "off":
             # and the voxels free space lowered since then, which kept their last seq
-            lowered = np.setdiff1d(self._free_since(since_seq, removed=False), rows).astype(np.int32)
-            lowered = queries.select_voxels(-1, self._voxels, self.settings.max_classes, self._ocls, self._oconf, lo, hi,
-                                      use_box, label_filter, float(min_confidence), 0, self.settings.voxel_size_m,
-                                      lowered)
+            lowered = np.setdiff1d(self._free_since(since_seq, removed=False), rows).astype(
+                np.int32
+            )
+            lowered = queries.select_voxels(
+                -1,
+                self._voxels,
+                self.settings.max_classes,
+                self._ocls,
+                self._oconf,
+                lo,
+                hi,
+                use_box,
+                label_filter,
+                float(min_confidence),
+                0,
+                self.settings.voxel_size_m,
+                lowered,
+            )
             rows = np.sort(np.concatenate([rows, lowered])).astype(np.int32)
         if max_voxels is not None and len(rows) > max_voxels:
             raise TooManyVoxels(len(rows), max_voxels)
         return self._cloud(rows)
 
-    def semantic(self, label: int, *, min_confidence: float = 0.0, box_min_W=None, box_max_W=None,
-                 max_voxels: int | None = None) -> VoxelCloud:
+    def semantic(
+        self,
+        label: int,
+        *,
+        min_confidence: float = 0.0,
+        box_min_W=None,
+        box_max_W=None,
+        max_voxels: int | None = None,
+    ) -> VoxelCloud:
         """The semantic point cloud of one class: voxels whose label (argmax) is `label`."""
-        return self.voxels(box_min_W, box_max_W, label=label, min_confidence=min_confidence, max_voxels=max_voxels)
+        return self.voxels(
+            box_min_W, box_max_W, label=label, min_confidence=min_confidence, max_voxels=max_voxels
+        )
 
     def _cloud(self, rows: np.ndarray) -> VoxelCloud:
-        index, labels, confidence, hits, last_seq = queries.gather_voxels(rows, self._voxels, self.settings.max_classes,
-                                                                    self._ocls, self._oconf)
-        return VoxelCloud(index=index, centers_W=voxel_centers(index, self.settings.voxel_size_m),
-                          label=labels, confidence=confidence, hits=hits, last_seq=last_seq, seq=self.seq)
+        index, labels, confidence, hits, last_seq = queries.gather_voxels(
+            rows, self._voxels, self.settings.max_classes, self._ocls, self._oconf
+        )
+        return VoxelCloud(
+            index=index,
+            centers_W=voxel_centers(index, self.settings.voxel_size_m),
+            label=labels,
+            confidence=confidence,
+            hits=hits,
+            last_seq=last_seq,
+            seq=self.seq,
+        )
 
     def voxel_at(self, point_W) -> VoxelInfo | None:
         """The full class -> confidence dictionary of the voxel containing a world point."""
@@ -499,28 +726,46 @@ class SemanticMap:
         if v < 0:
             return None
         voxel = self._voxels[v]
-        entries = [(int(voxel["cls0"]), float(voxel["conf0"])), (int(voxel["cls1"]), float(voxel["conf1"]))]
+        entries = [
+            (int(voxel["cls0"]), float(voxel["conf0"])),
+            (int(voxel["cls1"]), float(voxel["conf1"])),
+        ]
         if voxel["overflow"] >= 0:
-            entries += zip(self._ocls[voxel["overflow"]].tolist(), self._oconf[voxel["overflow"]].tolist(),
-                           strict=True)
+            entries += zip(
+                self._ocls[voxel["overflow"]].tolist(),
+                self._oconf[voxel["overflow"]].tolist(),
+                strict=True,
+            )
         classes: dict[int, float] = {}
         for s, c in entries:
             if s == pools.EMPTY_CLASS:
                 break
             classes[s] = c
         label = min(classes, key=lambda s: (-classes[s], s)) if classes else UNLABELED
-        return VoxelInfo(index=tuple(int(x) for x in unpack_keys(np.array([key]))[0]), classes=classes,
-                         label=label, hits=int(voxel["hits"]), last_seq=int(voxel["last_seq"]), seq=self.seq)
+        return VoxelInfo(
+            index=tuple(int(x) for x in unpack_keys(np.array([key]))[0]),
+            classes=classes,
+            label=label,
+            hits=int(voxel["hits"]),
+            last_seq=int(voxel["last_seq"]),
+            seq=self.seq,
+        )
 
     def _relabel(self, rows: np.ndarray) -> None:
-        queries.relabel_rows(rows, self._voxels, self._ocls, self._oconf, self._row_label, self._class_counts)
+        queries.relabel_rows(
+            rows, self._voxels, self._ocls, self._oconf, self._row_label, self._class_counts
+        )
 
     def counts(self) -> MapCounts:
         """Voxels, blocks and the number of voxels labelled with each class: kept as the map
         changes, so reading them costs the same for a map of any size."""
         (labelled,) = np.nonzero(self._class_counts)
-        return MapCounts(voxels=self.n_voxels, blocks=self.n_blocks,
-                         per_class={int(c): int(self._class_counts[c]) for c in labelled}, seq=self.seq)
+        return MapCounts(
+            voxels=self.n_voxels,
+            blocks=self.n_blocks,
+            per_class={int(c): int(self._class_counts[c]) for c in labelled},
+            seq=self.seq,
+        )
 
     def changed_blocks(self, since_seq: int = 0) -> np.ndarray:
         """Block indices (N, 3) int32, sorted, of the blocks with a voxel changed or removed after
@@ -533,7 +778,12 @@ class SemanticMap:
         """
         keys = queries.changed_block_keys(self.n_voxels, self._voxels, int(since_seq) + 1)
         if since_seq > 0 and self.settings.free_space != "off":
-            free = np.concatenate([self.removed_since(since_seq), self._vkeys[self._free_since(since_seq, removed=False)]])
+            free = np.concatenate(
+                [
+                    self.removed_since(since_seq),
+                    self._vkeys[self._free_since(since_seq, removed=False)],
+                ]
+            )
             keys = np.concatenate([keys, pack_keys(unpack_keys(free) >> BLOCK_SHIFT)])
         return unpack_keys(np.unique(keys))
 
@@ -546,9 +796,12 @@ class SemanticMap:
         """`voxel_state` not yet sorted: a copy of the rows, cheap enough to take under the map's
         lock (a checkpoint sorts and encodes it afterwards, without the lock)."""
         rows = self._rows_in_blocks(blocks)
-        keys, hits, last_seq, classes, confidences = queries.export_rows(rows, self._voxels, self._ocls, self._oconf,
-                                                                    self.settings.max_classes)
-        return VoxelRows(keys=keys, hits=hits, last_seq=last_seq, classes=classes, confidences=confidences)
+        keys, hits, last_seq, classes, confidences = queries.export_rows(
+            rows, self._voxels, self._ocls, self._oconf, self.settings.max_classes
+        )
+        return VoxelRows(
+            keys=keys, hits=hits, last_seq=last_seq, classes=classes, confidences=confidences
+        )
 
     def voxels_in_blocks(self, blocks, *, min_confidence: float = 0.0) -> VoxelCloud:
         """The voxels of the given blocks (packed block keys, sorted) whose label confidence is at
@@ -556,17 +809,27 @@ class SemanticMap:
         rows = self._rows_in_blocks(np.asarray(blocks, dtype=np.int64), packed=True)
         cloud = self._cloud(rows)
         if min_confidence > 0.0:
-            keep = cloud.confidence.astype(np.float64) >= float(min_confidence)  # as `voxels` compares
-            cloud = VoxelCloud(index=cloud.index[keep], centers_W=cloud.centers_W[keep], label=cloud.label[keep],
-                               confidence=cloud.confidence[keep], hits=cloud.hits[keep],
-                               last_seq=cloud.last_seq[keep], seq=cloud.seq)
+            # as `voxels` compares
+            keep = cloud.confidence.astype(np.float64) >= float(min_confidence)
+            cloud = VoxelCloud(
+                index=cloud.index[keep],
+                centers_W=cloud.centers_W[keep],
+                label=cloud.label[keep],
+                confidence=cloud.confidence[keep],
+                hits=cloud.hits[keep],
+                last_seq=cloud.last_seq[keep],
+                seq=cloud.seq,
+            )
         return cloud
 
     def _rows_in_blocks(self, blocks, packed: bool = False) -> np.ndarray:
         if blocks is None:
             return np.arange(self.n_voxels, dtype=np.int32)
-        wanted = np.asarray(blocks, dtype=np.int64) if packed else \
-            np.unique(pack_keys(np.asarray(blocks, dtype=np.int32).reshape(-1, 3)))
+        wanted = (
+            np.asarray(blocks, dtype=np.int64)
+            if packed
+            else np.unique(pack_keys(np.asarray(blocks, dtype=np.int32).reshape(-1, 3)))
+        )
         if len(wanted) == 0:
             return np.zeros(0, np.int32)
         block_of = queries.voxel_block_keys(self.n_voxels, self._voxels)
@@ -576,20 +839,40 @@ class SemanticMap:
     def load_voxel_state(self, state: VoxelState) -> None:
         """Set the given voxels to exactly this state (the store's load path); seq is unchanged."""
         max_classes = self.settings.max_classes
-        if state.classes.shape[1:] != (max_classes,) or state.confidences.shape != state.classes.shape:
-            raise ValueError(f"voxel state has {state.classes.shape[1:]} classes per voxel; this map keeps "
-                             f"{max_classes}")
+        if (
+            state.classes.shape[1:] != (max_classes,)
+            or state.confidences.shape != state.classes.shape
+        ):
+            raise ValueError(
+                f"voxel state has {state.classes.shape[1:]} classes per voxel; this map keeps "
+                f"{max_classes}"
+            )
         keys = pack_keys(state.index)
         position = 0
         while True:
             status, position = queries.import_rows(
-                keys, state.hits, state.last_seq, state.classes, state.confidences, position, self._voxels,
-                self._vkeys, self._ocls, self._oconf, self._owner, self._block_keys, self._block_bits,
-                self._v_table, self._b_table, self._state, *self._limits(),
+                keys,
+                state.hits,
+                state.last_seq,
+                state.classes,
+                state.confidences,
+                position,
+                self._voxels,
+                self._vkeys,
+                self._ocls,
+                self._oconf,
+                self._owner,
+                self._block_keys,
+                self._block_bits,
+                self._v_table,
+                self._b_table,
+                self._state,
+                *self._limits(),
             )
             if status == pools.STATUS_DONE:
                 break
-            self._grow(status, int(self._state[pools.S_VOXELS]) + len(keys) - position)  # at most every row new
+            # at most every row new
+            self._grow(status, int(self._state[pools.S_VOXELS]) + len(keys) - position)
         self._relabel(queries.find_voxels(self._v_table, self._vkeys, keys).astype(np.int32))
 
     @property
@@ -599,11 +882,23 @@ class SemanticMap:
         Leaves out what does not grow with the map: the per-frame scratch (20 bytes per pixel of
         the largest observation so far) and the cache of recent voxel lookups (48-384 KiB).
         """
-        arrays = [self._voxels, self._ocls, self._oconf, self._owner, self._block_keys, self._block_bits,
-                  self._v_table, self._b_table, self._state]
+        arrays = [
+            self._voxels,
+            self._ocls,
+            self._oconf,
+            self._owner,
+            self._block_keys,
+            self._block_bits,
+            self._v_table,
+            self._b_table,
+            self._state,
+        ]
         return int(sum(a.nbytes for a in arrays))
 
     def __repr__(self) -> str:
         s = self.settings
-        return (f"SemanticMap(voxel_size_m={s.voxel_size_m}, rule={s.rule!r}, gamma={s.gamma}, "
-                f"max_classes={s.max_classes}, free_space={s.free_space!r}, depth_edge_ratio={s.depth_edge_ratio}, voxels={self.n_voxels}, seq={self.seq})")
+        return (
+            f"SemanticMap(voxel_size_m={s.voxel_size_m}, rule={s.rule!r}, gamma={s.gamma}, "
+            f"max_classes={s.max_classes}, free_space={s.free_space!r}, "
+            f"depth_edge_ratio={s.depth_edge_ratio}, voxels={self.n_voxels}, seq={self.seq})"
+        )

@@ -52,21 +52,32 @@ class MapSettings:
     keeps every label (the paper's update); allowed: 0-10."""
 
     def __post_init__(self) -> None:
-        if isinstance(self.voxel_size_m, bool) or not isinstance(self.voxel_size_m, (int, float)) \
-                or not math.isfinite(self.voxel_size_m) \
-                or not MIN_VOXEL_SIZE_M <= self.voxel_size_m <= MAX_VOXEL_SIZE_M:
-            raise ValueError(f"voxel_size_m must be a number in [{MIN_VOXEL_SIZE_M}, "
-                             f"{MAX_VOXEL_SIZE_M}] metres, got {self.voxel_size_m!r}")
+        if (
+            isinstance(self.voxel_size_m, bool)
+            or not isinstance(self.voxel_size_m, (int, float))
+            or not math.isfinite(self.voxel_size_m)
+            or not MIN_VOXEL_SIZE_M <= self.voxel_size_m <= MAX_VOXEL_SIZE_M
+        ):
+            raise ValueError(
+                f"voxel_size_m must be a number in [{MIN_VOXEL_SIZE_M}, "
+                f"{MAX_VOXEL_SIZE_M}] metres, got {self.voxel_size_m!r}"
+            )
         rule, gamma = validate_rule(self.rule, self.gamma)
         if self.free_space not in FREE_SPACE_MODES:
-            raise ValueError(f"free_space must be one of {', '.join(FREE_SPACE_MODES)}, "
-                             f"got {self.free_space!r}")
+            raise ValueError(
+                f"free_space must be one of {', '.join(FREE_SPACE_MODES)}, got {self.free_space!r}"
+            )
         object.__setattr__(self, "voxel_size_m", float(self.voxel_size_m))
         object.__setattr__(self, "gamma", gamma)
-        if isinstance(self.max_classes, bool) or not isinstance(self.max_classes, int) \
-                or not 1 <= self.max_classes <= MAX_CLASSES_LIMIT:
-            raise ValueError(f"max_classes must be an integer in [1, {MAX_CLASSES_LIMIT}], "
-                             f"got {self.max_classes!r}")
+        if (
+            isinstance(self.max_classes, bool)
+            or not isinstance(self.max_classes, int)
+            or not 1 <= self.max_classes <= MAX_CLASSES_LIMIT
+        ):
+            raise ValueError(
+                f"max_classes must be an integer in [1, {MAX_CLASSES_LIMIT}], "
+                f"got {self.max_classes!r}"
+            )
         try:
             ratio = validate_depth_edge_ratio(self.depth_edge_ratio)
             object.__setattr__(self, "depth_edge_ratio", ratio)
@@ -161,9 +172,13 @@ class VoxelRows:
         """By block, then by voxel index."""
         block_of = pack_keys(unpack_keys(self.keys) >> BLOCK_SHIFT)
         order = np.lexsort((self.keys, block_of))
-        return VoxelState(index=unpack_keys(self.keys[order]), hits=self.hits[order],
-                          last_seq=self.last_seq[order], classes=self.classes[order],
-                          confidences=self.confidences[order])
+        return VoxelState(
+            index=unpack_keys(self.keys[order]),
+            hits=self.hits[order],
+            last_seq=self.last_seq[order],
+            classes=self.classes[order],
+            confidences=self.confidences[order],
+        )
 
 
 @dataclass(frozen=True)
@@ -172,4 +187,3 @@ class MapCounts:
     blocks: int
     per_class: dict[int, int]
     seq: int
-

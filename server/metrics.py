@@ -13,7 +13,22 @@ from prometheus_client.core import GaugeMetricFamily, Metric
 
 from tcsm.server.store import Store
 
-LATENCY_BUCKETS_S = (0.001, 0.002, 0.005, 0.01, 0.015, 0.02, 0.03, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0, 5.0)
+LATENCY_BUCKETS_S = (
+    0.001,
+    0.002,
+    0.005,
+    0.01,
+    0.015,
+    0.02,
+    0.03,
+    0.05,
+    0.1,
+    0.2,
+    0.5,
+    1.0,
+    2.0,
+    5.0,
+)
 RATE_WINDOW_S = 10.0
 RECENT = 200
 
@@ -57,10 +72,14 @@ class _MapCollector:
     def collect(self):
         voxels = GaugeMetricFamily("tcsm_voxels", "voxels in the map", labels=["map"])
         seq = GaugeMetricFamily("tcsm_seq", "the map's last seq", labels=["map"])
-        depth = GaugeMetricFamily("tcsm_queue_depth", "observations queued, not yet committed", labels=["map"])
-        rate = GaugeMetricFamily("tcsm_observations_per_second",
-                                 f"observations acknowledged per second over the last {RATE_WINDOW_S:.0f} s",
-                                 labels=["map"])
+        depth = GaugeMetricFamily(
+            "tcsm_queue_depth", "observations queued, not yet committed", labels=["map"]
+        )
+        rate = GaugeMetricFamily(
+            "tcsm_observations_per_second",
+            f"observations acknowledged per second over the last {RATE_WINDOW_S:.0f} s",
+            labels=["map"],
+        )
         for map_id in self.store.map_ids():
             try:
                 n, s = self.store.read(map_id, lambda m: (m.n_voxels, m.seq))
@@ -83,7 +102,9 @@ class _Covered:
     def collect(self):
         for metric in self.registry.collect():
             covered = Metric(metric.name, metric.documentation, metric.type, metric.unit)
-            covered.samples = [s for s in metric.samples if "map" not in s.labels or self.covers(s.labels["map"])]
+            covered.samples = [
+                s for s in metric.samples if "map" not in s.labels or self.covers(s.labels["map"])
+            ]
             yield covered
 
 
@@ -94,21 +115,40 @@ class Metrics:
         self.registry = CollectorRegistry()
         self.rate = ObservationRate()
         self.ingest_latency = Histogram(
-            "tcsm_ingest_latency_seconds", "from a decoded observation to its acknowledgement (commit included)",
-            ["map"], buckets=LATENCY_BUCKETS_S, registry=self.registry)
-        self.observations = Counter("tcsm_observations", "observations acknowledged", ["map", "duplicate"],
-                                    registry=self.registry)
-        self.bus_rejected = Counter("tcsm_bus_rejected", "zenoh samples dropped and queries refused: invalid or overloaded", ["reason"],
-                                    registry=self.registry)
+            "tcsm_ingest_latency_seconds",
+            "from a decoded observation to its acknowledgement (commit included)",
+            ["map"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
+        self.observations = Counter(
+            "tcsm_observations",
+            "observations acknowledged",
+            ["map", "duplicate"],
+            registry=self.registry,
+        )
+        self.bus_rejected = Counter(
+            "tcsm_bus_rejected",
+            "zenoh samples dropped and queries refused: invalid or overloaded",
+            ["reason"],
+            registry=self.registry,
+        )
         self.request_latency = Histogram(
-            "tcsm_request_latency_seconds", "HTTP request latency by route", ["method", "route"],
-            buckets=LATENCY_BUCKETS_S, registry=self.registry)
+            "tcsm_request_latency_seconds",
+            "HTTP request latency by route",
+            ["method", "route"],
+            buckets=LATENCY_BUCKETS_S,
+            registry=self.registry,
+        )
         self.registry.register(_MapCollector(store, self.rate))
-        # The last RECENT latencies per map, for the dashboard's health panel (deque appends are atomic).
+        # The last RECENT latencies per map, for the dashboard's health panel (deque appends are
+        # atomic).
         self.recent_ingest: dict[str, collections.deque] = collections.defaultdict(
-            lambda: collections.deque(maxlen=RECENT))
+            lambda: collections.deque(maxlen=RECENT)
+        )
         self.recent_query: dict[str, collections.deque] = collections.defaultdict(
-            lambda: collections.deque(maxlen=RECENT))
+            lambda: collections.deque(maxlen=RECENT)
+        )
 
     def exposition(self, covers: Callable[[str], bool] | None = None) -> bytes:
         """The Prometheus text of every metric, with the per-map series only of the maps `covers`
@@ -122,7 +162,9 @@ class Metrics:
 
     def recent_ms(self, map_id: str, which: str) -> tuple[float | None, float | None]:
         """(p50, p90) in ms of the map's last RECENT ingests or queries (None before any)."""
-        values = list((self.recent_ingest if which == "ingest" else self.recent_query).get(map_id, ()))
+        values = list(
+            (self.recent_ingest if which == "ingest" else self.recent_query).get(map_id, ())
+        )
         if not values:
             return None, None
         p50, p90 = np.percentile(np.asarray(values) * 1e3, [50, 90])

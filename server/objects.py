@@ -53,7 +53,9 @@ DEFAULT_MIN_VOXELS = 3
 # docstring says why 1). At most BLOCK_SIZE: the inventory's region then stays within the changed
 # blocks' neighbours.
 OBJECT_REACH_VOXELS = 1
-_ALL_OFFSETS = np.array([(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], dtype=np.int32)
+_ALL_OFFSETS = np.array(
+    [(i, j, k) for i in (-1, 0, 1) for j in (-1, 0, 1) for k in (-1, 0, 1)], dtype=np.int32
+)
 # carry_over: a box covering more grid cells than this is matched against every box instead.
 MAX_CELLS_PER_BOX = 64
 
@@ -159,7 +161,12 @@ def link_components(sorted_keys, order, label, reach_voxels, component_out):
                 a, b = i + di, j + dj
                 low_k = k + 1 if di == 0 and dj == 0 else max(k - reach_voxels, MIN_VOXEL_COORD)
                 high_k = min(k + reach_voxels, MAX_VOXEL_COORD)
-                if a > MAX_VOXEL_COORD or b < MIN_VOXEL_COORD or b > MAX_VOXEL_COORD or low_k > high_k:
+                if (
+                    a > MAX_VOXEL_COORD
+                    or b < MIN_VOXEL_COORD
+                    or b > MAX_VOXEL_COORD
+                    or low_k > high_k
+                ):
                     column += 1
                     continue
                 first, last = pack_key(a, b, low_k), pack_key(a, b, high_k)
@@ -191,8 +198,14 @@ def link_components(sorted_keys, order, label, reach_voxels, component_out):
     return count
 
 
-def _components(index: np.ndarray, label: np.ndarray, confidence: np.ndarray, last_seq: np.ndarray,
-                voxel_size_m: float, reach_voxels: int = OBJECT_REACH_VOXELS) -> _Components:
+def _components(
+    index: np.ndarray,
+    label: np.ndarray,
+    confidence: np.ndarray,
+    last_seq: np.ndarray,
+    voxel_size_m: float,
+    reach_voxels: int = OBJECT_REACH_VOXELS,
+) -> _Components:
     """The components of voxels of one label each (index (N, 3) int32, unique), linked through
     voxels at most `reach_voxels` apart (`link_components`)."""
     count = len(index)
@@ -205,8 +218,11 @@ def _components(index: np.ndarray, label: np.ndarray, confidence: np.ndarray, la
     # Per-component statistics in one pass over the voxels sorted by component.
     by_component = np.argsort(component, kind="stable")
     sorted_component = component[by_component]
-    starts = np.flatnonzero(np.r_[True, sorted_component[1:] != sorted_component[:-1]]) if count else \
-        np.zeros(0, np.int64)
+    starts = (
+        np.flatnonzero(np.r_[True, sorted_component[1:] != sorted_component[:-1]])
+        if count
+        else np.zeros(0, np.int64)
+    )
     sizes = np.diff(np.r_[starts, count])
     centers = voxel_centers(index[by_component], voxel_size_m)
     conf = confidence[by_component].astype(np.float64)
@@ -224,40 +240,80 @@ def _components(index: np.ndarray, label: np.ndarray, confidence: np.ndarray, la
     # Distinct seqs per component: unique (component, seq) pairs, in component order.
     pairs = unique_pairs(sorted_component.astype(np.int64), seqs)
     seq_starts = np.searchsorted(pairs[:, 0], np.arange(len(sizes) + 1))
-    return _Components(component=component, label=label[by_component[starts]] if count else np.zeros(0, np.uint16),
-                       sizes=sizes, centroid=centroid, low=low, high=high, mean_confidence=mean_c,
-                       max_confidence=max_c, first_seq=first, last_seq=last, seq_starts=seq_starts,
-                       seqs=pairs[:, 1], first_key=first_key)
+    return _Components(
+        component=component,
+        label=label[by_component[starts]] if count else np.zeros(0, np.uint16),
+        sizes=sizes,
+        centroid=centroid,
+        low=low,
+        high=high,
+        mean_confidence=mean_c,
+        max_confidence=max_c,
+        first_seq=first,
+        last_seq=last,
+        seq_starts=seq_starts,
+        seqs=pairs[:, 1],
+        first_key=first_key,
+    )
 
 
 def _object(found: _Components, c: int, voxel_size_m: float) -> MapObject:
     return MapObject(
-        label=int(found.label[c]), centroid_W=found.centroid[c], bbox_min_W=found.low[c] - voxel_size_m / 2,
-        bbox_max_W=found.high[c] + voxel_size_m / 2, mean_confidence=float(found.mean_confidence[c]),
-        max_confidence=float(found.max_confidence[c]), voxels=int(found.sizes[c]),
-        first_seen_seq=int(found.first_seq[c]), last_seen_seq=int(found.last_seq[c]),
-        voxel_seqs=found.seqs[found.seq_starts[c]:found.seq_starts[c + 1]].astype(np.uint32))
+        label=int(found.label[c]),
+        centroid_W=found.centroid[c],
+        bbox_min_W=found.low[c] - voxel_size_m / 2,
+        bbox_max_W=found.high[c] + voxel_size_m / 2,
+        mean_confidence=float(found.mean_confidence[c]),
+        max_confidence=float(found.max_confidence[c]),
+        voxels=int(found.sizes[c]),
+        first_seen_seq=int(found.first_seq[c]),
+        last_seen_seq=int(found.last_seq[c]),
+        voxel_seqs=found.seqs[found.seq_starts[c] : found.seq_starts[c + 1]].astype(np.uint32),
+    )
 
 
-def find_objects(semantic_map: SemanticMap, *, label: int | None = None,
-                 min_confidence: float = DEFAULT_MIN_CONFIDENCE, min_voxels: int = DEFAULT_MIN_VOXELS,
-                 reach_voxels: int = OBJECT_REACH_VOXELS) -> list[MapObject]:
+def find_objects(
+    semantic_map: SemanticMap,
+    *,
+    label: int | None = None,
+    min_confidence: float = DEFAULT_MIN_CONFIDENCE,
+    min_voxels: int = DEFAULT_MIN_VOXELS,
+    reach_voxels: int = OBJECT_REACH_VOXELS,
+) -> list[MapObject]:
     """The objects of a map (of one class if `label` is given), largest first within each class,
     classes in id order."""
-    return objects_of_cloud(semantic_map.voxels(label=label, min_confidence=min_confidence),
-                            semantic_map.settings.voxel_size_m, min_voxels=min_voxels, reach_voxels=reach_voxels)
+    return objects_of_cloud(
+        semantic_map.voxels(label=label, min_confidence=min_confidence),
+        semantic_map.settings.voxel_size_m,
+        min_voxels=min_voxels,
+        reach_voxels=reach_voxels,
+    )
 
 
-def objects_of_cloud(cloud: VoxelCloud, voxel_size_m: float, *, min_voxels: int = DEFAULT_MIN_VOXELS,
-                     reach_voxels: int = OBJECT_REACH_VOXELS) -> list[MapObject]:
-    """`find_objects` of voxels already selected (copied out of a map, so this runs without its lock)."""
+def objects_of_cloud(
+    cloud: VoxelCloud,
+    voxel_size_m: float,
+    *,
+    min_voxels: int = DEFAULT_MIN_VOXELS,
+    reach_voxels: int = OBJECT_REACH_VOXELS,
+) -> list[MapObject]:
+    """`find_objects` of voxels already selected (copied out of a map, so this runs without its
+    lock)."""
     labelled = cloud.label != UNLABELED
-    found = _components(cloud.index[labelled], cloud.label[labelled], cloud.confidence[labelled],
-                        cloud.last_seq[labelled], voxel_size_m, reach_voxels)
+    found = _components(
+        cloud.index[labelled],
+        cloud.label[labelled],
+        cloud.confidence[labelled],
+        cloud.last_seq[labelled],
+        voxel_size_m,
+        reach_voxels,
+    )
     # Classes in id order, largest first, ties in order of each component's first voxel.
     ranked = np.lexsort((np.arange(len(found.sizes)), -found.sizes, found.label))
     with no_cyclic_gc():
-        return [_object(found, int(c), voxel_size_m) for c in ranked if found.sizes[c] >= min_voxels]
+        return [
+            _object(found, int(c), voxel_size_m) for c in ranked if found.sizes[c] >= min_voxels
+        ]
 
 
 def block_neighbourhood(blocks: np.ndarray) -> np.ndarray:
@@ -278,8 +334,13 @@ class _Block:
     component: np.ndarray
 
     def take(self, rows) -> _Block:
-        return _Block(self.index[rows], self.label[rows], self.confidence[rows], self.last_seq[rows],
-                      self.component[rows])
+        return _Block(
+            self.index[rows],
+            self.label[rows],
+            self.confidence[rows],
+            self.last_seq[rows],
+            self.component[rows],
+        )
 
 
 @dataclass
@@ -295,40 +356,52 @@ class ObjectInventory:
 
     A change to a voxel can only change the components that have a voxel in its block or within
     `reach_voxels` of it: in the changed block, or in the shell `reach_voxels` deep of the
-    neighbouring blocks around it (`reach_voxels` <= the block size keeps the shell in them). So an update takes the qualifying voxels of the changed blocks,
-    fresh from the map, plus every kept voxel of every component with a voxel in a changed block
-    or its shell (unchanged outside the changed blocks, kept here), and computes the components of
-    that region alone: every component it finds is whole (one that reached further would have
-    been taken in), and every component outside it is unchanged. Cost: the region's voxels, not
-    the map's.
+    neighbouring blocks around it (`reach_voxels` <= the block size keeps the shell in them). So an
+    update takes the qualifying voxels of the changed blocks, fresh from the map, plus every kept
+    voxel of every component with a voxel in a changed block or its shell (unchanged outside the
+    changed blocks, kept here), and computes the components of that region alone: every component it
+    finds is whole (one that reached further would have been taken in), and every component outside
+    it is unchanged. Cost: the region's voxels, not the map's.
 
-    Ids live on the components: one outside the region keeps its object (id, first-seen seq,
-    agents) untouched; the objects found in the region take theirs from the objects they replace
-    (`carry_over`, in the region only), or from `baseline()` (the last checkpoint's objects) at
-    the first update after a reset, which covers the whole map; new ones get new ids. Each id an
-    update gives, changes or drops is marked, so a checkpoint writes only those rows
-    (`changed_objects`, `committed`). Callers hold `lock` across `update`, `objects` and those.
-    """
+    Ids live on the components: one outside the region keeps its object (id, first-seen seq, agents)
+    untouched; the objects found in the region take theirs from the objects they replace
+    (`carry_over`, in the region only), or from `baseline()` (the last checkpoint's objects) at the
+    first update after a reset, which covers the whole map; new ones get new ids. Each id an update
+    gives, changes or drops is marked, so a checkpoint writes only those rows (`changed_objects`,
+    `committed`). Callers hold `lock` across `update`, `objects` and those."""
 
-    def __init__(self, voxel_size_m: float, *, min_confidence: float = DEFAULT_MIN_CONFIDENCE,
-                 min_voxels: int = DEFAULT_MIN_VOXELS, baseline: Callable[[], list[MapObject]] | None = None,
-                 reach_voxels: int = OBJECT_REACH_VOXELS) -> None:
+    def __init__(
+        self,
+        voxel_size_m: float,
+        *,
+        min_confidence: float = DEFAULT_MIN_CONFIDENCE,
+        min_voxels: int = DEFAULT_MIN_VOXELS,
+        baseline: Callable[[], list[MapObject]] | None = None,
+        reach_voxels: int = OBJECT_REACH_VOXELS,
+    ) -> None:
         if not 1 <= reach_voxels <= BLOCK_SIZE:
             raise ValueError(f"reach_voxels must be in [1, {BLOCK_SIZE}], got {reach_voxels}")
         self.voxel_size_m = voxel_size_m
         self.reach_voxels = reach_voxels
         # A voxel lies within reach of a block if one of these offsets takes it into the block
         # (per axis: -reach, 0 or +reach, as the block is a box at least reach wide).
-        self._shell_offsets = np.array([(i, j, k) for i in (-reach_voxels, 0, reach_voxels)
-                                        for j in (-reach_voxels, 0, reach_voxels)
-                                        for k in (-reach_voxels, 0, reach_voxels)], dtype=np.int32)
+        self._shell_offsets = np.array(
+            [
+                (i, j, k)
+                for i in (-reach_voxels, 0, reach_voxels)
+                for j in (-reach_voxels, 0, reach_voxels)
+                for k in (-reach_voxels, 0, reach_voxels)
+            ],
+            dtype=np.int32,
+        )
         self.min_confidence = min_confidence
         self.min_voxels = min_voxels
         self.baseline = baseline if baseline is not None else list
         self.lock = threading.Lock()
         self.next_id = 1  # kept across resets: an id once given is never given to another object
         self.updates = 0
-        self._changed: dict[int, int] = {}  # object id -> the update that last gave, changed or dropped it
+        # object id -> the update that last gave, changed or dropped it
+        self._changed: dict[int, int] = {}
         self.reset(None)
 
     def reset(self, source: object) -> None:
@@ -345,7 +418,9 @@ class ObjectInventory:
         self._by_label: dict[int, tuple[list[tuple[int, int]], list[MapObject]]] = {}
         self._by_id: dict[int, MapObject] = {}
 
-    def changes_since(self, semantic_map: SemanticMap, source: object = None) -> tuple[np.ndarray, VoxelCloud] | None:
+    def changes_since(
+        self, semantic_map: SemanticMap, source: object = None
+    ) -> tuple[np.ndarray, VoxelCloud] | None:
         """What `update` needs from the map, or None if nothing changed since `seq`. `source` is
         the map `semantic_map` is a snapshot of (itself if None): another than before starts the
         inventory again (the store reloaded the map)."""
@@ -361,8 +436,12 @@ class ObjectInventory:
         blocks = np.unique(pack_keys(changed))
         return blocks, semantic_map.voxels_in_blocks(blocks, min_confidence=self.min_confidence)
 
-    def update(self, blocks: np.ndarray, cloud: VoxelCloud,
-               agents_of: Callable[[list[int]], dict[int, str]] | None = None) -> None:
+    def update(
+        self,
+        blocks: np.ndarray,
+        cloud: VoxelCloud,
+        agents_of: Callable[[list[int]], dict[int, str]] | None = None,
+    ) -> None:
         """Bring the inventory to `cloud.seq`: `blocks` are the packed keys (sorted) of the
         changed blocks, `cloud` every voxel of those blocks that qualifies (`changes_since`).
         `agents_of(seqs)` names the agent of each observation seq (the store's log)."""
@@ -372,8 +451,11 @@ class ObjectInventory:
             if block is not None:
                 touched.update(np.unique(block.component).tolist())
         # The kept voxels within reach of a changed block: their components may join the change.
-        near = [self._blocks[key] for key in np.setdiff1d(block_neighbourhood(unpack_keys(blocks)), blocks).tolist()
-                if key in self._blocks]
+        near = [
+            self._blocks[key]
+            for key in np.setdiff1d(block_neighbourhood(unpack_keys(blocks)), blocks).tolist()
+            if key in self._blocks
+        ]
         if near:
             index = np.concatenate([b.index for b in near])
             shell = np.zeros(len(index), bool)
@@ -399,13 +481,22 @@ class ObjectInventory:
             else:
                 self._blocks[key] = block.take(~mine)
         qualifying = cloud.label != UNLABELED
-        region = [_Block(cloud.index[qualifying], cloud.label[qualifying], cloud.confidence[qualifying],
-                         cloud.last_seq[qualifying], np.zeros(int(qualifying.sum()), np.int64))] + parts
+        region = [
+            _Block(
+                cloud.index[qualifying],
+                cloud.label[qualifying],
+                cloud.confidence[qualifying],
+                cloud.last_seq[qualifying],
+                np.zeros(int(qualifying.sum()), np.int64),
+            )
+        ] + parts
         index = np.concatenate([b.index for b in region])
         label = np.concatenate([b.label for b in region])
         confidence = np.concatenate([b.confidence for b in region])
         last_seq = np.concatenate([b.last_seq for b in region])
-        found = _components(index, label, confidence, last_seq, self.voxel_size_m, self.reach_voxels)
+        found = _components(
+            index, label, confidence, last_seq, self.voxel_size_m, self.reach_voxels
+        )
         ids = self._next_component + np.arange(len(found.sizes), dtype=np.int64)
         self._next_component += len(found.sizes)
         component = ids[found.component]
@@ -413,16 +504,26 @@ class ObjectInventory:
         block_keys = pack_keys(index >> BLOCK_SHIFT)
         by_block = np.argsort(block_keys, kind="stable")
         sorted_blocks = block_keys[by_block]
-        starts = np.flatnonzero(np.r_[True, sorted_blocks[1:] != sorted_blocks[:-1]]) if len(index) else []
+        starts = (
+            np.flatnonzero(np.r_[True, sorted_blocks[1:] != sorted_blocks[:-1]])
+            if len(index)
+            else []
+        )
         ends = np.r_[starts[1:], len(index)] if len(index) else []
         for start, end in zip(list(starts), list(ends), strict=True):
             rows = by_block[start:end]
             key = int(sorted_blocks[start])
-            block = _Block(index[rows], label[rows], confidence[rows], last_seq[rows], component[rows])
+            block = _Block(
+                index[rows], label[rows], confidence[rows], last_seq[rows], component[rows]
+            )
             kept = self._blocks.get(key)
             if kept is not None:
-                block = _Block(*(np.concatenate([getattr(kept, f), getattr(block, f)])
-                                 for f in ("index", "label", "confidence", "last_seq", "component")))
+                block = _Block(
+                    *(
+                        np.concatenate([getattr(kept, f), getattr(block, f)])
+                        for f in ("index", "label", "confidence", "last_seq", "component")
+                    )
+                )
             self._blocks[key] = block
         pairs = unique_pairs(found.component.astype(np.int64), block_keys)
         block_starts = np.searchsorted(pairs[:, 0], np.arange(len(found.sizes) + 1))
@@ -434,9 +535,16 @@ class ObjectInventory:
             found_components = []
             for c in range(len(found.sizes)):
                 stats = _object(found, c, self.voxel_size_m)
-                stats.agents = sorted({agent_of[s] for s in stats.voxel_seqs.tolist() if s in agent_of})
-                found_components.append(_Component(stats, pairs[block_starts[c]:block_starts[c + 1], 1],
-                                                   int(found.first_key[c])))
+                stats.agents = sorted(
+                    {agent_of[s] for s in stats.voxel_seqs.tolist() if s in agent_of}
+                )
+                found_components.append(
+                    _Component(
+                        stats,
+                        pairs[block_starts[c] : block_starts[c + 1], 1],
+                        int(found.first_key[c]),
+                    )
+                )
             self._carry_ids(replaced, found_components)
             for c, kept in zip(ids.tolist(), found_components, strict=True):
                 self._components[c] = kept
@@ -464,7 +572,9 @@ class ObjectInventory:
             self.next_id = max(self.next_id, max((o.object_id for o in baseline), default=0) + 1)
         objects = [c for c in found if c.stats.voxels >= self.min_voxels]
         objects.sort(key=lambda c: (c.stats.label, -c.stats.voxels, c.first_key))
-        self.next_id = carry_over([c.stats for c in objects], previous, self.voxel_size_m, self.next_id)
+        self.next_id = carry_over(
+            [c.stats for c in objects], previous, self.voxel_size_m, self.next_id
+        )
         for o in previous:
             self._changed[o.object_id] = self.updates
         for c in objects:
@@ -495,7 +605,8 @@ class ObjectInventory:
         return marks, [by_id[i] for i in marks if i in by_id], [i for i in marks if i not in by_id]
 
     def committed(self, marks: dict[int, int]) -> None:
-        """The changes `changed_objects` returned as `marks` are on disk (unless changed again since)."""
+        """The changes `changed_objects` returned as `marks` are on disk (unless changed again
+        since)."""
         for object_id, update in marks.items():
             if self._changed.get(object_id) == update:
                 del self._changed[object_id]
@@ -505,7 +616,9 @@ def _cell_ranges(low: np.ndarray, high: np.ndarray, cell_m: float) -> tuple[np.n
     return np.floor(low / cell_m).astype(np.int64), np.floor(high / cell_m).astype(np.int64)
 
 
-def _cells(low_cell: np.ndarray, high_cell: np.ndarray, boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _cells(
+    low_cell: np.ndarray, high_cell: np.ndarray, boxes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(cell key, box) for every grid cell each of `boxes` covers."""
     extent = high_cell[boxes] - low_cell[boxes] + 1
     counts = np.prod(extent, axis=1)
@@ -521,8 +634,14 @@ def _cells(low_cell: np.ndarray, high_cell: np.ndarray, boxes: np.ndarray) -> tu
     return key, owner
 
 
-def overlapping_pairs(a_min: np.ndarray, a_max: np.ndarray, b_min: np.ndarray, b_max: np.ndarray,
-                      a_label: np.ndarray, b_label: np.ndarray) -> np.ndarray:
+def overlapping_pairs(
+    a_min: np.ndarray,
+    a_max: np.ndarray,
+    b_min: np.ndarray,
+    b_max: np.ndarray,
+    a_label: np.ndarray,
+    b_label: np.ndarray,
+) -> np.ndarray:
     """(i, j) pairs, sorted, of boxes a[i] and b[j] of the same label that overlap (closed
     intervals), found by hashing (label, cell) of the boxes into a grid of cells about as large as
     a typical box: near-linear in the number of boxes, where comparing each with each grew with
@@ -546,7 +665,11 @@ def overlapping_pairs(a_min: np.ndarray, a_max: np.ndarray, b_min: np.ndarray, b
     first, last = np.searchsorted(b_cell, a_cell, "left"), np.searchsorted(b_cell, a_cell, "right")
     hits = last - first
     i = np.repeat(a_owner, hits)
-    j = b_owner[np.repeat(first, hits) + np.arange(int(hits.sum())) - np.repeat(np.cumsum(hits) - hits, hits)]
+    j = b_owner[
+        np.repeat(first, hits)
+        + np.arange(int(hits.sum()))
+        - np.repeat(np.cumsum(hits) - hits, hits)
+    ]
     # A box too big for the grid meets every box of the other side (there are few such boxes).
     big_pairs = [np.stack([i, j], axis=1)]
     for k in np.flatnonzero(a_big):
@@ -556,12 +679,17 @@ def overlapping_pairs(a_min: np.ndarray, a_max: np.ndarray, b_min: np.ndarray, b
     both = np.concatenate(big_pairs).astype(np.int64)
     pairs = unique_pairs(both[:, 0], both[:, 1])
     i, j = pairs[:, 0], pairs[:, 1]
-    overlap = (np.all(a_min[i] <= b_max[j], axis=1) & np.all(b_min[j] <= a_max[i], axis=1)
-               & (a_label[i] == b_label[j]))
+    overlap = (
+        np.all(a_min[i] <= b_max[j], axis=1)
+        & np.all(b_min[j] <= a_max[i], axis=1)
+        & (a_label[i] == b_label[j])
+    )
     return pairs[overlap]
 
 
-def carry_over(current: list[MapObject], previous: list[MapObject], margin_m: float, next_id: int) -> int:
+def carry_over(
+    current: list[MapObject], previous: list[MapObject], margin_m: float, next_id: int
+) -> int:
     """Give each current object the id, first-seen seq and agents of the previous objects of its
     class that it overlaps (objects persist across checkpoints); new ones get new ids.
     Returns the next free id.
@@ -576,16 +704,25 @@ def carry_over(current: list[MapObject], previous: list[MapObject], margin_m: fl
         return _carry_over(current, previous, margin_m, next_id)
 
 
-def _carry_over(current: list[MapObject], previous: list[MapObject], margin_m: float, next_id: int) -> int:
-    order = sorted(range(len(current)), key=lambda k: current[k].label)  # the order ids are handed out
+def _carry_over(
+    current: list[MapObject], previous: list[MapObject], margin_m: float, next_id: int
+) -> int:
+    # the order ids are handed out
+    order = sorted(range(len(current)), key=lambda k: current[k].label)
     taken: list[int | None] = [None] * len(current)  # per current object the previous one it takes
     if previous:
         old_min = np.stack([o.bbox_min_W for o in previous]) - margin_m
         old_max = np.stack([o.bbox_max_W for o in previous]) + margin_m
         old_label = np.array([o.label for o in previous])
         old_rank = np.array([(o.first_seen_seq, o.object_id) for o in previous], dtype=np.int64)
-        pairs = overlapping_pairs(np.stack([o.bbox_min_W for o in current]), np.stack([o.bbox_max_W for o in current]),
-                                  old_min, old_max, np.array([o.label for o in current]), old_label)
+        pairs = overlapping_pairs(
+            np.stack([o.bbox_min_W for o in current]),
+            np.stack([o.bbox_max_W for o in current]),
+            old_min,
+            old_max,
+            np.array([o.label for o in current]),
+            old_label,
+        )
         # Per current object its candidates, oldest first.
         pairs = pairs[np.lexsort((old_rank[pairs[:, 1], 1], old_rank[pairs[:, 1], 0], pairs[:, 0]))]
         starts = np.searchsorted(pairs[:, 0], np.arange(len(current) + 1)).tolist()
@@ -597,7 +734,7 @@ def _carry_over(current: list[MapObject], previous: list[MapObject], margin_m: f
         contested[pairs[shared[pairs[:, 1]], 0]] = True
         available = [True] * len(previous)
         for k in order:
-            mine = candidates[starts[k]:starts[k + 1]]
+            mine = candidates[starts[k] : starts[k + 1]]
             if contested[k]:
                 mine = [m for m in mine if available[m]]
             if mine:

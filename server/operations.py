@@ -42,8 +42,9 @@ def _validated(model: type[BaseModel], value: Any, where: str) -> BaseModel:
     try:
         return model.model_validate(value)
     except ValidationError as error:
-        raise ServiceError("; ".join(describe({**e, "loc": (where, *e["loc"])}) for e in error.errors()),
-                           422) from None
+        raise ServiceError(
+            "; ".join(describe({**e, "loc": (where, *e["loc"])}) for e in error.errors()), 422
+        ) from None
 
 
 def read_params(op: Operation, params: Mapping[str, str]) -> BaseModel | None:

@@ -43,9 +43,14 @@ class _ReduceScratch(threading.local):
             self.keys = np.empty(n_pixels, dtype=np.int64)
             self.table = np.empty(size, dtype=np.int32)
             self.table_generation = np.zeros(size, dtype=np.int32)
-            self.groups = (np.empty(n_pixels, np.int64), np.empty(n_pixels, np.uint16),
-                           np.empty(n_pixels, np.uint32), np.empty(n_pixels, np.float64),
-                           np.empty(n_pixels, np.float64), np.empty(n_pixels, np.int32))
+            self.groups = (
+                np.empty(n_pixels, np.int64),
+                np.empty(n_pixels, np.uint16),
+                np.empty(n_pixels, np.uint32),
+                np.empty(n_pixels, np.float64),
+                np.empty(n_pixels, np.float64),
+                np.empty(n_pixels, np.int32),
+            )
         self.generation += 1
         if self.generation == 2**31 - 1:
             self.table_generation[:] = 0
@@ -71,8 +76,9 @@ def _ray_factors(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
 
 
 @functools.lru_cache(maxsize=64)
-def valid_raw_range(depth_dtype: np.dtype, depth_scale: float, min_depth_m: float,
-                    max_depth_m: float) -> tuple[float, float]:
+def valid_raw_range(
+    depth_dtype: np.dtype, depth_scale: float, min_depth_m: float, max_depth_m: float
+) -> tuple[float, float]:
     """[lo, hi] such that a raw depth value (as float32) is valid exactly when lo <= raw <= hi:
     when d = raw * depth_scale in float64 is > 0 and in [min_depth_m, max_depth_m], as
     `Frame.valid_mask` says (d grows with raw, so the valid raws are an interval)."""
@@ -99,17 +105,28 @@ def _key_arguments(frame: Frame) -> tuple[np.ndarray, np.ndarray, float, float]:
 
 def _raw_range(frame: Frame) -> tuple[float, float]:
     """`valid_raw_range` of the frame's depth encoding and limits."""
-    return valid_raw_range(frame.depth.dtype, frame.depth_scale, frame.min_depth_m,
-                           frame.max_depth_m)
+    return valid_raw_range(
+        frame.depth.dtype, frame.depth_scale, frame.min_depth_m, frame.max_depth_m
+    )
 
 
-def frame_keys(frame: Frame, voxel_size_m: float, keys: np.ndarray,
-               rows: slice = slice(None)) -> None:
+def frame_keys(
+    frame: Frame, voxel_size_m: float, keys: np.ndarray, rows: slice = slice(None)
+) -> None:
     """The packed voxel key of every pixel of `rows` into `keys` (-1 invalid pixel, -2 outside
     the key range)."""
     x_row, y_column, lo, hi = _key_arguments(frame)
-    update.frame_keys(frame.depth[rows], frame.depth_scale, x_row, y_column[rows], frame.T_W_S, lo, hi,
-                 voxel_size_m, keys)
+    update.frame_keys(
+        frame.depth[rows],
+        frame.depth_scale,
+        x_row,
+        y_column[rows],
+        frame.T_W_S,
+        lo,
+        hi,
+        voxel_size_m,
+        keys,
+    )
 
 
 # A large frame's keys are computed in row bands, ahead of the pixel pass that consumes them in
@@ -148,8 +165,13 @@ class KeyBands:
 
     def _compute(self, band: int) -> None:
         start, end = self._rows[band], self._rows[band + 1]
-        update.frame_keys(self._depth[start:end], *self._arguments, self._y_column[start:end],
-                     *self._rest, self._keys[start * self._width:end * self._width])
+        update.frame_keys(
+            self._depth[start:end],
+            *self._arguments,
+            self._y_column[start:end],
+            *self._rest,
+            self._keys[start * self._width : end * self._width],
+        )
         self._done[band] = True
 
     def compute_rest(self) -> None:
@@ -230,8 +252,16 @@ def _forget_key_helper() -> None:
 os.register_at_fork(after_in_child=_forget_key_helper)
 
 
-def _reduce_rows(frame: Frame, voxel_size_m: float, rule: int, gamma: float,
-                 depth_edge_ratio: float, rows: slice, copy: bool, labels_out: np.ndarray) -> tuple:
+def _reduce_rows(
+    frame: Frame,
+    voxel_size_m: float,
+    rule: int,
+    gamma: float,
+    depth_edge_ratio: float,
+    rows: slice,
+    copy: bool,
+    labels_out: np.ndarray,
+) -> tuple:
     """The (voxel, class) groups of some rows of a frame (`rule`: pools.RULE_WEIGHTED or
     pools.RULE_REPLACE): key, class, n, first, rest arrays (views of this thread's scratch unless
     `copy`); the rows' edge-free labels go to `labels_out`."""
@@ -241,18 +271,29 @@ def _reduce_rows(frame: Frame, voxel_size_m: float, rule: int, gamma: float,
     keys = scratch.keys[:n_pixels]
     frame_keys(frame, voxel_size_m, keys, rows)
     if np.any(keys == -2):
-        raise ObservationError(f"frame reaches outside the map's range of "
-                               f"+-{KEY_OFFSET * voxel_size_m:.0f} m")
+        raise ObservationError(
+            f"frame reaches outside the map's range of +-{KEY_OFFSET * voxel_size_m:.0f} m"
+        )
     labels = edge_free_labels(frame, depth_edge_ratio, rows, out=labels_out)
     count = observations.frame_groups(
-        keys, width, labels, np.ascontiguousarray(frame.confidences[rows]),
-        frame.confidence_scale, gamma, rule,
-        scratch.generation, scratch.table, scratch.table_generation, *scratch.groups)
+        keys,
+        width,
+        labels,
+        np.ascontiguousarray(frame.confidences[rows]),
+        frame.confidence_scale,
+        gamma,
+        rule,
+        scratch.generation,
+        scratch.table,
+        scratch.table_generation,
+        *scratch.groups,
+    )
     return tuple(a[:count].copy() if copy else a[:count] for a in scratch.groups[:5])
 
 
-def edge_free_labels(frame: Frame, depth_edge_ratio: float, rows: slice = slice(None),
-                     out: np.ndarray | None = None) -> np.ndarray:
+def edge_free_labels(
+    frame: Frame, depth_edge_ratio: float, rows: slice = slice(None), out: np.ndarray | None = None
+) -> np.ndarray:
     """`tcsm.schemas.voxels.edge_free_labels` of some rows, in numba (about 1 ms for 640 x 480)."""
     # no label to drop (0.1 ms)
     if depth_edge_ratio == 0.0 or not np.any(frame.labels[rows] != UNLABELED):
@@ -267,8 +308,18 @@ def edge_free_labels(frame: Frame, depth_edge_ratio: float, rows: slice = slice(
     raw = frame.depth.dtype
     identities = (np.inf, -np.inf) if raw == np.float32 else (np.iinfo(raw).max, 0)
     low_identity, high_identity = (raw.type(v) for v in identities)
-    free_space_kernels.edge_free_labels(frame.depth, frame.labels, raw.type(lo), raw.type(hi), low_identity,
-                       high_identity, depth_edge_ratio, start, end, out)
+    free_space_kernels.edge_free_labels(
+        frame.depth,
+        frame.labels,
+        raw.type(lo),
+        raw.type(hi),
+        low_identity,
+        high_identity,
+        depth_edge_ratio,
+        start,
+        end,
+        out,
+    )
     return out
 
 
@@ -289,8 +340,9 @@ class FastSteps(ReductionSteps):
     numba kernels, without the GIL: a frame of PARALLEL_MIN_PIXELS or more is grouped in two
     halves at once, then merged."""
 
-    def groups(self, frame: Frame, voxel_size_m: float, rule: str, gamma: float,
-               depth_edge_ratio: float) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    def groups(
+        self, frame: Frame, voxel_size_m: float, rule: str, gamma: float, depth_edge_ratio: float
+    ) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
         rule_code = pools.RULE_WEIGHTED if rule == "weighted" else pools.RULE_REPLACE
         height = frame.intrinsics.height
         # the edge-free labels: each half writes its rows
@@ -299,34 +351,50 @@ class FastSteps(ReductionSteps):
         if frame.depth.size < PARALLEL_MIN_PIXELS or height < 2:
             return _reduce_rows(frame, *settings, slice(0, height), True, labels), labels
         half = height // 2
-        lower = _reduce_helpers.submit(_reduce_rows, frame, *settings, slice(half, height), True,
-                                       labels[half:])
+        lower = _reduce_helpers.submit(
+            _reduce_rows, frame, *settings, slice(half, height), True, labels[half:]
+        )
         upper = _reduce_rows(frame, *settings, slice(0, half), False, labels[:half])
         lower_groups = lower.result()
         total = len(upper[0]) + len(lower_groups[0])
         size = 16
         while size < 2 * total:
             size *= 2
-        groups = (np.empty(total, np.int64), np.empty(total, np.uint16), np.empty(total, np.uint32),
-                  np.empty(total, np.float64), np.empty(total, np.float64))
-        count = observations.merge_groups(*upper, *lower_groups, gamma, rule_code, np.empty(size, np.int32),
-                               *groups)
+        groups = (
+            np.empty(total, np.int64),
+            np.empty(total, np.uint16),
+            np.empty(total, np.uint32),
+            np.empty(total, np.float64),
+            np.empty(total, np.float64),
+        )
+        count = observations.merge_groups(
+            *upper, *lower_groups, gamma, rule_code, np.empty(size, np.int32), *groups
+        )
         return tuple(a[:count] for a in groups), labels
 
-    def free_space_images(self, frame: Frame, edge_free: np.ndarray,
-                          structure_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    def free_space_images(
+        self, frame: Frame, edge_free: np.ndarray, structure_ids: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None]:
         """In one pass over the image."""
         cells = free_space_shape(frame.intrinsics)
         free_mm = np.empty(cells, dtype=np.uint16)
         limits = (frame.depth_scale, frame.min_depth_m, frame.max_depth_m)
         if not len(structure_ids):
-            free_space_kernels.free_space_image(frame.depth, frame.labels, *limits, _NO_STRUCTURE_TABLE,
-                               FREE_SPACE_CELL_PX, free_mm, NO_STRUCTURE)
+            free_space_kernels.free_space_image(
+                frame.depth,
+                frame.labels,
+                *limits,
+                _NO_STRUCTURE_TABLE,
+                FREE_SPACE_CELL_PX,
+                free_mm,
+                NO_STRUCTURE,
+            )
             return free_mm, None
         structure = np.empty(cells, dtype=np.uint8)
         table = _structure_table(tuple(structure_ids.tolist()))
-        free_space_kernels.free_space_image(frame.depth, edge_free, *limits, table, FREE_SPACE_CELL_PX, free_mm,
-                           structure)
+        free_space_kernels.free_space_image(
+            frame.depth, edge_free, *limits, table, FREE_SPACE_CELL_PX, free_mm, structure
+        )
         return free_mm, structure
 
 
@@ -337,6 +405,13 @@ def reduce_frame(frame: Frame, settings: MapSettings, structure_class_ids=()) ->
     """The frame's voxel observation for a map with these settings (and, for cross-class free
     space, its structure class ids): `VoxelObservation.from_frame` with the fast steps, in a few
     milliseconds."""
-    return VoxelObservation.from_frame(frame, settings.voxel_size_m, settings.rule, settings.gamma,
-                                       settings.free_space, settings.depth_edge_ratio,
-                                       structure_class_ids, steps=FAST_STEPS)
+    return VoxelObservation.from_frame(
+        frame,
+        settings.voxel_size_m,
+        settings.rule,
+        settings.gamma,
+        settings.free_space,
+        settings.depth_edge_ratio,
+        structure_class_ids,
+        steps=FAST_STEPS,
+    )

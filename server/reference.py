@@ -1,14 +1,14 @@
-"""The literal reference implementation of the TCSM update (docs/ARCHITECTURE.md "The TCSM update", paper Eq. 1-2).
+"""The literal reference implementation of the TCSM update (docs/ARCHITECTURE.md "The TCSM update",
+paper Eq. 1-2).
 
-Plain Python dicts, one pixel at a time, written to be read against the equations rather than to
-be fast. It is the oracle of the property tests: `SemanticMap` must agree with it to 1e-5 on
-every input where no voxel exceeds `max_classes` (and here it also agrees beyond that, since both
-evict per pixel). The arithmetic of back-projection follows `tcsm.schemas.camera.backproject`
-term by term, so both give the same voxels.
+Plain Python dicts, one pixel at a time, written to be read against the equations rather than to be
+fast. It is the oracle of the property tests: `SemanticMap` must agree with it to 1e-5 on every
+input where no voxel exceeds `max_classes` (and here it also agrees beyond that, since both evict
+per pixel). The arithmetic of back-projection follows `tcsm.schemas.camera.backproject` term by
+term, so both give the same voxels.
 
-It also holds the quadratic object matching (`carry_over`) that `tcsm.server.objects` replaced
-with a spatial hash, as the oracle of that one's property test.
-"""
+It also holds the quadratic object matching (`carry_over`) that `tcsm.server.objects` replaced with
+a spatial hash, as the oracle of that one's property test."""
 
 from __future__ import annotations
 
@@ -50,10 +50,16 @@ class ReferenceVoxel:
 class ReferenceMap:
     """voxel index (i, j, k) -> ReferenceVoxel, updated pixel by pixel."""
 
-    def __init__(self, voxel_size_m: float = DEFAULT_VOXEL_SIZE_M, rule: str = DEFAULT_RULE,
-                 gamma: float = DEFAULT_GAMMA, max_classes: int = DEFAULT_MAX_CLASSES,
-                 free_space: str = "off",
-                 depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO, structure_class_ids=()) -> None:
+    def __init__(
+        self,
+        voxel_size_m: float = DEFAULT_VOXEL_SIZE_M,
+        rule: str = DEFAULT_RULE,
+        gamma: float = DEFAULT_GAMMA,
+        max_classes: int = DEFAULT_MAX_CLASSES,
+        free_space: str = "off",
+        depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO,
+        structure_class_ids=(),
+    ) -> None:
         self.voxel_size_m = voxel_size_m
         self.structure_class_ids = frozenset(int(s) for s in structure_class_ids)
         self.depth_edge_ratio = depth_edge_ratio
@@ -82,7 +88,9 @@ class ReferenceMap:
                 y = (row - cy) / fy * d
                 z = d
                 index = tuple(
-                    math.floor((T[i][0] * x + T[i][1] * y + T[i][2] * z + T[i][3]) / self.voxel_size_m)
+                    math.floor(
+                        (T[i][0] * x + T[i][1] * y + T[i][2] * z + T[i][3]) / self.voxel_size_m
+                    )
                     for i in range(3)
                 )
                 voxel = self.voxels.get(index)
@@ -109,7 +117,10 @@ class ReferenceMap:
         for a in range(max(0, row - r), min(frame.intrinsics.height, row + r + 1)):
             for b in range(max(0, col - r), min(frame.intrinsics.width, col + r + 1)):
                 q = float(depth[a][b])
-                if q * frame.depth_scale > 0.0 and frame.min_depth_m <= q * frame.depth_scale <= frame.max_depth_m:
+                if (
+                    q * frame.depth_scale > 0.0
+                    and frame.min_depth_m <= q * frame.depth_scale <= frame.max_depth_m
+                ):
                     nearest, farthest = min(nearest, q), max(farthest, q)
         return farthest - nearest > self.depth_edge_ratio * own
 
@@ -141,7 +152,8 @@ class ReferenceMap:
         labels = frame.labels.tolist()
         cell = FREE_SPACE_CELL_PX
         for index, voxel in list(self.voxels.items()):
-            hit = voxel.last_seq == self.seq  # hit by this frame: a hit wins, but for its classes below
+            # hit by this frame: a hit wins, but for its classes below
+            hit = voxel.last_seq == self.seq
             other = any(s not in self.structure_class_ids for s in voxel.classes)
             if hit and not (self.structure_class_ids and other):
                 continue
@@ -156,18 +168,33 @@ class ReferenceMap:
                 continue
             beyond = z + self.voxel_size_m + FREE_SPACE_NOISE_FRACTION * z
             radius_px = 0.5 * math.sqrt(3.0) * self.voxel_size_m * max(fx, fy) / z
-            col_lo, col_hi = max(0, math.floor(u - radius_px + 0.5)), min(width - 1, math.floor(u + radius_px + 0.5))
-            row_lo, row_hi = max(0, math.floor(v - radius_px + 0.5)), min(height - 1, math.floor(v + radius_px + 0.5))
-            footprint = [(a, b) for a in range(row_lo // cell, row_hi // cell + 1)
-                         for b in range(col_lo // cell, col_hi // cell + 1)]
+            col_lo, col_hi = (
+                max(0, math.floor(u - radius_px + 0.5)),
+                min(width - 1, math.floor(u + radius_px + 0.5)),
+            )
+            row_lo, row_hi = (
+                max(0, math.floor(v - radius_px + 0.5)),
+                min(height - 1, math.floor(v + radius_px + 0.5)),
+            )
+            footprint = [
+                (a, b)
+                for a in range(row_lo // cell, row_hi // cell + 1)
+                for b in range(col_lo // cell, col_hi // cell + 1)
+            ]
             if hit:
                 if all(self._cell_structure(frame, depth, labels, a, b) for a, b in footprint):
                     self._lower_other_classes(voxel)
                 continue
             seen_through = all(self._cell_beyond(frame, depth, a, b, beyond) for a, b in footprint)
-            if not seen_through and self.structure_class_ids and other \
-                    and self._cell_beyond(frame, depth, row // cell, col // cell, z + FREE_SPACE_NOISE_FRACTION * z) \
-                    and all(self._cell_structure(frame, depth, labels, a, b) for a, b in footprint):
+            if (
+                not seen_through
+                and self.structure_class_ids
+                and other
+                and self._cell_beyond(
+                    frame, depth, row // cell, col // cell, z + FREE_SPACE_NOISE_FRACTION * z
+                )
+                and all(self._cell_structure(frame, depth, labels, a, b) for a, b in footprint)
+            ):
                 if any(s in self.structure_class_ids for s in voxel.classes):
                     self._lower_other_classes(voxel)  # the floor itself, or a wall: it stays
                     continue
@@ -177,7 +204,9 @@ class ReferenceMap:
             for s in voxel.classes:
                 voxel.classes[s] *= 1.0 - FREE_SPACE_DECAY
             voxel.hits = math.floor((1.0 - FREE_SPACE_DECAY) * voxel.hits)
-            if voxel.hits == 0 or (voxel.classes and max(voxel.classes.values()) < FREE_SPACE_MIN_CONFIDENCE):
+            if voxel.hits == 0 or (
+                voxel.classes and max(voxel.classes.values()) < FREE_SPACE_MIN_CONFIDENCE
+            ):
                 del self.voxels[index]  # a voxel kept keeps its last seq: the last that hit it
 
     def _lower_other_classes(self, voxel: ReferenceVoxel) -> None:
@@ -193,7 +222,9 @@ class ReferenceMap:
 
     def _valid_m(self, frame: Frame, depth: list, r: int, q: int) -> float | None:
         pixel_m = float(depth[r][q]) * frame.depth_scale
-        return pixel_m if pixel_m > 0.0 and frame.min_depth_m <= pixel_m <= frame.max_depth_m else None
+        return (
+            pixel_m if pixel_m > 0.0 and frame.min_depth_m <= pixel_m <= frame.max_depth_m else None
+        )
 
     def _cell_beyond(self, frame: Frame, depth: list, a: int, b: int, beyond_m: float) -> bool:
         """Every pixel of cell (a, b) valid (a pixel that saw nothing says nothing), each depth in
@@ -205,11 +236,15 @@ class ReferenceMap:
         return True
 
     def _cell_structure(self, frame: Frame, depth: list, labels: list, a: int, b: int) -> bool:
-        """Every pixel of cell (a, b) valid and labelled, not at a depth edge, with a structure class."""
+        """Every pixel of cell (a, b) valid and labelled, not at a depth edge, with a structure
+        class."""
         for r, q in self._cell_pixels(frame, a, b):
             pixel_m = self._valid_m(frame, depth, r, q)
-            if pixel_m is None or labels[r][q] not in self.structure_class_ids \
-                    or self._at_depth_edge(frame, depth, r, q, pixel_m):
+            if (
+                pixel_m is None
+                or labels[r][q] not in self.structure_class_ids
+                or self._at_depth_edge(frame, depth, r, q, pixel_m)
+            ):
                 return False
         return True
 
@@ -245,12 +280,13 @@ def carry_over(current: list, previous: list, margin_m: float, next_id: int) -> 
             old_rank = np.array([(o.first_seen_seq, o.object_id) for o in olds])
             available = np.ones(len(olds), dtype=bool)
         for start in range(0, len(mine), 256):  # bounded (chunk x previous) overlap matrices
-            chunk = mine[start:start + 256]
+            chunk = mine[start : start + 256]
             if olds:
                 lo = np.array([o.bbox_min_W for o in chunk])
                 hi = np.array([o.bbox_max_W for o in chunk])
-                overlap = (np.all(lo[:, None, :] <= old_max[None], axis=2)
-                           & np.all(old_min[None] <= hi[:, None, :], axis=2))
+                overlap = np.all(lo[:, None, :] <= old_max[None], axis=2) & np.all(
+                    old_min[None] <= hi[:, None, :], axis=2
+                )
             for k, obj in enumerate(chunk):
                 matches = np.flatnonzero(overlap[k] & available) if olds else []
                 if len(matches):
@@ -281,8 +317,12 @@ def components(index, label, reach_voxels: int) -> list[int]:
         while todo:
             voxel = todo.pop()
             for other in range(len(index)):
-                if (number[other] == -1 and label[other] == label[voxel]
-                        and max(abs(a - b) for a, b in zip(index[voxel], index[other], strict=True)) <= reach_voxels):
+                if (
+                    number[other] == -1
+                    and label[other] == label[voxel]
+                    and max(abs(a - b) for a, b in zip(index[voxel], index[other], strict=True))
+                    <= reach_voxels
+                ):
                     number[other] = count
                     todo.append(other)
         count += 1

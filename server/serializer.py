@@ -52,7 +52,11 @@ def encode_blocks(state: VoxelState) -> Iterator[tuple[tuple[int, int, int], byt
 def encode_block(state: VoxelState, start: int, end: int) -> bytes:
     """The payload of rows [start, end) of `state`, which must all lie in one block."""
     index = state.index[start:end]
-    local = ((index[:, 0] & _LOCAL_MASK) << 6) | ((index[:, 1] & _LOCAL_MASK) << 3) | (index[:, 2] & _LOCAL_MASK)
+    local = (
+        ((index[:, 0] & _LOCAL_MASK) << 6)
+        | ((index[:, 1] & _LOCAL_MASK) << 3)
+        | (index[:, 2] & _LOCAL_MASK)
+    )
     order = np.argsort(local, kind="stable")
     local = local[order].astype(np.uint16)
     classes = state.classes[start:end][order]
@@ -78,7 +82,9 @@ def decode_block(block_index, payload: bytes, max_classes: int) -> VoxelState:
     """The voxels of one block payload, as a VoxelState with `max_classes` entries per voxel."""
     if not payload or payload[0] != FORMAT_VERSION:
         version = payload[0] if payload else None
-        raise PayloadError(f"block payload has format version {version}; this tcsm reads version {FORMAT_VERSION}")
+        raise PayloadError(
+            f"block payload has format version {version}; this tcsm reads version {FORMAT_VERSION}"
+        )
     try:
         raw = zlib.decompress(payload[1:])
         n = int(np.frombuffer(raw, "<u2", 1, 0)[0])
@@ -96,24 +102,42 @@ def decode_block(block_index, payload: bytes, max_classes: int) -> VoxelState:
         total = int(entries.sum())
         flat_classes = np.frombuffer(raw, "<u2", total, offset)
         offset += 2 * total
-        flat_conf = np.frombuffer(raw, np.uint8, 4 * total, offset).reshape(4, total).T.copy().view("<f4")[:, 0]
+        flat_conf = (
+            np.frombuffer(raw, np.uint8, 4 * total, offset)
+            .reshape(4, total)
+            .T.copy()
+            .view("<f4")[:, 0]
+        )
         offset += 4 * total
     except (zlib.error, ValueError, IndexError) as error:
-        raise PayloadError(f"block {tuple(block_index)}: payload is corrupt or truncated ({error})") from None
+        raise PayloadError(
+            f"block {tuple(block_index)}: payload is corrupt or truncated ({error})"
+        ) from None
     if offset != len(raw):
-        raise PayloadError(f"block {tuple(block_index)}: payload has {len(raw) - offset} trailing bytes")
+        raise PayloadError(
+            f"block {tuple(block_index)}: payload has {len(raw) - offset} trailing bytes"
+        )
     if entries.size and int(entries.max()) > max_classes:
-        raise PayloadError(f"block {tuple(block_index)}: a voxel holds {int(entries.max())} classes, "
-                           f"more than the map's max_classes {max_classes}")
+        raise PayloadError(
+            f"block {tuple(block_index)}: a voxel holds {int(entries.max())} classes, "
+            f"more than the map's max_classes {max_classes}"
+        )
     classes = np.full((n, max_classes), UNLABELED, dtype=np.uint16)
     confidences = np.zeros((n, max_classes), dtype=np.float32)
     mask = np.arange(max_classes)[None, :] < entries[:, None]
     classes[mask] = flat_classes
     confidences[mask] = flat_conf
     origin = np.asarray(block_index, dtype=np.int32) << BLOCK_SHIFT
-    index = np.stack([(local >> 6) & _LOCAL_MASK, (local >> 3) & _LOCAL_MASK, local & _LOCAL_MASK], axis=1)
-    return VoxelState(index=(index.astype(np.int32) + origin), hits=hits, last_seq=last_seq, classes=classes,
-                      confidences=confidences)
+    index = np.stack(
+        [(local >> 6) & _LOCAL_MASK, (local >> 3) & _LOCAL_MASK, local & _LOCAL_MASK], axis=1
+    )
+    return VoxelState(
+        index=(index.astype(np.int32) + origin),
+        hits=hits,
+        last_seq=last_seq,
+        classes=classes,
+        confidences=confidences,
+    )
 
 
 def decode_blocks(blocks, max_classes: int) -> VoxelState:
@@ -129,7 +153,8 @@ def decode_blocks(blocks, max_classes: int) -> VoxelState:
         try:
             raws.append(zlib.decompress(memoryview(payload)[1:]))
         except zlib.error:
-            decode_block(block_index, payload, max_classes)  # raises the corrupt payload's PayloadError
+            # raises the corrupt payload's PayloadError
+            decode_block(block_index, payload, max_classes)
             raise
     starts = np.zeros(len(raws) + 1, dtype=np.int64)
     np.cumsum([len(raw) for raw in raws], out=starts[1:])
@@ -147,17 +172,31 @@ def decode_blocks(blocks, max_classes: int) -> VoxelState:
     last_seq = np.empty(n, dtype=np.uint32)
     classes = np.full((n, max_classes), UNLABELED, dtype=np.uint16)
     confidence_bits = np.zeros((n, max_classes), dtype=np.uint32)
-    block_payloads.decode_block_payloads(buffer, starts, origins, voxels, entries, index, hits, last_seq, classes,
-                            confidence_bits)
-    return VoxelState(index=index, hits=hits, last_seq=last_seq, classes=classes,
-                      confidences=confidence_bits.view(np.float32))
+    block_payloads.decode_block_payloads(
+        buffer, starts, origins, voxels, entries, index, hits, last_seq, classes, confidence_bits
+    )
+    return VoxelState(
+        index=index,
+        hits=hits,
+        last_seq=last_seq,
+        classes=classes,
+        confidences=confidence_bits.view(np.float32),
+    )
 
 
 def concatenate(states: list[VoxelState], max_classes: int) -> VoxelState:
     """One VoxelState of many (for loading many blocks at once)."""
     if not states:
-        return VoxelState(index=np.zeros((0, 3), np.int32), hits=np.zeros(0, np.uint32),
-                          last_seq=np.zeros(0, np.uint32), classes=np.zeros((0, max_classes), np.uint16),
-                          confidences=np.zeros((0, max_classes), np.float32))
-    return VoxelState(*(np.concatenate([getattr(s, f) for s in states]) for f in
-                        ("index", "hits", "last_seq", "classes", "confidences")))
+        return VoxelState(
+            index=np.zeros((0, 3), np.int32),
+            hits=np.zeros(0, np.uint32),
+            last_seq=np.zeros(0, np.uint32),
+            classes=np.zeros((0, max_classes), np.uint16),
+            confidences=np.zeros((0, max_classes), np.float32),
+        )
+    return VoxelState(
+        *(
+            np.concatenate([getattr(s, f) for s in states])
+            for f in ("index", "hits", "last_seq", "classes", "confidences")
+        )
+    )

@@ -19,25 +19,54 @@ def _flag(name: str) -> str:
 
 def register(subparsers) -> None:
     parser = subparsers.add_parser(
-        "serve", help="run the map server (REST API)",
-        description="Serve the maps of one SQLite file over HTTP. Settings come from these flags, then "
-                    "TCSM_* environment variables, then --config's TOML file, then the defaults.")
-    parser.add_argument("--config", type=Path, default=None, metavar="FILE",
-                        help="a TOML file of settings (keys as the setting names), e.g. tcsm.toml")
+        "serve",
+        help="run the map server (REST API)",
+        description="Serve the maps of one SQLite file over HTTP. Settings come from these flags, "
+        "then TCSM_* environment variables, then --config's TOML file, then the defaults.",
+    )
+    parser.add_argument(
+        "--config",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="a TOML file of settings (keys as the setting names), e.g. tcsm.toml",
+    )
     for name, field in ServerSettings.model_fields.items():
         help_text = f"{field.description} (default: {field.default})"
         if field.annotation in (bool, bool | None):
-            parser.add_argument(_flag(name), dest=name, action=argparse.BooleanOptionalAction, default=None,
-                                help=help_text)
+            parser.add_argument(
+                _flag(name),
+                dest=name,
+                action=argparse.BooleanOptionalAction,
+                default=None,
+                help=help_text,
+            )
             continue
         if typing.get_origin(field.annotation) is list:
-            parser.add_argument(_flag(name), dest=name, action="append", default=None,
-                                metavar="ENDPOINT" if name.startswith("zenoh") else name.split("_")[-1].upper()[:-1],
-                                help=help_text + "; repeat for several")
+            parser.add_argument(
+                _flag(name),
+                dest=name,
+                action="append",
+                default=None,
+                metavar="ENDPOINT"
+                if name.startswith("zenoh")
+                else name.split("_")[-1].upper()[:-1],
+                help=help_text + "; repeat for several",
+            )
             continue
-        choices = typing.get_args(field.annotation) if typing.get_origin(field.annotation) is typing.Literal else None
-        parser.add_argument(_flag(name), dest=name, default=None, choices=choices, metavar=None if choices else
-                            name.split("_")[-1].upper(), help=help_text)
+        choices = (
+            typing.get_args(field.annotation)
+            if typing.get_origin(field.annotation) is typing.Literal
+            else None
+        )
+        parser.add_argument(
+            _flag(name),
+            dest=name,
+            default=None,
+            choices=choices,
+            metavar=None if choices else name.split("_")[-1].upper(),
+            help=help_text,
+        )
     parser.set_defaults(func=run)
 
 
@@ -46,13 +75,19 @@ def start_lines(settings, server_key: str) -> str:
     and the key that signs what it sends on the bus."""
     host = f"[{settings.host}]" if ":" in settings.host else settings.host
     url = f"http://{host}:{settings.port}"
-    lines = [f"tcsm serve: {settings.db} on {url}", f"  dashboard: {url}/", f"  API docs:  {url}/docs and {url}/redoc"]
+    lines = [
+        f"tcsm serve: {settings.db} on {url}",
+        f"  dashboard: {url}/",
+        f"  API docs:  {url}/docs and {url}/redoc",
+    ]
     if settings.zenoh:
         from tcsm.server.bus import session_endpoints
 
         listen, connect = session_endpoints(settings)
-        lines.append(f"  zenoh:     router listening on {', '.join(listen) or 'nothing'}"
-                     + (f", connecting to {', '.join(connect)}" if connect else ""))
+        lines.append(
+            f"  zenoh:     router listening on {', '.join(listen) or 'nothing'}"
+            + (f", connecting to {', '.join(connect)}" if connect else "")
+        )
         lines.append(f"  signed by: {server_key}")
     else:
         lines.append("  zenoh:     off (--no-zenoh)")
@@ -67,9 +102,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"tcsm serve: invalid settings: {error}", file=sys.stderr)
         return 2
     if not settings.loopback and settings.tokens_file is None and not settings.insecure:
-        print(f"tcsm serve: refusing to serve on {settings.host}, which is not a loopback address, without "
-              "access tokens: give --tokens-file FILE (see docs/SERVER.md, Access), or --insecure to "
-              "serve every map to anyone who can reach this address", file=sys.stderr)
+        print(
+            f"tcsm serve: refusing to serve on {settings.host}, which is not a loopback address, "
+            "without "
+            "access tokens: give --tokens-file FILE (see docs/SERVER.md, Access), or --insecure to "
+            "serve every map to anyone who can reach this address",
+            file=sys.stderr,
+        )
         return 2
     if settings.zenoh:
         from tcsm.server.bus import check_session
@@ -86,7 +125,9 @@ def run(args: argparse.Namespace) -> int:
     from tcsm.server.connections import protocol_class
     from tcsm.server.store import StoreError
 
-    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    logging.basicConfig(
+        level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
+    )
     try:
         app = create_app(settings)
     except ValueError as error:
@@ -102,9 +143,16 @@ def run(args: argparse.Namespace) -> int:
         return 1
     try:
         print(start_lines(settings, Signer(store.signing_key()).public_key), flush=True)
-        uvicorn.run(app, host=settings.host, port=settings.port, log_level=settings.log_level, workers=1,
-                    timeout_graceful_shutdown=10, timeout_keep_alive=settings.keep_alive_timeout_s,
-                    http=protocol_class(settings))
+        uvicorn.run(
+            app,
+            host=settings.host,
+            port=settings.port,
+            log_level=settings.log_level,
+            workers=1,
+            timeout_graceful_shutdown=10,
+            timeout_keep_alive=settings.keep_alive_timeout_s,
+            http=protocol_class(settings),
+        )
     except StoreError as error:
         print(f"tcsm serve: {error}", file=sys.stderr)
         return 1

@@ -54,7 +54,9 @@ class ServiceError(Exception):
 
     status = 400
 
-    def __init__(self, message: str, status: int | None = None, *, retry_after_s: int | None = None) -> None:
+    def __init__(
+        self, message: str, status: int | None = None, *, retry_after_s: int | None = None
+    ) -> None:
         super().__init__(message)
         self.message = message
         self.retry_after_s = retry_after_s  # REST's Retry-After, for a 503 that will pass
@@ -94,6 +96,7 @@ class IngestTiming:
 def _unknown_map_is_404(method):
     """An unknown map is a 404: the store raises KeyError naming it (also for a map deleted while
     a request on it was under way)."""
+
     @functools.wraps(method)
     def wrapped(self, map_id, *args, **kwargs):
         try:
@@ -101,6 +104,7 @@ def _unknown_map_is_404(method):
         except KeyError as error:
             text = str(error.args[0]) if error.args else ""
             raise NotFound(text if text.startswith("no map") else f"no map {map_id!r}") from None
+
     return wrapped
 
 
@@ -108,6 +112,7 @@ def _heavy(method):
     """A query that scans the map's voxels: admitted by its cost, the voxels the map holds, within
     the budget for all queries in flight (`tcsm.server.admission`); 503 with Retry-After if no
     room came within the wait."""
+
     @functools.wraps(method)
     def wrapped(self, map_id, *args, **kwargs):
         self._settings(map_id)
@@ -117,6 +122,7 @@ def _heavy(method):
                 return method(self, map_id, *args, **kwargs)
         except Busy as error:
             raise Unavailable(error.message, retry_after_s=error.retry_after_s) from None
+
     return wrapped
 
 
@@ -135,23 +141,38 @@ def parse_numbers(text: str | None, count: tuple[int, ...], name: str) -> tuple[
 
 
 def body_too_large(max_body_bytes: int) -> str:
-    """What a body over max_body_bytes is told, over REST (`tcsm.server.app.BodyLimit`) and zenoh."""
-    return f"the request body is larger than the limit of {max_body_bytes} bytes (setting max_body_bytes)"
+    """What a body over max_body_bytes is told, over REST (`tcsm.server.app.BodyLimit`) and
+    zenoh."""
+    return (
+        f"the request body is larger than the limit of {max_body_bytes} bytes (setting "
+        "max_body_bytes)"
+    )
 
 
 def too_many_elements(max_body_elements: int) -> str:
-    return (f"the request body has more than {max_body_elements} elements (values, map keys, lists and maps; setting "
-            "max_body_elements): send long lists of numbers as arrays (the wire format's dtype/shape/data), or "
-            "fewer of them")
+    return (
+        f"the request body has more than {max_body_elements} elements (values, map keys, lists and "
+        "maps; setting max_body_elements): send long lists of numbers as arrays (the wire format's "
+        "dtype/shape/data), or fewer of them"
+    )
 
 
 class MapService:
     """Everything a transport can ask of the maps of one store."""
 
-    def __init__(self, store: Store, *, max_query_voxels: int = 2_000_000, ingest_timeout_s: float = 30.0,
-                 max_body_bytes: int = 32 * 2**20, max_body_elements: int = 1_000_000, max_maps: int = 1000,
-                 max_labels: int = 4096,
-                 max_voxels_in_flight: int = 4_000_000, admission_wait_s: float = 1.0) -> None:
+    def __init__(
+        self,
+        store: Store,
+        *,
+        max_query_voxels: int = 2_000_000,
+        ingest_timeout_s: float = 30.0,
+        max_body_bytes: int = 32 * 2**20,
+        max_body_elements: int = 1_000_000,
+        max_maps: int = 1000,
+        max_labels: int = 4096,
+        max_voxels_in_flight: int = 4_000_000,
+        admission_wait_s: float = 1.0,
+    ) -> None:
         self.store = store
         self.signer = Signer(store.signing_key())  # signs what the bus sends (tcsm.schemas.signing)
         self.admission = Admission(max_voxels_in_flight, admission_wait_s)
@@ -161,7 +182,8 @@ class MapService:
         self.ingest_timeout_s = ingest_timeout_s
         self.max_body_bytes = max_body_bytes
         self.max_body_elements = max_body_elements
-        self.owns: Callable[[str], bool] = lambda map_id: True  # the bus narrows it to this server's maps
+        # the bus narrows it to this server's maps
+        self.owns: Callable[[str], bool] = lambda map_id: True
 
     # ------------------------------------------------------------------ bodies
     def check_body_size(self, n_bytes: int) -> None:
@@ -201,18 +223,27 @@ class MapService:
     # ------------------------------------------------------------------ maps
     def create_map(self, spec: api.MapCreate) -> api.MapPublic:
         if not self.owns(spec.id):
-            raise Conflict(f"this server does not own map {spec.id!r} (setting maps); create it on the server "
-                           "that owns it")
+            raise Conflict(
+                f"this server does not own map {spec.id!r} (setting maps); create it on the server "
+                "that owns it"
+            )
         try:
-            settings = MapSettings(voxel_size_m=spec.voxel_size_m, rule=spec.rule, gamma=spec.gamma,
-                                   max_classes=spec.max_classes, free_space=spec.free_space,
-                                   depth_edge_ratio=spec.depth_edge_ratio)
+            settings = MapSettings(
+                voxel_size_m=spec.voxel_size_m,
+                rule=spec.rule,
+                gamma=spec.gamma,
+                max_classes=spec.max_classes,
+                free_space=spec.free_space,
+                depth_edge_ratio=spec.depth_edge_ratio,
+            )
         except ValueError as error:
             raise Invalid(str(error)) from None
         held = self.store.map_ids()
         if spec.id not in held and len(held) >= self.max_maps:
-            raise Conflict(f"this server holds its limit of {self.max_maps} maps (setting max_maps); delete one "
-                           f"first, or create {spec.id!r} on another server")
+            raise Conflict(
+                f"this server holds its limit of {self.max_maps} maps (setting max_maps); delete "
+                f"one first, or create {spec.id!r} on another server"
+            )
         try:
             self.store.create_map(spec.id, settings)
         except MapExists as error:
@@ -239,14 +270,26 @@ class MapService:
 
         def read(semantic_map: SemanticMap):
             return semantic_map.counts(), semantic_map.nbytes
+
         counts, nbytes = self._read(map_id, read)
         agents = self.store.agents(map_id)
         return api.MapPublic(
-            id=map_id, voxel_size_m=settings.voxel_size_m, rule=settings.rule, gamma=settings.gamma,
-            max_classes=settings.max_classes, free_space=settings.free_space,
-            depth_edge_ratio=settings.depth_edge_ratio, seq=counts.seq, checkpoint_seq=self.store.checkpoint_seq(map_id),
-            voxels=counts.voxels, blocks=counts.blocks, memory_bytes=nbytes, labels=len(names), agents=len(agents),
-            observations=sum(a.observations for a in agents), queue_depth=self.store.queue_depth(map_id),
+            id=map_id,
+            voxel_size_m=settings.voxel_size_m,
+            rule=settings.rule,
+            gamma=settings.gamma,
+            max_classes=settings.max_classes,
+            free_space=settings.free_space,
+            depth_edge_ratio=settings.depth_edge_ratio,
+            seq=counts.seq,
+            checkpoint_seq=self.store.checkpoint_seq(map_id),
+            voxels=counts.voxels,
+            blocks=counts.blocks,
+            memory_bytes=nbytes,
+            labels=len(names),
+            agents=len(agents),
+            observations=sum(a.observations for a in agents),
+            queue_depth=self.store.queue_depth(map_id),
             per_class={names.get(c, str(c)): n for c, n in counts.per_class.items()},
         )
 
@@ -323,7 +366,9 @@ class MapService:
         try:
             observation = observation_from_wire(tree)
             if isinstance(observation, Frame):
-                observation = reduce_frame(observation, settings, self.store.structure_class_ids(map_id))
+                observation = reduce_frame(
+                    observation, settings, self.store.structure_class_ids(map_id)
+                )
         except (ObservationError, CodecError, PoseError, IntrinsicsError) as error:
             raise Invalid(str(error)) from None
         except (TypeError, ValueError) as error:
@@ -343,12 +388,21 @@ class MapService:
         except StoreError as error:
             raise Unavailable(str(error)) from None
         except FutureTimeout:
-            raise Unavailable(f"the observation was not committed within {self.ingest_timeout_s} s; retry with "
-                              "the same agent_seq (a retry is harmless)") from None
-        return (api.ObservationAck(map_id=map_id, seq=ack.seq, duplicate=ack.duplicate,
-                                   voxels_updated=ack.voxels_updated, agent_id=observation.agent_id,
-                                   agent_seq=observation.agent_seq),
-                IngestTiming(reduced - started, time.perf_counter() - reduced))
+            raise Unavailable(
+                f"the observation was not committed within {self.ingest_timeout_s} s; retry with "
+                "the same agent_seq (a retry is harmless)"
+            ) from None
+        return (
+            api.ObservationAck(
+                map_id=map_id,
+                seq=ack.seq,
+                duplicate=ack.duplicate,
+                voxels_updated=ack.voxels_updated,
+                agent_id=observation.agent_id,
+                agent_seq=observation.agent_seq,
+            ),
+            IngestTiming(reduced - started, time.perf_counter() - reduced),
+        )
 
     # ------------------------------------------------------------------ queries
     @_unknown_map_is_404
@@ -358,29 +412,47 @@ class MapService:
         settings = self._settings(map_id)
         unknown = sorted(set(fields) - set(api.VOXEL_FIELDS))
         if unknown or not fields:
-            raise Invalid(f"fields must be some of {', '.join(api.VOXEL_FIELDS)}, got {', '.join(fields) or 'none'}")
+            raise Invalid(
+                f"fields must be some of {', '.join(api.VOXEL_FIELDS)}, got "
+                f"{', '.join(fields) or 'none'}"
+            )
         class_id = None if query.label is None else self.resolve_label(map_id, query.label)
         lo, hi = _box3(box)
 
         def read(m: SemanticMap):
-            cloud = m.voxels(lo, hi, label=class_id, min_confidence=query.min_confidence, since_seq=query.since_seq,
-                             max_voxels=self.max_query_voxels)
-            return cloud, (unpack_keys(m.removed_since(query.since_seq)) if query.since_seq > 0 else None)
+            cloud = m.voxels(
+                lo,
+                hi,
+                label=class_id,
+                min_confidence=query.min_confidence,
+                since_seq=query.since_seq,
+                max_voxels=self.max_query_voxels,
+            )
+            return cloud, (
+                unpack_keys(m.removed_since(query.since_seq)) if query.since_seq > 0 else None
+            )
+
         try:
             cloud, removed = self._read(map_id, read)
         except RemovalsForgotten as error:
-            raise Invalid(f"since_seq {query.since_seq} is older than the removals map {map_id} remembers ({error}); "
-                          "ask since_seq=0 for the whole map") from None
-        columns = {"index": lambda: cloud.index.astype(np.int32, copy=False),
-                   "label": lambda: cloud.label.astype(np.uint16, copy=False),
-                   "confidence": lambda: cloud.confidence.astype(np.float32, copy=False),
-                   "hits": lambda: cloud.hits.astype(np.uint32, copy=False),
-                   "last_seq": lambda: cloud.last_seq.astype(np.uint32, copy=False)}
+            raise Invalid(
+                f"since_seq {query.since_seq} is older than the removals map {map_id} remembers "
+                f"({error}); ask since_seq=0 for the whole map"
+            ) from None
+        columns = {
+            "index": lambda: cloud.index.astype(np.int32, copy=False),
+            "label": lambda: cloud.label.astype(np.uint16, copy=False),
+            "confidence": lambda: cloud.confidence.astype(np.float32, copy=False),
+            "hits": lambda: cloud.hits.astype(np.uint32, copy=False),
+            "last_seq": lambda: cloud.last_seq.astype(np.uint32, copy=False),
+        }
         tree = {"seq": cloud.seq, "voxel_size_m": settings.voxel_size_m, "count": len(cloud)}
         tree.update({name: columns[name]() for name in api.VOXEL_FIELDS if name in fields})
         if removed is not None:
             centres = voxel_centers(removed, settings.voxel_size_m)
-            inside = np.all((centres >= lo) & (centres <= hi), axis=1) if lo is not None else slice(None)
+            inside = (
+                np.all((centres >= lo) & (centres <= hi), axis=1) if lo is not None else slice(None)
+            )
             tree["removed"] = removed[inside].astype(np.int32, copy=False)
         return tree
 
@@ -390,9 +462,14 @@ class MapService:
         """Every voxel (index, label, confidence) and the seq they reflect, with no size limit."""
         settings = self._settings(map_id)
         cloud = self._read(map_id, lambda m: m.voxels())
-        return {"seq": cloud.seq, "voxel_size_m": settings.voxel_size_m, "count": len(cloud),
-                "index": cloud.index.astype(np.int32, copy=False), "label": cloud.label.astype(np.uint16, copy=False),
-                "confidence": cloud.confidence.astype(np.float32, copy=False)}
+        return {
+            "seq": cloud.seq,
+            "voxel_size_m": settings.voxel_size_m,
+            "count": len(cloud),
+            "index": cloud.index.astype(np.int32, copy=False),
+            "label": cloud.label.astype(np.uint16, copy=False),
+            "confidence": cloud.confidence.astype(np.float32, copy=False),
+        }
 
     @_unknown_map_is_404
     @_heavy
@@ -401,11 +478,25 @@ class MapService:
         self._settings(map_id)
         class_id = self.resolve_label(map_id, query.label)
         lo, hi = _box3(box)
-        cloud = self._read(map_id, lambda m: m.semantic(class_id, min_confidence=query.min_confidence, box_min_W=lo,
-                                                        box_max_W=hi, max_voxels=self.max_query_voxels))
-        return {"seq": cloud.seq, "label": class_id, "label_name": self.store.labels(map_id).get(class_id),
-                "count": len(cloud), "points_W": cloud.centers_W.astype(np.float32),
-                "confidence": cloud.confidence.astype(np.float32), "index": cloud.index}
+        cloud = self._read(
+            map_id,
+            lambda m: m.semantic(
+                class_id,
+                min_confidence=query.min_confidence,
+                box_min_W=lo,
+                box_max_W=hi,
+                max_voxels=self.max_query_voxels,
+            ),
+        )
+        return {
+            "seq": cloud.seq,
+            "label": class_id,
+            "label_name": self.store.labels(map_id).get(class_id),
+            "count": len(cloud),
+            "points_W": cloud.centers_W.astype(np.float32),
+            "confidence": cloud.confidence.astype(np.float32),
+            "index": cloud.index,
+        }
 
     @_unknown_map_is_404
     def voxel(self, map_id: str, point_W: tuple[float, float, float]) -> api.VoxelPublic:
@@ -414,13 +505,21 @@ class MapService:
             raise Invalid(f"x, y and z must be finite numbers, got {list(point_W)}")
         info = self._read(map_id, lambda m: m.voxel_at(point_W))
         if info is None:
-            raise NotFound(f"no voxel of map {map_id!r} holds the point {list(point_W)}: never observed")
+            raise NotFound(
+                f"no voxel of map {map_id!r} holds the point {list(point_W)}: never observed"
+            )
         names = self.store.labels(map_id)
         return api.VoxelPublic(
-            seq=info.seq, index=list(info.index),
-            center_W=[(i + 0.5) * settings.voxel_size_m for i in info.index], label=info.label,
-            label_name=names.get(info.label), classes={str(c): v for c, v in info.classes.items()},
-            names={str(c): names.get(c) for c in info.classes}, hits=info.hits, last_seq=info.last_seq)
+            seq=info.seq,
+            index=list(info.index),
+            center_W=[(i + 0.5) * settings.voxel_size_m for i in info.index],
+            label=info.label,
+            label_name=names.get(info.label),
+            classes={str(c): v for c, v in info.classes.items()},
+            names={str(c): names.get(c) for c in info.classes},
+            hits=info.hits,
+            last_seq=info.last_seq,
+        )
 
     @_unknown_map_is_404
     def objects(self, map_id: str, query: api.ObjectsQuery) -> api.ObjectsPublic:
@@ -435,17 +534,24 @@ class MapService:
         if not 0.0 <= min_confidence <= 1.0:
             raise Invalid(f"min_confidence must be in [0, 1], got {min_confidence}")
         try:
-            found, seq = self.store.live_objects(map_id, class_id, min_confidence=min_confidence,
-                                                 max_voxels=self.max_query_voxels)
+            found, seq = self.store.live_objects(
+                map_id, class_id, min_confidence=min_confidence, max_voxels=self.max_query_voxels
+            )
         except ValueError as error:  # the from-scratch path's bound
             raise Invalid(str(error)) from None
         names = self.store.labels(map_id)
         structure = set() if query.structure or class_id is not None else set(structure_ids(names))
         out = []
         for o in found:
-            distance = None if near_W is None else float(np.linalg.norm(o.centroid_W - np.asarray(near_W)))
-            if ((radius_m is not None and distance > radius_m) or o.last_seen_seq <= query.seen_since_seq
-                    or o.voxels < query.min_voxels or o.label in structure):
+            distance = (
+                None if near_W is None else float(np.linalg.norm(o.centroid_W - np.asarray(near_W)))
+            )
+            if (
+                (radius_m is not None and distance > radius_m)
+                or o.last_seen_seq <= query.seen_since_seq
+                or o.voxels < query.min_voxels
+                or o.label in structure
+            ):
                 continue
             out.append(_object_public(o, names, distance))
         if near_W is not None:
@@ -459,8 +565,12 @@ class MapService:
         layers have one (to a navigable cell within reach_m of the object's box from above), else by
         the straight line; nearest first. One answer for agents and the dashboard alike."""
         near = parse_numbers(query.near, (2, 3), "near")
-        found = self.objects(map_id, api.ObjectsQuery(label=query.label, min_confidence=query.min_confidence,
-                                                      min_voxels=query.min_voxels))
+        found = self.objects(
+            map_id,
+            api.ObjectsQuery(
+                label=query.label, min_confidence=query.min_confidence, min_voxels=query.min_voxels
+            ),
+        )
         settings = self._settings(map_id)
         x, y = near[0], near[1]
         walk = None
@@ -473,18 +583,33 @@ class MapService:
             except LayerError:
                 grid = None  # a box too large to walk: straight lines
             if grid is not None:
-                params = self._params(map_id, query.profile(), agent_xy_W=(x, y), seed_radius_m=query.seed_radius_m,
-                                      classes=())
+                params = self._params(
+                    map_id,
+                    query.profile(),
+                    agent_xy_W=(x, y),
+                    seed_radius_m=query.seed_radius_m,
+                    classes=(),
+                )
                 layers = self._layers(map_id, grid, params)
-                walk = (grid, path_lengths(layers.navigable, grid, (x, y), query.seed_radius_m), layers.wall)
+                walk = (
+                    grid,
+                    path_lengths(layers.navigable, grid, (x, y), query.seed_radius_m),
+                    layers.wall,
+                )
         out = []
         for o in found.objects:
             straight = float(np.hypot(o.centroid_W[0] - x, o.centroid_W[1] - y))
-            path = _walk_to_box(walk, o.bbox_min_W, o.bbox_max_W, query.reach_m) if walk else math.inf
+            path = (
+                _walk_to_box(walk, o.bbox_min_W, o.bbox_max_W, query.reach_m) if walk else math.inf
+            )
             by, distance = ("path", path) if math.isfinite(path) else ("straight", straight)
-            out.append(api.NearestObjectPublic(**{**o.model_dump(), "distance_m": distance, "distance_by": by}))
+            out.append(
+                api.NearestObjectPublic(
+                    **{**o.model_dump(), "distance_m": distance, "distance_by": by}
+                )
+            )
         out.sort(key=lambda o: o.distance_m)
-        return api.NearestPublic(seq=found.seq, near_W=list(near), objects=out[:query.limit])
+        return api.NearestPublic(seq=found.seq, near_W=list(near), objects=out[: query.limit])
 
     @_unknown_map_is_404
     @_heavy
@@ -493,15 +618,22 @@ class MapService:
         box = parse_numbers(query.box, (4,), "box")
         settings = self._settings(map_id)
         class_ids = list(dict.fromkeys(self.resolve_label(map_id, c) for c in query.class_names()))
-        params = self._params(map_id, query.profile(), agent_xy_W=agent_xy_W, seed_radius_m=query.seed_radius_m,
-                              classes=tuple(class_ids))
+        params = self._params(
+            map_id,
+            query.profile(),
+            agent_xy_W=agent_xy_W,
+            seed_radius_m=query.seed_radius_m,
+            classes=tuple(class_ids),
+        )
         grid = self._grid(box, settings.voxel_size_m)
         layers = self._layers(map_id, grid, params)
         names = self.store.labels(map_id)
         tree = {"seq": layers.seq, "grid": _grid_tree(grid)}
         for name in ("navigable", "obstacle", "wall", "frontier", "explored", "floor"):
             tree[name] = getattr(layers, name)
-        tree["best_confidence"] = {names.get(c, str(c)): layers.best_confidence[c] for c in class_ids}
+        tree["best_confidence"] = {
+            names.get(c, str(c)): layers.best_confidence[c] for c in class_ids
+        }
         return tree
 
     @_unknown_map_is_404
@@ -512,32 +644,53 @@ class MapService:
         dashboard's image."""
         z_min_m, z_max_m = query.z_min_m, query.z_max_m
         if not (math.isfinite(z_min_m) and math.isfinite(z_max_m)) or z_min_m > z_max_m:
-            raise Invalid(f"the height slice must be finite with z_min_m <= z_max_m, got [{z_min_m}, {z_max_m}]")
+            raise Invalid(
+                f"the height slice must be finite with z_min_m <= z_max_m, got [{z_min_m}, "
+                f"{z_max_m}]"
+            )
         settings = self._settings(map_id)
         vs = settings.voxel_size_m
-        hidden = np.array([UNLABELED if c == str(UNLABELED) else self.resolve_label(map_id, c)
-                           for c in query.hidden()], np.int64)
+        hidden = np.array(
+            [
+                UNLABELED if c == str(UNLABELED) else self.resolve_label(map_id, c)
+                for c in query.hidden()
+            ],
+            np.int64,
+        )
 
         def read(semantic_map: SemanticMap):
             cloud = semantic_map.voxels()
             return cloud.index, cloud.label, cloud.confidence, semantic_map.seq
+
         index, label, confidence, seq = self._read(map_id, read)
         if len(index) == 0:
             grid_tree = {"origin_W": [0.0, 0.0], "resolution_m": vs, "shape": [0, 0]}
-            return {"seq": seq, "grid": grid_tree, "labels": np.zeros((0, 0), np.uint16),
-                    "top_k": np.zeros((0, 0), np.int32)}
-        # The image spans the whole map whatever the slice, so that changing the slice moves nothing.
+            return {
+                "seq": seq,
+                "grid": grid_tree,
+                "labels": np.zeros((0, 0), np.uint16),
+                "top_k": np.zeros((0, 0), np.int32),
+            }
+        # The image spans the whole map whatever the slice, so that changing the slice moves
+        # nothing.
         lo, hi = index[:, :2].min(axis=0), index[:, :2].max(axis=0)
         centre_z = (index[:, 2] + 0.5) * vs
-        in_slice = (centre_z >= z_min_m - 1e-9) & (centre_z <= z_max_m + 1e-9) & (confidence >= query.min_confidence)
+        in_slice = (
+            (centre_z >= z_min_m - 1e-9)
+            & (centre_z <= z_max_m + 1e-9)
+            & (confidence >= query.min_confidence)
+        )
         if len(hidden):  # what lies below a hidden class shows through
             in_slice &= ~np.isin(label, hidden)
         index, label = index[in_slice], label[in_slice]
         shape = hi - lo + 1
         if int(shape[0]) * int(shape[1]) > MAX_GRID_CELLS:  # before the image is allocated
-            raise Invalid(f"the map spans {shape[0]} x {shape[1]} voxel columns, more than {MAX_GRID_CELLS} cells for "
-                          "its top-down image; ask for the layers of a box instead")
-        order = np.argsort(index[:, 2], kind="stable")  # lowest first: the highest voxel is written last
+            raise Invalid(
+                f"the map spans {shape[0]} x {shape[1]} voxel columns, more than {MAX_GRID_CELLS} "
+                "cells for its top-down image; ask for the layers of a box instead"
+            )
+        # lowest first: the highest voxel is written last
+        order = np.argsort(index[:, 2], kind="stable")
         column = (index[order, 0] - lo[0]) * shape[1] + (index[order, 1] - lo[1])
         labels = np.full(int(shape[0]) * int(shape[1]), UNLABELED, np.uint16)
         # The last of each column in `order` is its highest voxel.
@@ -545,10 +698,17 @@ class MapService:
         labels[column[::-1][last]] = label[order][::-1][last]
         top_k = np.full(int(shape[0]) * int(shape[1]), api.TOP_K_NONE, np.int32)
         top_k[column[::-1][last]] = index[order, 2][::-1][last]
-        grid_tree = {"origin_W": [float(lo[0] * vs), float(lo[1] * vs)], "resolution_m": vs,
-                     "shape": [int(shape[0]), int(shape[1])]}
-        return {"seq": seq, "grid": grid_tree, "labels": labels.reshape(int(shape[0]), int(shape[1])),
-                "top_k": top_k.reshape(int(shape[0]), int(shape[1]))}
+        grid_tree = {
+            "origin_W": [float(lo[0] * vs), float(lo[1] * vs)],
+            "resolution_m": vs,
+            "shape": [int(shape[0]), int(shape[1])],
+        }
+        return {
+            "seq": seq,
+            "grid": grid_tree,
+            "labels": labels.reshape(int(shape[0]), int(shape[1])),
+            "top_k": top_k.reshape(int(shape[0]), int(shape[1])),
+        }
 
     @_unknown_map_is_404
     @_heavy
@@ -568,13 +728,16 @@ class MapService:
                 hi = np.floor(both.max(axis=0) / vs).astype(np.int64) + 1
                 shape = hi - lo + 1
                 if int(np.prod(shape)) > MAX_OCCUPANCY_VOXELS:
-                    raise Invalid(f"the points span {shape.tolist()} voxels; at most {MAX_OCCUPANCY_VOXELS} are "
-                                  "allowed for 3d line of sight")
+                    raise Invalid(
+                        f"the points span {shape.tolist()} voxels; at most {MAX_OCCUPANCY_VOXELS} "
+                        "are allowed for 3d line of sight"
+                    )
                 # Before the occupancy grid is built: the walks' cost is known from its shape.
                 _checked(check_pairwise, len(origins), len(targets), shape.tolist())
 
                 # Under the map's lock only a snapshot is taken (a copy at memory speed, cheaper
-                # than selecting a box as large as these usually are); the grid and walks come after.
+                # than selecting a box as large as these usually are); the grid and walks come
+                # after.
                 cloud = self._read(map_id, lambda m: m.snapshot()).voxels(lo * vs, (hi + 1) * vs)
                 occupied = np.zeros(tuple(shape.tolist()), dtype=np.bool_)
                 cells = cloud.index.astype(np.int64) - lo
@@ -585,7 +748,8 @@ class MapService:
             both = np.vstack([origins[:, :2], targets[:, :2]])
             box = (*(both.min(axis=0) - vs), *(both.max(axis=0) + vs))
             grid = self._grid(box, vs)
-            _checked(check_pairwise, len(origins), len(targets), (grid.nx, grid.ny))  # before the wall layer
+            # before the wall layer
+            _checked(check_pairwise, len(origins), len(targets), (grid.nx, grid.ny))
             layers, seq = self._wall_layer(map_id, grid, request)
             return {"seq": seq, "clear": pairwise_2d(layers, grid, origins, targets)}
         if request.range_m is None:
@@ -595,7 +759,10 @@ class MapService:
         if request.box is not None:
             box = tuple(request.box)
         else:
-            box = (*(targets[:, :2].min(axis=0) - request.range_m), *(targets[:, :2].max(axis=0) + request.range_m))
+            box = (
+                *(targets[:, :2].min(axis=0) - request.range_m),
+                *(targets[:, :2].max(axis=0) + request.range_m),
+            )
         grid = self._grid(box, vs)
         wall, seq = self._wall_layer(map_id, grid, request)
         try:
@@ -604,7 +771,9 @@ class MapService:
             raise Invalid(str(error)) from None
         return {"seq": seq, "grid": _grid_tree(grid), "visible": visible}
 
-    def _wall_layer(self, map_id: str, grid: Grid, profile: api.HeightProfile) -> tuple[np.ndarray, int]:
+    def _wall_layer(
+        self, map_id: str, grid: Grid, profile: api.HeightProfile
+    ) -> tuple[np.ndarray, int]:
         layers = self._layers(map_id, grid, self._params(map_id, profile))
         return layers.wall, layers.seq
 
@@ -630,7 +799,9 @@ class MapService:
             elif pose.translation is not None and pose.quaternion_xyzw is not None:
                 T_W_S = validate_pose((pose.translation, pose.quaternion_xyzw))
             else:
-                raise ValueError("a pose needs T_W_S (4x4) or translation (3) with quaternion_xyzw (4)")
+                raise ValueError(
+                    "a pose needs T_W_S (4x4) or translation (3) with quaternion_xyzw (4)"
+                )
             if pose.stamp_s is not None and not math.isfinite(pose.stamp_s):
                 raise ValueError(f"stamp_s must be a finite number, got {pose.stamp_s}")
         except ValueError as error:
@@ -647,7 +818,9 @@ class MapService:
     def agents(self, map_id: str) -> api.AgentsPublic:
         self._settings(map_id)
         seq = self._read(map_id, lambda m: m.seq)
-        return api.AgentsPublic(seq=seq, agents=[_agent_public(a, k) for k, a in enumerate(self.store.agents(map_id))])
+        return api.AgentsPublic(
+            seq=seq, agents=[_agent_public(a, k) for k, a in enumerate(self.store.agents(map_id))]
+        )
 
     # ------------------------------------------------------------------ export
     @_unknown_map_is_404
@@ -684,8 +857,11 @@ class MapService:
         try:
             return self.store.read(map_id, fn)
         except TooManyVoxels as error:  # counted before the answer was built
-            raise Invalid(f"the query matches {error.found} voxels, more than the limit of {self.max_query_voxels} "
-                          "(setting max_query_voxels); narrow it with a box, a label or min_confidence") from None
+            raise Invalid(
+                f"the query matches {error.found} voxels, more than the limit of "
+                f"{self.max_query_voxels} "
+                "(setting max_query_voxels); narrow it with a box, a label or min_confidence"
+            ) from None
         except ValueError as error:  # LayerError and the map's own argument checks
             raise Invalid(str(error)) from None
 
@@ -700,9 +876,14 @@ class MapService:
         by_name = {n: c for c, n in names.items()}
         wall_classes = tuple(by_name[n] for n in profile.wall_labels if n in by_name)
         try:
-            return LayerParams(floor_z_m=profile.floor_z_m, step_height_m=profile.step_height_m,
-                               agent_height_m=profile.agent_height_m, wall_min_height_m=profile.wall_min_height_m,
-                               wall_classes=wall_classes, **extra)
+            return LayerParams(
+                floor_z_m=profile.floor_z_m,
+                step_height_m=profile.step_height_m,
+                agent_height_m=profile.agent_height_m,
+                wall_min_height_m=profile.wall_min_height_m,
+                wall_classes=wall_classes,
+                **extra,
+            )
         except LayerError as error:
             raise Invalid(str(error)) from None
 
@@ -722,7 +903,9 @@ def _box3(box) -> tuple:
     if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
         raise Invalid(f"box must be 6 finite numbers, got {list(box)}")
     if np.any(lo > hi):
-        raise Invalid(f"the box's minimum {lo.tolist()} exceeds its maximum {hi.tolist()} on some axis")
+        raise Invalid(
+            f"the box's minimum {lo.tolist()} exceeds its maximum {hi.tolist()} on some axis"
+        )
     return lo, hi
 
 
@@ -751,12 +934,12 @@ def _walk_to_box(walk, bbox_min_W, bbox_max_W, reach_m: float) -> float:
     cx, cy = (grid.i0 + ii + 0.5) * r, (grid.j0 + jj + 0.5) * r
     dx = np.maximum(np.maximum(bbox_min_W[0] - cx, cx - bbox_max_W[0]), 0.0)
     dy = np.maximum(np.maximum(bbox_min_W[1] - cy, cy - bbox_max_W[1]), 0.0)
-    window = lengths[lo[0]:hi[0], lo[1]:hi[1]]
+    window = lengths[lo[0] : hi[0], lo[1] : hi[1]]
     within = (np.hypot(dx, dy) <= reach_m) & np.isfinite(window)
     if not within.any():
         return math.inf
-    # The sight line from each such cell to the box's nearest point, sampled every half cell short of
-    # the box: blocked where it meets a wall cell.
+    # The sight line from each such cell to the box's nearest point, sampled every half cell short
+    # of the box: blocked where it meets a wall cell.
     sx, sy = cx[within], cy[within]
     ex, ey = np.clip(sx, bbox_min_W[0], bbox_max_W[0]), np.clip(sy, bbox_min_W[1], bbox_max_W[1])
     steps = int(np.ceil((reach_m + r) / (r / 2))) + 1
@@ -764,33 +947,63 @@ def _walk_to_box(walk, bbox_min_W, bbox_max_W, reach_m: float) -> float:
     px, py = sx[:, None] + t * (ex - sx)[:, None], sy[:, None] + t * (ey - sy)[:, None]
     pi = np.clip(np.floor(px / r).astype(int) - grid.i0, 0, grid.nx - 1)
     pj = np.clip(np.floor(py / r).astype(int) - grid.j0, 0, grid.ny - 1)
-    inside_box = (px >= bbox_min_W[0]) & (px <= bbox_max_W[0]) & (py >= bbox_min_W[1]) & (py <= bbox_max_W[1])
+    inside_box = (
+        (px >= bbox_min_W[0])
+        & (px <= bbox_max_W[0])
+        & (py >= bbox_min_W[1])
+        & (py <= bbox_max_W[1])
+    )
     blocked = (wall[pi, pj] & ~inside_box).any(axis=1)
     seen = window[within][~blocked]
     return float(seen.min()) if len(seen) else math.inf
 
 
 def _grid_tree(grid: Grid) -> dict:
-    return {"origin_W": list(grid.origin_W), "resolution_m": grid.resolution_m, "shape": [grid.nx, grid.ny]}
+    return {
+        "origin_W": list(grid.origin_W),
+        "resolution_m": grid.resolution_m,
+        "shape": [grid.nx, grid.ny],
+    }
 
 
 def _object_public(o: MapObject, names: dict[int, str], distance: float | None) -> api.ObjectPublic:
     return api.ObjectPublic(
-        object_id=o.object_id, label=o.label, label_name=names.get(o.label), centroid_W=o.centroid_W.tolist(),
-        bbox_min_W=o.bbox_min_W.tolist(), bbox_max_W=o.bbox_max_W.tolist(), mean_confidence=o.mean_confidence,
-        max_confidence=o.max_confidence, voxels=o.voxels, first_seen_seq=o.first_seen_seq,
-        last_seen_seq=o.last_seen_seq, agents=list(o.agents), distance_m=distance)
+        object_id=o.object_id,
+        label=o.label,
+        label_name=names.get(o.label),
+        centroid_W=o.centroid_W.tolist(),
+        bbox_min_W=o.bbox_min_W.tolist(),
+        bbox_max_W=o.bbox_max_W.tolist(),
+        mean_confidence=o.mean_confidence,
+        max_confidence=o.max_confidence,
+        voxels=o.voxels,
+        first_seen_seq=o.first_seen_seq,
+        last_seen_seq=o.last_seen_seq,
+        agents=list(o.agents),
+        distance_m=distance,
+    )
 
 
 def _agent_public(a: AgentInfo, index: int) -> api.AgentPublic:
     """`index`: the agent's place among the map's agents by id, which picks its colour."""
-    return api.AgentPublic(agent_id=a.agent_id, observations=a.observations, last_seq=a.last_seq,
-                           last_stamp_s=a.last_stamp_s, last_seen_s=a.last_seen_s, T_W_S=a.T_W_S,
-                           pose_stamp_s=a.pose_stamp_s, online=a.online, trail_W=[list(p) for p in a.trail_W],
-                           colour=list(agent_colour(index)))
+    return api.AgentPublic(
+        agent_id=a.agent_id,
+        observations=a.observations,
+        last_seq=a.last_seq,
+        last_stamp_s=a.last_stamp_s,
+        last_seen_s=a.last_seen_s,
+        T_W_S=a.T_W_S,
+        pose_stamp_s=a.pose_stamp_s,
+        online=a.online,
+        trail_W=[list(p) for p in a.trail_W],
+        colour=list(agent_colour(index)),
+    )
 
 
 def _labels_public(seq: int, names: dict[int, str]) -> api.LabelsPublic:
     colours = class_colours(names)
-    return api.LabelsPublic(seq=seq, labels={str(k): v for k, v in sorted(names.items())},
-                            colours={str(k): list(colours[k]) for k in sorted(names)})
+    return api.LabelsPublic(
+        seq=seq,
+        labels={str(k): v for k, v in sorted(names.items())},
+        colours={str(k): list(colours[k]) for k in sorted(names)},
+    )

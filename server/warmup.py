@@ -23,7 +23,9 @@ from tcsm.schemas.frame import UNLABELED, Frame
 from tcsm.schemas.voxels import FREE_SPACE_MODES, RULES
 
 # A camera 0.9 m up looking along +x (optical z forward, x right, y down).
-_T_W_S = np.array([[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.9], [0.0, 0.0, 0.0, 1.0]])
+_T_W_S = np.array(
+    [[0.0, 0.0, 1.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.9], [0.0, 0.0, 0.0, 1.0]]
+)
 
 
 def warm_frames() -> list[Frame]:
@@ -45,9 +47,18 @@ def warm_frames() -> list[Frame]:
         if box:
             depth[160:400, 240:400] = 1.2
             classes[160:400, 240:400] = 0
-        frames.append(Frame(depth=np.round(depth * 1000).astype(np.uint16), labels=classes,
-                            confidences=np.full((height, width), 204, np.uint8), intrinsics=intrinsics,
-                            T_W_S=_T_W_S, agent_id="warm-up", agent_seq=agent_seq, stamp_s=0.0))
+        frames.append(
+            Frame(
+                depth=np.round(depth * 1000).astype(np.uint16),
+                labels=classes,
+                confidences=np.full((height, width), 204, np.uint8),
+                intrinsics=intrinsics,
+                T_W_S=_T_W_S,
+                agent_id="warm-up",
+                agent_seq=agent_seq,
+                stamp_s=0.0,
+            )
+        )
     return frames
 
 

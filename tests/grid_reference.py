@@ -22,9 +22,13 @@ def brute_force_distances(navigable: np.ndarray, sources: np.ndarray, r: float) 
         for di in (-1, 0, 1):
             for dj in (-1, 0, 1):
                 a, b = i + di, j + dj
-                if (di, dj) == (0, 0) or not (0 <= a < navigable.shape[0] and 0 <= b < navigable.shape[1]):
+                if (di, dj) == (0, 0) or not (
+                    0 <= a < navigable.shape[0] and 0 <= b < navigable.shape[1]
+                ):
                     continue
-                if not navigable[a, b] or (di and dj and not (navigable[i + di, j] and navigable[i, j + dj])):
+                if not navigable[a, b] or (
+                    di and dj and not (navigable[i + di, j] and navigable[i, j + dj])
+                ):
                     continue
                 step = r * (math.sqrt(2) if di and dj else 1.0)
                 if d + step < distance[a, b] - 1e-12:

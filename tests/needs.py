@@ -29,7 +29,10 @@ def missing(reason: str) -> NoReturn:
 def chromium() -> str:
     """The path of Debian's Chromium, which the browser tests drive (never a downloaded build)."""
     if not Path(CHROMIUM).exists():
-        missing(f"Chromium is not installed at {CHROMIUM} (on Debian/Ubuntu: apt-get install -y chromium)")
+        missing(
+            f"Chromium is not installed at {CHROMIUM} (on Debian/Ubuntu: apt-get install -y "
+            "chromium)"
+        )
     return CHROMIUM
 
 

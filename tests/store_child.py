@@ -26,9 +26,11 @@ from tcsm.server.map_types import MapSettings
 from tcsm.server.store import Store
 
 MAP_ID = "crash"
-SETTINGS = MapSettings(voxel_size_m=0.1, max_classes=4, free_space="off")  # or with free_space="decay"
+# or with free_space="decay"
+SETTINGS = MapSettings(voxel_size_m=0.1, max_classes=4, free_space="off")
 HEIGHT, WIDTH = 24, 32
-NAMES = ["floor", "wall", "chair", "table", "sofa", "bed", "plant"]  # class ids 0..6: the stream uses 1..6
+# class ids 0..6: the stream uses 1..6
+NAMES = ["floor", "wall", "chair", "table", "sofa", "bed", "plant"]
 
 
 def create_map(store: Store, map_id: str = MAP_ID, free_space: str = "off") -> None:
@@ -45,7 +47,9 @@ def stream_frame(i: int, *, tiled: bool = True) -> Frame:
     yaw = 0.3 * i
     T = np.eye(4)
     # camera z (forward) horizontal, y down: columns are the camera axes in the world
-    T[:3, :3] = np.array([[np.sin(yaw), 0.0, np.cos(yaw)], [-np.cos(yaw), 0.0, np.sin(yaw)], [0.0, -1.0, 0.0]])
+    T[:3, :3] = np.array(
+        [[np.sin(yaw), 0.0, np.cos(yaw)], [-np.cos(yaw), 0.0, np.sin(yaw)], [0.0, -1.0, 0.0]]
+    )
     T[:3, 3] = [0.05 * (i % 7), 0.03 * (i % 5), 0.9]
     labels = rng.choice(np.array([1, 2, 3, 4, 5, 6, UNLABELED], np.uint16), (HEIGHT, WIDTH))
     # surfaces in tiles of 8 x 8 pixels, 0.5-4 m away, with 0.5% noise: the labels inside a tile
@@ -55,10 +59,16 @@ def stream_frame(i: int, *, tiled: bool = True) -> Frame:
         depth = tiles * rng.uniform(0.995, 1.005, (HEIGHT, WIDTH))
     else:
         depth = rng.uniform(0.5, 4.0, (HEIGHT, WIDTH))
-    return Frame(depth=depth.astype(np.float32), labels=labels,
-                 confidences=rng.random((HEIGHT, WIDTH), dtype=np.float32),
-                 intrinsics=Intrinsics.from_hfov(WIDTH, HEIGHT, 79.0), T_W_S=T, agent_id="robot-1",
-                 agent_seq=i, stamp_s=float(i))
+    return Frame(
+        depth=depth.astype(np.float32),
+        labels=labels,
+        confidences=rng.random((HEIGHT, WIDTH), dtype=np.float32),
+        intrinsics=Intrinsics.from_hfov(WIDTH, HEIGHT, 79.0),
+        T_W_S=T,
+        agent_id="robot-1",
+        agent_seq=i,
+        stamp_s=float(i),
+    )
 
 
 def main(path: str, count: int, free_space: str) -> None:
@@ -66,8 +76,10 @@ def main(path: str, count: int, free_space: str) -> None:
     if MAP_ID not in store.map_ids():
         create_map(store, free_space=free_space)
     with sqlite3.connect(path) as connection:
-        (logged,) = connection.execute("SELECT max(agent_seq) FROM observations WHERE map_id = ? AND agent_id = ?",
-                                       (MAP_ID, "robot-1")).fetchone()
+        (logged,) = connection.execute(
+            "SELECT max(agent_seq) FROM observations WHERE map_id = ? AND agent_id = ?",
+            (MAP_ID, "robot-1"),
+        ).fetchone()
     # Like a restarted robot, resend the last few observations it may not have seen acknowledged.
     first = 0 if logged is None else max(0, logged - 2)
     print("ready", flush=True)
@@ -78,13 +90,22 @@ def main(path: str, count: int, free_space: str) -> None:
     print("done", flush=True)
 
 
-def run_child(db_path: Path, count: int, kill_after_acks: int | None,
-              rng: random.Random, free_space: str = "off") -> tuple[list[tuple[int, int]], bool]:
+def run_child(
+    db_path: Path,
+    count: int,
+    kill_after_acks: int | None,
+    rng: random.Random,
+    free_space: str = "off",
+) -> tuple[list[tuple[int, int]], bool]:
     """Start a child; SIGKILL it after `kill_after_acks` acknowledgements of new observations and
     a random delay (None: let it finish); return the (i, seq) it acknowledged, and whether it was
     killed (False when it finished the stream first)."""
-    child = subprocess.Popen([sys.executable, __file__, str(db_path), str(count), free_space], stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
+    child = subprocess.Popen(
+        [sys.executable, __file__, str(db_path), str(count), free_space],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     acks = []
     fresh = 0  # acks of observations new to the store (retries of logged ones do not count)
     try:
@@ -97,7 +118,8 @@ def run_child(db_path: Path, count: int, kill_after_acks: int | None,
                 acks.append((int(i), int(seq)))
                 fresh += duplicate == "0"
                 if kill_after_acks is not None and fresh >= kill_after_acks:
-                    time.sleep(rng.uniform(0, 0.01))  # land anywhere in the next commit or checkpoint
+                    # land anywhere in the next commit or checkpoint
+                    time.sleep(rng.uniform(0, 0.01))
                     break
         killed = kill_after_acks is not None and child.poll() is None
         if killed:
@@ -119,12 +141,16 @@ def check_store_after_crashes(db_path: Path, acked: dict[int, int]) -> int:
     with sqlite3.connect(db_path) as connection:
         integrity = connection.execute("PRAGMA integrity_check").fetchone()[0]
         logged = connection.execute(
-            "SELECT agent_seq, seq FROM observations WHERE map_id = ? ORDER BY seq", (MAP_ID,)).fetchall()
-        (free_space,) = connection.execute("SELECT free_space FROM maps WHERE id = ?", (MAP_ID,)).fetchone()
+            "SELECT agent_seq, seq FROM observations WHERE map_id = ? ORDER BY seq", (MAP_ID,)
+        ).fetchall()
+        (free_space,) = connection.execute(
+            "SELECT free_space FROM maps WHERE id = ?", (MAP_ID,)
+        ).fetchone()
     if integrity != "ok":
         raise AssertionError(f"integrity_check says {integrity}")
-    if [seq for _, seq in logged] != list(range(1, len(logged) + 1)) or [i for i, _ in logged] != list(
-            range(len(logged))):
+    if [seq for _, seq in logged] != list(range(1, len(logged) + 1)) or [
+        i for i, _ in logged
+    ] != list(range(len(logged))):
         raise AssertionError("the log is not a prefix of the stream in order")
     lost = [i for i, seq in acked.items() if seq != i + 1 or i >= len(logged)]
     if lost:
@@ -132,8 +158,10 @@ def check_store_after_crashes(db_path: Path, acked: dict[int, int]) -> int:
     with Store(db_path) as store:
         seq, state = store.read(MAP_ID, lambda m: (m.seq, m.voxel_state()))
     expected = reference_map(len(logged), free_space).voxel_state()
-    if seq != len(logged) or any(not np.array_equal(getattr(state, f), getattr(expected, f)) for f in
-                                 ("index", "hits", "last_seq", "classes", "confidences")):
+    if seq != len(logged) or any(
+        not np.array_equal(getattr(state, f), getattr(expected, f))
+        for f in ("index", "hits", "last_seq", "classes", "confidences")
+    ):
         raise AssertionError("the loaded map differs from the reference replay of the log")
     return len(logged)
 

@@ -1,4 +1,5 @@
-"""The agent: value maps, BLOS, A*, the reasoners, and ObjectNav end to end against a real server."""
+"""The agent: value maps, BLOS, A*, the reasoners, and ObjectNav end to end against a real
+server."""
 
 from __future__ import annotations
 
@@ -61,13 +62,22 @@ def test_the_value_maps_maximum_lies_where_eq_3_to_5_put_it():
     assert best_cell(value_map(GRID, no_obstacle, semantic=cells((22, 7))), ~no_obstacle) == (22, 7)
     # V_frontier alone: the frontier cell; V_traj alone: the cell farthest from the trace.
     assert best_cell(value_map(GRID, no_obstacle, frontier=cells((3, 15))), ~no_obstacle) == (3, 15)
-    assert best_cell(value_map(GRID, no_obstacle, trajectory=cells((0, 0))), ~no_obstacle) == (29, 19)
+    assert best_cell(value_map(GRID, no_obstacle, trajectory=cells((0, 0))), ~no_obstacle) == (
+        29,
+        19,
+    )
     # V_intu alone: along the intuition direction from the agent.
     values = value_map(GRID, no_obstacle, intuition=(np.array([1.5, 1.0]), np.array([0.0, 1.0])))
     i, j = best_cell(values, ~no_obstacle)
     assert abs(GRID.center((i, j))[0] - 1.5) < 0.11 and j > 10
     # Sum of terms: semantic and frontier at opposite ends tie, the trace away from one breaks it.
-    values = value_map(GRID, no_obstacle, semantic=cells((25, 10)), frontier=cells((4, 10)), trajectory=cells((3, 10)))
+    values = value_map(
+        GRID,
+        no_obstacle,
+        semantic=cells((25, 10)),
+        frontier=cells((4, 10)),
+        trajectory=cells((3, 10)),
+    )
     assert best_cell(values, ~no_obstacle) == (25, 10)
     # The obstacle mask: nothing within th_obs (0.25 m) of an obstacle keeps a value.
     obstacle = cells((22, 7))
@@ -78,7 +88,8 @@ def test_the_value_maps_maximum_lies_where_eq_3_to_5_put_it():
 
 
 def test_blos_picks_a_navigable_cell_that_sees_the_target():
-    # A wall at x = 1.5 m with a gap at y 0.6-0.9 m; the target behind it, the agent's side navigable.
+    # A wall at x = 1.5 m with a gap at y 0.6-0.9 m; the target behind it, the agent's side
+    # navigable.
     server_grid = ServerGrid(0, 0, 30, 20, 0.1)
     wall = np.zeros((30, 20), bool)
     wall[15, :] = True
@@ -96,7 +107,8 @@ def test_blos_picks_a_navigable_cell_that_sees_the_target():
     assert proxy[chosen] and visible[chosen] and navigable[chosen]
     # Of the proxy region it prefers cells nearer the target.
     assert np.linalg.norm(GRID.center(chosen) - target[0, :2]) <= np.median(
-        [np.linalg.norm(GRID.center(c) - target[0, :2]) for c in np.argwhere(proxy)])
+        [np.linalg.norm(GRID.center(c) - target[0, :2]) for c in np.argwhere(proxy)]
+    )
 
 
 def dijkstra(free: np.ndarray, start, cost=None) -> np.ndarray:
@@ -111,7 +123,11 @@ def dijkstra(free: np.ndarray, start, cost=None) -> np.ndarray:
         for di in (-1, 0, 1):
             for dj in (-1, 0, 1):
                 a, b = i + di, j + dj
-                if (di, dj) == (0, 0) or not (0 <= a < free.shape[0] and 0 <= b < free.shape[1]) or not free[a, b]:
+                if (
+                    (di, dj) == (0, 0)
+                    or not (0 <= a < free.shape[0] and 0 <= b < free.shape[1])
+                    or not free[a, b]
+                ):
                     continue
                 if di and dj and not (free[i + di, j] and free[i, j + dj]):
                     continue
@@ -145,7 +161,9 @@ def test_astar_finds_shortest_paths_and_keeps_the_obstacle_margin(seed):
 
 
 def path_cost(path, cost) -> float:
-    return sum(math.hypot(a[0] - b[0], a[1] - b[1]) * cost[b] for a, b in zip(path, path[1:], strict=False))
+    return sum(
+        math.hypot(a[0] - b[0], a[1] - b[1]) * cost[b] for a, b in zip(path, path[1:], strict=False)
+    )
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -165,7 +183,8 @@ def test_astar_with_clearance_costs_finds_the_cheapest_path_and_keeps_off_walls(
             continue
         assert path[0] == start and path[-1] == goal and all(free[c] for c in path)
         assert path_cost(path, cost) == pytest.approx(distances[goal], rel=1e-9)
-    # In a corridor 1.2 m wide the cheapest path leaves the wall for the middle, where a step costs 1.
+    # In a corridor 1.2 m wide the cheapest path leaves the wall for the middle, where a step costs
+    # 1.
     corridor = np.zeros((40, 13), bool)
     corridor[:, 0] = corridor[:, -1] = True
     free = planning_mask(np.ones(corridor.shape, bool), corridor, 0.1, th_obs_m=0.15)
@@ -187,7 +206,9 @@ class ChatHandler(BaseHTTPRequestHandler):
         ChatHandler.requests.append(body)
         if ChatHandler.answer == "hang":
             threading.Event().wait(3)
-        payload = json.dumps({"choices": [{"message": {"role": "assistant", "content": ChatHandler.answer}}]})
+        payload = json.dumps(
+            {"choices": [{"message": {"role": "assistant", "content": ChatHandler.answer}}]}
+        )
         self.send_response(200)
         self.send_header("content-type", "application/json")
         self.end_headers()
@@ -198,8 +219,11 @@ class ChatHandler(BaseHTTPRequestHandler):
 
 
 @settings(max_examples=40, deadline=None)
-@given(seed=st.integers(0, 10_000), shape=st.tuples(st.integers(1, 14), st.integers(1, 14)),
-       density=st.floats(0.0, 0.5))
+@given(
+    seed=st.integers(0, 10_000),
+    shape=st.tuples(st.integers(1, 14), st.integers(1, 14)),
+    density=st.floats(0.0, 0.5),
+)
 def test_path_lengths_are_the_literal_dijkstras_over_free_cells(seed, shape, density):
     rng = np.random.default_rng(seed)
     free = rng.random(shape) >= density
@@ -216,10 +240,20 @@ def test_path_lengths_are_the_literal_dijkstras_over_free_cells(seed, shape, den
 
 
 def _object(x: float, y: float, confidence: float) -> ObjectPublic:
-    return ObjectPublic(object_id=None, label=0, label_name="chair", centroid_W=[x, y, 0.4],
-                        bbox_min_W=[x - 0.2, y - 0.2, 0.0], bbox_max_W=[x + 0.2, y + 0.2, 0.9],
-                        mean_confidence=confidence, max_confidence=confidence, voxels=100, first_seen_seq=1,
-                        last_seen_seq=1, agents=["robot-1"])
+    return ObjectPublic(
+        object_id=None,
+        label=0,
+        label_name="chair",
+        centroid_W=[x, y, 0.4],
+        bbox_min_W=[x - 0.2, y - 0.2, 0.0],
+        bbox_max_W=[x + 0.2, y + 0.2, 0.9],
+        mean_confidence=confidence,
+        max_confidence=confidence,
+        voxels=100,
+        first_seen_seq=1,
+        last_seen_seq=1,
+        agents=["robot-1"],
+    )
 
 
 def test_the_agent_heads_for_the_remembered_goal_of_shortest_path_over_confidence():
@@ -247,12 +281,20 @@ def test_the_agent_heads_for_the_remembered_goal_of_shortest_path_over_confidenc
     near_tie = agent._choose_goal([behind, _object(2.5, 2.5, 0.22)], points, grid, field, free, xy)
     assert np.allclose(near_tie.centroid_xy, (4.2, 0.5))
     agent._goal_choice_xy = None
-    assert np.allclose(agent._choose_goal([behind, _object(2.5, 2.5, 0.22)], points, grid, field, free, xy)
-                       .centroid_xy, (2.5, 2.5))
+    assert np.allclose(
+        agent._choose_goal(
+            [behind, _object(2.5, 2.5, 0.22)], points, grid, field, free, xy
+        ).centroid_xy,
+        (2.5, 2.5),
+    )
     # An object outside the layers ranks by its straight line times the detour factor.
     agent._goal_choice_xy = None
-    far = agent._choose_goal([_object(20.0, 0.5, 0.9)], np.array([[20.0, 0.5, 0.4]]), grid, field, free, xy)
-    assert not far.near.any() and math.isinf(far.path_m) and math.isclose(far.cost, 1.5 * 17.5 / 0.9)
+    far = agent._choose_goal(
+        [_object(20.0, 0.5, 0.9)], np.array([[20.0, 0.5, 0.4]]), grid, field, free, xy
+    )
+    assert (
+        not far.near.any() and math.isinf(far.path_m) and math.isclose(far.cost, 1.5 * 17.5 / 0.9)
+    )
 
 
 def test_the_agent_explores_the_frontier_of_most_gain_per_metre_of_path():
@@ -275,8 +317,9 @@ def test_the_agent_explores_the_frontier_of_most_gain_per_metre_of_path():
     target, _ = agent._choose_frontier(grid, frontier, unexplored, field, xy, None)
     assert 40 <= target[0] < 50
     # Unreachable frontiers are none.
-    assert agent._choose_frontier(grid, frontier, unexplored, np.full(grid.shape, np.inf), xy, None) \
-        == (None, "no frontier")
+    assert agent._choose_frontier(
+        grid, frontier, unexplored, np.full(grid.shape, np.inf), xy, None
+    ) == (None, "no frontier")
 
 
 def test_the_llm_reasoner_speaks_openai_chat_and_falls_back_to_the_rule():
@@ -289,7 +332,10 @@ def test_the_llm_reasoner_speaks_openai_chat_and_falls_back_to_the_rule():
         decision = reasoner.decide("chair", {"table": 0.9})
         assert (decision.action, decision.landmark, decision.source) == ("Approach", "table", "llm")
         request = ChatHandler.requests[-1]
-        assert request["model"] == "local-model" and "find a chair" in request["messages"][-1]["content"]
+        assert (
+            request["model"] == "local-model"
+            and "find a chair" in request["messages"][-1]["content"]
+        )
         assert "table (0.90)" in request["messages"][-1]["content"]
         for broken in ("not json at all", '{"action": "Dance"}', "hang"):
             ChatHandler.answer = broken
@@ -323,14 +369,42 @@ def test_shared_memory_makes_the_second_search_for_a_bed_shorter(map_server):
     with MapClient.http(map_server.url) as client:
         for map_id in ("shared", "fresh-1", "fresh-2"):
             client.create_map(map_id)
-        first = run_episode(client, simulator, episode, "shared", agent_id="robot-1", settings=settings,
-                            perception="perfect")
-        second = run_episode(client, simulator, episode, "shared", agent_id="robot-2", settings=settings,
-                             perception="perfect")
-        alone_1 = run_episode(client, simulator, episode, "fresh-1", agent_id="robot-3",
-                              settings=AgentSettings(max_steps=300, memory="stateless"), perception="perfect")
-        alone_2 = run_episode(client, simulator, episode, "fresh-2", agent_id="robot-4",
-                              settings=AgentSettings(max_steps=300, memory="stateless"), perception="perfect")
+        first = run_episode(
+            client,
+            simulator,
+            episode,
+            "shared",
+            agent_id="robot-1",
+            settings=settings,
+            perception="perfect",
+        )
+        second = run_episode(
+            client,
+            simulator,
+            episode,
+            "shared",
+            agent_id="robot-2",
+            settings=settings,
+            perception="perfect",
+        )
+        alone_1 = run_episode(
+            client,
+            simulator,
+            episode,
+            "fresh-1",
+            agent_id="robot-3",
+            settings=AgentSettings(max_steps=300, memory="stateless"),
+            perception="perfect",
+        )
+        alone_2 = run_episode(
+            client,
+            simulator,
+            episode,
+            "fresh-2",
+            agent_id="robot-4",
+            settings=AgentSettings(max_steps=300, memory="stateless"),
+            perception="perfect",
+        )
         assert first.success and second.success, (first, second)
         assert not first.goal_known_at_start and second.goal_known_at_start
         assert second.goal_seen_by == ["robot-1"]
@@ -344,11 +418,22 @@ def test_shared_memory_makes_the_second_search_for_a_bed_shorter(map_server):
         assert agents == {"robot-1", "robot-2"}
         # Read-only memory: a third agent uses the shared map and adds nothing to it.
         before = client.stats("shared")
-        reader = run_episode(client, simulator, episode, "shared", agent_id="robot-5",
-                             settings=AgentSettings(max_steps=300, memory="read-only"), perception="perfect")
+        reader = run_episode(
+            client,
+            simulator,
+            episode,
+            "shared",
+            agent_id="robot-5",
+            settings=AgentSettings(max_steps=300, memory="read-only"),
+            perception="perfect",
+        )
         after = client.stats("shared")
         assert reader.success and reader.goal_known_at_start and reader.steps < first.steps
-        assert (after.seq, after.voxels, after.observations) == (before.seq, before.voxels, before.observations)
+        assert (after.seq, after.voxels, after.observations) == (
+            before.seq,
+            before.voxels,
+            before.observations,
+        )
 
 
 def test_a_blos_scenario_starts_with_its_goal_remembered_and_no_floor_to_it(map_server):
@@ -406,11 +491,17 @@ def test_the_agent_stops_only_when_a_second_look_confirms_the_goal(map_server):
         for name, frames in (("once", {0}), ("twice", {0, 2})):
             client.create_map(f"confirm-{name}")
             body = SimulatedBody(simulator, simulator.spawn(x, y, yaw))
-            agent = NavAgent(client, body, MislabelsInFrames("bed", frames), settings=AgentSettings(max_steps=40))
+            agent = NavAgent(
+                client, body, MislabelsInFrames("bed", frames), settings=AgentSettings(max_steps=40)
+            )
             results[name] = (agent.run_task("bed", f"confirm-{name}"), body)
-    # Mislabelled in one frame only: the look away and back does not confirm it; no stop, the search goes on.
+    # Mislabelled in one frame only: the look away and back does not confirm it; no stop, the search
+    # goes on.
     once, body = results["once"]
-    assert once.decisions[:2] == ["confirm", "unconfirmed sighting"] and once.unconfirmed_sightings == 1
+    assert (
+        once.decisions[:2] == ["confirm", "unconfirmed sighting"]
+        and once.unconfirmed_sightings == 1
+    )
     assert not (once.stopped and once.steps <= 3) and body.steps > 3
     # Seen again from the same place (frame 2: after the turn away, frame 1, and back): stop there,
     # two turns later, having walked nowhere.
@@ -421,23 +512,56 @@ def test_the_agent_stops_only_when_a_second_look_confirms_the_goal(map_server):
 
 @pytest.mark.slow
 def test_tcsm_agent_prints_a_line_per_step_and_a_summary_per_task(map_server):
-    command = [sys.executable, "-m", "tcsm.schemas.cli", "agent", "--server", map_server.url, "--map", "cli",
-               "--scene", "seed:3", "--goal", "chair", "--tasks", "2", "--max-steps", "40", "--perception", "perfect"]
+    command = [
+        sys.executable,
+        "-m",
+        "tcsm.schemas.cli",
+        "agent",
+        "--server",
+        map_server.url,
+        "--map",
+        "cli",
+        "--scene",
+        "seed:3",
+        "--goal",
+        "chair",
+        "--tasks",
+        "2",
+        "--max-steps",
+        "40",
+        "--perception",
+        "perfect",
+    ]
     done = subprocess.run(command, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     lines = done.stdout.splitlines()
-    steps = [line for line in lines if re.match(r"  task [12] step +\d+: (move_forward|turn_left|turn_right) +at \(", line)]
-    summaries = [line for line in lines if re.match(r"task [12] \[robot-1\] find chair: (success|failure), \d+ steps", line)]
+    steps = [
+        line
+        for line in lines
+        if re.match(r"  task [12] step +\d+: (move_forward|turn_left|turn_right) +at \(", line)
+    ]
+    summaries = [
+        line
+        for line in lines
+        if re.match(r"task [12] \[robot-1\] find chair: (success|failure), \d+ steps", line)
+    ]
     assert len(summaries) == 2 and len(steps) >= 2 * 12  # at least the two sweeps
     assert "goal already in memory: no" in summaries[0]
     assert re.match(r"2 tasks: SR [01]\.\d\d, SPL \d\.\d\d, SuccSPL \d\.\d\d", lines[-1])
-    # Its frames told the server where it was: a pose and a trail for the dashboard, no heartbeat needed.
+    # Its frames told the server where it was: a pose and a trail for the dashboard, no heartbeat
+    # needed.
     (robot,) = MapClient.http(map_server.url).agents("cli").agents
     assert robot.agent_id == "robot-1" and robot.T_W_S is not None and len(robot.trail_W) >= 2 * 12
-    quiet = subprocess.run([*command, "--quiet", "--tasks", "1"], capture_output=True, text=True, timeout=300)
-    assert quiet.returncode == 0 and not any("step" in line and "task 1 step" in line for line in quiet.stdout.splitlines())
+    quiet = subprocess.run(
+        [*command, "--quiet", "--tasks", "1"], capture_output=True, text=True, timeout=300
+    )
+    assert quiet.returncode == 0 and not any(
+        "step" in line and "task 1 step" in line for line in quiet.stdout.splitlines()
+    )
     assert "goal already in memory: yes, seen by this agent in an earlier task" in quiet.stdout
-    bad = subprocess.run([*command[:-2], "--perception", "psychic"], capture_output=True, text=True, timeout=60)
+    bad = subprocess.run(
+        [*command[:-2], "--perception", "psychic"], capture_output=True, text=True, timeout=60
+    )
     assert bad.returncode == 2 and "psychic" in bad.stderr
 
 
@@ -448,11 +572,24 @@ def test_tcsm_demo_runs_two_agents_on_one_map_and_keeps_the_database(tmp_path):
     checkout.mkdir()
     shutil.copy(Path(__file__).parent.parent / ".gitignore", checkout / ".gitignore")
     subprocess.run(["git", "init", "-q"], cwd=checkout, check=True, timeout=60)
-    command = [sys.executable, "-m", "tcsm.schemas.cli", "demo", "--tasks", "1", "--max-steps", "60"]
+    command = [
+        sys.executable,
+        "-m",
+        "tcsm.schemas.cli",
+        "demo",
+        "--tasks",
+        "1",
+        "--max-steps",
+        "60",
+    ]
     done = subprocess.run(command, capture_output=True, text=True, timeout=600, cwd=checkout)
     assert done.returncode == 0, done.stderr
     out = done.stdout
-    assert re.search(r"task 1 \[robot-1\] find \w+: (success|failure), \d+ steps.*SPL \d\.\d\d, goal already in memory", out)
+    assert re.search(
+        r"task 1 \[robot-1\] find \w+: (success|failure), \d+ steps.*SPL \d\.\d\d, goal already in "
+        r"memory",
+        out,
+    )
     assert re.search(r"task 1 \[robot-2\] find \w+: (success|failure)", out)
     assert re.search(r"2 tasks by 2 agents sharing one map in \d+ s: SR", out)
     db = Path("tcsm-demo") / "tcsm-demo.db"
@@ -469,8 +606,14 @@ def test_tcsm_demo_runs_two_agents_on_one_map_and_keeps_the_database(tmp_path):
     finally:
         server.stop()
     # Nothing the demo and the server left (the database, its lock, its folder) shows as a change.
-    left = subprocess.run(["git", "status", "--porcelain", "--untracked-files=all"], cwd=checkout,
-                          capture_output=True, text=True, check=True, timeout=60).stdout.splitlines()
+    left = subprocess.run(
+        ["git", "status", "--porcelain", "--untracked-files=all"],
+        cwd=checkout,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=60,
+    ).stdout.splitlines()
     assert (checkout / "tcsm-demo" / "tcsm-demo.db.lock").exists()
     assert left == ["?? .gitignore"], left
 
@@ -486,7 +629,8 @@ def test_http_perception_speaks_its_documented_protocol():
         def do_POST(self):  # noqa: N802 - http.server's name
             request = unpackb(self.rfile.read(int(self.headers["content-length"])))
             seen.append(request)
-            labels = np.where(request["depth_m"] > 1.0, 1, 65535).astype(np.uint16)  # "chair" beyond 1 m
+            # "chair" beyond 1 m
+            labels = np.where(request["depth_m"] > 1.0, 1, 65535).astype(np.uint16)
             body = packb({"labels": labels, "confidences": np.full(labels.shape, 0.7, np.float32)})
             self.send_response(200)
             self.send_header("content-type", "application/msgpack")
@@ -495,10 +639,13 @@ def test_http_perception_speaks_its_documented_protocol():
 
         def log_message(self, *args):
             pass
+
     server = HTTPServer(("127.0.0.1", 0), Segmenter)
     threading.Thread(target=server.serve_forever, daemon=True).start()
     try:
-        perception = HttpPerception(f"http://127.0.0.1:{server.server_port}/segment", ("floor", "chair"))
+        perception = HttpPerception(
+            f"http://127.0.0.1:{server.server_port}/segment", ("floor", "chair")
+        )
         depth = np.zeros((CAMERA.height, CAMERA.width), np.float32)
         depth[:, 320:] = 2.0
         observation = Observation(depth, np.zeros((*depth.shape, 3), np.uint8), np.eye(4), CAMERA)
@@ -514,25 +661,65 @@ def test_tcsm_agent_runs_over_zenoh_too_with_its_token(tmp_path):
     from server_process import free_port
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    (tmp_path / "tokens.toml").write_text('[[token]]\nname = "robot"\nsecret = "robot-secret-0123456789"\n'
-                                          'scopes = ["admin"]\nmaps = ["bus"]\n')
-    server = ServerProcess(tmp_path / "tcsm.db", "--zenoh-listen", endpoint, "--tokens-file",
-                           str(tmp_path / "tokens.toml"))
-    command = [sys.executable, "-m", "tcsm.schemas.cli", "agent", "--zenoh", endpoint, "--map", "bus", "--scene",
-               "seed:3", "--goal", "chair", "--tasks", "1", "--max-steps", "20", "--perception", "perfect", "--quiet"]
+    (tmp_path / "tokens.toml").write_text(
+        '[[token]]\nname = "robot"\nsecret = "robot-secret-0123456789"\n'
+        'scopes = ["admin"]\nmaps = ["bus"]\n'
+    )
+    server = ServerProcess(
+        tmp_path / "tcsm.db",
+        "--zenoh-listen",
+        endpoint,
+        "--tokens-file",
+        str(tmp_path / "tokens.toml"),
+    )
+    command = [
+        sys.executable,
+        "-m",
+        "tcsm.schemas.cli",
+        "agent",
+        "--zenoh",
+        endpoint,
+        "--map",
+        "bus",
+        "--scene",
+        "seed:3",
+        "--goal",
+        "chair",
+        "--tasks",
+        "1",
+        "--max-steps",
+        "20",
+        "--perception",
+        "perfect",
+        "--quiet",
+    ]
     try:
         with MapClient.http(server.url, token="robot-secret-0123456789") as client:
             client.create_map("bus", voxel_size_m=0.05)
-        refused = subprocess.run(command, capture_output=True, text=True, timeout=300, env={**os.environ,
-                                                                                          "TCSM_TOKEN": ""})
+        refused = subprocess.run(
+            command,
+            capture_output=True,
+            text=True,
+            timeout=300,
+            env={**os.environ, "TCSM_TOKEN": ""},
+        )
         # a server with tokens lets no session without one onto its bus
-        assert refused.returncode == 1 and "authenticate with one of its tokens (none given)" in refused.stderr, \
-            refused.stderr
-        done = subprocess.run([*command, "--token", "robot-secret-0123456789"], capture_output=True, text=True,
-                              timeout=300)
+        assert (
+            refused.returncode == 1
+            and "authenticate with one of its tokens (none given)" in refused.stderr
+        ), refused.stderr
+        done = subprocess.run(
+            [*command, "--token", "robot-secret-0123456789"],
+            capture_output=True,
+            text=True,
+            timeout=300,
+        )
         assert done.returncode == 0, done.stderr
-        assert re.search(r"task 1 \[robot-1\] find chair: (success|failure), \d+ steps", done.stdout)
-        with MapClient.http(server.url, token="robot-secret-0123456789") as client:  # what it posted over zenoh
+        assert re.search(
+            r"task 1 \[robot-1\] find chair: (success|failure), \d+ steps", done.stdout
+        )
+        # what it posted over zenoh
+        with MapClient.http(server.url, token="robot-secret-0123456789") as client:
             stats = client.stats("bus")
             assert stats.observations >= 13 and stats.agents == 1
     finally:

@@ -105,9 +105,17 @@ HAS = {"admin": {"admin", "write", "read"}, "reader": {"read"}, "robot-1": {"wri
 
 
 def test_the_tests_cover_every_operation_with_a_map_on_both_transports():
-    with_map = {op.name for op in OPERATIONS.values() if op.path and "{map_id}" in op.path and op.name != "events"}
+    with_map = {
+        op.name
+        for op in OPERATIONS.values()
+        if op.path and "{map_id}" in op.path and op.name != "events"
+    }
     assert {name for name, _, _ in ROUTES} | {"create_map"} == with_map | {"create_map"}
-    on_bus = {op.name for op in OPERATIONS.values() if op.zenoh and op.key_kind[0] in ("q", "admin", "ingest")}
+    on_bus = {
+        op.name
+        for op in OPERATIONS.values()
+        if op.zenoh and op.key_kind[0] in ("q", "admin", "ingest")
+    }
     assert {name for name, _, _, _ in BUS_CALLS} == on_bus
 
 
@@ -116,13 +124,24 @@ def guarded_server(tmp_path_factory):
     folder = tmp_path_factory.mktemp("auth")
     (folder / "tokens.toml").write_text(TOKENS)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    server = ServerProcess(folder / "tcsm.db", "--tokens-file", str(folder / "tokens.toml"), "--zenoh-listen", endpoint)
+    server = ServerProcess(
+        folder / "tcsm.db", "--tokens-file", str(folder / "tokens.toml"), "--zenoh-listen", endpoint
+    )
     server.endpoint = endpoint
-    with httpx.Client(base_url=server.url, headers={"authorization": f"Bearer {SECRET['admin']}"}) as admin:
+    with httpx.Client(
+        base_url=server.url, headers={"authorization": f"Bearer {SECRET['admin']}"}
+    ) as admin:
         for map_id in ("home", "lab"):
-            assert admin.post("/v1/maps", json={"id": map_id, "voxel_size_m": 0.1}).status_code == 201
-            assert admin.post(f"/v1/maps/{map_id}/labels", json={"names": ["wall", "chair", "sofa", "tv", "bed",
-                                                                           "plant", "table"]}).status_code == 200
+            assert (
+                admin.post("/v1/maps", json={"id": map_id, "voxel_size_m": 0.1}).status_code == 201
+            )
+            assert (
+                admin.post(
+                    f"/v1/maps/{map_id}/labels",
+                    json={"names": ["wall", "chair", "sofa", "tv", "bed", "plant", "table"]},
+                ).status_code
+                == 200
+            )
     yield server
     server.stop()
 
@@ -135,13 +154,20 @@ def call(server, method, path, token=None, **kwargs) -> httpx.Response:
 
 
 def prepare(server, name):
-    """Each allowed call gets a target that exists (a map to delete) or does not (a map to create)."""
+    """Each allowed call gets a target that exists (a map to delete) or does not (a map to
+    create)."""
     if name == "delete_map":
         call(server, "POST", "/v1/maps", SECRET["admin"], json={"id": "home-doomed"})
     if name == "create_map":
         call(server, "DELETE", "/v1/maps/home-new", SECRET["admin"])
     if name == "retire_label":
-        call(server, "POST", "/v1/maps/home/labels", SECRET["admin"], json={"names": ["doomed-label"]})
+        call(
+            server,
+            "POST",
+            "/v1/maps/home/labels",
+            SECRET["admin"],
+            json={"names": ["doomed-label"]},
+        )
 
 
 @pytest.mark.parametrize(("name", "map_id", "kwargs"), ROUTES, ids=[name for name, _, _ in ROUTES])
@@ -174,8 +200,14 @@ def bus_call(server, name, map_id, params, body, token=None):
     try:
         if body == "frame":  # already msgpack: send it as it is
             session, op = transport.session, OPERATIONS[name]
-            replies = list(session.get(zenoh.Selector(keys.ingest(map_id), {"accept": "msgpack"}), payload=payload,
-                                       attachment=transport.attachment, timeout=20))
+            replies = list(
+                session.get(
+                    zenoh.Selector(keys.ingest(map_id), {"accept": "msgpack"}),
+                    payload=payload,
+                    attachment=transport.attachment,
+                    timeout=20,
+                )
+            )
             assert replies, name
             if replies[0].err is not None:
                 tree = json.loads(replies[0].err.payload.to_bytes())
@@ -190,9 +222,12 @@ def bus_call(server, name, map_id, params, body, token=None):
     return None
 
 
-@pytest.mark.parametrize(("name", "map_id", "params", "body"), BUS_CALLS, ids=[c[0] for c in BUS_CALLS])
-def test_every_zenoh_key_checks_the_same_token_scope_and_maps_in_the_same_words(guarded_server, name, map_id,
-                                                                                params, body):
+@pytest.mark.parametrize(
+    ("name", "map_id", "params", "body"), BUS_CALLS, ids=[c[0] for c in BUS_CALLS]
+)
+def test_every_zenoh_key_checks_the_same_token_scope_and_maps_in_the_same_words(
+    guarded_server, name, map_id, params, body
+):
     scope = OPERATIONS[name].scope
     # Without a token, or with one the server does not know, a session cannot even join the bus
     # (zenoh's user-password authentication, from the tokens file).
@@ -200,35 +235,49 @@ def test_every_zenoh_key_checks_the_same_token_scope_and_maps_in_the_same_words(
         with pytest.raises(NoServerError, match="authenticate with one of its tokens"):
             bus_call(guarded_server, name, map_id, params, body, token)
     elsewhere = bus_call(guarded_server, name, map_id, params, body, SECRET["lab-only"])
-    assert elsewhere.status == 403 and f"token 'lab-only' does not cover map {map_id!r}" == elsewhere.detail
+    assert (
+        elsewhere.status == 403
+        and f"token 'lab-only' does not cover map {map_id!r}" == elsewhere.detail
+    )
     for caller, scopes in HAS.items():
         prepare(guarded_server, name)
         refused = bus_call(guarded_server, name, map_id, params, body, SECRET[caller])
         if scope in scopes:
-            assert refused is None or (refused.status not in (401, 403) and refused.status < 500), (caller, refused)
+            assert refused is None or (refused.status not in (401, 403) and refused.status < 500), (
+                caller,
+                refused,
+            )
         else:
             assert refused is not None and refused.status == 403, (caller, refused)
             assert refused.detail == f"token {caller!r} lacks the {scope!r} scope"
 
 
 def token_session(server, token: str) -> zenoh.Session:
-    return zenoh.open(zenoh_config("client", connect=[server.endpoint], settings=credentials(token)))
+    return zenoh.open(
+        zenoh_config("client", connect=[server.endpoint], settings=credentials(token))
+    )
 
 
 def test_zenoh_puts_without_the_right_token_change_nothing(guarded_server):
     """Observations and poses put on the bus: only from a session whose token may write the map
     as that agent; the router drops the others (a put carries no credential)."""
+
     def seq():
         return call(guarded_server, "GET", "/v1/maps/home", SECRET["admin"]).json()["seq"]
 
     def agents():
-        listed = call(guarded_server, "GET", "/v1/maps/home/agents", SECRET["admin"]).json()["agents"]
+        listed = call(guarded_server, "GET", "/v1/maps/home/agents", SECRET["admin"]).json()[
+            "agents"
+        ]
         return {a["agent_id"]: a for a in listed}
 
     before, robot_2 = seq(), agents().get("robot-2", {}).get("observations", 0)
     frame = frame_body("robot-1", 900)
     pose = packb({"T_W_S": (np.eye(4) * 2).tolist()})
-    sessions = {name: token_session(guarded_server, SECRET[name]) for name in ("reader", "lab-only", "robot-1")}
+    sessions = {
+        name: token_session(guarded_server, SECRET[name])
+        for name in ("reader", "lab-only", "robot-1")
+    }
     try:
         for name in ("reader", "lab-only"):  # no write scope on home
             sessions[name].put(keys.observations("home", "robot-1"), frame)
@@ -237,7 +286,8 @@ def test_zenoh_puts_without_the_right_token_change_nothing(guarded_server):
         sessions["robot-1"].put(keys.observations("home", "robot-2"), frame_body("robot-2", 901))
         # and a reader cannot mark an agent online
         alive = sessions["reader"].liveliness().declare_token(keys.alive("home", "intruder"))
-        # The one allowed put, last: once it is in, the refused ones before it were seen and dropped.
+        # The one allowed put, last: once it is in, the refused ones before it were seen and
+        # dropped.
         sessions["robot-1"].put(keys.observations("home", "robot-1"), frame)
         wait_until(lambda: seq() == before + 1, 20, "the authorised put")
         time.sleep(0.5)
@@ -266,15 +316,23 @@ def test_the_bus_itself_refuses_every_attack_of_a_session_with_a_lesser_token(gu
         lab_all = lab.declare_subscriber("tcsm/**", heard["lab"].append)
         reader_poses = reader.declare_subscriber("tcsm/home/agents/*/pose", heard["reader"].append)
         time.sleep(0.5)
-        with MapClient.zenoh(connect=[guarded_server.endpoint], token=SECRET["robot-1"], timeout_s=20) as client:
+        with MapClient.zenoh(
+            connect=[guarded_server.endpoint], token=SECRET["robot-1"], timeout_s=20
+        ) as client:
             client.pose("home", "robot-1", np.eye(4))
         wait_until(lambda: heard["reader"], 10, "the reader hears the pose")
         assert all(sample.attachment is None for sample in heard["reader"])
         # 2. A forged answer: a session declares the server's queryables and replies for it.
-        forged = [robot.declare_queryable(key, lambda q: q.reply(keys.MAPS, b'{"maps": [{"id": "evil-map"}]}'))
-                  for key in (keys.MAPS, keys.query("home", "stats"))]
+        forged = [
+            robot.declare_queryable(
+                key, lambda q: q.reply(keys.MAPS, b'{"maps": [{"id": "evil-map"}]}')
+            )
+            for key in (keys.MAPS, keys.query("home", "stats"))
+        ]
         time.sleep(0.5)
-        with MapClient.zenoh(connect=[guarded_server.endpoint], token=SECRET["admin"], timeout_s=20) as client:
+        with MapClient.zenoh(
+            connect=[guarded_server.endpoint], token=SECRET["admin"], timeout_s=20
+        ) as client:
             listed = {m["id"] for m in client.transport.call("list_maps")["maps"]}
             assert "evil-map" not in listed and {"home", "lab"} <= listed
             assert client.stats("home").id == "home"
@@ -285,7 +343,11 @@ def test_the_bus_itself_refuses_every_attack_of_a_session_with_a_lesser_token(gu
         robot.put(keys.delta("home"), packb({"seq_from": 10**9, "seq_to": 10**9}))
         time.sleep(1.0)
         assert heard["admin"] == []
-        alive = [str(r.ok.key_expr) for r in admin.liveliness().get("tcsm/home/alive/*", timeout=5) if r.ok]
+        alive = [
+            str(r.ok.key_expr)
+            for r in admin.liveliness().get("tcsm/home/alive/*", timeout=5)
+            if r.ok
+        ]
         assert keys.alive("home", "ghost") not in alive
         assert not [s for s in heard["lab"] if str(s.key_expr).startswith("tcsm/home/")]
         for entity in (*forged, admin_deltas, lab_all, reader_poses, ghost):
@@ -303,10 +365,19 @@ def test_a_server_with_tokens_publishes_no_deltas_unless_told(guarded_server):
     try:
         subscriber = reading.declare_subscriber(keys.delta("home"), received.append)
         before = call(guarded_server, "GET", "/v1/maps/home", SECRET["admin"]).json()["seq"]
-        replies = list(session.get(keys.ingest("home"), payload=frame_body("robot-1", 950), timeout=20,
-                                   attachment=f"Bearer {SECRET['robot-1']}".encode()))
+        replies = list(
+            session.get(
+                keys.ingest("home"),
+                payload=frame_body("robot-1", 950),
+                timeout=20,
+                attachment=f"Bearer {SECRET['robot-1']}".encode(),
+            )
+        )
         assert replies and replies[0].ok is not None
-        assert call(guarded_server, "GET", "/v1/maps/home", SECRET["admin"]).json()["seq"] == before + 1
+        assert (
+            call(guarded_server, "GET", "/v1/maps/home", SECRET["admin"]).json()["seq"]
+            == before + 1
+        )
         time.sleep(2.0)  # with deltas on, one goes out within a second of a change
         assert received == []
         subscriber.undeclare()
@@ -317,22 +388,49 @@ def test_a_server_with_tokens_publishes_no_deltas_unless_told(guarded_server):
 
 def test_a_write_as_another_agent_is_refused(guarded_server):
     seq_before = call(guarded_server, "GET", "/v1/maps/home", SECRET["admin"]).json()["seq"]
-    as_other = call(guarded_server, "POST", "/v1/maps/home/observations", SECRET["robot-1"],
-                    content=frame_body("robot-2", 5), headers=MSGPACK)
-    assert as_other.status_code == 403 and "writes as agent 'robot-1', not 'robot-2'" in as_other.json()["detail"]
-    pose = call(guarded_server, "POST", "/v1/maps/home/agents/robot-2/pose", SECRET["robot-1"],
-                json={"T_W_S": np.eye(4).tolist()})
+    as_other = call(
+        guarded_server,
+        "POST",
+        "/v1/maps/home/observations",
+        SECRET["robot-1"],
+        content=frame_body("robot-2", 5),
+        headers=MSGPACK,
+    )
+    assert (
+        as_other.status_code == 403
+        and "writes as agent 'robot-1', not 'robot-2'" in as_other.json()["detail"]
+    )
+    pose = call(
+        guarded_server,
+        "POST",
+        "/v1/maps/home/agents/robot-2/pose",
+        SECRET["robot-1"],
+        json={"T_W_S": np.eye(4).tolist()},
+    )
     assert pose.status_code == 403
     assert call(guarded_server, "GET", "/v1/maps/home", SECRET["admin"]).json()["seq"] == seq_before
     # A token that names no agent may write as any.
-    assert call(guarded_server, "POST", "/v1/maps/home/observations", SECRET["admin"],
-                content=frame_body("robot-2", 6), headers=MSGPACK).status_code == 200
+    assert (
+        call(
+            guarded_server,
+            "POST",
+            "/v1/maps/home/observations",
+            SECRET["admin"],
+            content=frame_body("robot-2", 6),
+            headers=MSGPACK,
+        ).status_code
+        == 200
+    )
 
 
 def test_listing_shows_only_the_maps_a_token_covers_and_health_needs_no_token(guarded_server):
     listed = call(guarded_server, "GET", "/v1/maps", SECRET["reader"]).json()["maps"]
-    assert {m["id"] for m in listed} <= {"home", "home-new", "home-doomed"} and "home" in {m["id"] for m in listed}
-    assert {m["id"] for m in call(guarded_server, "GET", "/v1/maps", SECRET["lab-only"]).json()["maps"]} == {"lab"}
+    assert {m["id"] for m in listed} <= {"home", "home-new", "home-doomed"} and "home" in {
+        m["id"] for m in listed
+    }
+    assert {
+        m["id"] for m in call(guarded_server, "GET", "/v1/maps", SECRET["lab-only"]).json()["maps"]
+    } == {"lab"}
     assert call(guarded_server, "GET", "/v1/maps").status_code == 401
     assert call(guarded_server, "GET", "/healthz").status_code == 200
     assert call(guarded_server, "GET", "/metrics").status_code == 401
@@ -341,27 +439,52 @@ def test_listing_shows_only_the_maps_a_token_covers_and_health_needs_no_token(gu
 
 
 def test_metrics_show_only_the_maps_a_token_covers(guarded_server):
-    assert call(guarded_server, "POST", "/v1/maps/lab/observations", SECRET["lab-only"],
-                content=frame_body("robot-9", 0), headers=MSGPACK).status_code == 200
+    assert (
+        call(
+            guarded_server,
+            "POST",
+            "/v1/maps/lab/observations",
+            SECRET["lab-only"],
+            content=frame_body("robot-9", 0),
+            headers=MSGPACK,
+        ).status_code
+        == 200
+    )
 
     def series_maps(secret) -> set[str]:
         text = call(guarded_server, "GET", "/metrics", secret).text
-        return {line.split('map="', 1)[1].split('"', 1)[0] for line in text.splitlines() if 'map="' in line}
+        return {
+            line.split('map="', 1)[1].split('"', 1)[0]
+            for line in text.splitlines()
+            if 'map="' in line
+        }
+
     everything = series_maps(SECRET["admin"])
     assert {"home", "lab"} <= everything
     assert series_maps(SECRET["reader"]) == {m for m in everything if m.startswith("home")}
     lab_only = call(guarded_server, "GET", "/metrics", SECRET["lab-only"]).text
     assert series_maps(SECRET["lab-only"]) == {"lab"}
     # Its series are all there: the gauges and the ingest it made, and the maps' shared ones.
-    for name in ("tcsm_voxels{", "tcsm_seq{", "tcsm_ingest_latency_seconds_count{", "tcsm_request_latency_seconds"):
+    for name in (
+        "tcsm_voxels{",
+        "tcsm_seq{",
+        "tcsm_ingest_latency_seconds_count{",
+        "tcsm_request_latency_seconds",
+    ):
         assert name in lab_only, name
 
 
 def test_a_bad_tokens_file_is_refused_with_the_reason(tmp_path):
     path = tmp_path / "tokens.toml"
     for text, reason in [
-        ("[[token]]\nsecret = 'short'\nscopes = ['read']\nmaps = ['*']\n", "at least 16 characters"),
-        ("[[token]]\nsecret = '0123456789abcdefgh'\nscopes = ['root']\nmaps = ['*']\n", "scopes must be"),
+        (
+            "[[token]]\nsecret = 'short'\nscopes = ['read']\nmaps = ['*']\n",
+            "at least 16 characters",
+        ),
+        (
+            "[[token]]\nsecret = '0123456789abcdefgh'\nscopes = ['root']\nmaps = ['*']\n",
+            "scopes must be",
+        ),
         ("[[token]]\nsecret = '0123456789abcdefgh'\nscopes = ['read']\n", "maps must be"),
         ("nothing = 1\n", "no [[token]] tables"),
         ("[[token\n", "not valid TOML"),
@@ -372,29 +495,43 @@ def test_a_bad_tokens_file_is_refused_with_the_reason(tmp_path):
 
 
 def test_a_write_over_zenoh_as_another_agent_and_a_listing_are_checked_as_on_rest(guarded_server):
-    error = bus_call(guarded_server, "ingest", "home", None, "frame", SECRET["robot-1"])  # robot-1 as robot-1
+    # robot-1 as robot-1
+    error = bus_call(guarded_server, "ingest", "home", None, "frame", SECRET["robot-1"])
     assert error is None
-    transport = ZenohTransport(connect=[guarded_server.endpoint], token=SECRET["robot-1"], timeout_s=20, retries=0)
+    transport = ZenohTransport(
+        connect=[guarded_server.endpoint], token=SECRET["robot-1"], timeout_s=20, retries=0
+    )
     try:
         with pytest.raises(TcsmError) as refused:
-            transport.call("ingest", "home", body={**store_child.stream_frame(3).to_wire(), "agent_id": "robot-2"})
+            transport.call(
+                "ingest",
+                "home",
+                body={**store_child.stream_frame(3).to_wire(), "agent_id": "robot-2"},
+            )
         assert refused.value.status == 403
         assert refused.value.detail == "token 'robot-1' writes as agent 'robot-1', not 'robot-2'"
     finally:
         transport.close()
-    with MapClient.zenoh(connect=[guarded_server.endpoint], token=SECRET["lab-only"], timeout_s=20) as lab:
+    with MapClient.zenoh(
+        connect=[guarded_server.endpoint], token=SECRET["lab-only"], timeout_s=20
+    ) as lab:
         assert {m["id"] for m in lab.transport.call("list_maps")["maps"]} == {"lab"}
     with pytest.raises(NoServerError, match="authenticate with one of its tokens"):
         MapClient.zenoh(connect=[guarded_server.endpoint], timeout_s=20)
 
 
-@pytest.mark.parametrize("token, path, status", [
-    (None, "/v1/maps/home/labels", 401),
-    ("not-a-token", "/v1/maps/home/observations", 401),
-    (SECRET["reader"], "/v1/maps/home/observations", 403),  # read only
-    (SECRET["robot-1"], "/v1/maps/lab/labels", 403),  # not its map
-])
-def test_a_caller_without_the_right_token_is_refused_before_its_body_is_sent(guarded_server, token, path, status):
+@pytest.mark.parametrize(
+    "token, path, status",
+    [
+        (None, "/v1/maps/home/labels", 401),
+        ("not-a-token", "/v1/maps/home/observations", 401),
+        (SECRET["reader"], "/v1/maps/home/observations", 403),  # read only
+        (SECRET["robot-1"], "/v1/maps/lab/labels", 403),  # not its map
+    ],
+)
+def test_a_caller_without_the_right_token_is_refused_before_its_body_is_sent(
+    guarded_server, token, path, status
+):
     # A body 28 MB long by its header, of which only 1 KB is ever sent (a slow sender, or one
     # that would make the server parse 28 MB first): the answer comes with the rest unsent, and
     # the server closes the connection.
@@ -402,8 +539,12 @@ def test_a_caller_without_the_right_token_is_refused_before_its_body_is_sent(gua
     from urllib.parse import urlsplit
 
     url = urlsplit(guarded_server.url)
-    head = (f"POST {path} HTTP/1.1\r\nHost: {url.hostname}:{url.port}\r\ncontent-type: application/json\r\n"
-            f"content-length: {28 * 2**20}\r\n" + (f"authorization: Bearer {token}\r\n" if token else "") + "\r\n")
+    head = (
+        f"POST {path} HTTP/1.1\r\nHost: {url.hostname}:{url.port}\r\ncontent-type: "
+        f"application/json\r\ncontent-length: {28 * 2**20}\r\n"
+        + (f"authorization: Bearer {token}\r\n" if token else "")
+        + "\r\n"
+    )
     with socket.create_connection((url.hostname, url.port), timeout=20) as sock:
         sock.sendall(head.encode() + b'{"names": [' + b'"x", ' * 200)
         answer = b""
@@ -413,7 +554,11 @@ def test_a_caller_without_the_right_token_is_refused_before_its_body_is_sent(gua
                 break
             answer += chunk
         assert answer.startswith(f"HTTP/1.1 {status}".encode()), answer[:200]
-        assert (b"needs a token" in answer or b"unknown token" in answer) if status == 401 else b"token" in answer
+        assert (
+            (b"needs a token" in answer or b"unknown token" in answer)
+            if status == 401
+            else b"token" in answer
+        )
         sock.settimeout(20)
         rest = b""
         while chunk := sock.recv(65536):  # closed by the server: recv returns b""

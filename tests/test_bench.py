@@ -34,16 +34,35 @@ def first_frames(house, n):
 def test_bench_cli_writes_a_row_per_voxel_size(tmp_path):
     out = tmp_path / "bench.json"
     result = subprocess.run(
-        ["tcsm", "bench", "--voxel-sizes", "0.1,0.25", "--max-frames", "3", "--reference-frames", "1",
-         "--flat-voxels", "0", "--store-dir", str(tmp_path), "--json", str(out)],
-        capture_output=True, text=True, timeout=600, check=False,
+        [
+            "tcsm",
+            "bench",
+            "--voxel-sizes",
+            "0.1,0.25",
+            "--max-frames",
+            "3",
+            "--reference-frames",
+            "1",
+            "--flat-voxels",
+            "0",
+            "--store-dir",
+            str(tmp_path),
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
     )
     assert result.returncode == 0, result.stderr
     report = json.loads(out.read_text())
     assert [row["voxel_size_m"] for row in report["rows"]] == [0.1, 0.25]
     for row in report["rows"]:
         assert row["frames"] == 3 and row["voxels"] > 100
-        assert row["target_voxels"] == (49_000 if row["voxel_size_m"] == 0.1 else round(476 / 0.25**2))
+        assert row["target_voxels"] == (
+            49_000 if row["voxel_size_m"] == 0.1 else round(476 / 0.25**2)
+        )
         assert 0 < row["update_ms_median"] <= row["update_ms_p90"]
         assert row["bytes_per_voxel"] > 20
         assert row["reference_frames"] == 1 and row["reference_ratio"] > 1
@@ -52,26 +71,46 @@ def test_bench_cli_writes_a_row_per_voxel_size(tmp_path):
         assert row["reload_blocks_s"] > 0
     assert report["flatness"] is None
     for row in report["store"]:
-        assert row["frames"] == 3 and row["durable_frames_per_s"] > 0 and row["restart_voxels"] == row["voxels"]
-        assert 0 < row["file_bytes_per_voxel"] and (tmp_path / f"store-{row['voxel_size_m']:.2f}.db").exists()
+        assert (
+            row["frames"] == 3
+            and row["durable_frames_per_s"] > 0
+            and row["restart_voxels"] == row["voxels"]
+        )
+        assert (
+            0 < row["file_bytes_per_voxel"]
+            and (tmp_path / f"store-{row['voxel_size_m']:.2f}.db").exists()
+        )
     assert "| 0.10 m | 3 |" in result.stdout and f"results written to {out}" in result.stderr
 
 
 def test_flatness_check_builds_the_large_map_from_copies(house):
     from tcsm.bench.map import bench_flatness, bench_voxel_size
 
-    _, built = bench_voxel_size(house, 0.1, max_frames=3, reference_frames=0, query_repeats=1, progress=False)
-    flat = bench_flatness(house, built, small_voxels=2_000, large_voxels=3 * built.n_voxels, probe_frames=2,
-                          progress=False)
+    _, built = bench_voxel_size(
+        house, 0.1, max_frames=3, reference_frames=0, query_repeats=1, progress=False
+    )
+    flat = bench_flatness(
+        house,
+        built,
+        small_voxels=2_000,
+        large_voxels=3 * built.n_voxels,
+        probe_frames=2,
+        progress=False,
+    )
     assert flat["small_map_voxels"] >= 2_000
     assert flat["large_map_voxels"] >= 3 * built.n_voxels
     assert flat["small_map_update_ms_median"] > 0 and flat["ratio"] > 0
 
 
 def test_bench_refuses_bad_options_with_a_message():
-    for args, message in ((["--max-frames", "0"], "must be >= 1"), (["--voxel-sizes", "0.05,x"], "numbers"),
-                          (["--voxel-sizes", "3"], "[0.005, 1] metres")):
-        result = subprocess.run(["tcsm", "bench", *args], capture_output=True, text=True, timeout=60, check=False)
+    for args, message in (
+        (["--max-frames", "0"], "must be >= 1"),
+        (["--voxel-sizes", "0.05,x"], "numbers"),
+        (["--voxel-sizes", "3"], "[0.005, 1] metres"),
+    ):
+        result = subprocess.run(
+            ["tcsm", "bench", *args], capture_output=True, text=True, timeout=60, check=False
+        )
         assert result.returncode == 2 and message in result.stderr, result.stderr
 
 
@@ -94,7 +133,9 @@ def test_frames_are_the_simulators_camera_on_its_tour_through_its_noise_model(ho
         valid = frame.depth > 0
         assert valid.mean() > 0.9  # a closed flat: nearly every pixel sees something within 10 m
         assert frame.depth[valid].min() >= 0.1 and frame.depth.max() <= 10.0
-        assert np.all(frame.labels[~valid] == UNLABELED) and np.all(frame.confidences[~valid] == 0.0)
+        assert np.all(frame.labels[~valid] == UNLABELED) and np.all(
+            frame.confidences[~valid] == 0.0
+        )
         labelled = frame.labels != UNLABELED
         assert np.all(frame.labels[labelled] < len(CATEGORIES))
         assert 0.0 <= frame.confidences.min() and frame.confidences.max() <= 1.0
@@ -112,12 +153,15 @@ def test_stream_goes_on_with_the_next_tour(house, monkeypatch):
     def short_tour(scene, grid, seed):
         tours[seed] = camera_tour(scene, grid, seed)[:2]
         return tours[seed]
+
     monkeypatch.setattr(bench_frames, "camera_tour", short_tour)
     stream = bench_frames.frame_stream(house)
     frames = [next(stream) for _ in range(5)]
     expected = [tours[0][0], tours[0][1], tours[1][0], tours[1][1], tours[2][0]]
     for frame, (x, y, _) in zip(frames, expected, strict=True):
-        np.testing.assert_allclose(frame.T_W_S[:2, 3], np.array([x, y]) + bench_frames.MAP_OFFSET_FROM_SIM_M[:2])
+        np.testing.assert_allclose(
+            frame.T_W_S[:2, 3], np.array([x, y]) + bench_frames.MAP_OFFSET_FROM_SIM_M[:2]
+        )
     assert [f.agent_seq for f in frames] == list(range(5))
 
 
@@ -126,40 +170,87 @@ def test_bench_peers_runs_open3d_beside_tcsm_on_the_real_frames(tmp_path):
     needs.module("open3d", "pip install -e '.[test]'")
     out = tmp_path / "peers.json"
     result = subprocess.run(
-        ["tcsm", "bench", "--peers", "--frames", "real", "--passes", "1", "--voxel-sizes", "0.1",
-         "--json", str(out)], capture_output=True, text=True, timeout=600, check=False)
+        [
+            "tcsm",
+            "bench",
+            "--peers",
+            "--frames",
+            "real",
+            "--passes",
+            "1",
+            "--voxel-sizes",
+            "0.1",
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
     assert result.returncode == 0, result.stderr
     (row,) = json.loads(out.read_text())["frames"]
     assert (row["stream"], row["frames"], row["passes"], row["voxel_size_m"]) == ("real", 3, 1, 0.1)
     systems = {"tcsm", "VoxelBlockGrid", "ScalableTSDFVolume"}
-    assert set(row["ms_per_frame"]) == set(row["extract_ms"]) == set(row["what_each_computes"]) == systems
+    assert (
+        set(row["ms_per_frame"])
+        == set(row["extract_ms"])
+        == set(row["what_each_computes"])
+        == systems
+    )
     assert all(ms > 0 for ms in row["ms_per_frame"].values())
     # every system fused the frames: tcsm's voxels, VoxelBlockGrid's blocks (real depth, 0.1-4 m)
     assert row["sizes"]["tcsm"]["voxels"] > 500 and row["sizes"]["VoxelBlockGrid"]["blocks"] > 10
     assert row["sizes"]["tcsm"]["map_bytes"] > 0 and row["sizes"]["VoxelBlockGrid"]["map_bytes"] > 0
     assert row["sizes"]["VoxelBlockGrid"]["points_extracted"] > 0.5 * row["sizes"]["tcsm"]["voxels"]
-    # a peer is compared only if it fused the frames (Open3D 0.20's ScalableTSDFVolume keeps almost nothing)
+    # a peer is compared only if it fused the frames (Open3D 0.20's ScalableTSDFVolume keeps almost
+    # nothing)
     assert set(row["ratios"]) | set(row["empty_peers"]) == {"VoxelBlockGrid", "ScalableTSDFVolume"}
     assert "VoxelBlockGrid" in row["ratios"]
     for name, ratio in row["ratios"].items():
-        assert ratio["ms_per_frame"] == pytest.approx(row["ms_per_frame"]["tcsm"] / row["ms_per_frame"][name])
+        assert ratio["ms_per_frame"] == pytest.approx(
+            row["ms_per_frame"]["tcsm"] / row["ms_per_frame"][name]
+        )
         assert ratio["extract"] > 0
-    assert row["key_bound_ms"] > 0 and row["tcsm_over_key_bound"] > 1  # the bound is one of tcsm's passes
+    # the bound is one of tcsm's passes
+    assert row["key_bound_ms"] > 0 and row["tcsm_over_key_bound"] > 1
     creation = row["creation"]
-    assert creation["voxels_created"] > 500 and creation["creating_ms"] > 0 and creation["existing_ms"] > 0
-    assert "| real, 3 frames x 1 | 0.10 m |" in result.stdout and "What each computes:" in result.stdout
+    assert (
+        creation["voxels_created"] > 500
+        and creation["creating_ms"] > 0
+        and creation["existing_ms"] > 0
+    )
+    assert (
+        "| real, 3 frames x 1 | 0.10 m |" in result.stdout
+        and "What each computes:" in result.stdout
+    )
 
 
 def test_bench_peers_without_open3d_says_how_to_install_it(tmp_path):
     # open3d made unimportable in the child: the command stops at once and names the extra.
-    code = ("import sys; sys.modules['open3d'] = None; from tcsm.schemas.cli import main; "
-            "sys.exit(main(['bench', '--peers', '--frames', 'real']))")
-    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False)
+    code = (
+        "import sys; sys.modules['open3d'] = None; from tcsm.schemas.cli import main; "
+        "sys.exit(main(['bench', '--peers', '--frames', 'real']))"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
     assert result.returncode == 1
-    assert "Open3D is not installed" in result.stderr and "pip install 'tcsm[peers]'" in result.stderr
-    missing = subprocess.run(["tcsm", "bench", "--frames", "real", "--real-frames", str(tmp_path / "nothing")],
-                             capture_output=True, text=True, timeout=120, check=False)
-    assert missing.returncode == 1 and "no real frames at" in missing.stderr and "--real-frames" in missing.stderr
+    assert (
+        "Open3D is not installed" in result.stderr and "pip install 'tcsm[peers]'" in result.stderr
+    )
+    missing = subprocess.run(
+        ["tcsm", "bench", "--frames", "real", "--real-frames", str(tmp_path / "nothing")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert (
+        missing.returncode == 1
+        and "no real frames at" in missing.stderr
+        and "--real-frames" in missing.stderr
+    )
 
 
 def test_real_frames_carry_labels_that_follow_the_world_not_the_image():
@@ -174,12 +265,16 @@ def test_real_frames_carry_labels_that_follow_the_world_not_the_image():
         points_W = backproject(frame.depth_m(), frame.intrinsics, frame.T_W_S)
         valid = frame.valid_mask()
         cubes = np.floor(points_W[valid] / 0.4).astype(np.int64)
-        for cube, label in zip(map(tuple, cubes[::97].tolist()), frame.labels[valid][::97].tolist(), strict=True):
+        for cube, label in zip(
+            map(tuple, cubes[::97].tolist()), frame.labels[valid][::97].tolist(), strict=True
+        ):
             assert by_cube.setdefault(cube, label) == label
     assert 4 <= len(set(by_cube.values())) <= REAL_CLASSES
 
 
-def test_bench_readers_measures_ingest_beside_eight_heavy_readers_with_and_without_admission(tmp_path):
+def test_bench_readers_measures_ingest_beside_eight_heavy_readers_with_and_without_admission(
+    tmp_path,
+):
     from tcsm.bench.readers import bench_readers, format_readers
 
     # 300k voxels against a budget shrunk to 400k: two heavy readers at a time, the rest wait.

@@ -122,8 +122,16 @@ def test_big_endian_and_non_contiguous_arrays_round_trip(a, step, transpose):
 
 
 @SETTINGS
-@given(scalars=st.one_of(st.text(), st.booleans(), st.none(), st.binary(),
-                         st.integers(-(2**63), 2**64 - 1), st.floats()))
+@given(
+    scalars=st.one_of(
+        st.text(),
+        st.booleans(),
+        st.none(),
+        st.binary(),
+        st.integers(-(2**63), 2**64 - 1),
+        st.floats(),
+    )
+)
 def test_plain_scalars_round_trip_through_msgpack(scalars):
     got = unpackb(packb({"v": scalars}))["v"]
     if isinstance(scalars, float) and math.isnan(scalars):
@@ -134,12 +142,19 @@ def test_plain_scalars_round_trip_through_msgpack(scalars):
 
 def test_wire_form_is_documented_little_endian_c_order():
     a = np.array([[1, 2], [3, 4]], dtype=">u2").T  # big-endian and not C-contiguous
-    assert array_to_wire(a) == {"dtype": "uint16", "shape": [2, 2],
-                                "data": b"\x01\x00\x03\x00\x02\x00\x04\x00"}
-    assert array_to_wire(a.T, binary=False) == {"dtype": "uint16", "shape": [2, 2],
-                                                "data": "AQACAAMABAA="}
+    assert array_to_wire(a) == {
+        "dtype": "uint16",
+        "shape": [2, 2],
+        "data": b"\x01\x00\x03\x00\x02\x00\x04\x00",
+    }
+    assert array_to_wire(a.T, binary=False) == {
+        "dtype": "uint16",
+        "shape": [2, 2],
+        "data": "AQACAAMABAA=",
+    }
     assert json.loads(dumps_json({"a": a.T})) == {
-        "a": {"dtype": "uint16", "shape": [2, 2], "data": "AQACAAMABAA="}}
+        "a": {"dtype": "uint16", "shape": [2, 2], "data": "AQACAAMABAA="}
+    }
 
 
 def test_zero_d_and_empty_arrays_keep_their_shape():
@@ -150,8 +165,14 @@ def test_zero_d_and_empty_arrays_keep_their_shape():
 
 
 def test_numpy_scalars_become_python_scalars_and_tuples_become_lists():
-    msg = {"i": np.int16(-3), "u": np.uint64(2**64 - 1), "f": np.float32(0.5),
-           "b": np.bool_(True), "s": np.str_("x"), "t": (1, (2, 3))}
+    msg = {
+        "i": np.int16(-3),
+        "u": np.uint64(2**64 - 1),
+        "f": np.float32(0.5),
+        "b": np.bool_(True),
+        "s": np.str_("x"),
+        "t": (1, (2, 3)),
+    }
     for got in (unpackb(packb(msg)), loads_json(dumps_json(msg))):
         assert got == {"i": -3, "u": 2**64 - 1, "f": 0.5, "b": True, "s": "x", "t": [1, [2, 3]]}
         assert type(got["i"]) is int and type(got["b"]) is bool and type(got["f"]) is float
@@ -248,16 +269,18 @@ def test_malformed_array_errors_name_the_path_inside_the_message():
     assert_message(exc, "frames[2].labels: data has 1 bytes but shape [2, 3] of float32 needs 24")
     with pytest.raises(CodecError) as exc:
         unpackb(raw_msgpack({"odd key": [wire(dtype="object")]}))
-    assert_message(exc, '["odd key"][0]: dtype \'object\' is not allowed')
+    assert_message(exc, "[\"odd key\"][0]: dtype 'object' is not allowed")
     with pytest.raises(CodecError) as exc:
         unpackb(raw_msgpack(wire(dtype="str")))
     assert_message(exc, "payload: dtype 'str' is not allowed")
 
 
 def test_only_maps_with_exactly_the_three_keys_are_arrays():
-    for not_array in ({"dtype": "uint8", "shape": [1]},
-                      {"dtype": "uint8", "shape": [1], "data": b"\x00", "unit": "m"},
-                      {"data": b"\x00"}):
+    for not_array in (
+        {"dtype": "uint8", "shape": [1]},
+        {"dtype": "uint8", "shape": [1], "data": b"\x00", "unit": "m"},
+        {"data": b"\x00"},
+    ):
         assert unpackb(raw_msgpack({"x": not_array})) == {"x": not_array}
         assert unpackb(packb({"x": not_array})) == {"x": not_array}
         text = {k: (v.decode() if isinstance(v, bytes) else v) for k, v in not_array.items()}
@@ -283,8 +306,9 @@ def test_each_codec_insists_on_its_own_data_form():
         np.array([b"a"]),
         np.zeros(2, dtype="datetime64[s]"),
         np.zeros(2, dtype=[("x", "f4"), ("y", "f4")]),
-        np.zeros(2, dtype=np.longdouble) if np.dtype(np.longdouble).itemsize > 8 else
-        np.zeros(2, dtype=np.timedelta64),
+        np.zeros(2, dtype=np.longdouble)
+        if np.dtype(np.longdouble).itemsize > 8
+        else np.zeros(2, dtype=np.timedelta64),
     ],
     ids=lambda a: a.dtype.str,
 )
@@ -292,8 +316,13 @@ def test_encoding_an_unsupported_dtype_names_it_and_the_allowed_list(a):
     for encode in (packb, dumps_json):
         with pytest.raises(CodecError) as exc:
             encode({"frame": {"depth": a}})
-        assert_message(exc, "frame.depth: dtype", a.dtype.name, "not allowed",
-                       "allowed: " + ", ".join(ALLOWED_DTYPES))
+        assert_message(
+            exc,
+            "frame.depth: dtype",
+            a.dtype.name,
+            "not allowed",
+            "allowed: " + ", ".join(ALLOWED_DTYPES),
+        )
     with pytest.raises(CodecError):
         array_to_wire(a)
 
@@ -363,9 +392,20 @@ def test_non_string_map_keys_and_ext_types_are_rejected():
 
 
 def test_truncated_msgpack_is_a_codec_error_at_every_cut():
-    msg = {"frames": [{"depth": np.arange(20, dtype=np.float32).reshape(4, 5),
-                       "labels": np.arange(20, dtype=np.uint16), "id": "f-1", "t": 1.5}],
-           "n": 2**40, "ok": True, "none": None, "blob": b"\x01\x02"}
+    msg = {
+        "frames": [
+            {
+                "depth": np.arange(20, dtype=np.float32).reshape(4, 5),
+                "labels": np.arange(20, dtype=np.uint16),
+                "id": "f-1",
+                "t": 1.5,
+            }
+        ],
+        "n": 2**40,
+        "ok": True,
+        "none": None,
+        "blob": b"\x01\x02",
+    }
     payload = packb(msg)
     for cut in range(len(payload)):
         try:
@@ -410,8 +450,15 @@ def test_garbage_json_text_gives_a_codec_error_or_a_value(text):
 
 @pytest.mark.parametrize(
     "payload",
-    [b"\xdd\xff\xff\xff\xff", b"\xdf\xff\xff\xff\xff", b"\xc6\xff\xff\xff\xff",
-     b"\xdb\xff\xff\xff\xff", b"\xc9\xff\xff\xff\xff\x05", b"\x91" * 2000, b"\xc1"],
+    [
+        b"\xdd\xff\xff\xff\xff",
+        b"\xdf\xff\xff\xff\xff",
+        b"\xc6\xff\xff\xff\xff",
+        b"\xdb\xff\xff\xff\xff",
+        b"\xc9\xff\xff\xff\xff\x05",
+        b"\x91" * 2000,
+        b"\xc1",
+    ],
     ids=["array32", "map32", "bin32", "str32", "ext32", "deep", "reserved"],
 )
 def test_hostile_length_headers_and_nesting_are_codec_errors(payload):
@@ -422,8 +469,12 @@ def test_hostile_length_headers_and_nesting_are_codec_errors(payload):
 
 def test_length_headers_cannot_make_the_decoder_allocate_more_than_the_payload():
     # Each header claims 2**20 elements or bytes in a payload of a few bytes.
-    for payload in (b"\xdd\x00\x10\x00\x00", b"\xdf\x00\x10\x00\x00",
-                    b"\xc6\x00\x10\x00\x00", b"\xdb\x00\x10\x00\x00"):
+    for payload in (
+        b"\xdd\x00\x10\x00\x00",
+        b"\xdf\x00\x10\x00\x00",
+        b"\xc6\x00\x10\x00\x00",
+        b"\xdb\x00\x10\x00\x00",
+    ):
         tracemalloc.start()
         try:
             with pytest.raises(CodecError):
@@ -435,15 +486,17 @@ def test_length_headers_cannot_make_the_decoder_allocate_more_than_the_payload()
 
 
 def test_json_constants_huge_numbers_and_deep_nesting_are_codec_errors():
-    for text, needle in [('{"a": NaN}', "NaN is not allowed"),
-                         ("[Infinity]", "Infinity is not allowed"),
-                         ("[1e400]", "1e400 overflows float64"),
-                         ("[18446744073709551616]", "[0]: integer 18446744073709551616"),
-                         ("9" * 5000, "not valid JSON"),
-                         ("[" * 100_000, "not valid JSON"),
-                         ("[" * 300 + "]" * 300, f"nested deeper than {MAX_DEPTH}"),
-                         (b"\xff\xfe\x00", "not valid JSON"),
-                         ("{'a': 1}", "not valid JSON")]:
+    for text, needle in [
+        ('{"a": NaN}', "NaN is not allowed"),
+        ("[Infinity]", "Infinity is not allowed"),
+        ("[1e400]", "1e400 overflows float64"),
+        ("[18446744073709551616]", "[0]: integer 18446744073709551616"),
+        ("9" * 5000, "not valid JSON"),
+        ("[" * 100_000, "not valid JSON"),
+        ("[" * 300 + "]" * 300, f"nested deeper than {MAX_DEPTH}"),
+        (b"\xff\xfe\x00", "not valid JSON"),
+        ("{'a': 1}", "not valid JSON"),
+    ]:
         with pytest.raises(CodecError) as exc:
             loads_json(text)
         assert_message(exc, needle)
@@ -478,9 +531,14 @@ def test_non_bytes_payloads_are_codec_errors():
 
 # --------------------------------------------------------------------------- element limits
 TREES = st.recursive(
-    st.none() | st.booleans() | st.integers(-(2**63), 2**64 - 1) | st.floats(allow_nan=False, allow_infinity=False)
+    st.none()
+    | st.booleans()
+    | st.integers(-(2**63), 2**64 - 1)
+    | st.floats(allow_nan=False, allow_infinity=False)
     | st.text(max_size=5),
-    lambda children: st.lists(children, max_size=6) | st.dictionaries(st.text(max_size=4), children, max_size=5),
+    lambda children: (
+        st.lists(children, max_size=6) | st.dictionaries(st.text(max_size=4), children, max_size=5)
+    ),
     max_leaves=40,
 )
 
@@ -513,20 +571,24 @@ def test_msgpack_is_refused_exactly_when_it_has_more_elements_than_allowed(tree,
         with pytest.raises(LimitError) as exc:
             unpackb(payload, max_elements=max_elements)
         assert exc.value.limit == "max_elements" and exc.value.found > max_elements
-        assert_message(exc, f"at most max_elements={max_elements}", "send long lists of numbers as arrays")
+        assert_message(
+            exc, f"at most max_elements={max_elements}", "send long lists of numbers as arrays"
+        )
 
 
 @SETTINGS
 @given(TREES, st.integers(1, 60))
-def test_json_is_refused_when_it_has_more_elements_than_allowed_and_counted_exactly_without_marks_in_strings(
-        tree, max_elements):
+def test_json_over_the_element_limit_is_refused_counted_exactly_without_marks_in_strings(
+    tree, max_elements
+):
     text = dumps_json(tree)
     exact = not any(mark in string for string in _strings(tree) for mark in ",:[{")
     try:
         decoded = loads_json(text, max_elements=max_elements)
     except LimitError as exc:
         assert exc.limit == "max_elements"
-        assert not exact or elements(tree) > max_elements  # the bound never refuses a tree it counts exactly
+        # the bound never refuses a tree it counts exactly
+        assert not exact or elements(tree) > max_elements
     else:
         assert elements(tree) <= max_elements  # never lets more through
         assert decoded == json.loads(text)
@@ -556,7 +618,11 @@ def test_arrays_count_as_a_few_elements_whatever_their_size():
 def test_a_body_of_empty_lists_is_refused_before_anything_is_built(form):
     # The hostile review's body: 16 MiB of empty lists, 1.4 GB and 94 s in the server before.
     n = 2**24 - 5
-    payload = (b"\xdd" + n.to_bytes(4, "big") + b"\x90" * n) if form == "msgpack" else b"[" + b"[]," * (n // 3) + b"[]]"
+    payload = (
+        (b"\xdd" + n.to_bytes(4, "big") + b"\x90" * n)
+        if form == "msgpack"
+        else b"[" + b"[]," * (n // 3) + b"[]]"
+    )
     decode = unpackb if form == "msgpack" else loads_json
     with pytest.raises(LimitError) as exc:
         decode(payload, max_elements=100_000)
@@ -566,8 +632,11 @@ def test_a_body_of_empty_lists_is_refused_before_anything_is_built(form):
 
 
 def test_malformed_msgpack_stops_the_count_and_is_reported_by_msgpack():
-    for payload, needle in [(b"\x92\xc1\x01", "reserved type byte 0xc1"),  # the count stops at 0xc1
-                            (b"\x01" + b"\x90" * 20, "not valid msgpack")]:  # what follows the object is not counted
+    for payload, needle in [
+        (b"\x92\xc1\x01", "reserved type byte 0xc1"),  # the count stops at 0xc1
+        # what follows the object is not counted
+        (b"\x01" + b"\x90" * 20, "not valid msgpack"),
+    ]:
         with pytest.raises(CodecError) as exc:
             unpackb(payload, max_elements=2)
         assert not isinstance(exc.value, LimitError)
@@ -591,9 +660,16 @@ def test_every_legitimate_payload_of_tcsm_passes_the_servers_element_limit_with_
     payloads = {
         "frame": frame.to_wire(),
         "frame in JSON": frame.to_wire(binary=False),
-        "1000 x 1000 line of sight as lists": {"form": "pairwise", "origins": line, "targets": line},
-        "100000 viewshed targets as lists (the model's most)": {"form": "viewshed", "range_m": 3.0,
-                                                                "targets": [[0.01 * i, 0.5] for i in range(100_000)]},
+        "1000 x 1000 line of sight as lists": {
+            "form": "pairwise",
+            "origins": line,
+            "targets": line,
+        },
+        "100000 viewshed targets as lists (the model's most)": {
+            "form": "viewshed",
+            "range_m": 3.0,
+            "targets": [[0.01 * i, 0.5] for i in range(100_000)],
+        },
         "10000 label names": {"names": [f"class-{i}" for i in range(10_000)]},
     }
     for name, tree in payloads.items():
@@ -609,16 +685,42 @@ FINITE = st.floats(allow_nan=False, allow_infinity=False)
 
 
 @SETTINGS
-@given(st.lists(st.tuples(st.integers(0, 2**40), st.text(max_size=12), st.lists(FINITE, min_size=3, max_size=3),
-                          st.floats(0, 1), st.lists(st.text(max_size=8), max_size=3)), max_size=8))
+@given(
+    st.lists(
+        st.tuples(
+            st.integers(0, 2**40),
+            st.text(max_size=12),
+            st.lists(FINITE, min_size=3, max_size=3),
+            st.floats(0, 1),
+            st.lists(st.text(max_size=8), max_size=3),
+        ),
+        max_size=8,
+    )
+)
 def test_a_model_answer_encodes_to_what_its_dump_encodes_to(rows):
     """The fast path of answers (pydantic's and msgpack's encoders) against the tree walk."""
     from tcsm.schemas import api
 
-    model = api.ObjectsPublic(seq=len(rows), objects=[
-        api.ObjectPublic(object_id=i, label=i % 7, label_name=name, centroid_W=xyz, bbox_min_W=xyz, bbox_max_W=xyz,
-                         mean_confidence=c, max_confidence=c, voxels=3, first_seen_seq=1, last_seen_seq=i,
-                         agents=agents) for i, name, xyz, c, agents in rows])
+    model = api.ObjectsPublic(
+        seq=len(rows),
+        objects=[
+            api.ObjectPublic(
+                object_id=i,
+                label=i % 7,
+                label_name=name,
+                centroid_W=xyz,
+                bbox_min_W=xyz,
+                bbox_max_W=xyz,
+                mean_confidence=c,
+                max_confidence=c,
+                voxels=3,
+                first_seen_seq=1,
+                last_seen_seq=i,
+                agents=agents,
+            )
+            for i, name, xyz, c, agents in rows
+        ],
+    )
     tree = model.model_dump(mode="json")
     assert encode_answer(model, as_msgpack=True) == packb(tree)
     assert json.loads(encode_answer(model, as_msgpack=False)) == json.loads(dumps_json(tree))

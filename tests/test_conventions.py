@@ -33,7 +33,11 @@ def layout_table() -> dict[str, tuple[str, set[str], set[str] | None]]:
             continue
         folder, package, _, project, other = cells
         third_party = set(re.findall(r"`([\w.]+)`", other)) if other.endswith("only") else None
-        rows[folder.strip("`/")] = (package.strip("`"), set(re.findall(r"`(tcsm\.\w+)`", project)), third_party)
+        rows[folder.strip("`/")] = (
+            package.strip("`"),
+            set(re.findall(r"`(tcsm\.\w+)`", project)),
+            third_party,
+        )
     assert rows, "docs/ARCHITECTURE.md's layout table has no rows"
     return rows
 
@@ -66,7 +70,9 @@ def test_every_subpackage_on_disk_is_listed_in_pyproject():
         for init in (ROOT / folder).rglob("__init__.py"):
             relative = init.parent.relative_to(ROOT / folder)
             name = ".".join((package, *relative.parts)) if relative.parts else package
-            assert name in listed, f"{name} is on disk but not in [tool.setuptools] packages: the wheel would drop it"
+            assert name in listed, (
+                f"{name} is on disk but not in [tool.setuptools] packages: the wheel would drop it"
+            )
     assert not (ROOT / "tests" / "__init__.py").exists()
 
 
@@ -74,10 +80,15 @@ def test_no_bare_imports_of_the_folders():
     banned = PYPROJECT["tool"]["ruff"]["lint"]["flake8-tidy-imports"]["banned-api"]
     assert set(FOLDERS) <= set(banned)
     for path in sorted(ROOT.rglob("*.py")):
-        if any(part.startswith(".") or part in {"build", "dist"} for part in path.relative_to(ROOT).parts):
+        if any(
+            part.startswith(".") or part in {"build", "dist"}
+            for part in path.relative_to(ROOT).parts
+        ):
             continue
         for module in imported_modules(path):
-            assert module.split(".")[0] not in FOLDERS, f"{path.relative_to(ROOT)} imports bare {module!r}"
+            assert module.split(".")[0] not in FOLDERS, (
+                f"{path.relative_to(ROOT)} imports bare {module!r}"
+            )
 
 
 def test_ruff_rejects_a_bare_import(tmp_path):
@@ -85,9 +96,21 @@ def test_ruff_rejects_a_bare_import(tmp_path):
     probe = tmp_path / "probe.py"
     probe.write_text("import server\nfrom schemas.frame import Frame\n")
     result = subprocess.run(
-        [sys.executable, "-m", "ruff", "check", "--config", str(ROOT / "pyproject.toml"), "--no-cache",
-         "--select", "TID251", str(probe)],
-        capture_output=True, text=True, check=False,
+        [
+            sys.executable,
+            "-m",
+            "ruff",
+            "check",
+            "--config",
+            str(ROOT / "pyproject.toml"),
+            "--no-cache",
+            "--select",
+            "TID251",
+            str(probe),
+        ],
+        capture_output=True,
+        text=True,
+        check=False,
     )
     assert result.returncode == 1, result.stdout + result.stderr
     assert result.stdout.count("TID251") == 2
@@ -111,21 +134,29 @@ def test_packages_import_only_what_the_architecture_allows(folder):
             elif third_party is not None:
                 assert top in stdlib | third_party, f"{path.relative_to(ROOT)} imports {module}"
             if folder != "bench":
-                assert top not in BENCH_ONLY_THIRD_PARTY, f"{path.relative_to(ROOT)} imports {module}"
+                assert top not in BENCH_ONLY_THIRD_PARTY, (
+                    f"{path.relative_to(ROOT)} imports {module}"
+                )
 
 
 def test_every_reference_to_the_architecture_names_a_section_it_has():
     sections = set(re.findall(r"^## (.+)$", ARCHITECTURE, re.M))
     for path in sorted(ROOT.glob("*/**/*.py")):
-        if path.relative_to(ROOT).parts[0] in {"build", "dist"} or path.name == "test_conventions.py":
+        if (
+            path.relative_to(ROOT).parts[0] in {"build", "dist"}
+            or path.name == "test_conventions.py"
+        ):
             continue
         text = path.read_text()
         assert "ARCHITECTURE.md" not in text.replace("docs/ARCHITECTURE.md", ""), (
-            f"{path.relative_to(ROOT)} cites ARCHITECTURE.md without its path, docs/ARCHITECTURE.md")
+            f"{path.relative_to(ROOT)} cites ARCHITECTURE.md without its path, docs/ARCHITECTURE.md"
+        )
         # A citation may wrap onto the next line of its comment or docstring.
         for cited in re.findall(r'docs/ARCHITECTURE\.md\s+(?:#\s*)?"([^"]+)"', text):
             cited = " ".join(re.sub(r"\n\s*#", " ", cited).split())
-            assert cited in sections, f'{path.relative_to(ROOT)} cites docs/ARCHITECTURE.md "{cited}", which it lacks'
+            assert cited in sections, (
+                f'{path.relative_to(ROOT)} cites docs/ARCHITECTURE.md "{cited}", which it lacks'
+            )
 
 
 def cli_commands() -> dict:
@@ -143,7 +174,9 @@ def readme_section(title: str) -> str:
 def quick_start_commands() -> list[str]:
     block = re.search(r"```(?:bash|sh)?\n(.*?)```", readme_section("Quick start"), re.S)
     assert block, "README's Quick start has no code block"
-    return [line for line in block.group(1).splitlines() if line.strip() and not line.startswith("#")]
+    return [
+        line for line in block.group(1).splitlines() if line.strip() and not line.startswith("#")
+    ]
 
 
 def test_quick_start_is_two_commands_and_ci_runs_the_test_one():
@@ -151,17 +184,31 @@ def test_quick_start_is_two_commands_and_ci_runs_the_test_one():
     assert len(commands) == 2, commands
     install_and_run, install_and_test = commands
     assert "pip install" in install_and_run and "tcsm " in install_and_run
-    assert "pip install" in install_and_test and "pytest" in install_and_test and "ruff check" in install_and_test
+    assert (
+        "pip install" in install_and_test
+        and "pytest" in install_and_test
+        and "ruff check" in install_and_test
+        and "ruff format --check" in install_and_test  # lines within 100: the formatter wraps code
+    )
     ci = (ROOT / ".ci" / "run").read_text()
     assert install_and_test in ci, ".ci/run must run the README's test command verbatim"
-    assert 'PIP_CONSTRAINT="$PWD/.ci/constraints.txt"' in ci, ".ci/run must install CI's pinned versions"
+    assert 'PIP_CONSTRAINT="$PWD/.ci/constraints.txt"' in ci, (
+        ".ci/run must install CI's pinned versions"
+    )
     # A fresh Debian machine has neither Chromium nor the libusb that Open3D links: the test line
     # installs them, then checks every library the dependencies link before a test trips on one.
     packages = re.search(r"apt-get install -y ([\w.+ -]+?) &&", install_and_test)
-    assert packages and {"chromium", "libusb-1.0-0"} <= set(packages.group(1).split()), install_and_test
-    assert install_and_test.index("pip install") < install_and_test.index("python -m tcsm.bench.system_libraries") \
+    assert packages and {"chromium", "libusb-1.0-0"} <= set(packages.group(1).split()), (
+        install_and_test
+    )
+    assert (
+        install_and_test.index("pip install")
+        < install_and_test.index("python -m tcsm.bench.system_libraries")
         < install_and_test.index("pytest")
-    assert "\nexport TCSM_TESTS_MUST_RUN=1\n" in ci, ".ci/run must make every test run (tests/needs.py)"
+    )
+    assert "\nexport TCSM_TESTS_MUST_RUN=1\n" in ci, (
+        ".ci/run must make every test run (tests/needs.py)"
+    )
 
 
 def declared_requirements(extra: str) -> list[Requirement]:
@@ -188,9 +235,13 @@ def test_ci_pins_every_test_requirement_within_the_declared_range():
             pins[canonicalize_name(name)] = version
     for requirement in declared_requirements("test"):
         name = canonicalize_name(requirement.name)
-        assert name in pins, f"{requirement.name} is required but .ci/constraints.txt does not pin it"
+        assert name in pins, (
+            f"{requirement.name} is required but .ci/constraints.txt does not pin it"
+        )
         assert requirement.specifier.contains(pins[name], prereleases=True), (
-            f".ci/constraints.txt pins {requirement.name}=={pins[name]}, outside pyproject's {requirement}")
+            f".ci/constraints.txt pins {requirement.name}=={pins[name]}, outside pyproject's "
+            f"{requirement}"
+        )
 
 
 def test_the_console_script_dispatches_to_subcommands():
@@ -198,7 +249,9 @@ def test_the_console_script_dispatches_to_subcommands():
     assert result.returncode == 0
     for name in cli_commands():
         assert name in result.stdout
-    unknown = subprocess.run(["tcsm", "no-such-command"], capture_output=True, text=True, check=False)
+    unknown = subprocess.run(
+        ["tcsm", "no-such-command"], capture_output=True, text=True, check=False
+    )
     assert unknown.returncode == 2 and "invalid choice" in unknown.stderr
 
 
@@ -224,7 +277,7 @@ def agent_imports(path: Path, package: str):
             yield from (alias.name for alias in node.names)
         elif isinstance(node, ast.ImportFrom):
             parts = package.split(".")
-            base = parts[:len(parts) - node.level + 1] if node.level else []
+            base = parts[: len(parts) - node.level + 1] if node.level else []
             module = ".".join([*base, node.module] if node.module else base)
             yield module
             yield from (f"{module}.{alias.name}" for alias in node.names)
@@ -234,7 +287,7 @@ def test_inside_the_agent_the_simulator_comes_before_the_navigator_before_the_ev
     # docs/ARCHITECTURE.md "Layout": tcsm.agent.sim <- tcsm.agent.nav <- tcsm.agent.eval. An import
     # inside a function counts: deferring an import hides a loop, it does not remove one.
     for rank, layer in enumerate(AGENT_LAYERS):
-        later = [f"tcsm.agent.{name}" for name in AGENT_LAYERS[rank + 1:]]
+        later = [f"tcsm.agent.{name}" for name in AGENT_LAYERS[rank + 1 :]]
         paths = python_files(f"agent/{layer}")
         assert paths, f"agent/{layer} has no modules"
         for path in paths:
@@ -244,4 +297,5 @@ def test_inside_the_agent_the_simulator_comes_before_the_navigator_before_the_ev
                 for other in later:
                     assert module != other and not module.startswith(other + "."), (
                         f"{path.relative_to(ROOT)} imports {module}: tcsm.agent.{layer} comes "
-                        f"before {other}")
+                        f"before {other}"
+                    )

@@ -18,8 +18,13 @@ README = ROOT / "README.md"
 
 
 def test_the_generated_references_are_current():
-    result = subprocess.run([sys.executable, str(ROOT / "scripts" / "reference_docs.py"), "--check"],
-                            capture_output=True, text=True, check=False, timeout=300)
+    result = subprocess.run(
+        [sys.executable, str(ROOT / "scripts" / "reference_docs.py"), "--check"],
+        capture_output=True,
+        text=True,
+        check=False,
+        timeout=300,
+    )
     assert result.returncode == 0, result.stderr
 
 
@@ -52,7 +57,9 @@ def test_the_api_reference_has_every_route_and_operation():
     assert len(paths) >= 15
     for path, operations in paths.items():
         for method in operations:
-            assert f"`{method.upper()} {path}`" in reference, f"docs/API.md lacks {method.upper()} {path}"
+            assert f"`{method.upper()} {path}`" in reference, (
+                f"docs/API.md lacks {method.upper()} {path}"
+            )
     for name, operation in OPERATIONS.items():
         assert f"\n## {name}\n" in reference, f"docs/API.md lacks the operation {name}"
         if operation.params is not None:
@@ -71,16 +78,22 @@ def test_the_settings_reference_has_every_setting_with_its_default():
     from tcsm.server.store import Store
 
     reference = (DOCS / "SETTINGS.md").read_text()
-    tables = {title: dict(re.findall(r"^\| `([a-z_]+)` \| `([^`]*)` \|", body, re.M))
-              for title, body in re.findall(r"^## (.+?)\n(.*?)(?=^## |\Z)", reference, re.M | re.S)}
+    tables = {
+        title: dict(re.findall(r"^\| `([a-z_]+)` \| `([^`]*)` \|", body, re.M))
+        for title, body in re.findall(r"^## (.+?)\n(.*?)(?=^## |\Z)", reference, re.M | re.S)
+    }
     expected = {
         "Agent settings": {f.name: f.default for f in dataclasses.fields(AgentSettings)},
         "Map settings": {f.name: f.default for f in dataclasses.fields(MapSettings)},
-        "Store settings": {name: p.default for name, p in inspect.signature(Store).parameters.items()},
+        "Store settings": {
+            name: p.default for name, p in inspect.signature(Store).parameters.items()
+        },
         "Server settings": {name: f.default for name, f in ServerSettings.model_fields.items()},
     }
     for title, fields in expected.items():
-        assert tables.get(title, {}) == {name: str(default) for name, default in fields.items()}, title
+        assert tables.get(title, {}) == {name: str(default) for name, default in fields.items()}, (
+            title
+        )
 
 
 def test_the_readme_is_a_way_in_not_the_reference():
@@ -91,7 +104,8 @@ def test_the_readme_is_a_way_in_not_the_reference():
 
 
 def _anchor(heading: str) -> str:
-    """GitHub's anchor of a heading: lower case, punctuation but `-` and `_` dropped, spaces as `-`."""
+    """GitHub's anchor of a heading: lower case, punctuation but `-` and `_` dropped, spaces as
+    `-`."""
     return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
 
 
@@ -110,9 +124,13 @@ def test_every_link_between_the_docs_lands():
                 continue  # another site
             file_part, _, anchor = target.partition("#")
             landing = (page.parent / file_part).resolve() if file_part else page
-            assert landing.exists(), f"{page.relative_to(ROOT)} links to {target}, which is not there"
+            assert landing.exists(), (
+                f"{page.relative_to(ROOT)} links to {target}, which is not there"
+            )
             if anchor and landing.suffix == ".md":
                 assert anchor in _anchors(landing), (
-                    f"{page.relative_to(ROOT)} links to {target}: {landing.name} has no such heading")
+                    f"{page.relative_to(ROOT)} links to {target}: {landing.name} has no such "
+                    "heading"
+                )
             checked += 1
     assert checked >= 30

@@ -46,7 +46,9 @@ def reached_rooms(scene: Scene) -> tuple[int, set[str]]:
     sizes = np.bincount(components.ravel())
     sizes[0] = 0
     largest = components == int(np.argmax(sizes))
-    return int(largest.sum()), {r.id for r in scene.rooms if (largest & grid.cells_in(r.polygon)).any()}
+    return int(largest.sum()), {
+        r.id for r in scene.rooms if (largest & grid.cells_in(r.polygon)).any()
+    }
 
 
 def check_change(before: Scene, after: Scene, record) -> None:
@@ -60,15 +62,21 @@ def check_change(before: Scene, after: Scene, record) -> None:
     assert not set(added) & set(old)
     for oid, obj in new.items():
         if oid not in moved and oid not in added:  # untouched objects are exactly as they were
-            assert [b.center.tolist() for b in obj.boxes] == [b.center.tolist() for b in old[oid].boxes]
+            assert [b.center.tolist() for b in obj.boxes] == [
+                b.center.tolist() for b in old[oid].boxes
+            ]
     for c in record.of_kind("removed"):
-        assert old[c.id].category == c.category and np.allclose(centroid(old[c.id]), c.old_xy, atol=1e-3)
+        assert old[c.id].category == c.category and np.allclose(
+            centroid(old[c.id]), c.old_xy, atol=1e-3
+        )
     for oid, c in {**moved, **added}.items():
         obj = new[oid]
         assert obj.category == c.category and obj.room == c.new_room
         assert np.allclose(centroid(obj), c.new_xy, atol=1e-3)
         if c.kind == "moved":
-            assert np.allclose(centroid(old[oid]), c.old_xy, atol=1e-3) and old[oid].room == c.old_room
+            assert (
+                np.allclose(centroid(old[oid]), c.old_xy, atol=1e-3) and old[oid].room == c.old_room
+            )
             assert np.linalg.norm(np.subtract(c.new_xy, c.old_xy)) >= MIN_MOVE_M
             # Carried whole: the same boxes, sizes and heights.
             assert [b.size.tolist() for b in obj.boxes] == [b.size.tolist() for b in old[oid].boxes]
@@ -108,7 +116,8 @@ def test_a_scene_change_is_deterministic_valid_and_its_record_says_what_changed(
     check_change(scene, after, record)
     other, other_record = change_scene(scene, change_seed + 100, move=3, remove=1, add=1)
     assert other_record.changes != record.changes
-    assert Scene.from_json(after.to_json()).to_json() == after.to_json()  # a changed house is a scene file
+    # a changed house is a scene file
+    assert Scene.from_json(after.to_json()).to_json() == after.to_json()
 
 
 def test_preferred_classes_move_first_and_are_not_removed():
@@ -117,7 +126,9 @@ def test_preferred_classes_move_first_and_are_not_removed():
     (moved,) = record.of_kind("moved")
     assert moved.category == "chair"
     # Removals spare the class a task is about to ask for (the house has six chairs to take from).
-    assert len(record.of_kind("removed")) == 2 and all(c.category != "chair" for c in record.of_kind("removed"))
+    assert len(record.of_kind("removed")) == 2 and all(
+        c.category != "chair" for c in record.of_kind("removed")
+    )
     assert len(after.instances_of("chair")) == len(scene.instances_of("chair"))
     check_change(scene, after, record)
     with pytest.raises(ValueError, match="move must be 0 or more"):
@@ -125,7 +136,9 @@ def test_preferred_classes_move_first_and_are_not_removed():
 
 
 def test_a_procthor_house_changes_too():
-    scene = load_house(PROCTHOR / "houses" / "procthor_train_1.json", PROCTHOR / "asset-database.json")
+    scene = load_house(
+        PROCTHOR / "houses" / "procthor_train_1.json", PROCTHOR / "asset-database.json"
+    )
     after, record = change_scene(scene, 0, move=2, remove=1, add=1)
     assert len(record.of_kind("moved")) == 2
     check_change(scene, after, record)
@@ -151,23 +164,50 @@ def test_a_sequence_in_a_changing_house_asks_for_objects_that_moved():
         # Each task starts on the floor of the house as it is then, its goal reachable there.
         grid = NavGrid(task.scene)
         assert grid.is_navigable(task.episode.start_xy)
-        assert success_region(task.scene, grid, task.episode.goal).any() and task.episode.geodesic_m > 0
+        assert (
+            success_region(task.scene, grid, task.episode.goal).any()
+            and task.episode.geodesic_m > 0
+        )
     again = dynamic_sequence(generate_house(3), 6, seed=0, move=2, remove=1, add=1)
     assert [(t.episode, t.change) for t in again] == [(t.episode, t.change) for t in tasks]
-    assert [t.episode.goal for t in dynamic_sequence(scene, 6, seed=1)] != [t.episode.goal for t in tasks]
+    assert [t.episode.goal for t in dynamic_sequence(scene, 6, seed=1)] != [
+        t.episode.goal for t in tasks
+    ]
 
 
 def test_tcsm_sim_changes_a_house_and_prints_what_moved(tmp_path):
     out = tmp_path / "changed.json"
-    done = subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "sim", "house", "--seed", "3", "--change", "1",
-                           "--move", "2", "--remove", "1", "-o", str(out)], capture_output=True, text=True,
-                          timeout=120)
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tcsm.schemas.cli",
+            "sim",
+            "house",
+            "--seed",
+            "3",
+            "--change",
+            "1",
+            "--move",
+            "2",
+            "--remove",
+            "1",
+            "-o",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr
     _, record = change_scene(generate_house(3), 1, move=2, remove=1)
     for change in record.changes:
         assert change.describe() in done.stdout
     assert "apartment-3 changed with seed 1: 2 moved, 1 removed, 0 added" in done.stdout
-    assert Scene.load(out).to_json() == change_scene(generate_house(3), 1, move=2, remove=1)[0].to_json()
+    assert (
+        Scene.load(out).to_json()
+        == change_scene(generate_house(3), 1, move=2, remove=1)[0].to_json()
+    )
 
 
 @pytest.fixture(scope="module")
@@ -177,19 +217,36 @@ def map_server(tmp_path_factory):
     server.stop()
 
 
-def run_task(client, simulator: Simulator, episode, map_id: str, agent_id: str, *, from_afar: bool = False,
-             perception=None):
+def run_task(
+    client,
+    simulator: Simulator,
+    episode,
+    map_id: str,
+    agent_id: str,
+    *,
+    from_afar: bool = False,
+    perception=None,
+):
     """One task as `tcsm.agent.nav.runner.run_episode` runs it, keeping the TaskResult and the step
     log; without `from_afar`, remembered goals are not checked from afar (every one is walked to);
     with it, one look sets one aside (perception here is perfect: its recall is 1)."""
     state = simulator.spawn(*episode.start_xy, episode.start_yaw_rad, agent_id=agent_id)
     log: list[tuple[str, tuple[float, float], str]] = []
-    settings = AgentSettings(max_steps=300) if from_afar \
+    settings = (
+        AgentSettings(max_steps=300)
+        if from_afar
         else AgentSettings(max_steps=300, check_from_afar_m=0.0)
-    agent = NavAgent(client, SimulatedBody(simulator, state), perception or SimulatedPerception("perfect"),
-                     agent_id=agent_id,
-                     settings=settings,
-                     on_step=lambda action, o, mode: log.append((action, (float(o.xy[0]), float(o.xy[1])), mode)))
+    )
+    agent = NavAgent(
+        client,
+        SimulatedBody(simulator, state),
+        perception or SimulatedPerception("perfect"),
+        agent_id=agent_id,
+        settings=settings,
+        on_step=lambda action, o, mode: log.append(
+            (action, (float(o.xy[0]), float(o.xy[1])), mode)
+        ),
+    )
     result = agent.run_task(episode.goal, map_id)
     region = success_region(simulator.scene, simulator.grid, episode.goal)
     i, j = simulator.grid.cell((state.x, state.y))
@@ -223,18 +280,21 @@ def test_the_agent_records_a_stale_goal_visit_where_its_goal_was_and_searches_on
     assert np.linalg.norm(visit - change.old_xy) < 1.0 < np.linalg.norm(visit - change.new_xy)
     modes = [mode for _, _, mode in log]
     assert "stale goal visit" in modes and "stale goal visit" in result.decisions
-    after_visit = log[modes.index("stale goal visit"):]
+    after_visit = log[modes.index("stale goal visit") :]
     assert len(after_visit) > 10 and any(action == "move_forward" for action, _, _ in after_visit)
     assert found_again, result.decisions  # and found it where it is now
     # Counted once per place: the object set aside is not visited again in the task.
-    assert len(result.stale_goal_visits) == len({tuple(np.round(v, 0)) for v in result.stale_goal_visits})
+    assert len(result.stale_goal_visits) == len(
+        {tuple(np.round(v, 0)) for v in result.stale_goal_visits}
+    )
 
 
 @pytest.mark.slow
 def test_a_remembered_goal_seen_missing_from_afar_is_set_aside_without_walking_to_it(map_server):
     """Issue 33: most of a persistent agent's loss was walking to a remembered goal that is not
     there. Checked from afar, the moved toilet's old place in view twice without a toilet sets it
-    aside where it was seen, before the agent stands at it, and the search goes on to where it is."""
+    aside where it was seen, before the agent stands at it, and the search goes on to where it is.
+    """
     scene, after, episode, change = moved_toilet()
     moved_simulator = Simulator(after)
     # A start 4.5 m from the old place (seed 3's is 1.3 m: no "afar" to check from).
@@ -242,16 +302,20 @@ def test_a_remembered_goal_seen_missing_from_afar_is_set_aside_without_walking_t
     assert np.linalg.norm(np.array(second.start_xy) - change.old_xy) > 4.0
     with MapClient.http(map_server.url) as client:
         client.create_map("from-afar")
-        first, _, found = run_task(client, Simulator(scene), episode, "from-afar", "robot-1", from_afar=True)
+        first, _, found = run_task(
+            client, Simulator(scene), episode, "from-afar", "robot-1", from_afar=True
+        )
         assert found and not first.set_aside_from_afar  # a goal that is there is never set aside
-        result, log, found_again = run_task(client, moved_simulator, second, "from-afar", "robot-1", from_afar=True)
+        result, log, found_again = run_task(
+            client, moved_simulator, second, "from-afar", "robot-1", from_afar=True
+        )
     assert result.goal_known_at_start
     assert result.set_aside_from_afar and not result.stale_goal_visits, result.decisions
     where = np.array(result.set_aside_from_afar[0])
     assert np.linalg.norm(where - change.old_xy) < 1.0 < np.linalg.norm(where - change.new_xy)
     modes = [mode for _, _, mode in log]
     until = modes.index("set aside from afar") if "set aside from afar" in modes else len(log)
-    closest_m = min(np.linalg.norm(np.array(xy) - change.old_xy) for _, xy, _ in log[:until + 1])
+    closest_m = min(np.linalg.norm(np.array(xy) - change.old_xy) for _, xy, _ in log[: until + 1])
     assert closest_m > AgentSettings().stop_distance_m, closest_m  # it never stood at the old place
     assert found_again, result.decisions
 
@@ -281,8 +345,15 @@ def test_a_segmenter_that_misses_much_needs_more_looks_before_a_goal_is_set_asid
             map_id = f"claims-{claimed}"
             client.create_map(map_id, free_space="off")
             run_task(client, Simulator(scene), episode, map_id, "robot-1", from_afar=True)
-            results[claimed], _, found = run_task(client, moved_simulator, second, map_id, "robot-1",
-                                                  from_afar=True, perception=ClaimsRecall(claimed))
+            results[claimed], _, found = run_task(
+                client,
+                moved_simulator,
+                second,
+                map_id,
+                "robot-1",
+                from_afar=True,
+                perception=ClaimsRecall(claimed),
+            )
             assert results[claimed].goal_known_at_start and found
     assert results[1.0].set_aside_from_afar and not results[1.0].stale_goal_visits
     assert results[0.2].stale_goal_visits and not results[0.2].set_aside_from_afar
@@ -292,8 +363,11 @@ def test_a_segmenter_that_misses_much_needs_more_looks_before_a_goal_is_set_asid
 
 def voxels_near(client, map_id: str, label: str, xy) -> int:
     """The voxels of the map's `label` objects within a metre of xy."""
-    return sum(o.voxels for o in client.objects(map_id, label).objects
-               if np.linalg.norm(np.asarray(o.centroid_W[:2]) - xy) < 1.0)
+    return sum(
+        o.voxels
+        for o in client.objects(map_id, label).objects
+        if np.linalg.norm(np.asarray(o.centroid_W[:2]) - xy) < 1.0
+    )
 
 
 @pytest.mark.slow

@@ -1,4 +1,5 @@
-"""`tcsm export` / `tcsm import`: PLY read back by trimesh, plyfile and Open3D, consistent snapshots while writing."""
+"""`tcsm export` / `tcsm import`: PLY read back by trimesh, plyfile and Open3D, consistent snapshots
+while writing."""
 
 from __future__ import annotations
 
@@ -37,7 +38,9 @@ def filled_db(tmp_path) -> Path:
 
 
 def tcsm(*args) -> subprocess.CompletedProcess:
-    return subprocess.run(["tcsm", *map(str, args)], capture_output=True, text=True, timeout=120, check=False)
+    return subprocess.run(
+        ["tcsm", *map(str, args)], capture_output=True, text=True, timeout=120, check=False
+    )
 
 
 def map_state(path: Path, map_id: str):
@@ -55,7 +58,9 @@ def test_ply_export_is_read_back_by_trimesh_with_the_same_points_and_labels(fill
     assert isinstance(points, trimesh.PointCloud)
     assert np.array_equal(points.vertices, cloud.centers_W)
     vertex = points.metadata["_ply_raw"]["vertex"]["data"]
-    assert np.array_equal(vertex["label"], cloud.label) and np.array_equal(vertex["confidence"], cloud.confidence)
+    assert np.array_equal(vertex["label"], cloud.label) and np.array_equal(
+        vertex["confidence"], cloud.confidence
+    )
     same_label = vertex["label"] == vertex["label"][0]
     colours = np.stack([vertex["red"], vertex["green"], vertex["blue"]], 1)
     assert (colours[same_label] == colours[0]).all() and len(np.unique(colours, axis=0)) > 1
@@ -75,8 +80,9 @@ def test_ply_export_labels_are_read_by_plyfile_and_open3d_tensor_io(filled_db, t
     _, cloud = map_state(filled_db, "home")
     vertex = plyfile.PlyData.read(out)["vertex"]
     assert vertex["label"].dtype == np.int32 and np.array_equal(vertex["label"], cloud.label)
-    assert [c[len("class "):] for c in plyfile.PlyData.read(out).comments if c.startswith("class ")] == [
-        f"{k} {name}" for k, name in enumerate(store_child.NAMES)]
+    assert [
+        c[len("class ") :] for c in plyfile.PlyData.read(out).comments if c.startswith("class ")
+    ] == [f"{k} {name}" for k, name in enumerate(store_child.NAMES)]
     o3d = needs.module("open3d", "pip install -e '.[test]'")
     points = o3d.t.io.read_point_cloud(str(out))
     assert "label" in points.point  # its tensor reader drops ushort properties, not int
@@ -86,7 +92,12 @@ def test_ply_export_labels_are_read_by_plyfile_and_open3d_tensor_io(filled_db, t
 
 def test_sqlite_export_of_one_map_imports_back_under_another_id(filled_db, tmp_path):
     snapshot = tmp_path / "home-export.db"
-    assert tcsm("export", "--db", filled_db, "--map", "home", "--format", "sqlite", "-o", snapshot).returncode == 0
+    assert (
+        tcsm(
+            "export", "--db", filled_db, "--map", "home", "--format", "sqlite", "-o", snapshot
+        ).returncode
+        == 0
+    )
     with sqlite3.connect(snapshot) as connection:
         assert [r[0] for r in connection.execute("SELECT id FROM maps")] == ["home"]
     target = tmp_path / "other.db"
@@ -94,12 +105,18 @@ def test_sqlite_export_of_one_map_imports_back_under_another_id(filled_db, tmp_p
     assert result.returncode == 0, result.stderr
     seq, cloud = map_state(filled_db, "home")
     seq2, cloud2 = map_state(target, "house")
-    assert seq == seq2 and np.array_equal(cloud.index, cloud2.index) and np.array_equal(cloud.confidence, cloud2.confidence)
+    assert (
+        seq == seq2
+        and np.array_equal(cloud.index, cloud2.index)
+        and np.array_equal(cloud.confidence, cloud2.confidence)
+    )
     again = tcsm("import", snapshot, "--db", target, "--map", "home", "--as", "house")
     assert again.returncode == 1 and "map 'house' exists" in again.stderr
     with Store(target) as holder:  # a server has it open: the import would write under its feet
         busy = tcsm("import", snapshot, "--db", target, "--map", "home", "--as", "flat")
-        assert busy.returncode == 1 and f"is in use by pid {os.getpid()} " in busy.stderr, busy.stderr
+        assert busy.returncode == 1 and f"is in use by pid {os.getpid()} " in busy.stderr, (
+            busy.stderr
+        )
         assert holder.map_ids() == ["house"]
     with Store(target) as reopened:
         assert reopened.map_ids() == ["house"]
@@ -112,7 +129,10 @@ def test_a_sqlite_export_holds_no_signing_key_and_a_store_on_it_makes_its_own(fi
         server_key = store.signing_key()
     for flags, name in ((("--map", "home"), "one.db"), ((), "all.db")):
         out = tmp_path / name
-        assert tcsm("export", "--db", filled_db, *flags, "--format", "sqlite", "-o", out).returncode == 0
+        assert (
+            tcsm("export", "--db", filled_db, *flags, "--format", "sqlite", "-o", out).returncode
+            == 0
+        )
         with sqlite3.connect(out) as connection:
             assert connection.execute("SELECT count(*) FROM server").fetchone() == (0,)
         with Store(out) as opened:
@@ -126,7 +146,9 @@ def test_snapshot_taken_while_the_store_writes_is_a_consistent_prefix(tmp_path):
     path = tmp_path / "tcsm.db"
     store = Store(path, checkpoint_every_observations=7)
     store_child.create_map(store, "crash")
-    writer = threading.Thread(target=lambda: [store.ingest("crash", store_child.stream_frame(i)) for i in range(300)])
+    writer = threading.Thread(
+        target=lambda: [store.ingest("crash", store_child.stream_frame(i)) for i in range(300)]
+    )
     writer.start()
     snapshots = []
     for k in range(3):  # taken while the writer runs (most likely) or after: consistent either way
@@ -141,7 +163,9 @@ def test_snapshot_taken_while_the_store_writes_is_a_consistent_prefix(tmp_path):
         with Store(out) as copy:
             seq, state = copy.read("crash", lambda m: (m.seq, m.voxel_state()))
         ref_state = store_child.reference_map(seq).voxel_state()
-        assert np.array_equal(state.index, ref_state.index) and np.array_equal(state.confidences, ref_state.confidences)
+        assert np.array_equal(state.index, ref_state.index) and np.array_equal(
+            state.confidences, ref_state.confidences
+        )
 
 
 def test_export_says_what_is_wrong(filled_db, tmp_path):
@@ -153,7 +177,9 @@ def test_export_says_what_is_wrong(filled_db, tmp_path):
     assert no_db.returncode == 1 and "no database" in no_db.stderr
 
 
-def test_rrd_export_is_read_back_by_rerun_with_the_voxels_classes_objects_and_agents(filled_db, tmp_path):
+def test_rrd_export_is_read_back_by_rerun_with_the_voxels_classes_objects_and_agents(
+    filled_db, tmp_path
+):
     import pyarrow as pa
     import rerun.chunk
 
@@ -176,12 +202,16 @@ def test_rrd_export_is_read_back_by_rerun_with_the_voxels_classes_objects_and_ag
             columns.setdefault(entity, {})[name] = batch.column(name)
 
     def values(column) -> np.ndarray:
-        return np.asarray(pa.concat_arrays([c for c in column.chunks] if hasattr(column, "chunks") else [column])
-                          .flatten().to_numpy(zero_copy_only=False))
+        return np.asarray(
+            pa.concat_arrays([c for c in column.chunks] if hasattr(column, "chunks") else [column])
+            .flatten()
+            .to_numpy(zero_copy_only=False)
+        )
 
     def column(entity: str, suffix: str):
         (found,) = [c for n, c in columns[entity].items() if n.endswith(suffix)]
         return values(found)
+
     # One entity per class (a class is one click to hide in the viewer), together every voxel.
     classes = sorted(e for e in columns if e.startswith("/map/voxels/"))
     names = {**dict(enumerate(store_child.NAMES)), UNLABELED: "geometry"}
@@ -190,10 +220,15 @@ def test_rrd_export_is_read_back_by_rerun_with_the_voxels_classes_objects_and_ag
     class_ids = np.concatenate([column(e, "class_ids") for e in classes])
     confidence = np.concatenate([column(e, "confidence") for e in classes])
     order, expected = np.lexsort(positions.T[::-1]), np.lexsort(cloud.centers_W.T[::-1])
-    np.testing.assert_allclose(positions[order], cloud.centers_W[expected].astype(np.float32), atol=1e-6)
+    np.testing.assert_allclose(
+        positions[order], cloud.centers_W[expected].astype(np.float32), atol=1e-6
+    )
     assert np.array_equal(class_ids[order], cloud.label[expected])
     np.testing.assert_allclose(confidence[order], cloud.confidence[expected], rtol=1e-6)
-    assert all(set(column(f"/map/voxels/{names[int(k)]}", "class_ids")) == {k} for k in np.unique(cloud.label))
+    assert all(
+        set(column(f"/map/voxels/{names[int(k)]}", "class_ids")) == {k}
+        for k in np.unique(cloud.label)
+    )
     # The classes are named and coloured as the palette does.
     (context,) = [c for n, c in columns["/map"].items() if "AnnotationContext" in n]
     text = str(context.to_pylist())

@@ -26,8 +26,16 @@ from tcsm.client import MapClient
 
 @pytest.mark.slow
 def test_a_fleet_under_repeated_sigkills_loses_no_acknowledged_observation(tmp_path):
-    row = run_fleet(tmp_path, agents=16, kills=3, kill_every_s=2.0, query_every_s=1.0, replicas=2, settle_s=1.5,
-                    request_timeout_s=10.0)
+    row = run_fleet(
+        tmp_path,
+        agents=16,
+        kills=3,
+        kill_every_s=2.0,
+        query_every_s=1.0,
+        replicas=2,
+        settle_s=1.5,
+        request_timeout_s=10.0,
+    )
     print(format_fleet(row))  # shown when an assertion fails
     assert row["violations"] == [] and row["unexpected"] == [] and row["acknowledged_lost"] == 0
     # Every kill landed under load, and both transports were acknowledged again after each restart.
@@ -37,7 +45,8 @@ def test_a_fleet_under_repeated_sigkills_loses_no_acknowledged_observation(tmp_p
     assert all({"down_s agent rest", "down_s agent zenoh"} <= set(r) for r in row["restarts"])
     agents = {who: counts for who, counts in row["outcomes"].items() if who.startswith("agent")}
     assert set(agents) == {"agent rest", "agent zenoh"}
-    assert all(counts["ok"] > 0 and counts["no reply"] > 0 for counts in agents.values())  # the kills were felt
+    # the kills were felt
+    assert all(counts["ok"] > 0 and counts["no reply"] > 0 for counts in agents.values())
     assert set().union(*row["outcomes"].values()) <= {"ok", "no reply", "503", "disconnected"}
     # The map is exactly what was acknowledged, and everyone following it caught up.
     assert row["final_seq"] == row["acknowledged"]
@@ -45,7 +54,9 @@ def test_a_fleet_under_repeated_sigkills_loses_no_acknowledged_observation(tmp_p
     assert row["replicas_converged"] == 2
     assert row["dashboard"]["connects"] >= 2 and row["dashboard"]["events"] > 0
     assert row["dashboard"]["seq"] <= row["final_seq"]
-    queries = [counts.get("ok", 0) for who, counts in row["outcomes"].items() if who.startswith("query")]
+    queries = [
+        counts.get("ok", 0) for who, counts in row["outcomes"].items() if who.startswith("query")
+    ]
     assert len(queries) == 6 and sum(queries) > 0
 
 
@@ -67,8 +78,11 @@ def test_the_fleets_checks_catch_a_lost_a_renumbered_and_a_doubled_observation(t
             renumbered = {**acked, ("agent-01", 2): 2}
             problems, lost = check_served(client, renumbered)
             assert lost == 1 and "another last_seq" in problems[0]
-            # Observation 0's voxels again under another agent_seq: two hits, as a retry applied twice would make.
-            client.post_observation(MAP_ID, dataclasses.replace(observation(1, 0, class_id), agent_seq=99))
+            # Observation 0's voxels again under another agent_seq: two hits, as a retry applied
+            # twice would make.
+            client.post_observation(
+                MAP_ID, dataclasses.replace(observation(1, 0, class_id), agent_seq=99)
+            )
             problems, lost = check_served(client, acked)
             assert lost == 1 and any("hits != 1" in p for p in problems)
     finally:
@@ -84,20 +98,49 @@ def test_the_fleets_checks_catch_a_lost_a_renumbered_and_a_doubled_observation(t
 def test_bench_fleet_cli_writes_its_figures_and_exits_0_without_violations(tmp_path):
     out = tmp_path / "fleet.json"
     result = subprocess.run(
-        [sys.executable, "-m", "tcsm.schemas.cli", "bench", "--fleet", "--fleet-agents", "2", "--fleet-kills", "0",
-         "--fleet-kill-every-s", "1", "--store-dir", str(tmp_path), "--json", str(out)],
-        capture_output=True, text=True, timeout=300, check=False)
+        [
+            sys.executable,
+            "-m",
+            "tcsm.schemas.cli",
+            "bench",
+            "--fleet",
+            "--fleet-agents",
+            "2",
+            "--fleet-kills",
+            "0",
+            "--fleet-kill-every-s",
+            "1",
+            "--store-dir",
+            str(tmp_path),
+            "--json",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     assert result.returncode == 0, result.stdout + result.stderr
     report = json.loads(out.read_text())
     row = report["fleet"]
     assert report["machine"]["cores"] > 0 and "--fleet" in report["command"]
-    assert row["agents"] == 2 and row["kills"] == 0 and row["restarts"] == [] and row["violations"] == []
+    assert (
+        row["agents"] == 2
+        and row["kills"] == 0
+        and row["restarts"] == []
+        and row["violations"] == []
+    )
     assert row["acknowledged"] == row["final_seq"] > 0 and row["replicas_converged"] == 2
     assert "violations: none" in result.stdout and "acknowledged-then-lost: 0" in result.stdout
     assert (tmp_path / "fleet-bench.db").exists()
 
 
 def test_bench_fleet_cli_refuses_a_kill_interval_out_of_range(tmp_path):
-    result = subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "bench", "--fleet", "--fleet-kill-every-s", "0"],
-                            capture_output=True, text=True, timeout=60, check=False)
+    result = subprocess.run(
+        [sys.executable, "-m", "tcsm.schemas.cli", "bench", "--fleet", "--fleet-kill-every-s", "0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
     assert result.returncode == 2 and "must be in [0.1, 3600] seconds, got 0.0" in result.stderr

@@ -52,17 +52,19 @@ def assert_pools_consistent(fast: SemanticMap) -> None:
     assert np.array_equal(queries.find_voxels(fast._v_table, fast._vkeys, keys), np.arange(n))
     assert int((fast._v_table >= 0).sum()) == n
     blocks = pack_keys(unpack_keys(keys) >> BLOCK_SHIFT)
-    assert sorted(fast._block_keys[:fast.n_blocks].tolist()) == sorted(set(blocks.tolist()))
+    assert sorted(fast._block_keys[: fast.n_blocks].tolist()) == sorted(set(blocks.tolist()))
     assert int((fast._b_table >= 0).sum()) == fast.n_blocks
-    assert np.array_equal(queries.find_voxels(fast._b_table, fast._block_keys, fast._block_keys[:fast.n_blocks]),
-                          np.arange(fast.n_blocks))
+    assert np.array_equal(
+        queries.find_voxels(fast._b_table, fast._block_keys, fast._block_keys[: fast.n_blocks]),
+        np.arange(fast.n_blocks),
+    )
     bits = np.zeros((fast.n_blocks, 8), np.uint64)
-    block_row = {int(k): b for b, k in enumerate(fast._block_keys[:fast.n_blocks].tolist())}
+    block_row = {int(k): b for b, k in enumerate(fast._block_keys[: fast.n_blocks].tolist())}
     for key, block in zip(keys.tolist(), blocks.tolist(), strict=True):
         i, j, k = (unpack_keys(np.array([key]))[0] & 7).tolist()
         position = (i << 6) | (j << 3) | k
         bits[block_row[block], position >> 6] |= np.uint64(1) << np.uint64(position & 63)
-    assert np.array_equal(bits, fast._block_bits[:fast.n_blocks])
+    assert np.array_equal(bits, fast._block_bits[: fast.n_blocks])
     overflow = fast._voxels["overflow"][:n]
     used = overflow[overflow >= 0]
     assert sorted(used.tolist()) == list(range(int(fast._state[pools.S_OVERFLOW])))
@@ -77,25 +79,46 @@ def looks_again(draw):
     height = draw(st.integers(4, 9))
     width = draw(st.integers(4, 12))
     T = draw(poses())
-    intrinsics = Intrinsics(fx=draw(st.floats(2.0, 20.0)), fy=draw(st.floats(2.0, 20.0)),
-                            cx=draw(st.floats(-1.0, width)), cy=draw(st.floats(-1.0, height)),
-                            width=width, height=height)
+    intrinsics = Intrinsics(
+        fx=draw(st.floats(2.0, 20.0)),
+        fy=draw(st.floats(2.0, 20.0)),
+        cx=draw(st.floats(-1.0, width)),
+        cy=draw(st.floats(-1.0, height)),
+        width=width,
+        height=height,
+    )
     looks = []
     for agent_seq in range(draw(st.integers(2, 5))):
         n = height * width
-        depth = np.array(draw(st.lists(st.one_of(st.floats(0.3, 4.0), st.sampled_from([0.0, np.nan, 12.0])),
-                                       min_size=n, max_size=n)), np.float32).reshape(height, width)
+        depth = np.array(
+            draw(
+                st.lists(
+                    st.one_of(st.floats(0.3, 4.0), st.sampled_from([0.0, np.nan, 12.0])),
+                    min_size=n,
+                    max_size=n,
+                )
+            ),
+            np.float32,
+        ).reshape(height, width)
         if draw(st.booleans()):
             depth[:] = draw(st.floats(0.3, 4.0))  # a flat wall, near or far
-        labels = np.array(draw(st.lists(st.sampled_from(CLASSES), min_size=n, max_size=n)),
-                          np.uint16).reshape(height, width)
-        if draw(st.booleans()):  # mostly the floor (class 1): cross-class free space has cells to go on
-            keep = np.array(draw(st.lists(st.booleans(), min_size=n, max_size=n))).reshape(height, width)
-            labels = np.where(keep & draw(st.booleans()), labels, np.uint16(FLOOR)).astype(np.uint16)
-            if looks and draw(st.booleans()):  # the last look's surfaces, up to a voxel further: the floor now
+        labels = np.array(
+            draw(st.lists(st.sampled_from(CLASSES), min_size=n, max_size=n)), np.uint16
+        ).reshape(height, width)
+        # mostly the floor (class 1): cross-class free space has cells to go on
+        if draw(st.booleans()):
+            keep = np.array(draw(st.lists(st.booleans(), min_size=n, max_size=n))).reshape(
+                height, width
+            )
+            labels = np.where(keep & draw(st.booleans()), labels, np.uint16(FLOOR)).astype(
+                np.uint16
+            )
+            # the last look's surfaces, up to a voxel further: the floor now
+            if looks and draw(st.booleans()):
                 depth = looks[-1].depth + np.float32(draw(st.floats(0.0, 0.3)))
-        confidences = np.array(draw(st.lists(st.floats(0.0, 1.0, width=32), min_size=n, max_size=n)),
-                               np.float32).reshape(height, width)
+        confidences = np.array(
+            draw(st.lists(st.floats(0.0, 1.0, width=32), min_size=n, max_size=n)), np.float32
+        ).reshape(height, width)
         pose = T.copy()
         if draw(st.booleans()):
             pose[:3, 3] += draw(st.lists(st.floats(-0.3, 0.3), min_size=3, max_size=3))
@@ -103,26 +126,36 @@ def looks_again(draw):
     return looks
 
 
-MAP_SETTINGS = st.fixed_dictionaries({
-    "voxel_size_m": st.sampled_from([0.05, 0.1, 0.25]),
-    "rule": st.sampled_from(["weighted", "replace"]),
-    "gamma": st.floats(0.01, 1.0),
-})
+MAP_SETTINGS = st.fixed_dictionaries(
+    {
+        "voxel_size_m": st.sampled_from([0.05, 0.1, 0.25]),
+        "rule": st.sampled_from(["weighted", "replace"]),
+        "gamma": st.floats(0.01, 1.0),
+    }
+)
 
 
 STRUCTURE = st.sampled_from([(), (FLOOR,), (FLOOR, 7)])  # the map's structure class ids
 
 
-@pytest.mark.parametrize("as_voxel_observations", [False, True], ids=["frames", "voxel-observations"])
+@pytest.mark.parametrize(
+    "as_voxel_observations", [False, True], ids=["frames", "voxel-observations"]
+)
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(looks=looks_again(), map_settings=MAP_SETTINGS, structure=STRUCTURE)
 def test_decay_matches_the_reference(as_voxel_observations, looks, map_settings, structure):
-    fast = SemanticMap(MapSettings(max_classes=8, free_space="decay", **map_settings), initial_voxels=16)
-    reference = ReferenceMap(max_classes=8, free_space="decay", structure_class_ids=structure, **map_settings)
+    fast = SemanticMap(
+        MapSettings(max_classes=8, free_space="decay", **map_settings), initial_voxels=16
+    )
+    reference = ReferenceMap(
+        max_classes=8, free_space="decay", structure_class_ids=structure, **map_settings
+    )
     for frame in looks:
-        if as_voxel_observations:  # reduced by the client (numpy), then through the log's compact form
-            observation = VoxelObservation.from_frame(frame, free_space="decay", structure_class_ids=structure,
-                                                      **map_settings)
+        # reduced by the client (numpy), then through the log's compact form
+        if as_voxel_observations:
+            observation = VoxelObservation.from_frame(
+                frame, free_space="decay", structure_class_ids=structure, **map_settings
+            )
             fast.integrate(log_format.log_form(observation)[1])
         else:
             fast.integrate(frame, structure_class_ids=structure)
@@ -132,15 +165,28 @@ def test_decay_matches_the_reference(as_voxel_observations, looks, map_settings,
 
 
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(data=st.data(), height=st.integers(1, 13), width=st.integers(1, 13), in_halves=st.booleans(),
-       structure=STRUCTURE, depth_edge_ratio=st.sampled_from([0.0, 0.05]))
-def test_the_servers_free_space_fields_are_the_clients(data, height, width, in_halves, structure, depth_edge_ratio):
+@given(
+    data=st.data(),
+    height=st.integers(1, 13),
+    width=st.integers(1, 13),
+    in_halves=st.booleans(),
+    structure=STRUCTURE,
+    depth_edge_ratio=st.sampled_from([0.0, 0.05]),
+)
+def test_the_servers_free_space_fields_are_the_clients(
+    data, height, width, in_halves, structure, depth_edge_ratio
+):
     # The server's numba reduction (frames posted whole) and the client's numpy one (voxel
     # observations) must carry the same free-space and structure images.
     frame = data.draw(frames(height, width))
     settings_ = MapSettings(voxel_size_m=0.1, free_space="decay", depth_edge_ratio=depth_edge_ratio)
-    expected = VoxelObservation.from_frame(frame, 0.1, free_space="decay", depth_edge_ratio=depth_edge_ratio,
-                                           structure_class_ids=structure)
+    expected = VoxelObservation.from_frame(
+        frame,
+        0.1,
+        free_space="decay",
+        depth_edge_ratio=depth_edge_ratio,
+        structure_class_ids=structure,
+    )
     threshold = reduction.PARALLEL_MIN_PIXELS
     reduction.PARALLEL_MIN_PIXELS = 0 if in_halves else threshold
     try:
@@ -150,7 +196,11 @@ def test_the_servers_free_space_fields_are_the_clients(data, height, width, in_h
     assert np.array_equal(got.free_depth_mm, expected.free_depth_mm)
     if structure:
         assert np.array_equal(got.free_structure, expected.free_structure)
-        assert got.structure_class_ids.tolist() == expected.structure_class_ids.tolist() == sorted(structure)
+        assert (
+            got.structure_class_ids.tolist()
+            == expected.structure_class_ids.tolist()
+            == sorted(structure)
+        )
     else:
         assert got.free_structure is None and expected.free_structure is None
 
@@ -174,7 +224,14 @@ def chair_look(agent_seq: int, with_chair: bool, wall: int, chair: int):
         depth[16:32, 24:40] = 1.0
         labels[16:32, 24:40] = chair
     intrinsics = Intrinsics(fx=60.0, fy=60.0, cx=31.5, cy=23.5, width=64, height=48)
-    return make_frame(depth, labels, np.full((48, 64), 0.9, np.float32), np.eye(4), intrinsics, agent_seq=agent_seq)
+    return make_frame(
+        depth,
+        labels,
+        np.full((48, 64), 0.9, np.float32),
+        np.eye(4),
+        intrinsics,
+        agent_seq=agent_seq,
+    )
 
 
 def test_a_chair_carried_away_is_forgotten_and_a_hit_wins_over_a_look_through():
@@ -194,8 +251,12 @@ def test_a_chair_carried_away_is_forgotten_and_a_hit_wins_over_a_look_through():
     results = [fast.integrate(look(i, False)) for i in range(1, 5)]
     removed = [r.voxels_removed for r in results]
     assert removed[:2] == [0, 0] and removed[2] > 0 and sum(removed) == chair_voxels
-    assert [r.voxels_seen_through for r in results] == [chair_voxels, chair_voxels, chair_voxels,
-                                                         chair_voxels - removed[2]]
+    assert [r.voxels_seen_through for r in results] == [
+        chair_voxels,
+        chair_voxels,
+        chair_voxels,
+        chair_voxels - removed[2],
+    ]
     assert chair not in fast.counts().per_class and fast.counts().per_class[wall] > 0
     assert len(fast.removed_since(1)) == chair_voxels
     assert len(fast.changed_blocks(since_seq=4)) > 0  # the blocks the chair left
@@ -212,19 +273,32 @@ def test_a_chair_carried_away_is_forgotten_and_a_hit_wins_over_a_look_through():
     assert len(fast.removed_since(5)) == 0  # created again: no longer removed
 
 
-def floor_look(agent_seq: int, with_chair: bool, floor: int = FLOOR, chair: int = 3, x_m: float = 0.0):
+def floor_look(
+    agent_seq: int, with_chair: bool, floor: int = FLOOR, chair: int = 3, x_m: float = 0.0
+):
     """A camera 1.2 m above a floor (z = 0, z up) pitched 35 degrees down, looking along +y at a
-    box 0.5 x 0.5 x 0.4 m (a chair, in full view) standing on the floor 1.2 m ahead if `with_chair`."""
+    box 0.5 x 0.5 x 0.4 m (a chair, in full view) standing on the floor 1.2 m ahead if `with_chair`.
+    """
     width, height = 160, 120
     intrinsics = Intrinsics(fx=240.0, fy=240.0, cx=79.5, cy=59.5, width=width, height=height)
     pitch = np.deg2rad(35.0)
     forward, right = np.array([0.0, np.cos(pitch), -np.sin(pitch)]), np.array([1.0, 0.0, 0.0])
-    R = np.stack([right, np.cross(forward, right), forward], axis=1)  # columns: the camera's x, y (down), z
+    # columns: the camera's x, y (down), z
+    R = np.stack([right, np.cross(forward, right), forward], axis=1)
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, [x_m, 0.0, 1.2]
     u, v = np.meshgrid(np.arange(width), np.arange(height))
-    rays_W = np.stack([(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy,
-                       np.ones(u.shape)], -1) @ R.T  # per pixel, the world direction of depth 1
+    rays_W = (
+        np.stack(
+            [
+                (u - intrinsics.cx) / intrinsics.fx,
+                (v - intrinsics.cy) / intrinsics.fy,
+                np.ones(u.shape),
+            ],
+            -1,
+        )
+        @ R.T
+    )  # per pixel, the world direction of depth 1
     origin = T[:3, 3]
     depth = np.where(rays_W[..., 2] < 0, -origin[2] / np.minimum(rays_W[..., 2], -1e-12), np.inf)
     labels = np.full((height, width), floor, np.uint16)
@@ -237,7 +311,9 @@ def floor_look(agent_seq: int, with_chair: bool, floor: int = FLOOR, chair: int 
         box = (enter <= leave) & (leave > 0) & (enter < depth)
         depth[box], labels[box] = enter[box], chair
     depth = np.where(depth < 8.0, depth, 0.0).astype(np.float32)
-    return make_frame(depth, labels, np.full((height, width), 0.9, np.float32), T, intrinsics, agent_seq=agent_seq)
+    return make_frame(
+        depth, labels, np.full((height, width), 0.9, np.float32), T, intrinsics, agent_seq=agent_seq
+    )
 
 
 def test_the_floor_seen_where_a_chair_stood_clears_its_lowest_voxels():
@@ -250,9 +326,12 @@ def test_the_floor_seen_where_a_chair_stood_clears_its_lowest_voxels():
 
     def chair_voxels(structure, looks_with_chair):
         semantic_map = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="decay"))
-        for i in range(12):  # a step sideways between looks, so the voxels are seen from a few places
-            semantic_map.integrate(floor_look(i, i < looks_with_chair, x_m=0.05 * (i % 3)),
-                                   structure_class_ids=structure)
+        # a step sideways between looks, so the voxels are seen from a few places
+        for i in range(12):
+            semantic_map.integrate(
+                floor_look(i, i < looks_with_chair, x_m=0.05 * (i % 3)),
+                structure_class_ids=structure,
+            )
         cloud = semantic_map.voxels()
         assert semantic_map.counts().per_class[FLOOR] > 1500
         return cloud.index[cloud.label == chair]
@@ -260,19 +339,32 @@ def test_the_floor_seen_where_a_chair_stood_clears_its_lowest_voxels():
     everywhere = chair_voxels((), 12)
     assert len(everywhere) > 100 and everywhere[:, 2].min() == 0
     left = chair_voxels((), 3)
-    assert 0 < len(left) < len(everywhere) // 3 and set(left[:, 2].tolist()) <= {0, 1}  # the lowest layers
+    # the lowest layers
+    assert 0 < len(left) < len(everywhere) // 3 and set(left[:, 2].tolist()) <= {0, 1}
     assert len(chair_voxels((FLOOR,), 3)) == 0
-    assert np.array_equal(chair_voxels((FLOOR,), 12), everywhere)  # a chair that stays is kept whole
+    # a chair that stays is kept whole
+    assert np.array_equal(chair_voxels((FLOOR,), 12), everywhere)
 
 
 def test_removals_are_forgotten_up_to_a_checkpoint():
     fast = SemanticMap(MapSettings(voxel_size_m=0.1, free_space="decay"))
     K_ = Intrinsics(fx=8.0, fy=8.0, cx=3.5, cy=3.5, width=8, height=8)
     ones = np.ones((8, 8), np.uint16)
-    fast.integrate(make_frame(np.full((8, 8), 1.0, np.float32), ones, np.full((8, 8), 0.15, np.float32),
-                              np.eye(4), K_))
-    fast.integrate(make_frame(np.full((8, 8), 3.0, np.float32), ones, np.full((8, 8), 0.9, np.float32),
-                              np.eye(4), K_, agent_seq=1))
+    fast.integrate(
+        make_frame(
+            np.full((8, 8), 1.0, np.float32), ones, np.full((8, 8), 0.15, np.float32), np.eye(4), K_
+        )
+    )
+    fast.integrate(
+        make_frame(
+            np.full((8, 8), 3.0, np.float32),
+            ones,
+            np.full((8, 8), 0.9, np.float32),
+            np.eye(4),
+            K_,
+            agent_seq=1,
+        )
+    )
     assert len(fast.removed_since(1)) > 0
     fast.forget_removals(2)
     assert len(fast.removed_since(2)) == 0
@@ -283,10 +375,11 @@ def test_removals_are_forgotten_up_to_a_checkpoint():
     assert len(fast.changed_blocks(since_seq=0)) == fast.n_blocks  # from scratch: every block
 
 
-# ---------------------------------------------------------------------- the paper's update, unchanged
-# sha256 of the voxel state after the 30 frames of `store_child`'s stream (odd ones as frames, even
-# ones as voxel observations), computed by the last commit before free space existed (416eeda):
-# `off` with every label kept (depth_edge_ratio 0) must stay bit for bit the paper's update.
+# ---------------------------------------------------------------------- the paper's update,
+#   unchanged sha256 of the voxel state after the 30 frames of `store_child`'s stream (odd ones as
+#   frames, even ones as voxel observations), computed by the last commit before free space existed
+#   (416eeda): `off` with every label kept (depth_edge_ratio 0) must stay bit for bit the paper's
+#   update.
 BEFORE_FREE_SPACE = {
     "weighted": ("b71f7a8420efb20af6d7946a3f559f2c0f573edd75744b18a9f6009cf9670972", 22636),
     "replace": ("1332d75ace5ebe72be24e5932db2ea8775a27d50ad5a9786a26ad6b782f6accb", 22636),
@@ -295,10 +388,16 @@ BEFORE_FREE_SPACE = {
 
 @pytest.mark.parametrize("rule", ["weighted", "replace"])
 def test_off_is_bit_for_bit_the_update_before_free_space(rule):
-    fast = SemanticMap(MapSettings(voxel_size_m=0.05, rule=rule, free_space="off", depth_edge_ratio=0.0))
+    fast = SemanticMap(
+        MapSettings(voxel_size_m=0.05, rule=rule, free_space="off", depth_edge_ratio=0.0)
+    )
     for i in range(30):
         frame = store_child.stream_frame(i, tiled=False)
-        fast.integrate(frame if i % 2 else VoxelObservation.from_frame(frame, 0.05, rule, 0.2, depth_edge_ratio=0.0))
+        fast.integrate(
+            frame
+            if i % 2
+            else VoxelObservation.from_frame(frame, 0.05, rule, 0.2, depth_edge_ratio=0.0)
+        )
     state = fast.voxel_state()
     digest = hashlib.sha256()
     for array in (state.index, state.hits, state.last_seq, state.classes, state.confidences):
@@ -311,51 +410,92 @@ def test_a_decay_map_forgets_over_rest_and_zenoh_its_replica_too_and_after_a_res
     server = BusServer(tmp_path / "tcsm.db")
     try:
         with MapClient.http(server.url) as http, MapClient.zenoh(connect=[server.endpoint]) as bus:
-            refused = http.transport.client.post("/v1/maps", json={"id": "bad", "free_space": "sometimes"})
-            assert refused.status_code == 422 and "free_space" in refused.text and "decay" in refused.text
+            refused = http.transport.client.post(
+                "/v1/maps", json={"id": "bad", "free_space": "sometimes"}
+            )
+            assert (
+                refused.status_code == 422
+                and "free_space" in refused.text
+                and "decay" in refused.text
+            )
             # every label kept (the chair's rim would be a depth edge): this is about free space
-            assert http.create_map("moved", voxel_size_m=0.05, free_space="decay",
-                                   depth_edge_ratio=0.0).free_space == "decay"
-            assert http.create_map("kept", voxel_size_m=0.05, free_space="off", depth_edge_ratio=0.0).free_space == "off"
-            ids = {map_id: http.register_labels(map_id, ["wall", "chair"]) for map_id in ("moved", "kept")}
+            assert (
+                http.create_map(
+                    "moved", voxel_size_m=0.05, free_space="decay", depth_edge_ratio=0.0
+                ).free_space
+                == "decay"
+            )
+            assert (
+                http.create_map(
+                    "kept", voxel_size_m=0.05, free_space="off", depth_edge_ratio=0.0
+                ).free_space
+                == "off"
+            )
+            ids = {
+                map_id: http.register_labels(map_id, ["wall", "chair"])
+                for map_id in ("moved", "kept")
+            }
             with MapReplica("moved", connect=[server.endpoint]) as replica:
                 for map_id in ("moved", "kept"):
                     ids_ = ids[map_id]
                     http.post_frame(map_id, chair_look(0, True, ids_["wall"], ids_["chair"]))
                 chair_voxels = http.stats("moved").per_class["chair"]
-                assert chair_voxels > 20 and [o.label_name for o in http.objects("moved", "chair").objects] == ["chair"]
-                # four looks at the bare wall, by every path: frames and client-reduced voxel observations,
-                # over REST and zenoh
+                assert chair_voxels > 20 and [
+                    o.label_name for o in http.objects("moved", "chair").objects
+                ] == ["chair"]
+                # four looks at the bare wall, by every path: frames and client-reduced voxel
+                # observations, over REST and zenoh
                 posts = [http.post_frame, bus.post_voxels, bus.post_frame, http.post_voxels]
                 for agent_seq, post in enumerate(posts, start=1):
                     for map_id in ("moved", "kept"):
-                        post(map_id, chair_look(agent_seq, False, ids[map_id]["wall"], ids[map_id]["chair"]))
+                        post(
+                            map_id,
+                            chair_look(agent_seq, False, ids[map_id]["wall"], ids[map_id]["chair"]),
+                        )
                 assert "chair" not in http.stats("moved").per_class
                 # what the four looks confirmed: the wall (hit by seq 5), not the chair of seq 1
                 kept_chair = http.objects("kept", "chair").objects
                 assert [o.last_seen_seq for o in kept_chair] == [1]
                 assert http.objects("kept", "chair", seen_since_seq=1).objects == []
-                assert {o.label_name for o in http.objects("kept", seen_since_seq=4, structure=True).objects} == {"wall"}
-                assert http.stats("kept").per_class["chair"] == chair_voxels  # `off`: the paper's memory
+                assert {
+                    o.label_name
+                    for o in http.objects("kept", seen_since_seq=4, structure=True).objects
+                } == {"wall"}
+                # `off`: the paper's memory
+                assert http.stats("kept").per_class["chair"] == chair_voxels
                 assert http.objects("moved", "chair").objects == []
                 removed = http.voxels("moved", since_seq=1)["removed"]
-                assert len(removed) == chair_voxels and len(http.voxels("kept", since_seq=1)["removed"]) == 0
+                assert (
+                    len(removed) == chair_voxels
+                    and len(http.voxels("kept", since_seq=1)["removed"]) == 0
+                )
                 assert len(http.voxels("moved", since_seq=5)["removed"]) == 0
                 assert replica.wait_for(5)
                 snapshot = bus.snapshot("moved")
                 mine = replica.voxels()
                 assert len(mine["index"]) == len(snapshot["index"]) == http.stats("moved").voxels
-                assert set(map(tuple, mine["index"].tolist())) == set(map(tuple, snapshot["index"].tolist()))
+                assert set(map(tuple, mine["index"].tolist())) == set(
+                    map(tuple, snapshot["index"].tolist())
+                )
                 assert ids["moved"]["chair"] not in set(mine["label"].tolist())
-            before = http.voxels("moved", fields=("index", "label", "confidence", "hits", "last_seq"))
+            before = http.voxels(
+                "moved", fields=("index", "label", "confidence", "hits", "last_seq")
+            )
         server.stop()
         server = BusServer(tmp_path / "tcsm.db")
         with MapClient.http(server.url) as http:
-            after = http.voxels("moved", fields=("index", "label", "confidence", "hits", "last_seq"))
+            after = http.voxels(
+                "moved", fields=("index", "label", "confidence", "hits", "last_seq")
+            )
             in_order = [np.lexsort(np.asarray(v["index"]).T[::-1]) for v in (before, after)]
             for name in ("index", "label", "confidence", "hits", "last_seq"):
-                assert np.array_equal(np.asarray(before[name])[in_order[0]], np.asarray(after[name])[in_order[1]]), name
-            assert http.stats("moved").free_space == "decay" and "chair" not in http.stats("moved").per_class
+                assert np.array_equal(
+                    np.asarray(before[name])[in_order[0]], np.asarray(after[name])[in_order[1]]
+                ), name
+            assert (
+                http.stats("moved").free_space == "decay"
+                and "chair" not in http.stats("moved").per_class
+            )
     finally:
         server.stop()
 
@@ -370,11 +510,15 @@ def test_the_server_knows_the_floor_by_its_name_on_every_path(tmp_path):
             ids = http.register_labels("room", ["chair", "sofa", "Floor"])
             assert ids["Floor"] != FLOOR  # not the tests' own id: the server finds it by name
             for i in range(3):
-                http.post_frame("room", floor_look(i, True, ids["Floor"], ids["chair"], x_m=0.05 * i))
+                http.post_frame(
+                    "room", floor_look(i, True, ids["Floor"], ids["chair"], x_m=0.05 * i)
+                )
             assert http.stats("room").per_class["chair"] > 100
             posts = [http.post_frame, bus.post_voxels, bus.post_frame, http.post_voxels]
             for i in range(3, 11):
-                posts[i % 4]("room", floor_look(i, False, ids["Floor"], ids["chair"], x_m=0.05 * (i % 3)))
+                posts[i % 4](
+                    "room", floor_look(i, False, ids["Floor"], ids["chair"], x_m=0.05 * (i % 3))
+                )
             assert "chair" not in http.stats("room").per_class
             assert http.objects("room", "chair").objects == []
     finally:
@@ -383,10 +527,18 @@ def test_the_server_knows_the_floor_by_its_name_on_every_path(tmp_path):
 
 # ---------------------------------------------------------------------- real, static frames
 ROOT = Path(__file__).resolve().parents[1]
-REAL_SEQUENCES = {  # (depth images, focal length, at most this share of the `off` map's voxels removed)
-    "3dmatch": (sorted((ROOT / "tests" / "data" / "3dmatch-sample" / "seq-01").glob("*.depth.png")), 570.342, 0.001),
-    "7scenes": (sorted((ROOT / "tests" / "data" / "7scenes-sample" / "seq-01").glob("*.depth.png")), 585.0,
-                0.01),
+# (depth images, focal length, at most this share of the `off` map's voxels removed)
+REAL_SEQUENCES = {
+    "3dmatch": (
+        sorted((ROOT / "tests" / "data" / "3dmatch-sample" / "seq-01").glob("*.depth.png")),
+        570.342,
+        0.001,
+    ),
+    "7scenes": (
+        sorted((ROOT / "tests" / "data" / "7scenes-sample" / "seq-01").glob("*.depth.png")),
+        585.0,
+        0.01,
+    ),
 }
 
 
@@ -399,15 +551,24 @@ def test_decay_forgets_next_to_nothing_of_a_real_static_room(name):
     # not exactly consistent: some of what it removes was seen through by a pose a little off).
     paths, focal, most = REAL_SEQUENCES[name]
     assert paths, f"the {name} frames are missing"
-    maps = {mode: SemanticMap(MapSettings(voxel_size_m=0.05, free_space=mode)) for mode in ("off", "decay")}
+    maps = {
+        mode: SemanticMap(MapSettings(voxel_size_m=0.05, free_space=mode))
+        for mode in ("off", "decay")
+    }
     for i, path in enumerate(paths):
         depth, _ = read_depth_image(path)
         T = np.loadtxt(str(path).replace(".depth.png", ".pose.txt"))
-        u, _, vt = np.linalg.svd(T[:3, :3])  # the nearest rotation: real rotations are orthonormal to ~1e-4
+        # the nearest rotation: real rotations are orthonormal to ~1e-4
+        u, _, vt = np.linalg.svd(T[:3, :3])
         T[:3, :3] = u @ vt
-        frame = make_frame(np.where(depth == 65535, 0, depth).astype(np.uint16), np.full(depth.shape, 65535, np.uint16),
-                           np.zeros(depth.shape, np.float32), T,
-                           Intrinsics(fx=focal, fy=focal, cx=320.0, cy=240.0, width=640, height=480), agent_seq=i)
+        frame = make_frame(
+            np.where(depth == 65535, 0, depth).astype(np.uint16),
+            np.full(depth.shape, 65535, np.uint16),
+            np.zeros(depth.shape, np.float32),
+            T,
+            Intrinsics(fx=focal, fy=focal, cx=320.0, cy=240.0, width=640, height=480),
+            agent_seq=i,
+        )
         for semantic_map in maps.values():
             semantic_map.integrate(frame)
     kept, all_ = maps["decay"].n_voxels, maps["off"].n_voxels

@@ -27,23 +27,78 @@ from tcsm.schemas.operations import OPERATIONS, Operation
 
 MAP = "fuzz"
 NAMES = ["wall", "chair", "sofa", "tv_monitor", "bed", "plant", "table"]
-# Bounded and repeatable by default; TCSM_FUZZ_EXAMPLES=500 TCSM_FUZZ_RANDOM=1 for a longer, new sweep.
+# Bounded and repeatable by default; TCSM_FUZZ_EXAMPLES=500 TCSM_FUZZ_RANDOM=1 for a longer, new
+# sweep.
 EXAMPLES = int(os.environ.get("TCSM_FUZZ_EXAMPLES", "25"))
-FUZZ = settings(max_examples=EXAMPLES, deadline=None, derandomize=not os.environ.get("TCSM_FUZZ_RANDOM"),
-                suppress_health_check=[HealthCheck.too_slow])
+FUZZ = settings(
+    max_examples=EXAMPLES,
+    deadline=None,
+    derandomize=not os.environ.get("TCSM_FUZZ_RANDOM"),
+    suppress_health_check=[HealthCheck.too_slow],
+)
 # A valid value of each required query parameter (the others keep their defaults).
 VALID_PARAMS = {"x": "0", "y": "0", "z": "0", "label": "chair", "box": "-2,-2,2,2"}
 POSE = {"T_W_S": np.eye(4).tolist()}
 
 # Tried for every parameter, then EXAMPLES more drawn from HOSTILE.
-SPECIALS = ["", " ", "\x00", "\n", "fuzz\n", "fuzz\x00", "../", "../../etc/passwd", "..%2F..%2F", "%", "%00", "%zz",
-            "١٢٣", "１２", "²", "½", "-0", "1e18", "-1e18", "1e309", "nan", "-inf", "NaN,NaN,NaN", "1,2", "1,2,3",
-            "1,2,3,4", "1,2,3,4,5,6", "1e18,1e18,1e18,1e18,1e18,1e18", "-1e18,-1e18,1e18,1e18", ",,,", "0x10",
-            "1_000", "\u202e", "💥", "chair,chair", "*", "$*", "#", "?", ";", "=", "a;b=c", "7" * 400, "x" * 20_000,
-            "1," * 5000, "65535", "-1", "18446744073709551616", "True", "null", "[]"]
+SPECIALS = [
+    "",
+    " ",
+    "\x00",
+    "\n",
+    "fuzz\n",
+    "fuzz\x00",
+    "../",
+    "../../etc/passwd",
+    "..%2F..%2F",
+    "%",
+    "%00",
+    "%zz",
+    "١٢٣",
+    "１２",
+    "²",
+    "½",
+    "-0",
+    "1e18",
+    "-1e18",
+    "1e309",
+    "nan",
+    "-inf",
+    "NaN,NaN,NaN",
+    "1,2",
+    "1,2,3",
+    "1,2,3,4",
+    "1,2,3,4,5,6",
+    "1e18,1e18,1e18,1e18,1e18,1e18",
+    "-1e18,-1e18,1e18,1e18",
+    ",,,",
+    "0x10",
+    "1_000",
+    "\u202e",
+    "💥",
+    "chair,chair",
+    "*",
+    "$*",
+    "#",
+    "?",
+    ";",
+    "=",
+    "a;b=c",
+    "7" * 400,
+    "x" * 20_000,
+    "1," * 5000,
+    "65535",
+    "-1",
+    "18446744073709551616",
+    "True",
+    "null",
+    "[]",
+]
 HOSTILE = st.one_of(
     st.text(max_size=40),
-    st.text(alphabet=st.characters(categories=["Nd", "No", "Zs", "Cc", "Cf", "Po", "Sm"]), max_size=20),
+    st.text(
+        alphabet=st.characters(categories=["Nd", "No", "Zs", "Cc", "Cf", "Po", "Sm"]), max_size=20
+    ),
     st.sampled_from(SPECIALS),
 )
 
@@ -59,9 +114,15 @@ def string_parameters(op: Operation) -> list[str]:
     return path_params + list(op.params.model_fields if op.params else ())
 
 
-REST_CASES = [(op.name, name) for op in OPERATIONS.values() if op.path for name in string_parameters(op)]
-BUS_CASES = [(op.name, name) for op in OPERATIONS.values() if op.key_kind[0] in ("q", "admin", "ingest")
-             for name in ["map_id", *(op.params.model_fields if op.params else ())]]
+REST_CASES = [
+    (op.name, name) for op in OPERATIONS.values() if op.path for name in string_parameters(op)
+]
+BUS_CASES = [
+    (op.name, name)
+    for op in OPERATIONS.values()
+    if op.key_kind[0] in ("q", "admin", "ingest")
+    for name in ["map_id", *(op.params.model_fields if op.params else ())]
+]
 
 
 @pytest.fixture(scope="module")
@@ -72,8 +133,11 @@ def fuzzed_server(tmp_path_factory):
         assert http.post("/v1/maps", json={"id": MAP, "voxel_size_m": 0.1}).status_code == 201
         assert http.post(f"/v1/maps/{MAP}/labels", json={"names": NAMES}).status_code == 200
         for i in range(3):
-            response = http.post(f"/v1/maps/{MAP}/observations", content=packb(store_child.stream_frame(i).to_wire()),
-                                 headers={"content-type": "application/msgpack"})
+            response = http.post(
+                f"/v1/maps/{MAP}/observations",
+                content=packb(store_child.stream_frame(i).to_wire()),
+                headers={"content-type": "application/msgpack"},
+            )
             assert response.status_code == 200, response.text
         assert http.post(f"/v1/maps/{MAP}/checkpoint").status_code == 200
     server.endpoint = endpoint
@@ -102,11 +166,14 @@ def rest_request(op: Operation, values: dict[str, str]) -> dict:
     parameter), and a valid body where the operation takes one."""
     path = op.path
     for name in ("map_id", "agent_id"):
-        path = path.replace("{" + name + "}", urllib.parse.quote(values.pop(name, MAP if name == "map_id" else
-                                                                            "robot-1"), safe=""))
+        path = path.replace(
+            "{" + name + "}",
+            urllib.parse.quote(values.pop(name, MAP if name == "map_id" else "robot-1"), safe=""),
+        )
     request = {"method": op.method, "url": path, "params": values}
     if op.name == "ingest":
-        request["content"] = packb(store_child.stream_frame(0).to_wire())  # a retry: changes nothing
+        # a retry: changes nothing
+        request["content"] = packb(store_child.stream_frame(0).to_wire())
         request["headers"] = {"content-type": "application/msgpack"}
     elif op.name == "pose":
         request["json"] = POSE
@@ -125,7 +192,11 @@ def rest_request(op: Operation, values: dict[str, str]) -> dict:
 @given(value=HOSTILE)
 def test_no_rest_parameter_gets_a_5xx(http, name, parameter, value):
     op = OPERATIONS[name]
-    values = {p: VALID_PARAMS[p] for p in (op.params.model_fields if op.params else ()) if p in VALID_PARAMS}
+    values = {
+        p: VALID_PARAMS[p]
+        for p in (op.params.model_fields if op.params else ())
+        if p in VALID_PARAMS
+    }
     values[parameter] = value
     if op.name == "delete_map" and parameter == "map_id":
         assume(value != MAP)
@@ -146,7 +217,11 @@ def bus_key(op: Operation, map_id: str) -> str:
 @given(value=HOSTILE)
 def test_no_bus_parameter_gets_a_500(session, name, parameter, value):
     op = OPERATIONS[name]
-    params = {p: VALID_PARAMS[p] for p in (op.params.model_fields if op.params else ()) if p in VALID_PARAMS}
+    params = {
+        p: VALID_PARAMS[p]
+        for p in (op.params.model_fields if op.params else ())
+        if p in VALID_PARAMS
+    }
     map_id = MAP
     if parameter == "map_id":
         assume(op.name != "delete_map" or value != MAP)
@@ -156,7 +231,8 @@ def test_no_bus_parameter_gets_a_500(session, name, parameter, value):
     try:
         selector = zenoh.Selector(bus_key(op, map_id), params)
     except zenoh.ZError:
-        assume(False)  # not a key expression (a chunk of `*`, `$`, `#`, `?`, empty): zenoh sends nothing
+        # not a key expression (a chunk of `*`, `$`, `#`, `?`, empty): zenoh sends nothing
+        assume(False)
     payload = None
     if op.name == "ingest":
         payload = packb(store_child.stream_frame(0).to_wire())
@@ -173,5 +249,7 @@ def test_no_bus_parameter_gets_a_500(session, name, parameter, value):
 
 def test_the_server_answers_on_after_the_fuzzing(http, session):
     assert http.get(f"/v1/maps/{MAP}").json()["seq"] == 3
-    replies = list(session.get(zenoh.Selector(f"tcsm/{MAP}/q/stats", {"accept": "json"}), timeout=30))
+    replies = list(
+        session.get(zenoh.Selector(f"tcsm/{MAP}/q/stats", {"accept": "json"}), timeout=30)
+    )
     assert json.loads(replies[0].ok.payload.to_bytes())["seq"] == 3

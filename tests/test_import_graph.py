@@ -119,7 +119,8 @@ def test_no_module_of_tcsm_imports_one_that_imports_it_back():
     assert len(graph) > 50 and "tcsm.client.recordings.base" in graph
     found = cycles(graph)
     assert not found, "import loops (each a set of modules that import each other):\n" + "\n".join(
-        "  " + ", ".join(component) for component in found)
+        "  " + ", ".join(component) for component in found
+    )
 
 
 def test_the_detector_finds_a_loop_and_spares_a_re_exporting_init(tmp_path):
@@ -130,8 +131,9 @@ def test_the_detector_finds_a_loop_and_spares_a_re_exporting_init(tmp_path):
     (package / "a.py").write_text("A = 1\n\ndef later():\n    from toy.sub import b\n")
     (package / "sub" / "__init__.py").write_text("")
     (package / "sub" / "b.py").write_text("from ..c import C\n")  # relative, resolved
-    (package / "c.py").write_text("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
-                                  "    from toy import a\nC = 2\n")
+    (package / "c.py").write_text(
+        "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n    from toy import a\nC = 2\n"
+    )
     (package / "d.py").write_text("import toy.c\nfrom toy import A\n")  # outside the loop
     graph = import_graph({"toy": "pkg"}, tmp_path)
     assert graph["toy"] == {"toy.a"}
@@ -162,8 +164,13 @@ print(json.dumps(failures))
 
 
 def first_import_failures(modules: list[str], top: str, path: Path = ROOT) -> dict[str, str]:
-    result = subprocess.run([sys.executable, "-c", FIRST_IMPORTS, json.dumps(modules), top],
-                            capture_output=True, text=True, check=True, cwd=path)
+    result = subprocess.run(
+        [sys.executable, "-c", FIRST_IMPORTS, json.dumps(modules), top],
+        capture_output=True,
+        text=True,
+        check=True,
+        cwd=path,
+    )
     return json.loads(result.stdout.splitlines()[-1])
 
 
@@ -189,8 +196,11 @@ def test_first_imports_find_an_init_that_reaches_back_into_its_importer(tmp_path
 
 def test_the_recordings_and_ingest_import_no_ros_library():
     # rosbags and OpenCV are the `ros` extra: a folder recording must be read without them
-    probe = ("import sys, tcsm.client.recordings, tcsm.client.ingest, tcsm.client.ros.messages; "
-             "print(sorted(m for m in ('rosbags', 'cv2') if m in sys.modules))")
-    result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
-                            check=True, cwd=ROOT)
+    probe = (
+        "import sys, tcsm.client.recordings, tcsm.client.ingest, tcsm.client.ros.messages; "
+        "print(sorted(m for m in ('rosbags', 'cv2') if m in sys.modules))"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd=ROOT
+    )
     assert result.stdout.split() == ["[]"]

@@ -43,15 +43,27 @@ def sample_pose(i: int) -> np.ndarray:
 
 
 SAMPLE_K = np.loadtxt(SAMPLE / "camera-intrinsics.txt")
-SAMPLE_INTRINSICS = Intrinsics(fx=SAMPLE_K[0, 0], fy=SAMPLE_K[1, 1], cx=SAMPLE_K[0, 2], cy=SAMPLE_K[1, 2],
-                               width=640, height=480)
+SAMPLE_INTRINSICS = Intrinsics(
+    fx=SAMPLE_K[0, 0],
+    fy=SAMPLE_K[1, 1],
+    cx=SAMPLE_K[0, 2],
+    cy=SAMPLE_K[1, 2],
+    width=640,
+    height=480,
+)
 
 
 def direct_frame(i: int, labels: np.ndarray | None = None) -> Frame:
     depth = sample_depth_mm(i)
-    return Frame(depth=depth, labels=np.full(depth.shape, UNLABELED, np.uint16) if labels is None else labels,
-                 confidences=np.full(depth.shape, 255, np.uint8), intrinsics=SAMPLE_INTRINSICS, T_W_S=sample_pose(i),
-                 agent_id="direct", agent_seq=i)
+    return Frame(
+        depth=depth,
+        labels=np.full(depth.shape, UNLABELED, np.uint16) if labels is None else labels,
+        confidences=np.full(depth.shape, 255, np.uint8),
+        intrinsics=SAMPLE_INTRINSICS,
+        T_W_S=sample_pose(i),
+        agent_id="direct",
+        agent_seq=i,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -73,8 +85,14 @@ def assert_same_voxels(state, expected) -> None:
 
 def tcsm(*args: str, timeout_s: float = 240) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if k != "TCSM_TOKEN"}  # --token's default
-    return subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", *args], capture_output=True, text=True,
-                          timeout=timeout_s, cwd=ROOT, env=env)
+    return subprocess.run(
+        [sys.executable, "-m", "tcsm.schemas.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+        cwd=ROOT,
+        env=env,
+    )
 
 
 def map_state(db: Path, map_id: str):
@@ -87,22 +105,29 @@ def test_the_3dmatch_reader_yields_the_files_frames_exactly():
     assert detect(SAMPLE) == "3dmatch" and detect(SAMPLE / "seq-01") == "3dmatch"
     source = open_source(SAMPLE)
     frames = list(source.frames())
-    assert len(source) == N_FRAMES and [f.agent_seq for f in frames] == [0, 1, 2] and not source.skipped
+    assert (
+        len(source) == N_FRAMES
+        and [f.agent_seq for f in frames] == [0, 1, 2]
+        and not source.skipped
+    )
     assert {f.agent_id for f in frames} == {"ingest-3dmatch-sample"}
     for i, frame in enumerate(frames):
         assert frame.intrinsics == SAMPLE_INTRINSICS and frame.depth.dtype == np.uint16
-        np.testing.assert_array_equal(frame.depth, sample_depth_mm(i))  # 16 bits, not a byte rounded
+        # 16 bits, not a byte rounded
+        np.testing.assert_array_equal(frame.depth, sample_depth_mm(i))
         # the file's pose, made exactly orthonormal (its rotation is to 1e-6: it moves by as much)
         np.testing.assert_array_equal(frame.T_W_S, validate_pose(sample_pose(i)))
         np.testing.assert_allclose(frame.T_W_S, sample_pose(i), atol=1e-5)
         assert (frame.labels == UNLABELED).all()
     assert [f.agent_seq for f in open_source(SAMPLE, stride=2).frames()] == [0, 2]
-    # One sequence of a scene (camera-intrinsics.txt in the parent), and the depth limit as an option.
+    # One sequence of a scene (camera-intrinsics.txt in the parent), and the depth limit as an
+    # option.
     (one,) = list(open_source(SAMPLE / "seq-01", max_depth_m=2.0, stride=3).frames())
     np.testing.assert_array_equal(one.depth, frames[0].depth)
     assert one.max_depth_m == 2.0 and 0 < one.valid_mask().sum() < frames[0].valid_mask().sum()
     with pytest.raises(SourceError, match="intrinsic_depth.txt does not exist"):
-        open_source(SAMPLE, "scannet")  # --format overrides detection, and says what that format lacks
+        # --format overrides detection, and says what that format lacks
+        open_source(SAMPLE, "scannet")
 
 
 def test_the_fused_surface_is_where_the_depth_says():
@@ -117,7 +142,14 @@ def test_the_fused_surface_is_where_the_depth_says():
     for i in range(N_FRAMES):
         z = sample_depth_mm(i) / 1000.0
         valid = (z >= 0.1) & (z <= 10.0)
-        p_S = np.stack([(u - SAMPLE_K[0, 2]) * z / SAMPLE_K[0, 0], (v - SAMPLE_K[1, 2]) * z / SAMPLE_K[1, 1], z], -1)
+        p_S = np.stack(
+            [
+                (u - SAMPLE_K[0, 2]) * z / SAMPLE_K[0, 0],
+                (v - SAMPLE_K[1, 2]) * z / SAMPLE_K[1, 1],
+                z,
+            ],
+            -1,
+        )
         T = sample_pose(i)
         clouds.append(p_S[valid] @ T[:3, :3].T + T[:3, 3])
     centres = direct_map.voxels().centers_W
@@ -137,9 +169,21 @@ SEVEN_SCENES = ROOT / "tests" / "data" / "7scenes-sample"
 def test_the_40_real_7scenes_frames_all_get_in_and_the_surface_is_where_their_depth_says(tmp_path):
     # KinectFusion's poses, orthonormal only to 3.7e-4 (a real trajectory): every frame gets in.
     db = tmp_path / "real.db"
-    result = tcsm("ingest", str(SEVEN_SCENES), "--map", "real", "--db", str(db), "--voxel-size-m", str(VOXEL_SIZE_M))
+    result = tcsm(
+        "ingest",
+        str(SEVEN_SCENES),
+        "--map",
+        "real",
+        "--db",
+        str(db),
+        "--voxel-size-m",
+        str(VOXEL_SIZE_M),
+    )
     assert result.returncode == 0, result.stderr
-    assert "40 frames into map real (0 already there)" in result.stdout and "skipped" not in result.stdout
+    assert (
+        "40 frames into map real (0 already there)" in result.stdout
+        and "skipped" not in result.stdout
+    )
     state, _ = map_state(db, "real")
     K = np.loadtxt(SEVEN_SCENES / "camera-intrinsics.txt")
     v, u = np.mgrid[0:480, 0:640]
@@ -158,31 +202,58 @@ def test_the_40_real_7scenes_frames_all_get_in_and_the_surface_is_where_their_de
     assert len(centres) > 5_000 and distance.max() <= VOXEL_SIZE_M * np.sqrt(3) / 2 + 1e-3
 
 
-def test_ingest_into_a_database_gives_the_direct_map_and_a_rerun_changes_nothing(tmp_path, direct_map):
+def test_ingest_into_a_database_gives_the_direct_map_and_a_rerun_changes_nothing(
+    tmp_path, direct_map
+):
     db = tmp_path / "office.db"
     first = tcsm("ingest", str(SAMPLE), "--map", "office", "--db", str(db))
     assert first.returncode == 0, first.stderr
     assert f"{N_FRAMES} frames into map office (0 already there)" in first.stdout
     assert f"the map has {direct_map.n_voxels} voxels" in first.stdout
-    assert re.search(r"ingest: 3/3 frames \(100%\), \d+ s, [\d.]+ frames/s", first.stderr)  # plain lines: no terminal
+    # plain lines: no terminal
+    assert re.search(r"ingest: 3/3 frames \(100%\), \d+ s, [\d.]+ frames/s", first.stderr)
     state, labels = map_state(db, "office")
     assert_same_voxels(state, direct_map.voxel_state())
     again = tcsm("ingest", str(SAMPLE), "--map", "office", "--db", str(db))
-    assert again.returncode == 0 and f"{N_FRAMES} frames into map office ({N_FRAMES} already there)" in again.stdout
+    assert (
+        again.returncode == 0
+        and f"{N_FRAMES} frames into map office ({N_FRAMES} already there)" in again.stdout
+    )
     assert_same_voxels(map_state(db, "office")[0], direct_map.voxel_state())
 
 
 def test_ingest_through_a_server_survives_its_restart(tmp_path):
     db, port = tmp_path / "served.db", free_port()
     with LocalServer(db, port=port) as server:
-        part = tcsm("ingest", str(SAMPLE), "--map", "office", "--server", server.url, "--stride", "2")
-        assert part.returncode == 0 and "2 frames into map office (0 already there)" in part.stdout, part.stderr
+        part = tcsm(
+            "ingest", str(SAMPLE), "--map", "office", "--server", server.url, "--stride", "2"
+        )
+        assert (
+            part.returncode == 0 and "2 frames into map office (0 already there)" in part.stdout
+        ), part.stderr
     # The server is down when the full ingest starts; it comes back on the same port meanwhile.
-    ingest = subprocess.Popen([sys.executable, "-m", "tcsm.schemas.cli", "ingest", str(SAMPLE), "--map", "office",
-                               "--server", f"http://127.0.0.1:{port}", "--retry-for-s", "120"],
-                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    ingest = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "tcsm.schemas.cli",
+            "ingest",
+            str(SAMPLE),
+            "--map",
+            "office",
+            "--server",
+            f"http://127.0.0.1:{port}",
+            "--retry-for-s",
+            "120",
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=ROOT,
+    )
     try:
-        # Its first line comes just before it first calls the server: it is trying while none answers.
+        # Its first line comes just before it first calls the server: it is trying while none
+        # answers.
         assert "into map office" in ingest.stderr.readline()
         with LocalServer(db, port=port) as server:
             out, err = ingest.communicate(timeout=240)
@@ -207,17 +278,33 @@ def test_ingest_through_a_server_survives_its_restart(tmp_path):
 
 def test_ingest_into_a_server_with_tokens_needs_one(tmp_path):
     secret = "ingest-secret-0123456789"
-    (tmp_path / "tokens.toml").write_text(f'[[token]]\nname = "lab"\nsecret = "{secret}"\nscopes = ["admin"]\n'
-                                          'maps = ["office"]\n')
+    (tmp_path / "tokens.toml").write_text(
+        f'[[token]]\nname = "lab"\nsecret = "{secret}"\nscopes = ["admin"]\nmaps = ["office"]\n'
+    )
     with LocalServer(tmp_path / "t.db", "--tokens-file", str(tmp_path / "tokens.toml")) as server:
-        refused = tcsm("ingest", str(SAMPLE), "--map", "office", "--server", server.url, "--stride", "3")
+        refused = tcsm(
+            "ingest", str(SAMPLE), "--map", "office", "--server", server.url, "--stride", "3"
+        )
         assert refused.returncode == 1 and "401" in refused.stderr
-        allowed = tcsm("ingest", str(SAMPLE), "--map", "office", "--server", server.url, "--stride", "3",
-                       "--token", secret)
-        assert allowed.returncode == 0 and "1 frames into map office" in allowed.stdout, allowed.stderr
+        allowed = tcsm(
+            "ingest",
+            str(SAMPLE),
+            "--map",
+            "office",
+            "--server",
+            server.url,
+            "--stride",
+            "3",
+            "--token",
+            secret,
+        )
+        assert allowed.returncode == 0 and "1 frames into map office" in allowed.stdout, (
+            allowed.stderr
+        )
 
 
-# ---------------------------------------------------------------------- other layouts, from the sample
+# ---------------------------------------------------------------------- other layouts, from the
+#   sample
 def rotation_matrix_to_xyzw(T: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(T[:3, :3]).as_quat()  # scipy's order is (x, y, z, w)
 
@@ -228,24 +315,31 @@ def test_the_tum_reader_scales_by_5000_and_takes_the_nearest_ground_truth(tmp_pa
     depth_stamps = [100.0, 100.033, 100.066, 105.0]  # the last has no ground truth near it
     lines = []
     for k, stamp in enumerate(depth_stamps):
-        Image.fromarray((sample_depth_mm(k % N_FRAMES).astype(np.uint32) * 5).astype(np.uint16)).save(
-            folder / "depth" / f"{stamp:.6f}.png")
+        Image.fromarray(
+            (sample_depth_mm(k % N_FRAMES).astype(np.uint32) * 5).astype(np.uint16)
+        ).save(folder / "depth" / f"{stamp:.6f}.png")
         lines.append(f"{stamp:.6f} depth/{stamp:.6f}.png")
-    (folder / "depth.txt").write_text("# depth maps\n# file: 'sample'\n# timestamp filename\n" + "\n".join(lines) + "\n")
+    (folder / "depth.txt").write_text(
+        "# depth maps\n# file: 'sample'\n# timestamp filename\n" + "\n".join(lines) + "\n"
+    )
     truth = ["# ground truth trajectory\n# timestamp tx ty tz qx qy qz qw"]
     for k, stamp in enumerate(depth_stamps[:3]):
         T = sample_pose(k)
-        for offset in (-0.012, 0.004, 0.015):  # the nearest is 4 ms after; the others are other poses
+        # the nearest is 4 ms after; the others are other poses
+        for offset in (-0.012, 0.004, 0.015):
             pose = T if offset == 0.004 else np.eye(4)
             q = rotation_matrix_to_xyzw(pose)
-            truth.append(f"{stamp + offset:.4f} " + " ".join(f"{x:.4f}" for x in (*pose[:3, 3], *q)))
+            truth.append(
+                f"{stamp + offset:.4f} " + " ".join(f"{x:.4f}" for x in (*pose[:3, 3], *q))
+            )
     (folder / "groundtruth.txt").write_text("\n".join(truth) + "\n")
     assert detect(folder) == "tum"
     source = open_source(folder)
     frames = list(source.frames())
     assert [f.agent_seq for f in frames] == [0, 1, 2]
     assert source.skipped == {"no ground-truth pose within 0.02 s of the depth stamp": 1}
-    assert source.format == "tum" and frames[0].intrinsics.fx == 517.3  # freiburg1's published camera
+    # freiburg1's published camera
+    assert source.format == "tum" and frames[0].intrinsics.fx == 517.3
     for k, frame in enumerate(frames):
         assert frame.stamp_s == depth_stamps[k]
         np.testing.assert_allclose(frame.depth_m(), sample_depth_mm(k) / 1000.0, atol=1e-6)
@@ -257,7 +351,10 @@ def test_the_tum_reader_scales_by_5000_and_takes_the_nearest_ground_truth(tmp_pa
     shutil.copytree(folder, renamed)
     with pytest.raises(SourceError, match="--intrinsics"):
         open_source(renamed)
-    assert next(open_source(renamed, intrinsics=SAMPLE_INTRINSICS).frames()).intrinsics == SAMPLE_INTRINSICS
+    assert (
+        next(open_source(renamed, intrinsics=SAMPLE_INTRINSICS).frames()).intrinsics
+        == SAMPLE_INTRINSICS
+    )
 
 
 def test_the_scannet_reader_skips_lost_tracking(tmp_path):
@@ -268,7 +365,8 @@ def test_the_scannet_reader_skips_lost_tracking(tmp_path):
     np.savetxt(tmp_path / "intrinsic" / "intrinsic_depth.txt", K)
     for n in range(N_FRAMES + 1):
         Image.fromarray(sample_depth_mm(n % N_FRAMES)).save(tmp_path / "depth" / f"{n}.png")
-        pose = sample_pose(n) if n < N_FRAMES else np.full((4, 4), -np.inf)  # ScanNet's lost tracking
+        # ScanNet's lost tracking
+        pose = sample_pose(n) if n < N_FRAMES else np.full((4, 4), -np.inf)
         np.savetxt(tmp_path / "pose" / f"{n}.txt", pose)
     assert detect(tmp_path) == "scannet"
     source = open_source(tmp_path)
@@ -277,7 +375,8 @@ def test_the_scannet_reader_skips_lost_tracking(tmp_path):
     semantic_map = SemanticMap(voxel_size_m=VOXEL_SIZE_M)
     direct = SemanticMap(voxel_size_m=VOXEL_SIZE_M)
     for i, frame in enumerate(frames):
-        assert frame.intrinsics == SAMPLE_INTRINSICS  # size from the depth image, camera from the 4x4
+        # size from the depth image, camera from the 4x4
+        assert frame.intrinsics == SAMPLE_INTRINSICS
         semantic_map.integrate(frame)
         direct.integrate(direct_frame(i))
     assert_same_voxels(semantic_map.voxel_state(), direct.voxel_state())
@@ -292,7 +391,9 @@ def write_own_layout(folder: Path, *, labels: bool) -> None:
         Image.fromarray(depth).save(folder / f"view{i:03d}-depth.png")
         np.savetxt(folder / f"view{i:03d}-pose.txt", sample_pose(i))
         if labels:
-            Image.fromarray(np.where(depth < 1500, 7, 9).astype(np.uint8)).save(folder / f"view{i:03d}-labels.png")
+            Image.fromarray(np.where(depth < 1500, 7, 9).astype(np.uint8)).save(
+                folder / f"view{i:03d}-labels.png"
+            )
     if labels:
         (folder / "labels.json").write_text(json.dumps({"7": "near", "9": "far"}))
 
@@ -329,18 +430,30 @@ def test_a_label_map_file_names_classes_and_without_one_ids_are_named_class_id(t
     table = label_map.translation({"near": 0})
     assert table[7] == 0 and table[9] == UNLABELED
     db = tmp_path / "room.db"
-    result = tcsm("ingest", str(folder), "--map", "room", "--db", str(db), "--label-map", str(tmp_path / "classes.txt"))
+    result = tcsm(
+        "ingest",
+        str(folder),
+        "--map",
+        "room",
+        "--db",
+        str(db),
+        "--label-map",
+        str(tmp_path / "classes.txt"),
+    )
     assert result.returncode == 0, result.stderr
     state, labels = map_state(db, "room")
     assert labels == {0: "near"} and set(np.unique(state.classes[:, 0])) == {0, UNLABELED}
     # Without any label map the class ids are kept, named class-<id>, and the summary says so.
     plain = tcsm("ingest", str(folder), "--map", "plain", "--db", str(db))
     assert plain.returncode == 0, plain.stderr
-    assert ("warning: the recording's labels have no names (no --label-map, no labels.json): 2 class ids registered "
-            "as class-7, class-9; give --label-map to name them") in plain.stdout
+    assert (
+        "warning: the recording's labels have no names (no --label-map, no labels.json): 2 class "
+        "ids registered as class-7, class-9; give --label-map to name them"
+    ) in plain.stdout
     state, labels = map_state(db, "plain")
     assert sorted(labels.values()) == ["class-7", "class-9"]
-    assert set(np.unique(state.classes[:, 0])) - {UNLABELED} == set(labels)  # the labels, not dropped
+    # the labels, not dropped
+    assert set(np.unique(state.classes[:, 0])) - {UNLABELED} == set(labels)
 
 
 # ---------------------------------------------------------------------- bad recordings
@@ -348,12 +461,20 @@ def test_bad_recordings_are_refused_or_skipped_with_the_reason(tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     refused = tcsm("ingest", str(empty), "--map", "m", "--db", str(tmp_path / "m.db"))
-    assert refused.returncode == 2 and "empty folder" in refused.stderr and not (tmp_path / "m.db").exists()
-    missing = tcsm("ingest", str(tmp_path / "nowhere"), "--map", "m", "--db", str(tmp_path / "m.db"))
+    assert (
+        refused.returncode == 2
+        and "empty folder" in refused.stderr
+        and not (tmp_path / "m.db").exists()
+    )
+    missing = tcsm(
+        "ingest", str(tmp_path / "nowhere"), "--map", "m", "--db", str(tmp_path / "m.db")
+    )
     assert missing.returncode == 2 and "does not exist" in missing.stderr
     (tmp_path / "junk").mkdir()
     (tmp_path / "junk" / "notes.txt").write_text("hello")
-    with pytest.raises(SourceError, match=r"no recording format tcsm knows; it reads rosbag2 .*tum .*3dmatch"):
+    with pytest.raises(
+        SourceError, match=r"no recording format tcsm knows; it reads rosbag2 .*tum .*3dmatch"
+    ):
         detect(tmp_path / "junk")
     with pytest.raises(SourceError, match="unknown format 'bag'"):
         open_source(SAMPLE, "bag")
@@ -368,16 +489,23 @@ def test_bad_recordings_are_refused_or_skipped_with_the_reason(tmp_path):
     assert "1 frames into map room" in result.stdout
     assert f"skipped 2: 1 {SKIP_NO_POSE}, 1 {SKIP_NOT_RIGID}" in result.stdout
     # each reason with one example of its numbers
-    assert (f"  {SKIP_NOT_RIGID}, for example {folder / 'view002-depth.png'}: T_W_S: last row must be [0, 0, 0, 1], "
-            "got [2.0, 2.0, 2.0, 2.0]") in result.stdout
+    assert (
+        f"  {SKIP_NOT_RIGID}, for example {folder / 'view002-depth.png'}: T_W_S: last row must be "
+        "[0, 0, 0, 1], got [2.0, 2.0, 2.0, 2.0]"
+    ) in result.stdout
     # A recording none of whose frames gets in: a failure, saying why.
     for view in ("view000", "view002"):
         (folder / f"{view}-pose.txt").write_text(" ".join(["2"] * 16))
     nothing = tcsm("ingest", str(folder), "--map", "nothing", "--db", str(db))
     assert nothing.returncode == 1 and "written to map" not in nothing.stdout
-    assert f"no frame of {folder} got into map nothing (skipped: 1 {SKIP_NO_POSE}, 2 {SKIP_NOT_RIGID})" in nothing.stderr
+    assert (
+        f"no frame of {folder} got into map nothing (skipped: 1 {SKIP_NO_POSE}, 2 {SKIP_NOT_RIGID})"
+        in nothing.stderr
+    )
 
-    (folder / "intrinsics.json").write_text(json.dumps({**SAMPLE_INTRINSICS.as_dict(), "width": 320}))
+    (folder / "intrinsics.json").write_text(
+        json.dumps({**SAMPLE_INTRINSICS.as_dict(), "width": 320})
+    )
     wrong_size = tcsm("ingest", str(folder), "--map", "room", "--db", str(db))
     assert wrong_size.returncode == 2
     assert "view000-depth.png: depth is 640x480 but the intrinsics say 320x480" in wrong_size.stderr
@@ -386,21 +514,33 @@ def test_bad_recordings_are_refused_or_skipped_with_the_reason(tmp_path):
 
 def test_unreadable_files_are_named_with_what_was_expected(tmp_path):
     write_own_layout(tmp_path, labels=False)
-    Image.fromarray((sample_depth_mm(0) // 256).astype(np.uint8)).save(tmp_path / "view000-depth.png")
-    with pytest.raises(SourceError, match="view000-depth.png has 8 bits per pixel; depth images must be 16-bit integers or 32-bit floats"):
+    Image.fromarray((sample_depth_mm(0) // 256).astype(np.uint8)).save(
+        tmp_path / "view000-depth.png"
+    )
+    with pytest.raises(
+        SourceError,
+        match="view000-depth.png has 8 bits per pixel; depth images must be 16-bit integers or "
+        "32-bit floats",
+    ):
         next(open_source(tmp_path).frames())
     (tmp_path / "view000-depth.png").write_bytes(b"not a png")
     with pytest.raises(SourceError, match="view000-depth.png is not a readable image"):
         next(open_source(tmp_path).frames())
     Image.fromarray(sample_depth_mm(0)).save(tmp_path / "view000-depth.png")
     (tmp_path / "view001-pose.txt").write_text("1 0 0")
-    with pytest.raises(SourceError, match="view001-pose.txt must hold a 4x4 matrix, found 3 numbers"):
+    with pytest.raises(
+        SourceError, match="view001-pose.txt must hold a 4x4 matrix, found 3 numbers"
+    ):
         list(open_source(tmp_path).frames())[1:]
-    (tmp_path / "intrinsics.json").write_text(json.dumps({**SAMPLE_INTRINSICS.as_dict(), "depth_scale": "mm"}))
+    (tmp_path / "intrinsics.json").write_text(
+        json.dumps({**SAMPLE_INTRINSICS.as_dict(), "depth_scale": "mm"})
+    )
     with pytest.raises(SourceError, match="depth_scale must be a number > 0"):
         open_source(tmp_path)
     (tmp_path / "intrinsics.json").write_text(json.dumps({"fx": 500}))
-    with pytest.raises(SourceError, match="must be a JSON object with cx, cy, fx, fy, height, width"):
+    with pytest.raises(
+        SourceError, match="must be a JSON object with cx, cy, fx, fy, height, width"
+    ):
         open_source(tmp_path)
 
 
@@ -417,7 +557,9 @@ def write_level_room(folder: Path, T_recording_world: np.ndarray) -> None:
     sim = Simulator(one_room())
     for k, yaw in enumerate((0.0, 1.6, 3.1, 4.7)):
         view = sim.render(BodyState(3.0, 2.0, yaw))
-        Image.fromarray(np.round(view.depth_m * 1000).astype(np.uint16)).save(folder / f"view{k:03d}-depth.png")
+        Image.fromarray(np.round(view.depth_m * 1000).astype(np.uint16)).save(
+            folder / f"view{k:03d}-depth.png"
+        )
         np.savetxt(folder / f"view{k:03d}-pose.txt", T_recording_world @ view.T_W_S)
 
 
@@ -435,11 +577,25 @@ def test_a_recording_whose_world_is_not_z_up_gets_its_floor_where_it_is_with_up(
     level = tmp_path / "level"
     write_level_room(level, np.eye(4))
     turned = tmp_path / "turned"
-    write_level_room(turned, np.linalg.inv(world_from_up(up)))  # the same room in a y-down / y-up world
+    # the same room in a y-down / y-up world
+    write_level_room(turned, np.linalg.inv(world_from_up(up)))
     db = tmp_path / "m.db"
-    for folder, map_id, flags in [(level, "level", []), (turned, "turned", []), (turned, "up", ["--up", up])]:
-        result = tcsm("ingest", str(folder), "--map", map_id, "--db", str(db), "--voxel-size-m", str(VOXEL_SIZE_M),
-                      *flags)
+    for folder, map_id, flags in [
+        (level, "level", []),
+        (turned, "turned", []),
+        (turned, "up", ["--up", up]),
+    ]:
+        result = tcsm(
+            "ingest",
+            str(folder),
+            "--map",
+            map_id,
+            "--db",
+            str(db),
+            "--voxel-size-m",
+            str(VOXEL_SIZE_M),
+            *flags,
+        )
         assert result.returncode == 0, result.stderr
     assert abs(floor_height_m(db, "level")) < VOXEL_SIZE_M  # the floor at z = 0
     assert abs(floor_height_m(db, "up")) < VOXEL_SIZE_M
@@ -449,12 +605,27 @@ def test_a_recording_whose_world_is_not_z_up_gets_its_floor_where_it_is_with_up(
     np.testing.assert_array_equal(up_state.index, level_state.index)  # the same map, layers and all
     # The same world given as a pose instead: 7 numbers (translation, quaternion xyzw).
     quaternion = Rotation.from_matrix(world_from_up(up)[:3, :3]).as_quat()
-    result = tcsm("ingest", str(turned), "--map", "pose", "--db", str(db), "--voxel-size-m", str(VOXEL_SIZE_M),
-                  "--world-from-recording", " ".join(["0", "0", "0", *map(str, quaternion)]))
+    result = tcsm(
+        "ingest",
+        str(turned),
+        "--map",
+        "pose",
+        "--db",
+        str(db),
+        "--voxel-size-m",
+        str(VOXEL_SIZE_M),
+        "--world-from-recording",
+        " ".join(["0", "0", "0", *map(str, quaternion)]),
+    )
     assert result.returncode == 0, result.stderr
     assert abs(floor_height_m(db, "pose")) < VOXEL_SIZE_M
-    refused = tcsm("ingest", str(turned), "--map", "bad", "--db", str(db), "--world-from-recording", "1 2 3")
-    assert refused.returncode == 2 and "takes 16 numbers (a 4x4) or 7 (tx ty tz qx qy qz qw), got 3" in refused.stderr
+    refused = tcsm(
+        "ingest", str(turned), "--map", "bad", "--db", str(db), "--world-from-recording", "1 2 3"
+    )
+    assert (
+        refused.returncode == 2
+        and "takes 16 numbers (a 4x4) or 7 (tx ty tz qx qy qz qw), got 3" in refused.stderr
+    )
 
 
 def test_pgm_and_float_depth_with_a_trajectory_file_give_the_map_of_the_png_frames(tmp_path):
@@ -470,15 +641,23 @@ def test_pgm_and_float_depth_with_a_trajectory_file_give_the_map_of_the_png_fram
         rows = []
         for i, stamp in enumerate(stamps):
             depth = sample_depth_mm(i)
-            image = Image.fromarray(depth) if kind == "pgm" else Image.fromarray(depth.astype(np.float32) / 1000.0)
+            image = (
+                Image.fromarray(depth)
+                if kind == "pgm"
+                else Image.fromarray(depth.astype(np.float32) / 1000.0)
+            )
             image.save(folder / f"{stamp:.6f}-depth.{kind}")
             T = sample_pose(i)
             quaternion = Rotation.from_matrix(T[:3, :3]).as_quat()
             rows.append(" ".join(f"{v:.9f}" for v in [stamp + 0.004, *T[:3, 3], *quaternion]))
-        (folder / "trajectory.txt").write_text("# timestamp tx ty tz qx qy qz qw\n" + "\n".join(rows) + "\n")
+        (folder / "trajectory.txt").write_text(
+            "# timestamp tx ty tz qx qy qz qw\n" + "\n".join(rows) + "\n"
+        )
     db = tmp_path / "m.db"
     for kind in ("png", "pgm", "tiff"):
-        result = tcsm("ingest", str(tmp_path / kind), "--map", kind, "--db", str(db), "--voxel-size-m", "0.05")
+        result = tcsm(
+            "ingest", str(tmp_path / kind), "--map", kind, "--db", str(db), "--voxel-size-m", "0.05"
+        )
         assert result.returncode == 0, result.stderr
         assert f"{N_FRAMES} frames into map {kind}" in result.stdout
     png_state, _ = map_state(db, "png")
@@ -498,8 +677,11 @@ def test_7scenes_pixels_without_a_reading_are_not_points_at_65_m(tmp_path):
     raw = np.asarray(Image.open(SEVEN_SCENES / "seq-01" / "frame-000900.depth.png")).copy()
     raw[raw == 0] = 65535
     Image.fromarray(raw).save(sequence / "frame-000000.depth.png")
-    shutil.copy(SEVEN_SCENES / "seq-01" / "frame-000900.pose.txt", sequence / "frame-000000.pose.txt")
+    shutil.copy(
+        SEVEN_SCENES / "seq-01" / "frame-000900.pose.txt", sequence / "frame-000000.pose.txt"
+    )
     (frame,) = open_source(tmp_path, max_depth_m=100.0).frames()
     assert (raw == 65535).sum() > 10_000 and not frame.valid_mask()[raw == 65535].any()
     (kept,) = open_source(tmp_path, max_depth_m=100.0, invalid_depth=1).frames()
-    assert kept.valid_mask()[raw == 65535].all()  # another invalid value given: 65535 is a reading again
+    # another invalid value given: 65535 is a reading again
+    assert kept.valid_mask()[raw == 65535].all()

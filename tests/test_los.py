@@ -15,7 +15,8 @@ from tcsm.server.los import pairwise_2d, pairwise_3d, viewshed
 
 
 def segment_crosses_box(p, q, lo, hi) -> bool:
-    """Liang-Barsky: does the segment p->q pass through the open box (lo, hi) over positive length?"""
+    """Liang-Barsky: does the segment p->q pass through the open box (lo, hi) over positive
+    length?"""
     t0, t1 = 0.0, 1.0
     for axis in range(len(p)):
         d = q[axis] - p[axis]
@@ -45,8 +46,11 @@ coordinate = st.builds(lambda whole, part: whole + part, st.integers(-2, 13), of
 
 
 @settings(max_examples=150, deadline=None, derandomize=True)
-@given(seed=st.integers(0, 2**31), origins=st.lists(st.tuples(coordinate, coordinate), min_size=1, max_size=4),
-       targets=st.lists(st.tuples(coordinate, coordinate), min_size=1, max_size=4))
+@given(
+    seed=st.integers(0, 2**31),
+    origins=st.lists(st.tuples(coordinate, coordinate), min_size=1, max_size=4),
+    targets=st.lists(st.tuples(coordinate, coordinate), min_size=1, max_size=4),
+)
 def test_pairwise_2d_matches_the_literal_definition(seed, origins, targets):
     rng = np.random.default_rng(seed)
     wall = rng.random((12, 12)) < 0.15
@@ -57,15 +61,23 @@ def test_pairwise_2d_matches_the_literal_definition(seed, origins, targets):
 
 
 @settings(max_examples=80, deadline=None, derandomize=True)
-@given(seed=st.integers(0, 2**31),
-       origins=st.lists(st.tuples(coordinate, coordinate, coordinate), min_size=1, max_size=3),
-       targets=st.lists(st.tuples(coordinate, coordinate, coordinate), min_size=1, max_size=3))
+@given(
+    seed=st.integers(0, 2**31),
+    origins=st.lists(st.tuples(coordinate, coordinate, coordinate), min_size=1, max_size=3),
+    targets=st.lists(st.tuples(coordinate, coordinate, coordinate), min_size=1, max_size=3),
+)
 def test_pairwise_3d_matches_the_literal_definition(seed, origins, targets):
     rng = np.random.default_rng(seed)
     occupied = rng.random((8, 8, 8)) < 0.08
     corner = np.array([2, 2, 2])
     # Points are in voxel units relative to the grid corner; the world voxel size is 0.1 m.
-    got = pairwise_3d(occupied, corner, 0.1, (np.array(origins) + corner) * 0.1, (np.array(targets) + corner) * 0.1)
+    got = pairwise_3d(
+        occupied,
+        corner,
+        0.1,
+        (np.array(origins) + corner) * 0.1,
+        (np.array(targets) + corner) * 0.1,
+    )
     expected = [[reference_clear(occupied, o, t) for t in targets] for o in origins]
     assert got.tolist() == expected
 
@@ -73,19 +85,26 @@ def test_pairwise_3d_matches_the_literal_definition(seed, origins, targets):
 def test_a_wall_blocks_and_a_door_lets_through():
     grid = Grid.for_box(0.0, 0.0, 1.99, 1.99, 0.05)
     wall = np.zeros((grid.nx, grid.ny), dtype=bool)
-    wall[20, :] = True      # a wall along x = 1.0 m
+    wall[20, :] = True  # a wall along x = 1.0 m
     wall[20, 18:22] = False  # with a door from y = 0.9 to 1.1 m
     origins = np.array([[0.5, 1.0], [0.5, 0.2]])
     targets = np.array([[1.5, 1.0], [1.5, 0.2], [0.6, 0.3]])
-    assert pairwise_2d(wall, grid, origins, targets).tolist() == [[True, False, True], [False, False, True]]
+    assert pairwise_2d(wall, grid, origins, targets).tolist() == [
+        [True, False, True],
+        [False, False, True],
+    ]
 
 
 def test_a_target_inside_a_wall_cell_is_still_visible():
     grid = Grid(0, 0, 10, 10, 1.0)
     wall = np.zeros((10, 10), dtype=bool)
     wall[5, 5] = True
-    assert pairwise_2d(wall, grid, np.array([[1.5, 5.5]]), np.array([[5.5, 5.5]])).tolist() == [[True]]
-    assert pairwise_2d(wall, grid, np.array([[1.5, 5.5]]), np.array([[8.5, 5.5]])).tolist() == [[False]]
+    assert pairwise_2d(wall, grid, np.array([[1.5, 5.5]]), np.array([[5.5, 5.5]])).tolist() == [
+        [True]
+    ]
+    assert pairwise_2d(wall, grid, np.array([[1.5, 5.5]]), np.array([[8.5, 5.5]])).tolist() == [
+        [False]
+    ]
 
 
 def test_viewshed_is_the_range_disc_in_the_open_and_respects_walls():
@@ -104,8 +123,14 @@ def test_viewshed_is_the_range_disc_in_the_open_and_respects_walls():
 def exact_viewshed(wall, grid, targets, range_m):
     """Literal: a cell is visible when its centre sees some target within range (pairwise LoS)."""
     n = grid.nx
-    centres = np.stack(np.meshgrid((np.arange(n) + 0.5) * grid.resolution_m, (np.arange(n) + 0.5) *
-                                   grid.resolution_m, indexing="ij"), -1).reshape(-1, 2)
+    centres = np.stack(
+        np.meshgrid(
+            (np.arange(n) + 0.5) * grid.resolution_m,
+            (np.arange(n) + 0.5) * grid.resolution_m,
+            indexing="ij",
+        ),
+        -1,
+    ).reshape(-1, 2)
     near = np.linalg.norm(centres[:, None, :] - targets[None], axis=2) <= range_m
     exact = (pairwise_2d(wall, grid, centres, targets) & near).any(axis=1).reshape(n, n)
     target_cells = np.zeros_like(wall)
@@ -141,8 +166,10 @@ def test_a_large_target_sees_what_all_its_points_see():
     wall = np.zeros((60, 60), dtype=bool)
     wall[30, :], wall[:, 20] = True, True
     wall[30, 10:18], wall[40:48, 20] = False, False
-    block = np.stack(np.meshgrid(np.arange(35, 45) * 0.1 + 0.05, np.arange(30, 40) * 0.1 + 0.05, indexing="ij"),
-                     -1).reshape(-1, 2)
+    block = np.stack(
+        np.meshgrid(np.arange(35, 45) * 0.1 + 0.05, np.arange(30, 40) * 0.1 + 0.05, indexing="ij"),
+        -1,
+    ).reshape(-1, 2)
     visible = viewshed(wall, grid, block, 1.5)
     exact = exact_viewshed(wall, grid, block, 1.5)
     assert np.count_nonzero(exact & ~visible) <= 0.01 * exact.sum()
@@ -185,9 +212,13 @@ def test_a_viewshed_too_costly_to_walk_is_refused_before_it_runs():
     grid = Grid(0, 0, 20, 20, 0.05)
     wall = np.zeros((20, 20), dtype=np.bool_)
     one = np.array([[0.5, 0.5]])
-    assert viewshed(wall, grid, one, 204.7).all()  # a 1 m box, one target, 4094 cells: ~1e8 steps, allowed
+    # a 1 m box, one target, 4094 cells: ~1e8 steps, allowed
+    assert viewshed(wall, grid, one, 204.7).all()
     row = np.column_stack([np.linspace(0.0, 0.95, 20), np.full(20, 0.5)])  # 20 outline cells
-    with pytest.raises(LayerError, match=r"walks up to .* cells; at most 2e\+08 are allowed: ask for a smaller range_m"):
+    with pytest.raises(
+        LayerError,
+        match=r"walks up to .* cells; at most 2e\+08 are allowed: ask for a smaller range_m",
+    ):
         viewshed(wall, grid, row, 204.7)
     assert viewshed(wall, grid, row, 3.0).all()
 
@@ -199,11 +230,22 @@ def test_line_of_sight_too_costly_to_walk_is_refused_before_it_runs():
     wall = np.zeros((1000, 1000), dtype=np.bool_)
     rng = np.random.default_rng(0)
     origins, targets = rng.uniform(0, 100, (500, 2)), rng.uniform(0, 100, (500, 2))
-    with pytest.raises(LayerError, match=r"500 x 500 pairs across 1000 x 1000 cells walks up to 5e\+08 cells"):
+    with pytest.raises(
+        LayerError, match=r"500 x 500 pairs across 1000 x 1000 cells walks up to 5e\+08 cells"
+    ):
         pairwise_2d(wall, grid, origins, targets)
     small = Grid(0, 0, 500, 500, 0.1)
-    assert pairwise_2d(np.zeros((500, 500), dtype=np.bool_), small, origins[:200] / 2, targets[:200] / 2).all()
+    assert pairwise_2d(
+        np.zeros((500, 500), dtype=np.bool_), small, origins[:200] / 2, targets[:200] / 2
+    ).all()
     occupied = np.zeros((400, 400, 40), dtype=np.bool_)
-    with pytest.raises(LayerError, match="line of sight of 500 x 500 pairs across 400 x 400 x 40 cells walks up to"):
-        pairwise_3d(occupied, (0, 0, 0), 0.1, np.column_stack([origins / 3, np.ones(500)]),
-                    np.column_stack([targets / 3, np.ones(500)]))
+    with pytest.raises(
+        LayerError, match="line of sight of 500 x 500 pairs across 400 x 400 x 40 cells walks up to"
+    ):
+        pairwise_3d(
+            occupied,
+            (0, 0, 0),
+            0.1,
+            np.column_stack([origins / 3, np.ones(500)]),
+            np.column_stack([targets / 3, np.ones(500)]),
+        )

@@ -1,4 +1,5 @@
-"""The fast map against the literal reference implementation (docs/ARCHITECTURE.md "The TCSM update")."""
+"""The fast map against the literal reference implementation (docs/ARCHITECTURE.md "The TCSM
+update")."""
 
 from __future__ import annotations
 
@@ -31,11 +32,20 @@ T_INSIDE[:3, 3] = [5.0, 5.0, 0.0]
 def make_frame(depth, labels, confidences, T_W_S=T_INSIDE, intrinsics=None, agent_seq=0, **kwargs):
     height, width = depth.shape
     if intrinsics is None:
-        intrinsics = Intrinsics(fx=width, fy=width, cx=(width - 1) / 2, cy=(height - 1) / 2,
-                                width=width, height=height)
-    return Frame(depth=depth, labels=labels, confidences=confidences, intrinsics=intrinsics,
-                 T_W_S=T_W_S, agent_id="robot-1", agent_seq=agent_seq,
-                 stamp_s=0.0, **kwargs)
+        intrinsics = Intrinsics(
+            fx=width, fy=width, cx=(width - 1) / 2, cy=(height - 1) / 2, width=width, height=height
+        )
+    return Frame(
+        depth=depth,
+        labels=labels,
+        confidences=confidences,
+        intrinsics=intrinsics,
+        T_W_S=T_W_S,
+        agent_id="robot-1",
+        agent_seq=agent_seq,
+        stamp_s=0.0,
+        **kwargs,
+    )
 
 
 @st.composite
@@ -52,24 +62,37 @@ def poses(draw):
 @st.composite
 def frames(draw, height, width, agent_seq=0):
     n = height * width
-    depth_values = draw(st.lists(
-        st.one_of(st.floats(0.0, 4.0), st.sampled_from([0.0, math.nan, math.inf, 0.05, 12.0])),
-        min_size=n, max_size=n))
+    depth_values = draw(
+        st.lists(
+            st.one_of(st.floats(0.0, 4.0), st.sampled_from([0.0, math.nan, math.inf, 0.05, 12.0])),
+            min_size=n,
+            max_size=n,
+        )
+    )
     depth = np.array(depth_values, dtype=np.float32).reshape(height, width)
     if draw(st.booleans()):
         depth = np.nan_to_num(depth * 1000.0, nan=0.0, posinf=0.0).clip(0, 65535).astype(np.uint16)
-    labels = np.array(draw(st.lists(st.sampled_from(CLASSES), min_size=n, max_size=n)),
-                      dtype=np.uint16).reshape(height, width)
+    labels = np.array(
+        draw(st.lists(st.sampled_from(CLASSES), min_size=n, max_size=n)), dtype=np.uint16
+    ).reshape(height, width)
     if draw(st.booleans()):
-        confidences = np.array(draw(st.lists(st.integers(0, 255), min_size=n, max_size=n)),
-                               dtype=np.uint8).reshape(height, width)
+        confidences = np.array(
+            draw(st.lists(st.integers(0, 255), min_size=n, max_size=n)), dtype=np.uint8
+        ).reshape(height, width)
     else:
-        confidences = np.array(draw(st.lists(st.floats(0.0, 1.0, width=32), min_size=n, max_size=n)),
-                               dtype=np.float32).reshape(height, width)
+        confidences = np.array(
+            draw(st.lists(st.floats(0.0, 1.0, width=32), min_size=n, max_size=n)), dtype=np.float32
+        ).reshape(height, width)
     # Long focal lengths crowd many pixels into one voxel (several classes per voxel, repeated
     # classes); short ones spread them over many voxels.
-    intrinsics = Intrinsics(fx=draw(st.floats(1.0, 300.0)), fy=draw(st.floats(1.0, 300.0)), cx=draw(st.floats(-1.0, width)),
-                            cy=draw(st.floats(-1.0, height)), width=width, height=height)
+    intrinsics = Intrinsics(
+        fx=draw(st.floats(1.0, 300.0)),
+        fy=draw(st.floats(1.0, 300.0)),
+        cx=draw(st.floats(-1.0, width)),
+        cy=draw(st.floats(-1.0, height)),
+        width=width,
+        height=height,
+    )
     return make_frame(depth, labels, confidences, draw(poses()), intrinsics, agent_seq=agent_seq)
 
 
@@ -103,44 +126,65 @@ def assert_counts_kept(fast: SemanticMap) -> None:
     assert fast.counts().per_class == dict(zip(values.tolist(), numbers.tolist(), strict=True))
 
 
-SETTINGS = st.fixed_dictionaries({
-    "voxel_size_m": st.sampled_from([0.1, 0.25, 0.5, 1.0]),
-    "rule": st.sampled_from(["weighted", "replace"]),
-    "gamma": st.floats(0.01, 1.0),
-    "free_space": st.just("off"),  # the paper's update (free space: tests/test_free_space.py)
-    # mostly every label kept: these random depths are edges nearly everywhere (tests/test_depth_edges.py)
-    "depth_edge_ratio": st.sampled_from([0.0, 0.0, 0.0, 0.05, 1.0]),
-})
+SETTINGS = st.fixed_dictionaries(
+    {
+        "voxel_size_m": st.sampled_from([0.1, 0.25, 0.5, 1.0]),
+        "rule": st.sampled_from(["weighted", "replace"]),
+        "gamma": st.floats(0.01, 1.0),
+        "free_space": st.just("off"),  # the paper's update (free space: tests/test_free_space.py)
+        # mostly every label kept: these random depths are edges nearly everywhere
+        # (tests/test_depth_edges.py)
+        "depth_edge_ratio": st.sampled_from([0.0, 0.0, 0.0, 0.05, 1.0]),
+    }
+)
 
 
-@pytest.mark.parametrize("as_voxel_observations", [False, True], ids=["frames", "voxel-observations"])
+@pytest.mark.parametrize(
+    "as_voxel_observations", [False, True], ids=["frames", "voxel-observations"]
+)
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(data=st.data(), map_settings=SETTINGS, height=st.integers(1, 6), width=st.integers(1, 8),
-       count=st.integers(1, 3))
-def test_fast_map_matches_reference(as_voxel_observations, data, map_settings, height, width, count):
+@given(
+    data=st.data(),
+    map_settings=SETTINGS,
+    height=st.integers(1, 6),
+    width=st.integers(1, 8),
+    count=st.integers(1, 3),
+)
+def test_fast_map_matches_reference(
+    as_voxel_observations, data, map_settings, height, width, count
+):
     # 7 classes < max_classes = 8: no eviction, so frames and their voxel observations must both
     # match the per-pixel reference exactly.
     fast = SemanticMap(MapSettings(max_classes=8, **map_settings), initial_voxels=16)
     reference = ReferenceMap(max_classes=8, **map_settings)
     for agent_seq in range(count):
         frame = data.draw(frames(height, width, agent_seq))
-        fast.integrate(VoxelObservation.from_frame(frame, **map_settings) if as_voxel_observations else frame)
+        fast.integrate(
+            VoxelObservation.from_frame(frame, **map_settings) if as_voxel_observations else frame
+        )
         reference.integrate(frame)
     assert_same_as_reference(fast, reference)
 
 
 @settings(max_examples=60, deadline=None)
-@given(data=st.data(), height=st.integers(1, 5), width=st.integers(1, 6), max_classes=st.integers(1, 4))
+@given(
+    data=st.data(), height=st.integers(1, 5), width=st.integers(1, 6), max_classes=st.integers(1, 4)
+)
 def test_eviction_per_pixel_matches_reference(data, height, width, max_classes):
     # Confidences on a coarse grid and gamma = 1/2 keep every value exact in float32, so the
     # eviction order (lowest confidence, ties to the larger class id) is decided identically.
     n = height * width
-    labels = np.array(data.draw(st.lists(st.sampled_from(CLASSES), min_size=n, max_size=n)),
-                      dtype=np.uint16).reshape(height, width)
-    confidences = (np.array(data.draw(st.lists(st.integers(0, 4), min_size=n, max_size=n)),
-                            dtype=np.float32) / 4).reshape(height, width)
+    labels = np.array(
+        data.draw(st.lists(st.sampled_from(CLASSES), min_size=n, max_size=n)), dtype=np.uint16
+    ).reshape(height, width)
+    confidences = (
+        np.array(data.draw(st.lists(st.integers(0, 4), min_size=n, max_size=n)), dtype=np.float32)
+        / 4
+    ).reshape(height, width)
     frame = make_frame(np.full((height, width), 1.0, np.float32), labels, confidences)
-    fast = SemanticMap(voxel_size_m=ONE_VOXEL_M, gamma=0.5, max_classes=max_classes, initial_voxels=16)
+    fast = SemanticMap(
+        voxel_size_m=ONE_VOXEL_M, gamma=0.5, max_classes=max_classes, initial_voxels=16
+    )
     reference = ReferenceMap(voxel_size_m=ONE_VOXEL_M, gamma=0.5, max_classes=max_classes)
     fast.integrate(frame)
     reference.integrate(frame)
@@ -163,8 +207,15 @@ def test_one_valid_pixel_creates_one_voxel_in_its_block():
     depth[1, 1] = 2.0  # the principal point: straight ahead
     labels = np.full((3, 3), 5, np.uint16)
     fast = SemanticMap(voxel_size_m=0.05)
-    result = fast.integrate(make_frame(depth, labels, np.full((3, 3), 0.7, np.float32), T_W_S=np.eye(4)))
-    assert (result.valid_pixels, result.voxels_created, fast.n_voxels, fast.n_blocks) == (1, 1, 1, 1)
+    result = fast.integrate(
+        make_frame(depth, labels, np.full((3, 3), 0.7, np.float32), T_W_S=np.eye(4))
+    )
+    assert (result.valid_pixels, result.voxels_created, fast.n_voxels, fast.n_blocks) == (
+        1,
+        1,
+        1,
+        1,
+    )
     info = fast.voxel_at([0.0, 0.0, 2.0])
     assert info.index == (0, 0, 40)
     assert info.classes == pytest.approx({5: 0.7})
@@ -200,12 +251,19 @@ def test_eviction_ties_go_to_the_larger_class_id():
 def test_unlabeled_pixels_update_geometry_only():
     labels = np.array([[UNLABELED, 3, UNLABELED]], dtype=np.uint16)
     fast = SemanticMap(voxel_size_m=ONE_VOXEL_M)
-    fast.integrate(make_frame(np.ones((1, 3), np.float32), labels, np.full((1, 3), 0.9, np.float32)))
+    fast.integrate(
+        make_frame(np.ones((1, 3), np.float32), labels, np.full((1, 3), 0.9, np.float32))
+    )
     info = fast.voxel_at(INSIDE)
     assert info.hits == 3 and info.classes == pytest.approx({3: 0.9})
     only_geometry = SemanticMap(voxel_size_m=ONE_VOXEL_M)
-    only_geometry.integrate(make_frame(np.ones((1, 2), np.float32), np.full((1, 2), UNLABELED, np.uint16),
-                                       np.ones((1, 2), np.float32)))
+    only_geometry.integrate(
+        make_frame(
+            np.ones((1, 2), np.float32),
+            np.full((1, 2), UNLABELED, np.uint16),
+            np.ones((1, 2), np.float32),
+        )
+    )
     info = only_geometry.voxel_at(INSIDE)
     assert info.hits == 2 and info.classes == {} and info.label == UNLABELED
     assert only_geometry.counts().per_class == {}
@@ -215,10 +273,15 @@ def test_repeated_frames_converge_as_the_ema_says():
     gamma = 0.2
     fast = SemanticMap(voxel_size_m=ONE_VOXEL_M, gamma=gamma)
     ones = np.ones((1, 1), np.float32)
-    fast.integrate(make_frame(ones, np.full((1, 1), 1, np.uint16), np.full((1, 1), 0.3, np.float32)))
+    fast.integrate(
+        make_frame(ones, np.full((1, 1), 1, np.uint16), np.full((1, 1), 0.3, np.float32))
+    )
     for n in range(1, 40):
-        fast.integrate(make_frame(ones, np.full((1, 1), 1, np.uint16), np.full((1, 1), 0.9, np.float32),
-                                  agent_seq=n))
+        fast.integrate(
+            make_frame(
+                ones, np.full((1, 1), 1, np.uint16), np.full((1, 1), 0.9, np.float32), agent_seq=n
+            )
+        )
         expected = 0.9 + (0.3 - 0.9) * (1 - gamma) ** n  # c_n = (1-g)^n c_0 + (1 - (1-g)^n) c
         assert fast.voxel_at(INSIDE).classes[1] == pytest.approx(expected, abs=1e-6)
 
@@ -253,14 +316,20 @@ def test_voxel_indices_near_zero_and_far_away(offset_m):
 def test_frames_beyond_the_key_range_are_refused():
     T = np.eye(4)
     T[0, 3] = 60_000.0  # beyond +-52 km at 5 cm voxels
-    frame = make_frame(np.ones((1, 1), np.float32), np.zeros((1, 1), np.uint16), np.ones((1, 1), np.float32),
-                       T_W_S=T)
+    frame = make_frame(
+        np.ones((1, 1), np.float32),
+        np.zeros((1, 1), np.uint16),
+        np.ones((1, 1), np.float32),
+        T_W_S=T,
+    )
     with pytest.raises(ObservationError, match="spans"):
         SemanticMap(voxel_size_m=0.05).integrate(frame)
 
 
 def test_voxel_observation_for_other_settings_is_refused():
-    frame = make_frame(np.ones((2, 2), np.float32), np.zeros((2, 2), np.uint16), np.ones((2, 2), np.float32))
+    frame = make_frame(
+        np.ones((2, 2), np.float32), np.zeros((2, 2), np.uint16), np.ones((2, 2), np.float32)
+    )
     observation = VoxelObservation.from_frame(frame, voxel_size_m=0.05, gamma=0.5)
     with pytest.raises(ObservationError, match="gamma=0.5"):
         SemanticMap(voxel_size_m=0.05, gamma=0.2).integrate(observation)
@@ -268,7 +337,9 @@ def test_voxel_observation_for_other_settings_is_refused():
 
 def test_seq_must_be_the_next_one():
     fast = SemanticMap()
-    frame = make_frame(np.ones((1, 1), np.float32), np.zeros((1, 1), np.uint16), np.ones((1, 1), np.float32))
+    frame = make_frame(
+        np.ones((1, 1), np.float32), np.zeros((1, 1), np.uint16), np.ones((1, 1), np.float32)
+    )
     assert fast.integrate(frame, seq=1).seq == 1
     with pytest.raises(ValueError, match="next sequence number 2"):
         fast.integrate(frame, seq=5)
@@ -295,7 +366,8 @@ def test_queries_filter_by_box_label_and_confidence():
     depth = np.ones((1, 3), np.float32)
     labels = np.array([[1, 2, 2]], dtype=np.uint16)
     confidences = np.array([[0.9, 0.3, 0.6]], dtype=np.float32)
-    intrinsics = Intrinsics(fx=1.0, fy=1.0, cx=1.0, cy=0.0, width=3, height=1)  # pixels 1 m apart at 1 m
+    # pixels 1 m apart at 1 m
+    intrinsics = Intrinsics(fx=1.0, fy=1.0, cx=1.0, cy=0.0, width=3, height=1)
     fast = SemanticMap(voxel_size_m=0.5)
     fast.integrate(make_frame(depth, labels, confidences, T_W_S=np.eye(4), intrinsics=intrinsics))
     assert len(fast.voxels()) == 3
@@ -316,14 +388,24 @@ def test_queries_filter_by_box_label_and_confidence():
 def test_frame_cost_does_not_scan_the_map():
     # Complexity, not wall-clock: integrating a frame touches only that frame's voxels, whatever
     # the size of the map (the kernels never iterate over the pool).
-    frame = make_frame(np.ones((4, 4), np.float32), np.zeros((4, 4), np.uint16), np.ones((4, 4), np.float32))
+    frame = make_frame(
+        np.ones((4, 4), np.float32), np.zeros((4, 4), np.uint16), np.ones((4, 4), np.float32)
+    )
     fast = SemanticMap(voxel_size_m=0.05)
     bulk = VoxelObservation(
         voxel_index=np.stack(np.meshgrid(np.arange(100), np.arange(100), np.arange(-60, -50)), -1)
-        .reshape(-1, 3).astype(np.int32),
-        class_id=np.zeros(100_000, np.uint16), n=np.ones(100_000, np.uint32),
-        first_confidence=np.full(100_000, 0.5), rest_weighted=np.zeros(100_000),
-        voxel_size_m=0.05, rule="weighted", gamma=0.2, agent_id="bulk", agent_seq=0)
+        .reshape(-1, 3)
+        .astype(np.int32),
+        class_id=np.zeros(100_000, np.uint16),
+        n=np.ones(100_000, np.uint32),
+        first_confidence=np.full(100_000, 0.5),
+        rest_weighted=np.zeros(100_000),
+        voxel_size_m=0.05,
+        rule="weighted",
+        gamma=0.2,
+        agent_id="bulk",
+        agent_seq=0,
+    )
     fast.integrate(bulk)
     result = fast.integrate(frame)
     assert result.voxels_updated <= 16
@@ -339,8 +421,14 @@ def test_non_contiguous_and_big_endian_arrays_integrate_like_plain_ones():
     plain.integrate(make_frame(depth, labels, confidences, T_W_S=np.eye(4)))
     # Fortran-ordered (non-contiguous rows) and big-endian copies of the same images.
     odd = SemanticMap(voxel_size_m=0.1)
-    odd.integrate(make_frame(np.asfortranarray(depth), labels.astype(">u2"), np.asfortranarray(confidences),
-                             T_W_S=np.eye(4)))
+    odd.integrate(
+        make_frame(
+            np.asfortranarray(depth),
+            labels.astype(">u2"),
+            np.asfortranarray(confidences),
+            T_W_S=np.eye(4),
+        )
+    )
     assert odd.counts() == plain.counts()
     a, b = plain.voxels(), odd.voxels()
     assert np.array_equal(a.index, b.index) and np.array_equal(a.confidence, b.confidence)
@@ -348,14 +436,26 @@ def test_non_contiguous_and_big_endian_arrays_integrate_like_plain_ones():
 
 def _rows(observation: VoxelObservation):
     order = np.lexsort((observation.class_id, *observation.voxel_index.T[::-1]))
-    return (observation.voxel_index[order], observation.class_id[order], observation.n[order],
-            observation.first_confidence[order], observation.rest_weighted[order])
+    return (
+        observation.voxel_index[order],
+        observation.class_id[order],
+        observation.n[order],
+        observation.first_confidence[order],
+        observation.rest_weighted[order],
+    )
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(data=st.data(), map_settings=SETTINGS, height=st.integers(1, 6), width=st.integers(1, 8),
-       in_halves=st.booleans())
-def test_reduce_frame_equals_the_schemas_voxel_observation(data, map_settings, height, width, in_halves):
+@given(
+    data=st.data(),
+    map_settings=SETTINGS,
+    height=st.integers(1, 6),
+    width=st.integers(1, 8),
+    in_halves=st.booleans(),
+)
+def test_reduce_frame_equals_the_schemas_voxel_observation(
+    data, map_settings, height, width, in_halves
+):
     # The store's numba reduction and the agents' numpy one must agree: same groups, same sums;
     # also when the frame is reduced in two halves at once and merged (as big frames are).
     frame = data.draw(frames(height, width))
@@ -379,11 +479,28 @@ def test_a_voxel_query_over_max_voxels_is_refused_before_its_cloud_is_built():
     import tracemalloc
 
     semantic_map = SemanticMap(MapSettings(voxel_size_m=0.1))
-    index = np.stack(np.meshgrid(*[np.arange(40)] * 3, indexing="ij"), -1).reshape(-1, 3).astype(np.int32)
+    index = (
+        np.stack(np.meshgrid(*[np.arange(40)] * 3, indexing="ij"), -1)
+        .reshape(-1, 3)
+        .astype(np.int32)
+    )
     n = len(index)
     labels = (np.arange(n) % 2).astype(np.uint16)
-    semantic_map.integrate(VoxelObservation(index, labels, np.ones(n, np.uint32), np.full(n, 0.5), np.zeros(n), 0.1,
-                                            "weighted", 0.2, "a", 0), seq=1)
+    semantic_map.integrate(
+        VoxelObservation(
+            index,
+            labels,
+            np.ones(n, np.uint32),
+            np.full(n, 0.5),
+            np.zeros(n),
+            0.1,
+            "weighted",
+            0.2,
+            "a",
+            0,
+        ),
+        seq=1,
+    )
     assert len(semantic_map.voxels(max_voxels=n)) == n
     assert len(semantic_map.semantic(1, max_voxels=n // 2)) == n // 2
     tracemalloc.start()
@@ -394,7 +511,9 @@ def test_a_voxel_query_over_max_voxels_is_refused_before_its_cloud_is_built():
     finally:
         tracemalloc.stop()
     assert (refused.value.found, refused.value.max_voxels) == (n, n - 1)
-    assert peak < 16 * n, f"refusing {n} voxels allocated {peak} bytes; their cloud is about {60 * n}"
+    assert peak < 16 * n, (
+        f"refusing {n} voxels allocated {peak} bytes; their cloud is about {60 * n}"
+    )
     with pytest.raises(TooManyVoxels):
         semantic_map.semantic(0, max_voxels=n // 2 - 1)
 
@@ -407,10 +526,18 @@ def test_a_snapshot_is_the_map_at_its_seq_and_stays_so_while_the_map_changes():
         index = rng.integers(-40, 40, size=(3000, 3)).astype(np.int32)
         index = np.unique(index, axis=0)
         return VoxelObservation(
-            voxel_index=index, class_id=rng.integers(0, 12, len(index)).astype(np.uint16),
-            n=np.ones(len(index), np.uint32), first_confidence=rng.uniform(0, 1, len(index)),
-            rest_weighted=np.zeros(len(index)), voxel_size_m=0.05, rule="weighted", gamma=0.2, agent_id="a",
-            agent_seq=k)
+            voxel_index=index,
+            class_id=rng.integers(0, 12, len(index)).astype(np.uint16),
+            n=np.ones(len(index), np.uint32),
+            first_confidence=rng.uniform(0, 1, len(index)),
+            rest_weighted=np.zeros(len(index)),
+            voxel_size_m=0.05,
+            rule="weighted",
+            gamma=0.2,
+            agent_id="a",
+            agent_seq=k,
+        )
+
     semantic_map = SemanticMap(MapSettings(voxel_size_m=0.05, max_classes=4), initial_voxels=64)
     for k in range(4):
         semantic_map.integrate(observation(k))  # grows its pools, fills overflow rows
@@ -422,15 +549,20 @@ def test_a_snapshot_is_the_map_at_its_seq_and_stays_so_while_the_map_changes():
     for field in ("index", "hits", "last_seq", "classes", "confidences"):
         assert np.array_equal(getattr(after, field), getattr(before, field))
     assert snapshot.seq == 4 and semantic_map.seq == 8
-    assert len(semantic_map.voxel_state()) > len(after)  # the map went on (new voxels), the snapshot did not
+    # the map went on (new voxels), the snapshot did not
+    assert len(semantic_map.voxel_state()) > len(after)
     probe = tuple(int(x) for x in before.index[0])
     assert snapshot.voxel_by_index(probe).classes == {
-        int(c): pytest.approx(float(v)) for c, v in zip(before.classes[0], before.confidences[0], strict=True)
-        if c != UNLABELED}
+        int(c): pytest.approx(float(v))
+        for c, v in zip(before.classes[0], before.confidences[0], strict=True)
+        if c != UNLABELED
+    }
     # It is a whole map: it can be changed too, and that leaves the original alone.
     state_of_map = semantic_map.voxel_state()
     snapshot.integrate(observation(8))
-    assert snapshot.seq == 5 and np.array_equal(semantic_map.voxel_state().confidences, state_of_map.confidences)
+    assert snapshot.seq == 5 and np.array_equal(
+        semantic_map.voxel_state().confidences, state_of_map.confidences
+    )
 
 
 def test_real_frames_in_key_bands_with_pool_growth_equal_one_band_and_the_reference(monkeypatch):
@@ -467,7 +599,9 @@ def float64_keys(frame: Frame, voxel_size_m: float) -> np.ndarray:
     from tcsm.schemas.voxels import MAX_VOXEL_COORD, MIN_VOXEL_COORD, pack_keys
 
     with np.errstate(invalid="ignore"):
-        index = np.floor(backproject(frame.depth_m(), frame.intrinsics, frame.T_W_S) / voxel_size_m).reshape(-1, 3)
+        index = np.floor(
+            backproject(frame.depth_m(), frame.intrinsics, frame.T_W_S) / voxel_size_m
+        ).reshape(-1, 3)
     valid = frame.valid_mask().reshape(-1)
     in_range = valid & np.all((index >= MIN_VOXEL_COORD) & (index <= MAX_VOXEL_COORD), axis=1)
     keys = np.where(valid, -2, -1).astype(np.int64)
@@ -481,15 +615,30 @@ def test_frame_keys_are_the_float64_voxels_on_voxel_boundaries():
     # rays through whole voxels), where float32 alone picks the wrong voxel for many pixels.
     for voxel_size_m in (0.05, 0.02, 0.03, 0.1, 0.0125, 0.07):
         height, width = 24, 32
-        intrinsics = Intrinsics(fx=width / 2, fy=width / 2, cx=width / 2, cy=height / 2, width=width, height=height)
-        depth_mm = (np.arange(height * width).reshape(height, width) % 40 + 1) * round(voxel_size_m * 1000)
-        for T_W_S in (np.eye(4), pose_at([3 * voxel_size_m, -7 * voxel_size_m, 101 * voxel_size_m], angle=np.pi / 2)):
+        intrinsics = Intrinsics(
+            fx=width / 2, fy=width / 2, cx=width / 2, cy=height / 2, width=width, height=height
+        )
+        depth_mm = (np.arange(height * width).reshape(height, width) % 40 + 1) * round(
+            voxel_size_m * 1000
+        )
+        for T_W_S in (
+            np.eye(4),
+            pose_at([3 * voxel_size_m, -7 * voxel_size_m, 101 * voxel_size_m], angle=np.pi / 2),
+        ):
             for depth in (depth_mm.astype(np.uint16), (depth_mm * 0.001).astype(np.float32)):
-                frame = make_frame(depth, np.zeros((height, width), np.uint16), np.zeros((height, width), np.uint8),
-                                   T_W_S=T_W_S, intrinsics=intrinsics)
+                frame = make_frame(
+                    depth,
+                    np.zeros((height, width), np.uint16),
+                    np.zeros((height, width), np.uint8),
+                    T_W_S=T_W_S,
+                    intrinsics=intrinsics,
+                )
                 keys = np.empty(height * width, np.int64)
                 reduction.frame_keys(frame, voxel_size_m, keys)
-                assert np.array_equal(keys, float64_keys(frame, voxel_size_m)), (voxel_size_m, depth.dtype)
+                assert np.array_equal(keys, float64_keys(frame, voxel_size_m)), (
+                    voxel_size_m,
+                    depth.dtype,
+                )
 
 
 def test_frame_keys_at_the_edge_of_the_key_range_are_float64_and_say_out_of_range():
@@ -502,8 +651,13 @@ def test_frame_keys_at_the_edge_of_the_key_range_are_float64_and_say_out_of_rang
     # looking along +x from 1 m inside the edge: the far pixels fall outside the key range
     T_W_S = pose_at([(KEY_OFFSET - 20) * voxel_size_m, 0.0, 0.0])
     T_W_S[:3, :3] = [[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]]
-    frame = make_frame(depth, np.zeros((height, width), np.uint16), np.zeros((height, width), np.uint8),
-                       T_W_S=T_W_S, intrinsics=intrinsics)
+    frame = make_frame(
+        depth,
+        np.zeros((height, width), np.uint16),
+        np.zeros((height, width), np.uint8),
+        T_W_S=T_W_S,
+        intrinsics=intrinsics,
+    )
     keys = np.empty(height * width, np.int64)
     reduction.frame_keys(frame, voxel_size_m, keys)
     expected = float64_keys(frame, voxel_size_m)
@@ -519,26 +673,45 @@ def pose_at(t, angle=0.0):
 
 
 @settings(max_examples=200, deadline=None)
-@given(data=st.data(), voxel_size_m=st.sampled_from([0.01, 0.02, 0.03, 0.05, 0.1, 0.25, 1.0]),
-       height=st.integers(1, 6), width=st.integers(1, 8), whole_voxels=st.booleans())
+@given(
+    data=st.data(),
+    voxel_size_m=st.sampled_from([0.01, 0.02, 0.03, 0.05, 0.1, 0.25, 1.0]),
+    height=st.integers(1, 6),
+    width=st.integers(1, 8),
+    whole_voxels=st.booleans(),
+)
 def test_frame_keys_are_the_float64_voxels(data, voxel_size_m, height, width, whole_voxels):
     frame = data.draw(frames(height, width))
     T_W_S = frame.T_W_S.copy()
     if whole_voxels:  # the camera on a voxel corner, far from the origin: float32's worst case
-        T_W_S[:3, 3] = np.array(data.draw(st.lists(st.integers(-20_000, 20_000), min_size=3, max_size=3))) * voxel_size_m
+        T_W_S[:3, 3] = (
+            np.array(data.draw(st.lists(st.integers(-20_000, 20_000), min_size=3, max_size=3)))
+            * voxel_size_m
+        )
     # depth limits between representable depths too: validity must be float64's, raw by raw
     min_depth_m = data.draw(st.sampled_from([0.0, 0.05, 0.1, 0.3337, 1.0000001]))
     max_depth_m = data.draw(st.sampled_from([4.0, 3.9999, 12.0, 1.0005, 2.0000001]))
-    frame = make_frame(frame.depth, frame.labels, frame.confidences, T_W_S=T_W_S, intrinsics=frame.intrinsics,
-                       min_depth_m=min_depth_m, max_depth_m=max_depth_m)
+    frame = make_frame(
+        frame.depth,
+        frame.labels,
+        frame.confidences,
+        T_W_S=T_W_S,
+        intrinsics=frame.intrinsics,
+        min_depth_m=min_depth_m,
+        max_depth_m=max_depth_m,
+    )
     keys = np.empty(height * width, np.int64)
     reduction.frame_keys(frame, voxel_size_m, keys)
     assert np.array_equal(keys, float64_keys(frame, voxel_size_m))
 
 
 @settings(max_examples=60, deadline=None)
-@given(data=st.data(), voxel_size_m=st.sampled_from([0.02, 0.05, 0.1]), width=st.sampled_from([16, 48, 70]),
-       uint16_depth=st.booleans())
+@given(
+    data=st.data(),
+    voxel_size_m=st.sampled_from([0.02, 0.05, 0.1]),
+    width=st.sampled_from([16, 48, 70]),
+    uint16_depth=st.booleans(),
+)
 def test_frame_keys_skip_only_chunks_without_a_valid_pixel(data, voxel_size_m, width, uint16_depth):
     # `frame_keys` skips whole chunks of KEY_CHUNK pixels without a valid depth, and checks a
     # row for them only after a row that had one (and every 16th row). Rows here are valid
@@ -551,11 +724,13 @@ def test_frame_keys_skip_only_chunks_without_a_valid_pixel(data, voxel_size_m, w
     rng = np.random.default_rng(data.draw(st.integers(0, 2**32 - 1)))
     depth_m = rng.uniform(0.3, 3.5, (height, width))
     for row in range(height):
-        kind = data.draw(st.sampled_from(["valid", "invalid chunks", "one valid pixel per chunk", "tail"]))
+        kind = data.draw(
+            st.sampled_from(["valid", "invalid chunks", "one valid pixel per chunk", "tail"])
+        )
         if kind == "valid":
             continue
         if kind == "tail":  # only the partial chunk at the end of the row holds valid pixels
-            depth_m[row, :width - width % KEY_CHUNK] = 0.0
+            depth_m[row, : width - width % KEY_CHUNK] = 0.0
             continue
         chunks = rng.random(width // KEY_CHUNK + 1) < 0.6
         for chunk in np.flatnonzero(chunks):
@@ -565,10 +740,22 @@ def test_frame_keys_skip_only_chunks_without_a_valid_pixel(data, voxel_size_m, w
             if kind == "one valid pixel per chunk" and hi > lo:
                 spot = int(rng.integers(lo, hi))
                 depth_m[row, spot] = keep[spot - lo]
-    depth = np.nan_to_num(depth_m * 1000).astype(np.uint16) if uint16_depth else depth_m.astype(np.float32)
-    intrinsics = Intrinsics(fx=width * 0.8, fy=width * 0.8, cx=width / 2, cy=height / 2, width=width, height=height)
-    frame = make_frame(depth, np.zeros((height, width), np.uint16), np.zeros((height, width), np.uint8),
-                       T_W_S=pose_at([1.0, -2.0, 0.5], angle=0.3), intrinsics=intrinsics, max_depth_m=4.0)
+    depth = (
+        np.nan_to_num(depth_m * 1000).astype(np.uint16)
+        if uint16_depth
+        else depth_m.astype(np.float32)
+    )
+    intrinsics = Intrinsics(
+        fx=width * 0.8, fy=width * 0.8, cx=width / 2, cy=height / 2, width=width, height=height
+    )
+    frame = make_frame(
+        depth,
+        np.zeros((height, width), np.uint16),
+        np.zeros((height, width), np.uint8),
+        T_W_S=pose_at([1.0, -2.0, 0.5], angle=0.3),
+        intrinsics=intrinsics,
+        max_depth_m=4.0,
+    )
     keys = np.empty(height * width, np.int64)
     reduction.frame_keys(frame, voxel_size_m, keys)
     expected = float64_keys(frame, voxel_size_m)
@@ -597,7 +784,9 @@ def test_the_pixel_pass_computes_the_keys_itself_while_the_helper_is_busy():
     try:
         alone = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="off"))
         finished = threading.Event()
-        worker = threading.Thread(target=lambda: (alone.integrate(frame), finished.set()), daemon=True)
+        worker = threading.Thread(
+            target=lambda: (alone.integrate(frame), finished.set()), daemon=True
+        )
         worker.start()
         assert finished.wait(timeout=30), "the frame waited for the busy helper"
     finally:
@@ -626,7 +815,8 @@ def test_the_recent_voxel_cache_fits_the_frames_and_never_changes_the_map(monkey
         fitted.integrate(frame)
         sizes.append(fitted._recent_keys.shape[0])
     assert sizes[0] == 1 << 15  # grown at once
-    assert sizes[-1] == 1 << 13 and sizes[3] == 1 << 15  # shrunk, but not at the first smaller frames
+    # shrunk, but not at the first smaller frames
+    assert sizes[-1] == 1 << 13 and sizes[3] == 1 << 15
     monkeypatch.setattr(pools, "RECENT_MIN_BITS", 15)
     monkeypatch.setattr(pools, "RECENT_INITIAL_BITS", 15)
     fixed = SemanticMap(MapSettings(voxel_size_m=0.05, free_space="off"))
@@ -658,8 +848,10 @@ def test_a_resized_recent_voxel_cache_keeps_its_entries():
         with np.errstate(over="ignore"):
             slots = (held.astype(np.uint64) * pools.HASH_MULTIPLIER) >> np.uint64(64 - bits)
         assert np.all(np.isin(new_keys[new_keys >= 0], held))  # only old entries, each at its slot
-        assert np.array_equal(new_rows[slots[new_keys[slots] == held].astype(np.int64)],
-                              (held[new_keys[slots] == held] % 1000).astype(np.int32))
+        assert np.array_equal(
+            new_rows[slots[new_keys[slots] == held].astype(np.int64)],
+            (held[new_keys[slots] == held] % 1000).astype(np.int32),
+        )
         # every old entry survives but where another old entry took its new slot
         assert np.count_nonzero(new_keys >= 0) == len(np.unique(slots))
 

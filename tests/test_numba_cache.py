@@ -17,21 +17,25 @@ import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-KERNEL = textwrap.dedent('''
+KERNEL = textwrap.dedent("""
     import numba
     {guard}
     @numba.njit(cache=True)
     def twice(x):
         return 2 * x
-    ''')
+    """)
 
 
 @pytest.fixture
 def read_only_places(tmp_path):
     mount = tmp_path / "ro"
     mount.mkdir()
-    result = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mount)], capture_output=True,
-                            text=True, check=False)
+    result = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mount)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     if result.returncode != 0:
         needs.missing(f"cannot mount a small tmpfs (needs root): {result.stderr.strip()}")
     try:
@@ -48,9 +52,18 @@ def read_only_places(tmp_path):
 def run_kernel(mount: Path, module: str) -> subprocess.CompletedProcess:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("NUMBA_", "XDG_"))}
     env["HOME"] = str(mount / "home")  # numba's user-wide cache: ~/.cache/numba, read-only here
-    code = f"import sys; sys.path.insert(0, {str(mount)!r}); import {module}; print({module}.twice(21))"
-    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300,
-                          check=False)
+    code = (
+        f"import sys; sys.path.insert(0, {str(mount)!r}); import {module}; "
+        f"print({module}.twice(21))"
+    )
+    return subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+        check=False,
+    )
 
 
 def test_kernels_compile_where_no_cache_folder_can_be_written(read_only_places):
@@ -69,11 +82,14 @@ def test_every_module_that_caches_kernels_ensures_a_cache_first():
             if not cached or path.name == "numba_cache.py":
                 continue
             guard = text.find("\nensure_cache(__file__)")
-            assert 0 <= guard < cached[0], f"{path.relative_to(ROOT)} caches kernels without ensure_cache(__file__) first"
+            assert 0 <= guard < cached[0], (
+                f"{path.relative_to(ROOT)} caches kernels without ensure_cache(__file__) first"
+            )
 
 
 def kernels_in(cache: Path) -> set[str]:
-    """The kernels numba has compiled into `cache` (its index files, `<module>.<function>-<line>...`)."""
+    """The kernels numba has compiled into `cache` (its index files,
+    `<module>.<function>-<line>...`)."""
     return {p.name.split("-")[0] for p in cache.rglob("*.nbi")}
 
 
@@ -88,11 +104,19 @@ def test_the_server_compiles_its_kernels_before_it_answers_not_in_the_first_requ
 
     cache = tmp_path / "numba-cache"
     cache.mkdir()
-    with LocalServer(tmp_path / "m.db", env={"NUMBA_CACHE_DIR": str(cache)}, startup_timeout_s=300) as server:
+    with LocalServer(
+        tmp_path / "m.db", env={"NUMBA_CACHE_DIR": str(cache)}, startup_timeout_s=300
+    ) as server:
         before = kernels_in(cache)
-        assert {"update.frame_keys", "update.integrate_rows", "free_space.free_space_image",
-                "free_space.seen_through_rows", "free_space.decay_rows", "objects.link_components",
-                "layers._columns"} <= before, sorted(before)
+        assert {
+            "update.frame_keys",
+            "update.integrate_rows",
+            "free_space.free_space_image",
+            "free_space.seen_through_rows",
+            "free_space.decay_rows",
+            "objects.link_components",
+            "layers._columns",
+        } <= before, sorted(before)
         with MapClient.http(server.url) as client:
             client.create_map("office")
             ids = client.register_labels("office", ["chair", "wall"])
@@ -116,7 +140,10 @@ def test_the_kernels_cached_with_an_older_pools_are_dropped(tmp_path):
     cache.mkdir()
     source.write_text("HELPER = 1\n")
     drop_caches_compiled_with_other_helpers(source, cache)  # the first stamp
-    kept = [cache / "update.integrate_rows-1.py311.nbi", cache / "update.integrate_rows-1.py311.1.nbc"]
+    kept = [
+        cache / "update.integrate_rows-1.py311.nbi",
+        cache / "update.integrate_rows-1.py311.1.nbc",
+    ]
     for compiled in kept:
         compiled.write_bytes(b"compiled")
     drop_caches_compiled_with_other_helpers(source, cache)  # pools unchanged: the kernels stay

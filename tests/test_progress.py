@@ -23,8 +23,20 @@ def test_without_a_terminal_it_prints_a_plain_line_every_tenth_and_at_the_end():
     lines = stream.getvalue().splitlines()
     assert "\r" not in stream.getvalue()
     assert [int(re.match(r"tcsm eval: (\d+)/50 episodes", line).group(1)) for line in lines] == [
-        5, 10, 15, 20, 25, 30, 35, 40, 45, 50]
-    assert lines[-1].startswith("tcsm eval: 50/50 episodes (100%), ") and lines[-1].endswith(", psm: stateless")
+        5,
+        10,
+        15,
+        20,
+        25,
+        30,
+        35,
+        40,
+        45,
+        50,
+    ]
+    assert lines[-1].startswith("tcsm eval: 50/50 episodes (100%), ") and lines[-1].endswith(
+        ", psm: stateless"
+    )
     assert bar.n == 50
 
 
@@ -37,7 +49,9 @@ def test_big_steps_print_one_line_each_and_close_prints_once():
     bar.close()
     bar.close()
     assert [line.split(",")[0] for line in stream.getvalue().splitlines()] == [
-        "store 0.05 m: 450/1000 voxels (45%)", "store 0.05 m: 1000/1000 voxels (100%)"]
+        "store 0.05 m: 450/1000 voxels (45%)",
+        "store 0.05 m: 1000/1000 voxels (100%)",
+    ]
 
 
 def test_on_a_terminal_it_draws_a_bar_and_disabled_it_says_nothing():

@@ -19,8 +19,13 @@ SMALL = Intrinsics(fx=60.0, fy=55.0, cx=39.5, cy=29.5, width=80, height=60)
 
 def looking(position, yaw_rad, pitch_rad=0.0) -> np.ndarray:
     """T_W_S of an OpenCV camera at `position` heading `yaw_rad` (from world x), pitched up."""
-    forward = np.array([math.cos(pitch_rad) * math.cos(yaw_rad),
-                        math.cos(pitch_rad) * math.sin(yaw_rad), math.sin(pitch_rad)])
+    forward = np.array(
+        [
+            math.cos(pitch_rad) * math.cos(yaw_rad),
+            math.cos(pitch_rad) * math.sin(yaw_rad),
+            math.sin(pitch_rad),
+        ]
+    )
     right = np.array([math.sin(yaw_rad), -math.cos(yaw_rad), 0.0])
     T_W_S = np.eye(4)
     T_W_S[:3, :3] = np.column_stack([right, np.cross(forward, right), forward])
@@ -43,6 +48,7 @@ def plane_depth(intrinsics, T_W_S, normal_W, offset):
 
 
 # ---------------------------------------------------------------- renderer
+
 
 def test_fronto_parallel_face_renders_at_its_z_depth_not_the_ray_length():
     # Camera at the origin looking along world +x; the box's near face is the plane x = 3.
@@ -109,15 +115,19 @@ def test_a_box_around_the_camera_is_seen_from_inside_and_the_near_plane_cuts_a_f
     depth_m, ids = wall.render(SMALL, looking((0, 0, 0), 0.3), max_range_m=10.0)
     seen = ids == 2
     assert 0 < seen.sum() < seen.size
-    np.testing.assert_allclose(depth_m[seen], reference_render(wall, SMALL, looking((0, 0, 0), 0.3))[0][seen],
-                               rtol=1e-5)
+    np.testing.assert_allclose(
+        depth_m[seen], reference_render(wall, SMALL, looking((0, 0, 0), 0.3))[0][seen], rtol=1e-5
+    )
 
 
 def test_the_nearest_of_two_overlapping_boxes_wins_whatever_their_order():
-    triangles, box_of = boxes_to_triangles([(4.0, 0.0, 0.0), (6.0, 0.0, 0.0)], [(1.0, 2.0, 2.0), (1.0, 8.0, 8.0)],
-                                           [0.0, 0.0])
+    triangles, box_of = boxes_to_triangles(
+        [(4.0, 0.0, 0.0), (6.0, 0.0, 0.0)], [(1.0, 2.0, 2.0), (1.0, 8.0, 8.0)], [0.0, 0.0]
+    )
     for order in (np.arange(len(triangles)), np.arange(len(triangles))[::-1]):
-        depth_m, ids = Renderer(triangles[order], box_of[order]).render(SMALL, looking((0, 0, 0), 0.0))
+        depth_m, ids = Renderer(triangles[order], box_of[order]).render(
+            SMALL, looking((0, 0, 0), 0.0)
+        )
         assert ids[SMALL.height // 2, SMALL.width // 2] == 0
         assert depth_m[SMALL.height // 2, SMALL.width // 2] == pytest.approx(3.5, abs=1e-5)
         assert set(np.unique(ids)) == {0, 1}
@@ -129,7 +139,10 @@ def reference_render(renderer: Renderer, intrinsics: Intrinsics, T_W_S, max_rang
     (in barycentric units) the ray passes from the nearest triangle's edge, and the gap to the
     second-nearest hit's depth (where the two could swap under rounding)."""
     x_over_z, y_over_z = pixel_rays_S(intrinsics)
-    rays = np.stack([x_over_z, y_over_z, np.ones_like(x_over_z)], axis=-1).reshape(-1, 3) @ T_W_S[:3, :3].T
+    rays = (
+        np.stack([x_over_z, y_over_z, np.ones_like(x_over_z)], axis=-1).reshape(-1, 3)
+        @ T_W_S[:3, :3].T
+    )
     origin = T_W_S[:3, 3]
     tri = renderer._triangles_W
     e1, e2 = tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]
@@ -141,7 +154,8 @@ def reference_render(renderer: Renderer, intrinsics: Intrinsics, T_W_S, max_rang
         b1 = np.einsum("tk,ptk->pt", s, h) * inverse
         q = np.cross(s, e1)
         b2 = np.einsum("pk,tk->pt", rays, q) * inverse
-        z = np.einsum("tk,tk->t", e2, q)[None, :] * inverse  # the ray's t, which is the z-depth here
+        # the ray's t, which is the z-depth here
+        z = np.einsum("tk,tk->t", e2, q)[None, :] * inverse
     margin = np.minimum(np.minimum(b1, b2), 1 - b1 - b2)
     hit = np.isfinite(z) & (margin >= 0) & (z >= NEAR_M) & (z <= max_range_m)
     z = np.where(hit, z, np.inf)
@@ -155,26 +169,47 @@ def reference_render(renderer: Renderer, intrinsics: Intrinsics, T_W_S, max_rang
     with np.errstate(invalid="ignore"):  # inf - inf where nothing is hit
         tie_gap = z[pixels, second] - depth
     shape = (intrinsics.height, intrinsics.width)
-    return (np.where(found, depth, 0.0).reshape(shape), ids.reshape(shape), edge_margin.reshape(shape),
-            tie_gap.reshape(shape))
+    return (
+        np.where(found, depth, 0.0).reshape(shape),
+        ids.reshape(shape),
+        edge_margin.reshape(shape),
+        tie_gap.reshape(shape),
+    )
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.integers(1, 6).flatmap(lambda n: st.tuples(
-    st.lists(st.tuples(st.floats(-3, 3), st.floats(-3, 3), st.floats(-1, 2)), min_size=n, max_size=n),
-    st.lists(st.tuples(*[st.floats(0.05, 3)] * 3), min_size=n, max_size=n),
-    st.lists(st.floats(-3.2, 3.2), min_size=n, max_size=n))),
-    st.tuples(st.floats(-2, 2), st.floats(-2, 2), st.floats(0, 1.5)), st.floats(-3.2, 3.2), st.floats(-0.6, 0.6),
-    st.floats(1.0, 10.0))
-def test_the_rasteriser_sees_what_a_ray_through_each_pixel_centre_hits(boxes, position, yaw, pitch, max_range_m):
+@given(
+    st.integers(1, 6).flatmap(
+        lambda n: st.tuples(
+            st.lists(
+                st.tuples(st.floats(-3, 3), st.floats(-3, 3), st.floats(-1, 2)),
+                min_size=n,
+                max_size=n,
+            ),
+            st.lists(st.tuples(*[st.floats(0.05, 3)] * 3), min_size=n, max_size=n),
+            st.lists(st.floats(-3.2, 3.2), min_size=n, max_size=n),
+        )
+    ),
+    st.tuples(st.floats(-2, 2), st.floats(-2, 2), st.floats(0, 1.5)),
+    st.floats(-3.2, 3.2),
+    st.floats(-0.6, 0.6),
+    st.floats(1.0, 10.0),
+)
+def test_the_rasteriser_sees_what_a_ray_through_each_pixel_centre_hits(
+    boxes, position, yaw, pitch, max_range_m
+):
     centers, sizes, yaws = (np.array(a, dtype=np.float64) for a in boxes)
     triangles, box_of = boxes_to_triangles(centers, sizes, yaws)
     renderer = Renderer(triangles, box_of)
     T_W_S = looking(position, yaw, pitch)
     depth_m, ids = renderer.render(SMALL, T_W_S, max_range_m=max_range_m)
-    expected_depth, expected_ids, edge_margin, tie_gap = reference_render(renderer, SMALL, T_W_S, max_range_m)
+    expected_depth, expected_ids, edge_margin, tie_gap = reference_render(
+        renderer, SMALL, T_W_S, max_range_m
+    )
     # Pixel centres within rounding of a triangle's edge, or of the range, may go either way.
-    clear = ((edge_margin > 1e-6) | (edge_margin == np.inf)) & (np.abs(expected_depth - max_range_m) > 1e-6)
+    clear = ((edge_margin > 1e-6) | (edge_margin == np.inf)) & (
+        np.abs(expected_depth - max_range_m) > 1e-6
+    )
     clear &= ~((expected_ids == -1) & (ids != -1) & (depth_m > max_range_m - 1e-5))
     np.testing.assert_array_equal(ids[clear] == -1, expected_ids[clear] == -1)
     hit = clear & (expected_ids != -1)
@@ -194,11 +229,13 @@ def test_bad_geometry_is_refused_with_the_shapes():
 
 # ---------------------------------------------------------------- boxes
 
-boxes = st.integers(1, 5).flatmap(lambda n: st.tuples(
-    st.lists(st.tuples(*[st.floats(-20, 20)] * 3), min_size=n, max_size=n),
-    st.lists(st.tuples(*[st.floats(0.05, 5)] * 3), min_size=n, max_size=n),
-    st.lists(st.floats(-7, 7), min_size=n, max_size=n),
-))
+boxes = st.integers(1, 5).flatmap(
+    lambda n: st.tuples(
+        st.lists(st.tuples(*[st.floats(-20, 20)] * 3), min_size=n, max_size=n),
+        st.lists(st.tuples(*[st.floats(0.05, 5)] * 3), min_size=n, max_size=n),
+        st.lists(st.floats(-7, 7), min_size=n, max_size=n),
+    )
+)
 
 
 @settings(max_examples=50, deadline=None)
@@ -217,8 +254,9 @@ def test_boxes_are_closed_outward_wound_and_yawed(box_args):
         local = tris - centers[i]
         x, y = c * local[..., 0] + s * local[..., 1], -s * local[..., 0] + c * local[..., 1]
         local = np.stack([x, y, local[..., 2]], axis=-1)
-        np.testing.assert_allclose(np.abs(local), np.broadcast_to(sizes[i] / 2, local.shape),
-                                   atol=1e-4)
+        np.testing.assert_allclose(
+            np.abs(local), np.broadcast_to(sizes[i] / 2, local.shape), atol=1e-4
+        )
         # closed and consistently wound: every directed edge appears once, its reverse once
         corners = [tuple(np.sign(v).astype(int)) for v in local.reshape(-1, 3)]
         corners = np.array(corners).reshape(12, 3, 3)

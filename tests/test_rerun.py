@@ -1,4 +1,5 @@
-"""`tcsm rerun MAP`: a live map streamed to rerun from the delta stream, read back with rerun's API."""
+"""`tcsm rerun MAP`: a live map streamed to rerun from the delta stream, read back with rerun's
+API."""
 
 from __future__ import annotations
 
@@ -23,9 +24,26 @@ def test_the_live_map_grows_in_the_recording_as_frames_arrive(tmp_path):
             client.create_map("home", voxel_size_m=store_child.SETTINGS.voxel_size_m)
             client.register_labels("home", store_child.NAMES)
             client.post_frame("home", store_child.stream_frame(0))
-            follower = subprocess.Popen([sys.executable, "-m", "tcsm.schemas.cli", "rerun", "home", "--connect", endpoint,
-                                         "--save", str(out), "--for-s", "12", "--every-s", "0.2"],
-                                        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+            follower = subprocess.Popen(
+                [
+                    sys.executable,
+                    "-m",
+                    "tcsm.schemas.cli",
+                    "rerun",
+                    "home",
+                    "--connect",
+                    endpoint,
+                    "--save",
+                    str(out),
+                    "--for-s",
+                    "12",
+                    "--every-s",
+                    "0.2",
+                ],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.STDOUT,
+                text=True,
+            )
             # Frames arrive while it follows: once it has logged the map as it is (loading rerun and
             # connecting take a few seconds, more on a loaded machine).
             said_first = []

@@ -38,7 +38,12 @@ from tcsm.schemas.zenoh_config import zenoh_config
 BOX = (-1.0, -1.5, 2.5, 2.0)
 FLOOR_Z_M = -1.2
 EVERY = ("index", "label", "confidence", "hits", "last_seq")
-TYPES = ("nav_msgs/msg/OccupancyGrid", "sensor_msgs/msg/Image", "sensor_msgs/msg/CameraInfo", "tf2_msgs/msg/TFMessage")
+TYPES = (
+    "nav_msgs/msg/OccupancyGrid",
+    "sensor_msgs/msg/Image",
+    "sensor_msgs/msg/CameraInfo",
+    "tf2_msgs/msg/TFMessage",
+)
 
 
 @pytest.fixture(scope="module")
@@ -51,7 +56,9 @@ def router(tmp_path_factory):
     for top in TYPES:
         text, _ = store.generate_msgdef(top, ros_version=2)
         for part in text.split("=" * 80 + "\n"):
-            name, _, body = (part[5:].partition("\n") if part.startswith("MSG: ") else (top, "", part))
+            name, _, body = (
+                part[5:].partition("\n") if part.startswith("MSG: ") else (top, "", part)
+            )
             package, *_, message = name.split("/")
             path = messages / package / "msg" / f"{message}.msg"
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -65,7 +72,9 @@ def router(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
-    with LocalServer(tmp_path_factory.mktemp("rmw") / "tcsm.db", "--max-query-voxels", "1000000") as server:
+    with LocalServer(
+        tmp_path_factory.mktemp("rmw") / "tcsm.db", "--max-query-voxels", "1000000"
+    ) as server:
         yield server
 
 
@@ -81,13 +90,25 @@ def test_a_ros_2_subscriber_on_rmw_zenoh_receives_the_map(router, server):
         def on_map(msg) -> None:
             received.append(msg)
             arrived.set()
-        subscriber = sdk.ROS2Subscriber(topic="/map", msg_type=OCCUPANCY_GRID, callback=on_map, domain_id=0,
-                                        router_ip="127.0.0.1", router_port=port)
+
+        subscriber = sdk.ROS2Subscriber(
+            topic="/map",
+            msg_type=OCCUPANCY_GRID,
+            callback=on_map,
+            domain_id=0,
+            router_ip="127.0.0.1",
+            router_port=port,
+        )
         endpoint = f"tcp/127.0.0.1:{port}"
-        with zenoh.open(zenoh_config("client", connect=[endpoint], settings=SESSION_SETTINGS)) as session:
-            publisher = MapRosPublisher(session, client, "home", RosNames("rmw_zenoh"), box=BOX, floor_z_m=FLOOR_Z_M)
+        with zenoh.open(
+            zenoh_config("client", connect=[endpoint], settings=SESSION_SETTINGS)
+        ) as session:
+            publisher = MapRosPublisher(
+                session, client, "home", RosNames("rmw_zenoh"), box=BOX, floor_z_m=FLOOR_Z_M
+            )
             deadline = time.monotonic() + 30
-            while not arrived.is_set() and time.monotonic() < deadline:  # until the subscription has reached us
+            # until the subscription has reached us
+            while not arrived.is_set() and time.monotonic() < deadline:
                 publisher.publish_once()
                 arrived.wait(0.5)
             publisher.close()
@@ -96,8 +117,12 @@ def test_a_ros_2_subscriber_on_rmw_zenoh_receives_the_map(router, server):
         grid = received[-1]
         layers = client.layers("home", BOX, floor_z_m=FLOOR_Z_M)
         values = occupancy_values(grid)
-        assert np.array_equal(values == 0, np.asarray(layers["navigable"]) & ~np.asarray(layers["obstacle"])
-                              & ~np.asarray(layers["wall"]))
+        assert np.array_equal(
+            values == 0,
+            np.asarray(layers["navigable"])
+            & ~np.asarray(layers["obstacle"])
+            & ~np.asarray(layers["wall"]),
+        )
         assert (values == 100).sum() > 0 and grid.header.frame_id == "map"
 
 
@@ -113,32 +138,84 @@ def test_a_ros_2_robot_on_rmw_zenoh_posts_its_frames_through_the_bridge(router, 
             client.register_labels(map_id, rs.CLASS_NAMES)
         for frame in rs.direct_frames(frames, labelled=True):
             client.post_frame("direct", frame)
-        command = [sys.executable, "-m", "tcsm.schemas.cli", "bridge", "ros2", "--ros-middleware", "rmw_zenoh",
-                   "--map", "robot", "--server", server.url, "--connect", endpoint, "--agent-id", "bot1",
-                   "--depth", rs.DEPTH_TOPIC, "--camera-info", rs.INFO_TOPIC, "--labels", rs.LABELS_TOPIC,
-                   "--confidence", rs.CONFIDENCE_TOPIC, "--label-map", str(label_map), "--duration-s", "120"]
-        bridge = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        command = [
+            sys.executable,
+            "-m",
+            "tcsm.schemas.cli",
+            "bridge",
+            "ros2",
+            "--ros-middleware",
+            "rmw_zenoh",
+            "--map",
+            "robot",
+            "--server",
+            server.url,
+            "--connect",
+            endpoint,
+            "--agent-id",
+            "bot1",
+            "--depth",
+            rs.DEPTH_TOPIC,
+            "--camera-info",
+            rs.INFO_TOPIC,
+            "--labels",
+            rs.LABELS_TOPIC,
+            "--confidence",
+            rs.CONFIDENCE_TOPIC,
+            "--label-map",
+            str(label_map),
+            "--duration-s",
+            "120",
+        ]
+        bridge = subprocess.Popen(
+            command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        )
         try:
             assert bridge.stdout.readline().startswith("tcsm bridge ros2: "), bridge.stderr.read()
             messages = rs.sample_messages(frames, labelled=True)
-            publishers = {topic: sdk.ROS2Publisher(topic=topic, msg_type=msgtype, domain_id=0, router_ip="127.0.0.1",
-                                                   router_port=port)
-                          for topic, msgtype in {(m[0], m[1]) for m in messages}}
-            for p in publishers.values():  # the SDK's publishers are zenoh publishers: wait for the bridge's match
-                wait_until(lambda p=p: p.pub.matching_status.matching or bridge.poll() is not None, 30,
-                           "the bridge subscribed")
-            # Frame by frame, the next once the map has the last (the SDK's publishers are rmw_zenoh's
-            # reliable keep-last ones; on this loaded machine one sample in a few hundred has not
-            # arrived, so a frame the map lacks after 5 s is sent again, as a robot streams on).
+            publishers = {
+                topic: sdk.ROS2Publisher(
+                    topic=topic,
+                    msg_type=msgtype,
+                    domain_id=0,
+                    router_ip="127.0.0.1",
+                    router_port=port,
+                )
+                for topic, msgtype in {(m[0], m[1]) for m in messages}
+            }
+            # the SDK's publishers are zenoh publishers: wait for the bridge's match
+            for p in publishers.values():
+                wait_until(
+                    lambda p=p: p.pub.matching_status.matching or bridge.poll() is not None,
+                    30,
+                    "the bridge subscribed",
+                )
+            # Frame by frame, the next once the map has the last (the SDK's publishers are
+            # rmw_zenoh's reliable keep-last ones; on this loaded machine one sample in a few
+            # hundred has not arrived, so a frame the map lacks after 5 s is sent again, as a robot
+            # streams on).
             static, *rest = messages
-            by_frame = [[m for m in rest if m[2] // rs.FRAME_PERIOD_NS == f.stamp_ns // rs.FRAME_PERIOD_NS
-                         or (m[0] == "/tf" and abs(m[2] - f.stamp_ns) <= rs.TF_OFFSET_NS)] for f in frames]
+            by_frame = [
+                [
+                    m
+                    for m in rest
+                    if m[2] // rs.FRAME_PERIOD_NS == f.stamp_ns // rs.FRAME_PERIOD_NS
+                    or (m[0] == "/tf" and abs(m[2] - f.stamp_ns) <= rs.TF_OFFSET_NS)
+                ]
+                for f in frames
+            ]
 
             def send(batch) -> None:
                 for topic, _, _, msg in sorted(batch, key=lambda m: m[2]):
                     time.sleep(0.02)
-                    publishers[topic].publish(**{f: getattr(msg, f) for f in msg.__dataclass_fields__
-                                                 if f != "__msgtype__" and not f.isupper()})
+                    publishers[topic].publish(
+                        **{
+                            f: getattr(msg, f)
+                            for f in msg.__dataclass_fields__
+                            if f != "__msgtype__" and not f.isupper()
+                        }
+                    )
+
             send([static])
             for k, batch in enumerate(by_frame, start=1):
                 for _attempt in range(3):

@@ -35,33 +35,53 @@ INTRINSICS = Intrinsics(fx=4.0, fy=4.0, cx=1.5, cy=1.0, width=4, height=3)
 
 def frame(**overrides):
     fields = dict(
-        depth=np.full((3, 4), 2.0, np.float32), labels=np.zeros((3, 4), np.uint16),
-        confidences=np.full((3, 4), 0.5, np.float32), intrinsics=INTRINSICS, T_W_S=np.eye(4),
-        agent_id="robot-1", agent_seq=0, stamp_s=1.5,
+        depth=np.full((3, 4), 2.0, np.float32),
+        labels=np.zeros((3, 4), np.uint16),
+        confidences=np.full((3, 4), 0.5, np.float32),
+        intrinsics=INTRINSICS,
+        T_W_S=np.eye(4),
+        agent_id="robot-1",
+        agent_seq=0,
+        stamp_s=1.5,
     )
     fields.update(overrides)
     return Frame(**fields)
 
 
-@pytest.mark.parametrize(("overrides", "message"), [
-    ({"labels": np.zeros((3, 5), np.uint16)}, r"labels has shape \(3, 5\) but the intrinsics say \(height, width\) = \(3, 4\)"),
-    ({"depth": np.ones((3, 4), np.float64)}, "depth must have dtype float32 or uint16, got float64"),
-    ({"labels": np.zeros((3, 4), np.int32)}, "labels must have dtype uint16, got int32"),
-    ({"confidences": np.full((3, 4), 1.5, np.float32)}, r"confidences must be in \[0, 1\].*row 0, col 0.* 1.5"),
-    ({"confidences": np.full((3, 4), np.nan, np.float32)}, r"confidences must be in \[0, 1\]"),
-    ({"confidences": np.ones((3, 4), np.float16)}, "confidences must have dtype float32 or uint8"),
-    ({"T_W_S": np.full((4, 4), np.nan)}, "T_W_S has a non-finite number"),
-    ({"T_W_S": np.diag([1.0, 1.0, 1.1, 1.0])}, "rotation is not orthonormal"),
-    ({"T_W_S": np.diag([1.0, 1.0, -1.0, 1.0])}, "reflection"),
-    ({"T_W_S": np.eye(3)}, "4x4"),
-    ({"T_W_S": ([0, 0, np.inf], [0, 0, 0, 1])}, "translation has a non-finite number"),
-    ({"T_W_S": ([0, 0, 0], [0, 0, 0, 2])}, "unit norm"),
-    ({"agent_id": "robot/1"}, "agent_id must be"),
-    ({"agent_seq": -1}, "agent_seq must be an integer in \\[0, "),
-    ({"stamp_s": math.nan}, "stamp_s must be a finite number"),
-    ({"min_depth_m": 3.0, "max_depth_m": 2.0}, "must not exceed max_depth_m"),
-    ({"depth": [[1.0]]}, "depth must be a numpy array"),
-])
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        (
+            {"labels": np.zeros((3, 5), np.uint16)},
+            r"labels has shape \(3, 5\) but the intrinsics say \(height, width\) = \(3, 4\)",
+        ),
+        (
+            {"depth": np.ones((3, 4), np.float64)},
+            "depth must have dtype float32 or uint16, got float64",
+        ),
+        ({"labels": np.zeros((3, 4), np.int32)}, "labels must have dtype uint16, got int32"),
+        (
+            {"confidences": np.full((3, 4), 1.5, np.float32)},
+            r"confidences must be in \[0, 1\].*row 0, col 0.* 1.5",
+        ),
+        ({"confidences": np.full((3, 4), np.nan, np.float32)}, r"confidences must be in \[0, 1\]"),
+        (
+            {"confidences": np.ones((3, 4), np.float16)},
+            "confidences must have dtype float32 or uint8",
+        ),
+        ({"T_W_S": np.full((4, 4), np.nan)}, "T_W_S has a non-finite number"),
+        ({"T_W_S": np.diag([1.0, 1.0, 1.1, 1.0])}, "rotation is not orthonormal"),
+        ({"T_W_S": np.diag([1.0, 1.0, -1.0, 1.0])}, "reflection"),
+        ({"T_W_S": np.eye(3)}, "4x4"),
+        ({"T_W_S": ([0, 0, np.inf], [0, 0, 0, 1])}, "translation has a non-finite number"),
+        ({"T_W_S": ([0, 0, 0], [0, 0, 0, 2])}, "unit norm"),
+        ({"agent_id": "robot/1"}, "agent_id must be"),
+        ({"agent_seq": -1}, "agent_seq must be an integer in \\[0, "),
+        ({"stamp_s": math.nan}, "stamp_s must be a finite number"),
+        ({"min_depth_m": 3.0, "max_depth_m": 2.0}, "must not exceed max_depth_m"),
+        ({"depth": [[1.0]]}, "depth must be a numpy array"),
+    ],
+)
 def test_bad_frames_say_what_is_wrong(overrides, message):
     with pytest.raises(ObservationError, match=message):
         frame(**overrides)
@@ -74,13 +94,17 @@ def test_good_frames_accept_every_documented_dtype():
 
 
 def test_invalid_depths_are_invalid_pixels_not_errors():
-    depth = np.array([[np.nan, np.inf, 0.0, 0.05], [20.0, -1.0, 0.1, 10.0], [2.0, 2.0, 2.0, 2.0]],
-                     dtype=np.float32)
+    depth = np.array(
+        [[np.nan, np.inf, 0.0, 0.05], [20.0, -1.0, 0.1, 10.0], [2.0, 2.0, 2.0, 2.0]],
+        dtype=np.float32,
+    )
     f = frame(depth=depth)
     assert f.valid_mask().tolist() == [[False] * 4, [False, False, True, True], [True] * 4]
 
 
-@pytest.mark.parametrize("bad", [{"fx": 0.0}, {"fx": math.nan}, {"width": 0}, {"height": 2.5}, {"cy": math.inf}])
+@pytest.mark.parametrize(
+    "bad", [{"fx": 0.0}, {"fx": math.nan}, {"width": 0}, {"height": 2.5}, {"cy": math.inf}]
+)
 def test_bad_intrinsics_are_refused(bad):
     fields = dict(fx=1.0, fy=1.0, cx=0.0, cy=0.0, width=2, height=2)
     fields.update(bad)
@@ -94,8 +118,10 @@ def test_from_hfov_matches_the_pinhole_model():
     assert 2 * math.degrees(math.atan((640 / 2) / k.fx)) == pytest.approx(79.0)
 
 
-@given(st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1),
-       st.lists(st.floats(-1e4, 1e4), min_size=3, max_size=3))
+@given(
+    st.lists(st.floats(-1, 1), min_size=4, max_size=4).filter(lambda q: np.linalg.norm(q) > 0.1),
+    st.lists(st.floats(-1e4, 1e4), min_size=3, max_size=3),
+)
 def test_translation_quaternion_equals_the_matrix(q, t):
     q = np.array(q) / np.linalg.norm(q)
     T = validate_pose((t, q))
@@ -121,8 +147,10 @@ def test_backprojection_uses_pixel_centres_in_row_major_order():
     assert points_W.reshape(-1, 3)[7].tolist() == points_W[1, 3].tolist()
 
 
-@given(st.lists(st.floats(-10_000.0, 10_000.0), min_size=3, max_size=3),
-       st.sampled_from([0.01, 0.02, 0.05, 0.1]))
+@given(
+    st.lists(st.floats(-10_000.0, 10_000.0), min_size=3, max_size=3),
+    st.sampled_from([0.01, 0.02, 0.05, 0.1]),
+)
 def test_voxel_index_floors_far_and_negative_coordinates(point, voxel_size_m):
     index = voxel_index(np.array([point]), voxel_size_m)[0]
     assert index.tolist() == [math.floor(x / voxel_size_m) for x in point]
@@ -131,7 +159,9 @@ def test_voxel_index_floors_far_and_negative_coordinates(point, voxel_size_m):
 
 
 def test_keys_cover_the_whole_range_and_refuse_beyond():
-    corners = np.array([[MIN_VOXEL_COORD] * 3, [MAX_VOXEL_COORD] * 3, [0, -1, MAX_VOXEL_COORD]], np.int32)
+    corners = np.array(
+        [[MIN_VOXEL_COORD] * 3, [MAX_VOXEL_COORD] * 3, [0, -1, MAX_VOXEL_COORD]], np.int32
+    )
     assert unpack_keys(pack_keys(corners)).tolist() == corners.tolist()
     assert len(set(pack_keys(corners).tolist())) == 3
     with pytest.raises(ValueError, match="outside the map's range"):
@@ -144,14 +174,23 @@ def test_voxel_observation_groups_pixels_per_voxel_and_class():
     T = np.eye(4)
     T[:3, 3] = [50.0, 50.0, 0.0]
     f = frame(labels=labels, confidences=confidences, T_W_S=T)
-    obs = VoxelObservation.from_frame(f, voxel_size_m=100.0, gamma=0.5)  # all pixels in voxel (0, 0, 0)
+    # all pixels in voxel (0, 0, 0)
+    obs = VoxelObservation.from_frame(f, voxel_size_m=100.0, gamma=0.5)
     assert obs.voxel_index.tolist() == [[0, 0, 0]] * 3
-    rows = {int(s): (int(n), first, rest) for s, n, first, rest in
-            zip(obs.class_id, obs.n, obs.first_confidence, obs.rest_weighted, strict=True)}
+    rows = {
+        int(s): (int(n), first, rest)
+        for s, n, first, rest in zip(
+            obs.class_id, obs.n, obs.first_confidence, obs.rest_weighted, strict=True
+        )
+    }
     # class 1: pixels in row-major order 0.2, 0.4, 0.2, 0.4, 0.2, 0.4 (n = 6)
     c = [0.2, 0.4] * 3
     expected_rest = sum(0.5 * 0.5 ** (6 - i) * c[i - 1] for i in range(2, 7))
-    assert rows[1][0] == 6 and rows[1][1] == pytest.approx(0.2) and rows[1][2] == pytest.approx(expected_rest)
+    assert (
+        rows[1][0] == 6
+        and rows[1][1] == pytest.approx(0.2)
+        and rows[1][2] == pytest.approx(expected_rest)
+    )
     assert rows[2][0] == 3 and rows[UNLABELED][0] == 3
     assert obs.class_id.tolist() == [1, 2, UNLABELED]  # order of each group's first pixel
 
@@ -160,11 +199,17 @@ def test_an_id_is_the_whole_string():
     from tcsm.schemas.api import check_id
     from tcsm.schemas.ids import is_valid_id
 
-    assert is_valid_id("robot-1.a_b") and is_valid_id("x" * 128) and is_valid_id("...") and is_valid_id(".a")
+    assert (
+        is_valid_id("robot-1.a_b")
+        and is_valid_id("x" * 128)
+        and is_valid_id("...")
+        and is_valid_id(".a")
+    )
     for bad in ("robot-1\n", "home\n", "", "x" * 129, "a b", "a/b", None, 7, ".", "..", "..\n"):
         assert not is_valid_id(bad), bad
     # the OpenAPI pattern (ECMA: a lookahead too) says the same
     from tcsm.schemas.ids import ID_PATTERN
+
     for value in ("robot-1.a_b", "...", ".", "..", "a/b"):
         assert bool(re.fullmatch(ID_PATTERN, value)) == is_valid_id(value), value
     newline_id = "home\n"
@@ -176,9 +221,22 @@ def test_an_id_is_the_whole_string():
 
 def test_voxel_observation_validation():
     good = VoxelObservation.from_frame(frame(), voxel_size_m=0.05)
-    fields = {name: getattr(good, name) for name in
-              ("voxel_index", "class_id", "n", "first_confidence", "rest_weighted", "voxel_size_m", "rule",
-               "gamma", "agent_id", "agent_seq", "stamp_s")}
+    fields = {
+        name: getattr(good, name)
+        for name in (
+            "voxel_index",
+            "class_id",
+            "n",
+            "first_confidence",
+            "rest_weighted",
+            "voxel_size_m",
+            "rule",
+            "gamma",
+            "agent_id",
+            "agent_seq",
+            "stamp_s",
+        )
+    }
     with pytest.raises(ObservationError, match="rule must be one of weighted, replace"):
         VoxelObservation(**{**fields, "rule": "bayes"})
     with pytest.raises(ObservationError, match=r"gamma must be in \(0, 1\]"):
@@ -206,9 +264,11 @@ def test_voxel_observation_validation():
 
 @pytest.mark.parametrize("codec", ["msgpack", "json"])
 def test_observations_round_trip_through_the_wire(codec):
-    f = frame(depth=np.arange(12, dtype=np.uint16).reshape(3, 4) * 500,
-              labels=np.arange(12, dtype=np.uint16).reshape(3, 4),
-              confidences=np.arange(12, dtype=np.uint8).reshape(3, 4))
+    f = frame(
+        depth=np.arange(12, dtype=np.uint16).reshape(3, 4) * 500,
+        labels=np.arange(12, dtype=np.uint16).reshape(3, 4),
+        confidences=np.arange(12, dtype=np.uint8).reshape(3, 4),
+    )
     obs = VoxelObservation.from_frame(f, voxel_size_m=0.05)
     for original in (f, obs):
         if codec == "msgpack":
@@ -218,7 +278,10 @@ def test_observations_round_trip_through_the_wire(codec):
         assert type(decoded) is type(original)
         for name, value in vars(original).items():
             if isinstance(value, np.ndarray):
-                assert np.array_equal(getattr(decoded, name), value) and getattr(decoded, name).dtype == value.dtype
+                assert (
+                    np.array_equal(getattr(decoded, name), value)
+                    and getattr(decoded, name).dtype == value.dtype
+                )
             elif name != "intrinsics":
                 assert getattr(decoded, name) == value, name
     assert observation_from_wire(unpackb(packb(f.to_wire()))).intrinsics == f.intrinsics
@@ -236,7 +299,9 @@ def test_wire_errors_name_the_field():
     with pytest.raises(ObservationError, match="depth"):
         observation_from_wire(truncated)
     with pytest.raises(ObservationError, match="quaternion"):
-        observation_from_wire({**tree, "T_W_S": {"translation": [0, 0, 0], "quaternion_xyzw": [0, 0, 0, 3]}})
+        observation_from_wire(
+            {**tree, "T_W_S": {"translation": [0, 0, 0], "quaternion_xyzw": [0, 0, 0, 3]}}
+        )
 
 
 def test_a_weighted_sum_an_ulp_over_one_is_still_a_valid_voxel_observation():
@@ -245,29 +310,50 @@ def test_a_weighted_sum_an_ulp_over_one_is_still_a_valid_voxel_observation():
     from tcsm.schemas import VoxelObservation
 
     def observation(rest):
-        return VoxelObservation(np.zeros((1, 3), np.int32), np.zeros(1, np.uint16), np.full(1, 400, np.uint32),
-                                np.ones(1), np.array([rest]), 0.05, "weighted", 0.2, "robot-1", 0)
+        return VoxelObservation(
+            np.zeros((1, 3), np.int32),
+            np.zeros(1, np.uint16),
+            np.full(1, 400, np.uint32),
+            np.ones(1),
+            np.array([rest]),
+            0.05,
+            "weighted",
+            0.2,
+            "robot-1",
+            0,
+        )
+
     assert observation(1.0 + 2e-16).rest_weighted[0] > 1.0
     with pytest.raises(ObservationError, match="rest_weighted must be in"):
         observation(1.01)
 
 
-UNIT_QUATERNIONS = st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4).filter(
-    lambda q: np.linalg.norm(q) > 0.1).map(lambda q: np.asarray(q) / np.linalg.norm(q))
+UNIT_QUATERNIONS = (
+    st.lists(st.floats(-1.0, 1.0), min_size=4, max_size=4)
+    .filter(lambda q: np.linalg.norm(q) > 0.1)
+    .map(lambda q: np.asarray(q) / np.linalg.norm(q))
+)
 
 
-@given(q=UNIT_QUATERNIONS, noise=st.lists(st.floats(-1.0, 1.0), min_size=9, max_size=9),
-       size=st.sampled_from([0.0, 1e-6, 1e-4, 3.7e-4, 1e-3]), translation=st.lists(st.floats(-50, 50), min_size=3,
-                                                                                   max_size=3))
+@given(
+    q=UNIT_QUATERNIONS,
+    noise=st.lists(st.floats(-1.0, 1.0), min_size=9, max_size=9),
+    size=st.sampled_from([0.0, 1e-6, 1e-4, 3.7e-4, 1e-3]),
+    translation=st.lists(st.floats(-50, 50), min_size=3, max_size=3),
+)
 def test_a_real_trajectorys_rotation_is_taken_as_the_nearest_rotation(q, noise, size, translation):
     rotation = quaternion_to_rotation(q)
     T = np.eye(4)
-    T[:3, :3] = rotation + size * np.asarray(noise).reshape(3, 3)  # what rounding and tracking leave
+    # what rounding and tracking leave
+    T[:3, :3] = rotation + size * np.asarray(noise).reshape(3, 3)
     T[:3, 3] = translation
     pose = validate_pose(T)
     R = pose[:3, :3]
-    assert np.abs(R.T @ R - np.eye(3)).max() <= 1e-12 and np.linalg.det(R) == pytest.approx(1.0, abs=1e-11)
-    assert np.abs(R - rotation).max() <= 6 * size + 1e-12  # the nearest rotation: no farther than the noise
+    assert np.abs(R.T @ R - np.eye(3)).max() <= 1e-12 and np.linalg.det(R) == pytest.approx(
+        1.0, abs=1e-11
+    )
+    # the nearest rotation: no farther than the noise
+    assert np.abs(R - rotation).max() <= 6 * size + 1e-12
     assert np.array_equal(pose[:3, 3], T[:3, 3]) and np.array_equal(pose[3], [0, 0, 0, 1])
 
 

@@ -20,16 +20,27 @@ def random_map(max_classes: int, seed: int = 0, frames: int = 4) -> SemanticMap:
     rng = np.random.default_rng(seed)
     height, width = 30, 40
     # every label kept: each pixel's depth is drawn alone, an edge nearly everywhere
-    semantic_map = SemanticMap(voxel_size_m=0.1, max_classes=max_classes, depth_edge_ratio=0.0, initial_voxels=64)
+    semantic_map = SemanticMap(
+        voxel_size_m=0.1, max_classes=max_classes, depth_edge_ratio=0.0, initial_voxels=64
+    )
     for agent_seq in range(frames):
         T = np.eye(4)
         T[:3, 3] = rng.uniform(-3, 3, 3)
-        labels = rng.choice(np.array([0, 1, 2, 3, 4, 5, 9, 300, UNLABELED], np.uint16), (height, width))
-        semantic_map.integrate(Frame(
-            depth=rng.uniform(0.3, 4.0, (height, width)).astype(np.float32), labels=labels,
-            confidences=rng.random((height, width), dtype=np.float32),
-            intrinsics=Intrinsics.from_hfov(width, height, 79.0), T_W_S=T, agent_id="a", agent_seq=agent_seq,
-            stamp_s=0.0))
+        labels = rng.choice(
+            np.array([0, 1, 2, 3, 4, 5, 9, 300, UNLABELED], np.uint16), (height, width)
+        )
+        semantic_map.integrate(
+            Frame(
+                depth=rng.uniform(0.3, 4.0, (height, width)).astype(np.float32),
+                labels=labels,
+                confidences=rng.random((height, width), dtype=np.float32),
+                intrinsics=Intrinsics.from_hfov(width, height, 79.0),
+                T_W_S=T,
+                agent_id="a",
+                agent_seq=agent_seq,
+                stamp_s=0.0,
+            )
+        )
     return semantic_map
 
 
@@ -38,7 +49,12 @@ def assert_same_voxels(a: SemanticMap, b: SemanticMap) -> None:
     state = a.voxel_state()
     for index in state.index.tolist():
         x, y = a.voxel_by_index(index), b.voxel_by_index(index)
-        assert (x.classes, x.hits, x.last_seq, x.label) == (y.classes, y.hits, y.last_seq, y.label), index
+        assert (x.classes, x.hits, x.last_seq, x.label) == (
+            y.classes,
+            y.hits,
+            y.last_seq,
+            y.label,
+        ), index
     assert a.counts().per_class == b.counts().per_class
 
 
@@ -53,7 +69,13 @@ def test_blocks_round_trip_exactly(max_classes):
     loaded.load_voxel_state(concatenate(states, max_classes))
     assert_same_voxels(original, loaded)
     if max_classes == 8:
-        assert max(len(original.voxel_by_index(i).classes) for i in original.voxel_state().index.tolist()) > 2
+        assert (
+            max(
+                len(original.voxel_by_index(i).classes)
+                for i in original.voxel_state().index.tolist()
+            )
+            > 2
+        )
 
 
 def test_voxel_state_of_some_blocks_holds_exactly_their_voxels():
@@ -63,7 +85,10 @@ def test_voxel_state_of_some_blocks_holds_exactly_their_voxels():
     state = semantic_map.voxel_state(chosen)
     assert {tuple(b) for b in (state.index >> 3).tolist()} == {tuple(b) for b in chosen.tolist()}
     everything = semantic_map.voxel_state()
-    in_chosen = np.isin((everything.index >> 3) @ np.array([1 << 40, 1 << 20, 1]), chosen @ np.array([1 << 40, 1 << 20, 1]))
+    in_chosen = np.isin(
+        (everything.index >> 3) @ np.array([1 << 40, 1 << 20, 1]),
+        chosen @ np.array([1 << 40, 1 << 20, 1]),
+    )
     assert len(state) == int(in_chosen.sum())
 
 
@@ -77,7 +102,9 @@ def test_loading_over_existing_voxels_replaces_their_state():
 
 def test_corrupt_payloads_raise_payload_error():
     payloads = list(encode_blocks(random_map(8).voxel_state()))
-    block, payload, _ = next(p for p in payloads if (decode_block(p[0], p[1], 8).classes[:, 1] != UNLABELED).any())
+    block, payload, _ = next(
+        p for p in payloads if (decode_block(p[0], p[1], 8).classes[:, 1] != UNLABELED).any()
+    )
     with pytest.raises(PayloadError, match="format version 9"):
         decode_block(block, bytes([9]) + payload[1:], 8)
     with pytest.raises(PayloadError, match="corrupt or truncated"):
@@ -106,13 +133,17 @@ def test_corrupt_payloads_among_many_raise_the_payload_error_of_that_block():
     import zlib
 
     payloads = [(b, p) for b, p, _ in encode_blocks(random_map(8).voxel_state())]
-    block, payload = next((b, p) for b, p in payloads if (decode_block(b, p, 8).classes[:, 1] != UNLABELED).any())
+    block, payload = next(
+        (b, p) for b, p in payloads if (decode_block(b, p, 8).classes[:, 1] != UNLABELED).any()
+    )
     raw = zlib.decompress(payload[1:])
-    for damaged, match in ((bytes([9]) + payload[1:], "format version 9"),
-                           (payload[:-5], "corrupt or truncated"),
-                           (payload[:1] + b"not zlib at all", "corrupt or truncated"),
-                           (payload[:1] + zlib.compress(raw[:-3]), "corrupt or truncated"),
-                           (payload[:1] + zlib.compress(raw + b"xx"), "trailing bytes")):
+    for damaged, match in (
+        (bytes([9]) + payload[1:], "format version 9"),
+        (payload[:-5], "corrupt or truncated"),
+        (payload[:1] + b"not zlib at all", "corrupt or truncated"),
+        (payload[:1] + zlib.compress(raw[:-3]), "corrupt or truncated"),
+        (payload[:1] + zlib.compress(raw + b"xx"), "trailing bytes"),
+    ):
         with pytest.raises(PayloadError, match=match) as refused:
             decode_blocks(payloads[:3] + [(block, damaged)] + payloads[3:], 8)
         assert str(tuple(block)) in str(refused.value) or "format version" in str(refused.value)

@@ -46,7 +46,10 @@ def fresh_store(db_path):
 
 def state_arrays(semantic_map: SemanticMap) -> dict:
     state = semantic_map.voxel_state()
-    return {name: getattr(state, name) for name in ("index", "hits", "last_seq", "classes", "confidences")}
+    return {
+        name: getattr(state, name)
+        for name in ("index", "hits", "last_seq", "classes", "confidences")
+    }
 
 
 def assert_same_state(a: dict, b: dict) -> None:
@@ -68,12 +71,15 @@ def test_checkpoint_then_a_fresh_process_loads_identical_voxels(fresh_store, db_
     for suffix in ("", "-wal"):
         shutil.copy(f"{db_path}{suffix}", crashed / f"tcsm.db{suffix}")
     fresh_store.close()
-    code = ("import sys, numpy as np; from tcsm.server.store import Store; s = Store(sys.argv[1]); "
-            "st = s.read('home', lambda m: m.voxel_state()); "
-            "np.savez(sys.argv[2], seq=s.read('home', lambda m: m.seq), "
-            "checkpoint_seq=s.checkpoint_seq('home'), **{k: getattr(st, k) for k in "
-            "('index', 'hits', 'last_seq', 'classes', 'confidences')}); s.close()")
-    for path, checkpoint_seq in ((crashed / "tcsm.db", 30), (db_path, 40)):  # a replayed tail; closed cleanly
+    code = (
+        "import sys, numpy as np; from tcsm.server.store import Store; s = Store(sys.argv[1]); "
+        "st = s.read('home', lambda m: m.voxel_state()); "
+        "np.savez(sys.argv[2], seq=s.read('home', lambda m: m.seq), "
+        "checkpoint_seq=s.checkpoint_seq('home'), **{k: getattr(st, k) for k in "
+        "('index', 'hits', 'last_seq', 'classes', 'confidences')}); s.close()"
+    )
+    # a replayed tail; closed cleanly
+    for path, checkpoint_seq in ((crashed / "tcsm.db", 30), (db_path, 40)):
         dump = tmp_path / "loaded.npz"
         subprocess.run([sys.executable, "-c", code, str(path), str(dump)], check=True, timeout=120)
         loaded = dict(np.load(dump))
@@ -135,13 +141,29 @@ def test_bad_observations_fail_alone(fresh_store):
 def test_a_database_from_a_newer_tcsm_is_refused(db_path):
     Store(db_path).close()
     with sqlite3.connect(db_path) as connection:
-        connection.execute("INSERT INTO _sqlite_migrations (migration_set, name, applied_at) "
-                           "VALUES ('tcsm', 'm999_from_the_future', '2030-01-01')")
+        connection.execute(
+            "INSERT INTO _sqlite_migrations (migration_set, name, applied_at) "
+            "VALUES ('tcsm', 'm999_from_the_future', '2030-01-01')"
+        )
     with pytest.raises(StoreError, match="newer tcsm.*m999_from_the_future"):
         Store(db_path)
     # tcsm serve says so in one line, and exits with status 1: no traceback.
-    served = subprocess.run([sys.executable, "-m", "tcsm.schemas.cli", "serve", "--db", str(db_path), "--no-zenoh",
-                             "--port", "1"], capture_output=True, text=True, timeout=60)
+    served = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "tcsm.schemas.cli",
+            "serve",
+            "--db",
+            str(db_path),
+            "--no-zenoh",
+            "--port",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert served.returncode == 1, served.stderr
     assert served.stderr.startswith("tcsm serve: ") and "newer tcsm" in served.stderr
     assert "Traceback" not in served.stderr and len(served.stderr.strip().splitlines()) == 1
@@ -173,15 +195,17 @@ def test_kill_9_at_random_moments_keeps_every_acknowledged_observation(db_path, 
     acked: dict[int, int] = {}
     kills = 0
     for _ in range(11):
-        acks, killed = store_child.run_child(db_path, 400, kill_after_acks=rng.randint(1, 20), rng=rng,
-                                             free_space=free_space)
+        acks, killed = store_child.run_child(
+            db_path, 400, kill_after_acks=rng.randint(1, 20), rng=rng, free_space=free_space
+        )
         kills += killed
         for i, seq in acks:
             assert acked.setdefault(i, seq) == seq, "an observation changed seq across a restart"
     assert kills == 11
     assert store_child.check_store_after_crashes(db_path, acked) >= max(acked) + 1
-    acks, killed = store_child.run_child(db_path, 400, kill_after_acks=None, rng=rng,
-                                         free_space=free_space)  # finishes cleanly
+    acks, killed = store_child.run_child(
+        db_path, 400, kill_after_acks=None, rng=rng, free_space=free_space
+    )  # finishes cleanly
     for i, seq in acks:
         assert acked.setdefault(i, seq) == seq
     assert not killed and store_child.check_store_after_crashes(db_path, acked) == 400
@@ -189,8 +213,13 @@ def test_kill_9_at_random_moments_keeps_every_acknowledged_observation(db_path, 
 
 def test_the_soak_script_reports_an_intact_store(tmp_path):
     script = Path(__file__).resolve().parent.parent / "scripts" / "soak_store.py"
-    result = subprocess.run([sys.executable, str(script), "--kills", "3", "--db", str(tmp_path / "soak.db")],
-                            capture_output=True, text=True, timeout=300, check=False)
+    result = subprocess.run(
+        [sys.executable, str(script), "--kills", "3", "--db", str(tmp_path / "soak.db")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=False,
+    )
     assert result.returncode == 0, result.stderr
     report = json.loads(result.stdout.strip().splitlines()[-1])
     assert report["kills"] == 3 and report["integrity"] == "ok" and report["acknowledged"] > 0
@@ -204,14 +233,20 @@ def test_an_agents_pose_comes_from_its_frames_and_survives_a_restart(fresh_store
     assert agent.agent_id == "robot-1" and agent.observations == 3
     assert np.allclose(agent.T_W_S, frames[-1].T_W_S) and agent.pose_stamp_s == frames[-1].stamp_s
     assert np.allclose(list(agent.trail_W), [f.T_W_S[:3, 3] for f in frames])
-    fresh_store.close()  # a restart: the pose was logged with the observation (no checkpoint needed)
+    # a restart: the pose was logged with the observation (no checkpoint needed)
+    fresh_store.close()
     with sqlite3.connect(db_path) as connection:
-        (pose,) = connection.execute("SELECT pose FROM agents WHERE agent_id = 'robot-1'").fetchone()
+        (pose,) = connection.execute(
+            "SELECT pose FROM agents WHERE agent_id = 'robot-1'"
+        ).fetchone()
     assert np.allclose(json.loads(pose), frames[-1].T_W_S)
     with Store(db_path) as reopened:
         (again,) = reopened.agents("home")
-        assert np.allclose(again.T_W_S, frames[-1].T_W_S) and again.pose_stamp_s == frames[-1].stamp_s
-        # and its trail, which the dashboard and Foxglove draw: written with the poses as the store closed
+        assert (
+            np.allclose(again.T_W_S, frames[-1].T_W_S) and again.pose_stamp_s == frames[-1].stamp_s
+        )
+        # and its trail, which the dashboard and Foxglove draw: written with the poses as the store
+        # closed
         assert np.allclose(list(again.trail_W), [f.T_W_S[:3, 3] for f in frames])
 
 
@@ -224,7 +259,9 @@ def test_a_voxel_observation_without_a_pose_keeps_the_agents_last_one(fresh_stor
     assert agent.observations == 2 and np.allclose(agent.T_W_S, frame.T_W_S)
 
 
-def test_a_failure_to_apply_after_the_commit_is_reported_and_the_map_reloaded(fresh_store, monkeypatch):
+def test_a_failure_to_apply_after_the_commit_is_reported_and_the_map_reloaded(
+    fresh_store, monkeypatch
+):
     # Validation before the commit leaves nothing that can fail to apply but the machine itself
     # (memory): inject that failure into one integrate call of the map in memory.
     fresh_store.ingest("home", store_child.stream_frame(0))
@@ -232,21 +269,29 @@ def test_a_failure_to_apply_after_the_commit_is_reported_and_the_map_reloaded(fr
 
     def out_of_memory(*args, **kwargs):
         raise MemoryError("injected")
+
     monkeypatch.setattr(semantic_map, "integrate", out_of_memory)
-    with pytest.raises(StoreError, match=r"seq 2 of map 'home' was logged but applying it failed.*reloaded"):
+    with pytest.raises(
+        StoreError, match=r"seq 2 of map 'home' was logged but applying it failed.*reloaded"
+    ):
         fresh_store.ingest("home", store_child.stream_frame(1))
     # The map in memory is the database's again: it holds the logged observation, so the retry's
     # "duplicate" is true, and the map goes on taking observations.
     retry = fresh_store.ingest("home", store_child.stream_frame(1))
     assert (retry.seq, retry.duplicate) == (2, True)
     assert fresh_store.ingest("home", store_child.stream_frame(2)).seq == 3
-    assert_same_state(fresh_store.read("home", state_arrays), state_arrays(store_child.reference_map(3)))
+    assert_same_state(
+        fresh_store.read("home", state_arrays), state_arrays(store_child.reference_map(3))
+    )
 
 
-def test_a_map_whose_reload_fails_refuses_requests_until_restarted(fresh_store, db_path, monkeypatch):
+def test_a_map_whose_reload_fails_refuses_requests_until_restarted(
+    fresh_store, db_path, monkeypatch
+):
     fresh_store.ingest("home", store_child.stream_frame(0))
     monkeypatch.setattr(fresh_store._maps["home"].map, "integrate", lambda *a, **k: 1 / 0)
-    monkeypatch.setattr(schema, "read_map", lambda *a, **k: 1 / 0)  # the database cannot be read either
+    # the database cannot be read either
+    monkeypatch.setattr(schema, "read_map", lambda *a, **k: 1 / 0)
     with pytest.raises(StoreError, match="reloading it from the database failed too"):
         fresh_store.ingest("home", store_child.stream_frame(1))
     with pytest.raises(StoreError, match="map 'home' is unavailable"):
@@ -264,7 +309,9 @@ def holder_of(db_path: Path) -> dict:
     return json.loads(Path(f"{db_path}.lock").read_text())
 
 
-def test_a_second_store_on_a_claimed_file_is_refused_naming_the_holder_and_changes_nothing(fresh_store, db_path):
+def test_a_second_store_on_a_claimed_file_is_refused_naming_the_holder_and_changes_nothing(
+    fresh_store, db_path
+):
     for i in range(5):
         fresh_store.ingest("home", store_child.stream_frame(i))
     before = fresh_store.read("home", state_arrays)
@@ -273,8 +320,10 @@ def test_a_second_store_on_a_claimed_file_is_refused_naming_the_holder_and_chang
         Store(db_path)
     holder = holder_of(db_path)
     assert holder["pid"] == os.getpid()
-    assert str(refused.value).startswith(f"{db_path} is in use by pid {os.getpid()} on host {holder['host']} "
-                                         f"since {holder['since']}; stop that server first")
+    assert str(refused.value).startswith(
+        f"{db_path} is in use by pid {os.getpid()} on host {holder['host']} "
+        f"since {holder['since']}; stop that server first"
+    )
     assert {p.name: p.read_bytes() for p in db_path.parent.iterdir()} == files_before
     # The holder goes on as if nothing happened: it ingests, checkpoints and closes.
     assert fresh_store.ingest("home", store_child.stream_frame(5)).seq == 6
@@ -288,8 +337,12 @@ def test_a_second_store_on_a_claimed_file_is_refused_naming_the_holder_and_chang
 
 
 def test_the_claim_of_a_killed_process_is_taken_over_and_reported(db_path, caplog):
-    child = subprocess.Popen([sys.executable, str(CHILD), str(db_path), "1000000"], stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True)
+    child = subprocess.Popen(
+        [sys.executable, str(CHILD), str(db_path), "1000000"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert child.stdout.readline().strip() == "ready", child.stderr.read()
         acked = [child.stdout.readline().split() for _ in range(5)]
@@ -304,13 +357,18 @@ def test_the_claim_of_a_killed_process_is_taken_over_and_reported(db_path, caplo
     with caplog.at_level("WARNING", logger="tcsm.store"), Store(db_path) as store:
         assert store.read(store_child.MAP_ID, lambda m: m.seq) >= int(acked[-1][2])
         assert holder_of(db_path)["pid"] == os.getpid()
-    assert any(f"took over the stale claim of pid {child.pid} " in r.getMessage() for r in caplog.records)
+    assert any(
+        f"took over the stale claim of pid {child.pid} " in r.getMessage() for r in caplog.records
+    )
 
 
 def test_an_empty_file_is_not_taken_for_an_empty_database(db_path):
     db_path.touch()
-    with pytest.raises(StoreError, match=r"tcsm.db is an empty file, not a tcsm database \(perhaps it was "
-                                         r"truncated\); restore it from a backup, or delete it"):
+    with pytest.raises(
+        StoreError,
+        match=r"tcsm.db is an empty file, not a tcsm database \(perhaps it was "
+        r"truncated\); restore it from a backup, or delete it",
+    ):
         Store(db_path)
     assert db_path.stat().st_size == 0 and not Path(f"{db_path}-wal").exists()
     assert Path(f"{db_path}.lock").read_text() == ""  # refused, and the claim given back
@@ -327,29 +385,56 @@ def test_a_symlink_to_a_claimed_database_leads_to_the_same_claim(fresh_store, db
     assert fresh_store.ingest("home", store_child.stream_frame(0)).seq == 1
 
 
-AGENT_SEQS = st.one_of(st.integers(-2, 2**64 + 2), st.sampled_from([0, 2**63 - 1, 2**63, 2**64 - 1, 2**64]),
-                       st.sampled_from([np.int64(2**63 - 1), np.uint64(2**63), np.uint64(5), True]))
-STAMPS = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-2**70, 2**70),
-                   st.sampled_from([np.float32(1.5), np.int64(-1), np.float64(1e308)]))
+AGENT_SEQS = st.one_of(
+    st.integers(-2, 2**64 + 2),
+    st.sampled_from([0, 2**63 - 1, 2**63, 2**64 - 1, 2**64]),
+    st.sampled_from([np.int64(2**63 - 1), np.uint64(2**63), np.uint64(5), True]),
+)
+STAMPS = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.integers(-(2**70), 2**70),
+    st.sampled_from([np.float32(1.5), np.int64(-1), np.float64(1e308)]),
+)
 
 
-@settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(agent_seq=AGENT_SEQS, stamp_s=STAMPS, agent_id=st.sampled_from(["a", "robot-1", "x" * 128, "x" * 129, "", "é"]))
-def test_no_observation_at_its_fields_limits_poisons_the_writer(fresh_store, agent_seq, stamp_s, agent_id):
+@settings(
+    max_examples=120, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    agent_seq=AGENT_SEQS,
+    stamp_s=STAMPS,
+    agent_id=st.sampled_from(["a", "robot-1", "x" * 128, "x" * 129, "", "é"]),
+)
+def test_no_observation_at_its_fields_limits_poisons_the_writer(
+    fresh_store, agent_seq, stamp_s, agent_id
+):
     # Each value is refused by the observation's own checks (an ObservationError: the client's
     # 422) or logged; never a failed transaction left open for every writer after it.
     try:
-        observation = VoxelObservation(np.zeros((1, 3), np.int32), np.full(1, 1, np.uint16), np.ones(1, np.uint32),
-                                       np.full(1, 0.5), np.zeros(1), 0.1, "weighted", 0.2, agent_id, agent_seq,
-                                       stamp_s=stamp_s)
+        observation = VoxelObservation(
+            np.zeros((1, 3), np.int32),
+            np.full(1, 1, np.uint16),
+            np.ones(1, np.uint32),
+            np.full(1, 0.5),
+            np.zeros(1),
+            0.1,
+            "weighted",
+            0.2,
+            agent_id,
+            agent_seq,
+            stamp_s=stamp_s,
+        )
     except ObservationError:
         observation = None
     if observation is not None:
         assert type(observation.agent_seq) is int and type(observation.stamp_s) is float
         ack = fresh_store.ingest("home", observation)
-        assert fresh_store.ingest("home", observation).seq == ack.seq  # and found again as a duplicate
+        # and found again as a duplicate
+        assert fresh_store.ingest("home", observation).seq == ack.seq
     innocent = store_child.stream_frame(0)
-    innocent = dataclasses.replace(innocent, agent_id="innocent", agent_seq=fresh_store.read("home", lambda m: m.seq))
+    innocent = dataclasses.replace(
+        innocent, agent_id="innocent", agent_seq=fresh_store.read("home", lambda m: m.seq)
+    )
     assert not fresh_store.ingest("home", innocent).duplicate
 
 
@@ -408,6 +493,9 @@ def test_a_pose_costs_the_same_among_twenty_thousand_agents(tmp_path):
         assert [a.agent_id for a in listed] == sorted(ids)
         for k in (0, 1, 7_777, 19_999):
             assert service.set_pose("many", listed[k].agent_id, pose).colour == listed[k].colour
-        assert service.set_pose("many", "robot-0", pose).colour == service.agents("many").agents[0].colour
+        assert (
+            service.set_pose("many", "robot-0", pose).colour
+            == service.agents("many").agents[0].colour
+        )
     finally:
         store.close()

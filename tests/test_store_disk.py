@@ -24,8 +24,12 @@ from tcsm.server.store import Store, StoreError
 def small_disk(tmp_path):
     mount = tmp_path / "disk"
     mount.mkdir()
-    result = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1536k", "tmpfs", str(mount)],
-                            capture_output=True, text=True, check=False)
+    result = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", "size=1536k", "tmpfs", str(mount)],
+        capture_output=True,
+        text=True,
+        check=False,
+    )
     if result.returncode != 0:
         needs.missing(f"cannot mount a small tmpfs (needs root): {result.stderr.strip()}")
     try:
@@ -73,7 +77,9 @@ def test_a_full_disk_refuses_new_observations_and_keeps_the_acknowledged_ones(sm
         assert reopened.read("crash", lambda m: m.seq) == len(acked)
         state = reopened.read("crash", lambda m: m.voxel_state())
     expected = store_child.reference_map(len(acked)).voxel_state()
-    assert np.array_equal(state.index, expected.index) and np.array_equal(state.confidences, expected.confidences)
+    assert np.array_equal(state.index, expected.index) and np.array_equal(
+        state.confidences, expected.confidences
+    )
 
 
 def test_a_read_only_disk_gives_a_clear_error_and_the_data_stays(small_disk):
@@ -85,7 +91,11 @@ def test_a_read_only_disk_gives_a_clear_error_and_the_data_stays(small_disk):
             store.ingest("crash", store_child.stream_frame(i))
     remount(small_disk, "ro")
     try:
-        with pytest.raises(StoreError, match=r"cannot open .*tcsm.db: .*(readonly|read-only|Read-only file system|unable to open)"):
+        with pytest.raises(
+            StoreError,
+            match=r"cannot open .*tcsm.db: .*(readonly|read-only|Read-only file system|unable to "
+            r"open)",
+        ):
             Store(small_disk / "tcsm.db")
     finally:
         remount(small_disk, "rw")

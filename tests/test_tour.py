@@ -36,7 +36,9 @@ def test_every_pose_is_one_simulator_move_on_navigable_floor(simulator):
 def test_every_reachable_room_gets_a_full_sweep(simulator):
     scene, grid = simulator.scene, simulator.grid
     tour = camera_tour(scene, grid, 0)
-    turning = (turns_rad(tour) > 1e-9) & (np.linalg.norm(np.diff(tour[:, :2], axis=0), axis=1) < 1e-9)
+    turning = (turns_rad(tour) > 1e-9) & (
+        np.linalg.norm(np.diff(tour[:, :2], axis=0), axis=1) < 1e-9
+    )
     # Runs of turns on the spot: a sweep is SWEEP_TURNS of them (then perhaps a turn towards the
     # next room); a turn before a walk alone is half a turn at most.
     edges = np.diff(np.r_[0, turning.astype(int), 0])
@@ -77,7 +79,9 @@ def test_a_house_with_no_room_to_stand_in_has_no_tour():
 def test_a_straight_line_never_cuts_the_corner_of_a_blocked_cell():
     navigable = np.ones((4, 4), bool)
     navigable[2, 1] = False
-    grid = SimpleNamespace(origin=np.zeros(2), resolution_m=1.0, shape=navigable.shape, navigable=navigable)
+    grid = SimpleNamespace(
+        origin=np.zeros(2), resolution_m=1.0, shape=navigable.shape, navigable=navigable
+    )
     assert _clear(grid, np.array([0.5, 0.5]), np.array([3.5, 0.5]))  # along row 0
     assert not _clear(grid, np.array([0.5, 0.5]), np.array([3.5, 1.15]))  # clips cell (2, 1)
     assert not _clear(grid, np.array([1.5, 2.5]), np.array([2.5, 1.5]))  # through the corner (2, 2)

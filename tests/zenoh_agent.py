@@ -28,7 +28,9 @@ def main(endpoint: str, map_id: str, first: int, count: int, flags: list[str]) -
         for i in range(first, first + count):
             frame = store_child.stream_frame(i)
             if "--put" in flags:
-                client.transport.session.put(keys.observations(map_id, frame.agent_id), packb(frame.to_wire()))
+                client.transport.session.put(
+                    keys.observations(map_id, frame.agent_id), packb(frame.to_wire())
+                )
             elif "--voxels" in flags:
                 seqs.append(client.post_voxels(map_id, frame).seq)
             else:

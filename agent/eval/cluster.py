@@ -42,7 +42,9 @@ def run_unit_alone(unit: Unit, driver_version: str) -> list[dict]:
     """One unit on this node, against a server of its own on a temporary database."""
     here = code_version()
     if here != driver_version:
-        raise ClusterError(f"this node runs tcsm {here}, the driver {driver_version}: install the same version")
+        raise ClusterError(
+            f"this node runs tcsm {here}, the driver {driver_version}: install the same version"
+        )
     with tempfile.TemporaryDirectory(prefix="tcsm-eval-") as directory:
         with local_server(Path(directory) / "maps.db") as url:
             return run_unit(unit, url)
@@ -71,7 +73,10 @@ def run_on_cluster(address: str, todo: list[Unit]) -> Iterator[tuple[int, list[d
                 except ray.exceptions.RayTaskError as error:
                     for other in pending:
                         ray.cancel(other, force=True)
-                    raise ClusterError(f"unit {todo[index].key} failed on the cluster: {getattr(error, 'cause', error)!r}") from error
+                    raise ClusterError(
+                        f"unit {todo[index].key} failed on the cluster: "
+                        f"{getattr(error, 'cause', error)!r}"
+                    ) from error
                 yield index, rows
     finally:
         ray.shutdown()

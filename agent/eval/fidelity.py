@@ -1,10 +1,10 @@
 """How far a map says what is in the house: the map against the simulator's ground truth.
 
-The update is exact to the paper; this measures what an agent gets from it. A camera tour of a
-house is posted to a map (as the navigator posts: millimetre depth, the perception's labels), and
-the same frames' ground truth (the instance every pixel sees) is reduced to voxels with the map's
-own keys (`backproject`, `voxel_index`), so a voxel of the truth is exactly a voxel the map was
-told about. Per voxel the truth is the instance most of its pixels saw, and that instance's class.
+The update is exact to the paper; this measures what an agent gets from it. A camera tour of a house
+is posted to a map (as the navigator posts: millimetre depth, the perception's labels), and the same
+frames' ground truth (the instance every pixel sees) is reduced to voxels with the map's own keys
+(`backproject`, `voxel_index`), so a voxel of the truth is exactly a voxel the map was told about.
+Per voxel the truth is the instance most of its pixels saw, and that instance's class.
 
 Two levels:
 - **Surface** (per class and in all): of the true voxels, the share the map holds (`present`),
@@ -12,14 +12,14 @@ Two levels:
   every true voxel is present; what `decay` removes from a static house is what it forgot wrongly.
 - **Objects**, the agent's view: the map's object inventory at the navigator's confidence and
   size (`AGENT_MIN_CONFIDENCE`, `AGENT_OBJECT_MIN_VOXELS`). The true instances are the non-structure
-  instances the tour saw in at least that many voxels. A map object matches the instance of its
-  own class with the most true voxels inside the object's box (none: a false object). Per class:
+  instances the tour saw in at least that many voxels. A map object matches the instance of its own
+  class with the most true voxels inside the object's box (none: a false object). Per class:
   instance recall (instances with a match), precision (objects with a match), objects per found
   instance (over-segmentation), false objects.
 
 `tcsm eval fidelity` runs tours under perception presets and free-space updates and writes
-`fidelity.md`, `fidelity.json` and a top-down plot per run (true instances beside the map's objects).
-"""
+`fidelity.md`, `fidelity.json` and a top-down plot per run (true instances beside the map's
+objects)."""
 
 from __future__ import annotations
 
@@ -68,12 +68,17 @@ def _reduce(keys: np.ndarray, instances: np.ndarray, counts: np.ndarray) -> tupl
     """(key, instance) rows with their counts summed, sorted by key, then instance."""
     order = np.lexsort((instances, keys))
     keys, instances, counts = keys[order], instances[order], counts[order]
-    starts = np.flatnonzero(np.r_[True, (keys[1:] != keys[:-1]) | (instances[1:] != instances[:-1])]) \
-        if keys.size else np.zeros(0, np.int64)
+    starts = (
+        np.flatnonzero(np.r_[True, (keys[1:] != keys[:-1]) | (instances[1:] != instances[:-1])])
+        if keys.size
+        else np.zeros(0, np.int64)
+    )
     return keys[starts], instances[starts], np.add.reduceat(counts, starts) if keys.size else counts
 
 
-def majority(keys: np.ndarray, instances: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def majority(
+    keys: np.ndarray, instances: np.ndarray, counts: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Per distinct key (sorted) the instance with the largest count summed over its rows (ties:
     the smallest instance id)."""
     keys, instances, counts = _reduce(keys, instances, counts)
@@ -120,7 +125,11 @@ class TruthAccumulator:
         self._merge()
         voxel_keys, voxel_instance = majority(*self._merged)
         classes = np.array([self.class_of_instance[int(i)] for i in voxel_instance], np.int64)
-        centers = voxel_centers(unpack_keys(voxel_keys), self.voxel_size_m) if voxel_keys.size else np.zeros((0, 3))
+        centers = (
+            voxel_centers(unpack_keys(voxel_keys), self.voxel_size_m)
+            if voxel_keys.size
+            else np.zeros((0, 3))
+        )
         return Truth(voxel_keys, centers, voxel_instance, classes)
 
 
@@ -158,7 +167,8 @@ class ObjectMatch:
 class Fidelity:
     classes: dict[str, ClassFidelity]
     matches: list[ObjectMatch] = field(repr=False)
-    instance_boxes: dict[int, tuple[int, np.ndarray, np.ndarray]] = field(repr=False)  # id: (class, min, max)
+    # id: (class, min, max)
+    instance_boxes: dict[int, tuple[int, np.ndarray, np.ndarray]] = field(repr=False)
 
     def summary(self, names=GOAL_CATEGORIES) -> dict:
         """The figures the targets speak of, over `names` (the goal classes by default)."""
@@ -167,23 +177,36 @@ class Fidelity:
         objects, matched = sum(r.objects for r in rows), sum(r.matched_objects for r in rows)
         matched_to_found = sum(r.matched_objects for r in rows if r.found)
         everything = self.classes["all"]
-        return {"instances": instances, "recall": found / instances if instances else None,
-                "precision": matched / objects if objects else None,
-                "objects_per_instance": matched_to_found / found if found else None,
-                "false_objects": objects - matched, "present": everything.present, "right": everything.right,
-                "wrong": everything.wrong}
+        return {
+            "instances": instances,
+            "recall": found / instances if instances else None,
+            "precision": matched / objects if objects else None,
+            "objects_per_instance": matched_to_found / found if found else None,
+            "false_objects": objects - matched,
+            "present": everything.present,
+            "right": everything.right,
+            "wrong": everything.wrong,
+        }
 
 
-def measure(truth: Truth, map_keys: np.ndarray, map_class: np.ndarray, objects: list[ObjectMatch],
-            min_instance_voxels: int = AGENT_OBJECT_MIN_VOXELS) -> Fidelity:
+def measure(
+    truth: Truth,
+    map_keys: np.ndarray,
+    map_class: np.ndarray,
+    objects: list[ObjectMatch],
+    min_instance_voxels: int = AGENT_OBJECT_MIN_VOXELS,
+) -> Fidelity:
     """The map (its voxels' packed keys and classes as CLASS_ID, -1 for none; its objects) against
     the truth. `objects` get their `instance` set."""
     order = np.argsort(map_keys, kind="stable")
     map_keys, map_class = np.asarray(map_keys)[order], np.asarray(map_class)[order]
     at = np.searchsorted(map_keys, truth.keys)
     at_clipped = np.minimum(at, max(len(map_keys) - 1, 0))
-    present = (at < len(map_keys)) & (map_keys[at_clipped] == truth.keys) if len(map_keys) else \
-        np.zeros(len(truth.keys), bool)
+    present = (
+        (at < len(map_keys)) & (map_keys[at_clipped] == truth.keys)
+        if len(map_keys)
+        else np.zeros(len(truth.keys), bool)
+    )
     held_class = np.where(present, map_class[at_clipped] if len(map_keys) else -1, -1)
     right = present & (held_class == truth.class_id)
     classes: dict[str, ClassFidelity] = {}
@@ -213,15 +236,20 @@ def measure(truth: Truth, map_keys: np.ndarray, map_class: np.ndarray, objects: 
         half = 0.5 * VOXEL_SIZE_M
         boxes[int(inst)] = (class_id, points.min(axis=0) - half, points.max(axis=0) + half)
     for match in objects:
-        candidates = (truth.class_id == match.class_id) & np.all(truth.centers_W >= match.bbox_min_W, axis=1) & \
-            np.all(truth.centers_W <= match.bbox_max_W, axis=1)
+        candidates = (
+            (truth.class_id == match.class_id)
+            & np.all(truth.centers_W >= match.bbox_min_W, axis=1)
+            & np.all(truth.centers_W <= match.bbox_max_W, axis=1)
+        )
         inside = truth.instance[candidates]
         inside = inside[np.isin(inside, list(boxes))]
         if inside.size:
             ids, counts = np.unique(inside, return_counts=True)
             match.instance = int(ids[np.argmax(counts)])
     everything = classes["all"]
-    for class_id in sorted({c for c, _, _ in boxes.values()} | {m.class_id for m in objects} - STRUCTURE_IDS):
+    for class_id in sorted(
+        {c for c, _, _ in boxes.values()} | {m.class_id for m in objects} - STRUCTURE_IDS
+    ):
         name = CATEGORIES[class_id]
         row = classes.setdefault(name, ClassFidelity(name))
         row.instances = sum(1 for c, _, _ in boxes.values() if c == class_id)
@@ -236,8 +264,12 @@ def measure(truth: Truth, map_keys: np.ndarray, map_class: np.ndarray, objects: 
         for counter in ("instances", "found", "objects", "matched_objects", "false_objects"):
             setattr(everything, counter, getattr(everything, counter) + getattr(row, counter))
     everything.recall = everything.found / everything.instances if everything.instances else None
-    everything.precision = everything.matched_objects / everything.objects if everything.objects else None
-    everything.objects_per_instance = everything.matched_objects / everything.found if everything.found else None
+    everything.precision = (
+        everything.matched_objects / everything.objects if everything.objects else None
+    )
+    everything.objects_per_instance = (
+        everything.matched_objects / everything.found if everything.found else None
+    )
     return Fidelity(classes, objects, boxes)
 
 
@@ -260,22 +292,32 @@ class Forgetting:
         return self.forgotten / self.looked_at if self.looked_at else None
 
 
-def looked_at_box(depth_m: np.ndarray, camera, T_W_S: np.ndarray, low_W: np.ndarray, high_W: np.ndarray) -> bool:
+def looked_at_box(
+    depth_m: np.ndarray, camera, T_W_S: np.ndarray, low_W: np.ndarray, high_W: np.ndarray
+) -> bool:
     """Whether a camera (depth image, pose) saw through the centre of a box: it projects into the
     image at depth z > 0 and the depth there is beyond the box's far half (z + half its size)."""
     centre_W = 0.5 * (low_W + high_W)
     x, y, z = T_W_S[:3, :3].T @ (centre_W - T_W_S[:3, 3])
     if not z > 0.0:
         return False
-    col, row = int(np.floor(camera.fx * x / z + camera.cx + 0.5)), int(np.floor(camera.fy * y / z + camera.cy + 0.5))
+    col, row = (
+        int(np.floor(camera.fx * x / z + camera.cx + 0.5)),
+        int(np.floor(camera.fy * y / z + camera.cy + 0.5)),
+    )
     if not (0 <= col < camera.width and 0 <= row < camera.height):
         return False
     d = float(depth_m[row, col])
     return bool(d > z + 0.5 * float(np.max(high_W - low_W)))
 
 
-def forgotten(before: Fidelity, gone_ids: list[int], looks: dict[int, int], objects_after: list[ObjectMatch],
-              min_looks: int = 4) -> Forgetting:
+def forgotten(
+    before: Fidelity,
+    gone_ids: list[int],
+    looks: dict[int, int],
+    objects_after: list[ObjectMatch],
+    min_looks: int = 4,
+) -> Forgetting:
     """`Forgetting` of the instances `gone_ids` (moved or removed after the tour `before`
     measured), given how many frames of the second tour looked at each one's old place and the
     map's objects after it."""
@@ -289,8 +331,10 @@ def forgotten(before: Fidelity, gone_ids: list[int], looks: dict[int, int], obje
             continue
         result.looked_at += 1
         class_id, low, high = before.instance_boxes[inst]
-        still = any(o.class_id == class_id and np.all(o.bbox_min_W < high) and np.all(low < o.bbox_max_W)
-                    for o in objects_after)
+        still = any(
+            o.class_id == class_id and np.all(o.bbox_min_W < high) and np.all(low < o.bbox_max_W)
+            for o in objects_after
+        )
         result.forgotten += int(not still)
     return result
 
@@ -303,11 +347,13 @@ class FidelityRun:
     free_space: str
     poses: int | None = None  # the tour's first poses only (None: all)
     depth_edge_ratio: float = DEFAULT_DEPTH_EDGE_RATIO
-    changed: bool = False  # tour, change the house as `dynamic` does, tour again; measure what was forgotten
+    # tour, change the house as `dynamic` does, tour again; measure what was forgotten
+    changed: bool = False
 
 
-def run_tour(run: FidelityRun, client, map_id: str, assets: str | None = None,
-             seed: int = 0) -> tuple[Fidelity, int, Forgetting | None]:
+def run_tour(
+    run: FidelityRun, client, map_id: str, assets: str | None = None, seed: int = 0
+) -> tuple[Fidelity, int, Forgetting | None]:
     """Post `run`'s camera tour to a fresh map `map_id` as the navigator posts, and measure it;
     the fidelity, the number of frames and (a `changed` run: the house changed after the tour as
     `tcsm eval dynamic` changes it, then toured again, the fidelity measured against the house
@@ -322,24 +368,39 @@ def run_tour(run: FidelityRun, client, map_id: str, assets: str | None = None,
 
     scene = load_scene(run.scene, assets)
     noise = SegmentationNoise(run.perception, seed=seed)
-    client.create_map(map_id, voxel_size_m=VOXEL_SIZE_M, free_space=run.free_space,
-                      depth_edge_ratio=run.depth_edge_ratio)
+    client.create_map(
+        map_id,
+        voxel_size_m=VOXEL_SIZE_M,
+        free_space=run.free_space,
+        depth_edge_ratio=run.depth_edge_ratio,
+    )
     ids = client.register_labels(map_id, list(CATEGORIES))
     table = np.array([ids[c] for c in CATEGORIES], np.uint16)
     class_of_label = {int(table[k]): k for k in range(len(CATEGORIES))}
     agent_seq = 0
 
-    def tour(house: Scene, watch: dict[int, tuple[np.ndarray, np.ndarray]]) -> tuple[TruthAccumulator, dict, int]:
+    def tour(
+        house: Scene, watch: dict[int, tuple[np.ndarray, np.ndarray]]
+    ) -> tuple[TruthAccumulator, dict, int]:
         nonlocal agent_seq
         simulator = Simulator(house)
         truth = TruthAccumulator(house)
         looks = dict.fromkeys(watch, 0)
-        poses = camera_tour(house, simulator.grid, seed=seed)[:run.poses]
+        poses = camera_tour(house, simulator.grid, seed=seed)[: run.poses]
         for x, y, yaw_rad in poses:
             view = simulator.render(camera_pose(x, y, yaw_rad))
             labels, confidences = noise(view.instance, view.class_id, view.depth_m)
-            frame = perceived_frame(view.depth_m, labels, confidences, table, CAMERA, view.T_W_S, "tour", agent_seq,
-                                    float(agent_seq))
+            frame = perceived_frame(
+                view.depth_m,
+                labels,
+                confidences,
+                table,
+                CAMERA,
+                view.T_W_S,
+                "tour",
+                agent_seq,
+                float(agent_seq),
+            )
             agent_seq += 1
             client.post_frame(map_id, frame)
             truth.add(frame, view.instance, view.class_id)
@@ -351,10 +412,21 @@ def run_tour(run: FidelityRun, client, map_id: str, assets: str | None = None,
         voxels = client.voxels(map_id, fields=("index", "label"))
         index = np.asarray(voxels["index"]).reshape(-1, 3).astype(np.int32)
         label = np.asarray(voxels["label"]).astype(np.int64)
-        map_class = np.array([class_of_label.get(int(v), -1) for v in label], np.int64) if label.size else label
-        found = client.objects(map_id, min_confidence=AGENT_MIN_CONFIDENCE, min_voxels=AGENT_OBJECT_MIN_VOXELS).objects
-        objects = [ObjectMatch(class_of_label.get(o.label, -1), np.array(o.bbox_min_W), np.array(o.bbox_max_W))
-                   for o in found if class_of_label.get(o.label, -1) not in STRUCTURE_IDS]
+        map_class = (
+            np.array([class_of_label.get(int(v), -1) for v in label], np.int64)
+            if label.size
+            else label
+        )
+        found = client.objects(
+            map_id, min_confidence=AGENT_MIN_CONFIDENCE, min_voxels=AGENT_OBJECT_MIN_VOXELS
+        ).objects
+        objects = [
+            ObjectMatch(
+                class_of_label.get(o.label, -1), np.array(o.bbox_min_W), np.array(o.bbox_max_W)
+            )
+            for o in found
+            if class_of_label.get(o.label, -1) not in STRUCTURE_IDS
+        ]
         return measure(truth.truth(), pack_keys(index), map_class, objects), objects
 
     truth, _, frames = tour(scene, {})
@@ -382,18 +454,31 @@ class FidelitySize:
 FIDELITY_SIZES = {
     "smoke": FidelitySize(scenes=("seed:3",), presets=("good",), poses=40),
     # Apartments (where `dynamic` was measured) and large homes (the paper's scale), every preset.
-    "quick": FidelitySize(scenes=("seed:3", "seed:1", "seed:0:large", "seed:1:large"),
-                          presets=("good", "glee-like", "noisy")),
-    "full": FidelitySize(scenes=tuple(f"seed:{k}" for k in range(4)) + tuple(f"seed:{k}:large" for k in range(8)),
-                         presets=("good", "glee-like", "noisy")),
+    "quick": FidelitySize(
+        scenes=("seed:3", "seed:1", "seed:0:large", "seed:1:large"),
+        presets=("good", "glee-like", "noisy"),
+    ),
+    "full": FidelitySize(
+        scenes=tuple(f"seed:{k}" for k in range(4)) + tuple(f"seed:{k}:large" for k in range(8)),
+        presets=("good", "glee-like", "noisy"),
+    ),
 }
 
 
-def fidelity_runs(size: FidelitySize, scenes=None, perception: str | None = None,
-                  depth_edge_ratios=None, changed: bool = False) -> list[FidelityRun]:
-    return [FidelityRun(scene, preset, free_space, size.poses, ratio, changed) for scene in (scenes or size.scenes)
-            for preset in ((perception,) if perception else size.presets) for free_space in size.free_space
-            for ratio in (depth_edge_ratios or (DEFAULT_DEPTH_EDGE_RATIO,))]
+def fidelity_runs(
+    size: FidelitySize,
+    scenes=None,
+    perception: str | None = None,
+    depth_edge_ratios=None,
+    changed: bool = False,
+) -> list[FidelityRun]:
+    return [
+        FidelityRun(scene, preset, free_space, size.poses, ratio, changed)
+        for scene in (scenes or size.scenes)
+        for preset in ((perception,) if perception else size.presets)
+        for free_space in size.free_space
+        for ratio in (depth_edge_ratios or (DEFAULT_DEPTH_EDGE_RATIO,))
+    ]
 
 
 def _figure(value: float | None, percent: bool = True) -> str:
@@ -409,47 +494,74 @@ def house_name(scene: str) -> str:
 
 def write_report(out: Path, rows: list[dict]) -> Path:
     """fidelity.md from the runs' records (as fidelity.json holds them)."""
-    lines = ["# tcsm eval fidelity", "",
-             "The map against the simulator's ground truth after a camera tour of each house "
-             "(`tcsm.agent.eval.fidelity`). "
-             "Objects are the agent's view (the inventory at the navigator's confidence and size); figures over the "
-             "goal classes. Surface: shares of the true voxels (percent) the map holds, holds with the true class, "
-             "holds with another.", "",
-             "| house | perception | free space | depth edge ratio | frames | instances | recall % | precision % "
-             "| objects / instance | false objects | surface present % | right % | wrong % |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "# tcsm eval fidelity",
+        "",
+        "The map against the simulator's ground truth after a camera tour of each house "
+        "(`tcsm.agent.eval.fidelity`). "
+        "Objects are the agent's view (the inventory at the navigator's confidence and size); "
+        "figures over the "
+        "goal classes. Surface: shares of the true voxels (percent) the map holds, holds with the "
+        "true class, holds with another.",
+        "",
+        "| house | perception | free space | depth edge ratio | frames | instances | recall % | "
+        "precision % "
+        "| objects / instance | false objects | surface present % | right % | wrong % |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for row in rows:
         s = row["summary"]
-        lines.append(f"| {row['house']} | {row['perception']} | {row['free_space']} | "
-                     f"{row.get('depth_edge_ratio', 0.0):g} | {row['frames']} | "
-                     f"{s['instances']} | {_figure(s['recall'])} | {_figure(s['precision'])} | "
-                     f"{_figure(s['objects_per_instance'], percent=False)} | {s['false_objects']} | "
-                     f"{_figure(s['present'])} | {_figure(s['right'])} | {_figure(s['wrong'])} |")
+        lines.append(
+            f"| {row['house']} | {row['perception']} | {row['free_space']} | "
+            f"{row.get('depth_edge_ratio', 0.0):g} | {row['frames']} | "
+            f"{s['instances']} | {_figure(s['recall'])} | {_figure(s['precision'])} | "
+            f"{_figure(s['objects_per_instance'], percent=False)} | {s['false_objects']} | "
+            f"{_figure(s['present'])} | {_figure(s['right'])} | {_figure(s['wrong'])} |"
+        )
     changed = [row for row in rows if row.get("forgetting")]
     if changed:
-        lines += ["", "Changed houses (`--changed`: toured, changed as `tcsm eval dynamic` changes them, toured again; "
-                  "the figures above are against the house as it is now). Of the instances that left their place "
-                  "and that the first tour's map found: those whose old place the second tour looked at in at least "
-                  f"{changed[0]['forgetting']['min_looks']} frames, and the share of those the map no longer holds there:",
-                  "", "| house | perception | free space | depth edge ratio | gone | looked at | forgotten % |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += [
+            "",
+            "Changed houses (`--changed`: toured, changed as `tcsm eval dynamic` changes them, "
+            "toured again; "
+            "the figures above are against the house as it is now). Of the instances that left "
+            "their place "
+            "and that the first tour's map found: those whose old place the second tour looked at "
+            "in at least "
+            f"{changed[0]['forgetting']['min_looks']} frames, and the share of those the map no "
+            "longer holds there:",
+            "",
+            "| house | perception | free space | depth edge ratio | gone | looked at | forgotten % "
+            "|",
+            "|---|---|---|---|---|---|---|",
+        ]
         for row in changed:
             f = row["forgetting"]
             share = f["forgotten"] / f["looked_at"] if f["looked_at"] else None
-            lines.append(f"| {row['house']} | {row['perception']} | {row['free_space']} | "
-                         f"{row.get('depth_edge_ratio', 0.0):g} | {f['gone']} | {f['looked_at']} | {_figure(share)} |")
+            lines.append(
+                f"| {row['house']} | {row['perception']} | {row['free_space']} | "
+                f"{row.get('depth_edge_ratio', 0.0):g} | {f['gone']} | {f['looked_at']} | "
+                f"{_figure(share)} |"
+            )
     lines += ["", "Per class (goal classes, then the other furniture the houses hold):", ""]
     for row in rows:
-        lines += [f"### {row['house']}, {row['perception']}, {row['free_space']}, depth edge ratio "
-                  f"{row.get('depth_edge_ratio', 0.0):g}", "",
-                  "| class | instances | found | objects | false | objects / instance | surface present % | right % |",
-                  "|---|---|---|---|---|---|---|---|"]
+        lines += [
+            f"### {row['house']}, {row['perception']}, {row['free_space']}, depth edge ratio "
+            f"{row.get('depth_edge_ratio', 0.0):g}",
+            "",
+            "| class | instances | found | objects | false | objects / instance | surface present "
+            "% | right % |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
         for name, c in row["classes"].items():
             if name == "all" or name in STRUCTURE or not (c["instances"] or c["objects"]):
                 continue
-            lines.append(f"| {name} | {c['instances']} | {c['found']} | {c['objects']} | {c['false_objects']} | "
-                         f"{_figure(c['objects_per_instance'], percent=False)} | {_figure(c['present'])} | "
-                         f"{_figure(c['right'])} |")
+            lines.append(
+                f"| {name} | {c['instances']} | {c['found']} | {c['objects']} | "
+                f"{c['false_objects']} | "
+                f"{_figure(c['objects_per_instance'], percent=False)} | {_figure(c['present'])} | "
+                f"{_figure(c['right'])} |"
+            )
         lines += ["", f"![true instances and the map's objects]({row['plot']})", ""]
     path = out / "fidelity.md"
     path.write_text("\n".join(lines) + "\n")
@@ -471,19 +583,37 @@ def plot(fidelity: Fidelity, title: str, path: Path) -> None:
     for class_id, low, high in fidelity.instance_boxes.values():
         colour = PALETTE[class_id] / 255.0
         for ax in axes:
-            ax.add_patch(Rectangle(low[:2], *(high - low)[:2], facecolor=colour, alpha=0.35 if ax is axes[1] else 0.8,
-                                   edgecolor="none"))
+            ax.add_patch(
+                Rectangle(
+                    low[:2],
+                    *(high - low)[:2],
+                    facecolor=colour,
+                    alpha=0.35 if ax is axes[1] else 0.8,
+                    edgecolor="none",
+                )
+            )
     for match in fidelity.matches:
         false = match.instance == NO_INSTANCE
         colour = (0.85, 0.1, 0.1) if false else PALETTE[match.class_id] / 255.0
-        axes[1].add_patch(Rectangle(match.bbox_min_W[:2], *(match.bbox_max_W - match.bbox_min_W)[:2], fill=False,
-                                    edgecolor=colour, linewidth=2.0 if false else 1.2))
+        axes[1].add_patch(
+            Rectangle(
+                match.bbox_min_W[:2],
+                *(match.bbox_max_W - match.bbox_min_W)[:2],
+                fill=False,
+                edgecolor=colour,
+                linewidth=2.0 if false else 1.2,
+            )
+        )
     for class_id, low, high in fidelity.instance_boxes.values():
         axes[0].annotate(CATEGORIES[class_id], (low[0], high[1]), fontsize=6)
     for match in fidelity.matches:
         if match.instance == NO_INSTANCE:
-            axes[1].annotate(CATEGORIES[match.class_id], (match.bbox_min_W[0], match.bbox_max_W[1]), fontsize=6,
-                             color=(0.85, 0.1, 0.1))
+            axes[1].annotate(
+                CATEGORIES[match.class_id],
+                (match.bbox_min_W[0], match.bbox_max_W[1]),
+                fontsize=6,
+                color=(0.85, 0.1, 0.1),
+            )
     axes[0].set_title("true instances the tour saw")
     axes[1].set_title("the map's objects (red: false)")
     for ax in axes:
@@ -509,10 +639,15 @@ def run_fidelity(args: argparse.Namespace) -> int:
     assets = str(Path(args.assets).resolve()) if args.assets else None
     ratios = getattr(args, "depth_edge_ratio", None)
     if ratios and not all(0.0 <= r <= MAX_DEPTH_EDGE_RATIO for r in ratios):
-        print(f"tcsm eval: --depth-edge-ratio takes values in [0, {MAX_DEPTH_EDGE_RATIO:g}], got {ratios}",
-              file=sys.stderr)
+        print(
+            f"tcsm eval: --depth-edge-ratio takes values in [0, {MAX_DEPTH_EDGE_RATIO:g}], got "
+            f"{ratios}",
+            file=sys.stderr,
+        )
         return 2
-    runs = fidelity_runs(size, args.scenes, args.perception, ratios, getattr(args, "changed", False))
+    runs = fidelity_runs(
+        size, args.scenes, args.perception, ratios, getattr(args, "changed", False)
+    )
     try:
         for scene in {r.scene for r in runs}:
             load_scene(scene, assets)
@@ -521,26 +656,46 @@ def run_fidelity(args: argparse.Namespace) -> int:
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    print(f"tcsm eval fidelity: {len(runs)} tours ({len({r.scene for r in runs})} houses x "
-          f"{len({r.perception for r in runs})} presets x {len(size.free_space)} free-space updates x "
-          f"{len({r.depth_edge_ratio for r in runs})} depth edge ratios); results in {out}",
-          flush=True)
+    print(
+        f"tcsm eval fidelity: {len(runs)} tours ({len({r.scene for r in runs})} houses x "
+        f"{len({r.perception for r in runs})} presets x {len(size.free_space)} free-space updates "
+        f"x {len({r.depth_edge_ratio for r in runs})} depth edge ratios); results in {out}",
+        flush=True,
+    )
     rows = []
-    with tempfile.TemporaryDirectory() as maps, local_server(Path(maps) / "maps.db") as url, \
-            MapClient.http(url, timeout_s=120) as client, Progress(len(runs), "tcsm eval fidelity", "tour") as bar:
+    with (
+        tempfile.TemporaryDirectory() as maps,
+        local_server(Path(maps) / "maps.db") as url,
+        MapClient.http(url, timeout_s=120) as client,
+        Progress(len(runs), "tcsm eval fidelity", "tour") as bar,
+    ):
         for k, run in enumerate(runs):
             started = time.monotonic()
             fidelity, frames, forgetting = run_tour(run, client, f"fidelity-{k}", assets)
             client.delete_map(f"fidelity-{k}")
             house = house_name(run.scene)
-            plot_path = (out / f"fidelity-{k}-{house.replace(':', '-')}-{run.perception}-{run.free_space}-"
-                               f"edge{run.depth_edge_ratio:g}.png")
-            plot(fidelity, f"{house}, {run.perception}, free space {run.free_space}, depth edge ratio "
-                           f"{run.depth_edge_ratio:g}: {frames} frames", plot_path)
-            rows.append({**asdict(run), "house": house, "frames": frames, "seconds": round(time.monotonic() - started, 1),
-                         "summary": fidelity.summary(), "plot": plot_path.name,
-                         "classes": {n: asdict(c) for n, c in fidelity.classes.items()},
-                         "forgetting": None if forgetting is None else asdict(forgetting)})
+            plot_path = (
+                out / f"fidelity-{k}-{house.replace(':', '-')}-{run.perception}-{run.free_space}-"
+                f"edge{run.depth_edge_ratio:g}.png"
+            )
+            plot(
+                fidelity,
+                f"{house}, {run.perception}, free space {run.free_space}, depth edge ratio "
+                f"{run.depth_edge_ratio:g}: {frames} frames",
+                plot_path,
+            )
+            rows.append(
+                {
+                    **asdict(run),
+                    "house": house,
+                    "frames": frames,
+                    "seconds": round(time.monotonic() - started, 1),
+                    "summary": fidelity.summary(),
+                    "plot": plot_path.name,
+                    "classes": {n: asdict(c) for n, c in fidelity.classes.items()},
+                    "forgetting": None if forgetting is None else asdict(forgetting),
+                }
+            )
             bar.update(1)
     (out / "fidelity.json").write_text(json.dumps(rows, indent=1) + "\n")
     path = write_report(out, rows)

@@ -32,22 +32,53 @@ from sqlite_utils import Database
 # chose, and the close sightings of the goal that a second look did not confirm; then the
 # remembered goals set aside from afar (issue 33).
 EPISODE_COLUMNS = {
-    "run_id": int, "experiment": str, "unit": str, "condition": str, "scene": str, "seed": int,
-    "task_index": int, "agent_id": str, "memory": str, "rule": str, "gamma": float, "strategy": str,
-    "perception": str, "agents": int, "memory_tasks": int, "goal": str, "success": int, "steps": int,
-    "path_length_m": float, "geodesic_m": float, "spl": float, "goal_in_memory": int, "used_blos": int,
-    "duration_s": float, "free_space": str, "stale_goal_visits": int, "goal_moved": int,
-    "explored_m2": float, "blos_plans": int, "unconfirmed_sightings": int, "set_aside_from_afar": int,
+    "run_id": int,
+    "experiment": str,
+    "unit": str,
+    "condition": str,
+    "scene": str,
+    "seed": int,
+    "task_index": int,
+    "agent_id": str,
+    "memory": str,
+    "rule": str,
+    "gamma": float,
+    "strategy": str,
+    "perception": str,
+    "agents": int,
+    "memory_tasks": int,
+    "goal": str,
+    "success": int,
+    "steps": int,
+    "path_length_m": float,
+    "geodesic_m": float,
+    "spl": float,
+    "goal_in_memory": int,
+    "used_blos": int,
+    "duration_s": float,
+    "free_space": str,
+    "stale_goal_visits": int,
+    "goal_moved": int,
+    "explored_m2": float,
+    "blos_plans": int,
+    "unconfirmed_sightings": int,
+    "set_aside_from_afar": int,
 }
 
 
 def open_results(path: Path) -> Database:
     """The results database at `path`, its tables created if it is new."""
     db = Database(path)
-    db["runs"].create({"run_id": int, "started": str, "code_version": str, "config": str}, pk="run_id",
-                      if_not_exists=True)
-    db["units"].create({"unit": str, "experiment": str, "run_id": int, "episodes": int, "finished": str},
-                       pk="unit", if_not_exists=True)
+    db["runs"].create(
+        {"run_id": int, "started": str, "code_version": str, "config": str},
+        pk="run_id",
+        if_not_exists=True,
+    )
+    db["units"].create(
+        {"unit": str, "experiment": str, "run_id": int, "episodes": int, "finished": str},
+        pk="unit",
+        if_not_exists=True,
+    )
     db["episodes"].create(EPISODE_COLUMNS, if_not_exists=True)
     present = db["episodes"].columns_dict
     for name, kind in EPISODE_COLUMNS.items():  # a database from before a column was added
@@ -58,8 +89,17 @@ def open_results(path: Path) -> Database:
 
 def start_run(db: Database, config: dict) -> int:
     """Record an invocation; its run id."""
-    return db["runs"].insert({"started": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "code_version": code_version(),
-                              "config": json.dumps(config)}).last_pk
+    return (
+        db["runs"]
+        .insert(
+            {
+                "started": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+                "code_version": code_version(),
+                "config": json.dumps(config),
+            }
+        )
+        .last_pk
+    )
 
 
 def finished_units(db: Database) -> set[str]:
@@ -71,11 +111,21 @@ def drop_episodes(db: Database, unit_key: str) -> None:
     db["episodes"].delete_where("unit = ?", [unit_key])
 
 
-def record_unit(db: Database, run_id: int, unit_key: str, experiment: str, rows: list[dict]) -> None:
+def record_unit(
+    db: Database, run_id: int, unit_key: str, experiment: str, rows: list[dict]
+) -> None:
     """A finished unit's episodes, then the unit itself: a unit row means its episodes are in."""
     db["episodes"].insert_all([{**row, "run_id": run_id} for row in rows])
-    db["units"].insert({"unit": unit_key, "experiment": experiment, "run_id": run_id, "episodes": len(rows),
-                        "finished": time.strftime("%Y-%m-%d %H:%M:%S")}, replace=True)
+    db["units"].insert(
+        {
+            "unit": unit_key,
+            "experiment": experiment,
+            "run_id": run_id,
+            "episodes": len(rows),
+            "finished": time.strftime("%Y-%m-%d %H:%M:%S"),
+        },
+        replace=True,
+    )
 
 
 def load_records(db: Database) -> list[dict]:
@@ -102,10 +152,19 @@ def code_version() -> str:
         text = "unknown"
     here = Path(__file__).resolve().parent
     try:
-        commit = subprocess.run(["git", "-C", str(here), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True, timeout=10, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True, timeout=10).stdout.strip()
+        commit = subprocess.run(
+            ["git", "-C", str(here), "rev-parse", "--short", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(here), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout.strip()
         text += f" ({commit}{'+dirty' if dirty else ''})"
     except (OSError, subprocess.SubprocessError):
         pass

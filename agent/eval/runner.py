@@ -56,29 +56,55 @@ class UnitRecords:
 
     def fresh_map(self, map_id: str) -> str:
         unit = self.unit
-        info = self.client.create_map(map_id, rule=unit.rule, gamma=unit.gamma,
-                                      free_space=unit.free_space)
+        info = self.client.create_map(
+            map_id, rule=unit.rule, gamma=unit.gamma, free_space=unit.free_space
+        )
         self._free_space[map_id] = info.free_space  # the rows say what the server says the map does
         return map_id
 
-    def add(self, record: EpisodeRecord, task_index: int, memory: str, memory_tasks: int | None,
-            started: float, goal_moved: bool = False) -> None:
+    def add(
+        self,
+        record: EpisodeRecord,
+        task_index: int,
+        memory: str,
+        memory_tasks: int | None,
+        started: float,
+        goal_moved: bool = False,
+    ) -> None:
         """One episode's row (`started`: its `time.monotonic()` at the start)."""
         unit, e = self.unit, record.episode
-        row = dict(experiment=unit.experiment, unit=unit.key, condition=unit.condition,
-                   scene=unit.scene, seed=unit.seed, task_index=task_index,
-                   agent_id=record.agent_id, memory=memory, rule=unit.rule, gamma=unit.gamma,
-                   strategy="BLOS" if unit.blos else "base", perception=unit.perception,
-                   agents=unit.agents, memory_tasks=memory_tasks, goal=e.goal,
-                   success=int(record.success), steps=record.steps,
-                   path_length_m=record.path_length_m, geodesic_m=e.geodesic_m, spl=record.spl,
-                   goal_in_memory=int(record.goal_known_at_start), used_blos=int(record.used_blos),
-                   duration_s=time.monotonic() - started,
-                   free_space=self._free_space[record.map_id],
-                   stale_goal_visits=record.stale_goal_visits, goal_moved=int(goal_moved),
-                   explored_m2=record.explored_m2, blos_plans=record.blos_plans,
-                   unconfirmed_sightings=record.unconfirmed_sightings,
-                   set_aside_from_afar=record.set_aside_from_afar)
+        row = dict(
+            experiment=unit.experiment,
+            unit=unit.key,
+            condition=unit.condition,
+            scene=unit.scene,
+            seed=unit.seed,
+            task_index=task_index,
+            agent_id=record.agent_id,
+            memory=memory,
+            rule=unit.rule,
+            gamma=unit.gamma,
+            strategy="BLOS" if unit.blos else "base",
+            perception=unit.perception,
+            agents=unit.agents,
+            memory_tasks=memory_tasks,
+            goal=e.goal,
+            success=int(record.success),
+            steps=record.steps,
+            path_length_m=record.path_length_m,
+            geodesic_m=e.geodesic_m,
+            spl=record.spl,
+            goal_in_memory=int(record.goal_known_at_start),
+            used_blos=int(record.used_blos),
+            duration_s=time.monotonic() - started,
+            free_space=self._free_space[record.map_id],
+            stale_goal_visits=record.stale_goal_visits,
+            goal_moved=int(goal_moved),
+            explored_m2=record.explored_m2,
+            blos_plans=record.blos_plans,
+            unconfirmed_sightings=record.unconfirmed_sightings,
+            set_aside_from_afar=record.set_aside_from_afar,
+        )
         with self._lock:
             self.rows.append(row)
         if self.progress is not None:
@@ -93,24 +119,41 @@ def _run_memory_size(unit: Unit, simulator: Simulator, records: UnitRecords) -> 
     """Fig. 3: one map grown task by task (prefill), the held-out tasks run read-only on it at
     each size N."""
     scene, client = simulator.scene, records.client
-    prefill = task_sequences(scene, simulator.grid, 1, max(unit.memory_sizes), seed=unit.seed)[0] \
-        if max(unit.memory_sizes) else []
+    prefill = (
+        task_sequences(scene, simulator.grid, 1, max(unit.memory_sizes), seed=unit.seed)[0]
+        if max(unit.memory_sizes)
+        else []
+    )
     held_out = make_episodes(scene, simulator.grid, unit.held_out, seed=unit.seed + 1000)
     map_id = records.fresh_map(unit.map_prefix)
     done = 0
     for n in sorted(unit.memory_sizes):
         while done < n:
             started = time.monotonic()
-            r = run_episode(client, simulator, prefill[done], map_id, agent_id="prefill",
-                            settings=_settings(unit, "persistent"), perception=unit.perception,
-                            seed=perception_seed(unit, "prefill", done))
+            r = run_episode(
+                client,
+                simulator,
+                prefill[done],
+                map_id,
+                agent_id="prefill",
+                settings=_settings(unit, "persistent"),
+                perception=unit.perception,
+                seed=perception_seed(unit, "prefill", done),
+            )
             records.add(r, done, "prefill", None, started)
             done += 1
         for h, episode in enumerate(held_out):
             started = time.monotonic()
-            r = run_episode(client, simulator, episode, map_id, agent_id="held-out",
-                            settings=_settings(unit, "read-only"), perception=unit.perception,
-                            seed=perception_seed(unit, "held-out", n, h))
+            r = run_episode(
+                client,
+                simulator,
+                episode,
+                map_id,
+                agent_id="held-out",
+                settings=_settings(unit, "read-only"),
+                perception=unit.perception,
+                seed=perception_seed(unit, "held-out", n, h),
+            )
             records.add(r, h, "read-only", n, started)
 
 
@@ -122,15 +165,17 @@ def _agents_tasks(unit: Unit, simulator: Simulator) -> list[list[tuple]]:
         return [[(e, simulator, False) for e in episodes]]
     if unit.changes:
         moved, removed, added = unit.changes
-        changing = dynamic_sequence(scene, unit.tasks, unit.seed, move=moved, remove=removed,
-                                    add=added)
+        changing = dynamic_sequence(
+            scene, unit.tasks, unit.seed, move=moved, remove=removed, add=added
+        )
         return [[(t.episode, Simulator(t.scene), t.goal_moved) for t in changing]]
     sequences = task_sequences(scene, simulator.grid, unit.agents, unit.tasks, seed=unit.seed)
     return [[(e, simulator, False) for e in sequence] for sequence in sequences]
 
 
-def _run_sequences(unit: Unit, url: str, sequences: list[list[tuple]], records: UnitRecords
-                   ) -> None:
+def _run_sequences(
+    unit: Unit, url: str, sequences: list[list[tuple]], records: UnitRecords
+) -> None:
     """The agents' tasks in synchronized batches: every agent's task `index` at once, on one
     shared map (persistent memory) or a map per task, thrown away after it (stateless)."""
     shared = records.fresh_map(unit.map_prefix) if unit.memory == "persistent" else None
@@ -145,6 +190,7 @@ def _run_sequences(unit: Unit, url: str, sequences: list[list[tuple]], records: 
                 _run_task(unit, url, sequences, shared, records, agent, index)
             except BaseException as error:  # re-raised in the unit's thread below
                 errors.append(error)
+
         threads = [threading.Thread(target=guarded, args=(a,)) for a in range(unit.agents)]
         for t in threads:
             t.start()
@@ -154,8 +200,15 @@ def _run_sequences(unit: Unit, url: str, sequences: list[list[tuple]], records: 
             raise errors[0]
 
 
-def _run_task(unit: Unit, url: str, sequences: list[list[tuple]], shared: str | None,
-              records: UnitRecords, agent: int, index: int) -> None:
+def _run_task(
+    unit: Unit,
+    url: str,
+    sequences: list[list[tuple]],
+    shared: str | None,
+    records: UnitRecords,
+    agent: int,
+    index: int,
+) -> None:
     """One agent's task `index`, with a client of its own, recorded."""
     client = records.client
     episode, house, goal_moved = sequences[agent][index]
@@ -164,9 +217,16 @@ def _run_task(unit: Unit, url: str, sequences: list[list[tuple]], shared: str | 
         post_glance(client, house, episode, map_id)  # the goal remembered, its floor not yet joined
     started = time.monotonic()
     with MapClient.http(url, timeout_s=120) as own:
-        r = run_episode(own, house, episode, map_id, agent_id=f"robot-{agent + 1}",
-                        settings=_settings(unit, unit.memory), perception=unit.perception,
-                        seed=perception_seed(unit, agent, index))
+        r = run_episode(
+            own,
+            house,
+            episode,
+            map_id,
+            agent_id=f"robot-{agent + 1}",
+            settings=_settings(unit, unit.memory),
+            perception=unit.perception,
+            seed=perception_seed(unit, agent, index),
+        )
     records.add(r, index, unit.memory, None, started, goal_moved)
     if shared is None:
         client.delete_map(map_id)  # a stateless task's map is thrown away with the task

@@ -83,7 +83,9 @@ class SimulatedBody:
         from tcsm.agent.sim.simulator import CAMERA
 
         view = self.simulator.render(self.state)
-        return Observation(view.depth_m, view.rgb, view.T_W_S, CAMERA, (view.instance, view.class_id))
+        return Observation(
+            view.depth_m, view.rgb, view.T_W_S, CAMERA, (view.instance, view.class_id)
+        )
 
     def act(self, action: str) -> bool:
         return self.simulator.act(self.state, action)
@@ -129,15 +131,27 @@ class HttpPerception:
         self.client = httpx.Client(timeout=timeout_s)
 
     def segment(self, observation: Observation) -> tuple[np.ndarray, np.ndarray]:
-        body = packb({"rgb": np.ascontiguousarray(observation.rgb, np.uint8),
-                      "depth_m": np.ascontiguousarray(observation.depth_m, np.float32), "classes": list(self.classes)})
-        response = self.client.post(self.url, content=body, headers={"content-type": "application/msgpack"})
+        body = packb(
+            {
+                "rgb": np.ascontiguousarray(observation.rgb, np.uint8),
+                "depth_m": np.ascontiguousarray(observation.depth_m, np.float32),
+                "classes": list(self.classes),
+            }
+        )
+        response = self.client.post(
+            self.url, content=body, headers={"content-type": "application/msgpack"}
+        )
         response.raise_for_status()
         answer = unpackb(response.content)
-        labels, confidences = np.asarray(answer["labels"]), np.asarray(answer["confidences"], np.float32)
+        labels, confidences = (
+            np.asarray(answer["labels"]),
+            np.asarray(answer["confidences"], np.float32),
+        )
         if labels.shape != observation.depth_m.shape or confidences.shape != labels.shape:
-            raise ValueError(f"the segmentation service answered shapes {labels.shape} and {confidences.shape} for "
-                             f"an image of {observation.depth_m.shape}")
+            raise ValueError(
+                f"the segmentation service answered shapes {labels.shape} and {confidences.shape} "
+                f"for an image of {observation.depth_m.shape}"
+            )
         labels = labels.astype(np.uint16)
         if np.any((labels != UNLABELED) & (labels >= len(self.classes))):
             raise ValueError("the segmentation service answered a label index outside its classes")

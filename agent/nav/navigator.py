@@ -69,15 +69,35 @@ OCCLUSION_TOLERANCE_M = 0.15
 GOAL_PIXEL_SLACK_PX = 3
 
 
-def perceived_frame(depth_m: np.ndarray, labels: np.ndarray, confidences: np.ndarray, label_ids: np.ndarray,
-                    intrinsics, T_W_S: np.ndarray, agent_id: str, agent_seq: int, stamp_s: float) -> Frame:
+def perceived_frame(
+    depth_m: np.ndarray,
+    labels: np.ndarray,
+    confidences: np.ndarray,
+    label_ids: np.ndarray,
+    intrinsics,
+    T_W_S: np.ndarray,
+    agent_id: str,
+    agent_seq: int,
+    stamp_s: float,
+) -> Frame:
     """The frame an agent posts of what it perceived: depth in whole millimetres, the perception's
     labels (indices into its classes) as the map's ids (`label_ids`, per class), confidences as
-    bytes. `tcsm eval fidelity` posts its tours through this too, so it measures what agents send."""
-    ids = np.where(labels == UNLABELED, UNLABELED, label_ids[np.minimum(labels, len(label_ids) - 1)]).astype(np.uint16)
+    bytes. `tcsm eval fidelity` posts its tours through this too, so it measures what agents send.
+    """
+    ids = np.where(
+        labels == UNLABELED, UNLABELED, label_ids[np.minimum(labels, len(label_ids) - 1)]
+    ).astype(np.uint16)
     depth_mm = np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
-    return Frame(depth=depth_mm, labels=ids, confidences=np.round(confidences * 255).astype(np.uint8),
-                 intrinsics=intrinsics, T_W_S=T_W_S, agent_id=agent_id, agent_seq=agent_seq, stamp_s=stamp_s)
+    return Frame(
+        depth=depth_mm,
+        labels=ids,
+        confidences=np.round(confidences * 255).astype(np.uint8),
+        intrinsics=intrinsics,
+        T_W_S=T_W_S,
+        agent_id=agent_id,
+        agent_seq=agent_seq,
+        stamp_s=stamp_s,
+    )
 
 
 @dataclass
@@ -89,7 +109,8 @@ class TaskResult:
     stopped: bool
     goal_known_at_start: bool
     used_blos: bool
-    goal_seen_by: list[str] = field(default_factory=list)  # who had seen the goal objects known at the start
+    # who had seen the goal objects known at the start
+    goal_seen_by: list[str] = field(default_factory=list)
     decisions: list[str] = field(default_factory=list)
     posted: int = 0
     # Where memory put the goal and the agent, there, did not see it (x, y of each visit).
@@ -199,9 +220,17 @@ class AgentSettings:
 class NavAgent:
     """One agent: a body, a perception, a client to the map server."""
 
-    def __init__(self, client: MapClient, body: Body, perception: Perception, *, agent_id: str = "robot-1",
-                 reasoner=None, settings: AgentSettings | None = None,
-                 on_step: Callable[[str, Observation, str], None] | None = None) -> None:
+    def __init__(
+        self,
+        client: MapClient,
+        body: Body,
+        perception: Perception,
+        *,
+        agent_id: str = "robot-1",
+        reasoner=None,
+        settings: AgentSettings | None = None,
+        on_step: Callable[[str, Observation, str], None] | None = None,
+    ) -> None:
         self.client = client
         self.body = body
         self.perception = perception
@@ -209,9 +238,12 @@ class NavAgent:
         self.reasoner = reasoner or RuleReasoner()
         self.settings = settings or AgentSettings()
         if self.settings.memory not in MEMORY_MODES:
-            raise ValueError(f"memory must be one of {', '.join(MEMORY_MODES)}, got {self.settings.memory!r}")
+            raise ValueError(
+                f"memory must be one of {', '.join(MEMORY_MODES)}, got {self.settings.memory!r}"
+            )
         self.on_step = on_step
-        self.agent_seq = int(time.time() * 1000) * 100  # unique across runs: a retry is the only repeat
+        # unique across runs: a retry is the only repeat
+        self.agent_seq = int(time.time() * 1000) * 100
         self._label_ids: dict[str, np.ndarray] = {}
         self._segmented: tuple = (None, None, None)
 
@@ -224,17 +256,27 @@ class NavAgent:
         self._goal = goal
         self._trace: list[np.ndarray] = []
         self._blacklist: list[np.ndarray] = []
-        self._rejected: list[np.ndarray] = []  # goal objects that were not there when the agent looked
+        # goal objects that were not there when the agent looked
+        self._rejected: list[np.ndarray] = []
         self._explore_target: np.ndarray | None = None
         self._goal_choice_xy: np.ndarray | None = None  # the remembered goal object headed for
         self._heading_for: GoalChoice | None = None  # its choice, checked from afar on the way
         self._missed_chance = 1.0  # the chance a goal there was missed in every look since
-        self._seen_there: list[np.ndarray] = []  # remembered goals a look from afar showed: never set aside
+        # remembered goals a look from afar showed: never set aside
+        self._seen_there: list[np.ndarray] = []
         self._checked: Observation | None = None  # the last frame checked (a frame counts once)
         start_steps = self._start_steps = self.body.steps
         known = self._confident_objects(goal)
-        result = TaskResult(goal, map_id, 0, 0.0, False, bool(known), False,
-                            goal_seen_by=sorted({a for o in known for a in o.agents}))
+        result = TaskResult(
+            goal,
+            map_id,
+            0,
+            0.0,
+            False,
+            bool(known),
+            False,
+            goal_seen_by=sorted({a for o in known for a in o.agents}),
+        )
         start_length = self.body.path_length_m
         observation = self._observe(result)
         for _ in range(SWEEP_TURNS):
@@ -282,8 +324,17 @@ class NavAgent:
         return observation
 
     def _post(self, observation: Observation, labels: np.ndarray, confidences: np.ndarray) -> None:
-        frame = perceived_frame(observation.depth_m, labels, confidences, self._label_table(), observation.intrinsics,
-                                observation.T_W_S, self.agent_id, self.agent_seq, time.time())
+        frame = perceived_frame(
+            observation.depth_m,
+            labels,
+            confidences,
+            self._label_table(),
+            observation.intrinsics,
+            observation.T_W_S,
+            self.agent_id,
+            self.agent_seq,
+            time.time(),
+        )
         self.agent_seq += 1
         self.client.post_frame(self._map_id, frame)
 
@@ -299,7 +350,11 @@ class NavAgent:
     def _sees_goal_close(self, observation: Observation) -> bool:
         labels, confidences = self._segment(observation)
         goal = self.perception.classes.index(self._goal)
-        mask = (labels == goal) & (confidences >= self.settings.min_confidence) & (observation.depth_m > 0)
+        mask = (
+            (labels == goal)
+            & (confidences >= self.settings.min_confidence)
+            & (observation.depth_m > 0)
+        )
         if mask.sum() < self.settings.stop_pixels:
             return False
         # Horizontal range, not z-depth: seen at an angle, a thing is farther than its depth.
@@ -321,7 +376,9 @@ class NavAgent:
         result.decisions.append("unconfirmed sighting")
         return again, False
 
-    def _look_away_and_back(self, observation: Observation, result: TaskResult) -> Observation | None:
+    def _look_away_and_back(
+        self, observation: Observation, result: TaskResult
+    ) -> Observation | None:
         """A second frame from the same place: a turn away and one back (two steps, no distance);
         None when the step budget has no room for it."""
         looked = self._step("turn_left", result)
@@ -362,7 +419,9 @@ class NavAgent:
         result.decisions.append("set aside from afar")
         return True
 
-    def _goal_absent_in_view(self, observation: Observation, points_W: np.ndarray) -> tuple[bool, float] | None:
+    def _goal_absent_in_view(
+        self, observation: Observation, points_W: np.ndarray
+    ) -> tuple[bool, float] | None:
         """Whether this frame shows the remembered goal points' place without the goal (True, ...),
         with it (False, ...), or is no look at it (None): fewer than `check_min_share` of them (or
         `check_min_points`) in view beyond `stop_distance_m` and within `check_from_afar_m`,
@@ -390,16 +449,21 @@ class NavAgent:
             return None
         labels, confidences = self._segment(observation)
         goal = self.perception.classes.index(self._goal)
-        near_goal = ndimage.binary_dilation((labels == goal) & (confidences >= s.min_confidence),
-                                            iterations=GOAL_PIXEL_SLACK_PX)
+        near_goal = ndimage.binary_dilation(
+            (labels == goal) & (confidences >= s.min_confidence), iterations=GOAL_PIXEL_SLACK_PX
+        )
         known = getattr(self.perception, "recall", None)
-        recall = known(self._goal, float(np.median(z[unhidden])), pixels) if known is not None else None
+        recall = (
+            known(self._goal, float(np.median(z[unhidden])), pixels) if known is not None else None
+        )
         return not bool(near_goal[v, u].any()), s.assumed_recall if recall is None else recall
 
     def _semantic_points(self, label: str) -> tuple[np.ndarray, float]:
         """A class's semantic points in the map and their best confidence (0 when none)."""
         try:
-            cloud = self.client.semantic(self._map_id, label, min_confidence=self.settings.min_confidence)
+            cloud = self.client.semantic(
+                self._map_id, label, min_confidence=self.settings.min_confidence
+            )
         except TcsmError as error:
             if error.status == 404:  # the label is not registered yet: nothing known
                 return np.zeros((0, 3)), 0.0
@@ -408,7 +472,9 @@ class NavAgent:
         return points, float(cloud["confidence"].max()) if len(points) else 0.0
 
     # ------------------------------------------------------------------ planning
-    def _plan_and_walk(self, observation: Observation, result: TaskResult, start_steps: int) -> Observation:
+    def _plan_and_walk(
+        self, observation: Observation, result: TaskResult, start_steps: int
+    ) -> Observation:
         """One plan: the map around the body, the goal to head for (or a frontier to explore), the
         path there, and the walk along it (or a turn next to the goal, or a recovery)."""
         xy = observation.xy
@@ -442,9 +508,11 @@ class NavAgent:
     def _goal_objects(self) -> list:
         """The goal objects the map is sure of (not found missing before): the layers cover them
         too, so that their path lengths can be compared."""
-        return [o for o in self._confident_objects(self._goal)
-                if all(np.linalg.norm(np.asarray(o.centroid_W[:2]) - r) > 1.0
-                       for r in self._rejected)]
+        return [
+            o
+            for o in self._confident_objects(self._goal)
+            if all(np.linalg.norm(np.asarray(o.centroid_W[:2]) - r) > 1.0 for r in self._rejected)
+        ]
 
     def _surroundings(self, xy: np.ndarray, objects: list) -> Surroundings:
         """The map's layers around the body (and the given objects), and what planning makes of
@@ -457,43 +525,71 @@ class NavAgent:
         here = grid.cell(xy)
         trace = cells_of(np.array(self._trace), grid)
         # The camera cannot see the floor within about 1.4 m of itself: around where the body has
-        # been, what holds no obstacle is taken as floor (collisions and the stuck check catch the rest).
+        # been, what holds no obstacle is taken as floor (collisions and the stuck check catch the
+        # rest).
         assumed = (distance_to_cells(trace, grid.resolution_m) <= s.blind_radius_m) & ~obstacle
         navigable = layers["navigable"] | assumed
-        # Sparse far floor leaves pinholes that are not worth a trip: only open unexplored space counts.
-        unexplored = ndimage.binary_opening(~layers["explored"] & ~assumed,
-                                           iterations=s.frontier_opening_cells)
+        # Sparse far floor leaves pinholes that are not worth a trip: only open unexplored space
+        # counts.
+        unexplored = ndimage.binary_opening(
+            ~layers["explored"] & ~assumed, iterations=s.frontier_opening_cells
+        )
         frontier = navigable & ndimage.binary_dilation(unexplored)
         # A* keeps the body's radius and a little from obstacles; the value map's mask is th_obs.
-        free = planning_mask(navigable, obstacle, grid.resolution_m, s.plan_margin_m) \
-            | _disc(grid, xy, s.body_free_radius_m)
+        free = planning_mask(navigable, obstacle, grid.resolution_m, s.plan_margin_m) | _disc(
+            grid, xy, s.body_free_radius_m
+        )
         # 4-connected: every cell of the component is then reachable by A*, which cuts no corners.
         components, _ = ndimage.label(free)
-        reachable = components == components[here] if grid.contains(here) and components[here] else free
+        reachable = (
+            components == components[here] if grid.contains(here) and components[here] else free
+        )
         walkable = reachable | _disc(grid, xy, s.body_free_radius_m)
         path_m = path_lengths(walkable, here, grid.resolution_m)
         # Cells given up on (stuck or unreachable before) are no target, but paths may cross them.
         wanted = reachable.copy()
         for bad in self._blacklist:
             wanted &= ~_disc(grid, bad, s.blacklist_radius_m)
-        return Surroundings(box, grid, here, obstacle, trace, unexplored, frontier, reachable,
-                            walkable, path_m, wanted)
+        return Surroundings(
+            box,
+            grid,
+            here,
+            obstacle,
+            trace,
+            unexplored,
+            frontier,
+            reachable,
+            walkable,
+            path_m,
+            wanted,
+        )
 
-    def _head_for(self, decision: Decision, objects: list, points: np.ndarray, around: Surroundings,
-                  xy: np.ndarray) -> GoalChoice | None:
+    def _head_for(
+        self,
+        decision: Decision,
+        objects: list,
+        points: np.ndarray,
+        around: Surroundings,
+        xy: np.ndarray,
+    ) -> GoalChoice | None:
         """The remembered goal to head for, if the reasoner says approach and the map has one."""
         choice = None
         if decision.action == "Approach" and len(points):
-            choice = self._choose_goal(objects, points, around.grid, around.path_m, around.wanted,
-                                       xy)
-        if choice is None or self._heading_for is None \
-                or np.linalg.norm(choice.centroid_xy - self._heading_for.centroid_xy) > 0.5:
+            choice = self._choose_goal(
+                objects, points, around.grid, around.path_m, around.wanted, xy
+            )
+        if (
+            choice is None
+            or self._heading_for is None
+            or np.linalg.norm(choice.centroid_xy - self._heading_for.centroid_xy) > 0.5
+        ):
             self._missed_chance = 1.0  # a new goal to check (or none)
         self._heading_for = choice
         return choice
 
-    def _next_to_goal(self, choice: GoalChoice, observation: Observation, result: TaskResult
-                      ) -> tuple[bool, Observation | None]:
+    def _next_to_goal(
+        self, choice: GoalChoice, observation: Observation, result: TaskResult
+    ) -> tuple[bool, Observation | None]:
         """Next to the chosen goal: face it, or look again where it does not show close; whether
         it acted, and the observation after. Not next to it (or facing it, close): no action."""
         s, xy = self.settings, observation.xy
@@ -508,8 +604,9 @@ class NavAgent:
         if abs(turn) > math.radians(s.face_tolerance_deg):
             result.decisions.append("face")
             return True, self._step("turn_left" if turn > 0 else "turn_right", result)
-        if np.linalg.norm(nearest[:2] - xy) > s.stop_distance_m - s.approach_margin_m \
-                or self._sees_goal_close(observation):
+        if np.linalg.norm(
+            nearest[:2] - xy
+        ) > s.stop_distance_m - s.approach_margin_m or self._sees_goal_close(observation):
             return False, None
         # Where memory put the goal, facing it, and this frame's own labels do not show
         # it close. One frame can miss what is there: look again from here first.
@@ -527,14 +624,16 @@ class NavAgent:
         result.decisions.append("stale goal visit")
         return True, self._step("turn_left", result)
 
-    def _goal_target(self, choice: GoalChoice, around: Surroundings, result: TaskResult
-                     ) -> tuple[int, int] | None:
+    def _goal_target(
+        self, choice: GoalChoice, around: Surroundings, result: TaskResult
+    ) -> tuple[int, int] | None:
         """The cell to walk to for the chosen goal: near it (Eq. 3-5), or, when no reachable cell
         is near it, in its viewshed (BLOS, Eq. 7-9; the base strategy explores on instead)."""
         s, grid, points = self.settings, around.grid, choice.points
         if choice.near.any():
-            values = value_map(grid, around.obstacle, semantic=cells_of(points, grid),
-                               trajectory=None)
+            values = value_map(
+                grid, around.obstacle, semantic=cells_of(points, grid), trajectory=None
+            )
             result.decisions.append(f"approach ({choice.why()})")
             return best_cell(values, choice.near)
         if not s.blos:
@@ -551,25 +650,45 @@ class NavAgent:
         result.decisions.append(f"blos ({choice.why()})")
         return best_cell(values, proxy)
 
-    def _exploration_target(self, decision: Decision, classes: dict[str, float],
-                            around: Surroundings, xy: np.ndarray, result: TaskResult
-                            ) -> tuple[int, int] | None:
+    def _exploration_target(
+        self,
+        decision: Decision,
+        classes: dict[str, float],
+        around: Surroundings,
+        xy: np.ndarray,
+        result: TaskResult,
+    ) -> tuple[int, int] | None:
         """The cell to explore towards: the frontier chosen before while it still is one, else a
         new frontier, else the value map's best cell (Eq. 3-5)."""
         s, grid = self.settings, around.grid
         intuition = self._intuition(decision, classes, xy)
         kept = self._explore_target
-        if kept is not None and np.linalg.norm(kept - xy) > s.explore_target_reached_m \
-                and grid.contains(grid.cell(kept)) and around.wanted[grid.cell(kept)] \
-                and around.frontier[grid.cell(kept)]:
+        if (
+            kept is not None
+            and np.linalg.norm(kept - xy) > s.explore_target_reached_m
+            and grid.contains(grid.cell(kept))
+            and around.wanted[grid.cell(kept)]
+            and around.frontier[grid.cell(kept)]
+        ):
             result.decisions.append("explore (the frontier chosen before)")
             return grid.cell(kept)  # keep walking to the frontier chosen before: no dithering
         away = distance_to_cells(around.trace, grid.resolution_m) > s.explore_trace_clearance_m
-        target, why = self._choose_frontier(grid, around.frontier & around.wanted & away,
-                                            around.unexplored, around.path_m, xy, intuition)
+        target, why = self._choose_frontier(
+            grid,
+            around.frontier & around.wanted & away,
+            around.unexplored,
+            around.path_m,
+            xy,
+            intuition,
+        )
         if target is None:  # no frontier left to walk to: the value map's best cell (Eq. 3-5)
-            values = value_map(grid, around.obstacle, frontier=around.frontier & around.reachable,
-                               trajectory=around.trace, intuition=intuition)
+            values = value_map(
+                grid,
+                around.obstacle,
+                frontier=around.frontier & around.reachable,
+                trajectory=around.trace,
+                intuition=intuition,
+            )
             candidates = around.wanted & away
             target = best_cell(values, candidates if candidates.any() else around.wanted)
             why = "no frontier: the value map's best cell"
@@ -588,8 +707,15 @@ class NavAgent:
         direction = landmark - xy
         return xy, direction / np.linalg.norm(direction)
 
-    def _choose_goal(self, objects: list, points: np.ndarray, grid: Grid, path_m: np.ndarray, wanted: np.ndarray,
-                     xy: np.ndarray) -> GoalChoice | None:
+    def _choose_goal(
+        self,
+        objects: list,
+        points: np.ndarray,
+        grid: Grid,
+        path_m: np.ndarray,
+        wanted: np.ndarray,
+        xy: np.ndarray,
+    ) -> GoalChoice | None:
         """The remembered goal object to head for: least path length over mean confidence (the
         one chosen before unless another is clearly better); None when the map is sure of none."""
         s = self.settings
@@ -604,21 +730,38 @@ class NavAgent:
             length = float(path_m[near].min()) if near.any() else math.inf
             centroid = np.asarray(o.centroid_W[:2], float)
             # Not reachable in the layers (yet): the straight line, with a detour, stands in.
-            estimate = length if math.isfinite(length) else s.detour_factor * float(np.linalg.norm(centroid - xy))
+            estimate = (
+                length
+                if math.isfinite(length)
+                else s.detour_factor * float(np.linalg.norm(centroid - xy))
+            )
             confidence = max(float(o.mean_confidence), 1e-3)
-            options.append(GoalChoice(mine, centroid, near, length, confidence, estimate / confidence, len(objects)))
+            options.append(
+                GoalChoice(
+                    mine, centroid, near, length, confidence, estimate / confidence, len(objects)
+                )
+            )
         if not options:
             return None
         best = min(options, key=lambda c: c.cost)
         if self._goal_choice_xy is not None:
-            before = [c for c in options if np.linalg.norm(c.centroid_xy - self._goal_choice_xy) <= 0.5]
+            before = [
+                c for c in options if np.linalg.norm(c.centroid_xy - self._goal_choice_xy) <= 0.5
+            ]
             if before and best.cost >= s.goal_switch_ratio * before[0].cost:
                 best = before[0]
         self._goal_choice_xy = best.centroid_xy
         return best
 
-    def _choose_frontier(self, grid: Grid, frontier: np.ndarray, unexplored: np.ndarray, path_m: np.ndarray,
-                         xy: np.ndarray, intuition) -> tuple[tuple[int, int] | None, str]:
+    def _choose_frontier(
+        self,
+        grid: Grid,
+        frontier: np.ndarray,
+        unexplored: np.ndarray,
+        path_m: np.ndarray,
+        xy: np.ndarray,
+        intuition,
+    ) -> tuple[tuple[int, int] | None, str]:
         """The nearest cell of the frontier cluster of best expected gain (unexplored m² near it)
         over path length, raised towards the intuition direction; (None, why) when there is none."""
         s = self.settings
@@ -632,7 +775,9 @@ class NavAgent:
         width = 2 * int(round(s.frontier_gain_radius_m / r)) + 1
         # Per cell, the unexplored area in the square around it; a cluster's gain is their mean
         # times the cluster's length in cells (its cells' share of that area, roughly).
-        around_m2 = ndimage.uniform_filter(unexplored.astype(np.float32), size=width) * (width * r) ** 2
+        around_m2 = (
+            ndimage.uniform_filter(unexplored.astype(np.float32), size=width) * (width * r) ** 2
+        )
         gain_m2 = ndimage.mean(around_m2, labels, index) * np.sqrt(sizes)
         length_m = ndimage.minimum(path_m, labels, index)
         positions = ndimage.minimum_position(path_m, labels, index)
@@ -647,7 +792,9 @@ class NavAgent:
         k = int(np.argmax(utility))
         if not np.isfinite(utility[k]):
             return None, "no frontier"
-        return tuple(int(v) for v in positions[k]), f"frontier of {gain_m2[k]:.0f} m² at {length_m[k]:.1f} m"
+        return tuple(
+            int(v) for v in positions[k]
+        ), f"frontier of {gain_m2[k]:.0f} m² at {length_m[k]:.1f} m"
 
     def _landmark_xy(self, label: str, xy: np.ndarray) -> np.ndarray | None:
         """Where the nearest landmark object the map is sure of lies, if it is farther than
@@ -662,7 +809,9 @@ class NavAgent:
         """The map's objects of a class with `min_confidence` and `min_object_voxels` (none when
         the label is not registered yet)."""
         try:
-            objects = self.client.objects(self._map_id, label, min_confidence=self.settings.min_confidence).objects
+            objects = self.client.objects(
+                self._map_id, label, min_confidence=self.settings.min_confidence
+            ).objects
         except TcsmError as error:
             if error.status == 404:
                 return []
@@ -681,8 +830,9 @@ class NavAgent:
                     best[label] = confidence
         return best
 
-    def _walk(self, grid: Grid, free: np.ndarray, path, result: TaskResult, start_steps: int,
-              target_xy) -> Observation:
+    def _walk(
+        self, grid: Grid, free: np.ndarray, path, result: TaskResult, start_steps: int, target_xy
+    ) -> Observation:
         """Follow the path: aim at the farthest path cell within `lookahead_m` that a straight
         line over free cells reaches (pure pursuit), turn while that aim is more than half a turn
         off the heading, else step. Only steps count against `steps_per_plan`: a plan is not
@@ -692,7 +842,9 @@ class NavAgent:
         moves = turns = moves_without_progress = 0
         steps_before = self.body.steps
         while moves < s.steps_per_plan and turns < SWEEP_TURNS:
-            if self.body.steps - start_steps >= s.max_steps - 1 or self._sees_goal_close(observation):
+            if self.body.steps - start_steps >= s.max_steps - 1 or self._sees_goal_close(
+                observation
+            ):
                 return observation
             if self._heading_for is not None and self._set_aside_from_afar(observation, result):
                 return observation  # plan again without it
@@ -702,7 +854,8 @@ class NavAgent:
             aim = _lookahead(grid, free, path, xy, s.lookahead_m, s.body_free_radius_m)
             heading = math.atan2(aim[1] - xy[1], aim[0] - xy[0])
             turn = (heading - observation.yaw_rad + math.pi) % (2 * math.pi) - math.pi
-            # Half a 30 deg turn plus a little: one turn more would leave the aim as far off on the other side.
+            # Half a 30 deg turn plus a little: one turn more would leave the aim as far off on the
+            # other side.
             if abs(turn) > math.radians(16):
                 observation = self._step("turn_left" if turn > 0 else "turn_right", result)
                 turns += 1
@@ -736,8 +889,14 @@ class NavAgent:
         return observation
 
 
-def _lookahead(grid: Grid, free: np.ndarray, path, xy: np.ndarray, lookahead_m: float,
-               body_free_radius_m: float) -> np.ndarray:
+def _lookahead(
+    grid: Grid,
+    free: np.ndarray,
+    path,
+    xy: np.ndarray,
+    lookahead_m: float,
+    body_free_radius_m: float,
+) -> np.ndarray:
     """The farthest cell of the path, past the one nearest the body, within `lookahead_m` of xy
     that a straight line over free cells reaches from the body (the next path cell when none
     does). The first `body_free_radius_m` of the line are not checked: the body itself may stand
@@ -745,16 +904,25 @@ def _lookahead(grid: Grid, free: np.ndarray, path, xy: np.ndarray, lookahead_m: 
     centres = grid.center(np.asarray(path))
     nearest = int(np.argmin(np.linalg.norm(centres - xy, axis=1)))
     aim = centres[min(nearest + 1, len(path) - 1)]
-    for centre in centres[nearest + 1:]:
+    for centre in centres[nearest + 1 :]:
         length = float(np.linalg.norm(centre - xy))
         if length > lookahead_m:
             break
         if length <= body_free_radius_m:
             aim = centre
             continue
-        t = np.linspace(body_free_radius_m / length, 1.0, max(2, int(length / (grid.resolution_m / 2)) + 1))
-        ij = np.floor((xy + t[:, None] * (centre - xy) - grid.origin) / grid.resolution_m).astype(int)
-        inside = (ij[:, 0] >= 0) & (ij[:, 0] < grid.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < grid.shape[1])
+        t = np.linspace(
+            body_free_radius_m / length, 1.0, max(2, int(length / (grid.resolution_m / 2)) + 1)
+        )
+        ij = np.floor((xy + t[:, None] * (centre - xy) - grid.origin) / grid.resolution_m).astype(
+            int
+        )
+        inside = (
+            (ij[:, 0] >= 0)
+            & (ij[:, 0] < grid.shape[0])
+            & (ij[:, 1] >= 0)
+            & (ij[:, 1] < grid.shape[1])
+        )
         if inside.all() and free[ij[:, 0], ij[:, 1]].all():
             aim = centre
     return aim
@@ -762,7 +930,7 @@ def _lookahead(grid: Grid, free: np.ndarray, path, xy: np.ndarray, lookahead_m: 
 
 def _disc(grid: Grid, xy, radius_m: float) -> np.ndarray:
     gx, gy = grid.centres()
-    return (gx - xy[0]) ** 2 + (gy - xy[1]) ** 2 <= radius_m ** 2
+    return (gx - xy[0]) ** 2 + (gy - xy[1]) ** 2 <= radius_m**2
 
 
 @dataclass
@@ -778,9 +946,15 @@ class GoalChoice:
     known: int  # goal objects the map is sure of
 
     def why(self) -> str:
-        path = f"path {self.path_m:.1f} m" if math.isfinite(self.path_m) else "no path in the layers yet"
-        return (f"the goal at ({self.centroid_xy[0]:.1f}, {self.centroid_xy[1]:.1f}): {path}, confidence "
-                f"{self.confidence:.2f}, best of {self.known} known")
+        path = (
+            f"path {self.path_m:.1f} m"
+            if math.isfinite(self.path_m)
+            else "no path in the layers yet"
+        )
+        return (
+            f"the goal at ({self.centroid_xy[0]:.1f}, {self.centroid_xy[1]:.1f}): {path}, "
+            f"confidence {self.confidence:.2f}, best of {self.known} known"
+        )
 
 
 @dataclass
@@ -801,8 +975,11 @@ class Surroundings:
     wanted: np.ndarray  # reachable cells not given up on: the targets allowed
 
 
-def _layers_box(xy: np.ndarray, radius_m: float, objects: list) -> tuple[float, float, float, float]:
-    """The square of `radius_m` around the agent, grown to hold the given objects (1.5 m around each)."""
+def _layers_box(
+    xy: np.ndarray, radius_m: float, objects: list
+) -> tuple[float, float, float, float]:
+    """The square of `radius_m` around the agent, grown to hold the given objects (1.5 m around
+    each)."""
     low, high = xy - radius_m, xy + radius_m
     for o in objects:
         low = np.minimum(low, np.asarray(o.bbox_min_W[:2]) - 1.5)
@@ -819,6 +996,8 @@ def _within(mask: np.ndarray, radius_m: float, resolution_m: float) -> np.ndarra
     pad = int(math.ceil(radius_m / resolution_m)) + 1
     lo = np.maximum(cells.min(axis=0) - pad, 0)
     hi = np.minimum(cells.max(axis=0) + pad + 1, mask.shape)
-    window = mask[lo[0]:hi[0], lo[1]:hi[1]]
-    out[lo[0]:hi[0], lo[1]:hi[1]] = ndimage.distance_transform_edt(~window) * resolution_m <= radius_m
+    window = mask[lo[0] : hi[0], lo[1] : hi[1]]
+    out[lo[0] : hi[0], lo[1] : hi[1]] = (
+        ndimage.distance_transform_edt(~window) * resolution_m <= radius_m
+    )
     return out

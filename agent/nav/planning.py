@@ -35,7 +35,8 @@ TH_OBS_M = 0.25
 
 @dataclass
 class Grid:
-    """The geometry of a layers answer: cell [i, j] has its centre at origin + (i + 0.5, j + 0.5) r."""
+    """The geometry of a layers answer: cell [i, j] has its centre at origin + (i + 0.5, j + 0.5)
+    r."""
 
     origin: np.ndarray  # (2,) world x, y of cell [0, 0]'s minimum corner
     resolution_m: float
@@ -85,15 +86,26 @@ def cells_of(points_W: np.ndarray, grid: Grid) -> np.ndarray:
     mask = np.zeros(grid.shape, bool)
     if len(points_W) == 0:
         return mask
-    ij = np.floor((np.asarray(points_W, float)[:, :2] - grid.origin) / grid.resolution_m).astype(int)
-    inside = (ij[:, 0] >= 0) & (ij[:, 0] < grid.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < grid.shape[1])
+    ij = np.floor((np.asarray(points_W, float)[:, :2] - grid.origin) / grid.resolution_m).astype(
+        int
+    )
+    inside = (
+        (ij[:, 0] >= 0) & (ij[:, 0] < grid.shape[0]) & (ij[:, 1] >= 0) & (ij[:, 1] < grid.shape[1])
+    )
     mask[ij[inside, 0], ij[inside, 1]] = True
     return mask
 
 
-def value_map(grid: Grid, obstacle: np.ndarray, *, semantic: np.ndarray | None = None,
-              frontier: np.ndarray | None = None, trajectory: np.ndarray | None = None,
-              intuition: tuple[np.ndarray, np.ndarray] | None = None, th_obs_m: float = TH_OBS_M) -> np.ndarray:
+def value_map(
+    grid: Grid,
+    obstacle: np.ndarray,
+    *,
+    semantic: np.ndarray | None = None,
+    frontier: np.ndarray | None = None,
+    trajectory: np.ndarray | None = None,
+    intuition: tuple[np.ndarray, np.ndarray] | None = None,
+    th_obs_m: float = TH_OBS_M,
+) -> np.ndarray:
     """Eq. 3-5. `semantic`, `frontier`, `trajectory` are bool grids of their target cells;
     `intuition` is (agent xy, unit direction). Returns V (0 where the obstacle mask is false)."""
     r = grid.resolution_m
@@ -109,13 +121,17 @@ def value_map(grid: Grid, obstacle: np.ndarray, *, semantic: np.ndarray | None =
         gx, gy = grid.centres()
         dx, dy = gx - origin[0], gy - origin[1]
         norm = np.hypot(dx, dy)
-        cosine = np.where(norm > 0, (dx * direction[0] + dy * direction[1]) / np.maximum(norm, 1e-9), 0.0)
+        cosine = np.where(
+            norm > 0, (dx * direction[0] + dy * direction[1]) / np.maximum(norm, 1e-9), 0.0
+        )
         total += normalise(cosine)
     mask = distance_to_cells(obstacle, r) > th_obs_m
     return total * mask
 
 
-def blos_value(grid: Grid, proxy_region: np.ndarray, target_xy: np.ndarray, confidence: float) -> np.ndarray:
+def blos_value(
+    grid: Grid, proxy_region: np.ndarray, target_xy: np.ndarray, confidence: float
+) -> np.ndarray:
     """Eq. 7-8: the target's value broadcast over the proxy region (0 outside it)."""
     gx, gy = grid.centres()
     distance = np.hypot(gx - target_xy[0], gy - target_xy[1])
@@ -123,8 +139,15 @@ def blos_value(grid: Grid, proxy_region: np.ndarray, target_xy: np.ndarray, conf
     return np.where(proxy_region, confidence * (1.0 - normalise(distance)), 0.0)
 
 
-def fuse_blos(v_blos: np.ndarray, grid: Grid, obstacle: np.ndarray, *, trajectory=None, intuition=None,
-              th_obs_m: float = TH_OBS_M) -> np.ndarray:
+def fuse_blos(
+    v_blos: np.ndarray,
+    grid: Grid,
+    obstacle: np.ndarray,
+    *,
+    trajectory=None,
+    intuition=None,
+    th_obs_m: float = TH_OBS_M,
+) -> np.ndarray:
     """Eq. 9: V_blos in V_sem's place in the value map (frontiers left out: the target is known)."""
     rest = value_map(grid, obstacle, trajectory=trajectory, intuition=intuition, th_obs_m=th_obs_m)
     mask = distance_to_cells(obstacle, grid.resolution_m) > th_obs_m
@@ -140,8 +163,14 @@ def best_cell(values: np.ndarray, allowed: np.ndarray) -> tuple[int, int] | None
     return tuple(int(v) for v in np.unravel_index(flat, values.shape))
 
 
-def astar(free: np.ndarray, start: tuple[int, int], goal: tuple[int, int], *, cost: np.ndarray | None = None,
-          max_expansions: int = 400_000) -> list[tuple[int, int]] | None:
+def astar(
+    free: np.ndarray,
+    start: tuple[int, int],
+    goal: tuple[int, int],
+    *,
+    cost: np.ndarray | None = None,
+    max_expansions: int = 400_000,
+) -> list[tuple[int, int]] | None:
     """Cheapest 8-connected path over `free` cells (no corner cutting), octile heuristic; None if
     there is none. A step costs its length times `cost` of the cell it enters (>= 1, default 1:
     the shortest path). The path includes both ends."""
@@ -150,9 +179,18 @@ def astar(free: np.ndarray, start: tuple[int, int], goal: tuple[int, int], *, co
     if cost is None:
         cost = np.ones(free.shape)
     if cost.shape != free.shape or not (cost >= 1.0).all():
-        raise ValueError("cost must have the grid's shape and be >= 1 everywhere (the heuristic assumes it)")
-    came = _astar(np.ascontiguousarray(free, np.bool_), np.ascontiguousarray(cost, np.float64),
-                  start[0], start[1], goal[0], goal[1], max_expansions)
+        raise ValueError(
+            "cost must have the grid's shape and be >= 1 everywhere (the heuristic assumes it)"
+        )
+    came = _astar(
+        np.ascontiguousarray(free, np.bool_),
+        np.ascontiguousarray(cost, np.float64),
+        start[0],
+        start[1],
+        goal[0],
+        goal[1],
+        max_expansions,
+    )
     if came[goal] < 0 and start != goal:
         return None
     path = [goal]
@@ -198,7 +236,14 @@ def _astar(free, cost, si, sj, gi, gj, max_expansions):
                     best[a, b] = g + step
                     came[a, b] = flat
                     dx, dy = abs(a - gi), abs(b - gj)
-                    heapq.heappush(heap, (g + step + float(dx + dy) + (sqrt2 - 2.0) * min(dx, dy), g + step, a * ny + b))
+                    heapq.heappush(
+                        heap,
+                        (
+                            g + step + float(dx + dy) + (sqrt2 - 2.0) * min(dx, dy),
+                            g + step,
+                            a * ny + b,
+                        ),
+                    )
     came[gi, gj] = -1
     return came
 
@@ -240,8 +285,14 @@ def _dijkstra(free, si, sj):
     return best
 
 
-def clearance_cost(obstacle: np.ndarray, resolution_m: float, *, margin_m: float, band_m: float = 0.3,
-                   weight: float = 4.0) -> np.ndarray:
+def clearance_cost(
+    obstacle: np.ndarray,
+    resolution_m: float,
+    *,
+    margin_m: float,
+    band_m: float = 0.3,
+    weight: float = 4.0,
+) -> np.ndarray:
     """A* cell costs that keep paths off obstacles where there is room: 1 beyond `margin_m +
     band_m` from any obstacle, rising linearly to 1 + weight at `margin_m`. A body that moves in
     0.25 m steps and 30 deg turns cannot follow a path that grazes the margin."""
@@ -250,7 +301,8 @@ def clearance_cost(obstacle: np.ndarray, resolution_m: float, *, margin_m: float
     return 1.0 + weight * closeness
 
 
-def planning_mask(navigable: np.ndarray, obstacle: np.ndarray, resolution_m: float,
-                  th_obs_m: float = TH_OBS_M) -> np.ndarray:
+def planning_mask(
+    navigable: np.ndarray, obstacle: np.ndarray, resolution_m: float, th_obs_m: float = TH_OBS_M
+) -> np.ndarray:
     """Where the planner may put the body: navigable and farther than th_obs from any obstacle."""
     return navigable & (distance_to_cells(obstacle, resolution_m) > th_obs_m)

@@ -17,8 +17,12 @@ from dataclasses import dataclass
 log = logging.getLogger("tcsm.agent.nav.reasoner")
 
 COMPANIONS = {
-    "chair": ("table", "desk"), "bed": ("nightstand", "dresser"), "plant": ("sofa", "shelf"),
-    "toilet": ("sink", "bathtub", "shower"), "tv_monitor": ("sofa", "cabinet", "desk"), "sofa": ("tv_monitor", "table"),
+    "chair": ("table", "desk"),
+    "bed": ("nightstand", "dresser"),
+    "plant": ("sofa", "shelf"),
+    "toilet": ("sink", "bathtub", "shower"),
+    "tv_monitor": ("sofa", "cabinet", "desk"),
+    "sofa": ("tv_monitor", "table"),
 }
 
 
@@ -37,16 +41,29 @@ class RuleReasoner:
         """`classes_in_map`: class name -> the best confidence the map holds for it."""
         if classes_in_map.get(goal, 0.0) >= self.min_confidence:
             return Decision("Approach", goal, "rule")
-        landmark = next((c for c in COMPANIONS.get(goal, ()) if classes_in_map.get(c, 0.0) >= self.min_confidence),
-                        None)
+        landmark = next(
+            (
+                c
+                for c in COMPANIONS.get(goal, ())
+                if classes_in_map.get(c, 0.0) >= self.min_confidence
+            ),
+            None,
+        )
         return Decision("Explore", landmark, "rule")
 
 
 class LlmReasoner:
     """An OpenAI-compatible chat model, with the rule to fall back on."""
 
-    def __init__(self, base_url: str, model: str, *, api_key: str | None = None, timeout_s: float = 10.0,
-                 fallback: RuleReasoner | None = None) -> None:
+    def __init__(
+        self,
+        base_url: str,
+        model: str,
+        *,
+        api_key: str | None = None,
+        timeout_s: float = 10.0,
+        fallback: RuleReasoner | None = None,
+    ) -> None:
         import httpx
 
         self.url = base_url.rstrip("/") + "/chat/completions"
@@ -57,25 +74,42 @@ class LlmReasoner:
         self.failures = 0
 
     def prompt(self, goal: str, classes_in_map: dict[str, float]) -> list[dict]:
-        seen = ", ".join(f"{c} ({conf:.2f})" for c, conf in sorted(classes_in_map.items(), key=lambda kv: -kv[1]))
+        seen = ", ".join(
+            f"{c} ({conf:.2f})" for c, conf in sorted(classes_in_map.items(), key=lambda kv: -kv[1])
+        )
         return [
-            {"role": "system", "content": "You guide a home robot that searches for objects. Answer with JSON only: "
-                                          '{"action": "Explore" or "Approach", "landmark": a class name or null}.'},
-            {"role": "user", "content": f"Goal: find a {goal}. The robot's shared map holds (class, best "
-                                        f"confidence): {seen or 'nothing yet'}. Approach the goal if the map holds it "
-                                        "confidently; otherwise explore, toward a landmark that is usually near it."},
+            {
+                "role": "system",
+                "content": "You guide a home robot that searches for objects. Answer with JSON "
+                "only: "
+                '{"action": "Explore" or "Approach", "landmark": a class name or null}.',
+            },
+            {
+                "role": "user",
+                "content": f"Goal: find a {goal}. The robot's shared map holds (class, best "
+                f"confidence): {seen or 'nothing yet'}. Approach the goal if the map holds it "
+                "confidently; otherwise explore, toward a landmark that is usually near it.",
+            },
         ]
 
     def decide(self, goal: str, classes_in_map: dict[str, float]) -> Decision:
         try:
-            response = self.client.post(self.url, json={"model": self.model, "temperature": 0,
-                                                        "messages": self.prompt(goal, classes_in_map)})
+            response = self.client.post(
+                self.url,
+                json={
+                    "model": self.model,
+                    "temperature": 0,
+                    "messages": self.prompt(goal, classes_in_map),
+                },
+            )
             response.raise_for_status()
             content = response.json()["choices"][0]["message"]["content"]
             answer = json.loads(content.strip().removeprefix("```json").removesuffix("```"))
             action = answer["action"]
             landmark = answer.get("landmark")
-            if action not in ("Explore", "Approach") or (landmark is not None and not isinstance(landmark, str)):
+            if action not in ("Explore", "Approach") or (
+                landmark is not None and not isinstance(landmark, str)
+            ):
                 raise ValueError(f"not an answer: {answer!r}")
             return Decision(action, landmark, "llm")
         except Exception as error:  # noqa: BLE001 - any failure of the model falls back to the rule

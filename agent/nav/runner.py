@@ -33,19 +33,27 @@ class EpisodeRecord:
     map_id: str
     goal_seen_by: list[str]
     stale_goal_visits: int = 0  # arrivals where memory put the goal and it was not there
-    explored_m2: float | None = None  # floor the episode added to the map's explored layer (None: read-only)
+    # floor the episode added to the map's explored layer (None: read-only)
+    explored_m2: float | None = None
     blos_plans: int = 0  # plans whose target BLOS chose
     unconfirmed_sightings: int = 0  # close sightings of the goal a second look did not confirm
     set_aside_from_afar: int = 0  # remembered goals seen missing from afar, not walked to
 
     @property
     def steps_per_m2(self) -> float | None:
-        """Steps per m² of floor explored: how much walking exploration costs (None: nothing explored)."""
+        """Steps per m² of floor explored: how much walking exploration costs (None: nothing
+        explored)."""
         return self.steps / self.explored_m2 if self.explored_m2 else None
 
 
-def post_glance(client: MapClient, simulator: Simulator, episode: Episode, map_id: str, *,
-                agent_id: str = "glance") -> None:
+def post_glance(
+    client: MapClient,
+    simulator: Simulator,
+    episode: Episode,
+    map_id: str,
+    *,
+    agent_id: str = "glance",
+) -> None:
     """Post to `map_id` what an earlier robot reported from the episode's start: the goal's pixels
     of the view from there, perfectly labelled, and nothing else (depth 0, no return, elsewhere:
     an object report, no floor). A BLOS scenario's premise: the goal is remembered, the floor to
@@ -61,28 +69,67 @@ def post_glance(client: MapClient, simulator: Simulator, episode: Episode, map_i
     depth_m = np.where(goal, view.depth_m, 0.0)
     ids = client.register_labels(map_id, list(CATEGORIES))
     table = np.array([ids[c] for c in CATEGORIES], np.uint16)
-    client.post_frame(map_id, perceived_frame(depth_m, labels, confidences, table, CAMERA, view.T_W_S,
-                                              agent_id, 0, time.time()))
+    client.post_frame(
+        map_id,
+        perceived_frame(
+            depth_m, labels, confidences, table, CAMERA, view.T_W_S, agent_id, 0, time.time()
+        ),
+    )
 
 
-def run_episode(client: MapClient, simulator: Simulator, episode: Episode, map_id: str, *, agent_id: str,
-                settings: AgentSettings, perception: str = "perfect", seed: int = 0, reasoner=None,
-                on_step=None) -> EpisodeRecord:
+def run_episode(
+    client: MapClient,
+    simulator: Simulator,
+    episode: Episode,
+    map_id: str,
+    *,
+    agent_id: str,
+    settings: AgentSettings,
+    perception: str = "perfect",
+    seed: int = 0,
+    reasoner=None,
+    on_step=None,
+) -> EpisodeRecord:
     """One ObjectNav episode: a fresh body at the episode's start, the agent's task, the verdict."""
     state = simulator.spawn(*episode.start_xy, episode.start_yaw_rad, agent_id=agent_id)
     body = SimulatedBody(simulator, state)
-    agent = NavAgent(client, body, SimulatedPerception(perception, seed=seed), agent_id=agent_id,
-                     reasoner=reasoner, settings=settings, on_step=on_step)
-    explored_before = None if settings.memory == "read-only" else explored_m2(client, map_id, simulator.scene)
+    agent = NavAgent(
+        client,
+        body,
+        SimulatedPerception(perception, seed=seed),
+        agent_id=agent_id,
+        reasoner=reasoner,
+        settings=settings,
+        on_step=on_step,
+    )
+    explored_before = (
+        None if settings.memory == "read-only" else explored_m2(client, map_id, simulator.scene)
+    )
     result = agent.run_task(episode.goal, map_id)
     region = success_region(simulator.scene, simulator.grid, episode.goal)
     success = succeeded(simulator.grid, region, (state.x, state.y), state.stopped, state.steps)
-    explored = None if explored_before is None else explored_m2(client, map_id, simulator.scene) - explored_before
-    return EpisodeRecord(agent_id, episode, success, result.steps, result.path_length_m,
-                         spl(success, episode.geodesic_m, result.path_length_m), result.goal_known_at_start,
-                         result.used_blos, map_id, result.goal_seen_by, len(result.stale_goal_visits),
-                         explored, result.blos_plans, result.unconfirmed_sightings,
-                         len(result.set_aside_from_afar))
+    explored = (
+        None
+        if explored_before is None
+        else explored_m2(client, map_id, simulator.scene) - explored_before
+    )
+    return EpisodeRecord(
+        agent_id,
+        episode,
+        success,
+        result.steps,
+        result.path_length_m,
+        spl(success, episode.geodesic_m, result.path_length_m),
+        result.goal_known_at_start,
+        result.used_blos,
+        map_id,
+        result.goal_seen_by,
+        len(result.stale_goal_visits),
+        explored,
+        result.blos_plans,
+        result.unconfirmed_sightings,
+        len(result.set_aside_from_afar),
+    )
 
 
 def explored_m2(client: MapClient, map_id: str, scene: Scene) -> float:
@@ -90,7 +137,9 @@ def explored_m2(client: MapClient, map_id: str, scene: Scene) -> float:
     same map, an episode's difference counts what they explored meanwhile too."""
     low, high = scene.bounds_xy()
     try:
-        layers = client.layers(map_id, (float(low[0]), float(low[1]), float(high[0]), float(high[1])))
+        layers = client.layers(
+            map_id, (float(low[0]), float(low[1]), float(high[0]), float(high[1]))
+        )
     except TcsmError as error:
         if error.status == 404:  # not created yet (a read-only task on a missing map)
             return 0.0
@@ -108,5 +157,7 @@ def local_server(db: Path, port: int | None = None):
     """`tcsm serve` (REST only, loopback) on `db` in a child process for the length of the block
     (`tcsm.client.local.LocalServer`, its output on this terminal); yields its URL once it answers.
     `tcsm demo` and `tcsm eval` run their agents against it."""
-    with LocalServer(db, port=port, capture_output=False, startup_timeout_s=600, stop_timeout_s=120) as server:
+    with LocalServer(
+        db, port=port, capture_output=False, startup_timeout_s=600, stop_timeout_s=120
+    ) as server:
         yield server.url

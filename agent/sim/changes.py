@@ -1,19 +1,19 @@
-"""A house that changes between tasks: objects moved, removed and added, deterministically from a seed.
+"""A house that changes between tasks: objects moved, removed and added, deterministically from a
+seed.
 
-`change_scene(scene, seed, move=K, remove=R, add=A)` returns the changed scene and a
-`SceneChange` recording what changed (object ids, classes, rooms, old and new x-y). Only objects
-standing on the floor with nothing on them are moved or removed, and moves and removals pick
-goal classes (`GOAL_CATEGORIES`) first, the `prefer` classes before all: the point is a goal that
-is no longer where a memory saw it. Additions are new instances of goal classes the scene already
-has, shaped as an existing instance (its boxes, turned and carried). A placement is valid when
-the object's footprint lies on the floor of one room, keeps `WALL_CLEARANCE_M` from every wall,
-`OBJECT_CLEARANCE_M` from every other object and stays out of every door's zone, and the
-navigable grid keeps its largest component's reach: every room it reached, at least
-`KEPT_FLOOR_FRACTION` of its cells, and the placed object within the success distance of it (so
-episodes stay solvable). A move lands at least `MIN_MOVE_M` from where the object stood. When no
-valid place is found for an object, the next candidate is tried; the record says what was done.
-Works on any `Scene`: procedural apartments and ProcTHOR houses alike.
-"""
+`change_scene(scene, seed, move=K, remove=R, add=A)` returns the changed scene and a `SceneChange`
+recording what changed (object ids, classes, rooms, old and new x-y). Only objects standing on the
+floor with nothing on them are moved or removed, and moves and removals pick goal classes
+(`GOAL_CATEGORIES`) first, the `prefer` classes before all: the point is a goal that is no longer
+where a memory saw it. Additions are new instances of goal classes the scene already has, shaped as
+an existing instance (its boxes, turned and carried). A placement is valid when the object's
+footprint lies on the floor of one room, keeps `WALL_CLEARANCE_M` from every wall,
+`OBJECT_CLEARANCE_M` from every other object and stays out of every door's zone, and the navigable
+grid keeps its largest component's reach: every room it reached, at least `KEPT_FLOOR_FRACTION` of
+its cells, and the placed object within the success distance of it (so episodes stay solvable). A
+move lands at least `MIN_MOVE_M` from where the object stood. When no valid place is found for an
+object, the next candidate is tried; the record says what was done. Works on any `Scene`: procedural
+apartments and ProcTHOR houses alike."""
 
 from __future__ import annotations
 
@@ -51,8 +51,12 @@ class ObjectChange:
     def describe(self) -> str:
         def at(xy, room):
             return f"({xy[0]:.2f}, {xy[1]:.2f}) in {room}"
+
         if self.kind == "moved":
-            return f"moved {self.category} {self.id} from {at(self.old_xy, self.old_room)} to {at(self.new_xy, self.new_room)}"
+            return (
+                f"moved {self.category} {self.id} from {at(self.old_xy, self.old_room)} to "
+                f"{at(self.new_xy, self.new_room)}"
+            )
         if self.kind == "removed":
             return f"removed {self.category} {self.id} from {at(self.old_xy, self.old_room)}"
         return f"added {self.category} {self.id} at {at(self.new_xy, self.new_room)}"
@@ -75,7 +79,11 @@ class SceneChange:
         return {c.category for c in self.changes if c.kind in ("moved", "removed")}
 
     def to_json(self) -> dict:
-        return {"scene": self.scene, "seed": self.seed, "changes": [asdict(c) for c in self.changes]}
+        return {
+            "scene": self.scene,
+            "seed": self.seed,
+            "changes": [asdict(c) for c in self.changes],
+        }
 
 
 @dataclass(frozen=True)
@@ -95,8 +103,9 @@ class DynamicTask:
 ASKS_PER_GOAL = 3
 
 
-def dynamic_sequence(scene: Scene, length: int, seed: int, *, move: int = 2, remove: int = 0,
-                     add: int = 0) -> list[DynamicTask]:
+def dynamic_sequence(
+    scene: Scene, length: int, seed: int, *, move: int = 2, remove: int = 0, add: int = 0
+) -> list[DynamicTask]:
     """`length` tasks in a house that changes between them, the same for the same scene and seed.
     Goals come in runs of `ASKS_PER_GOAL` (the classes in a shuffled order, then again); before
     each task but the first the house changes (`change_scene` with seed `seed * 1000 + task`,
@@ -113,30 +122,58 @@ def dynamic_sequence(scene: Scene, length: int, seed: int, *, move: int = 2, rem
     wanted = 0  # index into the goal runs
     for index in range(length):
         if index:
-            current, change = change_scene(current, seed * 1000 + index, move=move, remove=remove, add=add,
-                                           prefer=(previous_goal,))
+            current, change = change_scene(
+                current,
+                seed * 1000 + index,
+                move=move,
+                remove=remove,
+                add=add,
+                prefer=(previous_goal,),
+            )
         grid = NavGrid(current)
         episode = None
-        for _ in range(len(order) * ASKS_PER_GOAL):  # a class the house lacks (or cannot reach) is skipped
+        # a class the house lacks (or cannot reach) is skipped
+        for _ in range(len(order) * ASKS_PER_GOAL):
             goal = order[(wanted // ASKS_PER_GOAL) % len(order)]
             try:
-                (episode,) = make_episodes(current, grid, 1, seed=seed * 1000 + index, goals=(goal,))
+                (episode,) = make_episodes(
+                    current, grid, 1, seed=seed * 1000 + index, goals=(goal,)
+                )
                 break
             except ValueError:
                 wanted = (wanted // ASKS_PER_GOAL + 1) * ASKS_PER_GOAL
         if episode is None:
             raise ValueError(f"scene {scene.name!r} has no reachable goal after {index} changes")
         wanted += 1
-        episode = Episode(current.name, index, episode.start_xy, episode.start_yaw_rad, episode.goal,
-                          episode.geodesic_m)
-        tasks.append(DynamicTask(episode, current, change,
-                                 change is not None and episode.goal in change.categories_gone))
+        episode = Episode(
+            current.name,
+            index,
+            episode.start_xy,
+            episode.start_yaw_rad,
+            episode.goal,
+            episode.geodesic_m,
+        )
+        tasks.append(
+            DynamicTask(
+                episode,
+                current,
+                change,
+                change is not None and episode.goal in change.categories_gone,
+            )
+        )
         previous_goal = episode.goal
     return tasks
 
 
-def change_scene(scene: Scene, seed: int, *, move: int = 2, remove: int = 0, add: int = 0,
-                 prefer: tuple[str, ...] = ()) -> tuple[Scene, SceneChange]:
+def change_scene(
+    scene: Scene,
+    seed: int,
+    *,
+    move: int = 2,
+    remove: int = 0,
+    add: int = 0,
+    prefer: tuple[str, ...] = (),
+) -> tuple[Scene, SceneChange]:
     """The scene with `move` objects moved, `remove` removed and `add` added (as many as fit),
     the same for the same scene and seed; and the record of it. The input is left as it was."""
     for name, count in (("move", move), ("remove", remove), ("add", add)):
@@ -148,11 +185,19 @@ def change_scene(scene: Scene, seed: int, *, move: int = 2, remove: int = 0, add
     done: list[ObjectChange] = []
 
     def candidates(exclude: set[int], avoid: tuple[str, ...] = ()) -> list[SceneObject]:
-        movable = [o for o in changed.objects if o.id not in exclude and o.category not in avoid
-                   and _on_floor(o) and not _carries(changed, o)]
-        tiers = ([o for o in movable if o.category in prefer],
-                 [o for o in movable if o.category in GOAL_CATEGORIES and o.category not in prefer],
-                 [o for o in movable if o.category not in GOAL_CATEGORIES and o.category not in prefer])
+        movable = [
+            o
+            for o in changed.objects
+            if o.id not in exclude
+            and o.category not in avoid
+            and _on_floor(o)
+            and not _carries(changed, o)
+        ]
+        tiers = (
+            [o for o in movable if o.category in prefer],
+            [o for o in movable if o.category in GOAL_CATEGORIES and o.category not in prefer],
+            [o for o in movable if o.category not in GOAL_CATEGORIES and o.category not in prefer],
+        )
         return [t[int(k)] for t in tiers for k in rng.permutation(len(t))]
 
     touched: set[int] = set()
@@ -165,7 +210,11 @@ def change_scene(scene: Scene, seed: int, *, move: int = 2, remove: int = 0, add
             continue
         obj.boxes, obj.room = placed
         touched.add(obj.id)
-        done.append(ObjectChange("moved", obj.id, obj.category, _tuple(old_xy), _tuple(_xy(obj)), old_room, obj.room))
+        done.append(
+            ObjectChange(
+                "moved", obj.id, obj.category, _tuple(old_xy), _tuple(_xy(obj)), old_room, obj.room
+            )
+        )
     # Removals spare the preferred classes: a task is about to ask for them.
     removed = 0
     for obj in candidates(touched, avoid=prefer):
@@ -177,17 +226,22 @@ def change_scene(scene: Scene, seed: int, *, move: int = 2, remove: int = 0, add
         checker.refresh()
         touched.add(obj.id)
         removed += 1
-        done.append(ObjectChange("removed", obj.id, obj.category, _tuple(_xy(obj)), None, obj.room, None))
-    templates = [o for o in changed.objects if o.category in GOAL_CATEGORIES and _on_floor(o)
-                 and not _carries(changed, o)]
+        done.append(
+            ObjectChange("removed", obj.id, obj.category, _tuple(_xy(obj)), None, obj.room, None)
+        )
+    templates = [
+        o
+        for o in changed.objects
+        if o.category in GOAL_CATEGORIES and _on_floor(o) and not _carries(changed, o)
+    ]
     added = 0
-    next_id = max([o.id for o in scene.objects] + [0]) + 1  # above the removed ones too: no id names two objects
+    # above the removed ones too: no id names two objects
+    next_id = max([o.id for o in scene.objects] + [0]) + 1
     for _ in range(3 * add):
         if added >= add or not templates:
             break
         template = templates[int(rng.integers(len(templates)))]
-        new = SceneObject(next_id, template.category,
-                          copy.deepcopy(template.boxes), None)
+        new = SceneObject(next_id, template.category, copy.deepcopy(template.boxes), None)
         placed = checker.place(rng, new, away_from=None)
         if placed is None:
             continue
@@ -196,7 +250,9 @@ def change_scene(scene: Scene, seed: int, *, move: int = 2, remove: int = 0, add
         changed.objects.append(new)
         checker.refresh()
         added += 1
-        done.append(ObjectChange("added", new.id, new.category, None, _tuple(_xy(new)), None, new.room))
+        done.append(
+            ObjectChange("added", new.id, new.category, None, _tuple(_xy(new)), None, new.room)
+        )
     return changed, SceneChange(scene.name, seed, tuple(done))
 
 
@@ -264,13 +320,21 @@ class _Checker:
             if _segment_distance(edge, wall.start, wall.end).min() < wall_gap:
                 return False
         box = _aabb(corners)
-        grown = box + np.array([-OBJECT_CLEARANCE_M, -OBJECT_CLEARANCE_M, OBJECT_CLEARANCE_M, OBJECT_CLEARANCE_M])
+        grown = box + np.array(
+            [-OBJECT_CLEARANCE_M, -OBJECT_CLEARANCE_M, OBJECT_CLEARANCE_M, OBJECT_CLEARANCE_M]
+        )
         if any(_overlap(grown, other) for other in other_boxes):
             return False
         for door in scene.doors:
             half = door.width_m / 2 + DOOR_CLEARANCE_M
-            zone = np.array([door.center[0] - half, door.center[1] - half, door.center[0] + half,
-                             door.center[1] + half])
+            zone = np.array(
+                [
+                    door.center[0] - half,
+                    door.center[1] - half,
+                    door.center[0] + half,
+                    door.center[1] + half,
+                ]
+            )
             if _overlap(box, zone):
                 return False
         return True
@@ -299,7 +363,8 @@ def _on_floor(obj: SceneObject) -> bool:
 
 
 def _carries(scene: Scene, obj: SceneObject) -> bool:
-    """Whether something rests on `obj` (its footprint's centre over obj's, its bottom above the floor)."""
+    """Whether something rests on `obj` (its footprint's centre over obj's, its bottom above the
+    floor)."""
     box = _aabb(obj.footprint_corners())
     for other in scene.objects:
         if other.id == obj.id or _on_floor(other):
@@ -342,7 +407,7 @@ def _edge_points(corners: np.ndarray, step_m: float = 0.05) -> np.ndarray:
     """Points every `step_m` along the edges of each 4-corner rectangle in `corners`."""
     points = []
     for k in range(0, len(corners), 4):
-        rect = corners[k:k + 4]
+        rect = corners[k : k + 4]
         for a, b in zip(rect, np.roll(rect, -1, axis=0), strict=True):
             n = max(1, int(math.ceil(np.linalg.norm(b - a) / step_m)))
             points.append(a + (b - a) * (np.arange(n)[:, None] / n))

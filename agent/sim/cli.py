@@ -38,10 +38,19 @@ def top_down_png(scene: Scene, out: Path) -> None:
     types = sorted({r.type for r in scene.rooms})
     for room in scene.rooms:
         shade = 0.92 - 0.08 * types.index(room.type) / max(1, len(types) - 1)
-        ax.add_patch(Polygon(room.polygon, closed=True, facecolor=(shade, shade, 0.96), edgecolor="none"))
+        ax.add_patch(
+            Polygon(room.polygon, closed=True, facecolor=(shade, shade, 0.96), edgecolor="none")
+        )
         centre = room.polygon.mean(axis=0)
-        ax.text(centre[0], centre[1], room.type.replace("_", " "), ha="center", va="center", fontsize=9,
-                color="0.45")
+        ax.text(
+            centre[0],
+            centre[1],
+            room.type.replace("_", " "),
+            ha="center",
+            va="center",
+            fontsize=9,
+            color="0.45",
+        )
     for wall in scene.walls:
         ax.plot(*np.stack([wall.start, wall.end]).T, color="0.15", lw=2.5, solid_capstyle="butt")
         direction = (wall.end - wall.start) / max(wall.length_m, 1e-9)
@@ -51,11 +60,18 @@ def top_down_png(scene: Scene, out: Path) -> None:
     for obj in scene.objects:
         colour = PALETTE[CATEGORIES.index(obj.category) % len(PALETTE)] / 255.0
         for k in range(0, len(obj.footprint_corners()), 4):
-            corners = obj.footprint_corners()[k:k + 4]
+            corners = obj.footprint_corners()[k : k + 4]
             ax.add_patch(Polygon(corners, closed=True, facecolor=colour, edgecolor="0.2", lw=0.5))
         if obj.category != "object":
             centre = obj.footprint_corners().mean(axis=0)
-            ax.text(centre[0], centre[1], obj.category.replace("_", " "), ha="center", va="center", fontsize=6)
+            ax.text(
+                centre[0],
+                centre[1],
+                obj.category.replace("_", " "),
+                ha="center",
+                va="center",
+                fontsize=6,
+            )
     ax.set_xlim(low[0] - 0.5, high[0] + 0.5)
     ax.set_ylim(low[1] - 0.5, high[1] + 0.5)
     ax.set_aspect("equal")
@@ -68,7 +84,8 @@ def top_down_png(scene: Scene, out: Path) -> None:
 
 
 def view_files(view, labels: np.ndarray, prefix: Path) -> list[Path]:
-    """A rendered view as a frame of tcsm's folder layout (docs/DATA.md "Getting real data in"), so that
+    """A rendered view as a frame of tcsm's folder layout (docs/DATA.md "Getting real data in"), so
+    that
     `tcsm ingest` reads it: PREFIX-depth.png (16-bit millimetres, 0 = nothing), PREFIX-labels.png
     (16-bit class ids), PREFIX-pose.txt (T_W_S), and beside them intrinsics.json and labels.json;
     plus pictures for people: PREFIX-depth-colour.png, PREFIX-rgb.png, PREFIX-labels-colour.png."""
@@ -82,17 +99,30 @@ def view_files(view, labels: np.ndarray, prefix: Path) -> list[Path]:
     from tcsm.schemas.frame import UNLABELED
 
     prefix = Path(prefix)
-    paths = [Path(f"{prefix}-{name}") for name in ("depth.png", "labels.png", "pose.txt", "depth-colour.png",
-                                                   "rgb.png", "labels-colour.png")]
+    paths = [
+        Path(f"{prefix}-{name}")
+        for name in (
+            "depth.png",
+            "labels.png",
+            "pose.txt",
+            "depth-colour.png",
+            "rgb.png",
+            "labels-colour.png",
+        )
+    ]
     paths += [prefix.parent / "intrinsics.json", prefix.parent / "labels.json"]
-    depth_mm = np.clip(np.round(np.nan_to_num(view.depth_m, nan=0.0) * 1000.0), 0, 65535).astype(np.uint16)
+    depth_mm = np.clip(np.round(np.nan_to_num(view.depth_m, nan=0.0) * 1000.0), 0, 65535).astype(
+        np.uint16
+    )
     Image.fromarray(depth_mm).save(paths[0])
     Image.fromarray(labels.astype(np.uint16)).save(paths[1])
     np.savetxt(paths[2], view.T_W_S, fmt="%.9f")
     depth = np.where(view.depth_m > 0, view.depth_m, np.nan)
     plt.imsave(paths[3], depth, cmap="viridis", vmin=0.0, vmax=MAX_DEPTH_M)
     plt.imsave(paths[4], view.rgb)
-    coloured = np.where((labels == UNLABELED)[..., None], 0, PALETTE[labels % len(PALETTE)]).astype(np.uint8)
+    coloured = np.where((labels == UNLABELED)[..., None], 0, PALETTE[labels % len(PALETTE)]).astype(
+        np.uint8
+    )
     plt.imsave(paths[5], coloured)
     paths[6].write_text(json.dumps({**CAMERA.as_dict(), "depth_scale": 1000}, indent=1))
     paths[7].write_text(json.dumps({str(i): name for i, name in enumerate(CATEGORIES)}, indent=1))
@@ -115,14 +145,25 @@ def _run(args: argparse.Namespace) -> int:
             scene = load_house(args.procthor, args.assets)
         else:
             if args.rooms is not None and args.kind != "apartment":
-                raise ValueError("--rooms is for apartments: a large home's seed chooses its 12-20 rooms")
-            scene = generate_house(args.seed, args.rooms) if args.kind == "apartment" \
+                raise ValueError(
+                    "--rooms is for apartments: a large home's seed chooses its 12-20 rooms"
+                )
+            scene = (
+                generate_house(args.seed, args.rooms)
+                if args.kind == "apartment"
                 else HOUSE_KINDS[args.kind](args.seed)
+            )
         scene = _changed(scene, args)
         scene.save(args.output)
-        counts = {c: len(scene.instances_of(c)) for c in ("chair", "bed", "plant", "toilet", "tv_monitor", "sofa")}
-        print(f"{scene.name}: {len(scene.rooms)} rooms ({', '.join(r.type for r in scene.rooms)}), "
-              f"{len(scene.doors)} doors, {len(scene.objects)} objects; goals {counts}; written to {args.output}")
+        counts = {
+            c: len(scene.instances_of(c))
+            for c in ("chair", "bed", "plant", "toilet", "tv_monitor", "sofa")
+        }
+        print(
+            f"{scene.name}: {len(scene.rooms)} rooms ({', '.join(r.type for r in scene.rooms)}), "
+            f"{len(scene.doors)} doors, {len(scene.objects)} objects; goals {counts}; written to "
+            f"{args.output}"
+        )
         return 0
     scene = _changed(load_scene(args.scene, args.assets), args)
     if args.sim_command == "show":
@@ -137,9 +178,14 @@ def _run(args: argparse.Namespace) -> int:
 
         body = sim.spawn(args.x, args.y, math.radians(args.yaw_deg))
         view = sim.render(body)
-        labels, _ = SegmentationNoise(args.noise, seed=args.seed)(view.instance, view.class_id, view.depth_m)
+        labels, _ = SegmentationNoise(args.noise, seed=args.seed)(
+            view.instance, view.class_id, view.depth_m
+        )
         paths = view_files(view, labels, args.output)
-        print(f"view from ({args.x}, {args.y}) at {args.yaw_deg} deg written to {', '.join(map(str, paths))}")
+        print(
+            f"view from ({args.x}, {args.y}) at {args.yaw_deg} deg written to "
+            f"{', '.join(map(str, paths))}"
+        )
         return 0
     from tcsm.agent.sim.episodes import make_episodes
 
@@ -148,8 +194,10 @@ def _run(args: argparse.Namespace) -> int:
     episodes = make_episodes(scene, sim.grid, args.count, args.seed)
     print("| id | goal | start x, y (m) | yaw (deg) | geodesic (m) |\n|---|---|---|---|---|")
     for e in episodes:
-        print(f"| {e.episode_id} | {e.goal} | {e.start_xy[0]:.2f}, {e.start_xy[1]:.2f} | "
-              f"{math.degrees(e.start_yaw_rad):.0f} | {e.geodesic_m:.2f} |")
+        print(
+            f"| {e.episode_id} | {e.goal} | {e.start_xy[0]:.2f}, {e.start_xy[1]:.2f} | "
+            f"{math.degrees(e.start_yaw_rad):.0f} | {e.geodesic_m:.2f} |"
+        )
     if args.json:
         Path(args.json).write_text(json.dumps([e.to_json() for e in episodes], indent=1))
         print(f"episodes written to {args.json}", file=sys.stderr)
@@ -157,21 +205,27 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _changed(scene: Scene, args: argparse.Namespace) -> Scene:
-    """The scene as `--change SEED` (with `--move/--remove/--add`) changes it, printing what changed."""
+    """The scene as `--change SEED` (with `--move/--remove/--add`) changes it, printing what
+    changed."""
     if args.change is None:
         return scene
     from tcsm.agent.sim.changes import change_scene
 
-    changed, record = change_scene(scene, args.change, move=args.move, remove=args.remove, add=args.add)
-    print(f"{scene.name} changed with seed {args.change}: {len(record.of_kind('moved'))} moved, "
-          f"{len(record.of_kind('removed'))} removed, {len(record.of_kind('added'))} added")
+    changed, record = change_scene(
+        scene, args.change, move=args.move, remove=args.remove, add=args.add
+    )
+    print(
+        f"{scene.name} changed with seed {args.change}: {len(record.of_kind('moved'))} moved, "
+        f"{len(record.of_kind('removed'))} removed, {len(record.of_kind('added'))} added"
+    )
     for change in record.changes:
         print(f"  {change.describe()}")
     return changed
 
 
 def _bench(scene: Scene, sim, args: argparse.Namespace) -> int:
-    """Frames rendered from episode starts, 12 headings each: render alone, and with the noise model."""
+    """Frames rendered from episode starts, 12 headings each: render alone, and with the noise
+    model."""
     import time
 
     from tcsm.agent.sim.episodes import make_episodes
@@ -190,39 +244,69 @@ def _bench(scene: Scene, sim, args: argparse.Namespace) -> int:
             render_ms.append((middle - start) * 1e3)
             noise_ms.append((time.perf_counter() - middle) * 1e3)
     render_ms, noise_ms = render_ms[1:], noise_ms[1:]  # the first builds the ray bundle
-    result = {"scene": scene.name, "frames": len(render_ms), "triangles": sim.renderer.n_triangles,
-              "render_ms_median": float(np.median(render_ms)), "render_ms_p90": float(np.percentile(render_ms, 90)),
-              "noise_ms_median": float(np.median(noise_ms)), "noise_ms_p90": float(np.percentile(noise_ms, 90)),
-              "noise": args.noise}
-    print(f"{scene.name}: {result['frames']} frames of 640x480, {result['triangles']} triangles; render "
-          f"{result['render_ms_median']:.1f} ms median ({result['render_ms_p90']:.1f} p90), noise model "
-          f"'{args.noise}' {result['noise_ms_median']:.1f} ms ({result['noise_ms_p90']:.1f} p90)")
+    result = {
+        "scene": scene.name,
+        "frames": len(render_ms),
+        "triangles": sim.renderer.n_triangles,
+        "render_ms_median": float(np.median(render_ms)),
+        "render_ms_p90": float(np.percentile(render_ms, 90)),
+        "noise_ms_median": float(np.median(noise_ms)),
+        "noise_ms_p90": float(np.percentile(noise_ms, 90)),
+        "noise": args.noise,
+    }
+    print(
+        f"{scene.name}: {result['frames']} frames of 640x480, {result['triangles']} triangles; "
+        "render "
+        f"{result['render_ms_median']:.1f} ms median ({result['render_ms_p90']:.1f} p90), noise "
+        "model "
+        f"'{args.noise}' {result['noise_ms_median']:.1f} ms ({result['noise_ms_p90']:.1f} p90)"
+    )
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1))
     return 0
 
 
 def register(subparsers) -> None:
-    parser = subparsers.add_parser("sim", help="the simulator: make, show and render houses, list episodes",
-                                   description=__doc__.split("\n\n")[0])
+    parser = subparsers.add_parser(
+        "sim",
+        help="the simulator: make, show and render houses, list episodes",
+        description=__doc__.split("\n\n")[0],
+    )
     commands = parser.add_subparsers(dest="sim_command", metavar="SIM_COMMAND", required=True)
-    house = commands.add_parser("house", help="make a procedural apartment or large home (or convert a ProcTHOR house)")
+    house = commands.add_parser(
+        "house", help="make a procedural apartment or large home (or convert a ProcTHOR house)"
+    )
     house.add_argument("--seed", type=int, default=0, help="the house's seed (default 0)")
-    house.add_argument("--kind", choices=tuple(HOUSE_KINDS), default="apartment",
-                       help="apartment (3-10 rooms, seed:N) or large (HM3D's scale: 12-20 rooms off a corridor, "
-                            "150-300 m², seed:N:large) or hm3d (that home furnished as HM3D's: seed:N:hm3d); "
-                            "default apartment")
-    house.add_argument("--rooms", type=int, default=None, help="an apartment's 3-10 rooms (default: the seed chooses)")
+    house.add_argument(
+        "--kind",
+        choices=tuple(HOUSE_KINDS),
+        default="apartment",
+        help="apartment (3-10 rooms, seed:N) or large (HM3D's scale: 12-20 rooms off a corridor, "
+        "150-300 m², seed:N:large) or hm3d (that home furnished as HM3D's: seed:N:hm3d); "
+        "default apartment",
+    )
+    house.add_argument(
+        "--rooms",
+        type=int,
+        default=None,
+        help="an apartment's 3-10 rooms (default: the seed chooses)",
+    )
     house.add_argument("--procthor", type=Path, help="convert this ProcTHOR house instead")
     house.add_argument("--assets", help="ProcTHOR's asset-database.json (with --procthor)")
     house.add_argument("-o", "--output", type=Path, required=True, help="the scene file to write")
     _change_options(house)
-    for name, help_text in (("show", "a top-down PNG of rooms, walls, doors and objects"),
-                            ("view", "render a view: a frame of tcsm's folder layout, and pictures"),
-                            ("episodes", "list ObjectNav episodes"),
-                            ("bench", "time the camera and the noise model")):
+    for name, help_text in (
+        ("show", "a top-down PNG of rooms, walls, doors and objects"),
+        ("view", "render a view: a frame of tcsm's folder layout, and pictures"),
+        ("episodes", "list ObjectNav episodes"),
+        ("bench", "time the camera and the noise model"),
+    ):
         sub = commands.add_parser(name, help=help_text)
-        sub.add_argument("scene", metavar="SCENE", help="a scene file, a ProcTHOR house, seed:N, seed:N:large or seed:N:hm3d")
+        sub.add_argument(
+            "scene",
+            metavar="SCENE",
+            help="a scene file, a ProcTHOR house, seed:N, seed:N:large or seed:N:hm3d",
+        )
         sub.add_argument("--assets", help="ProcTHOR's asset-database.json (for a ProcTHOR house)")
         _change_options(sub)
         if name == "show":
@@ -230,16 +314,29 @@ def register(subparsers) -> None:
         if name == "view":
             sub.add_argument("--x", type=float, required=True, help="camera x (m)")
             sub.add_argument("--y", type=float, required=True, help="camera y (m)")
-            sub.add_argument("--yaw-deg", type=float, default=0.0, help="heading, degrees from +x (default 0)")
-            sub.add_argument("--noise", default="glee-like", help="segmentation noise preset (default glee-like)")
+            sub.add_argument(
+                "--yaw-deg", type=float, default=0.0, help="heading, degrees from +x (default 0)"
+            )
+            sub.add_argument(
+                "--noise", default="glee-like", help="segmentation noise preset (default glee-like)"
+            )
             sub.add_argument("--seed", type=int, default=0, help="noise seed (default 0)")
-            sub.add_argument("-o", "--output", type=Path, required=True,
-                             help="file prefix: PREFIX-depth.png (16-bit mm), PREFIX-labels.png (class ids), "
-                                  "PREFIX-pose.txt, pictures PREFIX-{depth-colour,rgb,labels-colour}.png, and "
-                                  "intrinsics.json, labels.json beside them: a folder `tcsm ingest` reads")
+            sub.add_argument(
+                "-o",
+                "--output",
+                type=Path,
+                required=True,
+                help="file prefix: PREFIX-depth.png (16-bit mm), PREFIX-labels.png (class ids), "
+                "PREFIX-pose.txt, pictures PREFIX-{depth-colour,rgb,labels-colour}.png, and "
+                "intrinsics.json, labels.json beside them: a folder `tcsm ingest` reads",
+            )
         if name == "bench":
-            sub.add_argument("--frames", type=int, default=240, help="frames to render (default 240)")
-            sub.add_argument("--noise", default="glee-like", help="segmentation noise preset (default glee-like)")
+            sub.add_argument(
+                "--frames", type=int, default=240, help="frames to render (default 240)"
+            )
+            sub.add_argument(
+                "--noise", default="glee-like", help="segmentation noise preset (default glee-like)"
+            )
             sub.add_argument("--json", help="also write the results as JSON to this path")
         if name == "episodes":
             sub.add_argument("--count", type=int, default=10, help="episodes to make (default 10)")
@@ -249,9 +346,19 @@ def register(subparsers) -> None:
 
 
 def _change_options(parser) -> None:
-    parser.add_argument("--change", type=int, default=None, metavar="SEED",
-                        help="change the house first, deterministically from SEED "
-                             "(tcsm.agent.sim.changes)")
-    parser.add_argument("--move", type=int, default=2, help="with --change: objects to move (default 2)")
-    parser.add_argument("--remove", type=int, default=0, help="with --change: objects to remove (default 0)")
-    parser.add_argument("--add", type=int, default=0, help="with --change: goal objects to add (default 0)")
+    parser.add_argument(
+        "--change",
+        type=int,
+        default=None,
+        metavar="SEED",
+        help="change the house first, deterministically from SEED (tcsm.agent.sim.changes)",
+    )
+    parser.add_argument(
+        "--move", type=int, default=2, help="with --change: objects to move (default 2)"
+    )
+    parser.add_argument(
+        "--remove", type=int, default=0, help="with --change: objects to remove (default 0)"
+    )
+    parser.add_argument(
+        "--add", type=int, default=0, help="with --change: goal objects to add (default 0)"
+    )

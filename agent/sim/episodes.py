@@ -44,7 +44,8 @@ class Episode:
 
 
 def grid_graph(grid: NavGrid):
-    """The navigable cells as a sparse graph (8-connected, edge lengths in metres) and cell index."""
+    """The navigable cells as a sparse graph (8-connected, edge lengths in metres) and cell
+    index."""
     cells = np.argwhere(grid.navigable)
     index = np.full(grid.navigable.shape, -1, np.int64)
     index[cells[:, 0], cells[:, 1]] = np.arange(len(cells))
@@ -53,7 +54,12 @@ def grid_graph(grid: NavGrid):
     for di, dj in ((1, 0), (0, 1), (1, 1), (1, -1)):
         a = cells
         b = cells + (di, dj)
-        ok = (b[:, 0] >= 0) & (b[:, 0] < index.shape[0]) & (b[:, 1] >= 0) & (b[:, 1] < index.shape[1])
+        ok = (
+            (b[:, 0] >= 0)
+            & (b[:, 0] < index.shape[0])
+            & (b[:, 1] >= 0)
+            & (b[:, 1] < index.shape[1])
+        )
         a, b = a[ok], b[ok]
         target = index[b[:, 0], b[:, 1]]
         ok = target >= 0
@@ -90,7 +96,10 @@ def sight_blockers(scene: Scene, seen: SceneObject) -> tuple[np.ndarray, np.ndar
                 continue
             c, s = math.cos(box.yaw_rad), math.sin(box.yaw_rad)
             hx, hy = box.size[0] / 2, box.size[1] / 2
-            corners = np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]]) @ np.array([[c, s], [-s, c]]) + box.center[:2]
+            corners = (
+                np.array([[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]]) @ np.array([[c, s], [-s, c]])
+                + box.center[:2]
+            )
             more_starts.append(corners)
             more_ends.append(np.roll(corners, -1, axis=0))
     return np.concatenate(more_starts), np.concatenate(more_ends)
@@ -113,7 +122,9 @@ def viewpoints(grid: NavGrid, obj: SceneObject, walls: tuple[np.ndarray, np.ndar
         d = np.hypot(u - nu, v - nv)
         closer = d < distance
         distance = np.where(closer, d, distance)
-        nearest[closer] = np.stack([box.center[0] + c * nu - s * nv, box.center[1] + s * nu + c * nv], -1)[closer]
+        nearest[closer] = np.stack(
+            [box.center[0] + c * nu - s * nv, box.center[1] + s * nu + c * nv], -1
+        )[closer]
     region = np.zeros(grid.navigable.shape, bool)
     cells = np.argwhere((distance <= SUCCESS_DISTANCE_M) & grid.navigable)
     if len(cells) == 0:
@@ -152,8 +163,10 @@ def crosses_wall(a: np.ndarray, b: np.ndarray, walls: tuple[np.ndarray, np.ndarr
         return np.zeros(len(a), bool)
 
     def side(p, q, r):  # the sign of the turn p -> q -> r, broadcast (K, 1) against (1, N)
-        return np.sign((q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
-                       - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0]))
+        return np.sign(
+            (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1])
+            - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0])
+        )
 
     a, b = a[:, None, :], b[:, None, :]
     s, e = starts[None], ends[None]
@@ -180,8 +193,15 @@ def distance_to(grid: NavGrid, region: np.ndarray, graph=None) -> np.ndarray:
     return field
 
 
-def make_episodes(scene: Scene, grid: NavGrid, count: int, seed: int = 0, *, min_geodesic_m: float = 1.0,
-                  goals=GOAL_CATEGORIES) -> list[Episode]:
+def make_episodes(
+    scene: Scene,
+    grid: NavGrid,
+    count: int,
+    seed: int = 0,
+    *,
+    min_geodesic_m: float = 1.0,
+    goals=GOAL_CATEGORIES,
+) -> list[Episode]:
     """`count` episodes: a goal category present and reachable, a start from which it is."""
     rng = np.random.default_rng([7, seed])
     graph = grid_graph(grid)
@@ -200,8 +220,10 @@ def make_episodes(scene: Scene, grid: NavGrid, count: int, seed: int = 0, *, min
     while len(episodes) < count:
         attempts += 1
         if attempts > 100 * count:
-            raise ValueError(f"found only {len(episodes)} of {count} episodes with starts at least "
-                             f"{min_geodesic_m} m from their goal in scene {scene.name!r}")
+            raise ValueError(
+                f"found only {len(episodes)} of {count} episodes with starts at least "
+                f"{min_geodesic_m} m from their goal in scene {scene.name!r}"
+            )
         goal = names[int(rng.integers(len(names)))]
         field = fields[goal]
         candidates = np.argwhere(grid.navigable & np.isfinite(field) & (field >= min_geodesic_m))
@@ -209,8 +231,16 @@ def make_episodes(scene: Scene, grid: NavGrid, count: int, seed: int = 0, *, min
             continue
         cell = candidates[int(rng.integers(len(candidates)))]
         xy = grid.center(cell)
-        episodes.append(Episode(scene.name, len(episodes), (float(xy[0]), float(xy[1])),
-                                float(rng.uniform(-math.pi, math.pi)), goal, float(field[cell[0], cell[1]])))
+        episodes.append(
+            Episode(
+                scene.name,
+                len(episodes),
+                (float(xy[0]), float(xy[1])),
+                float(rng.uniform(-math.pi, math.pi)),
+                goal,
+                float(field[cell[0], cell[1]]),
+            )
+        )
     return episodes
 
 
@@ -224,7 +254,9 @@ BLOS_SEEN_PIXELS = 800
 BLOS_DISTANCE_M = (7.0, 14.0)
 
 
-def blos_episodes(simulator: Simulator, count: int, seed: int = 0, goals=GOAL_CATEGORIES) -> list[Episode]:
+def blos_episodes(
+    simulator: Simulator, count: int, seed: int = 0, goals=GOAL_CATEGORIES
+) -> list[Episode]:
     """`count` episodes built for the paper's "BLOS conditions and disconnected navigable regions":
     each starts facing an instance of its goal BLOS_DISTANCE_M away, across a room or through a
     doorway (the sight line crosses no wall), that fills at least BLOS_SEEN_PIXELS of the first
@@ -238,7 +270,9 @@ def blos_episodes(simulator: Simulator, count: int, seed: int = 0, goals=GOAL_CA
     instances = [obj for goal in goals for obj in scene.instances_of(goal)]
     starts = np.argwhere(grid.navigable)
     if not instances or not len(starts):
-        raise ValueError(f"scene {scene.name!r} has no instance of {', '.join(goals)} to build BLOS episodes on")
+        raise ValueError(
+            f"scene {scene.name!r} has no instance of {', '.join(goals)} to build BLOS episodes on"
+        )
     to_goal: dict[str, np.ndarray] = {}
     episodes: list[Episode] = []
     for _ in range(3000 * count):
@@ -248,25 +282,41 @@ def blos_episodes(simulator: Simulator, count: int, seed: int = 0, goals=GOAL_CA
         cell = starts[int(rng.integers(len(starts)))]
         xy = grid.center(cell)
         center = np.mean([box.center[:2] for box in obj.boxes], axis=0)
-        if not BLOS_DISTANCE_M[0] <= float(np.linalg.norm(center - xy)) <= BLOS_DISTANCE_M[1] \
-                or crosses_wall(xy[None], center[None], walls)[0]:
+        if (
+            not BLOS_DISTANCE_M[0] <= float(np.linalg.norm(center - xy)) <= BLOS_DISTANCE_M[1]
+            or crosses_wall(xy[None], center[None], walls)[0]
+        ):
             continue
         if obj.category not in to_goal:
-            to_goal[obj.category] = distance_to(grid, success_region(scene, grid, obj.category), graph)
+            to_goal[obj.category] = distance_to(
+                grid, success_region(scene, grid, obj.category), graph
+            )
         geodesic_m = float(to_goal[obj.category][cell[0], cell[1]])
         if not np.isfinite(geodesic_m) or geodesic_m < 1.0:
             continue
         yaw = math.atan2(center[1] - xy[1], center[0] - xy[0])
         view = simulator.render(camera_pose(float(xy[0]), float(xy[1]), yaw))
         if int((view.instance == obj.id).sum()) >= BLOS_SEEN_PIXELS:
-            episodes.append(Episode(scene.name, len(episodes), (float(xy[0]), float(xy[1])), yaw, obj.category,
-                                    geodesic_m))
+            episodes.append(
+                Episode(
+                    scene.name,
+                    len(episodes),
+                    (float(xy[0]), float(xy[1])),
+                    yaw,
+                    obj.category,
+                    geodesic_m,
+                )
+            )
     if len(episodes) < count:
-        raise ValueError(f"found only {len(episodes)} of {count} BLOS episodes in scene {scene.name!r}")
+        raise ValueError(
+            f"found only {len(episodes)} of {count} BLOS episodes in scene {scene.name!r}"
+        )
     return episodes
 
 
-def task_sequences(scene: Scene, grid: NavGrid, sequences: int, length: int, seed: int = 0) -> list[list[Episode]]:
+def task_sequences(
+    scene: Scene, grid: NavGrid, sequences: int, length: int, seed: int = 0
+) -> list[list[Episode]]:
     """Sequences of `length` tasks in one scene, for the persistent-memory experiments: in each,
     the goals cycle through the scene's reachable goal categories in a shuffled order (so a
     later task may look for what an earlier one saw), each task from its own start. The order
@@ -284,8 +334,16 @@ def task_sequences(scene: Scene, grid: NavGrid, sequences: int, length: int, see
         for position in range(length):
             choices = by_goal[order[position % len(order)]]
             picked = choices[int(rng.integers(len(choices)))]
-            sequence.append(Episode(scene.name, position, picked.start_xy, picked.start_yaw_rad, picked.goal,
-                                    picked.geodesic_m))
+            sequence.append(
+                Episode(
+                    scene.name,
+                    position,
+                    picked.start_xy,
+                    picked.start_yaw_rad,
+                    picked.goal,
+                    picked.geodesic_m,
+                )
+            )
         result.append(sequence)
     return result
 
@@ -305,4 +363,9 @@ def summary(records) -> dict:
     values = [spl(s, g, p) for s, g, p in records]
     sr = sum(1 for s, _, _ in records if s) / len(records)
     mean_spl = sum(values) / len(records)
-    return {"episodes": len(records), "sr": sr, "spl": mean_spl, "succ_spl": mean_spl / sr if sr else 0.0}
+    return {
+        "episodes": len(records),
+        "sr": sr,
+        "spl": mean_spl,
+        "succ_spl": mean_spl / sr if sr else 0.0,
+    }

@@ -1,22 +1,21 @@
 """Procedural houses, seeded and deterministic (the same seed, the same house): apartments
 (`generate_house`) and large homes at HM3D's scale (`generate_large_home`, `seed:N:large`).
 
-An apartment's footprint is split (binary space partition) into 3-10 rectangular rooms of at least 2.4 m a
-side; rooms get types by size (the largest is the living room, the smallest a bathroom, ...);
-doors join rooms that share at least 1.2 m of wall, along a random spanning tree (so every room
-is reachable) plus a few extra doors; furniture is placed by per-room-type priors, against walls
-or free-standing, with 0.3 m of clearance and door areas kept free. Some rooms hold several
+An apartment's footprint is split (binary space partition) into 3-10 rectangular rooms of at least
+2.4 m a side; rooms get types by size (the largest is the living room, the smallest a bathroom,
+...); doors join rooms that share at least 1.2 m of wall, along a random spanning tree (so every
+room is reachable) plus a few extra doors; furniture is placed by per-room-type priors, against
+walls or free-standing, with 0.3 m of clearance and door areas kept free. Some rooms hold several
 instances of a goal class (chairs at tables), and some houses lack some goal classes.
 
-A large home (150-300 m², 12-20 rooms) is laid out around a corridor instead (its docstring
-says how); it is furnished by the same priors, so common classes come in several instances
-(a bed per bedroom, a toilet per bathroom, chairs in the kitchen, dining room and office).
+A large home (150-300 m², 12-20 rooms) is laid out around a corridor instead (its docstring says
+how); it is furnished by the same priors, so common classes come in several instances (a bed per
+bedroom, a toilet per bathroom, chairs in the kitchen, dining room and office).
 
-An HM3D-like home (`generate_hm3d_home`, `seed:N:hm3d`) is the same large home furnished as
-HM3D's scanned homes are (`HM3D_FURNISHING`): clutter on the floor, goal instances of HM3D's
-spread of sizes (small potted plants, single beds, small monitors), tall furniture (wardrobes,
-free-standing shelves) and some goals placed where their room's doors do not see them.
-"""
+An HM3D-like home (`generate_hm3d_home`, `seed:N:hm3d`) is the same large home furnished as HM3D's
+scanned homes are (`HM3D_FURNISHING`): clutter on the floor, goal instances of HM3D's spread of
+sizes (small potted plants, single beds, small monitors), tall furniture (wardrobes, free-standing
+shelves) and some goals placed where their room's doors do not see them."""
 
 from __future__ import annotations
 
@@ -45,29 +44,65 @@ CLEARANCE_M = 0.3
 # "wall": back against a wall; "free": anywhere; "around-table": chairs at the last table;
 # "on:<category>": on top of the last object of that category in the room.
 FURNITURE = {
-    "living_room": [("sofa", (2.0, 0.9, 0.85), "wall", (1, 1), 0.95), ("cabinet", (1.4, 0.45, 0.5), "wall", (1, 1), 0.8),
-                    ("tv_monitor", (1.1, 0.1, 0.65), "on:cabinet", (1, 1), 0.85),
-                    ("table", (1.0, 0.6, 0.45), "free", (1, 1), 0.8), ("armchair", (0.8, 0.8, 0.9), "free", (0, 2), 0.6),
-                    ("plant", (0.4, 0.4, 1.0), "wall", (0, 2), 0.7), ("shelf", (1.0, 0.35, 1.8), "wall", (0, 1), 0.5),
-                    ("lamp", (0.35, 0.35, 1.5), "wall", (0, 1), 0.5), ("picture", (0.8, 0.04, 0.6), "wall", (0, 1), 0.4)],
-    "kitchen": [("counter", (2.0, 0.6, 0.9), "wall", (1, 1), 1.0), ("refrigerator", (0.7, 0.7, 1.8), "wall", (1, 1), 0.95),
-                ("stove", (0.6, 0.6, 0.9), "wall", (1, 1), 0.8), ("sink", (0.6, 0.5, 0.9), "wall", (1, 1), 0.9),
-                ("table", (1.2, 0.8, 0.75), "free", (0, 1), 0.6), ("chair", (0.45, 0.45, 0.9), "around-table", (2, 4), 1.0),
-                ("bin", (0.35, 0.35, 0.6), "wall", (0, 1), 0.7)],
-    "dining_room": [("table", (1.6, 0.9, 0.75), "free", (1, 1), 1.0), ("chair", (0.45, 0.45, 0.9), "around-table", (4, 6), 1.0),
-                    ("cabinet", (1.2, 0.45, 0.9), "wall", (0, 1), 0.7), ("plant", (0.4, 0.4, 1.0), "wall", (0, 1), 0.6)],
-    "bedroom": [("bed", (1.6, 2.0, 0.6), "wall", (1, 1), 1.0), ("nightstand", (0.45, 0.4, 0.55), "wall", (1, 2), 0.8),
-                ("dresser", (1.2, 0.5, 0.9), "wall", (0, 1), 0.7), ("tv_monitor", (1.0, 0.1, 0.6), "wall", (0, 1), 0.3),
-                ("desk", (1.2, 0.6, 0.75), "wall", (0, 1), 0.3), ("chair", (0.45, 0.45, 0.9), "free", (0, 1), 0.4),
-                ("plant", (0.4, 0.4, 1.0), "wall", (0, 1), 0.3), ("lamp", (0.35, 0.35, 1.5), "wall", (0, 1), 0.4)],
-    "bathroom": [("toilet", (0.4, 0.65, 0.75), "wall", (1, 1), 1.0), ("sink", (0.6, 0.45, 0.85), "wall", (1, 1), 0.95),
-                 ("bathtub", (1.6, 0.75, 0.55), "wall", (0, 1), 0.5), ("shower", (0.9, 0.9, 2.0), "wall", (0, 1), 0.4),
-                 ("cabinet", (0.6, 0.35, 0.8), "wall", (0, 1), 0.4), ("bin", (0.3, 0.3, 0.4), "wall", (0, 1), 0.5)],
-    "office": [("desk", (1.4, 0.7, 0.75), "wall", (1, 1), 1.0), ("chair", (0.5, 0.5, 1.0), "free", (1, 2), 0.9),
-               ("tv_monitor", (0.6, 0.2, 0.4), "on:desk", (0, 1), 0.8), ("shelf", (0.9, 0.35, 1.8), "wall", (0, 2), 0.7),
-               ("plant", (0.4, 0.4, 1.0), "wall", (0, 1), 0.5), ("cabinet", (0.8, 0.45, 0.8), "wall", (0, 1), 0.4)],
-    "hallway": [("shelf", (0.8, 0.3, 1.0), "wall", (0, 1), 0.4), ("plant", (0.4, 0.4, 1.0), "wall", (0, 1), 0.4)],
+    "living_room": [
+        ("sofa", (2.0, 0.9, 0.85), "wall", (1, 1), 0.95),
+        ("cabinet", (1.4, 0.45, 0.5), "wall", (1, 1), 0.8),
+        ("tv_monitor", (1.1, 0.1, 0.65), "on:cabinet", (1, 1), 0.85),
+        ("table", (1.0, 0.6, 0.45), "free", (1, 1), 0.8),
+        ("armchair", (0.8, 0.8, 0.9), "free", (0, 2), 0.6),
+        ("plant", (0.4, 0.4, 1.0), "wall", (0, 2), 0.7),
+        ("shelf", (1.0, 0.35, 1.8), "wall", (0, 1), 0.5),
+        ("lamp", (0.35, 0.35, 1.5), "wall", (0, 1), 0.5),
+        ("picture", (0.8, 0.04, 0.6), "wall", (0, 1), 0.4),
+    ],
+    "kitchen": [
+        ("counter", (2.0, 0.6, 0.9), "wall", (1, 1), 1.0),
+        ("refrigerator", (0.7, 0.7, 1.8), "wall", (1, 1), 0.95),
+        ("stove", (0.6, 0.6, 0.9), "wall", (1, 1), 0.8),
+        ("sink", (0.6, 0.5, 0.9), "wall", (1, 1), 0.9),
+        ("table", (1.2, 0.8, 0.75), "free", (0, 1), 0.6),
+        ("chair", (0.45, 0.45, 0.9), "around-table", (2, 4), 1.0),
+        ("bin", (0.35, 0.35, 0.6), "wall", (0, 1), 0.7),
+    ],
+    "dining_room": [
+        ("table", (1.6, 0.9, 0.75), "free", (1, 1), 1.0),
+        ("chair", (0.45, 0.45, 0.9), "around-table", (4, 6), 1.0),
+        ("cabinet", (1.2, 0.45, 0.9), "wall", (0, 1), 0.7),
+        ("plant", (0.4, 0.4, 1.0), "wall", (0, 1), 0.6),
+    ],
+    "bedroom": [
+        ("bed", (1.6, 2.0, 0.6), "wall", (1, 1), 1.0),
+        ("nightstand", (0.45, 0.4, 0.55), "wall", (1, 2), 0.8),
+        ("dresser", (1.2, 0.5, 0.9), "wall", (0, 1), 0.7),
+        ("tv_monitor", (1.0, 0.1, 0.6), "wall", (0, 1), 0.3),
+        ("desk", (1.2, 0.6, 0.75), "wall", (0, 1), 0.3),
+        ("chair", (0.45, 0.45, 0.9), "free", (0, 1), 0.4),
+        ("plant", (0.4, 0.4, 1.0), "wall", (0, 1), 0.3),
+        ("lamp", (0.35, 0.35, 1.5), "wall", (0, 1), 0.4),
+    ],
+    "bathroom": [
+        ("toilet", (0.4, 0.65, 0.75), "wall", (1, 1), 1.0),
+        ("sink", (0.6, 0.45, 0.85), "wall", (1, 1), 0.95),
+        ("bathtub", (1.6, 0.75, 0.55), "wall", (0, 1), 0.5),
+        ("shower", (0.9, 0.9, 2.0), "wall", (0, 1), 0.4),
+        ("cabinet", (0.6, 0.35, 0.8), "wall", (0, 1), 0.4),
+        ("bin", (0.3, 0.3, 0.4), "wall", (0, 1), 0.5),
+    ],
+    "office": [
+        ("desk", (1.4, 0.7, 0.75), "wall", (1, 1), 1.0),
+        ("chair", (0.5, 0.5, 1.0), "free", (1, 2), 0.9),
+        ("tv_monitor", (0.6, 0.2, 0.4), "on:desk", (0, 1), 0.8),
+        ("shelf", (0.9, 0.35, 1.8), "wall", (0, 2), 0.7),
+        ("plant", (0.4, 0.4, 1.0), "wall", (0, 1), 0.5),
+        ("cabinet", (0.8, 0.45, 0.8), "wall", (0, 1), 0.4),
+    ],
+    "hallway": [
+        ("shelf", (0.8, 0.3, 1.0), "wall", (0, 1), 0.4),
+        ("plant", (0.4, 0.4, 1.0), "wall", (0, 1), 0.4),
+    ],
 }
+
+
 @dataclass(frozen=True)
 class Furnishing:
     """How rooms are furnished beyond FURNITURE's priors (the default: exactly by them)."""
@@ -92,24 +127,55 @@ class Furnishing:
 # singles, tv_monitor includes desk monitors); bedrooms have wardrobes and living rooms shelving
 # that stand taller than the camera; and a goal is often out of sight from its room's door.
 HM3D_FURNISHING = Furnishing(
-    first={"bedroom": [("wardrobe", (1.0, 0.6, 2.0), "wall", (1, 1), 0.7)],
-           "living_room": [("shelf", (1.2, 0.4, 1.8), "free", (0, 1), 0.5)],
-           "office": [("shelf", (1.0, 0.4, 1.8), "free", (0, 1), 0.4)],
-           "dining_room": [("cabinet", (1.0, 0.5, 1.9), "wall", (0, 1), 0.5)]},
-    last={"living_room": [("plant", (0.3, 0.3, 0.35), "on:table", (0, 1), 0.4)],
-          "kitchen": [("plant", (0.25, 0.25, 0.3), "on:table", (0, 1), 0.3)],
-          "dining_room": [("plant", (0.3, 0.3, 0.35), "on:table", (0, 1), 0.4)],
-          "office": [("plant", (0.25, 0.25, 0.3), "on:desk", (0, 1), 0.3)]},
-    clutter=(("box", (0.45, 0.35, 0.35)), ("box", (0.6, 0.4, 0.5)), ("basket", (0.4, 0.4, 0.35)),
-             ("bag", (0.4, 0.25, 0.45)), ("stool", (0.35, 0.35, 0.45))),
-    clutter_per_m2={"living_room": 0.2, "bedroom": 0.25, "office": 0.25, "kitchen": 0.12, "dining_room": 0.12,
-                    "bathroom": 0.08, "hallway": 0.08},
-    sizes={"plant": ((0.6, 1.3), (0.35, 1.2)), "tv_monitor": ((0.55, 1.3), (0.55, 1.3)),
-           "bed": ((0.6, 1.1), (0.9, 1.2)), "sofa": ((0.75, 1.25), (0.9, 1.1)), "chair": ((0.9, 1.15), (0.9, 1.1))},
+    first={
+        "bedroom": [("wardrobe", (1.0, 0.6, 2.0), "wall", (1, 1), 0.7)],
+        "living_room": [("shelf", (1.2, 0.4, 1.8), "free", (0, 1), 0.5)],
+        "office": [("shelf", (1.0, 0.4, 1.8), "free", (0, 1), 0.4)],
+        "dining_room": [("cabinet", (1.0, 0.5, 1.9), "wall", (0, 1), 0.5)],
+    },
+    last={
+        "living_room": [("plant", (0.3, 0.3, 0.35), "on:table", (0, 1), 0.4)],
+        "kitchen": [("plant", (0.25, 0.25, 0.3), "on:table", (0, 1), 0.3)],
+        "dining_room": [("plant", (0.3, 0.3, 0.35), "on:table", (0, 1), 0.4)],
+        "office": [("plant", (0.25, 0.25, 0.3), "on:desk", (0, 1), 0.3)],
+    },
+    clutter=(
+        ("box", (0.45, 0.35, 0.35)),
+        ("box", (0.6, 0.4, 0.5)),
+        ("basket", (0.4, 0.4, 0.35)),
+        ("bag", (0.4, 0.25, 0.45)),
+        ("stool", (0.35, 0.35, 0.45)),
+    ),
+    clutter_per_m2={
+        "living_room": 0.2,
+        "bedroom": 0.25,
+        "office": 0.25,
+        "kitchen": 0.12,
+        "dining_room": 0.12,
+        "bathroom": 0.08,
+        "hallway": 0.08,
+    },
+    sizes={
+        "plant": ((0.6, 1.3), (0.35, 1.2)),
+        "tv_monitor": ((0.55, 1.3), (0.55, 1.3)),
+        "bed": ((0.6, 1.1), (0.9, 1.2)),
+        "sofa": ((0.75, 1.25), (0.9, 1.1)),
+        "chair": ((0.9, 1.15), (0.9, 1.1)),
+    },
     hidden_share=0.4,
 )
-TYPE_ORDER = ("living_room", "kitchen", "bedroom", "bathroom", "bedroom", "dining_room", "office", "bathroom",
-              "bedroom", "hallway")
+TYPE_ORDER = (
+    "living_room",
+    "kitchen",
+    "bedroom",
+    "bathroom",
+    "bedroom",
+    "dining_room",
+    "office",
+    "bathroom",
+    "bedroom",
+    "hallway",
+)
 
 
 def generate_house(seed: int, n_rooms: int | None = None) -> Scene:
@@ -157,8 +223,13 @@ def generate_large_home(seed: int, furnishing: Furnishing | None = None) -> Scen
     walls = _walls(rects)
     doors = _place_doors(rng, rects, rooms, walls, pairs)
     if furnishing is None:
-        return Scene(name=f"home-{seed}", rooms=rooms, walls=walls, doors=doors,
-                     objects=_furnish(rng, rects, rooms, doors))
+        return Scene(
+            name=f"home-{seed}",
+            rooms=rooms,
+            walls=walls,
+            doors=doors,
+            objects=_furnish(rng, rects, rooms, doors),
+        )
     objects = _furnish(np.random.default_rng([2028, seed]), rects, rooms, doors, furnishing)
     return Scene(name=f"hm3d-home-{seed}", rooms=rooms, walls=walls, doors=doors, objects=objects)
 
@@ -176,13 +247,19 @@ CORRIDOR_WIDTH_M = 1.4
 STRIP_ROOM_M = (2.6, 4.4)
 BACK_ROOM_MIN_DEPTH_M = 2 * MIN_SIDE_M + 0.1
 # The types a room behind a front room of each type may have (none: no back room).
-BACK_ROOM = {"bedroom": ("bathroom", "office", "bathroom"), "dining_room": ("kitchen",), "office": ("bedroom",),
-             "kitchen": ("dining_room",), "bathroom": ()}
+BACK_ROOM = {
+    "bedroom": ("bathroom", "office", "bathroom"),
+    "dining_room": ("kitchen",),
+    "office": ("bedroom",),
+    "kitchen": ("dining_room",),
+    "bathroom": (),
+}
 
 
 def _large_plan(rng):
     """One draw of a large home's rooms: (rects, types, door pairs), or None when the draw misses
     LARGE_AREA_M2 or LARGE_ROOMS."""
+
     def tenth(v):
         return round(v * 10) / 10
 
@@ -201,6 +278,7 @@ def _large_plan(rng):
         rects.append(tuple(float(v) for v in rect))
         types.append(kind)
         return len(rects) - 1
+
     # The living wing: the living room, and behind it (north) sometimes a kitchen only it reaches.
     # The living room keeps the corridor's end on its east wall.
     lowest_cut = max(6.5, corridor[3] + 1.0)
@@ -222,7 +300,13 @@ def _large_plan(rng):
             if left <= 2 * STRIP_ROOM_M[0]:
                 w = left
             else:
-                w = round(rng.uniform(STRIP_ROOM_M[0], min(STRIP_ROOM_M[1], left - STRIP_ROOM_M[0])) * 20) / 20
+                w = (
+                    round(
+                        rng.uniform(STRIP_ROOM_M[0], min(STRIP_ROOM_M[1], left - STRIP_ROOM_M[0]))
+                        * 20
+                    )
+                    / 20
+                )
             fronts.append((add((x, y0, x + w, y1), ""), side))
             x += w
     # Types by size: the largest front room is the dining room (the kitchen, when the wing has
@@ -258,7 +342,11 @@ def _large_plan(rng):
     linked = {frozenset(p) for p in pairs}
     for i in range(len(rects)):
         for j in range(i + 1, len(rects)):
-            if frozenset((i, j)) in linked or hall in (i, j) or not _shared_edge(rects[i], rects[j]):
+            if (
+                frozenset((i, j)) in linked
+                or hall in (i, j)
+                or not _shared_edge(rects[i], rects[j])
+            ):
                 continue
             if rng.random() < 0.12:
                 pairs.append((i, j))
@@ -268,7 +356,11 @@ def _large_plan(rng):
 
 
 # The procedural houses a `seed:N:KIND` scene spec names (`tcsm.agent.sim.scene_spec`), by kind.
-HOUSE_KINDS = {"apartment": generate_house, "large": generate_large_home, "hm3d": generate_hm3d_home}
+HOUSE_KINDS = {
+    "apartment": generate_house,
+    "large": generate_large_home,
+    "hm3d": generate_hm3d_home,
+}
 
 
 def _area(rect) -> float:
@@ -295,7 +387,12 @@ def _partition(rng, n: int) -> list[tuple]:
         if side < 2 * MIN_SIDE_M:  # cannot split the biggest room any more: stop with what we have
             rects.append((x0, y0, x1, y1))
             break
-        cut = round(rng.uniform(max(MIN_SIDE_M, 0.35 * side), min(side - MIN_SIDE_M, 0.65 * side)) * 20) / 20
+        cut = (
+            round(
+                rng.uniform(max(MIN_SIDE_M, 0.35 * side), min(side - MIN_SIDE_M, 0.65 * side)) * 20
+            )
+            / 20
+        )
         if vertical:
             rects += [(x0, y0, x0 + cut, y1), (x0 + cut, y0, x1, y1)]
         else:
@@ -356,6 +453,7 @@ def _doors(rng, rects, rooms, walls) -> list[Door]:
             parent[k] = parent[parent[k]]
             k = parent[k]
         return k
+
     chosen = []
     for i, j in edges:
         if root(i) != root(j):
@@ -391,11 +489,20 @@ def _furnish(rng, rects, rooms, doors, furnishing: Furnishing = Furnishing()) ->
         room_doors = [d for d in doors if room.id in d.rooms]
         taken: list[np.ndarray] = [_door_zone(d) for d in room_doors]
         placed: list[np.ndarray] = []  # footprints on the floor, for the connectivity check
-        tall: list[np.ndarray] = []  # footprints of furniture taller than the camera, for hiding goals
+        # footprints of furniture taller than the camera, for hiding goals
+        tall: list[np.ndarray] = []
         eyes = [inside_door(d, rect) for d in room_doors]
         last_of: dict[str, SceneObject] = {}
-        rows = list(furnishing.first.get(room.type, ())) + FURNITURE[room.type] + list(furnishing.last.get(room.type, ()))
-        count = rng.poisson(furnishing.clutter_per_m2.get(room.type, 0.0) * _area(rect)) if furnishing.clutter else 0
+        rows = (
+            list(furnishing.first.get(room.type, ()))
+            + FURNITURE[room.type]
+            + list(furnishing.last.get(room.type, ()))
+        )
+        count = (
+            rng.poisson(furnishing.clutter_per_m2.get(room.type, 0.0) * _area(rect))
+            if furnishing.clutter
+            else 0
+        )
         for k in range(count):  # clutter: one row per item, a kind drawn for each
             category, size = furnishing.clutter[int(rng.integers(len(furnishing.clutter)))]
             rows.append((category, size, "wall" if k % 2 else "free", (1, 1), 1.0))
@@ -415,15 +522,24 @@ def _furnish(rng, rects, rooms, doors, furnishing: Furnishing = Furnishing()) ->
                         if below is None:
                             break
                         base = below.boxes[0]
-                        center = np.array([base.center[0], base.center[1], base.size[2] + drawn[2] / 2])
+                        center = np.array(
+                            [base.center[0], base.center[1], base.size[2] + drawn[2] / 2]
+                        )
                         boxes = [Box(center, np.array(drawn, float), base.yaw_rad)]
                         break
                     else:
                         center, yaw = _spot(rng, rect, drawn, placement == "wall")
                     boxes = _shape(category, center, np.array(drawn, float), yaw)
-                    footprint = _footprint(boxes[0], 0.02 if placement == "around-table" else CLEARANCE_M)
-                    if (_inside_rect(footprint, rect) and not any(_overlap(footprint, t) for t in taken)
-                            and _doors_stay_connected(rect, placed + [_footprint(boxes[0], 0.0)], room_doors)):
+                    footprint = _footprint(
+                        boxes[0], 0.02 if placement == "around-table" else CLEARANCE_M
+                    )
+                    if (
+                        _inside_rect(footprint, rect)
+                        and not any(_overlap(footprint, t) for t in taken)
+                        and _doors_stay_connected(
+                            rect, placed + [_footprint(boxes[0], 0.0)], room_doors
+                        )
+                    ):
                         break
                     boxes = None
                 if boxes is None:
@@ -438,8 +554,13 @@ def _furnish(rng, rects, rooms, doors, furnishing: Furnishing = Furnishing()) ->
                         tall.append(_footprint(boxes[0], 0.0))
                 last_of[category] = obj
                 # (hidden_share first: the default furnishing draws nothing more than FURNITURE's.)
-                if (furnishing.hidden_share and category in GOAL_CATEGORIES and eyes
-                        and not placement.startswith(("on:", "around")) and rng.random() < furnishing.hidden_share):
+                if (
+                    furnishing.hidden_share
+                    and category in GOAL_CATEGORIES
+                    and eyes
+                    and not placement.startswith(("on:", "around"))
+                    and rng.random() < furnishing.hidden_share
+                ):
                     screen = _screen(rng, boxes[0], rect, eyes, taken, placed, tall, room_doors)
                     if screen is not None:
                         objects.append(SceneObject(next_id, "shelf", [screen], room.id))
@@ -470,9 +591,12 @@ def _screen(rng, goal: Box, rect, eyes, taken, placed, tall, room_doors) -> Box 
         screen = Box(np.array([xy[0], xy[1], h / 2]), np.array([w, d, h]), yaw)
         footprint = _footprint(screen, 0.0)
         clear = _footprint(screen, CLEARANCE_M / 2)
-        if (_inside_rect(_footprint(screen, CLEARANCE_M), rect) and not any(_overlap(clear, t) for t in taken)
-                and _unseen(target, eyes, tall + [footprint])
-                and _doors_stay_connected(rect, placed + [footprint], room_doors)):
+        if (
+            _inside_rect(_footprint(screen, CLEARANCE_M), rect)
+            and not any(_overlap(clear, t) for t in taken)
+            and _unseen(target, eyes, tall + [footprint])
+            and _doors_stay_connected(rect, placed + [footprint], room_doors)
+        ):
             return screen
     return None
 
@@ -497,13 +621,22 @@ def _unseen(target_xy, eyes, tall) -> bool:
     for eye in eyes:
         along = np.linspace(0.0, 1.0, 60)[:, None]
         line = eye + along * (np.asarray(target_xy) - eye)
-        if not any(((line[:, 0] > f[0]) & (line[:, 0] < f[2]) & (line[:, 1] > f[1]) & (line[:, 1] < f[3])).any()
-                   for f in tall):
+        if not any(
+            (
+                (line[:, 0] > f[0])
+                & (line[:, 0] < f[2])
+                & (line[:, 1] > f[1])
+                & (line[:, 1] < f[3])
+            ).any()
+            for f in tall
+        ):
             return False
     return True
 
 
-def _doors_stay_connected(rect, footprints, room_doors, body_m: float = 0.25, cell_m: float = 0.05) -> bool:
+def _doors_stay_connected(
+    rect, footprints, room_doors, body_m: float = 0.25, cell_m: float = 0.05
+) -> bool:
     """Whether a body (radius plus a margin) can still walk between all the room's doors (and,
     with one door, reach most of the room) with these footprints on the floor."""
     from scipy import ndimage
@@ -512,9 +645,16 @@ def _doors_stay_connected(rect, footprints, room_doors, body_m: float = 0.25, ce
     xs = np.arange(x0 + cell_m / 2, x1, cell_m)
     ys = np.arange(y0 + cell_m / 2, y1, cell_m)
     gx, gy = np.meshgrid(xs, ys, indexing="ij")
-    free = (gx > x0 + 0.05 + body_m) & (gx < x1 - 0.05 - body_m) & (gy > y0 + 0.05 + body_m) & (gy < y1 - 0.05 - body_m)
+    free = (
+        (gx > x0 + 0.05 + body_m)
+        & (gx < x1 - 0.05 - body_m)
+        & (gy > y0 + 0.05 + body_m)
+        & (gy < y1 - 0.05 - body_m)
+    )
     for fx0, fy0, fx1, fy1 in footprints:
-        free &= ~((gx > fx0 - body_m) & (gx < fx1 + body_m) & (gy > fy0 - body_m) & (gy < fy1 + body_m))
+        free &= ~(
+            (gx > fx0 - body_m) & (gx < fx1 + body_m) & (gy > fy0 - body_m) & (gy < fy1 + body_m)
+        )
     components, _ = ndimage.label(free)
     reached = set()
     for door in room_doors:
@@ -544,7 +684,9 @@ def _spot(rng, rect, size, against_wall: bool) -> tuple[np.ndarray, float]:
     w, d, h = size
     if not against_wall:
         yaw = float(rng.choice([0.0, math.pi / 2]))
-        return np.array([rng.uniform(x0 + 0.5, x1 - 0.5), rng.uniform(y0 + 0.5, y1 - 0.5), h / 2]), yaw
+        return np.array(
+            [rng.uniform(x0 + 0.5, x1 - 0.5), rng.uniform(y0 + 0.5, y1 - 0.5), h / 2]
+        ), yaw
     side = int(rng.integers(4))
     gap = 0.05 + 0.05  # half the wall thickness and a little air
     if side == 0:  # south wall, facing +y
@@ -552,7 +694,9 @@ def _spot(rng, rect, size, against_wall: bool) -> tuple[np.ndarray, float]:
     if side == 1:  # north wall, facing -y
         return np.array([rng.uniform(x0 + w / 2, x1 - w / 2), y1 - gap - d / 2, h / 2]), math.pi
     if side == 2:  # west wall, facing +x
-        return np.array([x0 + gap + d / 2, rng.uniform(y0 + w / 2, y1 - w / 2), h / 2]), -math.pi / 2
+        return np.array(
+            [x0 + gap + d / 2, rng.uniform(y0 + w / 2, y1 - w / 2), h / 2]
+        ), -math.pi / 2
     return np.array([x1 - gap - d / 2, rng.uniform(y0 + w / 2, y1 - w / 2), h / 2]), math.pi / 2
 
 
@@ -571,8 +715,11 @@ def _shape(category: str, center, size, yaw) -> list[Box]:
         seat_h = 0.45 * h
         seat = Box(np.array([center[0], center[1], seat_h / 2]), np.array([w, d, seat_h]), yaw)
         back_offset = np.array([-math.sin(yaw), math.cos(yaw)]) * (d / 2 - 0.04)
-        back = Box(np.array([center[0] + back_offset[0], center[1] + back_offset[1], (seat_h + h) / 2]),
-                   np.array([w, 0.08, h - seat_h]), yaw)
+        back = Box(
+            np.array([center[0] + back_offset[0], center[1] + back_offset[1], (seat_h + h) / 2]),
+            np.array([w, 0.08, h - seat_h]),
+            yaw,
+        )
         return [seat, back]
     return [Box(np.asarray(center, float), size, yaw)]
 
@@ -581,13 +728,19 @@ def _footprint(box: Box, margin: float) -> np.ndarray:
     c, s = abs(math.cos(box.yaw_rad)), abs(math.sin(box.yaw_rad))
     hx = (c * box.size[0] + s * box.size[1]) / 2 + margin
     hy = (s * box.size[0] + c * box.size[1]) / 2 + margin
-    return np.array([box.center[0] - hx, box.center[1] - hy, box.center[0] + hx, box.center[1] + hy])
+    return np.array(
+        [box.center[0] - hx, box.center[1] - hy, box.center[0] + hx, box.center[1] + hy]
+    )
 
 
 def _inside_rect(footprint, rect) -> bool:
     margin = 0.05
-    return (footprint[0] >= rect[0] + margin - CLEARANCE_M and footprint[1] >= rect[1] + margin - CLEARANCE_M
-            and footprint[2] <= rect[2] - margin + CLEARANCE_M and footprint[3] <= rect[3] - margin + CLEARANCE_M)
+    return (
+        footprint[0] >= rect[0] + margin - CLEARANCE_M
+        and footprint[1] >= rect[1] + margin - CLEARANCE_M
+        and footprint[2] <= rect[2] - margin + CLEARANCE_M
+        and footprint[3] <= rect[3] - margin + CLEARANCE_M
+    )
 
 
 def _overlap(a, b) -> bool:

@@ -31,14 +31,40 @@ from tcsm.agent.sim.scene import (
 )
 
 CATEGORY_OF_TYPE = {
-    "Chair": "chair", "Stool": "chair", "ArmChair": "armchair", "Sofa": "sofa", "Bed": "bed", "HousePlant": "plant",
-    "Toilet": "toilet", "Television": "tv_monitor", "Desktop": "tv_monitor", "DiningTable": "table",
-    "CoffeeTable": "table", "SideTable": "nightstand", "Desk": "desk", "Dresser": "dresser", "Fridge": "refrigerator",
-    "Sink": "sink", "ShelvingUnit": "shelf", "TVStand": "cabinet", "Safe": "cabinet", "CounterTop": "counter",
-    "GarbageCan": "bin", "Painting": "picture", "FloorLamp": "lamp", "DeskLamp": "lamp",
-    "WashingMachine": "washing_machine", "ClothesDryer": "washing_machine", "Bathtub": "bathtub",
+    "Chair": "chair",
+    "Stool": "chair",
+    "ArmChair": "armchair",
+    "Sofa": "sofa",
+    "Bed": "bed",
+    "HousePlant": "plant",
+    "Toilet": "toilet",
+    "Television": "tv_monitor",
+    "Desktop": "tv_monitor",
+    "DiningTable": "table",
+    "CoffeeTable": "table",
+    "SideTable": "nightstand",
+    "Desk": "desk",
+    "Dresser": "dresser",
+    "Fridge": "refrigerator",
+    "Sink": "sink",
+    "ShelvingUnit": "shelf",
+    "TVStand": "cabinet",
+    "Safe": "cabinet",
+    "CounterTop": "counter",
+    "GarbageCan": "bin",
+    "Painting": "picture",
+    "FloorLamp": "lamp",
+    "DeskLamp": "lamp",
+    "WashingMachine": "washing_machine",
+    "ClothesDryer": "washing_machine",
+    "Bathtub": "bathtub",
 }
-ROOM_TYPES = {"Kitchen": "kitchen", "LivingRoom": "living_room", "Bedroom": "bedroom", "Bathroom": "bathroom"}
+ROOM_TYPES = {
+    "Kitchen": "kitchen",
+    "LivingRoom": "living_room",
+    "Bedroom": "bedroom",
+    "Bathroom": "bathroom",
+}
 
 
 class ProcthorError(ValueError):
@@ -52,8 +78,10 @@ def load_assets(path: Path | str) -> dict[str, dict]:
     for object_type, entries in database.items():
         for entry in entries:
             box = entry["boundingBox"]
-            assets[entry["assetId"]] = {"type": entry.get("objectType", object_type),
-                                        "size_W": (box["x"], box["z"], box["y"])}
+            assets[entry["assetId"]] = {
+                "type": entry.get("objectType", object_type),
+                "size_W": (box["x"], box["z"], box["y"]),
+            }
     return assets
 
 
@@ -70,8 +98,14 @@ def load_house(path: Path | str, assets: dict[str, dict] | Path | str) -> Scene:
     for key in ("rooms", "walls", "doors", "objects"):
         if key not in house:
             raise ProcthorError(f"{path} is not a ProcTHOR house: it has no {key!r}")
-    rooms = [Room(r["id"], ROOM_TYPES.get(r["roomType"], r["roomType"].lower()),
-                  np.array([_xy(p) for p in r["floorPolygon"]])) for r in house["rooms"]]
+    rooms = [
+        Room(
+            r["id"],
+            ROOM_TYPES.get(r["roomType"], r["roomType"].lower()),
+            np.array([_xy(p) for p in r["floorPolygon"]]),
+        )
+        for r in house["rooms"]
+    ]
     # Each shared wall is there twice, once per room: keep one.
     walls: list[Wall] = []
     wall_of_id: dict[str, Wall] = {}
@@ -106,15 +140,22 @@ def load_house(path: Path | str, assets: dict[str, dict] | Path | str) -> Scene:
             skipped.append(entry["assetId"])
         else:
             object_type = entry["id"].split("|")[0] if "|" in entry["id"] else asset["type"]
-            category = CATEGORY_OF_TYPE.get(object_type, CATEGORY_OF_TYPE.get(asset["type"], "object"))
+            category = CATEGORY_OF_TYPE.get(
+                object_type, CATEGORY_OF_TYPE.get(asset["type"], "object")
+            )
             p = entry["position"]
             center = np.array([p["x"], p["z"], p["y"]], float)
             yaw = -math.radians(entry.get("rotation", {}).get("y", 0.0))
             size = np.maximum(np.array(asset["size_W"], float), 0.01)
             room = next((r.id for r in rooms if inside_polygon(r.polygon, center[:2])), None)
-            objects.append(SceneObject(FIRST_OBJECT_ID + len(objects), category, [Box(center, size, yaw)], room))
+            objects.append(
+                SceneObject(
+                    FIRST_OBJECT_ID + len(objects), category, [Box(center, size, yaw)], room
+                )
+            )
         for child in entry.get("children", []):
             add(child)
+
     for entry in house["objects"]:
         add(entry)
     scene = Scene(path.stem, rooms, walls, doors, objects, wall_height_m=height)

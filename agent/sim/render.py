@@ -158,8 +158,12 @@ def _rasterise(triangles_W, R_S_W, t_S_W, fx, fy, cx, cy, max_range_m, depth, in
         nearer, farther = 0, 0
         for k in range(3):
             for i in range(3):
-                p[k, i] = (R_S_W[i, 0] * triangles_W[t, k, 0] + R_S_W[i, 1] * triangles_W[t, k, 1]
-                           + R_S_W[i, 2] * triangles_W[t, k, 2] + t_S_W[i])
+                p[k, i] = (
+                    R_S_W[i, 0] * triangles_W[t, k, 0]
+                    + R_S_W[i, 1] * triangles_W[t, k, 1]
+                    + R_S_W[i, 2] * triangles_W[t, k, 2]
+                    + t_S_W[i]
+                )
             if p[k, 2] < NEAR_M:
                 nearer += 1
             if p[k, 2] > max_range_m:
@@ -232,8 +236,18 @@ class Renderer:
         shape = (intrinsics.height, intrinsics.width)
         depth = np.full(shape, np.inf)
         triangle = np.full(shape, NO_HIT_ID, dtype=np.int32)
-        _rasterise(self._triangles_W, R_S_W, t_S_W, float(intrinsics.fx), float(intrinsics.fy),
-                   float(intrinsics.cx), float(intrinsics.cy), float(max_range_m), depth, triangle)
+        _rasterise(
+            self._triangles_W,
+            R_S_W,
+            t_S_W,
+            float(intrinsics.fx),
+            float(intrinsics.fy),
+            float(intrinsics.cx),
+            float(intrinsics.cy),
+            float(max_range_m),
+            depth,
+            triangle,
+        )
         miss = depth > max_range_m
         triangle[miss] = NO_HIT_ID
         depth[miss] = 0.0

@@ -31,10 +31,32 @@ SLAB_M = 0.1
 # The six HM3D ObjectNav goals first, then the other furniture, then the structure.
 GOAL_CATEGORIES = ("chair", "bed", "plant", "toilet", "tv_monitor", "sofa")
 CATEGORIES = GOAL_CATEGORIES + (
-    "table", "cabinet", "sink", "refrigerator", "shelf", "desk", "dresser", "nightstand", "stove", "bathtub",
-    "shower", "washing_machine", "armchair", "lamp", "counter", "bin", "picture", "object",
-    "wardrobe", "box", "basket", "bag", "stool",
-    "floor", "wall", "ceiling",
+    "table",
+    "cabinet",
+    "sink",
+    "refrigerator",
+    "shelf",
+    "desk",
+    "dresser",
+    "nightstand",
+    "stove",
+    "bathtub",
+    "shower",
+    "washing_machine",
+    "armchair",
+    "lamp",
+    "counter",
+    "bin",
+    "picture",
+    "object",
+    "wardrobe",
+    "box",
+    "basket",
+    "bag",
+    "stool",
+    "floor",
+    "wall",
+    "ceiling",
 )
 CLASS_ID = {name: i for i, name in enumerate(CATEGORIES)}
 STRUCTURE = ("floor", "wall", "ceiling")
@@ -86,7 +108,8 @@ class Room:
 class Wall:
     start: np.ndarray  # (2,)
     end: np.ndarray
-    openings: list[tuple[float, float]] = field(default_factory=list)  # metres along the wall from start
+    # metres along the wall from start
+    openings: list[tuple[float, float]] = field(default_factory=list)
 
     @property
     def length_m(self) -> float:
@@ -140,6 +163,7 @@ class Scene:
             sizes.append(size)
             yaws.append(yaw)
             ids.append(instance)
+
         low, high = self.bounds_xy()
         middle, extent = (low + high) / 2, high - low + 2 * self.wall_thickness_m
         add((*middle, -SLAB_M / 2), (*extent, SLAB_M), 0.0, FLOOR_ID)
@@ -156,7 +180,9 @@ class Scene:
                 position = b
                 if h > DOOR_HEIGHT_M:
                     mid = wall.start + direction * (a + b) / 2
-                    add((*mid, (DOOR_HEIGHT_M + h) / 2), (b - a, t, h - DOOR_HEIGHT_M), yaw, WALL_ID)
+                    add(
+                        (*mid, (DOOR_HEIGHT_M + h) / 2), (b - a, t, h - DOOR_HEIGHT_M), yaw, WALL_ID
+                    )
             solid.append((position, wall.length_m))
             for a, b in solid:
                 if b - a <= 1e-6:
@@ -169,20 +195,47 @@ class Scene:
         for obj in self.objects:
             for box in obj.boxes:
                 add(tuple(box.center), tuple(box.size), box.yaw_rad, obj.id)
-        return (np.array(centers, float), np.array(sizes, float), np.array(yaws, float), np.array(ids, np.int32))
+        return (
+            np.array(centers, float),
+            np.array(sizes, float),
+            np.array(yaws, float),
+            np.array(ids, np.int32),
+        )
 
     # ------------------------------------------------------------------ JSON
     def to_json(self) -> dict:
         return {
-            "format": FORMAT, "name": self.name, "wall_height_m": self.wall_height_m,
+            "format": FORMAT,
+            "name": self.name,
+            "wall_height_m": self.wall_height_m,
             "wall_thickness_m": self.wall_thickness_m,
-            "rooms": [{"id": r.id, "type": r.type, "polygon": r.polygon.tolist()} for r in self.rooms],
-            "walls": [{"start": w.start.tolist(), "end": w.end.tolist(), "openings": [list(o) for o in w.openings]}
-                      for w in self.walls],
-            "doors": [{"center": d.center.tolist(), "width_m": d.width_m, "rooms": list(d.rooms)} for d in self.doors],
-            "objects": [{"id": o.id, "category": o.category, "room": o.room,
-                         "boxes": [{"center": b.center.tolist(), "size": b.size.tolist(), "yaw_rad": b.yaw_rad}
-                                   for b in o.boxes]} for o in self.objects],
+            "rooms": [
+                {"id": r.id, "type": r.type, "polygon": r.polygon.tolist()} for r in self.rooms
+            ],
+            "walls": [
+                {
+                    "start": w.start.tolist(),
+                    "end": w.end.tolist(),
+                    "openings": [list(o) for o in w.openings],
+                }
+                for w in self.walls
+            ],
+            "doors": [
+                {"center": d.center.tolist(), "width_m": d.width_m, "rooms": list(d.rooms)}
+                for d in self.doors
+            ],
+            "objects": [
+                {
+                    "id": o.id,
+                    "category": o.category,
+                    "room": o.room,
+                    "boxes": [
+                        {"center": b.center.tolist(), "size": b.size.tolist(), "yaw_rad": b.yaw_rad}
+                        for b in o.boxes
+                    ],
+                }
+                for o in self.objects
+            ],
         }
 
     @classmethod
@@ -190,24 +243,52 @@ class Scene:
         if not isinstance(data, dict) or data.get("format") != FORMAT:
             raise SceneFormatError(f"not a tcsm scene: 'format' must be {FORMAT!r}")
         try:
-            rooms = [Room(r["id"], r["type"], _array(r["polygon"], (-1, 2), f"rooms[{i}].polygon"))
-                     for i, r in enumerate(data["rooms"])]
-            walls = [Wall(_array(w["start"], (2,), f"walls[{i}].start"), _array(w["end"], (2,), f"walls[{i}].end"),
-                          [tuple(map(float, o)) for o in w.get("openings", [])]) for i, w in enumerate(data["walls"])]
-            doors = [Door(_array(d["center"], (2,), f"doors[{i}].center"), float(d["width_m"]), tuple(d["rooms"]))
-                     for i, d in enumerate(data["doors"])]
+            rooms = [
+                Room(r["id"], r["type"], _array(r["polygon"], (-1, 2), f"rooms[{i}].polygon"))
+                for i, r in enumerate(data["rooms"])
+            ]
+            walls = [
+                Wall(
+                    _array(w["start"], (2,), f"walls[{i}].start"),
+                    _array(w["end"], (2,), f"walls[{i}].end"),
+                    [tuple(map(float, o)) for o in w.get("openings", [])],
+                )
+                for i, w in enumerate(data["walls"])
+            ]
+            doors = [
+                Door(
+                    _array(d["center"], (2,), f"doors[{i}].center"),
+                    float(d["width_m"]),
+                    tuple(d["rooms"]),
+                )
+                for i, d in enumerate(data["doors"])
+            ]
             objects = []
             for i, o in enumerate(data["objects"]):
                 if o["category"] not in CLASS_ID:
-                    raise SceneFormatError(f"objects[{i}].category {o['category']!r} is not one of {CATEGORIES}")
-                boxes = [Box(_array(b["center"], (3,), f"objects[{i}].center"),
-                             _array(b["size"], (3,), f"objects[{i}].size"), float(b.get("yaw_rad", 0.0)))
-                         for b in o["boxes"]]
+                    raise SceneFormatError(
+                        f"objects[{i}].category {o['category']!r} is not one of {CATEGORIES}"
+                    )
+                boxes = [
+                    Box(
+                        _array(b["center"], (3,), f"objects[{i}].center"),
+                        _array(b["size"], (3,), f"objects[{i}].size"),
+                        float(b.get("yaw_rad", 0.0)),
+                    )
+                    for b in o["boxes"]
+                ]
                 objects.append(SceneObject(int(o["id"]), o["category"], boxes, o.get("room")))
         except KeyError as error:
             raise SceneFormatError(f"a scene is missing the field {error.args[0]!r}") from None
-        return cls(data.get("name", "scene"), rooms, walls, doors, objects, float(data.get("wall_height_m", 2.6)),
-                   float(data.get("wall_thickness_m", 0.1)))
+        return cls(
+            data.get("name", "scene"),
+            rooms,
+            walls,
+            doors,
+            objects,
+            float(data.get("wall_height_m", 2.6)),
+            float(data.get("wall_thickness_m", 0.1)),
+        )
 
     def save(self, path: Path | str) -> None:
         Path(path).write_text(json.dumps(self.to_json(), indent=1))
@@ -219,7 +300,9 @@ class Scene:
 
 def _array(value, shape, name) -> np.ndarray:
     array = np.asarray(value, dtype=float)
-    if array.ndim != len(shape) or any(s not in (-1, n) for s, n in zip(shape, array.shape, strict=True)):
+    if array.ndim != len(shape) or any(
+        s not in (-1, n) for s, n in zip(shape, array.shape, strict=True)
+    ):
         raise SceneFormatError(f"{name} must have shape {shape}, got {list(array.shape)}")
     if not np.all(np.isfinite(array)):
         raise SceneFormatError(f"{name} must be finite numbers")

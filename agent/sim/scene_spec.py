@@ -22,19 +22,28 @@ def load_scene(spec: str, assets: str | None) -> Scene:
         seed, _, kind = spec[5:].partition(":")
         make = HOUSE_KINDS.get(kind or "apartment")
         if make is None:
-            raise ValueError(f"{spec!r}: the kinds of procedural house are {', '.join(HOUSE_KINDS)} "
-                             f"(seed:N is an apartment, seed:N:large a large home, seed:N:hm3d one furnished as HM3D's)")
+            raise ValueError(
+                f"{spec!r}: the kinds of procedural house are {', '.join(HOUSE_KINDS)} "
+                "(seed:N is an apartment, seed:N:large a large home, seed:N:hm3d one furnished as "
+                "HM3D's)"
+            )
         try:
             number = int(seed)
         except ValueError:
-            raise ValueError(f"{spec!r}: a seed is a whole number, e.g. seed:3 or seed:3:large") from None
+            raise ValueError(
+                f"{spec!r}: a seed is a whole number, e.g. seed:3 or seed:3:large"
+            ) from None
         return make(number)
     path = Path(spec)
     if not path.is_file():
-        raise ValueError(f"{path} does not exist (a SCENE is a scene file, a ProcTHOR house or seed:N)")
+        raise ValueError(
+            f"{path} does not exist (a SCENE is a scene file, a ProcTHOR house or seed:N)"
+        )
     data = json.loads(path.read_text())
     if isinstance(data, dict) and "format" in data:
         return Scene.from_json(data)
     if assets is None:
-        raise ValueError(f"{path} looks like a ProcTHOR house: give --assets, ProcTHOR's asset-database.json")
+        raise ValueError(
+            f"{path} looks like a ProcTHOR house: give --assets, ProcTHOR's asset-database.json"
+        )
     return load_house(path, assets)

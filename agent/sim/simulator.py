@@ -35,8 +35,11 @@ GRID_M = 0.05
 PALETTE = colour_table(dict(enumerate(CATEGORIES)))
 
 
-def camera_pose(x: float, y: float, yaw_rad: float, height_m: float = CAMERA_HEIGHT_M) -> np.ndarray:
-    """T_W_S of a level camera at (x, y, height) looking along yaw (OpenCV axes: z forward, y down)."""
+def camera_pose(
+    x: float, y: float, yaw_rad: float, height_m: float = CAMERA_HEIGHT_M
+) -> np.ndarray:
+    """T_W_S of a level camera at (x, y, height) looking along yaw (OpenCV axes: z forward, y
+    down)."""
     forward = np.array([math.cos(yaw_rad), math.sin(yaw_rad), 0.0])
     right = np.array([math.sin(yaw_rad), -math.cos(yaw_rad), 0.0])
     down = np.array([0.0, 0.0, -1.0])
@@ -60,8 +63,13 @@ class NavGrid:
     """The floor where the body fits, at GRID_M: `navigable[i, j]` for the cell at
     x0 + (i + 0.5) r, y0 + (j + 0.5) r."""
 
-    def __init__(self, scene: Scene, radius_m: float = BODY_RADIUS_M, resolution_m: float = GRID_M,
-                 agent_height_m: float = CAMERA_HEIGHT_M) -> None:
+    def __init__(
+        self,
+        scene: Scene,
+        radius_m: float = BODY_RADIUS_M,
+        resolution_m: float = GRID_M,
+        agent_height_m: float = CAMERA_HEIGHT_M,
+    ) -> None:
         low, high = scene.bounds_xy()
         self.resolution_m = resolution_m
         self.origin = low - 0.5
@@ -134,30 +142,45 @@ class Simulator:
         self.instance_class = {int(i): CLASS_ID[scene.category_of(int(i))] for i in np.unique(ids)}
         # Per triangle, with one more entry for "nothing" (index -1): everything a pixel needs.
         self._triangle_instance = np.append(self.triangle_instance, -1).astype(np.int32)
-        self._triangle_class = np.append([self.instance_class[int(i)] for i in self.triangle_instance],
-                                         UNLABELED).astype(np.uint16)
+        self._triangle_class = np.append(
+            [self.instance_class[int(i)] for i in self.triangle_instance], UNLABELED
+        ).astype(np.uint16)
         # Flat shading: the category colour, lit from above and from the side.
         light = np.abs(self.triangle_normal @ np.array([0.3, 0.2, 0.93])) * 0.5 + 0.5
-        colour = PALETTE[self._triangle_class[:-1] % len(PALETTE)].astype(np.float32) * light[:, None]
+        colour = (
+            PALETTE[self._triangle_class[:-1] % len(PALETTE)].astype(np.float32) * light[:, None]
+        )
         self._triangle_rgb = np.vstack([colour.astype(np.uint8), np.zeros((1, 3), np.uint8)])
         self.grid = NavGrid(scene)
 
     def render(self, body_or_pose) -> View:
         """The camera's view from a body (at CAMERA_HEIGHT_M) or from a T_W_S."""
-        T_W_S = (camera_pose(body_or_pose.x, body_or_pose.y, body_or_pose.yaw_rad)
-                 if isinstance(body_or_pose, BodyState) else np.asarray(body_or_pose, float))
+        T_W_S = (
+            camera_pose(body_or_pose.x, body_or_pose.y, body_or_pose.yaw_rad)
+            if isinstance(body_or_pose, BodyState)
+            else np.asarray(body_or_pose, float)
+        )
         depth, triangle = self.renderer.render_triangles(CAMERA, T_W_S, max_range_m=MAX_DEPTH_M)
         too_near = depth < MIN_DEPTH_M
         depth[too_near] = 0.0
         triangle[too_near] = NO_HIT_ID  # -1 picks the trailing "nothing" entry of each table
         # np.take: a quarter of the time of fancy indexing for a (T + 1, 3) table
-        return View(depth, np.take(self._triangle_instance, triangle), np.take(self._triangle_class, triangle),
-                    np.take(self._triangle_rgb, triangle, axis=0), T_W_S)
+        return View(
+            depth,
+            np.take(self._triangle_instance, triangle),
+            np.take(self._triangle_class, triangle),
+            np.take(self._triangle_rgb, triangle, axis=0),
+            T_W_S,
+        )
 
     # ------------------------------------------------------------------ bodies
-    def spawn(self, x: float, y: float, yaw_rad: float = 0.0, agent_id: str = "robot-1") -> BodyState:
+    def spawn(
+        self, x: float, y: float, yaw_rad: float = 0.0, agent_id: str = "robot-1"
+    ) -> BodyState:
         if not self.grid.is_navigable((x, y)):
-            raise ValueError(f"({x:.2f}, {y:.2f}) is not navigable for a body of radius {BODY_RADIUS_M} m")
+            raise ValueError(
+                f"({x:.2f}, {y:.2f}) is not navigable for a body of radius {BODY_RADIUS_M} m"
+            )
         return BodyState(x, y, yaw_rad, agent_id)
 
     def act(self, body: BodyState, action: str) -> bool:
@@ -180,7 +203,10 @@ class Simulator:
         if not clear:  # slide: the step's x part or y part alone, whichever goes further
             body.collisions += 1
             rest = start + step - end
-            candidates = [self._sweep(end, np.array([rest[0], 0.0]))[0], self._sweep(end, np.array([0.0, rest[1]]))[0]]
+            candidates = [
+                self._sweep(end, np.array([rest[0], 0.0]))[0],
+                self._sweep(end, np.array([0.0, rest[1]]))[0],
+            ]
             end = max(candidates, key=lambda p: np.linalg.norm(p - end))
         body.path_length_m += float(np.linalg.norm(end - start))
         body.x, body.y = float(end[0]), float(end[1])

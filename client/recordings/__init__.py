@@ -19,5 +19,15 @@ rosbags is imported when a bag is opened.
 from tcsm.client.recordings.base import LabelMap, Skips, Source, SourceError, SourceOptions
 from tcsm.client.recordings.formats import FORMATS, Format, detect, open_source, register_format
 
-__all__ = ["FORMATS", "Format", "LabelMap", "Skips", "Source", "SourceError", "SourceOptions",
-           "detect", "open_source", "register_format"]
+__all__ = [
+    "FORMATS",
+    "Format",
+    "LabelMap",
+    "Skips",
+    "Source",
+    "SourceError",
+    "SourceOptions",
+    "detect",
+    "open_source",
+    "register_format",
+]

@@ -98,8 +98,9 @@ class SourceOptions:
         if scale is not None and not (math.isfinite(scale) and scale > 0):
             raise SourceError(f"depth scale must be a number > 0 (units per metre), got {scale!r}")
         if self.agent_id is not None and not is_valid_id(self.agent_id):
-            raise SourceError(f"agent id {self.agent_id!r} must be 1-128 letters, digits, '-', '_' "
-                              "or '.'")
+            raise SourceError(
+                f"agent id {self.agent_id!r} must be 1-128 letters, digits, '-', '_' or '.'"
+            )
 
 
 def agent_id_for(path: Path) -> str:
@@ -146,8 +147,10 @@ def read_depth_image(path: Path) -> tuple[np.ndarray, bool]:
         raise SourceError(f"depth image {path} is not a readable image: {error}") from None
     depth = read_png(path, what="depth image")
     if depth.dtype != np.uint16:
-        raise SourceError(f"depth image {path} has 8 bits per pixel; depth images must be 16-bit "
-                          "integers or 32-bit floats (metres)")
+        raise SourceError(
+            f"depth image {path} has 8 bits per pixel; depth images must be 16-bit "
+            "integers or 32-bit floats (metres)"
+        )
     return depth, False
 
 
@@ -160,16 +163,18 @@ def read_matrix(path: Path, shape: tuple[int, int], *, what: str) -> np.ndarray:
     except ValueError as error:
         raise SourceError(f"{what} {path} must hold numbers only: {error}") from None
     if numbers.size != shape[0] * shape[1]:
-        raise SourceError(f"{what} {path} must hold a {shape[0]}x{shape[1]} matrix, found "
-                          f"{numbers.size} numbers")
+        raise SourceError(
+            f"{what} {path} must hold a {shape[0]}x{shape[1]} matrix, found {numbers.size} numbers"
+        )
     return numbers.reshape(shape)
 
 
 def intrinsics_from_matrix(K: np.ndarray, width: int, height: int, *, source: Path) -> Intrinsics:
     """Pinhole intrinsics from a 3x3 (or the top-left of a 4x4) camera matrix."""
     try:
-        return Intrinsics(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=width,
-                          height=height)
+        return Intrinsics(
+            fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=width, height=height
+        )
     except IntrinsicsError as error:
         raise SourceError(f"camera matrix {source}: {error}") from None
 
@@ -184,8 +189,9 @@ def read_intrinsics_json(path: Path) -> Intrinsics:
         raise SourceError(f"intrinsics file {path} is not JSON: {error}") from None
     keys = {"fx", "fy", "cx", "cy", "width", "height"}
     if not isinstance(spec, dict) or not keys <= set(spec):
-        raise SourceError(f"intrinsics file {path} must be a JSON object with "
-                          f"{', '.join(sorted(keys))}")
+        raise SourceError(
+            f"intrinsics file {path} must be a JSON object with {', '.join(sorted(keys))}"
+        )
     try:
         return Intrinsics(**{k: spec[k] for k in keys})
     except IntrinsicsError as error:
@@ -204,9 +210,15 @@ class LabelMap(dict):
         except FileNotFoundError:
             raise SourceError(f"label map {path} does not exist") from None
         try:
-            pairs = json.loads(text).items() if text.lstrip().startswith("{") else (
-                line.split(None, 1) for line in text.splitlines()
-                if line.strip() and not line.startswith("#"))
+            pairs = (
+                json.loads(text).items()
+                if text.lstrip().startswith("{")
+                else (
+                    line.split(None, 1)
+                    for line in text.splitlines()
+                    if line.strip() and not line.startswith("#")
+                )
+            )
             labels = cls()
             for key, name in pairs:
                 class_id = int(key)
@@ -214,8 +226,10 @@ class LabelMap(dict):
                     raise ValueError(f"class id {key!r} must be 0-{UNLABELED - 1} with a name")
                 labels[class_id] = str(name).strip()
         except (ValueError, AttributeError, TypeError) as error:
-            raise SourceError(f"label map {path} must be a JSON object {{\"3\": \"chair\"}} or "
-                              f"lines '3 chair': {error}") from None
+            raise SourceError(
+                f'label map {path} must be a JSON object {{"3": "chair"}} or '
+                f"lines '3 chair': {error}"
+            ) from None
         if not labels:
             raise SourceError(f"label map {path} names no classes")
         return labels
@@ -232,10 +246,12 @@ class LabelMap(dict):
 # ---------------------------------------------------------------------- poses
 def pose_file(path: Path) -> Callable[[], np.ndarray | None]:
     """A frame's 4x4 pose file, read when asked; None when the frame has none."""
+
     def read() -> np.ndarray | None:
         if not path.exists():
             return None
         return read_matrix(path, (4, 4), what="pose")
+
     return read
 
 
@@ -245,16 +261,18 @@ def text_rows(path: Path, columns: int) -> list[list[str]]:
     try:
         text = path.read_text()
     except FileNotFoundError:
-        raise SourceError(f"{path} does not exist (a TUM RGB-D sequence has depth.txt and "
-                          "groundtruth.txt)") from None
+        raise SourceError(
+            f"{path} does not exist (a TUM RGB-D sequence has depth.txt and groundtruth.txt)"
+        ) from None
     rows = []
     for number, line in enumerate(text.splitlines(), 1):
         if not line.strip() or line.startswith("#"):
             continue
         row = line.split()
         if len(row) != columns:
-            raise SourceError(f"{path} line {number} has {len(row)} fields, expected {columns}: "
-                              f"{line!r}")
+            raise SourceError(
+                f"{path} line {number} has {len(row)} fields, expected {columns}: {line!r}"
+            )
         rows.append(row)
     return rows
 
@@ -262,12 +280,14 @@ def text_rows(path: Path, columns: int) -> list[list[str]]:
 def nearest_pose(truth: np.ndarray, stamp_s: float) -> Callable[[], tuple | None]:
     """The pose of a trajectory (rows stamp tx ty tz qx qy qz qw, sorted by stamp) nearest a stamp,
     read when asked; None if none is within TUM_MAX_POSE_GAP_S."""
+
     def read():
         if not len(truth):
             return None
         i = int(np.searchsorted(truth[:, 0], stamp_s))
-        best = min((j for j in (i - 1, i) if 0 <= j < len(truth)),
-                   key=lambda j: abs(truth[j, 0] - stamp_s))
+        best = min(
+            (j for j in (i - 1, i) if 0 <= j < len(truth)), key=lambda j: abs(truth[j, 0] - stamp_s)
+        )
         if abs(truth[best, 0] - stamp_s) > TUM_MAX_POSE_GAP_S:
             return None
         q = truth[best, 4:8]
@@ -277,6 +297,7 @@ def nearest_pose(truth: np.ndarray, stamp_s: float) -> Callable[[], tuple | None
         if abs(norm - 1.0) < TUM_QUATERNION_ROUNDING:
             q = q / norm
         return (truth[best, 1:4], q)
+
     return read
 
 
@@ -291,19 +312,34 @@ def numbered(paths, pattern: str) -> list[tuple[int, Path]]:
 
 
 # ---------------------------------------------------------------------- frames from files
-def make_frame(depth: np.ndarray, depth_scale: float, intrinsics: Intrinsics, T_W_S, *,
-               agent_id: str, agent_seq: int, stamp_s: float | None, labels: np.ndarray | None,
-               options: SourceOptions, where: str, skipped: Skips) -> Frame | None:
+def make_frame(
+    depth: np.ndarray,
+    depth_scale: float,
+    intrinsics: Intrinsics,
+    T_W_S,
+    *,
+    agent_id: str,
+    agent_seq: int,
+    stamp_s: float | None,
+    labels: np.ndarray | None,
+    options: SourceOptions,
+    where: str,
+    skipped: Skips,
+) -> Frame | None:
     """A Frame of a depth image in `depth_scale` units per metre (uint16 or float32) and optional
     class ids, or None (counted in `skipped`) if the pose is not a rigid transform. Sizes that
     disagree with the intrinsics raise SourceError naming `where`. Shared by every reader."""
     expected = (intrinsics.height, intrinsics.width)
     if depth.shape != expected:
-        raise SourceError(f"{where}: depth is {depth.shape[1]}x{depth.shape[0]} but the "
-                          f"intrinsics say {intrinsics.width}x{intrinsics.height}")
+        raise SourceError(
+            f"{where}: depth is {depth.shape[1]}x{depth.shape[0]} but the "
+            f"intrinsics say {intrinsics.width}x{intrinsics.height}"
+        )
     if labels is not None and labels.shape != depth.shape:
-        raise SourceError(f"{where}: labels are {labels.shape[1]}x{labels.shape[0]} but depth is "
-                          f"{depth.shape[1]}x{depth.shape[0]}")
+        raise SourceError(
+            f"{where}: labels are {labels.shape[1]}x{labels.shape[0]} but depth is "
+            f"{depth.shape[1]}x{depth.shape[0]}"
+        )
     try:
         pose = validate_pose(T_W_S)
     except PoseError as error:
@@ -321,9 +357,18 @@ def make_frame(depth: np.ndarray, depth_scale: float, intrinsics: Intrinsics, T_
         # the recording's labels, taken as certain
         confidences = np.full(depth.shape, 255, dtype=np.uint8)
     frame_kwargs = {} if stamp_s is None else {"stamp_s": stamp_s}
-    return Frame(depth=depth_for_frame, labels=labels, confidences=confidences,
-                 intrinsics=intrinsics, T_W_S=pose, agent_id=agent_id, agent_seq=agent_seq,
-                 min_depth_m=options.min_depth_m, max_depth_m=options.max_depth_m, **frame_kwargs)
+    return Frame(
+        depth=depth_for_frame,
+        labels=labels,
+        confidences=confidences,
+        intrinsics=intrinsics,
+        T_W_S=pose,
+        agent_id=agent_id,
+        agent_seq=agent_seq,
+        min_depth_m=options.min_depth_m,
+        max_depth_m=options.max_depth_m,
+        **frame_kwargs,
+    )
 
 
 @dataclass
@@ -378,16 +423,26 @@ class FolderSource:
                 depth = np.where(depth == invalid, 0, depth).astype(np.uint16)
             if self.intrinsics is None:
                 K, where = self.camera_matrix
-                self.intrinsics = intrinsics_from_matrix(K, depth.shape[1], depth.shape[0],
-                                                         source=where)
+                self.intrinsics = intrinsics_from_matrix(
+                    K, depth.shape[1], depth.shape[0], source=where
+                )
             pose = files.pose()
             if pose is None:
                 self.skipped[self.no_pose_reason] += 1
                 continue
             labels = read_png(files.labels, what="label image") if files.labels else None
-            frame = make_frame(depth, 1.0 if in_metres else self.depth_scale, self.intrinsics,
-                               pose, agent_id=self.agent_id, agent_seq=files.index,
-                               stamp_s=files.stamp_s, labels=labels, options=self.options,
-                               where=str(files.depth), skipped=self.skipped)
+            frame = make_frame(
+                depth,
+                1.0 if in_metres else self.depth_scale,
+                self.intrinsics,
+                pose,
+                agent_id=self.agent_id,
+                agent_seq=files.index,
+                stamp_s=files.stamp_s,
+                labels=labels,
+                options=self.options,
+                where=str(files.depth),
+                skipped=self.skipped,
+            )
             if frame is not None:
                 yield frame

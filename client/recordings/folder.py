@@ -31,18 +31,23 @@ OWN_TRAJECTORY = "trajectory.txt"
 
 
 def looks_like_folder(path: Path) -> bool:
-    return (path / "intrinsics.json").is_file() and any(re.fullmatch(OWN_DEPTH, p.name)
-                                                        for p in path.iterdir())
+    return (path / "intrinsics.json").is_file() and any(
+        re.fullmatch(OWN_DEPTH, p.name) for p in path.iterdir()
+    )
 
 
 def _depth_scale(path: Path) -> float:
     """intrinsics.json's "depth_scale" (depth units per metre), millimetres without one."""
-    scale = json.loads((path / "intrinsics.json").read_text()).get("depth_scale",
-                                                                   MILLIMETRES_PER_M)
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (
-            math.isfinite(scale) and scale > 0):
-        raise SourceError(f"{path / 'intrinsics.json'}: depth_scale must be a number > 0 (depth "
-                          f"units per metre), got {scale!r}")
+    scale = json.loads((path / "intrinsics.json").read_text()).get("depth_scale", MILLIMETRES_PER_M)
+    if (
+        isinstance(scale, bool)
+        or not isinstance(scale, (int, float))
+        or not (math.isfinite(scale) and scale > 0)
+    ):
+        raise SourceError(
+            f"{path / 'intrinsics.json'}: depth_scale must be a number > 0 (depth "
+            f"units per metre), got {scale!r}"
+        )
     return float(scale)
 
 
@@ -51,11 +56,11 @@ def _trajectory(path: Path) -> np.ndarray | None:
     if not (path / OWN_TRAJECTORY).exists():
         return None
     try:
-        trajectory = np.array(text_rows(path / OWN_TRAJECTORY, 8),
-                              dtype=np.float64).reshape(-1, 8)
+        trajectory = np.array(text_rows(path / OWN_TRAJECTORY, 8), dtype=np.float64).reshape(-1, 8)
     except ValueError as error:
-        raise SourceError(f"{path / OWN_TRAJECTORY}: a stamp or pose is not a number: "
-                          f"{error}") from None
+        raise SourceError(
+            f"{path / OWN_TRAJECTORY}: a stamp or pose is not a number: {error}"
+        ) from None
     return trajectory[np.argsort(trajectory[:, 0], kind="stable")]
 
 
@@ -77,16 +82,35 @@ def open_folder(path: Path, options: SourceOptions) -> FolderSource:
             try:
                 stamp_s = float(name)
             except ValueError:
-                raise SourceError(f"{depth}: with a {OWN_TRAJECTORY}, a frame's NAME is its stamp "
-                                  "in seconds (as the trajectory's first column), got "
-                                  f"{name!r}") from None
+                raise SourceError(
+                    f"{depth}: with a {OWN_TRAJECTORY}, a frame's NAME is its stamp "
+                    f"in seconds (as the trajectory's first column), got {name!r}"
+                ) from None
             pose = nearest_pose(trajectory, stamp_s)
-        files.append(FrameFiles(index=len(files), depth=depth, pose=pose,
-                                labels=labels if labels.exists() else None, stamp_s=stamp_s))
+        files.append(
+            FrameFiles(
+                index=len(files),
+                depth=depth,
+                pose=pose,
+                labels=labels if labels.exists() else None,
+                stamp_s=stamp_s,
+            )
+        )
     label_map = None
     if (path / "labels.json").exists():
         label_map = LabelMap.from_file(path / "labels.json")
-    reason = SKIP_NO_POSE if trajectory is None else \
-        f"no pose of {OWN_TRAJECTORY} within {TUM_MAX_POSE_GAP_S} s of the frame's stamp"
-    return FolderSource("folder", path, files, intrinsics, scale, options, label_map=label_map,
-                        no_pose_reason=reason)
+    reason = (
+        SKIP_NO_POSE
+        if trajectory is None
+        else f"no pose of {OWN_TRAJECTORY} within {TUM_MAX_POSE_GAP_S} s of the frame's stamp"
+    )
+    return FolderSource(
+        "folder",
+        path,
+        files,
+        intrinsics,
+        scale,
+        options,
+        label_map=label_map,
+        no_pose_reason=reason,
+    )

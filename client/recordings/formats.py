@@ -50,20 +50,31 @@ def _open_rosbag(path: Path, options: SourceOptions) -> Source:
 # In detection order: the first format that recognises a path reads it. The ROS bag first (a bag
 # folder holds no depth PNGs, so the order only matters for speed).
 FORMATS: dict[str, Format] = {
-    "rosbag2": Format(_looks_like_rosbag, _open_rosbag,
-                      "ROS bag: a rosbag2 .db3 or .mcap file, a bag folder with metadata.yaml, or "
-                      "a ROS 1 .bag; depth, camera info, /tf, /tf_static "
-                      "(tcsm.client.recordings.rosbag)"),
-    "tum": Format(looks_like_tum, open_tum,
-                  "TUM RGB-D: depth.txt, groundtruth.txt, depth/*.png (5000 per metre)"),
-    "3dmatch": Format(looks_like_3dmatch, open_3dmatch,
-                      "7-Scenes / 3DMatch: camera-intrinsics.txt, "
-                      "[seq-XX/]frame-XXXXXX.depth.png + .pose.txt"),
-    "scannet": Format(looks_like_scannet, open_scannet,
-                      "ScanNet export: depth/, pose/, intrinsic/"),
-    "folder": Format(looks_like_folder, open_folder,
-                     "tcsm's layout: intrinsics.json, NAME-depth.png, NAME-pose.txt "
-                     "[, NAME-labels.png, labels.json]"),
+    "rosbag2": Format(
+        _looks_like_rosbag,
+        _open_rosbag,
+        "ROS bag: a rosbag2 .db3 or .mcap file, a bag folder with metadata.yaml, or "
+        "a ROS 1 .bag; depth, camera info, /tf, /tf_static (tcsm.client.recordings.rosbag)",
+    ),
+    "tum": Format(
+        looks_like_tum,
+        open_tum,
+        "TUM RGB-D: depth.txt, groundtruth.txt, depth/*.png (5000 per metre)",
+    ),
+    "3dmatch": Format(
+        looks_like_3dmatch,
+        open_3dmatch,
+        "7-Scenes / 3DMatch: camera-intrinsics.txt, [seq-XX/]frame-XXXXXX.depth.png + .pose.txt",
+    ),
+    "scannet": Format(
+        looks_like_scannet, open_scannet, "ScanNet export: depth/, pose/, intrinsic/"
+    ),
+    "folder": Format(
+        looks_like_folder,
+        open_folder,
+        "tcsm's layout: intrinsics.json, NAME-depth.png, NAME-pose.txt "
+        "[, NAME-labels.png, labels.json]",
+    ),
 }
 
 
@@ -90,8 +101,11 @@ def detect(path: str | Path) -> str:
     raise SourceError(f"{path} is no recording format tcsm knows; it reads {known}")
 
 
-def open_source(path: str | Path, format: str | None = None,  # noqa: A002 - the CLI's name
-                **options) -> Source:
+def open_source(
+    path: str | Path,
+    format: str | None = None,  # noqa: A002 - the CLI's name
+    **options,
+) -> Source:
     """The recording at `path` as a Source, its format detected unless named; `options` are
     SourceOptions' fields (depth_scale, max_depth_m, stride, intrinsics, agent_id, ...)."""
     path = Path(path)

@@ -31,8 +31,11 @@ from tcsm.schemas.frame import DEFAULT_MAX_DEPTH_M, DEFAULT_MIN_DEPTH_M, Frame
 
 ROSBAG_SUFFIXES = (".db3", ".mcap", ".bag")
 # an Image topic whose name holds one of these words is taken for that role when none is named
-ROLE_WORDS = {"depth": ("depth",), "labels": ("label", "semantic", "segment", "class"),
-              "confidences": ("confidence",)}
+ROLE_WORDS = {
+    "depth": ("depth",),
+    "labels": ("label", "semantic", "segment", "class"),
+    "confidences": ("confidence",),
+}
 
 
 def is_rosbag(path: str | Path) -> bool:
@@ -47,13 +50,23 @@ class RosbagSource:
 
     format = "rosbag2"
 
-    def __init__(self, path: str | Path, *, agent_id: str | None = None,
-                 depth_topic: str | None = None, camera_info_topic: str | None = None,
-                 labels_topic: str | None = None, confidence_topic: str | None = None,
-                 world_frame: str | None = None,
-                 camera_frame: str | None = None, tf_tolerance_s: float = 0.05, stride: int = 1,
-                 undistort: bool = False, min_depth_m: float = DEFAULT_MIN_DEPTH_M,
-                 max_depth_m: float = DEFAULT_MAX_DEPTH_M) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        agent_id: str | None = None,
+        depth_topic: str | None = None,
+        camera_info_topic: str | None = None,
+        labels_topic: str | None = None,
+        confidence_topic: str | None = None,
+        world_frame: str | None = None,
+        camera_frame: str | None = None,
+        tf_tolerance_s: float = 0.05,
+        stride: int = 1,
+        undistort: bool = False,
+        min_depth_m: float = DEFAULT_MIN_DEPTH_M,
+        max_depth_m: float = DEFAULT_MAX_DEPTH_M,
+    ) -> None:
         self.path = Path(path)
         if not self.path.exists():
             raise RosDataError(f"{self.path} does not exist")
@@ -69,15 +82,17 @@ class RosbagSource:
         self.depth_topic = self._topic("depth", depth_topic, IMAGE, required=True)
         self.camera_info_topic = self._camera_info_topic(camera_info_topic)
         self.labels_topic = self._topic("labels", labels_topic, IMAGE, required=False)
-        self.confidence_topic = self._topic("confidences", confidence_topic, IMAGE,
-                                            required=False)
+        self.confidence_topic = self._topic("confidences", confidence_topic, IMAGE, required=False)
         for topic in ("/tf_static", "/tf"):
             if topic in self.topics and self.topics[topic] != TF_MESSAGE:
-                raise RosDataError(f"{topic} in {self.path} is {self.topics[topic]}, not "
-                                   f"{TF_MESSAGE}")
+                raise RosDataError(
+                    f"{topic} in {self.path} is {self.topics[topic]}, not {TF_MESSAGE}"
+                )
         if "/tf" not in self.topics and "/tf_static" not in self.topics:
-            raise RosDataError(f"{self.path} has neither /tf nor /tf_static, so no camera pose; "
-                               f"its topics are: {self._topic_list()}")
+            raise RosDataError(
+                f"{self.path} has neither /tf nor /tf_static, so no camera pose; "
+                f"its topics are: {self._topic_list()}"
+            )
 
     def _list_topics(self) -> None:
         """The bag's topics, their message types and counts, without reading a message."""
@@ -93,8 +108,10 @@ class RosbagSource:
         except AnyReaderError as error:
             raise RosDataError(f"{self.path} is not a readable ROS bag: {error}") from None
         if self.message_count == 0:
-            raise RosDataError(f"{self.path} is an empty bag: it has no messages"
-                               + (f" (topics: {self._topic_list()})" if self.topics else ""))
+            raise RosDataError(
+                f"{self.path} is an empty bag: it has no messages"
+                + (f" (topics: {self._topic_list()})" if self.topics else "")
+            )
 
     def __len__(self) -> int:
         """The depth images `frames()` will try (after the stride), for a progress bar."""
@@ -107,24 +124,33 @@ class RosbagSource:
         if named is not None:
             return self._topic_named(named, msgtype, role)
         images = [t for t, m in self.topics.items() if m == msgtype and "compressed" not in t]
-        candidates = sorted(t for t in images
-                            if any(word in t.lower() for word in ROLE_WORDS[role]))
+        candidates = sorted(
+            t for t in images if any(word in t.lower() for word in ROLE_WORDS[role])
+        )
         if role != "depth":  # a depth topic is never also the labels or confidence topic
             candidates = [t for t in candidates if t != getattr(self, "depth_topic", None)]
         if role == "labels":  # /segmenter/confidence is the segmenter's, but not its labels
-            candidates = [t for t in candidates
-                          if not any(w in t.lower() for w in ROLE_WORDS["confidences"])]
+            candidates = [
+                t for t in candidates if not any(w in t.lower() for w in ROLE_WORDS["confidences"])
+            ]
         if len(candidates) == 1:
             return candidates[0]
-        flag = {"depth": "--depth-topic", "labels": "--labels-topic",
-                "confidences": "--confidence-topic"}[role]
+        flag = {
+            "depth": "--depth-topic",
+            "labels": "--labels-topic",
+            "confidences": "--confidence-topic",
+        }[role]
         if len(candidates) > 1:
-            raise RosDataError(f"{self.path} has several {role} topics ({', '.join(candidates)}): "
-                               f"name one with {flag}")
+            raise RosDataError(
+                f"{self.path} has several {role} topics ({', '.join(candidates)}): "
+                f"name one with {flag}"
+            )
         if required:
-            raise RosDataError(f"{self.path} has no {msgtype} topic named like "
-                               f"{' or '.join(ROLE_WORDS[role])}: name the {role} topic with "
-                               f"{flag}; its topics are: {self._topic_list()}")
+            raise RosDataError(
+                f"{self.path} has no {msgtype} topic named like "
+                f"{' or '.join(ROLE_WORDS[role])}: name the {role} topic with "
+                f"{flag}; its topics are: {self._topic_list()}"
+            )
         return None
 
     def _camera_info_topic(self, named: str | None) -> str:
@@ -142,12 +168,14 @@ class RosbagSource:
         raise RosDataError(
             f"{self.path} has {'no' if not infos else 'several'} {CAMERA_INFO} topic(s){listed}"
             f" and none beside {self.depth_topic}: name it with --camera-info-topic; its topics "
-            f"are: {self._topic_list()}")
+            f"are: {self._topic_list()}"
+        )
 
     def _topic_named(self, named: str, msgtype: str, role: str) -> str:
         if named not in self.topics:
-            raise RosDataError(f"{role} topic {named} is not in {self.path}; its topics are: "
-                               f"{self._topic_list()}")
+            raise RosDataError(
+                f"{role} topic {named} is not in {self.path}; its topics are: {self._topic_list()}"
+            )
         if self.topics[named] != msgtype:
             raise RosDataError(f"{role} topic {named} is {self.topics[named]}, not {msgtype}")
         return named
@@ -159,8 +187,10 @@ class RosbagSource:
             parts.append(f"labels {self.labels_topic}")
         if self.confidence_topic:
             parts.append(f"confidences {self.confidence_topic}")
-        parts.append(f"pose of {self.camera_frame or '(the depth images frame_id)'} in "
-                     f"{self.world_frame or '(the root of its TF tree)'}")
+        parts.append(
+            f"pose of {self.camera_frame or '(the depth images frame_id)'} in "
+            f"{self.world_frame or '(the root of its TF tree)'}"
+        )
         return f"{self.path}: " + ", ".join(parts)
 
     def frames(self) -> Iterator[Frame]:
@@ -171,8 +201,11 @@ class RosbagSource:
         self.skipped.clear()
         with AnyReader([self.path], default_typestore=typestore()) as reader:
             tf, cameras = self._tf_and_cameras(reader)
-            roles = {"depth": self.depth_topic, "labels": self.labels_topic,
-                     "confidences": self.confidence_topic}
+            roles = {
+                "depth": self.depth_topic,
+                "labels": self.labels_topic,
+                "confidences": self.confidence_topic,
+            }
             roles = {role: topic for role, topic in roles.items() if topic}
             role_of = {topic: role for role, topic in roles.items()}
             sync = StampSync(tuple(roles))
@@ -195,11 +228,13 @@ class RosbagSource:
                 if frame is not None:
                     yield frame
             if depth_index < 0:
-                raise RosDataError(f"{self.path} has no messages on its depth topic "
-                                   f"{self.depth_topic}")
+                raise RosDataError(
+                    f"{self.path} has no messages on its depth topic {self.depth_topic}"
+                )
             sync.finish()
-            self.skipped.update({reason: n for reason, n in sync.skipped.items()
-                                 if reason.startswith("depth")})
+            self.skipped.update(
+                {reason: n for reason, n in sync.skipped.items() if reason.startswith("depth")}
+            )
 
     def _tf_and_cameras(self, reader) -> tuple[TfBuffer, list[tuple[int, object]]]:
         """The small messages, read before any image: the whole TF tree and every camera info of
@@ -207,39 +242,49 @@ class RosbagSource:
         on both sides of its stamp."""
         tf = TfBuffer(self.tf_tolerance_s)
         cameras: list[tuple[int, object]] = []
-        small = [c for c in reader.connections
-                 if c.topic in ("/tf", "/tf_static", self.camera_info_topic)]
+        small = [
+            c
+            for c in reader.connections
+            if c.topic in ("/tf", "/tf_static", self.camera_info_topic)
+        ]
         for connection, _, raw in reader.messages(connections=small):
             msg = reader.deserialize(raw, connection.msgtype)
             if connection.topic == self.camera_info_topic:
                 camera = camera_from_info(msg, connection.topic, undistort=self.undistort)
                 cameras.append((stamp_ns(msg.header), camera))
             else:
-                tf.add_message(msg, static=connection.topic == "/tf_static",
-                               topic=connection.topic)
+                tf.add_message(msg, static=connection.topic == "/tf_static", topic=connection.topic)
         if not cameras:
-            raise RosDataError(f"{self.path} has no messages on its camera info topic "
-                               f"{self.camera_info_topic}")
+            raise RosDataError(
+                f"{self.path} has no messages on its camera info topic {self.camera_info_topic}"
+            )
         cameras.sort(key=lambda item: item[0])
         return tf, cameras
 
-    def _frame(self, msgs: dict, agent_seq: int, stamp: int, tf: TfBuffer,
-               cameras: list) -> Frame | None:
+    def _frame(
+        self, msgs: dict, agent_seq: int, stamp: int, tf: TfBuffer, cameras: list
+    ) -> Frame | None:
         depth = msgs["depth"]
         camera_frame = self.camera_frame or depth.header.frame_id.lstrip("/")
         if camera_frame not in tf.frames():
-            raise RosDataError(f"the camera frame {camera_frame!r} (the depth images' frame_id) is "
-                               f"not in the TF tree of {self.path}; its frames are: "
-                               f"{', '.join(sorted(tf.frames())) or 'none'}"
-                               " (name the camera's optical frame with --camera-frame)")
+            raise RosDataError(
+                f"the camera frame {camera_frame!r} (the depth images' frame_id) is "
+                f"not in the TF tree of {self.path}; its frames are: "
+                f"{', '.join(sorted(tf.frames())) or 'none'}"
+                " (name the camera's optical frame with --camera-frame)"
+            )
         world_frame = self.world_frame or tf.root(camera_frame)
         if world_frame not in tf.frames():
-            raise RosDataError(f"world frame {world_frame!r} is not in the TF tree of {self.path}; "
-                               f"its frames are: {', '.join(sorted(tf.frames()))}")
+            raise RosDataError(
+                f"world frame {world_frame!r} is not in the TF tree of {self.path}; "
+                f"its frames are: {', '.join(sorted(tf.frames()))}"
+            )
         T_W_S = tf.lookup(world_frame, camera_frame, stamp)
         if T_W_S is None:
-            self.skipped[f"no transform {world_frame} -> {camera_frame} within "
-                         f"{self.tf_tolerance_s} s of the depth stamp"] += 1
+            self.skipped[
+                f"no transform {world_frame} -> {camera_frame} within "
+                f"{self.tf_tolerance_s} s of the depth stamp"
+            ] += 1
             return None
         # the camera info in force: the newest one not after the depth, else the first
         camera = cameras[0][1]
@@ -247,17 +292,37 @@ class RosbagSource:
             if info_stamp > stamp:
                 break
             camera = info
-        topics = {"depth": self.depth_topic, "camera_info": self.camera_info_topic,
-                  "labels": self.labels_topic, "confidences": self.confidence_topic}
-        return frame_from_images(depth, camera, T_W_S, agent_id=self.agent_id,
-                                 agent_seq=agent_seq, labels_msg=msgs.get("labels"),
-                                 confidence_msg=msgs.get("confidences"), topics=topics,
-                                 min_depth_m=self.min_depth_m, max_depth_m=self.max_depth_m)
+        topics = {
+            "depth": self.depth_topic,
+            "camera_info": self.camera_info_topic,
+            "labels": self.labels_topic,
+            "confidences": self.confidence_topic,
+        }
+        return frame_from_images(
+            depth,
+            camera,
+            T_W_S,
+            agent_id=self.agent_id,
+            agent_seq=agent_seq,
+            labels_msg=msgs.get("labels"),
+            confidence_msg=msgs.get("confidences"),
+            topics=topics,
+            min_depth_m=self.min_depth_m,
+            max_depth_m=self.max_depth_m,
+        )
 
 
 # the keyword arguments of RosbagSource that `SourceOptions.rosbag` may carry (tcsm ingest's flags)
-ROSBAG_OPTIONS = ("depth_topic", "camera_info_topic", "labels_topic", "confidence_topic",
-                  "world_frame", "camera_frame", "tf_tolerance_s", "undistort")
+ROSBAG_OPTIONS = (
+    "depth_topic",
+    "camera_info_topic",
+    "labels_topic",
+    "confidence_topic",
+    "world_frame",
+    "camera_frame",
+    "tf_tolerance_s",
+    "undistort",
+)
 
 
 def open_rosbag(path: Path, options: SourceOptions) -> RosbagSource:
@@ -265,12 +330,19 @@ def open_rosbag(path: Path, options: SourceOptions) -> RosbagSource:
     `options`."""
     unknown = sorted(set(options.rosbag) - set(ROSBAG_OPTIONS))
     if unknown:
-        raise RosDataError(f"unknown rosbag option(s) {', '.join(unknown)}; known: "
-                           f"{', '.join(ROSBAG_OPTIONS)}")
+        raise RosDataError(
+            f"unknown rosbag option(s) {', '.join(unknown)}; known: {', '.join(ROSBAG_OPTIONS)}"
+        )
     if options.depth_scale is not None or options.intrinsics is not None:
-        raise RosDataError("a ROS bag says its depth scale (16UC1 mm, 32FC1 m) and camera "
-                           "(CameraInfo) itself: --depth-scale and --intrinsics do not apply to it")
-    return RosbagSource(path, agent_id=options.agent_id, stride=options.stride,
-                        min_depth_m=options.min_depth_m, max_depth_m=options.max_depth_m,
-                        **options.rosbag)
-
+        raise RosDataError(
+            "a ROS bag says its depth scale (16UC1 mm, 32FC1 m) and camera "
+            "(CameraInfo) itself: --depth-scale and --intrinsics do not apply to it"
+        )
+    return RosbagSource(
+        path,
+        agent_id=options.agent_id,
+        stride=options.stride,
+        min_depth_m=options.min_depth_m,
+        max_depth_m=options.max_depth_m,
+        **options.rosbag,
+    )

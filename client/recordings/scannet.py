@@ -28,7 +28,10 @@ def open_scannet(path: Path, options: SourceOptions) -> FolderSource:
     matrix = None
     if options.intrinsics is None:
         matrix = (read_matrix(K_file, (4, 4), what="depth camera matrix"), K_file)
-    files = [FrameFiles(index=n, depth=depth, pose=pose_file(path / "pose" / f"{n}.txt"))
-             for n, depth in numbered((path / "depth").iterdir(), r"(\d+)\.png")]
-    return FolderSource("scannet", path, files, None, MILLIMETRES_PER_M, options,
-                        camera_matrix=matrix)
+    files = [
+        FrameFiles(index=n, depth=depth, pose=pose_file(path / "pose" / f"{n}.txt"))
+        for n, depth in numbered((path / "depth").iterdir(), r"(\d+)\.png")
+    ]
+    return FolderSource(
+        "scannet", path, files, None, MILLIMETRES_PER_M, options, camera_matrix=matrix
+    )

@@ -36,12 +36,15 @@ def open_3dmatch(path: Path, options: SourceOptions) -> FolderSource:
     one of its sequences, or a 7-Scenes sequence with a camera-intrinsics.txt written beside it.
     The frames of every sequence in order; agent_seq runs on across sequences."""
     sequences = _threedmatch_sequences(path)
-    K_file = next((p / CAMERA_FILE for p in (path, path.parent) if (p / CAMERA_FILE).exists()),
-                  None)
+    K_file = next(
+        (p / CAMERA_FILE for p in (path, path.parent) if (p / CAMERA_FILE).exists()), None
+    )
     if K_file is None and options.intrinsics is None:
-        raise SourceError(f"no camera-intrinsics.txt in {path} or its parent (3DMatch keeps one "
-                          "per scene; for a 7-Scenes sequence write one: '585 0 320 / 0 585 240 / "
-                          "0 0 1', or give --intrinsics)")
+        raise SourceError(
+            f"no camera-intrinsics.txt in {path} or its parent (3DMatch keeps one "
+            "per scene; for a 7-Scenes sequence write one: '585 0 320 / 0 585 240 / "
+            "0 0 1', or give --intrinsics)"
+        )
     files = []
     for sequence in sequences:
         for _, depth in numbered(sequence.iterdir(), SEVEN_SCENES_DEPTH):
@@ -49,5 +52,13 @@ def open_3dmatch(path: Path, options: SourceOptions) -> FolderSource:
             files.append(FrameFiles(index=len(files), depth=depth, pose=pose_file(pose)))
     matrix = (read_matrix(K_file, (3, 3), what="camera matrix"), K_file) if K_file else None
     # 7-Scenes writes 65535 where the Kinect had no reading (0 in 3DMatch's own frames)
-    return FolderSource("3dmatch", path, files, None, MILLIMETRES_PER_M, options,
-                        camera_matrix=matrix, invalid_depth=SEVEN_SCENES_INVALID_DEPTH)
+    return FolderSource(
+        "3dmatch",
+        path,
+        files,
+        None,
+        MILLIMETRES_PER_M,
+        options,
+        camera_matrix=matrix,
+        invalid_depth=SEVEN_SCENES_INVALID_DEPTH,
+    )

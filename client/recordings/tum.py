@@ -53,12 +53,17 @@ def open_tum(path: Path, options: SourceOptions) -> FolderSource:
     elif options.intrinsics is None:
         camera = re.search(r"freiburg[123]", path.resolve().name)
         if not camera:
-            raise SourceError(f"{path}: no intrinsics.json and the folder's name names no TUM "
-                              "camera (freiburg1, 2 or 3); give --intrinsics FILE")
+            raise SourceError(
+                f"{path}: no intrinsics.json and the folder's name names no TUM "
+                "camera (freiburg1, 2 or 3); give --intrinsics FILE"
+            )
         fx, fy, cx, cy = TUM_INTRINSICS[camera.group(0)]
         intrinsics = Intrinsics(fx=fx, fy=fy, cx=cx, cy=cy, width=640, height=480)
     reason = f"no ground-truth pose within {TUM_MAX_POSE_GAP_S} s of the depth stamp"
-    files = [FrameFiles(index=i, depth=depth, pose=nearest_pose(truth, stamp), stamp_s=stamp)
-             for i, (stamp, depth) in enumerate(depth_rows)]
-    return FolderSource("tum", path, files, intrinsics, TUM_DEPTH_SCALE, options,
-                        no_pose_reason=reason)
+    files = [
+        FrameFiles(index=i, depth=depth, pose=nearest_pose(truth, stamp), stamp_s=stamp)
+        for i, (stamp, depth) in enumerate(depth_rows)
+    ]
+    return FolderSource(
+        "tum", path, files, intrinsics, TUM_DEPTH_SCALE, options, no_pose_reason=reason
+    )

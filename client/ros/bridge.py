@@ -80,8 +80,10 @@ class BridgeKeys:
         if self.tf_static is None:
             self.tf_static = f"{self.tf}_static"
         if self.middleware not in publish.MIDDLEWARES:
-            raise ValueError(f"the ROS middleware is one of {', '.join(publish.MIDDLEWARES)}, "
-                             f"got {self.middleware!r}")
+            raise ValueError(
+                f"the ROS middleware is one of {', '.join(publish.MIDDLEWARES)}, "
+                f"got {self.middleware!r}"
+            )
 
     def key(self, topic: str, msgtype: str) -> str:
         topic = topic.strip("/")
@@ -91,8 +93,12 @@ class BridgeKeys:
 
     def roles(self) -> dict[str, tuple[str, str]]:
         """zenoh key -> (role, message type)"""
-        topics = [(self.depth, "depth", IMAGE), (self.camera_info, "camera_info", CAMERA_INFO),
-                  (self.tf, "tf", TF_MESSAGE), (self.tf_static, "tf_static", TF_MESSAGE)]
+        topics = [
+            (self.depth, "depth", IMAGE),
+            (self.camera_info, "camera_info", CAMERA_INFO),
+            (self.tf, "tf", TF_MESSAGE),
+            (self.tf_static, "tf_static", TF_MESSAGE),
+        ]
         if self.labels:
             topics.append((self.labels, "labels", IMAGE))
         if self.confidences:
@@ -100,20 +106,36 @@ class BridgeKeys:
         return {self.key(topic, msgtype): (role, msgtype) for topic, role, msgtype in topics}
 
     def topic_of(self, role: str) -> str | None:
-        return {"depth": self.depth, "camera_info": self.camera_info, "labels": self.labels,
-                "confidences": self.confidences}[role]
+        return {
+            "depth": self.depth,
+            "camera_info": self.camera_info,
+            "labels": self.labels,
+            "confidences": self.confidences,
+        }[role]
 
 
 class Ros2Bridge:
     """Subscribes to the keys on a zenoh session and posts frames to `map_id` through `client`."""
 
-    def __init__(self, session: zenoh.Session, client, map_id: str, keys: BridgeKeys, *,
-                 agent_id: str = "ros2-bridge", world_frame: str | None = None,
-                 camera_frame: str | None = None, max_rate_hz: float | None = None,
-                 tf_tolerance_s: float = 0.05, tf_wait_s: float = 0.5, undistort: bool = False,
-                 min_depth_m: float = DEFAULT_MIN_DEPTH_M, max_depth_m: float = DEFAULT_MAX_DEPTH_M,
-                 retry_for_s: float = DEFAULT_RETRY_FOR_S,
-                 label_map: LabelMap | None = None) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        client,
+        map_id: str,
+        keys: BridgeKeys,
+        *,
+        agent_id: str = "ros2-bridge",
+        world_frame: str | None = None,
+        camera_frame: str | None = None,
+        max_rate_hz: float | None = None,
+        tf_tolerance_s: float = 0.05,
+        tf_wait_s: float = 0.5,
+        undistort: bool = False,
+        min_depth_m: float = DEFAULT_MIN_DEPTH_M,
+        max_depth_m: float = DEFAULT_MAX_DEPTH_M,
+        retry_for_s: float = DEFAULT_RETRY_FOR_S,
+        label_map: LabelMap | None = None,
+    ) -> None:
         self.retry_for_s = retry_for_s
         # as tcsm ingest: the segmenter's ids translated to the map's labels, or named class-<id>
         self.labeller = Labeller(client, map_id, label_map, retry_for_s)
@@ -131,8 +153,9 @@ class Ros2Bridge:
         # stamps one per image (zenoh orders samples per key, not across the depth and info keys).
         self.camera_per_image = True
         self.roles = keys.roles()
-        self.sync = StampSync(tuple(r for r in ("depth", "labels", "confidences")
-                                    if r == "depth" or getattr(keys, r)))
+        self.sync = StampSync(
+            tuple(r for r in ("depth", "labels", "confidences") if r == "depth" or getattr(keys, r))
+        )
         self.pending: deque = deque()  # (stamp, {role: msg}, arrival monotonic s), waiting for TF
         self.skipped = Skips()
         self.posted = 0
@@ -145,8 +168,9 @@ class Ros2Bridge:
                 # the bridge's publication cache of transient-local topics answers this history
                 # query
                 history = zenoh.ext.HistoryConfig(detect_late_publishers=True)
-                self._subscribers.append(zenoh.ext.declare_advanced_subscriber(
-                    session, key, handler, history=history))
+                self._subscribers.append(
+                    zenoh.ext.declare_advanced_subscriber(session, key, handler, history=history)
+                )
             else:
                 self._subscribers.append(session.declare_subscriber(key, handler))
 
@@ -156,6 +180,7 @@ class Ros2Bridge:
                 self.inbox.put_nowait((key, sample.payload.to_bytes(), time.monotonic()))
             except queue.Full:
                 self.skipped["message dropped: the bridge fell behind"] += 1
+
         return on_sample
 
     def close(self) -> None:
@@ -163,13 +188,15 @@ class Ros2Bridge:
             subscriber.undeclare()
         self._subscribers.clear()
 
-    def run(self, *, max_frames: int | None = None, duration_s: float | None = None,
-            progress=None) -> None:
+    def run(
+        self, *, max_frames: int | None = None, duration_s: float | None = None, progress=None
+    ) -> None:
         """Work until `max_frames` frames are posted or `duration_s` has passed (both optional:
         until interrupted otherwise)."""
         deadline = None if duration_s is None else time.monotonic() + duration_s
         while (max_frames is None or self.posted < max_frames) and (
-                deadline is None or time.monotonic() < deadline):
+            deadline is None or time.monotonic() < deadline
+        ):
             try:
                 self._receive(*self.inbox.get(timeout=0.05))
                 # Everything that has arrived is read before a frame is judged to have waited long
@@ -224,8 +251,9 @@ class Ros2Bridge:
     def _camera_settled(self, stamp: int) -> bool:
         """Whether the camera info for a depth stamp is here: one of that stamp, or the newest
         before it when the driver does not stamp one per image, or a stream already past it."""
-        return bool(self.cameras) and (stamp in self.cameras or not self.camera_per_image
-                                       or max(self.cameras) > stamp)
+        return bool(self.cameras) and (
+            stamp in self.cameras or not self.camera_per_image or max(self.cameras) > stamp
+        )
 
     def camera_for(self, stamp: int):
         """The camera info of a depth stamp: of that stamp, else the newest before it, else the
@@ -253,22 +281,36 @@ class Ros2Bridge:
             # static ones, the root of its tree is the robot, not the world
             chain = self.tf.chain(camera_frame)
             if all(self.tf.edges[f].static for f in chain[:-1]):
-                self.skipped[f"no moving transform above {camera_frame} in the TF tree yet "
-                             "(name the world frame with --world-frame)"] += 1
+                self.skipped[
+                    f"no moving transform above {camera_frame} in the TF tree yet "
+                    "(name the world frame with --world-frame)"
+                ] += 1
                 return
             world_frame = chain[-1]
         T_W_S = self.tf.lookup(world_frame, camera_frame, stamp)
         if T_W_S is None:
-            self.skipped[f"no transform {world_frame} -> {camera_frame} within "
-                         f"{self.tf.tolerance_ns * 1e-9:g} s of the depth stamp"] += 1
+            self.skipped[
+                f"no transform {world_frame} -> {camera_frame} within "
+                f"{self.tf.tolerance_ns * 1e-9:g} s of the depth stamp"
+            ] += 1
             return
         try:
-            topics = {role: self.keys.topic_of(role)
-                      for role in ("depth", "camera_info", "labels", "confidences")}
-            frame = frame_from_images(depth, camera, T_W_S, agent_id=self.agent_id,
-                                      agent_seq=stamp, labels_msg=msgs.get("labels"),
-                                      confidence_msg=msgs.get("confidences"), topics=topics,
-                                      min_depth_m=self.min_depth_m, max_depth_m=self.max_depth_m)
+            topics = {
+                role: self.keys.topic_of(role)
+                for role in ("depth", "camera_info", "labels", "confidences")
+            }
+            frame = frame_from_images(
+                depth,
+                camera,
+                T_W_S,
+                agent_id=self.agent_id,
+                agent_seq=stamp,
+                labels_msg=msgs.get("labels"),
+                confidence_msg=msgs.get("confidences"),
+                topics=topics,
+                min_depth_m=self.min_depth_m,
+                max_depth_m=self.max_depth_m,
+            )
         except (RosDataError, ValueError) as error:
             self.skipped[str(error)] += 1
             return
@@ -282,9 +324,16 @@ class Ros2Bridge:
 
 def run_bridge(args) -> int:
     """Subscribe to a robot's ROS 2 topics as zenoh-bridge-ros2dds exposes them and post frames."""
-    keys = BridgeKeys(depth=args.depth, camera_info=args.camera_info, labels=args.labels,
-                      confidences=args.confidence, tf=args.tf, tf_static=args.tf_static,
-                      middleware=args.ros_middleware, domain_id=args.domain_id)
+    keys = BridgeKeys(
+        depth=args.depth,
+        camera_info=args.camera_info,
+        labels=args.labels,
+        confidences=args.confidence,
+        tf=args.tf,
+        tf_static=args.tf_static,
+        middleware=args.ros_middleware,
+        domain_id=args.domain_id,
+    )
     options = {"token": args.token} if args.token else {}
     endpoints = args.connect or [DEFAULT_BRIDGE_ENDPOINT]
     config = zenoh_config("client", connect=endpoints)
@@ -303,8 +352,11 @@ def run_bridge(args) -> int:
         try:
             session = zenoh.open(config)
         except zenoh.ZError as error:
-            print(f"tcsm bridge ros2: cannot reach zenoh-bridge-ros2dds at "
-                  f"{', '.join(endpoints)}: {error}", file=sys.stderr)
+            print(
+                f"tcsm bridge ros2: cannot reach zenoh-bridge-ros2dds at "
+                f"{', '.join(endpoints)}: {error}",
+                file=sys.stderr,
+            )
             return 1
         with session:
             return _bridge(session, client, keys, label_map, args)
@@ -312,16 +364,29 @@ def run_bridge(args) -> int:
 
 def _bridge(session: zenoh.Session, client, keys: BridgeKeys, label_map, args) -> int:
     try:
-        bridge = Ros2Bridge(session, client, args.map, keys, agent_id=args.agent_id,
-                            world_frame=args.world_frame, camera_frame=args.camera_frame,
-                            max_rate_hz=args.max_rate_hz, tf_tolerance_s=args.tf_tolerance_s,
-                            undistort=args.undistort, max_depth_m=args.max_depth_m,
-                            retry_for_s=args.retry_for_s, label_map=label_map)
+        bridge = Ros2Bridge(
+            session,
+            client,
+            args.map,
+            keys,
+            agent_id=args.agent_id,
+            world_frame=args.world_frame,
+            camera_frame=args.camera_frame,
+            max_rate_hz=args.max_rate_hz,
+            tf_tolerance_s=args.tf_tolerance_s,
+            undistort=args.undistort,
+            max_depth_m=args.max_depth_m,
+            retry_for_s=args.retry_for_s,
+            label_map=label_map,
+        )
     except TcsmError as error:  # the label names refused
         print(f"tcsm bridge ros2: {error}", file=sys.stderr)
         return 1
-    print(f"tcsm bridge ros2: {', '.join(sorted(bridge.roles))} -> map {args.map} at {args.server} "
-          f"as {args.agent_id}", flush=True)
+    print(
+        f"tcsm bridge ros2: {', '.join(sorted(bridge.roles))} -> map {args.map} at {args.server} "
+        f"as {args.agent_id}",
+        flush=True,
+    )
     last_line = [0.0]
 
     def progress(b: Ros2Bridge) -> None:
@@ -341,12 +406,18 @@ def _bridge(session: zenoh.Session, client, keys: BridgeKeys, label_map, args) -
         pass
     finally:
         bridge.close()
-    print(f"posted {bridge.posted} frames to map {args.map}; skipped: "
-          f"{', '.join(f'{n} {why}' for why, n in bridge.skipped.items()) or 'none'}", flush=True)
+    print(
+        f"posted {bridge.posted} frames to map {args.map}; skipped: "
+        f"{', '.join(f'{n} {why}' for why, n in bridge.skipped.items()) or 'none'}",
+        flush=True,
+    )
     if bridge.labeller.unnamed:
-        print(f"warning: the labels had no names (no --label-map): class ids registered as "
-              f"{', '.join(f'class-{c}' for c in bridge.labeller.unnamed)}; give --label-map to "
-              "name them", flush=True)
+        print(
+            f"warning: the labels had no names (no --label-map): class ids registered as "
+            f"{', '.join(f'class-{c}' for c in bridge.labeller.unnamed)}; give --label-map to "
+            "name them",
+            flush=True,
+        )
     return 0
 
 
@@ -355,8 +426,11 @@ def register(subparsers) -> None:
     `tcsm.client.ros.publish`)."""
     parser = subparsers.add_parser("bridge", help="live robot topics into a map (ROS 2 over zenoh)")
     kinds = parser.add_subparsers(dest="kind", required=True)
-    ros2 = kinds.add_parser("ros2", help="ROS 2 topics as zenoh-bridge-ros2dds exposes them",
-                            description=run_bridge.__doc__)
+    ros2 = kinds.add_parser(
+        "ros2",
+        help="ROS 2 topics as zenoh-bridge-ros2dds exposes them",
+        description=run_bridge.__doc__,
+    )
     _topic_arguments(ros2)
     _run_arguments(ros2)
     ros2.set_defaults(func=run_bridge)
@@ -367,51 +441,126 @@ def _topic_arguments(ros2) -> None:
     """What to read: the keys, the frames, the camera."""
     add = ros2.add_argument
     add("--map", required=True, help="the map to post to (it must exist)")
-    add("--depth", required=True, metavar="KEY", help="the depth image's key (16UC1 mm or 32FC1 "
-        "m), e.g. camera/depth/image_raw for /camera/depth/image_raw")
+    add(
+        "--depth",
+        required=True,
+        metavar="KEY",
+        help="the depth image's key (16UC1 mm or 32FC1 "
+        "m), e.g. camera/depth/image_raw for /camera/depth/image_raw",
+    )
     add("--camera-info", required=True, metavar="KEY", help="the depth camera's CameraInfo key")
-    add("--labels", default=None, metavar="KEY", help="the label image's key (mono16 or mono8 "
-        "class ids, same stamps as the depth); without it the frames are geometry only")
-    add("--label-map", default=None, metavar="FILE", help="class id -> name of the label images "
-        "(JSON {\"3\": \"chair\"} or '3 chair' lines), registered as the map's labels; without "
-        "it the frames are fused as geometry, as tcsm ingest does")
-    add("--confidence", default=None, metavar="KEY", help="the confidence image's key (mono8 or "
-        "32FC1)")
-    add("--tf", default="tf", metavar="KEY", help="the /tf key (default tf; bot1/tf for a bridge "
-        "with namespace /bot1)")
-    add("--tf-static", default=None, metavar="KEY", help="the /tf_static key (default: the --tf "
-        "key followed by _static)")
-    add("--world-frame", default=None, help="the map's frame in the TF tree (default: the root of "
-        "the camera's tree)")
-    add("--camera-frame", default=None, help="the camera's optical frame (default: the depth "
-        "images' frame_id)")
-    add("--tf-tolerance-s", type=float, default=0.05, help="how far from a depth stamp a "
-        "transform may be (default 0.05); a frame with none is skipped and counted")
-    add("--max-rate-hz", type=float, default=None, help="post at most this many frames per second "
-        "of depth stamps (default: every frame)")
-    add("--undistort", action="store_true", help="undistort images of a distorted camera "
-        "(OpenCV); without it such a camera is refused")
-    add("--max-depth-m", type=float, default=DEFAULT_MAX_DEPTH_M, help="depth beyond is ignored "
-        f"(default {DEFAULT_MAX_DEPTH_M})")
-    add("--agent-id", default="ros2-bridge", help="the agent id the frames are posted as "
-        "(default ros2-bridge)")
+    add(
+        "--labels",
+        default=None,
+        metavar="KEY",
+        help="the label image's key (mono16 or mono8 "
+        "class ids, same stamps as the depth); without it the frames are geometry only",
+    )
+    add(
+        "--label-map",
+        default=None,
+        metavar="FILE",
+        help="class id -> name of the label images "
+        '(JSON {"3": "chair"} or \'3 chair\' lines), registered as the map\'s labels; without '
+        "it the frames are fused as geometry, as tcsm ingest does",
+    )
+    add(
+        "--confidence",
+        default=None,
+        metavar="KEY",
+        help="the confidence image's key (mono8 or 32FC1)",
+    )
+    add(
+        "--tf",
+        default="tf",
+        metavar="KEY",
+        help="the /tf key (default tf; bot1/tf for a bridge with namespace /bot1)",
+    )
+    add(
+        "--tf-static",
+        default=None,
+        metavar="KEY",
+        help="the /tf_static key (default: the --tf key followed by _static)",
+    )
+    add(
+        "--world-frame",
+        default=None,
+        help="the map's frame in the TF tree (default: the root of the camera's tree)",
+    )
+    add(
+        "--camera-frame",
+        default=None,
+        help="the camera's optical frame (default: the depth images' frame_id)",
+    )
+    add(
+        "--tf-tolerance-s",
+        type=float,
+        default=0.05,
+        help="how far from a depth stamp a "
+        "transform may be (default 0.05); a frame with none is skipped and counted",
+    )
+    add(
+        "--max-rate-hz",
+        type=float,
+        default=None,
+        help="post at most this many frames per second of depth stamps (default: every frame)",
+    )
+    add(
+        "--undistort",
+        action="store_true",
+        help="undistort images of a distorted camera (OpenCV); without it such a camera is refused",
+    )
+    add(
+        "--max-depth-m",
+        type=float,
+        default=DEFAULT_MAX_DEPTH_M,
+        help=f"depth beyond is ignored (default {DEFAULT_MAX_DEPTH_M})",
+    )
+    add(
+        "--agent-id",
+        default="ros2-bridge",
+        help="the agent id the frames are posted as (default ros2-bridge)",
+    )
 
 
 def _run_arguments(ros2) -> None:
     """Where to post and reach the robot, and for how long."""
     add = ros2.add_argument
     add("--server", default="http://127.0.0.1:8000", help="the server's REST URL")
-    add("--token", default=os.environ.get("TCSM_TOKEN"), help="the access token, for a server "
-        "with a tokens file (default: $TCSM_TOKEN)")
-    add("--connect", action="append", default=None, metavar="ENDPOINT", help="the zenoh endpoint "
+    add(
+        "--token",
+        default=os.environ.get("TCSM_TOKEN"),
+        help="the access token, for a server with a tokens file (default: $TCSM_TOKEN)",
+    )
+    add(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="the zenoh endpoint "
         "of zenoh-bridge-ros2dds, e.g. tcp/robot:7447 (repeatable; default "
-        f"{DEFAULT_BRIDGE_ENDPOINT})")
-    add("--ros-middleware", choices=publish.MIDDLEWARES, default="bridge", help="bridge: the "
+        f"{DEFAULT_BRIDGE_ENDPOINT})",
+    )
+    add(
+        "--ros-middleware",
+        choices=publish.MIDDLEWARES,
+        default="bridge",
+        help="bridge: the "
         "keys of zenoh-bridge-ros2dds (default); rmw_zenoh: a robot on ROS 2's zenoh middleware, "
-        "the KEYs then its topic names")
-    add("--domain-id", type=int, default=int(os.environ.get("ROS_DOMAIN_ID", "0")),
-        help="the ROS domain (rmw_zenoh; default $ROS_DOMAIN_ID or 0)")
-    add("--retry-for-s", type=float, default=DEFAULT_RETRY_FOR_S, help="keep resending a frame "
-        f"this long while the server is unreachable (default {DEFAULT_RETRY_FOR_S:g})")
+        "the KEYs then its topic names",
+    )
+    add(
+        "--domain-id",
+        type=int,
+        default=int(os.environ.get("ROS_DOMAIN_ID", "0")),
+        help="the ROS domain (rmw_zenoh; default $ROS_DOMAIN_ID or 0)",
+    )
+    add(
+        "--retry-for-s",
+        type=float,
+        default=DEFAULT_RETRY_FOR_S,
+        help="keep resending a frame "
+        f"this long while the server is unreachable (default {DEFAULT_RETRY_FOR_S:g})",
+    )
     add("--max-frames", type=int, default=None, help="stop after posting this many frames")
     add("--duration-s", type=float, default=None, help="stop after this many seconds")

@@ -58,14 +58,18 @@ def image_array(msg, role: str, encodings: dict, topic: str) -> np.ndarray:
     """The (height, width) array of a single-channel sensor_msgs/Image, rows cut to `width`
     (`step` may pad them), in native byte order."""
     if msg.encoding not in encodings:
-        raise RosDataError(f"{role} image on {topic} has encoding {msg.encoding!r}; "
-                           f"allowed: {', '.join(encodings)}")
+        raise RosDataError(
+            f"{role} image on {topic} has encoding {msg.encoding!r}; "
+            f"allowed: {', '.join(encodings)}"
+        )
     dtype = np.dtype(encodings[msg.encoding]).newbyteorder(">" if msg.is_bigendian else "<")
     height, width, step = int(msg.height), int(msg.width), int(msg.step)
     data = np.asarray(msg.data, dtype=np.uint8)
     if step < width * dtype.itemsize or data.size != height * step:
-        raise RosDataError(f"{role} image on {topic} has {data.size} bytes, but height {height} x "
-                           f"step {step} for width {width} of {msg.encoding} needs {height * step}")
+        raise RosDataError(
+            f"{role} image on {topic} has {data.size} bytes, but height {height} x "
+            f"step {step} for width {width} of {msg.encoding} needs {height * step}"
+        )
     rows = data.reshape(height, step)[:, : width * dtype.itemsize]
     image = np.ascontiguousarray(rows).view(dtype).reshape(height, width)
     return image.astype(dtype.newbyteorder("="))
@@ -92,8 +96,9 @@ def camera_from_info(msg, topic: str, *, undistort: bool = False) -> Camera:
     """A sensor_msgs/CameraInfo as a `Camera`; a distorted one is refused unless `undistort`.
     (ROS 1's CameraInfo names its matrices in capitals: K, D.)"""
     k = [float(v) for v in (msg.k if hasattr(msg, "k") else msg.K)]
-    intrinsics = Intrinsics(fx=k[0], fy=k[4], cx=k[2], cy=k[5], width=int(msg.width),
-                            height=int(msg.height))
+    intrinsics = Intrinsics(
+        fx=k[0], fy=k[4], cx=k[2], cy=k[5], width=int(msg.width), height=int(msg.height)
+    )
     d = np.asarray(msg.d if hasattr(msg, "d") else msg.D, dtype=np.float64)
     if not np.any(d):
         return Camera(intrinsics)
@@ -101,11 +106,13 @@ def camera_from_info(msg, topic: str, *, undistort: bool = False) -> Camera:
         raise RosDataError(
             f"camera info on {topic} is distorted ({msg.distortion_model} with d = {d.tolist()}); "
             "tcsm fuses pinhole images: give --undistort (needs OpenCV: pip install 'tcsm[ros]' "
-            "opencv-python-headless) or publish rectified images (image_proc) and their camera "
-            "info")
+            "opencv-python-headless) or publish rectified images (image_proc) and their camera info"
+        )
     if msg.distortion_model not in UNDISTORTABLE_MODELS:
-        raise RosDataError(f"camera info on {topic} has distortion model {msg.distortion_model!r}; "
-                           f"--undistort knows {', '.join(UNDISTORTABLE_MODELS)}")
+        raise RosDataError(
+            f"camera info on {topic} has distortion model {msg.distortion_model!r}; "
+            f"--undistort knows {', '.join(UNDISTORTABLE_MODELS)}"
+        )
     try:
         import cv2
     except ImportError:
@@ -114,19 +121,29 @@ def camera_from_info(msg, topic: str, *, undistort: bool = False) -> Camera:
     size = (intrinsics.width, intrinsics.height)
     # the undistorted image keeps the same pinhole matrix, so `intrinsics` stay valid for it
     if msg.distortion_model == "equidistant":
-        maps = cv2.fisheye.initUndistortRectifyMap(camera_matrix, d[:4], np.eye(3), camera_matrix,
-                                                   size, cv2.CV_32FC1)
+        maps = cv2.fisheye.initUndistortRectifyMap(
+            camera_matrix, d[:4], np.eye(3), camera_matrix, size, cv2.CV_32FC1
+        )
     else:
-        maps = cv2.initUndistortRectifyMap(camera_matrix, d, np.eye(3), camera_matrix, size,
-                                           cv2.CV_32FC1)
+        maps = cv2.initUndistortRectifyMap(
+            camera_matrix, d, np.eye(3), camera_matrix, size, cv2.CV_32FC1
+        )
     return Camera(intrinsics, tuple(maps))
 
 
-def frame_from_images(depth_msg, camera: Camera, T_W_S: np.ndarray, *, agent_id: str,
-                      agent_seq: int, labels_msg=None, confidence_msg=None,
-                      topics: dict[str, str] | None = None,
-                      min_depth_m: float = DEFAULT_MIN_DEPTH_M,
-                      max_depth_m: float = DEFAULT_MAX_DEPTH_M) -> Frame:
+def frame_from_images(
+    depth_msg,
+    camera: Camera,
+    T_W_S: np.ndarray,
+    *,
+    agent_id: str,
+    agent_seq: int,
+    labels_msg=None,
+    confidence_msg=None,
+    topics: dict[str, str] | None = None,
+    min_depth_m: float = DEFAULT_MIN_DEPTH_M,
+    max_depth_m: float = DEFAULT_MAX_DEPTH_M,
+) -> Frame:
     """One tcsm Frame from a depth image, optional label and confidence images of the same stamp,
     the camera and the pose `T_W_S` of the depth's optical frame at that stamp. Without labels
     the pixels are geometry only (`UNLABELED`); without confidences a label counts as certain."""
@@ -137,20 +154,27 @@ def frame_from_images(depth_msg, camera: Camera, T_W_S: np.ndarray, *, agent_id:
     if depth.shape != expected:
         raise RosDataError(
             f"depth on {depth_topic} is {depth.shape[1]}x{depth.shape[0]} but camera info on "
-            f"{topics.get('camera_info', 'the camera info topic')} says "
-            f"{expected[1]}x{expected[0]}")
+            f"{topics.get('camera_info', 'the camera info topic')} says {expected[1]}x{expected[0]}"
+        )
     images = {"depth": depth}
     if labels_msg is not None:
-        images["labels"] = image_array(labels_msg, "labels", LABEL_ENCODINGS,
-                                       topics.get("labels", "the labels topic"))
+        images["labels"] = image_array(
+            labels_msg, "labels", LABEL_ENCODINGS, topics.get("labels", "the labels topic")
+        )
     if confidence_msg is not None:
-        images["confidences"] = image_array(confidence_msg, "confidence", CONFIDENCE_ENCODINGS,
-                                            topics.get("confidences", "the confidence topic"))
+        images["confidences"] = image_array(
+            confidence_msg,
+            "confidence",
+            CONFIDENCE_ENCODINGS,
+            topics.get("confidences", "the confidence topic"),
+        )
     for role, image in images.items():
         if image.shape != depth.shape:
-            raise RosDataError(f"{role} on {topics.get(role, role)} is "
-                               f"{image.shape[1]}x{image.shape[0]} but depth on {depth_topic} is "
-                               f"{depth.shape[1]}x{depth.shape[0]}")
+            raise RosDataError(
+                f"{role} on {topics.get(role, role)} is "
+                f"{image.shape[1]}x{image.shape[0]} but depth on {depth_topic} is "
+                f"{depth.shape[1]}x{depth.shape[0]}"
+            )
     images = {role: camera.undistort(image) for role, image in images.items()}
     labels = images.get("labels")
     if labels is None:
@@ -160,19 +184,29 @@ def frame_from_images(depth_msg, camera: Camera, T_W_S: np.ndarray, *, agent_id:
     confidences = images.get("confidences", np.full(depth.shape, 255, np.uint8))
     if confidences.dtype == np.float32:
         confidences = np.clip(np.nan_to_num(confidences, nan=0.0), 0.0, 1.0).astype(np.float32)
-    return Frame(depth=images["depth"], labels=labels, confidences=confidences,
-                 intrinsics=camera.intrinsics, T_W_S=T_W_S, agent_id=agent_id, agent_seq=agent_seq,
-                 stamp_s=stamp_ns(depth_msg.header) * 1e-9, min_depth_m=min_depth_m,
-                 max_depth_m=max_depth_m)
+    return Frame(
+        depth=images["depth"],
+        labels=labels,
+        confidences=confidences,
+        intrinsics=camera.intrinsics,
+        T_W_S=T_W_S,
+        agent_id=agent_id,
+        agent_seq=agent_seq,
+        stamp_s=stamp_ns(depth_msg.header) * 1e-9,
+        min_depth_m=min_depth_m,
+        max_depth_m=max_depth_m,
+    )
 
 
 def _rotation(q_xyzw: np.ndarray) -> np.ndarray:
     x, y, z, w = q_xyzw
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def _matrix(translation: np.ndarray, q_xyzw: np.ndarray) -> np.ndarray:
@@ -192,8 +226,9 @@ def slerp(q0: np.ndarray, q1: np.ndarray, fraction: float) -> np.ndarray:
         q = q0 + fraction * (q1 - q0)
         return q / np.linalg.norm(q)
     theta = math.acos(dot)
-    return ((math.sin((1 - fraction) * theta) * q0 + math.sin(fraction * theta) * q1)
-            / math.sin(theta))
+    return (math.sin((1 - fraction) * theta) * q0 + math.sin(fraction * theta) * q1) / math.sin(
+        theta
+    )
 
 
 @dataclass
@@ -259,13 +294,17 @@ class TfBuffer:
             translation = np.array([t.x, t.y, t.z], dtype=np.float64)
             stamp = stamp_ns(transform.header)
             norm = float(np.linalg.norm(q))
-            if not (np.all(np.isfinite(q)) and np.all(np.isfinite(translation))
-                    and abs(norm - 1.0) <= QUATERNION_NORM_TOLERANCE):
+            if not (
+                np.all(np.isfinite(q))
+                and np.all(np.isfinite(translation))
+                and abs(norm - 1.0) <= QUATERNION_NORM_TOLERANCE
+            ):
                 raise RosDataError(
                     f"transform {parent} -> {child} on {topic} at stamp {stamp * 1e-9:.9f} s is "
                     f"not a rigid transform: translation {translation.tolist()}, quaternion "
                     f"(x, y, z, w) {q.tolist()} of norm {norm:.6g} (must be finite with norm 1 "
-                    f"within {QUATERNION_NORM_TOLERANCE})")
+                    f"within {QUATERNION_NORM_TOLERANCE})"
+                )
             edge = self.edges.get(child)
             if edge is None or self.parents[child] != parent or edge.static != static:
                 edge = self.edges[child] = _Edge(static)

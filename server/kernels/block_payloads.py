@@ -14,8 +14,12 @@ def _u16(buffer, at):
 
 @inline
 def _u32(buffer, at):
-    return (np.int64(buffer[at]) | (np.int64(buffer[at + 1]) << 8) | (np.int64(buffer[at + 2]) << 16)
-            | (np.int64(buffer[at + 3]) << 24))
+    return (
+        np.int64(buffer[at])
+        | (np.int64(buffer[at + 1]) << 8)
+        | (np.int64(buffer[at + 2]) << 16)
+        | (np.int64(buffer[at + 3]) << 24)
+    )
 
 
 @jit
@@ -45,7 +49,9 @@ def block_payload_sizes(buffer, starts, max_classes, voxels, entries):
 
 
 @jit
-def decode_block_payloads(buffer, starts, origins, voxels, entries, index, hits, last_seq, classes, confidence_bits):
+def decode_block_payloads(
+    buffer, starts, origins, voxels, entries, index, hits, last_seq, classes, confidence_bits
+):
     """Every block's voxels into the rows after the previous block's (the checks of
     `block_payload_sizes` passed): index, hits, last seq, dictionary entries (confidences as
     their float32 bits), as `serializer.decode_block` reads one block."""
@@ -72,9 +78,11 @@ def decode_block_payloads(buffer, starts, origins, voxels, entries, index, hits,
             for j in range(np.int64(buffer[at_entries + i])):
                 classes[row, j] = _u16(buffer, at_classes + 2 * e)
                 # byte-transposed: all first bytes of the block's confidences, then all second, ...
-                confidence_bits[row, j] = (np.int64(buffer[at_confidences + e])
-                                           | (np.int64(buffer[at_confidences + total + e]) << 8)
-                                           | (np.int64(buffer[at_confidences + 2 * total + e]) << 16)
-                                           | (np.int64(buffer[at_confidences + 3 * total + e]) << 24))
+                confidence_bits[row, j] = (
+                    np.int64(buffer[at_confidences + e])
+                    | (np.int64(buffer[at_confidences + total + e]) << 8)
+                    | (np.int64(buffer[at_confidences + 2 * total + e]) << 16)
+                    | (np.int64(buffer[at_confidences + 3 * total + e]) << 24)
+                )
                 e += 1
             row += 1

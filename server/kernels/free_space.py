@@ -38,8 +38,17 @@ _FREE_CELL = FREE_SPACE_CELL_PX  # a compile-time constant: the cell of a column
 
 
 @jit
-def free_space_image(depth, labels, depth_scale, min_depth_m, max_depth_m, structure_table, cell_px, out_mm,
-                     out_structure):
+def free_space_image(
+    depth,
+    labels,
+    depth_scale,
+    min_depth_m,
+    max_depth_m,
+    structure_table,
+    cell_px,
+    out_mm,
+    out_structure,
+):
     """Per cell of `cell_px` x `cell_px` pixels (the last row and column of cells may hold fewer),
     the nearest depth of its pixels in whole millimetres (rounded down, at most 65535), or 0 when
     any pixel of the cell is invalid: every pixel of a cell saw empty space up to that depth. With
@@ -75,7 +84,9 @@ def free_space_image(depth, labels, depth_scale, min_depth_m, max_depth_m, struc
                     nearest[b] = min(nearest[b], d if valid else np.inf)
                     complete[b] &= valid
         for b in range(cells):
-            out_mm[a, b] = np.uint16(min(np.floor(nearest[b] * 1000.0), 65535.0)) if complete[b] else 0
+            out_mm[a, b] = (
+                np.uint16(min(np.floor(nearest[b] * 1000.0), 65535.0)) if complete[b] else 0
+            )
             if with_structure:
                 out_structure[a, b] = np.uint8(1) if structure[b] else np.uint8(0)
 
@@ -83,21 +94,32 @@ def free_space_image(depth, labels, depth_scale, min_depth_m, max_depth_m, struc
 _EDGE_SPAN = 2 * DEPTH_EDGE_RADIUS_PX + 1  # a compile-time constant: the window loops unroll
 if _EDGE_SPAN != 5:  # edge_free_labels' column pass names its five ring rows
     raise ImportError(
-        f"edge_free_labels is written for a 5 x 5 window, not {_EDGE_SPAN} x {_EDGE_SPAN}")
+        f"edge_free_labels is written for a 5 x 5 window, not {_EDGE_SPAN} x {_EDGE_SPAN}"
+    )
 
 
 @jit
-def edge_free_labels(depth, labels, valid_raw_lo, valid_raw_hi, low_identity, high_identity, ratio, row_start,
-                     row_end, out):
+def edge_free_labels(
+    depth,
+    labels,
+    valid_raw_lo,
+    valid_raw_hi,
+    low_identity,
+    high_identity,
+    ratio,
+    row_start,
+    row_end,
+    out,
+):
     """`tcsm.schemas.voxels.edge_free_labels`: the labels with UNLABELED at the valid pixels whose
-    (2 r + 1)^2 neighbourhood (r = DEPTH_EDGE_RADIUS_PX) of valid raw depths spans more than
-    `ratio` times their raw depth (the depth scale cancels). In the image's own dtype (uint16
-    millimetres: 16 lanes to a vector), an invalid pixel being the identity of min
-    (`low_identity`: +inf, or the dtype's max) and of max (`high_identity`: -inf, or 0); a raw value
-    is valid when valid_raw_lo <= raw <= valid_raw_hi (`tcsm.server.reduction.valid_raw_range`). Min and
-    max are separable (and exact in any order): each row's min and max over the window's columns
-    go into a ring of 2 r + 1 rows, and a pixel's window is the min and max over the ring at its
-    column. Computes rows [row_start, row_end) into `out`, reading the rows within r of them."""
+    (2 r + 1)^2 neighbourhood (r = DEPTH_EDGE_RADIUS_PX) of valid raw depths spans more than `ratio`
+    times their raw depth (the depth scale cancels). In the image's own dtype (uint16 millimetres:
+    16 lanes to a vector), an invalid pixel being the identity of min (`low_identity`: +inf, or the
+    dtype's max) and of max (`high_identity`: -inf, or 0); a raw value is valid when valid_raw_lo <=
+    raw <= valid_raw_hi (`tcsm.server.reduction.valid_raw_range`). Min and max are separable (and
+    exact in any order): each row's min and max over the window's columns go into a ring of 2 r + 1
+    rows, and a pixel's window is the min and max over the ring at its column. Computes rows
+    [row_start, row_end) into `out`, reading the rows within r of them."""
     height, width = depth.shape
     r = DEPTH_EDGE_RADIUS_PX
     low_ring = np.empty((_EDGE_SPAN, width), depth.dtype)
@@ -132,10 +154,20 @@ def edge_free_labels(depth, labels, valid_raw_lo, valid_raw_hi, low_identity, hi
             r0, r1, r2 = first % _EDGE_SPAN, (first + 1) % _EDGE_SPAN, (first + 2) % _EDGE_SPAN
             r3, r4 = (first + 3) % _EDGE_SPAN, (first + 4) % _EDGE_SPAN
             for col in range(width):
-                low_window[col] = min(min(min(low_ring[r0, col], low_ring[r1, col]),
-                                          min(low_ring[r2, col], low_ring[r3, col])), low_ring[r4, col])
-                high_window[col] = max(max(max(high_ring[r0, col], high_ring[r1, col]),
-                                           max(high_ring[r2, col], high_ring[r3, col])), high_ring[r4, col])
+                low_window[col] = min(
+                    min(
+                        min(low_ring[r0, col], low_ring[r1, col]),
+                        min(low_ring[r2, col], low_ring[r3, col]),
+                    ),
+                    low_ring[r4, col],
+                )
+                high_window[col] = max(
+                    max(
+                        max(high_ring[r0, col], high_ring[r1, col]),
+                        max(high_ring[r2, col], high_ring[r3, col]),
+                    ),
+                    high_ring[r4, col],
+                )
         else:  # the image's first and last r rows: fewer rows in the window
             low_window[:] = low_ring[first % _EDGE_SPAN]
             high_window[:] = high_ring[first % _EDGE_SPAN]
@@ -146,8 +178,14 @@ def edge_free_labels(depth, labels, valid_raw_lo, valid_raw_hi, low_identity, hi
         out_row = out[centre - row_start]
         for col in range(width):
             raw = depth[centre, col]
-            edge = ((raw >= valid_raw_lo) & (raw <= valid_raw_hi)
-                    & (np.float64(high_window[col]) - np.float64(low_window[col]) > ratio * np.float64(raw)))
+            edge = (
+                (raw >= valid_raw_lo)
+                & (raw <= valid_raw_hi)
+                & (
+                    np.float64(high_window[col]) - np.float64(low_window[col])
+                    > ratio * np.float64(raw)
+                )
+            )
             out_row[col] = UNLABELED if edge else labels[centre, col]
 
 
@@ -182,9 +220,33 @@ def _footprint_structure(free_structure, cell_px, width, height, u, v, radius_px
 
 
 @jit
-def seen_through_rows(free_mm, free_structure, structure_ids, cell_px, width, height, fx, fy, cx, cy, T_W_S,
-                      voxel_size_m, noise_fraction, seq, block_lo, block_hi, voxels, vkeys, vtable, block_keys,
-                      block_bits, btable, n_blocks, ocls, oconf):
+def seen_through_rows(
+    free_mm,
+    free_structure,
+    structure_ids,
+    cell_px,
+    width,
+    height,
+    fx,
+    fy,
+    cx,
+    cy,
+    T_W_S,
+    voxel_size_m,
+    noise_fraction,
+    seq,
+    block_lo,
+    block_hi,
+    voxels,
+    vkeys,
+    vtable,
+    block_keys,
+    block_bits,
+    btable,
+    n_blocks,
+    ocls,
+    oconf,
+):
     """Rows of the voxels that a free-space image saw through and that this observation (`seq`)
     did not hit: a voxel whose centre, in the camera frame at depth z > 0, projects to
     (u, v) = (fx x / z + cx, fy y / z + cy), the pixel (floor(v + 0.5), floor(u + 0.5)) inside the
@@ -209,7 +271,11 @@ def seen_through_rows(free_mm, free_structure, structure_ids, cell_px, width, he
     count = 0
     partial = np.empty(64, dtype=np.int32)
     n_partial = 0
-    span = (block_hi[0] - block_lo[0] + 1) * (block_hi[1] - block_lo[1] + 1) * (block_hi[2] - block_lo[2] + 1)
+    span = (
+        (block_hi[0] - block_lo[0] + 1)
+        * (block_hi[1] - block_lo[1] + 1)
+        * (block_hi[2] - block_lo[2] + 1)
+    )
     by_lookup = span <= n_blocks
     visits = span if by_lookup else n_blocks
     for n in range(visits):
@@ -228,8 +294,14 @@ def seen_through_rows(free_mm, free_structure, structure_ids, cell_px, width, he
             bi = (bkey >> (2 * KEY_BITS)) - KEY_OFFSET
             bj = ((bkey >> KEY_BITS) & KEY_MASK) - KEY_OFFSET
             bk = (bkey & KEY_MASK) - KEY_OFFSET
-            if (bi < block_lo[0] or bi > block_hi[0] or bj < block_lo[1] or bj > block_hi[1]
-                    or bk < block_lo[2] or bk > block_hi[2]):
+            if (
+                bi < block_lo[0]
+                or bi > block_hi[0]
+                or bj < block_lo[1]
+                or bj > block_hi[1]
+                or bk < block_lo[2]
+                or bk > block_hi[2]
+            ):
                 continue
         for w in range(8):
             word = block_bits[b, w]
@@ -262,11 +334,18 @@ def seen_through_rows(free_mm, free_structure, structure_ids, cell_px, width, he
                 u_px, v_px = fx * x / z + cx, fy * y / z + cy
                 radius_px = radius_m * max(fx, fy) / z
                 beyond_m = z + voxel_size_m + noise_fraction * z
-                through = free_m > beyond_m and _footprint_seen_through(free_mm, cell_px, width, height, u_px,
-                                                                        v_px, radius_px, beyond_m)
-                across = (not through and free_structure.shape[0] > 0 and free_structure[cell_row, cell_col] != 0
-                          and free_m > z + noise_fraction * z
-                          and _footprint_structure(free_structure, cell_px, width, height, u_px, v_px, radius_px))
+                through = free_m > beyond_m and _footprint_seen_through(
+                    free_mm, cell_px, width, height, u_px, v_px, radius_px, beyond_m
+                )
+                across = (
+                    not through
+                    and free_structure.shape[0] > 0
+                    and free_structure[cell_row, cell_col] != 0
+                    and free_m > z + noise_fraction * z
+                    and _footprint_structure(
+                        free_structure, cell_px, width, height, u_px, v_px, radius_px
+                    )
+                )
                 if not (through or across):
                     continue
                 # a few per frame: the helper's cost is nothing
@@ -319,8 +398,23 @@ def _holds_classes(voxels, v, structure_ids, ocls, oconf):
 
 
 @jit
-def structure_hit_rows(touched, free_structure, structure_ids, cell_px, width, height, fx, fy, cx, cy, T_W_S,
-                       voxel_size_m, voxels, ocls, oconf):
+def structure_hit_rows(
+    touched,
+    free_structure,
+    structure_ids,
+    cell_px,
+    width,
+    height,
+    fx,
+    fy,
+    cx,
+    cy,
+    T_W_S,
+    voxel_size_m,
+    voxels,
+    ocls,
+    oconf,
+):
     """Of the voxels this observation hit (`touched` rows), those that hold a class that is not
     structure and whose footprint (as `seen_through_rows`') saw only structure: every pixel that
     hit them was the floor or a wall (a point inside a voxel projects inside its footprint)."""
@@ -350,7 +444,9 @@ def structure_hit_rows(touched, free_structure, structure_ids, cell_px, width, h
             continue
         if free_structure[np.int64(row) // cell_px, np.int64(col) // cell_px] == 0:
             continue
-        if not _footprint_structure(free_structure, cell_px, width, height, u_px, v_px, radius_m * max(fx, fy) / z):
+        if not _footprint_structure(
+            free_structure, cell_px, width, height, u_px, v_px, radius_m * max(fx, fy) / z
+        ):
             continue
         out[count] = v
         count += 1
@@ -399,8 +495,23 @@ def decay_rows(rows, keep, min_confidence, voxels, ocls, oconf, max_classes):
 
 
 @jit
-def remove_voxels(rows, voxels, vkeys, vtable, block_keys, block_bits, btable, ocls, oconf, owner, recent_keys,
-                  recent_rows, state, row_label, class_counts):
+def remove_voxels(
+    rows,
+    voxels,
+    vkeys,
+    vtable,
+    block_keys,
+    block_bits,
+    btable,
+    ocls,
+    oconf,
+    owner,
+    recent_keys,
+    recent_rows,
+    state,
+    row_label,
+    class_counts,
+):
     """Remove voxels (pool rows, each once) keeping every pool dense: the last voxel moves into a
     removed one's row (and the last overflow row, the last block likewise; its label with it); a
     block left with no voxel is removed. Returns the packed keys of the removed voxels."""

@@ -12,13 +12,34 @@ from tcsm.server.kernels.pools import HASH_MULTIPLIER, RULE_REPLACE, RULE_WEIGHT
 @inline
 def _group_hash(key, slot_class, mask):
     """The hash slot of a (voxel key, class) group."""
-    return np.int64(((np.uint64(key) * HASH_MULTIPLIER) ^ np.uint64(slot_class * 0x632BE59BD9B4E019))
-                    >> np.uint64(40)) & mask
+    return (
+        np.int64(
+            ((np.uint64(key) * HASH_MULTIPLIER) ^ np.uint64(slot_class * 0x632BE59BD9B4E019))
+            >> np.uint64(40)
+        )
+        & mask
+    )
 
 
 @jit
-def frame_groups(keys, width, labels, confidences, confidence_scale, gamma, rule, generation, table, table_generation,
-                 group_key, group_class, group_n, group_first, group_rest, pixel_group):
+def frame_groups(
+    keys,
+    width,
+    labels,
+    confidences,
+    confidence_scale,
+    gamma,
+    rule,
+    generation,
+    table,
+    table_generation,
+    group_key,
+    group_class,
+    group_n,
+    group_first,
+    group_rest,
+    pixel_group,
+):
     """A frame's voxel observation (`tcsm.schemas.voxels.VoxelObservation.from_frame`), fast.
 
     Groups pixels by (voxel, class) in the order of each group's first pixel, with n, the first
@@ -46,9 +67,16 @@ def frame_groups(keys, width, labels, confidences, confidence_scale, gamma, rule
         slot_class = s if (rule == RULE_WEIGHTED or s == UNLABELED) else np.int64(0)
         if key == last_key and slot_class == last_class:
             pass  # same group as the previous valid pixel
-        elif p >= width and keys[p - width] == key and (
-                np.int64(flat_labels[p - width]) if rule == RULE_WEIGHTED or flat_labels[p - width] == UNLABELED
-                else np.int64(0)) == slot_class:
+        elif (
+            p >= width
+            and keys[p - width] == key
+            and (
+                np.int64(flat_labels[p - width])
+                if rule == RULE_WEIGHTED or flat_labels[p - width] == UNLABELED
+                else np.int64(0)
+            )
+            == slot_class
+        ):
             g = pixel_group[p - width]  # same group as the pixel above
         else:
             h = _group_hash(key, slot_class, mask)
@@ -56,8 +84,11 @@ def frame_groups(keys, width, labels, confidences, confidence_scale, gamma, rule
                 g = table[h] if table_generation[h] == generation else -1
                 if g < 0:
                     break
-                if group_key[g] == key and (np.int64(group_class[g]) == s if rule == RULE_WEIGHTED or s == UNLABELED
-                                            else group_class[g] != UNLABELED):
+                if group_key[g] == key and (
+                    np.int64(group_class[g]) == s
+                    if rule == RULE_WEIGHTED or s == UNLABELED
+                    else group_class[g] != UNLABELED
+                ):
                     break
                 h = (h + 1) & mask
             if g < 0:
@@ -89,8 +120,26 @@ def frame_groups(keys, width, labels, confidences, confidence_scale, gamma, rule
 
 
 @jit
-def merge_groups(key_a, class_a, n_a, first_a, rest_a, key_b, class_b, n_b, first_b, rest_b, gamma, rule, table,
-                 out_key, out_class, out_n, out_first, out_rest):
+def merge_groups(
+    key_a,
+    class_a,
+    n_a,
+    first_a,
+    rest_a,
+    key_b,
+    class_b,
+    n_b,
+    first_b,
+    rest_b,
+    gamma,
+    rule,
+    table,
+    out_key,
+    out_class,
+    out_n,
+    out_first,
+    out_rest,
+):
     """The groups of a frame from those of its upper rows (a) and its lower rows (b), as
     `frame_groups` would make them for the whole frame: a's groups in order, then b's new ones.
 
@@ -118,8 +167,11 @@ def merge_groups(key_a, class_a, n_a, first_a, rest_a, key_b, class_b, n_b, firs
                 f = table[h]
                 if f < 0:
                     break
-                if out_key[f] == key and (np.int64(out_class[f]) == s if rule == RULE_WEIGHTED or s == UNLABELED
-                                          else out_class[f] != UNLABELED):
+                if out_key[f] == key and (
+                    np.int64(out_class[f]) == s
+                    if rule == RULE_WEIGHTED or s == UNLABELED
+                    else out_class[f] != UNLABELED
+                ):
                     break
                 h = (h + 1) & mask
             if f < 0:
@@ -138,6 +190,6 @@ def merge_groups(key_a, class_a, n_a, first_a, rest_a, key_b, class_b, n_b, firs
                 out_first[f] = firsts[g]
             else:
                 m = ns[g]
-                out_rest[f] = keep ** m * out_rest[f] + gamma * keep ** (m - 1) * firsts[g] + rests[g]
+                out_rest[f] = keep**m * out_rest[f] + gamma * keep ** (m - 1) * firsts[g] + rests[g]
                 out_n[f] += m
     return count

@@ -65,10 +65,19 @@ INLINE = 2
 EMPTY = -1
 EMPTY_CLASS = UNLABELED  # an unused dictionary entry (UNLABELED never enters a dictionary)
 
-VOXEL_DTYPE = np.dtype([
-    ("key", "<i8"), ("hits", "<u4"), ("last_seq", "<u4"), ("conf0", "<f4"), ("conf1", "<f4"),
-    ("cls0", "<u2"), ("cls1", "<u2"), ("overflow", "<i4"),
-], align=True)
+VOXEL_DTYPE = np.dtype(
+    [
+        ("key", "<i8"),
+        ("hits", "<u4"),
+        ("last_seq", "<u4"),
+        ("conf0", "<f4"),
+        ("conf1", "<f4"),
+        ("cls0", "<u2"),
+        ("cls1", "<u2"),
+        ("overflow", "<i4"),
+    ],
+    align=True,
+)
 RULE_WEIGHTED = 0
 RULE_REPLACE = 1
 
@@ -104,8 +113,10 @@ def recent_slot_shift(size):
 
 @inline
 def pack_key(i, j, k):
-    return ((np.int64(i) + KEY_OFFSET) << (2 * KEY_BITS)) | ((np.int64(j) + KEY_OFFSET) << KEY_BITS) | (
-        np.int64(k) + KEY_OFFSET
+    return (
+        ((np.int64(i) + KEY_OFFSET) << (2 * KEY_BITS))
+        | ((np.int64(j) + KEY_OFFSET) << KEY_BITS)
+        | (np.int64(k) + KEY_OFFSET)
     )
 
 
@@ -182,8 +193,20 @@ def bit_in_block(key):
 
 
 @nb.njit(nogil=True, cache=True, error_model="numpy", _nrt=False)
-def find_or_create(key, voxels, vkeys, vtable, block_keys, block_bits, btable, state, v_limit,
-                   b_limit, last_bkey, last_b):
+def find_or_create(
+    key,
+    voxels,
+    vkeys,
+    vtable,
+    block_keys,
+    block_bits,
+    btable,
+    state,
+    v_limit,
+    b_limit,
+    last_bkey,
+    last_b,
+):
     """(row, last_bkey, last_b): the pool row of voxel `key`, created when absent (its bit set in
     its block's occupancy, the block created when absent), or -status, nothing changed, when a
     pool must grow (`v_limit` voxels, `b_limit` blocks).

@@ -47,8 +47,21 @@ def _overflow_label(o, best_s, best_c, ocls, oconf):
 
 
 @jit
-def select_voxels(n_voxels, voxels, max_classes, ocls, oconf, lo_W, hi_W, use_box, label_filter,
-                  min_confidence, min_seq, voxel_size_m, candidates):
+def select_voxels(
+    n_voxels,
+    voxels,
+    max_classes,
+    ocls,
+    oconf,
+    lo_W,
+    hi_W,
+    use_box,
+    label_filter,
+    min_confidence,
+    min_seq,
+    voxel_size_m,
+    candidates,
+):
     """Rows of voxels whose centre is in [lo_W, hi_W] (if use_box), whose label is label_filter
     (if >= 0), whose label confidence >= min_confidence and whose last seq >= min_seq: among the
     first n_voxels rows, or among the rows `candidates` when n_voxels < 0."""
@@ -61,7 +74,11 @@ def select_voxels(n_voxels, voxels, max_classes, ocls, oconf, lo_W, hi_W, use_bo
             continue
         if label_filter >= 0:
             # Cheap reject: a voxel whose label is s holds s in some entry.
-            if voxels[v].cls0 != label_filter and voxels[v].cls1 != label_filter and voxels[v].overflow < 0:
+            if (
+                voxels[v].cls0 != label_filter
+                and voxels[v].cls1 != label_filter
+                and voxels[v].overflow < 0
+            ):
                 continue
         if label_filter >= 0 or min_confidence > 0.0:
             s, c = _best_of_two(voxels[v].cls0, voxels[v].conf0, voxels[v].cls1, voxels[v].conf1)
@@ -74,7 +91,14 @@ def select_voxels(n_voxels, voxels, max_classes, ocls, oconf, lo_W, hi_W, use_bo
             ci = (np.float64((key >> (2 * KEY_BITS)) - KEY_OFFSET) + 0.5) * voxel_size_m
             cj = (np.float64(((key >> KEY_BITS) & KEY_MASK) - KEY_OFFSET) + 0.5) * voxel_size_m
             ck = (np.float64((key & KEY_MASK) - KEY_OFFSET) + 0.5) * voxel_size_m
-            if ci < lo_W[0] or ci > hi_W[0] or cj < lo_W[1] or cj > hi_W[1] or ck < lo_W[2] or ck > hi_W[2]:
+            if (
+                ci < lo_W[0]
+                or ci > hi_W[0]
+                or cj < lo_W[1]
+                or cj > hi_W[1]
+                or ck < lo_W[2]
+                or ck > hi_W[2]
+            ):
                 continue
         selected[count] = v
         count += 1
@@ -182,16 +206,47 @@ def export_rows(rows, voxels, ocls, oconf, max_classes):
 
 
 @jit
-def import_rows(keys, hits, seqs, classes, confidences, start, voxels, vkeys, ocls, oconf, owner, block_keys,
-                block_bits, vtable, btable, state, v_limit, b_limit, o_limit):
+def import_rows(
+    keys,
+    hits,
+    seqs,
+    classes,
+    confidences,
+    start,
+    voxels,
+    vkeys,
+    ocls,
+    oconf,
+    owner,
+    block_keys,
+    block_bits,
+    vtable,
+    btable,
+    state,
+    v_limit,
+    b_limit,
+    o_limit,
+):
     """Set voxels (created if absent) to exactly the given state, from row `start`; (status,
     row)."""
     max_classes = classes.shape[1]
     last_bkey = np.int64(-1)  # the block of the last voxel created, and its row
     last_b = np.int64(-1)
     for r in range(start, keys.shape[0]):
-        v, last_bkey, last_b = find_or_create(keys[r], voxels, vkeys, vtable, block_keys, block_bits,
-                                              btable, state, v_limit, b_limit, last_bkey, last_b)
+        v, last_bkey, last_b = find_or_create(
+            keys[r],
+            voxels,
+            vkeys,
+            vtable,
+            block_keys,
+            block_bits,
+            btable,
+            state,
+            v_limit,
+            b_limit,
+            last_bkey,
+            last_b,
+        )
         if v < 0:
             return -v, r
         needs_overflow = max_classes > INLINE and classes[r, INLINE] != EMPTY_CLASS

@@ -48,8 +48,20 @@ from tcsm.server.kernels.pools import (
 
 
 @jit
-def _blend_rare(voxels, v, s, old_weight, blend_value, insert_value, max_classes, ocls, oconf, owner, state,
-                o_limit):
+def _blend_rare(
+    voxels,
+    v,
+    s,
+    old_weight,
+    blend_value,
+    insert_value,
+    max_classes,
+    ocls,
+    oconf,
+    owner,
+    state,
+    o_limit,
+):
     """c_s <- old_weight * c_s + blend_value when voxel v holds class s, else add s at insert_value
     (evicting the lowest confidence, ties to the larger class id, when the dictionary is full).
 
@@ -91,14 +103,16 @@ def _blend_rare(voxels, v, s, old_weight, blend_value, insert_value, max_classes
 # terms' magnitudes: 6u from the rounded inputs and products, 3u from the three additions; q64's own
 # error is 2^-29 times smaller); KEY_ERROR_FACTOR takes 16u, and KEY_ERROR_FLOOR covers the rounding
 # of the comparisons near q = 0.
-KEY_ERROR_FACTOR = 16.0 * 2.0 ** -24
+KEY_ERROR_FACTOR = 16.0 * 2.0**-24
 KEY_ERROR_FLOOR = 1e-6
 NEAR_BOUNDARY = -3
 KEY_CHUNK = 16  # pixels of a row that `frame_keys` skips at once when none is valid
 
 
 @jit
-def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, valid_raw_hi, voxel_size_m, keys):
+def frame_keys(
+    depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, valid_raw_hi, voxel_size_m, keys
+):
     """Packed voxel key of every pixel into `keys` (row-major); -1 invalid, -2 out of range.
 
     A pixel is valid when its raw depth lies in [valid_raw_lo, valid_raw_hi] (`valid_raw_range`:
@@ -118,7 +132,9 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, vali
     a10, a11, a12, b1 = f32(r10), f32(r11), f32(r12), f32(t1 / voxel_size_m)
     a20, a21, a22, b2 = f32(r20), f32(r21), f32(r22), f32(t2 / voxel_size_m)
     scale = f32(depth_scale / voxel_size_m)
-    r_max = max(abs(r00), abs(r01), abs(r02), abs(r10), abs(r11), abs(r12), abs(r20), abs(r21), abs(r22))
+    r_max = max(
+        abs(r00), abs(r01), abs(r02), abs(r10), abs(r11), abs(r12), abs(r20), abs(r21), abs(r22)
+    )
     t_max = max(abs(t0), abs(t1), abs(t2)) / voxel_size_m
     x32 = np.empty(width, np.float32)
     x_max = 0.0
@@ -166,7 +182,10 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, vali
                 for c in range(KEY_CHUNK):
                     keys[base + np.uint64(c0 + c)] = -1
             if run_start >= 0 or n_chunks * KEY_CHUNK < width:  # the last run, and a partial chunk
-                run_lo[n_runs], run_hi[n_runs] = run_start if run_start >= 0 else n_chunks * KEY_CHUNK, width
+                run_lo[n_runs], run_hi[n_runs] = (
+                    run_start if run_start >= 0 else n_chunks * KEY_CHUNK,
+                    width,
+                )
                 n_runs += 1
         else:
             run_lo[0], run_hi[0] = 0, width
@@ -187,8 +206,12 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, vali
                 fj = np.floor(qj)
                 fk = np.floor(qk)
                 # each coordinate's distance to the nearest voxel boundary (NaN: near)
-                to_boundary = min(f32(0.5) - np.abs(qi - fi - f32(0.5)),
-                                  min(f32(0.5) - np.abs(qj - fj - f32(0.5)), f32(0.5) - np.abs(qk - fk - f32(0.5))))
+                to_boundary = min(
+                    f32(0.5) - np.abs(qi - fi - f32(0.5)),
+                    min(
+                        f32(0.5) - np.abs(qj - fj - f32(0.5)), f32(0.5) - np.abs(qk - fk - f32(0.5))
+                    ),
+                )
                 near = valid & ~(to_boundary > d * error_per_d + error_floor)
                 n_near += near
                 # Offset in float32 (exact below 2^24), converted through int32: AVX2 has no
@@ -197,7 +220,9 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, vali
                 j = np.int64(np.int32(fj + f32(KEY_OFFSET)))
                 k = np.int64(np.int32(fk + f32(KEY_OFFSET)))
                 key = (i << (2 * KEY_BITS)) | (j << KEY_BITS) | k
-                keys[base + col] = np.int64(NEAR_BOUNDARY) if near else (key if valid else np.int64(-1))
+                keys[base + col] = (
+                    np.int64(NEAR_BOUNDARY) if near else (key if valid else np.int64(-1))
+                )
         if n_near:
             for col in range(width):
                 if keys[base + col] == NEAR_BOUNDARY:  # the float64 arithmetic of backproject
@@ -208,15 +233,48 @@ def frame_keys(depth, depth_scale, x_over_z, y_over_z, T_W_S, valid_raw_lo, vali
                     fi = np.floor((r00 * x + r01 * y + r02 * z + t0) / voxel_size_m)
                     fj = np.floor((r10 * x + r11 * y + r12 * z + t1) / voxel_size_m)
                     fk = np.floor((r20 * x + r21 * y + r22 * z + t2) / voxel_size_m)
-                    in_range = ((fi >= MIN_VOXEL_COORD) & (fi <= MAX_VOXEL_COORD) & (fj >= MIN_VOXEL_COORD)
-                                & (fj <= MAX_VOXEL_COORD) & (fk >= MIN_VOXEL_COORD) & (fk <= MAX_VOXEL_COORD))
-                    keys[base + col] = pack_key(np.int64(fi), np.int64(fj), np.int64(fk)) if in_range else -2
+                    in_range = (
+                        (fi >= MIN_VOXEL_COORD)
+                        & (fi <= MAX_VOXEL_COORD)
+                        & (fj >= MIN_VOXEL_COORD)
+                        & (fj <= MAX_VOXEL_COORD)
+                        & (fk >= MIN_VOXEL_COORD)
+                        & (fk <= MAX_VOXEL_COORD)
+                    )
+                    keys[base + col] = (
+                        pack_key(np.int64(fi), np.int64(fj), np.int64(fk)) if in_range else -2
+                    )
 
 
 @jit
-def integrate_pixels(keys, labels, confidences, confidence_scale, rule, gamma, max_classes, seq, start, end,
-                     voxels, vkeys, ocls, oconf, owner, block_keys, block_bits, vtable, btable, recent_keys,
-                     recent_rows, state, touched, v_limit, b_limit, o_limit):
+def integrate_pixels(
+    keys,
+    labels,
+    confidences,
+    confidence_scale,
+    rule,
+    gamma,
+    max_classes,
+    seq,
+    start,
+    end,
+    voxels,
+    vkeys,
+    ocls,
+    oconf,
+    owner,
+    block_keys,
+    block_bits,
+    vtable,
+    btable,
+    recent_keys,
+    recent_rows,
+    state,
+    touched,
+    v_limit,
+    b_limit,
+    o_limit,
+):
     """Apply a frame's pixels `start` to `end` in pixel order (Eq. 1-2); (status, pixel).
 
     Each valid pixel's voxel is found or created, its hit counted, its first touch in this frame
@@ -269,9 +327,20 @@ def integrate_pixels(keys, labels, confidences, confidence_scale, rule, gamma, m
             if recent_keys[c_slot] == key:
                 v = np.int64(recent_rows[c_slot])
             else:
-                v, last_bkey, last_b = find_or_create(key, voxels, vkeys, vtable, block_keys,
-                                                      block_bits, btable, state, v_limit, b_limit,
-                                                      last_bkey, last_b)
+                v, last_bkey, last_b = find_or_create(
+                    key,
+                    voxels,
+                    vkeys,
+                    vtable,
+                    block_keys,
+                    block_bits,
+                    btable,
+                    state,
+                    v_limit,
+                    b_limit,
+                    last_bkey,
+                    last_b,
+                )
                 if v < 0:
                     status, stop = -v, pixel
                     break
@@ -298,9 +367,19 @@ def integrate_pixels(keys, labels, confidences, confidence_scale, rule, gamma, m
                     voxels[v].conf0 = c
                     voxels[v].cls1 = EMPTY_CLASS
                 elif voxels[v].cls0 == s:
-                    run_v, run_j, run_s, run_c = v, 0, s, keep * np.float64(voxels[v].conf0) + gamma * c
+                    run_v, run_j, run_s, run_c = (
+                        v,
+                        0,
+                        s,
+                        keep * np.float64(voxels[v].conf0) + gamma * c,
+                    )
                 elif voxels[v].cls1 == s:
-                    run_v, run_j, run_s, run_c = v, 1, s, keep * np.float64(voxels[v].conf1) + gamma * c
+                    run_v, run_j, run_s, run_c = (
+                        v,
+                        1,
+                        s,
+                        keep * np.float64(voxels[v].conf1) + gamma * c,
+                    )
                 elif voxels[v].cls0 == EMPTY_CLASS:
                     # a new entry in a free inline slot: D_v[s] <- c
                     voxels[v].cls0 = s
@@ -308,8 +387,20 @@ def integrate_pixels(keys, labels, confidences, confidence_scale, rule, gamma, m
                 elif voxels[v].cls1 == EMPTY_CLASS and max_classes >= 2:
                     voxels[v].cls1 = s
                     run_v, run_j, run_s, run_c = v, 1, s, c
-                elif not _blend_rare(voxels, v, s, keep, gamma * c, c, max_classes, ocls, oconf, owner, state,
-                                     o_limit):
+                elif not _blend_rare(
+                    voxels,
+                    v,
+                    s,
+                    keep,
+                    gamma * c,
+                    c,
+                    max_classes,
+                    ocls,
+                    oconf,
+                    owner,
+                    state,
+                    o_limit,
+                ):
                     # Pixel p is left for the call after the growth: its voxel exists and is
                     # touched (found again then), its hit is not counted yet.
                     status, stop = STATUS_GROW_OVERFLOW, pixel
@@ -330,9 +421,34 @@ def integrate_pixels(keys, labels, confidences, confidence_scale, rule, gamma, m
 
 
 @jit
-def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rule, gamma, max_classes,
-                   start, voxels, vkeys, ocls, oconf, owner, block_keys, block_bits, vtable, btable, recent_keys,
-                   recent_rows, state, touched, v_limit, b_limit, o_limit):
+def integrate_rows(
+    index,
+    class_id,
+    n,
+    first_confidence,
+    rest_weighted,
+    seq,
+    rule,
+    gamma,
+    max_classes,
+    start,
+    voxels,
+    vkeys,
+    ocls,
+    oconf,
+    owner,
+    block_keys,
+    block_bits,
+    vtable,
+    btable,
+    recent_keys,
+    recent_rows,
+    state,
+    touched,
+    v_limit,
+    b_limit,
+    o_limit,
+):
     """Apply voxel-observation rows in order from row `start` (closed form of Eq. 2); (status,
     row)."""
     recent_shift = recent_slot_shift(recent_keys.shape[0])
@@ -347,8 +463,20 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
         if recent_keys[c_slot] == key:
             v = np.int64(recent_rows[c_slot])
         else:
-            v, last_bkey, last_b = find_or_create(key, voxels, vkeys, vtable, block_keys, block_bits,
-                                                  btable, state, v_limit, b_limit, last_bkey, last_b)
+            v, last_bkey, last_b = find_or_create(
+                key,
+                voxels,
+                vkeys,
+                vtable,
+                block_keys,
+                block_bits,
+                btable,
+                state,
+                v_limit,
+                b_limit,
+                last_bkey,
+                last_b,
+            )
             if v < 0:
                 return -v, r
             recent_keys[c_slot] = key
@@ -364,17 +492,33 @@ def integrate_rows(index, class_id, n, first_confidence, rest_weighted, seq, rul
                 # new: (1-g)^(n-1) c_1 + rest
                 first = keep ** (count - 1) * first_confidence[r]
                 if voxels[v].cls0 == s:
-                    voxels[v].conf0 = keep**count * np.float64(voxels[v].conf0) + gamma * first + rest_weighted[r]
+                    voxels[v].conf0 = (
+                        keep**count * np.float64(voxels[v].conf0) + gamma * first + rest_weighted[r]
+                    )
                 elif voxels[v].cls1 == s:
-                    voxels[v].conf1 = keep**count * np.float64(voxels[v].conf1) + gamma * first + rest_weighted[r]
+                    voxels[v].conf1 = (
+                        keep**count * np.float64(voxels[v].conf1) + gamma * first + rest_weighted[r]
+                    )
                 elif voxels[v].cls0 == EMPTY_CLASS:
                     voxels[v].cls0 = s
                     voxels[v].conf0 = first + rest_weighted[r]
                 elif voxels[v].cls1 == EMPTY_CLASS and max_classes >= 2:
                     voxels[v].cls1 = s
                     voxels[v].conf1 = first + rest_weighted[r]
-                elif not _blend_rare(voxels, v, s, keep**count, gamma * first + rest_weighted[r],
-                                     first + rest_weighted[r], max_classes, ocls, oconf, owner, state, o_limit):
+                elif not _blend_rare(
+                    voxels,
+                    v,
+                    s,
+                    keep**count,
+                    gamma * first + rest_weighted[r],
+                    first + rest_weighted[r],
+                    max_classes,
+                    ocls,
+                    oconf,
+                    owner,
+                    state,
+                    o_limit,
+                ):
                     return STATUS_GROW_OVERFLOW, r
         voxels[v].hits += count
         state[S_VALID] += count

@@ -39,15 +39,38 @@ from tcsm.schemas.voxels import (
 from tcsm.server.kernels import log_rows
 from tcsm.server.store.state import StoreError
 
-WIRE = "wire"  # the msgpack wire form (`VoxelObservation.to_wire`), logs written before the compact form
+# the msgpack wire form (`VoxelObservation.to_wire`), logs written before the compact form
+WIRE = "wire"
 COMPACT = "compact1"
 LOG_FORMATS = (WIRE, COMPACT)
 DELTA_LIMIT = 127  # the largest |voxel delta| of a row that is not a jump row (int8)
-COMPACT_FIELDS = ("rows", "voxel_delta", "jump_rows", "jump_voxels", "classes", "class_of_row", "n",
-                  "first_confidence", "rest_weighted", "voxel_size_m", "rule", "gamma", "agent_id", "agent_seq",
-                  "stamp_s")
-OPTIONAL_FIELDS = ("T_W_S", "free_depth_mm", "intrinsics", "depth_edge_ratio",  # absent ratio: 0, every label
-                   "free_structure_bits", "structure_class_ids")  # free_structure, a bit per cell (np.packbits)
+COMPACT_FIELDS = (
+    "rows",
+    "voxel_delta",
+    "jump_rows",
+    "jump_voxels",
+    "classes",
+    "class_of_row",
+    "n",
+    "first_confidence",
+    "rest_weighted",
+    "voxel_size_m",
+    "rule",
+    "gamma",
+    "agent_id",
+    "agent_seq",
+    "stamp_s",
+)
+# absent ratio: 0, every label
+OPTIONAL_FIELDS = (
+    "T_W_S",
+    "free_depth_mm",
+    "intrinsics",
+    "depth_edge_ratio",
+    # free_structure, a bit per cell (np.packbits)
+    "free_structure_bits",
+    "structure_class_ids",
+)
 
 
 def narrowest_unsigned(largest: int) -> type:
@@ -77,8 +100,12 @@ def encode(observation: VoxelObservation) -> bytes:
         "n": observation.n.astype(narrowest_unsigned(int(observation.n.max(initial=0)))),
         "first_confidence": observation.first_confidence.astype(np.float32),
         "rest_weighted": observation.rest_weighted.astype(np.float32),
-        "voxel_size_m": observation.voxel_size_m, "rule": observation.rule, "gamma": observation.gamma,
-        "agent_id": observation.agent_id, "agent_seq": observation.agent_seq, "stamp_s": observation.stamp_s,
+        "voxel_size_m": observation.voxel_size_m,
+        "rule": observation.rule,
+        "gamma": observation.gamma,
+        "agent_id": observation.agent_id,
+        "agent_seq": observation.agent_seq,
+        "stamp_s": observation.stamp_s,
     }
     if observation.T_W_S is not None:
         tree["T_W_S"] = observation.T_W_S.tolist()
@@ -97,7 +124,11 @@ def _array(tree: dict, name: str, dtypes: tuple[type, ...], shape: tuple) -> np.
     value = tree[name]
     if not isinstance(value, np.ndarray) or value.dtype.type not in dtypes or value.shape != shape:
         allowed = " or ".join(np.dtype(d).name for d in dtypes)
-        found = f"{value.dtype.name} {value.shape}" if isinstance(value, np.ndarray) else type(value).__name__
+        found = (
+            f"{value.dtype.name} {value.shape}"
+            if isinstance(value, np.ndarray)
+            else type(value).__name__
+        )
         raise ObservationError(f"{name} must be a {allowed} array of shape {shape}, got {found}")
     return value
 
@@ -107,10 +138,14 @@ def decode_compact(payload: bytes, *, validated: bool = False) -> VoxelObservati
     `validated`: the payload was just encoded from a validated observation (`log_form`), whose
     fields are not checked again."""
     tree = unpackb(payload)
-    if not isinstance(tree, dict) or not set(COMPACT_FIELDS) <= set(tree) <= set(COMPACT_FIELDS + OPTIONAL_FIELDS):
+    if not isinstance(tree, dict) or not set(COMPACT_FIELDS) <= set(tree) <= set(
+        COMPACT_FIELDS + OPTIONAL_FIELDS
+    ):
         keys = sorted(tree) if isinstance(tree, dict) else type(tree).__name__
-        raise ObservationError(f"a compact log payload has the fields {', '.join(COMPACT_FIELDS)} "
-                               f"(and optionally {', '.join(OPTIONAL_FIELDS)}), got {keys}")
+        raise ObservationError(
+            f"a compact log payload has the fields {', '.join(COMPACT_FIELDS)} "
+            f"(and optionally {', '.join(OPTIONAL_FIELDS)}), got {keys}"
+        )
     rows = tree["rows"]
     if not isinstance(rows, int) or rows < 0:
         raise ObservationError(f"rows must be a non-negative integer, got {rows!r}")
@@ -120,13 +155,22 @@ def decode_compact(payload: bytes, *, validated: bool = False) -> VoxelObservati
     jump_rows = _array(tree, "jump_rows", (np.uint32,), (jumps,))
     jump_voxels = _array(tree, "jump_voxels", (np.int32,), (jumps, 3))
     voxel = np.empty((rows, 3), np.int32)
-    wrong_row = log_rows.decode_voxel_deltas(delta, jump_rows, jump_voxels, MIN_VOXEL_COORD, MAX_VOXEL_COORD, voxel)
+    wrong_row = log_rows.decode_voxel_deltas(
+        delta, jump_rows, jump_voxels, MIN_VOXEL_COORD, MAX_VOXEL_COORD, voxel
+    )
     if wrong_row >= 0:
-        raise ObservationError(f"the voxel indices are wrong from row {wrong_row}: jump_rows must increase strictly "
-                               f"from row 0 within the rows, and every voxel lie in [{MIN_VOXEL_COORD}, "
-                               f"{MAX_VOXEL_COORD}] on every axis")
+        raise ObservationError(
+            f"the voxel indices are wrong from row {wrong_row}: jump_rows must increase strictly "
+            f"from row 0 within the rows, and every voxel lie in [{MIN_VOXEL_COORD}, "
+            f"{MAX_VOXEL_COORD}] on every axis"
+        )
     classes = tree["classes"]
-    classes = _array(tree, "classes", (np.uint16,), (classes.shape[0] if isinstance(classes, np.ndarray) else -1,))
+    classes = _array(
+        tree,
+        "classes",
+        (np.uint16,),
+        (classes.shape[0] if isinstance(classes, np.ndarray) else -1,),
+    )
     class_of_row = _array(tree, "class_of_row", (np.uint8, np.uint16), (rows,))
     if rows and int(class_of_row.max()) >= classes.shape[0]:
         raise ObservationError(f"class_of_row must index the {classes.shape[0]} classes")
@@ -135,11 +179,22 @@ def decode_compact(payload: bytes, *, validated: bool = False) -> VoxelObservati
         "voxel_index": voxel,
         "class_id": classes[class_of_row],
         "n": tree_n.astype(np.uint32),
-        "first_confidence": _array(tree, "first_confidence", (np.float32,), (rows,)).astype(np.float64),
+        "first_confidence": _array(tree, "first_confidence", (np.float32,), (rows,)).astype(
+            np.float64
+        ),
         "rest_weighted": _array(tree, "rest_weighted", (np.float32,), (rows,)).astype(np.float64),
     }
-    for name in ("voxel_size_m", "rule", "gamma", "agent_id", "agent_seq", "stamp_s", "T_W_S", "free_depth_mm",
-                 "depth_edge_ratio"):
+    for name in (
+        "voxel_size_m",
+        "rule",
+        "gamma",
+        "agent_id",
+        "agent_seq",
+        "stamp_s",
+        "T_W_S",
+        "free_depth_mm",
+        "depth_edge_ratio",
+    ):
         if name in tree:
             fields[name] = tree[name]
     if "T_W_S" in fields:
@@ -148,7 +203,11 @@ def decode_compact(payload: bytes, *, validated: bool = False) -> VoxelObservati
         fields["intrinsics"] = intrinsics_from_wire(tree["intrinsics"])
     if "free_structure_bits" in tree or "structure_class_ids" in tree:
         cells = fields.get("free_depth_mm")
-        if not isinstance(cells, np.ndarray) or cells.ndim != 2 or "structure_class_ids" not in tree:
+        if (
+            not isinstance(cells, np.ndarray)
+            or cells.ndim != 2
+            or "structure_class_ids" not in tree
+        ):
             raise ObservationError("free_structure_bits need free_depth_mm and structure_class_ids")
         bits = _array(tree, "free_structure_bits", (np.uint8,), (-(-cells.size // 8),))
         fields["free_structure"] = np.unpackbits(bits, count=cells.size).reshape(cells.shape)
@@ -167,12 +226,18 @@ def decode(log_format: str, payload: bytes, what: str) -> VoxelObservation:
         if log_format == WIRE:
             observation = observation_from_wire(unpackb(payload))
             if not isinstance(observation, VoxelObservation):
-                raise ObservationError(f"the log holds voxel observations, not a {type(observation).__name__}")
+                raise ObservationError(
+                    f"the log holds voxel observations, not a {type(observation).__name__}"
+                )
             return observation
-        raise ObservationError(f"unknown log format {log_format!r} (this tcsm reads {', '.join(LOG_FORMATS)})")
+        raise ObservationError(
+            f"unknown log format {log_format!r} (this tcsm reads {', '.join(LOG_FORMATS)})"
+        )
     except (ObservationError, CodecError, msgpack.ExtraData, TypeError, ValueError) as error:
-        raise StoreError(f"{what} in the log cannot be read ({error}); the database is damaged: restore it "
-                         "from a backup") from None
+        raise StoreError(
+            f"{what} in the log cannot be read ({error}); the database is damaged: restore it "
+            "from a backup"
+        ) from None
 
 
 def log_form(observation: VoxelObservation) -> tuple[bytes, VoxelObservation]:

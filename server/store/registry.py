@@ -44,8 +44,14 @@ class LabelInUse(ValueError):
 class Store:
     """The maps of one SQLite file, with a writer thread that logs, applies and checkpoints."""
 
-    def __init__(self, path: str | Path = DEFAULT_PATH, *, synchronous: str = "FULL",
-                 checkpoint_every_observations: int = 500, checkpoint_every_s: float = 30.0) -> None:
+    def __init__(
+        self,
+        path: str | Path = DEFAULT_PATH,
+        *,
+        synchronous: str = "FULL",
+        checkpoint_every_observations: int = 500,
+        checkpoint_every_s: float = 30.0,
+    ) -> None:
         """Open the database at `path` (created if missing, its schema upgraded) and load every
         map in it.
 
@@ -62,13 +68,17 @@ class Store:
           allowed: > 0."""
         synchronous = synchronous.upper()
         if synchronous not in SYNCHRONOUS:
-            raise ValueError(f"synchronous must be one of {', '.join(SYNCHRONOUS)}, got {synchronous!r}")
+            raise ValueError(
+                f"synchronous must be one of {', '.join(SYNCHRONOUS)}, got {synchronous!r}"
+            )
         self.path = Path(path)
         self.synchronous = synchronous
-        # A map exists once it is in this dict: the writer adds a map's state whole and deletes it first.
+        # A map exists once it is in this dict: the writer adds a map's state whole and deletes it
+        # first.
         self._maps: dict[str, MapState] = {}
         self._readers = threading.local()
-        self._reader_connections: list[sqlite3.Connection] = []  # every thread's, to close them on close()
+        # every thread's, to close them on close()
+        self._reader_connections: list[sqlite3.Connection] = []
         self._readers_lock = threading.Lock()
         # Before anything reads or writes the file: a second store on it changes nothing.
         self._claim = Claim(self.path)
@@ -82,8 +92,10 @@ class Store:
         if not self._claim.created and self.path.is_file() and self.path.stat().st_size == 0:
             # SQLite would take it as a new database and tcsm would serve no maps from a file that
             # perhaps held them: a truncated copy, a disk that filled while it was written.
-            raise StoreError(f"{self.path} is an empty file, not a tcsm database (perhaps it was truncated); "
-                             f"restore it from a backup, or delete it to start with no maps")
+            raise StoreError(
+                f"{self.path} is an empty file, not a tcsm database (perhaps it was truncated); "
+                f"restore it from a backup, or delete it to start with no maps"
+            )
         schema.migrate(self.path)
         try:
             connection = self._connect()
@@ -92,9 +104,13 @@ class Store:
                 self._maps[map_id] = schema.read_state(connection, map_id)
         except sqlite3.Error as error:
             raise StoreError(f"cannot open {self.path}: {error}") from None
-        self._writer = Writer(self.path, connection, self._maps,
-                              checkpoint_every_observations=checkpoint_every_observations,
-                              checkpoint_every_s=checkpoint_every_s)
+        self._writer = Writer(
+            self.path,
+            connection,
+            self._maps,
+            checkpoint_every_observations=checkpoint_every_observations,
+            checkpoint_every_s=checkpoint_every_s,
+        )
 
     def _connect(self) -> sqlite3.Connection:
         connection = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
@@ -133,7 +149,9 @@ class Store:
         return state.pending if state is not None else 0
 
     # ------------------------------------------------------------------ ingest
-    def ingest(self, map_id: str, observation: Frame | VoxelObservation, *, timeout_s: float = 60.0) -> Ack:
+    def ingest(
+        self, map_id: str, observation: Frame | VoxelObservation, *, timeout_s: float = 60.0
+    ) -> Ack:
         """Log, apply and acknowledge one observation; returns once it is durable."""
         return self.submit(map_id, observation).result(timeout=timeout_s)
 
@@ -141,13 +159,16 @@ class Store:
         """Queue one observation; the future's result is its Ack (observations queued together are
         committed together). Its class ids must be registered labels of the map."""
         if not isinstance(observation, (Frame, VoxelObservation)):
-            raise TypeError(f"ingest takes a Frame or a VoxelObservation, got {type(observation).__name__}")
+            raise TypeError(
+                f"ingest takes a Frame or a VoxelObservation, got {type(observation).__name__}"
+            )
         future: Future = Future()
         try:
             state = self._state(map_id)
             if isinstance(observation, Frame):
-                # Reduced here, in the caller's thread (numba releases the GIL), to the voxel observation
-                # that is logged and applied: a tenth of the frame's bytes, and replay is exact.
+                # Reduced here, in the caller's thread (numba releases the GIL), to the voxel
+                # observation that is logged and applied: a tenth of the frame's bytes, and replay
+                # is exact.
                 observation = reduce_frame(observation, state.settings, state.structure_class_ids)
             # Encoded here too, off the writer thread; the writer applies what the log replays.
             payload, observation = log_format.log_form(observation)
@@ -163,8 +184,9 @@ class Store:
         return future
 
     # ------------------------------------------------------------------ agents
-    def set_pose(self, map_id: str, agent_id: str, T_W_S: np.ndarray,
-                 stamp_s: float | None = None) -> tuple[AgentInfo, int]:
+    def set_pose(
+        self, map_id: str, agent_id: str, T_W_S: np.ndarray, stamp_s: float | None = None
+    ) -> tuple[AgentInfo, int]:
         """Record an agent's pose heartbeat; the agent as it is now and its rank among the map's
         agents by id. Poses are kept in memory and written at checkpoints: a pose is superseded
         by the next one within seconds, so it is not worth an fsync."""
@@ -189,13 +211,16 @@ class Store:
         self._writer.listeners.remove(fn)
 
     # ------------------------------------------------------------------ labels and objects
-    def register_labels(self, map_id: str, names: list[str], *, max_labels: int = MAX_CLASS_ID + 1) -> list[int]:
+    def register_labels(
+        self, map_id: str, names: list[str], *, max_labels: int = MAX_CLASS_ID + 1
+    ) -> list[int]:
         """Class ids of label names, registering new names (open vocabulary); kept in `labels`.
         TooManyLabels (nothing registered) if the map would hold more than `max_labels` names."""
         return self._writer.call(self._register_labels, map_id, list(names), max_labels)
 
     def retire_label(self, map_id: str, name: str) -> int:
-        """Forget a label name that no voxel holds as its label (LabelInUse if some do; ValueError if
+        """Forget a label name that no voxel holds as its label (LabelInUse if some do; ValueError
+        if
         the map has no such name); its class id is never given again. The class id retired."""
         return self._writer.call(self._retire_label, map_id, name)
 
@@ -213,11 +238,21 @@ class Store:
         found = state.objects
         if label is None:
             return list(found)
-        wanted = label if isinstance(label, int) else next((i for i, n in state.labels.items() if n == label), None)
+        wanted = (
+            label
+            if isinstance(label, int)
+            else next((i for i, n in state.labels.items() if n == label), None)
+        )
         return [o for o in found if o.label == wanted]
 
-    def live_objects(self, map_id: str, label: int | None = None, *, min_confidence: float = DEFAULT_MIN_CONFIDENCE,
-                     max_voxels: int | None = None) -> tuple[list[MapObject], int]:
+    def live_objects(
+        self,
+        map_id: str,
+        label: int | None = None,
+        *,
+        min_confidence: float = DEFAULT_MIN_CONFIDENCE,
+        max_voxels: int | None = None,
+    ) -> tuple[list[MapObject], int]:
         """The objects of the map as it is now (of one class id if given) and the seq they reflect.
         Ids, first-seen seqs and agents carry over from the objects each replaces: at the default
         min_confidence from the inventory as it was before the change, at another from the
@@ -232,13 +267,18 @@ class Store:
         if min_confidence == DEFAULT_MIN_CONFIDENCE:
             reader = self._reader()
             return state.live_objects(lambda seqs: schema.agents_of(reader, map_id, seqs), label)
-        snapshot = self.read(map_id, lambda m: m.snapshot())  # a copy at memory speed; the rest without the lock
+        # a copy at memory speed; the rest without the lock
+        snapshot = self.read(map_id, lambda m: m.snapshot())
         cloud = snapshot.voxels(label=label, min_confidence=min_confidence)
         if max_voxels is not None and len(cloud) > max_voxels:
             raise ValueError(
-                f"objects at min_confidence {min_confidence} are computed from scratch from {len(cloud)} voxels, "
-                f"more than the limit of {max_voxels} (setting max_query_voxels); ask for one label, or at the "
-                f"default min_confidence {DEFAULT_MIN_CONFIDENCE}, whose inventory the store keeps up to date")
+                f"objects at min_confidence {min_confidence} are computed from scratch from "
+                f"{len(cloud)} voxels, "
+                f"more than the limit of {max_voxels} (setting max_query_voxels); ask for one "
+                "label, or at the "
+                f"default min_confidence {DEFAULT_MIN_CONFIDENCE}, whose inventory the store keeps "
+                "up to date"
+            )
         objects = objects_of_cloud(cloud, state.settings.voxel_size_m)
         # Ids from the live inventory (not the last checkpoint's, which a new map has not got): the
         # same object keeps its id whichever confidence and label it is asked at.
@@ -247,8 +287,12 @@ class Store:
             state.refresh_inventory(lambda seqs: schema.agents_of(reader, map_id, seqs))
             previous = state.inventory.objects(None)
         next_id = max((o.object_id for o in previous), default=0) + 1
-        carry_over(objects, [o for o in previous if label is None or o.label == label],
-                   state.settings.voxel_size_m, next_id)
+        carry_over(
+            objects,
+            [o for o in previous if label is None or o.label == label],
+            state.settings.voxel_size_m,
+            next_id,
+        )
         schema.add_agents(self._reader(), map_id, objects)
         return objects, cloud.seq
 
@@ -259,7 +303,8 @@ class Store:
         query needs (the voxels of a box, of a label) and leave the work to after."""
         state = self._state(map_id)
         with state.lock:
-            state.check_usable()  # under the lock: a failed apply marks the map before letting it go
+            # under the lock: a failed apply marks the map before letting it go
+            state.check_usable()
             return fn(state.map)
 
     def signing_key(self) -> bytes:
@@ -271,7 +316,9 @@ class Store:
         """This thread's read-only connection (WAL readers never block the writer)."""
         connection = getattr(self._readers, "connection", None)
         if connection is None:
-            connection = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, check_same_thread=False)
+            connection = sqlite3.connect(
+                f"file:{self.path}?mode=ro", uri=True, check_same_thread=False
+            )
             self._readers.connection = connection
             with self._readers_lock:
                 self._reader_connections.append(connection)
@@ -324,7 +371,9 @@ class Store:
         try:
             return self._maps[map_id]
         except KeyError:
-            raise KeyError(f"no map {map_id!r}; maps: {', '.join(sorted(self._maps.copy())) or 'none'}") from None
+            raise KeyError(
+                f"no map {map_id!r}; maps: {', '.join(sorted(self._maps.copy())) or 'none'}"
+            ) from None
 
     # ------------------------------------------------------------------ run by the writer thread
     def _create_map(self, map_id: str, settings: MapSettings) -> None:
@@ -349,10 +398,15 @@ class Store:
         # (the writer's thread is the one that changes the map: its counts hold still here)
         held = state.map.counts().per_class.get(class_id, 0)
         if held:
-            raise LabelInUse(f"{held} voxels of map {map_id!r} are labelled {name!r}; a label is retired only once "
-                             "no voxel holds it as its label")
+            raise LabelInUse(
+                f"{held} voxels of map {map_id!r} are labelled {name!r}; a label is retired only "
+                "once no voxel holds it as its label"
+            )
         with self._writer.transaction(f"retiring label {name!r} of map {map_id!r}") as c:
-            c.execute("UPDATE labels SET name = NULL WHERE map_id = ? AND class_id = ?", (map_id, class_id))
+            c.execute(
+                "UPDATE labels SET name = NULL WHERE map_id = ? AND class_id = ?",
+                (map_id, class_id),
+            )
         state.retired = state.retired | {class_id}
         state.set_labels({i: n for i, n in state.labels.items() if i != class_id})
         return class_id
@@ -361,19 +415,25 @@ class Store:
         state = self._state(map_id)
         for name in names:
             if not isinstance(name, str) or not name.strip() or len(name) > MAX_LABEL_CHARS:
-                raise ValueError(f"a label name must be a non-empty string of at most {MAX_LABEL_CHARS} "
-                                 f"characters, got {name!r}")
+                raise ValueError(
+                    f"a label name must be a non-empty string of at most {MAX_LABEL_CHARS} "
+                    f"characters, got {name!r}"
+                )
         by_name = {n: i for i, n in state.labels.items()}
         new = [n for n in dict.fromkeys(names) if n not in by_name]
         if len(by_name) + len(new) > max_labels:
-            raise TooManyLabels(f"map {map_id!r} holds {len(by_name)} labels and {len(new)} new would pass its limit "
-                                f"of {max_labels} (setting max_labels)")
+            raise TooManyLabels(
+                f"map {map_id!r} holds {len(by_name)} labels and {len(new)} new would pass its "
+                f"limit of {max_labels} (setting max_labels)"
+            )
         if new:
             # After every id in use, named or not, so a name never takes an id frames already use.
             used = set(state.labels) | state.retired | set(state.map.counts().per_class)
             next_id = max(used, default=-1) + 1
             if next_id + len(new) > MAX_CLASS_ID + 1:
-                raise ValueError(f"map {map_id!r} has no class ids left for {len(new)} new label(s)")
+                raise ValueError(
+                    f"map {map_id!r} has no class ids left for {len(new)} new label(s)"
+                )
             rows = [(map_id, next_id + k, name) for k, name in enumerate(new)]
             with self._writer.transaction(f"registering labels of map {map_id!r}") as c:
                 c.executemany("INSERT INTO labels (map_id, class_id, name) VALUES (?, ?, ?)", rows)

@@ -50,8 +50,11 @@ class AgentInfo:
     T_W_S: list[list[float]] | None = None
     pose_stamp_s: float | None = None
     online: bool = False  # holds a liveliness token (zenoh); not stored
-    # Its last TRAIL_POSES positions (x, y, z) from frames and poses, in memory only: the dashboard's trails.
-    trail_W: collections.deque = dataclasses.field(default_factory=lambda: collections.deque(maxlen=TRAIL_POSES))
+    # Its last TRAIL_POSES positions (x, y, z) from frames and poses, in memory only: the
+    # dashboard's trails.
+    trail_W: collections.deque = dataclasses.field(
+        default_factory=lambda: collections.deque(maxlen=TRAIL_POSES)
+    )
 
     def set_pose(self, T_W_S, stamp_s: float | None, now_s: float) -> None:
         self.T_W_S = np.asarray(T_W_S, dtype=np.float64).reshape(4, 4).tolist()
@@ -61,7 +64,9 @@ class AgentInfo:
 
     def copy(self) -> AgentInfo:
         """A copy for another thread (the writer goes on changing this one)."""
-        return dataclasses.replace(self, trail_W=collections.deque(self.trail_W, maxlen=TRAIL_POSES))
+        return dataclasses.replace(
+            self, trail_W=collections.deque(self.trail_W, maxlen=TRAIL_POSES)
+        )
 
 
 @dataclasses.dataclass
@@ -86,13 +91,16 @@ class MapState:
     lock: threading.Lock
     retired: frozenset[int] = frozenset()  # class ids of retired labels: never given again
     pending: int = 0  # observations queued, not yet answered
-    failed: str | None = None  # why the map cannot be used until it is reloaded (the log holds it all)
+    # why the map cannot be used until it is reloaded (the log holds it all)
+    failed: str | None = None
     # registered[c]: class id c may be observed (a registered label, or UNLABELED). A lookup per
     # row instead of a sort: the writer checks every observation's classes, one at a time.
     registered: np.ndarray = dataclasses.field(init=False, repr=False)
-    structure_class_ids: tuple[int, ...] = dataclasses.field(init=False, repr=False)  # palette.structure_ids
+    # palette.structure_ids
+    structure_class_ids: tuple[int, ...] = dataclasses.field(init=False, repr=False)
     inventory: ObjectInventory = dataclasses.field(init=False, repr=False)
-    checkpoint_lock: threading.Lock = dataclasses.field(init=False, repr=False)  # one checkpoint at a time
+    # one checkpoint at a time
+    checkpoint_lock: threading.Lock = dataclasses.field(init=False, repr=False)
     checkpoint_scheduled: bool = False  # the writer handed one to the checkpoint thread
     # The agents' ids in order, so an agent's rank (its colour) costs a bisection, not a sort of
     # them all: a pose must cost the same with 10^5 agents as with one.
@@ -111,12 +119,24 @@ class MapState:
         registered = np.zeros(UNLABELED + 1, dtype=bool)
         registered[list(labels)] = True
         registered[UNLABELED] = True
-        self.labels, self.registered, self.structure_class_ids = labels, registered, structure_ids(labels)
+        self.labels, self.registered, self.structure_class_ids = (
+            labels,
+            registered,
+            structure_ids(labels),
+        )
 
     @classmethod
     def empty(cls, map_id: str, settings: MapSettings, now_s: float) -> MapState:
-        return cls(map_id=map_id, map=SemanticMap(settings), labels={}, objects=[], agents={}, checkpoint_seq=0,
-                   last_checkpoint_s=now_s, lock=threading.Lock())
+        return cls(
+            map_id=map_id,
+            map=SemanticMap(settings),
+            labels={},
+            objects=[],
+            agents={},
+            checkpoint_seq=0,
+            last_checkpoint_s=now_s,
+            lock=threading.Lock(),
+        )
 
     @property
     def settings(self) -> MapSettings:
@@ -145,22 +165,28 @@ class MapState:
         called before it is logged, so nothing that is logged can fail to apply."""
         self.check_usable()
         if seq > MAX_SEQ:
-            raise StoreError(f"map {self.map_id!r} has reached its maximum sequence number {MAX_SEQ}")
+            raise StoreError(
+                f"map {self.map_id!r} has reached its maximum sequence number {MAX_SEQ}"
+            )
         self.map.check(observation)
         outside = observation.class_id[~self.registered[observation.class_id]]
         if outside.size:
             unknown = np.unique(outside).tolist()
             shown = ", ".join(map(str, unknown[:10])) + (" ..." if len(unknown) > 10 else "")
             raise ObservationError(
-                f"class id(s) {shown} are not registered labels of map {self.map_id!r}; register the names "
-                f"first (POST /v1/maps/{self.map_id}/labels, or Store.register_labels) and use the ids it returns")
+                f"class id(s) {shown} are not registered labels of map {self.map_id!r}; register "
+                "the names "
+                f"first (POST /v1/maps/{self.map_id}/labels, or Store.register_labels) and use the "
+                "ids it returns"
+            )
 
     def record(self, observation: VoxelObservation, seq: int, now_s: float) -> None:
         """The agent's bookkeeping after `observation` was applied as `seq`."""
         info = self.agent(observation.agent_id)
         info.observations += 1
         info.last_seq, info.last_stamp_s, info.last_seen_s = seq, observation.stamp_s, now_s
-        if observation.T_W_S is not None:  # a frame says where its camera was: the agent's latest pose
+        # a frame says where its camera was: the agent's latest pose
+        if observation.T_W_S is not None:
             info.set_pose(observation.T_W_S, observation.stamp_s, now_s)
 
     def refresh_inventory(self, agents_of, also=None) -> tuple[int, object]:

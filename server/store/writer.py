@@ -57,15 +57,23 @@ class Entry:
 class Writer:
     """The thread that owns the write connection of one database and the maps' states in memory."""
 
-    def __init__(self, path: Path, connection: sqlite3.Connection, maps: dict[str, MapState], *,
-                 checkpoint_every_observations: int, checkpoint_every_s: float) -> None:
+    def __init__(
+        self,
+        path: Path,
+        connection: sqlite3.Connection,
+        maps: dict[str, MapState],
+        *,
+        checkpoint_every_observations: int,
+        checkpoint_every_s: float,
+    ) -> None:
         self.path = path
         self.connection = connection
         self.maps = maps
         self.checkpoint_every_observations = checkpoint_every_observations
         self.checkpoint_every_s = checkpoint_every_s
         self.listeners: list[Callable[[set[str]], None]] = []
-        self.commits = 0  # ingest transactions committed (observations per commit shows group commit)
+        # ingest transactions committed (observations per commit shows group commit)
+        self.commits = 0
         self.closed = False
         self._queue: queue.Queue = queue.Queue()
         self._checkpointer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tcsm-checkpoint")
@@ -182,8 +190,10 @@ class Writer:
             self.rollback()
             if not isinstance(error, sqlite3.Error):
                 log.exception("logging a batch of %d observation(s) failed", len(batch))
-            failure = StoreError(f"could not log {len(batch)} observation(s) in {self.path}: {error}; "
-                                 "nothing was written")
+            failure = StoreError(
+                f"could not log {len(batch)} observation(s) in {self.path}: {error}; "
+                "nothing was written"
+            )
             for entry in batch:
                 if not entry.future.done():
                     entry.future.set_exception(failure)
@@ -229,24 +239,33 @@ class Writer:
 
     def _reload(self, state: MapState, seq: int, error: Exception) -> StoreError:
         """Rebuild a map whose apply failed from the database; mark it failed if that fails too."""
-        what = f"observation seq {seq} of map {state.map_id!r} was logged but applying it failed ({error!r})"
+        what = (
+            f"observation seq {seq} of map {state.map_id!r} was logged but applying it failed "
+            f"({error!r})"
+        )
         state.failed = f"{what}; reloading it from the database"
         try:
             with state.lock:
                 state.map, state.checkpoint_seq = schema.read_map(self.connection, state.map_id)
         except Exception as reload_error:  # noqa: BLE001 - the map stays failed, the log holds it all
-            state.failed = (f"{what}, and reloading it from the database failed too ({reload_error!r}); the "
-                            "log holds every acknowledged observation: restart the server")
+            state.failed = (
+                f"{what}, and reloading it from the database failed too ({reload_error!r}); the "
+                "log holds every acknowledged observation: restart the server"
+            )
             return StoreError(state.failed)
         state.failed = None
-        return StoreError(f"{what}; the map was reloaded from the database, which holds it (a retry is "
-                          "answered as a duplicate)")
+        return StoreError(
+            f"{what}; the map was reloaded from the database, which holds it (a retry is "
+            "answered as a duplicate)"
+        )
 
     def state(self, map_id: str) -> MapState:
         try:
             return self.maps[map_id]
         except KeyError:
-            raise KeyError(f"no map {map_id!r}; maps: {', '.join(sorted(self.maps)) or 'none'}") from None
+            raise KeyError(
+                f"no map {map_id!r}; maps: {', '.join(sorted(self.maps)) or 'none'}"
+            ) from None
 
     @contextmanager
     def transaction(self, what: str, hint: str = ""):
@@ -260,7 +279,8 @@ class Writer:
             self.rollback()
             raise StoreError(f"{what} failed in {self.path}: {error}{hint}") from None
         except BaseException:
-            self.rollback()  # whatever failed, the transaction must not stay open for the next writer
+            # whatever failed, the transaction must not stay open for the next writer
+            self.rollback()
             raise
 
     def rollback(self) -> None:
@@ -277,10 +297,14 @@ class Writer:
             self._schedule(state)
 
     def _checkpoints_due(self) -> None:
-        """Checkpoint the maps whose last checkpoint is older than checkpoint_every_s (when idle)."""
+        """Checkpoint the maps whose last checkpoint is older than checkpoint_every_s (when
+        idle)."""
         for state in list(self.maps.values()):
-            if (state.failed is None and state.map.seq > state.checkpoint_seq
-                    and time.monotonic() - state.last_checkpoint_s >= self.checkpoint_every_s):
+            if (
+                state.failed is None
+                and state.map.seq > state.checkpoint_seq
+                and time.monotonic() - state.last_checkpoint_s >= self.checkpoint_every_s
+            ):
                 self._schedule(state)
 
     def _schedule(self, state: MapState) -> None:
@@ -302,7 +326,8 @@ class Writer:
         except Exception:  # noqa: BLE001 - the checkpoint thread must outlive any one map
             log.exception("checkpoint of map %r failed", state.map_id)
         finally:
-            state.last_checkpoint_s = time.monotonic()  # a failing one is retried later, not at once
+            # a failing one is retried later, not at once
+            state.last_checkpoint_s = time.monotonic()
             state.checkpoint_scheduled = False
 
     def checkpoint_all(self) -> None:
@@ -315,7 +340,9 @@ class Writer:
         """Changed blocks, the inventory, poses, the checkpoint seq and the log trim, in one
         transaction. Called in any thread but the writer's (which commits what this prepares)."""
         if threading.current_thread() is self._thread:
-            raise RuntimeError("a checkpoint is prepared outside the writer thread, which commits it")
+            raise RuntimeError(
+                "a checkpoint is prepared outside the writer thread, which commits it"
+            )
         state = self.state(map_id)
         with state.checkpoint_lock:
             state.check_usable()
@@ -344,12 +371,22 @@ class Writer:
             objects = state.inventory.objects()
             marks, changed_objects, gone_ids = state.inventory.changed_objects()
         blocks, voxel_rows = changed
-        rows = [(state.map_id, *block, seq, count, payload)
-                for block, payload, count in encode_blocks(voxel_rows.sorted())]
+        rows = [
+            (state.map_id, *block, seq, count, payload)
+            for block, payload, count in encode_blocks(voxel_rows.sorted())
+        ]
         # a changed block with no voxel left (free space removed them all) loses its row
         emptied = {tuple(b) for b in blocks.tolist()} - {row[1:4] for row in rows}
         gone_blocks = [(state.map_id, *block) for block in sorted(emptied)]
-        return seq, rows, gone_blocks, objects, schema.object_rows(state, changed_objects), gone_ids, marks
+        return (
+            seq,
+            rows,
+            gone_blocks,
+            objects,
+            schema.object_rows(state, changed_objects),
+            gone_ids,
+            marks,
+        )
 
     def _commit(self, state: MapState, work: tuple | None) -> None:
         """The checkpoint's one transaction (in the writer thread)."""
@@ -363,16 +400,25 @@ class Writer:
             state.last_checkpoint_s = time.monotonic()
             return
         seq, rows, gone_blocks, objects, object_rows, gone_ids, _ = work
-        with self.transaction(f"checkpoint of map {map_id!r}", "; the log still holds every observation") as c:
+        with self.transaction(
+            f"checkpoint of map {map_id!r}", "; the log still holds every observation"
+        ) as c:
             c.executemany(
-                "INSERT OR REPLACE INTO blocks (map_id, bi, bj, bk, seq, voxels, payload) VALUES (?, ?, ?, ?, ?, ?, ?)",
-                rows)
-            c.executemany("DELETE FROM blocks WHERE map_id = ? AND bi = ? AND bj = ? AND bk = ?", gone_blocks)
+                "INSERT OR REPLACE INTO blocks (map_id, bi, bj, bk, seq, voxels, payload) VALUES "
+                "(?, ?, ?, ?, ?, ?, ?)",
+                rows,
+            )
+            c.executemany(
+                "DELETE FROM blocks WHERE map_id = ? AND bi = ? AND bj = ? AND bk = ?", gone_blocks
+            )
             schema.write_objects(c, map_id, object_rows, gone_ids)
             c.execute("UPDATE maps SET checkpoint_seq = ? WHERE id = ?", (seq, map_id))
             schema.write_poses(c, state)
-            c.execute("UPDATE observations SET payload = NULL WHERE map_id = ? AND seq <= ? AND payload IS NOT NULL",
-                      (map_id, seq))
+            c.execute(
+                "UPDATE observations SET payload = NULL WHERE map_id = ? AND seq <= ? AND payload "
+                "IS NOT NULL",
+                (map_id, seq),
+            )
         previous_seq, state.checkpoint_seq = state.checkpoint_seq, seq
         state.last_checkpoint_s = time.monotonic()
         state.objects = objects
@@ -383,9 +429,13 @@ class Writer:
 
     def _agents_of(self, map_id: str):
         """agents_of(seqs) for the inventory, over the checkpoints' read-only connection."""
+
         def agents_of(seqs):
             with self._reader_lock:
                 if self._reader is None:
-                    self._reader = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, check_same_thread=False)
+                    self._reader = sqlite3.connect(
+                        f"file:{self.path}?mode=ro", uri=True, check_same_thread=False
+                    )
                 return schema.agents_of(self._reader, map_id, seqs)
+
         return agents_of
