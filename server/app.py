@@ -691,7 +691,11 @@ def metrics(request: Request, caller: CallerDep):
 
     Prometheus: `tcsm_ingest_latency_seconds`, `tcsm_request_latency_seconds` (per route),
     `tcsm_queue_depth`, `tcsm_voxels`, `tcsm_seq`, `tcsm_observations_per_second`,
-    `tcsm_observations_total`."""
+    `tcsm_observations_total`; where ingests spend their time, summed since the start (two
+    scrapes apart, their differences give each stage's mean): `tcsm_ingest_stage_seconds_total`
+    (stage `reduce`: decoding, validating, reducing; `wait`: for the writer), `tcsm_ingests_total`,
+    `tcsm_writer_seconds_total` (stage `log`, `commit`: the fsync, `apply`),
+    `tcsm_writer_observations_total`."""
     request.app.state.authority.check(caller, "read")
     metrics: Metrics = request.app.state.metrics
     return Response(
@@ -741,7 +745,7 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
             max_voxels_in_flight=settings.max_voxels_in_flight,
             admission_wait_s=settings.admission_wait_s,
         )
-        app.state.metrics = Metrics(store)
+        app.state.metrics = Metrics(store, app.state.service.ingest_stage_seconds)
         app.state.events = EventHub()
         store.add_listener(app.state.events.applied)
         bus = None

@@ -9,7 +9,7 @@ from collections.abc import Callable
 
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
-from prometheus_client.core import GaugeMetricFamily, Metric
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 
 from tcsm.server.store import Store
 
@@ -92,6 +92,42 @@ class _MapCollector:
         yield from (voxels, seq, depth, rate)
 
 
+class _StageCollector:
+    """Where ingests spend their time, summed since the server started: decoding and reducing a
+    payload and waiting for the writer (every transport's, `MapService.ingest_stages`), and the
+    writer's logging, commit (the fsync) and apply of its batches (`Store.writer_stages`). Two
+    scrapes apart, their differences over the observations' give each stage's mean."""
+
+    def __init__(self, store: Store, ingest_stages: Callable[[], tuple[dict, int]]) -> None:
+        self.store = store
+        self.ingest_stages = ingest_stages
+
+    def collect(self):
+        stages, ingests = self.ingest_stages()
+        service = CounterMetricFamily(
+            "tcsm_ingest_stage_seconds",
+            "seconds ingests spent per stage: reduce (decode, validate, reduce), wait (the writer)",
+            labels=["stage"],
+        )
+        for stage, seconds in stages.items():
+            service.add_metric([stage], seconds)
+        count = CounterMetricFamily("tcsm_ingests", "ingests answered by the service")
+        count.add_metric([], ingests)
+        writer_seconds, logged = self.store.writer_stages()
+        writer = CounterMetricFamily(
+            "tcsm_writer_seconds",
+            "seconds the writer spent on ingest batches: log, commit (the fsync), apply",
+            labels=["stage"],
+        )
+        for stage, seconds in writer_seconds.items():
+            writer.add_metric([stage], seconds)
+        observations = CounterMetricFamily(
+            "tcsm_writer_observations", "observations the writer logged"
+        )
+        observations.add_metric([], logged)
+        yield from (service, count, writer, observations)
+
+
 class _Covered:
     """A registry's metrics with the samples labelled with an uncovered map left out."""
 
@@ -111,7 +147,9 @@ class _Covered:
 class Metrics:
     """Everything /metrics shows."""
 
-    def __init__(self, store: Store) -> None:
+    def __init__(
+        self, store: Store, ingest_stages: Callable[[], tuple[dict, int]] | None = None
+    ) -> None:
         self.registry = CollectorRegistry()
         self.rate = ObservationRate()
         self.ingest_latency = Histogram(
@@ -141,6 +179,8 @@ class Metrics:
             registry=self.registry,
         )
         self.registry.register(_MapCollector(store, self.rate))
+        if ingest_stages is not None:
+            self.registry.register(_StageCollector(store, ingest_stages))
         # The last RECENT latencies per map, for the dashboard's health panel (deque appends are
         # atomic).
         self.recent_ingest: dict[str, collections.deque] = collections.defaultdict(

@@ -12,6 +12,7 @@ import functools
 import math
 import os
 import tempfile
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import TimeoutError as FutureTimeout
@@ -174,6 +175,11 @@ class MapService:
         admission_wait_s: float = 1.0,
     ) -> None:
         self.store = store
+        # Seconds ingests spent decoding and reducing their payloads, then waiting for the writer
+        # (every transport's, for /metrics' `tcsm_ingest_stage_seconds`), and their count.
+        self.ingest_stages = {"reduce": 0.0, "wait": 0.0}
+        self.ingests = 0
+        self._ingest_stages_lock = threading.Lock()
         self.signer = Signer(store.signing_key())  # signs what the bus sends (tcsm.schemas.signing)
         self.admission = Admission(max_voxels_in_flight, admission_wait_s)
         self.max_maps = max_maps
@@ -357,6 +363,11 @@ class MapService:
         raise NotFound(f"map {map_id!r} has no label {text!r}; its labels: {known}")
 
     # ------------------------------------------------------------------ ingest
+    def ingest_stage_seconds(self) -> tuple[dict[str, float], int]:
+        """Seconds every ingest so far spent reducing and waiting for the writer, and how many."""
+        with self._ingest_stages_lock:
+            return dict(self.ingest_stages), self.ingests
+
     @_unknown_map_is_404
     def decode_observation(self, map_id: str, tree: Any) -> VoxelObservation:
         """Validate a decoded payload into the voxel observation that is logged (frames are
@@ -392,6 +403,11 @@ class MapService:
                 f"the observation was not committed within {self.ingest_timeout_s} s; retry with "
                 "the same agent_seq (a retry is harmless)"
             ) from None
+        timing = IngestTiming(reduced - started, time.perf_counter() - reduced)
+        with self._ingest_stages_lock:
+            self.ingest_stages["reduce"] += timing.reduce_s
+            self.ingest_stages["wait"] += timing.commit_s
+            self.ingests += 1
         return (
             api.ObservationAck(
                 map_id=map_id,
@@ -401,7 +417,7 @@ class MapService:
                 agent_id=observation.agent_id,
                 agent_seq=observation.agent_seq,
             ),
-            IngestTiming(reduced - started, time.perf_counter() - reduced),
+            timing,
         )
 
     # ------------------------------------------------------------------ queries

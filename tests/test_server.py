@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import itertools
+import re
 import signal
 import socket
 import sqlite3
@@ -416,6 +417,19 @@ def test_health_docs_and_metrics(http):
     assert (
         'tcsm_request_latency_seconds_count{method="GET",route="/v1/maps/{map_id}/voxels"}' in text
     )
+    # where the one ingest's time went: the service's stages and the writer's
+    series = dict(re.findall(r"^(tcsm_(?:ingest|writer)\S*) (\S+)$", text, re.M))
+    assert (
+        series["tcsm_ingests_total"] == "1.0" and series["tcsm_writer_observations_total"] == "1.0"
+    )
+    reduce_s = float(series['tcsm_ingest_stage_seconds_total{stage="reduce"}'])
+    wait_s = float(series['tcsm_ingest_stage_seconds_total{stage="wait"}'])
+    writer_s = [
+        float(series[f'tcsm_writer_seconds_total{{stage="{s}"}}'])
+        for s in ("log", "commit", "apply")
+    ]
+    assert reduce_s > 0 and all(seconds > 0 for seconds in writer_s)
+    assert sum(writer_s) <= wait_s  # the writer's stages happen while the ingest waits for them
 
 
 # ---------------------------------------------------------------------- bad input

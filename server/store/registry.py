@@ -124,6 +124,11 @@ class Store:
         """Ingest transactions committed so far (observations per commit shows group commit)."""
         return self._writer.commits
 
+    def writer_stages(self) -> tuple[dict[str, float], int]:
+        """Seconds the writer spent logging, committing (the fsync) and applying ingest batches,
+        and the observations they logged, since the store opened."""
+        return dict(self._writer.stage_seconds), self._writer.observations_logged
+
     # ------------------------------------------------------------------ maps
     def create_map(self, map_id: str, settings: MapSettings | None = None) -> None:
         """Create an empty map; MapExists if one of that id exists."""

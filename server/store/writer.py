@@ -74,6 +74,11 @@ class Writer:
         self.listeners: list[Callable[[set[str]], None]] = []
         # ingest transactions committed (observations per commit shows group commit)
         self.commits = 0
+        # Seconds the writer spent per stage of its ingest batches, and the observations they
+        # logged: where a fleet's time goes (`tcsm_writer_seconds` on /metrics). Only this
+        # thread adds to them.
+        self.stage_seconds = {"log": 0.0, "commit": 0.0, "apply": 0.0}
+        self.observations_logged = 0
         self.closed = False
         self._queue: queue.Queue = queue.Queue()
         self._checkpointer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tcsm-checkpoint")
@@ -163,6 +168,7 @@ class Writer:
         next_seq = {map_id: state.map.seq + 1 for map_id, state in self.maps.items()}
         seen: dict[tuple, int] = {}
         c = self.connection
+        started = time.perf_counter()
         try:
             c.execute("BEGIN IMMEDIATE")
             for entry in batch:
@@ -184,7 +190,9 @@ class Writer:
                 accepted.append((entry, seq))
             for map_id in {entry.map_id for entry, _ in accepted}:
                 c.execute("UPDATE maps SET seq = ? WHERE id = ?", (next_seq[map_id] - 1, map_id))
+            logged_at = time.perf_counter()
             c.execute("COMMIT")
+            committed_at = time.perf_counter()
             self.commits += 1
         except Exception as error:  # noqa: BLE001 - whatever failed, the transaction must not stay open
             self.rollback()
@@ -199,6 +207,10 @@ class Writer:
                     entry.future.set_exception(failure)
             return
         self._apply(accepted)
+        self.stage_seconds["log"] += logged_at - started
+        self.stage_seconds["commit"] += committed_at - logged_at
+        self.stage_seconds["apply"] += time.perf_counter() - committed_at
+        self.observations_logged += len(accepted)
         for entry, seq in duplicates:
             entry.future.set_result(Ack(entry.map_id, seq, True))
         applied = {entry.map_id for entry, _ in accepted}
