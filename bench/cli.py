@@ -198,6 +198,22 @@ def register(subparsers) -> None:
         "beside a heavy query and checkpoints (database in --store-dir; --quick: 300k voxels)",
     )
     parser.add_argument(
+        "--fleet-capacity",
+        action="store_true",
+        help="instead, a server's fleet capacity: N agents post whole frames and voxel "
+        "observations at a set total rate over REST and zenoh, and the search finds the highest "
+        "rate acknowledged with p99 under 100 ms and nothing lost, with the server's and the "
+        "agents' cores and the server's time per stage (tcsm.bench.capacity; --quick: 1 and 4 "
+        "agents, 3 s trials)",
+    )
+    parser.add_argument(
+        "--capacity-agents",
+        type=lambda text: tuple(_count(1)(n) for n in text.split(",")),
+        default=(1, 4, 16, 64),
+        metavar="N,N,...",
+        help="the fleet sizes of --fleet-capacity (default 1,4,16,64)",
+    )
+    parser.add_argument(
         "--readers",
         action="store_true",
         help="instead, ingest latency over REST and zenoh while 8 clients ask for the heaviest "
@@ -309,6 +325,18 @@ def run(args: argparse.Namespace) -> int:
         _write_json(args.json, result)
         return 1 if row["violations"] else 0
     house = bench_house(seed=args.seed)
+    if args.fleet_capacity:
+        from tcsm.bench.capacity import format_capacity, run_capacity
+
+        directory = Path(args.store_dir)
+        directory.mkdir(parents=True, exist_ok=True)
+        agents, trial_s = ((1, 4), 3.0) if args.quick else (args.capacity_agents, 5.0)
+        result["capacity"] = row = run_capacity(
+            house, directory, agents=agents, trial_s=trial_s, progress=progress
+        )
+        print(format_capacity(row))
+        _write_json(args.json, result)
+        return 0
     result.update(rows=[], flatness=None, store=[])
     if args.dashboard or args.zenoh or args.http:
         name, row, report = _service_bench(args, house, progress)

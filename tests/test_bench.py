@@ -290,3 +290,48 @@ def test_bench_readers_measures_ingest_beside_eight_heavy_readers_with_and_witho
     assert on["answered_per_s"] > 0
     text = format_readers(row)
     assert "| on | zenoh |" in text and "| off | rest |" in text
+
+
+@pytest.mark.slow
+def test_bench_fleet_capacity_finds_the_rate_that_holds_and_splits_the_time_by_stage(
+    house, tmp_path
+):
+    from tcsm.bench.capacity import STAGES, format_capacity, run_capacity
+
+    # Tiny and bounded: 1 and 2 agents, 1 s trials from 2 obs/s, doubling to at most 8.
+    row = run_capacity(
+        house, tmp_path, agents=(1, 2), trial_s=1.0, start_rate_hz=2, max_rate_hz=8, refine=1
+    )
+    configurations = {(c["transport"], c["kind"], c["agents"]): c for c in row["configurations"]}
+    assert set(configurations) == {
+        (t, k, n) for t in ("rest", "zenoh") for k in ("frame", "voxels") for n in (1, 2)
+    }
+    for c in configurations.values():
+        assert 1 <= len(c["trials"]) <= 4  # 2, 4, 8 and one bisection at most
+        for trial in c["trials"]:
+            assert trial["sent"] >= 1 and trial["lost"] >= 0 and trial["refused"] == 0
+            expected = (
+                trial["acknowledged"] == trial["sent"]
+                and trial["p99_ms"] < 100
+                and not trial["gave_up"]
+            )
+            assert trial["holds"] == expected
+        best = c["at_capacity"]
+        if best is None:
+            continue  # a loaded CI machine may hold no rate; the others still say why
+        assert c["capacity_hz"] == max(t["rate_hz"] for t in c["trials"] if t["holds"])
+        assert best["acknowledged"] == best["sent"] and best["p99_ms"] < 100
+        stages = best["stages_ms"]
+        assert set(STAGES) <= set(stages) and stages["reduce"] > 0 and stages["commit"] > 0
+        assert stages["wait"] >= stages["log"] + stages["commit"] + stages["apply"] - 1e-6
+        assert best["server_cores"] > 0
+    held = [c for c in configurations.values() if c["at_capacity"] is not None]
+    assert len(held) >= len(configurations) // 2, format_capacity(row)
+    # a frame is reduced on the server, a voxel observation was reduced on the robot
+    frame, voxels = configurations[("rest", "frame", 1)], configurations[("rest", "voxels", 1)]
+    if frame["at_capacity"] and voxels["at_capacity"]:
+        assert (
+            frame["at_capacity"]["stages_ms"]["reduce"]
+            > voxels["at_capacity"]["stages_ms"]["reduce"]
+        )
+    assert "| zenoh | voxels | 2 |" in format_capacity(row)

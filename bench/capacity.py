@@ -1,0 +1,397 @@
+"""`tcsm bench --fleet-capacity`: how many agents one server holds, per transport and per kind of
+observation, and where the time goes.
+
+For each transport (REST, zenoh), each kind of observation (`frame`: a whole 640 x 480 frame as a
+robot sends it, depth uint16 millimetres, labels uint16, confidences uint8, 1.47 MiB; `voxels`:
+the same frame reduced to its voxel observation on the robot) and each fleet size N, N agents
+post to a real `tcsm serve` (synchronous=FULL, a fresh map) at a set total rate, spread evenly:
+agent a's k-th post is due at t0 + (a + k N) / rate. A post that cannot go when due (the agent's
+previous one is still unanswered) goes as soon as it can, and its latency counts from when it was
+due, so a server that falls behind is seen (no coordinated omission). A rate holds when every post
+is acknowledged (nothing refused, nothing lost) and the 99th percentile of the latencies is under
+`P99_LIMIT_S`. The search doubles the rate from `start_rate_hz` until one does not hold (or
+`max_rate_hz`), then bisects `refine` times; the capacity is the highest rate that held.
+
+Per trial, besides the rate and the latencies: the cores the server used (its CPU seconds over the
+trial's wall seconds) and the cores the agents used (this process), and, from two scrapes of
+/metrics' stage counters, the mean milliseconds per observation of each stage of the server's
+path: `reduce` (decoding, validating and reducing the payload), the writer's `log`, `commit`
+(the fsync) and `apply`, and the `queue` (waiting for the writer, less its stages; group commit
+makes a batch's observations wait for each other). The rest of an acknowledgement's latency is
+the transport (HTTP or zenoh, the body's bytes, the hand-offs between threads).
+"""
+
+from __future__ import annotations
+
+import itertools
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tcsm.client.progress import Progress
+from tcsm.schemas.codec import packb, unpackb
+
+P99_LIMIT_S = 0.1
+# A trial stops scheduling once a post is this late: the rate is well past what holds.
+GIVE_UP_LATENCY_S = 2.0
+DRAIN_S = 15.0  # how long a trial waits for the posts in flight once its schedule ends
+TRANSPORTS = ("rest", "zenoh")
+KINDS = ("frame", "voxels")
+DISTINCT_FRAMES = 12  # the agents cycle through these (rendered once)
+ZENOH_SESSIONS = 4  # the agents over zenoh share this many sessions (a process holds few)
+STAGES = ("reduce", "queue", "log", "commit", "apply")
+
+
+@dataclass
+class Trial:
+    """One rate, held or not."""
+
+    rate_hz: float
+    seconds: float
+    sent: int = 0
+    acknowledged: int = 0
+    refused: int = 0
+    latencies_s: list[float] = field(default_factory=list)
+    server_cores: float = 0.0
+    agent_cores: float = 0.0
+    stages_ms: dict[str, float] = field(default_factory=dict)
+    gave_up: bool = False
+
+    @property
+    def p50_ms(self) -> float:
+        return float(np.percentile(self.latencies_s, 50) * 1e3) if self.latencies_s else 0.0
+
+    @property
+    def p99_ms(self) -> float:
+        return float(np.percentile(self.latencies_s, 99) * 1e3) if self.latencies_s else 0.0
+
+    @property
+    def holds(self) -> bool:
+        return (
+            not self.gave_up
+            and self.sent > 0
+            and self.acknowledged == self.sent
+            and self.refused == 0
+            and self.p99_ms < P99_LIMIT_S * 1e3
+        )
+
+    def row(self) -> dict:
+        return {
+            "rate_hz": self.rate_hz,
+            "acknowledged_per_s": self.acknowledged / self.seconds if self.seconds else 0.0,
+            "sent": self.sent,
+            "acknowledged": self.acknowledged,
+            "refused": self.refused,
+            "lost": self.sent - self.acknowledged - self.refused,
+            "p50_ms": self.p50_ms,
+            "p99_ms": self.p99_ms,
+            "server_cores": self.server_cores,
+            "agent_cores": self.agent_cores,
+            "stages_ms": self.stages_ms,
+            "gave_up": self.gave_up,
+            "holds": self.holds,
+        }
+
+
+def _stage_counters(text: str) -> dict[str, float]:
+    """The stage counters of a /metrics text."""
+    found = {}
+    for name, stage, value in re.findall(
+        r'^(tcsm_ingest_stage_seconds_total|tcsm_writer_seconds_total)\{stage="(\w+)"\} (\S+)$',
+        text,
+        re.M,
+    ):
+        found[f"{'writer_' if name.startswith('tcsm_writer') else ''}{stage}"] = float(value)
+    for name in ("tcsm_ingests_total", "tcsm_writer_observations_total"):
+        match = re.search(rf"^{name} (\S+)$", text, re.M)
+        found[name] = float(match.group(1)) if match else 0.0
+    return found
+
+
+def _stages_ms(before: dict[str, float], after: dict[str, float]) -> dict[str, float]:
+    """Mean ms per observation of each stage, between two scrapes."""
+    ingests = after["tcsm_ingests_total"] - before["tcsm_ingests_total"]
+    logged = after["tcsm_writer_observations_total"] - before["tcsm_writer_observations_total"]
+    if ingests <= 0 or logged <= 0:
+        return {}
+
+    def spent(key: str) -> float:
+        return after.get(key, 0.0) - before.get(key, 0.0)
+
+    writer = {
+        stage: spent(f"writer_{stage}") / logged * 1e3 for stage in ("log", "commit", "apply")
+    }
+    wait = spent("wait") / ingests * 1e3
+    # A batch's observations each wait for the whole batch: the writer's stages per batch are
+    # shared, so the queue is what the wait holds beyond them.
+    return {
+        "reduce": spent("reduce") / ingests * 1e3,
+        "queue": max(0.0, wait - sum(writer.values())),
+        **writer,
+        "wait": wait,
+    }
+
+
+class _Poster:
+    """Posts one body and says whether it was acknowledged: over REST (a client per agent) or
+    zenoh (a few shared sessions)."""
+
+    def __init__(self, transport: str, server, map_id: str, agents: int, endpoint: str) -> None:
+        self.transport = transport
+        self.map_id = map_id
+        if transport == "rest":
+            import httpx
+
+            self.clients = [
+                httpx.Client(
+                    base_url=server.url,
+                    timeout=60.0,
+                    headers={
+                        "content-type": "application/msgpack",
+                        "accept": "application/msgpack",
+                    },
+                )
+                for _ in range(agents)
+            ]
+        else:
+            import zenoh
+
+            from tcsm.schemas import keys
+            from tcsm.schemas.zenoh_config import zenoh_config
+
+            self.key = keys.ingest(map_id)
+            self.sessions = [
+                zenoh.open(zenoh_config("client", connect=[endpoint]))
+                for _ in range(min(agents, ZENOH_SESSIONS))
+            ]
+
+    def post(self, agent: int, body: bytes) -> bool:
+        if self.transport == "rest":
+            response = self.clients[agent].post(
+                f"/v1/maps/{self.map_id}/observations", content=body
+            )
+            return response.status_code == 200
+        import zenoh
+
+        session = self.sessions[agent % len(self.sessions)]
+        replies = list(
+            session.get(zenoh.Selector(self.key, {"accept": "msgpack"}), payload=body, timeout=60)
+        )
+        return (
+            bool(replies)
+            and replies[0].ok is not None
+            and "seq" in unpackb(replies[0].ok.payload.to_bytes())
+        )
+
+    def close(self) -> None:
+        for client in getattr(self, "clients", ()):
+            client.close()
+        for session in getattr(self, "sessions", ()):
+            session.close()
+
+
+def _trial(
+    poster: _Poster, bodies, seqs, agents: int, rate_hz: float, seconds: float, metrics, server
+):
+    """Post at `rate_hz` in total for `seconds`, each post its own agent_seq from `seqs` (shared
+    by a configuration's trials, so none is taken for a retry); the Trial."""
+    import psutil
+
+    posts = max(agents, round(rate_hz * seconds))
+    per_agent = -(-posts // agents)
+    next_seq = threading.Lock()
+    trial = Trial(rate_hz, seconds)
+    lock = threading.Lock()
+    stop = threading.Event()
+    server_process, own_process = psutil.Process(server.process.pid), psutil.Process()
+    before = _stage_counters(metrics())
+    server_cpu = sum(server_process.cpu_times()[:2])
+    own_cpu = sum(own_process.cpu_times()[:2])
+    t0 = time.perf_counter() + 0.2
+
+    def agent_loop(agent: int) -> None:
+        for k in range(per_agent):
+            due = t0 + (agent + k * agents) / rate_hz
+            if due > t0 + seconds or stop.is_set():
+                return
+            pause = due - time.perf_counter()
+            if pause > 0:
+                time.sleep(pause)
+            with next_seq:
+                agent_seq = next(seqs)
+            body = bodies(agent, agent_seq)
+            with lock:
+                trial.sent += 1
+            try:
+                ok = poster.post(agent, body)
+            except Exception:  # noqa: BLE001 - a post that fails is counted, not raised
+                ok = False
+            latency = time.perf_counter() - due
+            with lock:
+                if ok:
+                    trial.acknowledged += 1
+                    trial.latencies_s.append(latency)
+                else:
+                    trial.refused += 1
+            if latency > GIVE_UP_LATENCY_S:
+                trial.gave_up = True
+                stop.set()
+
+    threads = [threading.Thread(target=agent_loop, args=(a,), daemon=True) for a in range(agents)]
+    for thread in threads:
+        thread.start()
+    deadline = t0 + seconds + DRAIN_S
+    for thread in threads:
+        thread.join(timeout=max(0.0, deadline - time.perf_counter()))
+    wall = time.perf_counter() - t0
+    trial.seconds = min(seconds, wall)
+    trial.server_cores = (sum(server_process.cpu_times()[:2]) - server_cpu) / wall
+    trial.agent_cores = (sum(own_process.cpu_times()[:2]) - own_cpu) / wall
+    trial.stages_ms = _stages_ms(before, _stage_counters(metrics()))
+    return trial
+
+
+def _search(run, start_rate_hz: float, max_rate_hz: float, refine: int) -> list[Trial]:
+    """Trials by doubling from start_rate_hz until one fails, then `refine` bisections."""
+    trials: list[Trial] = []
+    rate, held, failed = start_rate_hz, None, None
+    while rate <= max_rate_hz:
+        trial = run(rate)
+        trials.append(trial)
+        if not trial.holds:
+            failed = rate
+            break
+        held, rate = rate, rate * 2
+    if held is None or failed is None:
+        return trials
+    for _ in range(refine):
+        rate = (held + failed) / 2
+        trial = run(rate)
+        trials.append(trial)
+        held, failed = (rate, failed) if trial.holds else (held, rate)
+    return trials
+
+
+def run_capacity(
+    house,
+    directory: Path,
+    *,
+    agents: tuple[int, ...] = (1, 4, 16, 64),
+    transports: tuple[str, ...] = TRANSPORTS,
+    kinds: tuple[str, ...] = KINDS,
+    trial_s: float = 5.0,
+    start_rate_hz: float = 4.0,
+    max_rate_hz: float = 1024.0,
+    refine: int = 2,
+    progress: bool = False,
+) -> dict:
+    """The capacity of every (transport, kind, N): its trials and the highest rate that held."""
+    import httpx
+
+    from tcsm.agent.sim.scene import CATEGORIES
+    from tcsm.bench.frames import frame_stream
+    from tcsm.bench.http import _compact, start_server
+    from tcsm.client.local import free_port
+    from tcsm.server.map_types import MapSettings
+    from tcsm.server.reduction import reduce_frame
+
+    stream = frame_stream(house)
+    frames = [next(stream) for _ in range(DISTINCT_FRAMES)]
+    settings = MapSettings(voxel_size_m=0.05)
+    # The bodies as the robots would send them: encoded per post (each its own agent_seq), from
+    # wire trees built once.
+    compact = [unpackb(_compact(frame, "bench", 0)) for frame in frames]
+    reduced = [reduce_frame(frame, settings).to_wire() for frame in frames]
+    trees = {"frame": compact, "voxels": reduced}
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    server = start_server(directory / "capacity-bench.db", "--zenoh-listen", endpoint)
+    results = []
+    configurations = list(itertools.product(transports, kinds, agents))
+    bar = Progress(total=len(configurations), desc="fleet capacity", enabled=progress, leave=False)
+    try:
+        rest = httpx.Client(base_url=server.url, timeout=60.0)
+
+        def metrics() -> str:
+            return rest.get("/metrics").text
+
+        for transport, kind, n in configurations:
+            map_id = f"capacity-{transport}-{kind}-{n}"
+            rest.post("/v1/maps", json={"id": map_id, "voxel_size_m": 0.05}).raise_for_status()
+            rest.post(f"/v1/maps/{map_id}/labels", json={"names": list(CATEGORIES)})
+            poster = _Poster(transport, server, map_id, n, endpoint)
+
+            def bodies(agent: int, agent_seq: int, kind=kind) -> bytes:
+                tree = trees[kind][agent_seq % DISTINCT_FRAMES]
+                return packb(tree | {"agent_id": f"agent-{agent}", "agent_seq": agent_seq})
+
+            try:
+                # The map first holds the frames' voxels, as a house a fleet has mapped: the
+                # trials measure the steady state, not a fresh map's first frames.
+                for k in range(DISTINCT_FRAMES):
+                    if not poster.post(0, bodies(0, k)):
+                        raise RuntimeError(f"the warm-up observation {k} of {map_id} was refused")
+                seqs = itertools.count(DISTINCT_FRAMES)
+                trials = _search(
+                    lambda rate, poster=poster, n=n, bodies=bodies, seqs=seqs: _trial(
+                        poster, bodies, seqs, n, rate, trial_s, metrics, server
+                    ),
+                    start_rate_hz,
+                    max_rate_hz,
+                    refine,
+                )
+            finally:
+                poster.close()
+            held = [t for t in trials if t.holds]
+            best = max(held, key=lambda t: t.rate_hz) if held else None
+            results.append(
+                {
+                    "transport": transport,
+                    "kind": kind,
+                    "agents": n,
+                    "capacity_hz": best.rate_hz if best else 0.0,
+                    "at_capacity": best.row() if best else None,
+                    "trials": [t.row() for t in trials],
+                }
+            )
+            bar.update()
+        rest.close()
+    finally:
+        bar.close()
+        server.stop()
+    return {
+        "p99_limit_ms": P99_LIMIT_S * 1e3,
+        "trial_s": trial_s,
+        "configurations": results,
+    }
+
+
+def format_capacity(result: dict) -> str:
+    """The markdown table of `run_capacity`'s result."""
+    lines = [
+        f"Fleet capacity: the highest total rate acknowledged with p99 under "
+        f"{result['p99_limit_ms']:.0f} ms and nothing lost ({result['trial_s']:.0f} s trials).",
+        "",
+        "| transport | observation | agents | capacity obs/s | p50 / p99 ms | server cores "
+        "| agent cores | reduce | queue | log | commit | apply ms |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for c in result["configurations"]:
+        best = c["at_capacity"]
+        if best is None:
+            lines.append(
+                f"| {c['transport']} | {c['kind']} | {c['agents']} | none held | | | | | | | | |"
+            )
+            continue
+        stages = best["stages_ms"]
+        lines.append(
+            f"| {c['transport']} | {c['kind']} | {c['agents']} | {c['capacity_hz']:.0f} "
+            f"| {best['p50_ms']:.1f} / {best['p99_ms']:.1f} | {best['server_cores']:.2f} "
+            f"| {best['agent_cores']:.2f} | "
+            + " | ".join(f"{stages.get(s, 0.0):.2f}" for s in STAGES)
+            + " |"
+        )
+    return "\n".join(lines)
