@@ -10,7 +10,9 @@ previous one is still unanswered) goes as soon as it can, and its latency counts
 due, so a server that falls behind is seen (no coordinated omission). A rate holds when every post
 is acknowledged (nothing refused, nothing lost) and the 99th percentile of the latencies is under
 `P99_LIMIT_S`. The search doubles the rate from `start_rate_hz` until one does not hold (or
-`max_rate_hz`), then bisects `refine` times; the capacity is the highest rate that held.
+`max_rate_hz`), then bisects `refine` times; the capacity is the highest rate that held. Each
+trial checkpoints the map halfway through, as a fleet's server does every 500 observations or
+30 s: a checkpoint rewrites every block changed since the last, and the ingests meanwhile wait.
 
 Per trial, besides the rate and the latencies: the cores the server used (its CPU seconds over the
 trial's wall seconds) and the cores the agents used (this process), and, from two scrapes of
@@ -195,7 +197,15 @@ class _Poster:
 
 
 def _trial(
-    poster: _Poster, bodies, seqs, agents: int, rate_hz: float, seconds: float, metrics, server
+    poster: _Poster,
+    bodies,
+    seqs,
+    agents: int,
+    rate_hz: float,
+    seconds: float,
+    metrics,
+    checkpoint,
+    server,
 ):
     """Post at `rate_hz` in total for `seconds`, each post its own agent_seq from `seqs` (shared
     by a configuration's trials, so none is taken for a retry); the Trial."""
@@ -241,7 +251,16 @@ def _trial(
                 trial.gave_up = True
                 stop.set()
 
+    def checkpoint_midway() -> None:
+        # A fleet's server checkpoints every checkpoint_every_observations (500) observations or
+        # 30 s, and a checkpoint rewrites every block changed since the last: each trial holds
+        # one, so a rate holds only with the checkpoints a fleet at that rate would meet.
+        time.sleep(max(0.0, t0 + seconds / 2 - time.perf_counter()))
+        if not stop.is_set():
+            checkpoint()
+
     threads = [threading.Thread(target=agent_loop, args=(a,), daemon=True) for a in range(agents)]
+    threads.append(threading.Thread(target=checkpoint_midway, daemon=True))
     for thread in threads:
         thread.start()
     deadline = t0 + seconds + DRAIN_S
@@ -336,8 +355,18 @@ def run_capacity(
                         raise RuntimeError(f"the warm-up observation {k} of {map_id} was refused")
                 seqs = itertools.count(DISTINCT_FRAMES)
                 trials = _search(
-                    lambda rate, poster=poster, n=n, bodies=bodies, seqs=seqs: _trial(
-                        poster, bodies, seqs, n, rate, trial_s, metrics, server
+                    lambda rate, poster=poster, n=n, bodies=bodies, seqs=seqs, map_id=map_id: (
+                        _trial(
+                            poster,
+                            bodies,
+                            seqs,
+                            n,
+                            rate,
+                            trial_s,
+                            metrics,
+                            lambda: rest.post(f"/v1/maps/{map_id}/checkpoint").raise_for_status(),
+                            server,
+                        )
                     ),
                     start_rate_hz,
                     max_rate_hz,
