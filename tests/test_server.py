@@ -382,8 +382,15 @@ def test_export_as_ply_and_sqlite(http, tmp_path):
         assert connection.execute("SELECT id, seq FROM maps").fetchall() == [(map_id, 3)]
 
 
+def stage_series(http) -> dict[str, float]:
+    """/metrics' ingest stage counters (summed over every test on this module's server)."""
+    text = http.get("/metrics").text
+    return {k: float(v) for k, v in re.findall(r"^(tcsm_(?:ingest|writer)\S*) (\S+)$", text, re.M)}
+
+
 def test_health_docs_and_metrics(http):
     map_id = new_map(http)
+    before = stage_series(http)
     post_frame(http, map_id, store_child.stream_frame(0))
     http.get(f"/v1/maps/{map_id}/voxels")
     assert http.get("/healthz").json()["status"] == "ok"
@@ -418,15 +425,13 @@ def test_health_docs_and_metrics(http):
         'tcsm_request_latency_seconds_count{method="GET",route="/v1/maps/{map_id}/voxels"}' in text
     )
     # where the one ingest's time went: the service's stages and the writer's
-    series = dict(re.findall(r"^(tcsm_(?:ingest|writer)\S*) (\S+)$", text, re.M))
-    assert (
-        series["tcsm_ingests_total"] == "1.0" and series["tcsm_writer_observations_total"] == "1.0"
-    )
-    reduce_s = float(series['tcsm_ingest_stage_seconds_total{stage="reduce"}'])
-    wait_s = float(series['tcsm_ingest_stage_seconds_total{stage="wait"}'])
+    after = stage_series(http)
+    spent = {name: after[name] - before.get(name, 0.0) for name in after}
+    assert spent["tcsm_ingests_total"] == 1 and spent["tcsm_writer_observations_total"] == 1
+    reduce_s = spent['tcsm_ingest_stage_seconds_total{stage="reduce"}']
+    wait_s = spent['tcsm_ingest_stage_seconds_total{stage="wait"}']
     writer_s = [
-        float(series[f'tcsm_writer_seconds_total{{stage="{s}"}}'])
-        for s in ("log", "commit", "apply")
+        spent[f'tcsm_writer_seconds_total{{stage="{s}"}}'] for s in ("log", "commit", "apply")
     ]
     assert reduce_s > 0 and all(seconds > 0 for seconds in writer_s)
     assert sum(writer_s) <= wait_s  # the writer's stages happen while the ingest waits for them
