@@ -25,6 +25,7 @@ the transport (HTTP or zenoh, the body's bytes, the hand-offs between threads).
 
 from __future__ import annotations
 
+import gc
 import itertools
 import re
 import threading
@@ -261,11 +262,17 @@ def _trial(
 
     threads = [threading.Thread(target=agent_loop, args=(a,), daemon=True) for a in range(agents)]
     threads.append(threading.Thread(target=checkpoint_midway, daemon=True))
-    for thread in threads:
-        thread.start()
-    deadline = t0 + seconds + DRAIN_S
-    for thread in threads:
-        thread.join(timeout=max(0.0, deadline - time.perf_counter()))
+    # The agents stand for robots, each on its own machine: a full collection of this process
+    # (110 ms, measured) would stall all of them at once and count as the server's latency.
+    gc.disable()
+    try:
+        for thread in threads:
+            thread.start()
+        deadline = t0 + seconds + DRAIN_S
+        for thread in threads:
+            thread.join(timeout=max(0.0, deadline - time.perf_counter()))
+    finally:
+        gc.enable()
     wall = time.perf_counter() - t0
     trial.seconds = min(seconds, wall)
     trial.server_cores = (sum(server_process.cpu_times()[:2]) - server_cpu) / wall

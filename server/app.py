@@ -13,6 +13,7 @@ that reflects map state carries the seq it reflects (in the body, and for export
 from __future__ import annotations
 
 import contextlib
+import gc
 import json
 import logging
 import re
@@ -755,6 +756,12 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
             bus = Bus(app.state.service, settings, app.state.metrics, app.state.authority)
             app.state.service.owns = bus.owns
         app.state.bus = bus
+        # Python's full collection walks every object it tracks, holding the GIL: the modules,
+        # numba's and pydantic's objects came to 120 ms, every request stalled meanwhile (a
+        # fleet's p99; issue 36). What exists now lives as long as the server: freezing it leaves
+        # a full collection only the objects made since.
+        gc.collect()
+        gc.freeze()
         try:
             yield
         finally:

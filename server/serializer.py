@@ -38,19 +38,43 @@ class PayloadError(ValueError):
 
 def encode_blocks(state: VoxelState) -> Iterator[tuple[tuple[int, int, int], bytes, int]]:
     """(block index, payload, voxel count) for each block of a state sorted by block
-    (`SemanticMap.voxel_state` sorts so)."""
+    (`SemanticMap.voxel_state` sorts so), each payload `encode_block`'s. Laid out in one compiled
+    pass over all blocks and compressed block by block (zlib lets go of the GIL): a checkpoint
+    encodes every block changed since the last, and `encode_block`'s few dozen numpy calls per
+    block held the GIL for 34 ms of a 475-block checkpoint, every request waiting (issue 36)."""
     if len(state) == 0:
         return
     blocks = state.index >> BLOCK_SHIFT
     starts = np.flatnonzero(np.r_[True, np.any(blocks[1:] != blocks[:-1], axis=1)])
-    ends = np.r_[starts[1:], len(state)]
-    for start, end in zip(starts.tolist(), ends.tolist(), strict=True):
-        block = tuple(int(x) for x in blocks[start])
-        yield block, encode_block(state, start, end), end - start
+    row_starts = np.r_[starts, len(state)].astype(np.int64)
+    entries = np.add.reduceat((state.classes != UNLABELED).sum(axis=1), starts)
+    byte_starts = np.zeros(len(starts) + 1, dtype=np.int64)
+    np.cumsum(6 + 11 * np.diff(row_starts) + 6 * entries, out=byte_starts[1:])
+    buffer = np.empty(int(byte_starts[-1]), dtype=np.uint8)
+    block_payloads.encode_block_payloads(
+        state.index,
+        state.hits,
+        state.last_seq,
+        state.classes,
+        np.ascontiguousarray(state.confidences, dtype=np.float32).view(np.uint32),
+        UNLABELED,
+        row_starts,
+        byte_starts,
+        buffer,
+    )
+    raw = memoryview(buffer)
+    version = bytes([FORMAT_VERSION])
+    counts = np.diff(row_starts).tolist()
+    ends = byte_starts[1:].tolist()
+    for block, start, end, count in zip(
+        blocks[starts].tolist(), byte_starts[:-1].tolist(), ends, counts, strict=True
+    ):
+        yield tuple(block), version + zlib.compress(raw[start:end], 6), count
 
 
 def encode_block(state: VoxelState, start: int, end: int) -> bytes:
-    """The payload of rows [start, end) of `state`, which must all lie in one block."""
+    """The payload of rows [start, end) of `state`, which must all lie in one block: the format's
+    reference, which `encode_blocks` matches byte for byte (tests/test_serializer.py)."""
     index = state.index[start:end]
     local = (
         ((index[:, 0] & _LOCAL_MASK) << 6)

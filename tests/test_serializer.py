@@ -4,14 +4,19 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from tcsm.schemas import UNLABELED, Frame, Intrinsics
+from tcsm.schemas.voxels import pack_keys
 from tcsm.server.map import SemanticMap
+from tcsm.server.map_types import VoxelState
 from tcsm.server.serializer import (
     PayloadError,
     concatenate,
     decode_block,
     decode_blocks,
+    encode_block,
     encode_blocks,
 )
 
@@ -149,3 +154,37 @@ def test_corrupt_payloads_among_many_raise_the_payload_error_of_that_block():
         assert str(tuple(block)) in str(refused.value) or "format version" in str(refused.value)
     with pytest.raises(PayloadError, match="more than the map's max_classes"):
         decode_blocks(payloads, 1)
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    seed=st.integers(0, 2**32 - 1),
+    voxels=st.integers(1, 600),
+    max_classes=st.sampled_from([1, 2, 3, 8]),
+    spread=st.sampled_from([1, 2, 40]),
+)
+def test_blocks_laid_out_at_once_equal_the_reference_byte_for_byte(
+    seed, voxels, max_classes, spread
+):
+    # The checkpoint's bulk encoder against `encode_block`, the format's reference: any voxels
+    # (negative indices, rows in any order within a block, unlabelled entries between labelled
+    # ones, hits and seqs to the top of uint32), sorted by block only.
+    rng = np.random.default_rng(seed)
+    index = np.unique(rng.integers(-8 * spread, 8 * spread, (voxels, 3)).astype(np.int32), axis=0)
+    index = index[rng.permutation(len(index))]
+    index = index[np.argsort(pack_keys(index >> 3), kind="stable")]
+    n = len(index)
+    classes = rng.choice(np.array([0, 7, 300, 1023, UNLABELED], np.uint16), (n, max_classes))
+    state = VoxelState(
+        index=index,
+        hits=rng.integers(0, 2**32, n, dtype=np.uint64).astype(np.uint32),
+        last_seq=rng.integers(0, 2**32, n, dtype=np.uint64).astype(np.uint32),
+        classes=classes,
+        confidences=rng.standard_normal((n, max_classes)).astype(np.float32),
+    )
+    payloads = list(encode_blocks(state))
+    starts = np.r_[0, np.cumsum([count for _, _, count in payloads])]
+    assert starts[-1] == n
+    for (block, payload, _), start, end in zip(payloads, starts[:-1], starts[1:], strict=True):
+        assert tuple(block) == tuple((index[start] >> 3).tolist())
+        assert payload == encode_block(state, start, end)

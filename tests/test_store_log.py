@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import shutil
 import sqlite3
+import time
 from dataclasses import replace
 
 import numpy as np
@@ -20,7 +21,7 @@ from tcsm.schemas.voxels import MAX_VOXEL_COORD, MIN_VOXEL_COORD, VoxelObservati
 from tcsm.server.map import SemanticMap
 from tcsm.server.map_types import MapSettings
 from tcsm.server.reduction import reduce_frame
-from tcsm.server.store import Store, StoreError, log_format, schema
+from tcsm.server.store import Store, StoreError, log_format, schema, wal, writer
 
 MAP_SETTINGS = MapSettings(voxel_size_m=0.1, max_classes=4, free_space="off")
 STATE_FIELDS = ("index", "hits", "last_seq", "classes", "confidences")
@@ -389,3 +390,76 @@ def test_the_undamaged_copy_opens(logged_copy, tmp_path):
         shutil.copy(f"{logged_copy}{suffix}", f"{path}{suffix}")
     with Store(path) as store:
         assert store.read(store_child.MAP_ID, lambda m: m.seq) == 5
+
+
+def wide_observation(agent_seq: int, rows: int = 12_000) -> VoxelObservation:
+    """A voxel observation of a 640x480 frame's size (about 160 KB logged), its rows a walk."""
+    rng = np.random.default_rng(agent_seq)
+    walk = np.cumsum(rng.integers(0, 2, (rows, 3)), axis=0) + rng.integers(-500, 500, 3)
+    return VoxelObservation(
+        voxel_index=walk.astype(np.int32),
+        class_id=rng.integers(1, 7, rows).astype(np.uint16),
+        n=rng.integers(1, 20, rows).astype(np.uint32),
+        first_confidence=rng.random(rows),
+        rest_weighted=rng.random(rows),
+        voxel_size_m=store_child.SETTINGS.voxel_size_m,
+        rule=store_child.SETTINGS.rule,
+        gamma=store_child.SETTINGS.gamma,
+        depth_edge_ratio=store_child.SETTINGS.depth_edge_ratio,
+        agent_id="robot-1",
+        agent_seq=agent_seq,
+        stamp_s=float(agent_seq),
+    )
+
+
+def test_a_long_stream_keeps_the_wal_to_a_few_folds_beside_the_writer(tmp_path):
+    # The writer's own connection never copies the WAL into the file (SQLite's automatic WAL
+    # checkpoint held every ~31st ingest for 10-30 ms): the folder does it from its own thread,
+    # and the writer's catch-up lets SQLite start the WAL over. Without the folder the WAL would
+    # hold all 16 MB logged; without the catch-up it grew as long (53 MB in a longer stream).
+    path = tmp_path / "tcsm.db"
+    with Store(path, **NO_CHECKPOINT) as store:
+        store_child.create_map(store, "home")
+        observations_ = [wide_observation(k) for k in range(8)]
+        logged = 0
+        k = 0
+        while logged < 4 * wal.FOLD_BYTES:
+            observation = replace(observations_[k % 8], agent_seq=k)
+            store.ingest("home", observation)
+            logged += len(log_format.log_form(observation)[0])
+            k += 1
+        time.sleep(2 * wal.POLL_S)
+        wal_bytes = (tmp_path / "tcsm.db-wal").stat().st_size
+        assert wal_bytes < 2.5 * wal.FOLD_BYTES, (wal_bytes, logged)
+        # the log holds every observation, and a restart replays it
+        live = store.read("home", state_of)
+    with Store(path, **NO_CHECKPOINT) as reopened:
+        assert_same_state(live, reopened.read("home", state_of))
+
+
+def test_a_checkpoint_trims_the_log_in_pieces_through_the_untrimmed_index(tmp_path):
+    path = tmp_path / "tcsm.db"
+    with Store(path, **NO_CHECKPOINT) as store:
+        store_child.create_map(store, "home")
+        count = 3 * writer.TRIM_OBSERVATIONS + 5  # three full pieces and a last short one
+        for i in range(count):
+            store.ingest("home", store_child.stream_frame(i))
+        commits = store.commits
+        store.checkpoint("home")
+        with sqlite3.connect(f"file:{path}?mode=ro", uri=True) as reader:
+            untrimmed = reader.execute(
+                "SELECT count(*) FROM observations WHERE payload IS NOT NULL"
+            ).fetchone()[0]
+            plan = " ".join(
+                row[-1]
+                for row in reader.execute(
+                    "EXPLAIN QUERY PLAN SELECT seq FROM observations WHERE map_id = ? AND seq <= ? "
+                    "AND payload IS NOT NULL ORDER BY seq LIMIT ?",
+                    ("home", count, writer.TRIM_OBSERVATIONS),
+                )
+            )
+        assert untrimmed == 0 and store.commits == commits  # the pieces are no ingest commits
+        # the pieces find the untrimmed rows by the partial index, not by a scan of the log
+        assert "observations_untrimmed" in plan, plan
+        # a retry of a trimmed observation is still known
+        assert store.ingest("home", store_child.stream_frame(3)).duplicate

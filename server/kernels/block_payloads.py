@@ -1,4 +1,5 @@
-"""Block payloads (the layout of `tcsm.server.serializer`): checked and decoded in one pass."""
+"""Block payloads (the layout of `tcsm.server.serializer`): laid out for every block in one pass,
+and checked and decoded in one pass."""
 
 from __future__ import annotations
 
@@ -20,6 +21,70 @@ def _u32(buffer, at):
         | (np.int64(buffer[at + 2]) << 16)
         | (np.int64(buffer[at + 3]) << 24)
     )
+
+
+@inline
+def _put_u16(buffer, at, value):
+    buffer[at] = value & 0xFF
+    buffer[at + 1] = (value >> 8) & 0xFF
+
+
+@inline
+def _put_u32(buffer, at, value):
+    for byte in range(4):
+        buffer[at + byte] = (value >> (8 * byte)) & 0xFF
+
+
+@jit
+def encode_block_payloads(
+    index, hits, last_seq, classes, confidence_bits, unlabeled, row_starts, byte_starts, buffer
+):
+    """The uncompressed payload of each block, rows `row_starts[b]:row_starts[b + 1]` of a state
+    sorted by block, into `buffer[byte_starts[b]:byte_starts[b + 1]]`, byte for byte as
+    `serializer.encode_block` lays out one (its sizes are `6 + 11 n + 6 e`)."""
+    for b in range(row_starts.shape[0] - 1):
+        start, end = row_starts[b], row_starts[b + 1]
+        n = end - start
+        local = np.empty(n, dtype=np.int64)
+        for r in range(n):
+            local[r] = (
+                ((np.int64(index[start + r, 0]) & 7) << 6)
+                | ((np.int64(index[start + r, 1]) & 7) << 3)
+                | (np.int64(index[start + r, 2]) & 7)
+            )
+        order = np.argsort(local, kind="mergesort")  # stable, as the reference sorts
+        base_seq = np.int64(0xFFFFFFFF)
+        for r in range(n):
+            base_seq = min(base_seq, np.int64(last_seq[start + r]))
+        at = byte_starts[b]
+        _put_u16(buffer, at, n)
+        at_entries = at + 2 + 2 * n
+        at_hits = at_entries + n
+        at_seqs = at_hits + 4 * n + 4
+        at_classes = at_seqs + 4 * n
+        _put_u32(buffer, at_hits + 4 * n, base_seq)
+        total = (byte_starts[b + 1] - at_classes) // 6
+        at_confidences = at_classes + 2 * total
+        previous = np.int64(0)
+        e = np.int64(0)
+        for i in range(n):
+            row = start + order[i]
+            _put_u16(buffer, at + 2 + 2 * i, local[order[i]] - previous)
+            previous = local[order[i]]
+            _put_u32(buffer, at_hits + 4 * i, np.int64(hits[row]))
+            _put_u32(buffer, at_seqs + 4 * i, np.int64(last_seq[row]) - base_seq)
+            used = 0
+            for j in range(classes.shape[1]):
+                if classes[row, j] == unlabeled:
+                    continue
+                _put_u16(buffer, at_classes + 2 * e, np.int64(classes[row, j]))
+                bits = np.int64(confidence_bits[row, j])
+                # byte-transposed: all first bytes of the block's confidences, then all second, ...
+                for byte in range(4):
+                    buffer[at_confidences + byte * total + e] = (bits >> (8 * byte)) & 0xFF
+                e += 1
+                used += 1
+            buffer[at_entries + i] = used
 
 
 @jit

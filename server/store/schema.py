@@ -184,6 +184,26 @@ def m009_agent_trails(db: sqlite_utils.Database) -> None:
     db["agents"].add_column("trail", str)
 
 
+@migrations()
+def m010_untrimmed_log(db: sqlite_utils.Database) -> None:
+    # The log's rows whose payload no checkpoint has trimmed yet, by seq: a checkpoint trims them a
+    # few at a time between ingests (`trim_log`), found without a scan of the whole log.
+    db.execute(
+        "CREATE INDEX IF NOT EXISTS observations_untrimmed ON observations (map_id, seq) "
+        "WHERE payload IS NOT NULL"
+    )
+
+
+def trim_log(connection: sqlite3.Connection, map_id: str, through_seq: int, limit: int) -> int:
+    """NULL the payloads of at most `limit` of the map's observations up to `through_seq` (a
+    checkpoint holds them); the number trimmed (fewer than `limit`: none are left)."""
+    return connection.execute(
+        "UPDATE observations SET payload = NULL WHERE map_id = ? AND seq IN (SELECT seq FROM "
+        "observations WHERE map_id = ? AND seq <= ? AND payload IS NOT NULL ORDER BY seq LIMIT ?)",
+        (map_id, map_id, through_seq, limit),
+    ).rowcount
+
+
 def ensure_signing_key(connection: sqlite3.Connection) -> None:
     """Make the server's signing key if the file has none (a new database, an exported copy)."""
     connection.execute(
@@ -201,6 +221,7 @@ KNOWN_MIGRATIONS = (
     "m007_retired_labels",
     "m008_server_key",
     "m009_agent_trails",
+    "m010_untrimmed_log",
 )
 OBJECT_COLUMNS = (
     "map_id",

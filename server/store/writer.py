@@ -10,7 +10,12 @@ A checkpoint is prepared outside this thread (`Writer.checkpoint`, in the caller
 checkpoint thread the writer hands due ones to): under the map's lock it copies only the changed
 blocks' rows and the inventory's changed region, then sorts, encodes and matches objects without
 the lock, and only its one transaction runs in this thread, between batches. So ingest never waits
-for a checkpoint's encoding (issue 15).
+for a checkpoint's encoding (issue 15). The log's payloads the checkpoint covers are then trimmed
+in pieces of `TRIM_OBSERVATIONS`, each its own call, so ingests pass between them (issue 36).
+
+Nor does it wait for SQLite's WAL checkpoints: the write connection never runs one itself, the
+WAL folder does, from its own thread (`tcsm.server.store.wal`); after each fold this thread
+copies only what was committed while it ran, which lets SQLite start the WAL over.
 """
 
 from __future__ import annotations
@@ -33,8 +38,12 @@ from tcsm.schemas.frame import ObservationError
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.serializer import encode_blocks
 from tcsm.server.store.state import Ack, MapState, StoreError
+from tcsm.server.store.wal import WalFolder
 
 MAX_GROUP = 64  # observations per transaction at most
+# Observations whose payloads one piece of a checkpoint's log trim frees: about 0.16 ms each (a
+# voxel observation's 130 KB of pages), so a piece holds the writer for a few ms.
+TRIM_OBSERVATIONS = 16
 # An ingest passes the GIL between threads about four times (the caller, the writer, SQLite's
 # fsync, the caller again); beside a reader busy in Python each pass waits up to the interpreter's
 # switch interval, 5 ms by default, which made a 1 ms ingest take 20 ms beside an objects query
@@ -79,6 +88,11 @@ class Writer:
         # thread adds to them.
         self.stage_seconds = {"log": 0.0, "commit": 0.0, "apply": 0.0}
         self.observations_logged = 0
+        self.bytes_logged = 0  # payload bytes committed: what the WAL folder keeps up with
+        # SQLite's WAL checkpoints run in the folder's thread, not in this one's commits
+        connection.execute("PRAGMA wal_autocheckpoint=0")
+        self.wal = WalFolder(path, lambda: self.bytes_logged)
+        self._wal_folds_caught_up = 0
         self.closed = False
         self._queue: queue.Queue = queue.Queue()
         self._checkpointer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tcsm-checkpoint")
@@ -111,6 +125,7 @@ class Writer:
         self.closed = True
         self._queue.put(None)
         self._thread.join()
+        self.wal.stop()
         with self._reader_lock:
             if self._reader is not None:
                 self._reader.close()  # it holds the -shm file open for writing
@@ -158,8 +173,22 @@ class Writer:
                 for entry in batch:
                     if entry.map_id in self.maps:
                         self.maps[entry.map_id].pending -= 1
+            self._catch_up_wal()
             if item is None and self.closed:
                 return
+
+    def _catch_up_wal(self) -> None:
+        """After each fold of the WAL, fold what was committed while it ran, here, between
+        transactions: SQLite starts the WAL over only when a write transaction begins with all of it
+        folded, which a fold beside a stream of commits never sees. The folder copied the bulk;
+        this copies the last commit or two (store/wal.py)."""
+        if self.wal.folds == self._wal_folds_caught_up:
+            return
+        self._wal_folds_caught_up = self.wal.folds
+        try:
+            self.connection.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+        except sqlite3.Error as error:
+            log.warning("cannot fold the WAL of %s into it: %s", self.path, error)
 
     def _ingest(self, batch: list[Entry]) -> None:
         """Validate and log the whole batch in one transaction, then apply, then acknowledge."""
@@ -211,6 +240,7 @@ class Writer:
         self.stage_seconds["commit"] += committed_at - logged_at
         self.stage_seconds["apply"] += time.perf_counter() - committed_at
         self.observations_logged += len(accepted)
+        self.bytes_logged += sum(len(entry.payload) for entry, _ in accepted)
         for entry, seq in duplicates:
             entry.future.set_result(Ack(entry.map_id, seq, True))
         applied = {entry.map_id for entry, _ in accepted}
@@ -363,6 +393,11 @@ class Writer:
             if work is not None:
                 with state.inventory.lock:
                     state.inventory.committed(work[-1])
+                # The log's payloads up to the checkpoint are trimmed in pieces, each its own
+                # transaction between ingest batches: trimming a steady fleet's 500 at once held
+                # the writer for tens of ms (freeing their pages), and every ingest behind it.
+                while self.call(self._trim_log, state, work[0]) == TRIM_OBSERVATIONS:
+                    pass
 
     def _prepare(self, state: MapState) -> tuple | None:
         """(seq, block rows, objects, rows of the objects changed, ids of those gone, the
@@ -426,11 +461,6 @@ class Writer:
             schema.write_objects(c, map_id, object_rows, gone_ids)
             c.execute("UPDATE maps SET checkpoint_seq = ? WHERE id = ?", (seq, map_id))
             schema.write_poses(c, state)
-            c.execute(
-                "UPDATE observations SET payload = NULL WHERE map_id = ? AND seq <= ? AND payload "
-                "IS NOT NULL",
-                (map_id, seq),
-            )
         previous_seq, state.checkpoint_seq = state.checkpoint_seq, seq
         state.last_checkpoint_s = time.monotonic()
         state.objects = objects
@@ -438,6 +468,15 @@ class Writer:
         # consumer a little behind (the delta stream, the inventory) may still ask for.
         with state.lock:
             state.map.forget_removals(previous_seq)
+
+    def _trim_log(self, state: MapState, through_seq: int) -> int:
+        """One piece of a checkpoint's log trim (in the writer thread); the payloads trimmed."""
+        if self.maps.get(state.map_id) is not state:
+            return 0  # deleted meanwhile: its rows are gone
+        with self.transaction(
+            f"trimming the log of map {state.map_id!r}", "; the next checkpoint trims it"
+        ) as c:
+            return schema.trim_log(c, state.map_id, through_seq, TRIM_OBSERVATIONS)
 
     def _agents_of(self, map_id: str):
         """agents_of(seqs) for the inventory, over the checkpoints' read-only connection."""
