@@ -5,9 +5,11 @@ the benchmark's frames (`tcsm.bench.frames`) as msgpack until the 0.05 m map hol
 paper's 188k voxels, timing each frame from request to acknowledgement; then times the planner's
 queries on that map (semantic cloud, all voxels, layers of a 20 m x 20 m box, a viewshed), each
 answered as msgpack and decoded; then four clients posting at once, for sustained acknowledged
-frames per second. Frames travel as a robot sends them: depth in uint16 millimetres, labels
-uint16, confidences uint8 (1.47 MiB a frame at 640x480); they are rendered and encoded before the
-clock starts.
+frames per second. Each frame is also ingested into a `Store` in the bench's own process right
+after its post (the durable ingest without the transport: reduce, log, fsync, apply), and the
+ratio of the two medians is the transport's cost. Frames travel as a robot sends them: depth in
+uint16 millimetres, labels uint16, confidences uint8 (1.47 MiB a frame at 640x480); they are
+rendered and encoded before the clock starts.
 """
 
 from __future__ import annotations
@@ -129,10 +131,20 @@ def bench_http(
     from tcsm.agent.sim.scene import CATEGORIES, STRUCTURE
     from tcsm.bench.frames import frame_stream
     from tcsm.bench.map import RENDER_BATCH
+    from tcsm.schemas.voxels import observation_from_wire
+    from tcsm.server.map_types import MapSettings
+    from tcsm.server.store import Store
 
     server = start_server(directory / "http-bench.db")
     url = server.url
+    # The same frames ingested in this process, each right after its post: the durable ingest
+    # (reduce, log, fsync, apply) without the transport, alternated with it against the noise.
+    (directory / "in-process-bench.db").unlink(missing_ok=True)
+    local = Store(directory / "in-process-bench.db")
+    local_times = []
     try:
+        local.create_map("bench", MapSettings(voxel_size_m=voxel_size_m))
+        local.register_labels("bench", list(CATEGORIES))
         with httpx.Client(base_url=url, timeout=60.0) as client:
             client.post(
                 "/v1/maps", json={"id": "bench", "voxel_size_m": voxel_size_m}
@@ -171,11 +183,17 @@ def bench_http(
                             for p in response.headers["server-timing"].split(",")
                         ]
                     )
+                    frame = observation_from_wire(unpackb(body))  # as the server receives it
+                    start = time.perf_counter()
+                    local.ingest("bench", frame)
+                    local_times.append(time.perf_counter() - start)
                 sent += len(bodies)
                 voxels = client.get("/v1/maps/bench").json()["voxels"]
                 bar.update(min(voxels, target_voxels) - bar.n)
             bar.close()
             ingest = _stats_ms(ack_times[1:])  # the first frame compiles the server's kernels
+            ingest["in_process"] = _stats_ms(local_times[1:])
+            ingest["ratio_to_in_process"] = ingest["median_ms"] / ingest["in_process"]["median_ms"]
             ingest["server_median_ms"] = dict(
                 zip(
                     ("receive", "reduce", "commit"),
@@ -245,6 +263,7 @@ def bench_http(
 
         concurrent_s = at_once(clients, post_all)
     finally:
+        local.close()
         server.stop(timeout_s=60)
     return {
         "voxel_size_m": voxel_size_m,
@@ -284,6 +303,13 @@ def format_http(row: dict) -> str:
     lines.append(
         f"| of which in the server: receive, reduce, commit | {server['receive']:.2f}, "
         f"{server['reduce']:.2f}, {server['commit']:.2f} | | median of each |"
+    )
+    lines.append(
+        latency_row(
+            "the same frame ingested durably in-process",
+            row["ingest_ack"]["in_process"],
+            f"REST takes {row['ingest_ack']['ratio_to_in_process']:.2f}x",
+        )
     )
     lines.append(
         latency_row(

@@ -219,10 +219,8 @@ class RequestTimer:
                 metrics.queried(map_id, seconds)
 
 
-async def decode_body(request: Request, what: str) -> Any:
-    """The request body as a wire tree, from msgpack or JSON (415 for other types, 413 over the
-    body limits, 400 if it does not decode), decoded in a worker thread: the event loop answers
-    other requests meanwhile."""
+async def receive_body(request: Request, what: str) -> tuple[bytes, str]:
+    """The request body and its form ("msgpack" or "json"; 415 for other types)."""
     media = request.headers.get("content-type", "").split(";")[0].strip().lower()
     if media not in MSGPACK_TYPES and media != "application/json":
         raise ServiceError(
@@ -230,15 +228,26 @@ async def decode_body(request: Request, what: str) -> Any:
             f"not {media or 'no content type'!r}",
             415,
         )
-    body = await request.body()
-    form = "msgpack" if media in MSGPACK_TYPES else "json"
+    return await request.body(), "msgpack" if media in MSGPACK_TYPES else "json"
+
+
+def decode_tree(service: MapService, body: bytes, form: str, what: str) -> Any:
+    """The body as a wire tree (413 over the body limits, 400 if it does not decode); in a worker
+    thread, never on the event loop."""
     try:
-        return await run_in_threadpool(request.app.state.service.decode_body, body, form)
+        return service.decode_body(body, form)
     except CodecError as error:
-        kind = "JSON" if media == "application/json" else "msgpack"
+        kind = "JSON" if form == "json" else "msgpack"
         raise ServiceError(
             f"the body is not a valid {kind} {what.split(' ', 1)[1]}: {error}", 400
         ) from None
+
+
+async def decode_body(request: Request, what: str) -> Any:
+    """The request body as a wire tree (`receive_body`, then `decode_tree` in a worker thread: the
+    event loop answers other requests meanwhile)."""
+    body, form = await receive_body(request, what)
+    return await run_in_threadpool(decode_tree, request.app.state.service, body, form, what)
 
 
 class JsonOffTheLoop(APIRoute):
@@ -450,13 +459,21 @@ async def post_observation(
     """Ingest a frame or voxel observation; answers with its seq once it is durable. Retrying
     with the same (agent_id, agent_seq) is harmless: the answer says duplicate."""
     received = time.perf_counter()
-    tree = await decode_body(request, "an observation")
-    if caller is not None and caller.agent is not None:
-        agent_id = tree.get("agent_id") if isinstance(tree, dict) else None
-        request.app.state.authority.check_agent(caller, agent_id)
+    body, form = await receive_body(request, "an observation")
+    authority = request.app.state.authority
+
+    def decode_and_ingest():
+        # One hop to a worker thread for both: a 1.5 MB frame's request handed its tree back to
+        # the event loop and out to a worker again, twice the waits for a thread and the loop.
+        tree = decode_tree(service, body, form, "an observation")
+        if caller is not None and caller.agent is not None:
+            agent_id = tree.get("agent_id") if isinstance(tree, dict) else None
+            authority.check_agent(caller, agent_id)
+        started = time.perf_counter()
+        return started, *service.ingest(map_id, tree)
+
     metrics: Metrics = request.app.state.metrics
-    started = time.perf_counter()
-    ack, timing = await run_in_threadpool(service.ingest, map_id, tree)
+    started, ack, timing = await run_in_threadpool(decode_and_ingest)
     metrics.observed(map_id, time.perf_counter() - started, ack.duplicate)
     response = answer(request, ack)
     # Where the time went, for the browser's and the bench's eyes (W3C Server-Timing).
