@@ -13,6 +13,7 @@ and readers hold the same lock (docs/ARCHITECTURE.md "Concurrency").
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -46,7 +47,13 @@ from tcsm.server.map_types import (
     VoxelRows,
     VoxelState,
 )
-from tcsm.server.reduction import FAST_STEPS, NO_STRUCTURE, KeyBands, edge_free_labels
+from tcsm.server.reduction import (
+    FAST_STEPS,
+    NO_STRUCTURE,
+    Beside,
+    KeyBands,
+    edge_free_labels,
+)
 
 MAX_SEQ = 2**32 - 1  # last-seen seqs are stored as uint32 per voxel
 MAX_HASH_LOAD = 0.7
@@ -243,6 +250,12 @@ class SemanticMap:
             # the kernel reads them flat; computed while the helper thread computes the first keys
             labels = edge_free_labels(f, settings.depth_edge_ratio)
             confidences = np.ascontiguousarray(f.confidences)
+            if settings.free_space == "decay":
+                # computed by the helper once the keys are done, while this thread updates
+                structure_ids = structure_ids_array(structure_class_ids)
+                images = Beside(
+                    functools.partial(FAST_STEPS.free_space_images, f, labels, structure_ids)
+                )
 
             def run(start, v_limit, b_limit, o_limit):
                 # the arguments gathered once per call (the pools change only between calls)
@@ -286,8 +299,7 @@ class SemanticMap:
             def free_space():
                 if settings.free_space != "decay":
                     return None
-                structure_ids = structure_ids_array(structure_class_ids)
-                free_mm, structure = FAST_STEPS.free_space_images(f, labels, structure_ids)
+                free_mm, structure = images.result()
                 ids = None if structure is None else structure_ids
                 return free_mm, f.intrinsics, f.T_W_S, structure, ids
         elif isinstance(observation, VoxelObservation):

@@ -223,6 +223,45 @@ class KeyBands:
             raise self._error
 
 
+class Beside:
+    """`fn()`, computed in the key helper thread once it is free (while the caller's thread runs
+    the pixel pass) or by the caller of `result()` if the helper has not started it, so the caller
+    never waits for work queued behind another frame's keys. A `decay` frame's free-space image
+    (1.3 ms of its 2 ms over `off` at 640 x 480) is computed so, beside the update (issue 36)."""
+
+    def __init__(self, fn) -> None:
+        self._fn = fn
+        self._lock = threading.Lock()
+        self._started = False
+        self._done = threading.Event()
+        self._value = None
+        self._error: BaseException | None = None
+        _key_helper().put(self)
+
+    def compute_rest(self) -> None:
+        """In the helper thread (the name its queue calls)."""
+        self._run()
+
+    def _run(self) -> None:
+        with self._lock:
+            if self._started:
+                return
+            self._started = True
+        try:
+            self._value = self._fn()
+        except BaseException as error:  # noqa: BLE001 - raised in the caller's thread by `result`
+            self._error = error
+        finally:
+            self._done.set()
+
+    def result(self):
+        self._run()  # here, if the helper has not started it
+        self._done.wait()
+        if self._error is not None:
+            raise self._error
+        return self._value
+
+
 _key_jobs: queue.SimpleQueue | None = None
 _key_jobs_lock = threading.Lock()
 

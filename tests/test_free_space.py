@@ -5,6 +5,7 @@ exactly the paper's update."""
 from __future__ import annotations
 
 import hashlib
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -573,3 +574,32 @@ def test_decay_forgets_next_to_nothing_of_a_real_static_room(name):
             semantic_map.integrate(frame)
     kept, all_ = maps["decay"].n_voxels, maps["off"].n_voxels
     assert all_ > 9000 and 1 - kept / all_ <= most, (kept, all_)
+
+
+def test_work_beside_the_update_is_done_by_the_caller_when_the_helper_is_busy():
+    # A decay frame's free-space image is computed by the key helper while the caller updates,
+    # or by the caller itself when the helper has not started it: never waited for behind
+    # another frame's work, and its errors are the caller's.
+    release = threading.Event()
+    started = threading.Event()
+
+    def hold_the_helper():
+        started.set()
+        release.wait(10)
+        return threading.current_thread().name
+
+    held = reduction.Beside(hold_the_helper)
+    assert started.wait(10)
+    try:
+        queued = reduction.Beside(lambda: threading.current_thread())
+        assert queued.result() is threading.current_thread()
+
+        def fails():
+            raise ValueError("no image")
+
+        with pytest.raises(ValueError, match="no image"):
+            reduction.Beside(fails).result()
+    finally:
+        release.set()
+    assert held.result() == "tcsm-keys"  # the helper computed the first, and is free again
+    assert reduction.Beside(lambda: 7).result() == 7
