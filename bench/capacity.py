@@ -12,7 +12,9 @@ is acknowledged (nothing refused, nothing lost) and the 99th percentile of the l
 `P99_LIMIT_S`. The search doubles the rate from `start_rate_hz` until one does not hold (or
 `max_rate_hz`), then bisects `refine` times; the capacity is the highest rate that held. Each
 trial checkpoints the map halfway through, as a fleet's server does every 500 observations or
-30 s: a checkpoint rewrites every block changed since the last, and the ingests meanwhile wait.
+30 s: a checkpoint rewrites every block changed since the last. The agents stand for robots on
+machines of their own, so this process's garbage collector is held off during a trial: one full
+collection (110 ms) would stall them all at once and count as the server's latency.
 
 Per trial, besides the rate and the latencies: the cores the server used (its CPU seconds over the
 trial's wall seconds) and the cores the agents used (this process), and, from two scrapes of

@@ -776,12 +776,14 @@ def create_app(settings: ServerSettings | None = None) -> FastAPI:
         # Python's full collection walks every object it tracks, holding the GIL: the modules,
         # numba's and pydantic's objects came to 120 ms, every request stalled meanwhile (a
         # fleet's p99; issue 36). What exists now lives as long as the server: freezing it leaves
-        # a full collection only the objects made since.
+        # a full collection only the objects made since. Unfrozen when the app stops, so that a
+        # process which runs several apps in turn (the tests) can still collect the ones gone.
         gc.collect()
         gc.freeze()
         try:
             yield
         finally:
+            gc.unfreeze()
             if bus is not None:
                 bus.close()
             store.close()  # checkpoints every map
