@@ -269,24 +269,7 @@ class SemanticMap:
                     settings.max_classes,
                     next_seq,
                 )
-                map_arguments = (
-                    self._voxels,
-                    self._vkeys,
-                    self._ocls,
-                    self._oconf,
-                    self._owner,
-                    self._block_keys,
-                    self._block_bits,
-                    self._v_table,
-                    self._b_table,
-                    self._recent_keys,
-                    self._recent_rows,
-                    self._state,
-                    self._touched,
-                    v_limit,
-                    b_limit,
-                    o_limit,
-                )
+                map_arguments = self._update_arguments(v_limit, b_limit, o_limit)
                 integrate_pixels, until = update.integrate_pixels, bands.until
                 while start < work:  # band by band, as their keys are ready
                     status, start = integrate_pixels(
@@ -319,22 +302,7 @@ class SemanticMap:
                     settings.gamma,
                     settings.max_classes,
                     start,
-                    self._voxels,
-                    self._vkeys,
-                    self._ocls,
-                    self._oconf,
-                    self._owner,
-                    self._block_keys,
-                    self._block_bits,
-                    self._v_table,
-                    self._b_table,
-                    self._recent_keys,
-                    self._recent_rows,
-                    self._state,
-                    self._touched,
-                    v_limit,
-                    b_limit,
-                    o_limit,
+                    *self._update_arguments(v_limit, b_limit, o_limit),
                 )
 
             def free_space():
@@ -388,6 +356,29 @@ class SemanticMap:
             out_of_range=int(self._state[pools.S_OUT_OF_RANGE]) - out_of_range_before,
             voxels_seen_through=seen_through,
             voxels_removed=removed,
+        )
+
+    def _update_arguments(self, v_limit: int, b_limit: int, o_limit: int) -> tuple:
+        """The map's pools as the update kernels take them (`integrate_pixels`, `integrate_rows`),
+        after the observation's own arguments: gathered once per call, since the pools change
+        only between calls (when they grow)."""
+        return (
+            self._voxels,
+            self._vkeys,
+            self._ocls,
+            self._oconf,
+            self._owner,
+            self._block_keys,
+            self._block_bits,
+            self._v_table,
+            self._b_table,
+            self._recent_keys,
+            self._recent_rows,
+            self._state,
+            self._touched,
+            v_limit,
+            b_limit,
+            o_limit,
         )
 
     def _clear(
