@@ -9,8 +9,9 @@ the copy and the file's fsync, and a fleet's p99 with it (issue 36; `tcsm bench 
 So the writer's connection never checkpoints the WAL (`wal_autocheckpoint=0`), and `WalFolder` does
 it from its own thread and connection: PASSIVE, which copies what no reader still needs and never
 waits for a lock, so a commit and a fold run at once (sqlite3 lets go of the GIL in both). It folds
-whenever `FOLD_BYTES` have been logged since its last fold, or at least every `FOLD_IDLE_S` while
-anything at all has been: the WAL stays a few MB, as SQLite's own default keeps it.
+whenever `FOLD_BYTES` of observations have been logged since its last fold, and at least every
+`FOLD_IDLE_S` for whatever else was written (checkpoints, log trims, labels; a fold with nothing
+to copy costs next to nothing): the WAL stays a few MB, as SQLite's own default keeps it.
 """
 
 from __future__ import annotations
@@ -45,8 +46,7 @@ class WalFolder:
     def _run(self) -> None:
         while not self._stopping.wait(POLL_S):
             behind = self.logged_bytes() - self._folded_bytes
-            idle_s = time.monotonic() - self._last_fold_s
-            if behind >= FOLD_BYTES or (behind > 0 and idle_s >= FOLD_IDLE_S):
+            if behind >= FOLD_BYTES or time.monotonic() - self._last_fold_s >= FOLD_IDLE_S:
                 self.fold()
 
     def fold(self) -> None:

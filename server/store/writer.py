@@ -150,6 +150,7 @@ class Writer:
                 except BaseException as error:  # noqa: BLE001 - handed to the caller
                     future.set_exception(error)
                 item = None
+                self._catch_up_wal()
                 continue
             # Group commit: every observation already waiting joins this transaction.
             batch, item = [item], None
