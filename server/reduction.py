@@ -28,6 +28,13 @@ from tcsm.server.kernels import free_space as free_space_kernels
 from tcsm.server.kernels import observations, pools, update
 from tcsm.server.map_types import MapSettings
 
+# `frame_groups`' hash table is used at about 4 slots per group of the thread's last frame (at
+# least GROUP_TABLE_MIN_SLOTS): a frame has a few thousand groups, and a table sized for one group
+# per pixel (2^20 slots, 8 MB with its generations) missed the caches at every lookup: the kernel
+# took 1.4x as long (issue 36). A frame with more groups than half the table is grouped again
+# with a larger one.
+GROUP_TABLE_MIN_SLOTS = 1 << 14
+
 
 class _ReduceScratch(threading.local):
     """Per-thread scratch of `reduce_frame`, reused from frame to frame (allocating it afresh cost
@@ -43,6 +50,7 @@ class _ReduceScratch(threading.local):
             self.keys = np.empty(n_pixels, dtype=np.int64)
             self.table = np.empty(size, dtype=np.int32)
             self.table_generation = np.zeros(size, dtype=np.int32)
+            self.table_slots = min(size, GROUP_TABLE_MIN_SLOTS)
             self.groups = (
                 np.empty(n_pixels, np.int64),
                 np.empty(n_pixels, np.uint16),
@@ -51,11 +59,25 @@ class _ReduceScratch(threading.local):
                 np.empty(n_pixels, np.float64),
                 np.empty(n_pixels, np.int32),
             )
+        self.next_generation()
+        return self
+
+    def next_generation(self) -> None:
+        """A new generation: every slot of the table reads as empty."""
         self.generation += 1
         if self.generation == 2**31 - 1:
             self.table_generation[:] = 0
             self.generation = 1
-        return self
+
+    def fit_table(self, groups: int) -> None:
+        """Slots for the next frame: about 4 per group of this one (grown at once, shrunk only
+        below an eighth, so frames of varying groups do not resize it each time)."""
+        slots = self.table_slots
+        while slots < 4 * groups and slots < self.table.shape[0]:
+            slots *= 2
+        while slots > GROUP_TABLE_MIN_SLOTS and 16 * groups < slots:
+            slots //= 2
+        self.table_slots = slots
 
 
 _reduce_scratch = _ReduceScratch()
@@ -314,19 +336,28 @@ def _reduce_rows(
             f"frame reaches outside the map's range of +-{KEY_OFFSET * voxel_size_m:.0f} m"
         )
     labels = edge_free_labels(frame, depth_edge_ratio, rows, out=labels_out)
-    count = observations.frame_groups(
-        keys,
-        width,
-        labels,
-        np.ascontiguousarray(frame.confidences[rows]),
-        frame.confidence_scale,
-        gamma,
-        rule,
-        scratch.generation,
-        scratch.table,
-        scratch.table_generation,
-        *scratch.groups,
-    )
+    confidences = np.ascontiguousarray(frame.confidences[rows])
+    while True:
+        slots = scratch.table_slots
+        count = observations.frame_groups(
+            keys,
+            width,
+            labels,
+            confidences,
+            frame.confidence_scale,
+            gamma,
+            rule,
+            scratch.generation,
+            scratch.table[:slots],
+            scratch.table_generation[:slots],
+            *scratch.groups,
+        )
+        if count >= 0:
+            break
+        # more groups than half the table: again with one 4 times larger
+        scratch.next_generation()
+        scratch.table_slots = min(4 * slots, scratch.table.shape[0])
+    scratch.fit_table(count)
     return tuple(a[:count].copy() if copy else a[:count] for a in scratch.groups[:5])
 
 

@@ -475,6 +475,47 @@ def test_reduce_frame_equals_the_schemas_voxel_observation(
         assert np.allclose(a, b, rtol=0, atol=1e-12)
 
 
+def test_a_frame_with_more_groups_than_the_group_table_holds_is_grouped_again_with_a_larger_one():
+    # `frame_groups`' hash table is sized to the groups of the thread's last frame. A real Kinect
+    # frame with a random class of 64 per pixel has many times more groups than the frame before
+    # it (the same frame, its classes by 0.4 m cube): its reduction must still be numpy's, and the
+    # frame after it too (the table shrinks again).
+    from dataclasses import replace
+
+    from tcsm.bench.peers import real_frames
+    from tcsm.server.kernels import observations
+
+    frame = real_frames()[0]
+    rng = np.random.default_rng(0)
+    many = replace(frame, labels=rng.integers(0, 64, frame.labels.shape).astype(np.uint16))
+    map_settings = MapSettings(voxel_size_m=0.05, free_space="off")
+    for _ in range(3):  # the table fitted to this frame's groups
+        reduce_frame(frame, map_settings)
+    slots = reduction._reduce_scratch.table_slots
+    for observation in (many, frame):
+        got = reduce_frame(observation, map_settings)
+        expected = VoxelObservation.from_frame(
+            observation, 0.05, depth_edge_ratio=map_settings.depth_edge_ratio
+        )
+        for a, b in zip(_rows(got), _rows(expected), strict=True):
+            assert np.array_equal(a, b) if a.dtype.kind in "iu" else np.allclose(a, b, atol=1e-12)
+        if observation is many:
+            assert len(got) > 2 * slots  # each half had more groups than half the table
+            assert reduction._reduce_scratch.table_slots > slots
+    # the kernel's own contract: -1, not a probe that never ends, when the table would fill
+    keys = np.arange(64, dtype=np.int64)
+    scratch = (np.empty(64, np.int64), np.empty(64, np.uint16), np.empty(64, np.uint32))
+    scratch += (np.empty(64), np.empty(64), np.empty(64, np.int32))
+    labels = np.zeros((1, 64), np.uint16)
+    confidences = np.ones((1, 64), np.float32)
+    table, generations = np.empty(64, np.int32), np.zeros(64, np.int32)
+    arguments = (keys, 64, labels, confidences, 1.0, 0.2, 0, 1)
+    assert observations.frame_groups(*arguments, table[:32], generations[:32], *scratch) == -1
+    assert observations.frame_groups(*arguments, table, generations, *scratch) == -1  # 64 > 32
+    table, generations = np.empty(128, np.int32), np.zeros(128, np.int32)
+    assert observations.frame_groups(*arguments, table, generations, *scratch) == 64
+
+
 def test_a_voxel_query_over_max_voxels_is_refused_before_its_cloud_is_built():
     import tracemalloc
 

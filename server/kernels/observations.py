@@ -46,8 +46,9 @@ def frame_groups(
     confidence and rest = sum over the later pixels of gamma (1-gamma)^(n-i) c_i, accumulated as
     rest <- (1-gamma) rest + gamma c. For `replace`, a voxel's labelled pixels form one group that
     keeps the last pixel's class and confidence. Writes the groups into the `group_*` scratch
-    arrays and returns their number. The hash `table` (a power of two >= 2 * pixels) is valid
-    where `table_generation` equals `generation`, so it needs no clearing between frames.
+    arrays and returns their number, or -1 when the groups would fill more than half of the hash
+    `table` (a power of two; one of 2 * pixels or more never fills). The table is valid where
+    `table_generation` equals `generation`, so it needs no clearing between frames.
     """
     flat_labels = labels.reshape(-1)
     flat_confidences = confidences.reshape(-1)
@@ -92,6 +93,8 @@ def frame_groups(
                     break
                 h = (h + 1) & mask
             if g < 0:
+                if 2 * (count + 1) > mask + 1:
+                    return -1  # the caller sizes the table to the frame's groups and calls again
                 table[h] = count  # the group is created below
                 table_generation[h] = generation
         last_key = key
