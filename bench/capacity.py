@@ -64,6 +64,7 @@ class Trial:
     server_cores: float = 0.0
     agent_cores: float = 0.0
     stages_ms: dict[str, float] = field(default_factory=dict)
+    observations_per_commit: float = 0.0  # the writer's group commit: a batch's observations
     gave_up: bool = False
 
     @property
@@ -97,6 +98,7 @@ class Trial:
             "server_cores": self.server_cores,
             "agent_cores": self.agent_cores,
             "stages_ms": self.stages_ms,
+            "observations_per_commit": self.observations_per_commit,
             "gave_up": self.gave_up,
             "holds": self.holds,
         }
@@ -111,7 +113,11 @@ def _stage_counters(text: str) -> dict[str, float]:
         re.M,
     ):
         found[f"{'writer_' if name.startswith('tcsm_writer') else ''}{stage}"] = float(value)
-    for name in ("tcsm_ingests_total", "tcsm_writer_observations_total"):
+    for name in (
+        "tcsm_ingests_total",
+        "tcsm_writer_observations_total",
+        "tcsm_writer_commits_total",
+    ):
         match = re.search(rf"^{name} (\S+)$", text, re.M)
         found[name] = float(match.group(1)) if match else 0.0
     return found
@@ -279,7 +285,11 @@ def _trial(
     trial.seconds = min(seconds, wall)
     trial.server_cores = (sum(server_process.cpu_times()[:2]) - server_cpu) / wall
     trial.agent_cores = (sum(own_process.cpu_times()[:2]) - own_cpu) / wall
-    trial.stages_ms = _stages_ms(before, _stage_counters(metrics()))
+    after = _stage_counters(metrics())
+    trial.stages_ms = _stages_ms(before, after)
+    commits = after["tcsm_writer_commits_total"] - before["tcsm_writer_commits_total"]
+    logged = after["tcsm_writer_observations_total"] - before["tcsm_writer_observations_total"]
+    trial.observations_per_commit = logged / commits if commits > 0 else 0.0
     return trial
 
 
@@ -414,14 +424,14 @@ def format_capacity(result: dict) -> str:
         f"{result['p99_limit_ms']:.0f} ms and nothing lost ({result['trial_s']:.0f} s trials).",
         "",
         "| transport | observation | agents | capacity obs/s | p50 / p99 ms | server cores "
-        "| agent cores | reduce | queue | log | commit | apply ms |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| agent cores | reduce | queue | log | commit | apply ms | obs / commit |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for c in result["configurations"]:
         best = c["at_capacity"]
         if best is None:
             lines.append(
-                f"| {c['transport']} | {c['kind']} | {c['agents']} | none held | | | | | | | | |"
+                f"| {c['transport']} | {c['kind']} | {c['agents']} | none held | | | | | | | | | |"
             )
             continue
         stages = best["stages_ms"]
@@ -430,6 +440,6 @@ def format_capacity(result: dict) -> str:
             f"| {best['p50_ms']:.1f} / {best['p99_ms']:.1f} | {best['server_cores']:.2f} "
             f"| {best['agent_cores']:.2f} | "
             + " | ".join(f"{stages.get(s, 0.0):.2f}" for s in STAGES)
-            + " |"
+            + f" | {best.get('observations_per_commit', 0.0):.2f} |"
         )
     return "\n".join(lines)

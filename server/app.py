@@ -713,7 +713,8 @@ def metrics(request: Request, caller: CallerDep):
     scrapes apart, their differences give each stage's mean): `tcsm_ingest_stage_seconds_total`
     (stage `reduce`: decoding, validating, reducing; `wait`: for the writer), `tcsm_ingests_total`,
     `tcsm_writer_seconds_total` (stage `log`, `commit`: the fsync, `apply`),
-    `tcsm_writer_observations_total`."""
+    `tcsm_writer_observations_total`, `tcsm_writer_commits_total` (their ratio: observations per
+    group commit)."""
     request.app.state.authority.check(caller, "read")
     metrics: Metrics = request.app.state.metrics
     return Response(

@@ -125,7 +125,12 @@ class _StageCollector:
             "tcsm_writer_observations", "observations the writer logged"
         )
         observations.add_metric([], logged)
-        yield from (service, count, writer, observations)
+        commits = CounterMetricFamily(
+            "tcsm_writer_commits",
+            "the writer's ingest transactions (group commit: a batch's observations share one)",
+        )
+        commits.add_metric([], self.store.commits)
+        yield from (service, count, writer, observations, commits)
 
 
 class _Covered:

@@ -325,6 +325,8 @@ def test_bench_fleet_capacity_finds_the_rate_that_holds_and_splits_the_time_by_s
         assert set(STAGES) <= set(stages) and stages["reduce"] > 0 and stages["commit"] > 0
         assert stages["wait"] >= stages["log"] + stages["commit"] + stages["apply"] - 1e-6
         assert best["server_cores"] > 0
+        # a commit holds the observations waiting for it: at most one per agent (each waits)
+        assert 1.0 <= best["observations_per_commit"] <= c["agents"]
     held = [c for c in configurations.values() if c["at_capacity"] is not None]
     assert len(held) >= len(configurations) // 2, format_capacity(row)
     # a frame is reduced on the server, a voxel observation was reduced on the robot

@@ -428,6 +428,7 @@ def test_health_docs_and_metrics(http):
     after = stage_series(http)
     spent = {name: after[name] - before.get(name, 0.0) for name in after}
     assert spent["tcsm_ingests_total"] == 1 and spent["tcsm_writer_observations_total"] == 1
+    assert spent["tcsm_writer_commits_total"] == 1
     reduce_s = spent['tcsm_ingest_stage_seconds_total{stage="reduce"}']
     wait_s = spent['tcsm_ingest_stage_seconds_total{stage="wait"}']
     writer_s = [
