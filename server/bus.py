@@ -63,8 +63,11 @@ from tcsm.server.settings import ServerSettings, is_loopback_host
 log = logging.getLogger("tcsm.bus")
 DEFAULT_ENDPOINT = DEFAULT_SERVER_ENDPOINT
 WORKERS = 4  # answer queries
-# take observations and poses (puts and acknowledged ingests), apart from queries
-INGEST_WORKERS = 2
+# take observations and poses (puts and acknowledged ingests), apart from queries. A worker holds
+# an acknowledged frame from its reduction (4 ms, without the GIL) to its commit (5-8 ms waiting for
+# the writer): with 2, 16 agents posting frames at 80-96 obs/s held in 4 of 10 trials, with 4 in 9
+# of 10, with 8 in 2 of 4 at 96 (issue 36; REST's frames have the thread pool's 40).
+INGEST_WORKERS = 4
 MAX_PENDING_SAMPLES = 256  # best-effort observations waiting beyond this are dropped (and counted)
 JSON = zenoh.Encoding.APPLICATION_JSON
 MSGPACK = zenoh.Encoding("application/msgpack")
