@@ -29,7 +29,9 @@ status>, "detail": <the REST message>}`.
 Deltas: after the writer applies observations, a publisher thread sends, per map, the voxels changed
 since its last delta (`voxels(since_seq=last)` with the seq, read together under the map's lock)
 with `seq_from..seq_to`. While one delta is being sent, later changes wait and go out together in
-the next: under load deltas coalesce instead of queueing without bound."""
+the next: under load deltas coalesce instead of queueing without bound. With no subscriber to a
+map's deltas (zenoh's matching status) nothing is computed, and the first delta a subscriber gets
+covers every change since the last one sent."""
 
 from __future__ import annotations
 
@@ -545,6 +547,18 @@ class Bus:
 
     def _publish_delta(self, map_id: str) -> None:
         last = self._published.setdefault(map_id, 0)
+        publisher = self._publishers.get(map_id)
+        if publisher is None:
+            publisher = self.session.declare_publisher(
+                keys.delta(map_id),
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            self._publishers[map_id] = publisher
+        if not publisher.matching_status.matching:
+            # No one listens: the delta would cost a scan of the map under its lock (the writer
+            # waiting) and a signature, for nobody (9% of a fleet's server time, issue 36).
+            return
 
         def changed(semantic_map):
             if semantic_map.seq == last:
@@ -564,14 +578,6 @@ class Bus:
         seq, cloud, removed, seq_from = self.service.store.read(map_id, changed)
         if cloud is None:
             return
-        publisher = self._publishers.get(map_id)
-        if publisher is None:
-            publisher = self.session.declare_publisher(
-                keys.delta(map_id),
-                congestion_control=zenoh.CongestionControl.BLOCK,
-                reliability=zenoh.Reliability.RELIABLE,
-            )
-            self._publishers[map_id] = publisher
         payload = packb(
             {
                 "map_id": map_id,

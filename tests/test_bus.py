@@ -19,7 +19,7 @@ from server_process import ServerProcess, free_port, wait_until
 
 from tcsm.client import MapClient, MapReplica, NoReplyError, NoServerError, TcsmError
 from tcsm.schemas import keys
-from tcsm.schemas.codec import dumps_json, packb
+from tcsm.schemas.codec import dumps_json, packb, unpackb
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.schemas.zenoh_config import zenoh_config
 
@@ -200,6 +200,26 @@ def test_a_replica_follows_200_observations_through_a_pause(clients, bus_server)
         assert np.array_equal(mine["index"][mine_order], theirs["index"][order])
         assert np.array_equal(mine["label"][mine_order], theirs["label"][order])
         assert np.array_equal(mine["confidence"][mine_order], theirs["confidence"][order])
+
+
+def test_no_delta_is_made_for_nobody_and_a_late_subscriber_gets_all_it_missed(clients, bus_server):
+    # With no subscriber to a map's deltas the server computes none (a scan of the map under its
+    # lock, a signature). A subscriber that comes later gets, without waiting for another
+    # observation, one delta from the last one sent: here none was, so from seq 1.
+    http, bus = clients
+    make_map(http, "unheard")
+    for i in range(3):
+        bus.post_frame("unheard", store_child.stream_frame(i))
+    time.sleep(1.5)  # the publisher has seen the three changes (it looks at least every second)
+    deltas = []
+    with zenoh.open(zenoh_config("client", connect=[bus_server.endpoint])) as listener:
+        listener.declare_subscriber(
+            keys.delta("unheard"), lambda sample: deltas.append(unpackb(sample.payload.to_bytes()))
+        )
+        wait_until(lambda: deltas, 20, "the delta of what came before the subscriber")
+    first = deltas[0]
+    assert (first["seq_from"], first["seq_to"]) == (1, 3)
+    assert first["count"] == http.stats("unheard").voxels
 
 
 def test_best_effort_puts_are_ingested_and_bad_payloads_never_stop_the_bus(clients, bus_server):
