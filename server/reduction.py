@@ -70,8 +70,9 @@ class _ReduceScratch(threading.local):
             self.generation = 1
 
     def fit_table(self, groups: int) -> None:
-        """Slots for the next frame: about 4 per group of this one (grown at once, shrunk only
-        below an eighth, so frames of varying groups do not resize it each time)."""
+        """Slots for the next frame: about 4 per group of this one (grown at once, halved only
+        while its groups would fill under a sixteenth, so frames of varying groups do not resize
+        it each time)."""
         slots = self.table_slots
         while slots < 4 * groups and slots < self.table.shape[0]:
             slots *= 2
