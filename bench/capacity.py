@@ -23,6 +23,13 @@ path: `reduce` (decoding, validating and reducing the payload), the writer's `lo
 (the fsync) and `apply`, and the `queue` (waiting for the writer, less its stages; group commit
 makes a batch's observations wait for each other). The rest of an acknowledgement's latency is
 the transport (HTTP or zenoh, the body's bytes, the hand-offs between threads).
+
+The disk is measured too, since an acknowledgement waits for its commit's fsync: before the
+trials, `disk_fsync_tail` times fdatasync after appends the size of a voxel observation's log
+bytes in the store's folder, and each trial counts the ingest commits slower than the p99 limit
+(`tcsm_writer_commit_seconds`). A commit past the limit fails its trial whatever the server
+does; the table shows, for the lowest rate that failed, its p99 and that count, so a failure
+the disk made is told from one the server made.
 """
 
 from __future__ import annotations
@@ -49,6 +56,7 @@ KINDS = ("frame", "voxels")
 DISTINCT_FRAMES = 12  # the agents cycle through these (rendered once)
 ZENOH_SESSIONS = 4  # the agents over zenoh share this many sessions (a process holds few)
 STAGES = ("reduce", "queue", "log", "commit", "apply")
+DISK_PROBE_APPENDS = 200  # 5 s at 40 a second
 
 
 @dataclass
@@ -65,6 +73,9 @@ class Trial:
     agent_cores: float = 0.0
     stages_ms: dict[str, float] = field(default_factory=dict)
     observations_per_commit: float = 0.0  # the writer's group commit: a batch's observations
+    # ingest commits (their fsync) slower than P99_LIMIT_S: each holds its acknowledgements past
+    # the limit by itself, whatever the server does (the disk's, not the server's, stall)
+    slow_commits: int = 0
     gave_up: bool = False
 
     @property
@@ -99,6 +110,7 @@ class Trial:
             "agent_cores": self.agent_cores,
             "stages_ms": self.stages_ms,
             "observations_per_commit": self.observations_per_commit,
+            "slow_commits": self.slow_commits,
             "gave_up": self.gave_up,
             "holds": self.holds,
         }
@@ -120,6 +132,12 @@ def _stage_counters(text: str) -> dict[str, float]:
     ):
         match = re.search(rf"^{name} (\S+)$", text, re.M)
         found[name] = float(match.group(1)) if match else 0.0
+    limit = re.search(
+        rf'^tcsm_writer_commit_seconds_bucket\{{le="{P99_LIMIT_S!r}"\}} (\S+)$', text, re.M
+    )
+    count = re.search(r"^tcsm_writer_commit_seconds_count (\S+)$", text, re.M)
+    found["commits_within_limit"] = float(limit.group(1)) if limit else 0.0
+    found["commits_timed"] = float(count.group(1)) if count else 0.0
     return found
 
 
@@ -290,7 +308,50 @@ def _trial(
     commits = after["tcsm_writer_commits_total"] - before["tcsm_writer_commits_total"]
     logged = after["tcsm_writer_observations_total"] - before["tcsm_writer_observations_total"]
     trial.observations_per_commit = logged / commits if commits > 0 else 0.0
+    trial.slow_commits = round(
+        (after["commits_timed"] - before["commits_timed"])
+        - (after["commits_within_limit"] - before["commits_within_limit"])
+    )
     return trial
+
+
+def disk_fsync_tail(
+    directory: Path, *, appends: int = DISK_PROBE_APPENDS, rate_hz: float = 40.0
+) -> dict:
+    """The disk under the store, as the writer meets it: `appends` appends of a voxel
+    observation's log bytes (128 KiB) to a file in `directory`, each followed by fdatasync (what a
+    commit in synchronous=FULL waits for), `rate_hz` a second; the fdatasync latencies' p50, p99
+    and max in ms and how many exceeded the p99 limit. A disk whose fsync stalls past the limit
+    now and then fails every rate: the stalled commits' acknowledgements are late whatever the
+    server does."""
+    import os
+
+    path = Path(directory) / "disk-probe.bin"
+    block = os.urandom(128 * 1024)
+    latencies = []
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+    try:
+        for k in range(appends):
+            os.write(fd, block)
+            start = time.perf_counter()
+            os.fdatasync(fd)
+            latencies.append(time.perf_counter() - start)
+            if k % 64 == 63:  # a WAL's size, not a growing file
+                os.ftruncate(fd, 0)
+                os.lseek(fd, 0, os.SEEK_SET)
+            time.sleep(max(0.0, 1.0 / rate_hz - latencies[-1]))
+    finally:
+        os.close(fd)
+        path.unlink(missing_ok=True)
+    ms = np.asarray(latencies) * 1e3
+    return {
+        "appends": appends,
+        "append_bytes": len(block),
+        "fdatasync_p50_ms": float(np.percentile(ms, 50)),
+        "fdatasync_p99_ms": float(np.percentile(ms, 99)),
+        "fdatasync_max_ms": float(ms.max()),
+        "over_limit": int((ms > P99_LIMIT_S * 1e3).sum()),
+    }
 
 
 def _search(run, start_rate_hz: float, max_rate_hz: float, refine: int) -> list[Trial]:
@@ -325,6 +386,7 @@ def run_capacity(
     start_rate_hz: float = 4.0,
     max_rate_hz: float = 1024.0,
     refine: int = 2,
+    disk_probe_appends: int = DISK_PROBE_APPENDS,
     progress: bool = False,
 ) -> dict:
     """The capacity of every (transport, kind, N): its trials and the highest rate that held."""
@@ -337,6 +399,7 @@ def run_capacity(
     from tcsm.server.map_types import MapSettings
     from tcsm.server.reduction import reduce_frame
 
+    disk = disk_fsync_tail(directory, appends=disk_probe_appends)
     stream = frame_stream(house)
     frames = [next(stream) for _ in range(DISTINCT_FRAMES)]
     settings = MapSettings(voxel_size_m=0.05)
@@ -413,6 +476,7 @@ def run_capacity(
     return {
         "p99_limit_ms": P99_LIMIT_S * 1e3,
         "trial_s": trial_s,
+        "disk": disk,
         "configurations": results,
     }
 
@@ -424,14 +488,33 @@ def format_capacity(result: dict) -> str:
         f"{result['p99_limit_ms']:.0f} ms and nothing lost ({result['trial_s']:.0f} s trials).",
         "",
         "| transport | observation | agents | capacity obs/s | p50 / p99 ms | server cores "
-        "| agent cores | reduce | queue | log | commit | apply ms | obs / commit |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| agent cores | reduce | queue | log | commit | apply ms | obs / commit "
+        "| lowest rate failed: p99 ms, commits > limit |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
+    disk = result.get("disk")
+    if disk:
+        lines[1:1] = [
+            f"The store's disk: fdatasync after a {disk['append_bytes'] // 1024} KiB append, "
+            f"p50 {disk['fdatasync_p50_ms']:.1f} ms, p99 {disk['fdatasync_p99_ms']:.1f}, max "
+            f"{disk['fdatasync_max_ms']:.0f}; {disk['over_limit']} of {disk['appends']} over "
+            f"{result['p99_limit_ms']:.0f} ms (each such commit fails a trial by itself).",
+            "",
+        ]
     for c in result["configurations"]:
+        failed = [t for t in c["trials"] if not t["holds"]]
+        lowest = min(failed, key=lambda t: t["rate_hz"]) if failed else None
+        why = (
+            f"{lowest['rate_hz']:.0f} obs/s: {lowest['p99_ms']:.0f} ms, "
+            f"{lowest.get('slow_commits', 0)}"
+            if lowest
+            else ""
+        )
         best = c["at_capacity"]
         if best is None:
             lines.append(
-                f"| {c['transport']} | {c['kind']} | {c['agents']} | none held | | | | | | | | | |"
+                f"| {c['transport']} | {c['kind']} | {c['agents']} | none held "
+                f"| | | | | | | | | | {why} |"
             )
             continue
         stages = best["stages_ms"]
@@ -440,6 +523,6 @@ def format_capacity(result: dict) -> str:
             f"| {best['p50_ms']:.1f} / {best['p99_ms']:.1f} | {best['server_cores']:.2f} "
             f"| {best['agent_cores']:.2f} | "
             + " | ".join(f"{stages.get(s, 0.0):.2f}" for s in STAGES)
-            + f" | {best.get('observations_per_commit', 0.0):.2f} |"
+            + f" | {best.get('observations_per_commit', 0.0):.2f} | {why} |"
         )
     return "\n".join(lines)

@@ -714,7 +714,8 @@ def metrics(request: Request, caller: CallerDep):
     (stage `reduce`: decoding, validating, reducing; `wait`: for the writer), `tcsm_ingests_total`,
     `tcsm_writer_seconds_total` (stage `log`, `commit`: the fsync, `apply`),
     `tcsm_writer_observations_total`, `tcsm_writer_commits_total` (their ratio: observations per
-    group commit)."""
+    group commit), `tcsm_writer_commit_seconds` (a histogram of the ingest commits' durations:
+    every acknowledgement waits for one, so a disk whose fsync stalls shows in its top buckets)."""
     request.app.state.authority.check(caller, "read")
     metrics: Metrics = request.app.state.metrics
     return Response(

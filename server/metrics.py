@@ -9,7 +9,12 @@ from collections.abc import Callable
 
 import numpy as np
 from prometheus_client import CollectorRegistry, Counter, Histogram, generate_latest
-from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.core import (
+    CounterMetricFamily,
+    GaugeMetricFamily,
+    HistogramMetricFamily,
+    Metric,
+)
 
 from tcsm.server.store import Store
 
@@ -130,7 +135,20 @@ class _StageCollector:
             "the writer's ingest transactions (group commit: a batch's observations share one)",
         )
         commits.add_metric([], self.store.commits)
-        yield from (service, count, writer, observations, commits)
+        bounds, counts = self.store.commit_durations()
+        cumulative = np.cumsum(counts).tolist()
+        durations = HistogramMetricFamily(
+            "tcsm_writer_commit_seconds",
+            "how long the writer's ingest commits took (the fsync): every acknowledgement waits "
+            "for one, so a disk that stalls now and then shows in the top buckets",
+        )
+        durations.add_metric(
+            [],
+            [(repr(b), c) for b, c in zip(bounds, cumulative, strict=False)]
+            + [("+Inf", cumulative[-1])],
+            sum_value=writer_seconds["commit"],
+        )
+        yield from (service, count, writer, observations, commits, durations)
 
 
 class _Covered:

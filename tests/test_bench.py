@@ -300,8 +300,20 @@ def test_bench_fleet_capacity_finds_the_rate_that_holds_and_splits_the_time_by_s
 
     # Tiny and bounded: 1 and 2 agents, 1 s trials from 2 obs/s, doubling to at most 8.
     row = run_capacity(
-        house, tmp_path, agents=(1, 2), trial_s=1.0, start_rate_hz=2, max_rate_hz=8, refine=1
+        house,
+        tmp_path,
+        agents=(1, 2),
+        trial_s=1.0,
+        start_rate_hz=2,
+        max_rate_hz=8,
+        refine=1,
+        disk_probe_appends=20,
     )
+    disk = row["disk"]
+    assert disk["appends"] == 20 and 0 <= disk["over_limit"] <= 20
+    assert 0 < disk["fdatasync_p50_ms"] <= disk["fdatasync_p99_ms"] <= disk["fdatasync_max_ms"]
+    assert disk["over_limit"] == 0 or disk["fdatasync_max_ms"] > 100
+    assert not list(tmp_path.glob("disk-probe*"))  # the probe's file is gone
     configurations = {(c["transport"], c["kind"], c["agents"]): c for c in row["configurations"]}
     assert set(configurations) == {
         (t, k, n) for t in ("rest", "zenoh") for k in ("frame", "voxels") for n in (1, 2)
@@ -316,6 +328,8 @@ def test_bench_fleet_capacity_finds_the_rate_that_holds_and_splits_the_time_by_s
                 and not trial["gave_up"]
             )
             assert trial["holds"] == expected
+            # commits slower than the limit: at most the trial's commits (one per observation)
+            assert 0 <= trial["slow_commits"] <= trial["sent"] + 1
         best = c["at_capacity"]
         if best is None:
             continue  # a loaded CI machine may hold no rate; the others still say why
@@ -336,4 +350,8 @@ def test_bench_fleet_capacity_finds_the_rate_that_holds_and_splits_the_time_by_s
             frame["at_capacity"]["stages_ms"]["reduce"]
             > voxels["at_capacity"]["stages_ms"]["reduce"]
         )
-    assert "| zenoh | voxels | 2 |" in format_capacity(row)
+    text = format_capacity(row)
+    assert "| zenoh | voxels | 2 |" in text and "The store's disk: fdatasync" in text
+    failed = [t for c in configurations.values() for t in c["trials"] if not t["holds"]]
+    if failed:  # the lowest failing rate of a configuration, with its p99 and slow commits
+        assert "obs/s: " in text

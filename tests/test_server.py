@@ -18,6 +18,7 @@ import pytest
 import store_child
 from server_process import CLEAN_EXIT, STARTUP_TIMEOUT_S, ServerProcess, wait_until
 
+from tcsm.bench.capacity import P99_LIMIT_S, _stage_counters
 from tcsm.schemas.codec import array_to_wire, dumps_json, loads_json, packb, unpackb
 from tcsm.schemas.voxels import VoxelObservation
 from tcsm.server.map import SemanticMap
@@ -436,6 +437,24 @@ def test_health_docs_and_metrics(http):
     ]
     assert reduce_s > 0 and all(seconds > 0 for seconds in writer_s)
     assert sum(writer_s) <= wait_s  # the writer's stages happen while the ingest waits for them
+    # the commit's duration, in the one bucket its seconds fall in (cumulative: 0 below, 1 from it)
+    assert spent["tcsm_writer_commit_seconds_count"] == 1
+    assert spent["tcsm_writer_commit_seconds_sum"] == pytest.approx(writer_s[1])
+    buckets = sorted(
+        (float(bound), spent[f'tcsm_writer_commit_seconds_bucket{{le="{bound}"}}'])
+        for bound in re.findall(r'^tcsm_writer_commit_seconds_bucket\{le="([^"]+)"\}', text, re.M)
+    )
+    assert buckets[-1] == (float("inf"), 1) and len(buckets) >= 8
+    assert [count for _, count in buckets] == sorted(count for _, count in buckets)
+    first = next(bound for bound, count in buckets if count == 1)
+    assert first >= writer_s[1] and all(b < writer_s[1] for b, c in buckets if c == 0)
+    # what `tcsm bench --fleet-capacity` reads of it: the commits, and those within its limit
+    counters = _stage_counters(text)
+    assert counters["commits_timed"] == after["tcsm_writer_commit_seconds_count"] >= 1
+    assert (
+        counters["commits_within_limit"]
+        == after[f'tcsm_writer_commit_seconds_bucket{{le="{P99_LIMIT_S!r}"}}']
+    )
 
 
 # ---------------------------------------------------------------------- bad input

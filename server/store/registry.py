@@ -26,7 +26,7 @@ from tcsm.server.objects import DEFAULT_MIN_CONFIDENCE, MapObject, carry_over, o
 from tcsm.server.reduction import reduce_frame
 from tcsm.server.store.claim import Claim
 from tcsm.server.store.state import Ack, AgentInfo, MapExists, MapState, StoreError
-from tcsm.server.store.writer import Entry, Writer
+from tcsm.server.store.writer import COMMIT_BUCKETS_S, Entry, Writer
 
 DEFAULT_PATH = "tcsm.db"
 SYNCHRONOUS = ("FULL", "NORMAL")
@@ -123,6 +123,11 @@ class Store:
     def commits(self) -> int:
         """Ingest transactions committed so far (observations per commit shows group commit)."""
         return self._writer.commits
+
+    def commit_durations(self) -> tuple[tuple[float, ...], list[int]]:
+        """The ingest commits so far by duration: the buckets' upper bounds in seconds and the
+        commits in each (one more count: slower than every bound)."""
+        return COMMIT_BUCKETS_S, list(self._writer.commit_counts)
 
     def writer_stages(self) -> tuple[dict[str, float], int]:
         """Seconds the writer spent logging, committing (the fsync) and applying ingest batches,

@@ -20,6 +20,7 @@ copies only what was committed while it ran, which lets SQLite start the WAL ove
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import logging
 import queue
@@ -50,6 +51,8 @@ TRIM_OBSERVATIONS = 16
 # (issue 15). At 1 ms the readers lose little (a thread switch costs microseconds).
 GIL_SWITCH_INTERVAL_S = 0.001
 log = logging.getLogger("tcsm.store")
+# upper bounds of the buckets of the ingest commits' durations (`tcsm_writer_commit_seconds`)
+COMMIT_BUCKETS_S = (0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 
 
 @dataclasses.dataclass
@@ -81,8 +84,12 @@ class Writer:
         self.checkpoint_every_observations = checkpoint_every_observations
         self.checkpoint_every_s = checkpoint_every_s
         self.listeners: list[Callable[[set[str]], None]] = []
-        # ingest transactions committed (observations per commit shows group commit)
+        # ingest transactions committed (observations per commit shows group commit), and how
+        # long each COMMIT took (its fsync), counted per bucket of COMMIT_BUCKETS_S (the last:
+        # slower than all): an acknowledgement waits for its commit, so a disk whose fsync
+        # stalls now and then sets a fleet's p99, and shows here
         self.commits = 0
+        self.commit_counts = [0] * (len(COMMIT_BUCKETS_S) + 1)
         # Seconds the writer spent per stage of its ingest batches, and the observations they
         # logged: where a fleet's time goes (`tcsm_writer_seconds` on /metrics). Only this
         # thread adds to them.
@@ -224,6 +231,7 @@ class Writer:
             c.execute("COMMIT")
             committed_at = time.perf_counter()
             self.commits += 1
+            self.commit_counts[bisect.bisect_left(COMMIT_BUCKETS_S, committed_at - logged_at)] += 1
         except Exception as error:  # noqa: BLE001 - whatever failed, the transaction must not stay open
             self.rollback()
             if not isinstance(error, sqlite3.Error):
