@@ -56,7 +56,10 @@ KINDS = ("frame", "voxels")
 DISTINCT_FRAMES = 12  # the agents cycle through these (rendered once)
 ZENOH_SESSIONS = 4  # the agents over zenoh share this many sessions (a process holds few)
 STAGES = ("reduce", "queue", "log", "commit", "apply")
-DISK_PROBE_APPENDS = 200  # 5 s at 40 a second
+DISK_PROBE_APPENDS = 400  # 10 s at 40 a second
+CPU_PROBE_ITERATIONS = 50_000_000  # about 0.1 s a loop
+# a configuration whose two-loop probe read above this ran on a machine short of its second core
+SLOW_CPU_PAIR_RATIO = 1.3
 
 
 @dataclass
@@ -375,6 +378,92 @@ def _search(run, start_rate_hz: float, max_rate_hz: float, refine: int) -> list[
     return trials
 
 
+def cpu_pair_ratio(loop_iterations: int = CPU_PROBE_ITERATIONS) -> float:
+    """The time of two CPU-bound loops at once, one per thread, over one loop alone: about 1 when
+    the machine gives both of its cores, up to 2 when the second runs slowly or not at all (a
+    VM's vCPU without a core of its own). Taken before each configuration: a capacity measured at
+    a ratio far above 1 is the machine's, not the server's."""
+    from tcsm.bench.cpu_probe import spin
+
+    spin(16)  # compiled (cached) before it is timed
+    start = time.perf_counter()
+    spin(loop_iterations)
+    alone = time.perf_counter() - start
+    threads = [threading.Thread(target=spin, args=(loop_iterations,)) for _ in range(2)]
+    start = time.perf_counter()
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    return (time.perf_counter() - start) / alone
+
+
+def _configuration(
+    transport: str, kind: str, n: int, trees: dict, directory: Path, search: dict
+) -> dict:
+    """One (transport, kind, N) on a server of its own (a fresh process and database, so no
+    configuration inherits the maps, heap or WAL of the one before): its trials and capacity."""
+    import httpx
+
+    from tcsm.agent.sim.scene import CATEGORIES
+    from tcsm.bench.http import start_server
+    from tcsm.client.local import free_port
+
+    map_id = f"capacity-{transport}-{kind}-{n}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    server = start_server(directory / f"{map_id}.db", "--zenoh-listen", endpoint)
+    try:
+        rest = httpx.Client(base_url=server.url, timeout=60.0)
+        rest.post("/v1/maps", json={"id": map_id, "voxel_size_m": 0.05}).raise_for_status()
+        rest.post(f"/v1/maps/{map_id}/labels", json={"names": list(CATEGORIES)})
+        poster = _Poster(transport, server, map_id, n, endpoint)
+
+        def bodies(agent: int, agent_seq: int) -> bytes:
+            tree = trees[kind][agent_seq % DISTINCT_FRAMES]
+            return packb(tree | {"agent_id": f"agent-{agent}", "agent_seq": agent_seq})
+
+        try:
+            # The map first holds the frames' voxels, as a house a fleet has mapped: the trials
+            # measure the steady state, not a fresh map's first frames.
+            for k in range(DISTINCT_FRAMES):
+                if not poster.post(0, bodies(0, k)):
+                    raise RuntimeError(f"the warm-up observation {k} of {map_id} was refused")
+            seqs = itertools.count(DISTINCT_FRAMES)
+            cpu_ratio = cpu_pair_ratio()
+            trials = _search(
+                lambda rate: _trial(
+                    poster,
+                    bodies,
+                    seqs,
+                    n,
+                    rate,
+                    search["trial_s"],
+                    lambda: rest.get("/metrics").text,
+                    lambda: rest.post(f"/v1/maps/{map_id}/checkpoint").raise_for_status(),
+                    server,
+                ),
+                search["start_rate_hz"],
+                search["max_rate_hz"],
+                search["refine"],
+            )
+        finally:
+            poster.close()
+            rest.close()
+    finally:
+        server.stop()
+    held = [t for t in trials if t.holds]
+    best = max(held, key=lambda t: t.rate_hz) if held else None
+    return {
+        "transport": transport,
+        "kind": kind,
+        "agents": n,
+        "capacity_hz": best.rate_hz if best else 0.0,
+        "at_capacity": best.row() if best else None,
+        "cpu_pair_ratio": cpu_ratio,
+        "trials": [t.row() for t in trials],
+    }
+
+
 def run_capacity(
     house,
     directory: Path,
@@ -390,12 +479,8 @@ def run_capacity(
     progress: bool = False,
 ) -> dict:
     """The capacity of every (transport, kind, N): its trials and the highest rate that held."""
-    import httpx
-
-    from tcsm.agent.sim.scene import CATEGORIES
     from tcsm.bench.frames import frame_stream
-    from tcsm.bench.http import _compact, start_server
-    from tcsm.client.local import free_port
+    from tcsm.bench.http import _compact
     from tcsm.server.map_types import MapSettings
     from tcsm.server.reduction import reduce_frame
 
@@ -408,71 +493,20 @@ def run_capacity(
     compact = [unpackb(_compact(frame, "bench", 0)) for frame in frames]
     reduced = [reduce_frame(frame, settings).to_wire() for frame in frames]
     trees = {"frame": compact, "voxels": reduced}
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    server = start_server(directory / "capacity-bench.db", "--zenoh-listen", endpoint)
-    results = []
+    search = {
+        "trial_s": trial_s,
+        "start_rate_hz": start_rate_hz,
+        "max_rate_hz": max_rate_hz,
+        "refine": refine,
+    }
     configurations = list(itertools.product(transports, kinds, agents))
-    bar = Progress(total=len(configurations), desc="fleet capacity", enabled=progress, leave=False)
-    try:
-        rest = httpx.Client(base_url=server.url, timeout=60.0)
-
-        def metrics() -> str:
-            return rest.get("/metrics").text
-
+    results = []
+    with Progress(
+        total=len(configurations), desc="fleet capacity", enabled=progress, leave=False
+    ) as bar:
         for transport, kind, n in configurations:
-            map_id = f"capacity-{transport}-{kind}-{n}"
-            rest.post("/v1/maps", json={"id": map_id, "voxel_size_m": 0.05}).raise_for_status()
-            rest.post(f"/v1/maps/{map_id}/labels", json={"names": list(CATEGORIES)})
-            poster = _Poster(transport, server, map_id, n, endpoint)
-
-            def bodies(agent: int, agent_seq: int, kind=kind) -> bytes:
-                tree = trees[kind][agent_seq % DISTINCT_FRAMES]
-                return packb(tree | {"agent_id": f"agent-{agent}", "agent_seq": agent_seq})
-
-            try:
-                # The map first holds the frames' voxels, as a house a fleet has mapped: the
-                # trials measure the steady state, not a fresh map's first frames.
-                for k in range(DISTINCT_FRAMES):
-                    if not poster.post(0, bodies(0, k)):
-                        raise RuntimeError(f"the warm-up observation {k} of {map_id} was refused")
-                seqs = itertools.count(DISTINCT_FRAMES)
-                trials = _search(
-                    lambda rate, poster=poster, n=n, bodies=bodies, seqs=seqs, map_id=map_id: (
-                        _trial(
-                            poster,
-                            bodies,
-                            seqs,
-                            n,
-                            rate,
-                            trial_s,
-                            metrics,
-                            lambda: rest.post(f"/v1/maps/{map_id}/checkpoint").raise_for_status(),
-                            server,
-                        )
-                    ),
-                    start_rate_hz,
-                    max_rate_hz,
-                    refine,
-                )
-            finally:
-                poster.close()
-            held = [t for t in trials if t.holds]
-            best = max(held, key=lambda t: t.rate_hz) if held else None
-            results.append(
-                {
-                    "transport": transport,
-                    "kind": kind,
-                    "agents": n,
-                    "capacity_hz": best.rate_hz if best else 0.0,
-                    "at_capacity": best.row() if best else None,
-                    "trials": [t.row() for t in trials],
-                }
-            )
+            results.append(_configuration(transport, kind, n, trees, directory, search))
             bar.update()
-        rest.close()
-    finally:
-        bar.close()
-        server.stop()
     return {
         "p99_limit_ms": P99_LIMIT_S * 1e3,
         "trial_s": trial_s,
@@ -482,25 +516,29 @@ def run_capacity(
 
 
 def format_capacity(result: dict) -> str:
-    """The markdown table of `run_capacity`'s result."""
+    """The markdown table of `run_capacity`'s result, with the disk it ran on before it and the
+    configurations measured while a core ran slow after it."""
     lines = [
         f"Fleet capacity: the highest total rate acknowledged with p99 under "
         f"{result['p99_limit_ms']:.0f} ms and nothing lost ({result['trial_s']:.0f} s trials).",
         "",
-        "| transport | observation | agents | capacity obs/s | p50 / p99 ms | server cores "
-        "| agent cores | reduce | queue | log | commit | apply ms | obs / commit "
-        "| lowest rate failed: p99 ms, commits > limit |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     disk = result.get("disk")
     if disk:
-        lines[1:1] = [
+        lines += [
             f"The store's disk: fdatasync after a {disk['append_bytes'] // 1024} KiB append, "
             f"p50 {disk['fdatasync_p50_ms']:.1f} ms, p99 {disk['fdatasync_p99_ms']:.1f}, max "
             f"{disk['fdatasync_max_ms']:.0f}; {disk['over_limit']} of {disk['appends']} over "
             f"{result['p99_limit_ms']:.0f} ms (each such commit fails a trial by itself).",
             "",
         ]
+    lines += [
+        "| transport | observation | agents | capacity obs/s | p50 / p99 ms | server cores "
+        "| agent cores | reduce | queue | log | commit | apply ms | obs / commit "
+        "| lowest rate failed: p99 ms, commits > limit |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    slowed = []
     for c in result["configurations"]:
         failed = [t for t in c["trials"] if not t["holds"]]
         lowest = min(failed, key=lambda t: t["rate_hz"]) if failed else None
@@ -510,19 +548,31 @@ def format_capacity(result: dict) -> str:
             if lowest
             else ""
         )
+        name = f"| {c['transport']} | {c['kind']} | {c['agents']}"
+        if c.get("cpu_pair_ratio", 1.0) > SLOW_CPU_PAIR_RATIO:
+            slowed.append(c)
+            name += "*"
         best = c["at_capacity"]
         if best is None:
-            lines.append(
-                f"| {c['transport']} | {c['kind']} | {c['agents']} | none held "
-                f"| | | | | | | | | | {why} |"
-            )
+            lines.append(f"{name} | none held | | | | | | | | | | {why} |")
             continue
         stages = best["stages_ms"]
         lines.append(
-            f"| {c['transport']} | {c['kind']} | {c['agents']} | {c['capacity_hz']:.0f} "
+            f"{name} | {c['capacity_hz']:.0f} "
             f"| {best['p50_ms']:.1f} / {best['p99_ms']:.1f} | {best['server_cores']:.2f} "
             f"| {best['agent_cores']:.2f} | "
             + " | ".join(f"{stages.get(s, 0.0):.2f}" for s in STAGES)
             + f" | {best.get('observations_per_commit', 0.0):.2f} | {why} |"
         )
+    if slowed:
+        lines += [
+            "",
+            f"* measured while the machine's second core ran slow (two loops at once took over "
+            f"{SLOW_CPU_PAIR_RATIO}x one): "
+            + ", ".join(
+                f"{c['transport']} {c['kind']} {c['agents']} at {c['cpu_pair_ratio']:.2f}x"
+                for c in slowed
+            )
+            + ".",
+        ]
     return "\n".join(lines)

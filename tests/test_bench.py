@@ -318,7 +318,13 @@ def test_bench_fleet_capacity_finds_the_rate_that_holds_and_splits_the_time_by_s
     assert set(configurations) == {
         (t, k, n) for t in ("rest", "zenoh") for k in ("frame", "voxels") for n in (1, 2)
     }
+    # each configuration on a server of its own: its own database
+    assert {path.stem for path in tmp_path.glob("*.db")} == {
+        f"capacity-{t}-{k}-{n}" for t, k, n in configurations
+    }
     for c in configurations.values():
+        # two loops at once take at least about one loop's time, at most about two (one core)
+        assert 0.8 < c["cpu_pair_ratio"] < 2.6
         assert 1 <= len(c["trials"]) <= 4  # 2, 4, 8 and one bisection at most
         for trial in c["trials"]:
             assert trial["sent"] >= 1 and trial["lost"] >= 0 and trial["refused"] == 0
