@@ -5,6 +5,11 @@ from __future__ import annotations
 
 import numba as nb
 
+from tcsm.schemas.numba_cache import ensure_cache
+
+# a folder numba can cache in, before the kernel is decorated (a read-only install has none)
+ensure_cache(__file__)
+
 
 @nb.njit(nogil=True, cache=True)
 def spin(iterations: int) -> float:
