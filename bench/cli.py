@@ -203,8 +203,10 @@ def register(subparsers) -> None:
         help="instead, a server's fleet capacity: N agents post whole frames and voxel "
         "observations at a set total rate over REST and zenoh, and the search finds the highest "
         "rate acknowledged with p99 under 100 ms and nothing lost, with the server's and the "
-        "agents' cores and the server's time per stage (tcsm.bench.capacity; --quick: 1 and 4 "
-        "agents, 3 s trials)",
+        "agents' cores and the server's time per stage, each configuration on a server of its "
+        "own in --store-dir, whose disk is probed first (an acknowledgement waits for an fsync: "
+        "a disk that stalls fails every rate, and each failing trial's slow commits are "
+        "counted) (tcsm.bench.capacity; --quick: 1 and 4 agents, 3 s trials)",
     )
     parser.add_argument(
         "--capacity-agents",
