@@ -413,42 +413,41 @@ def _configuration(
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     server = start_server(directory / f"{map_id}.db", "--zenoh-listen", endpoint)
     try:
-        rest = httpx.Client(base_url=server.url, timeout=60.0)
-        rest.post("/v1/maps", json={"id": map_id, "voxel_size_m": 0.05}).raise_for_status()
-        rest.post(f"/v1/maps/{map_id}/labels", json={"names": list(CATEGORIES)})
-        poster = _Poster(transport, server, map_id, n, endpoint)
+        with httpx.Client(base_url=server.url, timeout=60.0) as rest:
+            rest.post("/v1/maps", json={"id": map_id, "voxel_size_m": 0.05}).raise_for_status()
+            rest.post(f"/v1/maps/{map_id}/labels", json={"names": list(CATEGORIES)})
+            poster = _Poster(transport, server, map_id, n, endpoint)
 
-        def bodies(agent: int, agent_seq: int) -> bytes:
-            tree = trees[kind][agent_seq % DISTINCT_FRAMES]
-            return packb(tree | {"agent_id": f"agent-{agent}", "agent_seq": agent_seq})
+            def bodies(agent: int, agent_seq: int) -> bytes:
+                tree = trees[kind][agent_seq % DISTINCT_FRAMES]
+                return packb(tree | {"agent_id": f"agent-{agent}", "agent_seq": agent_seq})
 
-        try:
-            # The map first holds the frames' voxels, as a house a fleet has mapped: the trials
-            # measure the steady state, not a fresh map's first frames.
-            for k in range(DISTINCT_FRAMES):
-                if not poster.post(0, bodies(0, k)):
-                    raise RuntimeError(f"the warm-up observation {k} of {map_id} was refused")
-            seqs = itertools.count(DISTINCT_FRAMES)
-            cpu_ratio = cpu_pair_ratio()
-            trials = _search(
-                lambda rate: _trial(
-                    poster,
-                    bodies,
-                    seqs,
-                    n,
-                    rate,
-                    search["trial_s"],
-                    lambda: rest.get("/metrics").text,
-                    lambda: rest.post(f"/v1/maps/{map_id}/checkpoint").raise_for_status(),
-                    server,
-                ),
-                search["start_rate_hz"],
-                search["max_rate_hz"],
-                search["refine"],
-            )
-        finally:
-            poster.close()
-            rest.close()
+            try:
+                # The map first holds the frames' voxels, as a house a fleet has mapped: the trials
+                # measure the steady state, not a fresh map's first frames.
+                for k in range(DISTINCT_FRAMES):
+                    if not poster.post(0, bodies(0, k)):
+                        raise RuntimeError(f"the warm-up observation {k} of {map_id} was refused")
+                seqs = itertools.count(DISTINCT_FRAMES)
+                cpu_ratio = cpu_pair_ratio()
+                trials = _search(
+                    lambda rate: _trial(
+                        poster,
+                        bodies,
+                        seqs,
+                        n,
+                        rate,
+                        search["trial_s"],
+                        lambda: rest.get("/metrics").text,
+                        lambda: rest.post(f"/v1/maps/{map_id}/checkpoint").raise_for_status(),
+                        server,
+                    ),
+                    search["start_rate_hz"],
+                    search["max_rate_hz"],
+                    search["refine"],
+                )
+            finally:
+                poster.close()
     finally:
         server.stop()
     held = [t for t in trials if t.holds]

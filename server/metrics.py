@@ -144,7 +144,7 @@ class _StageCollector:
         )
         durations.add_metric(
             [],
-            [(repr(b), c) for b, c in zip(bounds, cumulative, strict=False)]
+            [(repr(b), c) for b, c in zip(bounds, cumulative[:-1], strict=True)]
             + [("+Inf", cumulative[-1])],
             sum_value=writer_seconds["commit"],
         )
