@@ -60,6 +60,7 @@ DISK_PROBE_APPENDS = 400  # 10 s at 40 a second
 CPU_PROBE_ITERATIONS = 50_000_000  # about 0.1 s a loop
 # a configuration whose two-loop probe read above this ran on a machine short of its second core
 SLOW_CPU_PAIR_RATIO = 1.3
+SERVER_START_ATTEMPTS = 3
 
 
 @dataclass
@@ -410,8 +411,16 @@ def _configuration(
     from tcsm.client.local import free_port
 
     map_id = f"capacity-{transport}-{kind}-{n}"
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    server = start_server(directory / f"{map_id}.db", "--zenoh-listen", endpoint)
+    for attempt in range(SERVER_START_ATTEMPTS):
+        # A free port can be taken before the server binds it (the agents' zenoh sessions open
+        # ephemeral ports meanwhile): the server exits, and a second start takes other ports.
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        try:
+            server = start_server(directory / f"{map_id}.db", "--zenoh-listen", endpoint)
+            break
+        except RuntimeError:
+            if attempt == SERVER_START_ATTEMPTS - 1:
+                raise
     try:
         with httpx.Client(base_url=server.url, timeout=60.0) as rest:
             rest.post("/v1/maps", json={"id": map_id, "voxel_size_m": 0.05}).raise_for_status()
